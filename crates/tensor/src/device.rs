@@ -1,0 +1,41 @@
+//! Where a tensor lives. Every op dispatches on the device of its inputs; ops not yet written for a
+//! device return `Error::NotOnDevice` rather than silently copying.
+
+#[derive(Clone)]
+pub enum Device {
+    Cpu,
+    #[cfg(feature = "wgpu")]
+    Wgpu(crate::wgpu::WgpuDevice),
+}
+
+impl Device {
+    pub fn is_cpu(&self) -> bool {
+        matches!(self, Device::Cpu)
+    }
+
+    pub fn same(&self, other: &Device) -> bool {
+        match (self, other) {
+            (Device::Cpu, Device::Cpu) => true,
+            #[cfg(feature = "wgpu")]
+            (Device::Wgpu(a), Device::Wgpu(b)) => a.same(b),
+            #[cfg(feature = "wgpu")]
+            _ => false,
+        }
+    }
+}
+
+impl std::fmt::Debug for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Device::Cpu => f.write_str("cpu"),
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => write!(f, "wgpu:{}", d.name()),
+        }
+    }
+}
+
+impl std::fmt::Display for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        std::fmt::Debug::fmt(self, f)
+    }
+}
