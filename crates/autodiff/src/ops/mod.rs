@@ -1,0 +1,6 @@
+//! Differentiable ops on `Var`, one file per family mirroring `lgaa_tensor::ops`.
+
+pub mod elementwise;
+pub mod matmul;
+pub mod reduce;
+pub mod shape;
