@@ -211,11 +211,13 @@ impl Tensor {
             }
             out.par_chunks_mut(len).zip(s.par_chunks(len)).with_min_len(16).for_each(|(o, row)| {
                 let m = row.iter().copied().fold(T::neg_infinity(), |m, v| if v > m { v } else { m });
-                let mut sum = T::zero();
+                // Accumulate in f64: rows can be long (attention, LPIPS) and f32 sums drift.
+                let mut sum = 0.0f64;
                 for (o, &v) in o.iter_mut().zip(row) {
                     *o = (v - m).exp();
-                    sum += *o;
+                    sum += o.as_f64();
                 }
+                let sum = T::cast_f64(sum);
                 if log {
                     let ls = sum.ln();
                     o.iter_mut().zip(row).for_each(|(o, &v)| *o = v - m - ls);
@@ -260,10 +262,10 @@ impl Tensor {
             }
             out.par_chunks_mut(len).zip(ys.par_chunks(len).zip(gs.par_chunks(len))).with_min_len(16).for_each(|(o, (y, g))| {
                 if log {
-                    let s: T = g.iter().copied().sum();
+                    let s = T::cast_f64(g.iter().map(|g| g.as_f64()).sum::<f64>());
                     o.iter_mut().zip(y.iter().zip(g)).for_each(|(o, (&y, &g))| *o = g - y.exp() * s);
                 } else {
-                    let s: T = y.iter().zip(g).map(|(&y, &g)| y * g).sum();
+                    let s = T::cast_f64(y.iter().zip(g).map(|(&y, &g)| y.as_f64() * g.as_f64()).sum::<f64>());
                     o.iter_mut().zip(y.iter().zip(g)).for_each(|(o, (&y, &g))| *o = y * (g - s));
                 }
             });

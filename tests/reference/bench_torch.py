@@ -1,0 +1,77 @@
+#!/usr/bin/env python3
+"""PyTorch CPU timings of the `lgaa bench ops` cases, same JSON lines:
+{"case", "fwd_ms", "fwd_bwd_ms", "gflops"}; median of --runs runs after a warm-up, 2 threads.
+forward+backward is `(op(x) * u).sum().backward()`, as on the Rust side.
+
+Usage: bench_torch.py [--runs N] [--case SUBSTRING]
+"""
+
+import argparse
+import json
+import time
+
+import torch
+import torch.nn.functional as F
+
+
+def cases():
+    out = []
+    for n in (256, 1024, 2048):
+        out.append((f"matmul_{n}", 2.0 * n ** 3, lambda n=n: ([torch.randn(n, n), torch.randn(n, n)], torch.matmul)))
+    for b, c, h in ((4, 320, 32), (4, 640, 16), (4, 1280, 8), (4, 128, 256), (4, 512, 64)):
+        flops = 2.0 * b * c * h * h * c * 9
+        out.append((f"conv3x3_{b}x{c}x{h}", flops,
+                    lambda b=b, c=c, h=h: ([torch.randn(b, c, h, h), torch.randn(c, c, 3, 3) * 0.02, torch.randn(c)],
+                                           lambda x, w, bias: F.conv2d(x, w, bias, padding=1))))
+    out.append(("group_norm_4x320x32", 0.0,
+                lambda: ([torch.randn(4, 320, 32, 32), torch.randn(320), torch.randn(320)],
+                         lambda x, w, bias: F.group_norm(x, 32, w, bias, 1e-5))))
+    flops = 4.0 * 5 * 4096 * 4096 * 64
+    out.append(("attention_1x5x4096x64", flops,
+                lambda: ([torch.randn(1, 5, 4096, 64) for _ in range(3)],
+                         lambda q, k, v: F.scaled_dot_product_attention(q, k, v))))
+    return out
+
+
+def median(xs):
+    return sorted(xs)[len(xs) // 2]
+
+
+def timed(runs, f):
+    f()
+    ts = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        f()
+        ts.append((time.perf_counter() - t) * 1e3)
+    return median(ts)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--case", default="")
+    a = ap.parse_args()
+    torch.set_num_threads(2)
+    torch.manual_seed(0)
+    for name, flops, build in cases():
+        if a.case not in name:
+            continue
+        xs, fn = build()
+        with torch.no_grad():
+            fwd = timed(a.runs, lambda: fn(*xs))
+        leaves = [x.clone().requires_grad_(True) for x in xs]
+        up = torch.randn_like(fn(*xs))
+
+        def fb():
+            for x in leaves:
+                x.grad = None
+            (fn(*leaves) * up).sum().backward()
+
+        fwd_bwd = timed(a.runs, fb)
+        print(json.dumps({"case": name, "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd,
+                          "gflops": flops / (fwd * 1e-3) / 1e9 if flops else None}), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,213 @@
+//! Every engine op against torch CPU: outputs and the gradients with respect to every input under a
+//! random upstream gradient, from the fixtures `tests/reference/ops_reference.py` writes.
+//!
+//! Error measure per element: `|ours − torch| / (|torch| + 0.01·max|torch|)`, so tiny reference values
+//! are judged against the tensor's scale. Tolerances: f64 1e-10, f32 1e-5 (per-op overrides below).
+
+use lgaa_autodiff::Var;
+use lgaa_tensor::ops::reduce::ReduceOp;
+use lgaa_tensor::{safetensors, BinaryOp, CmpOp, DType, Error, Result, Tensor, UnaryOp};
+use serde_json::Value;
+use std::path::PathBuf;
+
+fn fixtures_dir() -> PathBuf {
+    // CI may point the tests at freshly regenerated fixtures.
+    match std::env::var("LGAA_FIXTURES") {
+        Ok(d) => PathBuf::from(d),
+        Err(_) => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures"),
+    }
+}
+
+fn usizes(v: &Value) -> Vec<usize> {
+    v.as_array().map(|a| a.iter().filter_map(|x| x.as_u64().map(|x| x as usize)).collect()).unwrap_or_default()
+}
+
+fn f(v: &Value, k: &str) -> f64 {
+    v[k].as_f64().unwrap_or_else(|| panic!("fixture arg `{k}` missing in {v}"))
+}
+
+fn pair(v: &Value, k: &str) -> (usize, usize) {
+    let p = usizes(&v[k]);
+    (p[0], p[1])
+}
+
+/// Runs fixture op `op` on `xs` (the Rust mirror of the lambda in ops_reference.py).
+pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
+    let unary = |u: UnaryOp| xs[0].unary(u);
+    let binary = |b: BinaryOp| xs[0].broadcast_binary(&xs[1], b);
+    let reduce = |r: ReduceOp| xs[0].reduce(r, &usizes(&a["axes"]), a["keepdim"].as_bool().unwrap_or(false));
+    match op {
+        "neg" => unary(UnaryOp::Neg),
+        "abs" => unary(UnaryOp::Abs),
+        "exp" => unary(UnaryOp::Exp),
+        "log" => unary(UnaryOp::Log),
+        "sqrt" => unary(UnaryOp::Sqrt),
+        "rsqrt" => unary(UnaryOp::Rsqrt),
+        "sin" => unary(UnaryOp::Sin),
+        "cos" => unary(UnaryOp::Cos),
+        "tanh" => unary(UnaryOp::Tanh),
+        "sigmoid" => unary(UnaryOp::Sigmoid),
+        "relu" => unary(UnaryOp::Relu),
+        "silu" => unary(UnaryOp::Silu),
+        "gelu" => unary(UnaryOp::GeluErf),
+        "gelu_tanh" => unary(UnaryOp::GeluTanh),
+        "softplus" => unary(UnaryOp::Softplus { beta: f(a, "beta"), threshold: f(a, "threshold") }),
+        "clamp" => unary(UnaryOp::Clamp { lo: f(a, "lo"), hi: f(a, "hi") }),
+        "powf" => unary(UnaryOp::Powf(f(a, "e"))),
+        "sign" => unary(UnaryOp::Sign),
+        "add_scalar" => unary(UnaryOp::AddScalar(f(a, "s"))),
+        "mul_scalar" => unary(UnaryOp::MulScalar(f(a, "s"))),
+        "add" => binary(BinaryOp::Add),
+        "sub" => binary(BinaryOp::Sub),
+        "mul" => binary(BinaryOp::Mul),
+        "div" => binary(BinaryOp::Div),
+        "maximum" => binary(BinaryOp::Maximum),
+        "minimum" => binary(BinaryOp::Minimum),
+        "pow" => binary(BinaryOp::Pow),
+        "cmp" => {
+            let c = match a["cmp"].as_str().unwrap_or("") {
+                "eq" => CmpOp::Eq,
+                "ne" => CmpOp::Ne,
+                "lt" => CmpOp::Lt,
+                "le" => CmpOp::Le,
+                "gt" => CmpOp::Gt,
+                _ => CmpOp::Ge,
+            };
+            Ok(Var::constant(raw[0].cmp(&raw[1], c)?.to_dtype(raw[0].dtype())?))
+        }
+        "where" => Var::where_cond(&raw[0], &xs[1], &xs[2]),
+        "masked_fill" => xs[0].masked_fill(&raw[1], f(a, "value")),
+        "sum" => reduce(ReduceOp::Sum),
+        "mean" => reduce(ReduceOp::Mean),
+        "max" => reduce(ReduceOp::Max),
+        "min" => reduce(ReduceOp::Min),
+        "var" => reduce(ReduceOp::Var { unbiased: a["unbiased"].as_bool().unwrap_or(true) }),
+        "logsumexp" => reduce(ReduceOp::LogSumExp),
+        "argmax" => Ok(Var::constant(raw[0].argmax(f(a, "axis") as usize, false)?.to_dtype(DType::F64)?)),
+        "softmax" => xs[0].softmax(f(a, "axis") as usize),
+        "log_softmax" => xs[0].log_softmax(f(a, "axis") as usize),
+        "matmul" => xs[0].matmul(&xs[1]),
+        "permute" => xs[0].permute(&usizes(&a["dims"]))?.contiguous(),
+        "reshape" => xs[0].reshape(&usizes(&a["shape"])),
+        "narrow" => xs[0].narrow(f(a, "dim") as usize, f(a, "start") as usize, f(a, "len") as usize),
+        "broadcast_to" => xs[0].broadcast_to(&usizes(&a["shape"])),
+        "cat" => Var::cat(&xs.iter().collect::<Vec<_>>(), f(a, "dim") as usize),
+        "stack" => Var::stack(&xs.iter().collect::<Vec<_>>(), f(a, "dim") as usize),
+        "index_select" => xs[0].index_select(&raw[1], f(a, "dim") as usize),
+        "gather" => xs[0].gather(&raw[1], f(a, "dim") as usize),
+        "scatter_add" => xs[0].scatter_add(&raw[1], &xs[2], f(a, "dim") as usize),
+        other => {
+            let _ = pair;
+            Err(Error::arg("torch_parity", format!("fixture op `{other}` has no Rust mirror")))
+        }
+    }
+}
+
+/// Worst element error (see the module doc) and its index.
+fn worst(ours: &[f64], theirs: &[f64]) -> (f64, usize) {
+    let scale = theirs.iter().fold(0.0f64, |m, v| m.max(v.abs())) * 0.01 + 1e-300;
+    let mut w = (0.0, 0);
+    for (i, (a, b)) in ours.iter().zip(theirs).enumerate() {
+        let e = if a.is_nan() && b.is_nan() { 0.0 } else { (a - b).abs() / (b.abs() + scale) };
+        if !(e <= w.0) {
+            w = (e, i);
+        }
+    }
+    w
+}
+
+fn tolerance(op: &str, dtype: &str) -> f64 {
+    match (op, dtype) {
+        (_, "float64") => 1e-10,
+        // torch sums f32 with a different (cascade) order than our f64 accumulation.
+        ("var" | "logsumexp" | "softmax" | "log_softmax" | "matmul", "float32") => 2e-5,
+        _ => 1e-5,
+    }
+}
+
+/// Checks every case of one fixture family; returns the failures.
+fn check_family(family: &str) -> Vec<String> {
+    let path = fixtures_dir().join(format!("ops_{family}.safetensors"));
+    let st = safetensors::load(&path).unwrap_or_else(|e| panic!("{e} (run tests/reference/ops_reference.py)"));
+    let cases: Value = serde_json::from_str(&st.metadata["cases"]).expect("cases metadata");
+    let mut failures = vec![];
+    let mut n = 0;
+    for c in cases.as_array().expect("cases list") {
+        let name = c["name"].as_str().unwrap();
+        let op = c["op"].as_str().unwrap();
+        let dtype = c["dtype"].as_str().unwrap();
+        let views = c["views"].as_array().cloned().unwrap_or_default();
+        let mut raw = vec![];
+        for i in 0.. {
+            let Ok(t) = st.get(&format!("{name}/in{i}")) else { break };
+            let t = match views.get(i) {
+                Some(p) if !p.is_null() => t.permute(&usizes(p)).unwrap(),
+                _ => t.clone(),
+            };
+            raw.push(t);
+        }
+        let xs: Vec<Var> = raw
+            .iter()
+            .map(|t| if t.dtype().is_float() && c["grad"].as_bool() == Some(true) { Var::param(t.clone()) } else { Var::constant(t.clone()) })
+            .collect();
+        let out = match run_op(op, &c["args"], &xs, &raw) {
+            Ok(o) => o,
+            Err(e) => {
+                failures.push(format!("{name}: {e}"));
+                continue;
+            }
+        };
+        n += 1;
+        let tol = tolerance(op, dtype);
+        let expect = st.get(&format!("{name}/out")).unwrap();
+        let compare = |what: &str, ours: &Tensor, theirs: &Tensor| -> Option<String> {
+            if ours.shape() != theirs.shape() {
+                return Some(format!("{name} {what}: shape {:?} vs torch {:?}", ours.shape(), theirs.shape()));
+            }
+            let (a, b) = (ours.to_vec_f64().unwrap(), theirs.to_vec_f64().unwrap());
+            let (e, i) = worst(&a, &b);
+            (!(e <= tol)).then(|| format!("{name} {what}: error {e:.3e} > {tol:.0e} at element {i}: ours {} torch {}", a[i], b[i]))
+        };
+        failures.extend(compare("output", out.value(), expect));
+        if c["grad"].as_bool() == Some(true) {
+            let up = Var::constant(st.get(&format!("{name}/up")).unwrap().clone());
+            let loss = out.mul(&up).and_then(|l| l.sum_all()).unwrap();
+            let g = loss.backward().unwrap();
+            for (i, x) in xs.iter().enumerate() {
+                if let Ok(expect) = st.get(&format!("{name}/grad{i}")) {
+                    match g.get(x) {
+                        Some(ours) => failures.extend(compare(&format!("grad{i}"), ours, expect)),
+                        None => failures.push(format!("{name}: no gradient for input {i}")),
+                    }
+                }
+            }
+        }
+    }
+    println!("{family}: {n} cases checked, {} failures", failures.len());
+    failures
+}
+
+fn assert_family(family: &str) {
+    let f = check_family(family);
+    assert!(f.is_empty(), "{} {family} cases differ from torch:\n{}", f.len(), f.join("\n"));
+}
+
+#[test]
+fn elementwise_ops_match_torch() {
+    assert_family("elementwise");
+}
+
+#[test]
+fn reductions_and_softmax_match_torch() {
+    assert_family("reduce");
+}
+
+#[test]
+fn matmul_matches_torch() {
+    assert_family("matmul");
+}
+
+#[test]
+fn shape_and_index_ops_match_torch() {
+    assert_family("shape");
+}
