@@ -8,15 +8,9 @@ use lgaa_autodiff::Var;
 use lgaa_tensor::ops::reduce::ReduceOp;
 use lgaa_tensor::{safetensors, BinaryOp, CmpOp, DType, Error, Result, Tensor, UnaryOp};
 use serde_json::Value;
-use std::path::PathBuf;
 
-fn fixtures_dir() -> PathBuf {
-    // CI may point the tests at freshly regenerated fixtures.
-    match std::env::var("LGAA_FIXTURES") {
-        Ok(d) => PathBuf::from(d),
-        Err(_) => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures"),
-    }
-}
+mod common;
+use common::{compare, fixtures_dir};
 
 fn usizes(v: &Value) -> Vec<usize> {
     v.as_array().map(|a| a.iter().filter_map(|x| x.as_u64().map(|x| x as usize)).collect()).unwrap_or_default()
@@ -103,19 +97,6 @@ pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
     }
 }
 
-/// Worst element error (see the module doc) and its index.
-fn worst(ours: &[f64], theirs: &[f64]) -> (f64, usize) {
-    let scale = theirs.iter().fold(0.0f64, |m, v| m.max(v.abs())) * 0.01 + 1e-300;
-    let mut w = (0.0, 0);
-    for (i, (a, b)) in ours.iter().zip(theirs).enumerate() {
-        let e = if a.is_nan() && b.is_nan() { 0.0 } else { (a - b).abs() / (b.abs() + scale) };
-        if !(e <= w.0) {
-            w = (e, i);
-        }
-    }
-    w
-}
-
 fn tolerance(op: &str, dtype: &str) -> f64 {
     match (op, dtype) {
         (_, "float64") => 1e-10,
@@ -160,15 +141,7 @@ fn check_family(family: &str) -> Vec<String> {
         n += 1;
         let tol = tolerance(op, dtype);
         let expect = st.get(&format!("{name}/out")).unwrap();
-        let compare = |what: &str, ours: &Tensor, theirs: &Tensor| -> Option<String> {
-            if ours.shape() != theirs.shape() {
-                return Some(format!("{name} {what}: shape {:?} vs torch {:?}", ours.shape(), theirs.shape()));
-            }
-            let (a, b) = (ours.to_vec_f64().unwrap(), theirs.to_vec_f64().unwrap());
-            let (e, i) = worst(&a, &b);
-            (!(e <= tol)).then(|| format!("{name} {what}: error {e:.3e} > {tol:.0e} at element {i}: ours {} torch {}", a[i], b[i]))
-        };
-        failures.extend(compare("output", out.value(), expect));
+        failures.extend(compare(&format!("{name} output"), out.value(), expect, tol));
         if c["grad"].as_bool() == Some(true) {
             let up = Var::constant(st.get(&format!("{name}/up")).unwrap().clone());
             let loss = out.mul(&up).and_then(|l| l.sum_all()).unwrap();
@@ -176,7 +149,7 @@ fn check_family(family: &str) -> Vec<String> {
             for (i, x) in xs.iter().enumerate() {
                 if let Ok(expect) = st.get(&format!("{name}/grad{i}")) {
                     match g.get(x) {
-                        Some(ours) => failures.extend(compare(&format!("grad{i}"), ours, expect)),
+                        Some(ours) => failures.extend(compare(&format!("{name} grad{i}"), ours, expect, tol)),
                         None => failures.push(format!("{name}: no gradient for input {i}")),
                     }
                 }

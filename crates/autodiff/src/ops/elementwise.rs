@@ -23,14 +23,28 @@ impl Var {
         let (ta, tb) = (self.is_tracked(), rhs.is_tracked());
         Ok(Var::from_op(op.name(), y, &[self, rhs], move |g| {
             let (ga, gb) = match op {
-                // Cheap rules that need no saved input.
-                BinaryOp::Add => (g.clone(), g.clone()),
-                BinaryOp::Sub => (g.clone(), if tb { g.neg()? } else { g.clone() }),
-                _ => Tensor::binary_backward(&a, &b, op, g)?,
+                // Rules that need at most one product each: compute only the tracked side.
+                BinaryOp::Add => (ta.then(|| g.clone()), tb.then(|| g.clone())),
+                BinaryOp::Sub => (ta.then(|| g.clone()), if tb { Some(g.neg()?) } else { None }),
+                BinaryOp::Mul => (
+                    if ta { Some(g.broadcast_mul(&b)?) } else { None },
+                    if tb { Some(g.broadcast_mul(&a)?) } else { None },
+                ),
+                BinaryOp::Div if !tb => (Some(g.broadcast_div(&b)?), None),
+                _ => {
+                    let (ga, gb) = Tensor::binary_backward(&a, &b, op, g)?;
+                    (ta.then_some(ga), tb.then_some(gb))
+                }
             };
             Ok(vec![
-                if ta { Some(ga.sum_to_shape(a.shape())?) } else { None },
-                if tb { Some(gb.sum_to_shape(b.shape())?) } else { None },
+                match ga {
+                    Some(ga) => Some(ga.sum_to_shape(a.shape())?),
+                    None => None,
+                },
+                match gb {
+                    Some(gb) => Some(gb.sum_to_shape(b.shape())?),
+                    None => None,
+                },
             ])
         }))
     }

@@ -27,8 +27,9 @@ impl Var {
         Ok(Var::from_op(name, y, &[self], move |g| {
             let gk = g.reshape(&keep_shape(x.shape(), &axes))?;
             let gx = match op {
-                ReduceOp::Sum => gk.broadcast_to(x.shape())?.contiguous()?,
-                ReduceOp::Mean => gk.scale(1.0 / n as f64)?.broadcast_to(x.shape())?.contiguous()?,
+                // A broadcast view: no copy of the upstream gradient.
+                ReduceOp::Sum => gk.broadcast_to(x.shape())?,
+                ReduceOp::Mean => gk.scale(1.0 / n as f64)?.broadcast_to(x.shape())?,
                 // As torch.amax/amin: ties share the gradient equally.
                 ReduceOp::Max | ReduceOp::Min => {
                     let mask = x.cmp(&yk, CmpOp::Eq)?.to_dtype(x.dtype())?;

@@ -1,0 +1,13 @@
+//! `lgaa-losses`: the image losses and metrics LGAA trains and evaluates with (FACTS §7).
+//!
+//! - [`pixel`]: MSE, L1 (with optional per-pixel weights/masks), BCE with torch's exact clamping and
+//!   gradient, BCE-with-logits, PSNR.
+//! - [`ssim`]: SSIM as a fused op with an analytic backward, in the two named variants
+//!   ([`SsimVariant::Gs3d`], [`SsimVariant::Kornia`]).
+
+pub mod filter;
+pub mod pixel;
+pub mod ssim;
+
+pub use pixel::{bce, bce_with_logits, l1, mse, psnr};
+pub use ssim::{ssim_loss, ssim_map, SsimVariant};
