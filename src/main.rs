@@ -6,12 +6,15 @@ const USAGE: &str = "usage: lgaa <command>
 
 commands:
   bench ops [--runs N] [--case NAME]   engine op timings as JSON lines (median of N runs, 2 threads)
+  weights lpips [--dir DIR]            fetch and convert the pretrained LPIPS weights
+                                       (default DIR: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
 ";
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let result = match args.first().map(String::as_str) {
         Some("bench") => bench::main(&args[1..]),
+        Some("weights") => weights(&args[1..]),
         Some("-h" | "--help") | None => {
             print!("{USAGE}");
             Ok(())
@@ -22,4 +25,17 @@ fn main() {
         eprintln!("lgaa: {e}");
         std::process::exit(2);
     }
+}
+
+fn weights(args: &[String]) -> Result<(), String> {
+    if args.first().map(String::as_str) != Some("lpips") {
+        return Err(format!("usage: lgaa weights lpips [--dir DIR]\n\n{USAGE}"));
+    }
+    let dir = match args.get(1).map(String::as_str) {
+        Some("--dir") => std::path::PathBuf::from(args.get(2).ok_or("--dir needs a path")?),
+        Some(other) => return Err(format!("unknown option `{other}`")),
+        None => lgaa_losses::weights::default_weights_dir(),
+    };
+    lgaa_losses::weights::setup_lpips(&dir, &mut |m| eprintln!("lgaa weights: {m}")).map_err(|e| e.to_string())?;
+    Ok(())
 }

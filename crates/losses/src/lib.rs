@@ -8,6 +8,7 @@
 pub mod filter;
 pub mod pixel;
 pub mod ssim;
+pub mod weights;
 
 pub use pixel::{bce, bce_with_logits, l1, mse, psnr};
 pub use ssim::{ssim_loss, ssim_map, SsimVariant};

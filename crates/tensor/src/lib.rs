@@ -10,6 +10,7 @@ pub mod error;
 pub mod layout;
 pub mod memory;
 pub mod ops;
+pub mod pickle;
 pub mod rng;
 pub mod safetensors;
 pub mod storage;
