@@ -22,6 +22,7 @@ pub use dtype::{DType, Element, FloatElem};
 pub use error::{Error, Result};
 pub use layout::Layout;
 pub use ops::binary::{BinaryOp, CmpOp};
+pub use ops::conv::{conv2d_backward, conv_transpose2d_backward, Conv2dParams, ConvTranspose2dParams};
 pub use ops::unary::UnaryOp;
 pub use storage::{CpuStorage, Storage};
 pub use tensor::Tensor;
