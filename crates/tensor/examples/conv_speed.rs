@@ -3,8 +3,8 @@
 //! flops, plus the bias gradient). Run with
 //! `cargo run --release --example conv_speed -p lgaa-tensor --no-default-features [-- FILTER]`.
 
-use lgaa_tensor::ops::conv::conv2d_flops;
-use lgaa_tensor::{conv2d_backward, Conv2dParams, DType, Device, Tensor};
+use lgaa_tensor::ops::conv::{conv2d_backward, conv2d_flops};
+use lgaa_tensor::{Conv2dParams, DType, Device, Tensor};
 use std::time::Instant;
 
 fn time(min_reps: usize, budget_s: f64, mut f: impl FnMut()) -> f64 {
@@ -48,12 +48,16 @@ fn main() {
         let flops = conv2d_flops(&xs, &ws, p).unwrap() as f64;
         let tf = time(2, 1.5, || drop(x.conv2d(&w, Some(&b), p).unwrap()));
         let tb = time(1, 1.5, || drop(conv2d_backward(&x, &w, &gy, p, (true, true, true)).unwrap()));
+        let td = time(1, 0.5, || drop(conv2d_backward(&x, &w, &gy, p, (true, false, false)).unwrap()));
+        let tw = time(1, 0.5, || drop(conv2d_backward(&x, &w, &gy, p, (false, true, false)).unwrap()));
         println!(
-            "conv3x3 shape={name} threads={threads} fwd_ms={:.1} fwd_gflops={:.1} bwd_ms={:.1} fwdbwd_gflops={:.1}",
+            "conv3x3 shape={name} threads={threads} fwd_ms={:.1} fwd_gflops={:.1} bwd_ms={:.1} fwdbwd_gflops={:.1} bwd_data_gflops={:.1} bwd_weight_gflops={:.1}",
             tf * 1e3,
             flops / tf / 1e9,
             tb * 1e3,
-            3.0 * flops / (tf + tb) / 1e9
+            3.0 * flops / (tf + tb) / 1e9,
+            flops / td / 1e9,
+            flops / tw / 1e9
         );
     }
 }

@@ -153,7 +153,7 @@ fn conv2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: Conv2dParams) -> 
     };
     let oh = out("height", h, kh, p.stride.0, p.padding.0, p.dilation.0)?;
     let ow = out("width", w, kw, p.stride.1, p.padding.1, p.dilation.1)?;
-    Ok(Geom { n, c, h, w, o, oh, ow, kh, kw, s: p.stride, p: p.padding, d: p.dilation, groups: g, tile_bytes: TILE_BYTES })
+    Ok(Geom { n, c, h, w, o, oh, ow, kh, kw, s: p.stride, p: p.padding, d: p.dilation, groups: g, tile_bytes: tune("LGAA_TILE", TILE_BYTES) })
 }
 
 /// The conv2d whose input gradient is this transposed convolution: conv2d input = the transposed
@@ -202,9 +202,11 @@ fn conv_transpose2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: ConvTra
         p: p.padding,
         d: p.dilation,
         groups: g,
-        tile_bytes: TILE_BYTES,
+        tile_bytes: tune("LGAA_TILE", TILE_BYTES),
     })
 }
+
+fn tune(k: &str, d: usize) -> usize { std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d) }
 
 // ----- tiles and im2col ----------------------------------------------------------------------------
 
@@ -374,7 +376,7 @@ fn output_block<'a, T: GemmElem>(g: &Geom, y: &'a [T], grp: usize, t: Tile, buf:
 fn run_items<T: GemmElem, I: Send>(items: Vec<I>, scratch_len: usize, f: impl Fn(I, &mut [T], usize) + Sync) {
     let threads = rayon::current_num_threads();
     let alloc = || (vec![T::zero(); scratch_len], ScratchGuard::new(scratch_len * std::mem::size_of::<T>()));
-    if threads > 1 && items.len() >= threads * ITEMS_PER_THREAD {
+    if threads > 1 && items.len() >= threads * tune("LGAA_IPT", ITEMS_PER_THREAD) {
         items.into_par_iter().with_max_len(1).for_each_init(alloc, |(buf, _), it| f(it, buf, 1));
     } else {
         let (mut buf, _guard) = alloc();
