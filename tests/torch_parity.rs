@@ -6,7 +6,7 @@
 
 use lgaa_autodiff::Var;
 use lgaa_tensor::ops::reduce::ReduceOp;
-use lgaa_tensor::{safetensors, BinaryOp, CmpOp, DType, Error, Result, Tensor, UnaryOp};
+use lgaa_tensor::{safetensors, BinaryOp, CmpOp, Conv2dParams, ConvTranspose2dParams, DType, Error, PadMode, Pool2dParams, Result, Tensor, UnaryOp};
 use serde_json::Value;
 
 mod common;
@@ -90,8 +90,37 @@ pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
         "index_select" => xs[0].index_select(&raw[1], f(a, "dim") as usize),
         "gather" => xs[0].gather(&raw[1], f(a, "dim") as usize),
         "scatter_add" => xs[0].scatter_add(&raw[1], &xs[2], f(a, "dim") as usize),
+        "conv2d" => {
+            let p = Conv2dParams { stride: pair(a, "stride"), padding: pair(a, "padding"), dilation: pair(a, "dilation"), groups: f(a, "groups") as usize };
+            xs[0].conv2d(&xs[1], xs.get(2), p)
+        }
+        "conv_transpose2d" => {
+            let p = ConvTranspose2dParams {
+                stride: pair(a, "stride"),
+                padding: pair(a, "padding"),
+                output_padding: pair(a, "output_padding"),
+                dilation: pair(a, "dilation"),
+                groups: f(a, "groups") as usize,
+            };
+            xs[0].conv_transpose2d(&xs[1], xs.get(2), p)
+        }
+        "max_pool2d" => xs[0].max_pool2d(Pool2dParams { kernel: pair(a, "kernel"), stride: pair(a, "stride"), padding: pair(a, "padding") }),
+        "avg_pool2d" => xs[0].avg_pool2d(
+            Pool2dParams { kernel: pair(a, "kernel"), stride: pair(a, "stride"), padding: pair(a, "padding") },
+            a["count_include_pad"].as_bool().unwrap_or(true),
+        ),
+        "upsample_nearest2x" => xs[0].upsample_nearest2x(),
+        "resize_bilinear" => xs[0].resize_bilinear(f(a, "out_h") as usize, f(a, "out_w") as usize),
+        "pad2d" => {
+            let p = usizes(&a["pad"]);
+            let mode = match a["mode"].as_str() {
+                Some("reflect") => PadMode::Reflect,
+                Some("replicate") => PadMode::Replicate,
+                _ => PadMode::Zero,
+            };
+            xs[0].pad2d(p[0], p[1], p[2], p[3], mode)
+        }
         other => {
-            let _ = pair;
             Err(Error::arg("torch_parity", format!("fixture op `{other}` has no Rust mirror")))
         }
     }
@@ -101,7 +130,7 @@ fn tolerance(op: &str, dtype: &str) -> f64 {
     match (op, dtype) {
         (_, "float64") => 1e-10,
         // torch sums f32 with a different (cascade) order than our f64 accumulation.
-        ("var" | "logsumexp" | "softmax" | "log_softmax" | "matmul", "float32") => 2e-5,
+        ("var" | "logsumexp" | "softmax" | "log_softmax" | "matmul" | "conv2d" | "conv_transpose2d", "float32") => 2e-5,
         _ => 1e-5,
     }
 }
@@ -183,4 +212,9 @@ fn matmul_matches_torch() {
 #[test]
 fn shape_and_index_ops_match_torch() {
     assert_family("shape");
+}
+
+#[test]
+fn conv_pool_resample_pad_match_torch() {
+    assert_family("conv");
 }

@@ -101,3 +101,24 @@ fn shape_and_index_ops_match_finite_differences() {
     check("where", &[x.clone(), randn(21, &[3, 4])], |v| Var::where_cond(&cond, &v[0], &v[1]));
     check("masked_fill", &[x.clone()], |v| v[0].masked_fill(&cond, 0.5));
 }
+
+#[test]
+fn conv_pool_resample_pad_match_finite_differences() {
+    use lgaa_tensor::{Conv2dParams, ConvTranspose2dParams, PadMode, Pool2dParams};
+    let x = randn(30, &[2, 4, 6, 5]);
+    let p = Conv2dParams { stride: (2, 1), padding: (1, 2), dilation: (1, 2), groups: 2 };
+    check("conv2d", &[x.clone(), randn(31, &[6, 2, 3, 2]), randn(32, &[6])], |v| v[0].conv2d(&v[1], Some(&v[2]), p));
+    check("conv2d_1x1", &[x.clone(), randn(33, &[3, 4, 1, 1])], |v| v[0].conv2d(&v[1], None, Conv2dParams::default()));
+    let tp = ConvTranspose2dParams { stride: (2, 2), padding: (1, 0), output_padding: (1, 0), dilation: (1, 1), groups: 2 };
+    check("conv_transpose2d", &[x.clone(), randn(34, &[4, 3, 3, 3]), randn(35, &[6])], |v| v[0].conv_transpose2d(&v[1], Some(&v[2]), tp));
+    let pp = Pool2dParams { kernel: (3, 2), stride: (2, 1), padding: (1, 1) };
+    check("max_pool2d", &[x.clone()], |v| v[0].max_pool2d(pp));
+    check("avg_pool2d", &[x.clone()], |v| v[0].avg_pool2d(pp, false));
+    check("avg_pool2d_incl", &[x.clone()], |v| v[0].avg_pool2d(pp, true));
+    check("upsample_nearest2x", &[x.clone()], |v| v[0].upsample_nearest2x());
+    check("resize_bilinear_up", &[x.clone()], |v| v[0].resize_bilinear(9, 7));
+    check("resize_bilinear_down", &[x.clone()], |v| v[0].resize_bilinear(3, 2));
+    for mode in [PadMode::Zero, PadMode::Reflect, PadMode::Replicate] {
+        check("pad2d", &[x.clone()], |v| v[0].pad2d(2, 1, 0, 3, mode));
+    }
+}

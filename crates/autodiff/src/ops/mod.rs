@@ -1,5 +1,6 @@
 //! Differentiable ops on `Var`, one file per family mirroring `lgaa_tensor::ops`.
 
+pub mod conv;
 pub mod elementwise;
 pub mod matmul;
 pub mod reduce;
