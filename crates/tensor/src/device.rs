@@ -9,6 +9,13 @@ pub enum Device {
 }
 
 impl Device {
+    /// The process-wide wgpu device (see `WgpuDevice::default_device`): the adapter named by
+    /// `LGAA_ADAPTER`, else the first hardware GPU, else a software one such as lavapipe.
+    #[cfg(feature = "wgpu")]
+    pub fn wgpu() -> crate::Result<Device> {
+        Ok(Device::Wgpu(crate::wgpu::WgpuDevice::default_device()?))
+    }
+
     pub fn is_cpu(&self) -> bool {
         matches!(self, Device::Cpu)
     }

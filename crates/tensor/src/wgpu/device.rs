@@ -1,0 +1,400 @@
+//! The wgpu device: adapter selection, buffers, the pipeline cache and the pending command stream.
+//!
+//! Ops record their dispatches into one pending command encoder; it is submitted every
+//! `FLUSH_EVERY` dispatches (so the GPU starts early) and whenever the host reads a buffer. Reads
+//! block on `device.poll`. wgpu reports validation and out-of-memory errors asynchronously; they are
+//! captured (instead of wgpu's default panic) and returned from the next synchronisation point.
+
+use super::shaders::Shader;
+use crate::{Error, Result};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
+use wgpu::util::DeviceExt;
+
+/// Dispatches recorded before the pending encoder is submitted.
+const FLUSH_EVERY: usize = 64;
+
+/// A handle to a wgpu adapter, device and queue; clones share them.
+#[derive(Clone)]
+pub struct WgpuDevice(Arc<Inner>);
+
+struct Inner {
+    id: usize,
+    info: wgpu::AdapterInfo,
+    limits: wgpu::Limits,
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    // Kept alive for the lifetime of the device.
+    _adapter: wgpu::Adapter,
+    _instance: wgpu::Instance,
+    modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
+    kernels: Mutex<HashMap<(&'static str, &'static str), Arc<Kernel>>>,
+    pending: Mutex<Pending>,
+    error: Arc<Mutex<Option<String>>>,
+}
+
+struct Kernel {
+    pipeline: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+}
+
+#[derive(Default)]
+struct Pending {
+    encoder: Option<wgpu::CommandEncoder>,
+    dispatches: usize,
+}
+
+/// A buffer bound to a kernel: its `@binding` slot in group 0 (the parameters are slot 0).
+pub(crate) struct Bind<'a>(pub u32, pub &'a wgpu::Buffer);
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic while holding one of these locks leaves no broken invariant behind.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn type_rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 3,
+        wgpu::DeviceType::Other => 4,
+    }
+}
+
+static NEXT_ID: AtomicUsize = AtomicUsize::new(0);
+
+impl WgpuDevice {
+    /// Opens a new device. With `LGAA_ADAPTER` set, the first adapter whose name contains it
+    /// (case-insensitively) is used; otherwise the first adapter, hardware GPUs before software ones.
+    /// The device gets the adapter's own limits, not WebGPU's defaults.
+    pub fn new() -> Result<WgpuDevice> {
+        let instance = wgpu::Instance::new(&wgpu::InstanceDescriptor::from_env_or_default());
+        let mut adapters = instance.enumerate_adapters(wgpu::Backends::all());
+        if adapters.is_empty() {
+            return Err(Error::Wgpu(
+                "no wgpu adapter found (Vulkan, Metal or DX12): install a GPU driver, or Mesa's software Vulkan driver \
+                 lavapipe (`apt-get install mesa-vulkan-drivers`)"
+                    .into(),
+            ));
+        }
+        let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
+        let adapter = match std::env::var("LGAA_ADAPTER") {
+            Ok(want) if !want.is_empty() => {
+                let w = want.to_lowercase();
+                let i = names.iter().position(|n| n.to_lowercase().contains(&w)).ok_or_else(|| {
+                    Error::Wgpu(format!("LGAA_ADAPTER={want:?} matches no adapter; available: {names:?}"))
+                })?;
+                adapters.swap_remove(i)
+            }
+            _ => {
+                // Stable sort: among adapters of one kind, the enumeration order decides.
+                adapters.sort_by_key(|a| type_rank(a.get_info().device_type));
+                adapters.swap_remove(0)
+            }
+        };
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("lgaa"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&desc))
+            .map_err(|e| Error::Wgpu(format!("requesting a device from adapter {:?}: {e}", info.name)))?;
+        let error: Arc<Mutex<Option<String>>> = Arc::default();
+        let sink = error.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            lock(&sink).get_or_insert_with(|| e.to_string());
+        }));
+        Ok(WgpuDevice(Arc::new(Inner {
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            info,
+            limits,
+            device,
+            queue,
+            _adapter: adapter,
+            _instance: instance,
+            modules: Mutex::default(),
+            kernels: Mutex::default(),
+            pending: Mutex::default(),
+            error,
+        })))
+    }
+
+    /// The process-wide device, opened on first use (the result, error included, is cached).
+    pub fn default_device() -> Result<WgpuDevice> {
+        static DEFAULT: OnceLock<std::result::Result<WgpuDevice, String>> = OnceLock::new();
+        DEFAULT.get_or_init(|| WgpuDevice::new().map_err(|e| e.to_string())).clone().map_err(Error::Wgpu)
+    }
+
+    /// Whether both handles refer to the same device.
+    pub fn same(&self, other: &WgpuDevice) -> bool {
+        self.0.id == other.0.id
+    }
+
+    /// The adapter's name (e.g. "llvmpipe (LLVM 15.0.7, 256 bits)" for lavapipe).
+    pub fn name(&self) -> String {
+        self.0.info.name.clone()
+    }
+
+    pub fn adapter_info(&self) -> &wgpu::AdapterInfo {
+        &self.0.info
+    }
+
+    pub fn limits(&self) -> &wgpu::Limits {
+        &self.0.limits
+    }
+
+    /// The raw wgpu device and queue, for crates that bring their own kernels (the rasterizer).
+    /// Work they submit is ordered after this handle's pending work only once `flush` was called.
+    pub fn wgpu_device(&self) -> &wgpu::Device {
+        &self.0.device
+    }
+
+    pub fn wgpu_queue(&self) -> &wgpu::Queue {
+        &self.0.queue
+    }
+
+    /// Submits the pending command stream.
+    pub fn flush(&self) {
+        let mut p = lock(&self.0.pending);
+        self.submit_locked(&mut p, None);
+    }
+
+    /// Submits pending work and waits for the GPU to finish it.
+    pub fn synchronize(&self) -> Result<()> {
+        self.flush();
+        self.0.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
+        self.check()
+    }
+
+    fn submit_locked(&self, p: &mut Pending, extra: Option<wgpu::CommandEncoder>) {
+        let mut buffers = vec![];
+        if let Some(enc) = p.encoder.take() {
+            buffers.push(enc.finish());
+        }
+        if let Some(enc) = extra {
+            buffers.push(enc.finish());
+        }
+        p.dispatches = 0;
+        if !buffers.is_empty() {
+            self.0.queue.submit(buffers);
+        }
+    }
+
+    /// The first asynchronous wgpu error since the last check.
+    fn check(&self) -> Result<()> {
+        match lock(&self.0.error).take() {
+            Some(e) => Err(Error::Wgpu(e)),
+            None => Ok(()),
+        }
+    }
+
+    fn check_size(&self, bytes: u64) -> Result<()> {
+        let max = (self.0.limits.max_storage_buffer_binding_size as u64).min(self.0.limits.max_buffer_size);
+        if bytes > max {
+            return Err(Error::Wgpu(format!(
+                "a buffer of {bytes} bytes exceeds the adapter's limit of {max} bytes ({})",
+                self.0.info.name
+            )));
+        }
+        Ok(())
+    }
+
+    /// An uninitialised (zeroed by wgpu) storage buffer of at least `bytes` bytes.
+    pub(crate) fn alloc(&self, bytes: usize) -> Result<wgpu::Buffer> {
+        let size = (bytes.max(4) as u64).next_multiple_of(4);
+        self.check_size(size)?;
+        Ok(self.0.device.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        }))
+    }
+
+    /// A storage buffer holding `bytes` (zero-padded to a multiple of 4). Written at creation, so it
+    /// is ordered correctly with respect to the pending stream.
+    pub(crate) fn upload(&self, bytes: &[u8]) -> Result<wgpu::Buffer> {
+        let size = bytes.len().max(4).next_multiple_of(4);
+        self.check_size(size as u64)?;
+        let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
+        let buffer = if size == bytes.len() {
+            self.0.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: None, contents: bytes, usage })
+        } else {
+            let mut padded = bytes.to_vec();
+            padded.resize(size, 0);
+            self.0.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: None, contents: &padded, usage })
+        };
+        Ok(buffer)
+    }
+
+    /// Copies `size` bytes at byte `offset` of `buffer` to the host, after all pending work.
+    pub(crate) fn read(&self, buffer: &wgpu::Buffer, offset: u64, size: u64) -> Result<Vec<u8>> {
+        if size == 0 {
+            return Ok(vec![]);
+        }
+        // Copies move whole 4-byte words.
+        let start = offset & !3;
+        let end = (offset + size).next_multiple_of(4);
+        let len = end - start;
+        let staging = self.0.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("lgaa readback"),
+            size: len,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.0.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        enc.copy_buffer_to_buffer(buffer, start, &staging, 0, len);
+        {
+            let mut p = lock(&self.0.pending);
+            self.submit_locked(&mut p, Some(enc));
+        }
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.0.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
+        self.check()?;
+        rx.recv()
+            .map_err(|_| Error::Wgpu("readback: the map callback never ran".into()))?
+            .map_err(|e| Error::Wgpu(format!("readback: {e}")))?;
+        let data = {
+            let view = staging.slice(..).get_mapped_range();
+            let s = (offset - start) as usize;
+            view[s..s + size as usize].to_vec()
+        };
+        staging.unmap();
+        Ok(data)
+    }
+
+    fn module(&self, shader: &Shader) -> Result<wgpu::ShaderModule> {
+        let mut modules = lock(&self.0.modules);
+        if let Some(m) = modules.get(shader.name) {
+            return Ok(m.clone());
+        }
+        self.0.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let m = self.0.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(shader.name),
+            source: wgpu::ShaderSource::Wgsl(shader.source().into()),
+        });
+        if let Some(e) = pollster::block_on(self.0.device.pop_error_scope()) {
+            return Err(Error::Wgpu(format!("compiling {}: {e}", shader.name)));
+        }
+        modules.insert(shader.name, m.clone());
+        Ok(m)
+    }
+
+    /// The pipeline of `entry`, built on first use with a layout of one uniform (slot 0), the
+    /// read-only storage slots `reads` and the read-write storage slots `writes`.
+    fn kernel(&self, shader: &Shader, entry: &'static str, reads: &[u32], writes: &[u32]) -> Result<Arc<Kernel>> {
+        if let Some(k) = lock(&self.0.kernels).get(&(shader.name, entry)) {
+            return Ok(k.clone());
+        }
+        let module = self.module(shader)?;
+        let storage = |binding: u32, read_only: bool| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Storage { read_only },
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        };
+        let mut entries = vec![wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Uniform, has_dynamic_offset: false, min_binding_size: None },
+            count: None,
+        }];
+        entries.extend(reads.iter().map(|&b| storage(b, true)));
+        entries.extend(writes.iter().map(|&b| storage(b, false)));
+        let dev = &self.0.device;
+        dev.push_error_scope(wgpu::ErrorFilter::Validation);
+        let layout = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(entry), entries: &entries });
+        let pl = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(entry),
+            bind_group_layouts: &[&layout],
+            push_constant_ranges: &[],
+        });
+        let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(entry),
+            layout: Some(&pl),
+            module: &module,
+            entry_point: Some(entry),
+            // Kernels never read workgroup memory before writing it.
+            compilation_options: wgpu::PipelineCompilationOptions { constants: &[], zero_initialize_workgroup_memory: false },
+            cache: None,
+        });
+        if let Some(e) = pollster::block_on(dev.pop_error_scope()) {
+            return Err(Error::Wgpu(format!("building pipeline {}::{entry}: {e}", shader.name)));
+        }
+        let k = Arc::new(Kernel { pipeline, layout });
+        lock(&self.0.kernels).insert((shader.name, entry), k.clone());
+        Ok(k)
+    }
+
+    /// Records one dispatch of `shader::entry` with `params` as the slot-0 uniform.
+    pub(crate) fn dispatch(
+        &self,
+        shader: &Shader,
+        entry: &'static str,
+        params: &[u8],
+        reads: &[Bind<'_>],
+        writes: &[Bind<'_>],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        let read_slots: Vec<u32> = reads.iter().map(|b| b.0).collect();
+        let write_slots: Vec<u32> = writes.iter().map(|b| b.0).collect();
+        let k = self.kernel(shader, entry, &read_slots, &write_slots)?;
+        let max = self.0.limits.max_compute_workgroups_per_dimension;
+        if groups.iter().any(|&g| g > max) {
+            return Err(Error::Wgpu(format!("{}::{entry}: grid {groups:?} exceeds {max} workgroups per dimension", shader.name)));
+        }
+        if groups.contains(&0) {
+            return Ok(());
+        }
+        let mut padded = params.to_vec();
+        padded.resize(params.len().max(16).next_multiple_of(16), 0);
+        let uniform = self.0.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: None,
+            contents: &padded,
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() }];
+        entries.extend(reads.iter().chain(writes).map(|b| wgpu::BindGroupEntry { binding: b.0, resource: b.1.as_entire_binding() }));
+        let bind_group = self.0.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &k.layout, entries: &entries });
+        let mut p = lock(&self.0.pending);
+        let enc = p
+            .encoder
+            .get_or_insert_with(|| self.0.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("lgaa ops") }));
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+            pass.set_pipeline(&k.pipeline);
+            pass.set_bind_group(0, &bind_group, &[]);
+            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        }
+        p.dispatches += 1;
+        if p.dispatches >= FLUSH_EVERY {
+            self.submit_locked(&mut p, None);
+        }
+        Ok(())
+    }
+
+    /// A 2-D grid of `n` workgroups (a dimension holds at most 65535).
+    pub(crate) fn grid(&self, n: usize) -> Result<[u32; 3]> {
+        let max = self.0.limits.max_compute_workgroups_per_dimension as usize;
+        let x = n.min(max);
+        let y = if x == 0 { 0 } else { n.div_ceil(x) };
+        if y > max {
+            return Err(Error::Wgpu(format!("{n} workgroups do not fit a {max}×{max} grid")));
+        }
+        Ok([x as u32, y as u32, 1])
+    }
+}

@@ -1,0 +1,262 @@
+//! conv2d forward and backward (shaders/conv2d.wgsl) as im2col + the tiled matmul, PyTorch layouts:
+//! input [N, C, H, W], weight [O, C/groups, kh, kw], output [N, O, Ho, Wo].
+//!
+//! The columns [N, C·kh·kw, Ho·Wo] are [N, groups, K, P] with K = C/groups·kh·kw and P = Ho·Wo, so one
+//! batched matmul `W[1, groups, O/groups, K] @ cols[N, groups, K, P]` covers every group. Columns
+//! are built for a chunk of samples at a time to bound their memory.
+
+use super::{contiguous, f32_compute, storage, tensor, u32_of, ELEM_WG};
+use crate::wgpu::device::Bind;
+use crate::wgpu::shaders::CONV2D;
+use crate::wgpu::WgpuDevice;
+use crate::{DType, Error, Result, Tensor};
+
+/// Upper bound on one chunk's column buffer.
+const COLUMN_BYTES: usize = 256 << 20;
+
+/// `Conv` in conv2d.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ConvParams {
+    n: u32,
+    c: u32,
+    h: u32,
+    w: u32,
+    kh: u32,
+    kw: u32,
+    stride_h: u32,
+    stride_w: u32,
+    pad_h: u32,
+    pad_w: u32,
+    dil_h: u32,
+    dil_w: u32,
+    ho: u32,
+    wo: u32,
+    total: u32,
+    x_offset: u32,
+}
+
+struct Geometry {
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    o: usize,
+    groups: usize,
+    kh: usize,
+    kw: usize,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    ho: usize,
+    wo: usize,
+}
+
+impl Geometry {
+    fn new(
+        op: &'static str,
+        x: &[usize],
+        w: &[usize],
+        stride: (usize, usize),
+        padding: (usize, usize),
+        dilation: (usize, usize),
+        groups: usize,
+    ) -> Result<Geometry> {
+        if x.len() != 4 || w.len() != 4 {
+            return Err(Error::shape(op, format!("input {x:?} and weight {w:?} must be [N, C, H, W] and [O, C/groups, kh, kw]")));
+        }
+        if groups == 0 || stride.0 == 0 || stride.1 == 0 || dilation.0 == 0 || dilation.1 == 0 {
+            return Err(Error::arg(op, format!("groups {groups}, stride {stride:?}, dilation {dilation:?} must be positive")));
+        }
+        let (n, c, h, wd) = (x[0], x[1], x[2], x[3]);
+        let (o, cg, kh, kw) = (w[0], w[1], w[2], w[3]);
+        if c != cg * groups || o % groups != 0 {
+            return Err(Error::shape(
+                op,
+                format!("input {x:?}, weight {w:?}, groups {groups}: need C = weight[1]·groups and O divisible by groups"),
+            ));
+        }
+        let out = |size: usize, k: usize, s: usize, p: usize, d: usize| -> Result<usize> {
+            let span = d * (k.max(1) - 1) + 1;
+            if size + 2 * p < span || k == 0 {
+                return Err(Error::shape(op, format!("kernel {w:?} (dilation {dilation:?}) exceeds padded input {x:?} (padding {padding:?})")));
+            }
+            Ok((size + 2 * p - span) / s + 1)
+        };
+        let ho = out(h, kh, stride.0, padding.0, dilation.0)?;
+        let wo = out(wd, kw, stride.1, padding.1, dilation.1)?;
+        Ok(Geometry { n, c, h, w: wd, o, groups, kh, kw, stride, padding, dilation, ho, wo })
+    }
+
+    fn k(&self) -> usize {
+        self.c / self.groups * self.kh * self.kw
+    }
+
+    fn p(&self) -> usize {
+        self.ho * self.wo
+    }
+
+    /// Sample ranges whose columns fit `COLUMN_BYTES` (and the adapter's binding limit).
+    fn chunks(&self, d: &WgpuDevice) -> Vec<(usize, usize)> {
+        let per_sample = (self.c * self.kh * self.kw * self.p() * 4).max(1);
+        let budget = COLUMN_BYTES.min(d.limits().max_storage_buffer_binding_size as usize);
+        let step = (budget / per_sample).max(1);
+        (0..self.n).step_by(step).map(|s| (s, step.min(self.n - s))).collect()
+    }
+
+    fn params(&self, op: &'static str, n: usize, total: usize, offset: usize) -> Result<ConvParams> {
+        Ok(ConvParams {
+            n: n as u32,
+            c: self.c as u32,
+            h: self.h as u32,
+            w: self.w as u32,
+            kh: self.kh as u32,
+            kw: self.kw as u32,
+            stride_h: self.stride.0 as u32,
+            stride_w: self.stride.1 as u32,
+            pad_h: self.padding.0 as u32,
+            pad_w: self.padding.1 as u32,
+            dil_h: self.dilation.0 as u32,
+            dil_w: self.dilation.1 as u32,
+            ho: self.ho as u32,
+            wo: self.wo as u32,
+            total: u32_of(op, "element count", total)?,
+            x_offset: u32_of(op, "offset", offset)?,
+        })
+    }
+}
+
+/// Columns [n, groups, K, P] of a contiguous f32 input chunk [n, C, H, W].
+fn im2col(d: &WgpuDevice, x: &Tensor, g: &Geometry, op: &'static str) -> Result<Tensor> {
+    let n = x.shape()[0];
+    let total = n * g.c * g.kh * g.kw * g.p();
+    let out = d.alloc(total * 4)?;
+    if total > 0 {
+        let p = g.params(op, n, total, x.layout().offset())?;
+        let sx = storage(d, x, op)?;
+        d.dispatch(&CONV2D, "im2col", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(2, &out)], d.grid(total.div_ceil(ELEM_WG))?)?;
+    }
+    Ok(tensor(d, out, DType::F32, &[n, g.groups, g.k(), g.p()]))
+}
+
+/// The adjoint of `im2col`: input gradient [n, C, H, W] from column gradients [n, groups, K, P].
+fn col2im(d: &WgpuDevice, cols: &Tensor, g: &Geometry, op: &'static str) -> Result<Tensor> {
+    let cols = contiguous(d, cols)?;
+    let n = cols.shape()[0];
+    let total = n * g.c * g.h * g.w;
+    let out = d.alloc(total * 4)?;
+    if total > 0 {
+        let p = g.params(op, n, total, cols.layout().offset())?;
+        let sc = storage(d, &cols, op)?;
+        d.dispatch(&CONV2D, "col2im", bytemuck::bytes_of(&p), &[Bind(1, sc.buffer())], &[Bind(2, &out)], d.grid(total.div_ceil(ELEM_WG))?)?;
+    }
+    Ok(tensor(d, out, DType::F32, &[n, g.c, g.h, g.w]))
+}
+
+fn check_dtypes(op: &'static str, x: &Tensor, others: &[&Tensor]) -> Result<()> {
+    for t in others {
+        if t.dtype() != x.dtype() {
+            return Err(Error::DTypeMismatch { op, lhs: x.dtype(), rhs: t.dtype() });
+        }
+    }
+    Ok(())
+}
+
+fn join(parts: Vec<Tensor>) -> Result<Tensor> {
+    if parts.len() == 1 {
+        return Ok(parts.into_iter().next().unwrap()); // invariant: one element
+    }
+    Tensor::cat(&parts.iter().collect::<Vec<_>>(), 0)
+}
+
+/// 2-D convolution (cross-correlation, as torch.nn.functional.conv2d).
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d(
+    d: &WgpuDevice,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+) -> Result<Tensor> {
+    let op = "conv2d";
+    let g = Geometry::new(op, x.shape(), w.shape(), stride, padding, dilation, groups)?;
+    check_dtypes(op, x, &[w])?;
+    if let Some(b) = bias {
+        check_dtypes(op, x, &[b])?;
+        if b.shape() != [g.o] {
+            return Err(Error::shape(op, format!("bias {:?} for {} output channels", b.shape(), g.o)));
+        }
+    }
+    storage(d, w, op)?;
+    let (x, dt) = f32_compute(op, x)?;
+    let x = contiguous(d, &x)?;
+    let (w, _) = f32_compute(op, w)?;
+    let og = g.o / g.groups;
+    let wm = w.reshape(&[1, g.groups, og, g.k()])?;
+    let mut out = if g.n == 0 {
+        Tensor::zeros(&[0, g.o, g.ho, g.wo], DType::F32, x.device())?
+    } else {
+        let mut parts = vec![];
+        for (start, n) in g.chunks(d) {
+            let cols = im2col(d, &x.narrow(0, start, n)?, &g, op)?;
+            parts.push(wm.matmul(&cols)?.reshape(&[n, g.o, g.ho, g.wo])?);
+        }
+        join(parts)?
+    };
+    if let Some(b) = bias {
+        out = out.broadcast_add(&f32_compute(op, b)?.0.reshape(&[1, g.o, 1, 1])?)?;
+    }
+    out.to_dtype(dt)
+}
+
+/// Gradients of `conv2d` with respect to the input, the weight and the bias, given the output
+/// gradient: `grad_x = col2im(Wᵀ @ grad)`, `grad_w = Σ_n grad @ colsᵀ`, `grad_bias = Σ_{n,y,x} grad`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_backward(
+    d: &WgpuDevice,
+    x: &Tensor,
+    w: &Tensor,
+    grad_out: &Tensor,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let op = "conv2d_backward";
+    let g = Geometry::new(op, x.shape(), w.shape(), stride, padding, dilation, groups)?;
+    check_dtypes(op, x, &[w, grad_out])?;
+    if grad_out.shape() != [g.n, g.o, g.ho, g.wo] {
+        return Err(Error::shape(op, format!("grad {:?}, expected {:?}", grad_out.shape(), [g.n, g.o, g.ho, g.wo])));
+    }
+    storage(d, w, op)?;
+    storage(d, grad_out, op)?;
+    let (x, dt) = f32_compute(op, x)?;
+    let x = contiguous(d, &x)?;
+    let (w, _) = f32_compute(op, w)?;
+    let gout = contiguous(d, &f32_compute(op, grad_out)?.0)?;
+    let og = g.o / g.groups;
+    let wt = w.reshape(&[1, g.groups, og, g.k()])?.transpose(2, 3)?;
+    let mut grad_w: Option<Tensor> = None;
+    let mut grad_x = vec![];
+    for (start, n) in g.chunks(d) {
+        let cols = im2col(d, &x.narrow(0, start, n)?, &g, op)?;
+        let gs = gout.narrow(0, start, n)?.reshape(&[n, g.groups, og, g.p()])?;
+        let gw = gs.matmul(&cols.transpose(2, 3)?)?.sum(&[0], false)?;
+        grad_w = Some(match grad_w {
+            Some(acc) => acc.add(&gw)?,
+            None => gw,
+        });
+        grad_x.push(col2im(d, &wt.matmul(&gs)?, &g, op)?);
+    }
+    let dev = x.device().clone();
+    let grad_x = if g.n == 0 { Tensor::zeros(&[0, g.c, g.h, g.w], DType::F32, &dev)? } else { join(grad_x)? };
+    let grad_w = match grad_w {
+        Some(gw) => gw.reshape(&[g.o, g.c / g.groups, g.kh, g.kw])?,
+        None => Tensor::zeros(w.shape(), DType::F32, &dev)?,
+    };
+    let grad_b = gout.sum(&[0, 2, 3], false)?;
+    Ok((grad_x.to_dtype(dt)?, grad_w.to_dtype(dt)?, grad_b.to_dtype(dt)?))
+}

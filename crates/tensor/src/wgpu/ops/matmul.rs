@@ -1,0 +1,111 @@
+//! Batched matmul with broadcast batch dims (shaders/matmul.wgsl): 64×64 tiles, 4×4 register blocks.
+
+use super::{contiguous, f32_compute, storage, tensor, u32_of};
+use crate::layout::numel;
+use crate::wgpu::device::Bind;
+use crate::wgpu::shaders::MATMUL;
+use crate::wgpu::WgpuDevice;
+use crate::{DType, Error, Result, Tensor};
+
+const TILE: usize = 64;
+const MAX_BATCH_RANK: usize = 4;
+
+/// `Matmul` in matmul.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct MatmulParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    batch_rank: u32,
+    a_row_stride: u32,
+    a_col_stride: u32,
+    b_row_stride: u32,
+    b_col_stride: u32,
+    a_offset: u32,
+    b_offset: u32,
+    batch_base: u32,
+    _pad: u32,
+    batch_shape: [u32; 4],
+    a_batch_strides: [u32; 4],
+    b_batch_strides: [u32; 4],
+}
+
+/// Batch dims with both operands' strides, size-1 dims dropped and mergeable neighbours merged
+/// (the output is contiguous, so a merge must keep it so too, which it always does).
+fn batch_dims(batch: &[usize], sa: &[usize], sb: &[usize]) -> Vec<(usize, usize, usize)> {
+    let mut dims: Vec<(usize, usize, usize)> = vec![];
+    for i in 0..batch.len() {
+        if batch[i] == 1 {
+            continue;
+        }
+        match dims.last_mut() {
+            Some((e, pa, pb)) if *pa == sa[i] * batch[i] && *pb == sb[i] * batch[i] => {
+                *e *= batch[i];
+                *pa = sa[i];
+                *pb = sb[i];
+            }
+            _ => dims.push((batch[i], sa[i], sb[i])),
+        }
+    }
+    dims
+}
+
+/// `[…, m, k] @ […, k, n]` with the batch dims `batch` (shapes checked by `Tensor::matmul`).
+pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result<Tensor> {
+    let op = "matmul";
+    storage(d, b, op)?;
+    let (a, dt) = f32_compute(op, a)?;
+    let (b, _) = f32_compute(op, b)?;
+    let (ra, rb) = (a.rank(), b.rank());
+    let (m, k, n) = (a.shape()[ra - 2], a.shape()[ra - 1], b.shape()[rb - 1]);
+    if b.shape()[rb - 2] != k {
+        return Err(Error::shape(op, format!("inner dims differ: {:?} @ {:?}", a.shape(), b.shape())));
+    }
+    let sa: Vec<usize> = batch.iter().copied().chain([m, k]).collect();
+    let sb: Vec<usize> = batch.iter().copied().chain([k, n]).collect();
+    let (mut a, mut b) = (a.broadcast_to(&sa)?, b.broadcast_to(&sb)?);
+    let mut dims = batch_dims(batch, &a.layout().strides()[..batch.len()], &b.layout().strides()[..batch.len()]);
+    if dims.len() > MAX_BATCH_RANK {
+        // Materialising makes the batch dims mergeable.
+        (a, b) = (contiguous(d, &a)?, contiguous(d, &b)?);
+        dims = batch_dims(batch, &a.layout().strides()[..batch.len()], &b.layout().strides()[..batch.len()]);
+    }
+    let out_shape: Vec<usize> = batch.iter().copied().chain([m, n]).collect();
+    let nb = numel(batch);
+    // New buffers are zeroed: the k = 0 product.
+    let out = d.alloc(numel(&out_shape) * 4)?;
+    if nb * m * n > 0 && k > 0 {
+        let (la, lb) = (a.layout(), b.layout());
+        let r = la.rank();
+        u32_of(op, "output size", numel(&out_shape))?;
+        u32_of(op, "storage extent", la.storage_extent().max(lb.storage_extent()))?;
+        let mut p = MatmulParams {
+            m: m as u32,
+            n: n as u32,
+            k: k as u32,
+            batch_rank: dims.len() as u32,
+            a_row_stride: la.strides()[r - 2] as u32,
+            a_col_stride: la.strides()[r - 1] as u32,
+            b_row_stride: lb.strides()[r - 2] as u32,
+            b_col_stride: lb.strides()[r - 1] as u32,
+            a_offset: la.offset() as u32,
+            b_offset: lb.offset() as u32,
+            ..bytemuck::Zeroable::zeroed()
+        };
+        for (i, &(e, xa, xb)) in dims.iter().enumerate() {
+            (p.batch_shape[i], p.a_batch_strides[i], p.b_batch_strides[i]) = (e as u32, xa as u32, xb as u32);
+        }
+        let (s_a, s_b) = (storage(d, &a, op)?, storage(d, &b, op)?);
+        let max_z = d.limits().max_compute_workgroups_per_dimension as usize;
+        let mut base = 0;
+        while base < nb {
+            let z = (nb - base).min(max_z);
+            p.batch_base = base as u32;
+            let groups = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, z as u32];
+            d.dispatch(&MATMUL, "matmul", bytemuck::bytes_of(&p), &[Bind(1, s_a.buffer()), Bind(2, s_b.buffer())], &[Bind(3, &out)], groups)?;
+            base += z;
+        }
+    }
+    tensor(d, out, DType::F32, &out_shape).to_dtype(dt)
+}

@@ -1,0 +1,152 @@
+//! Reductions over any axes and softmax / log-softmax with their fused backward
+//! (shaders/reduce.wgsl): one workgroup per row, tree reduction in workgroup memory.
+
+use super::{contiguous, f32_compute, storage, tensor, u32_of};
+use crate::ops::reduce::ReduceOp;
+use crate::wgpu::device::Bind;
+use crate::wgpu::shaders::REDUCE;
+use crate::wgpu::WgpuDevice;
+use crate::{DType, Error, Result, Tensor};
+
+/// `Rows` in reduce.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RowsParams {
+    rows: u32,
+    len: u32,
+    op: u32,
+    extra: u32,
+    x_offset: u32,
+    g_offset: u32,
+    _pad: [u32; 2],
+}
+
+fn reduce_name(op: ReduceOp) -> &'static str {
+    match op {
+        ReduceOp::Sum => "sum",
+        ReduceOp::Mean => "mean",
+        ReduceOp::Max => "max",
+        ReduceOp::Min => "min",
+        ReduceOp::Var { .. } => "var",
+        ReduceOp::LogSumExp => "logsumexp",
+    }
+}
+
+fn reduce_code(op: ReduceOp) -> (u32, u32) {
+    match op {
+        ReduceOp::Sum => (0, 0),
+        ReduceOp::Mean => (1, 0),
+        ReduceOp::Max => (2, 0),
+        ReduceOp::Min => (3, 0),
+        ReduceOp::Var { unbiased } => (4, unbiased as u32),
+        ReduceOp::LogSumExp => (5, 0),
+    }
+}
+
+pub fn reduce(d: &WgpuDevice, t: &Tensor, op: ReduceOp, axes: &[usize], keepdim: bool) -> Result<Tensor> {
+    let name = reduce_name(op);
+    let (x, dt) = f32_compute(name, t)?;
+    if x.numel() == 0 && op != ReduceOp::Sum {
+        return Err(Error::shape(name, format!("reduction of an empty tensor {:?}", t.shape())));
+    }
+    let r = x.rank();
+    let mut reduced = vec![false; r];
+    for &a in axes {
+        if a >= r || std::mem::replace(&mut reduced[a], true) {
+            return Err(Error::shape(name, format!("bad axes {axes:?} for shape {:?}", t.shape())));
+        }
+    }
+    // Reduced axes last, then contiguous: every output element reduces one row.
+    let keep: Vec<usize> = (0..r).filter(|&a| !reduced[a]).collect();
+    let perm: Vec<usize> = keep.iter().copied().chain(axes.iter().copied()).collect();
+    let xt = contiguous(d, &x.permute(&perm)?)?;
+    let rows: usize = keep.iter().map(|&a| x.shape()[a]).product();
+    let len: usize = axes.iter().map(|&a| x.shape()[a]).product();
+    let out_shape: Vec<usize> =
+        (0..r).filter_map(|a| if reduced[a] { keepdim.then_some(1) } else { Some(x.shape()[a]) }).collect();
+    // New buffers are zeroed, which is the sum over an empty axis.
+    let out = d.alloc(rows * 4)?;
+    if rows > 0 && len > 0 {
+        let (code, extra) = reduce_code(op);
+        let p = RowsParams {
+            rows: u32_of(name, "rows", rows)?,
+            len: u32_of(name, "row length", len)?,
+            op: code,
+            extra,
+            x_offset: u32_of(name, "offset", xt.layout().offset())?,
+            g_offset: 0,
+            _pad: [0; 2],
+        };
+        let sx = storage(d, &xt, name)?;
+        d.dispatch(&REDUCE, "reduce", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(3, &out)], d.grid(rows)?)?;
+    }
+    tensor(d, out, DType::F32, &out_shape).to_dtype(dt)
+}
+
+/// (rows, len, inner) of a softmax along `axis`: the contiguous layout [outer, len, inner].
+fn softmax_rows(name: &'static str, shape: &[usize], axis: usize) -> Result<(usize, usize, usize)> {
+    if shape.is_empty() {
+        return Err(Error::shape(name, "scalar input"));
+    }
+    if axis >= shape.len() {
+        return Err(Error::shape(name, format!("axis {axis} out of range for shape {shape:?}")));
+    }
+    let outer: usize = shape[..axis].iter().product();
+    let inner: usize = shape[axis + 1..].iter().product();
+    Ok((outer * inner, shape[axis], inner))
+}
+
+pub fn softmax(d: &WgpuDevice, t: &Tensor, axis: usize, log: bool) -> Result<Tensor> {
+    let name = if log { "log_softmax" } else { "softmax" };
+    let (x, dt) = f32_compute(name, t)?;
+    let (rows, len, inner) = softmax_rows(name, x.shape(), axis)?;
+    let x = contiguous(d, &x)?;
+    let out = d.alloc(x.numel() * 4)?;
+    if rows > 0 && len > 0 {
+        let p = RowsParams {
+            rows: u32_of(name, "rows", rows)?,
+            len: u32_of(name, "row length", len)?,
+            op: log as u32,
+            extra: u32_of(name, "inner size", inner)?,
+            x_offset: u32_of(name, "offset", x.layout().offset())?,
+            g_offset: 0,
+            _pad: [0; 2],
+        };
+        let sx = storage(d, &x, name)?;
+        d.dispatch(&REDUCE, "softmax", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(3, &out)], d.grid(rows)?)?;
+    }
+    tensor(d, out, DType::F32, x.shape()).to_dtype(dt)
+}
+
+pub fn softmax_backward(d: &WgpuDevice, y: &Tensor, grad: &Tensor, axis: usize, log: bool) -> Result<Tensor> {
+    let name = if log { "log_softmax_backward" } else { "softmax_backward" };
+    if y.shape() != grad.shape() {
+        return Err(Error::shape(name, format!("y {:?} vs grad {:?}", y.shape(), grad.shape())));
+    }
+    let (yc, dt) = f32_compute(name, y)?;
+    let (rows, len, inner) = softmax_rows(name, yc.shape(), axis)?;
+    let yc = contiguous(d, &yc)?;
+    let g = contiguous(d, &grad.to_dtype(DType::F32)?)?;
+    let out = d.alloc(yc.numel() * 4)?;
+    if rows > 0 && len > 0 {
+        let p = RowsParams {
+            rows: u32_of(name, "rows", rows)?,
+            len: u32_of(name, "row length", len)?,
+            op: log as u32,
+            extra: u32_of(name, "inner size", inner)?,
+            x_offset: u32_of(name, "offset", yc.layout().offset())?,
+            g_offset: u32_of(name, "offset", g.layout().offset())?,
+            _pad: [0; 2],
+        };
+        let (sy, sg) = (storage(d, &yc, name)?, storage(d, &g, name)?);
+        d.dispatch(
+            &REDUCE,
+            "softmax_backward",
+            bytemuck::bytes_of(&p),
+            &[Bind(1, sy.buffer()), Bind(2, sg.buffer())],
+            &[Bind(3, &out)],
+            d.grid(rows)?,
+        )?;
+    }
+    tensor(d, out, DType::F32, yc.shape()).to_dtype(dt)
+}
