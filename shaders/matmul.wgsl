@@ -22,7 +22,8 @@ struct Matmul {
     b_offset: u32,
     // First batch index of this dispatch (batches beyond 65535 take several dispatches).
     batch_base: u32,
-    _pad: u32,
+    // matmul_small: batch · m · n, the invocation count.
+    total: u32,
     // Up to 4 batch dims (merged on the host) with each operand's batch strides.
     batch_shape: vec4<u32>,
     a_batch_strides: vec4<u32>,
@@ -38,11 +39,9 @@ struct Matmul {
 var<workgroup> a_tile: array<f32, 1024>;
 var<workgroup> b_tile: array<f32, 1024>;
 
-@compute @workgroup_size(16, 16)
-fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let batch = P.batch_base + wid.z;
-    var a_off = P.a_offset;
-    var b_off = P.b_offset;
+// Offsets of batch `batch`'s matrices in a_buf and b_buf.
+fn batch_offsets(batch: u32) -> vec2<u32> {
+    var off = vec2<u32>(P.a_offset, P.b_offset);
     var rem = batch;
     var d = P.batch_rank;
     loop {
@@ -52,9 +51,17 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
         d = d - 1u;
         let c = rem % P.batch_shape[d];
         rem = rem / P.batch_shape[d];
-        a_off = a_off + c * P.a_batch_strides[d];
-        b_off = b_off + c * P.b_batch_strides[d];
+        off = off + c * vec2<u32>(P.a_batch_strides[d], P.b_batch_strides[d]);
     }
+    return off;
+}
+
+@compute @workgroup_size(16, 16)
+fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let batch = P.batch_base + wid.z;
+    let offs = batch_offsets(batch);
+    let a_off = offs.x;
+    let b_off = offs.y;
     let row0 = wid.y * TILE;
     let col0 = wid.x * TILE;
     let tx = lid3.x;
@@ -115,4 +122,27 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
             }
         }
     }
+}
+
+// Skinny products (m or n below 16, where most of a 64×64 tile would idle, e.g. matrix–vector
+// and batches of tiny matrices): one invocation per output element over all batches.
+@compute @workgroup_size(256)
+fn matmul_small(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg);
+    if i >= P.total {
+        return;
+    }
+    let mn = P.m * P.n;
+    let offs = batch_offsets(i / mn);
+    let r = (i % mn) / P.n;
+    let c = i % P.n;
+    var a_idx = offs.x + r * P.a_row_stride;
+    var b_idx = offs.y + c * P.b_col_stride;
+    var acc = 0.0;
+    for (var kk = 0u; kk < P.k; kk = kk + 1u) {
+        acc = acc + a_buf[a_idx] * b_buf[b_idx];
+        a_idx = a_idx + P.a_col_stride;
+        b_idx = b_idx + P.b_row_stride;
+    }
+    out_buf[i] = acc;
 }

@@ -1,6 +1,7 @@
-//! Batched matmul with broadcast batch dims (shaders/matmul.wgsl): 64×64 tiles, 4×4 register blocks.
+//! Batched matmul with broadcast batch dims (shaders/matmul.wgsl): 64×64 tiles with 4×4 register
+//! blocks, or one invocation per output for skinny products.
 
-use super::{contiguous, f32_compute, storage, tensor, u32_of};
+use super::{contiguous, f32_compute, storage, tensor, u32_of, ELEM_WG};
 use crate::layout::numel;
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::MATMUL;
@@ -8,6 +9,8 @@ use crate::wgpu::WgpuDevice;
 use crate::{DType, Error, Result, Tensor};
 
 const TILE: usize = 64;
+/// Below this m or n, `matmul_small` (one invocation per output) beats mostly idle tiles.
+const SKINNY: usize = 16;
 const MAX_BATCH_RANK: usize = 4;
 
 /// `Matmul` in matmul.wgsl.
@@ -25,7 +28,7 @@ struct MatmulParams {
     a_offset: u32,
     b_offset: u32,
     batch_base: u32,
-    _pad: u32,
+    total: u32,
     batch_shape: [u32; 4],
     a_batch_strides: [u32; 4],
     b_batch_strides: [u32; 4],
@@ -97,13 +100,20 @@ pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result
             (p.batch_shape[i], p.a_batch_strides[i], p.b_batch_strides[i]) = (e as u32, xa as u32, xb as u32);
         }
         let (s_a, s_b) = (storage(d, &a, op)?, storage(d, &b, op)?);
+        let binds = [Bind(1, s_a.buffer()), Bind(2, s_b.buffer())];
+        if m < SKINNY || n < SKINNY {
+            p.total = u32_of(op, "output size", nb * m * n)?;
+            let grid = d.grid((nb * m * n).div_ceil(ELEM_WG))?;
+            d.dispatch(&MATMUL, "matmul_small", bytemuck::bytes_of(&p), &binds, &[Bind(3, &out)], grid)?;
+            return tensor(d, out, DType::F32, &out_shape).to_dtype(dt);
+        }
         let max_z = d.limits().max_compute_workgroups_per_dimension as usize;
         let mut base = 0;
         while base < nb {
             let z = (nb - base).min(max_z);
             p.batch_base = base as u32;
             let groups = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, z as u32];
-            d.dispatch(&MATMUL, "matmul", bytemuck::bytes_of(&p), &[Bind(1, s_a.buffer()), Bind(2, s_b.buffer())], &[Bind(3, &out)], groups)?;
+            d.dispatch(&MATMUL, "matmul", bytemuck::bytes_of(&p), &binds, &[Bind(3, &out)], groups)?;
             base += z;
         }
     }

@@ -1,5 +1,5 @@
 //! Reductions over any axes and softmax / log-softmax with their fused backward
-//! (shaders/reduce.wgsl): one workgroup per row, tree reduction in workgroup memory.
+//! (shaders/reduce.wgsl): a power-of-two group of lanes per row, tree reduction in workgroup memory.
 
 use super::{contiguous, f32_compute, storage, tensor, u32_of};
 use crate::ops::reduce::ReduceOp;
@@ -18,7 +18,32 @@ struct RowsParams {
     extra: u32,
     x_offset: u32,
     g_offset: u32,
-    _pad: [u32; 2],
+    lanes: u32,
+    _pad: u32,
+}
+
+const WG: usize = 256;
+
+/// Invocations per row: enough that each folds about 4 elements before the tree reduction, a
+/// power of two so rows tile the 256-invocation workgroup.
+fn lanes(len: usize) -> usize {
+    len.div_ceil(4).next_power_of_two().min(WG)
+}
+
+/// Parameters and the workgroup grid for `rows` rows of `len`.
+fn rows_params(d: &WgpuDevice, name: &'static str, rows: usize, len: usize, op: u32, extra: usize) -> Result<(RowsParams, [u32; 3])> {
+    let lanes = lanes(len);
+    let p = RowsParams {
+        rows: u32_of(name, "rows", rows)?,
+        len: u32_of(name, "row length", len)?,
+        op,
+        extra: u32_of(name, "inner size", extra)?,
+        x_offset: 0,
+        g_offset: 0,
+        lanes: lanes as u32,
+        _pad: 0,
+    };
+    Ok((p, d.grid(rows.div_ceil(WG / lanes))?))
 }
 
 fn reduce_name(op: ReduceOp) -> &'static str {
@@ -68,17 +93,10 @@ pub fn reduce(d: &WgpuDevice, t: &Tensor, op: ReduceOp, axes: &[usize], keepdim:
     let out = d.alloc(rows * 4)?;
     if rows > 0 && len > 0 {
         let (code, extra) = reduce_code(op);
-        let p = RowsParams {
-            rows: u32_of(name, "rows", rows)?,
-            len: u32_of(name, "row length", len)?,
-            op: code,
-            extra,
-            x_offset: u32_of(name, "offset", xt.layout().offset())?,
-            g_offset: 0,
-            _pad: [0; 2],
-        };
+        let (mut p, grid) = rows_params(d, name, rows, len, code, extra as usize)?;
+        p.x_offset = u32_of(name, "offset", xt.layout().offset())?;
         let sx = storage(d, &xt, name)?;
-        d.dispatch(&REDUCE, "reduce", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(3, &out)], d.grid(rows)?)?;
+        d.dispatch(&REDUCE, "reduce", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(3, &out)], grid)?;
     }
     tensor(d, out, DType::F32, &out_shape).to_dtype(dt)
 }
@@ -103,17 +121,10 @@ pub fn softmax(d: &WgpuDevice, t: &Tensor, axis: usize, log: bool) -> Result<Ten
     let x = contiguous(d, &x)?;
     let out = d.alloc(x.numel() * 4)?;
     if rows > 0 && len > 0 {
-        let p = RowsParams {
-            rows: u32_of(name, "rows", rows)?,
-            len: u32_of(name, "row length", len)?,
-            op: log as u32,
-            extra: u32_of(name, "inner size", inner)?,
-            x_offset: u32_of(name, "offset", x.layout().offset())?,
-            g_offset: 0,
-            _pad: [0; 2],
-        };
+        let (mut p, grid) = rows_params(d, name, rows, len, log as u32, inner)?;
+        p.x_offset = u32_of(name, "offset", x.layout().offset())?;
         let sx = storage(d, &x, name)?;
-        d.dispatch(&REDUCE, "softmax", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(3, &out)], d.grid(rows)?)?;
+        d.dispatch(&REDUCE, "softmax", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(3, &out)], grid)?;
     }
     tensor(d, out, DType::F32, x.shape()).to_dtype(dt)
 }
@@ -129,15 +140,9 @@ pub fn softmax_backward(d: &WgpuDevice, y: &Tensor, grad: &Tensor, axis: usize, 
     let g = contiguous(d, &grad.to_dtype(DType::F32)?)?;
     let out = d.alloc(yc.numel() * 4)?;
     if rows > 0 && len > 0 {
-        let p = RowsParams {
-            rows: u32_of(name, "rows", rows)?,
-            len: u32_of(name, "row length", len)?,
-            op: log as u32,
-            extra: u32_of(name, "inner size", inner)?,
-            x_offset: u32_of(name, "offset", yc.layout().offset())?,
-            g_offset: u32_of(name, "offset", g.layout().offset())?,
-            _pad: [0; 2],
-        };
+        let (mut p, grid) = rows_params(d, name, rows, len, log as u32, inner)?;
+        p.x_offset = u32_of(name, "offset", yc.layout().offset())?;
+        p.g_offset = u32_of(name, "offset", g.layout().offset())?;
         let (sy, sg) = (storage(d, &yc, name)?, storage(d, &g, name)?);
         d.dispatch(
             &REDUCE,
@@ -145,7 +150,7 @@ pub fn softmax_backward(d: &WgpuDevice, y: &Tensor, grad: &Tensor, axis: usize, 
             bytemuck::bytes_of(&p),
             &[Bind(1, sy.buffer()), Bind(2, sg.buffer())],
             &[Bind(3, &out)],
-            d.grid(rows)?,
+            grid,
         )?;
     }
     tensor(d, out, DType::F32, yc.shape()).to_dtype(dt)
