@@ -119,9 +119,34 @@ fn transfers_round_trip_every_supported_dtype_exactly() {
 fn dtype_casts_match_the_cpu_bit_for_bit() {
     // Ties, subnormals, overflow, infinities, NaN and the float → u32 saturation edges.
     let special = [
-        0.0f32, -0.0, 1.0, -1.5, 0.5, 1.0 + 2f32.powi(-11), 1.0 + 3.0 * 2f32.powi(-11), 1.0 + 2f32.powi(-8),
-        65504.0, 65520.0, 1e5, -1e5, 6e-8, 3e-8, 2.9e-8, 1e-6, 6.1e-5, 1e-40, f32::INFINITY, f32::NEG_INFINITY,
-        f32::NAN, 3.7, 255.9, 4.2e9, 5e9, -0.7, 16777217.0, 3.4e38,
+        0.0f32,
+        -0.0,
+        1.0,
+        -1.5,
+        0.5,
+        1.0 + 2f32.powi(-11),
+        1.0 + 3.0 * 2f32.powi(-11),
+        1.0 + 2f32.powi(-8),
+        65504.0,
+        65520.0,
+        1e5,
+        -1e5,
+        6e-8,
+        3e-8,
+        2.9e-8,
+        1e-6,
+        6.1e-5,
+        1e-40,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NAN,
+        3.7,
+        255.9,
+        4.2e9,
+        5e9,
+        -0.7,
+        16777217.0,
+        3.4e38,
     ];
     let mut v: Vec<f32> = special.to_vec();
     v.extend(randn(2, &[101]).to_vec::<f32>().unwrap().iter().map(|x| x * 300.0));
@@ -130,10 +155,7 @@ fn dtype_casts_match_the_cpu_bit_for_bit() {
     for dt in [DType::F16, DType::BF16, DType::U32] {
         let want = x.to_dtype(dt).unwrap();
         let got = xg.to_dtype(dt).unwrap();
-        let (gb, wb): (Vec<u8>, Vec<u8>) = (
-            got.to_device(&cpu()).unwrap().storage_bytes(),
-            want.storage_bytes(),
-        );
+        let (gb, wb): (Vec<u8>, Vec<u8>) = (got.to_device(&cpu()).unwrap().storage_bytes(), want.storage_bytes());
         assert_eq!(gb, wb, "f32 → {dt}: bits differ");
         // and back to f32 (exact on both devices)
         assert_exact(&format!("{dt} → f32"), &got.to_dtype(DType::F32).unwrap(), &want.to_dtype(DType::F32).unwrap());
@@ -226,7 +248,13 @@ fn unary_ops_and_their_backward_match_the_cpu() {
         let xt = x.t().unwrap();
         let name = format!("{op:?}");
         assert_close(&name, &up(&xt).unary(op).unwrap(), &xt.unary(op).unwrap(), EW.0, EW.1);
-        assert_close(&format!("{name} backward"), &up(&xt).unary_backward(op, &up(&g)).unwrap(), &xt.unary_backward(op, &g).unwrap(), EW.0, EW.1);
+        assert_close(
+            &format!("{name} backward"),
+            &up(&xt).unary_backward(op, &up(&g)).unwrap(),
+            &xt.unary_backward(op, &g).unwrap(),
+            EW.0,
+            EW.1,
+        );
     }
 }
 
@@ -241,7 +269,9 @@ fn erf_based_gelu_is_accurate_far_into_the_tails() {
     let ones = Tensor::ones(&[n], DType::F32, &cpu()).unwrap();
     let cdf = |x: f64| 0.5 * libm::erfc(-x / std::f64::consts::SQRT_2);
     let pdf = |x: f64| (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
-    let exact = |f: &dyn Fn(f64) -> f64| Tensor::from_vec(v.iter().map(|&x| f(x as f64)).collect::<Vec<f64>>(), &[n]).unwrap().to_dtype(DType::F32).unwrap();
+    let exact = |f: &dyn Fn(f64) -> f64| {
+        Tensor::from_vec(v.iter().map(|&x| f(x as f64)).collect::<Vec<f64>>(), &[n]).unwrap().to_dtype(DType::F32).unwrap()
+    };
     assert_close("gelu vs exact", &up(&x).gelu().unwrap(), &exact(&|x| x * cdf(x)), 1e-5, 0.0);
     let d = up(&x).unary_backward(UnaryOp::GeluErf, &up(&ones)).unwrap();
     // gelu' crosses 0 near x = −0.75: an absolute floor there.
@@ -286,8 +316,20 @@ fn binary_ops_broadcast_and_their_backward_match_the_cpu() {
             assert_close(&format!("{name} backward a"), &ga, &wa, EW.0, EW.1);
             assert_close(&format!("{name} backward b"), &gb, &wb, EW.0, EW.1);
             // The caller reduces to the input shapes with sum_to_shape (a wgpu reduction).
-            assert_close(&format!("{name} grad a to shape"), &ga.sum_to_shape(a.shape()).unwrap(), &wa.sum_to_shape(a.shape()).unwrap(), ACC.0, ACC.1);
-            assert_close(&format!("{name} grad b to shape"), &gb.sum_to_shape(b.shape()).unwrap(), &wb.sum_to_shape(b.shape()).unwrap(), ACC.0, ACC.1);
+            assert_close(
+                &format!("{name} grad a to shape"),
+                &ga.sum_to_shape(a.shape()).unwrap(),
+                &wa.sum_to_shape(a.shape()).unwrap(),
+                ACC.0,
+                ACC.1,
+            );
+            assert_close(
+                &format!("{name} grad b to shape"),
+                &gb.sum_to_shape(b.shape()).unwrap(),
+                &wb.sum_to_shape(b.shape()).unwrap(),
+                ACC.0,
+                ACC.1,
+            );
         }
     }
     // Negative bases with integer exponents are real; NaN propagates through maximum.
@@ -335,7 +377,13 @@ fn reductions_over_any_axes_match_the_cpu() {
     // NaN propagates through max/min; sum over an empty axis is 0.
     let nan = Tensor::from_vec(vec![1.0f32, f32::NAN, 3.0, 0.5], &[2, 2]).unwrap();
     for op in [ReduceOp::Max, ReduceOp::Min] {
-        assert_close(&format!("{op:?} with NaN"), &up(&nan).reduce(op, &[1], false).unwrap(), &nan.reduce(op, &[1], false).unwrap(), 0.0, 0.0);
+        assert_close(
+            &format!("{op:?} with NaN"),
+            &up(&nan).reduce(op, &[1], false).unwrap(),
+            &nan.reduce(op, &[1], false).unwrap(),
+            0.0,
+            0.0,
+        );
     }
     let empty = Tensor::zeros(&[3, 0], DType::F32, &cpu()).unwrap();
     assert_exact("sum over empty axis", &up(&empty).sum(&[1], false).unwrap(), &empty.sum(&[1], false).unwrap());
@@ -423,7 +471,10 @@ struct Conv {
 impl Conv {
     fn out(&self) -> (usize, usize) {
         let o = |s: usize, k: usize, st: usize, p: usize, d: usize| (s + 2 * p - d * (k - 1) - 1) / st + 1;
-        (o(self.h, self.k.0, self.stride.0, self.padding.0, self.dilation.0), o(self.w, self.k.1, self.stride.1, self.padding.1, self.dilation.1))
+        (
+            o(self.h, self.k.0, self.stride.0, self.padding.0, self.dilation.0),
+            o(self.w, self.k.1, self.stride.1, self.padding.1, self.dilation.1),
+        )
     }
 
     /// Calls `f(n, o, oy, ox, c, ky, kx, iy, ix)` for every tap that reads an in-bounds pixel.
@@ -497,17 +548,25 @@ fn conv2d_forward_and_backward_match_a_direct_convolution() {
         let f = |t: &Tensor| t.to_vec_f64().unwrap();
         let [out, gx, gw, gb] = cv.reference(&f(&x), &f(&w), &f(&b), &f(&go));
         let as_tensor = |v: Vec<f64>, shape: &[usize]| Tensor::from_vec(v, shape).unwrap().to_dtype(DType::F32).unwrap();
-        let name = format!("conv case {i} (stride {:?}, padding {:?}, dilation {:?}, groups {})", cv.stride, cv.padding, cv.dilation, cv.groups);
+        let name =
+            format!("conv case {i} (stride {:?}, padding {:?}, dilation {:?}, groups {})", cv.stride, cv.padding, cv.dilation, cv.groups);
         let (xg, wg, bg, gog) = (up(&x), up(&w), up(&b), up(&go));
         let y = lgaa_tensor::wgpu::ops::conv2d(d, &xg, &wg, Some(&bg), cv.stride, cv.padding, cv.dilation, cv.groups).unwrap();
         assert_close(&format!("{name} forward"), &y, &as_tensor(out, &[cv.n, cv.o, ho, wo]), ACC.0, ACC.1);
         let y0 = lgaa_tensor::wgpu::ops::conv2d(d, &xg, &wg, None, cv.stride, cv.padding, cv.dilation, cv.groups).unwrap();
-        assert_close(&format!("{name} forward without bias"), &y0.broadcast_add(&bg.reshape(&[1, cv.o, 1, 1]).unwrap()).unwrap(), &y, ACC.0, ACC.1);
+        assert_close(
+            &format!("{name} forward without bias"),
+            &y0.broadcast_add(&bg.reshape(&[1, cv.o, 1, 1]).unwrap()).unwrap(),
+            &y,
+            ACC.0,
+            ACC.1,
+        );
         // A non-contiguous input gives the same result.
         let xnc = up(&x.permute(&[0, 1, 3, 2]).unwrap().contiguous().unwrap()).permute(&[0, 1, 3, 2]).unwrap();
         let ync = lgaa_tensor::wgpu::ops::conv2d(d, &xnc, &wg, Some(&bg), cv.stride, cv.padding, cv.dilation, cv.groups).unwrap();
         assert_close(&format!("{name} forward, strided input"), &ync, &y, 0.0, 0.0);
-        let (dx, dw, db) = lgaa_tensor::wgpu::ops::conv2d_backward(d, &xg, &wg, &gog, cv.stride, cv.padding, cv.dilation, cv.groups).unwrap();
+        let (dx, dw, db) =
+            lgaa_tensor::wgpu::ops::conv2d_backward(d, &xg, &wg, &gog, cv.stride, cv.padding, cv.dilation, cv.groups).unwrap();
         assert_close(&format!("{name} grad_x"), &dx, &as_tensor(gx, x.shape()), ACC.0, ACC.1);
         assert_close(&format!("{name} grad_w"), &dw, &as_tensor(gw, w.shape()), ACC.0, ACC.1);
         assert_close(&format!("{name} grad_bias"), &db, &as_tensor(gb, &[cv.o]), ACC.0, ACC.1);

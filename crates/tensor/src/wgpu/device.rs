@@ -83,9 +83,10 @@ impl WgpuDevice {
         let adapter = match std::env::var("LGAA_ADAPTER") {
             Ok(want) if !want.is_empty() => {
                 let w = want.to_lowercase();
-                let i = names.iter().position(|n| n.to_lowercase().contains(&w)).ok_or_else(|| {
-                    Error::Wgpu(format!("LGAA_ADAPTER={want:?} matches no adapter; available: {names:?}"))
-                })?;
+                let i = names
+                    .iter()
+                    .position(|n| n.to_lowercase().contains(&w))
+                    .ok_or_else(|| Error::Wgpu(format!("LGAA_ADAPTER={want:?} matches no adapter; available: {names:?}")))?;
                 adapters.swap_remove(i)
             }
             _ => {

@@ -79,7 +79,10 @@ impl Geometry {
         let out = |size: usize, k: usize, s: usize, p: usize, d: usize| -> Result<usize> {
             let span = d * (k.max(1) - 1) + 1;
             if size + 2 * p < span || k == 0 {
-                return Err(Error::shape(op, format!("kernel {w:?} (dilation {dilation:?}) exceeds padded input {x:?} (padding {padding:?})")));
+                return Err(Error::shape(
+                    op,
+                    format!("kernel {w:?} (dilation {dilation:?}) exceeds padded input {x:?} (padding {padding:?})"),
+                ));
             }
             Ok((size + 2 * p - span) / s + 1)
         };
@@ -96,10 +99,10 @@ impl Geometry {
         self.ho * self.wo
     }
 
-    /// Sample ranges whose columns fit `COLUMN_BYTES` (and the adapter's binding limit).
-    fn chunks(&self, d: &WgpuDevice) -> Vec<(usize, usize)> {
+    /// Sample ranges whose columns fit `budget` bytes (and the adapter's binding limit).
+    fn chunks(&self, d: &WgpuDevice, budget: usize) -> Vec<(usize, usize)> {
         let per_sample = (self.c * self.kh * self.kw * self.p() * 4).max(1);
-        let budget = COLUMN_BYTES.min(d.limits().max_storage_buffer_binding_size as usize);
+        let budget = budget.min(d.limits().max_storage_buffer_binding_size as usize);
         let step = (budget / per_sample).max(1);
         (0..self.n).step_by(step).map(|s| (s, step.min(self.n - s))).collect()
     }
@@ -181,6 +184,21 @@ pub fn conv2d(
     dilation: (usize, usize),
     groups: usize,
 ) -> Result<Tensor> {
+    conv2d_chunked(d, x, w, bias, stride, padding, dilation, groups, COLUMN_BYTES)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv2d_chunked(
+    d: &WgpuDevice,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+    budget: usize,
+) -> Result<Tensor> {
     let op = "conv2d";
     let g = Geometry::new(op, x.shape(), w.shape(), stride, padding, dilation, groups)?;
     check_dtypes(op, x, &[w])?;
@@ -200,7 +218,7 @@ pub fn conv2d(
         Tensor::zeros(&[0, g.o, g.ho, g.wo], DType::F32, x.device())?
     } else {
         let mut parts = vec![];
-        for (start, n) in g.chunks(d) {
+        for (start, n) in g.chunks(d, budget) {
             let cols = im2col(d, &x.narrow(0, start, n)?, &g, op)?;
             parts.push(wm.matmul(&cols)?.reshape(&[n, g.o, g.ho, g.wo])?);
         }
@@ -225,6 +243,21 @@ pub fn conv2d_backward(
     dilation: (usize, usize),
     groups: usize,
 ) -> Result<(Tensor, Tensor, Tensor)> {
+    conv2d_backward_chunked(d, x, w, grad_out, stride, padding, dilation, groups, COLUMN_BYTES)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv2d_backward_chunked(
+    d: &WgpuDevice,
+    x: &Tensor,
+    w: &Tensor,
+    grad_out: &Tensor,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+    budget: usize,
+) -> Result<(Tensor, Tensor, Tensor)> {
     let op = "conv2d_backward";
     let g = Geometry::new(op, x.shape(), w.shape(), stride, padding, dilation, groups)?;
     check_dtypes(op, x, &[w, grad_out])?;
@@ -241,7 +274,7 @@ pub fn conv2d_backward(
     let wt = w.reshape(&[1, g.groups, og, g.k()])?.transpose(2, 3)?;
     let mut grad_w: Option<Tensor> = None;
     let mut grad_x = vec![];
-    for (start, n) in g.chunks(d) {
+    for (start, n) in g.chunks(d, budget) {
         let cols = im2col(d, &x.narrow(0, start, n)?, &g, op)?;
         let gs = gout.narrow(0, start, n)?.reshape(&[n, g.groups, og, g.p()])?;
         let gw = gs.matmul(&cols.transpose(2, 3)?)?.sum(&[0], false)?;
@@ -259,4 +292,34 @@ pub fn conv2d_backward(
     };
     let grad_b = gout.sum(&[0, 2, 3], false)?;
     Ok((grad_x.to_dtype(dt)?, grad_w.to_dtype(dt)?, grad_b.to_dtype(dt)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Device;
+
+    #[test]
+    fn chunked_columns_give_the_unchunked_result() {
+        // Needs an adapter, as the parity tests (which say how to install lavapipe).
+        let d = WgpuDevice::default_device().expect("a wgpu adapter (apt-get install mesa-vulkan-drivers)");
+        let dev = Device::Wgpu(d.clone());
+        let x = Tensor::randn(1, 0.0, 1.0, &[5, 4, 6, 7], DType::F32, &dev).unwrap();
+        let w = Tensor::randn(2, 0.0, 1.0, &[6, 2, 3, 3], DType::F32, &dev).unwrap();
+        let b = Tensor::randn(3, 0.0, 1.0, &[6], DType::F32, &dev).unwrap();
+        let args = ((2, 1), (1, 1), (1, 2), 2);
+        let full = conv2d(&d, &x, &w, Some(&b), args.0, args.1, args.2, args.3).unwrap();
+        // A 1-byte budget forces one sample per chunk.
+        let chunked = conv2d_chunked(&d, &x, &w, Some(&b), args.0, args.1, args.2, args.3, 1).unwrap();
+        assert_eq!(full.to_vec::<f32>().unwrap(), chunked.to_vec::<f32>().unwrap());
+        let g = Tensor::randn(4, 0.0, 1.0, full.shape(), DType::F32, &dev).unwrap();
+        let (gx, gw, gb) = conv2d_backward(&d, &x, &w, &g, args.0, args.1, args.2, args.3).unwrap();
+        let (cx, cw, cb) = conv2d_backward_chunked(&d, &x, &w, &g, args.0, args.1, args.2, args.3, 1).unwrap();
+        assert_eq!(gx.to_vec::<f32>().unwrap(), cx.to_vec::<f32>().unwrap());
+        assert_eq!(gb.to_vec::<f32>().unwrap(), cb.to_vec::<f32>().unwrap());
+        // grad_w sums the chunks in another order.
+        for (a, b) in gw.to_vec::<f32>().unwrap().iter().zip(cw.to_vec::<f32>().unwrap()) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "grad_w {a} vs {b}");
+        }
+    }
 }

@@ -84,7 +84,14 @@ pub fn cat(d: &WgpuDevice, tensors: &[&Tensor], dim: usize) -> Result<Tensor> {
             continue;
         }
         let p = elementwise_params("cat", t.shape(), &[(0, t.layout()), (3, &window)])?;
-        d.dispatch(&COPY, "scatter32", bytemuck::bytes_of(&p), &[Bind(1, s.buffer())], &[Bind(2, &out)], d.grid(t.numel().div_ceil(ELEM_WG))?)?;
+        d.dispatch(
+            &COPY,
+            "scatter32",
+            bytemuck::bytes_of(&p),
+            &[Bind(1, s.buffer())],
+            &[Bind(2, &out)],
+            d.grid(t.numel().div_ceil(ELEM_WG))?,
+        )?;
     }
     Ok(tensor(d, out, dt, &shape))
 }

@@ -48,7 +48,10 @@ fn binary_code(op: BinaryOp) -> u32 {
 
 fn same_shape(op: &'static str, a: &Tensor, b: &Tensor) -> Result<()> {
     if a.shape() != b.shape() {
-        return Err(Error::shape(op, format!("{:?} vs {:?} (wgpu kernels take inputs broadcast to the output shape)", a.shape(), b.shape())));
+        return Err(Error::shape(
+            op,
+            format!("{:?} vs {:?} (wgpu kernels take inputs broadcast to the output shape)", a.shape(), b.shape()),
+        ));
     }
     Ok(())
 }

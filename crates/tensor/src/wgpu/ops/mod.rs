@@ -45,11 +45,9 @@ pub(crate) fn kind(op: &'static str, dt: DType) -> Result<u32> {
         DType::U32 => Ok(1),
         DType::F16 => Ok(2),
         DType::BF16 => Ok(3),
-        DType::F64 | DType::I64 => Err(Error::DType {
-            op,
-            dtype: dt,
-            details: " on wgpu (f64 and i64 are CPU-only: compute in f32, index with u32)".into(),
-        }),
+        DType::F64 | DType::I64 => {
+            Err(Error::DType { op, dtype: dt, details: " on wgpu (f64 and i64 are CPU-only: compute in f32, index with u32)".into() })
+        }
     }
 }
 

@@ -87,8 +87,7 @@ pub fn reduce(d: &WgpuDevice, t: &Tensor, op: ReduceOp, axes: &[usize], keepdim:
     let xt = contiguous(d, &x.permute(&perm)?)?;
     let rows: usize = keep.iter().map(|&a| x.shape()[a]).product();
     let len: usize = axes.iter().map(|&a| x.shape()[a]).product();
-    let out_shape: Vec<usize> =
-        (0..r).filter_map(|a| if reduced[a] { keepdim.then_some(1) } else { Some(x.shape()[a]) }).collect();
+    let out_shape: Vec<usize> = (0..r).filter_map(|a| if reduced[a] { keepdim.then_some(1) } else { Some(x.shape()[a]) }).collect();
     // New buffers are zeroed, which is the sum over an empty axis.
     let out = d.alloc(rows * 4)?;
     if rows > 0 && len > 0 {
