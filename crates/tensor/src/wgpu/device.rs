@@ -28,6 +28,8 @@ struct Inner {
     // Kept alive for the lifetime of the device.
     _adapter: wgpu::Adapter,
     _instance: wgpu::Instance,
+    // Shader modules by family; also serialises compilation, whose error scopes live on a stack
+    // shared by every thread using the device.
     modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
     kernels: Mutex<HashMap<(&'static str, &'static str), Arc<Kernel>>>,
     pending: Mutex<Pending>,
@@ -130,7 +132,15 @@ impl WgpuDevice {
     /// The process-wide device, opened on first use (the result, error included, is cached).
     pub fn default_device() -> Result<WgpuDevice> {
         static DEFAULT: OnceLock<std::result::Result<WgpuDevice, String>> = OnceLock::new();
-        DEFAULT.get_or_init(|| WgpuDevice::new().map_err(|e| e.to_string())).clone().map_err(Error::Wgpu)
+        DEFAULT
+            .get_or_init(|| {
+                WgpuDevice::new().map_err(|e| match e {
+                    Error::Wgpu(m) => m,
+                    e => e.to_string(),
+                })
+            })
+            .clone()
+            .map_err(Error::Wgpu)
     }
 
     /// Whether both handles refer to the same device.
@@ -274,8 +284,7 @@ impl WgpuDevice {
         Ok(data)
     }
 
-    fn module(&self, shader: &Shader) -> Result<wgpu::ShaderModule> {
-        let mut modules = lock(&self.0.modules);
+    fn module(&self, modules: &mut HashMap<&'static str, wgpu::ShaderModule>, shader: &Shader) -> Result<wgpu::ShaderModule> {
         if let Some(m) = modules.get(shader.name) {
             return Ok(m.clone());
         }
@@ -297,7 +306,12 @@ impl WgpuDevice {
         if let Some(k) = lock(&self.0.kernels).get(&(shader.name, entry)) {
             return Ok(k.clone());
         }
-        let module = self.module(shader)?;
+        let mut modules = lock(&self.0.modules);
+        // Another thread may have built it while this one waited.
+        if let Some(k) = lock(&self.0.kernels).get(&(shader.name, entry)) {
+            return Ok(k.clone());
+        }
+        let module = self.module(&mut modules, shader)?;
         let storage = |binding: u32, read_only: bool| wgpu::BindGroupLayoutEntry {
             binding,
             visibility: wgpu::ShaderStages::COMPUTE,

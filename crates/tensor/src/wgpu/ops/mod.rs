@@ -1,8 +1,14 @@
 //! Host side of the wgpu kernels, one file per family (`shaders/<family>.wgsl` beside it). The
 //! device-generic ops in `crate::ops` validate shapes and dtypes and dispatch here.
 //!
-//! Half types (f16/bf16) are widened to f32 around every compute kernel, as on the CPU; ops that
-//! have no kernel yet return `Error::NotOnDevice`.
+//! On wgpu: transfers, `contiguous`, `to_dtype` (f32, u32, f16, bf16 in any direction), `cat`,
+//! every `UnaryOp` and `BinaryOp` with their fused backward, `reduce` (sum, mean, max, min, var,
+//! logsumexp over any axes), softmax / log-softmax and their backward, batched broadcast `matmul`,
+//! and `conv2d` with its backward. Ops not listed (cmp, where, indexing) still round-trip through
+//! the CPU in `crate::ops`.
+//!
+//! Half types (f16/bf16) are widened to f32 around every compute kernel and the result is rounded
+//! back once, as on the CPU.
 
 mod conv;
 mod copy;
