@@ -11,6 +11,8 @@
 //! These tests need a wgpu adapter. Without one they fail, telling how to install lavapipe: CI
 //! installs it, and a silently skipped parity suite would hide a broken backend.
 
+#![cfg(feature = "wgpu")]
+
 use lgaa_tensor::ops::reduce::ReduceOp;
 use lgaa_tensor::{BinaryOp, DType, Device, Tensor, UnaryOp};
 
