@@ -3,8 +3,9 @@
 
 Usage: compare_fixtures.py COMMITTED_DIR FRESH_DIR
 Every committed `*.safetensors` must exist in FRESH_DIR with the same tensor names, shapes and case
-metadata, and values within |a - b| <= 1e-12 + 1e-6 * |b| (f64: torch is deterministic on CPU, so
-any larger change means the reference itself changed).
+metadata, and values within |a - b| <= rtol * (|b| + max|b|) with rtol 1e-9 for f64 and 1e-4 for f32
+(BLAS kernels may differ between CPU models in the last bits; anything larger means the reference
+itself changed).
 """
 
 import glob
@@ -38,8 +39,9 @@ def main():
                 if x.shape != y.shape or x.dtype != y.dtype:
                     bad.append(f"{name}:{k}: {x.shape} {x.dtype} vs {y.shape} {y.dtype}")
                     continue
+                rtol = 1e-9 if x.dtype == torch.float64 else 1e-4
                 x, y = x.double(), y.double()
-                tol = 1e-12 + 1e-6 * y.abs()
+                tol = rtol * (y.abs() + (y.abs().max() if y.numel() else 0.0))
                 if not torch.all((x - y).abs() <= tol):
                     i = int(torch.argmax((x - y).abs() - tol))
                     bad.append(f"{name}:{k}: element {i}: committed {x.flatten()[i].item()} regenerated {y.flatten()[i].item()}")

@@ -6,6 +6,7 @@
 //!   ([`SsimVariant::Gs3d`], [`SsimVariant::Kornia`]).
 
 pub mod filter;
+pub mod lpips;
 pub mod pixel;
 pub mod ssim;
 pub mod weights;

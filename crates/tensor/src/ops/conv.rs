@@ -545,7 +545,7 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(d) => return crate::wgpu::ops::conv2d(d, self, weight, bias, p.stride, p.padding, p.dilation, p.groups),
         }
         let g = conv2d_geom(op, self.shape(), weight.shape(), p)?;
         check_bias(op, bias, g.o)?;
@@ -605,7 +605,10 @@ pub fn conv2d_backward(x: &Tensor, w: &Tensor, grad_out: &Tensor, p: Conv2dParam
     match x.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: x.device().to_string() }),
+        Device::Wgpu(d) => {
+            let (dx, dw, db) = crate::wgpu::ops::conv2d_backward(d, x, w, grad_out, p.stride, p.padding, p.dilation, p.groups)?;
+            return Ok((need.0.then_some(dx), need.1.then_some(dw), need.2.then_some(db)));
+        }
     }
     let g = conv2d_geom(op, x.shape(), w.shape(), p)?;
     check_grad_out(op, grad_out, [g.n, g.o, g.oh, g.ow])?;

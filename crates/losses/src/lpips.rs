@@ -1,0 +1,189 @@
+//! LPIPS (Zhang et al. 2018, v0.1) with the VGG16 and AlexNet trunks, differentiable in the input
+//! images; the trunk and linear weights are frozen (`Var::constant`), so no gradient is allocated for
+//! them (FACTS §7).
+//!
+//! `d(x, y) = Σ_taps mean_hw( lin_k( (f̂_k(x) − f̂_k(y))² ) )`, inputs in [−1, 1], scaled by
+//! `(x − shift)/scale`, `f̂ = f / (sqrt(Σ_c f²) + 1e-10)` — the epsilon outside the square root, as the
+//! reference implementation: the gradient is undefined only where a whole feature column is zero.
+
+use crate::weights::Trunk;
+use lgaa_autodiff::Var;
+use lgaa_tensor::{safetensors, Conv2dParams, DType, Error, Pool2dParams, Result, Tensor};
+use std::path::Path;
+
+const SHIFT: [f64; 3] = [-0.030, -0.088, -0.188];
+const SCALE: [f64; 3] = [0.458, 0.448, 0.450];
+
+struct Conv {
+    w: Var,
+    b: Var,
+    p: Conv2dParams,
+}
+
+enum Layer {
+    Conv(Conv),
+    Relu,
+    MaxPool(Pool2dParams),
+    /// Output of the previous layer is a tap.
+    Tap,
+}
+
+/// A loaded LPIPS network (frozen weights).
+pub struct Lpips {
+    trunk: Trunk,
+    layers: Vec<Layer>,
+    lins: Vec<Var>,
+    shift: Var,
+    scale: Var,
+}
+
+impl std::fmt::Debug for Lpips {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Lpips({:?}, {})", self.trunk, self.shift.value().dtype())
+    }
+}
+
+impl Lpips {
+    /// Smallest image side the trunk accepts (AlexNet's stride-4 stem and two 3×3/2 pools, VGG's four
+    /// 2×2 pools).
+    pub fn min_size(&self) -> usize {
+        match self.trunk {
+            Trunk::AlexNet => 31,
+            Trunk::Vgg16 => 16,
+        }
+    }
+
+    /// Loads `lpips_vgg.safetensors` / `lpips_alex.safetensors`; a missing file says which command
+    /// makes it, and every key and shape is checked.
+    pub fn load(path: impl AsRef<Path>, trunk: Trunk) -> Result<Lpips> {
+        let path = path.as_ref();
+        if !path.exists() {
+            return Err(Error::file(
+                path.display(),
+                "LPIPS weights not found: run `lgaa weights lpips` (or `cargo run --bin lgaa -- weights lpips`) to create them",
+            ));
+        }
+        let st = safetensors::load(path)?;
+        let shown = path.display().to_string();
+        let get = |k: &str, shape: &[usize]| -> Result<Var> {
+            let t = st.tensors.get(k).ok_or_else(|| Error::file(&shown, format!("missing tensor `{k}`: not an LPIPS {trunk:?} weights file")))?;
+            if t.shape() != shape {
+                return Err(Error::file(&shown, format!("`{k}` has shape {:?}, expected {shape:?}", t.shape())));
+            }
+            Ok(Var::constant(t.to_dtype(DType::F32)?))
+        };
+        // (out channels, kernel, stride, padding) per conv and where pools and taps go.
+        let (convs, plan): (Vec<(usize, usize, usize, usize)>, Vec<&str>) = match trunk {
+            Trunk::AlexNet => (
+                vec![(64, 11, 4, 2), (192, 5, 1, 2), (384, 3, 1, 1), (256, 3, 1, 1), (256, 3, 1, 1)],
+                vec!["c", "T", "P3", "c", "T", "P3", "c", "T", "c", "T", "c", "T"],
+            ),
+            Trunk::Vgg16 => {
+                let chans = [64, 64, 128, 128, 256, 256, 256, 512, 512, 512, 512, 512, 512];
+                (
+                    chans.iter().map(|&c| (c, 3, 1, 1)).collect(),
+                    vec!["c", "c", "T", "P2", "c", "c", "T", "P2", "c", "c", "c", "T", "P2", "c", "c", "c", "T", "P2", "c", "c", "c", "T"],
+                )
+            }
+        };
+        let mut layers = vec![];
+        let mut cin = 3;
+        let mut ci = 0;
+        let mut tap_channels = vec![];
+        for step in plan {
+            match step {
+                "c" => {
+                    let (cout, k, s, p) = convs[ci];
+                    let idx = trunk.conv_indices()[ci];
+                    let w = get(&format!("features.{idx}.weight"), &[cout, cin, k, k])?;
+                    let b = get(&format!("features.{idx}.bias"), &[cout])?;
+                    layers.push(Layer::Conv(Conv { w, b, p: Conv2dParams { stride: (s, s), padding: (p, p), ..Default::default() } }));
+                    layers.push(Layer::Relu);
+                    cin = cout;
+                    ci += 1;
+                }
+                "T" => {
+                    layers.push(Layer::Tap);
+                    tap_channels.push(cin);
+                }
+                "P3" => layers.push(Layer::MaxPool(Pool2dParams { kernel: (3, 3), stride: (2, 2), padding: (0, 0) })),
+                _ => layers.push(Layer::MaxPool(Pool2dParams::square(2))),
+            }
+        }
+        let lins = tap_channels.iter().enumerate().map(|(i, &c)| get(&format!("lin{i}.model.1.weight"), &[1, c, 1, 1])).collect::<Result<_>>()?;
+        let v = |a: [f64; 3]| -> Result<Var> { Ok(Var::constant(Tensor::from_vec(a.iter().map(|&x| x as f32).collect(), &[1, 3, 1, 1])?)) };
+        Ok(Lpips { trunk, layers, lins, shift: v(SHIFT)?, scale: v(SCALE)? })
+    }
+
+    fn taps(&self, x: &Var) -> Result<Vec<Var>> {
+        let mut h = x.broadcast_sub(&self.shift)?.broadcast_div(&self.scale)?;
+        let mut taps = vec![];
+        for l in &self.layers {
+            h = match l {
+                Layer::Conv(c) => h.conv2d(&c.w, Some(&c.b), c.p)?,
+                Layer::Relu => h.relu()?,
+                Layer::MaxPool(p) => h.max_pool2d(*p)?,
+                Layer::Tap => {
+                    taps.push(h.clone());
+                    continue;
+                }
+            };
+        }
+        Ok(taps)
+    }
+
+    /// Per-image distance `[N]` between images in [−1, 1] of shape `[N, 3, H, W]`.
+    pub fn distance(&self, x: &Var, y: &Var) -> Result<Var> {
+        let s = x.shape();
+        if s != y.shape() || s.len() != 4 || s[1] != 3 {
+            return Err(Error::shape("lpips", format!("expects two [N, 3, H, W] images of one shape, got {:?} and {:?}", s, y.shape())));
+        }
+        if s[2] < self.min_size() || s[3] < self.min_size() {
+            return Err(Error::shape("lpips", format!("images of {}×{} are smaller than the {:?} trunk allows ({}²)", s[2], s[3], self.trunk, self.min_size())));
+        }
+        let dt = self.shift.value().dtype();
+        if x.value().dtype() != dt || y.value().dtype() != dt {
+            return Err(Error::DType { op: "lpips", dtype: x.value().dtype(), details: format!(" (the network holds {dt} weights; convert the images or use Lpips::to_dtype)") });
+        }
+        // One trunk pass over both images (batch concatenation), then split.
+        let n = s[0];
+        let both = Var::cat(&[&x, &y], 0)?;
+        let taps = self.taps(&both)?;
+        let mut total: Option<Var> = None;
+        for (f, lin) in taps.iter().zip(&self.lins) {
+            let norm = f.mul(f)?.sum(&[1], true)?.sqrt()?.add_scalar(1e-10)?;
+            let fhat = f.broadcast_div(&norm)?;
+            let (a, b) = (fhat.narrow(0, 0, n)?, fhat.narrow(0, n, n)?);
+            let d = a.sub(&b)?;
+            let per = d.mul(&d)?.conv2d(lin, None, Conv2dParams::default())?.mean(&[1, 2, 3], false)?;
+            total = Some(match total {
+                Some(t) => t.add(&per)?,
+                None => per,
+            });
+        }
+        total.ok_or_else(|| Error::arg("lpips", "no taps"))
+    }
+
+    /// A copy computing in `dtype` (f64 for finite-difference checks).
+    pub fn to_dtype(&self, dtype: DType) -> Result<Lpips> {
+        let c = |v: &Var| -> Result<Var> { Ok(Var::constant(v.value().to_dtype(dtype)?)) };
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| {
+                Ok(match l {
+                    Layer::Conv(k) => Layer::Conv(Conv { w: c(&k.w)?, b: c(&k.b)?, p: k.p }),
+                    Layer::Relu => Layer::Relu,
+                    Layer::MaxPool(p) => Layer::MaxPool(*p),
+                    Layer::Tap => Layer::Tap,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Lpips { trunk: self.trunk, layers, lins: self.lins.iter().map(c).collect::<Result<_>>()?, shift: c(&self.shift)?, scale: c(&self.scale)? })
+    }
+
+    /// Mean distance over the batch for images in [0, 1] (the training loss form).
+    pub fn loss01(&self, x: &Var, y: &Var) -> Result<Var> {
+        self.distance(&x.scale(2.0)?.add_scalar(-1.0)?, &y.scale(2.0)?.add_scalar(-1.0)?)?.mean_all()
+    }
+}
