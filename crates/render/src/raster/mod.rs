@@ -1,0 +1,363 @@
+//! The tile-based 2DGS rasterizer on the CPU: the official CUDA rasterizer's semantics (FACTS §6),
+//! in **f64** internally (inputs and outputs may be f32; f64 keeps the reverse pass's reconstruction
+//! of `T` by division accurate and lets finite differences check the gradients tightly).
+//!
+//! Pipeline per view, as the official one:
+//! 1. [`project`]: per splat, the ray–splat transform `M = K·[R_cw t_u | R_cw t_v | R_cw μ + t_cw]`
+//!    (rows `Tu, Tv, Tw`), the camera-facing normal, the 3σ bounding box, its screen centre `c` and
+//!    radius, and the rectangle of 16×16 tiles it touches.
+//! 2. [`bin`]: one entry per (tile, splat), sorted by (tile, centre depth, splat index) — a total
+//!    order, so the result does not depend on the sort's parallelism.
+//! 3. [`forward`]: per tile (rayon), per pixel, front to back over the tile's entries.
+//! 4. [`backward`]: per tile, per pixel, back to front from the last blended entry, reconstructing
+//!    `T` from the final `T`; per-entry gradient buffers (no atomics) reduced per splat in tile
+//!    order, then chained through [`project`] — bit-identical for any thread count.
+//!
+//! Rules (FACTS §6, the official rasterizer's choices):
+//! - a splat whose centre is at camera depth ≤ 0.2 is culled (the official `in_frustum`), as is one
+//!   seen exactly edge-on (`cos = 0`), one with `d = t·(Tw∘Tw) = 0`, one whose quantities overflow,
+//!   and one whose tile rectangle is empty;
+//! - per pixel `k = x·Tw − Tu`, `l = y·Tw − Tv`, `p = k × l` (skip `p.z = 0`), `(u, v) = p.xy/p.z`,
+//!   `ρ = min(u² + v², 2|c − pix|²)`; the hit depth is `u·Tw.x + v·Tw.y + Tw.z` where the splat term
+//!   wins and the centre depth `Tw.z` where the screen-space low-pass wins (as the official forward,
+//!   `c_d = rho3d <= rho2d ? … : Tw.z`); skip depth < 0.2; `α = min(0.99, o·exp(−ρ/2))`, skip
+//!   `α < 1/255`; stop before a splat with `T·(1 − α) < 1e-4`.
+//!
+//! The gradients are the **exact** derivatives of this piecewise-smooth forward, where the official
+//! backward approximates in two places:
+//! - the low-pass branch: here `ρ = 2|c − pix|²` differentiates through the centre `c` (a function of
+//!   `Tu, Tv, Tw` by the bounding-box formula) and its depth `Tw.z` through `Tw.z`;
+//! - the 0.99 clamp: where `o·G > 0.99` the clamped `α` is constant, so its gradient with respect to
+//!   opacity and geometry is zero (the official backward passes it through as if unclamped).
+//! Discrete choices (culling, tile rectangles, skips, the early stop, which splat is the median) have
+//! no gradient. Expected depth is normalised, `Σ w·d / α` (0 where `α = 0`; where `α > 0` it is
+//! ≥ 1/255, so the division is safe), and differentiated through both sums.
+
+pub mod backward;
+pub mod forward;
+
+use crate::camera::Camera;
+use crate::splats::Splats;
+use glam::{DMat3, DVec2, DVec3};
+use rayon::prelude::*;
+
+/// Tile size in pixels (FACTS §6: 16×16 tiles).
+pub const TILE: usize = 16;
+/// Near plane for splat centres and hit depths (official `near_n = 0.2`).
+pub const NEAR: f64 = 0.2;
+/// Far plane used only by the distortion's depth mapping (official `far_n = 100`).
+pub const FAR: f64 = 100.0;
+/// `α` clamp (official `min(0.99f, …)`).
+pub const ALPHA_MAX: f64 = 0.99;
+/// Splats with `α` below this are skipped (official `1/255`).
+pub const ALPHA_MIN: f64 = 1.0 / 255.0;
+/// Blending stops before a splat that would bring `T` below this (official `0.0001f`).
+pub const T_MIN: f64 = 1e-4;
+/// Median depth: the last splat blended while `T` (before it) is above this.
+pub const T_MEDIAN: f64 = 0.5;
+/// Screen-space low-pass: `ρ2d = 2·|c − pix|²`, i.e. `1 / 0.7071²` (official `FilterInvSquare`).
+pub const FILTER_INV_SQUARE: f64 = 2.0;
+/// Minimum radius: `3 · 0.7071` px before the ceiling (official `cutoff · FilterSize`).
+pub const MIN_RADIUS: f64 = 3.0 * 0.707106;
+/// The 3σ contour as a quadric: `t = (9, 9, −1)`.
+pub const BBOX_T: [f64; 3] = [9.0, 9.0, -1.0];
+
+/// The distortion's depth mapping `m(d) = far/(far − near) · (1 − near/d)` (FACTS §6).
+#[inline]
+pub fn distortion_m(d: f64) -> f64 {
+    FAR / (FAR - NEAR) * (1.0 - NEAR / d)
+}
+
+#[inline]
+pub fn distortion_dm_dd(d: f64) -> f64 {
+    FAR * NEAR / ((FAR - NEAR) * d * d)
+}
+
+/// Rotation matrix of a unit quaternion `(w, x, y, z)`.
+#[inline]
+pub(crate) fn quat_to_mat(q: [f64; 4]) -> DMat3 {
+    let [w, x, y, z] = q;
+    DMat3::from_cols(
+        DVec3::new(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)),
+        DVec3::new(2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + w * x)),
+        DVec3::new(2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)),
+    )
+}
+
+/// Gradient of `quat_to_mat` with respect to `(w, x, y, z)` from the gradient of the matrix
+/// (`g.col(j)[i]` = ∂L/∂R_ij).
+#[inline]
+pub(crate) fn quat_to_mat_backward(q: [f64; 4], g: &DMat3) -> [f64; 4] {
+    let [w, x, y, z] = q;
+    let r = |i: usize, j: usize| g.col(j)[i];
+    let gw = 2.0 * (-z * r(0, 1) + y * r(0, 2) + z * r(1, 0) - x * r(1, 2) - y * r(2, 0) + x * r(2, 1));
+    let gx = 2.0
+        * (y * r(0, 1) + z * r(0, 2) + y * r(1, 0) - 2.0 * x * r(1, 1) - w * r(1, 2) + z * r(2, 0) + w * r(2, 1)
+            - 2.0 * x * r(2, 2));
+    let gy = 2.0
+        * (-2.0 * y * r(0, 0) + x * r(0, 1) + w * r(0, 2) + x * r(1, 0) + z * r(1, 2) - w * r(2, 0) + z * r(2, 1)
+            - 2.0 * y * r(2, 2));
+    let gz = 2.0
+        * (-2.0 * z * r(0, 0) - w * r(0, 1) + x * r(0, 2) + w * r(1, 0) - 2.0 * z * r(1, 1) + y * r(1, 2) + x * r(2, 0)
+            + y * r(2, 1));
+    [gw, gx, gy, gz]
+}
+
+/// `q / |q|`, with the norm computed after scaling by the largest component so that huge and tiny
+/// quaternions normalise without overflow. A zero quaternion is read as the identity rotation (and
+/// gets no gradient): it has no direction to normalise.
+#[inline]
+pub(crate) fn normalise_quat(q: [f64; 4]) -> Option<([f64; 4], f64)> {
+    let m = q.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if m == 0.0 {
+        return None;
+    }
+    let s = [q[0] / m, q[1] / m, q[2] / m, q[3] / m];
+    let n = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + s[3] * s[3]).sqrt();
+    Some(([s[0] / n, s[1] / n, s[2] / n, s[3] / n], n * m))
+}
+
+/// A splat seen from one camera: what the per-pixel loop needs plus what the reverse pass needs.
+#[derive(Clone, Copy, Debug)]
+pub struct Projected {
+    pub tu: DVec3,
+    pub tv: DVec3,
+    pub tw: DVec3,
+    /// Screen centre of the 3σ bounding box (`point_image`).
+    pub centre: DVec2,
+    pub radius: f64,
+    pub opacity: f64,
+    /// Camera-space normal, flipped to face the camera.
+    pub normal: DVec3,
+    /// `+1` or `−1`: the flip applied to `R[:,2]`.
+    pub flip: f64,
+    /// `d = t·(Tw∘Tw)` of the bounding box.
+    pub bbox_d: f64,
+    /// Tile rectangle `[x0, x1) × [y0, y1)` in tile units.
+    pub tiles: [u32; 4],
+}
+
+/// Splat `i` from `cam`, or `None` when it is culled (see the module doc).
+pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
+    let (q, _) = normalise_quat(splats.quaternions[i]).unwrap_or(([1.0, 0.0, 0.0, 0.0], 1.0));
+    let r = quat_to_mat(q);
+    let [su, sv] = splats.scales[i];
+    let mu = DVec3::from_array(splats.positions[i]);
+    let a = cam.r_cw * (su * r.x_axis);
+    let b = cam.r_cw * (sv * r.y_axis);
+    let pc = cam.r_cw * mu + cam.t_cw;
+    if !(pc.z > NEAR) {
+        return None; // official in_frustum: p_view.z <= 0.2 is culled (also catches NaN)
+    }
+    let n = cam.r_cw * r.z_axis;
+    let cos = -pc.dot(n);
+    if cos == 0.0 {
+        return None; // official: an exactly edge-on splat is culled
+    }
+    let flip = if cos > 0.0 { 1.0 } else { -1.0 };
+    let (fx, fy, cx, cy) = (cam.fx, cam.fy, cam.cx, cam.cy);
+    let tu = DVec3::new(fx * a.x + cx * a.z, fx * b.x + cx * b.z, fx * pc.x + cx * pc.z);
+    let tv = DVec3::new(fy * a.y + cy * a.z, fy * b.y + cy * b.z, fy * pc.y + cy * pc.z);
+    let tw = DVec3::new(a.z, b.z, pc.z);
+    let t = DVec3::from_array(BBOX_T);
+    let d = t.dot(tw * tw);
+    if d == 0.0 {
+        return None;
+    }
+    let f = t / d;
+    let centre = DVec2::new(f.dot(tu * tw), f.dot(tv * tw));
+    let temp = DVec2::new(f.dot(tu * tu), f.dot(tv * tv));
+    let half = (centre * centre - temp).max(DVec2::splat(1e-4)).sqrt();
+    let radius = half.x.max(half.y).max(MIN_RADIUS).ceil();
+    let all_finite = tu.is_finite() && tv.is_finite() && tw.is_finite() && centre.is_finite() && n.is_finite() && d.is_finite();
+    if !all_finite || radius.is_nan() {
+        return None;
+    }
+    let (gx, gy) = (cam.width.div_ceil(TILE) as f64, cam.height.div_ceil(TILE) as f64);
+    // Official getRect: (int)((p − r)/16) and (int)((p + r + 15)/16), clamped to the grid; `as`
+    // saturates and truncates toward zero like the C cast for the values that survive the clamp.
+    let lo = |p: f64, g: f64| ((p - radius) / TILE as f64).trunc().clamp(0.0, g) as u32;
+    let hi = |p: f64, g: f64| ((p + radius + (TILE - 1) as f64) / TILE as f64).trunc().clamp(0.0, g) as u32;
+    let tiles = [lo(centre.x, gx), hi(centre.x, gx), lo(centre.y, gy), hi(centre.y, gy)];
+    if tiles[1] <= tiles[0] || tiles[3] <= tiles[2] {
+        return None;
+    }
+    Some(Projected { tu, tv, tw, centre, radius, opacity: splats.opacity[i], normal: flip * n, flip, bbox_d: d, tiles })
+}
+
+/// Gradients with respect to the quantities of one [`Projected`] splat (per view).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ProjectedGrad {
+    pub tu: DVec3,
+    pub tv: DVec3,
+    pub tw: DVec3,
+    pub centre: DVec2,
+    pub opacity: f64,
+    pub normal: DVec3,
+}
+
+/// Number of f64 values of a [`ProjectedGrad`] in a per-entry buffer (features follow).
+pub const PROJ_GRAD_LEN: usize = 15;
+
+impl ProjectedGrad {
+    pub fn from_slice(s: &[f64]) -> ProjectedGrad {
+        let v = |o: usize| DVec3::new(s[o], s[o + 1], s[o + 2]);
+        ProjectedGrad { tu: v(0), tv: v(3), tw: v(6), centre: DVec2::new(s[9], s[10]), opacity: s[11], normal: v(12) }
+    }
+}
+
+/// Per-splat parameter gradients of one splat.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SplatGrad {
+    pub position: [f64; 3],
+    pub quaternion: [f64; 4],
+    pub scale: [f64; 2],
+    pub opacity: f64,
+}
+
+/// The reverse of [`project`] for splat `i` (which must not have been culled).
+pub fn project_backward(splats: &Splats, i: usize, cam: &Camera, p: &Projected, g: &ProjectedGrad) -> SplatGrad {
+    let (q, qnorm, q_ok) = match normalise_quat(splats.quaternions[i]) {
+        Some((q, n)) => (q, n, true),
+        None => ([1.0, 0.0, 0.0, 0.0], 1.0, false),
+    };
+    let r = quat_to_mat(q);
+    let [su, sv] = splats.scales[i];
+    let t = DVec3::from_array(BBOX_T);
+    // Centre c = (f·(Tu∘Tw), f·(Tv∘Tw)), f = t/d, d = t·(Tw∘Tw).
+    let d = p.bbox_d;
+    let (mut gtu, mut gtv, mut gtw) = (g.tu, g.tv, g.tw);
+    gtu += g.centre.x * t * p.tw / d;
+    gtv += g.centre.y * t * p.tw / d;
+    gtw += (g.centre.x * t * p.tu + g.centre.y * t * p.tv) / d
+        - (g.centre.x * p.centre.x + g.centre.y * p.centre.y) * 2.0 * t * p.tw / d;
+    // Columns of M = K·[a | b | pc]: gradient K^T · (gTu_j, gTv_j, gTw_j).
+    let col = |j: usize| DVec3::new(cam.fx * gtu[j], cam.fy * gtv[j], cam.cx * gtu[j] + cam.cy * gtv[j] + gtw[j]);
+    let rt = cam.r_cw.transpose();
+    let (g_tu_w, g_tv_w, g_mu) = (rt * col(0), rt * col(1), rt * col(2));
+    let g_r = DMat3::from_cols(su * g_tu_w, sv * g_tv_w, p.flip * (rt * g.normal));
+    let mut quaternion = [0.0; 4];
+    if q_ok {
+        let gq = quat_to_mat_backward(q, &g_r);
+        // Through q̂ = q/|q|: (g − q̂ (q̂·g)) / |q|.
+        let dot = gq[0] * q[0] + gq[1] * q[1] + gq[2] * q[2] + gq[3] * q[3];
+        for k in 0..4 {
+            quaternion[k] = (gq[k] - q[k] * dot) / qnorm;
+        }
+    }
+    SplatGrad {
+        position: g_mu.to_array(),
+        quaternion,
+        scale: [g_tu_w.dot(r.x_axis), g_tv_w.dot(r.y_axis)],
+        opacity: g.opacity,
+    }
+}
+
+/// One splat evaluated at one pixel (everything the reverse pass needs to differentiate it).
+#[derive(Clone, Copy, Debug)]
+pub struct Hit {
+    pub alpha: f64,
+    /// `exp(−ρ/2)`.
+    pub gauss: f64,
+    /// `o·G > 0.99`: α is the constant 0.99.
+    pub clamped: bool,
+    /// The screen-space low-pass term won (`ρ3d > ρ2d`).
+    pub low_pass: bool,
+    pub u: f64,
+    pub v: f64,
+    pub k: DVec3,
+    pub l: DVec3,
+    pub p: DVec3,
+    pub depth: f64,
+}
+
+/// Splat `sp` at pixel centre `(x, y)`, or `None` when skipped (FACTS §6 per-pixel rules). The
+/// forward and the reverse pass both call this, so they take identical decisions.
+#[inline]
+pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
+    let k = x * sp.tw - sp.tu;
+    let l = y * sp.tw - sp.tv;
+    let p = k.cross(l);
+    if p.z == 0.0 {
+        return None;
+    }
+    let u = p.x / p.z;
+    let v = p.y / p.z;
+    let rho3d = u * u + v * v;
+    let dx = sp.centre.x - x;
+    let dy = sp.centre.y - y;
+    let rho2d = FILTER_INV_SQUARE * (dx * dx + dy * dy);
+    let low_pass = !(rho3d <= rho2d);
+    let (rho, depth) = if low_pass { (rho2d, sp.tw.z) } else { (rho3d, u * sp.tw.x + v * sp.tw.y + sp.tw.z) };
+    // Non-finite intermediate values (a degenerate splat seen at a grazing angle) are skipped, so
+    // finite inputs always give finite images.
+    if !(depth >= NEAR) || !rho.is_finite() {
+        return None;
+    }
+    let gauss = (-0.5 * rho).exp();
+    let raw = sp.opacity * gauss;
+    let clamped = raw > ALPHA_MAX;
+    let alpha = if clamped { ALPHA_MAX } else { raw };
+    if !(alpha >= ALPHA_MIN) {
+        return None;
+    }
+    Some(Hit { alpha, gauss, clamped, low_pass, u, v, k, l, p, depth })
+}
+
+/// The splats of one view binned into tiles.
+#[derive(Clone, Debug, Default)]
+pub struct Bins {
+    pub tiles_x: usize,
+    pub tiles_y: usize,
+    /// Splat index of each entry, sorted by (tile, centre depth, splat index).
+    pub entries: Vec<u32>,
+    /// `[start, end)` of each tile's entries (row-major tiles).
+    pub ranges: Vec<(usize, usize)>,
+    /// For each entry in creation order (splat-major, tiles row-major), its sorted position.
+    pub sorted_pos: Vec<u32>,
+    /// `[offsets[i], offsets[i+1])`: splat `i`'s entries in creation order.
+    pub offsets: Vec<usize>,
+}
+
+/// Bins the projected splats of one view into 16×16 tiles (sort key: tile, centre depth, index).
+pub fn bin(projected: &[Option<Projected>], width: usize, height: usize) -> Bins {
+    let (tiles_x, tiles_y) = (width.div_ceil(TILE), height.div_ceil(TILE));
+    let mut offsets = Vec::with_capacity(projected.len() + 1);
+    offsets.push(0usize);
+    for p in projected {
+        let n = p.map_or(0, |p| (p.tiles[1] - p.tiles[0]) as usize * (p.tiles[3] - p.tiles[2]) as usize);
+        offsets.push(offsets.last().copied().unwrap_or(0) + n);
+    }
+    let total = *offsets.last().unwrap_or(&0);
+    // (tile, depth, splat, creation index)
+    let mut keys: Vec<(u32, f64, u32, u32)> = Vec::with_capacity(total);
+    for (i, p) in projected.iter().enumerate() {
+        if let Some(p) = p {
+            for ty in p.tiles[2]..p.tiles[3] {
+                for tx in p.tiles[0]..p.tiles[1] {
+                    let orig = keys.len() as u32;
+                    keys.push((ty * tiles_x as u32 + tx, p.tw.z, i as u32, orig));
+                }
+            }
+        }
+    }
+    keys.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let mut ranges = vec![(0usize, 0usize); tiles_x * tiles_y];
+    let mut sorted_pos = vec![0u32; total];
+    let mut start = 0;
+    for k in 0..total {
+        sorted_pos[keys[k].3 as usize] = k as u32;
+        if k + 1 == total || keys[k + 1].0 != keys[k].0 {
+            ranges[keys[k].0 as usize] = (start, k + 1);
+            start = k + 1;
+        }
+    }
+    Bins { tiles_x, tiles_y, entries: keys.iter().map(|k| k.2).collect(), ranges, sorted_pos, offsets }
+}
+
+/// Pixels `(px, py)` of tile `t`, clipped to the image.
+#[inline]
+pub(crate) fn tile_pixels(t: usize, tiles_x: usize, width: usize, height: usize) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+    let (tx, ty) = (t % tiles_x, t / tiles_x);
+    (tx * TILE..((tx + 1) * TILE).min(width), ty * TILE..((ty + 1) * TILE).min(height))
+}
