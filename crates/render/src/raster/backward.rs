@@ -9,7 +9,7 @@
 //! no two threads ever add into the same value and the result does not depend on the thread count.
 
 use super::forward::{PixelState, ViewImages, ViewState};
-use super::{distortion_dm_dd, distortion_m, eval_hit, project_backward, tile_pixels, ProjectedGrad, PROJ_GRAD_LEN};
+use super::{distortion_dm_dd, distortion_m, eval_hit, project_backward, tile_pixels, Projected, ProjectedGrad, PROJ_GRAD_LEN};
 use crate::camera::Camera;
 use crate::splats::Splats;
 use glam::{DVec2, DVec3};
@@ -88,6 +88,8 @@ pub fn backward_view(splats: &Splats, cam: &Camera, state: &ViewState, img: &Vie
         .map(|t| {
             let (s, e) = bins.ranges[t];
             let list = &bins.entries[s..e];
+            // Invariant: `bin` only creates entries for splats that projected.
+            let local: Vec<Projected> = list.iter().map(|&i| state.projected[i as usize].expect("binned splats projected")).collect();
             let mut buf = vec![0.0; list.len() * stride];
             let mut g_bg = vec![0.0; n_bg];
             let (xs, ys) = tile_pixels(t, bins.tiles_x, w, h);
@@ -119,7 +121,7 @@ pub fn backward_view(splats: &Splats, cam: &Camera, state: &ViewState, img: &Vie
                     for (j, g) in g_bg.iter_mut().enumerate() {
                         *g += px_state.t_final * pg.feat[j];
                     }
-                    backward_pixel(splats, state, list, px, py, px_state, img.depth[pix], &pg, &mut buf);
+                    backward_pixel(splats, &local, list, px, py, px_state, img.depth[pix], &pg, &mut buf);
                 }
             }
             (buf, g_bg)
@@ -175,7 +177,7 @@ struct PixelGrads<'a> {
 #[allow(clippy::too_many_arguments)]
 fn backward_pixel(
     splats: &Splats,
-    state: &ViewState,
+    local: &[Projected],
     list: &[u32],
     px: usize,
     py: usize,
@@ -194,7 +196,7 @@ fn backward_pixel(
     let mut t = st.t_final;
     for j in (0..st.n_contrib as usize).rev() {
         let si = list[j] as usize;
-        let Some(sp) = state.projected[si].as_ref() else { continue };
+        let sp = &local[j];
         let Some(hit) = eval_hit(sp, x, y) else { continue };
         let alpha = hit.alpha;
         let t_before = t / (1.0 - alpha);

@@ -65,12 +65,15 @@ pub fn render_view(splats: &Splats, cam: &Camera) -> (ViewImages, ViewState) {
         .map(|t| {
             let (xs, ys) = tile_pixels(t, bins.tiles_x, w, h);
             let (s, e) = bins.ranges[t];
+            // The tile's splats gathered contiguously (the CUDA version's shared-memory batch).
+            // Invariant: `bin` only creates entries for splats that projected.
+            let local: Vec<Projected> = bins.entries[s..e].iter().map(|&i| projected[i as usize].expect("binned splats projected")).collect();
             let list = &bins.entries[s..e];
             let mut out = Vec::with_capacity(xs.len() * ys.len() * stride);
             let mut states = Vec::with_capacity(xs.len() * ys.len());
             for py in ys {
                 for px in xs.clone() {
-                    let st = shade_pixel(splats, &projected, list, px, py, &mut out);
+                    let st = shade_pixel(splats, &local, list, px, py, &mut out);
                     states.push(st);
                 }
             }
@@ -122,7 +125,7 @@ pub fn render_view(splats: &Splats, cam: &Camera) -> (ViewImages, ViewState) {
 }
 
 /// Front-to-back blending of one pixel over its tile's sorted list; appends `C + 7` outputs.
-fn shade_pixel(splats: &Splats, projected: &[Option<Projected>], list: &[u32], px: usize, py: usize, out: &mut Vec<f64>) -> PixelState {
+fn shade_pixel(splats: &Splats, local: &[Projected], list: &[u32], px: usize, py: usize, out: &mut Vec<f64>) -> PixelState {
     let c = splats.channels;
     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
     let base = out.len();
@@ -133,9 +136,7 @@ fn shade_pixel(splats: &Splats, projected: &[Option<Projected>], list: &[u32], p
     let mut normal = DVec3::ZERO;
     let (mut median, mut median_pos) = (0.0, u32::MAX);
     let mut n_contrib = 0u32;
-    for (j, &si) in list.iter().enumerate() {
-        // Invariant: only splats that projected are binned.
-        let Some(sp) = projected[si as usize].as_ref() else { continue };
+    for (j, (sp, &si)) in local.iter().zip(list).enumerate() {
         let Some(hit) = eval_hit(sp, x, y) else { continue };
         let test_t = t * (1.0 - hit.alpha);
         if test_t < T_MIN {

@@ -133,6 +133,9 @@ pub struct Projected {
     pub flip: f64,
     /// `d = t·(Tw∘Tw)` of the bounding box.
     pub bbox_d: f64,
+    /// `ρ` beyond which `o·exp(−ρ/2) < 1/255` for certain (`2·ln(255·o)` plus a margin far above
+    /// rounding): lets the pixel loop skip the exponential; the exact test still decides.
+    pub rho_cut: f64,
     /// Tile rectangle `[x0, x1) × [y0, y1)` in tile units.
     pub tiles: [u32; 4],
 }
@@ -173,6 +176,11 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
     if !all_finite || radius.is_nan() {
         return None;
     }
+    let opacity = splats.opacity[i];
+    if !(opacity >= ALPHA_MIN) {
+        return None; // α ≤ o < 1/255 at every pixel: the splat is skipped everywhere
+    }
+    let rho_cut = 2.0 * (opacity / ALPHA_MIN).ln() * (1.0 + 1e-9) + 1e-9;
     let (gx, gy) = (cam.width.div_ceil(TILE) as f64, cam.height.div_ceil(TILE) as f64);
     // Official getRect: (int)((p − r)/16) and (int)((p + r + 15)/16), clamped to the grid; `as`
     // saturates and truncates toward zero like the C cast for the values that survive the clamp.
@@ -182,7 +190,7 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
     if tiles[1] <= tiles[0] || tiles[3] <= tiles[2] {
         return None;
     }
-    Some(Projected { tu, tv, tw, centre, radius, opacity: splats.opacity[i], normal: flip * n, flip, bbox_d: d, tiles })
+    Some(Projected { tu, tv, tw, centre, radius, opacity, normal: flip * n, flip, bbox_d: d, rho_cut, tiles })
 }
 
 /// Gradients with respect to the quantities of one [`Projected`] splat (per view).
@@ -291,7 +299,7 @@ pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
     let (rho, depth) = if low_pass { (rho2d, sp.tw.z) } else { (rho3d, u * sp.tw.x + v * sp.tw.y + sp.tw.z) };
     // Non-finite intermediate values (a degenerate splat seen at a grazing angle) are skipped, so
     // finite inputs always give finite images.
-    if !(depth >= NEAR) || !rho.is_finite() {
+    if !(depth >= NEAR) || !(rho <= sp.rho_cut) {
         return None;
     }
     let gauss = (-0.5 * rho).exp();
