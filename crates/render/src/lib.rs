@@ -5,6 +5,7 @@
 //! - [`raster`]: the tiled rasterizer (forward and exact analytic backward, f64 inside, rayon over
 //!   16×16 tiles, deterministic for any thread count). Its module doc lists the rules (FACTS §6).
 //! - [`op`]: [`render_splats`], the rasterizer as one autodiff node over `Var`s.
+//! - [`regularisers`]: depth distortion and normal consistency on the rendered images.
 //! - [`oracle`]: a dense, deliberately simple reference renderer (generic over dual numbers for exact
 //!   reference derivatives) used by the tests.
 //!
@@ -14,6 +15,7 @@ pub mod camera;
 pub mod op;
 pub mod oracle;
 pub mod raster;
+pub mod regularisers;
 pub mod splats;
 
 pub use camera::Camera;
