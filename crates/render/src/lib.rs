@@ -6,6 +6,7 @@
 //!   16×16 tiles, deterministic for any thread count). Its module doc lists the rules (FACTS §6).
 //! - [`op`]: [`render_splats`], the rasterizer as one autodiff node over `Var`s.
 //! - [`regularisers`]: depth distortion and normal consistency on the rendered images.
+//! - [`ply`]: 3DGS-layout `.ply` read/write with the PBR properties.
 //! - [`oracle`]: a dense, deliberately simple reference renderer (generic over dual numbers for exact
 //!   reference derivatives) used by the tests.
 //!
@@ -14,6 +15,7 @@
 pub mod camera;
 pub mod op;
 pub mod oracle;
+pub mod ply;
 pub mod raster;
 pub mod regularisers;
 pub mod splats;
@@ -22,4 +24,5 @@ pub use camera::Camera;
 pub use op::{render, render_splats, RenderOutputs};
 pub use raster::backward::{backward_view, SplatGrads, ViewGrads};
 pub use raster::forward::{render_view, ViewImages, ViewState};
+pub use ply::SplatAsset;
 pub use splats::Splats;
