@@ -109,7 +109,8 @@ impl CustomOp for RenderOp {
             for (img, _) in &views {
                 data.extend_from_slice(f(img));
             }
-            Tensor::from_vec(data, &[v, ch, h, w])?.to_dtype(dtype)
+            // The rasterizer runs on the CPU; the images go back to the inputs' device.
+            Tensor::from_vec(data, &[v, ch, h, w])?.to_dtype(dtype)?.to_device(inputs[0].device())
         };
         let outs = vec![
             stack(&|i| &i.features, c)?,
@@ -164,7 +165,7 @@ impl CustomOp for RenderOp {
             .zip(inputs)
             .map(|((data, shape), x)| {
                 let dt = if x.dtype() == DType::F32 { DType::F32 } else { DType::F64 };
-                Ok(Some(Tensor::from_vec(data.clone(), &shape)?.to_dtype(dt)?))
+                Ok(Some(Tensor::from_vec(data.clone(), &shape)?.to_dtype(dt)?.to_device(x.device())?))
             })
             .collect()
     }

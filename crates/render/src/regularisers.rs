@@ -54,7 +54,9 @@ pub fn depth_to_normal(depth: &Var, cameras: &[Camera]) -> Result<Var> {
             dv[2].mul(&du[0])?.sub(&dv[0].mul(&du[2])?)?,
             dv[0].mul(&du[1])?.sub(&dv[1].mul(&du[0])?)?,
         ];
-        let norm = n[0].mul(&n[0])?.add(&n[1].mul(&n[1])?)?.add(&n[2].mul(&n[2])?)?.sqrt()?.clamp(1e-12, f64::INFINITY)?;
+        // max(|n|, 1e-12) as sqrt(max(|n|², 1e-24)): clamping first keeps sqrt's derivative finite
+        // where the depth is flat or zero (background), where |n| = 0.
+        let norm = n[0].mul(&n[0])?.add(&n[1].mul(&n[1])?)?.add(&n[2].mul(&n[2])?)?.clamp(1e-24, f64::INFINITY)?.sqrt()?;
         let unit: Vec<Var> = n.iter().map(|c| c.div(&norm)).collect::<Result<_>>()?;
         normals.push(Var::cat(&unit.iter().collect::<Vec<_>>(), 1)?);
     }
@@ -142,6 +144,19 @@ mod tests {
         let loss = normal_consistency(&nr, &depth, &alpha, &c).unwrap().value().to_scalar_f64().unwrap();
         let border = (h * w - m) as f64 / (h * w) as f64;
         assert!((loss - border).abs() < 1e-12, "loss {loss} should be the border fraction {border}");
+    }
+
+    #[test]
+    fn zero_depth_background_gives_finite_gradients() {
+        let c = cams(1, 5, 5);
+        let mut z = vec![0.0; 25];
+        z[12] = 2.0;
+        let depth = Var::param(Tensor::from_vec(z, &[1, 1, 5, 5]).unwrap());
+        let normal = Var::param(Tensor::ones(&[1, 3, 5, 5], DType::F64, &Device::Cpu).unwrap());
+        let alpha = Var::constant(Tensor::ones(&[1, 1, 5, 5], DType::F64, &Device::Cpu).unwrap());
+        let g = normal_consistency(&normal, &depth, &alpha, &c).unwrap().backward().unwrap();
+        let gz = g.get(&depth).unwrap().to_vec_f64().unwrap();
+        assert!(gz.iter().all(|x| x.is_finite()), "depth gradient {gz:?}");
     }
 
     #[test]
