@@ -14,9 +14,13 @@
 //!    order, then chained through [`project`] — bit-identical for any thread count.
 //!
 //! Rules (FACTS §6, the official rasterizer's choices):
+//! - quaternions are normalised (a zero quaternion reads as the identity rotation, with no gradient);
+//!   negative scales are allowed (they mirror a tangent); a zero scale makes `p.z = 0` everywhere;
 //! - a splat whose centre is at camera depth ≤ 0.2 is culled (the official `in_frustum`), as is one
 //!   seen exactly edge-on (`cos = 0`), one with `d = t·(Tw∘Tw) = 0`, one whose quantities overflow,
-//!   and one whose tile rectangle is empty;
+//!   one whose tile rectangle is empty, and one with opacity < 1/255 (then `α < 1/255` everywhere);
+//! - a splat contributes only to pixels of the tiles its `c ± radius` rectangle touches (the official
+//!   `getRect`), so the tile size is part of the semantics and the dense oracle applies it too;
 //! - per pixel `k = x·Tw − Tu`, `l = y·Tw − Tv`, `p = k × l` (skip `p.z = 0`), `(u, v) = p.xy/p.z`,
 //!   `ρ = min(u² + v², 2|c − pix|²)`; the hit depth is `u·Tw.x + v·Tw.y + Tw.z` where the splat term
 //!   wins and the centre depth `Tw.z` where the screen-space low-pass wins (as the official forward,
