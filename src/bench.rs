@@ -1,4 +1,4 @@
-//! `lgaa bench ops`: one JSON object per line, `{"case", "fwd_ms", "fwd_bwd_ms", "gflops"}`, the median
+//! `lgaa bench ops|losses`: one JSON object per line, `{"case", "fwd_ms", "fwd_bwd_ms", "gflops"}`, the median
 //! of several runs after a warm-up, on 2 threads unless `RAYON_NUM_THREADS` says otherwise.
 //! `tests/reference/bench_torch.py` prints the same cases for PyTorch; `scripts/bench-vs-torch`
 //! puts them side by side. forward+backward is `sum(op(x)·u).backward()` on both sides.
@@ -7,7 +7,7 @@ use lgaa_autodiff::Var;
 use lgaa_tensor::{DType, Device, Tensor};
 use std::time::Instant;
 
-type Build = Box<dyn Fn() -> lgaa_tensor::Result<(Vec<Var>, Box<dyn Fn(&[Var]) -> lgaa_tensor::Result<Var>>)>>;
+type Build = Box<dyn Fn() -> lgaa_tensor::Result<(Vec<Var>, Fwd)>>;
 
 struct Case {
     name: String,
@@ -20,19 +20,49 @@ fn randn(seed: u64, shape: &[usize]) -> lgaa_tensor::Result<Tensor> {
     Tensor::randn(seed, 0.0, 1.0, shape, DType::F32, &Device::Cpu)
 }
 
-fn cases() -> Vec<Case> {
+type Fwd = Box<dyn Fn(&[Var]) -> lgaa_tensor::Result<Var>>;
+
+fn case(name: String, flops: f64, build: impl Fn() -> lgaa_tensor::Result<(Vec<Var>, Fwd)> + 'static) -> Case {
+    Case { name, flops, build: Box::new(build) }
+}
+
+/// The cases of a suite; the names and shapes match `tests/reference/bench_torch.py`.
+fn cases(suite: &str) -> Result<Vec<Case>, String> {
     let mut v = vec![];
-    for n in [256usize, 1024, 2048] {
-        v.push(Case {
-            name: format!("matmul_{n}"),
-            flops: 2.0 * (n * n * n) as f64,
-            build: Box::new(move || {
-                let xs = vec![Var::param(randn(1, &[n, n])?), Var::param(randn(2, &[n, n])?)];
-                Ok((xs, Box::new(|x: &[Var]| x[0].matmul(&x[1])) as Box<dyn Fn(&[Var]) -> _>))
-            }),
-        });
+    match suite {
+        "ops" => {
+            for n in [256usize, 1024, 2048] {
+                v.push(case(format!("matmul_{n}"), 2.0 * (n * n * n) as f64, move || {
+                    let xs = vec![Var::param(randn(1, &[n, n])?), Var::param(randn(2, &[n, n])?)];
+                    Ok((xs, Box::new(|x: &[Var]| x[0].matmul(&x[1])) as Fwd))
+                }));
+            }
+            for (b, c, h) in [(4usize, 320usize, 32usize), (4, 640, 16), (4, 1280, 8), (4, 128, 256), (4, 512, 64)] {
+                let flops = 2.0 * (b * c * h * h * c * 9) as f64;
+                v.push(case(format!("conv3x3_{b}x{c}x{h}"), flops, move || {
+                    let w = randn(4, &[c, c, 3, 3])?.scale(0.02)?;
+                    let xs = vec![Var::param(randn(3, &[b, c, h, h])?), Var::param(w), Var::param(randn(5, &[c])?)];
+                    let p = lgaa_tensor::Conv2dParams { padding: (1, 1), ..Default::default() };
+                    Ok((xs, Box::new(move |x: &[Var]| x[0].conv2d(&x[1], Some(&x[2]), p)) as Fwd))
+                }));
+            }
+        }
+        "losses" => {
+            let shape = [8usize, 3, 256, 256];
+            v.push(case("ssim_8x3x256".into(), 0.0, move || {
+                let xs = vec![Var::param(Tensor::rand(6, 0.0, 1.0, &shape, DType::F32, &Device::Cpu)?), Var::constant(Tensor::rand(7, 0.0, 1.0, &shape, DType::F32, &Device::Cpu)?)];
+                Ok((xs, Box::new(|x: &[Var]| lgaa_losses::ssim_loss(&x[0], &x[1], lgaa_losses::SsimVariant::Kornia)) as Fwd))
+            }));
+            v.push(case("lpips_vgg_8x3x256".into(), 0.0, move || {
+                let dir = lgaa_losses::weights::default_weights_dir();
+                let m = lgaa_losses::lpips::Lpips::load(dir.join(lgaa_losses::weights::Trunk::Vgg16.file_name()), lgaa_losses::weights::Trunk::Vgg16)?;
+                let xs = vec![Var::param(Tensor::rand(8, -1.0, 1.0, &shape, DType::F32, &Device::Cpu)?), Var::constant(Tensor::rand(9, -1.0, 1.0, &shape, DType::F32, &Device::Cpu)?)];
+                Ok((xs, Box::new(move |x: &[Var]| m.distance(&x[0], &x[1])) as Fwd))
+            }));
+        }
+        other => return Err(format!("unknown benchmark `{other}` (available: ops, losses)")),
     }
-    v
+    Ok(v)
 }
 
 fn median(mut xs: Vec<f64>) -> f64 {
@@ -52,10 +82,7 @@ fn time(runs: usize, mut f: impl FnMut() -> lgaa_tensor::Result<()>) -> lgaa_ten
 }
 
 pub fn main(args: &[String]) -> Result<(), String> {
-    let what = args.first().map(String::as_str).unwrap_or("");
-    if what != "ops" {
-        return Err(format!("unknown benchmark `{what}` (available: ops)"));
-    }
+    let suite = cases(args.first().map(String::as_str).unwrap_or(""))?;
     let mut runs = 5;
     let mut only: Option<String> = None;
     let mut it = args[1..].iter();
@@ -69,7 +96,7 @@ pub fn main(args: &[String]) -> Result<(), String> {
     if std::env::var("RAYON_NUM_THREADS").is_err() {
         rayon::ThreadPoolBuilder::new().num_threads(2).build_global().map_err(|e| e.to_string())?;
     }
-    for c in cases() {
+    for c in suite {
         if only.as_ref().is_some_and(|o| !c.name.contains(o.as_str())) {
             continue;
         }

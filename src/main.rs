@@ -1,11 +1,14 @@
 //! The `lgaa` command line.
 
 mod bench;
+mod metrics_cmd;
 
 const USAGE: &str = "usage: lgaa <command>
 
 commands:
-  bench ops [--runs N] [--case NAME]   engine op timings as JSON lines (median of N runs, 2 threads)
+  bench ops|losses [--runs N] [--case NAME]
+                                       timings as JSON lines (median of N runs, 2 threads)
+  metrics A.png B.png [--mask M.png]   PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) as JSON
   weights lpips [--dir DIR]            fetch and convert the pretrained LPIPS weights
                                        (default DIR: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
 ";
@@ -15,6 +18,7 @@ fn main() {
     let result = match args.first().map(String::as_str) {
         Some("bench") => bench::main(&args[1..]),
         Some("weights") => weights(&args[1..]),
+        Some("metrics") => metrics_cmd::main(&args[1..]),
         Some("-h" | "--help") | None => {
             print!("{USAGE}");
             Ok(())

@@ -3,7 +3,7 @@
 {"case", "fwd_ms", "fwd_bwd_ms", "gflops"}; median of --runs runs after a warm-up, 2 threads.
 forward+backward is `(op(x) * u).sum().backward()`, as on the Rust side.
 
-Usage: bench_torch.py [--runs N] [--case SUBSTRING]
+Usage: bench_torch.py [ops|losses] [--runs N] [--case SUBSTRING]
 """
 
 import argparse
@@ -12,6 +12,19 @@ import time
 
 import torch
 import torch.nn.functional as F
+
+
+def loss_cases():
+    import kornia
+    import lpips
+    shape = (8, 3, 256, 256)
+    vgg = lpips.LPIPS(net="vgg", pretrained=True, pnet_rand=True, verbose=False).eval()
+    for p in vgg.parameters():
+        p.requires_grad_(False)
+    return [
+        ("ssim_8x3x256", 0.0, lambda: ([torch.rand(shape), torch.rand(shape)], lambda x, y: kornia.losses.ssim_loss(x, y.detach(), 11))),
+        ("lpips_vgg_8x3x256", 0.0, lambda: ([torch.rand(shape) * 2 - 1, torch.rand(shape) * 2 - 1], lambda x, y: vgg(x, y.detach()).reshape(-1))),
+    ]
 
 
 def cases():
@@ -49,12 +62,13 @@ def timed(runs, f):
 
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("suite", nargs="?", default="ops", choices=["ops", "losses"])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--case", default="")
     a = ap.parse_args()
     torch.set_num_threads(2)
     torch.manual_seed(0)
-    for name, flops, build in cases():
+    for name, flops, build in (cases() if a.suite == "ops" else loss_cases()):
         if a.case not in name:
             continue
         xs, fn = build()
