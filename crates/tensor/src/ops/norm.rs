@@ -627,10 +627,11 @@ fn check_layer_norm_param(op: &'static str, x: &Tensor, p: Option<&Tensor>, what
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// Fails with the worst element's index and both values when `|got − want| > atol + rtol·|want|`.
+    #[track_caller]
     pub(crate) fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64, atol: f64) {
         assert_eq!(got.len(), want.len(), "{what}: length {} vs {}", got.len(), want.len());
         let mut worst = (0usize, 0f64);
