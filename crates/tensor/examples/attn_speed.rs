@@ -1,41 +1,13 @@
 //! Attention CPU timings at 1×5×4096×64 f32 (the UNet's largest self-attention), one line per
-//! measurement: `sdpa <pass> causal=… shape=… ms=<best of reps> median_ms=…`.
+//! measurement: `sdpa <pass> causal=… shape=… ms=<best of reps> median_ms=… cpu_ms=<mean>`.
 //! Run with `RAYON_NUM_THREADS=2 cargo run -p lgaa-tensor --no-default-features --example attn_speed`
 //! (the dev profile is optimised). Optional args: `L D reps H`.
 
+#[path = "bench_util/mod.rs"]
+mod bench_util;
+
+use bench_util::time;
 use lgaa_tensor::{sdpa, sdpa_backward, sdpa_fwd, DType, Device, Tensor};
-use std::time::Instant;
-
-/// CPU seconds (user + system, all threads) this process has used; NaN where /proc is missing.
-/// Reported next to wall time because a shared machine's load inflates wall time but not the
-/// work done.
-fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return f64::NAN };
-    // Fields after the parenthesised command name; utime and stime are the 12th and 13th.
-    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
-    let f: Vec<f64> = rest.split_whitespace().skip(11).take(2).filter_map(|v| v.parse().ok()).collect();
-    if f.len() == 2 {
-        (f[0] + f[1]) / 100.0 // USER_HZ is 100 on Linux
-    } else {
-        f64::NAN
-    }
-}
-
-/// (best wall ms, median wall ms, mean CPU ms per rep).
-fn time(reps: usize, mut f: impl FnMut()) -> (f64, f64, f64) {
-    f();
-    let c0 = cpu_seconds();
-    let mut ts: Vec<f64> = (0..reps)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    let cpu = (cpu_seconds() - c0) * 1e3 / reps as f64;
-    ts.sort_by(|a, b| a.total_cmp(b));
-    (ts[0], ts[reps / 2], cpu)
-}
 
 fn main() -> lgaa_tensor::Result<()> {
     let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
