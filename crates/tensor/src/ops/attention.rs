@@ -91,7 +91,7 @@ impl AttnElem for f32 {
         let t = x + MAGIC;
         let n = t - MAGIC;
         let f = x - n;
-        let p = ((((1.535_336_2e-4 * f + 1.339_887_4e-3) * f + 9.618_437_4e-3) * f + 5.550_332_5e-2) * f + 2.402_264_8e-1) * f
+        let p = ((((1.535_336_2e-4 * f + 1.339_887_4e-3) * f + 9.618_438e-3) * f + 5.550_332_5e-2) * f + 2.402_264_8e-1) * f
             + 6.931_472e-1;
         let ni = t.to_bits() as i32 - MAGIC.to_bits() as i32;
         (1.0 + f * p) * f32::from_bits(((ni + 127) << 23) as u32)
@@ -715,6 +715,23 @@ mod tests {
 
     fn dims(b: usize, h: usize, lq: usize, lk: usize, d: usize, dv: usize) -> Dims {
         Dims { b, h, lq, lk, d, dv }
+    }
+
+    #[test]
+    fn fast_exp2_is_accurate_to_f32_precision() {
+        let mut worst = (0.0f64, 0.0f64);
+        for i in 0..=200_000 {
+            let x = -126.0 * i as f64 / 200_000.0;
+            let got = (x as f32).fast_exp2() as f64;
+            let want = (x as f32 as f64).exp2();
+            let rel = (got - want).abs() / want;
+            if rel > worst.1 {
+                worst = (x, rel);
+            }
+        }
+        assert!(worst.1 < 3e-7, "fast_exp2 relative error {:e} at x = {}", worst.1, worst.0);
+        assert_eq!((0.0f32).fast_exp2(), 1.0);
+        assert!((-1e30f32).fast_exp2() <= 2f32.powi(-126) && f32::NEG_INFINITY.fast_exp2() >= 0.0);
     }
 
     #[test]
