@@ -120,6 +120,9 @@ pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
             };
             xs[0].pad2d(p[0], p[1], p[2], p[3], mode)
         }
+        "group_norm" => xs[0].group_norm(f(a, "groups") as usize, xs.get(1), xs.get(2), f(a, "eps")),
+        "layer_norm" => xs[0].layer_norm(f(a, "normalized_len") as usize, xs.get(1), xs.get(2), f(a, "eps")),
+        "sdpa" => Var::sdpa(&xs[0], &xs[1], &xs[2], f(a, "scale"), a["causal"].as_bool().unwrap_or(false)),
         other => {
             Err(Error::arg("torch_parity", format!("fixture op `{other}` has no Rust mirror")))
         }
@@ -130,7 +133,9 @@ fn tolerance(op: &str, dtype: &str) -> f64 {
     match (op, dtype) {
         (_, "float64") => 1e-10,
         // torch sums f32 with a different (cascade) order than our f64 accumulation.
-        ("var" | "logsumexp" | "softmax" | "log_softmax" | "matmul" | "conv2d" | "conv_transpose2d", "float32") => 2e-5,
+        // Attention sums exp-weighted terms over hundreds of keys (and its exp is a polynomial kernel).
+        ("sdpa", "float32") => 5e-5,
+        ("var" | "logsumexp" | "softmax" | "log_softmax" | "matmul" | "conv2d" | "conv_transpose2d" | "group_norm" | "layer_norm", "float32") => 2e-5,
         _ => 1e-5,
     }
 }
@@ -217,4 +222,9 @@ fn shape_and_index_ops_match_torch() {
 #[test]
 fn conv_pool_resample_pad_match_torch() {
     assert_family("conv");
+}
+
+#[test]
+fn norms_and_attention_match_torch() {
+    assert_family("norm");
 }

@@ -239,8 +239,8 @@ def norms():
                [randn(3, 6, 10), randn(6), randn(6)], {"groups": 3, "eps": 1e-6}, dtype)
         f.case(f"layer_norm_{tag}", "layer_norm", lambda x, w, b: F.layer_norm(x, (12,), w, b, 1e-5),
                [randn(2, 5, 12) * 3, randn(12), randn(12)], {"normalized_len": 12, "eps": 1e-5}, dtype)
-        f.case(f"layer_norm_2d_{tag}", "layer_norm", lambda x, w, b: F.layer_norm(x, (3, 4), w.reshape(3, 4), b.reshape(3, 4), 1e-5),
-               [randn(4, 3, 4), randn(12), randn(12)], {"normalized_len": 12, "eps": 1e-5}, dtype)
+        f.case(f"layer_norm_2d_{tag}", "layer_norm", lambda x, w, b: F.layer_norm(x, (3, 4), w, b, 1e-5),
+               [randn(4, 3, 4), randn(3, 4), randn(3, 4)], {"normalized_len": 12, "eps": 1e-5}, dtype)
         for causal in (False, True):
             name = f"sdpa_{'causal_' if causal else ''}{tag}"
             f.case(name, "sdpa", lambda q, k, v: F.scaled_dot_product_attention(q, k, v, is_causal=causal, scale=0.3),
