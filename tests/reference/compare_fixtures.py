@@ -41,9 +41,12 @@ def main():
                     continue
                 rtol = 1e-9 if x.dtype == torch.float64 else 1e-4
                 x, y = x.double(), y.double()
-                tol = rtol * (y.abs() + (y.abs().max() if y.numel() else 0.0))
-                if not torch.all((x - y).abs() <= tol):
-                    i = int(torch.argmax((x - y).abs() - tol))
+                finite = y[torch.isfinite(y)].abs()
+                tol = rtol * (y.abs() + (finite.max() if finite.numel() else 0.0))
+                # Equal values (infinities included) and NaN pairs match.
+                ok = (x == y) | ((x - y).abs() <= tol) | (torch.isnan(x) & torch.isnan(y))
+                if not torch.all(ok):
+                    i = int(torch.argmin(ok.to(torch.int8)))
                     bad.append(f"{name}:{k}: element {i}: committed {x.flatten()[i].item()} regenerated {y.flatten()[i].item()}")
         print(f"{name}: compared")
     if bad:
