@@ -5,7 +5,9 @@
 /// target, and picks the widest the running CPU supports. The crate builds for baseline x86-64
 /// (SSE2), where the autovectoriser only gets 4 f32 lanes; hot elementwise loops written with
 /// fixed lane arrays get 8 or 16 here. The body must not depend on the vector width for its
-/// results (no `mul_add`, explicit accumulation order), so all three versions are bit-identical.
+/// results (no `mul_add`, explicit accumulation order), so its arithmetic is bit-identical in all
+/// three versions (gemm calls inside choose their kernels themselves, whatever the caller's).
+/// Needs Rust ≥ 1.89 (AVX-512 target features).
 macro_rules! simd_kernel {
     (
         $(#[$meta:meta])*
