@@ -56,6 +56,9 @@ impl Default for ConvTranspose2dParams {
 /// Bytes of per-tile scratch (column matrix plus output block) a kernel aims for.
 pub const TILE_BYTES: usize = 4 << 20;
 
+/// Fewest output columns per tile (see [`Geom::rows_per_tile`]).
+const MIN_TILE_COLS: usize = 256;
+
 /// Parallel work items per thread below which the items run one after another with threaded gemm.
 const ITEMS_PER_THREAD: usize = 2;
 
@@ -82,8 +85,10 @@ struct Geom {
     p: (usize, usize),
     d: (usize, usize),
     groups: usize,
-    /// Scratch budget per tile in bytes (tests shrink it to exercise tiling).
+    /// Scratch budget per tile in bytes, and the fewest output columns a tile may have (tests
+    /// shrink both to exercise tiling).
     tile_bytes: usize,
+    min_tile_cols: usize,
 }
 
 impl Geom {
@@ -110,9 +115,12 @@ impl Geom {
     fn pointwise(&self) -> bool {
         self.kk() == 1 && self.s == (1, 1) && self.p == (0, 0) && self.oh == self.h && self.ow == self.w
     }
-    /// Output rows per tile so that `per_col` scratch elements per output column stay in budget.
+    /// Output rows per tile so that `per_col` scratch elements per output column stay in budget,
+    /// but at least `min_tile_cols` columns: narrower tiles would re-stream a large weight from
+    /// memory for too little work.
     fn rows_per_tile(&self, per_col: usize, elem: usize) -> usize {
-        (self.tile_bytes / (per_col * self.ow * elem).max(1)).max(1)
+        let budget = self.tile_bytes / (per_col * self.ow * elem).max(1);
+        budget.max(self.min_tile_cols.div_ceil(self.ow)).max(1)
     }
     /// Multiply-adds ×2 of the forward pass.
     fn flops(&self) -> usize {
@@ -153,7 +161,7 @@ fn conv2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: Conv2dParams) -> 
     };
     let oh = out("height", h, kh, p.stride.0, p.padding.0, p.dilation.0)?;
     let ow = out("width", w, kw, p.stride.1, p.padding.1, p.dilation.1)?;
-    Ok(Geom { n, c, h, w, o, oh, ow, kh, kw, s: p.stride, p: p.padding, d: p.dilation, groups: g, tile_bytes: tune("LGAA_TILE", TILE_BYTES) })
+    Ok(Geom { n, c, h, w, o, oh, ow, kh, kw, s: p.stride, p: p.padding, d: p.dilation, groups: g, tile_bytes: tune("LGAA_TILE", TILE_BYTES), min_tile_cols: tune("LGAA_MINCOLS", MIN_TILE_COLS) })
 }
 
 /// The conv2d whose input gradient is this transposed convolution: conv2d input = the transposed
@@ -203,6 +211,7 @@ fn conv_transpose2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: ConvTra
         d: p.dilation,
         groups: g,
         tile_bytes: tune("LGAA_TILE", TILE_BYTES),
+        min_tile_cols: tune("LGAA_MINCOLS", MIN_TILE_COLS),
     })
 }
 
@@ -304,17 +313,19 @@ fn im2col_channel<T: GemmElem>(g: &Geom, x: &[T], ci: usize, t: Tile, spans: &[S
     }
 }
 
-/// The inverse of [`im2col_channel`] for a tile inside one image: adds the column rows of one
-/// channel (`[kh·kw, t.cols]`) into that channel's input-gradient plane `dxc` (`[h, w]`).
-fn col2im_channel<T: GemmElem>(g: &Geom, col: &[T], y0: usize, t: Tile, spans: &[Span], dxc: &mut [T]) {
-    let (ow, tp) = (g.ow, t.cols(g));
+/// The inverse of [`im2col_channel`] for output rows `y0 .. y0 + rows` of one image: adds the
+/// column rows of one channel (`kh·kw` rows of `stride` elements, the image's columns starting at
+/// `at`) into that channel's input-gradient plane `dxc` (`[h, w]`).
+#[allow(clippy::too_many_arguments)]
+fn col2im_channel<T: GemmElem>(g: &Geom, col: &[T], stride: usize, at: usize, y0: usize, rows: usize, spans: &[Span], dxc: &mut [T]) {
+    let ow = g.ow;
     for ki in 0..g.kh {
         for (kj, sp) in spans.iter().enumerate() {
             if sp.lo == sp.hi {
                 continue;
             }
-            let row = &col[(ki * g.kw + kj) * tp..][..tp];
-            for rr in 0..t.rows {
+            let row = &col[(ki * g.kw + kj) * stride + at..];
+            for rr in 0..rows {
                 let Some(ih) = input_row(g, y0 + rr, ki) else { continue };
                 let dst = &mut dxc[ih * g.w..][..g.w];
                 let src = &row[rr * ow + sp.lo..rr * ow + sp.hi];
@@ -419,36 +430,99 @@ fn conv_forward<T: GemmElem>(g: &Geom, x: &[T], wt: &[T], bias: Option<&[T]>) ->
     y
 }
 
-/// `dx` of conv2d for output gradient `dy`. Work items are (image, group) slabs of `dx`, tiles stay
-/// inside one image, and tiles add into `dx` in order.
+/// With stride 1 the input gradient is itself a convolution of `dy`: `dx = conv2d(dy, w′)` with
+/// `w′[c, o, i, j] = w[o, c, kh−1−i, kw−1−j]` (within each group) and padding `d·(k−1) − p`. The
+/// conv2d geometry of that forward pass, when it reproduces `dx`'s size exactly.
+fn backward_data_as_forward(g: &Geom) -> Option<Geom> {
+    let (sh, sw) = (g.d.0 * (g.kh - 1), g.d.1 * (g.kw - 1));
+    let fits = g.s == (1, 1) && g.p.0 <= sh && g.p.1 <= sw && g.oh + sh == g.h + 2 * g.p.0 && g.ow + sw == g.w + 2 * g.p.1;
+    // The flipped weight is a full copy of w: worth it unless the weight dwarfs the work per
+    // weight element (many channels on tiny images), where col2im's scatter is cheaper.
+    let fits = fits && g.o <= 2 * g.n * g.h * g.w;
+    fits.then_some(Geom { n: g.n, c: g.o, h: g.oh, w: g.ow, o: g.c, oh: g.h, ow: g.w, p: (sh - g.p.0, sw - g.p.1), ..*g })
+}
+
+/// `w′` of [`backward_data_as_forward`]: per group, input and output channels swapped and the
+/// kernel rotated by 180°.
+fn flipped_weight<T: GemmElem>(g: &Geom, wt: &[T]) -> Vec<T> {
+    let (cg, og, kk) = (g.cg(), g.og(), g.kk());
+    let mut out = vec![T::zero(); wt.len()];
+    // One output row (group, input channel) per chunk: consecutive chunks read neighbouring
+    // kernels of every output channel, so the strided reads stay in cache.
+    out.par_chunks_mut(og * kk).enumerate().with_min_len(8).for_each(|(row, dst)| {
+        let (grp, ci) = (row / cg, row % cg);
+        for (oi, d) in dst.chunks_mut(kk).enumerate() {
+            let src = &wt[((grp * og + oi) * cg + ci) * kk..][..kk];
+            d.iter_mut().zip(src.iter().rev()).for_each(|(d, &s)| *d = s);
+        }
+    });
+    out
+}
+
+/// `dx` of conv2d for output gradient `dy`. Stride 1 runs the forward kernel on `dy` (see
+/// [`backward_data_as_forward`]); otherwise gemm gives the column gradients and col2im adds them
+/// up: work items are (image, group) slabs of `dx`, tiles stay inside one image and add into `dx`
+/// in order.
 fn conv_backward_data<T: GemmElem>(g: &Geom, dy: &[T], wt: &[T]) -> Vec<T> {
-    let (og, cg, ck) = (g.og(), g.cg(), g.ck());
+    if let Some(fg) = backward_data_as_forward(g) {
+        let _guard = ScratchGuard::new(std::mem::size_of_val(wt));
+        return conv_forward(&fg, dy, &flipped_weight(g, wt), None);
+    }
+    backward_data_col2im(g, dy, wt)
+}
+
+fn backward_data_col2im<T: GemmElem>(g: &Geom, dy: &[T], wt: &[T]) -> Vec<T> {
+    let (og, cg, ck, plane) = (g.og(), g.cg(), g.ck(), g.in_plane());
     let pointwise = g.pointwise();
-    let per_tile = if pointwise { g.oh } else { g.rows_per_tile(ck, std::mem::size_of::<T>()).min(g.oh) };
-    let scratch = if pointwise { 0 } else { ck * per_tile * g.ow };
+    let per_tile = if pointwise { g.oh } else { g.rows_per_tile(ck + og, std::mem::size_of::<T>()) };
+    // Small images go several to a tile (whole images only, so no two items touch the same
+    // image); large ones are cut into row tiles that one item runs in order.
+    let images = if pointwise { 1 } else { (per_tile / g.oh).clamp(1, g.n) };
+    let per_tile = per_tile.min(g.oh);
+    let tile_cols = images * per_tile * g.ow;
+    let scratch = if pointwise { 0 } else { (ck + og) * tile_cols };
     let spans = width_spans(g);
-    let mut dx = vec![T::zero(); g.n * g.c * g.in_plane()];
-    let items: Vec<(usize, &mut [T])> = dx.chunks_mut(cg * g.in_plane()).enumerate().collect();
-    run_items(items, scratch, |(idx, dxb), buf: &mut [T], threads| {
-        let (n, grp) = (idx / g.groups, idx % g.groups);
+    let mut dx = vec![T::zero(); g.n * g.c * plane];
+    // Item (group, first image) owns the dx slabs (image, group) of its images.
+    let mut slabs: Vec<Option<&mut [T]>> = dx.chunks_mut(cg * plane).map(Some).collect();
+    let mut items: Vec<(usize, usize, Vec<&mut [T]>)> = vec![];
+    for grp in 0..g.groups {
+        for n0 in (0..g.n).step_by(images) {
+            // invariant: each (image, group) slab is taken by exactly one item.
+            let own = (n0..(n0 + images).min(g.n)).filter_map(|ni| slabs[ni * g.groups + grp].take()).collect();
+            items.push((grp, n0, own));
+        }
+    }
+    run_items(items, scratch, |(grp, n0, mut own), buf: &mut [T], threads| {
         // W_gᵀ: [ck, og].
         let wt_t = MatRef { data: &wt[grp * og * ck..], rs: 1, cs: ck as isize };
-        for y0 in (0..g.oh).step_by(per_tile) {
-            let t = Tile { r0: n * g.oh + y0, rows: per_tile.min(g.oh - y0) };
+        let tiles: Vec<Tile> = if own.len() > 1 {
+            vec![Tile { r0: n0 * g.oh, rows: own.len() * g.oh }]
+        } else {
+            (0..g.oh).step_by(per_tile).map(|y0| Tile { r0: n0 * g.oh + y0, rows: per_tile.min(g.oh - y0) }).collect()
+        };
+        for t in tiles {
             let tp = t.cols(g);
-            let dyt = MatRef { data: &dy[(n * g.o + grp * og) * g.out_plane() + y0 * g.ow..], rs: g.out_plane() as isize, cs: 1 };
+            // (Pointwise items have no scratch: their tile is one image, a view of dy.)
+            let (col, dybuf) = buf.split_at_mut((ck * tile_cols).min(buf.len()));
+            let dyt = output_block(g, dy, grp, t, dybuf);
             if pointwise {
-                gemm_into(cg, tp, og, &mut dxb[y0 * g.w..], g.in_plane(), false, wt_t, dyt, threads);
+                let y0 = t.r0 % g.oh;
+                gemm_into(cg, tp, og, &mut own[0][y0 * g.w..], plane, false, wt_t, dyt, threads);
                 continue;
             }
-            let col = &mut buf[..ck * tp];
+            let col = &mut col[..ck * tp];
             gemm_into(ck, tp, og, col, tp, false, wt_t, dyt, threads);
-            let add = |(dxc, colc): (&mut [T], &[T])| col2im_channel(g, colc, y0, t, &spans, dxc);
-            if threads > 1 {
-                dxb.par_chunks_mut(g.in_plane()).zip(col.par_chunks(g.kk() * tp)).for_each(add);
-            } else {
-                dxb.chunks_mut(g.in_plane()).zip(col.chunks(g.kk() * tp)).for_each(add);
-            }
+            let col = &*col;
+            t.for_each_image(g, |ni, y0, rr, seg| {
+                let add = |(dxc, colc): (&mut [T], &[T])| col2im_channel(g, colc, tp, rr * g.ow, y0, seg, &spans, dxc);
+                let slab = &mut *own[ni - n0];
+                if threads > 1 {
+                    slab.par_chunks_mut(plane).zip(col.par_chunks(g.kk() * tp)).for_each(add);
+                } else {
+                    slab.chunks_mut(plane).zip(col.chunks(g.kk() * tp)).for_each(add);
+                }
+            });
         }
     });
     dx
@@ -471,12 +545,13 @@ fn conv_backward_weight<T: GemmElem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     let items: Vec<(usize, &mut [T])> = target.chunks_mut(og * ck).enumerate().collect();
     run_items(items, (ck + og) * tile_cols, |(idx, acc), buf: &mut [T], threads| {
         let (grp, chunk) = (idx / chunks, idx % chunks);
-        for &t in all.iter().skip(chunk * per_chunk).take(per_chunk) {
+        for (i, &t) in all.iter().skip(chunk * per_chunk).take(per_chunk).enumerate() {
             let (colbuf, dybuf) = buf.split_at_mut(ck * tile_cols);
             let col = column_matrix(g, x, grp, t, colbuf, threads);
             let dyt = output_block(g, dy, grp, t, dybuf);
             let col_t = MatRef { data: col.data, rs: col.cs, cs: col.rs };
-            gemm_into(og, ck, t.cols(g), acc, ck, true, dyt, col_t, threads);
+            // The first tile writes (0 + x = x exactly, so this only skips reading zeros).
+            gemm_into(og, ck, t.cols(g), acc, ck, i > 0, dyt, col_t, threads);
         }
     });
     if chunks > 1 {
@@ -884,8 +959,8 @@ mod tests {
     }
 
     /// Runs forward, input and weight gradients of `g` on the tiled kernels directly.
-    fn kernels(g: &Geom, x: &[f32], w: &[f32], dy: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        (conv_forward(g, x, w, None), conv_backward_data(g, dy, w), conv_backward_weight(g, x, dy))
+    fn kernels(g: &Geom, x: &[f32], w: &[f32], dy: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+        (conv_forward(g, x, w, None), conv_backward_data(g, dy, w), conv_backward_weight(g, x, dy), backward_data_col2im(g, dy, w))
     }
 
     #[test]
@@ -896,6 +971,7 @@ mod tests {
             ([3, 8, 9, 7], [6, 4, 3, 3], cp(1, 1, 1, 2)),
             ([2, 6, 5, 6], [5, 6, 1, 1], cp(1, 0, 1, 1)),
             ([2, 32, 16, 16], [48, 32, 3, 3], cp(2, 1, 1, 1)),
+            ([5, 4, 3, 4], [6, 2, 3, 3], cp(1, 1, 2, 2)),
         ] {
             let mut g = conv2d_geom("test", &xs, &ws, p).unwrap();
             let (x, w, _) = data(5, xs, ws);
@@ -906,6 +982,7 @@ mod tests {
             let reference = kernels(&g, &x32, &w32, &dy32);
             for bytes in [64, 700, 5000, TILE_BYTES] {
                 g.tile_bytes = bytes;
+                g.min_tile_cols = 0;
                 let base = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| kernels(&g, &x32, &w32, &dy32));
                 let y: Vec<f64> = base.0.iter().map(|&v| v as f64).collect();
                 assert_close(&format!("tiled forward {xs:?} budget {bytes}"), &y, &want_y, 1e-5, 1e-5);
@@ -914,12 +991,25 @@ mod tests {
                 let rdx: Vec<f64> = reference.1.iter().map(|&v| v as f64).collect();
                 let rdw: Vec<f64> = reference.2.iter().map(|&v| v as f64).collect();
                 assert_close(&format!("tiled dx {xs:?} budget {bytes}"), &dxs, &rdx, 1e-5, 1e-5);
+                let dxc: Vec<f64> = base.3.iter().map(|&v| v as f64).collect();
+                assert_close(&format!("tiled col2im dx {xs:?} budget {bytes}"), &dxc, &rdx, 1e-5, 1e-5);
                 assert_close(&format!("tiled dw {xs:?} budget {bytes}"), &dws, &rdw, 1e-4, 1e-4);
                 for threads in [2, 3] {
                     let got = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| kernels(&g, &x32, &w32, &dy32));
                     assert!(got == base, "{xs:?} {ws:?} budget {bytes}: {threads} threads differ from 1 thread");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn stride1_input_gradient_as_forward_matches_col2im() {
+        for (xs, ws, p) in [([2, 6, 7, 5], [4, 3, 3, 3], cp(1, 1, 1, 2)), ([1, 3, 9, 8], [5, 3, 3, 2], cp(1, 2, 2, 1)), ([2, 4, 5, 5], [4, 1, 3, 3], cp(1, 0, 1, 4))] {
+            let g = conv2d_geom("test", &xs, &ws, p).unwrap();
+            assert!(backward_data_as_forward(&g).is_some(), "{p:?}");
+            let (_, w, _) = data(3, xs, ws);
+            let dy = rand_vec(4, g.n * g.o * g.out_plane());
+            assert_close(&format!("dx paths {xs:?} {ws:?} {p:?}"), &conv_backward_data(&g, &dy, &w), &backward_data_col2im(&g, &dy, &w), 1e-13, 1e-13);
         }
     }
 
@@ -947,5 +1037,40 @@ mod tests {
         assert!(err(x.conv_transpose2d(&w(&[3, 2, 3, 3]), None, Default::default())).contains("input channels"));
         let crop = ConvTranspose2dParams { padding: (4, 4), ..Default::default() };
         assert!(err(x.conv_transpose2d(&w(&[4, 2, 3, 3]), None, crop)).contains("crops"));
+    }
+}
+#[cfg(test)]
+mod tmp_timing {
+    use super::*;
+    fn cpu_ns() -> u64 {
+        std::fs::read_dir("/proc/self/task").unwrap().filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("schedstat")).ok())
+            .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok()).sum()
+    }
+    fn t(f: impl Fn()) -> f64 {
+        f();
+        let mut best = f64::INFINITY;
+        for _ in 0..4 { let c = cpu_ns(); f(); best = best.min((cpu_ns() - c) as f64 * 1e-9 / 2.0); }
+        best * 1e3
+    }
+    #[test]
+    #[ignore]
+    fn tmp_time_parts() {
+        let p = Conv2dParams { padding: (1, 1), ..Default::default() };
+        let only = std::env::var("ONLY").unwrap_or_default();
+        for (c, hw) in [(320usize, 32usize), (640, 16), (1280, 8), (128, 256), (512, 64)] {
+            if !format!("{c}x{hw}").contains(&only) { continue; }
+            let g = conv2d_geom("t", &[4, c, hw, hw], &[c, c, 3, 3], p).unwrap();
+            let w = vec![0.5f32; c * c * 9];
+            let dy = vec![0.25f32; 4 * c * hw * hw];
+            let gf = g.flops() as f64 / 1e6;
+            let fw = flipped_weight(&g, &w);
+            let fg = backward_data_as_forward(&Geom { n: 1000, ..g }).map(|f| Geom { n: 4, ..f }).unwrap();
+            let a = t(|| drop(flipped_weight(&g, &w)));
+            let b = t(|| drop(conv_forward(&fg, &dy, &fw, None)));
+            let c2 = t(|| drop(backward_data_col2im(&g, &dy, &w)));
+            let f = t(|| drop(conv_forward(&g, &dy, &w, None)));
+            let d = t(|| drop(conv_backward_weight(&g, &dy, &dy)));
+            println!("{c}x{hw}: flip {a:.1} ms, fwd-of-dy {b:.1} ms ({:.0} GF), col2im dx {c2:.1} ms ({:.0} GF), fwd {f:.1} ms ({:.0} GF), dw {d:.1} ms ({:.0} GF)", gf / (a + b), gf / c2, gf / f, gf / d);
+        }
     }
 }
