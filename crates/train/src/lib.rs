@@ -1,0 +1,15 @@
+//! `lgaa-train`: the training machinery — TOML configs with unknown keys rejected by name, AdamW
+//! with PyTorch's exact update, learning-rate schedules, gradient clipping, atomic checkpoints that
+//! resume bit-identically, a progress bar, JSON-lines metrics and loss-curve images.
+
+pub mod checkpoint;
+pub mod config;
+pub mod curve;
+pub mod optim;
+pub mod progress;
+pub mod schedule;
+
+pub use checkpoint::{Checkpoint, CheckpointStore, TrainState};
+pub use optim::{clip_grad_norm, AdamW, AdamWConfig};
+pub use progress::Progress;
+pub use schedule::LrSchedule;

@@ -1,0 +1,143 @@
+//! AdamW with PyTorch's single-tensor update order (`torch.optim.AdamW`, `foreach=False`, the CPU
+//! default), so a run here and a run in PyTorch see the same parameters step for step:
+//! `p ← p·(1 − lr·wd)`, `m ← lerp(m, g, 1 − β1)`, `v ← β2·v + (1 − β2)·g²`,
+//! `p ← p − (lr / (1 − β1ᵗ)) · m / (sqrt(v) / sqrt(1 − β2ᵗ) + eps)`.
+//! Updates write in place when the parameter's storage is uniquely owned, and copy otherwise.
+
+use lgaa_autodiff::{Gradients, Var};
+use lgaa_tensor::{DType, Device, Element, Error, FloatElem, Result, Tensor};
+use std::collections::BTreeMap;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AdamWConfig {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+}
+
+impl Default for AdamWConfig {
+    /// torch's defaults.
+    fn default() -> Self {
+        AdamWConfig { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }
+    }
+}
+
+/// Optimizer state, keyed by parameter name.
+pub struct AdamW {
+    pub config: AdamWConfig,
+    pub step: u64,
+    pub m: BTreeMap<String, Tensor>,
+    pub v: BTreeMap<String, Tensor>,
+}
+
+/// Run `f` on the elements of `t` in place, copying first when the storage is shared.
+fn update<T: Element>(t: &mut Tensor, f: impl FnOnce(&mut [T])) -> Result<()> {
+    if t.cpu_data_mut::<T>().is_none() {
+        *t = Tensor::from_vec(t.to_vec::<T>()?, t.shape())?;
+    }
+    let data = t.cpu_data_mut::<T>().ok_or_else(|| Error::arg("optimizer", "parameter storage is not writable"))?;
+    f(data);
+    Ok(())
+}
+
+fn adamw_kernel<T: FloatElem>(p: &mut [T], m: &mut [T], v: &mut [T], g: &[T], lr: f64, c: AdamWConfig, step: u64) {
+    let t = |x: f64| T::cast_f64(x);
+    let decay = t(1.0 - lr * c.weight_decay);
+    let b2 = t(c.beta2);
+    let (w1, w2) = (t(1.0 - c.beta1), t(1.0 - c.beta2));
+    let bc1 = 1.0 - c.beta1.powi(step as i32);
+    let bc2_sqrt = t((1.0 - c.beta2.powi(step as i32)).sqrt());
+    let step_size = t(lr / bc1);
+    let eps = t(c.eps);
+    for i in 0..p.len() {
+        let gi = g[i];
+        p[i] = p[i] * decay;
+        // torch's lerp: start + weight·(end − start) for weight < 0.5.
+        m[i] = m[i] + w1 * (gi - m[i]);
+        v[i] = v[i] * b2 + w2 * gi * gi;
+        let denom = v[i].sqrt() / bc2_sqrt + eps;
+        p[i] = p[i] - step_size * (m[i] / denom);
+    }
+}
+
+impl AdamW {
+    pub fn new(config: AdamWConfig) -> Self {
+        AdamW { config, step: 0, m: BTreeMap::new(), v: BTreeMap::new() }
+    }
+
+    /// One update of every named parameter that has a gradient, at learning rate `lr`.
+    pub fn step(&mut self, params: &mut [(String, Var)], grads: &Gradients, lr: f64) -> Result<()> {
+        self.step += 1;
+        for (name, p) in params.iter_mut() {
+            let Some(g) = grads.get(p) else { continue };
+            let dt = p.value().dtype();
+            if !matches!(dt, DType::F32 | DType::F64) {
+                return Err(Error::DType { op: "AdamW", dtype: dt, details: format!(" (parameter `{name}`: trainable parameters are f32 or f64)") });
+            }
+            if g.shape() != p.shape() {
+                return Err(Error::shape("AdamW", format!("`{name}`: gradient {:?} for parameter {:?}", g.shape(), p.shape())));
+            }
+            let g = g.to_dtype(dt)?.to_device(&Device::Cpu)?.contiguous()?;
+            let zeros = || Tensor::zeros(p.shape(), dt, &Device::Cpu);
+            let mut m = match self.m.remove(name) {
+                Some(m) => m,
+                None => zeros()?,
+            };
+            let mut v = match self.v.remove(name) {
+                Some(v) => v,
+                None => zeros()?,
+            };
+            let (lr, c, step) = (lr, self.config, self.step);
+            // Move the tensor out of the Var (a scalar stands in briefly) so that, unless a graph
+            // still holds it, its storage is uniquely owned and the update runs in place.
+            let mut value = std::mem::replace(p.value_mut(), Tensor::zeros(&[], dt, &Device::Cpu)?);
+            match dt {
+                DType::F32 => {
+                    let gs = g.cpu_data::<f32>("AdamW")?.into_owned();
+                    let mut ms = m.to_vec::<f32>()?;
+                    let mut vs = v.to_vec::<f32>()?;
+                    update::<f32>(&mut value, |ps| adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step))?;
+                    m = Tensor::from_vec(ms, p.shape())?;
+                    v = Tensor::from_vec(vs, p.shape())?;
+                }
+                _ => {
+                    let gs = g.cpu_data::<f64>("AdamW")?.into_owned();
+                    let mut ms = m.to_vec::<f64>()?;
+                    let mut vs = v.to_vec::<f64>()?;
+                    update::<f64>(&mut value, |ps| adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step))?;
+                    m = Tensor::from_vec(ms, p.shape())?;
+                    v = Tensor::from_vec(vs, p.shape())?;
+                }
+            }
+            *p.value_mut() = value;
+            self.m.insert(name.clone(), m);
+            self.v.insert(name.clone(), v);
+        }
+        Ok(())
+    }
+}
+
+/// torch `clip_grad_norm_`: scales every gradient by `max_norm / (total + 1e-6)` when that is below
+/// 1; returns the total 2-norm before clipping (f64 accumulation).
+pub fn clip_grad_norm(params: &[(String, Var)], grads: &mut Gradients, max_norm: f64) -> Result<f64> {
+    let mut total = 0.0f64;
+    for (_, p) in params {
+        if let Some(g) = grads.get(p) {
+            total += g.to_vec_f64()?.iter().map(|x| x * x).sum::<f64>();
+        }
+    }
+    let total = total.sqrt();
+    if !total.is_finite() {
+        return Err(Error::arg("clip_grad_norm", format!("gradient norm is {total}")));
+    }
+    let coef = max_norm / (total + 1e-6);
+    if coef < 1.0 {
+        for (_, p) in params {
+            if let Some(g) = grads.remove(p) {
+                grads.insert(p, g.scale(coef)?)?;
+            }
+        }
+    }
+    Ok(total)
+}
