@@ -6,12 +6,13 @@
 //! `Fc = (1 − v·h)⁵`. 256×256 texels: rows are roughness, columns n·v, texel centres at
 //! `(i + ½)/256`; in each texel `v = (√(1 − (n·v)²), 0, n·v)` and `n = z`.
 //!
-//! Integration: importance-sampled GGX half vectors on a Hammersley set of [`LUT_SAMPLES`] points
-//! (`cos²θh = (1 − ξ₁)/(1 + (α² − 1)ξ₁)`, `φ = 2πξ₂`), each sample weighted by
-//! `G2·(v·h)/((n·h)(n·v))` when `n·l > 0`. Against the independent Gauss–Legendre quadrature of
-//! `tests/reference/shading_reference.py` the table is accurate to about 1e-4 (see the parity test).
+//! Integration: GGX visible-normal sampling ([`integrate_brdf`]) on a Hammersley set of
+//! [`LUT_SAMPLES`] = 4096 points per texel (`ξ₁ = (i + ½)/N`, `ξ₂` = base-2 radical inverse of i).
+//! Against the independent Gauss–Legendre quadrature of `tests/reference/shading_reference.py`
+//! (converged to ~1e-9) the worst texel error is about 2.6e-4, at grazing n·v (column 0); 16384
+//! samples would give ~8e-5 at four times the cost.
 //!
-//! Caching: [`BrdfLut::global`] generates the table once per process (about a second on two cores)
+//! Caching: [`BrdfLut::global`] generates the table once per process (a few seconds on two cores)
 //! and keeps it; nothing is written to disk.
 //!
 //! Lookup ([`lut_lookup`]): bilinear with clamp-to-edge, `x = (n·v)·256 − ½` (column),
@@ -43,29 +44,48 @@ fn smith_lambda(c: f64, a2: f64) -> f64 {
     0.5 * ((1.0 + a2 * (1.0 - c2) / c2).sqrt() - 1.0)
 }
 
-/// `(A, B)` at one (n·v, roughness) by importance-sampled GGX on `samples` Hammersley points.
+/// `(A, B)` at one (n·v, roughness) by sampling GGX visible normals (Heitz 2018, "Sampling the GGX
+/// distribution of visible normals") on `samples` Hammersley points. With `pdf(l) = G1(v)·(v·h)·D(h)
+/// / (4·(n·v)·(v·h))` each sample's weight is `G2/G1(v) = (1 + Λ(v))/(1 + Λ(v) + Λ(l))` when
+/// `n·l > 0`: bounded by 1, so grazing n·v converges as well as normal incidence (plain
+/// importance sampling of D has weights up to ~1/(n·v)² there and was off by 1e-2 at 4096 samples).
 pub fn integrate_brdf(nv: f64, roughness: f64, samples: usize) -> [f64; 2] {
     let alpha = roughness * roughness;
     let a2 = alpha * alpha;
     let v = [(1.0 - nv * nv).max(0.0).sqrt(), 0.0, nv];
     let lv = smith_lambda(nv, a2);
+    // The view direction in the hemisphere configuration (stretched by α); v.y = 0, so T1 = y.
+    let vh = {
+        let (x, z) = (alpha * v[0], v[2]);
+        let n = (x * x + z * z).sqrt();
+        [x / n, 0.0, z / n]
+    };
+    let t1v = [0.0, 1.0, 0.0];
+    let t2v = [-vh[2] * t1v[1], 0.0, vh[0] * t1v[1]]; // cross(vh, T1)
+    let s = 0.5 * (1.0 + vh[2]);
     let (mut sa, mut sb) = (0.0, 0.0);
     for i in 0..samples {
-        let xi1 = (i as f64 + 0.5) / samples as f64;
+        let u1 = (i as f64 + 0.5) / samples as f64;
         let phi = 2.0 * std::f64::consts::PI * radical_inverse(i as u32);
-        let cos2 = (1.0 - xi1) / (1.0 + (a2 - 1.0) * xi1);
-        let (ct, st) = (cos2.sqrt(), (1.0 - cos2).max(0.0).sqrt());
-        let h = [st * phi.cos(), st * phi.sin(), ct];
-        let vh = v[0] * h[0] + v[2] * h[2];
-        let nl = 2.0 * vh * h[2] - nv;
+        let r = u1.sqrt();
+        let t1 = r * phi.cos();
+        let t2 = (1.0 - s) * (1.0 - t1 * t1).max(0.0).sqrt() + s * r * phi.sin();
+        let tz = (1.0 - t1 * t1 - t2 * t2).max(0.0).sqrt();
+        let nh = [0, 1, 2].map(|k| t1 * t1v[k] + t2 * t2v[k] + tz * vh[k]);
+        let h = {
+            let (x, y, z) = (alpha * nh[0], alpha * nh[1], nh[2].max(0.0));
+            let n = (x * x + y * y + z * z).sqrt();
+            [x / n, y / n, z / n]
+        };
+        let vdh = v[0] * h[0] + v[2] * h[2];
+        let nl = 2.0 * vdh * h[2] - nv;
         if nl <= 0.0 {
             continue;
         }
-        let g2 = 1.0 / (1.0 + lv + smith_lambda(nl, a2));
-        let g_vis = g2 * vh / (ct * nv);
-        let fc = (1.0 - vh).powi(5);
-        sa += (1.0 - fc) * g_vis;
-        sb += fc * g_vis;
+        let w = (1.0 + lv) / (1.0 + lv + smith_lambda(nl, a2));
+        let fc = (1.0 - vdh).max(0.0).powi(5);
+        sa += (1.0 - fc) * w;
+        sb += fc * w;
     }
     [sa / samples as f64, sb / samples as f64]
 }
