@@ -12,8 +12,9 @@
 //! (converged to ~1e-9) the worst texel error is about 2.6e-4, at grazing n·v (column 0); 16384
 //! samples would give ~8e-5 at four times the cost.
 //!
-//! Caching: [`BrdfLut::global`] generates the table once per process (a few seconds on two cores)
-//! and keeps it; nothing is written to disk.
+//! Caching: generating takes about 25 s on two (shared) cores, so [`BrdfLut::global`] keeps the table
+//! in `$LGAA_HOME/weights/brdf_lut_256_vndf4096.safetensors` (next to the LPIPS weights) and in
+//! memory for the process; a missing or malformed cache file is regenerated.
 //!
 //! Lookup ([`lut_lookup`]): bilinear with clamp-to-edge, `x = (n·v)·256 − ½` (column),
 //! `y = r·256 − ½` (row), as nvdiffrast's `texture(…, filter_mode='linear', boundary_mode='clamp')`.
@@ -107,10 +108,50 @@ impl BrdfLut {
         BrdfLut { data }
     }
 
-    /// The table with [`LUT_SAMPLES`] samples, generated once per process.
+    /// The table with [`LUT_SAMPLES`] samples: read from the disk cache [`BrdfLut::cache_path`] when
+    /// present and well-formed, else generated and written there (best effort: an unwritable
+    /// directory only costs the regeneration next time); kept in memory for the process.
     pub fn global() -> Arc<BrdfLut> {
         static LUT: OnceLock<Arc<BrdfLut>> = OnceLock::new();
-        LUT.get_or_init(|| Arc::new(BrdfLut::generate(LUT_SAMPLES))).clone()
+        LUT.get_or_init(|| {
+            let path = BrdfLut::cache_path();
+            if let Some(lut) = BrdfLut::read(&path) {
+                return Arc::new(lut);
+            }
+            let lut = BrdfLut::generate(LUT_SAMPLES);
+            let _ = lut.write(&path);
+            Arc::new(lut)
+        })
+        .clone()
+    }
+
+    /// `$LGAA_HOME/weights/brdf_lut_256_vndf4096.safetensors` (default home `~/.cache/lgaa`); the
+    /// name carries the method and sample count, so a change of either never reads a stale table.
+    pub fn cache_path() -> std::path::PathBuf {
+        crate::weights::default_weights_dir().join(format!("brdf_lut_{LUT_SIZE}_vndf{LUT_SAMPLES}.safetensors"))
+    }
+
+    fn read(path: &std::path::Path) -> Option<BrdfLut> {
+        let st = lgaa_tensor::safetensors::load(path).ok()?;
+        let t = st.get("lut").ok()?;
+        if t.shape() != [LUT_SIZE, LUT_SIZE, 2] {
+            return None;
+        }
+        let data = t.to_vec_f64().ok()?;
+        data.iter().all(|v| v.is_finite()).then_some(BrdfLut { data })
+    }
+
+    /// Writes the table (f64) through a temporary file and a rename, so concurrent processes never
+    /// read a partial file.
+    pub fn write(&self, path: &std::path::Path) -> Result<()> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| Error::Io { context: format!("creating {}", dir.display()), source: e })?;
+        }
+        let t = Tensor::from_vec(self.data.clone(), &[LUT_SIZE, LUT_SIZE, 2])?;
+        let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+        let meta = [("samples".to_string(), LUT_SAMPLES.to_string()), ("method".to_string(), "GGX VNDF, Hammersley".to_string())].into();
+        lgaa_tensor::safetensors::save(&tmp, &[("lut", &t)], &meta)?;
+        std::fs::rename(&tmp, path).map_err(|e| Error::Io { context: format!("renaming {} to {}", tmp.display(), path.display()), source: e })
     }
 
     pub fn get(&self, row: usize, col: usize) -> [f64; 2] {
