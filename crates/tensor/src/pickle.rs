@@ -280,6 +280,12 @@ pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
                 if !matches!(func, Value::Global(_)) {
                     return Err(bad(at, "call of a non-global".into()));
                 }
+                // `collections.OrderedDict()` (every torch state dict) is an empty dict that the
+                // following SETITEMS fill, exactly as Python's unpickler builds it.
+                if matches!(&func, Value::Global(g) if g == "collections.OrderedDict") && args == Value::Tuple(vec![]) {
+                    stack.push(Item::V(Value::Dict(vec![])));
+                    continue;
+                }
                 stack.push(Item::V(Value::Call { func: Box::new(func), args: Box::new(args) }));
             }
             b'b' => {

@@ -79,7 +79,8 @@ impl AdamW {
                 return Err(Error::shape("AdamW", format!("`{name}`: gradient {:?} for parameter {:?}", g.shape(), p.shape())));
             }
             let g = g.to_dtype(dt)?.to_device(&Device::Cpu)?.contiguous()?;
-            let zeros = || Tensor::zeros(p.shape(), dt, &Device::Cpu);
+            let shape = p.shape().to_vec();
+            let zeros = || Tensor::zeros(&shape, dt, &Device::Cpu);
             let mut m = match self.m.remove(name) {
                 Some(m) => m,
                 None => zeros()?,
@@ -98,16 +99,16 @@ impl AdamW {
                     let mut ms = m.to_vec::<f32>()?;
                     let mut vs = v.to_vec::<f32>()?;
                     update::<f32>(&mut value, |ps| adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step))?;
-                    m = Tensor::from_vec(ms, p.shape())?;
-                    v = Tensor::from_vec(vs, p.shape())?;
+                    m = Tensor::from_vec(ms, &shape)?;
+                    v = Tensor::from_vec(vs, &shape)?;
                 }
                 _ => {
                     let gs = g.cpu_data::<f64>("AdamW")?.into_owned();
                     let mut ms = m.to_vec::<f64>()?;
                     let mut vs = v.to_vec::<f64>()?;
                     update::<f64>(&mut value, |ps| adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step))?;
-                    m = Tensor::from_vec(ms, p.shape())?;
-                    v = Tensor::from_vec(vs, p.shape())?;
+                    m = Tensor::from_vec(ms, &shape)?;
+                    v = Tensor::from_vec(vs, &shape)?;
                 }
             }
             *p.value_mut() = value;
