@@ -1,0 +1,292 @@
+//! PyTorch zip checkpoints (`torch.save` since 1.6: `.pt`, `.pth`, `.ckpt`, `.bin`) read without
+//! Python. The archive holds `<dir>/data.pkl` (the pickled object tree) and one raw little-endian
+//! blob per storage, `<dir>/data/<key>`. The pickle is parsed by the restricted unpickler of
+//! `lgaa_tensor::pickle` with [`TORCH_GLOBALS`] only — tensor rebuilds, storage types and
+//! `OrderedDict` — so a checkpoint that pickles anything else (code, optimizer classes, Lightning
+//! callbacks) is refused with the global's name. Nothing is ever executed.
+//!
+//! A tensor is `torch._utils._rebuild_tensor_v2(storage, offset, size, stride, requires_grad,
+//! hooks[, metadata])` where `storage` is the persistent id `('storage', torch.<T>Storage, key,
+//! location, numel)`; `offset`, `size` and `stride` are in elements. Nested dicts are flattened
+//! with `.` (a Lightning `.ckpt` gives `state_dict.model.diffusion_model.…`; see [`state_dict`]).
+
+use lgaa_tensor::pickle::{self, Value};
+use lgaa_tensor::{DType, Error, Result, Tensor};
+use std::borrow::Cow;
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::Path;
+
+/// The only globals a state-dict pickle may name.
+pub const TORCH_GLOBALS: &[&str] = &[
+    "collections.OrderedDict",
+    "torch._utils._rebuild_tensor_v2",
+    "torch._utils._rebuild_parameter",
+    "torch.FloatStorage",
+    "torch.DoubleStorage",
+    "torch.HalfStorage",
+    "torch.BFloat16Storage",
+    "torch.LongStorage",
+    "torch.IntStorage",
+    "torch.ShortStorage",
+    "torch.CharStorage",
+    "torch.ByteStorage",
+    "torch.BoolStorage",
+];
+
+/// Element size and how elements become a tensor dtype (integer storages widen to i64).
+fn storage_kind(name: &str) -> Option<(usize, StorageKind)> {
+    use StorageKind::*;
+    Some(match name {
+        "torch.FloatStorage" => (4, Float(DType::F32)),
+        "torch.DoubleStorage" => (8, Float(DType::F64)),
+        "torch.HalfStorage" => (2, Float(DType::F16)),
+        "torch.BFloat16Storage" => (2, Float(DType::BF16)),
+        "torch.LongStorage" => (8, Float(DType::I64)),
+        "torch.IntStorage" => (4, Int { signed: true }),
+        "torch.ShortStorage" => (2, Int { signed: true }),
+        "torch.CharStorage" => (1, Int { signed: true }),
+        "torch.ByteStorage" | "torch.BoolStorage" => (1, Int { signed: false }),
+        _ => return None,
+    })
+}
+
+#[derive(Clone, Copy)]
+enum StorageKind {
+    /// Stored as this dtype exactly (the name is historical: i64 is included).
+    Float(DType),
+    /// Widened to i64.
+    Int { signed: bool },
+}
+
+/// The storage blobs of an opened archive, read on demand: stored (uncompressed) entries, which is
+/// what `torch.save` writes, are sliced out of a memory map; deflated ones are inflated.
+struct Archive {
+    zip: zip::ZipArchive<std::fs::File>,
+    map: memmap2::Mmap,
+    prefix: String,
+    shown: String,
+}
+
+impl Archive {
+    fn blob(&mut self, key: &str) -> Result<Cow<'_, [u8]>> {
+        let name = format!("{}data/{key}", self.prefix);
+        let shown = self.shown.clone();
+        let mut f = self.zip.by_name(&name).map_err(|e| Error::file(&shown, format!("storage `{name}`: {e}")))?;
+        if f.compression() == zip::CompressionMethod::Stored {
+            let (start, len) = (f.data_start() as usize, f.size() as usize);
+            drop(f);
+            return self
+                .map
+                .get(start..start + len)
+                .map(Cow::Borrowed)
+                .ok_or_else(|| Error::file(&shown, format!("storage `{name}` lies outside the file")));
+        }
+        let mut v = Vec::with_capacity(f.size() as usize);
+        f.read_to_end(&mut v).map_err(|e| Error::Io { context: format!("{shown}: inflating `{name}`"), source: e })?;
+        Ok(Cow::Owned(v))
+    }
+}
+
+/// Every tensor of a PyTorch zip checkpoint, keyed by its (flattened) state-dict name.
+pub fn load_torch(path: impl AsRef<Path>) -> Result<BTreeMap<String, Tensor>> {
+    let path = path.as_ref();
+    let shown = path.display().to_string();
+    let io = |what: &str, e: std::io::Error| Error::Io { context: format!("{what} {shown}"), source: e };
+    let file = std::fs::File::open(path).map_err(|e| io("opening", e))?;
+    // SAFETY: read-only mapping; a file truncated underneath us is the usual mmap caveat.
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| io("mapping", e))?;
+    if map.len() >= 2 && map[0] == 0x80 {
+        return Err(Error::file(&shown, "legacy (pre-1.6, non-zip) PyTorch serialisation is not supported; re-save it with torch.save"));
+    }
+    let mut zip = zip::ZipArchive::new(file).map_err(|e| Error::file(&shown, format!("not a PyTorch zip checkpoint: {e}")))?;
+    let pkl = zip
+        .file_names()
+        .filter(|n| *n == "data.pkl" || (n.ends_with("/data.pkl") && n.matches('/').count() == 1))
+        .min_by_key(|n| n.len())
+        .map(str::to_string)
+        .ok_or_else(|| Error::file(&shown, "no `<dir>/data.pkl` in the archive (not a torch.save checkpoint)"))?;
+    let prefix = pkl[..pkl.len() - "data.pkl".len()].to_string();
+    let mut bytes = vec![];
+    zip.by_name(&pkl)
+        .map_err(|e| Error::file(&shown, format!("`{pkl}`: {e}")))?
+        .read_to_end(&mut bytes)
+        .map_err(|e| io("reading data.pkl of", e))?;
+    let tree = pickle::load(&bytes, TORCH_GLOBALS, &format!("{shown}:{pkl}"))?;
+    let mut ar = Archive { zip, map, prefix, shown: shown.clone() };
+    let mut out = BTreeMap::new();
+    collect(&tree, "", &mut ar, &mut out)?;
+    Ok(out)
+}
+
+/// The model weights of a checkpoint: the `state_dict` entry of a Lightning `.ckpt` when there is
+/// one (prefix removed), else everything.
+pub fn state_dict(tensors: BTreeMap<String, Tensor>) -> BTreeMap<String, Tensor> {
+    if tensors.keys().any(|k| k.starts_with("state_dict.")) {
+        crate::params::strip_prefix(&tensors, "state_dict.")
+    } else {
+        tensors
+    }
+}
+
+fn is_global(v: &Value, name: &str) -> bool {
+    matches!(v, Value::Global(g) if g == name)
+}
+
+fn join(prefix: &str, k: &str) -> String {
+    if prefix.is_empty() {
+        k.to_string()
+    } else {
+        format!("{prefix}.{k}")
+    }
+}
+
+/// Walks the object tree, rebuilding every tensor; plain values (epochs, hyper-parameters) are
+/// skipped.
+fn collect(v: &Value, path: &str, ar: &mut Archive, out: &mut BTreeMap<String, Tensor>) -> Result<()> {
+    match v {
+        Value::Dict(pairs) => {
+            for (k, v) in pairs {
+                let k = match k {
+                    Value::Str(s) => s.clone(),
+                    Value::Int(i) => i.to_string(),
+                    _ => continue,
+                };
+                collect(v, &join(path, &k), ar, out)?;
+            }
+        }
+        // An OrderedDict with attributes (`state_dict._metadata`): the attributes are not weights.
+        Value::Build { obj, .. } => collect(obj, path, ar, out)?,
+        Value::List(items) | Value::Tuple(items) => {
+            for (i, v) in items.iter().enumerate() {
+                collect(v, &join(path, &i.to_string()), ar, out)?;
+            }
+        }
+        Value::Call { func, args } if is_global(func, "torch._utils._rebuild_parameter") => {
+            let inner = args.items().and_then(|a| a.first()).ok_or_else(|| Error::file(&ar.shown, format!("`{path}`: parameter without a tensor")))?;
+            collect(inner, path, ar, out)?;
+        }
+        Value::Call { func, args } if is_global(func, "torch._utils._rebuild_tensor_v2") => {
+            let t = rebuild_tensor(args, path, ar)?;
+            out.insert(path.to_string(), t);
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
+    let shown = ar.shown.clone();
+    let bad = |d: String| Error::file(&shown, format!("tensor `{key}`: {d}"));
+    let a = args.items().filter(|a| a.len() >= 4).ok_or_else(|| bad("malformed _rebuild_tensor_v2 arguments".into()))?;
+    let Value::PersId(pid) = &a[0] else { return Err(bad("storage is not a persistent id".into())) };
+    let pid = pid.items().filter(|p| p.len() >= 5).ok_or_else(|| bad(format!("malformed storage id {pid:?}")))?;
+    if pid[0].as_str() != Some("storage") {
+        return Err(bad(format!("persistent id of kind {:?}, expected 'storage'", pid[0])));
+    }
+    let stype = match &pid[1] {
+        Value::Global(g) => g.as_str(),
+        other => return Err(bad(format!("storage type {other:?}"))),
+    };
+    let (esize, kind) = storage_kind(stype).ok_or_else(|| bad(format!("unsupported storage type `{stype}`")))?;
+    let skey = pid[2].as_str().map(str::to_string).or_else(|| pid[2].as_int().map(|i| i.to_string())).ok_or_else(|| bad("storage key".into()))?;
+    let snumel = pid[4].as_int().filter(|&n| n >= 0).ok_or_else(|| bad("storage size".into()))? as usize;
+    let ints = |v: &Value, what: &str| -> Result<Vec<usize>> {
+        v.items()
+            .ok_or_else(|| bad(format!("{what} is not a tuple")))?
+            .iter()
+            .map(|d| d.as_int().filter(|&x| x >= 0).map(|x| x as usize))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| bad(format!("{what} has a negative or non-integer entry")))
+    };
+    let offset = a[1].as_int().filter(|&x| x >= 0).ok_or_else(|| bad("storage offset".into()))? as usize;
+    let size = ints(&a[2], "size")?;
+    let stride = ints(&a[3], "stride")?;
+    if size.len() != stride.len() {
+        return Err(bad(format!("size {size:?} and stride {stride:?} differ in rank")));
+    }
+    let numel: usize = size.iter().product();
+    let blob = ar.blob(&skey)?;
+    if blob.len() < snumel * esize {
+        return Err(bad(format!("storage `data/{skey}` has {} bytes, {snumel} elements of {esize} bytes expected", blob.len())));
+    }
+    if numel > 0 {
+        let last = offset + size.iter().zip(&stride).map(|(s, st)| (s - 1) * st).sum::<usize>();
+        if last >= snumel {
+            return Err(bad(format!("offset {offset}, size {size:?}, stride {stride:?} reach past the storage's {snumel} elements")));
+        }
+    }
+    // Gather the elements in row-major order (a slice copy when the view is contiguous).
+    let mut bytes = Vec::with_capacity(numel * esize);
+    let contiguous = {
+        let mut expect = 1;
+        let mut ok = true;
+        for (s, st) in size.iter().zip(&stride).rev() {
+            if *s != 1 && *st != expect {
+                ok = false;
+            }
+            expect *= s;
+        }
+        ok
+    };
+    if contiguous {
+        bytes.extend_from_slice(&blob[offset * esize..(offset + numel) * esize]);
+    } else if numel > 0 {
+        let mut idx = vec![0usize; size.len()];
+        for _ in 0..numel {
+            let e = offset + idx.iter().zip(&stride).map(|(i, s)| i * s).sum::<usize>();
+            bytes.extend_from_slice(&blob[e * esize..(e + 1) * esize]);
+            for d in (0..size.len()).rev() {
+                idx[d] += 1;
+                if idx[d] < size[d] {
+                    break;
+                }
+                idx[d] = 0;
+            }
+        }
+    }
+    match kind {
+        StorageKind::Float(dt) => lgaa_tensor::with_dtype!(dt, T => {
+            let mut v: Vec<T> = vec![<T as lgaa_tensor::Element>::zero_elem(); numel];
+            bytemuck::cast_slice_mut::<T, u8>(&mut v).copy_from_slice(&bytes);
+            Tensor::from_vec(v, &size)
+        }),
+        StorageKind::Int { signed } => {
+            let v: Vec<i64> = bytes
+                .chunks_exact(esize)
+                .map(|c| {
+                    let mut b = [0u8; 8];
+                    b[..esize].copy_from_slice(c);
+                    let u = u64::from_le_bytes(b);
+                    let sh = 64 - 8 * esize as u32;
+                    if signed {
+                        ((u << sh) as i64) >> sh
+                    } else {
+                        u as i64
+                    }
+                })
+                .collect();
+            Tensor::from_vec(v, &size)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn refuses_non_checkpoints_by_name() {
+        let dir = std::env::temp_dir().join(format!("lgaa-ckpt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("legacy.pt");
+        std::fs::write(&p, b"\x80\x02cos\nsystem\n.").unwrap();
+        let e = load_torch(&p).unwrap_err().to_string();
+        assert!(e.contains("legacy.pt") && e.contains("legacy"), "{e}");
+        let p = dir.join("junk.pt");
+        std::fs::write(&p, b"PK not really").unwrap();
+        let e = load_torch(&p).unwrap_err().to_string();
+        assert!(e.contains("junk.pt") && e.contains("zip"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -1,0 +1,314 @@
+#!/usr/bin/env python3
+"""Fixtures for lgaa-models, from plain PyTorch written independently of the Rust code.
+
+1. PyTorch zip checkpoints written by torch.save (the Rust reader must parse them without Python):
+   - models_ckpt_plain.pt: a plain dict with f32/f64/f16/bf16/i64/i32/bool tensors, a
+     transposed (non-contiguous) tensor, a narrow view into a shared storage (storage offset), an
+     nn.Parameter and non-tensor values;
+   - models_ckpt_state_dict.pt: `module.state_dict()` (an OrderedDict with `_metadata`), nested in
+     a Lightning-style {'state_dict': …, 'epoch': …};
+   - models_ckpt_evil.pt: a checkpoint that also pickles an argparse.Namespace (must be refused);
+   - models_ckpt_expected.safetensors: every tensor of the two good files, contiguous.
+2. models_unet.safetensors: a tiny MVDream-style UNet (ldm names, as `UNetConfig::tiny()` in Rust)
+   with random weights, inputs (x, t, context, camera; 2 views), the output, every encoder skip
+   feature, the middle output and every output-block output, all computed in float64 from the
+   stored float32 weights.
+3. models_grad.safetensors: gradient parity through frozen blocks: x → frozen ResBlock →
+   trainable 1×1 conv → frozen SpatialTransformer (2 views) → Σ out·up; gradients with respect
+   to the conv's weight and bias and to x (torch autograd, float64).
+
+Usage: models_reference.py [--out DIR]   (default: tests/fixtures)
+"""
+
+import argparse
+import collections
+import json
+import math
+import os
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import save_file
+
+torch.set_num_threads(1)
+DT = torch.float64
+
+# ---------------------------------------------------------------------------------------------
+# Tiny UNet config: must equal `UNetConfig::tiny()` in crates/models/src/unet.rs.
+TINY = dict(
+    in_channels=4,
+    out_channels=4,
+    model_channels=32,
+    channel_mult=[1, 1, 2],
+    num_res_blocks=1,
+    attention_resolutions=[1, 2],
+    num_head_channels=16,
+    context_dim=24,
+    camera_dim=16,
+    transformer_depth=1,
+)
+
+
+def checkpoints(out):
+    g = torch.Generator().manual_seed(1)
+    base = torch.randn(24, generator=g)
+    plain = {
+        "f32": torch.randn(3, 4, generator=g),
+        "f64": torch.randn(5, generator=g, dtype=torch.float64),
+        "f16": torch.randn(2, 3, generator=g).half(),
+        "bf16": torch.randn(4, 2, generator=g).bfloat16(),
+        "i64": torch.arange(-3, 3, dtype=torch.int64),
+        "i32": torch.tensor([-7, 0, 2**31 - 1], dtype=torch.int32),
+        "flag": torch.tensor([True, False, True]),
+        "transposed": torch.randn(3, 5, generator=g).t(),
+        # views into one storage: storage offsets 0 and 6, shared storage written once
+        "view_a": base[:6].view(2, 3),
+        "view_b": base[6:18].view(3, 4)[:, 1:3],
+        "scalar": torch.tensor(2.5),
+        "param": torch.nn.Parameter(torch.randn(2, 2, generator=g)),
+        "nested": {"inner": torch.randn(3, generator=g), "step": 7},
+        "epoch": 3,
+        "name": "tiny",
+    }
+    torch.save(plain, os.path.join(out, "models_ckpt_plain.pt"))
+
+    m = torch.nn.Sequential(torch.nn.Conv2d(2, 3, 3), torch.nn.GroupNorm(1, 3), torch.nn.Linear(3, 2))
+    with torch.no_grad():
+        for p in m.parameters():
+            p.copy_(torch.randn(p.shape, generator=g))
+    sd = m.state_dict()
+    torch.save({"state_dict": sd, "epoch": 1, "global_step": 10}, os.path.join(out, "models_ckpt_state_dict.pt"))
+
+    torch.save({"w": torch.ones(2), "args": argparse.Namespace(lr=1.0)}, os.path.join(out, "models_ckpt_evil.pt"))
+
+    expected = {}
+    for k, v in plain.items():
+        if isinstance(v, torch.Tensor):
+            expected[k] = v.detach().contiguous().clone()
+    expected["nested.inner"] = plain["nested"]["inner"].clone()
+    # safetensors has no bool; the Rust reader widens integer storages to i64.
+    expected["flag"] = expected["flag"].to(torch.int64)
+    expected["i32"] = expected["i32"].to(torch.int64)
+    for k, v in sd.items():
+        expected["state_dict." + k] = v.contiguous().clone()
+    save_file(expected, os.path.join(out, "models_ckpt_expected.safetensors"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Plain functional MVDream UNet (ldm `openaimodel.py` MultiViewUNetModel semantics), float64.
+
+
+class Weights:
+    """Creates random weights on first use, named as the ldm checkpoint names them."""
+
+    def __init__(self, seed, dtype=torch.float32):
+        self.dtype = dtype
+        self.g = torch.Generator().manual_seed(seed)
+        self.w = collections.OrderedDict()
+
+    def get(self, name, shape, kind):
+        if name not in self.w:
+            if kind == "norm_w":
+                t = 1.0 + 0.2 * torch.randn(shape, generator=self.g)
+            elif kind == "bias":
+                t = 0.2 * torch.randn(shape, generator=self.g)
+            else:  # weight: fan-in scaled
+                fan_in = 1
+                for s in shape[1:]:
+                    fan_in *= s
+                t = torch.randn(shape, generator=self.g) / math.sqrt(fan_in)
+            self.w[name] = t.to(self.dtype)
+        return self.w[name].to(DT)
+
+
+def linear(W, p, x, i, o, bias=True):
+    return F.linear(x, W.get(p + ".weight", [o, i], "w"), W.get(p + ".bias", [o], "bias") if bias else None)
+
+
+def conv(W, p, x, i, o, k, stride=1, pad=None):
+    pad = k // 2 if pad is None else pad
+    return F.conv2d(x, W.get(p + ".weight", [o, i, k, k], "w"), W.get(p + ".bias", [o], "bias"), stride=stride, padding=pad)
+
+
+def gn(W, p, x, c, eps):
+    return F.group_norm(x, 32, W.get(p + ".weight", [c], "norm_w"), W.get(p + ".bias", [c], "bias"), eps)
+
+
+def ln(W, p, x, c):
+    return F.layer_norm(x, [c], W.get(p + ".weight", [c], "norm_w"), W.get(p + ".bias", [c], "bias"), 1e-5)
+
+
+def timestep_embedding(t, dim):
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=DT) / half)
+    args = t.to(DT)[:, None] * freqs[None]
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+def resblock(W, p, x, emb, cin, cout, emb_dim):
+    h = conv(W, p + ".in_layers.2", F.silu(gn(W, p + ".in_layers.0", x, cin, 1e-5)), cin, cout, 3)
+    h = h + linear(W, p + ".emb_layers.1", F.silu(emb), emb_dim, cout)[:, :, None, None]
+    h = conv(W, p + ".out_layers.3", F.silu(gn(W, p + ".out_layers.0", h, cout, 1e-5)), cout, cout, 3)
+    skip = x if cin == cout else conv(W, p + ".skip_connection", x, cin, cout, 1)
+    return skip + h
+
+
+def attention(W, p, x, ctx, c, cctx, heads):
+    q = linear(W, p + ".to_q", x, c, c, bias=False)
+    k = linear(W, p + ".to_k", ctx, cctx, c, bias=False)
+    v = linear(W, p + ".to_v", ctx, cctx, c, bias=False)
+    b, n, _ = q.shape
+    d = c // heads
+    split = lambda t: t.reshape(t.shape[0], t.shape[1], heads, d).permute(0, 2, 1, 3)
+    q, k, v = split(q), split(k), split(v)
+    w = torch.softmax(q @ k.transpose(-1, -2) * d**-0.5, dim=-1)
+    o = (w @ v).permute(0, 2, 1, 3).reshape(b, n, c)
+    return linear(W, p + ".to_out.0", o, c, c)
+
+
+def spatial_transformer(W, p, x, ctx, c, cfg, views):
+    heads = c // cfg["num_head_channels"]
+    cc = cfg["context_dim"]
+    bf, _, hh, ww = x.shape
+    h = gn(W, p + ".norm", x, c, 1e-6)
+    h = h.permute(0, 2, 3, 1).reshape(bf, hh * ww, c)
+    h = linear(W, p + ".proj_in", h, c, c)
+    for d in range(cfg["transformer_depth"]):
+        q = f"{p}.transformer_blocks.{d}"
+        # multi-view self-attention: (b·f, l, c) → (b, f·l, c)
+        hm = h.reshape(bf // views, views * hh * ww, c)
+        n1 = ln(W, q + ".norm1", hm, c)
+        hm = attention(W, q + ".attn1", n1, n1, c, c, heads) + hm
+        h = hm.reshape(bf, hh * ww, c)
+        h = attention(W, q + ".attn2", ln(W, q + ".norm2", h, c), ctx, c, cc, heads) + h
+        f = linear(W, q + ".ff.net.0.proj", ln(W, q + ".norm3", h, c), c, 8 * c)
+        val, gate = f.chunk(2, dim=-1)
+        h = linear(W, q + ".ff.net.2", val * F.gelu(gate), 4 * c, c) + h
+    h = linear(W, p + ".proj_out", h, c, c)
+    return h.reshape(bf, hh, ww, c).permute(0, 3, 1, 2) + x
+
+
+def unet(W, cfg, x, t, ctx, cam, views):
+    mc = cfg["model_channels"]
+    ted = 4 * mc
+    pre = "model.diffusion_model."
+    emb = linear(W, pre + "time_embed.2", F.silu(linear(W, pre + "time_embed.0", timestep_embedding(t, mc), mc, ted)), ted, ted)
+    emb = emb + linear(W, pre + "camera_embed.2", F.silu(linear(W, pre + "camera_embed.0", cam, cfg["camera_dim"], ted)), ted, ted)
+    feats = {}
+    hs = []
+    h = conv(W, pre + "input_blocks.0.0", x, cfg["in_channels"], mc, 3)
+    hs.append(h)
+    chans = [mc]
+    ch, ds, idx = mc, 1, 1
+    nl = len(cfg["channel_mult"])
+    for level, mult in enumerate(cfg["channel_mult"]):
+        for _ in range(cfg["num_res_blocks"]):
+            p = f"{pre}input_blocks.{idx}"
+            h = resblock(W, p + ".0", h, emb, ch, mult * mc, ted)
+            ch = mult * mc
+            if ds in cfg["attention_resolutions"]:
+                h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views)
+            hs.append(h)
+            chans.append(ch)
+            idx += 1
+        if level != nl - 1:
+            h = conv(W, f"{pre}input_blocks.{idx}.0.op", h, ch, ch, 3, stride=2, pad=1)
+            hs.append(h)
+            chans.append(ch)
+            idx += 1
+            ds *= 2
+    for i, f in enumerate(hs):
+        feats[f"skip.{i}"] = f
+    p = pre + "middle_block"
+    h = resblock(W, p + ".0", h, emb, ch, ch, ted)
+    h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views)
+    h = resblock(W, p + ".2", h, emb, ch, ch, ted)
+    feats["middle"] = h
+    idx = 0
+    for level, mult in list(enumerate(cfg["channel_mult"]))[::-1]:
+        for i in range(cfg["num_res_blocks"] + 1):
+            ich = chans.pop()
+            p = f"{pre}output_blocks.{idx}"
+            h = torch.cat([h, hs.pop()], dim=1)
+            h = resblock(W, p + ".0", h, emb, ch + ich, mc * mult, ted)
+            ch = mc * mult
+            n = 1
+            if ds in cfg["attention_resolutions"]:
+                h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views)
+                n = 2
+            if level and i == cfg["num_res_blocks"]:
+                h = conv(W, f"{p}.{n}.conv", F.interpolate(h, scale_factor=2, mode="nearest"), ch, ch, 3)
+                ds //= 2
+            feats[f"output.{idx}"] = h
+            idx += 1
+    h = F.silu(gn(W, pre + "out.0", h, ch, 1e-5))
+    out = conv(W, pre + "out.2", h, mc, cfg["out_channels"], 3)
+    return out, feats
+
+
+def unet_fixture(out):
+    cfg = TINY
+    views, b, hw = 2, 1, 8
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(b * views, cfg["in_channels"], hw, hw, generator=g).float()
+    t = torch.tensor([150.0, 999.0])
+    ctx = torch.randn(b * views, 5, cfg["context_dim"], generator=g).float()
+    cam = torch.randn(b * views, cfg["camera_dim"], generator=g).float()
+    # float16 storage keeps the fixture small and exercises the f16 → f32 conversion at load.
+    W = Weights(3, torch.float16)
+    y, feats = unet(W, cfg, x.to(DT), t, ctx.to(DT), cam.to(DT), views)
+    tensors = dict(W.w)
+    tensors.update({"input/x": x, "input/t": t, "input/context": ctx, "input/camera": cam, "output/out": y.float()})
+    for k, v in feats.items():
+        tensors["output/" + k] = v.float()
+    # One metadata entry: safetensors writes several in a hash order that changes between runs.
+    meta = {"config": json.dumps({"unet": cfg, "num_views": views, "weights": len(W.w)})}
+    save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "models_unet.safetensors"), metadata=meta)
+
+
+def grad_fixture(out):
+    cfg = dict(TINY)
+    views, c, cout, hw, ted = 2, 32, 64, 4, 128
+    g = torch.Generator().manual_seed(4)
+    W = Weights(5)
+    x = torch.randn(views, c, hw, hw, generator=g).to(DT).requires_grad_(True)
+    emb = torch.randn(views, ted, generator=g).to(DT)
+    ctx = torch.randn(views, 3, cfg["context_dim"], generator=g).to(DT)
+    zc_w = (0.1 * torch.randn(cout, cout, 1, 1, generator=g)).to(DT).requires_grad_(True)
+    zc_b = (0.1 * torch.randn(cout, generator=g)).to(DT).requires_grad_(True)
+    h = resblock(W, "res", x, emb, c, cout, ted)
+    h = F.conv2d(h, zc_w, zc_b)
+    y = spatial_transformer(W, "st", h, ctx, cout, cfg, views)
+    up = torch.randn(y.shape, generator=g).to(DT)
+    (y * up).sum().backward()
+    tensors = dict(W.w)
+    tensors.update(
+        {
+            "input/x": x.detach().float(),
+            "input/emb": emb.float(),
+            "input/context": ctx.float(),
+            "input/up": up.float(),
+            "zc.weight": zc_w.detach().float(),
+            "zc.bias": zc_b.detach().float(),
+            "output/y": y.detach().float(),
+            "grad/x": x.grad.float(),
+            "grad/zc.weight": zc_w.grad.float(),
+            "grad/zc.bias": zc_b.grad.float(),
+        }
+    )
+    save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "models_grad.safetensors"))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    here = os.path.dirname(os.path.abspath(__file__))
+    ap.add_argument("--out", default=os.path.join(here, "..", "fixtures"))
+    a = ap.parse_args()
+    os.makedirs(a.out, exist_ok=True)
+    checkpoints(a.out)
+    unet_fixture(a.out)
+    grad_fixture(a.out)
+
+
+if __name__ == "__main__":
+    main()
