@@ -46,6 +46,14 @@ fn cases(suite: &str) -> Result<Vec<Case>, String> {
                     Ok((xs, Box::new(move |x: &[Var]| x[0].conv2d(&x[1], Some(&x[2]), p)) as Fwd))
                 }));
             }
+            v.push(case("group_norm_4x320x32".into(), 0.0, || {
+                let xs = vec![Var::param(randn(10, &[4, 320, 32, 32])?), Var::param(randn(11, &[320])?), Var::param(randn(12, &[320])?)];
+                Ok((xs, Box::new(|x: &[Var]| x[0].group_norm(32, Some(&x[1]), Some(&x[2]), 1e-5)) as Fwd))
+            }));
+            v.push(case("attention_1x5x4096x64".into(), 4.0 * 5.0 * 4096.0 * 4096.0 * 64.0, || {
+                let xs = (0..3).map(|i| randn(20 + i, &[1, 5, 4096, 64]).map(Var::param)).collect::<lgaa_tensor::Result<Vec<_>>>()?;
+                Ok((xs, Box::new(|x: &[Var]| Var::sdpa(&x[0], &x[1], &x[2], 0.125, false)) as Fwd))
+            }));
         }
         "losses" => {
             let shape = [8usize, 3, 256, 256];

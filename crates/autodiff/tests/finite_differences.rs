@@ -122,3 +122,15 @@ fn conv_pool_resample_pad_match_finite_differences() {
         check("pad2d", &[x.clone()], |v| v[0].pad2d(2, 1, 0, 3, mode));
     }
 }
+
+#[test]
+fn norms_and_attention_match_finite_differences() {
+    let x = randn(40, &[2, 6, 3, 2]).scale(2.0).unwrap().add_scalar(0.5).unwrap();
+    check("group_norm", &[x.clone(), randn(41, &[6]), randn(42, &[6])], |v| v[0].group_norm(3, Some(&v[1]), Some(&v[2]), 1e-5));
+    check("group_norm_plain", &[x.clone()], |v| v[0].group_norm(2, None, None, 1e-5));
+    check("layer_norm", &[randn(43, &[3, 2, 5]), randn(44, &[2, 5]), randn(45, &[2, 5])], |v| v[0].layer_norm(10, Some(&v[1]), Some(&v[2]), 1e-5));
+    let (q, k, v) = (randn(46, &[1, 2, 7, 4]), randn(47, &[1, 2, 9, 4]), randn(48, &[1, 2, 9, 3]));
+    check("sdpa", &[q.clone(), k.clone(), v.clone()], |a| Var::sdpa(&a[0], &a[1], &a[2], 0.5, false));
+    let (q, k, v) = (randn(49, &[1, 2, 7, 4]), randn(50, &[1, 2, 7, 4]), randn(51, &[1, 2, 7, 3]));
+    check("sdpa_causal", &[q, k, v], |a| Var::sdpa(&a[0], &a[1], &a[2], 0.5, true));
+}
