@@ -3,9 +3,17 @@
 //!
 //! - [`params`]: the parameter store (load/save, frozen vs trainable, random init, shape-only meta
 //!   mode, one error for every mismatch);
-//! - [`checkpoint`]: PyTorch zip checkpoints read without Python (restricted unpickler).
+//! - [`checkpoint`]: PyTorch zip checkpoints read without Python (restricted unpickler);
+//! - [`layers`]: Linear, Conv2d, norms, attention, ResBlock, SpatialTransformer, resamplers,
+//!   timestep embedding;
+//! - [`unet`]: the MVDream multi-view UNet (ldm names) returning the features LGAA consumes;
+//! - [`names`]: ldm ↔ diffusers UNet parameter names.
 
 pub mod checkpoint;
+pub mod layers;
+pub mod names;
 pub mod params;
+pub mod unet;
 
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
+pub use unet::{UNet, UNetConfig, UNetOutput};

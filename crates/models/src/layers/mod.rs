@@ -1,0 +1,15 @@
+//! Building blocks with PyTorch module names and layouts. Each layer is built from a
+//! [`VarBuilder`](crate::VarBuilder) positioned at its module path and holds `Var` handles, so
+//! layers are cheap to clone and two models can share the same (frozen) weights.
+
+mod attention;
+mod basic;
+mod embedding;
+mod resnet;
+mod transformer;
+
+pub use attention::CrossAttention;
+pub use basic::{Conv2d, GroupNorm, LayerNorm, Linear};
+pub use embedding::{timestep_embedding, TimeEmbed};
+pub use resnet::{Downsample, ResBlock, Upsample};
+pub use transformer::{BasicTransformerBlock, FeedForward, SpatialTransformer};

@@ -1,0 +1,270 @@
+//! The MVDream multi-view UNet (ldm `MultiViewUNetModel`, FACTS §1) with ldm module names:
+//! `time_embed`, `camera_embed`, `input_blocks.N.M`, `middle_block.{0,1,2}`, `output_blocks.N.M`,
+//! `out.{0,2}`. Build it at `vb.pp("model").pp("diffusion_model")` for an MVDream checkpoint
+//! ([`LDM_PREFIX`]). Its forward returns, besides the noise prediction, the features LGAA consumes:
+//! every encoder skip feature `X_res`, the middle block's output and every output block's output.
+
+use crate::layers::{timestep_embedding, Conv2d, Downsample, GroupNorm, ResBlock, SpatialTransformer, TimeEmbed, Upsample};
+use crate::params::VarBuilder;
+use lgaa_autodiff::Var;
+use lgaa_tensor::{Error, Result, Tensor};
+
+/// Where an MVDream (ldm) checkpoint keeps the UNet.
+pub const LDM_PREFIX: &str = "model.diffusion_model";
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct UNetConfig {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub model_channels: usize,
+    pub channel_mult: Vec<usize>,
+    pub num_res_blocks: usize,
+    /// Downsample factors (1, 2, 4, …) whose levels carry a SpatialTransformer.
+    pub attention_resolutions: Vec<usize>,
+    /// Channels per attention head (heads = channels / this).
+    pub num_head_channels: usize,
+    pub context_dim: usize,
+    /// Width of the camera input (16 = a flattened 4×4); `None` for a UNet without camera.
+    pub camera_dim: Option<usize>,
+    pub transformer_depth: usize,
+}
+
+impl UNetConfig {
+    /// MVDream on SD-2.1 base (`sd-v2-base.yaml`).
+    pub fn paper() -> UNetConfig {
+        UNetConfig {
+            in_channels: 4,
+            out_channels: 4,
+            model_channels: 320,
+            channel_mult: vec![1, 2, 4, 4],
+            num_res_blocks: 2,
+            attention_resolutions: vec![1, 2, 4],
+            num_head_channels: 64,
+            context_dim: 1024,
+            camera_dim: Some(16),
+            transformer_depth: 1,
+        }
+    }
+
+    /// A CPU-sized model with every kind of block (levels with and without attention, both
+    /// Upsample positions); `tests/reference/models_reference.py` mirrors it.
+    pub fn tiny() -> UNetConfig {
+        UNetConfig {
+            in_channels: 4,
+            out_channels: 4,
+            model_channels: 32,
+            channel_mult: vec![1, 1, 2],
+            num_res_blocks: 1,
+            attention_resolutions: vec![1, 2],
+            num_head_channels: 16,
+            context_dim: 24,
+            camera_dim: Some(16),
+            transformer_depth: 1,
+        }
+    }
+
+    pub fn time_embed_dim(&self) -> usize {
+        4 * self.model_channels
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |d: String| Err(Error::arg("UNetConfig", d));
+        if self.channel_mult.is_empty() || self.num_res_blocks == 0 || self.model_channels == 0 {
+            return bad(format!("channel_mult {:?}, num_res_blocks {}, model_channels {}", self.channel_mult, self.num_res_blocks, self.model_channels));
+        }
+        for &m in &self.channel_mult {
+            let c = m * self.model_channels;
+            if c % 32 != 0 || c % self.num_head_channels.max(1) != 0 || self.num_head_channels == 0 {
+                return bad(format!("width {c} must divide into 32 groups and heads of {} channels", self.num_head_channels));
+            }
+        }
+        if self.model_channels % 2 != 0 {
+            return bad(format!("model_channels {} must be even (sinusoidal embedding)", self.model_channels));
+        }
+        Ok(())
+    }
+}
+
+/// One entry of a `TimestepEmbedSequential`.
+#[derive(Clone, Debug)]
+pub enum Layer {
+    Conv(Conv2d),
+    Res(ResBlock),
+    Attn(SpatialTransformer),
+    Down(Downsample),
+    Up(Upsample),
+}
+
+/// ldm `TimestepEmbedSequential`: layers applied in order, each given what it needs.
+#[derive(Clone, Debug)]
+pub struct Block {
+    pub layers: Vec<Layer>,
+}
+
+impl Block {
+    pub fn forward(&self, x: &Var, emb: &Var, context: Option<&Var>, num_views: usize) -> Result<Var> {
+        let mut h = x.clone();
+        for l in &self.layers {
+            h = match l {
+                Layer::Conv(c) => c.forward(&h)?,
+                Layer::Res(r) => r.forward(&h, emb)?,
+                Layer::Attn(a) => a.forward(&h, context, num_views)?,
+                Layer::Down(d) => d.forward(&h)?,
+                Layer::Up(u) => u.forward(&h)?,
+            };
+        }
+        Ok(h)
+    }
+}
+
+/// What one UNet pass produces.
+#[derive(Clone, Debug)]
+pub struct UNetOutput {
+    /// The noise prediction `[N, out_channels, H, W]`.
+    pub out: Var,
+    /// Outputs of `input_blocks.0 …` in order: the skip features `X_res` the decoder consumes
+    /// (last first).
+    pub skips: Vec<Var>,
+    /// Output of `middle_block`.
+    pub middle: Var,
+    /// Output of every `output_blocks.i` (the prior's decoder outputs `Y`).
+    pub outputs: Vec<Var>,
+    /// The time (+ camera) embedding given to every ResBlock.
+    pub emb: Var,
+}
+
+#[derive(Clone, Debug)]
+pub struct UNet {
+    pub config: UNetConfig,
+    pub time_embed: TimeEmbed,
+    pub camera_embed: Option<TimeEmbed>,
+    pub input_blocks: Vec<Block>,
+    pub middle_block: Block,
+    pub output_blocks: Vec<Block>,
+    pub out_norm: GroupNorm,
+    pub out_conv: Conv2d,
+    /// Channels of each skip feature, in push order.
+    pub skip_channels: Vec<usize>,
+}
+
+impl UNet {
+    pub fn new(cfg: &UNetConfig, vb: &VarBuilder) -> Result<UNet> {
+        cfg.validate()?;
+        let mc = cfg.model_channels;
+        let ted = cfg.time_embed_dim();
+        let hc = cfg.num_head_channels;
+        let st = |vb: &VarBuilder, ch: usize| SpatialTransformer::new(vb, ch, ch / hc, hc, cfg.transformer_depth, cfg.context_dim);
+        let time_embed = TimeEmbed::new(&vb.pp("time_embed"), mc, ted)?;
+        let camera_embed = cfg.camera_dim.map(|d| TimeEmbed::new(&vb.pp("camera_embed"), d, ted)).transpose()?;
+
+        let ib = vb.pp("input_blocks");
+        let mut input_blocks = vec![Block { layers: vec![Layer::Conv(Conv2d::new(&ib.pp(0).pp(0), cfg.in_channels, mc, 3, 1, 1)?)] }];
+        let mut chans = vec![mc];
+        let (mut ch, mut ds) = (mc, 1);
+        let levels = cfg.channel_mult.len();
+        for (level, &mult) in cfg.channel_mult.iter().enumerate() {
+            for _ in 0..cfg.num_res_blocks {
+                let b = ib.pp(input_blocks.len());
+                let mut layers = vec![Layer::Res(ResBlock::new(&b.pp(0), ch, mult * mc, ted)?)];
+                ch = mult * mc;
+                if cfg.attention_resolutions.contains(&ds) {
+                    layers.push(Layer::Attn(st(&b.pp(1), ch)?));
+                }
+                input_blocks.push(Block { layers });
+                chans.push(ch);
+            }
+            if level + 1 != levels {
+                let b = ib.pp(input_blocks.len());
+                input_blocks.push(Block { layers: vec![Layer::Down(Downsample::new(&b.pp(0), ch)?)] });
+                chans.push(ch);
+                ds *= 2;
+            }
+        }
+        let mb = vb.pp("middle_block");
+        let middle_block = Block {
+            layers: vec![
+                Layer::Res(ResBlock::new(&mb.pp(0), ch, ch, ted)?),
+                Layer::Attn(st(&mb.pp(1), ch)?),
+                Layer::Res(ResBlock::new(&mb.pp(2), ch, ch, ted)?),
+            ],
+        };
+        let ob = vb.pp("output_blocks");
+        let skip_channels = chans.clone();
+        let mut output_blocks = vec![];
+        for (level, &mult) in cfg.channel_mult.iter().enumerate().rev() {
+            for i in 0..=cfg.num_res_blocks {
+                let ich = chans.pop().ok_or_else(|| Error::arg("UNet", "skip channel bookkeeping"))?;
+                let b = ob.pp(output_blocks.len());
+                let mut layers = vec![Layer::Res(ResBlock::new(&b.pp(0), ch + ich, mc * mult, ted)?)];
+                ch = mc * mult;
+                if cfg.attention_resolutions.contains(&ds) {
+                    layers.push(Layer::Attn(st(&b.pp(1), ch)?));
+                }
+                if level > 0 && i == cfg.num_res_blocks {
+                    layers.push(Layer::Up(Upsample::new(&b.pp(layers.len()), ch)?));
+                    ds /= 2;
+                }
+                output_blocks.push(Block { layers });
+            }
+        }
+        Ok(UNet {
+            config: cfg.clone(),
+            time_embed,
+            camera_embed,
+            input_blocks,
+            middle_block,
+            output_blocks,
+            out_norm: GroupNorm::new(&vb.pp("out").pp(0), 32, ch, 1e-5)?,
+            out_conv: Conv2d::new(&vb.pp("out").pp(2), mc, cfg.out_channels, 3, 1, 1)?,
+            skip_channels,
+        })
+    }
+
+    /// `time_embed(timestep_embedding(t)) + camera_embed(camera)`, `[N, 4·model_channels]`.
+    pub fn embedding(&self, timesteps: &Tensor, camera: Option<&Var>) -> Result<Var> {
+        let w = self.time_embed.linear_1.weight.value();
+        let t = timestep_embedding(timesteps, self.config.model_channels, w.dtype(), w.device())?;
+        let emb = self.time_embed.forward(&Var::constant(t))?;
+        match (&self.camera_embed, camera) {
+            (Some(ce), Some(c)) => emb.add(&ce.forward(c)?),
+            (None, Some(_)) => Err(Error::arg("UNet", "a camera was given to a UNet without camera_embed")),
+            // MVDream without a camera (e.g. ImageDream's reference view uses a zero camera instead).
+            _ => Ok(emb),
+        }
+    }
+
+    /// `x [B·F, C, H, W]`, `timesteps [B·F]`, `context [B·F, L, context_dim]`, `camera [B·F, 16]`,
+    /// `num_views = F` (the views of one object are consecutive).
+    pub fn forward(&self, x: &Var, timesteps: &Tensor, context: Option<&Var>, camera: Option<&Var>, num_views: usize) -> Result<UNetOutput> {
+        let n = x.shape().first().copied().unwrap_or(0);
+        if timesteps.shape() != [n] || camera.is_some_and(|c| c.shape().first() != Some(&n)) || context.is_some_and(|c| c.shape().first() != Some(&n)) {
+            return Err(Error::shape(
+                "UNet::forward",
+                format!(
+                    "x {:?}, timesteps {:?}, context {:?}, camera {:?}: every input needs the same leading B·F",
+                    x.shape(),
+                    timesteps.shape(),
+                    context.map(|c| c.shape().to_vec()),
+                    camera.map(|c| c.shape().to_vec())
+                ),
+            ));
+        }
+        let emb = self.embedding(timesteps, camera)?;
+        let mut skips = Vec::with_capacity(self.input_blocks.len());
+        let mut h = x.clone();
+        for b in &self.input_blocks {
+            h = b.forward(&h, &emb, context, num_views)?;
+            skips.push(h.clone());
+        }
+        let middle = self.middle_block.forward(&h, &emb, context, num_views)?;
+        let mut h = middle.clone();
+        let mut outputs = Vec::with_capacity(self.output_blocks.len());
+        for (i, b) in self.output_blocks.iter().enumerate() {
+            let skip = &skips[skips.len() - 1 - i];
+            h = b.forward(&Var::cat(&[&h, skip], 1)?, &emb, context, num_views)?;
+            outputs.push(h.clone());
+        }
+        let out = self.out_conv.forward(&self.out_norm.forward(&h)?.silu()?)?;
+        Ok(UNetOutput { out, skips, middle, outputs, emb })
+    }
+}
