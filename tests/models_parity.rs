@@ -1,6 +1,6 @@
 //! Forward and gradient parity of the MVDream UNet blocks against an independent plain-PyTorch
 //! implementation (tests/reference/models_reference.py, float64 from the stored weights).
-//! Tolerance: worst element `|ours − ref| / (|ref| + 0.01·max|ref|)` ≤ 1e-4 (f32 compute).
+//! Tolerance: worst element `|ours − ref| / (|ref| + 0.01·max|ref|)` ≤ 2e-4 (f32 compute).
 
 mod common;
 
@@ -12,7 +12,8 @@ use lgaa_models::{ParamStore, UNet, UNetConfig, Unused};
 use lgaa_tensor::{safetensors, Tensor};
 use std::collections::BTreeMap;
 
-const TOL: f64 = 1e-4;
+// Observed worst 8.6e-5 (output block 4); the margin allows for other SIMD paths of gemm.
+const TOL: f64 = 2e-4;
 
 fn split(path: &std::path::Path) -> (BTreeMap<String, Tensor>, BTreeMap<String, Tensor>, BTreeMap<String, String>) {
     let st = safetensors::load(path).unwrap();

@@ -7,13 +7,16 @@
 //! - [`layers`]: Linear, Conv2d, norms, attention, ResBlock, SpatialTransformer, resamplers,
 //!   timestep embedding;
 //! - [`unet`]: the MVDream multi-view UNet (ldm names) returning the features LGAA consumes;
-//! - [`names`]: ldm ↔ diffusers UNet parameter names.
+//! - [`names`]: ldm ↔ diffusers UNet parameter names;
+//! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks).
 
 pub mod checkpoint;
 pub mod layers;
 pub mod names;
 pub mod params;
 pub mod unet;
+pub mod wrapper;
 
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use unet::{UNet, UNetConfig, UNetOutput};
+pub use wrapper::{Wrapper, WrapperOutput};

@@ -1,0 +1,135 @@
+//! The LGAA Wrapper (ARCHITECTURE §2): for the middle block and every output block `F` of a frozen
+//! prior UNet, a wrapped copy that uses the *same* frozen weights and adds learnable
+//! zero-initialised 1×1 convolutions `ZC`:
+//!
+//! `Y' = F(X_in, X_res + ZC(X_res), C) + ZC(Y)`
+//!
+//! where `X_in` is the previous wrapped block's output (the encoder output for the middle block,
+//! which has no skip input), `X_res` the prior's skip feature that `F` concatenates and `Y` the
+//! prior's own output of `F`. At initialisation every `ZC` is zero, so the wrapped stream
+//! reproduces the prior's decoder exactly; gradients flow through the frozen blocks to the `ZC`s.
+//!
+//! Parameter names, under the builder given to [`Wrapper::new`]: `middle_block.zc_out`,
+//! `output_blocks.{i}.zc_skip`, `output_blocks.{i}.zc_out` (each a 1×1 conv `weight`/`bias`).
+
+use crate::layers::Conv2d;
+use crate::params::{Init, VarBuilder};
+use crate::unet::{Block, UNet, UNetOutput};
+use lgaa_autodiff::{checkpoint, Var};
+use lgaa_tensor::{Error, Result};
+use std::sync::Arc;
+
+#[derive(Clone, Debug)]
+pub struct WrappedBlock {
+    /// The prior's frozen block (shared weights).
+    pub block: Block,
+    /// `ZC` on the skip feature; `None` for the middle block.
+    pub zc_skip: Option<Conv2d>,
+    /// `ZC` on the prior's output `Y`.
+    pub zc_out: Conv2d,
+}
+
+#[derive(Clone, Debug)]
+pub struct Wrapper {
+    pub middle_block: WrappedBlock,
+    pub output_blocks: Vec<WrappedBlock>,
+    /// Run each wrapped block under gradient checkpointing (its activations are recomputed
+    /// during backward instead of kept).
+    pub recompute: bool,
+}
+
+/// The wrapped decoder stream.
+#[derive(Clone, Debug)]
+pub struct WrapperOutput {
+    pub middle: Var,
+    /// `Y'` of every output block, in order.
+    pub outputs: Vec<Var>,
+}
+
+fn zero_conv(vb: &VarBuilder, ch: usize) -> Result<Conv2d> {
+    Conv2d::with_init(vb, ch, ch, 1, 1, 0, Init::ZEROS)
+}
+
+/// Output channels of a block of `unet` (the width of `Y`).
+fn out_channels(b: &Block) -> Result<usize> {
+    use crate::unet::Layer;
+    b.layers
+        .iter()
+        .rev()
+        .find_map(|l| match l {
+            Layer::Res(r) => Some(r.out_conv.weight.shape()[0]),
+            Layer::Up(u) => Some(u.conv.weight.shape()[0]),
+            Layer::Attn(a) => Some(a.proj_out.weight.shape()[0]),
+            Layer::Conv(c) => Some(c.weight.shape()[0]),
+            Layer::Down(d) => Some(d.op.weight.shape()[0]),
+        })
+        .ok_or_else(|| Error::arg("Wrapper", "an empty block"))
+}
+
+impl Wrapper {
+    /// Wraps `prior` (its weights are shared, not copied). The `ZC`s are trainable and
+    /// zero-initialised when `vb`'s source does not hold them.
+    pub fn new(prior: &UNet, vb: &VarBuilder) -> Result<Wrapper> {
+        let vb = vb.trainable().init_missing();
+        let mid_ch = out_channels(&prior.middle_block)?;
+        let middle_block =
+            WrappedBlock { block: prior.middle_block.clone(), zc_skip: None, zc_out: zero_conv(&vb.pp("middle_block").pp("zc_out"), mid_ch)? };
+        let n = prior.output_blocks.len();
+        let mut output_blocks = Vec::with_capacity(n);
+        for (i, b) in prior.output_blocks.iter().enumerate() {
+            let skip_ch = prior.skip_channels[prior.skip_channels.len() - 1 - i];
+            let p = vb.pp("output_blocks").pp(i);
+            output_blocks.push(WrappedBlock {
+                block: b.clone(),
+                zc_skip: Some(zero_conv(&p.pp("zc_skip"), skip_ch)?),
+                zc_out: zero_conv(&p.pp("zc_out"), out_channels(b)?)?,
+            });
+        }
+        Ok(Wrapper { middle_block, output_blocks, recompute: false })
+    }
+
+    /// The wrapped stream from a prior pass (`prior` computed without gradients: its features are
+    /// constants here). `context` and `num_views` as given to the prior.
+    pub fn forward(&self, prior: &UNetOutput, context: Option<&Var>, num_views: usize) -> Result<WrapperOutput> {
+        if prior.outputs.len() != self.output_blocks.len() || prior.skips.len() != self.output_blocks.len() {
+            return Err(Error::arg(
+                "Wrapper::forward",
+                format!("{} skips and {} outputs for {} wrapped output blocks", prior.skips.len(), prior.outputs.len(), self.output_blocks.len()),
+            ));
+        }
+        let enc = prior.skips.last().ok_or_else(|| Error::arg("Wrapper::forward", "no encoder features"))?;
+        let middle = self.run(&self.middle_block, enc, None, &prior.middle, &prior.emb, context, num_views)?;
+        let mut h = middle.clone();
+        let mut outputs = Vec::with_capacity(self.output_blocks.len());
+        for (i, wb) in self.output_blocks.iter().enumerate() {
+            let skip = &prior.skips[prior.skips.len() - 1 - i];
+            h = self.run(wb, &h, Some(skip), &prior.outputs[i], &prior.emb, context, num_views)?;
+            outputs.push(h.clone());
+        }
+        Ok(WrapperOutput { middle, outputs })
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run(&self, wb: &WrappedBlock, x_in: &Var, skip: Option<&Var>, y: &Var, emb: &Var, context: Option<&Var>, views: usize) -> Result<Var> {
+        // The block's input: X_in, or cat(X_in, X_res + ZC(X_res)) for an output block.
+        let input = match (skip, &wb.zc_skip) {
+            (Some(s), Some(zc)) => Var::cat(&[x_in, &s.add(&zc.forward(s)?)?], 1)?,
+            (None, None) => x_in.clone(),
+            _ => return Err(Error::arg("Wrapper", "a skip feature without its zero conv (or the reverse)")),
+        };
+        let f = if self.recompute {
+            let block = wb.block.clone();
+            let has_ctx = context.is_some();
+            let mut ins: Vec<&Var> = vec![&input, emb];
+            ins.extend(context);
+            let out = checkpoint(
+                &ins,
+                Arc::new(move |v: &[Var]| Ok(vec![block.forward(&v[0], &v[1], if has_ctx { Some(&v[2]) } else { None }, views)?])),
+            )?;
+            out.into_iter().next().ok_or_else(|| Error::arg("Wrapper", "checkpoint returned no output"))?
+        } else {
+            wb.block.forward(&input, emb, context, views)?
+        };
+        f.add(&wb.zc_out.forward(y)?)
+    }
+}
