@@ -4,7 +4,7 @@
 
 use lgaa_models::names::{diffusers_to_ldm, ldm_to_diffusers};
 use lgaa_models::unet::LDM_PREFIX;
-use lgaa_models::{ParamStore, UNet, UNetConfig};
+use lgaa_models::{ParamStore, UNet, UNetConfig, VaeConfig, VaeDecoder};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 
@@ -69,4 +69,22 @@ fn ldm_diffusers_mapping_is_a_bijection_on_the_paper_unet() {
     assert!(seen.contains("up_blocks.3.attentions.2.transformer_blocks.0.ff.net.0.proj.weight"));
     assert!(seen.contains("down_blocks.2.downsamplers.0.conv.bias"));
     assert!(!seen.iter().any(|k| k.starts_with("down_blocks.3.downsamplers")), "the last level does not downsample");
+}
+
+#[test]
+fn paper_unet_and_vae_decoder_declare_all_830_listed_keys() {
+    let reference = reference_keys();
+    assert_eq!(reference.len(), 830, "the key file lists 830 keys (860 lines with its comments)");
+    let store = ParamStore::meta();
+    UNet::new(&UNetConfig::paper(), &store.root().pp("model").pp("diffusion_model")).unwrap();
+    VaeDecoder::new(&VaeConfig::paper(), &store.root().pp(lgaa_models::vae::LDM_PREFIX)).unwrap();
+    let ours: BTreeMap<String, Vec<usize>> = store.params().unwrap().into_iter().map(|p| (p.name, p.shape)).collect();
+    let diff: Vec<String> = reference
+        .iter()
+        .filter(|(k, s)| ours.get(*k) != Some(s))
+        .map(|(k, s)| format!("{k}: reference {s:?}, ours {:?}", ours.get(k)))
+        .chain(ours.keys().filter(|k| !reference.contains_key(*k)).map(|k| format!("{k}: not in the reference")))
+        .collect();
+    assert!(diff.is_empty(), "{} differences:\n{}", diff.len(), diff.join("\n"));
+    assert_eq!(store.num_params().unwrap(), 917_062_363, "the file's total");
 }

@@ -8,7 +8,7 @@ use common::compare;
 use lgaa_autodiff::{no_grad, Var};
 use lgaa_models::layers::{Conv2d, ResBlock, SpatialTransformer};
 use lgaa_models::unet::LDM_PREFIX;
-use lgaa_models::{ParamStore, UNet, UNetConfig, Unused};
+use lgaa_models::{ParamStore, UNet, UNetConfig, Unused, VaeConfig, VaeDecoder};
 use lgaa_tensor::{safetensors, Tensor};
 use std::collections::BTreeMap;
 
@@ -109,6 +109,18 @@ fn gradients_reach_a_trainable_conv_through_frozen_blocks_as_in_torch() {
         let got = g.get(v).unwrap_or_else(|| panic!("no gradient for {name}"));
         fails.extend(compare(&format!("grad {name}"), got, &io[&format!("grad/{name}")], TOL));
     }
-    assert!(res.in_conv.weight.is_tracked() == false && g.get(&res.in_conv.weight).is_none());
+    assert!(!res.in_conv.weight.is_tracked() && g.get(&res.in_conv.weight).is_none());
     assert!(fails.is_empty(), "{}", fails.join("\n"));
+}
+
+#[test]
+fn tiny_vae_decoder_matches_torch() {
+    let path = common::fixtures_dir().join("models_vae.safetensors");
+    let (weights, io, _) = split(&path);
+    let store = ParamStore::from_tensors(weights, path.display().to_string());
+    let vae = store.build(&Unused::Deny, |vb| VaeDecoder::new(&VaeConfig::tiny(), &vb.frozen().pp(lgaa_models::vae::LDM_PREFIX))).unwrap();
+    let y = no_grad(|| vae.decode_latents(&Var::constant(io["input/z"].clone()))).unwrap();
+    if let Some(f) = compare("image", y.value(), &io["output/image"], TOL) {
+        panic!("{f}");
+    }
 }

@@ -13,6 +13,8 @@
    with random weights, inputs (x, t, context, camera; 2 views), the output, every encoder skip
    feature, the middle output and every output-block output, all computed in float64 from the
    stored float32 weights.
+4. models_vae.safetensors: a tiny SD VAE decoder (ldm names, `VaeConfig::tiny()`), latents and
+   the decoded image.
 3. models_grad.safetensors: gradient parity through frozen blocks: x → frozen ResBlock →
    trainable 1×1 conv → frozen SpatialTransformer (2 views) → Σ out·up; gradients with respect
    to the conv's weight and bias and to x (torch autograd, float64).
@@ -299,6 +301,53 @@ def grad_fixture(out):
     save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "models_grad.safetensors"))
 
 
+def vae_resblock(W, p, x, cin, cout):
+    h = conv(W, p + ".conv1", F.silu(gn(W, p + ".norm1", x, cin, 1e-6)), cin, cout, 3)
+    h = conv(W, p + ".conv2", F.silu(gn(W, p + ".norm2", h, cout, 1e-6)), cout, cout, 3)
+    skip = x if cin == cout else conv(W, p + ".nin_shortcut", x, cin, cout, 1)
+    return skip + h
+
+
+def vae_attn(W, p, x, c):
+    h = gn(W, p + ".norm", x, c, 1e-6)
+    b, _, hh, ww = x.shape
+    q, k, v = (conv(W, f"{p}.{n}", h, c, c, 1).reshape(b, c, hh * ww) for n in "qkv")
+    w = torch.softmax(q.transpose(1, 2) @ k * c**-0.5, dim=-1)  # [b, hw(q), hw(k)]
+    o = (w @ v.transpose(1, 2)).transpose(1, 2).reshape(b, c, hh, ww)
+    return x + conv(W, p + ".proj_out", o, c, c, 1)
+
+
+def vae_decoder(W, cfg, z):
+    pre = "first_stage_model."
+    d = pre + "decoder."
+    z = conv(W, pre + "post_quant_conv", z / 0.18215, cfg["z_channels"], cfg["z_channels"], 1)
+    ci = cfg["ch"] * cfg["ch_mult"][-1]
+    h = conv(W, d + "conv_in", z, cfg["z_channels"], ci, 3)
+    h = vae_resblock(W, d + "mid.block_1", h, ci, ci)
+    h = vae_attn(W, d + "mid.attn_1", h, ci)
+    h = vae_resblock(W, d + "mid.block_2", h, ci, ci)
+    for level in reversed(range(len(cfg["ch_mult"]))):
+        co = cfg["ch"] * cfg["ch_mult"][level]
+        for i in range(cfg["num_res_blocks"] + 1):
+            h = vae_resblock(W, f"{d}up.{level}.block.{i}", h, ci, co)
+            ci = co
+        if level != 0:
+            h = conv(W, f"{d}up.{level}.upsample.conv", F.interpolate(h, scale_factor=2, mode="nearest"), ci, ci, 3)
+    return conv(W, d + "conv_out", F.silu(gn(W, d + "norm_out", h, ci, 1e-6)), ci, cfg["out_ch"], 3)
+
+
+def vae_fixture(out):
+    # must equal `VaeConfig::tiny()`
+    cfg = dict(ch=32, ch_mult=[1, 2], num_res_blocks=1, z_channels=4, out_ch=3)
+    g = torch.Generator().manual_seed(6)
+    z = (0.18215 * torch.randn(2, 4, 4, 4, generator=g)).float()
+    W = Weights(7, torch.float16)
+    y = vae_decoder(W, cfg, z.to(DT))
+    tensors = dict(W.w)
+    tensors.update({"input/z": z, "output/image": y.float()})
+    save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "models_vae.safetensors"))
+
+
 def main():
     ap = argparse.ArgumentParser()
     here = os.path.dirname(os.path.abspath(__file__))
@@ -308,6 +357,7 @@ def main():
     checkpoints(a.out)
     unet_fixture(a.out)
     grad_fixture(a.out)
+    vae_fixture(a.out)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@
 //! - [`layers`]: Linear, Conv2d, norms, attention, ResBlock, SpatialTransformer, resamplers,
 //!   timestep embedding;
 //! - [`unet`]: the MVDream multi-view UNet (ldm names) returning the features LGAA consumes;
+//! - [`vae`]: the SD VAE decoder (ldm names);
 //! - [`names`]: ldm ↔ diffusers UNet parameter names;
 //! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks).
 
@@ -15,8 +16,10 @@ pub mod layers;
 pub mod names;
 pub mod params;
 pub mod unet;
+pub mod vae;
 pub mod wrapper;
 
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use unet::{UNet, UNetConfig, UNetOutput};
+pub use vae::{VaeConfig, VaeDecoder};
 pub use wrapper::{Wrapper, WrapperOutput};

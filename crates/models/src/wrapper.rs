@@ -54,14 +54,13 @@ fn zero_conv(vb: &VarBuilder, ch: usize) -> Result<Conv2d> {
 fn out_channels(b: &Block) -> Result<usize> {
     use crate::unet::Layer;
     b.layers
-        .iter()
-        .rev()
-        .find_map(|l| match l {
-            Layer::Res(r) => Some(r.out_conv.weight.shape()[0]),
-            Layer::Up(u) => Some(u.conv.weight.shape()[0]),
-            Layer::Attn(a) => Some(a.proj_out.weight.shape()[0]),
-            Layer::Conv(c) => Some(c.weight.shape()[0]),
-            Layer::Down(d) => Some(d.op.weight.shape()[0]),
+        .last()
+        .map(|l| match l {
+            Layer::Res(r) => r.out_conv.weight.shape()[0],
+            Layer::Up(u) => u.conv.weight.shape()[0],
+            Layer::Attn(a) => a.proj_out.weight.shape()[0],
+            Layer::Conv(c) => c.weight.shape()[0],
+            Layer::Down(d) => d.op.weight.shape()[0],
         })
         .ok_or_else(|| Error::arg("Wrapper", "an empty block"))
 }

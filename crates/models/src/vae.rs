@@ -1,0 +1,178 @@
+//! The SD VAE decoder with ldm names (FACTS §3): `post_quant_conv` (1×1) then
+//! `decoder.{conv_in, mid.block_1, mid.attn_1, mid.block_2, up.{3..0}.block.*, up.{3,2,1}.upsample.conv,
+//! norm_out, conv_out}`. Build it at `vb.pp("first_stage_model")` for an MVDream checkpoint
+//! ([`LDM_PREFIX`]). Up levels run from the deepest (`up.3`) to `up.0`; GroupNorm eps 1e-6.
+
+use crate::layers::{Conv2d, GroupNorm, Upsample};
+use crate::params::VarBuilder;
+use lgaa_autodiff::Var;
+use lgaa_tensor::{Error, Result};
+
+pub const LDM_PREFIX: &str = "first_stage_model";
+
+/// SD's latent scale factor: latents are `z = 0.18215 · posterior sample`.
+pub const SCALE_FACTOR: f64 = 0.18215;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct VaeConfig {
+    pub ch: usize,
+    pub ch_mult: Vec<usize>,
+    pub num_res_blocks: usize,
+    pub z_channels: usize,
+    pub out_ch: usize,
+}
+
+impl VaeConfig {
+    /// SD-2.1's `AutoencoderKL` (f = 8).
+    pub fn paper() -> VaeConfig {
+        VaeConfig { ch: 128, ch_mult: vec![1, 2, 4, 4], num_res_blocks: 2, z_channels: 4, out_ch: 3 }
+    }
+
+    pub fn tiny() -> VaeConfig {
+        VaeConfig { ch: 32, ch_mult: vec![1, 2], num_res_blocks: 1, z_channels: 4, out_ch: 3 }
+    }
+}
+
+/// ldm `ResnetBlock` without time embedding: `norm1, swish, conv1, norm2, swish, conv2`, plus a
+/// 1×1 `nin_shortcut` when the widths differ.
+#[derive(Clone, Debug)]
+pub struct VaeResBlock {
+    pub norm1: GroupNorm,
+    pub conv1: Conv2d,
+    pub norm2: GroupNorm,
+    pub conv2: Conv2d,
+    pub nin_shortcut: Option<Conv2d>,
+}
+
+impl VaeResBlock {
+    pub fn new(vb: &VarBuilder, cin: usize, cout: usize) -> Result<VaeResBlock> {
+        Ok(VaeResBlock {
+            norm1: GroupNorm::new(&vb.pp("norm1"), 32, cin, 1e-6)?,
+            conv1: Conv2d::new(&vb.pp("conv1"), cin, cout, 3, 1, 1)?,
+            norm2: GroupNorm::new(&vb.pp("norm2"), 32, cout, 1e-6)?,
+            conv2: Conv2d::new(&vb.pp("conv2"), cout, cout, 3, 1, 1)?,
+            nin_shortcut: if cin != cout { Some(Conv2d::new(&vb.pp("nin_shortcut"), cin, cout, 1, 1, 0)?) } else { None },
+        })
+    }
+
+    pub fn forward(&self, x: &Var) -> Result<Var> {
+        let h = self.conv1.forward(&self.norm1.forward(x)?.silu()?)?;
+        let h = self.conv2.forward(&self.norm2.forward(&h)?.silu()?)?;
+        match &self.nin_shortcut {
+            Some(s) => s.forward(x)?.add(&h),
+            None => x.add(&h),
+        }
+    }
+}
+
+/// ldm `AttnBlock`: single-head self-attention over the pixels with 1×1 conv q/k/v/proj_out.
+#[derive(Clone, Debug)]
+pub struct VaeAttnBlock {
+    pub norm: GroupNorm,
+    pub q: Conv2d,
+    pub k: Conv2d,
+    pub v: Conv2d,
+    pub proj_out: Conv2d,
+}
+
+impl VaeAttnBlock {
+    pub fn new(vb: &VarBuilder, c: usize) -> Result<VaeAttnBlock> {
+        let conv = |n: &str| Conv2d::new(&vb.pp(n), c, c, 1, 1, 0);
+        Ok(VaeAttnBlock { norm: GroupNorm::new(&vb.pp("norm"), 32, c, 1e-6)?, q: conv("q")?, k: conv("k")?, v: conv("v")?, proj_out: conv("proj_out")? })
+    }
+
+    pub fn forward(&self, x: &Var) -> Result<Var> {
+        let (b, c, h, w) = match x.shape() {
+            &[b, c, h, w] => (b, c, h, w),
+            s => return Err(Error::shape("VaeAttnBlock", format!("input {s:?}, expected [N, C, H, W]"))),
+        };
+        let hn = self.norm.forward(x)?;
+        // [B, C, H, W] → [B, 1, HW, C]: one head of width C.
+        let tok = |t: Var| t.reshape(&[b, c, h * w])?.permute(&[0, 2, 1])?.reshape(&[b, 1, h * w, c]);
+        let (q, k, v) = (tok(self.q.forward(&hn)?)?, tok(self.k.forward(&hn)?)?, tok(self.v.forward(&hn)?)?);
+        let o = Var::sdpa(&q, &k, &v, (c as f64).powf(-0.5), false)?;
+        let o = o.reshape(&[b, h * w, c])?.permute(&[0, 2, 1])?.reshape(&[b, c, h, w])?;
+        x.add(&self.proj_out.forward(&o)?)
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct VaeUpLevel {
+    pub block: Vec<VaeResBlock>,
+    pub upsample: Option<Upsample>,
+}
+
+#[derive(Clone, Debug)]
+pub struct VaeDecoder {
+    pub config: VaeConfig,
+    pub post_quant_conv: Conv2d,
+    pub conv_in: Conv2d,
+    pub mid_block_1: VaeResBlock,
+    pub mid_attn_1: VaeAttnBlock,
+    pub mid_block_2: VaeResBlock,
+    /// `up[i]` is ldm `decoder.up.i` (run from the last to the first).
+    pub up: Vec<VaeUpLevel>,
+    pub norm_out: GroupNorm,
+    pub conv_out: Conv2d,
+}
+
+impl VaeDecoder {
+    /// `vb` at the autoencoder's root (`first_stage_model` of an ldm checkpoint).
+    pub fn new(cfg: &VaeConfig, vb: &VarBuilder) -> Result<VaeDecoder> {
+        if cfg.ch_mult.is_empty() || cfg.ch == 0 {
+            return Err(Error::arg("VaeConfig", format!("ch {}, ch_mult {:?}", cfg.ch, cfg.ch_mult)));
+        }
+        let z = cfg.z_channels;
+        let d = vb.pp("decoder");
+        let mut block_in = cfg.ch * cfg.ch_mult[cfg.ch_mult.len() - 1];
+        let post_quant_conv = Conv2d::new(&vb.pp("post_quant_conv"), z, z, 1, 1, 0)?;
+        let conv_in = Conv2d::new(&d.pp("conv_in"), z, block_in, 3, 1, 1)?;
+        let mid = d.pp("mid");
+        let mid_block_1 = VaeResBlock::new(&mid.pp("block_1"), block_in, block_in)?;
+        let mid_attn_1 = VaeAttnBlock::new(&mid.pp("attn_1"), block_in)?;
+        let mid_block_2 = VaeResBlock::new(&mid.pp("block_2"), block_in, block_in)?;
+        let mut up: Vec<Option<VaeUpLevel>> = vec![None; cfg.ch_mult.len()];
+        for level in (0..cfg.ch_mult.len()).rev() {
+            let u = d.pp("up").pp(level);
+            let block_out = cfg.ch * cfg.ch_mult[level];
+            let mut block = vec![];
+            for i in 0..=cfg.num_res_blocks {
+                block.push(VaeResBlock::new(&u.pp("block").pp(i), block_in, block_out)?);
+                block_in = block_out;
+            }
+            let upsample = if level != 0 { Some(Upsample::new(&u.pp("upsample"), block_in)?) } else { None };
+            up[level] = Some(VaeUpLevel { block, upsample });
+        }
+        Ok(VaeDecoder {
+            config: cfg.clone(),
+            post_quant_conv,
+            conv_in,
+            mid_block_1,
+            mid_attn_1,
+            mid_block_2,
+            up: up.into_iter().flatten().collect(),
+            norm_out: GroupNorm::new(&d.pp("norm_out"), 32, block_in, 1e-6)?,
+            conv_out: Conv2d::new(&d.pp("conv_out"), block_in, cfg.out_ch, 3, 1, 1)?,
+        })
+    }
+
+    /// Decoder trunk on `post_quant_conv`'s output: `[N, z, h, w] → [N, out_ch, h·2^(L−1), …]`.
+    pub fn decode(&self, z: &Var) -> Result<Var> {
+        let mut h = self.conv_in.forward(z)?;
+        h = self.mid_block_2.forward(&self.mid_attn_1.forward(&self.mid_block_1.forward(&h)?)?)?;
+        for lvl in self.up.iter().rev() {
+            for b in &lvl.block {
+                h = b.forward(&h)?;
+            }
+            if let Some(u) = &lvl.upsample {
+                h = u.forward(&h)?;
+            }
+        }
+        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)
+    }
+
+    /// Diffusion latents to images in [−1, 1] (roughly): `decode(post_quant_conv(z / 0.18215))`.
+    pub fn decode_latents(&self, z: &Var) -> Result<Var> {
+        self.decode(&self.post_quant_conv.forward(&z.scale(1.0 / SCALE_FACTOR)?)?)
+    }
+}
