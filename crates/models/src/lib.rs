@@ -1,0 +1,25 @@
+//! `lgaa-models`: the networks of LGAA, written with PyTorch's module names so checkpoints load by
+//! walking a prefix path ([`params::VarBuilder`]).
+//!
+//! - [`params`]: the parameter store (load/save, frozen vs trainable, random init, shape-only meta
+//!   mode, one error for every mismatch);
+//! - [`checkpoint`]: PyTorch zip checkpoints read without Python (restricted unpickler);
+//! - [`layers`]: Linear, Conv2d, norms, attention, ResBlock, SpatialTransformer, resamplers,
+//!   timestep embedding;
+//! - [`unet`]: the MVDream multi-view UNet (ldm names) returning the features LGAA consumes;
+//! - [`vae`]: the SD VAE decoder (ldm names);
+//! - [`names`]: ldm ↔ diffusers UNet parameter names;
+//! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks).
+
+pub mod checkpoint;
+pub mod layers;
+pub mod names;
+pub mod params;
+pub mod unet;
+pub mod vae;
+pub mod wrapper;
+
+pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
+pub use unet::{UNet, UNetConfig, UNetOutput};
+pub use vae::{VaeConfig, VaeDecoder};
+pub use wrapper::{Wrapper, WrapperOutput};
