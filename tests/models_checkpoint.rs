@@ -48,9 +48,7 @@ fn refuses_a_checkpoint_that_pickles_other_objects() {
     assert!(e.contains("argparse.Namespace") && e.contains("models_ckpt_evil.pt"), "{e}");
 }
 
-// `lgaa_tensor::pickle::load` keeps `collections.OrderedDict()` as an unevaluated call, and
-// SETITEMS onto it (how every `module.state_dict()` is pickled) is refused; it passes once REDUCE
-// of `OrderedDict` with no arguments yields an empty dict (a six-line change in the tensor crate).
+// Every `module.state_dict()` is pickled as `OrderedDict()` followed by SETITEMS.
 #[test]
 fn state_dict_checkpoint_with_ordered_dicts_reads() {
     let got = load_torch(fixture("models_ckpt_state_dict.pt")).unwrap();

@@ -7,9 +7,11 @@ pub mod config;
 pub mod curve;
 pub mod optim;
 pub mod progress;
+pub mod run;
 pub mod schedule;
 
 pub use checkpoint::{Checkpoint, CheckpointStore, TrainState};
 pub use optim::{clip_grad_norm, AdamW, AdamWConfig};
 pub use progress::Progress;
+pub use run::{train, Resume, RunConfig, Summary, Task};
 pub use schedule::LrSchedule;

@@ -1,0 +1,201 @@
+//! The training loop, generic over a [`Task`] (what to compute) so that the loop itself — data
+//! order, gradient accumulation, clipping, schedule, optimizer, checkpoints, resume, logging,
+//! Ctrl-C — is one piece of code, tested for exact resume on a small task and used by `lgaa-train`.
+//!
+//! Determinism: every random choice of a step derives from `(seed, step)` or `(seed, epoch,
+//! index)`, and the checkpoint stores the step, epoch and position in the epoch, so a run stopped
+//! and resumed reproduces the uninterrupted run's losses bit for bit on CPU.
+
+use crate::checkpoint::{CheckpointStore, TrainState};
+use crate::curve::plot_log_curves;
+use crate::optim::{clip_grad_norm, AdamW, AdamWConfig};
+use crate::progress::Progress;
+use crate::schedule::LrSchedule;
+use lgaa_autodiff::{Gradients, Var};
+use lgaa_tensor::{Error, Result, Tensor};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// What a run trains.
+pub trait Task {
+    /// The trainable parameters by name (values are read; identities receive the gradients).
+    fn params(&self) -> Vec<(String, Var)>;
+    /// Install new parameter values (after an optimizer step or when resuming).
+    fn set_params(&mut self, params: &[(String, Tensor)]) -> Result<()>;
+    /// Number of samples in an epoch.
+    fn epoch_len(&self) -> u64;
+    /// The loss of sample `index` of `epoch` at optimizer step `step` (a pure function of these and
+    /// the parameters), plus named parts to log.
+    fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, BTreeMap<String, f64>)>;
+    /// Validation at `step`; may write images into `dir`. Default: nothing.
+    fn validate(&mut self, _step: u64, _dir: &std::path::Path) -> Result<BTreeMap<String, f64>> {
+        Ok(BTreeMap::new())
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct RunConfig {
+    pub out_dir: PathBuf,
+    pub steps: u64,
+    pub grad_accum: u64,
+    pub clip_norm: Option<f64>,
+    pub schedule: LrSchedule,
+    pub adamw: AdamWConfig,
+    pub seed: u64,
+    pub checkpoint_every: u64,
+    pub keep_checkpoints: usize,
+    pub log_every: u64,
+    pub validate_every: u64,
+    /// The run's config (TOML), stored in every checkpoint.
+    pub config_text: String,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum Resume {
+    No,
+    /// The newest valid checkpoint under `out_dir/checkpoints`, if any.
+    Auto,
+    Dir(PathBuf),
+}
+
+#[derive(Clone, Debug)]
+pub struct Summary {
+    pub first_step: u64,
+    pub last_step: u64,
+    /// (step, loss) of every step this invocation ran.
+    pub losses: Vec<(u64, f64)>,
+    pub interrupted: bool,
+    pub last_checkpoint: Option<PathBuf>,
+}
+
+fn io(ctx: String) -> impl FnOnce(std::io::Error) -> Error {
+    move |source| Error::Io { context: ctx, source }
+}
+
+pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &AtomicBool, log: &mut dyn FnMut(String)) -> Result<Summary> {
+    if cfg.steps == 0 || cfg.grad_accum == 0 || task.epoch_len() == 0 {
+        return Err(Error::arg("train", format!("steps {}, grad_accum {}, epoch of {} samples: all must be positive", cfg.steps, cfg.grad_accum, task.epoch_len())));
+    }
+    std::fs::create_dir_all(&cfg.out_dir).map_err(io(format!("creating {}", cfg.out_dir.display())))?;
+    let store = CheckpointStore::new(cfg.out_dir.join("checkpoints"), cfg.keep_checkpoints);
+    let mut opt = AdamW::new(cfg.adamw);
+    let (mut step, mut epoch, mut cursor) = (0u64, 0u64, 0u64);
+    let ckpt = match &resume {
+        Resume::No => None,
+        Resume::Auto => store.latest(&mut |w| log(w))?,
+        Resume::Dir(d) => Some(CheckpointStore::load(d)?),
+    };
+    if let Some(c) = ckpt {
+        let want: Vec<String> = task.params().into_iter().map(|(n, _)| n).collect();
+        let missing: Vec<&String> = want.iter().filter(|n| !c.params.contains_key(*n)).collect();
+        if !missing.is_empty() {
+            return Err(Error::file(c.dir.display(), format!("checkpoint lacks parameters {missing:?}: incompatible with this model")));
+        }
+        let vals: Vec<(String, Tensor)> = want.iter().map(|n| (n.clone(), c.params[n].clone())).collect();
+        task.set_params(&vals)?;
+        opt = c.optim;
+        (step, epoch, cursor) = (c.state.step, c.state.epoch, c.state.cursor);
+        if c.state.seed != cfg.seed {
+            return Err(Error::file(c.dir.display(), format!("checkpoint was trained with seed {}, config says {}", c.state.seed, cfg.seed)));
+        }
+        log(format!("resumed from {} at step {step}", c.dir.display()));
+    }
+    let first_step = step;
+    let metrics_path = cfg.out_dir.join("metrics.jsonl");
+    // Keep only the records up to the step we start from: a crash after logging but before its
+    // checkpoint must not leave duplicate steps behind.
+    let kept: Vec<String> = std::fs::read_to_string(&metrics_path)
+        .unwrap_or_default()
+        .lines()
+        .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(&metrics_path, kept.concat()).map_err(io(format!("writing {}", metrics_path.display())))?;
+    let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path).map_err(io(format!("opening {}", metrics_path.display())))?;
+    let mut history: Vec<(f64, f64)> = read_loss_history(&metrics_path, step);
+    let mut progress = Progress::new("train", cfg.steps).with_position(step);
+    let mut losses = vec![];
+    let mut last_checkpoint = None;
+    let save = |task: &T, opt: &AdamW, step, epoch, cursor| -> Result<PathBuf> {
+        let params = task.params();
+        let refs: Vec<(String, &Tensor)> = params.iter().map(|(n, v)| (n.clone(), v.value())).collect();
+        let state = TrainState { step, epoch, cursor, seed: cfg.seed, config: cfg.config_text.clone(), extra: serde_json::Value::Null };
+        store.save(&refs, opt, &state)
+    };
+    let mut interrupted = false;
+    while step < cfg.steps {
+        let mut grads = Gradients::default();
+        let mut total = 0.0;
+        let mut parts: BTreeMap<String, f64> = BTreeMap::new();
+        let params = task.params();
+        for _ in 0..cfg.grad_accum {
+            let (loss, p) = task.loss(epoch, cursor, step)?;
+            let l = loss.value().to_scalar_f64()?;
+            if !l.is_finite() {
+                return Err(Error::arg("train", format!("loss is {l} at step {step} (epoch {epoch}, sample {cursor})")));
+            }
+            total += l / cfg.grad_accum as f64;
+            for (k, v) in p {
+                *parts.entry(k).or_default() += v / cfg.grad_accum as f64;
+            }
+            loss.scale(1.0 / cfg.grad_accum as f64)?.backward_into(&mut grads)?;
+            cursor += 1;
+            if cursor == task.epoch_len() {
+                (epoch, cursor) = (epoch + 1, 0);
+            }
+        }
+        let gnorm = match cfg.clip_norm {
+            Some(c) => clip_grad_norm(&params, &mut grads, c)?,
+            None => clip_grad_norm(&params, &mut grads, f64::INFINITY)?,
+        };
+        let lr = cfg.schedule.lr(step);
+        let mut named = params;
+        opt.step(&mut named, &grads, lr)?;
+        drop(grads);
+        let vals: Vec<(String, Tensor)> = named.into_iter().map(|(n, v)| (n, v.into_value())).collect();
+        task.set_params(&vals)?;
+        step += 1;
+        losses.push((step, total));
+        history.push((step as f64, total));
+        let mut rec = serde_json::json!({"step": step, "epoch": epoch, "loss": total, "lr": lr, "grad_norm": gnorm});
+        for (k, v) in &parts {
+            rec[k] = serde_json::json!(v);
+        }
+        if cfg.validate_every > 0 && step % cfg.validate_every == 0 {
+            let vdir = cfg.out_dir.join("val").join(format!("step-{step:08}"));
+            std::fs::create_dir_all(&vdir).map_err(io(format!("creating {}", vdir.display())))?;
+            for (k, v) in task.validate(step, &vdir)? {
+                rec[format!("val_{k}")] = serde_json::json!(v);
+            }
+        }
+        writeln!(metrics, "{rec}").map_err(io(format!("writing {}", metrics_path.display())))?;
+        progress.inc(1, &format!("loss {total:.4} lr {lr:.2e}"));
+        if cfg.log_every > 0 && (step % cfg.log_every == 0 || step == cfg.steps) {
+            plot_log_curves(&cfg.out_dir.join("loss.png"), &[("loss", history.clone())], 800, 400)?;
+        }
+        let stopping = stop.load(Ordering::SeqCst);
+        if (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) || step == cfg.steps || stopping {
+            last_checkpoint = Some(save(task, &opt, step, epoch, cursor)?);
+        }
+        if stopping {
+            interrupted = true;
+            log(format!("interrupted: checkpoint written at step {step}"));
+            break;
+        }
+    }
+    progress.finish("");
+    Ok(Summary { first_step, last_step: step, losses, interrupted, last_checkpoint })
+}
+
+/// (step, loss) pairs already in the metrics file up to `upto` (for the curve of a resumed run).
+fn read_loss_history(path: &std::path::Path, upto: u64) -> Vec<(f64, f64)> {
+    let Ok(text) = std::fs::read_to_string(path) else { return vec![] };
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| Some((v["step"].as_u64()?, v["loss"].as_f64()?)))
+        .filter(|(s, _)| *s <= upto)
+        .map(|(s, l)| (s as f64, l))
+        .collect()
+}
