@@ -53,8 +53,11 @@ fn time(runs: usize, mut f: impl FnMut() -> lgaa_tensor::Result<()>) -> lgaa_ten
 
 pub fn main(args: &[String]) -> Result<(), String> {
     let what = args.first().map(String::as_str).unwrap_or("");
+    if what == "render" {
+        return render::main(&args[1..]);
+    }
     if what != "ops" {
-        return Err(format!("unknown benchmark `{what}` (available: ops)"));
+        return Err(format!("unknown benchmark `{what}` (available: ops, render)"));
     }
     let mut runs = 5;
     let mut only: Option<String> = None;
@@ -89,4 +92,185 @@ pub fn main(args: &[String]) -> Result<(), String> {
         println!("{}", serde_json::json!({"case": c.name, "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd, "gflops": gflops}));
     }
     Ok(())
+}
+
+/// `lgaa bench render`: the 2DGS rasterizer (`lgaa_render::render_splats`, f32 inputs, f64 inside)
+/// on the splat sphere of `lgaa_render::scenes::sphere`, one JSON object per case:
+/// `{"case", "splats", "views", "size", "threads", "fwd_ms", "fwd_bwd_ms", "fwd_cpu_ms",
+/// "fwd_bwd_cpu_ms", "pairs", "pairs_per_s", "peak_bytes", "peak_rss_bytes"}`.
+/// - forward is `render_splats` on constants; forward+backward renders parameters and back-propagates
+///   `Σ_k sum(out_k · up_k)` over colour+material features, alpha, depth, world normals and
+///   distortion with fixed random `up_k` (wall: median of `--runs`, after a warm-up; `*_cpu_ms`: CPU
+///   time of all threads per run, for machines shared with other jobs);
+/// - `pairs`: (pixel, splat) pairs the rules define, Σ over tiles of (tile list length × tile pixels),
+///   over all views; `pairs_per_s` = pairs / forward time;
+/// - `peak_bytes`: peak of `lgaa_tensor::memory` during one forward+backward above the level before
+///   it — tensors plus the renderer's own buffers, which register through `ScratchGuard`;
+///   `peak_rss_bytes`: the process's peak resident set (`VmHWM`) after resetting it, which includes
+///   everything (allocator slack, the scene, the graph).
+/// `tests/reference/bench_gs2d_torch.py` prints the `render_small` case for the dense PyTorch
+/// reference.
+mod render {
+    use lgaa_autodiff::Var;
+    use lgaa_render::{render_splats, render_view, scenes, Camera, Splats};
+    use lgaa_tensor::{memory, DType, Device, Tensor};
+
+    pub struct Case {
+        pub name: &'static str,
+        pub splats: usize,
+        pub views: usize,
+        pub size: usize,
+    }
+
+    pub const CASES: [Case; 2] = [
+        Case { name: "render_small", splats: 1024, views: 2, size: 64 },
+        Case { name: "render_262k", splats: 262_144, views: 8, size: 256 },
+    ];
+
+    /// FoV 39.6° (G-Objaverse's 0.6911 rad); distances 1.5 to 2, azimuths 45° apart, elevations
+    /// alternating in [−30°, 45°].
+    pub fn cameras(views: usize, size: usize) -> lgaa_tensor::Result<Vec<Camera>> {
+        (0..views)
+            .map(|v| {
+                let f = if views > 1 { v as f64 / (views - 1) as f64 } else { 0.0 };
+                let elev = [20.0f64, -30.0, 45.0, 0.0][v % 4].to_radians();
+                Camera::orbit(elev, (45.0 * v as f64).to_radians(), 1.5 + 0.5 * f, 39.6f64.to_radians(), size, size)
+            })
+            .collect()
+    }
+
+    fn tensors(s: &Splats) -> lgaa_tensor::Result<Vec<Tensor>> {
+        let n = s.len();
+        let t = |v: Vec<f64>, shape: &[usize]| Tensor::from_vec(v, shape)?.to_dtype(DType::F32);
+        Ok(vec![
+            t(s.positions.concat(), &[n, 3])?,
+            t(s.quaternions.concat(), &[n, 4])?,
+            t(s.scales.concat(), &[n, 2])?,
+            t(s.opacity.clone(), &[n, 1])?,
+            t(s.features.clone(), &[n, s.channels])?,
+            t(s.background.clone(), &[s.background.len()])?,
+        ])
+    }
+
+    /// Linux: resets the peak RSS (`clear_refs` 5) so `VmHWM` measures from now.
+    fn reset_rss_peak() {
+        let _ = std::fs::write("/proc/self/clear_refs", "5");
+    }
+
+    /// On-CPU seconds of this process's threads so far (the scheduler's nanosecond counters in
+    /// `/proc/self/task/*/schedstat`; the rayon workers live for the whole process): on a machine
+    /// shared with other jobs, `cpu / threads` is closer to the unloaded wall time than the wall time.
+    fn cpu_s() -> f64 {
+        let Ok(dir) = std::fs::read_dir("/proc/self/task") else { return f64::NAN };
+        dir.filter_map(|e| e.ok())
+            .filter_map(|e| std::fs::read_to_string(e.path().join("schedstat")).ok())
+            .filter_map(|s| s.split_whitespace().next().and_then(|v| v.parse::<f64>().ok()))
+            .sum::<f64>()
+            * 1e-9
+    }
+
+    /// Median wall ms and mean CPU ms per run (after a warm-up).
+    fn time_cpu(runs: usize, mut f: impl FnMut() -> lgaa_tensor::Result<()>) -> lgaa_tensor::Result<(f64, f64)> {
+        f()?;
+        let c0 = cpu_s();
+        let wall = time_runs(runs, &mut f)?;
+        Ok((wall, (cpu_s() - c0) * 1e3 / runs as f64))
+    }
+
+    fn time_runs(runs: usize, f: &mut impl FnMut() -> lgaa_tensor::Result<()>) -> lgaa_tensor::Result<f64> {
+        let mut ts = vec![];
+        for _ in 0..runs {
+            let t = std::time::Instant::now();
+            f()?;
+            ts.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        ts.sort_by(|a, b| a.total_cmp(b));
+        Ok(ts[ts.len() / 2])
+    }
+
+    fn peak_rss() -> Option<u64> {
+        let s = std::fs::read_to_string("/proc/self/status").ok()?;
+        let l = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+        Some(l.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
+    }
+
+    pub fn main(args: &[String]) -> Result<(), String> {
+        let mut runs = 3;
+        let mut only: Option<String> = None;
+        let mut it = args.iter();
+        while let Some(a) = it.next() {
+            match a.as_str() {
+                "--runs" => runs = it.next().and_then(|v| v.parse().ok()).filter(|&n: &usize| n > 0).ok_or("--runs needs a positive integer")?,
+                "--case" => only = Some(it.next().ok_or("--case needs a name")?.clone()),
+                other => return Err(format!("unknown option `{other}`")),
+            }
+        }
+        if std::env::var("RAYON_NUM_THREADS").is_err() {
+            rayon::ThreadPoolBuilder::new().num_threads(2).build_global().map_err(|e| e.to_string())?;
+        }
+        for c in &CASES {
+            if only.as_ref().is_some_and(|o| !c.name.contains(o.as_str())) {
+                continue;
+            }
+            run(c, runs).map_err(|e| format!("{}: {e}", c.name))?;
+        }
+        Ok(())
+    }
+
+    fn run(c: &Case, runs: usize) -> lgaa_tensor::Result<()> {
+        let splats = scenes::sphere(c.splats, 0.5).to_splats(&[1.0, 1.0, 1.0])?;
+        let cams = cameras(c.views, c.size)?;
+        let pairs: usize = cams
+            .iter()
+            .map(|cam| {
+                let (_, st) = render_view(&splats, cam);
+                (0..st.bins.ranges.len())
+                    .map(|t| {
+                        let (s, e) = st.bins.ranges[t];
+                        let (tx, ty) = (t % st.bins.tiles_x, t / st.bins.tiles_x);
+                        let pw = (cam.width - tx * 16).min(16);
+                        let ph = (cam.height - ty * 16).min(16);
+                        (e - s) * pw * ph
+                    })
+                    .sum::<usize>()
+            })
+            .sum();
+        let xs = tensors(&splats)?;
+        let consts: Vec<Var> = xs.iter().map(|x| Var::constant(x.clone())).collect();
+        let params: Vec<Var> = xs.iter().map(|x| Var::param(x.clone())).collect();
+        let (fwd, fwd_cpu) = time_cpu(runs, || {
+            lgaa_autodiff::no_grad(|| render_splats(&consts[0], &consts[1], &consts[2], &consts[3], &consts[4], &consts[5], &cams)).map(|_| ())
+        })?;
+        let (v, s, ch) = (c.views, c.size, splats.channels);
+        let ups: Vec<Var> = [ch, 1, 1, 3, 1]
+            .iter()
+            .enumerate()
+            .map(|(k, &chans)| Tensor::randn(10 + k as u64, 0.0, 1.0, &[v, chans, s, s], DType::F32, &Device::Cpu).map(Var::constant))
+            .collect::<lgaa_tensor::Result<_>>()?;
+        let step = || -> lgaa_tensor::Result<()> {
+            let o = render_splats(&params[0], &params[1], &params[2], &params[3], &params[4], &params[5], &cams)?;
+            let mut loss = o.features.mul(&ups[0])?.sum_all()?;
+            for (out, up) in [&o.alpha, &o.depth, &o.normal_world, &o.distortion].into_iter().zip(&ups[1..]) {
+                loss = loss.add(&out.mul(up)?.sum_all()?)?;
+            }
+            loss.backward().map(|_| ())
+        };
+        let (fwd_bwd, fwd_bwd_cpu) = time_cpu(runs, step)?;
+        let base = memory::current_bytes();
+        memory::reset_peak();
+        reset_rss_peak();
+        step()?;
+        let peak = memory::peak_bytes().saturating_sub(base);
+        println!(
+            "{}",
+            serde_json::json!({
+                "case": c.name, "splats": c.splats, "views": c.views, "size": c.size,
+                "threads": rayon::current_num_threads(), "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd,
+                "fwd_cpu_ms": fwd_cpu, "fwd_bwd_cpu_ms": fwd_bwd_cpu,
+                "pairs": pairs, "pairs_per_s": pairs as f64 / (fwd * 1e-3),
+                "peak_bytes": peak, "peak_rss_bytes": peak_rss(),
+            })
+        );
+        Ok(())
+    }
 }

@@ -84,3 +84,70 @@ fn render_splats_matches_dense_torch_reference_outputs_and_gradients() {
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
+
+// `.ply` against plyfile (fixtures from `tests/reference/ply_reference.py`; its doc explains the
+// two directions). Values pass through float32 in the file: tolerance 1e-6 relative.
+
+const PLY_TOL: f64 = 1e-6;
+
+fn f32s(v: &[f32], shape: &[usize]) -> Tensor {
+    Tensor::from_vec(v.iter().map(|&x| x as f64).collect::<Vec<f64>>(), shape).unwrap()
+}
+
+#[test]
+fn ply_written_by_plyfile_decodes_to_the_reference_values() {
+    let st = safetensors::load(fixtures_dir().join("ply.safetensors")).expect("run tests/reference/ply_reference.py");
+    let path = fixtures_dir().join("splats_plyfile.ply");
+    let a = lgaa_render::SplatAsset::read_ply(&path).unwrap_or_else(|e| panic!("{e}"));
+    let get = |k: &str| st.get(&format!("plyfile/{k}")).unwrap().clone();
+    let n = get("opacity").shape()[0];
+    assert_eq!(a.len(), n, "{}: splat count", path.display());
+    let fields: [(&str, Tensor); 8] = [
+        ("positions", f32s(a.positions.as_flattened(), &[n, 3])),
+        ("quaternions", f32s(a.quaternions.as_flattened(), &[n, 4])),
+        ("scales", f32s(a.scales.as_flattened(), &[n, 2])),
+        ("opacity", f32s(&a.opacity, &[n])),
+        ("colour", f32s(a.colour.as_flattened(), &[n, 3])),
+        ("albedo", f32s(a.albedo.as_flattened(), &[n, 3])),
+        ("metallic", f32s(&a.metallic, &[n])),
+        ("roughness", f32s(&a.roughness, &[n])),
+    ];
+    let failures: Vec<String> = fields.iter().filter_map(|(k, ours)| compare(&format!("plyfile {k}"), ours, &get(k), PLY_TOL)).collect();
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+#[test]
+fn lgaa_ply_writer_output_is_the_committed_fixture() {
+    let st = safetensors::load(fixtures_dir().join("ply.safetensors")).expect("run tests/reference/ply_reference.py");
+    let get = |k: &str| st.get(&format!("lgaa/{k}")).unwrap().to_vec_f64().unwrap().into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+    let rows3 = |v: Vec<f32>| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect::<Vec<_>>();
+    let asset = lgaa_render::SplatAsset {
+        positions: rows3(get("positions")),
+        quaternions: get("quaternions").chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+        scales: get("scales").chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
+        opacity: get("opacity"),
+        colour: rows3(get("colour")),
+        albedo: rows3(get("albedo")),
+        metallic: get("metallic"),
+        roughness: get("roughness"),
+    };
+    let mut bytes = Vec::new();
+    asset.write_ply_to(&mut bytes).unwrap();
+    // Always the committed file: ply_reference.py checks this one with plyfile.
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/splats_lgaa.ply");
+    if std::env::var("LGAA_BLESS").is_ok() {
+        std::fs::write(&path, &bytes).unwrap();
+    }
+    let committed = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e} (LGAA_BLESS=1 writes it)", path.display()));
+    assert!(
+        committed == bytes,
+        "the .ply writer's output changed: {} is {} bytes, the writer gives {}; if intended, rerun with LGAA_BLESS=1 \
+         and then tests/reference/ply_reference.py to check the new file with plyfile",
+        path.display(),
+        committed.len(),
+        bytes.len()
+    );
+    // And our reader reads it back.
+    let back = lgaa_render::SplatAsset::read_ply(&path).unwrap();
+    assert_eq!(back.len(), asset.len());
+}

@@ -7,6 +7,7 @@
 //! - [`op`]: [`render_splats`], the rasterizer as one autodiff node over `Var`s.
 //! - [`regularisers`]: depth distortion and normal consistency on the rendered images.
 //! - [`ply`]: 3DGS-layout `.ply` read/write with the PBR properties.
+//! - [`scenes`]: synthetic objects (the benchmark's splat sphere).
 //! - [`oracle`]: a dense, deliberately simple reference renderer (generic over dual numbers for exact
 //!   reference derivatives) used by the tests.
 //!
@@ -18,6 +19,7 @@ pub mod oracle;
 pub mod ply;
 pub mod raster;
 pub mod regularisers;
+pub mod scenes;
 pub mod splats;
 
 pub use camera::Camera;

@@ -1,6 +1,6 @@
 //! The forward pass: per tile (in parallel), per pixel, front-to-back alpha blending (FACTS §6).
 
-use super::{bin, distortion_m, eval_hit, project, tile_pixels, Bins, Projected, T_MEDIAN, T_MIN};
+use super::{bin, distortion_m, eval_hit, pixels_in, project, tile_pixels, Bins, Projected, T_MEDIAN, T_MIN};
 use crate::camera::Camera;
 use crate::splats::Splats;
 use glam::DVec3;
@@ -65,19 +65,7 @@ pub fn render_view(splats: &Splats, cam: &Camera) -> (ViewImages, ViewState) {
         .map(|t| {
             let (xs, ys) = tile_pixels(t, bins.tiles_x, w, h);
             let (s, e) = bins.ranges[t];
-            // The tile's splats gathered contiguously (the CUDA version's shared-memory batch).
-            // Invariant: `bin` only creates entries for splats that projected.
-            let local: Vec<Projected> = bins.entries[s..e].iter().map(|&i| projected[i as usize].expect("binned splats projected")).collect();
-            let list = &bins.entries[s..e];
-            let mut out = Vec::with_capacity(xs.len() * ys.len() * stride);
-            let mut states = Vec::with_capacity(xs.len() * ys.len());
-            for py in ys {
-                for px in xs.clone() {
-                    let st = shade_pixel(splats, &local, list, px, py, &mut out);
-                    states.push(st);
-                }
-            }
-            (out, states)
+            shade_tile(splats, &projected, &bins.entries[s..e], xs, ys)
         })
         .collect();
 
@@ -124,52 +112,109 @@ pub fn render_view(splats: &Splats, cam: &Camera) -> (ViewImages, ViewState) {
     (img, ViewState { projected, bins, pixels })
 }
 
-/// Front-to-back blending of one pixel over its tile's sorted list; appends `C + 7` outputs.
-fn shade_pixel(splats: &Splats, local: &[Projected], list: &[u32], px: usize, py: usize, out: &mut Vec<f64>) -> PixelState {
+/// Per-pixel running state of the front-to-back blend.
+#[derive(Clone, Copy)]
+struct Blend {
+    t: f64,
+    depth_sum: f64,
+    m1: f64,
+    m2: f64,
+    dist: f64,
+    normal: DVec3,
+    median: f64,
+    median_pos: u32,
+    n_contrib: u32,
+    done: bool,
+}
+
+/// Front-to-back blending of one tile's pixels over its sorted list (FACTS §6), entry by entry: each
+/// entry visits only the pixels of its [`super::hit_bounds`] box, so each pixel still sees the
+/// entries in list order and the sums are the per-pixel loop's, operation for operation. Returns
+/// `C + 7` outputs per pixel (row-major in the tile) and the pixels' states.
+fn shade_tile(
+    splats: &Splats,
+    projected: &[Option<Projected>],
+    list: &[u32],
+    xs: std::ops::Range<usize>,
+    ys: std::ops::Range<usize>,
+) -> (Vec<f64>, Vec<PixelState>) {
     let c = splats.channels;
-    let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
-    let base = out.len();
-    out.resize(base + c + EXTRA, 0.0);
-    let o = &mut out[base..];
-    let mut t = 1.0f64;
-    let (mut depth_sum, mut m1, mut m2, mut dist) = (0.0, 0.0, 0.0, 0.0);
-    let mut normal = DVec3::ZERO;
-    let (mut median, mut median_pos) = (0.0, u32::MAX);
-    let mut n_contrib = 0u32;
-    for (j, (sp, &si)) in local.iter().zip(list).enumerate() {
-        let Some(hit) = eval_hit(sp, x, y) else { continue };
-        let test_t = t * (1.0 - hit.alpha);
-        if test_t < T_MIN {
-            break; // official: the splat that would saturate the pixel is not blended
+    let stride = c + EXTRA;
+    let (tw, n) = (xs.len(), xs.len() * ys.len());
+    let mut out = vec![0.0; n * stride];
+    let start = Blend {
+        t: 1.0,
+        depth_sum: 0.0,
+        m1: 0.0,
+        m2: 0.0,
+        dist: 0.0,
+        normal: DVec3::ZERO,
+        median: 0.0,
+        median_pos: u32::MAX,
+        n_contrib: 0,
+        done: false,
+    };
+    let mut px_state = vec![start; n];
+    let mut remaining = n;
+    for (j, &si) in list.iter().enumerate() {
+        if remaining == 0 {
+            break; // every pixel of the tile has stopped
         }
-        let w = hit.alpha * t;
-        // Distortion, L2 form (FACTS §6): A = 1 − T before this splat, M1/M2 over the earlier ones.
-        let m = distortion_m(hit.depth);
-        dist += (m * m * (1.0 - t) + m2 - 2.0 * m * m1) * w;
-        m1 += m * w;
-        m2 += m * m * w;
-        if t > T_MEDIAN {
-            median = hit.depth;
-            median_pos = j as u32;
+        // Each entry is visited once per tile, so it is read in place (no gather).
+        // Invariant: `bin` only creates entries for splats that projected.
+        let sp = projected[si as usize].as_ref().expect("binned splats projected");
+        let (bx, by) = pixels_in(&sp.bounds, &xs, &ys);
+        let feat = splats.feature(si as usize);
+        for py in by {
+            for px in bx.clone() {
+                let k = (py - ys.start) * tw + (px - xs.start);
+                let b = &mut px_state[k];
+                if b.done {
+                    continue;
+                }
+                let Some(hit) = eval_hit(sp, px as f64 + 0.5, py as f64 + 0.5) else { continue };
+                let test_t = b.t * (1.0 - hit.alpha);
+                if test_t < T_MIN {
+                    // official: the splat that would saturate the pixel is not blended
+                    b.done = true;
+                    remaining -= 1;
+                    continue;
+                }
+                let w = hit.alpha * b.t;
+                // Distortion, L2 form (FACTS §6): A = 1 − T before this splat, M1/M2 over the earlier ones.
+                let m = distortion_m(hit.depth);
+                b.dist += (m * m * (1.0 - b.t) + b.m2 - 2.0 * m * b.m1) * w;
+                b.m1 += m * w;
+                b.m2 += m * m * w;
+                if b.t > T_MEDIAN {
+                    b.median = hit.depth;
+                    b.median_pos = j as u32;
+                }
+                for (acc, f) in out[k * stride..k * stride + c].iter_mut().zip(feat) {
+                    *acc += w * f;
+                }
+                b.depth_sum += w * hit.depth;
+                b.normal += w * sp.normal;
+                b.t = test_t;
+                b.n_contrib = j as u32 + 1;
+            }
         }
-        for (acc, f) in o[..c].iter_mut().zip(splats.feature(si as usize)) {
-            *acc += w * f;
-        }
-        depth_sum += w * hit.depth;
-        normal += w * sp.normal;
-        t = test_t;
-        n_contrib = j as u32 + 1;
     }
-    for (acc, bg) in o[..c].iter_mut().zip(&splats.background) {
-        *acc += t * bg;
+    let mut states = Vec::with_capacity(n);
+    for (k, b) in px_state.iter().enumerate() {
+        let o = &mut out[k * stride..(k + 1) * stride];
+        for (acc, bg) in o[..c].iter_mut().zip(&splats.background) {
+            *acc += b.t * bg;
+        }
+        let alpha = 1.0 - b.t;
+        o[c] = alpha;
+        o[c + 1] = if alpha > 0.0 { b.depth_sum / alpha } else { 0.0 };
+        o[c + 2] = b.median;
+        o[c + 3] = b.normal.x;
+        o[c + 4] = b.normal.y;
+        o[c + 5] = b.normal.z;
+        o[c + 6] = b.dist;
+        states.push(PixelState { t_final: b.t, m1: b.m1, m2: b.m2, n_contrib: b.n_contrib, median: b.median_pos });
     }
-    let alpha = 1.0 - t;
-    o[c] = alpha;
-    o[c + 1] = if alpha > 0.0 { depth_sum / alpha } else { 0.0 };
-    o[c + 2] = median;
-    o[c + 3] = normal.x;
-    o[c + 4] = normal.y;
-    o[c + 5] = normal.z;
-    o[c + 6] = dist;
-    PixelState { t_final: t, m1, m2, n_contrib, median: median_pos }
+    (out, states)
 }

@@ -142,6 +142,46 @@ pub struct Projected {
     pub rho_cut: f64,
     /// Tile rectangle `[x0, x1) × [y0, y1)` in tile units.
     pub tiles: [u32; 4],
+    /// `[x0, x1, y0, y1]`: pixel centres outside this box certainly have `ρ > rho_cut`, so
+    /// [`eval_hit`] skips them (see [`hit_bounds`]); the loops visit only the pixels inside. It
+    /// changes no result, only how many pixels are evaluated.
+    pub bounds: [f64; 4],
+}
+
+/// A conservative screen box of the pixels a splat can hit: `ρ = min(ρ3d, ρ2d) ≤ rho_cut` needs
+/// `ρ2d ≤ rho_cut` (a disc of radius `√(rho_cut/2)` around `c`) or `ρ3d ≤ rho_cut`: the image of the
+/// splat's disc `u² + v² ≤ R²`, `R² = rho_cut`. That image is the conic whose dual is
+/// `Σ_k t_k M_k M_kᵀ` with `t = (R², R², −1)` — the bounding-box formula of FACTS §6 with `R = 3`
+/// replaced by `R` — and its exact AABB is `c_R ± √(c_R² − f·(Tu∘Tu), …)`; it is a bounded ellipse
+/// exactly when the whole disc lies in front of the camera, `d_R = t·(Tw∘Tw) < 0` (then every `(u, v)`
+/// with `u² + v² ≤ R²` projects inside the box). Otherwise (a splat reaching behind the camera) the
+/// box is unbounded. Both parts are padded (relative 1e-6 on `R²`, 1e-3 px and 1e-12 relative on the
+/// squared half extent) far beyond rounding, so the box only ever removes pixels the exact per-pixel
+/// test would skip; `tests/bounds.rs` checks that on random and degenerate splats.
+pub fn hit_bounds(tu: DVec3, tv: DVec3, tw: DVec3, centre: DVec2, rho_cut: f64) -> [f64; 4] {
+    const UNBOUNDED: [f64; 4] = [f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY];
+    let r2 = rho_cut * (1.0 + 1e-6) + 1e-6;
+    let lp = (0.5 * r2).sqrt() + 1e-3;
+    let t = DVec3::new(r2, r2, -1.0);
+    let d = t.dot(tw * tw);
+    if !(d < -1e-9 * tw.z * tw.z) {
+        return UNBOUNDED;
+    }
+    let f = t / d;
+    let c = DVec2::new(f.dot(tu * tw), f.dot(tv * tw));
+    let e = DVec2::new(f.dot(tu * tu), f.dot(tv * tv));
+    let h2 = c * c - e;
+    let h = (h2 + 1e-12 * (c * c + e.abs())).max(DVec2::ZERO).sqrt() + DVec2::splat(1e-3);
+    let b = [
+        (c.x - h.x).min(centre.x - lp),
+        (c.x + h.x).max(centre.x + lp),
+        (c.y - h.y).min(centre.y - lp),
+        (c.y + h.y).max(centre.y + lp),
+    ];
+    if b.iter().any(|v| v.is_nan()) {
+        return UNBOUNDED;
+    }
+    b
 }
 
 /// Splat `i` from `cam`, or `None` when it is culled (see the module doc).
@@ -194,7 +234,8 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
     if tiles[1] <= tiles[0] || tiles[3] <= tiles[2] {
         return None;
     }
-    Some(Projected { tu, tv, tw, centre, radius, opacity, normal: flip * n, flip, bbox_d: d, rho_cut, tiles })
+    let bounds = hit_bounds(tu, tv, tw, centre, rho_cut);
+    Some(Projected { tu, tv, tw, centre, radius, opacity, normal: flip * n, flip, bbox_d: d, rho_cut, tiles, bounds })
 }
 
 /// Gradients with respect to the quantities of one [`Projected`] splat (per view).
@@ -365,6 +406,14 @@ pub fn bin(projected: &[Option<Projected>], width: usize, height: usize) -> Bins
         }
     }
     Bins { tiles_x, tiles_y, entries: keys.iter().map(|k| k.2).collect(), ranges, sorted_pos, offsets }
+}
+
+/// The pixels of `xs × ys` whose centres `(p + 0.5)` lie in `bounds` (a superset, rounded outwards).
+#[inline]
+pub(crate) fn pixels_in(bounds: &[f64; 4], xs: &std::ops::Range<usize>, ys: &std::ops::Range<usize>) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+    let lo = |b: f64, r: &std::ops::Range<usize>| ((b - 0.5).floor().max(r.start as f64).min(r.end as f64)) as usize;
+    let hi = |b: f64, r: &std::ops::Range<usize>| ((b - 0.5).floor() + 1.0).max(r.start as f64).min(r.end as f64) as usize;
+    (lo(bounds[0], xs)..hi(bounds[1], xs), lo(bounds[2], ys)..hi(bounds[3], ys))
 }
 
 /// Pixels `(px, py)` of tile `t`, clipped to the image.
