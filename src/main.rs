@@ -1,11 +1,16 @@
 //! The `lgaa` command line.
 
 mod bench;
+mod render_cmd;
 
 const USAGE: &str = "usage: lgaa <command>
 
 commands:
   bench ops [--runs N] [--case NAME]   engine op timings as JSON lines (median of N runs, 2 threads)
+  bench render [--runs N] [--case NAME]
+                                       2DGS rasterizer timings and memory as JSON lines
+  render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR [--size PX] ...
+                                       render a .ply asset to PNG/EXR images (`lgaa render --help`)
   weights lpips [--dir DIR]            fetch and convert the pretrained LPIPS weights
                                        (default DIR: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
 ";
@@ -15,6 +20,7 @@ fn main() {
     let result = match args.first().map(String::as_str) {
         Some("bench") => bench::main(&args[1..]),
         Some("weights") => weights(&args[1..]),
+        Some("render") => render_cmd::main(&args[1..]),
         Some("-h" | "--help") | None => {
             print!("{USAGE}");
             Ok(())

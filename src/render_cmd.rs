@@ -1,0 +1,268 @@
+//! `lgaa render`: renders a `.ply` splat asset (3DGS layout with the PBR properties, see
+//! `lgaa_render::ply`) from G-Objaverse cameras or an orbit, and writes per view:
+//!
+//! - `NNN_colour.png` (RGB, composited over the background), `NNN_albedo.png` (RGB, over black),
+//!   `NNN_metallic.png`, `NNN_roughness.png`, `NNN_alpha.png` (8-bit grey);
+//! - `NNN_normal.png`: the world-space normal `n / |n|` of the rendered `Σ w·n`, shown as `(n + 1)/2`
+//!   (grey 0.5 where nothing is rendered);
+//! - `NNN_depth.exr`: RGBA float, the expected camera depth `Σ w·d / alpha` (0 where alpha is 0) in
+//!   R, G and B and the alpha in A (the `image` crate writes RGB(A) EXR only);
+//! - `NNN_normal.exr`: RGBA float, the unit world normal (0 where nothing is rendered) and the alpha.
+//!
+//! Cameras are OpenCV (x right, y down, z forward) in a z-up world, as `lgaa_render::camera`.
+
+use lgaa_render::{render, Camera, SplatAsset, ViewImages};
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+pub const USAGE: &str = "usage: lgaa render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR
+                   [--size PX] [--elevation DEG] [--radius R] [--fov DEG] [--background white|black|R,G,B]
+
+  --splats IN.ply    3DGS-layout .ply (albedo_*, metallic, roughness optional)
+  --camera CAM.json  a G-Objaverse view JSON (x, y, z, origin, x_fov, y_fov), or a JSON array of them
+  --orbit N          N views at equal azimuth steps around the origin (z up), looking at it
+  --size PX          image width and height (default 256)
+  --elevation DEG    orbit elevation (default 20)
+  --radius R         orbit camera distance (default 2.0)
+  --fov DEG          orbit field of view (default 39.6, G-Objaverse's 0.6911 rad)
+  --background       colour under the splats in NNN_colour.png (default white)
+  --out DIR          created if missing; files NNN_{colour,albedo,metallic,roughness,alpha,normal}.png
+                     and NNN_{depth,normal}.exr per view
+";
+
+/// The parsed command line.
+#[derive(Debug)]
+pub struct Args {
+    pub splats: PathBuf,
+    pub cameras: CameraSource,
+    pub size: usize,
+    pub elevation: f64,
+    pub radius: f64,
+    pub fov: f64,
+    pub background: [f64; 3],
+    pub out: PathBuf,
+}
+
+#[derive(Debug)]
+pub enum CameraSource {
+    Json(PathBuf),
+    Orbit(usize),
+}
+
+fn number<T: std::str::FromStr>(flag: &str, v: Option<&String>) -> Result<T, String> {
+    let v = v.ok_or_else(|| format!("{flag} needs a value"))?;
+    v.parse().map_err(|_| format!("{flag}: `{v}` is not a valid number"))
+}
+
+pub fn parse(args: &[String]) -> Result<Args, String> {
+    let (mut splats, mut camera, mut orbit, mut out) = (None, None, None, None);
+    let (mut size, mut elevation, mut radius, mut fov) = (256usize, 20.0f64, 2.0f64, 39.6f64);
+    let mut background = [1.0; 3];
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--splats" => splats = Some(PathBuf::from(it.next().ok_or("--splats needs a path")?)),
+            "--camera" => camera = Some(PathBuf::from(it.next().ok_or("--camera needs a path")?)),
+            "--orbit" => orbit = Some(number::<usize>("--orbit", it.next())?),
+            "--out" => out = Some(PathBuf::from(it.next().ok_or("--out needs a directory")?)),
+            "--size" => size = number("--size", it.next())?,
+            "--elevation" => elevation = number("--elevation", it.next())?,
+            "--radius" => radius = number("--radius", it.next())?,
+            "--fov" => fov = number("--fov", it.next())?,
+            "--background" => background = parse_background(it.next().ok_or("--background needs a value")?)?,
+            "-h" | "--help" => return Err(USAGE.to_string()),
+            other => return Err(format!("unknown option `{other}`\n\n{USAGE}")),
+        }
+    }
+    let splats = splats.ok_or_else(|| format!("--splats is required\n\n{USAGE}"))?;
+    let out = out.ok_or_else(|| format!("--out is required\n\n{USAGE}"))?;
+    let cameras = match (camera, orbit) {
+        (Some(_), Some(_)) => return Err("give either --camera or --orbit, not both".into()),
+        (None, None) => return Err(format!("one of --camera or --orbit is required\n\n{USAGE}")),
+        (Some(p), None) => CameraSource::Json(p),
+        (None, Some(0)) => return Err("--orbit needs at least 1 view".into()),
+        (None, Some(n)) => CameraSource::Orbit(n),
+    };
+    if !(1..=8192).contains(&size) {
+        return Err(format!("--size {size}: expected 1 to 8192 pixels"));
+    }
+    if !(fov > 0.0 && fov < 180.0) {
+        return Err(format!("--fov {fov}: expected degrees in (0, 180)"));
+    }
+    if !(radius > 0.0 && radius.is_finite()) {
+        return Err(format!("--radius {radius}: expected a positive distance"));
+    }
+    if !(elevation.abs() <= 90.0) {
+        return Err(format!("--elevation {elevation}: expected degrees in [-90, 90]"));
+    }
+    Ok(Args { splats, cameras, size, elevation, radius, fov, background, out })
+}
+
+fn parse_background(v: &str) -> Result<[f64; 3], String> {
+    match v {
+        "white" => Ok([1.0; 3]),
+        "black" => Ok([0.0; 3]),
+        _ => {
+            let c: Vec<f64> = v.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| bad_bg(v))?;
+            match c.as_slice() {
+                [r, g, b] if c.iter().all(|x| (0.0..=1.0).contains(x)) => Ok([*r, *g, *b]),
+                _ => Err(bad_bg(v)),
+            }
+        }
+    }
+}
+
+fn bad_bg(v: &str) -> String {
+    format!("--background `{v}`: expected white, black or R,G,B with values in [0, 1]")
+}
+
+pub fn cameras(args: &Args) -> Result<Vec<Camera>, String> {
+    let s = args.size;
+    match &args.cameras {
+        CameraSource::Orbit(n) => (0..*n)
+            .map(|v| {
+                let azimuth = 2.0 * std::f64::consts::PI * v as f64 / *n as f64;
+                Camera::orbit(args.elevation.to_radians(), azimuth, args.radius, args.fov.to_radians(), s, s).map_err(|e| e.to_string())
+            })
+            .collect(),
+        CameraSource::Json(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+            let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: not valid JSON: {e}", path.display()))?;
+            let views = match &v {
+                serde_json::Value::Array(a) if a.is_empty() => return Err(format!("{}: the camera array is empty", path.display())),
+                serde_json::Value::Array(a) => a.iter().collect(),
+                _ => vec![&v],
+            };
+            views
+                .iter()
+                .enumerate()
+                .map(|(i, c)| Camera::from_gobjaverse_value(c, s, s).map_err(|e| format!("{} (camera {i}): {e}", path.display())))
+                .collect()
+        }
+    }
+}
+
+/// Renders and writes every view; returns the files written.
+pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
+    let asset = SplatAsset::read_ply(&args.splats).map_err(|e| e.to_string())?;
+    let splats = asset.to_splats(&args.background).map_err(|e| format!("{}: {e}", args.splats.display()))?;
+    let cams = cameras(args)?;
+    std::fs::create_dir_all(&args.out).map_err(|e| format!("creating {}: {e}", args.out.display()))?;
+    let mut progress = Progress::new(cams.len());
+    let mut files = vec![];
+    for (v, cam) in cams.iter().enumerate() {
+        let img = render(&splats, std::slice::from_ref(cam)).pop().ok_or("no image rendered")?;
+        files.extend(write_view(&args.out, v, cam, &img)?);
+        progress.tick(v + 1);
+    }
+    progress.finish();
+    Ok(files)
+}
+
+pub fn main(args: &[String]) -> Result<(), String> {
+    let a = parse(args)?;
+    let files = run(&a)?;
+    eprintln!("lgaa render: wrote {} files to {}", files.len(), a.out.display());
+    Ok(())
+}
+
+fn to_u8(v: f64) -> u8 {
+    (v.clamp(0.0, 1.0) * 255.0).round() as u8
+}
+
+/// Unit world normal at pixel `i` (zero where the rendered normal is zero).
+fn unit_normal(img: &ViewImages, i: usize) -> [f64; 3] {
+    let hw = img.width * img.height;
+    let n = [img.normal_world[i], img.normal_world[hw + i], img.normal_world[2 * hw + i]];
+    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+    if len > 0.0 {
+        n.map(|x| x / len)
+    } else {
+        [0.0; 3]
+    }
+}
+
+fn write_view(dir: &Path, v: usize, cam: &Camera, img: &ViewImages) -> Result<Vec<PathBuf>, String> {
+    let (w, h) = (cam.width as u32, cam.height as u32);
+    let hw = img.width * img.height;
+    let ch = |c: usize, i: usize| img.features[c * hw + i];
+    let path = |name: &str| dir.join(format!("{v:03}_{name}"));
+    let err = |p: &Path, e: image::ImageError| format!("writing {}: {e}", p.display());
+    let mut files = vec![];
+    let rgb = |f: &dyn Fn(usize) -> [f64; 3]| image::RgbImage::from_fn(w, h, |x, y| image::Rgb(f((y * w + x) as usize).map(to_u8)));
+    let grey = |f: &dyn Fn(usize) -> f64| image::GrayImage::from_fn(w, h, |x, y| image::Luma([to_u8(f((y * w + x) as usize))]));
+    let pngs: [(&str, image::DynamicImage); 6] = [
+        ("colour.png", rgb(&|i| [ch(0, i), ch(1, i), ch(2, i)]).into()),
+        ("albedo.png", rgb(&|i| [ch(3, i), ch(4, i), ch(5, i)]).into()),
+        ("metallic.png", grey(&|i| ch(6, i)).into()),
+        ("roughness.png", grey(&|i| ch(7, i)).into()),
+        ("alpha.png", grey(&|i| img.alpha[i]).into()),
+        ("normal.png", rgb(&|i| unit_normal(img, i).map(|n| 0.5 * (n + 1.0))).into()),
+    ];
+    for (name, im) in pngs {
+        let p = path(name);
+        im.save(&p).map_err(|e| err(&p, e))?;
+        files.push(p);
+    }
+    let rgba32 = |f: &dyn Fn(usize) -> [f32; 4]| image::Rgba32FImage::from_fn(w, h, |x, y| image::Rgba(f((y * w + x) as usize)));
+    let exrs = [
+        ("depth.exr", rgba32(&|i| {
+            let d = img.depth[i] as f32;
+            [d, d, d, img.alpha[i] as f32]
+        })),
+        ("normal.exr", rgba32(&|i| {
+            let n = unit_normal(img, i);
+            [n[0] as f32, n[1] as f32, n[2] as f32, img.alpha[i] as f32]
+        })),
+    ];
+    for (name, im) in exrs {
+        let p = path(name);
+        im.save(&p).map_err(|e| err(&p, e))?;
+        files.push(p);
+    }
+    Ok(files)
+}
+
+/// A one-line progress bar on stderr (views done, rate, ETA), drawn for 4 views or more; redrawn in
+/// place on a terminal, one line per ~10 % otherwise (logs).
+struct Progress {
+    total: usize,
+    start: Instant,
+    tty: bool,
+    shown: bool,
+    last_decile: usize,
+}
+
+impl Progress {
+    fn new(total: usize) -> Progress {
+        Progress { total, start: Instant::now(), tty: std::io::stderr().is_terminal(), shown: total >= 4, last_decile: 0 }
+    }
+
+    fn tick(&mut self, done: usize) {
+        if !self.shown {
+            return;
+        }
+        let decile = 10 * done / self.total;
+        if !self.tty && decile == self.last_decile && done != self.total {
+            return;
+        }
+        self.last_decile = decile;
+        let secs = self.start.elapsed().as_secs_f64();
+        let rate = done as f64 / secs.max(1e-9);
+        let eta = (self.total - done) as f64 / rate.max(1e-9);
+        const WIDTH: usize = 30;
+        let filled = WIDTH * done / self.total;
+        let bar: String = "#".repeat(filled) + &".".repeat(WIDTH - filled);
+        let line = format!("render [{bar}] {done}/{} views  {rate:.2} views/s  ETA {eta:.0}s", self.total);
+        let mut e = std::io::stderr();
+        let _ = if self.tty { write!(e, "\r{line}") } else { writeln!(e, "{line}") };
+        let _ = e.flush();
+    }
+
+    fn finish(&self) {
+        if self.shown && self.tty {
+            eprintln!();
+        }
+    }
+}
