@@ -46,6 +46,9 @@ DT = torch.float64
 NEAR, ALPHA_MAX, ALPHA_MIN, T_MIN, T_MEDIAN = 0.2, 0.99, 1.0 / 255.0, 1e-4, 0.5
 TILE = 16
 MARGIN = 1e-6
+# The fixture scenes must keep away from the thresholds; the benchmark (bench_gs2d_torch.py) turns
+# the check off.
+CHECK_MARGINS = True
 OUTPUTS = ["features", "alpha", "depth", "median_depth", "normal_cam", "normal_world", "distortion"]
 INPUTS = ["positions", "quaternions", "scales", "opacity", "features", "background"]
 
@@ -56,6 +59,8 @@ class NearThreshold(Exception):
 
 def near(a, b, what):
     """Raises when a value sits within MARGIN (relative) of a threshold."""
+    if not CHECK_MARGINS:
+        return
     a = torch.as_tensor(a, dtype=DT)
     if a.numel() and bool(((a - b).abs() <= MARGIN * max(abs(b), 1e-300) + MARGIN * 1e-3).any()):
         raise NearThreshold(what)
