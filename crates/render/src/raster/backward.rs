@@ -9,7 +9,7 @@
 //! no two threads ever add into the same value and the result does not depend on the thread count.
 
 use super::forward::{PixelState, ViewImages, ViewState};
-use super::{distortion_dm_dd, distortion_m, eval_hit, pixels_in, project_backward, tile_pixels, Projected, ProjectedGrad, PROJ_GRAD_LEN};
+use super::{distortion_dm_dd, distortion_m, eval_hit, pixels_in, prefetch, project_backward, PREFETCH_AHEAD, tile_pixels, Projected, ProjectedGrad, PROJ_GRAD_LEN};
 use crate::camera::Camera;
 use crate::splats::Splats;
 use glam::{DVec2, DVec3};
@@ -158,6 +158,10 @@ pub fn backward_view(splats: &Splats, cam: &Camera, state: &ViewState, img: &Vie
             let last = pix_g.iter().map(|p| p.st.n_contrib).max().unwrap_or(0) as usize;
             let mut slot = vec![0.0; stride];
             for j in (0..last).rev() {
+                if let Some(ahead) = j.checked_sub(PREFETCH_AHEAD) {
+                    prefetch(&state.projected[list[ahead] as usize]);
+                    prefetch(splats.feature(list[ahead] as usize));
+                }
                 // Invariant: `bin` only creates entries for splats that projected.
                 let sp = state.projected[list[j] as usize].as_ref().expect("binned splats projected");
                 let f = splats.feature(list[j] as usize);
@@ -191,6 +195,12 @@ pub fn backward_view(splats: &Splats, cam: &Camera, state: &ViewState, img: &Vie
     let work = |i: usize, gf: &mut [f64]| -> Option<super::SplatGrad> {
         let p = state.projected[i].as_ref()?;
         let mut acc = [0.0; PROJ_GRAD_LEN];
+        if let Some(&o) = bins.offsets.get(i + 2) {
+            // Splat i + 1's slots (random places of the entry buffer), ahead of time.
+            for orig in bins.offsets[i + 1]..o {
+                prefetch(&entry_buf[bins.sorted_pos[orig] as usize * stride..][..stride]);
+            }
+        }
         for orig in bins.offsets[i]..bins.offsets[i + 1] {
             let slot = &entry_buf[bins.sorted_pos[orig] as usize * stride..][..stride];
             for (a, b) in acc.iter_mut().zip(slot) {

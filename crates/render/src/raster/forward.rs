@@ -1,6 +1,6 @@
 //! The forward pass: per tile (in parallel), per pixel, front-to-back alpha blending (FACTS §6).
 
-use super::{bin, distortion_m, eval_hit, pixels_in, project, tile_pixels, Bins, Projected, T_MEDIAN, T_MIN};
+use super::{bin, distortion_m, eval_hit, pixels_in, prefetch, project, tile_pixels, Bins, Projected, PREFETCH_AHEAD, T_MEDIAN, T_MIN};
 use crate::camera::Camera;
 use crate::splats::Splats;
 use glam::DVec3;
@@ -159,6 +159,10 @@ fn shade_tile(
     for (j, &si) in list.iter().enumerate() {
         if remaining == 0 {
             break; // every pixel of the tile has stopped
+        }
+        if let Some(&ahead) = list.get(j + PREFETCH_AHEAD) {
+            prefetch(&projected[ahead as usize]);
+            prefetch(splats.feature(ahead as usize));
         }
         // Each entry is visited once per tile, so it is read in place (no gather).
         // Invariant: `bin` only creates entries for splats that projected.

@@ -7,11 +7,18 @@
 //!    (rows `Tu, Tv, Tw`), the camera-facing normal, the 3σ bounding box, its screen centre `c` and
 //!    radius, and the rectangle of 16×16 tiles it touches.
 //! 2. [`bin`]: one entry per (tile, splat), sorted by (tile, centre depth, splat index) — a total
-//!    order, so the result does not depend on the sort's parallelism.
-//! 3. [`forward`]: per tile (rayon), per pixel, front to back over the tile's entries.
-//! 4. [`backward`]: per tile, per pixel, back to front from the last blended entry, reconstructing
-//!    `T` from the final `T`; per-entry gradient buffers (no atomics) reduced per splat in tile
+//!    order (a depth sort of the splats, then a stable counting sort by tile), so the result does not
+//!    depend on the sort's parallelism.
+//! 3. [`forward`]: per tile (rayon), front to back over the tile's entries; each entry visits only
+//!    the tile's pixels inside its conservative hit box ([`hit_bounds`]), so every pixel still sees
+//!    its entries in list order and the per-pixel arithmetic is exactly the dense rule's.
+//! 4. [`backward`]: per tile, back to front from the last blended entry, reconstructing `T` from the
+//!    final `T`; one gradient slot per (tile, splat) entry (no atomics), reduced per splat in tile
 //!    order, then chained through [`project`] — bit-identical for any thread count.
+//!
+//! Cost: the work is proportional to Σ (hit-box pixels) rather than Σ (tile pixels) per entry (for
+//! the 262k-splat benchmark sphere, ~5.6 M instead of ~115 M evaluations per 256² view); the loops
+//! prefetch the next entries' data, whose random placement otherwise dominates ([`PREFETCH_AHEAD`]).
 //!
 //! Rules (FACTS §6, the official rasterizer's choices):
 //! - quaternions are normalised (a zero quaternion reads as the identity rotation, with no gradient);
@@ -373,39 +380,82 @@ pub struct Bins {
 }
 
 /// Bins the projected splats of one view into 16×16 tiles (sort key: tile, centre depth, index).
+///
+/// As the WebGPU pipeline of FACTS §6: the splats are sorted once by (centre depth, index), then
+/// their entries are placed by a stable counting sort on the tile id, which gives the (tile, depth,
+/// index) order in linear time.
 pub fn bin(projected: &[Option<Projected>], width: usize, height: usize) -> Bins {
     let (tiles_x, tiles_y) = (width.div_ceil(TILE), height.div_ceil(TILE));
+    let n_tiles = tiles_x * tiles_y;
     let mut offsets = Vec::with_capacity(projected.len() + 1);
     offsets.push(0usize);
+    let mut counts = vec![0usize; n_tiles];
     for p in projected {
-        let n = p.map_or(0, |p| (p.tiles[1] - p.tiles[0]) as usize * (p.tiles[3] - p.tiles[2]) as usize);
-        offsets.push(offsets.last().copied().unwrap_or(0) + n);
-    }
-    let total = *offsets.last().unwrap_or(&0);
-    // (tile, depth, splat, creation index)
-    let mut keys: Vec<(u32, f64, u32, u32)> = Vec::with_capacity(total);
-    for (i, p) in projected.iter().enumerate() {
+        let mut n = 0;
         if let Some(p) = p {
             for ty in p.tiles[2]..p.tiles[3] {
                 for tx in p.tiles[0]..p.tiles[1] {
-                    let orig = keys.len() as u32;
-                    keys.push((ty * tiles_x as u32 + tx, p.tw.z, i as u32, orig));
+                    counts[ty as usize * tiles_x + tx as usize] += 1;
+                    n += 1;
                 }
             }
         }
+        offsets.push(offsets.last().copied().unwrap_or(0) + n);
     }
-    keys.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
-    let mut ranges = vec![(0usize, 0usize); tiles_x * tiles_y];
-    let mut sorted_pos = vec![0u32; total];
+    let total = *offsets.last().unwrap_or(&0);
+    let mut ranges = vec![(0usize, 0usize); n_tiles];
+    let mut cursor = vec![0usize; n_tiles];
     let mut start = 0;
-    for k in 0..total {
-        sorted_pos[keys[k].3 as usize] = k as u32;
-        if k + 1 == total || keys[k + 1].0 != keys[k].0 {
-            ranges[keys[k].0 as usize] = (start, k + 1);
-            start = k + 1;
+    for t in 0..n_tiles {
+        if counts[t] > 0 {
+            ranges[t] = (start, start + counts[t]);
+        }
+        cursor[t] = start;
+        start += counts[t];
+    }
+    let mut order: Vec<(f64, u32)> =
+        projected.iter().enumerate().filter_map(|(i, p)| p.map(|p| (p.tw.z, i as u32))).collect();
+    order.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut entries = vec![0u32; total];
+    let mut sorted_pos = vec![0u32; total];
+    for &(_, i) in &order {
+        // Invariant: `order` only holds splats that projected.
+        let p = projected[i as usize].as_ref().expect("sorted splats projected");
+        let mut orig = offsets[i as usize];
+        for ty in p.tiles[2]..p.tiles[3] {
+            for tx in p.tiles[0]..p.tiles[1] {
+                let t = ty as usize * tiles_x + tx as usize;
+                entries[cursor[t]] = i;
+                sorted_pos[orig] = cursor[t] as u32;
+                cursor[t] += 1;
+                orig += 1;
+            }
         }
     }
-    Bins { tiles_x, tiles_y, entries: keys.iter().map(|k| k.2).collect(), ranges, sorted_pos, offsets }
+    Bins { tiles_x, tiles_y, entries, ranges, sorted_pos, offsets }
+}
+
+/// How many entries ahead the tile loops prefetch: an entry's `Projected` and features are read in
+/// depth order, i.e. at random places of arrays far larger than the caches, and those misses (not
+/// the arithmetic) dominated the loops before prefetching.
+pub(crate) const PREFETCH_AHEAD: usize = 6;
+
+/// Hints the CPU to load the cache lines of `v` (no effect on results; no-op off x86-64).
+#[inline(always)]
+pub(crate) fn prefetch<T: ?Sized>(v: &T) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let p = v as *const T as *const u8;
+        let n = std::mem::size_of_val(v);
+        let mut off = 0;
+        while off < n {
+            // SAFETY: prefetch is only a hint and never faults; the address is inside `v`.
+            unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p.add(off) as *const i8) };
+            off += 64;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = v;
 }
 
 /// The pixels of `xs × ys` whose centres `(p + 0.5)` lie in `bounds` (a superset, rounded outwards).
