@@ -4,7 +4,7 @@
 //! (each object's splats are independent) and stacks the results.
 
 use crate::camera::Camera;
-use crate::raster::backward::{backward_view, SplatGrads, ViewGrads};
+use crate::raster::backward::{backward_view_into, SplatGrads, ViewGrads};
 use crate::raster::forward::{render_view, ViewImages, ViewState};
 use crate::splats::Splats;
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
@@ -138,6 +138,7 @@ impl CustomOp for RenderOp {
         let hw = self.cameras[0].width * self.cameras[0].height;
         let c = saved.splats.channels;
         let mut total = SplatGrads::zeros(&saved.splats);
+        let mut scratch = Vec::new();
         for (vi, (cam, (img, state))) in self.cameras.iter().zip(&saved.views).enumerate() {
             let view = |k: usize, ch: usize| g.get(k).and_then(|x| x.as_deref()).map(|x| &x[vi * ch * hw..(vi + 1) * ch * hw]);
             let vg = ViewGrads {
@@ -149,7 +150,7 @@ impl CustomOp for RenderOp {
                 normal_world: view(5, 3),
                 distortion: view(6, 1),
             };
-            total.add_assign(&backward_view(&saved.splats, cam, state, img, &vg));
+            backward_view_into(&saved.splats, cam, state, img, &vg, &mut scratch, &mut total);
         }
         let n = saved.splats.len();
         let shapes: [(&Vec<f64>, Vec<usize>); 6] = [

@@ -76,6 +76,24 @@ fn at(g: Option<&[f64]>, i: usize) -> f64 {
 
 /// The reverse pass of one view: gradients of the splat parameters from the images' gradients.
 pub fn backward_view(splats: &Splats, cam: &Camera, state: &ViewState, img: &ViewImages, grads: &ViewGrads) -> SplatGrads {
+    let mut out = SplatGrads::zeros(splats);
+    backward_view_into(splats, cam, state, img, grads, &mut Vec::new(), &mut out);
+    out
+}
+
+/// As [`backward_view`], adding the view's gradients into `out` (views in a fixed order keep the
+/// sums deterministic) and reusing `scratch` for the per-entry buffer, so a multi-view reverse pass
+/// allocates (and page-faults) that buffer and the gradient arrays once.
+#[allow(clippy::too_many_arguments)]
+pub fn backward_view_into(
+    splats: &Splats,
+    cam: &Camera,
+    state: &ViewState,
+    img: &ViewImages,
+    grads: &ViewGrads,
+    scratch: &mut Vec<f64>,
+    out: &mut SplatGrads,
+) {
     let (w, h, c) = (cam.width, cam.height, splats.channels);
     let hw = w * h;
     let stride = PROJ_GRAD_LEN + c;
@@ -86,10 +104,12 @@ pub fn backward_view(splats: &Splats, cam: &Camera, state: &ViewState, img: &Vie
     // a contiguous range, so the tiles own disjoint parts of one buffer. (15 + C) f64 per entry.
     let total = bins.entries.len();
     let _scratch = lgaa_tensor::memory::ScratchGuard::new(total * stride * std::mem::size_of::<f64>());
-    let mut entry_buf = vec![0.0f64; total * stride];
+    scratch.clear();
+    scratch.resize(total * stride, 0.0);
+    let entry_buf = scratch;
     let mut parts: Vec<(usize, &mut [f64])> = Vec::with_capacity(bins.ranges.len());
     {
-        let mut rest: &mut [f64] = &mut entry_buf;
+        let mut rest: &mut [f64] = entry_buf;
         let mut at_entry = 0;
         for (t, &(s, e)) in bins.ranges.iter().enumerate() {
             if e == s {
@@ -184,14 +204,13 @@ pub fn backward_view(splats: &Splats, cam: &Camera, state: &ViewState, img: &Vie
         })
         .collect();
 
-    let mut out = SplatGrads::zeros(splats);
     for g_bg in &tiles {
         for (a, b) in out.background.iter_mut().zip(g_bg) {
             *a += b;
         }
     }
     // Per splat, its entries summed in tile order (deterministic), then through `project`.
-    let entry_buf = &entry_buf;
+    let entry_buf = &*entry_buf;
     let work = |i: usize, gf: &mut [f64]| -> Option<super::SplatGrad> {
         let p = state.projected[i].as_ref()?;
         let mut acc = [0.0; PROJ_GRAD_LEN];
@@ -219,13 +238,18 @@ pub fn backward_view(splats: &Splats, cam: &Camera, state: &ViewState, img: &Vie
     };
     for (i, sg) in per_splat.iter().enumerate() {
         if let Some(sg) = sg {
-            out.positions[3 * i..3 * i + 3].copy_from_slice(&sg.position);
-            out.quaternions[4 * i..4 * i + 4].copy_from_slice(&sg.quaternion);
-            out.scales[2 * i..2 * i + 2].copy_from_slice(&sg.scale);
-            out.opacity[i] = sg.opacity;
+            for (a, b) in out.positions[3 * i..3 * i + 3].iter_mut().zip(&sg.position) {
+                *a += b;
+            }
+            for (a, b) in out.quaternions[4 * i..4 * i + 4].iter_mut().zip(&sg.quaternion) {
+                *a += b;
+            }
+            for (a, b) in out.scales[2 * i..2 * i + 2].iter_mut().zip(&sg.scale) {
+                *a += b;
+            }
+            out.opacity[i] += sg.opacity;
         }
     }
-    out
 }
 
 /// One pixel's output gradients and its reverse-pass state (`T` after the current entry, and the
