@@ -82,6 +82,8 @@ pub fn render_splats(
 struct Saved {
     splats: Splats,
     views: Vec<(ViewImages, ViewState)>,
+    /// Reports the saved buffers to `lgaa_tensor::memory` while the graph holds them.
+    _memory: lgaa_tensor::memory::ScratchGuard,
 }
 
 /// The custom op; the forward keeps its per-view state (tile lists, per-pixel final `T`) for the
@@ -122,7 +124,10 @@ impl CustomOp for RenderOp {
             stack(&|i| &i.distortion, 1)?,
         ];
         let mut saved = self.saved.lock().map_err(|_| Error::arg("render_splats", "poisoned state"))?;
-        *saved = Some(Arc::new(Saved { splats, views }));
+        let bytes = views.iter().map(|(i, s)| i.heap_bytes() + s.heap_bytes()).sum::<usize>()
+            + (splats.len() * 10 + splats.features.len()) * std::mem::size_of::<f64>();
+        let _memory = lgaa_tensor::memory::ScratchGuard::new(bytes);
+        *saved = Some(Arc::new(Saved { splats, views, _memory }));
         Ok(outs)
     }
 

@@ -50,6 +50,26 @@ pub struct ViewState {
     pub pixels: Vec<PixelState>,
 }
 
+impl ViewState {
+    /// Bytes of its buffers (for memory accounting: the reverse pass keeps this per view).
+    pub fn heap_bytes(&self) -> usize {
+        use std::mem::size_of;
+        self.projected.len() * size_of::<Option<Projected>>()
+            + self.bins.entries.len() * (2 * size_of::<u32>())
+            + self.bins.offsets.len() * size_of::<usize>()
+            + self.bins.ranges.len() * size_of::<(usize, usize)>()
+            + self.pixels.len() * size_of::<PixelState>()
+    }
+}
+
+impl ViewImages {
+    /// Bytes of its images.
+    pub fn heap_bytes(&self) -> usize {
+        let n = self.features.len() + self.alpha.len() + self.depth.len() + self.median_depth.len();
+        (n + self.normal_cam.len() + self.normal_world.len() + self.distortion.len()) * std::mem::size_of::<f64>()
+    }
+}
+
 /// Number of scalar outputs per pixel besides the features: alpha, depth, median, normal(3),
 /// distortion.
 const EXTRA: usize = 7;
