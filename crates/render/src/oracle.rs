@@ -204,6 +204,7 @@ fn prepare<R: Real>(s: &Scene<R>, i: usize, cam: &Camera) -> Option<Prepared<R>>
     let ey = f[0] * tv[0] * tv[0] + f[1] * tv[1] * tv[1] + f[2] * tv[2] * tv[2];
     let hx = (cx.val() * cx.val() - ex.val()).max(1e-4).sqrt();
     let hy = (cy.val() * cy.val() - ey.val()).max(1e-4).sqrt();
+    #[allow(clippy::approx_constant)] // the official FilterSize literal, not 1/√2
     let radius = hx.max(hy).max(3.0 * 0.707106).ceil();
     let finite = [tu, tv, tw, nc].iter().all(|v| v.iter().all(|c| c.val().is_finite()))
         && cx.val().is_finite()

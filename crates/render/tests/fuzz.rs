@@ -1,6 +1,9 @@
 //! Degenerate inputs: nothing panics, finite inputs give finite images and gradients, non-finite
 //! parameters are rejected with an error naming the splat and the field.
 
+// Quaternion literals such as 0.7071 are test inputs, not attempts at 1/√2.
+#![allow(clippy::approx_constant)]
+
 mod common;
 
 use common::*;

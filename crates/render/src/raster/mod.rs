@@ -69,6 +69,8 @@ pub const T_MEDIAN: f64 = 0.5;
 /// Screen-space low-pass: `ρ2d = 2·|c − pix|²`, i.e. `1 / 0.7071²` (official `FilterInvSquare`).
 pub const FILTER_INV_SQUARE: f64 = 2.0;
 /// Minimum radius: `3 · 0.7071` px before the ceiling (official `cutoff · FilterSize`).
+// The official literal `FilterSize = 0.707106`, not 1/√2: the same bits as the reference.
+#[allow(clippy::approx_constant)]
 pub const MIN_RADIUS: f64 = 3.0 * 0.707106;
 /// The 3σ contour as a quadric: `t = (9, 9, −1)`.
 pub const BBOX_T: [f64; 3] = [9.0, 9.0, -1.0];
