@@ -2,13 +2,16 @@
 
 mod bench;
 mod metrics_cmd;
+mod render_cmd;
 
 const USAGE: &str = "usage: lgaa <command>
 
 commands:
-  bench ops|losses [--runs N] [--case NAME]
+  bench ops|losses|render [--runs N] [--case NAME]
                                        timings as JSON lines (median of N runs, 2 threads)
   metrics A.png B.png [--mask M.png]   PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) as JSON
+  render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR [--size PX] ...
+                                       render a .ply asset to PNG/EXR images (`lgaa render --help`)
   weights lpips [--dir DIR]            fetch and convert the pretrained LPIPS weights
                                        (default DIR: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
 ";
@@ -19,6 +22,7 @@ fn main() {
         Some("bench") => bench::main(&args[1..]),
         Some("weights") => weights(&args[1..]),
         Some("metrics") => metrics_cmd::main(&args[1..]),
+        Some("render") => render_cmd::main(&args[1..]),
         Some("-h" | "--help") | None => {
             print!("{USAGE}");
             Ok(())

@@ -7,6 +7,7 @@
 //! - [`op`]: [`render_splats`], the rasterizer as one autodiff node over `Var`s.
 //! - [`regularisers`]: depth distortion and normal consistency on the rendered images.
 //! - [`ply`]: 3DGS-layout `.ply` read/write with the PBR properties.
+//! - [`scenes`]: synthetic objects (the benchmark's splat sphere).
 //! - [`oracle`]: a dense, deliberately simple reference renderer (generic over dual numbers for exact
 //!   reference derivatives) used by the tests.
 //!
@@ -18,11 +19,12 @@ pub mod oracle;
 pub mod ply;
 pub mod raster;
 pub mod regularisers;
+pub mod scenes;
 pub mod splats;
 
 pub use camera::Camera;
 pub use op::{render, render_splats, RenderOutputs};
-pub use raster::backward::{backward_view, SplatGrads, ViewGrads};
+pub use raster::backward::{backward_view, backward_view_into, SplatGrads, ViewGrads};
 pub use raster::forward::{render_view, ViewImages, ViewState};
 pub use ply::SplatAsset;
 pub use splats::Splats;

@@ -4,7 +4,7 @@
 //! (each object's splats are independent) and stacks the results.
 
 use crate::camera::Camera;
-use crate::raster::backward::{backward_view, SplatGrads, ViewGrads};
+use crate::raster::backward::{backward_view_into, SplatGrads, ViewGrads};
 use crate::raster::forward::{render_view, ViewImages, ViewState};
 use crate::splats::Splats;
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
@@ -82,6 +82,8 @@ pub fn render_splats(
 struct Saved {
     splats: Splats,
     views: Vec<(ViewImages, ViewState)>,
+    /// Reports the saved buffers to `lgaa_tensor::memory` while the graph holds them.
+    _memory: lgaa_tensor::memory::ScratchGuard,
 }
 
 /// The custom op; the forward keeps its per-view state (tile lists, per-pixel final `T`) for the
@@ -122,7 +124,10 @@ impl CustomOp for RenderOp {
             stack(&|i| &i.distortion, 1)?,
         ];
         let mut saved = self.saved.lock().map_err(|_| Error::arg("render_splats", "poisoned state"))?;
-        *saved = Some(Arc::new(Saved { splats, views }));
+        let bytes = views.iter().map(|(i, s)| i.heap_bytes() + s.heap_bytes()).sum::<usize>()
+            + (splats.len() * 10 + splats.features.len()) * std::mem::size_of::<f64>();
+        let _memory = lgaa_tensor::memory::ScratchGuard::new(bytes);
+        *saved = Some(Arc::new(Saved { splats, views, _memory }));
         Ok(outs)
     }
 
@@ -138,6 +143,7 @@ impl CustomOp for RenderOp {
         let hw = self.cameras[0].width * self.cameras[0].height;
         let c = saved.splats.channels;
         let mut total = SplatGrads::zeros(&saved.splats);
+        let mut scratch = Vec::new();
         for (vi, (cam, (img, state))) in self.cameras.iter().zip(&saved.views).enumerate() {
             let view = |k: usize, ch: usize| g.get(k).and_then(|x| x.as_deref()).map(|x| &x[vi * ch * hw..(vi + 1) * ch * hw]);
             let vg = ViewGrads {
@@ -149,7 +155,7 @@ impl CustomOp for RenderOp {
                 normal_world: view(5, 3),
                 distortion: view(6, 1),
             };
-            total.add_assign(&backward_view(&saved.splats, cam, state, img, &vg));
+            backward_view_into(&saved.splats, cam, state, img, &vg, &mut scratch, &mut total);
         }
         let n = saved.splats.len();
         let shapes: [(&Vec<f64>, Vec<usize>); 6] = [

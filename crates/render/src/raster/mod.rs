@@ -7,11 +7,18 @@
 //!    (rows `Tu, Tv, Tw`), the camera-facing normal, the 3σ bounding box, its screen centre `c` and
 //!    radius, and the rectangle of 16×16 tiles it touches.
 //! 2. [`bin`]: one entry per (tile, splat), sorted by (tile, centre depth, splat index) — a total
-//!    order, so the result does not depend on the sort's parallelism.
-//! 3. [`forward`]: per tile (rayon), per pixel, front to back over the tile's entries.
-//! 4. [`backward`]: per tile, per pixel, back to front from the last blended entry, reconstructing
-//!    `T` from the final `T`; per-entry gradient buffers (no atomics) reduced per splat in tile
+//!    order (a depth sort of the splats, then a stable counting sort by tile), so the result does not
+//!    depend on the sort's parallelism.
+//! 3. [`forward`]: per tile (rayon), front to back over the tile's entries; each entry visits only
+//!    the tile's pixels inside its conservative hit box ([`hit_bounds`]), so every pixel still sees
+//!    its entries in list order and the per-pixel arithmetic is exactly the dense rule's.
+//! 4. [`backward`]: per tile, back to front from the last blended entry, reconstructing `T` from the
+//!    final `T`; one gradient slot per (tile, splat) entry (no atomics), reduced per splat in tile
 //!    order, then chained through [`project`] — bit-identical for any thread count.
+//!
+//! Cost: the work is proportional to Σ (hit-box pixels) rather than Σ (tile pixels) per entry (for
+//! the 262k-splat benchmark sphere, ~5.6 M instead of ~115 M evaluations per 256² view); the loops
+//! prefetch the next entries' data, whose random placement otherwise dominates ([`PREFETCH_AHEAD`]).
 //!
 //! Rules (FACTS §6, the official rasterizer's choices):
 //! - quaternions are normalised (a zero quaternion reads as the identity rotation, with no gradient);
@@ -62,6 +69,8 @@ pub const T_MEDIAN: f64 = 0.5;
 /// Screen-space low-pass: `ρ2d = 2·|c − pix|²`, i.e. `1 / 0.7071²` (official `FilterInvSquare`).
 pub const FILTER_INV_SQUARE: f64 = 2.0;
 /// Minimum radius: `3 · 0.7071` px before the ceiling (official `cutoff · FilterSize`).
+// The official literal `FilterSize = 0.707106`, not 1/√2: the same bits as the reference.
+#[allow(clippy::approx_constant)]
 pub const MIN_RADIUS: f64 = 3.0 * 0.707106;
 /// The 3σ contour as a quadric: `t = (9, 9, −1)`.
 pub const BBOX_T: [f64; 3] = [9.0, 9.0, -1.0];
@@ -142,6 +151,46 @@ pub struct Projected {
     pub rho_cut: f64,
     /// Tile rectangle `[x0, x1) × [y0, y1)` in tile units.
     pub tiles: [u32; 4],
+    /// `[x0, x1, y0, y1]`: pixel centres outside this box certainly have `ρ > rho_cut`, so
+    /// [`eval_hit`] skips them (see [`hit_bounds`]); the loops visit only the pixels inside. It
+    /// changes no result, only how many pixels are evaluated.
+    pub bounds: [f64; 4],
+}
+
+/// A conservative screen box of the pixels a splat can hit: `ρ = min(ρ3d, ρ2d) ≤ rho_cut` needs
+/// `ρ2d ≤ rho_cut` (a disc of radius `√(rho_cut/2)` around `c`) or `ρ3d ≤ rho_cut`: the image of the
+/// splat's disc `u² + v² ≤ R²`, `R² = rho_cut`. That image is the conic whose dual is
+/// `Σ_k t_k M_k M_kᵀ` with `t = (R², R², −1)` — the bounding-box formula of FACTS §6 with `R = 3`
+/// replaced by `R` — and its exact AABB is `c_R ± √(c_R² − f·(Tu∘Tu), …)`; it is a bounded ellipse
+/// exactly when the whole disc lies in front of the camera, `d_R = t·(Tw∘Tw) < 0` (then every `(u, v)`
+/// with `u² + v² ≤ R²` projects inside the box). Otherwise (a splat reaching behind the camera) the
+/// box is unbounded. Both parts are padded (relative 1e-6 on `R²`, 1e-3 px and 1e-12 relative on the
+/// squared half extent) far beyond rounding, so the box only ever removes pixels the exact per-pixel
+/// test would skip; `tests/bounds.rs` checks that on random and degenerate splats.
+pub fn hit_bounds(tu: DVec3, tv: DVec3, tw: DVec3, centre: DVec2, rho_cut: f64) -> [f64; 4] {
+    const UNBOUNDED: [f64; 4] = [f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY];
+    let r2 = rho_cut * (1.0 + 1e-6) + 1e-6;
+    let lp = (0.5 * r2).sqrt() + 1e-3;
+    let t = DVec3::new(r2, r2, -1.0);
+    let d = t.dot(tw * tw);
+    if !(d < -1e-9 * tw.z * tw.z) {
+        return UNBOUNDED;
+    }
+    let f = t / d;
+    let c = DVec2::new(f.dot(tu * tw), f.dot(tv * tw));
+    let e = DVec2::new(f.dot(tu * tu), f.dot(tv * tv));
+    let h2 = c * c - e;
+    let h = (h2 + 1e-12 * (c * c + e.abs())).max(DVec2::ZERO).sqrt() + DVec2::splat(1e-3);
+    let b = [
+        (c.x - h.x).min(centre.x - lp),
+        (c.x + h.x).max(centre.x + lp),
+        (c.y - h.y).min(centre.y - lp),
+        (c.y + h.y).max(centre.y + lp),
+    ];
+    if b.iter().any(|v| v.is_nan()) {
+        return UNBOUNDED;
+    }
+    b
 }
 
 /// Splat `i` from `cam`, or `None` when it is culled (see the module doc).
@@ -194,7 +243,8 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
     if tiles[1] <= tiles[0] || tiles[3] <= tiles[2] {
         return None;
     }
-    Some(Projected { tu, tv, tw, centre, radius, opacity, normal: flip * n, flip, bbox_d: d, rho_cut, tiles })
+    let bounds = hit_bounds(tu, tv, tw, centre, rho_cut);
+    Some(Projected { tu, tv, tw, centre, radius, opacity, normal: flip * n, flip, bbox_d: d, rho_cut, tiles, bounds })
 }
 
 /// Gradients with respect to the quantities of one [`Projected`] splat (per view).
@@ -332,39 +382,90 @@ pub struct Bins {
 }
 
 /// Bins the projected splats of one view into 16×16 tiles (sort key: tile, centre depth, index).
+///
+/// As the WebGPU pipeline of FACTS §6: the splats are sorted once by (centre depth, index), then
+/// their entries are placed by a stable counting sort on the tile id, which gives the (tile, depth,
+/// index) order in linear time.
 pub fn bin(projected: &[Option<Projected>], width: usize, height: usize) -> Bins {
     let (tiles_x, tiles_y) = (width.div_ceil(TILE), height.div_ceil(TILE));
+    let n_tiles = tiles_x * tiles_y;
     let mut offsets = Vec::with_capacity(projected.len() + 1);
     offsets.push(0usize);
+    let mut counts = vec![0usize; n_tiles];
     for p in projected {
-        let n = p.map_or(0, |p| (p.tiles[1] - p.tiles[0]) as usize * (p.tiles[3] - p.tiles[2]) as usize);
-        offsets.push(offsets.last().copied().unwrap_or(0) + n);
-    }
-    let total = *offsets.last().unwrap_or(&0);
-    // (tile, depth, splat, creation index)
-    let mut keys: Vec<(u32, f64, u32, u32)> = Vec::with_capacity(total);
-    for (i, p) in projected.iter().enumerate() {
+        let mut n = 0;
         if let Some(p) = p {
             for ty in p.tiles[2]..p.tiles[3] {
                 for tx in p.tiles[0]..p.tiles[1] {
-                    let orig = keys.len() as u32;
-                    keys.push((ty * tiles_x as u32 + tx, p.tw.z, i as u32, orig));
+                    counts[ty as usize * tiles_x + tx as usize] += 1;
+                    n += 1;
                 }
             }
         }
+        offsets.push(offsets.last().copied().unwrap_or(0) + n);
     }
-    keys.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
-    let mut ranges = vec![(0usize, 0usize); tiles_x * tiles_y];
-    let mut sorted_pos = vec![0u32; total];
+    let total = *offsets.last().unwrap_or(&0);
+    let mut ranges = vec![(0usize, 0usize); n_tiles];
+    let mut cursor = vec![0usize; n_tiles];
     let mut start = 0;
-    for k in 0..total {
-        sorted_pos[keys[k].3 as usize] = k as u32;
-        if k + 1 == total || keys[k + 1].0 != keys[k].0 {
-            ranges[keys[k].0 as usize] = (start, k + 1);
-            start = k + 1;
+    for t in 0..n_tiles {
+        if counts[t] > 0 {
+            ranges[t] = (start, start + counts[t]);
+        }
+        cursor[t] = start;
+        start += counts[t];
+    }
+    let mut order: Vec<(f64, u32)> =
+        projected.iter().enumerate().filter_map(|(i, p)| p.map(|p| (p.tw.z, i as u32))).collect();
+    order.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut entries = vec![0u32; total];
+    let mut sorted_pos = vec![0u32; total];
+    for &(_, i) in &order {
+        // Invariant: `order` only holds splats that projected.
+        let p = projected[i as usize].as_ref().expect("sorted splats projected");
+        let mut orig = offsets[i as usize];
+        for ty in p.tiles[2]..p.tiles[3] {
+            for tx in p.tiles[0]..p.tiles[1] {
+                let t = ty as usize * tiles_x + tx as usize;
+                entries[cursor[t]] = i;
+                sorted_pos[orig] = cursor[t] as u32;
+                cursor[t] += 1;
+                orig += 1;
+            }
         }
     }
-    Bins { tiles_x, tiles_y, entries: keys.iter().map(|k| k.2).collect(), ranges, sorted_pos, offsets }
+    Bins { tiles_x, tiles_y, entries, ranges, sorted_pos, offsets }
+}
+
+/// How many entries ahead the tile loops prefetch: an entry's `Projected` and features are read in
+/// depth order, i.e. at random places of arrays far larger than the caches, and those misses (not
+/// the arithmetic) dominated the loops before prefetching.
+pub(crate) const PREFETCH_AHEAD: usize = 6;
+
+/// Hints the CPU to load the cache lines of `v` (no effect on results; no-op off x86-64).
+#[inline(always)]
+pub(crate) fn prefetch<T: ?Sized>(v: &T) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let p = v as *const T as *const u8;
+        let n = std::mem::size_of_val(v);
+        let mut off = 0;
+        while off < n {
+            // SAFETY: prefetch is only a hint and never faults; the address is inside `v`.
+            unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p.add(off) as *const i8) };
+            off += 64;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = v;
+}
+
+/// The pixels of `xs × ys` whose centres `(p + 0.5)` lie in `bounds` (a superset, rounded outwards).
+#[inline]
+pub(crate) fn pixels_in(bounds: &[f64; 4], xs: &std::ops::Range<usize>, ys: &std::ops::Range<usize>) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+    let lo = |b: f64, r: &std::ops::Range<usize>| ((b - 0.5).floor().max(r.start as f64).min(r.end as f64)) as usize;
+    let hi = |b: f64, r: &std::ops::Range<usize>| ((b - 0.5).floor() + 1.0).max(r.start as f64).min(r.end as f64) as usize;
+    (lo(bounds[0], xs)..hi(bounds[1], xs), lo(bounds[2], ys)..hi(bounds[3], ys))
 }
 
 /// Pixels `(px, py)` of tile `t`, clipped to the image.
