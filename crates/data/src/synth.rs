@@ -1,0 +1,633 @@
+//! Synthetic G-Objaverse: procedural PBR objects written in exactly the on-disk layout and encodings
+//! of FACTS §5, so the whole pipeline runs (and is tested) without the 6.5 TB download.
+//!
+//! Objects are unions of spheres, boxes, tori and capsules scaled into `[−0.45, 0.45]³`, each part with
+//! a procedural albedo (solid, checker or stripes of two palette colours) and spatially varying
+//! metallic and roughness. They are rendered by analytic ray casting (closed-form for spheres, boxes
+//! and capsules; bracketing + bisection to f64 round-off on the torus quartic), so the G-buffers are
+//! exact at every sub-sample. Each pixel averages `supersample²` sub-samples, which anti-aliases the
+//! edges as the real renders are.
+//!
+//! Per view the files hold:
+//! - `NNNNN.png`: RGBA8, RGB = sRGB encoding of the mean *linear* shaded colour of the sub-samples
+//!   that hit (straight colour), A = coverage;
+//! - `NNNNN_albedo.png`: RGB8, mean albedo of the hits (albedo is authored sRGB-encoded, as textures
+//!   are; the shader gets it decoded), black background;
+//! - `NNNNN_mr.png`: RGB8, R = metallic, G = roughness (linear), B = 0;
+//! - `NNNNN_nd.exr`: float RGBA, RGB = coverage-weighted mean world normal in the G-Objaverse
+//!   channel convention (world `(x, y, z)` is stored as `(R, G, B) = (−x, z, −y)`, so that
+//!   `(−R, −B, G)` gives it back), A = mean planar camera-z depth of the hits, 0 for the background;
+//! - `NNNNN.json`: `x`, `y`, `z`, `origin` (the OpenCV camera-to-world columns), `x_fov`, `y_fov`,
+//!   `bbox`, `scale`, `max_depth`.
+//!
+//! Cameras (FACTS §5): views 0–23 on a ring at one elevation in 5–30° (per object), 15° azimuth
+//! steps; 24 duplicates 0; 25 top; 26 bottom; 27–38 a ring at one elevation in −5…5°, 30° steps;
+//! 39 duplicates 27. One distance in 1.4–2.2 per object, FoV 0.6911 rad.
+
+use std::io::Cursor;
+use std::path::{Path, PathBuf};
+
+use glam::{DMat3, DQuat, DVec3, Vec3};
+use image::ImageFormat;
+use lgaa_render::camera::Camera;
+use lgaa_tensor::{rng, Error, Result};
+use rayon::prelude::*;
+
+use crate::gobjaverse::{view_file, VIEWS_PER_OBJECT};
+
+/// G-Objaverse field of view (FACTS §5).
+pub const FOV: f64 = 0.6911;
+
+/// The shading callback: `(albedo (linear), metallic, roughness, unit world normal, unit direction
+/// from the surface towards the camera) → linear RGB`. The result is clamped to [0, 1] and
+/// sRGB-encoded into the PNG.
+pub type Shade = dyn Fn(Vec3, f32, f32, Vec3, Vec3) -> Vec3 + Sync;
+
+/// The default shading, so the crate is usable on its own: a sky/ground hemisphere light (sky
+/// `(0.9, 0.95, 1.0)`, ground `(0.3, 0.25, 0.2)`, blended by `n.z`) plus a white key light from
+/// `normalize(0.4, −0.3, 0.85)` at intensity 0.9; Lambert diffuse weighted by `1 − metallic`, a
+/// normalised Blinn-Phong lobe (exponent `2/r⁴ − 2`, clamped to 1…2048) with Schlick-free
+/// `F0 = mix(0.04, albedo, metallic)`, and a mirror term from the hemisphere light weighted by
+/// `(1 − roughness)²`. Not physically exact; the split-sum shader replaces it.
+pub fn default_shade(albedo: Vec3, metallic: f32, roughness: f32, n: Vec3, v: Vec3) -> Vec3 {
+    let sky = Vec3::new(0.9, 0.95, 1.0);
+    let ground = Vec3::new(0.3, 0.25, 0.2);
+    let hemi = |d: Vec3| ground.lerp(sky, 0.5 + 0.5 * d.z);
+    let l = Vec3::new(0.4, -0.3, 0.85).normalize();
+    let key = 0.9;
+    let ndl = n.dot(l).max(0.0);
+    let diffuse = albedo * (1.0 - metallic) * (0.6 * hemi(n) + Vec3::splat(key * ndl));
+    let f0 = Vec3::splat(0.04).lerp(albedo, metallic);
+    let r4 = roughness.max(0.02).powi(4);
+    let shininess = (2.0 / r4 - 2.0).clamp(1.0, 2048.0);
+    let h = (l + v).normalize_or_zero();
+    let lobe = (shininess + 8.0) / (8.0 * std::f32::consts::PI) * n.dot(h).max(0.0).powf(shininess);
+    let mirror = (2.0 * n.dot(v) * n - v).normalize_or_zero();
+    let spec = f0 * (lobe * ndl * key + 0.5 * (1.0 - roughness).powi(2)) + f0 * 0.3 * hemi(mirror) * (1.0 - roughness).powi(2);
+    diffuse + spec
+}
+
+pub fn srgb_encode(x: f32) -> f32 {
+    let x = x.clamp(0.0, 1.0);
+    if x <= 0.0031308 { 12.92 * x } else { 1.055 * x.powf(1.0 / 2.4) - 0.055 }
+}
+
+pub fn srgb_decode(x: f32) -> f32 {
+    if x <= 0.04045 { x / 12.92 } else { ((x + 0.055) / 1.055).powf(2.4) }
+}
+
+/// A primitive. Rotations map local to world.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Shape {
+    Sphere { centre: DVec3, radius: f64 },
+    Box { centre: DVec3, half: DVec3, rot: DMat3 },
+    /// Axis = local z; `major` is the ring radius, `minor` the tube radius.
+    Torus { centre: DVec3, major: f64, minor: f64, rot: DMat3 },
+    Capsule { a: DVec3, b: DVec3, radius: f64 },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Pattern {
+    Solid,
+    Checker,
+    Stripes,
+}
+
+/// A procedural material. Colours are sRGB-encoded (as stored in the albedo PNG).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Material {
+    pub colours: [Vec3; 2],
+    pub pattern: Pattern,
+    /// Pattern cells per unit length.
+    pub frequency: f64,
+    /// Metallic in the two pattern cells.
+    pub metallic: [f32; 2],
+    /// Roughness varies smoothly between these.
+    pub roughness: [f32; 2],
+}
+
+/// Surface values at a point.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Surface {
+    pub albedo: Vec3,
+    pub metallic: f32,
+    pub roughness: f32,
+}
+
+impl Material {
+    pub fn solid(colour: Vec3, metallic: f32, roughness: f32) -> Material {
+        Material { colours: [colour; 2], pattern: Pattern::Solid, frequency: 1.0, metallic: [metallic; 2], roughness: [roughness; 2] }
+    }
+
+    pub fn at(&self, p: DVec3) -> Surface {
+        let f = self.frequency;
+        let cell = match self.pattern {
+            Pattern::Solid => 0,
+            Pattern::Checker => ((f * p.x).floor() + (f * p.y).floor() + (f * p.z).floor()).rem_euclid(2.0) as usize,
+            Pattern::Stripes => (f * (p.x + 0.5 * p.y + 0.25 * p.z)).floor().rem_euclid(2.0) as usize,
+        };
+        let s = (0.5 + 0.5 * (std::f64::consts::TAU * 0.7 * f * p.z).sin() * (std::f64::consts::TAU * 0.5 * f * p.x).cos()) as f32;
+        Surface {
+            albedo: self.colours[cell],
+            metallic: self.metallic[cell],
+            roughness: self.roughness[0] + (self.roughness[1] - self.roughness[0]) * s,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Part {
+    pub shape: Shape,
+    pub material: Material,
+}
+
+/// A union of parts.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scene {
+    pub parts: Vec<Part>,
+}
+
+/// A ray hit: distance along the (unit) ray, point, outward unit normal, and the part.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hit {
+    pub t: f64,
+    pub point: DVec3,
+    pub normal: DVec3,
+    pub part: usize,
+}
+
+/// Hits closer than this are ignored (self-intersection guard; cameras are ≥ 1.4 away).
+const T_MIN: f64 = 1e-9;
+
+fn smallest_positive(t0: f64, t1: f64) -> Option<f64> {
+    if t0 > T_MIN {
+        Some(t0)
+    } else if t1 > T_MIN {
+        Some(t1)
+    } else {
+        None
+    }
+}
+
+fn sphere_t(o: DVec3, d: DVec3, c: DVec3, r: f64) -> Option<f64> {
+    let oc = o - c;
+    let b = oc.dot(d);
+    let h = b * b - (oc.length_squared() - r * r);
+    if h < 0.0 {
+        return None;
+    }
+    let s = h.sqrt();
+    smallest_positive(-b - s, -b + s)
+}
+
+/// The torus implicit `(|p|² + R² − r²)² − 4R²(x² + y²)`: positive outside, negative in the tube.
+fn torus_f(p: DVec3, big: f64, small: f64) -> f64 {
+    let k = p.length_squared() + big * big - small * small;
+    k * k - 4.0 * big * big * (p.x * p.x + p.y * p.y)
+}
+
+impl Shape {
+    /// Axis-aligned bounds (exact for all four shapes).
+    pub fn bounds(&self) -> (DVec3, DVec3) {
+        match *self {
+            Shape::Sphere { centre, radius } => (centre - radius, centre + radius),
+            Shape::Box { centre, half, rot } => {
+                let a = DMat3::from_cols(rot.x_axis.abs(), rot.y_axis.abs(), rot.z_axis.abs());
+                let e = a * half;
+                (centre - e, centre + e)
+            }
+            Shape::Torus { centre, major, minor, rot } => {
+                let n = rot.z_axis;
+                let e = DVec3::new(
+                    major * (1.0 - n.x * n.x).max(0.0).sqrt() + minor,
+                    major * (1.0 - n.y * n.y).max(0.0).sqrt() + minor,
+                    major * (1.0 - n.z * n.z).max(0.0).sqrt() + minor,
+                );
+                (centre - e, centre + e)
+            }
+            Shape::Capsule { a, b, radius } => (a.min(b) - radius, a.max(b) + radius),
+        }
+    }
+
+    /// `p ↦ s·(p − c)` applied to the shape.
+    pub fn transformed(&self, c: DVec3, s: f64) -> Shape {
+        let m = |p: DVec3| s * (p - c);
+        match *self {
+            Shape::Sphere { centre, radius } => Shape::Sphere { centre: m(centre), radius: s * radius },
+            Shape::Box { centre, half, rot } => Shape::Box { centre: m(centre), half: s * half, rot },
+            Shape::Torus { centre, major, minor, rot } => Shape::Torus { centre: m(centre), major: s * major, minor: s * minor, rot },
+            Shape::Capsule { a, b, radius } => Shape::Capsule { a: m(a), b: m(b), radius: s * radius },
+        }
+    }
+
+    /// First hit of the ray `o + t·d` (`d` unit) with `t > 0`: `(t, outward normal)`.
+    pub fn intersect(&self, o: DVec3, d: DVec3) -> Option<(f64, DVec3)> {
+        match *self {
+            Shape::Sphere { centre, radius } => sphere_t(o, d, centre, radius).map(|t| (t, (o + t * d - centre) / radius)),
+            Shape::Box { centre, half, rot } => {
+                let (lo, ld) = (rot.transpose() * (o - centre), rot.transpose() * d);
+                let (mut t_near, mut t_far, mut axis) = (f64::NEG_INFINITY, f64::INFINITY, 0);
+                for k in 0..3 {
+                    if ld[k] == 0.0 {
+                        if lo[k].abs() > half[k] {
+                            return None;
+                        }
+                        continue;
+                    }
+                    let (a, b) = ((-half[k] - lo[k]) / ld[k], (half[k] - lo[k]) / ld[k]);
+                    let (a, b) = (a.min(b), a.max(b));
+                    if a > t_near {
+                        t_near = a;
+                        axis = k;
+                    }
+                    t_far = t_far.min(b);
+                }
+                if t_near > t_far || t_near <= T_MIN {
+                    return None; // miss, or the camera is inside the box (never for a dataset camera)
+                }
+                let mut n = DVec3::ZERO;
+                n[axis] = -ld[axis].signum();
+                Some((t_near, rot * n))
+            }
+            Shape::Torus { centre, major, minor, rot } => {
+                let t_range = {
+                    let oc = o - centre;
+                    let (b, r) = (oc.dot(d), major + minor);
+                    let h = b * b - (oc.length_squared() - r * r);
+                    if h < 0.0 {
+                        return None;
+                    }
+                    ((-b - h.sqrt()).max(T_MIN), -b + h.sqrt())
+                };
+                let (lo, ld) = (rot.transpose() * (o - centre), rot.transpose() * d);
+                let f = |t: f64| torus_f(lo + t * ld, major, minor);
+                // Bracket the first root by marching at a fraction of the tube radius, then bisect.
+                let step = (0.25 * minor).max(1e-4);
+                let (mut a, mut fa) = (t_range.0, f(t_range.0));
+                while a < t_range.1 {
+                    let b = (a + step).min(t_range.1);
+                    let fb = f(b);
+                    if fa > 0.0 && fb <= 0.0 {
+                        let (mut x0, mut x1) = (a, b);
+                        for _ in 0..80 {
+                            let m = 0.5 * (x0 + x1);
+                            if f(m) > 0.0 { x0 = m } else { x1 = m }
+                        }
+                        let t = 0.5 * (x0 + x1);
+                        let p = lo + t * ld;
+                        let k = p.length_squared() + major * major - minor * minor;
+                        let g = 4.0 * k * p - 8.0 * major * major * DVec3::new(p.x, p.y, 0.0);
+                        return Some((t, rot * g.normalize()));
+                    }
+                    a = b;
+                    fa = fb;
+                }
+                None
+            }
+            Shape::Capsule { a, b, radius } => {
+                // Closed form after Inigo Quilez's capsule intersection (cylinder body, sphere caps).
+                let (ba, oa) = (b - a, o - a);
+                let (baba, bard, baoa, rdoa, oaoa) = (ba.dot(ba), ba.dot(d), ba.dot(oa), d.dot(oa), oa.dot(oa));
+                let qa = baba - bard * bard;
+                let qb = baba * rdoa - baoa * bard;
+                let qc = baba * oaoa - baoa * baoa - radius * radius * baba;
+                let h = qb * qb - qa * qc;
+                let mut best: Option<f64> = None;
+                if h >= 0.0 && qa > 1e-12 {
+                    let t = (-qb - h.sqrt()) / qa;
+                    let y = baoa + t * bard;
+                    if y > 0.0 && y < baba && t > T_MIN {
+                        best = Some(t);
+                    }
+                }
+                for c in [a, b] {
+                    if let Some(t) = sphere_t(o, d, c, radius) {
+                        if best.is_none_or(|bt| t < bt) {
+                            best = Some(t);
+                        }
+                    }
+                }
+                best.map(|t| {
+                    let p = o + t * d;
+                    let s = ((p - a).dot(ba) / baba).clamp(0.0, 1.0);
+                    (t, (p - (a + s * ba)).normalize())
+                })
+            }
+        }
+    }
+}
+
+impl Scene {
+    /// The nearest hit of the ray `o + t·d` (`d` unit) over all parts.
+    pub fn intersect(&self, o: DVec3, d: DVec3) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        for (i, part) in self.parts.iter().enumerate() {
+            if let Some((t, n)) = part.shape.intersect(o, d) {
+                if best.is_none_or(|b| t < b.t) {
+                    best = Some(Hit { t, point: o + t * d, normal: n, part: i });
+                }
+            }
+        }
+        best
+    }
+
+    pub fn surface(&self, hit: &Hit) -> Surface {
+        self.parts[hit.part].material.at(hit.point)
+    }
+
+    pub fn bounds(&self) -> (DVec3, DVec3) {
+        self.parts.iter().fold((DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)), |(lo, hi), p| {
+            let (a, b) = p.shape.bounds();
+            (lo.min(a), hi.max(b))
+        })
+    }
+
+    /// Centres the scene's bounds at the origin and scales its largest extent to `2·half`.
+    pub fn fitted(&self, half: f64) -> Scene {
+        let (lo, hi) = self.bounds();
+        let (c, s) = (0.5 * (lo + hi), 2.0 * half / (hi - lo).max_element());
+        Scene { parts: self.parts.iter().map(|p| Part { shape: p.shape.transformed(c, s), material: p.material.clone() }).collect() }
+    }
+}
+
+const PALETTE: [(&str, [f32; 3]); 10] = [
+    ("red", [0.80, 0.15, 0.12]),
+    ("green", [0.20, 0.65, 0.25]),
+    ("blue", [0.15, 0.30, 0.80]),
+    ("yellow", [0.90, 0.80, 0.20]),
+    ("orange", [0.95, 0.50, 0.10]),
+    ("purple", [0.55, 0.25, 0.70]),
+    ("white", [0.92, 0.92, 0.90]),
+    ("grey", [0.50, 0.50, 0.50]),
+    ("brown", [0.45, 0.30, 0.18]),
+    ("teal", [0.10, 0.60, 0.60]),
+];
+
+/// A random object (1–3 parts) and its caption, deterministic in `seed`.
+pub fn random_object(seed: u64) -> (Scene, String) {
+    let mut k = 0u64;
+    let mut u = || {
+        k += 1;
+        rng::uniform(seed, k)
+    };
+    let n_parts = 1 + (u() * 3.0) as usize;
+    let mut parts = Vec::new();
+    let mut words = Vec::new();
+    for _ in 0..n_parts {
+        let centre = DVec3::new(u() - 0.5, u() - 0.5, u() - 0.5) * 0.5;
+        let rot = DMat3::from_quat(DQuat::from_euler(glam::EulerRot::ZYX, u() * 6.3, u() * 6.3, u() * 6.3));
+        let (shape, name) = match (u() * 4.0) as usize {
+            0 => (Shape::Sphere { centre, radius: 0.15 + 0.2 * u() }, "sphere"),
+            1 => (Shape::Box { centre, half: DVec3::new(0.08 + 0.2 * u(), 0.08 + 0.2 * u(), 0.08 + 0.2 * u()), rot }, "box"),
+            2 => {
+                let major = 0.15 + 0.15 * u();
+                (Shape::Torus { centre, major, minor: major * (0.25 + 0.3 * u()), rot }, "torus")
+            }
+            _ => {
+                let half_len = 0.1 + 0.2 * u();
+                (Shape::Capsule { a: centre - half_len * rot.z_axis, b: centre + half_len * rot.z_axis, radius: 0.06 + 0.12 * u() }, "capsule")
+            }
+        };
+        let c0 = (u() * PALETTE.len() as f64) as usize % PALETTE.len();
+        let c1 = (c0 + 1 + (u() * (PALETTE.len() - 1) as f64) as usize) % PALETTE.len();
+        let pattern = [Pattern::Solid, Pattern::Checker, Pattern::Stripes][(u() * 3.0) as usize % 3];
+        let metal = if u() < 0.4 { [0.0, 1.0] } else { [0.0, 0.0] };
+        let (r0, r1) = (0.1 + 0.4 * u() as f32, 0.5 + 0.5 * u() as f32);
+        let material = Material {
+            colours: [Vec3::from(PALETTE[c0].1), Vec3::from(PALETTE[c1].1)],
+            pattern,
+            frequency: 4.0 + 6.0 * u(),
+            metallic: metal,
+            roughness: [r0, r1],
+        };
+        let pat = match pattern {
+            Pattern::Solid => String::new(),
+            Pattern::Checker => format!(" and {} checkered", PALETTE[c1].0),
+            Pattern::Stripes => format!(" and {} striped", PALETTE[c1].0),
+        };
+        let metallic = if metal[1] > 0.0 && pattern != Pattern::Solid { " partly metallic" } else { "" };
+        words.push(format!("a {}{pat}{metallic} {name}", PALETTE[c0].0));
+        parts.push(Part { shape, material });
+    }
+    (Scene { parts }.fitted(0.45), words.join(" joined with "))
+}
+
+/// The 40 cameras of an object (see the module docs), deterministic in `seed`.
+pub fn object_cameras(seed: u64, res: usize) -> Result<Vec<Camera>> {
+    let deg = std::f64::consts::PI / 180.0;
+    let high = (5.0 + 25.0 * rng::uniform(seed, 1)) * deg;
+    let low = (-5.0 + 10.0 * rng::uniform(seed, 2)) * deg;
+    let radius = 1.4 + 0.8 * rng::uniform(seed, 3);
+    (0..VIEWS_PER_OBJECT)
+        .map(|v| {
+            let (e, a) = match v {
+                0..=23 => (high, v as f64 * 15.0 * deg),
+                24 => (high, 0.0),
+                25 => (std::f64::consts::FRAC_PI_2, 0.0),
+                26 => (-std::f64::consts::FRAC_PI_2, 0.0),
+                27..=38 => (low, (v - 27) as f64 * 30.0 * deg),
+                _ => (low, 0.0),
+            };
+            Camera::orbit(e, a, radius, FOV, res, res)
+        })
+        .collect()
+}
+
+/// The shap-e style camera JSON of a camera (FACTS §5).
+pub fn camera_json(cam: &Camera) -> serde_json::Value {
+    let c2w = cam.r_cw.transpose();
+    let v = |x: DVec3| serde_json::json!([x.x, x.y, x.z]);
+    let fov_x = 2.0 * (0.5 * cam.width as f64 / cam.fx).atan();
+    let fov_y = 2.0 * (0.5 * cam.height as f64 / cam.fy).atan();
+    serde_json::json!({
+        "x": v(c2w.x_axis), "y": v(c2w.y_axis), "z": v(c2w.z_axis), "origin": v(cam.centre()),
+        "x_fov": fov_x, "y_fov": fov_y,
+        "bbox": [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], "scale": 1.0, "max_depth": 5.0,
+    })
+}
+
+/// The rendered buffers of one view, at the camera's size.
+pub struct ViewBuffers {
+    pub rgba: Vec<u8>,
+    pub albedo: Vec<u8>,
+    pub mr: Vec<u8>,
+    /// Float RGBA in the file convention (see the module docs).
+    pub nd: Vec<f32>,
+}
+
+fn quantise(x: f32) -> u8 {
+    (x.clamp(0.0, 1.0) * 255.0).round() as u8
+}
+
+/// Renders one view with `ss × ss` sub-samples per pixel.
+pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> ViewBuffers {
+    let (w, h) = (cam.width, cam.height);
+    let ss = ss.max(1);
+    let o = cam.centre();
+    let mut out = ViewBuffers { rgba: vec![0; 4 * w * h], albedo: vec![0; 3 * w * h], mr: vec![0; 3 * w * h], nd: vec![0.0; 4 * w * h] };
+    for y in 0..h {
+        for x in 0..w {
+            let (mut hits, mut col, mut alb, mut met, mut rough, mut nrm, mut dep) = (0usize, Vec3::ZERO, Vec3::ZERO, 0.0f32, 0.0f32, DVec3::ZERO, 0.0f64);
+            for sy in 0..ss {
+                for sx in 0..ss {
+                    let u = x as f64 + (sx as f64 + 0.5) / ss as f64;
+                    let v = y as f64 + (sy as f64 + 0.5) / ss as f64;
+                    let d = (cam.unproject(u, v, 1.0) - o).normalize();
+                    let Some(hit) = scene.intersect(o, d) else { continue };
+                    let s = scene.surface(&hit);
+                    let lin = Vec3::new(srgb_decode(s.albedo.x), srgb_decode(s.albedo.y), srgb_decode(s.albedo.z));
+                    col += shade(lin, s.metallic, s.roughness, hit.normal.as_vec3(), (-d).as_vec3());
+                    alb += s.albedo;
+                    met += s.metallic;
+                    rough += s.roughness;
+                    nrm += hit.normal;
+                    dep += cam.to_camera(hit.point).z;
+                    hits += 1;
+                }
+            }
+            if hits == 0 {
+                continue;
+            }
+            let (i, hf, cov) = (y * w + x, hits as f32, hits as f32 / (ss * ss) as f32);
+            let c = col / hf;
+            out.rgba[4 * i..4 * i + 4].copy_from_slice(&[quantise(srgb_encode(c.x)), quantise(srgb_encode(c.y)), quantise(srgb_encode(c.z)), quantise(cov)]);
+            let a = alb / hf;
+            out.albedo[3 * i..3 * i + 3].copy_from_slice(&[quantise(a.x), quantise(a.y), quantise(a.z)]);
+            out.mr[3 * i..3 * i + 3].copy_from_slice(&[quantise(met / hf), quantise(rough / hf), 0]);
+            let n = nrm / (ss * ss) as f64;
+            // World (x, y, z) → EXR (R, G, B) = (−x, z, −y), the inverse of FACTS §5's (−R, −B, G).
+            out.nd[4 * i..4 * i + 4].copy_from_slice(&[-n.x as f32, n.z as f32, -n.y as f32, (dep / hits as f64) as f32]);
+        }
+    }
+    out
+}
+
+/// Encodes `(file path relative to the object, bytes)` for every file of one object.
+pub fn encode_object(scene: &Scene, cameras: &[Camera], ss: usize, shade: &Shade) -> Result<Vec<(String, Vec<u8>)>> {
+    let per_view: Vec<Result<Vec<(String, Vec<u8>)>>> = cameras
+        .par_iter()
+        .enumerate()
+        .map(|(v, cam)| {
+            let b = render_view(scene, cam, ss, shade);
+            let (w, h) = (cam.width as u32, cam.height as u32);
+            let enc = |what: &str, img: image::DynamicImage, fmt: ImageFormat| -> Result<Vec<u8>> {
+                let mut buf = Cursor::new(Vec::new());
+                img.write_to(&mut buf, fmt).map_err(|e| Error::arg("synth::encode_object", format!("encoding {what} of view {v}: {e}")))?;
+                Ok(buf.into_inner())
+            };
+            // The buffers have exactly w·h·channels elements by construction, so from_raw succeeds.
+            let rgba = image::RgbaImage::from_raw(w, h, b.rgba).expect("rgba buffer size");
+            let albedo = image::RgbImage::from_raw(w, h, b.albedo).expect("albedo buffer size");
+            let mr = image::RgbImage::from_raw(w, h, b.mr).expect("mr buffer size");
+            let nd = image::Rgba32FImage::from_raw(w, h, b.nd).expect("nd buffer size");
+            Ok(vec![
+                (view_file(v, ".json"), serde_json::to_vec_pretty(&camera_json(cam)).expect("JSON of numbers")),
+                (view_file(v, ".png"), enc("RGBA", rgba.into(), ImageFormat::Png)?),
+                (view_file(v, "_albedo.png"), enc("albedo", albedo.into(), ImageFormat::Png)?),
+                (view_file(v, "_mr.png"), enc("MR", mr.into(), ImageFormat::Png)?),
+                (view_file(v, "_nd.exr"), enc("ND", nd.into(), ImageFormat::OpenExr)?),
+            ])
+        })
+        .collect();
+    let mut files = Vec::new();
+    for f in per_view {
+        files.extend(f?);
+    }
+    Ok(files)
+}
+
+/// How to write a synthetic dataset.
+#[derive(Clone, Debug)]
+pub struct SynthConfig {
+    pub objects: usize,
+    /// Image size (G-Objaverse: 512).
+    pub resolution: usize,
+    pub seed: u64,
+    /// Sub-samples per pixel per axis (anti-aliasing); 1 gives exact G-buffers at pixel centres.
+    pub supersample: usize,
+    /// Write one `<dir_id>/<instance_id>.tar` per object (inner paths `<instance_id>/campos_512_v4/…`)
+    /// instead of folders.
+    pub tar: bool,
+}
+
+impl SynthConfig {
+    pub fn new(objects: usize, resolution: usize, seed: u64) -> SynthConfig {
+        SynthConfig { objects, resolution, seed, supersample: 2, tar: false }
+    }
+}
+
+/// What was written.
+#[derive(Clone, Debug)]
+pub struct SynthSummary {
+    /// `dir_id/instance_id` of every object.
+    pub ids: Vec<String>,
+    /// `index.json`: the id list, as `gobjaverse_280k.json`.
+    pub index: PathBuf,
+    /// `captions.json`: id → caption.
+    pub captions: PathBuf,
+}
+
+/// The id of synthetic object `i`: 1000 objects per `dir_id`, as the real release groups them.
+pub fn object_id(i: usize) -> String {
+    format!("{}/obj_{i:05}", i / 1000)
+}
+
+/// The per-object seed of object `i`.
+pub fn object_seed(seed: u64, i: usize) -> u64 {
+    rng::bits(seed, i as u64)
+}
+
+/// Writes `n_objects` objects at `res²` with the default shading and 2×2 anti-aliasing.
+pub fn write_dataset(out_dir: &Path, n_objects: usize, res: usize, seed: u64) -> Result<SynthSummary> {
+    write_dataset_with(out_dir, &SynthConfig::new(n_objects, res, seed), &default_shade, &mut |_, _| {})
+}
+
+/// Writes a synthetic dataset; `progress(i, id)` is called after each object.
+pub fn write_dataset_with(out_dir: &Path, cfg: &SynthConfig, shade: &Shade, progress: &mut dyn FnMut(usize, &str)) -> Result<SynthSummary> {
+    if cfg.resolution == 0 {
+        return Err(Error::arg("synth::write_dataset", "resolution must be positive"));
+    }
+    let io = |p: &Path, e: std::io::Error| Error::file(p.display(), format!("cannot write: {e}"));
+    let mut ids = Vec::with_capacity(cfg.objects);
+    let mut captions = serde_json::Map::new();
+    for i in 0..cfg.objects {
+        let id = object_id(i);
+        let s = object_seed(cfg.seed, i);
+        let (scene, caption) = random_object(s);
+        let cameras = object_cameras(rng::bits(s, 0xCA3E7A), cfg.resolution)?;
+        let files = encode_object(&scene, &cameras, cfg.supersample, shade)?;
+        if cfg.tar {
+            let path = out_dir.join(format!("{id}.tar"));
+            let parent = path.parent().unwrap_or(out_dir);
+            std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
+            let file = std::fs::File::create(&path).map_err(|e| io(&path, e))?;
+            let mut builder = tar::Builder::new(std::io::BufWriter::new(file));
+            let inst = id.rsplit('/').next().unwrap_or(&id);
+            for (rel, bytes) in &files {
+                let mut header = tar::Header::new_gnu();
+                header.set_size(bytes.len() as u64);
+                header.set_mode(0o644);
+                header.set_cksum();
+                builder.append_data(&mut header, format!("{inst}/{rel}"), bytes.as_slice()).map_err(|e| io(&path, e))?;
+            }
+            builder.into_inner().and_then(|mut w| std::io::Write::flush(&mut w)).map_err(|e| io(&path, e))?;
+        } else {
+            for (rel, bytes) in &files {
+                let path = out_dir.join(&id).join(rel);
+                if let Some(parent) = path.parent() {
+                    std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
+                }
+                std::fs::write(&path, bytes).map_err(|e| io(&path, e))?;
+            }
+        }
+        captions.insert(id.clone(), serde_json::Value::String(caption));
+        progress(i, &id);
+        ids.push(id);
+    }
+    std::fs::create_dir_all(out_dir).map_err(|e| io(out_dir, e))?;
+    let index = out_dir.join("index.json");
+    std::fs::write(&index, serde_json::to_vec_pretty(&ids).expect("JSON of strings")).map_err(|e| io(&index, e))?;
+    let captions_path = out_dir.join("captions.json");
+    std::fs::write(&captions_path, serde_json::to_vec_pretty(&captions).expect("JSON of strings")).map_err(|e| io(&captions_path, e))?;
+    Ok(SynthSummary { ids, index, captions: captions_path })
+}
