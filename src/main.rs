@@ -2,6 +2,7 @@
 
 mod bench;
 mod metrics_cmd;
+mod synth_cmd;
 
 const USAGE: &str = "usage: lgaa <command>
 
@@ -9,6 +10,8 @@ commands:
   bench ops|losses [--runs N] [--case NAME]
                                        timings as JSON lines (median of N runs, 2 threads)
   metrics A.png B.png [--mask M.png]   PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) as JSON
+  synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar]
+                                       write a synthetic dataset in the G-Objaverse layout
   weights lpips [--dir DIR]            fetch and convert the pretrained LPIPS weights
                                        (default DIR: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
 ";
@@ -19,6 +22,7 @@ fn main() {
         Some("bench") => bench::main(&args[1..]),
         Some("weights") => weights(&args[1..]),
         Some("metrics") => metrics_cmd::main(&args[1..]),
+        Some("synth") => synth_cmd::main(&args[1..]),
         Some("-h" | "--help") | None => {
             print!("{USAGE}");
             Ok(())
