@@ -61,6 +61,7 @@ pub struct Loader {
     warn: WarnSink,
     report: Arc<Mutex<SkipReport>>,
     failed: bool,
+    summarised: bool,
 }
 
 impl Loader {
@@ -93,6 +94,7 @@ impl Loader {
             warn: config.warn,
             report: Arc::new(Mutex::new(SkipReport::default())),
             failed: false,
+            summarised: false,
         }
     }
 
@@ -151,6 +153,13 @@ impl Iterator for Loader {
                     self.failed = true;
                     return Some(Err(Error::arg("Loader", format!("worker for position {pos} stopped (it panicked)"))));
                 }
+            }
+        }
+        if !self.failed && !self.summarised {
+            self.summarised = true;
+            let report = self.report();
+            if report.skipped > 0 {
+                (self.warn)(&format!("epoch done: skipped {} of {} samples (allowed fraction {})", report.skipped, self.len, self.max_skip_fraction));
             }
         }
         None

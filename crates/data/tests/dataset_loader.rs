@@ -159,7 +159,8 @@ fn broken_objects_are_skipped_with_warnings_naming_the_file_and_counted() {
     let report = loader.report();
     assert_eq!((report.seen, report.skipped), (5, 4));
     let w = warnings.lock().unwrap().clone();
-    assert_eq!(w.len(), 4);
+    assert_eq!(w.len(), 5, "4 skips and the epoch summary: {w:?}");
+    assert!(w[4].contains("skipped 4 of 5"), "{}", w[4]);
     for (k, suffix, _) in expect {
         assert!(w.iter().any(|m| m.contains(&ids[k]) && m.contains(suffix)), "no warning names {} {suffix}: {w:?}", ids[k]);
     }
@@ -193,4 +194,25 @@ fn nan_normals_and_too_small_depths_are_masked_out() {
     assert_eq!(view.normal_mask.get(x0, y0, 0), 0.0);
     assert_eq!(view.depth.get(x1, y1, 0), 0.0);
     assert_eq!(view.depth_mask.get(x1, y1, 0), 0.0);
+}
+
+#[test]
+fn keep_list_and_captions_by_instance_id() {
+    let dir = Scratch::new("filter");
+    let summary = write(dir.path(), 3, false);
+    let keep = dir.path().join("keep.txt");
+    std::fs::write(&keep, format!("{}\n\n{}\nnot/there\n", summary.ids[2], summary.ids[0])).unwrap();
+    let caps = dir.path().join("caps.json");
+    let inst = summary.ids[2].rsplit('/').next().unwrap();
+    std::fs::write(&caps, serde_json::json!({ inst: "by instance" }).to_string()).unwrap();
+    let mut cfg = config(dir.path(), true);
+    cfg.filter = Some(keep);
+    cfg.captions = Some(caps.clone());
+    let ds = Dataset::open(cfg.clone()).unwrap();
+    assert_eq!(ds.ids(), &[summary.ids[0].clone(), summary.ids[2].clone()], "index order, filtered");
+    assert_eq!(ds.caption(&summary.ids[2]), Some("by instance"));
+    assert_eq!(ds.caption(&summary.ids[0]), None);
+    std::fs::write(&caps, "[1, 2]").unwrap();
+    let e = Dataset::open(cfg).err().expect("captions must be an object").to_string();
+    assert!(e.contains("caps.json") && e.contains("JSON object"), "{e}");
 }
