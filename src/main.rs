@@ -3,6 +3,7 @@
 mod bench;
 mod metrics_cmd;
 mod render_cmd;
+mod synth_cmd;
 
 const USAGE: &str = "usage: lgaa <command>
 
@@ -12,6 +13,8 @@ commands:
   metrics A.png B.png [--mask M.png]   PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) as JSON
   render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR [--size PX] ...
                                        render a .ply asset to PNG/EXR images (`lgaa render --help`)
+  synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar]
+                                       write a synthetic dataset in the G-Objaverse layout
   weights lpips [--dir DIR]            fetch and convert the pretrained LPIPS weights
                                        (default DIR: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
 ";
@@ -23,6 +26,7 @@ fn main() {
         Some("weights") => weights(&args[1..]),
         Some("metrics") => metrics_cmd::main(&args[1..]),
         Some("render") => render_cmd::main(&args[1..]),
+        Some("synth") => synth_cmd::main(&args[1..]),
         Some("-h" | "--help") | None => {
             print!("{USAGE}");
             Ok(())
