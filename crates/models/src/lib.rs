@@ -7,19 +7,25 @@
 //! - [`layers`]: Linear, Conv2d, norms, attention, ResBlock, SpatialTransformer, resamplers,
 //!   timestep embedding;
 //! - [`unet`]: the MVDream multi-view UNet (ldm names) returning the features LGAA consumes;
-//! - [`vae`]: the SD VAE decoder (ldm names);
+//! - [`vae`]: the SD VAE encoder and decoder (ldm names);
+//! - [`schedule`]: the SD noise schedule (`ᾱ_t`, `add_noise`, counter-based noise);
 //! - [`names`]: ldm ↔ diffusers UNet parameter names;
-//! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks).
+//! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks);
+//! - [`lgaa`]: the LGAA model: priors → Wrapper → Switcher → GaussianDecoder → 2DGS splats.
 
 pub mod checkpoint;
 pub mod layers;
+pub mod lgaa;
 pub mod names;
 pub mod params;
+pub mod schedule;
 pub mod unet;
 pub mod vae;
 pub mod wrapper;
 
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use unet::{UNet, UNetConfig, UNetOutput};
-pub use vae::{VaeConfig, VaeDecoder};
+pub use lgaa::{GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, Splats, Switcher};
+pub use schedule::NoiseSchedule;
+pub use vae::{VaeConfig, VaeDecoder, VaeEncoder};
 pub use wrapper::{Wrapper, WrapperOutput};

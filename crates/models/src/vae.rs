@@ -1,9 +1,18 @@
-//! The SD VAE decoder with ldm names (FACTS §3): `post_quant_conv` (1×1) then
-//! `decoder.{conv_in, mid.block_1, mid.attn_1, mid.block_2, up.{3..0}.block.*, up.{3,2,1}.upsample.conv,
-//! norm_out, conv_out}`. Build it at `vb.pp("first_stage_model")` for an MVDream checkpoint
-//! ([`LDM_PREFIX`]). Up levels run from the deepest (`up.3`) to `up.0`; GroupNorm eps 1e-6.
+//! The SD VAE with ldm names (FACTS §3).
+//!
+//! - Decoder: `post_quant_conv` (1×1) then `decoder.{conv_in, mid.block_1, mid.attn_1, mid.block_2,
+//!   up.{3..0}.block.*, up.{3,2,1}.upsample.conv, norm_out, conv_out}`. Up levels run from the
+//!   deepest (`up.3`) to `up.0`.
+//! - Encoder (the decoder mirrored): `encoder.{conv_in, down.{i}.block.{j}, down.{i}.downsample.conv,
+//!   mid.block_1, mid.attn_1, mid.block_2, norm_out, conv_out}` then `quant_conv` (1×1, 2z → 2z).
+//!   `conv_out` gives the mean and log-variance of a diagonal Gaussian (`double_z`); LGAA uses
+//!   the mean (deterministic latents) times [`SCALE_FACTOR`].
+//!
+//! Build both at `vb.pp("first_stage_model")` for an MVDream checkpoint ([`LDM_PREFIX`]).
+//! GroupNorm eps 1e-6 everywhere.
 
 use crate::layers::{Conv2d, GroupNorm, Upsample};
+use lgaa_tensor::PadMode;
 use crate::params::VarBuilder;
 use lgaa_autodiff::Var;
 use lgaa_tensor::{Error, Result};
@@ -158,8 +167,14 @@ impl VaeDecoder {
 
     /// Decoder trunk on `post_quant_conv`'s output: `[N, z, h, w] → [N, out_ch, h·2^(L−1), …]`.
     pub fn decode(&self, z: &Var) -> Result<Var> {
-        let mut h = self.conv_in.forward(z)?;
-        h = self.mid_block_2.forward(&self.mid_attn_1.forward(&self.mid_block_1.forward(&h)?)?)?;
+        self.conv_out.forward(&self.trunk(&self.conv_in.forward(z)?)?)
+    }
+
+    /// Everything between `conv_in` and `conv_out`: mid, up levels, `norm_out`, swish;
+    /// `[N, ch·ch_mult[-1], h, w] → [N, ch·ch_mult[0], h·f, w·f]`. The LGAA GaussianDecoder runs
+    /// this frozen trunk between its own trainable input layers and head.
+    pub fn trunk(&self, x: &Var) -> Result<Var> {
+        let mut h = self.mid_block_2.forward(&self.mid_attn_1.forward(&self.mid_block_1.forward(x)?)?)?;
         for lvl in self.up.iter().rev() {
             for b in &lvl.block {
                 h = b.forward(&h)?;
@@ -168,11 +183,130 @@ impl VaeDecoder {
                 h = u.forward(&h)?;
             }
         }
-        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)
+        self.norm_out.forward(&h)?.silu()
+    }
+
+    /// Channels entering the trunk (`conv_in`'s output) and leaving it (`conv_out`'s input).
+    pub fn trunk_channels(&self) -> (usize, usize) {
+        (self.config.ch * self.config.ch_mult[self.config.ch_mult.len() - 1], self.config.ch * self.config.ch_mult[0])
+    }
+
+    /// The spatial up-sampling factor `2^(levels − 1)` (8 for SD).
+    pub fn factor(&self) -> usize {
+        1 << (self.up.len() - 1)
     }
 
     /// Diffusion latents to images in [−1, 1] (roughly): `decode(post_quant_conv(z / 0.18215))`.
     pub fn decode_latents(&self, z: &Var) -> Result<Var> {
         self.decode(&self.post_quant_conv.forward(&z.scale(1.0 / SCALE_FACTOR)?)?)
+    }
+}
+
+/// ldm `Downsample` of the VAE encoder: zero padding (left 0, right 1, top 0, bottom 1) then a
+/// 3×3 stride-2 conv without padding, named `conv` (asymmetric, unlike the UNet's `Downsample`).
+#[derive(Clone, Debug)]
+pub struct VaeDownsample {
+    pub conv: Conv2d,
+}
+
+impl VaeDownsample {
+    pub fn new(vb: &VarBuilder, c: usize) -> Result<VaeDownsample> {
+        Ok(VaeDownsample { conv: Conv2d::new(&vb.pp("conv"), c, c, 3, 2, 0)? })
+    }
+
+    pub fn forward(&self, x: &Var) -> Result<Var> {
+        self.conv.forward(&x.pad2d(0, 1, 0, 1, PadMode::Zero)?)
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct VaeDownLevel {
+    pub block: Vec<VaeResBlock>,
+    pub downsample: Option<VaeDownsample>,
+}
+
+/// The SD VAE encoder and `quant_conv`: images in [−1, 1] to the diagonal Gaussian's moments.
+#[derive(Clone, Debug)]
+pub struct VaeEncoder {
+    pub config: VaeConfig,
+    pub conv_in: Conv2d,
+    /// `down[i]` is ldm `encoder.down.i` (run from the first to the last).
+    pub down: Vec<VaeDownLevel>,
+    pub mid_block_1: VaeResBlock,
+    pub mid_attn_1: VaeAttnBlock,
+    pub mid_block_2: VaeResBlock,
+    pub norm_out: GroupNorm,
+    pub conv_out: Conv2d,
+    pub quant_conv: Conv2d,
+}
+
+impl VaeEncoder {
+    /// `vb` at the autoencoder's root (`first_stage_model` of an ldm checkpoint). The image has
+    /// `config.out_ch` channels (the decoder's output is the encoder's input).
+    pub fn new(cfg: &VaeConfig, vb: &VarBuilder) -> Result<VaeEncoder> {
+        if cfg.ch_mult.is_empty() || cfg.ch == 0 {
+            return Err(Error::arg("VaeConfig", format!("ch {}, ch_mult {:?}", cfg.ch, cfg.ch_mult)));
+        }
+        let z2 = 2 * cfg.z_channels;
+        let e = vb.pp("encoder");
+        let conv_in = Conv2d::new(&e.pp("conv_in"), cfg.out_ch, cfg.ch, 3, 1, 1)?;
+        let mut block_in = cfg.ch;
+        let mut down = Vec::with_capacity(cfg.ch_mult.len());
+        for (level, &mult) in cfg.ch_mult.iter().enumerate() {
+            let d = e.pp("down").pp(level);
+            let block_out = cfg.ch * mult;
+            let mut block = vec![];
+            for i in 0..cfg.num_res_blocks {
+                block.push(VaeResBlock::new(&d.pp("block").pp(i), block_in, block_out)?);
+                block_in = block_out;
+            }
+            let downsample = if level + 1 != cfg.ch_mult.len() { Some(VaeDownsample::new(&d.pp("downsample"), block_in)?) } else { None };
+            down.push(VaeDownLevel { block, downsample });
+        }
+        let mid = e.pp("mid");
+        Ok(VaeEncoder {
+            config: cfg.clone(),
+            conv_in,
+            down,
+            mid_block_1: VaeResBlock::new(&mid.pp("block_1"), block_in, block_in)?,
+            mid_attn_1: VaeAttnBlock::new(&mid.pp("attn_1"), block_in)?,
+            mid_block_2: VaeResBlock::new(&mid.pp("block_2"), block_in, block_in)?,
+            norm_out: GroupNorm::new(&e.pp("norm_out"), 32, block_in, 1e-6)?,
+            conv_out: Conv2d::new(&e.pp("conv_out"), block_in, z2, 3, 1, 1)?,
+            quant_conv: Conv2d::new(&vb.pp("quant_conv"), z2, z2, 1, 1, 0)?,
+        })
+    }
+
+    /// `x [N, out_ch, H, W]` in [−1, 1] → moments `[N, 2z, H/f, W/f]` (mean, then log-variance),
+    /// `f = 2^(levels − 1)`.
+    pub fn encode(&self, x: &Var) -> Result<Var> {
+        let f = 1usize << (self.down.len() - 1);
+        match x.shape() {
+            &[_, c, h, w] if c == self.config.out_ch && h % f == 0 && w % f == 0 => {}
+            s => return Err(Error::shape("VaeEncoder", format!("input {s:?}, expected [N, {}, H, W] with H, W multiples of {f}", self.config.out_ch))),
+        }
+        let mut h = self.conv_in.forward(x)?;
+        for lvl in &self.down {
+            for b in &lvl.block {
+                h = b.forward(&h)?;
+            }
+            if let Some(d) = &lvl.downsample {
+                h = d.forward(&h)?;
+            }
+        }
+        h = self.mid_block_2.forward(&self.mid_attn_1.forward(&self.mid_block_1.forward(&h)?)?)?;
+        h = self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)?;
+        self.quant_conv.forward(&h)
+    }
+
+    /// Diffusion latents `0.18215 · mean` (the posterior's mode, so encoding is deterministic)
+    /// of images in [−1, 1].
+    pub fn encode_latents(&self, x: &Var) -> Result<Var> {
+        self.encode(x)?.narrow(1, 0, self.config.z_channels)?.scale(SCALE_FACTOR)
+    }
+
+    /// The spatial down-sampling factor `2^(levels − 1)` (8 for SD).
+    pub fn factor(&self) -> usize {
+        1 << (self.down.len() - 1)
     }
 }

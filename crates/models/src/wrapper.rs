@@ -90,22 +90,44 @@ impl Wrapper {
     /// The wrapped stream from a prior pass (`prior` computed without gradients: its features are
     /// constants here). `context` and `num_views` as given to the prior.
     pub fn forward(&self, prior: &UNetOutput, context: Option<&Var>, num_views: usize) -> Result<WrapperOutput> {
-        if prior.outputs.len() != self.output_blocks.len() || prior.skips.len() != self.output_blocks.len() {
-            return Err(Error::arg(
-                "Wrapper::forward",
-                format!("{} skips and {} outputs for {} wrapped output blocks", prior.skips.len(), prior.outputs.len(), self.output_blocks.len()),
-            ));
-        }
-        let enc = prior.skips.last().ok_or_else(|| Error::arg("Wrapper::forward", "no encoder features"))?;
-        let middle = self.run(&self.middle_block, enc, None, &prior.middle, &prior.emb, context, num_views)?;
-        let mut h = middle.clone();
+        let mut h = Wrapper::stream_input(prior)?.clone();
         let mut outputs = Vec::with_capacity(self.output_blocks.len());
-        for (i, wb) in self.output_blocks.iter().enumerate() {
-            let skip = &prior.skips[prior.skips.len() - 1 - i];
-            h = self.run(wb, &h, Some(skip), &prior.outputs[i], &prior.emb, context, num_views)?;
+        for k in 0..self.num_blocks() {
+            h = self.step(k, &h, prior, context, num_views)?;
             outputs.push(h.clone());
         }
+        let middle = outputs.remove(0);
         Ok(WrapperOutput { middle, outputs })
+    }
+
+    /// Wrapped blocks in stream order: the middle block, then every output block.
+    pub fn num_blocks(&self) -> usize {
+        1 + self.output_blocks.len()
+    }
+
+    /// The input of the wrapped stream: the prior's encoder output (the last skip feature).
+    pub fn stream_input(prior: &UNetOutput) -> Result<&Var> {
+        prior.skips.last().ok_or_else(|| Error::arg("Wrapper::forward", "no encoder features"))
+    }
+
+    /// One wrapped block of the stream: `k = 0` is the middle block, `k = 1 + i` output block `i`.
+    /// `x_in` is the previous step's output ([`Wrapper::stream_input`] for `k = 0`). Exposed so
+    /// that the Switcher can exchange features between two streams after every block.
+    pub fn step(&self, k: usize, x_in: &Var, prior: &UNetOutput, context: Option<&Var>, num_views: usize) -> Result<Var> {
+        let n = self.output_blocks.len();
+        if prior.outputs.len() != n || prior.skips.len() != n {
+            return Err(Error::arg(
+                "Wrapper::forward",
+                format!("{} skips and {} outputs for {n} wrapped output blocks", prior.skips.len(), prior.outputs.len()),
+            ));
+        }
+        if k == 0 {
+            return self.run(&self.middle_block, x_in, None, &prior.middle, &prior.emb, context, num_views);
+        }
+        let i = k - 1;
+        let wb = self.output_blocks.get(i).ok_or_else(|| Error::arg("Wrapper::step", format!("block {k} of {}", self.num_blocks())))?;
+        let skip = &prior.skips[n - 1 - i];
+        self.run(wb, x_in, Some(skip), &prior.outputs[i], &prior.emb, context, num_views)
     }
 
     #[allow(clippy::too_many_arguments)]
