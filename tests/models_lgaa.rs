@@ -246,3 +246,58 @@ fn paper_config_builds_in_meta_mode_and_reports_its_size() {
     assert_eq!(count(&|n| n.starts_with(&format!("{ADAPTER_PREFIX}."))), trainable);
     assert!(trainable > 0 && trainable < total / 5, "trainable {trainable} of {total}");
 }
+
+#[test]
+fn splat_activations_match_closed_forms_and_finite_differences() {
+    use lgaa_models::lgaa::SCALE_LOGIT_OFFSET;
+    let cpu = Device::Cpu;
+    let g = Tensor::randn(31, 0.0, 2.0, &[2, 5, 13], DType::F64, &cpu).unwrap();
+    let m = Tensor::randn(32, 0.0, 2.0, &[2, 5, 5], DType::F64, &cpu).unwrap();
+    let s = Splats::from_raw(&Var::constant(g.clone()), &Var::constant(m.clone())).unwrap();
+    let (gv, mv) = (g.to_vec_f64().unwrap(), m.to_vec_f64().unwrap());
+    let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
+    let get = |v: &Var| v.value().to_vec_f64().unwrap();
+    let (pos, quat, scale, op, col) = (get(&s.positions), get(&s.quaternions), get(&s.scales), get(&s.opacity), get(&s.color));
+    let (alb, met, rough) = (get(&s.albedo), get(&s.metallic), get(&s.roughness));
+    let close = |a: f64, b: f64, what: &str| assert!((a - b).abs() < 1e-12, "{what}: {a} vs {b}");
+    for r in 0..10 {
+        let x = &gv[r * 13..r * 13 + 13];
+        let y = &mv[r * 5..r * 5 + 5];
+        let qn = (x[3..7].iter().map(|q| q * q).sum::<f64>() + 1e-12).sqrt();
+        for c in 0..3 {
+            close(pos[r * 3 + c], 0.5 * x[c].tanh(), "position");
+            close(col[r * 3 + c], sig(x[10 + c]), "colour");
+            close(alb[r * 3 + c], sig(y[c]), "albedo");
+        }
+        for c in 0..4 {
+            close(quat[r * 4 + c], x[3 + c] / qn, "quaternion");
+        }
+        for c in 0..2 {
+            close(scale[r * 2 + c], SCALE_MIN + (SCALE_MAX - SCALE_MIN) * sig(x[7 + c] - SCALE_LOGIT_OFFSET), "scale");
+        }
+        close(op[r], sig(x[9]), "opacity");
+        close(met[r], sig(y[3]), "metallic");
+        close(rough[r], sig(y[4]), "roughness");
+    }
+    let f = |v: &[Var]| {
+        let s = Splats::from_raw(&v[0], &v[1])?;
+        let flat: Vec<Var> = s.fields().iter().map(|(_, x)| x.reshape(&[x.shape().iter().product()])).collect::<lgaa_tensor::Result<_>>()?;
+        Var::cat(&flat.iter().collect::<Vec<_>>(), 0)
+    };
+    let rep = lgaa_autodiff::gradcheck(f, &[g, m], 1e-6).unwrap();
+    assert!(rep.worst_error < 1e-7, "{rep}");
+}
+
+#[test]
+fn recompute_gives_bit_identical_splat_gradients() {
+    let store = ParamStore::random(7);
+    let x = inputs(&tiny(), 1);
+    let grads = |recompute: bool| {
+        let model = LgaaModel::new(&LgaaConfig { recompute, ..tiny() }, &store).unwrap();
+        let g = weighted_loss(&model.forward(&x.images, &x.cameras, 300, 9, &x.context).unwrap()).backward().unwrap();
+        model.trainable().iter().map(|(n, v)| (n.clone(), g.get(v).unwrap().to_vec::<f32>().unwrap())).collect::<Vec<_>>()
+    };
+    for ((n, a), (_, b)) in grads(false).into_iter().zip(grads(true)) {
+        assert_eq!(a, b, "{n}");
+    }
+}
