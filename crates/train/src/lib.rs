@@ -4,6 +4,8 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod config_lgaa;
+pub mod lgaa_task;
 pub mod curve;
 pub mod optim;
 pub mod progress;

@@ -39,6 +39,8 @@ pub trait Task {
 pub struct RunConfig {
     pub out_dir: PathBuf,
     pub steps: u64,
+    /// Stop after this many steps in total (the schedule still spans `steps`); `None` = `steps`.
+    pub stop_after: Option<u64>,
     pub grad_accum: u64,
     pub clip_norm: Option<f64>,
     pub schedule: LrSchedule,
@@ -125,7 +127,8 @@ pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &Atom
         store.save(&refs, opt, &state)
     };
     let mut interrupted = false;
-    while step < cfg.steps {
+    let end = cfg.stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
+    while step < end {
         let mut grads = Gradients::default();
         let mut total = 0.0;
         let mut parts: BTreeMap<String, f64> = BTreeMap::new();
@@ -176,7 +179,7 @@ pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &Atom
             plot_log_curves(&cfg.out_dir.join("loss.png"), &[("loss", history.clone())], 800, 400)?;
         }
         let stopping = stop.load(Ordering::SeqCst);
-        if (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) || step == cfg.steps || stopping {
+        if (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) || step == end || stopping {
             last_checkpoint = Some(save(task, &opt, step, epoch, cursor)?);
         }
         if stopping {

@@ -58,6 +58,7 @@ fn config(dir: &std::path::Path, steps: u64) -> RunConfig {
     RunConfig {
         out_dir: dir.to_path_buf(),
         steps,
+        stop_after: None,
         grad_accum: 2,
         clip_norm: Some(1.0),
         schedule: LrSchedule { base_lr: 3e-2, min_lr: 1e-3, warmup_steps: 3, total_steps: steps, decay: Decay::Cosine },

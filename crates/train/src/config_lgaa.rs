@@ -1,0 +1,109 @@
+//! The `lgaa-train` run config (TOML). Every field is required and unknown keys are rejected by
+//! name, so `configs/tiny.toml` and `configs/paper.toml` spell out every hyperparameter.
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub run: RunSection,
+    pub data: DataSection,
+    pub model: ModelSection,
+    pub loss: LossSection,
+    pub optim: OptimSection,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    /// Where checkpoints, metrics, curves and validation renders go.
+    pub out_dir: String,
+    pub seed: u64,
+    pub epochs: u64,
+    /// Stop (with a checkpoint) after this many optimizer steps in total without changing the
+    /// schedule, which is laid out for `epochs`; 0 = no limit.
+    pub max_steps: u64,
+    pub checkpoint_every: u64,
+    pub keep_checkpoints: usize,
+    pub log_every: u64,
+    pub validate_every: u64,
+    /// `cpu` (the wgpu training step is a later issue).
+    pub device: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// G-Objaverse root (folders or per-object tars).
+    pub root: String,
+    /// Index JSON (`dir_id/instance_id` list); empty scans the root.
+    pub index: String,
+    /// Keep-list (the paper filters to 69k instances); empty keeps all.
+    pub filter: String,
+    /// Caption JSON; empty for none.
+    pub captions: String,
+    /// When the root has no dataset: write a synthetic one with this many objects (0 = error).
+    pub synth_objects: usize,
+    pub synth_resolution: usize,
+    /// Training resolution (paper 256).
+    pub resolution: usize,
+    /// Held-out objects (the last ones of the index) for validation.
+    pub val_objects: usize,
+    /// `random` or `white`.
+    pub background: String,
+    /// LGM-style grid distortion strength of the input views; 0 disables.
+    pub grid_distortion: f64,
+    pub mr_srgb: bool,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// `tiny` or `paper`.
+    pub config: String,
+    /// Pretrained prior/VAE weights (ldm `.ckpt`/`.pt` or safetensors); empty = random priors.
+    pub prior_checkpoint: String,
+    pub appearance_prior: bool,
+    pub switcher: bool,
+    /// Gradient checkpointing of the wrapped blocks.
+    pub recompute: bool,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossSection {
+    pub mse: f64,
+    pub ssim: f64,
+    /// LPIPS-VGG weight (paper 5); needs `lgaa weights lpips` when > 0.
+    pub lpips: f64,
+    /// `kornia` or `3dgs`.
+    pub ssim_variant: String,
+    pub bce_alpha: f64,
+    pub mse_mr: f64,
+    /// Depth-distortion weight for the first `distortion_epochs` epochs (paper 2e4), then
+    /// `distortion_after` (paper 1e2).
+    pub distortion: f64,
+    pub distortion_after: f64,
+    pub distortion_epochs: u64,
+    pub normal_consistency: f64,
+    /// Training timesteps are uniform in `[t_min, t_max)`.
+    pub t_min: usize,
+    pub t_max: usize,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimSection {
+    pub lr: f64,
+    pub min_lr: f64,
+    pub warmup_steps: u64,
+    /// `cosine`, `linear` or `constant`.
+    pub decay: String,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+    /// Global gradient-norm clip; 0 disables.
+    pub clip_norm: f64,
+    pub grad_accum: u64,
+}

@@ -1,0 +1,242 @@
+//! The LGAA training task: frozen priors → Wrapper/Switcher → Gaussian decoder → 2DGS render of
+//! all 8 views → the paper's losses (ARCHITECTURE §6): RGB and albedo `λ_mse·MSE + λ_ssim·SSIM-loss
+//! + λ_lpips·LPIPS`, alpha BCE, metallic/roughness MSE, depth distortion (a large weight for the
+//! first epochs, then a small one) and normal consistency.
+//!
+//! Conventions. Rendered albedo has no background (the renderer applies it to colour only), so it is
+//! composited as `albedo + (1 − α)·bg` before comparison with the dataset's composited albedo;
+//! rendered metallic/roughness are alpha-premultiplied, like the dataset's. The camera fed to the
+//! priors is the camera-to-world of each input view in OpenGL axes (`c2w_cv · diag(1, −1, −1, 1)`),
+//! translation normalised to unit length, flattened row-major (FACTS §1). The text context is zeros
+//! until the text encoder lands (captions are read but not encoded yet).
+
+use crate::config_lgaa::TrainConfig;
+use crate::run::Task;
+use lgaa_autodiff::Var;
+use lgaa_data::{Buffer, Dataset, Sample};
+use lgaa_losses::lpips::Lpips;
+use lgaa_losses::{bce, mse, ssim_loss, SsimVariant};
+use lgaa_models::{LgaaConfig, LgaaModel, ParamStore, Splats};
+use lgaa_render::{render_splats, Camera};
+use lgaa_tensor::{rng, DType, Device, Error, Result, Tensor};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+pub struct LgaaTask {
+    pub cfg: TrainConfig,
+    pub model_cfg: LgaaConfig,
+    store: ParamStore,
+    model: LgaaModel,
+    dataset: Dataset,
+    train_ids: usize,
+    lpips: Option<Lpips>,
+    ssim: SsimVariant,
+}
+
+/// The priors' camera input: OpenGL-axes camera-to-world with unit-length translation, row-major.
+pub fn prior_camera(cam: &Camera) -> [f32; 16] {
+    let m = cam.camera_to_world();
+    let flip = glam::DMat4::from_diagonal(glam::DVec4::new(1.0, -1.0, -1.0, 1.0));
+    let mut gl = m * flip;
+    let t = gl.w_axis.truncate();
+    let n = t.length();
+    if n > 0.0 {
+        gl.w_axis = (t / n).extend(1.0);
+    }
+    let cols = gl.to_cols_array();
+    let mut out = [0f32; 16];
+    for r in 0..4 {
+        for c in 0..4 {
+            out[r * 4 + c] = cols[c * 4 + r] as f32;
+        }
+    }
+    out
+}
+
+impl LgaaTask {
+    pub fn new(cfg: TrainConfig, dataset: Dataset, log: &mut dyn FnMut(String)) -> Result<LgaaTask> {
+        let mut model_cfg = match cfg.model.config.as_str() {
+            "tiny" => LgaaConfig::tiny(),
+            "paper" => LgaaConfig::paper(),
+            other => return Err(Error::arg("config", format!("model.config = `{other}`: expected `tiny` or `paper`"))),
+        };
+        model_cfg.image_size = cfg.data.resolution;
+        model_cfg.appearance_prior = cfg.model.appearance_prior;
+        model_cfg.switcher = cfg.model.switcher;
+        model_cfg.recompute = cfg.model.recompute;
+        let store = if cfg.model.prior_checkpoint.is_empty() {
+            log(format!("priors: random from seed {} (no model.prior_checkpoint given)", cfg.run.seed));
+            ParamStore::random(cfg.run.seed)
+        } else {
+            ParamStore::load(&cfg.model.prior_checkpoint)?.with_init_seed(cfg.run.seed)?
+        };
+        let model = LgaaModel::new(&model_cfg, &store)?;
+        let lpips = if cfg.loss.lpips > 0.0 {
+            let dir = lgaa_losses::weights::default_weights_dir();
+            let t = lgaa_losses::weights::Trunk::Vgg16;
+            Some(Lpips::load(dir.join(t.file_name()), t)?)
+        } else {
+            None
+        };
+        let ssim = match cfg.loss.ssim_variant.as_str() {
+            "kornia" => SsimVariant::Kornia,
+            "3dgs" => SsimVariant::Gs3d,
+            other => return Err(Error::arg("config", format!("loss.ssim_variant = `{other}`: expected `kornia` or `3dgs`"))),
+        };
+        let n = dataset.len();
+        let val = cfg.data.val_objects.min(n.saturating_sub(1));
+        if n - val == 0 {
+            return Err(Error::arg("config", format!("the dataset has {n} objects, none left for training after {val} validation objects")));
+        }
+        Ok(LgaaTask { train_ids: n - val, cfg, model_cfg, store, model, dataset, lpips, ssim })
+    }
+
+    pub fn num_trainable(&self) -> usize {
+        self.model.trainable().iter().map(|(_, v)| v.value().numel()).sum()
+    }
+
+    fn sample(&self, epoch: u64, index: u64, train: bool) -> Result<Sample> {
+        let id = if train {
+            lgaa_data::dataset::epoch_order(self.train_ids, self.cfg.run.seed, epoch)[index as usize]
+        } else {
+            self.train_ids + index as usize
+        };
+        self.dataset.sample(epoch, id)
+    }
+
+    fn forward(&self, s: &Sample, step: u64) -> Result<(Splats, Vec<Camera>)> {
+        let res = self.cfg.data.resolution;
+        let images = s.tensor(Buffer::Input)?.reshape(&[1, 4, 3, res, res])?;
+        let cams: Vec<Camera> = s.views.iter().map(|v| v.camera.clone()).collect();
+        let pc: Vec<f32> = cams[..4].iter().flat_map(prior_camera).collect();
+        let cameras = Tensor::from_vec(pc, &[1, 4, 16])?;
+        let (t0, t1) = (self.cfg.loss.t_min, self.cfg.loss.t_max);
+        let t = t0 + (rng::uniform(self.cfg.run.seed ^ 0x7157, step) * (t1 - t0) as f64) as usize;
+        let noise_seed = rng::bits(self.cfg.run.seed ^ 0x9015e, step);
+        let context = Tensor::zeros(&[1, 77, self.model_cfg.prior.context_dim], DType::F32, &Device::Cpu)?;
+        Ok((self.model.forward(&images, &cameras, t, noise_seed, &context)?, cams))
+    }
+
+    /// The loss of one sample and its logged parts.
+    fn sample_loss(&self, s: &Sample, step: u64, epoch: u64) -> Result<(Var, BTreeMap<String, f64>, Renders)> {
+        let (sp, cams) = self.forward(s, step)?;
+        let n = sp.num_splats();
+        let one = |v: &Var, c: usize| -> Result<Var> { v.narrow(0, 0, 1)?.reshape(&[n, c]) };
+        let features = Var::cat(&[&one(&sp.color, 3)?, &one(&sp.albedo, 3)?, &one(&sp.metallic, 1)?, &one(&sp.roughness, 1)?], 1)?;
+        let bg = Var::constant(Tensor::from_vec(s.background.to_vec(), &[3])?);
+        let out = render_splats(&one(&sp.positions, 3)?, &one(&sp.quaternions, 4)?, &one(&sp.scales, 2)?, &one(&sp.opacity, 1)?, &features, &bg, &cams)?;
+        let f = &out.features;
+        let rgb = f.narrow(1, 0, 3)?;
+        let inv_alpha = out.alpha.scale(-1.0)?.add_scalar(1.0)?;
+        let bg4 = Var::constant(Tensor::from_vec(s.background.to_vec(), &[1, 3, 1, 1])?);
+        let albedo = f.narrow(1, 3, 3)?.add(&inv_alpha.broadcast_mul(&bg4)?.contiguous()?)?;
+        let (metal, rough) = (f.narrow(1, 6, 1)?, f.narrow(1, 7, 1)?);
+        let gt = |b| -> Result<Var> { Ok(Var::constant(s.tensor(b)?)) };
+        let (gt_rgb, gt_alb, gt_a) = (gt(Buffer::Rgb)?, gt(Buffer::Albedo)?, gt(Buffer::Alpha)?);
+        let l = &self.cfg.loss;
+        let mut parts = BTreeMap::new();
+        let mut total: Option<Var> = None;
+        let mut add = |name: &str, w: f64, v: Var| -> Result<()> {
+            if w == 0.0 {
+                return Ok(());
+            }
+            parts.insert(name.to_string(), v.value().to_scalar_f64()?);
+            let term = v.scale(w)?;
+            total = Some(match total.take() {
+                Some(t) => t.add(&term)?,
+                None => term,
+            });
+            Ok(())
+        };
+        for (name, pred, target) in [("rgb", &rgb, &gt_rgb), ("albedo", &albedo, &gt_alb)] {
+            let pred = pred.contiguous()?;
+            add(&format!("{name}_mse"), l.mse, mse(&pred, target, None)?)?;
+            add(&format!("{name}_ssim"), l.ssim, ssim_loss(&pred, target, self.ssim)?)?;
+            if let Some(net) = &self.lpips {
+                add(&format!("{name}_lpips"), l.lpips, net.loss01(&pred, target)?)?;
+            }
+        }
+        // BCE needs probabilities in [0, 1]; rendered alpha is ≤ 1 − 1e-4 by the transmittance stop.
+        add("alpha_bce", l.bce_alpha, bce(&out.alpha.clamp(1e-6, 1.0 - 1e-6)?, &gt_a, None)?)?;
+        add("metallic_mse", l.mse_mr, mse(&metal.contiguous()?, &gt(Buffer::Metallic)?, None)?)?;
+        add("roughness_mse", l.mse_mr, mse(&rough.contiguous()?, &gt(Buffer::Roughness)?, None)?)?;
+        let dist_w = if epoch < l.distortion_epochs { l.distortion } else { l.distortion_after };
+        add("distortion", dist_w, lgaa_render::regularisers::distortion_loss(&out.distortion)?)?;
+        add("normal_consistency", l.normal_consistency, lgaa_render::regularisers::normal_consistency(&out.normal_cam, &out.depth, &out.alpha, &cams)?)?;
+        let total = total.ok_or_else(|| Error::arg("config", "every loss weight is zero"))?;
+        Ok((total, parts, Renders { rgb: rgb.value().clone(), albedo: albedo.value().clone(), alpha: out.alpha.value().clone() }))
+    }
+}
+
+/// Rendered images kept for validation grids.
+pub struct Renders {
+    pub rgb: Tensor,
+    pub albedo: Tensor,
+    pub alpha: Tensor,
+}
+
+impl Task for LgaaTask {
+    fn params(&self) -> Vec<(String, Var)> {
+        self.model.trainable()
+    }
+
+    fn set_params(&mut self, params: &[(String, Tensor)]) -> Result<()> {
+        for (n, t) in params {
+            self.store.set_value(n, t.clone())?;
+        }
+        // Models hold clones of the store's parameters: rebuild to see the new values (cheap: the
+        // frozen weights are shared handles).
+        self.model = LgaaModel::new(&self.model_cfg, &self.store)?;
+        Ok(())
+    }
+
+    fn epoch_len(&self) -> u64 {
+        self.train_ids as u64
+    }
+
+    fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, BTreeMap<String, f64>)> {
+        let s = self.sample(epoch, index, true)?;
+        let (l, parts, _) = self.sample_loss(&s, step, epoch)?;
+        Ok((l, parts))
+    }
+
+    /// PSNR of RGB and albedo, alpha IoU on the held-out objects; a PNG grid per object
+    /// (rows: ground-truth RGB, rendered RGB, ground-truth albedo, rendered albedo; columns: the 8 views).
+    fn validate(&mut self, step: u64, dir: &Path) -> Result<BTreeMap<String, f64>> {
+        let nval = self.dataset.len() - self.train_ids;
+        let mut acc: BTreeMap<String, f64> = BTreeMap::new();
+        for i in 0..nval {
+            let s = self.sample(0, i as u64, false)?;
+            let (_, _, r) = lgaa_autodiff::no_grad(|| self.sample_loss(&s, step, 0))?;
+            let (gt_rgb, gt_alb, gt_a) = (s.tensor(Buffer::Rgb)?, s.tensor(Buffer::Albedo)?, s.tensor(Buffer::Alpha)?);
+            let psnr = |a: &Tensor, b: &Tensor| -> Result<f64> { lgaa_losses::psnr(a, b, 1.0)?.mean_all()?.to_scalar_f64() };
+            *acc.entry("psnr_rgb".into()).or_default() += psnr(&r.rgb, &gt_rgb)? / nval as f64;
+            *acc.entry("psnr_albedo".into()).or_default() += psnr(&r.albedo, &gt_alb)? / nval as f64;
+            let (pa, ga) = (r.alpha.to_vec::<f32>()?, gt_a.to_vec::<f32>()?);
+            let inter = pa.iter().zip(&ga).filter(|(p, g)| **p > 0.5 && **g > 0.5).count() as f64;
+            let union = pa.iter().zip(&ga).filter(|(p, g)| **p > 0.5 || **g > 0.5).count().max(1) as f64;
+            *acc.entry("alpha_iou".into()).or_default() += inter / union / nval as f64;
+            write_grid(&dir.join(format!("{}.png", s.id.replace('/', "_"))), &[&gt_rgb, &r.rgb, &gt_alb, &r.albedo])?;
+        }
+        Ok(acc)
+    }
+}
+
+/// Writes rows of `[V, 3, H, W]` images in [0, 1] as one PNG.
+pub fn write_grid(path: &Path, rows: &[&Tensor]) -> Result<()> {
+    let s = rows[0].shape();
+    let (v, h, w) = (s[0], s[2], s[3]);
+    let mut img = image::RgbImage::new((v * w) as u32, (rows.len() * h) as u32);
+    for (ri, t) in rows.iter().enumerate() {
+        let d = t.to_vec::<f32>()?;
+        for vi in 0..v {
+            for y in 0..h {
+                for x in 0..w {
+                    let px = |c: usize| (d[((vi * 3 + c) * h + y) * w + x].clamp(0.0, 1.0) * 255.0).round() as u8;
+                    img.put_pixel((vi * w + x) as u32, (ri * h + y) as u32, image::Rgb([px(0), px(1), px(2)]));
+                }
+            }
+        }
+    }
+    img.save(path).map_err(|e| Error::file(path.display(), e.to_string()))
+}

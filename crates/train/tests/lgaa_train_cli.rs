@@ -1,0 +1,107 @@
+//! `lgaa-train` end to end on a small synthetic dataset with the tiny model: it writes what it
+//! says, the photometric loss falls, and stopping + `--resume auto` reproduces the uninterrupted
+//! run's losses bit for bit.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn run(dir: &Path, data: &Path, extra: &[&str]) -> String {
+    let mut args = vec![
+        "--config".to_string(),
+        root().join("configs/tiny.toml").display().to_string(),
+        "--set".into(),
+        format!("run.out_dir=\"{}\"", dir.display()),
+        "--set".into(),
+        format!("data.root=\"{}\"", data.display()),
+        "--set".into(),
+        "data.synth_objects=4".into(),
+        "--set".into(),
+        "data.synth_resolution=32".into(),
+        "--set".into(),
+        "data.resolution=16".into(),
+        "--set".into(),
+        "run.validate_every=0".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train")).args(&args).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "lgaa-train failed:\n{err}");
+    err
+}
+
+/// (step, raw JSON text of the loss, loss) per line of metrics.jsonl.
+fn metrics(dir: &Path) -> Vec<(u64, String, f64)> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["step"].as_u64().unwrap(), v["loss"].to_string(), v["loss"].as_f64().unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn lgaa_train_learns_and_resumes_bit_identically() {
+    let base = std::env::temp_dir().join(format!("lgaa-train-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    // 3 training objects × 12 epochs = 36 steps; distortion at its late weight throughout.
+    let common = ["--set", "run.epochs=12", "--set", "loss.distortion_epochs=0", "--set", "run.checkpoint_every=9"];
+    let full = base.join("full");
+    let log = run(&full, &data, &common);
+    assert!(log.contains("writing a synthetic dataset"), "{log}");
+    let m = metrics(&full);
+    assert_eq!(m.len(), 36);
+    let mean = |s: &[(u64, String, f64)]| s.iter().map(|x| x.2).sum::<f64>() / s.len() as f64;
+    let (first, last) = (mean(&m[..6]), mean(&m[30..]));
+    println!("training loss: first 6 steps {first:.4}, last 6 steps {last:.4}");
+    assert!(last < 0.8 * first, "the loss did not fall by 20%: {first} → {last}");
+    for f in ["loss.png", "metrics.jsonl", "checkpoints/step-00000036/params.safetensors", "checkpoints/step-00000036/state.json"] {
+        assert!(full.join(f).exists(), "{f} missing");
+    }
+    // Stop after 18 steps, then resume to the end.
+    let split = base.join("split");
+    let mut first_half: Vec<&str> = common.to_vec();
+    first_half.extend(["--set", "run.max_steps=18"]);
+    run(&split, &data, &first_half);
+    assert_eq!(metrics(&split).len(), 18);
+    let mut second: Vec<&str> = common.to_vec();
+    second.extend(["--resume", "auto"]);
+    let log = run(&split, &data, &second);
+    assert!(log.contains("resumed from") && log.contains("step-00000018"), "{log}");
+    let r = metrics(&split);
+    assert_eq!(r.len(), 36);
+    for (a, b) in m.iter().zip(&r) {
+        assert_eq!((a.0, &a.1), (b.0, &b.1), "losses differ after resume");
+    }
+    std::fs::remove_dir_all(&base).ok();
+}
+
+#[test]
+fn lgaa_train_rejects_bad_configs_by_name() {
+    let bad = |extra: &[&str], needle: &str| {
+        let mut args = vec!["--config".to_string(), root().join("configs/tiny.toml").display().to_string()];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train")).args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(!out.status.success() && err.contains(needle), "expected `{needle}` in:\n{err}");
+    };
+    bad(&["--set", "optim.learning_rate=1"], "optim.learning_rate");
+    bad(&["--set", "optim.lr=fast"], "optim.lr");
+    bad(&["--set", "model.config=\"huge\""], "model.config");
+    bad(&["--set", "run.device=\"cuda\""], "run.device");
+    bad(&["--resume"], "--resume needs");
+    let dir = std::env::temp_dir().join(format!("lgaa-train-badcfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("x.toml");
+    std::fs::write(&p, "[run]\nout_dir = 3\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train")).args(["--config", p.to_str().unwrap()]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!out.status.success() && err.contains("x.toml"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
