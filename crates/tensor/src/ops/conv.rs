@@ -3,9 +3,11 @@
 //!
 //! Every kernel is im2col + gemm over tiles of output rows: a tile's receptive fields are copied
 //! into a column matrix `[C/groups·kh·kw, rows·OW]` of bounded size ([`TILE_BYTES`]) and multiplied
-//! by the weight. Three conv2d kernels (forward, input gradient, weight gradient) serve both ops:
-//! the transposed convolution's forward is conv2d's input gradient, its input gradient is conv2d's
-//! forward, and its weight gradient is conv2d's weight gradient with input and output exchanged.
+//! by the weight (a 1×1 stride-1 conv reads the input in place instead). Three conv2d kernels serve
+//! both ops: forward, input gradient (for stride 1 a forward conv of the output gradient with the
+//! flipped weight, otherwise gemm + col2im) and weight gradient. The transposed convolution's
+//! forward is conv2d's input gradient, its input gradient is conv2d's forward, and its weight
+//! gradient is conv2d's weight gradient with input and output exchanged.
 //!
 //! Scheduling: when there are enough work items (tiles, images, groups) they run in parallel with
 //! single-threaded gemm; otherwise they run in order with gemm and the im2col copies spread over
@@ -53,20 +55,23 @@ impl Default for ConvTranspose2dParams {
     }
 }
 
-/// Bytes of per-tile scratch (column matrix plus output block) a kernel aims for.
-pub const TILE_BYTES: usize = 4 << 20;
+/// Bytes of per-tile scratch (column matrix plus output block) a kernel aims for: about one
+/// core's L2, where im2col writes and gemm reads the column matrix (measured best of 0.5–16 MiB).
+pub const TILE_BYTES: usize = 2 << 20;
 
 /// Fewest output columns per tile (see [`Geom::rows_per_tile`]).
 const MIN_TILE_COLS: usize = 256;
 
-/// Parallel work items per thread below which the items run one after another with threaded gemm.
-const ITEMS_PER_THREAD: usize = 2;
+/// Work items run in parallel (single-threaded gemm each) when there are at least this many per
+/// thread, or when they divide evenly over the threads; otherwise one after another with threaded
+/// gemm, which balances better than a few uneven items.
+const ITEMS_PER_THREAD: usize = 4;
 
-/// Weight-gradient partial sums (per group) are split over at most this many tile chunks, and
-/// only when a group's weight gradient is at most [`CHUNKED_WEIGHT_MAX`] elements: larger
-/// weights give threaded gemm enough work on their own.
+/// The weight gradient of each group may be split into at most this many partial sums over
+/// chunks of tiles (so that the chunks run in parallel), within [`PARTIAL_BYTES`] of partials.
+/// Larger weights give threaded gemm enough work on their own.
 const WEIGHT_CHUNKS: usize = 8;
-const CHUNKED_WEIGHT_MAX: usize = 1 << 16;
+const PARTIAL_BYTES: usize = 16 << 20;
 
 /// A conv2d problem: input `[n, c, h, w]`, weight `[o, c/groups, kh, kw]`, output `[n, o, oh, ow]`.
 /// For a transposed convolution, conv2d's input is the transposed op's output and vice versa.
@@ -161,7 +166,7 @@ fn conv2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: Conv2dParams) -> 
     };
     let oh = out("height", h, kh, p.stride.0, p.padding.0, p.dilation.0)?;
     let ow = out("width", w, kw, p.stride.1, p.padding.1, p.dilation.1)?;
-    Ok(Geom { n, c, h, w, o, oh, ow, kh, kw, s: p.stride, p: p.padding, d: p.dilation, groups: g, tile_bytes: tune("LGAA_TILE", TILE_BYTES), min_tile_cols: tune("LGAA_MINCOLS", MIN_TILE_COLS) })
+    Ok(Geom { n, c, h, w, o, oh, ow, kh, kw, s: p.stride, p: p.padding, d: p.dilation, groups: g, tile_bytes: TILE_BYTES, min_tile_cols: MIN_TILE_COLS })
 }
 
 /// The conv2d whose input gradient is this transposed convolution: conv2d input = the transposed
@@ -210,12 +215,10 @@ fn conv_transpose2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: ConvTra
         p: p.padding,
         d: p.dilation,
         groups: g,
-        tile_bytes: tune("LGAA_TILE", TILE_BYTES),
-        min_tile_cols: tune("LGAA_MINCOLS", MIN_TILE_COLS),
+        tile_bytes: TILE_BYTES,
+        min_tile_cols: MIN_TILE_COLS,
     })
 }
-
-fn tune(k: &str, d: usize) -> usize { std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d) }
 
 // ----- tiles and im2col ----------------------------------------------------------------------------
 
@@ -382,13 +385,21 @@ fn output_block<'a, T: GemmElem>(g: &Geom, y: &'a [T], grp: usize, t: Tile, buf:
 }
 
 /// Runs `f(item, scratch, gemm_threads)` for every item: in parallel with single-threaded gemm
-/// when there are at least [`ITEMS_PER_THREAD`] items per thread, else in order with gemm (and
-/// im2col) over all threads. Each thread gets its own `scratch_len`-element buffer.
+/// when there are enough items (see [`ITEMS_PER_THREAD`]), else in order with gemm (and im2col)
+/// over all threads. Each worker thread gets one `scratch_len`-element buffer for all its items.
 fn run_items<T: GemmElem, I: Send>(items: Vec<I>, scratch_len: usize, f: impl Fn(I, &mut [T], usize) + Sync) {
     let threads = rayon::current_num_threads();
     let alloc = || (vec![T::zero(); scratch_len], ScratchGuard::new(scratch_len * std::mem::size_of::<T>()));
-    if threads > 1 && items.len() >= threads * tune("LGAA_IPT", ITEMS_PER_THREAD) {
-        items.into_par_iter().with_max_len(1).for_each_init(alloc, |(buf, _), it| f(it, buf, 1));
+    let k = items.len();
+    if threads > 1 && (k >= threads * ITEMS_PER_THREAD || (k >= threads && k % threads == 0)) {
+        type Slot<T> = Mutex<Option<(Vec<T>, ScratchGuard)>>;
+        let slots: Vec<Slot<T>> = (0..threads).map(|_| Mutex::new(None)).collect();
+        items.into_par_iter().with_max_len(1).for_each(|it| {
+            // Only the worker with this index locks the slot, so the lock is never contended.
+            let slot = &slots[rayon::current_thread_index().unwrap_or(0) % threads];
+            let mut slot = slot.lock().unwrap_or_else(|e| e.into_inner());
+            f(it, &mut slot.get_or_insert_with(alloc).0, 1);
+        });
     } else {
         let (mut buf, _guard) = alloc();
         for it in items {
@@ -459,10 +470,8 @@ fn flipped_weight<T: GemmElem>(g: &Geom, wt: &[T]) -> Vec<T> {
     out
 }
 
-/// `dx` of conv2d for output gradient `dy`. Stride 1 runs the forward kernel on `dy` (see
-/// [`backward_data_as_forward`]); otherwise gemm gives the column gradients and col2im adds them
-/// up: work items are (image, group) slabs of `dx`, tiles stay inside one image and add into `dx`
-/// in order.
+/// `dx` of conv2d for output gradient `dy`: the forward kernel on `dy` for stride 1 (see
+/// [`backward_data_as_forward`]), else [`backward_data_col2im`].
 fn conv_backward_data<T: GemmElem>(g: &Geom, dy: &[T], wt: &[T]) -> Vec<T> {
     if let Some(fg) = backward_data_as_forward(g) {
         let _guard = ScratchGuard::new(std::mem::size_of_val(wt));
@@ -471,6 +480,9 @@ fn conv_backward_data<T: GemmElem>(g: &Geom, dy: &[T], wt: &[T]) -> Vec<T> {
     backward_data_col2im(g, dy, wt)
 }
 
+/// `dx` as gemm for the column gradients `W_gᵀ · dy_tile` and col2im to add them into `dx`. A work
+/// item owns the `dx` slabs (image, group) of its images and adds its tiles in order; pointwise
+/// convs skip the columns and gemm straight into `dx`.
 fn backward_data_col2im<T: GemmElem>(g: &Geom, dy: &[T], wt: &[T]) -> Vec<T> {
     let (og, cg, ck, plane) = (g.og(), g.cg(), g.ck(), g.in_plane());
     let pointwise = g.pointwise();
@@ -536,8 +548,10 @@ fn conv_backward_weight<T: GemmElem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     let per_tile = g.rows_per_tile(ck + og, std::mem::size_of::<T>());
     let tile_cols = per_tile * g.ow;
     let all = tiles(g.n * g.oh, per_tile);
-    let chunks = if og * ck <= CHUNKED_WEIGHT_MAX && g.groups < WEIGHT_CHUNKS { all.len().min(WEIGHT_CHUNKS) } else { 1 };
+    let fit = PARTIAL_BYTES / (g.groups * og * ck * std::mem::size_of::<T>());
+    let chunks = fit.clamp(1, WEIGHT_CHUNKS).min(all.len());
     let per_chunk = all.len().div_ceil(chunks);
+    let chunks = all.len().div_ceil(per_chunk);
     let mut dw = vec![T::zero(); g.o * ck];
     let mut partials = vec![T::zero(); if chunks > 1 { g.groups * chunks * og * ck } else { 0 }];
     let _guard = ScratchGuard::new(partials.len() * std::mem::size_of::<T>());
@@ -1037,40 +1051,5 @@ mod tests {
         assert!(err(x.conv_transpose2d(&w(&[3, 2, 3, 3]), None, Default::default())).contains("input channels"));
         let crop = ConvTranspose2dParams { padding: (4, 4), ..Default::default() };
         assert!(err(x.conv_transpose2d(&w(&[4, 2, 3, 3]), None, crop)).contains("crops"));
-    }
-}
-#[cfg(test)]
-mod tmp_timing {
-    use super::*;
-    fn cpu_ns() -> u64 {
-        std::fs::read_dir("/proc/self/task").unwrap().filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("schedstat")).ok())
-            .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok()).sum()
-    }
-    fn t(f: impl Fn()) -> f64 {
-        f();
-        let mut best = f64::INFINITY;
-        for _ in 0..4 { let c = cpu_ns(); f(); best = best.min((cpu_ns() - c) as f64 * 1e-9 / 2.0); }
-        best * 1e3
-    }
-    #[test]
-    #[ignore]
-    fn tmp_time_parts() {
-        let p = Conv2dParams { padding: (1, 1), ..Default::default() };
-        let only = std::env::var("ONLY").unwrap_or_default();
-        for (c, hw) in [(320usize, 32usize), (640, 16), (1280, 8), (128, 256), (512, 64)] {
-            if !format!("{c}x{hw}").contains(&only) { continue; }
-            let g = conv2d_geom("t", &[4, c, hw, hw], &[c, c, 3, 3], p).unwrap();
-            let w = vec![0.5f32; c * c * 9];
-            let dy = vec![0.25f32; 4 * c * hw * hw];
-            let gf = g.flops() as f64 / 1e6;
-            let fw = flipped_weight(&g, &w);
-            let fg = backward_data_as_forward(&Geom { n: 1000, ..g }).map(|f| Geom { n: 4, ..f }).unwrap();
-            let a = t(|| drop(flipped_weight(&g, &w)));
-            let b = t(|| drop(conv_forward(&fg, &dy, &fw, None)));
-            let c2 = t(|| drop(backward_data_col2im(&g, &dy, &w)));
-            let f = t(|| drop(conv_forward(&g, &dy, &w, None)));
-            let d = t(|| drop(conv_backward_weight(&g, &dy, &dy)));
-            println!("{c}x{hw}: flip {a:.1} ms, fwd-of-dy {b:.1} ms ({:.0} GF), col2im dx {c2:.1} ms ({:.0} GF), fwd {f:.1} ms ({:.0} GF), dw {d:.1} ms ({:.0} GF)", gf / (a + b), gf / c2, gf / f, gf / d);
-        }
     }
 }
