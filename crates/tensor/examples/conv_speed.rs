@@ -62,8 +62,8 @@ fn main() {
         let fl = conv2d_flops(&xs, &ws, p).unwrap() as f64 / 1e9;
         let (tf, cf) = time(3, 1.0, || drop(x.conv2d(&w, Some(&b), p).unwrap()));
         let (tb, cb) = time(2, 1.0, || drop(conv2d_backward(&x, &w, &gy, p, (true, true, true)).unwrap()));
-        let (_, cd) = time(1, 0.3, || drop(conv2d_backward(&x, &w, &gy, p, (true, false, false)).unwrap()));
-        let (_, cw) = time(1, 0.3, || drop(conv2d_backward(&x, &w, &gy, p, (false, true, false)).unwrap()));
+        let (_, cd) = time(2, 0.5, || drop(conv2d_backward(&x, &w, &gy, p, (true, false, false)).unwrap()));
+        let (_, cw) = time(2, 0.5, || drop(conv2d_backward(&x, &w, &gy, p, (false, true, false)).unwrap()));
         println!(
             "conv3x3 shape={name} threads={threads} fwd_ms={:.1} fwd_gflops={:.1} fwdbwd_gflops={:.1} \
              fwd_gflops_cpu={:.1} fwdbwd_gflops_cpu={:.1} bwd_data_gflops_cpu={:.1} bwd_weight_gflops_cpu={:.1}",

@@ -395,10 +395,12 @@ fn run_items<T: GemmElem, I: Send>(items: Vec<I>, scratch_len: usize, f: impl Fn
         type Slot<T> = Mutex<Option<(Vec<T>, ScratchGuard)>>;
         let slots: Vec<Slot<T>> = (0..threads).map(|_| Mutex::new(None)).collect();
         items.into_par_iter().with_max_len(1).for_each(|it| {
-            // Only the worker with this index locks the slot, so the lock is never contended.
-            let slot = &slots[rayon::current_thread_index().unwrap_or(0) % threads];
-            let mut slot = slot.lock().unwrap_or_else(|e| e.into_inner());
-            f(it, &mut slot.get_or_insert_with(alloc).0, 1);
+            // Only the worker with this index takes the slot. Should an item ever wait inside
+            // rayon and this worker steal another item meanwhile, that one gets its own buffer.
+            match slots[rayon::current_thread_index().unwrap_or(0) % threads].try_lock() {
+                Ok(mut slot) => f(it, &mut slot.get_or_insert_with(alloc).0, 1),
+                Err(_) => f(it, &mut alloc().0, 1),
+            }
         });
     } else {
         let (mut buf, _guard) = alloc();
