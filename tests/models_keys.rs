@@ -10,7 +10,8 @@ use std::path::PathBuf;
 
 /// `name<TAB>[d0, d1, …]` per line; `#` lines are comments.
 fn reference_keys() -> BTreeMap<String, Vec<usize>> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/reference/mvdream_sd21_ldm_keys.txt");
+    // A copy of shared/reference/mvdream_sd21_ldm_keys.txt, so the test does not depend on shared/.
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/mvdream_sd21_ldm_keys.txt");
     let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     let mut out = BTreeMap::new();
     for (i, line) in text.lines().enumerate() {
