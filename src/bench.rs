@@ -22,8 +22,16 @@ fn randn(seed: u64, shape: &[usize]) -> lgaa_tensor::Result<Tensor> {
 
 type Fwd = Box<dyn Fn(&[Var]) -> lgaa_tensor::Result<Var>>;
 
-fn case(name: String, flops: f64, build: impl Fn() -> lgaa_tensor::Result<(Vec<Var>, Fwd)> + 'static) -> Case {
-    Case { name, flops, build: Box::new(build) }
+fn case(
+    name: String,
+    flops: f64,
+    build: impl Fn() -> lgaa_tensor::Result<(Vec<Var>, Fwd)> + 'static,
+) -> Case {
+    Case {
+        name,
+        flops,
+        build: Box::new(build),
+    }
 }
 
 /// The cases of a suite; the names and shapes match `tests/reference/bench_torch.py`.
@@ -32,43 +40,118 @@ fn cases(suite: &str) -> Result<Vec<Case>, String> {
     match suite {
         "ops" => {
             for n in [256usize, 1024, 2048] {
-                v.push(case(format!("matmul_{n}"), 2.0 * (n * n * n) as f64, move || {
-                    let xs = vec![Var::param(randn(1, &[n, n])?), Var::param(randn(2, &[n, n])?)];
-                    Ok((xs, Box::new(|x: &[Var]| x[0].matmul(&x[1])) as Fwd))
-                }));
+                v.push(case(
+                    format!("matmul_{n}"),
+                    2.0 * (n * n * n) as f64,
+                    move || {
+                        let xs = vec![
+                            Var::param(randn(1, &[n, n])?),
+                            Var::param(randn(2, &[n, n])?),
+                        ];
+                        Ok((xs, Box::new(|x: &[Var]| x[0].matmul(&x[1])) as Fwd))
+                    },
+                ));
             }
-            for (b, c, h) in [(4usize, 320usize, 32usize), (4, 640, 16), (4, 1280, 8), (4, 128, 256), (4, 512, 64)] {
+            for (b, c, h) in [
+                (4usize, 320usize, 32usize),
+                (4, 640, 16),
+                (4, 1280, 8),
+                (4, 128, 256),
+                (4, 512, 64),
+            ] {
                 let flops = 2.0 * (b * c * h * h * c * 9) as f64;
                 v.push(case(format!("conv3x3_{b}x{c}x{h}"), flops, move || {
                     let w = randn(4, &[c, c, 3, 3])?.scale(0.02)?;
-                    let xs = vec![Var::param(randn(3, &[b, c, h, h])?), Var::param(w), Var::param(randn(5, &[c])?)];
-                    let p = lgaa_tensor::Conv2dParams { padding: (1, 1), ..Default::default() };
-                    Ok((xs, Box::new(move |x: &[Var]| x[0].conv2d(&x[1], Some(&x[2]), p)) as Fwd))
+                    let xs = vec![
+                        Var::param(randn(3, &[b, c, h, h])?),
+                        Var::param(w),
+                        Var::param(randn(5, &[c])?),
+                    ];
+                    let p = lgaa_tensor::Conv2dParams {
+                        padding: (1, 1),
+                        ..Default::default()
+                    };
+                    Ok((
+                        xs,
+                        Box::new(move |x: &[Var]| x[0].conv2d(&x[1], Some(&x[2]), p)) as Fwd,
+                    ))
                 }));
             }
             v.push(case("group_norm_4x320x32".into(), 0.0, || {
-                let xs = vec![Var::param(randn(10, &[4, 320, 32, 32])?), Var::param(randn(11, &[320])?), Var::param(randn(12, &[320])?)];
-                Ok((xs, Box::new(|x: &[Var]| x[0].group_norm(32, Some(&x[1]), Some(&x[2]), 1e-5)) as Fwd))
+                let xs = vec![
+                    Var::param(randn(10, &[4, 320, 32, 32])?),
+                    Var::param(randn(11, &[320])?),
+                    Var::param(randn(12, &[320])?),
+                ];
+                Ok((
+                    xs,
+                    Box::new(|x: &[Var]| x[0].group_norm(32, Some(&x[1]), Some(&x[2]), 1e-5))
+                        as Fwd,
+                ))
             }));
-            v.push(case("attention_1x5x4096x64".into(), 4.0 * 5.0 * 4096.0 * 4096.0 * 64.0, || {
-                let xs = (0..3).map(|i| randn(20 + i, &[1, 5, 4096, 64]).map(Var::param)).collect::<lgaa_tensor::Result<Vec<_>>>()?;
-                Ok((xs, Box::new(|x: &[Var]| Var::sdpa(&x[0], &x[1], &x[2], 0.125, false)) as Fwd))
-            }));
+            v.push(case(
+                "attention_1x5x4096x64".into(),
+                4.0 * 5.0 * 4096.0 * 4096.0 * 64.0,
+                || {
+                    let xs = (0..3)
+                        .map(|i| randn(20 + i, &[1, 5, 4096, 64]).map(Var::param))
+                        .collect::<lgaa_tensor::Result<Vec<_>>>()?;
+                    Ok((
+                        xs,
+                        Box::new(|x: &[Var]| Var::sdpa(&x[0], &x[1], &x[2], 0.125, false)) as Fwd,
+                    ))
+                },
+            ));
         }
         "losses" => {
             let shape = [8usize, 3, 256, 256];
             v.push(case("ssim_8x3x256".into(), 0.0, move || {
-                let xs = vec![Var::param(Tensor::rand(6, 0.0, 1.0, &shape, DType::F32, &Device::Cpu)?), Var::constant(Tensor::rand(7, 0.0, 1.0, &shape, DType::F32, &Device::Cpu)?)];
-                Ok((xs, Box::new(|x: &[Var]| lgaa_losses::ssim_loss(&x[0], &x[1], lgaa_losses::SsimVariant::Kornia)) as Fwd))
+                let xs = vec![
+                    Var::param(Tensor::rand(6, 0.0, 1.0, &shape, DType::F32, &Device::Cpu)?),
+                    Var::constant(Tensor::rand(7, 0.0, 1.0, &shape, DType::F32, &Device::Cpu)?),
+                ];
+                Ok((
+                    xs,
+                    Box::new(|x: &[Var]| {
+                        lgaa_losses::ssim_loss(&x[0], &x[1], lgaa_losses::SsimVariant::Kornia)
+                    }) as Fwd,
+                ))
             }));
             v.push(case("lpips_vgg_8x3x256".into(), 0.0, move || {
                 let dir = lgaa_losses::weights::default_weights_dir();
-                let m = lgaa_losses::lpips::Lpips::load(dir.join(lgaa_losses::weights::Trunk::Vgg16.file_name()), lgaa_losses::weights::Trunk::Vgg16)?;
-                let xs = vec![Var::param(Tensor::rand(8, -1.0, 1.0, &shape, DType::F32, &Device::Cpu)?), Var::constant(Tensor::rand(9, -1.0, 1.0, &shape, DType::F32, &Device::Cpu)?)];
-                Ok((xs, Box::new(move |x: &[Var]| m.distance(&x[0], &x[1])) as Fwd))
+                let m = lgaa_losses::lpips::Lpips::load(
+                    dir.join(lgaa_losses::weights::Trunk::Vgg16.file_name()),
+                    lgaa_losses::weights::Trunk::Vgg16,
+                )?;
+                let xs = vec![
+                    Var::param(Tensor::rand(
+                        8,
+                        -1.0,
+                        1.0,
+                        &shape,
+                        DType::F32,
+                        &Device::Cpu,
+                    )?),
+                    Var::constant(Tensor::rand(
+                        9,
+                        -1.0,
+                        1.0,
+                        &shape,
+                        DType::F32,
+                        &Device::Cpu,
+                    )?),
+                ];
+                Ok((
+                    xs,
+                    Box::new(move |x: &[Var]| m.distance(&x[0], &x[1])) as Fwd,
+                ))
             }));
         }
-        other => return Err(format!("unknown benchmark `{other}` (available: ops, losses, render)")),
+        other => {
+            return Err(format!(
+                "unknown benchmark `{other}` (available: ops, losses, render)"
+            ))
+        }
     }
     Ok(v)
 }
@@ -100,13 +183,22 @@ pub fn main(args: &[String]) -> Result<(), String> {
     let mut it = args[1..].iter();
     while let Some(a) = it.next() {
         match a.as_str() {
-            "--runs" => runs = it.next().and_then(|v| v.parse().ok()).filter(|&n: &usize| n > 0).ok_or("--runs needs a positive integer")?,
+            "--runs" => {
+                runs = it
+                    .next()
+                    .and_then(|v| v.parse().ok())
+                    .filter(|&n: &usize| n > 0)
+                    .ok_or("--runs needs a positive integer")?
+            }
             "--case" => only = Some(it.next().ok_or("--case needs a name")?.clone()),
             other => return Err(format!("unknown option `{other}`")),
         }
     }
     if std::env::var("RAYON_NUM_THREADS").is_err() {
-        rayon::ThreadPoolBuilder::new().num_threads(2).build_global().map_err(|e| e.to_string())?;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build_global()
+            .map_err(|e| e.to_string())?;
     }
     for c in suite {
         if only.as_ref().is_some_and(|o| !c.name.contains(o.as_str())) {
@@ -114,7 +206,10 @@ pub fn main(args: &[String]) -> Result<(), String> {
         }
         let run = || -> lgaa_tensor::Result<(f64, f64)> {
             let (xs, f) = (c.build)()?;
-            let consts: Vec<Var> = xs.iter().map(|x| Var::constant(x.value().clone())).collect();
+            let consts: Vec<Var> = xs
+                .iter()
+                .map(|x| Var::constant(x.value().clone()))
+                .collect();
             let fwd = time(runs, || lgaa_autodiff::no_grad(|| f(&consts)).map(|_| ()))?;
             let up = Var::constant(randn(99, f(&consts)?.shape())?);
             let fwd_bwd = time(runs, || {
@@ -124,8 +219,15 @@ pub fn main(args: &[String]) -> Result<(), String> {
             Ok((fwd, fwd_bwd))
         };
         let (fwd, fwd_bwd) = run().map_err(|e| format!("{}: {e}", c.name))?;
-        let gflops = if c.flops > 0.0 { serde_json::json!(c.flops / (fwd * 1e-3) / 1e9) } else { serde_json::Value::Null };
-        println!("{}", serde_json::json!({"case": c.name, "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd, "gflops": gflops}));
+        let gflops = if c.flops > 0.0 {
+            serde_json::json!(c.flops / (fwd * 1e-3) / 1e9)
+        } else {
+            serde_json::Value::Null
+        };
+        println!(
+            "{}",
+            serde_json::json!({"case": c.name, "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd, "gflops": gflops})
+        );
     }
     Ok(())
 }
@@ -161,8 +263,18 @@ mod render {
     }
 
     pub const CASES: [Case; 2] = [
-        Case { name: "render_small", splats: 1024, views: 2, size: 64 },
-        Case { name: "render_262k", splats: 262_144, views: 8, size: 256 },
+        Case {
+            name: "render_small",
+            splats: 1024,
+            views: 2,
+            size: 64,
+        },
+        Case {
+            name: "render_262k",
+            splats: 262_144,
+            views: 8,
+            size: 256,
+        },
     ];
 
     /// FoV 39.6° (G-Objaverse's 0.6911 rad); distances 1.5 to 2, azimuths 45° apart, elevations
@@ -170,9 +282,20 @@ mod render {
     pub fn cameras(views: usize, size: usize) -> lgaa_tensor::Result<Vec<Camera>> {
         (0..views)
             .map(|v| {
-                let f = if views > 1 { v as f64 / (views - 1) as f64 } else { 0.0 };
+                let f = if views > 1 {
+                    v as f64 / (views - 1) as f64
+                } else {
+                    0.0
+                };
                 let elev = [20.0f64, -30.0, 45.0, 0.0][v % 4].to_radians();
-                Camera::orbit(elev, (45.0 * v as f64).to_radians(), 1.5 + 0.5 * f, 39.6f64.to_radians(), size, size)
+                Camera::orbit(
+                    elev,
+                    (45.0 * v as f64).to_radians(),
+                    1.5 + 0.5 * f,
+                    39.6f64.to_radians(),
+                    size,
+                    size,
+                )
             })
             .collect()
     }
@@ -199,23 +322,35 @@ mod render {
     /// `/proc/self/task/*/schedstat`; the rayon workers live for the whole process): on a machine
     /// shared with other jobs, `cpu / threads` is closer to the unloaded wall time than the wall time.
     fn cpu_s() -> f64 {
-        let Ok(dir) = std::fs::read_dir("/proc/self/task") else { return f64::NAN };
+        let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
+            return f64::NAN;
+        };
         dir.filter_map(|e| e.ok())
             .filter_map(|e| std::fs::read_to_string(e.path().join("schedstat")).ok())
-            .filter_map(|s| s.split_whitespace().next().and_then(|v| v.parse::<f64>().ok()))
+            .filter_map(|s| {
+                s.split_whitespace()
+                    .next()
+                    .and_then(|v| v.parse::<f64>().ok())
+            })
             .sum::<f64>()
             * 1e-9
     }
 
     /// Median wall ms and mean CPU ms per run (after a warm-up).
-    fn time_cpu(runs: usize, mut f: impl FnMut() -> lgaa_tensor::Result<()>) -> lgaa_tensor::Result<(f64, f64)> {
+    fn time_cpu(
+        runs: usize,
+        mut f: impl FnMut() -> lgaa_tensor::Result<()>,
+    ) -> lgaa_tensor::Result<(f64, f64)> {
         f()?;
         let c0 = cpu_s();
         let wall = time_runs(runs, &mut f)?;
         Ok((wall, (cpu_s() - c0) * 1e3 / runs as f64))
     }
 
-    fn time_runs(runs: usize, f: &mut impl FnMut() -> lgaa_tensor::Result<()>) -> lgaa_tensor::Result<f64> {
+    fn time_runs(
+        runs: usize,
+        f: &mut impl FnMut() -> lgaa_tensor::Result<()>,
+    ) -> lgaa_tensor::Result<f64> {
         let mut ts = vec![];
         for _ in 0..runs {
             let t = std::time::Instant::now();
@@ -238,13 +373,22 @@ mod render {
         let mut it = args.iter();
         while let Some(a) = it.next() {
             match a.as_str() {
-                "--runs" => runs = it.next().and_then(|v| v.parse().ok()).filter(|&n: &usize| n > 0).ok_or("--runs needs a positive integer")?,
+                "--runs" => {
+                    runs = it
+                        .next()
+                        .and_then(|v| v.parse().ok())
+                        .filter(|&n: &usize| n > 0)
+                        .ok_or("--runs needs a positive integer")?
+                }
                 "--case" => only = Some(it.next().ok_or("--case needs a name")?.clone()),
                 other => return Err(format!("unknown option `{other}`")),
             }
         }
         if std::env::var("RAYON_NUM_THREADS").is_err() {
-            rayon::ThreadPoolBuilder::new().num_threads(2).build_global().map_err(|e| e.to_string())?;
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(2)
+                .build_global()
+                .map_err(|e| e.to_string())?;
         }
         for c in &CASES {
             if only.as_ref().is_some_and(|o| !c.name.contains(o.as_str())) {
@@ -277,18 +421,38 @@ mod render {
         let consts: Vec<Var> = xs.iter().map(|x| Var::constant(x.clone())).collect();
         let params: Vec<Var> = xs.iter().map(|x| Var::param(x.clone())).collect();
         let (fwd, fwd_cpu) = time_cpu(runs, || {
-            lgaa_autodiff::no_grad(|| render_splats(&consts[0], &consts[1], &consts[2], &consts[3], &consts[4], &consts[5], &cams)).map(|_| ())
+            lgaa_autodiff::no_grad(|| {
+                render_splats(
+                    &consts[0], &consts[1], &consts[2], &consts[3], &consts[4], &consts[5], &cams,
+                )
+            })
+            .map(|_| ())
         })?;
         let (v, s, ch) = (c.views, c.size, splats.channels);
         let ups: Vec<Var> = [ch, 1, 1, 3, 1]
             .iter()
             .enumerate()
-            .map(|(k, &chans)| Tensor::randn(10 + k as u64, 0.0, 1.0, &[v, chans, s, s], DType::F32, &Device::Cpu).map(Var::constant))
+            .map(|(k, &chans)| {
+                Tensor::randn(
+                    10 + k as u64,
+                    0.0,
+                    1.0,
+                    &[v, chans, s, s],
+                    DType::F32,
+                    &Device::Cpu,
+                )
+                .map(Var::constant)
+            })
             .collect::<lgaa_tensor::Result<_>>()?;
         let step = || -> lgaa_tensor::Result<()> {
-            let o = render_splats(&params[0], &params[1], &params[2], &params[3], &params[4], &params[5], &cams)?;
+            let o = render_splats(
+                &params[0], &params[1], &params[2], &params[3], &params[4], &params[5], &cams,
+            )?;
             let mut loss = o.features.mul(&ups[0])?.sum_all()?;
-            for (out, up) in [&o.alpha, &o.depth, &o.normal_world, &o.distortion].into_iter().zip(&ups[1..]) {
+            for (out, up) in [&o.alpha, &o.depth, &o.normal_world, &o.distortion]
+                .into_iter()
+                .zip(&ups[1..])
+            {
                 loss = loss.add(&out.mul(up)?.sum_all()?)?;
             }
             loss.backward().map(|_| ())

@@ -48,6 +48,7 @@ fn weights(args: &[String]) -> Result<(), String> {
         Some(other) => return Err(format!("unknown option `{other}`")),
         None => lgaa_losses::weights::default_weights_dir(),
     };
-    lgaa_losses::weights::setup_lpips(&dir, &mut |m| eprintln!("lgaa weights: {m}")).map_err(|e| e.to_string())?;
+    lgaa_losses::weights::setup_lpips(&dir, &mut |m| eprintln!("lgaa weights: {m}"))
+        .map_err(|e| e.to_string())?;
     Ok(())
 }

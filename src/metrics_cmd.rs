@@ -34,11 +34,21 @@ pub fn load_rgb(path: &Path) -> Result<(Tensor, usize, (u32, u32)), String> {
 }
 
 fn load_mask(path: &Path, size: (u32, u32)) -> Result<Tensor, String> {
-    let img = image::open(path).map_err(|e| format!("{}: {e}", path.display()))?.to_luma32f();
+    let img = image::open(path)
+        .map_err(|e| format!("{}: {e}", path.display()))?
+        .to_luma32f();
     if img.dimensions() != size {
-        return Err(format!("{}: mask is {:?}, images are {:?}", path.display(), img.dimensions(), size));
+        return Err(format!(
+            "{}: mask is {:?}, images are {:?}",
+            path.display(),
+            img.dimensions(),
+            size
+        ));
     }
-    let v: Vec<f32> = img.pixels().map(|p| if p[0] > 0.5 { 1.0 } else { 0.0 }).collect();
+    let v: Vec<f32> = img
+        .pixels()
+        .map(|p| if p[0] > 0.5 { 1.0 } else { 0.0 })
+        .collect();
     if v.iter().all(|&m| m == 0.0) {
         return Err(format!("{}: the mask is empty", path.display()));
     }
@@ -65,10 +75,22 @@ pub fn main(args: &[String]) -> Result<(), String> {
     let (a, ca, sa) = load_rgb(&files[0])?;
     let (b, cb, sb) = load_rgb(&files[1])?;
     if sa != sb {
-        return Err(format!("{} is {}×{}, {} is {}×{}", files[0].display(), sa.0, sa.1, files[1].display(), sb.0, sb.1));
+        return Err(format!(
+            "{} is {}×{}, {} is {}×{}",
+            files[0].display(),
+            sa.0,
+            sa.1,
+            files[1].display(),
+            sb.0,
+            sb.1
+        ));
     }
     if ca != cb {
-        return Err(format!("{} has {ca} channels, {} has {cb}", files[0].display(), files[1].display()));
+        return Err(format!(
+            "{} has {ca} channels, {} has {cb}",
+            files[0].display(),
+            files[1].display()
+        ));
     }
     let e = |e: lgaa_tensor::Error| e.to_string();
     let m = mask.as_deref().map(|p| load_mask(p, sa)).transpose()?;
@@ -77,9 +99,21 @@ pub fn main(args: &[String]) -> Result<(), String> {
         match &m {
             None => t.mean_all().and_then(|v| v.to_scalar_f64()).map_err(e),
             Some(m) => {
-                let mm = m.to_dtype(DType::F64).map_err(e)?.broadcast_to(t.shape()).map_err(e)?;
-                let num = t.mul(&mm.contiguous().map_err(e)?).and_then(|v| v.sum_all()).and_then(|v| v.to_scalar_f64()).map_err(e)?;
-                let den = mm.contiguous().and_then(|v| v.sum_all()).and_then(|v| v.to_scalar_f64()).map_err(e)?;
+                let mm = m
+                    .to_dtype(DType::F64)
+                    .map_err(e)?
+                    .broadcast_to(t.shape())
+                    .map_err(e)?;
+                let num = t
+                    .mul(&mm.contiguous().map_err(e)?)
+                    .and_then(|v| v.sum_all())
+                    .and_then(|v| v.to_scalar_f64())
+                    .map_err(e)?;
+                let den = mm
+                    .contiguous()
+                    .and_then(|v| v.sum_all())
+                    .and_then(|v| v.to_scalar_f64())
+                    .map_err(e)?;
                 Ok(num / den)
             }
         }
@@ -88,7 +122,10 @@ pub fn main(args: &[String]) -> Result<(), String> {
     let mse = masked_mean(&d.mul(&d).map_err(e)?)?;
     let psnr = -10.0 * mse.log10();
     let ssim = |v| -> Result<f64, String> {
-        let map = lgaa_autodiff::no_grad(|| ssim_map(&Var::constant(a.clone()), &Var::constant(b.clone()), v)).map_err(e)?;
+        let map = lgaa_autodiff::no_grad(|| {
+            ssim_map(&Var::constant(a.clone()), &Var::constant(b.clone()), v)
+        })
+        .map_err(e)?;
         masked_mean(map.value())
     };
     let (s3, sk) = (ssim(SsimVariant::Gs3d)?, ssim(SsimVariant::Kornia)?);
@@ -97,16 +134,23 @@ pub fn main(args: &[String]) -> Result<(), String> {
             None => Ok(t.clone()),
             Some(m) => {
                 let inv = m.scale(-1.0).and_then(|v| v.add_scalar(1.0)).map_err(e)?;
-                t.broadcast_mul(m).and_then(|v| v.broadcast_add(&inv)).map_err(e)
+                t.broadcast_mul(m)
+                    .and_then(|v| v.broadcast_add(&inv))
+                    .map_err(e)
             }
         }
     };
-    let (la, lb) = (outside_white(&a)?.affine(2.0, -1.0).map_err(e)?, outside_white(&b)?.affine(2.0, -1.0).map_err(e)?);
+    let (la, lb) = (
+        outside_white(&a)?.affine(2.0, -1.0).map_err(e)?,
+        outside_white(&b)?.affine(2.0, -1.0).map_err(e)?,
+    );
     let lpips = |t: Trunk| -> Result<f64, String> {
         let net = Lpips::load(weights.join(t.file_name()), t).map_err(e)?;
-        lgaa_autodiff::no_grad(|| net.distance(&Var::constant(la.clone()), &Var::constant(lb.clone())))
-            .and_then(|d| d.value().to_scalar_f64())
-            .map_err(e)
+        lgaa_autodiff::no_grad(|| {
+            net.distance(&Var::constant(la.clone()), &Var::constant(lb.clone()))
+        })
+        .and_then(|d| d.value().to_scalar_f64())
+        .map_err(e)
     };
     let out = serde_json::json!({
         "psnr": psnr,

@@ -52,7 +52,8 @@ pub enum CameraSource {
 
 fn number<T: std::str::FromStr>(flag: &str, v: Option<&String>) -> Result<T, String> {
     let v = v.ok_or_else(|| format!("{flag} needs a value"))?;
-    v.parse().map_err(|_| format!("{flag}: `{v}` is not a valid number"))
+    v.parse()
+        .map_err(|_| format!("{flag}: `{v}` is not a valid number"))
 }
 
 pub fn parse(args: &[String]) -> Result<Args, String> {
@@ -70,7 +71,9 @@ pub fn parse(args: &[String]) -> Result<Args, String> {
             "--elevation" => elevation = number("--elevation", it.next())?,
             "--radius" => radius = number("--radius", it.next())?,
             "--fov" => fov = number("--fov", it.next())?,
-            "--background" => background = parse_background(it.next().ok_or("--background needs a value")?)?,
+            "--background" => {
+                background = parse_background(it.next().ok_or("--background needs a value")?)?
+            }
             "-h" | "--help" => return Err(USAGE.to_string()),
             other => return Err(format!("unknown option `{other}`\n\n{USAGE}")),
         }
@@ -94,9 +97,20 @@ pub fn parse(args: &[String]) -> Result<Args, String> {
         return Err(format!("--radius {radius}: expected a positive distance"));
     }
     if !(elevation.abs() <= 90.0) {
-        return Err(format!("--elevation {elevation}: expected degrees in [-90, 90]"));
+        return Err(format!(
+            "--elevation {elevation}: expected degrees in [-90, 90]"
+        ));
     }
-    Ok(Args { splats, cameras, size, elevation, radius, fov, background, out })
+    Ok(Args {
+        splats,
+        cameras,
+        size,
+        elevation,
+        radius,
+        fov,
+        background,
+        out,
+    })
 }
 
 fn parse_background(v: &str) -> Result<[f64; 3], String> {
@@ -104,7 +118,11 @@ fn parse_background(v: &str) -> Result<[f64; 3], String> {
         "white" => Ok([1.0; 3]),
         "black" => Ok([0.0; 3]),
         _ => {
-            let c: Vec<f64> = v.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| bad_bg(v))?;
+            let c: Vec<f64> = v
+                .split(',')
+                .map(|x| x.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .map_err(|_| bad_bg(v))?;
             match c.as_slice() {
                 [r, g, b] if c.iter().all(|x| (0.0..=1.0).contains(x)) => Ok([*r, *g, *b]),
                 _ => Err(bad_bg(v)),
@@ -123,21 +141,36 @@ pub fn cameras(args: &Args) -> Result<Vec<Camera>, String> {
         CameraSource::Orbit(n) => (0..*n)
             .map(|v| {
                 let azimuth = 2.0 * std::f64::consts::PI * v as f64 / *n as f64;
-                Camera::orbit(args.elevation.to_radians(), azimuth, args.radius, args.fov.to_radians(), s, s).map_err(|e| e.to_string())
+                Camera::orbit(
+                    args.elevation.to_radians(),
+                    azimuth,
+                    args.radius,
+                    args.fov.to_radians(),
+                    s,
+                    s,
+                )
+                .map_err(|e| e.to_string())
             })
             .collect(),
         CameraSource::Json(path) => {
-            let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-            let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: not valid JSON: {e}", path.display()))?;
+            let text =
+                std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+            let v: serde_json::Value = serde_json::from_str(&text)
+                .map_err(|e| format!("{}: not valid JSON: {e}", path.display()))?;
             let views = match &v {
-                serde_json::Value::Array(a) if a.is_empty() => return Err(format!("{}: the camera array is empty", path.display())),
+                serde_json::Value::Array(a) if a.is_empty() => {
+                    return Err(format!("{}: the camera array is empty", path.display()))
+                }
                 serde_json::Value::Array(a) => a.iter().collect(),
                 _ => vec![&v],
             };
             views
                 .iter()
                 .enumerate()
-                .map(|(i, c)| Camera::from_gobjaverse_value(c, s, s).map_err(|e| format!("{} (camera {i}): {e}", path.display())))
+                .map(|(i, c)| {
+                    Camera::from_gobjaverse_value(c, s, s)
+                        .map_err(|e| format!("{} (camera {i}): {e}", path.display()))
+                })
                 .collect()
         }
     }
@@ -146,13 +179,18 @@ pub fn cameras(args: &Args) -> Result<Vec<Camera>, String> {
 /// Renders and writes every view; returns the files written.
 pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
     let asset = SplatAsset::read_ply(&args.splats).map_err(|e| e.to_string())?;
-    let splats = asset.to_splats(&args.background).map_err(|e| format!("{}: {e}", args.splats.display()))?;
+    let splats = asset
+        .to_splats(&args.background)
+        .map_err(|e| format!("{}: {e}", args.splats.display()))?;
     let cams = cameras(args)?;
-    std::fs::create_dir_all(&args.out).map_err(|e| format!("creating {}: {e}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .map_err(|e| format!("creating {}: {e}", args.out.display()))?;
     let mut progress = Progress::new(cams.len());
     let mut files = vec![];
     for (v, cam) in cams.iter().enumerate() {
-        let img = render(&splats, std::slice::from_ref(cam)).pop().ok_or("no image rendered")?;
+        let img = render(&splats, std::slice::from_ref(cam))
+            .pop()
+            .ok_or("no image rendered")?;
         files.extend(write_view(&args.out, v, cam, &img)?);
         progress.tick(v + 1);
     }
@@ -163,7 +201,11 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
 pub fn main(args: &[String]) -> Result<(), String> {
     let a = parse(args)?;
     let files = run(&a)?;
-    eprintln!("lgaa render: wrote {} files to {}", files.len(), a.out.display());
+    eprintln!(
+        "lgaa render: wrote {} files to {}",
+        files.len(),
+        a.out.display()
+    );
     Ok(())
 }
 
@@ -174,7 +216,11 @@ fn to_u8(v: f64) -> u8 {
 /// Unit world normal at pixel `i` (zero where the rendered normal is zero).
 fn unit_normal(img: &ViewImages, i: usize) -> [f64; 3] {
     let hw = img.width * img.height;
-    let n = [img.normal_world[i], img.normal_world[hw + i], img.normal_world[2 * hw + i]];
+    let n = [
+        img.normal_world[i],
+        img.normal_world[hw + i],
+        img.normal_world[2 * hw + i],
+    ];
     let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
     if len > 0.0 {
         n.map(|x| x / len)
@@ -183,38 +229,64 @@ fn unit_normal(img: &ViewImages, i: usize) -> [f64; 3] {
     }
 }
 
-fn write_view(dir: &Path, v: usize, cam: &Camera, img: &ViewImages) -> Result<Vec<PathBuf>, String> {
+fn write_view(
+    dir: &Path,
+    v: usize,
+    cam: &Camera,
+    img: &ViewImages,
+) -> Result<Vec<PathBuf>, String> {
     let (w, h) = (cam.width as u32, cam.height as u32);
     let hw = img.width * img.height;
     let ch = |c: usize, i: usize| img.features[c * hw + i];
     let path = |name: &str| dir.join(format!("{v:03}_{name}"));
     let err = |p: &Path, e: image::ImageError| format!("writing {}: {e}", p.display());
     let mut files = vec![];
-    let rgb = |f: &dyn Fn(usize) -> [f64; 3]| image::RgbImage::from_fn(w, h, |x, y| image::Rgb(f((y * w + x) as usize).map(to_u8)));
-    let grey = |f: &dyn Fn(usize) -> f64| image::GrayImage::from_fn(w, h, |x, y| image::Luma([to_u8(f((y * w + x) as usize))]));
+    let rgb = |f: &dyn Fn(usize) -> [f64; 3]| {
+        image::RgbImage::from_fn(w, h, |x, y| image::Rgb(f((y * w + x) as usize).map(to_u8)))
+    };
+    let grey = |f: &dyn Fn(usize) -> f64| {
+        image::GrayImage::from_fn(w, h, |x, y| image::Luma([to_u8(f((y * w + x) as usize))]))
+    };
     let pngs: [(&str, image::DynamicImage); 6] = [
-        ("colour.png", rgb(&|i| [ch(0, i), ch(1, i), ch(2, i)]).into()),
-        ("albedo.png", rgb(&|i| [ch(3, i), ch(4, i), ch(5, i)]).into()),
+        (
+            "colour.png",
+            rgb(&|i| [ch(0, i), ch(1, i), ch(2, i)]).into(),
+        ),
+        (
+            "albedo.png",
+            rgb(&|i| [ch(3, i), ch(4, i), ch(5, i)]).into(),
+        ),
         ("metallic.png", grey(&|i| ch(6, i)).into()),
         ("roughness.png", grey(&|i| ch(7, i)).into()),
         ("alpha.png", grey(&|i| img.alpha[i]).into()),
-        ("normal.png", rgb(&|i| unit_normal(img, i).map(|n| 0.5 * (n + 1.0))).into()),
+        (
+            "normal.png",
+            rgb(&|i| unit_normal(img, i).map(|n| 0.5 * (n + 1.0))).into(),
+        ),
     ];
     for (name, im) in pngs {
         let p = path(name);
         im.save(&p).map_err(|e| err(&p, e))?;
         files.push(p);
     }
-    let rgba32 = |f: &dyn Fn(usize) -> [f32; 4]| image::Rgba32FImage::from_fn(w, h, |x, y| image::Rgba(f((y * w + x) as usize)));
+    let rgba32 = |f: &dyn Fn(usize) -> [f32; 4]| {
+        image::Rgba32FImage::from_fn(w, h, |x, y| image::Rgba(f((y * w + x) as usize)))
+    };
     let exrs = [
-        ("depth.exr", rgba32(&|i| {
-            let d = img.depth[i] as f32;
-            [d, d, d, img.alpha[i] as f32]
-        })),
-        ("normal.exr", rgba32(&|i| {
-            let n = unit_normal(img, i);
-            [n[0] as f32, n[1] as f32, n[2] as f32, img.alpha[i] as f32]
-        })),
+        (
+            "depth.exr",
+            rgba32(&|i| {
+                let d = img.depth[i] as f32;
+                [d, d, d, img.alpha[i] as f32]
+            }),
+        ),
+        (
+            "normal.exr",
+            rgba32(&|i| {
+                let n = unit_normal(img, i);
+                [n[0] as f32, n[1] as f32, n[2] as f32, img.alpha[i] as f32]
+            }),
+        ),
     ];
     for (name, im) in exrs {
         let p = path(name);
@@ -236,7 +308,13 @@ struct Progress {
 
 impl Progress {
     fn new(total: usize) -> Progress {
-        Progress { total, start: Instant::now(), tty: std::io::stderr().is_terminal(), shown: total >= 4, last_decile: 0 }
+        Progress {
+            total,
+            start: Instant::now(),
+            tty: std::io::stderr().is_terminal(),
+            shown: total >= 4,
+            last_decile: 0,
+        }
     }
 
     fn tick(&mut self, done: usize) {
@@ -254,9 +332,16 @@ impl Progress {
         const WIDTH: usize = 30;
         let filled = WIDTH * done / self.total;
         let bar: String = "#".repeat(filled) + &".".repeat(WIDTH - filled);
-        let line = format!("render [{bar}] {done}/{} views  {rate:.2} views/s  ETA {eta:.0}s", self.total);
+        let line = format!(
+            "render [{bar}] {done}/{} views  {rate:.2} views/s  ETA {eta:.0}s",
+            self.total
+        );
         let mut e = std::io::stderr();
-        let _ = if self.tty { write!(e, "\r{line}") } else { writeln!(e, "{line}") };
+        let _ = if self.tty {
+            write!(e, "\r{line}")
+        } else {
+            writeln!(e, "{line}")
+        };
         let _ = e.flush();
     }
 

@@ -3,7 +3,8 @@
 
 use lgaa_data::synth::{self, SynthConfig};
 
-pub const USAGE: &str = "usage: lgaa synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar]";
+pub const USAGE: &str =
+    "usage: lgaa synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar]";
 
 pub fn main(args: &[String]) -> Result<(), String> {
     let mut out = None;
@@ -11,14 +12,23 @@ pub fn main(args: &[String]) -> Result<(), String> {
     let mut objects = None;
     let mut it = args.iter();
     while let Some(a) = it.next() {
-        let mut value = |name: &str| it.next().cloned().ok_or_else(|| format!("{name} needs a value\n{USAGE}"));
-        let number = |name: &str, v: String| v.parse::<u64>().map_err(|_| format!("{name}: expected a non-negative integer, got `{v}`"));
+        let mut value = |name: &str| {
+            it.next()
+                .cloned()
+                .ok_or_else(|| format!("{name} needs a value\n{USAGE}"))
+        };
+        let number = |name: &str, v: String| {
+            v.parse::<u64>()
+                .map_err(|_| format!("{name}: expected a non-negative integer, got `{v}`"))
+        };
         match a.as_str() {
             "--out" => out = Some(std::path::PathBuf::from(value("--out")?)),
             "--objects" => objects = Some(number("--objects", value("--objects")?)? as usize),
             "--res" => cfg.resolution = number("--res", value("--res")?)? as usize,
             "--seed" => cfg.seed = number("--seed", value("--seed")?)?,
-            "--supersample" => cfg.supersample = number("--supersample", value("--supersample")?)? as usize,
+            "--supersample" => {
+                cfg.supersample = number("--supersample", value("--supersample")?)? as usize
+            }
             "--tar" => cfg.tar = true,
             other => return Err(format!("unknown option `{other}`\n{USAGE}")),
         }
@@ -31,9 +41,18 @@ pub fn main(args: &[String]) -> Result<(), String> {
     let start = std::time::Instant::now();
     let n = cfg.objects;
     let summary = synth::write_dataset_with(&out, &cfg, &synth::default_shade, &mut |i, id| {
-        eprintln!("lgaa synth: object {}/{n} {id} ({:.1} s)", i + 1, start.elapsed().as_secs_f64());
+        eprintln!(
+            "lgaa synth: object {}/{n} {id} ({:.1} s)",
+            i + 1,
+            start.elapsed().as_secs_f64()
+        );
     })
     .map_err(|e| e.to_string())?;
-    eprintln!("lgaa synth: wrote {} objects, index {}, captions {}", summary.ids.len(), summary.index.display(), summary.captions.display());
+    eprintln!(
+        "lgaa synth: wrote {} objects, index {}, captions {}",
+        summary.ids.len(),
+        summary.index.display(),
+        summary.captions.display()
+    );
     Ok(())
 }

@@ -5,21 +5,43 @@ use common::fixtures_dir;
 use std::process::Command;
 
 fn lgaa(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_lgaa")).args(args).output().unwrap();
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }
 
 #[test]
 fn metrics_prints_psnr_ssim_and_lpips_as_json() {
-    let (a, b) = (fixtures_dir().join("lpips/ex_ref.png"), fixtures_dir().join("lpips/ex_p1.png"));
+    let (a, b) = (
+        fixtures_dir().join("lpips/ex_ref.png"),
+        fixtures_dir().join("lpips/ex_p1.png"),
+    );
     let (ok, stdout, stderr) = lgaa(&["metrics", a.to_str().unwrap(), b.to_str().unwrap()]);
     assert!(ok, "{stderr}");
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     // PSNR by hand from the 8-bit pixels.
-    let (ia, ib) = (image::open(&a).unwrap().to_rgb8(), image::open(&b).unwrap().to_rgb8());
-    let mse: f64 = ia.as_raw().iter().zip(ib.as_raw()).map(|(&x, &y)| ((x as f64 - y as f64) / 255.0).powi(2)).sum::<f64>() / ia.as_raw().len() as f64;
+    let (ia, ib) = (
+        image::open(&a).unwrap().to_rgb8(),
+        image::open(&b).unwrap().to_rgb8(),
+    );
+    let mse: f64 = ia
+        .as_raw()
+        .iter()
+        .zip(ib.as_raw())
+        .map(|(&x, &y)| ((x as f64 - y as f64) / 255.0).powi(2))
+        .sum::<f64>()
+        / ia.as_raw().len() as f64;
     let psnr = -10.0 * mse.log10();
-    assert!((v["psnr"].as_f64().unwrap() - psnr).abs() < 1e-4, "{v} vs {psnr}");
+    assert!(
+        (v["psnr"].as_f64().unwrap() - psnr).abs() < 1e-4,
+        "{v} vs {psnr}"
+    );
     assert_eq!(format!("{:.3}", v["lpips_alex"].as_f64().unwrap()), "0.138");
     for k in ["ssim_3dgs", "ssim_kornia", "lpips_vgg"] {
         let x = v[k].as_f64().unwrap();

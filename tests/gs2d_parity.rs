@@ -17,8 +17,23 @@ use lgaa_tensor::{safetensors, Tensor};
 use serde_json::Value;
 
 const TOL: f64 = 1e-9;
-const INPUTS: [&str; 6] = ["positions", "quaternions", "scales", "opacity", "features", "background"];
-const OUTPUTS: [&str; 7] = ["features", "alpha", "depth", "median_depth", "normal_cam", "normal_world", "distortion"];
+const INPUTS: [&str; 6] = [
+    "positions",
+    "quaternions",
+    "scales",
+    "opacity",
+    "features",
+    "background",
+];
+const OUTPUTS: [&str; 7] = [
+    "features",
+    "alpha",
+    "depth",
+    "median_depth",
+    "normal_cam",
+    "normal_world",
+    "distortion",
+];
 
 fn cameras(get: &dyn Fn(&str) -> Tensor, w: usize, h: usize) -> Vec<Camera> {
     let r = get("cam_r_cw").to_vec_f64().unwrap();
@@ -29,14 +44,25 @@ fn cameras(get: &dyn Fn(&str) -> Tensor, w: usize, h: usize) -> Vec<Camera> {
             // The fixture stores R_cw row-major; glam matrices are built from columns.
             let r = DMat3::from_cols_array(&r[9 * v..9 * v + 9].try_into().unwrap()).transpose();
             let t = DVec3::new(t[3 * v], t[3 * v + 1], t[3 * v + 2]);
-            Camera::new(r, t, k[4 * v], k[4 * v + 1], k[4 * v + 2], k[4 * v + 3], w, h).expect("fixture camera")
+            Camera::new(
+                r,
+                t,
+                k[4 * v],
+                k[4 * v + 1],
+                k[4 * v + 2],
+                k[4 * v + 3],
+                w,
+                h,
+            )
+            .expect("fixture camera")
         })
         .collect()
 }
 
 #[test]
 fn render_splats_matches_dense_torch_reference_outputs_and_gradients() {
-    let st = safetensors::load(fixtures_dir().join("gs2d.safetensors")).expect("run tests/reference/gs2d_reference.py");
+    let st = safetensors::load(fixtures_dir().join("gs2d.safetensors"))
+        .expect("run tests/reference/gs2d_reference.py");
     let cases: Value = serde_json::from_str(&st.metadata["cases"]).expect("cases metadata");
     let mut failures = vec![];
     let mut checked = 0;
@@ -49,17 +75,41 @@ fn render_splats_matches_dense_torch_reference_outputs_and_gradients() {
     };
     for c in cases.as_array().expect("case list") {
         let name = c["name"].as_str().unwrap();
-        let get = |k: &str| st.get(&format!("{name}/{k}")).unwrap_or_else(|e| panic!("{e}")).clone();
-        let (w, h) = (c["width"].as_u64().unwrap() as usize, c["height"].as_u64().unwrap() as usize);
+        let get = |k: &str| {
+            st.get(&format!("{name}/{k}"))
+                .unwrap_or_else(|e| panic!("{e}"))
+                .clone()
+        };
+        let (w, h) = (
+            c["width"].as_u64().unwrap() as usize,
+            c["height"].as_u64().unwrap() as usize,
+        );
         let cams = cameras(&get, w, h);
         let xs: Vec<Var> = INPUTS.iter().map(|k| Var::param(get(k))).collect();
         let out = render_splats(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], &cams).unwrap();
-        let outs = [&out.features, &out.alpha, &out.depth, &out.median_depth, &out.normal_cam, &out.normal_world, &out.distortion];
+        let outs = [
+            &out.features,
+            &out.alpha,
+            &out.depth,
+            &out.median_depth,
+            &out.normal_cam,
+            &out.normal_world,
+            &out.distortion,
+        ];
         let mut loss: Option<Var> = None;
         for (k, o) in OUTPUTS.iter().zip(outs) {
-            failures.extend(compare(&format!("{name} {k}"), o.value(), &get(&format!("out_{k}")), TOL));
+            failures.extend(compare(
+                &format!("{name} {k}"),
+                o.value(),
+                &get(&format!("out_{k}")),
+                TOL,
+            ));
             track(format!("{name} {k}"), o.value(), &get(&format!("out_{k}")));
-            let term = o.mul(&Var::constant(get(&format!("up_{k}")))).unwrap().sum_all().unwrap();
+            let term = o
+                .mul(&Var::constant(get(&format!("up_{k}"))))
+                .unwrap()
+                .sum_all()
+                .unwrap();
             loss = Some(match loss {
                 Some(l) => l.add(&term).unwrap(),
                 None => term,
@@ -68,17 +118,38 @@ fn render_splats_matches_dense_torch_reference_outputs_and_gradients() {
         }
         let g = loss.unwrap().backward().unwrap();
         for (k, x) in INPUTS.iter().zip(&xs) {
-            let ours = g.get(x).unwrap_or_else(|| panic!("{name}: no gradient for {k}"));
-            failures.extend(compare(&format!("{name} grad {k}"), ours, &get(&format!("grad_{k}")), TOL));
+            let ours = g
+                .get(x)
+                .unwrap_or_else(|| panic!("{name}: no gradient for {k}"));
+            failures.extend(compare(
+                &format!("{name} grad {k}"),
+                ours,
+                &get(&format!("grad_{k}")),
+                TOL,
+            ));
             track(format!("{name} grad {k}"), ours, &get(&format!("grad_{k}")));
             checked += 1;
         }
         // The reference asserts its scenes exercise these regimes; check the metadata says so.
         println!("{name}: {c}");
     }
-    println!("worst relative error {:.2e} ({})", worst_seen.0, worst_seen.1);
-    assert_eq!(checked, 3 * (OUTPUTS.len() + INPUTS.len()), "expected the three fixture scenes");
-    let covered = |k: &str| cases.as_array().unwrap().iter().map(|c| c[k].as_u64().unwrap_or(0)).sum::<u64>();
+    println!(
+        "worst relative error {:.2e} ({})",
+        worst_seen.0, worst_seen.1
+    );
+    assert_eq!(
+        checked,
+        3 * (OUTPUTS.len() + INPUTS.len()),
+        "expected the three fixture scenes"
+    );
+    let covered = |k: &str| {
+        cases
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c[k].as_u64().unwrap_or(0))
+            .sum::<u64>()
+    };
     for k in ["low_pass", "splat_branch", "clamped", "early_stop"] {
         assert!(covered(k) > 0, "the fixture scenes exercise no `{k}` pixel");
     }
@@ -96,7 +167,8 @@ fn f32s(v: &[f32], shape: &[usize]) -> Tensor {
 
 #[test]
 fn ply_written_by_plyfile_decodes_to_the_reference_values() {
-    let st = safetensors::load(fixtures_dir().join("ply.safetensors")).expect("run tests/reference/ply_reference.py");
+    let st = safetensors::load(fixtures_dir().join("ply.safetensors"))
+        .expect("run tests/reference/ply_reference.py");
     let path = fixtures_dir().join("splats_plyfile.ply");
     let a = lgaa_render::SplatAsset::read_ply(&path).unwrap_or_else(|e| panic!("{e}"));
     let get = |k: &str| st.get(&format!("plyfile/{k}")).unwrap().clone();
@@ -112,19 +184,41 @@ fn ply_written_by_plyfile_decodes_to_the_reference_values() {
         ("metallic", f32s(&a.metallic, &[n])),
         ("roughness", f32s(&a.roughness, &[n])),
     ];
-    let failures: Vec<String> = fields.iter().filter_map(|(k, ours)| compare(&format!("plyfile {k}"), ours, &get(k), PLY_TOL)).collect();
+    let failures: Vec<String> = fields
+        .iter()
+        .filter_map(|(k, ours)| compare(&format!("plyfile {k}"), ours, &get(k), PLY_TOL))
+        .collect();
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
 #[test]
 fn lgaa_ply_writer_output_is_the_committed_fixture() {
-    let st = safetensors::load(fixtures_dir().join("ply.safetensors")).expect("run tests/reference/ply_reference.py");
-    let get = |k: &str| st.get(&format!("lgaa/{k}")).unwrap().to_vec_f64().unwrap().into_iter().map(|x| x as f32).collect::<Vec<f32>>();
-    let rows3 = |v: Vec<f32>| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect::<Vec<_>>();
+    let st = safetensors::load(fixtures_dir().join("ply.safetensors"))
+        .expect("run tests/reference/ply_reference.py");
+    let get = |k: &str| {
+        st.get(&format!("lgaa/{k}"))
+            .unwrap()
+            .to_vec_f64()
+            .unwrap()
+            .into_iter()
+            .map(|x| x as f32)
+            .collect::<Vec<f32>>()
+    };
+    let rows3 = |v: Vec<f32>| {
+        v.chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect::<Vec<_>>()
+    };
     let asset = lgaa_render::SplatAsset {
         positions: rows3(get("positions")),
-        quaternions: get("quaternions").chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
-        scales: get("scales").chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
+        quaternions: get("quaternions")
+            .chunks_exact(4)
+            .map(|c| [c[0], c[1], c[2], c[3]])
+            .collect(),
+        scales: get("scales")
+            .chunks_exact(2)
+            .map(|c| [c[0], c[1]])
+            .collect(),
         opacity: get("opacity"),
         colour: rows3(get("colour")),
         albedo: rows3(get("albedo")),
@@ -134,11 +228,13 @@ fn lgaa_ply_writer_output_is_the_committed_fixture() {
     let mut bytes = Vec::new();
     asset.write_ply_to(&mut bytes).unwrap();
     // Always the committed file: ply_reference.py checks this one with plyfile.
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/splats_lgaa.ply");
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/splats_lgaa.ply");
     if std::env::var("LGAA_BLESS").is_ok() {
         std::fs::write(&path, &bytes).unwrap();
     }
-    let committed = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e} (LGAA_BLESS=1 writes it)", path.display()));
+    let committed = std::fs::read(&path)
+        .unwrap_or_else(|e| panic!("{}: {e} (LGAA_BLESS=1 writes it)", path.display()));
     assert!(
         committed == bytes,
         "the .ply writer's output changed: {} is {} bytes, the writer gives {}; if intended, rerun with LGAA_BLESS=1 \

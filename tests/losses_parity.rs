@@ -18,7 +18,8 @@ fn variant(c: &Value) -> SsimVariant {
 
 #[test]
 fn losses_match_torch_and_kornia() {
-    let st = safetensors::load(fixtures_dir().join("losses.safetensors")).expect("run tests/reference/losses_reference.py");
+    let st = safetensors::load(fixtures_dir().join("losses.safetensors"))
+        .expect("run tests/reference/losses_reference.py");
     let cases: Value = serde_json::from_str(&st.metadata["cases"]).unwrap();
     let mut failures = vec![];
     for c in cases.as_array().unwrap() {
@@ -36,12 +37,26 @@ fn losses_match_torch_and_kornia() {
             op => panic!("unknown op {op}"),
         }
         .unwrap();
-        let tol = if name.starts_with("ssim") { 1e-9 } else { 1e-10 };
-        failures.extend(compare(&format!("{name} value"), out.value(), &get("out"), tol));
+        let tol = if name.starts_with("ssim") {
+            1e-9
+        } else {
+            1e-10
+        };
+        failures.extend(compare(
+            &format!("{name} value"),
+            out.value(),
+            &get("out"),
+            tol,
+        ));
         let up = Var::constant(get("up").reshape(out.shape()).unwrap());
         let g = out.mul(&up).unwrap().sum_all().unwrap().backward().unwrap();
         for (i, v) in [&x, &y].into_iter().enumerate() {
-            failures.extend(compare(&format!("{name} grad{i}"), g.get(v).unwrap(), &get(&format!("grad{i}")), tol));
+            failures.extend(compare(
+                &format!("{name} grad{i}"),
+                g.get(v).unwrap(),
+                &get(&format!("grad{i}")),
+                tol,
+            ));
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
@@ -50,14 +65,31 @@ fn losses_match_torch_and_kornia() {
 #[test]
 fn ssim_interior_matches_scikit_image() {
     let st = safetensors::load(fixtures_dir().join("losses.safetensors")).unwrap();
-    let (x, y, m) = (st.get("skimage/in0").unwrap(), st.get("skimage/in1").unwrap(), st.get("skimage/map").unwrap());
+    let (x, y, m) = (
+        st.get("skimage/in0").unwrap(),
+        st.get("skimage/in1").unwrap(),
+        st.get("skimage/map").unwrap(),
+    );
     for variant in [SsimVariant::Gs3d, SsimVariant::Kornia] {
-        let ours = ssim_map(&Var::constant(x.clone()), &Var::constant(y.clone()), variant).unwrap();
+        let ours = ssim_map(
+            &Var::constant(x.clone()),
+            &Var::constant(y.clone()),
+            variant,
+        )
+        .unwrap();
         let crop = |t: &Tensor| {
             let (h, w) = (t.shape()[2], t.shape()[3]);
-            t.narrow(2, 5, h - 10).unwrap().narrow(3, 5, w - 10).unwrap()
+            t.narrow(2, 5, h - 10)
+                .unwrap()
+                .narrow(3, 5, w - 10)
+                .unwrap()
         };
-        if let Some(f) = compare(&format!("{variant:?} interior"), &crop(ours.value()), &crop(m), 1e-10) {
+        if let Some(f) = compare(
+            &format!("{variant:?} interior"),
+            &crop(ours.value()),
+            &crop(m),
+            1e-10,
+        ) {
             panic!("{f}");
         }
     }

@@ -10,13 +10,17 @@ use lgaa_losses::weights::{default_weights_dir, Trunk};
 use lgaa_tensor::{safetensors, DType, Device, Tensor};
 
 fn load(trunk: Trunk) -> Lpips {
-    let dir = std::env::var("LGAA_WEIGHTS").map(Into::into).unwrap_or_else(|_| default_weights_dir());
+    let dir = std::env::var("LGAA_WEIGHTS")
+        .map(Into::into)
+        .unwrap_or_else(|_| default_weights_dir());
     Lpips::load(dir.join(trunk.file_name()), trunk).unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn png(name: &str) -> Tensor {
     let path = fixtures_dir().join("lpips").join(name);
-    let im = image::open(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_rgb8();
+    let im = image::open(&path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .to_rgb8();
     let (w, h) = im.dimensions();
     let mut v = vec![0f32; 3 * (w * h) as usize];
     for (x, y, p) in im.enumerate_pixels() {
@@ -31,8 +35,18 @@ fn png(name: &str) -> Tensor {
 fn lpips_alexnet_reproduces_the_example_distances() {
     let m = load(Trunk::AlexNet);
     let r = png("ex_ref.png");
-    let d0 = m.distance(&Var::constant(r.clone()), &Var::constant(png("ex_p0.png"))).unwrap().value().to_scalar_f64().unwrap();
-    let d1 = m.distance(&Var::constant(r), &Var::constant(png("ex_p1.png"))).unwrap().value().to_scalar_f64().unwrap();
+    let d0 = m
+        .distance(&Var::constant(r.clone()), &Var::constant(png("ex_p0.png")))
+        .unwrap()
+        .value()
+        .to_scalar_f64()
+        .unwrap();
+    let d1 = m
+        .distance(&Var::constant(r), &Var::constant(png("ex_p1.png")))
+        .unwrap()
+        .value()
+        .to_scalar_f64()
+        .unwrap();
     println!("LPIPS-AlexNet(ex_ref, ex_p0) = {d0:.4}, (ex_ref, ex_p1) = {d1:.4}");
     assert_eq!(format!("{d0:.3}"), "0.722");
     assert_eq!(format!("{d1:.3}"), "0.138");
@@ -40,7 +54,8 @@ fn lpips_alexnet_reproduces_the_example_distances() {
 
 #[test]
 fn lpips_matches_the_lpips_package_with_gradients() {
-    let st = safetensors::load(fixtures_dir().join("lpips.safetensors")).expect("run tests/reference/lpips_reference.py");
+    let st = safetensors::load(fixtures_dir().join("lpips.safetensors"))
+        .expect("run tests/reference/lpips_reference.py");
     let mut failures = vec![];
     for (trunk, net) in [(Trunk::AlexNet, "alex"), (Trunk::Vgg16, "vgg")] {
         let m = load(trunk);
@@ -50,14 +65,29 @@ fn lpips_matches_the_lpips_package_with_gradients() {
             let (x, y) = (Var::param(get("in0")), Var::param(get("in1")));
             let d = m.distance(&x, &y).unwrap();
             // f32 networks of 5–13 convolutions: different summation orders give ~1e-6 relative.
-            failures.extend(compare(&format!("{name} distance"), d.value(), &get("out"), 1e-4));
-            let g = d.mul(&Var::constant(get("up"))).unwrap().sum_all().unwrap().backward().unwrap();
+            failures.extend(compare(
+                &format!("{name} distance"),
+                d.value(),
+                &get("out"),
+                1e-4,
+            ));
+            let g = d
+                .mul(&Var::constant(get("up")))
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
             for (i, v) in [&x, &y].into_iter().enumerate() {
                 let (ours, theirs) = (g.get(v).unwrap(), get(&format!("grad{i}")));
                 let what = format!("{name} grad{i}");
                 // 8-bit example images have exactly tied max-pool windows in real arithmetic; in f32
                 // the tie breaks by summation order, so judge those gradients as a whole.
-                failures.extend(if tag == "examples" { compare_norm(&what, ours, &theirs, 1e-3) } else { compare(&what, ours, &theirs, 1e-3) });
+                failures.extend(if tag == "examples" {
+                    compare_norm(&what, ours, &theirs, 1e-3)
+                } else {
+                    compare(&what, ours, &theirs, 1e-3)
+                });
             }
         }
     }
@@ -74,7 +104,13 @@ fn lpips_gradient_matches_finite_differences_in_f64() {
     // Check a directional subset: gradcheck perturbs every element of x (3072 → 6144 evaluations),
     // so restrict x to a 3×8×8 patch embedded in the fixed image.
     let base = x.clone();
-    let patch = x.narrow(2, 12, 8).unwrap().narrow(3, 12, 8).unwrap().contiguous().unwrap();
+    let patch = x
+        .narrow(2, 12, 8)
+        .unwrap()
+        .narrow(3, 12, 8)
+        .unwrap()
+        .contiguous()
+        .unwrap();
     let f = |v: &[Var]| {
         let row = |r: usize| -> lgaa_tensor::Result<Var> {
             let left = Var::constant(base.narrow(2, 12 + r, 1)?.narrow(3, 0, 12)?.contiguous()?);
@@ -102,8 +138,14 @@ fn lpips_rejects_bad_inputs_and_foreign_files() {
     let e = m.distance(&small, &small).unwrap_err().to_string();
     assert!(e.contains("smaller than"), "{e}");
     let gray = Var::constant(Tensor::zeros(&[1, 1, 64, 64], DType::F32, &Device::Cpu).unwrap());
-    assert!(m.distance(&gray, &gray).unwrap_err().to_string().contains("[1, 1, 64, 64]"));
-    let e = Lpips::load("/nonexistent/lpips_alex.safetensors", Trunk::AlexNet).unwrap_err().to_string();
+    assert!(m
+        .distance(&gray, &gray)
+        .unwrap_err()
+        .to_string()
+        .contains("[1, 1, 64, 64]"));
+    let e = Lpips::load("/nonexistent/lpips_alex.safetensors", Trunk::AlexNet)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("lgaa weights lpips"), "{e}");
     let dir = std::env::temp_dir().join(format!("lgaa-lpips-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -111,7 +153,10 @@ fn lpips_rejects_bad_inputs_and_foreign_files() {
     let t = Tensor::zeros(&[2], DType::F32, &Device::Cpu).unwrap();
     safetensors::save(&p, &[("features.0.weight", &t)], &Default::default()).unwrap();
     let e = Lpips::load(&p, Trunk::AlexNet).unwrap_err().to_string();
-    assert!(e.contains("features.0.weight") && e.contains("expected [64, 3, 11, 11]"), "{e}");
+    assert!(
+        e.contains("features.0.weight") && e.contains("expected [64, 3, 11, 11]"),
+        "{e}"
+    );
     std::fs::write(&p, b"garbage").unwrap();
     assert!(Lpips::load(&p, Trunk::AlexNet).is_err());
     std::fs::remove_dir_all(&dir).ok();

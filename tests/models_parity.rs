@@ -15,7 +15,13 @@ use std::collections::BTreeMap;
 // Observed worst 8.6e-5 (output block 4); the margin allows for other SIMD paths of gemm.
 const TOL: f64 = 2e-4;
 
-fn split(path: &std::path::Path) -> (BTreeMap<String, Tensor>, BTreeMap<String, Tensor>, BTreeMap<String, String>) {
+fn split(
+    path: &std::path::Path,
+) -> (
+    BTreeMap<String, Tensor>,
+    BTreeMap<String, Tensor>,
+    BTreeMap<String, String>,
+) {
     let st = safetensors::load(path).unwrap();
     let (mut w, mut io) = (BTreeMap::new(), BTreeMap::new());
     for (k, v) in st.tensors {
@@ -37,7 +43,10 @@ fn tiny_unet_forward_and_features_match_torch() {
     let u = &m["unet"];
     assert_eq!(u["model_channels"], cfg.model_channels);
     assert_eq!(u["channel_mult"], serde_json::json!(cfg.channel_mult));
-    assert_eq!(u["attention_resolutions"], serde_json::json!(cfg.attention_resolutions));
+    assert_eq!(
+        u["attention_resolutions"],
+        serde_json::json!(cfg.attention_resolutions)
+    );
     assert_eq!(u["num_res_blocks"], cfg.num_res_blocks);
     assert_eq!(u["num_head_channels"], cfg.num_head_channels);
     assert_eq!(u["context_dim"], cfg.context_dim);
@@ -98,16 +107,37 @@ fn gradients_reach_a_trainable_conv_through_frozen_blocks_as_in_torch() {
     let x = Var::param(io["input/x"].clone());
     let emb = Var::constant(io["input/emb"].clone());
     let ctx = Var::constant(io["input/context"].clone());
-    let y = st.forward(&zc.forward(&res.forward(&x, &emb).unwrap()).unwrap(), Some(&ctx), 2).unwrap();
-    let mut fails: Vec<String> = compare("y", y.value(), &io["output/y"], TOL).into_iter().collect();
-    let loss = y.mul(&Var::constant(io["input/up"].clone())).unwrap().sum_all().unwrap();
+    let y = st
+        .forward(
+            &zc.forward(&res.forward(&x, &emb).unwrap()).unwrap(),
+            Some(&ctx),
+            2,
+        )
+        .unwrap();
+    let mut fails: Vec<String> = compare("y", y.value(), &io["output/y"], TOL)
+        .into_iter()
+        .collect();
+    let loss = y
+        .mul(&Var::constant(io["input/up"].clone()))
+        .unwrap()
+        .sum_all()
+        .unwrap();
     let g = loss.backward().unwrap();
-    assert_eq!(g.len(), 3, "only x and the trainable conv's weight and bias receive gradients");
+    assert_eq!(
+        g.len(),
+        3,
+        "only x and the trainable conv's weight and bias receive gradients"
+    );
     let zw = zc.weight.clone();
     let zb = zc.bias.clone().unwrap();
     for (name, v) in [("x", &x), ("zc.weight", &zw), ("zc.bias", &zb)] {
         let got = g.get(v).unwrap_or_else(|| panic!("no gradient for {name}"));
-        fails.extend(compare(&format!("grad {name}"), got, &io[&format!("grad/{name}")], TOL));
+        fails.extend(compare(
+            &format!("grad {name}"),
+            got,
+            &io[&format!("grad/{name}")],
+            TOL,
+        ));
     }
     assert!(!res.in_conv.weight.is_tracked() && g.get(&res.in_conv.weight).is_none());
     assert!(fails.is_empty(), "{}", fails.join("\n"));
@@ -118,7 +148,14 @@ fn tiny_vae_decoder_matches_torch() {
     let path = common::fixtures_dir().join("models_vae.safetensors");
     let (weights, io, _) = split(&path);
     let store = ParamStore::from_tensors(weights, path.display().to_string());
-    let vae = store.build(&Unused::Deny, |vb| VaeDecoder::new(&VaeConfig::tiny(), &vb.frozen().pp(lgaa_models::vae::LDM_PREFIX))).unwrap();
+    let vae = store
+        .build(&Unused::Deny, |vb| {
+            VaeDecoder::new(
+                &VaeConfig::tiny(),
+                &vb.frozen().pp(lgaa_models::vae::LDM_PREFIX),
+            )
+        })
+        .unwrap();
     let y = no_grad(|| vae.decode_latents(&Var::constant(io["input/z"].clone()))).unwrap();
     if let Some(f) = compare("image", y.value(), &io["output/image"], TOL) {
         panic!("{f}");

@@ -21,11 +21,18 @@ fn setup() -> Setup {
     let (n, views) = (4, 2);
     let cpu = Device::Cpu;
     let x = Var::constant(Tensor::randn(1, 0.0, 1.0, &[n, 4, 8, 8], DType::F32, &cpu).unwrap());
-    let ctx = Var::constant(Tensor::randn(2, 0.0, 1.0, &[n, 3, cfg.context_dim], DType::F32, &cpu).unwrap());
+    let ctx = Var::constant(
+        Tensor::randn(2, 0.0, 1.0, &[n, 3, cfg.context_dim], DType::F32, &cpu).unwrap(),
+    );
     let cam = Var::constant(Tensor::randn(3, 0.0, 1.0, &[n, 16], DType::F32, &cpu).unwrap());
     let t = Tensor::from_vec(vec![150.0f32, 150.0, 700.0, 700.0], &[n]).unwrap();
     let prior = no_grad(|| unet.forward(&x, &t, Some(&ctx), Some(&cam), views)).unwrap();
-    Setup { store, wrapper, prior, ctx }
+    Setup {
+        store,
+        wrapper,
+        prior,
+        ctx,
+    }
 }
 
 fn loss_grads(s: &Setup, recompute: bool) -> (Gradients, Vec<Var>) {
@@ -33,8 +40,15 @@ fn loss_grads(s: &Setup, recompute: bool) -> (Gradients, Vec<Var>) {
     w.recompute = recompute;
     let out = w.forward(&s.prior, Some(&s.ctx), 2).unwrap();
     let last = out.outputs.last().unwrap();
-    let up = Var::constant(Tensor::randn(9, 0.0, 1.0, last.shape(), DType::F32, &Device::Cpu).unwrap());
-    let loss = last.mul(&up).unwrap().sum_all().unwrap().add(&out.middle.sum_all().unwrap()).unwrap();
+    let up =
+        Var::constant(Tensor::randn(9, 0.0, 1.0, last.shape(), DType::F32, &Device::Cpu).unwrap());
+    let loss = last
+        .mul(&up)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .add(&out.middle.sum_all().unwrap())
+        .unwrap();
     (loss.backward().unwrap(), vec![up])
 }
 
@@ -42,13 +56,20 @@ fn loss_grads(s: &Setup, recompute: bool) -> (Gradients, Vec<Var>) {
 fn wrapper_at_init_reproduces_prior_decoder_exactly() {
     let s = setup();
     let out = s.wrapper.forward(&s.prior, Some(&s.ctx), 2).unwrap();
-    let eq = |a: &Var, b: &Var| a.value().to_vec::<f32>().unwrap() == b.value().to_vec::<f32>().unwrap();
-    assert!(eq(&out.middle, &s.prior.middle), "middle block differs at init");
+    let eq =
+        |a: &Var, b: &Var| a.value().to_vec::<f32>().unwrap() == b.value().to_vec::<f32>().unwrap();
+    assert!(
+        eq(&out.middle, &s.prior.middle),
+        "middle block differs at init"
+    );
     for (i, (a, b)) in out.outputs.iter().zip(&s.prior.outputs).enumerate() {
         assert!(eq(a, b), "output block {i} differs at init");
     }
     let m = s.prior.middle.value().to_vec::<f32>().unwrap();
-    assert!(m.iter().any(|v| *v != 0.0) && m.iter().all(|v| v.is_finite()), "degenerate prior features");
+    assert!(
+        m.iter().any(|v| *v != 0.0) && m.iter().all(|v| v.is_finite()),
+        "degenerate prior features"
+    );
 }
 
 #[test]
@@ -57,16 +78,37 @@ fn gradients_reach_every_zero_conv_and_no_frozen_weight() {
     let (g, up) = loss_grads(&s, false);
     let trainable = s.store.trainable().unwrap();
     assert_eq!(trainable.len(), 2 * (1 + 2 * s.wrapper.output_blocks.len()));
-    assert!(trainable.iter().all(|(n, _)| n.starts_with("lgaa.")), "only the zero convs are trainable");
-    assert_eq!(g.len(), trainable.len(), "a frozen weight received a gradient");
+    assert!(
+        trainable.iter().all(|(n, _)| n.starts_with("lgaa.")),
+        "only the zero convs are trainable"
+    );
+    assert_eq!(
+        g.len(),
+        trainable.len(),
+        "a frozen weight received a gradient"
+    );
     for (name, v) in &trainable {
-        let gv = g.get(v).unwrap_or_else(|| panic!("no gradient for {name}")).to_vec::<f32>().unwrap();
-        assert!(gv.iter().any(|x| *x != 0.0) && gv.iter().all(|x| x.is_finite()), "{name}: zero or non-finite gradient");
+        let gv = g
+            .get(v)
+            .unwrap_or_else(|| panic!("no gradient for {name}"))
+            .to_vec::<f32>()
+            .unwrap();
+        assert!(
+            gv.iter().any(|x| *x != 0.0) && gv.iter().all(|x| x.is_finite()),
+            "{name}: zero or non-finite gradient"
+        );
     }
     // Independent check of one: Y' = … + ZC(Y) with ZC a 1×1 conv, so
     // dL/dW[o, i] = Σ_{n,h,w} up[n, o, h, w] · Y[n, i, h, w] for the last block.
     let wb = s.wrapper.output_blocks.last().unwrap();
-    let y = s.prior.outputs.last().unwrap().value().to_vec::<f64>().unwrap();
+    let y = s
+        .prior
+        .outputs
+        .last()
+        .unwrap()
+        .value()
+        .to_vec::<f64>()
+        .unwrap();
     let u = up[0].value().to_vec::<f64>().unwrap();
     let sh = s.prior.outputs.last().unwrap().shape().to_vec();
     let (n, c, hw) = (sh[0], sh[1], sh[2] * sh[3]);
@@ -86,7 +128,12 @@ fn gradients_reach_every_zero_conv_and_no_frozen_weight() {
             }
         }
     }
-    assert!(worst.0 < 1e-4, "zc_out weight gradient: worst relative error {:.3e} at {}", worst.0, worst.1);
+    assert!(
+        worst.0 < 1e-4,
+        "zc_out weight gradient: worst relative error {:.3e} at {}",
+        worst.0,
+        worst.1
+    );
 }
 
 #[test]
@@ -95,6 +142,10 @@ fn recompute_gives_bit_identical_gradients() {
     let (a, _) = loss_grads(&s, false);
     let (b, _) = loss_grads(&s, true);
     for (name, v) in s.store.trainable().unwrap() {
-        assert_eq!(a.get(&v).unwrap().to_vec::<f32>().unwrap(), b.get(&v).unwrap().to_vec::<f32>().unwrap(), "{name}");
+        assert_eq!(
+            a.get(&v).unwrap().to_vec::<f32>().unwrap(),
+            b.get(&v).unwrap().to_vec::<f32>().unwrap(),
+            "{name}"
+        );
     }
 }

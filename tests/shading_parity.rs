@@ -8,17 +8,25 @@ mod common;
 use common::{compare, fixtures_dir};
 use lgaa_autodiff::{gradcheck, Var};
 use lgaa_losses::shading::{
-    cube_sample, lut_lookup, shade, BrdfLut, CubeMap, EnvLight, EnvOptions, Frame, GBuffer, LatLong, LUT_SAMPLES, LUT_SIZE,
+    cube_sample, lut_lookup, shade, BrdfLut, CubeMap, EnvLight, EnvOptions, Frame, GBuffer,
+    LatLong, LUT_SAMPLES, LUT_SIZE,
 };
 use lgaa_tensor::{safetensors, DType, Device, Tensor};
 use std::sync::Arc;
 
 fn fixture() -> safetensors::SafeTensors {
-    safetensors::load(fixtures_dir().join("shading.safetensors")).expect("run tests/reference/shading_reference.py")
+    safetensors::load(fixtures_dir().join("shading.safetensors"))
+        .expect("run tests/reference/shading_reference.py")
 }
 
 fn opts(resolution: usize, min_resolution: usize, frame: Frame) -> EnvOptions {
-    EnvOptions { resolution, min_resolution, cutoff: 0.99, frame, dtype: DType::F64 }
+    EnvOptions {
+        resolution,
+        min_resolution,
+        cutoff: 0.99,
+        frame,
+        dtype: DType::F64,
+    }
 }
 
 fn reference_env(st: &safetensors::SafeTensors) -> EnvLight {
@@ -37,30 +45,73 @@ fn environment_preprocessing_matches_reference() {
     let base = ll.to_cube(32);
     let base_t = Tensor::from_vec(base.data.clone(), &[6, 32, 32, 3]).unwrap();
     let mut failures = vec![];
-    failures.extend(compare("base cube", &base_t, st.get("env/base").unwrap(), 1e-12));
+    failures.extend(compare(
+        "base cube",
+        &base_t,
+        st.get("env/base").unwrap(),
+        1e-12,
+    ));
     let env = EnvLight::from_cube(&base, &opts(32, 4, Frame::ZUp)).unwrap();
     assert_eq!(env.specular.len(), 4);
     for (i, s) in env.specular.iter().enumerate() {
-        failures.extend(compare(&format!("specular level {i}"), s.value(), st.get(&format!("env/specular{i}")).unwrap(), 1e-10));
+        failures.extend(compare(
+            &format!("specular level {i}"),
+            s.value(),
+            st.get(&format!("env/specular{i}")).unwrap(),
+            1e-10,
+        ));
     }
-    failures.extend(compare("irradiance", env.irradiance.value(), st.get("env/irradiance").unwrap(), 1e-10));
+    failures.extend(compare(
+        "irradiance",
+        env.irradiance.value(),
+        st.get("env/irradiance").unwrap(),
+        1e-10,
+    ));
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
 #[test]
 fn cube_sampling_matches_reference() {
     let st = fixture();
-    let levels: Vec<Var> = (0..4).map(|i| Var::param(st.get(&format!("env/specular{i}")).unwrap().clone())).collect();
+    let levels: Vec<Var> = (0..4)
+        .map(|i| Var::param(st.get(&format!("env/specular{i}")).unwrap().clone()))
+        .collect();
     let dirs = Var::param(st.get("sample/dirs").unwrap().clone());
     let lod = Var::param(st.get("sample/lod").unwrap().clone());
     let out = cube_sample(&levels, &dirs, Some(&lod), Frame::YUp.world_to_env()).unwrap();
     let mut failures = vec![];
-    failures.extend(compare("sample value", out.value(), st.get("sample/out").unwrap(), 1e-12));
-    let g = out.mul(&Var::constant(st.get("sample/up").unwrap().clone())).unwrap().sum_all().unwrap().backward().unwrap();
-    failures.extend(compare("grad dirs", g.get(&dirs).unwrap(), st.get("sample/grad_dirs").unwrap(), 1e-10));
-    failures.extend(compare("grad lod", g.get(&lod).unwrap(), st.get("sample/grad_lod").unwrap(), 1e-10));
+    failures.extend(compare(
+        "sample value",
+        out.value(),
+        st.get("sample/out").unwrap(),
+        1e-12,
+    ));
+    let g = out
+        .mul(&Var::constant(st.get("sample/up").unwrap().clone()))
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    failures.extend(compare(
+        "grad dirs",
+        g.get(&dirs).unwrap(),
+        st.get("sample/grad_dirs").unwrap(),
+        1e-10,
+    ));
+    failures.extend(compare(
+        "grad lod",
+        g.get(&lod).unwrap(),
+        st.get("sample/grad_lod").unwrap(),
+        1e-10,
+    ));
     for (i, l) in levels.iter().enumerate() {
-        failures.extend(compare(&format!("grad level {i}"), g.get(l).unwrap(), st.get(&format!("sample/grad_level{i}")).unwrap(), 1e-12));
+        failures.extend(compare(
+            &format!("grad level {i}"),
+            g.get(l).unwrap(),
+            st.get(&format!("sample/grad_level{i}")).unwrap(),
+            1e-12,
+        ));
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
@@ -87,8 +138,17 @@ fn lut_error(lut: &BrdfLut, st: &safetensors::SafeTensors) -> (f64, usize) {
 fn brdf_lut_matches_quadrature() {
     let st = fixture();
     let (e, i) = lut_error(&BrdfLut::global(), &st);
-    eprintln!("LUT ({LUT_SAMPLES} Hammersley samples): worst |error| {e:.3e} at row {} col {}", i / LUT_SIZE, i % LUT_SIZE);
-    assert!(e < 2e-3, "LUT error {e:.3e} at row {} col {}", i / LUT_SIZE, i % LUT_SIZE);
+    eprintln!(
+        "LUT ({LUT_SAMPLES} Hammersley samples): worst |error| {e:.3e} at row {} col {}",
+        i / LUT_SIZE,
+        i % LUT_SIZE
+    );
+    assert!(
+        e < 2e-3,
+        "LUT error {e:.3e} at row {} col {}",
+        i / LUT_SIZE,
+        i % LUT_SIZE
+    );
 }
 
 fn var(st: &safetensors::SafeTensors, k: &str) -> Var {
@@ -99,7 +159,11 @@ fn var(st: &safetensors::SafeTensors, k: &str) -> Var {
 fn shading_matches_reference() {
     let st = fixture();
     let mut env = reference_env(&st);
-    env.specular = env.specular.iter().map(|v| Var::param(v.value().clone())).collect();
+    env.specular = env
+        .specular
+        .iter()
+        .map(|v| Var::param(v.value().clone()))
+        .collect();
     env.irradiance = Var::param(env.irradiance.value().clone());
     // The reference integrates the LUT texels it needs by quadrature; use exactly those values so
     // this test checks the shading (the LUT's own accuracy is `brdf_lut_matches_quadrature`).
@@ -124,8 +188,19 @@ fn shading_matches_reference() {
     let bg = st.get("shade/background").unwrap().to_vec_f64().unwrap();
     let out = shade(&g, &env, &lut, [bg[0], bg[1], bg[2]]).unwrap();
     let mut failures = vec![];
-    failures.extend(compare("shade value", out.value(), st.get("shade/out").unwrap(), 1e-10));
-    let grads = out.mul(&Var::constant(st.get("shade/up").unwrap().clone())).unwrap().sum_all().unwrap().backward().unwrap();
+    failures.extend(compare(
+        "shade value",
+        out.value(),
+        st.get("shade/out").unwrap(),
+        1e-10,
+    ));
+    let grads = out
+        .mul(&Var::constant(st.get("shade/up").unwrap().clone()))
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
     let inputs = [
         ("albedo", &g.albedo),
         ("metallic", &g.metallic),
@@ -137,12 +212,27 @@ fn shading_matches_reference() {
         ("indirect", g.indirect.as_ref().unwrap()),
     ];
     for (k, v) in inputs {
-        failures.extend(compare(&format!("grad {k}"), grads.get(v).unwrap(), st.get(&format!("shade/grad_{k}")).unwrap(), 1e-9));
+        failures.extend(compare(
+            &format!("grad {k}"),
+            grads.get(v).unwrap(),
+            st.get(&format!("shade/grad_{k}")).unwrap(),
+            1e-9,
+        ));
     }
     for (i, s) in env.specular.iter().enumerate() {
-        failures.extend(compare(&format!("grad specular {i}"), grads.get(s).unwrap(), st.get(&format!("shade/grad_specular{i}")).unwrap(), 1e-10));
+        failures.extend(compare(
+            &format!("grad specular {i}"),
+            grads.get(s).unwrap(),
+            st.get(&format!("shade/grad_specular{i}")).unwrap(),
+            1e-10,
+        ));
     }
-    failures.extend(compare("grad irradiance", grads.get(&env.irradiance).unwrap(), st.get("shade/grad_irradiance").unwrap(), 1e-10));
+    failures.extend(compare(
+        "grad irradiance",
+        grads.get(&env.irradiance).unwrap(),
+        st.get("shade/grad_irradiance").unwrap(),
+        1e-10,
+    ));
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
@@ -152,7 +242,10 @@ fn synthetic_latlong(sun: [f64; 3]) -> LatLong {
     let mut data = vec![];
     for j in 0..h {
         for i in 0..w {
-            let (th, ph) = ((j as f64 + 0.5) / h as f64 * std::f64::consts::PI, ((i as f64 + 0.5) / w as f64 - 0.5) * 2.0 * std::f64::consts::PI);
+            let (th, ph) = (
+                (j as f64 + 0.5) / h as f64 * std::f64::consts::PI,
+                ((i as f64 + 0.5) / w as f64 - 0.5) * 2.0 * std::f64::consts::PI,
+            );
             let d = [th.sin() * ph.sin(), th.cos(), -th.sin() * ph.cos()];
             let c = d[0] * sun[0] + d[1] * sun[1] + d[2] * sun[2];
             let lobe = 20.0 * (8.0 * (c - 1.0)).exp();
@@ -174,18 +267,48 @@ fn shade_gradients_match_finite_differences() {
     let env = EnvLight::from_latlong(&ll, &opts(8, 2, Frame::ZUp)).unwrap();
     let lut = BrdfLut::global();
     let t = |v: &[f64], c: usize| Tensor::from_vec(v.to_vec(), &[1, c, 2, 3]).unwrap();
-    let albedo = t(&[0.8, 0.2, 0.5, 0.3, 0.9, 0.1, 0.4, 0.6, 0.7, 0.2, 0.5, 0.3, 0.6, 0.1, 0.9, 0.4, 0.2, 0.8], 3);
+    let albedo = t(
+        &[
+            0.8, 0.2, 0.5, 0.3, 0.9, 0.1, 0.4, 0.6, 0.7, 0.2, 0.5, 0.3, 0.6, 0.1, 0.9, 0.4, 0.2,
+            0.8,
+        ],
+        3,
+    );
     let metallic = t(&[0.1, 0.9, 0.5, 0.3, 0.7, 0.0], 1);
     let rough = t(&[0.2, 0.35, 0.7, 0.9, 0.62, 0.3], 1);
-    let normal = t(&[0.2, -0.4, 0.7, 0.1, 0.5, -0.3, 0.1, 0.8, -0.2, 0.6, 0.3, 0.5, 0.9, 0.3, 0.5, 0.7, 0.2, 0.8], 3);
-    let view = t(&[0.5, -0.2, 0.9, 0.4, 0.9, -0.1, 0.3, 0.6, 0.1, 0.8, 0.2, 0.7, 1.0, 0.4, 0.6, 0.5, 0.6, 0.9], 3);
+    let normal = t(
+        &[
+            0.2, -0.4, 0.7, 0.1, 0.5, -0.3, 0.1, 0.8, -0.2, 0.6, 0.3, 0.5, 0.9, 0.3, 0.5, 0.7, 0.2,
+            0.8,
+        ],
+        3,
+    );
+    let view = t(
+        &[
+            0.5, -0.2, 0.9, 0.4, 0.9, -0.1, 0.3, 0.6, 0.1, 0.8, 0.2, 0.7, 1.0, 0.4, 0.6, 0.5, 0.6,
+            0.9,
+        ],
+        3,
+    );
     let alpha = t(&[0.9, 0.5, 1.0, 0.3, 0.7, 0.8], 1);
     let occl = t(&[0.2, 0.5, 0.1, 0.7, 0.4, 0.9], 1);
-    let indirect = t(&[0.5, 1.2, 0.3, 0.8, 0.2, 1.1, 0.4, 0.9, 0.6, 0.3, 1.0, 0.7, 0.2, 0.5, 0.8, 1.3, 0.1, 0.6], 3);
+    let indirect = t(
+        &[
+            0.5, 1.2, 0.3, 0.8, 0.2, 1.1, 0.4, 0.9, 0.6, 0.3, 1.0, 0.7, 0.2, 0.5, 0.8, 1.3, 0.1,
+            0.6,
+        ],
+        3,
+    );
     // Irrational offsets keep directions off texel centres (e.g. a face coordinate of exactly 0.5 is a
     // texel centre of a 2² face, where bilinear interpolation has a kink).
     let jitter = |t: Tensor, k: f64| {
-        let v: Vec<f64> = t.to_vec_f64().unwrap().iter().enumerate().map(|(i, x)| x + 0.0137 * ((i as f64 + k) * 1.618).sin()).collect();
+        let v: Vec<f64> = t
+            .to_vec_f64()
+            .unwrap()
+            .iter()
+            .enumerate()
+            .map(|(i, x)| x + 0.0137 * ((i as f64 + k) * 1.618).sin())
+            .collect();
         Tensor::from_vec(v, t.shape()).unwrap()
     };
     let (normal, view) = (jitter(normal, 1.0), jitter(view, 2.0));
@@ -206,7 +329,11 @@ fn shade_gradients_match_finite_differences() {
                 occlusion: Some(x[6].clone()),
                 indirect: Some(x[7].clone()),
             };
-            let env = EnvLight { specular: x[8..8 + m].to_vec(), irradiance: x[8 + m].clone(), world_to_env: w2e };
+            let env = EnvLight {
+                specular: x[8..8 + m].to_vec(),
+                irradiance: x[8 + m].clone(),
+                world_to_env: w2e,
+            };
             shade(&g, &env, &lut, [0.1, 0.2, 0.3])
         },
         &inputs,
@@ -233,12 +360,17 @@ fn uniform_environment_gives_its_value_for_any_direction() {
     let dirs = Tensor::randn(5, 0.0, 1.0, &[2, 3, 7], DType::F64, &Device::Cpu).unwrap();
     let rough = Tensor::rand(6, 0.0, 1.0, &[2, 1, 7], DType::F64, &Device::Cpu).unwrap();
     let irr = env.irradiance(&Var::constant(dirs.clone())).unwrap();
-    let spec = env.specular(&Var::constant(dirs), &Var::constant(rough)).unwrap();
+    let spec = env
+        .specular(&Var::constant(dirs), &Var::constant(rough))
+        .unwrap();
     for (what, t) in [("irradiance", irr), ("specular", spec)] {
         let v = t.value().to_vec_f64().unwrap();
         for (i, x) in v.iter().enumerate() {
             let want = value[(i / 7) % 3];
-            assert!((x - want).abs() < 1e-12, "{what} element {i}: {x} vs {want}");
+            assert!(
+                (x - want).abs() < 1e-12,
+                "{what} element {i}: {x} vs {want}"
+            );
         }
     }
 }
@@ -252,8 +384,14 @@ fn metallic_mirror_reflects_the_environment_direction() {
     let v = unit([0.1, 0.2, 0.9]);
     let n0 = unit([v[0] + sun[0], v[1] + sun[1], v[2] + sun[2]]);
     let n1 = unit([v[0] - sun[0], v[1] - sun[1], v[2] - sun[2]]);
-    let img = |a: [f64; 3], b: [f64; 3]| Var::constant(Tensor::from_vec(vec![a[0], b[0], a[1], b[1], a[2], b[2]], &[1, 3, 1, 2]).unwrap());
-    let ones = |c: usize, x: f64| Var::constant(Tensor::full(x, &[1, c, 1, 2], DType::F64, &Device::Cpu).unwrap());
+    let img = |a: [f64; 3], b: [f64; 3]| {
+        Var::constant(
+            Tensor::from_vec(vec![a[0], b[0], a[1], b[1], a[2], b[2]], &[1, 3, 1, 2]).unwrap(),
+        )
+    };
+    let ones = |c: usize, x: f64| {
+        Var::constant(Tensor::full(x, &[1, c, 1, 2], DType::F64, &Device::Cpu).unwrap())
+    };
     let g = GBuffer {
         albedo: ones(3, 1.0),
         metallic: ones(1, 1.0),
@@ -264,19 +402,36 @@ fn metallic_mirror_reflects_the_environment_direction() {
         occlusion: None,
         indirect: None,
     };
-    let rgb = shade(&g, &env, &lut, [0.0; 3]).unwrap().value().to_vec_f64().unwrap();
-    let direct = cube_sample(&env.specular[..1], &img(sun, sun.map(|x| -x)), None, Frame::YUp.world_to_env())
+    let rgb = shade(&g, &env, &lut, [0.0; 3])
         .unwrap()
         .value()
         .to_vec_f64()
         .unwrap();
+    let direct = cube_sample(
+        &env.specular[..1],
+        &img(sun, sun.map(|x| -x)),
+        None,
+        Frame::YUp.world_to_env(),
+    )
+    .unwrap()
+    .value()
+    .to_vec_f64()
+    .unwrap();
     for c in 0..3 {
         for p in 0..2 {
             // F0 = albedo = 1 and r = 0: rgb = (A + B)·L₀(R) with A + B within 0.5% of 1 at this n·v.
             let (ours, want) = (rgb[c * 2 + p], direct[c * 2 + p]);
-            assert!((ours / want - 1.0).abs() < 5e-3, "channel {c} pixel {p}: {ours} vs level-0 radiance {want}");
+            assert!(
+                (ours / want - 1.0).abs() < 5e-3,
+                "channel {c} pixel {p}: {ours} vs level-0 radiance {want}"
+            );
         }
-        assert!(rgb[c * 2] > 10.0 * rgb[c * 2 + 1], "the sun reflection {} is not brighter than the opposite {}", rgb[c * 2], rgb[c * 2 + 1]);
+        assert!(
+            rgb[c * 2] > 10.0 * rgb[c * 2 + 1],
+            "the sun reflection {} is not brighter than the opposite {}",
+            rgb[c * 2],
+            rgb[c * 2 + 1]
+        );
     }
 }
 
@@ -288,24 +443,44 @@ fn real_hdr_environment_loads_and_preprocesses() {
     assert!(ll.data.iter().all(|v| v.is_finite() && *v >= 0.0));
     let env = EnvLight::from_latlong(&ll, &opts(32, 8, Frame::ZUp)).unwrap();
     // A sky environment: in the z-up world, light from +z (up) exceeds light from −z (the ground).
-    let dirs = Var::constant(Tensor::from_vec(vec![0.0, 0.0, 1.0, -1.0, 0.0, 0.0], &[1, 3, 1, 2]).unwrap().to_dtype(DType::F64).unwrap());
+    let dirs = Var::constant(
+        Tensor::from_vec(vec![0.0, 0.0, 1.0, -1.0, 0.0, 0.0], &[1, 3, 1, 2])
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap(),
+    );
     let e = env.irradiance(&dirs).unwrap().value().to_vec_f64().unwrap();
-    assert!(e[0] > e[1] && e[2] > e[3] && e[4] > e[5], "irradiance up {:?} vs down {:?}", [e[0], e[2], e[4]], [e[1], e[3], e[5]]);
+    assert!(
+        e[0] > e[1] && e[2] > e[3] && e[4] > e[5],
+        "irradiance up {:?} vs down {:?}",
+        [e[0], e[2], e[4]],
+        [e[1], e[3], e[5]]
+    );
 }
 
 fn write_exr(path: &std::path::Path, w: u32, h: u32, f: impl Fn(usize) -> f32) {
     let data: Vec<f32> = (0..(w * h * 3) as usize).map(f).collect();
-    image::Rgb32FImage::from_raw(w, h, data).unwrap().save(path).unwrap();
+    image::Rgb32FImage::from_raw(w, h, data)
+        .unwrap()
+        .save(path)
+        .unwrap();
 }
 
 #[test]
 fn bad_environment_files_are_refused_with_clear_errors() {
     let dir = std::env::temp_dir().join(format!("lgaa-shading-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let err = |p: &std::path::Path| LatLong::load(p).err().map(|e| e.to_string()).unwrap_or_default();
+    let err = |p: &std::path::Path| {
+        LatLong::load(p)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default()
+    };
 
     let png = dir.join("ldr.png");
-    image::RgbImage::from_pixel(8, 4, image::Rgb([10, 20, 30])).save(&png).unwrap();
+    image::RgbImage::from_pixel(8, 4, image::Rgb([10, 20, 30]))
+        .save(&png)
+        .unwrap();
     assert!(err(&png).contains("must be HDR"), "{}", err(&png));
 
     let square = dir.join("square.exr");
@@ -329,9 +504,15 @@ fn bad_environment_files_are_refused_with_clear_errors() {
 
 #[test]
 fn shade_rejects_bad_inputs() {
-    let env = EnvLight::from_cube(&CubeMap::from_fn(8, 3, |_, o| o.fill(1.0)), &opts(8, 2, Frame::YUp)).unwrap();
+    let env = EnvLight::from_cube(
+        &CubeMap::from_fn(8, 3, |_, o| o.fill(1.0)),
+        &opts(8, 2, Frame::YUp),
+    )
+    .unwrap();
     let lut = BrdfLut::global();
-    let c = |ch: usize, x: f64| Var::constant(Tensor::full(x, &[1, ch, 2, 2], DType::F64, &Device::Cpu).unwrap());
+    let c = |ch: usize, x: f64| {
+        Var::constant(Tensor::full(x, &[1, ch, 2, 2], DType::F64, &Device::Cpu).unwrap())
+    };
     let good = GBuffer {
         albedo: c(3, 0.5),
         metallic: c(1, 0.0),
@@ -343,11 +524,32 @@ fn shade_rejects_bad_inputs() {
         indirect: None,
     };
     assert!(shade(&good, &env, &lut, [0.0; 3]).is_ok());
-    let msg = |g: GBuffer| shade(&g, &env, &lut, [0.0; 3]).err().map(|e| e.to_string()).unwrap_or_default();
+    let msg = |g: GBuffer| {
+        shade(&g, &env, &lut, [0.0; 3])
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default()
+    };
     let wrong = Var::constant(Tensor::zeros(&[1, 1, 3, 2], DType::F64, &Device::Cpu).unwrap());
-    assert!(msg(GBuffer { roughness: wrong, ..good.clone() }).contains("roughness must be"));
-    assert!(msg(GBuffer { occlusion: Some(c(1, 0.5)), ..good.clone() }).contains("occlusion and indirect"));
-    assert!(msg(GBuffer { normal: c(3, 0.0), ..good.clone() }).contains("zero or not finite"));
-    let few = EnvOptions { resolution: 8, min_resolution: 4, ..opts(8, 4, Frame::YUp) };
+    assert!(msg(GBuffer {
+        roughness: wrong,
+        ..good.clone()
+    })
+    .contains("roughness must be"));
+    assert!(msg(GBuffer {
+        occlusion: Some(c(1, 0.5)),
+        ..good.clone()
+    })
+    .contains("occlusion and indirect"));
+    assert!(msg(GBuffer {
+        normal: c(3, 0.0),
+        ..good.clone()
+    })
+    .contains("zero or not finite"));
+    let few = EnvOptions {
+        resolution: 8,
+        min_resolution: 4,
+        ..opts(8, 4, Frame::YUp)
+    };
     assert!(EnvLight::from_cube(&CubeMap::from_fn(8, 3, |_, o| o.fill(1.0)), &few).is_err());
 }

@@ -6,18 +6,28 @@
 
 use lgaa_autodiff::Var;
 use lgaa_tensor::ops::reduce::ReduceOp;
-use lgaa_tensor::{safetensors, BinaryOp, CmpOp, Conv2dParams, ConvTranspose2dParams, DType, Error, PadMode, Pool2dParams, Result, Tensor, UnaryOp};
+use lgaa_tensor::{
+    safetensors, BinaryOp, CmpOp, Conv2dParams, ConvTranspose2dParams, DType, Error, PadMode,
+    Pool2dParams, Result, Tensor, UnaryOp,
+};
 use serde_json::Value;
 
 mod common;
 use common::{compare, fixtures_dir};
 
 fn usizes(v: &Value) -> Vec<usize> {
-    v.as_array().map(|a| a.iter().filter_map(|x| x.as_u64().map(|x| x as usize)).collect()).unwrap_or_default()
+    v.as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|x| x.as_u64().map(|x| x as usize))
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 fn f(v: &Value, k: &str) -> f64 {
-    v[k].as_f64().unwrap_or_else(|| panic!("fixture arg `{k}` missing in {v}"))
+    v[k].as_f64()
+        .unwrap_or_else(|| panic!("fixture arg `{k}` missing in {v}"))
 }
 
 fn pair(v: &Value, k: &str) -> (usize, usize) {
@@ -29,7 +39,13 @@ fn pair(v: &Value, k: &str) -> (usize, usize) {
 pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
     let unary = |u: UnaryOp| xs[0].unary(u);
     let binary = |b: BinaryOp| xs[0].broadcast_binary(&xs[1], b);
-    let reduce = |r: ReduceOp| xs[0].reduce(r, &usizes(&a["axes"]), a["keepdim"].as_bool().unwrap_or(false));
+    let reduce = |r: ReduceOp| {
+        xs[0].reduce(
+            r,
+            &usizes(&a["axes"]),
+            a["keepdim"].as_bool().unwrap_or(false),
+        )
+    };
     match op {
         "neg" => unary(UnaryOp::Neg),
         "abs" => unary(UnaryOp::Abs),
@@ -45,8 +61,14 @@ pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
         "silu" => unary(UnaryOp::Silu),
         "gelu" => unary(UnaryOp::GeluErf),
         "gelu_tanh" => unary(UnaryOp::GeluTanh),
-        "softplus" => unary(UnaryOp::Softplus { beta: f(a, "beta"), threshold: f(a, "threshold") }),
-        "clamp" => unary(UnaryOp::Clamp { lo: f(a, "lo"), hi: f(a, "hi") }),
+        "softplus" => unary(UnaryOp::Softplus {
+            beta: f(a, "beta"),
+            threshold: f(a, "threshold"),
+        }),
+        "clamp" => unary(UnaryOp::Clamp {
+            lo: f(a, "lo"),
+            hi: f(a, "hi"),
+        }),
         "powf" => unary(UnaryOp::Powf(f(a, "e"))),
         "sign" => unary(UnaryOp::Sign),
         "add_scalar" => unary(UnaryOp::AddScalar(f(a, "s"))),
@@ -67,7 +89,9 @@ pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
                 "gt" => CmpOp::Gt,
                 _ => CmpOp::Ge,
             };
-            Ok(Var::constant(raw[0].cmp(&raw[1], c)?.to_dtype(raw[0].dtype())?))
+            Ok(Var::constant(
+                raw[0].cmp(&raw[1], c)?.to_dtype(raw[0].dtype())?,
+            ))
         }
         "where" => Var::where_cond(&raw[0], &xs[1], &xs[2]),
         "masked_fill" => xs[0].masked_fill(&raw[1], f(a, "value")),
@@ -75,15 +99,25 @@ pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
         "mean" => reduce(ReduceOp::Mean),
         "max" => reduce(ReduceOp::Max),
         "min" => reduce(ReduceOp::Min),
-        "var" => reduce(ReduceOp::Var { unbiased: a["unbiased"].as_bool().unwrap_or(true) }),
+        "var" => reduce(ReduceOp::Var {
+            unbiased: a["unbiased"].as_bool().unwrap_or(true),
+        }),
         "logsumexp" => reduce(ReduceOp::LogSumExp),
-        "argmax" => Ok(Var::constant(raw[0].argmax(f(a, "axis") as usize, false)?.to_dtype(DType::F64)?)),
+        "argmax" => Ok(Var::constant(
+            raw[0]
+                .argmax(f(a, "axis") as usize, false)?
+                .to_dtype(DType::F64)?,
+        )),
         "softmax" => xs[0].softmax(f(a, "axis") as usize),
         "log_softmax" => xs[0].log_softmax(f(a, "axis") as usize),
         "matmul" => xs[0].matmul(&xs[1]),
         "permute" => xs[0].permute(&usizes(&a["dims"]))?.contiguous(),
         "reshape" => xs[0].reshape(&usizes(&a["shape"])),
-        "narrow" => xs[0].narrow(f(a, "dim") as usize, f(a, "start") as usize, f(a, "len") as usize),
+        "narrow" => xs[0].narrow(
+            f(a, "dim") as usize,
+            f(a, "start") as usize,
+            f(a, "len") as usize,
+        ),
         "broadcast_to" => xs[0].broadcast_to(&usizes(&a["shape"])),
         "cat" => Var::cat(&xs.iter().collect::<Vec<_>>(), f(a, "dim") as usize),
         "stack" => Var::stack(&xs.iter().collect::<Vec<_>>(), f(a, "dim") as usize),
@@ -91,7 +125,12 @@ pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
         "gather" => xs[0].gather(&raw[1], f(a, "dim") as usize),
         "scatter_add" => xs[0].scatter_add(&raw[1], &xs[2], f(a, "dim") as usize),
         "conv2d" => {
-            let p = Conv2dParams { stride: pair(a, "stride"), padding: pair(a, "padding"), dilation: pair(a, "dilation"), groups: f(a, "groups") as usize };
+            let p = Conv2dParams {
+                stride: pair(a, "stride"),
+                padding: pair(a, "padding"),
+                dilation: pair(a, "dilation"),
+                groups: f(a, "groups") as usize,
+            };
             xs[0].conv2d(&xs[1], xs.get(2), p)
         }
         "conv_transpose2d" => {
@@ -104,9 +143,17 @@ pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
             };
             xs[0].conv_transpose2d(&xs[1], xs.get(2), p)
         }
-        "max_pool2d" => xs[0].max_pool2d(Pool2dParams { kernel: pair(a, "kernel"), stride: pair(a, "stride"), padding: pair(a, "padding") }),
+        "max_pool2d" => xs[0].max_pool2d(Pool2dParams {
+            kernel: pair(a, "kernel"),
+            stride: pair(a, "stride"),
+            padding: pair(a, "padding"),
+        }),
         "avg_pool2d" => xs[0].avg_pool2d(
-            Pool2dParams { kernel: pair(a, "kernel"), stride: pair(a, "stride"), padding: pair(a, "padding") },
+            Pool2dParams {
+                kernel: pair(a, "kernel"),
+                stride: pair(a, "stride"),
+                padding: pair(a, "padding"),
+            },
             a["count_include_pad"].as_bool().unwrap_or(true),
         ),
         "upsample_nearest2x" => xs[0].upsample_nearest2x(),
@@ -120,12 +167,26 @@ pub fn run_op(op: &str, a: &Value, xs: &[Var], raw: &[Tensor]) -> Result<Var> {
             };
             xs[0].pad2d(p[0], p[1], p[2], p[3], mode)
         }
-        "group_norm" => xs[0].group_norm(f(a, "groups") as usize, xs.get(1), xs.get(2), f(a, "eps")),
-        "layer_norm" => xs[0].layer_norm(f(a, "normalized_len") as usize, xs.get(1), xs.get(2), f(a, "eps")),
-        "sdpa" => Var::sdpa(&xs[0], &xs[1], &xs[2], f(a, "scale"), a["causal"].as_bool().unwrap_or(false)),
-        other => {
-            Err(Error::arg("torch_parity", format!("fixture op `{other}` has no Rust mirror")))
+        "group_norm" => {
+            xs[0].group_norm(f(a, "groups") as usize, xs.get(1), xs.get(2), f(a, "eps"))
         }
+        "layer_norm" => xs[0].layer_norm(
+            f(a, "normalized_len") as usize,
+            xs.get(1),
+            xs.get(2),
+            f(a, "eps"),
+        ),
+        "sdpa" => Var::sdpa(
+            &xs[0],
+            &xs[1],
+            &xs[2],
+            f(a, "scale"),
+            a["causal"].as_bool().unwrap_or(false),
+        ),
+        other => Err(Error::arg(
+            "torch_parity",
+            format!("fixture op `{other}` has no Rust mirror"),
+        )),
     }
 }
 
@@ -135,7 +196,11 @@ fn tolerance(op: &str, dtype: &str) -> f64 {
         // torch sums f32 with a different (cascade) order than our f64 accumulation.
         // Attention sums exp-weighted terms over hundreds of keys (and its exp is a polynomial kernel).
         ("sdpa", "float32") => 5e-5,
-        ("var" | "logsumexp" | "softmax" | "log_softmax" | "matmul" | "conv2d" | "conv_transpose2d" | "group_norm" | "layer_norm", "float32") => 2e-5,
+        (
+            "var" | "logsumexp" | "softmax" | "log_softmax" | "matmul" | "conv2d"
+            | "conv_transpose2d" | "group_norm" | "layer_norm",
+            "float32",
+        ) => 2e-5,
         _ => 1e-5,
     }
 }
@@ -143,7 +208,8 @@ fn tolerance(op: &str, dtype: &str) -> f64 {
 /// Checks every case of one fixture family; returns the failures.
 fn check_family(family: &str) -> Vec<String> {
     let path = fixtures_dir().join(format!("ops_{family}.safetensors"));
-    let st = safetensors::load(&path).unwrap_or_else(|e| panic!("{e} (run tests/reference/ops_reference.py)"));
+    let st = safetensors::load(&path)
+        .unwrap_or_else(|e| panic!("{e} (run tests/reference/ops_reference.py)"));
     let cases: Value = serde_json::from_str(&st.metadata["cases"]).expect("cases metadata");
     let mut failures = vec![];
     let mut n = 0;
@@ -154,7 +220,9 @@ fn check_family(family: &str) -> Vec<String> {
         let views = c["views"].as_array().cloned().unwrap_or_default();
         let mut raw = vec![];
         for i in 0.. {
-            let Ok(t) = st.get(&format!("{name}/in{i}")) else { break };
+            let Ok(t) = st.get(&format!("{name}/in{i}")) else {
+                break;
+            };
             let t = match views.get(i) {
                 Some(p) if !p.is_null() => t.permute(&usizes(p)).unwrap(),
                 _ => t.clone(),
@@ -163,7 +231,13 @@ fn check_family(family: &str) -> Vec<String> {
         }
         let xs: Vec<Var> = raw
             .iter()
-            .map(|t| if t.dtype().is_float() && c["grad"].as_bool() == Some(true) { Var::param(t.clone()) } else { Var::constant(t.clone()) })
+            .map(|t| {
+                if t.dtype().is_float() && c["grad"].as_bool() == Some(true) {
+                    Var::param(t.clone())
+                } else {
+                    Var::constant(t.clone())
+                }
+            })
             .collect();
         let out = match run_op(op, &c["args"], &xs, &raw) {
             Ok(o) => o,
@@ -183,7 +257,9 @@ fn check_family(family: &str) -> Vec<String> {
             for (i, x) in xs.iter().enumerate() {
                 if let Ok(expect) = st.get(&format!("{name}/grad{i}")) {
                     match g.get(x) {
-                        Some(ours) => failures.extend(compare(&format!("{name} grad{i}"), ours, expect, tol)),
+                        Some(ours) => {
+                            failures.extend(compare(&format!("{name} grad{i}"), ours, expect, tol))
+                        }
                         None => failures.push(format!("{name}: no gradient for input {i}")),
                     }
                 }
@@ -196,7 +272,12 @@ fn check_family(family: &str) -> Vec<String> {
 
 fn assert_family(family: &str) {
     let f = check_family(family);
-    assert!(f.is_empty(), "{} {family} cases differ from torch:\n{}", f.len(), f.join("\n"));
+    assert!(
+        f.is_empty(),
+        "{} {family} cases differ from torch:\n{}",
+        f.len(),
+        f.join("\n")
+    );
 }
 
 #[test]

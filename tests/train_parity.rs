@@ -9,13 +9,16 @@ use serde_json::Value;
 
 #[test]
 fn adamw_and_clipping_match_torch_step_for_step() {
-    let st = safetensors::load(fixtures_dir().join("train.safetensors")).expect("run tests/reference/train_reference.py");
+    let st = safetensors::load(fixtures_dir().join("train.safetensors"))
+        .expect("run tests/reference/train_reference.py");
     let cases: Value = serde_json::from_str(&st.metadata["cases"]).unwrap();
     let mut failures = vec![];
     for c in cases.as_array().unwrap() {
         let name = c["name"].as_str().unwrap();
         let get = |k: &str| st.get(&format!("{name}/{k}")).unwrap().clone();
-        let mut params: Vec<(String, Var)> = (0..2).map(|i| (format!("p{i}"), Var::param(get(&format!("init{i}"))))).collect();
+        let mut params: Vec<(String, Var)> = (0..2)
+            .map(|i| (format!("p{i}"), Var::param(get(&format!("init{i}")))))
+            .collect();
         let b = c["betas"].as_array().unwrap();
         let mut opt = AdamW::new(AdamWConfig {
             beta1: b[0].as_f64().unwrap(),
@@ -38,7 +41,12 @@ fn adamw_and_clipping_match_torch_step_for_step() {
             }
             opt.step(&mut params, &grads, lr.as_f64().unwrap()).unwrap();
             for (i, (_, p)) in params.iter().enumerate() {
-                failures.extend(compare(&format!("{name} step {s} param {i}"), p.value(), &get(&format!("param{s}_{i}")), tol));
+                failures.extend(compare(
+                    &format!("{name} step {s} param {i}"),
+                    p.value(),
+                    &get(&format!("param{s}_{i}")),
+                    tol,
+                ));
             }
         }
     }

@@ -18,7 +18,13 @@ pub fn worst(ours: &[f64], theirs: &[f64]) -> (f64, usize) {
     let scale = theirs.iter().fold(0.0f64, |m, v| m.max(v.abs())) * 0.01 + 1e-300;
     let mut w = (0.0, 0);
     for (i, (a, b)) in ours.iter().zip(theirs).enumerate() {
-        let e = if a.is_nan() && b.is_nan() { 0.0 } else if a == b { 0.0 } else { (a - b).abs() / (b.abs() + scale) };
+        let e = if a.is_nan() && b.is_nan() {
+            0.0
+        } else if a == b {
+            0.0
+        } else {
+            (a - b).abs() / (b.abs() + scale)
+        };
         if !(e <= w.0) {
             w = (e, i);
         }
@@ -29,21 +35,40 @@ pub fn worst(ours: &[f64], theirs: &[f64]) -> (f64, usize) {
 /// `None` when `ours` matches `theirs` within `tol` (see [`worst`]), else a message with the worst element.
 pub fn compare(what: &str, ours: &Tensor, theirs: &Tensor, tol: f64) -> Option<String> {
     if ours.shape() != theirs.shape() {
-        return Some(format!("{what}: shape {:?} vs reference {:?}", ours.shape(), theirs.shape()));
+        return Some(format!(
+            "{what}: shape {:?} vs reference {:?}",
+            ours.shape(),
+            theirs.shape()
+        ));
     }
     let (a, b) = (ours.to_vec_f64().unwrap(), theirs.to_vec_f64().unwrap());
     let (e, i) = worst(&a, &b);
-    (!(e <= tol)).then(|| format!("{what}: error {e:.3e} > {tol:.0e} at element {i}: ours {} reference {}", a[i], b[i]))
+    (!(e <= tol)).then(|| {
+        format!(
+            "{what}: error {e:.3e} > {tol:.0e} at element {i}: ours {} reference {}",
+            a[i], b[i]
+        )
+    })
 }
 
 /// `None` when `‖ours − ref‖₂ / ‖ref‖₂ ≤ tol`: for gradients through max-pool near-ties, where a
 /// different f32 summation order may route a few elements to the other (equally valid) maximum.
 pub fn compare_norm(what: &str, ours: &Tensor, theirs: &Tensor, tol: f64) -> Option<String> {
     if ours.shape() != theirs.shape() {
-        return Some(format!("{what}: shape {:?} vs reference {:?}", ours.shape(), theirs.shape()));
+        return Some(format!(
+            "{what}: shape {:?} vs reference {:?}",
+            ours.shape(),
+            theirs.shape()
+        ));
     }
     let (a, b) = (ours.to_vec_f64().unwrap(), theirs.to_vec_f64().unwrap());
-    let num: f64 = a.iter().zip(&b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    let num: f64 = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt();
     let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt().max(1e-300);
-    (!(num / den <= tol)).then(|| format!("{what}: relative L2 error {:.3e} > {tol:.0e}", num / den))
+    (!(num / den <= tol))
+        .then(|| format!("{what}: relative L2 error {:.3e} > {tol:.0e}", num / den))
 }

@@ -13,7 +13,12 @@ pub trait CustomOp: Send + Sync {
 
     /// Gradients for each input (`None` for inputs without one) from the gradients of the outputs
     /// (`None` for outputs that did not reach the loss).
-    fn backward(&self, inputs: &[Tensor], outputs: &[Tensor], grad_outputs: &[Option<Tensor>]) -> Result<Vec<Option<Tensor>>>;
+    fn backward(
+        &self,
+        inputs: &[Tensor],
+        outputs: &[Tensor],
+        grad_outputs: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>>;
 }
 
 /// Runs `op` on `inputs`, recording a node when any input is tracked.
@@ -27,7 +32,13 @@ pub fn apply_custom(op: Arc<dyn CustomOp>, inputs: &[&Var]) -> Result<Vec<Var>> 
     Ok(Var::from_op_multi(name, ys, inputs, move |g| {
         let grads = op.backward(&xs, &saved_out, g)?;
         if grads.len() != n_in {
-            return Err(Error::arg(name, format!("backward returned {} gradients for {n_in} inputs", grads.len())));
+            return Err(Error::arg(
+                name,
+                format!(
+                    "backward returned {} gradients for {n_in} inputs",
+                    grads.len()
+                ),
+            ));
         }
         Ok(grads)
     }))

@@ -25,10 +25,17 @@ impl std::fmt::Display for GradcheckReport {
 
 /// Checks `f` at `inputs` (f64 CPU tensors). A non-scalar output is reduced as `Σ out·r` with a fixed
 /// random `r`, so every output element is tested.
-pub fn gradcheck(f: impl Fn(&[Var]) -> Result<Var>, inputs: &[Tensor], eps: f64) -> Result<GradcheckReport> {
+pub fn gradcheck(
+    f: impl Fn(&[Var]) -> Result<Var>,
+    inputs: &[Tensor],
+    eps: f64,
+) -> Result<GradcheckReport> {
     for (i, t) in inputs.iter().enumerate() {
         if t.dtype() != DType::F64 {
-            return Err(Error::arg("gradcheck", format!("input {i} is {}, gradcheck runs in f64", t.dtype())));
+            return Err(Error::arg(
+                "gradcheck",
+                format!("input {i} is {}, gradcheck runs in f64", t.dtype()),
+            ));
         }
     }
     let mut upstream: Option<Tensor> = None;
@@ -40,17 +47,27 @@ pub fn gradcheck(f: impl Fn(&[Var]) -> Result<Var>, inputs: &[Tensor], eps: f64)
         let r = match &upstream {
             Some(r) => r.clone(),
             None => {
-                let r = Tensor::randn(0x6c_67_61_61, 0.0, 1.0, y.shape(), DType::F64, &Device::Cpu)?;
+                let r =
+                    Tensor::randn(0x6c_67_61_61, 0.0, 1.0, y.shape(), DType::F64, &Device::Cpu)?;
                 upstream = Some(r.clone());
                 r
             }
         };
         y.mul(&Var::constant(r))?.sum_all()
     };
-    let params: Vec<Var> = inputs.iter().map(|t| Var::param(t.contiguous().unwrap_or_else(|_| t.clone()))).collect();
+    let params: Vec<Var> = inputs
+        .iter()
+        .map(|t| Var::param(t.contiguous().unwrap_or_else(|_| t.clone())))
+        .collect();
     let l = loss(&params)?;
     let grads = l.backward()?;
-    let mut report = GradcheckReport { worst_error: 0.0, worst_input: 0, worst_index: 0, analytic: 0.0, numeric: 0.0 };
+    let mut report = GradcheckReport {
+        worst_error: 0.0,
+        worst_input: 0,
+        worst_index: 0,
+        analytic: 0.0,
+        numeric: 0.0,
+    };
     for (i, p) in params.iter().enumerate() {
         let analytic = match grads.get(p) {
             Some(g) => g.to_vec_f64()?,
@@ -64,14 +81,26 @@ pub fn gradcheck(f: impl Fn(&[Var]) -> Result<Var>, inputs: &[Tensor], eps: f64)
                 let xs: Vec<Var> = params
                     .iter()
                     .enumerate()
-                    .map(|(k, q)| if k == i { Tensor::from_vec(v.clone(), q.shape()).map(Var::constant) } else { Ok(Var::constant(q.value().clone())) })
+                    .map(|(k, q)| {
+                        if k == i {
+                            Tensor::from_vec(v.clone(), q.shape()).map(Var::constant)
+                        } else {
+                            Ok(Var::constant(q.value().clone()))
+                        }
+                    })
                     .collect::<Result<_>>()?;
                 crate::no_grad(|| loss(&xs))?.value().to_scalar_f64()
             };
             let numeric = (eval(eps)? - eval(-eps)?) / (2.0 * eps);
             let err = (analytic[j] - numeric).abs() / numeric.abs().max(1.0);
             if err > report.worst_error || !err.is_finite() {
-                report = GradcheckReport { worst_error: err, worst_input: i, worst_index: j, analytic: analytic[j], numeric };
+                report = GradcheckReport {
+                    worst_error: err,
+                    worst_input: i,
+                    worst_index: j,
+                    analytic: analytic[j],
+                    numeric,
+                };
             }
         }
     }

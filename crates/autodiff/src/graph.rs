@@ -30,7 +30,11 @@ pub(crate) fn next_node_id() -> u64 {
 pub(crate) enum NodeKind {
     /// A trainable parameter: receives a gradient.
     Leaf,
-    Op { name: &'static str, inputs: Vec<Option<NodeRef>>, backward: Mutex<Option<BackwardFn>> },
+    Op {
+        name: &'static str,
+        inputs: Vec<Option<NodeRef>>,
+        backward: Mutex<Option<BackwardFn>>,
+    },
 }
 
 pub(crate) struct Node {
@@ -55,7 +59,12 @@ pub struct Var {
 
 impl std::fmt::Debug for Var {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Var({:?}{})", self.value, if self.is_tracked() { ", tracked" } else { "" })
+        write!(
+            f,
+            "Var({:?}{})",
+            self.value,
+            if self.is_tracked() { ", tracked" } else { "" }
+        )
     }
 }
 
@@ -104,8 +113,15 @@ impl Var {
 
     /// A trainable parameter (a leaf that receives a gradient).
     pub fn param(value: Tensor) -> Var {
-        let node = Arc::new(Node { id: next_id(), kind: NodeKind::Leaf, out_shapes: vec![value.shape().to_vec()] });
-        Var { value, node: Some(NodeRef { node, output: 0 }) }
+        let node = Arc::new(Node {
+            id: next_id(),
+            kind: NodeKind::Leaf,
+            out_shapes: vec![value.shape().to_vec()],
+        });
+        Var {
+            value,
+            node: Some(NodeRef { node, output: 0 }),
+        }
     }
 
     pub fn value(&self) -> &Tensor {
@@ -143,7 +159,13 @@ impl Var {
         if value.shape() != self.value.shape() || value.dtype() != self.value.dtype() {
             return Err(Error::shape(
                 "Var::set_value",
-                format!("{:?} {} replaced by {:?} {}", self.value.shape(), self.value.dtype(), value.shape(), value.dtype()),
+                format!(
+                    "{:?} {} replaced by {:?} {}",
+                    self.value.shape(),
+                    self.value.dtype(),
+                    value.shape(),
+                    value.dtype()
+                ),
             ));
         }
         self.value = value;
@@ -162,10 +184,15 @@ impl Var {
         inputs: &[&Var],
         backward: impl FnOnce(&Tensor) -> Result<Vec<Option<Tensor>>> + Send + 'static,
     ) -> Var {
-        let mut out = Var::from_op_multi(name, vec![value], inputs, move |g: &[Option<Tensor>]| match &g[0] {
-            Some(g) => backward(g),
-            None => Ok(vec![]),
-        });
+        let mut out = Var::from_op_multi(
+            name,
+            vec![value],
+            inputs,
+            move |g: &[Option<Tensor>]| match &g[0] {
+                Some(g) => backward(g),
+                None => Ok(vec![]),
+            },
+        );
         out.pop().unwrap() // invariant: one value in, one Var out
     }
 
@@ -191,7 +218,13 @@ impl Var {
         values
             .into_iter()
             .enumerate()
-            .map(|(i, value)| Var { value, node: Some(NodeRef { node: node.clone(), output: i }) })
+            .map(|(i, value)| Var {
+                value,
+                node: Some(NodeRef {
+                    node: node.clone(),
+                    output: i,
+                }),
+            })
             .collect()
     }
 
@@ -205,7 +238,10 @@ impl Var {
     /// Reverse pass adding into existing gradients (gradient accumulation).
     pub fn backward_into(&self, grads: &mut Gradients) -> Result<()> {
         if self.value.numel() != 1 {
-            return Err(Error::shape("backward", format!("loss must have one element, got shape {:?}", self.shape())));
+            return Err(Error::shape(
+                "backward",
+                format!("loss must have one element, got shape {:?}", self.shape()),
+            ));
         }
         let seed = self.value.ones_like()?;
         backward_from(&[(self.clone(), seed)], grads, 0)
@@ -232,7 +268,9 @@ impl Gradients {
     }
 
     pub fn insert(&mut self, v: &Var, g: Tensor) -> Result<()> {
-        let id = v.id().ok_or_else(|| Error::arg("Gradients::insert", "value is not tracked"))?;
+        let id = v
+            .id()
+            .ok_or_else(|| Error::arg("Gradients::insert", "value is not tracked"))?;
         self.map.insert(id, g);
         Ok(())
     }
@@ -278,7 +316,11 @@ impl Gradients {
 /// The reverse pass from `roots` (value, upstream gradient). Only nodes with `id > min_id` are
 /// traversed as ops (recompute runs a nested pass over its own fresh nodes); an older op node met on
 /// the way is an error, because its backward belongs to the outer pass.
-pub(crate) fn backward_from(roots: &[(Var, Tensor)], grads: &mut Gradients, min_id: u64) -> Result<()> {
+pub(crate) fn backward_from(
+    roots: &[(Var, Tensor)],
+    grads: &mut Gradients,
+    min_id: u64,
+) -> Result<()> {
     // Iterative DFS post-order over the nodes reachable from the roots.
     let mut order: Vec<Option<Arc<Node>>> = Vec::new();
     let mut visited: HashMap<u64, ()> = HashMap::new();
@@ -315,15 +357,24 @@ pub(crate) fn backward_from(roots: &[(Var, Tensor)], grads: &mut Gradients, min_
     }
 
     let mut pending: HashMap<u64, Vec<Option<Tensor>>> = HashMap::new();
-    let add_pending = |pending: &mut HashMap<u64, Vec<Option<Tensor>>>, r: &NodeRef, g: Tensor, op: &str| -> Result<()> {
+    let add_pending = |pending: &mut HashMap<u64, Vec<Option<Tensor>>>,
+                       r: &NodeRef,
+                       g: Tensor,
+                       op: &str|
+     -> Result<()> {
         let shape = &r.node.out_shapes[r.output];
         if g.shape() != shape.as_slice() {
             return Err(Error::shape(
                 "backward",
-                format!("gradient from `{op}` has shape {:?}, its input has shape {shape:?}", g.shape()),
+                format!(
+                    "gradient from `{op}` has shape {:?}, its input has shape {shape:?}",
+                    g.shape()
+                ),
             ));
         }
-        let slot = pending.entry(r.node.id).or_insert_with(|| vec![None; r.node.out_shapes.len()]);
+        let slot = pending
+            .entry(r.node.id)
+            .or_insert_with(|| vec![None; r.node.out_shapes.len()]);
         slot[r.output] = Some(match slot[r.output].take() {
             Some(prev) => prev.add(&g)?,
             None => g,
@@ -338,25 +389,39 @@ pub(crate) fn backward_from(roots: &[(Var, Tensor)], grads: &mut Gradients, min_
 
     for i in (0..order.len()).rev() {
         let node = order[i].take().unwrap(); // invariant: each slot is taken once
-        let Some(outs) = pending.remove(&node.id) else { continue };
+        let Some(outs) = pending.remove(&node.id) else {
+            continue;
+        };
         match &node.kind {
             NodeKind::Leaf => {
                 if let Some(g) = outs.into_iter().next().flatten() {
                     grads.accumulate(node.id, g)?;
                 }
             }
-            NodeKind::Op { name, inputs, backward } => {
+            NodeKind::Op {
+                name,
+                inputs,
+                backward,
+            } => {
                 let f = backward.lock().map_err(|_| Error::arg("backward", "poisoned node"))?.take().ok_or_else(|| {
                     Error::arg("backward", format!("the graph through `{name}` was already consumed by an earlier backward"))
                 })?;
                 let in_grads = f(&outs)?;
                 drop(outs);
-                let side: Vec<(u64, Tensor)> = SIDE_GRADS.with(|s| std::mem::take(&mut *s.borrow_mut()));
+                let side: Vec<(u64, Tensor)> =
+                    SIDE_GRADS.with(|s| std::mem::take(&mut *s.borrow_mut()));
                 for (id, g) in side {
                     grads.accumulate(id, g)?;
                 }
                 if in_grads.len() > inputs.len() {
-                    return Err(Error::arg("backward", format!("`{name}` returned {} gradients for {} inputs", in_grads.len(), inputs.len())));
+                    return Err(Error::arg(
+                        "backward",
+                        format!(
+                            "`{name}` returned {} gradients for {} inputs",
+                            in_grads.len(),
+                            inputs.len()
+                        ),
+                    ));
                 }
                 for (inp, g) in inputs.iter().zip(in_grads) {
                     if let (Some(inp), Some(g)) = (inp, g) {

@@ -21,23 +21,47 @@ pub fn checkpoint(inputs: &[&Var], block: Block) -> Result<Vec<Var>> {
     };
     let out_values: Vec<Tensor> = outs.into_iter().map(|v| v.into_value()).collect();
     let tracked: Vec<bool> = inputs.iter().map(|v| v.is_tracked()).collect();
-    Ok(Var::from_op_multi("checkpoint", out_values, inputs, move |grads| {
-        let _g = GradModeGuard::new(true);
-        let start = next_node_id();
-        let fresh: Vec<Var> =
-            values.iter().zip(&tracked).map(|(v, &t)| if t { Var::param(v.clone()) } else { Var::constant(v.clone()) }).collect();
-        let outs = block(&fresh)?;
-        if outs.len() != grads.len() {
-            return Err(Error::arg("checkpoint", format!("block returned {} outputs on recompute, {} before", outs.len(), grads.len())));
-        }
-        let roots: Vec<(Var, Tensor)> =
-            outs.into_iter().zip(grads).filter_map(|(o, g)| g.as_ref().map(|g| (o, g.clone()))).collect();
-        let mut inner = Gradients::default();
-        backward_from(&roots, &mut inner, start)?;
-        let input_grads: Vec<Option<Tensor>> = fresh.iter().map(|v| inner.remove(v)).collect();
-        for (id, g) in inner.drain() {
-            push_side_grad(id, g);
-        }
-        Ok(input_grads)
-    }))
+    Ok(Var::from_op_multi(
+        "checkpoint",
+        out_values,
+        inputs,
+        move |grads| {
+            let _g = GradModeGuard::new(true);
+            let start = next_node_id();
+            let fresh: Vec<Var> = values
+                .iter()
+                .zip(&tracked)
+                .map(|(v, &t)| {
+                    if t {
+                        Var::param(v.clone())
+                    } else {
+                        Var::constant(v.clone())
+                    }
+                })
+                .collect();
+            let outs = block(&fresh)?;
+            if outs.len() != grads.len() {
+                return Err(Error::arg(
+                    "checkpoint",
+                    format!(
+                        "block returned {} outputs on recompute, {} before",
+                        outs.len(),
+                        grads.len()
+                    ),
+                ));
+            }
+            let roots: Vec<(Var, Tensor)> = outs
+                .into_iter()
+                .zip(grads)
+                .filter_map(|(o, g)| g.as_ref().map(|g| (o, g.clone())))
+                .collect();
+            let mut inner = Gradients::default();
+            backward_from(&roots, &mut inner, start)?;
+            let input_grads: Vec<Option<Tensor>> = fresh.iter().map(|v| inner.remove(v)).collect();
+            for (id, g) in inner.drain() {
+                push_side_grad(id, g);
+            }
+            Ok(input_grads)
+        },
+    ))
 }

@@ -34,7 +34,12 @@ fn gradients_accumulate_over_backward_calls() {
     let x = Var::param(t(vec![3.0], &[1]));
     let mut g = Gradients::default();
     for _ in 0..3 {
-        x.mul(&x).unwrap().sum_all().unwrap().backward_into(&mut g).unwrap();
+        x.mul(&x)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward_into(&mut g)
+            .unwrap();
     }
     assert_eq!(g.get(&x).unwrap().to_vec_f64().unwrap(), vec![18.0]); // 3 × 2x
 }
@@ -67,7 +72,12 @@ impl CustomOp for Cube {
     fn forward(&self, x: &[&Tensor]) -> Result<Vec<Tensor>> {
         Ok(vec![x[0].powf(3.0)?, x[0].powf(2.0)?])
     }
-    fn backward(&self, x: &[Tensor], _y: &[Tensor], g: &[Option<Tensor>]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        x: &[Tensor],
+        _y: &[Tensor],
+        g: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
         let mut acc = x[0].zeros_like()?;
         if let Some(g0) = &g[0] {
             acc = acc.add(&x[0].powf(2.0)?.scale(3.0)?.mul(g0)?)?;
@@ -91,6 +101,12 @@ fn custom_ops_with_several_outputs_train_their_inputs() {
     // Only the second output reaching the loss.
     let ys = apply_custom(Arc::new(Cube), &[&x]).unwrap();
     let g = ys[1].sum_all().unwrap().backward().unwrap();
-    let expect: Vec<f64> = x.value().to_vec_f64().unwrap().iter().map(|v| 2.0 * v).collect();
+    let expect: Vec<f64> = x
+        .value()
+        .to_vec_f64()
+        .unwrap()
+        .iter()
+        .map(|v| 2.0 * v)
+        .collect();
     assert_eq!(g.get(&x).unwrap().to_vec_f64().unwrap(), expect);
 }

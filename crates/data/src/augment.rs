@@ -14,7 +14,11 @@ fn warp(knots: &[f64], t: f64) -> f64 {
     let n = knots.len();
     let k = knots.partition_point(|&x| x <= t).clamp(1, n - 1) - 1;
     let span = knots[k + 1] - knots[k];
-    let f = if span > 0.0 { ((t - knots[k]) / span).clamp(0.0, 1.0) } else { 0.0 };
+    let f = if span > 0.0 {
+        ((t - knots[k]) / span).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     (k as f64 + f) / (n - 1) as f64
 }
 
@@ -23,7 +27,8 @@ fn knots(seed: u64, counter: u64, n: usize, strength: f64) -> Vec<f64> {
     let mut ks: Vec<f64> = (0..n)
         .map(|i| {
             let base = i as f64 / (n - 1) as f64;
-            (base + strength * (rng::uniform(seed, counter + i as u64) - 0.5) / (n - 1) as f64).clamp(0.0, 1.0)
+            (base + strength * (rng::uniform(seed, counter + i as u64) - 0.5) / (n - 1) as f64)
+                .clamp(0.0, 1.0)
         })
         .collect();
     ks[0] = 0.0;
@@ -42,8 +47,12 @@ pub fn grid_distortion(img: &Image, strength: f64, seed: u64, counter: u64) -> I
     let kx = knots(seed, counter + 1, n, strength);
     let ky = knots(seed, counter + 1 + 17, n, strength);
     let (w, h) = (img.width, img.height);
-    let sx: Vec<f32> = (0..w).map(|x| (warp(&kx, (x as f64 + 0.5) / w as f64) * w as f64) as f32).collect();
-    let sy: Vec<f32> = (0..h).map(|y| (warp(&ky, (y as f64 + 0.5) / h as f64) * h as f64) as f32).collect();
+    let sx: Vec<f32> = (0..w)
+        .map(|x| (warp(&kx, (x as f64 + 0.5) / w as f64) * w as f64) as f32)
+        .collect();
+    let sy: Vec<f32> = (0..h)
+        .map(|y| (warp(&ky, (y as f64 + 0.5) / h as f64) * h as f64) as f32)
+        .collect();
     let mut out = Image::zeros(w, h, img.channels);
     let mut px = vec![0.0; img.channels];
     for (y, &v) in sy.iter().enumerate() {
@@ -74,7 +83,12 @@ mod tests {
 
     #[test]
     fn zero_strength_is_the_identity_and_distortion_is_deterministic() {
-        let img = Image { width: 16, height: 8, channels: 1, data: (0..128).map(|i| i as f32).collect() };
+        let img = Image {
+            width: 16,
+            height: 8,
+            channels: 1,
+            data: (0..128).map(|i| i as f32).collect(),
+        };
         let same = grid_distortion(&img, 0.0, 1, 0);
         for (a, b) in same.data.iter().zip(&img.data) {
             assert!((a - b).abs() < 1e-3, "{a} vs {b}");

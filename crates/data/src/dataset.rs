@@ -120,7 +120,9 @@ impl Sample {
                 })
                 .collect(),
         };
-        let first = imgs.first().ok_or_else(|| Error::arg("Sample::tensor", "sample has no views"))?;
+        let first = imgs
+            .first()
+            .ok_or_else(|| Error::arg("Sample::tensor", "sample has no views"))?;
         let (c, h, w) = (first.channels, first.height, first.width);
         let mut data = Vec::with_capacity(imgs.len() * c * h * w);
         for img in &imgs {
@@ -151,7 +153,9 @@ pub fn epoch_order(len: usize, seed: u64, epoch: u64) -> Vec<usize> {
 pub fn choose_views(stream: u64) -> Vec<usize> {
     let i = (rng::bits(stream, 0) % 6) as usize;
     let mut views: Vec<usize> = (0..INPUT_VIEWS).map(|k| i + 6 * k).collect();
-    let mut pool: Vec<usize> = (0..VIEWS_PER_OBJECT).filter(|v| !DUPLICATE_VIEWS.contains(v) && !views.contains(v)).collect();
+    let mut pool: Vec<usize> = (0..VIEWS_PER_OBJECT)
+        .filter(|v| !DUPLICATE_VIEWS.contains(v) && !views.contains(v))
+        .collect();
     for k in 0..SUPERVISION_VIEWS {
         let j = k + (rng::bits(stream, 10 + k as u64) % (pool.len() - k) as u64) as usize;
         pool.swap(k, j);
@@ -168,7 +172,8 @@ pub struct Dataset {
 }
 
 fn read_text(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|e| Error::file(path.display(), format!("cannot read: {e}")))
+    std::fs::read_to_string(path)
+        .map_err(|e| Error::file(path.display(), format!("cannot read: {e}")))
 }
 
 /// A JSON list of strings, or (when `lines_ok`) one entry per non-empty line.
@@ -179,12 +184,25 @@ fn read_id_list(path: &Path, lines_ok: bool) -> Result<Vec<String>> {
             .iter()
             .enumerate()
             .map(|(i, v)| {
-                v.as_str().map(str::to_string).ok_or_else(|| Error::file(path.display(), format!("entry {i}: expected a string \"dir_id/instance_id\", found {v}")))
+                v.as_str().map(str::to_string).ok_or_else(|| {
+                    Error::file(
+                        path.display(),
+                        format!("entry {i}: expected a string \"dir_id/instance_id\", found {v}"),
+                    )
+                })
             })
             .collect(),
-        Ok(other) if !lines_ok => Err(Error::file(path.display(), format!("expected a JSON list of ids, found {}", kind(&other)))),
+        Ok(other) if !lines_ok => Err(Error::file(
+            path.display(),
+            format!("expected a JSON list of ids, found {}", kind(&other)),
+        )),
         Err(e) if !lines_ok => Err(Error::file(path.display(), format!("not valid JSON: {e}"))),
-        _ => Ok(text.lines().map(str::trim).filter(|l| !l.is_empty()).map(str::to_string).collect()),
+        _ => Ok(text
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty())
+            .map(str::to_string)
+            .collect()),
     }
 }
 
@@ -206,10 +224,16 @@ pub fn scan(root: &Path) -> Result<Vec<String>> {
         if !d.is_dir() {
             continue;
         }
-        let dir_id = d.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let dir_id = d
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         for inst in std::fs::read_dir(&d).map_err(|e| io(&d, e))? {
             let p = inst.map_err(|e| io(&d, e))?.path();
-            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             if p.is_dir() && p.join(CAMPOS_DIR).is_dir() {
                 ids.push(format!("{dir_id}/{name}"));
             } else if let Some(stem) = name.strip_suffix(".tar").filter(|_| p.is_file()) {
@@ -235,15 +259,29 @@ impl Dataset {
         }
         let mut captions = HashMap::new();
         if let Some(p) = &config.captions {
-            let v: serde_json::Value =
-                serde_json::from_str(&read_text(p)?).map_err(|e| Error::file(p.display(), format!("not valid JSON: {e}")))?;
-            let obj = v.as_object().ok_or_else(|| Error::file(p.display(), format!("expected a JSON object id → caption, found {}", kind(&v))))?;
+            let v: serde_json::Value = serde_json::from_str(&read_text(p)?)
+                .map_err(|e| Error::file(p.display(), format!("not valid JSON: {e}")))?;
+            let obj = v.as_object().ok_or_else(|| {
+                Error::file(
+                    p.display(),
+                    format!("expected a JSON object id → caption, found {}", kind(&v)),
+                )
+            })?;
             for (k, t) in obj {
-                let t = t.as_str().ok_or_else(|| Error::file(p.display(), format!("caption of `{k}`: expected a string, found {t}")))?;
+                let t = t.as_str().ok_or_else(|| {
+                    Error::file(
+                        p.display(),
+                        format!("caption of `{k}`: expected a string, found {t}"),
+                    )
+                })?;
                 captions.insert(k.clone(), t.to_string());
             }
         }
-        Ok(Dataset { config, ids, captions })
+        Ok(Dataset {
+            config,
+            ids,
+            captions,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -261,14 +299,23 @@ impl Dataset {
     pub fn caption(&self, id: &str) -> Option<&str> {
         self.captions
             .get(id)
-            .or_else(|| id.rsplit('/').next().and_then(|inst| self.captions.get(inst)))
+            .or_else(|| {
+                id.rsplit('/')
+                    .next()
+                    .and_then(|inst| self.captions.get(inst))
+            })
             .map(String::as_str)
     }
 
     /// Builds sample `index` (a position in [`Dataset::ids`]) for `epoch`. Any broken file is an
     /// error naming it; the loader turns that into a counted skip.
     pub fn sample(&self, epoch: u64, index: usize) -> Result<Sample> {
-        let id = self.ids.get(index).ok_or_else(|| Error::arg("Dataset::sample", format!("index {index} out of range for {} objects", self.ids.len())))?;
+        let id = self.ids.get(index).ok_or_else(|| {
+            Error::arg(
+                "Dataset::sample",
+                format!("index {index} out of range for {} objects", self.ids.len()),
+            )
+        })?;
         let stream = sample_seed(self.config.seed, epoch, index);
         let chosen = choose_views(stream);
         let object = Object::open(&self.config.root, id, &chosen)?;
@@ -282,16 +329,27 @@ impl Dataset {
             view.composite(background);
             views.push(view);
         }
-        let distorted = self.config.grid_distortion.is_some() && rng::uniform(stream, 1) < self.config.grid_distortion_prob;
+        let distorted = self.config.grid_distortion.is_some()
+            && rng::uniform(stream, 1) < self.config.grid_distortion_prob;
         let inputs = views[..INPUT_VIEWS]
             .iter()
             .enumerate()
             .map(|(k, v)| match self.config.grid_distortion {
-                Some(strength) if distorted => grid_distortion(&v.rgb, strength, stream, 1000 + 100 * k as u64),
+                Some(strength) if distorted => {
+                    grid_distortion(&v.rgb, strength, stream, 1000 + 100 * k as u64)
+                }
                 _ => v.rgb.clone(),
             })
             .collect();
-        Ok(Sample { index, id: id.clone(), caption: self.caption(id).map(str::to_string), background, views, inputs, distorted })
+        Ok(Sample {
+            index,
+            id: id.clone(),
+            caption: self.caption(id).map(str::to_string),
+            background,
+            views,
+            inputs,
+            distorted,
+        })
     }
 }
 
@@ -304,10 +362,16 @@ mod tests {
         for s in 0..200 {
             let v = choose_views(rng::bits(42, s));
             assert_eq!(v.len(), 8);
-            assert!(v[0] < 6 && (1..4).all(|k| v[k] == v[0] + 6 * k), "inputs {v:?}");
+            assert!(
+                v[0] < 6 && (1..4).all(|k| v[k] == v[0] + 6 * k),
+                "inputs {v:?}"
+            );
             let set: HashSet<_> = v.iter().collect();
             assert_eq!(set.len(), 8, "views must be distinct: {v:?}");
-            assert!(v.iter().all(|x| *x < 40 && !DUPLICATE_VIEWS.contains(x)), "{v:?}");
+            assert!(
+                v.iter().all(|x| *x < 40 && !DUPLICATE_VIEWS.contains(x)),
+                "{v:?}"
+            );
         }
     }
 

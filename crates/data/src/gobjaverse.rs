@@ -53,7 +53,10 @@ pub struct ViewConfig {
 
 impl Default for ViewConfig {
     fn default() -> Self {
-        ViewConfig { resolution: 256, mr_srgb: false }
+        ViewConfig {
+            resolution: 256,
+            mr_srgb: false,
+        }
     }
 }
 
@@ -102,7 +105,10 @@ impl View {
 enum Files {
     Dir(PathBuf),
     /// Inner paths (from `campos_512_v4/` on) → bytes, for the views that were asked for.
-    Tar { path: PathBuf, entries: HashMap<String, Vec<u8>> },
+    Tar {
+        path: PathBuf,
+        entries: HashMap<String, Vec<u8>>,
+    },
 }
 
 /// An opened object: a folder or a tar.
@@ -123,12 +129,21 @@ pub fn object_path(root: &Path, id: &str) -> Option<PathBuf> {
 impl Object {
     /// Opens object `id` under `root`. For a tar, only the files of `views` are kept in memory.
     pub fn open(root: &Path, id: &str, views: &[usize]) -> Result<Object> {
-        let path = object_path(root, id)
-            .ok_or_else(|| Error::file(root.join(id).display(), "object not found (neither a folder nor a .tar)"))?;
+        let path = object_path(root, id).ok_or_else(|| {
+            Error::file(
+                root.join(id).display(),
+                "object not found (neither a folder nor a .tar)",
+            )
+        })?;
         if path.is_dir() {
-            return Ok(Object { files: Files::Dir(path) });
+            return Ok(Object {
+                files: Files::Dir(path),
+            });
         }
-        let wanted: Vec<String> = views.iter().map(|v| format!("{CAMPOS_DIR}/{v:05}/")).collect();
+        let wanted: Vec<String> = views
+            .iter()
+            .map(|v| format!("{CAMPOS_DIR}/{v:05}/"))
+            .collect();
         let io = |e: std::io::Error| Error::file(path.display(), format!("cannot read tar: {e}"));
         let file = std::fs::File::open(&path).map_err(io)?;
         let mut archive = tar::Archive::new(std::io::BufReader::new(file));
@@ -137,15 +152,24 @@ impl Object {
             let mut entry = entry.map_err(io)?;
             let name = entry.path().map_err(io)?.to_string_lossy().into_owned();
             // Inner paths may or may not start with the instance folder: key them from `campos_512_v4/`.
-            let Some(pos) = name.find(&format!("{CAMPOS_DIR}/")) else { continue };
+            let Some(pos) = name.find(&format!("{CAMPOS_DIR}/")) else {
+                continue;
+            };
             let key = &name[pos..];
             if wanted.iter().any(|w| key.starts_with(w.as_str())) {
                 let mut bytes = Vec::with_capacity(entry.size() as usize);
-                entry.read_to_end(&mut bytes).map_err(|e| Error::file(format!("{}:{key}", path.display()), format!("truncated tar entry: {e}")))?;
+                entry.read_to_end(&mut bytes).map_err(|e| {
+                    Error::file(
+                        format!("{}:{key}", path.display()),
+                        format!("truncated tar entry: {e}"),
+                    )
+                })?;
                 entries.insert(key.to_string(), bytes);
             }
         }
-        Ok(Object { files: Files::Tar { path, entries } })
+        Ok(Object {
+            files: Files::Tar { path, entries },
+        })
     }
 
     /// The display name of an inner file (its path, or `tar:inner` for tars).
@@ -162,28 +186,38 @@ impl Object {
                 let p = d.join(rel);
                 std::fs::read(&p).map_err(|e| Error::file(p.display(), format!("cannot read: {e}")))
             }
-            Files::Tar { entries, .. } => {
-                entries.get(rel).cloned().ok_or_else(|| Error::file(self.file_name(rel), "missing from the tar"))
-            }
+            Files::Tar { entries, .. } => entries
+                .get(rel)
+                .cloned()
+                .ok_or_else(|| Error::file(self.file_name(rel), "missing from the tar")),
         }
     }
 
     fn decode(&self, rel: &str, format: ImageFormat) -> Result<DynamicImage> {
         let bytes = self.read(rel)?;
-        image::load_from_memory_with_format(&bytes, format)
-            .map_err(|e| Error::file(self.file_name(rel), format!("cannot decode {format:?}: {e}")))
+        image::load_from_memory_with_format(&bytes, format).map_err(|e| {
+            Error::file(
+                self.file_name(rel),
+                format!("cannot decode {format:?}: {e}"),
+            )
+        })
     }
 
     /// Reads view `v` and converts it to the training resolution (see the module docs).
     pub fn read_view(&self, v: usize, cfg: &ViewConfig) -> Result<View> {
         let res = cfg.resolution;
         if res == 0 {
-            return Err(Error::arg("gobjaverse::read_view", "resolution must be positive"));
+            return Err(Error::arg(
+                "gobjaverse::read_view",
+                "resolution must be positive",
+            ));
         }
         let json_rel = view_file(v, ".json");
         let json = self.read(&json_rel)?;
-        let text = std::str::from_utf8(&json).map_err(|e| Error::file(self.file_name(&json_rel), format!("not UTF-8: {e}")))?;
-        let camera = Camera::from_gobjaverse_json(text, res, res).map_err(|e| Error::file(self.file_name(&json_rel), e.to_string()))?;
+        let text = std::str::from_utf8(&json)
+            .map_err(|e| Error::file(self.file_name(&json_rel), format!("not UTF-8: {e}")))?;
+        let camera = Camera::from_gobjaverse_json(text, res, res)
+            .map_err(|e| Error::file(self.file_name(&json_rel), e.to_string()))?;
 
         let rgba_rel = view_file(v, ".png");
         let rgba = self.decode(&rgba_rel, ImageFormat::Png)?.to_rgba32f();
@@ -191,7 +225,14 @@ impl Object {
         let (w, h) = (w as usize, h as usize);
         let same_size = |rel: &str, img: &DynamicImage| -> Result<()> {
             if (img.width() as usize, img.height() as usize) != (w, h) {
-                return Err(Error::file(self.file_name(rel), format!("size {}×{}, expected {w}×{h} as {rgba_rel}", img.width(), img.height())));
+                return Err(Error::file(
+                    self.file_name(rel),
+                    format!(
+                        "size {}×{}, expected {w}×{h} as {rgba_rel}",
+                        img.width(),
+                        img.height()
+                    ),
+                ));
             }
             Ok(())
         };
@@ -205,7 +246,10 @@ impl Object {
         let nd_img = self.decode(&nd_rel, ImageFormat::OpenExr)?;
         same_size(&nd_rel, &nd_img)?;
         if !nd_img.color().has_alpha() {
-            return Err(Error::file(self.file_name(&nd_rel), "EXR has no A channel (the depth)"));
+            return Err(Error::file(
+                self.file_name(&nd_rel),
+                "EXR has no A channel (the depth)",
+            ));
         }
 
         let mut alpha = Image::zeros(w, h, 1);
@@ -215,7 +259,12 @@ impl Object {
             alpha.data[i] = px.0[3];
         }
         let albedo_f = albedo_img.to_rgb32f();
-        let albedo = Image { width: w, height: h, channels: 3, data: albedo_f.into_raw() };
+        let albedo = Image {
+            width: w,
+            height: h,
+            channels: 3,
+            data: albedo_f.into_raw(),
+        };
         let mr = mr_img.to_rgb32f();
         let mut metal = Image::zeros(w, h, 1);
         let mut rough = Image::zeros(w, h, 1);
@@ -262,6 +311,18 @@ impl Object {
             px.iter_mut().for_each(|x| *x *= s);
         }
         let (depth, depth_mask) = resize_area_weighted(&depth, &depth_w, res, res);
-        Ok(View { index: v, camera, rgb, alpha: alpha_r, albedo, metallic, roughness, normal, normal_mask, depth, depth_mask })
+        Ok(View {
+            index: v,
+            camera,
+            rgb,
+            alpha: alpha_r,
+            albedo,
+            metallic,
+            roughness,
+            normal,
+            normal_mask,
+            depth,
+            depth_mask,
+        })
     }
 }

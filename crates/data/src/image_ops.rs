@@ -15,7 +15,12 @@ pub struct Image {
 
 impl Image {
     pub fn zeros(width: usize, height: usize, channels: usize) -> Image {
-        Image { width, height, channels, data: vec![0.0; width * height * channels] }
+        Image {
+            width,
+            height,
+            channels,
+            data: vec![0.0; width * height * channels],
+        }
     }
 
     pub fn filled(width: usize, height: usize, value: &[f32]) -> Image {
@@ -23,7 +28,12 @@ impl Image {
         for _ in 0..width * height {
             data.extend_from_slice(value);
         }
-        Image { width, height, channels: value.len(), data }
+        Image {
+            width,
+            height,
+            channels: value.len(),
+            data,
+        }
     }
 
     #[inline]
@@ -54,7 +64,13 @@ impl Image {
             width: self.width,
             height: self.height,
             channels: 1,
-            data: self.data.iter().skip(c).step_by(self.channels).copied().collect(),
+            data: self
+                .data
+                .iter()
+                .skip(c)
+                .step_by(self.channels)
+                .copied()
+                .collect(),
         }
     }
 
@@ -158,7 +174,12 @@ pub fn resize_area(img: &Image, width: usize, height: usize) -> Image {
 /// Weighted area resize: `values = area(w·x) / area(w)` where `area(w) > 0`, else 0, and the resized
 /// weight `area(w)`. Used for straight (un-premultiplied) G-buffers, so that the background (weight
 /// 0) does not darken the object's edge, and for depth, where invalid pixels must not be averaged in.
-pub fn resize_area_weighted(img: &Image, weight: &Image, width: usize, height: usize) -> (Image, Image) {
+pub fn resize_area_weighted(
+    img: &Image,
+    weight: &Image,
+    width: usize,
+    height: usize,
+) -> (Image, Image) {
     debug_assert!(weight.channels == 1 && weight.width == img.width && weight.height == img.height);
     let mut pre = img.clone();
     pre.mul_mask(weight);
@@ -179,25 +200,52 @@ mod tests {
 
     #[test]
     fn area_resize_by_two_is_the_2x2_box_mean() {
-        let img = Image { width: 4, height: 2, channels: 1, data: vec![0., 1., 2., 3., 4., 5., 6., 7.] };
+        let img = Image {
+            width: 4,
+            height: 2,
+            channels: 1,
+            data: vec![0., 1., 2., 3., 4., 5., 6., 7.],
+        };
         let out = resize_area(&img, 2, 1);
         assert_eq!(out.data, vec![2.5, 4.5]);
     }
 
     #[test]
     fn area_resize_preserves_the_mean_for_fractional_ratios() {
-        let img = Image { width: 5, height: 3, channels: 2, data: (0..30).map(|i| (i * 7 % 11) as f32).collect() };
+        let img = Image {
+            width: 5,
+            height: 3,
+            channels: 2,
+            data: (0..30).map(|i| (i * 7 % 11) as f32).collect(),
+        };
         let out = resize_area(&img, 3, 2);
-        let mean = |im: &Image, c: usize| im.channel(c).data.iter().sum::<f32>() / (im.width * im.height) as f32;
+        let mean = |im: &Image, c: usize| {
+            im.channel(c).data.iter().sum::<f32>() / (im.width * im.height) as f32
+        };
         for c in 0..2 {
-            assert!((mean(&img, c) - mean(&out, c)).abs() < 1e-4, "channel {c}: {} vs {}", mean(&img, c), mean(&out, c));
+            assert!(
+                (mean(&img, c) - mean(&out, c)).abs() < 1e-4,
+                "channel {c}: {} vs {}",
+                mean(&img, c),
+                mean(&out, c)
+            );
         }
     }
 
     #[test]
     fn weighted_resize_ignores_zero_weight_pixels() {
-        let img = Image { width: 2, height: 2, channels: 1, data: vec![5.0, 0.0, 5.0, 0.0] };
-        let w = Image { width: 2, height: 2, channels: 1, data: vec![1.0, 0.0, 1.0, 0.0] };
+        let img = Image {
+            width: 2,
+            height: 2,
+            channels: 1,
+            data: vec![5.0, 0.0, 5.0, 0.0],
+        };
+        let w = Image {
+            width: 2,
+            height: 2,
+            channels: 1,
+            data: vec![1.0, 0.0, 1.0, 0.0],
+        };
         let (v, cov) = resize_area_weighted(&img, &w, 1, 1);
         assert_eq!(v.data, vec![5.0]);
         assert_eq!(cov.data, vec![0.5]);
@@ -205,7 +253,12 @@ mod tests {
 
     #[test]
     fn chw_layout_is_planar() {
-        let img = Image { width: 2, height: 1, channels: 3, data: vec![1., 2., 3., 4., 5., 6.] };
+        let img = Image {
+            width: 2,
+            height: 1,
+            channels: 3,
+            data: vec![1., 2., 3., 4., 5., 6.],
+        };
         assert_eq!(img.to_chw(), vec![1., 4., 2., 5., 3., 6.]);
     }
 }

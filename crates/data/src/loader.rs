@@ -37,7 +37,12 @@ pub struct LoaderConfig {
 
 impl Default for LoaderConfig {
     fn default() -> Self {
-        LoaderConfig { workers: 2, capacity: 2, max_skip_fraction: 0.05, warn: Arc::new(|m| eprintln!("lgaa-data: warning: {m}")) }
+        LoaderConfig {
+            workers: 2,
+            capacity: 2,
+            max_skip_fraction: 0.05,
+            warn: Arc::new(|m| eprintln!("lgaa-data: warning: {m}")),
+        }
     }
 }
 
@@ -151,7 +156,10 @@ impl Iterator for Loader {
                 }
                 Err(_) => {
                     self.failed = true;
-                    return Some(Err(Error::arg("Loader", format!("worker for position {pos} stopped (it panicked)"))));
+                    return Some(Err(Error::arg(
+                        "Loader",
+                        format!("worker for position {pos} stopped (it panicked)"),
+                    )));
                 }
             }
         }
@@ -159,7 +167,10 @@ impl Iterator for Loader {
             self.summarised = true;
             let report = self.report();
             if report.skipped > 0 {
-                (self.warn)(&format!("epoch done: skipped {} of {} samples (allowed fraction {})", report.skipped, self.len, self.max_skip_fraction));
+                (self.warn)(&format!(
+                    "epoch done: skipped {} of {} samples (allowed fraction {})",
+                    report.skipped, self.len, self.max_skip_fraction
+                ));
             }
         }
         None

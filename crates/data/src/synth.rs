@@ -63,27 +63,52 @@ pub fn default_shade(albedo: Vec3, metallic: f32, roughness: f32, n: Vec3, v: Ve
     let h = (l + v).normalize_or_zero();
     let lobe = (shininess + 8.0) / (8.0 * std::f32::consts::PI) * n.dot(h).max(0.0).powf(shininess);
     let mirror = (2.0 * n.dot(v) * n - v).normalize_or_zero();
-    let spec = f0 * (lobe * ndl * key + 0.5 * (1.0 - roughness).powi(2)) + f0 * 0.3 * hemi(mirror) * (1.0 - roughness).powi(2);
+    let spec = f0 * (lobe * ndl * key + 0.5 * (1.0 - roughness).powi(2))
+        + f0 * 0.3 * hemi(mirror) * (1.0 - roughness).powi(2);
     diffuse + spec
 }
 
 pub fn srgb_encode(x: f32) -> f32 {
     let x = x.clamp(0.0, 1.0);
-    if x <= 0.0031308 { 12.92 * x } else { 1.055 * x.powf(1.0 / 2.4) - 0.055 }
+    if x <= 0.0031308 {
+        12.92 * x
+    } else {
+        1.055 * x.powf(1.0 / 2.4) - 0.055
+    }
 }
 
 pub fn srgb_decode(x: f32) -> f32 {
-    if x <= 0.04045 { x / 12.92 } else { ((x + 0.055) / 1.055).powf(2.4) }
+    if x <= 0.04045 {
+        x / 12.92
+    } else {
+        ((x + 0.055) / 1.055).powf(2.4)
+    }
 }
 
 /// A primitive. Rotations map local to world.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Shape {
-    Sphere { centre: DVec3, radius: f64 },
-    Box { centre: DVec3, half: DVec3, rot: DMat3 },
+    Sphere {
+        centre: DVec3,
+        radius: f64,
+    },
+    Box {
+        centre: DVec3,
+        half: DVec3,
+        rot: DMat3,
+    },
     /// Axis = local z; `major` is the ring radius, `minor` the tube radius.
-    Torus { centre: DVec3, major: f64, minor: f64, rot: DMat3 },
-    Capsule { a: DVec3, b: DVec3, radius: f64 },
+    Torus {
+        centre: DVec3,
+        major: f64,
+        minor: f64,
+        rot: DMat3,
+    },
+    Capsule {
+        a: DVec3,
+        b: DVec3,
+        radius: f64,
+    },
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -116,17 +141,30 @@ pub struct Surface {
 
 impl Material {
     pub fn solid(colour: Vec3, metallic: f32, roughness: f32) -> Material {
-        Material { colours: [colour; 2], pattern: Pattern::Solid, frequency: 1.0, metallic: [metallic; 2], roughness: [roughness; 2] }
+        Material {
+            colours: [colour; 2],
+            pattern: Pattern::Solid,
+            frequency: 1.0,
+            metallic: [metallic; 2],
+            roughness: [roughness; 2],
+        }
     }
 
     pub fn at(&self, p: DVec3) -> Surface {
         let f = self.frequency;
         let cell = match self.pattern {
             Pattern::Solid => 0,
-            Pattern::Checker => ((f * p.x).floor() + (f * p.y).floor() + (f * p.z).floor()).rem_euclid(2.0) as usize,
-            Pattern::Stripes => (f * (p.x + 0.5 * p.y + 0.25 * p.z)).floor().rem_euclid(2.0) as usize,
+            Pattern::Checker => {
+                ((f * p.x).floor() + (f * p.y).floor() + (f * p.z).floor()).rem_euclid(2.0) as usize
+            }
+            Pattern::Stripes => {
+                (f * (p.x + 0.5 * p.y + 0.25 * p.z)).floor().rem_euclid(2.0) as usize
+            }
         };
-        let s = (0.5 + 0.5 * (std::f64::consts::TAU * 0.7 * f * p.z).sin() * (std::f64::consts::TAU * 0.5 * f * p.x).cos()) as f32;
+        let s = (0.5
+            + 0.5
+                * (std::f64::consts::TAU * 0.7 * f * p.z).sin()
+                * (std::f64::consts::TAU * 0.5 * f * p.x).cos()) as f32;
         Surface {
             albedo: self.colours[cell],
             metallic: self.metallic[cell],
@@ -196,7 +234,12 @@ impl Shape {
                 let e = a * half;
                 (centre - e, centre + e)
             }
-            Shape::Torus { centre, major, minor, rot } => {
+            Shape::Torus {
+                centre,
+                major,
+                minor,
+                rot,
+            } => {
                 let n = rot.z_axis;
                 let e = DVec3::new(
                     major * (1.0 - n.x * n.x).max(0.0).sqrt() + minor,
@@ -213,17 +256,40 @@ impl Shape {
     pub fn transformed(&self, c: DVec3, s: f64) -> Shape {
         let m = |p: DVec3| s * (p - c);
         match *self {
-            Shape::Sphere { centre, radius } => Shape::Sphere { centre: m(centre), radius: s * radius },
-            Shape::Box { centre, half, rot } => Shape::Box { centre: m(centre), half: s * half, rot },
-            Shape::Torus { centre, major, minor, rot } => Shape::Torus { centre: m(centre), major: s * major, minor: s * minor, rot },
-            Shape::Capsule { a, b, radius } => Shape::Capsule { a: m(a), b: m(b), radius: s * radius },
+            Shape::Sphere { centre, radius } => Shape::Sphere {
+                centre: m(centre),
+                radius: s * radius,
+            },
+            Shape::Box { centre, half, rot } => Shape::Box {
+                centre: m(centre),
+                half: s * half,
+                rot,
+            },
+            Shape::Torus {
+                centre,
+                major,
+                minor,
+                rot,
+            } => Shape::Torus {
+                centre: m(centre),
+                major: s * major,
+                minor: s * minor,
+                rot,
+            },
+            Shape::Capsule { a, b, radius } => Shape::Capsule {
+                a: m(a),
+                b: m(b),
+                radius: s * radius,
+            },
         }
     }
 
     /// First hit of the ray `o + t·d` (`d` unit) with `t > 0`: `(t, outward normal)`.
     pub fn intersect(&self, o: DVec3, d: DVec3) -> Option<(f64, DVec3)> {
         match *self {
-            Shape::Sphere { centre, radius } => sphere_t(o, d, centre, radius).map(|t| (t, (o + t * d - centre) / radius)),
+            Shape::Sphere { centre, radius } => {
+                sphere_t(o, d, centre, radius).map(|t| (t, (o + t * d - centre) / radius))
+            }
             Shape::Box { centre, half, rot } => {
                 let (lo, ld) = (rot.transpose() * (o - centre), rot.transpose() * d);
                 let (mut t_near, mut t_far, mut axis) = (f64::NEG_INFINITY, f64::INFINITY, 0);
@@ -249,7 +315,12 @@ impl Shape {
                 n[axis] = -ld[axis].signum();
                 Some((t_near, rot * n))
             }
-            Shape::Torus { centre, major, minor, rot } => {
+            Shape::Torus {
+                centre,
+                major,
+                minor,
+                rot,
+            } => {
                 let t_range = {
                     let oc = o - centre;
                     let (b, r) = (oc.dot(d), major + minor);
@@ -271,7 +342,11 @@ impl Shape {
                         let (mut x0, mut x1) = (a, b);
                         for _ in 0..80 {
                             let m = 0.5 * (x0 + x1);
-                            if f(m) > 0.0 { x0 = m } else { x1 = m }
+                            if f(m) > 0.0 {
+                                x0 = m
+                            } else {
+                                x1 = m
+                            }
                         }
                         let t = 0.5 * (x0 + x1);
                         let p = lo + t * ld;
@@ -287,7 +362,8 @@ impl Shape {
             Shape::Capsule { a, b, radius } => {
                 // Closed form after Inigo Quilez's capsule intersection (cylinder body, sphere caps).
                 let (ba, oa) = (b - a, o - a);
-                let (baba, bard, baoa, rdoa, oaoa) = (ba.dot(ba), ba.dot(d), ba.dot(oa), d.dot(oa), oa.dot(oa));
+                let (baba, bard, baoa, rdoa, oaoa) =
+                    (ba.dot(ba), ba.dot(d), ba.dot(oa), d.dot(oa), oa.dot(oa));
                 let qa = baba - bard * bard;
                 let qb = baba * rdoa - baoa * bard;
                 let qc = baba * oaoa - baoa * baoa - radius * radius * baba;
@@ -324,7 +400,12 @@ impl Scene {
         for (i, part) in self.parts.iter().enumerate() {
             if let Some((t, n)) = part.shape.intersect(o, d) {
                 if best.is_none_or(|b| t < b.t) {
-                    best = Some(Hit { t, point: o + t * d, normal: n, part: i });
+                    best = Some(Hit {
+                        t,
+                        point: o + t * d,
+                        normal: n,
+                        part: i,
+                    });
                 }
             }
         }
@@ -336,17 +417,29 @@ impl Scene {
     }
 
     pub fn bounds(&self) -> (DVec3, DVec3) {
-        self.parts.iter().fold((DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)), |(lo, hi), p| {
-            let (a, b) = p.shape.bounds();
-            (lo.min(a), hi.max(b))
-        })
+        self.parts.iter().fold(
+            (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+            |(lo, hi), p| {
+                let (a, b) = p.shape.bounds();
+                (lo.min(a), hi.max(b))
+            },
+        )
     }
 
     /// Centres the scene's bounds at the origin and scales its largest extent to `2·half`.
     pub fn fitted(&self, half: f64) -> Scene {
         let (lo, hi) = self.bounds();
         let (c, s) = (0.5 * (lo + hi), 2.0 * half / (hi - lo).max_element());
-        Scene { parts: self.parts.iter().map(|p| Part { shape: p.shape.transformed(c, s), material: p.material.clone() }).collect() }
+        Scene {
+            parts: self
+                .parts
+                .iter()
+                .map(|p| Part {
+                    shape: p.shape.transformed(c, s),
+                    material: p.material.clone(),
+                })
+                .collect(),
+        }
     }
 }
 
@@ -375,22 +468,56 @@ pub fn random_object(seed: u64) -> (Scene, String) {
     let mut words = Vec::new();
     for _ in 0..n_parts {
         let centre = DVec3::new(u() - 0.5, u() - 0.5, u() - 0.5) * 0.5;
-        let rot = DMat3::from_quat(DQuat::from_euler(glam::EulerRot::ZYX, u() * 6.3, u() * 6.3, u() * 6.3));
+        let rot = DMat3::from_quat(DQuat::from_euler(
+            glam::EulerRot::ZYX,
+            u() * 6.3,
+            u() * 6.3,
+            u() * 6.3,
+        ));
         let (shape, name) = match (u() * 4.0) as usize {
-            0 => (Shape::Sphere { centre, radius: 0.15 + 0.2 * u() }, "sphere"),
-            1 => (Shape::Box { centre, half: DVec3::new(0.08 + 0.2 * u(), 0.08 + 0.2 * u(), 0.08 + 0.2 * u()), rot }, "box"),
+            0 => (
+                Shape::Sphere {
+                    centre,
+                    radius: 0.15 + 0.2 * u(),
+                },
+                "sphere",
+            ),
+            1 => (
+                Shape::Box {
+                    centre,
+                    half: DVec3::new(0.08 + 0.2 * u(), 0.08 + 0.2 * u(), 0.08 + 0.2 * u()),
+                    rot,
+                },
+                "box",
+            ),
             2 => {
                 let major = 0.15 + 0.15 * u();
-                (Shape::Torus { centre, major, minor: major * (0.25 + 0.3 * u()), rot }, "torus")
+                (
+                    Shape::Torus {
+                        centre,
+                        major,
+                        minor: major * (0.25 + 0.3 * u()),
+                        rot,
+                    },
+                    "torus",
+                )
             }
             _ => {
                 let half_len = 0.1 + 0.2 * u();
-                (Shape::Capsule { a: centre - half_len * rot.z_axis, b: centre + half_len * rot.z_axis, radius: 0.06 + 0.12 * u() }, "capsule")
+                (
+                    Shape::Capsule {
+                        a: centre - half_len * rot.z_axis,
+                        b: centre + half_len * rot.z_axis,
+                        radius: 0.06 + 0.12 * u(),
+                    },
+                    "capsule",
+                )
             }
         };
         let c0 = (u() * PALETTE.len() as f64) as usize % PALETTE.len();
         let c1 = (c0 + 1 + (u() * (PALETTE.len() - 1) as f64) as usize) % PALETTE.len();
-        let pattern = [Pattern::Solid, Pattern::Checker, Pattern::Stripes][(u() * 3.0) as usize % 3];
+        let pattern =
+            [Pattern::Solid, Pattern::Checker, Pattern::Stripes][(u() * 3.0) as usize % 3];
         let metal = if u() < 0.4 { [0.0, 1.0] } else { [0.0, 0.0] };
         let (r0, r1) = (0.1 + 0.4 * u() as f32, 0.5 + 0.5 * u() as f32);
         let material = Material {
@@ -405,7 +532,11 @@ pub fn random_object(seed: u64) -> (Scene, String) {
             Pattern::Checker => format!(" and {} checkered", PALETTE[c1].0),
             Pattern::Stripes => format!(" and {} striped", PALETTE[c1].0),
         };
-        let metallic = if metal[1] > 0.0 && pattern != Pattern::Solid { " partly metallic" } else { "" };
+        let metallic = if metal[1] > 0.0 && pattern != Pattern::Solid {
+            " partly metallic"
+        } else {
+            ""
+        };
         words.push(format!("a {}{pat}{metallic} {name}", PALETTE[c0].0));
         parts.push(Part { shape, material });
     }
@@ -464,19 +595,44 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Vie
     let (w, h) = (cam.width, cam.height);
     let ss = ss.max(1);
     let o = cam.centre();
-    let mut out = ViewBuffers { rgba: vec![0; 4 * w * h], albedo: vec![0; 3 * w * h], mr: vec![0; 3 * w * h], nd: vec![0.0; 4 * w * h] };
+    let mut out = ViewBuffers {
+        rgba: vec![0; 4 * w * h],
+        albedo: vec![0; 3 * w * h],
+        mr: vec![0; 3 * w * h],
+        nd: vec![0.0; 4 * w * h],
+    };
     for y in 0..h {
         for x in 0..w {
-            let (mut hits, mut col, mut alb, mut met, mut rough, mut nrm, mut dep) = (0usize, Vec3::ZERO, Vec3::ZERO, 0.0f32, 0.0f32, DVec3::ZERO, 0.0f64);
+            let (mut hits, mut col, mut alb, mut met, mut rough, mut nrm, mut dep) = (
+                0usize,
+                Vec3::ZERO,
+                Vec3::ZERO,
+                0.0f32,
+                0.0f32,
+                DVec3::ZERO,
+                0.0f64,
+            );
             for sy in 0..ss {
                 for sx in 0..ss {
                     let u = x as f64 + (sx as f64 + 0.5) / ss as f64;
                     let v = y as f64 + (sy as f64 + 0.5) / ss as f64;
                     let d = (cam.unproject(u, v, 1.0) - o).normalize();
-                    let Some(hit) = scene.intersect(o, d) else { continue };
+                    let Some(hit) = scene.intersect(o, d) else {
+                        continue;
+                    };
                     let s = scene.surface(&hit);
-                    let lin = Vec3::new(srgb_decode(s.albedo.x), srgb_decode(s.albedo.y), srgb_decode(s.albedo.z));
-                    col += shade(lin, s.metallic, s.roughness, hit.normal.as_vec3(), (-d).as_vec3());
+                    let lin = Vec3::new(
+                        srgb_decode(s.albedo.x),
+                        srgb_decode(s.albedo.y),
+                        srgb_decode(s.albedo.z),
+                    );
+                    col += shade(
+                        lin,
+                        s.metallic,
+                        s.roughness,
+                        hit.normal.as_vec3(),
+                        (-d).as_vec3(),
+                    );
                     alb += s.albedo;
                     met += s.metallic;
                     rough += s.roughness;
@@ -490,20 +646,43 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Vie
             }
             let (i, hf, cov) = (y * w + x, hits as f32, hits as f32 / (ss * ss) as f32);
             let c = col / hf;
-            out.rgba[4 * i..4 * i + 4].copy_from_slice(&[quantise(srgb_encode(c.x)), quantise(srgb_encode(c.y)), quantise(srgb_encode(c.z)), quantise(cov)]);
+            out.rgba[4 * i..4 * i + 4].copy_from_slice(&[
+                quantise(srgb_encode(c.x)),
+                quantise(srgb_encode(c.y)),
+                quantise(srgb_encode(c.z)),
+                quantise(cov),
+            ]);
             let a = alb / hf;
-            out.albedo[3 * i..3 * i + 3].copy_from_slice(&[quantise(a.x), quantise(a.y), quantise(a.z)]);
-            out.mr[3 * i..3 * i + 3].copy_from_slice(&[quantise(met / hf), quantise(rough / hf), 0]);
+            out.albedo[3 * i..3 * i + 3].copy_from_slice(&[
+                quantise(a.x),
+                quantise(a.y),
+                quantise(a.z),
+            ]);
+            out.mr[3 * i..3 * i + 3].copy_from_slice(&[
+                quantise(met / hf),
+                quantise(rough / hf),
+                0,
+            ]);
             let n = nrm / (ss * ss) as f64;
             // World (x, y, z) → EXR (R, G, B) = (−x, z, −y), the inverse of FACTS §5's (−R, −B, G).
-            out.nd[4 * i..4 * i + 4].copy_from_slice(&[-n.x as f32, n.z as f32, -n.y as f32, (dep / hits as f64) as f32]);
+            out.nd[4 * i..4 * i + 4].copy_from_slice(&[
+                -n.x as f32,
+                n.z as f32,
+                -n.y as f32,
+                (dep / hits as f64) as f32,
+            ]);
         }
     }
     out
 }
 
 /// Encodes `(file path relative to the object, bytes)` for every file of one object.
-pub fn encode_object(scene: &Scene, cameras: &[Camera], ss: usize, shade: &Shade) -> Result<Vec<(String, Vec<u8>)>> {
+pub fn encode_object(
+    scene: &Scene,
+    cameras: &[Camera],
+    ss: usize,
+    shade: &Shade,
+) -> Result<Vec<(String, Vec<u8>)>> {
     let per_view: Vec<Result<Vec<(String, Vec<u8>)>>> = cameras
         .par_iter()
         .enumerate()
@@ -512,7 +691,12 @@ pub fn encode_object(scene: &Scene, cameras: &[Camera], ss: usize, shade: &Shade
             let (w, h) = (cam.width as u32, cam.height as u32);
             let enc = |what: &str, img: image::DynamicImage, fmt: ImageFormat| -> Result<Vec<u8>> {
                 let mut buf = Cursor::new(Vec::new());
-                img.write_to(&mut buf, fmt).map_err(|e| Error::arg("synth::encode_object", format!("encoding {what} of view {v}: {e}")))?;
+                img.write_to(&mut buf, fmt).map_err(|e| {
+                    Error::arg(
+                        "synth::encode_object",
+                        format!("encoding {what} of view {v}: {e}"),
+                    )
+                })?;
                 Ok(buf.into_inner())
             };
             // The buffers have exactly w·h·channels elements by construction, so from_raw succeeds.
@@ -521,11 +705,26 @@ pub fn encode_object(scene: &Scene, cameras: &[Camera], ss: usize, shade: &Shade
             let mr = image::RgbImage::from_raw(w, h, b.mr).expect("mr buffer size");
             let nd = image::Rgba32FImage::from_raw(w, h, b.nd).expect("nd buffer size");
             Ok(vec![
-                (view_file(v, ".json"), serde_json::to_vec_pretty(&camera_json(cam)).expect("JSON of numbers")),
-                (view_file(v, ".png"), enc("RGBA", rgba.into(), ImageFormat::Png)?),
-                (view_file(v, "_albedo.png"), enc("albedo", albedo.into(), ImageFormat::Png)?),
-                (view_file(v, "_mr.png"), enc("MR", mr.into(), ImageFormat::Png)?),
-                (view_file(v, "_nd.exr"), enc("ND", nd.into(), ImageFormat::OpenExr)?),
+                (
+                    view_file(v, ".json"),
+                    serde_json::to_vec_pretty(&camera_json(cam)).expect("JSON of numbers"),
+                ),
+                (
+                    view_file(v, ".png"),
+                    enc("RGBA", rgba.into(), ImageFormat::Png)?,
+                ),
+                (
+                    view_file(v, "_albedo.png"),
+                    enc("albedo", albedo.into(), ImageFormat::Png)?,
+                ),
+                (
+                    view_file(v, "_mr.png"),
+                    enc("MR", mr.into(), ImageFormat::Png)?,
+                ),
+                (
+                    view_file(v, "_nd.exr"),
+                    enc("ND", nd.into(), ImageFormat::OpenExr)?,
+                ),
             ])
         })
         .collect();
@@ -552,7 +751,13 @@ pub struct SynthConfig {
 
 impl SynthConfig {
     pub fn new(objects: usize, resolution: usize, seed: u64) -> SynthConfig {
-        SynthConfig { objects, resolution, seed, supersample: 2, tar: false }
+        SynthConfig {
+            objects,
+            resolution,
+            seed,
+            supersample: 2,
+            tar: false,
+        }
     }
 }
 
@@ -578,14 +783,32 @@ pub fn object_seed(seed: u64, i: usize) -> u64 {
 }
 
 /// Writes `n_objects` objects at `res²` with the default shading and 2×2 anti-aliasing.
-pub fn write_dataset(out_dir: &Path, n_objects: usize, res: usize, seed: u64) -> Result<SynthSummary> {
-    write_dataset_with(out_dir, &SynthConfig::new(n_objects, res, seed), &default_shade, &mut |_, _| {})
+pub fn write_dataset(
+    out_dir: &Path,
+    n_objects: usize,
+    res: usize,
+    seed: u64,
+) -> Result<SynthSummary> {
+    write_dataset_with(
+        out_dir,
+        &SynthConfig::new(n_objects, res, seed),
+        &default_shade,
+        &mut |_, _| {},
+    )
 }
 
 /// Writes a synthetic dataset; `progress(i, id)` is called after each object.
-pub fn write_dataset_with(out_dir: &Path, cfg: &SynthConfig, shade: &Shade, progress: &mut dyn FnMut(usize, &str)) -> Result<SynthSummary> {
+pub fn write_dataset_with(
+    out_dir: &Path,
+    cfg: &SynthConfig,
+    shade: &Shade,
+    progress: &mut dyn FnMut(usize, &str),
+) -> Result<SynthSummary> {
     if cfg.resolution == 0 {
-        return Err(Error::arg("synth::write_dataset", "resolution must be positive"));
+        return Err(Error::arg(
+            "synth::write_dataset",
+            "resolution must be positive",
+        ));
     }
     let io = |p: &Path, e: std::io::Error| Error::file(p.display(), format!("cannot write: {e}"));
     let mut ids = Vec::with_capacity(cfg.objects);
@@ -608,9 +831,14 @@ pub fn write_dataset_with(out_dir: &Path, cfg: &SynthConfig, shade: &Shade, prog
                 header.set_size(bytes.len() as u64);
                 header.set_mode(0o644);
                 header.set_cksum();
-                builder.append_data(&mut header, format!("{inst}/{rel}"), bytes.as_slice()).map_err(|e| io(&path, e))?;
+                builder
+                    .append_data(&mut header, format!("{inst}/{rel}"), bytes.as_slice())
+                    .map_err(|e| io(&path, e))?;
             }
-            builder.into_inner().and_then(|mut w| std::io::Write::flush(&mut w)).map_err(|e| io(&path, e))?;
+            builder
+                .into_inner()
+                .and_then(|mut w| std::io::Write::flush(&mut w))
+                .map_err(|e| io(&path, e))?;
         } else {
             for (rel, bytes) in &files {
                 let path = out_dir.join(&id).join(rel);
@@ -626,8 +854,20 @@ pub fn write_dataset_with(out_dir: &Path, cfg: &SynthConfig, shade: &Shade, prog
     }
     std::fs::create_dir_all(out_dir).map_err(|e| io(out_dir, e))?;
     let index = out_dir.join("index.json");
-    std::fs::write(&index, serde_json::to_vec_pretty(&ids).expect("JSON of strings")).map_err(|e| io(&index, e))?;
+    std::fs::write(
+        &index,
+        serde_json::to_vec_pretty(&ids).expect("JSON of strings"),
+    )
+    .map_err(|e| io(&index, e))?;
     let captions_path = out_dir.join("captions.json");
-    std::fs::write(&captions_path, serde_json::to_vec_pretty(&captions).expect("JSON of strings")).map_err(|e| io(&captions_path, e))?;
-    Ok(SynthSummary { ids, index, captions: captions_path })
+    std::fs::write(
+        &captions_path,
+        serde_json::to_vec_pretty(&captions).expect("JSON of strings"),
+    )
+    .map_err(|e| io(&captions_path, e))?;
+    Ok(SynthSummary {
+        ids,
+        index,
+        captions: captions_path,
+    })
 }

@@ -24,7 +24,10 @@ fn config(root: &std::path::Path, index: bool) -> DatasetConfig {
 }
 
 fn write(root: &std::path::Path, objects: usize, tar: bool) -> synth::SynthSummary {
-    let cfg = SynthConfig { tar, ..SynthConfig::new(objects, RES, 21) };
+    let cfg = SynthConfig {
+        tar,
+        ..SynthConfig::new(objects, RES, 21)
+    };
     synth::write_dataset_with(root, &cfg, &synth::default_shade, &mut |_, _| {}).unwrap()
 }
 
@@ -35,7 +38,11 @@ fn samples_are_deterministic_orthogonal_and_identical_from_folders_and_tars() {
     write(tars.path(), 3, true);
     let ds = Dataset::open(config(dirs.path(), true)).unwrap();
     assert_eq!(ds.ids(), summary.ids.as_slice());
-    assert_eq!(Dataset::open(config(dirs.path(), false)).unwrap().ids(), ds.ids(), "directory scan = index");
+    assert_eq!(
+        Dataset::open(config(dirs.path(), false)).unwrap().ids(),
+        ds.ids(),
+        "directory scan = index"
+    );
     let ds_tar = Dataset::open(config(tars.path(), false)).unwrap();
     assert_eq!(ds_tar.ids(), ds.ids(), "tar scan = index");
 
@@ -50,8 +57,15 @@ fn samples_are_deterministic_orthogonal_and_identical_from_folders_and_tars() {
         assert_eq!(va.depth, vt.depth);
     }
     let v = a.view_indices();
-    assert!(v[0] < 6 && v[1] == v[0] + 6 && v[2] == v[0] + 12 && v[3] == v[0] + 18, "{v:?}");
-    assert!(a.caption.as_deref().is_some_and(|c| c.starts_with("a ")), "caption {:?}", a.caption);
+    assert!(
+        v[0] < 6 && v[1] == v[0] + 6 && v[2] == v[0] + 12 && v[3] == v[0] + 18,
+        "{v:?}"
+    );
+    assert!(
+        a.caption.as_deref().is_some_and(|c| c.starts_with("a ")),
+        "caption {:?}",
+        a.caption
+    );
     assert!(a.background.iter().all(|c| (0.0..1.0).contains(c)));
     // Another epoch draws other views or another background.
     let c = ds.sample(1, 1).unwrap();
@@ -69,7 +83,10 @@ fn samples_are_deterministic_orthogonal_and_identical_from_folders_and_tars() {
     assert_eq!(a.tensor(Buffer::Rgb).unwrap().shape(), &[8, 3, 8, 8]);
     assert_eq!(a.tensor(Buffer::Input).unwrap().shape(), &[4, 3, 8, 8]);
     assert_eq!(a.tensor(Buffer::Depth).unwrap().shape(), &[8, 1, 8, 8]);
-    assert_eq!(a.tensor(Buffer::Input).unwrap().to_vec::<f32>().unwrap()[..192], a.tensor(Buffer::Rgb).unwrap().to_vec::<f32>().unwrap()[..192]);
+    assert_eq!(
+        a.tensor(Buffer::Input).unwrap().to_vec::<f32>().unwrap()[..192],
+        a.tensor(Buffer::Rgb).unwrap().to_vec::<f32>().unwrap()[..192]
+    );
 }
 
 #[test]
@@ -83,12 +100,18 @@ fn grid_distortion_changes_only_the_network_inputs() {
     let warped = Dataset::open(cfg.clone()).unwrap();
     cfg.grid_distortion = None;
     let plain_full = Dataset::open(cfg).unwrap();
-    let (p, w) = (plain_full.sample(0, 0).unwrap(), warped.sample(0, 0).unwrap());
+    let (p, w) = (
+        plain_full.sample(0, 0).unwrap(),
+        warped.sample(0, 0).unwrap(),
+    );
     assert!(w.distorted && !p.distorted);
     for (vp, vw) in p.views.iter().zip(&w.views) {
         assert_eq!(vp.rgb, vw.rgb, "supervision must stay undistorted");
     }
-    assert!(p.inputs.iter().zip(&w.inputs).any(|(a, b)| a != b), "inputs must be warped");
+    assert!(
+        p.inputs.iter().zip(&w.inputs).any(|(a, b)| a != b),
+        "inputs must be warped"
+    );
 }
 
 #[test]
@@ -97,15 +120,35 @@ fn loader_order_is_deterministic_whatever_the_worker_count() {
     write(dir.path(), 5, false);
     let ds = Arc::new(Dataset::open(config(dir.path(), true)).unwrap());
     let run = |workers, capacity| -> Vec<(String, Vec<usize>)> {
-        let cfg = LoaderConfig { workers, capacity, ..LoaderConfig::default() };
-        Loader::new(ds.clone(), 2, cfg).map(|s| s.map(|s| (s.id.clone(), s.view_indices())).unwrap()).collect()
+        let cfg = LoaderConfig {
+            workers,
+            capacity,
+            ..LoaderConfig::default()
+        };
+        Loader::new(ds.clone(), 2, cfg)
+            .map(|s| s.map(|s| (s.id.clone(), s.view_indices())).unwrap())
+            .collect()
     };
     let one = run(1, 1);
     assert_eq!(one, run(3, 2));
-    let expected: Vec<String> = epoch_order(5, 3, 2).into_iter().map(|i| ds.ids()[i].clone()).collect();
-    assert_eq!(one.iter().map(|(id, _)| id.clone()).collect::<Vec<_>>(), expected);
+    let expected: Vec<String> = epoch_order(5, 3, 2)
+        .into_iter()
+        .map(|i| ds.ids()[i].clone())
+        .collect();
+    assert_eq!(
+        one.iter().map(|(id, _)| id.clone()).collect::<Vec<_>>(),
+        expected
+    );
     // Dropping a loader mid-epoch stops its workers (the test would hang otherwise).
-    let mut l = Loader::new(ds.clone(), 0, LoaderConfig { workers: 2, capacity: 1, ..LoaderConfig::default() });
+    let mut l = Loader::new(
+        ds.clone(),
+        0,
+        LoaderConfig {
+            workers: 2,
+            capacity: 1,
+            ..LoaderConfig::default()
+        },
+    );
     assert!(l.next().unwrap().is_ok());
     drop(l);
 }
@@ -114,7 +157,9 @@ fn loader_order_is_deterministic_whatever_the_worker_count() {
 fn strip_depth(files: &[std::path::PathBuf]) {
     for p in files {
         let img = image::open(p).unwrap().to_rgb32f();
-        image::DynamicImage::ImageRgb32F(img).save_with_format(p, image::ImageFormat::OpenExr).unwrap();
+        image::DynamicImage::ImageRgb32F(img)
+            .save_with_format(p, image::ImageFormat::OpenExr)
+            .unwrap();
     }
 }
 
@@ -143,15 +188,28 @@ fn broken_objects_are_skipped_with_warnings_naming_the_file_and_counted() {
         std::fs::write(&p, text.replace(&format!("{}", o[0]), "NaN")).unwrap();
     }
     let ds = Arc::new(Dataset::open(config(root, true)).unwrap());
-    let expect = [(0, ".png", "cannot read"), (1, "_albedo.png", "cannot decode"), (2, "_nd.exr", "no A channel"), (3, ".json", "JSON")];
+    let expect = [
+        (0, ".png", "cannot read"),
+        (1, "_albedo.png", "cannot decode"),
+        (2, "_nd.exr", "no A channel"),
+        (3, ".json", "JSON"),
+    ];
     for (k, suffix, what) in expect {
         let e = ds.sample(0, k).unwrap_err().to_string();
-        assert!(e.contains(&ids[k]) && e.contains(suffix) && e.contains(what), "object {k}: error should name the {suffix} file and say {what:?}: {e}");
+        assert!(
+            e.contains(&ids[k]) && e.contains(suffix) && e.contains(what),
+            "object {k}: error should name the {suffix} file and say {what:?}: {e}"
+        );
     }
 
     let warnings = Arc::new(Mutex::new(Vec::<String>::new()));
     let sink = warnings.clone();
-    let cfg = LoaderConfig { workers: 2, capacity: 1, max_skip_fraction: 0.9, warn: Arc::new(move |m| sink.lock().unwrap().push(m.to_string())) };
+    let cfg = LoaderConfig {
+        workers: 2,
+        capacity: 1,
+        max_skip_fraction: 0.9,
+        warn: Arc::new(move |m| sink.lock().unwrap().push(m.to_string())),
+    };
     let mut loader = Loader::new(ds.clone(), 0, cfg.clone());
     let got: Vec<_> = loader.by_ref().collect();
     assert_eq!(got.len(), 1, "only the intact object is yielded");
@@ -162,13 +220,24 @@ fn broken_objects_are_skipped_with_warnings_naming_the_file_and_counted() {
     assert_eq!(w.len(), 5, "4 skips and the epoch summary: {w:?}");
     assert!(w[4].contains("skipped 4 of 5"), "{}", w[4]);
     for (k, suffix, _) in expect {
-        assert!(w.iter().any(|m| m.contains(&ids[k]) && m.contains(suffix)), "no warning names {} {suffix}: {w:?}", ids[k]);
+        assert!(
+            w.iter().any(|m| m.contains(&ids[k]) && m.contains(suffix)),
+            "no warning names {} {suffix}: {w:?}",
+            ids[k]
+        );
     }
 
     // Above the allowed fraction the loader stops with an error instead of training on.
-    let strict = LoaderConfig { max_skip_fraction: 0.5, ..cfg };
+    let strict = LoaderConfig {
+        max_skip_fraction: 0.5,
+        ..cfg
+    };
     let results: Vec<_> = Loader::new(ds, 0, strict).collect();
-    let err = results.iter().find_map(|r| r.as_ref().err()).expect("an error once 3 of 5 are skipped").to_string();
+    let err = results
+        .iter()
+        .find_map(|r| r.as_ref().err())
+        .expect("an error once 3 of 5 are skipped")
+        .to_string();
     assert!(err.contains("skipped") && err.contains("0.5"), "{err}");
     assert!(results.last().unwrap().is_err(), "the error ends the epoch");
 }
@@ -181,12 +250,28 @@ fn nan_normals_and_too_small_depths_are_masked_out() {
     let p = &view_files(dir.path(), id, "_nd.exr")[2];
     let mut img = image::open(p).unwrap().to_rgba32f();
     // Find two object pixels; poison one normal and one depth.
-    let obj: Vec<(u32, u32)> = img.enumerate_pixels().filter(|(_, _, px)| px.0[3] > 0.0).map(|(x, y, _)| (x, y)).take(2).collect();
+    let obj: Vec<(u32, u32)> = img
+        .enumerate_pixels()
+        .filter(|(_, _, px)| px.0[3] > 0.0)
+        .map(|(x, y, _)| (x, y))
+        .take(2)
+        .collect();
     assert_eq!(obj.len(), 2);
     img.get_pixel_mut(obj[0].0, obj[0].1).0[0] = f32::NAN;
     img.get_pixel_mut(obj[1].0, obj[1].1).0[3] = 0.3; // < ‖origin‖ − 0.867 for distances ≥ 1.4
-    image::DynamicImage::ImageRgba32F(img).save_with_format(p, image::ImageFormat::OpenExr).unwrap();
-    let view = Object::open(dir.path(), id, &[2]).unwrap().read_view(2, &lgaa_data::ViewConfig { resolution: RES, mr_srgb: false }).unwrap();
+    image::DynamicImage::ImageRgba32F(img)
+        .save_with_format(p, image::ImageFormat::OpenExr)
+        .unwrap();
+    let view = Object::open(dir.path(), id, &[2])
+        .unwrap()
+        .read_view(
+            2,
+            &lgaa_data::ViewConfig {
+                resolution: RES,
+                mr_srgb: false,
+            },
+        )
+        .unwrap();
     let (x0, y0) = (obj[0].0 as usize, obj[0].1 as usize);
     let (x1, y1) = (obj[1].0 as usize, obj[1].1 as usize);
     assert!(view.normal.data.iter().all(|v| v.is_finite()));
@@ -201,18 +286,33 @@ fn keep_list_and_captions_by_instance_id() {
     let dir = Scratch::new("filter");
     let summary = write(dir.path(), 3, false);
     let keep = dir.path().join("keep.txt");
-    std::fs::write(&keep, format!("{}\n\n{}\nnot/there\n", summary.ids[2], summary.ids[0])).unwrap();
+    std::fs::write(
+        &keep,
+        format!("{}\n\n{}\nnot/there\n", summary.ids[2], summary.ids[0]),
+    )
+    .unwrap();
     let caps = dir.path().join("caps.json");
     let inst = summary.ids[2].rsplit('/').next().unwrap();
-    std::fs::write(&caps, serde_json::json!({ inst: "by instance" }).to_string()).unwrap();
+    std::fs::write(
+        &caps,
+        serde_json::json!({ inst: "by instance" }).to_string(),
+    )
+    .unwrap();
     let mut cfg = config(dir.path(), true);
     cfg.filter = Some(keep);
     cfg.captions = Some(caps.clone());
     let ds = Dataset::open(cfg.clone()).unwrap();
-    assert_eq!(ds.ids(), &[summary.ids[0].clone(), summary.ids[2].clone()], "index order, filtered");
+    assert_eq!(
+        ds.ids(),
+        &[summary.ids[0].clone(), summary.ids[2].clone()],
+        "index order, filtered"
+    );
     assert_eq!(ds.caption(&summary.ids[2]), Some("by instance"));
     assert_eq!(ds.caption(&summary.ids[0]), None);
     std::fs::write(&caps, "[1, 2]").unwrap();
-    let e = Dataset::open(cfg).err().expect("captions must be an object").to_string();
+    let e = Dataset::open(cfg)
+        .err()
+        .expect("captions must be an object")
+        .to_string();
     assert!(e.contains("caps.json") && e.contains("JSON object"), "{e}");
 }

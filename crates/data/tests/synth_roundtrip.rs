@@ -13,7 +13,13 @@ const SPHERE_R: f64 = 0.4;
 
 fn write_sphere_object(root: &std::path::Path, res: usize, ss: usize) -> Vec<Camera> {
     let scene = Scene {
-        parts: vec![Part { shape: Shape::Sphere { centre: DVec3::ZERO, radius: SPHERE_R }, material: Material::solid(Vec3::new(0.8, 0.2, 0.1), 1.0, 0.3) }],
+        parts: vec![Part {
+            shape: Shape::Sphere {
+                centre: DVec3::ZERO,
+                radius: SPHERE_R,
+            },
+            material: Material::solid(Vec3::new(0.8, 0.2, 0.1), 1.0, 0.3),
+        }],
     };
     let cams = synth::object_cameras(11, res).unwrap();
     for (rel, bytes) in synth::encode_object(&scene, &cams, ss, &synth::default_shade).unwrap() {
@@ -38,7 +44,15 @@ fn sphere_gbuffers_read_back_as_the_analytic_values() {
     let cams = write_sphere_object(dir.path(), res, 1);
     let obj = Object::open(dir.path(), "0/sphere", &[0, 25, 30]).unwrap();
     for v in [0, 25, 30] {
-        let view = obj.read_view(v, &ViewConfig { resolution: res, mr_srgb: false }).unwrap();
+        let view = obj
+            .read_view(
+                v,
+                &ViewConfig {
+                    resolution: res,
+                    mr_srgb: false,
+                },
+            )
+            .unwrap();
         let cam = &cams[v];
         let o = cam.centre();
         let forward = cam.r_cw.row(2);
@@ -48,20 +62,34 @@ fn sphere_gbuffers_read_back_as_the_analytic_values() {
                 let d = (cam.unproject(x as f64 + 0.5, y as f64 + 0.5, 1.0) - o).normalize();
                 let a = view.alpha.get(x, y, 0);
                 match sphere_hit(o, d) {
-                    None => assert_eq!(a, 0.0, "view {v} pixel ({x},{y}): ray misses but alpha {a}"),
+                    None => {
+                        assert_eq!(a, 0.0, "view {v} pixel ({x},{y}): ray misses but alpha {a}")
+                    }
                     Some(t) => {
                         assert_eq!(a, 1.0, "view {v} pixel ({x},{y}): ray hits but alpha {a}");
                         hits += 1;
                         let depth = t * d.dot(forward);
-                        worst_depth = worst_depth.max((view.depth.get(x, y, 0) as f64 - depth).abs());
+                        worst_depth =
+                            worst_depth.max((view.depth.get(x, y, 0) as f64 - depth).abs());
                         let n = (o + t * d) / SPHERE_R;
-                        let got = DVec3::new(view.normal.get(x, y, 0) as f64, view.normal.get(x, y, 1) as f64, view.normal.get(x, y, 2) as f64);
+                        let got = DVec3::new(
+                            view.normal.get(x, y, 0) as f64,
+                            view.normal.get(x, y, 1) as f64,
+                            view.normal.get(x, y, 2) as f64,
+                        );
                         worst_normal = worst_normal.max((got - n).abs().max_element());
                         assert_eq!(view.depth_mask.get(x, y, 0), 1.0);
                         assert_eq!(view.normal_mask.get(x, y, 0), 1.0);
-                        let albedo = [view.albedo.get(x, y, 0), view.albedo.get(x, y, 1), view.albedo.get(x, y, 2)];
+                        let albedo = [
+                            view.albedo.get(x, y, 0),
+                            view.albedo.get(x, y, 1),
+                            view.albedo.get(x, y, 2),
+                        ];
                         for (g, e) in albedo.iter().zip([0.8, 0.2, 0.1]) {
-                            assert!((g - e).abs() <= 0.5 / 255.0 + 1e-6, "view {v} ({x},{y}) albedo {albedo:?}");
+                            assert!(
+                                (g - e).abs() <= 0.5 / 255.0 + 1e-6,
+                                "view {v} ({x},{y}) albedo {albedo:?}"
+                            );
                         }
                         assert!((view.metallic.get(x, y, 0) - 1.0).abs() < 1e-6);
                         assert!((view.roughness.get(x, y, 0) - 0.3).abs() <= 0.5 / 255.0 + 1e-6);
@@ -71,8 +99,14 @@ fn sphere_gbuffers_read_back_as_the_analytic_values() {
         }
         assert!(hits > res * res / 10, "view {v}: only {hits} hit pixels");
         // f32 EXR: depth ≈ 2 needs ~1e-6; the normal is unit-renormalised f32.
-        assert!(worst_depth < 1e-5, "view {v}: worst depth error {worst_depth}");
-        assert!(worst_normal < 1e-5, "view {v}: worst normal error {worst_normal}");
+        assert!(
+            worst_depth < 1e-5,
+            "view {v}: worst depth error {worst_depth}"
+        );
+        assert!(
+            worst_normal < 1e-5,
+            "view {v}: worst normal error {worst_normal}"
+        );
     }
 }
 
@@ -81,21 +115,55 @@ fn downsampled_views_are_area_filtered_and_finite() {
     let dir = Scratch::new("resize");
     write_sphere_object(dir.path(), 32, 2);
     let obj = Object::open(dir.path(), "0/sphere", &[3]).unwrap();
-    let full = obj.read_view(3, &ViewConfig { resolution: 32, mr_srgb: false }).unwrap();
-    let half = obj.read_view(3, &ViewConfig { resolution: 16, mr_srgb: true }).unwrap();
+    let full = obj
+        .read_view(
+            3,
+            &ViewConfig {
+                resolution: 32,
+                mr_srgb: false,
+            },
+        )
+        .unwrap();
+    let half = obj
+        .read_view(
+            3,
+            &ViewConfig {
+                resolution: 16,
+                mr_srgb: true,
+            },
+        )
+        .unwrap();
     for y in 0..16 {
         for x in 0..16 {
-            let box_mean = (0..4).map(|k| full.alpha.get(2 * x + k % 2, 2 * y + k / 2, 0)).sum::<f32>() / 4.0;
-            assert!((half.alpha.get(x, y, 0) - box_mean).abs() < 1e-6, "alpha at ({x},{y})");
+            let box_mean = (0..4)
+                .map(|k| full.alpha.get(2 * x + k % 2, 2 * y + k / 2, 0))
+                .sum::<f32>()
+                / 4.0;
+            assert!(
+                (half.alpha.get(x, y, 0) - box_mean).abs() < 1e-6,
+                "alpha at ({x},{y})"
+            );
             let a = half.alpha.get(x, y, 0);
             let n = half.normal.pixel(x, y);
             let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-            assert!((len - a).abs() < 1e-4, "|normal| = {len} should equal alpha {a} at ({x},{y})");
+            assert!(
+                (len - a).abs() < 1e-4,
+                "|normal| = {len} should equal alpha {a} at ({x},{y})"
+            );
             // sRGB-decoded roughness 0.3 → 0.3^2.2, re-masked.
-            assert!((half.roughness.get(x, y, 0) - a * 0.3f32.powf(2.2)).abs() < 5e-3, "roughness at ({x},{y})");
+            assert!(
+                (half.roughness.get(x, y, 0) - a * 0.3f32.powf(2.2)).abs() < 5e-3,
+                "roughness at ({x},{y})"
+            );
         }
     }
-    for img in [&half.rgb, &half.albedo, &half.normal, &half.depth, &half.metallic] {
+    for img in [
+        &half.rgb,
+        &half.albedo,
+        &half.normal,
+        &half.depth,
+        &half.metallic,
+    ] {
         assert!(img.data.iter().all(|v| v.is_finite()));
     }
     assert!((half.camera.project(DVec3::ZERO).unwrap() - DVec2::new(8.0, 8.0)).length() < 1e-9);
@@ -107,11 +175,18 @@ fn camera_json_round_trips_through_render_camera() {
     for (v, cam) in cams.iter().enumerate() {
         let text = serde_json::to_string(&synth::camera_json(cam)).unwrap();
         let back = Camera::from_gobjaverse_json(&text, 64, 64).unwrap();
-        let err = (back.r_cw - cam.r_cw).to_cols_array().iter().chain((back.t_cw - cam.t_cw).to_array().iter()).fold(0.0f64, |m, x| m.max(x.abs()));
+        let err = (back.r_cw - cam.r_cw)
+            .to_cols_array()
+            .iter()
+            .chain((back.t_cw - cam.t_cw).to_array().iter())
+            .fold(0.0f64, |m, x| m.max(x.abs()));
         assert!(err < 1e-12, "view {v}: pose differs by {err}");
         assert!((back.fx - cam.fx).abs() < 1e-9 && (back.fy - cam.fy).abs() < 1e-9);
         let c = back.project(DVec3::ZERO).unwrap();
-        assert!((c - DVec2::new(32.0, 32.0)).length() < 1e-9, "view {v}: centre projects to {c:?}");
+        assert!(
+            (c - DVec2::new(32.0, 32.0)).length() < 1e-9,
+            "view {v}: centre projects to {c:?}"
+        );
         let d = back.centre().length();
         assert!((1.4..=2.2).contains(&d), "view {v}: distance {d}");
     }
@@ -137,22 +212,42 @@ fn random_objects_fit_the_unit_cube_and_every_primitive_kind_renders() {
     for s in 0..40 {
         let (scene, caption) = synth::random_object(s);
         let (lo, hi) = scene.bounds();
-        assert!(lo.min_element() >= -0.5 && hi.max_element() <= 0.5, "object {s}: bounds {lo:?} {hi:?}");
+        assert!(
+            lo.min_element() >= -0.5 && hi.max_element() <= 0.5,
+            "object {s}: bounds {lo:?} {hi:?}"
+        );
         assert!(!caption.is_empty());
         for p in &scene.parts {
             kinds.insert(std::mem::discriminant(&p.shape));
         }
     }
-    assert_eq!(kinds.len(), 4, "all four primitive kinds should appear in 40 objects");
+    assert_eq!(
+        kinds.len(),
+        4,
+        "all four primitive kinds should appear in 40 objects"
+    );
 }
 
 #[test]
 fn torus_and_capsule_hits_lie_on_their_surfaces() {
     let rot = glam::DMat3::from_rotation_x(0.7);
     let shapes = [
-        Shape::Torus { centre: DVec3::new(0.05, 0.0, 0.1), major: 0.3, minor: 0.1, rot },
-        Shape::Capsule { a: DVec3::new(-0.2, 0.1, 0.0), b: DVec3::new(0.25, -0.1, 0.1), radius: 0.12 },
-        Shape::Box { centre: DVec3::ZERO, half: DVec3::new(0.2, 0.1, 0.3), rot },
+        Shape::Torus {
+            centre: DVec3::new(0.05, 0.0, 0.1),
+            major: 0.3,
+            minor: 0.1,
+            rot,
+        },
+        Shape::Capsule {
+            a: DVec3::new(-0.2, 0.1, 0.0),
+            b: DVec3::new(0.25, -0.1, 0.1),
+            radius: 0.12,
+        },
+        Shape::Box {
+            centre: DVec3::ZERO,
+            half: DVec3::new(0.2, 0.1, 0.3),
+            rot,
+        },
     ];
     let cam = Camera::orbit(0.3, 0.4, 1.8, synth::FOV, 32, 32).unwrap();
     for (k, s) in shapes.iter().enumerate() {
@@ -161,11 +256,18 @@ fn torus_and_capsule_hits_lie_on_their_surfaces() {
             for x in 0..32 {
                 let o = cam.centre();
                 let d = (cam.unproject(x as f64 + 0.5, y as f64 + 0.5, 1.0) - o).normalize();
-                let Some((t, n)) = s.intersect(o, d) else { continue };
+                let Some((t, n)) = s.intersect(o, d) else {
+                    continue;
+                };
                 hits += 1;
                 let p = o + t * d;
                 let dist = match *s {
-                    Shape::Torus { centre, major, minor, rot } => {
+                    Shape::Torus {
+                        centre,
+                        major,
+                        minor,
+                        rot,
+                    } => {
                         let q = rot.transpose() * (p - centre);
                         ((q.x * q.x + q.y * q.y).sqrt() - major).hypot(q.z) - minor
                     }
@@ -179,8 +281,14 @@ fn torus_and_capsule_hits_lie_on_their_surfaces() {
                     }
                     _ => unreachable!(),
                 };
-                assert!(dist.abs() < 1e-9, "shape {k} pixel ({x},{y}): hit is {dist} off the surface");
-                assert!((n.length() - 1.0).abs() < 1e-9 && n.dot(d) < 0.0, "shape {k}: normal {n:?} must be unit and face the ray");
+                assert!(
+                    dist.abs() < 1e-9,
+                    "shape {k} pixel ({x},{y}): hit is {dist} off the surface"
+                );
+                assert!(
+                    (n.length() - 1.0).abs() < 1e-9 && n.dot(d) < 0.0,
+                    "shape {k}: normal {n:?} must be unit and face the ray"
+                );
             }
         }
         assert!(hits > 20, "shape {k}: {hits} hits");

@@ -36,13 +36,23 @@ pub fn source_index(i: isize, n: usize, border: Border) -> Option<usize> {
 /// The sampled Gaussian window `exp(−x²/2σ²)`, x = −r…r, normalised to sum 1.
 pub fn gaussian_window(size: usize, sigma: f64) -> Vec<f64> {
     let r = (size / 2) as f64;
-    let w: Vec<f64> = (0..size).map(|i| (-((i as f64 - r).powi(2)) / (2.0 * sigma * sigma)).exp()).collect();
+    let w: Vec<f64> = (0..size)
+        .map(|i| (-((i as f64 - r).powi(2)) / (2.0 * sigma * sigma)).exp())
+        .collect();
     let s: f64 = w.iter().sum();
     w.into_iter().map(|v| v / s).collect()
 }
 
 /// `out = K_rows ∘ K_cols (x)` on an `h × w` plane, "same" size.
-pub fn filter2d(x: &[f64], h: usize, w: usize, taps: &[f64], border: Border, out: &mut [f64], tmp: &mut [f64]) {
+pub fn filter2d(
+    x: &[f64],
+    h: usize,
+    w: usize,
+    taps: &[f64],
+    border: Border,
+    out: &mut [f64],
+    tmp: &mut [f64],
+) {
     let r = (taps.len() / 2) as isize;
     // Horizontal pass.
     for y in 0..h {
@@ -72,7 +82,15 @@ pub fn filter2d(x: &[f64], h: usize, w: usize, taps: &[f64], border: Border, out
 }
 
 /// The adjoint of [`filter2d`]: `out = Kᵀ g`.
-pub fn filter2d_adjoint(g: &[f64], h: usize, w: usize, taps: &[f64], border: Border, out: &mut [f64], tmp: &mut [f64]) {
+pub fn filter2d_adjoint(
+    g: &[f64],
+    h: usize,
+    w: usize,
+    taps: &[f64],
+    border: Border,
+    out: &mut [f64],
+    tmp: &mut [f64],
+) {
     let r = (taps.len() / 2) as isize;
     tmp.iter_mut().for_each(|v| *v = 0.0);
     for y in 0..h {
@@ -104,7 +122,9 @@ mod tests {
 
     #[test]
     fn reflect101_mirrors_without_repeating_the_edge() {
-        let idx: Vec<usize> = (-4..8).map(|i| source_index(i, 4, Border::Reflect101).unwrap()).collect();
+        let idx: Vec<usize> = (-4..8)
+            .map(|i| source_index(i, 4, Border::Reflect101).unwrap())
+            .collect();
         assert_eq!(idx, vec![2, 3, 2, 1, 0, 1, 2, 3, 2, 1, 0, 1]);
     }
 
@@ -114,14 +134,22 @@ mod tests {
         for &(h, w) in &[(7usize, 9usize), (3, 4), (1, 5)] {
             for border in [Border::Zero, Border::Reflect101] {
                 let taps = gaussian_window(11, 1.5);
-                let x: Vec<f64> = (0..h * w).map(|i| ((i * 37 % 11) as f64 - 5.0) / 3.0).collect();
-                let g: Vec<f64> = (0..h * w).map(|i| ((i * 17 % 7) as f64 - 3.0) / 2.0).collect();
-                let (mut kx, mut ktg, mut tmp) = (vec![0.0; h * w], vec![0.0; h * w], vec![0.0; h * w]);
+                let x: Vec<f64> = (0..h * w)
+                    .map(|i| ((i * 37 % 11) as f64 - 5.0) / 3.0)
+                    .collect();
+                let g: Vec<f64> = (0..h * w)
+                    .map(|i| ((i * 17 % 7) as f64 - 3.0) / 2.0)
+                    .collect();
+                let (mut kx, mut ktg, mut tmp) =
+                    (vec![0.0; h * w], vec![0.0; h * w], vec![0.0; h * w]);
                 filter2d(&x, h, w, &taps, border, &mut kx, &mut tmp);
                 filter2d_adjoint(&g, h, w, &taps, border, &mut ktg, &mut tmp);
                 let a: f64 = kx.iter().zip(&g).map(|(a, b)| a * b).sum();
                 let b: f64 = x.iter().zip(&ktg).map(|(a, b)| a * b).sum();
-                assert!((a - b).abs() < 1e-12 * a.abs().max(1.0), "{h}x{w} {border:?}: {a} vs {b}");
+                assert!(
+                    (a - b).abs() < 1e-12 * a.abs().max(1.0),
+                    "{h}x{w} {border:?}: {a} vs {b}"
+                );
             }
         }
     }

@@ -66,23 +66,42 @@ impl Lpips {
         let st = safetensors::load(path)?;
         let shown = path.display().to_string();
         let get = |k: &str, shape: &[usize]| -> Result<Var> {
-            let t = st.tensors.get(k).ok_or_else(|| Error::file(&shown, format!("missing tensor `{k}`: not an LPIPS {trunk:?} weights file")))?;
+            let t = st.tensors.get(k).ok_or_else(|| {
+                Error::file(
+                    &shown,
+                    format!("missing tensor `{k}`: not an LPIPS {trunk:?} weights file"),
+                )
+            })?;
             if t.shape() != shape {
-                return Err(Error::file(&shown, format!("`{k}` has shape {:?}, expected {shape:?}", t.shape())));
+                return Err(Error::file(
+                    &shown,
+                    format!("`{k}` has shape {:?}, expected {shape:?}", t.shape()),
+                ));
             }
             Ok(Var::constant(t.to_dtype(DType::F32)?))
         };
         // (out channels, kernel, stride, padding) per conv and where pools and taps go.
         let (convs, plan): (Vec<(usize, usize, usize, usize)>, Vec<&str>) = match trunk {
             Trunk::AlexNet => (
-                vec![(64, 11, 4, 2), (192, 5, 1, 2), (384, 3, 1, 1), (256, 3, 1, 1), (256, 3, 1, 1)],
+                vec![
+                    (64, 11, 4, 2),
+                    (192, 5, 1, 2),
+                    (384, 3, 1, 1),
+                    (256, 3, 1, 1),
+                    (256, 3, 1, 1),
+                ],
                 vec!["c", "T", "P3", "c", "T", "P3", "c", "T", "c", "T", "c", "T"],
             ),
             Trunk::Vgg16 => {
-                let chans = [64, 64, 128, 128, 256, 256, 256, 512, 512, 512, 512, 512, 512];
+                let chans = [
+                    64, 64, 128, 128, 256, 256, 256, 512, 512, 512, 512, 512, 512,
+                ];
                 (
                     chans.iter().map(|&c| (c, 3, 1, 1)).collect(),
-                    vec!["c", "c", "T", "P2", "c", "c", "T", "P2", "c", "c", "c", "T", "P2", "c", "c", "c", "T", "P2", "c", "c", "c", "T"],
+                    vec![
+                        "c", "c", "T", "P2", "c", "c", "T", "P2", "c", "c", "c", "T", "P2", "c",
+                        "c", "c", "T", "P2", "c", "c", "c", "T",
+                    ],
                 )
             }
         };
@@ -97,7 +116,15 @@ impl Lpips {
                     let idx = trunk.conv_indices()[ci];
                     let w = get(&format!("features.{idx}.weight"), &[cout, cin, k, k])?;
                     let b = get(&format!("features.{idx}.bias"), &[cout])?;
-                    layers.push(Layer::Conv(Conv { w, b, p: Conv2dParams { stride: (s, s), padding: (p, p), ..Default::default() } }));
+                    layers.push(Layer::Conv(Conv {
+                        w,
+                        b,
+                        p: Conv2dParams {
+                            stride: (s, s),
+                            padding: (p, p),
+                            ..Default::default()
+                        },
+                    }));
                     layers.push(Layer::Relu);
                     cin = cout;
                     ci += 1;
@@ -106,13 +133,32 @@ impl Lpips {
                     layers.push(Layer::Tap);
                     tap_channels.push(cin);
                 }
-                "P3" => layers.push(Layer::MaxPool(Pool2dParams { kernel: (3, 3), stride: (2, 2), padding: (0, 0) })),
+                "P3" => layers.push(Layer::MaxPool(Pool2dParams {
+                    kernel: (3, 3),
+                    stride: (2, 2),
+                    padding: (0, 0),
+                })),
                 _ => layers.push(Layer::MaxPool(Pool2dParams::square(2))),
             }
         }
-        let lins = tap_channels.iter().enumerate().map(|(i, &c)| get(&format!("lin{i}.model.1.weight"), &[1, c, 1, 1])).collect::<Result<_>>()?;
-        let v = |a: [f64; 3]| -> Result<Var> { Ok(Var::constant(Tensor::from_vec(a.iter().map(|&x| x as f32).collect(), &[1, 3, 1, 1])?)) };
-        Ok(Lpips { trunk, layers, lins, shift: v(SHIFT)?, scale: v(SCALE)? })
+        let lins = tap_channels
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| get(&format!("lin{i}.model.1.weight"), &[1, c, 1, 1]))
+            .collect::<Result<_>>()?;
+        let v = |a: [f64; 3]| -> Result<Var> {
+            Ok(Var::constant(Tensor::from_vec(
+                a.iter().map(|&x| x as f32).collect(),
+                &[1, 3, 1, 1],
+            )?))
+        };
+        Ok(Lpips {
+            trunk,
+            layers,
+            lins,
+            shift: v(SHIFT)?,
+            scale: v(SCALE)?,
+        })
     }
 
     fn taps(&self, x: &Var) -> Result<Vec<Var>> {
@@ -136,14 +182,36 @@ impl Lpips {
     pub fn distance(&self, x: &Var, y: &Var) -> Result<Var> {
         let s = x.shape();
         if s != y.shape() || s.len() != 4 || s[1] != 3 {
-            return Err(Error::shape("lpips", format!("expects two [N, 3, H, W] images of one shape, got {:?} and {:?}", s, y.shape())));
+            return Err(Error::shape(
+                "lpips",
+                format!(
+                    "expects two [N, 3, H, W] images of one shape, got {:?} and {:?}",
+                    s,
+                    y.shape()
+                ),
+            ));
         }
         if s[2] < self.min_size() || s[3] < self.min_size() {
-            return Err(Error::shape("lpips", format!("images of {}×{} are smaller than the {:?} trunk allows ({}²)", s[2], s[3], self.trunk, self.min_size())));
+            return Err(Error::shape(
+                "lpips",
+                format!(
+                    "images of {}×{} are smaller than the {:?} trunk allows ({}²)",
+                    s[2],
+                    s[3],
+                    self.trunk,
+                    self.min_size()
+                ),
+            ));
         }
         let dt = self.shift.value().dtype();
         if x.value().dtype() != dt || y.value().dtype() != dt {
-            return Err(Error::DType { op: "lpips", dtype: x.value().dtype(), details: format!(" (the network holds {dt} weights; convert the images or use Lpips::to_dtype)") });
+            return Err(Error::DType {
+                op: "lpips",
+                dtype: x.value().dtype(),
+                details: format!(
+                    " (the network holds {dt} weights; convert the images or use Lpips::to_dtype)"
+                ),
+            });
         }
         // One trunk pass over both images (batch concatenation), then split.
         let n = s[0];
@@ -155,7 +223,10 @@ impl Lpips {
             let fhat = f.broadcast_div(&norm)?;
             let (a, b) = (fhat.narrow(0, 0, n)?, fhat.narrow(0, n, n)?);
             let d = a.sub(&b)?;
-            let per = d.mul(&d)?.conv2d(lin, None, Conv2dParams::default())?.mean(&[1, 2, 3], false)?;
+            let per = d
+                .mul(&d)?
+                .conv2d(lin, None, Conv2dParams::default())?
+                .mean(&[1, 2, 3], false)?;
             total = Some(match total {
                 Some(t) => t.add(&per)?,
                 None => per,
@@ -172,18 +243,32 @@ impl Lpips {
             .iter()
             .map(|l| {
                 Ok(match l {
-                    Layer::Conv(k) => Layer::Conv(Conv { w: c(&k.w)?, b: c(&k.b)?, p: k.p }),
+                    Layer::Conv(k) => Layer::Conv(Conv {
+                        w: c(&k.w)?,
+                        b: c(&k.b)?,
+                        p: k.p,
+                    }),
                     Layer::Relu => Layer::Relu,
                     Layer::MaxPool(p) => Layer::MaxPool(*p),
                     Layer::Tap => Layer::Tap,
                 })
             })
             .collect::<Result<_>>()?;
-        Ok(Lpips { trunk: self.trunk, layers, lins: self.lins.iter().map(c).collect::<Result<_>>()?, shift: c(&self.shift)?, scale: c(&self.scale)? })
+        Ok(Lpips {
+            trunk: self.trunk,
+            layers,
+            lins: self.lins.iter().map(c).collect::<Result<_>>()?,
+            shift: c(&self.shift)?,
+            scale: c(&self.scale)?,
+        })
     }
 
     /// Mean distance over the batch for images in [0, 1] (the training loss form).
     pub fn loss01(&self, x: &Var, y: &Var) -> Result<Var> {
-        self.distance(&x.scale(2.0)?.add_scalar(-1.0)?, &y.scale(2.0)?.add_scalar(-1.0)?)?.mean_all()
+        self.distance(
+            &x.scale(2.0)?.add_scalar(-1.0)?,
+            &y.scale(2.0)?.add_scalar(-1.0)?,
+        )?
+        .mean_all()
     }
 }

@@ -5,7 +5,10 @@ use lgaa_tensor::{Error, Result, Tensor};
 
 fn same_shape(op: &'static str, a: &Var, b: &Var) -> Result<()> {
     if a.shape() != b.shape() {
-        return Err(Error::shape(op, format!("prediction {:?} vs target {:?}", a.shape(), b.shape())));
+        return Err(Error::shape(
+            op,
+            format!("prediction {:?} vs target {:?}", a.shape(), b.shape()),
+        ));
     }
     Ok(())
 }
@@ -14,12 +17,26 @@ fn same_shape(op: &'static str, a: &Var, b: &Var) -> Result<()> {
 /// A mask is a 0/1 weight. An all-zero weight is an error (the mean is undefined).
 fn weighted_mean(op: &'static str, e: &Var, weight: Option<&Tensor>) -> Result<Var> {
     let Some(w) = weight else { return e.mean_all() };
-    let wb = w.broadcast_to(e.shape()).map_err(|_| Error::shape(op, format!("weight {:?} does not broadcast to {:?}", w.shape(), e.shape())))?;
-    let total = wb.to_dtype(lgaa_tensor::DType::F64)?.sum_all()?.to_scalar_f64()?;
+    let wb = w.broadcast_to(e.shape()).map_err(|_| {
+        Error::shape(
+            op,
+            format!(
+                "weight {:?} does not broadcast to {:?}",
+                w.shape(),
+                e.shape()
+            ),
+        )
+    })?;
+    let total = wb
+        .to_dtype(lgaa_tensor::DType::F64)?
+        .sum_all()?
+        .to_scalar_f64()?;
     if total == 0.0 || !total.is_finite() {
         return Err(Error::arg(op, format!("weights sum to {total}")));
     }
-    e.broadcast_mul(&Var::constant(w.to_dtype(e.value().dtype())?))?.sum_all()?.scale(1.0 / total)
+    e.broadcast_mul(&Var::constant(w.to_dtype(e.value().dtype())?))?
+        .sum_all()?
+        .scale(1.0 / total)
 }
 
 /// torch `mse_loss` (mean), optionally weighted/masked (see `weighted_mean`).
@@ -40,23 +57,42 @@ pub fn l1(pred: &Var, target: &Var, weight: Option<&Tensor>) -> Result<Var> {
 pub fn bce(p: &Var, y: &Var, weight: Option<&Tensor>) -> Result<Var> {
     same_shape("bce", p, y)?;
     let pv = p.value();
-    let lo = pv.to_dtype(lgaa_tensor::DType::F64)?.min(&(0..pv.rank()).collect::<Vec<_>>(), false)?.to_scalar_f64()?;
-    let hi = pv.to_dtype(lgaa_tensor::DType::F64)?.max(&(0..pv.rank()).collect::<Vec<_>>(), false)?.to_scalar_f64()?;
+    let lo = pv
+        .to_dtype(lgaa_tensor::DType::F64)?
+        .min(&(0..pv.rank()).collect::<Vec<_>>(), false)?
+        .to_scalar_f64()?;
+    let hi = pv
+        .to_dtype(lgaa_tensor::DType::F64)?
+        .max(&(0..pv.rank()).collect::<Vec<_>>(), false)?
+        .to_scalar_f64()?;
     if pv.numel() > 0 && !(lo >= 0.0 && hi <= 1.0) {
-        return Err(Error::arg("bce", format!("probabilities must lie in [0, 1], got range [{lo}, {hi}]")));
+        return Err(Error::arg(
+            "bce",
+            format!("probabilities must lie in [0, 1], got range [{lo}, {hi}]"),
+        ));
     }
     let (pt, yt) = (pv.clone(), y.value().clone());
     let logp = pt.log()?.clamp(-100.0, f64::INFINITY)?;
-    let log1mp = pt.scale(-1.0)?.add_scalar(1.0)?.log()?.clamp(-100.0, f64::INFINITY)?;
+    let log1mp = pt
+        .scale(-1.0)?
+        .add_scalar(1.0)?
+        .log()?
+        .clamp(-100.0, f64::INFINITY)?;
     let one_m_y = yt.scale(-1.0)?.add_scalar(1.0)?;
     let value = yt.mul(&logp)?.add(&one_m_y.mul(&log1mp)?)?.neg()?;
     let track_y = y.is_tracked();
     let elem = Var::from_op("binary_cross_entropy", value, &[p, y], move |g| {
         // torch's EPSILON is the f32 constant 1e-12 (≈ 9.99999996e-13), also for f64 inputs.
-        let denom = pt.mul(&pt.scale(-1.0)?.add_scalar(1.0)?)?.clamp(1e-12f32 as f64, f64::INFINITY)?;
+        let denom = pt
+            .mul(&pt.scale(-1.0)?.add_scalar(1.0)?)?
+            .clamp(1e-12f32 as f64, f64::INFINITY)?;
         let gp = g.mul(&pt.sub(&yt)?.div(&denom)?)?;
         // ∂/∂y = log(1 − p) − log p with the clamped logs (torch's target gradient).
-        let gy = if track_y { Some(g.mul(&log1mp.sub(&logp)?)?) } else { None };
+        let gy = if track_y {
+            Some(g.mul(&log1mp.sub(&logp)?)?)
+        } else {
+            None
+        };
         Ok(vec![Some(gp), gy])
     });
     weighted_mean("bce", &elem, weight)
@@ -66,18 +102,28 @@ pub fn bce(p: &Var, y: &Var, weight: Option<&Tensor>) -> Result<Var> {
 /// `max(x, 0) − x·y + log(1 + exp(−|x|))`; gradient `σ(x) − y`.
 pub fn bce_with_logits(x: &Var, y: &Var, weight: Option<&Tensor>) -> Result<Var> {
     same_shape("bce_with_logits", x, y)?;
-    let elem = x.relu()?.sub(&x.mul(y)?)?.add(&x.abs()?.neg()?.exp()?.add_scalar(1.0)?.log()?)?;
+    let elem = x
+        .relu()?
+        .sub(&x.mul(y)?)?
+        .add(&x.abs()?.neg()?.exp()?.add_scalar(1.0)?.log()?)?;
     weighted_mean("bce_with_logits", &elem, weight)
 }
 
 /// PSNR in dB per image of `[B, …]` tensors with data range `max_val` (no graph).
 pub fn psnr(a: &Tensor, b: &Tensor, max_val: f64) -> Result<Tensor> {
     if a.shape() != b.shape() || a.rank() == 0 {
-        return Err(Error::shape("psnr", format!("{:?} vs {:?}", a.shape(), b.shape())));
+        return Err(Error::shape(
+            "psnr",
+            format!("{:?} vs {:?}", a.shape(), b.shape()),
+        ));
     }
-    let d = a.to_dtype(lgaa_tensor::DType::F64)?.sub(&b.to_dtype(lgaa_tensor::DType::F64)?)?;
+    let d = a
+        .to_dtype(lgaa_tensor::DType::F64)?
+        .sub(&b.to_dtype(lgaa_tensor::DType::F64)?)?;
     let axes: Vec<usize> = (1..a.rank()).collect();
     let mse = d.mul(&d)?.mean(&axes, false)?;
     // 10·log10(L² / mse); identical images give +inf, as torch/kornia.
-    mse.log()?.scale(-10.0 / std::f64::consts::LN_10)?.add_scalar(20.0 * max_val.log10())
+    mse.log()?
+        .scale(-10.0 / std::f64::consts::LN_10)?
+        .add_scalar(20.0 * max_val.log10())
 }

@@ -56,10 +56,21 @@ struct SsimOp {
 
 fn check(op: &'static str, x: &Tensor, y: &Tensor) -> Result<(usize, usize, usize)> {
     if x.shape() != y.shape() || x.rank() != 4 {
-        return Err(Error::shape(op, format!("expects two [B, C, H, W] images of one shape, got {:?} and {:?}", x.shape(), y.shape())));
+        return Err(Error::shape(
+            op,
+            format!(
+                "expects two [B, C, H, W] images of one shape, got {:?} and {:?}",
+                x.shape(),
+                y.shape()
+            ),
+        ));
     }
     if x.dtype() != y.dtype() || !x.dtype().is_float() {
-        return Err(Error::DTypeMismatch { op, lhs: x.dtype(), rhs: y.dtype() });
+        return Err(Error::DTypeMismatch {
+            op,
+            lhs: x.dtype(),
+            rhs: y.dtype(),
+        });
     }
     let s = x.shape();
     if s[2] == 0 || s[3] == 0 {
@@ -88,7 +99,13 @@ fn moments(x: &[f64], y: &[f64], h: usize, w: usize, taps: &[f64], border: Borde
     let xx: Vec<f64> = x.iter().map(|v| v * v).collect();
     let yy: Vec<f64> = y.iter().map(|v| v * v).collect();
     let xy: Vec<f64> = x.iter().zip(y).map(|(a, b)| a * b).collect();
-    Moments { m1: run(x), m2: run(y), m11: run(&xx), m22: run(&yy), m12: run(&xy) }
+    Moments {
+        m1: run(x),
+        m2: run(y),
+        m11: run(&xx),
+        m22: run(&yy),
+        m12: run(&xy),
+    }
 }
 
 impl SsimOp {
@@ -111,7 +128,14 @@ impl CustomOp for SsimOp {
         let n = h * w;
         let mut out = vec![0.0f64; planes * n];
         out.par_chunks_mut(n).enumerate().for_each(|(p, o)| {
-            let m = moments(&xs[p * n..(p + 1) * n], &ys[p * n..(p + 1) * n], h, w, &taps, border);
+            let m = moments(
+                &xs[p * n..(p + 1) * n],
+                &ys[p * n..(p + 1) * n],
+                h,
+                w,
+                &taps,
+                border,
+            );
             for i in 0..n {
                 let (mx, my) = (m.m1[i], m.m2[i]);
                 let (vx, vy, cxy) = (m.m11[i] - mx * mx, m.m22[i] - my * my, m.m12[i] - mx * my);
@@ -120,11 +144,20 @@ impl CustomOp for SsimOp {
                 o[i] = num / den;
             }
         });
-        Ok(vec![Tensor::from_vec(out, x.shape())?.to_dtype(x.dtype())?.to_device(x.device())?])
+        Ok(vec![Tensor::from_vec(out, x.shape())?
+            .to_dtype(x.dtype())?
+            .to_device(x.device())?])
     }
 
-    fn backward(&self, inputs: &[Tensor], _outputs: &[Tensor], grads: &[Option<Tensor>]) -> Result<Vec<Option<Tensor>>> {
-        let Some(g) = &grads[0] else { return Ok(vec![None, None]) };
+    fn backward(
+        &self,
+        inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grads: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let Some(g) = &grads[0] else {
+            return Ok(vec![None, None]);
+        };
         let (x, y) = (&inputs[0], &inputs[1]);
         let (planes, h, w) = check("ssim", x, y)?;
         let (xs, ys, gs) = (Self::planes(x)?, Self::planes(y)?, Self::planes(g)?);
@@ -133,41 +166,59 @@ impl CustomOp for SsimOp {
         let n = h * w;
         let mut dx = vec![0.0f64; planes * n];
         let mut dy = vec![0.0f64; planes * n];
-        dx.par_chunks_mut(n).zip(dy.par_chunks_mut(n)).enumerate().for_each(|(p, (dxp, dyp))| {
-            let (xp, yp, gp) = (&xs[p * n..(p + 1) * n], &ys[p * n..(p + 1) * n], &gs[p * n..(p + 1) * n]);
-            let m = moments(xp, yp, h, w, &taps, border);
-            let (mut g1, mut g2, mut g11, mut g22, mut g12) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-            for i in 0..n {
-                let (mx, my) = (m.m1[i], m.m2[i]);
-                let (vx, vy, cxy) = (m.m11[i] - mx * mx, m.m22[i] - my * my, m.m12[i] - mx * my);
-                let (a1, a2) = (2.0 * mx * my + C1, 2.0 * cxy + C2);
-                let (b1, b2) = (mx * mx + my * my + C1, vx + vy + C2);
-                let d = b1 * b2 + eps;
-                let s = a1 * a2 / d;
-                let d_mx = (2.0 * my * a2 - 2.0 * mx * s * b2) / d;
-                let d_my = (2.0 * mx * a2 - 2.0 * my * s * b2) / d;
-                let d_cxy = 2.0 * a1 / d;
-                let d_v = -s * b1 / d;
-                let wv = gp[i];
-                g1[i] = wv * (d_mx - 2.0 * mx * d_v - my * d_cxy);
-                g2[i] = wv * (d_my - 2.0 * my * d_v - mx * d_cxy);
-                g11[i] = wv * d_v;
-                g22[i] = wv * d_v;
-                g12[i] = wv * d_cxy;
-            }
-            let mut tmp = vec![0.0; n];
-            let mut adj = |src: &[f64]| {
-                let mut out = vec![0.0; n];
-                filter2d_adjoint(src, h, w, &taps, border, &mut out, &mut tmp);
-                out
-            };
-            let (a1, a2, a11, a22, a12) = (adj(&g1), adj(&g2), adj(&g11), adj(&g22), adj(&g12));
-            for i in 0..n {
-                dxp[i] = a1[i] + 2.0 * xp[i] * a11[i] + yp[i] * a12[i];
-                dyp[i] = a2[i] + 2.0 * yp[i] * a22[i] + xp[i] * a12[i];
-            }
-        });
-        let back = |v: Vec<f64>| -> Result<Tensor> { Tensor::from_vec(v, x.shape())?.to_dtype(x.dtype())?.to_device(x.device()) };
+        dx.par_chunks_mut(n)
+            .zip(dy.par_chunks_mut(n))
+            .enumerate()
+            .for_each(|(p, (dxp, dyp))| {
+                let (xp, yp, gp) = (
+                    &xs[p * n..(p + 1) * n],
+                    &ys[p * n..(p + 1) * n],
+                    &gs[p * n..(p + 1) * n],
+                );
+                let m = moments(xp, yp, h, w, &taps, border);
+                let (mut g1, mut g2, mut g11, mut g22, mut g12) = (
+                    vec![0.0; n],
+                    vec![0.0; n],
+                    vec![0.0; n],
+                    vec![0.0; n],
+                    vec![0.0; n],
+                );
+                for i in 0..n {
+                    let (mx, my) = (m.m1[i], m.m2[i]);
+                    let (vx, vy, cxy) =
+                        (m.m11[i] - mx * mx, m.m22[i] - my * my, m.m12[i] - mx * my);
+                    let (a1, a2) = (2.0 * mx * my + C1, 2.0 * cxy + C2);
+                    let (b1, b2) = (mx * mx + my * my + C1, vx + vy + C2);
+                    let d = b1 * b2 + eps;
+                    let s = a1 * a2 / d;
+                    let d_mx = (2.0 * my * a2 - 2.0 * mx * s * b2) / d;
+                    let d_my = (2.0 * mx * a2 - 2.0 * my * s * b2) / d;
+                    let d_cxy = 2.0 * a1 / d;
+                    let d_v = -s * b1 / d;
+                    let wv = gp[i];
+                    g1[i] = wv * (d_mx - 2.0 * mx * d_v - my * d_cxy);
+                    g2[i] = wv * (d_my - 2.0 * my * d_v - mx * d_cxy);
+                    g11[i] = wv * d_v;
+                    g22[i] = wv * d_v;
+                    g12[i] = wv * d_cxy;
+                }
+                let mut tmp = vec![0.0; n];
+                let mut adj = |src: &[f64]| {
+                    let mut out = vec![0.0; n];
+                    filter2d_adjoint(src, h, w, &taps, border, &mut out, &mut tmp);
+                    out
+                };
+                let (a1, a2, a11, a22, a12) = (adj(&g1), adj(&g2), adj(&g11), adj(&g22), adj(&g12));
+                for i in 0..n {
+                    dxp[i] = a1[i] + 2.0 * xp[i] * a11[i] + yp[i] * a12[i];
+                    dyp[i] = a2[i] + 2.0 * yp[i] * a22[i] + xp[i] * a12[i];
+                }
+            });
+        let back = |v: Vec<f64>| -> Result<Tensor> {
+            Tensor::from_vec(v, x.shape())?
+                .to_dtype(x.dtype())?
+                .to_device(x.device())
+        };
         Ok(vec![Some(back(dx)?), Some(back(dy)?)])
     }
 }
@@ -182,12 +233,22 @@ pub fn ssim_loss(x: &Var, y: &Var, variant: SsimVariant) -> Result<Var> {
     let map = ssim_map(x, y, variant)?;
     match variant {
         SsimVariant::Gs3d => map.mean_all()?.scale(-1.0)?.add_scalar(1.0),
-        SsimVariant::Kornia => map.scale(-0.5)?.add_scalar(0.5)?.clamp(0.0, 1.0)?.mean_all(),
+        SsimVariant::Kornia => map
+            .scale(-0.5)?
+            .add_scalar(0.5)?
+            .clamp(0.0, 1.0)?
+            .mean_all(),
     }
 }
 
 /// Mean SSIM per image `[B]` without a graph (metrics).
 pub fn ssim_metric(x: &Tensor, y: &Tensor, variant: SsimVariant) -> Result<Tensor> {
-    let map = lgaa_autodiff::no_grad(|| ssim_map(&Var::constant(x.clone()), &Var::constant(y.clone()), variant))?;
+    let map = lgaa_autodiff::no_grad(|| {
+        ssim_map(
+            &Var::constant(x.clone()),
+            &Var::constant(y.clone()),
+            variant,
+        )
+    })?;
     map.value().to_dtype(DType::F64)?.mean(&[1, 2, 3], false)
 }

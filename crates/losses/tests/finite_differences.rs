@@ -14,7 +14,12 @@ fn ssim_gradients_match_finite_differences_for_both_variants() {
     for v in [SsimVariant::Gs3d, SsimVariant::Kornia] {
         let r = gradcheck(|a| ssim_map(&a[0], &a[1], v), &[x.clone(), y.clone()], 1e-6).unwrap();
         assert!(r.worst_error < 1e-7, "{v:?} map: {r}");
-        let r = gradcheck(|a| ssim_loss(&a[0], &a[1], v), &[x.clone(), y.clone()], 1e-6).unwrap();
+        let r = gradcheck(
+            |a| ssim_loss(&a[0], &a[1], v),
+            &[x.clone(), y.clone()],
+            1e-6,
+        )
+        .unwrap();
         assert!(r.worst_error < 1e-7, "{v:?} loss: {r}");
     }
 }
@@ -25,10 +30,16 @@ fn pixel_losses_match_finite_differences() {
     let w = Tensor::rand(5, 0.0, 2.0, &[2, 1, 4], DType::F64, &Device::Cpu).unwrap();
     let checks: Vec<(&str, Box<dyn Fn(&[Var]) -> lgaa_tensor::Result<Var>>)> = vec![
         ("mse", Box::new(|a: &[Var]| mse(&a[0], &a[1], None))),
-        ("mse_weighted", Box::new(|a: &[Var]| mse(&a[0], &a[1], Some(&w)))),
+        (
+            "mse_weighted",
+            Box::new(|a: &[Var]| mse(&a[0], &a[1], Some(&w))),
+        ),
         ("l1", Box::new(|a: &[Var]| l1(&a[0], &a[1], Some(&w)))),
         ("bce", Box::new(|a: &[Var]| bce(&a[0], &a[1], None))),
-        ("bce_with_logits", Box::new(|a: &[Var]| bce_with_logits(&a[0].scale(8.0)?.add_scalar(-4.0)?, &a[1], None))),
+        (
+            "bce_with_logits",
+            Box::new(|a: &[Var]| bce_with_logits(&a[0].scale(8.0)?.add_scalar(-4.0)?, &a[1], None)),
+        ),
     ];
     for (name, f) in checks {
         let r = gradcheck(f, &[x.clone(), y.clone()], 1e-6).unwrap();
@@ -40,7 +51,9 @@ fn pixel_losses_match_finite_differences() {
 fn bad_inputs_are_clear_errors() {
     let a = Var::constant(rand(6, &[1, 3, 8, 8]));
     let b = Var::constant(rand(7, &[1, 3, 8, 9]));
-    let e = ssim_map(&a, &b, SsimVariant::Kornia).unwrap_err().to_string();
+    let e = ssim_map(&a, &b, SsimVariant::Kornia)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("ssim") && e.contains("[1, 3, 8, 9]"), "{e}");
     let e = mse(&a, &b, None).unwrap_err().to_string();
     assert!(e.contains("mse") && e.contains("[1, 3, 8, 9]"), "{e}");
@@ -49,5 +62,8 @@ fn bad_inputs_are_clear_errors() {
     let e = bce(&p, &t, None).unwrap_err().to_string();
     assert!(e.contains("[0, 1]") && e.contains("1.5"), "{e}");
     let z = Tensor::zeros(&[2], DType::F64, &Device::Cpu).unwrap();
-    assert!(mse(&p, &t, Some(&z)).unwrap_err().to_string().contains("weights sum to 0"));
+    assert!(mse(&p, &t, Some(&z))
+        .unwrap_err()
+        .to_string()
+        .contains("weights sum to 0"));
 }

@@ -72,7 +72,10 @@ impl Archive {
     fn blob(&mut self, key: &str) -> Result<Cow<'_, [u8]>> {
         let name = format!("{}data/{key}", self.prefix);
         let shown = self.shown.clone();
-        let mut f = self.zip.by_name(&name).map_err(|e| Error::file(&shown, format!("storage `{name}`: {e}")))?;
+        let mut f = self
+            .zip
+            .by_name(&name)
+            .map_err(|e| Error::file(&shown, format!("storage `{name}`: {e}")))?;
         if f.compression() == zip::CompressionMethod::Stored {
             let (start, len) = (f.data_start() as usize, f.size() as usize);
             drop(f);
@@ -80,10 +83,15 @@ impl Archive {
                 .map
                 .get(start..start + len)
                 .map(Cow::Borrowed)
-                .ok_or_else(|| Error::file(&shown, format!("storage `{name}` lies outside the file")));
+                .ok_or_else(|| {
+                    Error::file(&shown, format!("storage `{name}` lies outside the file"))
+                });
         }
         let mut v = Vec::with_capacity(f.size() as usize);
-        f.read_to_end(&mut v).map_err(|e| Error::Io { context: format!("{shown}: inflating `{name}`"), source: e })?;
+        f.read_to_end(&mut v).map_err(|e| Error::Io {
+            context: format!("{shown}: inflating `{name}`"),
+            source: e,
+        })?;
         Ok(Cow::Owned(v))
     }
 }
@@ -92,20 +100,29 @@ impl Archive {
 pub fn load_torch(path: impl AsRef<Path>) -> Result<BTreeMap<String, Tensor>> {
     let path = path.as_ref();
     let shown = path.display().to_string();
-    let io = |what: &str, e: std::io::Error| Error::Io { context: format!("{what} {shown}"), source: e };
+    let io = |what: &str, e: std::io::Error| Error::Io {
+        context: format!("{what} {shown}"),
+        source: e,
+    };
     let file = std::fs::File::open(path).map_err(|e| io("opening", e))?;
     // SAFETY: read-only mapping; a file truncated underneath us is the usual mmap caveat.
     let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| io("mapping", e))?;
     if map.len() >= 2 && map[0] == 0x80 {
         return Err(Error::file(&shown, "legacy (pre-1.6, non-zip) PyTorch serialisation is not supported; re-save it with torch.save"));
     }
-    let mut zip = zip::ZipArchive::new(file).map_err(|e| Error::file(&shown, format!("not a PyTorch zip checkpoint: {e}")))?;
+    let mut zip = zip::ZipArchive::new(file)
+        .map_err(|e| Error::file(&shown, format!("not a PyTorch zip checkpoint: {e}")))?;
     let pkl = zip
         .file_names()
         .filter(|n| *n == "data.pkl" || (n.ends_with("/data.pkl") && n.matches('/').count() == 1))
         .min_by_key(|n| n.len())
         .map(str::to_string)
-        .ok_or_else(|| Error::file(&shown, "no `<dir>/data.pkl` in the archive (not a torch.save checkpoint)"))?;
+        .ok_or_else(|| {
+            Error::file(
+                &shown,
+                "no `<dir>/data.pkl` in the archive (not a torch.save checkpoint)",
+            )
+        })?;
     let prefix = pkl[..pkl.len() - "data.pkl".len()].to_string();
     let mut bytes = vec![];
     zip.by_name(&pkl)
@@ -113,7 +130,12 @@ pub fn load_torch(path: impl AsRef<Path>) -> Result<BTreeMap<String, Tensor>> {
         .read_to_end(&mut bytes)
         .map_err(|e| io("reading data.pkl of", e))?;
     let tree = pickle::load(&bytes, TORCH_GLOBALS, &format!("{shown}:{pkl}"))?;
-    let mut ar = Archive { zip, map, prefix, shown: shown.clone() };
+    let mut ar = Archive {
+        zip,
+        map,
+        prefix,
+        shown: shown.clone(),
+    };
     let mut out = BTreeMap::new();
     collect(&tree, "", &mut ar, &mut out)?;
     Ok(out)
@@ -143,7 +165,12 @@ fn join(prefix: &str, k: &str) -> String {
 
 /// Walks the object tree, rebuilding every tensor; plain values (epochs, hyper-parameters) are
 /// skipped.
-fn collect(v: &Value, path: &str, ar: &mut Archive, out: &mut BTreeMap<String, Tensor>) -> Result<()> {
+fn collect(
+    v: &Value,
+    path: &str,
+    ar: &mut Archive,
+    out: &mut BTreeMap<String, Tensor>,
+) -> Result<()> {
     match v {
         Value::Dict(pairs) => {
             for (k, v) in pairs {
@@ -163,7 +190,9 @@ fn collect(v: &Value, path: &str, ar: &mut Archive, out: &mut BTreeMap<String, T
             }
         }
         Value::Call { func, args } if is_global(func, "torch._utils._rebuild_parameter") => {
-            let inner = args.items().and_then(|a| a.first()).ok_or_else(|| Error::file(&ar.shown, format!("`{path}`: parameter without a tensor")))?;
+            let inner = args.items().and_then(|a| a.first()).ok_or_else(|| {
+                Error::file(&ar.shown, format!("`{path}`: parameter without a tensor"))
+            })?;
             collect(inner, path, ar, out)?;
         }
         Value::Call { func, args } if is_global(func, "torch._utils._rebuild_tensor_v2") => {
@@ -178,19 +207,38 @@ fn collect(v: &Value, path: &str, ar: &mut Archive, out: &mut BTreeMap<String, T
 fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
     let shown = ar.shown.clone();
     let bad = |d: String| Error::file(&shown, format!("tensor `{key}`: {d}"));
-    let a = args.items().filter(|a| a.len() >= 4).ok_or_else(|| bad("malformed _rebuild_tensor_v2 arguments".into()))?;
-    let Value::PersId(pid) = &a[0] else { return Err(bad("storage is not a persistent id".into())) };
-    let pid = pid.items().filter(|p| p.len() >= 5).ok_or_else(|| bad(format!("malformed storage id {pid:?}")))?;
+    let a = args
+        .items()
+        .filter(|a| a.len() >= 4)
+        .ok_or_else(|| bad("malformed _rebuild_tensor_v2 arguments".into()))?;
+    let Value::PersId(pid) = &a[0] else {
+        return Err(bad("storage is not a persistent id".into()));
+    };
+    let pid = pid
+        .items()
+        .filter(|p| p.len() >= 5)
+        .ok_or_else(|| bad(format!("malformed storage id {pid:?}")))?;
     if pid[0].as_str() != Some("storage") {
-        return Err(bad(format!("persistent id of kind {:?}, expected 'storage'", pid[0])));
+        return Err(bad(format!(
+            "persistent id of kind {:?}, expected 'storage'",
+            pid[0]
+        )));
     }
     let stype = match &pid[1] {
         Value::Global(g) => g.as_str(),
         other => return Err(bad(format!("storage type {other:?}"))),
     };
-    let (esize, kind) = storage_kind(stype).ok_or_else(|| bad(format!("unsupported storage type `{stype}`")))?;
-    let skey = pid[2].as_str().map(str::to_string).or_else(|| pid[2].as_int().map(|i| i.to_string())).ok_or_else(|| bad("storage key".into()))?;
-    let snumel = pid[4].as_int().filter(|&n| n >= 0).ok_or_else(|| bad("storage size".into()))? as usize;
+    let (esize, kind) =
+        storage_kind(stype).ok_or_else(|| bad(format!("unsupported storage type `{stype}`")))?;
+    let skey = pid[2]
+        .as_str()
+        .map(str::to_string)
+        .or_else(|| pid[2].as_int().map(|i| i.to_string()))
+        .ok_or_else(|| bad("storage key".into()))?;
+    let snumel = pid[4]
+        .as_int()
+        .filter(|&n| n >= 0)
+        .ok_or_else(|| bad("storage size".into()))? as usize;
     let ints = |v: &Value, what: &str| -> Result<Vec<usize>> {
         v.items()
             .ok_or_else(|| bad(format!("{what} is not a tuple")))?
@@ -199,19 +247,32 @@ fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
             .collect::<Option<Vec<_>>>()
             .ok_or_else(|| bad(format!("{what} has a negative or non-integer entry")))
     };
-    let offset = a[1].as_int().filter(|&x| x >= 0).ok_or_else(|| bad("storage offset".into()))? as usize;
+    let offset = a[1]
+        .as_int()
+        .filter(|&x| x >= 0)
+        .ok_or_else(|| bad("storage offset".into()))? as usize;
     let size = ints(&a[2], "size")?;
     let stride = ints(&a[3], "stride")?;
     if size.len() != stride.len() {
-        return Err(bad(format!("size {size:?} and stride {stride:?} differ in rank")));
+        return Err(bad(format!(
+            "size {size:?} and stride {stride:?} differ in rank"
+        )));
     }
     let numel: usize = size.iter().product();
     let blob = ar.blob(&skey)?;
     if blob.len() < snumel * esize {
-        return Err(bad(format!("storage `data/{skey}` has {} bytes, {snumel} elements of {esize} bytes expected", blob.len())));
+        return Err(bad(format!(
+            "storage `data/{skey}` has {} bytes, {snumel} elements of {esize} bytes expected",
+            blob.len()
+        )));
     }
     if numel > 0 {
-        let last = offset + size.iter().zip(&stride).map(|(s, st)| (s - 1) * st).sum::<usize>();
+        let last = offset
+            + size
+                .iter()
+                .zip(&stride)
+                .map(|(s, st)| (s - 1) * st)
+                .sum::<usize>();
         if last >= snumel {
             return Err(bad(format!("offset {offset}, size {size:?}, stride {stride:?} reach past the storage's {snumel} elements")));
         }

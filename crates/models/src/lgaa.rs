@@ -120,7 +120,10 @@ impl LgaaConfig {
             return bad("switcher = true needs appearance_prior = true (it exchanges features between the two branches)".into());
         }
         if self.num_views == 0 || self.vae.ch_mult.is_empty() {
-            return bad(format!("num_views {}, vae.ch_mult {:?}", self.num_views, self.vae.ch_mult));
+            return bad(format!(
+                "num_views {}, vae.ch_mult {:?}",
+                self.num_views, self.vae.ch_mult
+            ));
         }
         let f = 1usize << (self.vae.ch_mult.len() - 1);
         let g = 1usize << (self.prior.channel_mult.len().saturating_sub(1));
@@ -128,7 +131,10 @@ impl LgaaConfig {
             return bad(format!("image_size {} must be a positive multiple of {} (VAE factor {f} × UNet factor {g})", self.image_size, f * g));
         }
         if self.vae.z_channels != self.prior.in_channels {
-            return bad(format!("VAE latents have {} channels, the prior takes {}", self.vae.z_channels, self.prior.in_channels));
+            return bad(format!(
+                "VAE latents have {} channels, the prior takes {}",
+                self.vae.z_channels, self.prior.in_channels
+            ));
         }
         Ok(())
     }
@@ -161,8 +167,16 @@ impl Splats {
     /// `[B, N, 5]` (material), channels in the order of [`Splats`]' fields.
     pub fn from_raw(geometry: &Var, material: &Var) -> Result<Splats> {
         let (gs, ms) = (geometry.shape().to_vec(), material.shape().to_vec());
-        if gs.len() != 3 || ms.len() != 3 || gs[2] != GEOMETRY_CHANNELS || ms[2] != MATERIAL_CHANNELS || gs[..2] != ms[..2] {
-            return Err(Error::shape("Splats::from_raw", format!("geometry {gs:?}, material {ms:?}: expected [B, N, 13] and [B, N, 5]")));
+        if gs.len() != 3
+            || ms.len() != 3
+            || gs[2] != GEOMETRY_CHANNELS
+            || ms[2] != MATERIAL_CHANNELS
+            || gs[..2] != ms[..2]
+        {
+            return Err(Error::shape(
+                "Splats::from_raw",
+                format!("geometry {gs:?}, material {ms:?}: expected [B, N, 13] and [B, N, 5]"),
+            ));
         }
         let g = |s: usize, l: usize| geometry.narrow(2, s, l);
         let m = |s: usize, l: usize| material.narrow(2, s, l);
@@ -171,7 +185,11 @@ impl Splats {
         Ok(Splats {
             positions: g(0, 3)?.tanh()?.scale(0.5)?,
             quaternions: q.broadcast_div(&norm)?,
-            scales: g(7, 2)?.add_scalar(-SCALE_LOGIT_OFFSET)?.sigmoid()?.scale(SCALE_MAX - SCALE_MIN)?.add_scalar(SCALE_MIN)?,
+            scales: g(7, 2)?
+                .add_scalar(-SCALE_LOGIT_OFFSET)?
+                .sigmoid()?
+                .scale(SCALE_MAX - SCALE_MIN)?
+                .add_scalar(SCALE_MIN)?,
             opacity: g(9, 1)?.sigmoid()?,
             color: g(10, 3)?.sigmoid()?,
             albedo: m(0, 3)?.sigmoid()?,
@@ -215,8 +233,24 @@ impl Switcher {
     pub fn new(vb: &VarBuilder, geometry_ch: usize, appearance_ch: usize) -> Result<Switcher> {
         let vb = vb.trainable().init_missing();
         Ok(Switcher {
-            to_geometry: Conv2d::with_init(&vb.pp("to_geometry"), appearance_ch, geometry_ch, 1, 1, 0, Init::ZEROS)?,
-            to_appearance: Conv2d::with_init(&vb.pp("to_appearance"), geometry_ch, appearance_ch, 1, 1, 0, Init::ZEROS)?,
+            to_geometry: Conv2d::with_init(
+                &vb.pp("to_geometry"),
+                appearance_ch,
+                geometry_ch,
+                1,
+                1,
+                0,
+                Init::ZEROS,
+            )?,
+            to_appearance: Conv2d::with_init(
+                &vb.pp("to_appearance"),
+                geometry_ch,
+                appearance_ch,
+                1,
+                1,
+                0,
+                Init::ZEROS,
+            )?,
         })
     }
 
@@ -245,7 +279,12 @@ pub struct GaussianDecoder {
 
 impl GaussianDecoder {
     /// `vb`: where the trainable layers live (`lgaa.decoder_geometry`); `trunk`: the frozen VAE decoder.
-    pub fn new(vb: &VarBuilder, trunk: &VaeDecoder, in_channels: usize, out_channels: usize) -> Result<GaussianDecoder> {
+    pub fn new(
+        vb: &VarBuilder,
+        trunk: &VaeDecoder,
+        in_channels: usize,
+        out_channels: usize,
+    ) -> Result<GaussianDecoder> {
         let vb = vb.trainable().init_missing();
         let z = trunk.config.z_channels;
         let (cin, cout) = trunk.trunk_channels();
@@ -306,7 +345,10 @@ impl LgaaModel {
         let encoder = VaeEncoder::new(&cfg.vae, &vae_vb)?;
         let vae_decoder = VaeDecoder::new(&cfg.vae, &vae_vb)?;
         let geometry_prior = UNet::new(&cfg.prior, &at(&frozen, GEOMETRY_PRIOR_PREFIX))?;
-        let appearance_prior = cfg.appearance_prior.then(|| UNet::new(&cfg.prior, &at(&frozen, APPEARANCE_PRIOR_PREFIX))).transpose()?;
+        let appearance_prior = cfg
+            .appearance_prior
+            .then(|| UNet::new(&cfg.prior, &at(&frozen, APPEARANCE_PRIOR_PREFIX)))
+            .transpose()?;
 
         let mut geometry_wrapper = Wrapper::new(&geometry_prior, &adapter.pp("wrapper_geometry"))?;
         geometry_wrapper.recompute = cfg.recompute;
@@ -325,19 +367,45 @@ impl LgaaModel {
             .map(|b| b.zc_out.weight.shape()[0])
             .collect();
         let switchers = if cfg.switcher {
-            widths.iter().enumerate().map(|(k, &c)| Switcher::new(&adapter.pp("switcher").pp(k), c, c)).collect::<Result<Vec<_>>>()?
+            widths
+                .iter()
+                .enumerate()
+                .map(|(k, &c)| Switcher::new(&adapter.pp("switcher").pp(k), c, c))
+                .collect::<Result<Vec<_>>>()?
         } else {
             vec![]
         };
-        let last = *widths.last().ok_or_else(|| Error::arg("LgaaModel", "the prior has no output blocks"))?;
-        let geometry_channels = if cfg.appearance_prior { GEOMETRY_CHANNELS } else { SPLAT_CHANNELS };
-        let geometry_decoder = GaussianDecoder::new(&adapter.pp("decoder_geometry"), &vae_decoder, last, geometry_channels)?;
+        let last = *widths
+            .last()
+            .ok_or_else(|| Error::arg("LgaaModel", "the prior has no output blocks"))?;
+        let geometry_channels = if cfg.appearance_prior {
+            GEOMETRY_CHANNELS
+        } else {
+            SPLAT_CHANNELS
+        };
+        let geometry_decoder = GaussianDecoder::new(
+            &adapter.pp("decoder_geometry"),
+            &vae_decoder,
+            last,
+            geometry_channels,
+        )?;
         let appearance_decoder = cfg
             .appearance_prior
-            .then(|| GaussianDecoder::new(&adapter.pp("decoder_appearance"), &vae_decoder, last, MATERIAL_CHANNELS))
+            .then(|| {
+                GaussianDecoder::new(
+                    &adapter.pp("decoder_appearance"),
+                    &vae_decoder,
+                    last,
+                    MATERIAL_CHANNELS,
+                )
+            })
             .transpose()?;
         let prefix = format!("{ADAPTER_PREFIX}.");
-        let trainable = store.trainable()?.into_iter().filter(|(n, _)| n.starts_with(&prefix)).collect();
+        let trainable = store
+            .trainable()?
+            .into_iter()
+            .filter(|(n, _)| n.starts_with(&prefix))
+            .collect();
         Ok(LgaaModel {
             config: cfg.clone(),
             schedule: NoiseSchedule::default(),
@@ -360,10 +428,26 @@ impl LgaaModel {
     }
 
     /// Steps 1–4 of the module docs: encode, noise, frozen priors, wrapped and switched streams.
-    pub fn features(&self, images: &Tensor, cameras: &Tensor, t: usize, noise_seed: u64, context: &Tensor) -> Result<LgaaFeatures> {
+    pub fn features(
+        &self,
+        images: &Tensor,
+        cameras: &Tensor,
+        t: usize,
+        noise_seed: u64,
+        context: &Tensor,
+    ) -> Result<LgaaFeatures> {
         let cfg = &self.config;
-        let (b, v, s) = (images.shape().first().copied().unwrap_or(0), cfg.num_views, cfg.image_size);
-        if images.shape() != [b, v, 3, s, s] || cameras.shape() != [b, v, 16] || context.rank() != 3 || context.shape()[0] != b || context.shape()[2] != cfg.prior.context_dim {
+        let (b, v, s) = (
+            images.shape().first().copied().unwrap_or(0),
+            cfg.num_views,
+            cfg.image_size,
+        );
+        if images.shape() != [b, v, 3, s, s]
+            || cameras.shape() != [b, v, 16]
+            || context.rank() != 3
+            || context.shape()[0] != b
+            || context.shape()[2] != cfg.prior.context_dim
+        {
             return Err(Error::shape(
                 "LgaaModel::forward",
                 format!(
@@ -385,7 +469,13 @@ impl LgaaModel {
         let cam = Var::constant(cameras.reshape(&[n, 16])?);
         let (l, cd) = (context.shape()[1], context.shape()[2]);
         // One text embedding per object, repeated for each of its views.
-        let ctx = Var::constant(context.reshape(&[b, 1, l, cd])?.broadcast_to(&[b, v, l, cd])?.contiguous()?.reshape(&[n, l, cd])?);
+        let ctx = Var::constant(
+            context
+                .reshape(&[b, 1, l, cd])?
+                .broadcast_to(&[b, v, l, cd])?
+                .contiguous()?
+                .reshape(&[n, l, cd])?,
+        );
 
         let run = |u: &UNet| no_grad(|| u.forward(&xt, &ts, Some(&ctx), Some(&cam), v));
         let geometry_prior = run(&self.geometry_prior)?;
@@ -393,11 +483,16 @@ impl LgaaModel {
 
         let wg = &self.geometry_wrapper;
         let mut hg = Wrapper::stream_input(&geometry_prior)?.clone();
-        let mut ha = appearance_prior.as_ref().map(|p| Wrapper::stream_input(p).cloned()).transpose()?;
+        let mut ha = appearance_prior
+            .as_ref()
+            .map(|p| Wrapper::stream_input(p).cloned())
+            .transpose()?;
         let (mut geometry, mut appearance) = (vec![], appearance_prior.as_ref().map(|_| vec![]));
         for k in 0..wg.num_blocks() {
             hg = wg.step(k, &hg, &geometry_prior, Some(&ctx), v)?;
-            if let (Some(wa), Some(pa), Some(h)) = (&self.appearance_wrapper, &appearance_prior, ha.as_mut()) {
+            if let (Some(wa), Some(pa), Some(h)) =
+                (&self.appearance_wrapper, &appearance_prior, ha.as_mut())
+            {
                 *h = wa.step(k, h, pa, Some(&ctx), v)?;
                 if let Some(sw) = self.switchers.get(k) {
                     let (g2, a2) = sw.forward(&hg, h)?;
@@ -410,24 +505,44 @@ impl LgaaModel {
                 list.push(h.clone());
             }
         }
-        Ok(LgaaFeatures { geometry_prior, appearance_prior, geometry, appearance })
+        Ok(LgaaFeatures {
+            geometry_prior,
+            appearance_prior,
+            geometry,
+            appearance,
+        })
     }
 
     /// images `[B, V, 3, H, W]` in [0, 1] (the `V = num_views` input views); cameras `[B, V, 16]`
     /// camera-to-world (row-major 4×4, OpenGL camera, z-up world, translation normalised —
     /// FACTS §1); `t` in 0..1000; `noise_seed` names the noise added at `t`; context
     /// `[B, L, context_dim]` (zeros allowed). Returns `N = V · image_size²` splats per object.
-    pub fn forward(&self, images: &Tensor, cameras: &Tensor, t: usize, noise_seed: u64, context: &Tensor) -> Result<Splats> {
+    pub fn forward(
+        &self,
+        images: &Tensor,
+        cameras: &Tensor,
+        t: usize,
+        noise_seed: u64,
+        context: &Tensor,
+    ) -> Result<Splats> {
         let f = self.features(images, cameras, t, noise_seed, context)?;
         let b = images.shape()[0];
-        let last = |s: &[Var]| s.last().cloned().ok_or_else(|| Error::arg("LgaaModel", "empty stream"));
-        let raw_g = self.to_splat_layout(&self.geometry_decoder.forward(&last(&f.geometry)?)?, b)?;
+        let last = |s: &[Var]| {
+            s.last()
+                .cloned()
+                .ok_or_else(|| Error::arg("LgaaModel", "empty stream"))
+        };
+        let raw_g =
+            self.to_splat_layout(&self.geometry_decoder.forward(&last(&f.geometry)?)?, b)?;
         match (&self.appearance_decoder, &f.appearance) {
             (Some(dec), Some(a)) => {
                 let raw_a = self.to_splat_layout(&dec.forward(&last(a)?)?, b)?;
                 Splats::from_raw(&raw_g, &raw_a)
             }
-            _ => Splats::from_raw(&raw_g.narrow(2, 0, GEOMETRY_CHANNELS)?, &raw_g.narrow(2, GEOMETRY_CHANNELS, MATERIAL_CHANNELS)?),
+            _ => Splats::from_raw(
+                &raw_g.narrow(2, 0, GEOMETRY_CHANNELS)?,
+                &raw_g.narrow(2, GEOMETRY_CHANNELS, MATERIAL_CHANNELS)?,
+            ),
         }
     }
 
@@ -438,6 +553,9 @@ impl LgaaModel {
             s => return Err(Error::shape("LgaaModel", format!("decoder output {s:?}"))),
         };
         let v = n / b.max(1);
-        x.reshape(&[b, v, c, h * w])?.permute(&[0, 1, 3, 2])?.contiguous()?.reshape(&[b, v * h * w, c])
+        x.reshape(&[b, v, c, h * w])?
+            .permute(&[0, 1, 3, 2])?
+            .contiguous()?
+            .reshape(&[b, v * h * w, c])
     }
 }

@@ -23,9 +23,9 @@ pub mod unet;
 pub mod vae;
 pub mod wrapper;
 
-pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
-pub use unet::{UNet, UNetConfig, UNetOutput};
 pub use lgaa::{GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, Splats, Switcher};
+pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use schedule::NoiseSchedule;
+pub use unet::{UNet, UNetConfig, UNetOutput};
 pub use vae::{VaeConfig, VaeDecoder, VaeEncoder};
 pub use wrapper::{Wrapper, WrapperOutput};

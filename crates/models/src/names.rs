@@ -84,9 +84,15 @@ pub fn ldm_to_diffusers(key: &str, num_res_blocks: usize) -> Result<String> {
             }
             let (i, j) = ((n - 1) / (r + 1), (n - 1) % (r + 1));
             match (j == r, m) {
-                (false, "0") => Ok(format!("down_blocks.{i}.resnets.{j}.{}", res_to_diffusers(p, key)?)),
+                (false, "0") => Ok(format!(
+                    "down_blocks.{i}.resnets.{j}.{}",
+                    res_to_diffusers(p, key)?
+                )),
                 (false, "1") => Ok(format!("down_blocks.{i}.attentions.{j}.{p}")),
-                (true, "0") => p.strip_prefix("op.").map(|p| format!("down_blocks.{i}.downsamplers.0.conv.{p}")).ok_or_else(|| bad(key, "a Downsample holds `op`")),
+                (true, "0") => p
+                    .strip_prefix("op.")
+                    .map(|p| format!("down_blocks.{i}.downsamplers.0.conv.{p}"))
+                    .ok_or_else(|| bad(key, "a Downsample holds `op`")),
                 _ => Err(bad(key, "unexpected layer index")),
             }
         }
@@ -102,8 +108,13 @@ pub fn ldm_to_diffusers(key: &str, num_res_blocks: usize) -> Result<String> {
             let (i, j) = (n / (r + 1), n % (r + 1));
             let (m, p) = split_first(rest);
             match m {
-                "0" => Ok(format!("up_blocks.{i}.resnets.{j}.{}", res_to_diffusers(p, key)?)),
-                "1" | "2" if p.starts_with("conv.") => Ok(format!("up_blocks.{i}.upsamplers.0.{p}")),
+                "0" => Ok(format!(
+                    "up_blocks.{i}.resnets.{j}.{}",
+                    res_to_diffusers(p, key)?
+                )),
+                "1" | "2" if p.starts_with("conv.") => {
+                    Ok(format!("up_blocks.{i}.upsamplers.0.{p}"))
+                }
                 "1" => Ok(format!("up_blocks.{i}.attentions.{j}.{p}")),
                 _ => Err(bad(key, "unexpected layer index")),
             }
@@ -115,7 +126,11 @@ pub fn ldm_to_diffusers(key: &str, num_res_blocks: usize) -> Result<String> {
 /// The ldm name of a diffusers UNet parameter. `has_attention(i)` says whether level `i` of the
 /// decoder (diffusers `up_blocks.i`) has attentions, which decides whether its Upsample sits at
 /// layer index 1 or 2 (for SD-2.1: every level but `up_blocks.0`).
-pub fn diffusers_to_ldm(key: &str, num_res_blocks: usize, up_has_attention: impl Fn(usize) -> bool) -> Result<String> {
+pub fn diffusers_to_ldm(
+    key: &str,
+    num_res_blocks: usize,
+    up_has_attention: impl Fn(usize) -> bool,
+) -> Result<String> {
     let r = num_res_blocks;
     let (head, rest) = split_first(key);
     let idx = |s: &str| -> Result<(usize, String, usize, String)> {
@@ -138,9 +153,16 @@ pub fn diffusers_to_ldm(key: &str, num_res_blocks: usize, up_has_attention: impl
         "down_blocks" => {
             let (i, kind, j, p) = idx(rest)?;
             match kind.as_str() {
-                "resnets" => Ok(format!("input_blocks.{}.0.{}", (r + 1) * i + j + 1, res_to_ldm(&p, key)?)),
+                "resnets" => Ok(format!(
+                    "input_blocks.{}.0.{}",
+                    (r + 1) * i + j + 1,
+                    res_to_ldm(&p, key)?
+                )),
                 "attentions" => Ok(format!("input_blocks.{}.1.{p}", (r + 1) * i + j + 1)),
-                "downsamplers" => p.strip_prefix("conv.").map(|p| format!("input_blocks.{}.0.op.{p}", (r + 1) * (i + 1))).ok_or_else(|| bad(key, "a downsampler holds `conv`")),
+                "downsamplers" => p
+                    .strip_prefix("conv.")
+                    .map(|p| format!("input_blocks.{}.0.op.{p}", (r + 1) * (i + 1)))
+                    .ok_or_else(|| bad(key, "a downsampler holds `conv`")),
                 _ => Err(bad(key, "unknown down block part")),
             }
         }
@@ -157,7 +179,11 @@ pub fn diffusers_to_ldm(key: &str, num_res_blocks: usize, up_has_attention: impl
         "up_blocks" => {
             let (i, kind, j, p) = idx(rest)?;
             match kind.as_str() {
-                "resnets" => Ok(format!("output_blocks.{}.0.{}", (r + 1) * i + j, res_to_ldm(&p, key)?)),
+                "resnets" => Ok(format!(
+                    "output_blocks.{}.0.{}",
+                    (r + 1) * i + j,
+                    res_to_ldm(&p, key)?
+                )),
                 "attentions" => Ok(format!("output_blocks.{}.1.{p}", (r + 1) * i + j)),
                 "upsamplers" => {
                     let m = if up_has_attention(i) { 2 } else { 1 };
@@ -178,17 +204,50 @@ mod tests {
     fn facts_examples_map_both_ways() {
         let sd21_up_attn = |i: usize| i > 0;
         let pairs = [
-            ("middle_block.0.in_layers.0.weight", "mid_block.resnets.0.norm1.weight"),
-            ("middle_block.1.proj_in.weight", "mid_block.attentions.0.proj_in.weight"),
-            ("middle_block.2.out_layers.3.bias", "mid_block.resnets.1.conv2.bias"),
-            ("output_blocks.4.0.emb_layers.1.weight", "up_blocks.1.resnets.1.time_emb_proj.weight"),
-            ("output_blocks.7.1.transformer_blocks.0.attn2.to_k.weight", "up_blocks.2.attentions.1.transformer_blocks.0.attn2.to_k.weight"),
-            ("output_blocks.2.1.conv.weight", "up_blocks.0.upsamplers.0.conv.weight"),
-            ("output_blocks.5.2.conv.bias", "up_blocks.1.upsamplers.0.conv.bias"),
-            ("output_blocks.9.0.skip_connection.weight", "up_blocks.3.resnets.0.conv_shortcut.weight"),
-            ("input_blocks.3.0.op.weight", "down_blocks.0.downsamplers.0.conv.weight"),
-            ("input_blocks.4.0.skip_connection.bias", "down_blocks.1.resnets.0.conv_shortcut.bias"),
-            ("input_blocks.11.0.in_layers.2.weight", "down_blocks.3.resnets.1.conv1.weight"),
+            (
+                "middle_block.0.in_layers.0.weight",
+                "mid_block.resnets.0.norm1.weight",
+            ),
+            (
+                "middle_block.1.proj_in.weight",
+                "mid_block.attentions.0.proj_in.weight",
+            ),
+            (
+                "middle_block.2.out_layers.3.bias",
+                "mid_block.resnets.1.conv2.bias",
+            ),
+            (
+                "output_blocks.4.0.emb_layers.1.weight",
+                "up_blocks.1.resnets.1.time_emb_proj.weight",
+            ),
+            (
+                "output_blocks.7.1.transformer_blocks.0.attn2.to_k.weight",
+                "up_blocks.2.attentions.1.transformer_blocks.0.attn2.to_k.weight",
+            ),
+            (
+                "output_blocks.2.1.conv.weight",
+                "up_blocks.0.upsamplers.0.conv.weight",
+            ),
+            (
+                "output_blocks.5.2.conv.bias",
+                "up_blocks.1.upsamplers.0.conv.bias",
+            ),
+            (
+                "output_blocks.9.0.skip_connection.weight",
+                "up_blocks.3.resnets.0.conv_shortcut.weight",
+            ),
+            (
+                "input_blocks.3.0.op.weight",
+                "down_blocks.0.downsamplers.0.conv.weight",
+            ),
+            (
+                "input_blocks.4.0.skip_connection.bias",
+                "down_blocks.1.resnets.0.conv_shortcut.bias",
+            ),
+            (
+                "input_blocks.11.0.in_layers.2.weight",
+                "down_blocks.3.resnets.1.conv1.weight",
+            ),
             ("input_blocks.0.0.weight", "conv_in.weight"),
             ("time_embed.2.bias", "time_embedding.linear_2.bias"),
             ("out.0.weight", "conv_norm_out.weight"),
@@ -198,7 +257,12 @@ mod tests {
             assert_eq!(ldm_to_diffusers(l, 2).unwrap(), d, "{l}");
             assert_eq!(diffusers_to_ldm(d, 2, sd21_up_attn).unwrap(), l, "{d}");
         }
-        for k in ["foo.bar", "input_blocks.x.0.weight", "middle_block.3.weight", "output_blocks.1.0.bogus.weight"] {
+        for k in [
+            "foo.bar",
+            "input_blocks.x.0.weight",
+            "middle_block.3.weight",
+            "output_blocks.1.0.bogus.weight",
+        ] {
             assert!(ldm_to_diffusers(k, 2).unwrap_err().to_string().contains(k));
         }
     }

@@ -83,10 +83,15 @@ pub enum Selection {
 }
 
 enum Source {
-    Random { seed: u64 },
+    Random {
+        seed: u64,
+    },
     Meta,
     /// Later layers win; `seed` initialises parameters declared `init_missing`.
-    Tensors { layers: Vec<(String, BTreeMap<String, Tensor>)>, seed: u64 },
+    Tensors {
+        layers: Vec<(String, BTreeMap<String, Tensor>)>,
+        seed: u64,
+    },
 }
 
 struct Entry {
@@ -170,7 +175,8 @@ impl ParamStore {
 
     /// Every parameter initialised from `seed` and its name (f32, CPU).
     pub fn random(seed: u64) -> ParamStore {
-        ParamStore::new(Source::Random { seed }, DType::F32, Device::Cpu).unwrap() // invariant: f32 is a float dtype
+        ParamStore::new(Source::Random { seed }, DType::F32, Device::Cpu).unwrap()
+        // invariant: f32 is a float dtype
     }
 
     /// Shapes only: no parameter memory is allocated (listing keys, counting parameters).
@@ -180,14 +186,28 @@ impl ParamStore {
 
     /// Parameters from `tensors` (named as the model names them); `origin` names the source in
     /// errors (usually the file).
-    pub fn from_tensors(tensors: BTreeMap<String, Tensor>, origin: impl Into<String>) -> ParamStore {
-        ParamStore::new(Source::Tensors { layers: vec![(origin.into(), tensors)], seed: 0 }, DType::F32, Device::Cpu).unwrap() // invariant: f32
+    pub fn from_tensors(
+        tensors: BTreeMap<String, Tensor>,
+        origin: impl Into<String>,
+    ) -> ParamStore {
+        ParamStore::new(
+            Source::Tensors {
+                layers: vec![(origin.into(), tensors)],
+                seed: 0,
+            },
+            DType::F32,
+            Device::Cpu,
+        )
+        .unwrap() // invariant: f32
     }
 
     /// Parameters from a `.safetensors`, `.pt`/`.pth`/`.ckpt` (PyTorch zip) or `.bin` file.
     pub fn load(path: impl AsRef<Path>) -> Result<ParamStore> {
         let path = path.as_ref();
-        Ok(ParamStore::from_tensors(load_tensors(path)?, path.display().to_string()))
+        Ok(ParamStore::from_tensors(
+            load_tensors(path)?,
+            path.display().to_string(),
+        ))
     }
 
     /// Compute dtype (f32 by default; f64 for finite-difference checks) and device of every
@@ -206,12 +226,21 @@ impl ParamStore {
 
     /// Adds tensors that take precedence over the earlier sources (a trained LGAA checkpoint on top
     /// of the prior's weights). Only for stores built with [`ParamStore::from_tensors`].
-    pub fn overlay(self, tensors: BTreeMap<String, Tensor>, origin: impl Into<String>) -> Result<ParamStore> {
+    pub fn overlay(
+        self,
+        tensors: BTreeMap<String, Tensor>,
+        origin: impl Into<String>,
+    ) -> Result<ParamStore> {
         {
             let mut g = self.lock()?;
             match &mut g.source {
                 Source::Tensors { layers, .. } => layers.push((origin.into(), tensors)),
-                _ => return Err(Error::arg("ParamStore::overlay", "the store does not load tensors (random or meta)")),
+                _ => {
+                    return Err(Error::arg(
+                        "ParamStore::overlay",
+                        "the store does not load tensors (random or meta)",
+                    ))
+                }
             }
         }
         Ok(self)
@@ -229,12 +258,19 @@ impl ParamStore {
     }
 
     fn lock(&self) -> Result<MutexGuard<'_, Inner>> {
-        self.0.lock().map_err(|_| Error::arg("ParamStore", "the store's lock was poisoned by a panic"))
+        self.0
+            .lock()
+            .map_err(|_| Error::arg("ParamStore", "the store's lock was poisoned by a panic"))
     }
 
     /// The root of the module tree; parameters are trainable unless marked [`VarBuilder::frozen`].
     pub fn root(&self) -> VarBuilder {
-        VarBuilder { store: self.clone(), path: String::new(), trainable: true, init_missing: false }
+        VarBuilder {
+            store: self.clone(),
+            path: String::new(),
+            trainable: true,
+            init_missing: false,
+        }
     }
 
     /// Builds a model and checks the load in one step: the recommended way to load.
@@ -248,9 +284,19 @@ impl ParamStore {
     /// (unless `unused` allows it); all problems are reported in one error.
     pub fn finish(&self, unused: &Unused) -> Result<()> {
         let g = self.lock()?;
-        let Source::Tensors { layers, .. } = &g.source else { return Ok(()) };
-        let origin = layers.iter().map(|(o, _)| o.as_str()).collect::<Vec<_>>().join(" + ");
-        let missing: Vec<String> = g.missing.iter().map(|(n, s)| format!("{n} (expected {})", shown(s))).collect();
+        let Source::Tensors { layers, .. } = &g.source else {
+            return Ok(());
+        };
+        let origin = layers
+            .iter()
+            .map(|(o, _)| o.as_str())
+            .collect::<Vec<_>>()
+            .join(" + ");
+        let missing: Vec<String> = g
+            .missing
+            .iter()
+            .map(|(n, s)| format!("{n} (expected {})", shown(s)))
+            .collect();
         let mut unexpected: Vec<String> = vec![];
         for (_, t) in layers {
             for (k, v) in t {
@@ -272,35 +318,61 @@ impl ParamStore {
         );
         list_block(&mut d, "missing keys", &missing);
         list_block(&mut d, "mis-shaped or unusable keys", &g.misshaped);
-        list_block(&mut d, "unexpected keys (pass Unused::AllowPrefixes to ignore them)", &unexpected);
+        list_block(
+            &mut d,
+            "unexpected keys (pass Unused::AllowPrefixes to ignore them)",
+            &unexpected,
+        );
         Err(Error::file(origin, d))
     }
 
     /// Every declared parameter, in declaration order.
     pub fn params(&self) -> Result<Vec<ParamInfo>> {
-        Ok(self.lock()?.entries.iter().map(|e| e.info.clone()).collect())
+        Ok(self
+            .lock()?
+            .entries
+            .iter()
+            .map(|e| e.info.clone())
+            .collect())
     }
 
     /// Total element count of the declared parameters.
     pub fn num_params(&self) -> Result<usize> {
-        Ok(self.lock()?.entries.iter().map(|e| e.info.shape.iter().product::<usize>()).sum())
+        Ok(self
+            .lock()?
+            .entries
+            .iter()
+            .map(|e| e.info.shape.iter().product::<usize>())
+            .sum())
     }
 
     /// The trainable parameters (name, tracked leaf), in declaration order: what an optimizer steps.
     pub fn trainable(&self) -> Result<Vec<(String, Var)>> {
-        Ok(self.lock()?.entries.iter().filter(|e| e.info.trainable).map(|e| (e.info.name.clone(), e.var.clone())).collect())
+        Ok(self
+            .lock()?
+            .entries
+            .iter()
+            .filter(|e| e.info.trainable)
+            .map(|e| (e.info.name.clone(), e.var.clone()))
+            .collect())
     }
 
     /// The parameter named `name`.
     pub fn get(&self, name: &str) -> Result<Var> {
         let g = self.lock()?;
-        g.index.get(name).map(|&i| g.entries[i].var.clone()).ok_or_else(|| Error::arg("ParamStore::get", format!("no parameter `{name}`")))
+        g.index
+            .get(name)
+            .map(|&i| g.entries[i].var.clone())
+            .ok_or_else(|| Error::arg("ParamStore::get", format!("no parameter `{name}`")))
     }
 
     /// Replaces a parameter's value, keeping its identity; models rebuilt from the store see it.
     pub fn set_value(&self, name: &str, value: Tensor) -> Result<()> {
         let mut g = self.lock()?;
-        let i = *g.index.get(name).ok_or_else(|| Error::arg("ParamStore::set_value", format!("no parameter `{name}`")))?;
+        let i = *g
+            .index
+            .get(name)
+            .ok_or_else(|| Error::arg("ParamStore::set_value", format!("no parameter `{name}`")))?;
         g.entries[i].var.set_value(value)
     }
 
@@ -308,7 +380,10 @@ impl ParamStore {
     pub fn save(&self, path: impl AsRef<Path>, which: Selection) -> Result<()> {
         let g = self.lock()?;
         if matches!(g.source, Source::Meta) {
-            return Err(Error::arg("ParamStore::save", "a meta store holds no values"));
+            return Err(Error::arg(
+                "ParamStore::save",
+                "a meta store holds no values",
+            ));
         }
         let sel: Vec<(&str, &Tensor)> = g
             .entries
@@ -325,7 +400,14 @@ impl ParamStore {
 }
 
 impl Inner {
-    fn create(&mut self, name: &str, shape: &[usize], init: Init, trainable: bool, init_missing: bool) -> Result<Var> {
+    fn create(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        init: Init,
+        trainable: bool,
+        init_missing: bool,
+    ) -> Result<Var> {
         let (dtype, device) = (self.dtype, self.device.clone());
         let from_init = |seed: u64| -> Result<Tensor> {
             let s = name_seed(seed, name);
@@ -336,18 +418,30 @@ impl Inner {
             }
         };
         // Stand-in for a missing or unusable key: allocation-free (the store reports it in finish).
-        let placeholder = || -> Result<Tensor> { Tensor::zeros(&[], dtype, &device)?.broadcast_to(shape) };
+        let placeholder =
+            || -> Result<Tensor> { Tensor::zeros(&[], dtype, &device)?.broadcast_to(shape) };
         let value = match &self.source {
             Source::Meta => placeholder()?,
             Source::Random { seed } => from_init(*seed)?,
-            Source::Tensors { layers, seed } => match layers.iter().rev().find_map(|(o, t)| t.get(name).map(|t| (o, t))) {
+            Source::Tensors { layers, seed } => match layers
+                .iter()
+                .rev()
+                .find_map(|(o, t)| t.get(name).map(|t| (o, t)))
+            {
                 Some((origin, t)) => {
                     self.used.insert(name.to_string());
                     if t.shape() != shape {
-                        self.misshaped.push(format!("{name}: model expects {}, {origin} has {}", shown(shape), shown(t.shape())));
+                        self.misshaped.push(format!(
+                            "{name}: model expects {}, {origin} has {}",
+                            shown(shape),
+                            shown(t.shape())
+                        ));
                         placeholder()?
                     } else if !t.dtype().is_float() {
-                        self.misshaped.push(format!("{name}: {origin} stores it as {}, not a float dtype", t.dtype()));
+                        self.misshaped.push(format!(
+                            "{name}: {origin} stores it as {}, not a float dtype",
+                            t.dtype()
+                        ));
                         placeholder()?
                     } else {
                         // Frozen weights may be stored in f16/bf16; compute happens in the store dtype.
@@ -361,31 +455,51 @@ impl Inner {
                 }
             },
         };
-        Ok(if trainable { Var::param(value) } else { Var::constant(value) })
+        Ok(if trainable {
+            Var::param(value)
+        } else {
+            Var::constant(value)
+        })
     }
 }
 
 impl VarBuilder {
     /// The child module `name` (a field name or a `Sequential` / `ModuleList` index).
     pub fn pp(&self, name: impl std::fmt::Display) -> VarBuilder {
-        let path = if self.path.is_empty() { name.to_string() } else { format!("{}.{name}", self.path) };
-        VarBuilder { path, ..self.clone() }
+        let path = if self.path.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.path)
+        };
+        VarBuilder {
+            path,
+            ..self.clone()
+        }
     }
 
     /// Parameters under this builder are frozen (untracked constants).
     pub fn frozen(&self) -> VarBuilder {
-        VarBuilder { trainable: false, ..self.clone() }
+        VarBuilder {
+            trainable: false,
+            ..self.clone()
+        }
     }
 
     /// Parameters under this builder are trainable (tracked leaves).
     pub fn trainable(&self) -> VarBuilder {
-        VarBuilder { trainable: true, ..self.clone() }
+        VarBuilder {
+            trainable: true,
+            ..self.clone()
+        }
     }
 
     /// Parameters under this builder are initialised when the source does not hold them (the new
     /// layers of an adapter built over a pretrained checkpoint) instead of being reported missing.
     pub fn init_missing(&self) -> VarBuilder {
-        VarBuilder { init_missing: true, ..self.clone() }
+        VarBuilder {
+            init_missing: true,
+            ..self.clone()
+        }
     }
 
     pub fn path(&self) -> &str {
@@ -413,14 +527,25 @@ impl VarBuilder {
             if e.info.shape != shape {
                 return Err(Error::shape(
                     "VarBuilder::get",
-                    format!("`{full}` was declared as {} and is now asked for as {}", shown(&e.info.shape), shown(shape)),
+                    format!(
+                        "`{full}` was declared as {} and is now asked for as {}",
+                        shown(&e.info.shape),
+                        shown(shape)
+                    ),
                 ));
             }
             return Ok(e.var.clone());
         }
         let var = g.create(&full, shape, init, self.trainable, self.init_missing)?;
         let i = g.entries.len();
-        g.entries.push(Entry { info: ParamInfo { name: full.clone(), shape: shape.to_vec(), trainable: self.trainable }, var: var.clone() });
+        g.entries.push(Entry {
+            info: ParamInfo {
+                name: full.clone(),
+                shape: shape.to_vec(),
+                trainable: self.trainable,
+            },
+            var: var.clone(),
+        });
         g.index.insert(full, i);
         Ok(var)
     }
@@ -429,18 +554,28 @@ impl VarBuilder {
 /// Reads every tensor of a checkpoint file, choosing the format by extension: `.safetensors`,
 /// or a PyTorch zip (`.pt`, `.pth`, `.ckpt`, `.bin`).
 pub fn load_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
     match ext.as_str() {
         "safetensors" => Ok(safetensors::load(path)?.tensors),
         "pt" | "pth" | "ckpt" | "bin" => crate::checkpoint::load_torch(path),
-        _ => Err(Error::file(path.display(), "unknown checkpoint format (expected .safetensors, .pt, .pth, .ckpt or .bin)")),
+        _ => Err(Error::file(
+            path.display(),
+            "unknown checkpoint format (expected .safetensors, .pt, .pth, .ckpt or .bin)",
+        )),
     }
 }
 
 /// Keeps the tensors whose names start with `prefix`, with the prefix removed
 /// (`model.diffusion_model.` of an MVDream checkpoint, `first_stage_model.` for its VAE).
 pub fn strip_prefix(tensors: &BTreeMap<String, Tensor>, prefix: &str) -> BTreeMap<String, Tensor> {
-    tensors.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_string(), v.clone()))).collect()
+    tensors
+        .iter()
+        .filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_string(), v.clone())))
+        .collect()
 }
 
 #[cfg(test)]
@@ -448,7 +583,9 @@ mod tests {
     use super::*;
 
     fn toy(vb: &VarBuilder) -> Result<(Var, Var, Var)> {
-        let a = vb.pp("lin").get(&[3, 2], "weight", Init::torch_default(2))?;
+        let a = vb
+            .pp("lin")
+            .get(&[3, 2], "weight", Init::torch_default(2))?;
         let b = vb.pp("lin").get(&[3], "bias", Init::ZEROS)?;
         let c = vb.pp("norm").frozen().get(&[3], "weight", Init::ONES)?;
         Ok((a, b, c))
@@ -458,19 +595,76 @@ mod tests {
     fn random_init_depends_on_name_not_order() {
         let s1 = ParamStore::random(5);
         let r = s1.root();
-        let w1 = r.pp("x").get(&[4, 4], "weight", Init::Normal { mean: 0.0, std: 1.0 }).unwrap();
-        let v1 = r.pp("y").get(&[4, 4], "weight", Init::Normal { mean: 0.0, std: 1.0 }).unwrap();
+        let w1 = r
+            .pp("x")
+            .get(
+                &[4, 4],
+                "weight",
+                Init::Normal {
+                    mean: 0.0,
+                    std: 1.0,
+                },
+            )
+            .unwrap();
+        let v1 = r
+            .pp("y")
+            .get(
+                &[4, 4],
+                "weight",
+                Init::Normal {
+                    mean: 0.0,
+                    std: 1.0,
+                },
+            )
+            .unwrap();
         let s2 = ParamStore::random(5);
         let r2 = s2.root();
-        let v2 = r2.pp("y").get(&[4, 4], "weight", Init::Normal { mean: 0.0, std: 1.0 }).unwrap();
-        let w2 = r2.pp("x").get(&[4, 4], "weight", Init::Normal { mean: 0.0, std: 1.0 }).unwrap();
-        assert_eq!(w1.value().to_vec::<f32>().unwrap(), w2.value().to_vec::<f32>().unwrap());
-        assert_eq!(v1.value().to_vec::<f32>().unwrap(), v2.value().to_vec::<f32>().unwrap());
-        assert_ne!(w1.value().to_vec::<f32>().unwrap(), v1.value().to_vec::<f32>().unwrap());
+        let v2 = r2
+            .pp("y")
+            .get(
+                &[4, 4],
+                "weight",
+                Init::Normal {
+                    mean: 0.0,
+                    std: 1.0,
+                },
+            )
+            .unwrap();
+        let w2 = r2
+            .pp("x")
+            .get(
+                &[4, 4],
+                "weight",
+                Init::Normal {
+                    mean: 0.0,
+                    std: 1.0,
+                },
+            )
+            .unwrap();
+        assert_eq!(
+            w1.value().to_vec::<f32>().unwrap(),
+            w2.value().to_vec::<f32>().unwrap()
+        );
+        assert_eq!(
+            v1.value().to_vec::<f32>().unwrap(),
+            v2.value().to_vec::<f32>().unwrap()
+        );
+        assert_ne!(
+            w1.value().to_vec::<f32>().unwrap(),
+            v1.value().to_vec::<f32>().unwrap()
+        );
         let b = (1.0f32 / 2f32.sqrt()) + 1e-6;
         let (a, _, c) = toy(&r).unwrap();
-        assert!(a.value().to_vec::<f32>().unwrap().iter().all(|x| x.abs() <= b));
-        assert!(a.is_param() && !c.is_tracked(), "trainable → param, frozen → constant");
+        assert!(a
+            .value()
+            .to_vec::<f32>()
+            .unwrap()
+            .iter()
+            .all(|x| x.abs() <= b));
+        assert!(
+            a.is_param() && !c.is_tracked(),
+            "trainable → param, frozen → constant"
+        );
         // The same name again is the same Var.
         let a2 = r.pp("lin").get(&[3, 2], "weight", Init::ZEROS).unwrap();
         assert_eq!(a.id(), a2.id());
@@ -480,18 +674,43 @@ mod tests {
     #[test]
     fn load_reports_every_problem_in_one_error() {
         let mut t = BTreeMap::new();
-        t.insert("lin.weight".to_string(), Tensor::zeros(&[2, 3], DType::F32, &Device::Cpu).unwrap()); // transposed
-        t.insert("extra.thing".to_string(), Tensor::zeros(&[1], DType::F32, &Device::Cpu).unwrap());
-        t.insert("cond_stage_model.x".to_string(), Tensor::zeros(&[1], DType::F32, &Device::Cpu).unwrap());
-        t.insert("norm.weight".to_string(), Tensor::zeros(&[3], DType::I64, &Device::Cpu).unwrap());
+        t.insert(
+            "lin.weight".to_string(),
+            Tensor::zeros(&[2, 3], DType::F32, &Device::Cpu).unwrap(),
+        ); // transposed
+        t.insert(
+            "extra.thing".to_string(),
+            Tensor::zeros(&[1], DType::F32, &Device::Cpu).unwrap(),
+        );
+        t.insert(
+            "cond_stage_model.x".to_string(),
+            Tensor::zeros(&[1], DType::F32, &Device::Cpu).unwrap(),
+        );
+        t.insert(
+            "norm.weight".to_string(),
+            Tensor::zeros(&[3], DType::I64, &Device::Cpu).unwrap(),
+        );
         let s = ParamStore::from_tensors(t, "toy.safetensors");
         toy(&s.root()).unwrap();
-        let e = s.finish(&Unused::AllowPrefixes(vec!["cond_stage_model.".into()])).unwrap_err().to_string();
-        for want in ["toy.safetensors", "lin.bias (expected [3])", "lin.weight: model expects [3, 2], toy.safetensors has [2, 3]", "norm.weight", "i64", "extra.thing [1]"] {
+        let e = s
+            .finish(&Unused::AllowPrefixes(vec!["cond_stage_model.".into()]))
+            .unwrap_err()
+            .to_string();
+        for want in [
+            "toy.safetensors",
+            "lin.bias (expected [3])",
+            "lin.weight: model expects [3, 2], toy.safetensors has [2, 3]",
+            "norm.weight",
+            "i64",
+            "extra.thing [1]",
+        ] {
             assert!(e.contains(want), "missing `{want}` in:\n{e}");
         }
         assert!(!e.contains("cond_stage_model"), "{e}");
-        assert!(s.finish(&Unused::Allow).is_err(), "missing keys are errors whatever the unused policy");
+        assert!(
+            s.finish(&Unused::Allow).is_err(),
+            "missing keys are errors whatever the unused policy"
+        );
     }
 
     #[test]
@@ -507,13 +726,27 @@ mod tests {
         t.insert("norm.weight".into(), nw);
         let s = ParamStore::from_tensors(t, p.display().to_string());
         let (a2, b2, c2) = s.build(&Unused::Deny, |vb| toy(&vb)).unwrap();
-        assert_eq!(a.value().to_vec::<f32>().unwrap(), a2.value().to_vec::<f32>().unwrap());
-        assert_eq!(b.value().to_vec::<f32>().unwrap(), b2.value().to_vec::<f32>().unwrap());
+        assert_eq!(
+            a.value().to_vec::<f32>().unwrap(),
+            a2.value().to_vec::<f32>().unwrap()
+        );
+        assert_eq!(
+            b.value().to_vec::<f32>().unwrap(),
+            b2.value().to_vec::<f32>().unwrap()
+        );
         assert_eq!(c2.value().dtype(), DType::F32);
-        assert_eq!(c.value().to_vec::<f32>().unwrap(), c2.value().to_vec::<f32>().unwrap(), "ones are exact in bf16");
-        src.save(dir.join("tr.safetensors"), Selection::Trainable).unwrap();
+        assert_eq!(
+            c.value().to_vec::<f32>().unwrap(),
+            c2.value().to_vec::<f32>().unwrap(),
+            "ones are exact in bf16"
+        );
+        src.save(dir.join("tr.safetensors"), Selection::Trainable)
+            .unwrap();
         let tr = safetensors::load(dir.join("tr.safetensors")).unwrap();
-        assert_eq!(tr.tensors.keys().cloned().collect::<Vec<_>>(), vec!["lin.bias".to_string(), "lin.weight".to_string()]);
+        assert_eq!(
+            tr.tensors.keys().cloned().collect::<Vec<_>>(),
+            vec!["lin.bias".to_string(), "lin.weight".to_string()]
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 
@@ -523,18 +756,33 @@ mod tests {
         toy(&s.root()).unwrap();
         let v = s.get("lin.weight").unwrap();
         assert_eq!(v.shape(), &[3, 2]);
-        assert_eq!(v.value().layout().strides(), &[0, 0], "meta parameters are stride-0 views");
+        assert_eq!(
+            v.value().layout().strides(),
+            &[0, 0],
+            "meta parameters are stride-0 views"
+        );
         assert_eq!(s.num_params().unwrap(), 12);
         let mut t = BTreeMap::new();
-        t.insert("lin.weight".to_string(), Tensor::ones(&[3, 2], DType::F32, &Device::Cpu).unwrap());
+        t.insert(
+            "lin.weight".to_string(),
+            Tensor::ones(&[3, 2], DType::F32, &Device::Cpu).unwrap(),
+        );
         let s = ParamStore::from_tensors(t, "prior");
         let r = s.root();
         r.pp("lin").get(&[3, 2], "weight", Init::ZEROS).unwrap();
-        let zc = r.pp("zc").init_missing().get(&[3], "weight", Init::ZEROS).unwrap();
+        let zc = r
+            .pp("zc")
+            .init_missing()
+            .get(&[3], "weight", Init::ZEROS)
+            .unwrap();
         assert_eq!(zc.value().to_vec::<f32>().unwrap(), vec![0.0; 3]);
         s.finish(&Unused::Deny).unwrap();
         // set_value keeps identity and is seen by a rebuild.
-        s.set_value("zc.weight", Tensor::ones(&[3], DType::F32, &Device::Cpu).unwrap()).unwrap();
+        s.set_value(
+            "zc.weight",
+            Tensor::ones(&[3], DType::F32, &Device::Cpu).unwrap(),
+        )
+        .unwrap();
         let zc2 = s.root().pp("zc").get(&[3], "weight", Init::ZEROS).unwrap();
         assert_eq!(zc.id(), zc2.id());
         assert_eq!(zc2.value().to_vec::<f32>().unwrap(), vec![1.0; 3]);

@@ -30,7 +30,11 @@ impl NoiseSchedule {
         let (a, b) = (beta_start.sqrt(), beta_end.sqrt());
         let betas: Vec<f64> = (0..steps)
             .map(|i| {
-                let f = if steps > 1 { i as f64 / (steps - 1) as f64 } else { 0.0 };
+                let f = if steps > 1 {
+                    i as f64 / (steps - 1) as f64
+                } else {
+                    0.0
+                };
                 let s = a + (b - a) * f;
                 s * s
             })
@@ -41,7 +45,10 @@ impl NoiseSchedule {
             acc
         });
         let alphas_cumprod = alphas_cumprod.collect();
-        NoiseSchedule { betas, alphas_cumprod }
+        NoiseSchedule {
+            betas,
+            alphas_cumprod,
+        }
     }
 
     pub fn num_steps(&self) -> usize {
@@ -50,19 +57,25 @@ impl NoiseSchedule {
 
     /// `ᾱ_t`.
     pub fn alpha_bar(&self, t: usize) -> Result<f64> {
-        self.alphas_cumprod
-            .get(t)
-            .copied()
-            .ok_or_else(|| Error::arg("NoiseSchedule", format!("timestep {t} outside 0..{}", self.num_steps())))
+        self.alphas_cumprod.get(t).copied().ok_or_else(|| {
+            Error::arg(
+                "NoiseSchedule",
+                format!("timestep {t} outside 0..{}", self.num_steps()),
+            )
+        })
     }
 
     /// `√ᾱ_t · x0 + √(1 − ᾱ_t) · eps`.
     pub fn add_noise(&self, x0: &Tensor, eps: &Tensor, t: usize) -> Result<Tensor> {
         if x0.shape() != eps.shape() {
-            return Err(Error::shape("add_noise", format!("x0 {:?}, eps {:?}", x0.shape(), eps.shape())));
+            return Err(Error::shape(
+                "add_noise",
+                format!("x0 {:?}, eps {:?}", x0.shape(), eps.shape()),
+            ));
         }
         let ab = self.alpha_bar(t)?;
-        x0.affine(ab.sqrt(), 0.0)?.add(&eps.affine((1.0 - ab).sqrt(), 0.0)?)
+        x0.affine(ab.sqrt(), 0.0)?
+            .add(&eps.affine((1.0 - ab).sqrt(), 0.0)?)
     }
 
     /// Standard normal noise named by `seed` (counter-based).

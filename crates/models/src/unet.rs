@@ -4,7 +4,10 @@
 //! ([`LDM_PREFIX`]). Its forward returns, besides the noise prediction, the features LGAA consumes:
 //! every encoder skip feature `X_res`, the middle block's output and every output block's output.
 
-use crate::layers::{timestep_embedding, Conv2d, Downsample, GroupNorm, ResBlock, SpatialTransformer, TimeEmbed, Upsample};
+use crate::layers::{
+    timestep_embedding, Conv2d, Downsample, GroupNorm, ResBlock, SpatialTransformer, TimeEmbed,
+    Upsample,
+};
 use crate::params::VarBuilder;
 use lgaa_autodiff::Var;
 use lgaa_tensor::{Error, Result, Tensor};
@@ -70,16 +73,26 @@ impl UNetConfig {
     fn validate(&self) -> Result<()> {
         let bad = |d: String| Err(Error::arg("UNetConfig", d));
         if self.channel_mult.is_empty() || self.num_res_blocks == 0 || self.model_channels == 0 {
-            return bad(format!("channel_mult {:?}, num_res_blocks {}, model_channels {}", self.channel_mult, self.num_res_blocks, self.model_channels));
+            return bad(format!(
+                "channel_mult {:?}, num_res_blocks {}, model_channels {}",
+                self.channel_mult, self.num_res_blocks, self.model_channels
+            ));
         }
         for &m in &self.channel_mult {
             let c = m * self.model_channels;
-            if c % 32 != 0 || c % self.num_head_channels.max(1) != 0 || self.num_head_channels == 0 {
-                return bad(format!("width {c} must divide into 32 groups and heads of {} channels", self.num_head_channels));
+            if c % 32 != 0 || c % self.num_head_channels.max(1) != 0 || self.num_head_channels == 0
+            {
+                return bad(format!(
+                    "width {c} must divide into 32 groups and heads of {} channels",
+                    self.num_head_channels
+                ));
             }
         }
         if self.model_channels % 2 != 0 {
-            return bad(format!("model_channels {} must be even (sinusoidal embedding)", self.model_channels));
+            return bad(format!(
+                "model_channels {} must be even (sinusoidal embedding)",
+                self.model_channels
+            ));
         }
         Ok(())
     }
@@ -102,7 +115,13 @@ pub struct Block {
 }
 
 impl Block {
-    pub fn forward(&self, x: &Var, emb: &Var, context: Option<&Var>, num_views: usize) -> Result<Var> {
+    pub fn forward(
+        &self,
+        x: &Var,
+        emb: &Var,
+        context: Option<&Var>,
+        num_views: usize,
+    ) -> Result<Var> {
         let mut h = x.clone();
         for l in &self.layers {
             h = match l {
@@ -153,12 +172,26 @@ impl UNet {
         let mc = cfg.model_channels;
         let ted = cfg.time_embed_dim();
         let hc = cfg.num_head_channels;
-        let st = |vb: &VarBuilder, ch: usize| SpatialTransformer::new(vb, ch, ch / hc, hc, cfg.transformer_depth, cfg.context_dim);
+        let st = |vb: &VarBuilder, ch: usize| {
+            SpatialTransformer::new(vb, ch, ch / hc, hc, cfg.transformer_depth, cfg.context_dim)
+        };
         let time_embed = TimeEmbed::new(&vb.pp("time_embed"), mc, ted)?;
-        let camera_embed = cfg.camera_dim.map(|d| TimeEmbed::new(&vb.pp("camera_embed"), d, ted)).transpose()?;
+        let camera_embed = cfg
+            .camera_dim
+            .map(|d| TimeEmbed::new(&vb.pp("camera_embed"), d, ted))
+            .transpose()?;
 
         let ib = vb.pp("input_blocks");
-        let mut input_blocks = vec![Block { layers: vec![Layer::Conv(Conv2d::new(&ib.pp(0).pp(0), cfg.in_channels, mc, 3, 1, 1)?)] }];
+        let mut input_blocks = vec![Block {
+            layers: vec![Layer::Conv(Conv2d::new(
+                &ib.pp(0).pp(0),
+                cfg.in_channels,
+                mc,
+                3,
+                1,
+                1,
+            )?)],
+        }];
         let mut chans = vec![mc];
         let (mut ch, mut ds) = (mc, 1);
         let levels = cfg.channel_mult.len();
@@ -175,7 +208,9 @@ impl UNet {
             }
             if level + 1 != levels {
                 let b = ib.pp(input_blocks.len());
-                input_blocks.push(Block { layers: vec![Layer::Down(Downsample::new(&b.pp(0), ch)?)] });
+                input_blocks.push(Block {
+                    layers: vec![Layer::Down(Downsample::new(&b.pp(0), ch)?)],
+                });
                 chans.push(ch);
                 ds *= 2;
             }
@@ -193,9 +228,16 @@ impl UNet {
         let mut output_blocks = vec![];
         for (level, &mult) in cfg.channel_mult.iter().enumerate().rev() {
             for i in 0..=cfg.num_res_blocks {
-                let ich = chans.pop().ok_or_else(|| Error::arg("UNet", "skip channel bookkeeping"))?;
+                let ich = chans
+                    .pop()
+                    .ok_or_else(|| Error::arg("UNet", "skip channel bookkeeping"))?;
                 let b = ob.pp(output_blocks.len());
-                let mut layers = vec![Layer::Res(ResBlock::new(&b.pp(0), ch + ich, mc * mult, ted)?)];
+                let mut layers = vec![Layer::Res(ResBlock::new(
+                    &b.pp(0),
+                    ch + ich,
+                    mc * mult,
+                    ted,
+                )?)];
                 ch = mc * mult;
                 if cfg.attention_resolutions.contains(&ds) {
                     layers.push(Layer::Attn(st(&b.pp(1), ch)?));
@@ -227,7 +269,10 @@ impl UNet {
         let emb = self.time_embed.forward(&Var::constant(t))?;
         match (&self.camera_embed, camera) {
             (Some(ce), Some(c)) => emb.add(&ce.forward(c)?),
-            (None, Some(_)) => Err(Error::arg("UNet", "a camera was given to a UNet without camera_embed")),
+            (None, Some(_)) => Err(Error::arg(
+                "UNet",
+                "a camera was given to a UNet without camera_embed",
+            )),
             // MVDream without a camera (e.g. ImageDream's reference view uses a zero camera instead).
             _ => Ok(emb),
         }
@@ -235,9 +280,19 @@ impl UNet {
 
     /// `x [B·F, C, H, W]`, `timesteps [B·F]`, `context [B·F, L, context_dim]`, `camera [B·F, 16]`,
     /// `num_views = F` (the views of one object are consecutive).
-    pub fn forward(&self, x: &Var, timesteps: &Tensor, context: Option<&Var>, camera: Option<&Var>, num_views: usize) -> Result<UNetOutput> {
+    pub fn forward(
+        &self,
+        x: &Var,
+        timesteps: &Tensor,
+        context: Option<&Var>,
+        camera: Option<&Var>,
+        num_views: usize,
+    ) -> Result<UNetOutput> {
         let n = x.shape().first().copied().unwrap_or(0);
-        if timesteps.shape() != [n] || camera.is_some_and(|c| c.shape().first() != Some(&n)) || context.is_some_and(|c| c.shape().first() != Some(&n)) {
+        if timesteps.shape() != [n]
+            || camera.is_some_and(|c| c.shape().first() != Some(&n))
+            || context.is_some_and(|c| c.shape().first() != Some(&n))
+        {
             return Err(Error::shape(
                 "UNet::forward",
                 format!(
@@ -265,6 +320,12 @@ impl UNet {
             outputs.push(h.clone());
         }
         let out = self.out_conv.forward(&self.out_norm.forward(&h)?.silu()?)?;
-        Ok(UNetOutput { out, skips, middle, outputs, emb })
+        Ok(UNetOutput {
+            out,
+            skips,
+            middle,
+            outputs,
+            emb,
+        })
     }
 }

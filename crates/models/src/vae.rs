@@ -12,9 +12,9 @@
 //! GroupNorm eps 1e-6 everywhere.
 
 use crate::layers::{Conv2d, GroupNorm, Upsample};
-use lgaa_tensor::PadMode;
 use crate::params::VarBuilder;
 use lgaa_autodiff::Var;
+use lgaa_tensor::PadMode;
 use lgaa_tensor::{Error, Result};
 
 pub const LDM_PREFIX: &str = "first_stage_model";
@@ -34,11 +34,23 @@ pub struct VaeConfig {
 impl VaeConfig {
     /// SD-2.1's `AutoencoderKL` (f = 8).
     pub fn paper() -> VaeConfig {
-        VaeConfig { ch: 128, ch_mult: vec![1, 2, 4, 4], num_res_blocks: 2, z_channels: 4, out_ch: 3 }
+        VaeConfig {
+            ch: 128,
+            ch_mult: vec![1, 2, 4, 4],
+            num_res_blocks: 2,
+            z_channels: 4,
+            out_ch: 3,
+        }
     }
 
     pub fn tiny() -> VaeConfig {
-        VaeConfig { ch: 32, ch_mult: vec![1, 2], num_res_blocks: 1, z_channels: 4, out_ch: 3 }
+        VaeConfig {
+            ch: 32,
+            ch_mult: vec![1, 2],
+            num_res_blocks: 1,
+            z_channels: 4,
+            out_ch: 3,
+        }
     }
 }
 
@@ -60,7 +72,11 @@ impl VaeResBlock {
             conv1: Conv2d::new(&vb.pp("conv1"), cin, cout, 3, 1, 1)?,
             norm2: GroupNorm::new(&vb.pp("norm2"), 32, cout, 1e-6)?,
             conv2: Conv2d::new(&vb.pp("conv2"), cout, cout, 3, 1, 1)?,
-            nin_shortcut: if cin != cout { Some(Conv2d::new(&vb.pp("nin_shortcut"), cin, cout, 1, 1, 0)?) } else { None },
+            nin_shortcut: if cin != cout {
+                Some(Conv2d::new(&vb.pp("nin_shortcut"), cin, cout, 1, 1, 0)?)
+            } else {
+                None
+            },
         })
     }
 
@@ -87,20 +103,42 @@ pub struct VaeAttnBlock {
 impl VaeAttnBlock {
     pub fn new(vb: &VarBuilder, c: usize) -> Result<VaeAttnBlock> {
         let conv = |n: &str| Conv2d::new(&vb.pp(n), c, c, 1, 1, 0);
-        Ok(VaeAttnBlock { norm: GroupNorm::new(&vb.pp("norm"), 32, c, 1e-6)?, q: conv("q")?, k: conv("k")?, v: conv("v")?, proj_out: conv("proj_out")? })
+        Ok(VaeAttnBlock {
+            norm: GroupNorm::new(&vb.pp("norm"), 32, c, 1e-6)?,
+            q: conv("q")?,
+            k: conv("k")?,
+            v: conv("v")?,
+            proj_out: conv("proj_out")?,
+        })
     }
 
     pub fn forward(&self, x: &Var) -> Result<Var> {
         let (b, c, h, w) = match x.shape() {
             &[b, c, h, w] => (b, c, h, w),
-            s => return Err(Error::shape("VaeAttnBlock", format!("input {s:?}, expected [N, C, H, W]"))),
+            s => {
+                return Err(Error::shape(
+                    "VaeAttnBlock",
+                    format!("input {s:?}, expected [N, C, H, W]"),
+                ))
+            }
         };
         let hn = self.norm.forward(x)?;
         // [B, C, H, W] → [B, 1, HW, C]: one head of width C.
-        let tok = |t: Var| t.reshape(&[b, c, h * w])?.permute(&[0, 2, 1])?.reshape(&[b, 1, h * w, c]);
-        let (q, k, v) = (tok(self.q.forward(&hn)?)?, tok(self.k.forward(&hn)?)?, tok(self.v.forward(&hn)?)?);
+        let tok = |t: Var| {
+            t.reshape(&[b, c, h * w])?
+                .permute(&[0, 2, 1])?
+                .reshape(&[b, 1, h * w, c])
+        };
+        let (q, k, v) = (
+            tok(self.q.forward(&hn)?)?,
+            tok(self.k.forward(&hn)?)?,
+            tok(self.v.forward(&hn)?)?,
+        );
         let o = Var::sdpa(&q, &k, &v, (c as f64).powf(-0.5), false)?;
-        let o = o.reshape(&[b, h * w, c])?.permute(&[0, 2, 1])?.reshape(&[b, c, h, w])?;
+        let o = o
+            .reshape(&[b, h * w, c])?
+            .permute(&[0, 2, 1])?
+            .reshape(&[b, c, h, w])?;
         x.add(&self.proj_out.forward(&o)?)
     }
 }
@@ -129,7 +167,10 @@ impl VaeDecoder {
     /// `vb` at the autoencoder's root (`first_stage_model` of an ldm checkpoint).
     pub fn new(cfg: &VaeConfig, vb: &VarBuilder) -> Result<VaeDecoder> {
         if cfg.ch_mult.is_empty() || cfg.ch == 0 {
-            return Err(Error::arg("VaeConfig", format!("ch {}, ch_mult {:?}", cfg.ch, cfg.ch_mult)));
+            return Err(Error::arg(
+                "VaeConfig",
+                format!("ch {}, ch_mult {:?}", cfg.ch, cfg.ch_mult),
+            ));
         }
         let z = cfg.z_channels;
         let d = vb.pp("decoder");
@@ -149,7 +190,11 @@ impl VaeDecoder {
                 block.push(VaeResBlock::new(&u.pp("block").pp(i), block_in, block_out)?);
                 block_in = block_out;
             }
-            let upsample = if level != 0 { Some(Upsample::new(&u.pp("upsample"), block_in)?) } else { None };
+            let upsample = if level != 0 {
+                Some(Upsample::new(&u.pp("upsample"), block_in)?)
+            } else {
+                None
+            };
             up[level] = Some(VaeUpLevel { block, upsample });
         }
         Ok(VaeDecoder {
@@ -167,14 +212,17 @@ impl VaeDecoder {
 
     /// Decoder trunk on `post_quant_conv`'s output: `[N, z, h, w] → [N, out_ch, h·2^(L−1), …]`.
     pub fn decode(&self, z: &Var) -> Result<Var> {
-        self.conv_out.forward(&self.trunk(&self.conv_in.forward(z)?)?)
+        self.conv_out
+            .forward(&self.trunk(&self.conv_in.forward(z)?)?)
     }
 
     /// Everything between `conv_in` and `conv_out`: mid, up levels, `norm_out`, swish;
     /// `[N, ch·ch_mult[-1], h, w] → [N, ch·ch_mult[0], h·f, w·f]`. The LGAA GaussianDecoder runs
     /// this frozen trunk between its own trainable input layers and head.
     pub fn trunk(&self, x: &Var) -> Result<Var> {
-        let mut h = self.mid_block_2.forward(&self.mid_attn_1.forward(&self.mid_block_1.forward(x)?)?)?;
+        let mut h = self
+            .mid_block_2
+            .forward(&self.mid_attn_1.forward(&self.mid_block_1.forward(x)?)?)?;
         for lvl in self.up.iter().rev() {
             for b in &lvl.block {
                 h = b.forward(&h)?;
@@ -188,7 +236,10 @@ impl VaeDecoder {
 
     /// Channels entering the trunk (`conv_in`'s output) and leaving it (`conv_out`'s input).
     pub fn trunk_channels(&self) -> (usize, usize) {
-        (self.config.ch * self.config.ch_mult[self.config.ch_mult.len() - 1], self.config.ch * self.config.ch_mult[0])
+        (
+            self.config.ch * self.config.ch_mult[self.config.ch_mult.len() - 1],
+            self.config.ch * self.config.ch_mult[0],
+        )
     }
 
     /// The spatial up-sampling factor `2^(levels − 1)` (8 for SD).
@@ -198,7 +249,11 @@ impl VaeDecoder {
 
     /// Diffusion latents to images in [−1, 1] (roughly): `decode(post_quant_conv(z / 0.18215))`.
     pub fn decode_latents(&self, z: &Var) -> Result<Var> {
-        self.decode(&self.post_quant_conv.forward(&z.scale(1.0 / SCALE_FACTOR)?)?)
+        self.decode(
+            &self
+                .post_quant_conv
+                .forward(&z.scale(1.0 / SCALE_FACTOR)?)?,
+        )
     }
 }
 
@@ -211,7 +266,9 @@ pub struct VaeDownsample {
 
 impl VaeDownsample {
     pub fn new(vb: &VarBuilder, c: usize) -> Result<VaeDownsample> {
-        Ok(VaeDownsample { conv: Conv2d::new(&vb.pp("conv"), c, c, 3, 2, 0)? })
+        Ok(VaeDownsample {
+            conv: Conv2d::new(&vb.pp("conv"), c, c, 3, 2, 0)?,
+        })
     }
 
     pub fn forward(&self, x: &Var) -> Result<Var> {
@@ -245,7 +302,10 @@ impl VaeEncoder {
     /// `config.out_ch` channels (the decoder's output is the encoder's input).
     pub fn new(cfg: &VaeConfig, vb: &VarBuilder) -> Result<VaeEncoder> {
         if cfg.ch_mult.is_empty() || cfg.ch == 0 {
-            return Err(Error::arg("VaeConfig", format!("ch {}, ch_mult {:?}", cfg.ch, cfg.ch_mult)));
+            return Err(Error::arg(
+                "VaeConfig",
+                format!("ch {}, ch_mult {:?}", cfg.ch, cfg.ch_mult),
+            ));
         }
         let z2 = 2 * cfg.z_channels;
         let e = vb.pp("encoder");
@@ -260,7 +320,11 @@ impl VaeEncoder {
                 block.push(VaeResBlock::new(&d.pp("block").pp(i), block_in, block_out)?);
                 block_in = block_out;
             }
-            let downsample = if level + 1 != cfg.ch_mult.len() { Some(VaeDownsample::new(&d.pp("downsample"), block_in)?) } else { None };
+            let downsample = if level + 1 != cfg.ch_mult.len() {
+                Some(VaeDownsample::new(&d.pp("downsample"), block_in)?)
+            } else {
+                None
+            };
             down.push(VaeDownLevel { block, downsample });
         }
         let mid = e.pp("mid");
@@ -283,7 +347,15 @@ impl VaeEncoder {
         let f = 1usize << (self.down.len() - 1);
         match x.shape() {
             &[_, c, h, w] if c == self.config.out_ch && h % f == 0 && w % f == 0 => {}
-            s => return Err(Error::shape("VaeEncoder", format!("input {s:?}, expected [N, {}, H, W] with H, W multiples of {f}", self.config.out_ch))),
+            s => {
+                return Err(Error::shape(
+                    "VaeEncoder",
+                    format!(
+                        "input {s:?}, expected [N, {}, H, W] with H, W multiples of {f}",
+                        self.config.out_ch
+                    ),
+                ))
+            }
         }
         let mut h = self.conv_in.forward(x)?;
         for lvl in &self.down {
@@ -294,7 +366,9 @@ impl VaeEncoder {
                 h = d.forward(&h)?;
             }
         }
-        h = self.mid_block_2.forward(&self.mid_attn_1.forward(&self.mid_block_1.forward(&h)?)?)?;
+        h = self
+            .mid_block_2
+            .forward(&self.mid_attn_1.forward(&self.mid_block_1.forward(&h)?)?)?;
         h = self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)?;
         self.quant_conv.forward(&h)
     }
@@ -302,7 +376,9 @@ impl VaeEncoder {
     /// Diffusion latents `0.18215 · mean` (the posterior's mode, so encoding is deterministic)
     /// of images in [−1, 1].
     pub fn encode_latents(&self, x: &Var) -> Result<Var> {
-        self.encode(x)?.narrow(1, 0, self.config.z_channels)?.scale(SCALE_FACTOR)
+        self.encode(x)?
+            .narrow(1, 0, self.config.z_channels)?
+            .scale(SCALE_FACTOR)
     }
 
     /// The spatial down-sampling factor `2^(levels − 1)` (8 for SD).

@@ -71,8 +71,11 @@ impl Wrapper {
     pub fn new(prior: &UNet, vb: &VarBuilder) -> Result<Wrapper> {
         let vb = vb.trainable().init_missing();
         let mid_ch = out_channels(&prior.middle_block)?;
-        let middle_block =
-            WrappedBlock { block: prior.middle_block.clone(), zc_skip: None, zc_out: zero_conv(&vb.pp("middle_block").pp("zc_out"), mid_ch)? };
+        let middle_block = WrappedBlock {
+            block: prior.middle_block.clone(),
+            zc_skip: None,
+            zc_out: zero_conv(&vb.pp("middle_block").pp("zc_out"), mid_ch)?,
+        };
         let n = prior.output_blocks.len();
         let mut output_blocks = Vec::with_capacity(n);
         for (i, b) in prior.output_blocks.iter().enumerate() {
@@ -84,12 +87,21 @@ impl Wrapper {
                 zc_out: zero_conv(&p.pp("zc_out"), out_channels(b)?)?,
             });
         }
-        Ok(Wrapper { middle_block, output_blocks, recompute: false })
+        Ok(Wrapper {
+            middle_block,
+            output_blocks,
+            recompute: false,
+        })
     }
 
     /// The wrapped stream from a prior pass (`prior` computed without gradients: its features are
     /// constants here). `context` and `num_views` as given to the prior.
-    pub fn forward(&self, prior: &UNetOutput, context: Option<&Var>, num_views: usize) -> Result<WrapperOutput> {
+    pub fn forward(
+        &self,
+        prior: &UNetOutput,
+        context: Option<&Var>,
+        num_views: usize,
+    ) -> Result<WrapperOutput> {
         let mut h = Wrapper::stream_input(prior)?.clone();
         let mut outputs = Vec::with_capacity(self.output_blocks.len());
         for k in 0..self.num_blocks() {
@@ -107,36 +119,85 @@ impl Wrapper {
 
     /// The input of the wrapped stream: the prior's encoder output (the last skip feature).
     pub fn stream_input(prior: &UNetOutput) -> Result<&Var> {
-        prior.skips.last().ok_or_else(|| Error::arg("Wrapper::forward", "no encoder features"))
+        prior
+            .skips
+            .last()
+            .ok_or_else(|| Error::arg("Wrapper::forward", "no encoder features"))
     }
 
     /// One wrapped block of the stream: `k = 0` is the middle block, `k = 1 + i` output block `i`.
     /// `x_in` is the previous step's output ([`Wrapper::stream_input`] for `k = 0`). Exposed so
     /// that the Switcher can exchange features between two streams after every block.
-    pub fn step(&self, k: usize, x_in: &Var, prior: &UNetOutput, context: Option<&Var>, num_views: usize) -> Result<Var> {
+    pub fn step(
+        &self,
+        k: usize,
+        x_in: &Var,
+        prior: &UNetOutput,
+        context: Option<&Var>,
+        num_views: usize,
+    ) -> Result<Var> {
         let n = self.output_blocks.len();
         if prior.outputs.len() != n || prior.skips.len() != n {
             return Err(Error::arg(
                 "Wrapper::forward",
-                format!("{} skips and {} outputs for {n} wrapped output blocks", prior.skips.len(), prior.outputs.len()),
+                format!(
+                    "{} skips and {} outputs for {n} wrapped output blocks",
+                    prior.skips.len(),
+                    prior.outputs.len()
+                ),
             ));
         }
         if k == 0 {
-            return self.run(&self.middle_block, x_in, None, &prior.middle, &prior.emb, context, num_views);
+            return self.run(
+                &self.middle_block,
+                x_in,
+                None,
+                &prior.middle,
+                &prior.emb,
+                context,
+                num_views,
+            );
         }
         let i = k - 1;
-        let wb = self.output_blocks.get(i).ok_or_else(|| Error::arg("Wrapper::step", format!("block {k} of {}", self.num_blocks())))?;
+        let wb = self.output_blocks.get(i).ok_or_else(|| {
+            Error::arg(
+                "Wrapper::step",
+                format!("block {k} of {}", self.num_blocks()),
+            )
+        })?;
         let skip = &prior.skips[n - 1 - i];
-        self.run(wb, x_in, Some(skip), &prior.outputs[i], &prior.emb, context, num_views)
+        self.run(
+            wb,
+            x_in,
+            Some(skip),
+            &prior.outputs[i],
+            &prior.emb,
+            context,
+            num_views,
+        )
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn run(&self, wb: &WrappedBlock, x_in: &Var, skip: Option<&Var>, y: &Var, emb: &Var, context: Option<&Var>, views: usize) -> Result<Var> {
+    fn run(
+        &self,
+        wb: &WrappedBlock,
+        x_in: &Var,
+        skip: Option<&Var>,
+        y: &Var,
+        emb: &Var,
+        context: Option<&Var>,
+        views: usize,
+    ) -> Result<Var> {
         // The block's input: X_in, or cat(X_in, X_res + ZC(X_res)) for an output block.
         let input = match (skip, &wb.zc_skip) {
             (Some(s), Some(zc)) => Var::cat(&[x_in, &s.add(&zc.forward(s)?)?], 1)?,
             (None, None) => x_in.clone(),
-            _ => return Err(Error::arg("Wrapper", "a skip feature without its zero conv (or the reverse)")),
+            _ => {
+                return Err(Error::arg(
+                    "Wrapper",
+                    "a skip feature without its zero conv (or the reverse)",
+                ))
+            }
         };
         let f = if self.recompute {
             let block = wb.block.clone();
@@ -145,9 +206,18 @@ impl Wrapper {
             ins.extend(context);
             let out = checkpoint(
                 &ins,
-                Arc::new(move |v: &[Var]| Ok(vec![block.forward(&v[0], &v[1], if has_ctx { Some(&v[2]) } else { None }, views)?])),
+                Arc::new(move |v: &[Var]| {
+                    Ok(vec![block.forward(
+                        &v[0],
+                        &v[1],
+                        if has_ctx { Some(&v[2]) } else { None },
+                        views,
+                    )?])
+                }),
             )?;
-            out.into_iter().next().ok_or_else(|| Error::arg("Wrapper", "checkpoint returned no output"))?
+            out.into_iter()
+                .next()
+                .ok_or_else(|| Error::arg("Wrapper", "checkpoint returned no output"))?
         } else {
             wb.block.forward(&input, emb, context, views)?
         };

@@ -5,12 +5,15 @@ use lgaa_render::{backward_view, render_view, Camera, Splats, ViewGrads};
 use std::time::Instant;
 
 fn main() {
-    let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
+    let args: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
     let n = args.first().copied().unwrap_or(10_000);
     let size = args.get(1).copied().unwrap_or(256);
     let views = args.get(2).copied().unwrap_or(1);
     let channels = 8; // colour 3, albedo 3, metallic, roughness
-    // Deterministic pseudo-random splats in the object box (SplitMix64).
+                      // Deterministic pseudo-random splats in the object box (SplitMix64).
     let mut state = 0x1234_5678u64;
     let mut rnd = move || {
         state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -39,9 +42,19 @@ fn main() {
             feat.push(rnd());
         }
     }
-    let splats = Splats::new(&pos, &quat, &scale, &opac, &feat, channels, &[1.0, 1.0, 1.0]).expect("valid scene");
-    let cams: Vec<Camera> =
-        (0..views).map(|v| Camera::orbit(0.3, v as f64 * 1.57, 2.0, 0.6911, size, size).expect("camera")).collect();
+    let splats = Splats::new(
+        &pos,
+        &quat,
+        &scale,
+        &opac,
+        &feat,
+        channels,
+        &[1.0, 1.0, 1.0],
+    )
+    .expect("valid scene");
+    let cams: Vec<Camera> = (0..views)
+        .map(|v| Camera::orbit(0.3, v as f64 * 1.57, 2.0, 0.6911, size, size).expect("camera"))
+        .collect();
     let threads = rayon::current_num_threads();
     for rep in 0..3 {
         let t0 = Instant::now();

@@ -24,7 +24,7 @@ pub mod splats;
 
 pub use camera::Camera;
 pub use op::{render, render_splats, RenderOutputs};
+pub use ply::SplatAsset;
 pub use raster::backward::{backward_view, backward_view_into, SplatGrads, ViewGrads};
 pub use raster::forward::{render_view, ViewImages, ViewState};
-pub use ply::SplatAsset;
 pub use splats::Splats;

@@ -32,7 +32,10 @@ pub struct RenderOutputs {
 
 /// Renders without autodiff: the f64 images of each camera.
 pub fn render(splats: &Splats, cameras: &[Camera]) -> Vec<ViewImages> {
-    cameras.iter().map(|cam| render_view(splats, cam).0).collect()
+    cameras
+        .iter()
+        .map(|cam| render_view(splats, cam).0)
+        .collect()
 }
 
 fn check_cameras(cameras: &[Camera]) -> Result<()> {
@@ -43,7 +46,10 @@ fn check_cameras(cameras: &[Camera]) -> Result<()> {
         if !c.same_size(first) {
             return Err(Error::arg(
                 "render_splats",
-                format!("camera {v} is {}×{}, camera 0 is {}×{}: views are stacked, sizes must match", c.width, c.height, first.width, first.height),
+                format!(
+                    "camera {v} is {}×{}, camera 0 is {}×{}: views are stacked, sizes must match",
+                    c.width, c.height, first.width, first.height
+                ),
             ));
         }
     }
@@ -64,10 +70,26 @@ pub fn render_splats(
     cameras: &[Camera],
 ) -> Result<RenderOutputs> {
     check_cameras(cameras)?;
-    let op = Arc::new(RenderOp { cameras: cameras.to_vec(), saved: Mutex::new(None) });
-    let outs = apply_custom(op, &[positions, quaternions, scales, opacity, features, background])?;
+    let op = Arc::new(RenderOp {
+        cameras: cameras.to_vec(),
+        saved: Mutex::new(None),
+    });
+    let outs = apply_custom(
+        op,
+        &[
+            positions,
+            quaternions,
+            scales,
+            opacity,
+            features,
+            background,
+        ],
+    )?;
     let mut it = outs.into_iter();
-    let mut next = || it.next().ok_or_else(|| Error::arg("render_splats", "missing output"));
+    let mut next = || {
+        it.next()
+            .ok_or_else(|| Error::arg("render_splats", "missing output"))
+    };
     Ok(RenderOutputs {
         features: next()?,
         alpha: next()?,
@@ -100,19 +122,35 @@ impl CustomOp for RenderOp {
 
     fn forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
         if inputs.len() != 6 {
-            return Err(Error::arg("render_splats", format!("expected 6 inputs, got {}", inputs.len())));
+            return Err(Error::arg(
+                "render_splats",
+                format!("expected 6 inputs, got {}", inputs.len()),
+            ));
         }
         let dtype = inputs[0].dtype();
-        let splats = Splats::from_tensors(inputs[0], inputs[1], inputs[2], inputs[3], inputs[4], inputs[5])?;
-        let views: Vec<(ViewImages, ViewState)> = self.cameras.iter().map(|cam| render_view(&splats, cam)).collect();
-        let (w, h, c, v) = (self.cameras[0].width, self.cameras[0].height, splats.channels, views.len());
+        let splats = Splats::from_tensors(
+            inputs[0], inputs[1], inputs[2], inputs[3], inputs[4], inputs[5],
+        )?;
+        let views: Vec<(ViewImages, ViewState)> = self
+            .cameras
+            .iter()
+            .map(|cam| render_view(&splats, cam))
+            .collect();
+        let (w, h, c, v) = (
+            self.cameras[0].width,
+            self.cameras[0].height,
+            splats.channels,
+            views.len(),
+        );
         let stack = |f: &dyn Fn(&ViewImages) -> &Vec<f64>, ch: usize| -> Result<Tensor> {
             let mut data = Vec::with_capacity(v * ch * w * h);
             for (img, _) in &views {
                 data.extend_from_slice(f(img));
             }
             // The rasterizer runs on the CPU; the images go back to the inputs' device.
-            Tensor::from_vec(data, &[v, ch, h, w])?.to_dtype(dtype)?.to_device(inputs[0].device())
+            Tensor::from_vec(data, &[v, ch, h, w])?
+                .to_dtype(dtype)?
+                .to_device(inputs[0].device())
         };
         let outs = vec![
             stack(&|i| &i.features, c)?,
@@ -123,29 +161,50 @@ impl CustomOp for RenderOp {
             stack(&|i| &i.normal_world, 3)?,
             stack(&|i| &i.distortion, 1)?,
         ];
-        let mut saved = self.saved.lock().map_err(|_| Error::arg("render_splats", "poisoned state"))?;
-        let bytes = views.iter().map(|(i, s)| i.heap_bytes() + s.heap_bytes()).sum::<usize>()
+        let mut saved = self
+            .saved
+            .lock()
+            .map_err(|_| Error::arg("render_splats", "poisoned state"))?;
+        let bytes = views
+            .iter()
+            .map(|(i, s)| i.heap_bytes() + s.heap_bytes())
+            .sum::<usize>()
             + (splats.len() * 10 + splats.features.len()) * std::mem::size_of::<f64>();
         let _memory = lgaa_tensor::memory::ScratchGuard::new(bytes);
-        *saved = Some(Arc::new(Saved { splats, views, _memory }));
+        *saved = Some(Arc::new(Saved {
+            splats,
+            views,
+            _memory,
+        }));
         Ok(outs)
     }
 
-    fn backward(&self, inputs: &[Tensor], _outputs: &[Tensor], grad_outputs: &[Option<Tensor>]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grad_outputs: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
         let saved = self
             .saved
             .lock()
             .map_err(|_| Error::arg("render_splats", "poisoned state"))?
             .take()
             .ok_or_else(|| Error::arg("render_splats", "backward before forward"))?;
-        let g: Vec<Option<Vec<f64>>> =
-            grad_outputs.iter().map(|g| g.as_ref().map(|t| t.to_vec_f64()).transpose()).collect::<Result<_>>()?;
+        let g: Vec<Option<Vec<f64>>> = grad_outputs
+            .iter()
+            .map(|g| g.as_ref().map(|t| t.to_vec_f64()).transpose())
+            .collect::<Result<_>>()?;
         let hw = self.cameras[0].width * self.cameras[0].height;
         let c = saved.splats.channels;
         let mut total = SplatGrads::zeros(&saved.splats);
         let mut scratch = Vec::new();
         for (vi, (cam, (img, state))) in self.cameras.iter().zip(&saved.views).enumerate() {
-            let view = |k: usize, ch: usize| g.get(k).and_then(|x| x.as_deref()).map(|x| &x[vi * ch * hw..(vi + 1) * ch * hw]);
+            let view = |k: usize, ch: usize| {
+                g.get(k)
+                    .and_then(|x| x.as_deref())
+                    .map(|x| &x[vi * ch * hw..(vi + 1) * ch * hw])
+            };
             let vg = ViewGrads {
                 features: view(0, c),
                 alpha: view(1, 1),
@@ -155,7 +214,15 @@ impl CustomOp for RenderOp {
                 normal_world: view(5, 3),
                 distortion: view(6, 1),
             };
-            backward_view_into(&saved.splats, cam, state, img, &vg, &mut scratch, &mut total);
+            backward_view_into(
+                &saved.splats,
+                cam,
+                state,
+                img,
+                &vg,
+                &mut scratch,
+                &mut total,
+            );
         }
         let n = saved.splats.len();
         let shapes: [(&Vec<f64>, Vec<usize>); 6] = [
@@ -170,8 +237,16 @@ impl CustomOp for RenderOp {
             .into_iter()
             .zip(inputs)
             .map(|((data, shape), x)| {
-                let dt = if x.dtype() == DType::F32 { DType::F32 } else { DType::F64 };
-                Ok(Some(Tensor::from_vec(data.clone(), &shape)?.to_dtype(dt)?.to_device(x.device())?))
+                let dt = if x.dtype() == DType::F32 {
+                    DType::F32
+                } else {
+                    DType::F64
+                };
+                Ok(Some(
+                    Tensor::from_vec(data.clone(), &shape)?
+                        .to_dtype(dt)?
+                        .to_device(x.device())?,
+                ))
             })
             .collect()
     }

@@ -12,7 +12,12 @@ use std::ops::{Add, Div, Mul, Neg, Sub};
 
 /// The scalar operations the oracle needs.
 pub trait Real:
-    Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + Neg<Output = Self>
+    Copy
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
 {
     fn cst(v: f64) -> Self;
     fn val(self) -> f64;
@@ -45,31 +50,46 @@ pub struct Dual {
 impl Add for Dual {
     type Output = Dual;
     fn add(self, o: Dual) -> Dual {
-        Dual { v: self.v + o.v, d: self.d + o.d }
+        Dual {
+            v: self.v + o.v,
+            d: self.d + o.d,
+        }
     }
 }
 impl Sub for Dual {
     type Output = Dual;
     fn sub(self, o: Dual) -> Dual {
-        Dual { v: self.v - o.v, d: self.d - o.d }
+        Dual {
+            v: self.v - o.v,
+            d: self.d - o.d,
+        }
     }
 }
 impl Mul for Dual {
     type Output = Dual;
     fn mul(self, o: Dual) -> Dual {
-        Dual { v: self.v * o.v, d: self.d * o.v + self.v * o.d }
+        Dual {
+            v: self.v * o.v,
+            d: self.d * o.v + self.v * o.d,
+        }
     }
 }
 impl Div for Dual {
     type Output = Dual;
     fn div(self, o: Dual) -> Dual {
-        Dual { v: self.v / o.v, d: (self.d * o.v - self.v * o.d) / (o.v * o.v) }
+        Dual {
+            v: self.v / o.v,
+            d: (self.d * o.v - self.v * o.d) / (o.v * o.v),
+        }
     }
 }
 impl Neg for Dual {
     type Output = Dual;
     fn neg(self) -> Dual {
-        Dual { v: -self.v, d: -self.d }
+        Dual {
+            v: -self.v,
+            d: -self.d,
+        }
     }
 }
 impl Real for Dual {
@@ -81,11 +101,17 @@ impl Real for Dual {
     }
     fn exp(self) -> Self {
         let e = self.v.exp();
-        Dual { v: e, d: self.d * e }
+        Dual {
+            v: e,
+            d: self.d * e,
+        }
     }
     fn sqrt(self) -> Self {
         let s = self.v.sqrt();
-        Dual { v: s, d: self.d / (2.0 * s) }
+        Dual {
+            v: s,
+            d: self.d / (2.0 * s),
+        }
     }
 }
 
@@ -120,7 +146,11 @@ fn dot<R: Real>(a: V3<R>, b: V3<R>) -> R {
 }
 
 fn cross<R: Real>(a: V3<R>, b: V3<R>) -> V3<R> {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 /// `m · v` with a constant (camera) matrix given by rows.
@@ -155,17 +185,37 @@ fn prepare<R: Real>(s: &Scene<R>, i: usize, cam: &Camera) -> Option<Prepared<R>>
     let two = R::cst(2.0);
     // Rotation matrix by rows.
     let rot = [
-        [one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y)],
-        [two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x)],
-        [two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y)],
+        [
+            one - two * (y * y + z * z),
+            two * (x * y - w * z),
+            two * (x * z + w * y),
+        ],
+        [
+            two * (x * y + w * z),
+            one - two * (x * x + z * z),
+            two * (y * z - w * x),
+        ],
+        [
+            two * (x * z - w * y),
+            two * (y * z + w * x),
+            one - two * (x * x + y * y),
+        ],
     ];
     let column = |j: usize| [rot[0][j], rot[1][j], rot[2][j]];
     let (su, sv) = (s.scales[2 * i], s.scales[2 * i + 1]);
     let t_u = column(0).map(|v| v * su);
     let t_v = column(1).map(|v| v * sv);
     let mut nw = column(2);
-    let rcw = [cam.r_cw.row(0).to_array(), cam.r_cw.row(1).to_array(), cam.r_cw.row(2).to_array()];
-    let mu = [s.positions[3 * i], s.positions[3 * i + 1], s.positions[3 * i + 2]];
+    let rcw = [
+        cam.r_cw.row(0).to_array(),
+        cam.r_cw.row(1).to_array(),
+        cam.r_cw.row(2).to_array(),
+    ];
+    let mu = [
+        s.positions[3 * i],
+        s.positions[3 * i + 1],
+        s.positions[3 * i + 2],
+    ];
     let mut pc = mat_vec(rcw, mu);
     for k in 0..3 {
         pc[k] = pc[k] + R::cst(cam.t_cw[k]);
@@ -186,9 +236,17 @@ fn prepare<R: Real>(s: &Scene<R>, i: usize, cam: &Camera) -> Option<Prepared<R>>
     let a = mat_vec(rcw, t_u);
     let b = mat_vec(rcw, t_v);
     let wcols = [a, b, pc];
-    let k = [[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]];
+    let k = [
+        [cam.fx, 0.0, cam.cx],
+        [0.0, cam.fy, cam.cy],
+        [0.0, 0.0, 1.0],
+    ];
     let mrow = |r: usize| -> V3<R> {
-        let e = |c: usize| R::cst(k[r][0]) * wcols[c][0] + R::cst(k[r][1]) * wcols[c][1] + R::cst(k[r][2]) * wcols[c][2];
+        let e = |c: usize| {
+            R::cst(k[r][0]) * wcols[c][0]
+                + R::cst(k[r][1]) * wcols[c][1]
+                + R::cst(k[r][2]) * wcols[c][2]
+        };
         [e(0), e(1), e(2)]
     };
     let (tu, tv, tw) = (mrow(0), mrow(1), mrow(2));
@@ -206,7 +264,9 @@ fn prepare<R: Real>(s: &Scene<R>, i: usize, cam: &Camera) -> Option<Prepared<R>>
     let hy = (cy.val() * cy.val() - ey.val()).max(1e-4).sqrt();
     #[allow(clippy::approx_constant)] // the official FilterSize literal, not 1/√2
     let radius = hx.max(hy).max(3.0 * 0.707106).ceil();
-    let finite = [tu, tv, tw, nc].iter().all(|v| v.iter().all(|c| c.val().is_finite()))
+    let finite = [tu, tv, tw, nc]
+        .iter()
+        .all(|v| v.iter().all(|c| c.val().is_finite()))
         && cx.val().is_finite()
         && cy.val().is_finite();
     if !finite {
@@ -221,7 +281,16 @@ fn prepare<R: Real>(s: &Scene<R>, i: usize, cam: &Camera) -> Option<Prepared<R>>
         clampi((cy.val() - radius) / 16.0, gy),
         clampi((cy.val() + radius + 15.0) / 16.0, gy),
     ];
-    Some(Prepared { tu, tv, tw, centre: [cx, cy], normal_cam: nc, normal_world: nw, rect, index: i })
+    Some(Prepared {
+        tu,
+        tv,
+        tw,
+        centre: [cx, cy],
+        normal_cam: nc,
+        normal_world: nw,
+        rect,
+        index: i,
+    })
 }
 
 /// Renders one view densely.
@@ -230,7 +299,12 @@ pub fn render<R: Real>(s: &Scene<R>, cam: &Camera) -> Images<R> {
     let (w, h, c) = (cam.width, cam.height, s.channels);
     let hw = w * h;
     let mut prepared: Vec<Prepared<R>> = (0..n).filter_map(|i| prepare(s, i, cam)).collect();
-    prepared.sort_by(|a, b| a.tw[2].val().total_cmp(&b.tw[2].val()).then(a.index.cmp(&b.index)));
+    prepared.sort_by(|a, b| {
+        a.tw[2]
+            .val()
+            .total_cmp(&b.tw[2].val())
+            .then(a.index.cmp(&b.index))
+    });
     let zero = R::cst(0.0);
     let mut img = Images {
         features: vec![zero; c * hw],
@@ -252,11 +326,23 @@ pub fn render<R: Real>(s: &Scene<R>, cam: &Camera) -> Images<R> {
             let mut nc = [zero; 3];
             let mut nw = [zero; 3];
             for sp in &prepared {
-                if tile_x < sp.rect[0] || tile_x >= sp.rect[1] || tile_y < sp.rect[2] || tile_y >= sp.rect[3] {
+                if tile_x < sp.rect[0]
+                    || tile_x >= sp.rect[1]
+                    || tile_y < sp.rect[2]
+                    || tile_y >= sp.rect[3]
+                {
                     continue;
                 }
-                let kk = [R::cst(x) * sp.tw[0] - sp.tu[0], R::cst(x) * sp.tw[1] - sp.tu[1], R::cst(x) * sp.tw[2] - sp.tu[2]];
-                let ll = [R::cst(y) * sp.tw[0] - sp.tv[0], R::cst(y) * sp.tw[1] - sp.tv[1], R::cst(y) * sp.tw[2] - sp.tv[2]];
+                let kk = [
+                    R::cst(x) * sp.tw[0] - sp.tu[0],
+                    R::cst(x) * sp.tw[1] - sp.tu[1],
+                    R::cst(x) * sp.tw[2] - sp.tu[2],
+                ];
+                let ll = [
+                    R::cst(y) * sp.tw[0] - sp.tv[0],
+                    R::cst(y) * sp.tw[1] - sp.tv[1],
+                    R::cst(y) * sp.tw[2] - sp.tv[2],
+                ];
                 let p = cross(kk, ll);
                 if p[2].val() == 0.0 {
                     continue;
@@ -267,8 +353,11 @@ pub fn render<R: Real>(s: &Scene<R>, cam: &Camera) -> Images<R> {
                 let dx = sp.centre[0] - R::cst(x);
                 let dy = sp.centre[1] - R::cst(y);
                 let rho2d = R::cst(2.0) * (dx * dx + dy * dy);
-                let (rho, depth) =
-                    if rho3d.val() <= rho2d.val() { (rho3d, u * sp.tw[0] + v * sp.tw[1] + sp.tw[2]) } else { (rho2d, sp.tw[2]) };
+                let (rho, depth) = if rho3d.val() <= rho2d.val() {
+                    (rho3d, u * sp.tw[0] + v * sp.tw[1] + sp.tw[2])
+                } else {
+                    (rho2d, sp.tw[2])
+                };
                 if !(depth.val() >= 0.2) || !rho.val().is_finite() {
                     continue;
                 }
@@ -302,7 +391,11 @@ pub fn render<R: Real>(s: &Scene<R>, cam: &Camera) -> Images<R> {
             }
             let pix = py * w + px;
             for ch in 0..c {
-                img.features[ch * hw + pix] = if ch < s.background.len() { acc_f[ch] + t * s.background[ch] } else { acc_f[ch] };
+                img.features[ch * hw + pix] = if ch < s.background.len() {
+                    acc_f[ch] + t * s.background[ch]
+                } else {
+                    acc_f[ch]
+                };
             }
             let a = R::cst(1.0) - t;
             img.alpha[pix] = a;

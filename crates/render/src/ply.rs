@@ -13,8 +13,8 @@
 //! reads `float` or `double`; a file without `albedo_*`/`metallic`/`roughness` (a plain 3DGS file)
 //! gets albedo = colour, metallic 0, roughness 1.
 
-use lgaa_tensor::{Error, Result};
 use crate::splats::Splats;
+use lgaa_tensor::{Error, Result};
 use std::io::{BufRead, BufReader, Write};
 use std::path::Path;
 
@@ -38,8 +38,27 @@ pub struct SplatAsset {
 }
 
 const PROPS: [&str; 21] = [
-    "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "rot_0", "rot_1", "rot_2",
-    "rot_3", "albedo_0", "albedo_1", "albedo_2", "metallic", "roughness",
+    "x",
+    "y",
+    "z",
+    "nx",
+    "ny",
+    "nz",
+    "f_dc_0",
+    "f_dc_1",
+    "f_dc_2",
+    "opacity",
+    "scale_0",
+    "scale_1",
+    "rot_0",
+    "rot_1",
+    "rot_2",
+    "rot_3",
+    "albedo_0",
+    "albedo_1",
+    "albedo_2",
+    "metallic",
+    "roughness",
 ];
 
 const OPACITY_EPS: f64 = 1e-6;
@@ -60,7 +79,12 @@ impl SplatAsset {
         let f = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
         let mut features = Vec::with_capacity(self.len() * 8);
         for i in 0..self.len() {
-            features.extend(self.colour[i].iter().chain(&self.albedo[i]).map(|&x| x as f64));
+            features.extend(
+                self.colour[i]
+                    .iter()
+                    .chain(&self.albedo[i])
+                    .map(|&x| x as f64),
+            );
             features.push(self.metallic[i] as f64);
             features.push(self.roughness[i] as f64);
         }
@@ -78,7 +102,10 @@ impl SplatAsset {
     /// The inverse of [`SplatAsset::to_splats`] (features must have the 8 channels in that order).
     pub fn from_splats(s: &Splats) -> Result<SplatAsset> {
         if s.channels != 8 {
-            return Err(Error::shape("SplatAsset::from_splats", format!("expected 8 feature channels, got {}", s.channels)));
+            return Err(Error::shape(
+                "SplatAsset::from_splats",
+                format!("expected 8 feature channels, got {}", s.channels),
+            ));
         }
         let g = |v: f64| v as f32;
         Ok(SplatAsset {
@@ -86,8 +113,12 @@ impl SplatAsset {
             quaternions: s.quaternions.iter().map(|q| q.map(g)).collect(),
             scales: s.scales.iter().map(|q| q.map(g)).collect(),
             opacity: s.opacity.iter().map(|&o| g(o)).collect(),
-            colour: (0..s.len()).map(|i| [0, 1, 2].map(|k| g(s.feature(i)[k]))).collect(),
-            albedo: (0..s.len()).map(|i| [3, 4, 5].map(|k| g(s.feature(i)[k]))).collect(),
+            colour: (0..s.len())
+                .map(|i| [0, 1, 2].map(|k| g(s.feature(i)[k])))
+                .collect(),
+            albedo: (0..s.len())
+                .map(|i| [3, 4, 5].map(|k| g(s.feature(i)[k])))
+                .collect(),
             metallic: (0..s.len()).map(|i| g(s.feature(i)[6])).collect(),
             roughness: (0..s.len()).map(|i| g(s.feature(i)[7])).collect(),
         })
@@ -106,12 +137,21 @@ impl SplatAsset {
         ];
         for (name, l) in lens {
             if l != n {
-                return Err(Error::shape("write_ply", format!("`{name}` has {l} entries for {n} positions")));
+                return Err(Error::shape(
+                    "write_ply",
+                    format!("`{name}` has {l} entries for {n} positions"),
+                ));
             }
         }
         for (i, s) in self.scales.iter().enumerate() {
             if let Some(j) = (0..2).find(|&j| !(s[j] > 0.0 && s[j].is_finite())) {
-                return Err(Error::arg("write_ply", format!("splat {i}: scale[{j}] = {} (stored as a log, must be positive)", s[j])));
+                return Err(Error::arg(
+                    "write_ply",
+                    format!(
+                        "splat {i}: scale[{j}] = {} (stored as a log, must be positive)",
+                        s[j]
+                    ),
+                ));
             }
         }
         Ok(())
@@ -122,13 +162,22 @@ impl SplatAsset {
         let path = path.as_ref();
         let mut buf = Vec::new();
         self.write_ply_to(&mut buf)?;
-        std::fs::write(path, buf).map_err(|e| Error::Io { context: format!("writing {}", path.display()), source: e })
+        std::fs::write(path, buf).map_err(|e| Error::Io {
+            context: format!("writing {}", path.display()),
+            source: e,
+        })
     }
 
     pub fn write_ply_to(&self, out: &mut impl Write) -> Result<()> {
         self.check()?;
-        let io = |e: std::io::Error| Error::Io { context: "write_ply".into(), source: e };
-        let mut header = format!("ply\nformat binary_little_endian 1.0\nelement vertex {}\n", self.len());
+        let io = |e: std::io::Error| Error::Io {
+            context: "write_ply".into(),
+            source: e,
+        };
+        let mut header = format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex {}\n",
+            self.len()
+        );
         for p in PROPS {
             header.push_str(&format!("property float {p}\n"));
         }
@@ -173,7 +222,10 @@ impl SplatAsset {
     /// Reads a binary little-endian `.ply` in the 3DGS layout (see the module doc).
     pub fn read_ply(path: impl AsRef<Path>) -> Result<SplatAsset> {
         let path = path.as_ref();
-        let f = std::fs::File::open(path).map_err(|e| Error::Io { context: format!("opening {}", path.display()), source: e })?;
+        let f = std::fs::File::open(path).map_err(|e| Error::Io {
+            context: format!("opening {}", path.display()),
+            source: e,
+        })?;
         SplatAsset::read_ply_from(&mut BufReader::new(f), &path.display().to_string())
     }
 
@@ -183,7 +235,9 @@ impl SplatAsset {
         let mut line = String::new();
         let mut next_line = |r: &mut dyn BufRead| -> Result<String> {
             line.clear();
-            let n = r.read_line(&mut line).map_err(|e| Error::file(name, format!("reading the header: {e}")))?;
+            let n = r
+                .read_line(&mut line)
+                .map_err(|e| Error::file(name, format!("reading the header: {e}")))?;
             if n == 0 {
                 return Err(Error::file(name, "unexpected end of file in the header"));
             }
@@ -203,19 +257,28 @@ impl SplatAsset {
                 ["end_header"] => break,
                 ["format", fmt, _] => {
                     if *fmt != "binary_little_endian" {
-                        return Err(err(format!("format `{fmt}` is not supported (binary_little_endian only)")));
+                        return Err(err(format!(
+                            "format `{fmt}` is not supported (binary_little_endian only)"
+                        )));
                     }
                 }
                 ["comment", ..] | ["obj_info", ..] | [] => {}
                 ["element", el, n] => {
                     in_vertex = *el == "vertex";
                     if in_vertex {
-                        count = Some(n.parse().map_err(|_| err(format!("bad vertex count `{n}`")))?);
+                        count = Some(
+                            n.parse()
+                                .map_err(|_| err(format!("bad vertex count `{n}`")))?,
+                        );
                     } else if count.is_none() {
-                        return Err(err(format!("element `{el}` before `vertex` is not supported")));
+                        return Err(err(format!(
+                            "element `{el}` before `vertex` is not supported"
+                        )));
                     }
                 }
-                ["property", "list", ..] if in_vertex => return Err(err("list properties on vertices are not supported".into())),
+                ["property", "list", ..] if in_vertex => {
+                    return Err(err("list properties on vertices are not supported".into()))
+                }
                 ["property", ty, pname] if in_vertex => {
                     let (size, kind) = match *ty {
                         "char" | "uchar" | "int8" | "uint8" => (1, "int"),
@@ -223,7 +286,11 @@ impl SplatAsset {
                         "int" | "uint" | "int32" | "uint32" => (4, "int"),
                         "float" | "float32" => (4, "f32"),
                         "double" | "float64" => (8, "f64"),
-                        other => return Err(err(format!("property `{pname}` has unknown type `{other}`"))),
+                        other => {
+                            return Err(err(format!(
+                                "property `{pname}` has unknown type `{other}`"
+                            )))
+                        }
                     };
                     props.push((pname.to_string(), size, kind));
                 }
@@ -233,7 +300,10 @@ impl SplatAsset {
         }
         let n = count.ok_or_else(|| err("no `element vertex` in the header".into()))?;
         let find = |p: &str| props.iter().position(|(q, _, _)| q == p);
-        let required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "rot_0", "rot_1", "rot_2", "rot_3"];
+        let required = [
+            "x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "rot_0",
+            "rot_1", "rot_2", "rot_3",
+        ];
         let mut idx = std::collections::HashMap::new();
         for p in required {
             let i = find(p).ok_or_else(|| err(format!("missing vertex property `{p}`")))?;
@@ -243,7 +313,9 @@ impl SplatAsset {
             idx.insert(p, i);
         }
         let optional = ["albedo_0", "albedo_1", "albedo_2", "metallic", "roughness"];
-        let has_pbr = optional.iter().all(|p| find(p).is_some_and(|i| props[i].2 != "int"));
+        let has_pbr = optional
+            .iter()
+            .all(|p| find(p).is_some_and(|i| props[i].2 != "int"));
         if has_pbr {
             for p in optional {
                 idx.insert(p, find(p).unwrap_or_default()); // invariant: checked by has_pbr
@@ -255,8 +327,13 @@ impl SplatAsset {
             offsets.push(stride);
             stride += size;
         }
-        let mut data = vec![0u8; n.checked_mul(stride).ok_or_else(|| err(format!("vertex count {n} too large")))?];
-        r.read_exact(&mut data).map_err(|e| err(format!("{n} vertices of {stride} bytes expected: {e}")))?;
+        let mut data = vec![
+            0u8;
+            n.checked_mul(stride)
+                .ok_or_else(|| err(format!("vertex count {n} too large")))?
+        ];
+        r.read_exact(&mut data)
+            .map_err(|e| err(format!("{n} vertices of {stride} bytes expected: {e}")))?;
         let get = |row: usize, p: &str| -> f64 {
             let i = idx[p];
             let o = row * stride + offsets[i];
@@ -268,14 +345,28 @@ impl SplatAsset {
         let mut a = SplatAsset::default();
         let sigmoid = |x: f64| 1.0 / (1.0 + (-x).exp());
         for i in 0..n {
-            a.positions.push([get(i, "x") as f32, get(i, "y") as f32, get(i, "z") as f32]);
-            a.quaternions.push([get(i, "rot_0") as f32, get(i, "rot_1") as f32, get(i, "rot_2") as f32, get(i, "rot_3") as f32]);
-            a.scales.push([get(i, "scale_0").exp() as f32, get(i, "scale_1").exp() as f32]);
+            a.positions
+                .push([get(i, "x") as f32, get(i, "y") as f32, get(i, "z") as f32]);
+            a.quaternions.push([
+                get(i, "rot_0") as f32,
+                get(i, "rot_1") as f32,
+                get(i, "rot_2") as f32,
+                get(i, "rot_3") as f32,
+            ]);
+            a.scales.push([
+                get(i, "scale_0").exp() as f32,
+                get(i, "scale_1").exp() as f32,
+            ]);
             a.opacity.push(sigmoid(get(i, "opacity")) as f32);
-            let c = [0, 1, 2].map(|k| (0.5 + SH_C0 * get(i, ["f_dc_0", "f_dc_1", "f_dc_2"][k])) as f32);
+            let c =
+                [0, 1, 2].map(|k| (0.5 + SH_C0 * get(i, ["f_dc_0", "f_dc_1", "f_dc_2"][k])) as f32);
             a.colour.push(c);
             if has_pbr {
-                a.albedo.push([get(i, "albedo_0") as f32, get(i, "albedo_1") as f32, get(i, "albedo_2") as f32]);
+                a.albedo.push([
+                    get(i, "albedo_0") as f32,
+                    get(i, "albedo_1") as f32,
+                    get(i, "albedo_2") as f32,
+                ]);
                 a.metallic.push(get(i, "metallic") as f32);
                 a.roughness.push(get(i, "roughness") as f32);
             } else {
@@ -300,9 +391,15 @@ mod tests {
     fn asset(n: usize) -> SplatAsset {
         let f = |i: usize, k: usize| ((i * 7 + k * 3) % 11) as f32 / 11.0;
         SplatAsset {
-            positions: (0..n).map(|i| [f(i, 0) - 0.5, f(i, 1) - 0.5, f(i, 2) - 0.5]).collect(),
-            quaternions: (0..n).map(|i| [1.0, f(i, 3) - 0.5, f(i, 4) - 0.5, 0.1]).collect(),
-            scales: (0..n).map(|i| [0.01 + f(i, 5) * 0.1, 0.02 + f(i, 6) * 0.05]).collect(),
+            positions: (0..n)
+                .map(|i| [f(i, 0) - 0.5, f(i, 1) - 0.5, f(i, 2) - 0.5])
+                .collect(),
+            quaternions: (0..n)
+                .map(|i| [1.0, f(i, 3) - 0.5, f(i, 4) - 0.5, 0.1])
+                .collect(),
+            scales: (0..n)
+                .map(|i| [0.01 + f(i, 5) * 0.1, 0.02 + f(i, 6) * 0.05])
+                .collect(),
             opacity: (0..n).map(|i| 0.05 + 0.9 * f(i, 7)).collect(),
             colour: (0..n).map(|i| [f(i, 8), f(i, 9), f(i, 10)]).collect(),
             albedo: (0..n).map(|i| [f(i, 11), f(i, 12), f(i, 13)]).collect(),
@@ -313,7 +410,10 @@ mod tests {
 
     fn assert_close(what: &str, a: &[f32], b: &[f32]) {
         for (i, (x, y)) in a.iter().zip(b).enumerate() {
-            assert!((x - y).abs() <= 2e-6 * (1.0 + y.abs()), "{what}[{i}]: read {x}, wrote {y}");
+            assert!(
+                (x - y).abs() <= 2e-6 * (1.0 + y.abs()),
+                "{what}[{i}]: read {x}, wrote {y}"
+            );
         }
     }
 
@@ -327,8 +427,16 @@ mod tests {
         let b = SplatAsset::read_ply(&path).unwrap();
         std::fs::remove_dir_all(&dir).ok();
         assert_eq!(b.len(), 37);
-        assert_close("positions", a.positions.as_flattened(), b.positions.as_flattened());
-        assert_close("quaternions", a.quaternions.as_flattened(), b.quaternions.as_flattened());
+        assert_close(
+            "positions",
+            a.positions.as_flattened(),
+            b.positions.as_flattened(),
+        );
+        assert_close(
+            "quaternions",
+            a.quaternions.as_flattened(),
+            b.quaternions.as_flattened(),
+        );
         assert_close("scales", b.scales.as_flattened(), a.scales.as_flattened());
         assert_close("opacity", &b.opacity, &a.opacity);
         assert_close("colour", b.colour.as_flattened(), a.colour.as_flattened());
@@ -355,21 +463,41 @@ mod tests {
         a.write_ply_to(&mut buf).unwrap();
         let text = String::from_utf8_lossy(&buf);
         let header_end = text.find("end_header\n").unwrap() + "end_header\n".len();
-        for p in ["property float x", "property float f_dc_0", "property float scale_1", "property float rot_3", "property float roughness"] {
+        for p in [
+            "property float x",
+            "property float f_dc_0",
+            "property float scale_1",
+            "property float rot_3",
+            "property float roughness",
+        ] {
             assert!(text[..header_end].contains(p), "header lacks {p}");
         }
-        let vals: Vec<f32> = buf[header_end..].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+        let vals: Vec<f32> = buf[header_end..]
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect();
         let at = |p: &str| vals[PROPS.iter().position(|q| *q == p).unwrap()];
-        assert_eq!((at("scale_0"), (at("scale_1") - 1.0).abs() < 1e-6), (0.0, true), "log scales");
+        assert_eq!(
+            (at("scale_0"), (at("scale_1") - 1.0).abs() < 1e-6),
+            (0.0, true),
+            "log scales"
+        );
         assert_eq!(at("opacity"), 0.0, "logit(0.5) = 0");
-        assert!((at("f_dc_1") - 1.0).abs() < 1e-6 && at("f_dc_0") == 0.0, "SH-DC colour");
+        assert!(
+            (at("f_dc_1") - 1.0).abs() < 1e-6 && at("f_dc_0") == 0.0,
+            "SH-DC colour"
+        );
     }
 
     #[test]
     fn plain_3dgs_ply_reads_with_default_material_and_skips_unknown_properties() {
         // A 3DGS-style file: extra `f_rest_0` and an int property, no PBR fields, shuffled order.
-        let props = ["rot_0", "rot_1", "rot_2", "rot_3", "x", "y", "z", "f_rest_0", "opacity", "scale_0", "scale_1", "f_dc_0", "f_dc_1", "f_dc_2"];
-        let mut buf = b"ply\nformat binary_little_endian 1.0\ncomment test\nelement vertex 1\n".to_vec();
+        let props = [
+            "rot_0", "rot_1", "rot_2", "rot_3", "x", "y", "z", "f_rest_0", "opacity", "scale_0",
+            "scale_1", "f_dc_0", "f_dc_1", "f_dc_2",
+        ];
+        let mut buf =
+            b"ply\nformat binary_little_endian 1.0\ncomment test\nelement vertex 1\n".to_vec();
         for p in props {
             buf.extend_from_slice(format!("property float {p}\n").as_bytes());
         }
@@ -394,14 +522,21 @@ mod tests {
             (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\n", "end of file"),
         ];
         for (bytes, needle) in cases {
-            let e = SplatAsset::read_ply_from(&mut &bytes[..], "bad.ply").unwrap_err().to_string();
-            assert!(e.contains(needle) && e.contains("bad.ply"), "expected {needle:?}, got: {e}");
+            let e = SplatAsset::read_ply_from(&mut &bytes[..], "bad.ply")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(needle) && e.contains("bad.ply"),
+                "expected {needle:?}, got: {e}"
+            );
         }
         // Truncated body.
         let mut buf = Vec::new();
         asset(3).write_ply_to(&mut buf).unwrap();
         buf.truncate(buf.len() - 5);
-        let e = SplatAsset::read_ply_from(&mut &buf[..], "cut.ply").unwrap_err().to_string();
+        let e = SplatAsset::read_ply_from(&mut &buf[..], "cut.ply")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("3 vertices"), "{e}");
         let mut bad = asset(2);
         bad.scales[1][0] = 0.0;

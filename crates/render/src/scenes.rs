@@ -23,7 +23,8 @@ pub fn sphere(n: usize, radius: f64) -> SplatAsset {
         let nrm = [r * c, r * s, z];
         // The rotation taking +z to the normal: axis z × n = (−n_y, n_x, 0), w = 1 + n_z (normalised
         // by the renderer; non-zero since n_z > −1 on the lattice).
-        a.quaternions.push([(1.0 + nrm[2]) as f32, -nrm[1] as f32, nrm[0] as f32, 0.0]);
+        a.quaternions
+            .push([(1.0 + nrm[2]) as f32, -nrm[1] as f32, nrm[0] as f32, 0.0]);
         a.positions.push(nrm.map(|v| (radius * v) as f32));
         a.scales.push([scale as f32; 2]);
         a.opacity.push(0.8);

@@ -44,13 +44,20 @@ fn finite_rows<const K: usize>(name: &str, data: &[f64]) -> Result<Vec<[f64; K]>
 fn as_f64(name: &str, t: &Tensor) -> Result<Vec<f64>> {
     match t.dtype() {
         DType::F32 | DType::F64 => t.to_vec_f64(),
-        d => Err(Error::DType { op: OP, dtype: d, details: format!(" for `{name}` (expected f32 or f64)") }),
+        d => Err(Error::DType {
+            op: OP,
+            dtype: d,
+            details: format!(" for `{name}` (expected f32 or f64)"),
+        }),
     }
 }
 
 fn expect_shape(name: &str, t: &Tensor, want: &[usize]) -> Result<()> {
     if t.shape() != want {
-        return Err(Error::shape(OP, format!("`{name}` has shape {:?}, expected {want:?}", t.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("`{name}` has shape {:?}, expected {want:?}", t.shape()),
+        ));
     }
     Ok(())
 }
@@ -76,20 +83,30 @@ impl Splats {
         ];
         for (name, got, want) in lens {
             if got != want {
-                return Err(Error::shape(OP, format!("`{name}` has {got} values, expected {want} for {n} splats")));
+                return Err(Error::shape(
+                    OP,
+                    format!("`{name}` has {got} values, expected {want} for {n} splats"),
+                ));
             }
         }
         if background.len() > channels {
             return Err(Error::shape(
                 OP,
-                format!("background has {} values but the features only {channels} channels", background.len()),
+                format!(
+                    "background has {} values but the features only {channels} channels",
+                    background.len()
+                ),
             ));
         }
         if let Some((j, v)) = background.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(Error::arg(OP, format!("background[{j}] is {v}")));
         }
         let opacity_rows: Vec<[f64; 1]> = finite_rows("opacity", opacity)?;
-        let features_ok = if channels > 0 { finite_rows_dyn("features", features, channels) } else { Ok(()) };
+        let features_ok = if channels > 0 {
+            finite_rows_dyn("features", features, channels)
+        } else {
+            Ok(())
+        };
         features_ok?;
         Ok(Splats {
             positions: finite_rows("position", positions)?,
@@ -113,17 +130,35 @@ impl Splats {
         background: &Tensor,
     ) -> Result<Splats> {
         if positions.rank() != 2 || positions.shape()[1] != 3 {
-            return Err(Error::shape(OP, format!("`positions` has shape {:?}, expected [N, 3]", positions.shape())));
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "`positions` has shape {:?}, expected [N, 3]",
+                    positions.shape()
+                ),
+            ));
         }
         let n = positions.shape()[0];
         expect_shape("quaternions", quaternions, &[n, 4])?;
         expect_shape("scales", scales, &[n, 2])?;
         expect_shape("opacity", opacity, &[n, 1])?;
         if features.rank() != 2 || features.shape()[0] != n {
-            return Err(Error::shape(OP, format!("`features` has shape {:?}, expected [{n}, C]", features.shape())));
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "`features` has shape {:?}, expected [{n}, C]",
+                    features.shape()
+                ),
+            ));
         }
         if background.rank() != 1 {
-            return Err(Error::shape(OP, format!("`background` has shape {:?}, expected [C_bg]", background.shape())));
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "`background` has shape {:?}, expected [C_bg]",
+                    background.shape()
+                ),
+            ));
         }
         Splats::new(
             &as_f64("positions", positions)?,

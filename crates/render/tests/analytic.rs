@@ -21,7 +21,10 @@ fn fronto_parallel_splat_alpha_is_opacity_times_gaussian_of_splat_coordinates() 
     for py in 0..48 {
         for px in 0..64 {
             // World point of the pixel centre's ray on the plane z = 3, in the splat's axes.
-            let (xw, yw) = ((px as f64 + 0.5 - 32.0) / fx * z, (py as f64 + 0.5 - 24.0) / fx * z);
+            let (xw, yw) = (
+                (px as f64 + 0.5 - 32.0) / fx * z,
+                (py as f64 + 0.5 - 24.0) / fx * z,
+            );
             let u = (xw * theta.cos() + yw * theta.sin()) / su;
             let v = (-xw * theta.sin() + yw * theta.cos()) / sv;
             let a = o * (-0.5 * (u * u + v * v)).exp();
@@ -30,13 +33,34 @@ fn fronto_parallel_splat_alpha_is_opacity_times_gaussian_of_splat_coordinates() 
             if got > 0.0 {
                 lit += 1;
                 let i = py * 64 + px;
-                assert!((img.depth[i] - z).abs() < 1e-12, "pixel ({px},{py}): depth {} != {z}", img.depth[i]);
-                assert!((img.median_depth[i] - z).abs() < 1e-12, "pixel ({px},{py}): median depth {}", img.median_depth[i]);
+                assert!(
+                    (img.depth[i] - z).abs() < 1e-12,
+                    "pixel ({px},{py}): depth {} != {z}",
+                    img.depth[i]
+                );
+                assert!(
+                    (img.median_depth[i] - z).abs() < 1e-12,
+                    "pixel ({px},{py}): median depth {}",
+                    img.median_depth[i]
+                );
                 // The normal R[:,2] = +z is flipped to face the camera: (0, 0, −1), weighted by alpha.
-                let n = [img.normal_cam[i], img.normal_cam[3072 + i], img.normal_cam[2 * 3072 + i]];
-                assert!(n[0].abs() < 1e-12 && n[1].abs() < 1e-12 && (n[2] + got).abs() < 1e-12, "pixel ({px},{py}): normal {n:?}");
-                assert!(img.distortion[i].abs() < 1e-15, "one splat has no distortion");
-                assert!((img.features[i] - got).abs() < 1e-12, "feature 1 blends to alpha");
+                let n = [
+                    img.normal_cam[i],
+                    img.normal_cam[3072 + i],
+                    img.normal_cam[2 * 3072 + i],
+                ];
+                assert!(
+                    n[0].abs() < 1e-12 && n[1].abs() < 1e-12 && (n[2] + got).abs() < 1e-12,
+                    "pixel ({px},{py}): normal {n:?}"
+                );
+                assert!(
+                    img.distortion[i].abs() < 1e-15,
+                    "one splat has no distortion"
+                );
+                assert!(
+                    (img.features[i] - got).abs() < 1e-12,
+                    "feature 1 blends to alpha"
+                );
             }
             if (got - want).abs() > worst {
                 worst = (got - want).abs();
@@ -45,7 +69,14 @@ fn fronto_parallel_splat_alpha_is_opacity_times_gaussian_of_splat_coordinates() 
         }
     }
     assert!(lit > 300, "the splat must light many pixels, lit {lit}");
-    assert!(worst < 1e-12, "alpha at pixel ({}, {}): got {:.15e}, expected {:.15e}", at.0, at.1, at.2, at.3);
+    assert!(
+        worst < 1e-12,
+        "alpha at pixel ({}, {}): got {:.15e}, expected {:.15e}",
+        at.0,
+        at.1,
+        at.2,
+        at.3
+    );
 }
 
 /// Renders a 17×17 grid of splats on the plane through the origin with normal `rot·z`, and checks
@@ -56,7 +87,10 @@ fn check_plane(cam: &Camera, rot: DQuat, depth_tol: f64, dist_tol: f64) {
     let steps = 17;
     for i in 0..steps {
         for j in 0..steps {
-            let (a, b) = (-0.4 + 0.8 * i as f64 / (steps - 1) as f64, -0.4 + 0.8 * j as f64 / (steps - 1) as f64);
+            let (a, b) = (
+                -0.4 + 0.8 * i as f64 / (steps - 1) as f64,
+                -0.4 + 0.8 * j as f64 / (steps - 1) as f64,
+            );
             pos.extend_from_slice(&(a * ex + b * ey).to_array());
             quat.extend_from_slice(&[rot.w, rot.x, rot.y, rot.z]);
             scale.extend_from_slice(&[0.09, 0.09]);
@@ -70,7 +104,11 @@ fn check_plane(cam: &Camera, rot: DQuat, depth_tol: f64, dist_tol: f64) {
     let hw = w * h;
     let n_cam = cam.r_cw * nrm;
     // The camera-facing normal points from the plane towards the camera centre.
-    let facing = if n_cam.dot(cam.t_cw) < 0.0 { n_cam } else { -n_cam };
+    let facing = if n_cam.dot(cam.t_cw) < 0.0 {
+        n_cam
+    } else {
+        -n_cam
+    };
     let mut checked = 0;
     for py in 0..h {
         for px in 0..w {
@@ -80,18 +118,51 @@ fn check_plane(cam: &Camera, rot: DQuat, depth_tol: f64, dist_tol: f64) {
                 continue;
             }
             checked += 1;
-            let dir = DVec3::new((px as f64 + 0.5 - cam.cx) / cam.fx, (py as f64 + 0.5 - cam.cy) / cam.fy, 1.0);
+            let dir = DVec3::new(
+                (px as f64 + 0.5 - cam.cx) / cam.fx,
+                (py as f64 + 0.5 - cam.cy) / cam.fy,
+                1.0,
+            );
             let z = n_cam.dot(cam.t_cw) / n_cam.dot(dir);
-            assert!((img.depth[i] - z).abs() < depth_tol, "pixel ({px},{py}): expected depth {} vs plane {z}", img.depth[i]);
-            assert!((img.median_depth[i] - z).abs() < depth_tol, "pixel ({px},{py}): median depth {} vs plane {z}", img.median_depth[i]);
-            let nc = DVec3::new(img.normal_cam[i], img.normal_cam[hw + i], img.normal_cam[2 * hw + i]) / a;
-            let nw = DVec3::new(img.normal_world[i], img.normal_world[hw + i], img.normal_world[2 * hw + i]) / a;
-            assert!((nc - facing).length() < 1e-9, "pixel ({px},{py}): camera normal {nc:?} vs {facing:?}");
-            assert!((nw - cam.r_cw.transpose() * facing).length() < 1e-9, "pixel ({px},{py}): world normal {nw:?}");
-            assert!(img.distortion[i].abs() < dist_tol, "pixel ({px},{py}): distortion {}", img.distortion[i]);
+            assert!(
+                (img.depth[i] - z).abs() < depth_tol,
+                "pixel ({px},{py}): expected depth {} vs plane {z}",
+                img.depth[i]
+            );
+            assert!(
+                (img.median_depth[i] - z).abs() < depth_tol,
+                "pixel ({px},{py}): median depth {} vs plane {z}",
+                img.median_depth[i]
+            );
+            let nc = DVec3::new(
+                img.normal_cam[i],
+                img.normal_cam[hw + i],
+                img.normal_cam[2 * hw + i],
+            ) / a;
+            let nw = DVec3::new(
+                img.normal_world[i],
+                img.normal_world[hw + i],
+                img.normal_world[2 * hw + i],
+            ) / a;
+            assert!(
+                (nc - facing).length() < 1e-9,
+                "pixel ({px},{py}): camera normal {nc:?} vs {facing:?}"
+            );
+            assert!(
+                (nw - cam.r_cw.transpose() * facing).length() < 1e-9,
+                "pixel ({px},{py}): world normal {nw:?}"
+            );
+            assert!(
+                img.distortion[i].abs() < dist_tol,
+                "pixel ({px},{py}): distortion {}",
+                img.distortion[i]
+            );
         }
     }
-    assert!(checked > 200, "the plane must cover many pixels with alpha > 0.95, got {checked}");
+    assert!(
+        checked > 200,
+        "the plane must cover many pixels with alpha > 0.95, got {checked}"
+    );
 }
 
 #[test]

@@ -13,7 +13,9 @@ fn check(label: &str, s: &Splats, cams: &[lgaa_render::Camera]) -> (usize, usize
     let (mut hits, mut inside_box) = (0, 0);
     for cam in cams {
         for i in 0..s.len() {
-            let Some(p) = project(s, i, cam) else { continue };
+            let Some(p) = project(s, i, cam) else {
+                continue;
+            };
             let b = p.bounds;
             for py in (p.tiles[2] as usize * 16)..(p.tiles[3] as usize * 16).min(cam.height) {
                 for px in (p.tiles[0] as usize * 16)..(p.tiles[1] as usize * 16).min(cam.width) {
@@ -22,7 +24,10 @@ fn check(label: &str, s: &Splats, cams: &[lgaa_render::Camera]) -> (usize, usize
                     inside_box += inside as usize;
                     if eval_hit(&p, x, y).is_some() {
                         hits += 1;
-                        assert!(inside, "{label}: splat {i} hits pixel ({px}, {py}) outside its box {b:?}");
+                        assert!(
+                            inside,
+                            "{label}: splat {i} hits pixel ({px}, {py}) outside its box {b:?}"
+                        );
                     }
                 }
             }
@@ -33,7 +38,11 @@ fn check(label: &str, s: &Splats, cams: &[lgaa_render::Camera]) -> (usize, usize
 
 #[test]
 fn hit_bounds_contain_every_pixel_the_exact_test_accepts() {
-    let cams = [orbit(0.3, 0.2, 40, 36), orbit(-0.6, 2.0, 40, 36), orbit(1.2, 4.0, 33, 47)];
+    let cams = [
+        orbit(0.3, 0.2, 40, 36),
+        orbit(-0.6, 2.0, 40, 36),
+        orbit(1.2, 4.0, 33, 47),
+    ];
     let mut total = (0, 0, 0);
     for (seed, scale, opacity) in [
         (1, (0.01, 0.08), (0.1, 0.9)),
@@ -55,6 +64,10 @@ fn hit_bounds_contain_every_pixel_the_exact_test_accepts() {
     let (hits, inside) = check("near camera", &p.splats(), &[orbit(0.0, 0.0, 40, 36)]);
     total.0 += hits;
     total.1 += inside;
-    assert!(total.0 > 1000, "the scenes should hit many pixels, got {}", total.0);
+    assert!(
+        total.0 > 1000,
+        "the scenes should hit many pixels, got {}",
+        total.0
+    );
     println!("hits {} of {} pixels inside the boxes", total.0, total.1);
 }

@@ -27,12 +27,26 @@ fn render_splats_gradients_match_finite_differences() {
     ];
     let f = |v: &[Var]| -> Result<Var> {
         let o = render_splats(&v[0], &v[1], &v[2], &v[3], &v[4], &v[5], &cams)?;
-        let parts = [&o.features, &o.alpha, &o.depth, &o.median_depth, &o.normal_cam, &o.normal_world, &o.distortion];
-        let flat: Vec<Var> = parts.iter().map(|x| x.flatten_all()).collect::<Result<_>>()?;
+        let parts = [
+            &o.features,
+            &o.alpha,
+            &o.depth,
+            &o.median_depth,
+            &o.normal_cam,
+            &o.normal_world,
+            &o.distortion,
+        ];
+        let flat: Vec<Var> = parts
+            .iter()
+            .map(|x| x.flatten_all())
+            .collect::<Result<_>>()?;
         Var::cat(&flat.iter().collect::<Vec<_>>(), 0)
     };
     let report = gradcheck(f, &inputs, 1e-6).unwrap();
-    assert!(report.worst_error < 1e-5, "input order: positions, quaternions, scales, opacity, features, background: {report}");
+    assert!(
+        report.worst_error < 1e-5,
+        "input order: positions, quaternions, scales, opacity, features, background: {report}"
+    );
 }
 
 #[test]
@@ -49,16 +63,29 @@ fn f32_inputs_give_f32_outputs_and_gradients() {
         Var::param(f32t(&p.background, &[3])),
     ];
     let cams = [orbit(0.3, 0.5, 16, 16)];
-    let o = render_splats(&vars[0], &vars[1], &vars[2], &vars[3], &vars[4], &vars[5], &cams).unwrap();
+    let o = render_splats(
+        &vars[0], &vars[1], &vars[2], &vars[3], &vars[4], &vars[5], &cams,
+    )
+    .unwrap();
     assert_eq!(o.features.value().dtype(), lgaa_tensor::DType::F32);
     assert_eq!(o.features.shape(), &[1, 3, 16, 16]);
     assert_eq!(o.normal_world.shape(), &[1, 3, 16, 16]);
-    let loss = o.features.sum_all().unwrap().add(&o.depth.sum_all().unwrap()).unwrap();
+    let loss = o
+        .features
+        .sum_all()
+        .unwrap()
+        .add(&o.depth.sum_all().unwrap())
+        .unwrap();
     let g = loss.backward().unwrap();
     for (k, v) in vars.iter().enumerate() {
-        let gv = g.get(v).unwrap_or_else(|| panic!("input {k} has no gradient"));
+        let gv = g
+            .get(v)
+            .unwrap_or_else(|| panic!("input {k} has no gradient"));
         assert_eq!(gv.dtype(), lgaa_tensor::DType::F32);
         assert_eq!(gv.shape(), v.shape());
-        assert!(gv.to_vec_f64().unwrap().iter().all(|x| x.is_finite()), "input {k}: non-finite gradient");
+        assert!(
+            gv.to_vec_f64().unwrap().iter().all(|x| x.is_finite()),
+            "input {k}: non-finite gradient"
+        );
     }
 }

@@ -32,7 +32,15 @@ fn flat_tiled(i: &ViewImages) -> Vec<Vec<f64>> {
     ]
 }
 
-const NAMES: [&str; 7] = ["features", "alpha", "depth", "median_depth", "normal_cam", "normal_world", "distortion"];
+const NAMES: [&str; 7] = [
+    "features",
+    "alpha",
+    "depth",
+    "median_depth",
+    "normal_cam",
+    "normal_world",
+    "distortion",
+];
 
 /// Which regimes a scene exercised: (3D-branch hits, low-pass hits, clamped hits, pixels that
 /// stopped early), so the parity tests can prove they cover every branch.
@@ -54,8 +62,12 @@ fn coverage(state: &lgaa_render::ViewState, cam: &Camera) -> Coverage {
             let st = &state.pixels[py * w + px];
             let mut hits_after = 0;
             for (j, &si) in state.bins.entries[s..e].iter().enumerate() {
-                let Some(sp) = state.projected[si as usize].as_ref() else { continue };
-                let Some(hit) = eval_hit(sp, px as f64 + 0.5, py as f64 + 0.5) else { continue };
+                let Some(sp) = state.projected[si as usize].as_ref() else {
+                    continue;
+                };
+                let Some(hit) = eval_hit(sp, px as f64 + 0.5, py as f64 + 0.5) else {
+                    continue;
+                };
                 if j as u32 >= st.n_contrib {
                     hits_after += 1;
                     continue;
@@ -78,14 +90,23 @@ fn check_scene(label: &str, p: &Params, cam: &Camera, seed: u64) -> Coverage {
     let (img, state) = render_view(&splats, cam);
     let dense = oracle::render(&p.scene(), cam);
     for (k, (a, b)) in flat_tiled(&img).iter().zip(flat(&dense)).enumerate() {
-        assert_close(&format!("{label}: forward {}", NAMES[k]), a, &b, 1e-10, 1e-10);
+        assert_close(
+            &format!("{label}: forward {}", NAMES[k]),
+            a,
+            &b,
+            1e-10,
+            1e-10,
+        );
     }
     let covered = img.alpha.iter().filter(|a| **a > 0.0).count();
     assert!(covered > 0, "{label}: the scene must cover some pixels");
 
     // Upstream gradients: random weights on every output.
     let mut r = Rng::new(seed);
-    let weights: Vec<Vec<f64>> = flat_tiled(&img).iter().map(|o| o.iter().map(|_| r.uniform(-1.0, 1.0)).collect()).collect();
+    let weights: Vec<Vec<f64>> = flat_tiled(&img)
+        .iter()
+        .map(|o| o.iter().map(|_| r.uniform(-1.0, 1.0)).collect())
+        .collect();
     let g = ViewGrads {
         features: Some(&weights[0]),
         alpha: Some(&weights[1]),
@@ -96,18 +117,35 @@ fn check_scene(label: &str, p: &Params, cam: &Camera, seed: u64) -> Coverage {
         distortion: Some(&weights[6]),
     };
     let grads = backward_view(&splats, cam, &state, &img, &g);
-    let analytic: Vec<f64> = [&grads.positions, &grads.quaternions, &grads.scales, &grads.opacity, &grads.features, &grads.background]
-        .iter()
-        .flat_map(|v| v.iter().copied())
-        .collect();
+    let analytic: Vec<f64> = [
+        &grads.positions,
+        &grads.quaternions,
+        &grads.scales,
+        &grads.opacity,
+        &grads.features,
+        &grads.background,
+    ]
+    .iter()
+    .flat_map(|v| v.iter().copied())
+    .collect();
     let scene = p.scene();
     let reference: Vec<f64> = (0..scene.num_params())
         .map(|j| {
             let d: Images<Dual> = oracle::render(&scene.seeded(j), cam);
-            flat(&d).iter().zip(&weights).map(|(o, w)| o.iter().zip(w).map(|(x, w)| x.d * w).sum::<f64>()).sum()
+            flat(&d)
+                .iter()
+                .zip(&weights)
+                .map(|(o, w)| o.iter().zip(w).map(|(x, w)| x.d * w).sum::<f64>())
+                .sum()
         })
         .collect();
-    assert_close(&format!("{label}: gradient (params flat: pos, quat, scale, opacity, features, bg)"), &analytic, &reference, 1e-8, 1e-8);
+    assert_close(
+        &format!("{label}: gradient (params flat: pos, quat, scale, opacity, features, bg)"),
+        &analytic,
+        &reference,
+        1e-8,
+        1e-8,
+    );
     coverage(&state, cam)
 }
 
@@ -121,7 +159,10 @@ fn tiled_renderer_matches_dense_oracle_forward_and_backward_on_random_scenes() {
         total.splat_branch += c.splat_branch;
         total.low_pass += c.low_pass;
     }
-    assert!(total.splat_branch > 100 && total.low_pass > 100, "both ρ branches must be exercised: {total:?}");
+    assert!(
+        total.splat_branch > 100 && total.low_pass > 100,
+        "both ρ branches must be exercised: {total:?}"
+    );
 }
 
 #[test]
@@ -134,7 +175,10 @@ fn dense_oracle_parity_holds_with_many_overlaps_clamp_and_early_stop() {
     }
     let cam = orbit(0.2, 0.4, 20, 20);
     let c = check_scene("opaque pile", &p, &cam, 9);
-    assert!(c.clamped > 10 && c.early_stop > 10, "the clamp and the early stop must be exercised: {c:?}");
+    assert!(
+        c.clamped > 10 && c.early_stop > 10,
+        "the clamp and the early stop must be exercised: {c:?}"
+    );
 }
 
 #[test]
@@ -143,5 +187,8 @@ fn dense_oracle_parity_holds_for_tiny_splats_in_the_low_pass_regime() {
     let p = random_scene(11, 8, 2, (0.001, 0.01), (0.3, 0.9));
     let cam = orbit(-0.2, 2.0, 24, 18);
     let c = check_scene("tiny splats", &p, &cam, 5);
-    assert!(c.low_pass > 10 * c.splat_branch.max(1), "the low-pass branch must dominate: {c:?}");
+    assert!(
+        c.low_pass > 10 * c.splat_branch.max(1),
+        "the low-pass branch must dominate: {c:?}"
+    );
 }

@@ -20,7 +20,11 @@ const FEAT_LR: f64 = 50.0;
 fn gradient_descent_on_rendered_images_recovers_a_perturbed_scene() {
     let target = random_scene(31, 12, 3, (0.1, 0.25), (0.4, 0.9));
     let n = target.opacity.len();
-    let cams = [orbit(0.3, 0.2, 24, 24), orbit(0.1, 1.8, 24, 24), orbit(0.6, 3.5, 24, 24)];
+    let cams = [
+        orbit(0.3, 0.2, 24, 24),
+        orbit(0.1, 1.8, 24, 24),
+        orbit(0.6, 3.5, 24, 24),
+    ];
     let constant = |v: &[f64], s: &[usize]| Var::constant(t(v, s));
     let tv = [
         constant(&target.positions, &[n, 3]),
@@ -32,8 +36,16 @@ fn gradient_descent_on_rendered_images_recovers_a_perturbed_scene() {
     ];
     let goal = render_splats(&tv[0], &tv[1], &tv[2], &tv[3], &tv[4], &tv[5], &cams).unwrap();
     let mut r = Rng::new(8);
-    let start_pos: Vec<f64> = target.positions.iter().map(|p| p + 0.03 * r.normal()).collect();
-    let start_feat: Vec<f64> = target.features.iter().map(|f| f + 0.3 * r.normal()).collect();
+    let start_pos: Vec<f64> = target
+        .positions
+        .iter()
+        .map(|p| p + 0.03 * r.normal())
+        .collect();
+    let start_feat: Vec<f64> = target
+        .features
+        .iter()
+        .map(|f| f + 0.3 * r.normal())
+        .collect();
     let mut pos = Var::param(t(&start_pos, &[n, 3]));
     let mut feat = Var::param(t(&start_feat, &[n, 3]));
     // (training loss, image-matching part alone): the regularisers have a constant floor.
@@ -45,7 +57,10 @@ fn gradient_descent_on_rendered_images_recovers_a_perturbed_scene() {
         l = l.add(&mse(&o.depth, &goal.depth)?.scale(0.1)?)?;
         let data = l.value().to_scalar_f64()?;
         l = l.add(&distortion_loss(&o.distortion)?.scale(1e-2)?)?;
-        Ok((l.add(&normal_consistency(&o.normal_cam, &o.depth, &o.alpha, &cams)?.scale(1e-3)?)?, data))
+        Ok((
+            l.add(&normal_consistency(&o.normal_cam, &o.depth, &o.alpha, &cams)?.scale(1e-3)?)?,
+            data,
+        ))
     };
     let first = loss_at(&pos, &feat).unwrap().1;
     let mut last = first;
@@ -57,11 +72,17 @@ fn gradient_descent_on_rendered_images_recovers_a_perturbed_scene() {
         }
         let g = l.backward().unwrap();
         let step = |v: &mut Var, lr: f64| {
-            let new = v.value().sub(&g.get(v).unwrap().affine(lr, 0.0).unwrap()).unwrap();
+            let new = v
+                .value()
+                .sub(&g.get(v).unwrap().affine(lr, 0.0).unwrap())
+                .unwrap();
             v.set_value(new).unwrap();
         };
         step(&mut pos, POS_LR);
         step(&mut feat, FEAT_LR);
     }
-    assert!(last < 0.2 * first, "image loss went from {first:.4e} to {last:.4e}: expected at least a 5× decrease");
+    assert!(
+        last < 0.2 * first,
+        "image loss went from {first:.4e} to {last:.4e}: expected at least a 5× decrease"
+    );
 }

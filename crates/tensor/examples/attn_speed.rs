@@ -10,7 +10,10 @@ use bench_util::time;
 use lgaa_tensor::{sdpa, sdpa_backward, sdpa_fwd, DType, Device, Tensor};
 
 fn main() -> lgaa_tensor::Result<()> {
-    let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
+    let args: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
     let b = 1;
     let l = args.first().copied().unwrap_or(4096);
     let d = args.get(1).copied().unwrap_or(64);

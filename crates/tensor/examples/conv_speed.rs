@@ -11,7 +11,9 @@ use std::time::Instant;
 
 /// Nanoseconds of CPU time used by all threads of this process (Linux schedstat; 0 elsewhere).
 fn cpu_ns() -> u64 {
-    let Ok(dir) = std::fs::read_dir("/proc/self/task") else { return 0 };
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
+        return 0;
+    };
     dir.filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("schedstat")).ok())
         .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
         .sum()
@@ -44,9 +46,19 @@ fn main() {
         let b = Tensor::randn(2, 0.0, 1.0, &[n, n], DType::F32, &Device::Cpu).unwrap();
         let (t, c) = time(2, 1.0, || drop(a.matmul(&b).unwrap()));
         let fl = 2.0 * (n * n * n) as f64;
-        println!("matmul {n}x{n}x{n} threads={threads} gflops={:.1} gflops_cpu={:.1}", fl / t / 1e9, fl / per_thread(c) / 1e9);
+        println!(
+            "matmul {n}x{n}x{n} threads={threads} gflops={:.1} gflops_cpu={:.1}",
+            fl / t / 1e9,
+            fl / per_thread(c) / 1e9
+        );
     }
-    let shapes = [(4, 320, 32), (4, 640, 16), (4, 1280, 8), (4, 128, 256), (4, 512, 64)];
+    let shapes = [
+        (4, 320, 32),
+        (4, 640, 16),
+        (4, 1280, 8),
+        (4, 128, 256),
+        (4, 512, 64),
+    ];
     for (n, c, hw) in shapes {
         let name = format!("{n}x{c}x{hw}x{hw}");
         if !name.contains(&filter) {
@@ -54,16 +66,25 @@ fn main() {
         }
         let xs = [n, c, hw, hw];
         let ws = [c, c, 3, 3];
-        let p = Conv2dParams { padding: (1, 1), ..Default::default() };
+        let p = Conv2dParams {
+            padding: (1, 1),
+            ..Default::default()
+        };
         let x = Tensor::randn(3, 0.0, 1.0, &xs, DType::F32, &Device::Cpu).unwrap();
         let w = Tensor::randn(4, 0.0, 0.02, &ws, DType::F32, &Device::Cpu).unwrap();
         let b = Tensor::randn(5, 0.0, 1.0, &[c], DType::F32, &Device::Cpu).unwrap();
         let gy = Tensor::randn(6, 0.0, 1.0, &xs, DType::F32, &Device::Cpu).unwrap();
         let fl = conv2d_flops(&xs, &ws, p).unwrap() as f64 / 1e9;
         let (tf, cf) = time(3, 1.0, || drop(x.conv2d(&w, Some(&b), p).unwrap()));
-        let (tb, cb) = time(2, 1.0, || drop(conv2d_backward(&x, &w, &gy, p, (true, true, true)).unwrap()));
-        let (_, cd) = time(2, 0.5, || drop(conv2d_backward(&x, &w, &gy, p, (true, false, false)).unwrap()));
-        let (_, cw) = time(2, 0.5, || drop(conv2d_backward(&x, &w, &gy, p, (false, true, false)).unwrap()));
+        let (tb, cb) = time(2, 1.0, || {
+            drop(conv2d_backward(&x, &w, &gy, p, (true, true, true)).unwrap())
+        });
+        let (_, cd) = time(2, 0.5, || {
+            drop(conv2d_backward(&x, &w, &gy, p, (true, false, false)).unwrap())
+        });
+        let (_, cw) = time(2, 0.5, || {
+            drop(conv2d_backward(&x, &w, &gy, p, (false, true, false)).unwrap())
+        });
         println!(
             "conv3x3 shape={name} threads={threads} fwd_ms={:.1} fwd_gflops={:.1} fwdbwd_gflops={:.1} \
              fwd_gflops_cpu={:.1} fwdbwd_gflops_cpu={:.1} bwd_data_gflops_cpu={:.1} bwd_weight_gflops_cpu={:.1}",

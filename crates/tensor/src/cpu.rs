@@ -37,9 +37,11 @@ pub fn map1<T: Copy + Send + Sync, U: Copy + Send + Sync + Default>(
     if l.is_contiguous() {
         let s = &src[l.offset()..l.offset() + n];
         if n >= PAR_MIN {
-            out.par_chunks_mut(CHUNK).zip(s.par_chunks(CHUNK)).for_each(|(o, s)| {
-                o.iter_mut().zip(s).for_each(|(o, &x)| *o = f(x));
-            });
+            out.par_chunks_mut(CHUNK)
+                .zip(s.par_chunks(CHUNK))
+                .for_each(|(o, s)| {
+                    o.iter_mut().zip(s).for_each(|(o, &x)| *o = f(x));
+                });
         } else {
             out.iter_mut().zip(s).for_each(|(o, &x)| *o = f(x));
         }
@@ -54,9 +56,13 @@ pub fn map1<T: Copy + Send + Sync, U: Copy + Send + Sync + Default>(
         }
     };
     if n >= PAR_MIN {
-        out.par_chunks_mut(inner).enumerate().for_each(|(r, o)| body(r, o));
+        out.par_chunks_mut(inner)
+            .enumerate()
+            .for_each(|(r, o)| body(r, o));
     } else {
-        out.chunks_mut(inner).enumerate().for_each(|(r, o)| body(r, o));
+        out.chunks_mut(inner)
+            .enumerate()
+            .for_each(|(r, o)| body(r, o));
     }
     out
 }
@@ -75,7 +81,12 @@ pub fn map2<T: Copy + Send + Sync, V: Copy + Send + Sync, U: Copy + Send + Sync 
     if la.is_contiguous() && lb.is_contiguous() {
         let sa = &a[la.offset()..la.offset() + n];
         let sb = &b[lb.offset()..lb.offset() + n];
-        let body = |o: &mut [U], x: &[T], y: &[V]| o.iter_mut().zip(x).zip(y).for_each(|((o, &x), &y)| *o = f(x, y));
+        let body = |o: &mut [U], x: &[T], y: &[V]| {
+            o.iter_mut()
+                .zip(x)
+                .zip(y)
+                .for_each(|((o, &x), &y)| *o = f(x, y))
+        };
         if n >= PAR_MIN {
             out.par_chunks_mut(CHUNK)
                 .zip(sa.par_chunks(CHUNK))
@@ -87,7 +98,10 @@ pub fn map2<T: Copy + Send + Sync, V: Copy + Send + Sync, U: Copy + Send + Sync 
         return out;
     }
     let inner = la.shape().last().copied().unwrap_or(1).max(1);
-    let (st_a, st_b) = (la.strides().last().copied().unwrap_or(1), lb.strides().last().copied().unwrap_or(1));
+    let (st_a, st_b) = (
+        la.strides().last().copied().unwrap_or(1),
+        lb.strides().last().copied().unwrap_or(1),
+    );
     let body = |row: usize, o: &mut [U]| {
         let (oa, ob) = (row_offset(la, row), row_offset(lb, row));
         for (i, o) in o.iter_mut().enumerate() {
@@ -95,15 +109,24 @@ pub fn map2<T: Copy + Send + Sync, V: Copy + Send + Sync, U: Copy + Send + Sync 
         }
     };
     if n >= PAR_MIN {
-        out.par_chunks_mut(inner).enumerate().for_each(|(r, o)| body(r, o));
+        out.par_chunks_mut(inner)
+            .enumerate()
+            .for_each(|(r, o)| body(r, o));
     } else {
-        out.chunks_mut(inner).enumerate().for_each(|(r, o)| body(r, o));
+        out.chunks_mut(inner)
+            .enumerate()
+            .for_each(|(r, o)| body(r, o));
     }
     out
 }
 
 /// Three-input version of [`map2`] (used by `where` and fused backward kernels).
-pub fn map3<A: Copy + Send + Sync, B: Copy + Send + Sync, C: Copy + Send + Sync, U: Copy + Send + Sync + Default>(
+pub fn map3<
+    A: Copy + Send + Sync,
+    B: Copy + Send + Sync,
+    C: Copy + Send + Sync,
+    U: Copy + Send + Sync + Default,
+>(
     a: (&[A], &Layout),
     b: (&[B], &Layout),
     c: (&[C], &Layout),
@@ -115,15 +138,23 @@ pub fn map3<A: Copy + Send + Sync, B: Copy + Send + Sync, C: Copy + Send + Sync,
     let last = |l: &Layout| l.strides().last().copied().unwrap_or(1);
     let (sa, sb, sc) = (last(a.1), last(b.1), last(c.1));
     let body = |row: usize, o: &mut [U]| {
-        let (oa, ob, oc) = (row_offset(a.1, row), row_offset(b.1, row), row_offset(c.1, row));
+        let (oa, ob, oc) = (
+            row_offset(a.1, row),
+            row_offset(b.1, row),
+            row_offset(c.1, row),
+        );
         for (i, o) in o.iter_mut().enumerate() {
             *o = f(a.0[oa + i * sa], b.0[ob + i * sb], c.0[oc + i * sc]);
         }
     };
     if n >= PAR_MIN {
-        out.par_chunks_mut(inner).enumerate().for_each(|(r, o)| body(r, o));
+        out.par_chunks_mut(inner)
+            .enumerate()
+            .for_each(|(r, o)| body(r, o));
     } else {
-        out.chunks_mut(inner).enumerate().for_each(|(r, o)| body(r, o));
+        out.chunks_mut(inner)
+            .enumerate()
+            .for_each(|(r, o)| body(r, o));
     }
     out
 }

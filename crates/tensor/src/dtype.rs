@@ -74,7 +74,9 @@ impl std::fmt::Display for DType {
 }
 
 /// A Rust type that can live in a tensor.
-pub trait Element: Copy + Default + Send + Sync + 'static + bytemuck::Pod + std::fmt::Debug + PartialOrd {
+pub trait Element:
+    Copy + Default + Send + Sync + 'static + bytemuck::Pod + std::fmt::Debug + PartialOrd
+{
     const DTYPE: DType;
     fn as_f64(self) -> f64;
     /// Round-to-nearest-even conversion (the `half` crate's conversions are RNE; float → int
@@ -112,8 +114,22 @@ macro_rules! element {
 
 element!(f32, DType::F32, |x| x as f64, |v| v as f32, 0.0, 1.0);
 element!(f64, DType::F64, |x| x, |v| v, 0.0, 1.0);
-element!(f16, DType::F16, |x| x.to_f64(), f16::from_f64, f16::ZERO, f16::ONE);
-element!(bf16, DType::BF16, |x| x.to_f64(), bf16::from_f64, bf16::ZERO, bf16::ONE);
+element!(
+    f16,
+    DType::F16,
+    |x| x.to_f64(),
+    f16::from_f64,
+    f16::ZERO,
+    f16::ONE
+);
+element!(
+    bf16,
+    DType::BF16,
+    |x| x.to_f64(),
+    bf16::from_f64,
+    bf16::ZERO,
+    bf16::ONE
+);
 element!(u32, DType::U32, |x| x as f64, |v| v as u32, 0, 1);
 element!(i64, DType::I64, |x| x as f64, |v| v as i64, 0, 1);
 
@@ -154,7 +170,10 @@ mod tests {
         // 1 + 2^-11 lies exactly halfway between two f16 values: ties go to the even mantissa (1.0).
         assert_eq!(f16::from_f64(1.0 + 2f64.powi(-11)).to_f64(), 1.0);
         // 1 + 3·2^-11 is halfway between 1+2^-10 and 1+2^-9: the even one is 1 + 2^-9.
-        assert_eq!(f16::from_f64(1.0 + 3.0 * 2f64.powi(-11)).to_f64(), 1.0 + 2f64.powi(-9));
+        assert_eq!(
+            f16::from_f64(1.0 + 3.0 * 2f64.powi(-11)).to_f64(),
+            1.0 + 2f64.powi(-9)
+        );
         // bf16 has 7 mantissa bits: 1 + 2^-8 ties to 1.0.
         assert_eq!(bf16::from_f64(1.0 + 2f64.powi(-8)).to_f64(), 1.0);
     }

@@ -7,11 +7,23 @@ pub enum Error {
     #[error("{op}: shape mismatch: {details}")]
     Shape { op: &'static str, details: String },
     #[error("{op}: unsupported dtype {dtype}{details}")]
-    DType { op: &'static str, dtype: DType, details: String },
+    DType {
+        op: &'static str,
+        dtype: DType,
+        details: String,
+    },
     #[error("{op}: dtype mismatch: {lhs} vs {rhs}")]
-    DTypeMismatch { op: &'static str, lhs: DType, rhs: DType },
+    DTypeMismatch {
+        op: &'static str,
+        lhs: DType,
+        rhs: DType,
+    },
     #[error("{op}: device mismatch: {lhs} vs {rhs}")]
-    DeviceMismatch { op: &'static str, lhs: String, rhs: String },
+    DeviceMismatch {
+        op: &'static str,
+        lhs: String,
+        rhs: String,
+    },
     #[error("{op}: not implemented on device {device}")]
     NotOnDevice { op: &'static str, device: String },
     #[error("{op}: invalid argument: {details}")]
@@ -21,23 +33,39 @@ pub enum Error {
     #[error("wgpu: {0}")]
     Wgpu(String),
     #[error("{context}: {source}")]
-    Io { context: String, source: std::io::Error },
+    Io {
+        context: String,
+        source: std::io::Error,
+    },
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
     pub fn shape(op: &'static str, details: impl Into<String>) -> Self {
-        Error::Shape { op, details: details.into() }
+        Error::Shape {
+            op,
+            details: details.into(),
+        }
     }
     pub fn arg(op: &'static str, details: impl Into<String>) -> Self {
-        Error::Arg { op, details: details.into() }
+        Error::Arg {
+            op,
+            details: details.into(),
+        }
     }
     pub fn dtype(op: &'static str, dtype: DType) -> Self {
-        Error::DType { op, dtype, details: String::new() }
+        Error::DType {
+            op,
+            dtype,
+            details: String::new(),
+        }
     }
     pub fn file(path: impl std::fmt::Display, details: impl Into<String>) -> Self {
-        Error::File { path: path.to_string(), details: details.into() }
+        Error::File {
+            path: path.to_string(),
+            details: details.into(),
+        }
     }
 }
 

@@ -27,12 +27,24 @@ pub fn contiguous_strides(shape: &[usize]) -> Vec<usize> {
 
 impl Layout {
     pub fn contiguous(shape: &[usize]) -> Self {
-        Layout { shape: shape.to_vec(), strides: contiguous_strides(shape), offset: 0 }
+        Layout {
+            shape: shape.to_vec(),
+            strides: contiguous_strides(shape),
+            offset: 0,
+        }
     }
 
     pub fn new(shape: Vec<usize>, strides: Vec<usize>, offset: usize) -> Self {
-        assert_eq!(shape.len(), strides.len(), "layout rank mismatch (internal invariant)");
-        Layout { shape, strides, offset }
+        assert_eq!(
+            shape.len(),
+            strides.len(),
+            "layout rank mismatch (internal invariant)"
+        );
+        Layout {
+            shape,
+            strides,
+            offset,
+        }
     }
 
     pub fn shape(&self) -> &[usize] {
@@ -68,14 +80,31 @@ impl Layout {
         if self.numel() == 0 {
             return 0;
         }
-        self.offset + self.shape.iter().zip(&self.strides).map(|(&d, &s)| (d - 1) * s).sum::<usize>() + 1
+        self.offset
+            + self
+                .shape
+                .iter()
+                .zip(&self.strides)
+                .map(|(&d, &s)| (d - 1) * s)
+                .sum::<usize>()
+            + 1
     }
 
     pub fn permute(&self, dims: &[usize]) -> Result<Layout> {
         let r = self.rank();
         let mut seen = vec![false; r];
-        if dims.len() != r || dims.iter().any(|&d| d >= r || std::mem::replace(&mut seen[d], true)) {
-            return Err(Error::shape("permute", format!("{dims:?} is not a permutation of the {r} dims of {:?}", self.shape)));
+        if dims.len() != r
+            || dims
+                .iter()
+                .any(|&d| d >= r || std::mem::replace(&mut seen[d], true))
+        {
+            return Err(Error::shape(
+                "permute",
+                format!(
+                    "{dims:?} is not a permutation of the {r} dims of {:?}",
+                    self.shape
+                ),
+            ));
         }
         Ok(Layout {
             shape: dims.iter().map(|&d| self.shape[d]).collect(),
@@ -88,7 +117,10 @@ impl Layout {
         if dim >= self.rank() || start + len > self.shape[dim] {
             return Err(Error::shape(
                 "narrow",
-                format!("dim {dim} start {start} len {len} out of range for shape {:?}", self.shape),
+                format!(
+                    "dim {dim} start {start} len {len} out of range for shape {:?}",
+                    self.shape
+                ),
             ));
         }
         let mut l = self.clone();
@@ -102,7 +134,10 @@ impl Layout {
     /// Broadcast to `shape` (numpy rules, leading dims added), with stride 0 on expanded dims.
     pub fn broadcast_to(&self, shape: &[usize]) -> Result<Layout> {
         if shape.len() < self.rank() {
-            return Err(Error::shape("broadcast_to", format!("cannot broadcast {:?} to {shape:?}", self.shape)));
+            return Err(Error::shape(
+                "broadcast_to",
+                format!("cannot broadcast {:?} to {shape:?}", self.shape),
+            ));
         }
         let lead = shape.len() - self.rank();
         let mut strides = vec![0; shape.len()];
@@ -113,16 +148,27 @@ impl Layout {
             } else if s == 1 {
                 strides[lead + i] = 0;
             } else {
-                return Err(Error::shape("broadcast_to", format!("cannot broadcast {:?} to {shape:?}", self.shape)));
+                return Err(Error::shape(
+                    "broadcast_to",
+                    format!("cannot broadcast {:?} to {shape:?}", self.shape),
+                ));
             }
         }
-        Ok(Layout { shape: shape.to_vec(), strides, offset: self.offset })
+        Ok(Layout {
+            shape: shape.to_vec(),
+            strides,
+            offset: self.offset,
+        })
     }
 
     /// Reshape without copying; `None` when the strides do not allow it.
     pub fn reshape(&self, shape: &[usize]) -> Option<Layout> {
         if self.is_contiguous() {
-            return Some(Layout { shape: shape.to_vec(), strides: contiguous_strides(shape), offset: self.offset });
+            return Some(Layout {
+                shape: shape.to_vec(),
+                strides: contiguous_strides(shape),
+                offset: self.offset,
+            });
         }
         None
     }
@@ -176,14 +222,25 @@ pub fn broadcast_shapes(op: &'static str, a: &[usize], b: &[usize]) -> Result<Ve
     let r = a.len().max(b.len());
     let mut out = vec![0; r];
     for i in 0..r {
-        let da = if i + a.len() >= r { a[i + a.len() - r] } else { 1 };
-        let db = if i + b.len() >= r { b[i + b.len() - r] } else { 1 };
+        let da = if i + a.len() >= r {
+            a[i + a.len() - r]
+        } else {
+            1
+        };
+        let db = if i + b.len() >= r {
+            b[i + b.len() - r]
+        } else {
+            1
+        };
         out[i] = if da == db || db == 1 {
             da
         } else if da == 1 {
             db
         } else {
-            return Err(Error::shape(op, format!("shapes {a:?} and {b:?} do not broadcast")));
+            return Err(Error::shape(
+                op,
+                format!("shapes {a:?} and {b:?} do not broadcast"),
+            ));
         };
     }
     Ok(out)
@@ -202,7 +259,9 @@ mod tests {
 
     #[test]
     fn broadcast_and_narrow_compose() {
-        let l = Layout::contiguous(&[3, 1]).broadcast_to(&[2, 3, 4]).unwrap();
+        let l = Layout::contiguous(&[3, 1])
+            .broadcast_to(&[2, 3, 4])
+            .unwrap();
         assert_eq!(l.strides(), &[0, 1, 0]);
         let n = Layout::contiguous(&[4, 5]).narrow(1, 2, 2).unwrap();
         assert_eq!(n.offsets(), vec![2, 3, 7, 8, 12, 13, 17, 18]);

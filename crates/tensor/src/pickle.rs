@@ -21,9 +21,15 @@ pub enum Value {
     /// An allowed global, by `module.name`.
     Global(String),
     /// `callable(*args)` of an allowed global, not evaluated.
-    Call { func: Box<Value>, args: Box<Value> },
+    Call {
+        func: Box<Value>,
+        args: Box<Value>,
+    },
     /// `obj.__setstate__(state)`, not evaluated.
-    Build { obj: Box<Value>, state: Box<Value> },
+    Build {
+        obj: Box<Value>,
+        state: Box<Value>,
+    },
     /// A persistent id (PyTorch storages).
     PersId(Box<Value>),
 }
@@ -96,7 +102,9 @@ pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
         out.reverse();
         Ok(out)
     };
-    let utf8 = |b: &[u8], pos: usize| String::from_utf8(b.to_vec()).map_err(|_| bad(pos, "invalid UTF-8 string".into()));
+    let utf8 = |b: &[u8], pos: usize| {
+        String::from_utf8(b.to_vec()).map_err(|_| bad(pos, "invalid UTF-8 string".into()))
+    };
     loop {
         let at = pos;
         let op = *take!(1).first().unwrap(); // invariant: one byte taken
@@ -138,7 +146,9 @@ pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
             }
             b'G' => {
                 let b = take!(8);
-                stack.push(Item::V(Value::Float(f64::from_be_bytes(b.try_into().unwrap())))); // invariant: 8 bytes
+                stack.push(Item::V(Value::Float(f64::from_be_bytes(
+                    b.try_into().unwrap(),
+                )))); // invariant: 8 bytes
             }
             b'X' => {
                 let n = le!(u32) as usize;
@@ -192,8 +202,15 @@ pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
                 memo.insert(i, top);
             }
             b'h' | b'j' => {
-                let i = if op == b'h' { take!(1)[0] as u64 } else { le!(u32) as u64 };
-                let v = memo.get(&i).cloned().ok_or_else(|| bad(at, format!("memo {i} unset")))?;
+                let i = if op == b'h' {
+                    take!(1)[0] as u64
+                } else {
+                    le!(u32) as u64
+                };
+                let v = memo
+                    .get(&i)
+                    .cloned()
+                    .ok_or_else(|| bad(at, format!("memo {i} unset")))?;
                 stack.push(Item::V(v));
             }
             b't' => {
@@ -214,7 +231,11 @@ pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
                 stack.push(Item::V(Value::List(items)));
             }
             b'a' | b'e' => {
-                let items = if op == b'a' { vec![pop(&mut stack, at)?] } else { pop_mark(&mut stack, at)? };
+                let items = if op == b'a' {
+                    vec![pop(&mut stack, at)?]
+                } else {
+                    pop_mark(&mut stack, at)?
+                };
                 match stack.last_mut() {
                     Some(Item::V(Value::List(l))) => l.extend(items),
                     _ => return Err(bad(at, "APPEND to a non-list".into())),
@@ -270,7 +291,10 @@ pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
                     }
                 };
                 if !allowed.contains(&name.as_str()) {
-                    return Err(bad(at, format!("refusing global `{name}` (not a tensor or collection type)")));
+                    return Err(bad(
+                        at,
+                        format!("refusing global `{name}` (not a tensor or collection type)"),
+                    ));
                 }
                 stack.push(Item::V(Value::Global(name)));
             }
@@ -282,22 +306,35 @@ pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
                 }
                 // `collections.OrderedDict()` (every torch state dict) is an empty dict that the
                 // following SETITEMS fill, exactly as Python's unpickler builds it.
-                if matches!(&func, Value::Global(g) if g == "collections.OrderedDict") && args == Value::Tuple(vec![]) {
+                if matches!(&func, Value::Global(g) if g == "collections.OrderedDict")
+                    && args == Value::Tuple(vec![])
+                {
                     stack.push(Item::V(Value::Dict(vec![])));
                     continue;
                 }
-                stack.push(Item::V(Value::Call { func: Box::new(func), args: Box::new(args) }));
+                stack.push(Item::V(Value::Call {
+                    func: Box::new(func),
+                    args: Box::new(args),
+                }));
             }
             b'b' => {
                 let state = pop(&mut stack, at)?;
                 let obj = pop(&mut stack, at)?;
-                stack.push(Item::V(Value::Build { obj: Box::new(obj), state: Box::new(state) }));
+                stack.push(Item::V(Value::Build {
+                    obj: Box::new(obj),
+                    state: Box::new(state),
+                }));
             }
             b'Q' => {
                 let pid = pop(&mut stack, at)?;
                 stack.push(Item::V(Value::PersId(Box::new(pid))));
             }
-            other => return Err(bad(at, format!("unsupported or disallowed opcode 0x{other:02x}"))),
+            other => {
+                return Err(bad(
+                    at,
+                    format!("unsupported or disallowed opcode 0x{other:02x}"),
+                ))
+            }
         }
     }
     pop(&mut stack, pos)
@@ -333,12 +370,17 @@ fn numpy_dtype(descr: &str) -> Option<(DType, bool)> {
 /// `Build(Call(_reconstruct, (ndarray, (0,), b'b')), (version, shape, dtype, fortran, raw bytes))`.
 pub fn numpy_array(v: &Value, source: &str, key: &str) -> Result<Tensor> {
     let bad = |d: &str| Error::file(source, format!("`{key}`: {d}"));
-    let Value::Build { obj, state } = v else { return Err(bad("not a NumPy array")) };
+    let Value::Build { obj, state } = v else {
+        return Err(bad("not a NumPy array"));
+    };
     match &**obj {
-        Value::Call { func, .. } if matches!(&**func, Value::Global(g) if g.ends_with("multiarray._reconstruct")) => {}
+        Value::Call { func, .. } if matches!(&**func, Value::Global(g) if g.ends_with("multiarray._reconstruct")) =>
+            {}
         _ => return Err(bad("not a NumPy array")),
     }
-    let st = state.items().ok_or_else(|| bad("array state is not a tuple"))?;
+    let st = state
+        .items()
+        .ok_or_else(|| bad("array state is not a tuple"))?;
     if st.len() != 5 {
         return Err(bad("unexpected array state"));
     }
@@ -353,18 +395,27 @@ pub fn numpy_array(v: &Value, source: &str, key: &str) -> Result<Tensor> {
     // The memo keeps the dtype as first seen, so later arrays may refer to the bare call (the
     // byte order then defaults to little-endian, NumPy's order for the `f4`-style codes it writes).
     let dtype_code = |call: &Value| match call {
-        Value::Call { args, .. } => args.items().and_then(|a| a.first()).and_then(|s| s.as_str()).map(str::to_string),
+        Value::Call { args, .. } => args
+            .items()
+            .and_then(|a| a.first())
+            .and_then(|s| s.as_str())
+            .map(str::to_string),
         _ => None,
     };
     let descr = match &st[2] {
         Value::Build { obj, state } => {
-            let order = state.items().and_then(|s| s.get(1)).and_then(|s| s.as_str()).unwrap_or("<");
+            let order = state
+                .items()
+                .and_then(|s| s.get(1))
+                .and_then(|s| s.as_str())
+                .unwrap_or("<");
             format!("{order}{}", dtype_code(obj).unwrap_or_default())
         }
         call @ Value::Call { .. } => dtype_code(call).unwrap_or_default(),
         other => return Err(bad(&format!("dtype is {other:?}"))),
     };
-    let (dtype, little) = numpy_dtype(&descr).ok_or_else(|| bad(&format!("unsupported dtype `{descr}`")))?;
+    let (dtype, little) =
+        numpy_dtype(&descr).ok_or_else(|| bad(&format!("unsupported dtype `{descr}`")))?;
     if !little {
         return Err(bad("big-endian arrays are not supported"));
     }
@@ -377,7 +428,10 @@ pub fn numpy_array(v: &Value, source: &str, key: &str) -> Result<Tensor> {
     };
     let n: usize = shape.iter().product();
     if raw.len() != n * dtype.size_in_bytes() {
-        return Err(bad(&format!("{} data bytes for shape {shape:?} {dtype}", raw.len())));
+        return Err(bad(&format!(
+            "{} data bytes for shape {shape:?} {dtype}",
+            raw.len()
+        )));
     }
     crate::with_dtype!(dtype, T => {
         let mut v: Vec<T> = vec![<T as crate::Element>::zero_elem(); n];
@@ -394,8 +448,13 @@ mod tests {
     fn refuses_unlisted_globals() {
         // protocol 2: GLOBAL os.system, then STOP.
         let data = b"\x80\x02cos\nsystem\n.";
-        let e = load(data, NUMPY_GLOBALS, "evil.pkl").unwrap_err().to_string();
-        assert!(e.contains("refusing global `os.system`") && e.contains("evil.pkl"), "{e}");
+        let e = load(data, NUMPY_GLOBALS, "evil.pkl")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("refusing global `os.system`") && e.contains("evil.pkl"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -405,8 +464,18 @@ mod tests {
         let v = load(data, &[], "t").unwrap();
         let Value::Dict(d) = v else { panic!() };
         assert_eq!(d[0].0, Value::Str("a".into()));
-        assert_eq!(d[0].1, Value::List(vec![Value::Int(1), Value::Float(2.5), Value::Str("x".into())]));
+        assert_eq!(
+            d[0].1,
+            Value::List(vec![
+                Value::Int(1),
+                Value::Float(2.5),
+                Value::Str("x".into())
+            ])
+        );
         assert_eq!(d[1].1, Value::Tuple(vec![Value::Bool(true), Value::None]));
-        assert!(load(&data[..20], &[], "t").unwrap_err().to_string().contains("truncated"));
+        assert!(load(&data[..20], &[], "t")
+            .unwrap_err()
+            .to_string()
+            .contains("truncated"));
     }
 }

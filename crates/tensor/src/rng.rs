@@ -15,7 +15,11 @@ pub fn mix64(mut z: u64) -> u64 {
 
 #[inline]
 pub fn bits(seed: u64, counter: u64) -> u64 {
-    mix64(seed.wrapping_mul(0x9E3779B97F4A7C15).wrapping_add(counter).wrapping_add(1))
+    mix64(
+        seed.wrapping_mul(0x9E3779B97F4A7C15)
+            .wrapping_add(counter)
+            .wrapping_add(1),
+    )
 }
 
 /// Uniform in [0, 1).

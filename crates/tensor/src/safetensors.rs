@@ -17,16 +17,24 @@ pub struct SafeTensors {
 
 impl SafeTensors {
     pub fn get(&self, name: &str) -> Result<&Tensor> {
-        self.tensors.get(name).ok_or_else(|| Error::arg("safetensors", format!("no tensor named `{name}`")))
+        self.tensors
+            .get(name)
+            .ok_or_else(|| Error::arg("safetensors", format!("no tensor named `{name}`")))
     }
 }
 
 pub fn load(path: impl AsRef<Path>) -> Result<SafeTensors> {
     let path = path.as_ref();
     let shown = path.display().to_string();
-    let file = std::fs::File::open(path).map_err(|e| Error::Io { context: format!("opening {shown}"), source: e })?;
+    let file = std::fs::File::open(path).map_err(|e| Error::Io {
+        context: format!("opening {shown}"),
+        source: e,
+    })?;
     // SAFETY: the mapping is read-only; a file truncated underneath us is the usual mmap caveat.
-    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::Io { context: format!("mapping {shown}"), source: e })?;
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::Io {
+        context: format!("mapping {shown}"),
+        source: e,
+    })?;
     let map = Arc::new(map);
     parse(map, &shown)
 }
@@ -38,11 +46,16 @@ fn parse(map: Arc<memmap2::Mmap>, shown: &str) -> Result<SafeTensors> {
     }
     let hlen = u64::from_le_bytes(map[..8].try_into().unwrap()) as usize; // invariant: 8 bytes checked
     if hlen > map.len() - 8 || hlen > 100 << 20 {
-        return Err(bad(format!("header length {hlen} exceeds the file size {}", map.len())));
+        return Err(bad(format!(
+            "header length {hlen} exceeds the file size {}",
+            map.len()
+        )));
     }
-    let header: serde_json::Value =
-        serde_json::from_slice(&map[8..8 + hlen]).map_err(|e| bad(format!("header is not JSON: {e}")))?;
-    let obj = header.as_object().ok_or_else(|| bad("header is not a JSON object".into()))?;
+    let header: serde_json::Value = serde_json::from_slice(&map[8..8 + hlen])
+        .map_err(|e| bad(format!("header is not JSON: {e}")))?;
+    let obj = header
+        .as_object()
+        .ok_or_else(|| bad("header is not a JSON object".into()))?;
     let data_start = 8 + hlen;
     let mut tensors = BTreeMap::new();
     let mut metadata = BTreeMap::new();
@@ -55,9 +68,13 @@ fn parse(map: Arc<memmap2::Mmap>, shown: &str) -> Result<SafeTensors> {
             }
             continue;
         }
-        let field = |f: &str| info.get(f).ok_or_else(|| bad(format!("tensor `{name}`: missing `{f}`")));
+        let field = |f: &str| {
+            info.get(f)
+                .ok_or_else(|| bad(format!("tensor `{name}`: missing `{f}`")))
+        };
         let dts = field("dtype")?.as_str().unwrap_or("");
-        let dtype = DType::from_safetensors_name(dts).ok_or_else(|| bad(format!("tensor `{name}`: unsupported dtype `{dts}`")))?;
+        let dtype = DType::from_safetensors_name(dts)
+            .ok_or_else(|| bad(format!("tensor `{name}`: unsupported dtype `{dts}`")))?;
         let shape: Vec<usize> = field("shape")?
             .as_array()
             .and_then(|a| a.iter().map(|v| v.as_u64().map(|x| x as usize)).collect())
@@ -67,7 +84,11 @@ fn parse(map: Arc<memmap2::Mmap>, shown: &str) -> Result<SafeTensors> {
             .and_then(|a| a.iter().map(|v| v.as_u64().map(|x| x as usize)).collect())
             .ok_or_else(|| bad(format!("tensor `{name}`: bad data_offsets")))?;
         let n: usize = shape.iter().product();
-        if offs.len() != 2 || offs[1] < offs[0] || offs[1] - offs[0] != n * dtype.size_in_bytes() || data_start + offs[1] > map.len() {
+        if offs.len() != 2
+            || offs[1] < offs[0]
+            || offs[1] - offs[0] != n * dtype.size_in_bytes()
+            || data_start + offs[1] > map.len()
+        {
             return Err(bad(format!("tensor `{name}`: data_offsets {offs:?} do not hold {shape:?} {dtype} within the file")));
         }
         let start = data_start + offs[0];
@@ -89,12 +110,19 @@ fn parse(map: Arc<memmap2::Mmap>, shown: &str) -> Result<SafeTensors> {
 }
 
 /// Writes atomically: to `<path>.tmp`, then renamed over `path`.
-pub fn save(path: impl AsRef<Path>, tensors: &[(&str, &Tensor)], metadata: &BTreeMap<String, String>) -> Result<()> {
+pub fn save(
+    path: impl AsRef<Path>,
+    tensors: &[(&str, &Tensor)],
+    metadata: &BTreeMap<String, String>,
+) -> Result<()> {
     let path = path.as_ref();
     let shown = path.display().to_string();
     let mut header = serde_json::Map::new();
     if !metadata.is_empty() {
-        header.insert("__metadata__".into(), serde_json::to_value(metadata).unwrap()); // invariant: strings serialise
+        header.insert(
+            "__metadata__".into(),
+            serde_json::to_value(metadata).unwrap(),
+        ); // invariant: strings serialise
     }
     let mut blobs = Vec::with_capacity(tensors.len());
     let mut offset = 0usize;
@@ -111,12 +139,15 @@ pub fn save(path: impl AsRef<Path>, tensors: &[(&str, &Tensor)], metadata: &BTre
         blobs.push(bytes);
     }
     let mut h = serde_json::to_vec(&serde_json::Value::Object(header)).unwrap(); // invariant: JSON values serialise
-    // Pad the header with spaces so the data section starts 8-byte aligned (zero-copy loads).
+                                                                                 // Pad the header with spaces so the data section starts 8-byte aligned (zero-copy loads).
     while (8 + h.len()) % 8 != 0 {
         h.push(b' ');
     }
     let tmp = path.with_extension("safetensors.tmp");
-    let io = |e: std::io::Error| Error::Io { context: format!("writing {shown}"), source: e };
+    let io = |e: std::io::Error| Error::Io {
+        context: format!("writing {shown}"),
+        source: e,
+    };
     {
         let mut f = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
         f.write_all(&(h.len() as u64).to_le_bytes()).map_err(io)?;
@@ -124,7 +155,10 @@ pub fn save(path: impl AsRef<Path>, tensors: &[(&str, &Tensor)], metadata: &BTre
         for b in &blobs {
             f.write_all(b).map_err(io)?;
         }
-        f.into_inner().map_err(|e| io(e.into_error()))?.sync_all().map_err(io)?;
+        f.into_inner()
+            .map_err(|e| io(e.into_error()))?
+            .sync_all()
+            .map_err(io)?;
     }
     std::fs::rename(&tmp, path).map_err(io)?;
     Ok(())
@@ -147,17 +181,41 @@ mod tests {
         let e = Tensor::from_vec(vec![7u32, 8, 9], &[3]).unwrap();
         let f = Tensor::from_vec(vec![-5i64], &[1]).unwrap();
         let at = a.t().unwrap();
-        save(&p, &[("a", &at), ("b", &b), ("c", &c), ("d", &d), ("e", &e), ("f", &f)], &BTreeMap::new()).unwrap();
+        save(
+            &p,
+            &[
+                ("a", &at),
+                ("b", &b),
+                ("c", &c),
+                ("d", &d),
+                ("e", &e),
+                ("f", &f),
+            ],
+            &BTreeMap::new(),
+        )
+        .unwrap();
         let st = load(&p).unwrap();
-        assert_eq!(st.get("a").unwrap().to_vec::<f32>().unwrap(), at.to_vec::<f32>().unwrap());
+        assert_eq!(
+            st.get("a").unwrap().to_vec::<f32>().unwrap(),
+            at.to_vec::<f32>().unwrap()
+        );
         assert_eq!(st.get("a").unwrap().shape(), &[3, 2]);
-        assert_eq!(st.get("b").unwrap().to_vec::<f64>().unwrap(), vec![1e-300, 2.0]);
-        assert_eq!(st.get("c").unwrap().to_vec::<f32>().unwrap(), vec![0.5, -1.0]);
+        assert_eq!(
+            st.get("b").unwrap().to_vec::<f64>().unwrap(),
+            vec![1e-300, 2.0]
+        );
+        assert_eq!(
+            st.get("c").unwrap().to_vec::<f32>().unwrap(),
+            vec![0.5, -1.0]
+        );
         assert_eq!(st.get("d").unwrap().to_vec::<f32>().unwrap(), vec![3.0]);
         assert_eq!(st.get("e").unwrap().to_vec::<u32>().unwrap(), vec![7, 8, 9]);
         assert_eq!(st.get("f").unwrap().to_vec::<i64>().unwrap(), vec![-5]);
         let mapped = |n: &str| matches!(&**st.get(n).unwrap().storage(), crate::Storage::Cpu(s) if s.is_mapped());
-        assert!(mapped("a") && mapped("b"), "aligned tensors are memory-mapped");
+        assert!(
+            mapped("a") && mapped("b"),
+            "aligned tensors are memory-mapped"
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -15,7 +15,12 @@ pub enum CpuData {
     I64(Vec<i64>),
     /// `len` elements of `dtype` starting at byte `start` of a mapped file; `start` is aligned to the
     /// element size (checked when the view is built).
-    Mapped { map: Arc<memmap2::Mmap>, start: usize, len: usize, dtype: DType },
+    Mapped {
+        map: Arc<memmap2::Mmap>,
+        start: usize,
+        len: usize,
+        dtype: DType,
+    },
 }
 
 pub struct CpuStorage {
@@ -40,10 +45,22 @@ impl CpuStorage {
 
     pub fn mapped(map: Arc<memmap2::Mmap>, start: usize, len: usize, dtype: DType) -> Result<Self> {
         let base = map.as_ptr() as usize;
-        if (base + start) % dtype.size_in_bytes() != 0 || start + len * dtype.size_in_bytes() > map.len() {
-            return Err(Error::arg("CpuStorage::mapped", "unaligned or out-of-range window"));
+        if (base + start) % dtype.size_in_bytes() != 0
+            || start + len * dtype.size_in_bytes() > map.len()
+        {
+            return Err(Error::arg(
+                "CpuStorage::mapped",
+                "unaligned or out-of-range window",
+            ));
         }
-        Ok(CpuStorage { data: CpuData::Mapped { map, start, len, dtype } })
+        Ok(CpuStorage {
+            data: CpuData::Mapped {
+                map,
+                start,
+                len,
+                dtype,
+            },
+        })
     }
 
     pub fn dtype(&self) -> DType {
@@ -82,7 +99,11 @@ impl CpuStorage {
     pub fn slice<T: Element>(&self) -> Result<&[T]> {
         let dt = self.dtype();
         if dt != T::DTYPE {
-            return Err(Error::DTypeMismatch { op: "storage access", lhs: dt, rhs: T::DTYPE });
+            return Err(Error::DTypeMismatch {
+                op: "storage access",
+                lhs: dt,
+                rhs: T::DTYPE,
+            });
         }
         let bytes: &[u8] = match &self.data {
             CpuData::F32(v) => bytemuck::cast_slice(v),
@@ -91,7 +112,12 @@ impl CpuStorage {
             CpuData::BF16(v) => bytemuck::cast_slice(v),
             CpuData::U32(v) => bytemuck::cast_slice(v),
             CpuData::I64(v) => bytemuck::cast_slice(v),
-            CpuData::Mapped { map, start, len, dtype } => &map[*start..*start + len * dtype.size_in_bytes()],
+            CpuData::Mapped {
+                map,
+                start,
+                len,
+                dtype,
+            } => &map[*start..*start + len * dtype.size_in_bytes()],
         };
         // invariant: alignment checked at construction, dtype checked above.
         Ok(bytemuck::cast_slice(bytes))
@@ -105,7 +131,11 @@ impl CpuStorage {
         }
         let dt = self.dtype();
         if dt != T::DTYPE {
-            return Err(Error::DTypeMismatch { op: "storage access", lhs: dt, rhs: T::DTYPE });
+            return Err(Error::DTypeMismatch {
+                op: "storage access",
+                lhs: dt,
+                rhs: T::DTYPE,
+            });
         }
         let bytes: &mut [u8] = match &mut self.data {
             CpuData::F32(v) => bytemuck::cast_slice_mut(v),
@@ -127,7 +157,12 @@ impl CpuStorage {
             CpuData::BF16(v) => bytemuck::cast_slice(v),
             CpuData::U32(v) => bytemuck::cast_slice(v),
             CpuData::I64(v) => bytemuck::cast_slice(v),
-            CpuData::Mapped { map, start, len, dtype } => &map[*start..*start + len * dtype.size_in_bytes()],
+            CpuData::Mapped {
+                map,
+                start,
+                len,
+                dtype,
+            } => &map[*start..*start + len * dtype.size_in_bytes()],
         }
     }
 }

@@ -21,35 +21,70 @@ struct Inner {
 macro_rules! with_dtype {
     ($dt:expr, $T:ident => $body:expr) => {
         match $dt {
-            $crate::DType::F32 => { type $T = f32; $body }
-            $crate::DType::F64 => { type $T = f64; $body }
-            $crate::DType::F16 => { type $T = half::f16; $body }
-            $crate::DType::BF16 => { type $T = half::bf16; $body }
-            $crate::DType::U32 => { type $T = u32; $body }
-            $crate::DType::I64 => { type $T = i64; $body }
+            $crate::DType::F32 => {
+                type $T = f32;
+                $body
+            }
+            $crate::DType::F64 => {
+                type $T = f64;
+                $body
+            }
+            $crate::DType::F16 => {
+                type $T = half::f16;
+                $body
+            }
+            $crate::DType::BF16 => {
+                type $T = half::bf16;
+                $body
+            }
+            $crate::DType::U32 => {
+                type $T = u32;
+                $body
+            }
+            $crate::DType::I64 => {
+                type $T = i64;
+                $body
+            }
         }
     };
 }
 
 impl std::fmt::Debug for Tensor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Tensor[{:?}, {}, {}]", self.shape(), self.dtype(), self.device())
+        write!(
+            f,
+            "Tensor[{:?}, {}, {}]",
+            self.shape(),
+            self.dtype(),
+            self.device()
+        )
     }
 }
 
 impl Tensor {
     pub fn from_storage(storage: Arc<Storage>, layout: Layout, device: Device) -> Tensor {
-        Tensor(Arc::new(Inner { storage, layout, device }))
+        Tensor(Arc::new(Inner {
+            storage,
+            layout,
+            device,
+        }))
     }
 
     pub(crate) fn from_cpu(storage: CpuStorage, shape: &[usize]) -> Tensor {
-        Tensor::from_storage(Arc::new(Storage::Cpu(storage)), Layout::contiguous(shape), Device::Cpu)
+        Tensor::from_storage(
+            Arc::new(Storage::Cpu(storage)),
+            Layout::contiguous(shape),
+            Device::Cpu,
+        )
     }
 
     /// A contiguous CPU tensor from a vector, which must hold exactly `shape`'s element count.
     pub fn from_vec<T: Element>(data: Vec<T>, shape: &[usize]) -> Result<Tensor> {
         if data.len() != numel(shape) {
-            return Err(Error::shape("from_vec", format!("{} elements for shape {shape:?}", data.len())));
+            return Err(Error::shape(
+                "from_vec",
+                format!("{} elements for shape {shape:?}", data.len()),
+            ));
         }
         Ok(Tensor::from_cpu(CpuStorage::from_vec(data), shape))
     }
@@ -85,9 +120,18 @@ impl Tensor {
     }
 
     /// `start, start + step, …` up to (excluding) `end`.
-    pub fn arange(start: f64, end: f64, step: f64, dtype: DType, device: &Device) -> Result<Tensor> {
+    pub fn arange(
+        start: f64,
+        end: f64,
+        step: f64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Tensor> {
         if step == 0.0 || !step.is_finite() || !start.is_finite() || !end.is_finite() {
-            return Err(Error::arg("arange", format!("start {start}, end {end}, step {step}")));
+            return Err(Error::arg(
+                "arange",
+                format!("start {start}, end {end}, step {step}"),
+            ));
         }
         let n = ((end - start) / step).ceil().max(0.0) as usize;
         let t = with_dtype!(dtype, T => {
@@ -98,16 +142,37 @@ impl Tensor {
     }
 
     /// Uniform in [lo, hi), counter-based (see `rng`): independent of thread count.
-    pub fn rand(seed: u64, lo: f64, hi: f64, shape: &[usize], dtype: DType, device: &Device) -> Result<Tensor> {
-        Tensor::generate(shape, dtype, device, |i| lo + (hi - lo) * rng::uniform(seed, i))
+    pub fn rand(
+        seed: u64,
+        lo: f64,
+        hi: f64,
+        shape: &[usize],
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Tensor> {
+        Tensor::generate(shape, dtype, device, |i| {
+            lo + (hi - lo) * rng::uniform(seed, i)
+        })
     }
 
     /// Normal with the given mean and standard deviation, counter-based (see `rng`).
-    pub fn randn(seed: u64, mean: f64, std: f64, shape: &[usize], dtype: DType, device: &Device) -> Result<Tensor> {
+    pub fn randn(
+        seed: u64,
+        mean: f64,
+        std: f64,
+        shape: &[usize],
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Tensor> {
         Tensor::generate(shape, dtype, device, |i| mean + std * rng::normal(seed, i))
     }
 
-    fn generate(shape: &[usize], dtype: DType, device: &Device, f: impl Fn(u64) -> f64 + Sync) -> Result<Tensor> {
+    fn generate(
+        shape: &[usize],
+        dtype: DType,
+        device: &Device,
+        f: impl Fn(u64) -> f64 + Sync,
+    ) -> Result<Tensor> {
         use rayon::prelude::*;
         if !dtype.is_float() {
             return Err(Error::dtype("rand", dtype));
@@ -129,7 +194,10 @@ impl Tensor {
         self.shape()
     }
     pub fn dim(&self, d: usize) -> Result<usize> {
-        self.shape().get(d).copied().ok_or_else(|| Error::shape("dim", format!("dim {d} of shape {:?}", self.shape())))
+        self.shape()
+            .get(d)
+            .copied()
+            .ok_or_else(|| Error::shape("dim", format!("dim {d} of shape {:?}", self.shape())))
     }
     pub fn rank(&self) -> usize {
         self.shape().len()
@@ -161,7 +229,10 @@ impl Tensor {
         match &*self.0.storage {
             Storage::Cpu(s) => Ok(s),
             #[allow(unreachable_patterns)]
-            _ => Err(Error::NotOnDevice { op, device: self.device().to_string() }),
+            _ => Err(Error::NotOnDevice {
+                op,
+                device: self.device().to_string(),
+            }),
         }
     }
 
@@ -170,7 +241,10 @@ impl Tensor {
         let r = self.rank() as isize;
         let a = if d < 0 { d + r } else { d };
         if a < 0 || a >= r.max(1) {
-            return Err(Error::shape(op, format!("axis {d} out of range for shape {:?}", self.shape())));
+            return Err(Error::shape(
+                op,
+                format!("axis {d} out of range for shape {:?}", self.shape()),
+            ));
         }
         Ok(a as usize)
     }
@@ -188,7 +262,10 @@ impl Tensor {
     pub fn transpose(&self, a: usize, b: usize) -> Result<Tensor> {
         let mut dims: Vec<usize> = (0..self.rank()).collect();
         if a >= dims.len() || b >= dims.len() {
-            return Err(Error::shape("transpose", format!("dims {a}, {b} of shape {:?}", self.shape())));
+            return Err(Error::shape(
+                "transpose",
+                format!("dims {a}, {b} of shape {:?}", self.shape()),
+            ));
         }
         dims.swap(a, b);
         self.permute(&dims)
@@ -198,7 +275,10 @@ impl Tensor {
     pub fn t(&self) -> Result<Tensor> {
         let r = self.rank();
         if r < 2 {
-            return Err(Error::shape("t", format!("needs rank ≥ 2, got {:?}", self.shape())));
+            return Err(Error::shape(
+                "t",
+                format!("needs rank ≥ 2, got {:?}", self.shape()),
+            ));
         }
         self.transpose(r - 2, r - 1)
     }
@@ -214,7 +294,14 @@ impl Tensor {
     /// Reshape; a view for contiguous data, a copy otherwise (as torch `reshape`).
     pub fn reshape(&self, shape: &[usize]) -> Result<Tensor> {
         if numel(shape) != self.numel() {
-            return Err(Error::shape("reshape", format!("{:?} ({} elements) to {shape:?}", self.shape(), self.numel())));
+            return Err(Error::shape(
+                "reshape",
+                format!(
+                    "{:?} ({} elements) to {shape:?}",
+                    self.shape(),
+                    self.numel()
+                ),
+            ));
         }
         match self.layout().reshape(shape) {
             Some(l) => Ok(self.with_layout(l)),
@@ -228,11 +315,18 @@ impl Tensor {
 
     pub fn unsqueeze(&self, dim: usize) -> Result<Tensor> {
         if dim > self.rank() {
-            return Err(Error::shape("unsqueeze", format!("dim {dim} for shape {:?}", self.shape())));
+            return Err(Error::shape(
+                "unsqueeze",
+                format!("dim {dim} for shape {:?}", self.shape()),
+            ));
         }
         let mut shape = self.shape().to_vec();
         let mut strides = self.layout().strides().to_vec();
-        let s = if dim < shape.len() { shape[dim] * strides[dim] } else { 1 };
+        let s = if dim < shape.len() {
+            shape[dim] * strides[dim]
+        } else {
+            1
+        };
         shape.insert(dim, 1);
         strides.insert(dim, s);
         Ok(self.with_layout(Layout::new(shape, strides, self.layout().offset())))
@@ -240,7 +334,10 @@ impl Tensor {
 
     pub fn squeeze(&self, dim: usize) -> Result<Tensor> {
         if dim >= self.rank() || self.shape()[dim] != 1 {
-            return Err(Error::shape("squeeze", format!("dim {dim} of shape {:?} is not 1", self.shape())));
+            return Err(Error::shape(
+                "squeeze",
+                format!("dim {dim} of shape {:?} is not 1", self.shape()),
+            ));
         }
         let mut shape = self.shape().to_vec();
         let mut strides = self.layout().strides().to_vec();
@@ -284,7 +381,11 @@ impl Tensor {
     pub fn cpu_data<T: Element>(&self, op: &'static str) -> Result<Cow<'_, [T]>> {
         let s = self.cpu(op)?;
         if s.dtype() != T::DTYPE {
-            return Err(Error::DType { op, dtype: s.dtype(), details: format!(" (expected {})", T::DTYPE) });
+            return Err(Error::DType {
+                op,
+                dtype: s.dtype(),
+                details: format!(" (expected {})", T::DTYPE),
+            });
         }
         if self.is_contiguous() {
             let o = self.layout().offset();
@@ -306,7 +407,10 @@ impl Tensor {
     /// The single value of a one-element tensor.
     pub fn to_scalar_f64(&self) -> Result<f64> {
         if self.numel() != 1 {
-            return Err(Error::shape("to_scalar", format!("shape {:?} has {} elements", self.shape(), self.numel())));
+            return Err(Error::shape(
+                "to_scalar",
+                format!("shape {:?} has {} elements", self.shape(), self.numel()),
+            ));
         }
         Ok(self.to_vec_f64()?[0])
     }
@@ -342,7 +446,10 @@ impl Tensor {
             (Device::Cpu, Device::Wgpu(d)) => crate::wgpu::ops::upload(d, &self.contiguous()?),
             #[cfg(feature = "wgpu")]
             (Device::Wgpu(d), Device::Cpu) => crate::wgpu::ops::download(d, self),
-            _ => Err(Error::arg("to_device", format!("{} → {}", self.device(), device))),
+            _ => Err(Error::arg(
+                "to_device",
+                format!("{} → {}", self.device(), device),
+            )),
         }
     }
 

@@ -20,12 +20,18 @@ fn sdpa_forward_backward_working_memory_is_bounded_by_blocks() {
         let scale = 1.0 / (d as f64).sqrt();
         let (out, lse) = sdpa_fwd(&q, &k, &v, scale, causal).unwrap();
         let (dq, dk, dv) = sdpa_backward(&q, &k, &v, &out, &lse, &dout, scale, causal).unwrap();
-        let held: usize = [&q, &k, &v, &out, &lse, &dout, &dq, &dk, &dv].iter().map(|t| t.numel() * t.dtype().size_in_bytes()).sum();
+        let held: usize = [&q, &k, &v, &out, &lse, &dout, &dq, &dk, &dv]
+            .iter()
+            .map(|t| t.numel() * t.dtype().size_in_bytes())
+            .sum();
         let extra = memory::peak_bytes() - base - held;
         println!(
             "sdpa_memory B={b} H={h} L={l} D={d} causal={causal} held_bytes={held} extra_peak_bytes={extra} extra_peak_mib={:.2}",
             extra as f64 / (1 << 20) as f64
         );
-        assert!(extra < 64 << 20, "causal={causal}: fwd+bwd working memory {extra} bytes ≥ 64 MiB");
+        assert!(
+            extra < 64 << 20,
+            "causal={causal}: fwd+bwd working memory {extra} bytes ≥ 64 MiB"
+        );
     }
 }

@@ -8,12 +8,18 @@ fn cpu() -> Device {
 
 #[test]
 fn views_share_storage_and_never_copy() {
-    let x = Tensor::arange(0.0, 24.0, 1.0, DType::F32, &cpu()).unwrap().reshape(&[2, 3, 4]).unwrap();
+    let x = Tensor::arange(0.0, 24.0, 1.0, DType::F32, &cpu())
+        .unwrap()
+        .reshape(&[2, 3, 4])
+        .unwrap();
     let views = [
         x.permute(&[2, 0, 1]).unwrap(),
         x.transpose(0, 2).unwrap(),
         x.narrow(2, 1, 2).unwrap(),
-        x.narrow(1, 1, 1).unwrap().broadcast_to(&[5, 2, 3, 4]).unwrap(),
+        x.narrow(1, 1, 1)
+            .unwrap()
+            .broadcast_to(&[5, 2, 3, 4])
+            .unwrap(),
         x.reshape(&[6, 4]).unwrap(),
         x.unsqueeze(1).unwrap(),
         x.chunk(2, 2).unwrap()[1].clone(),
@@ -37,10 +43,16 @@ fn casts_round_to_nearest_even_and_truncate_to_ints() {
     assert_eq!(h, vec![1.0, 65504.0, -2.69921875, 3.5]);
     let b = x.to_dtype(DType::BF16).unwrap().to_vec::<f64>().unwrap();
     assert_eq!(b[0], 1.0);
-    assert_eq!(x.to_dtype(DType::I64).unwrap().to_vec::<i64>().unwrap(), vec![1, 65504, -2, 3]);
+    assert_eq!(
+        x.to_dtype(DType::I64).unwrap().to_vec::<i64>().unwrap(),
+        vec![1, 65504, -2, 3]
+    );
     // f32 → f16 through f32 is RNE on the f32 value.
     let f = Tensor::from_vec(vec![1.0f32 + 3.0 * 2f32.powi(-11)], &[1]).unwrap();
-    assert_eq!(f.to_dtype(DType::F16).unwrap().to_vec::<f64>().unwrap(), vec![1.0 + 2f64.powi(-9)]);
+    assert_eq!(
+        f.to_dtype(DType::F16).unwrap().to_vec::<f64>().unwrap(),
+        vec![1.0 + 2f64.powi(-9)]
+    );
 }
 
 #[test]
@@ -51,20 +63,36 @@ fn half_inputs_compute_in_f32_and_keep_their_dtype() {
     assert_eq!(y.dtype(), DType::BF16);
     let w = h.matmul(&h.t().unwrap()).unwrap();
     assert_eq!(w.dtype(), DType::BF16);
-    let reference = h.to_dtype(DType::F32).unwrap().exp().unwrap().to_dtype(DType::BF16).unwrap();
-    assert_eq!(y.to_vec::<f32>().unwrap(), reference.to_vec::<f32>().unwrap());
+    let reference = h
+        .to_dtype(DType::F32)
+        .unwrap()
+        .exp()
+        .unwrap()
+        .to_dtype(DType::BF16)
+        .unwrap();
+    assert_eq!(
+        y.to_vec::<f32>().unwrap(),
+        reference.to_vec::<f32>().unwrap()
+    );
 }
 
 #[test]
 fn results_do_not_depend_on_thread_count() {
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         pool.install(|| {
             let a = Tensor::randn(11, 0.0, 1.0, &[300, 257], DType::F32, &cpu()).unwrap();
             let b = Tensor::rand(12, -1.0, 1.0, &[257, 190], DType::F32, &cpu()).unwrap();
             let c = a.matmul(&b).unwrap().tanh().unwrap();
             let s = c.sum(&[0], false).unwrap().softmax(0).unwrap();
-            (a.to_vec::<f32>().unwrap(), c.to_vec::<f32>().unwrap(), s.to_vec::<f32>().unwrap())
+            (
+                a.to_vec::<f32>().unwrap(),
+                c.to_vec::<f32>().unwrap(),
+                s.to_vec::<f32>().unwrap(),
+            )
         })
     };
     assert!(run(1) == run(2), "results changed with the thread count");
@@ -76,7 +104,10 @@ fn errors_name_the_op_shapes_and_dtypes() {
     let a = Tensor::zeros(&[2, 3], DType::F32, &cpu()).unwrap();
     let b = Tensor::zeros(&[4, 5], DType::F32, &cpu()).unwrap();
     let e = a.matmul(&b).unwrap_err().to_string();
-    assert!(e.contains("matmul") && e.contains("[2, 3]") && e.contains("[4, 5]"), "{e}");
+    assert!(
+        e.contains("matmul") && e.contains("[2, 3]") && e.contains("[4, 5]"),
+        "{e}"
+    );
     let e = a.add(&b).unwrap_err().to_string();
     assert!(e.contains("add") && e.contains("broadcast_add"), "{e}");
     let e = a.broadcast_add(&b).unwrap_err().to_string();
@@ -92,7 +123,9 @@ fn errors_name_the_op_shapes_and_dtypes() {
     let idx = Tensor::from_vec(vec![0i64, 5], &[2]).unwrap();
     let e = a.index_select(&idx, 1).unwrap_err().to_string();
     assert!(e.contains("index 5 out of range for size 3"), "{e}");
-    let e = Tensor::from_vec(vec![1.0f32; 5], &[2, 3]).unwrap_err().to_string();
+    let e = Tensor::from_vec(vec![1.0f32; 5], &[2, 3])
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("5 elements") && e.contains("[2, 3]"), "{e}");
 }
 
@@ -102,6 +135,9 @@ fn in_place_access_only_for_uniquely_owned_storage() {
     x.cpu_data_mut::<f32>().unwrap()[1] = 3.0;
     assert_eq!(x.to_vec::<f32>().unwrap(), vec![0.0, 3.0, 0.0, 0.0]);
     let view = x.clone();
-    assert!(x.cpu_data_mut::<f32>().is_none(), "shared storage must not be written in place");
+    assert!(
+        x.cpu_data_mut::<f32>().is_none(),
+        "shared storage must not be written in place"
+    );
     drop(view);
 }

@@ -69,7 +69,13 @@ fn assert_close(what: &str, got: &Tensor, want: &Tensor, rtol: f64, atol: f64) {
         }
     }
     if let Some((i, _)) = worst {
-        let bad = g.iter().zip(&w).filter(|(a, b)| !((a.is_nan() && b.is_nan()) || (*a - *b).abs() <= atol + rtol * b.abs())).count();
+        let bad = g
+            .iter()
+            .zip(&w)
+            .filter(|(a, b)| {
+                !((a.is_nan() && b.is_nan()) || (*a - *b).abs() <= atol + rtol * b.abs())
+            })
+            .count();
         panic!(
             "{what}: {bad} of {} elements outside rtol {rtol:e}, atol {atol:e}; worst at {:?} (flat {i}): wgpu {:e} vs reference {:e} (diff {:e})",
             g.len(),
@@ -101,18 +107,47 @@ fn transfers_round_trip_every_supported_dtype_exactly() {
     let x = randn(1, &[3, 5, 7]);
     for dt in [DType::F32, DType::F16, DType::BF16] {
         let c = x.to_dtype(dt).unwrap();
-        assert_exact(&format!("{dt} round trip"), &up(&c).to_device(&cpu()).unwrap(), &c);
+        assert_exact(
+            &format!("{dt} round trip"),
+            &up(&c).to_device(&cpu()).unwrap(),
+            &c,
+        );
     }
     // Odd element counts and odd offsets exercise the packed 16-bit words.
-    let h = x.to_dtype(DType::F16).unwrap().flatten_all().unwrap().narrow(0, 3, 10).unwrap();
+    let h = x
+        .to_dtype(DType::F16)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .narrow(0, 3, 10)
+        .unwrap();
     assert_exact("f16 narrowed", &up(&h).to_device(&cpu()).unwrap(), &h);
-    let g = up(&x.to_dtype(DType::F16).unwrap()).flatten_all().unwrap().narrow(0, 1, 7).unwrap();
-    let want = x.to_dtype(DType::F16).unwrap().flatten_all().unwrap().narrow(0, 1, 7).unwrap();
-    assert_exact("f16 downloaded at odd offset", &g.to_device(&cpu()).unwrap(), &want);
+    let g = up(&x.to_dtype(DType::F16).unwrap())
+        .flatten_all()
+        .unwrap()
+        .narrow(0, 1, 7)
+        .unwrap();
+    let want = x
+        .to_dtype(DType::F16)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .narrow(0, 1, 7)
+        .unwrap();
+    assert_exact(
+        "f16 downloaded at odd offset",
+        &g.to_device(&cpu()).unwrap(),
+        &want,
+    );
     let u = Tensor::from_vec((0..11u32).map(|v| v * 7919).collect(), &[11]).unwrap();
     assert_exact("u32 round trip", &up(&u).to_device(&cpu()).unwrap(), &u);
     for dt in [DType::F64, DType::I64] {
-        let e = x.to_dtype(dt).unwrap().to_device(&gpu()).unwrap_err().to_string();
+        let e = x
+            .to_dtype(dt)
+            .unwrap()
+            .to_device(&gpu())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains(&dt.to_string()) && e.contains("CPU-only"), "{e}");
     }
 }
@@ -151,19 +186,36 @@ fn dtype_casts_match_the_cpu_bit_for_bit() {
         3.4e38,
     ];
     let mut v: Vec<f32> = special.to_vec();
-    v.extend(randn(2, &[101]).to_vec::<f32>().unwrap().iter().map(|x| x * 300.0));
+    v.extend(
+        randn(2, &[101])
+            .to_vec::<f32>()
+            .unwrap()
+            .iter()
+            .map(|x| x * 300.0),
+    );
     let x = Tensor::from_vec(v.clone(), &[v.len()]).unwrap();
     let xg = up(&x);
     for dt in [DType::F16, DType::BF16, DType::U32] {
         let want = x.to_dtype(dt).unwrap();
         let got = xg.to_dtype(dt).unwrap();
-        let (gb, wb): (Vec<u8>, Vec<u8>) = (got.to_device(&cpu()).unwrap().storage_bytes(), want.storage_bytes());
+        let (gb, wb): (Vec<u8>, Vec<u8>) = (
+            got.to_device(&cpu()).unwrap().storage_bytes(),
+            want.storage_bytes(),
+        );
         assert_eq!(gb, wb, "f32 → {dt}: bits differ");
         // and back to f32 (exact on both devices)
-        assert_exact(&format!("{dt} → f32"), &got.to_dtype(DType::F32).unwrap(), &want.to_dtype(DType::F32).unwrap());
+        assert_exact(
+            &format!("{dt} → f32"),
+            &got.to_dtype(DType::F32).unwrap(),
+            &want.to_dtype(DType::F32).unwrap(),
+        );
     }
     let u = Tensor::from_vec(vec![0u32, 1, 7, 65535, 16777216, 123456], &[6]).unwrap();
-    assert_exact("u32 → f32", &up(&u).to_dtype(DType::F32).unwrap(), &u.to_dtype(DType::F32).unwrap());
+    assert_exact(
+        "u32 → f32",
+        &up(&u).to_dtype(DType::F32).unwrap(),
+        &u.to_dtype(DType::F32).unwrap(),
+    );
 }
 
 /// Raw bytes of a CPU tensor's elements (bit-level comparisons, NaN payloads included).
@@ -189,9 +241,21 @@ fn contiguous_gathers_strided_and_broadcast_views() {
     let views = |t: &Tensor| -> Vec<(&'static str, Tensor)> {
         vec![
             ("permute", t.permute(&[2, 0, 1]).unwrap()),
-            ("narrow", t.narrow(1, 1, 4).unwrap().narrow(2, 2, 3).unwrap()),
-            ("broadcast", t.narrow(1, 2, 1).unwrap().broadcast_to(&[2, 4, 3, 5]).unwrap()),
-            ("transpose of narrow", t.narrow(0, 1, 2).unwrap().transpose(1, 2).unwrap()),
+            (
+                "narrow",
+                t.narrow(1, 1, 4).unwrap().narrow(2, 2, 3).unwrap(),
+            ),
+            (
+                "broadcast",
+                t.narrow(1, 2, 1)
+                    .unwrap()
+                    .broadcast_to(&[2, 4, 3, 5])
+                    .unwrap(),
+            ),
+            (
+                "transpose of narrow",
+                t.narrow(0, 1, 2).unwrap().transpose(1, 2).unwrap(),
+            ),
         ]
     };
     for dt in [DType::F32, DType::F16, DType::BF16] {
@@ -202,7 +266,11 @@ fn contiguous_gathers_strided_and_broadcast_views() {
             assert!(got.is_contiguous());
             assert_exact(&format!("{dt} {name}"), &got, &vc.contiguous().unwrap());
             // A strided cast gathers and converts in one pass.
-            assert_exact(&format!("{dt} {name} → f32"), &vg.to_dtype(DType::F32).unwrap(), &vc.to_dtype(DType::F32).unwrap());
+            assert_exact(
+                &format!("{dt} {name} → f32"),
+                &vg.to_dtype(DType::F32).unwrap(),
+                &vc.to_dtype(DType::F32).unwrap(),
+            );
         }
     }
 }
@@ -229,8 +297,20 @@ fn unary_cases() -> Vec<(UnaryOp, Tensor)> {
         (UnaryOp::GeluErf, x.clone()),
         (UnaryOp::GeluErf, wide.clone()),
         (UnaryOp::GeluTanh, x.clone()),
-        (UnaryOp::Softplus { beta: 1.0, threshold: 20.0 }, wide.clone()),
-        (UnaryOp::Softplus { beta: 2.0, threshold: 5.0 }, x.clone()),
+        (
+            UnaryOp::Softplus {
+                beta: 1.0,
+                threshold: 20.0,
+            },
+            wide.clone(),
+        ),
+        (
+            UnaryOp::Softplus {
+                beta: 2.0,
+                threshold: 5.0,
+            },
+            x.clone(),
+        ),
         (UnaryOp::Clamp { lo: -0.5, hi: 1.25 }, x.clone()),
         (UnaryOp::Powf(2.0), x.clone()),
         (UnaryOp::Powf(3.0), x.clone()),
@@ -249,7 +329,13 @@ fn unary_ops_and_their_backward_match_the_cpu() {
         // Transposed (non-contiguous) inputs.
         let xt = x.t().unwrap();
         let name = format!("{op:?}");
-        assert_close(&name, &up(&xt).unary(op).unwrap(), &xt.unary(op).unwrap(), EW.0, EW.1);
+        assert_close(
+            &name,
+            &up(&xt).unary(op).unwrap(),
+            &xt.unary(op).unwrap(),
+            EW.0,
+            EW.1,
+        );
         assert_close(
             &format!("{name} backward"),
             &up(&xt).unary_backward(op, &up(&g)).unwrap(),
@@ -272,30 +358,80 @@ fn erf_based_gelu_is_accurate_far_into_the_tails() {
     let cdf = |x: f64| 0.5 * libm::erfc(-x / std::f64::consts::SQRT_2);
     let pdf = |x: f64| (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
     let exact = |f: &dyn Fn(f64) -> f64| {
-        Tensor::from_vec(v.iter().map(|&x| f(x as f64)).collect::<Vec<f64>>(), &[n]).unwrap().to_dtype(DType::F32).unwrap()
+        Tensor::from_vec(v.iter().map(|&x| f(x as f64)).collect::<Vec<f64>>(), &[n])
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap()
     };
-    assert_close("gelu vs exact", &up(&x).gelu().unwrap(), &exact(&|x| x * cdf(x)), 1e-5, 0.0);
+    assert_close(
+        "gelu vs exact",
+        &up(&x).gelu().unwrap(),
+        &exact(&|x| x * cdf(x)),
+        1e-5,
+        0.0,
+    );
     let d = up(&x).unary_backward(UnaryOp::GeluErf, &up(&ones)).unwrap();
     // gelu' crosses 0 near x = −0.75: an absolute floor there.
-    assert_close("gelu' vs exact", &d, &exact(&|x| cdf(x) + x * pdf(x)), 1e-5, 1e-7);
+    assert_close(
+        "gelu' vs exact",
+        &d,
+        &exact(&|x| cdf(x) + x * pdf(x)),
+        1e-5,
+        1e-7,
+    );
 }
 
 #[test]
 fn half_inputs_compute_in_f32_and_round_once() {
     let x = randn(12, &[5, 9]);
     for dt in [DType::F16, DType::BF16] {
-        let ulp2 = if dt == DType::F16 { 2.0 * 2f64.powi(-10) } else { 2.0 * 2f64.powi(-7) };
+        let ulp2 = if dt == DType::F16 {
+            2.0 * 2f64.powi(-10)
+        } else {
+            2.0 * 2f64.powi(-7)
+        };
         let h = x.to_dtype(dt).unwrap();
-        assert_close(&format!("{dt} gelu"), &up(&h).gelu().unwrap(), &h.gelu().unwrap(), ulp2, 1e-6);
-        assert_close(&format!("{dt} mul"), &up(&h).mul(&up(&h)).unwrap(), &h.mul(&h).unwrap(), ulp2, 1e-6);
-        assert_close(&format!("{dt} sum"), &up(&h).sum(&[1], false).unwrap(), &h.sum(&[1], false).unwrap(), ulp2, 1e-3);
+        assert_close(
+            &format!("{dt} gelu"),
+            &up(&h).gelu().unwrap(),
+            &h.gelu().unwrap(),
+            ulp2,
+            1e-6,
+        );
+        assert_close(
+            &format!("{dt} mul"),
+            &up(&h).mul(&up(&h)).unwrap(),
+            &h.mul(&h).unwrap(),
+            ulp2,
+            1e-6,
+        );
+        assert_close(
+            &format!("{dt} sum"),
+            &up(&h).sum(&[1], false).unwrap(),
+            &h.sum(&[1], false).unwrap(),
+            ulp2,
+            1e-3,
+        );
         let m = h.matmul(&h.t().unwrap()).unwrap();
-        assert_close(&format!("{dt} matmul"), &up(&h).matmul(&up(&h).t().unwrap()).unwrap(), &m, ulp2, 1e-3);
+        assert_close(
+            &format!("{dt} matmul"),
+            &up(&h).matmul(&up(&h).t().unwrap()).unwrap(),
+            &m,
+            ulp2,
+            1e-3,
+        );
     }
 }
 
-const BINARY_OPS: [BinaryOp; 7] =
-    [BinaryOp::Add, BinaryOp::Sub, BinaryOp::Mul, BinaryOp::Div, BinaryOp::Maximum, BinaryOp::Minimum, BinaryOp::Pow];
+const BINARY_OPS: [BinaryOp; 7] = [
+    BinaryOp::Add,
+    BinaryOp::Sub,
+    BinaryOp::Mul,
+    BinaryOp::Div,
+    BinaryOp::Maximum,
+    BinaryOp::Minimum,
+    BinaryOp::Pow,
+];
 
 #[test]
 fn binary_ops_broadcast_and_their_backward_match_the_cpu() {
@@ -307,12 +443,25 @@ fn binary_ops_broadcast_and_their_backward_match_the_cpu() {
     let ties = Tensor::from_vec(vec![1.0f32, 2.0, 3.0, 4.0], &[4, 1]).unwrap();
     let a_ties = Tensor::full(2.0, &[3, 1, 5], DType::F32, &cpu()).unwrap();
     for op in BINARY_OPS {
-        let (a, b) = if op == BinaryOp::Pow { (a.abs().unwrap().add_scalar(0.1).unwrap(), b.clone()) } else { (a.clone(), b.clone()) };
-        let cases = [("random", a.clone(), b.clone()), ("ties", a_ties.clone(), ties.clone())];
+        let (a, b) = if op == BinaryOp::Pow {
+            (a.abs().unwrap().add_scalar(0.1).unwrap(), b.clone())
+        } else {
+            (a.clone(), b.clone())
+        };
+        let cases = [
+            ("random", a.clone(), b.clone()),
+            ("ties", a_ties.clone(), ties.clone()),
+        ];
         for (case, a, b) in cases {
             let name = format!("{op:?} {case}");
             let want = a.broadcast_binary(&b, op).unwrap();
-            assert_close(&name, &up(&a).broadcast_binary(&up(&b), op).unwrap(), &want, EW.0, EW.1);
+            assert_close(
+                &name,
+                &up(&a).broadcast_binary(&up(&b), op).unwrap(),
+                &want,
+                EW.0,
+                EW.1,
+            );
             let (wa, wb) = Tensor::binary_backward(&a, &b, op, &g).unwrap();
             let (ga, gb) = Tensor::binary_backward(&up(&a), &up(&b), op, &up(&g)).unwrap();
             assert_close(&format!("{name} backward a"), &ga, &wa, EW.0, EW.1);
@@ -338,7 +487,13 @@ fn binary_ops_broadcast_and_their_backward_match_the_cpu() {
     let base = Tensor::from_vec(vec![-2.0f32, -0.5, 0.0, 3.0, f32::NAN], &[5]).unwrap();
     let exps = Tensor::from_vec(vec![3.0f32, 2.0, 0.0, -1.0, 1.0], &[5]).unwrap();
     for op in [BinaryOp::Pow, BinaryOp::Maximum, BinaryOp::Minimum] {
-        assert_close(&format!("{op:?} specials"), &up(&base).binary(&up(&exps), op).unwrap(), &base.binary(&exps, op).unwrap(), EW.0, EW.1);
+        assert_close(
+            &format!("{op:?} specials"),
+            &up(&base).binary(&up(&exps), op).unwrap(),
+            &base.binary(&exps, op).unwrap(),
+            EW.0,
+            EW.1,
+        );
     }
 }
 
@@ -362,7 +517,13 @@ fn reductions_over_any_axes_match_the_cpu() {
             for ax in axes {
                 for keepdim in [false, true] {
                     let name = format!("{op:?} over {ax:?} keepdim {keepdim} of {:?}", t.shape());
-                    assert_close(&name, &tg.reduce(op, ax, keepdim).unwrap(), &t.reduce(op, ax, keepdim).unwrap(), ACC.0, ACC.1);
+                    assert_close(
+                        &name,
+                        &tg.reduce(op, ax, keepdim).unwrap(),
+                        &t.reduce(op, ax, keepdim).unwrap(),
+                        ACC.0,
+                        ACC.1,
+                    );
                 }
             }
         }
@@ -373,7 +534,13 @@ fn reductions_over_any_axes_match_the_cpu() {
     for op in ops {
         for (t, ax) in [(&long, 1usize), (&many, 1), (&many, 0)] {
             let name = format!("{op:?} over {ax} of {:?}", t.shape());
-            assert_close(&name, &up(t).reduce(op, &[ax], false).unwrap(), &t.reduce(op, &[ax], false).unwrap(), ACC.0, ACC.1);
+            assert_close(
+                &name,
+                &up(t).reduce(op, &[ax], false).unwrap(),
+                &t.reduce(op, &[ax], false).unwrap(),
+                ACC.0,
+                ACC.1,
+            );
         }
     }
     // NaN propagates through max/min; sum over an empty axis is 0.
@@ -388,7 +555,11 @@ fn reductions_over_any_axes_match_the_cpu() {
         );
     }
     let empty = Tensor::zeros(&[3, 0], DType::F32, &cpu()).unwrap();
-    assert_exact("sum over empty axis", &up(&empty).sum(&[1], false).unwrap(), &empty.sum(&[1], false).unwrap());
+    assert_exact(
+        "sum over empty axis",
+        &up(&empty).sum(&[1], false).unwrap(),
+        &empty.sum(&[1], false).unwrap(),
+    );
 }
 
 #[test]
@@ -399,9 +570,16 @@ fn softmax_and_log_softmax_with_backward_match_the_cpu() {
     for t in [&x, &xt] {
         for axis in 0..3 {
             for log in [false, true] {
-                let name = format!("{} axis {axis} of {:?}", if log { "log_softmax" } else { "softmax" }, t.shape());
+                let name = format!(
+                    "{} axis {axis} of {:?}",
+                    if log { "log_softmax" } else { "softmax" },
+                    t.shape()
+                );
                 let (want, got) = if log {
-                    (t.log_softmax(axis).unwrap(), up(t).log_softmax(axis).unwrap())
+                    (
+                        t.log_softmax(axis).unwrap(),
+                        up(t).log_softmax(axis).unwrap(),
+                    )
                 } else {
                     (t.softmax(axis).unwrap(), up(t).softmax(axis).unwrap())
                 };
@@ -413,46 +591,107 @@ fn softmax_and_log_softmax_with_backward_match_the_cpu() {
         }
     }
     let long = randn(43, &[2, 600]);
-    assert_close("softmax over 600", &up(&long).softmax(1).unwrap(), &long.softmax(1).unwrap(), ACC.0, ACC.1);
+    assert_close(
+        "softmax over 600",
+        &up(&long).softmax(1).unwrap(),
+        &long.softmax(1).unwrap(),
+        ACC.0,
+        ACC.1,
+    );
 }
 
 #[test]
 fn matmul_tiles_batches_and_broadcasts_match_the_cpu() {
     // (m, k, n) around and across the 64×64×16 tiles.
-    for (i, &(m, k, n)) in [(1, 1, 1), (5, 7, 3), (65, 17, 70), (130, 33, 67), (16, 64, 16), (3, 200, 2)].iter().enumerate() {
+    for (i, &(m, k, n)) in [
+        (1, 1, 1),
+        (5, 7, 3),
+        (65, 17, 70),
+        (130, 33, 67),
+        (16, 64, 16),
+        (3, 200, 2),
+    ]
+    .iter()
+    .enumerate()
+    {
         let a = randn(50 + i as u64, &[m, k]);
         let b = randn(60 + i as u64, &[k, n]);
-        assert_close(&format!("matmul {m}×{k}×{n}"), &up(&a).matmul(&up(&b)).unwrap(), &a.matmul(&b).unwrap(), ACC.0, ACC.1);
+        assert_close(
+            &format!("matmul {m}×{k}×{n}"),
+            &up(&a).matmul(&up(&b)).unwrap(),
+            &a.matmul(&b).unwrap(),
+            ACC.0,
+            ACC.1,
+        );
     }
     // Broadcast batch dims and transposed operands.
     let a = randn(70, &[2, 1, 9, 20]);
     let bt = randn(71, &[3, 11, 20]).transpose(1, 2).unwrap(); // [3, 20, 11], non-contiguous
-    assert_close("batched broadcast matmul", &up(&a).matmul(&up(&bt)).unwrap(), &a.matmul(&bt).unwrap(), ACC.0, ACC.1);
+    assert_close(
+        "batched broadcast matmul",
+        &up(&a).matmul(&up(&bt)).unwrap(),
+        &a.matmul(&bt).unwrap(),
+        ACC.0,
+        ACC.1,
+    );
     let at = randn(72, &[4, 20, 9]).transpose(1, 2).unwrap();
     let b = randn(73, &[1, 20, 5]);
-    assert_close("transposed lhs", &up(&at).matmul(&up(&b)).unwrap(), &at.matmul(&b).unwrap(), ACC.0, ACC.1);
+    assert_close(
+        "transposed lhs",
+        &up(&at).matmul(&up(&b)).unwrap(),
+        &at.matmul(&b).unwrap(),
+        ACC.0,
+        ACC.1,
+    );
     // Many batch dims that cannot merge (a permuted batch).
-    let a5 = randn(74, &[2, 3, 2, 2, 3, 4, 5]).permute(&[4, 3, 2, 1, 0, 5, 6]).unwrap();
+    let a5 = randn(74, &[2, 3, 2, 2, 3, 4, 5])
+        .permute(&[4, 3, 2, 1, 0, 5, 6])
+        .unwrap();
     let b5 = randn(75, &[5, 2]);
     let b5b = b5.broadcast_to(&[3, 2, 2, 3, 2, 5, 2]).unwrap();
-    assert_close("5 unmergeable batch dims", &up(&a5).matmul(&up(&b5b)).unwrap(), &a5.matmul(&b5b).unwrap(), ACC.0, ACC.1);
+    assert_close(
+        "5 unmergeable batch dims",
+        &up(&a5).matmul(&up(&b5b)).unwrap(),
+        &a5.matmul(&b5b).unwrap(),
+        ACC.0,
+        ACC.1,
+    );
     // k = 0 is a zero matrix.
-    let (z1, z2) = (Tensor::zeros(&[3, 0], DType::F32, &cpu()).unwrap(), Tensor::zeros(&[0, 4], DType::F32, &cpu()).unwrap());
-    assert_exact("k = 0", &up(&z1).matmul(&up(&z2)).unwrap(), &z1.matmul(&z2).unwrap());
+    let (z1, z2) = (
+        Tensor::zeros(&[3, 0], DType::F32, &cpu()).unwrap(),
+        Tensor::zeros(&[0, 4], DType::F32, &cpu()).unwrap(),
+    );
+    assert_exact(
+        "k = 0",
+        &up(&z1).matmul(&up(&z2)).unwrap(),
+        &z1.matmul(&z2).unwrap(),
+    );
 }
 
 #[test]
 fn cat_matches_the_cpu() {
     let a = randn(80, &[2, 3, 4]);
     let b = randn(81, &[2, 5, 4]).narrow(1, 1, 2).unwrap();
-    let c = randn(82, &[4, 1, 2]).permute(&[2, 1, 0]).unwrap().broadcast_to(&[2, 3, 4]).unwrap();
+    let c = randn(82, &[4, 1, 2])
+        .permute(&[2, 1, 0])
+        .unwrap()
+        .broadcast_to(&[2, 3, 4])
+        .unwrap();
     for dt in [DType::F32, DType::F16] {
         let (a, b) = (a.to_dtype(dt).unwrap(), b.to_dtype(dt).unwrap());
         let want = Tensor::cat(&[&a, &b, &a], 1).unwrap();
-        assert_exact(&format!("{dt} cat dim 1"), &Tensor::cat(&[&up(&a), &up(&b), &up(&a)], 1).unwrap(), &want);
+        assert_exact(
+            &format!("{dt} cat dim 1"),
+            &Tensor::cat(&[&up(&a), &up(&b), &up(&a)], 1).unwrap(),
+            &want,
+        );
     }
     let want = Tensor::cat(&[&a, &c], 0).unwrap();
-    assert_exact("cat dim 0 of broadcast", &Tensor::cat(&[&up(&a), &up(&c)], 0).unwrap(), &want);
+    assert_exact(
+        "cat dim 0 of broadcast",
+        &Tensor::cat(&[&up(&a), &up(&c)], 0).unwrap(),
+        &want,
+    );
 }
 
 // ----- conv2d against a naive f64 direct convolution ------------------------------------------
@@ -472,10 +711,24 @@ struct Conv {
 
 impl Conv {
     fn out(&self) -> (usize, usize) {
-        let o = |s: usize, k: usize, st: usize, p: usize, d: usize| (s + 2 * p - d * (k - 1) - 1) / st + 1;
+        let o = |s: usize, k: usize, st: usize, p: usize, d: usize| {
+            (s + 2 * p - d * (k - 1) - 1) / st + 1
+        };
         (
-            o(self.h, self.k.0, self.stride.0, self.padding.0, self.dilation.0),
-            o(self.w, self.k.1, self.stride.1, self.padding.1, self.dilation.1),
+            o(
+                self.h,
+                self.k.0,
+                self.stride.0,
+                self.padding.0,
+                self.dilation.0,
+            ),
+            o(
+                self.w,
+                self.k.1,
+                self.stride.1,
+                self.padding.1,
+                self.dilation.1,
+            ),
         )
     }
 
@@ -491,10 +744,26 @@ impl Conv {
                         for cl in 0..cg {
                             for ky in 0..self.k.0 {
                                 for kx in 0..self.k.1 {
-                                    let iy = (oy * self.stride.0 + ky * self.dilation.0) as isize - self.padding.0 as isize;
-                                    let ix = (ox * self.stride.1 + kx * self.dilation.1) as isize - self.padding.1 as isize;
-                                    if iy >= 0 && ix >= 0 && (iy as usize) < self.h && (ix as usize) < self.w {
-                                        f([n, o, oy, ox, g * cg + cl, ky, kx, iy as usize, ix as usize]);
+                                    let iy = (oy * self.stride.0 + ky * self.dilation.0) as isize
+                                        - self.padding.0 as isize;
+                                    let ix = (ox * self.stride.1 + kx * self.dilation.1) as isize
+                                        - self.padding.1 as isize;
+                                    if iy >= 0
+                                        && ix >= 0
+                                        && (iy as usize) < self.h
+                                        && (ix as usize) < self.w
+                                    {
+                                        f([
+                                            n,
+                                            o,
+                                            oy,
+                                            ox,
+                                            g * cg + cl,
+                                            ky,
+                                            kx,
+                                            iy as usize,
+                                            ix as usize,
+                                        ]);
                                     }
                                 }
                             }
@@ -509,15 +778,24 @@ impl Conv {
     fn reference(&self, x: &[f64], w: &[f64], b: &[f64], go: &[f64]) -> [Vec<f64>; 4] {
         let (ho, wo) = self.out();
         let cg = self.c / self.groups;
-        let xi = |n: usize, c: usize, y: usize, xx: usize| ((n * self.c + c) * self.h + y) * self.w + xx;
-        let wi = |o: usize, cl: usize, ky: usize, kx: usize| ((o * cg + cl) * self.k.0 + ky) * self.k.1 + kx;
+        let xi =
+            |n: usize, c: usize, y: usize, xx: usize| ((n * self.c + c) * self.h + y) * self.w + xx;
+        let wi = |o: usize, cl: usize, ky: usize, kx: usize| {
+            ((o * cg + cl) * self.k.0 + ky) * self.k.1 + kx
+        };
         let oi = |n: usize, o: usize, y: usize, xx: usize| ((n * self.o + o) * ho + y) * wo + xx;
-        let mut out: Vec<f64> = (0..self.n * self.o * ho * wo).map(|i| b[(i / (ho * wo)) % self.o]).collect();
+        let mut out: Vec<f64> = (0..self.n * self.o * ho * wo)
+            .map(|i| b[(i / (ho * wo)) % self.o])
+            .collect();
         let mut gx = vec![0.0; x.len()];
         let mut gw = vec![0.0; w.len()];
         let mut gb = vec![0.0; self.o];
         self.taps(|[n, o, oy, ox, c, ky, kx, iy, ix]| {
-            let (wv, xv, g) = (w[wi(o, c % cg, ky, kx)], x[xi(n, c, iy, ix)], go[oi(n, o, oy, ox)]);
+            let (wv, xv, g) = (
+                w[wi(o, c % cg, ky, kx)],
+                x[xi(n, c, iy, ix)],
+                go[oi(n, o, oy, ox)],
+            );
             out[oi(n, o, oy, ox)] += wv * xv;
             gx[xi(n, c, iy, ix)] += g * wv;
             gw[wi(o, c % cg, ky, kx)] += g * xv;
@@ -532,13 +810,70 @@ impl Conv {
 #[test]
 fn conv2d_forward_and_backward_match_a_direct_convolution() {
     let dev = gpu();
-    let Device::Wgpu(d) = &dev else { unreachable!("Device::wgpu returns a wgpu device") };
+    let Device::Wgpu(d) = &dev else {
+        unreachable!("Device::wgpu returns a wgpu device")
+    };
     let cases = [
-        Conv { n: 2, c: 3, h: 9, w: 8, o: 4, k: (3, 3), stride: (1, 1), padding: (1, 1), dilation: (1, 1), groups: 1 },
-        Conv { n: 1, c: 2, h: 11, w: 10, o: 3, k: (3, 2), stride: (2, 3), padding: (0, 1), dilation: (2, 1), groups: 1 },
-        Conv { n: 2, c: 6, h: 7, w: 7, o: 4, k: (3, 3), stride: (2, 2), padding: (1, 1), dilation: (1, 1), groups: 2 },
-        Conv { n: 3, c: 4, h: 5, w: 6, o: 4, k: (3, 3), stride: (1, 1), padding: (2, 2), dilation: (2, 2), groups: 4 },
-        Conv { n: 2, c: 70, h: 3, w: 5, o: 65, k: (1, 1), stride: (1, 1), padding: (0, 0), dilation: (1, 1), groups: 1 },
+        Conv {
+            n: 2,
+            c: 3,
+            h: 9,
+            w: 8,
+            o: 4,
+            k: (3, 3),
+            stride: (1, 1),
+            padding: (1, 1),
+            dilation: (1, 1),
+            groups: 1,
+        },
+        Conv {
+            n: 1,
+            c: 2,
+            h: 11,
+            w: 10,
+            o: 3,
+            k: (3, 2),
+            stride: (2, 3),
+            padding: (0, 1),
+            dilation: (2, 1),
+            groups: 1,
+        },
+        Conv {
+            n: 2,
+            c: 6,
+            h: 7,
+            w: 7,
+            o: 4,
+            k: (3, 3),
+            stride: (2, 2),
+            padding: (1, 1),
+            dilation: (1, 1),
+            groups: 2,
+        },
+        Conv {
+            n: 3,
+            c: 4,
+            h: 5,
+            w: 6,
+            o: 4,
+            k: (3, 3),
+            stride: (1, 1),
+            padding: (2, 2),
+            dilation: (2, 2),
+            groups: 4,
+        },
+        Conv {
+            n: 2,
+            c: 70,
+            h: 3,
+            w: 5,
+            o: 65,
+            k: (1, 1),
+            stride: (1, 1),
+            padding: (0, 0),
+            dilation: (1, 1),
+            groups: 1,
+        },
     ];
     for (i, cv) in cases.iter().enumerate() {
         let (ho, wo) = cv.out();
@@ -549,34 +884,115 @@ fn conv2d_forward_and_backward_match_a_direct_convolution() {
         let go = randn(seed + 3, &[cv.n, cv.o, ho, wo]);
         let f = |t: &Tensor| t.to_vec_f64().unwrap();
         let [out, gx, gw, gb] = cv.reference(&f(&x), &f(&w), &f(&b), &f(&go));
-        let as_tensor = |v: Vec<f64>, shape: &[usize]| Tensor::from_vec(v, shape).unwrap().to_dtype(DType::F32).unwrap();
-        let name =
-            format!("conv case {i} (stride {:?}, padding {:?}, dilation {:?}, groups {})", cv.stride, cv.padding, cv.dilation, cv.groups);
+        let as_tensor = |v: Vec<f64>, shape: &[usize]| {
+            Tensor::from_vec(v, shape)
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap()
+        };
+        let name = format!(
+            "conv case {i} (stride {:?}, padding {:?}, dilation {:?}, groups {})",
+            cv.stride, cv.padding, cv.dilation, cv.groups
+        );
         let (xg, wg, bg, gog) = (up(&x), up(&w), up(&b), up(&go));
-        let y = lgaa_tensor::wgpu::ops::conv2d(d, &xg, &wg, Some(&bg), cv.stride, cv.padding, cv.dilation, cv.groups).unwrap();
-        assert_close(&format!("{name} forward"), &y, &as_tensor(out, &[cv.n, cv.o, ho, wo]), ACC.0, ACC.1);
-        let y0 = lgaa_tensor::wgpu::ops::conv2d(d, &xg, &wg, None, cv.stride, cv.padding, cv.dilation, cv.groups).unwrap();
+        let y = lgaa_tensor::wgpu::ops::conv2d(
+            d,
+            &xg,
+            &wg,
+            Some(&bg),
+            cv.stride,
+            cv.padding,
+            cv.dilation,
+            cv.groups,
+        )
+        .unwrap();
+        assert_close(
+            &format!("{name} forward"),
+            &y,
+            &as_tensor(out, &[cv.n, cv.o, ho, wo]),
+            ACC.0,
+            ACC.1,
+        );
+        let y0 = lgaa_tensor::wgpu::ops::conv2d(
+            d,
+            &xg,
+            &wg,
+            None,
+            cv.stride,
+            cv.padding,
+            cv.dilation,
+            cv.groups,
+        )
+        .unwrap();
         assert_close(
             &format!("{name} forward without bias"),
-            &y0.broadcast_add(&bg.reshape(&[1, cv.o, 1, 1]).unwrap()).unwrap(),
+            &y0.broadcast_add(&bg.reshape(&[1, cv.o, 1, 1]).unwrap())
+                .unwrap(),
             &y,
             ACC.0,
             ACC.1,
         );
         // A non-contiguous input gives the same result.
-        let xnc = up(&x.permute(&[0, 1, 3, 2]).unwrap().contiguous().unwrap()).permute(&[0, 1, 3, 2]).unwrap();
-        let ync = lgaa_tensor::wgpu::ops::conv2d(d, &xnc, &wg, Some(&bg), cv.stride, cv.padding, cv.dilation, cv.groups).unwrap();
-        assert_close(&format!("{name} forward, strided input"), &ync, &y, 0.0, 0.0);
-        let (dx, dw, db) =
-            lgaa_tensor::wgpu::ops::conv2d_backward(d, &xg, &wg, &gog, cv.stride, cv.padding, cv.dilation, cv.groups).unwrap();
-        assert_close(&format!("{name} grad_x"), &dx, &as_tensor(gx, x.shape()), ACC.0, ACC.1);
-        assert_close(&format!("{name} grad_w"), &dw, &as_tensor(gw, w.shape()), ACC.0, ACC.1);
-        assert_close(&format!("{name} grad_bias"), &db, &as_tensor(gb, &[cv.o]), ACC.0, ACC.1);
+        let xnc = up(&x.permute(&[0, 1, 3, 2]).unwrap().contiguous().unwrap())
+            .permute(&[0, 1, 3, 2])
+            .unwrap();
+        let ync = lgaa_tensor::wgpu::ops::conv2d(
+            d,
+            &xnc,
+            &wg,
+            Some(&bg),
+            cv.stride,
+            cv.padding,
+            cv.dilation,
+            cv.groups,
+        )
+        .unwrap();
+        assert_close(
+            &format!("{name} forward, strided input"),
+            &ync,
+            &y,
+            0.0,
+            0.0,
+        );
+        let (dx, dw, db) = lgaa_tensor::wgpu::ops::conv2d_backward(
+            d,
+            &xg,
+            &wg,
+            &gog,
+            cv.stride,
+            cv.padding,
+            cv.dilation,
+            cv.groups,
+        )
+        .unwrap();
+        assert_close(
+            &format!("{name} grad_x"),
+            &dx,
+            &as_tensor(gx, x.shape()),
+            ACC.0,
+            ACC.1,
+        );
+        assert_close(
+            &format!("{name} grad_w"),
+            &dw,
+            &as_tensor(gw, w.shape()),
+            ACC.0,
+            ACC.1,
+        );
+        assert_close(
+            &format!("{name} grad_bias"),
+            &db,
+            &as_tensor(gb, &[cv.o]),
+            ACC.0,
+            ACC.1,
+        );
     }
     // Shape errors name the problem instead of panicking.
     let x = up(&randn(1, &[1, 3, 4, 4]));
     let w = up(&randn(2, &[2, 2, 3, 3]));
-    let e = lgaa_tensor::wgpu::ops::conv2d(d, &x, &w, None, (1, 1), (0, 0), (1, 1), 1).unwrap_err().to_string();
+    let e = lgaa_tensor::wgpu::ops::conv2d(d, &x, &w, None, (1, 1), (0, 0), (1, 1), 1)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("conv2d"), "{e}");
 }
 
@@ -585,6 +1001,9 @@ fn mixing_devices_is_an_error() {
     let a = randn(90, &[3]);
     let e = up(&a).add(&a).unwrap_err().to_string();
     assert!(e.contains("device"), "{e}");
-    let e = up(&randn(91, &[2, 2])).matmul(&randn(92, &[2, 2])).unwrap_err().to_string();
+    let e = up(&randn(91, &[2, 2]))
+        .matmul(&randn(92, &[2, 2]))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("device"), "{e}");
 }

@@ -43,15 +43,24 @@ fn io(ctx: impl std::fmt::Display) -> impl FnOnce(std::io::Error) -> Error {
 
 impl CheckpointStore {
     pub fn new(root: impl Into<PathBuf>, keep: usize) -> Self {
-        CheckpointStore { root: root.into(), keep: keep.max(1) }
+        CheckpointStore {
+            root: root.into(),
+            keep: keep.max(1),
+        }
     }
 
     pub fn root(&self) -> &Path {
         &self.root
     }
 
-    pub fn save(&self, params: &[(String, &Tensor)], optim: &AdamW, state: &TrainState) -> Result<PathBuf> {
-        std::fs::create_dir_all(&self.root).map_err(io(format!("creating {}", self.root.display())))?;
+    pub fn save(
+        &self,
+        params: &[(String, &Tensor)],
+        optim: &AdamW,
+        state: &TrainState,
+    ) -> Result<PathBuf> {
+        std::fs::create_dir_all(&self.root)
+            .map_err(io(format!("creating {}", self.root.display())))?;
         let name = format!("step-{:08}", state.step);
         let tmp = self.root.join(format!("{name}.tmp"));
         let dst = self.root.join(&name);
@@ -81,25 +90,38 @@ impl CheckpointStore {
         .map(|(k, v)| (k.to_string(), v))
         .collect();
         safetensors::save(tmp.join("optim.safetensors"), &orefs, &meta)?;
-        let json = serde_json::to_vec_pretty(state).map_err(|e| Error::arg("checkpoint", e.to_string()))?;
+        let json = serde_json::to_vec_pretty(state)
+            .map_err(|e| Error::arg("checkpoint", e.to_string()))?;
         let sp = tmp.join("state.json");
         std::fs::write(&sp, json).map_err(io(format!("writing {}", sp.display())))?;
-        std::fs::File::open(&sp).and_then(|f| f.sync_all()).map_err(io(format!("syncing {}", sp.display())))?;
+        std::fs::File::open(&sp)
+            .and_then(|f| f.sync_all())
+            .map_err(io(format!("syncing {}", sp.display())))?;
         if dst.exists() {
             std::fs::remove_dir_all(&dst).map_err(io(format!("replacing {}", dst.display())))?;
         }
-        std::fs::rename(&tmp, &dst).map_err(io(format!("renaming {} to {}", tmp.display(), dst.display())))?;
+        std::fs::rename(&tmp, &dst).map_err(io(format!(
+            "renaming {} to {}",
+            tmp.display(),
+            dst.display()
+        )))?;
         self.prune()?;
         Ok(dst)
     }
 
     /// Completed checkpoint directories, oldest first.
     pub fn list(&self) -> Result<Vec<(u64, PathBuf)>> {
-        let Ok(rd) = std::fs::read_dir(&self.root) else { return Ok(vec![]) };
+        let Ok(rd) = std::fs::read_dir(&self.root) else {
+            return Ok(vec![]);
+        };
         let mut out = vec![];
         for e in rd.flatten() {
             let name = e.file_name().to_string_lossy().to_string();
-            if let Some(n) = name.strip_prefix("step-").filter(|n| !n.contains('.')).and_then(|n| n.parse::<u64>().ok()) {
+            if let Some(n) = name
+                .strip_prefix("step-")
+                .filter(|n| !n.contains('.'))
+                .and_then(|n| n.parse::<u64>().ok())
+            {
                 out.push((n, e.path()));
             }
         }
@@ -122,11 +144,25 @@ impl CheckpointStore {
         let ot = safetensors::load(dir.join("optim.safetensors"))?;
         let sp = dir.join("state.json");
         let text = std::fs::read(&sp).map_err(io(format!("reading {}", sp.display())))?;
-        let state: TrainState = serde_json::from_slice(&text).map_err(|e| Error::file(sp.display(), format!("invalid state: {e}")))?;
+        let state: TrainState = serde_json::from_slice(&text)
+            .map_err(|e| Error::file(sp.display(), format!("invalid state: {e}")))?;
         let num = |k: &str| -> Result<f64> {
-            ot.metadata.get(k).and_then(|v| v.parse().ok()).ok_or_else(|| Error::file(dir.join("optim.safetensors").display(), format!("missing `{k}` metadata")))
+            ot.metadata
+                .get(k)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| {
+                    Error::file(
+                        dir.join("optim.safetensors").display(),
+                        format!("missing `{k}` metadata"),
+                    )
+                })
         };
-        let mut optim = AdamW::new(crate::optim::AdamWConfig { beta1: num("beta1")?, beta2: num("beta2")?, eps: num("eps")?, weight_decay: num("weight_decay")? });
+        let mut optim = AdamW::new(crate::optim::AdamWConfig {
+            beta1: num("beta1")?,
+            beta2: num("beta2")?,
+            eps: num("eps")?,
+            weight_decay: num("weight_decay")?,
+        });
         optim.step = num("step")? as u64;
         for (k, v) in ot.tensors {
             // Own the data: a checkpoint directory may be pruned while the run goes on.
@@ -140,9 +176,19 @@ impl CheckpointStore {
         let params = st
             .tensors
             .into_iter()
-            .map(|(k, v)| Ok((k, Tensor::from_vec(v.to_vec::<f64>()?, v.shape())?.to_dtype(v.dtype())?)))
+            .map(|(k, v)| {
+                Ok((
+                    k,
+                    Tensor::from_vec(v.to_vec::<f64>()?, v.shape())?.to_dtype(v.dtype())?,
+                ))
+            })
             .collect::<Result<_>>()?;
-        Ok(Checkpoint { dir: dir.to_path_buf(), params, optim, state })
+        Ok(Checkpoint {
+            dir: dir.to_path_buf(),
+            params,
+            optim,
+            state,
+        })
     }
 
     /// The newest checkpoint that loads; corrupt ones are skipped with a warning through `warn`.
@@ -150,7 +196,10 @@ impl CheckpointStore {
         for (_, dir) in self.list()?.into_iter().rev() {
             match Self::load(&dir) {
                 Ok(c) => return Ok(Some(c)),
-                Err(e) => warn(format!("skipping corrupt checkpoint {}: {e}", dir.display())),
+                Err(e) => warn(format!(
+                    "skipping corrupt checkpoint {}: {e}",
+                    dir.display()
+                )),
             }
         }
         Ok(None)

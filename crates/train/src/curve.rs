@@ -5,14 +5,38 @@
 use lgaa_tensor::{Error, Result};
 use std::path::Path;
 
-const PALETTE: [[u8; 3]; 6] = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75]];
+const PALETTE: [[u8; 3]; 6] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+];
 
-pub fn plot_log_curves(path: &Path, series: &[(&str, Vec<(f64, f64)>)], width: u32, height: u32) -> Result<()> {
+pub fn plot_log_curves(
+    path: &Path,
+    series: &[(&str, Vec<(f64, f64)>)],
+    width: u32,
+    height: u32,
+) -> Result<()> {
     let mut img = image::RgbImage::from_pixel(width, height, image::Rgb([255, 255, 255]));
-    let pts: Vec<(f64, f64)> = series.iter().flat_map(|s| s.1.iter().copied()).filter(|p| p.1 > 0.0 && p.1.is_finite()).collect();
+    let pts: Vec<(f64, f64)> = series
+        .iter()
+        .flat_map(|s| s.1.iter().copied())
+        .filter(|p| p.1 > 0.0 && p.1.is_finite())
+        .collect();
     if !pts.is_empty() {
-        let (x0, x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
-        let (y0, y1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1.log10()), b.max(p.1.log10())));
+        let (x0, x1) = pts
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+                (a.min(p.0), b.max(p.0))
+            });
+        let (y0, y1) = pts
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+                (a.min(p.1.log10()), b.max(p.1.log10()))
+            });
         let (y0, y1) = (y0.floor(), y1.ceil().max(y0.floor() + 1.0));
         let m = 20.0;
         let (w, h) = (width as f64 - 2.0 * m, height as f64 - 2.0 * m);
@@ -47,5 +71,6 @@ pub fn plot_log_curves(path: &Path, series: &[(&str, Vec<(f64, f64)>)], width: u
             }
         }
     }
-    img.save(path).map_err(|e| Error::file(path.display(), e.to_string()))
+    img.save(path)
+        .map_err(|e| Error::file(path.display(), e.to_string()))
 }

@@ -54,18 +54,30 @@ pub fn prior_camera(cam: &Camera) -> [f32; 16] {
 }
 
 impl LgaaTask {
-    pub fn new(cfg: TrainConfig, dataset: Dataset, log: &mut dyn FnMut(String)) -> Result<LgaaTask> {
+    pub fn new(
+        cfg: TrainConfig,
+        dataset: Dataset,
+        log: &mut dyn FnMut(String),
+    ) -> Result<LgaaTask> {
         let mut model_cfg = match cfg.model.config.as_str() {
             "tiny" => LgaaConfig::tiny(),
             "paper" => LgaaConfig::paper(),
-            other => return Err(Error::arg("config", format!("model.config = `{other}`: expected `tiny` or `paper`"))),
+            other => {
+                return Err(Error::arg(
+                    "config",
+                    format!("model.config = `{other}`: expected `tiny` or `paper`"),
+                ))
+            }
         };
         model_cfg.image_size = cfg.data.resolution;
         model_cfg.appearance_prior = cfg.model.appearance_prior;
         model_cfg.switcher = cfg.model.switcher;
         model_cfg.recompute = cfg.model.recompute;
         let store = if cfg.model.prior_checkpoint.is_empty() {
-            log(format!("priors: random from seed {} (no model.prior_checkpoint given)", cfg.run.seed));
+            log(format!(
+                "priors: random from seed {} (no model.prior_checkpoint given)",
+                cfg.run.seed
+            ));
             ParamStore::random(cfg.run.seed)
         } else {
             ParamStore::load(&cfg.model.prior_checkpoint)?.with_init_seed(cfg.run.seed)?
@@ -81,23 +93,42 @@ impl LgaaTask {
         let ssim = match cfg.loss.ssim_variant.as_str() {
             "kornia" => SsimVariant::Kornia,
             "3dgs" => SsimVariant::Gs3d,
-            other => return Err(Error::arg("config", format!("loss.ssim_variant = `{other}`: expected `kornia` or `3dgs`"))),
+            other => {
+                return Err(Error::arg(
+                    "config",
+                    format!("loss.ssim_variant = `{other}`: expected `kornia` or `3dgs`"),
+                ))
+            }
         };
         let n = dataset.len();
         let val = cfg.data.val_objects.min(n.saturating_sub(1));
         if n - val == 0 {
             return Err(Error::arg("config", format!("the dataset has {n} objects, none left for training after {val} validation objects")));
         }
-        Ok(LgaaTask { train_ids: n - val, cfg, model_cfg, store, model, dataset, lpips, ssim })
+        Ok(LgaaTask {
+            train_ids: n - val,
+            cfg,
+            model_cfg,
+            store,
+            model,
+            dataset,
+            lpips,
+            ssim,
+        })
     }
 
     pub fn num_trainable(&self) -> usize {
-        self.model.trainable().iter().map(|(_, v)| v.value().numel()).sum()
+        self.model
+            .trainable()
+            .iter()
+            .map(|(_, v)| v.value().numel())
+            .sum()
     }
 
     fn sample(&self, epoch: u64, index: u64, train: bool) -> Result<Sample> {
         let id = if train {
-            lgaa_data::dataset::epoch_order(self.train_ids, self.cfg.run.seed, epoch)[index as usize]
+            lgaa_data::dataset::epoch_order(self.train_ids, self.cfg.run.seed, epoch)
+                [index as usize]
         } else {
             self.train_ids + index as usize
         };
@@ -113,23 +144,54 @@ impl LgaaTask {
         let (t0, t1) = (self.cfg.loss.t_min, self.cfg.loss.t_max);
         let t = t0 + (rng::uniform(self.cfg.run.seed ^ 0x7157, step) * (t1 - t0) as f64) as usize;
         let noise_seed = rng::bits(self.cfg.run.seed ^ 0x9015e, step);
-        let context = Tensor::zeros(&[1, 77, self.model_cfg.prior.context_dim], DType::F32, &Device::Cpu)?;
-        Ok((self.model.forward(&images, &cameras, t, noise_seed, &context)?, cams))
+        let context = Tensor::zeros(
+            &[1, 77, self.model_cfg.prior.context_dim],
+            DType::F32,
+            &Device::Cpu,
+        )?;
+        Ok((
+            self.model
+                .forward(&images, &cameras, t, noise_seed, &context)?,
+            cams,
+        ))
     }
 
     /// The loss of one sample and its logged parts.
-    fn sample_loss(&self, s: &Sample, step: u64, epoch: u64) -> Result<(Var, BTreeMap<String, f64>, Renders)> {
+    fn sample_loss(
+        &self,
+        s: &Sample,
+        step: u64,
+        epoch: u64,
+    ) -> Result<(Var, BTreeMap<String, f64>, Renders)> {
         let (sp, cams) = self.forward(s, step)?;
         let n = sp.num_splats();
         let one = |v: &Var, c: usize| -> Result<Var> { v.narrow(0, 0, 1)?.reshape(&[n, c]) };
-        let features = Var::cat(&[&one(&sp.color, 3)?, &one(&sp.albedo, 3)?, &one(&sp.metallic, 1)?, &one(&sp.roughness, 1)?], 1)?;
+        let features = Var::cat(
+            &[
+                &one(&sp.color, 3)?,
+                &one(&sp.albedo, 3)?,
+                &one(&sp.metallic, 1)?,
+                &one(&sp.roughness, 1)?,
+            ],
+            1,
+        )?;
         let bg = Var::constant(Tensor::from_vec(s.background.to_vec(), &[3])?);
-        let out = render_splats(&one(&sp.positions, 3)?, &one(&sp.quaternions, 4)?, &one(&sp.scales, 2)?, &one(&sp.opacity, 1)?, &features, &bg, &cams)?;
+        let out = render_splats(
+            &one(&sp.positions, 3)?,
+            &one(&sp.quaternions, 4)?,
+            &one(&sp.scales, 2)?,
+            &one(&sp.opacity, 1)?,
+            &features,
+            &bg,
+            &cams,
+        )?;
         let f = &out.features;
         let rgb = f.narrow(1, 0, 3)?;
         let inv_alpha = out.alpha.scale(-1.0)?.add_scalar(1.0)?;
         let bg4 = Var::constant(Tensor::from_vec(s.background.to_vec(), &[1, 3, 1, 1])?);
-        let albedo = f.narrow(1, 3, 3)?.add(&inv_alpha.broadcast_mul(&bg4)?.contiguous()?)?;
+        let albedo = f
+            .narrow(1, 3, 3)?
+            .add(&inv_alpha.broadcast_mul(&bg4)?.contiguous()?)?;
         let (metal, rough) = (f.narrow(1, 6, 1)?, f.narrow(1, 7, 1)?);
         let gt = |b| -> Result<Var> { Ok(Var::constant(s.tensor(b)?)) };
         let (gt_rgb, gt_alb, gt_a) = (gt(Buffer::Rgb)?, gt(Buffer::Albedo)?, gt(Buffer::Alpha)?);
@@ -151,20 +213,65 @@ impl LgaaTask {
         for (name, pred, target) in [("rgb", &rgb, &gt_rgb), ("albedo", &albedo, &gt_alb)] {
             let pred = pred.contiguous()?;
             add(&format!("{name}_mse"), l.mse, mse(&pred, target, None)?)?;
-            add(&format!("{name}_ssim"), l.ssim, ssim_loss(&pred, target, self.ssim)?)?;
+            add(
+                &format!("{name}_ssim"),
+                l.ssim,
+                ssim_loss(&pred, target, self.ssim)?,
+            )?;
             if let Some(net) = &self.lpips {
-                add(&format!("{name}_lpips"), l.lpips, net.loss01(&pred, target)?)?;
+                add(
+                    &format!("{name}_lpips"),
+                    l.lpips,
+                    net.loss01(&pred, target)?,
+                )?;
             }
         }
         // BCE needs probabilities in [0, 1]; rendered alpha is ≤ 1 − 1e-4 by the transmittance stop.
-        add("alpha_bce", l.bce_alpha, bce(&out.alpha.clamp(1e-6, 1.0 - 1e-6)?, &gt_a, None)?)?;
-        add("metallic_mse", l.mse_mr, mse(&metal.contiguous()?, &gt(Buffer::Metallic)?, None)?)?;
-        add("roughness_mse", l.mse_mr, mse(&rough.contiguous()?, &gt(Buffer::Roughness)?, None)?)?;
-        let dist_w = if epoch < l.distortion_epochs { l.distortion } else { l.distortion_after };
-        add("distortion", dist_w, lgaa_render::regularisers::distortion_loss(&out.distortion)?)?;
-        add("normal_consistency", l.normal_consistency, lgaa_render::regularisers::normal_consistency(&out.normal_cam, &out.depth, &out.alpha, &cams)?)?;
+        add(
+            "alpha_bce",
+            l.bce_alpha,
+            bce(&out.alpha.clamp(1e-6, 1.0 - 1e-6)?, &gt_a, None)?,
+        )?;
+        add(
+            "metallic_mse",
+            l.mse_mr,
+            mse(&metal.contiguous()?, &gt(Buffer::Metallic)?, None)?,
+        )?;
+        add(
+            "roughness_mse",
+            l.mse_mr,
+            mse(&rough.contiguous()?, &gt(Buffer::Roughness)?, None)?,
+        )?;
+        let dist_w = if epoch < l.distortion_epochs {
+            l.distortion
+        } else {
+            l.distortion_after
+        };
+        add(
+            "distortion",
+            dist_w,
+            lgaa_render::regularisers::distortion_loss(&out.distortion)?,
+        )?;
+        add(
+            "normal_consistency",
+            l.normal_consistency,
+            lgaa_render::regularisers::normal_consistency(
+                &out.normal_cam,
+                &out.depth,
+                &out.alpha,
+                &cams,
+            )?,
+        )?;
         let total = total.ok_or_else(|| Error::arg("config", "every loss weight is zero"))?;
-        Ok((total, parts, Renders { rgb: rgb.value().clone(), albedo: albedo.value().clone(), alpha: out.alpha.value().clone() }))
+        Ok((
+            total,
+            parts,
+            Renders {
+                rgb: rgb.value().clone(),
+                albedo: albedo.value().clone(),
+                alpha: out.alpha.value().clone(),
+            },
+        ))
     }
 }
 
@@ -208,15 +315,34 @@ impl Task for LgaaTask {
         for i in 0..nval {
             let s = self.sample(0, i as u64, false)?;
             let (_, _, r) = lgaa_autodiff::no_grad(|| self.sample_loss(&s, step, 0))?;
-            let (gt_rgb, gt_alb, gt_a) = (s.tensor(Buffer::Rgb)?, s.tensor(Buffer::Albedo)?, s.tensor(Buffer::Alpha)?);
-            let psnr = |a: &Tensor, b: &Tensor| -> Result<f64> { lgaa_losses::psnr(a, b, 1.0)?.mean_all()?.to_scalar_f64() };
+            let (gt_rgb, gt_alb, gt_a) = (
+                s.tensor(Buffer::Rgb)?,
+                s.tensor(Buffer::Albedo)?,
+                s.tensor(Buffer::Alpha)?,
+            );
+            let psnr = |a: &Tensor, b: &Tensor| -> Result<f64> {
+                lgaa_losses::psnr(a, b, 1.0)?.mean_all()?.to_scalar_f64()
+            };
             *acc.entry("psnr_rgb".into()).or_default() += psnr(&r.rgb, &gt_rgb)? / nval as f64;
-            *acc.entry("psnr_albedo".into()).or_default() += psnr(&r.albedo, &gt_alb)? / nval as f64;
+            *acc.entry("psnr_albedo".into()).or_default() +=
+                psnr(&r.albedo, &gt_alb)? / nval as f64;
             let (pa, ga) = (r.alpha.to_vec::<f32>()?, gt_a.to_vec::<f32>()?);
-            let inter = pa.iter().zip(&ga).filter(|(p, g)| **p > 0.5 && **g > 0.5).count() as f64;
-            let union = pa.iter().zip(&ga).filter(|(p, g)| **p > 0.5 || **g > 0.5).count().max(1) as f64;
+            let inter = pa
+                .iter()
+                .zip(&ga)
+                .filter(|(p, g)| **p > 0.5 && **g > 0.5)
+                .count() as f64;
+            let union = pa
+                .iter()
+                .zip(&ga)
+                .filter(|(p, g)| **p > 0.5 || **g > 0.5)
+                .count()
+                .max(1) as f64;
             *acc.entry("alpha_iou".into()).or_default() += inter / union / nval as f64;
-            write_grid(&dir.join(format!("{}.png", s.id.replace('/', "_"))), &[&gt_rgb, &r.rgb, &gt_alb, &r.albedo])?;
+            write_grid(
+                &dir.join(format!("{}.png", s.id.replace('/', "_"))),
+                &[&gt_rgb, &r.rgb, &gt_alb, &r.albedo],
+            )?;
         }
         Ok(acc)
     }
@@ -232,11 +358,18 @@ pub fn write_grid(path: &Path, rows: &[&Tensor]) -> Result<()> {
         for vi in 0..v {
             for y in 0..h {
                 for x in 0..w {
-                    let px = |c: usize| (d[((vi * 3 + c) * h + y) * w + x].clamp(0.0, 1.0) * 255.0).round() as u8;
-                    img.put_pixel((vi * w + x) as u32, (ri * h + y) as u32, image::Rgb([px(0), px(1), px(2)]));
+                    let px = |c: usize| {
+                        (d[((vi * 3 + c) * h + y) * w + x].clamp(0.0, 1.0) * 255.0).round() as u8
+                    };
+                    img.put_pixel(
+                        (vi * w + x) as u32,
+                        (ri * h + y) as u32,
+                        image::Rgb([px(0), px(1), px(2)]),
+                    );
                 }
             }
         }
     }
-    img.save(path).map_err(|e| Error::file(path.display(), e.to_string()))
+    img.save(path)
+        .map_err(|e| Error::file(path.display(), e.to_string()))
 }

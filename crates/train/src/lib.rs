@@ -5,8 +5,8 @@
 pub mod checkpoint;
 pub mod config;
 pub mod config_lgaa;
-pub mod lgaa_task;
 pub mod curve;
+pub mod lgaa_task;
 pub mod optim;
 pub mod progress;
 pub mod run;

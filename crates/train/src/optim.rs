@@ -19,7 +19,12 @@ pub struct AdamWConfig {
 impl Default for AdamWConfig {
     /// torch's defaults.
     fn default() -> Self {
-        AdamWConfig { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }
+        AdamWConfig {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.01,
+        }
     }
 }
 
@@ -36,12 +41,22 @@ fn update<T: Element>(t: &mut Tensor, f: impl FnOnce(&mut [T])) -> Result<()> {
     if t.cpu_data_mut::<T>().is_none() {
         *t = Tensor::from_vec(t.to_vec::<T>()?, t.shape())?;
     }
-    let data = t.cpu_data_mut::<T>().ok_or_else(|| Error::arg("optimizer", "parameter storage is not writable"))?;
+    let data = t
+        .cpu_data_mut::<T>()
+        .ok_or_else(|| Error::arg("optimizer", "parameter storage is not writable"))?;
     f(data);
     Ok(())
 }
 
-fn adamw_kernel<T: FloatElem>(p: &mut [T], m: &mut [T], v: &mut [T], g: &[T], lr: f64, c: AdamWConfig, step: u64) {
+fn adamw_kernel<T: FloatElem>(
+    p: &mut [T],
+    m: &mut [T],
+    v: &mut [T],
+    g: &[T],
+    lr: f64,
+    c: AdamWConfig,
+    step: u64,
+) {
     let t = |x: f64| T::cast_f64(x);
     let decay = t(1.0 - lr * c.weight_decay);
     let b2 = t(c.beta2);
@@ -63,7 +78,12 @@ fn adamw_kernel<T: FloatElem>(p: &mut [T], m: &mut [T], v: &mut [T], g: &[T], lr
 
 impl AdamW {
     pub fn new(config: AdamWConfig) -> Self {
-        AdamW { config, step: 0, m: BTreeMap::new(), v: BTreeMap::new() }
+        AdamW {
+            config,
+            step: 0,
+            m: BTreeMap::new(),
+            v: BTreeMap::new(),
+        }
     }
 
     /// One update of every named parameter that has a gradient, at learning rate `lr`.
@@ -73,10 +93,21 @@ impl AdamW {
             let Some(g) = grads.get(p) else { continue };
             let dt = p.value().dtype();
             if !matches!(dt, DType::F32 | DType::F64) {
-                return Err(Error::DType { op: "AdamW", dtype: dt, details: format!(" (parameter `{name}`: trainable parameters are f32 or f64)") });
+                return Err(Error::DType {
+                    op: "AdamW",
+                    dtype: dt,
+                    details: format!(" (parameter `{name}`: trainable parameters are f32 or f64)"),
+                });
             }
             if g.shape() != p.shape() {
-                return Err(Error::shape("AdamW", format!("`{name}`: gradient {:?} for parameter {:?}", g.shape(), p.shape())));
+                return Err(Error::shape(
+                    "AdamW",
+                    format!(
+                        "`{name}`: gradient {:?} for parameter {:?}",
+                        g.shape(),
+                        p.shape()
+                    ),
+                ));
             }
             let g = g.to_dtype(dt)?.to_device(&Device::Cpu)?.contiguous()?;
             let shape = p.shape().to_vec();
@@ -98,7 +129,9 @@ impl AdamW {
                     let gs = g.cpu_data::<f32>("AdamW")?.into_owned();
                     let mut ms = m.to_vec::<f32>()?;
                     let mut vs = v.to_vec::<f32>()?;
-                    update::<f32>(&mut value, |ps| adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step))?;
+                    update::<f32>(&mut value, |ps| {
+                        adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step)
+                    })?;
                     m = Tensor::from_vec(ms, &shape)?;
                     v = Tensor::from_vec(vs, &shape)?;
                 }
@@ -106,7 +139,9 @@ impl AdamW {
                     let gs = g.cpu_data::<f64>("AdamW")?.into_owned();
                     let mut ms = m.to_vec::<f64>()?;
                     let mut vs = v.to_vec::<f64>()?;
-                    update::<f64>(&mut value, |ps| adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step))?;
+                    update::<f64>(&mut value, |ps| {
+                        adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step)
+                    })?;
                     m = Tensor::from_vec(ms, &shape)?;
                     v = Tensor::from_vec(vs, &shape)?;
                 }
@@ -121,7 +156,11 @@ impl AdamW {
 
 /// torch `clip_grad_norm_`: scales every gradient by `max_norm / (total + 1e-6)` when that is below
 /// 1; returns the total 2-norm before clipping (f64 accumulation).
-pub fn clip_grad_norm(params: &[(String, Var)], grads: &mut Gradients, max_norm: f64) -> Result<f64> {
+pub fn clip_grad_norm(
+    params: &[(String, Var)],
+    grads: &mut Gradients,
+    max_norm: f64,
+) -> Result<f64> {
     let mut total = 0.0f64;
     for (_, p) in params {
         if let Some(g) = grads.get(p) {
@@ -130,7 +169,10 @@ pub fn clip_grad_norm(params: &[(String, Var)], grads: &mut Gradients, max_norm:
     }
     let total = total.sqrt();
     if !total.is_finite() {
-        return Err(Error::arg("clip_grad_norm", format!("gradient norm is {total}")));
+        return Err(Error::arg(
+            "clip_grad_norm",
+            format!("gradient norm is {total}"),
+        ));
     }
     let coef = max_norm / (total + 1e-6);
     if coef < 1.0 {

@@ -29,7 +29,14 @@ fn hms(s: f64) -> String {
 
 impl Progress {
     pub fn new(label: impl Into<String>, total: u64) -> Self {
-        Progress { label: label.into(), total, done: 0, start: Instant::now(), last: None, tty: std::io::stderr().is_terminal() }
+        Progress {
+            label: label.into(),
+            total,
+            done: 0,
+            start: Instant::now(),
+            last: None,
+            tty: std::io::stderr().is_terminal(),
+        }
     }
 
     /// Start counting from `done` (a resumed run).
@@ -42,7 +49,11 @@ impl Progress {
         let elapsed = self.start.elapsed().as_secs_f64();
         let rate = (self.done - base.min(self.done)) as f64 / elapsed.max(1e-9);
         let left = self.total.saturating_sub(self.done) as f64 / rate;
-        let frac = if self.total == 0 { 1.0 } else { self.done as f64 / self.total as f64 };
+        let frac = if self.total == 0 {
+            1.0
+        } else {
+            self.done as f64 / self.total as f64
+        };
         let width = 24;
         let fill = (frac * width as f64).round() as usize;
         format!(
@@ -62,7 +73,11 @@ impl Progress {
     pub fn inc(&mut self, n: u64, msg: &str) {
         self.done += n;
         let now = Instant::now();
-        let every = if self.tty { Duration::from_millis(100) } else { Duration::from_secs(5) };
+        let every = if self.tty {
+            Duration::from_millis(100)
+        } else {
+            Duration::from_secs(5)
+        };
         if self.last.is_some_and(|t| now - t < every) && self.done < self.total {
             return;
         }
@@ -80,6 +95,10 @@ impl Progress {
     pub fn finish(&mut self, msg: &str) {
         let line = self.line(0, msg);
         let mut e = std::io::stderr();
-        let _ = if self.tty { writeln!(e, "\r\x1b[2K{line}") } else { writeln!(e, "{line}") };
+        let _ = if self.tty {
+            writeln!(e, "\r\x1b[2K{line}")
+        } else {
+            writeln!(e, "{line}")
+        };
     }
 }

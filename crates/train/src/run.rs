@@ -73,14 +73,32 @@ pub struct Summary {
 }
 
 fn io(ctx: String) -> impl FnOnce(std::io::Error) -> Error {
-    move |source| Error::Io { context: ctx, source }
+    move |source| Error::Io {
+        context: ctx,
+        source,
+    }
 }
 
-pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &AtomicBool, log: &mut dyn FnMut(String)) -> Result<Summary> {
+pub fn train<T: Task>(
+    task: &mut T,
+    cfg: &RunConfig,
+    resume: Resume,
+    stop: &AtomicBool,
+    log: &mut dyn FnMut(String),
+) -> Result<Summary> {
     if cfg.steps == 0 || cfg.grad_accum == 0 || task.epoch_len() == 0 {
-        return Err(Error::arg("train", format!("steps {}, grad_accum {}, epoch of {} samples: all must be positive", cfg.steps, cfg.grad_accum, task.epoch_len())));
+        return Err(Error::arg(
+            "train",
+            format!(
+                "steps {}, grad_accum {}, epoch of {} samples: all must be positive",
+                cfg.steps,
+                cfg.grad_accum,
+                task.epoch_len()
+            ),
+        ));
     }
-    std::fs::create_dir_all(&cfg.out_dir).map_err(io(format!("creating {}", cfg.out_dir.display())))?;
+    std::fs::create_dir_all(&cfg.out_dir)
+        .map_err(io(format!("creating {}", cfg.out_dir.display())))?;
     let store = CheckpointStore::new(cfg.out_dir.join("checkpoints"), cfg.keep_checkpoints);
     let mut opt = AdamW::new(cfg.adamw);
     let (mut step, mut epoch, mut cursor) = (0u64, 0u64, 0u64);
@@ -93,14 +111,26 @@ pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &Atom
         let want: Vec<String> = task.params().into_iter().map(|(n, _)| n).collect();
         let missing: Vec<&String> = want.iter().filter(|n| !c.params.contains_key(*n)).collect();
         if !missing.is_empty() {
-            return Err(Error::file(c.dir.display(), format!("checkpoint lacks parameters {missing:?}: incompatible with this model")));
+            return Err(Error::file(
+                c.dir.display(),
+                format!("checkpoint lacks parameters {missing:?}: incompatible with this model"),
+            ));
         }
-        let vals: Vec<(String, Tensor)> = want.iter().map(|n| (n.clone(), c.params[n].clone())).collect();
+        let vals: Vec<(String, Tensor)> = want
+            .iter()
+            .map(|n| (n.clone(), c.params[n].clone()))
+            .collect();
         task.set_params(&vals)?;
         opt = c.optim;
         (step, epoch, cursor) = (c.state.step, c.state.epoch, c.state.cursor);
         if c.state.seed != cfg.seed {
-            return Err(Error::file(c.dir.display(), format!("checkpoint was trained with seed {}, config says {}", c.state.seed, cfg.seed)));
+            return Err(Error::file(
+                c.dir.display(),
+                format!(
+                    "checkpoint was trained with seed {}, config says {}",
+                    c.state.seed, cfg.seed
+                ),
+            ));
         }
         log(format!("resumed from {} at step {step}", c.dir.display()));
     }
@@ -111,19 +141,37 @@ pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &Atom
     let kept: Vec<String> = std::fs::read_to_string(&metrics_path)
         .unwrap_or_default()
         .lines()
-        .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step))
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s <= step)
+        })
         .map(|l| format!("{l}\n"))
         .collect();
-    std::fs::write(&metrics_path, kept.concat()).map_err(io(format!("writing {}", metrics_path.display())))?;
-    let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path).map_err(io(format!("opening {}", metrics_path.display())))?;
+    std::fs::write(&metrics_path, kept.concat())
+        .map_err(io(format!("writing {}", metrics_path.display())))?;
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(io(format!("opening {}", metrics_path.display())))?;
     let mut history: Vec<(f64, f64)> = read_loss_history(&metrics_path, step);
     let mut progress = Progress::new("train", cfg.steps).with_position(step);
     let mut losses = vec![];
     let mut last_checkpoint = None;
     let save = |task: &T, opt: &AdamW, step, epoch, cursor| -> Result<PathBuf> {
         let params = task.params();
-        let refs: Vec<(String, &Tensor)> = params.iter().map(|(n, v)| (n.clone(), v.value())).collect();
-        let state = TrainState { step, epoch, cursor, seed: cfg.seed, config: cfg.config_text.clone(), extra: serde_json::Value::Null };
+        let refs: Vec<(String, &Tensor)> =
+            params.iter().map(|(n, v)| (n.clone(), v.value())).collect();
+        let state = TrainState {
+            step,
+            epoch,
+            cursor,
+            seed: cfg.seed,
+            config: cfg.config_text.clone(),
+            extra: serde_json::Value::Null,
+        };
         store.save(&refs, opt, &state)
     };
     let mut interrupted = false;
@@ -137,13 +185,17 @@ pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &Atom
             let (loss, p) = task.loss(epoch, cursor, step)?;
             let l = loss.value().to_scalar_f64()?;
             if !l.is_finite() {
-                return Err(Error::arg("train", format!("loss is {l} at step {step} (epoch {epoch}, sample {cursor})")));
+                return Err(Error::arg(
+                    "train",
+                    format!("loss is {l} at step {step} (epoch {epoch}, sample {cursor})"),
+                ));
             }
             total += l / cfg.grad_accum as f64;
             for (k, v) in p {
                 *parts.entry(k).or_default() += v / cfg.grad_accum as f64;
             }
-            loss.scale(1.0 / cfg.grad_accum as f64)?.backward_into(&mut grads)?;
+            loss.scale(1.0 / cfg.grad_accum as f64)?
+                .backward_into(&mut grads)?;
             cursor += 1;
             if cursor == task.epoch_len() {
                 (epoch, cursor) = (epoch + 1, 0);
@@ -157,7 +209,10 @@ pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &Atom
         let mut named = params;
         opt.step(&mut named, &grads, lr)?;
         drop(grads);
-        let vals: Vec<(String, Tensor)> = named.into_iter().map(|(n, v)| (n, v.into_value())).collect();
+        let vals: Vec<(String, Tensor)> = named
+            .into_iter()
+            .map(|(n, v)| (n, v.into_value()))
+            .collect();
         task.set_params(&vals)?;
         step += 1;
         losses.push((step, total));
@@ -176,10 +231,16 @@ pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &Atom
         writeln!(metrics, "{rec}").map_err(io(format!("writing {}", metrics_path.display())))?;
         progress.inc(1, &format!("loss {total:.4} lr {lr:.2e}"));
         if cfg.log_every > 0 && (step % cfg.log_every == 0 || step == cfg.steps) {
-            plot_log_curves(&cfg.out_dir.join("loss.png"), &[("loss", history.clone())], 800, 400)?;
+            plot_log_curves(
+                &cfg.out_dir.join("loss.png"),
+                &[("loss", history.clone())],
+                800,
+                400,
+            )?;
         }
         let stopping = stop.load(Ordering::SeqCst);
-        if (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) || step == end || stopping {
+        if (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) || step == end || stopping
+        {
             last_checkpoint = Some(save(task, &opt, step, epoch, cursor)?);
         }
         if stopping {
@@ -189,12 +250,20 @@ pub fn train<T: Task>(task: &mut T, cfg: &RunConfig, resume: Resume, stop: &Atom
         }
     }
     progress.finish("");
-    Ok(Summary { first_step, last_step: step, losses, interrupted, last_checkpoint })
+    Ok(Summary {
+        first_step,
+        last_step: step,
+        losses,
+        interrupted,
+        last_checkpoint,
+    })
 }
 
 /// (step, loss) pairs already in the metrics file up to `upto` (for the curve of a resumed run).
 fn read_loss_history(path: &std::path::Path, upto: u64) -> Vec<(f64, f64)> {
-    let Ok(text) = std::fs::read_to_string(path) else { return vec![] };
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return vec![];
+    };
     text.lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
         .filter_map(|v| Some((v["step"].as_u64()?, v["loss"].as_f64()?)))

@@ -31,7 +31,10 @@ impl LrSchedule {
         let t = ((step - self.warmup_steps) as f64 / span).min(1.0);
         match self.decay {
             Decay::Constant => self.base_lr,
-            Decay::Cosine => self.min_lr + 0.5 * (self.base_lr - self.min_lr) * (1.0 + (std::f64::consts::PI * t).cos()),
+            Decay::Cosine => {
+                self.min_lr
+                    + 0.5 * (self.base_lr - self.min_lr) * (1.0 + (std::f64::consts::PI * t).cos())
+            }
             Decay::Linear => self.base_lr + (self.min_lr - self.base_lr) * t,
         }
     }
@@ -43,7 +46,13 @@ mod tests {
 
     #[test]
     fn warmup_then_cosine_reaches_min_at_the_end() {
-        let s = LrSchedule { base_lr: 1e-3, min_lr: 1e-5, warmup_steps: 10, total_steps: 110, decay: Decay::Cosine };
+        let s = LrSchedule {
+            base_lr: 1e-3,
+            min_lr: 1e-5,
+            warmup_steps: 10,
+            total_steps: 110,
+            decay: Decay::Cosine,
+        };
         assert_eq!(s.lr(0), 1e-4);
         assert!((s.lr(9) - 1e-3).abs() < 1e-15);
         assert!((s.lr(10) - 1e-3).abs() < 1e-15);

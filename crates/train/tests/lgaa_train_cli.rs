@@ -27,7 +27,10 @@ fn run(dir: &Path, data: &Path, extra: &[&str]) -> String {
         "run.validate_every=0".into(),
     ];
     args.extend(extra.iter().map(|s| s.to_string()));
-    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train")).args(&args).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+        .args(&args)
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(out.status.success(), "lgaa-train failed:\n{err}");
     err
@@ -40,7 +43,11 @@ fn metrics(dir: &Path) -> Vec<(u64, String, f64)> {
         .lines()
         .map(|l| {
             let v: serde_json::Value = serde_json::from_str(l).unwrap();
-            (v["step"].as_u64().unwrap(), v["loss"].to_string(), v["loss"].as_f64().unwrap())
+            (
+                v["step"].as_u64().unwrap(),
+                v["loss"].to_string(),
+                v["loss"].as_f64().unwrap(),
+            )
         })
         .collect()
 }
@@ -51,7 +58,14 @@ fn lgaa_train_learns_and_resumes_bit_identically() {
     let _ = std::fs::remove_dir_all(&base);
     let data = base.join("data");
     // 3 training objects × 12 epochs = 36 steps; distortion at its late weight throughout.
-    let common = ["--set", "run.epochs=12", "--set", "loss.distortion_epochs=0", "--set", "run.checkpoint_every=9"];
+    let common = [
+        "--set",
+        "run.epochs=12",
+        "--set",
+        "loss.distortion_epochs=0",
+        "--set",
+        "run.checkpoint_every=9",
+    ];
     let full = base.join("full");
     let log = run(&full, &data, &common);
     assert!(log.contains("writing a synthetic dataset"), "{log}");
@@ -60,8 +74,16 @@ fn lgaa_train_learns_and_resumes_bit_identically() {
     let mean = |s: &[(u64, String, f64)]| s.iter().map(|x| x.2).sum::<f64>() / s.len() as f64;
     let (first, last) = (mean(&m[..6]), mean(&m[30..]));
     println!("training loss: first 6 steps {first:.4}, last 6 steps {last:.4}");
-    assert!(last < 0.8 * first, "the loss did not fall by 20%: {first} → {last}");
-    for f in ["loss.png", "metrics.jsonl", "checkpoints/step-00000036/params.safetensors", "checkpoints/step-00000036/state.json"] {
+    assert!(
+        last < 0.8 * first,
+        "the loss did not fall by 20%: {first} → {last}"
+    );
+    for f in [
+        "loss.png",
+        "metrics.jsonl",
+        "checkpoints/step-00000036/params.safetensors",
+        "checkpoints/step-00000036/state.json",
+    ] {
         assert!(full.join(f).exists(), "{f} missing");
     }
     // Stop after 18 steps, then resume to the end.
@@ -73,7 +95,10 @@ fn lgaa_train_learns_and_resumes_bit_identically() {
     let mut second: Vec<&str> = common.to_vec();
     second.extend(["--resume", "auto"]);
     let log = run(&split, &data, &second);
-    assert!(log.contains("resumed from") && log.contains("step-00000018"), "{log}");
+    assert!(
+        log.contains("resumed from") && log.contains("step-00000018"),
+        "{log}"
+    );
     let r = metrics(&split);
     assert_eq!(r.len(), 36);
     for (a, b) in m.iter().zip(&r) {
@@ -85,11 +110,20 @@ fn lgaa_train_learns_and_resumes_bit_identically() {
 #[test]
 fn lgaa_train_rejects_bad_configs_by_name() {
     let bad = |extra: &[&str], needle: &str| {
-        let mut args = vec!["--config".to_string(), root().join("configs/tiny.toml").display().to_string()];
+        let mut args = vec![
+            "--config".to_string(),
+            root().join("configs/tiny.toml").display().to_string(),
+        ];
         args.extend(extra.iter().map(|s| s.to_string()));
-        let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train")).args(&args).output().unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+            .args(&args)
+            .output()
+            .unwrap();
         let err = String::from_utf8_lossy(&out.stderr).to_string();
-        assert!(!out.status.success() && err.contains(needle), "expected `{needle}` in:\n{err}");
+        assert!(
+            !out.status.success() && err.contains(needle),
+            "expected `{needle}` in:\n{err}"
+        );
     };
     bad(&["--set", "optim.learning_rate=1"], "optim.learning_rate");
     bad(&["--set", "optim.lr=fast"], "optim.lr");
@@ -100,7 +134,10 @@ fn lgaa_train_rejects_bad_configs_by_name() {
     std::fs::create_dir_all(&dir).unwrap();
     let p = dir.join("x.toml");
     std::fs::write(&p, "[run]\nout_dir = 3\n").unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train")).args(["--config", p.to_str().unwrap()]).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+        .args(["--config", p.to_str().unwrap()])
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(!out.status.success() && err.contains("x.toml"), "{err}");
     std::fs::remove_dir_all(&dir).ok();

@@ -18,16 +18,26 @@ struct Mlp {
 
 impl Mlp {
     fn new() -> Mlp {
-        let r = |s, shape: &[usize], std| Tensor::randn(s, 0.0, std, shape, DType::F32, &Device::Cpu).unwrap();
+        let r = |s, shape: &[usize], std| {
+            Tensor::randn(s, 0.0, std, shape, DType::F32, &Device::Cpu).unwrap()
+        };
         let x = r(1, &[32, 8], 1.0);
         let y = x.matmul(&r(2, &[8, 2], 1.0)).unwrap().sin().unwrap();
-        Mlp { w1: Var::param(r(3, &[8, 16], 0.3)), w2: Var::param(r(4, &[16, 2], 0.3)), x, y }
+        Mlp {
+            w1: Var::param(r(3, &[8, 16], 0.3)),
+            w2: Var::param(r(4, &[16, 2], 0.3)),
+            x,
+            y,
+        }
     }
 }
 
 impl Task for Mlp {
     fn params(&self) -> Vec<(String, Var)> {
-        vec![("w1".into(), self.w1.clone()), ("w2".into(), self.w2.clone())]
+        vec![
+            ("w1".into(), self.w1.clone()),
+            ("w2".into(), self.w2.clone()),
+        ]
     }
     fn set_params(&mut self, p: &[(String, Tensor)]) -> Result<()> {
         for (n, t) in p {
@@ -61,7 +71,13 @@ fn config(dir: &std::path::Path, steps: u64) -> RunConfig {
         stop_after: None,
         grad_accum: 2,
         clip_norm: Some(1.0),
-        schedule: LrSchedule { base_lr: 3e-2, min_lr: 1e-3, warmup_steps: 3, total_steps: steps, decay: Decay::Cosine },
+        schedule: LrSchedule {
+            base_lr: 3e-2,
+            min_lr: 1e-3,
+            warmup_steps: 3,
+            total_steps: steps,
+            decay: Decay::Cosine,
+        },
         adamw: AdamWConfig::default(),
         seed: 7,
         checkpoint_every: 5,
@@ -82,7 +98,14 @@ fn tmp(name: &str) -> std::path::PathBuf {
 fn resume_reproduces_the_uninterrupted_run_exactly() {
     let never = AtomicBool::new(false);
     let (a, b) = (tmp("a"), tmp("b"));
-    let full = train(&mut Mlp::new(), &config(&a, 20), Resume::No, &never, &mut |_| {}).unwrap();
+    let full = train(
+        &mut Mlp::new(),
+        &config(&a, 20),
+        Resume::No,
+        &never,
+        &mut |_| {},
+    )
+    .unwrap();
     // First half, then a fresh process-equivalent (new task object) resumes from the checkpoint.
     let mut first_cfg = config(&b, 20);
     first_cfg.checkpoint_every = 10;
@@ -93,19 +116,41 @@ fn resume_reproduces_the_uninterrupted_run_exactly() {
     let mut half = first_cfg.clone();
     half.steps = 10;
     half.schedule.total_steps = 20;
-    losses.extend(train(&mut t, &half, Resume::No, &stop_at_10, &mut |_| {}).unwrap().losses);
-    let second = train(&mut Mlp::new(), &first_cfg, Resume::Auto, &never, &mut |_| {}).unwrap();
+    losses.extend(
+        train(&mut t, &half, Resume::No, &stop_at_10, &mut |_| {})
+            .unwrap()
+            .losses,
+    );
+    let second = train(
+        &mut Mlp::new(),
+        &first_cfg,
+        Resume::Auto,
+        &never,
+        &mut |_| {},
+    )
+    .unwrap();
     assert_eq!(second.first_step, 10);
     losses.extend(second.losses);
     assert_eq!(full.losses.len(), 20);
     for ((s1, l1), (s2, l2)) in full.losses.iter().zip(&losses) {
         assert_eq!(s1, s2);
-        assert_eq!(l1.to_bits(), l2.to_bits(), "step {s1}: {l1} vs resumed {l2}");
+        assert_eq!(
+            l1.to_bits(),
+            l2.to_bits(),
+            "step {s1}: {l1} vs resumed {l2}"
+        );
     }
-    assert!(full.losses[19].1 < full.losses[0].1 * 0.5, "loss did not fall: {:?}", full.losses);
+    assert!(
+        full.losses[19].1 < full.losses[0].1 * 0.5,
+        "loss did not fall: {:?}",
+        full.losses
+    );
     // The loss curve and metrics exist; metrics has exactly one line per step.
     assert!(b.join("loss.png").exists());
-    let lines = std::fs::read_to_string(b.join("metrics.jsonl")).unwrap().lines().count();
+    let lines = std::fs::read_to_string(b.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
     assert_eq!(lines, 20);
     std::fs::remove_dir_all(&a).ok();
     std::fs::remove_dir_all(&b).ok();
@@ -116,20 +161,39 @@ fn corrupt_checkpoints_are_skipped_and_stop_flag_checkpoints() {
     let d = tmp("c");
     let stop = AtomicBool::new(true);
     // The stop flag is already set: one step runs, a checkpoint is written, the run ends cleanly.
-    let s = train(&mut Mlp::new(), &config(&d, 20), Resume::No, &stop, &mut |_| {}).unwrap();
+    let s = train(
+        &mut Mlp::new(),
+        &config(&d, 20),
+        Resume::No,
+        &stop,
+        &mut |_| {},
+    )
+    .unwrap();
     assert!(s.interrupted && s.last_step == 1);
     let never = AtomicBool::new(false);
     let mut cfg = config(&d, 12);
     cfg.schedule.total_steps = 20;
     train(&mut Mlp::new(), &cfg, Resume::Auto, &never, &mut |_| {}).unwrap();
     // Corrupt the newest checkpoint (step 12): resume falls back to step 10 with a warning.
-    std::fs::write(d.join("checkpoints/step-00000012/params.safetensors"), b"garbage").unwrap();
+    std::fs::write(
+        d.join("checkpoints/step-00000012/params.safetensors"),
+        b"garbage",
+    )
+    .unwrap();
     let mut warnings = vec![];
     let mut cfg2 = config(&d, 14);
     cfg2.schedule.total_steps = 20;
-    let r = train(&mut Mlp::new(), &cfg2, Resume::Auto, &never, &mut |w| warnings.push(w)).unwrap();
+    let r = train(&mut Mlp::new(), &cfg2, Resume::Auto, &never, &mut |w| {
+        warnings.push(w)
+    })
+    .unwrap();
     assert_eq!(r.first_step, 10);
-    assert!(warnings.iter().any(|w| w.contains("skipping corrupt checkpoint") && w.contains("step-00000012")), "{warnings:?}");
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w.contains("skipping corrupt checkpoint") && w.contains("step-00000012")),
+        "{warnings:?}"
+    );
     // An incompatible checkpoint (other parameter names) is a clear error.
     struct Other(Mlp);
     impl Task for Other {
@@ -146,7 +210,15 @@ fn corrupt_checkpoints_are_skipped_and_stop_flag_checkpoints() {
             self.0.loss(e, i, s)
         }
     }
-    let e = train(&mut Other(Mlp::new()), &cfg2, Resume::Auto, &never, &mut |_| {}).unwrap_err().to_string();
+    let e = train(
+        &mut Other(Mlp::new()),
+        &cfg2,
+        Resume::Auto,
+        &never,
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("encoder.w") && e.contains("incompatible"), "{e}");
     std::fs::remove_dir_all(&d).ok();
 }

@@ -25,7 +25,10 @@ impl Var {
             let (ga, gb) = match op {
                 // Rules that need at most one product each: compute only the tracked side.
                 BinaryOp::Add => (ta.then(|| g.clone()), tb.then(|| g.clone())),
-                BinaryOp::Sub => (ta.then(|| g.clone()), if tb { Some(g.neg()?) } else { None }),
+                BinaryOp::Sub => (
+                    ta.then(|| g.clone()),
+                    if tb { Some(g.neg()?) } else { None },
+                ),
                 BinaryOp::Mul => (
                     if ta { Some(g.broadcast_mul(&b)?) } else { None },
                     if tb { Some(g.broadcast_mul(&a)?) } else { None },
@@ -54,7 +57,12 @@ impl Var {
         if self.shape() != rhs.shape() {
             return Err(lgaa_tensor::Error::shape(
                 op.name(),
-                format!("{:?} vs {:?} (use broadcast_{} to broadcast)", self.shape(), rhs.shape(), op.name()),
+                format!(
+                    "{:?} vs {:?} (use broadcast_{} to broadcast)",
+                    self.shape(),
+                    rhs.shape(),
+                    op.name()
+                ),
             ));
         }
         self.broadcast_binary(rhs, op)
@@ -96,7 +104,10 @@ binary_methods!(
 impl Var {
     pub fn clamp(&self, lo: f64, hi: f64) -> Result<Var> {
         if lo > hi {
-            return Err(lgaa_tensor::Error::arg("clamp", format!("lo {lo} > hi {hi}")));
+            return Err(lgaa_tensor::Error::arg(
+                "clamp",
+                format!("lo {lo} > hi {hi}"),
+            ));
         }
         self.unary(UnaryOp::Clamp { lo, hi })
     }
@@ -121,8 +132,16 @@ impl Var {
         Ok(Var::from_op("where", y, &[a, b], move |g| {
             let zero = Tensor::zeros(&[], g.dtype(), g.device())?;
             Ok(vec![
-                if ta { Some(Tensor::where_cond(&c, g, &zero)?.sum_to_shape(&sa)?) } else { None },
-                if tb { Some(Tensor::where_cond(&c, &zero, g)?.sum_to_shape(&sb)?) } else { None },
+                if ta {
+                    Some(Tensor::where_cond(&c, g, &zero)?.sum_to_shape(&sa)?)
+                } else {
+                    None
+                },
+                if tb {
+                    Some(Tensor::where_cond(&c, &zero, g)?.sum_to_shape(&sb)?)
+                } else {
+                    None
+                },
             ])
         }))
     }
@@ -130,6 +149,8 @@ impl Var {
     pub fn masked_fill(&self, mask: &Tensor, value: f64) -> Result<Var> {
         let y = self.value().masked_fill(mask, value)?;
         let m = mask.clone();
-        Ok(Var::from_op("masked_fill", y, &[self], move |g| Ok(vec![Some(g.masked_fill(&m, 0.0)?)])))
+        Ok(Var::from_op("masked_fill", y, &[self], move |g| {
+            Ok(vec![Some(g.masked_fill(&m, 0.0)?)])
+        }))
     }
 }

@@ -6,7 +6,10 @@ use lgaa_tensor::{CmpOp, Result, Tensor};
 
 /// The shape of `x` with `axes` set to 1 (the keepdim shape).
 fn keep_shape(x: &[usize], axes: &[usize]) -> Vec<usize> {
-    x.iter().enumerate().map(|(d, &s)| if axes.contains(&d) { 1 } else { s }).collect()
+    x.iter()
+        .enumerate()
+        .map(|(d, &s)| if axes.contains(&d) { 1 } else { s })
+        .collect()
 }
 
 impl Var {
@@ -82,10 +85,17 @@ impl Var {
     }
 
     fn softmax_impl(&self, axis: usize, log: bool) -> Result<Var> {
-        let y = if log { self.value().log_softmax(axis)? } else { self.value().softmax(axis)? };
+        let y = if log {
+            self.value().log_softmax(axis)?
+        } else {
+            self.value().softmax(axis)?
+        };
         let ys = y.clone();
-        Ok(Var::from_op(if log { "log_softmax" } else { "softmax" }, y, &[self], move |g| {
-            Ok(vec![Some(Tensor::softmax_backward(&ys, g, axis, log)?)])
-        }))
+        Ok(Var::from_op(
+            if log { "log_softmax" } else { "softmax" },
+            y,
+            &[self],
+            move |g| Ok(vec![Some(Tensor::softmax_backward(&ys, g, axis, log)?)]),
+        ))
     }
 }

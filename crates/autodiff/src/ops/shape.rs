@@ -8,7 +8,9 @@ impl Var {
     pub fn reshape(&self, shape: &[usize]) -> Result<Var> {
         let y = self.value().reshape(shape)?;
         let s = self.shape().to_vec();
-        Ok(Var::from_op("reshape", y, &[self], move |g| Ok(vec![Some(g.reshape(&s)?)])))
+        Ok(Var::from_op("reshape", y, &[self], move |g| {
+            Ok(vec![Some(g.reshape(&s)?)])
+        }))
     }
 
     pub fn flatten_all(&self) -> Result<Var> {
@@ -18,7 +20,10 @@ impl Var {
     pub fn unsqueeze(&self, dim: usize) -> Result<Var> {
         let mut s = self.shape().to_vec();
         if dim > s.len() {
-            return Err(Error::shape("unsqueeze", format!("dim {dim} for shape {s:?}")));
+            return Err(Error::shape(
+                "unsqueeze",
+                format!("dim {dim} for shape {s:?}"),
+            ));
         }
         s.insert(dim, 1);
         self.reshape(&s)
@@ -36,13 +41,18 @@ impl Var {
         for (i, &d) in dims.iter().enumerate() {
             inv[d] = i;
         }
-        Ok(Var::from_op("permute", y, &[self], move |g| Ok(vec![Some(g.permute(&inv)?)])))
+        Ok(Var::from_op("permute", y, &[self], move |g| {
+            Ok(vec![Some(g.permute(&inv)?)])
+        }))
     }
 
     pub fn transpose(&self, a: usize, b: usize) -> Result<Var> {
         let mut dims: Vec<usize> = (0..self.shape().len()).collect();
         if a >= dims.len() || b >= dims.len() {
-            return Err(Error::shape("transpose", format!("dims {a}, {b} of shape {:?}", self.shape())));
+            return Err(Error::shape(
+                "transpose",
+                format!("dims {a}, {b} of shape {:?}", self.shape()),
+            ));
         }
         dims.swap(a, b);
         self.permute(&dims)
@@ -51,26 +61,35 @@ impl Var {
     pub fn t(&self) -> Result<Var> {
         let r = self.shape().len();
         if r < 2 {
-            return Err(Error::shape("t", format!("needs rank ≥ 2, got {:?}", self.shape())));
+            return Err(Error::shape(
+                "t",
+                format!("needs rank ≥ 2, got {:?}", self.shape()),
+            ));
         }
         self.transpose(r - 2, r - 1)
     }
 
     pub fn contiguous(&self) -> Result<Var> {
         let y = self.value().contiguous()?;
-        Ok(Var::from_op("contiguous", y, &[self], |g| Ok(vec![Some(g.clone())])))
+        Ok(Var::from_op("contiguous", y, &[self], |g| {
+            Ok(vec![Some(g.clone())])
+        }))
     }
 
     pub fn broadcast_to(&self, shape: &[usize]) -> Result<Var> {
         let y = self.value().broadcast_to(shape)?;
         let s = self.shape().to_vec();
-        Ok(Var::from_op("broadcast_to", y, &[self], move |g| Ok(vec![Some(g.sum_to_shape(&s)?)])))
+        Ok(Var::from_op("broadcast_to", y, &[self], move |g| {
+            Ok(vec![Some(g.sum_to_shape(&s)?)])
+        }))
     }
 
     pub fn narrow(&self, dim: usize, start: usize, len: usize) -> Result<Var> {
         let y = self.value().narrow(dim, start, len)?;
         let s = self.shape().to_vec();
-        Ok(Var::from_op("narrow", y, &[self], move |g| Ok(vec![Some(pad_along(g, &s, dim, start)?)])))
+        Ok(Var::from_op("narrow", y, &[self], move |g| {
+            Ok(vec![Some(pad_along(g, &s, dim, start)?)])
+        }))
     }
 
     pub fn cat(vars: &[&Var], dim: usize) -> Result<Var> {
@@ -78,12 +97,18 @@ impl Var {
         let y = Tensor::cat(&ts, dim)?;
         let sizes: Vec<usize> = vars.iter().map(|v| v.shape()[dim]).collect();
         Ok(Var::from_op("cat", y, vars, move |g| {
-            Ok(g.split(&sizes, dim)?.into_iter().map(|p| p.contiguous().map(Some)).collect::<Result<_>>()?)
+            Ok(g.split(&sizes, dim)?
+                .into_iter()
+                .map(|p| p.contiguous().map(Some))
+                .collect::<Result<_>>()?)
         }))
     }
 
     pub fn stack(vars: &[&Var], dim: usize) -> Result<Var> {
-        let us: Vec<Var> = vars.iter().map(|v| v.unsqueeze(dim)).collect::<Result<_>>()?;
+        let us: Vec<Var> = vars
+            .iter()
+            .map(|v| v.unsqueeze(dim))
+            .collect::<Result<_>>()?;
         Var::cat(&us.iter().collect::<Vec<_>>(), dim)
     }
 
@@ -100,7 +125,12 @@ impl Var {
     }
 
     pub fn chunk(&self, n: usize, dim: usize) -> Result<Vec<Var>> {
-        let sizes: Vec<usize> = self.value().chunk(n, dim)?.iter().map(|t| t.shape()[dim]).collect();
+        let sizes: Vec<usize> = self
+            .value()
+            .chunk(n, dim)?
+            .iter()
+            .map(|t| t.shape()[dim])
+            .collect();
         self.split(&sizes, dim)
     }
 
@@ -112,8 +142,14 @@ impl Var {
             // index_add: expand the index along `dim` to the gradient's shape and scatter.
             let mut ishape = vec![1; g.rank()];
             ishape[dim] = idx.numel();
-            let full = idx.to_dtype(DType::I64)?.reshape(&ishape)?.broadcast_to(g.shape())?.contiguous()?;
-            Ok(vec![Some(Tensor::zeros(&s, dt, g.device())?.scatter_add(&full, g, dim)?)])
+            let full = idx
+                .to_dtype(DType::I64)?
+                .reshape(&ishape)?
+                .broadcast_to(g.shape())?
+                .contiguous()?;
+            Ok(vec![Some(
+                Tensor::zeros(&s, dt, g.device())?.scatter_add(&full, g, dim)?,
+            )])
         }))
     }
 
@@ -122,14 +158,20 @@ impl Var {
         let (s, idx) = (self.shape().to_vec(), idx.clone());
         let dt = self.value().dtype();
         Ok(Var::from_op("gather", y, &[self], move |g| {
-            Ok(vec![Some(Tensor::zeros(&s, dt, g.device())?.scatter_add(&idx, &g.contiguous()?, dim)?)])
+            Ok(vec![Some(Tensor::zeros(&s, dt, g.device())?.scatter_add(
+                &idx,
+                &g.contiguous()?,
+                dim,
+            )?)])
         }))
     }
 
     pub fn scatter_add(&self, idx: &Tensor, src: &Var, dim: usize) -> Result<Var> {
         let y = self.value().scatter_add(idx, src.value(), dim)?;
         let idx = idx.clone();
-        Ok(Var::from_op("scatter_add", y, &[self, src], move |g| Ok(vec![Some(g.clone()), Some(g.gather(&idx, dim)?)])))
+        Ok(Var::from_op("scatter_add", y, &[self, src], move |g| {
+            Ok(vec![Some(g.clone()), Some(g.gather(&idx, dim)?)])
+        }))
     }
 }
 

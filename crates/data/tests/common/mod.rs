@@ -25,5 +25,10 @@ impl Drop for Scratch {
 
 /// All files of object `id` whose name ends with `suffix`.
 pub fn view_files(root: &Path, id: &str, suffix: &str) -> Vec<PathBuf> {
-    (0..40).map(|v| root.join(id).join(format!("campos_512_v4/{v:05}/{v:05}{suffix}"))).collect()
+    (0..40)
+        .map(|v| {
+            root.join(id)
+                .join(format!("campos_512_v4/{v:05}/{v:05}{suffix}"))
+        })
+        .collect()
 }

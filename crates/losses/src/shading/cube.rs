@@ -31,12 +31,54 @@ pub(crate) struct FaceAxes {
 }
 
 pub(crate) const AXES: [FaceAxes; 6] = [
-    FaceAxes { k: 0, sign: 1.0, p: 2, a: -1.0, q: 1, b: -1.0 },
-    FaceAxes { k: 0, sign: -1.0, p: 2, a: 1.0, q: 1, b: -1.0 },
-    FaceAxes { k: 1, sign: 1.0, p: 0, a: 1.0, q: 2, b: 1.0 },
-    FaceAxes { k: 1, sign: -1.0, p: 0, a: 1.0, q: 2, b: -1.0 },
-    FaceAxes { k: 2, sign: 1.0, p: 0, a: 1.0, q: 1, b: -1.0 },
-    FaceAxes { k: 2, sign: -1.0, p: 0, a: -1.0, q: 1, b: -1.0 },
+    FaceAxes {
+        k: 0,
+        sign: 1.0,
+        p: 2,
+        a: -1.0,
+        q: 1,
+        b: -1.0,
+    },
+    FaceAxes {
+        k: 0,
+        sign: -1.0,
+        p: 2,
+        a: 1.0,
+        q: 1,
+        b: -1.0,
+    },
+    FaceAxes {
+        k: 1,
+        sign: 1.0,
+        p: 0,
+        a: 1.0,
+        q: 2,
+        b: 1.0,
+    },
+    FaceAxes {
+        k: 1,
+        sign: -1.0,
+        p: 0,
+        a: 1.0,
+        q: 2,
+        b: -1.0,
+    },
+    FaceAxes {
+        k: 2,
+        sign: 1.0,
+        p: 0,
+        a: 1.0,
+        q: 1,
+        b: -1.0,
+    },
+    FaceAxes {
+        k: 2,
+        sign: -1.0,
+        p: 0,
+        a: -1.0,
+        q: 1,
+        b: -1.0,
+    },
 ];
 
 /// The (unnormalised) direction of face `f` at face coordinates `(sc, tc)`.
@@ -82,7 +124,14 @@ pub(crate) fn seamless_texel(f: usize, row: isize, col: isize, s: usize) -> ([us
         (true, false) | (false, true) => ([across_edge(f, row, col, s), 0, 0], 1),
         (false, false) => {
             let (rc, cc) = (row.clamp(0, si - 1), col.clamp(0, si - 1));
-            ([flat(f, rc, cc), across_edge(f, rc, col, s), across_edge(f, row, cc, s)], 3)
+            (
+                [
+                    flat(f, rc, cc),
+                    across_edge(f, rc, col, s),
+                    across_edge(f, row, cc, s),
+                ],
+                3,
+            )
         }
     }
 }
@@ -93,7 +142,8 @@ pub(crate) fn seamless_texel(f: usize, row: isize, col: isize, s: usize) -> ([us
 fn across_edge(f: usize, row: isize, col: isize, s: usize) -> usize {
     let d = face_dir(f, texel_coord(col, s), texel_coord(row, s));
     let (g, sc, tc) = dir_to_face(d);
-    let idx = |c: f64| (((c + 1.0) * 0.5 * s as f64).floor() as isize).clamp(0, s as isize - 1) as usize;
+    let idx =
+        |c: f64| (((c + 1.0) * 0.5 * s as f64).floor() as isize).clamp(0, s as isize - 1) as usize;
     g * s * s + idx(tc) * s + idx(sc)
 }
 
@@ -136,7 +186,11 @@ impl TexelTable {
         for f in 0..FACES {
             for r in 0..s {
                 for c in 0..s {
-                    dirs.push(normalize(face_dir(f, texel_coord(c as isize, s), texel_coord(r as isize, s))));
+                    dirs.push(normalize(face_dir(
+                        f,
+                        texel_coord(c as isize, s),
+                        texel_coord(r as isize, s),
+                    )));
                     omega.push(texel_solid_angle(r, c, s));
                 }
             }
@@ -148,29 +202,53 @@ impl TexelTable {
 impl CubeMap {
     pub fn new(size: usize, channels: usize, data: Vec<f64>) -> Result<CubeMap> {
         if size == 0 || channels == 0 || data.len() != FACES * size * size * channels {
-            return Err(Error::shape("CubeMap", format!("{} values for [6, {size}, {size}, {channels}]", data.len())));
+            return Err(Error::shape(
+                "CubeMap",
+                format!("{} values for [6, {size}, {size}, {channels}]", data.len()),
+            ));
         }
-        Ok(CubeMap { size, channels, data })
+        Ok(CubeMap {
+            size,
+            channels,
+            data,
+        })
     }
 
     /// Cube of `size` by evaluating `f(unit direction)` at every texel centre.
-    pub fn from_fn(size: usize, channels: usize, f: impl Fn([f64; 3], &mut [f64]) + Sync) -> CubeMap {
+    pub fn from_fn(
+        size: usize,
+        channels: usize,
+        f: impl Fn([f64; 3], &mut [f64]) + Sync,
+    ) -> CubeMap {
         let mut data = vec![0.0; FACES * size * size * channels];
-        data.par_chunks_mut(size * channels).enumerate().for_each(|(fr, row)| {
-            let (face, r) = (fr / size, fr % size);
-            for c in 0..size {
-                let d = normalize(face_dir(face, texel_coord(c as isize, size), texel_coord(r as isize, size)));
-                f(d, &mut row[c * channels..(c + 1) * channels]);
-            }
-        });
-        CubeMap { size, channels, data }
+        data.par_chunks_mut(size * channels)
+            .enumerate()
+            .for_each(|(fr, row)| {
+                let (face, r) = (fr / size, fr % size);
+                for c in 0..size {
+                    let d = normalize(face_dir(
+                        face,
+                        texel_coord(c as isize, size),
+                        texel_coord(r as isize, size),
+                    ));
+                    f(d, &mut row[c * channels..(c + 1) * channels]);
+                }
+            });
+        CubeMap {
+            size,
+            channels,
+            data,
+        }
     }
 
     /// The next mip level by 2×2 averaging within each face (FACTS §7).
     pub fn downsample(&self) -> Result<CubeMap> {
         let (s, ch) = (self.size, self.channels);
         if s < 2 || s % 2 != 0 {
-            return Err(Error::arg("CubeMap::downsample", format!("face size {s} is not even")));
+            return Err(Error::arg(
+                "CubeMap::downsample",
+                format!("face size {s} is not even"),
+            ));
         }
         let h = s / 2;
         let mut data = vec![0.0; FACES * h * h * ch];
@@ -179,13 +257,20 @@ impl CubeMap {
                 for c in 0..h {
                     for k in 0..ch {
                         let at = |rr: usize, cc: usize| self.data[((f * s + rr) * s + cc) * ch + k];
-                        data[((f * h + r) * h + c) * ch + k] =
-                            0.25 * (at(2 * r, 2 * c) + at(2 * r, 2 * c + 1) + at(2 * r + 1, 2 * c) + at(2 * r + 1, 2 * c + 1));
+                        data[((f * h + r) * h + c) * ch + k] = 0.25
+                            * (at(2 * r, 2 * c)
+                                + at(2 * r, 2 * c + 1)
+                                + at(2 * r + 1, 2 * c)
+                                + at(2 * r + 1, 2 * c + 1));
                     }
                 }
             }
         }
-        Ok(CubeMap { size: h, channels: ch, data })
+        Ok(CubeMap {
+            size: h,
+            channels: ch,
+            data,
+        })
     }
 
     /// Diffuse irradiance at this cube's resolution: `E(n) = Σ_t L_t·max(n·l_t, 0)·Ω_t / Σ_t
@@ -203,7 +288,10 @@ impl CubeMap {
     /// `n·l ≥ max(cos 2θh, 0)` (and `n·l > 0`). nvdiffrec uses the same 0.99 cutoff.
     pub fn prefilter_ggx(&self, roughness: f64, cutoff: f64) -> Result<CubeMap> {
         if !(roughness > 0.0 && roughness <= 1.0) || !(cutoff > 0.0 && cutoff < 1.0) {
-            return Err(Error::arg("prefilter_ggx", format!("roughness {roughness} must be in (0, 1], cutoff {cutoff} in (0, 1)")));
+            return Err(Error::arg(
+                "prefilter_ggx",
+                format!("roughness {roughness} must be in (0, 1], cutoff {cutoff} in (0, 1)"),
+            ));
         }
         let a2 = roughness.powi(4);
         let cos_cut = ggx_cone_cos(roughness, cutoff);
@@ -226,7 +314,12 @@ impl CubeMap {
     /// Normalised convolution with kernel `k(n, l)·Ω_l`; `cos_cut > −1` lets whole tiles of source
     /// texels be skipped when every texel centre in them has `n·l < cos_cut` (the kernel is zero
     /// there), which only removes zero terms.
-    fn convolve(&self, t: &TexelTable, k: impl Fn(&[f64; 3], &[f64; 3]) -> f64 + Sync, cos_cut: f64) -> CubeMap {
+    fn convolve(
+        &self,
+        t: &TexelTable,
+        k: impl Fn(&[f64; 3], &[f64; 3]) -> f64 + Sync,
+        cos_cut: f64,
+    ) -> CubeMap {
         let (s, ch) = (self.size, self.channels);
         let tile = s.min(16);
         let tiles_per_axis = s.div_ceil(tile);
@@ -244,19 +337,29 @@ impl CubeMap {
                     ));
                     let radius = [(r0, c0), (r0, c1), (r1, c0), (r1, c1)]
                         .iter()
-                        .map(|&(r, c)| dot(&centre, &t.dirs[(f * s + r) * s + c]).clamp(-1.0, 1.0).acos())
+                        .map(|&(r, c)| {
+                            dot(&centre, &t.dirs[(f * s + r) * s + c])
+                                .clamp(-1.0, 1.0)
+                                .acos()
+                        })
                         .fold(0.0f64, f64::max);
                     tiles.push((f, r0, c0, r1, c1, centre, radius));
                 }
             }
         }
-        let theta_cut = if cos_cut > -1.0 { cos_cut.clamp(-1.0, 1.0).acos() } else { f64::INFINITY };
+        let theta_cut = if cos_cut > -1.0 {
+            cos_cut.clamp(-1.0, 1.0).acos()
+        } else {
+            f64::INFINITY
+        };
         let mut data = vec![0.0; FACES * s * s * ch];
         data.par_chunks_mut(ch).enumerate().for_each(|(i, out)| {
             let n = &t.dirs[i];
             let mut wsum = 0.0;
             for &(f, r0, c0, r1, c1, ref centre, radius) in &tiles {
-                if theta_cut.is_finite() && dot(n, centre).clamp(-1.0, 1.0).acos() - radius > theta_cut + 1e-9 {
+                if theta_cut.is_finite()
+                    && dot(n, centre).clamp(-1.0, 1.0).acos() - radius > theta_cut + 1e-9
+                {
                     continue;
                 }
                 for r in r0..=r1 {
@@ -277,7 +380,11 @@ impl CubeMap {
                 *o /= wsum;
             }
         });
-        CubeMap { size: s, channels: ch, data }
+        CubeMap {
+            size: s,
+            channels: ch,
+            data,
+        }
     }
 }
 
@@ -298,7 +405,10 @@ mod tests {
             for &(sc, tc) in &[(0.3, -0.7), (-0.99, 0.5), (0.0, 0.0)] {
                 let (g, a, b) = dir_to_face(face_dir(f, sc, tc));
                 assert_eq!(g, f);
-                assert!((a - sc).abs() < 1e-15 && (b - tc).abs() < 1e-15, "face {f}: ({sc}, {tc}) -> ({a}, {b})");
+                assert!(
+                    (a - sc).abs() < 1e-15 && (b - tc).abs() < 1e-15,
+                    "face {f}: ({sc}, {tc}) -> ({a}, {b})"
+                );
             }
         }
     }
@@ -306,8 +416,14 @@ mod tests {
     #[test]
     fn solid_angles_cover_the_sphere() {
         for s in [1, 3, 8] {
-            let total: f64 = (0..s).flat_map(|r| (0..s).map(move |c| texel_solid_angle(r, c, s))).sum::<f64>() * 6.0;
-            assert!((total - 4.0 * std::f64::consts::PI).abs() < 1e-12, "S = {s}: {total}");
+            let total: f64 = (0..s)
+                .flat_map(|r| (0..s).map(move |c| texel_solid_angle(r, c, s)))
+                .sum::<f64>()
+                * 6.0;
+            assert!(
+                (total - 4.0 * std::f64::consts::PI).abs() < 1e-12,
+                "S = {s}: {total}"
+            );
         }
     }
 
@@ -324,9 +440,20 @@ mod tests {
                     assert_ne!(g, f);
                     assert!(nr == 0 || nr == s - 1 || nc == 0 || nc == s - 1);
                     // The neighbour's direction is the closest texel of face g to the virtual centre.
-                    let own = normalize(face_dir(f, texel_coord(c.clamp(0, s as isize - 1), s), texel_coord(r.clamp(0, s as isize - 1), s)));
-                    let nd = normalize(face_dir(g, texel_coord(nc as isize, s), texel_coord(nr as isize, s)));
-                    assert!(dot(&own, &nd) > (2.5 * 2.0 / s as f64).cos(), "face {f} ({r}, {c}) -> face {g} ({nr}, {nc})");
+                    let own = normalize(face_dir(
+                        f,
+                        texel_coord(c.clamp(0, s as isize - 1), s),
+                        texel_coord(r.clamp(0, s as isize - 1), s),
+                    ));
+                    let nd = normalize(face_dir(
+                        g,
+                        texel_coord(nc as isize, s),
+                        texel_coord(nr as isize, s),
+                    ));
+                    assert!(
+                        dot(&own, &nd) > (2.5 * 2.0 / s as f64).cos(),
+                        "face {f} ({r}, {c}) -> face {g} ({nr}, {nc})"
+                    );
                 }
             }
         }

@@ -31,23 +31,43 @@ impl LatLong {
     /// Validates `[H, W, 3]` radiance (see the module rules).
     pub fn new(width: usize, height: usize, mut data: Vec<f64>, what: &str) -> Result<LatLong> {
         if height == 0 || width != 2 * height {
-            return Err(Error::file(what, format!("lat-long environment must be 2:1 (width = 2·height), got {width}×{height}")));
+            return Err(Error::file(
+                what,
+                format!(
+                    "lat-long environment must be 2:1 (width = 2·height), got {width}×{height}"
+                ),
+            ));
         }
         if data.len() != width * height * 3 {
-            return Err(Error::shape("LatLong", format!("{} values for {width}×{height}×3", data.len())));
+            return Err(Error::shape(
+                "LatLong",
+                format!("{} values for {width}×{height}×3", data.len()),
+            ));
         }
         let mut clamped = 0;
         for (i, v) in data.iter_mut().enumerate() {
             if !v.is_finite() {
                 let (p, c) = (i / 3, i % 3);
-                return Err(Error::file(what, format!("non-finite radiance {v} at pixel (x {}, y {}) channel {c}", p % width, p / width)));
+                return Err(Error::file(
+                    what,
+                    format!(
+                        "non-finite radiance {v} at pixel (x {}, y {}) channel {c}",
+                        p % width,
+                        p / width
+                    ),
+                ));
             }
             if *v < 0.0 {
                 *v = 0.0;
                 clamped += 1;
             }
         }
-        Ok(LatLong { width, height, data, clamped })
+        Ok(LatLong {
+            width,
+            height,
+            data,
+            clamped,
+        })
     }
 
     /// Reads a Radiance `.hdr` or OpenEXR `.exr` file (format from the file's content).
@@ -55,20 +75,43 @@ impl LatLong {
         let path = path.as_ref();
         let shown = path.display().to_string();
         let reader = image::ImageReader::open(path)
-            .map_err(|e| Error::Io { context: format!("opening environment map {shown}"), source: e })?
+            .map_err(|e| Error::Io {
+                context: format!("opening environment map {shown}"),
+                source: e,
+            })?
             .with_guessed_format()
-            .map_err(|e| Error::Io { context: format!("reading environment map {shown}"), source: e })?;
+            .map_err(|e| Error::Io {
+                context: format!("reading environment map {shown}"),
+                source: e,
+            })?;
         match reader.format() {
             Some(image::ImageFormat::Hdr | image::ImageFormat::OpenExr) => {}
             Some(other) => {
-                return Err(Error::file(&shown, format!("environment maps must be HDR (Radiance .hdr or OpenEXR .exr), found {other:?}")))
+                return Err(Error::file(
+                    &shown,
+                    format!(
+                    "environment maps must be HDR (Radiance .hdr or OpenEXR .exr), found {other:?}"
+                ),
+                ))
             }
-            None => return Err(Error::file(&shown, "unrecognised image format; expected Radiance .hdr or OpenEXR .exr")),
+            None => {
+                return Err(Error::file(
+                    &shown,
+                    "unrecognised image format; expected Radiance .hdr or OpenEXR .exr",
+                ))
+            }
         }
-        let img = reader.decode().map_err(|e| Error::file(&shown, format!("decoding: {e}")))?;
+        let img = reader
+            .decode()
+            .map_err(|e| Error::file(&shown, format!("decoding: {e}")))?;
         let rgb = img.to_rgb32f();
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-        LatLong::new(w, h, rgb.into_raw().into_iter().map(f64::from).collect(), &shown)
+        LatLong::new(
+            w,
+            h,
+            rgb.into_raw().into_iter().map(f64::from).collect(),
+            &shown,
+        )
     }
 
     /// Bilinear radiance in direction `d` (unit, y-up).
@@ -83,7 +126,9 @@ impl LatLong {
         let (x0, y0) = (x0 as isize, y0 as isize);
         let y1 = (y0 + 1).min(h - 1);
         let wrap = |x: isize| x.rem_euclid(w) as usize;
-        let at = |xx: isize, yy: isize, c: usize| self.data[(yy as usize * w as usize + wrap(xx)) * 3 + c];
+        let at = |xx: isize, yy: isize, c: usize| {
+            self.data[(yy as usize * w as usize + wrap(xx)) * 3 + c]
+        };
         for (c, o) in out.iter_mut().enumerate().take(3) {
             *o = (1.0 - fy) * ((1.0 - fx) * at(x0, y0, c) + fx * at(x0 + 1, y0, c))
                 + fy * ((1.0 - fx) * at(x0, y1, c) + fx * at(x0 + 1, y1, c));

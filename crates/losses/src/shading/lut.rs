@@ -96,15 +96,17 @@ impl BrdfLut {
     pub fn generate(samples: usize) -> BrdfLut {
         let n = LUT_SIZE;
         let mut data = vec![0.0; n * n * 2];
-        data.par_chunks_mut(n * 2).enumerate().for_each(|(row, out)| {
-            let r = (row as f64 + 0.5) / n as f64;
-            for col in 0..n {
-                let nv = (col as f64 + 0.5) / n as f64;
-                let ab = integrate_brdf(nv, r, samples);
-                out[col * 2] = ab[0];
-                out[col * 2 + 1] = ab[1];
-            }
-        });
+        data.par_chunks_mut(n * 2)
+            .enumerate()
+            .for_each(|(row, out)| {
+                let r = (row as f64 + 0.5) / n as f64;
+                for col in 0..n {
+                    let nv = (col as f64 + 0.5) / n as f64;
+                    let ab = integrate_brdf(nv, r, samples);
+                    out[col * 2] = ab[0];
+                    out[col * 2 + 1] = ab[1];
+                }
+            });
         BrdfLut { data }
     }
 
@@ -128,7 +130,8 @@ impl BrdfLut {
     /// `$LGAA_HOME/weights/brdf_lut_256_vndf4096.safetensors` (default home `~/.cache/lgaa`); the
     /// name carries the method and sample count, so a change of either never reads a stale table.
     pub fn cache_path() -> std::path::PathBuf {
-        crate::weights::default_weights_dir().join(format!("brdf_lut_{LUT_SIZE}_vndf{LUT_SAMPLES}.safetensors"))
+        crate::weights::default_weights_dir()
+            .join(format!("brdf_lut_{LUT_SIZE}_vndf{LUT_SAMPLES}.safetensors"))
     }
 
     fn read(path: &std::path::Path) -> Option<BrdfLut> {
@@ -138,20 +141,32 @@ impl BrdfLut {
             return None;
         }
         let data = t.to_vec_f64().ok()?;
-        data.iter().all(|v| v.is_finite()).then_some(BrdfLut { data })
+        data.iter()
+            .all(|v| v.is_finite())
+            .then_some(BrdfLut { data })
     }
 
     /// Writes the table (f64) through a temporary file and a rename, so concurrent processes never
     /// read a partial file.
     pub fn write(&self, path: &std::path::Path) -> Result<()> {
         if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| Error::Io { context: format!("creating {}", dir.display()), source: e })?;
+            std::fs::create_dir_all(dir).map_err(|e| Error::Io {
+                context: format!("creating {}", dir.display()),
+                source: e,
+            })?;
         }
         let t = Tensor::from_vec(self.data.clone(), &[LUT_SIZE, LUT_SIZE, 2])?;
         let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-        let meta = [("samples".to_string(), LUT_SAMPLES.to_string()), ("method".to_string(), "GGX VNDF, Hammersley".to_string())].into();
+        let meta = [
+            ("samples".to_string(), LUT_SAMPLES.to_string()),
+            ("method".to_string(), "GGX VNDF, Hammersley".to_string()),
+        ]
+        .into();
         lgaa_tensor::safetensors::save(&tmp, &[("lut", &t)], &meta)?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::Io { context: format!("renaming {} to {}", tmp.display(), path.display()), source: e })
+        std::fs::rename(&tmp, path).map_err(|e| Error::Io {
+            context: format!("renaming {} to {}", tmp.display(), path.display()),
+            source: e,
+        })
     }
 
     pub fn get(&self, row: usize, col: usize) -> [f64; 2] {
@@ -171,11 +186,17 @@ impl BrdfLut {
         };
         let (c0, fx, dx) = coord(nv);
         let (r0, fy, dy) = coord(r);
-        let (t00, t01, t10, t11) = (self.get(r0, c0), self.get(r0, c0 + 1), self.get(r0 + 1, c0), self.get(r0 + 1, c0 + 1));
+        let (t00, t01, t10, t11) = (
+            self.get(r0, c0),
+            self.get(r0, c0 + 1),
+            self.get(r0 + 1, c0),
+            self.get(r0 + 1, c0 + 1),
+        );
         let mut val = [0.0; 2];
         let mut der = [[0.0; 2]; 2];
         for k in 0..2 {
-            val[k] = (1.0 - fy) * ((1.0 - fx) * t00[k] + fx * t01[k]) + fy * ((1.0 - fx) * t10[k] + fx * t11[k]);
+            val[k] = (1.0 - fy) * ((1.0 - fx) * t00[k] + fx * t01[k])
+                + fy * ((1.0 - fx) * t10[k] + fx * t11[k]);
             der[k][0] = dx * ((1.0 - fy) * (t01[k] - t00[k]) + fy * (t11[k] - t10[k]));
             der[k][1] = dy * ((1.0 - fx) * (t10[k] - t00[k]) + fx * (t11[k] - t01[k]));
         }
@@ -190,10 +211,21 @@ struct LutOp {
 /// `[B, 1, …]` inputs → (batch, pixels per image).
 fn check(op: &'static str, nv: &Tensor, r: &Tensor) -> Result<(usize, usize)> {
     if nv.shape() != r.shape() || nv.rank() < 2 || nv.shape()[1] != 1 {
-        return Err(Error::shape(op, format!("expects n·v and roughness of one shape [B, 1, …], got {:?} and {:?}", nv.shape(), r.shape())));
+        return Err(Error::shape(
+            op,
+            format!(
+                "expects n·v and roughness of one shape [B, 1, …], got {:?} and {:?}",
+                nv.shape(),
+                r.shape()
+            ),
+        ));
     }
     if nv.dtype() != r.dtype() || !nv.dtype().is_float() {
-        return Err(Error::DTypeMismatch { op, lhs: nv.dtype(), rhs: r.dtype() });
+        return Err(Error::DTypeMismatch {
+            op,
+            lhs: nv.dtype(),
+            rhs: r.dtype(),
+        });
     }
     Ok((nv.shape()[0], nv.numel() / nv.shape()[0].max(1)))
 }
@@ -207,7 +239,13 @@ impl CustomOp for LutOp {
         let (b, p) = check("brdf_lut", inputs[0], inputs[1])?;
         let (nv, r) = (inputs[0].to_vec_f64()?, inputs[1].to_vec_f64()?);
         if let Some(i) = nv.iter().chain(&r).position(|v| !v.is_finite()) {
-            return Err(Error::arg("brdf_lut", format!("non-finite n·v or roughness at element {}", i % nv.len().max(1))));
+            return Err(Error::arg(
+                "brdf_lut",
+                format!(
+                    "non-finite n·v or roughness at element {}",
+                    i % nv.len().max(1)
+                ),
+            ));
         }
         let mut out = vec![0.0; b * 2 * p];
         for bi in 0..b {
@@ -219,13 +257,26 @@ impl CustomOp for LutOp {
         }
         let mut shape = inputs[0].shape().to_vec();
         shape[1] = 2;
-        Ok(vec![Tensor::from_vec(out, &shape)?.to_dtype(inputs[0].dtype())?])
+        Ok(vec![
+            Tensor::from_vec(out, &shape)?.to_dtype(inputs[0].dtype())?
+        ])
     }
 
-    fn backward(&self, inputs: &[Tensor], _outputs: &[Tensor], grads: &[Option<Tensor>]) -> Result<Vec<Option<Tensor>>> {
-        let Some(g) = &grads[0] else { return Ok(vec![None, None]) };
+    fn backward(
+        &self,
+        inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grads: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let Some(g) = &grads[0] else {
+            return Ok(vec![None, None]);
+        };
         let (b, p) = check("brdf_lut", &inputs[0], &inputs[1])?;
-        let (nv, r, g) = (inputs[0].to_vec_f64()?, inputs[1].to_vec_f64()?, g.to_vec_f64()?);
+        let (nv, r, g) = (
+            inputs[0].to_vec_f64()?,
+            inputs[1].to_vec_f64()?,
+            g.to_vec_f64()?,
+        );
         let (mut gnv, mut gr) = (vec![0.0; b * p], vec![0.0; b * p]);
         for bi in 0..b {
             for k in 0..p {
@@ -238,7 +289,10 @@ impl CustomOp for LutOp {
         }
         let dt = inputs[0].dtype();
         let shape = inputs[0].shape();
-        Ok(vec![Some(Tensor::from_vec(gnv, shape)?.to_dtype(dt)?), Some(Tensor::from_vec(gr, shape)?.to_dtype(dt)?)])
+        Ok(vec![
+            Some(Tensor::from_vec(gnv, shape)?.to_dtype(dt)?),
+            Some(Tensor::from_vec(gr, shape)?.to_dtype(dt)?),
+        ])
     }
 }
 

@@ -73,14 +73,26 @@ pub struct EnvOptions {
 
 impl Default for EnvOptions {
     fn default() -> Self {
-        EnvOptions { resolution: 512, min_resolution: 16, cutoff: 0.99, frame: Frame::ZUp, dtype: DType::F32 }
+        EnvOptions {
+            resolution: 512,
+            min_resolution: 16,
+            cutoff: 0.99,
+            frame: Frame::ZUp,
+            dtype: DType::F32,
+        }
     }
 }
 
 /// The roughness each specular level is prefiltered at, for `m` levels.
 pub fn level_roughness(m: usize) -> Vec<f64> {
     (0..m)
-        .map(|i| if i + 1 == m { 1.0 } else { MIN_ROUGHNESS + i as f64 / (m - 2) as f64 * (MAX_ROUGHNESS - MIN_ROUGHNESS) })
+        .map(|i| {
+            if i + 1 == m {
+                1.0
+            } else {
+                MIN_ROUGHNESS + i as f64 / (m - 2) as f64 * (MAX_ROUGHNESS - MIN_ROUGHNESS)
+            }
+        })
         .collect()
 }
 
@@ -92,10 +104,16 @@ pub fn roughness_to_lod(r: f64, m: usize) -> (f64, f64) {
     if r < MAX_ROUGHNESS {
         let inside = r > MIN_ROUGHNESS;
         let slope = top / (MAX_ROUGHNESS - MIN_ROUGHNESS);
-        ((r.clamp(MIN_ROUGHNESS, MAX_ROUGHNESS) - MIN_ROUGHNESS) * slope, if inside { slope } else { 0.0 })
+        (
+            (r.clamp(MIN_ROUGHNESS, MAX_ROUGHNESS) - MIN_ROUGHNESS) * slope,
+            if inside { slope } else { 0.0 },
+        )
     } else {
         let slope = 1.0 / (1.0 - MAX_ROUGHNESS);
-        ((r.clamp(MAX_ROUGHNESS, 1.0) - MAX_ROUGHNESS) * slope + top, if r < 1.0 { slope } else { 0.0 })
+        (
+            (r.clamp(MAX_ROUGHNESS, 1.0) - MAX_ROUGHNESS) * slope + top,
+            if r < 1.0 { slope } else { 0.0 },
+        )
     }
 }
 
@@ -148,7 +166,10 @@ impl EnvLight {
             ));
         }
         if base.channels != 3 {
-            return Err(Error::shape("EnvLight", format!("base cube has {} channels, expected 3", base.channels)));
+            return Err(Error::shape(
+                "EnvLight",
+                format!("base cube has {} channels, expected 3", base.channels),
+            ));
         }
         let mut mips = vec![base.clone()];
         while mips.last().unwrap().size > smin {
@@ -161,9 +182,18 @@ impl EnvLight {
         let specular = mips
             .iter()
             .zip(level_roughness(m))
-            .map(|(c, r)| Ok(Var::constant(cube_tensor(&c.prefilter_ggx(r, opts.cutoff)?, opts.dtype)?)))
+            .map(|(c, r)| {
+                Ok(Var::constant(cube_tensor(
+                    &c.prefilter_ggx(r, opts.cutoff)?,
+                    opts.dtype,
+                )?))
+            })
             .collect::<Result<Vec<_>>>()?;
-        Ok(EnvLight { specular, irradiance: Var::constant(cube_tensor(&irradiance, opts.dtype)?), world_to_env: opts.frame.world_to_env() })
+        Ok(EnvLight {
+            specular,
+            irradiance: Var::constant(cube_tensor(&irradiance, opts.dtype)?),
+            world_to_env: opts.frame.world_to_env(),
+        })
     }
 
     /// `L_spec(dir, r)`: trilinear lookup at the mip for roughness (`dir [B, 3, …]`, `r [B, 1, …]`).
@@ -174,7 +204,12 @@ impl EnvLight {
 
     /// `E(n)`: bilinear lookup of the irradiance cube.
     pub fn irradiance(&self, normal: &Var) -> Result<Var> {
-        cube_sample(std::slice::from_ref(&self.irradiance), normal, None, self.world_to_env)
+        cube_sample(
+            std::slice::from_ref(&self.irradiance),
+            normal,
+            None,
+            self.world_to_env,
+        )
     }
 }
 
@@ -201,12 +236,20 @@ pub struct GBuffer {
 
 /// `x / sqrt(max(|x|², 1e-20))` over the channel axis (nvdiffrec `safe_normalize`).
 fn safe_normalize(x: &Var) -> Result<Var> {
-    x.broadcast_div(&x.mul(x)?.sum(&[1], true)?.clamp(1e-20, f64::INFINITY)?.sqrt()?)
+    x.broadcast_div(
+        &x.mul(x)?
+            .sum(&[1], true)?
+            .clamp(1e-20, f64::INFINITY)?
+            .sqrt()?,
+    )
 }
 
 fn check_shape(what: &str, v: &Var, want: &[usize]) -> Result<()> {
     if v.shape() != want {
-        return Err(Error::shape("shade", format!("{what} must be {want:?}, got {:?}", v.shape())));
+        return Err(Error::shape(
+            "shade",
+            format!("{what} must be {want:?}, got {:?}", v.shape()),
+        ));
     }
     Ok(())
 }
@@ -222,7 +265,10 @@ fn check_shape(what: &str, v: &Var, want: &[usize]) -> Result<()> {
 pub fn shade(g: &GBuffer, env: &EnvLight, lut: &Arc<BrdfLut>, background: [f64; 3]) -> Result<Var> {
     let s = g.albedo.shape().to_vec();
     if s.len() != 4 || s[1] != 3 {
-        return Err(Error::shape("shade", format!("albedo must be [B, 3, H, W], got {s:?}")));
+        return Err(Error::shape(
+            "shade",
+            format!("albedo must be [B, 3, H, W], got {s:?}"),
+        ));
     }
     let one = [s[0], 1, s[2], s[3]];
     check_shape("metallic", &g.metallic, &one)?;
@@ -240,7 +286,9 @@ pub fn shade(g: &GBuffer, env: &EnvLight, lut: &Arc<BrdfLut>, background: [f64; 
 
     let m = &g.metallic;
     let one_m = m.scale(-1.0)?.add_scalar(1.0)?;
-    let f0 = one_m.scale(0.04)?.broadcast_add(&g.albedo.broadcast_mul(m)?)?;
+    let f0 = one_m
+        .scale(0.04)?
+        .broadcast_add(&g.albedo.broadcast_mul(m)?)?;
     let ab = lut_lookup(lut, &nv, &g.roughness)?;
     let (a_s, b_s) = (ab.narrow(1, 0, 1)?, ab.narrow(1, 1, 1)?);
     let spec = env.specular(&refl, &g.roughness)?;
@@ -250,9 +298,13 @@ pub fn shade(g: &GBuffer, env: &EnvLight, lut: &Arc<BrdfLut>, background: [f64; 
         (Some(o), Some(i)) => {
             check_shape("occlusion", o, &one)?;
             check_shape("indirect", i, &s)?;
-            irr.broadcast_mul(&o.scale(-1.0)?.add_scalar(1.0)?)?.add(&i.broadcast_mul(o)?)?
+            irr.broadcast_mul(&o.scale(-1.0)?.add_scalar(1.0)?)?
+                .add(&i.broadcast_mul(o)?)?
         }
-        _ => return Err(Error::arg("shade", "occlusion and indirect irradiance come together (diffuse = (1 − I_o)·E + I_o·I_irr)")),
+        _ => return Err(Error::arg(
+            "shade",
+            "occlusion and indirect irradiance come together (diffuse = (1 − I_o)·E + I_o·I_irr)",
+        )),
     };
     let diffuse = g.albedo.broadcast_mul(&one_m)?.mul(&diffuse_light)?;
     let specular = f0.broadcast_mul(&a_s)?.broadcast_add(&b_s)?.mul(&spec)?;
@@ -260,9 +312,13 @@ pub fn shade(g: &GBuffer, env: &EnvLight, lut: &Arc<BrdfLut>, background: [f64; 
     match &g.alpha {
         None => Ok(rgb),
         Some(a) => {
-            let bg = Tensor::from_vec(background.to_vec(), &[1, 3, 1, 1])?.to_dtype(rgb.value().dtype())?;
+            let bg = Tensor::from_vec(background.to_vec(), &[1, 3, 1, 1])?
+                .to_dtype(rgb.value().dtype())?;
             let bg = Var::constant(bg);
-            rgb.broadcast_mul(a)?.add(&bg.broadcast_mul(&a.scale(-1.0)?.add_scalar(1.0)?)?.broadcast_to(&s)?)
+            rgb.broadcast_mul(a)?.add(
+                &bg.broadcast_mul(&a.scale(-1.0)?.add_scalar(1.0)?)?
+                    .broadcast_to(&s)?,
+            )
         }
     }
 }

@@ -42,14 +42,20 @@ fn footprint(face: usize, sc: f64, tc: f64, s: usize) -> Footprint {
     let y0 = y.floor().clamp(-1.0, s as f64 - 1.0);
     let (fx, fy) = ((x - x0).clamp(0.0, 1.0), (y - y0).clamp(0.0, 1.0));
     let (xi, yi) = (x0 as isize, y0 as isize);
-    let taps = [(yi, xi), (yi, xi + 1), (yi + 1, xi), (yi + 1, xi + 1)].map(|(r, c)| seamless_texel(face, r, c, s));
+    let taps = [(yi, xi), (yi, xi + 1), (yi + 1, xi), (yi + 1, xi + 1)]
+        .map(|(r, c)| seamless_texel(face, r, c, s));
     Footprint { taps, fx, fy }
 }
 
 impl Footprint {
     fn weights(&self) -> [f64; 4] {
         let (fx, fy) = (self.fx, self.fy);
-        [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy]
+        [
+            (1.0 - fx) * (1.0 - fy),
+            fx * (1.0 - fy),
+            (1.0 - fx) * fy,
+            fx * fy,
+        ]
     }
 
     fn tap(&self, tex: &[f64], t: usize, c: usize, ch: usize) -> f64 {
@@ -91,7 +97,10 @@ impl CubeSampleOp {
         const OP: &str = "cube_sample";
         let d = inputs[0];
         if d.rank() < 2 || d.shape()[1] != 3 {
-            return Err(Error::shape(OP, format!("directions must be [B, 3, …], got {:?}", d.shape())));
+            return Err(Error::shape(
+                OP,
+                format!("directions must be [B, 3, …], got {:?}", d.shape()),
+            ));
         }
         let (batch, pixels) = (d.shape()[0], d.numel() / (3 * d.shape()[0]).max(1));
         let first_level = if self.levels > 1 { 2 } else { 1 };
@@ -100,7 +109,14 @@ impl CubeSampleOp {
             let mut want = d.shape().to_vec();
             want[1] = 1;
             if l.shape() != want.as_slice() {
-                return Err(Error::shape(OP, format!("level coordinate must be {want:?} for directions {:?}, got {:?}", d.shape(), l.shape())));
+                return Err(Error::shape(
+                    OP,
+                    format!(
+                        "level coordinate must be {want:?} for directions {:?}, got {:?}",
+                        d.shape(),
+                        l.shape()
+                    ),
+                ));
             }
             l.to_vec_f64()?
         } else {
@@ -111,11 +127,19 @@ impl CubeSampleOp {
         let mut channels = 0;
         for (i, t) in inputs[first_level..].iter().enumerate() {
             let s = t.shape();
-            if s.len() != 4 || s[0] != 6 || s[1] != s[2] || s[1] == 0 || (i > 0 && s[3] != channels) {
-                return Err(Error::shape(OP, format!("level {i} must be [6, S, S, C] with one C for all levels, got {s:?}")));
+            if s.len() != 4 || s[0] != 6 || s[1] != s[2] || s[1] == 0 || (i > 0 && s[3] != channels)
+            {
+                return Err(Error::shape(
+                    OP,
+                    format!("level {i} must be [6, S, S, C] with one C for all levels, got {s:?}"),
+                ));
             }
             if t.dtype() != d.dtype() {
-                return Err(Error::DTypeMismatch { op: OP, lhs: d.dtype(), rhs: t.dtype() });
+                return Err(Error::DTypeMismatch {
+                    op: OP,
+                    lhs: d.dtype(),
+                    rhs: t.dtype(),
+                });
             }
             channels = s[3];
             sizes.push(s[1]);
@@ -126,13 +150,27 @@ impl CubeSampleOp {
             let (b, k) = (p / pixels, p % pixels);
             let v = [0, 1, 2].map(|c| dirs[(b * 3 + c) * pixels + k]);
             if !v.iter().all(|x| x.is_finite()) || v == [0.0; 3] {
-                return Err(Error::arg(OP, format!("direction {v:?} at batch {b} pixel {k} is zero or not finite")));
+                return Err(Error::arg(
+                    OP,
+                    format!("direction {v:?} at batch {b} pixel {k} is zero or not finite"),
+                ));
             }
         }
         if let Some(i) = lod.iter().position(|v| !v.is_finite()) {
-            return Err(Error::arg(OP, format!("non-finite level coordinate at element {i}")));
+            return Err(Error::arg(
+                OP,
+                format!("non-finite level coordinate at element {i}"),
+            ));
         }
-        Ok(Parsed { batch, pixels, channels, sizes, dirs, lod, tex })
+        Ok(Parsed {
+            batch,
+            pixels,
+            channels,
+            sizes,
+            dirs,
+            lod,
+            tex,
+        })
     }
 }
 
@@ -151,7 +189,10 @@ struct Lookup {
 impl Parsed {
     fn lookup(&self, p: usize, rot: &Mat3) -> Lookup {
         let (b, k) = (p / self.pixels, p % self.pixels);
-        let d = mat_vec(rot, [0, 1, 2].map(|c| self.dirs[(b * 3 + c) * self.pixels + k]));
+        let d = mat_vec(
+            rot,
+            [0, 1, 2].map(|c| self.dirs[(b * 3 + c) * self.pixels + k]),
+        );
         let (face, sc, tc) = dir_to_face(d);
         let m = self.sizes.len();
         let (l0, l1, f, lod_inside) = if m == 1 {
@@ -162,7 +203,16 @@ impl Parsed {
             let l0 = (l.floor() as usize).min(m - 2);
             (l0, l0 + 1, l - l0 as f64, raw > 0.0 && raw < (m - 1) as f64)
         };
-        Lookup { face, sc, tc, d, l0, l1, f, lod_inside }
+        Lookup {
+            face,
+            sc,
+            tc,
+            d,
+            l0,
+            l1,
+            f,
+            lod_inside,
+        }
     }
 }
 
@@ -180,12 +230,16 @@ impl CustomOp for CubeSampleOp {
             .map(|p| {
                 let lk = pz.lookup(p, &self.world_to_env);
                 let fp0 = footprint(lk.face, lk.sc, lk.tc, pz.sizes[lk.l0]);
-                let fp1 = (lk.l1 != lk.l0).then(|| footprint(lk.face, lk.sc, lk.tc, pz.sizes[lk.l1]));
+                let fp1 =
+                    (lk.l1 != lk.l0).then(|| footprint(lk.face, lk.sc, lk.tc, pz.sizes[lk.l1]));
                 (0..ch)
                     .map(|c| {
                         let v0 = fp0.eval(&pz.tex[lk.l0], c, ch, pz.sizes[lk.l0]).0;
                         match &fp1 {
-                            Some(fp1) => (1.0 - lk.f) * v0 + lk.f * fp1.eval(&pz.tex[lk.l1], c, ch, pz.sizes[lk.l1]).0,
+                            Some(fp1) => {
+                                (1.0 - lk.f) * v0
+                                    + lk.f * fp1.eval(&pz.tex[lk.l1], c, ch, pz.sizes[lk.l1]).0
+                            }
                             None => v0,
                         }
                     })
@@ -200,12 +254,21 @@ impl CustomOp for CubeSampleOp {
         }
         let mut shape = inputs[0].shape().to_vec();
         shape[1] = ch;
-        Ok(vec![Tensor::from_vec(out, &shape)?.to_dtype(inputs[0].dtype())?])
+        Ok(vec![
+            Tensor::from_vec(out, &shape)?.to_dtype(inputs[0].dtype())?
+        ])
     }
 
-    fn backward(&self, inputs: &[Tensor], _outputs: &[Tensor], grads: &[Option<Tensor>]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(
+        &self,
+        inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grads: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
         let n_in = inputs.len();
-        let Some(g) = &grads[0] else { return Ok(vec![None; n_in]) };
+        let Some(g) = &grads[0] else {
+            return Ok(vec![None; n_in]);
+        };
         let refs: Vec<&Tensor> = inputs.iter().collect();
         let pz = self.parse(&refs)?;
         let g = g.to_vec_f64()?;
@@ -276,13 +339,19 @@ impl CustomOp for CubeSampleOp {
             }
         }
         let dt = inputs[0].dtype();
-        let mut res = vec![Some(Tensor::from_vec(gdir, inputs[0].shape())?.to_dtype(dt)?)];
+        let mut res = vec![Some(
+            Tensor::from_vec(gdir, inputs[0].shape())?.to_dtype(dt)?,
+        )];
         if m > 1 {
-            res.push(Some(Tensor::from_vec(glod, inputs[1].shape())?.to_dtype(dt)?));
+            res.push(Some(
+                Tensor::from_vec(glod, inputs[1].shape())?.to_dtype(dt)?,
+            ));
         }
         let first = n_in - m;
         for (l, gt) in gtex.into_iter().enumerate() {
-            res.push(Some(Tensor::from_vec(gt, inputs[first + l].shape())?.to_dtype(dt)?));
+            res.push(Some(
+                Tensor::from_vec(gt, inputs[first + l].shape())?.to_dtype(dt)?,
+            ));
         }
         Ok(res)
     }
@@ -291,14 +360,31 @@ impl CustomOp for CubeSampleOp {
 /// Trilinear sample of the cube levels `[6, S_i, S_i, C]` in directions `dirs [B, 3, …]` (world
 /// frame, rotated by `world_to_env`) at level coordinate `lod [B, 1, …]` (ignored and may be `None`
 /// for a single level). Returns `[B, C, …]`, differentiable in all inputs.
-pub fn cube_sample(levels: &[Var], dirs: &Var, lod: Option<&Var>, world_to_env: Mat3) -> Result<Var> {
+pub fn cube_sample(
+    levels: &[Var],
+    dirs: &Var,
+    lod: Option<&Var>,
+    world_to_env: Mat3,
+) -> Result<Var> {
     if levels.is_empty() {
         return Err(Error::arg("cube_sample", "no cube levels"));
     }
     let mut inputs: Vec<&Var> = vec![dirs];
     if levels.len() > 1 {
-        inputs.push(lod.ok_or_else(|| Error::arg("cube_sample", format!("{} levels need a level coordinate", levels.len())))?);
+        inputs.push(lod.ok_or_else(|| {
+            Error::arg(
+                "cube_sample",
+                format!("{} levels need a level coordinate", levels.len()),
+            )
+        })?);
     }
     inputs.extend(levels.iter());
-    Ok(apply_custom(Arc::new(CubeSampleOp { levels: levels.len(), world_to_env }), &inputs)?.remove(0))
+    Ok(apply_custom(
+        Arc::new(CubeSampleOp {
+            levels: levels.len(),
+            world_to_env,
+        }),
+        &inputs,
+    )?
+    .remove(0))
 }

@@ -19,7 +19,13 @@ pub struct CrossAttention {
 impl CrossAttention {
     /// `query_dim` channels attend to `context_dim`-channel tokens (`context_dim == query_dim` for
     /// self-attention).
-    pub fn new(vb: &VarBuilder, query_dim: usize, context_dim: usize, heads: usize, dim_head: usize) -> Result<CrossAttention> {
+    pub fn new(
+        vb: &VarBuilder,
+        query_dim: usize,
+        context_dim: usize,
+        heads: usize,
+        dim_head: usize,
+    ) -> Result<CrossAttention> {
         let inner = heads * dim_head;
         Ok(CrossAttention {
             to_q: Linear::new(&vb.pp("to_q"), query_dim, inner, false)?,
@@ -36,7 +42,14 @@ impl CrossAttention {
         let ctx = context.unwrap_or(x);
         let (b, lq) = (x.shape()[0], x.shape()[1]);
         if x.shape().len() != 3 || ctx.shape().len() != 3 || ctx.shape()[0] != b {
-            return Err(Error::shape("CrossAttention", format!("x {:?}, context {:?}: expected [B, L, C] each", x.shape(), ctx.shape())));
+            return Err(Error::shape(
+                "CrossAttention",
+                format!(
+                    "x {:?}, context {:?}: expected [B, L, C] each",
+                    x.shape(),
+                    ctx.shape()
+                ),
+            ));
         }
         let lk = ctx.shape()[1];
         let (h, d) = (self.heads, self.dim_head);
@@ -46,6 +59,7 @@ impl CrossAttention {
         let k = split(self.to_k.forward(ctx)?, lk)?;
         let v = split(self.to_v.forward(ctx)?, lk)?;
         let o = Var::sdpa(&q, &k, &v, (d as f64).powf(-0.5), false)?;
-        self.to_out.forward(&o.permute(&[0, 2, 1, 3])?.reshape(&[b, lq, h * d])?)
+        self.to_out
+            .forward(&o.permute(&[0, 2, 1, 3])?.reshape(&[b, lq, h * d])?)
     }
 }

@@ -16,7 +16,11 @@ impl Linear {
     pub fn new(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
         let init = Init::torch_default(in_dim);
         let weight = vb.get(&[out_dim, in_dim], "weight", init)?;
-        let bias = if bias { Some(vb.get(&[out_dim], "bias", init)?) } else { None };
+        let bias = if bias {
+            Some(vb.get(&[out_dim], "bias", init)?)
+        } else {
+            None
+        };
         Ok(Linear { weight, bias })
     }
 
@@ -33,7 +37,10 @@ impl Linear {
         let s = x.shape().to_vec();
         let (i, o) = (self.in_dim(), self.out_dim());
         if s.last() != Some(&i) {
-            return Err(Error::shape("Linear", format!("input {s:?} for weight [{o}, {i}]")));
+            return Err(Error::shape(
+                "Linear",
+                format!("input {s:?} for weight [{o}, {i}]"),
+            ));
         }
         let rows: usize = s[..s.len() - 1].iter().product();
         let mut y = x.reshape(&[rows, i])?.matmul(&self.weight.t()?)?;
@@ -55,16 +62,47 @@ pub struct Conv2d {
 }
 
 impl Conv2d {
-    pub fn new(vb: &VarBuilder, in_ch: usize, out_ch: usize, kernel: usize, stride: usize, padding: usize) -> Result<Conv2d> {
-        Conv2d::with_init(vb, in_ch, out_ch, kernel, stride, padding, Init::torch_default(in_ch * kernel * kernel))
+    pub fn new(
+        vb: &VarBuilder,
+        in_ch: usize,
+        out_ch: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+    ) -> Result<Conv2d> {
+        Conv2d::with_init(
+            vb,
+            in_ch,
+            out_ch,
+            kernel,
+            stride,
+            padding,
+            Init::torch_default(in_ch * kernel * kernel),
+        )
     }
 
     /// A convolution whose weight and bias start from `init` (zero for the LGAA zero convs).
-    pub fn with_init(vb: &VarBuilder, in_ch: usize, out_ch: usize, kernel: usize, stride: usize, padding: usize, init: Init) -> Result<Conv2d> {
+    pub fn with_init(
+        vb: &VarBuilder,
+        in_ch: usize,
+        out_ch: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+        init: Init,
+    ) -> Result<Conv2d> {
         let weight = vb.get(&[out_ch, in_ch, kernel, kernel], "weight", init)?;
         let bias = Some(vb.get(&[out_ch], "bias", init)?);
-        let params = Conv2dParams { stride: (stride, stride), padding: (padding, padding), ..Default::default() };
-        Ok(Conv2d { weight, bias, params })
+        let params = Conv2dParams {
+            stride: (stride, stride),
+            padding: (padding, padding),
+            ..Default::default()
+        };
+        Ok(Conv2d {
+            weight,
+            bias,
+            params,
+        })
     }
 
     pub fn forward(&self, x: &Var) -> Result<Var> {
@@ -84,9 +122,17 @@ pub struct GroupNorm {
 impl GroupNorm {
     pub fn new(vb: &VarBuilder, groups: usize, channels: usize, eps: f64) -> Result<GroupNorm> {
         if groups == 0 || channels % groups != 0 {
-            return Err(Error::arg("GroupNorm", format!("`{}`: {channels} channels in {groups} groups", vb.path())));
+            return Err(Error::arg(
+                "GroupNorm",
+                format!("`{}`: {channels} channels in {groups} groups", vb.path()),
+            ));
         }
-        Ok(GroupNorm { weight: vb.get(&[channels], "weight", Init::ONES)?, bias: vb.get(&[channels], "bias", Init::ZEROS)?, groups, eps })
+        Ok(GroupNorm {
+            weight: vb.get(&[channels], "weight", Init::ONES)?,
+            bias: vb.get(&[channels], "bias", Init::ZEROS)?,
+            groups,
+            eps,
+        })
     }
 
     pub fn forward(&self, x: &Var) -> Result<Var> {
@@ -104,10 +150,19 @@ pub struct LayerNorm {
 
 impl LayerNorm {
     pub fn new(vb: &VarBuilder, dim: usize, eps: f64) -> Result<LayerNorm> {
-        Ok(LayerNorm { weight: vb.get(&[dim], "weight", Init::ONES)?, bias: vb.get(&[dim], "bias", Init::ZEROS)?, eps })
+        Ok(LayerNorm {
+            weight: vb.get(&[dim], "weight", Init::ONES)?,
+            bias: vb.get(&[dim], "bias", Init::ZEROS)?,
+            eps,
+        })
     }
 
     pub fn forward(&self, x: &Var) -> Result<Var> {
-        x.layer_norm(self.weight.shape()[0], Some(&self.weight), Some(&self.bias), self.eps)
+        x.layer_norm(
+            self.weight.shape()[0],
+            Some(&self.weight),
+            Some(&self.bias),
+            self.eps,
+        )
     }
 }

@@ -10,17 +10,27 @@ use lgaa_tensor::{DType, Device, Error, Result, Tensor};
 /// is independent of the compute dtype's precision for large t.
 pub fn timestep_embedding(t: &Tensor, dim: usize, dtype: DType, device: &Device) -> Result<Tensor> {
     if t.rank() != 1 || dim % 2 != 0 {
-        return Err(Error::shape("timestep_embedding", format!("timesteps {:?} (expected [N]), dim {dim} (expected even)", t.shape())));
+        return Err(Error::shape(
+            "timestep_embedding",
+            format!(
+                "timesteps {:?} (expected [N]), dim {dim} (expected even)",
+                t.shape()
+            ),
+        ));
     }
     let half = dim / 2;
     let ts = t.to_vec_f64()?;
     let mut v = Vec::with_capacity(ts.len() * dim);
     for &tt in &ts {
-        let args: Vec<f64> = (0..half).map(|i| tt * (-(10000f64.ln()) * i as f64 / half as f64).exp()).collect();
+        let args: Vec<f64> = (0..half)
+            .map(|i| tt * (-(10000f64.ln()) * i as f64 / half as f64).exp())
+            .collect();
         v.extend(args.iter().map(|a| a.cos()));
         v.extend(args.iter().map(|a| a.sin()));
     }
-    Tensor::from_vec(v, &[ts.len(), dim])?.to_dtype(dtype)?.to_device(device)
+    Tensor::from_vec(v, &[ts.len(), dim])?
+        .to_dtype(dtype)?
+        .to_device(device)
 }
 
 /// `Sequential(Linear(in, out), SiLU, Linear(out, out))`: ldm `time_embed` and MVDream's
@@ -33,7 +43,10 @@ pub struct TimeEmbed {
 
 impl TimeEmbed {
     pub fn new(vb: &VarBuilder, in_dim: usize, out_dim: usize) -> Result<TimeEmbed> {
-        Ok(TimeEmbed { linear_1: Linear::new(&vb.pp(0), in_dim, out_dim, true)?, linear_2: Linear::new(&vb.pp(2), out_dim, out_dim, true)? })
+        Ok(TimeEmbed {
+            linear_1: Linear::new(&vb.pp(0), in_dim, out_dim, true)?,
+            linear_2: Linear::new(&vb.pp(2), out_dim, out_dim, true)?,
+        })
     }
 
     pub fn forward(&self, x: &Var) -> Result<Var> {

@@ -28,7 +28,18 @@ impl ResBlock {
             // ldm zero-initialises this conv; a random stand-in prior keeps it random so that a
             // tiny untrained model still has non-trivial features.
             out_conv: Conv2d::new(&vb.pp("out_layers").pp(3), out_ch, out_ch, 3, 1, 1)?,
-            skip: if in_ch != out_ch { Some(Conv2d::new(&vb.pp("skip_connection"), in_ch, out_ch, 1, 1, 0)?) } else { None },
+            skip: if in_ch != out_ch {
+                Some(Conv2d::new(
+                    &vb.pp("skip_connection"),
+                    in_ch,
+                    out_ch,
+                    1,
+                    1,
+                    0,
+                )?)
+            } else {
+                None
+            },
         })
     }
 
@@ -54,7 +65,9 @@ pub struct Downsample {
 
 impl Downsample {
     pub fn new(vb: &VarBuilder, channels: usize) -> Result<Downsample> {
-        Ok(Downsample { op: Conv2d::new(&vb.pp("op"), channels, channels, 3, 2, 1)? })
+        Ok(Downsample {
+            op: Conv2d::new(&vb.pp("op"), channels, channels, 3, 2, 1)?,
+        })
     }
 
     pub fn forward(&self, x: &Var) -> Result<Var> {
@@ -70,7 +83,9 @@ pub struct Upsample {
 
 impl Upsample {
     pub fn new(vb: &VarBuilder, channels: usize) -> Result<Upsample> {
-        Ok(Upsample { conv: Conv2d::new(&vb.pp("conv"), channels, channels, 3, 1, 1)? })
+        Ok(Upsample {
+            conv: Conv2d::new(&vb.pp("conv"), channels, channels, 3, 1, 1)?,
+        })
     }
 
     pub fn forward(&self, x: &Var) -> Result<Var> {

@@ -16,7 +16,10 @@ pub struct FeedForward {
 impl FeedForward {
     pub fn new(vb: &VarBuilder, dim: usize) -> Result<FeedForward> {
         let inner = 4 * dim;
-        Ok(FeedForward { proj: Linear::new(&vb.pp("net").pp(0).pp("proj"), dim, 2 * inner, true)?, out: Linear::new(&vb.pp("net").pp(2), inner, dim, true)? })
+        Ok(FeedForward {
+            proj: Linear::new(&vb.pp("net").pp(0).pp("proj"), dim, 2 * inner, true)?,
+            out: Linear::new(&vb.pp("net").pp(2), inner, dim, true)?,
+        })
     }
 
     pub fn forward(&self, x: &Var) -> Result<Var> {
@@ -39,7 +42,13 @@ pub struct BasicTransformerBlock {
 }
 
 impl BasicTransformerBlock {
-    pub fn new(vb: &VarBuilder, dim: usize, heads: usize, dim_head: usize, context_dim: usize) -> Result<BasicTransformerBlock> {
+    pub fn new(
+        vb: &VarBuilder,
+        dim: usize,
+        heads: usize,
+        dim_head: usize,
+        context_dim: usize,
+    ) -> Result<BasicTransformerBlock> {
         Ok(BasicTransformerBlock {
             attn1: CrossAttention::new(&vb.pp("attn1"), dim, dim, heads, dim_head)?,
             attn2: CrossAttention::new(&vb.pp("attn2"), dim, context_dim, heads, dim_head)?,
@@ -54,13 +63,22 @@ impl BasicTransformerBlock {
     pub fn forward(&self, x: &Var, context: Option<&Var>, num_views: usize) -> Result<Var> {
         let (bf, l, c) = (x.shape()[0], x.shape()[1], x.shape()[2]);
         if num_views == 0 || bf % num_views != 0 {
-            return Err(Error::shape("BasicTransformerBlock", format!("{bf} images are not a multiple of {num_views} views")));
+            return Err(Error::shape(
+                "BasicTransformerBlock",
+                format!("{bf} images are not a multiple of {num_views} views"),
+            ));
         }
         // Multi-view self-attention: (b·f, l, c) → (b, f·l, c).
         let xm = x.reshape(&[bf / num_views, num_views * l, c])?;
-        let xm = self.attn1.forward(&self.norm1.forward(&xm)?, None)?.add(&xm)?;
+        let xm = self
+            .attn1
+            .forward(&self.norm1.forward(&xm)?, None)?
+            .add(&xm)?;
         let x = xm.reshape(&[bf, l, c])?;
-        let x = self.attn2.forward(&self.norm2.forward(&x)?, context)?.add(&x)?;
+        let x = self
+            .attn2
+            .forward(&self.norm2.forward(&x)?, context)?
+            .add(&x)?;
         self.ff.forward(&self.norm3.forward(&x)?)?.add(&x)
     }
 }
@@ -75,13 +93,28 @@ pub struct SpatialTransformer {
 }
 
 impl SpatialTransformer {
-    pub fn new(vb: &VarBuilder, channels: usize, heads: usize, dim_head: usize, depth: usize, context_dim: usize) -> Result<SpatialTransformer> {
+    pub fn new(
+        vb: &VarBuilder,
+        channels: usize,
+        heads: usize,
+        dim_head: usize,
+        depth: usize,
+        context_dim: usize,
+    ) -> Result<SpatialTransformer> {
         let inner = heads * dim_head;
         Ok(SpatialTransformer {
             norm: GroupNorm::new(&vb.pp("norm"), 32, channels, 1e-6)?,
             proj_in: Linear::new(&vb.pp("proj_in"), channels, inner, true)?,
             transformer_blocks: (0..depth)
-                .map(|d| BasicTransformerBlock::new(&vb.pp("transformer_blocks").pp(d), inner, heads, dim_head, context_dim))
+                .map(|d| {
+                    BasicTransformerBlock::new(
+                        &vb.pp("transformer_blocks").pp(d),
+                        inner,
+                        heads,
+                        dim_head,
+                        context_dim,
+                    )
+                })
                 .collect::<Result<_>>()?,
             // ldm zero-initialises proj_out; random here for the same reason as ResBlock.out_conv.
             proj_out: Linear::new(&vb.pp("proj_out"), inner, channels, true)?,
@@ -92,9 +125,18 @@ impl SpatialTransformer {
     pub fn forward(&self, x: &Var, context: Option<&Var>, num_views: usize) -> Result<Var> {
         let (n, c, h, w) = match x.shape() {
             &[n, c, h, w] => (n, c, h, w),
-            s => return Err(Error::shape("SpatialTransformer", format!("input {s:?}, expected [N, C, H, W]"))),
+            s => {
+                return Err(Error::shape(
+                    "SpatialTransformer",
+                    format!("input {s:?}, expected [N, C, H, W]"),
+                ))
+            }
         };
-        let t = self.norm.forward(x)?.permute(&[0, 2, 3, 1])?.reshape(&[n, h * w, c])?;
+        let t = self
+            .norm
+            .forward(x)?
+            .permute(&[0, 2, 3, 1])?
+            .reshape(&[n, h * w, c])?;
         let mut t = self.proj_in.forward(&t)?;
         for b in &self.transformer_blocks {
             t = b.forward(&t, context, num_views)?;

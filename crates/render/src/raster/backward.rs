@@ -9,7 +9,10 @@
 //! no two threads ever add into the same value and the result does not depend on the thread count.
 
 use super::forward::{PixelState, ViewImages, ViewState};
-use super::{distortion_dm_dd, distortion_m, eval_hit, pixels_in, prefetch, project_backward, PREFETCH_AHEAD, tile_pixels, Projected, ProjectedGrad, PROJ_GRAD_LEN};
+use super::{
+    distortion_dm_dd, distortion_m, eval_hit, pixels_in, prefetch, project_backward, tile_pixels,
+    Projected, ProjectedGrad, PREFETCH_AHEAD, PROJ_GRAD_LEN,
+};
 use crate::camera::Camera;
 use crate::splats::Splats;
 use glam::{DVec2, DVec3};
@@ -75,7 +78,13 @@ fn at(g: Option<&[f64]>, i: usize) -> f64 {
 }
 
 /// The reverse pass of one view: gradients of the splat parameters from the images' gradients.
-pub fn backward_view(splats: &Splats, cam: &Camera, state: &ViewState, img: &ViewImages, grads: &ViewGrads) -> SplatGrads {
+pub fn backward_view(
+    splats: &Splats,
+    cam: &Camera,
+    state: &ViewState,
+    img: &ViewImages,
+    grads: &ViewGrads,
+) -> SplatGrads {
     let mut out = SplatGrads::zeros(splats);
     backward_view_into(splats, cam, state, img, grads, &mut Vec::new(), &mut out);
     out
@@ -103,7 +112,8 @@ pub fn backward_view_into(
     // One gradient slot per (tile, splat) entry, indexed by sorted position: each tile's entries are
     // a contiguous range, so the tiles own disjoint parts of one buffer. (15 + C) f64 per entry.
     let total = bins.entries.len();
-    let _scratch = lgaa_tensor::memory::ScratchGuard::new(total * stride * std::mem::size_of::<f64>());
+    let _scratch =
+        lgaa_tensor::memory::ScratchGuard::new(total * stride * std::mem::size_of::<f64>());
     scratch.clear();
     scratch.resize(total * stride, 0.0);
     let entry_buf = scratch;
@@ -159,8 +169,11 @@ pub fn backward_view_into(
                     let (g_alpha, g_depth) = (at(grads.alpha, pix), at(grads.depth, pix));
                     let a_tot = 1.0 - st.t_final;
                     // Expected depth D = S / A: gradients to S = Σ w·d and to A.
-                    let (g_s, g_a) =
-                        if a_tot > 0.0 { (g_depth / a_tot, g_alpha - g_depth * img.depth[pix] / a_tot) } else { (0.0, g_alpha) };
+                    let (g_s, g_a) = if a_tot > 0.0 {
+                        (g_depth / a_tot, g_alpha - g_depth * img.depth[pix] / a_tot)
+                    } else {
+                        (0.0, g_alpha)
+                    };
                     let r: f64 = gf.iter().zip(&splats.background).map(|(g, b)| g * b).sum();
                     pix_g.push(PixelGrads {
                         g_s,
@@ -183,7 +196,9 @@ pub fn backward_view_into(
                     prefetch(splats.feature(list[ahead] as usize));
                 }
                 // Invariant: `bin` only creates entries for splats that projected.
-                let sp = state.projected[list[j] as usize].as_ref().expect("binned splats projected");
+                let sp = state.projected[list[j] as usize]
+                    .as_ref()
+                    .expect("binned splats projected");
                 let f = splats.feature(list[j] as usize);
                 let (bx, by) = pixels_in(&sp.bounds, &xs, &ys);
                 slot.fill(0.0);
@@ -229,19 +244,35 @@ pub fn backward_view_into(
                 *a += b;
             }
         }
-        Some(project_backward(splats, i, cam, p, &ProjectedGrad::from_slice(&acc)))
+        Some(project_backward(
+            splats,
+            i,
+            cam,
+            p,
+            &ProjectedGrad::from_slice(&acc),
+        ))
     };
     let per_splat: Vec<Option<super::SplatGrad>> = if c > 0 {
-        out.features.par_chunks_mut(c).enumerate().map(|(i, gf)| work(i, gf)).collect()
+        out.features
+            .par_chunks_mut(c)
+            .enumerate()
+            .map(|(i, gf)| work(i, gf))
+            .collect()
     } else {
-        (0..splats.len()).into_par_iter().map(|i| work(i, &mut [])).collect()
+        (0..splats.len())
+            .into_par_iter()
+            .map(|i| work(i, &mut []))
+            .collect()
     };
     for (i, sg) in per_splat.iter().enumerate() {
         if let Some(sg) = sg {
             for (a, b) in out.positions[3 * i..3 * i + 3].iter_mut().zip(&sg.position) {
                 *a += b;
             }
-            for (a, b) in out.quaternions[4 * i..4 * i + 4].iter_mut().zip(&sg.quaternion) {
+            for (a, b) in out.quaternions[4 * i..4 * i + 4]
+                .iter_mut()
+                .zip(&sg.quaternion)
+            {
                 *a += b;
             }
             for (a, b) in out.scales[2 * i..2 * i + 2].iter_mut().zip(&sg.scale) {
@@ -272,9 +303,20 @@ struct PixelGrads {
 /// then `R ← α Q + (1 − α) R` (module doc); adds this pixel's share to the entry's gradient `slot`.
 #[allow(clippy::too_many_arguments)]
 #[inline]
-fn backward_hit(sp: &Projected, f: &[f64], j: usize, px: usize, py: usize, g: &mut PixelGrads, g_feat: &[f64], slot: &mut [f64]) {
+fn backward_hit(
+    sp: &Projected,
+    f: &[f64],
+    j: usize,
+    px: usize,
+    py: usize,
+    g: &mut PixelGrads,
+    g_feat: &[f64],
+    slot: &mut [f64],
+) {
     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
-    let Some(hit) = eval_hit(sp, x, y) else { return };
+    let Some(hit) = eval_hit(sp, x, y) else {
+        return;
+    };
     let st = &g.st;
     let a_tot = g.a_tot;
     let alpha = hit.alpha;
@@ -282,10 +324,15 @@ fn backward_hit(sp: &Projected, f: &[f64], j: usize, px: usize, py: usize, g: &m
     let w = alpha * t_before;
     let m = distortion_m(hit.depth);
     let e = m * m * a_tot - 2.0 * m * st.m1 + st.m2;
-    let q = g_feat.iter().zip(f).map(|(a, b)| a * b).sum::<f64>() + g.g_a + g.g_s * hit.depth + g.normal.dot(sp.normal) + g.dist * e;
+    let q = g_feat.iter().zip(f).map(|(a, b)| a * b).sum::<f64>()
+        + g.g_a
+        + g.g_s * hit.depth
+        + g.normal.dot(sp.normal)
+        + g.dist * e;
     let g_alpha = t_before * (q - g.r);
     g.r = alpha * q + (1.0 - alpha) * g.r;
-    let mut g_depth = w * g.g_s + g.dist * 2.0 * w * (m * a_tot - st.m1) * distortion_dm_dd(hit.depth);
+    let mut g_depth =
+        w * g.g_s + g.dist * 2.0 * w * (m * a_tot - st.m1) * distortion_dm_dd(hit.depth);
     if j as u32 == st.median {
         g_depth += g.median;
     }

@@ -1,6 +1,9 @@
 //! The forward pass: per tile (in parallel), per pixel, front-to-back alpha blending (FACTS §6).
 
-use super::{bin, distortion_m, eval_hit, pixels_in, prefetch, project, tile_pixels, Bins, Projected, PREFETCH_AHEAD, T_MEDIAN, T_MIN};
+use super::{
+    bin, distortion_m, eval_hit, pixels_in, prefetch, project, tile_pixels, Bins, Projected,
+    PREFETCH_AHEAD, T_MEDIAN, T_MIN,
+};
 use crate::camera::Camera;
 use crate::splats::Splats;
 use glam::DVec3;
@@ -66,7 +69,8 @@ impl ViewImages {
     /// Bytes of its images.
     pub fn heap_bytes(&self) -> usize {
         let n = self.features.len() + self.alpha.len() + self.depth.len() + self.median_depth.len();
-        (n + self.normal_cam.len() + self.normal_world.len() + self.distortion.len()) * std::mem::size_of::<f64>()
+        (n + self.normal_cam.len() + self.normal_world.len() + self.distortion.len())
+            * std::mem::size_of::<f64>()
     }
 }
 
@@ -77,7 +81,10 @@ const EXTRA: usize = 7;
 /// Renders one object from one camera.
 pub fn render_view(splats: &Splats, cam: &Camera) -> (ViewImages, ViewState) {
     let (w, h, c) = (cam.width, cam.height, splats.channels);
-    let projected: Vec<Option<Projected>> = (0..splats.len()).into_par_iter().map(|i| project(splats, i, cam)).collect();
+    let projected: Vec<Option<Projected>> = (0..splats.len())
+        .into_par_iter()
+        .map(|i| project(splats, i, cam))
+        .collect();
     let bins = bin(&projected, w, h);
     let stride = c + EXTRA;
     let tiles: Vec<(Vec<f64>, Vec<PixelState>)> = (0..bins.ranges.len())
@@ -129,7 +136,14 @@ pub fn render_view(splats: &Splats, cam: &Camera) -> (ViewImages, ViewState) {
             }
         }
     }
-    (img, ViewState { projected, bins, pixels })
+    (
+        img,
+        ViewState {
+            projected,
+            bins,
+            pixels,
+        },
+    )
 }
 
 /// Per-pixel running state of the front-to-back blend.
@@ -186,7 +200,9 @@ fn shade_tile(
         }
         // Each entry is visited once per tile, so it is read in place (no gather).
         // Invariant: `bin` only creates entries for splats that projected.
-        let sp = projected[si as usize].as_ref().expect("binned splats projected");
+        let sp = projected[si as usize]
+            .as_ref()
+            .expect("binned splats projected");
         let (bx, by) = pixels_in(&sp.bounds, &xs, &ys);
         let feat = splats.feature(si as usize);
         for py in by {
@@ -196,7 +212,9 @@ fn shade_tile(
                 if b.done {
                     continue;
                 }
-                let Some(hit) = eval_hit(sp, px as f64 + 0.5, py as f64 + 0.5) else { continue };
+                let Some(hit) = eval_hit(sp, px as f64 + 0.5, py as f64 + 0.5) else {
+                    continue;
+                };
                 let test_t = b.t * (1.0 - hit.alpha);
                 if test_t < T_MIN {
                     // official: the splat that would saturate the pixel is not blended
@@ -232,13 +250,23 @@ fn shade_tile(
         }
         let alpha = 1.0 - b.t;
         o[c] = alpha;
-        o[c + 1] = if alpha > 0.0 { b.depth_sum / alpha } else { 0.0 };
+        o[c + 1] = if alpha > 0.0 {
+            b.depth_sum / alpha
+        } else {
+            0.0
+        };
         o[c + 2] = b.median;
         o[c + 3] = b.normal.x;
         o[c + 4] = b.normal.y;
         o[c + 5] = b.normal.z;
         o[c + 6] = b.dist;
-        states.push(PixelState { t_final: b.t, m1: b.m1, m2: b.m2, n_contrib: b.n_contrib, median: b.median_pos });
+        states.push(PixelState {
+            t_final: b.t,
+            m1: b.m1,
+            m2: b.m2,
+            n_contrib: b.n_contrib,
+            median: b.median_pos,
+        });
     }
     (out, states)
 }

@@ -91,9 +91,21 @@ pub fn distortion_dm_dd(d: f64) -> f64 {
 pub(crate) fn quat_to_mat(q: [f64; 4]) -> DMat3 {
     let [w, x, y, z] = q;
     DMat3::from_cols(
-        DVec3::new(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)),
-        DVec3::new(2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + w * x)),
-        DVec3::new(2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)),
+        DVec3::new(
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y + w * z),
+            2.0 * (x * z - w * y),
+        ),
+        DVec3::new(
+            2.0 * (x * y - w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z + w * x),
+        ),
+        DVec3::new(
+            2.0 * (x * z + w * y),
+            2.0 * (y * z - w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ),
     )
 }
 
@@ -103,15 +115,22 @@ pub(crate) fn quat_to_mat(q: [f64; 4]) -> DMat3 {
 pub(crate) fn quat_to_mat_backward(q: [f64; 4], g: &DMat3) -> [f64; 4] {
     let [w, x, y, z] = q;
     let r = |i: usize, j: usize| g.col(j)[i];
-    let gw = 2.0 * (-z * r(0, 1) + y * r(0, 2) + z * r(1, 0) - x * r(1, 2) - y * r(2, 0) + x * r(2, 1));
+    let gw =
+        2.0 * (-z * r(0, 1) + y * r(0, 2) + z * r(1, 0) - x * r(1, 2) - y * r(2, 0) + x * r(2, 1));
     let gx = 2.0
-        * (y * r(0, 1) + z * r(0, 2) + y * r(1, 0) - 2.0 * x * r(1, 1) - w * r(1, 2) + z * r(2, 0) + w * r(2, 1)
+        * (y * r(0, 1) + z * r(0, 2) + y * r(1, 0) - 2.0 * x * r(1, 1) - w * r(1, 2)
+            + z * r(2, 0)
+            + w * r(2, 1)
             - 2.0 * x * r(2, 2));
     let gy = 2.0
-        * (-2.0 * y * r(0, 0) + x * r(0, 1) + w * r(0, 2) + x * r(1, 0) + z * r(1, 2) - w * r(2, 0) + z * r(2, 1)
+        * (-2.0 * y * r(0, 0) + x * r(0, 1) + w * r(0, 2) + x * r(1, 0) + z * r(1, 2)
+            - w * r(2, 0)
+            + z * r(2, 1)
             - 2.0 * y * r(2, 2));
     let gz = 2.0
-        * (-2.0 * z * r(0, 0) - w * r(0, 1) + x * r(0, 2) + w * r(1, 0) - 2.0 * z * r(1, 1) + y * r(1, 2) + x * r(2, 0)
+        * (-2.0 * z * r(0, 0) - w * r(0, 1) + x * r(0, 2) + w * r(1, 0) - 2.0 * z * r(1, 1)
+            + y * r(1, 2)
+            + x * r(2, 0)
             + y * r(2, 1));
     [gw, gx, gy, gz]
 }
@@ -168,7 +187,12 @@ pub struct Projected {
 /// squared half extent) far beyond rounding, so the box only ever removes pixels the exact per-pixel
 /// test would skip; `tests/bounds.rs` checks that on random and degenerate splats.
 pub fn hit_bounds(tu: DVec3, tv: DVec3, tw: DVec3, centre: DVec2, rho_cut: f64) -> [f64; 4] {
-    const UNBOUNDED: [f64; 4] = [f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY];
+    const UNBOUNDED: [f64; 4] = [
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+    ];
     let r2 = rho_cut * (1.0 + 1e-6) + 1e-6;
     let lp = (0.5 * r2).sqrt() + 1e-3;
     let t = DVec3::new(r2, r2, -1.0);
@@ -212,8 +236,16 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
     }
     let flip = if cos > 0.0 { 1.0 } else { -1.0 };
     let (fx, fy, cx, cy) = (cam.fx, cam.fy, cam.cx, cam.cy);
-    let tu = DVec3::new(fx * a.x + cx * a.z, fx * b.x + cx * b.z, fx * pc.x + cx * pc.z);
-    let tv = DVec3::new(fy * a.y + cy * a.z, fy * b.y + cy * b.z, fy * pc.y + cy * pc.z);
+    let tu = DVec3::new(
+        fx * a.x + cx * a.z,
+        fx * b.x + cx * b.z,
+        fx * pc.x + cx * pc.z,
+    );
+    let tv = DVec3::new(
+        fy * a.y + cy * a.z,
+        fy * b.y + cy * b.z,
+        fy * pc.y + cy * pc.z,
+    );
     let tw = DVec3::new(a.z, b.z, pc.z);
     let t = DVec3::from_array(BBOX_T);
     let d = t.dot(tw * tw);
@@ -225,7 +257,12 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
     let temp = DVec2::new(f.dot(tu * tu), f.dot(tv * tv));
     let half = (centre * centre - temp).max(DVec2::splat(1e-4)).sqrt();
     let radius = half.x.max(half.y).max(MIN_RADIUS).ceil();
-    let all_finite = tu.is_finite() && tv.is_finite() && tw.is_finite() && centre.is_finite() && n.is_finite() && d.is_finite();
+    let all_finite = tu.is_finite()
+        && tv.is_finite()
+        && tw.is_finite()
+        && centre.is_finite()
+        && n.is_finite()
+        && d.is_finite();
     if !all_finite || radius.is_nan() {
         return None;
     }
@@ -234,17 +271,42 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
         return None; // α ≤ o < 1/255 at every pixel: the splat is skipped everywhere
     }
     let rho_cut = 2.0 * (opacity / ALPHA_MIN).ln() * (1.0 + 1e-9) + 1e-9;
-    let (gx, gy) = (cam.width.div_ceil(TILE) as f64, cam.height.div_ceil(TILE) as f64);
+    let (gx, gy) = (
+        cam.width.div_ceil(TILE) as f64,
+        cam.height.div_ceil(TILE) as f64,
+    );
     // Official getRect: (int)((p − r)/16) and (int)((p + r + 15)/16), clamped to the grid; `as`
     // saturates and truncates toward zero like the C cast for the values that survive the clamp.
     let lo = |p: f64, g: f64| ((p - radius) / TILE as f64).trunc().clamp(0.0, g) as u32;
-    let hi = |p: f64, g: f64| ((p + radius + (TILE - 1) as f64) / TILE as f64).trunc().clamp(0.0, g) as u32;
-    let tiles = [lo(centre.x, gx), hi(centre.x, gx), lo(centre.y, gy), hi(centre.y, gy)];
+    let hi = |p: f64, g: f64| {
+        ((p + radius + (TILE - 1) as f64) / TILE as f64)
+            .trunc()
+            .clamp(0.0, g) as u32
+    };
+    let tiles = [
+        lo(centre.x, gx),
+        hi(centre.x, gx),
+        lo(centre.y, gy),
+        hi(centre.y, gy),
+    ];
     if tiles[1] <= tiles[0] || tiles[3] <= tiles[2] {
         return None;
     }
     let bounds = hit_bounds(tu, tv, tw, centre, rho_cut);
-    Some(Projected { tu, tv, tw, centre, radius, opacity, normal: flip * n, flip, bbox_d: d, rho_cut, tiles, bounds })
+    Some(Projected {
+        tu,
+        tv,
+        tw,
+        centre,
+        radius,
+        opacity,
+        normal: flip * n,
+        flip,
+        bbox_d: d,
+        rho_cut,
+        tiles,
+        bounds,
+    })
 }
 
 /// Gradients with respect to the quantities of one [`Projected`] splat (per view).
@@ -264,7 +326,14 @@ pub const PROJ_GRAD_LEN: usize = 15;
 impl ProjectedGrad {
     pub fn from_slice(s: &[f64]) -> ProjectedGrad {
         let v = |o: usize| DVec3::new(s[o], s[o + 1], s[o + 2]);
-        ProjectedGrad { tu: v(0), tv: v(3), tw: v(6), centre: DVec2::new(s[9], s[10]), opacity: s[11], normal: v(12) }
+        ProjectedGrad {
+            tu: v(0),
+            tv: v(3),
+            tw: v(6),
+            centre: DVec2::new(s[9], s[10]),
+            opacity: s[11],
+            normal: v(12),
+        }
     }
 }
 
@@ -278,7 +347,13 @@ pub struct SplatGrad {
 }
 
 /// The reverse of [`project`] for splat `i` (which must not have been culled).
-pub fn project_backward(splats: &Splats, i: usize, cam: &Camera, p: &Projected, g: &ProjectedGrad) -> SplatGrad {
+pub fn project_backward(
+    splats: &Splats,
+    i: usize,
+    cam: &Camera,
+    p: &Projected,
+    g: &ProjectedGrad,
+) -> SplatGrad {
     let (q, qnorm, q_ok) = match normalise_quat(splats.quaternions[i]) {
         Some((q, n)) => (q, n, true),
         None => ([1.0, 0.0, 0.0, 0.0], 1.0, false),
@@ -294,7 +369,13 @@ pub fn project_backward(splats: &Splats, i: usize, cam: &Camera, p: &Projected, 
     gtw += (g.centre.x * t * p.tu + g.centre.y * t * p.tv) / d
         - (g.centre.x * p.centre.x + g.centre.y * p.centre.y) * 2.0 * t * p.tw / d;
     // Columns of M = K·[a | b | pc]: gradient K^T · (gTu_j, gTv_j, gTw_j).
-    let col = |j: usize| DVec3::new(cam.fx * gtu[j], cam.fy * gtv[j], cam.cx * gtu[j] + cam.cy * gtv[j] + gtw[j]);
+    let col = |j: usize| {
+        DVec3::new(
+            cam.fx * gtu[j],
+            cam.fy * gtv[j],
+            cam.cx * gtu[j] + cam.cy * gtv[j] + gtw[j],
+        )
+    };
     let rt = cam.r_cw.transpose();
     let (g_tu_w, g_tv_w, g_mu) = (rt * col(0), rt * col(1), rt * col(2));
     let g_r = DMat3::from_cols(su * g_tu_w, sv * g_tv_w, p.flip * (rt * g.normal));
@@ -350,7 +431,11 @@ pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
     let dy = sp.centre.y - y;
     let rho2d = FILTER_INV_SQUARE * (dx * dx + dy * dy);
     let low_pass = !(rho3d <= rho2d);
-    let (rho, depth) = if low_pass { (rho2d, sp.tw.z) } else { (rho3d, u * sp.tw.x + v * sp.tw.y + sp.tw.z) };
+    let (rho, depth) = if low_pass {
+        (rho2d, sp.tw.z)
+    } else {
+        (rho3d, u * sp.tw.x + v * sp.tw.y + sp.tw.z)
+    };
     // Non-finite intermediate values (a degenerate splat seen at a grazing angle) are skipped, so
     // finite inputs always give finite images.
     if !(depth >= NEAR) || !(rho <= sp.rho_cut) {
@@ -363,7 +448,18 @@ pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
     if !(alpha >= ALPHA_MIN) {
         return None;
     }
-    Some(Hit { alpha, gauss, clamped, low_pass, u, v, k, l, p, depth })
+    Some(Hit {
+        alpha,
+        gauss,
+        clamped,
+        low_pass,
+        u,
+        v,
+        k,
+        l,
+        p,
+        depth,
+    })
 }
 
 /// The splats of one view binned into tiles.
@@ -415,14 +511,19 @@ pub fn bin(projected: &[Option<Projected>], width: usize, height: usize) -> Bins
         cursor[t] = start;
         start += counts[t];
     }
-    let mut order: Vec<(f64, u32)> =
-        projected.iter().enumerate().filter_map(|(i, p)| p.map(|p| (p.tw.z, i as u32))).collect();
+    let mut order: Vec<(f64, u32)> = projected
+        .iter()
+        .enumerate()
+        .filter_map(|(i, p)| p.map(|p| (p.tw.z, i as u32)))
+        .collect();
     order.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let mut entries = vec![0u32; total];
     let mut sorted_pos = vec![0u32; total];
     for &(_, i) in &order {
         // Invariant: `order` only holds splats that projected.
-        let p = projected[i as usize].as_ref().expect("sorted splats projected");
+        let p = projected[i as usize]
+            .as_ref()
+            .expect("sorted splats projected");
         let mut orig = offsets[i as usize];
         for ty in p.tiles[2]..p.tiles[3] {
             for tx in p.tiles[0]..p.tiles[1] {
@@ -434,7 +535,14 @@ pub fn bin(projected: &[Option<Projected>], width: usize, height: usize) -> Bins
             }
         }
     }
-    Bins { tiles_x, tiles_y, entries, ranges, sorted_pos, offsets }
+    Bins {
+        tiles_x,
+        tiles_y,
+        entries,
+        ranges,
+        sorted_pos,
+        offsets,
+    }
 }
 
 /// How many entries ahead the tile loops prefetch: an entry's `Projected` and features are read in
@@ -452,7 +560,11 @@ pub(crate) fn prefetch<T: ?Sized>(v: &T) {
         let mut off = 0;
         while off < n {
             // SAFETY: prefetch is only a hint and never faults; the address is inside `v`.
-            unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p.add(off) as *const i8) };
+            unsafe {
+                std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                    p.add(off) as *const i8
+                )
+            };
             off += 64;
         }
     }
@@ -462,15 +574,36 @@ pub(crate) fn prefetch<T: ?Sized>(v: &T) {
 
 /// The pixels of `xs × ys` whose centres `(p + 0.5)` lie in `bounds` (a superset, rounded outwards).
 #[inline]
-pub(crate) fn pixels_in(bounds: &[f64; 4], xs: &std::ops::Range<usize>, ys: &std::ops::Range<usize>) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
-    let lo = |b: f64, r: &std::ops::Range<usize>| ((b - 0.5).floor().max(r.start as f64).min(r.end as f64)) as usize;
-    let hi = |b: f64, r: &std::ops::Range<usize>| ((b - 0.5).floor() + 1.0).max(r.start as f64).min(r.end as f64) as usize;
-    (lo(bounds[0], xs)..hi(bounds[1], xs), lo(bounds[2], ys)..hi(bounds[3], ys))
+pub(crate) fn pixels_in(
+    bounds: &[f64; 4],
+    xs: &std::ops::Range<usize>,
+    ys: &std::ops::Range<usize>,
+) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+    let lo = |b: f64, r: &std::ops::Range<usize>| {
+        ((b - 0.5).floor().max(r.start as f64).min(r.end as f64)) as usize
+    };
+    let hi = |b: f64, r: &std::ops::Range<usize>| {
+        ((b - 0.5).floor() + 1.0)
+            .max(r.start as f64)
+            .min(r.end as f64) as usize
+    };
+    (
+        lo(bounds[0], xs)..hi(bounds[1], xs),
+        lo(bounds[2], ys)..hi(bounds[3], ys),
+    )
 }
 
 /// Pixels `(px, py)` of tile `t`, clipped to the image.
 #[inline]
-pub(crate) fn tile_pixels(t: usize, tiles_x: usize, width: usize, height: usize) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+pub(crate) fn tile_pixels(
+    t: usize,
+    tiles_x: usize,
+    width: usize,
+    height: usize,
+) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
     let (tx, ty) = (t % tiles_x, t / tiles_x);
-    (tx * TILE..((tx + 1) * TILE).min(width), ty * TILE..((ty + 1) * TILE).min(height))
+    (
+        tx * TILE..((tx + 1) * TILE).min(width),
+        ty * TILE..((ty + 1) * TILE).min(height),
+    )
 }

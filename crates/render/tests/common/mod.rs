@@ -43,8 +43,16 @@ pub struct Params {
 
 impl Params {
     pub fn splats(&self) -> Splats {
-        Splats::new(&self.positions, &self.quaternions, &self.scales, &self.opacity, &self.features, self.channels, &self.background)
-            .expect("valid scene")
+        Splats::new(
+            &self.positions,
+            &self.quaternions,
+            &self.scales,
+            &self.opacity,
+            &self.features,
+            self.channels,
+            &self.background,
+        )
+        .expect("valid scene")
     }
     pub fn scene(&self) -> Scene<f64> {
         Scene {
@@ -60,7 +68,13 @@ impl Params {
 }
 
 /// `n` random splats in the object box [−0.5, 0.5]³ with scales in [lo, hi].
-pub fn random_scene(seed: u64, n: usize, channels: usize, scale: (f64, f64), opacity: (f64, f64)) -> Params {
+pub fn random_scene(
+    seed: u64,
+    n: usize,
+    channels: usize,
+    scale: (f64, f64),
+    opacity: (f64, f64),
+) -> Params {
     let mut r = Rng::new(seed);
     let mut p = Params {
         positions: vec![],
@@ -103,9 +117,22 @@ pub fn assert_close(what: &str, a: &[f64], b: &[f64], atol: f64, rtol: f64) {
     for i in 0..a.len() {
         let excess = (a[i] - b[i]).abs() - (atol + rtol * b[i].abs());
         if !(excess <= worst.1) || !a[i].is_finite() {
-            worst = (i, if excess.is_nan() || !a[i].is_finite() { f64::INFINITY } else { excess });
+            worst = (
+                i,
+                if excess.is_nan() || !a[i].is_finite() {
+                    f64::INFINITY
+                } else {
+                    excess
+                },
+            );
         }
     }
     let i = worst.0;
-    assert!(worst.1 <= 0.0, "{what}: element {i}: got {:.15e}, expected {:.15e} (|diff| {:.3e})", a[i], b[i], (a[i] - b[i]).abs());
+    assert!(
+        worst.1 <= 0.0,
+        "{what}: element {i}: got {:.15e}, expected {:.15e} (|diff| {:.3e})",
+        a[i],
+        b[i],
+        (a[i] - b[i]).abs()
+    );
 }

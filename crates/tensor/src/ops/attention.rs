@@ -39,7 +39,12 @@ pub(crate) struct Blocks {
 /// Tuned at 1×5×4096×64 f32 (examples/attn_speed.rs): big enough that gemm's packing is
 /// amortised (a 64-row block runs gemm ~30% slower), small enough that a task's score blocks
 /// (512 KiB forward, 2 × 128 KiB backward) stay in L2.
-pub(crate) const BLOCKS: Blocks = Blocks { fwd_q: 256, fwd_k: 512, bwd_q: 128, bwd_k: 256 };
+pub(crate) const BLOCKS: Blocks = Blocks {
+    fwd_q: 256,
+    fwd_k: 512,
+    bwd_q: 128,
+    bwd_k: 256,
+};
 
 /// Fewest parallel tasks (forward query blocks, backward key blocks) worth splitting for.
 const MIN_TASKS: usize = 32;
@@ -91,7 +96,10 @@ impl AttnElem for f32 {
         let t = x + MAGIC;
         let n = t - MAGIC;
         let f = x - n;
-        let p = ((((1.535_336_2e-4 * f + 1.339_887_4e-3) * f + 9.618_438e-3) * f + 5.550_332_5e-2) * f + 2.402_264_8e-1) * f
+        let p = ((((1.535_336_2e-4 * f + 1.339_887_4e-3) * f + 9.618_438e-3) * f + 5.550_332_5e-2)
+            * f
+            + 2.402_264_8e-1)
+            * f
             + 6.931_472e-1;
         let ni = t.to_bits() as i32 - MAGIC.to_bits() as i32;
         (1.0 + f * p) * f32::from_bits(((ni + 127) << 23) as u32)
@@ -120,7 +128,11 @@ impl<'a, T: Copy> View<'a, T> {
         T: crate::Element,
     {
         let s = t.layout().strides();
-        Ok(View { data: t.cpu(op)?.slice::<T>()?, off: t.layout().offset(), st: [s[0], s[1], s[2], s[3]] })
+        Ok(View {
+            data: t.cpu(op)?.slice::<T>()?,
+            off: t.layout().offset(),
+            st: [s[0], s[1], s[2], s[3]],
+        })
     }
     #[inline]
     fn index(&self, b: usize, h: usize, i: usize) -> usize {
@@ -133,12 +145,20 @@ impl<'a, T: Copy> View<'a, T> {
     /// Rows `i..` of head (b, h) as a matrix.
     #[inline]
     fn rows(&self, b: usize, h: usize, i: usize) -> MatRef<'a, T> {
-        MatRef { data: &self.data[self.index(b, h, i)..], rs: self.st[2] as isize, cs: self.st[3] as isize }
+        MatRef {
+            data: &self.data[self.index(b, h, i)..],
+            rs: self.st[2] as isize,
+            cs: self.st[3] as isize,
+        }
     }
     /// The transpose of [`View::rows`]: element (d, j) is row i + j, column d.
     #[inline]
     fn rows_t(&self, b: usize, h: usize, i: usize) -> MatRef<'a, T> {
-        MatRef { data: &self.data[self.index(b, h, i)..], rs: self.st[3] as isize, cs: self.st[2] as isize }
+        MatRef {
+            data: &self.data[self.index(b, h, i)..],
+            rs: self.st[3] as isize,
+            cs: self.st[2] as isize,
+        }
     }
 }
 
@@ -192,7 +212,8 @@ fn row_max<T: AttnElem>(row: &[T]) -> T {
     for (l, &v) in it.remainder().iter().enumerate() {
         acc[l] = if v > acc[l] { v } else { acc[l] };
     }
-    acc.iter().fold(T::neg_infinity(), |m, &v| if v > m { v } else { m })
+    acc.iter()
+        .fold(T::neg_infinity(), |m, &v| if v > m { v } else { m })
 }
 
 /// `row ← 2^(row − m)`, returning the sum.
@@ -223,9 +244,13 @@ fn load_q<T: AttnElem>(cx: &Ctx<'_, T>, b: usize, h: usize, q0: usize, rows: usi
         let base = cx.q.index(b, h, q0 + i);
         let row = &mut qs[i * d..(i + 1) * d];
         if cx.q.st[3] == 1 {
-            row.iter_mut().zip(&cx.q.data[base..base + d]).for_each(|(o, &x)| *o = x * cx.c2);
+            row.iter_mut()
+                .zip(&cx.q.data[base..base + d])
+                .for_each(|(o, &x)| *o = x * cx.c2);
         } else {
-            row.iter_mut().enumerate().for_each(|(j, o)| *o = cx.q.at(b, h, q0 + i, j) * cx.c2);
+            row.iter_mut()
+                .enumerate()
+                .for_each(|(j, o)| *o = cx.q.at(b, h, q0 + i, j) * cx.c2);
         }
     }
 }
@@ -357,16 +382,35 @@ fn check_qkv(op: &'static str, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Dim
     }
     for t in [k, v] {
         if t.dtype() != q.dtype() {
-            return Err(Error::DTypeMismatch { op, lhs: q.dtype(), rhs: t.dtype() });
+            return Err(Error::DTypeMismatch {
+                op,
+                lhs: q.dtype(),
+                rhs: t.dtype(),
+            });
         }
         if !t.device().same(q.device()) {
-            return Err(Error::DeviceMismatch { op, lhs: q.device().to_string(), rhs: t.device().to_string() });
+            return Err(Error::DeviceMismatch {
+                op,
+                lhs: q.device().to_string(),
+                rhs: t.device().to_string(),
+            });
         }
     }
     if !q.dtype().is_float() {
-        return Err(Error::DType { op, dtype: q.dtype(), details: " (needs a float tensor)".into() });
+        return Err(Error::DType {
+            op,
+            dtype: q.dtype(),
+            details: " (needs a float tensor)".into(),
+        });
     }
-    let dims = Dims { b: qs[0], h: qs[1], lq: qs[2], lk: ks[2], d: qs[3], dv: vs[3] };
+    let dims = Dims {
+        b: qs[0],
+        h: qs[1],
+        lq: qs[2],
+        lk: ks[2],
+        d: qs[3],
+        dv: vs[3],
+    };
     if dims.lk == 0 || dims.d == 0 || dims.dv == 0 {
         return Err(Error::shape(
             op,
@@ -386,16 +430,34 @@ pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, causal: bool) -> Res
 
 /// [`sdpa`] that also returns the row log-sum-exps `[B, H, Lq]` of the (scaled, masked) scores,
 /// in the compute dtype (f32 for half inputs), which [`sdpa_backward`] needs.
-pub fn sdpa_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, causal: bool) -> Result<(Tensor, Tensor)> {
+pub fn sdpa_fwd(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    causal: bool,
+) -> Result<(Tensor, Tensor)> {
     sdpa_fwd_blocks(q, k, v, scale, causal, BLOCKS)
 }
 
-pub(crate) fn sdpa_fwd_blocks(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, causal: bool, blocks: Blocks) -> Result<(Tensor, Tensor)> {
+pub(crate) fn sdpa_fwd_blocks(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    causal: bool,
+    blocks: Blocks,
+) -> Result<(Tensor, Tensor)> {
     let op = "sdpa";
     match q.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: q.device().to_string() }),
+        Device::Wgpu(_) => {
+            return Err(Error::NotOnDevice {
+                op,
+                device: q.device().to_string(),
+            })
+        }
     }
     let dims = check_qkv(op, q, k, v)?;
     if !scale.is_finite() {
@@ -403,7 +465,15 @@ pub(crate) fn sdpa_fwd_blocks(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, ca
     }
     let (qc, dt) = float_compute(op, q)?;
     let (kc, vc) = (k.to_dtype(qc.dtype())?, v.to_dtype(qc.dtype())?);
-    fn run<T: AttnElem>(q: &Tensor, k: &Tensor, v: &Tensor, dims: Dims, scale: f64, causal: bool, blocks: Blocks) -> Result<(Tensor, Tensor)> {
+    fn run<T: AttnElem>(
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        dims: Dims,
+        scale: f64,
+        causal: bool,
+        blocks: Blocks,
+    ) -> Result<(Tensor, Tensor)> {
         let op = "sdpa";
         let blocks = blocks.fit(dims);
         let Dims { b, h, lq, dv, .. } = dims;
@@ -426,14 +496,23 @@ pub(crate) fn sdpa_fwd_blocks(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, ca
         let mut lse = vec![T::zero(); b * h * lq];
         if lq > 0 {
             let bq = blocks.fwd_q;
-            out.par_chunks_mut(lq * dv).zip(lse.par_chunks_mut(lq)).enumerate().for_each(|(bh, (o, l))| {
-                o.par_chunks_mut(bq * dv).zip(l.par_chunks_mut(bq)).enumerate().for_each(|(qb, (o, l))| {
-                    fwd_block(&cx, blocks.fwd_k, bh / h, bh % h, qb * bq, o, l);
+            out.par_chunks_mut(lq * dv)
+                .zip(lse.par_chunks_mut(lq))
+                .enumerate()
+                .for_each(|(bh, (o, l))| {
+                    o.par_chunks_mut(bq * dv)
+                        .zip(l.par_chunks_mut(bq))
+                        .enumerate()
+                        .for_each(|(qb, (o, l))| {
+                            fwd_block(&cx, blocks.fwd_k, bh / h, bh % h, qb * bq, o, l);
+                        });
                 });
-            });
         }
         drop(outputs);
-        Ok((Tensor::from_vec(out, &[b, h, lq, dv])?, Tensor::from_vec(lse, &[b, h, lq])?))
+        Ok((
+            Tensor::from_vec(out, &[b, h, lq, dv])?,
+            Tensor::from_vec(lse, &[b, h, lq])?,
+        ))
     }
     let (out, lse) = match qc.dtype() {
         DType::F32 => run::<f32>(&qc, &kc, &vc, dims, scale, causal, blocks)?,
@@ -477,28 +556,53 @@ pub(crate) fn sdpa_backward_blocks(
     match q.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: q.device().to_string() }),
+        Device::Wgpu(_) => {
+            return Err(Error::NotOnDevice {
+                op,
+                device: q.device().to_string(),
+            })
+        }
     }
     let dims = check_qkv(op, q, k, v)?;
     let Dims { b, h, lq, dv, .. } = dims;
     let oshape = [b, h, lq, dv];
     for (what, t) in [("out", out), ("grad_out", grad_out)] {
         if t.shape() != oshape {
-            return Err(Error::shape(op, format!("{what} {:?}: expected {oshape:?} for q {:?}, v {:?}", t.shape(), q.shape(), v.shape())));
+            return Err(Error::shape(
+                op,
+                format!(
+                    "{what} {:?}: expected {oshape:?} for q {:?}, v {:?}",
+                    t.shape(),
+                    q.shape(),
+                    v.shape()
+                ),
+            ));
         }
         if t.dtype() != q.dtype() {
-            return Err(Error::DTypeMismatch { op, lhs: q.dtype(), rhs: t.dtype() });
+            return Err(Error::DTypeMismatch {
+                op,
+                lhs: q.dtype(),
+                rhs: t.dtype(),
+            });
         }
     }
     if lse.shape() != [b, h, lq] {
-        return Err(Error::shape(op, format!("lse {:?}: expected {:?}", lse.shape(), [b, h, lq])));
+        return Err(Error::shape(
+            op,
+            format!("lse {:?}: expected {:?}", lse.shape(), [b, h, lq]),
+        ));
     }
     if !scale.is_finite() {
         return Err(Error::arg(op, format!("scale {scale} must be finite")));
     }
     let (qc, dt) = float_compute(op, q)?;
     let ct = qc.dtype();
-    let (kc, vc, oc, gc) = (k.to_dtype(ct)?, v.to_dtype(ct)?, out.to_dtype(ct)?, grad_out.to_dtype(ct)?);
+    let (kc, vc, oc, gc) = (
+        k.to_dtype(ct)?,
+        v.to_dtype(ct)?,
+        out.to_dtype(ct)?,
+        grad_out.to_dtype(ct)?,
+    );
     let lse = lse.to_vec_f64()?;
     let (dq, dk, dvt) = match ct {
         DType::F32 => bwd::<f32>(&qc, &kc, &vc, &oc, &gc, &lse, dims, scale, causal, blocks)?,
@@ -511,14 +615,24 @@ pub(crate) fn sdpa_backward_blocks(
 /// Boundaries (in key blocks) of the chunks each head's backward is split into: contiguous
 /// ranges of roughly equal work (with a causal mask, early key blocks meet more query blocks).
 fn key_chunks(dims: Dims, blocks: Blocks, causal: bool, elem: usize) -> Vec<usize> {
-    let Dims { b, h, lq, lk, d, .. } = dims;
+    let Dims {
+        b, h, lq, lk, d, ..
+    } = dims;
     let (bq, bk) = (blocks.bwd_q, blocks.bwd_k);
     let (nkb, nqb, bh) = (lk.div_ceil(bk), lq.div_ceil(bq), b * h);
     let mut c = BWD_TARGET_TASKS.div_ceil(bh.max(1)).clamp(1, nkb.max(1));
     while c > 1 && (c - 1) * bh * lq * d * elem > BWD_PARTIAL_BYTES {
         c -= 1;
     }
-    let work: Vec<usize> = (0..nkb).map(|kb| if causal { nqb - (kb * bk / bq).min(nqb) } else { nqb }).collect();
+    let work: Vec<usize> = (0..nkb)
+        .map(|kb| {
+            if causal {
+                nqb - (kb * bk / bq).min(nqb)
+            } else {
+                nqb
+            }
+        })
+        .collect();
     let total: usize = work.iter().sum();
     let mut bounds = vec![0];
     let mut acc = 0;
@@ -557,7 +671,14 @@ fn bwd<T: AttnElem>(
     blocks: Blocks,
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let op = "sdpa_backward";
-    let Dims { b, h, lq, lk, d, dv } = dims;
+    let Dims {
+        b,
+        h,
+        lq,
+        lk,
+        d,
+        dv,
+    } = dims;
     let bh_n = b * h;
     let blocks = blocks.fit(dims);
     let (ov, gv) = (View::<T>::new(o, op)?, View::<T>::new(dout, op)?);
@@ -565,12 +686,19 @@ fn bwd<T: AttnElem>(
     let elem = std::mem::size_of::<T>();
     let _rows_scratch = ScratchGuard::new(2 * bh_n * lq * elem);
     let mut delta = vec![T::zero(); bh_n * lq];
-    delta.par_chunks_mut(lq.max(1)).enumerate().for_each(|(bh, dl)| {
-        let (bi, hi) = (bh / h, bh % h);
-        for (i, dl) in dl.iter_mut().enumerate() {
-            *dl = T::cast_f64((0..dv).map(|j| ov.at(bi, hi, i, j).as_f64() * gv.at(bi, hi, i, j).as_f64()).sum::<f64>());
-        }
-    });
+    delta
+        .par_chunks_mut(lq.max(1))
+        .enumerate()
+        .for_each(|(bh, dl)| {
+            let (bi, hi) = (bh / h, bh % h);
+            for (i, dl) in dl.iter_mut().enumerate() {
+                *dl = T::cast_f64(
+                    (0..dv)
+                        .map(|j| ov.at(bi, hi, i, j).as_f64() * gv.at(bi, hi, i, j).as_f64())
+                        .sum::<f64>(),
+                );
+            }
+        });
     let lse2: Vec<T> = lse.iter().map(|&l| T::cast_f64(l * LOG2_E)).collect();
     let cx = Ctx {
         q: View::new(q, op)?,
@@ -593,7 +721,12 @@ fn bwd<T: AttnElem>(
         let nchunks = bounds.len() - 1;
         let bk = blocks.bwd_k;
         let mut tasks = Vec::with_capacity(bh_n * nchunks);
-        for (bh, ((dk_h, dv_h), dq_h)) in dk.chunks_mut(lk * d).zip(dvv.chunks_mut(lk * dv)).zip(dq.chunks_mut(lq * d)).enumerate() {
+        for (bh, ((dk_h, dv_h), dq_h)) in dk
+            .chunks_mut(lk * d)
+            .zip(dvv.chunks_mut(lk * dv))
+            .zip(dq.chunks_mut(lq * d))
+            .enumerate()
+        {
             let (mut dk_rest, mut dv_rest, mut dq_h) = (dk_h, dv_h, Some(dq_h));
             for w in bounds.windows(2) {
                 let rows = (w[1] * bk).min(lk) - w[0] * bk;
@@ -601,7 +734,14 @@ fn bwd<T: AttnElem>(
                 dk_rest = r;
                 let (dv_c, r) = dv_rest.split_at_mut(rows * dv);
                 dv_rest = r;
-                tasks.push(Task { bh, kb0: w[0], kb1: w[1], dk: dk_c, dv: dv_c, dq: dq_h.take() });
+                tasks.push(Task {
+                    bh,
+                    kb0: w[0],
+                    kb1: w[1],
+                    dk: dk_c,
+                    dv: dv_c,
+                    dq: dq_h.take(),
+                });
             }
         }
         let parts: Vec<Option<(usize, Vec<T>, ScratchGuard)>> = tasks
@@ -613,7 +753,11 @@ fn bwd<T: AttnElem>(
                 }
                 None => {
                     // Query rows before the chunk's first key are masked out under causal.
-                    let r0 = if causal { (t.kb0 * bk / blocks.bwd_q * blocks.bwd_q).min(lq) } else { 0 };
+                    let r0 = if causal {
+                        (t.kb0 * bk / blocks.bwd_q * blocks.bwd_q).min(lq)
+                    } else {
+                        0
+                    };
                     let guard = ScratchGuard::new((lq - r0) * d * elem);
                     let mut part = vec![T::zero(); (lq - r0) * d];
                     bwd_chunk(&cx, blocks, t.bh, t.kb0, t.kb1, t.dk, t.dv, &mut part, r0);
@@ -622,11 +766,16 @@ fn bwd<T: AttnElem>(
             })
             .collect();
         if nchunks > 1 {
-            dq.par_chunks_mut(lq * d).enumerate().for_each(|(bh, dq_h)| {
-                for (r0, part, _) in parts[bh * nchunks..(bh + 1) * nchunks].iter().flatten() {
-                    dq_h[r0 * d..].iter_mut().zip(part).for_each(|(a, &p)| *a += p);
-                }
-            });
+            dq.par_chunks_mut(lq * d)
+                .enumerate()
+                .for_each(|(bh, dq_h)| {
+                    for (r0, part, _) in parts[bh * nchunks..(bh + 1) * nchunks].iter().flatten() {
+                        dq_h[r0 * d..]
+                            .iter_mut()
+                            .zip(part)
+                            .for_each(|(a, &p)| *a += p);
+                    }
+                });
         }
     }
     drop(outputs);
@@ -643,7 +792,12 @@ mod tests {
     use crate::ops::norm::tests::assert_close;
 
     /// Small blocks so that short sequences span many blocks with ragged ends.
-    const TINY: Blocks = Blocks { fwd_q: 3, fwd_k: 5, bwd_q: 4, bwd_k: 3 };
+    const TINY: Blocks = Blocks {
+        fwd_q: 3,
+        fwd_k: 5,
+        bwd_q: 4,
+        bwd_k: 3,
+    };
 
     fn rand(seed: u64, shape: &[usize], dt: DType) -> Tensor {
         Tensor::randn(seed, 0.0, 1.0, shape, dt, &Device::Cpu).unwrap()
@@ -663,8 +817,23 @@ mod tests {
 
     /// Materialises P = softmax(q·kᵀ·scale + mask) per head and differentiates it directly:
     /// dV = Pᵀ·dO, dP = dO·vᵀ, dS = P ∘ (dP − rowsum(P ∘ dP)), dQ = dS·k·scale, dK = dSᵀ·q·scale.
-    fn naive(q: &[f64], k: &[f64], v: &[f64], dout: &[f64], dims: Dims, scale: f64, causal: bool) -> Naive {
-        let Dims { b, h, lq, lk, d, dv } = dims;
+    fn naive(
+        q: &[f64],
+        k: &[f64],
+        v: &[f64],
+        dout: &[f64],
+        dims: Dims,
+        scale: f64,
+        causal: bool,
+    ) -> Naive {
+        let Dims {
+            b,
+            h,
+            lq,
+            lk,
+            d,
+            dv,
+        } = dims;
         let mut r = Naive {
             out: vec![0.0; b * h * lq * dv],
             lse: vec![0.0; b * h * lq],
@@ -677,7 +846,16 @@ mod tests {
             let mut p = vec![0.0; lq * lk];
             for i in 0..lq {
                 let s: Vec<f64> = (0..lk)
-                    .map(|j| if causal && j > i { f64::NEG_INFINITY } else { scale * (0..d).map(|t| q[qo + i * d + t] * k[ko + j * d + t]).sum::<f64>() })
+                    .map(|j| {
+                        if causal && j > i {
+                            f64::NEG_INFINITY
+                        } else {
+                            scale
+                                * (0..d)
+                                    .map(|t| q[qo + i * d + t] * k[ko + j * d + t])
+                                    .sum::<f64>()
+                        }
+                    })
                     .collect();
                 let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                 let sum: f64 = s.iter().map(|x| (x - m).exp()).sum();
@@ -690,7 +868,13 @@ mod tests {
                 }
             }
             for i in 0..lq {
-                let dp: Vec<f64> = (0..lk).map(|j| (0..dv).map(|t| dout[oo + i * dv + t] * v[vo + j * dv + t]).sum()).collect();
+                let dp: Vec<f64> = (0..lk)
+                    .map(|j| {
+                        (0..dv)
+                            .map(|t| dout[oo + i * dv + t] * v[vo + j * dv + t])
+                            .sum()
+                    })
+                    .collect();
                 let rs: f64 = (0..lk).map(|j| p[i * lk + j] * dp[j]).sum();
                 for j in 0..lk {
                     let pij = p[i * lk + j];
@@ -709,12 +893,31 @@ mod tests {
     }
 
     fn inputs(seed: u64, dims: Dims, dt: DType) -> (Tensor, Tensor, Tensor, Tensor) {
-        let Dims { b, h, lq, lk, d, dv } = dims;
-        (rand(seed, &[b, h, lq, d], dt), rand(seed + 1, &[b, h, lk, d], dt), rand(seed + 2, &[b, h, lk, dv], dt), rand(seed + 3, &[b, h, lq, dv], dt))
+        let Dims {
+            b,
+            h,
+            lq,
+            lk,
+            d,
+            dv,
+        } = dims;
+        (
+            rand(seed, &[b, h, lq, d], dt),
+            rand(seed + 1, &[b, h, lk, d], dt),
+            rand(seed + 2, &[b, h, lk, dv], dt),
+            rand(seed + 3, &[b, h, lq, dv], dt),
+        )
     }
 
     fn dims(b: usize, h: usize, lq: usize, lk: usize, d: usize, dv: usize) -> Dims {
-        Dims { b, h, lq, lk, d, dv }
+        Dims {
+            b,
+            h,
+            lq,
+            lk,
+            d,
+            dv,
+        }
     }
 
     #[test]
@@ -729,7 +932,12 @@ mod tests {
                 worst = (x, rel);
             }
         }
-        assert!(worst.1 < 3e-7, "fast_exp2 relative error {:e} at x = {}", worst.1, worst.0);
+        assert!(
+            worst.1 < 3e-7,
+            "fast_exp2 relative error {:e} at x = {}",
+            worst.1,
+            worst.0
+        );
         assert_eq!((0.0f32).fast_exp2(), 1.0);
         assert!((-1e30f32).fast_exp2() <= 2f32.powi(-126) && f32::NEG_INFINITY.fast_exp2() >= 0.0);
     }
@@ -737,7 +945,12 @@ mod tests {
     #[test]
     fn sdpa_forward_matches_naive_reference() {
         // Lq ≠ Lk both ways, lengths that are not multiples of any block size, D ≠ Dv.
-        let shapes = [dims(2, 2, 37, 53, 5, 7), dims(1, 3, 53, 37, 8, 4), dims(1, 1, 1, 1, 3, 2), dims(1, 2, 300, 270, 16, 16)];
+        let shapes = [
+            dims(2, 2, 37, 53, 5, 7),
+            dims(1, 3, 53, 37, 8, 4),
+            dims(1, 1, 1, 1, 3, 2),
+            dims(1, 2, 300, 270, 16, 16),
+        ];
         for (si, &dm) in shapes.iter().enumerate() {
             for dt in [DType::F32, DType::F64] {
                 let (q, k, v, g) = inputs(10 * si as u64, dm, dt);
@@ -745,7 +958,8 @@ mod tests {
                 for causal in [false, true] {
                     let want = naive(&v64(&q), &v64(&k), &v64(&v), &v64(&g), dm, scale, causal);
                     for blocks in [BLOCKS, TINY] {
-                        let (out, lse) = sdpa_fwd_blocks(&q, &k, &v, scale, causal, blocks).unwrap();
+                        let (out, lse) =
+                            sdpa_fwd_blocks(&q, &k, &v, scale, causal, blocks).unwrap();
                         let tol = if dt == DType::F32 { 2e-5 } else { 1e-12 };
                         let what = format!("{dm:?} {dt} causal={causal} {blocks:?}");
                         assert_close(&format!("out {what}"), &v64(&out), &want.out, tol, tol);
@@ -759,14 +973,19 @@ mod tests {
     #[test]
     fn sdpa_reads_strided_and_broadcast_inputs_in_place() {
         let dm = dims(2, 3, 19, 23, 6, 5);
-        let q = rand(1, &[2, 19, 3, 6], DType::F32).permute(&[0, 2, 1, 3]).unwrap(); // [B, L, H, D] layout
-        let k = rand(2, &[2, 1, 23, 6], DType::F32).broadcast_to(&[2, 3, 23, 6]).unwrap(); // shared over heads
+        let q = rand(1, &[2, 19, 3, 6], DType::F32)
+            .permute(&[0, 2, 1, 3])
+            .unwrap(); // [B, L, H, D] layout
+        let k = rand(2, &[2, 1, 23, 6], DType::F32)
+            .broadcast_to(&[2, 3, 23, 6])
+            .unwrap(); // shared over heads
         let v = rand(3, &[2, 3, 5, 23], DType::F32).transpose(2, 3).unwrap(); // column-major rows
         let g = rand(4, &[2, 3, 19, 5], DType::F32);
         let want = naive(&v64(&q), &v64(&k), &v64(&v), &v64(&g), dm, 0.4, true);
         let (out, lse) = sdpa_fwd_blocks(&q, &k, &v, 0.4, true, TINY).unwrap();
         assert_close("strided out", &v64(&out), &want.out, 2e-5, 2e-5);
-        let (dq, dk, dv) = sdpa_backward_blocks(&q, &k, &v, &out, &lse, &g, 0.4, true, TINY).unwrap();
+        let (dq, dk, dv) =
+            sdpa_backward_blocks(&q, &k, &v, &out, &lse, &g, 0.4, true, TINY).unwrap();
         assert_close("strided dq", &v64(&dq), &want.dq, 1e-4, 1e-5);
         assert_close("strided dk", &v64(&dk), &want.dk, 1e-4, 1e-5);
         assert_close("strided dv", &v64(&dv), &want.dv, 1e-4, 1e-5);
@@ -779,16 +998,26 @@ mod tests {
                 let (q, k, v, u) = inputs(40, dm, DType::F64);
                 let scale = 0.7;
                 let (out, lse) = sdpa_fwd_blocks(&q, &k, &v, scale, causal, TINY).unwrap();
-                let (dq, dk, dv) = sdpa_backward_blocks(&q, &k, &v, &out, &lse, &u, scale, causal, TINY).unwrap();
+                let (dq, dk, dv) =
+                    sdpa_backward_blocks(&q, &k, &v, &out, &lse, &u, scale, causal, TINY).unwrap();
                 let uv = v64(&u);
                 let base = [v64(&q), v64(&k), v64(&v)];
                 let shapes = [q.shape().to_vec(), k.shape().to_vec(), v.shape().to_vec()];
                 let loss = |p: &[Vec<f64>]| -> f64 {
-                    let t: Vec<Tensor> = p.iter().zip(&shapes).map(|(x, s)| Tensor::from_slice(x, s).unwrap()).collect();
-                    let o = sdpa_fwd_blocks(&t[0], &t[1], &t[2], scale, causal, TINY).unwrap().0;
+                    let t: Vec<Tensor> = p
+                        .iter()
+                        .zip(&shapes)
+                        .map(|(x, s)| Tensor::from_slice(x, s).unwrap())
+                        .collect();
+                    let o = sdpa_fwd_blocks(&t[0], &t[1], &t[2], scale, causal, TINY)
+                        .unwrap()
+                        .0;
                     v64(&o).iter().zip(&uv).map(|(a, b)| a * b).sum()
                 };
-                for (which, (name, got)) in [("dq", &dq), ("dk", &dk), ("dv", &dv)].into_iter().enumerate() {
+                for (which, (name, got)) in [("dq", &dq), ("dk", &dk), ("dv", &dv)]
+                    .into_iter()
+                    .enumerate()
+                {
                     let fd: Vec<f64> = (0..base[which].len())
                         .map(|i| {
                             let mut p = base.to_vec();
@@ -798,7 +1027,13 @@ mod tests {
                             (lp - loss(&p)) / 2e-6
                         })
                         .collect();
-                    assert_close(&format!("{name} vs finite differences {dm:?} causal={causal}"), &v64(got), &fd, 1e-6, 1e-8);
+                    assert_close(
+                        &format!("{name} vs finite differences {dm:?} causal={causal}"),
+                        &v64(got),
+                        &fd,
+                        1e-6,
+                        1e-8,
+                    );
                 }
             }
         }
@@ -808,15 +1043,29 @@ mod tests {
     fn sdpa_backward_matches_naive_analytic_reference() {
         // f32 at moderate size with the default blocks and with small ones (several key chunks
         // per head with causal work balancing); f64 with tiny blocks at tight tolerance.
-        let small = Blocks { fwd_q: 16, fwd_k: 32, bwd_q: 16, bwd_k: 24 };
-        let cases = [(dims(1, 3, 150, 200, 16, 24), DType::F32, BLOCKS), (dims(1, 3, 150, 200, 16, 24), DType::F32, small), (dims(2, 2, 45, 70, 6, 5), DType::F64, TINY)];
+        let small = Blocks {
+            fwd_q: 16,
+            fwd_k: 32,
+            bwd_q: 16,
+            bwd_k: 24,
+        };
+        let cases = [
+            (dims(1, 3, 150, 200, 16, 24), DType::F32, BLOCKS),
+            (dims(1, 3, 150, 200, 16, 24), DType::F32, small),
+            (dims(2, 2, 45, 70, 6, 5), DType::F64, TINY),
+        ];
         for (dm, dt, blocks) in cases {
             let (q, k, v, g) = inputs(60, dm, dt);
             for causal in [false, true] {
                 let want = naive(&v64(&q), &v64(&k), &v64(&v), &v64(&g), dm, 0.3, causal);
                 let (out, lse) = sdpa_fwd_blocks(&q, &k, &v, 0.3, causal, blocks).unwrap();
-                let (dq, dk, dv) = sdpa_backward_blocks(&q, &k, &v, &out, &lse, &g, 0.3, causal, blocks).unwrap();
-                let (rtol, atol) = if dt == DType::F32 { (1e-4, 1e-5) } else { (1e-11, 1e-12) };
+                let (dq, dk, dv) =
+                    sdpa_backward_blocks(&q, &k, &v, &out, &lse, &g, 0.3, causal, blocks).unwrap();
+                let (rtol, atol) = if dt == DType::F32 {
+                    (1e-4, 1e-5)
+                } else {
+                    (1e-11, 1e-12)
+                };
                 let what = format!("{dm:?} {dt} causal={causal} {blocks:?}");
                 assert_close(&format!("dq {what}"), &v64(&dq), &want.dq, rtol, atol);
                 assert_close(&format!("dk {what}"), &v64(&dk), &want.dk, rtol, atol);
@@ -827,7 +1076,12 @@ mod tests {
 
     #[test]
     fn backward_key_chunks_partition_the_key_blocks() {
-        let blocks = Blocks { fwd_q: 64, fwd_k: 256, bwd_q: 64, bwd_k: 128 };
+        let blocks = Blocks {
+            fwd_q: 64,
+            fwd_k: 256,
+            bwd_q: 64,
+            bwd_k: 128,
+        };
         for causal in [false, true] {
             let b = key_chunks(dims(1, 5, 4096, 4096, 64, 64), blocks, causal, 4);
             assert_eq!((b[0], *b.last().unwrap(), b.len()), (0, 32, 5), "{b:?}");
@@ -838,26 +1092,41 @@ mod tests {
             }
         }
         // Enough heads: one chunk per head, dq written in place.
-        assert_eq!(key_chunks(dims(4, 8, 512, 512, 64, 64), blocks, false, 4), vec![0, 4]);
+        assert_eq!(
+            key_chunks(dims(4, 8, 512, 512, 64, 64), blocks, false, 4),
+            vec![0, 4]
+        );
     }
 
     #[test]
     fn sdpa_is_bit_identical_across_thread_counts() {
         let dm = dims(1, 2, 100, 90, 8, 8);
         let (q, k, v, g) = inputs(70, dm, DType::F32);
-        let small = Blocks { fwd_q: 16, fwd_k: 32, bwd_q: 16, bwd_k: 24 };
+        let small = Blocks {
+            fwd_q: 16,
+            fwd_k: 32,
+            bwd_q: 16,
+            bwd_k: 24,
+        };
         let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
             pool.install(|| {
                 let (o, l) = sdpa_fwd_blocks(&q, &k, &v, 0.5, true, small).unwrap();
-                let (a, b, c) = sdpa_backward_blocks(&q, &k, &v, &o, &l, &g, 0.5, true, small).unwrap();
+                let (a, b, c) =
+                    sdpa_backward_blocks(&q, &k, &v, &o, &l, &g, 0.5, true, small).unwrap();
                 [o, l, a, b, c].map(|t| t.to_vec::<f32>().unwrap())
             })
         };
         let (one, three) = (run(1), run(3));
         for (i, (a, b)) in one.iter().zip(&three).enumerate() {
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert!(bits(a) == bits(b), "output {i} differs between 1 and 3 threads");
+            assert!(
+                bits(a) == bits(b),
+                "output {i} differs between 1 and 3 threads"
+            );
         }
     }
 
@@ -875,21 +1144,60 @@ mod tests {
     #[test]
     fn sdpa_rejects_bad_shapes() {
         let f = DType::F32;
-        let (q, k, v) = (rand(1, &[1, 2, 5, 4], f), rand(2, &[1, 2, 6, 4], f), rand(3, &[1, 2, 6, 3], f));
-        let e = sdpa(&q, &k, &rand(4, &[1, 2, 7, 3], f), 1.0, false).unwrap_err().to_string();
-        assert!(e.contains("sdpa") && e.contains("v [1, 2, 7, 3]") && e.contains("[B, H, Lk, Dv]"), "{e}");
-        let e = sdpa(&q, &rand(5, &[1, 2, 6, 5], f), &v, 1.0, false).unwrap_err().to_string();
+        let (q, k, v) = (
+            rand(1, &[1, 2, 5, 4], f),
+            rand(2, &[1, 2, 6, 4], f),
+            rand(3, &[1, 2, 6, 3], f),
+        );
+        let e = sdpa(&q, &k, &rand(4, &[1, 2, 7, 3], f), 1.0, false)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sdpa") && e.contains("v [1, 2, 7, 3]") && e.contains("[B, H, Lk, Dv]"),
+            "{e}"
+        );
+        let e = sdpa(&q, &rand(5, &[1, 2, 6, 5], f), &v, 1.0, false)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("k [1, 2, 6, 5]"), "{e}");
-        let e = sdpa(&rand(6, &[2, 5, 4], f), &k, &v, 1.0, false).unwrap_err().to_string();
+        let e = sdpa(&rand(6, &[2, 5, 4], f), &k, &v, 1.0, false)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("q [2, 5, 4]"), "{e}");
-        let e = sdpa(&q, &k.to_dtype(DType::F64).unwrap(), &v, 1.0, false).unwrap_err().to_string();
+        let e = sdpa(&q, &k.to_dtype(DType::F64).unwrap(), &v, 1.0, false)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("f32 vs f64"), "{e}");
-        let e = sdpa(&q, &rand(7, &[1, 2, 0, 4], f), &rand(8, &[1, 2, 0, 3], f), 1.0, false).unwrap_err().to_string();
+        let e = sdpa(
+            &q,
+            &rand(7, &[1, 2, 0, 4], f),
+            &rand(8, &[1, 2, 0, 3], f),
+            1.0,
+            false,
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("at least one key"), "{e}");
         let (o, lse) = sdpa_fwd(&q, &k, &v, 1.0, false).unwrap();
-        let e = sdpa_backward(&q, &k, &v, &o, &lse.reshape(&[2, 5]).unwrap(), &o, 1.0, false).unwrap_err().to_string();
-        assert!(e.contains("sdpa_backward") && e.contains("lse [2, 5]"), "{e}");
-        let e = sdpa_backward(&q, &k, &v, &o, &lse, &rand(9, &[1, 2, 5, 4], f), 1.0, false).unwrap_err().to_string();
+        let e = sdpa_backward(
+            &q,
+            &k,
+            &v,
+            &o,
+            &lse.reshape(&[2, 5]).unwrap(),
+            &o,
+            1.0,
+            false,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("sdpa_backward") && e.contains("lse [2, 5]"),
+            "{e}"
+        );
+        let e = sdpa_backward(&q, &k, &v, &o, &lse, &rand(9, &[1, 2, 5, 4], f), 1.0, false)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("grad_out [1, 2, 5, 4]"), "{e}");
     }
 }

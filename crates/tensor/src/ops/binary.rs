@@ -84,7 +84,11 @@ pub fn derivative<T: FloatElem>(op: BinaryOp, a: T, b: T, g: T) -> (T, T) {
         BinaryOp::Mul => (g * b, g * a),
         BinaryOp::Div => (g / b, -g * a / (b * b)),
         BinaryOp::Maximum | BinaryOp::Minimum => {
-            let first = if op == BinaryOp::Maximum { a > b } else { a < b };
+            let first = if op == BinaryOp::Maximum {
+                a > b
+            } else {
+                a < b
+            };
             if a == b {
                 (g * half, g * half)
             } else if first {
@@ -94,8 +98,16 @@ pub fn derivative<T: FloatElem>(op: BinaryOp, a: T, b: T, g: T) -> (T, T) {
             }
         }
         BinaryOp::Pow => {
-            let da = if b == T::zero() { T::zero() } else { g * b * a.powf(b - T::one()) };
-            let db = if a == T::zero() && b >= T::zero() { T::zero() } else { g * a.powf(b) * a.ln() };
+            let da = if b == T::zero() {
+                T::zero()
+            } else {
+                g * b * a.powf(b - T::one())
+            };
+            let db = if a == T::zero() && b >= T::zero() {
+                T::zero()
+            } else {
+                g * a.powf(b) * a.ln()
+            };
             (da, db)
         }
     }
@@ -103,10 +115,18 @@ pub fn derivative<T: FloatElem>(op: BinaryOp, a: T, b: T, g: T) -> (T, T) {
 
 fn check_pair(op: &'static str, a: &Tensor, b: &Tensor) -> Result<()> {
     if a.dtype() != b.dtype() {
-        return Err(Error::DTypeMismatch { op, lhs: a.dtype(), rhs: b.dtype() });
+        return Err(Error::DTypeMismatch {
+            op,
+            lhs: a.dtype(),
+            rhs: b.dtype(),
+        });
     }
     if !a.device().same(b.device()) {
-        return Err(Error::DeviceMismatch { op, lhs: a.device().to_string(), rhs: b.device().to_string() });
+        return Err(Error::DeviceMismatch {
+            op,
+            lhs: a.device().to_string(),
+            rhs: b.device().to_string(),
+        });
     }
     Ok(())
 }
@@ -117,7 +137,12 @@ impl Tensor {
         if self.shape() != rhs.shape() {
             return Err(Error::shape(
                 op.name(),
-                format!("{:?} vs {:?} (use broadcast_{} to broadcast)", self.shape(), rhs.shape(), op.name()),
+                format!(
+                    "{:?} vs {:?} (use broadcast_{} to broadcast)",
+                    self.shape(),
+                    rhs.shape(),
+                    op.name()
+                ),
             ));
         }
         self.broadcast_binary(rhs, op)
@@ -130,15 +155,38 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::binary(d, &self.broadcast_to(&shape)?, &rhs.broadcast_to(&shape)?, op),
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::binary(
+                    d,
+                    &self.broadcast_to(&shape)?,
+                    &rhs.broadcast_to(&shape)?,
+                    op,
+                )
+            }
         }
         let dt = self.dtype();
-        let (a, b) = (self.to_dtype(dt.compute_dtype())?, rhs.to_dtype(dt.compute_dtype())?);
-        let (la, lb) = (a.layout().broadcast_to(&shape)?, b.layout().broadcast_to(&shape)?);
+        let (a, b) = (
+            self.to_dtype(dt.compute_dtype())?,
+            rhs.to_dtype(dt.compute_dtype())?,
+        );
+        let (la, lb) = (
+            a.layout().broadcast_to(&shape)?,
+            b.layout().broadcast_to(&shape)?,
+        );
         let (sa, sb) = (a.cpu(op.name())?, b.cpu(op.name())?);
         let out = match a.dtype() {
-            DType::F32 => Tensor::from_vec(map2(sa.slice::<f32>()?, &la, sb.slice::<f32>()?, &lb, |x, y| apply(op, x, y)), &shape)?,
-            DType::F64 => Tensor::from_vec(map2(sa.slice::<f64>()?, &la, sb.slice::<f64>()?, &lb, |x, y| apply(op, x, y)), &shape)?,
+            DType::F32 => Tensor::from_vec(
+                map2(sa.slice::<f32>()?, &la, sb.slice::<f32>()?, &lb, |x, y| {
+                    apply(op, x, y)
+                }),
+                &shape,
+            )?,
+            DType::F64 => Tensor::from_vec(
+                map2(sa.slice::<f64>()?, &la, sb.slice::<f64>()?, &lb, |x, y| {
+                    apply(op, x, y)
+                }),
+                &shape,
+            )?,
             d => return Err(Error::dtype(op.name(), d)),
         };
         out.to_dtype(dt)
@@ -146,25 +194,55 @@ impl Tensor {
 
     /// Fused backward: the gradients of `op(a, b)` with respect to both inputs at the broadcast
     /// shape of `grad` (reduce them to the input shapes with `sum_to_shape`).
-    pub fn binary_backward(a: &Tensor, b: &Tensor, op: BinaryOp, grad: &Tensor) -> Result<(Tensor, Tensor)> {
+    pub fn binary_backward(
+        a: &Tensor,
+        b: &Tensor,
+        op: BinaryOp,
+        grad: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
         check_pair(op.name(), a, b)?;
         let shape = grad.shape().to_vec();
         match a.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
             Device::Wgpu(d) => {
-                return crate::wgpu::ops::binary_backward(d, &a.broadcast_to(&shape)?, &b.broadcast_to(&shape)?, op, grad)
+                return crate::wgpu::ops::binary_backward(
+                    d,
+                    &a.broadcast_to(&shape)?,
+                    &b.broadcast_to(&shape)?,
+                    op,
+                    grad,
+                )
             }
         }
         let dt = a.dtype();
         let cd = dt.compute_dtype();
         let (a, b, g) = (a.to_dtype(cd)?, b.to_dtype(cd)?, grad.to_dtype(cd)?);
-        let (la, lb) = (a.layout().broadcast_to(&shape)?, b.layout().broadcast_to(&shape)?);
-        fn run<T: FloatElem>(op: BinaryOp, a: &Tensor, la: &crate::Layout, b: &Tensor, lb: &crate::Layout, g: &Tensor) -> Result<(Tensor, Tensor)> {
-            let (sa, sb, sg) = (a.cpu("binary_backward")?.slice::<T>()?, b.cpu("binary_backward")?.slice::<T>()?, g.cpu("binary_backward")?.slice::<T>()?);
-            let pairs: Vec<(T, T)> = map3((sa, la), (sb, lb), (sg, g.layout()), |x, y, g| derivative(op, x, y, g));
+        let (la, lb) = (
+            a.layout().broadcast_to(&shape)?,
+            b.layout().broadcast_to(&shape)?,
+        );
+        fn run<T: FloatElem>(
+            op: BinaryOp,
+            a: &Tensor,
+            la: &crate::Layout,
+            b: &Tensor,
+            lb: &crate::Layout,
+            g: &Tensor,
+        ) -> Result<(Tensor, Tensor)> {
+            let (sa, sb, sg) = (
+                a.cpu("binary_backward")?.slice::<T>()?,
+                b.cpu("binary_backward")?.slice::<T>()?,
+                g.cpu("binary_backward")?.slice::<T>()?,
+            );
+            let pairs: Vec<(T, T)> = map3((sa, la), (sb, lb), (sg, g.layout()), |x, y, g| {
+                derivative(op, x, y, g)
+            });
             let (ga, gb): (Vec<T>, Vec<T>) = pairs.into_iter().unzip();
-            Ok((Tensor::from_vec(ga, g.shape())?, Tensor::from_vec(gb, g.shape())?))
+            Ok((
+                Tensor::from_vec(ga, g.shape())?,
+                Tensor::from_vec(gb, g.shape())?,
+            ))
         }
         let (ga, gb) = match cd {
             DType::F32 => run::<f32>(op, &a, &la, &b, &lb, &g)?,
@@ -233,7 +311,10 @@ impl Tensor {
             r as u32
         };
         let (a, b) = (self.to_device(&Device::Cpu)?, rhs.to_device(&Device::Cpu)?);
-        let (la, lb) = (a.layout().broadcast_to(&shape)?, b.layout().broadcast_to(&shape)?);
+        let (la, lb) = (
+            a.layout().broadcast_to(&shape)?,
+            b.layout().broadcast_to(&shape)?,
+        );
         let (sa, sb) = (a.cpu("cmp")?, b.cpu("cmp")?);
         let out: Vec<u32> = crate::with_dtype!(a.dtype(), T => {
             map2(sa.slice::<T>()?, &la, sb.slice::<T>()?, &lb, |x: T, y: T| f(x.as_f64(), y.as_f64()))
@@ -247,10 +328,17 @@ impl Tensor {
         let s = broadcast_shapes("where", on_true.shape(), on_false.shape())?;
         let shape = broadcast_shapes("where", cond.shape(), &s)?;
         let dev = on_true.device().clone();
-        let (c, a, b) = (cond.to_device(&Device::Cpu)?, on_true.to_device(&Device::Cpu)?, on_false.to_device(&Device::Cpu)?);
+        let (c, a, b) = (
+            cond.to_device(&Device::Cpu)?,
+            on_true.to_device(&Device::Cpu)?,
+            on_false.to_device(&Device::Cpu)?,
+        );
         let c = c.to_dtype(DType::F64)?;
         let lc = c.layout().broadcast_to(&shape)?;
-        let (la, lb) = (a.layout().broadcast_to(&shape)?, b.layout().broadcast_to(&shape)?);
+        let (la, lb) = (
+            a.layout().broadcast_to(&shape)?,
+            b.layout().broadcast_to(&shape)?,
+        );
         let sc = c.cpu("where")?.slice::<f64>()?;
         let out = crate::with_dtype!(a.dtype(), T => {
             let v: Vec<T> = map3((sc, &lc), (a.cpu("where")?.slice::<T>()?, &la), (b.cpu("where")?.slice::<T>()?, &lb),
@@ -265,7 +353,14 @@ impl Tensor {
         let fill = Tensor::full(value, &[], self.dtype(), self.device())?;
         let out = Tensor::where_cond(mask, &fill, self)?;
         if out.shape() != self.shape() {
-            return Err(Error::shape("masked_fill", format!("mask {:?} does not broadcast to {:?}", mask.shape(), self.shape())));
+            return Err(Error::shape(
+                "masked_fill",
+                format!(
+                    "mask {:?} does not broadcast to {:?}",
+                    mask.shape(),
+                    self.shape()
+                ),
+            ));
         }
         Ok(out)
     }

@@ -34,7 +34,12 @@ pub struct Conv2dParams {
 
 impl Default for Conv2dParams {
     fn default() -> Self {
-        Conv2dParams { stride: (1, 1), padding: (0, 0), dilation: (1, 1), groups: 1 }
+        Conv2dParams {
+            stride: (1, 1),
+            padding: (0, 0),
+            dilation: (1, 1),
+            groups: 1,
+        }
     }
 }
 
@@ -51,7 +56,13 @@ pub struct ConvTranspose2dParams {
 
 impl Default for ConvTranspose2dParams {
     fn default() -> Self {
-        ConvTranspose2dParams { stride: (1, 1), padding: (0, 0), output_padding: (0, 0), dilation: (1, 1), groups: 1 }
+        ConvTranspose2dParams {
+            stride: (1, 1),
+            padding: (0, 0),
+            output_padding: (0, 0),
+            dilation: (1, 1),
+            groups: 1,
+        }
     }
 }
 
@@ -118,7 +129,11 @@ impl Geom {
     }
     /// 1×1, stride 1, no padding, output grid = input grid: the input already is the column matrix.
     fn pointwise(&self) -> bool {
-        self.kk() == 1 && self.s == (1, 1) && self.p == (0, 0) && self.oh == self.h && self.ow == self.w
+        self.kk() == 1
+            && self.s == (1, 1)
+            && self.p == (0, 0)
+            && self.oh == self.h
+            && self.ow == self.w
     }
     /// Output rows per tile so that `per_col` scratch elements per output column stay in budget,
     /// but at least `min_tile_cols` columns: narrower tiles would re-stream a large weight from
@@ -133,16 +148,27 @@ impl Geom {
     }
 }
 
-fn check_pairs(op: &'static str, stride: (usize, usize), dilation: (usize, usize), groups: usize) -> Result<()> {
+fn check_pairs(
+    op: &'static str,
+    stride: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+) -> Result<()> {
     if stride.0 == 0 || stride.1 == 0 || dilation.0 == 0 || dilation.1 == 0 || groups == 0 {
-        crate::bail_arg!(op, "stride {stride:?}, dilation {dilation:?} and groups {groups} must be positive");
+        crate::bail_arg!(
+            op,
+            "stride {stride:?}, dilation {dilation:?} and groups {groups} must be positive"
+        );
     }
     Ok(())
 }
 
 fn conv2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: Conv2dParams) -> Result<Geom> {
     if x.len() != 4 || wt.len() != 4 {
-        bail_shape!(op, "input {x:?} must be [N, C, H, W] and weight {wt:?} [O, C/groups, kh, kw]");
+        bail_shape!(
+            op,
+            "input {x:?} must be [N, C, H, W] and weight {wt:?} [O, C/groups, kh, kw]"
+        );
     }
     check_pairs(op, p.stride, p.dilation, p.groups)?;
     if x.contains(&0) || wt.contains(&0) {
@@ -155,7 +181,11 @@ fn conv2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: Conv2dParams) -> 
         bail_shape!(op, "groups {g} must divide input channels {c} (input {x:?}) and output channels {o} (weight {wt:?})");
     }
     if cg != c / g {
-        bail_shape!(op, "weight {wt:?} takes {cg} input channels per group, input {x:?} with groups {g} has {}", c / g);
+        bail_shape!(
+            op,
+            "weight {wt:?} takes {cg} input channels per group, input {x:?} with groups {g} has {}",
+            c / g
+        );
     }
     let out = |axis: &str, len: usize, k: usize, s: usize, pad: usize, d: usize| -> Result<usize> {
         let span = d * (k - 1) + 1;
@@ -166,15 +196,39 @@ fn conv2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: Conv2dParams) -> 
     };
     let oh = out("height", h, kh, p.stride.0, p.padding.0, p.dilation.0)?;
     let ow = out("width", w, kw, p.stride.1, p.padding.1, p.dilation.1)?;
-    Ok(Geom { n, c, h, w, o, oh, ow, kh, kw, s: p.stride, p: p.padding, d: p.dilation, groups: g, tile_bytes: TILE_BYTES, min_tile_cols: MIN_TILE_COLS })
+    Ok(Geom {
+        n,
+        c,
+        h,
+        w,
+        o,
+        oh,
+        ow,
+        kh,
+        kw,
+        s: p.stride,
+        p: p.padding,
+        d: p.dilation,
+        groups: g,
+        tile_bytes: TILE_BYTES,
+        min_tile_cols: MIN_TILE_COLS,
+    })
 }
 
 /// The conv2d whose input gradient is this transposed convolution: conv2d input = the transposed
 /// output `[N, C_out, H_out, W_out]`, conv2d output = the transposed input `[N, C_in, H, W]`, and the
 /// weight `[C_in, C_out/groups, kh, kw]` is read as a conv2d weight `[O, C/groups, kh, kw]`.
-fn conv_transpose2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: ConvTranspose2dParams) -> Result<Geom> {
+fn conv_transpose2d_geom(
+    op: &'static str,
+    x: &[usize],
+    wt: &[usize],
+    p: ConvTranspose2dParams,
+) -> Result<Geom> {
     if x.len() != 4 || wt.len() != 4 {
-        bail_shape!(op, "input {x:?} must be [N, C_in, H, W] and weight {wt:?} [C_in, C_out/groups, kh, kw]");
+        bail_shape!(
+            op,
+            "input {x:?} must be [N, C_in, H, W] and weight {wt:?} [C_in, C_out/groups, kh, kw]"
+        );
     }
     check_pairs(op, p.stride, p.dilation, p.groups)?;
     if x.contains(&0) || wt.contains(&0) {
@@ -184,12 +238,25 @@ fn conv_transpose2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: ConvTra
     let (wc, cog, kh, kw) = (wt[0], wt[1], wt[2], wt[3]);
     let g = p.groups;
     if cin % g != 0 {
-        bail_shape!(op, "groups {g} must divide input channels {cin} (input {x:?})");
+        bail_shape!(
+            op,
+            "groups {g} must divide input channels {cin} (input {x:?})"
+        );
     }
     if wc != cin {
-        bail_shape!(op, "weight {wt:?} is for {wc} input channels, input {x:?} has {cin}");
+        bail_shape!(
+            op,
+            "weight {wt:?} is for {wc} input channels, input {x:?} has {cin}"
+        );
     }
-    let out = |axis: &str, len: usize, k: usize, s: usize, pad: usize, d: usize, op_: usize| -> Result<usize> {
+    let out = |axis: &str,
+               len: usize,
+               k: usize,
+               s: usize,
+               pad: usize,
+               d: usize,
+               op_: usize|
+     -> Result<usize> {
         if op_ >= s && op_ >= d {
             crate::bail_arg!(op, "output_padding {op_} ({axis}) must be smaller than the stride {s} or the dilation {d}");
         }
@@ -199,8 +266,24 @@ fn conv_transpose2d_geom(op: &'static str, x: &[usize], wt: &[usize], p: ConvTra
         }
         Ok(full - 2 * pad)
     };
-    let hout = out("height", h, kh, p.stride.0, p.padding.0, p.dilation.0, p.output_padding.0)?;
-    let wout = out("width", w, kw, p.stride.1, p.padding.1, p.dilation.1, p.output_padding.1)?;
+    let hout = out(
+        "height",
+        h,
+        kh,
+        p.stride.0,
+        p.padding.0,
+        p.dilation.0,
+        p.output_padding.0,
+    )?;
+    let wout = out(
+        "width",
+        w,
+        kw,
+        p.stride.1,
+        p.padding.1,
+        p.dilation.1,
+        p.output_padding.1,
+    )?;
     Ok(Geom {
         n,
         c: cog * g,
@@ -253,7 +336,13 @@ impl Tile {
 }
 
 fn tiles(total_rows: usize, per_tile: usize) -> Vec<Tile> {
-    (0..total_rows).step_by(per_tile).map(|r0| Tile { r0, rows: per_tile.min(total_rows - r0) }).collect()
+    (0..total_rows)
+        .step_by(per_tile)
+        .map(|r0| Tile {
+            r0,
+            rows: per_tile.min(total_rows - r0),
+        })
+        .collect()
 }
 
 /// For one kernel tap along an axis: the output positions `lo..hi` whose input position
@@ -268,11 +357,23 @@ struct Span {
 fn span(out: usize, len: usize, s: usize, p: usize, d: usize, k: usize) -> Span {
     let off = k * d;
     let lo = if off >= p { 0 } else { (p - off).div_ceil(s) };
-    let hi = if len + p <= off { 0 } else { (len + p - off).div_ceil(s).min(out) };
+    let hi = if len + p <= off {
+        0
+    } else {
+        (len + p - off).div_ceil(s).min(out)
+    };
     if lo >= hi {
-        return Span { lo: 0, hi: 0, first: 0 };
+        return Span {
+            lo: 0,
+            hi: 0,
+            first: 0,
+        };
     }
-    Span { lo, hi, first: lo * s + off - p }
+    Span {
+        lo,
+        hi,
+        first: lo * s + off - p,
+    }
 }
 
 /// Input row read by output row `y` at kernel row `ki`, if inside the image.
@@ -283,12 +384,21 @@ fn input_row(g: &Geom, y: usize, ki: usize) -> Option<usize> {
 }
 
 fn width_spans(g: &Geom) -> Vec<Span> {
-    (0..g.kw).map(|kj| span(g.ow, g.w, g.s.1, g.p.1, g.d.1, kj)).collect()
+    (0..g.kw)
+        .map(|kj| span(g.ow, g.w, g.s.1, g.p.1, g.d.1, kj))
+        .collect()
 }
 
 /// Copies the receptive fields of absolute input channel `ci` for tile `t` into `dst`
 /// (`[kh·kw, t.cols]`, one row per kernel tap), with zeros where a window hangs over the padding.
-fn im2col_channel<T: GemmElem>(g: &Geom, x: &[T], ci: usize, t: Tile, spans: &[Span], dst: &mut [T]) {
+fn im2col_channel<T: GemmElem>(
+    g: &Geom,
+    x: &[T],
+    ci: usize,
+    t: Tile,
+    spans: &[Span],
+    dst: &mut [T],
+) {
     let (ow, tp) = (g.ow, t.cols(g));
     for ki in 0..g.kh {
         for (kj, sp) in spans.iter().enumerate() {
@@ -320,7 +430,16 @@ fn im2col_channel<T: GemmElem>(g: &Geom, x: &[T], ci: usize, t: Tile, spans: &[S
 /// column rows of one channel (`kh·kw` rows of `stride` elements, the image's columns starting at
 /// `at`) into that channel's input-gradient plane `dxc` (`[h, w]`).
 #[allow(clippy::too_many_arguments)]
-fn col2im_channel<T: GemmElem>(g: &Geom, col: &[T], stride: usize, at: usize, y0: usize, rows: usize, spans: &[Span], dxc: &mut [T]) {
+fn col2im_channel<T: GemmElem>(
+    g: &Geom,
+    col: &[T],
+    stride: usize,
+    at: usize,
+    y0: usize,
+    rows: usize,
+    spans: &[Span],
+    dxc: &mut [T],
+) {
     let ow = g.ow;
     for ki in 0..g.kh {
         for (kj, sp) in spans.iter().enumerate() {
@@ -329,11 +448,16 @@ fn col2im_channel<T: GemmElem>(g: &Geom, col: &[T], stride: usize, at: usize, y0
             }
             let row = &col[(ki * g.kw + kj) * stride + at..];
             for rr in 0..rows {
-                let Some(ih) = input_row(g, y0 + rr, ki) else { continue };
+                let Some(ih) = input_row(g, y0 + rr, ki) else {
+                    continue;
+                };
                 let dst = &mut dxc[ih * g.w..][..g.w];
                 let src = &row[rr * ow + sp.lo..rr * ow + sp.hi];
                 if g.s.1 == 1 {
-                    dst[sp.first..sp.first + src.len()].iter_mut().zip(src).for_each(|(d, &s)| *d += s);
+                    dst[sp.first..sp.first + src.len()]
+                        .iter_mut()
+                        .zip(src)
+                        .for_each(|(d, &s)| *d += s);
                 } else {
                     for (k, &s) in src.iter().enumerate() {
                         dst[sp.first + k * g.s.1] += s;
@@ -347,11 +471,22 @@ fn col2im_channel<T: GemmElem>(g: &Geom, col: &[T], stride: usize, at: usize, y0
 /// The column matrix `[ck, t.cols]` of tile `t` for group `grp`: a view of the input itself for a
 /// pointwise conv whose tile lies in one image, else filled into `buf` by im2col (over all
 /// threads when `threads > 1`).
-fn column_matrix<'a, T: GemmElem>(g: &Geom, x: &'a [T], grp: usize, t: Tile, buf: &'a mut [T], threads: usize) -> MatRef<'a, T> {
+fn column_matrix<'a, T: GemmElem>(
+    g: &Geom,
+    x: &'a [T],
+    grp: usize,
+    t: Tile,
+    buf: &'a mut [T],
+    threads: usize,
+) -> MatRef<'a, T> {
     if g.pointwise() {
         if let Some((n, y0)) = t.image(g) {
             let at = (n * g.c + grp * g.cg()) * g.in_plane() + y0 * g.w;
-            return MatRef { data: &x[at..], rs: g.in_plane() as isize, cs: 1 };
+            return MatRef {
+                data: &x[at..],
+                rs: g.in_plane() as isize,
+                cs: 1,
+            };
         }
     }
     let tp = t.cols(g);
@@ -363,15 +498,29 @@ fn column_matrix<'a, T: GemmElem>(g: &Geom, x: &'a [T], grp: usize, t: Tile, buf
     } else {
         buf.chunks_mut(g.kk() * tp).enumerate().for_each(fill);
     }
-    MatRef { data: buf, rs: tp as isize, cs: 1 }
+    MatRef {
+        data: buf,
+        rs: tp as isize,
+        cs: 1,
+    }
 }
 
 /// The block `[og, t.cols]` of an output-shaped tensor `[n, o, oh, ow]` for group `grp` and tile
 /// `t`: a strided view when the tile lies in one image, else gathered into `buf`.
-fn output_block<'a, T: GemmElem>(g: &Geom, y: &'a [T], grp: usize, t: Tile, buf: &'a mut [T]) -> MatRef<'a, T> {
+fn output_block<'a, T: GemmElem>(
+    g: &Geom,
+    y: &'a [T],
+    grp: usize,
+    t: Tile,
+    buf: &'a mut [T],
+) -> MatRef<'a, T> {
     let op = g.out_plane();
     if let Some((n, y0)) = t.image(g) {
-        return MatRef { data: &y[(n * g.o + grp * g.og()) * op + y0 * g.ow..], rs: op as isize, cs: 1 };
+        return MatRef {
+            data: &y[(n * g.o + grp * g.og()) * op + y0 * g.ow..],
+            rs: op as isize,
+            cs: 1,
+        };
     }
     let tp = t.cols(g);
     let buf = &mut buf[..g.og() * tp];
@@ -381,15 +530,28 @@ fn output_block<'a, T: GemmElem>(g: &Geom, y: &'a [T], grp: usize, t: Tile, buf:
             buf[o * tp + rr * g.ow..][..seg * g.ow].copy_from_slice(src);
         }
     });
-    MatRef { data: buf, rs: tp as isize, cs: 1 }
+    MatRef {
+        data: buf,
+        rs: tp as isize,
+        cs: 1,
+    }
 }
 
 /// Runs `f(item, scratch, gemm_threads)` for every item: in parallel with single-threaded gemm
 /// when there are enough items (see [`ITEMS_PER_THREAD`]), else in order with gemm (and im2col)
 /// over all threads. Each worker thread gets one `scratch_len`-element buffer for all its items.
-fn run_items<T: GemmElem, I: Send>(items: Vec<I>, scratch_len: usize, f: impl Fn(I, &mut [T], usize) + Sync) {
+fn run_items<T: GemmElem, I: Send>(
+    items: Vec<I>,
+    scratch_len: usize,
+    f: impl Fn(I, &mut [T], usize) + Sync,
+) {
     let threads = rayon::current_num_threads();
-    let alloc = || (vec![T::zero(); scratch_len], ScratchGuard::new(scratch_len * std::mem::size_of::<T>()));
+    let alloc = || {
+        (
+            vec![T::zero(); scratch_len],
+            ScratchGuard::new(scratch_len * std::mem::size_of::<T>()),
+        )
+    };
     let k = items.len();
     if threads > 1 && (k >= threads * ITEMS_PER_THREAD || (k >= threads && k % threads == 0)) {
         type Slot<T> = Mutex<Option<(Vec<T>, ScratchGuard)>>;
@@ -417,29 +579,42 @@ fn conv_forward<T: GemmElem>(g: &Geom, x: &[T], wt: &[T], bias: Option<&[T]>) ->
     let (og, ck, size) = (g.og(), g.ck(), std::mem::size_of::<T>());
     let per_tile = g.rows_per_tile(ck + og, size);
     let tile_cols = per_tile * g.ow;
-    let items: Vec<(usize, Tile)> =
-        (0..g.groups).flat_map(|grp| tiles(g.n * g.oh, per_tile).into_iter().map(move |t| (grp, t))).collect();
+    let items: Vec<(usize, Tile)> = (0..g.groups)
+        .flat_map(|grp| {
+            tiles(g.n * g.oh, per_tile)
+                .into_iter()
+                .map(move |t| (grp, t))
+        })
+        .collect();
     let mut y = vec![T::zero(); g.n * g.o * g.out_plane()];
     // Each element is written once, so the lock only orders the (cheap) copies out of the tiles.
     let out = Mutex::new(&mut y[..]);
-    run_items(items, (ck + og) * tile_cols, |(grp, t), buf: &mut [T], threads| {
-        let tp = t.cols(g);
-        let (colbuf, acc) = buf.split_at_mut(ck * tile_cols);
-        let acc = &mut acc[..og * tp];
-        let col = column_matrix(g, x, grp, t, colbuf, threads);
-        let w = MatRef { data: &wt[grp * og * ck..], rs: ck as isize, cs: 1 };
-        gemm_into(og, tp, ck, acc, tp, false, w, col, threads);
-        let mut y = out.lock().unwrap_or_else(|e| e.into_inner());
-        t.for_each_image(g, |n, y0, rr, seg| {
-            for o in 0..og {
-                let oc = grp * og + o;
-                let b = bias.map_or(T::zero(), |b| b[oc]);
-                let dst = &mut y[((n * g.o + oc) * g.oh + y0) * g.ow..][..seg * g.ow];
-                let src = &acc[o * tp + rr * g.ow..][..seg * g.ow];
-                dst.iter_mut().zip(src).for_each(|(d, &s)| *d = s + b);
-            }
-        });
-    });
+    run_items(
+        items,
+        (ck + og) * tile_cols,
+        |(grp, t), buf: &mut [T], threads| {
+            let tp = t.cols(g);
+            let (colbuf, acc) = buf.split_at_mut(ck * tile_cols);
+            let acc = &mut acc[..og * tp];
+            let col = column_matrix(g, x, grp, t, colbuf, threads);
+            let w = MatRef {
+                data: &wt[grp * og * ck..],
+                rs: ck as isize,
+                cs: 1,
+            };
+            gemm_into(og, tp, ck, acc, tp, false, w, col, threads);
+            let mut y = out.lock().unwrap_or_else(|e| e.into_inner());
+            t.for_each_image(g, |n, y0, rr, seg| {
+                for o in 0..og {
+                    let oc = grp * og + o;
+                    let b = bias.map_or(T::zero(), |b| b[oc]);
+                    let dst = &mut y[((n * g.o + oc) * g.oh + y0) * g.ow..][..seg * g.ow];
+                    let src = &acc[o * tp + rr * g.ow..][..seg * g.ow];
+                    dst.iter_mut().zip(src).for_each(|(d, &s)| *d = s + b);
+                }
+            });
+        },
+    );
     y
 }
 
@@ -448,11 +623,25 @@ fn conv_forward<T: GemmElem>(g: &Geom, x: &[T], wt: &[T], bias: Option<&[T]>) ->
 /// conv2d geometry of that forward pass, when it reproduces `dx`'s size exactly.
 fn backward_data_as_forward(g: &Geom) -> Option<Geom> {
     let (sh, sw) = (g.d.0 * (g.kh - 1), g.d.1 * (g.kw - 1));
-    let fits = g.s == (1, 1) && g.p.0 <= sh && g.p.1 <= sw && g.oh + sh == g.h + 2 * g.p.0 && g.ow + sw == g.w + 2 * g.p.1;
+    let fits = g.s == (1, 1)
+        && g.p.0 <= sh
+        && g.p.1 <= sw
+        && g.oh + sh == g.h + 2 * g.p.0
+        && g.ow + sw == g.w + 2 * g.p.1;
     // The flipped weight is a full copy of w: worth it unless the weight dwarfs the work per
     // weight element (many channels on tiny images), where col2im's scatter is cheaper.
     let fits = fits && g.o <= 2 * g.n * g.h * g.w;
-    fits.then_some(Geom { n: g.n, c: g.o, h: g.oh, w: g.ow, o: g.c, oh: g.h, ow: g.w, p: (sh - g.p.0, sw - g.p.1), ..*g })
+    fits.then_some(Geom {
+        n: g.n,
+        c: g.o,
+        h: g.oh,
+        w: g.ow,
+        o: g.c,
+        oh: g.h,
+        ow: g.w,
+        p: (sh - g.p.0, sw - g.p.1),
+        ..*g
+    })
 }
 
 /// `w′` of [`backward_data_as_forward`]: per group, input and output channels swapped and the
@@ -462,13 +651,18 @@ fn flipped_weight<T: GemmElem>(g: &Geom, wt: &[T]) -> Vec<T> {
     let mut out = vec![T::zero(); wt.len()];
     // One output row (group, input channel) per chunk: consecutive chunks read neighbouring
     // kernels of every output channel, so the strided reads stay in cache.
-    out.par_chunks_mut(og * kk).enumerate().with_min_len(8).for_each(|(row, dst)| {
-        let (grp, ci) = (row / cg, row % cg);
-        for (oi, d) in dst.chunks_mut(kk).enumerate() {
-            let src = &wt[((grp * og + oi) * cg + ci) * kk..][..kk];
-            d.iter_mut().zip(src.iter().rev()).for_each(|(d, &s)| *d = s);
-        }
-    });
+    out.par_chunks_mut(og * kk)
+        .enumerate()
+        .with_min_len(8)
+        .for_each(|(row, dst)| {
+            let (grp, ci) = (row / cg, row % cg);
+            for (oi, d) in dst.chunks_mut(kk).enumerate() {
+                let src = &wt[((grp * og + oi) * cg + ci) * kk..][..kk];
+                d.iter_mut()
+                    .zip(src.iter().rev())
+                    .for_each(|(d, &s)| *d = s);
+            }
+        });
     out
 }
 
@@ -488,10 +682,18 @@ fn conv_backward_data<T: GemmElem>(g: &Geom, dy: &[T], wt: &[T]) -> Vec<T> {
 fn backward_data_col2im<T: GemmElem>(g: &Geom, dy: &[T], wt: &[T]) -> Vec<T> {
     let (og, cg, ck, plane) = (g.og(), g.cg(), g.ck(), g.in_plane());
     let pointwise = g.pointwise();
-    let per_tile = if pointwise { g.oh } else { g.rows_per_tile(ck + og, std::mem::size_of::<T>()) };
+    let per_tile = if pointwise {
+        g.oh
+    } else {
+        g.rows_per_tile(ck + og, std::mem::size_of::<T>())
+    };
     // Small images go several to a tile (whole images only, so no two items touch the same
     // image); large ones are cut into row tiles that one item runs in order.
-    let images = if pointwise { 1 } else { (per_tile / g.oh).clamp(1, g.n) };
+    let images = if pointwise {
+        1
+    } else {
+        (per_tile / g.oh).clamp(1, g.n)
+    };
     let per_tile = per_tile.min(g.oh);
     let tile_cols = images * per_tile * g.ow;
     let scratch = if pointwise { 0 } else { (ck + og) * tile_cols };
@@ -503,42 +705,77 @@ fn backward_data_col2im<T: GemmElem>(g: &Geom, dy: &[T], wt: &[T]) -> Vec<T> {
     for grp in 0..g.groups {
         for n0 in (0..g.n).step_by(images) {
             // invariant: each (image, group) slab is taken by exactly one item.
-            let own = (n0..(n0 + images).min(g.n)).filter_map(|ni| slabs[ni * g.groups + grp].take()).collect();
+            let own = (n0..(n0 + images).min(g.n))
+                .filter_map(|ni| slabs[ni * g.groups + grp].take())
+                .collect();
             items.push((grp, n0, own));
         }
     }
-    run_items(items, scratch, |(grp, n0, mut own), buf: &mut [T], threads| {
-        // W_gᵀ: [ck, og].
-        let wt_t = MatRef { data: &wt[grp * og * ck..], rs: 1, cs: ck as isize };
-        let tiles: Vec<Tile> = if own.len() > 1 {
-            vec![Tile { r0: n0 * g.oh, rows: own.len() * g.oh }]
-        } else {
-            (0..g.oh).step_by(per_tile).map(|y0| Tile { r0: n0 * g.oh + y0, rows: per_tile.min(g.oh - y0) }).collect()
-        };
-        for t in tiles {
-            let tp = t.cols(g);
-            // (Pointwise items have no scratch: their tile is one image, a view of dy.)
-            let (col, dybuf) = buf.split_at_mut((ck * tile_cols).min(buf.len()));
-            let dyt = output_block(g, dy, grp, t, dybuf);
-            if pointwise {
-                let y0 = t.r0 % g.oh;
-                gemm_into(cg, tp, og, &mut own[0][y0 * g.w..], plane, false, wt_t, dyt, threads);
-                continue;
-            }
-            let col = &mut col[..ck * tp];
-            gemm_into(ck, tp, og, col, tp, false, wt_t, dyt, threads);
-            let col = &*col;
-            t.for_each_image(g, |ni, y0, rr, seg| {
-                let add = |(dxc, colc): (&mut [T], &[T])| col2im_channel(g, colc, tp, rr * g.ow, y0, seg, &spans, dxc);
-                let slab = &mut *own[ni - n0];
-                if threads > 1 {
-                    slab.par_chunks_mut(plane).zip(col.par_chunks(g.kk() * tp)).for_each(add);
-                } else {
-                    slab.chunks_mut(plane).zip(col.chunks(g.kk() * tp)).for_each(add);
+    run_items(
+        items,
+        scratch,
+        |(grp, n0, mut own), buf: &mut [T], threads| {
+            // W_gᵀ: [ck, og].
+            let wt_t = MatRef {
+                data: &wt[grp * og * ck..],
+                rs: 1,
+                cs: ck as isize,
+            };
+            let tiles: Vec<Tile> = if own.len() > 1 {
+                vec![Tile {
+                    r0: n0 * g.oh,
+                    rows: own.len() * g.oh,
+                }]
+            } else {
+                (0..g.oh)
+                    .step_by(per_tile)
+                    .map(|y0| Tile {
+                        r0: n0 * g.oh + y0,
+                        rows: per_tile.min(g.oh - y0),
+                    })
+                    .collect()
+            };
+            for t in tiles {
+                let tp = t.cols(g);
+                // (Pointwise items have no scratch: their tile is one image, a view of dy.)
+                let (col, dybuf) = buf.split_at_mut((ck * tile_cols).min(buf.len()));
+                let dyt = output_block(g, dy, grp, t, dybuf);
+                if pointwise {
+                    let y0 = t.r0 % g.oh;
+                    gemm_into(
+                        cg,
+                        tp,
+                        og,
+                        &mut own[0][y0 * g.w..],
+                        plane,
+                        false,
+                        wt_t,
+                        dyt,
+                        threads,
+                    );
+                    continue;
                 }
-            });
-        }
-    });
+                let col = &mut col[..ck * tp];
+                gemm_into(ck, tp, og, col, tp, false, wt_t, dyt, threads);
+                let col = &*col;
+                t.for_each_image(g, |ni, y0, rr, seg| {
+                    let add = |(dxc, colc): (&mut [T], &[T])| {
+                        col2im_channel(g, colc, tp, rr * g.ow, y0, seg, &spans, dxc)
+                    };
+                    let slab = &mut *own[ni - n0];
+                    if threads > 1 {
+                        slab.par_chunks_mut(plane)
+                            .zip(col.par_chunks(g.kk() * tp))
+                            .for_each(add);
+                    } else {
+                        slab.chunks_mut(plane)
+                            .zip(col.chunks(g.kk() * tp))
+                            .for_each(add);
+                    }
+                });
+            }
+        },
+    );
     dx
 }
 
@@ -555,21 +792,41 @@ fn conv_backward_weight<T: GemmElem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     let per_chunk = all.len().div_ceil(chunks);
     let chunks = all.len().div_ceil(per_chunk);
     let mut dw = vec![T::zero(); g.o * ck];
-    let mut partials = vec![T::zero(); if chunks > 1 { g.groups * chunks * og * ck } else { 0 }];
+    let mut partials = vec![
+        T::zero();
+        if chunks > 1 {
+            g.groups * chunks * og * ck
+        } else {
+            0
+        }
+    ];
     let _guard = ScratchGuard::new(partials.len() * std::mem::size_of::<T>());
     let target: &mut [T] = if chunks > 1 { &mut partials } else { &mut dw };
     let items: Vec<(usize, &mut [T])> = target.chunks_mut(og * ck).enumerate().collect();
-    run_items(items, (ck + og) * tile_cols, |(idx, acc), buf: &mut [T], threads| {
-        let (grp, chunk) = (idx / chunks, idx % chunks);
-        for (i, &t) in all.iter().skip(chunk * per_chunk).take(per_chunk).enumerate() {
-            let (colbuf, dybuf) = buf.split_at_mut(ck * tile_cols);
-            let col = column_matrix(g, x, grp, t, colbuf, threads);
-            let dyt = output_block(g, dy, grp, t, dybuf);
-            let col_t = MatRef { data: col.data, rs: col.cs, cs: col.rs };
-            // The first tile writes (0 + x = x exactly, so this only skips reading zeros).
-            gemm_into(og, ck, t.cols(g), acc, ck, i > 0, dyt, col_t, threads);
-        }
-    });
+    run_items(
+        items,
+        (ck + og) * tile_cols,
+        |(idx, acc), buf: &mut [T], threads| {
+            let (grp, chunk) = (idx / chunks, idx % chunks);
+            for (i, &t) in all
+                .iter()
+                .skip(chunk * per_chunk)
+                .take(per_chunk)
+                .enumerate()
+            {
+                let (colbuf, dybuf) = buf.split_at_mut(ck * tile_cols);
+                let col = column_matrix(g, x, grp, t, colbuf, threads);
+                let dyt = output_block(g, dy, grp, t, dybuf);
+                let col_t = MatRef {
+                    data: col.data,
+                    rs: col.cs,
+                    cs: col.rs,
+                };
+                // The first tile writes (0 + x = x exactly, so this only skips reading zeros).
+                gemm_into(og, ck, t.cols(g), acc, ck, i > 0, dyt, col_t, threads);
+            }
+        },
+    );
     if chunks > 1 {
         for (grp, dwg) in dw.chunks_mut(og * ck).enumerate() {
             for p in partials[grp * chunks * og * ck..][..chunks * og * ck].chunks(og * ck) {
@@ -585,7 +842,14 @@ fn channel_sums<T: FloatElem>(dy: &[T], n: usize, c: usize, plane: usize) -> Vec
     (0..c)
         .into_par_iter()
         .map(|ci| {
-            let s: f64 = (0..n).map(|ni| dy[(ni * c + ci) * plane..][..plane].iter().map(|v| v.as_f64()).sum::<f64>()).sum();
+            let s: f64 = (0..n)
+                .map(|ni| {
+                    dy[(ni * c + ci) * plane..][..plane]
+                        .iter()
+                        .map(|v| v.as_f64())
+                        .sum::<f64>()
+                })
+                .sum();
             T::cast_f64(s)
         })
         .collect()
@@ -594,11 +858,18 @@ fn channel_sums<T: FloatElem>(dy: &[T], n: usize, c: usize, plane: usize) -> Vec
 // ----- public ops ----------------------------------------------------------------------------------
 
 /// Converts each tensor to the common compute dtype after checking that they share one float dtype.
-fn compute_inputs<const K: usize>(op: &'static str, ts: [&Tensor; K]) -> Result<([Tensor; K], DType)> {
+fn compute_inputs<const K: usize>(
+    op: &'static str,
+    ts: [&Tensor; K],
+) -> Result<([Tensor; K], DType)> {
     let dt = ts[0].dtype();
     for t in &ts[1..] {
         if t.dtype() != dt {
-            return Err(Error::DTypeMismatch { op, lhs: dt, rhs: t.dtype() });
+            return Err(Error::DTypeMismatch {
+                op,
+                lhs: dt,
+                rhs: t.dtype(),
+            });
         }
     }
     let mut out = Vec::with_capacity(K);
@@ -620,7 +891,11 @@ fn check_bias(op: &'static str, bias: Option<&Tensor>, channels: usize) -> Resul
 
 fn check_grad_out(op: &'static str, grad: &Tensor, want: [usize; 4]) -> Result<()> {
     if grad.shape() != want {
-        bail_shape!(op, "grad_out {:?} must be the output shape {want:?}", grad.shape());
+        bail_shape!(
+            op,
+            "grad_out {:?} must be the output shape {want:?}",
+            grad.shape()
+        );
     }
     Ok(())
 }
@@ -631,12 +906,21 @@ pub type ConvGrads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
 impl Tensor {
     /// torch `conv2d`: input `[N, C, H, W]`, weight `[O, C/groups, kh, kw]`, bias `[O]` →
     /// `[N, O, OH, OW]` with `OH = ⌊(H + 2·pad − dil·(kh − 1) − 1) / stride⌋ + 1`.
-    pub fn conv2d(&self, weight: &Tensor, bias: Option<&Tensor>, p: Conv2dParams) -> Result<Tensor> {
+    pub fn conv2d(
+        &self,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        p: Conv2dParams,
+    ) -> Result<Tensor> {
         let op = "conv2d";
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::conv2d(d, self, weight, bias, p.stride, p.padding, p.dilation, p.groups),
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::conv2d(
+                    d, self, weight, bias, p.stride, p.padding, p.dilation, p.groups,
+                )
+            }
         }
         let g = conv2d_geom(op, self.shape(), weight.shape(), p)?;
         check_bias(op, bias, g.o)?;
@@ -646,12 +930,22 @@ impl Tensor {
     /// torch `conv_transpose2d`: input `[N, C_in, H, W]`, weight `[C_in, C_out/groups, kh, kw]`,
     /// bias `[C_out]` → `[N, C_out, H_out, W_out]` with
     /// `H_out = (H − 1)·stride − 2·pad + dil·(kh − 1) + output_pad + 1`.
-    pub fn conv_transpose2d(&self, weight: &Tensor, bias: Option<&Tensor>, p: ConvTranspose2dParams) -> Result<Tensor> {
+    pub fn conv_transpose2d(
+        &self,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        p: ConvTranspose2dParams,
+    ) -> Result<Tensor> {
         let op = "conv_transpose2d";
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
         let g = conv_transpose2d_geom(op, self.shape(), weight.shape(), p)?;
         check_bias(op, bias, g.c)?;
@@ -676,7 +970,13 @@ impl Tensor {
 }
 
 /// conv2d forward on `g` (shared by conv2d and the transposed convolution's input gradient).
-fn forward_op(op: &'static str, g: &Geom, x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+fn forward_op(
+    op: &'static str,
+    g: &Geom,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+) -> Result<Tensor> {
     let ts = match bias {
         Some(b) => compute_inputs(op, [x, w, b])?.0.to_vec(),
         None => compute_inputs(op, [x, w])?.0.to_vec(),
@@ -691,14 +991,26 @@ fn forward_op(op: &'static str, g: &Geom, x: &Tensor, w: &Tensor, bias: Option<&
 
 /// Fused conv2d backward: `(grad_input, grad_weight, grad_bias)` for the gradients asked for in
 /// `need` (the others are `None`).
-pub fn conv2d_backward(x: &Tensor, w: &Tensor, grad_out: &Tensor, p: Conv2dParams, need: (bool, bool, bool)) -> Result<ConvGrads> {
+pub fn conv2d_backward(
+    x: &Tensor,
+    w: &Tensor,
+    grad_out: &Tensor,
+    p: Conv2dParams,
+    need: (bool, bool, bool),
+) -> Result<ConvGrads> {
     let op = "conv2d_backward";
     match x.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
         Device::Wgpu(d) => {
-            let (dx, dw, db) = crate::wgpu::ops::conv2d_backward(d, x, w, grad_out, p.stride, p.padding, p.dilation, p.groups)?;
-            return Ok((need.0.then_some(dx), need.1.then_some(dw), need.2.then_some(db)));
+            let (dx, dw, db) = crate::wgpu::ops::conv2d_backward(
+                d, x, w, grad_out, p.stride, p.padding, p.dilation, p.groups,
+            )?;
+            return Ok((
+                need.0.then_some(dx),
+                need.1.then_some(dw),
+                need.2.then_some(db),
+            ));
         }
     }
     let g = conv2d_geom(op, x.shape(), w.shape(), p)?;
@@ -736,7 +1048,12 @@ pub fn conv_transpose2d_backward(
     match x.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: x.device().to_string() }),
+        Device::Wgpu(_) => {
+            return Err(Error::NotOnDevice {
+                op,
+                device: x.device().to_string(),
+            })
+        }
     }
     let g = conv_transpose2d_geom(op, x.shape(), w.shape(), p)?;
     check_grad_out(op, grad_out, [g.n, g.c, g.h, g.w])?;
@@ -775,7 +1092,14 @@ mod tests {
     use crate::ops::test_util::{assert_close, check_grad, dot, rand_vec, t64};
 
     /// Direct 7-loop conv2d in f64, independent of the tiled kernels.
-    fn naive_conv2d(x: &[f64], xs: [usize; 4], w: &[f64], ws: [usize; 4], b: Option<&[f64]>, p: Conv2dParams) -> (Vec<f64>, [usize; 4]) {
+    fn naive_conv2d(
+        x: &[f64],
+        xs: [usize; 4],
+        w: &[f64],
+        ws: [usize; 4],
+        b: Option<&[f64]>,
+        p: Conv2dParams,
+    ) -> (Vec<f64>, [usize; 4]) {
         let [n, c, h, wd] = xs;
         let [o, cg, kh, kw] = ws;
         let og = o / p.groups;
@@ -791,13 +1115,16 @@ mod tests {
                         for ci in 0..cg {
                             for ki in 0..kh {
                                 for kj in 0..kw {
-                                    let ih = (yi * p.stride.0 + ki * p.dilation.0) as isize - p.padding.0 as isize;
-                                    let iw = (xi * p.stride.1 + kj * p.dilation.1) as isize - p.padding.1 as isize;
+                                    let ih = (yi * p.stride.0 + ki * p.dilation.0) as isize
+                                        - p.padding.0 as isize;
+                                    let iw = (xi * p.stride.1 + kj * p.dilation.1) as isize
+                                        - p.padding.1 as isize;
                                     if ih < 0 || iw < 0 || ih >= h as isize || iw >= wd as isize {
                                         continue;
                                     }
                                     let xc = grp * cg + ci;
-                                    s += x[((ni * c + xc) * h + ih as usize) * wd + iw as usize] * w[((oc * cg + ci) * kh + ki) * kw + kj];
+                                    s += x[((ni * c + xc) * h + ih as usize) * wd + iw as usize]
+                                        * w[((oc * cg + ci) * kh + ki) * kw + kj];
                                 }
                             }
                         }
@@ -811,13 +1138,22 @@ mod tests {
     }
 
     /// Direct scatter form of conv_transpose2d in f64.
-    fn naive_conv_transpose2d(x: &[f64], xs: [usize; 4], w: &[f64], ws: [usize; 4], b: Option<&[f64]>, p: ConvTranspose2dParams) -> (Vec<f64>, [usize; 4]) {
+    fn naive_conv_transpose2d(
+        x: &[f64],
+        xs: [usize; 4],
+        w: &[f64],
+        ws: [usize; 4],
+        b: Option<&[f64]>,
+        p: ConvTranspose2dParams,
+    ) -> (Vec<f64>, [usize; 4]) {
         let [n, cin, h, wd] = xs;
         let [_, cog, kh, kw] = ws;
         let g = p.groups;
         let (cig, cout) = (cin / g, cog * g);
-        let hout = (h - 1) * p.stride.0 + p.dilation.0 * (kh - 1) + p.output_padding.0 + 1 - 2 * p.padding.0;
-        let wout = (wd - 1) * p.stride.1 + p.dilation.1 * (kw - 1) + p.output_padding.1 + 1 - 2 * p.padding.1;
+        let hout = (h - 1) * p.stride.0 + p.dilation.0 * (kh - 1) + p.output_padding.0 + 1
+            - 2 * p.padding.0;
+        let wout = (wd - 1) * p.stride.1 + p.dilation.1 * (kw - 1) + p.output_padding.1 + 1
+            - 2 * p.padding.1;
         let mut y = vec![0.0; n * cout * hout * wout];
         for ni in 0..n {
             for ci in 0..cin {
@@ -827,14 +1163,21 @@ mod tests {
                         for co in 0..cog {
                             for ki in 0..kh {
                                 for kj in 0..kw {
-                                    let oy = (yi * p.stride.0 + ki * p.dilation.0) as isize - p.padding.0 as isize;
-                                    let ox = (xi * p.stride.1 + kj * p.dilation.1) as isize - p.padding.1 as isize;
-                                    if oy < 0 || ox < 0 || oy >= hout as isize || ox >= wout as isize {
+                                    let oy = (yi * p.stride.0 + ki * p.dilation.0) as isize
+                                        - p.padding.0 as isize;
+                                    let ox = (xi * p.stride.1 + kj * p.dilation.1) as isize
+                                        - p.padding.1 as isize;
+                                    if oy < 0
+                                        || ox < 0
+                                        || oy >= hout as isize
+                                        || ox >= wout as isize
+                                    {
                                         continue;
                                     }
                                     let oc = grp * cog + co;
-                                    y[((ni * cout + oc) * hout + oy as usize) * wout + ox as usize] +=
-                                        x[((ni * cin + ci) * h + yi) * wd + xi] * w[((ci * cog + co) * kh + ki) * kw + kj];
+                                    y[((ni * cout + oc) * hout + oy as usize) * wout
+                                        + ox as usize] += x[((ni * cin + ci) * h + yi) * wd + xi]
+                                        * w[((ci * cog + co) * kh + ki) * kw + kj];
                                 }
                             }
                         }
@@ -851,7 +1194,12 @@ mod tests {
     }
 
     fn cp(stride: usize, padding: usize, dilation: usize, groups: usize) -> Conv2dParams {
-        Conv2dParams { stride: (stride, stride), padding: (padding, padding), dilation: (dilation, dilation), groups }
+        Conv2dParams {
+            stride: (stride, stride),
+            padding: (padding, padding),
+            dilation: (dilation, dilation),
+            groups,
+        }
     }
 
     /// (input shape, weight shape, params): odd sizes, strides, dilation, padding, groups,
@@ -866,14 +1214,36 @@ mod tests {
             ([2, 5, 6, 7], [3, 5, 1, 1], cp(1, 0, 1, 1)),
             ([2, 4, 6, 7], [6, 2, 1, 1], cp(1, 0, 1, 2)),
             ([1, 3, 9, 8], [2, 3, 1, 1], cp(2, 0, 1, 1)),
-            ([1, 3, 10, 7], [2, 3, 3, 1], Conv2dParams { stride: (2, 1), padding: (1, 0), dilation: (1, 2), groups: 1 }),
-            ([3, 2, 5, 9], [4, 2, 2, 4], Conv2dParams { stride: (1, 3), padding: (0, 2), dilation: (2, 1), groups: 1 }),
+            (
+                [1, 3, 10, 7],
+                [2, 3, 3, 1],
+                Conv2dParams {
+                    stride: (2, 1),
+                    padding: (1, 0),
+                    dilation: (1, 2),
+                    groups: 1,
+                },
+            ),
+            (
+                [3, 2, 5, 9],
+                [4, 2, 2, 4],
+                Conv2dParams {
+                    stride: (1, 3),
+                    padding: (0, 2),
+                    dilation: (2, 1),
+                    groups: 1,
+                },
+            ),
         ]
     }
 
     /// `(x, w, b)` values for a case.
     fn data(seed: u64, xs: [usize; 4], ws: [usize; 4]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
-        (rand_vec(seed, xs.iter().product()), rand_vec(seed + 1, ws.iter().product()), rand_vec(seed + 2, ws[0]))
+        (
+            rand_vec(seed, xs.iter().product()),
+            rand_vec(seed + 1, ws.iter().product()),
+            rand_vec(seed + 2, ws[0]),
+        )
     }
 
     #[test]
@@ -881,15 +1251,29 @@ mod tests {
         for (i, (xs, ws, p)) in conv_cases().into_iter().enumerate() {
             let (x, w, b) = data(10 * i as u64, xs, ws);
             let (want, ys) = naive_conv2d(&x, xs, &w, ws, Some(&b), p);
-            let y = t64(&x, &xs).conv2d(&t64(&w, &ws), Some(&t64(&b, &[ws[0]])), p).unwrap();
+            let y = t64(&x, &xs)
+                .conv2d(&t64(&w, &ws), Some(&t64(&b, &[ws[0]])), p)
+                .unwrap();
             assert_eq!(y.shape(), ys, "case {i} {p:?}");
-            assert_close(&format!("conv2d f64 case {i} {xs:?} {ws:?} {p:?}"), &y.to_vec_f64().unwrap(), &want, 1e-12, 1e-12);
+            assert_close(
+                &format!("conv2d f64 case {i} {xs:?} {ws:?} {p:?}"),
+                &y.to_vec_f64().unwrap(),
+                &want,
+                1e-12,
+                1e-12,
+            );
             let y32 = t64(&x, &xs).to_dtype(DType::F32).unwrap().conv2d(
                 &t64(&w, &ws).to_dtype(DType::F32).unwrap(),
                 Some(&t64(&b, &[ws[0]]).to_dtype(DType::F32).unwrap()),
                 p,
             );
-            assert_close(&format!("conv2d f32 case {i}"), &y32.unwrap().to_vec_f64().unwrap(), &want, 1e-5, 1e-5);
+            assert_close(
+                &format!("conv2d f32 case {i}"),
+                &y32.unwrap().to_vec_f64().unwrap(),
+                &want,
+                1e-5,
+                1e-5,
+            );
         }
     }
 
@@ -899,16 +1283,42 @@ mod tests {
         let (xs, ws, p) = ([2, 3, 6, 5], [4, 3, 3, 3], cp(1, 1, 1, 1));
         let (x, w, _) = data(7, xs, ws);
         let (want, _) = naive_conv2d(&x, xs, &w, ws, None, p);
-        let stored = t64(&x, &xs).permute(&[0, 2, 1, 3]).unwrap().contiguous().unwrap();
+        let stored = t64(&x, &xs)
+            .permute(&[0, 2, 1, 3])
+            .unwrap()
+            .contiguous()
+            .unwrap();
         let view = stored.permute(&[0, 2, 1, 3]).unwrap();
         assert!(!view.is_contiguous());
         let y = view.conv2d(&t64(&w, &ws), None, p).unwrap();
-        assert_close("conv2d of a permuted view", &y.to_vec_f64().unwrap(), &want, 1e-12, 1e-12);
-        let (xh, wh) = (view.to_dtype(DType::BF16).unwrap(), t64(&w, &ws).to_dtype(DType::BF16).unwrap());
+        assert_close(
+            "conv2d of a permuted view",
+            &y.to_vec_f64().unwrap(),
+            &want,
+            1e-12,
+            1e-12,
+        );
+        let (xh, wh) = (
+            view.to_dtype(DType::BF16).unwrap(),
+            t64(&w, &ws).to_dtype(DType::BF16).unwrap(),
+        );
         let yh = xh.conv2d(&wh, None, p).unwrap();
         assert_eq!(yh.dtype(), DType::BF16);
-        let (want_h, _) = naive_conv2d(&xh.to_vec_f64().unwrap(), xs, &wh.to_vec_f64().unwrap(), ws, None, p);
-        assert_close("conv2d bf16", &yh.to_vec_f64().unwrap(), &want_h, 1e-2, 1e-2);
+        let (want_h, _) = naive_conv2d(
+            &xh.to_vec_f64().unwrap(),
+            xs,
+            &wh.to_vec_f64().unwrap(),
+            ws,
+            None,
+            p,
+        );
+        assert_close(
+            "conv2d bf16",
+            &yh.to_vec_f64().unwrap(),
+            &want_h,
+            1e-2,
+            1e-2,
+        );
     }
 
     #[test]
@@ -926,15 +1336,33 @@ mod tests {
             ([1, 2, 5, 5], [2, 2, 3, 3], tp(1, 1, 0, 2, 1)),
             ([1, 2, 4, 3], [2, 2, 3, 3], tp(1, 0, 1, 2, 1)),
             ([2, 3, 4, 5], [3, 4, 1, 1], tp(1, 0, 0, 1, 1)),
-            ([1, 6, 3, 4], [6, 1, 4, 2], ConvTranspose2dParams { stride: (3, 2), padding: (1, 0), output_padding: (2, 1), dilation: (1, 1), groups: 6 }),
+            (
+                [1, 6, 3, 4],
+                [6, 1, 4, 2],
+                ConvTranspose2dParams {
+                    stride: (3, 2),
+                    padding: (1, 0),
+                    output_padding: (2, 1),
+                    dilation: (1, 1),
+                    groups: 6,
+                },
+            ),
         ];
         for (i, (xs, ws, p)) in cases.into_iter().enumerate() {
             let (x, w, _) = data(100 + i as u64, xs, ws);
             let b = rand_vec(5, ws[1] * p.groups);
             let (want, ys) = naive_conv_transpose2d(&x, xs, &w, ws, Some(&b), p);
-            let y = t64(&x, &xs).conv_transpose2d(&t64(&w, &ws), Some(&t64(&b, &[b.len()])), p).unwrap();
+            let y = t64(&x, &xs)
+                .conv_transpose2d(&t64(&w, &ws), Some(&t64(&b, &[b.len()])), p)
+                .unwrap();
             assert_eq!(y.shape(), ys, "case {i} {p:?}");
-            assert_close(&format!("conv_transpose2d case {i} {xs:?} {ws:?} {p:?}"), &y.to_vec_f64().unwrap(), &want, 1e-12, 1e-12);
+            assert_close(
+                &format!("conv_transpose2d case {i} {xs:?} {ws:?} {p:?}"),
+                &y.to_vec_f64().unwrap(),
+                &want,
+                1e-12,
+                1e-12,
+            );
         }
     }
 
@@ -945,20 +1373,56 @@ mod tests {
             let (y, ys) = naive_conv2d(&x, xs, &w, ws, None, p);
             let up = rand_vec(77 + i as u64, y.len());
             let (tx, tw, tb) = (t64(&x, &xs), t64(&w, &ws), t64(&b, &[ws[0]]));
-            let (dx, dw, db) = conv2d_backward(&tx, &tw, &t64(&up, &ys), p, (true, true, true)).unwrap();
-            let loss = |x: &Tensor, w: &Tensor, b: &Tensor| dot(&x.conv2d(w, Some(b), p).unwrap(), &up);
+            let (dx, dw, db) =
+                conv2d_backward(&tx, &tw, &t64(&up, &ys), p, (true, true, true)).unwrap();
+            let loss =
+                |x: &Tensor, w: &Tensor, b: &Tensor| dot(&x.conv2d(w, Some(b), p).unwrap(), &up);
             let name = format!("case {i} {xs:?} {ws:?} {p:?}");
-            check_grad(&format!("conv2d dx {name}"), &x, &dx.unwrap().to_vec_f64().unwrap(), |v| loss(&t64(v, &xs), &tw, &tb));
-            check_grad(&format!("conv2d dw {name}"), &w, &dw.unwrap().to_vec_f64().unwrap(), |v| loss(&tx, &t64(v, &ws), &tb));
-            check_grad(&format!("conv2d db {name}"), &b, &db.unwrap().to_vec_f64().unwrap(), |v| loss(&tx, &tw, &t64(v, &[ws[0]])));
+            check_grad(
+                &format!("conv2d dx {name}"),
+                &x,
+                &dx.unwrap().to_vec_f64().unwrap(),
+                |v| loss(&t64(v, &xs), &tw, &tb),
+            );
+            check_grad(
+                &format!("conv2d dw {name}"),
+                &w,
+                &dw.unwrap().to_vec_f64().unwrap(),
+                |v| loss(&tx, &t64(v, &ws), &tb),
+            );
+            check_grad(
+                &format!("conv2d db {name}"),
+                &b,
+                &db.unwrap().to_vec_f64().unwrap(),
+                |v| loss(&tx, &tw, &t64(v, &[ws[0]])),
+            );
         }
     }
 
     #[test]
     fn conv_transpose2d_backward_matches_finite_differences() {
         let cases = [
-            ([1, 4, 3, 4], [4, 3, 3, 3], ConvTranspose2dParams { stride: (2, 2), padding: (1, 1), output_padding: (1, 1), ..Default::default() }),
-            ([2, 4, 3, 3], [4, 1, 3, 2], ConvTranspose2dParams { stride: (1, 2), padding: (0, 1), groups: 2, dilation: (2, 1), ..Default::default() }),
+            (
+                [1, 4, 3, 4],
+                [4, 3, 3, 3],
+                ConvTranspose2dParams {
+                    stride: (2, 2),
+                    padding: (1, 1),
+                    output_padding: (1, 1),
+                    ..Default::default()
+                },
+            ),
+            (
+                [2, 4, 3, 3],
+                [4, 1, 3, 2],
+                ConvTranspose2dParams {
+                    stride: (1, 2),
+                    padding: (0, 1),
+                    groups: 2,
+                    dilation: (2, 1),
+                    ..Default::default()
+                },
+            ),
             ([2, 3, 3, 4], [3, 2, 1, 1], ConvTranspose2dParams::default()),
         ];
         for (i, (xs, ws, p)) in cases.into_iter().enumerate() {
@@ -968,18 +1432,46 @@ mod tests {
             let (y, ys) = naive_conv_transpose2d(&x, xs, &w, ws, None, p);
             let up = rand_vec(88 + i as u64, y.len());
             let (tx, tw, tb) = (t64(&x, &xs), t64(&w, &ws), t64(&b, &bs));
-            let (dx, dw, db) = conv_transpose2d_backward(&tx, &tw, &t64(&up, &ys), p, (true, true, true)).unwrap();
-            let loss = |x: &Tensor, w: &Tensor, b: &Tensor| dot(&x.conv_transpose2d(w, Some(b), p).unwrap(), &up);
+            let (dx, dw, db) =
+                conv_transpose2d_backward(&tx, &tw, &t64(&up, &ys), p, (true, true, true)).unwrap();
+            let loss = |x: &Tensor, w: &Tensor, b: &Tensor| {
+                dot(&x.conv_transpose2d(w, Some(b), p).unwrap(), &up)
+            };
             let name = format!("case {i} {xs:?} {ws:?} {p:?}");
-            check_grad(&format!("conv_transpose2d dx {name}"), &x, &dx.unwrap().to_vec_f64().unwrap(), |v| loss(&t64(v, &xs), &tw, &tb));
-            check_grad(&format!("conv_transpose2d dw {name}"), &w, &dw.unwrap().to_vec_f64().unwrap(), |v| loss(&tx, &t64(v, &ws), &tb));
-            check_grad(&format!("conv_transpose2d db {name}"), &b, &db.unwrap().to_vec_f64().unwrap(), |v| loss(&tx, &tw, &t64(v, &bs)));
+            check_grad(
+                &format!("conv_transpose2d dx {name}"),
+                &x,
+                &dx.unwrap().to_vec_f64().unwrap(),
+                |v| loss(&t64(v, &xs), &tw, &tb),
+            );
+            check_grad(
+                &format!("conv_transpose2d dw {name}"),
+                &w,
+                &dw.unwrap().to_vec_f64().unwrap(),
+                |v| loss(&tx, &t64(v, &ws), &tb),
+            );
+            check_grad(
+                &format!("conv_transpose2d db {name}"),
+                &b,
+                &db.unwrap().to_vec_f64().unwrap(),
+                |v| loss(&tx, &tw, &t64(v, &bs)),
+            );
         }
     }
 
     /// Runs forward, input and weight gradients of `g` on the tiled kernels directly.
-    fn kernels(g: &Geom, x: &[f32], w: &[f32], dy: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
-        (conv_forward(g, x, w, None), conv_backward_data(g, dy, w), conv_backward_weight(g, x, dy), backward_data_col2im(g, dy, w))
+    fn kernels(
+        g: &Geom,
+        x: &[f32],
+        w: &[f32],
+        dy: &[f32],
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+        (
+            conv_forward(g, x, w, None),
+            conv_backward_data(g, dy, w),
+            conv_backward_weight(g, x, dy),
+            backward_data_col2im(g, dy, w),
+        )
     }
 
     #[test]
@@ -1002,20 +1494,55 @@ mod tests {
             for bytes in [64, 700, 5000, TILE_BYTES] {
                 g.tile_bytes = bytes;
                 g.min_tile_cols = 0;
-                let base = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| kernels(&g, &x32, &w32, &dy32));
+                let base = rayon::ThreadPoolBuilder::new()
+                    .num_threads(1)
+                    .build()
+                    .unwrap()
+                    .install(|| kernels(&g, &x32, &w32, &dy32));
                 let y: Vec<f64> = base.0.iter().map(|&v| v as f64).collect();
-                assert_close(&format!("tiled forward {xs:?} budget {bytes}"), &y, &want_y, 1e-5, 1e-5);
+                assert_close(
+                    &format!("tiled forward {xs:?} budget {bytes}"),
+                    &y,
+                    &want_y,
+                    1e-5,
+                    1e-5,
+                );
                 let dxs: Vec<f64> = base.1.iter().map(|&v| v as f64).collect();
                 let dws: Vec<f64> = base.2.iter().map(|&v| v as f64).collect();
                 let rdx: Vec<f64> = reference.1.iter().map(|&v| v as f64).collect();
                 let rdw: Vec<f64> = reference.2.iter().map(|&v| v as f64).collect();
-                assert_close(&format!("tiled dx {xs:?} budget {bytes}"), &dxs, &rdx, 1e-5, 1e-5);
+                assert_close(
+                    &format!("tiled dx {xs:?} budget {bytes}"),
+                    &dxs,
+                    &rdx,
+                    1e-5,
+                    1e-5,
+                );
                 let dxc: Vec<f64> = base.3.iter().map(|&v| v as f64).collect();
-                assert_close(&format!("tiled col2im dx {xs:?} budget {bytes}"), &dxc, &rdx, 1e-5, 1e-5);
-                assert_close(&format!("tiled dw {xs:?} budget {bytes}"), &dws, &rdw, 1e-4, 1e-4);
+                assert_close(
+                    &format!("tiled col2im dx {xs:?} budget {bytes}"),
+                    &dxc,
+                    &rdx,
+                    1e-5,
+                    1e-5,
+                );
+                assert_close(
+                    &format!("tiled dw {xs:?} budget {bytes}"),
+                    &dws,
+                    &rdw,
+                    1e-4,
+                    1e-4,
+                );
                 for threads in [2, 3] {
-                    let got = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| kernels(&g, &x32, &w32, &dy32));
-                    assert!(got == base, "{xs:?} {ws:?} budget {bytes}: {threads} threads differ from 1 thread");
+                    let got = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap()
+                        .install(|| kernels(&g, &x32, &w32, &dy32));
+                    assert!(
+                        got == base,
+                        "{xs:?} {ws:?} budget {bytes}: {threads} threads differ from 1 thread"
+                    );
                 }
             }
         }
@@ -1023,12 +1550,22 @@ mod tests {
 
     #[test]
     fn stride1_input_gradient_as_forward_matches_col2im() {
-        for (xs, ws, p) in [([2, 6, 7, 5], [4, 3, 3, 3], cp(1, 1, 1, 2)), ([1, 3, 9, 8], [5, 3, 3, 2], cp(1, 2, 2, 1)), ([2, 4, 5, 5], [4, 1, 3, 3], cp(1, 0, 1, 4))] {
+        for (xs, ws, p) in [
+            ([2, 6, 7, 5], [4, 3, 3, 3], cp(1, 1, 1, 2)),
+            ([1, 3, 9, 8], [5, 3, 3, 2], cp(1, 2, 2, 1)),
+            ([2, 4, 5, 5], [4, 1, 3, 3], cp(1, 0, 1, 4)),
+        ] {
             let g = conv2d_geom("test", &xs, &ws, p).unwrap();
             assert!(backward_data_as_forward(&g).is_some(), "{p:?}");
             let (_, w, _) = data(3, xs, ws);
             let dy = rand_vec(4, g.n * g.o * g.out_plane());
-            assert_close(&format!("dx paths {xs:?} {ws:?} {p:?}"), &conv_backward_data(&g, &dy, &w), &backward_data_col2im(&g, &dy, &w), 1e-13, 1e-13);
+            assert_close(
+                &format!("dx paths {xs:?} {ws:?} {p:?}"),
+                &conv_backward_data(&g, &dy, &w),
+                &backward_data_col2im(&g, &dy, &w),
+                1e-13,
+                1e-13,
+            );
         }
     }
 
@@ -1039,7 +1576,11 @@ mod tests {
         let err = |r: Result<Tensor>| r.unwrap_err().to_string();
         let d = Conv2dParams::default();
         assert!(err(x.conv2d(&w(&[2, 4, 3]), None, d)).contains("conv2d"));
-        assert!(err(x.reshape(&[4, 5, 5]).unwrap().conv2d(&w(&[2, 4, 3, 3]), None, d)).contains("[N, C, H, W]"));
+        assert!(err(x
+            .reshape(&[4, 5, 5])
+            .unwrap()
+            .conv2d(&w(&[2, 4, 3, 3]), None, d))
+        .contains("[N, C, H, W]"));
         assert!(err(x.conv2d(&w(&[2, 3, 3, 3]), None, d)).contains("input channels"));
         assert!(err(x.conv2d(&w(&[3, 2, 3, 3]), None, cp(1, 0, 1, 2))).contains("groups"));
         assert!(err(x.conv2d(&w(&[2, 4, 3, 3]), None, cp(1, 0, 1, 3))).contains("groups"));
@@ -1048,13 +1589,31 @@ mod tests {
         assert!(err(x.conv2d(&w(&[2, 4, 3, 3]), Some(&w(&[3])), d)).contains("bias"));
         assert!(err(x.conv2d(&w(&[2, 4, 3, 3]), None, cp(0, 0, 1, 1))).contains("stride"));
         assert!(err(w(&[0, 4, 5, 5]).conv2d(&w(&[2, 4, 3, 3]), None, d)).contains("zero-sized"));
-        assert!(err(x.conv2d(&w(&[2, 4, 3, 3]).to_dtype(DType::F64).unwrap(), None, d)).contains("dtype mismatch"));
+        assert!(
+            err(x.conv2d(&w(&[2, 4, 3, 3]).to_dtype(DType::F64).unwrap(), None, d))
+                .contains("dtype mismatch")
+        );
         let gy = w(&[1, 2, 4, 4]);
-        assert!(conv2d_backward(&x, &w(&[2, 4, 3, 3]), &gy, d, (true, true, true)).unwrap_err().to_string().contains("grad_out"));
-        let t = ConvTranspose2dParams { stride: (2, 2), output_padding: (2, 0), ..Default::default() };
+        assert!(
+            conv2d_backward(&x, &w(&[2, 4, 3, 3]), &gy, d, (true, true, true))
+                .unwrap_err()
+                .to_string()
+                .contains("grad_out")
+        );
+        let t = ConvTranspose2dParams {
+            stride: (2, 2),
+            output_padding: (2, 0),
+            ..Default::default()
+        };
         assert!(err(x.conv_transpose2d(&w(&[4, 2, 3, 3]), None, t)).contains("output_padding"));
-        assert!(err(x.conv_transpose2d(&w(&[3, 2, 3, 3]), None, Default::default())).contains("input channels"));
-        let crop = ConvTranspose2dParams { padding: (4, 4), ..Default::default() };
+        assert!(
+            err(x.conv_transpose2d(&w(&[3, 2, 3, 3]), None, Default::default()))
+                .contains("input channels")
+        );
+        let crop = ConvTranspose2dParams {
+            padding: (4, 4),
+            ..Default::default()
+        };
         assert!(err(x.conv_transpose2d(&w(&[4, 2, 3, 3]), None, crop)).contains("crops"));
     }
 }

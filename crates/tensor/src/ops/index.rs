@@ -7,12 +7,21 @@ fn indices(op: &'static str, idx: &Tensor, bound: usize) -> Result<Vec<usize>> {
     let v: Vec<i64> = match idx.dtype() {
         DType::I64 => idx.to_vec::<i64>()?,
         DType::U32 => idx.to_vec::<u32>()?.into_iter().map(|v| v as i64).collect(),
-        d => return Err(Error::DType { op, dtype: d, details: " (indices must be i64 or u32)".into() }),
+        d => {
+            return Err(Error::DType {
+                op,
+                dtype: d,
+                details: " (indices must be i64 or u32)".into(),
+            })
+        }
     };
     v.into_iter()
         .map(|i| {
             if i < 0 || i as usize >= bound {
-                Err(Error::arg(op, format!("index {i} out of range for size {bound}")))
+                Err(Error::arg(
+                    op,
+                    format!("index {i} out of range for size {bound}"),
+                ))
             } else {
                 Ok(i as usize)
             }
@@ -22,23 +31,38 @@ fn indices(op: &'static str, idx: &Tensor, bound: usize) -> Result<Vec<usize>> {
 
 /// (outer, dim, inner) extents around `dim` of a contiguous shape.
 fn split3(shape: &[usize], dim: usize) -> (usize, usize, usize) {
-    (shape[..dim].iter().product(), shape[dim], shape[dim + 1..].iter().product())
+    (
+        shape[..dim].iter().product(),
+        shape[dim],
+        shape[dim + 1..].iter().product(),
+    )
 }
 
 impl Tensor {
     /// Concatenate along `dim`; all other dims must agree.
     pub fn cat(tensors: &[&Tensor], dim: usize) -> Result<Tensor> {
-        let first = *tensors.first().ok_or_else(|| Error::arg("cat", "no tensors"))?;
+        let first = *tensors
+            .first()
+            .ok_or_else(|| Error::arg("cat", "no tensors"))?;
         if dim >= first.rank() {
-            return Err(Error::shape("cat", format!("dim {dim} for shape {:?}", first.shape())));
+            return Err(Error::shape(
+                "cat",
+                format!("dim {dim} for shape {:?}", first.shape()),
+            ));
         }
         for t in tensors {
             let ok = t.rank() == first.rank()
                 && t.dtype() == first.dtype()
                 && (0..t.rank()).all(|d| d == dim || t.shape()[d] == first.shape()[d]);
             if !ok {
-                let shapes: Vec<_> = tensors.iter().map(|t| (t.shape().to_vec(), t.dtype())).collect();
-                return Err(Error::shape("cat", format!("incompatible inputs along dim {dim}: {shapes:?}")));
+                let shapes: Vec<_> = tensors
+                    .iter()
+                    .map(|t| (t.shape().to_vec(), t.dtype()))
+                    .collect();
+                return Err(Error::shape(
+                    "cat",
+                    format!("incompatible inputs along dim {dim}: {shapes:?}"),
+                ));
             }
         }
         let mut shape = first.shape().to_vec();
@@ -63,14 +87,20 @@ impl Tensor {
     }
 
     pub fn stack(tensors: &[&Tensor], dim: usize) -> Result<Tensor> {
-        let us: Vec<Tensor> = tensors.iter().map(|t| t.unsqueeze(dim)).collect::<Result<_>>()?;
+        let us: Vec<Tensor> = tensors
+            .iter()
+            .map(|t| t.unsqueeze(dim))
+            .collect::<Result<_>>()?;
         Tensor::cat(&us.iter().collect::<Vec<_>>(), dim)
     }
 
     /// Views of consecutive pieces of the given sizes along `dim`.
     pub fn split(&self, sizes: &[usize], dim: usize) -> Result<Vec<Tensor>> {
         if dim >= self.rank() || sizes.iter().sum::<usize>() != self.shape()[dim] {
-            return Err(Error::shape("split", format!("sizes {sizes:?} along dim {dim} of {:?}", self.shape())));
+            return Err(Error::shape(
+                "split",
+                format!("sizes {sizes:?} along dim {dim} of {:?}", self.shape()),
+            ));
         }
         let mut start = 0;
         sizes
@@ -86,7 +116,10 @@ impl Tensor {
     /// `n` views of (nearly) equal size along `dim`, as torch.chunk.
     pub fn chunk(&self, n: usize, dim: usize) -> Result<Vec<Tensor>> {
         if n == 0 || dim >= self.rank() {
-            return Err(Error::arg("chunk", format!("{n} chunks along dim {dim} of {:?}", self.shape())));
+            return Err(Error::arg(
+                "chunk",
+                format!("{n} chunks along dim {dim} of {:?}", self.shape()),
+            ));
         }
         let d = self.shape()[dim];
         let step = d.div_ceil(n).max(1);
@@ -103,7 +136,14 @@ impl Tensor {
     /// Rows of `dim` picked by a 1-D index tensor.
     pub fn index_select(&self, idx: &Tensor, dim: usize) -> Result<Tensor> {
         if dim >= self.rank() || idx.rank() != 1 {
-            return Err(Error::shape("index_select", format!("dim {dim} of {:?} with index {:?}", self.shape(), idx.shape())));
+            return Err(Error::shape(
+                "index_select",
+                format!(
+                    "dim {dim} of {:?} with index {:?}",
+                    self.shape(),
+                    idx.shape()
+                ),
+            ));
         }
         let ix = indices("index_select", idx, self.shape()[dim])?;
         let (outer, d, inner) = split3(self.shape(), dim);
@@ -127,9 +167,18 @@ impl Tensor {
     /// torch.gather: `out[..., j, ...] = self[..., idx[..., j, ...], ...]` along `dim`; `idx` has the
     /// rank of `self` and no larger extents elsewhere.
     pub fn gather(&self, idx: &Tensor, dim: usize) -> Result<Tensor> {
-        let ok = dim < self.rank() && idx.rank() == self.rank() && (0..self.rank()).all(|d| d == dim || idx.shape()[d] <= self.shape()[d]);
+        let ok = dim < self.rank()
+            && idx.rank() == self.rank()
+            && (0..self.rank()).all(|d| d == dim || idx.shape()[d] <= self.shape()[d]);
         if !ok {
-            return Err(Error::shape("gather", format!("dim {dim} of {:?} with index {:?}", self.shape(), idx.shape())));
+            return Err(Error::shape(
+                "gather",
+                format!(
+                    "dim {dim} of {:?} with index {:?}",
+                    self.shape(),
+                    idx.shape()
+                ),
+            ));
         }
         let ix = indices("gather", idx, self.shape()[dim])?;
         let dev = self.device().clone();
@@ -159,7 +208,14 @@ impl Tensor {
         if !ok || src.dtype() != self.dtype() {
             return Err(Error::shape(
                 "scatter_add",
-                format!("dim {dim}: self {:?} {}, index {:?}, src {:?} {}", self.shape(), self.dtype(), idx.shape(), src.shape(), src.dtype()),
+                format!(
+                    "dim {dim}: self {:?} {}, index {:?}, src {:?} {}",
+                    self.shape(),
+                    self.dtype(),
+                    idx.shape(),
+                    src.shape(),
+                    src.dtype()
+                ),
             ));
         }
         let ix = indices("scatter_add", idx, self.shape()[dim])?;
@@ -182,7 +238,11 @@ impl Tensor {
 }
 
 /// Visits every coordinate of `shape` in row-major order with the matching flat index value.
-fn for_each_index<U>(shape: &[usize], ix: &[usize], mut f: impl FnMut(&[usize], usize) -> U) -> Vec<U> {
+fn for_each_index<U>(
+    shape: &[usize],
+    ix: &[usize],
+    mut f: impl FnMut(&[usize], usize) -> U,
+) -> Vec<U> {
     let mut coord = vec![0usize; shape.len()];
     let mut out = Vec::with_capacity(ix.len());
     for &i in ix {

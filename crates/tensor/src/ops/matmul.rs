@@ -35,18 +35,32 @@ pub fn gemm_into<T: GemmElem>(
     if m == 0 || n == 0 {
         return;
     }
-    assert!(dst.len() >= (m - 1) * dst_rs + n, "gemm_into: destination too small (internal invariant)");
+    assert!(
+        dst.len() >= (m - 1) * dst_rs + n,
+        "gemm_into: destination too small (internal invariant)"
+    );
     if k == 0 {
         if !accumulate {
             for i in 0..m {
-                dst[i * dst_rs..i * dst_rs + n].iter_mut().for_each(|v| *v = T::zero());
+                dst[i * dst_rs..i * dst_rs + n]
+                    .iter_mut()
+                    .for_each(|v| *v = T::zero());
             }
         }
         return;
     }
-    let extent = |r: MatRef<'_, T>, rows: usize, cols: usize| ((rows - 1) as isize * r.rs + (cols - 1) as isize * r.cs) as usize;
-    assert!(extent(lhs, m, k) < lhs.data.len() && extent(rhs, k, n) < rhs.data.len(), "gemm_into: operand out of range (internal invariant)");
-    let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    let extent = |r: MatRef<'_, T>, rows: usize, cols: usize| {
+        ((rows - 1) as isize * r.rs + (cols - 1) as isize * r.cs) as usize
+    };
+    assert!(
+        extent(lhs, m, k) < lhs.data.len() && extent(rhs, k, n) < rhs.data.len(),
+        "gemm_into: operand out of range (internal invariant)"
+    );
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
     // SAFETY: the extents of all three operands were checked above; dst is uniquely borrowed.
     unsafe {
         gemm::gemm(
@@ -79,16 +93,26 @@ impl Tensor {
     pub fn matmul(&self, rhs: &Tensor) -> Result<Tensor> {
         let op = "matmul";
         if self.rank() < 2 || rhs.rank() < 2 {
-            return Err(Error::shape(op, format!("needs rank ≥ 2: {:?} @ {:?}", self.shape(), rhs.shape())));
+            return Err(Error::shape(
+                op,
+                format!("needs rank ≥ 2: {:?} @ {:?}", self.shape(), rhs.shape()),
+            ));
         }
         if self.dtype() != rhs.dtype() {
-            return Err(Error::DTypeMismatch { op, lhs: self.dtype(), rhs: rhs.dtype() });
+            return Err(Error::DTypeMismatch {
+                op,
+                lhs: self.dtype(),
+                rhs: rhs.dtype(),
+            });
         }
         let (ra, rb) = (self.rank(), rhs.rank());
         let (m, k) = (self.shape()[ra - 2], self.shape()[ra - 1]);
         let (k2, n) = (rhs.shape()[rb - 2], rhs.shape()[rb - 1]);
         if k != k2 {
-            return Err(Error::shape(op, format!("inner dims differ: {:?} @ {:?}", self.shape(), rhs.shape())));
+            return Err(Error::shape(
+                op,
+                format!("inner dims differ: {:?} @ {:?}", self.shape(), rhs.shape()),
+            ));
         }
         let batch = broadcast_shapes(op, &self.shape()[..ra - 2], &rhs.shape()[..rb - 2])?;
         match self.device() {
@@ -97,7 +121,10 @@ impl Tensor {
             Device::Wgpu(d) => return crate::wgpu::ops::matmul(d, self, rhs, &batch),
         }
         let dt = self.dtype();
-        let (a, b) = (self.to_dtype(dt.compute_dtype())?, rhs.to_dtype(dt.compute_dtype())?);
+        let (a, b) = (
+            self.to_dtype(dt.compute_dtype())?,
+            rhs.to_dtype(dt.compute_dtype())?,
+        );
         let mut sa = batch.clone();
         sa.extend([m, k]);
         let mut sb = batch.clone();
@@ -106,7 +133,16 @@ impl Tensor {
         let nb: usize = batch.iter().product();
         let mut out_shape = batch.clone();
         out_shape.extend([m, n]);
-        fn run<T: GemmElem>(a: &Tensor, la: &crate::Layout, b: &Tensor, lb: &crate::Layout, nb: usize, m: usize, n: usize, k: usize) -> Result<Vec<T>> {
+        fn run<T: GemmElem>(
+            a: &Tensor,
+            la: &crate::Layout,
+            b: &Tensor,
+            lb: &crate::Layout,
+            nb: usize,
+            m: usize,
+            n: usize,
+            k: usize,
+        ) -> Result<Vec<T>> {
             let da = a.cpu("matmul")?.slice::<T>()?;
             let db = b.cpu("matmul")?.slice::<T>()?;
             let mut out = vec![T::zero(); nb * m * n];
@@ -121,17 +157,43 @@ impl Tensor {
             };
             fn mat<'a, T>(l: &crate::Layout, data: &'a [T], off: usize) -> MatRef<'a, T> {
                 let r = l.rank();
-                MatRef { data: &data[off..], rs: l.strides()[r - 2] as isize, cs: l.strides()[r - 1] as isize }
+                MatRef {
+                    data: &data[off..],
+                    rs: l.strides()[r - 2] as isize,
+                    cs: l.strides()[r - 1] as isize,
+                }
             }
             let threads = rayon::current_num_threads();
             let flops = m * n * k;
             if nb >= threads && flops < (1 << 22) {
-                out.par_chunks_mut((m * n).max(1)).enumerate().for_each(|(bi, o)| {
-                    gemm_into(m, n, k, o, n, false, mat(la, da, offs(la, bi)), mat(lb, db, offs(lb, bi)), 1);
-                });
+                out.par_chunks_mut((m * n).max(1))
+                    .enumerate()
+                    .for_each(|(bi, o)| {
+                        gemm_into(
+                            m,
+                            n,
+                            k,
+                            o,
+                            n,
+                            false,
+                            mat(la, da, offs(la, bi)),
+                            mat(lb, db, offs(lb, bi)),
+                            1,
+                        );
+                    });
             } else {
                 for (bi, o) in out.chunks_mut((m * n).max(1)).enumerate() {
-                    gemm_into(m, n, k, o, n, false, mat(la, da, offs(la, bi)), mat(lb, db, offs(lb, bi)), threads);
+                    gemm_into(
+                        m,
+                        n,
+                        k,
+                        o,
+                        n,
+                        false,
+                        mat(la, da, offs(la, bi)),
+                        mat(lb, db, offs(lb, bi)),
+                        threads,
+                    );
                 }
             }
             Ok(out)

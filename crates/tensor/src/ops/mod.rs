@@ -80,7 +80,13 @@ pub(crate) mod test_util {
     /// Asserts `|got − want| ≤ atol + rtol·|want|` elementwise; on failure names the worst element
     /// (largest excess over the tolerance) with its index and both values.
     pub fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64, atol: f64) {
-        assert_eq!(got.len(), want.len(), "{what}: length {} vs expected {}", got.len(), want.len());
+        assert_eq!(
+            got.len(),
+            want.len(),
+            "{what}: length {} vs expected {}",
+            got.len(),
+            want.len()
+        );
         let mut worst: Option<(usize, f64)> = None;
         for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
             if g == w || (g.is_nan() && w.is_nan()) {
@@ -88,7 +94,11 @@ pub(crate) mod test_util {
             }
             let excess = (g - w).abs() - (atol + rtol * w.abs());
             // NaN against a number, or infinities of opposite sign, are as bad as it gets.
-            let excess = if excess.is_nan() { f64::INFINITY } else { excess };
+            let excess = if excess.is_nan() {
+                f64::INFINITY
+            } else {
+                excess
+            };
             if excess > 0.0 && worst.is_none_or(|(_, we)| excess > we) {
                 worst = Some((i, excess));
             }
@@ -106,7 +116,10 @@ pub(crate) mod test_util {
 
     /// Deterministic pseudo-random values in [-1, 1).
     pub fn rand_vec(seed: u64, n: usize) -> Vec<f64> {
-        Tensor::rand(seed, -1.0, 1.0, &[n], DType::F64, &Device::Cpu).unwrap().to_vec_f64().unwrap()
+        Tensor::rand(seed, -1.0, 1.0, &[n], DType::F64, &Device::Cpu)
+            .unwrap()
+            .to_vec_f64()
+            .unwrap()
     }
 
     pub fn t64(data: &[f64], shape: &[usize]) -> Tensor {
@@ -133,6 +146,11 @@ pub(crate) mod test_util {
 
     /// `Σ out·upstream`: the scalar whose gradient a backward kernel computes for `upstream`.
     pub fn dot(out: &Tensor, upstream: &[f64]) -> f64 {
-        out.to_vec_f64().unwrap().iter().zip(upstream).map(|(a, b)| a * b).sum()
+        out.to_vec_f64()
+            .unwrap()
+            .iter()
+            .zip(upstream)
+            .map(|(a, b)| a * b)
+            .sum()
     }
 }

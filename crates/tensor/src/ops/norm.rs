@@ -94,7 +94,11 @@ fn sum_dy_dyx<T: FloatElem>(dy: &[T], x: &[T], m: f64) -> (f64, f64) {
 fn sum_dyw_dywx<T: FloatElem>(dy: &[T], w: &[T], x: &[T], m: f64) -> (f64, f64) {
     let mut a = [0f64; LANES];
     let mut b = [0f64; LANES];
-    let (mut ity, mut itw, mut itx) = (dy.chunks_exact(LANES), w.chunks_exact(LANES), x.chunks_exact(LANES));
+    let (mut ity, mut itw, mut itx) = (
+        dy.chunks_exact(LANES),
+        w.chunks_exact(LANES),
+        x.chunks_exact(LANES),
+    );
     for ((cy, cw), cx) in (&mut ity).zip(&mut itw).zip(&mut itx) {
         for l in 0..LANES {
             let g = cy[l].as_f64() * cw[l].as_f64();
@@ -102,7 +106,13 @@ fn sum_dyw_dywx<T: FloatElem>(dy: &[T], w: &[T], x: &[T], m: f64) -> (f64, f64) 
             b[l] += g * (cx[l].as_f64() - m);
         }
     }
-    for (l, ((g, w), x)) in ity.remainder().iter().zip(itw.remainder()).zip(itx.remainder()).enumerate() {
+    for (l, ((g, w), x)) in ity
+        .remainder()
+        .iter()
+        .zip(itw.remainder())
+        .zip(itx.remainder())
+        .enumerate()
+    {
         let g = g.as_f64() * w.as_f64();
         a[l] += g;
         b[l] += g * (x.as_f64() - m);
@@ -260,15 +270,32 @@ fn check_float_same(op: &'static str, x: &Tensor, other: &Tensor, what: &str) ->
         });
     }
     if !other.device().same(x.device()) {
-        return Err(Error::DeviceMismatch { op, lhs: x.device().to_string(), rhs: other.device().to_string() });
+        return Err(Error::DeviceMismatch {
+            op,
+            lhs: x.device().to_string(),
+            rhs: other.device().to_string(),
+        });
     }
     Ok(())
 }
 
-fn check_affine(op: &'static str, x: &Tensor, p: Option<&Tensor>, what: &str, shape: &[usize]) -> Result<()> {
+fn check_affine(
+    op: &'static str,
+    x: &Tensor,
+    p: Option<&Tensor>,
+    what: &str,
+    shape: &[usize],
+) -> Result<()> {
     if let Some(p) = p {
         if p.shape() != shape {
-            return Err(Error::shape(op, format!("{what} {:?} for input {:?}: expected {shape:?}", p.shape(), x.shape())));
+            return Err(Error::shape(
+                op,
+                format!(
+                    "{what} {:?} for input {:?}: expected {shape:?}",
+                    p.shape(),
+                    x.shape()
+                ),
+            ));
         }
         check_float_same(op, x, p, what)?;
     }
@@ -278,21 +305,33 @@ fn check_affine(op: &'static str, x: &Tensor, p: Option<&Tensor>, what: &str, sh
 /// Saved statistics (any float dtype) as f64, checked against the expected shape.
 fn stats_f64(op: &'static str, t: &Tensor, what: &str, shape: &[usize]) -> Result<Vec<f64>> {
     if t.shape() != shape {
-        return Err(Error::shape(op, format!("{what} {:?}: expected {shape:?}", t.shape())));
+        return Err(Error::shape(
+            op,
+            format!("{what} {:?}: expected {shape:?}", t.shape()),
+        ));
     }
     t.to_vec_f64()
 }
 
 /// Contiguous compute-dtype copies (views when already so) of an optional affine parameter.
 fn compute_param(op: &'static str, p: Option<&Tensor>) -> Result<Option<Tensor>> {
-    p.map(|p| float_compute(op, p).map(|(t, _)| t)).transpose()?.map(|t| t.contiguous()).transpose()
+    p.map(|p| float_compute(op, p).map(|(t, _)| t))
+        .transpose()?
+        .map(|t| t.contiguous())
+        .transpose()
 }
 
 impl Tensor {
     /// Group norm over `[N, C, *]` (any number of spatial dims, including none): channels are
     /// split into `groups` groups and each (sample, group) is normalised with its mean and biased
     /// variance, then scaled and shifted per channel (torch `F.group_norm`).
-    pub fn group_norm(&self, groups: usize, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
+    pub fn group_norm(
+        &self,
+        groups: usize,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        eps: f64,
+    ) -> Result<Tensor> {
         Ok(self.group_norm_fwd(groups, weight, bias, eps)?.0)
     }
 
@@ -310,7 +349,12 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
         let (n, c, s) = group_norm_dims(op, self, groups)?;
         check_affine(op, self, weight, "weight", &[c])?;
@@ -338,22 +382,24 @@ impl Tensor {
             let mut rstd = vec![T::zero(); n * g];
             // SAFETY: the (sample, group) blocks partition y and each kernel call writes its
             // whole block (every channel's `s` elements); an empty y has nothing to write.
-            let y = unsafe { vec_written_by(n * c * s, |y| {
-                if y.is_empty() {
-                    return;
-                }
-                y.par_chunks_mut(blk)
-                    .zip(xs.par_chunks(blk))
-                    .zip(mean.par_iter_mut().zip(rstd.par_iter_mut()))
-                    .enumerate()
-                    .for_each(|(ng, ((y, x), (m, r)))| {
-                        let ch = (ng % g) * cpg..(ng % g + 1) * cpg;
-                        let wg = ws.as_deref().map(|w| &w[ch.clone()]);
-                        let bg = bs.as_deref().map(|b| &b[ch]);
-                        let (mu, rs) = group_norm_block(x, y, s, cpg, wg, bg, eps);
-                        (*m, *r) = (T::cast_f64(mu), T::cast_f64(rs));
-                    });
-            }) };
+            let y = unsafe {
+                vec_written_by(n * c * s, |y| {
+                    if y.is_empty() {
+                        return;
+                    }
+                    y.par_chunks_mut(blk)
+                        .zip(xs.par_chunks(blk))
+                        .zip(mean.par_iter_mut().zip(rstd.par_iter_mut()))
+                        .enumerate()
+                        .for_each(|(ng, ((y, x), (m, r)))| {
+                            let ch = (ng % g) * cpg..(ng % g + 1) * cpg;
+                            let wg = ws.as_deref().map(|w| &w[ch.clone()]);
+                            let bg = bs.as_deref().map(|b| &b[ch]);
+                            let (mu, rs) = group_norm_block(x, y, s, cpg, wg, bg, eps);
+                            (*m, *r) = (T::cast_f64(mu), T::cast_f64(rs));
+                        });
+                })
+            };
             Ok((
                 Tensor::from_vec(y, x.shape())?,
                 Tensor::from_vec(mean, &[n, g])?,
@@ -384,12 +430,24 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
         let (n, c, s) = group_norm_dims(op, self, groups)?;
         check_affine(op, self, weight, "weight", &[c])?;
         if grad_out.shape() != self.shape() {
-            return Err(Error::shape(op, format!("grad_out {:?} vs input {:?}", grad_out.shape(), self.shape())));
+            return Err(Error::shape(
+                op,
+                format!(
+                    "grad_out {:?} vs input {:?}",
+                    grad_out.shape(),
+                    self.shape()
+                ),
+            ));
         }
         check_float_same(op, self, grad_out, "grad_out")?;
         let mean = stats_f64(op, mean, "mean", &[n, groups])?;
@@ -415,22 +473,28 @@ impl Tensor {
             let mut dw_part = vec![0f64; n * c];
             let mut db_part = vec![0f64; n * c];
             // SAFETY: as in the forward, the blocks partition dx and each call writes its block.
-            let dx = unsafe { vec_written_by(n * c * s, |dx| {
-                if dx.is_empty() {
-                    return;
-                }
-                dx.par_chunks_mut(blk)
-                    .zip(xs.par_chunks(blk).zip(dys.par_chunks(blk)))
-                    .zip(dw_part.par_chunks_mut(cpg).zip(db_part.par_chunks_mut(cpg)))
-                    .enumerate()
-                    .for_each(|(ng, ((dx, (x, dy)), (dw, db)))| {
-                        let ch = (ng % g) * cpg..(ng % g + 1) * cpg;
-                        let wg = ws.as_deref().map(|w| &w[ch]);
-                        group_norm_block_backward(x, dy, dx, s, cpg, wg, mean[ng], rstd[ng], dw, db);
-                    });
-            }) };
+            let dx = unsafe {
+                vec_written_by(n * c * s, |dx| {
+                    if dx.is_empty() {
+                        return;
+                    }
+                    dx.par_chunks_mut(blk)
+                        .zip(xs.par_chunks(blk).zip(dys.par_chunks(blk)))
+                        .zip(dw_part.par_chunks_mut(cpg).zip(db_part.par_chunks_mut(cpg)))
+                        .enumerate()
+                        .for_each(|(ng, ((dx, (x, dy)), (dw, db)))| {
+                            let ch = (ng % g) * cpg..(ng % g + 1) * cpg;
+                            let wg = ws.as_deref().map(|w| &w[ch]);
+                            group_norm_block_backward(
+                                x, dy, dx, s, cpg, wg, mean[ng], rstd[ng], dw, db,
+                            );
+                        });
+                })
+            };
             let sum_over_n = |part: &[f64]| -> Vec<T> {
-                (0..c).map(|ch| T::cast_f64((0..n).map(|i| part[i * c + ch]).fold(0.0, |a, v| a + v))).collect()
+                (0..c)
+                    .map(|ch| T::cast_f64((0..n).map(|i| part[i * c + ch]).fold(0.0, |a, v| a + v)))
+                    .collect()
             };
             Ok((
                 Tensor::from_vec(dx, x.shape())?,
@@ -444,13 +508,23 @@ impl Tensor {
             DType::F64 => run::<f64>(&x, &dy, w.as_ref(), &mean, &rstd, dims)?,
             d => return Err(Error::dtype(op, d)),
         };
-        Ok(NormGrads { grad_input: dx.to_dtype(dt)?, grad_weight: dw.to_dtype(dt)?, grad_bias: db.to_dtype(dt)? })
+        Ok(NormGrads {
+            grad_input: dx.to_dtype(dt)?,
+            grad_weight: dw.to_dtype(dt)?,
+            grad_bias: db.to_dtype(dt)?,
+        })
     }
 
     /// Layer norm over the trailing dimensions whose sizes multiply to `normalized_len` (torch
     /// `F.layer_norm` with `normalized_shape` = those dims). `weight` and `bias` have the
     /// normalised shape (their shape must equal the trailing dims of the input).
-    pub fn layer_norm(&self, normalized_len: usize, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
+    pub fn layer_norm(
+        &self,
+        normalized_len: usize,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        eps: f64,
+    ) -> Result<Tensor> {
         Ok(self.layer_norm_fwd(normalized_len, weight, bias, eps)?.0)
     }
 
@@ -467,7 +541,12 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
         let lead = layer_norm_split(op, self, normalized_len)?;
         check_layer_norm_param(op, self, weight, "weight", normalized_len)?;
@@ -478,7 +557,14 @@ impl Tensor {
         let (x, dt) = float_compute(op, self)?;
         let x = x.contiguous()?;
         let (w, b) = (compute_param(op, weight)?, compute_param(op, bias)?);
-        fn run<T: FloatElem>(x: &Tensor, w: Option<&Tensor>, b: Option<&Tensor>, len: usize, lead: &[usize], eps: f64) -> Result<(Tensor, Tensor, Tensor)> {
+        fn run<T: FloatElem>(
+            x: &Tensor,
+            w: Option<&Tensor>,
+            b: Option<&Tensor>,
+            len: usize,
+            lead: &[usize],
+            eps: f64,
+        ) -> Result<(Tensor, Tensor, Tensor)> {
             let op = "layer_norm";
             let xs = x.cpu_data::<T>(op)?;
             let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
@@ -487,22 +573,28 @@ impl Tensor {
             let mut mean = vec![T::zero(); rows];
             let mut rstd = vec![T::zero(); rows];
             // SAFETY: the rows partition y and each kernel call writes its whole row.
-            let y = unsafe { vec_written_by(rows * len, |y| {
-                if y.is_empty() {
-                    return;
-                }
-                // Short rows are batched so each rayon task gets ~16k elements.
-                let min_rows = (16384 / len).max(1);
-                y.par_chunks_mut(len)
-                    .zip(xs.par_chunks(len))
-                    .zip(mean.par_iter_mut().zip(rstd.par_iter_mut()))
-                    .with_min_len(min_rows)
-                    .for_each(|((y, x), (m, r))| {
-                        let (mu, rs) = layer_norm_row(x, y, ws.as_deref(), bs.as_deref(), eps);
-                        (*m, *r) = (T::cast_f64(mu), T::cast_f64(rs));
-                    });
-            }) };
-            Ok((Tensor::from_vec(y, x.shape())?, Tensor::from_vec(mean, lead)?, Tensor::from_vec(rstd, lead)?))
+            let y = unsafe {
+                vec_written_by(rows * len, |y| {
+                    if y.is_empty() {
+                        return;
+                    }
+                    // Short rows are batched so each rayon task gets ~16k elements.
+                    let min_rows = (16384 / len).max(1);
+                    y.par_chunks_mut(len)
+                        .zip(xs.par_chunks(len))
+                        .zip(mean.par_iter_mut().zip(rstd.par_iter_mut()))
+                        .with_min_len(min_rows)
+                        .for_each(|((y, x), (m, r))| {
+                            let (mu, rs) = layer_norm_row(x, y, ws.as_deref(), bs.as_deref(), eps);
+                            (*m, *r) = (T::cast_f64(mu), T::cast_f64(rs));
+                        });
+                })
+            };
+            Ok((
+                Tensor::from_vec(y, x.shape())?,
+                Tensor::from_vec(mean, lead)?,
+                Tensor::from_vec(rstd, lead)?,
+            ))
         }
         let (y, mean, rstd) = match x.dtype() {
             DType::F32 => run::<f32>(&x, w.as_ref(), b.as_ref(), normalized_len, &lead, eps)?,
@@ -527,12 +619,24 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
         let lead = layer_norm_split(op, self, normalized_len)?;
         check_layer_norm_param(op, self, weight, "weight", normalized_len)?;
         if grad_out.shape() != self.shape() {
-            return Err(Error::shape(op, format!("grad_out {:?} vs input {:?}", grad_out.shape(), self.shape())));
+            return Err(Error::shape(
+                op,
+                format!(
+                    "grad_out {:?} vs input {:?}",
+                    grad_out.shape(),
+                    self.shape()
+                ),
+            ));
         }
         check_float_same(op, self, grad_out, "grad_out")?;
         let mean = stats_f64(op, mean, "mean", &lead)?;
@@ -542,7 +646,15 @@ impl Tensor {
         let dy = grad_out.to_dtype(x.dtype())?.contiguous()?;
         let w = compute_param(op, weight)?;
         let param_shape = weight.map_or(vec![normalized_len], |w| w.shape().to_vec());
-        fn run<T: FloatElem>(x: &Tensor, dy: &Tensor, w: Option<&Tensor>, mean: &[f64], rstd: &[f64], len: usize, pshape: &[usize]) -> Result<(Tensor, Tensor, Tensor)> {
+        fn run<T: FloatElem>(
+            x: &Tensor,
+            dy: &Tensor,
+            w: Option<&Tensor>,
+            mean: &[f64],
+            rstd: &[f64],
+            len: usize,
+            pshape: &[usize],
+        ) -> Result<(Tensor, Tensor, Tensor)> {
             let op = "layer_norm_backward";
             let (xs, dys) = (x.cpu_data::<T>(op)?, dy.cpu_data::<T>(op)?);
             let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
@@ -550,45 +662,89 @@ impl Tensor {
             let mut dw = vec![0f64; len];
             let mut db = vec![0f64; len];
             // SAFETY: the rows partition dx and each kernel call writes its whole row.
-            let dx = unsafe { vec_written_by(rows * len, |dx| {
-                if dx.is_empty() {
-                    return;
-                }
-                let min_rows = (16384 / len).max(1);
-                dx.par_chunks_mut(len)
-                    .zip(xs.par_chunks(len).zip(dys.par_chunks(len)))
-                    .zip(mean.par_iter().zip(rstd.par_iter()))
-                    .with_min_len(min_rows)
-                    .for_each(|((dx, (x, dy)), (&m, &r))| layer_norm_row_backward(x, dy, dx, ws.as_deref(), m, r));
-            }) };
+            let dx = unsafe {
+                vec_written_by(rows * len, |dx| {
+                    if dx.is_empty() {
+                        return;
+                    }
+                    let min_rows = (16384 / len).max(1);
+                    dx.par_chunks_mut(len)
+                        .zip(xs.par_chunks(len).zip(dys.par_chunks(len)))
+                        .zip(mean.par_iter().zip(rstd.par_iter()))
+                        .with_min_len(min_rows)
+                        .for_each(|((dx, (x, dy)), (&m, &r))| {
+                            layer_norm_row_backward(x, dy, dx, ws.as_deref(), m, r)
+                        });
+                })
+            };
             if rows * len > 0 {
-                dw.par_chunks_mut(WGRAD_COLS).zip(db.par_chunks_mut(WGRAD_COLS)).enumerate().for_each(|(i, (dw, db))| {
-                    layer_norm_weight_grads(&xs, &dys, len, i * WGRAD_COLS, mean, rstd, dw, db);
-                });
+                dw.par_chunks_mut(WGRAD_COLS)
+                    .zip(db.par_chunks_mut(WGRAD_COLS))
+                    .enumerate()
+                    .for_each(|(i, (dw, db))| {
+                        layer_norm_weight_grads(&xs, &dys, len, i * WGRAD_COLS, mean, rstd, dw, db);
+                    });
             }
             let cast = |v: Vec<f64>| -> Vec<T> { v.into_iter().map(T::cast_f64).collect() };
-            Ok((Tensor::from_vec(dx, x.shape())?, Tensor::from_vec(cast(dw), pshape)?, Tensor::from_vec(cast(db), pshape)?))
+            Ok((
+                Tensor::from_vec(dx, x.shape())?,
+                Tensor::from_vec(cast(dw), pshape)?,
+                Tensor::from_vec(cast(db), pshape)?,
+            ))
         }
         let (dx, dw, db) = match x.dtype() {
-            DType::F32 => run::<f32>(&x, &dy, w.as_ref(), &mean, &rstd, normalized_len, &param_shape)?,
-            DType::F64 => run::<f64>(&x, &dy, w.as_ref(), &mean, &rstd, normalized_len, &param_shape)?,
+            DType::F32 => run::<f32>(
+                &x,
+                &dy,
+                w.as_ref(),
+                &mean,
+                &rstd,
+                normalized_len,
+                &param_shape,
+            )?,
+            DType::F64 => run::<f64>(
+                &x,
+                &dy,
+                w.as_ref(),
+                &mean,
+                &rstd,
+                normalized_len,
+                &param_shape,
+            )?,
             d => return Err(Error::dtype(op, d)),
         };
-        Ok(NormGrads { grad_input: dx.to_dtype(dt)?, grad_weight: dw.to_dtype(dt)?, grad_bias: db.to_dtype(dt)? })
+        Ok(NormGrads {
+            grad_input: dx.to_dtype(dt)?,
+            grad_weight: dw.to_dtype(dt)?,
+            grad_bias: db.to_dtype(dt)?,
+        })
     }
 }
 
 /// (N, C, spatial size) of a group-norm input, checking rank and divisibility.
 fn group_norm_dims(op: &'static str, x: &Tensor, groups: usize) -> Result<(usize, usize, usize)> {
     if x.rank() < 2 {
-        return Err(Error::shape(op, format!("input {:?}: expected [N, C, *]", x.shape())));
+        return Err(Error::shape(
+            op,
+            format!("input {:?}: expected [N, C, *]", x.shape()),
+        ));
     }
     let (n, c) = (x.shape()[0], x.shape()[1]);
     if groups == 0 || c % groups != 0 {
-        return Err(Error::arg(op, format!("{c} channels of input {:?} are not divisible into {groups} groups", x.shape())));
+        return Err(Error::arg(
+            op,
+            format!(
+                "{c} channels of input {:?} are not divisible into {groups} groups",
+                x.shape()
+            ),
+        ));
     }
     if !x.dtype().is_float() {
-        return Err(Error::DType { op, dtype: x.dtype(), details: " (needs a float tensor)".into() });
+        return Err(Error::DType {
+            op,
+            dtype: x.dtype(),
+            details: " (needs a float tensor)".into(),
+        });
     }
     Ok((n, c, x.shape()[2..].iter().product()))
 }
@@ -597,7 +753,11 @@ fn group_norm_dims(op: &'static str, x: &Tensor, groups: usize) -> Result<(usize
 /// `normalized_len` is normalised.
 fn layer_norm_split(op: &'static str, x: &Tensor, len: usize) -> Result<Vec<usize>> {
     if !x.dtype().is_float() {
-        return Err(Error::DType { op, dtype: x.dtype(), details: " (needs a float tensor)".into() });
+        return Err(Error::DType {
+            op,
+            dtype: x.dtype(),
+            details: " (needs a float tensor)".into(),
+        });
     }
     let shape = x.shape();
     let mut prod = 1usize;
@@ -610,16 +770,32 @@ fn layer_norm_split(op: &'static str, x: &Tensor, len: usize) -> Result<Vec<usiz
             break;
         }
     }
-    Err(Error::shape(op, format!("normalized_len {len} is not the product of trailing dims of input {:?}", shape)))
+    Err(Error::shape(
+        op,
+        format!(
+            "normalized_len {len} is not the product of trailing dims of input {:?}",
+            shape
+        ),
+    ))
 }
 
-fn check_layer_norm_param(op: &'static str, x: &Tensor, p: Option<&Tensor>, what: &str, len: usize) -> Result<()> {
+fn check_layer_norm_param(
+    op: &'static str,
+    x: &Tensor,
+    p: Option<&Tensor>,
+    what: &str,
+    len: usize,
+) -> Result<()> {
     if let Some(p) = p {
         let r = p.rank();
         if p.numel() != len || r > x.rank() || p.shape() != &x.shape()[x.rank() - r..] {
             return Err(Error::shape(
                 op,
-                format!("{what} {:?} for input {:?}: expected the trailing dims with {len} elements", p.shape(), x.shape()),
+                format!(
+                    "{what} {:?} for input {:?}: expected the trailing dims with {len} elements",
+                    p.shape(),
+                    x.shape()
+                ),
             ));
         }
         check_float_same(op, x, p, what)?;
@@ -634,7 +810,13 @@ pub(crate) mod tests {
     /// Fails with the worst element's index and both values when `|got − want| > atol + rtol·|want|`.
     #[track_caller]
     pub(crate) fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64, atol: f64) {
-        assert_eq!(got.len(), want.len(), "{what}: length {} vs {}", got.len(), want.len());
+        assert_eq!(
+            got.len(),
+            want.len(),
+            "{what}: length {} vs {}",
+            got.len(),
+            want.len()
+        );
         let mut worst = (0usize, 0f64);
         for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
             let r = (g - w).abs() / (atol + rtol * w.abs());
@@ -643,7 +825,14 @@ pub(crate) mod tests {
             }
         }
         let i = worst.0;
-        assert!(worst.1 <= 1.0, "{what}: worst element {i}: got {} want {} (|diff| {:e}, {:.2}× tolerance)", got[i], want[i], (got[i] - want[i]).abs(), worst.1);
+        assert!(
+            worst.1 <= 1.0,
+            "{what}: worst element {i}: got {} want {} (|diff| {:e}, {:.2}× tolerance)",
+            got[i],
+            want[i],
+            (got[i] - want[i]).abs(),
+            worst.1
+        );
     }
 
     fn rand(seed: u64, shape: &[usize], dt: DType) -> Tensor {
@@ -651,17 +840,27 @@ pub(crate) mod tests {
     }
 
     /// Naive group norm over [n, c, s] in f64: per (sample, group) mean/biased var, then affine.
-    fn group_norm_ref(x: &[f64], (n, c, s): (usize, usize, usize), g: usize, w: Option<&[f64]>, b: Option<&[f64]>, eps: f64) -> Vec<f64> {
+    fn group_norm_ref(
+        x: &[f64],
+        (n, c, s): (usize, usize, usize),
+        g: usize,
+        w: Option<&[f64]>,
+        b: Option<&[f64]>,
+        eps: f64,
+    ) -> Vec<f64> {
         let cpg = c / g;
         let mut y = vec![0.0; x.len()];
         for i in 0..n {
             for gi in 0..g {
-                let idx: Vec<usize> = (gi * cpg..(gi + 1) * cpg).flat_map(|ch| (0..s).map(move |p| (i * c + ch) * s + p)).collect();
+                let idx: Vec<usize> = (gi * cpg..(gi + 1) * cpg)
+                    .flat_map(|ch| (0..s).map(move |p| (i * c + ch) * s + p))
+                    .collect();
                 let m = idx.iter().map(|&k| x[k]).sum::<f64>() / idx.len() as f64;
                 let v = idx.iter().map(|&k| (x[k] - m).powi(2)).sum::<f64>() / idx.len() as f64;
                 for &k in &idx {
                     let ch = (k / s) % c;
-                    y[k] = (x[k] - m) / (v + eps).sqrt() * w.map_or(1.0, |w| w[ch]) + b.map_or(0.0, |b| b[ch]);
+                    y[k] = (x[k] - m) / (v + eps).sqrt() * w.map_or(1.0, |w| w[ch])
+                        + b.map_or(0.0, |b| b[ch]);
                 }
             }
         }
@@ -669,13 +868,20 @@ pub(crate) mod tests {
     }
 
     /// Naive layer norm over rows of `len` in f64.
-    fn layer_norm_ref(x: &[f64], len: usize, w: Option<&[f64]>, b: Option<&[f64]>, eps: f64) -> Vec<f64> {
+    fn layer_norm_ref(
+        x: &[f64],
+        len: usize,
+        w: Option<&[f64]>,
+        b: Option<&[f64]>,
+        eps: f64,
+    ) -> Vec<f64> {
         let mut y = vec![0.0; x.len()];
         for (row, yr) in x.chunks(len).zip(y.chunks_mut(len)) {
             let m = row.iter().sum::<f64>() / len as f64;
             let v = row.iter().map(|x| (x - m).powi(2)).sum::<f64>() / len as f64;
             for j in 0..len {
-                yr[j] = (row[j] - m) / (v + eps).sqrt() * w.map_or(1.0, |w| w[j]) + b.map_or(0.0, |b| b[j]);
+                yr[j] = (row[j] - m) / (v + eps).sqrt() * w.map_or(1.0, |w| w[j])
+                    + b.map_or(0.0, |b| b[j]);
             }
         }
         y
@@ -693,14 +899,30 @@ pub(crate) mod tests {
             let (w, b) = (rand(2, &[6], dt), rand(3, &[6], dt));
             let y = x.group_norm(3, Some(&w), Some(&b), 1e-5).unwrap();
             assert_eq!(y.shape(), &[2, 6, 3, 5]);
-            let want = group_norm_ref(&v64(&x), (2, 6, 15), 3, Some(&v64(&w)), Some(&v64(&b)), 1e-5);
+            let want = group_norm_ref(
+                &v64(&x),
+                (2, 6, 15),
+                3,
+                Some(&v64(&w)),
+                Some(&v64(&b)),
+                1e-5,
+            );
             let tol = if dt == DType::F32 { 1e-5 } else { 1e-12 };
             assert_close(&format!("group_norm {dt}"), &v64(&y), &want, tol, tol);
 
             let x2 = rand(4, &[3, 4], dt);
             let (y2, mean, rstd) = x2.group_norm_fwd(2, None, None, 1e-3).unwrap();
-            assert_eq!((mean.shape(), rstd.shape()), (&[3usize, 2][..], &[3usize, 2][..]));
-            assert_close(&format!("group_norm 2-D {dt}"), &v64(&y2), &group_norm_ref(&v64(&x2), (3, 4, 1), 2, None, None, 1e-3), tol, tol);
+            assert_eq!(
+                (mean.shape(), rstd.shape()),
+                (&[3usize, 2][..], &[3usize, 2][..])
+            );
+            assert_close(
+                &format!("group_norm 2-D {dt}"),
+                &v64(&y2),
+                &group_norm_ref(&v64(&x2), (3, 4, 1), 2, None, None, 1e-3),
+                tol,
+                tol,
+            );
         }
     }
 
@@ -717,7 +939,12 @@ pub(crate) mod tests {
     }
 
     /// Central differences of `loss = Σ f(inputs)·u` with respect to every element of input `which`.
-    fn finite_diff(inputs: &[Vec<f64>], which: usize, u: &[f64], f: &dyn Fn(&[Vec<f64>]) -> Vec<f64>) -> Vec<f64> {
+    fn finite_diff(
+        inputs: &[Vec<f64>],
+        which: usize,
+        u: &[f64],
+        f: &dyn Fn(&[Vec<f64>]) -> Vec<f64>,
+    ) -> Vec<f64> {
         let h = 1e-6;
         (0..inputs[which].len())
             .map(|i| {
@@ -738,25 +965,51 @@ pub(crate) mod tests {
         let (w, b) = (rand(11, &[c], DType::F64), rand(12, &[c], DType::F64));
         let u = rand(13, &[n, c, s], DType::F64);
         let (_, mean, rstd) = x.group_norm_fwd(g, Some(&w), Some(&b), 1e-5).unwrap();
-        let grads = x.group_norm_backward(Some(&w), &mean, &rstd, &u, g).unwrap();
-        let f = |p: &[Vec<f64>]| group_norm_ref(&p[0], (n, c, s), g, Some(&p[1]), Some(&p[2]), 1e-5);
+        let grads = x
+            .group_norm_backward(Some(&w), &mean, &rstd, &u, g)
+            .unwrap();
+        let f =
+            |p: &[Vec<f64>]| group_norm_ref(&p[0], (n, c, s), g, Some(&p[1]), Some(&p[2]), 1e-5);
         let inputs = vec![v64(&x), v64(&w), v64(&b)];
         let uv = v64(&u);
-        for (i, (name, got)) in [("dx", &grads.grad_input), ("dw", &grads.grad_weight), ("db", &grads.grad_bias)].into_iter().enumerate() {
-            assert_close(&format!("group_norm {name} vs finite differences"), &v64(got), &finite_diff(&inputs, i, &uv, &f), 1e-6, 1e-7);
+        for (i, (name, got)) in [
+            ("dx", &grads.grad_input),
+            ("dw", &grads.grad_weight),
+            ("db", &grads.grad_bias),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            assert_close(
+                &format!("group_norm {name} vs finite differences"),
+                &v64(got),
+                &finite_diff(&inputs, i, &uv, &f),
+                1e-6,
+                1e-7,
+            );
         }
     }
 
     /// Analytic group-norm backward from the definition, in f64, for moderate sizes.
-    fn group_norm_backward_ref(x: &[f64], dy: &[f64], (n, c, s): (usize, usize, usize), g: usize, w: &[f64], eps: f64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    fn group_norm_backward_ref(
+        x: &[f64],
+        dy: &[f64],
+        (n, c, s): (usize, usize, usize),
+        g: usize,
+        w: &[f64],
+        eps: f64,
+    ) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
         let cpg = c / g;
         let (mut dx, mut dw, mut db) = (vec![0.0; x.len()], vec![0.0; c], vec![0.0; c]);
         for i in 0..n {
             for gi in 0..g {
-                let idx: Vec<usize> = (gi * cpg..(gi + 1) * cpg).flat_map(|ch| (0..s).map(move |p| (i * c + ch) * s + p)).collect();
+                let idx: Vec<usize> = (gi * cpg..(gi + 1) * cpg)
+                    .flat_map(|ch| (0..s).map(move |p| (i * c + ch) * s + p))
+                    .collect();
                 let mm = idx.len() as f64;
                 let m = idx.iter().map(|&k| x[k]).sum::<f64>() / mm;
-                let r = 1.0 / (idx.iter().map(|&k| (x[k] - m).powi(2)).sum::<f64>() / mm + eps).sqrt();
+                let r =
+                    1.0 / (idx.iter().map(|&k| (x[k] - m).powi(2)).sum::<f64>() / mm + eps).sqrt();
                 let xh = |k: usize| (x[k] - m) * r;
                 let gg = |k: usize| dy[k] * w[(k / s) % c];
                 let sg: f64 = idx.iter().map(|&k| gg(k)).sum();
@@ -778,16 +1031,26 @@ pub(crate) mod tests {
         let w = rand(21, &[c], DType::F32);
         let dy = rand(22, &[n, c, 5, 10], DType::F32);
         let (_, mean, rstd) = x.group_norm_fwd(g, Some(&w), None, 1e-6).unwrap();
-        let gr = x.group_norm_backward(Some(&w), &mean, &rstd, &dy, g).unwrap();
-        let (dx, dw, db) = group_norm_backward_ref(&v64(&x), &v64(&dy), (n, c, s), g, &v64(&w), 1e-6);
+        let gr = x
+            .group_norm_backward(Some(&w), &mean, &rstd, &dy, g)
+            .unwrap();
+        let (dx, dw, db) =
+            group_norm_backward_ref(&v64(&x), &v64(&dy), (n, c, s), g, &v64(&w), 1e-6);
         assert_close("group_norm dx", &v64(&gr.grad_input), &dx, 1e-4, 1e-5);
         assert_close("group_norm dw", &v64(&gr.grad_weight), &dw, 1e-5, 1e-5);
         assert_close("group_norm db", &v64(&gr.grad_bias), &db, 1e-5, 1e-5);
         // No weight: the reference with w = 1.
         let (_, mean, rstd) = x.group_norm_fwd(g, None, None, 1e-6).unwrap();
         let gr = x.group_norm_backward(None, &mean, &rstd, &dy, g).unwrap();
-        let (dx, _, _) = group_norm_backward_ref(&v64(&x), &v64(&dy), (n, c, s), g, &vec![1.0; c], 1e-6);
-        assert_close("group_norm dx (no weight)", &v64(&gr.grad_input), &dx, 1e-4, 1e-5);
+        let (dx, _, _) =
+            group_norm_backward_ref(&v64(&x), &v64(&dy), (n, c, s), g, &vec![1.0; c], 1e-6);
+        assert_close(
+            "group_norm dx (no weight)",
+            &v64(&gr.grad_input),
+            &dx,
+            1e-4,
+            1e-5,
+        );
     }
 
     #[test]
@@ -795,7 +1058,10 @@ pub(crate) mod tests {
         let x = rand(30, &[2, 8, 7], DType::F32);
         let w = rand(31, &[8], DType::F32);
         let want = x.group_norm(4, Some(&w), None, 1e-5).unwrap();
-        let (xh, wh) = (x.to_dtype(DType::F16).unwrap(), w.to_dtype(DType::F16).unwrap());
+        let (xh, wh) = (
+            x.to_dtype(DType::F16).unwrap(),
+            w.to_dtype(DType::F16).unwrap(),
+        );
         let (y, mean, _) = xh.group_norm_fwd(4, Some(&wh), None, 1e-5).unwrap();
         assert_eq!((y.dtype(), mean.dtype()), (DType::F16, DType::F32));
         assert_close("group_norm f16", &v64(&y), &v64(&want), 1e-2, 1e-2);
@@ -805,18 +1071,39 @@ pub(crate) mod tests {
     fn group_norm_rejects_bad_shapes() {
         let x = rand(40, &[2, 6, 4], DType::F32);
         let e = x.group_norm(4, None, None, 1e-5).unwrap_err().to_string();
-        assert!(e.contains("group_norm") && e.contains("divisible") && e.contains("[2, 6, 4]"), "{e}");
+        assert!(
+            e.contains("group_norm") && e.contains("divisible") && e.contains("[2, 6, 4]"),
+            "{e}"
+        );
         let w = rand(41, &[5], DType::F32);
-        let e = x.group_norm(3, Some(&w), None, 1e-5).unwrap_err().to_string();
+        let e = x
+            .group_norm(3, Some(&w), None, 1e-5)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("weight [5]") && e.contains("[6]"), "{e}");
-        let e = rand(42, &[6], DType::F32).group_norm(3, None, None, 1e-5).unwrap_err().to_string();
+        let e = rand(42, &[6], DType::F32)
+            .group_norm(3, None, None, 1e-5)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("[N, C, *]"), "{e}");
-        let e = x.group_norm(3, Some(&rand(43, &[6], DType::F64)), None, 1e-5).unwrap_err().to_string();
+        let e = x
+            .group_norm(3, Some(&rand(43, &[6], DType::F64)), None, 1e-5)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("f64") && e.contains("weight"), "{e}");
         let (_, m, r) = x.group_norm_fwd(3, None, None, 1e-5).unwrap();
-        let e = x.group_norm_backward(None, &m, &r, &rand(44, &[2, 6, 5], DType::F32), 3).unwrap_err().to_string();
-        assert!(e.contains("group_norm_backward") && e.contains("grad_out"), "{e}");
-        let e = x.group_norm_backward(None, &m, &r, &x, 2).unwrap_err().to_string();
+        let e = x
+            .group_norm_backward(None, &m, &r, &rand(44, &[2, 6, 5], DType::F32), 3)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("group_norm_backward") && e.contains("grad_out"),
+            "{e}"
+        );
+        let e = x
+            .group_norm_backward(None, &m, &r, &x, 2)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("mean [2, 3]"), "{e}");
     }
 
@@ -829,11 +1116,23 @@ pub(crate) mod tests {
             let (w, b) = (rand(51, &[10], dt), rand(52, &[10], dt));
             let (y, mean, _) = x.layer_norm_fwd(10, Some(&w), Some(&b), 1e-5).unwrap();
             assert_eq!(mean.shape(), &[3, 4]);
-            assert_close(&format!("layer_norm {dt}"), &v64(&y), &layer_norm_ref(&v64(&x), 10, Some(&v64(&w)), Some(&v64(&b)), 1e-5), tol, tol);
+            assert_close(
+                &format!("layer_norm {dt}"),
+                &v64(&y),
+                &layer_norm_ref(&v64(&x), 10, Some(&v64(&w)), Some(&v64(&b)), 1e-5),
+                tol,
+                tol,
+            );
             // Two normalised dims, weight of the normalised shape, no bias.
             let w2 = rand(53, &[4, 10], dt);
             let y2 = x.layer_norm(40, Some(&w2), None, 1e-5).unwrap();
-            assert_close(&format!("layer_norm 2 dims {dt}"), &v64(&y2), &layer_norm_ref(&v64(&x), 40, Some(&v64(&w2)), None, 1e-5), tol, tol);
+            assert_close(
+                &format!("layer_norm 2 dims {dt}"),
+                &v64(&y2),
+                &layer_norm_ref(&v64(&x), 40, Some(&v64(&w2)), None, 1e-5),
+                tol,
+                tol,
+            );
         }
     }
 
@@ -844,18 +1143,39 @@ pub(crate) mod tests {
         let (w, b) = (rand(61, &[len], DType::F64), rand(62, &[len], DType::F64));
         let u = rand(63, &[rows, len], DType::F64);
         let (_, mean, rstd) = x.layer_norm_fwd(len, Some(&w), Some(&b), 1e-5).unwrap();
-        let grads = x.layer_norm_backward(Some(&w), &mean, &rstd, &u, len).unwrap();
+        let grads = x
+            .layer_norm_backward(Some(&w), &mean, &rstd, &u, len)
+            .unwrap();
         let f = |p: &[Vec<f64>]| layer_norm_ref(&p[0], len, Some(&p[1]), Some(&p[2]), 1e-5);
         let inputs = vec![v64(&x), v64(&w), v64(&b)];
         let uv = v64(&u);
-        for (i, (name, got)) in [("dx", &grads.grad_input), ("dw", &grads.grad_weight), ("db", &grads.grad_bias)].into_iter().enumerate() {
-            assert_close(&format!("layer_norm {name} vs finite differences"), &v64(got), &finite_diff(&inputs, i, &uv, &f), 1e-6, 1e-7);
+        for (i, (name, got)) in [
+            ("dx", &grads.grad_input),
+            ("dw", &grads.grad_weight),
+            ("db", &grads.grad_bias),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            assert_close(
+                &format!("layer_norm {name} vs finite differences"),
+                &v64(got),
+                &finite_diff(&inputs, i, &uv, &f),
+                1e-6,
+                1e-7,
+            );
         }
         // Without weight the input gradient is the w = 1 one.
         let (_, mean, rstd) = x.layer_norm_fwd(len, None, None, 1e-5).unwrap();
         let g0 = x.layer_norm_backward(None, &mean, &rstd, &u, len).unwrap();
         let f0 = |p: &[Vec<f64>]| layer_norm_ref(&p[0], len, None, None, 1e-5);
-        assert_close("layer_norm dx (no weight) vs finite differences", &v64(&g0.grad_input), &finite_diff(&inputs, 0, &uv, &f0), 1e-6, 1e-7);
+        assert_close(
+            "layer_norm dx (no weight) vs finite differences",
+            &v64(&g0.grad_input),
+            &finite_diff(&inputs, 0, &uv, &f0),
+            1e-6,
+            1e-7,
+        );
     }
 
     #[test]
@@ -866,13 +1186,16 @@ pub(crate) mod tests {
         let w = rand(71, &[len], DType::F32);
         let dy = rand(72, &[rows, len], DType::F32);
         let (_, mean, rstd) = x.layer_norm_fwd(len, Some(&w), None, 1e-5).unwrap();
-        let gr = x.layer_norm_backward(Some(&w), &mean, &rstd, &dy, len).unwrap();
+        let gr = x
+            .layer_norm_backward(Some(&w), &mean, &rstd, &dy, len)
+            .unwrap();
         let (xs, dys, ws) = (v64(&x), v64(&dy), v64(&w));
         let (mut dx, mut dw, mut db) = (vec![0.0; rows * len], vec![0.0; len], vec![0.0; len]);
         for r in 0..rows {
             let row = &xs[r * len..(r + 1) * len];
             let m = row.iter().sum::<f64>() / len as f64;
-            let rs = 1.0 / (row.iter().map(|x| (x - m).powi(2)).sum::<f64>() / len as f64 + 1e-5).sqrt();
+            let rs =
+                1.0 / (row.iter().map(|x| (x - m).powi(2)).sum::<f64>() / len as f64 + 1e-5).sqrt();
             let xh: Vec<f64> = row.iter().map(|x| (x - m) * rs).collect();
             let g: Vec<f64> = (0..len).map(|j| dys[r * len + j] * ws[j]).collect();
             let sg: f64 = g.iter().sum();
@@ -892,10 +1215,19 @@ pub(crate) mod tests {
     fn layer_norm_rejects_bad_shapes() {
         let x = rand(80, &[2, 3, 4], DType::F32);
         let e = x.layer_norm(5, None, None, 1e-5).unwrap_err().to_string();
-        assert!(e.contains("layer_norm") && e.contains("normalized_len 5") && e.contains("[2, 3, 4]"), "{e}");
-        let e = x.layer_norm(12, Some(&rand(81, &[12], DType::F32)), None, 1e-5).unwrap_err().to_string();
+        assert!(
+            e.contains("layer_norm") && e.contains("normalized_len 5") && e.contains("[2, 3, 4]"),
+            "{e}"
+        );
+        let e = x
+            .layer_norm(12, Some(&rand(81, &[12], DType::F32)), None, 1e-5)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("weight [12]"), "{e}");
-        let e = x.layer_norm(4, None, Some(&rand(82, &[3], DType::F32)), 1e-5).unwrap_err().to_string();
+        let e = x
+            .layer_norm(4, None, Some(&rand(82, &[3], DType::F32)), 1e-5)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("bias [3]"), "{e}");
     }
 }

@@ -52,7 +52,10 @@ fn source_index(len: usize, before: usize, after: usize, mode: PadMode) -> Vec<O
 
 fn check(op: &'static str, shape: &[usize], p: Pad2d, mode: PadMode) -> Result<(usize, usize)> {
     if shape.len() < 2 {
-        bail_shape!(op, "input {shape:?} needs at least 2 dims (pads the last two)");
+        bail_shape!(
+            op,
+            "input {shape:?} needs at least 2 dims (pads the last two)"
+        );
     }
     if shape.contains(&0) {
         bail_shape!(op, "zero-sized input {shape:?}");
@@ -68,16 +71,36 @@ fn check(op: &'static str, shape: &[usize], p: Pad2d, mode: PadMode) -> Result<(
 impl Tensor {
     /// torch `F.pad(x, (left, right, top, bottom), mode)` on the last two dims (any dtype: the
     /// values are copied).
-    pub fn pad2d(&self, left: usize, right: usize, top: usize, bottom: usize, mode: PadMode) -> Result<Tensor> {
+    pub fn pad2d(
+        &self,
+        left: usize,
+        right: usize,
+        top: usize,
+        bottom: usize,
+        mode: PadMode,
+    ) -> Result<Tensor> {
         let op = "pad2d";
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(crate::Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
-        let p = Pad2d { left, right, top, bottom };
+        let p = Pad2d {
+            left,
+            right,
+            top,
+            bottom,
+        };
         let (h, w) = check(op, self.shape(), p, mode)?;
-        let (rows, cols) = (source_index(h, top, bottom, mode), source_index(w, left, right, mode));
+        let (rows, cols) = (
+            source_index(h, top, bottom, mode),
+            source_index(w, left, right, mode),
+        );
         let (oh, ow) = (rows.len(), cols.len());
         let mut shape = self.shape().to_vec();
         let r = shape.len();
@@ -102,12 +125,24 @@ impl Tensor {
 
 /// Gradient of [`Tensor::pad2d`]: each input position receives the sum of the output gradients
 /// that copied it (a crop for zero padding).
-pub fn pad2d_backward(grad_out: &Tensor, left: usize, right: usize, top: usize, bottom: usize, mode: PadMode) -> Result<Tensor> {
+pub fn pad2d_backward(
+    grad_out: &Tensor,
+    left: usize,
+    right: usize,
+    top: usize,
+    bottom: usize,
+    mode: PadMode,
+) -> Result<Tensor> {
     let op = "pad2d_backward";
     match grad_out.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: grad_out.device().to_string() }),
+        Device::Wgpu(_) => {
+            return Err(crate::Error::NotOnDevice {
+                op,
+                device: grad_out.device().to_string(),
+            })
+        }
     }
     let s = grad_out.shape();
     if s.len() < 2 {
@@ -115,14 +150,30 @@ pub fn pad2d_backward(grad_out: &Tensor, left: usize, right: usize, top: usize, 
     }
     let (oh, ow) = (s[s.len() - 2], s[s.len() - 1]);
     if oh <= top + bottom || ow <= left + right {
-        bail_shape!(op, "grad_out {s:?} is not larger than the padding ({left}, {right}, {top}, {bottom})");
+        bail_shape!(
+            op,
+            "grad_out {s:?} is not larger than the padding ({left}, {right}, {top}, {bottom})"
+        );
     }
     let (h, w) = (oh - top - bottom, ow - left - right);
     let mut shape = s.to_vec();
     let r = shape.len();
     (shape[r - 2], shape[r - 1]) = (h, w);
-    check(op, &shape, Pad2d { left, right, top, bottom }, mode)?;
-    let (rows, cols) = (source_index(h, top, bottom, mode), source_index(w, left, right, mode));
+    check(
+        op,
+        &shape,
+        Pad2d {
+            left,
+            right,
+            top,
+            bottom,
+        },
+        mode,
+    )?;
+    let (rows, cols) = (
+        source_index(h, top, bottom, mode),
+        source_index(w, left, right, mode),
+    );
     let (g, dt) = float_compute(op, grad_out)?;
     let out = float_dispatch!(op, g.dtype(), T => {
         let gd = g.cpu_data::<T>(op)?;
@@ -171,7 +222,10 @@ mod tests {
         for pl in 0..planes {
             for r in 0..oh {
                 for c in 0..ow {
-                    let (i, j) = (fold(r as isize - p.top as isize, h), fold(c as isize - p.left as isize, w));
+                    let (i, j) = (
+                        fold(r as isize - p.top as isize, h),
+                        fold(c as isize - p.left as isize, w),
+                    );
                     out.push(match (i, j) {
                         (Some(i), Some(j)) => x[(pl * h + i) * w + j],
                         _ => 0.0,
@@ -186,23 +240,75 @@ mod tests {
     fn pad2d_matches_numpy_style_padding_and_its_gradient() {
         let modes = [PadMode::Zero, PadMode::Reflect, PadMode::Replicate];
         let cases: [(&[usize], Pad2d); 4] = [
-            (&[2, 3, 5, 6], Pad2d { left: 2, right: 1, top: 3, bottom: 0 }),
-            (&[4, 3], Pad2d { left: 2, right: 2, top: 1, bottom: 2 }),
-            (&[2, 1, 2, 3, 4], Pad2d { left: 0, right: 3, top: 0, bottom: 1 }),
-            (&[1, 2, 3], Pad2d { left: 1, right: 1, top: 1, bottom: 1 }),
+            (
+                &[2, 3, 5, 6],
+                Pad2d {
+                    left: 2,
+                    right: 1,
+                    top: 3,
+                    bottom: 0,
+                },
+            ),
+            (
+                &[4, 3],
+                Pad2d {
+                    left: 2,
+                    right: 2,
+                    top: 1,
+                    bottom: 2,
+                },
+            ),
+            (
+                &[2, 1, 2, 3, 4],
+                Pad2d {
+                    left: 0,
+                    right: 3,
+                    top: 0,
+                    bottom: 1,
+                },
+            ),
+            (
+                &[1, 2, 3],
+                Pad2d {
+                    left: 1,
+                    right: 1,
+                    top: 1,
+                    bottom: 1,
+                },
+            ),
         ];
         for (i, (s, p)) in cases.into_iter().enumerate() {
             let x = rand_vec(i as u64, s.iter().product());
             for mode in modes {
                 let name = format!("case {i} {s:?} {p:?} {mode:?}");
-                let y = t64(&x, s).pad2d(p.left, p.right, p.top, p.bottom, mode).unwrap();
-                assert_close(&format!("pad2d {name}"), &y.to_vec_f64().unwrap(), &naive(&x, s, p, mode), 0.0, 0.0);
+                let y = t64(&x, s)
+                    .pad2d(p.left, p.right, p.top, p.bottom, mode)
+                    .unwrap();
+                assert_close(
+                    &format!("pad2d {name}"),
+                    &y.to_vec_f64().unwrap(),
+                    &naive(&x, s, p, mode),
+                    0.0,
+                    0.0,
+                );
                 let up = rand_vec(100 + i as u64, y.numel());
-                let dx = pad2d_backward(&t64(&up, y.shape()), p.left, p.right, p.top, p.bottom, mode).unwrap();
+                let dx =
+                    pad2d_backward(&t64(&up, y.shape()), p.left, p.right, p.top, p.bottom, mode)
+                        .unwrap();
                 assert_eq!(dx.shape(), s);
-                check_grad(&format!("pad2d dx {name}"), &x, &dx.to_vec_f64().unwrap(), |v| {
-                    dot(&t64(v, s).pad2d(p.left, p.right, p.top, p.bottom, mode).unwrap(), &up)
-                });
+                check_grad(
+                    &format!("pad2d dx {name}"),
+                    &x,
+                    &dx.to_vec_f64().unwrap(),
+                    |v| {
+                        dot(
+                            &t64(v, s)
+                                .pad2d(p.left, p.right, p.top, p.bottom, mode)
+                                .unwrap(),
+                            &up,
+                        )
+                    },
+                );
             }
         }
     }
@@ -212,21 +318,58 @@ mod tests {
         let x = rand_vec(9, 24);
         let v = t64(&x, &[4, 6]).t().unwrap();
         let xv = v.contiguous().unwrap().to_vec_f64().unwrap();
-        let p = Pad2d { left: 1, right: 2, top: 2, bottom: 1 };
-        let y = v.to_dtype(DType::BF16).unwrap().pad2d(1, 2, 2, 1, PadMode::Reflect).unwrap();
+        let p = Pad2d {
+            left: 1,
+            right: 2,
+            top: 2,
+            bottom: 1,
+        };
+        let y = v
+            .to_dtype(DType::BF16)
+            .unwrap()
+            .pad2d(1, 2, 2, 1, PadMode::Reflect)
+            .unwrap();
         assert_eq!(y.dtype(), DType::BF16);
-        let want = naive(&t64(&xv, &[6, 4]).to_dtype(DType::BF16).unwrap().to_vec_f64().unwrap(), &[6, 4], p, PadMode::Reflect);
+        let want = naive(
+            &t64(&xv, &[6, 4])
+                .to_dtype(DType::BF16)
+                .unwrap()
+                .to_vec_f64()
+                .unwrap(),
+            &[6, 4],
+            p,
+            PadMode::Reflect,
+        );
         assert_close("pad2d bf16 view", &y.to_vec_f64().unwrap(), &want, 0.0, 0.0);
     }
 
     #[test]
     fn bad_padding_is_an_error() {
         let x = Tensor::zeros(&[2, 3, 4], DType::F32, &Device::Cpu).unwrap();
-        assert!(x.pad2d(4, 0, 0, 0, PadMode::Reflect).unwrap_err().to_string().contains("reflect"));
-        assert!(x.pad2d(0, 0, 3, 0, PadMode::Reflect).unwrap_err().to_string().contains("reflect"));
+        assert!(x
+            .pad2d(4, 0, 0, 0, PadMode::Reflect)
+            .unwrap_err()
+            .to_string()
+            .contains("reflect"));
+        assert!(x
+            .pad2d(0, 0, 3, 0, PadMode::Reflect)
+            .unwrap_err()
+            .to_string()
+            .contains("reflect"));
         assert!(x.pad2d(9, 9, 9, 9, PadMode::Replicate).is_ok());
-        assert!(Tensor::zeros(&[4], DType::F32, &Device::Cpu).unwrap().pad2d(1, 1, 1, 1, PadMode::Zero).is_err());
-        assert!(Tensor::zeros(&[2, 0, 4], DType::F32, &Device::Cpu).unwrap().pad2d(1, 1, 1, 1, PadMode::Zero).unwrap_err().to_string().contains("zero-sized"));
-        assert!(pad2d_backward(&x, 2, 2, 0, 0, PadMode::Zero).unwrap_err().to_string().contains("pad2d_backward"));
+        assert!(Tensor::zeros(&[4], DType::F32, &Device::Cpu)
+            .unwrap()
+            .pad2d(1, 1, 1, 1, PadMode::Zero)
+            .is_err());
+        assert!(Tensor::zeros(&[2, 0, 4], DType::F32, &Device::Cpu)
+            .unwrap()
+            .pad2d(1, 1, 1, 1, PadMode::Zero)
+            .unwrap_err()
+            .to_string()
+            .contains("zero-sized"));
+        assert!(pad2d_backward(&x, 2, 2, 0, 0, PadMode::Zero)
+            .unwrap_err()
+            .to_string()
+            .contains("pad2d_backward"));
     }
 }

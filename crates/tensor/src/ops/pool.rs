@@ -22,7 +22,11 @@ pub struct Pool2dParams {
 impl Pool2dParams {
     /// Non-overlapping `k×k` windows (stride = kernel, no padding): torch's default stride.
     pub fn square(k: usize) -> Self {
-        Pool2dParams { kernel: (k, k), stride: (k, k), padding: (0, 0) }
+        Pool2dParams {
+            kernel: (k, k),
+            stride: (k, k),
+            padding: (0, 0),
+        }
     }
 }
 
@@ -48,7 +52,13 @@ impl PoolGeom {
         // torch's `count_include_pad` divisor counts padding but not positions past it.
         let padded = ((he - hs) * (we - ws)) as usize;
         let clip = |v: isize, hi: usize| v.clamp(0, hi as isize) as usize;
-        Window { h0: clip(hs, self.h), h1: clip(he, self.h), w0: clip(ws, self.w), w1: clip(we, self.w), padded }
+        Window {
+            h0: clip(hs, self.h),
+            h1: clip(he, self.h),
+            w0: clip(ws, self.w),
+            w1: clip(we, self.w),
+            padded,
+        }
     }
 }
 
@@ -78,9 +88,16 @@ fn pool_geom(op: &'static str, shape: &[usize], p: Pool2dParams) -> Result<PoolG
     }
     let (h, w) = (shape[2], shape[3]);
     if h + 2 * pad.0 < k.0 || w + 2 * pad.1 < k.1 {
-        bail_shape!(op, "kernel {k:?} is larger than the padded input {:?} (input {shape:?}, padding {pad:?})", (h + 2 * pad.0, w + 2 * pad.1));
+        bail_shape!(
+            op,
+            "kernel {k:?} is larger than the padded input {:?} (input {shape:?}, padding {pad:?})",
+            (h + 2 * pad.0, w + 2 * pad.1)
+        );
     }
-    let (oh, ow) = ((h + 2 * pad.0 - k.0) / s.0 + 1, (w + 2 * pad.1 - k.1) / s.1 + 1);
+    let (oh, ow) = (
+        (h + 2 * pad.0 - k.0) / s.0 + 1,
+        (w + 2 * pad.1 - k.1) / s.1 + 1,
+    );
     Ok(PoolGeom { h, w, oh, ow, p })
 }
 
@@ -102,16 +119,27 @@ fn window_max<T: FloatElem>(plane: &[T], g: &PoolGeom, win: Window) -> (T, usize
 }
 
 /// Applies `f(input plane, output plane)` to each `(n, c)` plane in parallel.
-fn per_plane<T: Send + Sync, U: Send + Default + Clone>(x: &[T], in_plane: usize, out_plane: usize, f: impl Fn(&[T], &mut [U]) + Sync) -> Vec<U> {
+fn per_plane<T: Send + Sync, U: Send + Default + Clone>(
+    x: &[T],
+    in_plane: usize,
+    out_plane: usize,
+    f: impl Fn(&[T], &mut [U]) + Sync,
+) -> Vec<U> {
     let mut out = vec![U::default(); x.len() / in_plane * out_plane];
-    out.par_chunks_mut(out_plane).zip(x.par_chunks(in_plane)).for_each(|(o, i)| f(i, o));
+    out.par_chunks_mut(out_plane)
+        .zip(x.par_chunks(in_plane))
+        .for_each(|(o, i)| f(i, o));
     out
 }
 
 fn check_grad_out(op: &'static str, g: &PoolGeom, shape: &[usize], grad: &Tensor) -> Result<()> {
     let want = [shape[0], shape[1], g.oh, g.ow];
     if grad.shape() != want {
-        bail_shape!(op, "grad_out {:?} must be the output shape {want:?} (input {shape:?})", grad.shape());
+        bail_shape!(
+            op,
+            "grad_out {:?} must be the output shape {want:?} (input {shape:?})",
+            grad.shape()
+        );
     }
     Ok(())
 }
@@ -124,7 +152,12 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(crate::Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
         let g = pool_geom(op, self.shape(), p)?;
         let (x, dt) = float_compute(op, self)?;
@@ -149,7 +182,12 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(crate::Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
         let g = pool_geom(op, self.shape(), p)?;
         let (x, dt) = float_compute(op, self)?;
@@ -173,7 +211,11 @@ impl Tensor {
 }
 
 fn avg_divisor<T: FloatElem>(win: Window, count_include_pad: bool) -> T {
-    let n = if count_include_pad { win.padded } else { (win.h1 - win.h0) * (win.w1 - win.w0) };
+    let n = if count_include_pad {
+        win.padded
+    } else {
+        (win.h1 - win.h0) * (win.w1 - win.w0)
+    };
     T::cast_f64(n as f64)
 }
 
@@ -184,7 +226,12 @@ pub fn max_pool2d_backward(x: &Tensor, grad_out: &Tensor, p: Pool2dParams) -> Re
     match x.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: x.device().to_string() }),
+        Device::Wgpu(_) => {
+            return Err(crate::Error::NotOnDevice {
+                op,
+                device: x.device().to_string(),
+            })
+        }
     }
     let g = pool_geom(op, x.shape(), p)?;
     check_grad_out(op, &g, x.shape(), grad_out)?;
@@ -209,12 +256,22 @@ pub fn max_pool2d_backward(x: &Tensor, grad_out: &Tensor, p: Pool2dParams) -> Re
 
 /// Gradient of [`Tensor::avg_pool2d`] for an input of shape `input_shape`: each output gradient
 /// spreads evenly (by the forward divisor) over the in-image part of its window.
-pub fn avg_pool2d_backward(input_shape: &[usize], grad_out: &Tensor, p: Pool2dParams, count_include_pad: bool) -> Result<Tensor> {
+pub fn avg_pool2d_backward(
+    input_shape: &[usize],
+    grad_out: &Tensor,
+    p: Pool2dParams,
+    count_include_pad: bool,
+) -> Result<Tensor> {
     let op = "avg_pool2d_backward";
     match grad_out.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: grad_out.device().to_string() }),
+        Device::Wgpu(_) => {
+            return Err(crate::Error::NotOnDevice {
+                op,
+                device: grad_out.device().to_string(),
+            })
+        }
     }
     let g = pool_geom(op, input_shape, p)?;
     check_grad_out(op, &g, input_shape, grad_out)?;
@@ -243,12 +300,21 @@ mod tests {
     use crate::DType;
 
     fn pp(k: usize, s: usize, p: usize) -> Pool2dParams {
-        Pool2dParams { kernel: (k, k), stride: (s, s), padding: (p, p) }
+        Pool2dParams {
+            kernel: (k, k),
+            stride: (s, s),
+            padding: (p, p),
+        }
     }
 
     /// Direct pooling over padded windows in f64: `max` or the average with torch's divisors.
     /// Returns the output and, for max, the flat input index of each window's first maximum.
-    fn naive(x: &[f64], s: [usize; 4], p: Pool2dParams, avg: Option<bool>) -> (Vec<f64>, Vec<usize>) {
+    fn naive(
+        x: &[f64],
+        s: [usize; 4],
+        p: Pool2dParams,
+        avg: Option<bool>,
+    ) -> (Vec<f64>, Vec<usize>) {
         let [n, c, h, w] = s;
         let (kh, kw) = p.kernel;
         let oh = (h + 2 * p.padding.0 - kh) / p.stride.0 + 1;
@@ -257,7 +323,8 @@ mod tests {
         for pl in 0..n * c {
             for y in 0..oh {
                 for xo in 0..ow {
-                    let (mut m, mut at, mut sum, mut cnt, mut padded) = (f64::NEG_INFINITY, usize::MAX, 0.0, 0, 0);
+                    let (mut m, mut at, mut sum, mut cnt, mut padded) =
+                        (f64::NEG_INFINITY, usize::MAX, 0.0, 0, 0);
                     for ki in 0..kh {
                         for kj in 0..kw {
                             let ih = (y * p.stride.0 + ki) as isize - p.padding.0 as isize;
@@ -293,7 +360,14 @@ mod tests {
         vec![
             ([2, 3, 9, 10], pp(3, 2, 1)),
             ([2, 3, 9, 10], pp(2, 2, 0)),
-            ([1, 2, 7, 5], Pool2dParams { kernel: (3, 2), stride: (1, 3), padding: (1, 1) }),
+            (
+                [1, 2, 7, 5],
+                Pool2dParams {
+                    kernel: (3, 2),
+                    stride: (1, 3),
+                    padding: (1, 1),
+                },
+            ),
             ([1, 1, 4, 4], pp(4, 1, 2)),
             ([3, 1, 5, 6], pp(1, 1, 0)),
         ]
@@ -305,17 +379,37 @@ mod tests {
             let x = rand_vec(i as u64, s.iter().product());
             let t = t64(&x, &s);
             let name = format!("case {i} {s:?} {p:?}");
-            assert_close(&format!("max_pool2d {name}"), &t.max_pool2d(p).unwrap().to_vec_f64().unwrap(), &naive(&x, s, p, None).0, 0.0, 0.0);
+            assert_close(
+                &format!("max_pool2d {name}"),
+                &t.max_pool2d(p).unwrap().to_vec_f64().unwrap(),
+                &naive(&x, s, p, None).0,
+                0.0,
+                0.0,
+            );
             for cip in [true, false] {
                 let got = t.avg_pool2d(p, cip).unwrap().to_vec_f64().unwrap();
-                assert_close(&format!("avg_pool2d cip={cip} {name}"), &got, &naive(&x, s, p, Some(cip)).0, 1e-14, 1e-14);
+                assert_close(
+                    &format!("avg_pool2d cip={cip} {name}"),
+                    &got,
+                    &naive(&x, s, p, Some(cip)).0,
+                    1e-14,
+                    1e-14,
+                );
             }
             // f32 and a permuted (non-contiguous) view.
-            let v = t64(&x, &[s[0], s[2], s[1], s[3]]).permute(&[0, 2, 1, 3]).unwrap();
+            let v = t64(&x, &[s[0], s[2], s[1], s[3]])
+                .permute(&[0, 2, 1, 3])
+                .unwrap();
             let xv = v.contiguous().unwrap().to_vec_f64().unwrap();
             let got = v.to_dtype(DType::F32).unwrap().max_pool2d(p).unwrap();
             assert_eq!(got.dtype(), DType::F32);
-            assert_close(&format!("max_pool2d f32 view {name}"), &got.to_vec_f64().unwrap(), &naive(&xv, s, p, None).0, 1e-6, 1e-6);
+            assert_close(
+                &format!("max_pool2d f32 view {name}"),
+                &got.to_vec_f64().unwrap(),
+                &naive(&xv, s, p, None).0,
+                1e-6,
+                1e-6,
+            );
         }
     }
 
@@ -326,7 +420,10 @@ mod tests {
         let x = t64(&[1.0; 16], &s);
         let p = pp(2, 1, 0);
         let g = t64(&[1.0; 9], &[1, 1, 3, 3]);
-        let dx = max_pool2d_backward(&x, &g, p).unwrap().to_vec_f64().unwrap();
+        let dx = max_pool2d_backward(&x, &g, p)
+            .unwrap()
+            .to_vec_f64()
+            .unwrap();
         let (_, arg) = naive(&[1.0; 16], s, p, None);
         let mut want = vec![0.0; 16];
         arg.iter().for_each(|&a| want[a] += 1.0);
@@ -343,11 +440,21 @@ mod tests {
             let up = rand_vec(60 + i as u64, y.numel());
             let gy = t64(&up, y.shape());
             let name = format!("case {i} {s:?} {p:?}");
-            let dx = max_pool2d_backward(&t, &gy, p).unwrap().to_vec_f64().unwrap();
-            check_grad(&format!("max_pool2d dx {name}"), &x, &dx, |v| dot(&t64(v, &s).max_pool2d(p).unwrap(), &up));
+            let dx = max_pool2d_backward(&t, &gy, p)
+                .unwrap()
+                .to_vec_f64()
+                .unwrap();
+            check_grad(&format!("max_pool2d dx {name}"), &x, &dx, |v| {
+                dot(&t64(v, &s).max_pool2d(p).unwrap(), &up)
+            });
             for cip in [true, false] {
-                let dx = avg_pool2d_backward(&s, &gy, p, cip).unwrap().to_vec_f64().unwrap();
-                check_grad(&format!("avg_pool2d cip={cip} dx {name}"), &x, &dx, |v| dot(&t64(v, &s).avg_pool2d(p, cip).unwrap(), &up));
+                let dx = avg_pool2d_backward(&s, &gy, p, cip)
+                    .unwrap()
+                    .to_vec_f64()
+                    .unwrap();
+                check_grad(&format!("avg_pool2d cip={cip} dx {name}"), &x, &dx, |v| {
+                    dot(&t64(v, &s).avg_pool2d(p, cip).unwrap(), &up)
+                });
             }
         }
     }
@@ -356,13 +463,24 @@ mod tests {
     fn bad_pooling_arguments_are_errors() {
         let x = Tensor::zeros(&[1, 2, 5, 5], DType::F32, &Device::Cpu).unwrap();
         let err = |r: Result<Tensor>| r.unwrap_err().to_string();
-        assert!(err(x.reshape(&[2, 5, 5]).unwrap().max_pool2d(pp(2, 2, 0))).contains("[N, C, H, W]"));
+        assert!(
+            err(x.reshape(&[2, 5, 5]).unwrap().max_pool2d(pp(2, 2, 0))).contains("[N, C, H, W]")
+        );
         assert!(err(x.max_pool2d(pp(6, 1, 0))).contains("larger than the padded input"));
         assert!(err(x.avg_pool2d(pp(3, 1, 2), true)).contains("half the kernel"));
         assert!(err(x.max_pool2d(pp(2, 0, 0))).contains("stride"));
-        assert!(err(Tensor::zeros(&[1, 0, 5, 5], DType::F32, &Device::Cpu).unwrap().max_pool2d(pp(2, 2, 0))).contains("zero-sized"));
+        assert!(err(Tensor::zeros(&[1, 0, 5, 5], DType::F32, &Device::Cpu)
+            .unwrap()
+            .max_pool2d(pp(2, 2, 0)))
+        .contains("zero-sized"));
         let g = Tensor::zeros(&[1, 2, 3, 3], DType::F32, &Device::Cpu).unwrap();
-        assert!(max_pool2d_backward(&x, &g, pp(2, 2, 0)).unwrap_err().to_string().contains("grad_out"));
-        assert!(avg_pool2d_backward(&[1, 2, 5, 5], &g, pp(2, 2, 0), true).unwrap_err().to_string().contains("grad_out"));
+        assert!(max_pool2d_backward(&x, &g, pp(2, 2, 0))
+            .unwrap_err()
+            .to_string()
+            .contains("grad_out"));
+        assert!(avg_pool2d_backward(&[1, 2, 5, 5], &g, pp(2, 2, 0), true)
+            .unwrap_err()
+            .to_string()
+            .contains("grad_out"));
     }
 }

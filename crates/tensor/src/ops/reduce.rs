@@ -14,7 +14,9 @@ pub enum ReduceOp {
     Max,
     Min,
     /// Variance; `unbiased` divides by n − 1 (torch's default `correction=1`).
-    Var { unbiased: bool },
+    Var {
+        unbiased: bool,
+    },
     LogSumExp,
 }
 
@@ -36,8 +38,18 @@ fn reduce_row<T: FloatElem>(op: ReduceOp, row: &[T]) -> T {
     match op {
         ReduceOp::Sum => T::cast_f64(row.iter().map(|v| v.as_f64()).sum::<f64>()),
         ReduceOp::Mean => T::cast_f64(row.iter().map(|v| v.as_f64()).sum::<f64>() / n as f64),
-        ReduceOp::Max => row.iter().copied().fold(T::neg_infinity(), |m, v| if v > m || v.is_nan() { v } else { m }),
-        ReduceOp::Min => row.iter().copied().fold(T::infinity(), |m, v| if v < m || v.is_nan() { v } else { m }),
+        ReduceOp::Max => {
+            row.iter().copied().fold(
+                T::neg_infinity(),
+                |m, v| if v > m || v.is_nan() { v } else { m },
+            )
+        }
+        ReduceOp::Min => {
+            row.iter().copied().fold(
+                T::infinity(),
+                |m, v| if v < m || v.is_nan() { v } else { m },
+            )
+        }
         ReduceOp::Var { unbiased } => {
             let mean = row.iter().map(|v| v.as_f64()).sum::<f64>() / n as f64;
             let ss: f64 = row.iter().map(|v| (v.as_f64() - mean).powi(2)).sum();
@@ -45,7 +57,10 @@ fn reduce_row<T: FloatElem>(op: ReduceOp, row: &[T]) -> T {
             T::cast_f64(ss / d)
         }
         ReduceOp::LogSumExp => {
-            let m = row.iter().copied().fold(T::neg_infinity(), |m, v| if v > m { v } else { m });
+            let m = row
+                .iter()
+                .copied()
+                .fold(T::neg_infinity(), |m, v| if v > m { v } else { m });
             if m.is_infinite() {
                 return m;
             }
@@ -62,7 +77,10 @@ impl Tensor {
         let mut seen = vec![false; r];
         for &a in axes {
             if a >= r || std::mem::replace(&mut seen[a], true) {
-                return Err(Error::shape(op, format!("bad axes {axes:?} for shape {:?}", self.shape())));
+                return Err(Error::shape(
+                    op,
+                    format!("bad axes {axes:?} for shape {:?}", self.shape()),
+                ));
             }
         }
         let keep: Vec<usize> = (0..r).filter(|d| !seen[*d]).collect();
@@ -75,7 +93,13 @@ impl Tensor {
 
     fn reduced_shape(&self, axes: &[usize], keepdim: bool) -> Vec<usize> {
         (0..self.rank())
-            .filter_map(|d| if axes.contains(&d) { keepdim.then_some(1) } else { Some(self.shape()[d]) })
+            .filter_map(|d| {
+                if axes.contains(&d) {
+                    keepdim.then_some(1)
+                } else {
+                    Some(self.shape()[d])
+                }
+            })
             .collect()
     }
 
@@ -87,17 +111,32 @@ impl Tensor {
         }
         let (x, dt) = crate::ops::unary::float_compute(op.name(), self)?;
         if x.numel() == 0 && !matches!(op, ReduceOp::Sum) {
-            return Err(Error::shape(op.name(), format!("reduction of an empty tensor {:?}", self.shape())));
+            return Err(Error::shape(
+                op.name(),
+                format!("reduction of an empty tensor {:?}", self.shape()),
+            ));
         }
         let (t, _outer, len) = x.rows_over(op.name(), axes)?;
         let out_shape = x.reduced_shape(axes, keepdim);
-        fn run<T: FloatElem>(op: ReduceOp, t: &Tensor, len: usize, shape: &[usize]) -> Result<Tensor> {
+        fn run<T: FloatElem>(
+            op: ReduceOp,
+            t: &Tensor,
+            len: usize,
+            shape: &[usize],
+        ) -> Result<Tensor> {
             let s = t.cpu_data::<T>("reduce")?;
-            let rows = if len == 0 { crate::layout::numel(shape) } else { s.len() / len };
+            let rows = if len == 0 {
+                crate::layout::numel(shape)
+            } else {
+                s.len() / len
+            };
             let v: Vec<T> = if len == 0 {
                 vec![T::zero(); rows]
             } else {
-                s.par_chunks(len).with_min_len(64).map(|row| reduce_row(op, row)).collect()
+                s.par_chunks(len)
+                    .with_min_len(64)
+                    .map(|row| reduce_row(op, row))
+                    .collect()
             };
             Tensor::from_vec(v, shape)
         }
@@ -141,7 +180,10 @@ impl Tensor {
         let x = self.to_device(&Device::Cpu)?.to_dtype(DType::F64)?;
         let (t, _outer, len) = x.rows_over("argmax", &[axis])?;
         if len == 0 {
-            return Err(Error::shape("argmax", format!("empty axis {axis} of {:?}", self.shape())));
+            return Err(Error::shape(
+                "argmax",
+                format!("empty axis {axis} of {:?}", self.shape()),
+            ));
         }
         let s = t.cpu_data::<f64>("argmax")?;
         let v: Vec<i64> = s
@@ -169,7 +211,10 @@ impl Tensor {
         }
         let r = self.rank();
         if shape.len() > r {
-            return Err(Error::shape("sum_to_shape", format!("{:?} to {shape:?}", self.shape())));
+            return Err(Error::shape(
+                "sum_to_shape",
+                format!("{:?} to {shape:?}", self.shape()),
+            ));
         }
         let lead = r - shape.len();
         let mut axes: Vec<usize> = (0..lead).collect();
@@ -177,7 +222,10 @@ impl Tensor {
             if d == 1 && self.shape()[lead + i] != 1 {
                 axes.push(lead + i);
             } else if d != self.shape()[lead + i] {
-                return Err(Error::shape("sum_to_shape", format!("{:?} to {shape:?}", self.shape())));
+                return Err(Error::shape(
+                    "sum_to_shape",
+                    format!("{:?} to {shape:?}", self.shape()),
+                ));
             }
         }
         self.sum(&axes, true)?.reshape(shape)
@@ -200,7 +248,10 @@ impl Tensor {
             Device::Wgpu(d) => return crate::wgpu::ops::softmax(d, self, axis, log),
         }
         let (x, dt) = crate::ops::unary::float_compute(name, self)?;
-        let last = x.rank().checked_sub(1).ok_or_else(|| Error::shape(name, "scalar input"))?;
+        let last = x
+            .rank()
+            .checked_sub(1)
+            .ok_or_else(|| Error::shape(name, "scalar input"))?;
         let xt = x.transpose(axis, last)?.contiguous()?;
         let len = xt.shape()[last];
         fn run<T: FloatElem>(t: &Tensor, len: usize, log: bool) -> Result<Vec<T>> {
@@ -209,23 +260,29 @@ impl Tensor {
             if len == 0 {
                 return Ok(out);
             }
-            out.par_chunks_mut(len).zip(s.par_chunks(len)).with_min_len(16).for_each(|(o, row)| {
-                let m = row.iter().copied().fold(T::neg_infinity(), |m, v| if v > m { v } else { m });
-                // Accumulate in f64: rows can be long (attention, LPIPS) and f32 sums drift.
-                let mut sum = 0.0f64;
-                for (o, &v) in o.iter_mut().zip(row) {
-                    *o = (v - m).exp();
-                    sum += o.as_f64();
-                }
-                let sum = T::cast_f64(sum);
-                if log {
-                    let ls = sum.ln();
-                    o.iter_mut().zip(row).for_each(|(o, &v)| *o = v - m - ls);
-                } else {
-                    let inv = T::one() / sum;
-                    o.iter_mut().for_each(|o| *o = *o * inv);
-                }
-            });
+            out.par_chunks_mut(len)
+                .zip(s.par_chunks(len))
+                .with_min_len(16)
+                .for_each(|(o, row)| {
+                    let m = row
+                        .iter()
+                        .copied()
+                        .fold(T::neg_infinity(), |m, v| if v > m { v } else { m });
+                    // Accumulate in f64: rows can be long (attention, LPIPS) and f32 sums drift.
+                    let mut sum = 0.0f64;
+                    for (o, &v) in o.iter_mut().zip(row) {
+                        *o = (v - m).exp();
+                        sum += o.as_f64();
+                    }
+                    let sum = T::cast_f64(sum);
+                    if log {
+                        let ls = sum.ln();
+                        o.iter_mut().zip(row).for_each(|(o, &v)| *o = v - m - ls);
+                    } else {
+                        let inv = T::one() / sum;
+                        o.iter_mut().for_each(|o| *o = *o * inv);
+                    }
+                });
             Ok(out)
         }
         let v = match x.dtype() {
@@ -239,9 +296,16 @@ impl Tensor {
     /// Fused softmax backward from the output `y`: `y ⊙ (g − Σ g⊙y)`; for log-softmax
     /// `g − exp(y) Σ g`.
     pub fn softmax_backward(y: &Tensor, grad: &Tensor, axis: usize, log: bool) -> Result<Tensor> {
-        let name = if log { "log_softmax_backward" } else { "softmax_backward" };
+        let name = if log {
+            "log_softmax_backward"
+        } else {
+            "softmax_backward"
+        };
         if y.shape() != grad.shape() {
-            return Err(Error::shape(name, format!("y {:?} vs grad {:?}", y.shape(), grad.shape())));
+            return Err(Error::shape(
+                name,
+                format!("y {:?} vs grad {:?}", y.shape(), grad.shape()),
+            ));
         }
         match y.device() {
             Device::Cpu => {}
@@ -255,20 +319,35 @@ impl Tensor {
         let gt = g.transpose(axis, last)?.contiguous()?;
         let len = yt.shape()[last];
         fn run<T: FloatElem>(y: &Tensor, g: &Tensor, len: usize, log: bool) -> Result<Vec<T>> {
-            let (ys, gs) = (y.cpu_data::<T>("softmax_backward")?, g.cpu_data::<T>("softmax_backward")?);
+            let (ys, gs) = (
+                y.cpu_data::<T>("softmax_backward")?,
+                g.cpu_data::<T>("softmax_backward")?,
+            );
             let mut out = vec![T::zero(); ys.len()];
             if len == 0 {
                 return Ok(out);
             }
-            out.par_chunks_mut(len).zip(ys.par_chunks(len).zip(gs.par_chunks(len))).with_min_len(16).for_each(|(o, (y, g))| {
-                if log {
-                    let s = T::cast_f64(g.iter().map(|g| g.as_f64()).sum::<f64>());
-                    o.iter_mut().zip(y.iter().zip(g)).for_each(|(o, (&y, &g))| *o = g - y.exp() * s);
-                } else {
-                    let s = T::cast_f64(y.iter().zip(g).map(|(&y, &g)| y.as_f64() * g.as_f64()).sum::<f64>());
-                    o.iter_mut().zip(y.iter().zip(g)).for_each(|(o, (&y, &g))| *o = y * (g - s));
-                }
-            });
+            out.par_chunks_mut(len)
+                .zip(ys.par_chunks(len).zip(gs.par_chunks(len)))
+                .with_min_len(16)
+                .for_each(|(o, (y, g))| {
+                    if log {
+                        let s = T::cast_f64(g.iter().map(|g| g.as_f64()).sum::<f64>());
+                        o.iter_mut()
+                            .zip(y.iter().zip(g))
+                            .for_each(|(o, (&y, &g))| *o = g - y.exp() * s);
+                    } else {
+                        let s = T::cast_f64(
+                            y.iter()
+                                .zip(g)
+                                .map(|(&y, &g)| y.as_f64() * g.as_f64())
+                                .sum::<f64>(),
+                        );
+                        o.iter_mut()
+                            .zip(y.iter().zip(g))
+                            .for_each(|(o, (&y, &g))| *o = y * (g - s));
+                    }
+                });
             Ok(out)
         }
         let v = match yc.dtype() {

@@ -37,7 +37,12 @@ fn linear_taps<T: FloatElem>(len_in: usize, len_out: usize) -> Vec<Taps<T>> {
             let i0 = (src.to_usize().unwrap_or(0)).min(len_in - 1);
             let i1 = if i0 < len_in - 1 { i0 + 1 } else { i0 };
             let l1 = (src - T::cast_f64(i0 as f64)).max(T::zero()).min(T::one());
-            Taps { i0, i1, l0: T::one() - l1, l1 }
+            Taps {
+                i0,
+                i1,
+                l0: T::one() - l1,
+                l1,
+            }
         })
         .collect()
 }
@@ -49,7 +54,12 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(crate::Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
         check_nchw(op, "input", self.shape())?;
         let (h, w) = (self.shape()[2], self.shape()[3]);
@@ -74,11 +84,20 @@ impl Tensor {
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: self.device().to_string() }),
+            Device::Wgpu(_) => {
+                return Err(crate::Error::NotOnDevice {
+                    op,
+                    device: self.device().to_string(),
+                })
+            }
         }
         check_nchw(op, "input", self.shape())?;
         if out_h == 0 || out_w == 0 {
-            bail_shape!(op, "output size ({out_h}, {out_w}) must be positive (input {:?})", self.shape());
+            bail_shape!(
+                op,
+                "output size ({out_h}, {out_w}) must be positive (input {:?})",
+                self.shape()
+            );
         }
         let (h, w) = (self.shape()[2], self.shape()[3]);
         let (x, dt) = float_compute(op, self)?;
@@ -110,7 +129,12 @@ pub fn upsample_nearest2x_backward(grad_out: &Tensor) -> Result<Tensor> {
     match grad_out.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: grad_out.device().to_string() }),
+        Device::Wgpu(_) => {
+            return Err(crate::Error::NotOnDevice {
+                op,
+                device: grad_out.device().to_string(),
+            })
+        }
     }
     check_nchw(op, "grad_out", grad_out.shape())?;
     let s = grad_out.shape();
@@ -142,13 +166,21 @@ pub fn resize_bilinear_backward(input_shape: &[usize], grad_out: &Tensor) -> Res
     match grad_out.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => return Err(crate::Error::NotOnDevice { op, device: grad_out.device().to_string() }),
+        Device::Wgpu(_) => {
+            return Err(crate::Error::NotOnDevice {
+                op,
+                device: grad_out.device().to_string(),
+            })
+        }
     }
     check_nchw(op, "input", input_shape)?;
     check_nchw(op, "grad_out", grad_out.shape())?;
     let s = grad_out.shape();
     if s[..2] != input_shape[..2] {
-        bail_shape!(op, "grad_out {s:?} and input {input_shape:?} differ in batch or channels");
+        bail_shape!(
+            op,
+            "grad_out {s:?} and input {input_shape:?} differ in batch or channels"
+        );
     }
     let (h, w, oh, ow) = (input_shape[2], input_shape[3], s[2], s[3]);
     let (g, dt) = float_compute(op, grad_out)?;
@@ -213,15 +245,32 @@ mod tests {
         let xv = v.contiguous().unwrap().to_vec_f64().unwrap();
         let y = v.upsample_nearest2x().unwrap();
         assert_eq!(y.shape(), [2, 3, 8, 10]);
-        let want: Vec<f64> = (0..y.numel()).map(|i| {
-            let (pl, r, c) = (i / 80, (i / 10) % 8, i % 10);
-            xv[(pl * 4 + r / 2) * 5 + c / 2]
-        }).collect();
-        assert_close("upsample_nearest2x", &y.to_vec_f64().unwrap(), &want, 0.0, 0.0);
+        let want: Vec<f64> = (0..y.numel())
+            .map(|i| {
+                let (pl, r, c) = (i / 80, (i / 10) % 8, i % 10);
+                xv[(pl * 4 + r / 2) * 5 + c / 2]
+            })
+            .collect();
+        assert_close(
+            "upsample_nearest2x",
+            &y.to_vec_f64().unwrap(),
+            &want,
+            0.0,
+            0.0,
+        );
         let up = rand_vec(2, y.numel());
-        let dx = upsample_nearest2x_backward(&t64(&up, y.shape())).unwrap().to_vec_f64().unwrap();
-        check_grad("upsample_nearest2x dx", &x, &dx, |v| dot(&t64(v, &s).upsample_nearest2x().unwrap(), &up));
-        let y16 = t64(&x, &s).to_dtype(DType::F16).unwrap().upsample_nearest2x().unwrap();
+        let dx = upsample_nearest2x_backward(&t64(&up, y.shape()))
+            .unwrap()
+            .to_vec_f64()
+            .unwrap();
+        check_grad("upsample_nearest2x dx", &x, &dx, |v| {
+            dot(&t64(v, &s).upsample_nearest2x().unwrap(), &up)
+        });
+        let y16 = t64(&x, &s)
+            .to_dtype(DType::F16)
+            .unwrap()
+            .upsample_nearest2x()
+            .unwrap();
         assert_eq!(y16.dtype(), DType::F16);
     }
 
@@ -233,12 +282,38 @@ mod tests {
             let got = t64(&x, &s).resize_bilinear(oh, ow).unwrap();
             assert_eq!(got.shape(), [2, 2, oh, ow]);
             let want = naive_bilinear(&x, s, oh, ow);
-            assert_close(&format!("resize_bilinear {oh}x{ow}"), &got.to_vec_f64().unwrap(), &want, 1e-14, 1e-14);
-            let g32 = t64(&x, &s).to_dtype(DType::F32).unwrap().resize_bilinear(oh, ow).unwrap();
-            assert_close(&format!("resize_bilinear f32 {oh}x{ow}"), &g32.to_vec_f64().unwrap(), &want, 1e-5, 1e-5);
+            assert_close(
+                &format!("resize_bilinear {oh}x{ow}"),
+                &got.to_vec_f64().unwrap(),
+                &want,
+                1e-14,
+                1e-14,
+            );
+            let g32 = t64(&x, &s)
+                .to_dtype(DType::F32)
+                .unwrap()
+                .resize_bilinear(oh, ow)
+                .unwrap();
+            assert_close(
+                &format!("resize_bilinear f32 {oh}x{ow}"),
+                &g32.to_vec_f64().unwrap(),
+                &want,
+                1e-5,
+                1e-5,
+            );
         }
         // Same size is the identity.
-        assert_close("resize to same size", &t64(&x, &s).resize_bilinear(6, 7).unwrap().to_vec_f64().unwrap(), &x, 0.0, 0.0);
+        assert_close(
+            "resize to same size",
+            &t64(&x, &s)
+                .resize_bilinear(6, 7)
+                .unwrap()
+                .to_vec_f64()
+                .unwrap(),
+            &x,
+            0.0,
+            0.0,
+        );
     }
 
     #[test]
@@ -247,19 +322,38 @@ mod tests {
         let x = rand_vec(4, 40);
         for (oh, ow) in [(7, 9), (3, 2), (8, 10), (1, 6)] {
             let up = rand_vec(5, 2 * oh * ow);
-            let dx = resize_bilinear_backward(&s, &t64(&up, &[1, 2, oh, ow])).unwrap().to_vec_f64().unwrap();
-            check_grad(&format!("resize_bilinear {oh}x{ow} dx"), &x, &dx, |v| dot(&t64(v, &s).resize_bilinear(oh, ow).unwrap(), &up));
+            let dx = resize_bilinear_backward(&s, &t64(&up, &[1, 2, oh, ow]))
+                .unwrap()
+                .to_vec_f64()
+                .unwrap();
+            check_grad(&format!("resize_bilinear {oh}x{ow} dx"), &x, &dx, |v| {
+                dot(&t64(v, &s).resize_bilinear(oh, ow).unwrap(), &up)
+            });
         }
     }
 
     #[test]
     fn bad_resample_arguments_are_errors() {
         let x = Tensor::zeros(&[1, 2, 5], DType::F32, &Device::Cpu).unwrap();
-        assert!(x.upsample_nearest2x().unwrap_err().to_string().contains("upsample_nearest2x"));
+        assert!(x
+            .upsample_nearest2x()
+            .unwrap_err()
+            .to_string()
+            .contains("upsample_nearest2x"));
         let x = Tensor::zeros(&[1, 2, 5, 5], DType::F32, &Device::Cpu).unwrap();
-        assert!(x.resize_bilinear(0, 3).unwrap_err().to_string().contains("positive"));
-        assert!(upsample_nearest2x_backward(&x).unwrap_err().to_string().contains("even"));
+        assert!(x
+            .resize_bilinear(0, 3)
+            .unwrap_err()
+            .to_string()
+            .contains("positive"));
+        assert!(upsample_nearest2x_backward(&x)
+            .unwrap_err()
+            .to_string()
+            .contains("even"));
         let g = Tensor::zeros(&[1, 3, 4, 4], DType::F32, &Device::Cpu).unwrap();
-        assert!(resize_bilinear_backward(&[1, 2, 5, 5], &g).unwrap_err().to_string().contains("channels"));
+        assert!(resize_bilinear_backward(&[1, 2, 5, 5], &g)
+            .unwrap_err()
+            .to_string()
+            .contains("channels"));
     }
 }

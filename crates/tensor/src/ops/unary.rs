@@ -23,9 +23,15 @@ pub enum UnaryOp {
     /// `0.5·x·(1 + tanh(√(2/π)(x + 0.044715x³)))` (torch `gelu(approximate="tanh")`).
     GeluTanh,
     /// torch `softplus(x, beta, threshold)`: linear above `x·beta > threshold`.
-    Softplus { beta: f64, threshold: f64 },
+    Softplus {
+        beta: f64,
+        threshold: f64,
+    },
     /// Gradient passes where `lo ≤ x ≤ hi` (torch's convention at the bounds).
-    Clamp { lo: f64, hi: f64 },
+    Clamp {
+        lo: f64,
+        hi: f64,
+    },
     Powf(f64),
     Sign,
     AddScalar(f64),
@@ -109,7 +115,9 @@ pub fn apply<T: FloatElem>(op: UnaryOp, x: T) -> T {
         }
         UnaryOp::Silu => x * sigmoid(x),
         UnaryOp::GeluErf => c(0.5) * x * (T::one() + erf(x * c(INV_SQRT_2))),
-        UnaryOp::GeluTanh => c(0.5) * x * (T::one() + (c(SQRT_2_OVER_PI) * (x + c(0.044715) * x * x * x)).tanh()),
+        UnaryOp::GeluTanh => {
+            c(0.5) * x * (T::one() + (c(SQRT_2_OVER_PI) * (x + c(0.044715) * x * x * x)).tanh())
+        }
         UnaryOp::Softplus { beta, threshold } => {
             let bx = x * c(beta);
             if bx > c(threshold) {
@@ -226,7 +234,11 @@ pub fn derivative<T: FloatElem>(op: UnaryOp, x: T) -> T {
 pub(crate) fn float_compute(op: &'static str, t: &Tensor) -> Result<(Tensor, DType)> {
     let dt = t.dtype();
     if !dt.is_float() {
-        return Err(Error::DType { op, dtype: dt, details: " (needs a float tensor)".into() });
+        return Err(Error::DType {
+            op,
+            dtype: dt,
+            details: " (needs a float tensor)".into(),
+        });
     }
     Ok((t.to_dtype(dt.compute_dtype())?, dt))
 }
@@ -241,8 +253,14 @@ impl Tensor {
         let (x, dt) = float_compute(op.name(), self)?;
         let s = x.cpu(op.name())?;
         let out = match x.dtype() {
-            DType::F32 => Tensor::from_vec(map1(s.slice::<f32>()?, x.layout(), |v| apply(op, v)), x.shape())?,
-            DType::F64 => Tensor::from_vec(map1(s.slice::<f64>()?, x.layout(), |v| apply(op, v)), x.shape())?,
+            DType::F32 => Tensor::from_vec(
+                map1(s.slice::<f32>()?, x.layout(), |v| apply(op, v)),
+                x.shape(),
+            )?,
+            DType::F64 => Tensor::from_vec(
+                map1(s.slice::<f64>()?, x.layout(), |v| apply(op, v)),
+                x.shape(),
+            )?,
             d => return Err(Error::dtype(op.name(), d)),
         };
         out.to_dtype(dt)
@@ -251,7 +269,10 @@ impl Tensor {
     /// `grad · f'(self)` for the unary op `op` evaluated at `self` (fused backward kernel).
     pub fn unary_backward(&self, op: UnaryOp, grad: &Tensor) -> Result<Tensor> {
         if self.shape() != grad.shape() {
-            return Err(Error::shape(op.name(), format!("backward: x {:?} vs grad {:?}", self.shape(), grad.shape())));
+            return Err(Error::shape(
+                op.name(),
+                format!("backward: x {:?} vs grad {:?}", self.shape(), grad.shape()),
+            ));
         }
         match self.device() {
             Device::Cpu => {}
@@ -263,11 +284,23 @@ impl Tensor {
         let (sx, sg) = (x.cpu(op.name())?, g.cpu(op.name())?);
         let out = match x.dtype() {
             DType::F32 => Tensor::from_vec(
-                map2(sx.slice::<f32>()?, x.layout(), sg.slice::<f32>()?, g.layout(), |v, g| g * derivative(op, v)),
+                map2(
+                    sx.slice::<f32>()?,
+                    x.layout(),
+                    sg.slice::<f32>()?,
+                    g.layout(),
+                    |v, g| g * derivative(op, v),
+                ),
                 x.shape(),
             )?,
             DType::F64 => Tensor::from_vec(
-                map2(sx.slice::<f64>()?, x.layout(), sg.slice::<f64>()?, g.layout(), |v, g| g * derivative(op, v)),
+                map2(
+                    sx.slice::<f64>()?,
+                    x.layout(),
+                    sg.slice::<f64>()?,
+                    g.layout(),
+                    |v, g| g * derivative(op, v),
+                ),
                 x.shape(),
             )?,
             d => return Err(Error::dtype(op.name(), d)),
@@ -318,7 +351,10 @@ impl Tensor {
         self.unary(UnaryOp::GeluTanh)
     }
     pub fn softplus(&self) -> Result<Tensor> {
-        self.unary(UnaryOp::Softplus { beta: 1.0, threshold: 20.0 })
+        self.unary(UnaryOp::Softplus {
+            beta: 1.0,
+            threshold: 20.0,
+        })
     }
     pub fn clamp(&self, lo: f64, hi: f64) -> Result<Tensor> {
         if lo > hi {
@@ -333,7 +369,8 @@ impl Tensor {
         self.unary(UnaryOp::Sign)
     }
     pub fn affine(&self, mul: f64, add: f64) -> Result<Tensor> {
-        self.unary(UnaryOp::MulScalar(mul))?.unary(UnaryOp::AddScalar(add))
+        self.unary(UnaryOp::MulScalar(mul))?
+            .unary(UnaryOp::AddScalar(add))
     }
     pub fn scale(&self, s: f64) -> Result<Tensor> {
         self.unary(UnaryOp::MulScalar(s))

@@ -88,7 +88,11 @@ impl WgpuDevice {
                 let i = names
                     .iter()
                     .position(|n| n.to_lowercase().contains(&w))
-                    .ok_or_else(|| Error::Wgpu(format!("LGAA_ADAPTER={want:?} matches no adapter; available: {names:?}")))?;
+                    .ok_or_else(|| {
+                        Error::Wgpu(format!(
+                            "LGAA_ADAPTER={want:?} matches no adapter; available: {names:?}"
+                        ))
+                    })?;
                 adapters.swap_remove(i)
             }
             _ => {
@@ -107,8 +111,12 @@ impl WgpuDevice {
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         };
-        let (device, queue) = pollster::block_on(adapter.request_device(&desc))
-            .map_err(|e| Error::Wgpu(format!("requesting a device from adapter {:?}: {e}", info.name)))?;
+        let (device, queue) = pollster::block_on(adapter.request_device(&desc)).map_err(|e| {
+            Error::Wgpu(format!(
+                "requesting a device from adapter {:?}: {e}",
+                info.name
+            ))
+        })?;
         let error: Arc<Mutex<Option<String>>> = Arc::default();
         let sink = error.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -180,7 +188,10 @@ impl WgpuDevice {
     /// Submits pending work and waits for the GPU to finish it.
     pub fn synchronize(&self) -> Result<()> {
         self.flush();
-        self.0.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
+        self.0
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
         self.check()
     }
 
@@ -207,7 +218,8 @@ impl WgpuDevice {
     }
 
     fn check_size(&self, bytes: u64) -> Result<()> {
-        let max = (self.0.limits.max_storage_buffer_binding_size as u64).min(self.0.limits.max_buffer_size);
+        let max = (self.0.limits.max_storage_buffer_binding_size as u64)
+            .min(self.0.limits.max_buffer_size);
         if bytes > max {
             return Err(Error::Wgpu(format!(
                 "a buffer of {bytes} bytes exceeds the adapter's limit of {max} bytes ({})",
@@ -224,7 +236,9 @@ impl WgpuDevice {
         Ok(self.0.device.create_buffer(&wgpu::BufferDescriptor {
             label: None,
             size,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         }))
     }
@@ -234,13 +248,27 @@ impl WgpuDevice {
     pub(crate) fn upload(&self, bytes: &[u8]) -> Result<wgpu::Buffer> {
         let size = bytes.len().max(4).next_multiple_of(4);
         self.check_size(size as u64)?;
-        let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
+        let usage = wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_SRC
+            | wgpu::BufferUsages::COPY_DST;
         let buffer = if size == bytes.len() {
-            self.0.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: None, contents: bytes, usage })
+            self.0
+                .device
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: None,
+                    contents: bytes,
+                    usage,
+                })
         } else {
             let mut padded = bytes.to_vec();
             padded.resize(size, 0);
-            self.0.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: None, contents: &padded, usage })
+            self.0
+                .device
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: None,
+                    contents: &padded,
+                    usage,
+                })
         };
         Ok(buffer)
     }
@@ -260,7 +288,10 @@ impl WgpuDevice {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let mut enc = self.0.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        let mut enc = self
+            .0
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         enc.copy_buffer_to_buffer(buffer, start, &staging, 0, len);
         {
             let mut p = lock(&self.0.pending);
@@ -270,7 +301,10 @@ impl WgpuDevice {
         staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        self.0.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
+        self.0
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
         self.check()?;
         rx.recv()
             .map_err(|_| Error::Wgpu("readback: the map callback never ran".into()))?
@@ -284,15 +318,24 @@ impl WgpuDevice {
         Ok(data)
     }
 
-    fn module(&self, modules: &mut HashMap<&'static str, wgpu::ShaderModule>, shader: &Shader) -> Result<wgpu::ShaderModule> {
+    fn module(
+        &self,
+        modules: &mut HashMap<&'static str, wgpu::ShaderModule>,
+        shader: &Shader,
+    ) -> Result<wgpu::ShaderModule> {
         if let Some(m) = modules.get(shader.name) {
             return Ok(m.clone());
         }
-        self.0.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let m = self.0.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(shader.name),
-            source: wgpu::ShaderSource::Wgsl(shader.source().into()),
-        });
+        self.0
+            .device
+            .push_error_scope(wgpu::ErrorFilter::Validation);
+        let m = self
+            .0
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(shader.name),
+                source: wgpu::ShaderSource::Wgsl(shader.source().into()),
+            });
         if let Some(e) = pollster::block_on(self.0.device.pop_error_scope()) {
             return Err(Error::Wgpu(format!("compiling {}: {e}", shader.name)));
         }
@@ -302,7 +345,13 @@ impl WgpuDevice {
 
     /// The pipeline of `entry`, built on first use with a layout of one uniform (slot 0), the
     /// read-only storage slots `reads` and the read-write storage slots `writes`.
-    fn kernel(&self, shader: &Shader, entry: &'static str, reads: &[u32], writes: &[u32]) -> Result<Arc<Kernel>> {
+    fn kernel(
+        &self,
+        shader: &Shader,
+        entry: &'static str,
+        reads: &[u32],
+        writes: &[u32],
+    ) -> Result<Arc<Kernel>> {
         if let Some(k) = lock(&self.0.kernels).get(&(shader.name, entry)) {
             return Ok(k.clone());
         }
@@ -325,14 +374,21 @@ impl WgpuDevice {
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
             binding: 0,
             visibility: wgpu::ShaderStages::COMPUTE,
-            ty: wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Uniform, has_dynamic_offset: false, min_binding_size: None },
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
             count: None,
         }];
         entries.extend(reads.iter().map(|&b| storage(b, true)));
         entries.extend(writes.iter().map(|&b| storage(b, false)));
         let dev = &self.0.device;
         dev.push_error_scope(wgpu::ErrorFilter::Validation);
-        let layout = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(entry), entries: &entries });
+        let layout = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(entry),
+            entries: &entries,
+        });
         let pl = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: Some(entry),
             bind_group_layouts: &[&layout],
@@ -344,11 +400,17 @@ impl WgpuDevice {
             module: &module,
             entry_point: Some(entry),
             // Kernels never read workgroup memory before writing it.
-            compilation_options: wgpu::PipelineCompilationOptions { constants: &[], zero_initialize_workgroup_memory: false },
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: &[],
+                zero_initialize_workgroup_memory: false,
+            },
             cache: None,
         });
         if let Some(e) = pollster::block_on(dev.pop_error_scope()) {
-            return Err(Error::Wgpu(format!("building pipeline {}::{entry}: {e}", shader.name)));
+            return Err(Error::Wgpu(format!(
+                "building pipeline {}::{entry}: {e}",
+                shader.name
+            )));
         }
         let k = Arc::new(Kernel { pipeline, layout });
         lock(&self.0.kernels).insert((shader.name, entry), k.clone());
@@ -370,27 +432,50 @@ impl WgpuDevice {
         let k = self.kernel(shader, entry, &read_slots, &write_slots)?;
         let max = self.0.limits.max_compute_workgroups_per_dimension;
         if groups.iter().any(|&g| g > max) {
-            return Err(Error::Wgpu(format!("{}::{entry}: grid {groups:?} exceeds {max} workgroups per dimension", shader.name)));
+            return Err(Error::Wgpu(format!(
+                "{}::{entry}: grid {groups:?} exceeds {max} workgroups per dimension",
+                shader.name
+            )));
         }
         if groups.contains(&0) {
             return Ok(());
         }
         let mut padded = params.to_vec();
         padded.resize(params.len().max(16).next_multiple_of(16), 0);
-        let uniform = self.0.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        let uniform = self
+            .0
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: None,
+                contents: &padded,
+                usage: wgpu::BufferUsages::UNIFORM,
+            });
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: uniform.as_entire_binding(),
+        }];
+        entries.extend(reads.iter().chain(writes).map(|b| wgpu::BindGroupEntry {
+            binding: b.0,
+            resource: b.1.as_entire_binding(),
+        }));
+        let bind_group = self.0.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,
-            contents: &padded,
-            usage: wgpu::BufferUsages::UNIFORM,
+            layout: &k.layout,
+            entries: &entries,
         });
-        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() }];
-        entries.extend(reads.iter().chain(writes).map(|b| wgpu::BindGroupEntry { binding: b.0, resource: b.1.as_entire_binding() }));
-        let bind_group = self.0.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &k.layout, entries: &entries });
         let mut p = lock(&self.0.pending);
-        let enc = p
-            .encoder
-            .get_or_insert_with(|| self.0.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("lgaa ops") }));
+        let enc = p.encoder.get_or_insert_with(|| {
+            self.0
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("lgaa ops"),
+                })
+        });
         {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: None,
+                timestamp_writes: None,
+            });
             pass.set_pipeline(&k.pipeline);
             pass.set_bind_group(0, &bind_group, &[]);
             pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
@@ -408,7 +493,9 @@ impl WgpuDevice {
         let x = n.min(max);
         let y = if x == 0 { 0 } else { n.div_ceil(x) };
         if y > max {
-            return Err(Error::Wgpu(format!("{n} workgroups do not fit a {max}×{max} grid")));
+            return Err(Error::Wgpu(format!(
+                "{n} workgroups do not fit a {max}×{max} grid"
+            )));
         }
         Ok([x as u32, y as u32, 1])
     }

@@ -13,7 +13,10 @@ const COMMON: &str = include_str!("../../../../shaders/common.wgsl");
 
 macro_rules! shader {
     ($id:ident, $file:literal) => {
-        pub(crate) const $id: Shader = Shader { name: $file, body: include_str!(concat!("../../../../shaders/", $file)) };
+        pub(crate) const $id: Shader = Shader {
+            name: $file,
+            body: include_str!(concat!("../../../../shaders/", $file)),
+        };
     };
 }
 
@@ -44,10 +47,14 @@ mod tests {
     use super::*;
 
     fn validate(name: &str, source: &str) -> Result<naga::Module, String> {
-        let module = naga::front::wgsl::parse_str(source).map_err(|e| format!("{name}: parse error:\n{}", e.emit_to_string(source)))?;
-        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
-            .validate(&module)
-            .map_err(|e| format!("{name}: validation error:\n{}", e.emit_to_string(source)))?;
+        let module = naga::front::wgsl::parse_str(source)
+            .map_err(|e| format!("{name}: parse error:\n{}", e.emit_to_string(source)))?;
+        naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            naga::valid::Capabilities::all(),
+        )
+        .validate(&module)
+        .map_err(|e| format!("{name}: validation error:\n{}", e.emit_to_string(source)))?;
         Ok(module)
     }
 
@@ -60,12 +67,22 @@ mod tests {
             .filter(|p| p.extension().is_some_and(|x| x == "wgsl"))
             .collect();
         files.sort();
-        assert!(files.len() > ALL.len(), "expected the common prelude and {} families in {}", ALL.len(), dir.display());
+        assert!(
+            files.len() > ALL.len(),
+            "expected the common prelude and {} families in {}",
+            ALL.len(),
+            dir.display()
+        );
         let mut failures = vec![];
         for path in &files {
             let name = path.file_name().unwrap().to_string_lossy().into_owned(); // invariant: read_dir entries have names
-            let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
-            let source = if name == "common.wgsl" { text } else { compose(&text) };
+            let text = std::fs::read_to_string(path)
+                .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+            let source = if name == "common.wgsl" {
+                text
+            } else {
+                compose(&text)
+            };
             match validate(&name, &source) {
                 Ok(module) => {
                     if name != "common.wgsl" && module.entry_points.is_empty() {

@@ -14,7 +14,8 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-const USAGE: &str = "usage: lgaa-train --config FILE.toml [--resume auto|DIR] [--set key=value ...]";
+const USAGE: &str =
+    "usage: lgaa-train --config FILE.toml [--resume auto|DIR] [--set key=value ...]";
 
 fn opt(s: &str) -> Option<PathBuf> {
     (!s.is_empty()).then(|| PathBuf::from(s))
@@ -26,48 +27,92 @@ fn run(args: &[String]) -> Result<()> {
     let mut sets = vec![];
     let mut it = args.iter();
     while let Some(a) = it.next() {
-        let mut val = |what: &str| it.next().cloned().ok_or_else(|| Error::arg("lgaa-train", format!("{a} needs {what}\n{USAGE}")));
+        let mut val = |what: &str| {
+            it.next()
+                .cloned()
+                .ok_or_else(|| Error::arg("lgaa-train", format!("{a} needs {what}\n{USAGE}")))
+        };
         match a.as_str() {
             "--config" => config = Some(val("a file")?.into()),
             "--resume" => {
                 let v = val("auto or a checkpoint directory")?;
-                resume = if v == "auto" { Resume::Auto } else { Resume::Dir(v.into()) };
+                resume = if v == "auto" {
+                    Resume::Auto
+                } else {
+                    Resume::Dir(v.into())
+                };
             }
             "--set" => sets.push(val("key=value")?),
             "-h" | "--help" => {
                 println!("{USAGE}");
                 return Ok(());
             }
-            other => return Err(Error::arg("lgaa-train", format!("unknown argument `{other}`\n{USAGE}"))),
+            other => {
+                return Err(Error::arg(
+                    "lgaa-train",
+                    format!("unknown argument `{other}`\n{USAGE}"),
+                ))
+            }
         }
     }
     let path = config.ok_or_else(|| Error::arg("lgaa-train", USAGE))?;
-    let text = std::fs::read_to_string(&path).map_err(|e| Error::Io { context: format!("reading {}", path.display()), source: e })?;
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::Io {
+        context: format!("reading {}", path.display()),
+        source: e,
+    })?;
     let (cfg, table) = from_toml::<TrainConfig>(&text, &path.display().to_string(), &sets)?;
     if cfg.run.device != "cpu" {
         return Err(Error::arg("config", format!("run.device = `{}`: only `cpu` trains today (the wgpu training step is a later issue)", cfg.run.device)));
     }
     let root = PathBuf::from(&cfg.data.root);
-    let has_data = std::fs::read_dir(&root).map(|mut d| d.next().is_some()).unwrap_or(false);
+    let has_data = std::fs::read_dir(&root)
+        .map(|mut d| d.next().is_some())
+        .unwrap_or(false);
     if !has_data {
         if cfg.data.synth_objects == 0 {
-            return Err(Error::file(root.display(), "no dataset here (set data.synth_objects > 0 to create a synthetic one)"));
+            return Err(Error::file(
+                root.display(),
+                "no dataset here (set data.synth_objects > 0 to create a synthetic one)",
+            ));
         }
-        eprintln!("lgaa-train: writing a synthetic dataset of {} objects at {}² into {}", cfg.data.synth_objects, cfg.data.synth_resolution, root.display());
-        let sc = lgaa_data::synth::SynthConfig::new(cfg.data.synth_objects, cfg.data.synth_resolution, cfg.run.seed);
+        eprintln!(
+            "lgaa-train: writing a synthetic dataset of {} objects at {}² into {}",
+            cfg.data.synth_objects,
+            cfg.data.synth_resolution,
+            root.display()
+        );
+        let sc = lgaa_data::synth::SynthConfig::new(
+            cfg.data.synth_objects,
+            cfg.data.synth_resolution,
+            cfg.run.seed,
+        );
         let mut bar = lgaa_train::Progress::new("synth", cfg.data.synth_objects as u64);
-        lgaa_data::synth::write_dataset_with(&root, &sc, &lgaa_data::synth::default_shade, &mut |_, _| bar.inc(1, ""))?;
+        lgaa_data::synth::write_dataset_with(
+            &root,
+            &sc,
+            &lgaa_data::synth::default_shade,
+            &mut |_, _| bar.inc(1, ""),
+        )?;
         bar.finish("");
     }
     let mut dc = DatasetConfig::new(&root);
-    dc.index = opt(&cfg.data.index).or_else(|| Some(root.join("index.json")).filter(|p| p.exists()));
+    dc.index =
+        opt(&cfg.data.index).or_else(|| Some(root.join("index.json")).filter(|p| p.exists()));
     dc.filter = opt(&cfg.data.filter);
     dc.captions = opt(&cfg.data.captions);
-    dc.view = ViewConfig { resolution: cfg.data.resolution, mr_srgb: cfg.data.mr_srgb };
+    dc.view = ViewConfig {
+        resolution: cfg.data.resolution,
+        mr_srgb: cfg.data.mr_srgb,
+    };
     dc.background = match cfg.data.background.as_str() {
         "random" => Background::Random,
         "white" => Background::Fixed([1.0; 3]),
-        other => return Err(Error::arg("config", format!("data.background = `{other}`: expected `random` or `white`"))),
+        other => {
+            return Err(Error::arg(
+                "config",
+                format!("data.background = `{other}`: expected `random` or `white`"),
+            ))
+        }
     };
     dc.grid_distortion = (cfg.data.grid_distortion > 0.0).then_some(cfg.data.grid_distortion);
     dc.seed = cfg.run.seed;
@@ -75,7 +120,12 @@ fn run(args: &[String]) -> Result<()> {
     let mut log = |m: String| eprintln!("lgaa-train: {m}");
     let mut task = LgaaTask::new(cfg.clone(), dataset, &mut log)?;
     let steps = cfg.run.epochs * task.epoch_len() / cfg.optim.grad_accum.max(1);
-    log(format!("{} training objects, {} steps, {} trainable parameters", task.epoch_len(), steps, task.num_trainable()));
+    log(format!(
+        "{} training objects, {} steps, {} trainable parameters",
+        task.epoch_len(),
+        steps,
+        task.num_trainable()
+    ));
     let decay = match cfg.optim.decay.as_str() {
         "cosine" => Decay::Cosine,
         "linear" => Decay::Linear,
@@ -88,8 +138,19 @@ fn run(args: &[String]) -> Result<()> {
         stop_after: (cfg.run.max_steps > 0).then_some(cfg.run.max_steps),
         grad_accum: cfg.optim.grad_accum,
         clip_norm: (cfg.optim.clip_norm > 0.0).then_some(cfg.optim.clip_norm),
-        schedule: LrSchedule { base_lr: cfg.optim.lr, min_lr: cfg.optim.min_lr, warmup_steps: cfg.optim.warmup_steps, total_steps: steps, decay },
-        adamw: AdamWConfig { beta1: cfg.optim.beta1, beta2: cfg.optim.beta2, eps: cfg.optim.eps, weight_decay: cfg.optim.weight_decay },
+        schedule: LrSchedule {
+            base_lr: cfg.optim.lr,
+            min_lr: cfg.optim.min_lr,
+            warmup_steps: cfg.optim.warmup_steps,
+            total_steps: steps,
+            decay,
+        },
+        adamw: AdamWConfig {
+            beta1: cfg.optim.beta1,
+            beta2: cfg.optim.beta2,
+            eps: cfg.optim.eps,
+            weight_decay: cfg.optim.weight_decay,
+        },
         seed: cfg.run.seed,
         checkpoint_every: cfg.run.checkpoint_every,
         keep_checkpoints: cfg.run.keep_checkpoints,
@@ -107,7 +168,10 @@ fn run(args: &[String]) -> Result<()> {
         });
     }
     let summary = train(&mut task, &rc, resume, &stop, &mut log)?;
-    let (first, last) = (summary.losses.first().map(|l| l.1), summary.losses.last().map(|l| l.1));
+    let (first, last) = (
+        summary.losses.first().map(|l| l.1),
+        summary.losses.last().map(|l| l.1),
+    );
     eprintln!(
         "lgaa-train: steps {}–{}{}; loss {} → {}; metrics {}/metrics.jsonl, curve {}/loss.png, checkpoint {}",
         summary.first_step,

@@ -63,10 +63,20 @@ impl Geometry {
         groups: usize,
     ) -> Result<Geometry> {
         if x.len() != 4 || w.len() != 4 {
-            return Err(Error::shape(op, format!("input {x:?} and weight {w:?} must be [N, C, H, W] and [O, C/groups, kh, kw]")));
+            return Err(Error::shape(
+                op,
+                format!(
+                    "input {x:?} and weight {w:?} must be [N, C, H, W] and [O, C/groups, kh, kw]"
+                ),
+            ));
         }
         if groups == 0 || stride.0 == 0 || stride.1 == 0 || dilation.0 == 0 || dilation.1 == 0 {
-            return Err(Error::arg(op, format!("groups {groups}, stride {stride:?}, dilation {dilation:?} must be positive")));
+            return Err(Error::arg(
+                op,
+                format!(
+                    "groups {groups}, stride {stride:?}, dilation {dilation:?} must be positive"
+                ),
+            ));
         }
         let (n, c, h, wd) = (x[0], x[1], x[2], x[3]);
         let (o, cg, kh, kw) = (w[0], w[1], w[2], w[3]);
@@ -88,7 +98,21 @@ impl Geometry {
         };
         let ho = out(h, kh, stride.0, padding.0, dilation.0)?;
         let wo = out(wd, kw, stride.1, padding.1, dilation.1)?;
-        Ok(Geometry { n, c, h, w: wd, o, groups, kh, kw, stride, padding, dilation, ho, wo })
+        Ok(Geometry {
+            n,
+            c,
+            h,
+            w: wd,
+            o,
+            groups,
+            kh,
+            kw,
+            stride,
+            padding,
+            dilation,
+            ho,
+            wo,
+        })
     }
 
     fn k(&self) -> usize {
@@ -104,10 +128,19 @@ impl Geometry {
         let per_sample = (self.c * self.kh * self.kw * self.p() * 4).max(1);
         let budget = budget.min(d.limits().max_storage_buffer_binding_size as usize);
         let step = (budget / per_sample).max(1);
-        (0..self.n).step_by(step).map(|s| (s, step.min(self.n - s))).collect()
+        (0..self.n)
+            .step_by(step)
+            .map(|s| (s, step.min(self.n - s)))
+            .collect()
     }
 
-    fn params(&self, op: &'static str, n: usize, total: usize, offset: usize) -> Result<ConvParams> {
+    fn params(
+        &self,
+        op: &'static str,
+        n: usize,
+        total: usize,
+        offset: usize,
+    ) -> Result<ConvParams> {
         Ok(ConvParams {
             n: n as u32,
             c: self.c as u32,
@@ -137,7 +170,14 @@ fn im2col(d: &WgpuDevice, x: &Tensor, g: &Geometry, op: &'static str) -> Result<
     if total > 0 {
         let p = g.params(op, n, total, x.layout().offset())?;
         let sx = storage(d, x, op)?;
-        d.dispatch(&CONV2D, "im2col", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(2, &out)], d.grid(total.div_ceil(ELEM_WG))?)?;
+        d.dispatch(
+            &CONV2D,
+            "im2col",
+            bytemuck::bytes_of(&p),
+            &[Bind(1, sx.buffer())],
+            &[Bind(2, &out)],
+            d.grid(total.div_ceil(ELEM_WG))?,
+        )?;
     }
     Ok(tensor(d, out, DType::F32, &[n, g.groups, g.k(), g.p()]))
 }
@@ -151,7 +191,14 @@ fn col2im(d: &WgpuDevice, cols: &Tensor, g: &Geometry, op: &'static str) -> Resu
     if total > 0 {
         let p = g.params(op, n, total, cols.layout().offset())?;
         let sc = storage(d, &cols, op)?;
-        d.dispatch(&CONV2D, "col2im", bytemuck::bytes_of(&p), &[Bind(1, sc.buffer())], &[Bind(2, &out)], d.grid(total.div_ceil(ELEM_WG))?)?;
+        d.dispatch(
+            &CONV2D,
+            "col2im",
+            bytemuck::bytes_of(&p),
+            &[Bind(1, sc.buffer())],
+            &[Bind(2, &out)],
+            d.grid(total.div_ceil(ELEM_WG))?,
+        )?;
     }
     Ok(tensor(d, out, DType::F32, &[n, g.c, g.h, g.w]))
 }
@@ -159,7 +206,11 @@ fn col2im(d: &WgpuDevice, cols: &Tensor, g: &Geometry, op: &'static str) -> Resu
 fn check_dtypes(op: &'static str, x: &Tensor, others: &[&Tensor]) -> Result<()> {
     for t in others {
         if t.dtype() != x.dtype() {
-            return Err(Error::DTypeMismatch { op, lhs: x.dtype(), rhs: t.dtype() });
+            return Err(Error::DTypeMismatch {
+                op,
+                lhs: x.dtype(),
+                rhs: t.dtype(),
+            });
         }
     }
     Ok(())
@@ -184,7 +235,17 @@ pub fn conv2d(
     dilation: (usize, usize),
     groups: usize,
 ) -> Result<Tensor> {
-    conv2d_chunked(d, x, w, bias, stride, padding, dilation, groups, COLUMN_BYTES)
+    conv2d_chunked(
+        d,
+        x,
+        w,
+        bias,
+        stride,
+        padding,
+        dilation,
+        groups,
+        COLUMN_BYTES,
+    )
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -205,7 +266,10 @@ fn conv2d_chunked(
     if let Some(b) = bias {
         check_dtypes(op, x, &[b])?;
         if b.shape() != [g.o] {
-            return Err(Error::shape(op, format!("bias {:?} for {} output channels", b.shape(), g.o)));
+            return Err(Error::shape(
+                op,
+                format!("bias {:?} for {} output channels", b.shape(), g.o),
+            ));
         }
     }
     storage(d, w, op)?;
@@ -243,7 +307,17 @@ pub fn conv2d_backward(
     dilation: (usize, usize),
     groups: usize,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    conv2d_backward_chunked(d, x, w, grad_out, stride, padding, dilation, groups, COLUMN_BYTES)
+    conv2d_backward_chunked(
+        d,
+        x,
+        w,
+        grad_out,
+        stride,
+        padding,
+        dilation,
+        groups,
+        COLUMN_BYTES,
+    )
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -262,7 +336,14 @@ fn conv2d_backward_chunked(
     let g = Geometry::new(op, x.shape(), w.shape(), stride, padding, dilation, groups)?;
     check_dtypes(op, x, &[w, grad_out])?;
     if grad_out.shape() != [g.n, g.o, g.ho, g.wo] {
-        return Err(Error::shape(op, format!("grad {:?}, expected {:?}", grad_out.shape(), [g.n, g.o, g.ho, g.wo])));
+        return Err(Error::shape(
+            op,
+            format!(
+                "grad {:?}, expected {:?}",
+                grad_out.shape(),
+                [g.n, g.o, g.ho, g.wo]
+            ),
+        ));
     }
     storage(d, w, op)?;
     storage(d, grad_out, op)?;
@@ -276,7 +357,9 @@ fn conv2d_backward_chunked(
     let mut grad_x = vec![];
     for (start, n) in g.chunks(d, budget) {
         let cols = im2col(d, &x.narrow(0, start, n)?, &g, op)?;
-        let gs = gout.narrow(0, start, n)?.reshape(&[n, g.groups, og, g.p()])?;
+        let gs = gout
+            .narrow(0, start, n)?
+            .reshape(&[n, g.groups, og, g.p()])?;
         let gw = gs.matmul(&cols.transpose(2, 3)?)?.sum(&[0], false)?;
         grad_w = Some(match grad_w {
             Some(acc) => acc.add(&gw)?,
@@ -285,13 +368,21 @@ fn conv2d_backward_chunked(
         grad_x.push(col2im(d, &wt.matmul(&gs)?, &g, op)?);
     }
     let dev = x.device().clone();
-    let grad_x = if g.n == 0 { Tensor::zeros(&[0, g.c, g.h, g.w], DType::F32, &dev)? } else { join(grad_x)? };
+    let grad_x = if g.n == 0 {
+        Tensor::zeros(&[0, g.c, g.h, g.w], DType::F32, &dev)?
+    } else {
+        join(grad_x)?
+    };
     let grad_w = match grad_w {
         Some(gw) => gw.reshape(&[g.o, g.c / g.groups, g.kh, g.kw])?,
         None => Tensor::zeros(w.shape(), DType::F32, &dev)?,
     };
     let grad_b = gout.sum(&[0, 2, 3], false)?;
-    Ok((grad_x.to_dtype(dt)?, grad_w.to_dtype(dt)?, grad_b.to_dtype(dt)?))
+    Ok((
+        grad_x.to_dtype(dt)?,
+        grad_w.to_dtype(dt)?,
+        grad_b.to_dtype(dt)?,
+    ))
 }
 
 #[cfg(test)]
@@ -302,7 +393,8 @@ mod tests {
     #[test]
     fn chunked_columns_give_the_unchunked_result() {
         // Needs an adapter, as the parity tests (which say how to install lavapipe).
-        let d = WgpuDevice::default_device().expect("a wgpu adapter (apt-get install mesa-vulkan-drivers)");
+        let d = WgpuDevice::default_device()
+            .expect("a wgpu adapter (apt-get install mesa-vulkan-drivers)");
         let dev = Device::Wgpu(d.clone());
         let x = Tensor::randn(1, 0.0, 1.0, &[5, 4, 6, 7], DType::F32, &dev).unwrap();
         let w = Tensor::randn(2, 0.0, 1.0, &[6, 2, 3, 3], DType::F32, &dev).unwrap();
@@ -310,15 +402,25 @@ mod tests {
         let args = ((2, 1), (1, 1), (1, 2), 2);
         let full = conv2d(&d, &x, &w, Some(&b), args.0, args.1, args.2, args.3).unwrap();
         // A 1-byte budget forces one sample per chunk.
-        let chunked = conv2d_chunked(&d, &x, &w, Some(&b), args.0, args.1, args.2, args.3, 1).unwrap();
-        assert_eq!(full.to_vec::<f32>().unwrap(), chunked.to_vec::<f32>().unwrap());
+        let chunked =
+            conv2d_chunked(&d, &x, &w, Some(&b), args.0, args.1, args.2, args.3, 1).unwrap();
+        assert_eq!(
+            full.to_vec::<f32>().unwrap(),
+            chunked.to_vec::<f32>().unwrap()
+        );
         let g = Tensor::randn(4, 0.0, 1.0, full.shape(), DType::F32, &dev).unwrap();
         let (gx, gw, gb) = conv2d_backward(&d, &x, &w, &g, args.0, args.1, args.2, args.3).unwrap();
-        let (cx, cw, cb) = conv2d_backward_chunked(&d, &x, &w, &g, args.0, args.1, args.2, args.3, 1).unwrap();
+        let (cx, cw, cb) =
+            conv2d_backward_chunked(&d, &x, &w, &g, args.0, args.1, args.2, args.3, 1).unwrap();
         assert_eq!(gx.to_vec::<f32>().unwrap(), cx.to_vec::<f32>().unwrap());
         assert_eq!(gb.to_vec::<f32>().unwrap(), cb.to_vec::<f32>().unwrap());
         // grad_w sums the chunks in another order.
-        for (a, b) in gw.to_vec::<f32>().unwrap().iter().zip(cw.to_vec::<f32>().unwrap()) {
+        for (a, b) in gw
+            .to_vec::<f32>()
+            .unwrap()
+            .iter()
+            .zip(cw.to_vec::<f32>().unwrap())
+        {
             assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "grad_w {a} vs {b}");
         }
     }

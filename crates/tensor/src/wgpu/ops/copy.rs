@@ -23,7 +23,11 @@ pub fn download(d: &WgpuDevice, t: &Tensor) -> Result<Tensor> {
     let t = contiguous(d, t)?;
     let s = storage(d, &t, "to_device")?;
     let es = t.dtype().size_in_bytes();
-    let bytes = d.read(s.buffer(), (t.layout().offset() * es) as u64, (t.numel() * es) as u64)?;
+    let bytes = d.read(
+        s.buffer(),
+        (t.layout().offset() * es) as u64,
+        (t.numel() * es) as u64,
+    )?;
     with_dtype!(t.dtype(), T => Tensor::from_vec(bytemuck::pod_collect_to_vec::<u8, T>(&bytes), t.shape()))
 }
 
@@ -38,8 +42,19 @@ fn gather(d: &WgpuDevice, t: &Tensor, dst: DType, op: &'static str) -> Result<Te
         p.src_kind = src_kind;
         p.dst_kind = dst_kind;
         // 16-bit outputs: one invocation per packed word.
-        let words = if dst.size_in_bytes() == 2 { n.div_ceil(2) } else { n };
-        d.dispatch(&COPY, "gather", bytemuck::bytes_of(&p), &[Bind(1, s.buffer())], &[Bind(2, &out)], d.grid(words.div_ceil(ELEM_WG))?)?;
+        let words = if dst.size_in_bytes() == 2 {
+            n.div_ceil(2)
+        } else {
+            n
+        };
+        d.dispatch(
+            &COPY,
+            "gather",
+            bytemuck::bytes_of(&p),
+            &[Bind(1, s.buffer())],
+            &[Bind(2, &out)],
+            d.grid(words.div_ceil(ELEM_WG))?,
+        )?;
     }
     Ok(tensor(d, out, dst, t.shape()))
 }
@@ -64,10 +79,15 @@ pub fn to_dtype(d: &WgpuDevice, t: &Tensor, dt: DType) -> Result<Tensor> {
 /// Concatenation along `dim` (shapes and dtypes checked by `Tensor::cat`): each input is scattered
 /// into its window of the output. Half types go through f32 (the scatter moves 32-bit words).
 pub fn cat(d: &WgpuDevice, tensors: &[&Tensor], dim: usize) -> Result<Tensor> {
-    let first = tensors.first().ok_or_else(|| Error::arg("cat", "no tensors"))?;
+    let first = tensors
+        .first()
+        .ok_or_else(|| Error::arg("cat", "no tensors"))?;
     let dt = first.dtype();
     if dt.size_in_bytes() == 2 {
-        let wide: Vec<Tensor> = tensors.iter().map(|t| f32_compute("cat", t).map(|(t, _)| t)).collect::<Result<_>>()?;
+        let wide: Vec<Tensor> = tensors
+            .iter()
+            .map(|t| f32_compute("cat", t).map(|(t, _)| t))
+            .collect::<Result<_>>()?;
         return cat(d, &wide.iter().collect::<Vec<_>>(), dim)?.to_dtype(dt);
     }
     kind("cat", dt)?;

@@ -50,7 +50,11 @@ fn same_shape(op: &'static str, a: &Tensor, b: &Tensor) -> Result<()> {
     if a.shape() != b.shape() {
         return Err(Error::shape(
             op,
-            format!("{:?} vs {:?} (wgpu kernels take inputs broadcast to the output shape)", a.shape(), b.shape()),
+            format!(
+                "{:?} vs {:?} (wgpu kernels take inputs broadcast to the output shape)",
+                a.shape(),
+                b.shape()
+            ),
         ));
     }
     Ok(())
@@ -65,7 +69,14 @@ pub fn unary(d: &WgpuDevice, t: &Tensor, op: UnaryOp) -> Result<Tensor> {
         let (code, p0, p1) = unary_code(op);
         let mut p = elementwise_params(op.name(), x.shape(), &[(0, x.layout())])?;
         (p.op, p.p0, p.p1) = (code, p0, p1);
-        d.dispatch(&UNARY, "unary", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(3, &out)], d.grid(n.div_ceil(ELEM_WG))?)?;
+        d.dispatch(
+            &UNARY,
+            "unary",
+            bytemuck::bytes_of(&p),
+            &[Bind(1, sx.buffer())],
+            &[Bind(3, &out)],
+            d.grid(n.div_ceil(ELEM_WG))?,
+        )?;
     }
     tensor(d, out, DType::F32, x.shape()).to_dtype(dt)
 }
@@ -118,27 +129,48 @@ pub fn binary(d: &WgpuDevice, a: &Tensor, b: &Tensor, op: BinaryOp) -> Result<Te
 }
 
 /// Both gradients of `op(a, b)` at the full (broadcast) shape of `grad`, from one kernel.
-pub fn binary_backward(d: &WgpuDevice, a: &Tensor, b: &Tensor, op: BinaryOp, grad: &Tensor) -> Result<(Tensor, Tensor)> {
+pub fn binary_backward(
+    d: &WgpuDevice,
+    a: &Tensor,
+    b: &Tensor,
+    op: BinaryOp,
+    grad: &Tensor,
+) -> Result<(Tensor, Tensor)> {
     same_shape(op.name(), a, b)?;
     same_shape(op.name(), a, grad)?;
     let (a, dt) = f32_compute(op.name(), a)?;
     let (b, _) = f32_compute(op.name(), b)?;
     let g = grad.to_dtype(DType::F32)?;
-    let (sa, sb, sg) = (storage(d, &a, op.name())?, storage(d, &b, op.name())?, storage(d, &g, op.name())?);
+    let (sa, sb, sg) = (
+        storage(d, &a, op.name())?,
+        storage(d, &b, op.name())?,
+        storage(d, &g, op.name())?,
+    );
     let n = a.numel();
     let (out_a, out_b) = (d.alloc(n * 4)?, d.alloc(n * 4)?);
     if n > 0 {
-        let mut p = elementwise_params(op.name(), a.shape(), &[(0, a.layout()), (1, b.layout()), (2, g.layout())])?;
+        let mut p = elementwise_params(
+            op.name(),
+            a.shape(),
+            &[(0, a.layout()), (1, b.layout()), (2, g.layout())],
+        )?;
         p.op = binary_code(op);
         d.dispatch(
             &BINARY,
             "binary_backward",
             bytemuck::bytes_of(&p),
-            &[Bind(1, sa.buffer()), Bind(2, sb.buffer()), Bind(3, sg.buffer())],
+            &[
+                Bind(1, sa.buffer()),
+                Bind(2, sb.buffer()),
+                Bind(3, sg.buffer()),
+            ],
             &[Bind(4, &out_a), Bind(5, &out_b)],
             d.grid(n.div_ceil(ELEM_WG))?,
         )?;
     }
     let shape = a.shape();
-    Ok((tensor(d, out_a, DType::F32, shape).to_dtype(dt)?, tensor(d, out_b, DType::F32, shape).to_dtype(dt)?))
+    Ok((
+        tensor(d, out_a, DType::F32, shape).to_dtype(dt)?,
+        tensor(d, out_b, DType::F32, shape).to_dtype(dt)?,
+    ))
 }

@@ -63,16 +63,27 @@ pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result
     let (ra, rb) = (a.rank(), b.rank());
     let (m, k, n) = (a.shape()[ra - 2], a.shape()[ra - 1], b.shape()[rb - 1]);
     if b.shape()[rb - 2] != k {
-        return Err(Error::shape(op, format!("inner dims differ: {:?} @ {:?}", a.shape(), b.shape())));
+        return Err(Error::shape(
+            op,
+            format!("inner dims differ: {:?} @ {:?}", a.shape(), b.shape()),
+        ));
     }
     let sa: Vec<usize> = batch.iter().copied().chain([m, k]).collect();
     let sb: Vec<usize> = batch.iter().copied().chain([k, n]).collect();
     let (mut a, mut b) = (a.broadcast_to(&sa)?, b.broadcast_to(&sb)?);
-    let mut dims = batch_dims(batch, &a.layout().strides()[..batch.len()], &b.layout().strides()[..batch.len()]);
+    let mut dims = batch_dims(
+        batch,
+        &a.layout().strides()[..batch.len()],
+        &b.layout().strides()[..batch.len()],
+    );
     if dims.len() > MAX_BATCH_RANK {
         // Materialising makes the batch dims mergeable.
         (a, b) = (contiguous(d, &a)?, contiguous(d, &b)?);
-        dims = batch_dims(batch, &a.layout().strides()[..batch.len()], &b.layout().strides()[..batch.len()]);
+        dims = batch_dims(
+            batch,
+            &a.layout().strides()[..batch.len()],
+            &b.layout().strides()[..batch.len()],
+        );
     }
     let out_shape: Vec<usize> = batch.iter().copied().chain([m, n]).collect();
     let nb = numel(batch);
@@ -82,7 +93,11 @@ pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result
         let (la, lb) = (a.layout(), b.layout());
         let r = la.rank();
         u32_of(op, "output size", numel(&out_shape))?;
-        u32_of(op, "storage extent", la.storage_extent().max(lb.storage_extent()))?;
+        u32_of(
+            op,
+            "storage extent",
+            la.storage_extent().max(lb.storage_extent()),
+        )?;
         let mut p = MatmulParams {
             m: m as u32,
             n: n as u32,
@@ -97,14 +112,22 @@ pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result
             ..bytemuck::Zeroable::zeroed()
         };
         for (i, &(e, xa, xb)) in dims.iter().enumerate() {
-            (p.batch_shape[i], p.a_batch_strides[i], p.b_batch_strides[i]) = (e as u32, xa as u32, xb as u32);
+            (p.batch_shape[i], p.a_batch_strides[i], p.b_batch_strides[i]) =
+                (e as u32, xa as u32, xb as u32);
         }
         let (s_a, s_b) = (storage(d, &a, op)?, storage(d, &b, op)?);
         let binds = [Bind(1, s_a.buffer()), Bind(2, s_b.buffer())];
         if m < SKINNY || n < SKINNY {
             p.total = u32_of(op, "output size", nb * m * n)?;
             let grid = d.grid((nb * m * n).div_ceil(ELEM_WG))?;
-            d.dispatch(&MATMUL, "matmul_small", bytemuck::bytes_of(&p), &binds, &[Bind(3, &out)], grid)?;
+            d.dispatch(
+                &MATMUL,
+                "matmul_small",
+                bytemuck::bytes_of(&p),
+                &binds,
+                &[Bind(3, &out)],
+                grid,
+            )?;
             return tensor(d, out, DType::F32, &out_shape).to_dtype(dt);
         }
         let max_z = d.limits().max_compute_workgroups_per_dimension as usize;
@@ -113,7 +136,14 @@ pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result
             let z = (nb - base).min(max_z);
             p.batch_base = base as u32;
             let groups = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, z as u32];
-            d.dispatch(&MATMUL, "matmul", bytemuck::bytes_of(&p), &binds, &[Bind(3, &out)], groups)?;
+            d.dispatch(
+                &MATMUL,
+                "matmul",
+                bytemuck::bytes_of(&p),
+                &binds,
+                &[Bind(3, &out)],
+                groups,
+            )?;
             base += z;
         }
     }

@@ -31,17 +31,34 @@ use std::sync::Arc;
 pub(crate) const ELEM_WG: usize = 256;
 
 /// The buffer of a tensor that must live on `d`.
-pub(crate) fn storage<'a>(d: &WgpuDevice, t: &'a Tensor, op: &'static str) -> Result<&'a WgpuStorage> {
+pub(crate) fn storage<'a>(
+    d: &WgpuDevice,
+    t: &'a Tensor,
+    op: &'static str,
+) -> Result<&'a WgpuStorage> {
     match (t.device(), &**t.storage()) {
         (Device::Wgpu(td), Storage::Wgpu(s)) if td.same(d) => Ok(s),
-        _ => Err(Error::DeviceMismatch { op, lhs: Device::Wgpu(d.clone()).to_string(), rhs: t.device().to_string() }),
+        _ => Err(Error::DeviceMismatch {
+            op,
+            lhs: Device::Wgpu(d.clone()).to_string(),
+            rhs: t.device().to_string(),
+        }),
     }
 }
 
 /// A contiguous tensor over a whole buffer.
-pub(crate) fn tensor(d: &WgpuDevice, buffer: wgpu::Buffer, dtype: DType, shape: &[usize]) -> Tensor {
+pub(crate) fn tensor(
+    d: &WgpuDevice,
+    buffer: wgpu::Buffer,
+    dtype: DType,
+    shape: &[usize],
+) -> Tensor {
     let storage = WgpuStorage::new(buffer, dtype, numel(shape));
-    Tensor::from_storage(Arc::new(Storage::Wgpu(storage)), Layout::contiguous(shape), Device::Wgpu(d.clone()))
+    Tensor::from_storage(
+        Arc::new(Storage::Wgpu(storage)),
+        Layout::contiguous(shape),
+        Device::Wgpu(d.clone()),
+    )
 }
 
 /// The shaders' dtype code (copy.wgsl); f64 and i64 have no wgpu storage.
@@ -51,9 +68,11 @@ pub(crate) fn kind(op: &'static str, dt: DType) -> Result<u32> {
         DType::U32 => Ok(1),
         DType::F16 => Ok(2),
         DType::BF16 => Ok(3),
-        DType::F64 | DType::I64 => {
-            Err(Error::DType { op, dtype: dt, details: " on wgpu (f64 and i64 are CPU-only: compute in f32, index with u32)".into() })
-        }
+        DType::F64 | DType::I64 => Err(Error::DType {
+            op,
+            dtype: dt,
+            details: " on wgpu (f64 and i64 are CPU-only: compute in f32, index with u32)".into(),
+        }),
     }
 }
 
@@ -62,13 +81,22 @@ pub(crate) fn f32_compute(op: &'static str, t: &Tensor) -> Result<(Tensor, DType
     match t.dtype() {
         DType::F32 => Ok((t.clone(), DType::F32)),
         dt @ (DType::F16 | DType::BF16) => Ok((t.to_dtype(DType::F32)?, dt)),
-        dt => Err(Error::DType { op, dtype: dt, details: " (wgpu kernels compute on f32, f16 and bf16 tensors)".into() }),
+        dt => Err(Error::DType {
+            op,
+            dtype: dt,
+            details: " (wgpu kernels compute on f32, f16 and bf16 tensors)".into(),
+        }),
     }
 }
 
 /// `v` as a shader index; the kernels address with u32.
 pub(crate) fn u32_of(op: &'static str, what: &str, v: usize) -> Result<u32> {
-    u32::try_from(v).map_err(|_| Error::arg(op, format!("{what} {v} exceeds the 2^32 − 1 elements a wgpu kernel can address")))
+    u32::try_from(v).map_err(|_| {
+        Error::arg(
+            op,
+            format!("{what} {v} exceeds the 2^32 − 1 elements a wgpu kernel can address"),
+        )
+    })
 }
 
 /// `Elementwise` in common.wgsl.
@@ -93,9 +121,16 @@ const MAX_RANK: usize = 8;
 /// Parameters for views of one `shape`, given as (operand slot 0..=3, layout). Size-1 dims are
 /// dropped and neighbouring dims that are contiguous for every view are merged, so only layouts
 /// with more than 8 genuinely strided dims are refused.
-pub(crate) fn elementwise_params(op: &'static str, shape: &[usize], views: &[(usize, &Layout)]) -> Result<ElementwiseParams> {
+pub(crate) fn elementwise_params(
+    op: &'static str,
+    shape: &[usize],
+    views: &[(usize, &Layout)],
+) -> Result<ElementwiseParams> {
     let n = numel(shape);
-    let mut p = ElementwiseParams { n: u32_of(op, "element count", n)?, ..bytemuck::Zeroable::zeroed() };
+    let mut p = ElementwiseParams {
+        n: u32_of(op, "element count", n)?,
+        ..bytemuck::Zeroable::zeroed()
+    };
     let mut dims: Vec<(usize, [usize; 4])> = vec![];
     for d in 0..shape.len() {
         if shape[d] == 1 {
@@ -103,7 +138,11 @@ pub(crate) fn elementwise_params(op: &'static str, shape: &[usize], views: &[(us
         }
         let mut st = [0usize; 4];
         for &(slot, l) in views {
-            debug_assert_eq!(l.shape(), shape, "elementwise views share the shape (internal invariant)");
+            debug_assert_eq!(
+                l.shape(),
+                shape,
+                "elementwise views share the shape (internal invariant)"
+            );
             st[slot] = l.strides()[d];
         }
         match dims.last_mut() {
@@ -115,7 +154,13 @@ pub(crate) fn elementwise_params(op: &'static str, shape: &[usize], views: &[(us
         }
     }
     if dims.len() > MAX_RANK {
-        return Err(Error::shape(op, format!("{} strided dims after merging (wgpu supports {MAX_RANK}) for shape {shape:?}", dims.len())));
+        return Err(Error::shape(
+            op,
+            format!(
+                "{} strided dims after merging (wgpu supports {MAX_RANK}) for shape {shape:?}",
+                dims.len()
+            ),
+        ));
     }
     p.rank = dims.len() as u32;
     for (i, (extent, st)) in dims.iter().enumerate() {

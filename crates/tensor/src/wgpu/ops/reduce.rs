@@ -31,7 +31,14 @@ fn lanes(len: usize) -> usize {
 }
 
 /// Parameters and the workgroup grid for `rows` rows of `len`.
-fn rows_params(d: &WgpuDevice, name: &'static str, rows: usize, len: usize, op: u32, extra: usize) -> Result<(RowsParams, [u32; 3])> {
+fn rows_params(
+    d: &WgpuDevice,
+    name: &'static str,
+    rows: usize,
+    len: usize,
+    op: u32,
+    extra: usize,
+) -> Result<(RowsParams, [u32; 3])> {
     let lanes = lanes(len);
     let p = RowsParams {
         rows: u32_of(name, "rows", rows)?,
@@ -68,17 +75,29 @@ fn reduce_code(op: ReduceOp) -> (u32, u32) {
     }
 }
 
-pub fn reduce(d: &WgpuDevice, t: &Tensor, op: ReduceOp, axes: &[usize], keepdim: bool) -> Result<Tensor> {
+pub fn reduce(
+    d: &WgpuDevice,
+    t: &Tensor,
+    op: ReduceOp,
+    axes: &[usize],
+    keepdim: bool,
+) -> Result<Tensor> {
     let name = reduce_name(op);
     let (x, dt) = f32_compute(name, t)?;
     if x.numel() == 0 && op != ReduceOp::Sum {
-        return Err(Error::shape(name, format!("reduction of an empty tensor {:?}", t.shape())));
+        return Err(Error::shape(
+            name,
+            format!("reduction of an empty tensor {:?}", t.shape()),
+        ));
     }
     let r = x.rank();
     let mut reduced = vec![false; r];
     for &a in axes {
         if a >= r || std::mem::replace(&mut reduced[a], true) {
-            return Err(Error::shape(name, format!("bad axes {axes:?} for shape {:?}", t.shape())));
+            return Err(Error::shape(
+                name,
+                format!("bad axes {axes:?} for shape {:?}", t.shape()),
+            ));
         }
     }
     // Reduced axes last, then contiguous: every output element reduces one row.
@@ -87,7 +106,15 @@ pub fn reduce(d: &WgpuDevice, t: &Tensor, op: ReduceOp, axes: &[usize], keepdim:
     let xt = contiguous(d, &x.permute(&perm)?)?;
     let rows: usize = keep.iter().map(|&a| x.shape()[a]).product();
     let len: usize = axes.iter().map(|&a| x.shape()[a]).product();
-    let out_shape: Vec<usize> = (0..r).filter_map(|a| if reduced[a] { keepdim.then_some(1) } else { Some(x.shape()[a]) }).collect();
+    let out_shape: Vec<usize> = (0..r)
+        .filter_map(|a| {
+            if reduced[a] {
+                keepdim.then_some(1)
+            } else {
+                Some(x.shape()[a])
+            }
+        })
+        .collect();
     // New buffers are zeroed, which is the sum over an empty axis.
     let out = d.alloc(rows * 4)?;
     if rows > 0 && len > 0 {
@@ -95,7 +122,14 @@ pub fn reduce(d: &WgpuDevice, t: &Tensor, op: ReduceOp, axes: &[usize], keepdim:
         let (mut p, grid) = rows_params(d, name, rows, len, code, extra as usize)?;
         p.x_offset = u32_of(name, "offset", xt.layout().offset())?;
         let sx = storage(d, &xt, name)?;
-        d.dispatch(&REDUCE, "reduce", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(3, &out)], grid)?;
+        d.dispatch(
+            &REDUCE,
+            "reduce",
+            bytemuck::bytes_of(&p),
+            &[Bind(1, sx.buffer())],
+            &[Bind(3, &out)],
+            grid,
+        )?;
     }
     tensor(d, out, DType::F32, &out_shape).to_dtype(dt)
 }
@@ -106,7 +140,10 @@ fn softmax_rows(name: &'static str, shape: &[usize], axis: usize) -> Result<(usi
         return Err(Error::shape(name, "scalar input"));
     }
     if axis >= shape.len() {
-        return Err(Error::shape(name, format!("axis {axis} out of range for shape {shape:?}")));
+        return Err(Error::shape(
+            name,
+            format!("axis {axis} out of range for shape {shape:?}"),
+        ));
     }
     let outer: usize = shape[..axis].iter().product();
     let inner: usize = shape[axis + 1..].iter().product();
@@ -123,15 +160,35 @@ pub fn softmax(d: &WgpuDevice, t: &Tensor, axis: usize, log: bool) -> Result<Ten
         let (mut p, grid) = rows_params(d, name, rows, len, log as u32, inner)?;
         p.x_offset = u32_of(name, "offset", x.layout().offset())?;
         let sx = storage(d, &x, name)?;
-        d.dispatch(&REDUCE, "softmax", bytemuck::bytes_of(&p), &[Bind(1, sx.buffer())], &[Bind(3, &out)], grid)?;
+        d.dispatch(
+            &REDUCE,
+            "softmax",
+            bytemuck::bytes_of(&p),
+            &[Bind(1, sx.buffer())],
+            &[Bind(3, &out)],
+            grid,
+        )?;
     }
     tensor(d, out, DType::F32, x.shape()).to_dtype(dt)
 }
 
-pub fn softmax_backward(d: &WgpuDevice, y: &Tensor, grad: &Tensor, axis: usize, log: bool) -> Result<Tensor> {
-    let name = if log { "log_softmax_backward" } else { "softmax_backward" };
+pub fn softmax_backward(
+    d: &WgpuDevice,
+    y: &Tensor,
+    grad: &Tensor,
+    axis: usize,
+    log: bool,
+) -> Result<Tensor> {
+    let name = if log {
+        "log_softmax_backward"
+    } else {
+        "softmax_backward"
+    };
     if y.shape() != grad.shape() {
-        return Err(Error::shape(name, format!("y {:?} vs grad {:?}", y.shape(), grad.shape())));
+        return Err(Error::shape(
+            name,
+            format!("y {:?} vs grad {:?}", y.shape(), grad.shape()),
+        ));
     }
     let (yc, dt) = f32_compute(name, y)?;
     let (rows, len, inner) = softmax_rows(name, yc.shape(), axis)?;
