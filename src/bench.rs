@@ -172,15 +172,12 @@ fn time(runs: usize, mut f: impl FnMut() -> lgaa_tensor::Result<()>) -> lgaa_ten
     Ok(median(ts))
 }
 
-pub fn main(args: &[String]) -> Result<(), String> {
-    let what = args.first().map(String::as_str).unwrap_or("");
-    if what == "render" {
-        return render::main(&args[1..]);
-    }
-    let suite = cases(what)?;
-    let mut runs = 5;
+/// `--runs N` and `--case SUBSTRING` of every suite; also pins the pool to 2 threads unless
+/// `RAYON_NUM_THREADS` says otherwise.
+fn options(args: &[String], default_runs: usize) -> Result<(usize, Option<String>), String> {
+    let mut runs = default_runs;
     let mut only: Option<String> = None;
-    let mut it = args[1..].iter();
+    let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
             "--runs" => {
@@ -200,6 +197,16 @@ pub fn main(args: &[String]) -> Result<(), String> {
             .build_global()
             .map_err(|e| e.to_string())?;
     }
+    Ok((runs, only))
+}
+
+pub fn main(args: &[String]) -> Result<(), String> {
+    let what = args.first().map(String::as_str).unwrap_or("");
+    if what == "render" {
+        return render::main(&args[1..]);
+    }
+    let suite = cases(what)?;
+    let (runs, only) = options(&args[1..], 5)?;
     for c in suite {
         if only.as_ref().is_some_and(|o| !c.name.contains(o.as_str())) {
             continue;
@@ -368,28 +375,7 @@ mod render {
     }
 
     pub fn main(args: &[String]) -> Result<(), String> {
-        let mut runs = 3;
-        let mut only: Option<String> = None;
-        let mut it = args.iter();
-        while let Some(a) = it.next() {
-            match a.as_str() {
-                "--runs" => {
-                    runs = it
-                        .next()
-                        .and_then(|v| v.parse().ok())
-                        .filter(|&n: &usize| n > 0)
-                        .ok_or("--runs needs a positive integer")?
-                }
-                "--case" => only = Some(it.next().ok_or("--case needs a name")?.clone()),
-                other => return Err(format!("unknown option `{other}`")),
-            }
-        }
-        if std::env::var("RAYON_NUM_THREADS").is_err() {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(2)
-                .build_global()
-                .map_err(|e| e.to_string())?;
-        }
+        let (runs, only) = super::options(args, 3)?;
         for c in &CASES {
             if only.as_ref().is_some_and(|o| !c.name.contains(o.as_str())) {
                 continue;

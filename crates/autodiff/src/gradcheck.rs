@@ -57,8 +57,8 @@ pub fn gradcheck(
     };
     let params: Vec<Var> = inputs
         .iter()
-        .map(|t| Var::param(t.contiguous().unwrap_or_else(|_| t.clone())))
-        .collect();
+        .map(|t| t.contiguous().map(Var::param))
+        .collect::<Result<_>>()?;
     let l = loss(&params)?;
     let grads = l.backward()?;
     let mut report = GradcheckReport {

@@ -57,18 +57,16 @@ pub fn l1(pred: &Var, target: &Var, weight: Option<&Tensor>) -> Result<Var> {
 pub fn bce(p: &Var, y: &Var, weight: Option<&Tensor>) -> Result<Var> {
     same_shape("bce", p, y)?;
     let pv = p.value();
-    let lo = pv
-        .to_dtype(lgaa_tensor::DType::F64)?
-        .min(&(0..pv.rank()).collect::<Vec<_>>(), false)?
-        .to_scalar_f64()?;
-    let hi = pv
-        .to_dtype(lgaa_tensor::DType::F64)?
-        .max(&(0..pv.rank()).collect::<Vec<_>>(), false)?
-        .to_scalar_f64()?;
-    if pv.numel() > 0 && !(lo >= 0.0 && hi <= 1.0) {
+    // One pass; NaN fails the range test too.
+    if let Some((i, v)) = pv
+        .to_vec_f64()?
+        .into_iter()
+        .enumerate()
+        .find(|(_, v)| !(0.0..=1.0).contains(v))
+    {
         return Err(Error::arg(
             "bce",
-            format!("probabilities must lie in [0, 1], got range [{lo}, {hi}]"),
+            format!("probabilities must lie in [0, 1], got {v} at element {i}"),
         ));
     }
     let (pt, yt) = (pv.clone(), y.value().clone());

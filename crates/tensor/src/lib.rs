@@ -21,6 +21,8 @@ pub mod wgpu;
 pub use device::Device;
 pub use dtype::{DType, Element, FloatElem};
 pub use error::{Error, Result};
+/// Re-exported so `with_dtype!` works in crates that do not depend on `half` themselves.
+pub use half;
 pub use layout::Layout;
 pub use ops::attention::{sdpa, sdpa_backward, sdpa_fwd};
 pub use ops::binary::{BinaryOp, CmpOp};

@@ -31,6 +31,12 @@ pub struct Checkpoint {
     pub state: TrainState,
 }
 
+/// An owned copy in the tensor's own dtype: loaded tensors are memory-mapped, and a checkpoint
+/// directory may be pruned while the run goes on.
+fn owned(t: &Tensor) -> Result<Tensor> {
+    lgaa_tensor::with_dtype!(t.dtype(), T => Tensor::from_vec(t.to_vec::<T>()?, t.shape()))
+}
+
 pub struct CheckpointStore {
     root: PathBuf,
     keep: usize,
@@ -165,8 +171,7 @@ impl CheckpointStore {
         });
         optim.step = num("step")? as u64;
         for (k, v) in ot.tensors {
-            // Own the data: a checkpoint directory may be pruned while the run goes on.
-            let v = Tensor::from_vec(v.to_vec::<f64>()?, v.shape())?.to_dtype(v.dtype())?;
+            let v = owned(&v)?;
             if let Some(n) = k.strip_prefix("m.") {
                 optim.m.insert(n.to_string(), v);
             } else if let Some(n) = k.strip_prefix("v.") {
@@ -176,12 +181,7 @@ impl CheckpointStore {
         let params = st
             .tensors
             .into_iter()
-            .map(|(k, v)| {
-                Ok((
-                    k,
-                    Tensor::from_vec(v.to_vec::<f64>()?, v.shape())?.to_dtype(v.dtype())?,
-                ))
-            })
+            .map(|(k, v)| Ok((k, owned(&v)?)))
             .collect::<Result<_>>()?;
         Ok(Checkpoint {
             dir: dir.to_path_buf(),

@@ -36,16 +36,13 @@ pub struct AdamW {
     pub v: BTreeMap<String, Tensor>,
 }
 
-/// Run `f` on the elements of `t` in place, copying first when the storage is shared.
-fn update<T: Element>(t: &mut Tensor, f: impl FnOnce(&mut [T])) -> Result<()> {
+/// The elements of `t` for writing in place, copying first when the storage is shared.
+fn writable<T: Element>(t: &mut Tensor) -> Result<&mut [T]> {
     if t.cpu_data_mut::<T>().is_none() {
         *t = Tensor::from_vec(t.to_vec::<T>()?, t.shape())?;
     }
-    let data = t
-        .cpu_data_mut::<T>()
-        .ok_or_else(|| Error::arg("optimizer", "parameter storage is not writable"))?;
-    f(data);
-    Ok(())
+    t.cpu_data_mut::<T>()
+        .ok_or_else(|| Error::arg("optimizer", "parameter storage is not writable"))
 }
 
 fn adamw_kernel<T: FloatElem>(
@@ -74,6 +71,23 @@ fn adamw_kernel<T: FloatElem>(
         let denom = v[i].sqrt() / bc2_sqrt + eps;
         p[i] = p[i] - step_size * (m[i] / denom);
     }
+}
+
+/// One parameter's AdamW update, writing the parameter and both moments in place.
+#[allow(clippy::too_many_arguments)]
+fn update_param<T: FloatElem>(
+    value: &mut Tensor,
+    m: &mut Tensor,
+    v: &mut Tensor,
+    g: &Tensor,
+    lr: f64,
+    c: AdamWConfig,
+    step: u64,
+) -> Result<()> {
+    let gs = g.cpu_data::<T>("AdamW")?;
+    let (ps, ms, vs) = (writable::<T>(value)?, writable::<T>(m)?, writable::<T>(v)?);
+    adamw_kernel(ps, ms, vs, &gs, lr, c, step);
+    Ok(())
 }
 
 impl AdamW {
@@ -120,31 +134,15 @@ impl AdamW {
                 Some(v) => v,
                 None => zeros()?,
             };
-            let (lr, c, step) = (lr, self.config, self.step);
             // Move the tensor out of the Var (a scalar stands in briefly) so that, unless a graph
-            // still holds it, its storage is uniquely owned and the update runs in place.
+            // still holds it, its storage is uniquely owned and the update runs in place; m and v
+            // are owned by the optimizer and always update in place.
             let mut value = std::mem::replace(p.value_mut(), Tensor::zeros(&[], dt, &Device::Cpu)?);
-            match dt {
-                DType::F32 => {
-                    let gs = g.cpu_data::<f32>("AdamW")?.into_owned();
-                    let mut ms = m.to_vec::<f32>()?;
-                    let mut vs = v.to_vec::<f32>()?;
-                    update::<f32>(&mut value, |ps| {
-                        adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step)
-                    })?;
-                    m = Tensor::from_vec(ms, &shape)?;
-                    v = Tensor::from_vec(vs, &shape)?;
-                }
-                _ => {
-                    let gs = g.cpu_data::<f64>("AdamW")?.into_owned();
-                    let mut ms = m.to_vec::<f64>()?;
-                    let mut vs = v.to_vec::<f64>()?;
-                    update::<f64>(&mut value, |ps| {
-                        adamw_kernel(ps, &mut ms, &mut vs, &gs, lr, c, step)
-                    })?;
-                    m = Tensor::from_vec(ms, &shape)?;
-                    v = Tensor::from_vec(vs, &shape)?;
-                }
+            let (c, step) = (self.config, self.step);
+            if dt == DType::F32 {
+                update_param::<f32>(&mut value, &mut m, &mut v, &g, lr, c, step)?;
+            } else {
+                update_param::<f64>(&mut value, &mut m, &mut v, &g, lr, c, step)?;
             }
             *p.value_mut() = value;
             self.m.insert(name.clone(), m);

@@ -8,6 +8,8 @@ pub struct Progress {
     label: String,
     total: u64,
     done: u64,
+    /// Position at `start` (a resumed run counts its rate from there).
+    start_done: u64,
     start: Instant,
     last: Option<Instant>,
     tty: bool,
@@ -33,6 +35,7 @@ impl Progress {
             label: label.into(),
             total,
             done: 0,
+            start_done: 0,
             start: Instant::now(),
             last: None,
             tty: std::io::stderr().is_terminal(),
@@ -42,12 +45,13 @@ impl Progress {
     /// Start counting from `done` (a resumed run).
     pub fn with_position(mut self, done: u64) -> Self {
         self.done = done;
+        self.start_done = done;
         self
     }
 
-    pub fn line(&self, base: u64, msg: &str) -> String {
+    pub fn line(&self, msg: &str) -> String {
         let elapsed = self.start.elapsed().as_secs_f64();
-        let rate = (self.done - base.min(self.done)) as f64 / elapsed.max(1e-9);
+        let rate = (self.done - self.start_done) as f64 / elapsed.max(1e-9);
         let left = self.total.saturating_sub(self.done) as f64 / rate;
         let frac = if self.total == 0 {
             1.0
@@ -82,7 +86,7 @@ impl Progress {
             return;
         }
         self.last = Some(now);
-        let line = self.line(0, msg);
+        let line = self.line(msg);
         let mut e = std::io::stderr();
         if self.tty {
             let _ = write!(e, "\r\x1b[2K{line}");
@@ -93,7 +97,7 @@ impl Progress {
     }
 
     pub fn finish(&mut self, msg: &str) {
-        let line = self.line(0, msg);
+        let line = self.line(msg);
         let mut e = std::io::stderr();
         let _ = if self.tty {
             writeln!(e, "\r\x1b[2K{line}")

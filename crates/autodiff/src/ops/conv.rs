@@ -2,11 +2,42 @@
 //! is the tensor crate's fused kernel.
 
 use crate::Var;
-use lgaa_tensor::ops::conv::{conv2d_backward, conv_transpose2d_backward};
+use lgaa_tensor::ops::conv::{conv2d_backward, conv_transpose2d_backward, ConvGrads};
 use lgaa_tensor::ops::pad::pad2d_backward;
 use lgaa_tensor::ops::pool::{avg_pool2d_backward, max_pool2d_backward};
 use lgaa_tensor::ops::resample::{resize_bilinear_backward, upsample_nearest2x_backward};
-use lgaa_tensor::{Conv2dParams, ConvTranspose2dParams, PadMode, Pool2dParams, Result};
+use lgaa_tensor::{Conv2dParams, ConvTranspose2dParams, PadMode, Pool2dParams, Result, Tensor};
+
+/// Records a convolution node: `backward(x, w, grad_out, need)` gives (dx, dw, db) for the
+/// gradients asked for in `need`.
+fn conv_node(
+    name: &'static str,
+    y: Tensor,
+    x: &Var,
+    weight: &Var,
+    bias: Option<&Var>,
+    backward: impl Fn(&Tensor, &Tensor, &Tensor, (bool, bool, bool)) -> Result<ConvGrads>
+        + Send
+        + 'static,
+) -> Var {
+    let (xt, wt) = (x.value().clone(), weight.value().clone());
+    let need = (
+        x.is_tracked(),
+        weight.is_tracked(),
+        bias.is_some_and(|b| b.is_tracked()),
+    );
+    let has_bias = bias.is_some();
+    let mut inputs = vec![x, weight];
+    inputs.extend(bias);
+    Var::from_op(name, y, &inputs, move |g| {
+        let (dx, dw, db) = backward(&xt, &wt, g, need)?;
+        Ok(if has_bias {
+            vec![dx, dw, db]
+        } else {
+            vec![dx, dw]
+        })
+    })
+}
 
 impl Var {
     /// torch `conv2d`: input `[N, C, H, W]`, weight `[O, C/groups, kh, kw]`, bias `[O]`.
@@ -14,23 +45,14 @@ impl Var {
         let y = self
             .value()
             .conv2d(weight.value(), bias.map(|b| b.value()), p)?;
-        let (x, w) = (self.value().clone(), weight.value().clone());
-        let need = (
-            self.is_tracked(),
-            weight.is_tracked(),
-            bias.is_some_and(|b| b.is_tracked()),
-        );
-        let has_bias = bias.is_some();
-        let mut inputs = vec![self, weight];
-        inputs.extend(bias);
-        Ok(Var::from_op("conv2d", y, &inputs, move |g| {
-            let (dx, dw, db) = conv2d_backward(&x, &w, g, p, need)?;
-            Ok(if has_bias {
-                vec![dx, dw, db]
-            } else {
-                vec![dx, dw]
-            })
-        }))
+        Ok(conv_node(
+            "conv2d",
+            y,
+            self,
+            weight,
+            bias,
+            move |x, w, g, need| conv2d_backward(x, w, g, p, need),
+        ))
     }
 
     /// torch `conv_transpose2d`: weight `[C_in, C_out/groups, kh, kw]`.
@@ -43,23 +65,14 @@ impl Var {
         let y = self
             .value()
             .conv_transpose2d(weight.value(), bias.map(|b| b.value()), p)?;
-        let (x, w) = (self.value().clone(), weight.value().clone());
-        let need = (
-            self.is_tracked(),
-            weight.is_tracked(),
-            bias.is_some_and(|b| b.is_tracked()),
-        );
-        let has_bias = bias.is_some();
-        let mut inputs = vec![self, weight];
-        inputs.extend(bias);
-        Ok(Var::from_op("conv_transpose2d", y, &inputs, move |g| {
-            let (dx, dw, db) = conv_transpose2d_backward(&x, &w, g, p, need)?;
-            Ok(if has_bias {
-                vec![dx, dw, db]
-            } else {
-                vec![dx, dw]
-            })
-        }))
+        Ok(conv_node(
+            "conv_transpose2d",
+            y,
+            self,
+            weight,
+            bias,
+            move |x, w, g, need| conv_transpose2d_backward(x, w, g, p, need),
+        ))
     }
 
     pub fn max_pool2d(&self, p: Pool2dParams) -> Result<Var> {

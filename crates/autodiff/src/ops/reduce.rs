@@ -19,14 +19,7 @@ impl Var {
         let axes = axes.to_vec();
         let yk = y.reshape(&keep_shape(x.shape(), &axes))?;
         let n: usize = axes.iter().map(|&a| x.shape()[a]).product();
-        let name = match op {
-            ReduceOp::Sum => "sum",
-            ReduceOp::Mean => "mean",
-            ReduceOp::Max => "max",
-            ReduceOp::Min => "min",
-            ReduceOp::Var { .. } => "var",
-            ReduceOp::LogSumExp => "logsumexp",
-        };
+        let name = op.name();
         Ok(Var::from_op(name, y, &[self], move |g| {
             let gk = g.reshape(&keep_shape(x.shape(), &axes))?;
             let gx = match op {

@@ -365,7 +365,3 @@ impl Tensor {
         Ok(out)
     }
 }
-
-/// Keep `Element` in scope for the `with_dtype!` bodies above.
-#[allow(dead_code)]
-fn _uses_element<T: Element>(_: T) {}

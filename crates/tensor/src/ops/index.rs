@@ -257,6 +257,3 @@ fn for_each_index<U>(
     }
     out
 }
-
-#[allow(dead_code)]
-fn _elem<T: Element>() {}

@@ -21,7 +21,7 @@ pub enum ReduceOp {
 }
 
 impl ReduceOp {
-    fn name(&self) -> &'static str {
+    pub fn name(&self) -> &'static str {
         match self {
             ReduceOp::Sum => "sum",
             ReduceOp::Mean => "mean",
