@@ -553,3 +553,70 @@ fn shade_rejects_bad_inputs() {
     };
     assert!(EnvLight::from_cube(&CubeMap::from_fn(8, 3, |_, o| o.fill(1.0)), &few).is_err());
 }
+
+#[test]
+fn spherical_filters_have_exact_adjoints() {
+    // <F x, y> = <x, Fᵀ y> for random x, y: the backward of the preprocessing is the exact transpose.
+    use lgaa_losses::shading::cube::SphericalFilter;
+    let s = 8;
+    let n = 6 * s * s * 3;
+    let x = Tensor::randn(11, 0.0, 1.0, &[n], DType::F64, &Device::Cpu)
+        .unwrap()
+        .to_vec_f64()
+        .unwrap();
+    let y = Tensor::randn(12, 0.0, 1.0, &[n], DType::F64, &Device::Cpu)
+        .unwrap()
+        .to_vec_f64()
+        .unwrap();
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| p * q).sum::<f64>();
+    for (name, f) in [
+        ("irradiance", SphericalFilter::irradiance(s)),
+        ("ggx 0.08", SphericalFilter::ggx(s, 0.08, 0.99).unwrap()),
+        ("ggx 0.4", SphericalFilter::ggx(s, 0.4, 0.99).unwrap()),
+        ("ggx 1.0", SphericalFilter::ggx(s, 1.0, 0.99).unwrap()),
+    ] {
+        let lhs = dot(&f.apply(&x, 3), &y);
+        let rhs = dot(&x, &f.apply_transpose(&y, 3));
+        assert!(
+            (lhs - rhs).abs() <= 1e-12 * lhs.abs().max(1.0),
+            "{name}: <Fx, y> = {lhs}, <x, Fᵀy> = {rhs}"
+        );
+    }
+}
+
+#[test]
+fn shading_gradients_reach_the_base_cube() {
+    // Finite differences of a shaded image with respect to the texels of the base cube, through the
+    // mips, the GGX prefilter and the irradiance convolution.
+    use lgaa_losses::shading::EnvBuilder;
+    let lut = BrdfLut::global();
+    let builder = EnvBuilder::new(&opts(8, 2, Frame::ZUp)).unwrap();
+    assert_eq!(builder.levels(), 3);
+    let base = Tensor::rand(21, 0.2, 2.0, &[6, 8, 8, 3], DType::F64, &Device::Cpu).unwrap();
+    let cpu = |seed, lo, hi, shape: &[usize]| {
+        Tensor::rand(seed, lo, hi, shape, DType::F64, &Device::Cpu).unwrap()
+    };
+    let albedo = cpu(1, 0.1, 0.9, &[1, 3, 3, 4]);
+    let metallic = cpu(2, 0.1, 0.9, &[1, 1, 3, 4]);
+    // Roughness away from the mip kinks at 0.08 and 0.5.
+    let rough = cpu(3, 0.15, 0.45, &[1, 1, 3, 4]);
+    let normal = Tensor::randn(4, 0.0, 1.0, &[1, 3, 3, 4], DType::F64, &Device::Cpu).unwrap();
+    let view = Tensor::randn(5, 0.0, 1.0, &[1, 3, 3, 4], DType::F64, &Device::Cpu).unwrap();
+    let g = GBuffer {
+        albedo: Var::constant(albedo),
+        metallic: Var::constant(metallic),
+        roughness: Var::constant(rough),
+        normal: Var::constant(normal),
+        view_dir: Var::constant(view),
+        alpha: None,
+        occlusion: None,
+        indirect: None,
+    };
+    let report = gradcheck(
+        |x: &[Var]| shade(&g, &builder.build(&x[0])?, &lut, [0.0; 3]),
+        &[base],
+        1e-6,
+    )
+    .unwrap();
+    assert!(report.worst_error < 1e-7, "{report}");
+}

@@ -273,57 +273,105 @@ impl CubeMap {
         })
     }
 
-    /// Diffuse irradiance at this cube's resolution: `E(n) = Σ_t L_t·max(n·l_t, 0)·Ω_t / Σ_t
-    /// max(n·l_t, 0)·Ω_t` over all texels. Normalising by the discrete weight sum (≈ π) instead of π
-    /// makes a uniform environment `L` give exactly `L` (the π-normalised irradiance of FACTS §7).
+    /// Diffuse irradiance at this cube's resolution (see [`SphericalFilter::irradiance`]).
     pub fn irradiance(&self) -> CubeMap {
-        let t = TexelTable::new(self.size);
-        self.convolve(&t, |n: &[f64; 3], l: &[f64; 3]| dot(n, l).max(0.0), -1.0)
+        self.filtered(&SphericalFilter::irradiance(self.size))
     }
 
-    /// GGX-prefiltered radiance for roughness `roughness` (α = r²), under the split-sum assumption
-    /// n = v = r: `L(r) = Σ_t L_t·w_t / Σ_t w_t`, `w_t = D(α; n·h_t)·(n·l_t)·Ω_t`, `h = ‖n + l‖`
-    /// (so `(n·h)² = (1 + n·l)/2`). Texels outside the cone holding `cutoff` of the GGX mass are
-    /// skipped: with `cos²θh = (1 − q)/(1 + (α² − 1)q)` at `q = cutoff`, texels need
-    /// `n·l ≥ max(cos 2θh, 0)` (and `n·l > 0`). nvdiffrec uses the same 0.99 cutoff.
+    /// GGX-prefiltered radiance for roughness `roughness` (see [`SphericalFilter::ggx`]).
     pub fn prefilter_ggx(&self, roughness: f64, cutoff: f64) -> Result<CubeMap> {
-        if !(roughness > 0.0 && roughness <= 1.0) || !(cutoff > 0.0 && cutoff < 1.0) {
-            return Err(Error::arg(
-                "prefilter_ggx",
-                format!("roughness {roughness} must be in (0, 1], cutoff {cutoff} in (0, 1)"),
-            ));
+        Ok(self.filtered(&SphericalFilter::ggx(self.size, roughness, cutoff)?))
+    }
+
+    fn filtered(&self, f: &SphericalFilter) -> CubeMap {
+        CubeMap {
+            size: self.size,
+            channels: self.channels,
+            data: f.apply(&self.data, self.channels),
         }
-        let a2 = roughness.powi(4);
-        let cos_cut = ggx_cone_cos(roughness, cutoff);
-        let t = TexelTable::new(self.size);
-        Ok(self.convolve(
-            &t,
-            move |n: &[f64; 3], l: &[f64; 3]| {
-                let nl = dot(n, l);
+    }
+}
+
+/// The kernel of a [`SphericalFilter`], a function of `n·l` only.
+#[derive(Clone, Copy, Debug)]
+enum Kernel {
+    /// `max(n·l, 0)`.
+    Cosine,
+    /// GGX `D(α; n·h)·(n·l)` with `(n·h)² = (1 + n·l)/2`, zero below `cos_cut`.
+    Ggx { a2: f64, cos_cut: f64 },
+}
+
+impl Kernel {
+    #[inline]
+    fn weight(self, nl: f64) -> f64 {
+        match self {
+            Kernel::Cosine => nl.max(0.0),
+            Kernel::Ggx { a2, cos_cut } => {
                 if nl <= 0.0 || nl < cos_cut {
                     return 0.0;
                 }
                 let nh2 = 0.5 * (1.0 + nl);
                 let den = (a2 - 1.0) * nh2 + 1.0;
                 a2 / (std::f64::consts::PI * den * den) * nl
+            }
+        }
+    }
+
+    /// Below this `n·l` the kernel is zero (−1: nowhere).
+    fn cos_cut(self) -> f64 {
+        match self {
+            Kernel::Cosine => 0.0,
+            Kernel::Ggx { cos_cut, .. } => cos_cut,
+        }
+    }
+}
+
+/// A normalised spherical convolution on an `S`-texel cube, a fixed linear map of the texels:
+/// `out_i = Σ_j k(n_i·l_j)·Ω_j·x_j / W_i` with `W_i = Σ_j k(n_i·l_j)·Ω_j` (texel-centre directions `n`,
+/// `l`, solid angles `Ω`). Normalising by the discrete weight sum makes a uniform map a fixed point.
+/// [`SphericalFilter::apply_transpose`] is the exact adjoint, which back-propagates through the
+/// environment preprocessing into the base cube.
+pub struct SphericalFilter {
+    size: usize,
+    kernel: Kernel,
+    table: TexelTable,
+    /// Source tiles: face, rows r0..=r1, cols c0..=c1, centre direction, angular radius.
+    tiles: Vec<(usize, usize, usize, usize, usize, [f64; 3], f64)>,
+    theta_cut: f64,
+    wsum: Vec<f64>,
+}
+
+impl SphericalFilter {
+    /// Diffuse irradiance: `k = max(n·l, 0)`, π-normalised by `W_i` (uniform `L` gives `L`; FACTS §7).
+    pub fn irradiance(size: usize) -> SphericalFilter {
+        SphericalFilter::new(size, Kernel::Cosine)
+    }
+
+    /// GGX prefilter for roughness `roughness` (α = r²) under the split-sum assumption n = v = r:
+    /// `k = D(α; n·h)·(n·l)`, `h = ‖n + l‖`. Texels outside the cone holding `cutoff` of the GGX mass
+    /// are skipped: with `cos²θh = (1 − q)/(1 + (α² − 1)q)` at `q = cutoff`, texels need
+    /// `n·l ≥ max(cos 2θh, 0)` (and `n·l > 0`). nvdiffrec uses the same 0.99 cutoff.
+    pub fn ggx(size: usize, roughness: f64, cutoff: f64) -> Result<SphericalFilter> {
+        if !(roughness > 0.0 && roughness <= 1.0) || !(cutoff > 0.0 && cutoff < 1.0) {
+            return Err(Error::arg(
+                "prefilter_ggx",
+                format!("roughness {roughness} must be in (0, 1], cutoff {cutoff} in (0, 1)"),
+            ));
+        }
+        Ok(SphericalFilter::new(
+            size,
+            Kernel::Ggx {
+                a2: roughness.powi(4),
+                cos_cut: ggx_cone_cos(roughness, cutoff),
             },
-            cos_cut,
         ))
     }
 
-    /// Normalised convolution with kernel `k(n, l)·Ω_l`; `cos_cut > −1` lets whole tiles of source
-    /// texels be skipped when every texel centre in them has `n·l < cos_cut` (the kernel is zero
-    /// there), which only removes zero terms.
-    fn convolve(
-        &self,
-        t: &TexelTable,
-        k: impl Fn(&[f64; 3], &[f64; 3]) -> f64 + Sync,
-        cos_cut: f64,
-    ) -> CubeMap {
-        let (s, ch) = (self.size, self.channels);
+    fn new(s: usize, kernel: Kernel) -> SphericalFilter {
+        let table = TexelTable::new(s);
         let tile = s.min(16);
         let tiles_per_axis = s.div_ceil(tile);
-        // Tile centre direction and the cosine of its angular radius (corners bound a gnomonic rectangle).
+        // Tile centre direction and its angular radius (corners bound a gnomonic rectangle).
         let mut tiles = vec![];
         for f in 0..FACES {
             for tr in 0..tiles_per_axis {
@@ -338,7 +386,7 @@ impl CubeMap {
                     let radius = [(r0, c0), (r0, c1), (r1, c0), (r1, c1)]
                         .iter()
                         .map(|&(r, c)| {
-                            dot(&centre, &t.dirs[(f * s + r) * s + c])
+                            dot(&centre, &table.dirs[(f * s + r) * s + c])
                                 .clamp(-1.0, 1.0)
                                 .acos()
                         })
@@ -347,44 +395,86 @@ impl CubeMap {
                 }
             }
         }
-        let theta_cut = if cos_cut > -1.0 {
-            cos_cut.clamp(-1.0, 1.0).acos()
+        let cut = kernel.cos_cut();
+        let theta_cut = if cut > -1.0 {
+            cut.clamp(-1.0, 1.0).acos()
         } else {
             f64::INFINITY
         };
-        let mut data = vec![0.0; FACES * s * s * ch];
-        data.par_chunks_mut(ch).enumerate().for_each(|(i, out)| {
-            let n = &t.dirs[i];
-            let mut wsum = 0.0;
-            for &(f, r0, c0, r1, c1, ref centre, radius) in &tiles {
-                if theta_cut.is_finite()
-                    && dot(n, centre).clamp(-1.0, 1.0).acos() - radius > theta_cut + 1e-9
+        let mut me = SphericalFilter {
+            size: s,
+            kernel,
+            table,
+            tiles,
+            theta_cut,
+            wsum: vec![],
+        };
+        let omega = me.table.omega.clone();
+        // The texel itself always has weight > 0 (n·l = 1), so every W_i > 0.
+        me.wsum = me.kernel_sum(&omega, 1, None);
+        me
+    }
+
+    /// Face size `S`.
+    pub fn size(&self) -> usize {
+        self.size
+    }
+
+    /// `y_i = Σ_j k(n_i·l_j)·w_j·x_j` (`w = None`: 1) for every texel `i`; `x` is `[6·S², ch]`.
+    /// Source tiles entirely outside the kernel's cone are skipped, which only removes zero terms;
+    /// the kernel is symmetric in `(n, l)`, so the same loop computes the adjoint.
+    fn kernel_sum(&self, x: &[f64], ch: usize, w: Option<&[f64]>) -> Vec<f64> {
+        let (s, dirs) = (self.size, &self.table.dirs);
+        let mut out = vec![0.0; FACES * s * s * ch];
+        out.par_chunks_mut(ch).enumerate().for_each(|(i, o)| {
+            let n = &dirs[i];
+            for &(f, r0, c0, r1, c1, ref centre, radius) in &self.tiles {
+                if self.theta_cut.is_finite()
+                    && dot(n, centre).clamp(-1.0, 1.0).acos() - radius > self.theta_cut + 1e-9
                 {
                     continue;
                 }
                 for r in r0..=r1 {
                     for c in c0..=c1 {
                         let j = (f * s + r) * s + c;
-                        let w = k(n, &t.dirs[j]) * t.omega[j];
-                        if w != 0.0 {
-                            wsum += w;
-                            for (o, v) in out.iter_mut().zip(&self.data[j * ch..(j + 1) * ch]) {
-                                *o += w * v;
-                            }
+                        let mut k = self.kernel.weight(dot(n, &dirs[j]));
+                        if k == 0.0 {
+                            continue;
+                        }
+                        if let Some(w) = w {
+                            k *= w[j];
+                        }
+                        for (acc, v) in o.iter_mut().zip(&x[j * ch..(j + 1) * ch]) {
+                            *acc += k * v;
                         }
                     }
                 }
             }
-            // The texel itself always has weight > 0 (n·l = 1), so wsum > 0.
-            for o in out.iter_mut() {
-                *o /= wsum;
-            }
         });
-        CubeMap {
-            size: s,
-            channels: ch,
-            data,
+        out
+    }
+
+    /// The filtered cube, `[6, S, S, ch]` row-major in and out.
+    pub fn apply(&self, x: &[f64], ch: usize) -> Vec<f64> {
+        let mut y = self.kernel_sum(x, ch, Some(&self.table.omega));
+        for (o, w) in y.chunks_mut(ch).zip(&self.wsum) {
+            o.iter_mut().for_each(|v| *v /= w);
         }
+        y
+    }
+
+    /// The adjoint of [`SphericalFilter::apply`]: `x̄_j = Ω_j·Σ_i k(n_i·l_j)·ȳ_i / W_i`.
+    pub fn apply_transpose(&self, g: &[f64], ch: usize) -> Vec<f64> {
+        let scaled: Vec<f64> = g
+            .chunks(ch)
+            .zip(&self.wsum)
+            .flat_map(|(o, w)| o.iter().map(move |v| v / w))
+            .collect();
+        let mut x = self.kernel_sum(&scaled, ch, None);
+        for (o, w) in x.chunks_mut(ch).zip(&self.table.omega) {
+            o.iter_mut().for_each(|v| *v *= w);
+        }
+        x
     }
 }
 

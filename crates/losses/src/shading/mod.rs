@@ -130,9 +130,8 @@ pub fn mip_level(roughness: &Var, m: usize) -> Result<Var> {
     }))
 }
 
-/// A preprocessed environment. The level tensors are `Var`s: make them parameters to optimise the
-/// prefiltered lighting (gradients reach these tensors; back-propagating further, through the
-/// prefilter into the base cube, is not implemented).
+/// A preprocessed environment. The level tensors are `Var`s: built by [`EnvBuilder::build`] from a
+/// parameter base cube, gradients of the shading reach that cube through the prefilter.
 #[derive(Clone)]
 pub struct EnvLight {
     /// Specular level `i`: `[6, S/2^i, S/2^i, 3]`, prefiltered at `level_roughness(M)[i]`.
@@ -146,6 +145,109 @@ fn cube_tensor(c: &CubeMap, dtype: DType) -> Result<Tensor> {
     Tensor::from_vec(c.data.clone(), &[6, c.size, c.size, c.channels])?.to_dtype(dtype)
 }
 
+/// `[6, S, S, C]` → `[6, S/2, S/2, C]` by 2×2 averaging within each face, differentiable.
+pub fn downsample_cube(x: &Var) -> Result<Var> {
+    let s = x.shape().to_vec();
+    if s.len() != 4 || s[0] != 6 || s[1] != s[2] || s[1] % 2 != 0 {
+        return Err(Error::shape(
+            "downsample_cube",
+            format!("expects [6, S, S, C] with even S, got {s:?}"),
+        ));
+    }
+    let h = s[1] / 2;
+    x.reshape(&[6, h, 2, h, 2, s[3]])?.mean(&[2, 4], false)
+}
+
+/// Applies a [`cube::SphericalFilter`] to a `[6, S, S, C]` cube; the backward is its adjoint.
+/// Computed in f64, returned in the input's dtype.
+pub fn filter_cube(f: &Arc<cube::SphericalFilter>, x: &Var) -> Result<Var> {
+    let s = x.shape().to_vec();
+    if s.len() != 4 || s[0] != 6 || s[1] != f.size() || s[2] != f.size() {
+        return Err(Error::shape(
+            "filter_cube",
+            format!("filter for S = {} got a cube {s:?}", f.size()),
+        ));
+    }
+    let (ch, dt) = (s[3], x.value().dtype());
+    let y = f.apply(&x.value().to_vec_f64()?, ch);
+    let value = Tensor::from_vec(y, &s)?.to_dtype(dt)?;
+    let f = f.clone();
+    Ok(Var::from_op("filter_cube", value, &[x], move |g| {
+        let gx = f.apply_transpose(&g.to_vec_f64()?, ch);
+        Ok(vec![Some(Tensor::from_vec(gx, &s)?.to_dtype(g.dtype())?)])
+    }))
+}
+
+/// The preprocessing of FACTS §7 as a differentiable map from a base cube `[6, S, S, 3]` to an
+/// [`EnvLight`]: 2×2 mips down to `min_resolution`, the irradiance cube from the last mip and the
+/// GGX-prefiltered specular levels. The filters are built once, so optimising a base cube (as
+/// `lgaa prep-shading` does) rebuilds the environment cheaply every step; gradients of anything
+/// shaded with the result flow back into the base cube.
+pub struct EnvBuilder {
+    resolution: usize,
+    ggx: Vec<Arc<cube::SphericalFilter>>,
+    irradiance: Arc<cube::SphericalFilter>,
+    world_to_env: Mat3,
+}
+
+impl EnvBuilder {
+    pub fn new(opts: &EnvOptions) -> Result<EnvBuilder> {
+        let (s, smin) = (opts.resolution, opts.min_resolution);
+        if smin == 0 || s < smin || s % smin != 0 || !(s / smin).is_power_of_two() || s / smin < 4 {
+            return Err(Error::arg(
+                "EnvLight",
+                format!("cube size {s} must be min_resolution {smin} times a power of two ≥ 4 (at least 3 levels)"),
+            ));
+        }
+        let m = (s / smin).trailing_zeros() as usize + 1;
+        let ggx = level_roughness(m)
+            .into_iter()
+            .enumerate()
+            .map(|(i, r)| {
+                Ok(Arc::new(cube::SphericalFilter::ggx(
+                    s >> i,
+                    r,
+                    opts.cutoff,
+                )?))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(EnvBuilder {
+            resolution: s,
+            ggx,
+            irradiance: Arc::new(cube::SphericalFilter::irradiance(smin)),
+            world_to_env: opts.frame.world_to_env(),
+        })
+    }
+
+    /// Number of specular levels `M`.
+    pub fn levels(&self) -> usize {
+        self.ggx.len()
+    }
+
+    pub fn build(&self, base: &Var) -> Result<EnvLight> {
+        let s = self.resolution;
+        if base.shape() != [6, s, s, 3] {
+            return Err(Error::shape(
+                "EnvLight",
+                format!("base cube must be [6, {s}, {s}, 3], got {:?}", base.shape()),
+            ));
+        }
+        let mut mip = base.clone();
+        let mut specular = Vec::with_capacity(self.ggx.len());
+        for (i, f) in self.ggx.iter().enumerate() {
+            if i > 0 {
+                mip = downsample_cube(&mip)?;
+            }
+            specular.push(filter_cube(f, &mip)?);
+        }
+        Ok(EnvLight {
+            specular,
+            irradiance: filter_cube(&self.irradiance, &mip)?,
+            world_to_env: self.world_to_env,
+        })
+    }
+}
+
 impl EnvLight {
     /// Loads a lat-long `.hdr`/`.exr` and preprocesses it.
     pub fn load(path: impl AsRef<Path>, opts: &EnvOptions) -> Result<EnvLight> {
@@ -156,43 +258,27 @@ impl EnvLight {
         EnvLight::from_cube(&ll.to_cube(opts.resolution), opts)
     }
 
-    /// Mips of `base` (`[6, S, S, 3]`, S = `opts.resolution`), irradiance and prefiltered levels.
+    /// Mips of `base` (`[6, S, S, 3]`, S = `opts.resolution`), irradiance and prefiltered levels,
+    /// as constants (see [`EnvBuilder`] for an environment to optimise).
     pub fn from_cube(base: &CubeMap, opts: &EnvOptions) -> Result<EnvLight> {
-        let (s, smin) = (base.size, opts.min_resolution);
-        if smin == 0 || s < smin || s % smin != 0 || !(s / smin).is_power_of_two() || s / smin < 4 {
-            return Err(Error::arg(
-                "EnvLight",
-                format!("cube size {s} must be min_resolution {smin} times a power of two ≥ 4 (at least 3 levels)"),
-            ));
-        }
         if base.channels != 3 {
             return Err(Error::shape(
                 "EnvLight",
                 format!("base cube has {} channels, expected 3", base.channels),
             ));
         }
-        let mut mips = vec![base.clone()];
-        while mips.last().unwrap().size > smin {
-            // invariant: mips is never empty
-            let next = mips.last().unwrap().downsample()?;
-            mips.push(next);
-        }
-        let m = mips.len();
-        let irradiance = mips[m - 1].irradiance();
-        let specular = mips
-            .iter()
-            .zip(level_roughness(m))
-            .map(|(c, r)| {
-                Ok(Var::constant(cube_tensor(
-                    &c.prefilter_ggx(r, opts.cutoff)?,
-                    opts.dtype,
-                )?))
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let opts = EnvOptions {
+            resolution: base.size,
+            ..opts.clone()
+        };
+        let env = lgaa_autodiff::no_grad(|| {
+            EnvBuilder::new(&opts)?.build(&Var::constant(cube_tensor(base, DType::F64)?))
+        })?;
+        let cast = |v: &Var| Ok(Var::constant(v.value().to_dtype(opts.dtype)?));
         Ok(EnvLight {
-            specular,
-            irradiance: Var::constant(cube_tensor(&irradiance, opts.dtype)?),
-            world_to_env: opts.frame.world_to_env(),
+            specular: env.specular.iter().map(cast).collect::<Result<_>>()?,
+            irradiance: cast(&env.irradiance)?,
+            world_to_env: env.world_to_env,
         })
     }
 
