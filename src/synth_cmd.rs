@@ -1,10 +1,11 @@
-//! `lgaa synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar]`: writes a
-//! synthetic dataset in the exact G-Objaverse layout (see `lgaa_data::synth`).
+//! `lgaa synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar] [--env FILE]`: writes a
+//! synthetic dataset in the exact G-Objaverse layout (see `lgaa_data::synth`), split-sum shaded under
+//! the built-in environment or `--env`, which is copied to `DIR/environment.exr`.
 
 use lgaa_data::synth::{self, SynthConfig};
 
 pub const USAGE: &str =
-    "usage: lgaa synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar]";
+    "usage: lgaa synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar] [--env FILE.hdr|.exr]";
 
 pub fn main(args: &[String]) -> Result<(), String> {
     let mut out = None;
@@ -30,6 +31,7 @@ pub fn main(args: &[String]) -> Result<(), String> {
                 cfg.supersample = number("--supersample", value("--supersample")?)? as usize
             }
             "--tar" => cfg.tar = true,
+            "--env" => cfg.environment = Some(value("--env")?.into()),
             other => return Err(format!("unknown option `{other}`\n{USAGE}")),
         }
     }
@@ -40,7 +42,7 @@ pub fn main(args: &[String]) -> Result<(), String> {
     }
     let start = std::time::Instant::now();
     let n = cfg.objects;
-    let summary = synth::write_dataset_with(&out, &cfg, &synth::default_shade, &mut |i, id| {
+    let summary = synth::write_dataset_with(&out, &cfg, &mut |i, id| {
         eprintln!(
             "lgaa synth: object {}/{n} {id} ({:.1} s)",
             i + 1,

@@ -29,43 +29,163 @@ use std::path::{Path, PathBuf};
 
 use glam::{DMat3, DQuat, DVec3, Vec3};
 use image::ImageFormat;
+use lgaa_autodiff::Var;
+use lgaa_losses::shading::{shade, BrdfLut, EnvLight, EnvOptions, GBuffer, LatLong};
 use lgaa_render::camera::Camera;
-use lgaa_tensor::{rng, Error, Result};
+use lgaa_tensor::{rng, Error, Result, Tensor};
 use rayon::prelude::*;
+use std::sync::Arc;
 
 use crate::gobjaverse::{view_file, VIEWS_PER_OBJECT};
 
 /// G-Objaverse field of view (FACTS §5).
 pub const FOV: f64 = 0.6911;
 
-/// The shading callback: `(albedo (linear), metallic, roughness, unit world normal, unit direction
-/// from the surface towards the camera) → linear RGB`. The result is clamped to [0, 1] and
-/// sRGB-encoded into the PNG.
-pub type Shade = dyn Fn(Vec3, f32, f32, Vec3, Vec3) -> Vec3 + Sync;
+/// The G-buffer sub-samples of one view, to be shaded in one batch (all vectors of one length).
+#[derive(Clone, Debug, Default)]
+pub struct ShadeBatch {
+    /// Linear base colour (decoded from the authored sRGB albedo).
+    pub albedo: Vec<[f32; 3]>,
+    pub metallic: Vec<f32>,
+    pub roughness: Vec<f32>,
+    /// Unit world normal (z-up).
+    pub normal: Vec<[f32; 3]>,
+    /// Unit direction from the surface towards the camera.
+    pub view: Vec<[f32; 3]>,
+}
 
-/// The default shading, so the crate is usable on its own: a sky/ground hemisphere light (sky
-/// `(0.9, 0.95, 1.0)`, ground `(0.3, 0.25, 0.2)`, blended by `n.z`) plus a white key light from
-/// `normalize(0.4, −0.3, 0.85)` at intensity 0.9; Lambert diffuse weighted by `1 − metallic`, a
-/// normalised Blinn-Phong lobe (exponent `2/r⁴ − 2`, clamped to 1…2048) with Schlick-free
-/// `F0 = mix(0.04, albedo, metallic)`, and a mirror term from the hemisphere light weighted by
-/// `(1 − roughness)²`. Not physically exact; the split-sum shader replaces it.
-pub fn default_shade(albedo: Vec3, metallic: f32, roughness: f32, n: Vec3, v: Vec3) -> Vec3 {
-    let sky = Vec3::new(0.9, 0.95, 1.0);
-    let ground = Vec3::new(0.3, 0.25, 0.2);
-    let hemi = |d: Vec3| ground.lerp(sky, 0.5 + 0.5 * d.z);
-    let l = Vec3::new(0.4, -0.3, 0.85).normalize();
-    let key = 0.9;
-    let ndl = n.dot(l).max(0.0);
-    let diffuse = albedo * (1.0 - metallic) * (0.6 * hemi(n) + Vec3::splat(key * ndl));
-    let f0 = Vec3::splat(0.04).lerp(albedo, metallic);
-    let r4 = roughness.max(0.02).powi(4);
-    let shininess = (2.0 / r4 - 2.0).clamp(1.0, 2048.0);
-    let h = (l + v).normalize_or_zero();
-    let lobe = (shininess + 8.0) / (8.0 * std::f32::consts::PI) * n.dot(h).max(0.0).powf(shininess);
-    let mirror = (2.0 * n.dot(v) * n - v).normalize_or_zero();
-    let spec = f0 * (lobe * ndl * key + 0.5 * (1.0 - roughness).powi(2))
-        + f0 * 0.3 * hemi(mirror) * (1.0 - roughness).powi(2);
-    diffuse + spec
+impl ShadeBatch {
+    pub fn len(&self) -> usize {
+        self.metallic.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.metallic.is_empty()
+    }
+}
+
+/// The shading callback: linear RGB per sub-sample. The result is clamped to [0, 1] and
+/// sRGB-encoded into the PNG.
+pub type Shade = dyn Fn(&ShadeBatch) -> Result<Vec<[f32; 3]>> + Sync;
+
+/// Face size of the environment's base cube when shading a synthetic dataset (levels 128 … 16).
+pub const SYNTH_ENV_RESOLUTION: usize = 128;
+
+/// Split-sum image-based shading (`lgaa_losses::shading`, FACTS §7) under one environment, as the
+/// synthetic dataset's ground truth: no occlusion, no indirect light.
+pub struct SplitSum {
+    pub env: EnvLight,
+    pub lut: Arc<BrdfLut>,
+}
+
+impl SplitSum {
+    /// Preprocesses a lat-long environment (z-up world, base cube [`SYNTH_ENV_RESOLUTION`]²).
+    pub fn new(latlong: &LatLong) -> Result<SplitSum> {
+        let opts = EnvOptions {
+            resolution: SYNTH_ENV_RESOLUTION,
+            ..EnvOptions::default()
+        };
+        Ok(SplitSum {
+            env: EnvLight::from_latlong(latlong, &opts)?,
+            lut: BrdfLut::global(),
+        })
+    }
+
+    /// The split-sum under [`default_environment`] at [`DEFAULT_ENV_WIDTH`], preprocessed once per
+    /// process.
+    pub fn builtin() -> Result<Arc<SplitSum>> {
+        static BUILTIN: std::sync::OnceLock<Arc<SplitSum>> = std::sync::OnceLock::new();
+        if let Some(s) = BUILTIN.get() {
+            return Ok(s.clone());
+        }
+        let s = Arc::new(SplitSum::new(&default_environment(DEFAULT_ENV_WIDTH)?)?);
+        Ok(BUILTIN.get_or_init(|| s).clone())
+    }
+
+    /// Shades a batch through [`lgaa_losses::shade`] in f32, in chunks to bound memory.
+    pub fn shade(&self, b: &ShadeBatch) -> Result<Vec<[f32; 3]>> {
+        const CHUNK: usize = 1 << 16;
+        let mut out = Vec::with_capacity(b.len());
+        for start in (0..b.len()).step_by(CHUNK) {
+            let end = (start + CHUNK).min(b.len());
+            let n = end - start;
+            let planar = |v: &[[f32; 3]]| -> Result<Var> {
+                let mut d = vec![0.0f32; 3 * n];
+                for (i, p) in v[start..end].iter().enumerate() {
+                    for c in 0..3 {
+                        d[c * n + i] = p[c];
+                    }
+                }
+                Ok(Var::constant(Tensor::from_vec(d, &[1, 3, n, 1])?))
+            };
+            let scalar = |v: &[f32]| -> Result<Var> {
+                Ok(Var::constant(Tensor::from_vec(
+                    v[start..end].to_vec(),
+                    &[1, 1, n, 1],
+                )?))
+            };
+            let g = GBuffer {
+                albedo: planar(&b.albedo)?,
+                metallic: scalar(&b.metallic)?,
+                roughness: scalar(&b.roughness)?,
+                normal: planar(&b.normal)?,
+                view_dir: planar(&b.view)?,
+                alpha: None,
+                occlusion: None,
+                indirect: None,
+            };
+            let rgb = lgaa_autodiff::no_grad(|| shade(&g, &self.env, &self.lut, [0.0; 3]))?
+                .value()
+                .to_dtype(lgaa_tensor::DType::F32)?
+                .to_vec::<f32>()?;
+            out.extend((0..n).map(|i| [rgb[i], rgb[n + i], rgb[2 * n + i]]));
+        }
+        Ok(out)
+    }
+}
+
+/// The built-in environment, `width × width/2` lat-long in the map's y-up frame (FACTS §7): a sky
+/// from a warm horizon `(1.0, 0.95, 0.85)` to a blue zenith `(0.3, 0.5, 1.0)`, a darker ground
+/// `(0.25, 0.2, 0.15)` below the horizon (blended over ±3°), and a sun of radiance 40 and 3° radius
+/// (1° smooth edge) at map direction `normalize(0.5, 0.7, 0.3)`, i.e. about 45° above the z-up
+/// world's horizon.
+pub fn default_environment(width: usize) -> Result<LatLong> {
+    let h = (width / 2).max(1);
+    let sun = DVec3::new(0.5, 0.7, 0.3).normalize();
+    let (r_sun, edge) = (3f64.to_radians(), 1f64.to_radians());
+    let mut data = Vec::with_capacity(3 * width * h);
+    for row in 0..h {
+        let theta = (row as f64 + 0.5) / h as f64 * std::f64::consts::PI;
+        for col in 0..width {
+            let phi = ((col as f64 + 0.5) / width as f64 - 0.5) * std::f64::consts::TAU;
+            // Inverse of u = atan2(d.x, −d.z)/2π + ½, v = acos(d.y)/π.
+            let d = DVec3::new(
+                theta.sin() * phi.sin(),
+                theta.cos(),
+                -theta.sin() * phi.cos(),
+            );
+            let up = d.y.max(0.0).sqrt();
+            let sky = DVec3::new(1.0, 0.95, 0.85).lerp(DVec3::new(0.3, 0.5, 1.0), up);
+            let ground = DVec3::new(0.25, 0.2, 0.15);
+            let blend = ((d.y / 3f64.to_radians().sin()) * 0.5 + 0.5).clamp(0.0, 1.0);
+            let mut c = ground.lerp(sky, blend);
+            let ang = d.dot(sun).clamp(-1.0, 1.0).acos();
+            let disc = ((r_sun + edge - ang) / edge).clamp(0.0, 1.0);
+            c += DVec3::splat(40.0 * disc);
+            data.extend([c.x, c.y, c.z]);
+        }
+    }
+    LatLong::new(width, h, data, "built-in environment")
+}
+
+/// Writes a lat-long environment as a float RGB OpenEXR (what `LatLong::load` reads back exactly).
+pub fn write_environment(path: &Path, ll: &LatLong) -> Result<()> {
+    let data: Vec<f32> = ll.data.iter().map(|&v| v as f32).collect();
+    let img = image::Rgb32FImage::from_raw(ll.width as u32, ll.height as u32, data)
+        .expect("lat-long buffer size");
+    image::DynamicImage::from(img)
+        .save_with_format(path, ImageFormat::OpenExr)
+        .map_err(|e| Error::file(path.display(), format!("cannot write the environment: {e}")))
 }
 
 pub fn srgb_encode(x: f32) -> f32 {
@@ -590,8 +710,9 @@ fn quantise(x: f32) -> u8 {
     (x.clamp(0.0, 1.0) * 255.0).round() as u8
 }
 
-/// Renders one view with `ss × ss` sub-samples per pixel.
-pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> ViewBuffers {
+/// Renders one view with `ss × ss` sub-samples per pixel: ray casting first, then every hit shaded
+/// in one batch.
+pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Result<ViewBuffers> {
     let (w, h) = (cam.width, cam.height);
     let ss = ss.max(1);
     let o = cam.centre();
@@ -601,17 +722,14 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Vie
         mr: vec![0; 3 * w * h],
         nd: vec![0.0; 4 * w * h],
     };
+    let mut batch = ShadeBatch::default();
+    // Per pixel with hits: (pixel, first sub-sample in the batch, hits).
+    let mut pixels: Vec<(usize, usize, usize)> = Vec::new();
     for y in 0..h {
         for x in 0..w {
-            let (mut hits, mut col, mut alb, mut met, mut rough, mut nrm, mut dep) = (
-                0usize,
-                Vec3::ZERO,
-                Vec3::ZERO,
-                0.0f32,
-                0.0f32,
-                DVec3::ZERO,
-                0.0f64,
-            );
+            let first = batch.len();
+            let (mut alb, mut met, mut rough, mut nrm, mut dep) =
+                (Vec3::ZERO, 0.0f32, 0.0f32, DVec3::ZERO, 0.0f64);
             for sy in 0..ss {
                 for sx in 0..ss {
                     let u = x as f64 + (sx as f64 + 0.5) / ss as f64;
@@ -621,37 +739,28 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Vie
                         continue;
                     };
                     let s = scene.surface(&hit);
-                    let lin = Vec3::new(
+                    batch.albedo.push([
                         srgb_decode(s.albedo.x),
                         srgb_decode(s.albedo.y),
                         srgb_decode(s.albedo.z),
-                    );
-                    col += shade(
-                        lin,
-                        s.metallic,
-                        s.roughness,
-                        hit.normal.as_vec3(),
-                        (-d).as_vec3(),
-                    );
+                    ]);
+                    batch.metallic.push(s.metallic);
+                    batch.roughness.push(s.roughness);
+                    batch.normal.push(hit.normal.as_vec3().to_array());
+                    batch.view.push((-d).as_vec3().to_array());
                     alb += s.albedo;
                     met += s.metallic;
                     rough += s.roughness;
                     nrm += hit.normal;
                     dep += cam.to_camera(hit.point).z;
-                    hits += 1;
                 }
             }
+            let hits = batch.len() - first;
             if hits == 0 {
                 continue;
             }
-            let (i, hf, cov) = (y * w + x, hits as f32, hits as f32 / (ss * ss) as f32);
-            let c = col / hf;
-            out.rgba[4 * i..4 * i + 4].copy_from_slice(&[
-                quantise(srgb_encode(c.x)),
-                quantise(srgb_encode(c.y)),
-                quantise(srgb_encode(c.z)),
-                quantise(cov),
-            ]);
+            let (i, hf) = (y * w + x, hits as f32);
+            out.rgba[4 * i + 3] = quantise(hits as f32 / (ss * ss) as f32);
             let a = alb / hf;
             out.albedo[3 * i..3 * i + 3].copy_from_slice(&[
                 quantise(a.x),
@@ -671,9 +780,32 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Vie
                 -n.y as f32,
                 (dep / hits as f64) as f32,
             ]);
+            pixels.push((i, first, hits));
         }
     }
-    out
+    let colours = shade(&batch)?;
+    if colours.len() != batch.len() {
+        return Err(Error::arg(
+            "synth::render_view",
+            format!(
+                "the shader returned {} colours for {} samples",
+                colours.len(),
+                batch.len()
+            ),
+        ));
+    }
+    for (i, first, hits) in pixels {
+        let mut c = [0.0f32; 3];
+        for rgb in &colours[first..first + hits] {
+            for k in 0..3 {
+                c[k] += rgb[k];
+            }
+        }
+        for k in 0..3 {
+            out.rgba[4 * i + k] = quantise(srgb_encode(c[k] / hits as f32));
+        }
+    }
+    Ok(out)
 }
 
 /// Encodes `(file path relative to the object, bytes)` for every file of one object.
@@ -687,7 +819,7 @@ pub fn encode_object(
         .par_iter()
         .enumerate()
         .map(|(v, cam)| {
-            let b = render_view(scene, cam, ss, shade);
+            let b = render_view(scene, cam, ss, shade)?;
             let (w, h) = (cam.width as u32, cam.height as u32);
             let enc = |what: &str, img: image::DynamicImage, fmt: ImageFormat| -> Result<Vec<u8>> {
                 let mut buf = Cursor::new(Vec::new());
@@ -747,6 +879,8 @@ pub struct SynthConfig {
     /// Write one `<dir_id>/<instance_id>.tar` per object (inner paths `<instance_id>/campos_512_v4/…`)
     /// instead of folders.
     pub tar: bool,
+    /// Lat-long `.hdr`/`.exr` to light the objects with; `None`: [`default_environment`].
+    pub environment: Option<PathBuf>,
 }
 
 impl SynthConfig {
@@ -757,6 +891,7 @@ impl SynthConfig {
             seed,
             supersample: 2,
             tar: false,
+            environment: None,
         }
     }
 }
@@ -770,6 +905,8 @@ pub struct SynthSummary {
     pub index: PathBuf,
     /// `captions.json`: id → caption.
     pub captions: PathBuf,
+    /// `environment.exr`: the lat-long environment every object was shaded under.
+    pub environment: PathBuf,
 }
 
 /// The id of synthetic object `i`: 1000 objects per `dir_id`, as the real release groups them.
@@ -782,7 +919,10 @@ pub fn object_seed(seed: u64, i: usize) -> u64 {
     rng::bits(seed, i as u64)
 }
 
-/// Writes `n_objects` objects at `res²` with the default shading and 2×2 anti-aliasing.
+/// Width of [`default_environment`] when writing a dataset.
+pub const DEFAULT_ENV_WIDTH: usize = 256;
+
+/// Writes `n_objects` objects at `res²` under the built-in environment with 2×2 anti-aliasing.
 pub fn write_dataset(
     out_dir: &Path,
     n_objects: usize,
@@ -792,18 +932,29 @@ pub fn write_dataset(
     write_dataset_with(
         out_dir,
         &SynthConfig::new(n_objects, res, seed),
-        &default_shade,
         &mut |_, _| {},
     )
 }
 
-/// Writes a synthetic dataset; `progress(i, id)` is called after each object.
+/// Writes a synthetic dataset, split-sum shaded under `cfg.environment` (copied to
+/// `environment.exr`); `progress(i, id)` is called after each object.
 pub fn write_dataset_with(
     out_dir: &Path,
     cfg: &SynthConfig,
-    shade: &Shade,
     progress: &mut dyn FnMut(usize, &str),
 ) -> Result<SynthSummary> {
+    let (ll, lighting) = match &cfg.environment {
+        Some(p) => {
+            let ll = LatLong::load(p)?;
+            let lighting = Arc::new(SplitSum::new(&ll)?);
+            (ll, lighting)
+        }
+        None => (
+            default_environment(DEFAULT_ENV_WIDTH)?,
+            SplitSum::builtin()?,
+        ),
+    };
+    let shade = &move |b: &ShadeBatch| lighting.shade(b);
     if cfg.resolution == 0 {
         return Err(Error::arg(
             "synth::write_dataset",
@@ -859,6 +1010,8 @@ pub fn write_dataset_with(
         serde_json::to_vec_pretty(&ids).expect("JSON of strings"),
     )
     .map_err(|e| io(&index, e))?;
+    let environment = out_dir.join("environment.exr");
+    write_environment(&environment, &ll)?;
     let captions_path = out_dir.join("captions.json");
     std::fs::write(
         &captions_path,
@@ -869,5 +1022,6 @@ pub fn write_dataset_with(
         ids,
         index,
         captions: captions_path,
+        environment,
     })
 }

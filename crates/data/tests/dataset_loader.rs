@@ -28,7 +28,7 @@ fn write(root: &std::path::Path, objects: usize, tar: bool) -> synth::SynthSumma
         tar,
         ..SynthConfig::new(objects, RES, 21)
     };
-    synth::write_dataset_with(root, &cfg, &synth::default_shade, &mut |_, _| {}).unwrap()
+    synth::write_dataset_with(root, &cfg, &mut |_, _| {}).unwrap()
 }
 
 #[test]

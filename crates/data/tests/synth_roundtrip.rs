@@ -11,6 +11,11 @@ use lgaa_render::camera::Camera;
 
 const SPHERE_R: f64 = 0.4;
 
+/// The split-sum shading under the built-in environment, built once for all tests.
+fn lighting() -> std::sync::Arc<synth::SplitSum> {
+    synth::SplitSum::builtin().unwrap()
+}
+
 fn write_sphere_object(root: &std::path::Path, res: usize, ss: usize) -> Vec<Camera> {
     let scene = Scene {
         parts: vec![Part {
@@ -22,7 +27,7 @@ fn write_sphere_object(root: &std::path::Path, res: usize, ss: usize) -> Vec<Cam
         }],
     };
     let cams = synth::object_cameras(11, res).unwrap();
-    for (rel, bytes) in synth::encode_object(&scene, &cams, ss, &synth::default_shade).unwrap() {
+    for (rel, bytes) in synth::encode_object(&scene, &cams, ss, &|b| lighting().shade(b)).unwrap() {
         let p = root.join("0/sphere").join(rel);
         std::fs::create_dir_all(p.parent().unwrap()).unwrap();
         std::fs::write(p, bytes).unwrap();
@@ -92,6 +97,23 @@ fn sphere_gbuffers_read_back_as_the_analytic_values() {
                             );
                         }
                         assert!((view.metallic.get(x, y, 0) - 1.0).abs() < 1e-6);
+                        // The RGB is the split-sum shading of the exact G-buffer, sRGB-encoded.
+                        let lin = |c: f32| synth::srgb_decode(c);
+                        let batch = synth::ShadeBatch {
+                            albedo: vec![[lin(0.8), lin(0.2), lin(0.1)]],
+                            metallic: vec![1.0],
+                            roughness: vec![0.3],
+                            normal: vec![n.as_vec3().to_array()],
+                            view: vec![(-d).as_vec3().to_array()],
+                        };
+                        let want = lighting().shade(&batch).unwrap()[0];
+                        for k in 0..3 {
+                            let (g, e) = (view.rgb.get(x, y, k), synth::srgb_encode(want[k]));
+                            assert!(
+                                (g - e).abs() <= 0.5 / 255.0 + 1e-4,
+                                "view {v} ({x},{y}) rgb[{k}] {g} vs shaded {e}"
+                            );
+                        }
                         assert!((view.roughness.get(x, y, 0) - 0.3).abs() <= 0.5 / 255.0 + 1e-6);
                     }
                 }

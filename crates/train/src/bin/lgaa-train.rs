@@ -87,12 +87,7 @@ fn run(args: &[String]) -> Result<()> {
             cfg.run.seed,
         );
         let mut bar = lgaa_train::Progress::new("synth", cfg.data.synth_objects as u64);
-        lgaa_data::synth::write_dataset_with(
-            &root,
-            &sc,
-            &lgaa_data::synth::default_shade,
-            &mut |_, _| bar.inc(1, ""),
-        )?;
+        lgaa_data::synth::write_dataset_with(&root, &sc, &mut |_, _| bar.inc(1, ""))?;
         bar.finish("");
     }
     let mut dc = DatasetConfig::new(&root);
