@@ -2,6 +2,7 @@
 
 mod bench;
 mod metrics_cmd;
+mod prep_shading_cmd;
 mod render_cmd;
 mod synth_cmd;
 
@@ -11,9 +12,12 @@ commands:
   bench ops|losses|render [--runs N] [--case NAME]
                                        timings as JSON lines (median of N runs, 2 threads)
   metrics A.png B.png [--mask M.png]   PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) as JSON
+  prep-shading --data DIR [--objects …] [--res 128] [--steps 300] [--threshold 35] ...
+                                       recover per-instance lighting for the shading stage
+                                       (`lgaa prep-shading --help`)
   render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR [--size PX] ...
                                        render a .ply asset to PNG/EXR images (`lgaa render --help`)
-  synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar]
+  synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar] [--env FILE]
                                        write a synthetic dataset in the G-Objaverse layout
   weights lpips [--dir DIR]            fetch and convert the pretrained LPIPS weights
                                        (default DIR: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
@@ -27,6 +31,7 @@ fn main() {
         Some("metrics") => metrics_cmd::main(&args[1..]),
         Some("render") => render_cmd::main(&args[1..]),
         Some("synth") => synth_cmd::main(&args[1..]),
+        Some("prep-shading") => prep_shading_cmd::main(&args[1..]),
         Some("-h" | "--help") | None => {
             print!("{USAGE}");
             Ok(())

@@ -8,6 +8,7 @@ pub mod config_lgaa;
 pub mod curve;
 pub mod lgaa_task;
 pub mod optim;
+pub mod prep_shading;
 pub mod progress;
 pub mod run;
 pub mod schedule;

@@ -190,16 +190,24 @@ pub struct EnvBuilder {
     world_to_env: Mat3,
 }
 
-impl EnvBuilder {
-    pub fn new(opts: &EnvOptions) -> Result<EnvBuilder> {
-        let (s, smin) = (opts.resolution, opts.min_resolution);
+impl EnvOptions {
+    /// Checks the resolutions and returns the number of specular levels `M`.
+    pub fn levels(&self) -> Result<usize> {
+        let (s, smin) = (self.resolution, self.min_resolution);
         if smin == 0 || s < smin || s % smin != 0 || !(s / smin).is_power_of_two() || s / smin < 4 {
             return Err(Error::arg(
                 "EnvLight",
                 format!("cube size {s} must be min_resolution {smin} times a power of two ≥ 4 (at least 3 levels)"),
             ));
         }
-        let m = (s / smin).trailing_zeros() as usize + 1;
+        Ok((s / smin).trailing_zeros() as usize + 1)
+    }
+}
+
+impl EnvBuilder {
+    pub fn new(opts: &EnvOptions) -> Result<EnvBuilder> {
+        let s = opts.resolution;
+        let m = opts.levels()?;
         let ggx = level_roughness(m)
             .into_iter()
             .enumerate()
@@ -214,7 +222,7 @@ impl EnvBuilder {
         Ok(EnvBuilder {
             resolution: s,
             ggx,
-            irradiance: Arc::new(cube::SphericalFilter::irradiance(smin)),
+            irradiance: Arc::new(cube::SphericalFilter::irradiance(opts.min_resolution)),
             world_to_env: opts.frame.world_to_env(),
         })
     }
@@ -340,6 +348,80 @@ fn check_shape(what: &str, v: &Var, want: &[usize]) -> Result<()> {
     Ok(())
 }
 
+/// The sRGB transfer function on `[0, 1]` (inputs clamped first; zero gradient outside):
+/// `12.92·x` up to 0.0031308, `1.055·x^(1/2.4) − 0.055` above.
+pub fn srgb_encode(x: &Var) -> Result<Var> {
+    let v = x.value();
+    let (shape, dt) = (v.shape().to_vec(), v.dtype());
+    let xs = v.to_vec_f64()?;
+    let (y, dy): (Vec<f64>, Vec<f64>) = xs
+        .iter()
+        .map(|&x| {
+            if !(x > 0.0) {
+                (0.0, 0.0)
+            } else if x >= 1.0 {
+                (1.0, 0.0)
+            } else if x <= 0.0031308 {
+                (12.92 * x, 12.92)
+            } else {
+                let p = x.powf(1.0 / 2.4);
+                (1.055 * p - 0.055, 1.055 / 2.4 * p / x)
+            }
+        })
+        .unzip();
+    let value = Tensor::from_vec(y, &shape)?.to_dtype(dt)?;
+    Ok(Var::from_op("srgb_encode", value, &[x], move |g| {
+        let d = Tensor::from_vec(dy, &shape)?.to_dtype(g.dtype())?;
+        Ok(vec![Some(g.mul(&d)?)])
+    }))
+}
+
+/// [`shade`] for comparison with stored images: the linear colour is clamped to [0, 1] and
+/// sRGB-encoded, then composited on `background` (sRGB values) by `g.alpha` — the order in which
+/// G-Objaverse RGBA PNGs (straight sRGB colour + coverage) are composited by the data sampler.
+pub fn shade_srgb(
+    g: &GBuffer,
+    env: &EnvLight,
+    lut: &Arc<BrdfLut>,
+    background: [f64; 3],
+) -> Result<Var> {
+    let opaque = GBuffer {
+        alpha: None,
+        ..g.clone()
+    };
+    let rgb = srgb_encode(&shade(&opaque, env, lut, background)?)?;
+    match &g.alpha {
+        None => Ok(rgb),
+        Some(a) => composite(&rgb, a, background),
+    }
+}
+
+/// `alpha·rgb + (1 − alpha)·background` for `rgb [B, 3, H, W]`, `alpha [B, 1, H, W]`.
+fn composite(rgb: &Var, a: &Var, background: [f64; 3]) -> Result<Var> {
+    let bg = Tensor::from_vec(background.to_vec(), &[1, 3, 1, 1])?.to_dtype(rgb.value().dtype())?;
+    let bg = Var::constant(bg);
+    rgb.broadcast_mul(a)?.add(
+        &bg.broadcast_mul(&a.scale(-1.0)?.add_scalar(1.0)?)?
+            .broadcast_to(rgb.shape())?,
+    )
+}
+
+/// The deferred-shading loss of stage 2 (FACTS §7): the rendered G-buffers `g` (with their alpha)
+/// shaded by [`shade_srgb`] under the instance's recovered environment and per-view occlusion and
+/// indirect images, against the ground-truth RGB `target [B, 3, H, W]` composited on the same
+/// background; the (optionally weighted, as [`crate::mse`]) mean squared error.
+pub fn deferred_shading_loss(
+    g: &GBuffer,
+    env: &EnvLight,
+    lut: &Arc<BrdfLut>,
+    background: [f64; 3],
+    target: &Var,
+    weight: Option<&Tensor>,
+) -> Result<Var> {
+    let pred = shade_srgb(g, env, lut, background)?;
+    crate::mse(&pred, target, weight)
+}
+
 /// Split-sum image-based shading (FACTS §7):
 /// `n = ‖normal‖`, `v = ‖view_dir‖`, `n·v = max(dot(n, v), 1e-4)` (only for the LUT; the reflection
 /// `R = 2·dot(n, v)·n − v` uses the unclamped dot), `F0 = 0.04·(1 − m) + m·a`,
@@ -397,14 +479,6 @@ pub fn shade(g: &GBuffer, env: &EnvLight, lut: &Arc<BrdfLut>, background: [f64; 
     let rgb = diffuse.add(&specular)?;
     match &g.alpha {
         None => Ok(rgb),
-        Some(a) => {
-            let bg = Tensor::from_vec(background.to_vec(), &[1, 3, 1, 1])?
-                .to_dtype(rgb.value().dtype())?;
-            let bg = Var::constant(bg);
-            rgb.broadcast_mul(a)?.add(
-                &bg.broadcast_mul(&a.scale(-1.0)?.add_scalar(1.0)?)?
-                    .broadcast_to(&s)?,
-            )
-        }
+        Some(a) => composite(&rgb, a, background),
     }
 }
