@@ -9,6 +9,12 @@
 //!   R, G and B and the alpha in A (the `image` crate writes RGB(A) EXR only);
 //! - `NNN_normal.exr`: RGBA float, the unit world normal (0 where nothing is rendered) and the alpha.
 //!
+//! With `--env FILE.hdr|.exr`, also `NNN_shaded.png`: the rendered G-buffers relit by split-sum
+//! shading under that lat-long environment (`lgaa_losses::shading`, z-up world): straight albedo
+//! (`Σ w·a / alpha`, sRGB-decoded, as stored in G-Objaverse albedo PNGs), metallic and roughness
+//! (`/ alpha`), the unit world normal and the direction to the camera; the linear result is clamped,
+//! sRGB-encoded and composited over the background by alpha.
+//!
 //! Cameras are OpenCV (x right, y down, z forward) in a z-up world, as `lgaa_render::camera`.
 
 use lgaa_render::{render, Camera, SplatAsset, ViewImages};
@@ -18,6 +24,7 @@ use std::time::Instant;
 
 pub const USAGE: &str = "usage: lgaa render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR
                    [--size PX] [--elevation DEG] [--radius R] [--fov DEG] [--background white|black|R,G,B]
+                   [--env FILE.hdr|.exr [--env-res 128]]
 
   --splats IN.ply    3DGS-layout .ply (albedo_*, metallic, roughness optional)
   --camera CAM.json  a G-Objaverse view JSON (x, y, z, origin, x_fov, y_fov), or a JSON array of them
@@ -27,6 +34,8 @@ pub const USAGE: &str = "usage: lgaa render --splats IN.ply (--camera CAM.json |
   --radius R         orbit camera distance (default 2.0)
   --fov DEG          orbit field of view (default 39.6, G-Objaverse's 0.6911 rad)
   --background       colour under the splats in NNN_colour.png (default white)
+  --env FILE         relight the PBR buffers under this lat-long HDR environment: NNN_shaded.png
+  --env-res N        face size of the environment's base cube (default 128; N/16 a power of two ≥ 4)
   --out DIR          created if missing; files NNN_{colour,albedo,metallic,roughness,alpha,normal}.png
                      and NNN_{depth,normal}.exr per view
 ";
@@ -42,6 +51,8 @@ pub struct Args {
     pub fov: f64,
     pub background: [f64; 3],
     pub out: PathBuf,
+    pub env: Option<PathBuf>,
+    pub env_res: usize,
 }
 
 #[derive(Debug)]
@@ -60,6 +71,7 @@ pub fn parse(args: &[String]) -> Result<Args, String> {
     let (mut splats, mut camera, mut orbit, mut out) = (None, None, None, None);
     let (mut size, mut elevation, mut radius, mut fov) = (256usize, 20.0f64, 2.0f64, 39.6f64);
     let mut background = [1.0; 3];
+    let (mut env, mut env_res) = (None, 128usize);
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
@@ -74,6 +86,8 @@ pub fn parse(args: &[String]) -> Result<Args, String> {
             "--background" => {
                 background = parse_background(it.next().ok_or("--background needs a value")?)?
             }
+            "--env" => env = Some(PathBuf::from(it.next().ok_or("--env needs a file")?)),
+            "--env-res" => env_res = number("--env-res", it.next())?,
             "-h" | "--help" => return Err(USAGE.to_string()),
             other => return Err(format!("unknown option `{other}`\n\n{USAGE}")),
         }
@@ -110,6 +124,8 @@ pub fn parse(args: &[String]) -> Result<Args, String> {
         fov,
         background,
         out,
+        env,
+        env_res,
     })
 }
 
@@ -183,6 +199,17 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
         .to_splats(&args.background)
         .map_err(|e| format!("{}: {e}", args.splats.display()))?;
     let cams = cameras(args)?;
+    let env = match &args.env {
+        None => None,
+        Some(p) => {
+            let opts = lgaa_losses::EnvOptions {
+                resolution: args.env_res,
+                ..Default::default()
+            };
+            opts.levels().map_err(|e| format!("--env-res: {e}"))?;
+            Some(lgaa_losses::EnvLight::load(p, &opts).map_err(|e| e.to_string())?)
+        }
+    };
     std::fs::create_dir_all(&args.out)
         .map_err(|e| format!("creating {}: {e}", args.out.display()))?;
     let mut progress = Progress::new(cams.len());
@@ -192,6 +219,15 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
             .pop()
             .ok_or("no image rendered")?;
         files.extend(write_view(&args.out, v, cam, &img)?);
+        if let Some(env) = &env {
+            let p = args.out.join(format!("{v:03}_shaded.png"));
+            let rgb = relight(&img, cam, env, args.background).map_err(|e| e.to_string())?;
+            image::RgbImage::from_raw(cam.width as u32, cam.height as u32, rgb)
+                .ok_or("shaded image size")?
+                .save(&p)
+                .map_err(|e| format!("writing {}: {e}", p.display()))?;
+            files.push(p);
+        }
         progress.tick(v + 1);
     }
     progress.finish();
@@ -207,6 +243,71 @@ pub fn main(args: &[String]) -> Result<(), String> {
         a.out.display()
     );
     Ok(())
+}
+
+/// The split-sum relighting of one rendered view (see the module docs), as 8-bit sRGB.
+pub fn relight(
+    img: &ViewImages,
+    cam: &Camera,
+    env: &lgaa_losses::EnvLight,
+    background: [f64; 3],
+) -> lgaa_tensor::Result<Vec<u8>> {
+    use lgaa_autodiff::Var;
+    use lgaa_tensor::Tensor;
+    let (w, h) = (img.width, img.height);
+    let hw = w * h;
+    let straight = |c: usize, i: usize| {
+        let a = img.alpha[i];
+        if a > 1e-6 {
+            img.features[c * hw + i] / a
+        } else {
+            0.0
+        }
+    };
+    let (mut albedo, mut mr, mut normal, mut view) = (
+        vec![0.0; 3 * hw],
+        vec![0.0; 2 * hw],
+        vec![0.0; 3 * hw],
+        vec![0.0; 3 * hw],
+    );
+    let o = cam.centre();
+    for i in 0..hw {
+        let n = unit_normal(img, i);
+        let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+        let d = (cam.unproject(x, y, 1.0) - o).normalize();
+        for c in 0..3 {
+            albedo[c * hw + i] = lgaa_data::synth::srgb_decode(straight(3 + c, i) as f32) as f64;
+            // Pixels without a normal still need a finite direction; alpha hides them.
+            normal[c * hw + i] = if n == [0.0; 3] { -d[c] } else { n[c] };
+            view[c * hw + i] = -d[c];
+        }
+        mr[i] = straight(6, i).clamp(0.0, 1.0);
+        mr[hw + i] = straight(7, i).clamp(0.0, 1.0);
+    }
+    let var = |data: Vec<f64>, c: usize| -> lgaa_tensor::Result<Var> {
+        Ok(Var::constant(
+            Tensor::from_vec(data, &[1, c, h, w])?.to_dtype(lgaa_tensor::DType::F32)?,
+        ))
+    };
+    let roughness = var(mr.split_off(hw), 1)?;
+    let g = lgaa_losses::GBuffer {
+        albedo: var(albedo, 3)?,
+        metallic: var(mr, 1)?,
+        roughness,
+        normal: var(normal, 3)?,
+        view_dir: var(view, 3)?,
+        alpha: Some(var(img.alpha.clone(), 1)?),
+        occlusion: None,
+        indirect: None,
+    };
+    let lut = lgaa_losses::BrdfLut::global();
+    let rgb =
+        lgaa_autodiff::no_grad(|| lgaa_losses::shading::shade_srgb(&g, env, &lut, background))?
+            .value()
+            .to_vec_f64()?;
+    Ok((0..hw)
+        .flat_map(|i| [0, 1, 2].map(|c| to_u8(rgb[c * hw + i])))
+        .collect())
 }
 
 fn to_u8(v: f64) -> u8 {

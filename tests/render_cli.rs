@@ -248,3 +248,114 @@ fn render_reports_bad_files_and_arguments() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Under a uniform environment `L`, split-sum shading is `L·(a·(1 − m) + F0·A + B)` for every normal
+/// and view (irradiance and prefiltered radiance are both `L`), with `(A, B)` the LUT at `(n·v, r)`:
+/// `NNN_shaded.png` must equal it, computed here from the written G-buffer images.
+#[test]
+fn render_env_relights_under_a_uniform_environment() {
+    use lgaa_autodiff::Var;
+    use lgaa_losses::shading::{lut_lookup, BrdfLut};
+    use lgaa_tensor::Tensor;
+    let dir = tmp("env");
+    let ply = sphere_ply(&dir);
+    let env = dir.join("uniform.exr");
+    let l = 0.6f32;
+    image::DynamicImage::from(image::Rgb32FImage::from_pixel(64, 32, image::Rgb([l; 3])))
+        .save_with_format(&env, image::ImageFormat::OpenExr)
+        .unwrap();
+    let out = dir.join("out");
+    let o = lgaa(&[
+        "render",
+        "--splats",
+        ply.to_str().unwrap(),
+        "--orbit",
+        "1",
+        "--size",
+        "40",
+        "--env",
+        env.to_str().unwrap(),
+        "--env-res",
+        "64",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let png = |n: &str| image::open(out.join(format!("000_{n}"))).unwrap();
+    let shaded = png("shaded.png").to_rgb8();
+    let albedo = png("albedo.png").to_rgb8();
+    let (metallic, rough, alpha) = (
+        png("metallic.png").to_luma8(),
+        png("roughness.png").to_luma8(),
+        png("alpha.png").to_luma8(),
+    );
+    let normal = png("normal.exr").to_rgba32f();
+    let cam =
+        lgaa_render::Camera::orbit(20f64.to_radians(), 0.0, 2.0, 39.6f64.to_radians(), 40, 40)
+            .unwrap();
+    let lut = BrdfLut::global();
+    let decode = |v: f32| {
+        if v <= 0.04045 {
+            v / 12.92
+        } else {
+            ((v + 0.055) / 1.055).powf(2.4)
+        }
+    };
+    let encode = |v: f32| {
+        let v = v.clamp(0.0, 1.0);
+        if v <= 0.0031308 {
+            12.92 * v
+        } else {
+            1.055 * v.powf(1.0 / 2.4) - 0.055
+        }
+    };
+    let (mut checked, mut worst) = (0, 0.0f32);
+    for y in 0..40u32 {
+        for x in 0..40u32 {
+            if alpha.get_pixel(x, y)[0] < 255 {
+                continue;
+            }
+            let n = normal.get_pixel(x, y);
+            let o = cam.centre();
+            let d = (cam.unproject(x as f64 + 0.5, y as f64 + 0.5, 1.0) - o).normalize();
+            let nv = -(n[0] as f64 * d.x + n[1] as f64 * d.y + n[2] as f64 * d.z);
+            let m = metallic.get_pixel(x, y)[0] as f32 / 255.0;
+            let r = rough.get_pixel(x, y)[0] as f64 / 255.0;
+            let t = |v: f64| Var::constant(Tensor::from_vec(vec![v], &[1, 1, 1, 1]).unwrap());
+            let ab = lut_lookup(&lut, &t(nv.max(1e-4)), &t(r))
+                .unwrap()
+                .value()
+                .to_vec_f64()
+                .unwrap();
+            for c in 0..3 {
+                let a = decode(albedo.get_pixel(x, y)[c] as f32 / 255.0);
+                let f0 = 0.04 * (1.0 - m) + m * a;
+                let want = encode(l * (a * (1.0 - m) + f0 * ab[0] as f32 + ab[1] as f32));
+                let got = shaded.get_pixel(x, y)[c] as f32 / 255.0;
+                worst = worst.max((got - want).abs());
+            }
+            checked += 1;
+        }
+    }
+    assert!(checked > 200, "only {checked} opaque pixels");
+    // 8-bit inputs (albedo, metallic, roughness) and output: a few levels of 1/255.
+    assert!(worst <= 3.0 / 255.0, "worst error {worst}");
+    // A bad environment is refused by name.
+    let bad = dir.join("bad.exr");
+    image::DynamicImage::from(image::Rgb32FImage::from_pixel(30, 30, image::Rgb([1.0; 3])))
+        .save_with_format(&bad, image::ImageFormat::OpenExr)
+        .unwrap();
+    let o = lgaa(&[
+        "render",
+        "--splats",
+        ply.to_str().unwrap(),
+        "--orbit",
+        "1",
+        "--env",
+        bad.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("2:1"), "{err}");
+}
