@@ -620,3 +620,32 @@ fn shading_gradients_reach_the_base_cube() {
     .unwrap();
     assert!(report.worst_error < 1e-7, "{report}");
 }
+
+#[test]
+fn srgb_transfer_functions_invert_each_other_and_have_correct_gradients() {
+    use lgaa_losses::shading::{srgb_decode, srgb_encode};
+    // Away from the kinks (0.0031308 encoded side, 0.04045 decoded side) and the clamps.
+    let x = Tensor::from_vec(vec![0.001, 0.002, 0.01, 0.2, 0.5, 0.93], &[1, 1, 2, 3]).unwrap();
+    let enc = gradcheck(|v: &[Var]| srgb_encode(&v[0]), &[x.clone()], 1e-7).unwrap();
+    assert!(enc.worst_error < 1e-6, "{enc}");
+    let dec = gradcheck(|v: &[Var]| srgb_decode(&v[0]), &[x.clone()], 1e-7).unwrap();
+    assert!(dec.worst_error < 1e-6, "{dec}");
+    let round = srgb_decode(&srgb_encode(&Var::constant(x.clone())).unwrap()).unwrap();
+    for (a, b) in round
+        .value()
+        .to_vec_f64()
+        .unwrap()
+        .iter()
+        .zip(x.to_vec_f64().unwrap())
+    {
+        assert!((a - b).abs() < 1e-6, "decode(encode({b})) = {a}");
+    }
+    // The published constants: encode(0.5) = 0.735357…, decode(0.5) = 0.214041….
+    let half = Var::constant(Tensor::from_vec(vec![0.5], &[1]).unwrap());
+    let e = srgb_encode(&half).unwrap().value().to_vec_f64().unwrap()[0];
+    let d = srgb_decode(&half).unwrap().value().to_vec_f64().unwrap()[0];
+    assert!(
+        (e - 0.735_356_983).abs() < 1e-8 && (d - 0.214_041_14).abs() < 1e-8,
+        "{e} {d}"
+    );
+}

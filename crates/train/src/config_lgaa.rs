@@ -29,6 +29,9 @@ pub struct RunSection {
     pub validate_every: u64,
     /// `cpu` (the wgpu training step is a later issue).
     pub device: String,
+    /// 1: direct G-buffer supervision; 2: fine-tuning with the deferred-shading loss on the
+    /// instances `lgaa prep-shading` selected (paper §3.4).
+    pub stage: u64,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -54,6 +57,8 @@ pub struct DataSection {
     /// LGM-style grid distortion strength of the input views; 0 disables.
     pub grid_distortion: f64,
     pub mr_srgb: bool,
+    /// Stage 2's keep-list; empty = `<root>/shading_selected.txt` written by `lgaa prep-shading`.
+    pub shading_selected: String,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -67,6 +72,9 @@ pub struct ModelSection {
     pub switcher: bool,
     /// Gradient checkpointing of the wrapped blocks.
     pub recompute: bool,
+    /// Start a fresh run from the trainable parameters of this checkpoint directory (e.g. stage 1's
+    /// last `runs/…/checkpoints/step-…`); empty = the initialisation (zero convs). Ignored on resume.
+    pub init_checkpoint: String,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -86,6 +94,8 @@ pub struct LossSection {
     pub distortion_after: f64,
     pub distortion_epochs: u64,
     pub normal_consistency: f64,
+    /// Weight of the deferred-shading loss (stage 2 only).
+    pub shading: f64,
     /// Training timesteps are uniform in `[t_min, t_max)`.
     pub t_min: usize,
     pub t_max: usize,

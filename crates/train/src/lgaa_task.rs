@@ -9,6 +9,13 @@
 //! priors is the camera-to-world of each input view in OpenGL axes (`c2w_cv · diag(1, −1, −1, 1)`),
 //! translation normalised to unit length, flattened row-major (FACTS §1). The text context is zeros
 //! until the text encoder lands (captions are read but not encoded yet).
+//!
+//! Stage 2 (`run.stage = 2`) adds `λ_shading ·` [`lgaa_losses::shading::deferred_shading_loss`]: the
+//! rendered G-buffers, un-premultiplied (`Σ w·f / α`; albedo sRGB-decoded, as stored), with the
+//! world normal and the per-pixel direction to the camera, shaded under the instance's environment
+//! and per-view occlusion/indirect images recovered by `lgaa prep-shading`, composited by the rendered
+//! alpha on the sample's background, against the ground-truth RGB. The same conventions as the
+//! recovery, so ground-truth G-buffers reproduce the recovery's PSNR (tested).
 
 use crate::config_lgaa::TrainConfig;
 use crate::run::Task;
@@ -19,8 +26,32 @@ use lgaa_losses::{bce, mse, ssim_loss, SsimVariant};
 use lgaa_models::{LgaaConfig, LgaaModel, ParamStore, Splats};
 use lgaa_render::{render_splats, Camera};
 use lgaa_tensor::{rng, DType, Device, Error, Result, Tensor};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+/// An instance's recovered lighting at the training resolution (stage 2).
+pub struct InstanceLighting {
+    pub env: lgaa_losses::EnvLight,
+    /// View index → (occlusion `[1, H, W]`, indirect `[3, H, W]`).
+    pub views: HashMap<usize, (Tensor, Tensor)>,
+}
+
+/// Recovered lightings kept in memory (each is a few hundred kB at the default settings).
+const LIGHTING_CACHE: usize = 256;
+
+/// The rendered G-buffers of the supervision views, as the renderer returns them.
+pub struct RenderedGBuffers {
+    /// `[V, 3, H, W]` `Σ w·albedo` (no background).
+    pub albedo: Var,
+    /// `[V, 1, H, W]` `Σ w·m`, `Σ w·r`.
+    pub metallic: Var,
+    pub roughness: Var,
+    /// `[V, 3, H, W]` `Σ w·n`, world space.
+    pub normal_world: Var,
+    /// `[V, 1, H, W]`.
+    pub alpha: Var,
+}
 
 pub struct LgaaTask {
     pub cfg: TrainConfig,
@@ -31,6 +62,7 @@ pub struct LgaaTask {
     train_ids: usize,
     lpips: Option<Lpips>,
     ssim: SsimVariant,
+    lighting: Mutex<HashMap<String, Arc<InstanceLighting>>>,
 }
 
 /// The priors' camera input: OpenGL-axes camera-to-world with unit-length translation, row-major.
@@ -82,7 +114,43 @@ impl LgaaTask {
         } else {
             ParamStore::load(&cfg.model.prior_checkpoint)?.with_init_seed(cfg.run.seed)?
         };
-        let model = LgaaModel::new(&model_cfg, &store)?;
+        if !matches!(cfg.run.stage, 1 | 2) {
+            return Err(Error::arg(
+                "config",
+                format!("run.stage = {}: expected 1 or 2", cfg.run.stage),
+            ));
+        }
+        let mut model = LgaaModel::new(&model_cfg, &store)?;
+        if !cfg.model.init_checkpoint.is_empty() {
+            let dir = Path::new(&cfg.model.init_checkpoint);
+            let ck = crate::CheckpointStore::load(dir)?;
+            let mut problems = vec![];
+            for (name, v) in model.trainable() {
+                match ck.params.get(&name) {
+                    None => problems.push(format!("missing `{name}`")),
+                    Some(t) if t.shape() != v.shape() => problems.push(format!(
+                        "`{name}` is {:?}, the model needs {:?}",
+                        t.shape(),
+                        v.shape()
+                    )),
+                    Some(t) => store.set_value(&name, t.to_dtype(v.value().dtype())?)?,
+                }
+            }
+            if !problems.is_empty() {
+                return Err(Error::file(
+                    dir.display(),
+                    format!(
+                        "model.init_checkpoint does not fit this model: {}",
+                        problems.join("; ")
+                    ),
+                ));
+            }
+            model = LgaaModel::new(&model_cfg, &store)?;
+            log(format!(
+                "initialised the trainable parameters from {}",
+                dir.display()
+            ));
+        }
         let lpips = if cfg.loss.lpips > 0.0 {
             let dir = lgaa_losses::weights::default_weights_dir();
             let t = lgaa_losses::weights::Trunk::Vgg16;
@@ -114,7 +182,105 @@ impl LgaaTask {
             dataset,
             lpips,
             ssim,
+            lighting: Mutex::new(HashMap::new()),
         })
+    }
+
+    /// The recovered lighting of instance `id`, read and resized once (stage 2).
+    pub fn lighting(&self, id: &str) -> Result<Arc<InstanceLighting>> {
+        if let Some(l) = self.lighting.lock().map_err(poisoned)?.get(id) {
+            return Ok(l.clone());
+        }
+        let root = &self.dataset.config.root;
+        let rec = crate::prep_shading::read_shading(root, id)?;
+        let env = crate::prep_shading::env_from_base(&rec.base, rec.env_min_resolution)?;
+        let res = self.cfg.data.resolution;
+        let mut views = HashMap::new();
+        for (v, occ, ind) in rec.views {
+            // Both are 0 off the object (where nothing was optimised): resize the values over the
+            // optimised pixels only.
+            let mut mask = lgaa_data::Image::zeros(ind.width, ind.height, 1);
+            for (m, px) in mask.data.iter_mut().zip(ind.data.chunks_exact(3)) {
+                *m = if px.iter().any(|&x| x > 0.0) {
+                    1.0
+                } else {
+                    0.0
+                };
+            }
+            let (occ, _) = lgaa_data::image_ops::resize_area_weighted(&occ, &mask, res, res);
+            let (ind, _) = lgaa_data::image_ops::resize_area_weighted(&ind, &mask, res, res);
+            views.insert(v, (occ.to_tensor()?, ind.to_tensor()?));
+        }
+        let l = Arc::new(InstanceLighting { env, views });
+        let mut cache = self.lighting.lock().map_err(poisoned)?;
+        if cache.len() >= LIGHTING_CACHE {
+            cache.clear();
+        }
+        cache.insert(id.to_string(), l.clone());
+        Ok(l)
+    }
+
+    /// The stage-2 deferred-shading loss of sample `s` for rendered G-buffers `r` (see the module docs).
+    pub fn shading_loss(&self, s: &Sample, r: &RenderedGBuffers) -> Result<Var> {
+        let light = self.lighting(&s.id)?;
+        let (mut occ, mut ind) = (vec![], vec![]);
+        for v in &s.views {
+            let (o, i) = light.views.get(&v.index).ok_or_else(|| {
+                Error::file(
+                    crate::prep_shading::shading_dir(&self.dataset.config.root, &s.id).display(),
+                    format!(
+                        "no recovered occlusion/indirect image for view {} (rerun `lgaa prep-shading` with that view)",
+                        v.index
+                    ),
+                )
+            })?;
+            occ.push(o.clone());
+            ind.push(i.clone());
+        }
+        let stack = |t: &[Tensor]| -> Result<Var> {
+            Ok(Var::constant(Tensor::stack(
+                &t.iter().collect::<Vec<_>>(),
+                0,
+            )?))
+        };
+        let a = r.alpha.clamp(1e-4, 1.0)?;
+        let straight = |x: &Var| x.broadcast_div(&a);
+        let (h, w) = (r.alpha.shape()[2], r.alpha.shape()[3]);
+        let mut view = vec![0f32; s.views.len() * 3 * h * w];
+        for (vi, v) in s.views.iter().enumerate() {
+            let cam = &v.camera;
+            let o = cam.centre();
+            for y in 0..h {
+                for x in 0..w {
+                    let d = (cam.unproject(x as f64 + 0.5, y as f64 + 0.5, 1.0) - o).normalize();
+                    for c in 0..3 {
+                        view[((vi * 3 + c) * h + y) * w + x] = -d[c] as f32;
+                    }
+                }
+            }
+        }
+        let view_dir = Var::constant(Tensor::from_vec(view, &[s.views.len(), 3, h, w])?);
+        let g = lgaa_losses::GBuffer {
+            albedo: lgaa_losses::shading::srgb_decode(&straight(&r.albedo)?)?,
+            metallic: straight(&r.metallic)?.clamp(0.0, 1.0)?,
+            roughness: straight(&r.roughness)?.clamp(0.0, 1.0)?,
+            // Where nothing is rendered the normal is 0: a tiny pull towards the viewer keeps the
+            // lookup direction defined there (alpha hides those pixels).
+            normal: r.normal_world.add(&view_dir.scale(1e-6)?)?,
+            view_dir,
+            alpha: Some(r.alpha.clone()),
+            occlusion: Some(stack(&occ)?),
+            indirect: Some(stack(&ind)?),
+        };
+        let bg = s.background.map(|c| c as f64);
+        lgaa_losses::shading::deferred_shading_loss(
+            &g,
+            &light.env,
+            &lgaa_losses::BrdfLut::global(),
+            bg,
+            &Var::constant(s.tensor(Buffer::Rgb)?),
+            None,
+        )
     }
 
     pub fn num_trainable(&self) -> usize {
@@ -262,6 +428,16 @@ impl LgaaTask {
                 &cams,
             )?,
         )?;
+        if self.cfg.run.stage == 2 {
+            let rendered = RenderedGBuffers {
+                albedo: f.narrow(1, 3, 3)?.contiguous()?,
+                metallic: metal.contiguous()?,
+                roughness: rough.contiguous()?,
+                normal_world: out.normal_world.clone(),
+                alpha: out.alpha.clone(),
+            };
+            add("shading", l.shading, self.shading_loss(s, &rendered)?)?;
+        }
         let total = total.ok_or_else(|| Error::arg("config", "every loss weight is zero"))?;
         Ok((
             total,
@@ -372,4 +548,11 @@ pub fn write_grid(path: &Path, rows: &[&Tensor]) -> Result<()> {
     }
     img.save(path)
         .map_err(|e| Error::file(path.display(), e.to_string()))
+}
+
+fn poisoned<T>(_: std::sync::PoisonError<T>) -> Error {
+    Error::arg(
+        "lgaa-train",
+        "the lighting cache lock was poisoned by a panic",
+    )
 }

@@ -348,32 +348,50 @@ fn check_shape(what: &str, v: &Var, want: &[usize]) -> Result<()> {
     Ok(())
 }
 
-/// The sRGB transfer function on `[0, 1]` (inputs clamped first; zero gradient outside):
-/// `12.92·x` up to 0.0031308, `1.055·x^(1/2.4) − 0.055` above.
-pub fn srgb_encode(x: &Var) -> Result<Var> {
+/// `f(x) → (value, derivative)` elementwise on a `Var`, computed in f64.
+fn pointwise(name: &'static str, x: &Var, f: impl Fn(f64) -> (f64, f64)) -> Result<Var> {
     let v = x.value();
     let (shape, dt) = (v.shape().to_vec(), v.dtype());
-    let xs = v.to_vec_f64()?;
-    let (y, dy): (Vec<f64>, Vec<f64>) = xs
-        .iter()
-        .map(|&x| {
-            if !(x > 0.0) {
-                (0.0, 0.0)
-            } else if x >= 1.0 {
-                (1.0, 0.0)
-            } else if x <= 0.0031308 {
-                (12.92 * x, 12.92)
-            } else {
-                let p = x.powf(1.0 / 2.4);
-                (1.055 * p - 0.055, 1.055 / 2.4 * p / x)
-            }
-        })
-        .unzip();
+    let (y, dy): (Vec<f64>, Vec<f64>) = v.to_vec_f64()?.into_iter().map(f).unzip();
     let value = Tensor::from_vec(y, &shape)?.to_dtype(dt)?;
-    Ok(Var::from_op("srgb_encode", value, &[x], move |g| {
+    Ok(Var::from_op(name, value, &[x], move |g| {
         let d = Tensor::from_vec(dy, &shape)?.to_dtype(g.dtype())?;
         Ok(vec![Some(g.mul(&d)?)])
     }))
+}
+
+/// The sRGB transfer function on `[0, 1]` (inputs clamped first; zero gradient outside):
+/// `12.92·x` up to 0.0031308, `1.055·x^(1/2.4) − 0.055` above.
+pub fn srgb_encode(x: &Var) -> Result<Var> {
+    pointwise("srgb_encode", x, |x| {
+        if !(x > 0.0) {
+            (0.0, 0.0)
+        } else if x >= 1.0 {
+            (1.0, 0.0)
+        } else if x <= 0.0031308 {
+            (12.92 * x, 12.92)
+        } else {
+            let p = x.powf(1.0 / 2.4);
+            (1.055 * p - 0.055, 1.055 / 2.4 * p / x)
+        }
+    })
+}
+
+/// The inverse of [`srgb_encode`] on `[0, 1]` (inputs clamped first; zero gradient outside):
+/// `x/12.92` up to 0.04045, `((x + 0.055)/1.055)^2.4` above.
+pub fn srgb_decode(x: &Var) -> Result<Var> {
+    pointwise("srgb_decode", x, |x| {
+        if !(x > 0.0) {
+            (0.0, 0.0)
+        } else if x >= 1.0 {
+            (1.0, 0.0)
+        } else if x <= 0.04045 {
+            (x / 12.92, 1.0 / 12.92)
+        } else {
+            let b = (x + 0.055) / 1.055;
+            (b.powf(2.4), 2.4 / 1.055 * b.powf(1.4))
+        }
+    })
 }
 
 /// [`shade`] for comparison with stored images: the linear colour is clamped to [0, 1] and

@@ -94,6 +94,24 @@ fn run(args: &[String]) -> Result<()> {
     dc.index =
         opt(&cfg.data.index).or_else(|| Some(root.join("index.json")).filter(|p| p.exists()));
     dc.filter = opt(&cfg.data.filter);
+    if cfg.run.stage == 2 {
+        // Stage 2 trains on the instances whose lighting was recovered well enough.
+        let selected =
+            opt(&cfg.data.shading_selected).unwrap_or_else(|| root.join("shading_selected.txt"));
+        if dc.filter.is_some() {
+            return Err(Error::arg(
+                "config",
+                "run.stage = 2 uses data.shading_selected as its keep-list; leave data.filter empty",
+            ));
+        }
+        if !selected.is_file() {
+            return Err(Error::file(
+                selected.display(),
+                "stage 2 needs the instance list of `lgaa prep-shading --data DIR` (set data.shading_selected)",
+            ));
+        }
+        dc.filter = Some(selected);
+    }
     dc.captions = opt(&cfg.data.captions);
     dc.view = ViewConfig {
         resolution: cfg.data.resolution,
