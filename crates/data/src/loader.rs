@@ -60,6 +60,7 @@ pub struct SkipReport {
 pub struct Loader {
     receivers: Vec<Receiver<(usize, Result<Sample>)>>,
     workers: Vec<JoinHandle<()>>,
+    start: usize,
     next: usize,
     len: usize,
     max_skip_fraction: f64,
@@ -72,15 +73,29 @@ pub struct Loader {
 impl Loader {
     /// Starts the workers for `epoch`. The dataset's seed fixes the order and every sample.
     pub fn new(dataset: Arc<Dataset>, epoch: u64, config: LoaderConfig) -> Loader {
-        let order = Arc::new(epoch_order(dataset.len(), dataset.config.seed, epoch));
-        let n_workers = config.workers.max(1).min(order.len().max(1));
+        let order = epoch_order(dataset.len(), dataset.config.seed, epoch);
+        Loader::with_order(dataset, epoch, order, 0, config)
+    }
+
+    /// Starts the workers for the dataset indices `order` of `epoch`, from position `start` (a
+    /// resumed epoch). Positions before `start` are neither built nor counted.
+    pub fn with_order(
+        dataset: Arc<Dataset>,
+        epoch: u64,
+        order: Vec<usize>,
+        start: usize,
+        config: LoaderConfig,
+    ) -> Loader {
+        let start = start.min(order.len());
+        let order = Arc::new(order);
+        let n_workers = config.workers.max(1).min((order.len() - start).max(1));
         let mut receivers = Vec::with_capacity(n_workers);
         let mut workers = Vec::with_capacity(n_workers);
         for w in 0..n_workers {
             let (tx, rx) = sync_channel(config.capacity.max(1));
             let (dataset, order) = (dataset.clone(), order.clone());
             workers.push(std::thread::spawn(move || {
-                for pos in (w..order.len()).step_by(n_workers) {
+                for pos in (start + w..order.len()).step_by(n_workers) {
                     let sample = dataset.sample(epoch, order[pos]);
                     // A closed channel means the loader was dropped: stop quietly.
                     if tx.send((pos, sample)).is_err() {
@@ -93,7 +108,8 @@ impl Loader {
         Loader {
             receivers,
             workers,
-            next: 0,
+            start,
+            next: start,
             len: order.len(),
             max_skip_fraction: config.max_skip_fraction,
             warn: config.warn,
@@ -118,7 +134,7 @@ impl Loader {
     }
 
     fn too_many(&self, skipped: usize) -> bool {
-        skipped as f64 > self.max_skip_fraction * self.len as f64
+        skipped as f64 > self.max_skip_fraction * (self.len - self.start) as f64
     }
 }
 
@@ -126,17 +142,24 @@ impl Iterator for Loader {
     type Item = Result<Sample>;
 
     fn next(&mut self) -> Option<Result<Sample>> {
+        self.next_with_position().map(|r| r.map(|(_, s)| s))
+    }
+}
+
+impl Loader {
+    /// The next sample that builds, with its position in the epoch order.
+    pub fn next_with_position(&mut self) -> Option<Result<(usize, Sample)>> {
         while !self.failed && self.next < self.len {
             let pos = self.next;
             self.next += 1;
-            let rx = &self.receivers[pos % self.receivers.len()];
+            let rx = &self.receivers[(pos - self.start) % self.receivers.len()];
             let msg = rx.recv();
             let mut report = self.report.lock().unwrap_or_else(|p| p.into_inner());
             report.seen += 1;
             match msg {
                 Ok((p, Ok(sample))) => {
                     debug_assert_eq!(p, pos, "workers send in their position order");
-                    return Some(Ok(sample));
+                    return Some(Ok((pos, sample)));
                 }
                 Ok((_, Err(e))) => {
                     report.skipped += 1;
@@ -149,7 +172,7 @@ impl Iterator for Loader {
                             "Loader",
                             format!(
                                 "{} of {} samples skipped, more than the allowed fraction {} (first: {})",
-                                report.skipped, self.len, self.max_skip_fraction, report.warnings[0]
+                                report.skipped, self.len - self.start, self.max_skip_fraction, report.warnings[0]
                             ),
                         )));
                     }
@@ -169,7 +192,9 @@ impl Iterator for Loader {
             if report.skipped > 0 {
                 (self.warn)(&format!(
                     "epoch done: skipped {} of {} samples (allowed fraction {})",
-                    report.skipped, self.len, self.max_skip_fraction
+                    report.skipped,
+                    self.len - self.start,
+                    self.max_skip_fraction
                 ));
             }
         }

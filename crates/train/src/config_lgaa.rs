@@ -57,6 +57,10 @@ pub struct DataSection {
     /// LGM-style grid distortion strength of the input views; 0 disables.
     pub grid_distortion: f64,
     pub mr_srgb: bool,
+    /// Prefetching loader threads (samples are built ahead of the step).
+    pub workers: usize,
+    /// A training epoch that skips more than this fraction of broken samples stops the run.
+    pub max_skip_fraction: f64,
     /// Stage 2's keep-list; empty = `<root>/shading_selected.txt` written by `lgaa prep-shading`.
     pub shading_selected: String,
 }

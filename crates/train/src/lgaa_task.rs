@@ -37,6 +37,28 @@ pub struct InstanceLighting {
     pub views: HashMap<usize, (Tensor, Tensor)>,
 }
 
+/// The loader of the current training epoch and the last sample it gave.
+struct Prefetch {
+    epoch: u64,
+    loader: lgaa_data::Loader,
+    /// The first position `last` can stand for (the search for it started there).
+    from: usize,
+    last: Option<(usize, Sample)>,
+}
+
+impl Drop for Prefetch {
+    /// The epoch's skip count, when there were skips (an epoch ends or the run stops).
+    fn drop(&mut self) {
+        let r = self.loader.report();
+        if r.skipped > 0 {
+            eprintln!(
+                "lgaa-train: epoch {}: skipped {} of {} training samples built (broken files; see the warnings)",
+                self.epoch, r.skipped, r.seen
+            );
+        }
+    }
+}
+
 /// Recovered lightings kept in memory (each is a few hundred kB at the default settings).
 const LIGHTING_CACHE: usize = 256;
 
@@ -58,8 +80,9 @@ pub struct LgaaTask {
     pub model_cfg: LgaaConfig,
     store: ParamStore,
     model: LgaaModel,
-    dataset: Dataset,
+    dataset: Arc<Dataset>,
     train_ids: usize,
+    prefetch: Option<Prefetch>,
     lpips: Option<Lpips>,
     ssim: SsimVariant,
     lighting: Mutex<HashMap<String, Arc<InstanceLighting>>>,
@@ -179,10 +202,11 @@ impl LgaaTask {
             model_cfg,
             store,
             model,
-            dataset,
+            dataset: Arc::new(dataset),
             lpips,
             ssim,
             lighting: Mutex::new(HashMap::new()),
+            prefetch: None,
         })
     }
 
@@ -289,6 +313,63 @@ impl LgaaTask {
             .iter()
             .map(|(_, v)| v.value().numel())
             .sum()
+    }
+
+    /// Training sample `index` of `epoch` from the prefetching loader: the first sample at or after
+    /// position `index` of the epoch order that builds (a broken one is skipped with a warning and
+    /// counted; too many stop the run), so the mapping depends only on the data and resuming
+    /// reproduces it. Requests are sequential within an epoch; any other request restarts the
+    /// loader at that position.
+    fn train_sample(&mut self, epoch: u64, index: u64) -> Result<Sample> {
+        let index = index as usize;
+        let usable = |p: &Prefetch| {
+            // `last` answers every index in `from..=pos`; the loader goes on from `pos + 1`.
+            p.epoch == epoch && p.from <= index
+        };
+        if !self.prefetch.as_ref().is_some_and(usable) {
+            let order = lgaa_data::dataset::epoch_order(self.train_ids, self.cfg.run.seed, epoch);
+            let config = lgaa_data::LoaderConfig {
+                workers: self.cfg.data.workers.max(1),
+                max_skip_fraction: self.cfg.data.max_skip_fraction,
+                ..Default::default()
+            };
+            self.prefetch = Some(Prefetch {
+                epoch,
+                loader: lgaa_data::Loader::with_order(
+                    self.dataset.clone(),
+                    epoch,
+                    order,
+                    index,
+                    config,
+                ),
+                from: index,
+                last: None,
+            });
+        }
+        let p = self.prefetch.as_mut().expect("set above");
+        loop {
+            if let Some((pos, s)) = &p.last {
+                if *pos >= index {
+                    return Ok(s.clone());
+                }
+                p.from = pos + 1;
+            }
+            match p.loader.next_with_position() {
+                Some(Ok(ps)) => p.last = Some(ps),
+                Some(Err(e)) => return Err(e),
+                None if index == 0 => {
+                    return Err(Error::arg(
+                        "lgaa-train",
+                        format!("no training sample of epoch {epoch} could be built"),
+                    ))
+                }
+                // Every sample from `index` to the end is broken: use the epoch's first one.
+                None => {
+                    self.prefetch = None;
+                    return self.train_sample(epoch, 0);
+                }
+            }
+        }
     }
 
     fn sample(&self, epoch: u64, index: u64, train: bool) -> Result<Sample> {
@@ -478,7 +559,7 @@ impl Task for LgaaTask {
     }
 
     fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, BTreeMap<String, f64>)> {
-        let s = self.sample(epoch, index, true)?;
+        let s = self.train_sample(epoch, index)?;
         let (l, parts, _) = self.sample_loss(&s, step, epoch)?;
         Ok((l, parts))
     }

@@ -142,3 +142,83 @@ fn lgaa_train_rejects_bad_configs_by_name() {
     assert!(!out.status.success() && err.contains("x.toml"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `run` without the success assertion: (success, stderr).
+fn try_run(dir: &Path, data: &Path, extra: &[&str]) -> (bool, String) {
+    let mut args = vec![
+        "--config".to_string(),
+        root().join("configs/tiny.toml").display().to_string(),
+    ];
+    for s in [
+        format!("run.out_dir=\"{}\"", dir.display()),
+        format!("data.root=\"{}\"", data.display()),
+        "data.synth_objects=4".into(),
+        "data.synth_resolution=32".into(),
+        "data.resolution=16".into(),
+        "run.validate_every=0".into(),
+    ] {
+        args.extend(["--set".to_string(), s]);
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+        .args(&args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
+}
+
+#[test]
+fn broken_training_objects_are_skipped_counted_and_bounded() {
+    let base = std::env::temp_dir().join(format!("lgaa-train-broken-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    lgaa_data::synth::write_dataset(&data, 4, 32, 0).unwrap();
+    // Truncate every RGBA image of training object 0: each of its samples fails to build.
+    let views = data.join("0/obj_00000/campos_512_v4");
+    for v in std::fs::read_dir(&views).unwrap() {
+        let v = v.unwrap().path();
+        let name = v.file_name().unwrap().to_string_lossy().to_string();
+        let png = v.join(format!("{name}.png"));
+        let bytes = std::fs::read(&png).unwrap();
+        std::fs::write(&png, &bytes[..bytes.len() / 3]).unwrap();
+    }
+    // 1 of 3 training objects broken: over the default 5 %, the run stops and names the file.
+    let (ok, err) = try_run(&base.join("strict"), &data, &["--set", "run.epochs=2"]);
+    assert!(!ok, "{err}");
+    assert!(
+        err.contains("more than the allowed fraction") && err.contains("obj_00000"),
+        "{err}"
+    );
+    // Allowed: the run goes on, warns with the file and reports the count at each epoch's end.
+    let (ok, err) = try_run(
+        &base.join("lenient"),
+        &data,
+        &[
+            "--set",
+            "run.epochs=2",
+            "--set",
+            "data.max_skip_fraction=0.5",
+        ],
+    );
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("skipping sample") && err.contains("obj_00000") && err.contains(".png"),
+        "{err}"
+    );
+    assert!(
+        err.contains("epoch 0: skipped 1 of") && err.contains("epoch 1: skipped 1 of"),
+        "{err}"
+    );
+    let steps = std::fs::read_to_string(base.join("lenient/metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(
+        steps, 6,
+        "3 training samples per epoch, the broken one replaced"
+    );
+    std::fs::remove_dir_all(&base).ok();
+}
