@@ -5,7 +5,8 @@ use lgaa_train::prep_shading::{prep_dataset, read_result, PrepShadingConfig};
 use lgaa_train::Progress;
 
 pub const USAGE: &str = "usage: lgaa prep-shading --data DIR [--objects ID,ID,… | --objects-file F]
-    [--res 128] [--env-res 64] [--env-min 16] [--steps 300] [--lr 0.05] [--occlusion-weight 0.01]
+    [--res 128] [--env-res 64] [--env-min 16] [--steps 200] [--batch-pixels 65536 (0: all)]
+    [--lr 0.05] [--occlusion-weight 0.01]
     [--threshold 35] [--views V,V,…] [--mr-srgb] [--force]
 
 Per instance: optimises an environment cube map and per-view occlusion / indirect-irradiance images
@@ -50,6 +51,9 @@ pub fn main(args: &[String]) -> Result<(), String> {
             "--env-res" => cfg.env_resolution = parse("--env-res", value("--env-res")?)?,
             "--env-min" => cfg.env_min_resolution = parse("--env-min", value("--env-min")?)?,
             "--steps" => cfg.steps = parse("--steps", value("--steps")?)?,
+            "--batch-pixels" => {
+                cfg.batch_pixels = parse("--batch-pixels", value("--batch-pixels")?)?
+            }
             "--lr" => cfg.lr = parse("--lr", value("--lr")?)?,
             "--occlusion-weight" => {
                 cfg.occlusion_weight = parse("--occlusion-weight", value("--occlusion-weight")?)?

@@ -574,6 +574,11 @@ fn spherical_filters_have_exact_adjoints() {
         ("ggx 0.08", SphericalFilter::ggx(s, 0.08, 0.99).unwrap()),
         ("ggx 0.4", SphericalFilter::ggx(s, 0.4, 0.99).unwrap()),
         ("ggx 1.0", SphericalFilter::ggx(s, 1.0, 0.99).unwrap()),
+        (
+            "cached ggx 0.4",
+            SphericalFilter::ggx(s, 0.4, 0.99).unwrap().cached(),
+        ),
+        ("cached irradiance", SphericalFilter::irradiance(s).cached()),
     ] {
         let lhs = dot(&f.apply(&x, 3), &y);
         let rhs = dot(&x, &f.apply_transpose(&y, 3));
@@ -648,4 +653,24 @@ fn srgb_transfer_functions_invert_each_other_and_have_correct_gradients() {
         (e - 0.735_356_983).abs() < 1e-8 && (d - 0.214_041_14).abs() < 1e-8,
         "{e} {d}"
     );
+}
+
+#[test]
+fn cached_filters_match_the_direct_ones() {
+    use lgaa_losses::shading::cube::SphericalFilter;
+    let s = 8;
+    let x = Tensor::rand(13, 0.0, 2.0, &[6 * s * s * 3], DType::F64, &Device::Cpu)
+        .unwrap()
+        .to_vec_f64()
+        .unwrap();
+    for r in [0.08, 0.3, 1.0] {
+        let direct = SphericalFilter::ggx(s, r, 0.99).unwrap();
+        let (a, b) = (direct.apply(&x, 3), direct.cached().apply(&x, 3));
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(p, q)| (p - q).abs() / p.abs().max(1e-3))
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-6, "roughness {r}: relative difference {worst}");
+    }
 }

@@ -8,7 +8,8 @@
 //! valid ground-truth normal only. Loss: the valid-normal-weighted MSE of the sRGB colours plus
 //! `occlusion_weight · mean(I_o)`, which prefers the environment over per-pixel terms wherever the
 //! environment can explain the image. AdamW without weight decay; the learning rate decays
-//! linearly to a tenth.
+//! linearly to a tenth; each step sees `batch_pixels` pixels (a fresh random subset, every pixel once
+//! per pass).
 //!
 //! Output, in [`shading_dir`] of each instance: `env.safetensors` (`base`, `[6, S, S, 3]` f32
 //! linear radiance, y-up cube of the z-up world as `lgaa_losses::shading::Frame::ZUp`),
@@ -40,6 +41,9 @@ pub struct PrepShadingConfig {
     /// power of two ≥ 4).
     pub env_min_resolution: usize,
     pub steps: usize,
+    /// Pixels per optimisation step (a fresh random subset each step, every pixel once per pass);
+    /// 0 = all of them every step. The PSNR is always measured on all pixels.
+    pub batch_pixels: usize,
     pub lr: f64,
     pub occlusion_weight: f64,
     /// Instances at or above this PSNR (dB) are selected for stage 2.
@@ -58,7 +62,8 @@ impl Default for PrepShadingConfig {
             resolution: 128,
             env_resolution: 64,
             env_min_resolution: 16,
-            steps: 300,
+            steps: 200,
+            batch_pixels: 65536,
             lr: 0.05,
             occlusion_weight: 0.01,
             threshold_db: 35.0,
@@ -145,6 +150,7 @@ impl InstanceResult {
             "id": self.id, "psnr": self.psnr, "psnr_initial": self.psnr_initial,
             "psnr_env_only": self.psnr_env_only,
             "pixels": self.pixels, "seconds": self.seconds, "steps": cfg.steps,
+            "batch_pixels": cfg.batch_pixels,
             "resolution": cfg.resolution, "env_resolution": cfg.env_resolution,
             "env_min_resolution": cfg.env_min_resolution, "views": views,
         })
@@ -290,7 +296,7 @@ pub fn prep_instance(
             format!("{id}: no pixel with a valid normal in the chosen views"),
         ));
     }
-    let builder = EnvBuilder::new(&cfg.env_options())?;
+    let builder = EnvBuilder::cached(&cfg.env_options())?;
     let lut = BrdfLut::global();
     let s = cfg.env_resolution;
     let g0 = GBuffer {
@@ -333,27 +339,71 @@ pub fn prep_instance(
         weight_decay: 0.0,
         ..AdamWConfig::default()
     });
-    // Colour MSE and total loss under the current parameters.
-    let evaluate = |params: &[(String, Var)], with_occlusion: bool| -> Result<(Var, Var)> {
+    // Colour MSE and total loss under the current parameters, on the pixels `idx` (None: all).
+    let evaluate = |params: &[(String, Var)],
+                    with_occlusion: bool,
+                    idx: Option<&Tensor>|
+     -> Result<(Var, Var)> {
+        let pick = |v: &Var| match idx {
+            Some(i) => v.index_select(i, 2),
+            None => Ok(v.clone()),
+        };
         let env = builder.build(&params[0].1.exp()?)?;
-        let occ = params[1].1.sigmoid()?;
+        let occ = pick(&params[1].1)?.sigmoid()?;
+        let base = GBuffer {
+            albedo: pick(&g0.albedo)?,
+            metallic: pick(&g0.metallic)?,
+            roughness: pick(&g0.roughness)?,
+            normal: pick(&g0.normal)?,
+            view_dir: pick(&g0.view_dir)?,
+            ..g0.clone()
+        };
         let g = if with_occlusion {
             GBuffer {
                 occlusion: Some(occ.clone()),
-                indirect: Some(params[2].1.exp()?),
-                ..g0.clone()
+                indirect: Some(pick(&params[2].1)?.exp()?),
+                ..base
             }
         } else {
-            g0.clone()
+            base
         };
         let pred = shade_srgb(&g, &env, &lut, [0.0; 3])?;
-        let colour = lgaa_losses::mse(&pred, &target, Some(&weight))?;
+        let w = match idx {
+            Some(i) => weight.index_select(i, 2)?,
+            None => weight.clone(),
+        };
+        let colour = lgaa_losses::mse(&pred, &pick(&target)?, Some(&w))?;
         let total = colour.add(&occ.mean_all()?.scale(cfg.occlusion_weight)?)?;
         Ok((colour, total))
     };
     let mut psnr_initial = f64::NAN;
+    let batch = if cfg.batch_pixels == 0 {
+        n
+    } else {
+        cfg.batch_pixels.min(n)
+    };
+    let passes = n.div_ceil(batch);
+    let mut order = vec![];
     for step in 0..cfg.steps {
-        let (colour, total) = evaluate(&params, true)?;
+        let idx = if batch == n {
+            None
+        } else {
+            let (pass, chunk) = (step / passes, step % passes);
+            if chunk == 0 {
+                order = lgaa_data::dataset::epoch_order(n, 0x5ad1_e9, pass as u64);
+            }
+            let part: Vec<u32> = order[chunk * batch..((chunk + 1) * batch).min(n)]
+                .iter()
+                .map(|&i| i as u32)
+                .collect();
+            let len = part.len();
+            Some(Tensor::from_vec(part, &[len])?)
+        };
+        if step == 0 {
+            let (c, _) = lgaa_autodiff::no_grad(|| evaluate(&params, true, None))?;
+            psnr_initial = psnr(c.value().to_scalar_f64()?);
+        }
+        let (colour, total) = evaluate(&params, true, idx.as_ref())?;
         let c = colour.value().to_scalar_f64()?;
         if !c.is_finite() {
             return Err(Error::arg(
@@ -361,16 +411,13 @@ pub fn prep_instance(
                 format!("{id}: the colour loss became {c} at step {step}"),
             ));
         }
-        if step == 0 {
-            psnr_initial = psnr(c);
-        }
         let grads = total.backward()?;
         let lr = cfg.lr * (1.0 - 0.9 * step as f64 / cfg.steps as f64);
         opt.step(&mut params, &grads, lr)?;
         progress(step + 1);
     }
     let final_psnr = |with_occlusion| -> Result<f64> {
-        let (colour, _) = lgaa_autodiff::no_grad(|| evaluate(&params, with_occlusion))?;
+        let (colour, _) = lgaa_autodiff::no_grad(|| evaluate(&params, with_occlusion, None))?;
         Ok(psnr(colour.value().to_scalar_f64()?))
     };
     let result = InstanceResult {

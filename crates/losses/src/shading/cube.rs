@@ -339,6 +339,16 @@ pub struct SphericalFilter {
     tiles: Vec<(usize, usize, usize, usize, usize, [f64; 3], f64)>,
     theta_cut: f64,
     wsum: Vec<f64>,
+    /// The non-zero kernel values `k(n_i·l_j)` by row `i` (CSR), when cached. The kernel is
+    /// symmetric, so the same rows serve the adjoint.
+    cached: Option<Csr>,
+}
+
+/// A sparse matrix by rows.
+struct Csr {
+    offsets: Vec<usize>,
+    cols: Vec<u32>,
+    values: Vec<f32>,
 }
 
 impl SphericalFilter {
@@ -408,6 +418,7 @@ impl SphericalFilter {
             tiles,
             theta_cut,
             wsum: vec![],
+            cached: None,
         };
         let omega = me.table.omega.clone();
         // The texel itself always has weight > 0 (n·l = 1), so every W_i > 0.
@@ -420,35 +431,84 @@ impl SphericalFilter {
         self.size
     }
 
+    /// Stores the kernel's non-zero values (f32, ~8 bytes each) so that [`SphericalFilter::apply`]
+    /// and [`SphericalFilter::apply_transpose`] become sparse products instead of re-evaluating the
+    /// kernel: for filters applied many times (optimising an environment). Results agree with the
+    /// uncached filter to f32 rounding of the kernel values.
+    pub fn cached(mut self) -> SphericalFilter {
+        let rows: Vec<Vec<(u32, f32)>> = (0..FACES * self.size * self.size)
+            .into_par_iter()
+            .map(|i| {
+                let mut row = vec![];
+                self.visit(i, |j, k| row.push((j as u32, k as f32)));
+                row
+            })
+            .collect();
+        let mut csr = Csr {
+            offsets: Vec::with_capacity(rows.len() + 1),
+            cols: vec![],
+            values: vec![],
+        };
+        csr.offsets.push(0);
+        for r in rows {
+            for (j, k) in r {
+                csr.cols.push(j);
+                csr.values.push(k);
+            }
+            csr.offsets.push(csr.cols.len());
+        }
+        self.cached = Some(csr);
+        // Normalise by the stored values, so the cached filter is exactly its own adjoint too.
+        let omega = self.table.omega.clone();
+        self.wsum = self.kernel_sum(&omega, 1, None);
+        self
+    }
+
+    /// Calls `f(j, k(n_i·l_j))` for every source texel `j` with a non-zero kernel value.
+    #[inline]
+    fn visit(&self, i: usize, mut f: impl FnMut(usize, f64)) {
+        let (s, dirs) = (self.size, &self.table.dirs);
+        let n = &dirs[i];
+        for &(face, r0, c0, r1, c1, ref centre, radius) in &self.tiles {
+            if self.theta_cut.is_finite()
+                && dot(n, centre).clamp(-1.0, 1.0).acos() - radius > self.theta_cut + 1e-9
+            {
+                continue;
+            }
+            for r in r0..=r1 {
+                for c in c0..=c1 {
+                    let j = (face * s + r) * s + c;
+                    let k = self.kernel.weight(dot(n, &dirs[j]));
+                    if k != 0.0 {
+                        f(j, k);
+                    }
+                }
+            }
+        }
+    }
+
     /// `y_i = Σ_j k(n_i·l_j)·w_j·x_j` (`w = None`: 1) for every texel `i`; `x` is `[6·S², ch]`.
     /// Source tiles entirely outside the kernel's cone are skipped, which only removes zero terms;
     /// the kernel is symmetric in `(n, l)`, so the same loop computes the adjoint.
     fn kernel_sum(&self, x: &[f64], ch: usize, w: Option<&[f64]>) -> Vec<f64> {
-        let (s, dirs) = (self.size, &self.table.dirs);
-        let mut out = vec![0.0; FACES * s * s * ch];
+        let mut out = vec![0.0; FACES * self.size * self.size * ch];
         out.par_chunks_mut(ch).enumerate().for_each(|(i, o)| {
-            let n = &dirs[i];
-            for &(f, r0, c0, r1, c1, ref centre, radius) in &self.tiles {
-                if self.theta_cut.is_finite()
-                    && dot(n, centre).clamp(-1.0, 1.0).acos() - radius > self.theta_cut + 1e-9
-                {
-                    continue;
+            let mut add = |j: usize, k: f64| {
+                let k = match w {
+                    Some(w) => k * w[j],
+                    None => k,
+                };
+                for (acc, v) in o.iter_mut().zip(&x[j * ch..(j + 1) * ch]) {
+                    *acc += k * v;
                 }
-                for r in r0..=r1 {
-                    for c in c0..=c1 {
-                        let j = (f * s + r) * s + c;
-                        let mut k = self.kernel.weight(dot(n, &dirs[j]));
-                        if k == 0.0 {
-                            continue;
-                        }
-                        if let Some(w) = w {
-                            k *= w[j];
-                        }
-                        for (acc, v) in o.iter_mut().zip(&x[j * ch..(j + 1) * ch]) {
-                            *acc += k * v;
-                        }
+            };
+            match &self.cached {
+                Some(m) => {
+                    for e in m.offsets[i]..m.offsets[i + 1] {
+                        add(m.cols[e] as usize, m.values[e] as f64);
                     }
                 }
+                None => self.visit(i, add),
             }
         });
         out

@@ -206,23 +206,29 @@ impl EnvOptions {
 
 impl EnvBuilder {
     pub fn new(opts: &EnvOptions) -> Result<EnvBuilder> {
+        EnvBuilder::with_cache(opts, false)
+    }
+
+    /// With the filters' kernels stored ([`cube::SphericalFilter::cached`]): several times faster
+    /// per build, for optimising an environment; memory grows with the square of the resolution
+    /// (about 190 MB at a 64² base cube).
+    pub fn cached(opts: &EnvOptions) -> Result<EnvBuilder> {
+        EnvBuilder::with_cache(opts, true)
+    }
+
+    fn with_cache(opts: &EnvOptions, cache: bool) -> Result<EnvBuilder> {
         let s = opts.resolution;
         let m = opts.levels()?;
+        let prepare = |f: cube::SphericalFilter| Arc::new(if cache { f.cached() } else { f });
         let ggx = level_roughness(m)
             .into_iter()
             .enumerate()
-            .map(|(i, r)| {
-                Ok(Arc::new(cube::SphericalFilter::ggx(
-                    s >> i,
-                    r,
-                    opts.cutoff,
-                )?))
-            })
+            .map(|(i, r)| Ok(prepare(cube::SphericalFilter::ggx(s >> i, r, opts.cutoff)?)))
             .collect::<Result<Vec<_>>>()?;
         Ok(EnvBuilder {
             resolution: s,
             ggx,
-            irradiance: Arc::new(cube::SphericalFilter::irradiance(opts.min_resolution)),
+            irradiance: prepare(cube::SphericalFilter::irradiance(opts.min_resolution)),
             world_to_env: opts.frame.world_to_env(),
         })
     }
