@@ -205,6 +205,9 @@ pub fn main(args: &[String]) -> Result<(), String> {
     if what == "render" {
         return render::main(&args[1..]);
     }
+    if what == "step" {
+        return crate::bench_step::main(&args[1..]);
+    }
     let suite = cases(what)?;
     let (runs, only) = options(&args[1..], 5)?;
     for c in suite {

@@ -1,6 +1,7 @@
 //! The `lgaa` command line.
 
 mod bench;
+mod bench_step;
 mod metrics_cmd;
 mod prep_shading_cmd;
 mod render_cmd;
@@ -9,7 +10,7 @@ mod synth_cmd;
 const USAGE: &str = "usage: lgaa <command>
 
 commands:
-  bench ops|losses|render [--runs N] [--case NAME]
+  bench ops|losses|render|step [--runs N] [--case NAME] [--config FILE]
                                        timings as JSON lines (median of N runs, 2 threads)
   metrics A.png B.png [--mask M.png]   PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) as JSON
   prep-shading --data DIR [--objects …] [--res 128] [--steps 200] [--threshold 35] ...

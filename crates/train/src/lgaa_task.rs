@@ -307,6 +307,11 @@ impl LgaaTask {
         )
     }
 
+    /// The model as currently installed.
+    pub fn model(&self) -> &LgaaModel {
+        &self.model
+    }
+
     pub fn num_trainable(&self) -> usize {
         self.model
             .trainable()
@@ -636,4 +641,82 @@ fn poisoned<T>(_: std::sync::PoisonError<T>) -> Error {
         "lgaa-train",
         "the lighting cache lock was poisoned by a panic",
     )
+}
+
+fn opt(s: &str) -> Option<std::path::PathBuf> {
+    (!s.is_empty()).then(|| std::path::PathBuf::from(s))
+}
+
+/// The dataset a config trains on: `data.root` (written as a synthetic dataset first when it is
+/// empty and `data.synth_objects > 0`), with the index, keep-list (stage 2: the prep-shading
+/// selection), captions, resolution, background and augmentation of the config.
+pub fn open_dataset(cfg: &TrainConfig) -> Result<Dataset> {
+    use lgaa_data::{Background, DatasetConfig, ViewConfig};
+    use std::path::PathBuf;
+    let root = PathBuf::from(&cfg.data.root);
+    let has_data = std::fs::read_dir(&root)
+        .map(|mut d| d.next().is_some())
+        .unwrap_or(false);
+    if !has_data {
+        if cfg.data.synth_objects == 0 {
+            return Err(Error::file(
+                root.display(),
+                "no dataset here (set data.synth_objects > 0 to create a synthetic one)",
+            ));
+        }
+        eprintln!(
+            "lgaa-train: writing a synthetic dataset of {} objects at {}² into {}",
+            cfg.data.synth_objects,
+            cfg.data.synth_resolution,
+            root.display()
+        );
+        let sc = lgaa_data::synth::SynthConfig::new(
+            cfg.data.synth_objects,
+            cfg.data.synth_resolution,
+            cfg.run.seed,
+        );
+        let mut bar = crate::Progress::new("synth", cfg.data.synth_objects as u64);
+        lgaa_data::synth::write_dataset_with(&root, &sc, &mut |_, _| bar.inc(1, ""))?;
+        bar.finish("");
+    }
+    let mut dc = DatasetConfig::new(&root);
+    dc.index =
+        opt(&cfg.data.index).or_else(|| Some(root.join("index.json")).filter(|p| p.exists()));
+    dc.filter = opt(&cfg.data.filter);
+    if cfg.run.stage == 2 {
+        // Stage 2 trains on the instances whose lighting was recovered well enough.
+        let selected =
+            opt(&cfg.data.shading_selected).unwrap_or_else(|| root.join("shading_selected.txt"));
+        if dc.filter.is_some() {
+            return Err(Error::arg(
+                "config",
+                "run.stage = 2 uses data.shading_selected as its keep-list; leave data.filter empty",
+            ));
+        }
+        if !selected.is_file() {
+            return Err(Error::file(
+                selected.display(),
+                "stage 2 needs the instance list of `lgaa prep-shading --data DIR` (set data.shading_selected)",
+            ));
+        }
+        dc.filter = Some(selected);
+    }
+    dc.captions = opt(&cfg.data.captions);
+    dc.view = ViewConfig {
+        resolution: cfg.data.resolution,
+        mr_srgb: cfg.data.mr_srgb,
+    };
+    dc.background = match cfg.data.background.as_str() {
+        "random" => Background::Random,
+        "white" => Background::Fixed([1.0; 3]),
+        other => {
+            return Err(Error::arg(
+                "config",
+                format!("data.background = `{other}`: expected `random` or `white`"),
+            ))
+        }
+    };
+    dc.grid_distortion = (cfg.data.grid_distortion > 0.0).then_some(cfg.data.grid_distortion);
+    dc.seed = cfg.run.seed;
+    Dataset::open(dc)
 }

@@ -3,7 +3,6 @@
 //! `data.synth_objects > 0`), with a progress bar, JSON-lines metrics, a loss-curve PNG, validation
 //! grids and atomic checkpoints; Ctrl-C finishes the step, writes a checkpoint and exits.
 
-use lgaa_data::{Background, Dataset, DatasetConfig, ViewConfig};
 use lgaa_tensor::{Error, Result};
 use lgaa_train::config::from_toml;
 use lgaa_train::config_lgaa::TrainConfig;
@@ -16,10 +15,6 @@ use std::sync::Arc;
 
 const USAGE: &str =
     "usage: lgaa-train --config FILE.toml [--resume auto|DIR] [--set key=value ...]";
-
-fn opt(s: &str) -> Option<PathBuf> {
-    (!s.is_empty()).then(|| PathBuf::from(s))
-}
 
 fn run(args: &[String]) -> Result<()> {
     let mut config: Option<PathBuf> = None;
@@ -64,72 +59,7 @@ fn run(args: &[String]) -> Result<()> {
     if cfg.run.device != "cpu" {
         return Err(Error::arg("config", format!("run.device = `{}`: only `cpu` trains today (the wgpu training step is a later issue)", cfg.run.device)));
     }
-    let root = PathBuf::from(&cfg.data.root);
-    let has_data = std::fs::read_dir(&root)
-        .map(|mut d| d.next().is_some())
-        .unwrap_or(false);
-    if !has_data {
-        if cfg.data.synth_objects == 0 {
-            return Err(Error::file(
-                root.display(),
-                "no dataset here (set data.synth_objects > 0 to create a synthetic one)",
-            ));
-        }
-        eprintln!(
-            "lgaa-train: writing a synthetic dataset of {} objects at {}² into {}",
-            cfg.data.synth_objects,
-            cfg.data.synth_resolution,
-            root.display()
-        );
-        let sc = lgaa_data::synth::SynthConfig::new(
-            cfg.data.synth_objects,
-            cfg.data.synth_resolution,
-            cfg.run.seed,
-        );
-        let mut bar = lgaa_train::Progress::new("synth", cfg.data.synth_objects as u64);
-        lgaa_data::synth::write_dataset_with(&root, &sc, &mut |_, _| bar.inc(1, ""))?;
-        bar.finish("");
-    }
-    let mut dc = DatasetConfig::new(&root);
-    dc.index =
-        opt(&cfg.data.index).or_else(|| Some(root.join("index.json")).filter(|p| p.exists()));
-    dc.filter = opt(&cfg.data.filter);
-    if cfg.run.stage == 2 {
-        // Stage 2 trains on the instances whose lighting was recovered well enough.
-        let selected =
-            opt(&cfg.data.shading_selected).unwrap_or_else(|| root.join("shading_selected.txt"));
-        if dc.filter.is_some() {
-            return Err(Error::arg(
-                "config",
-                "run.stage = 2 uses data.shading_selected as its keep-list; leave data.filter empty",
-            ));
-        }
-        if !selected.is_file() {
-            return Err(Error::file(
-                selected.display(),
-                "stage 2 needs the instance list of `lgaa prep-shading --data DIR` (set data.shading_selected)",
-            ));
-        }
-        dc.filter = Some(selected);
-    }
-    dc.captions = opt(&cfg.data.captions);
-    dc.view = ViewConfig {
-        resolution: cfg.data.resolution,
-        mr_srgb: cfg.data.mr_srgb,
-    };
-    dc.background = match cfg.data.background.as_str() {
-        "random" => Background::Random,
-        "white" => Background::Fixed([1.0; 3]),
-        other => {
-            return Err(Error::arg(
-                "config",
-                format!("data.background = `{other}`: expected `random` or `white`"),
-            ))
-        }
-    };
-    dc.grid_distortion = (cfg.data.grid_distortion > 0.0).then_some(cfg.data.grid_distortion);
-    dc.seed = cfg.run.seed;
-    let dataset = Dataset::open(dc)?;
+    let dataset = lgaa_train::lgaa_task::open_dataset(&cfg)?;
     let mut log = |m: String| eprintln!("lgaa-train: {m}");
     let mut task = LgaaTask::new(cfg.clone(), dataset, &mut log)?;
     let steps = cfg.run.epochs * task.epoch_len() / cfg.optim.grad_accum.max(1);

@@ -1,0 +1,140 @@
+//! `lgaa bench step [--config FILE] [--runs N] [--set key=value …]`: the training step, one JSON
+//! object per case (`{"case", …}`), the median of `--runs` after a warm-up:
+//!
+//! - `lgaa_step_<config>`: one full `lgaa-train` step of the config (sample → frozen priors →
+//!   Wrapper/Switcher → decoder → 2DGS render of 8 views → every loss → backward → AdamW → parameter
+//!   install), with `step_ms` and `peak_bytes` (the tensor allocator's peak above the level before
+//!   the step);
+//! - `prior_<config>_fwd_bwd`: the geometry prior alone at the step's shapes (4 views, the latent
+//!   size, 77 context tokens), forward under no-grad (`fwd_ms`) and forward + backward to its input
+//!   with frozen weights (`fwd_bwd_ms`) — what the Wrapper's gradient passes through.
+//!
+//! `tests/reference/bench_step_torch.py` prints the `prior_*` case for the same functional UNet in
+//! PyTorch (float32); `scripts/bench-vs-torch step` puts them side by side. The whole LGAA step has
+//! no PyTorch twin (there is no PyTorch LGAA to run).
+
+use lgaa_autodiff::Var;
+use lgaa_tensor::{memory, DType, Device, Tensor};
+use lgaa_train::config::from_toml;
+use lgaa_train::config_lgaa::TrainConfig;
+use lgaa_train::lgaa_task::{open_dataset, LgaaTask};
+use lgaa_train::{AdamW, AdamWConfig, Task};
+use std::time::Instant;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+pub fn main(args: &[String]) -> Result<(), String> {
+    let (mut config, mut runs, mut sets) = ("configs/tiny.toml".to_string(), 5usize, vec![]);
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        let mut val = |what: &str| it.next().cloned().ok_or(format!("{a} needs {what}"));
+        match a.as_str() {
+            "--config" => config = val("a file")?,
+            "--runs" => {
+                runs = val("a count")?
+                    .parse()
+                    .map_err(|_| "--runs: expected a count".to_string())?
+            }
+            "--set" => sets.push(val("key=value")?),
+            other => return Err(format!("unknown option `{other}`")),
+        }
+    }
+    let runs = runs.max(1);
+    let text = std::fs::read_to_string(&config).map_err(|e| format!("{config}: {e}"))?;
+    let (cfg, _) = from_toml::<TrainConfig>(&text, &config, &sets).map_err(|e| e.to_string())?;
+    let name = cfg.model.config.clone();
+    let err = |e: lgaa_tensor::Error| e.to_string();
+    let dataset = open_dataset(&cfg).map_err(err)?;
+    let mut task =
+        LgaaTask::new(cfg.clone(), dataset, &mut |m| eprintln!("lgaa bench: {m}")).map_err(err)?;
+    let mut opt = AdamW::new(AdamWConfig::default());
+    let mut step = |i: u64| -> lgaa_tensor::Result<(f64, usize)> {
+        let base = memory::current_bytes();
+        memory::reset_peak();
+        let t0 = Instant::now();
+        let (loss, _) = task.loss(0, i % task.epoch_len(), i)?;
+        let grads = loss.backward()?;
+        let mut params = task.params();
+        opt.step(&mut params, &grads, cfg.optim.lr)?;
+        drop(grads);
+        let vals: Vec<(String, Tensor)> = params
+            .into_iter()
+            .map(|(n, v)| (n, v.into_value()))
+            .collect();
+        task.set_params(&vals)?;
+        Ok((
+            t0.elapsed().as_secs_f64() * 1e3,
+            memory::peak_bytes().saturating_sub(base),
+        ))
+    };
+    step(0).map_err(err)?;
+    let (mut times, mut peak) = (vec![], 0);
+    for i in 0..runs {
+        let (ms, p) = step(1 + i as u64).map_err(err)?;
+        times.push(ms);
+        peak = peak.max(p);
+    }
+    println!(
+        "{}",
+        serde_json::json!({"case": format!("lgaa_step_{name}"), "resolution": cfg.data.resolution,
+            "trainable": task.num_trainable(), "step_ms": median(times), "peak_bytes": peak})
+    );
+    prior(&task, &name, cfg.data.resolution, runs).map_err(err)?;
+    Ok(())
+}
+
+/// The geometry prior at the step's shapes.
+fn prior(task: &LgaaTask, name: &str, res: usize, runs: usize) -> lgaa_tensor::Result<()> {
+    let unet = &task.model().geometry_prior;
+    let c = &task.model_cfg.prior;
+    let (v, hw) = (4, res / 8);
+    let x = Tensor::randn(
+        1,
+        0.0,
+        1.0,
+        &[v, c.in_channels, hw, hw],
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    let ctx = Tensor::randn(
+        2,
+        0.0,
+        1.0,
+        &[v, 77, c.context_dim],
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    let cam = Tensor::randn(3, 0.0, 1.0, &[v, 16], DType::F32, &Device::Cpu)?;
+    let t = Tensor::from_vec(vec![500.0f32; v], &[v])?;
+    let (ctx, cam) = (Var::constant(ctx), Var::constant(cam));
+    let time = |f: &mut dyn FnMut() -> lgaa_tensor::Result<()>| -> lgaa_tensor::Result<f64> {
+        f()?;
+        let mut ts = vec![];
+        for _ in 0..runs {
+            let t0 = Instant::now();
+            f()?;
+            ts.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        Ok(median(ts))
+    };
+    let fwd = time(&mut || {
+        lgaa_autodiff::no_grad(|| {
+            unet.forward(&Var::constant(x.clone()), &t, Some(&ctx), Some(&cam), v)
+        })
+        .map(|_| ())
+    })?;
+    let fwd_bwd = time(&mut || {
+        let xv = Var::param(x.clone());
+        let out = unet.forward(&xv, &t, Some(&ctx), Some(&cam), v)?;
+        out.out.sum_all()?.backward().map(|_| ())
+    })?;
+    println!(
+        "{}",
+        serde_json::json!({"case": format!("prior_{name}_fwd_bwd"), "views": v, "latent": hw,
+            "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd})
+    );
+    Ok(())
+}
