@@ -9,11 +9,13 @@
 //! - [`unet`]: the MVDream multi-view UNet (ldm names) returning the features LGAA consumes;
 //! - [`vae`]: the SD VAE encoder and decoder (ldm names);
 //! - [`schedule`]: the SD noise schedule (`ᾱ_t`, `add_noise`, counter-based noise);
+//! - [`ddim`]: the DDIM sampler (diffusers' `DDIMScheduler` conventions) and classifier-free guidance;
 //! - [`names`]: ldm ↔ diffusers UNet parameter names;
 //! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks);
 //! - [`lgaa`]: the LGAA model: priors → Wrapper → Switcher → GaussianDecoder → 2DGS splats.
 
 pub mod checkpoint;
+pub mod ddim;
 pub mod layers;
 pub mod lgaa;
 pub mod names;
@@ -23,6 +25,7 @@ pub mod unet;
 pub mod vae;
 pub mod wrapper;
 
+pub use ddim::{cfg_combine, guided, Ddim, DdimConfig, Prediction, TimestepSpacing};
 pub use lgaa::{GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, Splats, Switcher};
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use schedule::NoiseSchedule;
