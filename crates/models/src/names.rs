@@ -13,8 +13,25 @@
 //!   skip_connection` ↔ `norm1/conv1/time_emb_proj/norm2/conv2/conv_shortcut`; transformer
 //!   internals keep their names; `camera_embed` (MVDream only) has no diffusers counterpart and
 //!   passes through unchanged.
+//!
+//! The SD VAE (FACTS §3), ldm `AutoencoderKL` ↔ diffusers `AutoencoderKL`, with `L` levels:
+//!
+//! - `{encoder,decoder}.norm_out` ↔ `conv_norm_out`; `mid.block_1/attn_1/block_2` ↔
+//!   `mid_block.resnets.0/attentions.0/resnets.1`;
+//! - `encoder.down.i.block.j` ↔ `encoder.down_blocks.i.resnets.j`, `encoder.down.i.downsample.conv`
+//!   ↔ `encoder.down_blocks.i.downsamplers.0.conv`;
+//! - `decoder.up.{L−1−i}.block.j` ↔ `decoder.up_blocks.i.resnets.j` (diffusers counts the decoder
+//!   levels from the deepest), `decoder.up.{L−1−i}.upsample.conv` ↔
+//!   `decoder.up_blocks.i.upsamplers.0.conv`;
+//! - resnets: `nin_shortcut` ↔ `conv_shortcut`, the rest keep their names; the mid attention's
+//!   `norm/q/k/v/proj_out` ↔ `group_norm/to_q/to_k/to_v/to_out.0` (older diffusers files:
+//!   `group_norm/query/key/value/proj_attn`), whose weights are 1×1 convs `[C, C, 1, 1]` in ldm
+//!   and Linear `[C, C]` in diffusers ([`vae_from_diffusers`] reshapes them);
+//! - `quant_conv`, `post_quant_conv`, `conv_in`, `conv_out` keep their names.
 
-use lgaa_tensor::{Error, Result};
+use crate::unet::UNetConfig;
+use lgaa_tensor::{Error, Result, Tensor};
+use std::collections::BTreeMap;
 
 const RES_PARTS: &[(&str, &str)] = &[
     ("in_layers.0", "norm1"),
@@ -196,6 +213,216 @@ pub fn diffusers_to_ldm(
     }
 }
 
+/// Whether diffusers `up_blocks.i` of a UNet built from `cfg` has attentions (it is level
+/// `L − 1 − i`, at downsample factor `2^(L−1−i)`).
+pub fn up_block_has_attention(cfg: &UNetConfig, i: usize) -> bool {
+    let levels = cfg.channel_mult.len();
+    i < levels
+        && cfg
+            .attention_resolutions
+            .contains(&(1usize << (levels - 1 - i)))
+}
+
+/// A diffusers `UNet2DConditionModel` state dict renamed to the ldm names of a UNet built from
+/// `cfg` (no prefix). Keys that do not map are kept under their own name, so that loading reports
+/// them as unexpected together with every other problem.
+pub fn unet_from_diffusers(
+    tensors: BTreeMap<String, Tensor>,
+    cfg: &UNetConfig,
+) -> BTreeMap<String, Tensor> {
+    tensors
+        .into_iter()
+        .map(|(k, v)| {
+            let name = diffusers_to_ldm(&k, cfg.num_res_blocks, |i| up_block_has_attention(cfg, i))
+                .unwrap_or(k);
+            (name, v)
+        })
+        .collect()
+}
+
+const VAE_RES_PARTS: &[(&str, &str)] = &[
+    ("norm1", "norm1"),
+    ("conv1", "conv1"),
+    ("norm2", "norm2"),
+    ("conv2", "conv2"),
+    ("nin_shortcut", "conv_shortcut"),
+];
+
+/// (ldm, diffusers) parts of the VAE mid attention; the legacy diffusers names follow.
+const VAE_ATTN_PARTS: &[(&str, &str)] = &[
+    ("norm", "group_norm"),
+    ("q", "to_q"),
+    ("k", "to_k"),
+    ("v", "to_v"),
+    ("proj_out", "to_out.0"),
+    ("q", "query"),
+    ("k", "key"),
+    ("v", "value"),
+    ("proj_out", "proj_attn"),
+];
+
+/// Renames the first matching part of `rest` (`<part>.<param>`), `fwd` = ldm → diffusers.
+fn part(rest: &str, table: &[(&str, &str)], fwd: bool, key: &str) -> Result<String> {
+    for (l, d) in table {
+        let (from, to) = if fwd { (l, d) } else { (d, l) };
+        if let Some(p) = rest.strip_prefix(from).and_then(|r| r.strip_prefix('.')) {
+            return Ok(format!("{to}.{p}"));
+        }
+    }
+    Err(bad(key, "not a VAE resnet or attention parameter"))
+}
+
+/// The ldm name of a diffusers `AutoencoderKL` parameter; `levels` = `len(ch_mult)`.
+pub fn diffusers_vae_to_ldm(key: &str, levels: usize) -> Result<String> {
+    let (head, rest) = split_first(key);
+    match head {
+        "quant_conv" | "post_quant_conv" => return Ok(key.to_string()),
+        "encoder" | "decoder" => {}
+        _ => return Err(bad(key, "not a diffusers VAE parameter")),
+    }
+    let (what, rest) = split_first(rest);
+    let body = match what {
+        "conv_in" | "conv_out" => format!("{what}.{rest}"),
+        "conv_norm_out" => format!("norm_out.{rest}"),
+        "mid_block" => {
+            let (kind, rest) = split_first(rest);
+            let (j, p) = split_first(rest);
+            match (kind, j) {
+                ("resnets", "0") => format!("mid.block_1.{}", part(p, VAE_RES_PARTS, false, key)?),
+                ("resnets", "1") => format!("mid.block_2.{}", part(p, VAE_RES_PARTS, false, key)?),
+                ("attentions", "0") => {
+                    format!("mid.attn_1.{}", part(p, VAE_ATTN_PARTS, false, key)?)
+                }
+                _ => return Err(bad(key, "unknown mid block part")),
+            }
+        }
+        "down_blocks" | "up_blocks" => {
+            let (i, rest) = split_first(rest);
+            let i = num(i, key)?;
+            if i >= levels {
+                return Err(bad(key, "block index beyond the model's levels"));
+            }
+            let (kind, rest) = split_first(rest);
+            let (j, p) = split_first(rest);
+            let (enc, level) = match (head, what) {
+                ("encoder", "down_blocks") => (true, i),
+                ("decoder", "up_blocks") => (false, levels - 1 - i),
+                _ => return Err(bad(key, "encoders have down_blocks, decoders up_blocks")),
+            };
+            let lvl = if enc { "down" } else { "up" };
+            match (kind, enc) {
+                ("resnets", _) => format!(
+                    "{lvl}.{level}.block.{}.{}",
+                    num(j, key)?,
+                    part(p, VAE_RES_PARTS, false, key)?
+                ),
+                ("downsamplers", true) | ("upsamplers", false) if j == "0" => {
+                    let r = if enc { "downsample" } else { "upsample" };
+                    let p = p
+                        .strip_prefix("conv.")
+                        .ok_or_else(|| bad(key, "a resampler holds `conv`"))?;
+                    format!("{lvl}.{level}.{r}.conv.{p}")
+                }
+                _ => return Err(bad(key, "unknown VAE block part")),
+            }
+        }
+        _ => return Err(bad(key, "unknown VAE part")),
+    };
+    Ok(format!("{head}.{body}"))
+}
+
+/// The diffusers name of an ldm VAE parameter (current diffusers names); `levels` = `len(ch_mult)`.
+pub fn ldm_vae_to_diffusers(key: &str, levels: usize) -> Result<String> {
+    let (head, rest) = split_first(key);
+    match head {
+        "quant_conv" | "post_quant_conv" => return Ok(key.to_string()),
+        "encoder" | "decoder" => {}
+        _ => return Err(bad(key, "not an ldm VAE parameter")),
+    }
+    let (what, rest) = split_first(rest);
+    let body = match what {
+        "conv_in" | "conv_out" => format!("{what}.{rest}"),
+        "norm_out" => format!("conv_norm_out.{rest}"),
+        "mid" => {
+            let (kind, p) = split_first(rest);
+            match kind {
+                "block_1" => format!("mid_block.resnets.0.{}", part(p, VAE_RES_PARTS, true, key)?),
+                "block_2" => format!("mid_block.resnets.1.{}", part(p, VAE_RES_PARTS, true, key)?),
+                "attn_1" => format!(
+                    "mid_block.attentions.0.{}",
+                    part(p, &VAE_ATTN_PARTS[..5], true, key)?
+                ),
+                _ => return Err(bad(key, "unknown mid part")),
+            }
+        }
+        "down" | "up" => {
+            let (level, rest) = split_first(rest);
+            let level = num(level, key)?;
+            if level >= levels {
+                return Err(bad(key, "level beyond the model's levels"));
+            }
+            let enc = head == "encoder";
+            if enc != (what == "down") {
+                return Err(bad(key, "encoders have down levels, decoders up levels"));
+            }
+            let (i, blocks) = if enc {
+                (level, "down_blocks")
+            } else {
+                (levels - 1 - level, "up_blocks")
+            };
+            let (kind, rest) = split_first(rest);
+            match kind {
+                "block" => {
+                    let (j, p) = split_first(rest);
+                    format!(
+                        "{blocks}.{i}.resnets.{}.{}",
+                        num(j, key)?,
+                        part(p, VAE_RES_PARTS, true, key)?
+                    )
+                }
+                "downsample" | "upsample" if (kind == "downsample") == enc => {
+                    let r = if enc { "downsamplers" } else { "upsamplers" };
+                    let p = rest
+                        .strip_prefix("conv.")
+                        .ok_or_else(|| bad(key, "a resampler holds `conv`"))?;
+                    format!("{blocks}.{i}.{r}.0.conv.{p}")
+                }
+                _ => return Err(bad(key, "unknown VAE level part")),
+            }
+        }
+        _ => return Err(bad(key, "unknown VAE part")),
+    };
+    Ok(format!("{head}.{body}"))
+}
+
+/// A diffusers `AutoencoderKL` state dict renamed to ldm names (no prefix), the mid attention's
+/// Linear weights `[C, C]` reshaped to the 1×1 conv weights `[C, C, 1, 1]` of ldm. Keys that do
+/// not map are kept under their own name (reported as unexpected on load).
+pub fn vae_from_diffusers(
+    tensors: BTreeMap<String, Tensor>,
+    levels: usize,
+) -> Result<BTreeMap<String, Tensor>> {
+    let mut out = BTreeMap::new();
+    for (k, v) in tensors {
+        match diffusers_vae_to_ldm(&k, levels) {
+            Ok(name) => {
+                let is_attn_weight = name.contains(".mid.attn_1.")
+                    && !name.contains(".attn_1.norm.")
+                    && name.ends_with(".weight");
+                let v = match v.shape() {
+                    &[o, i] if is_attn_weight => v.reshape(&[o, i, 1, 1])?,
+                    _ => v,
+                };
+                out.insert(name, v);
+            }
+            Err(_) => {
+                out.insert(k, v);
+            }
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -264,6 +491,66 @@ mod tests {
             "output_blocks.1.0.bogus.weight",
         ] {
             assert!(ldm_to_diffusers(k, 2).unwrap_err().to_string().contains(k));
+        }
+    }
+
+    #[test]
+    fn vae_names_map_both_ways() {
+        let pairs = [
+            (
+                "decoder.up.3.block.0.conv1.weight",
+                "decoder.up_blocks.0.resnets.0.conv1.weight",
+            ),
+            (
+                "decoder.up.1.block.0.nin_shortcut.bias",
+                "decoder.up_blocks.2.resnets.0.conv_shortcut.bias",
+            ),
+            (
+                "decoder.up.1.upsample.conv.weight",
+                "decoder.up_blocks.2.upsamplers.0.conv.weight",
+            ),
+            (
+                "encoder.down.2.downsample.conv.bias",
+                "encoder.down_blocks.2.downsamplers.0.conv.bias",
+            ),
+            (
+                "encoder.down.1.block.1.norm2.weight",
+                "encoder.down_blocks.1.resnets.1.norm2.weight",
+            ),
+            (
+                "decoder.mid.attn_1.proj_out.weight",
+                "decoder.mid_block.attentions.0.to_out.0.weight",
+            ),
+            (
+                "encoder.mid.attn_1.norm.bias",
+                "encoder.mid_block.attentions.0.group_norm.bias",
+            ),
+            (
+                "encoder.mid.block_2.conv2.weight",
+                "encoder.mid_block.resnets.1.conv2.weight",
+            ),
+            ("decoder.norm_out.weight", "decoder.conv_norm_out.weight"),
+            ("encoder.conv_in.bias", "encoder.conv_in.bias"),
+            ("post_quant_conv.weight", "post_quant_conv.weight"),
+        ];
+        for (l, d) in pairs {
+            assert_eq!(ldm_vae_to_diffusers(l, 4).unwrap(), d, "{l}");
+            assert_eq!(diffusers_vae_to_ldm(d, 4).unwrap(), l, "{d}");
+        }
+        assert_eq!(
+            diffusers_vae_to_ldm("decoder.mid_block.attentions.0.proj_attn.weight", 4).unwrap(),
+            "decoder.mid.attn_1.proj_out.weight"
+        );
+        for k in [
+            "decoder.down_blocks.0.resnets.0.conv1.weight",
+            "encoder.down_blocks.4.resnets.0.conv1.weight",
+            "decoder.up_blocks.0.downsamplers.0.conv.weight",
+            "vae.encoder.conv_in.weight",
+        ] {
+            assert!(diffusers_vae_to_ldm(k, 4)
+                .unwrap_err()
+                .to_string()
+                .contains(k));
         }
     }
 }

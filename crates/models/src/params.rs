@@ -108,8 +108,14 @@ struct Inner {
     index: BTreeMap<String, usize>,
     used: BTreeSet<String>,
     missing: Vec<(String, Vec<usize>)>,
-    misshaped: Vec<String>,
+    /// (parameter name, what is wrong).
+    misshaped: Vec<(String, String)>,
+    /// The name a parameter has in the file, where the file was renamed on load (diffusers → ldm).
+    source_names: Option<SourceNames>,
 }
+
+/// Maps a parameter name of the store to its name in the original file.
+pub type SourceNames = Arc<dyn Fn(&str) -> Option<String> + Send + Sync>;
 
 /// A shared handle to the parameters of one model (or of several that share weights).
 #[derive(Clone)]
@@ -170,6 +176,7 @@ impl ParamStore {
             used: BTreeSet::new(),
             missing: vec![],
             misshaped: vec![],
+            source_names: None,
         }))))
     }
 
@@ -246,6 +253,17 @@ impl ParamStore {
         Ok(self)
     }
 
+    /// For tensors renamed on load (a diffusers file mapped to ldm names, [`crate::names`]): `f`
+    /// gives the file's name of a parameter, and [`ParamStore::finish`] shows it next to the
+    /// model's name (`input_blocks.1.0.in_layers.2.weight [file: down_blocks.0.resnets.0.conv1.weight]`).
+    pub fn with_source_names(
+        self,
+        f: impl Fn(&str) -> Option<String> + Send + Sync + 'static,
+    ) -> Result<ParamStore> {
+        self.lock()?.source_names = Some(Arc::new(f));
+        Ok(self)
+    }
+
     /// Seed for parameters declared with [`VarBuilder::init_missing`] in a store that loads tensors.
     pub fn with_init_seed(self, seed: u64) -> Result<ParamStore> {
         {
@@ -292,32 +310,41 @@ impl ParamStore {
             .map(|(o, _)| o.as_str())
             .collect::<Vec<_>>()
             .join(" + ");
+        let named = |n: &str| match g.source_names.as_ref().and_then(|f| f(n)) {
+            Some(s) if s != n => format!("{n} [file: {s}]"),
+            _ => n.to_string(),
+        };
         let missing: Vec<String> = g
             .missing
             .iter()
-            .map(|(n, s)| format!("{n} (expected {})", shown(s)))
+            .map(|(n, s)| format!("{} (expected {})", named(n), shown(s)))
+            .collect();
+        let misshaped: Vec<String> = g
+            .misshaped
+            .iter()
+            .map(|(n, d)| format!("{}: {d}", named(n)))
             .collect();
         let mut unexpected: Vec<String> = vec![];
         for (_, t) in layers {
             for (k, v) in t {
                 if !g.used.contains(k) && !unused.allows(k) && !g.index.contains_key(k) {
-                    unexpected.push(format!("{k} {}", shown(v.shape())));
+                    unexpected.push(format!("{} {}", named(k), shown(v.shape())));
                 }
             }
         }
         unexpected.sort();
         unexpected.dedup();
-        if missing.is_empty() && unexpected.is_empty() && g.misshaped.is_empty() {
+        if missing.is_empty() && unexpected.is_empty() && misshaped.is_empty() {
             return Ok(());
         }
         let mut d = format!(
             "the checkpoint does not match the model ({} missing, {} mis-shaped or unusable, {} unexpected):",
             missing.len(),
-            g.misshaped.len(),
+            misshaped.len(),
             unexpected.len()
         );
         list_block(&mut d, "missing keys", &missing);
-        list_block(&mut d, "mis-shaped or unusable keys", &g.misshaped);
+        list_block(&mut d, "mis-shaped or unusable keys", &misshaped);
         list_block(
             &mut d,
             "unexpected keys (pass Unused::AllowPrefixes to ignore them)",
@@ -431,16 +458,19 @@ impl Inner {
                 Some((origin, t)) => {
                     self.used.insert(name.to_string());
                     if t.shape() != shape {
-                        self.misshaped.push(format!(
-                            "{name}: model expects {}, {origin} has {}",
-                            shown(shape),
-                            shown(t.shape())
+                        self.misshaped.push((
+                            name.to_string(),
+                            format!(
+                                "model expects {}, {origin} has {}",
+                                shown(shape),
+                                shown(t.shape())
+                            ),
                         ));
                         placeholder()?
                     } else if !t.dtype().is_float() {
-                        self.misshaped.push(format!(
-                            "{name}: {origin} stores it as {}, not a float dtype",
-                            t.dtype()
+                        self.misshaped.push((
+                            name.to_string(),
+                            format!("{origin} stores it as {}, not a float dtype", t.dtype()),
                         ));
                         placeholder()?
                     } else {
@@ -567,6 +597,18 @@ pub fn load_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
             "unknown checkpoint format (expected .safetensors, .pt, .pth, .ckpt or .bin)",
         )),
     }
+}
+
+/// Every tensor renamed `<prefix>.<name>` (the inverse of [`strip_prefix`] with a trailing dot):
+/// places a stand-alone UNet or VAE file where a model expects it (e.g. `model.diffusion_model`).
+pub fn add_prefix(tensors: BTreeMap<String, Tensor>, prefix: &str) -> BTreeMap<String, Tensor> {
+    if prefix.is_empty() {
+        return tensors;
+    }
+    tensors
+        .into_iter()
+        .map(|(k, v)| (format!("{prefix}.{k}"), v))
+        .collect()
 }
 
 /// Keeps the tensors whose names start with `prefix`, with the prefix removed

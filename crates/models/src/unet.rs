@@ -8,9 +8,10 @@ use crate::layers::{
     timestep_embedding, Conv2d, Downsample, GroupNorm, ResBlock, SpatialTransformer, TimeEmbed,
     Upsample,
 };
-use crate::params::VarBuilder;
+use crate::params::{load_tensors, ParamStore, Unused, VarBuilder};
 use lgaa_autodiff::Var;
 use lgaa_tensor::{Error, Result, Tensor};
+use std::path::Path;
 
 /// Where an MVDream (ldm) checkpoint keeps the UNet.
 pub const LDM_PREFIX: &str = "model.diffusion_model";
@@ -260,6 +261,24 @@ impl UNet {
             out_conv: Conv2d::new(&vb.pp("out").pp(2), mc, cfg.out_channels, 3, 1, 1)?,
             skip_channels,
         })
+    }
+
+    /// A frozen UNet from a diffusers `UNet2DConditionModel` state dict (`.safetensors`, `.bin`,
+    /// …; keys without prefix, as in `unet/diffusion_pytorch_model.safetensors`), renamed to ldm
+    /// names through [`crate::names::unet_from_diffusers`]. Missing, mis-shaped and unexpected keys
+    /// are reported together in one error, each with its diffusers name; `unused` names the ldm (or
+    /// unmapped) keys that may stay unused.
+    pub fn load_diffusers(
+        path: impl AsRef<Path>,
+        cfg: &UNetConfig,
+        unused: &Unused,
+    ) -> Result<UNet> {
+        let path = path.as_ref();
+        let t = crate::names::unet_from_diffusers(load_tensors(path)?, cfg);
+        let r = cfg.num_res_blocks;
+        let store = ParamStore::from_tensors(t, path.display().to_string())
+            .with_source_names(move |n| crate::names::ldm_to_diffusers(n, r).ok())?;
+        store.build(unused, |vb| UNet::new(cfg, &vb.frozen()))
     }
 
     /// `time_embed(timestep_embedding(t)) + camera_embed(camera)`, `[N, 4·model_channels]`.

@@ -12,10 +12,11 @@
 //! GroupNorm eps 1e-6 everywhere.
 
 use crate::layers::{Conv2d, GroupNorm, Upsample};
-use crate::params::VarBuilder;
+use crate::params::{load_tensors, ParamStore, Unused, VarBuilder};
 use lgaa_autodiff::Var;
 use lgaa_tensor::PadMode;
 use lgaa_tensor::{Error, Result};
+use std::path::Path;
 
 pub const LDM_PREFIX: &str = "first_stage_model";
 
@@ -385,4 +386,24 @@ impl VaeEncoder {
     pub fn factor(&self) -> usize {
         1 << (self.down.len() - 1)
     }
+}
+
+/// The frozen encoder and decoder from a diffusers `AutoencoderKL` state dict (keys without
+/// prefix, as in `vae/diffusion_pytorch_model.safetensors`), renamed to ldm names through
+/// [`crate::names::vae_from_diffusers`]. Every problem is reported in one error, each key with
+/// its diffusers name; `unused` names the ldm (or unmapped) keys that may stay unused.
+pub fn load_diffusers(
+    path: impl AsRef<Path>,
+    cfg: &VaeConfig,
+    unused: &Unused,
+) -> Result<(VaeEncoder, VaeDecoder)> {
+    let path = path.as_ref();
+    let levels = cfg.ch_mult.len();
+    let t = crate::names::vae_from_diffusers(load_tensors(path)?, levels)?;
+    let store = ParamStore::from_tensors(t, path.display().to_string())
+        .with_source_names(move |n| crate::names::ldm_vae_to_diffusers(n, levels).ok())?;
+    store.build(unused, |vb| {
+        let vb = vb.frozen();
+        Ok((VaeEncoder::new(cfg, &vb)?, VaeDecoder::new(cfg, &vb)?))
+    })
 }
