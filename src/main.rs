@@ -1,6 +1,7 @@
 //! The `lgaa` command line.
 
 mod bench;
+mod inspect_cmd;
 mod metrics_cmd;
 mod render_cmd;
 mod synth_cmd;
@@ -10,6 +11,9 @@ const USAGE: &str = "usage: lgaa <command>
 commands:
   bench ops|losses|render [--runs N] [--case NAME]
                                        timings as JSON lines (median of N runs, 2 threads)
+  inspect FILE [--model mvdream|imagedream|idarb|vae] [--size paper|tiny] [--json]
+                                       list a checkpoint's tensors (.safetensors, .pt, .ckpt)
+                                       and, with --model, its matching/missing/extra keys
   metrics A.png B.png [--mask M.png]   PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) as JSON
   render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR [--size PX] ...
                                        render a .ply asset to PNG/EXR images (`lgaa render --help`)
@@ -24,6 +28,7 @@ fn main() {
     let result = match args.first().map(String::as_str) {
         Some("bench") => bench::main(&args[1..]),
         Some("weights") => weights(&args[1..]),
+        Some("inspect") => inspect_cmd::main(&args[1..]),
         Some("metrics") => metrics_cmd::main(&args[1..]),
         Some("render") => render_cmd::main(&args[1..]),
         Some("synth") => synth_cmd::main(&args[1..]),

@@ -96,9 +96,8 @@ impl Archive {
     }
 }
 
-/// Every tensor of a PyTorch zip checkpoint, keyed by its (flattened) state-dict name.
-pub fn load_torch(path: impl AsRef<Path>) -> Result<BTreeMap<String, Tensor>> {
-    let path = path.as_ref();
+/// Opens the archive and parses its pickle (nothing is read from the storages yet).
+fn open(path: &Path) -> Result<(Value, Archive)> {
     let shown = path.display().to_string();
     let io = |what: &str, e: std::io::Error| Error::Io {
         context: format!("{what} {shown}"),
@@ -130,15 +129,76 @@ pub fn load_torch(path: impl AsRef<Path>) -> Result<BTreeMap<String, Tensor>> {
         .read_to_end(&mut bytes)
         .map_err(|e| io("reading data.pkl of", e))?;
     let tree = pickle::load(&bytes, TORCH_GLOBALS, &format!("{shown}:{pkl}"))?;
-    let mut ar = Archive {
-        zip,
-        map,
-        prefix,
-        shown: shown.clone(),
-    };
+    Ok((
+        tree,
+        Archive {
+            zip,
+            map,
+            prefix,
+            shown,
+        },
+    ))
+}
+
+/// Every tensor of a PyTorch zip checkpoint, keyed by its (flattened) state-dict name.
+pub fn load_torch(path: impl AsRef<Path>) -> Result<BTreeMap<String, Tensor>> {
+    let (tree, mut ar) = open(path.as_ref())?;
+    let shown = ar.shown.clone();
     let mut out = BTreeMap::new();
-    collect(&tree, "", &mut ar, &mut out)?;
+    walk(&tree, "", &shown, &mut |key, args| {
+        out.insert(key.to_string(), rebuild_tensor(args, key, &mut ar)?);
+        Ok(())
+    })?;
     Ok(out)
+}
+
+/// The name, stored element type and shape of one tensor of a checkpoint file.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TensorInfo {
+    pub name: String,
+    /// As stored: `f32`, `f16`, `bf16`, `f64`, `i64`, `i32`, `i16`, `i8`, `u8`, `bool`, … (the
+    /// safetensors names lower-cased).
+    pub dtype: String,
+    pub shape: Vec<usize>,
+}
+
+impl TensorInfo {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+/// The tensors of a PyTorch zip checkpoint without reading their data (only the pickle is parsed),
+/// in file order.
+pub fn list_torch(path: impl AsRef<Path>) -> Result<Vec<TensorInfo>> {
+    let (tree, ar) = open(path.as_ref())?;
+    let mut out = vec![];
+    walk(&tree, "", &ar.shown, &mut |key, args| {
+        let r = parse_rebuild(args, key, &ar.shown)?;
+        out.push(TensorInfo {
+            name: key.to_string(),
+            dtype: storage_dtype_name(&r.stype).to_string(),
+            shape: r.size,
+        });
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+fn storage_dtype_name(stype: &str) -> &'static str {
+    match stype {
+        "torch.FloatStorage" => "f32",
+        "torch.DoubleStorage" => "f64",
+        "torch.HalfStorage" => "f16",
+        "torch.BFloat16Storage" => "bf16",
+        "torch.LongStorage" => "i64",
+        "torch.IntStorage" => "i32",
+        "torch.ShortStorage" => "i16",
+        "torch.CharStorage" => "i8",
+        "torch.ByteStorage" => "u8",
+        "torch.BoolStorage" => "bool",
+        _ => "?",
+    }
 }
 
 /// The model weights of a checkpoint: the `state_dict` entry of a Lightning `.ckpt` when there is
@@ -163,13 +223,13 @@ fn join(prefix: &str, k: &str) -> String {
     }
 }
 
-/// Walks the object tree, rebuilding every tensor; plain values (epochs, hyper-parameters) are
-/// skipped.
-fn collect(
+/// Walks the object tree and calls `f(key, args)` for every `_rebuild_tensor_v2` call; plain
+/// values (epochs, hyper-parameters) are skipped.
+fn walk(
     v: &Value,
     path: &str,
-    ar: &mut Archive,
-    out: &mut BTreeMap<String, Tensor>,
+    shown: &str,
+    f: &mut dyn FnMut(&str, &Value) -> Result<()>,
 ) -> Result<()> {
     match v {
         Value::Dict(pairs) => {
@@ -179,34 +239,42 @@ fn collect(
                     Value::Int(i) => i.to_string(),
                     _ => continue,
                 };
-                collect(v, &join(path, &k), ar, out)?;
+                walk(v, &join(path, &k), shown, f)?;
             }
         }
         // An OrderedDict with attributes (`state_dict._metadata`): the attributes are not weights.
-        Value::Build { obj, .. } => collect(obj, path, ar, out)?,
+        Value::Build { obj, .. } => walk(obj, path, shown, f)?,
         Value::List(items) | Value::Tuple(items) => {
             for (i, v) in items.iter().enumerate() {
-                collect(v, &join(path, &i.to_string()), ar, out)?;
+                walk(v, &join(path, &i.to_string()), shown, f)?;
             }
         }
         Value::Call { func, args } if is_global(func, "torch._utils._rebuild_parameter") => {
             let inner = args.items().and_then(|a| a.first()).ok_or_else(|| {
-                Error::file(&ar.shown, format!("`{path}`: parameter without a tensor"))
+                Error::file(shown, format!("`{path}`: parameter without a tensor"))
             })?;
-            collect(inner, path, ar, out)?;
+            walk(inner, path, shown, f)?;
         }
         Value::Call { func, args } if is_global(func, "torch._utils._rebuild_tensor_v2") => {
-            let t = rebuild_tensor(args, path, ar)?;
-            out.insert(path.to_string(), t);
+            f(path, args)?;
         }
         _ => {}
     }
     Ok(())
 }
 
-fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
-    let shown = ar.shown.clone();
-    let bad = |d: String| Error::file(&shown, format!("tensor `{key}`: {d}"));
+/// The arguments of one `_rebuild_tensor_v2` call.
+struct Rebuild {
+    stype: String,
+    skey: String,
+    snumel: usize,
+    offset: usize,
+    size: Vec<usize>,
+    stride: Vec<usize>,
+}
+
+fn parse_rebuild(args: &Value, key: &str, shown: &str) -> Result<Rebuild> {
+    let bad = |d: String| Error::file(shown, format!("tensor `{key}`: {d}"));
     let a = args
         .items()
         .filter(|a| a.len() >= 4)
@@ -225,11 +293,12 @@ fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
         )));
     }
     let stype = match &pid[1] {
-        Value::Global(g) => g.as_str(),
+        Value::Global(g) => g.clone(),
         other => return Err(bad(format!("storage type {other:?}"))),
     };
-    let (esize, kind) =
-        storage_kind(stype).ok_or_else(|| bad(format!("unsupported storage type `{stype}`")))?;
+    if storage_kind(&stype).is_none() {
+        return Err(bad(format!("unsupported storage type `{stype}`")));
+    }
     let skey = pid[2]
         .as_str()
         .map(str::to_string)
@@ -258,6 +327,29 @@ fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
             "size {size:?} and stride {stride:?} differ in rank"
         )));
     }
+    Ok(Rebuild {
+        stype,
+        skey,
+        snumel,
+        offset,
+        size,
+        stride,
+    })
+}
+
+fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
+    let shown = ar.shown.clone();
+    let bad = |d: String| Error::file(&shown, format!("tensor `{key}`: {d}"));
+    let Rebuild {
+        stype,
+        skey,
+        snumel,
+        offset,
+        size,
+        stride,
+    } = parse_rebuild(args, key, &shown)?;
+    // invariant: parse_rebuild accepted only known storage types
+    let (esize, kind) = storage_kind(&stype).unwrap();
     let numel: usize = size.iter().product();
     let blob = ar.blob(&skey)?;
     if blob.len() < snumel * esize {

@@ -10,12 +10,14 @@
 //! - [`vae`]: the SD VAE encoder and decoder (ldm names);
 //! - [`schedule`]: the SD noise schedule (`ᾱ_t`, `add_noise`, counter-based noise);
 //! - [`ddim`]: the DDIM sampler (diffusers' `DDIMScheduler` conventions) and classifier-free guidance;
-//! - [`names`]: ldm ↔ diffusers UNet parameter names;
+//! - [`names`]: ldm ↔ diffusers UNet and VAE parameter names;
+//! - [`keys`]: which keys of a checkpoint file a model uses, whatever its prefix and naming;
 //! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks);
 //! - [`lgaa`]: the LGAA model: priors → Wrapper → Switcher → GaussianDecoder → 2DGS splats.
 
 pub mod checkpoint;
 pub mod ddim;
+pub mod keys;
 pub mod layers;
 pub mod lgaa;
 pub mod names;

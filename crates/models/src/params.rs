@@ -599,6 +599,74 @@ pub fn load_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
     }
 }
 
+/// The tensors of a checkpoint file (name, stored dtype, shape) without reading their data: the
+/// safetensors JSON header, or the pickle of a PyTorch zip. Safetensors files list in name order,
+/// PyTorch files in file order.
+pub fn list_tensors(path: &Path) -> Result<Vec<crate::checkpoint::TensorInfo>> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    match ext.as_str() {
+        "safetensors" => list_safetensors(path),
+        "pt" | "pth" | "ckpt" | "bin" => crate::checkpoint::list_torch(path),
+        _ => Err(Error::file(
+            path.display(),
+            "unknown checkpoint format (expected .safetensors, .pt, .pth, .ckpt or .bin)",
+        )),
+    }
+}
+
+fn list_safetensors(path: &Path) -> Result<Vec<crate::checkpoint::TensorInfo>> {
+    use std::io::Read;
+    let shown = path.display().to_string();
+    let bad = |d: String| Error::file(&shown, d);
+    let io = |e: std::io::Error| Error::Io {
+        context: format!("reading {shown}"),
+        source: e,
+    };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let size = f.metadata().map_err(io)?.len();
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len)
+        .map_err(|_| bad(format!("not a safetensors file: {size} bytes")))?;
+    let hlen = u64::from_le_bytes(len);
+    if hlen > size.saturating_sub(8) || hlen > 100 << 20 {
+        return Err(bad(format!(
+            "header length {hlen} exceeds the file size {size}"
+        )));
+    }
+    let mut header = vec![0u8; hlen as usize];
+    f.read_exact(&mut header).map_err(io)?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| bad(format!("header is not JSON: {e}")))?;
+    let obj = header
+        .as_object()
+        .ok_or_else(|| bad("header is not a JSON object".into()))?;
+    let mut out = vec![];
+    for (name, info) in obj {
+        if name == "__metadata__" {
+            continue;
+        }
+        let dtype = info
+            .get("dtype")
+            .and_then(|d| d.as_str())
+            .ok_or_else(|| bad(format!("tensor `{name}`: no dtype")))?;
+        let shape: Vec<usize> = info
+            .get("shape")
+            .and_then(|s| s.as_array())
+            .and_then(|a| a.iter().map(|v| v.as_u64().map(|x| x as usize)).collect())
+            .ok_or_else(|| bad(format!("tensor `{name}`: bad shape")))?;
+        out.push(crate::checkpoint::TensorInfo {
+            name: name.clone(),
+            dtype: dtype.to_ascii_lowercase(),
+            shape,
+        });
+    }
+    Ok(out)
+}
+
 /// Every tensor renamed `<prefix>.<name>` (the inverse of [`strip_prefix`] with a trailing dot):
 /// places a stand-alone UNet or VAE file where a model expects it (e.g. `model.diffusion_model`).
 pub fn add_prefix(tensors: BTreeMap<String, Tensor>, prefix: &str) -> BTreeMap<String, Tensor> {
