@@ -250,3 +250,30 @@ fn inspect_rejects_bad_input_clearly() {
     let (ok, _, e) = lgaa(&["inspect", evil.to_str().unwrap()]);
     assert!(!ok && e.contains("argparse"), "{e}");
 }
+
+#[test]
+fn model_report_matches_every_key_of_an_imagedream_file() {
+    // The plain-PyTorch ImageDream fixture: its weights (not the input/output tensors) are exactly
+    // the tiny ImageDream UNet's keys, Resampler and image projections included.
+    let file = fixtures_dir().join("models_imagedream.safetensors");
+    let v = json(&[
+        "inspect",
+        file.to_str().unwrap(),
+        "--model",
+        "imagedream",
+        "--size",
+        "tiny",
+        "--json",
+    ]);
+    let weights = v["tensors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|t| t["name"].as_str().unwrap().starts_with(UNET))
+        .count();
+    let u = component(&v, "unet");
+    assert_eq!(u["expected"].as_u64().unwrap() as usize, weights);
+    assert_eq!(u["matching"].as_u64().unwrap() as usize, weights);
+    assert!(u["missing"].as_array().unwrap().is_empty());
+    assert!(u["extra"].as_array().unwrap().is_empty());
+}

@@ -15,6 +15,12 @@
    stored float32 weights.
 4. models_vae.safetensors: a tiny SD VAE decoder (ldm names, `VaeConfig::tiny()`), latents and
    the decoded image.
+5. models_imagedream.safetensors: the ImageDream variant (`UNetConfig::imagedream_tiny()`, image
+   weight 0.7): the Resampler (`image_embed`) over CLIP-like features, the image cross-attention
+   (`to_k_ip`/`to_v_ip`, context = [text; image tokens]) and the 5th reference view (the clean
+   reference latent in place of the last frame, zero camera); inputs, output and features. Its
+   metadata also lists every key and shape of the paper-size ImageDream UNet, found by running the
+   same functional model on PyTorch's meta device (no memory, no compute).
 3. models_grad.safetensors: gradient parity through frozen blocks: x → frozen ResBlock →
    trainable 1×1 conv → frozen SpatialTransformer (2 views) → Σ out·up; gradients with respect
    to the conv's weight and bias and to x (torch autograd, float64).
@@ -110,7 +116,9 @@ class Weights:
 
     def get(self, name, shape, kind):
         if name not in self.w:
-            if kind == "norm_w":
+            if kind == "latent":  # the Resampler's queries: N / √dim as IP-Adapter initialises them
+                t = torch.randn(shape, generator=self.g) / math.sqrt(shape[-1])
+            elif kind == "norm_w":
                 t = 1.0 + 0.2 * torch.randn(shape, generator=self.g)
             elif kind == "bias":
                 t = 0.2 * torch.randn(shape, generator=self.g)
@@ -121,6 +129,17 @@ class Weights:
                 t = torch.randn(shape, generator=self.g) / math.sqrt(fan_in)
             self.w[name] = t.to(self.dtype)
         return self.w[name].to(DT)
+
+
+class MetaWeights:
+    """Records names and shapes only: weights on PyTorch's meta device (paper-size key lists)."""
+
+    def __init__(self):
+        self.w = collections.OrderedDict()
+
+    def get(self, name, shape, kind):
+        self.w.setdefault(name, list(shape))
+        return torch.empty(shape, dtype=DT, device="meta")
 
 
 def linear(W, p, x, i, o, bias=True):
@@ -142,7 +161,7 @@ def ln(W, p, x, c):
 
 def timestep_embedding(t, dim):
     half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=DT) / half)
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=DT, device=t.device) / half)
     args = t.to(DT)[:, None] * freqs[None]
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
@@ -155,8 +174,12 @@ def resblock(W, p, x, emb, cin, cout, emb_dim):
     return skip + h
 
 
-def attention(W, p, x, ctx, c, cctx, heads):
+def attention(W, p, x, ctx, c, cctx, heads, ip=None):
+    """ip = (image tokens, weight): ImageDream's decoupled image cross-attention on the last tokens."""
     q = linear(W, p + ".to_q", x, c, c, bias=False)
+    if ip is not None:
+        n_img, ip_weight = ip
+        ctx, ctx_img = ctx[:, :-n_img], ctx[:, -n_img:]
     k = linear(W, p + ".to_k", ctx, cctx, c, bias=False)
     v = linear(W, p + ".to_v", ctx, cctx, c, bias=False)
     b, n, _ = q.shape
@@ -164,11 +187,18 @@ def attention(W, p, x, ctx, c, cctx, heads):
     split = lambda t: t.reshape(t.shape[0], t.shape[1], heads, d).permute(0, 2, 1, 3)
     q, k, v = split(q), split(k), split(v)
     w = torch.softmax(q @ k.transpose(-1, -2) * d**-0.5, dim=-1)
-    o = (w @ v).permute(0, 2, 1, 3).reshape(b, n, c)
+    o = w @ v
+    if ip is not None:
+        ki = split(linear(W, p + ".to_k_ip", ctx_img, cctx, c, bias=False))
+        vi = split(linear(W, p + ".to_v_ip", ctx_img, cctx, c, bias=False))
+        o = o + ip_weight * (torch.softmax(q @ ki.transpose(-1, -2) * d**-0.5, dim=-1) @ vi)
+    o = o.permute(0, 2, 1, 3).reshape(b, n, c)
     return linear(W, p + ".to_out.0", o, c, c)
 
 
 def spatial_transformer(W, p, x, ctx, c, cfg, views):
+    ip = cfg.get("image_prompt")
+    ip = (ip["num_tokens"], ip["weight"]) if ip else None
     heads = c // cfg["num_head_channels"]
     cc = cfg["context_dim"]
     bf, _, hh, ww = x.shape
@@ -182,12 +212,37 @@ def spatial_transformer(W, p, x, ctx, c, cfg, views):
         n1 = ln(W, q + ".norm1", hm, c)
         hm = attention(W, q + ".attn1", n1, n1, c, c, heads) + hm
         h = hm.reshape(bf, hh * ww, c)
-        h = attention(W, q + ".attn2", ln(W, q + ".norm2", h, c), ctx, c, cc, heads) + h
+        h = attention(W, q + ".attn2", ln(W, q + ".norm2", h, c), ctx, c, cc, heads, ip) + h
         f = linear(W, q + ".ff.net.0.proj", ln(W, q + ".norm3", h, c), c, 8 * c)
         val, gate = f.chunk(2, dim=-1)
         h = linear(W, q + ".ff.net.2", val * F.gelu(gate), 4 * c, c) + h
     h = linear(W, p + ".proj_out", h, c, c)
     return h.reshape(bf, hh, ww, c).permute(0, 3, 1, 2) + x
+
+
+def resampler(W, p, feats, r):
+    """ImageDream's image_embed (IP-Adapter's perceiver Resampler)."""
+    dim, heads, dh = r["dim"], r["heads"], r["dim_head"]
+    lat = W.get(p + ".latents", [1, r["num_queries"], dim], "latent").repeat(feats.shape[0], 1, 1)
+    x = linear(W, p + ".proj_in", feats, r["embedding_dim"], dim)
+    inner = heads * dh
+    split = lambda t: t.reshape(t.shape[0], t.shape[1], heads, dh).transpose(1, 2)
+    for i in range(r["depth"]):
+        a = f"{p}.layers.{i}.0"
+        xn, ln_ = ln(W, a + ".norm1", x, dim), ln(W, a + ".norm2", lat, dim)
+        q = split(linear(W, a + ".to_q", ln_, dim, inner, bias=False))
+        k, v = linear(W, a + ".to_kv", torch.cat([xn, ln_], dim=1), dim, 2 * inner, bias=False).chunk(2, dim=-1)
+        k, v = split(k), split(v)
+        # the original scales q and k by dh^-1/4 each
+        sc = 1 / math.sqrt(math.sqrt(dh))
+        w = torch.softmax((q * sc) @ (k * sc).transpose(-2, -1), dim=-1)
+        o = (w @ v).transpose(1, 2).reshape(lat.shape[0], lat.shape[1], inner)
+        lat = linear(W, a + ".to_out", o, inner, dim, bias=False) + lat
+        f = f"{p}.layers.{i}.1"
+        hmid = linear(W, f + ".1", ln(W, f + ".0", lat, dim), dim, r["ff_mult"] * dim, bias=False)
+        lat = linear(W, f + ".3", F.gelu(hmid), r["ff_mult"] * dim, dim, bias=False) + lat
+    out = linear(W, p + ".proj_out", lat, dim, r["output_dim"])
+    return ln(W, p + ".norm_out", out, r["output_dim"])
 
 
 def unet(W, cfg, x, t, ctx, cam, views):
@@ -266,6 +321,85 @@ def unet_fixture(out):
     # One metadata entry: safetensors writes several in a hash order that changes between runs.
     meta = {"config": json.dumps({"unet": cfg, "num_views": views, "weights": len(W.w)})}
     save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "models_unet.safetensors"), metadata=meta)
+
+
+# must equal `UNetConfig::imagedream_tiny()` apart from the weight (0.7 here, to see it act)
+TINY_IMAGEDREAM = dict(
+    TINY,
+    image_prompt=dict(
+        num_tokens=4,
+        weight=0.7,
+        resampler=dict(dim=24, depth=2, dim_head=8, heads=3, num_queries=4, embedding_dim=20, output_dim=24, ff_mult=2),
+    ),
+)
+
+# ImageDream on SD-2.1 (sd_v2_base_ipmv.yaml)
+PAPER_IMAGEDREAM = dict(
+    in_channels=4,
+    out_channels=4,
+    model_channels=320,
+    channel_mult=[1, 2, 4, 4],
+    num_res_blocks=2,
+    attention_resolutions=[1, 2, 4],
+    num_head_channels=64,
+    context_dim=1024,
+    camera_dim=16,
+    transformer_depth=1,
+    image_prompt=dict(
+        num_tokens=16,
+        weight=1.0,
+        resampler=dict(dim=1024, depth=4, dim_head=64, heads=12, num_queries=16, embedding_dim=1280, output_dim=1024, ff_mult=4),
+    ),
+)
+
+
+def imagedream_unet(W, cfg, x, t, ctx, cam, views, feats, ref):
+    """ImageDream's forward: the reference latent replaces the last frame of every object, and the
+    Resampler's image tokens are appended to the text context."""
+    x = x.clone()
+    x[views - 1 :: views] = ref
+    tokens = resampler(W, "model.diffusion_model.image_embed", feats, cfg["image_prompt"]["resampler"])
+    return unet(W, cfg, x, t, torch.cat([ctx, tokens], dim=1), cam, views)
+
+
+def imagedream_fixture(out):
+    cfg = TINY_IMAGEDREAM
+    views, hw, lt, lf = 5, 8, 5, 7  # 4 views + the reference view
+    g = torch.Generator().manual_seed(8)
+    x = torch.randn(views, cfg["in_channels"], hw, hw, generator=g).float()
+    ref = torch.randn(1, cfg["in_channels"], hw, hw, generator=g).float()
+    t = torch.full((views,), 500.0)
+    ctx = torch.randn(views, lt, cfg["context_dim"], generator=g).float()
+    cam = torch.randn(views, cfg["camera_dim"], generator=g).float()
+    cam[views - 1] = 0.0  # the reference view has a zero camera
+    feats = torch.randn(views, lf, cfg["image_prompt"]["resampler"]["embedding_dim"], generator=g).float()
+    W = Weights(9, torch.float16)
+    y, f = imagedream_unet(W, cfg, x.to(DT), t, ctx.to(DT), cam.to(DT), views, feats.to(DT), ref.to(DT))
+    tokens = resampler(W, "model.diffusion_model.image_embed", feats.to(DT), cfg["image_prompt"]["resampler"])
+    tensors = dict(W.w)
+    tensors.update(
+        {
+            # the 4 noisy views (the 5th frame's x is replaced by the reference)
+            "input/views": x[: views - 1].unsqueeze(0).contiguous(),
+            "input/reference": ref,
+            "input/cameras": cam[: views - 1].unsqueeze(0).contiguous(),
+            "input/t": t,
+            "input/context": ctx,
+            "input/features": feats,
+            "output/image_tokens": tokens.float(),
+            "output/out": y.float(),
+            "output/middle": f["middle"].float(),
+            "output/output.5": f["output.5"].float(),
+        }
+    )
+    # Paper-size key list: the same functional model on the meta device.
+    M = MetaWeights()
+    m = lambda *s: torch.empty(*s, dtype=DT, device="meta")
+    imagedream_unet(
+        M, PAPER_IMAGEDREAM, m(5, 4, 32, 32), m(5), m(5, 77, 1024), m(5, 16), 5, m(5, 257, 1280), m(1, 4, 32, 32)
+    )
+    meta = {"config": json.dumps({"unet": cfg, "num_views": views, "paper_keys": M.w})}
+    save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "models_imagedream.safetensors"), metadata=meta)
 
 
 def grad_fixture(out):
@@ -358,6 +492,7 @@ def main():
     unet_fixture(a.out)
     grad_fixture(a.out)
     vae_fixture(a.out)
+    imagedream_fixture(a.out)
 
 
 if __name__ == "__main__":

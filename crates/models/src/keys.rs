@@ -198,7 +198,16 @@ impl ModelKind {
                 Component::vae("vae", "first_stage_model", &vae)?,
             ],
             ModelKind::Vae => vec![Component::vae("vae", "", &vae)?],
-            ModelKind::ImageDream | ModelKind::IdArb => {
+            // ImageDream's own checkpoint keeps the VAE under `vae_model.` (its interface names).
+            ModelKind::ImageDream => vec![
+                unet(if tiny {
+                    UNetConfig::imagedream_tiny()
+                } else {
+                    UNetConfig::imagedream()
+                })?,
+                Component::vae("vae", "vae_model", &vae)?,
+            ],
+            ModelKind::IdArb => {
                 return Err(Error::arg(
                     "model",
                     format!("`{}` is not available yet", self.as_str()),

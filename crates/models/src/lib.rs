@@ -31,6 +31,6 @@ pub use ddim::{cfg_combine, guided, Ddim, DdimConfig, Prediction, TimestepSpacin
 pub use lgaa::{GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, Splats, Switcher};
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use schedule::NoiseSchedule;
-pub use unet::{UNet, UNetConfig, UNetOutput};
+pub use unet::{imagedream_frames, ImagePromptConfig, UNet, UNetConfig, UNetOutput};
 pub use vae::{VaeConfig, VaeDecoder, VaeEncoder};
 pub use wrapper::{Wrapper, WrapperOutput};

@@ -3,10 +3,16 @@
 //! `out.{0,2}`. Build it at `vb.pp("model").pp("diffusion_model")` for an MVDream checkpoint
 //! ([`LDM_PREFIX`]). Its forward returns, besides the noise prediction, the features LGAA consumes:
 //! every encoder skip feature `X_res`, the middle block's output and every output block's output.
+//!
+//! The ImageDream variant ([`UNetConfig::imagedream`], FACTS §1) adds an image prompt: a
+//! [`Resampler`] (`image_embed`) turns CLIP image features into `num_tokens` image tokens, which
+//! are appended to the text context (`context = [text; image tokens]`, [`UNet::image_tokens`]) and
+//! attended through `to_k_ip`/`to_v_ip` in every cross-attention; and each object gets a 5th view,
+//! the clean reference-image latent with a zero camera ([`imagedream_frames`]).
 
 use crate::layers::{
-    timestep_embedding, Conv2d, Downsample, GroupNorm, ResBlock, SpatialTransformer, TimeEmbed,
-    Upsample,
+    timestep_embedding, Conv2d, Downsample, GroupNorm, ResBlock, Resampler, ResamplerConfig,
+    SpatialTransformer, TimeEmbed, Upsample,
 };
 use crate::params::{load_tensors, ParamStore, Unused, VarBuilder};
 use lgaa_autodiff::Var;
@@ -31,6 +37,18 @@ pub struct UNetConfig {
     /// Width of the camera input (16 = a flattened 4×4); `None` for a UNet without camera.
     pub camera_dim: Option<usize>,
     pub transformer_depth: usize,
+    /// ImageDream's image prompt (`None` for MVDream and SD).
+    pub image_prompt: Option<ImagePromptConfig>,
+}
+
+/// ImageDream's image prompt: `num_tokens` image tokens at the end of the context, attended with
+/// weight `weight` (`ip_weight`) through `to_k_ip`/`to_v_ip`, made by a `Resampler` from CLIP image
+/// features (or given directly when `resampler` is `None`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImagePromptConfig {
+    pub num_tokens: usize,
+    pub weight: f64,
+    pub resampler: Option<ResamplerConfig>,
 }
 
 impl UNetConfig {
@@ -47,6 +65,20 @@ impl UNetConfig {
             context_dim: 1024,
             camera_dim: Some(16),
             transformer_depth: 1,
+            image_prompt: None,
+        }
+    }
+
+    /// ImageDream on SD-2.1 base (`sd_v2_base_ipmv.yaml`): MVDream's UNet with 16 image tokens
+    /// (`ip_weight` 1) from the ImageDream Resampler over CLIP ViT-H/14 features.
+    pub fn imagedream() -> UNetConfig {
+        UNetConfig {
+            image_prompt: Some(ImagePromptConfig {
+                num_tokens: 16,
+                weight: 1.0,
+                resampler: Some(ResamplerConfig::imagedream()),
+            }),
+            ..UNetConfig::paper()
         }
     }
 
@@ -64,6 +96,29 @@ impl UNetConfig {
             context_dim: 24,
             camera_dim: Some(16),
             transformer_depth: 1,
+            image_prompt: None,
+        }
+    }
+
+    /// [`UNetConfig::tiny`] with a tiny ImageDream image prompt (4 tokens, weight 1, a 2-layer
+    /// Resampler over 20-wide features); `tests/reference/models_reference.py` mirrors it.
+    pub fn imagedream_tiny() -> UNetConfig {
+        UNetConfig {
+            image_prompt: Some(ImagePromptConfig {
+                num_tokens: 4,
+                weight: 1.0,
+                resampler: Some(ResamplerConfig {
+                    dim: 24,
+                    depth: 2,
+                    dim_head: 8,
+                    heads: 3,
+                    num_queries: 4,
+                    embedding_dim: 20,
+                    output_dim: 24,
+                    ff_mult: 2,
+                }),
+            }),
+            ..UNetConfig::tiny()
         }
     }
 
@@ -87,6 +142,19 @@ impl UNetConfig {
                     "width {c} must divide into 32 groups and heads of {} channels",
                     self.num_head_channels
                 ));
+            }
+        }
+        if let Some(ip) = &self.image_prompt {
+            if let Some(r) = &ip.resampler {
+                if r.output_dim != self.context_dim || r.num_queries != ip.num_tokens {
+                    return bad(format!(
+                        "the Resampler gives {} tokens of width {}, the image prompt needs {} of width {}",
+                        r.num_queries, r.output_dim, ip.num_tokens, self.context_dim
+                    ));
+                }
+            }
+            if ip.num_tokens == 0 {
+                return bad("an image prompt needs at least one token".into());
             }
         }
         if self.model_channels % 2 != 0 {
@@ -158,6 +226,8 @@ pub struct UNet {
     pub config: UNetConfig,
     pub time_embed: TimeEmbed,
     pub camera_embed: Option<TimeEmbed>,
+    /// ImageDream's `image_embed` Resampler.
+    pub image_embed: Option<Resampler>,
     pub input_blocks: Vec<Block>,
     pub middle_block: Block,
     pub output_blocks: Vec<Block>,
@@ -173,9 +243,27 @@ impl UNet {
         let mc = cfg.model_channels;
         let ted = cfg.time_embed_dim();
         let hc = cfg.num_head_channels;
+        let ip = cfg
+            .image_prompt
+            .as_ref()
+            .map(|ip| (ip.num_tokens, ip.weight));
         let st = |vb: &VarBuilder, ch: usize| {
-            SpatialTransformer::new(vb, ch, ch / hc, hc, cfg.transformer_depth, cfg.context_dim)
+            SpatialTransformer::with_image_prompt(
+                vb,
+                ch,
+                ch / hc,
+                hc,
+                cfg.transformer_depth,
+                cfg.context_dim,
+                ip,
+            )
         };
+        let image_embed = cfg
+            .image_prompt
+            .as_ref()
+            .and_then(|ip| ip.resampler.as_ref())
+            .map(|r| Resampler::new(&vb.pp("image_embed"), r))
+            .transpose()?;
         let time_embed = TimeEmbed::new(&vb.pp("time_embed"), mc, ted)?;
         let camera_embed = cfg
             .camera_dim
@@ -254,6 +342,7 @@ impl UNet {
             config: cfg.clone(),
             time_embed,
             camera_embed,
+            image_embed,
             input_blocks,
             middle_block,
             output_blocks,
@@ -297,8 +386,23 @@ impl UNet {
         }
     }
 
+    /// ImageDream: CLIP image features `[N, L, 1280]` (penultimate ViT-H/14 hidden states, one row
+    /// per view) → the image tokens `[N, num_tokens, context_dim]` to append to the text context.
+    pub fn image_tokens(&self, features: &Var) -> Result<Var> {
+        self.image_embed
+            .as_ref()
+            .ok_or_else(|| {
+                Error::arg(
+                    "UNet::image_tokens",
+                    "the UNet has no image_embed Resampler",
+                )
+            })?
+            .forward(features)
+    }
+
     /// `x [B·F, C, H, W]`, `timesteps [B·F]`, `context [B·F, L, context_dim]`, `camera [B·F, 16]`,
-    /// `num_views = F` (the views of one object are consecutive).
+    /// `num_views = F` (the views of one object are consecutive). With an image prompt the
+    /// context ends with the image tokens (`cat([text, image_tokens], 1)`).
     pub fn forward(
         &self,
         x: &Var,
@@ -347,4 +451,42 @@ impl UNet {
             emb,
         })
     }
+}
+
+/// ImageDream's input layout (FACTS §1): each object's `V` views followed by the clean
+/// reference-image latent as view `V + 1`, whose camera is zero. `views [B, V, C, h, w]`,
+/// `reference [B, C, h, w]`, `cameras [B, V, 16]` → `x [B·(V+1), C, h, w]` and
+/// `cameras [B·(V+1), 16]`; run the UNet with `num_views = V + 1`.
+pub fn imagedream_frames(
+    views: &Tensor,
+    reference: &Tensor,
+    cameras: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let (b, v) = match views.shape() {
+        &[b, v, _, _, _] => (b, v),
+        s => {
+            return Err(Error::shape(
+                "imagedream_frames",
+                format!("views {s:?}, expected [B, V, C, h, w]"),
+            ))
+        }
+    };
+    let s = &views.shape()[2..];
+    let want_ref: Vec<usize> = std::iter::once(b).chain(s.iter().copied()).collect();
+    if reference.shape() != want_ref || cameras.shape() != [b, v, 16] {
+        return Err(Error::shape(
+            "imagedream_frames",
+            format!(
+                "views {:?}, reference {:?} (expected {want_ref:?}), cameras {:?} (expected [{b}, {v}, 16])",
+                views.shape(),
+                reference.shape(),
+                cameras.shape()
+            ),
+        ));
+    }
+    let r = reference.reshape(&[b, 1, s[0], s[1], s[2]])?;
+    let x = Tensor::cat(&[views, &r], 1)?.reshape(&[b * (v + 1), s[0], s[1], s[2]])?;
+    let zero = Tensor::zeros(&[b, 1, 16], cameras.dtype(), cameras.device())?;
+    let cam = Tensor::cat(&[cameras, &zero], 1)?.reshape(&[b * (v + 1), 16])?;
+    Ok((x, cam))
 }

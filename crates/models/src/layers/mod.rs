@@ -5,11 +5,13 @@
 mod attention;
 mod basic;
 mod embedding;
+mod resampler;
 mod resnet;
 mod transformer;
 
-pub use attention::CrossAttention;
+pub use attention::{CrossAttention, ImagePromptProj};
 pub use basic::{Conv2d, GroupNorm, LayerNorm, Linear};
 pub use embedding::{timestep_embedding, TimeEmbed};
+pub use resampler::{PerceiverAttention, Resampler, ResamplerConfig, ResamplerFeedForward};
 pub use resnet::{Downsample, ResBlock, Upsample};
 pub use transformer::{BasicTransformerBlock, FeedForward, SpatialTransformer};

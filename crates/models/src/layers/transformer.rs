@@ -49,9 +49,29 @@ impl BasicTransformerBlock {
         dim_head: usize,
         context_dim: usize,
     ) -> Result<BasicTransformerBlock> {
+        BasicTransformerBlock::with_image_prompt(vb, dim, heads, dim_head, context_dim, None)
+    }
+
+    /// As [`BasicTransformerBlock::new`]; `ip = (num_tokens, weight)` gives the cross-attention
+    /// ImageDream's image-prompt projections (the self-attention has none).
+    pub fn with_image_prompt(
+        vb: &VarBuilder,
+        dim: usize,
+        heads: usize,
+        dim_head: usize,
+        context_dim: usize,
+        ip: Option<(usize, f64)>,
+    ) -> Result<BasicTransformerBlock> {
         Ok(BasicTransformerBlock {
             attn1: CrossAttention::new(&vb.pp("attn1"), dim, dim, heads, dim_head)?,
-            attn2: CrossAttention::new(&vb.pp("attn2"), dim, context_dim, heads, dim_head)?,
+            attn2: CrossAttention::with_image_prompt(
+                &vb.pp("attn2"),
+                dim,
+                context_dim,
+                heads,
+                dim_head,
+                ip,
+            )?,
             ff: FeedForward::new(&vb.pp("ff"), dim)?,
             norm1: LayerNorm::new(&vb.pp("norm1"), dim, 1e-5)?,
             norm2: LayerNorm::new(&vb.pp("norm2"), dim, 1e-5)?,
@@ -101,18 +121,41 @@ impl SpatialTransformer {
         depth: usize,
         context_dim: usize,
     ) -> Result<SpatialTransformer> {
+        SpatialTransformer::with_image_prompt(
+            vb,
+            channels,
+            heads,
+            dim_head,
+            depth,
+            context_dim,
+            None,
+        )
+    }
+
+    /// As [`SpatialTransformer::new`], every block's cross-attention with ImageDream's
+    /// image-prompt projections when `ip = (num_tokens, weight)`.
+    pub fn with_image_prompt(
+        vb: &VarBuilder,
+        channels: usize,
+        heads: usize,
+        dim_head: usize,
+        depth: usize,
+        context_dim: usize,
+        ip: Option<(usize, f64)>,
+    ) -> Result<SpatialTransformer> {
         let inner = heads * dim_head;
         Ok(SpatialTransformer {
             norm: GroupNorm::new(&vb.pp("norm"), 32, channels, 1e-6)?,
             proj_in: Linear::new(&vb.pp("proj_in"), channels, inner, true)?,
             transformer_blocks: (0..depth)
                 .map(|d| {
-                    BasicTransformerBlock::new(
+                    BasicTransformerBlock::with_image_prompt(
                         &vb.pp("transformer_blocks").pp(d),
                         inner,
                         heads,
                         dim_head,
                         context_dim,
+                        ip,
                     )
                 })
                 .collect::<Result<_>>()?,
