@@ -335,7 +335,7 @@ fn without_appearance_prior_the_geometry_head_predicts_all_channels() {
     let model = LgaaModel::new(&cfg, &store).unwrap();
     assert!(model.appearance_prior.is_none() && model.switchers.is_empty());
     assert_eq!(
-        model.geometry_decoder.head.weight.shape()[0],
+        model.geometry_decoder.head().weight.shape()[0],
         SPLAT_CHANNELS
     );
     assert!(store

@@ -112,7 +112,11 @@ fn gradients_reach_every_zero_conv_and_no_frozen_weight() {
     let u = up[0].value().to_vec::<f64>().unwrap();
     let sh = s.prior.outputs.last().unwrap().shape().to_vec();
     let (n, c, hw) = (sh[0], sh[1], sh[2] * sh[3]);
-    let got = g.get(&wb.zc_out.weight).unwrap().to_vec::<f64>().unwrap();
+    let got = g
+        .get(&wb.zc_out.as_ref().unwrap().weight)
+        .unwrap()
+        .to_vec::<f64>()
+        .unwrap();
     let mut worst = (0.0f64, 0usize);
     for o in 0..c {
         for i in 0..c {

@@ -25,14 +25,21 @@
 //!
 //! Splat `n` of object `b` is pixel `(y, x)` of input view `v` with `n = (v·H + y)·W + x`.
 //!
+//! Ablations (the paper's table), as config fields: without the Switcher (`switcher = false`),
+//! without the appearance prior (`appearance_prior = false`), without the Wrapper
+//! ([`WrapperMode::Cloned`]: trainable clones of the prior's decoder blocks, no zero convs) and
+//! without the Decoder ([`DecoderMode::PixelShuffle`]: PixelShuffle up-sampling stages in place of
+//! the tamed VAE decoder).
+//!
 //! Parameter names: the geometry prior at `model.diffusion_model.*` and the VAE at
 //! `first_stage_model.*` (an MVDream ldm checkpoint), the appearance prior at
 //! `appearance_prior.model.diffusion_model.*`, the trainable adapter under `lgaa.`:
 //! `lgaa.wrapper_geometry.*`, `lgaa.wrapper_appearance.*` ([`Wrapper`] names),
 //! `lgaa.switcher.{k}.{to_geometry,to_appearance}`, `lgaa.decoder_{geometry,appearance}.{proj,
-//! conv_in, head}`.
+//! conv_in, head}`; in the ablations `lgaa.wrapper_*.{middle_block, output_blocks.{i}}.*` (the
+//! cloned blocks, prior names) and `lgaa.decoder_*.{stages.{i}, head}` (PixelShuffle).
 
-use crate::layers::Conv2d;
+use crate::layers::{pixel_shuffle, Conv2d};
 use crate::params::{Init, ParamStore, VarBuilder};
 use crate::schedule::NoiseSchedule;
 use crate::unet::{UNet, UNetConfig, UNetOutput};
@@ -60,6 +67,28 @@ pub const SCALE_MAX: f64 = 0.05;
 /// (`SCALE_MIN + (SCALE_MAX − SCALE_MIN)·sigmoid(−2) ≈ 0.006`).
 pub const SCALE_LOGIT_OFFSET: f64 = 2.0;
 
+/// How each prior's decoder stream is adapted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum WrapperMode {
+    /// The LGAA Wrapper: the prior's frozen blocks plus zero-initialised 1×1 convs.
+    #[default]
+    ZeroConv,
+    /// Ablation "w/o Wrapper": trainable clones of the prior's middle and output blocks,
+    /// initialised from its weights, no zero convs (same names under `lgaa.wrapper_*`).
+    Cloned,
+}
+
+/// What turns the final stream features into splatter images.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum DecoderMode {
+    /// The LGAA Decoder: the tamed SD VAE decoder ([`GaussianDecoder`]).
+    #[default]
+    Gaussian,
+    /// Ablation "w/o Decoder": `log2 f` trainable PixelShuffle(2) stages (three for SD's f = 8)
+    /// and a 3×3 head ([`PixelShuffleDecoder`]); the VAE decoder is not used.
+    PixelShuffle,
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct LgaaConfig {
     /// The geometry prior; the appearance prior has the same shape.
@@ -75,6 +104,10 @@ pub struct LgaaConfig {
     pub appearance_prior: bool,
     /// Gradient checkpointing of the wrapped blocks.
     pub recompute: bool,
+    /// The Wrapper or its ablation.
+    pub wrapper: WrapperMode,
+    /// The Gaussian decoder or its ablation.
+    pub decoder: DecoderMode,
 }
 
 impl LgaaConfig {
@@ -88,6 +121,8 @@ impl LgaaConfig {
             switcher: true,
             appearance_prior: true,
             recompute: true,
+            wrapper: WrapperMode::ZeroConv,
+            decoder: DecoderMode::Gaussian,
         }
     }
 
@@ -101,6 +136,8 @@ impl LgaaConfig {
             switcher: true,
             appearance_prior: true,
             recompute: false,
+            wrapper: WrapperMode::ZeroConv,
+            decoder: DecoderMode::Gaussian,
         }
     }
 
@@ -303,6 +340,79 @@ impl GaussianDecoder {
     }
 }
 
+/// The "w/o Decoder" ablation: `stages` 3×3 convs `C_i → 4·C_{i+1}` each followed by
+/// PixelShuffle(2) and SiLU (widths halve, at least 16), then a 3×3 `head` to the splat channels:
+/// `[N, in, h, w] → [N, out, h·2^stages, w·2^stages]`. Trainable, PyTorch default init; names
+/// `stages.{i}`, `head`.
+#[derive(Clone, Debug)]
+pub struct PixelShuffleDecoder {
+    pub stages: Vec<Conv2d>,
+    pub head: Conv2d,
+}
+
+impl PixelShuffleDecoder {
+    /// `factor`: the spatial up-sampling, a power of two (the VAE's f).
+    pub fn new(
+        vb: &VarBuilder,
+        in_channels: usize,
+        out_channels: usize,
+        factor: usize,
+    ) -> Result<PixelShuffleDecoder> {
+        if !factor.is_power_of_two() {
+            return Err(Error::arg(
+                "PixelShuffleDecoder",
+                format!("up-sampling factor {factor} is not a power of two"),
+            ));
+        }
+        let vb = vb.trainable().init_missing();
+        let mut c = in_channels;
+        let mut stages = vec![];
+        for i in 0..factor.trailing_zeros() as usize {
+            let next = (c / 2).max(16);
+            stages.push(Conv2d::new(&vb.pp("stages").pp(i), c, 4 * next, 3, 1, 1)?);
+            c = next;
+        }
+        Ok(PixelShuffleDecoder {
+            stages,
+            head: Conv2d::new(&vb.pp("head"), c, out_channels, 3, 1, 1)?,
+        })
+    }
+
+    /// `[N, in_channels, h, w] → [N, out_channels, h·f, w·f]` (raw, before the activations).
+    pub fn forward(&self, x: &Var) -> Result<Var> {
+        let mut h = x.clone();
+        for s in &self.stages {
+            h = pixel_shuffle(&s.forward(&h)?, 2)?.silu()?;
+        }
+        self.head.forward(&h)
+    }
+}
+
+/// The decoder of one branch: the LGAA Gaussian decoder or the PixelShuffle ablation.
+#[derive(Clone, Debug)]
+pub enum SplatDecoder {
+    Gaussian(GaussianDecoder),
+    PixelShuffle(PixelShuffleDecoder),
+}
+
+impl SplatDecoder {
+    /// `[N, in_channels, h, w] → [N, out_channels, h·f, w·f]` (raw).
+    pub fn forward(&self, x: &Var) -> Result<Var> {
+        match self {
+            SplatDecoder::Gaussian(d) => d.forward(x),
+            SplatDecoder::PixelShuffle(d) => d.forward(x),
+        }
+    }
+
+    /// The last conv (its output channels are the splat channels of the branch).
+    pub fn head(&self) -> &Conv2d {
+        match self {
+            SplatDecoder::Gaussian(d) => &d.head,
+            SplatDecoder::PixelShuffle(d) => &d.head,
+        }
+    }
+}
+
 /// The intermediate features of one pass (for tests and inspection).
 #[derive(Clone, Debug)]
 pub struct LgaaFeatures {
@@ -324,8 +434,8 @@ pub struct LgaaModel {
     pub appearance_wrapper: Option<Wrapper>,
     /// One per aligned block (empty without the switcher).
     pub switchers: Vec<Switcher>,
-    pub geometry_decoder: GaussianDecoder,
-    pub appearance_decoder: Option<GaussianDecoder>,
+    pub geometry_decoder: SplatDecoder,
+    pub appearance_decoder: Option<SplatDecoder>,
     trainable: Vec<(String, Var)>,
 }
 
@@ -343,28 +453,35 @@ impl LgaaModel {
         let adapter = root.pp(ADAPTER_PREFIX).trainable().init_missing();
         let vae_vb = at(&frozen, VAE_PREFIX);
         let encoder = VaeEncoder::new(&cfg.vae, &vae_vb)?;
-        let vae_decoder = VaeDecoder::new(&cfg.vae, &vae_vb)?;
+        // The "w/o Decoder" ablation does not use (nor need) the VAE decoder.
+        let vae_decoder = match cfg.decoder {
+            DecoderMode::Gaussian => Some(VaeDecoder::new(&cfg.vae, &vae_vb)?),
+            DecoderMode::PixelShuffle => None,
+        };
         let geometry_prior = UNet::new(&cfg.prior, &at(&frozen, GEOMETRY_PRIOR_PREFIX))?;
         let appearance_prior = cfg
             .appearance_prior
             .then(|| UNet::new(&cfg.prior, &at(&frozen, APPEARANCE_PRIOR_PREFIX)))
             .transpose()?;
 
-        let mut geometry_wrapper = Wrapper::new(&geometry_prior, &adapter.pp("wrapper_geometry"))?;
-        geometry_wrapper.recompute = cfg.recompute;
+        let wrap = |prior: &UNet, name: &str, prior_prefix: &str| -> Result<Wrapper> {
+            let vb = adapter.pp(name);
+            let mut w = match cfg.wrapper {
+                WrapperMode::ZeroConv => Wrapper::new(prior, &vb)?,
+                WrapperMode::Cloned => Wrapper::cloned(prior, &vb, prior_prefix)?,
+            };
+            w.recompute = cfg.recompute;
+            Ok(w)
+        };
+        let geometry_wrapper = wrap(&geometry_prior, "wrapper_geometry", GEOMETRY_PRIOR_PREFIX)?;
         let appearance_wrapper = appearance_prior
             .as_ref()
-            .map(|p| {
-                Wrapper::new(p, &adapter.pp("wrapper_appearance")).map(|mut w| {
-                    w.recompute = cfg.recompute;
-                    w
-                })
-            })
+            .map(|p| wrap(p, "wrapper_appearance", APPEARANCE_PRIOR_PREFIX))
             .transpose()?;
         // Stream widths of the aligned blocks: the middle block, then every output block.
         let widths: Vec<usize> = std::iter::once(&geometry_wrapper.middle_block)
             .chain(&geometry_wrapper.output_blocks)
-            .map(|b| b.zc_out.weight.shape()[0])
+            .map(|b| b.out_channels)
             .collect();
         let switchers = if cfg.switcher {
             widths
@@ -383,22 +500,20 @@ impl LgaaModel {
         } else {
             SPLAT_CHANNELS
         };
-        let geometry_decoder = GaussianDecoder::new(
-            &adapter.pp("decoder_geometry"),
-            &vae_decoder,
-            last,
-            geometry_channels,
-        )?;
+        let factor = 1usize << (cfg.vae.ch_mult.len() - 1);
+        let decoder = |name: &str, out: usize| -> Result<SplatDecoder> {
+            let vb = adapter.pp(name);
+            Ok(match &vae_decoder {
+                Some(trunk) => SplatDecoder::Gaussian(GaussianDecoder::new(&vb, trunk, last, out)?),
+                None => {
+                    SplatDecoder::PixelShuffle(PixelShuffleDecoder::new(&vb, last, out, factor)?)
+                }
+            })
+        };
+        let geometry_decoder = decoder("decoder_geometry", geometry_channels)?;
         let appearance_decoder = cfg
             .appearance_prior
-            .then(|| {
-                GaussianDecoder::new(
-                    &adapter.pp("decoder_appearance"),
-                    &vae_decoder,
-                    last,
-                    MATERIAL_CHANNELS,
-                )
-            })
+            .then(|| decoder("decoder_appearance", MATERIAL_CHANNELS))
             .transpose()?;
         let prefix = format!("{ADAPTER_PREFIX}.");
         let trainable = store

@@ -28,7 +28,10 @@ pub mod vae;
 pub mod wrapper;
 
 pub use ddim::{cfg_combine, guided, Ddim, DdimConfig, Prediction, TimestepSpacing};
-pub use lgaa::{GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, Splats, Switcher};
+pub use lgaa::{
+    DecoderMode, GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, PixelShuffleDecoder,
+    SplatDecoder, Splats, Switcher, WrapperMode,
+};
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use schedule::NoiseSchedule;
 pub use unet::{imagedream_frames, ImagePromptConfig, UNet, UNetConfig, UNetOutput};

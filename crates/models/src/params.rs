@@ -128,6 +128,9 @@ pub struct VarBuilder {
     path: String,
     trainable: bool,
     init_missing: bool,
+    /// `(this builder's path, another path)`: parameters not in the source start as copies of the
+    /// already declared parameter at the same relative path under the other one.
+    init_from: Option<(String, String)>,
 }
 
 /// A stable 64-bit hash (FNV-1a, then SplitMix's finaliser) of a parameter name, so per-parameter
@@ -288,6 +291,7 @@ impl ParamStore {
             path: String::new(),
             trainable: true,
             init_missing: false,
+            init_from: None,
         }
     }
 
@@ -434,9 +438,14 @@ impl Inner {
         init: Init,
         trainable: bool,
         init_missing: bool,
+        copy_of: Option<Tensor>,
     ) -> Result<Var> {
         let (dtype, device) = (self.dtype, self.device.clone());
         let from_init = |seed: u64| -> Result<Tensor> {
+            if let Some(t) = &copy_of {
+                // Shares the storage: optimizers copy a shared parameter before writing it.
+                return Ok(t.clone());
+            }
             let s = name_seed(seed, name);
             match init {
                 Init::Const(c) => Tensor::full(c, shape, dtype, &device),
@@ -523,6 +532,18 @@ impl VarBuilder {
         }
     }
 
+    /// Parameters under this builder that the source does not hold start as copies of the
+    /// parameters at the same relative path under `from` (already declared, e.g. the frozen
+    /// prior's blocks): trainable clones of pretrained layers (the LGAA "w/o Wrapper" ablation).
+    /// Implies [`VarBuilder::init_missing`].
+    pub fn init_from(&self, from: &str) -> VarBuilder {
+        VarBuilder {
+            init_missing: true,
+            init_from: Some((self.path.clone(), from.to_string())),
+            ..self.clone()
+        }
+    }
+
     /// Parameters under this builder are initialised when the source does not hold them (the new
     /// layers of an adapter built over a pretrained checkpoint) instead of being reported missing.
     pub fn init_missing(&self) -> VarBuilder {
@@ -566,7 +587,46 @@ impl VarBuilder {
             }
             return Ok(e.var.clone());
         }
-        let var = g.create(&full, shape, init, self.trainable, self.init_missing)?;
+        let copy_of = match &self.init_from {
+            Some((here, from)) => {
+                let rel = full
+                    .strip_prefix(here.as_str())
+                    .unwrap_or(&full)
+                    .trim_start_matches('.');
+                let src = match (from.is_empty(), rel.is_empty()) {
+                    (true, _) => rel.to_string(),
+                    (false, true) => from.clone(),
+                    (false, false) => format!("{from}.{rel}"),
+                };
+                let i = *g.index.get(&src).ok_or_else(|| {
+                    Error::arg(
+                        "VarBuilder::init_from",
+                        format!("`{full}` is to start as a copy of `{src}`, which is not declared"),
+                    )
+                })?;
+                let e = &g.entries[i];
+                if e.info.shape != shape {
+                    return Err(Error::shape(
+                        "VarBuilder::init_from",
+                        format!(
+                            "`{full}` {} cannot copy `{src}` {}",
+                            shown(shape),
+                            shown(&e.info.shape)
+                        ),
+                    ));
+                }
+                Some(e.var.value().clone())
+            }
+            None => None,
+        };
+        let var = g.create(
+            &full,
+            shape,
+            init,
+            self.trainable,
+            self.init_missing,
+            copy_of,
+        )?;
         let i = g.entries.len();
         g.entries.push(Entry {
             info: ParamInfo {

@@ -167,6 +167,71 @@ impl UNetConfig {
     }
 }
 
+/// The SpatialTransformer of a `ch`-wide level (heads of `num_head_channels`).
+fn transformer(cfg: &UNetConfig, vb: &VarBuilder, ch: usize) -> Result<SpatialTransformer> {
+    let hc = cfg.num_head_channels;
+    let ip = cfg
+        .image_prompt
+        .as_ref()
+        .map(|ip| (ip.num_tokens, ip.weight));
+    SpatialTransformer::with_image_prompt(
+        vb,
+        ch,
+        ch / hc,
+        hc,
+        cfg.transformer_depth,
+        cfg.context_dim,
+        ip,
+    )
+}
+
+/// The middle block and the output blocks, from the encoder's final width `ch`, downsample factor
+/// `ds` and skip widths `chans` (push order); returns them and the final width.
+fn build_decoder(
+    cfg: &UNetConfig,
+    vb: &VarBuilder,
+    mut ch: usize,
+    mut ds: usize,
+    mut chans: Vec<usize>,
+) -> Result<(Block, Vec<Block>, usize)> {
+    let (mc, ted) = (cfg.model_channels, cfg.time_embed_dim());
+    let st = |vb: &VarBuilder, ch: usize| transformer(cfg, vb, ch);
+    let mb = vb.pp("middle_block");
+    let middle_block = Block {
+        layers: vec![
+            Layer::Res(ResBlock::new(&mb.pp(0), ch, ch, ted)?),
+            Layer::Attn(st(&mb.pp(1), ch)?),
+            Layer::Res(ResBlock::new(&mb.pp(2), ch, ch, ted)?),
+        ],
+    };
+    let ob = vb.pp("output_blocks");
+    let mut output_blocks = vec![];
+    for (level, &mult) in cfg.channel_mult.iter().enumerate().rev() {
+        for i in 0..=cfg.num_res_blocks {
+            let ich = chans
+                .pop()
+                .ok_or_else(|| Error::arg("UNet", "skip channel bookkeeping"))?;
+            let b = ob.pp(output_blocks.len());
+            let mut layers = vec![Layer::Res(ResBlock::new(
+                &b.pp(0),
+                ch + ich,
+                mc * mult,
+                ted,
+            )?)];
+            ch = mc * mult;
+            if cfg.attention_resolutions.contains(&ds) {
+                layers.push(Layer::Attn(st(&b.pp(1), ch)?));
+            }
+            if level > 0 && i == cfg.num_res_blocks {
+                layers.push(Layer::Up(Upsample::new(&b.pp(layers.len()), ch)?));
+                ds /= 2;
+            }
+            output_blocks.push(Block { layers });
+        }
+    }
+    Ok((middle_block, output_blocks, ch))
+}
+
 /// One entry of a `TimestepEmbedSequential`.
 #[derive(Clone, Debug)]
 pub enum Layer {
@@ -242,22 +307,7 @@ impl UNet {
         cfg.validate()?;
         let mc = cfg.model_channels;
         let ted = cfg.time_embed_dim();
-        let hc = cfg.num_head_channels;
-        let ip = cfg
-            .image_prompt
-            .as_ref()
-            .map(|ip| (ip.num_tokens, ip.weight));
-        let st = |vb: &VarBuilder, ch: usize| {
-            SpatialTransformer::with_image_prompt(
-                vb,
-                ch,
-                ch / hc,
-                hc,
-                cfg.transformer_depth,
-                cfg.context_dim,
-                ip,
-            )
-        };
+        let st = |vb: &VarBuilder, ch: usize| transformer(cfg, vb, ch);
         let image_embed = cfg
             .image_prompt
             .as_ref()
@@ -304,40 +354,8 @@ impl UNet {
                 ds *= 2;
             }
         }
-        let mb = vb.pp("middle_block");
-        let middle_block = Block {
-            layers: vec![
-                Layer::Res(ResBlock::new(&mb.pp(0), ch, ch, ted)?),
-                Layer::Attn(st(&mb.pp(1), ch)?),
-                Layer::Res(ResBlock::new(&mb.pp(2), ch, ch, ted)?),
-            ],
-        };
-        let ob = vb.pp("output_blocks");
         let skip_channels = chans.clone();
-        let mut output_blocks = vec![];
-        for (level, &mult) in cfg.channel_mult.iter().enumerate().rev() {
-            for i in 0..=cfg.num_res_blocks {
-                let ich = chans
-                    .pop()
-                    .ok_or_else(|| Error::arg("UNet", "skip channel bookkeeping"))?;
-                let b = ob.pp(output_blocks.len());
-                let mut layers = vec![Layer::Res(ResBlock::new(
-                    &b.pp(0),
-                    ch + ich,
-                    mc * mult,
-                    ted,
-                )?)];
-                ch = mc * mult;
-                if cfg.attention_resolutions.contains(&ds) {
-                    layers.push(Layer::Attn(st(&b.pp(1), ch)?));
-                }
-                if level > 0 && i == cfg.num_res_blocks {
-                    layers.push(Layer::Up(Upsample::new(&b.pp(layers.len()), ch)?));
-                    ds /= 2;
-                }
-                output_blocks.push(Block { layers });
-            }
-        }
+        let (middle_block, output_blocks, ch) = build_decoder(cfg, vb, ch, ds, chans)?;
         Ok(UNet {
             config: cfg.clone(),
             time_embed,
@@ -384,6 +402,29 @@ impl UNet {
             // MVDream without a camera (e.g. ImageDream's reference view uses a zero camera instead).
             _ => Ok(emb),
         }
+    }
+
+    /// Only the middle block and the output blocks of a UNet built from `cfg`, at `vb` (whose
+    /// `middle_block` / `output_blocks` children they are): the decoder LGAA wraps, e.g. as
+    /// trainable clones of a prior's ([`VarBuilder::init_from`]).
+    pub fn decoder_blocks(cfg: &UNetConfig, vb: &VarBuilder) -> Result<(Block, Vec<Block>)> {
+        cfg.validate()?;
+        // The encoder's channel bookkeeping, without its parameters.
+        let mc = cfg.model_channels;
+        let mut chans = vec![mc];
+        let (mut ch, mut ds) = (mc, 1);
+        for (level, &mult) in cfg.channel_mult.iter().enumerate() {
+            for _ in 0..cfg.num_res_blocks {
+                ch = mult * mc;
+                chans.push(ch);
+            }
+            if level + 1 != cfg.channel_mult.len() {
+                chans.push(ch);
+                ds *= 2;
+            }
+        }
+        let (m, o, _) = build_decoder(cfg, vb, ch, ds, chans)?;
+        Ok((m, o))
     }
 
     /// ImageDream: CLIP image features `[N, L, 1280]` (penultimate ViT-H/14 hidden states, one row

@@ -11,6 +11,11 @@
 //!
 //! Parameter names, under the builder given to [`Wrapper::new`]: `middle_block.zc_out`,
 //! `output_blocks.{i}.zc_skip`, `output_blocks.{i}.zc_out` (each a 1×1 conv `weight`/`bias`).
+//!
+//! The paper's "w/o Wrapper" ablation ([`Wrapper::cloned`]): the blocks are trainable clones of
+//! the prior's, initialised from its weights, and there are no zero convs: `Y' = F'(X_in, X_res, C)`.
+//! At initialisation this too reproduces the prior's decoder exactly. The clones are named as the
+//! prior names its blocks (`middle_block.*`, `output_blocks.{i}.*`) under the given builder.
 
 use crate::layers::Conv2d;
 use crate::params::{Init, VarBuilder};
@@ -23,10 +28,12 @@ use std::sync::Arc;
 pub struct WrappedBlock {
     /// The prior's frozen block (shared weights).
     pub block: Block,
-    /// `ZC` on the skip feature; `None` for the middle block.
+    /// `ZC` on the skip feature; `None` for the middle block (and for cloned blocks).
     pub zc_skip: Option<Conv2d>,
-    /// `ZC` on the prior's output `Y`.
-    pub zc_out: Conv2d,
+    /// `ZC` on the prior's output `Y`; `None` for cloned blocks.
+    pub zc_out: Option<Conv2d>,
+    /// Width of the block's output `Y`.
+    pub out_channels: usize,
 }
 
 #[derive(Clone, Debug)]
@@ -36,6 +43,8 @@ pub struct Wrapper {
     /// Run each wrapped block under gradient checkpointing (its activations are recomputed
     /// during backward instead of kept).
     pub recompute: bool,
+    /// The "w/o Wrapper" ablation: trainable cloned blocks, no zero convs.
+    pub cloned: bool,
 }
 
 /// The wrapped decoder stream.
@@ -74,23 +83,49 @@ impl Wrapper {
         let middle_block = WrappedBlock {
             block: prior.middle_block.clone(),
             zc_skip: None,
-            zc_out: zero_conv(&vb.pp("middle_block").pp("zc_out"), mid_ch)?,
+            zc_out: Some(zero_conv(&vb.pp("middle_block").pp("zc_out"), mid_ch)?),
+            out_channels: mid_ch,
         };
         let n = prior.output_blocks.len();
         let mut output_blocks = Vec::with_capacity(n);
         for (i, b) in prior.output_blocks.iter().enumerate() {
             let skip_ch = prior.skip_channels[prior.skip_channels.len() - 1 - i];
             let p = vb.pp("output_blocks").pp(i);
+            let out_ch = out_channels(b)?;
             output_blocks.push(WrappedBlock {
                 block: b.clone(),
                 zc_skip: Some(zero_conv(&p.pp("zc_skip"), skip_ch)?),
-                zc_out: zero_conv(&p.pp("zc_out"), out_channels(b)?)?,
+                zc_out: Some(zero_conv(&p.pp("zc_out"), out_ch)?),
+                out_channels: out_ch,
             });
         }
         Ok(Wrapper {
             middle_block,
             output_blocks,
             recompute: false,
+            cloned: false,
+        })
+    }
+
+    /// The "w/o Wrapper" ablation: trainable copies of `prior`'s middle and output blocks under
+    /// `vb`, starting from the weights of the prior built at `prior_path` (the path of the builder
+    /// the prior was built from, e.g. `model.diffusion_model`) unless `vb`'s source holds them.
+    pub fn cloned(prior: &UNet, vb: &VarBuilder, prior_path: &str) -> Result<Wrapper> {
+        let vb = vb.trainable().init_from(prior_path);
+        let (middle, outputs) = UNet::decoder_blocks(&prior.config, &vb)?;
+        let wrap = |block: Block| -> Result<WrappedBlock> {
+            Ok(WrappedBlock {
+                out_channels: out_channels(&block)?,
+                block,
+                zc_skip: None,
+                zc_out: None,
+            })
+        };
+        Ok(Wrapper {
+            middle_block: wrap(middle)?,
+            output_blocks: outputs.into_iter().map(wrap).collect::<Result<_>>()?,
+            recompute: false,
+            cloned: true,
         })
     }
 
@@ -188,9 +223,11 @@ impl Wrapper {
         context: Option<&Var>,
         views: usize,
     ) -> Result<Var> {
-        // The block's input: X_in, or cat(X_in, X_res + ZC(X_res)) for an output block.
+        // The block's input: X_in, or cat(X_in, X_res + ZC(X_res)) for an output block
+        // (cat(X_in, X_res) for a cloned one).
         let input = match (skip, &wb.zc_skip) {
             (Some(s), Some(zc)) => Var::cat(&[x_in, &s.add(&zc.forward(s)?)?], 1)?,
+            (Some(s), None) if self.cloned => Var::cat(&[x_in, s], 1)?,
             (None, None) => x_in.clone(),
             _ => {
                 return Err(Error::arg(
@@ -221,6 +258,9 @@ impl Wrapper {
         } else {
             wb.block.forward(&input, emb, context, views)?
         };
-        f.add(&wb.zc_out.forward(y)?)
+        match &wb.zc_out {
+            Some(zc) => f.add(&zc.forward(y)?),
+            None => Ok(f),
+        }
     }
 }

@@ -110,6 +110,23 @@ impl Conv2d {
     }
 }
 
+/// torch `nn.PixelShuffle(r)`: `[N, C·r², H, W] → [N, C, H·r, W·r]` with
+/// `out[n, c, h·r + i, w·r + j] = in[n, c·r² + i·r + j, h, w]` (a reshape and a permute).
+pub fn pixel_shuffle(x: &Var, r: usize) -> Result<Var> {
+    let (n, c, h, w) = match x.shape() {
+        &[n, c, h, w] if r > 0 && c % (r * r) == 0 => (n, c / (r * r), h, w),
+        s => {
+            return Err(Error::shape(
+                "pixel_shuffle",
+                format!("input {s:?}, expected [N, C·{r}², H, W]"),
+            ))
+        }
+    };
+    x.reshape(&[n, c, r, r, h, w])?
+        .permute(&[0, 1, 4, 2, 5, 3])?
+        .reshape(&[n, c, h * r, w * r])
+}
+
 /// torch `nn.GroupNorm(groups, channels, eps)` with affine parameters.
 #[derive(Clone, Debug)]
 pub struct GroupNorm {

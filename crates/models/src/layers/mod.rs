@@ -10,7 +10,7 @@ mod resnet;
 mod transformer;
 
 pub use attention::{CrossAttention, ImagePromptProj};
-pub use basic::{Conv2d, GroupNorm, LayerNorm, Linear};
+pub use basic::{pixel_shuffle, Conv2d, GroupNorm, LayerNorm, Linear};
 pub use embedding::{timestep_embedding, TimeEmbed};
 pub use resampler::{PerceiverAttention, Resampler, ResamplerConfig, ResamplerFeedForward};
 pub use resnet::{Downsample, ResBlock, Upsample};
