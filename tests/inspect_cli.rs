@@ -277,3 +277,27 @@ fn model_report_matches_every_key_of_an_imagedream_file() {
     assert!(u["missing"].as_array().unwrap().is_empty());
     assert!(u["extra"].as_array().unwrap().is_empty());
 }
+
+#[test]
+fn model_report_matches_every_key_of_an_idarb_file() {
+    let file = fixtures_dir().join("models_idarb.safetensors");
+    let v = json(&[
+        "inspect",
+        file.to_str().unwrap(),
+        "--model",
+        "idarb",
+        "--size",
+        "tiny",
+        "--json",
+    ]);
+    let weights = v["tensors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|t| t["name"].as_str().unwrap().starts_with(UNET))
+        .count();
+    let u = component(&v, "unet");
+    assert_eq!(u["expected"].as_u64().unwrap() as usize, weights);
+    assert_eq!(u["matching"].as_u64().unwrap() as usize, weights);
+    assert!(u["missing"].as_array().unwrap().is_empty());
+}

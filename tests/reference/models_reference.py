@@ -21,6 +21,10 @@
    reference latent in place of the last frame, zero camera); inputs, output and features. Its
    metadata also lists every key and shape of the paper-size ImageDream UNet, found by running the
    same functional model on PyTorch's meta device (no memory, no compute).
+6. models_idarb.safetensors: the IDArb-style appearance UNet (`UNetConfig::idarb_tiny()`: 8 input
+   channels, no camera MLP, 3 domains): attn1 across the domains of a view, attn_mv across the
+   views of a domain with 4-DoF CaPE on its queries and keys, batch order (object, view, domain);
+   inputs, output and features; the metadata lists the paper-size keys (meta device).
 3. models_grad.safetensors: gradient parity through frozen blocks: x → frozen ResBlock →
    trainable 1×1 conv → frozen SpatialTransformer (2 views) → Σ out·up; gradients with respect
    to the conv's weight and bias and to x (torch autograd, float64).
@@ -196,7 +200,35 @@ def attention(W, p, x, ctx, c, cctx, heads, ip=None):
     return linear(W, p + ".to_out.0", o, c, c)
 
 
-def spatial_transformer(W, p, x, ctx, c, cfg, views):
+def rotate_every_two(x):
+    """IDArb's CaPE helper: (x0, x1, x2, x3, …) → (−x1, x0, −x3, x2, …)."""
+    x = x.reshape(*x.shape[:-1], x.shape[-1] // 2, 2)
+    x1, x2 = x.unbind(dim=-1)
+    return torch.stack((-x2, x1), dim=-1).flatten(-2)
+
+
+def cape_attention(W, p, x, c, heads, pose, n_domains, n_views, l):
+    """IDArb's cross-view attention: x is (b·t, m·l, c); pose (b, m, n) is repeated to every
+    domain and token ('b t d -> (b m) (t l) d' in IDArb's names, m = domains, t = views) and
+    rotates q and k: m = repeat(p, 'b l n -> b l (n k)'), q·cos(m) + rotate_every_two(q)·sin(m)."""
+    q = linear(W, p + ".to_q", x, c, c, bias=False)
+    k = linear(W, p + ".to_k", x, c, c, bias=False)
+    v = linear(W, p + ".to_v", x, c, c, bias=False)
+    if pose is not None:
+        b = pose.shape[0]
+        pe = pose[:, None, :, None, :].expand(b, n_domains, n_views, l, pose.shape[-1]).reshape(b * n_domains, n_views * l, -1)
+        m = pe.repeat_interleave(c // pose.shape[-1], dim=-1)
+        q = q * m.cos() + rotate_every_two(q) * m.sin()
+        k = k * m.cos() + rotate_every_two(k) * m.sin()
+    bt, n, _ = q.shape
+    d = c // heads
+    split = lambda t: t.reshape(bt, n, heads, d).permute(0, 2, 1, 3)
+    w = torch.softmax(split(q) @ split(k).transpose(-1, -2) * d**-0.5, dim=-1)
+    o = (w @ split(v)).permute(0, 2, 1, 3).reshape(bt, n, c)
+    return linear(W, p + ".to_out.0", o, c, c)
+
+
+def spatial_transformer(W, p, x, ctx, c, cfg, views, pose=None):
     ip = cfg.get("image_prompt")
     ip = (ip["num_tokens"], ip["weight"]) if ip else None
     heads = c // cfg["num_head_channels"]
@@ -205,13 +237,27 @@ def spatial_transformer(W, p, x, ctx, c, cfg, views):
     h = gn(W, p + ".norm", x, c, 1e-6)
     h = h.permute(0, 2, 3, 1).reshape(bf, hh * ww, c)
     h = linear(W, p + ".proj_in", h, c, c)
+    dom = cfg.get("domains")
     for d in range(cfg["transformer_depth"]):
         q = f"{p}.transformer_blocks.{d}"
-        # multi-view self-attention: (b·f, l, c) → (b, f·l, c)
-        hm = h.reshape(bf // views, views * hh * ww, c)
-        n1 = ln(W, q + ".norm1", hm, c)
-        hm = attention(W, q + ".attn1", n1, n1, c, c, heads) + hm
-        h = hm.reshape(bf, hh * ww, c)
+        if dom:
+            # IDArb: cross-domain attention '(b t) l c -> b (t l) c' over the t domains of a view,
+            # then cross-view attention '(b m t) l c -> (b t) (m l) c' with CaPE.
+            nt, l = dom["num_domains"], hh * ww
+            hm = h.reshape(bf // nt, nt * l, c)
+            n1 = ln(W, q + ".norm1", hm, c)
+            hm = attention(W, q + ".attn1", n1, n1, c, c, heads) + hm
+            h = hm.reshape(bf, l, c)
+            b = bf // (views * nt)
+            hv = ln(W, q + ".norm_mv", h, c).reshape(b, views, nt, l, c).permute(0, 2, 1, 3, 4).reshape(b * nt, views * l, c)
+            a = cape_attention(W, q + ".attn_mv", hv, c, heads, pose, nt, views, l)
+            h = h + a.reshape(b, nt, views, l, c).permute(0, 2, 1, 3, 4).reshape(bf, l, c)
+        else:
+            # multi-view self-attention: (b·f, l, c) → (b, f·l, c)
+            hm = h.reshape(bf // views, views * hh * ww, c)
+            n1 = ln(W, q + ".norm1", hm, c)
+            hm = attention(W, q + ".attn1", n1, n1, c, c, heads) + hm
+            h = hm.reshape(bf, hh * ww, c)
         h = attention(W, q + ".attn2", ln(W, q + ".norm2", h, c), ctx, c, cc, heads, ip) + h
         f = linear(W, q + ".ff.net.0.proj", ln(W, q + ".norm3", h, c), c, 8 * c)
         val, gate = f.chunk(2, dim=-1)
@@ -245,12 +291,13 @@ def resampler(W, p, feats, r):
     return ln(W, p + ".norm_out", out, r["output_dim"])
 
 
-def unet(W, cfg, x, t, ctx, cam, views):
+def unet(W, cfg, x, t, ctx, cam, views, pose=None):
     mc = cfg["model_channels"]
     ted = 4 * mc
     pre = "model.diffusion_model."
     emb = linear(W, pre + "time_embed.2", F.silu(linear(W, pre + "time_embed.0", timestep_embedding(t, mc), mc, ted)), ted, ted)
-    emb = emb + linear(W, pre + "camera_embed.2", F.silu(linear(W, pre + "camera_embed.0", cam, cfg["camera_dim"], ted)), ted, ted)
+    if cfg.get("camera_dim"):
+        emb = emb + linear(W, pre + "camera_embed.2", F.silu(linear(W, pre + "camera_embed.0", cam, cfg["camera_dim"], ted)), ted, ted)
     feats = {}
     hs = []
     h = conv(W, pre + "input_blocks.0.0", x, cfg["in_channels"], mc, 3)
@@ -264,7 +311,7 @@ def unet(W, cfg, x, t, ctx, cam, views):
             h = resblock(W, p + ".0", h, emb, ch, mult * mc, ted)
             ch = mult * mc
             if ds in cfg["attention_resolutions"]:
-                h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views)
+                h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views, pose)
             hs.append(h)
             chans.append(ch)
             idx += 1
@@ -278,7 +325,7 @@ def unet(W, cfg, x, t, ctx, cam, views):
         feats[f"skip.{i}"] = f
     p = pre + "middle_block"
     h = resblock(W, p + ".0", h, emb, ch, ch, ted)
-    h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views)
+    h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views, pose)
     h = resblock(W, p + ".2", h, emb, ch, ch, ted)
     feats["middle"] = h
     idx = 0
@@ -291,7 +338,7 @@ def unet(W, cfg, x, t, ctx, cam, views):
             ch = mc * mult
             n = 1
             if ds in cfg["attention_resolutions"]:
-                h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views)
+                h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views, pose)
                 n = 2
             if level and i == cfg["num_res_blocks"]:
                 h = conv(W, f"{p}.{n}.conv", F.interpolate(h, scale_factor=2, mode="nearest"), ch, ch, 3)
@@ -402,6 +449,48 @@ def imagedream_fixture(out):
     save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "models_imagedream.safetensors"), metadata=meta)
 
 
+# must equal `UNetConfig::idarb_tiny()`
+TINY_IDARB = dict(TINY, in_channels=8, camera_dim=None, domains=dict(num_domains=3, pose_dim=4))
+PAPER_IDARB = dict(
+    {k: v for k, v in PAPER_IMAGEDREAM.items() if k != "image_prompt"},
+    in_channels=8,
+    camera_dim=None,
+    domains=dict(num_domains=3, pose_dim=4),
+)
+
+
+def idarb_fixture(out):
+    cfg = TINY_IDARB
+    b, m, nt, hw = 1, 2, 3, 8
+    n = b * m * nt
+    g = torch.Generator().manual_seed(10)
+    x = torch.randn(n, cfg["in_channels"], hw, hw, generator=g).float()
+    t = torch.full((n,), 700.0)
+    # one context per domain (the domain prompts), repeated for every view: order (b, m, t)
+    dom_ctx = torch.randn(nt, 5, cfg["context_dim"], generator=g)
+    ctx = dom_ctx.repeat(b * m, 1, 1).float()
+    pose = ((2 * torch.rand(b, m, 4, generator=g) - 1) * math.pi).float()
+    W = Weights(12, torch.float16)
+    y, f = unet(W, cfg, x.to(DT), t, ctx.to(DT), None, m, pose.to(DT))
+    tensors = dict(W.w)
+    tensors.update(
+        {
+            "input/x": x,
+            "input/t": t,
+            "input/context": ctx,
+            "input/pose": pose,
+            "output/out": y.float(),
+            "output/middle": f["middle"].float(),
+            "output/output.5": f["output.5"].float(),
+        }
+    )
+    M = MetaWeights()
+    mt = lambda *s: torch.empty(*s, dtype=DT, device="meta")
+    unet(M, PAPER_IDARB, mt(6, 8, 32, 32), mt(6), mt(6, 77, 1024), None, 2, mt(1, 2, 4))
+    meta = {"config": json.dumps({"unet": cfg, "num_views": m, "paper_keys": M.w})}
+    save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "models_idarb.safetensors"), metadata=meta)
+
+
 def grad_fixture(out):
     cfg = dict(TINY)
     views, c, cout, hw, ted = 2, 32, 64, 4, 128
@@ -493,6 +582,7 @@ def main():
     grad_fixture(a.out)
     vae_fixture(a.out)
     imagedream_fixture(a.out)
+    idarb_fixture(a.out)
 
 
 if __name__ == "__main__":

@@ -207,12 +207,19 @@ impl ModelKind {
                 })?,
                 Component::vae("vae", "vae_model", &vae)?,
             ],
-            ModelKind::IdArb => {
-                return Err(Error::arg(
-                    "model",
-                    format!("`{}` is not available yet", self.as_str()),
-                ))
-            }
+            // IDArb ships a diffusers pipeline: `unet/…` and `vae/…` files (no prefix).
+            ModelKind::IdArb => vec![
+                Component::unet(
+                    "unet",
+                    "unet",
+                    &if tiny {
+                        UNetConfig::idarb_tiny()
+                    } else {
+                        UNetConfig::idarb()
+                    },
+                )?,
+                Component::vae("vae", "vae", &vae)?,
+            ],
         })
     }
 }

@@ -391,7 +391,7 @@ impl PixelShuffleDecoder {
 /// The decoder of one branch: the LGAA Gaussian decoder or the PixelShuffle ablation.
 #[derive(Clone, Debug)]
 pub enum SplatDecoder {
-    Gaussian(GaussianDecoder),
+    Gaussian(Box<GaussianDecoder>),
     PixelShuffle(PixelShuffleDecoder),
 }
 
@@ -504,7 +504,9 @@ impl LgaaModel {
         let decoder = |name: &str, out: usize| -> Result<SplatDecoder> {
             let vb = adapter.pp(name);
             Ok(match &vae_decoder {
-                Some(trunk) => SplatDecoder::Gaussian(GaussianDecoder::new(&vb, trunk, last, out)?),
+                Some(trunk) => {
+                    SplatDecoder::Gaussian(Box::new(GaussianDecoder::new(&vb, trunk, last, out)?))
+                }
                 None => {
                     SplatDecoder::PixelShuffle(PixelShuffleDecoder::new(&vb, last, out, factor)?)
                 }

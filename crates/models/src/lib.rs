@@ -34,6 +34,6 @@ pub use lgaa::{
 };
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use schedule::NoiseSchedule;
-pub use unet::{imagedream_frames, ImagePromptConfig, UNet, UNetConfig, UNetOutput};
+pub use unet::{imagedream_frames, DomainConfig, ImagePromptConfig, UNet, UNetConfig, UNetOutput};
 pub use vae::{VaeConfig, VaeDecoder, VaeEncoder};
 pub use wrapper::{Wrapper, WrapperOutput};

@@ -12,7 +12,7 @@
 
 use crate::layers::{
     timestep_embedding, Conv2d, Downsample, GroupNorm, ResBlock, Resampler, ResamplerConfig,
-    SpatialTransformer, TimeEmbed, Upsample,
+    SpatialTransformer, TimeEmbed, TransformerOptions, Upsample,
 };
 use crate::params::{load_tensors, ParamStore, Unused, VarBuilder};
 use lgaa_autodiff::Var;
@@ -39,6 +39,19 @@ pub struct UNetConfig {
     pub transformer_depth: usize,
     /// ImageDream's image prompt (`None` for MVDream and SD).
     pub image_prompt: Option<ImagePromptConfig>,
+    /// IDArb's domains and cross-view attention (`None` for MVDream, ImageDream and SD).
+    pub domains: Option<DomainConfig>,
+}
+
+/// IDArb's intrinsic-decomposition layout (FACTS §2): every input image is denoised in
+/// `num_domains` domains (albedo, normal, metallic-roughness; the domain is told by the context,
+/// CLIP embeddings of the prompts `albedo`, `normal`, `metallic and roughness`), batch order
+/// (object, view, domain). `attn1` attends across the domains of one view; `attn_mv` across the
+/// views of one domain, with CaPE camera poses of `pose_dim` components.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DomainConfig {
+    pub num_domains: usize,
+    pub pose_dim: usize,
 }
 
 /// ImageDream's image prompt: `num_tokens` image tokens at the end of the context, attended with
@@ -66,6 +79,35 @@ impl UNetConfig {
             camera_dim: Some(16),
             transformer_depth: 1,
             image_prompt: None,
+            domains: None,
+        }
+    }
+
+    /// IDArb's UNet (SD-2.1 base shape, diffusers names in its checkpoint): 8 input channels
+    /// (noisy latent and input-image latent), no camera MLP, 3 domains, 4-DoF CaPE poses.
+    pub fn idarb() -> UNetConfig {
+        UNetConfig {
+            in_channels: 8,
+            camera_dim: None,
+            domains: Some(DomainConfig {
+                num_domains: 3,
+                pose_dim: 4,
+            }),
+            ..UNetConfig::paper()
+        }
+    }
+
+    /// [`UNetConfig::tiny`] in IDArb's layout (8 input channels, 3 domains, 4-DoF poses, no
+    /// camera MLP); `tests/reference/models_reference.py` mirrors it.
+    pub fn idarb_tiny() -> UNetConfig {
+        UNetConfig {
+            in_channels: 8,
+            camera_dim: None,
+            domains: Some(DomainConfig {
+                num_domains: 3,
+                pose_dim: 4,
+            }),
+            ..UNetConfig::tiny()
         }
     }
 
@@ -97,6 +139,7 @@ impl UNetConfig {
             camera_dim: Some(16),
             transformer_depth: 1,
             image_prompt: None,
+            domains: None,
         }
     }
 
@@ -157,6 +200,17 @@ impl UNetConfig {
                 return bad("an image prompt needs at least one token".into());
             }
         }
+        if let Some(d) = &self.domains {
+            for &m in &self.channel_mult {
+                let c = m * self.model_channels;
+                if d.num_domains == 0 || d.pose_dim == 0 || !c.is_multiple_of(2 * d.pose_dim) {
+                    return bad(format!(
+                        "{} domains, pose dim {}: every width ({c}) must be a multiple of 2·pose_dim (CaPE)",
+                        d.num_domains, d.pose_dim
+                    ));
+                }
+            }
+        }
         if self.model_channels % 2 != 0 {
             return bad(format!(
                 "model_channels {} must be even (sinusoidal embedding)",
@@ -170,18 +224,21 @@ impl UNetConfig {
 /// The SpatialTransformer of a `ch`-wide level (heads of `num_head_channels`).
 fn transformer(cfg: &UNetConfig, vb: &VarBuilder, ch: usize) -> Result<SpatialTransformer> {
     let hc = cfg.num_head_channels;
-    let ip = cfg
-        .image_prompt
-        .as_ref()
-        .map(|ip| (ip.num_tokens, ip.weight));
-    SpatialTransformer::with_image_prompt(
+    let opts = TransformerOptions {
+        image_prompt: cfg
+            .image_prompt
+            .as_ref()
+            .map(|ip| (ip.num_tokens, ip.weight)),
+        num_domains: cfg.domains.as_ref().map(|d| d.num_domains),
+    };
+    SpatialTransformer::with_options(
         vb,
         ch,
         ch / hc,
         hc,
         cfg.transformer_depth,
         cfg.context_dim,
-        ip,
+        opts,
     )
 }
 
@@ -256,12 +313,24 @@ impl Block {
         context: Option<&Var>,
         num_views: usize,
     ) -> Result<Var> {
+        self.forward_with_pose(x, emb, context, num_views, None)
+    }
+
+    /// As [`Block::forward`] with IDArb's CaPE poses `[B, M, n]`.
+    pub fn forward_with_pose(
+        &self,
+        x: &Var,
+        emb: &Var,
+        context: Option<&Var>,
+        num_views: usize,
+        pose: Option<&Tensor>,
+    ) -> Result<Var> {
         let mut h = x.clone();
         for l in &self.layers {
             h = match l {
                 Layer::Conv(c) => c.forward(&h)?,
                 Layer::Res(r) => r.forward(&h, emb)?,
-                Layer::Attn(a) => a.forward(&h, context, num_views)?,
+                Layer::Attn(a) => a.forward_with_pose(&h, context, num_views, pose)?,
                 Layer::Down(d) => d.forward(&h)?,
                 Layer::Up(u) => u.forward(&h)?,
             };
@@ -452,6 +521,21 @@ impl UNet {
         camera: Option<&Var>,
         num_views: usize,
     ) -> Result<UNetOutput> {
+        self.forward_with_pose(x, timesteps, context, camera, num_views, None)
+    }
+
+    /// As [`UNet::forward`]; for IDArb (`config.domains`) the batch is `B·M·T` in the order
+    /// (object, view, domain), `num_views = M`, and `pose [B, M, pose_dim]` the views' CaPE poses
+    /// (none: no pose encoding, IDArb's single-view mode).
+    pub fn forward_with_pose(
+        &self,
+        x: &Var,
+        timesteps: &Tensor,
+        context: Option<&Var>,
+        camera: Option<&Var>,
+        num_views: usize,
+        pose: Option<&Tensor>,
+    ) -> Result<UNetOutput> {
         let n = x.shape().first().copied().unwrap_or(0);
         if timesteps.shape() != [n]
             || camera.is_some_and(|c| c.shape().first() != Some(&n))
@@ -472,15 +556,17 @@ impl UNet {
         let mut skips = Vec::with_capacity(self.input_blocks.len());
         let mut h = x.clone();
         for b in &self.input_blocks {
-            h = b.forward(&h, &emb, context, num_views)?;
+            h = b.forward_with_pose(&h, &emb, context, num_views, pose)?;
             skips.push(h.clone());
         }
-        let middle = self.middle_block.forward(&h, &emb, context, num_views)?;
+        let middle = self
+            .middle_block
+            .forward_with_pose(&h, &emb, context, num_views, pose)?;
         let mut h = middle.clone();
         let mut outputs = Vec::with_capacity(self.output_blocks.len());
         for (i, b) in self.output_blocks.iter().enumerate() {
             let skip = &skips[skips.len() - 1 - i];
-            h = b.forward(&Var::cat(&[&h, skip], 1)?, &emb, context, num_views)?;
+            h = b.forward_with_pose(&Var::cat(&[&h, skip], 1)?, &emb, context, num_views, pose)?;
             outputs.push(h.clone());
         }
         let out = self.out_conv.forward(&self.out_norm.forward(&h)?.silu()?)?;

@@ -11,6 +11,9 @@ use crate::params::VarBuilder;
 use lgaa_autodiff::Var;
 use lgaa_tensor::{Error, Result};
 
+/// A map applied to the projected queries and keys `[B, L, H·D]` (a rotary position encoding).
+pub type Rotary<'a> = &'a dyn Fn(&Var) -> Result<Var>;
+
 /// ImageDream's image-prompt projections of one cross-attention.
 #[derive(Clone, Debug)]
 pub struct ImagePromptProj {
@@ -82,6 +85,23 @@ impl CrossAttention {
     /// `x [B, Lq, C]` attends to `context [B, Lk, Cctx]` (to itself when `None`). With an image
     /// prompt the context is `[text tokens; num_tokens image tokens]` and must be given.
     pub fn forward(&self, x: &Var, context: Option<&Var>) -> Result<Var> {
+        self.forward_rotary(x, context, None)
+    }
+
+    /// As [`CrossAttention::forward`], with `rotary` applied to the projected queries and keys
+    /// `[B, L, H·D]` before the heads are split (IDArb's camera-pose encoding, [`super::cape`]).
+    pub fn forward_rotary(
+        &self,
+        x: &Var,
+        context: Option<&Var>,
+        rotary: Option<Rotary<'_>>,
+    ) -> Result<Var> {
+        let rot = |t: Var| -> Result<Var> {
+            match rotary {
+                Some(f) => f(&t),
+                None => Ok(t),
+            }
+        };
         let ctx = context.unwrap_or(x);
         let (b, lq) = (x.shape()[0], x.shape()[1]);
         if x.shape().len() != 3 || ctx.shape().len() != 3 || ctx.shape()[0] != b {
@@ -100,11 +120,11 @@ impl CrossAttention {
             let l = t.shape()[1];
             t.reshape(&[b, l, h, d])?.permute(&[0, 2, 1, 3])
         };
-        let q = split(self.to_q.forward(x)?)?;
+        let q = split(rot(self.to_q.forward(x)?)?)?;
         let attend = |k: &Linear, v: &Linear, c: &Var| -> Result<Var> {
             Var::sdpa(
                 &q,
-                &split(k.forward(c)?)?,
+                &split(rot(k.forward(c)?)?)?,
                 &split(v.forward(c)?)?,
                 (d as f64).powf(-0.5),
                 false,
