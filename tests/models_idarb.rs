@@ -10,7 +10,7 @@ mod common;
 use common::compare;
 use lgaa_autodiff::{no_grad, Var};
 use lgaa_models::layers::{rotate_every_two, Cape};
-use lgaa_models::unet::LDM_PREFIX;
+use lgaa_models::unet::{idarb_pose, LDM_PREFIX};
 use lgaa_models::{ParamStore, UNet, UNetConfig, Unused};
 use lgaa_tensor::{safetensors, DType, Device, Tensor};
 use std::collections::BTreeMap;
@@ -161,4 +161,22 @@ fn cape_rotates_pairs_by_the_view_pose() {
         Cape::new(&pose, 6, t, l).is_err(),
         "6 is not a multiple of 2·2"
     );
+}
+
+#[test]
+fn idarb_pose_follows_its_spherical_convention() {
+    use std::f64::consts::PI;
+    // IDArb's pose for inputs without cameras: distance 1.5 on the +z axis.
+    let p = idarb_pose([0.0, 0.0, 1.5]);
+    let want = (1.5f64.ln() - 1.2f64.ln()) / (2.2f64.ln() - 1.2f64.ln()) * PI;
+    assert_eq!(p[..2], [0.0, 0.0]);
+    assert!((p[2] - want).abs() < 1e-15 && p[3] == 0.0);
+    // On the equator at azimuth 90°, beyond the far clamp (radius term π).
+    let p = idarb_pose([0.0, 3.0, 0.0]);
+    for (a, b) in p.iter().zip([PI / 2.0, PI / 2.0, PI, 0.0]) {
+        assert!((a - b).abs() < 1e-12, "{p:?}");
+    }
+    // Below the near clamp the radius term is 0; polar angle of (1, 0, −1) is 135°.
+    let p = idarb_pose([0.5, 0.0, -0.5]);
+    assert!((p[0] - 0.75 * PI).abs() < 1e-12 && p[1] == 0.0 && p[2] == 0.0);
 }

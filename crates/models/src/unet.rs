@@ -617,3 +617,15 @@ pub fn imagedream_frames(
     let cam = Tensor::cat(&[cameras, &zero], 1)?.reshape(&[b * (v + 1), 16])?;
     Ok((x, cam))
 }
+
+/// IDArb's 4-DoF CaPE pose of a camera at `origin` (object-centred world, FACTS §2):
+/// `[θ, φ, π·(ln r − ln 1.2)/(ln 2.2 − ln 1.2), 0]` with the polar angle `θ` from +z, the azimuth
+/// `φ = atan2(y, x)` and the distance `r` clamped to [1.2, 2.2]; every entry lies in [−π, π].
+/// Without cameras IDArb uses the pose of a camera at distance 1.5 on the +z axis.
+pub fn idarb_pose(origin: [f64; 3]) -> [f64; 4] {
+    let [x, y, z] = origin;
+    let xy = (x * x + y * y).sqrt();
+    let r = (x * x + y * y + z * z).sqrt().clamp(1.2, 2.2);
+    let radius = (r.ln() - 1.2f64.ln()) / (2.2f64.ln() - 1.2f64.ln()) * std::f64::consts::PI;
+    [xy.atan2(z), y.atan2(x), radius, 0.0]
+}
