@@ -2,6 +2,7 @@
 
 mod bench;
 mod bench_step;
+mod inspect_cmd;
 mod metrics_cmd;
 mod prep_shading_cmd;
 mod render_cmd;
@@ -12,6 +13,9 @@ const USAGE: &str = "usage: lgaa <command>
 commands:
   bench ops|losses|render|step [--runs N] [--case NAME] [--config FILE]
                                        timings as JSON lines (median of N runs, 2 threads)
+  inspect FILE [--model mvdream|imagedream|idarb|vae] [--size paper|tiny] [--json]
+                                       list a checkpoint's tensors (.safetensors, .pt, .ckpt)
+                                       and, with --model, its matching/missing/extra keys
   metrics A.png B.png [--mask M.png]   PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) as JSON
   prep-shading --data DIR [--objects …] [--res 128] [--steps 200] [--threshold 35] ...
                                        recover per-instance lighting for the shading stage
@@ -29,6 +33,7 @@ fn main() {
     let result = match args.first().map(String::as_str) {
         Some("bench") => bench::main(&args[1..]),
         Some("weights") => weights(&args[1..]),
+        Some("inspect") => inspect_cmd::main(&args[1..]),
         Some("metrics") => metrics_cmd::main(&args[1..]),
         Some("render") => render_cmd::main(&args[1..]),
         Some("synth") => synth_cmd::main(&args[1..]),

@@ -9,11 +9,15 @@
 //! - [`unet`]: the MVDream multi-view UNet (ldm names) returning the features LGAA consumes;
 //! - [`vae`]: the SD VAE encoder and decoder (ldm names);
 //! - [`schedule`]: the SD noise schedule (`ᾱ_t`, `add_noise`, counter-based noise);
-//! - [`names`]: ldm ↔ diffusers UNet parameter names;
+//! - [`ddim`]: the DDIM sampler (diffusers' `DDIMScheduler` conventions) and classifier-free guidance;
+//! - [`names`]: ldm ↔ diffusers UNet and VAE parameter names;
+//! - [`keys`]: which keys of a checkpoint file a model uses, whatever its prefix and naming;
 //! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks);
 //! - [`lgaa`]: the LGAA model: priors → Wrapper → Switcher → GaussianDecoder → 2DGS splats.
 
 pub mod checkpoint;
+pub mod ddim;
+pub mod keys;
 pub mod layers;
 pub mod lgaa;
 pub mod names;
@@ -23,9 +27,13 @@ pub mod unet;
 pub mod vae;
 pub mod wrapper;
 
-pub use lgaa::{GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, Splats, Switcher};
+pub use ddim::{cfg_combine, guided, Ddim, DdimConfig, Prediction, TimestepSpacing};
+pub use lgaa::{
+    DecoderMode, GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, PixelShuffleDecoder,
+    SplatDecoder, Splats, Switcher, WrapperMode,
+};
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use schedule::NoiseSchedule;
-pub use unet::{UNet, UNetConfig, UNetOutput};
+pub use unet::{imagedream_frames, DomainConfig, ImagePromptConfig, UNet, UNetConfig, UNetOutput};
 pub use vae::{VaeConfig, VaeDecoder, VaeEncoder};
 pub use wrapper::{Wrapper, WrapperOutput};

@@ -108,8 +108,14 @@ struct Inner {
     index: BTreeMap<String, usize>,
     used: BTreeSet<String>,
     missing: Vec<(String, Vec<usize>)>,
-    misshaped: Vec<String>,
+    /// (parameter name, what is wrong).
+    misshaped: Vec<(String, String)>,
+    /// The name a parameter has in the file, where the file was renamed on load (diffusers → ldm).
+    source_names: Option<SourceNames>,
 }
+
+/// Maps a parameter name of the store to its name in the original file.
+pub type SourceNames = Arc<dyn Fn(&str) -> Option<String> + Send + Sync>;
 
 /// A shared handle to the parameters of one model (or of several that share weights).
 #[derive(Clone)]
@@ -122,6 +128,9 @@ pub struct VarBuilder {
     path: String,
     trainable: bool,
     init_missing: bool,
+    /// `(this builder's path, another path)`: parameters not in the source start as copies of the
+    /// already declared parameter at the same relative path under the other one.
+    init_from: Option<(String, String)>,
 }
 
 /// A stable 64-bit hash (FNV-1a, then SplitMix's finaliser) of a parameter name, so per-parameter
@@ -170,6 +179,7 @@ impl ParamStore {
             used: BTreeSet::new(),
             missing: vec![],
             misshaped: vec![],
+            source_names: None,
         }))))
     }
 
@@ -246,6 +256,17 @@ impl ParamStore {
         Ok(self)
     }
 
+    /// For tensors renamed on load (a diffusers file mapped to ldm names, [`crate::names`]): `f`
+    /// gives the file's name of a parameter, and [`ParamStore::finish`] shows it next to the
+    /// model's name (`input_blocks.1.0.in_layers.2.weight [file: down_blocks.0.resnets.0.conv1.weight]`).
+    pub fn with_source_names(
+        self,
+        f: impl Fn(&str) -> Option<String> + Send + Sync + 'static,
+    ) -> Result<ParamStore> {
+        self.lock()?.source_names = Some(Arc::new(f));
+        Ok(self)
+    }
+
     /// Seed for parameters declared with [`VarBuilder::init_missing`] in a store that loads tensors.
     pub fn with_init_seed(self, seed: u64) -> Result<ParamStore> {
         {
@@ -270,6 +291,7 @@ impl ParamStore {
             path: String::new(),
             trainable: true,
             init_missing: false,
+            init_from: None,
         }
     }
 
@@ -292,32 +314,41 @@ impl ParamStore {
             .map(|(o, _)| o.as_str())
             .collect::<Vec<_>>()
             .join(" + ");
+        let named = |n: &str| match g.source_names.as_ref().and_then(|f| f(n)) {
+            Some(s) if s != n => format!("{n} [file: {s}]"),
+            _ => n.to_string(),
+        };
         let missing: Vec<String> = g
             .missing
             .iter()
-            .map(|(n, s)| format!("{n} (expected {})", shown(s)))
+            .map(|(n, s)| format!("{} (expected {})", named(n), shown(s)))
+            .collect();
+        let misshaped: Vec<String> = g
+            .misshaped
+            .iter()
+            .map(|(n, d)| format!("{}: {d}", named(n)))
             .collect();
         let mut unexpected: Vec<String> = vec![];
         for (_, t) in layers {
             for (k, v) in t {
                 if !g.used.contains(k) && !unused.allows(k) && !g.index.contains_key(k) {
-                    unexpected.push(format!("{k} {}", shown(v.shape())));
+                    unexpected.push(format!("{} {}", named(k), shown(v.shape())));
                 }
             }
         }
         unexpected.sort();
         unexpected.dedup();
-        if missing.is_empty() && unexpected.is_empty() && g.misshaped.is_empty() {
+        if missing.is_empty() && unexpected.is_empty() && misshaped.is_empty() {
             return Ok(());
         }
         let mut d = format!(
             "the checkpoint does not match the model ({} missing, {} mis-shaped or unusable, {} unexpected):",
             missing.len(),
-            g.misshaped.len(),
+            misshaped.len(),
             unexpected.len()
         );
         list_block(&mut d, "missing keys", &missing);
-        list_block(&mut d, "mis-shaped or unusable keys", &g.misshaped);
+        list_block(&mut d, "mis-shaped or unusable keys", &misshaped);
         list_block(
             &mut d,
             "unexpected keys (pass Unused::AllowPrefixes to ignore them)",
@@ -407,9 +438,14 @@ impl Inner {
         init: Init,
         trainable: bool,
         init_missing: bool,
+        copy_of: Option<Tensor>,
     ) -> Result<Var> {
         let (dtype, device) = (self.dtype, self.device.clone());
         let from_init = |seed: u64| -> Result<Tensor> {
+            if let Some(t) = &copy_of {
+                // Shares the storage: optimizers copy a shared parameter before writing it.
+                return Ok(t.clone());
+            }
             let s = name_seed(seed, name);
             match init {
                 Init::Const(c) => Tensor::full(c, shape, dtype, &device),
@@ -431,16 +467,19 @@ impl Inner {
                 Some((origin, t)) => {
                     self.used.insert(name.to_string());
                     if t.shape() != shape {
-                        self.misshaped.push(format!(
-                            "{name}: model expects {}, {origin} has {}",
-                            shown(shape),
-                            shown(t.shape())
+                        self.misshaped.push((
+                            name.to_string(),
+                            format!(
+                                "model expects {}, {origin} has {}",
+                                shown(shape),
+                                shown(t.shape())
+                            ),
                         ));
                         placeholder()?
                     } else if !t.dtype().is_float() {
-                        self.misshaped.push(format!(
-                            "{name}: {origin} stores it as {}, not a float dtype",
-                            t.dtype()
+                        self.misshaped.push((
+                            name.to_string(),
+                            format!("{origin} stores it as {}, not a float dtype", t.dtype()),
                         ));
                         placeholder()?
                     } else {
@@ -493,6 +532,18 @@ impl VarBuilder {
         }
     }
 
+    /// Parameters under this builder that the source does not hold start as copies of the
+    /// parameters at the same relative path under `from` (already declared, e.g. the frozen
+    /// prior's blocks): trainable clones of pretrained layers (the LGAA "w/o Wrapper" ablation).
+    /// Implies [`VarBuilder::init_missing`].
+    pub fn init_from(&self, from: &str) -> VarBuilder {
+        VarBuilder {
+            init_missing: true,
+            init_from: Some((self.path.clone(), from.to_string())),
+            ..self.clone()
+        }
+    }
+
     /// Parameters under this builder are initialised when the source does not hold them (the new
     /// layers of an adapter built over a pretrained checkpoint) instead of being reported missing.
     pub fn init_missing(&self) -> VarBuilder {
@@ -536,7 +587,46 @@ impl VarBuilder {
             }
             return Ok(e.var.clone());
         }
-        let var = g.create(&full, shape, init, self.trainable, self.init_missing)?;
+        let copy_of = match &self.init_from {
+            Some((here, from)) => {
+                let rel = full
+                    .strip_prefix(here.as_str())
+                    .unwrap_or(&full)
+                    .trim_start_matches('.');
+                let src = match (from.is_empty(), rel.is_empty()) {
+                    (true, _) => rel.to_string(),
+                    (false, true) => from.clone(),
+                    (false, false) => format!("{from}.{rel}"),
+                };
+                let i = *g.index.get(&src).ok_or_else(|| {
+                    Error::arg(
+                        "VarBuilder::init_from",
+                        format!("`{full}` is to start as a copy of `{src}`, which is not declared"),
+                    )
+                })?;
+                let e = &g.entries[i];
+                if e.info.shape != shape {
+                    return Err(Error::shape(
+                        "VarBuilder::init_from",
+                        format!(
+                            "`{full}` {} cannot copy `{src}` {}",
+                            shown(shape),
+                            shown(&e.info.shape)
+                        ),
+                    ));
+                }
+                Some(e.var.value().clone())
+            }
+            None => None,
+        };
+        let var = g.create(
+            &full,
+            shape,
+            init,
+            self.trainable,
+            self.init_missing,
+            copy_of,
+        )?;
         let i = g.entries.len();
         g.entries.push(Entry {
             info: ParamInfo {
@@ -567,6 +657,86 @@ pub fn load_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
             "unknown checkpoint format (expected .safetensors, .pt, .pth, .ckpt or .bin)",
         )),
     }
+}
+
+/// The tensors of a checkpoint file (name, stored dtype, shape) without reading their data: the
+/// safetensors JSON header, or the pickle of a PyTorch zip. Safetensors files list in name order,
+/// PyTorch files in file order.
+pub fn list_tensors(path: &Path) -> Result<Vec<crate::checkpoint::TensorInfo>> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    match ext.as_str() {
+        "safetensors" => list_safetensors(path),
+        "pt" | "pth" | "ckpt" | "bin" => crate::checkpoint::list_torch(path),
+        _ => Err(Error::file(
+            path.display(),
+            "unknown checkpoint format (expected .safetensors, .pt, .pth, .ckpt or .bin)",
+        )),
+    }
+}
+
+fn list_safetensors(path: &Path) -> Result<Vec<crate::checkpoint::TensorInfo>> {
+    use std::io::Read;
+    let shown = path.display().to_string();
+    let bad = |d: String| Error::file(&shown, d);
+    let io = |e: std::io::Error| Error::Io {
+        context: format!("reading {shown}"),
+        source: e,
+    };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let size = f.metadata().map_err(io)?.len();
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len)
+        .map_err(|_| bad(format!("not a safetensors file: {size} bytes")))?;
+    let hlen = u64::from_le_bytes(len);
+    if hlen > size.saturating_sub(8) || hlen > 100 << 20 {
+        return Err(bad(format!(
+            "header length {hlen} exceeds the file size {size}"
+        )));
+    }
+    let mut header = vec![0u8; hlen as usize];
+    f.read_exact(&mut header).map_err(io)?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| bad(format!("header is not JSON: {e}")))?;
+    let obj = header
+        .as_object()
+        .ok_or_else(|| bad("header is not a JSON object".into()))?;
+    let mut out = vec![];
+    for (name, info) in obj {
+        if name == "__metadata__" {
+            continue;
+        }
+        let dtype = info
+            .get("dtype")
+            .and_then(|d| d.as_str())
+            .ok_or_else(|| bad(format!("tensor `{name}`: no dtype")))?;
+        let shape: Vec<usize> = info
+            .get("shape")
+            .and_then(|s| s.as_array())
+            .and_then(|a| a.iter().map(|v| v.as_u64().map(|x| x as usize)).collect())
+            .ok_or_else(|| bad(format!("tensor `{name}`: bad shape")))?;
+        out.push(crate::checkpoint::TensorInfo {
+            name: name.clone(),
+            dtype: dtype.to_ascii_lowercase(),
+            shape,
+        });
+    }
+    Ok(out)
+}
+
+/// Every tensor renamed `<prefix>.<name>` (the inverse of [`strip_prefix`] with a trailing dot):
+/// places a stand-alone UNet or VAE file where a model expects it (e.g. `model.diffusion_model`).
+pub fn add_prefix(tensors: BTreeMap<String, Tensor>, prefix: &str) -> BTreeMap<String, Tensor> {
+    if prefix.is_empty() {
+        return tensors;
+    }
+    tensors
+        .into_iter()
+        .map(|(k, v)| (format!("{prefix}.{k}"), v))
+        .collect()
 }
 
 /// Keeps the tensors whose names start with `prefix`, with the prefix removed
