@@ -15,7 +15,8 @@ commands:
                                        render a .ply asset to PNG/EXR images (`lgaa render --help`)
   synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar]
                                        write a synthetic dataset in the G-Objaverse layout
-  weights lpips [--dir DIR]            fetch and convert the pretrained LPIPS weights
+  weights lpips|clip-vocab [--dir DIR] fetch and convert the pretrained LPIPS weights, or the
+                                       CLIP tokenizer's vocabulary (from the open_clip_torch wheel)
                                        (default DIR: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
 ";
 
@@ -40,15 +41,22 @@ fn main() {
 }
 
 fn weights(args: &[String]) -> Result<(), String> {
-    if args.first().map(String::as_str) != Some("lpips") {
-        return Err(format!("usage: lgaa weights lpips [--dir DIR]\n\n{USAGE}"));
+    let what = args.first().map(String::as_str);
+    if !matches!(what, Some("lpips" | "clip-vocab")) {
+        return Err(format!(
+            "usage: lgaa weights lpips|clip-vocab [--dir DIR]\n\n{USAGE}"
+        ));
     }
     let dir = match args.get(1).map(String::as_str) {
         Some("--dir") => std::path::PathBuf::from(args.get(2).ok_or("--dir needs a path")?),
         Some(other) => return Err(format!("unknown option `{other}`")),
         None => lgaa_losses::weights::default_weights_dir(),
     };
-    lgaa_losses::weights::setup_lpips(&dir, &mut |m| eprintln!("lgaa weights: {m}"))
-        .map_err(|e| e.to_string())?;
+    let mut progress = |m: &str| eprintln!("lgaa weights: {m}");
+    if what == Some("lpips") {
+        lgaa_losses::weights::setup_lpips(&dir, &mut progress).map_err(|e| e.to_string())?;
+    } else {
+        lgaa_clip::vocab::setup_clip_vocab(&dir, &mut progress).map_err(|e| e.to_string())?;
+    }
     Ok(())
 }
