@@ -2,6 +2,7 @@
 
 mod bench;
 mod bench_step;
+mod generate_cmd;
 mod inspect_cmd;
 mod metrics_cmd;
 mod prep_shading_cmd;
@@ -13,6 +14,9 @@ const USAGE: &str = "usage: lgaa <command>
 commands:
   bench ops|losses|render|step [--runs N] [--case NAME] [--config FILE]
                                        timings as JSON lines (median of N runs, 2 threads)
+  generate --checkpoint DIR (--prompt TEXT | --image FILE.png) --out DIR [--steps 50] ...
+                                       a 3D asset (MV images, .ply splats, turntable renders)
+                                       from a trained checkpoint (`lgaa generate --help`)
   inspect FILE [--model mvdream|imagedream|idarb|vae] [--size paper|tiny] [--json]
                                        list a checkpoint's tensors (.safetensors, .pt, .ckpt)
                                        and, with --model, its matching/missing/extra keys
@@ -34,6 +38,7 @@ fn main() {
     let result = match args.first().map(String::as_str) {
         Some("bench") => bench::main(&args[1..]),
         Some("weights") => weights(&args[1..]),
+        Some("generate") => generate_cmd::main(&args[1..]),
         Some("inspect") => inspect_cmd::main(&args[1..]),
         Some("metrics") => metrics_cmd::main(&args[1..]),
         Some("render") => render_cmd::main(&args[1..]),

@@ -330,7 +330,8 @@ fn unit_normal(img: &ViewImages, i: usize) -> [f64; 3] {
     }
 }
 
-fn write_view(
+/// Writes the images of view `v` (see the module docs) into `dir`; returns the files.
+pub(crate) fn write_view(
     dir: &Path,
     v: usize,
     cam: &Camera,

@@ -544,7 +544,29 @@ impl LgaaModel {
         self.trainable.clone()
     }
 
-    /// Steps 1–4 of the module docs: encode, noise, frozen priors, wrapped and switched streams.
+    /// Steps 1–2 of the module docs: the input views `[B, V, 3, H, W]` in [0, 1] encoded by the
+    /// frozen VAE and noised to `t` with `ε = randn(noise_seed)`: `x_t [B·V, z, h, w]`, the
+    /// latent [`LgaaModel::features_from_latent`] takes.
+    pub fn noisy_latents(&self, images: &Tensor, t: usize, noise_seed: u64) -> Result<Tensor> {
+        let (v, s) = (self.config.num_views, self.config.image_size);
+        let b = match images.shape() {
+            &[b, vv, 3, h, w] if vv == v && h == s && w == s => b,
+            sh => {
+                return Err(Error::shape(
+                    "LgaaModel::forward",
+                    format!("images {sh:?}: expected [B, {v}, 3, {s}, {s}]"),
+                ))
+            }
+        };
+        let x = images.reshape(&[b * v, 3, s, s])?.affine(2.0, -1.0)?;
+        let latents = no_grad(|| self.encoder.encode_latents(&Var::constant(x)))?.into_value();
+        let eps =
+            NoiseSchedule::noise(noise_seed, latents.shape(), images.dtype(), images.device())?;
+        self.schedule.add_noise(&latents, &eps, t)
+    }
+
+    /// Steps 1–4 of the module docs: encode, noise, frozen priors, wrapped and switched streams
+    /// ([`LgaaModel::noisy_latents`] then [`LgaaModel::features_from_latent`]).
     pub fn features(
         &self,
         images: &Tensor,
@@ -553,23 +575,34 @@ impl LgaaModel {
         noise_seed: u64,
         context: &Tensor,
     ) -> Result<LgaaFeatures> {
+        let xt = self.noisy_latents(images, t, noise_seed)?;
+        self.features_from_latent(&xt, cameras, t, context)
+    }
+
+    /// Steps 3–4 of the module docs on a given noisy latent: `x_t [B·V, z, h, w]` (the views of
+    /// one object consecutive; e.g. a DDIM sample at timestep `t`, as LGAA is applied at
+    /// inference), cameras `[B, V, 16]`, context `[B, L, context_dim]`.
+    pub fn features_from_latent(
+        &self,
+        x_t: &Tensor,
+        cameras: &Tensor,
+        t: usize,
+        context: &Tensor,
+    ) -> Result<LgaaFeatures> {
         let cfg = &self.config;
-        let (b, v, s) = (
-            images.shape().first().copied().unwrap_or(0),
-            cfg.num_views,
-            cfg.image_size,
-        );
-        if images.shape() != [b, v, 3, s, s]
+        let (v, h) = (cfg.num_views, cfg.latent_size());
+        let z = cfg.prior.in_channels;
+        let b = context.shape().first().copied().unwrap_or(0);
+        if x_t.shape() != [b * v, z, h, h]
             || cameras.shape() != [b, v, 16]
             || context.rank() != 3
-            || context.shape()[0] != b
             || context.shape()[2] != cfg.prior.context_dim
         {
             return Err(Error::shape(
                 "LgaaModel::forward",
                 format!(
-                    "images {:?} (expected [B, {v}, 3, {s}, {s}]), cameras {:?} (expected [B, {v}, 16]), context {:?} (expected [B, L, {}])",
-                    images.shape(),
+                    "latents {:?} (expected [B·{v}, {z}, {h}, {h}]), cameras {:?} (expected [B, {v}, 16]), context {:?} (expected [B, L, {}])",
+                    x_t.shape(),
                     cameras.shape(),
                     context.shape(),
                     cfg.prior.context_dim
@@ -577,12 +610,8 @@ impl LgaaModel {
             ));
         }
         let n = b * v;
-        let (dtype, device) = (images.dtype(), images.device().clone());
-        let x = images.reshape(&[n, 3, s, s])?.affine(2.0, -1.0)?;
-        let latents = no_grad(|| self.encoder.encode_latents(&Var::constant(x)))?.into_value();
-        let eps = NoiseSchedule::noise(noise_seed, latents.shape(), dtype, &device)?;
-        let xt = Var::constant(self.schedule.add_noise(&latents, &eps, t)?);
-        let ts = Tensor::full(t as f64, &[n], dtype, &device)?;
+        let xt = Var::constant(x_t.clone());
+        let ts = Tensor::full(t as f64, &[n], x_t.dtype(), x_t.device())?;
         let cam = Var::constant(cameras.reshape(&[n, 16])?);
         let (l, cd) = (context.shape()[1], context.shape()[2]);
         // One text embedding per object, repeated for each of its views.
@@ -642,8 +671,27 @@ impl LgaaModel {
         noise_seed: u64,
         context: &Tensor,
     ) -> Result<Splats> {
-        let f = self.features(images, cameras, t, noise_seed, context)?;
-        let b = images.shape()[0];
+        let xt = self.noisy_latents(images, t, noise_seed)?;
+        self.forward_from_latent(&xt, cameras, t, context)
+    }
+
+    /// The splats of a given noisy latent `x_t [B·V, z, h, w]` at timestep `t` (inference: the
+    /// DDIM sample at the step nearest t = 150, ARCHITECTURE §7); cameras and context as
+    /// [`LgaaModel::forward`].
+    pub fn forward_from_latent(
+        &self,
+        x_t: &Tensor,
+        cameras: &Tensor,
+        t: usize,
+        context: &Tensor,
+    ) -> Result<Splats> {
+        let f = self.features_from_latent(x_t, cameras, t, context)?;
+        self.decode_splats(&f, context.shape()[0])
+    }
+
+    /// Step 5 of the module docs: the final wrapped streams of `f` (for `b` objects) through the
+    /// Gaussian decoders and the splat activations.
+    pub fn decode_splats(&self, f: &LgaaFeatures, b: usize) -> Result<Splats> {
         let last = |s: &[Var]| {
             s.last()
                 .cloned()

@@ -10,6 +10,7 @@
 //! - [`vae`]: the SD VAE encoder and decoder (ldm names);
 //! - [`schedule`]: the SD noise schedule (`ᾱ_t`, `add_noise`, counter-based noise);
 //! - [`ddim`]: the DDIM sampler (diffusers' `DDIMScheduler` conventions) and classifier-free guidance;
+//! - [`generate`]: text-to-multi-view sampling with LGAA applied once near t = 150;
 //! - [`names`]: ldm ↔ diffusers UNet and VAE parameter names;
 //! - [`keys`]: which keys of a checkpoint file a model uses, whatever its prefix and naming;
 //! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks);
@@ -17,6 +18,7 @@
 
 pub mod checkpoint;
 pub mod ddim;
+pub mod generate;
 pub mod keys;
 pub mod layers;
 pub mod lgaa;
@@ -28,6 +30,7 @@ pub mod vae;
 pub mod wrapper;
 
 pub use ddim::{cfg_combine, guided, Ddim, DdimConfig, Prediction, TimestepSpacing};
+pub use generate::{GenerateConfig, Generated, TextEncoder};
 pub use lgaa::{
     DecoderMode, GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, PixelShuffleDecoder,
     SplatDecoder, Splats, Switcher, WrapperMode,

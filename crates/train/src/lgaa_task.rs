@@ -108,35 +108,92 @@ pub fn prior_camera(cam: &Camera) -> [f32; 16] {
     out
 }
 
+/// The model configuration of a run: `model.config` (`tiny` or `paper`) with the run's
+/// resolution and ablation switches.
+pub fn model_config(cfg: &TrainConfig) -> Result<LgaaConfig> {
+    let mut model_cfg = match cfg.model.config.as_str() {
+        "tiny" => LgaaConfig::tiny(),
+        "paper" => LgaaConfig::paper(),
+        other => {
+            return Err(Error::arg(
+                "config",
+                format!("model.config = `{other}`: expected `tiny` or `paper`"),
+            ))
+        }
+    };
+    model_cfg.image_size = cfg.data.resolution;
+    model_cfg.appearance_prior = cfg.model.appearance_prior;
+    model_cfg.switcher = cfg.model.switcher;
+    model_cfg.recompute = cfg.model.recompute;
+    Ok(model_cfg)
+}
+
+/// The parameter store of a run's frozen weights: random from `run.seed` without
+/// `model.prior_checkpoint`, else that file (new layers initialised from `run.seed`). The same
+/// names and seed give the same values, so `lgaa generate` rebuilds a run's random priors exactly.
+pub fn prior_store(cfg: &TrainConfig, log: &mut dyn FnMut(String)) -> Result<ParamStore> {
+    if cfg.model.prior_checkpoint.is_empty() {
+        log(format!(
+            "priors: random from seed {} (no model.prior_checkpoint given)",
+            cfg.run.seed
+        ));
+        Ok(ParamStore::random(cfg.run.seed))
+    } else {
+        ParamStore::load(&cfg.model.prior_checkpoint)?.with_init_seed(cfg.run.seed)
+    }
+}
+
+/// Installs the trainable parameters `params` (of checkpoint `dir`, named in errors as `what`)
+/// into `store` and returns the model rebuilt from it. Every missing or mis-shaped parameter is
+/// reported in one error; with `strict`, so are `lgaa.*` parameters the model does not have (a
+/// checkpoint of another configuration).
+pub fn install_params(
+    model: &LgaaModel,
+    store: &ParamStore,
+    params: &BTreeMap<String, Tensor>,
+    dir: &Path,
+    what: &str,
+    strict: bool,
+) -> Result<LgaaModel> {
+    let trainable = model.trainable();
+    let mut problems = vec![];
+    for (name, v) in &trainable {
+        match params.get(name) {
+            None => problems.push(format!("missing `{name}`")),
+            Some(t) if t.shape() != v.shape() => problems.push(format!(
+                "`{name}` is {:?}, the model needs {:?}",
+                t.shape(),
+                v.shape()
+            )),
+            Some(t) => store.set_value(name, t.to_dtype(v.value().dtype())?)?,
+        }
+    }
+    if strict {
+        let prefix = format!("{}.", lgaa_models::lgaa::ADAPTER_PREFIX);
+        for name in params.keys() {
+            if name.starts_with(&prefix) && !trainable.iter().any(|(n, _)| n == name) {
+                problems.push(format!("unexpected `{name}`"));
+            }
+        }
+    }
+    if !problems.is_empty() {
+        return Err(Error::file(
+            dir.display(),
+            format!("{what} does not fit this model: {}", problems.join("; ")),
+        ));
+    }
+    // Models hold clones of the store's parameters: rebuild to see the new values.
+    LgaaModel::new(&model.config, store)
+}
+
 impl LgaaTask {
     pub fn new(
         cfg: TrainConfig,
         dataset: Dataset,
         log: &mut dyn FnMut(String),
     ) -> Result<LgaaTask> {
-        let mut model_cfg = match cfg.model.config.as_str() {
-            "tiny" => LgaaConfig::tiny(),
-            "paper" => LgaaConfig::paper(),
-            other => {
-                return Err(Error::arg(
-                    "config",
-                    format!("model.config = `{other}`: expected `tiny` or `paper`"),
-                ))
-            }
-        };
-        model_cfg.image_size = cfg.data.resolution;
-        model_cfg.appearance_prior = cfg.model.appearance_prior;
-        model_cfg.switcher = cfg.model.switcher;
-        model_cfg.recompute = cfg.model.recompute;
-        let store = if cfg.model.prior_checkpoint.is_empty() {
-            log(format!(
-                "priors: random from seed {} (no model.prior_checkpoint given)",
-                cfg.run.seed
-            ));
-            ParamStore::random(cfg.run.seed)
-        } else {
-            ParamStore::load(&cfg.model.prior_checkpoint)?.with_init_seed(cfg.run.seed)?
-        };
+        let model_cfg = model_config(&cfg)?;
+        let store = prior_store(&cfg, log)?;
         if !matches!(cfg.run.stage, 1 | 2) {
             return Err(Error::arg(
                 "config",
@@ -147,28 +204,14 @@ impl LgaaTask {
         if !cfg.model.init_checkpoint.is_empty() {
             let dir = Path::new(&cfg.model.init_checkpoint);
             let ck = crate::CheckpointStore::load(dir)?;
-            let mut problems = vec![];
-            for (name, v) in model.trainable() {
-                match ck.params.get(&name) {
-                    None => problems.push(format!("missing `{name}`")),
-                    Some(t) if t.shape() != v.shape() => problems.push(format!(
-                        "`{name}` is {:?}, the model needs {:?}",
-                        t.shape(),
-                        v.shape()
-                    )),
-                    Some(t) => store.set_value(&name, t.to_dtype(v.value().dtype())?)?,
-                }
-            }
-            if !problems.is_empty() {
-                return Err(Error::file(
-                    dir.display(),
-                    format!(
-                        "model.init_checkpoint does not fit this model: {}",
-                        problems.join("; ")
-                    ),
-                ));
-            }
-            model = LgaaModel::new(&model_cfg, &store)?;
+            model = install_params(
+                &model,
+                &store,
+                &ck.params,
+                dir,
+                "model.init_checkpoint",
+                false,
+            )?;
             log(format!(
                 "initialised the trainable parameters from {}",
                 dir.display()

@@ -3,6 +3,7 @@
 //! resume bit-identically, a progress bar, JSON-lines metrics and loss-curve images.
 
 pub mod checkpoint;
+pub mod cli;
 pub mod config;
 pub mod config_lgaa;
 pub mod curve;

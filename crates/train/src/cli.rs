@@ -1,0 +1,133 @@
+//! The `lgaa-train` command line, as a library function so that other tools' tests can train a
+//! checkpoint in-process (`lgaa generate`'s CLI test): `lgaa-train --config FILE.toml [--resume
+//! auto|DIR] [--set key=value …]` trains LGAA on a G-buffer dataset (creating the synthetic one
+//! when the configured root is empty and `data.synth_objects > 0`), with a progress bar, JSON-lines
+//! metrics, a loss-curve PNG, validation grids and atomic checkpoints; Ctrl-C finishes the step,
+//! writes a checkpoint and exits.
+
+use crate::config::from_toml;
+use crate::config_lgaa::TrainConfig;
+use crate::lgaa_task::LgaaTask;
+use crate::schedule::{Decay, LrSchedule};
+use crate::{train, AdamWConfig, Resume, RunConfig, Task};
+use lgaa_tensor::{Error, Result};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+const USAGE: &str =
+    "usage: lgaa-train --config FILE.toml [--resume auto|DIR] [--set key=value ...]";
+
+/// Runs `lgaa-train` with `args` (without the program name); the binary is this plus the exit code.
+pub fn run(args: &[String]) -> Result<()> {
+    let mut config: Option<PathBuf> = None;
+    let mut resume = Resume::No;
+    let mut sets = vec![];
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        let mut val = |what: &str| {
+            it.next()
+                .cloned()
+                .ok_or_else(|| Error::arg("lgaa-train", format!("{a} needs {what}\n{USAGE}")))
+        };
+        match a.as_str() {
+            "--config" => config = Some(val("a file")?.into()),
+            "--resume" => {
+                let v = val("auto or a checkpoint directory")?;
+                resume = if v == "auto" {
+                    Resume::Auto
+                } else {
+                    Resume::Dir(v.into())
+                };
+            }
+            "--set" => sets.push(val("key=value")?),
+            "-h" | "--help" => {
+                println!("{USAGE}");
+                return Ok(());
+            }
+            other => {
+                return Err(Error::arg(
+                    "lgaa-train",
+                    format!("unknown argument `{other}`\n{USAGE}"),
+                ))
+            }
+        }
+    }
+    let path = config.ok_or_else(|| Error::arg("lgaa-train", USAGE))?;
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::Io {
+        context: format!("reading {}", path.display()),
+        source: e,
+    })?;
+    let (cfg, table) = from_toml::<TrainConfig>(&text, &path.display().to_string(), &sets)?;
+    if cfg.run.device != "cpu" {
+        return Err(Error::arg("config", format!("run.device = `{}`: only `cpu` trains today (the wgpu training step is a later issue)", cfg.run.device)));
+    }
+    let dataset = crate::lgaa_task::open_dataset(&cfg)?;
+    let mut log = |m: String| eprintln!("lgaa-train: {m}");
+    let mut task = LgaaTask::new(cfg.clone(), dataset, &mut log)?;
+    let steps = cfg.run.epochs * task.epoch_len() / cfg.optim.grad_accum.max(1);
+    log(format!(
+        "{} training objects, {} steps, {} trainable parameters",
+        task.epoch_len(),
+        steps,
+        task.num_trainable()
+    ));
+    let decay = match cfg.optim.decay.as_str() {
+        "cosine" => Decay::Cosine,
+        "linear" => Decay::Linear,
+        "constant" => Decay::Constant,
+        other => return Err(Error::arg("config", format!("optim.decay = `{other}`"))),
+    };
+    let rc = RunConfig {
+        out_dir: PathBuf::from(&cfg.run.out_dir),
+        steps,
+        stop_after: (cfg.run.max_steps > 0).then_some(cfg.run.max_steps),
+        grad_accum: cfg.optim.grad_accum,
+        clip_norm: (cfg.optim.clip_norm > 0.0).then_some(cfg.optim.clip_norm),
+        schedule: LrSchedule {
+            base_lr: cfg.optim.lr,
+            min_lr: cfg.optim.min_lr,
+            warmup_steps: cfg.optim.warmup_steps,
+            total_steps: steps,
+            decay,
+        },
+        adamw: AdamWConfig {
+            beta1: cfg.optim.beta1,
+            beta2: cfg.optim.beta2,
+            eps: cfg.optim.eps,
+            weight_decay: cfg.optim.weight_decay,
+        },
+        seed: cfg.run.seed,
+        checkpoint_every: cfg.run.checkpoint_every,
+        keep_checkpoints: cfg.run.keep_checkpoints,
+        log_every: cfg.run.log_every,
+        validate_every: cfg.run.validate_every,
+        config_text: toml::to_string(&table).unwrap_or_default(),
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let s = stop.clone();
+        // A second Ctrl-C is not caught specially: the first one already asked to stop.
+        let _ = ctrlc::set_handler(move || {
+            eprintln!("\nlgaa-train: stopping after this step (Ctrl-C)…");
+            s.store(true, Ordering::SeqCst);
+        });
+    }
+    let summary = train(&mut task, &rc, resume, &stop, &mut log)?;
+    let (first, last) = (
+        summary.losses.first().map(|l| l.1),
+        summary.losses.last().map(|l| l.1),
+    );
+    eprintln!(
+        "lgaa-train: steps {}–{}{}; loss {} → {}; metrics {}/metrics.jsonl, curve {}/loss.png, checkpoint {}",
+        summary.first_step,
+        summary.last_step,
+        if summary.interrupted { " (interrupted)" } else { "" },
+        first.map(|v| format!("{v:.4}")).unwrap_or("-".into()),
+        last.map(|v| format!("{v:.4}")).unwrap_or("-".into()),
+        rc.out_dir.display(),
+        rc.out_dir.display(),
+        summary.last_checkpoint.map(|p| p.display().to_string()).unwrap_or("-".into())
+    );
+    Ok(())
+}

@@ -1,0 +1,510 @@
+//! `lgaa generate`: a 3D asset from a prompt with a trained LGAA checkpoint (ARCHITECTURE §7).
+//!
+//! The model is rebuilt from the checkpoint's run config exactly as `lgaa-train` built it
+//! (`lgaa_train::lgaa_task::{model_config, prior_store}`: random priors from the run seed for
+//! `model.prior_checkpoint = ""`, else that file), then the checkpoint's trainable parameters
+//! are installed (every missing, mis-shaped or unexpected one is an error). Sampling, guidance
+//! and the LGAA step are [`lgaa_models::generate`]'s.
+//!
+//! Text conditioning: the CLIP BPE tokenizer (77 tokens; longer prompts are truncated with a
+//! warning, as open_clip does; the empty prompt is valid and is also the unconditional prompt of
+//! classifier-free guidance) and the OpenCLIP text tower's penultimate layer, built at
+//! `cond_stage_model.model.*` of the same parameter store as the priors: from the prior
+//! checkpoint for real weights (an error names the file when it has no text tower), or, for a
+//! run with random priors, random from the run seed as well. Its size: ViT-H/14's for
+//! `model.config = "paper"`; for `tiny`, a 2-layer tower as wide as the prior's `context_dim`.
+//!
+//! Cameras: the four views of the prior on an orbit at elevation 15°, azimuths 0°, 90°, 180°,
+//! 270°, FoV 0.6911 rad (G-Objaverse's), z-up, encoded by `lgaa_train::lgaa_task::prior_camera`;
+//! the turntable renders orbit at the same elevation at radius 2.
+//!
+//! Output in `--out`: `mv_0.png … mv_3.png` (the decoded multi-view images), `splats.ply`
+//! (`lgaa_render::SplatAsset`), `turntable/NNN_{colour,albedo,metallic,roughness,normal,alpha}.png`
+//! (+ depth/normal EXR, as `lgaa render` writes them) and `generate.json` (the settings, the
+//! LGAA step and the files).
+//!
+//! `--image`: the image is read and checked (8-bit RGB or RGBA, square), but image-conditioned
+//! sampling needs an LGAA over an ImageDream prior (image tokens through `to_k_ip`/`to_v_ip`
+//! and a reference view), and `model.config` builds MVDream-style text priors only, so it is
+//! refused with that explanation.
+
+use crate::render_cmd::write_view;
+use lgaa_clip::tokenizer::{ClipTokenizer, CONTEXT_LENGTH};
+use lgaa_clip::{TextConfig, TextTransformer};
+use lgaa_models::generate::{generate, GenerateConfig, TextEncoder};
+use lgaa_models::{LgaaModel, ParamStore, Unused, VaeDecoder};
+use lgaa_render::{render, Camera, SplatAsset};
+use lgaa_tensor::Tensor;
+use lgaa_train::config_lgaa::TrainConfig;
+use std::path::{Path, PathBuf};
+
+pub const USAGE: &str =
+    "usage: lgaa generate --checkpoint DIR (--prompt TEXT | --image FILE.png) --out DIR
+                     [--steps 50] [--guidance 7.5] [--seed 0] [--config FILE.toml]
+                     [--turntable 8] [--render-size 256]
+
+  --checkpoint DIR   an lgaa-train checkpoint (runs/NAME/checkpoints/step-NNNNNNNN), or a run or
+                     checkpoints directory (its newest checkpoint is used)
+  --prompt TEXT      the text condition (CLIP, 77 tokens; longer prompts are truncated)
+  --image FILE.png   an image condition (needs an ImageDream prior; see below)
+  --out DIR          created if missing: mv_0..3.png, splats.ply, turntable/, generate.json
+  --steps N          DDIM steps (default 50); LGAA runs at the step nearest t = 150
+  --guidance G       classifier-free guidance scale (default 7.5 for text, 5.0 for an image)
+  --seed S           the sampling noise (default 0); the same seed gives the same files
+  --config FILE      use this run config instead of the one stored in the checkpoint
+  --turntable N      turntable views rendered (default 8)
+  --render-size PX   turntable image size (default 256)
+
+The CLIP vocabulary comes from `lgaa weights clip-vocab`. --image is refused for the priors
+lgaa-train builds today (MVDream-style, text-conditioned).
+";
+
+/// The parsed command line.
+#[derive(Debug)]
+pub struct Args {
+    pub checkpoint: PathBuf,
+    pub condition: Condition,
+    pub out: PathBuf,
+    pub steps: usize,
+    pub guidance: Option<f64>,
+    pub seed: u64,
+    pub config: Option<PathBuf>,
+    pub turntable: usize,
+    pub render_size: usize,
+}
+
+#[derive(Debug)]
+pub enum Condition {
+    Prompt(String),
+    Image(PathBuf),
+}
+
+fn number<T: std::str::FromStr>(flag: &str, v: Option<&String>) -> Result<T, String> {
+    let v = v.ok_or_else(|| format!("{flag} needs a value"))?;
+    v.parse()
+        .map_err(|_| format!("{flag}: `{v}` is not a valid number"))
+}
+
+pub fn parse(args: &[String]) -> Result<Args, String> {
+    let (mut checkpoint, mut prompt, mut image, mut out, mut config) =
+        (None, None, None, None, None);
+    let (mut steps, mut guidance, mut seed) = (50usize, None::<f64>, 0u64);
+    let (mut turntable, mut render_size) = (8usize, 256usize);
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        let mut path = |what: &str| {
+            it.next()
+                .map(PathBuf::from)
+                .ok_or_else(|| format!("{a} needs {what}"))
+        };
+        match a.as_str() {
+            "--checkpoint" => checkpoint = Some(path("a directory")?),
+            "--image" => image = Some(path("a PNG file")?),
+            "--out" => out = Some(path("a directory")?),
+            "--config" => config = Some(path("a TOML file")?),
+            "--prompt" => prompt = Some(it.next().ok_or("--prompt needs a text")?.clone()),
+            "--steps" => steps = number("--steps", it.next())?,
+            "--guidance" => guidance = Some(number("--guidance", it.next())?),
+            "--seed" => seed = number("--seed", it.next())?,
+            "--turntable" => turntable = number("--turntable", it.next())?,
+            "--render-size" => render_size = number("--render-size", it.next())?,
+            "-h" | "--help" => return Err(USAGE.to_string()),
+            other => return Err(format!("unknown option `{other}`\n\n{USAGE}")),
+        }
+    }
+    let checkpoint = checkpoint.ok_or_else(|| format!("--checkpoint is required\n\n{USAGE}"))?;
+    let out = out.ok_or_else(|| format!("--out is required\n\n{USAGE}"))?;
+    let condition = match (prompt, image) {
+        (Some(_), Some(_)) => return Err("give either --prompt or --image, not both".into()),
+        (None, None) => return Err(format!("one of --prompt or --image is required\n\n{USAGE}")),
+        (Some(p), None) => Condition::Prompt(p),
+        (None, Some(i)) => Condition::Image(i),
+    };
+    if !(1..=1000).contains(&steps) {
+        return Err(format!(
+            "--steps {steps}: expected 1 to 1000 (the schedule's training steps)"
+        ));
+    }
+    if let Some(g) = guidance.filter(|g| !g.is_finite()) {
+        return Err(format!("--guidance {g}: expected a finite number"));
+    }
+    if turntable == 0 {
+        return Err("--turntable needs at least 1 view".into());
+    }
+    if !(1..=8192).contains(&render_size) {
+        return Err(format!(
+            "--render-size {render_size}: expected 1 to 8192 pixels"
+        ));
+    }
+    Ok(Args {
+        checkpoint,
+        condition,
+        out,
+        steps,
+        guidance,
+        seed,
+        config,
+        turntable,
+        render_size,
+    })
+}
+
+/// The checkpoint directory `path` names: itself when it holds `params.safetensors`, else the
+/// newest `step-*` under it or under its `checkpoints/`.
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, String> {
+    if !path.is_dir() {
+        return Err(format!(
+            "--checkpoint {}: no such directory",
+            path.display()
+        ));
+    }
+    if path.join("params.safetensors").is_file() {
+        return Ok(path.to_path_buf());
+    }
+    for root in [path.to_path_buf(), path.join("checkpoints")] {
+        let list = lgaa_train::CheckpointStore::new(&root, 1)
+            .list()
+            .map_err(|e| e.to_string())?;
+        if let Some((_, dir)) = list.last() {
+            return Ok(dir.clone());
+        }
+    }
+    Err(format!(
+        "--checkpoint {}: not an lgaa-train checkpoint (no params.safetensors, no step-* directories here or in checkpoints/)",
+        path.display()
+    ))
+}
+
+/// Reads a conditioning image: an 8-bit RGB or RGBA PNG (RGBA is composited over white, as
+/// ImageDream's inputs are), square. Returns the RGB8 pixels and the side.
+pub fn read_condition_image(path: &Path) -> Result<(Vec<u8>, usize), String> {
+    let shown = path.display();
+    let img = image::open(path).map_err(|e| format!("--image {shown}: {e}"))?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let rgb: Vec<u8> = match img {
+        image::DynamicImage::ImageRgb8(i) => i.into_raw(),
+        image::DynamicImage::ImageRgba8(i) => i
+            .into_raw()
+            .chunks_exact(4)
+            .flat_map(|p| {
+                let a = p[3] as u32;
+                // a·c + (255 − a)·255, rounded, over 255.
+                [0, 1, 2].map(|c| ((a * p[c] as u32 + (255 - a) * 255 + 127) / 255) as u8)
+            })
+            .collect(),
+        other => {
+            return Err(format!(
+                "--image {shown}: {:?} pixels: expected an 8-bit RGB or RGBA image",
+                other.color()
+            ))
+        }
+    };
+    if w != h {
+        return Err(format!(
+            "--image {shown} is {w}×{h}: expected a square image with the object centred (crop or pad it)"
+        ));
+    }
+    Ok((rgb, w))
+}
+
+/// The text tower's size for a run's `model.config` and the prior's context width.
+pub fn text_config(model_config: &str, context_dim: usize) -> Result<TextConfig, String> {
+    match model_config {
+        "paper" => {
+            let c = lgaa_clip::ClipConfig::vit_h14().text;
+            if c.width != context_dim {
+                return Err(format!(
+                    "the prior's context_dim is {context_dim}, OpenCLIP ViT-H/14's text width {}",
+                    c.width
+                ));
+            }
+            Ok(c)
+        }
+        _ => {
+            // Heads of width ≥ 8 where the width allows it.
+            let heads = (1..=(context_dim / 8).max(1))
+                .rev()
+                .find(|h| context_dim % h == 0)
+                .unwrap_or(1);
+            Ok(TextConfig {
+                context_length: CONTEXT_LENGTH,
+                vocab_size: 49408,
+                width: context_dim,
+                heads,
+                layers: 2,
+                output_dim: context_dim,
+            })
+        }
+    }
+}
+
+/// The CLIP tokenizer and text tower as a [`TextEncoder`] (penultimate layer, SD-2.x's context).
+pub struct ClipTextEncoder {
+    pub tokenizer: ClipTokenizer,
+    pub tower: TextTransformer,
+}
+
+impl TextEncoder for ClipTextEncoder {
+    fn encode(&self, prompt: &str) -> lgaa_tensor::Result<Tensor> {
+        let (tokens, _) = self.tokenizer.tokenize_batch(&[prompt])?;
+        Ok(lgaa_autodiff::no_grad(|| self.tower.penultimate(&tokens))?.into_value())
+    }
+}
+
+/// Everything `generate` needs, rebuilt from a checkpoint.
+pub struct Loaded {
+    pub dir: PathBuf,
+    pub cfg: TrainConfig,
+    pub model: LgaaModel,
+    pub vae: VaeDecoder,
+    pub text: ClipTextEncoder,
+}
+
+/// Rebuilds the model, the VAE decoder and the text encoder of a checkpoint (see the module docs).
+pub fn load(checkpoint: &Path, config: Option<&Path>) -> Result<Loaded, String> {
+    let dir = resolve_checkpoint(checkpoint)?;
+    let ck = lgaa_train::CheckpointStore::load(&dir).map_err(|e| e.to_string())?;
+    let (text, source) = match config {
+        Some(p) => (
+            std::fs::read_to_string(p).map_err(|e| format!("--config {}: {e}", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => (
+            ck.state.config.clone(),
+            format!("{} (state.json config)", dir.display()),
+        ),
+    };
+    let (cfg, _) = lgaa_train::config::from_toml::<TrainConfig>(&text, &source, &[])
+        .map_err(|e| e.to_string())?;
+    let err = |e: lgaa_tensor::Error| e.to_string();
+    let model_cfg = lgaa_train::lgaa_task::model_config(&cfg).map_err(err)?;
+    if !cfg.model.prior_checkpoint.is_empty() {
+        let p = Path::new(&cfg.model.prior_checkpoint);
+        let keys = lgaa_models::params::list_tensors(p).map_err(err)?;
+        let prefix = format!("{}.", lgaa_clip::LDM_PREFIX);
+        if !keys.iter().any(|k| k.name.starts_with(&prefix)) {
+            return Err(format!(
+                "{}: the prior checkpoint has no text encoder (no `{prefix}*` keys, where ldm checkpoints of SD-2.x/MVDream keep OpenCLIP's text tower)",
+                p.display()
+            ));
+        }
+    }
+    let store: ParamStore =
+        lgaa_train::lgaa_task::prior_store(&cfg, &mut |m| eprintln!("lgaa generate: {m}"))
+            .map_err(err)?;
+    let model = LgaaModel::new(&model_cfg, &store).map_err(err)?;
+    let model = lgaa_train::lgaa_task::install_params(
+        &model,
+        &store,
+        &ck.params,
+        &dir,
+        "the checkpoint",
+        true,
+    )
+    .map_err(err)?;
+    let frozen = store.root().frozen();
+    let vae =
+        VaeDecoder::new(&model_cfg.vae, &frozen.pp(lgaa_models::vae::LDM_PREFIX)).map_err(err)?;
+    let tcfg = text_config(&cfg.model.config, model_cfg.prior.context_dim)?;
+    let vb = lgaa_clip::LDM_PREFIX
+        .split('.')
+        .fold(frozen, |vb, p| vb.pp(p));
+    let tower = TextTransformer::new(&tcfg, &vb).map_err(err)?;
+    // Every frozen weight the sampler uses must come from the prior checkpoint (no-op for random priors).
+    store.finish(&Unused::Allow).map_err(err)?;
+    let weights = lgaa_losses::weights::default_weights_dir();
+    let vocab = lgaa_clip::vocab::find_vocab(&weights).ok_or_else(|| {
+        format!(
+            "no CLIP vocabulary ({}) in {}: run `lgaa weights clip-vocab`",
+            lgaa_clip::tokenizer::VOCAB_FILE,
+            weights.display()
+        )
+    })?;
+    let tokenizer = ClipTokenizer::from_file(&vocab).map_err(err)?;
+    Ok(Loaded {
+        dir,
+        cfg,
+        model,
+        vae,
+        text: ClipTextEncoder { tokenizer, tower },
+    })
+}
+
+/// G-Objaverse's field of view (FACTS §5).
+pub const FOV: f64 = 0.6911;
+/// Elevation of the prior's views and the turntable, degrees.
+pub const ELEVATION_DEG: f64 = 15.0;
+
+/// `n` cameras on the orbit at [`ELEVATION_DEG`], azimuths `k·360°/n`, radius 2, `size²` pixels.
+pub fn orbit(n: usize, size: usize) -> Result<Vec<Camera>, String> {
+    (0..n)
+        .map(|k| {
+            Camera::orbit(
+                ELEVATION_DEG.to_radians(),
+                2.0 * std::f64::consts::PI * k as f64 / n as f64,
+                2.0,
+                FOV,
+                size,
+                size,
+            )
+            .map_err(|e| e.to_string())
+        })
+        .collect()
+}
+
+fn save_rgb(path: &Path, data: &[f32], w: usize, h: usize) -> Result<(), String> {
+    let hw = w * h;
+    let img = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+        let i = y as usize * w + x as usize;
+        image::Rgb([0, 1, 2].map(|c| (data[c * hw + i].clamp(0.0, 1.0) * 255.0).round() as u8))
+    });
+    img.save(path)
+        .map_err(|e| format!("writing {}: {e}", path.display()))
+}
+
+/// Runs the command; returns the files written.
+pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
+    let prompt = match &args.condition {
+        Condition::Prompt(p) => p.clone(),
+        Condition::Image(path) => {
+            read_condition_image(path)?;
+            let dir = resolve_checkpoint(&args.checkpoint)?;
+            return Err(format!(
+                "--image {}: the checkpoint {} was trained over MVDream-style text-conditioned priors (lgaa-train's model.config builds no other); image conditioning needs an LGAA over an ImageDream prior (image tokens through to_k_ip/to_v_ip and a reference view), which lgaa-train cannot train yet — use --prompt",
+                path.display(),
+                dir.display()
+            ));
+        }
+    };
+    let l = load(&args.checkpoint, args.config.as_deref())?;
+    if l.text.tokenizer.tokenize(&prompt).truncated {
+        eprintln!(
+            "lgaa generate: warning: the prompt is longer than CLIP's {CONTEXT_LENGTH} tokens and was truncated"
+        );
+    }
+    let mc = &l.model.config;
+    let cams = orbit(mc.num_views, mc.image_size)?;
+    let pc: Vec<f32> = cams
+        .iter()
+        .flat_map(lgaa_train::lgaa_task::prior_camera)
+        .collect();
+    let err = |e: lgaa_tensor::Error| e.to_string();
+    let cameras = Tensor::from_vec(pc, &[1, mc.num_views, 16]).map_err(err)?;
+    let gcfg = GenerateConfig {
+        steps: args.steps,
+        guidance: args.guidance.unwrap_or(7.5),
+        ..GenerateConfig::text(args.seed)
+    };
+    eprintln!(
+        "lgaa generate: {} ({} views at {}², model.config = {}), {} DDIM steps, guidance {}, seed {}",
+        l.dir.display(),
+        mc.num_views,
+        mc.image_size,
+        l.cfg.model.config,
+        gcfg.steps,
+        gcfg.guidance,
+        gcfg.seed
+    );
+    let mut bar = lgaa_train::Progress::new("generate", gcfg.steps as u64);
+    let g = generate(
+        &l.model,
+        &l.vae,
+        &l.text,
+        &prompt,
+        &cameras,
+        &gcfg,
+        &mut |_, _| bar.inc(1, ""),
+    )
+    .map_err(err)?;
+    bar.finish("");
+
+    let out = &args.out;
+    let turntable = out.join("turntable");
+    std::fs::create_dir_all(&turntable)
+        .map_err(|e| format!("creating {}: {e}", turntable.display()))?;
+    let mut files = vec![];
+    let (v, s) = (mc.num_views, mc.image_size);
+    let images = g.images.to_vec::<f32>().map_err(err)?;
+    for k in 0..v {
+        let p = out.join(format!("mv_{k}.png"));
+        save_rgb(&p, &images[k * 3 * s * s..(k + 1) * 3 * s * s], s, s)?;
+        files.push(p);
+    }
+    let splats = to_render_splats(&g.splats).map_err(err)?;
+    let ply = out.join("splats.ply");
+    SplatAsset::from_splats(&splats)
+        .and_then(|a| a.write_ply(&ply))
+        .map_err(err)?;
+    files.push(ply);
+    for (k, cam) in orbit(args.turntable, args.render_size)?.iter().enumerate() {
+        let img = render(&splats, std::slice::from_ref(cam))
+            .pop()
+            .ok_or("no image rendered")?;
+        files.extend(write_view(&turntable, k, cam, &img)?);
+    }
+    let summary = serde_json::json!({
+        "checkpoint": l.dir.display().to_string(),
+        "prompt": prompt,
+        "steps": gcfg.steps,
+        "guidance": gcfg.guidance,
+        "seed": gcfg.seed,
+        "lgaa_step": g.lgaa_step,
+        "lgaa_timestep": g.lgaa_t,
+        "num_splats": g.splats.num_splats(),
+        "files": files.iter().map(|f| f.strip_prefix(out).unwrap_or(f).display().to_string()).collect::<Vec<_>>(),
+    });
+    let p = out.join("generate.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&summary).unwrap_or_default(),
+    )
+    .map_err(|e| format!("writing {}: {e}", p.display()))?;
+    files.push(p);
+    Ok(files)
+}
+
+/// LGAA's splats of one object (`[1, N, ·]`) as the renderer's: features colour, albedo,
+/// metallic, roughness (8 channels), white background.
+pub fn to_render_splats(s: &lgaa_models::Splats) -> lgaa_tensor::Result<lgaa_render::Splats> {
+    if s.positions.shape().first() != Some(&1) {
+        return Err(lgaa_tensor::Error::shape(
+            "lgaa generate",
+            format!("splats {:?}: expected one object", s.positions.shape()),
+        ));
+    }
+    let n = s.num_splats();
+    let flat = |v: &lgaa_autodiff::Var| v.value().to_vec_f64();
+    let (color, albedo, m, r) = (
+        flat(&s.color)?,
+        flat(&s.albedo)?,
+        flat(&s.metallic)?,
+        flat(&s.roughness)?,
+    );
+    let mut features = Vec::with_capacity(8 * n);
+    for i in 0..n {
+        features.extend_from_slice(&color[3 * i..3 * i + 3]);
+        features.extend_from_slice(&albedo[3 * i..3 * i + 3]);
+        features.push(m[i]);
+        features.push(r[i]);
+    }
+    lgaa_render::Splats::new(
+        &flat(&s.positions)?,
+        &flat(&s.quaternions)?,
+        &flat(&s.scales)?,
+        &flat(&s.opacity)?,
+        &features,
+        8,
+        &[1.0, 1.0, 1.0],
+    )
+}
+
+pub fn main(args: &[String]) -> Result<(), String> {
+    let a = parse(args)?;
+    let files = run(&a)?;
+    eprintln!(
+        "lgaa generate: wrote {} files to {}",
+        files.len(),
+        a.out.display()
+    );
+    Ok(())
+}
