@@ -224,7 +224,7 @@ pub fn text_config(model_config: &str, context_dim: usize) -> Result<TextConfig,
             // Heads of width ≥ 8 where the width allows it.
             let heads = (1..=(context_dim / 8).max(1))
                 .rev()
-                .find(|h| context_dim % h == 0)
+                .find(|h| context_dim.is_multiple_of(*h))
                 .unwrap_or(1);
             Ok(TextConfig {
                 context_length: CONTEXT_LENGTH,

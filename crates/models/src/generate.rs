@@ -115,6 +115,9 @@ pub fn prior_epsilon(
     Ok(out.out.into_value())
 }
 
+/// A (guided or not) noise prediction `(x_t, t) → ε̂` for the sampler.
+type NoiseModel<'a> = Box<dyn FnMut(&Tensor, usize) -> Result<Tensor> + 'a>;
+
 /// Runs the whole generation of one object (see the module docs); `on_step(done, total)` is
 /// called after every DDIM step.
 pub fn generate(
@@ -157,7 +160,7 @@ pub fn generate(
     let ddim = Ddim::new(model.schedule.clone(), DdimConfig::sd21(cfg.steps))?;
     let cam = cameras.reshape(&[v, 16])?;
     let cond_v = per_view(&cond, v)?;
-    let mut eps: Box<dyn FnMut(&Tensor, usize) -> Result<Tensor> + '_> = if cfg.guidance == 1.0 {
+    let mut eps: NoiseModel<'_> = if cfg.guidance == 1.0 {
         Box::new(|x: &Tensor, t: usize| prior_epsilon(model, x, t, &cond_v, &cam))
     } else {
         let uncond = encoder.encode("")?;

@@ -177,6 +177,12 @@ pub fn install_params(
         }
     }
     if !problems.is_empty() {
+        const SHOWN: usize = 8;
+        let more = problems.len().saturating_sub(SHOWN);
+        problems.truncate(SHOWN);
+        if more > 0 {
+            problems.push(format!("… and {more} more"));
+        }
         return Err(Error::file(
             dir.display(),
             format!("{what} does not fit this model: {}", problems.join("; ")),

@@ -1,0 +1,392 @@
+//! `lgaa generate` end to end on a tiny checkpoint that a 2-step `lgaa-train` run of
+//! configs/tiny.toml writes (in-process, `lgaa_train::cli::run`, on a small synthetic dataset):
+//! every output is written with its size, the `.ply` holds one splat per pixel of the four views,
+//! the same seed gives byte-identical files and another seed other ones; bad input (checkpoint
+//! directory, parameters of another configuration, a prior checkpoint without a text tower,
+//! prompts, images, options) fails with a message that names the problem, or — for the empty and
+//! over-long prompts, which CLIP accepts — succeeds (with a warning for truncation).
+//!
+//! Needs the CLIP vocabulary (`lgaa weights clip-vocab`, or the reference venv's open_clip).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn base() -> PathBuf {
+    std::env::temp_dir().join(format!("lgaa-generate-cli-{}", std::process::id()))
+}
+
+/// The run directory of a 2-step tiny training run (trained once per test binary).
+fn run_dir() -> &'static Path {
+    static RUN: OnceLock<PathBuf> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let b = base();
+        let _ = std::fs::remove_dir_all(&b);
+        let run = b.join("run");
+        let sets = [
+            format!("run.out_dir=\"{}\"", run.display()),
+            format!("data.root=\"{}\"", b.join("data").display()),
+            "data.synth_objects=2".into(),
+            "data.synth_resolution=32".into(),
+            "data.resolution=16".into(),
+            "run.validate_every=0".into(),
+            "run.max_steps=2".into(),
+            "run.checkpoint_every=2".into(),
+            "data.val_objects=0".into(),
+        ];
+        let mut args = vec![
+            "--config".to_string(),
+            root().join("configs/tiny.toml").display().to_string(),
+        ];
+        for s in sets {
+            args.push("--set".into());
+            args.push(s);
+        }
+        lgaa_train::cli::run(&args).unwrap_or_else(|e| panic!("lgaa-train: {e}"));
+        run
+    })
+}
+
+fn generate(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_lgaa"))
+        .arg("generate")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+/// Runs generate with a prompt into `out` (4 DDIM steps, 2 turntable views of 24²).
+fn prompt_run(out: &Path, prompt: &str, seed: &str, extra: &[&str]) -> Output {
+    let ck = run_dir().display().to_string();
+    let out = out.display().to_string();
+    let mut a = vec![
+        "--checkpoint",
+        &ck,
+        "--prompt",
+        prompt,
+        "--out",
+        &out,
+        "--steps",
+        "4",
+        "--seed",
+        seed,
+        "--turntable",
+        "2",
+        "--render-size",
+        "24",
+    ];
+    a.extend_from_slice(extra);
+    generate(&a)
+}
+
+fn ok(o: &Output) -> String {
+    let e = stderr(o);
+    assert!(o.status.success(), "lgaa generate failed:\n{e}");
+    e
+}
+
+/// Every file under `dir`, relative, sorted, with its bytes.
+fn files(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((
+                    p.strip_prefix(dir).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn png_size(p: &Path) -> (u32, u32) {
+    image::image_dimensions(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+#[test]
+fn generate_writes_every_output_and_is_deterministic_for_a_seed() {
+    let b = base();
+    let (a, a2, c) = (b.join("seed3-a"), b.join("seed3-b"), b.join("seed4"));
+    let log = ok(&prompt_run(&a, "a wooden chair", "3", &[]));
+    assert!(log.contains("4/4"), "no progress bar:\n{log}");
+    for k in 0..4 {
+        assert_eq!(png_size(&a.join(format!("mv_{k}.png"))), (16, 16), "mv_{k}");
+    }
+    for k in 0..2 {
+        for m in ["colour", "albedo", "metallic", "roughness", "normal"] {
+            let p = a.join(format!("turntable/{k:03}_{m}.png"));
+            assert_eq!(png_size(&p), (24, 24), "{}", p.display());
+        }
+    }
+    let asset = lgaa_render::SplatAsset::read_ply(a.join("splats.ply")).unwrap();
+    assert_eq!(
+        asset.len(),
+        4 * 16 * 16,
+        "one splat per pixel of the 4 views"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("generate.json")).unwrap()).unwrap();
+    // 4 steps: 751, 501, 251, 1; 251 is nearest to 150.
+    assert_eq!(
+        (
+            summary["lgaa_timestep"].as_u64(),
+            summary["lgaa_step"].as_u64()
+        ),
+        (Some(251), Some(2)),
+        "{summary}"
+    );
+
+    ok(&prompt_run(&a2, "a wooden chair", "3", &[]));
+    let (fa, fa2) = (files(&a), files(&a2));
+    assert_eq!(
+        fa.iter().map(|f| &f.0).collect::<Vec<_>>(),
+        fa2.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    for ((name, x), (_, y)) in fa.iter().zip(&fa2) {
+        assert!(
+            x == y,
+            "{} differs between two runs with seed 3",
+            name.display()
+        );
+    }
+    ok(&prompt_run(&c, "a wooden chair", "4", &[]));
+    for f in ["mv_0.png", "splats.ply", "turntable/000_colour.png"] {
+        assert_ne!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(c.join(f)).unwrap(),
+            "{f}: seeds 3 and 4 gave the same file"
+        );
+    }
+}
+
+#[test]
+fn empty_and_over_long_prompts_are_valid_as_in_clip() {
+    let b = base();
+    let log = ok(&prompt_run(&b.join("empty"), "", "1", &["--guidance", "2"]));
+    assert!(!log.contains("truncated"), "{log}");
+    let long = "a very detailed ornate antique wooden chair ".repeat(20);
+    let log = ok(&prompt_run(&b.join("long"), &long, "1", &[]));
+    assert!(
+        log.contains("warning") && log.contains("truncated"),
+        "no truncation warning:\n{log}"
+    );
+}
+
+fn fails(o: &Output, needles: &[&str]) {
+    let e = stderr(o);
+    assert!(!o.status.success(), "expected a failure, got success:\n{e}");
+    assert!(!e.contains("panicked"), "panic instead of an error:\n{e}");
+    for n in needles {
+        assert!(e.contains(n), "error lacks `{n}`:\n{e}");
+    }
+}
+
+#[test]
+fn bad_checkpoints_are_reported_by_name() {
+    let b = base();
+    let out = b.join("bad-out").display().to_string();
+    let missing = b.join("no-such-dir").display().to_string();
+    fails(
+        &generate(&["--checkpoint", &missing, "--prompt", "x", "--out", &out]),
+        &["no-such-dir", "no such directory"],
+    );
+    let empty = b.join("empty-dir");
+    std::fs::create_dir_all(&empty).unwrap();
+    let empty_s = empty.display().to_string();
+    fails(
+        &generate(&["--checkpoint", &empty_s, "--prompt", "x", "--out", &out]),
+        &["empty-dir", "not an lgaa-train checkpoint"],
+    );
+
+    // The checkpoint's parameters against a model of another configuration (no Switcher).
+    let ck = lgaa_train::CheckpointStore::new(run_dir().join("checkpoints"), 1)
+        .list()
+        .unwrap()
+        .pop()
+        .unwrap()
+        .1;
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ck.join("state.json")).unwrap()).unwrap();
+    let text = state["config"].as_str().unwrap();
+    let other = b.join("no-switcher.toml");
+    std::fs::write(&other, text.replace("switcher = true", "switcher = false")).unwrap();
+    let ck_s = ck.display().to_string();
+    let other_s = other.display().to_string();
+    fails(
+        &generate(&[
+            "--checkpoint",
+            &ck_s,
+            "--config",
+            &other_s,
+            "--prompt",
+            "x",
+            "--out",
+            &out,
+        ]),
+        &["does not fit", "unexpected `lgaa.switcher.0."],
+    );
+
+    // A checkpoint with one parameter missing.
+    let cut = b.join("cut-checkpoint");
+    std::fs::create_dir_all(&cut).unwrap();
+    for f in ["optim.safetensors", "state.json"] {
+        std::fs::copy(ck.join(f), cut.join(f)).unwrap();
+    }
+    let st = lgaa_tensor::safetensors::load(ck.join("params.safetensors")).unwrap();
+    let dropped = st.tensors.keys().next().unwrap().clone();
+    let kept: Vec<(&str, &lgaa_tensor::Tensor)> = st
+        .tensors
+        .iter()
+        .filter(|(k, _)| **k != dropped)
+        .map(|(k, v)| (k.as_str(), v))
+        .collect();
+    lgaa_tensor::safetensors::save(cut.join("params.safetensors"), &kept, &Default::default())
+        .unwrap();
+    let cut_s = cut.display().to_string();
+    fails(
+        &generate(&["--checkpoint", &cut_s, "--prompt", "x", "--out", &out]),
+        &["cut-checkpoint", &format!("missing `{dropped}`")],
+    );
+
+    // A prior checkpoint without OpenCLIP's text tower.
+    let prior = b.join("prior-without-text.safetensors");
+    let z = lgaa_tensor::Tensor::zeros(&[2], lgaa_tensor::DType::F32, &lgaa_tensor::Device::Cpu)
+        .unwrap();
+    lgaa_tensor::safetensors::save(
+        &prior,
+        &[("model.diffusion_model.time_embed.0.bias", &z)],
+        &Default::default(),
+    )
+    .unwrap();
+    let with_prior = b.join("with-prior.toml");
+    std::fs::write(
+        &with_prior,
+        text.replace(
+            "prior_checkpoint = \"\"",
+            &format!("prior_checkpoint = \"{}\"", prior.display()),
+        ),
+    )
+    .unwrap();
+    let wp = with_prior.display().to_string();
+    fails(
+        &generate(&[
+            "--checkpoint",
+            &ck_s,
+            "--config",
+            &wp,
+            "--prompt",
+            "x",
+            "--out",
+            &out,
+        ]),
+        &[
+            "prior-without-text.safetensors",
+            "no text encoder",
+            "cond_stage_model.model.",
+        ],
+    );
+}
+
+#[test]
+fn bad_images_and_options_are_reported_by_name() {
+    let b = base();
+    std::fs::create_dir_all(&b).unwrap();
+    let ck = run_dir().display().to_string();
+    let out = b.join("img-out").display().to_string();
+    let with_image = |p: &Path| {
+        let p = p.display().to_string();
+        generate(&["--checkpoint", &ck, "--image", &p, "--out", &out])
+    };
+    let grey = b.join("grey.png");
+    image::GrayImage::new(32, 32).save(&grey).unwrap();
+    fails(&with_image(&grey), &["grey.png", "L8", "8-bit RGB or RGBA"]);
+    let deep = b.join("rgb16.png");
+    image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::new(32, 32)
+        .save(&deep)
+        .unwrap();
+    fails(
+        &with_image(&deep),
+        &["rgb16.png", "Rgb16", "8-bit RGB or RGBA"],
+    );
+    let wide = b.join("wide.png");
+    image::RgbImage::new(48, 32).save(&wide).unwrap();
+    fails(&with_image(&wide), &["wide.png", "48×32", "square"]);
+    let not_png = b.join("not-an-image.png");
+    std::fs::write(&not_png, b"hello").unwrap();
+    fails(&with_image(&not_png), &["not-an-image.png"]);
+    // A valid image: refused, because the checkpoint's priors take no image prompt.
+    let fine = b.join("fine.png");
+    image::RgbaImage::new(32, 32).save(&fine).unwrap();
+    fails(&with_image(&fine), &["fine.png", "ImageDream", "--prompt"]);
+
+    fails(
+        &generate(&[
+            "--checkpoint",
+            &ck,
+            "--prompt",
+            "x",
+            "--image",
+            "a.png",
+            "--out",
+            &out,
+        ]),
+        &["either --prompt or --image"],
+    );
+    fails(
+        &generate(&["--checkpoint", &ck, "--out", &out]),
+        &["--prompt or --image"],
+    );
+    fails(
+        &generate(&[
+            "--checkpoint",
+            &ck,
+            "--prompt",
+            "x",
+            "--out",
+            &out,
+            "--steps",
+            "0",
+        ]),
+        &["--steps 0"],
+    );
+    fails(
+        &generate(&[
+            "--checkpoint",
+            &ck,
+            "--prompt",
+            "x",
+            "--out",
+            &out,
+            "--guidance",
+            "nan",
+        ]),
+        &["--guidance"],
+    );
+    fails(
+        &generate(&[
+            "--checkpoint",
+            &ck,
+            "--prompt",
+            "x",
+            "--out",
+            &out,
+            "--frobnicate",
+        ]),
+        &["unknown option `--frobnicate`"],
+    );
+}
