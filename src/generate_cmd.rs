@@ -29,9 +29,9 @@
 //! refused with that explanation.
 
 use crate::render_cmd::write_view;
-use lgaa_clip::tokenizer::{ClipTokenizer, CONTEXT_LENGTH};
-use lgaa_clip::{TextConfig, TextTransformer};
-use lgaa_models::generate::{generate, GenerateConfig, TextEncoder};
+use lgaa_clip::tokenizer::CONTEXT_LENGTH;
+use lgaa_clip::{text_config, ClipTextEncoder};
+use lgaa_models::generate::{generate, GenerateConfig};
 use lgaa_models::{LgaaModel, ParamStore, Unused, VaeDecoder};
 use lgaa_render::{render, Camera, SplatAsset};
 use lgaa_tensor::Tensor;
@@ -207,50 +207,6 @@ pub fn read_condition_image(path: &Path) -> Result<(Vec<u8>, usize), String> {
     Ok((rgb, w))
 }
 
-/// The text tower's size for a run's `model.config` and the prior's context width.
-pub fn text_config(model_config: &str, context_dim: usize) -> Result<TextConfig, String> {
-    match model_config {
-        "paper" => {
-            let c = lgaa_clip::ClipConfig::vit_h14().text;
-            if c.width != context_dim {
-                return Err(format!(
-                    "the prior's context_dim is {context_dim}, OpenCLIP ViT-H/14's text width {}",
-                    c.width
-                ));
-            }
-            Ok(c)
-        }
-        _ => {
-            // Heads of width ≥ 8 where the width allows it.
-            let heads = (1..=(context_dim / 8).max(1))
-                .rev()
-                .find(|h| context_dim.is_multiple_of(*h))
-                .unwrap_or(1);
-            Ok(TextConfig {
-                context_length: CONTEXT_LENGTH,
-                vocab_size: 49408,
-                width: context_dim,
-                heads,
-                layers: 2,
-                output_dim: context_dim,
-            })
-        }
-    }
-}
-
-/// The CLIP tokenizer and text tower as a [`TextEncoder`] (penultimate layer, SD-2.x's context).
-pub struct ClipTextEncoder {
-    pub tokenizer: ClipTokenizer,
-    pub tower: TextTransformer,
-}
-
-impl TextEncoder for ClipTextEncoder {
-    fn encode(&self, prompt: &str) -> lgaa_tensor::Result<Tensor> {
-        let (tokens, _) = self.tokenizer.tokenize_batch(&[prompt])?;
-        Ok(lgaa_autodiff::no_grad(|| self.tower.penultimate(&tokens))?.into_value())
-    }
-}
-
 /// Everything `generate` needs, rebuilt from a checkpoint.
 pub struct Loaded {
     pub dir: PathBuf,
@@ -305,28 +261,17 @@ pub fn load(checkpoint: &Path, config: Option<&Path>) -> Result<Loaded, String> 
     let frozen = store.root().frozen();
     let vae =
         VaeDecoder::new(&model_cfg.vae, &frozen.pp(lgaa_models::vae::LDM_PREFIX)).map_err(err)?;
-    let tcfg = text_config(&cfg.model.config, model_cfg.prior.context_dim)?;
-    let vb = lgaa_clip::LDM_PREFIX
-        .split('.')
-        .fold(frozen, |vb, p| vb.pp(p));
-    let tower = TextTransformer::new(&tcfg, &vb).map_err(err)?;
+    let tcfg = text_config(&cfg.model.config, model_cfg.prior.context_dim).map_err(err)?;
+    let weights = lgaa_losses::weights::default_weights_dir();
+    let text = ClipTextEncoder::build(&frozen, &tcfg, &weights).map_err(err)?;
     // Every frozen weight the sampler uses must come from the prior checkpoint (no-op for random priors).
     store.finish(&Unused::Allow).map_err(err)?;
-    let weights = lgaa_losses::weights::default_weights_dir();
-    let vocab = lgaa_clip::vocab::find_vocab(&weights).ok_or_else(|| {
-        format!(
-            "no CLIP vocabulary ({}) in {}: run `lgaa weights clip-vocab`",
-            lgaa_clip::tokenizer::VOCAB_FILE,
-            weights.display()
-        )
-    })?;
-    let tokenizer = ClipTokenizer::from_file(&vocab).map_err(err)?;
     Ok(Loaded {
         dir,
         cfg,
         model,
         vae,
-        text: ClipTextEncoder { tokenizer, tower },
+        text,
     })
 }
 

@@ -18,6 +18,7 @@ pub mod block;
 pub mod cache;
 pub mod clean;
 pub mod config;
+pub mod encoder;
 pub mod html;
 pub mod model;
 pub mod preprocess;
@@ -28,6 +29,7 @@ pub mod vocab;
 
 pub use cache::{weights_identity, EmbeddingCache};
 pub use config::{ClipConfig, TextConfig, VisionConfig};
+pub use encoder::{text_config, ClipTextEncoder};
 pub use model::Clip;
 pub use text::{TextLayer, TextTransformer, LDM_PREFIX};
 pub use tokenizer::{ClipTokenizer, Tokens};

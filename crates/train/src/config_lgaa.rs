@@ -76,6 +76,10 @@ pub struct ModelSection {
     pub switcher: bool,
     /// Gradient checkpointing of the wrapped blocks.
     pub recompute: bool,
+    /// The priors' text context: `none` (zeros) or `clip` (each caption through the CLIP text tower
+    /// stored with the priors, computed once and cached next to the dataset index; needs
+    /// `lgaa weights clip-vocab`).
+    pub text_encoder: String,
     /// Start a fresh run from the trainable parameters of this checkpoint directory (e.g. stage 1's
     /// last `runs/…/checkpoints/step-…`); empty = the initialisation (zero convs). Ignored on resume.
     pub init_checkpoint: String,

@@ -83,6 +83,8 @@ pub struct LgaaTask {
     dataset: Arc<Dataset>,
     train_ids: usize,
     prefetch: Option<Prefetch>,
+    /// Caption → text context `[1, 77, context_dim]` (`""` for objects without one).
+    captions: Option<HashMap<String, Tensor>>,
     lpips: Option<Lpips>,
     ssim: SsimVariant,
     lighting: Mutex<HashMap<String, Arc<InstanceLighting>>>,
@@ -240,6 +242,16 @@ impl LgaaTask {
                 ))
             }
         };
+        let captions = match cfg.model.text_encoder.as_str() {
+            "none" => None,
+            "clip" => Some(caption_embeddings(&cfg, &model_cfg, &store, &dataset, log)?),
+            other => {
+                return Err(Error::arg(
+                    "config",
+                    format!("model.text_encoder = `{other}`: expected `none` or `clip`"),
+                ))
+            }
+        };
         let n = dataset.len();
         let val = cfg.data.val_objects.min(n.saturating_sub(1));
         if n - val == 0 {
@@ -256,6 +268,7 @@ impl LgaaTask {
             ssim,
             lighting: Mutex::new(HashMap::new()),
             prefetch: None,
+            captions,
         })
     }
 
@@ -445,11 +458,22 @@ impl LgaaTask {
         let (t0, t1) = (self.cfg.loss.t_min, self.cfg.loss.t_max);
         let t = t0 + (rng::uniform(self.cfg.run.seed ^ 0x7157, step) * (t1 - t0) as f64) as usize;
         let noise_seed = rng::bits(self.cfg.run.seed ^ 0x9015e, step);
-        let context = Tensor::zeros(
-            &[1, 77, self.model_cfg.prior.context_dim],
-            DType::F32,
-            &Device::Cpu,
-        )?;
+        let context = match &self.captions {
+            None => Tensor::zeros(
+                &[1, 77, self.model_cfg.prior.context_dim],
+                DType::F32,
+                &Device::Cpu,
+            )?,
+            Some(c) => c
+                .get(s.caption.as_deref().unwrap_or(""))
+                .cloned()
+                .ok_or_else(|| {
+                    Error::arg(
+                        "lgaa-train",
+                        format!("{}: caption without an embedding", s.id),
+                    )
+                })?,
+        };
         Ok((
             self.model
                 .forward(&images, &cameras, t, noise_seed, &context)?,
@@ -768,4 +792,66 @@ pub fn open_dataset(cfg: &TrainConfig) -> Result<Dataset> {
     dc.grid_distortion = (cfg.data.grid_distortion > 0.0).then_some(cfg.data.grid_distortion);
     dc.seed = cfg.run.seed;
     Dataset::open(dc)
+}
+
+/// The text context of every caption of `dataset` (and of the empty prompt), through the CLIP text
+/// tower stored with the priors; computed once and kept in the embedding cache next to the index
+/// (keyed by the tower's identity: the prior checkpoint's path and size, or the random seed).
+fn caption_embeddings(
+    cfg: &TrainConfig,
+    model_cfg: &LgaaConfig,
+    store: &ParamStore,
+    dataset: &Dataset,
+    log: &mut dyn FnMut(String),
+) -> Result<HashMap<String, Tensor>> {
+    let tcfg = lgaa_clip::text_config(&cfg.model.config, model_cfg.prior.context_dim)?;
+    let weights = lgaa_losses::weights::default_weights_dir();
+    let encoder = lgaa_clip::ClipTextEncoder::build(&store.root().frozen(), &tcfg, &weights)?;
+    let identity = if cfg.model.prior_checkpoint.is_empty() {
+        format!("random-seed{}-{:?}", cfg.run.seed, tcfg)
+    } else {
+        let p = Path::new(&cfg.model.prior_checkpoint);
+        let len = std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
+        format!("{}:{len}:{:?}", p.display(), tcfg)
+    };
+    let index = dataset
+        .config
+        .index
+        .clone()
+        .unwrap_or_else(|| dataset.config.root.join("index.json"));
+    let mut cache = lgaa_clip::EmbeddingCache::open(
+        lgaa_clip::EmbeddingCache::path_next_to(&index),
+        &identity,
+    )?;
+    let mut texts: Vec<String> = dataset
+        .ids()
+        .iter()
+        .filter_map(|id| dataset.caption(id).map(str::to_string))
+        .collect();
+    texts.push(String::new());
+    texts.sort();
+    texts.dedup();
+    let before = cache.len();
+    const BATCH: usize = 32;
+    let mut out = HashMap::new();
+    let mut bar = crate::Progress::new("captions", texts.len() as u64);
+    for chunk in texts.chunks(BATCH) {
+        let refs: Vec<&str> = chunk.iter().map(String::as_str).collect();
+        let embs = cache.get_or_compute(&refs, |missing| encoder.encode_batch(missing))?;
+        for (t, e) in chunk.iter().zip(embs) {
+            let s = e.shape().to_vec();
+            out.insert(t.clone(), e.reshape(&[1, s[0], s[1]])?);
+        }
+        bar.inc(chunk.len() as u64, "");
+    }
+    bar.finish("");
+    cache.save()?;
+    log(format!(
+        "caption embeddings: {} texts, {} computed, {} from {}",
+        texts.len(),
+        cache.len().saturating_sub(before),
+        texts.len() - cache.len().saturating_sub(before),
+        cache.path().display()
+    ));
+    Ok(out)
 }

@@ -222,3 +222,53 @@ fn broken_training_objects_are_skipped_counted_and_bounded() {
     );
     std::fs::remove_dir_all(&base).ok();
 }
+
+#[test]
+fn caption_embeddings_are_computed_once_and_condition_the_priors() {
+    let base = std::env::temp_dir().join(format!("lgaa-train-captions-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let two = ["--set", "run.max_steps=2"];
+    let clip = [
+        "--set",
+        "model.text_encoder=\"clip\"",
+        "--set",
+        "run.max_steps=2",
+    ];
+    let (ok, none_log) = try_run(&base.join("none"), &data, &two);
+    assert!(ok, "{none_log}");
+    let (ok, first) = try_run(&base.join("clip1"), &data, &clip);
+    assert!(ok, "{first}");
+    // 4 synthetic objects with captions, plus the empty prompt; every one computed the first time.
+    let computed = |log: &str| {
+        log.lines()
+            .find(|l| l.contains("caption embeddings:"))
+            .unwrap_or_else(|| panic!("no caption line in {log}"))
+            .to_string()
+    };
+    let line = computed(&first);
+    assert!(line.contains(" computed"), "{line}");
+    assert!(!line.contains(" 0 computed"), "{line}");
+    assert!(data.join("index.clip-embeddings.safetensors").is_file());
+    let (ok, second) = try_run(&base.join("clip2"), &data, &clip);
+    assert!(ok, "{second}");
+    let line = computed(&second);
+    assert!(
+        line.contains(" 0 computed"),
+        "the second run reads the cache: {line}"
+    );
+    // The same run with the text context differs from the zero context, and the cached run equals
+    // the first one.
+    let first_loss = |dir: &str| {
+        std::fs::read_to_string(base.join(dir).join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap()
+            .to_string()
+    };
+    let loss = |l: String| serde_json::from_str::<serde_json::Value>(&l).unwrap()["loss"].clone();
+    assert_ne!(loss(first_loss("none")), loss(first_loss("clip1")));
+    assert_eq!(loss(first_loss("clip1")), loss(first_loss("clip2")));
+    std::fs::remove_dir_all(&base).ok();
+}
