@@ -1007,3 +1007,215 @@ fn mixing_devices_is_an_error() {
         .to_string();
     assert!(e.contains("device"), "{e}");
 }
+
+/// Tolerance of a gradient summed over `terms` O(1) products: the f32 summation error grows
+/// like √terms (the CPU sums in f64), so atol = 1e-5·√terms on top of ACC's rtol.
+fn sum_atol(terms: usize) -> f64 {
+    1e-5 * (terms as f64).sqrt().max(1.0)
+}
+
+#[test]
+fn group_norm_forward_and_backward_match_the_cpu() {
+    // (shape, groups, affine): blocks of 70, 1122 and 2400 elements (more than 4 per lane of a
+    // 256-invocation workgroup), 2 (no spatial dims: many blocks share a workgroup) and 27 over
+    // three spatial dims.
+    let cases: [(&[usize], usize, bool); 5] = [
+        (&[2, 6, 5, 7], 3, true),
+        (&[3, 64, 33, 17], 32, true),
+        (&[2, 8, 300], 1, false),
+        (&[3, 4], 2, true),
+        (&[1, 6, 3, 3, 3], 6, true),
+    ];
+    for (i, &(shape, groups, affine)) in cases.iter().enumerate() {
+        let seed = 100 + 10 * i as u64;
+        // A large common offset: the two-pass variance must not cancel.
+        let x = randn(seed, shape).affine(2.0, 50.0).unwrap();
+        let c = shape[1];
+        let w = randn(seed + 1, &[c]);
+        let b = randn(seed + 2, &[c]);
+        let dy = randn(seed + 3, shape);
+        let (wo, bo) = if affine {
+            (Some(&w), Some(&b))
+        } else {
+            (None, None)
+        };
+        let (gw, gb) = (up(&w), up(&b));
+        let (gwo, gbo) = if affine {
+            (Some(&gw), Some(&gb))
+        } else {
+            (None, None)
+        };
+        let name = format!("group_norm {shape:?} groups {groups}");
+        let (y, mean, rstd) = x.group_norm_fwd(groups, wo, bo, 1e-5).unwrap();
+        let xg = up(&x);
+        let (yg, meang, rstdg) = xg.group_norm_fwd(groups, gwo, gbo, 1e-5).unwrap();
+        assert_close(&format!("{name} out"), &yg, &y, ACC.0, ACC.1);
+        assert_close(&format!("{name} mean"), &meang, &mean, ACC.0, ACC.1);
+        assert_close(&format!("{name} rstd"), &rstdg, &rstd, ACC.0, ACC.1);
+        let want = x
+            .group_norm_backward(wo, &mean, &rstd, &dy, groups)
+            .unwrap();
+        let got = xg
+            .group_norm_backward(gwo, &meang, &rstdg, &up(&dy), groups)
+            .unwrap();
+        let terms = x.numel() / c;
+        assert_close(
+            &format!("{name} grad_input"),
+            &got.grad_input,
+            &want.grad_input,
+            ACC.0,
+            ACC.1,
+        );
+        assert_close(
+            &format!("{name} grad_weight"),
+            &got.grad_weight,
+            &want.grad_weight,
+            ACC.0,
+            sum_atol(terms),
+        );
+        assert_close(
+            &format!("{name} grad_bias"),
+            &got.grad_bias,
+            &want.grad_bias,
+            ACC.0,
+            sum_atol(terms),
+        );
+    }
+    // A non-contiguous input, and bf16 storage computed in f32 (2 ulp of bf16 on the outputs).
+    let xt = randn(150, &[5, 7, 8, 2]).permute(&[0, 2, 3, 1]).unwrap();
+    assert_close(
+        "group_norm of a permuted view",
+        &up(&xt).group_norm(4, None, None, 1e-6).unwrap(),
+        &xt.group_norm(4, None, None, 1e-6).unwrap(),
+        ACC.0,
+        ACC.1,
+    );
+    let h = randn(151, &[2, 8, 9, 5]).to_dtype(DType::BF16).unwrap();
+    let hw = randn(152, &[8]).to_dtype(DType::BF16).unwrap();
+    let (y, m, r) = h.group_norm_fwd(4, Some(&hw), None, 1e-5).unwrap();
+    let (yg, mg, rg) = up(&h)
+        .group_norm_fwd(4, Some(&up(&hw)), None, 1e-5)
+        .unwrap();
+    assert_close("bf16 group_norm", &yg, &y, 2.0 * 2f64.powi(-7), 1e-3);
+    assert_close("bf16 group_norm mean", &mg, &m, ACC.0, ACC.1);
+    assert_close("bf16 group_norm rstd", &rg, &r, ACC.0, ACC.1);
+    // Bad input is an error, on the device as on the CPU.
+    let e = up(&randn(153, &[2, 6, 3]))
+        .group_norm(4, None, None, 1e-5)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("group_norm") && e.contains("groups"), "{e}");
+    let e = up(&randn(154, &[2, 6, 3]))
+        .group_norm(3, Some(&randn(155, &[6])), None, 1e-5)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("device"), "{e}");
+}
+
+#[test]
+fn layer_norm_forward_and_backward_match_the_cpu() {
+    // (shape, normalized dims): rows of 33, 128 (a 2-D normalised shape), 1000 (one workgroup a
+    // row), 16 over 517 rows (many rows a workgroup; column sums over 64-row chunks and a ragged
+    // last chunk) and 1.
+    let cases: [(&[usize], usize, bool); 5] = [
+        (&[4, 7, 33], 1, true),
+        (&[3, 5, 2, 64], 2, true),
+        (&[2, 1000], 1, true),
+        (&[517, 16], 1, false),
+        (&[6, 1], 1, true),
+    ];
+    for (i, &(shape, nd, affine)) in cases.iter().enumerate() {
+        let seed = 200 + 10 * i as u64;
+        let x = randn(seed, shape).affine(3.0, -20.0).unwrap();
+        let pshape = &shape[shape.len() - nd..];
+        let len: usize = pshape.iter().product();
+        let w = randn(seed + 1, pshape);
+        let b = randn(seed + 2, pshape);
+        let dy = randn(seed + 3, shape);
+        let (wo, bo) = if affine {
+            (Some(&w), Some(&b))
+        } else {
+            (None, None)
+        };
+        let (gw, gb) = (up(&w), up(&b));
+        let (gwo, gbo) = if affine {
+            (Some(&gw), Some(&gb))
+        } else {
+            (None, None)
+        };
+        let name = format!("layer_norm {shape:?} over {len}");
+        let (y, mean, rstd) = x.layer_norm_fwd(len, wo, bo, 1e-5).unwrap();
+        let xg = up(&x);
+        let (yg, meang, rstdg) = xg.layer_norm_fwd(len, gwo, gbo, 1e-5).unwrap();
+        assert_close(&format!("{name} out"), &yg, &y, ACC.0, ACC.1);
+        assert_close(&format!("{name} mean"), &meang, &mean, ACC.0, ACC.1);
+        assert_close(&format!("{name} rstd"), &rstdg, &rstd, ACC.0, ACC.1);
+        let want = x.layer_norm_backward(wo, &mean, &rstd, &dy, len).unwrap();
+        let got = xg
+            .layer_norm_backward(gwo, &meang, &rstdg, &up(&dy), len)
+            .unwrap();
+        let rows = x.numel() / len;
+        assert_close(
+            &format!("{name} grad_input"),
+            &got.grad_input,
+            &want.grad_input,
+            ACC.0,
+            ACC.1,
+        );
+        assert_close(
+            &format!("{name} grad_weight"),
+            &got.grad_weight,
+            &want.grad_weight,
+            ACC.0,
+            sum_atol(rows),
+        );
+        assert_close(
+            &format!("{name} grad_bias"),
+            &got.grad_bias,
+            &want.grad_bias,
+            ACC.0,
+            sum_atol(rows),
+        );
+    }
+    // Statistics given as views with an offset, and a transposed input.
+    let x = randn(260, &[9, 40]).t().unwrap();
+    let (y, mean, rstd) = x.layer_norm_fwd(9, None, None, 1e-5).unwrap();
+    let (yg, meang, rstdg) = up(&x).layer_norm_fwd(9, None, None, 1e-5).unwrap();
+    assert_close("layer_norm of a transposed view", &yg, &y, ACC.0, ACC.1);
+    let dy = randn(261, &[40, 9]);
+    let pad = |t: &Tensor| Tensor::cat(&[&randn(262, &[3]), t], 0).unwrap();
+    let (mv, rv) = (
+        up(&pad(&meang.to_device(&cpu()).unwrap()))
+            .narrow(0, 3, 40)
+            .unwrap(),
+        up(&pad(&rstdg.to_device(&cpu()).unwrap()))
+            .narrow(0, 3, 40)
+            .unwrap(),
+    );
+    let want = x.layer_norm_backward(None, &mean, &rstd, &dy, 9).unwrap();
+    let got = up(&x)
+        .layer_norm_backward(None, &mv, &rv, &up(&dy), 9)
+        .unwrap();
+    assert_close(
+        "layer_norm backward, offset stats",
+        &got.grad_input,
+        &want.grad_input,
+        ACC.0,
+        ACC.1,
+    );
+    assert_close(
+        "layer_norm backward, offset stats, grad_weight",
+        &got.grad_weight,
+        &want.grad_weight,
+        ACC.0,
+        sum_atol(40),
+    );
+    let h = randn(263, &[6, 48]).to_dtype(DType::F16).unwrap();
+    assert_close(
+        "f16 layer_norm",
+        &up(&h).layer_norm(48, None, None, 1e-5).unwrap(),
+        &h.layer_norm(48, None, None, 1e-5).unwrap(),
+        2.0 * 2f64.powi(-10),
+        1e-3,
+    );
+}

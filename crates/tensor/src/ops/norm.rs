@@ -302,15 +302,22 @@ fn check_affine(
     Ok(())
 }
 
-/// Saved statistics (any float dtype) as f64, checked against the expected shape.
-fn stats_f64(op: &'static str, t: &Tensor, what: &str, shape: &[usize]) -> Result<Vec<f64>> {
+/// Checks saved statistics (any float dtype) against the expected shape.
+fn check_stats(op: &'static str, t: &Tensor, what: &str, shape: &[usize]) -> Result<()> {
     if t.shape() != shape {
         return Err(Error::shape(
             op,
             format!("{what} {:?}: expected {shape:?}", t.shape()),
         ));
     }
-    t.to_vec_f64()
+    if !t.dtype().is_float() {
+        return Err(Error::DType {
+            op,
+            dtype: t.dtype(),
+            details: format!(" for {what} (needs a float tensor)"),
+        });
+    }
+    Ok(())
 }
 
 /// Contiguous compute-dtype copies (views when already so) of an optional affine parameter.
@@ -346,21 +353,18 @@ impl Tensor {
         eps: f64,
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let op = "group_norm";
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
-            }
-        }
         let (n, c, s) = group_norm_dims(op, self, groups)?;
         check_affine(op, self, weight, "weight", &[c])?;
         check_affine(op, self, bias, "bias", &[c])?;
         if !(eps >= 0.0 && eps.is_finite()) {
             return Err(Error::arg(op, format!("eps {eps} must be finite and ≥ 0")));
+        }
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::group_norm(d, self, groups, weight, bias, eps)
+            }
         }
         let (x, dt) = float_compute(op, self)?;
         let x = x.contiguous()?;
@@ -427,16 +431,6 @@ impl Tensor {
         groups: usize,
     ) -> Result<NormGrads> {
         let op = "group_norm_backward";
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
-            }
-        }
         let (n, c, s) = group_norm_dims(op, self, groups)?;
         check_affine(op, self, weight, "weight", &[c])?;
         if grad_out.shape() != self.shape() {
@@ -450,8 +444,18 @@ impl Tensor {
             ));
         }
         check_float_same(op, self, grad_out, "grad_out")?;
-        let mean = stats_f64(op, mean, "mean", &[n, groups])?;
-        let rstd = stats_f64(op, rstd, "rstd", &[n, groups])?;
+        check_stats(op, mean, "mean", &[n, groups])?;
+        check_stats(op, rstd, "rstd", &[n, groups])?;
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::group_norm_backward(
+                    d, self, weight, mean, rstd, grad_out, groups,
+                )
+            }
+        }
+        let (mean, rstd) = (mean.to_vec_f64()?, rstd.to_vec_f64()?);
         let (x, dt) = float_compute(op, self)?;
         let x = x.contiguous()?;
         let dy = grad_out.to_dtype(x.dtype())?.contiguous()?;
@@ -538,21 +542,26 @@ impl Tensor {
         eps: f64,
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let op = "layer_norm";
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
-            }
-        }
         let lead = layer_norm_split(op, self, normalized_len)?;
         check_layer_norm_param(op, self, weight, "weight", normalized_len)?;
         check_layer_norm_param(op, self, bias, "bias", normalized_len)?;
         if !(eps >= 0.0 && eps.is_finite()) {
             return Err(Error::arg(op, format!("eps {eps} must be finite and ≥ 0")));
+        }
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::layer_norm(
+                    d,
+                    self,
+                    normalized_len,
+                    &lead,
+                    weight,
+                    bias,
+                    eps,
+                )
+            }
         }
         let (x, dt) = float_compute(op, self)?;
         let x = x.contiguous()?;
@@ -616,16 +625,6 @@ impl Tensor {
         normalized_len: usize,
     ) -> Result<NormGrads> {
         let op = "layer_norm_backward";
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
-            }
-        }
         let lead = layer_norm_split(op, self, normalized_len)?;
         check_layer_norm_param(op, self, weight, "weight", normalized_len)?;
         if grad_out.shape() != self.shape() {
@@ -639,13 +638,30 @@ impl Tensor {
             ));
         }
         check_float_same(op, self, grad_out, "grad_out")?;
-        let mean = stats_f64(op, mean, "mean", &lead)?;
-        let rstd = stats_f64(op, rstd, "rstd", &lead)?;
+        check_stats(op, mean, "mean", &lead)?;
+        check_stats(op, rstd, "rstd", &lead)?;
+        let param_shape = weight.map_or(vec![normalized_len], |w| w.shape().to_vec());
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::layer_norm_backward(
+                    d,
+                    self,
+                    weight,
+                    mean,
+                    rstd,
+                    grad_out,
+                    normalized_len,
+                    &param_shape,
+                )
+            }
+        }
+        let (mean, rstd) = (mean.to_vec_f64()?, rstd.to_vec_f64()?);
         let (x, dt) = float_compute(op, self)?;
         let x = x.contiguous()?;
         let dy = grad_out.to_dtype(x.dtype())?.contiguous()?;
         let w = compute_param(op, weight)?;
-        let param_shape = weight.map_or(vec![normalized_len], |w| w.shape().to_vec());
         fn run<T: FloatElem>(
             x: &Tensor,
             dy: &Tensor,

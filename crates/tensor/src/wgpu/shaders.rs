@@ -26,10 +26,11 @@ shader!(BINARY, "binary.wgsl");
 shader!(REDUCE, "reduce.wgsl");
 shader!(MATMUL, "matmul.wgsl");
 shader!(CONV2D, "conv2d.wgsl");
+shader!(NORM, "norm.wgsl");
 
 /// Every family, for the validation test.
 #[cfg(test)]
-const ALL: [&Shader; 6] = [&COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D];
+const ALL: [&Shader; 7] = [&COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D, &NORM];
 
 impl Shader {
     /// The complete WGSL module: the common prelude followed by the family.

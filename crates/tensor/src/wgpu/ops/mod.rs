@@ -4,7 +4,7 @@
 //! On wgpu: transfers, `contiguous`, `to_dtype` (f32, u32, f16, bf16 in any direction), `cat`,
 //! every `UnaryOp` and `BinaryOp` with their fused backward, `reduce` (sum, mean, max, min, var,
 //! logsumexp over any axes), softmax / log-softmax and their backward, batched broadcast `matmul`,
-//! and `conv2d` with its backward. Ops not listed (cmp, where, indexing) still round-trip through
+//! `conv2d` with its backward, group norm and layer norm with their fused backward. Ops not listed (cmp, where, indexing) still round-trip through
 //! the CPU in `crate::ops`.
 //!
 //! Half types (f16/bf16) are widened to f32 around every compute kernel and the result is rounded
@@ -14,12 +14,14 @@ mod conv;
 mod copy;
 mod elementwise;
 mod matmul;
+mod norm;
 mod reduce;
 
 pub use conv::{conv2d, conv2d_backward};
 pub use copy::{cat, contiguous, download, to_dtype, upload};
 pub use elementwise::{binary, binary_backward, unary, unary_backward};
 pub use matmul::matmul;
+pub use norm::{group_norm, group_norm_backward, layer_norm, layer_norm_backward};
 pub use reduce::{reduce, softmax, softmax_backward};
 
 use super::{WgpuDevice, WgpuStorage};

@@ -26,7 +26,7 @@ const WG: usize = 256;
 
 /// Invocations per row: enough that each folds about 4 elements before the tree reduction, a
 /// power of two so rows tile the 256-invocation workgroup.
-fn lanes(len: usize) -> usize {
+pub(super) fn lanes(len: usize) -> usize {
     len.div_ceil(4).next_power_of_two().min(WG)
 }
 

@@ -1,0 +1,363 @@
+//! Group norm and layer norm with their fused backward (shaders/norm.wgsl). Shapes, dtypes and
+//! devices are validated by the device-generic ops in `crate::ops::norm`; this file only lays out
+//! the blocks. Half inputs compute in f32; the statistics are f32 (as the CPU's for half inputs).
+
+use super::reduce::lanes;
+use super::{contiguous, f32_compute, storage, tensor, u32_of};
+use crate::wgpu::device::Bind;
+use crate::wgpu::shaders::NORM;
+use crate::wgpu::WgpuDevice;
+use crate::{DType, NormGrads, Result, Tensor};
+
+/// `Norm` in norm.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct NormParams {
+    blocks: u32,
+    len: u32,
+    inner: u32,
+    groups: u32,
+    cpg: u32,
+    flags: u32,
+    eps: f32,
+    lanes: u32,
+    x_offset: u32,
+    g_offset: u32,
+    w_offset: u32,
+    b_offset: u32,
+    chunk: u32,
+    channels: u32,
+    m_offset: u32,
+    r_offset: u32,
+}
+
+const WG: usize = 256;
+
+/// Rows per invocation of the layer-norm column sums: enough work per invocation, and enough
+/// (chunk, column) pairs to fill a GPU for the usual few thousand rows.
+const COLUMN_CHUNK: usize = 64;
+
+/// How elements map to blocks and parameters: `blocks` blocks of `len`; group norm has `inner` = S
+/// elements per channel, `groups` groups of `cpg` channels; layer norm has `inner` = 0.
+#[derive(Clone, Copy)]
+struct Blocks {
+    blocks: usize,
+    len: usize,
+    inner: usize,
+    groups: usize,
+    cpg: usize,
+}
+
+impl Blocks {
+    fn params(&self, op: &'static str, lanes_for: usize) -> Result<NormParams> {
+        Ok(NormParams {
+            blocks: u32_of(op, "blocks", self.blocks)?,
+            len: u32_of(op, "block length", self.len)?,
+            inner: u32_of(op, "spatial size", self.inner)?,
+            groups: self.groups as u32,
+            cpg: self.cpg as u32,
+            lanes: lanes(lanes_for) as u32,
+            ..bytemuck::Zeroable::zeroed()
+        })
+    }
+}
+
+/// A float tensor as contiguous f32 on `d` (its dtype is checked by the caller).
+fn f32_contiguous(d: &WgpuDevice, t: &Tensor, op: &'static str) -> Result<Tensor> {
+    storage(d, t, op)?;
+    contiguous(d, &f32_compute(op, t)?.0)
+}
+
+fn offset(op: &'static str, t: &Tensor) -> Result<u32> {
+    u32_of(op, "offset", t.layout().offset())
+}
+
+fn grid_for(d: &WgpuDevice, count: usize, lanes_for: usize) -> Result<[u32; 3]> {
+    d.grid(count.div_ceil(WG / lanes(lanes_for)))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn forward(
+    d: &WgpuDevice,
+    op: &'static str,
+    x: &Tensor,
+    geo: Blocks,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f64,
+    stats_shape: &[usize],
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let dt = x.dtype();
+    let xc = f32_contiguous(d, x, op)?;
+    let w = weight.map(|w| f32_contiguous(d, w, op)).transpose()?;
+    let b = bias.map(|b| f32_contiguous(d, b, op)).transpose()?;
+    let n = xc.numel();
+    let out = d.alloc(n * 4)?;
+    let mean = d.alloc(geo.blocks * 4)?;
+    let rstd = d.alloc(geo.blocks * 4)?;
+    if geo.blocks > 0 {
+        let mut p = geo.params(op, geo.len)?;
+        p.eps = eps as f32;
+        p.x_offset = offset(op, &xc)?;
+        let sx = storage(d, &xc, op)?;
+        // A missing parameter binds x in its slot (never read: the flag is clear).
+        let mut sw = sx;
+        let mut sb = sx;
+        if let Some(w) = &w {
+            p.flags |= 1;
+            p.w_offset = offset(op, w)?;
+            sw = storage(d, w, op)?;
+        }
+        if let Some(b) = &b {
+            p.flags |= 2;
+            p.b_offset = offset(op, b)?;
+            sb = storage(d, b, op)?;
+        }
+        d.dispatch(
+            &NORM,
+            "norm_forward",
+            bytemuck::bytes_of(&p),
+            &[
+                Bind(1, sx.buffer()),
+                Bind(3, sw.buffer()),
+                Bind(4, sb.buffer()),
+            ],
+            &[Bind(7, &out), Bind(8, &mean), Bind(9, &rstd)],
+            grid_for(d, geo.blocks, geo.len)?,
+        )?;
+    }
+    Ok((
+        tensor(d, out, DType::F32, x.shape()).to_dtype(dt)?,
+        tensor(d, mean, DType::F32, stats_shape),
+        tensor(d, rstd, DType::F32, stats_shape),
+    ))
+}
+
+/// Inputs of a backward pass as contiguous f32: (x, dy, weight, mean, rstd).
+type BackwardInputs = (Tensor, Tensor, Option<Tensor>, Tensor, Tensor);
+
+fn backward_inputs(
+    d: &WgpuDevice,
+    op: &'static str,
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    mean: &Tensor,
+    rstd: &Tensor,
+    grad_out: &Tensor,
+) -> Result<BackwardInputs> {
+    Ok((
+        f32_contiguous(d, x, op)?,
+        f32_contiguous(d, grad_out, op)?,
+        weight.map(|w| f32_contiguous(d, w, op)).transpose()?,
+        f32_contiguous(d, mean, op)?,
+        f32_contiguous(d, rstd, op)?,
+    ))
+}
+
+/// The input gradient [x's shape] of either norm.
+fn grad_input(
+    d: &WgpuDevice,
+    op: &'static str,
+    geo: Blocks,
+    (x, dy, w, mean, rstd): &BackwardInputs,
+) -> Result<Tensor> {
+    let out = d.alloc(x.numel() * 4)?;
+    if geo.blocks > 0 {
+        let mut p = geo.params(op, geo.len)?;
+        p.x_offset = offset(op, x)?;
+        p.g_offset = offset(op, dy)?;
+        let sx = storage(d, x, op)?;
+        let mut sw = sx;
+        if let Some(w) = w {
+            p.flags |= 1;
+            p.w_offset = offset(op, w)?;
+            sw = storage(d, w, op)?;
+        }
+        p.m_offset = offset(op, mean)?;
+        p.r_offset = offset(op, rstd)?;
+        d.dispatch(
+            &NORM,
+            "norm_backward",
+            bytemuck::bytes_of(&p),
+            &[
+                Bind(1, sx.buffer()),
+                Bind(2, storage(d, dy, op)?.buffer()),
+                Bind(3, sw.buffer()),
+                Bind(5, storage(d, mean, op)?.buffer()),
+                Bind(6, storage(d, rstd, op)?.buffer()),
+            ],
+            &[Bind(7, &out)],
+            grid_for(d, geo.blocks, geo.len)?,
+        )?;
+    }
+    Ok(tensor(d, out, DType::F32, x.shape()))
+}
+
+/// Group norm over `[N, C, *]` (see `Tensor::group_norm_fwd`): `(out, mean [N, G], rstd [N, G])`.
+pub fn group_norm(
+    d: &WgpuDevice,
+    x: &Tensor,
+    groups: usize,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let geo = group_geometry(x, groups);
+    let n = x.shape()[0];
+    forward(d, "group_norm", x, geo, weight, bias, eps, &[n, groups])
+}
+
+fn group_geometry(x: &Tensor, groups: usize) -> Blocks {
+    let (n, c) = (x.shape()[0], x.shape()[1]);
+    let s: usize = x.shape()[2..].iter().product();
+    let cpg = c / groups;
+    Blocks {
+        blocks: n * groups,
+        len: cpg * s,
+        // A group norm without spatial dims has one element per channel.
+        inner: s.max(1),
+        groups,
+        cpg,
+    }
+}
+
+/// Fused backward of `group_norm` (see `Tensor::group_norm_backward`).
+pub fn group_norm_backward(
+    d: &WgpuDevice,
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    mean: &Tensor,
+    rstd: &Tensor,
+    grad_out: &Tensor,
+    groups: usize,
+) -> Result<NormGrads> {
+    let op = "group_norm_backward";
+    let dt = x.dtype();
+    let geo = group_geometry(x, groups);
+    let inputs = backward_inputs(d, op, x, weight, mean, rstd, grad_out)?;
+    let dx = grad_input(d, op, geo, &inputs)?;
+    let (xc, dy, _, mean, rstd) = &inputs;
+    let (n, c) = (x.shape()[0], x.shape()[1]);
+    let s: usize = x.shape()[2..].iter().product();
+    // Per-(sample, channel) sums, then the sum over samples.
+    let dw = d.alloc(n * c * 4)?;
+    let db = d.alloc(n * c * 4)?;
+    if n * c > 0 && s > 0 {
+        let mut p = geo.params(op, s)?;
+        p.inner = s as u32;
+        p.channels = c as u32;
+        p.x_offset = offset(op, xc)?;
+        p.g_offset = offset(op, dy)?;
+        p.m_offset = offset(op, mean)?;
+        p.r_offset = offset(op, rstd)?;
+        d.dispatch(
+            &NORM,
+            "group_norm_channel_sums",
+            bytemuck::bytes_of(&p),
+            &[
+                Bind(1, storage(d, xc, op)?.buffer()),
+                Bind(2, storage(d, dy, op)?.buffer()),
+                Bind(5, storage(d, mean, op)?.buffer()),
+                Bind(6, storage(d, rstd, op)?.buffer()),
+            ],
+            &[Bind(10, &dw), Bind(11, &db)],
+            grid_for(d, n * c, s)?,
+        )?;
+    }
+    let sum_n = |b: wgpu::Buffer| tensor(d, b, DType::F32, &[n, c]).sum(&[0], false);
+    Ok(NormGrads {
+        grad_input: dx.to_dtype(dt)?,
+        grad_weight: sum_n(dw)?.to_dtype(dt)?,
+        grad_bias: sum_n(db)?.to_dtype(dt)?,
+    })
+}
+
+fn layer_geometry(x: &Tensor, len: usize) -> Blocks {
+    Blocks {
+        blocks: x.numel() / len,
+        len,
+        inner: 0,
+        groups: 1,
+        cpg: 1,
+    }
+}
+
+/// Layer norm over the trailing `len` elements (see `Tensor::layer_norm_fwd`); `lead` is the
+/// shape of the statistics.
+pub fn layer_norm(
+    d: &WgpuDevice,
+    x: &Tensor,
+    len: usize,
+    lead: &[usize],
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    forward(
+        d,
+        "layer_norm",
+        x,
+        layer_geometry(x, len),
+        weight,
+        bias,
+        eps,
+        lead,
+    )
+}
+
+/// Fused backward of `layer_norm` (see `Tensor::layer_norm_backward`); the weight gradients have
+/// `param_shape`.
+#[allow(clippy::too_many_arguments)]
+pub fn layer_norm_backward(
+    d: &WgpuDevice,
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    mean: &Tensor,
+    rstd: &Tensor,
+    grad_out: &Tensor,
+    len: usize,
+    param_shape: &[usize],
+) -> Result<NormGrads> {
+    let op = "layer_norm_backward";
+    let dt = x.dtype();
+    let geo = layer_geometry(x, len);
+    let inputs = backward_inputs(d, op, x, weight, mean, rstd, grad_out)?;
+    let dx = grad_input(d, op, geo, &inputs)?;
+    let (xc, dy, _, mean, rstd) = &inputs;
+    let chunks = geo.blocks.div_ceil(COLUMN_CHUNK);
+    let dw = d.alloc(chunks * len * 4)?;
+    let db = d.alloc(chunks * len * 4)?;
+    if chunks * len > 0 {
+        let mut p = geo.params(op, len)?;
+        p.chunk = COLUMN_CHUNK as u32;
+        p.x_offset = offset(op, xc)?;
+        p.g_offset = offset(op, dy)?;
+        p.m_offset = offset(op, mean)?;
+        p.r_offset = offset(op, rstd)?;
+        let total = u32_of(op, "column sums", chunks * len)? as usize;
+        d.dispatch(
+            &NORM,
+            "layer_norm_column_sums",
+            bytemuck::bytes_of(&p),
+            &[
+                Bind(1, storage(d, xc, op)?.buffer()),
+                Bind(2, storage(d, dy, op)?.buffer()),
+                Bind(5, storage(d, mean, op)?.buffer()),
+                Bind(6, storage(d, rstd, op)?.buffer()),
+            ],
+            &[Bind(10, &dw), Bind(11, &db)],
+            d.grid(total.div_ceil(super::ELEM_WG))?,
+        )?;
+    }
+    let sum_chunks = |b: wgpu::Buffer| -> Result<Tensor> {
+        tensor(d, b, DType::F32, &[chunks, len])
+            .sum(&[0], false)?
+            .reshape(param_shape)?
+            .to_dtype(dt)
+    };
+    Ok(NormGrads {
+        grad_input: dx.to_dtype(dt)?,
+        grad_weight: sum_chunks(dw)?,
+        grad_bias: sum_chunks(db)?,
+    })
+}
