@@ -90,6 +90,41 @@ fn f32_to_u32(x: f32) -> u32 {
     return u32(x);
 }
 
+// `v` rounded to `bits` significant bits (round-to-nearest-even), as an f32 (exact: bits ≤ 24).
+// Integers reach the 16-bit floats through this rather than through f32: rounding to f32 first
+// and then to bf16 rounds twice (0xff7fffff would become 2^32 instead of 0xff000000), while the
+// CPU rounds the exact integer once. Also fixes the rounding of u32 → f32 itself, which WGSL
+// leaves to the implementation.
+fn u32_rounded(v: u32, bits: u32) -> f32 {
+    if v < (1u << bits) {
+        return f32(v);
+    }
+    let shift = firstLeadingBit(v) + 1u - bits;
+    var m = v >> shift;
+    let rest = v & ((1u << shift) - 1u);
+    let half = 1u << (shift - 1u);
+    if rest > half || (rest == half && (m & 1u) == 1u) {
+        m = m + 1u;
+    }
+    // m ≤ 2^bits and the scale is a power of two: both steps are exact.
+    return f32(m) * exp2(f32(shift));
+}
+
+// Significant bits of each float kind (f32, -, f16, bf16).
+fn significant_bits(kind: u32) -> u32 {
+    switch kind {
+        case 2u: {
+            return 11u;
+        }
+        case 3u: {
+            return 8u;
+        }
+        default: {
+            return 24u;
+        }
+    }
+}
+
 fn convert(v: u32, src_kind: u32, dst_kind: u32) -> u32 {
     if src_kind == dst_kind {
         return v;
@@ -100,7 +135,7 @@ fn convert(v: u32, src_kind: u32, dst_kind: u32) -> u32 {
             f = bitcast<f32>(v);
         }
         case 1u: {
-            f = f32(v);
+            f = u32_rounded(v, significant_bits(dst_kind));
         }
         case 2u: {
             f = f16_to_f32(v);

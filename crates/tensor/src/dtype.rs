@@ -79,7 +79,7 @@ pub trait Element:
 {
     const DTYPE: DType;
     fn as_f64(self) -> f64;
-    /// Round-to-nearest-even conversion (the `half` crate's conversions are RNE; float → int
+    /// Round-to-nearest-even conversion, correctly rounded from the exact f64 (float → int
     /// conversions truncate toward zero as `as` does and saturate).
     fn cast_f64(v: f64) -> Self;
     fn zero_elem() -> Self;
@@ -112,13 +112,31 @@ macro_rules! element {
     };
 }
 
+/// `v` rounded to f32 with round-to-odd: an inexact result gets an odd last bit (the f32 next to
+/// `v` toward zero, made odd). Rounding that to a format at least 2 bits narrower (f16, bf16) with
+/// round-to-nearest-even then gives the correctly rounded value of `v` itself. The `half` crate's
+/// own `from_f64` drops the low 32 bits of the f64 mantissa first, so a value just above a tie
+/// (e.g. the integer 2^24 + 2^16 + 1 → bf16) would round as the tie.
+fn f64_to_f32_round_odd(v: f64) -> f32 {
+    let r = v as f32;
+    if r as f64 == v || v.is_nan() {
+        return r;
+    }
+    let mut bits = r.to_bits();
+    if (r as f64).abs() > v.abs() {
+        // Rounded away from zero (overflow to inf included): step back toward zero.
+        bits -= 1;
+    }
+    f32::from_bits(bits | 1)
+}
+
 element!(f32, DType::F32, |x| x as f64, |v| v as f32, 0.0, 1.0);
 element!(f64, DType::F64, |x| x, |v| v, 0.0, 1.0);
 element!(
     f16,
     DType::F16,
     |x| x.to_f64(),
-    f16::from_f64,
+    |v| f16::from_f32(f64_to_f32_round_odd(v)),
     f16::ZERO,
     f16::ONE
 );
@@ -126,7 +144,7 @@ element!(
     bf16,
     DType::BF16,
     |x| x.to_f64(),
-    bf16::from_f64,
+    |v| bf16::from_f32(f64_to_f32_round_odd(v)),
     bf16::ZERO,
     bf16::ONE
 );
@@ -176,5 +194,42 @@ mod tests {
         );
         // bf16 has 7 mantissa bits: 1 + 2^-8 ties to 1.0.
         assert_eq!(bf16::from_f64(1.0 + 2f64.powi(-8)).to_f64(), 1.0);
+    }
+
+    #[test]
+    fn casts_to_half_types_round_the_exact_value_once() {
+        let h = |v: f64| <f16 as Element>::cast_f64(v).to_f64();
+        let b = |v: f64| <bf16 as Element>::cast_f64(v).to_f64();
+        // Ties still go to even.
+        assert_eq!(h(1.0 + 2f64.powi(-11)), 1.0);
+        assert_eq!(h(1.0 + 3.0 * 2f64.powi(-11)), 1.0 + 2f64.powi(-9));
+        assert_eq!(b(1.0 + 2f64.powi(-8)), 1.0);
+        // Just above a tie, by less than f32 (or the top half of an f64) can hold: round up.
+        assert_eq!(
+            h(1.0 + 2f64.powi(-11) + 2f64.powi(-40)),
+            1.0 + 2f64.powi(-10)
+        );
+        assert_eq!(b(1.0 + 2f64.powi(-8) + 2f64.powi(-40)), 1.0 + 2f64.powi(-7));
+        assert_eq!(
+            b(-(1.0 + 2f64.powi(-8) + 2f64.powi(-40))),
+            -(1.0 + 2f64.powi(-7))
+        );
+        // Integers above 2^24: bf16 spacing at 2^24 is 2^17; 2^16 + 1 is past the midpoint.
+        let i = |v: u32| b(v as f64);
+        assert_eq!(i((1 << 24) + (1 << 16) + 1), ((1 << 24) + (1 << 17)) as f64);
+        assert_eq!(i((1 << 24) + (1 << 16)), (1u32 << 24) as f64);
+        assert_eq!(i((1 << 25) + (1 << 17) + 2), ((1 << 25) + (1 << 18)) as f64);
+        assert_eq!(i(0xff7f_ffff), 0xff00_0000u32 as f64);
+        // Overflow, underflow and NaN.
+        assert_eq!(h(65520.0), f64::INFINITY);
+        assert_eq!(h(65519.99), 65504.0);
+        assert_eq!(b(1e300), f64::INFINITY);
+        assert_eq!(b(-1e300), f64::NEG_INFINITY);
+        assert_eq!(h(1e-300), 0.0);
+        assert!(h(-1e-300).is_sign_negative());
+        assert!(b(f64::NAN).is_nan());
+        // The smallest f16 subnormal is 2^-24; just above half of it rounds up to it.
+        assert_eq!(h(2f64.powi(-25) + 2f64.powi(-60)), 2f64.powi(-24));
+        assert_eq!(h(2f64.powi(-25)), 0.0);
     }
 }

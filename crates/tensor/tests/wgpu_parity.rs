@@ -218,6 +218,89 @@ fn dtype_casts_match_the_cpu_bit_for_bit() {
     );
 }
 
+#[test]
+fn every_dtype_pair_casts_like_the_cpu_from_strided_views() {
+    // Integers that are not representable in the target: rounding ties at 2^24 (f32), at 8 and 11
+    // significant bits (bf16, f16), each direction of the tie, and the top of the u32 range.
+    let mut ints: Vec<u32> = vec![
+        0,
+        1,
+        255,
+        257,
+        2047,
+        2049,
+        2051,
+        4097,
+        65504,
+        65519,
+        65520,
+        65535,
+        (1 << 24) + 1,
+        (1 << 24) + 3,
+        (1 << 24) + (1 << 16),
+        (1 << 24) + (1 << 16) + 1,
+        (1 << 24) + 3 * (1 << 16),
+        (1 << 25) + (1 << 17) + 2,
+        0x8000_0080,
+        0x8080_0000,
+        0xff7f_ffff,
+        u32::MAX,
+    ];
+    ints.extend((0..21u32).map(|i| i.wrapping_mul(2_654_435_761)));
+    let u = Tensor::from_vec(ints.clone(), &[ints.len()]).unwrap();
+    let f = randn(7, &[ints.len()]).scale(1e3).unwrap();
+    let dts = [DType::F32, DType::U32, DType::F16, DType::BF16];
+    for src in dts {
+        // Every source dtype holds both the integer and the float values (cast on the CPU).
+        let base = Tensor::cat(&[&u.to_dtype(src).unwrap(), &f.to_dtype(src).unwrap()], 0).unwrap();
+        // A strided view at an odd offset: packed 16-bit sources are read across word halves.
+        let n = base.numel();
+        let view = base
+            .narrow(0, 1, n - 2)
+            .unwrap()
+            .reshape(&[(n - 2) / 2, 2])
+            .unwrap()
+            .t()
+            .unwrap();
+        let gview = up(&base)
+            .narrow(0, 1, n - 2)
+            .unwrap()
+            .reshape(&[(n - 2) / 2, 2])
+            .unwrap()
+            .t()
+            .unwrap();
+        for dst in dts {
+            let want = view.to_dtype(dst).unwrap();
+            let got = gview.to_dtype(dst).unwrap().to_device(&cpu()).unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                want.storage_bytes(),
+                "{src} → {dst}: bits differ (gpu {:?} vs cpu {:?})",
+                got.to_vec_f64().unwrap(),
+                want.to_vec_f64().unwrap()
+            );
+        }
+    }
+    // Frozen weights stored as bf16/f16 on the device, cast per use: a linear layer matches the
+    // CPU doing the same.
+    let x = randn(8, &[5, 24]);
+    let w = randn(9, &[24, 7]);
+    for dt in [DType::F16, DType::BF16] {
+        let wh = w.to_dtype(dt).unwrap();
+        let want = x.matmul(&wh.to_dtype(DType::F32).unwrap()).unwrap();
+        let got = up(&x)
+            .matmul(&up(&wh).to_dtype(DType::F32).unwrap())
+            .unwrap();
+        assert_close(
+            &format!("matmul with {dt} weights"),
+            &got,
+            &want,
+            ACC.0,
+            ACC.1,
+        );
+    }
+}
+
 /// Raw bytes of a CPU tensor's elements (bit-level comparisons, NaN payloads included).
 trait StorageBytes {
     fn storage_bytes(&self) -> Vec<u8>;
