@@ -1302,3 +1302,225 @@ fn layer_norm_forward_and_backward_match_the_cpu() {
         1e-3,
     );
 }
+
+/// Values on a coarse grid (many exact ties) with a NaN and −inf planted, for max pooling.
+fn pool_input(seed: u64, shape: &[usize]) -> Tensor {
+    let mut v: Vec<f32> = randn(seed, shape)
+        .to_vec::<f32>()
+        .unwrap()
+        .iter()
+        .map(|x| (x * 2.0).round())
+        .collect();
+    v[5] = f32::NAN;
+    v[17] = f32::NEG_INFINITY;
+    Tensor::from_vec(v, shape).unwrap()
+}
+
+#[test]
+fn pooling_forward_and_backward_match_the_cpu() {
+    use lgaa_tensor::ops::pool::{avg_pool2d_backward, max_pool2d_backward};
+    use lgaa_tensor::Pool2dParams;
+    let pp = |k: (usize, usize), s: (usize, usize), p: (usize, usize)| Pool2dParams {
+        kernel: k,
+        stride: s,
+        padding: p,
+    };
+    let cases = [
+        (vec![2, 3, 11, 13], pp((3, 3), (2, 2), (1, 1))),
+        (vec![2, 3, 11, 13], Pool2dParams::square(2)),
+        (vec![1, 4, 9, 8], pp((3, 2), (1, 2), (1, 0))),
+        (vec![1, 2, 37, 301], pp((5, 4), (3, 3), (2, 2))),
+    ];
+    for (i, (shape, p)) in cases.iter().enumerate() {
+        let x = pool_input(300 + i as u64, shape);
+        let xg = up(&x);
+        let name = format!("{shape:?} {p:?}");
+        let y = x.max_pool2d(*p).unwrap();
+        // Same window order and NaN rule: exact, NaN positions included.
+        assert_exact(
+            &format!("max_pool2d {name}"),
+            &xg.max_pool2d(*p).unwrap(),
+            &y,
+        );
+        let dy = randn(310 + i as u64, y.shape());
+        // Each input sums its windows' gradients in the CPU's order: exact.
+        assert_exact(
+            &format!("max_pool2d_backward {name}"),
+            &max_pool2d_backward(&xg, &up(&dy), *p).unwrap(),
+            &max_pool2d_backward(&x, &dy, *p).unwrap(),
+        );
+        let xs = randn(320 + i as u64, shape);
+        for cip in [false, true] {
+            let n = format!("{name} count_include_pad {cip}");
+            assert_close(
+                &format!("avg_pool2d {n}"),
+                &up(&xs).avg_pool2d(*p, cip).unwrap(),
+                &xs.avg_pool2d(*p, cip).unwrap(),
+                EW.0,
+                EW.1,
+            );
+            assert_close(
+                &format!("avg_pool2d_backward {n}"),
+                &avg_pool2d_backward(shape, &up(&dy), *p, cip).unwrap(),
+                &avg_pool2d_backward(shape, &dy, *p, cip).unwrap(),
+                EW.0,
+                EW.1,
+            );
+        }
+    }
+    // A permuted view and f16 storage.
+    let xt = randn(330, &[2, 9, 3, 10]).permute(&[0, 2, 1, 3]).unwrap();
+    let p = pp((3, 3), (2, 1), (1, 1));
+    assert_exact(
+        "max_pool2d of a permuted view",
+        &up(&xt).max_pool2d(p).unwrap(),
+        &xt.max_pool2d(p).unwrap(),
+    );
+    let h = xt.to_dtype(DType::F16).unwrap();
+    assert_close(
+        "f16 avg_pool2d",
+        &up(&h).avg_pool2d(p, true).unwrap(),
+        &h.avg_pool2d(p, true).unwrap(),
+        2.0 * 2f64.powi(-10),
+        1e-6,
+    );
+    let e = up(&randn(331, &[2, 3, 4]))
+        .max_pool2d(p)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("max_pool2d") && e.contains("[N, C, H, W]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn resampling_forward_and_backward_match_the_cpu() {
+    use lgaa_tensor::ops::resample::{resize_bilinear_backward, upsample_nearest2x_backward};
+    // Nearest 2×: a copy for every dtype (exact), a 2×2 block sum backward (CPU's order: exact).
+    let x = randn(400, &[2, 3, 7, 150]);
+    let xt = randn(401, &[2, 7, 3, 9]).permute(&[0, 2, 1, 3]).unwrap();
+    for t in [&x, &xt] {
+        assert_exact(
+            &format!("upsample_nearest2x {:?}", t.shape()),
+            &up(t).upsample_nearest2x().unwrap(),
+            &t.upsample_nearest2x().unwrap(),
+        );
+        let g = randn(402, &[2, 3, 2 * t.shape()[2], 2 * t.shape()[3]]);
+        assert_exact(
+            &format!("upsample_nearest2x_backward {:?}", t.shape()),
+            &upsample_nearest2x_backward(&up(&g)).unwrap(),
+            &upsample_nearest2x_backward(&g).unwrap(),
+        );
+    }
+    let u = Tensor::from_vec((0..105u32).map(|v| v * 40_000_017).collect(), &[1, 3, 5, 7]).unwrap();
+    for t in [
+        u,
+        xt.to_dtype(DType::F16).unwrap(),
+        xt.to_dtype(DType::BF16).unwrap(),
+    ] {
+        let got = up(&t)
+            .upsample_nearest2x()
+            .unwrap()
+            .to_device(&cpu())
+            .unwrap();
+        assert_eq!(
+            got.storage_bytes(),
+            t.upsample_nearest2x().unwrap().storage_bytes(),
+            "upsample_nearest2x {}: bits differ",
+            t.dtype()
+        );
+    }
+    // Bilinear: the CPU's taps and expression, so the forward agrees to rounding; the backward
+    // gathers in another association order than the CPU's scatter.
+    let x = randn(410, &[2, 3, 7, 9]);
+    for (oh, ow) in [(13, 5), (3, 20), (7, 9), (1, 1), (16, 300)] {
+        let name = format!("resize_bilinear {:?} → ({oh}, {ow})", x.shape());
+        assert_close(
+            &name,
+            &up(&x).resize_bilinear(oh, ow).unwrap(),
+            &x.resize_bilinear(oh, ow).unwrap(),
+            EW.0,
+            EW.1,
+        );
+        let g = randn(411, &[2, 3, oh, ow]);
+        assert_close(
+            &format!("{name} backward"),
+            &resize_bilinear_backward(x.shape(), &up(&g)).unwrap(),
+            &resize_bilinear_backward(x.shape(), &g).unwrap(),
+            EW.0,
+            1e-5,
+        );
+    }
+    let h = x.to_dtype(DType::BF16).unwrap();
+    assert_close(
+        "bf16 resize_bilinear",
+        &up(&h).resize_bilinear(11, 4).unwrap(),
+        &h.resize_bilinear(11, 4).unwrap(),
+        2.0 * 2f64.powi(-7),
+        1e-6,
+    );
+}
+
+#[test]
+fn padding_every_mode_forward_and_backward_matches_the_cpu() {
+    use lgaa_tensor::ops::pad::pad2d_backward;
+    use lgaa_tensor::PadMode;
+    let shapes: [&[usize]; 3] = [&[2, 3, 5, 6], &[7, 4], &[2, 2, 3, 4, 5]];
+    for (i, shape) in shapes.iter().enumerate() {
+        let x = randn(500 + i as u64, shape);
+        for mode in [PadMode::Zero, PadMode::Reflect, PadMode::Replicate] {
+            // (left, right, top, bottom); reflection needs pads smaller than the dims.
+            for pads in [(2, 1, 2, 0), (0, 3, 1, 2), (1, 1, 1, 1)] {
+                let (l, r, t, b) = pads;
+                let name = format!("pad2d {shape:?} {pads:?} {mode:?}");
+                let want = x.pad2d(l, r, t, b, mode).unwrap();
+                assert_exact(&name, &up(&x).pad2d(l, r, t, b, mode).unwrap(), &want);
+                let g = randn(510 + i as u64, want.shape());
+                assert_close(
+                    &format!("{name} backward"),
+                    &pad2d_backward(&up(&g), l, r, t, b, mode).unwrap(),
+                    &pad2d_backward(&g, l, r, t, b, mode).unwrap(),
+                    EW.0,
+                    EW.1,
+                );
+            }
+        }
+    }
+    // Large replicate pads (a corner gathers (pad + 1)² gradients), every dtype bit for bit.
+    let x = randn(520, &[3, 4, 5]).transpose(1, 2).unwrap();
+    let g = randn(521, &[3, 5 + 20, 4 + 17]);
+    assert_close(
+        "replicate pad backward, large pads",
+        &pad2d_backward(&up(&g), 9, 8, 10, 10, PadMode::Replicate).unwrap(),
+        &pad2d_backward(&g, 9, 8, 10, 10, PadMode::Replicate).unwrap(),
+        EW.0,
+        1e-5,
+    );
+    let u = Tensor::from_vec((0..60u32).map(|v| v * 70_000_001).collect(), &[3, 4, 5]).unwrap();
+    for t in [
+        u,
+        x.to_dtype(DType::F16).unwrap(),
+        x.to_dtype(DType::BF16).unwrap(),
+        x.clone(),
+    ] {
+        for mode in [PadMode::Zero, PadMode::Reflect, PadMode::Replicate] {
+            let got = up(&t)
+                .pad2d(3, 0, 1, 2, mode)
+                .unwrap()
+                .to_device(&cpu())
+                .unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                t.pad2d(3, 0, 1, 2, mode).unwrap().storage_bytes(),
+                "pad2d {} {mode:?}: bits differ",
+                t.dtype()
+            );
+        }
+    }
+    let e = up(&x)
+        .pad2d(5, 0, 0, 0, PadMode::Reflect)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("reflect"), "{e}");
+}

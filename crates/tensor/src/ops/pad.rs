@@ -80,16 +80,6 @@ impl Tensor {
         mode: PadMode,
     ) -> Result<Tensor> {
         let op = "pad2d";
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(crate::Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
-            }
-        }
         let p = Pad2d {
             left,
             right,
@@ -101,6 +91,18 @@ impl Tensor {
             source_index(h, top, bottom, mode),
             source_index(w, left, right, mode),
         );
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => {
+                use crate::ops::resample::AxisTaps;
+                let (rt, ct) = (
+                    AxisTaps::from_sources(h, &rows),
+                    AxisTaps::from_sources(w, &cols),
+                );
+                return crate::wgpu::ops::resample_copy(d, op, self, &rt, &ct);
+            }
+        }
         let (oh, ow) = (rows.len(), cols.len());
         let mut shape = self.shape().to_vec();
         let r = shape.len();
@@ -134,16 +136,6 @@ pub fn pad2d_backward(
     mode: PadMode,
 ) -> Result<Tensor> {
     let op = "pad2d_backward";
-    match grad_out.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => {
-            return Err(crate::Error::NotOnDevice {
-                op,
-                device: grad_out.device().to_string(),
-            })
-        }
-    }
     let s = grad_out.shape();
     if s.len() < 2 {
         bail_shape!(op, "grad_out {s:?} needs at least 2 dims");
@@ -174,6 +166,24 @@ pub fn pad2d_backward(
         source_index(h, top, bottom, mode),
         source_index(w, left, right, mode),
     );
+    match grad_out.device() {
+        Device::Cpu => {}
+        #[cfg(feature = "wgpu")]
+        Device::Wgpu(d) => {
+            use crate::ops::resample::AxisTaps;
+            let (rt, ct) = (
+                AxisTaps::from_sources(h, &rows),
+                AxisTaps::from_sources(w, &cols),
+            );
+            return crate::wgpu::ops::resample_weighted(
+                d,
+                op,
+                grad_out,
+                &rt.transpose(),
+                &ct.transpose(),
+            );
+        }
+    }
     let (g, dt) = float_compute(op, grad_out)?;
     let out = float_dispatch!(op, g.dtype(), T => {
         let gd = g.cpu_data::<T>(op)?;

@@ -149,17 +149,14 @@ impl Tensor {
     /// `OH = ⌊(H + 2·pad − k) / stride⌋ + 1`; padding never wins the max.
     pub fn max_pool2d(&self, p: Pool2dParams) -> Result<Tensor> {
         let op = "max_pool2d";
+        let g = pool_geom(op, self.shape(), p)?;
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(crate::Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::max_pool2d(d, self, p, (g.oh, g.ow));
             }
         }
-        let g = pool_geom(op, self.shape(), p)?;
         let (x, dt) = float_compute(op, self)?;
         let out = float_dispatch!(op, x.dtype(), T => {
             let y = per_plane(&x.cpu_data::<T>(op)?, g.h * g.w, g.oh * g.ow, |xp, yp: &mut [T]| {
@@ -179,17 +176,14 @@ impl Tensor {
     /// window; without it, only the positions inside the image.
     pub fn avg_pool2d(&self, p: Pool2dParams, count_include_pad: bool) -> Result<Tensor> {
         let op = "avg_pool2d";
+        let g = pool_geom(op, self.shape(), p)?;
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(crate::Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::avg_pool2d(d, self, p, (g.oh, g.ow), count_include_pad);
             }
         }
-        let g = pool_geom(op, self.shape(), p)?;
         let (x, dt) = float_compute(op, self)?;
         let out = float_dispatch!(op, x.dtype(), T => {
             let y = per_plane(&x.cpu_data::<T>(op)?, g.h * g.w, g.oh * g.ow, |xp, yp: &mut [T]| {
@@ -223,18 +217,15 @@ fn avg_divisor<T: FloatElem>(win: Window, count_include_pad: bool) -> T {
 /// window (recomputed from `x`); overlapping windows add up.
 pub fn max_pool2d_backward(x: &Tensor, grad_out: &Tensor, p: Pool2dParams) -> Result<Tensor> {
     let op = "max_pool2d_backward";
+    let g = pool_geom(op, x.shape(), p)?;
+    check_grad_out(op, &g, x.shape(), grad_out)?;
     match x.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => {
-            return Err(crate::Error::NotOnDevice {
-                op,
-                device: x.device().to_string(),
-            })
+        Device::Wgpu(d) => {
+            return crate::wgpu::ops::max_pool2d_backward(d, x, grad_out, p, (g.oh, g.ow));
         }
     }
-    let g = pool_geom(op, x.shape(), p)?;
-    check_grad_out(op, &g, x.shape(), grad_out)?;
     let (xc, dt) = float_compute(op, x)?;
     let gy = grad_out.to_dtype(xc.dtype())?;
     let out = float_dispatch!(op, xc.dtype(), T => {
@@ -263,18 +254,22 @@ pub fn avg_pool2d_backward(
     count_include_pad: bool,
 ) -> Result<Tensor> {
     let op = "avg_pool2d_backward";
+    let g = pool_geom(op, input_shape, p)?;
+    check_grad_out(op, &g, input_shape, grad_out)?;
     match grad_out.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => {
-            return Err(crate::Error::NotOnDevice {
-                op,
-                device: grad_out.device().to_string(),
-            })
+        Device::Wgpu(d) => {
+            return crate::wgpu::ops::avg_pool2d_backward(
+                d,
+                input_shape,
+                grad_out,
+                p,
+                (g.oh, g.ow),
+                count_include_pad,
+            );
         }
     }
-    let g = pool_geom(op, input_shape, p)?;
-    check_grad_out(op, &g, input_shape, grad_out)?;
     let (gy, dt) = float_compute(op, grad_out)?;
     let out = float_dispatch!(op, gy.dtype(), T => {
         let dx = per_plane(&gy.cpu_data::<T>(op)?, g.oh * g.ow, g.h * g.w, |gp, dxp: &mut [T]| {

@@ -47,22 +47,92 @@ fn linear_taps<T: FloatElem>(len_in: usize, len_out: usize) -> Vec<Taps<T>> {
         .collect()
 }
 
+/// One axis of a separable resampling as a table (the wgpu kernels' input, see
+/// shaders/resample.wgsl): destination position `d` reads source positions
+/// `src[off[d]..off[d + 1]]` with weights `w[..]`, in that order.
+#[cfg(feature = "wgpu")]
+#[derive(Clone, Debug, Default)]
+pub(crate) struct AxisTaps {
+    pub off: Vec<u32>,
+    pub src: Vec<u32>,
+    pub w: Vec<f32>,
+    /// Source length along the axis.
+    pub src_len: usize,
+}
+
+#[cfg(feature = "wgpu")]
+impl AxisTaps {
+    fn build(src_len: usize, per_dst: impl Iterator<Item = Vec<(usize, f32)>>) -> AxisTaps {
+        let mut t = AxisTaps {
+            off: vec![0],
+            src_len,
+            ..Default::default()
+        };
+        for taps in per_dst {
+            for (s, w) in taps {
+                t.src.push(s as u32);
+                t.w.push(w);
+            }
+            t.off.push(t.src.len() as u32);
+        }
+        t
+    }
+
+    /// Destination length.
+    pub fn len(&self) -> usize {
+        self.off.len() - 1
+    }
+
+    /// Unit taps from a source map (`None`: no tap, a zero), e.g. padding.
+    pub fn from_sources(src_len: usize, map: &[Option<usize>]) -> AxisTaps {
+        AxisTaps::build(
+            src_len,
+            map.iter()
+                .map(|m| m.map(|s| (s, 1.0)).into_iter().collect()),
+        )
+    }
+
+    /// Nearest 2× upsampling of an axis of `len`.
+    pub fn nearest2x(len: usize) -> AxisTaps {
+        AxisTaps::build(len, (0..2 * len).map(|d| vec![(d / 2, 1.0)]))
+    }
+
+    /// Bilinear taps, exactly those of the CPU kernel.
+    pub fn bilinear(len_in: usize, len_out: usize) -> AxisTaps {
+        let taps = linear_taps::<f32>(len_in, len_out);
+        AxisTaps::build(
+            len_in,
+            taps.iter().map(|t| vec![(t.i0, t.l0), (t.i1, t.l1)]),
+        )
+    }
+
+    /// The adjoint table: each source position lists the destinations that read it, in
+    /// increasing destination order, with the same weights.
+    pub fn transpose(&self) -> AxisTaps {
+        let mut per: Vec<Vec<(usize, f32)>> = vec![vec![]; self.src_len];
+        for d in 0..self.len() {
+            for k in self.off[d] as usize..self.off[d + 1] as usize {
+                per[self.src[k] as usize].push((d, self.w[k]));
+            }
+        }
+        AxisTaps::build(self.len(), per.into_iter())
+    }
+}
+
 impl Tensor {
     /// torch `interpolate(x, scale_factor=2, mode="nearest")` on `[N, C, H, W]`.
     pub fn upsample_nearest2x(&self) -> Result<Tensor> {
         let op = "upsample_nearest2x";
+        check_nchw(op, "input", self.shape())?;
+        let (h, w) = (self.shape()[2], self.shape()[3]);
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(crate::Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
+            Device::Wgpu(d) => {
+                let (rows, cols) = (AxisTaps::nearest2x(h), AxisTaps::nearest2x(w));
+                return crate::wgpu::ops::resample_copy(d, op, self, &rows, &cols);
             }
         }
-        check_nchw(op, "input", self.shape())?;
-        let (h, w) = (self.shape()[2], self.shape()[3]);
         let out = crate::with_dtype!(self.dtype(), T => {
             let x = self.cpu_data::<T>(op)?;
             let mut y = vec![T::default(); x.len() * 4];
@@ -81,16 +151,6 @@ impl Tensor {
     /// `[N, C, H, W]` (no antialias).
     pub fn resize_bilinear(&self, out_h: usize, out_w: usize) -> Result<Tensor> {
         let op = "resize_bilinear";
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(crate::Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
-            }
-        }
         check_nchw(op, "input", self.shape())?;
         if out_h == 0 || out_w == 0 {
             bail_shape!(
@@ -100,6 +160,14 @@ impl Tensor {
             );
         }
         let (h, w) = (self.shape()[2], self.shape()[3]);
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => {
+                let (rows, cols) = (AxisTaps::bilinear(h, out_h), AxisTaps::bilinear(w, out_w));
+                return crate::wgpu::ops::resample_weighted(d, op, self, &rows, &cols);
+            }
+        }
         let (x, dt) = float_compute(op, self)?;
         let out = float_dispatch!(op, x.dtype(), T => {
             let (th, tw) = (linear_taps::<T>(h, out_h), linear_taps::<T>(w, out_w));
@@ -126,22 +194,26 @@ impl Tensor {
 /// (`[N, C, 2H, 2W]` → `[N, C, H, W]`).
 pub fn upsample_nearest2x_backward(grad_out: &Tensor) -> Result<Tensor> {
     let op = "upsample_nearest2x_backward";
-    match grad_out.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => {
-            return Err(crate::Error::NotOnDevice {
-                op,
-                device: grad_out.device().to_string(),
-            })
-        }
-    }
     check_nchw(op, "grad_out", grad_out.shape())?;
     let s = grad_out.shape();
     if s[2] % 2 != 0 || s[3] % 2 != 0 {
         bail_shape!(op, "grad_out {s:?} must have even height and width");
     }
     let (h, w) = (s[2] / 2, s[3] / 2);
+    match grad_out.device() {
+        Device::Cpu => {}
+        #[cfg(feature = "wgpu")]
+        Device::Wgpu(d) => {
+            let (rows, cols) = (AxisTaps::nearest2x(h), AxisTaps::nearest2x(w));
+            return crate::wgpu::ops::resample_weighted(
+                d,
+                op,
+                grad_out,
+                &rows.transpose(),
+                &cols.transpose(),
+            );
+        }
+    }
     let (g, dt) = float_compute(op, grad_out)?;
     let out = float_dispatch!(op, g.dtype(), T => {
         let gd = g.cpu_data::<T>(op)?;
@@ -163,16 +235,6 @@ pub fn upsample_nearest2x_backward(grad_out: &Tensor) -> Result<Tensor> {
 /// gradient is spread over its four source pixels with the forward weights.
 pub fn resize_bilinear_backward(input_shape: &[usize], grad_out: &Tensor) -> Result<Tensor> {
     let op = "resize_bilinear_backward";
-    match grad_out.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => {
-            return Err(crate::Error::NotOnDevice {
-                op,
-                device: grad_out.device().to_string(),
-            })
-        }
-    }
     check_nchw(op, "input", input_shape)?;
     check_nchw(op, "grad_out", grad_out.shape())?;
     let s = grad_out.shape();
@@ -183,6 +245,20 @@ pub fn resize_bilinear_backward(input_shape: &[usize], grad_out: &Tensor) -> Res
         );
     }
     let (h, w, oh, ow) = (input_shape[2], input_shape[3], s[2], s[3]);
+    match grad_out.device() {
+        Device::Cpu => {}
+        #[cfg(feature = "wgpu")]
+        Device::Wgpu(d) => {
+            let (rows, cols) = (AxisTaps::bilinear(h, oh), AxisTaps::bilinear(w, ow));
+            return crate::wgpu::ops::resample_weighted(
+                d,
+                op,
+                grad_out,
+                &rows.transpose(),
+                &cols.transpose(),
+            );
+        }
+    }
     let (g, dt) = float_compute(op, grad_out)?;
     let out = float_dispatch!(op, g.dtype(), T => {
         let (th, tw) = (linear_taps::<T>(h, oh), linear_taps::<T>(w, ow));

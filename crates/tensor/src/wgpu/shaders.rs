@@ -27,10 +27,14 @@ shader!(REDUCE, "reduce.wgsl");
 shader!(MATMUL, "matmul.wgsl");
 shader!(CONV2D, "conv2d.wgsl");
 shader!(NORM, "norm.wgsl");
+shader!(POOL, "pool.wgsl");
+shader!(RESAMPLE, "resample.wgsl");
 
 /// Every family, for the validation test.
 #[cfg(test)]
-const ALL: [&Shader; 7] = [&COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D, &NORM];
+const ALL: [&Shader; 9] = [
+    &COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D, &NORM, &POOL, &RESAMPLE,
+];
 
 impl Shader {
     /// The complete WGSL module: the common prelude followed by the family.

@@ -15,14 +15,18 @@ mod copy;
 mod elementwise;
 mod matmul;
 mod norm;
+mod pool;
 mod reduce;
+mod resample;
 
 pub use conv::{conv2d, conv2d_backward};
 pub use copy::{cat, contiguous, download, to_dtype, upload};
 pub use elementwise::{binary, binary_backward, unary, unary_backward};
 pub use matmul::matmul;
 pub use norm::{group_norm, group_norm_backward, layer_norm, layer_norm_backward};
+pub use pool::{avg_pool2d, avg_pool2d_backward, max_pool2d, max_pool2d_backward};
 pub use reduce::{reduce, softmax, softmax_backward};
+pub(crate) use resample::{resample_copy, resample_weighted};
 
 use super::{WgpuDevice, WgpuStorage};
 use crate::layout::numel;
