@@ -1524,3 +1524,190 @@ fn padding_every_mode_forward_and_backward_matches_the_cpu() {
         .to_string();
     assert!(e.contains("reflect"), "{e}");
 }
+
+/// Index values in [0, bound) with repeats, as u32.
+fn index_values(seed: u64, n: usize, bound: usize) -> Vec<u32> {
+    Tensor::rand(seed, 0.0, bound as f64, &[n.max(1)], DType::F64, &cpu())
+        .unwrap()
+        .to_vec::<f64>()
+        .unwrap()[..n]
+        .iter()
+        .map(|v| (v.floor() as u32).min(bound as u32 - 1))
+        .collect()
+}
+
+#[test]
+fn index_select_and_gather_move_every_dtype_like_the_cpu() {
+    let x = randn(600, &[5, 7, 3]);
+    let xt = randn(601, &[3, 7, 5]).permute(&[2, 1, 0]).unwrap();
+    let u = Tensor::from_vec((0..105u32).map(|v| v * 40_000_017).collect(), &[5, 7, 3]).unwrap();
+    let sources = [
+        x.clone(),
+        xt.clone(),
+        u,
+        xt.to_dtype(DType::F16).unwrap(),
+        x.to_dtype(DType::BF16).unwrap(),
+    ];
+    for (si, t) in sources.iter().enumerate() {
+        let gt = up(t);
+        for dim in 0..3 {
+            let bound = t.shape()[dim];
+            for len in [0usize, 1, 9] {
+                let v = index_values(610 + 10 * si as u64 + dim as u64, len, bound);
+                let idx = Tensor::from_vec(v.clone(), &[len]).unwrap();
+                let want = t.index_select(&idx, dim).unwrap();
+                let name = format!(
+                    "index_select {} {:?} dim {dim} index {v:?}",
+                    t.dtype(),
+                    t.shape()
+                );
+                // The index on the host (checked there) and on the device (checked by the kernel).
+                for got in [
+                    gt.index_select(&idx, dim).unwrap(),
+                    gt.index_select(&up(&idx), dim).unwrap(),
+                ] {
+                    assert_eq!(
+                        got.to_device(&cpu()).unwrap().storage_bytes(),
+                        want.storage_bytes(),
+                        "{name}: bits differ"
+                    );
+                }
+            }
+            // gather: an index smaller than the source in the other dims, longer along dim.
+            let mut ishape = vec![4, 6, 2];
+            ishape[dim] = 8;
+            let n: usize = ishape.iter().product();
+            let idx = Tensor::from_vec(index_values(650 + dim as u64, n, bound), &ishape).unwrap();
+            let want = t.gather(&idx, dim).unwrap();
+            let got = gt
+                .gather(&up(&idx), dim)
+                .unwrap()
+                .to_device(&cpu())
+                .unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                want.storage_bytes(),
+                "gather {} dim {dim}: bits differ",
+                t.dtype()
+            );
+            // A transposed (non-contiguous) index on the device; an i64 index on the host.
+            let it = idx
+                .transpose(0, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+                .transpose(0, 2)
+                .unwrap();
+            let got = gt.gather(&up(&it), dim).unwrap().to_device(&cpu()).unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                want.storage_bytes(),
+                "gather, strided index"
+            );
+            let i64_idx = idx.to_dtype(DType::I64).unwrap();
+            let got = gt.gather(&i64_idx, dim).unwrap().to_device(&cpu()).unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                want.storage_bytes(),
+                "gather, i64 host index"
+            );
+        }
+    }
+    // An embedding lookup: many rows, a long index.
+    let table = randn(660, &[1000, 33]);
+    let ids = Tensor::from_vec(index_values(661, 777, 1000), &[777]).unwrap();
+    assert_exact(
+        "embedding rows",
+        &up(&table).index_select(&up(&ids), 0).unwrap(),
+        &table.index_select(&ids, 0).unwrap(),
+    );
+}
+
+#[test]
+fn scatter_add_gathers_contributions_deterministically_like_the_cpu() {
+    let x = randn(700, &[4, 6, 5]);
+    for dim in 0..3 {
+        let bound = x.shape()[dim];
+        let mut ishape = vec![3, 5, 4];
+        ishape[dim] = 11; // longer than the target dim: many duplicates
+        let n: usize = ishape.iter().product();
+        let idx = Tensor::from_vec(index_values(710 + dim as u64, n, bound), &ishape).unwrap();
+        let src = randn(720 + dim as u64, &ishape);
+        let want = x.scatter_add(&idx, &src, dim).unwrap();
+        let name = format!("scatter_add dim {dim}");
+        // Contributions are added in the CPU's order: f32 sums are bit-identical.
+        assert_exact(
+            &name,
+            &up(&x).scatter_add(&up(&idx), &up(&src), dim).unwrap(),
+            &want,
+        );
+        assert_exact(
+            &format!("{name}, host index"),
+            &up(&x).scatter_add(&idx, &up(&src), dim).unwrap(),
+            &want,
+        );
+        // f16: the CPU rounds after every addition, the kernel once (≤ 11 additions here).
+        let (xh, sh) = (
+            x.to_dtype(DType::F16).unwrap(),
+            src.to_dtype(DType::F16).unwrap(),
+        );
+        assert_close(
+            &format!("{name} f16"),
+            &up(&xh).scatter_add(&up(&idx), &up(&sh), dim).unwrap(),
+            &xh.scatter_add(&idx, &sh, dim).unwrap(),
+            12.0 * 2f64.powi(-11),
+            1e-3,
+        );
+    }
+    // u32 sums are exact and saturate as the CPU's.
+    let base = Tensor::from_vec(vec![0u32, 5, u32::MAX - 3, 7], &[4]).unwrap();
+    let idx = Tensor::from_vec(vec![2u32, 0, 2, 3, 0], &[5]).unwrap();
+    let src = Tensor::from_vec(vec![2u32, 9, 2, 1, 4_000_000_000], &[5]).unwrap();
+    let want = base.scatter_add(&idx, &src, 0).unwrap();
+    assert_exact(
+        "u32 scatter_add",
+        &up(&base).scatter_add(&up(&idx), &up(&src), 0).unwrap(),
+        &want,
+    );
+}
+
+#[test]
+fn out_of_range_indices_are_errors_on_the_device() {
+    // A device of its own: a deferred error is reported to whichever thread syncs next.
+    let dev = Device::Wgpu(lgaa_tensor::wgpu::WgpuDevice::new().unwrap());
+    let x = randn(800, &[4, 3]).to_device(&dev).unwrap();
+    let bad = Tensor::from_vec(vec![1u32, 4, 2], &[3]).unwrap();
+    // Host indices are checked at once.
+    let e = x.index_select(&bad, 0).unwrap_err().to_string();
+    assert!(e.contains("index_select") && e.contains("index 4"), "{e}");
+    // Device indices: the op is recorded, the next synchronisation reports it.
+    let y = x.index_select(&bad.to_device(&dev).unwrap(), 0).unwrap();
+    let e = y.to_device(&cpu()).unwrap_err().to_string();
+    assert!(
+        e.contains("index_select") && e.contains("index 4") && e.contains("size 4"),
+        "{e}"
+    );
+    // Reported once; the device works afterwards.
+    assert_exact(
+        "after the error",
+        &x.to_device(&cpu()).unwrap(),
+        &randn(800, &[4, 3]),
+    );
+    let big = Tensor::from_vec(vec![0u32, 7, 3, 1, 9, 0], &[2, 3])
+        .unwrap()
+        .to_device(&dev)
+        .unwrap();
+    let _ = x.gather(&big, 1).unwrap();
+    let src = randn(801, &[2, 3]).to_device(&dev).unwrap();
+    let _ = x.scatter_add(&big, &src, 1).unwrap();
+    let Device::Wgpu(d) = &dev else {
+        unreachable!()
+    };
+    let e = d.synchronize().unwrap_err().to_string();
+    assert!(
+        e.contains("gather") && e.contains("index 9") && e.contains("size 3"),
+        "{e}"
+    );
+    // The scatter's check was taken by the same synchronisation; a clean one follows.
+    d.synchronize().unwrap();
+}

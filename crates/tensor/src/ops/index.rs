@@ -3,7 +3,8 @@
 
 use crate::{with_dtype, DType, Device, Element, Error, Result, Tensor};
 
-fn indices(op: &'static str, idx: &Tensor, bound: usize) -> Result<Vec<usize>> {
+/// The index values (i64 or u32, on any device) as usize, each checked against `bound`.
+pub(crate) fn indices(op: &'static str, idx: &Tensor, bound: usize) -> Result<Vec<usize>> {
     let v: Vec<i64> = match idx.dtype() {
         DType::I64 => idx.to_vec::<i64>()?,
         DType::U32 => idx.to_vec::<u32>()?.into_iter().map(|v| v as i64).collect(),
@@ -145,6 +146,11 @@ impl Tensor {
                 ),
             ));
         }
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => return crate::wgpu::ops::index_select(d, self, idx, dim),
+        }
         let ix = indices("index_select", idx, self.shape()[dim])?;
         let (outer, d, inner) = split3(self.shape(), dim);
         let mut shape = self.shape().to_vec();
@@ -179,6 +185,11 @@ impl Tensor {
                     idx.shape()
                 ),
             ));
+        }
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => return crate::wgpu::ops::gather(d, self, idx, dim),
         }
         let ix = indices("gather", idx, self.shape()[dim])?;
         let dev = self.device().clone();
@@ -217,6 +228,11 @@ impl Tensor {
                     src.dtype()
                 ),
             ));
+        }
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => return crate::wgpu::ops::scatter_add(d, self, idx, src, dim),
         }
         let ix = indices("scatter_add", idx, self.shape()[dim])?;
         let dev = self.device().clone();

@@ -34,6 +34,15 @@ struct Inner {
     kernels: Mutex<HashMap<(&'static str, &'static str), Arc<Kernel>>>,
     pending: Mutex<Pending>,
     error: Arc<Mutex<Option<String>>>,
+    checks: Mutex<Vec<Check>>,
+}
+
+/// A condition a kernel could only record (e.g. an out-of-range index): two u32 words written by
+/// the kernel, `[any, largest bad value]`, checked at the next synchronisation point.
+struct Check {
+    flags: wgpu::Buffer,
+    op: &'static str,
+    bound: usize,
 }
 
 struct Kernel {
@@ -66,6 +75,38 @@ fn type_rank(t: wgpu::DeviceType) -> u8 {
 }
 
 static NEXT_ID: AtomicUsize = AtomicUsize::new(0);
+
+type MapResult = std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>;
+
+/// Starts mapping `staging` for reading; the receiver yields once a poll has completed it.
+fn map_read(staging: &wgpu::Buffer) -> MapResult {
+    let (tx, rx) = std::sync::mpsc::channel();
+    staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    rx
+}
+
+/// The first failed check among `list`, whose flags were copied to `staging` (already polled).
+fn eval_checks(staging: &wgpu::Buffer, list: &[Check], rx: MapResult) -> Result<()> {
+    rx.recv()
+        .map_err(|_| Error::Wgpu("checks: the map callback never ran".into()))?
+        .map_err(|e| Error::Wgpu(format!("checks readback: {e}")))?;
+    let words: Vec<u32> = bytemuck::pod_collect_to_vec(&staging.slice(..).get_mapped_range());
+    staging.unmap();
+    for (c, w) in list.iter().zip(words.chunks_exact(2)) {
+        if w[0] != 0 {
+            return Err(Error::arg(
+                c.op,
+                format!(
+                    "index {} out of range for size {} (found by the wgpu kernel; reported at the next synchronisation)",
+                    w[1], c.bound
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
 
 impl WgpuDevice {
     /// Opens a new device. With `LGAA_ADAPTER` set, the first adapter whose name contains it
@@ -134,6 +175,7 @@ impl WgpuDevice {
             kernels: Mutex::default(),
             pending: Mutex::default(),
             error,
+            checks: Mutex::default(),
         })))
     }
 
@@ -187,12 +229,55 @@ impl WgpuDevice {
 
     /// Submits pending work and waits for the GPU to finish it.
     pub fn synchronize(&self) -> Result<()> {
-        self.flush();
+        let mut enc = self
+            .0
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        let checks = self.copy_checks(&mut enc);
+        {
+            let mut p = lock(&self.0.pending);
+            self.submit_locked(&mut p, Some(enc));
+        }
+        let rx = checks.as_ref().map(|(staging, _)| map_read(staging));
         self.0
             .device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
-        self.check()
+        self.check()?;
+        match (checks, rx) {
+            (Some((staging, list)), Some(rx)) => eval_checks(&staging, &list, rx),
+            _ => Ok(()),
+        }
+    }
+
+    /// A zeroed two-word flag buffer for a kernel that validates data it cannot report on (see
+    /// `Check`); `defer_check` registers it once the dispatch is recorded.
+    pub(crate) fn check_flags(&self) -> Result<wgpu::Buffer> {
+        self.alloc(8)
+    }
+
+    /// Registers `flags` (from `check_flags`, written by a recorded dispatch of `op`): if the
+    /// kernel saw an index ≥ `bound`, the next synchronisation point returns an error naming it.
+    pub(crate) fn defer_check(&self, flags: wgpu::Buffer, op: &'static str, bound: usize) {
+        lock(&self.0.checks).push(Check { flags, op, bound });
+    }
+
+    /// Takes the registered checks and records copies of their flags into one staging buffer.
+    fn copy_checks(&self, enc: &mut wgpu::CommandEncoder) -> Option<(wgpu::Buffer, Vec<Check>)> {
+        let list = std::mem::take(&mut *lock(&self.0.checks));
+        if list.is_empty() {
+            return None;
+        }
+        let staging = self.0.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("lgaa checks"),
+            size: 8 * list.len() as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        for (i, c) in list.iter().enumerate() {
+            enc.copy_buffer_to_buffer(&c.flags, 0, &staging, 8 * i as u64, 8);
+        }
+        Some((staging, list))
     }
 
     fn submit_locked(&self, p: &mut Pending, extra: Option<wgpu::CommandEncoder>) {
@@ -293,19 +378,22 @@ impl WgpuDevice {
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         enc.copy_buffer_to_buffer(buffer, start, &staging, 0, len);
+        // Deferred checks ride along with the same submission and wait.
+        let checks = self.copy_checks(&mut enc);
         {
             let mut p = lock(&self.0.pending);
             self.submit_locked(&mut p, Some(enc));
         }
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
+        let rx = map_read(&staging);
+        let check_rx = checks.as_ref().map(|(cs, _)| map_read(cs));
         self.0
             .device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
         self.check()?;
+        if let (Some((cs, list)), Some(crx)) = (checks, check_rx) {
+            eval_checks(&cs, &list, crx)?;
+        }
         rx.recv()
             .map_err(|_| Error::Wgpu("readback: the map callback never ran".into()))?
             .map_err(|e| Error::Wgpu(format!("readback: {e}")))?;

@@ -29,11 +29,13 @@ shader!(CONV2D, "conv2d.wgsl");
 shader!(NORM, "norm.wgsl");
 shader!(POOL, "pool.wgsl");
 shader!(RESAMPLE, "resample.wgsl");
+shader!(INDEX, "index.wgsl");
+shader!(SCATTER, "scatter.wgsl");
 
 /// Every family, for the validation test.
 #[cfg(test)]
-const ALL: [&Shader; 9] = [
-    &COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D, &NORM, &POOL, &RESAMPLE,
+const ALL: [&Shader; 11] = [
+    &COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D, &NORM, &POOL, &RESAMPLE, &INDEX, &SCATTER,
 ];
 
 impl Shader {

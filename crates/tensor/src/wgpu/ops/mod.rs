@@ -13,6 +13,7 @@
 mod conv;
 mod copy;
 mod elementwise;
+mod index;
 mod matmul;
 mod norm;
 mod pool;
@@ -22,6 +23,7 @@ mod resample;
 pub use conv::{conv2d, conv2d_backward};
 pub use copy::{cat, contiguous, download, to_dtype, upload};
 pub use elementwise::{binary, binary_backward, unary, unary_backward};
+pub use index::{gather, index_select, scatter_add};
 pub use matmul::matmul;
 pub use norm::{group_norm, group_norm_backward, layer_norm, layer_norm_backward};
 pub use pool::{avg_pool2d, avg_pool2d_backward, max_pool2d, max_pool2d_backward};
