@@ -1711,3 +1711,67 @@ fn out_of_range_indices_are_errors_on_the_device() {
     // The scatter's check was taken by the same synchronisation; a clean one follows.
     d.synchronize().unwrap();
 }
+
+#[test]
+fn memory_efficient_attention_forward_matches_the_cpu_sdpa() {
+    use lgaa_tensor::sdpa_fwd;
+    // (B, H, Lq, Lk, D, Dv): rows, keys and head dims that are not multiples of the 16-row,
+    // 32-key and 32-wide tiles; Lq ≠ Lk both ways for the causal mask; Dv over several chunks.
+    let cases = [
+        (2, 3, 37, 53, 40, 24),
+        (1, 2, 100, 100, 64, 64),
+        (1, 1, 70, 20, 8, 160),
+        (2, 1, 1, 1, 3, 5),
+    ];
+    for (i, &(b, h, lq, lk, dh, dv)) in cases.iter().enumerate() {
+        let s = 900 + 10 * i as u64;
+        let q = randn(s, &[b, h, lq, dh]);
+        let k = randn(s + 1, &[b, h, lk, dh]);
+        let v = randn(s + 2, &[b, h, lk, dv]);
+        let scale = 1.0 / (dh as f64).sqrt();
+        for causal in [false, true] {
+            let name = format!("sdpa {:?} causal {causal}", (b, h, lq, lk, dh, dv));
+            let (o, lse) = sdpa_fwd(&q, &k, &v, scale, causal).unwrap();
+            let (og, lseg) = sdpa_fwd(&up(&q), &up(&k), &up(&v), scale, causal).unwrap();
+            assert_close(&format!("{name} out"), &og, &o, ACC.0, ACC.1);
+            assert_close(&format!("{name} lse"), &lseg, &lse, ACC.0, ACC.1);
+        }
+    }
+    // [B, L, H, D] tensors permuted to [B, H, L, D] are read in place; sharper scores (scale 1).
+    let perm = |seed: u64, l: usize, dd: usize| {
+        randn(seed, &[2, l, 4, dd])
+            .scale(2.0)
+            .unwrap()
+            .permute(&[0, 2, 1, 3])
+            .unwrap()
+    };
+    let (q, k, v) = (perm(950, 45, 16), perm(951, 33, 16), perm(952, 33, 16));
+    let (o, lse) = sdpa_fwd(&q, &k, &v, 1.0, false).unwrap();
+    let (og, lseg) = sdpa_fwd(&up(&q), &up(&k), &up(&v), 1.0, false).unwrap();
+    assert_close("sdpa of permuted views", &og, &o, ACC.0, ACC.1);
+    assert_close("sdpa of permuted views, lse", &lseg, &lse, ACC.0, ACC.1);
+    let hq = q.to_dtype(DType::BF16).unwrap();
+    let (hk, hv) = (
+        k.to_dtype(DType::BF16).unwrap(),
+        v.to_dtype(DType::BF16).unwrap(),
+    );
+    assert_close(
+        "bf16 sdpa",
+        &sdpa_fwd(&up(&hq), &up(&hk), &up(&hv), 0.25, true)
+            .unwrap()
+            .0,
+        &sdpa_fwd(&hq, &hk, &hv, 0.25, true).unwrap().0,
+        2.0 * 2f64.powi(-7),
+        1e-3,
+    );
+    let e = sdpa_fwd(
+        &up(&q),
+        &up(&k),
+        &up(&randn(953, &[2, 4, 33, 300])),
+        1.0,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("sdpa") && e.contains("300"), "{e}");
+}

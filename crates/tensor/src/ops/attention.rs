@@ -449,19 +449,14 @@ pub(crate) fn sdpa_fwd_blocks(
     blocks: Blocks,
 ) -> Result<(Tensor, Tensor)> {
     let op = "sdpa";
-    match q.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => {
-            return Err(Error::NotOnDevice {
-                op,
-                device: q.device().to_string(),
-            })
-        }
-    }
     let dims = check_qkv(op, q, k, v)?;
     if !scale.is_finite() {
         return Err(Error::arg(op, format!("scale {scale} must be finite")));
+    }
+    match q.device() {
+        Device::Cpu => {}
+        #[cfg(feature = "wgpu")]
+        Device::Wgpu(d) => return crate::wgpu::ops::sdpa_fwd(d, q, k, v, scale, causal),
     }
     let (qc, dt) = float_compute(op, q)?;
     let (kc, vc) = (k.to_dtype(qc.dtype())?, v.to_dtype(qc.dtype())?);

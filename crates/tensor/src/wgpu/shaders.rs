@@ -31,11 +31,13 @@ shader!(POOL, "pool.wgsl");
 shader!(RESAMPLE, "resample.wgsl");
 shader!(INDEX, "index.wgsl");
 shader!(SCATTER, "scatter.wgsl");
+shader!(ATTENTION, "attention.wgsl");
 
 /// Every family, for the validation test.
 #[cfg(test)]
-const ALL: [&Shader; 11] = [
+const ALL: [&Shader; 12] = [
     &COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D, &NORM, &POOL, &RESAMPLE, &INDEX, &SCATTER,
+    &ATTENTION,
 ];
 
 impl Shader {

@@ -4,12 +4,17 @@
 //! On wgpu: transfers, `contiguous`, `to_dtype` (f32, u32, f16, bf16 in any direction), `cat`,
 //! every `UnaryOp` and `BinaryOp` with their fused backward, `reduce` (sum, mean, max, min, var,
 //! logsumexp over any axes), softmax / log-softmax and their backward, batched broadcast `matmul`,
-//! `conv2d` with its backward, group norm and layer norm with their fused backward. Ops not listed (cmp, where, indexing) still round-trip through
-//! the CPU in `crate::ops`.
+//! `conv2d` with its backward, group norm and layer norm with their fused backward, max/avg
+//! pooling, nearest 2× upsampling, bilinear resize and `pad2d` with their backward,
+//! `index_select`, `gather`, `scatter_add`, and the memory-efficient attention forward
+//! (`sdpa_fwd`). Still CPU-only (they return `Error::NotOnDevice` on wgpu): `sdpa_backward`,
+//! `conv_transpose2d` and its backward. Comparisons and `where` round-trip through the CPU in
+//! `crate::ops`.
 //!
 //! Half types (f16/bf16) are widened to f32 around every compute kernel and the result is rounded
 //! back once, as on the CPU.
 
+mod attention;
 mod conv;
 mod copy;
 mod elementwise;
@@ -20,6 +25,7 @@ mod pool;
 mod reduce;
 mod resample;
 
+pub use attention::sdpa_fwd;
 pub use conv::{conv2d, conv2d_backward};
 pub use copy::{cat, contiguous, download, to_dtype, upload};
 pub use elementwise::{binary, binary_backward, unary, unary_backward};
