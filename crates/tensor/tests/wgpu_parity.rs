@@ -1518,6 +1518,31 @@ fn padding_every_mode_forward_and_backward_matches_the_cpu() {
             );
         }
     }
+    // 16-bit views at an odd element offset on the device (read across packed word halves).
+    let base = randn(522, &[61]).to_dtype(DType::BF16).unwrap();
+    let view = |t: &Tensor| t.narrow(0, 1, 60).unwrap().reshape(&[3, 4, 5]).unwrap();
+    let (cv, gv) = (view(&base), view(&up(&base)));
+    assert_eq!(
+        gv.pad2d(2, 1, 0, 3, PadMode::Reflect)
+            .unwrap()
+            .to_device(&cpu())
+            .unwrap()
+            .storage_bytes(),
+        cv.pad2d(2, 1, 0, 3, PadMode::Reflect)
+            .unwrap()
+            .storage_bytes(),
+        "pad2d of a bf16 view at an odd offset"
+    );
+    let idx = Tensor::from_vec(vec![3u32, 0, 3, 1], &[4]).unwrap();
+    assert_eq!(
+        gv.index_select(&idx, 1)
+            .unwrap()
+            .to_device(&cpu())
+            .unwrap()
+            .storage_bytes(),
+        cv.index_select(&idx, 1).unwrap().storage_bytes(),
+        "index_select of a bf16 view at an odd offset"
+    );
     let e = up(&x)
         .pad2d(5, 0, 0, 0, PadMode::Reflect)
         .unwrap_err()
