@@ -218,6 +218,89 @@ fn dtype_casts_match_the_cpu_bit_for_bit() {
     );
 }
 
+#[test]
+fn every_dtype_pair_casts_like_the_cpu_from_strided_views() {
+    // Integers that are not representable in the target: rounding ties at 2^24 (f32), at 8 and 11
+    // significant bits (bf16, f16), each direction of the tie, and the top of the u32 range.
+    let mut ints: Vec<u32> = vec![
+        0,
+        1,
+        255,
+        257,
+        2047,
+        2049,
+        2051,
+        4097,
+        65504,
+        65519,
+        65520,
+        65535,
+        (1 << 24) + 1,
+        (1 << 24) + 3,
+        (1 << 24) + (1 << 16),
+        (1 << 24) + (1 << 16) + 1,
+        (1 << 24) + 3 * (1 << 16),
+        (1 << 25) + (1 << 17) + 2,
+        0x8000_0080,
+        0x8080_0000,
+        0xff7f_ffff,
+        u32::MAX,
+    ];
+    ints.extend((0..21u32).map(|i| i.wrapping_mul(2_654_435_761)));
+    let u = Tensor::from_vec(ints.clone(), &[ints.len()]).unwrap();
+    let f = randn(7, &[ints.len()]).scale(1e3).unwrap();
+    let dts = [DType::F32, DType::U32, DType::F16, DType::BF16];
+    for src in dts {
+        // Every source dtype holds both the integer and the float values (cast on the CPU).
+        let base = Tensor::cat(&[&u.to_dtype(src).unwrap(), &f.to_dtype(src).unwrap()], 0).unwrap();
+        // A strided view at an odd offset: packed 16-bit sources are read across word halves.
+        let n = base.numel();
+        let view = base
+            .narrow(0, 1, n - 2)
+            .unwrap()
+            .reshape(&[(n - 2) / 2, 2])
+            .unwrap()
+            .t()
+            .unwrap();
+        let gview = up(&base)
+            .narrow(0, 1, n - 2)
+            .unwrap()
+            .reshape(&[(n - 2) / 2, 2])
+            .unwrap()
+            .t()
+            .unwrap();
+        for dst in dts {
+            let want = view.to_dtype(dst).unwrap();
+            let got = gview.to_dtype(dst).unwrap().to_device(&cpu()).unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                want.storage_bytes(),
+                "{src} → {dst}: bits differ (gpu {:?} vs cpu {:?})",
+                got.to_vec_f64().unwrap(),
+                want.to_vec_f64().unwrap()
+            );
+        }
+    }
+    // Frozen weights stored as bf16/f16 on the device, cast per use: a linear layer matches the
+    // CPU doing the same.
+    let x = randn(8, &[5, 24]);
+    let w = randn(9, &[24, 7]);
+    for dt in [DType::F16, DType::BF16] {
+        let wh = w.to_dtype(dt).unwrap();
+        let want = x.matmul(&wh.to_dtype(DType::F32).unwrap()).unwrap();
+        let got = up(&x)
+            .matmul(&up(&wh).to_dtype(DType::F32).unwrap())
+            .unwrap();
+        assert_close(
+            &format!("matmul with {dt} weights"),
+            &got,
+            &want,
+            ACC.0,
+            ACC.1,
+        );
+    }
+}
+
 /// Raw bytes of a CPU tensor's elements (bit-level comparisons, NaN payloads included).
 trait StorageBytes {
     fn storage_bytes(&self) -> Vec<u8>;
@@ -1006,4 +1089,714 @@ fn mixing_devices_is_an_error() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("device"), "{e}");
+}
+
+/// Tolerance of a gradient summed over `terms` O(1) products: the f32 summation error grows
+/// like √terms (the CPU sums in f64), so atol = 1e-5·√terms on top of ACC's rtol.
+fn sum_atol(terms: usize) -> f64 {
+    1e-5 * (terms as f64).sqrt().max(1.0)
+}
+
+#[test]
+fn group_norm_forward_and_backward_match_the_cpu() {
+    // (shape, groups, affine): blocks of 70, 1122 and 2400 elements (more than 4 per lane of a
+    // 256-invocation workgroup), 2 (no spatial dims: many blocks share a workgroup) and 27 over
+    // three spatial dims.
+    let cases: [(&[usize], usize, bool); 5] = [
+        (&[2, 6, 5, 7], 3, true),
+        (&[3, 64, 33, 17], 32, true),
+        (&[2, 8, 300], 1, false),
+        (&[3, 4], 2, true),
+        (&[1, 6, 3, 3, 3], 6, true),
+    ];
+    for (i, &(shape, groups, affine)) in cases.iter().enumerate() {
+        let seed = 100 + 10 * i as u64;
+        // A large common offset: the two-pass variance must not cancel.
+        let x = randn(seed, shape).affine(2.0, 50.0).unwrap();
+        let c = shape[1];
+        let w = randn(seed + 1, &[c]);
+        let b = randn(seed + 2, &[c]);
+        let dy = randn(seed + 3, shape);
+        let (wo, bo) = if affine {
+            (Some(&w), Some(&b))
+        } else {
+            (None, None)
+        };
+        let (gw, gb) = (up(&w), up(&b));
+        let (gwo, gbo) = if affine {
+            (Some(&gw), Some(&gb))
+        } else {
+            (None, None)
+        };
+        let name = format!("group_norm {shape:?} groups {groups}");
+        let (y, mean, rstd) = x.group_norm_fwd(groups, wo, bo, 1e-5).unwrap();
+        let xg = up(&x);
+        let (yg, meang, rstdg) = xg.group_norm_fwd(groups, gwo, gbo, 1e-5).unwrap();
+        assert_close(&format!("{name} out"), &yg, &y, ACC.0, ACC.1);
+        assert_close(&format!("{name} mean"), &meang, &mean, ACC.0, ACC.1);
+        assert_close(&format!("{name} rstd"), &rstdg, &rstd, ACC.0, ACC.1);
+        let want = x
+            .group_norm_backward(wo, &mean, &rstd, &dy, groups)
+            .unwrap();
+        let got = xg
+            .group_norm_backward(gwo, &meang, &rstdg, &up(&dy), groups)
+            .unwrap();
+        let terms = x.numel() / c;
+        assert_close(
+            &format!("{name} grad_input"),
+            &got.grad_input,
+            &want.grad_input,
+            ACC.0,
+            ACC.1,
+        );
+        assert_close(
+            &format!("{name} grad_weight"),
+            &got.grad_weight,
+            &want.grad_weight,
+            ACC.0,
+            sum_atol(terms),
+        );
+        assert_close(
+            &format!("{name} grad_bias"),
+            &got.grad_bias,
+            &want.grad_bias,
+            ACC.0,
+            sum_atol(terms),
+        );
+    }
+    // A non-contiguous input, and bf16 storage computed in f32 (2 ulp of bf16 on the outputs).
+    let xt = randn(150, &[5, 7, 8, 2]).permute(&[0, 2, 3, 1]).unwrap();
+    assert_close(
+        "group_norm of a permuted view",
+        &up(&xt).group_norm(4, None, None, 1e-6).unwrap(),
+        &xt.group_norm(4, None, None, 1e-6).unwrap(),
+        ACC.0,
+        ACC.1,
+    );
+    let h = randn(151, &[2, 8, 9, 5]).to_dtype(DType::BF16).unwrap();
+    let hw = randn(152, &[8]).to_dtype(DType::BF16).unwrap();
+    let (y, m, r) = h.group_norm_fwd(4, Some(&hw), None, 1e-5).unwrap();
+    let (yg, mg, rg) = up(&h)
+        .group_norm_fwd(4, Some(&up(&hw)), None, 1e-5)
+        .unwrap();
+    assert_close("bf16 group_norm", &yg, &y, 2.0 * 2f64.powi(-7), 1e-3);
+    assert_close("bf16 group_norm mean", &mg, &m, ACC.0, ACC.1);
+    assert_close("bf16 group_norm rstd", &rg, &r, ACC.0, ACC.1);
+    // Bad input is an error, on the device as on the CPU.
+    let e = up(&randn(153, &[2, 6, 3]))
+        .group_norm(4, None, None, 1e-5)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("group_norm") && e.contains("groups"), "{e}");
+    let e = up(&randn(154, &[2, 6, 3]))
+        .group_norm(3, Some(&randn(155, &[6])), None, 1e-5)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("device"), "{e}");
+}
+
+#[test]
+fn layer_norm_forward_and_backward_match_the_cpu() {
+    // (shape, normalized dims): rows of 33, 128 (a 2-D normalised shape), 1000 (one workgroup a
+    // row), 16 over 517 rows (many rows a workgroup; column sums over 64-row chunks and a ragged
+    // last chunk) and 1.
+    let cases: [(&[usize], usize, bool); 5] = [
+        (&[4, 7, 33], 1, true),
+        (&[3, 5, 2, 64], 2, true),
+        (&[2, 1000], 1, true),
+        (&[517, 16], 1, false),
+        (&[6, 1], 1, true),
+    ];
+    for (i, &(shape, nd, affine)) in cases.iter().enumerate() {
+        let seed = 200 + 10 * i as u64;
+        let x = randn(seed, shape).affine(3.0, -20.0).unwrap();
+        let pshape = &shape[shape.len() - nd..];
+        let len: usize = pshape.iter().product();
+        let w = randn(seed + 1, pshape);
+        let b = randn(seed + 2, pshape);
+        let dy = randn(seed + 3, shape);
+        let (wo, bo) = if affine {
+            (Some(&w), Some(&b))
+        } else {
+            (None, None)
+        };
+        let (gw, gb) = (up(&w), up(&b));
+        let (gwo, gbo) = if affine {
+            (Some(&gw), Some(&gb))
+        } else {
+            (None, None)
+        };
+        let name = format!("layer_norm {shape:?} over {len}");
+        let (y, mean, rstd) = x.layer_norm_fwd(len, wo, bo, 1e-5).unwrap();
+        let xg = up(&x);
+        let (yg, meang, rstdg) = xg.layer_norm_fwd(len, gwo, gbo, 1e-5).unwrap();
+        assert_close(&format!("{name} out"), &yg, &y, ACC.0, ACC.1);
+        assert_close(&format!("{name} mean"), &meang, &mean, ACC.0, ACC.1);
+        assert_close(&format!("{name} rstd"), &rstdg, &rstd, ACC.0, ACC.1);
+        let want = x.layer_norm_backward(wo, &mean, &rstd, &dy, len).unwrap();
+        let got = xg
+            .layer_norm_backward(gwo, &meang, &rstdg, &up(&dy), len)
+            .unwrap();
+        let rows = x.numel() / len;
+        assert_close(
+            &format!("{name} grad_input"),
+            &got.grad_input,
+            &want.grad_input,
+            ACC.0,
+            ACC.1,
+        );
+        assert_close(
+            &format!("{name} grad_weight"),
+            &got.grad_weight,
+            &want.grad_weight,
+            ACC.0,
+            sum_atol(rows),
+        );
+        assert_close(
+            &format!("{name} grad_bias"),
+            &got.grad_bias,
+            &want.grad_bias,
+            ACC.0,
+            sum_atol(rows),
+        );
+    }
+    // Statistics given as views with an offset, and a transposed input.
+    let x = randn(260, &[9, 40]).t().unwrap();
+    let (y, mean, rstd) = x.layer_norm_fwd(9, None, None, 1e-5).unwrap();
+    let (yg, meang, rstdg) = up(&x).layer_norm_fwd(9, None, None, 1e-5).unwrap();
+    assert_close("layer_norm of a transposed view", &yg, &y, ACC.0, ACC.1);
+    let dy = randn(261, &[40, 9]);
+    let pad = |t: &Tensor| Tensor::cat(&[&randn(262, &[3]), t], 0).unwrap();
+    let (mv, rv) = (
+        up(&pad(&meang.to_device(&cpu()).unwrap()))
+            .narrow(0, 3, 40)
+            .unwrap(),
+        up(&pad(&rstdg.to_device(&cpu()).unwrap()))
+            .narrow(0, 3, 40)
+            .unwrap(),
+    );
+    let want = x.layer_norm_backward(None, &mean, &rstd, &dy, 9).unwrap();
+    let got = up(&x)
+        .layer_norm_backward(None, &mv, &rv, &up(&dy), 9)
+        .unwrap();
+    assert_close(
+        "layer_norm backward, offset stats",
+        &got.grad_input,
+        &want.grad_input,
+        ACC.0,
+        ACC.1,
+    );
+    assert_close(
+        "layer_norm backward, offset stats, grad_weight",
+        &got.grad_weight,
+        &want.grad_weight,
+        ACC.0,
+        sum_atol(40),
+    );
+    let h = randn(263, &[6, 48]).to_dtype(DType::F16).unwrap();
+    assert_close(
+        "f16 layer_norm",
+        &up(&h).layer_norm(48, None, None, 1e-5).unwrap(),
+        &h.layer_norm(48, None, None, 1e-5).unwrap(),
+        2.0 * 2f64.powi(-10),
+        1e-3,
+    );
+}
+
+/// Values on a coarse grid (many exact ties) with a NaN and −inf planted, for max pooling.
+fn pool_input(seed: u64, shape: &[usize]) -> Tensor {
+    let mut v: Vec<f32> = randn(seed, shape)
+        .to_vec::<f32>()
+        .unwrap()
+        .iter()
+        .map(|x| (x * 2.0).round())
+        .collect();
+    v[5] = f32::NAN;
+    v[17] = f32::NEG_INFINITY;
+    Tensor::from_vec(v, shape).unwrap()
+}
+
+#[test]
+fn pooling_forward_and_backward_match_the_cpu() {
+    use lgaa_tensor::ops::pool::{avg_pool2d_backward, max_pool2d_backward};
+    use lgaa_tensor::Pool2dParams;
+    let pp = |k: (usize, usize), s: (usize, usize), p: (usize, usize)| Pool2dParams {
+        kernel: k,
+        stride: s,
+        padding: p,
+    };
+    let cases = [
+        (vec![2, 3, 11, 13], pp((3, 3), (2, 2), (1, 1))),
+        (vec![2, 3, 11, 13], Pool2dParams::square(2)),
+        (vec![1, 4, 9, 8], pp((3, 2), (1, 2), (1, 0))),
+        (vec![1, 2, 37, 301], pp((5, 4), (3, 3), (2, 2))),
+    ];
+    for (i, (shape, p)) in cases.iter().enumerate() {
+        let x = pool_input(300 + i as u64, shape);
+        let xg = up(&x);
+        let name = format!("{shape:?} {p:?}");
+        let y = x.max_pool2d(*p).unwrap();
+        // Same window order and NaN rule: exact, NaN positions included.
+        assert_exact(
+            &format!("max_pool2d {name}"),
+            &xg.max_pool2d(*p).unwrap(),
+            &y,
+        );
+        let dy = randn(310 + i as u64, y.shape());
+        // Each input sums its windows' gradients in the CPU's order: exact.
+        assert_exact(
+            &format!("max_pool2d_backward {name}"),
+            &max_pool2d_backward(&xg, &up(&dy), *p).unwrap(),
+            &max_pool2d_backward(&x, &dy, *p).unwrap(),
+        );
+        let xs = randn(320 + i as u64, shape);
+        for cip in [false, true] {
+            let n = format!("{name} count_include_pad {cip}");
+            assert_close(
+                &format!("avg_pool2d {n}"),
+                &up(&xs).avg_pool2d(*p, cip).unwrap(),
+                &xs.avg_pool2d(*p, cip).unwrap(),
+                EW.0,
+                EW.1,
+            );
+            assert_close(
+                &format!("avg_pool2d_backward {n}"),
+                &avg_pool2d_backward(shape, &up(&dy), *p, cip).unwrap(),
+                &avg_pool2d_backward(shape, &dy, *p, cip).unwrap(),
+                EW.0,
+                EW.1,
+            );
+        }
+    }
+    // A permuted view and f16 storage.
+    let xt = randn(330, &[2, 9, 3, 10]).permute(&[0, 2, 1, 3]).unwrap();
+    let p = pp((3, 3), (2, 1), (1, 1));
+    assert_exact(
+        "max_pool2d of a permuted view",
+        &up(&xt).max_pool2d(p).unwrap(),
+        &xt.max_pool2d(p).unwrap(),
+    );
+    let h = xt.to_dtype(DType::F16).unwrap();
+    assert_close(
+        "f16 avg_pool2d",
+        &up(&h).avg_pool2d(p, true).unwrap(),
+        &h.avg_pool2d(p, true).unwrap(),
+        2.0 * 2f64.powi(-10),
+        1e-6,
+    );
+    let e = up(&randn(331, &[2, 3, 4]))
+        .max_pool2d(p)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("max_pool2d") && e.contains("[N, C, H, W]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn resampling_forward_and_backward_match_the_cpu() {
+    use lgaa_tensor::ops::resample::{resize_bilinear_backward, upsample_nearest2x_backward};
+    // Nearest 2×: a copy for every dtype (exact), a 2×2 block sum backward (CPU's order: exact).
+    let x = randn(400, &[2, 3, 7, 150]);
+    let xt = randn(401, &[2, 7, 3, 9]).permute(&[0, 2, 1, 3]).unwrap();
+    for t in [&x, &xt] {
+        assert_exact(
+            &format!("upsample_nearest2x {:?}", t.shape()),
+            &up(t).upsample_nearest2x().unwrap(),
+            &t.upsample_nearest2x().unwrap(),
+        );
+        let g = randn(402, &[2, 3, 2 * t.shape()[2], 2 * t.shape()[3]]);
+        assert_exact(
+            &format!("upsample_nearest2x_backward {:?}", t.shape()),
+            &upsample_nearest2x_backward(&up(&g)).unwrap(),
+            &upsample_nearest2x_backward(&g).unwrap(),
+        );
+    }
+    let u = Tensor::from_vec((0..105u32).map(|v| v * 40_000_017).collect(), &[1, 3, 5, 7]).unwrap();
+    for t in [
+        u,
+        xt.to_dtype(DType::F16).unwrap(),
+        xt.to_dtype(DType::BF16).unwrap(),
+    ] {
+        let got = up(&t)
+            .upsample_nearest2x()
+            .unwrap()
+            .to_device(&cpu())
+            .unwrap();
+        assert_eq!(
+            got.storage_bytes(),
+            t.upsample_nearest2x().unwrap().storage_bytes(),
+            "upsample_nearest2x {}: bits differ",
+            t.dtype()
+        );
+    }
+    // Bilinear: the CPU's taps and expression, so the forward agrees to rounding; the backward
+    // gathers in another association order than the CPU's scatter.
+    let x = randn(410, &[2, 3, 7, 9]);
+    for (oh, ow) in [(13, 5), (3, 20), (7, 9), (1, 1), (16, 300)] {
+        let name = format!("resize_bilinear {:?} → ({oh}, {ow})", x.shape());
+        assert_close(
+            &name,
+            &up(&x).resize_bilinear(oh, ow).unwrap(),
+            &x.resize_bilinear(oh, ow).unwrap(),
+            EW.0,
+            EW.1,
+        );
+        let g = randn(411, &[2, 3, oh, ow]);
+        assert_close(
+            &format!("{name} backward"),
+            &resize_bilinear_backward(x.shape(), &up(&g)).unwrap(),
+            &resize_bilinear_backward(x.shape(), &g).unwrap(),
+            EW.0,
+            1e-5,
+        );
+    }
+    let h = x.to_dtype(DType::BF16).unwrap();
+    assert_close(
+        "bf16 resize_bilinear",
+        &up(&h).resize_bilinear(11, 4).unwrap(),
+        &h.resize_bilinear(11, 4).unwrap(),
+        2.0 * 2f64.powi(-7),
+        1e-6,
+    );
+}
+
+#[test]
+fn padding_every_mode_forward_and_backward_matches_the_cpu() {
+    use lgaa_tensor::ops::pad::pad2d_backward;
+    use lgaa_tensor::PadMode;
+    let shapes: [&[usize]; 3] = [&[2, 3, 5, 6], &[7, 4], &[2, 2, 3, 4, 5]];
+    for (i, shape) in shapes.iter().enumerate() {
+        let x = randn(500 + i as u64, shape);
+        for mode in [PadMode::Zero, PadMode::Reflect, PadMode::Replicate] {
+            // (left, right, top, bottom); reflection needs pads smaller than the dims.
+            for pads in [(2, 1, 2, 0), (0, 3, 1, 2), (1, 1, 1, 1)] {
+                let (l, r, t, b) = pads;
+                let name = format!("pad2d {shape:?} {pads:?} {mode:?}");
+                let want = x.pad2d(l, r, t, b, mode).unwrap();
+                assert_exact(&name, &up(&x).pad2d(l, r, t, b, mode).unwrap(), &want);
+                let g = randn(510 + i as u64, want.shape());
+                assert_close(
+                    &format!("{name} backward"),
+                    &pad2d_backward(&up(&g), l, r, t, b, mode).unwrap(),
+                    &pad2d_backward(&g, l, r, t, b, mode).unwrap(),
+                    EW.0,
+                    EW.1,
+                );
+            }
+        }
+    }
+    // Large replicate pads (a corner gathers (pad + 1)² gradients), every dtype bit for bit.
+    let x = randn(520, &[3, 4, 5]).transpose(1, 2).unwrap();
+    let g = randn(521, &[3, 5 + 20, 4 + 17]);
+    assert_close(
+        "replicate pad backward, large pads",
+        &pad2d_backward(&up(&g), 9, 8, 10, 10, PadMode::Replicate).unwrap(),
+        &pad2d_backward(&g, 9, 8, 10, 10, PadMode::Replicate).unwrap(),
+        EW.0,
+        1e-5,
+    );
+    let u = Tensor::from_vec((0..60u32).map(|v| v * 70_000_001).collect(), &[3, 4, 5]).unwrap();
+    for t in [
+        u,
+        x.to_dtype(DType::F16).unwrap(),
+        x.to_dtype(DType::BF16).unwrap(),
+        x.clone(),
+    ] {
+        for mode in [PadMode::Zero, PadMode::Reflect, PadMode::Replicate] {
+            let got = up(&t)
+                .pad2d(3, 0, 1, 2, mode)
+                .unwrap()
+                .to_device(&cpu())
+                .unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                t.pad2d(3, 0, 1, 2, mode).unwrap().storage_bytes(),
+                "pad2d {} {mode:?}: bits differ",
+                t.dtype()
+            );
+        }
+    }
+    // 16-bit views at an odd element offset on the device (read across packed word halves).
+    let base = randn(522, &[61]).to_dtype(DType::BF16).unwrap();
+    let view = |t: &Tensor| t.narrow(0, 1, 60).unwrap().reshape(&[3, 4, 5]).unwrap();
+    let (cv, gv) = (view(&base), view(&up(&base)));
+    assert_eq!(
+        gv.pad2d(2, 1, 0, 3, PadMode::Reflect)
+            .unwrap()
+            .to_device(&cpu())
+            .unwrap()
+            .storage_bytes(),
+        cv.pad2d(2, 1, 0, 3, PadMode::Reflect)
+            .unwrap()
+            .storage_bytes(),
+        "pad2d of a bf16 view at an odd offset"
+    );
+    let idx = Tensor::from_vec(vec![3u32, 0, 3, 1], &[4]).unwrap();
+    assert_eq!(
+        gv.index_select(&idx, 1)
+            .unwrap()
+            .to_device(&cpu())
+            .unwrap()
+            .storage_bytes(),
+        cv.index_select(&idx, 1).unwrap().storage_bytes(),
+        "index_select of a bf16 view at an odd offset"
+    );
+    let e = up(&x)
+        .pad2d(5, 0, 0, 0, PadMode::Reflect)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("reflect"), "{e}");
+}
+
+/// Index values in [0, bound) with repeats, as u32.
+fn index_values(seed: u64, n: usize, bound: usize) -> Vec<u32> {
+    Tensor::rand(seed, 0.0, bound as f64, &[n.max(1)], DType::F64, &cpu())
+        .unwrap()
+        .to_vec::<f64>()
+        .unwrap()[..n]
+        .iter()
+        .map(|v| (v.floor() as u32).min(bound as u32 - 1))
+        .collect()
+}
+
+#[test]
+fn index_select_and_gather_move_every_dtype_like_the_cpu() {
+    let x = randn(600, &[5, 7, 3]);
+    let xt = randn(601, &[3, 7, 5]).permute(&[2, 1, 0]).unwrap();
+    let u = Tensor::from_vec((0..105u32).map(|v| v * 40_000_017).collect(), &[5, 7, 3]).unwrap();
+    let sources = [
+        x.clone(),
+        xt.clone(),
+        u,
+        xt.to_dtype(DType::F16).unwrap(),
+        x.to_dtype(DType::BF16).unwrap(),
+    ];
+    for (si, t) in sources.iter().enumerate() {
+        let gt = up(t);
+        for dim in 0..3 {
+            let bound = t.shape()[dim];
+            for len in [0usize, 1, 9] {
+                let v = index_values(610 + 10 * si as u64 + dim as u64, len, bound);
+                let idx = Tensor::from_vec(v.clone(), &[len]).unwrap();
+                let want = t.index_select(&idx, dim).unwrap();
+                let name = format!(
+                    "index_select {} {:?} dim {dim} index {v:?}",
+                    t.dtype(),
+                    t.shape()
+                );
+                // The index on the host (checked there) and on the device (checked by the kernel).
+                for got in [
+                    gt.index_select(&idx, dim).unwrap(),
+                    gt.index_select(&up(&idx), dim).unwrap(),
+                ] {
+                    assert_eq!(
+                        got.to_device(&cpu()).unwrap().storage_bytes(),
+                        want.storage_bytes(),
+                        "{name}: bits differ"
+                    );
+                }
+            }
+            // gather: an index smaller than the source in the other dims, longer along dim.
+            let mut ishape = vec![4, 6, 2];
+            ishape[dim] = 8;
+            let n: usize = ishape.iter().product();
+            let idx = Tensor::from_vec(index_values(650 + dim as u64, n, bound), &ishape).unwrap();
+            let want = t.gather(&idx, dim).unwrap();
+            let got = gt
+                .gather(&up(&idx), dim)
+                .unwrap()
+                .to_device(&cpu())
+                .unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                want.storage_bytes(),
+                "gather {} dim {dim}: bits differ",
+                t.dtype()
+            );
+            // A transposed (non-contiguous) index on the device; an i64 index on the host.
+            let it = idx
+                .transpose(0, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+                .transpose(0, 2)
+                .unwrap();
+            let got = gt.gather(&up(&it), dim).unwrap().to_device(&cpu()).unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                want.storage_bytes(),
+                "gather, strided index"
+            );
+            let i64_idx = idx.to_dtype(DType::I64).unwrap();
+            let got = gt.gather(&i64_idx, dim).unwrap().to_device(&cpu()).unwrap();
+            assert_eq!(
+                got.storage_bytes(),
+                want.storage_bytes(),
+                "gather, i64 host index"
+            );
+        }
+    }
+    // An embedding lookup: many rows, a long index.
+    let table = randn(660, &[1000, 33]);
+    let ids = Tensor::from_vec(index_values(661, 777, 1000), &[777]).unwrap();
+    assert_exact(
+        "embedding rows",
+        &up(&table).index_select(&up(&ids), 0).unwrap(),
+        &table.index_select(&ids, 0).unwrap(),
+    );
+}
+
+#[test]
+fn scatter_add_gathers_contributions_deterministically_like_the_cpu() {
+    let x = randn(700, &[4, 6, 5]);
+    for dim in 0..3 {
+        let bound = x.shape()[dim];
+        let mut ishape = vec![3, 5, 4];
+        ishape[dim] = 11; // longer than the target dim: many duplicates
+        let n: usize = ishape.iter().product();
+        let idx = Tensor::from_vec(index_values(710 + dim as u64, n, bound), &ishape).unwrap();
+        let src = randn(720 + dim as u64, &ishape);
+        let want = x.scatter_add(&idx, &src, dim).unwrap();
+        let name = format!("scatter_add dim {dim}");
+        // Contributions are added in the CPU's order: f32 sums are bit-identical.
+        assert_exact(
+            &name,
+            &up(&x).scatter_add(&up(&idx), &up(&src), dim).unwrap(),
+            &want,
+        );
+        assert_exact(
+            &format!("{name}, host index"),
+            &up(&x).scatter_add(&idx, &up(&src), dim).unwrap(),
+            &want,
+        );
+        // f16: the CPU rounds after every addition, the kernel once (≤ 11 additions here).
+        let (xh, sh) = (
+            x.to_dtype(DType::F16).unwrap(),
+            src.to_dtype(DType::F16).unwrap(),
+        );
+        assert_close(
+            &format!("{name} f16"),
+            &up(&xh).scatter_add(&up(&idx), &up(&sh), dim).unwrap(),
+            &xh.scatter_add(&idx, &sh, dim).unwrap(),
+            12.0 * 2f64.powi(-11),
+            1e-3,
+        );
+    }
+    // u32 sums are exact and saturate as the CPU's.
+    let base = Tensor::from_vec(vec![0u32, 5, u32::MAX - 3, 7], &[4]).unwrap();
+    let idx = Tensor::from_vec(vec![2u32, 0, 2, 3, 0], &[5]).unwrap();
+    let src = Tensor::from_vec(vec![2u32, 9, 2, 1, 4_000_000_000], &[5]).unwrap();
+    let want = base.scatter_add(&idx, &src, 0).unwrap();
+    assert_exact(
+        "u32 scatter_add",
+        &up(&base).scatter_add(&up(&idx), &up(&src), 0).unwrap(),
+        &want,
+    );
+}
+
+#[test]
+fn out_of_range_indices_are_errors_on_the_device() {
+    // A device of its own: a deferred error is reported to whichever thread syncs next.
+    let dev = Device::Wgpu(lgaa_tensor::wgpu::WgpuDevice::new().unwrap());
+    let x = randn(800, &[4, 3]).to_device(&dev).unwrap();
+    let bad = Tensor::from_vec(vec![1u32, 4, 2], &[3]).unwrap();
+    // Host indices are checked at once.
+    let e = x.index_select(&bad, 0).unwrap_err().to_string();
+    assert!(e.contains("index_select") && e.contains("index 4"), "{e}");
+    // Device indices: the op is recorded, the next synchronisation reports it.
+    let y = x.index_select(&bad.to_device(&dev).unwrap(), 0).unwrap();
+    let e = y.to_device(&cpu()).unwrap_err().to_string();
+    assert!(
+        e.contains("index_select") && e.contains("index 4") && e.contains("size 4"),
+        "{e}"
+    );
+    // Reported once; the device works afterwards.
+    assert_exact(
+        "after the error",
+        &x.to_device(&cpu()).unwrap(),
+        &randn(800, &[4, 3]),
+    );
+    let big = Tensor::from_vec(vec![0u32, 7, 3, 1, 9, 0], &[2, 3])
+        .unwrap()
+        .to_device(&dev)
+        .unwrap();
+    let _ = x.gather(&big, 1).unwrap();
+    let src = randn(801, &[2, 3]).to_device(&dev).unwrap();
+    let _ = x.scatter_add(&big, &src, 1).unwrap();
+    let Device::Wgpu(d) = &dev else {
+        unreachable!()
+    };
+    let e = d.synchronize().unwrap_err().to_string();
+    assert!(
+        e.contains("gather") && e.contains("index 9") && e.contains("size 3"),
+        "{e}"
+    );
+    // The scatter's check was taken by the same synchronisation; a clean one follows.
+    d.synchronize().unwrap();
+}
+
+#[test]
+fn memory_efficient_attention_forward_matches_the_cpu_sdpa() {
+    use lgaa_tensor::sdpa_fwd;
+    // (B, H, Lq, Lk, D, Dv): rows, keys and head dims that are not multiples of the 16-row,
+    // 32-key and 32-wide tiles; Lq ≠ Lk both ways for the causal mask; Dv over several chunks.
+    let cases = [
+        (2, 3, 37, 53, 40, 24),
+        (1, 2, 100, 100, 64, 64),
+        (1, 1, 70, 20, 8, 160),
+        (2, 1, 1, 1, 3, 5),
+    ];
+    for (i, &(b, h, lq, lk, dh, dv)) in cases.iter().enumerate() {
+        let s = 900 + 10 * i as u64;
+        let q = randn(s, &[b, h, lq, dh]);
+        let k = randn(s + 1, &[b, h, lk, dh]);
+        let v = randn(s + 2, &[b, h, lk, dv]);
+        let scale = 1.0 / (dh as f64).sqrt();
+        for causal in [false, true] {
+            let name = format!("sdpa {:?} causal {causal}", (b, h, lq, lk, dh, dv));
+            let (o, lse) = sdpa_fwd(&q, &k, &v, scale, causal).unwrap();
+            let (og, lseg) = sdpa_fwd(&up(&q), &up(&k), &up(&v), scale, causal).unwrap();
+            assert_close(&format!("{name} out"), &og, &o, ACC.0, ACC.1);
+            assert_close(&format!("{name} lse"), &lseg, &lse, ACC.0, ACC.1);
+        }
+    }
+    // [B, L, H, D] tensors permuted to [B, H, L, D] are read in place; sharper scores (scale 1).
+    let perm = |seed: u64, l: usize, dd: usize| {
+        randn(seed, &[2, l, 4, dd])
+            .scale(2.0)
+            .unwrap()
+            .permute(&[0, 2, 1, 3])
+            .unwrap()
+    };
+    let (q, k, v) = (perm(950, 45, 16), perm(951, 33, 16), perm(952, 33, 16));
+    let (o, lse) = sdpa_fwd(&q, &k, &v, 1.0, false).unwrap();
+    let (og, lseg) = sdpa_fwd(&up(&q), &up(&k), &up(&v), 1.0, false).unwrap();
+    assert_close("sdpa of permuted views", &og, &o, ACC.0, ACC.1);
+    assert_close("sdpa of permuted views, lse", &lseg, &lse, ACC.0, ACC.1);
+    let hq = q.to_dtype(DType::BF16).unwrap();
+    let (hk, hv) = (
+        k.to_dtype(DType::BF16).unwrap(),
+        v.to_dtype(DType::BF16).unwrap(),
+    );
+    assert_close(
+        "bf16 sdpa",
+        &sdpa_fwd(&up(&hq), &up(&hk), &up(&hv), 0.25, true)
+            .unwrap()
+            .0,
+        &sdpa_fwd(&hq, &hk, &hv, 0.25, true).unwrap().0,
+        2.0 * 2f64.powi(-7),
+        1e-3,
+    );
+    let e = sdpa_fwd(
+        &up(&q),
+        &up(&k),
+        &up(&randn(953, &[2, 4, 33, 300])),
+        1.0,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("sdpa") && e.contains("300"), "{e}");
 }

@@ -26,10 +26,19 @@ shader!(BINARY, "binary.wgsl");
 shader!(REDUCE, "reduce.wgsl");
 shader!(MATMUL, "matmul.wgsl");
 shader!(CONV2D, "conv2d.wgsl");
+shader!(NORM, "norm.wgsl");
+shader!(POOL, "pool.wgsl");
+shader!(RESAMPLE, "resample.wgsl");
+shader!(INDEX, "index.wgsl");
+shader!(SCATTER, "scatter.wgsl");
+shader!(ATTENTION, "attention.wgsl");
 
 /// Every family, for the validation test.
 #[cfg(test)]
-const ALL: [&Shader; 6] = [&COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D];
+const ALL: [&Shader; 12] = [
+    &COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D, &NORM, &POOL, &RESAMPLE, &INDEX, &SCATTER,
+    &ATTENTION,
+];
 
 impl Shader {
     /// The complete WGSL module: the common prelude followed by the family.

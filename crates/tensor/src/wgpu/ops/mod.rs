@@ -4,23 +4,37 @@
 //! On wgpu: transfers, `contiguous`, `to_dtype` (f32, u32, f16, bf16 in any direction), `cat`,
 //! every `UnaryOp` and `BinaryOp` with their fused backward, `reduce` (sum, mean, max, min, var,
 //! logsumexp over any axes), softmax / log-softmax and their backward, batched broadcast `matmul`,
-//! and `conv2d` with its backward. Ops not listed (cmp, where, indexing) still round-trip through
-//! the CPU in `crate::ops`.
+//! `conv2d` with its backward, group norm and layer norm with their fused backward, max/avg
+//! pooling, nearest 2× upsampling, bilinear resize and `pad2d` with their backward,
+//! `index_select`, `gather`, `scatter_add`, and the memory-efficient attention forward
+//! (`sdpa_fwd`). Still CPU-only (they return `Error::NotOnDevice` on wgpu): `sdpa_backward`,
+//! `conv_transpose2d` and its backward. Comparisons and `where` round-trip through the CPU in
+//! `crate::ops`.
 //!
 //! Half types (f16/bf16) are widened to f32 around every compute kernel and the result is rounded
 //! back once, as on the CPU.
 
+mod attention;
 mod conv;
 mod copy;
 mod elementwise;
+mod index;
 mod matmul;
+mod norm;
+mod pool;
 mod reduce;
+mod resample;
 
+pub use attention::sdpa_fwd;
 pub use conv::{conv2d, conv2d_backward};
 pub use copy::{cat, contiguous, download, to_dtype, upload};
 pub use elementwise::{binary, binary_backward, unary, unary_backward};
+pub use index::{gather, index_select, scatter_add};
 pub use matmul::matmul;
+pub use norm::{group_norm, group_norm_backward, layer_norm, layer_norm_backward};
+pub use pool::{avg_pool2d, avg_pool2d_backward, max_pool2d, max_pool2d_backward};
 pub use reduce::{reduce, softmax, softmax_backward};
+pub(crate) use resample::{resample_copy, resample_weighted};
 
 use super::{WgpuDevice, WgpuStorage};
 use crate::layout::numel;
