@@ -75,7 +75,7 @@ fn main() {
                 normal_world: Some(&ones3),
                 distortion: Some(&ones),
             };
-            std::hint::black_box(backward_view(&splats, cam, st, img, &g));
+            std::hint::black_box(backward_view(&splats, cam, st, &g));
         }
         let t_bwd = t1.elapsed().as_secs_f64();
         println!(

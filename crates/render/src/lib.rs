@@ -4,14 +4,13 @@
 //! - [`splats`]: the per-splat parameters of one object, validated.
 //! - [`raster`]: the tiled rasterizer (forward and exact analytic backward, f64 inside, rayon over
 //!   16×16 tiles, deterministic for any thread count). Its module doc lists the rules (FACTS §6).
-//! - [`op`]: [`render_splats`], the rasterizer as one autodiff node over `Var`s.
+//! - [`op`]: [`render_splats_batch`] (B objects × V views) and [`render_splats`] (one object), the
+//!   rasterizer as one autodiff node over `Var`s.
 //! - [`regularisers`]: depth distortion and normal consistency on the rendered images.
 //! - [`ply`]: 3DGS-layout `.ply` read/write with the PBR properties.
 //! - [`scenes`]: synthetic objects (the benchmark's splat sphere).
 //! - [`oracle`]: a dense, deliberately simple reference renderer (generic over dual numbers for exact
 //!   reference derivatives) used by the tests.
-//!
-//! The API renders one object from several cameras; a batch of objects is a loop over objects.
 
 pub mod camera;
 pub mod op;
@@ -23,8 +22,13 @@ pub mod scenes;
 pub mod splats;
 
 pub use camera::Camera;
-pub use op::{render, render_splats, RenderOutputs};
+pub use op::{render, render_splats, render_splats_batch, RenderOutputs};
 pub use ply::SplatAsset;
-pub use raster::backward::{backward_view, backward_view_into, SplatGrads, ViewGrads};
-pub use raster::forward::{render_view, ViewImages, ViewState};
+pub use raster::backward::{
+    backward_view, backward_views, backward_views_with, SplatGrads, ViewGrads,
+};
+pub use raster::forward::{
+    render_view, render_views, render_views_with, ViewImages, ViewJob, ViewState,
+};
+pub use raster::Budget;
 pub use splats::Splats;

@@ -1,32 +1,38 @@
-//! The rasterizer as one autodiff node: [`render_splats`] renders **one object** from several
-//! cameras (all of the same image size) and returns every image as a [`Var`], so a loss on any of
-//! them trains the splat parameters. For a batch of B objects the caller loops over the objects
-//! (each object's splats are independent) and stacks the results.
+//! The rasterizer as one autodiff node over `Var`s:
+//! - [`render_splats_batch`] renders **B objects × V views** in one call (`[B, N, …]` splat
+//!   tensors, `[B][V]` cameras, images `[B, V, C, H, W]`), every (object, view, tile) a parallel
+//!   work item;
+//! - [`render_splats`] is the one-object form (`[N, …]` tensors, images `[V, C, H, W]`).
+//!
+//! Both return every image as a [`Var`], so a loss on any of them trains the splat parameters; the
+//! gradients are bit-identical for any thread count, and a batch gives exactly the images and
+//! gradients of one call per object.
 
 use crate::camera::Camera;
-use crate::raster::backward::{backward_view_into, SplatGrads, ViewGrads};
-use crate::raster::forward::{render_view, ViewImages, ViewState};
+use crate::raster::backward::{backward_views, ViewGrads};
+use crate::raster::forward::{render_view, render_views, ViewImages, ViewJob, ViewState};
 use crate::splats::Splats;
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
 use lgaa_tensor::{DType, Error, Result, Tensor};
 use std::sync::{Arc, Mutex};
 
-/// The rendered images of V views, each a [`Var`] of the positions' dtype.
+/// The rendered images, each a [`Var`] of the positions' dtype: `[V, ch, H, W]` from
+/// [`render_splats`], `[B, V, ch, H, W]` from [`render_splats_batch`] (`ch` as listed).
 #[derive(Clone, Debug)]
 pub struct RenderOutputs {
-    /// `[V, C, H, W]`: blended features (background under the first `C_bg` channels).
+    /// `ch = C`: blended features (background under the first `C_bg` channels).
     pub features: Var,
-    /// `[V, 1, H, W]`: `1 − T_final`.
+    /// `ch = 1`: `1 − T_final`.
     pub alpha: Var,
-    /// `[V, 1, H, W]`: expected depth `Σ w·d / alpha` (0 where alpha is 0).
+    /// `ch = 1`: expected depth `Σ w·d / alpha` (0 where alpha is 0).
     pub depth: Var,
-    /// `[V, 1, H, W]`: median depth (hit depth of the last splat with `T > 0.5` before it; 0 if none).
+    /// `ch = 1`: median depth (hit depth of the last splat with `T > 0.5` before it; 0 if none).
     pub median_depth: Var,
-    /// `[V, 3, H, W]`: `Σ w·n`, camera space (OpenCV axes), not normalised.
+    /// `ch = 3`: `Σ w·n`, camera space (OpenCV axes), not normalised.
     pub normal_cam: Var,
-    /// `[V, 3, H, W]`: the same in world space.
+    /// `ch = 3`: the same in world space.
     pub normal_world: Var,
-    /// `[V, 1, H, W]`: depth distortion.
+    /// `ch = 1`: depth distortion.
     pub distortion: Var,
 }
 
@@ -38,28 +44,47 @@ pub fn render(splats: &Splats, cameras: &[Camera]) -> Vec<ViewImages> {
         .collect()
 }
 
-fn check_cameras(cameras: &[Camera]) -> Result<()> {
-    let Some(first) = cameras.first() else {
+fn check_cameras(cameras: &[&[Camera]], batched: bool) -> Result<()> {
+    let Some(first) = cameras.first().and_then(|c| c.first()) else {
         return Err(Error::arg("render_splats", "no cameras"));
     };
-    for (v, c) in cameras.iter().enumerate() {
-        if !c.same_size(first) {
+    let views = cameras[0].len();
+    for (b, cams) in cameras.iter().enumerate() {
+        if cams.len() != views {
             return Err(Error::arg(
                 "render_splats",
                 format!(
-                    "camera {v} is {}×{}, camera 0 is {}×{}: views are stacked, sizes must match",
-                    c.width, c.height, first.width, first.height
+                    "object {b} has {} cameras, object 0 has {views}: views are stacked [B, V], \
+                     every object needs the same number",
+                    cams.len()
                 ),
             ));
+        }
+        for (v, c) in cams.iter().enumerate() {
+            if !c.same_size(first) {
+                let which = if batched {
+                    format!("object {b} camera {v}")
+                } else {
+                    format!("camera {v}")
+                };
+                return Err(Error::arg(
+                    "render_splats",
+                    format!(
+                        "{which} is {}×{}, camera 0 is {}×{}: views are stacked, sizes must match",
+                        c.width, c.height, first.width, first.height
+                    ),
+                ));
+            }
         }
     }
     Ok(())
 }
 
 /// Renders one object (`positions [N,3]`, `quaternions [N,4]` (w,x,y,z), `scales [N,2]` linear,
-/// `opacity [N,1]` activated, `features [N,C]`, `background [C_bg]`, `C_bg ≤ C`) from `cameras`.
-/// Inputs may be f32 or f64; the outputs take the positions' dtype; parameters with NaN or infinite
-/// values are rejected with an error naming the splat and field.
+/// `opacity [N,1]` activated, `features [N,C]`, `background [C_bg]`, `C_bg ≤ C`) from `cameras`
+/// into `[V, ch, H, W]` images. Inputs may be f32 or f64; the outputs take the positions' dtype;
+/// parameters with NaN or infinite values are rejected with an error naming the splat and field.
+/// The same op as [`render_splats_batch`] with `B = 1`.
 pub fn render_splats(
     positions: &Var,
     quaternions: &Var,
@@ -69,14 +94,14 @@ pub fn render_splats(
     background: &Var,
     cameras: &[Camera],
 ) -> Result<RenderOutputs> {
-    check_cameras(cameras)?;
-    let op = Arc::new(RenderOp {
-        cameras: cameras.to_vec(),
-        saved: Mutex::new(None),
-    });
-    let outs = apply_custom(
-        op,
-        &[
+    check_cameras(&[cameras], false)?;
+    apply(
+        RenderOp {
+            cameras: vec![cameras.to_vec()],
+            batched: false,
+            saved: Mutex::new(None),
+        },
+        [
             positions,
             quaternions,
             scales,
@@ -84,7 +109,56 @@ pub fn render_splats(
             features,
             background,
         ],
-    )?;
+    )
+}
+
+/// Renders a batch of `B` objects of `N` splats each (`positions [B,N,3]`, `quaternions [B,N,4]`,
+/// `scales [B,N,2]`, `opacity [B,N,1]`, `features [B,N,C]`, `background [B,C_bg]`; conventions as
+/// [`render_splats`]), object `b` from `cameras[b]` (the same number `V` of cameras per object, all
+/// of one image size), into `[B, V, ch, H, W]` images. Every (object, view, tile) is a parallel work
+/// item; the images and gradients equal those of one [`render_splats`] call per object, bit for
+/// bit, on any thread count. Errors name the object as well as the splat and field.
+pub fn render_splats_batch(
+    positions: &Var,
+    quaternions: &Var,
+    scales: &Var,
+    opacity: &Var,
+    features: &Var,
+    background: &Var,
+    cameras: &[Vec<Camera>],
+) -> Result<RenderOutputs> {
+    let cams: Vec<&[Camera]> = cameras.iter().map(|c| c.as_slice()).collect();
+    check_cameras(&cams, true)?;
+    let b = positions.shape().first().copied().unwrap_or(0);
+    if positions.shape().len() == 3 && b != cameras.len() {
+        return Err(Error::arg(
+            "render_splats",
+            format!(
+                "{b} objects (positions {:?}) but cameras for {}",
+                positions.shape(),
+                cameras.len()
+            ),
+        ));
+    }
+    apply(
+        RenderOp {
+            cameras: cameras.to_vec(),
+            batched: true,
+            saved: Mutex::new(None),
+        },
+        [
+            positions,
+            quaternions,
+            scales,
+            opacity,
+            features,
+            background,
+        ],
+    )
+}
+
+fn apply(op: RenderOp, inputs: [&Var; 6]) -> Result<RenderOutputs> {
+    let outs = apply_custom(Arc::new(op), &inputs)?;
     let mut it = outs.into_iter();
     let mut next = || {
         it.next()
@@ -102,8 +176,8 @@ pub fn render_splats(
 }
 
 struct Saved {
-    splats: Splats,
-    views: Vec<(ViewImages, ViewState)>,
+    objects: Vec<Splats>,
+    states: Vec<ViewState>,
     /// Reports the saved buffers to `lgaa_tensor::memory` while the graph holds them.
     _memory: lgaa_tensor::memory::ScratchGuard,
 }
@@ -111,8 +185,31 @@ struct Saved {
 /// The custom op; the forward keeps its per-view state (tile lists, per-pixel final `T`) for the
 /// reverse pass, which frees it with the graph node.
 struct RenderOp {
-    cameras: Vec<Camera>,
+    /// `cameras[b]`: the views of object `b`.
+    cameras: Vec<Vec<Camera>>,
+    /// `[B, N, …]` inputs and `[B, V, …]` outputs (else `[N, …]` and `[V, …]`, `B = 1`).
+    batched: bool,
     saved: Mutex<Option<Arc<Saved>>>,
+}
+
+impl RenderOp {
+    fn jobs(&self) -> Vec<ViewJob<'_>> {
+        self.cameras
+            .iter()
+            .enumerate()
+            .flat_map(|(object, cams)| cams.iter().map(move |camera| ViewJob { object, camera }))
+            .collect()
+    }
+
+    /// `[B, V, ch, H, W]` or `[V, ch, H, W]`.
+    fn image_shape(&self, ch: usize) -> Vec<usize> {
+        let cam = &self.cameras[0][0];
+        let mut s = vec![self.cameras[0].len(), ch, cam.height, cam.width];
+        if self.batched {
+            s.insert(0, self.cameras.len());
+        }
+        s
+    }
 }
 
 impl CustomOp for RenderOp {
@@ -128,52 +225,56 @@ impl CustomOp for RenderOp {
             ));
         }
         let dtype = inputs[0].dtype();
-        let splats = Splats::from_tensors(
-            inputs[0], inputs[1], inputs[2], inputs[3], inputs[4], inputs[5],
-        )?;
-        let views: Vec<(ViewImages, ViewState)> = self
-            .cameras
-            .iter()
-            .map(|cam| render_view(&splats, cam))
-            .collect();
-        let (w, h, c, v) = (
-            self.cameras[0].width,
-            self.cameras[0].height,
-            splats.channels,
-            views.len(),
-        );
-        let stack = |f: &dyn Fn(&ViewImages) -> &Vec<f64>, ch: usize| -> Result<Tensor> {
-            let mut data = Vec::with_capacity(v * ch * w * h);
-            for (img, _) in &views {
-                data.extend_from_slice(f(img));
-            }
-            // The rasterizer runs on the CPU; the images go back to the inputs' device.
-            Tensor::from_vec(data, &[v, ch, h, w])?
+        let objects = if self.batched {
+            Splats::from_batch_tensors(
+                inputs[0], inputs[1], inputs[2], inputs[3], inputs[4], inputs[5],
+            )?
+        } else {
+            vec![Splats::from_tensors(
+                inputs[0], inputs[1], inputs[2], inputs[3], inputs[4], inputs[5],
+            )?]
+        };
+        let total: usize = objects.iter().map(|s| s.len()).sum();
+        if total >= u32::MAX as usize {
+            return Err(Error::arg(
+                "render_splats",
+                format!(
+                    "{total} splats in one call: at most {} supported",
+                    u32::MAX - 1
+                ),
+            ));
+        }
+        let refs: Vec<&Splats> = objects.iter().collect();
+        let (img, states) = render_views(&refs, &self.jobs());
+        let c = objects[0].channels;
+        // The rasterizer runs on the CPU; the images go back to the inputs' device.
+        let to_tensor = |data: Vec<f64>, ch: usize| -> Result<Tensor> {
+            Tensor::from_vec(data, &self.image_shape(ch))?
                 .to_dtype(dtype)?
                 .to_device(inputs[0].device())
         };
         let outs = vec![
-            stack(&|i| &i.features, c)?,
-            stack(&|i| &i.alpha, 1)?,
-            stack(&|i| &i.depth, 1)?,
-            stack(&|i| &i.median_depth, 1)?,
-            stack(&|i| &i.normal_cam, 3)?,
-            stack(&|i| &i.normal_world, 3)?,
-            stack(&|i| &i.distortion, 1)?,
+            to_tensor(img.features, c)?,
+            to_tensor(img.alpha, 1)?,
+            to_tensor(img.depth, 1)?,
+            to_tensor(img.median_depth, 1)?,
+            to_tensor(img.normal_cam, 3)?,
+            to_tensor(img.normal_world, 3)?,
+            to_tensor(img.distortion, 1)?,
         ];
         let mut saved = self
             .saved
             .lock()
             .map_err(|_| Error::arg("render_splats", "poisoned state"))?;
-        let bytes = views
-            .iter()
-            .map(|(i, s)| i.heap_bytes() + s.heap_bytes())
-            .sum::<usize>()
-            + (splats.len() * 10 + splats.features.len()) * std::mem::size_of::<f64>();
+        let bytes = states.iter().map(|s| s.heap_bytes()).sum::<usize>()
+            + objects
+                .iter()
+                .map(|s| (s.len() * 10 + s.features.len()) * std::mem::size_of::<f64>())
+                .sum::<usize>();
         let _memory = lgaa_tensor::memory::ScratchGuard::new(bytes);
         *saved = Some(Arc::new(Saved {
-            splats,
-            views,
+            objects,
+            states,
             _memory,
         }));
         Ok(outs)
@@ -195,43 +296,40 @@ impl CustomOp for RenderOp {
             .iter()
             .map(|g| g.as_ref().map(|t| t.to_vec_f64()).transpose())
             .collect::<Result<_>>()?;
-        let hw = self.cameras[0].width * self.cameras[0].height;
-        let c = saved.splats.channels;
-        let mut total = SplatGrads::zeros(&saved.splats);
-        let mut scratch = Vec::new();
-        for (vi, (cam, (img, state))) in self.cameras.iter().zip(&saved.views).enumerate() {
-            let view = |k: usize, ch: usize| {
-                g.get(k)
-                    .and_then(|x| x.as_deref())
-                    .map(|x| &x[vi * ch * hw..(vi + 1) * ch * hw])
-            };
-            let vg = ViewGrads {
-                features: view(0, c),
-                alpha: view(1, 1),
-                depth: view(2, 1),
-                median_depth: view(3, 1),
-                normal_cam: view(4, 3),
-                normal_world: view(5, 3),
-                distortion: view(6, 1),
-            };
-            backward_view_into(
-                &saved.splats,
-                cam,
-                state,
-                img,
-                &vg,
-                &mut scratch,
-                &mut total,
-            );
-        }
-        let n = saved.splats.len();
-        let shapes: [(&Vec<f64>, Vec<usize>); 6] = [
-            (&total.positions, vec![n, 3]),
-            (&total.quaternions, vec![n, 4]),
-            (&total.scales, vec![n, 2]),
-            (&total.opacity, vec![n, 1]),
-            (&total.features, vec![n, c]),
-            (&total.background, vec![saved.splats.background.len()]),
+        let get = |k: usize| g.get(k).and_then(|x| x.as_deref());
+        let grads = ViewGrads {
+            features: get(0),
+            alpha: get(1),
+            depth: get(2),
+            median_depth: get(3),
+            normal_cam: get(4),
+            normal_world: get(5),
+            distortion: get(6),
+        };
+        let refs: Vec<&Splats> = saved.objects.iter().collect();
+        let per_object = backward_views(&refs, &self.jobs(), &saved.states, &grads);
+        let (b, n) = (saved.objects.len(), saved.objects[0].len());
+        let (c, c_bg) = (saved.objects[0].channels, saved.objects[0].background.len());
+        let cat = |f: &dyn Fn(&crate::SplatGrads) -> &Vec<f64>| -> Vec<f64> {
+            per_object
+                .iter()
+                .flat_map(|g| f(g).iter().copied())
+                .collect()
+        };
+        let lead = |s: &[usize]| -> Vec<usize> {
+            if self.batched {
+                [&[b], s].concat()
+            } else {
+                s.to_vec()
+            }
+        };
+        let shapes: [(Vec<f64>, Vec<usize>); 6] = [
+            (cat(&|g| &g.positions), lead(&[n, 3])),
+            (cat(&|g| &g.quaternions), lead(&[n, 4])),
+            (cat(&|g| &g.scales), lead(&[n, 2])),
+            (cat(&|g| &g.opacity), lead(&[n, 1])),
+            (cat(&|g| &g.features), lead(&[n, c])),
+            (cat(&|g| &g.background), lead(&[c_bg])),
         ];
         shapes
             .into_iter()
@@ -243,7 +341,7 @@ impl CustomOp for RenderOp {
                     DType::F64
                 };
                 Ok(Some(
-                    Tensor::from_vec(data.clone(), &shape)?
+                    Tensor::from_vec(data, &shape)?
                         .to_dtype(dt)?
                         .to_device(x.device())?,
                 ))

@@ -171,6 +171,87 @@ impl Splats {
         )
     }
 
+    /// A batch of `B` objects of `N` splats each from tensors `positions [B,N,3]`,
+    /// `quaternions [B,N,4]`, `scales [B,N,2]`, `opacity [B,N,1]`, `features [B,N,C]`,
+    /// `background [B,C_bg]` (f32 or f64). Errors name the object as well as the splat and field.
+    pub fn from_batch_tensors(
+        positions: &Tensor,
+        quaternions: &Tensor,
+        scales: &Tensor,
+        opacity: &Tensor,
+        features: &Tensor,
+        background: &Tensor,
+    ) -> Result<Vec<Splats>> {
+        if positions.rank() != 3 || positions.shape()[2] != 3 {
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "`positions` has shape {:?}, expected [B, N, 3]",
+                    positions.shape()
+                ),
+            ));
+        }
+        let (b, n) = (positions.shape()[0], positions.shape()[1]);
+        expect_shape("quaternions", quaternions, &[b, n, 4])?;
+        expect_shape("scales", scales, &[b, n, 2])?;
+        expect_shape("opacity", opacity, &[b, n, 1])?;
+        if features.rank() != 3 || features.shape()[..2] != [b, n] {
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "`features` has shape {:?}, expected [{b}, {n}, C]",
+                    features.shape()
+                ),
+            ));
+        }
+        if background.rank() != 2 || background.shape()[0] != b {
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "`background` has shape {:?}, expected [{b}, C_bg]",
+                    background.shape()
+                ),
+            ));
+        }
+        let c = features.shape()[2];
+        let c_bg = background.shape()[1];
+        let (pos, quat, scale, opac, feat, bg) = (
+            as_f64("positions", positions)?,
+            as_f64("quaternions", quaternions)?,
+            as_f64("scales", scales)?,
+            as_f64("opacity", opacity)?,
+            as_f64("features", features)?,
+            as_f64("background", background)?,
+        );
+        (0..b)
+            .map(|o| {
+                fn part(v: &[f64], o: usize, n: usize, k: usize) -> &[f64] {
+                    &v[o * n * k..(o + 1) * n * k]
+                }
+                Splats::new(
+                    part(&pos, o, n, 3),
+                    part(&quat, o, n, 4),
+                    part(&scale, o, n, 2),
+                    part(&opac, o, n, 1),
+                    part(&feat, o, n, c),
+                    c,
+                    &bg[o * c_bg..(o + 1) * c_bg],
+                )
+                .map_err(|e| match e {
+                    Error::Arg { op, details } => Error::Arg {
+                        op,
+                        details: format!("object {o}, {details}"),
+                    },
+                    Error::Shape { op, details } => Error::Shape {
+                        op,
+                        details: format!("object {o}, {details}"),
+                    },
+                    e => e,
+                })
+            })
+            .collect()
+    }
+
     pub fn len(&self) -> usize {
         self.positions.len()
     }

@@ -33,7 +33,7 @@ fn run(threads: usize, p: &Params) -> (ViewImages, SplatGrads) {
             normal_world: Some(&gn),
             distortion: Some(&gd),
         };
-        let grads = backward_view(&s, &cam, &st, &img, &g);
+        let grads = backward_view(&s, &cam, &st, &g);
         (img, grads)
     })
 }

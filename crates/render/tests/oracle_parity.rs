@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 use lgaa_render::oracle::{self, Dual, Images};
-use lgaa_render::raster::eval_hit;
+use lgaa_render::raster::{eval_hit, project};
 use lgaa_render::{backward_view, render_view, Camera, ViewGrads, ViewImages};
 
 fn flat<R: Copy>(i: &Images<R>) -> Vec<Vec<R>> {
@@ -52,20 +52,23 @@ struct Coverage {
     early_stop: usize,
 }
 
-fn coverage(state: &lgaa_render::ViewState, cam: &Camera) -> Coverage {
+fn coverage(
+    splats: &lgaa_render::Splats,
+    state: &lgaa_render::ViewState,
+    cam: &Camera,
+) -> Coverage {
     let mut c = Coverage::default();
     let (w, h) = (cam.width, cam.height);
     for py in 0..h {
         for px in 0..w {
             let t = (px / 16) + (py / 16) * state.bins.tiles_x;
-            let (s, e) = state.bins.ranges[t];
             let st = &state.pixels[py * w + px];
             let mut hits_after = 0;
-            for (j, &si) in state.bins.entries[s..e].iter().enumerate() {
-                let Some(sp) = state.projected[si as usize].as_ref() else {
+            for (j, si) in state.tile_splats(t).enumerate() {
+                let Some(sp) = project(splats, si, cam) else {
                     continue;
                 };
-                let Some(hit) = eval_hit(sp, px as f64 + 0.5, py as f64 + 0.5) else {
+                let Some(hit) = eval_hit(&sp, px as f64 + 0.5, py as f64 + 0.5) else {
                     continue;
                 };
                 if j as u32 >= st.n_contrib {
@@ -116,7 +119,7 @@ fn check_scene(label: &str, p: &Params, cam: &Camera, seed: u64) -> Coverage {
         normal_world: Some(&weights[5]),
         distortion: Some(&weights[6]),
     };
-    let grads = backward_view(&splats, cam, &state, &img, &g);
+    let grads = backward_view(&splats, cam, &state, &g);
     let analytic: Vec<f64> = [
         &grads.positions,
         &grads.quaternions,
@@ -146,7 +149,7 @@ fn check_scene(label: &str, p: &Params, cam: &Camera, seed: u64) -> Coverage {
         1e-8,
         1e-8,
     );
-    coverage(&state, cam)
+    coverage(&splats, &state, cam)
 }
 
 #[test]

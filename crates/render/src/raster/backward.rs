@@ -1,25 +1,39 @@
-//! The reverse pass: per tile (in parallel), per pixel, back to front from the last blended splat,
-//! reconstructing `T` by division from the final `T` (α ≤ 0.99, so `1 − α ≥ 0.01`).
+//! The reverse pass: per (view, tile) work item (in parallel), per pixel, back to front from the last
+//! blended splat, reconstructing `T` by division from the final `T` (α ≤ 0.99, so `1 − α ≥ 0.01`).
 //!
 //! Per pixel, every output is `Y = Σ_i w_i y_i + T_final·b` for some per-splat value `y_i` (feature,
 //! 1 for alpha, depth for `Σ w·d`, normal, and for the distortion `e_i = ∂dist/∂w_i =
 //! m_i² A + M2 − 2 m_i M1` with the final sums), so with `Q_i = Σ_outputs g_Y·y_i` and
 //! `B = Σ g_Y·b`, `∂L/∂α_i = T_i (Q_i − R_i)` where `R_n = B` and `R_{i−1} = α_i Q_i + (1 − α_i) R_i`.
-//! Gradients are written to one slot per (tile, splat) entry and summed per splat in tile order, so
-//! no two threads ever add into the same value and the result does not depend on the thread count.
+//!
+//! Determinism without atomics: each (tile, splat) entry's gradient is summed over the tile's pixels
+//! by the one task that owns the tile, chained through the camera ([`project_backward_camera`]) to
+//! world space there, and written to its own slot; the slots are then added into the per-splat sums
+//! in the fixed (view, tile, list position) order — by tasks that each own a range of splats, so no
+//! two threads ever add into the same value and the result does not depend on the thread count.
+//! Last, each splat's world-space sum goes through its rotation and scales ([`world_backward`])
+//! once, for all its views.
+//!
+//! Memory: the views are processed in the forward's waves (at most [`Budget::wave_splats`] splats),
+//! each wave re-projecting its views (bit-identical to the forward's projection) rather than the
+//! forward keeping every view's projections, and a wave's (view, tile) items in chunks of at most
+//! [`Budget::chunk_entries`] entries (whole tiles, in order), so the slot buffer is bounded whatever
+//! the batch.
 
-use super::forward::{PixelState, ViewImages, ViewState};
+use super::forward::{wave_end, PixelState, ViewJob, ViewState};
 use super::{
-    distortion_dm_dd, distortion_m, eval_hit, pixels_in, prefetch, project_backward, tile_pixels,
-    Projected, ProjectedGrad, PREFETCH_AHEAD, PROJ_GRAD_LEN,
+    distortion_dm_dd, distortion_m, eval_hit, pixels_in, prefetch, project_backward_camera,
+    tile_pixels, world_backward, Budget, Projected, ProjectedGrad, Projections, WorldGrad,
+    PREFETCH_AHEAD, PROJ_GRAD_LEN, WORLD_GRAD_LEN,
 };
 use crate::camera::Camera;
 use crate::splats::Splats;
 use glam::{DVec2, DVec3};
 use rayon::prelude::*;
 
-/// Gradients of the loss with respect to one view's images (same layouts as [`ViewImages`]);
-/// `None` for an output that does not reach the loss.
+/// Gradients of the loss with respect to the images (same layouts as
+/// [`super::forward::ViewImages`], views stacked in job order); `None` for an output that does not
+/// reach the loss.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct ViewGrads<'a> {
     pub features: Option<&'a [f64]>,
@@ -29,6 +43,22 @@ pub struct ViewGrads<'a> {
     pub normal_cam: Option<&'a [f64]>,
     pub normal_world: Option<&'a [f64]>,
     pub distortion: Option<&'a [f64]>,
+}
+
+impl<'a> ViewGrads<'a> {
+    /// View `v`'s part (`c` feature channels, `hw` pixels per channel).
+    fn view(&self, v: usize, c: usize, hw: usize) -> ViewGrads<'a> {
+        let part = |g: Option<&'a [f64]>, ch: usize| g.map(|g| &g[v * ch * hw..(v + 1) * ch * hw]);
+        ViewGrads {
+            features: part(self.features, c),
+            alpha: part(self.alpha, 1),
+            depth: part(self.depth, 1),
+            median_depth: part(self.median_depth, 1),
+            normal_cam: part(self.normal_cam, 3),
+            normal_world: part(self.normal_world, 3),
+            distortion: part(self.distortion, 1),
+        }
+    }
 }
 
 /// Gradients with respect to the splat parameters (layouts as [`Splats`]).
@@ -54,22 +84,6 @@ impl SplatGrads {
             background: vec![0.0; splats.background.len()],
         }
     }
-
-    /// `self += other`, element by element (views are added in view order).
-    pub fn add_assign(&mut self, other: &SplatGrads) {
-        for (a, b) in [
-            (&mut self.positions, &other.positions),
-            (&mut self.quaternions, &other.quaternions),
-            (&mut self.scales, &other.scales),
-            (&mut self.opacity, &other.opacity),
-            (&mut self.features, &other.features),
-            (&mut self.background, &other.background),
-        ] {
-            for (x, y) in a.iter_mut().zip(b.iter()) {
-                *x += y;
-            }
-        }
-    }
 }
 
 #[inline]
@@ -77,210 +91,296 @@ fn at(g: Option<&[f64]>, i: usize) -> f64 {
     g.map_or(0.0, |g| g[i])
 }
 
+/// Values per entry slot before the features: the splat's [`WorldGrad`].
+const PARAMS: usize = WORLD_GRAD_LEN;
+
+/// Marks an entry slot that received nothing (no pixel blended it).
+const SKIP: u32 = u32::MAX;
+
 /// The reverse pass of one view: gradients of the splat parameters from the images' gradients.
 pub fn backward_view(
     splats: &Splats,
     cam: &Camera,
     state: &ViewState,
-    img: &ViewImages,
     grads: &ViewGrads,
 ) -> SplatGrads {
-    let mut out = SplatGrads::zeros(splats);
-    backward_view_into(splats, cam, state, img, grads, &mut Vec::new(), &mut out);
+    let job = ViewJob {
+        object: 0,
+        camera: cam,
+    };
+    let mut out = backward_views(&[splats], &[job], std::slice::from_ref(state), grads);
+    // Invariant: one object gives one set of gradients.
+    out.pop().expect("one object")
+}
+
+/// The reverse pass of a batch rendered by [`super::forward::render_views`] (`states[j]` of
+/// `jobs[j]`, `grads` stacked in job order): the gradients of each object's parameters, summed over
+/// its views. Bit-identical for any thread count and any grouping of the jobs into calls.
+pub fn backward_views(
+    objects: &[&Splats],
+    jobs: &[ViewJob],
+    states: &[ViewState],
+    grads: &ViewGrads,
+) -> Vec<SplatGrads> {
+    backward_views_with(objects, jobs, states, grads, &Budget::default())
+}
+
+/// [`backward_views`] with an explicit [`Budget`] (the gradients do not depend on it).
+pub fn backward_views_with(
+    objects: &[&Splats],
+    jobs: &[ViewJob],
+    states: &[ViewState],
+    grads: &ViewGrads,
+    budget: &Budget,
+) -> Vec<SplatGrads> {
+    let mut out: Vec<SplatGrads> = objects.iter().map(|s| SplatGrads::zeros(s)).collect();
+    let Some(first) = jobs.first() else {
+        return out;
+    };
+    let (w, h) = (first.camera.width, first.camera.height);
+    let hw = w * h;
+    let c = objects[first.object].channels;
+    let stride = PARAMS + c;
+    // Splat `i` of object `b` has the global index `base[b] + i` in one accumulator.
+    let mut base = Vec::with_capacity(objects.len() + 1);
+    base.push(0usize);
+    for s in objects {
+        base.push(base.last().copied().unwrap_or(0) + s.len());
+    }
+    let n_all = *base.last().unwrap_or(&0);
+    let _acc_memory =
+        lgaa_tensor::memory::ScratchGuard::new(n_all * stride * std::mem::size_of::<f64>());
+    let mut acc = vec![0.0f64; n_all * stride];
+
+    let n_tiles = states[0].bins.ranges.len();
+    let item_entries = |item: usize| {
+        let (s, e) = states[item / n_tiles].bins.ranges[item % n_tiles];
+        e - s
+    };
+    let mut slots: Vec<f64> = Vec::new();
+    let mut keys: Vec<u32> = Vec::new();
+    let mut wave_start = 0;
+    while wave_start < jobs.len() {
+        let wave = wave_start..wave_end(objects, jobs, wave_start, budget.wave_splats);
+        let projections: Vec<Projections> = jobs[wave.clone()]
+            .par_iter()
+            .map(|job| Projections::new(objects[job.object], job.camera))
+            .collect();
+        let _projection_memory = lgaa_tensor::memory::ScratchGuard::new(
+            projections.iter().map(|p| p.heap_bytes()).sum(),
+        );
+        let items = wave.end * n_tiles;
+        let mut start = wave.start * n_tiles;
+        while start < items {
+            // Whole tiles, in item order, up to `chunk_entries` entries (at least one tile).
+            let mut end = start + 1;
+            let mut n_entries = item_entries(start);
+            while end < items && n_entries + item_entries(end) <= budget.chunk_entries {
+                n_entries += item_entries(end);
+                end += 1;
+            }
+            let _chunk_memory = lgaa_tensor::memory::ScratchGuard::new(
+                n_entries * (stride * std::mem::size_of::<f64>() + std::mem::size_of::<u32>()),
+            );
+            slots.clear();
+            slots.resize(n_entries * stride, 0.0);
+            keys.clear();
+            keys.resize(n_entries, SKIP);
+            // Each item's part of the chunk's buffers.
+            let mut parts = Vec::with_capacity(end - start);
+            {
+                let (mut rest_s, mut rest_k) = (slots.as_mut_slice(), keys.as_mut_slice());
+                for item in start..end {
+                    let n = item_entries(item);
+                    let (s, ts) = std::mem::take(&mut rest_s).split_at_mut(n * stride);
+                    let (k, tk) = std::mem::take(&mut rest_k).split_at_mut(n);
+                    parts.push((item, s, k));
+                    rest_s = ts;
+                    rest_k = tk;
+                }
+            }
+            let backgrounds: Vec<Vec<f64>> = parts
+                .into_par_iter()
+                .map(|(item, slots, keys)| {
+                    let (j, t) = (item / n_tiles, item % n_tiles);
+                    let job = &jobs[j];
+                    backward_tile(
+                        objects[job.object],
+                        &projections[j - wave.start],
+                        job.camera,
+                        &states[j],
+                        t,
+                        &grads.view(j, c, hw),
+                        base[job.object] as u32,
+                        slots,
+                        keys,
+                    )
+                })
+                .collect();
+            for (item, g_bg) in (start..end).zip(&backgrounds) {
+                let b = jobs[item / n_tiles].object;
+                for (a, g) in out[b].background.iter_mut().zip(g_bg) {
+                    *a += g;
+                }
+            }
+            add_slots(&mut acc, stride, &slots, &keys);
+            start = end;
+        }
+        wave_start = wave.end;
+    }
+
+    // Per splat, once for all its views: the world-space sums through the rotation and scales.
+    for (b, g) in out.iter_mut().enumerate() {
+        let rows = &acc[base[b] * stride..base[b + 1] * stride];
+        let per: Vec<super::SplatGrad> = rows
+            .par_chunks(stride)
+            .enumerate()
+            .map(|(i, row)| world_backward(objects[b], i, &WorldGrad::from_slice(row)))
+            .collect();
+        for (i, (sg, row)) in per.iter().zip(rows.chunks_exact(stride)).enumerate() {
+            g.positions[3 * i..3 * i + 3].copy_from_slice(&sg.position);
+            g.quaternions[4 * i..4 * i + 4].copy_from_slice(&sg.quaternion);
+            g.scales[2 * i..2 * i + 2].copy_from_slice(&sg.scale);
+            g.opacity[i] = sg.opacity;
+            g.features[c * i..c * (i + 1)].copy_from_slice(&row[PARAMS..]);
+        }
+    }
     out
 }
 
-/// As [`backward_view`], adding the view's gradients into `out` (views in a fixed order keep the
-/// sums deterministic) and reusing `scratch` for the per-entry buffer, so a multi-view reverse pass
-/// allocates (and page-faults) that buffer and the gradient arrays once.
+/// `acc[key] += slot` for every entry slot, in entry order per splat: parallel over ranges of
+/// splats, each range's task scanning all the keys, so each sum's order is the entry order whatever
+/// the number of tasks.
+fn add_slots(acc: &mut [f64], stride: usize, slots: &[f64], keys: &[u32]) {
+    let n = acc.len() / stride.max(1);
+    if n == 0 {
+        return;
+    }
+    let tasks = (4 * rayon::current_num_threads()).min(n).max(1);
+    let per = n.div_ceil(tasks);
+    acc.par_chunks_mut(per * stride)
+        .enumerate()
+        .for_each(|(o, part)| {
+            let lo = (o * per) as u32;
+            let len = (part.len() / stride) as u32;
+            for (e, &key) in keys.iter().enumerate() {
+                let r = key.wrapping_sub(lo);
+                if key == SKIP || r >= len {
+                    continue;
+                }
+                let dst = &mut part[r as usize * stride..][..stride];
+                for (a, b) in dst.iter_mut().zip(&slots[e * stride..][..stride]) {
+                    *a += b;
+                }
+            }
+        });
+}
+
+/// The reverse pass over tile `t` of one view: writes each entry's world-space and feature gradients
+/// (13 + C values) into `slots` and its global splat index (`base` + splat) into `keys` (left [`SKIP`] for
+/// entries no pixel blended); returns the tile's share of the background gradient.
 #[allow(clippy::too_many_arguments)]
-pub fn backward_view_into(
+fn backward_tile(
     splats: &Splats,
+    projected: &Projections,
     cam: &Camera,
     state: &ViewState,
-    img: &ViewImages,
+    t: usize,
     grads: &ViewGrads,
-    scratch: &mut Vec<f64>,
-    out: &mut SplatGrads,
-) {
+    base: u32,
+    slots: &mut [f64],
+    keys: &mut [u32],
+) -> Vec<f64> {
     let (w, h, c) = (cam.width, cam.height, splats.channels);
     let hw = w * h;
-    let stride = PROJ_GRAD_LEN + c;
+    let stride = PARAMS + c;
     let bins = &state.bins;
-    let n_bg = splats.background.len();
-
-    // One gradient slot per (tile, splat) entry, indexed by sorted position: each tile's entries are
-    // a contiguous range, so the tiles own disjoint parts of one buffer. (15 + C) f64 per entry.
-    let total = bins.entries.len();
-    let _scratch =
-        lgaa_tensor::memory::ScratchGuard::new(total * stride * std::mem::size_of::<f64>());
-    scratch.clear();
-    scratch.resize(total * stride, 0.0);
-    let entry_buf = scratch;
-    let mut parts: Vec<(usize, &mut [f64])> = Vec::with_capacity(bins.ranges.len());
-    {
-        let mut rest: &mut [f64] = entry_buf;
-        let mut at_entry = 0;
-        for (t, &(s, e)) in bins.ranges.iter().enumerate() {
-            if e == s {
-                parts.push((t, &mut [])); // an empty tile's range is (0, 0)
-                continue;
+    let (s, e) = bins.ranges[t];
+    let list = &bins.entries[s..e];
+    let (xs, ys) = tile_pixels(t, bins.tiles_x, w, h);
+    let tw = xs.len();
+    // Per pixel of the tile (row-major): its output gradients and reverse-pass state.
+    let mut pix_g: Vec<PixelGrads> = Vec::with_capacity(xs.len() * ys.len());
+    let mut g_feat = Vec::with_capacity(xs.len() * ys.len() * c);
+    let mut g_bg = vec![0.0; splats.background.len()];
+    for py in ys.clone() {
+        for px in xs.clone() {
+            let pix = py * w + px;
+            for ch in 0..c {
+                g_feat.push(at(grads.features, ch * hw + pix));
             }
-            // Tiles' ranges are increasing and contiguous in sorted order (see `bin`).
-            let (_, tail) = std::mem::take(&mut rest).split_at_mut((s - at_entry) * stride);
-            let (mine, tail) = tail.split_at_mut((e - s) * stride);
-            parts.push((t, mine));
-            rest = tail;
-            at_entry = e;
+            let mut g_n = DVec3::new(
+                at(grads.normal_cam, pix),
+                at(grads.normal_cam, hw + pix),
+                at(grads.normal_cam, 2 * hw + pix),
+            );
+            if let Some(gw) = grads.normal_world {
+                // normal_world = R_cwᵀ · normal_cam.
+                g_n += cam.r_cw * DVec3::new(gw[pix], gw[hw + pix], gw[2 * hw + pix]);
+            }
+            let st = state.pixels[pix];
+            let gf = &g_feat[g_feat.len() - c..];
+            for (j, g) in g_bg.iter_mut().enumerate() {
+                *g += st.t_final * gf[j];
+            }
+            let (g_alpha, g_depth) = (at(grads.alpha, pix), at(grads.depth, pix));
+            let a_tot = 1.0 - st.t_final;
+            // Expected depth D = S / A: gradients to S = Σ w·d and to A.
+            let (g_s, g_a) = if a_tot > 0.0 {
+                (g_depth / a_tot, g_alpha - g_depth * st.depth / a_tot)
+            } else {
+                (0.0, g_alpha)
+            };
+            let r: f64 = gf.iter().zip(&splats.background).map(|(g, b)| g * b).sum();
+            pix_g.push(PixelGrads {
+                g_s,
+                g_a,
+                median: at(grads.median_depth, pix),
+                normal: g_n,
+                dist: at(grads.distortion, pix),
+                st,
+                a_tot,
+                t: st.t_final,
+                r,
+            });
         }
     }
-    // Per tile: its entries' gradient slots, and its share of the background gradient.
-    let tiles: Vec<Vec<f64>> = parts
-        .into_par_iter()
-        .map(|(t, buf)| {
-            let (s, e) = bins.ranges[t];
-            let list = &bins.entries[s..e];
-            let (xs, ys) = tile_pixels(t, bins.tiles_x, w, h);
-            let tw = xs.len();
-            // Per pixel of the tile (row-major): its output gradients and reverse-pass state.
-            let mut pix_g: Vec<PixelGrads> = Vec::with_capacity(xs.len() * ys.len());
-            let mut g_feat = Vec::with_capacity(xs.len() * ys.len() * c);
-            let mut g_bg = vec![0.0; n_bg];
-            for py in ys.clone() {
-                for px in xs.clone() {
-                    let pix = py * w + px;
-                    for ch in 0..c {
-                        g_feat.push(at(grads.features, ch * hw + pix));
-                    }
-                    let mut g_n = DVec3::new(
-                        at(grads.normal_cam, pix),
-                        at(grads.normal_cam, hw + pix),
-                        at(grads.normal_cam, 2 * hw + pix),
-                    );
-                    if let Some(gw) = grads.normal_world {
-                        // normal_world = R_cwᵀ · normal_cam.
-                        g_n += cam.r_cw * DVec3::new(gw[pix], gw[hw + pix], gw[2 * hw + pix]);
-                    }
-                    let st = state.pixels[pix];
-                    let gf = &g_feat[g_feat.len() - c..];
-                    for (j, g) in g_bg.iter_mut().enumerate() {
-                        *g += st.t_final * gf[j];
-                    }
-                    let (g_alpha, g_depth) = (at(grads.alpha, pix), at(grads.depth, pix));
-                    let a_tot = 1.0 - st.t_final;
-                    // Expected depth D = S / A: gradients to S = Σ w·d and to A.
-                    let (g_s, g_a) = if a_tot > 0.0 {
-                        (g_depth / a_tot, g_alpha - g_depth * img.depth[pix] / a_tot)
-                    } else {
-                        (0.0, g_alpha)
-                    };
-                    let r: f64 = gf.iter().zip(&splats.background).map(|(g, b)| g * b).sum();
-                    pix_g.push(PixelGrads {
-                        g_s,
-                        g_a,
-                        median: at(grads.median_depth, pix),
-                        normal: g_n,
-                        dist: at(grads.distortion, pix),
-                        st,
-                        a_tot,
-                        t: st.t_final,
-                        r,
-                    });
-                }
-            }
-            let last = pix_g.iter().map(|p| p.st.n_contrib).max().unwrap_or(0) as usize;
-            let mut slot = vec![0.0; stride];
-            for j in (0..last).rev() {
-                if let Some(ahead) = j.checked_sub(PREFETCH_AHEAD) {
-                    prefetch(&state.projected[list[ahead] as usize]);
-                    prefetch(splats.feature(list[ahead] as usize));
-                }
-                // Invariant: `bin` only creates entries for splats that projected.
-                let sp = state.projected[list[j] as usize]
-                    .as_ref()
-                    .expect("binned splats projected");
-                let f = splats.feature(list[j] as usize);
-                let (bx, by) = pixels_in(&sp.bounds, &xs, &ys);
-                slot.fill(0.0);
-                for py in by {
-                    for px in bx.clone() {
-                        let k = (py - ys.start) * tw + (px - xs.start);
-                        let pg = &mut pix_g[k];
-                        if j as u32 >= pg.st.n_contrib {
-                            continue;
-                        }
-                        let gf = &g_feat[k * c..(k + 1) * c];
-                        backward_hit(sp, f, j, px, py, pg, gf, &mut slot);
-                    }
-                }
-                buf[j * stride..(j + 1) * stride].copy_from_slice(&slot);
-            }
-            g_bg
-        })
-        .collect();
-
-    for g_bg in &tiles {
-        for (a, b) in out.background.iter_mut().zip(g_bg) {
-            *a += b;
+    let last = pix_g.iter().map(|p| p.st.n_contrib).max().unwrap_or(0) as usize;
+    let mut slot = vec![0.0; PROJ_GRAD_LEN + c];
+    for j in (0..last).rev() {
+        if let Some(ahead) = j.checked_sub(PREFETCH_AHEAD) {
+            projected.prefetch(list[ahead] as usize);
+            prefetch(splats.feature(list[ahead] as usize));
         }
+        let i = list[j] as usize;
+        // Invariant: `bin` only creates entries for splats that projected.
+        let sp = projected.get(i).expect("binned splats projected");
+        let f = splats.feature(i);
+        let (bx, by) = pixels_in(&sp.bounds, &xs, &ys);
+        slot.fill(0.0);
+        let mut blended = false;
+        for py in by {
+            for px in bx.clone() {
+                let k = (py - ys.start) * tw + (px - xs.start);
+                let pg = &mut pix_g[k];
+                if j as u32 >= pg.st.n_contrib {
+                    continue;
+                }
+                blended = true;
+                let gf = &g_feat[k * c..(k + 1) * c];
+                backward_hit(sp, f, j, px, py, pg, gf, &mut slot);
+            }
+        }
+        if !blended {
+            continue;
+        }
+        let dst = &mut slots[j * stride..(j + 1) * stride];
+        project_backward_camera(cam, sp, &ProjectedGrad::from_slice(&slot[..PROJ_GRAD_LEN]))
+            .write(&mut dst[..PARAMS]);
+        dst[PARAMS..].copy_from_slice(&slot[PROJ_GRAD_LEN..]);
+        keys[j] = base + i as u32;
     }
-    // Per splat, its entries summed in tile order (deterministic), then through `project`.
-    let entry_buf = &*entry_buf;
-    let work = |i: usize, gf: &mut [f64]| -> Option<super::SplatGrad> {
-        let p = state.projected[i].as_ref()?;
-        let mut acc = [0.0; PROJ_GRAD_LEN];
-        if let Some(&o) = bins.offsets.get(i + 2) {
-            // Splat i + 1's slots (random places of the entry buffer), ahead of time.
-            for orig in bins.offsets[i + 1]..o {
-                prefetch(&entry_buf[bins.sorted_pos[orig] as usize * stride..][..stride]);
-            }
-        }
-        for orig in bins.offsets[i]..bins.offsets[i + 1] {
-            let slot = &entry_buf[bins.sorted_pos[orig] as usize * stride..][..stride];
-            for (a, b) in acc.iter_mut().zip(slot) {
-                *a += b;
-            }
-            for (a, b) in gf.iter_mut().zip(&slot[PROJ_GRAD_LEN..]) {
-                *a += b;
-            }
-        }
-        Some(project_backward(
-            splats,
-            i,
-            cam,
-            p,
-            &ProjectedGrad::from_slice(&acc),
-        ))
-    };
-    let per_splat: Vec<Option<super::SplatGrad>> = if c > 0 {
-        out.features
-            .par_chunks_mut(c)
-            .enumerate()
-            .map(|(i, gf)| work(i, gf))
-            .collect()
-    } else {
-        (0..splats.len())
-            .into_par_iter()
-            .map(|i| work(i, &mut []))
-            .collect()
-    };
-    for (i, sg) in per_splat.iter().enumerate() {
-        if let Some(sg) = sg {
-            for (a, b) in out.positions[3 * i..3 * i + 3].iter_mut().zip(&sg.position) {
-                *a += b;
-            }
-            for (a, b) in out.quaternions[4 * i..4 * i + 4]
-                .iter_mut()
-                .zip(&sg.quaternion)
-            {
-                *a += b;
-            }
-            for (a, b) in out.scales[2 * i..2 * i + 2].iter_mut().zip(&sg.scale) {
-                *a += b;
-            }
-            out.opacity[i] += sg.opacity;
-        }
-    }
+    g_bg
 }
 
 /// One pixel's output gradients and its reverse-pass state (`T` after the current entry, and the

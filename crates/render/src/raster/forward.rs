@@ -1,7 +1,14 @@
-//! The forward pass: per tile (in parallel), per pixel, front-to-back alpha blending (FACTS §6).
+//! The forward pass: per (view, tile) work item (in parallel), per pixel, front-to-back alpha
+//! blending (FACTS §6).
+//!
+//! A batch is a list of [`ViewJob`]s — (object, camera) pairs, all of one image size. They are
+//! rendered in waves of consecutive jobs holding at most [`Budget::wave_splats`] splats in all: a wave
+//! projects its views (parallel over splats), bins them (parallel over tiles), then shades every
+//! (view, tile) of the wave as one parallel loop, so small views still fill the threads while the
+//! per-view projections alive at once stay bounded.
 
 use super::{
-    bin, distortion_m, eval_hit, pixels_in, prefetch, project, tile_pixels, Bins, Projected,
+    bin, distortion_m, eval_hit, pixels_in, prefetch, tile_pixels, Bins, Budget, Projections,
     PREFETCH_AHEAD, T_MEDIAN, T_MIN,
 };
 use crate::camera::Camera;
@@ -9,25 +16,34 @@ use crate::splats::Splats;
 use glam::DVec3;
 use rayon::prelude::*;
 
-/// The images of one view, f64, channel-major (`[C, H, W]` flattened).
+/// One view of a batch: the object (an index into the batch's objects) seen from `camera`.
+#[derive(Clone, Copy, Debug)]
+pub struct ViewJob<'a> {
+    pub object: usize,
+    pub camera: &'a Camera,
+}
+
+/// The images of `views` views of one size, f64, view- then channel-major (`[V, C, H, W]`
+/// flattened; `[V, 1, H, W]` for the one-channel outputs).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct ViewImages {
+    pub views: usize,
     pub width: usize,
     pub height: usize,
     pub channels: usize,
-    /// `[C, H, W]`: `Σ w·f` plus `T_final·bg` on the first `C_bg` channels.
+    /// `[V, C, H, W]`: `Σ w·f` plus `T_final·bg` on the first `C_bg` channels.
     pub features: Vec<f64>,
-    /// `[H, W]`: `1 − T_final`.
+    /// `[V, H, W]`: `1 − T_final`.
     pub alpha: Vec<f64>,
-    /// `[H, W]`: expected depth `Σ w·d / alpha` (0 where alpha is 0).
+    /// `[V, H, W]`: expected depth `Σ w·d / alpha` (0 where alpha is 0).
     pub depth: Vec<f64>,
-    /// `[H, W]`: hit depth of the last blended splat with `T > 0.5` before it (0 if none).
+    /// `[V, H, W]`: hit depth of the last blended splat with `T > 0.5` before it (0 if none).
     pub median_depth: Vec<f64>,
-    /// `[3, H, W]`: `Σ w·n` of the camera-facing normals in camera space (not normalised).
+    /// `[V, 3, H, W]`: `Σ w·n` of the camera-facing normals in camera space (not normalised).
     pub normal_cam: Vec<f64>,
-    /// `[3, H, W]`: the same in world space (`R_cwᵀ · normal_cam`).
+    /// `[V, 3, H, W]`: the same in world space (`R_cwᵀ · normal_cam`).
     pub normal_world: Vec<f64>,
-    /// `[H, W]`: the depth distortion `Σ_i Σ_{j<i} w_i w_j (m_i − m_j)²`.
+    /// `[V, H, W]`: the depth distortion `Σ_i Σ_{j<i} w_i w_j (m_i − m_j)²`.
     pub distortion: Vec<f64>,
 }
 
@@ -38,16 +54,19 @@ pub struct PixelState {
     /// `Σ m·w` and `Σ m²·w` over the blended splats (the distortion's backward uses the final sums).
     pub m1: f64,
     pub m2: f64,
+    /// The expected depth output (its gradient goes to both sums of `Σ w·d / alpha`).
+    pub depth: f64,
     /// One past the tile-list position of the last blended splat.
     pub n_contrib: u32,
     /// Tile-list position of the median splat, `u32::MAX` if none.
     pub median: u32,
 }
 
-/// Everything the reverse pass needs of one view.
+/// Everything the reverse pass needs of one view: the tile lists and the per-pixel states. The
+/// projected splats are not kept (~200 bytes per splat and view, they would dominate the memory);
+/// the reverse pass recomputes them, bit for bit, with [`Projections::new`].
 #[derive(Clone, Debug, Default)]
 pub struct ViewState {
-    pub projected: Vec<Option<Projected>>,
     pub bins: Bins,
     /// `[H·W]`, row-major.
     pub pixels: Vec<PixelState>,
@@ -56,94 +75,204 @@ pub struct ViewState {
 impl ViewState {
     /// Bytes of its buffers (for memory accounting: the reverse pass keeps this per view).
     pub fn heap_bytes(&self) -> usize {
-        use std::mem::size_of;
-        self.projected.len() * size_of::<Option<Projected>>()
-            + self.bins.entries.len() * (2 * size_of::<u32>())
-            + self.bins.offsets.len() * size_of::<usize>()
-            + self.bins.ranges.len() * size_of::<(usize, usize)>()
-            + self.pixels.len() * size_of::<PixelState>()
+        self.bins.heap_bytes() + self.pixels.len() * std::mem::size_of::<PixelState>()
+    }
+
+    /// The splat index of each entry of tile `t`, in blending order.
+    pub fn tile_splats(&self, t: usize) -> impl Iterator<Item = usize> + '_ {
+        let (s, e) = self.bins.ranges[t];
+        self.bins.entries[s..e].iter().map(|&i| i as usize)
     }
 }
 
 impl ViewImages {
+    /// Black images of `views` views (every output zero).
+    pub fn zeros(views: usize, width: usize, height: usize, channels: usize) -> ViewImages {
+        let n = views * width * height;
+        ViewImages {
+            views,
+            width,
+            height,
+            channels,
+            features: vec![0.0; channels * n],
+            alpha: vec![0.0; n],
+            depth: vec![0.0; n],
+            median_depth: vec![0.0; n],
+            normal_cam: vec![0.0; 3 * n],
+            normal_world: vec![0.0; 3 * n],
+            distortion: vec![0.0; n],
+        }
+    }
+
     /// Bytes of its images.
     pub fn heap_bytes(&self) -> usize {
         let n = self.features.len() + self.alpha.len() + self.depth.len() + self.median_depth.len();
         (n + self.normal_cam.len() + self.normal_world.len() + self.distortion.len())
             * std::mem::size_of::<f64>()
     }
+
+    /// Each view's part of every image, for filling the views in parallel.
+    fn views_mut(&mut self) -> Vec<ViewOut<'_>> {
+        let hw = self.width * self.height;
+        let c = self.channels;
+        let mut features = self.features.chunks_mut((c * hw).max(1));
+        let mut normal_cam = self.normal_cam.chunks_mut(3 * hw);
+        let mut normal_world = self.normal_world.chunks_mut(3 * hw);
+        let mut alpha = self.alpha.chunks_mut(hw);
+        let mut depth = self.depth.chunks_mut(hw);
+        let mut median_depth = self.median_depth.chunks_mut(hw);
+        let mut distortion = self.distortion.chunks_mut(hw);
+        (0..self.views)
+            .map(|_| ViewOut {
+                // Invariant: each image holds `views` chunks (a zero-channel feature image none).
+                features: if c > 0 { features.next() } else { None }.unwrap_or_default(),
+                alpha: alpha.next().unwrap_or_default(),
+                depth: depth.next().unwrap_or_default(),
+                median_depth: median_depth.next().unwrap_or_default(),
+                normal_cam: normal_cam.next().unwrap_or_default(),
+                normal_world: normal_world.next().unwrap_or_default(),
+                distortion: distortion.next().unwrap_or_default(),
+            })
+            .collect()
+    }
+}
+
+/// One view's part of a [`ViewImages`].
+struct ViewOut<'a> {
+    features: &'a mut [f64],
+    alpha: &'a mut [f64],
+    depth: &'a mut [f64],
+    median_depth: &'a mut [f64],
+    normal_cam: &'a mut [f64],
+    normal_world: &'a mut [f64],
+    distortion: &'a mut [f64],
 }
 
 /// Number of scalar outputs per pixel besides the features: alpha, depth, median, normal(3),
 /// distortion.
 const EXTRA: usize = 7;
 
+/// The end of the wave of jobs starting at `start`: the following jobs while their splats add up to
+/// at most `max_splats` (at least one job).
+pub(crate) fn wave_end(
+    objects: &[&Splats],
+    jobs: &[ViewJob],
+    start: usize,
+    max_splats: usize,
+) -> usize {
+    let mut end = start + 1;
+    let mut splats = objects[jobs[start].object].len();
+    while end < jobs.len() && splats + objects[jobs[end].object].len() <= max_splats {
+        splats += objects[jobs[end].object].len();
+        end += 1;
+    }
+    end
+}
+
 /// Renders one object from one camera.
 pub fn render_view(splats: &Splats, cam: &Camera) -> (ViewImages, ViewState) {
-    let (w, h, c) = (cam.width, cam.height, splats.channels);
-    let projected: Vec<Option<Projected>> = (0..splats.len())
-        .into_par_iter()
-        .map(|i| project(splats, i, cam))
-        .collect();
-    let bins = bin(&projected, w, h);
-    let stride = c + EXTRA;
-    let tiles: Vec<(Vec<f64>, Vec<PixelState>)> = (0..bins.ranges.len())
-        .into_par_iter()
-        .map(|t| {
-            let (xs, ys) = tile_pixels(t, bins.tiles_x, w, h);
-            let (s, e) = bins.ranges[t];
-            shade_tile(splats, &projected, &bins.entries[s..e], xs, ys)
-        })
-        .collect();
+    let (img, mut states) = render_views(
+        &[splats],
+        &[ViewJob {
+            object: 0,
+            camera: cam,
+        }],
+    );
+    // Invariant: one job gives one state.
+    (img, states.pop().expect("one view state"))
+}
 
-    let hw = w * h;
-    let mut img = ViewImages {
-        width: w,
-        height: h,
-        channels: c,
-        features: vec![0.0; c * hw],
-        alpha: vec![0.0; hw],
-        depth: vec![0.0; hw],
-        median_depth: vec![0.0; hw],
-        normal_cam: vec![0.0; 3 * hw],
-        normal_world: vec![0.0; 3 * hw],
-        distortion: vec![0.0; hw],
+/// Renders every job (`objects[job.object]` from `job.camera`); the images are stacked in job order
+/// (`[J, C, H, W]`), one [`ViewState`] per job. The cameras must share one image size and the
+/// objects one channel count (the caller checks; [`crate::op`] does). The result is the same for any
+/// grouping of the jobs into calls and any thread count.
+pub fn render_views(objects: &[&Splats], jobs: &[ViewJob]) -> (ViewImages, Vec<ViewState>) {
+    render_views_with(objects, jobs, &Budget::default())
+}
+
+/// [`render_views`] with an explicit [`Budget`] (the images and states do not depend on it).
+pub fn render_views_with(
+    objects: &[&Splats],
+    jobs: &[ViewJob],
+    budget: &Budget,
+) -> (ViewImages, Vec<ViewState>) {
+    let Some(first) = jobs.first() else {
+        return (ViewImages::default(), vec![]);
     };
-    let mut pixels = vec![PixelState::default(); hw];
-    let rt = cam.r_cw.transpose();
-    for (t, (out, states)) in tiles.iter().enumerate() {
-        let (xs, ys) = tile_pixels(t, bins.tiles_x, w, h);
-        let mut k = 0;
-        for py in ys {
-            for px in xs.clone() {
-                let pix = py * w + px;
-                let o = &out[k * stride..(k + 1) * stride];
-                for ch in 0..c {
-                    img.features[ch * hw + pix] = o[ch];
+    let (w, h) = (first.camera.width, first.camera.height);
+    let c = objects[first.object].channels;
+    let hw = w * h;
+    let mut img = ViewImages::zeros(jobs.len(), w, h, c);
+    let mut outs = img.views_mut();
+    let mut states = Vec::with_capacity(jobs.len());
+    let mut start = 0;
+    while start < jobs.len() {
+        let end = wave_end(objects, jobs, start, budget.wave_splats);
+        let wave = &jobs[start..end];
+        let views: Vec<(Projections, Bins)> = wave
+            .par_iter()
+            .map(|job| {
+                let projected = Projections::new(objects[job.object], job.camera);
+                let bins = bin(&projected, w, h);
+                (projected, bins)
+            })
+            .collect();
+        let n_tiles = views[0].1.ranges.len();
+        let tiles: Vec<(Vec<f64>, Vec<PixelState>)> = (0..wave.len() * n_tiles)
+            .into_par_iter()
+            .map(|item| {
+                let (j, t) = (item / n_tiles, item % n_tiles);
+                let (projected, bins) = &views[j];
+                let (xs, ys) = tile_pixels(t, bins.tiles_x, w, h);
+                let (s, e) = bins.ranges[t];
+                let splats = objects[wave[j].object];
+                shade_tile(splats, projected, &bins.entries[s..e], xs, ys)
+            })
+            .collect();
+        let pixels: Vec<Vec<PixelState>> = outs[start..end]
+            .par_iter_mut()
+            .zip(wave)
+            .zip(tiles.par_chunks(n_tiles))
+            .map(|((out, job), tiles)| {
+                let mut pixels = vec![PixelState::default(); hw];
+                let rt = job.camera.r_cw.transpose();
+                let stride = c + EXTRA;
+                for (t, (vals, states)) in tiles.iter().enumerate() {
+                    let (xs, ys) = tile_pixels(t, views[0].1.tiles_x, w, h);
+                    let mut k = 0;
+                    for py in ys {
+                        for px in xs.clone() {
+                            let pix = py * w + px;
+                            let o = &vals[k * stride..(k + 1) * stride];
+                            for ch in 0..c {
+                                out.features[ch * hw + pix] = o[ch];
+                            }
+                            out.alpha[pix] = o[c];
+                            out.depth[pix] = o[c + 1];
+                            out.median_depth[pix] = o[c + 2];
+                            let n = DVec3::new(o[c + 3], o[c + 4], o[c + 5]);
+                            let nw = rt * n;
+                            for j in 0..3 {
+                                out.normal_cam[j * hw + pix] = n[j];
+                                out.normal_world[j * hw + pix] = nw[j];
+                            }
+                            out.distortion[pix] = o[c + 6];
+                            pixels[pix] = states[k];
+                            k += 1;
+                        }
+                    }
                 }
-                img.alpha[pix] = o[c];
-                img.depth[pix] = o[c + 1];
-                img.median_depth[pix] = o[c + 2];
-                let n = DVec3::new(o[c + 3], o[c + 4], o[c + 5]);
-                let nw = rt * n;
-                for j in 0..3 {
-                    img.normal_cam[j * hw + pix] = n[j];
-                    img.normal_world[j * hw + pix] = nw[j];
-                }
-                img.distortion[pix] = o[c + 6];
-                pixels[pix] = states[k];
-                k += 1;
-            }
+                pixels
+            })
+            .collect();
+        drop(tiles);
+        for ((_, bins), pixels) in views.into_iter().zip(pixels) {
+            states.push(ViewState { bins, pixels });
         }
+        start = end;
     }
-    (
-        img,
-        ViewState {
-            projected,
-            bins,
-            pixels,
-        },
-    )
+    drop(outs);
+    (img, states)
 }
 
 /// Per-pixel running state of the front-to-back blend.
@@ -167,7 +296,7 @@ struct Blend {
 /// `C + 7` outputs per pixel (row-major in the tile) and the pixels' states.
 fn shade_tile(
     splats: &Splats,
-    projected: &[Option<Projected>],
+    projected: &Projections,
     list: &[u32],
     xs: std::ops::Range<usize>,
     ys: std::ops::Range<usize>,
@@ -195,14 +324,12 @@ fn shade_tile(
             break; // every pixel of the tile has stopped
         }
         if let Some(&ahead) = list.get(j + PREFETCH_AHEAD) {
-            prefetch(&projected[ahead as usize]);
+            projected.prefetch(ahead as usize);
             prefetch(splats.feature(ahead as usize));
         }
         // Each entry is visited once per tile, so it is read in place (no gather).
         // Invariant: `bin` only creates entries for splats that projected.
-        let sp = projected[si as usize]
-            .as_ref()
-            .expect("binned splats projected");
+        let sp = projected.get(si as usize).expect("binned splats projected");
         let (bx, by) = pixels_in(&sp.bounds, &xs, &ys);
         let feat = splats.feature(si as usize);
         for py in by {
@@ -249,12 +376,13 @@ fn shade_tile(
             *acc += b.t * bg;
         }
         let alpha = 1.0 - b.t;
-        o[c] = alpha;
-        o[c + 1] = if alpha > 0.0 {
+        let depth = if alpha > 0.0 {
             b.depth_sum / alpha
         } else {
             0.0
         };
+        o[c] = alpha;
+        o[c + 1] = depth;
         o[c + 2] = b.median;
         o[c + 3] = b.normal.x;
         o[c + 4] = b.normal.y;
@@ -264,6 +392,7 @@ fn shade_tile(
             t_final: b.t,
             m1: b.m1,
             m2: b.m2,
+            depth,
             n_contrib: b.n_contrib,
             median: b.median_pos,
         });

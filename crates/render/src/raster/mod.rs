@@ -2,19 +2,22 @@
 //! in **f64** internally (inputs and outputs may be f32; f64 keeps the reverse pass's reconstruction
 //! of `T` by division accurate and lets finite differences check the gradients tightly).
 //!
-//! Pipeline per view, as the official one:
+//! Pipeline per view, as the official one, for a batch of (object, camera) jobs at once
+//! ([`forward::render_views`]: every (view, tile) of a wave of views is one parallel work item):
 //! 1. [`project`]: per splat, the ray–splat transform `M = K·[R_cw t_u | R_cw t_v | R_cw μ + t_cw]`
 //!    (rows `Tu, Tv, Tw`), the camera-facing normal, the 3σ bounding box, its screen centre `c` and
-//!    radius, and the rectangle of 16×16 tiles it touches.
+//!    radius, and the rectangle of 16×16 tiles it touches ([`Projections`]: all splats of a view).
 //! 2. [`bin`]: one entry per (tile, splat), sorted by (tile, centre depth, splat index) — a total
-//!    order (a depth sort of the splats, then a stable counting sort by tile), so the result does not
+//!    order (a counting sort by tile, then a sort of each tile's list), so the result does not
 //!    depend on the sort's parallelism.
-//! 3. [`forward`]: per tile (rayon), front to back over the tile's entries; each entry visits only
-//!    the tile's pixels inside its conservative hit box ([`hit_bounds`]), so every pixel still sees
-//!    its entries in list order and the per-pixel arithmetic is exactly the dense rule's.
+//! 3. [`forward`]: per tile, front to back over the tile's entries; each entry visits only the
+//!    tile's pixels inside its conservative hit box ([`hit_bounds`]), so every pixel still sees its
+//!    entries in list order and the per-pixel arithmetic is exactly the dense rule's.
 //! 4. [`backward`]: per tile, back to front from the last blended entry, reconstructing `T` from the
-//!    final `T`; one gradient slot per (tile, splat) entry (no atomics), reduced per splat in tile
-//!    order, then chained through [`project`] — bit-identical for any thread count.
+//!    final `T`; each (tile, splat) entry's gradient goes through the camera to world space
+//!    ([`project_backward_camera`]) into its own slot (no atomics), the slots are summed per splat
+//!    in (view, tile) order, and each splat's sum goes through its rotation once
+//!    ([`world_backward`]) — bit-identical for any thread count and any [`Budget`].
 //!
 //! Cost: the work is proportional to Σ (hit-box pixels) rather than Σ (tile pixels) per entry (for
 //! the 262k-splat benchmark sphere, ~5.6 M instead of ~115 M evaluations per 256² view); the loops
@@ -40,12 +43,17 @@
 //!   `Tu, Tv, Tw` by the bounding-box formula) and its depth `Tw.z` through `Tw.z`;
 //! - the 0.99 clamp: where `o·G > 0.99` the clamped `α` is constant, so its gradient with respect to
 //!   opacity and geometry is zero (the official backward passes it through as if unclamped).
+//!
 //! Discrete choices (culling, tile rectangles, skips, the early stop, which splat is the median) have
 //! no gradient. Expected depth is normalised, `Σ w·d / α` (0 where `α = 0`; where `α > 0` it is
 //! ≥ 1/255, so the division is safe), and differentiated through both sums.
 
 pub mod backward;
+pub mod bins;
 pub mod forward;
+
+pub use bins::{bin, Bins};
+pub use forward::ViewJob;
 
 use crate::camera::Camera;
 use crate::splats::Splats;
@@ -309,6 +317,95 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
     })
 }
 
+/// How a batch is cut into pieces for memory; the results are bit-identical for any values (the
+/// tests check), only the peak memory and the parallel slack change.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Budget {
+    /// Splats per wave of views: a wave's projections (~200 bytes per splat) are alive at once, and
+    /// its (view, tile) items form one parallel loop (at least one view per wave).
+    pub wave_splats: usize,
+    /// Entries per chunk of the reverse pass: its slot buffer holds `(13 + C)` f64 per entry of one
+    /// chunk (whole tiles, at least one).
+    pub chunk_entries: usize,
+}
+
+impl Default for Budget {
+    /// 2¹⁸ splats per wave (~50 MB of projections), 2¹⁷ entries per chunk (~22 MB at C = 8).
+    fn default() -> Budget {
+        Budget {
+            wave_splats: 1 << 18,
+            chunk_entries: 1 << 17,
+        }
+    }
+}
+
+/// Splats per chunk of [`Projections`] (a power of two).
+const PROJECTION_CHUNK: usize = 4096;
+
+/// Every splat of one object projected from one camera (`None` where culled), indexed by splat.
+/// Stored in chunks of [`PROJECTION_CHUNK`] splats, filled in parallel: small allocations that the
+/// allocator recycles from call to call, where one array of ~200 bytes per splat would be fresh
+/// pages (page faults) every time.
+#[derive(Clone, Debug, Default)]
+pub struct Projections {
+    chunks: Vec<Vec<Option<Projected>>>,
+}
+
+impl Projections {
+    /// Projects every splat of `splats` from `cam` (parallel over chunks of splats).
+    pub fn new(splats: &Splats, cam: &Camera) -> Projections {
+        let n = splats.len();
+        Projections {
+            chunks: (0..n.div_ceil(PROJECTION_CHUNK))
+                .into_par_iter()
+                .map(|c| {
+                    (c * PROJECTION_CHUNK..((c + 1) * PROJECTION_CHUNK).min(n))
+                        .map(|i| project(splats, i, cam))
+                        .collect()
+                })
+                .collect(),
+        }
+    }
+
+    /// Splat `i`'s projection (`None` where culled or out of range).
+    #[inline]
+    pub fn get(&self, i: usize) -> Option<&Projected> {
+        self.chunks
+            .get(i / PROJECTION_CHUNK)?
+            .get(i % PROJECTION_CHUNK)?
+            .as_ref()
+    }
+
+    /// Hints the CPU to load splat `i`'s projection without reading it (a read of the `Option`
+    /// would wait for the very cache miss the hint is meant to hide).
+    #[inline(always)]
+    pub(crate) fn prefetch(&self, i: usize) {
+        if let Some(slot) = self
+            .chunks
+            .get(i / PROJECTION_CHUNK)
+            .and_then(|c| c.get(i % PROJECTION_CHUNK))
+        {
+            prefetch(slot);
+        }
+    }
+
+    /// The projected (not culled) splats with their indices, in index order.
+    pub fn iter(&self) -> impl Iterator<Item = (usize, &Projected)> + '_ {
+        self.chunks.iter().enumerate().flat_map(|(c, chunk)| {
+            chunk
+                .iter()
+                .enumerate()
+                .filter_map(move |(k, p)| p.as_ref().map(|p| (c * PROJECTION_CHUNK + k, p)))
+        })
+    }
+
+    /// Bytes of its buffers.
+    pub fn heap_bytes(&self) -> usize {
+        self.chunks.iter().map(|c| c.len()).sum::<usize>()
+            * std::mem::size_of::<Option<Projected>>()
+    }
+}
+
 /// Gradients with respect to the quantities of one [`Projected`] splat (per view).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct ProjectedGrad {
@@ -346,20 +443,47 @@ pub struct SplatGrad {
     pub opacity: f64,
 }
 
-/// The reverse of [`project`] for splat `i` (which must not have been culled).
-pub fn project_backward(
-    splats: &Splats,
-    i: usize,
-    cam: &Camera,
-    p: &Projected,
-    g: &ProjectedGrad,
-) -> SplatGrad {
-    let (q, qnorm, q_ok) = match normalise_quat(splats.quaternions[i]) {
-        Some((q, n)) => (q, n, true),
-        None => ([1.0, 0.0, 0.0, 0.0], 1.0, false),
-    };
-    let r = quat_to_mat(q);
-    let [su, sv] = splats.scales[i];
+/// The gradient of one splat's parameters in world space, after the camera and before the
+/// rotation: with respect to the centre `μ`, the world tangents `s_u·R[:,0]` and `s_v·R[:,1]`, the
+/// normal axis `R[:,2]` (the view's facing flip folded in), and the opacity. Linear in the view's
+/// [`ProjectedGrad`] and free of the camera, so the views' (and tiles') gradients of a splat add up
+/// here and the rotation's reverse ([`world_backward`]) runs once per splat.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct WorldGrad {
+    pub mu: DVec3,
+    pub tu: DVec3,
+    pub tv: DVec3,
+    pub normal: DVec3,
+    pub opacity: f64,
+}
+
+/// Number of f64 values of a [`WorldGrad`] (`mu, tu, tv, normal, opacity`) in a flat buffer.
+pub const WORLD_GRAD_LEN: usize = 13;
+
+impl WorldGrad {
+    pub fn from_slice(s: &[f64]) -> WorldGrad {
+        let v = |o: usize| DVec3::new(s[o], s[o + 1], s[o + 2]);
+        WorldGrad {
+            mu: v(0),
+            tu: v(3),
+            tv: v(6),
+            normal: v(9),
+            opacity: s[12],
+        }
+    }
+
+    pub fn write(&self, s: &mut [f64]) {
+        s[0..3].copy_from_slice(&self.mu.to_array());
+        s[3..6].copy_from_slice(&self.tu.to_array());
+        s[6..9].copy_from_slice(&self.tv.to_array());
+        s[9..12].copy_from_slice(&self.normal.to_array());
+        s[12] = self.opacity;
+    }
+}
+
+/// The camera part of the reverse of [`project`]: from the gradient of a projected splat `p` to
+/// its world-space [`WorldGrad`].
+pub fn project_backward_camera(cam: &Camera, p: &Projected, g: &ProjectedGrad) -> WorldGrad {
     let t = DVec3::from_array(BBOX_T);
     // Centre c = (f·(Tu∘Tw), f·(Tv∘Tw)), f = t/d, d = t·(Tw∘Tw).
     let d = p.bbox_d;
@@ -377,8 +501,25 @@ pub fn project_backward(
         )
     };
     let rt = cam.r_cw.transpose();
-    let (g_tu_w, g_tv_w, g_mu) = (rt * col(0), rt * col(1), rt * col(2));
-    let g_r = DMat3::from_cols(su * g_tu_w, sv * g_tv_w, p.flip * (rt * g.normal));
+    WorldGrad {
+        mu: rt * col(2),
+        tu: rt * col(0),
+        tv: rt * col(1),
+        normal: p.flip * (rt * g.normal),
+        opacity: g.opacity,
+    }
+}
+
+/// The splat part of the reverse of [`project`]: from splat `i`'s world-space gradient to its
+/// parameters (through the tangents `s·R` and the quaternion's rotation and normalisation).
+pub fn world_backward(splats: &Splats, i: usize, g: &WorldGrad) -> SplatGrad {
+    let (q, qnorm, q_ok) = match normalise_quat(splats.quaternions[i]) {
+        Some((q, n)) => (q, n, true),
+        None => ([1.0, 0.0, 0.0, 0.0], 1.0, false),
+    };
+    let r = quat_to_mat(q);
+    let [su, sv] = splats.scales[i];
+    let g_r = DMat3::from_cols(su * g.tu, sv * g.tv, g.normal);
     let mut quaternion = [0.0; 4];
     if q_ok {
         let gq = quat_to_mat_backward(q, &g_r);
@@ -389,11 +530,23 @@ pub fn project_backward(
         }
     }
     SplatGrad {
-        position: g_mu.to_array(),
+        position: g.mu.to_array(),
         quaternion,
-        scale: [g_tu_w.dot(r.x_axis), g_tv_w.dot(r.y_axis)],
+        scale: [g.tu.dot(r.x_axis), g.tv.dot(r.y_axis)],
         opacity: g.opacity,
     }
+}
+
+/// The reverse of [`project`] for splat `i` (which must not have been culled): the camera part and
+/// the splat part in one.
+pub fn project_backward(
+    splats: &Splats,
+    i: usize,
+    cam: &Camera,
+    p: &Projected,
+    g: &ProjectedGrad,
+) -> SplatGrad {
+    world_backward(splats, i, &project_backward_camera(cam, p, g))
 }
 
 /// One splat evaluated at one pixel (everything the reverse pass needs to differentiate it).
@@ -460,89 +613,6 @@ pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
         p,
         depth,
     })
-}
-
-/// The splats of one view binned into tiles.
-#[derive(Clone, Debug, Default)]
-pub struct Bins {
-    pub tiles_x: usize,
-    pub tiles_y: usize,
-    /// Splat index of each entry, sorted by (tile, centre depth, splat index).
-    pub entries: Vec<u32>,
-    /// `[start, end)` of each tile's entries (row-major tiles).
-    pub ranges: Vec<(usize, usize)>,
-    /// For each entry in creation order (splat-major, tiles row-major), its sorted position.
-    pub sorted_pos: Vec<u32>,
-    /// `[offsets[i], offsets[i+1])`: splat `i`'s entries in creation order.
-    pub offsets: Vec<usize>,
-}
-
-/// Bins the projected splats of one view into 16×16 tiles (sort key: tile, centre depth, index).
-///
-/// As the WebGPU pipeline of FACTS §6: the splats are sorted once by (centre depth, index), then
-/// their entries are placed by a stable counting sort on the tile id, which gives the (tile, depth,
-/// index) order in linear time.
-pub fn bin(projected: &[Option<Projected>], width: usize, height: usize) -> Bins {
-    let (tiles_x, tiles_y) = (width.div_ceil(TILE), height.div_ceil(TILE));
-    let n_tiles = tiles_x * tiles_y;
-    let mut offsets = Vec::with_capacity(projected.len() + 1);
-    offsets.push(0usize);
-    let mut counts = vec![0usize; n_tiles];
-    for p in projected {
-        let mut n = 0;
-        if let Some(p) = p {
-            for ty in p.tiles[2]..p.tiles[3] {
-                for tx in p.tiles[0]..p.tiles[1] {
-                    counts[ty as usize * tiles_x + tx as usize] += 1;
-                    n += 1;
-                }
-            }
-        }
-        offsets.push(offsets.last().copied().unwrap_or(0) + n);
-    }
-    let total = *offsets.last().unwrap_or(&0);
-    let mut ranges = vec![(0usize, 0usize); n_tiles];
-    let mut cursor = vec![0usize; n_tiles];
-    let mut start = 0;
-    for t in 0..n_tiles {
-        if counts[t] > 0 {
-            ranges[t] = (start, start + counts[t]);
-        }
-        cursor[t] = start;
-        start += counts[t];
-    }
-    let mut order: Vec<(f64, u32)> = projected
-        .iter()
-        .enumerate()
-        .filter_map(|(i, p)| p.map(|p| (p.tw.z, i as u32)))
-        .collect();
-    order.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let mut entries = vec![0u32; total];
-    let mut sorted_pos = vec![0u32; total];
-    for &(_, i) in &order {
-        // Invariant: `order` only holds splats that projected.
-        let p = projected[i as usize]
-            .as_ref()
-            .expect("sorted splats projected");
-        let mut orig = offsets[i as usize];
-        for ty in p.tiles[2]..p.tiles[3] {
-            for tx in p.tiles[0]..p.tiles[1] {
-                let t = ty as usize * tiles_x + tx as usize;
-                entries[cursor[t]] = i;
-                sorted_pos[orig] = cursor[t] as u32;
-                cursor[t] += 1;
-                orig += 1;
-            }
-        }
-    }
-    Bins {
-        tiles_x,
-        tiles_y,
-        entries,
-        ranges,
-        sorted_pos,
-        offsets,
-    }
 }
 
 /// How many entries ahead the tile loops prefetch: an entry's `Projected` and features are read in
