@@ -9,11 +9,12 @@
 //! gradients of one call per object.
 
 use crate::camera::Camera;
-use crate::raster::backward::{backward_views, ViewGrads};
+use crate::raster::backward::{backward_views, GradValue, ViewGrads};
 use crate::raster::forward::{render_view, render_views, ViewImages, ViewJob, ViewState};
 use crate::splats::Splats;
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
-use lgaa_tensor::{DType, Error, Result, Tensor};
+use lgaa_tensor::{DType, Device, Error, Result, Tensor};
+use std::borrow::Cow;
 use std::sync::{Arc, Mutex};
 
 /// The rendered images, each a [`Var`] of the positions' dtype: `[V, ch, H, W]` from
@@ -157,6 +158,20 @@ pub fn render_splats_batch(
     )
 }
 
+/// The seven images' gradients (`None` where an image does not reach the loss).
+fn view_grads<'a, T: GradValue + Clone>(g: &'a [Option<Cow<'a, [T]>>]) -> ViewGrads<'a, T> {
+    let get = |k: usize| g.get(k).and_then(|x| x.as_deref());
+    ViewGrads {
+        features: get(0),
+        alpha: get(1),
+        depth: get(2),
+        median_depth: get(3),
+        normal_cam: get(4),
+        normal_world: get(5),
+        distortion: get(6),
+    }
+}
+
 fn apply(op: RenderOp, inputs: [&Var; 6]) -> Result<RenderOutputs> {
     let outs = apply_custom(Arc::new(op), &inputs)?;
     let mut it = outs.into_iter();
@@ -176,7 +191,6 @@ fn apply(op: RenderOp, inputs: [&Var; 6]) -> Result<RenderOutputs> {
 }
 
 struct Saved {
-    objects: Vec<Splats>,
     states: Vec<ViewState>,
     /// Reports the saved buffers to `lgaa_tensor::memory` while the graph holds them.
     _memory: lgaa_tensor::memory::ScratchGuard,
@@ -193,6 +207,25 @@ struct RenderOp {
 }
 
 impl RenderOp {
+    /// The objects' splats from the six inputs.
+    fn objects(&self, inputs: &[&Tensor]) -> Result<Vec<Splats>> {
+        if inputs.len() != 6 {
+            return Err(Error::arg(
+                "render_splats",
+                format!("expected 6 inputs, got {}", inputs.len()),
+            ));
+        }
+        if self.batched {
+            Splats::from_batch_tensors(
+                inputs[0], inputs[1], inputs[2], inputs[3], inputs[4], inputs[5],
+            )
+        } else {
+            Ok(vec![Splats::from_tensors(
+                inputs[0], inputs[1], inputs[2], inputs[3], inputs[4], inputs[5],
+            )?])
+        }
+    }
+
     fn jobs(&self) -> Vec<ViewJob<'_>> {
         self.cameras
             .iter()
@@ -218,22 +251,11 @@ impl CustomOp for RenderOp {
     }
 
     fn forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
-        if inputs.len() != 6 {
-            return Err(Error::arg(
-                "render_splats",
-                format!("expected 6 inputs, got {}", inputs.len()),
-            ));
-        }
-        let dtype = inputs[0].dtype();
-        let objects = if self.batched {
-            Splats::from_batch_tensors(
-                inputs[0], inputs[1], inputs[2], inputs[3], inputs[4], inputs[5],
-            )?
-        } else {
-            vec![Splats::from_tensors(
-                inputs[0], inputs[1], inputs[2], inputs[3], inputs[4], inputs[5],
-            )?]
-        };
+        let dtype = inputs
+            .first()
+            .ok_or_else(|| Error::arg("render_splats", "expected 6 inputs, got 0"))?
+            .dtype();
+        let objects = self.objects(inputs)?;
         let total: usize = objects.iter().map(|s| s.len()).sum();
         if total >= u32::MAX as usize {
             return Err(Error::arg(
@@ -246,6 +268,8 @@ impl CustomOp for RenderOp {
         }
         let refs: Vec<&Splats> = objects.iter().collect();
         let (img, states) = render_views(&refs, &self.jobs());
+        // The f64 images until each becomes its tensor (memory accounting).
+        let _image_memory = lgaa_tensor::memory::ScratchGuard::new(img.heap_bytes());
         let c = objects[0].channels;
         // The rasterizer runs on the CPU; the images go back to the inputs' device.
         let to_tensor = |data: Vec<f64>, ch: usize| -> Result<Tensor> {
@@ -266,17 +290,9 @@ impl CustomOp for RenderOp {
             .saved
             .lock()
             .map_err(|_| Error::arg("render_splats", "poisoned state"))?;
-        let bytes = states.iter().map(|s| s.heap_bytes()).sum::<usize>()
-            + objects
-                .iter()
-                .map(|s| (s.len() * 10 + s.features.len()) * std::mem::size_of::<f64>())
-                .sum::<usize>();
+        let bytes = states.iter().map(|s| s.heap_bytes()).sum::<usize>();
         let _memory = lgaa_tensor::memory::ScratchGuard::new(bytes);
-        *saved = Some(Arc::new(Saved {
-            objects,
-            states,
-            _memory,
-        }));
+        *saved = Some(Arc::new(Saved { states, _memory }));
         Ok(outs)
     }
 
@@ -292,24 +308,44 @@ impl CustomOp for RenderOp {
             .map_err(|_| Error::arg("render_splats", "poisoned state"))?
             .take()
             .ok_or_else(|| Error::arg("render_splats", "backward before forward"))?;
-        let g: Vec<Option<Vec<f64>>> = grad_outputs
+        // The splats again from the inputs (the graph keeps those anyway), rather than an f64
+        // copy kept from the forward.
+        let ins: Vec<&Tensor> = inputs.iter().collect();
+        let objects = self.objects(&ins)?;
+        let refs: Vec<&Splats> = objects.iter().collect();
+        let jobs = self.jobs();
+        // The images' gradients are read in place in their dtype (f32 or f64), not copied to f64.
+        let cpu: Vec<Option<Tensor>> = grad_outputs
             .iter()
-            .map(|g| g.as_ref().map(|t| t.to_vec_f64()).transpose())
+            .map(|g| g.as_ref().map(|t| t.to_device(&Device::Cpu)).transpose())
             .collect::<Result<_>>()?;
-        let get = |k: usize| g.get(k).and_then(|x| x.as_deref());
-        let grads = ViewGrads {
-            features: get(0),
-            alpha: get(1),
-            depth: get(2),
-            median_depth: get(3),
-            normal_cam: get(4),
-            normal_world: get(5),
-            distortion: get(6),
+        let all_f32 = cpu.iter().flatten().all(|t| t.dtype() == DType::F32);
+        let per_object = if all_f32 {
+            let g: Vec<Option<Cow<[f32]>>> = cpu
+                .iter()
+                .map(|t| {
+                    t.as_ref()
+                        .map(|t| t.cpu_data::<f32>("render_splats"))
+                        .transpose()
+                })
+                .collect::<Result<_>>()?;
+            backward_views(&refs, &jobs, &saved.states, &view_grads(&g))
+        } else {
+            let g: Vec<Option<Cow<[f64]>>> = cpu
+                .iter()
+                .map(|t| {
+                    t.as_ref()
+                        .map(|t| match t.dtype() {
+                            DType::F64 => t.cpu_data::<f64>("render_splats"),
+                            _ => t.to_vec_f64().map(Cow::Owned),
+                        })
+                        .transpose()
+                })
+                .collect::<Result<_>>()?;
+            backward_views(&refs, &jobs, &saved.states, &view_grads(&g))
         };
-        let refs: Vec<&Splats> = saved.objects.iter().collect();
-        let per_object = backward_views(&refs, &self.jobs(), &saved.states, &grads);
-        let (b, n) = (saved.objects.len(), saved.objects[0].len());
-        let (c, c_bg) = (saved.objects[0].channels, saved.objects[0].background.len());
+        let (b, n) = (objects.len(), objects[0].len());
+        let (c, c_bg) = (objects[0].channels, objects[0].background.len());
         let cat = |f: &dyn Fn(&crate::SplatGrads) -> &Vec<f64>| -> Vec<f64> {
             per_object
                 .iter()

@@ -1,24 +1,29 @@
-//! The per-splat pixel box (`Projected::bounds`, `raster::hit_bounds`) is conservative: every pixel
-//! the exact per-pixel test (`eval_hit`) accepts lies inside it, for ordinary, tiny, huge, grazing
-//! and near-camera splats. The loops visit only the pixels inside, so this is what makes skipping
-//! the others exact.
+//! The per-splat pixel box (`Projected::bounds`, `raster::hit_bounds`, and its rows
+//! `HotSplat::rows`) and the per-row column span (`raster::Row::span`) are conservative: every pixel the exact per-pixel test (`eval_hit`)
+//! accepts lies inside both, for ordinary, tiny, huge, grazing and near-camera splats. The loops
+//! visit only the pixels inside, so this is what makes skipping the others exact.
 
 mod common;
 
 use common::*;
-use lgaa_render::raster::{eval_hit, project};
+use lgaa_render::raster::{eval_hit, project, Row};
 use lgaa_render::Splats;
 
 fn check(label: &str, s: &Splats, cams: &[lgaa_render::Camera]) -> (usize, usize) {
-    let (mut hits, mut inside_box) = (0, 0);
+    let (mut hits, mut inside_box, mut in_span) = (0, 0, 0);
     for cam in cams {
         for i in 0..s.len() {
             let Some(p) = project(s, i, cam) else {
                 continue;
             };
             let b = p.bounds;
+            let cols = (p.tiles[0] as usize * 16)..(p.tiles[1] as usize * 16).min(cam.width);
+            let hot = p.hot(cam.height);
+            let rows = hot.rows[0] as usize..hot.rows[1] as usize;
             for py in (p.tiles[2] as usize * 16)..(p.tiles[3] as usize * 16).min(cam.height) {
-                for px in (p.tiles[0] as usize * 16)..(p.tiles[1] as usize * 16).min(cam.width) {
+                let span = Row::new(&hot, py as f64 + 0.5).span(&hot, &cols);
+                in_span += span.len();
+                for px in cols.clone() {
                     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
                     let inside = x >= b[0] && x <= b[1] && y >= b[2] && y <= b[3];
                     inside_box += inside as usize;
@@ -28,11 +33,21 @@ fn check(label: &str, s: &Splats, cams: &[lgaa_render::Camera]) -> (usize, usize
                             inside,
                             "{label}: splat {i} hits pixel ({px}, {py}) outside its box {b:?}"
                         );
+                        assert!(
+                            rows.contains(&py),
+                            "{label}: splat {i} hits pixel ({px}, {py}) outside its rows {rows:?}"
+                        );
+                        assert!(
+                            span.contains(&px),
+                            "{label}: splat {i} hits pixel ({px}, {py}) outside its row span \
+                             {span:?}"
+                        );
                     }
                 }
             }
         }
     }
+    println!("{label}: {hits} hits, {inside_box} pixels in the boxes, {in_span} in the spans");
     (hits, inside_box)
 }
 
@@ -50,6 +65,7 @@ fn hit_bounds_contain_every_pixel_the_exact_test_accepts() {
         (3, (0.001, 0.02), (0.02, 0.99)),
         (4, (0.5, 3.0), (0.3, 1.0)), // large splats, many reaching behind the camera
         (5, (0.02, 0.2), (1.0, 50.0)), // opacity above 1 (accepted; a larger cut-off)
+        (6, (1e-4, 1.0), (0.2, 1.0)), // needle-like: scales four decades apart
     ] {
         let p = random_scene(seed, 150, 3, scale, opacity);
         let (hits, inside) = check(&format!("seed {seed}"), &p.splats(), &cams);

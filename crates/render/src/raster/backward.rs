@@ -20,35 +20,77 @@
 //! [`Budget::chunk_entries`] entries (whole tiles, in order), so the slot buffer is bounded whatever
 //! the batch.
 
-use super::forward::{wave_end, PixelState, ViewJob, ViewState};
+use super::forward::{wave_end, FrameCache, ObjectCache, PixelState, ViewJob, ViewState};
 use super::{
-    distortion_dm_dd, distortion_m, eval_hit, pixels_in, prefetch, project_backward_camera,
-    tile_pixels, world_backward, Budget, Projected, ProjectedGrad, Projections, WorldGrad,
-    PREFETCH_AHEAD, PROJ_GRAD_LEN, WORLD_GRAD_LEN,
+    distortion_dm_dd, distortion_m, eval_row, prefetch, project_backward_camera, tile_pixels,
+    world_backward, Budget, HotSplat, ProjectedGrad, Projections, Row, WorldGrad, PREFETCH_AHEAD,
+    PROJ_GRAD_LEN, WORLD_GRAD_LEN,
 };
 use crate::camera::Camera;
 use crate::splats::Splats;
 use glam::{DVec2, DVec3};
 use rayon::prelude::*;
 
+/// An image gradient element: `f64`, or `f32` read as is from an `f32` graph (no `f64` copy of
+/// the images' gradients).
+pub trait GradValue: Copy + Send + Sync + 'static {
+    fn to_f64(self) -> f64;
+}
+
+impl GradValue for f64 {
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self
+    }
+}
+
+impl GradValue for f32 {
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+}
+
 /// Gradients of the loss with respect to the images (same layouts as
 /// [`super::forward::ViewImages`], views stacked in job order); `None` for an output that does not
 /// reach the loss.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct ViewGrads<'a> {
-    pub features: Option<&'a [f64]>,
-    pub alpha: Option<&'a [f64]>,
-    pub depth: Option<&'a [f64]>,
-    pub median_depth: Option<&'a [f64]>,
-    pub normal_cam: Option<&'a [f64]>,
-    pub normal_world: Option<&'a [f64]>,
-    pub distortion: Option<&'a [f64]>,
+#[derive(Debug)]
+pub struct ViewGrads<'a, T = f64> {
+    pub features: Option<&'a [T]>,
+    pub alpha: Option<&'a [T]>,
+    pub depth: Option<&'a [T]>,
+    pub median_depth: Option<&'a [T]>,
+    pub normal_cam: Option<&'a [T]>,
+    pub normal_world: Option<&'a [T]>,
+    pub distortion: Option<&'a [T]>,
 }
 
-impl<'a> ViewGrads<'a> {
+impl<T> Clone for ViewGrads<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for ViewGrads<'_, T> {}
+
+impl<T> Default for ViewGrads<'_, T> {
+    fn default() -> Self {
+        ViewGrads {
+            features: None,
+            alpha: None,
+            depth: None,
+            median_depth: None,
+            normal_cam: None,
+            normal_world: None,
+            distortion: None,
+        }
+    }
+}
+
+impl<'a, T> ViewGrads<'a, T> {
     /// View `v`'s part (`c` feature channels, `hw` pixels per channel).
-    fn view(&self, v: usize, c: usize, hw: usize) -> ViewGrads<'a> {
-        let part = |g: Option<&'a [f64]>, ch: usize| g.map(|g| &g[v * ch * hw..(v + 1) * ch * hw]);
+    fn view(&self, v: usize, c: usize, hw: usize) -> ViewGrads<'a, T> {
+        let part = |g: Option<&'a [T]>, ch: usize| g.map(|g| &g[v * ch * hw..(v + 1) * ch * hw]);
         ViewGrads {
             features: part(self.features, c),
             alpha: part(self.alpha, 1),
@@ -86,9 +128,9 @@ impl SplatGrads {
     }
 }
 
-#[inline]
-fn at(g: Option<&[f64]>, i: usize) -> f64 {
-    g.map_or(0.0, |g| g[i])
+#[inline(always)]
+fn at<T: GradValue>(g: Option<&[T]>, i: usize) -> f64 {
+    g.map_or(0.0, |g| g[i].to_f64())
 }
 
 /// Values per entry slot before the features: the splat's [`WorldGrad`].
@@ -116,21 +158,21 @@ pub fn backward_view(
 /// The reverse pass of a batch rendered by [`super::forward::render_views`] (`states[j]` of
 /// `jobs[j]`, `grads` stacked in job order): the gradients of each object's parameters, summed over
 /// its views. Bit-identical for any thread count and any grouping of the jobs into calls.
-pub fn backward_views(
+pub fn backward_views<T: GradValue>(
     objects: &[&Splats],
     jobs: &[ViewJob],
     states: &[ViewState],
-    grads: &ViewGrads,
+    grads: &ViewGrads<T>,
 ) -> Vec<SplatGrads> {
     backward_views_with(objects, jobs, states, grads, &Budget::default())
 }
 
 /// [`backward_views`] with an explicit [`Budget`] (the gradients do not depend on it).
-pub fn backward_views_with(
+pub fn backward_views_with<T: GradValue>(
     objects: &[&Splats],
     jobs: &[ViewJob],
     states: &[ViewState],
-    grads: &ViewGrads,
+    grads: &ViewGrads<T>,
     budget: &Budget,
 ) -> Vec<SplatGrads> {
     let mut out: Vec<SplatGrads> = objects.iter().map(|s| SplatGrads::zeros(s)).collect();
@@ -149,8 +191,8 @@ pub fn backward_views_with(
     }
     let n_all = *base.last().unwrap_or(&0);
     let _acc_memory =
-        lgaa_tensor::memory::ScratchGuard::new(n_all * stride * std::mem::size_of::<f64>());
-    let mut acc = vec![0.0f64; n_all * stride];
+        lgaa_tensor::memory::ScratchGuard::new(n_all * PARAMS * std::mem::size_of::<f64>());
+    let mut acc = vec![0.0f64; n_all * PARAMS];
 
     let n_tiles = states[0].bins.ranges.len();
     let item_entries = |item: usize| {
@@ -159,15 +201,23 @@ pub fn backward_views_with(
     };
     let mut slots: Vec<f64> = Vec::new();
     let mut keys: Vec<u32> = Vec::new();
+    let mut frames = FrameCache::new(objects.len());
     let mut wave_start = 0;
     while wave_start < jobs.len() {
         let wave = wave_start..wave_end(objects, jobs, wave_start, budget.wave_splats);
+        frames.prepare(objects, &jobs[wave.clone()]);
         let projections: Vec<Projections> = jobs[wave.clone()]
             .par_iter()
-            .map(|job| Projections::new(objects[job.object], job.camera))
+            .map(|job| {
+                Projections::new(
+                    objects[job.object],
+                    &frames.get(job.object).frames,
+                    job.camera,
+                )
+            })
             .collect();
         let _projection_memory = lgaa_tensor::memory::ScratchGuard::new(
-            projections.iter().map(|p| p.heap_bytes()).sum(),
+            projections.iter().map(|p| p.heap_bytes()).sum::<usize>() + frames.heap_bytes(),
         );
         let items = wave.end * n_tiles;
         let mut start = wave.start * n_tiles;
@@ -179,17 +229,21 @@ pub fn backward_views_with(
                 n_entries += item_entries(end);
                 end += 1;
             }
-            let _chunk_memory = lgaa_tensor::memory::ScratchGuard::new(
-                n_entries * (stride * std::mem::size_of::<f64>() + std::mem::size_of::<u32>()),
-            );
-            slots.clear();
-            slots.resize(n_entries * stride, 0.0);
+            // The slots need no clearing: an entry's slot is read only when its key is set, and
+            // setting the key writes the whole slot.
+            if slots.len() < n_entries * stride {
+                slots.resize(n_entries * stride, 0.0);
+            }
             keys.clear();
             keys.resize(n_entries, SKIP);
+            let _chunk_memory = lgaa_tensor::memory::ScratchGuard::new(
+                slots.len() * std::mem::size_of::<f64>() + keys.len() * std::mem::size_of::<u32>(),
+            );
             // Each item's part of the chunk's buffers.
             let mut parts = Vec::with_capacity(end - start);
             {
-                let (mut rest_s, mut rest_k) = (slots.as_mut_slice(), keys.as_mut_slice());
+                let (mut rest_s, mut rest_k) =
+                    (&mut slots[..n_entries * stride], keys.as_mut_slice());
                 for item in start..end {
                     let n = item_entries(item);
                     let (s, ts) = std::mem::take(&mut rest_s).split_at_mut(n * stride);
@@ -206,6 +260,7 @@ pub fn backward_views_with(
                     let job = &jobs[j];
                     backward_tile(
                         objects[job.object],
+                        frames.get(job.object),
                         &projections[j - wave.start],
                         job.camera,
                         &states[j],
@@ -223,7 +278,14 @@ pub fn backward_views_with(
                     *a += g;
                 }
             }
-            add_slots(&mut acc, stride, &slots, &keys);
+            add_slots(
+                &mut acc,
+                &mut out,
+                &base,
+                c,
+                &slots[..n_entries * stride],
+                &keys,
+            );
             start = end;
         }
         wave_start = wave.end;
@@ -231,62 +293,89 @@ pub fn backward_views_with(
 
     // Per splat, once for all its views: the world-space sums through the rotation and scales.
     for (b, g) in out.iter_mut().enumerate() {
-        let rows = &acc[base[b] * stride..base[b + 1] * stride];
+        let rows = &acc[base[b] * PARAMS..base[b + 1] * PARAMS];
         let per: Vec<super::SplatGrad> = rows
-            .par_chunks(stride)
+            .par_chunks(PARAMS)
             .enumerate()
             .map(|(i, row)| world_backward(objects[b], i, &WorldGrad::from_slice(row)))
             .collect();
-        for (i, (sg, row)) in per.iter().zip(rows.chunks_exact(stride)).enumerate() {
+        for (i, sg) in per.iter().enumerate() {
             g.positions[3 * i..3 * i + 3].copy_from_slice(&sg.position);
             g.quaternions[4 * i..4 * i + 4].copy_from_slice(&sg.quaternion);
             g.scales[2 * i..2 * i + 2].copy_from_slice(&sg.scale);
             g.opacity[i] = sg.opacity;
-            g.features[c * i..c * (i + 1)].copy_from_slice(&row[PARAMS..]);
         }
     }
     out
 }
 
-/// `acc[key] += slot` for every entry slot, in entry order per splat: parallel over ranges of
-/// splats, each range's task scanning all the keys, so each sum's order is the entry order whatever
-/// the number of tasks.
-fn add_slots(acc: &mut [f64], stride: usize, slots: &[f64], keys: &[u32]) {
-    let n = acc.len() / stride.max(1);
-    if n == 0 {
-        return;
+/// `acc[key] += slot` for every entry slot, in entry order per splat: the world-space part into
+/// `acc` (`[Σ N, 13]`), the features straight into each object's feature gradients. Parallel over
+/// ranges of splats, each range's task scanning all the keys, so each sum's order is the entry
+/// order whatever the number of tasks.
+fn add_slots(
+    acc: &mut [f64],
+    out: &mut [SplatGrads],
+    base: &[usize],
+    c: usize,
+    slots: &[f64],
+    keys: &[u32],
+) {
+    let stride = PARAMS + c;
+    let n_all = acc.len() / PARAMS;
+    let per = n_all.div_ceil(rayon::current_num_threads().max(1)).max(1);
+    // (first global splat, its world rows, its feature rows): ranges of at most `per` splats that
+    // do not cross objects.
+    let mut parts: Vec<(u32, &mut [f64], &mut [f64])> = Vec::new();
+    let mut rest = acc;
+    for (b, g) in out.iter_mut().enumerate() {
+        let n = base[b + 1] - base[b];
+        let (mine, tail) = std::mem::take(&mut rest).split_at_mut(n * PARAMS);
+        rest = tail;
+        let mut feats = g.features.chunks_mut((per * c).max(1));
+        let mut lo = base[b];
+        for rows in mine.chunks_mut(per * PARAMS) {
+            let f = if c > 0 {
+                feats.next().unwrap_or_default()
+            } else {
+                Default::default()
+            };
+            let len = rows.len() / PARAMS;
+            parts.push((lo as u32, rows, f));
+            lo += len;
+        }
     }
-    let tasks = (4 * rayon::current_num_threads()).min(n).max(1);
-    let per = n.div_ceil(tasks);
-    acc.par_chunks_mut(per * stride)
-        .enumerate()
-        .for_each(|(o, part)| {
-            let lo = (o * per) as u32;
-            let len = (part.len() / stride) as u32;
-            for (e, &key) in keys.iter().enumerate() {
-                let r = key.wrapping_sub(lo);
-                if key == SKIP || r >= len {
-                    continue;
-                }
-                let dst = &mut part[r as usize * stride..][..stride];
-                for (a, b) in dst.iter_mut().zip(&slots[e * stride..][..stride]) {
-                    *a += b;
-                }
+    parts.into_par_iter().for_each(|(lo, rows, feats)| {
+        let len = (rows.len() / PARAMS) as u32;
+        for (e, &key) in keys.iter().enumerate() {
+            let r = key.wrapping_sub(lo);
+            if key == SKIP || r >= len {
+                continue;
             }
-        });
+            let slot = &slots[e * stride..][..stride];
+            let r = r as usize;
+            for (a, b) in rows[r * PARAMS..][..PARAMS].iter_mut().zip(&slot[..PARAMS]) {
+                *a += b;
+            }
+            for (a, b) in feats[r * c..][..c].iter_mut().zip(&slot[PARAMS..]) {
+                *a += b;
+            }
+        }
+    });
 }
 
+multiversion! {
 /// The reverse pass over tile `t` of one view: writes each entry's world-space and feature gradients
 /// (13 + C values) into `slots` and its global splat index (`base` + splat) into `keys` (left [`SKIP`] for
 /// entries no pixel blended); returns the tile's share of the background gradient.
-#[allow(clippy::too_many_arguments)]
-fn backward_tile(
+fn backward_tile<T: GradValue>(
     splats: &Splats,
+    cache: &ObjectCache,
     projected: &Projections,
     cam: &Camera,
     state: &ViewState,
     t: usize,
-    grads: &ViewGrads,
+    grads: &ViewGrads<T>,
     base: u32,
     slots: &mut [f64],
     keys: &mut [u32],
@@ -316,7 +405,12 @@ fn backward_tile(
             );
             if let Some(gw) = grads.normal_world {
                 // normal_world = R_cwᵀ · normal_cam.
-                g_n += cam.r_cw * DVec3::new(gw[pix], gw[hw + pix], gw[2 * hw + pix]);
+                g_n += cam.r_cw
+                    * DVec3::new(
+                        gw[pix].to_f64(),
+                        gw[hw + pix].to_f64(),
+                        gw[2 * hw + pix].to_f64(),
+                    );
             }
             let st = state.pixels[pix];
             let gf = &g_feat[g_feat.len() - c..];
@@ -350,17 +444,18 @@ fn backward_tile(
     for j in (0..last).rev() {
         if let Some(ahead) = j.checked_sub(PREFETCH_AHEAD) {
             projected.prefetch(list[ahead] as usize);
-            prefetch(splats.feature(list[ahead] as usize));
+            prefetch(cache.feature(splats, list[ahead] as usize));
+            projected.prefetch_cold(list[ahead] as usize);
         }
         let i = list[j] as usize;
-        // Invariant: `bin` only creates entries for splats that projected.
-        let sp = projected.get(i).expect("binned splats projected");
-        let f = splats.feature(i);
-        let (bx, by) = pixels_in(&sp.bounds, &xs, &ys);
+        let sp = projected.hot(i);
+        let f = cache.feature(splats, i);
+        let rows = (sp.rows[0] as usize).max(ys.start)..(sp.rows[1] as usize).min(ys.end);
         slot.fill(0.0);
         let mut blended = false;
-        for py in by {
-            for px in bx.clone() {
+        for py in rows {
+            let row = Row::new(sp, py as f64 + 0.5);
+            for px in row.span(sp, &xs) {
                 let k = (py - ys.start) * tw + (px - xs.start);
                 let pg = &mut pix_g[k];
                 if j as u32 >= pg.st.n_contrib {
@@ -368,19 +463,20 @@ fn backward_tile(
                 }
                 blended = true;
                 let gf = &g_feat[k * c..(k + 1) * c];
-                backward_hit(sp, f, j, px, py, pg, gf, &mut slot);
+                backward_hit(sp, f, j, &row, px, pg, gf, &mut slot);
             }
         }
         if !blended {
             continue;
         }
         let dst = &mut slots[j * stride..(j + 1) * stride];
-        project_backward_camera(cam, sp, &ProjectedGrad::from_slice(&slot[..PROJ_GRAD_LEN]))
-            .write(&mut dst[..PARAMS]);
+        let grad = ProjectedGrad::from_slice(&slot[..PROJ_GRAD_LEN]);
+        project_backward_camera(cam, sp, &projected.cold(i), &grad).write(&mut dst[..PARAMS]);
         dst[PARAMS..].copy_from_slice(&slot[PROJ_GRAD_LEN..]);
         keys[j] = base + i as u32;
     }
     g_bg
+}
 }
 
 /// One pixel's output gradients and its reverse-pass state (`T` after the current entry, and the
@@ -402,19 +498,19 @@ struct PixelGrads {
 /// Entry `j` (splat features `f`) at pixel `(px, py)`, back to front: `∂L/∂α = T_before (Q − R)`,
 /// then `R ← α Q + (1 − α) R` (module doc); adds this pixel's share to the entry's gradient `slot`.
 #[allow(clippy::too_many_arguments)]
-#[inline]
+#[inline(always)]
 fn backward_hit(
-    sp: &Projected,
+    sp: &HotSplat,
     f: &[f64],
     j: usize,
+    row: &Row,
     px: usize,
-    py: usize,
     g: &mut PixelGrads,
     g_feat: &[f64],
     slot: &mut [f64],
 ) {
-    let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);
-    let Some(hit) = eval_hit(sp, x, y) else {
+    let (x, y) = (px as f64 + 0.5, row.y);
+    let Some(hit) = eval_row(sp, row, x) else {
         return;
     };
     let st = &g.st;
@@ -422,7 +518,8 @@ fn backward_hit(
     let alpha = hit.alpha;
     let t_before = g.t / (1.0 - alpha);
     let w = alpha * t_before;
-    let m = distortion_m(hit.depth);
+    let inv_d = 1.0 / hit.depth;
+    let m = distortion_m(inv_d);
     let e = m * m * a_tot - 2.0 * m * st.m1 + st.m2;
     let q = g_feat.iter().zip(f).map(|(a, b)| a * b).sum::<f64>()
         + g.g_a
@@ -431,8 +528,7 @@ fn backward_hit(
         + g.dist * e;
     let g_alpha = t_before * (q - g.r);
     g.r = alpha * q + (1.0 - alpha) * g.r;
-    let mut g_depth =
-        w * g.g_s + g.dist * 2.0 * w * (m * a_tot - st.m1) * distortion_dm_dd(hit.depth);
+    let mut g_depth = w * g.g_s + g.dist * 2.0 * w * (m * a_tot - st.m1) * distortion_dm_dd(inv_d);
     if j as u32 == st.median {
         g_depth += g.median;
     }
@@ -465,10 +561,9 @@ fn backward_hit(
         let gu = 2.0 * hit.u * g_rho + g_depth * sp.tw.x;
         let gv = 2.0 * hit.v * g_rho + g_depth * sp.tw.y;
         g_tw += g_depth * DVec3::new(hit.u, hit.v, 1.0);
-        let pz = hit.p.z;
-        let gp = DVec3::new(gu / pz, gv / pz, -(gu * hit.u + gv * hit.v) / pz);
-        let gk = hit.l.cross(gp);
-        let gl = gp.cross(hit.k);
+        let gp = hit.inv_pz * DVec3::new(gu, gv, -(gu * hit.u + gv * hit.v));
+        let gk = row.l.cross(gp);
+        let gl = gp.cross(x * sp.tw - sp.tu);
         g_tu -= gk;
         g_tv -= gl;
         g_tw += x * gk + y * gl;

@@ -8,7 +8,7 @@
 //! per-view projections alive at once stay bounded.
 
 use super::{
-    bin, distortion_m, eval_hit, pixels_in, prefetch, tile_pixels, Bins, Budget, Projections,
+    distortion_m, eval_row, prefetch, tile_pixels, Bins, Budget, Frame, Projections, Row,
     PREFETCH_AHEAD, T_MEDIAN, T_MIN,
 };
 use crate::camera::Camera;
@@ -148,6 +148,8 @@ struct ViewOut<'a> {
     distortion: &'a mut [f64],
 }
 
+const PIXEL_BYTES: usize = std::mem::size_of::<PixelState>();
+
 /// Number of scalar outputs per pixel besides the features: alpha, depth, median, normal(3),
 /// distortion.
 const EXTRA: usize = 7;
@@ -167,6 +169,95 @@ pub(crate) fn wave_end(
         end += 1;
     }
     end
+}
+
+/// What the views of one object share within a call: the splats' [`Frame`]s, and their features
+/// in rows aligned to cache lines (for `C ≤ 8`, one line per splat, where the features' own array
+/// puts a row across two lines; the loops read them at random places, so lines count).
+pub(crate) struct ObjectCache {
+    pub(crate) frames: Vec<Frame>,
+    /// Empty for `C > 8` (the loops then read [`Splats::feature`]).
+    lines: Vec<FeatureLine>,
+    channels: usize,
+}
+
+/// Eight f64 on one cache line.
+#[derive(Clone, Copy, Debug, Default)]
+#[repr(C, align(64))]
+struct FeatureLine([f64; 8]);
+
+impl ObjectCache {
+    fn new(splats: &Splats) -> ObjectCache {
+        let c = splats.channels;
+        let lines = if c <= 8 {
+            (0..splats.len())
+                .into_par_iter()
+                .with_min_len(4096)
+                .map(|i| {
+                    let mut l = FeatureLine::default();
+                    l.0[..c].copy_from_slice(splats.feature(i));
+                    l
+                })
+                .collect()
+        } else {
+            vec![]
+        };
+        ObjectCache {
+            frames: Frame::all(splats),
+            lines,
+            channels: c,
+        }
+    }
+
+    /// Splat `i`'s features (the same values as `splats.feature(i)`).
+    #[inline(always)]
+    pub(crate) fn feature<'a>(&'a self, splats: &'a Splats, i: usize) -> &'a [f64] {
+        match self.lines.get(i) {
+            Some(l) => &l.0[..self.channels],
+            None => splats.feature(i),
+        }
+    }
+
+    fn heap_bytes(&self) -> usize {
+        self.frames.len() * std::mem::size_of::<Frame>()
+            + self.lines.len() * std::mem::size_of::<FeatureLine>()
+    }
+}
+
+/// The [`ObjectCache`]s of the objects of the current wave, kept while the following waves use
+/// them.
+pub(crate) struct FrameCache {
+    objects: Vec<Option<ObjectCache>>,
+}
+
+impl FrameCache {
+    pub(crate) fn new(objects: usize) -> FrameCache {
+        FrameCache {
+            objects: (0..objects).map(|_| None).collect(),
+        }
+    }
+
+    /// Drops the caches of objects outside `wave` and computes the missing ones.
+    pub(crate) fn prepare(&mut self, objects: &[&Splats], wave: &[ViewJob]) {
+        let needed = |b: usize| wave.iter().any(|j| j.object == b);
+        for (b, f) in self.objects.iter_mut().enumerate() {
+            if !needed(b) {
+                *f = None;
+            } else if f.is_none() {
+                *f = Some(ObjectCache::new(objects[b]));
+            }
+        }
+    }
+
+    /// Object `b`'s cache (after [`FrameCache::prepare`] for a wave holding it).
+    pub(crate) fn get(&self, b: usize) -> &ObjectCache {
+        // Invariant: `prepare` filled every object of the wave being processed.
+        self.objects[b].as_ref().expect("prepared object")
+    }
+
+    pub(crate) fn heap_bytes(&self) -> usize {
+        self.objects.iter().flatten().map(|o| o.heap_bytes()).sum()
+    }
 }
 
 /// Renders one object from one camera.
@@ -203,20 +294,32 @@ pub fn render_views_with(
     let c = objects[first.object].channels;
     let hw = w * h;
     let mut img = ViewImages::zeros(jobs.len(), w, h, c);
+    let _image_memory = lgaa_tensor::memory::ScratchGuard::new(img.heap_bytes());
     let mut outs = img.views_mut();
     let mut states = Vec::with_capacity(jobs.len());
+    let mut frames = FrameCache::new(objects.len());
     let mut start = 0;
     while start < jobs.len() {
         let end = wave_end(objects, jobs, start, budget.wave_splats);
         let wave = &jobs[start..end];
+        frames.prepare(objects, wave);
         let views: Vec<(Projections, Bins)> = wave
             .par_iter()
             .map(|job| {
-                let projected = Projections::new(objects[job.object], job.camera);
-                let bins = bin(&projected, w, h);
-                (projected, bins)
+                Projections::new_binned(
+                    objects[job.object],
+                    &frames.get(job.object).frames,
+                    job.camera,
+                )
             })
             .collect();
+        let _wave_memory = lgaa_tensor::memory::ScratchGuard::new(
+            views
+                .iter()
+                .map(|(p, b)| p.heap_bytes() + b.heap_bytes())
+                .sum::<usize>()
+                + frames.heap_bytes(),
+        );
         let n_tiles = views[0].1.ranges.len();
         let tiles: Vec<(Vec<f64>, Vec<PixelState>)> = (0..wave.len() * n_tiles)
             .into_par_iter()
@@ -226,9 +329,13 @@ pub fn render_views_with(
                 let (xs, ys) = tile_pixels(t, bins.tiles_x, w, h);
                 let (s, e) = bins.ranges[t];
                 let splats = objects[wave[j].object];
-                shade_tile(splats, projected, &bins.entries[s..e], xs, ys)
+                let cache = frames.get(wave[j].object);
+                shade_tile(splats, cache, projected, &bins.entries[s..e], xs, ys)
             })
             .collect();
+        let _tile_memory = lgaa_tensor::memory::ScratchGuard::new(
+            wave.len() * hw * ((c + EXTRA) * std::mem::size_of::<f64>() + 2 * PIXEL_BYTES),
+        );
         let pixels: Vec<Vec<PixelState>> = outs[start..end]
             .par_iter_mut()
             .zip(wave)
@@ -290,12 +397,14 @@ struct Blend {
     done: bool,
 }
 
+multiversion! {
 /// Front-to-back blending of one tile's pixels over its sorted list (FACTS §6), entry by entry: each
 /// entry visits only the pixels of its [`super::hit_bounds`] box, so each pixel still sees the
 /// entries in list order and the sums are the per-pixel loop's, operation for operation. Returns
 /// `C + 7` outputs per pixel (row-major in the tile) and the pixels' states.
 fn shade_tile(
     splats: &Splats,
+    cache: &ObjectCache,
     projected: &Projections,
     list: &[u32],
     xs: std::ops::Range<usize>,
@@ -325,21 +434,21 @@ fn shade_tile(
         }
         if let Some(&ahead) = list.get(j + PREFETCH_AHEAD) {
             projected.prefetch(ahead as usize);
-            prefetch(splats.feature(ahead as usize));
+            prefetch(cache.feature(splats, ahead as usize));
         }
         // Each entry is visited once per tile, so it is read in place (no gather).
-        // Invariant: `bin` only creates entries for splats that projected.
-        let sp = projected.get(si as usize).expect("binned splats projected");
-        let (bx, by) = pixels_in(&sp.bounds, &xs, &ys);
-        let feat = splats.feature(si as usize);
-        for py in by {
-            for px in bx.clone() {
+        let sp = projected.hot(si as usize);
+        let rows = (sp.rows[0] as usize).max(ys.start)..(sp.rows[1] as usize).min(ys.end);
+        let feat = cache.feature(splats, si as usize);
+        for py in rows {
+            let row = Row::new(sp, py as f64 + 0.5);
+            for px in row.span(sp, &xs) {
                 let k = (py - ys.start) * tw + (px - xs.start);
                 let b = &mut px_state[k];
                 if b.done {
                     continue;
                 }
-                let Some(hit) = eval_hit(sp, px as f64 + 0.5, py as f64 + 0.5) else {
+                let Some(hit) = eval_row(sp, &row, px as f64 + 0.5) else {
                     continue;
                 };
                 let test_t = b.t * (1.0 - hit.alpha);
@@ -351,7 +460,7 @@ fn shade_tile(
                 }
                 let w = hit.alpha * b.t;
                 // Distortion, L2 form (FACTS §6): A = 1 − T before this splat, M1/M2 over the earlier ones.
-                let m = distortion_m(hit.depth);
+                let m = distortion_m(1.0 / hit.depth);
                 b.dist += (m * m * (1.0 - b.t) + b.m2 - 2.0 * m * b.m1) * w;
                 b.m1 += m * w;
                 b.m2 += m * m * w;
@@ -398,4 +507,5 @@ fn shade_tile(
         });
     }
     (out, states)
+}
 }

@@ -48,6 +48,41 @@
 //! no gradient. Expected depth is normalised, `Σ w·d / α` (0 where `α = 0`; where `α > 0` it is
 //! ≥ 1/255, so the division is safe), and differentiated through both sums.
 
+/// Defines `$name` with its body compiled twice — for AVX2 + FMA (which brings SSE4.1's
+/// one-instruction `floor`/`trunc`/`ceil`, calls on baseline x86-64) and for the baseline target —
+/// and runs the first the CPU supports. Rust never fuses a multiply and an add on its own and the
+/// vectoriser never reorders float sums, so both versions compute the same bits.
+macro_rules! multiversion {
+    (
+        $(#[$meta:meta])*
+        $vis:vis fn $name:ident $(<$T:ident : $B:path>)? ( $($arg:ident : $ty:ty),* $(,)? )
+            $(-> $ret:ty)? $body:block
+    ) => {
+        $(#[$meta])*
+        #[allow(clippy::too_many_arguments)]
+        $vis fn $name $(<$T: $B>)? ( $($arg: $ty),* ) $(-> $ret)? {
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            fn imp $(<$T: $B>)? ( $($arg: $ty),* ) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                fn v3 $(<$T: $B>)? ( $($arg: $ty),* ) $(-> $ret)? {
+                    imp $(::<$T>)? ( $($arg),* )
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the CPU supports the features v3 was compiled for (checked above).
+                    return unsafe { v3 $(::<$T>)? ( $($arg),* ) };
+                }
+            }
+            imp $(::<$T>)? ( $($arg),* )
+        }
+    };
+}
+
 pub mod backward;
 pub mod bins;
 pub mod forward;
@@ -83,15 +118,17 @@ pub const MIN_RADIUS: f64 = 3.0 * 0.707106;
 /// The 3σ contour as a quadric: `t = (9, 9, −1)`.
 pub const BBOX_T: [f64; 3] = [9.0, 9.0, -1.0];
 
-/// The distortion's depth mapping `m(d) = far/(far − near) · (1 − near/d)` (FACTS §6).
-#[inline]
-pub fn distortion_m(d: f64) -> f64 {
-    FAR / (FAR - NEAR) * (1.0 - NEAR / d)
+/// The distortion's depth mapping `m(d) = far/(far − near) · (1 − near/d)` (FACTS §6), from
+/// `1/d` (the loops divide once for `m` and its derivative).
+#[inline(always)]
+pub fn distortion_m(inv_d: f64) -> f64 {
+    FAR / (FAR - NEAR) * (1.0 - NEAR * inv_d)
 }
 
-#[inline]
-pub fn distortion_dm_dd(d: f64) -> f64 {
-    FAR * NEAR / ((FAR - NEAR) * d * d)
+/// `dm/dd = far·near / ((far − near)·d²)`, from `1/d`.
+#[inline(always)]
+pub fn distortion_dm_dd(inv_d: f64) -> f64 {
+    FAR * NEAR / (FAR - NEAR) * (inv_d * inv_d)
 }
 
 /// Rotation matrix of a unit quaternion `(w, x, y, z)`.
@@ -184,6 +221,71 @@ pub struct Projected {
     pub bounds: [f64; 4],
 }
 
+/// What the per-pixel loops read of a projected splat, packed into 128 bytes (two cache lines, and
+/// aligned to them): the loops read the splats of a tile in depth order, i.e. at random places, and
+/// those reads — not the arithmetic — bound them, so each byte left out of here counts.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C, align(64))]
+pub struct HotSplat {
+    pub tu: DVec3,
+    pub tv: DVec3,
+    pub tw: DVec3,
+    pub centre: DVec2,
+    pub opacity: f64,
+    pub normal: DVec3,
+    /// [`Projected::rho_cut`] rounded up to `f32`: it only spares the exponential of pixels that
+    /// are certainly skipped (the exact `α ≥ 1/255` test still decides), so a larger value changes
+    /// no result.
+    pub rho_cut: f32,
+    /// Pixel rows `[rows[0], rows[1])` of [`Projected::bounds`], clipped to the image.
+    pub rows: [u16; 2],
+}
+
+const _: () = assert!(std::mem::size_of::<HotSplat>() == 128);
+
+/// What the reverse pass and the binning read of a projected splat, besides its [`HotSplat`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ColdSplat {
+    pub flip: f64,
+    pub bbox_d: f64,
+    /// [`Projected::tiles`]; an empty rectangle marks a culled splat.
+    pub tiles: [u32; 4],
+}
+
+/// Images may be at most this tall ([`HotSplat::rows`] are `u16`).
+pub const MAX_HEIGHT: usize = u16::MAX as usize;
+
+impl Projected {
+    /// The loops' part, for an image `height` rows tall (at most [`MAX_HEIGHT`]).
+    pub fn hot(&self, height: usize) -> HotSplat {
+        let r = self.rho_cut as f32;
+        let rho_cut = if (r as f64) < self.rho_cut || r.is_nan() {
+            r.next_up()
+        } else {
+            r
+        };
+        let (_, rows) = pixels_in(&self.bounds, &(0..1), &(0..height.min(MAX_HEIGHT)));
+        HotSplat {
+            tu: self.tu,
+            tv: self.tv,
+            tw: self.tw,
+            centre: self.centre,
+            opacity: self.opacity,
+            normal: self.normal,
+            rho_cut,
+            rows: [rows.start as u16, rows.end as u16],
+        }
+    }
+
+    pub fn cold(&self) -> ColdSplat {
+        ColdSplat {
+            flip: self.flip,
+            bbox_d: self.bbox_d,
+            tiles: self.tiles,
+        }
+    }
+}
+
 /// A conservative screen box of the pixels a splat can hit: `ρ = min(ρ3d, ρ2d) ≤ rho_cut` needs
 /// `ρ2d ≤ rho_cut` (a disc of radius `√(rho_cut/2)` around `c`) or `ρ3d ≤ rho_cut`: the image of the
 /// splat's disc `u² + v² ≤ R²`, `R² = rho_cut`. That image is the conic whose dual is
@@ -194,6 +296,7 @@ pub struct Projected {
 /// box is unbounded. Both parts are padded (relative 1e-6 on `R²`, 1e-3 px and 1e-12 relative on the
 /// squared half extent) far beyond rounding, so the box only ever removes pixels the exact per-pixel
 /// test would skip; `tests/bounds.rs` checks that on random and degenerate splats.
+#[inline(always)]
 pub fn hit_bounds(tu: DVec3, tv: DVec3, tw: DVec3, centre: DVec2, rho_cut: f64) -> [f64; 4] {
     const UNBOUNDED: [f64; 4] = [
         f64::NEG_INFINITY,
@@ -225,19 +328,55 @@ pub fn hit_bounds(tu: DVec3, tv: DVec3, tw: DVec3, centre: DVec2, rho_cut: f64) 
     b
 }
 
+/// The view-independent part of a splat's projection: its world tangents `s_u·R[:,0]`,
+/// `s_v·R[:,1]` and normal axis `R[:,2]` (`R` from the normalised quaternion). Computed once per
+/// splat for all the views of a call.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Frame {
+    pub tu: DVec3,
+    pub tv: DVec3,
+    pub normal: DVec3,
+}
+
+impl Frame {
+    /// Splat `i`'s frame.
+    pub fn of(splats: &Splats, i: usize) -> Frame {
+        let (q, _) = normalise_quat(splats.quaternions[i]).unwrap_or(([1.0, 0.0, 0.0, 0.0], 1.0));
+        let r = quat_to_mat(q);
+        let [su, sv] = splats.scales[i];
+        Frame {
+            tu: su * r.x_axis,
+            tv: sv * r.y_axis,
+            normal: r.z_axis,
+        }
+    }
+
+    /// Every splat's frame (parallel).
+    pub fn all(splats: &Splats) -> Vec<Frame> {
+        (0..splats.len())
+            .into_par_iter()
+            .with_min_len(1024)
+            .map(|i| Frame::of(splats, i))
+            .collect()
+    }
+}
+
 /// Splat `i` from `cam`, or `None` when it is culled (see the module doc).
 pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
-    let (q, _) = normalise_quat(splats.quaternions[i]).unwrap_or(([1.0, 0.0, 0.0, 0.0], 1.0));
-    let r = quat_to_mat(q);
-    let [su, sv] = splats.scales[i];
+    project_frame(splats, i, &Frame::of(splats, i), cam)
+}
+
+/// [`project`] with the splat's [`Frame`] computed beforehand (the same result, bit for bit).
+#[inline(always)]
+pub fn project_frame(splats: &Splats, i: usize, frame: &Frame, cam: &Camera) -> Option<Projected> {
     let mu = DVec3::from_array(splats.positions[i]);
-    let a = cam.r_cw * (su * r.x_axis);
-    let b = cam.r_cw * (sv * r.y_axis);
+    let a = cam.r_cw * frame.tu;
+    let b = cam.r_cw * frame.tv;
     let pc = cam.r_cw * mu + cam.t_cw;
     if !(pc.z > NEAR) {
         return None; // official in_frustum: p_view.z <= 0.2 is culled (also catches NaN)
     }
-    let n = cam.r_cw * r.z_axis;
+    let n = cam.r_cw * frame.normal;
     let cos = -pc.dot(n);
     if cos == 0.0 {
         return None; // official: an exactly edge-on splat is culled
@@ -285,17 +424,13 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
     );
     // Official getRect: (int)((p − r)/16) and (int)((p + r + 15)/16), clamped to the grid; `as`
     // saturates and truncates toward zero like the C cast for the values that survive the clamp.
-    let lo = |p: f64, g: f64| ((p - radius) / TILE as f64).trunc().clamp(0.0, g) as u32;
-    let hi = |p: f64, g: f64| {
-        ((p + radius + (TILE - 1) as f64) / TILE as f64)
-            .trunc()
-            .clamp(0.0, g) as u32
-    };
+    // (Plain expressions rather than closures: closures are not inlined into the AVX2 build.)
+    let t = TILE as f64;
     let tiles = [
-        lo(centre.x, gx),
-        hi(centre.x, gx),
-        lo(centre.y, gy),
-        hi(centre.y, gy),
+        ((centre.x - radius) / t).trunc().clamp(0.0, gx) as u32,
+        ((centre.x + radius + (t - 1.0)) / t).trunc().clamp(0.0, gx) as u32,
+        ((centre.y - radius) / t).trunc().clamp(0.0, gy) as u32,
+        ((centre.y + radius + (t - 1.0)) / t).trunc().clamp(0.0, gy) as u32,
     ];
     if tiles[1] <= tiles[0] || tiles[3] <= tiles[2] {
         return None;
@@ -340,69 +475,163 @@ impl Default for Budget {
 }
 
 /// Splats per chunk of [`Projections`] (a power of two).
-const PROJECTION_CHUNK: usize = 4096;
+pub(crate) const PROJECTION_CHUNK: usize = 4096;
 
-/// Every splat of one object projected from one camera (`None` where culled), indexed by splat.
-/// Stored in chunks of [`PROJECTION_CHUNK`] splats, filled in parallel: small allocations that the
-/// allocator recycles from call to call, where one array of ~200 bytes per splat would be fresh
-/// pages (page faults) every time.
+/// Every splat of one object projected from one camera, indexed by splat, as the loops' part
+/// ([`HotSplat`]) and the rest ([`ColdSplat`]; an empty tile rectangle where culled). Stored in
+/// chunks of [`PROJECTION_CHUNK`] splats, filled in parallel: small allocations that the allocator
+/// recycles from call to call, where one array of ~160 bytes per splat would be fresh pages (page
+/// faults) every time.
 #[derive(Clone, Debug, Default)]
 pub struct Projections {
-    chunks: Vec<Vec<Option<Projected>>>,
+    chunks: Vec<ProjectedChunk>,
+}
+
+/// One chunk of [`Projections`].
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ProjectedChunk {
+    pub(crate) hot: Vec<HotSplat>,
+    pub(crate) cold: Vec<ColdSplat>,
+}
+
+impl ColdSplat {
+    /// Not culled.
+    #[inline]
+    pub fn visible(&self) -> bool {
+        self.tiles[0] < self.tiles[1] && self.tiles[2] < self.tiles[3]
+    }
 }
 
 impl Projections {
-    /// Projects every splat of `splats` from `cam` (parallel over chunks of splats).
-    pub fn new(splats: &Splats, cam: &Camera) -> Projections {
+    /// Projects every splat of `splats` (with their `frames`, [`Frame::all`]) from `cam`, parallel
+    /// over chunks of splats.
+    pub fn new(splats: &Splats, frames: &[Frame], cam: &Camera) -> Projections {
+        Projections::with_chunks(splats, frames, cam, |_, _| ()).0
+    }
+
+    /// As [`Projections::new`], also binning the view into tiles (the binning's per-chunk pass runs
+    /// on each chunk right after its projection, while it is in cache).
+    pub fn new_binned(
+        splats: &Splats,
+        frames: &[Frame],
+        cam: &Camera,
+    ) -> (Projections, bins::Bins) {
+        let (tiles_x, tiles_y) = (cam.width.div_ceil(TILE), cam.height.div_ceil(TILE));
+        let (p, parts) = Projections::with_chunks(splats, frames, cam, |c, chunk| {
+            bins::ChunkBins::new(chunk, c * PROJECTION_CHUNK, tiles_x, tiles_y)
+        });
+        (p, bins::Bins::from_chunks(&parts, tiles_x, tiles_y))
+    }
+
+    /// Projects chunk by chunk in parallel, running `then(c, chunk)` on each chunk as it is done.
+    fn with_chunks<T: Send>(
+        splats: &Splats,
+        frames: &[Frame],
+        cam: &Camera,
+        then: impl Fn(usize, &ProjectedChunk) -> T + Sync,
+    ) -> (Projections, Vec<T>) {
         let n = splats.len();
-        Projections {
-            chunks: (0..n.div_ceil(PROJECTION_CHUNK))
-                .into_par_iter()
-                .map(|c| {
-                    (c * PROJECTION_CHUNK..((c + 1) * PROJECTION_CHUNK).min(n))
-                        .map(|i| project(splats, i, cam))
-                        .collect()
-                })
-                .collect(),
-        }
+        let (chunks, extra): (Vec<ProjectedChunk>, Vec<T>) = (0..n.div_ceil(PROJECTION_CHUNK))
+            .into_par_iter()
+            .map(|c| {
+                let chunk = project_chunk(
+                    splats,
+                    frames,
+                    cam,
+                    c * PROJECTION_CHUNK..((c + 1) * PROJECTION_CHUNK).min(n),
+                );
+                let t = then(c, &chunk);
+                (chunk, t)
+            })
+            .unzip();
+        (Projections { chunks }, extra)
     }
 
-    /// Splat `i`'s projection (`None` where culled or out of range).
+    /// Splat `i`'s loop data (a default value where `i` is out of range).
     #[inline]
-    pub fn get(&self, i: usize) -> Option<&Projected> {
+    pub fn hot(&self, i: usize) -> &HotSplat {
+        static NONE: HotSplat = HotSplat {
+            tu: DVec3::ZERO,
+            tv: DVec3::ZERO,
+            tw: DVec3::ZERO,
+            centre: DVec2::ZERO,
+            opacity: 0.0,
+            normal: DVec3::ZERO,
+            rho_cut: 0.0,
+            rows: [0, 0],
+        };
         self.chunks
-            .get(i / PROJECTION_CHUNK)?
-            .get(i % PROJECTION_CHUNK)?
-            .as_ref()
+            .get(i / PROJECTION_CHUNK)
+            .and_then(|c| c.hot.get(i % PROJECTION_CHUNK))
+            .unwrap_or(&NONE)
     }
 
-    /// Hints the CPU to load splat `i`'s projection without reading it (a read of the `Option`
-    /// would wait for the very cache miss the hint is meant to hide).
+    /// Splat `i`'s other data (culled where `i` is out of range).
+    #[inline]
+    pub fn cold(&self, i: usize) -> ColdSplat {
+        self.chunks
+            .get(i / PROJECTION_CHUNK)
+            .and_then(|c| c.cold.get(i % PROJECTION_CHUNK))
+            .copied()
+            .unwrap_or_default()
+    }
+
+    /// Hints the CPU to load splat `i`'s loop data (both of its cache lines).
     #[inline(always)]
     pub(crate) fn prefetch(&self, i: usize) {
-        if let Some(slot) = self
+        if let Some(h) = self
             .chunks
             .get(i / PROJECTION_CHUNK)
-            .and_then(|c| c.get(i % PROJECTION_CHUNK))
+            .and_then(|c| c.hot.get(i % PROJECTION_CHUNK))
         {
-            prefetch(slot);
+            prefetch(h);
         }
     }
 
-    /// The projected (not culled) splats with their indices, in index order.
-    pub fn iter(&self) -> impl Iterator<Item = (usize, &Projected)> + '_ {
-        self.chunks.iter().enumerate().flat_map(|(c, chunk)| {
-            chunk
-                .iter()
-                .enumerate()
-                .filter_map(move |(k, p)| p.as_ref().map(|p| (c * PROJECTION_CHUNK + k, p)))
-        })
+    /// Hints the CPU to load splat `i`'s [`ColdSplat`] (the reverse pass reads it once per entry).
+    #[inline(always)]
+    pub(crate) fn prefetch_cold(&self, i: usize) {
+        if let Some(c) = self
+            .chunks
+            .get(i / PROJECTION_CHUNK)
+            .and_then(|c| c.cold.get(i % PROJECTION_CHUNK))
+        {
+            prefetch(c);
+        }
     }
 
     /// Bytes of its buffers.
     pub fn heap_bytes(&self) -> usize {
-        self.chunks.iter().map(|c| c.len()).sum::<usize>()
-            * std::mem::size_of::<Option<Projected>>()
+        self.chunks.iter().map(|c| c.hot.len()).sum::<usize>()
+            * (std::mem::size_of::<HotSplat>() + std::mem::size_of::<ColdSplat>())
+    }
+}
+
+multiversion! {
+    /// Splats `range` projected from `cam`.
+    fn project_chunk(
+        splats: &Splats,
+        frames: &[Frame],
+        cam: &Camera,
+        range: std::ops::Range<usize>,
+    ) -> ProjectedChunk {
+        let mut chunk = ProjectedChunk {
+            hot: Vec::with_capacity(range.len()),
+            cold: Vec::with_capacity(range.len()),
+        };
+        for i in range {
+            match project_frame(splats, i, &frames[i], cam) {
+                Some(p) => {
+                    chunk.hot.push(p.hot(cam.height));
+                    chunk.cold.push(p.cold());
+                }
+                None => {
+                    chunk.hot.push(HotSplat::default());
+                    chunk.cold.push(ColdSplat::default());
+                }
+            }
+        }
+        chunk
     }
 }
 
@@ -483,10 +712,16 @@ impl WorldGrad {
 
 /// The camera part of the reverse of [`project`]: from the gradient of a projected splat `p` to
 /// its world-space [`WorldGrad`].
-pub fn project_backward_camera(cam: &Camera, p: &Projected, g: &ProjectedGrad) -> WorldGrad {
+#[inline(always)]
+pub fn project_backward_camera(
+    cam: &Camera,
+    p: &HotSplat,
+    c: &ColdSplat,
+    g: &ProjectedGrad,
+) -> WorldGrad {
     let t = DVec3::from_array(BBOX_T);
     // Centre c = (f·(Tu∘Tw), f·(Tv∘Tw)), f = t/d, d = t·(Tw∘Tw).
-    let d = p.bbox_d;
+    let d = c.bbox_d;
     let (mut gtu, mut gtv, mut gtw) = (g.tu, g.tv, g.tw);
     gtu += g.centre.x * t * p.tw / d;
     gtv += g.centre.y * t * p.tw / d;
@@ -505,7 +740,7 @@ pub fn project_backward_camera(cam: &Camera, p: &Projected, g: &ProjectedGrad) -
         mu: rt * col(2),
         tu: rt * col(0),
         tv: rt * col(1),
-        normal: p.flip * (rt * g.normal),
+        normal: c.flip * (rt * g.normal),
         opacity: g.opacity,
     }
 }
@@ -546,7 +781,11 @@ pub fn project_backward(
     p: &Projected,
     g: &ProjectedGrad,
 ) -> SplatGrad {
-    world_backward(splats, i, &project_backward_camera(cam, p, g))
+    world_backward(
+        splats,
+        i,
+        &project_backward_camera(cam, &p.hot(cam.height), &p.cold(), g),
+    )
 }
 
 /// One splat evaluated at one pixel (everything the reverse pass needs to differentiate it).
@@ -561,28 +800,122 @@ pub struct Hit {
     pub low_pass: bool,
     pub u: f64,
     pub v: f64,
-    pub k: DVec3,
-    pub l: DVec3,
+    /// `p = k × l` with `k = x·Tw − Tu`, `l = y·Tw − Tv`, and `1/p.z` (`(u, v) = p.xy/p.z`).
     pub p: DVec3,
+    pub inv_pz: f64,
     pub depth: f64,
 }
 
+/// What one pixel row `y` shares for one splat: with `l = y·Tw − Tv`, the pixel `(x, y)` has
+/// `p = k × l = (x·Tw − Tu) × l = x·(Tw × l) − (Tu × l)`, linear in `x`, so each pixel costs three
+/// multiplies for `p`, and the row's pixels that can hit are an interval ([`Row::span`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Row {
+    pub y: f64,
+    pub l: DVec3,
+    /// `Tw × l` and `Tu × l`: `p = x·a − b`.
+    pub a: DVec3,
+    pub b: DVec3,
+    /// `(c.y − y)²` of the low-pass term.
+    pub dy2: f64,
+}
+
+impl Row {
+    #[inline(always)]
+    pub fn new(sp: &HotSplat, y: f64) -> Row {
+        let l = y * sp.tw - sp.tv;
+        let dy = sp.centre.y - y;
+        Row {
+            y,
+            l,
+            a: sp.tw.cross(l),
+            b: sp.tu.cross(l),
+            dy2: dy * dy,
+        }
+    }
+
+    /// The columns of `cols` whose pixel centres can pass [`eval_row`]'s `ρ ≤ rho_cut` test (a
+    /// superset). `ρ = min(ρ3d, ρ2d)`, so a hit needs `ρ3d ≤ R²` or `ρ2d ≤ R²` (`R²` = the cut-off
+    /// padded as in [`hit_bounds`]). On the row, `ρ3d ≤ R²` is the quadratic
+    /// `q(x) = |x·a.xy − b.xy|² − R²·(x·a.z − b.z)² ≤ 0` (`ρ3d = |p.xy|²/p.z²`): between its roots
+    /// when its leading coefficient is positive (the conic is an ellipse, or the row crosses it in
+    /// a bounded piece), and `ρ2d ≤ R²` is a disc's chord. The union's hull, widened by
+    /// 1e-3 px plus a relative 1e-7, is returned; a row where `q` opens downwards, is nearly flat
+    /// or not finite keeps all of `cols`. `tests/bounds.rs` checks that no accepted pixel is left
+    /// out, on random and degenerate splats.
+    #[inline(always)]
+    pub fn span(&self, sp: &HotSplat, cols: &std::ops::Range<usize>) -> std::ops::Range<usize> {
+        let r2 = sp.rho_cut as f64 * (1.0 + 1e-6) + 1e-6;
+        let (a, b) = (self.a, self.b);
+        let qa = a.x * a.x + a.y * a.y - r2 * a.z * a.z;
+        let size = a.x * a.x + a.y * a.y + r2 * a.z * a.z;
+        if !(qa > 1e-9 * size) {
+            return cols.clone(); // unbounded, nearly parabolic or NaN: no restriction
+        }
+        let h = a.x * b.x + a.y * b.y - r2 * a.z * b.z;
+        let qc = b.x * b.x + b.y * b.y - r2 * b.z * b.z;
+        let disc = h * h - qa * qc;
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        if disc >= -1e-8 * (h * h + (qa * qc).abs()) {
+            let s = disc.max(0.0).sqrt();
+            lo = (h - s) / qa;
+            hi = (h + s) / qa;
+            if !(lo.is_finite() && hi.is_finite()) {
+                return cols.clone(); // overflow (absurd scales): no restriction
+            }
+        } else if disc.is_nan() {
+            return cols.clone();
+        }
+        let chord = 0.5 * r2 - self.dy2;
+        if chord >= 0.0 {
+            let s = chord.sqrt();
+            lo = lo.min(sp.centre.x - s);
+            hi = hi.max(sp.centre.x + s);
+        }
+        if !(lo <= hi) {
+            return cols.start..cols.start; // the row misses both
+        }
+        let pad = 1e-3 + 1e-7 * (lo.abs() + hi.abs());
+        // Pixel `px` has its centre at `px + 0.5`.
+        let first = (lo - pad - 0.5).ceil();
+        let end = (hi + pad - 0.5).floor() + 1.0;
+        // Clamped to `cols` first (plain comparisons: `first`, `end` are not NaN here), so the
+        // conversions are exact.
+        let (a, b) = (cols.start as f64, cols.end as f64);
+        let first = if first > a { first } else { a };
+        let first = (if first < b { first } else { b }) as i32 as usize;
+        let end = if end < b { end } else { b };
+        let end = (if end > first as f64 {
+            end
+        } else {
+            first as f64
+        }) as i32 as usize;
+        first..end
+    }
+}
+
 /// Splat `sp` at pixel centre `(x, y)`, or `None` when skipped (FACTS §6 per-pixel rules). The
-/// forward and the reverse pass both call this, so they take identical decisions.
+/// forward and the reverse pass both evaluate through [`eval_row`], so they take identical
+/// decisions.
 #[inline]
 pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
-    let k = x * sp.tw - sp.tu;
-    let l = y * sp.tw - sp.tv;
-    let p = k.cross(l);
+    let h = sp.hot(MAX_HEIGHT);
+    eval_row(&h, &Row::new(&h, y), x)
+}
+
+/// [`eval_hit`] at column `x` of a [`Row`] (the same result, bit for bit).
+#[inline(always)]
+pub fn eval_row(sp: &HotSplat, row: &Row, x: f64) -> Option<Hit> {
+    let p = x * row.a - row.b;
     if p.z == 0.0 {
         return None;
     }
-    let u = p.x / p.z;
-    let v = p.y / p.z;
+    let inv_pz = 1.0 / p.z;
+    let u = p.x * inv_pz;
+    let v = p.y * inv_pz;
     let rho3d = u * u + v * v;
     let dx = sp.centre.x - x;
-    let dy = sp.centre.y - y;
-    let rho2d = FILTER_INV_SQUARE * (dx * dx + dy * dy);
+    let rho2d = FILTER_INV_SQUARE * (dx * dx + row.dy2);
     let low_pass = !(rho3d <= rho2d);
     let (rho, depth) = if low_pass {
         (rho2d, sp.tw.z)
@@ -591,7 +924,7 @@ pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
     };
     // Non-finite intermediate values (a degenerate splat seen at a grazing angle) are skipped, so
     // finite inputs always give finite images.
-    if !(depth >= NEAR) || !(rho <= sp.rho_cut) {
+    if !(depth >= NEAR) || !(rho <= sp.rho_cut as f64) {
         return None;
     }
     let gauss = (-0.5 * rho).exp();
@@ -608,9 +941,8 @@ pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
         low_pass,
         u,
         v,
-        k,
-        l,
         p,
+        inv_pz,
         depth,
     })
 }
@@ -649,8 +981,9 @@ pub(crate) fn pixels_in(
     xs: &std::ops::Range<usize>,
     ys: &std::ops::Range<usize>,
 ) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+    // Pixel `p` has its centre at `p + 0.5`: the first with `p + 0.5 ≥ b` is `⌈b − 0.5⌉`.
     let lo = |b: f64, r: &std::ops::Range<usize>| {
-        ((b - 0.5).floor().max(r.start as f64).min(r.end as f64)) as usize
+        ((b - 0.5).ceil().max(r.start as f64).min(r.end as f64)) as usize
     };
     let hi = |b: f64, r: &std::ops::Range<usize>| {
         ((b - 0.5).floor() + 1.0)
