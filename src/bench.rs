@@ -250,9 +250,10 @@ pub fn main(args: &[String]) -> Result<(), String> {
 /// - `pairs`: (pixel, splat) pairs the rules define, Σ over tiles of (tile list length × tile pixels),
 ///   over all views; `pairs_per_s` = pairs / forward time;
 /// - `peak_bytes`: peak of `lgaa_tensor::memory` during one forward+backward above the level before
-///   it — tensors plus the renderer's buffers that register through `ScratchGuard` (the per-view state
-///   the graph keeps for the reverse pass, and the reverse pass's per-entry gradient buffer; the
-///   short-lived per-tile buffers are not counted);
+///   it — tensors plus the renderer's buffers, which register through `ScratchGuard` (the f64
+///   images, each wave's projections and per-splat caches, the per-view state the graph keeps for the
+///   reverse pass, the reverse pass's chunk of per-entry gradient slots and its per-splat sums; the
+///   small per-tile buffers are not counted);
 ///   `peak_rss_bytes`: the process's peak resident set (`VmHWM`) after resetting it, which includes
 ///   everything (allocator slack, the scene, the graph).
 /// `tests/reference/bench_gs2d_torch.py` prints the `render_small` case for the dense PyTorch

@@ -3,7 +3,8 @@
 //! - [`camera`]: OpenCV pinhole cameras (orbit, field of view, G-Objaverse JSON).
 //! - [`splats`]: the per-splat parameters of one object, validated.
 //! - [`raster`]: the tiled rasterizer (forward and exact analytic backward, f64 inside, rayon over
-//!   16×16 tiles, deterministic for any thread count). Its module doc lists the rules (FACTS §6).
+//!   (object, view, 16×16 tile) work items, deterministic for any thread count). Its module doc
+//!   lists the rules (FACTS §6).
 //! - [`op`]: [`render_splats_batch`] (B objects × V views) and [`render_splats`] (one object), the
 //!   rasterizer as one autodiff node over `Var`s.
 //! - [`regularisers`]: depth distortion and normal consistency on the rendered images.

@@ -6,7 +6,7 @@
 mod common;
 
 use common::*;
-use lgaa_render::raster::{eval_hit, project, Row};
+use lgaa_render::raster::{eval_hit, project, Plane, Row};
 use lgaa_render::Splats;
 
 fn check(label: &str, s: &Splats, cams: &[lgaa_render::Camera]) -> (usize, usize) {
@@ -19,9 +19,10 @@ fn check(label: &str, s: &Splats, cams: &[lgaa_render::Camera]) -> (usize, usize
             let b = p.bounds;
             let cols = (p.tiles[0] as usize * 16)..(p.tiles[1] as usize * 16).min(cam.width);
             let hot = p.hot(cam.height);
+            let plane = Plane::new(&hot);
             let rows = hot.rows[0] as usize..hot.rows[1] as usize;
             for py in (p.tiles[2] as usize * 16)..(p.tiles[3] as usize * 16).min(cam.height) {
-                let span = Row::new(&hot, py as f64 + 0.5).span(&hot, &cols);
+                let span = Row::new(&hot, &plane, py as f64 + 0.5).span(&hot, &plane, &cols);
                 in_span += span.len();
                 for px in cols.clone() {
                     let (x, y) = (px as f64 + 0.5, py as f64 + 0.5);

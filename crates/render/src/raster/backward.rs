@@ -23,8 +23,8 @@
 use super::forward::{wave_end, FrameCache, ObjectCache, PixelState, ViewJob, ViewState};
 use super::{
     distortion_dm_dd, distortion_m, eval_row, prefetch, project_backward_camera, tile_pixels,
-    world_backward, Budget, HotSplat, ProjectedGrad, Projections, Row, WorldGrad, PREFETCH_AHEAD,
-    PROJ_GRAD_LEN, WORLD_GRAD_LEN,
+    world_backward, Budget, ChannelLoops, HotSplat, Plane, ProjectedGrad, Projections, Row,
+    WorldGrad, PREFETCH_AHEAD, WORLD_GRAD_LEN,
 };
 use crate::camera::Camera;
 use crate::splats::Splats;
@@ -258,17 +258,20 @@ pub fn backward_views_with<T: GradValue>(
                 .map(|(item, slots, keys)| {
                     let (j, t) = (item / n_tiles, item % n_tiles);
                     let job = &jobs[j];
-                    backward_tile(
-                        objects[job.object],
-                        frames.get(job.object),
-                        &projections[j - wave.start],
-                        job.camera,
-                        &states[j],
-                        t,
-                        &grads.view(j, c, hw),
-                        base[job.object] as u32,
-                        slots,
-                        keys,
+                    with_channels!(
+                        c,
+                        L => backward_tile::<T, L>(
+                            objects[job.object],
+                            frames.get(job.object),
+                            &projections[j - wave.start],
+                            job.camera,
+                            &states[j],
+                            t,
+                            &grads.view(j, c, hw),
+                            base[job.object] as u32,
+                            slots,
+                            keys,
+                        )
                     )
                 })
                 .collect();
@@ -368,7 +371,7 @@ multiversion! {
 /// The reverse pass over tile `t` of one view: writes each entry's world-space and feature gradients
 /// (13 + C values) into `slots` and its global splat index (`base` + splat) into `keys` (left [`SKIP`] for
 /// entries no pixel blended); returns the tile's share of the background gradient.
-fn backward_tile<T: GradValue>(
+fn backward_tile<T: GradValue, L: ChannelLoops>(
     splats: &Splats,
     cache: &ObjectCache,
     projected: &Projections,
@@ -440,7 +443,7 @@ fn backward_tile<T: GradValue>(
         }
     }
     let last = pix_g.iter().map(|p| p.st.n_contrib).max().unwrap_or(0) as usize;
-    let mut slot = vec![0.0; PROJ_GRAD_LEN + c];
+    let mut g_f = vec![0.0; c];
     for j in (0..last).rev() {
         if let Some(ahead) = j.checked_sub(PREFETCH_AHEAD) {
             projected.prefetch(list[ahead] as usize);
@@ -451,11 +454,13 @@ fn backward_tile<T: GradValue>(
         let sp = projected.hot(i);
         let f = cache.feature(splats, i);
         let rows = (sp.rows[0] as usize).max(ys.start)..(sp.rows[1] as usize).min(ys.end);
-        slot.fill(0.0);
+        let plane = Plane::new(sp);
+        let mut acc = EntryGrad::default();
+        g_f.fill(0.0);
         let mut blended = false;
         for py in rows {
-            let row = Row::new(sp, py as f64 + 0.5);
-            for px in row.span(sp, &xs) {
+            let row = Row::new(sp, &plane, py as f64 + 0.5);
+            for px in row.span(sp, &plane, &xs) {
                 let k = (py - ys.start) * tw + (px - xs.start);
                 let pg = &mut pix_g[k];
                 if j as u32 >= pg.st.n_contrib {
@@ -463,20 +468,50 @@ fn backward_tile<T: GradValue>(
                 }
                 blended = true;
                 let gf = &g_feat[k * c..(k + 1) * c];
-                backward_hit(sp, f, j, &row, px, pg, gf, &mut slot);
+                backward_hit::<L>(sp, &plane, f, j, &row, px, pg, gf, &mut acc, &mut g_f);
             }
         }
         if !blended {
             continue;
         }
         let dst = &mut slots[j * stride..(j + 1) * stride];
-        let grad = ProjectedGrad::from_slice(&slot[..PROJ_GRAD_LEN]);
+        let grad = acc.projected(sp);
         project_backward_camera(cam, sp, &projected.cold(i), &grad).write(&mut dst[..PARAMS]);
-        dst[PARAMS..].copy_from_slice(&slot[PROJ_GRAD_LEN..]);
+        dst[PARAMS..].copy_from_slice(&g_f);
         keys[j] = base + i as u32;
     }
     g_bg
 }
+}
+
+/// One entry's gradient summed over its pixels (besides the features): with respect to the
+/// [`Plane`] vectors `a, d, e` of `p = x·a + y·d + e`, to `Tw` directly (the hit depth), to the
+/// centre, the opacity and the normal.
+#[derive(Clone, Copy, Debug, Default)]
+struct EntryGrad {
+    a: DVec3,
+    d: DVec3,
+    e: DVec3,
+    tw: DVec3,
+    centre: DVec2,
+    opacity: f64,
+    normal: DVec3,
+}
+
+impl EntryGrad {
+    /// Through `a = Tv × Tw`, `d = Tw × Tu`, `e = Tu × Tv` (for `c = u × v`:
+    /// `∂c/∂u ↦ v × g_c`, `∂c/∂v ↦ g_c × u`) to the projected splat's rows.
+    #[inline(always)]
+    fn projected(&self, sp: &HotSplat) -> ProjectedGrad {
+        ProjectedGrad {
+            tu: self.d.cross(sp.tw) + sp.tv.cross(self.e),
+            tv: sp.tw.cross(self.a) + self.e.cross(sp.tu),
+            tw: self.tw + self.a.cross(sp.tv) + sp.tu.cross(self.d),
+            centre: self.centre,
+            opacity: self.opacity,
+            normal: self.normal,
+        }
+    }
 }
 
 /// One pixel's output gradients and its reverse-pass state (`T` after the current entry, and the
@@ -495,22 +530,25 @@ struct PixelGrads {
     r: f64,
 }
 
-/// Entry `j` (splat features `f`) at pixel `(px, py)`, back to front: `∂L/∂α = T_before (Q − R)`,
-/// then `R ← α Q + (1 − α) R` (module doc); adds this pixel's share to the entry's gradient `slot`.
+/// Entry `j` (splat features `f`) at pixel `(px, row.y)`, back to front: `∂L/∂α = T_before (Q − R)`,
+/// then `R ← α Q + (1 − α) R` (module doc); adds this pixel's share to the entry's gradients
+/// `acc` and `g_f` (features).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn backward_hit(
+fn backward_hit<L: ChannelLoops>(
     sp: &HotSplat,
+    plane: &Plane,
     f: &[f64],
     j: usize,
     row: &Row,
     px: usize,
     g: &mut PixelGrads,
     g_feat: &[f64],
-    slot: &mut [f64],
+    acc: &mut EntryGrad,
+    g_f: &mut [f64],
 ) {
     let (x, y) = (px as f64 + 0.5, row.y);
-    let Some(hit) = eval_row(sp, row, x) else {
+    let Some(hit) = eval_row(sp, plane, row, x) else {
         return;
     };
     let st = &g.st;
@@ -521,11 +559,7 @@ fn backward_hit(
     let inv_d = 1.0 / hit.depth;
     let m = distortion_m(inv_d);
     let e = m * m * a_tot - 2.0 * m * st.m1 + st.m2;
-    let q = g_feat.iter().zip(f).map(|(a, b)| a * b).sum::<f64>()
-        + g.g_a
-        + g.g_s * hit.depth
-        + g.normal.dot(sp.normal)
-        + g.dist * e;
+    let q = L::dot(g_feat, f) + g.g_a + g.g_s * hit.depth + g.normal.dot(sp.normal) + g.dist * e;
     let g_alpha = t_before * (q - g.r);
     g.r = alpha * q + (1.0 - alpha) * g.r;
     let mut g_depth = w * g.g_s + g.dist * 2.0 * w * (m * a_tot - st.m1) * distortion_dm_dd(inv_d);
@@ -533,47 +567,30 @@ fn backward_hit(
         g_depth += g.median;
     }
 
-    for (s, gf) in slot[PROJ_GRAD_LEN..].iter_mut().zip(g_feat) {
-        *s += w * gf;
-    }
-    let gn = w * g.normal;
-    slot[12] += gn.x;
-    slot[13] += gn.y;
-    slot[14] += gn.z;
+    L::axpy(g_f, w, g_feat);
+    acc.normal += w * g.normal;
 
     // α = o·G unless clamped at 0.99 (then constant: exact zero gradient, see the module doc).
     let g_rho = if hit.clamped {
         0.0
     } else {
-        slot[11] += hit.gauss * g_alpha;
+        acc.opacity += hit.gauss * g_alpha;
         -0.5 * sp.opacity * hit.gauss * g_alpha
     };
-    let mut g_tu = DVec3::ZERO;
-    let mut g_tv = DVec3::ZERO;
-    let mut g_tw = DVec3::ZERO;
-    let mut g_c = DVec2::ZERO;
     if hit.low_pass {
         // ρ = 2|c − pix|², depth = Tw.z.
-        g_c = g_rho * 2.0 * super::FILTER_INV_SQUARE * DVec2::new(sp.centre.x - x, sp.centre.y - y);
-        g_tw.z += g_depth;
+        acc.centre +=
+            g_rho * 2.0 * super::FILTER_INV_SQUARE * DVec2::new(sp.centre.x - x, sp.centre.y - y);
+        acc.tw.z += g_depth;
     } else {
-        // ρ = u² + v², depth = u·Tw.x + v·Tw.y + Tw.z, (u, v) = p.xy / p.z, p = k × l.
+        // ρ = u² + v², depth = u·Tw.x + v·Tw.y + Tw.z, (u, v) = p.xy / p.z, p = x·a + y·d + e.
         let gu = 2.0 * hit.u * g_rho + g_depth * sp.tw.x;
         let gv = 2.0 * hit.v * g_rho + g_depth * sp.tw.y;
-        g_tw += g_depth * DVec3::new(hit.u, hit.v, 1.0);
+        acc.tw += g_depth * DVec3::new(hit.u, hit.v, 1.0);
         let gp = hit.inv_pz * DVec3::new(gu, gv, -(gu * hit.u + gv * hit.v));
-        let gk = row.l.cross(gp);
-        let gl = gp.cross(x * sp.tw - sp.tu);
-        g_tu -= gk;
-        g_tv -= gl;
-        g_tw += x * gk + y * gl;
+        acc.a += x * gp;
+        acc.d += y * gp;
+        acc.e += gp;
     }
-    for k in 0..3 {
-        slot[k] += g_tu[k];
-        slot[3 + k] += g_tv[k];
-        slot[6 + k] += g_tw[k];
-    }
-    slot[9] += g_c.x;
-    slot[10] += g_c.y;
     g.t = t_before;
 }

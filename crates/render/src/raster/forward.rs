@@ -8,8 +8,8 @@
 //! per-view projections alive at once stay bounded.
 
 use super::{
-    distortion_m, eval_row, prefetch, tile_pixels, Bins, Budget, Frame, Projections, Row,
-    PREFETCH_AHEAD, T_MEDIAN, T_MIN,
+    distortion_m, eval_row, prefetch, tile_pixels, Bins, Budget, ChannelLoops, Frame, Plane,
+    Projections, Row, PREFETCH_AHEAD, T_MEDIAN, T_MIN,
 };
 use crate::camera::Camera;
 use crate::splats::Splats;
@@ -330,7 +330,8 @@ pub fn render_views_with(
                 let (s, e) = bins.ranges[t];
                 let splats = objects[wave[j].object];
                 let cache = frames.get(wave[j].object);
-                shade_tile(splats, cache, projected, &bins.entries[s..e], xs, ys)
+                let list = &bins.entries[s..e];
+                with_channels!(c, L => shade_tile::<L>(splats, cache, projected, list, xs, ys))
             })
             .collect();
         let _tile_memory = lgaa_tensor::memory::ScratchGuard::new(
@@ -402,7 +403,7 @@ multiversion! {
 /// entry visits only the pixels of its [`super::hit_bounds`] box, so each pixel still sees the
 /// entries in list order and the sums are the per-pixel loop's, operation for operation. Returns
 /// `C + 7` outputs per pixel (row-major in the tile) and the pixels' states.
-fn shade_tile(
+fn shade_tile<L: ChannelLoops>(
     splats: &Splats,
     cache: &ObjectCache,
     projected: &Projections,
@@ -440,15 +441,16 @@ fn shade_tile(
         let sp = projected.hot(si as usize);
         let rows = (sp.rows[0] as usize).max(ys.start)..(sp.rows[1] as usize).min(ys.end);
         let feat = cache.feature(splats, si as usize);
+        let plane = Plane::new(sp);
         for py in rows {
-            let row = Row::new(sp, py as f64 + 0.5);
-            for px in row.span(sp, &xs) {
+            let row = Row::new(sp, &plane, py as f64 + 0.5);
+            for px in row.span(sp, &plane, &xs) {
                 let k = (py - ys.start) * tw + (px - xs.start);
                 let b = &mut px_state[k];
                 if b.done {
                     continue;
                 }
-                let Some(hit) = eval_row(sp, &row, px as f64 + 0.5) else {
+                let Some(hit) = eval_row(sp, &plane, &row, px as f64 + 0.5) else {
                     continue;
                 };
                 let test_t = b.t * (1.0 - hit.alpha);
@@ -468,9 +470,7 @@ fn shade_tile(
                     b.median = hit.depth;
                     b.median_pos = j as u32;
                 }
-                for (acc, f) in out[k * stride..k * stride + c].iter_mut().zip(feat) {
-                    *acc += w * f;
-                }
+                L::axpy(&mut out[k * stride..k * stride + c], w, feat);
                 b.depth_sum += w * hit.depth;
                 b.normal += w * sp.normal;
                 b.t = test_t;

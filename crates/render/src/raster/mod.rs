@@ -55,30 +55,104 @@
 macro_rules! multiversion {
     (
         $(#[$meta:meta])*
-        $vis:vis fn $name:ident $(<$T:ident : $B:path>)? ( $($arg:ident : $ty:ty),* $(,)? )
+        $vis:vis fn $name:ident $(<$($T:ident : $B:path),+>)? ( $($arg:ident : $ty:ty),* $(,)? )
             $(-> $ret:ty)? $body:block
     ) => {
         $(#[$meta])*
         #[allow(clippy::too_many_arguments)]
-        $vis fn $name $(<$T: $B>)? ( $($arg: $ty),* ) $(-> $ret)? {
+        $vis fn $name $(<$($T: $B),+>)? ( $($arg: $ty),* ) $(-> $ret)? {
             #[inline(always)]
             #[allow(clippy::too_many_arguments)]
-            fn imp $(<$T: $B>)? ( $($arg: $ty),* ) $(-> $ret)? $body
+            fn imp $(<$($T: $B),+>)? ( $($arg: $ty),* ) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
-                fn v3 $(<$T: $B>)? ( $($arg: $ty),* ) $(-> $ret)? {
-                    imp $(::<$T>)? ( $($arg),* )
+                fn v3 $(<$($T: $B),+>)? ( $($arg: $ty),* ) $(-> $ret)? {
+                    imp $(::<$($T),+>)? ( $($arg),* )
                 }
                 if std::arch::is_x86_feature_detected!("avx2")
                     && std::arch::is_x86_feature_detected!("fma")
                 {
                     // SAFETY: the CPU supports the features v3 was compiled for (checked above).
-                    return unsafe { v3 $(::<$T>)? ( $($arg),* ) };
+                    return unsafe { v3 $(::<$($T),+>)? ( $($arg),* ) };
                 }
             }
-            imp $(::<$T>)? ( $($arg),* )
+            imp $(::<$($T),+>)? ( $($arg),* )
+        }
+    };
+}
+
+/// The feature-channel loops of the pixel kernels, for any channel count ([`AnyChannels`]) or
+/// unrolled for a fixed one ([`Channels`]`<N>`, the common 3 and 8); both add in the same order,
+/// so the results are the same bits.
+pub(crate) trait ChannelLoops: Copy + Send + Sync + 'static {
+    /// `Σ a_i·b_i`, summed from the first channel.
+    fn dot(a: &[f64], b: &[f64]) -> f64;
+    /// `acc_i += w·x_i`.
+    fn axpy(acc: &mut [f64], w: f64, x: &[f64]);
+}
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct AnyChannels;
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Channels<const N: usize>;
+
+impl ChannelLoops for AnyChannels {
+    #[inline(always)]
+    fn dot(a: &[f64], b: &[f64]) -> f64 {
+        let mut s = 0.0;
+        for (x, y) in a.iter().zip(b) {
+            s += x * y;
+        }
+        s
+    }
+
+    #[inline(always)]
+    fn axpy(acc: &mut [f64], w: f64, x: &[f64]) {
+        for (a, x) in acc.iter_mut().zip(x) {
+            *a += w * x;
+        }
+    }
+}
+
+impl<const N: usize> ChannelLoops for Channels<N> {
+    #[inline(always)]
+    fn dot(a: &[f64], b: &[f64]) -> f64 {
+        let (a, b) = (&a[..N], &b[..N]);
+        let mut s = 0.0;
+        for i in 0..N {
+            s += a[i] * b[i];
+        }
+        s
+    }
+
+    #[inline(always)]
+    fn axpy(acc: &mut [f64], w: f64, x: &[f64]) {
+        let (acc, x) = (&mut acc[..N], &x[..N]);
+        for i in 0..N {
+            acc[i] += w * x[i];
+        }
+    }
+}
+
+/// Evaluates `$body` with the type `$L` bound to the [`ChannelLoops`] for `$c` channels.
+macro_rules! with_channels {
+    ($c:expr, $L:ident => $body:expr) => {
+        match $c {
+            3 => {
+                type $L = $crate::raster::Channels<3>;
+                $body
+            }
+            8 => {
+                type $L = $crate::raster::Channels<8>;
+                $body
+            }
+            _ => {
+                type $L = $crate::raster::AnyChannels;
+                $body
+            }
         }
     };
 }
@@ -258,13 +332,23 @@ pub const MAX_HEIGHT: usize = u16::MAX as usize;
 impl Projected {
     /// The loops' part, for an image `height` rows tall (at most [`MAX_HEIGHT`]).
     pub fn hot(&self, height: usize) -> HotSplat {
+        self.hot_with_rows(height, [self.bounds[2], self.bounds[3]])
+    }
+
+    /// [`Projected::hot`] with the rows `[y0, y1]` of the box given.
+    #[inline(always)]
+    fn hot_with_rows(&self, height: usize, y: [f64; 2]) -> HotSplat {
         let r = self.rho_cut as f32;
         let rho_cut = if (r as f64) < self.rho_cut || r.is_nan() {
             r.next_up()
         } else {
             r
         };
-        let (_, rows) = pixels_in(&self.bounds, &(0..1), &(0..height.min(MAX_HEIGHT)));
+        let (_, rows) = pixels_in(
+            &[0.0, 0.0, y[0], y[1]],
+            &(0..1),
+            &(0..height.min(MAX_HEIGHT)),
+        );
         HotSplat {
             tu: self.tu,
             tv: self.tv,
@@ -298,32 +382,51 @@ impl Projected {
 /// test would skip; `tests/bounds.rs` checks that on random and degenerate splats.
 #[inline(always)]
 pub fn hit_bounds(tu: DVec3, tv: DVec3, tw: DVec3, centre: DVec2, rho_cut: f64) -> [f64; 4] {
-    const UNBOUNDED: [f64; 4] = [
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-    ];
+    let Some((f, lp)) = hit_conic(tw, rho_cut) else {
+        return [
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+        ];
+    };
+    let [x0, x1] = hit_axis(tu, tw, centre.x, f, lp);
+    let [y0, y1] = hit_axis(tv, tw, centre.y, f, lp);
+    [x0, x1, y0, y1]
+}
+
+/// The rows part of [`hit_bounds`] (the same values, bit for bit): `[y0, y1]`.
+#[inline(always)]
+pub fn hit_rows(tv: DVec3, tw: DVec3, centre_y: f64, rho_cut: f64) -> [f64; 2] {
+    match hit_conic(tw, rho_cut) {
+        Some((f, lp)) => hit_axis(tv, tw, centre_y, f, lp),
+        None => [f64::NEG_INFINITY, f64::INFINITY],
+    }
+}
+
+/// [`hit_bounds`]' `f = t/d` and low-pass half width, or `None` where the box is unbounded.
+#[inline(always)]
+fn hit_conic(tw: DVec3, rho_cut: f64) -> Option<(DVec3, f64)> {
     let r2 = rho_cut * (1.0 + 1e-6) + 1e-6;
     let lp = (0.5 * r2).sqrt() + 1e-3;
     let t = DVec3::new(r2, r2, -1.0);
     let d = t.dot(tw * tw);
     if !(d < -1e-9 * tw.z * tw.z) {
-        return UNBOUNDED;
+        return None;
     }
-    let f = t / d;
-    let c = DVec2::new(f.dot(tu * tw), f.dot(tv * tw));
-    let e = DVec2::new(f.dot(tu * tu), f.dot(tv * tv));
+    Some((t / d, lp))
+}
+
+/// One axis of [`hit_bounds`] (`m` is `Tu` for x, `Tv` for y), unbounded where not finite.
+#[inline(always)]
+fn hit_axis(m: DVec3, tw: DVec3, centre: f64, f: DVec3, lp: f64) -> [f64; 2] {
+    let c = f.dot(m * tw);
+    let e = f.dot(m * m);
     let h2 = c * c - e;
-    let h = (h2 + 1e-12 * (c * c + e.abs())).max(DVec2::ZERO).sqrt() + DVec2::splat(1e-3);
-    let b = [
-        (c.x - h.x).min(centre.x - lp),
-        (c.x + h.x).max(centre.x + lp),
-        (c.y - h.y).min(centre.y - lp),
-        (c.y + h.y).max(centre.y + lp),
-    ];
-    if b.iter().any(|v| v.is_nan()) {
-        return UNBOUNDED;
+    let h = (h2 + 1e-12 * (c * c + e.abs())).max(0.0).sqrt() + 1e-3;
+    let b = [(c - h).min(centre - lp), (c + h).max(centre + lp)];
+    if b[0].is_nan() || b[1].is_nan() {
+        return [f64::NEG_INFINITY, f64::INFINITY];
     }
     b
 }
@@ -336,6 +439,8 @@ pub struct Frame {
     pub tu: DVec3,
     pub tv: DVec3,
     pub normal: DVec3,
+    /// [`Projected::rho_cut`] (from the opacity alone); `NaN` where `o < 1/255`.
+    pub rho_cut: f64,
 }
 
 impl Frame {
@@ -344,10 +449,16 @@ impl Frame {
         let (q, _) = normalise_quat(splats.quaternions[i]).unwrap_or(([1.0, 0.0, 0.0, 0.0], 1.0));
         let r = quat_to_mat(q);
         let [su, sv] = splats.scales[i];
+        let o = splats.opacity[i];
         Frame {
             tu: su * r.x_axis,
             tv: sv * r.y_axis,
             normal: r.z_axis,
+            rho_cut: if o >= ALPHA_MIN {
+                2.0 * (o / ALPHA_MIN).ln() * (1.0 + 1e-9) + 1e-9
+            } else {
+                f64::NAN
+            },
         }
     }
 
@@ -369,6 +480,17 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
 /// [`project`] with the splat's [`Frame`] computed beforehand (the same result, bit for bit).
 #[inline(always)]
 pub fn project_frame(splats: &Splats, i: usize, frame: &Frame, cam: &Camera) -> Option<Projected> {
+    let p = project_core(splats, i, frame, cam)?;
+    Some(Projected {
+        bounds: hit_bounds(p.tu, p.tv, p.tw, p.centre, p.rho_cut),
+        ..p
+    })
+}
+
+/// [`project_frame`] but for `bounds`, left unbounded (the per-view loops need only its rows,
+/// [`hit_rows`]).
+#[inline(always)]
+fn project_core(splats: &Splats, i: usize, frame: &Frame, cam: &Camera) -> Option<Projected> {
     let mu = DVec3::from_array(splats.positions[i]);
     let a = cam.r_cw * frame.tu;
     let b = cam.r_cw * frame.tv;
@@ -417,7 +539,7 @@ pub fn project_frame(splats: &Splats, i: usize, frame: &Frame, cam: &Camera) -> 
     if !(opacity >= ALPHA_MIN) {
         return None; // α ≤ o < 1/255 at every pixel: the splat is skipped everywhere
     }
-    let rho_cut = 2.0 * (opacity / ALPHA_MIN).ln() * (1.0 + 1e-9) + 1e-9;
+    let rho_cut = frame.rho_cut;
     let (gx, gy) = (
         cam.width.div_ceil(TILE) as f64,
         cam.height.div_ceil(TILE) as f64,
@@ -435,7 +557,6 @@ pub fn project_frame(splats: &Splats, i: usize, frame: &Frame, cam: &Camera) -> 
     if tiles[1] <= tiles[0] || tiles[3] <= tiles[2] {
         return None;
     }
-    let bounds = hit_bounds(tu, tv, tw, centre, rho_cut);
     Some(Projected {
         tu,
         tv,
@@ -448,7 +569,12 @@ pub fn project_frame(splats: &Splats, i: usize, frame: &Frame, cam: &Camera) -> 
         bbox_d: d,
         rho_cut,
         tiles,
-        bounds,
+        bounds: [
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+        ],
     })
 }
 
@@ -620,9 +746,10 @@ multiversion! {
             cold: Vec::with_capacity(range.len()),
         };
         for i in range {
-            match project_frame(splats, i, &frames[i], cam) {
+            match project_core(splats, i, &frames[i], cam) {
                 Some(p) => {
-                    chunk.hot.push(p.hot(cam.height));
+                    let rows = hit_rows(p.tv, p.tw, p.centre.y, p.rho_cut);
+                    chunk.hot.push(p.hot_with_rows(cam.height, rows));
                     chunk.cold.push(p.cold());
                 }
                 None => {
@@ -800,36 +927,70 @@ pub struct Hit {
     pub low_pass: bool,
     pub u: f64,
     pub v: f64,
-    /// `p = k × l` with `k = x·Tw − Tu`, `l = y·Tw − Tv`, and `1/p.z` (`(u, v) = p.xy/p.z`).
+    /// `p = k × l` with `k = x·Tw − Tu`, `l = y·Tw − Tv` ([`Plane`]), and `1/p.z`
+    /// (`(u, v) = p.xy/p.z`).
     pub p: DVec3,
     pub inv_pz: f64,
     pub depth: f64,
 }
 
-/// What one pixel row `y` shares for one splat: with `l = y·Tw − Tv`, the pixel `(x, y)` has
-/// `p = k × l = (x·Tw − Tu) × l = x·(Tw × l) − (Tu × l)`, linear in `x`, so each pixel costs three
-/// multiplies for `p`, and the row's pixels that can hit are an interval ([`Row::span`]).
+/// What the pixels of one splat share, worked out once per (tile, splat) entry: with
+/// `k = x·Tw − Tu` and `l = y·Tw − Tv`, the intersection `p = k × l` is
+/// `x·(Tv × Tw) + y·(Tw × Tu) + Tu × Tv`, affine in the pixel, so a pixel costs a few multiplies
+/// for `p`. Also the leading coefficient of [`Row::span`]'s quadratic, which depends on the splat
+/// only.
+#[derive(Clone, Copy, Debug)]
+pub struct Plane {
+    /// `Tv × Tw`, `Tw × Tu`, `Tu × Tv`: `p = x·a + y·d + e`.
+    pub a: DVec3,
+    pub d: DVec3,
+    pub e: DVec3,
+    /// The padded cut-off `R²` and the span quadratic's `x²` coefficient
+    /// `|a.xy|² − R²·a.z²` (`NaN` or too small: no span restriction), and its inverse.
+    r2: f64,
+    qa: f64,
+    inv_qa: f64,
+    bounded: bool,
+}
+
+impl Plane {
+    #[inline(always)]
+    pub fn new(sp: &HotSplat) -> Plane {
+        let (a, d, e) = (sp.tv.cross(sp.tw), sp.tw.cross(sp.tu), sp.tu.cross(sp.tv));
+        let r2 = sp.rho_cut as f64 * (1.0 + 1e-6) + 1e-6;
+        let qa = a.x * a.x + a.y * a.y - r2 * a.z * a.z;
+        let size = a.x * a.x + a.y * a.y + r2 * a.z * a.z;
+        Plane {
+            a,
+            d,
+            e,
+            r2,
+            qa,
+            inv_qa: 1.0 / qa,
+            // Otherwise the conic opens (a splat reaching behind the camera), is nearly
+            // parabolic, or is not finite: rows are not restricted.
+            bounded: qa > 1e-9 * size,
+        }
+    }
+}
+
+/// What one pixel row `y` shares for one splat: `q = y·d + e`, so the pixel `(x, y)` has
+/// `p = x·a + q`, and the row's pixels that can hit are an interval ([`Row::span`]).
 #[derive(Clone, Copy, Debug)]
 pub struct Row {
     pub y: f64,
-    pub l: DVec3,
-    /// `Tw × l` and `Tu × l`: `p = x·a − b`.
-    pub a: DVec3,
-    pub b: DVec3,
+    pub q: DVec3,
     /// `(c.y − y)²` of the low-pass term.
     pub dy2: f64,
 }
 
 impl Row {
     #[inline(always)]
-    pub fn new(sp: &HotSplat, y: f64) -> Row {
-        let l = y * sp.tw - sp.tv;
+    pub fn new(sp: &HotSplat, plane: &Plane, y: f64) -> Row {
         let dy = sp.centre.y - y;
         Row {
             y,
-            l,
-            a: sp.tw.cross(l),
-            b: sp.tu.cross(l),
+            q: y * plane.d + plane.e,
             dy2: dy * dy,
         }
     }
@@ -837,29 +998,30 @@ impl Row {
     /// The columns of `cols` whose pixel centres can pass [`eval_row`]'s `ρ ≤ rho_cut` test (a
     /// superset). `ρ = min(ρ3d, ρ2d)`, so a hit needs `ρ3d ≤ R²` or `ρ2d ≤ R²` (`R²` = the cut-off
     /// padded as in [`hit_bounds`]). On the row, `ρ3d ≤ R²` is the quadratic
-    /// `q(x) = |x·a.xy − b.xy|² − R²·(x·a.z − b.z)² ≤ 0` (`ρ3d = |p.xy|²/p.z²`): between its roots
-    /// when its leading coefficient is positive (the conic is an ellipse, or the row crosses it in
-    /// a bounded piece), and `ρ2d ≤ R²` is a disc's chord. The union's hull, widened by
-    /// 1e-3 px plus a relative 1e-7, is returned; a row where `q` opens downwards, is nearly flat
-    /// or not finite keeps all of `cols`. `tests/bounds.rs` checks that no accepted pixel is left
-    /// out, on random and degenerate splats.
+    /// `|x·a.xy + q.xy|² − R²·(x·a.z + q.z)² ≤ 0` (`ρ3d = |p.xy|²/p.z²`): between its roots when
+    /// its leading coefficient is positive (the conic is an ellipse), and `ρ2d ≤ R²` is a disc's
+    /// chord. The union's hull, widened by 1e-3 px plus a relative 1e-7, is returned; where the
+    /// quadratic opens downwards, is nearly flat or not finite, all of `cols`. `tests/bounds.rs`
+    /// checks that no accepted pixel is left out, on random and degenerate splats.
     #[inline(always)]
-    pub fn span(&self, sp: &HotSplat, cols: &std::ops::Range<usize>) -> std::ops::Range<usize> {
-        let r2 = sp.rho_cut as f64 * (1.0 + 1e-6) + 1e-6;
-        let (a, b) = (self.a, self.b);
-        let qa = a.x * a.x + a.y * a.y - r2 * a.z * a.z;
-        let size = a.x * a.x + a.y * a.y + r2 * a.z * a.z;
-        if !(qa > 1e-9 * size) {
-            return cols.clone(); // unbounded, nearly parabolic or NaN: no restriction
+    pub fn span(
+        &self,
+        sp: &HotSplat,
+        plane: &Plane,
+        cols: &std::ops::Range<usize>,
+    ) -> std::ops::Range<usize> {
+        if !plane.bounded {
+            return cols.clone();
         }
-        let h = a.x * b.x + a.y * b.y - r2 * a.z * b.z;
-        let qc = b.x * b.x + b.y * b.y - r2 * b.z * b.z;
-        let disc = h * h - qa * qc;
+        let (a, q, r2) = (plane.a, self.q, plane.r2);
+        let h = a.x * q.x + a.y * q.y - r2 * a.z * q.z;
+        let qc = q.x * q.x + q.y * q.y - r2 * q.z * q.z;
+        let disc = h * h - plane.qa * qc;
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        if disc >= -1e-8 * (h * h + (qa * qc).abs()) {
+        if disc >= -1e-8 * (h * h + (plane.qa * qc).abs()) {
             let s = disc.max(0.0).sqrt();
-            lo = (h - s) / qa;
-            hi = (h + s) / qa;
+            lo = (-h - s) * plane.inv_qa;
+            hi = (-h + s) * plane.inv_qa;
             if !(lo.is_finite() && hi.is_finite()) {
                 return cols.clone(); // overflow (absurd scales): no restriction
             }
@@ -894,19 +1056,64 @@ impl Row {
     }
 }
 
+/// `exp(x)` for `x ≤ 0`, within 2 ulp of the correctly rounded value (checked against `f64::exp`
+/// by a unit test), written out so that it inlines: a call to the C library's `exp` in the pixel
+/// loops makes the compiler save and restore every live vector register around it. `x = k·ln 2 + r`
+/// with `|r| ≤ ln2/2`, `e^r` by its Taylor series to `r¹³` (Estrin's scheme), times `2^k`; below
+/// −700 (subnormal results) it defers to `f64::exp`.
+#[inline(always)]
+pub fn exp_nonpositive(x: f64) -> f64 {
+    if !(x > -700.0) {
+        return x.exp();
+    }
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    const INV_LN2: f64 = std::f64::consts::LOG2_E;
+    // Adding 1.5·2⁵² rounds to an integer (round half to even) for |z| < 2⁵¹.
+    const SHIFT: f64 = 6_755_399_441_055_744.0;
+    let k = (x * INV_LN2 + SHIFT) - SHIFT;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    const C: [f64; 14] = [
+        1.0,
+        1.0,
+        1.0 / 2.0,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+        1.0 / 5_040.0,
+        1.0 / 40_320.0,
+        1.0 / 362_880.0,
+        1.0 / 3_628_800.0,
+        1.0 / 39_916_800.0,
+        1.0 / 479_001_600.0,
+        1.0 / 6_227_020_800.0,
+    ];
+    let (r2, r4) = (r * r, r * r * (r * r));
+    let r8 = r4 * r4;
+    let p03 = (C[0] + C[1] * r) + (C[2] + C[3] * r) * r2;
+    let p47 = (C[4] + C[5] * r) + (C[6] + C[7] * r) * r2;
+    let p811 = (C[8] + C[9] * r) + (C[10] + C[11] * r) * r2;
+    let p1213 = C[12] + C[13] * r;
+    let p = (p03 + p47 * r4) + (p811 + p1213 * r4) * r8;
+    // 2^k for −1011 ≤ k ≤ 0 (x > −700), built from its exponent bits.
+    p * f64::from_bits(((k as i64 + 1023) as u64) << 52)
+}
+
 /// Splat `sp` at pixel centre `(x, y)`, or `None` when skipped (FACTS §6 per-pixel rules). The
 /// forward and the reverse pass both evaluate through [`eval_row`], so they take identical
 /// decisions.
 #[inline]
 pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
     let h = sp.hot(MAX_HEIGHT);
-    eval_row(&h, &Row::new(&h, y), x)
+    let plane = Plane::new(&h);
+    eval_row(&h, &plane, &Row::new(&h, &plane, y), x)
 }
 
 /// [`eval_hit`] at column `x` of a [`Row`] (the same result, bit for bit).
 #[inline(always)]
-pub fn eval_row(sp: &HotSplat, row: &Row, x: f64) -> Option<Hit> {
-    let p = x * row.a - row.b;
+pub fn eval_row(sp: &HotSplat, plane: &Plane, row: &Row, x: f64) -> Option<Hit> {
+    let p = x * plane.a + row.q;
     if p.z == 0.0 {
         return None;
     }
@@ -927,7 +1134,7 @@ pub fn eval_row(sp: &HotSplat, row: &Row, x: f64) -> Option<Hit> {
     if !(depth >= NEAR) || !(rho <= sp.rho_cut as f64) {
         return None;
     }
-    let gauss = (-0.5 * rho).exp();
+    let gauss = exp_nonpositive(-0.5 * rho);
     let raw = sp.opacity * gauss;
     let clamped = raw > ALPHA_MAX;
     let alpha = if clamped { ALPHA_MAX } else { raw };
@@ -1009,4 +1216,46 @@ pub(crate) fn tile_pixels(
         tx * TILE..((tx + 1) * TILE).min(width),
         ty * TILE..((ty + 1) * TILE).min(height),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::exp_nonpositive;
+
+    /// Units in the last place between `a` and `b` (both positive or zero).
+    fn ulps(a: f64, b: f64) -> u64 {
+        (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs()
+    }
+
+    #[test]
+    fn exp_nonpositive_is_within_two_ulp_of_the_library_exp() {
+        let mut worst = (0u64, 0.0f64);
+        let mut check = |x: f64| {
+            let d = ulps(exp_nonpositive(x), x.exp());
+            if d > worst.0 {
+                worst = (d, x);
+            }
+        };
+        // A dense sweep of the range the pixel loops use (ρ/2 up to ~20), a coarse one down to
+        // the subnormal cut-over, and the edges.
+        for i in 0..=2_000_000 {
+            check(-(i as f64) * 1e-5);
+        }
+        for i in 0..=700_000 {
+            check(-(i as f64) * 1e-3 - 0.123_456_789);
+        }
+        for x in [
+            0.0,
+            -0.0,
+            -1e-300,
+            -f64::MIN_POSITIVE,
+            -699.999,
+            -700.0,
+            -700.001,
+            -745.0,
+        ] {
+            check(x);
+        }
+        assert!(worst.0 <= 2, "{} ulp at x = {:e}", worst.0, worst.1);
+    }
 }
