@@ -2,19 +2,22 @@
 //! in **f64** internally (inputs and outputs may be f32; f64 keeps the reverse pass's reconstruction
 //! of `T` by division accurate and lets finite differences check the gradients tightly).
 //!
-//! Pipeline per view, as the official one:
+//! Pipeline per view, as the official one, for a batch of (object, camera) jobs at once
+//! ([`forward::render_views`]: every (view, tile) of a wave of views is one parallel work item):
 //! 1. [`project`]: per splat, the ray–splat transform `M = K·[R_cw t_u | R_cw t_v | R_cw μ + t_cw]`
 //!    (rows `Tu, Tv, Tw`), the camera-facing normal, the 3σ bounding box, its screen centre `c` and
-//!    radius, and the rectangle of 16×16 tiles it touches.
+//!    radius, and the rectangle of 16×16 tiles it touches ([`Projections`]: all splats of a view).
 //! 2. [`bin`]: one entry per (tile, splat), sorted by (tile, centre depth, splat index) — a total
-//!    order (a depth sort of the splats, then a stable counting sort by tile), so the result does not
+//!    order (a counting sort by tile, then a sort of each tile's list), so the result does not
 //!    depend on the sort's parallelism.
-//! 3. [`forward`]: per tile (rayon), front to back over the tile's entries; each entry visits only
-//!    the tile's pixels inside its conservative hit box ([`hit_bounds`]), so every pixel still sees
-//!    its entries in list order and the per-pixel arithmetic is exactly the dense rule's.
+//! 3. [`forward`]: per tile, front to back over the tile's entries; each entry visits only the
+//!    tile's pixels inside its conservative hit box ([`hit_bounds`]), so every pixel still sees its
+//!    entries in list order and the per-pixel arithmetic is exactly the dense rule's.
 //! 4. [`backward`]: per tile, back to front from the last blended entry, reconstructing `T` from the
-//!    final `T`; one gradient slot per (tile, splat) entry (no atomics), reduced per splat in tile
-//!    order, then chained through [`project`] — bit-identical for any thread count.
+//!    final `T`; each (tile, splat) entry's gradient goes through the camera to world space
+//!    ([`project_backward_camera`]) into its own slot (no atomics), the slots are summed per splat
+//!    in (view, tile) order, and each splat's sum goes through its rotation once
+//!    ([`world_backward`]) — bit-identical for any thread count and any [`Budget`].
 //!
 //! Cost: the work is proportional to Σ (hit-box pixels) rather than Σ (tile pixels) per entry (for
 //! the 262k-splat benchmark sphere, ~5.6 M instead of ~115 M evaluations per 256² view); the loops
@@ -40,12 +43,126 @@
 //!   `Tu, Tv, Tw` by the bounding-box formula) and its depth `Tw.z` through `Tw.z`;
 //! - the 0.99 clamp: where `o·G > 0.99` the clamped `α` is constant, so its gradient with respect to
 //!   opacity and geometry is zero (the official backward passes it through as if unclamped).
+//!
 //! Discrete choices (culling, tile rectangles, skips, the early stop, which splat is the median) have
 //! no gradient. Expected depth is normalised, `Σ w·d / α` (0 where `α = 0`; where `α > 0` it is
 //! ≥ 1/255, so the division is safe), and differentiated through both sums.
 
+/// Defines `$name` with its body compiled twice — for AVX2 + FMA (which brings SSE4.1's
+/// one-instruction `floor`/`trunc`/`ceil`, calls on baseline x86-64) and for the baseline target —
+/// and runs the first the CPU supports. Rust never fuses a multiply and an add on its own and the
+/// vectoriser never reorders float sums, so both versions compute the same bits.
+macro_rules! multiversion {
+    (
+        $(#[$meta:meta])*
+        $vis:vis fn $name:ident $(<$($T:ident : $B:path),+>)? ( $($arg:ident : $ty:ty),* $(,)? )
+            $(-> $ret:ty)? $body:block
+    ) => {
+        $(#[$meta])*
+        #[allow(clippy::too_many_arguments)]
+        $vis fn $name $(<$($T: $B),+>)? ( $($arg: $ty),* ) $(-> $ret)? {
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            fn imp $(<$($T: $B),+>)? ( $($arg: $ty),* ) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                fn v3 $(<$($T: $B),+>)? ( $($arg: $ty),* ) $(-> $ret)? {
+                    imp $(::<$($T),+>)? ( $($arg),* )
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the CPU supports the features v3 was compiled for (checked above).
+                    return unsafe { v3 $(::<$($T),+>)? ( $($arg),* ) };
+                }
+            }
+            imp $(::<$($T),+>)? ( $($arg),* )
+        }
+    };
+}
+
+/// The feature-channel loops of the pixel kernels, for any channel count ([`AnyChannels`]) or
+/// unrolled for a fixed one ([`Channels`]`<N>`, the common 3 and 8); both add in the same order,
+/// so the results are the same bits.
+pub(crate) trait ChannelLoops: Copy + Send + Sync + 'static {
+    /// `Σ a_i·b_i`, summed from the first channel.
+    fn dot(a: &[f64], b: &[f64]) -> f64;
+    /// `acc_i += w·x_i`.
+    fn axpy(acc: &mut [f64], w: f64, x: &[f64]);
+}
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct AnyChannels;
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Channels<const N: usize>;
+
+impl ChannelLoops for AnyChannels {
+    #[inline(always)]
+    fn dot(a: &[f64], b: &[f64]) -> f64 {
+        let mut s = 0.0;
+        for (x, y) in a.iter().zip(b) {
+            s += x * y;
+        }
+        s
+    }
+
+    #[inline(always)]
+    fn axpy(acc: &mut [f64], w: f64, x: &[f64]) {
+        for (a, x) in acc.iter_mut().zip(x) {
+            *a += w * x;
+        }
+    }
+}
+
+impl<const N: usize> ChannelLoops for Channels<N> {
+    #[inline(always)]
+    fn dot(a: &[f64], b: &[f64]) -> f64 {
+        let (a, b) = (&a[..N], &b[..N]);
+        let mut s = 0.0;
+        for i in 0..N {
+            s += a[i] * b[i];
+        }
+        s
+    }
+
+    #[inline(always)]
+    fn axpy(acc: &mut [f64], w: f64, x: &[f64]) {
+        let (acc, x) = (&mut acc[..N], &x[..N]);
+        for i in 0..N {
+            acc[i] += w * x[i];
+        }
+    }
+}
+
+/// Evaluates `$body` with the type `$L` bound to the [`ChannelLoops`] for `$c` channels.
+macro_rules! with_channels {
+    ($c:expr, $L:ident => $body:expr) => {
+        match $c {
+            3 => {
+                type $L = $crate::raster::Channels<3>;
+                $body
+            }
+            8 => {
+                type $L = $crate::raster::Channels<8>;
+                $body
+            }
+            _ => {
+                type $L = $crate::raster::AnyChannels;
+                $body
+            }
+        }
+    };
+}
+
 pub mod backward;
+pub mod bins;
 pub mod forward;
+
+pub use bins::{bin, Bins};
+pub use forward::ViewJob;
 
 use crate::camera::Camera;
 use crate::splats::Splats;
@@ -75,15 +192,17 @@ pub const MIN_RADIUS: f64 = 3.0 * 0.707106;
 /// The 3σ contour as a quadric: `t = (9, 9, −1)`.
 pub const BBOX_T: [f64; 3] = [9.0, 9.0, -1.0];
 
-/// The distortion's depth mapping `m(d) = far/(far − near) · (1 − near/d)` (FACTS §6).
-#[inline]
-pub fn distortion_m(d: f64) -> f64 {
-    FAR / (FAR - NEAR) * (1.0 - NEAR / d)
+/// The distortion's depth mapping `m(d) = far/(far − near) · (1 − near/d)` (FACTS §6), from
+/// `1/d` (the loops divide once for `m` and its derivative).
+#[inline(always)]
+pub fn distortion_m(inv_d: f64) -> f64 {
+    FAR / (FAR - NEAR) * (1.0 - NEAR * inv_d)
 }
 
-#[inline]
-pub fn distortion_dm_dd(d: f64) -> f64 {
-    FAR * NEAR / ((FAR - NEAR) * d * d)
+/// `dm/dd = far·near / ((far − near)·d²)`, from `1/d`.
+#[inline(always)]
+pub fn distortion_dm_dd(inv_d: f64) -> f64 {
+    FAR * NEAR / (FAR - NEAR) * (inv_d * inv_d)
 }
 
 /// Rotation matrix of a unit quaternion `(w, x, y, z)`.
@@ -176,6 +295,81 @@ pub struct Projected {
     pub bounds: [f64; 4],
 }
 
+/// What the per-pixel loops read of a projected splat, packed into 128 bytes (two cache lines, and
+/// aligned to them): the loops read the splats of a tile in depth order, i.e. at random places, and
+/// those reads — not the arithmetic — bound them, so each byte left out of here counts.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C, align(64))]
+pub struct HotSplat {
+    pub tu: DVec3,
+    pub tv: DVec3,
+    pub tw: DVec3,
+    pub centre: DVec2,
+    pub opacity: f64,
+    pub normal: DVec3,
+    /// [`Projected::rho_cut`] rounded up to `f32`: it only spares the exponential of pixels that
+    /// are certainly skipped (the exact `α ≥ 1/255` test still decides), so a larger value changes
+    /// no result.
+    pub rho_cut: f32,
+    /// Pixel rows `[rows[0], rows[1])` of [`Projected::bounds`], clipped to the image.
+    pub rows: [u16; 2],
+}
+
+const _: () = assert!(std::mem::size_of::<HotSplat>() == 128);
+
+/// What the reverse pass and the binning read of a projected splat, besides its [`HotSplat`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ColdSplat {
+    pub flip: f64,
+    pub bbox_d: f64,
+    /// [`Projected::tiles`]; an empty rectangle marks a culled splat.
+    pub tiles: [u32; 4],
+}
+
+/// Images may be at most this tall ([`HotSplat::rows`] are `u16`).
+pub const MAX_HEIGHT: usize = u16::MAX as usize;
+
+impl Projected {
+    /// The loops' part, for an image `height` rows tall (at most [`MAX_HEIGHT`]).
+    pub fn hot(&self, height: usize) -> HotSplat {
+        self.hot_with_rows(height, [self.bounds[2], self.bounds[3]])
+    }
+
+    /// [`Projected::hot`] with the rows `[y0, y1]` of the box given.
+    #[inline(always)]
+    fn hot_with_rows(&self, height: usize, y: [f64; 2]) -> HotSplat {
+        let r = self.rho_cut as f32;
+        let rho_cut = if (r as f64) < self.rho_cut || r.is_nan() {
+            r.next_up()
+        } else {
+            r
+        };
+        let (_, rows) = pixels_in(
+            &[0.0, 0.0, y[0], y[1]],
+            &(0..1),
+            &(0..height.min(MAX_HEIGHT)),
+        );
+        HotSplat {
+            tu: self.tu,
+            tv: self.tv,
+            tw: self.tw,
+            centre: self.centre,
+            opacity: self.opacity,
+            normal: self.normal,
+            rho_cut,
+            rows: [rows.start as u16, rows.end as u16],
+        }
+    }
+
+    pub fn cold(&self) -> ColdSplat {
+        ColdSplat {
+            flip: self.flip,
+            bbox_d: self.bbox_d,
+            tiles: self.tiles,
+        }
+    }
+}
+
 /// A conservative screen box of the pixels a splat can hit: `ρ = min(ρ3d, ρ2d) ≤ rho_cut` needs
 /// `ρ2d ≤ rho_cut` (a disc of radius `√(rho_cut/2)` around `c`) or `ρ3d ≤ rho_cut`: the image of the
 /// splat's disc `u² + v² ≤ R²`, `R² = rho_cut`. That image is the conic whose dual is
@@ -186,50 +380,125 @@ pub struct Projected {
 /// box is unbounded. Both parts are padded (relative 1e-6 on `R²`, 1e-3 px and 1e-12 relative on the
 /// squared half extent) far beyond rounding, so the box only ever removes pixels the exact per-pixel
 /// test would skip; `tests/bounds.rs` checks that on random and degenerate splats.
+#[inline(always)]
 pub fn hit_bounds(tu: DVec3, tv: DVec3, tw: DVec3, centre: DVec2, rho_cut: f64) -> [f64; 4] {
-    const UNBOUNDED: [f64; 4] = [
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-    ];
+    let Some((f, lp)) = hit_conic(tw, rho_cut) else {
+        return [
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+        ];
+    };
+    let [x0, x1] = hit_axis(tu, tw, centre.x, f, lp);
+    let [y0, y1] = hit_axis(tv, tw, centre.y, f, lp);
+    [x0, x1, y0, y1]
+}
+
+/// The rows part of [`hit_bounds`] (the same values, bit for bit): `[y0, y1]`.
+#[inline(always)]
+pub fn hit_rows(tv: DVec3, tw: DVec3, centre_y: f64, rho_cut: f64) -> [f64; 2] {
+    match hit_conic(tw, rho_cut) {
+        Some((f, lp)) => hit_axis(tv, tw, centre_y, f, lp),
+        None => [f64::NEG_INFINITY, f64::INFINITY],
+    }
+}
+
+/// [`hit_bounds`]' `f = t/d` and low-pass half width, or `None` where the box is unbounded.
+#[inline(always)]
+fn hit_conic(tw: DVec3, rho_cut: f64) -> Option<(DVec3, f64)> {
     let r2 = rho_cut * (1.0 + 1e-6) + 1e-6;
     let lp = (0.5 * r2).sqrt() + 1e-3;
     let t = DVec3::new(r2, r2, -1.0);
     let d = t.dot(tw * tw);
     if !(d < -1e-9 * tw.z * tw.z) {
-        return UNBOUNDED;
+        return None;
     }
-    let f = t / d;
-    let c = DVec2::new(f.dot(tu * tw), f.dot(tv * tw));
-    let e = DVec2::new(f.dot(tu * tu), f.dot(tv * tv));
+    Some((t / d, lp))
+}
+
+/// One axis of [`hit_bounds`] (`m` is `Tu` for x, `Tv` for y), unbounded where not finite.
+#[inline(always)]
+fn hit_axis(m: DVec3, tw: DVec3, centre: f64, f: DVec3, lp: f64) -> [f64; 2] {
+    let c = f.dot(m * tw);
+    let e = f.dot(m * m);
     let h2 = c * c - e;
-    let h = (h2 + 1e-12 * (c * c + e.abs())).max(DVec2::ZERO).sqrt() + DVec2::splat(1e-3);
-    let b = [
-        (c.x - h.x).min(centre.x - lp),
-        (c.x + h.x).max(centre.x + lp),
-        (c.y - h.y).min(centre.y - lp),
-        (c.y + h.y).max(centre.y + lp),
-    ];
-    if b.iter().any(|v| v.is_nan()) {
-        return UNBOUNDED;
+    let h = (h2 + 1e-12 * (c * c + e.abs())).max(0.0).sqrt() + 1e-3;
+    let b = [(c - h).min(centre - lp), (c + h).max(centre + lp)];
+    if b[0].is_nan() || b[1].is_nan() {
+        return [f64::NEG_INFINITY, f64::INFINITY];
     }
     b
 }
 
+/// The view-independent part of a splat's projection: its world tangents `s_u·R[:,0]`,
+/// `s_v·R[:,1]` and normal axis `R[:,2]` (`R` from the normalised quaternion). Computed once per
+/// splat for all the views of a call.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Frame {
+    pub tu: DVec3,
+    pub tv: DVec3,
+    pub normal: DVec3,
+    /// [`Projected::rho_cut`] (from the opacity alone); `NaN` where `o < 1/255`.
+    pub rho_cut: f64,
+}
+
+impl Frame {
+    /// Splat `i`'s frame.
+    pub fn of(splats: &Splats, i: usize) -> Frame {
+        let (q, _) = normalise_quat(splats.quaternions[i]).unwrap_or(([1.0, 0.0, 0.0, 0.0], 1.0));
+        let r = quat_to_mat(q);
+        let [su, sv] = splats.scales[i];
+        let o = splats.opacity[i];
+        Frame {
+            tu: su * r.x_axis,
+            tv: sv * r.y_axis,
+            normal: r.z_axis,
+            rho_cut: if o >= ALPHA_MIN {
+                2.0 * (o / ALPHA_MIN).ln() * (1.0 + 1e-9) + 1e-9
+            } else {
+                f64::NAN
+            },
+        }
+    }
+
+    /// Every splat's frame (parallel).
+    pub fn all(splats: &Splats) -> Vec<Frame> {
+        (0..splats.len())
+            .into_par_iter()
+            .with_min_len(1024)
+            .map(|i| Frame::of(splats, i))
+            .collect()
+    }
+}
+
 /// Splat `i` from `cam`, or `None` when it is culled (see the module doc).
 pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
-    let (q, _) = normalise_quat(splats.quaternions[i]).unwrap_or(([1.0, 0.0, 0.0, 0.0], 1.0));
-    let r = quat_to_mat(q);
-    let [su, sv] = splats.scales[i];
+    project_frame(splats, i, &Frame::of(splats, i), cam)
+}
+
+/// [`project`] with the splat's [`Frame`] computed beforehand (the same result, bit for bit).
+#[inline(always)]
+pub fn project_frame(splats: &Splats, i: usize, frame: &Frame, cam: &Camera) -> Option<Projected> {
+    let p = project_core(splats, i, frame, cam)?;
+    Some(Projected {
+        bounds: hit_bounds(p.tu, p.tv, p.tw, p.centre, p.rho_cut),
+        ..p
+    })
+}
+
+/// [`project_frame`] but for `bounds`, left unbounded (the per-view loops need only its rows,
+/// [`hit_rows`]).
+#[inline(always)]
+fn project_core(splats: &Splats, i: usize, frame: &Frame, cam: &Camera) -> Option<Projected> {
     let mu = DVec3::from_array(splats.positions[i]);
-    let a = cam.r_cw * (su * r.x_axis);
-    let b = cam.r_cw * (sv * r.y_axis);
+    let a = cam.r_cw * frame.tu;
+    let b = cam.r_cw * frame.tv;
     let pc = cam.r_cw * mu + cam.t_cw;
     if !(pc.z > NEAR) {
         return None; // official in_frustum: p_view.z <= 0.2 is culled (also catches NaN)
     }
-    let n = cam.r_cw * r.z_axis;
+    let n = cam.r_cw * frame.normal;
     let cos = -pc.dot(n);
     if cos == 0.0 {
         return None; // official: an exactly edge-on splat is culled
@@ -270,29 +539,24 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
     if !(opacity >= ALPHA_MIN) {
         return None; // α ≤ o < 1/255 at every pixel: the splat is skipped everywhere
     }
-    let rho_cut = 2.0 * (opacity / ALPHA_MIN).ln() * (1.0 + 1e-9) + 1e-9;
+    let rho_cut = frame.rho_cut;
     let (gx, gy) = (
         cam.width.div_ceil(TILE) as f64,
         cam.height.div_ceil(TILE) as f64,
     );
     // Official getRect: (int)((p − r)/16) and (int)((p + r + 15)/16), clamped to the grid; `as`
     // saturates and truncates toward zero like the C cast for the values that survive the clamp.
-    let lo = |p: f64, g: f64| ((p - radius) / TILE as f64).trunc().clamp(0.0, g) as u32;
-    let hi = |p: f64, g: f64| {
-        ((p + radius + (TILE - 1) as f64) / TILE as f64)
-            .trunc()
-            .clamp(0.0, g) as u32
-    };
+    // (Plain expressions rather than closures: closures are not inlined into the AVX2 build.)
+    let t = TILE as f64;
     let tiles = [
-        lo(centre.x, gx),
-        hi(centre.x, gx),
-        lo(centre.y, gy),
-        hi(centre.y, gy),
+        ((centre.x - radius) / t).trunc().clamp(0.0, gx) as u32,
+        ((centre.x + radius + (t - 1.0)) / t).trunc().clamp(0.0, gx) as u32,
+        ((centre.y - radius) / t).trunc().clamp(0.0, gy) as u32,
+        ((centre.y + radius + (t - 1.0)) / t).trunc().clamp(0.0, gy) as u32,
     ];
     if tiles[1] <= tiles[0] || tiles[3] <= tiles[2] {
         return None;
     }
-    let bounds = hit_bounds(tu, tv, tw, centre, rho_cut);
     Some(Projected {
         tu,
         tv,
@@ -305,8 +569,197 @@ pub fn project(splats: &Splats, i: usize, cam: &Camera) -> Option<Projected> {
         bbox_d: d,
         rho_cut,
         tiles,
-        bounds,
+        bounds: [
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+        ],
     })
+}
+
+/// How a batch is cut into pieces for memory; the results are bit-identical for any values (the
+/// tests check), only the peak memory and the parallel slack change.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Budget {
+    /// Splats per wave of views: a wave's projections (~200 bytes per splat) are alive at once, and
+    /// its (view, tile) items form one parallel loop (at least one view per wave).
+    pub wave_splats: usize,
+    /// Entries per chunk of the reverse pass: its slot buffer holds `(13 + C)` f64 per entry of one
+    /// chunk (whole tiles, at least one).
+    pub chunk_entries: usize,
+}
+
+impl Default for Budget {
+    /// 2¹⁸ splats per wave (~50 MB of projections), 2¹⁷ entries per chunk (~22 MB at C = 8).
+    fn default() -> Budget {
+        Budget {
+            wave_splats: 1 << 18,
+            chunk_entries: 1 << 17,
+        }
+    }
+}
+
+/// Splats per chunk of [`Projections`] (a power of two).
+pub(crate) const PROJECTION_CHUNK: usize = 4096;
+
+/// Every splat of one object projected from one camera, indexed by splat, as the loops' part
+/// ([`HotSplat`]) and the rest ([`ColdSplat`]; an empty tile rectangle where culled). Stored in
+/// chunks of [`PROJECTION_CHUNK`] splats, filled in parallel: small allocations that the allocator
+/// recycles from call to call, where one array of ~160 bytes per splat would be fresh pages (page
+/// faults) every time.
+#[derive(Clone, Debug, Default)]
+pub struct Projections {
+    chunks: Vec<ProjectedChunk>,
+}
+
+/// One chunk of [`Projections`].
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ProjectedChunk {
+    pub(crate) hot: Vec<HotSplat>,
+    pub(crate) cold: Vec<ColdSplat>,
+}
+
+impl ColdSplat {
+    /// Not culled.
+    #[inline]
+    pub fn visible(&self) -> bool {
+        self.tiles[0] < self.tiles[1] && self.tiles[2] < self.tiles[3]
+    }
+}
+
+impl Projections {
+    /// Projects every splat of `splats` (with their `frames`, [`Frame::all`]) from `cam`, parallel
+    /// over chunks of splats.
+    pub fn new(splats: &Splats, frames: &[Frame], cam: &Camera) -> Projections {
+        Projections::with_chunks(splats, frames, cam, |_, _| ()).0
+    }
+
+    /// As [`Projections::new`], also binning the view into tiles (the binning's per-chunk pass runs
+    /// on each chunk right after its projection, while it is in cache).
+    pub fn new_binned(
+        splats: &Splats,
+        frames: &[Frame],
+        cam: &Camera,
+    ) -> (Projections, bins::Bins) {
+        let (tiles_x, tiles_y) = (cam.width.div_ceil(TILE), cam.height.div_ceil(TILE));
+        let (p, parts) = Projections::with_chunks(splats, frames, cam, |c, chunk| {
+            bins::ChunkBins::new(chunk, c * PROJECTION_CHUNK, tiles_x, tiles_y)
+        });
+        (p, bins::Bins::from_chunks(&parts, tiles_x, tiles_y))
+    }
+
+    /// Projects chunk by chunk in parallel, running `then(c, chunk)` on each chunk as it is done.
+    fn with_chunks<T: Send>(
+        splats: &Splats,
+        frames: &[Frame],
+        cam: &Camera,
+        then: impl Fn(usize, &ProjectedChunk) -> T + Sync,
+    ) -> (Projections, Vec<T>) {
+        let n = splats.len();
+        let (chunks, extra): (Vec<ProjectedChunk>, Vec<T>) = (0..n.div_ceil(PROJECTION_CHUNK))
+            .into_par_iter()
+            .map(|c| {
+                let chunk = project_chunk(
+                    splats,
+                    frames,
+                    cam,
+                    c * PROJECTION_CHUNK..((c + 1) * PROJECTION_CHUNK).min(n),
+                );
+                let t = then(c, &chunk);
+                (chunk, t)
+            })
+            .unzip();
+        (Projections { chunks }, extra)
+    }
+
+    /// Splat `i`'s loop data (a default value where `i` is out of range).
+    #[inline]
+    pub fn hot(&self, i: usize) -> &HotSplat {
+        static NONE: HotSplat = HotSplat {
+            tu: DVec3::ZERO,
+            tv: DVec3::ZERO,
+            tw: DVec3::ZERO,
+            centre: DVec2::ZERO,
+            opacity: 0.0,
+            normal: DVec3::ZERO,
+            rho_cut: 0.0,
+            rows: [0, 0],
+        };
+        self.chunks
+            .get(i / PROJECTION_CHUNK)
+            .and_then(|c| c.hot.get(i % PROJECTION_CHUNK))
+            .unwrap_or(&NONE)
+    }
+
+    /// Splat `i`'s other data (culled where `i` is out of range).
+    #[inline]
+    pub fn cold(&self, i: usize) -> ColdSplat {
+        self.chunks
+            .get(i / PROJECTION_CHUNK)
+            .and_then(|c| c.cold.get(i % PROJECTION_CHUNK))
+            .copied()
+            .unwrap_or_default()
+    }
+
+    /// Hints the CPU to load splat `i`'s loop data (both of its cache lines).
+    #[inline(always)]
+    pub(crate) fn prefetch(&self, i: usize) {
+        if let Some(h) = self
+            .chunks
+            .get(i / PROJECTION_CHUNK)
+            .and_then(|c| c.hot.get(i % PROJECTION_CHUNK))
+        {
+            prefetch(h);
+        }
+    }
+
+    /// Hints the CPU to load splat `i`'s [`ColdSplat`] (the reverse pass reads it once per entry).
+    #[inline(always)]
+    pub(crate) fn prefetch_cold(&self, i: usize) {
+        if let Some(c) = self
+            .chunks
+            .get(i / PROJECTION_CHUNK)
+            .and_then(|c| c.cold.get(i % PROJECTION_CHUNK))
+        {
+            prefetch(c);
+        }
+    }
+
+    /// Bytes of its buffers.
+    pub fn heap_bytes(&self) -> usize {
+        self.chunks.iter().map(|c| c.hot.len()).sum::<usize>()
+            * (std::mem::size_of::<HotSplat>() + std::mem::size_of::<ColdSplat>())
+    }
+}
+
+multiversion! {
+    /// Splats `range` projected from `cam`.
+    fn project_chunk(
+        splats: &Splats,
+        frames: &[Frame],
+        cam: &Camera,
+        range: std::ops::Range<usize>,
+    ) -> ProjectedChunk {
+        let mut chunk = ProjectedChunk {
+            hot: Vec::with_capacity(range.len()),
+            cold: Vec::with_capacity(range.len()),
+        };
+        for i in range {
+            match project_core(splats, i, &frames[i], cam) {
+                Some(p) => {
+                    let rows = hit_rows(p.tv, p.tw, p.centre.y, p.rho_cut);
+                    chunk.hot.push(p.hot_with_rows(cam.height, rows));
+                    chunk.cold.push(p.cold());
+                }
+                None => {
+                    chunk.hot.push(HotSplat::default());
+                    chunk.cold.push(ColdSplat::default());
+                }
+            }
+        }
+        chunk
+    }
 }
 
 /// Gradients with respect to the quantities of one [`Projected`] splat (per view).
@@ -346,23 +799,56 @@ pub struct SplatGrad {
     pub opacity: f64,
 }
 
-/// The reverse of [`project`] for splat `i` (which must not have been culled).
-pub fn project_backward(
-    splats: &Splats,
-    i: usize,
+/// The gradient of one splat's parameters in world space, after the camera and before the
+/// rotation: with respect to the centre `μ`, the world tangents `s_u·R[:,0]` and `s_v·R[:,1]`, the
+/// normal axis `R[:,2]` (the view's facing flip folded in), and the opacity. Linear in the view's
+/// [`ProjectedGrad`] and free of the camera, so the views' (and tiles') gradients of a splat add up
+/// here and the rotation's reverse ([`world_backward`]) runs once per splat.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct WorldGrad {
+    pub mu: DVec3,
+    pub tu: DVec3,
+    pub tv: DVec3,
+    pub normal: DVec3,
+    pub opacity: f64,
+}
+
+/// Number of f64 values of a [`WorldGrad`] (`mu, tu, tv, normal, opacity`) in a flat buffer.
+pub const WORLD_GRAD_LEN: usize = 13;
+
+impl WorldGrad {
+    pub fn from_slice(s: &[f64]) -> WorldGrad {
+        let v = |o: usize| DVec3::new(s[o], s[o + 1], s[o + 2]);
+        WorldGrad {
+            mu: v(0),
+            tu: v(3),
+            tv: v(6),
+            normal: v(9),
+            opacity: s[12],
+        }
+    }
+
+    pub fn write(&self, s: &mut [f64]) {
+        s[0..3].copy_from_slice(&self.mu.to_array());
+        s[3..6].copy_from_slice(&self.tu.to_array());
+        s[6..9].copy_from_slice(&self.tv.to_array());
+        s[9..12].copy_from_slice(&self.normal.to_array());
+        s[12] = self.opacity;
+    }
+}
+
+/// The camera part of the reverse of [`project`]: from the gradient of a projected splat `p` to
+/// its world-space [`WorldGrad`].
+#[inline(always)]
+pub fn project_backward_camera(
     cam: &Camera,
-    p: &Projected,
+    p: &HotSplat,
+    c: &ColdSplat,
     g: &ProjectedGrad,
-) -> SplatGrad {
-    let (q, qnorm, q_ok) = match normalise_quat(splats.quaternions[i]) {
-        Some((q, n)) => (q, n, true),
-        None => ([1.0, 0.0, 0.0, 0.0], 1.0, false),
-    };
-    let r = quat_to_mat(q);
-    let [su, sv] = splats.scales[i];
+) -> WorldGrad {
     let t = DVec3::from_array(BBOX_T);
     // Centre c = (f·(Tu∘Tw), f·(Tv∘Tw)), f = t/d, d = t·(Tw∘Tw).
-    let d = p.bbox_d;
+    let d = c.bbox_d;
     let (mut gtu, mut gtv, mut gtw) = (g.tu, g.tv, g.tw);
     gtu += g.centre.x * t * p.tw / d;
     gtv += g.centre.y * t * p.tw / d;
@@ -377,8 +863,25 @@ pub fn project_backward(
         )
     };
     let rt = cam.r_cw.transpose();
-    let (g_tu_w, g_tv_w, g_mu) = (rt * col(0), rt * col(1), rt * col(2));
-    let g_r = DMat3::from_cols(su * g_tu_w, sv * g_tv_w, p.flip * (rt * g.normal));
+    WorldGrad {
+        mu: rt * col(2),
+        tu: rt * col(0),
+        tv: rt * col(1),
+        normal: c.flip * (rt * g.normal),
+        opacity: g.opacity,
+    }
+}
+
+/// The splat part of the reverse of [`project`]: from splat `i`'s world-space gradient to its
+/// parameters (through the tangents `s·R` and the quaternion's rotation and normalisation).
+pub fn world_backward(splats: &Splats, i: usize, g: &WorldGrad) -> SplatGrad {
+    let (q, qnorm, q_ok) = match normalise_quat(splats.quaternions[i]) {
+        Some((q, n)) => (q, n, true),
+        None => ([1.0, 0.0, 0.0, 0.0], 1.0, false),
+    };
+    let r = quat_to_mat(q);
+    let [su, sv] = splats.scales[i];
+    let g_r = DMat3::from_cols(su * g.tu, sv * g.tv, g.normal);
     let mut quaternion = [0.0; 4];
     if q_ok {
         let gq = quat_to_mat_backward(q, &g_r);
@@ -389,11 +892,27 @@ pub fn project_backward(
         }
     }
     SplatGrad {
-        position: g_mu.to_array(),
+        position: g.mu.to_array(),
         quaternion,
-        scale: [g_tu_w.dot(r.x_axis), g_tv_w.dot(r.y_axis)],
+        scale: [g.tu.dot(r.x_axis), g.tv.dot(r.y_axis)],
         opacity: g.opacity,
     }
+}
+
+/// The reverse of [`project`] for splat `i` (which must not have been culled): the camera part and
+/// the splat part in one.
+pub fn project_backward(
+    splats: &Splats,
+    i: usize,
+    cam: &Camera,
+    p: &Projected,
+    g: &ProjectedGrad,
+) -> SplatGrad {
+    world_backward(
+        splats,
+        i,
+        &project_backward_camera(cam, &p.hot(cam.height), &p.cold(), g),
+    )
 }
 
 /// One splat evaluated at one pixel (everything the reverse pass needs to differentiate it).
@@ -408,28 +927,202 @@ pub struct Hit {
     pub low_pass: bool,
     pub u: f64,
     pub v: f64,
-    pub k: DVec3,
-    pub l: DVec3,
+    /// `p = k × l` with `k = x·Tw − Tu`, `l = y·Tw − Tv` ([`Plane`]), and `1/p.z`
+    /// (`(u, v) = p.xy/p.z`).
     pub p: DVec3,
+    pub inv_pz: f64,
     pub depth: f64,
 }
 
+/// What the pixels of one splat share, worked out once per (tile, splat) entry: with
+/// `k = x·Tw − Tu` and `l = y·Tw − Tv`, the intersection `p = k × l` is
+/// `x·(Tv × Tw) + y·(Tw × Tu) + Tu × Tv`, affine in the pixel, so a pixel costs a few multiplies
+/// for `p`. Also the leading coefficient of [`Row::span`]'s quadratic, which depends on the splat
+/// only.
+#[derive(Clone, Copy, Debug)]
+pub struct Plane {
+    /// `Tv × Tw`, `Tw × Tu`, `Tu × Tv`: `p = x·a + y·d + e`.
+    pub a: DVec3,
+    pub d: DVec3,
+    pub e: DVec3,
+    /// The padded cut-off `R²` and the span quadratic's `x²` coefficient
+    /// `|a.xy|² − R²·a.z²` (`NaN` or too small: no span restriction), and its inverse.
+    r2: f64,
+    qa: f64,
+    inv_qa: f64,
+    bounded: bool,
+}
+
+impl Plane {
+    #[inline(always)]
+    pub fn new(sp: &HotSplat) -> Plane {
+        let (a, d, e) = (sp.tv.cross(sp.tw), sp.tw.cross(sp.tu), sp.tu.cross(sp.tv));
+        let r2 = sp.rho_cut as f64 * (1.0 + 1e-6) + 1e-6;
+        let qa = a.x * a.x + a.y * a.y - r2 * a.z * a.z;
+        let size = a.x * a.x + a.y * a.y + r2 * a.z * a.z;
+        Plane {
+            a,
+            d,
+            e,
+            r2,
+            qa,
+            inv_qa: 1.0 / qa,
+            // Otherwise the conic opens (a splat reaching behind the camera), is nearly
+            // parabolic, or is not finite: rows are not restricted.
+            bounded: qa > 1e-9 * size,
+        }
+    }
+}
+
+/// What one pixel row `y` shares for one splat: `q = y·d + e`, so the pixel `(x, y)` has
+/// `p = x·a + q`, and the row's pixels that can hit are an interval ([`Row::span`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Row {
+    pub y: f64,
+    pub q: DVec3,
+    /// `(c.y − y)²` of the low-pass term.
+    pub dy2: f64,
+}
+
+impl Row {
+    #[inline(always)]
+    pub fn new(sp: &HotSplat, plane: &Plane, y: f64) -> Row {
+        let dy = sp.centre.y - y;
+        Row {
+            y,
+            q: y * plane.d + plane.e,
+            dy2: dy * dy,
+        }
+    }
+
+    /// The columns of `cols` whose pixel centres can pass [`eval_row`]'s `ρ ≤ rho_cut` test (a
+    /// superset). `ρ = min(ρ3d, ρ2d)`, so a hit needs `ρ3d ≤ R²` or `ρ2d ≤ R²` (`R²` = the cut-off
+    /// padded as in [`hit_bounds`]). On the row, `ρ3d ≤ R²` is the quadratic
+    /// `|x·a.xy + q.xy|² − R²·(x·a.z + q.z)² ≤ 0` (`ρ3d = |p.xy|²/p.z²`): between its roots when
+    /// its leading coefficient is positive (the conic is an ellipse), and `ρ2d ≤ R²` is a disc's
+    /// chord. The union's hull, widened by 1e-3 px plus a relative 1e-7, is returned; where the
+    /// quadratic opens downwards, is nearly flat or not finite, all of `cols`. `tests/bounds.rs`
+    /// checks that no accepted pixel is left out, on random and degenerate splats.
+    #[inline(always)]
+    pub fn span(
+        &self,
+        sp: &HotSplat,
+        plane: &Plane,
+        cols: &std::ops::Range<usize>,
+    ) -> std::ops::Range<usize> {
+        if !plane.bounded {
+            return cols.clone();
+        }
+        let (a, q, r2) = (plane.a, self.q, plane.r2);
+        let h = a.x * q.x + a.y * q.y - r2 * a.z * q.z;
+        let qc = q.x * q.x + q.y * q.y - r2 * q.z * q.z;
+        let disc = h * h - plane.qa * qc;
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        if disc >= -1e-8 * (h * h + (plane.qa * qc).abs()) {
+            let s = disc.max(0.0).sqrt();
+            lo = (-h - s) * plane.inv_qa;
+            hi = (-h + s) * plane.inv_qa;
+            if !(lo.is_finite() && hi.is_finite()) {
+                return cols.clone(); // overflow (absurd scales): no restriction
+            }
+        } else if disc.is_nan() {
+            return cols.clone();
+        }
+        let chord = 0.5 * r2 - self.dy2;
+        if chord >= 0.0 {
+            let s = chord.sqrt();
+            lo = lo.min(sp.centre.x - s);
+            hi = hi.max(sp.centre.x + s);
+        }
+        if !(lo <= hi) {
+            return cols.start..cols.start; // the row misses both
+        }
+        let pad = 1e-3 + 1e-7 * (lo.abs() + hi.abs());
+        // Pixel `px` has its centre at `px + 0.5`.
+        let first = (lo - pad - 0.5).ceil();
+        let end = (hi + pad - 0.5).floor() + 1.0;
+        // Clamped to `cols` first (plain comparisons: `first`, `end` are not NaN here), so the
+        // conversions are exact.
+        let (a, b) = (cols.start as f64, cols.end as f64);
+        let first = if first > a { first } else { a };
+        let first = (if first < b { first } else { b }) as i32 as usize;
+        let end = if end < b { end } else { b };
+        let end = (if end > first as f64 {
+            end
+        } else {
+            first as f64
+        }) as i32 as usize;
+        first..end
+    }
+}
+
+/// `exp(x)` for `x ≤ 0`, within 2 ulp of the correctly rounded value (checked against `f64::exp`
+/// by a unit test), written out so that it inlines: a call to the C library's `exp` in the pixel
+/// loops makes the compiler save and restore every live vector register around it. `x = k·ln 2 + r`
+/// with `|r| ≤ ln2/2`, `e^r` by its Taylor series to `r¹³` (Estrin's scheme), times `2^k`; below
+/// −700 (subnormal results) it defers to `f64::exp`.
+#[inline(always)]
+pub fn exp_nonpositive(x: f64) -> f64 {
+    if !(x > -700.0) {
+        return x.exp();
+    }
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    const INV_LN2: f64 = std::f64::consts::LOG2_E;
+    // Adding 1.5·2⁵² rounds to an integer (round half to even) for |z| < 2⁵¹.
+    const SHIFT: f64 = 6_755_399_441_055_744.0;
+    let k = (x * INV_LN2 + SHIFT) - SHIFT;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    const C: [f64; 14] = [
+        1.0,
+        1.0,
+        1.0 / 2.0,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+        1.0 / 5_040.0,
+        1.0 / 40_320.0,
+        1.0 / 362_880.0,
+        1.0 / 3_628_800.0,
+        1.0 / 39_916_800.0,
+        1.0 / 479_001_600.0,
+        1.0 / 6_227_020_800.0,
+    ];
+    let (r2, r4) = (r * r, r * r * (r * r));
+    let r8 = r4 * r4;
+    let p03 = (C[0] + C[1] * r) + (C[2] + C[3] * r) * r2;
+    let p47 = (C[4] + C[5] * r) + (C[6] + C[7] * r) * r2;
+    let p811 = (C[8] + C[9] * r) + (C[10] + C[11] * r) * r2;
+    let p1213 = C[12] + C[13] * r;
+    let p = (p03 + p47 * r4) + (p811 + p1213 * r4) * r8;
+    // 2^k for −1011 ≤ k ≤ 0 (x > −700), built from its exponent bits.
+    p * f64::from_bits(((k as i64 + 1023) as u64) << 52)
+}
+
 /// Splat `sp` at pixel centre `(x, y)`, or `None` when skipped (FACTS §6 per-pixel rules). The
-/// forward and the reverse pass both call this, so they take identical decisions.
+/// forward and the reverse pass both evaluate through [`eval_row`], so they take identical
+/// decisions.
 #[inline]
 pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
-    let k = x * sp.tw - sp.tu;
-    let l = y * sp.tw - sp.tv;
-    let p = k.cross(l);
+    let h = sp.hot(MAX_HEIGHT);
+    let plane = Plane::new(&h);
+    eval_row(&h, &plane, &Row::new(&h, &plane, y), x)
+}
+
+/// [`eval_hit`] at column `x` of a [`Row`] (the same result, bit for bit).
+#[inline(always)]
+pub fn eval_row(sp: &HotSplat, plane: &Plane, row: &Row, x: f64) -> Option<Hit> {
+    let p = x * plane.a + row.q;
     if p.z == 0.0 {
         return None;
     }
-    let u = p.x / p.z;
-    let v = p.y / p.z;
+    let inv_pz = 1.0 / p.z;
+    let u = p.x * inv_pz;
+    let v = p.y * inv_pz;
     let rho3d = u * u + v * v;
     let dx = sp.centre.x - x;
-    let dy = sp.centre.y - y;
-    let rho2d = FILTER_INV_SQUARE * (dx * dx + dy * dy);
+    let rho2d = FILTER_INV_SQUARE * (dx * dx + row.dy2);
     let low_pass = !(rho3d <= rho2d);
     let (rho, depth) = if low_pass {
         (rho2d, sp.tw.z)
@@ -438,10 +1131,10 @@ pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
     };
     // Non-finite intermediate values (a degenerate splat seen at a grazing angle) are skipped, so
     // finite inputs always give finite images.
-    if !(depth >= NEAR) || !(rho <= sp.rho_cut) {
+    if !(depth >= NEAR) || !(rho <= sp.rho_cut as f64) {
         return None;
     }
-    let gauss = (-0.5 * rho).exp();
+    let gauss = exp_nonpositive(-0.5 * rho);
     let raw = sp.opacity * gauss;
     let clamped = raw > ALPHA_MAX;
     let alpha = if clamped { ALPHA_MAX } else { raw };
@@ -455,94 +1148,10 @@ pub fn eval_hit(sp: &Projected, x: f64, y: f64) -> Option<Hit> {
         low_pass,
         u,
         v,
-        k,
-        l,
         p,
+        inv_pz,
         depth,
     })
-}
-
-/// The splats of one view binned into tiles.
-#[derive(Clone, Debug, Default)]
-pub struct Bins {
-    pub tiles_x: usize,
-    pub tiles_y: usize,
-    /// Splat index of each entry, sorted by (tile, centre depth, splat index).
-    pub entries: Vec<u32>,
-    /// `[start, end)` of each tile's entries (row-major tiles).
-    pub ranges: Vec<(usize, usize)>,
-    /// For each entry in creation order (splat-major, tiles row-major), its sorted position.
-    pub sorted_pos: Vec<u32>,
-    /// `[offsets[i], offsets[i+1])`: splat `i`'s entries in creation order.
-    pub offsets: Vec<usize>,
-}
-
-/// Bins the projected splats of one view into 16×16 tiles (sort key: tile, centre depth, index).
-///
-/// As the WebGPU pipeline of FACTS §6: the splats are sorted once by (centre depth, index), then
-/// their entries are placed by a stable counting sort on the tile id, which gives the (tile, depth,
-/// index) order in linear time.
-pub fn bin(projected: &[Option<Projected>], width: usize, height: usize) -> Bins {
-    let (tiles_x, tiles_y) = (width.div_ceil(TILE), height.div_ceil(TILE));
-    let n_tiles = tiles_x * tiles_y;
-    let mut offsets = Vec::with_capacity(projected.len() + 1);
-    offsets.push(0usize);
-    let mut counts = vec![0usize; n_tiles];
-    for p in projected {
-        let mut n = 0;
-        if let Some(p) = p {
-            for ty in p.tiles[2]..p.tiles[3] {
-                for tx in p.tiles[0]..p.tiles[1] {
-                    counts[ty as usize * tiles_x + tx as usize] += 1;
-                    n += 1;
-                }
-            }
-        }
-        offsets.push(offsets.last().copied().unwrap_or(0) + n);
-    }
-    let total = *offsets.last().unwrap_or(&0);
-    let mut ranges = vec![(0usize, 0usize); n_tiles];
-    let mut cursor = vec![0usize; n_tiles];
-    let mut start = 0;
-    for t in 0..n_tiles {
-        if counts[t] > 0 {
-            ranges[t] = (start, start + counts[t]);
-        }
-        cursor[t] = start;
-        start += counts[t];
-    }
-    let mut order: Vec<(f64, u32)> = projected
-        .iter()
-        .enumerate()
-        .filter_map(|(i, p)| p.map(|p| (p.tw.z, i as u32)))
-        .collect();
-    order.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let mut entries = vec![0u32; total];
-    let mut sorted_pos = vec![0u32; total];
-    for &(_, i) in &order {
-        // Invariant: `order` only holds splats that projected.
-        let p = projected[i as usize]
-            .as_ref()
-            .expect("sorted splats projected");
-        let mut orig = offsets[i as usize];
-        for ty in p.tiles[2]..p.tiles[3] {
-            for tx in p.tiles[0]..p.tiles[1] {
-                let t = ty as usize * tiles_x + tx as usize;
-                entries[cursor[t]] = i;
-                sorted_pos[orig] = cursor[t] as u32;
-                cursor[t] += 1;
-                orig += 1;
-            }
-        }
-    }
-    Bins {
-        tiles_x,
-        tiles_y,
-        entries,
-        ranges,
-        sorted_pos,
-        offsets,
-    }
 }
 
 /// How many entries ahead the tile loops prefetch: an entry's `Projected` and features are read in
@@ -579,8 +1188,9 @@ pub(crate) fn pixels_in(
     xs: &std::ops::Range<usize>,
     ys: &std::ops::Range<usize>,
 ) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+    // Pixel `p` has its centre at `p + 0.5`: the first with `p + 0.5 ≥ b` is `⌈b − 0.5⌉`.
     let lo = |b: f64, r: &std::ops::Range<usize>| {
-        ((b - 0.5).floor().max(r.start as f64).min(r.end as f64)) as usize
+        ((b - 0.5).ceil().max(r.start as f64).min(r.end as f64)) as usize
     };
     let hi = |b: f64, r: &std::ops::Range<usize>| {
         ((b - 0.5).floor() + 1.0)
@@ -606,4 +1216,46 @@ pub(crate) fn tile_pixels(
         tx * TILE..((tx + 1) * TILE).min(width),
         ty * TILE..((ty + 1) * TILE).min(height),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::exp_nonpositive;
+
+    /// Units in the last place between `a` and `b` (both positive or zero).
+    fn ulps(a: f64, b: f64) -> u64 {
+        (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs()
+    }
+
+    #[test]
+    fn exp_nonpositive_is_within_two_ulp_of_the_library_exp() {
+        let mut worst = (0u64, 0.0f64);
+        let mut check = |x: f64| {
+            let d = ulps(exp_nonpositive(x), x.exp());
+            if d > worst.0 {
+                worst = (d, x);
+            }
+        };
+        // A dense sweep of the range the pixel loops use (ρ/2 up to ~20), a coarse one down to
+        // the subnormal cut-over, and the edges.
+        for i in 0..=2_000_000 {
+            check(-(i as f64) * 1e-5);
+        }
+        for i in 0..=700_000 {
+            check(-(i as f64) * 1e-3 - 0.123_456_789);
+        }
+        for x in [
+            0.0,
+            -0.0,
+            -1e-300,
+            -f64::MIN_POSITIVE,
+            -699.999,
+            -700.0,
+            -700.001,
+            -745.0,
+        ] {
+            check(x);
+        }
+        assert!(worst.0 <= 2, "{} ulp at x = {:e}", worst.0, worst.1);
+    }
 }
