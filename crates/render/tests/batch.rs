@@ -97,14 +97,28 @@ fn outputs(o: &lgaa_render::RenderOutputs) -> [&Var; 7] {
 type Run = (Vec<Vec<f64>>, Vec<Vec<f64>>);
 
 fn run_batch(p: &[Params], cams: &[Vec<Camera>], up: &[Vec<f64>]) -> Run {
-    let xs: Vec<Var> = batch_inputs(p).into_iter().map(Var::param).collect();
+    run_batch_as(p, cams, up, lgaa_tensor::DType::F64)
+}
+
+/// [`run_batch`] with inputs and upstream gradients in `dtype`.
+fn run_batch_as(
+    p: &[Params],
+    cams: &[Vec<Camera>],
+    up: &[Vec<f64>],
+    dtype: lgaa_tensor::DType,
+) -> Run {
+    let xs: Vec<Var> = batch_inputs(p)
+        .into_iter()
+        .map(|t| Var::param(t.to_dtype(dtype).unwrap()))
+        .collect();
     let o = render_splats_batch(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], cams).unwrap();
     let mut loss: Option<Var> = None;
     let mut images = vec![];
     for (k, out) in outputs(&o).into_iter().enumerate() {
         assert_eq!(out.shape(), &[B, V, CHANNELS[k], H, W], "output {k} shape");
         images.push(out.value().to_vec_f64().unwrap());
-        let u = Var::constant(Tensor::from_slice(&up[k], out.shape()).unwrap());
+        let u = Tensor::from_slice(&up[k], out.shape()).unwrap();
+        let u = Var::constant(u.to_dtype(dtype).unwrap());
         let term = out.mul(&u).unwrap().sum_all().unwrap();
         loss = Some(match loss {
             Some(l) => l.add(&term).unwrap(),
@@ -301,4 +315,39 @@ fn batch_errors_name_the_object() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("[B, N, 3]"), "{e}");
+}
+
+#[test]
+fn f32_batch_matches_the_f64_batch_to_f32_precision() {
+    // f32 inputs: the renderer still works in f64, but reads the f32 image gradients in place (no
+    // f64 copy); the result must agree with the f64 run up to the inputs' and outputs' rounding.
+    let (p, cams, up) = (scenes(), cameras(), upstream());
+    let wide = run_batch(&p, &cams, &up);
+    let narrow = run_batch_as(&p, &cams, &up, lgaa_tensor::DType::F32);
+    for (k, name) in OUT_NAMES.iter().enumerate() {
+        let scale = wide.0[k]
+            .iter()
+            .fold(0.0f64, |m, v| m.max(v.abs()))
+            .max(1e-3);
+        assert_close(
+            &format!("f32 image {name}"),
+            &narrow.0[k],
+            &wide.0[k],
+            1e-5 * scale,
+            1e-5,
+        );
+    }
+    for (k, name) in IN_NAMES.iter().enumerate() {
+        let scale = wide.1[k]
+            .iter()
+            .fold(0.0f64, |m, v| m.max(v.abs()))
+            .max(1e-3);
+        assert_close(
+            &format!("f32 gradient {name}"),
+            &narrow.1[k],
+            &wide.1[k],
+            1e-5 * scale,
+            1e-5,
+        );
+    }
 }

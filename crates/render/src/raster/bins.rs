@@ -1,7 +1,7 @@
 //! Binning of one view's projected splats into 16×16 tiles, each tile's list in depth order.
 //!
 //! A parallel counting sort: each chunk of splats groups its (tile, splat) entries by tile, in
-//! splat order ([`ChunkBins`]); then each tile, in parallel, gathers its groups from the chunks in
+//! splat order (`ChunkBins`); then each tile, in parallel, gathers its groups from the chunks in
 //! chunk order and sorts them by (centre depth, splat index). The result is the total order
 //! (tile, depth, index) — the same as one depth sort followed by a stable sort by tile (the WebGPU
 //! plan of FACTS §6) — whatever the parallelism, and each tile's sort runs on a list that fits in

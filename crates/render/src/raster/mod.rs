@@ -19,9 +19,14 @@
 //!    in (view, tile) order, and each splat's sum goes through its rotation once
 //!    ([`world_backward`]) — bit-identical for any thread count and any [`Budget`].
 //!
-//! Cost: the work is proportional to Σ (hit-box pixels) rather than Σ (tile pixels) per entry (for
-//! the 262k-splat benchmark sphere, ~5.6 M instead of ~115 M evaluations per 256² view); the loops
-//! prefetch the next entries' data, whose random placement otherwise dominates ([`PREFETCH_AHEAD`]).
+//! Cost: each entry visits, row by row, only the exact interval of its row that can hit
+//! ([`Row::span`], inside the rows of [`hit_bounds`]), so the work is proportional to the hits
+//! rather than to Σ (tile pixels) per entry (for the 262k-splat benchmark sphere, ~4.7 M pixel
+//! evaluations for ~4.4 M hits per 256² view, instead of ~115 M). The loops read the entries' data
+//! in depth order, i.e. at random places: it is packed into two cache lines per splat
+//! ([`HotSplat`]) plus one of features, and prefetched a few entries ahead (`PREFETCH_AHEAD`). The
+//! pixel kernels are compiled for AVX2 as well as the baseline and pick at run time (the same bits
+//! either way).
 //!
 //! Rules (FACTS §6, the official rasterizer's choices):
 //! - quaternions are normalised (a zero quaternion reads as the identity rotation, with no gradient);
@@ -605,7 +610,7 @@ pub(crate) const PROJECTION_CHUNK: usize = 4096;
 
 /// Every splat of one object projected from one camera, indexed by splat, as the loops' part
 /// ([`HotSplat`]) and the rest ([`ColdSplat`]; an empty tile rectangle where culled). Stored in
-/// chunks of [`PROJECTION_CHUNK`] splats, filled in parallel: small allocations that the allocator
+/// chunks of `PROJECTION_CHUNK` (4096) splats, filled in parallel: small allocations that the allocator
 /// recycles from call to call, where one array of ~160 bytes per splat would be fresh pages (page
 /// faults) every time.
 #[derive(Clone, Debug, Default)]
