@@ -346,11 +346,17 @@ impl CustomOp for RenderOp {
         };
         let (b, n) = (objects.len(), objects[0].len());
         let (c, c_bg) = (objects[0].channels, objects[0].background.len());
-        let cat = |f: &dyn Fn(&crate::SplatGrads) -> &Vec<f64>| -> Vec<f64> {
-            per_object
-                .iter()
-                .flat_map(|g| f(g).iter().copied())
-                .collect()
+        // Each parameter's gradients of all objects, `[B, …]`: moved out for one object (no copy).
+        let mut per_object = per_object;
+        let mut cat = |f: &dyn Fn(&mut crate::SplatGrads) -> &mut Vec<f64>| -> Vec<f64> {
+            if let [one] = per_object.as_mut_slice() {
+                return std::mem::take(f(one));
+            }
+            let mut all = Vec::new();
+            for g in per_object.iter_mut() {
+                all.append(f(g));
+            }
+            all
         };
         let lead = |s: &[usize]| -> Vec<usize> {
             if self.batched {
@@ -360,12 +366,12 @@ impl CustomOp for RenderOp {
             }
         };
         let shapes: [(Vec<f64>, Vec<usize>); 6] = [
-            (cat(&|g| &g.positions), lead(&[n, 3])),
-            (cat(&|g| &g.quaternions), lead(&[n, 4])),
-            (cat(&|g| &g.scales), lead(&[n, 2])),
-            (cat(&|g| &g.opacity), lead(&[n, 1])),
-            (cat(&|g| &g.features), lead(&[n, c])),
-            (cat(&|g| &g.background), lead(&[c_bg])),
+            (cat(&|g| &mut g.positions), lead(&[n, 3])),
+            (cat(&|g| &mut g.quaternions), lead(&[n, 4])),
+            (cat(&|g| &mut g.scales), lead(&[n, 2])),
+            (cat(&|g| &mut g.opacity), lead(&[n, 1])),
+            (cat(&|g| &mut g.features), lead(&[n, c])),
+            (cat(&|g| &mut g.background), lead(&[c_bg])),
         ];
         shapes
             .into_iter()

@@ -175,10 +175,26 @@ pub fn backward_views_with<T: GradValue>(
     grads: &ViewGrads<T>,
     budget: &Budget,
 ) -> Vec<SplatGrads> {
-    let mut out: Vec<SplatGrads> = objects.iter().map(|s| SplatGrads::zeros(s)).collect();
     let Some(first) = jobs.first() else {
-        return out;
+        return objects.iter().map(|s| SplatGrads::zeros(s)).collect();
     };
+    // The features' gradients are summed in place from the start; the other parameters' are
+    // allocated at the end, once the pass's buffers are gone (a lower peak).
+    let mut out: Vec<SplatGrads> = objects
+        .iter()
+        .map(|s| SplatGrads {
+            features: vec![0.0; s.features.len()],
+            background: vec![0.0; s.background.len()],
+            ..SplatGrads::default()
+        })
+        .collect();
+    let f64s = |n: usize| n * std::mem::size_of::<f64>();
+    let _features_memory = lgaa_tensor::memory::ScratchGuard::new(
+        objects
+            .iter()
+            .map(|s| f64s(s.features.len() + s.background.len()))
+            .sum(),
+    );
     let (w, h) = (first.camera.width, first.camera.height);
     let hw = w * h;
     let c = objects[first.object].channels;
@@ -294,8 +310,15 @@ pub fn backward_views_with<T: GradValue>(
         wave_start = wave.end;
     }
 
+    drop((slots, keys, frames));
+    let _params_memory = lgaa_tensor::memory::ScratchGuard::new(f64s(10 * n_all));
     // Per splat, once for all its views: the world-space sums through the rotation and scales.
     for (b, g) in out.iter_mut().enumerate() {
+        let n = objects[b].len();
+        g.positions = vec![0.0; 3 * n];
+        g.quaternions = vec![0.0; 4 * n];
+        g.scales = vec![0.0; 2 * n];
+        g.opacity = vec![0.0; n];
         let rows = &acc[base[b] * PARAMS..base[b + 1] * PARAMS];
         let per: Vec<super::SplatGrad> = rows
             .par_chunks(PARAMS)
