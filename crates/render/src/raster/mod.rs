@@ -1071,8 +1071,10 @@ pub fn exp_nonpositive(x: f64) -> f64 {
     if !(x > -700.0) {
         return x.exp();
     }
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    // ln 2 split so that `k·LN2_HI` is exact for the k that occur (the high part has its low 32
+    // mantissa bits zero): 0x3fe62e42fee00000 and 0x3dea39ef35793c76.
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
     const INV_LN2: f64 = std::f64::consts::LOG2_E;
     // Adding 1.5·2⁵² rounds to an integer (round half to even) for |z| < 2⁵¹.
     const SHIFT: f64 = 6_755_399_441_055_744.0;
