@@ -6,12 +6,14 @@
 //!   install), with `step_ms` and `peak_bytes` (the tensor allocator's peak above the level before
 //!   the step);
 //! - `prior_<config>_fwd_bwd`: the geometry prior alone at the step's shapes (4 views, the latent
-//!   size, 77 context tokens), forward under no-grad (`fwd_ms`) and forward + backward to its input
-//!   with frozen weights (`fwd_bwd_ms`) — what the Wrapper's gradient passes through.
+//!   size `image_size / f` — 16² for tiny, whose VAE has f = 2 — and 77 context tokens), forward
+//!   under no-grad (`fwd_ms`) and forward + backward to its input with frozen weights
+//!   (`fwd_bwd_ms`) — what the Wrapper's gradient passes through.
 //!
-//! `tests/reference/bench_step_torch.py` prints the `prior_*` case for the same functional UNet in
-//! PyTorch (float32); `scripts/bench-vs-torch step` puts them side by side. The whole LGAA step has
-//! no PyTorch twin (there is no PyTorch LGAA to run).
+//! `lgaa_step_*` also gives `trainable`, the number of trainable parameters.
+//! `tests/reference/bench_step_torch.py` prints both cases for a PyTorch twin in float32 (the whole
+//! step built from the functional references, the same trainable parameter count; its docstring
+//! lists what differs); `scripts/bench-vs-torch step` puts them side by side.
 
 use lgaa_autodiff::Var;
 use lgaa_tensor::{memory, DType, Device, Tensor};
@@ -82,15 +84,15 @@ pub fn main(args: &[String]) -> Result<(), String> {
         serde_json::json!({"case": format!("lgaa_step_{name}"), "resolution": cfg.data.resolution,
             "trainable": task.num_trainable(), "step_ms": median(times), "peak_bytes": peak})
     );
-    prior(&task, &name, cfg.data.resolution, runs).map_err(err)?;
+    prior(&task, &name, runs).map_err(err)?;
     Ok(())
 }
 
 /// The geometry prior at the step's shapes.
-fn prior(task: &LgaaTask, name: &str, res: usize, runs: usize) -> lgaa_tensor::Result<()> {
+fn prior(task: &LgaaTask, name: &str, runs: usize) -> lgaa_tensor::Result<()> {
     let unet = &task.model().geometry_prior;
     let c = &task.model_cfg.prior;
-    let (v, hw) = (4, res / 8);
+    let (v, hw) = (task.model_cfg.num_views, task.model_cfg.latent_size());
     let x = Tensor::randn(
         1,
         0.0,
