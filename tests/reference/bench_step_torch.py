@@ -546,7 +546,7 @@ def step_case(a):
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
-        return float(loss)
+        return float(loss.detach())
 
     times, peak, exact = [], 0, True
     for _ in range(max(1, a.runs)):
