@@ -1,4 +1,5 @@
-//! `lgaa-render`: the differentiable 2D Gaussian Splatting (2DGS) rasterizer of LGAA, on the CPU.
+//! `lgaa-render`: the differentiable 2D Gaussian Splatting (2DGS) rasterizer of LGAA, on the CPU
+//! and (feature `wgpu`, on by default) on wgpu devices.
 //!
 //! - [`camera`]: OpenCV pinhole cameras (orbit, field of view, G-Objaverse JSON).
 //! - [`splats`]: the per-splat parameters of one object, validated.
@@ -7,6 +8,8 @@
 //!   lists the rules (FACTS §6).
 //! - [`op`]: [`render_splats_batch`] (B objects × V views) and [`render_splats`] (one object), the
 //!   rasterizer as one autodiff node over `Var`s.
+//! - `gpu` (feature `wgpu`): the same op on wgpu, taken when the splat tensors live there (f32,
+//!   WGSL kernels in `shaders/gs2d*.wgsl`).
 //! - [`regularisers`]: depth distortion and normal consistency on the rendered images.
 //! - [`ply`]: 3DGS-layout `.ply` read/write with the PBR properties.
 //! - [`scenes`]: synthetic objects (the benchmark's splat sphere).
@@ -14,6 +17,8 @@
 //!   reference derivatives) used by the tests.
 
 pub mod camera;
+#[cfg(feature = "wgpu")]
+pub mod gpu;
 pub mod op;
 pub mod oracle;
 pub mod ply;

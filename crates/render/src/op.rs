@@ -190,6 +190,12 @@ fn apply(op: RenderOp, inputs: [&Var; 6]) -> Result<RenderOutputs> {
     })
 }
 
+enum SavedState {
+    Cpu(Arc<Saved>),
+    #[cfg(feature = "wgpu")]
+    Gpu(crate::gpu::GpuSaved),
+}
+
 struct Saved {
     states: Vec<ViewState>,
     /// Reports the saved buffers to `lgaa_tensor::memory` while the graph holds them.
@@ -203,7 +209,7 @@ struct RenderOp {
     cameras: Vec<Vec<Camera>>,
     /// `[B, N, …]` inputs and `[B, V, …]` outputs (else `[N, …]` and `[V, …]`, `B = 1`).
     batched: bool,
-    saved: Mutex<Option<Arc<Saved>>>,
+    saved: Mutex<Option<SavedState>>,
 }
 
 impl RenderOp {
@@ -255,6 +261,19 @@ impl CustomOp for RenderOp {
             .first()
             .ok_or_else(|| Error::arg("render_splats", "expected 6 inputs, got 0"))?
             .dtype();
+        #[cfg(feature = "wgpu")]
+        if let Device::Wgpu(d) = inputs[0].device() {
+            let (outs, state) =
+                crate::gpu::forward(d, inputs, &self.cameras, self.batched, &|ch| {
+                    self.image_shape(ch)
+                })?;
+            *self
+                .saved
+                .lock()
+                .map_err(|_| Error::arg("render_splats", "poisoned state"))? =
+                Some(SavedState::Gpu(state));
+            return Ok(outs);
+        }
         let objects = self.objects(inputs)?;
         let total: usize = objects.iter().map(|s| s.len()).sum();
         if total >= u32::MAX as usize {
@@ -292,14 +311,14 @@ impl CustomOp for RenderOp {
             .map_err(|_| Error::arg("render_splats", "poisoned state"))?;
         let bytes = states.iter().map(|s| s.heap_bytes()).sum::<usize>();
         let _memory = lgaa_tensor::memory::ScratchGuard::new(bytes);
-        *saved = Some(Arc::new(Saved { states, _memory }));
+        *saved = Some(SavedState::Cpu(Arc::new(Saved { states, _memory })));
         Ok(outs)
     }
 
     fn backward(
         &self,
         inputs: &[Tensor],
-        _outputs: &[Tensor],
+        outputs: &[Tensor],
         grad_outputs: &[Option<Tensor>],
     ) -> Result<Vec<Option<Tensor>>> {
         let saved = self
@@ -308,6 +327,19 @@ impl CustomOp for RenderOp {
             .map_err(|_| Error::arg("render_splats", "poisoned state"))?
             .take()
             .ok_or_else(|| Error::arg("render_splats", "backward before forward"))?;
+        let saved = match saved {
+            SavedState::Cpu(s) => s,
+            #[cfg(feature = "wgpu")]
+            SavedState::Gpu(s) => {
+                let Device::Wgpu(d) = inputs[0].device() else {
+                    return Err(Error::arg(
+                        "render_splats",
+                        "the inputs moved off the wgpu device between forward and backward",
+                    ));
+                };
+                return crate::gpu::backward(d, &s, inputs, outputs, grad_outputs, self.batched);
+            }
+        };
         // The splats again from the inputs (the graph keeps those anyway), rather than an f64
         // copy kept from the forward.
         let ins: Vec<&Tensor> = inputs.iter().collect();

@@ -146,7 +146,9 @@ impl WgpuDevice {
         let limits = adapter.limits();
         let desc = wgpu::DeviceDescriptor {
             label: Some("lgaa"),
-            required_features: wgpu::Features::empty(),
+            // Float atomics where the adapter has them (the rasterizer's gradient scatter; it falls
+            // back to a compare-and-swap loop without).
+            required_features: adapter.features() & wgpu::Features::SHADER_FLOAT32_ATOMIC,
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
             memory_hints: wgpu::MemoryHints::Performance,

@@ -7,10 +7,12 @@
 //! CPU-only: moving them to wgpu is an error naming the dtype.
 
 mod device;
+pub mod external;
 pub mod ops;
 mod shaders;
 
 pub use device::WgpuDevice;
+pub use external::{tensor_buffer, Binding, Family, COMMON_WGSL};
 
 use crate::DType;
 

@@ -41,6 +41,10 @@ const ALL: [&Shader; 12] = [
 ];
 
 impl Shader {
+    pub(crate) const fn new(name: &'static str, body: &'static str) -> Shader {
+        Shader { name, body }
+    }
+
     /// The complete WGSL module: the common prelude followed by the family.
     pub fn source(&self) -> String {
         compose(self.body)
@@ -54,6 +58,10 @@ fn compose(body: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Families owned by other crates, validated by their own tests (they are composed of several
+    /// files): the 2DGS rasterizer's `gs2d*.wgsl` (lgaa-render, `tests/gpu_shaders.rs`).
+    const OTHER_CRATES: &[&str] = &["gs2d"];
 
     fn validate(name: &str, source: &str) -> Result<naga::Module, String> {
         let module = naga::front::wgsl::parse_str(source)
@@ -85,6 +93,9 @@ mod tests {
         let mut failures = vec![];
         for path in &files {
             let name = path.file_name().unwrap().to_string_lossy().into_owned(); // invariant: read_dir entries have names
+            if OTHER_CRATES.iter().any(|p| name.starts_with(p)) {
+                continue; // composed and validated by the crate that owns them
+            }
             let text = std::fs::read_to_string(path)
                 .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
             let source = if name == "common.wgsl" {

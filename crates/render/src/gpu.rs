@@ -1,0 +1,687 @@
+//! The rasterizer on wgpu: the same op as the CPU rasterizer ([`crate::raster`], FACTS §6) for
+//! splat tensors that live on a wgpu device, with the WGSL kernels of `shaders/gs2d.wgsl` (its
+//! header lists the pipeline). [`crate::render_splats`] and [`crate::render_splats_batch`] take
+//! this path when their inputs are on wgpu; the images and gradients stay on the device.
+//!
+//! Differences from the CPU path, all by design:
+//! - **f32** throughout (the CPU computes in f64): images agree to ~1e-5 relative; a decision
+//!   taken within rounding of a threshold (`α ≥ 1/255`, the ρ branch, the early stop, the median,
+//!   a tile rectangle edge) may go the other way, and centre depths equal in f32 but not in f64
+//!   are ordered by splat index.
+//! - The gradient sums are scattered with atomics — `atomicAdd` on `atomic<f32>` where the adapter
+//!   has `SHADER_FLOAT32_ATOMIC`, a compare-and-swap loop on `atomic<u32>` otherwise (or when
+//!   [`set_grad_scatter`] asks for it) — so their order, and the last bits of the gradients, may
+//!   change from run to run (the CPU path is bit-reproducible). The views of a splat are summed in
+//!   view order and the rotation's reverse runs once per splat, as on the CPU.
+//! - Bad input: non-finite parameters are found by the kernels and reported, naming the object,
+//!   splat and field, by the one readback of the forward (which also sizes the tile lists: the
+//!   number of (tile, splat) pairs is read back, as the official rasterizer does).
+//! - At most 16 feature channels and 65,535 views per call.
+
+use crate::camera::Camera;
+use lgaa_tensor::wgpu::{tensor_buffer, Binding, Family, WgpuDevice};
+use lgaa_tensor::{DType, Error, Result, Tensor};
+use std::sync::atomic::{AtomicU8, Ordering};
+
+const OP: &str = "render_splats";
+
+/// Kernels with the compare-and-swap gradient scatter (compiles on every adapter; the forward
+/// kernels are taken from it too).
+static CAS: Family = Family::new(
+    "gs2d.wgsl+cas",
+    concat!(
+        include_str!("../../../shaders/gs2d_atomic_cas.wgsl"),
+        include_str!("../../../shaders/gs2d.wgsl")
+    ),
+);
+
+/// Kernels with the float-atomic gradient scatter (needs `SHADER_FLOAT32_ATOMIC`).
+static FLOAT: Family = Family::new(
+    "gs2d.wgsl+f32",
+    concat!(
+        include_str!("../../../shaders/gs2d_atomic_f32.wgsl"),
+        include_str!("../../../shaders/gs2d.wgsl")
+    ),
+);
+
+/// The two compositions, for validation tests.
+pub fn families() -> [(&'static str, String); 2] {
+    [("gs2d+cas", CAS.source()), ("gs2d+f32", FLOAT.source())]
+}
+
+/// Most feature channels the kernels take (`MAX_C` in gs2d.wgsl).
+pub const MAX_CHANNELS: usize = 16;
+
+/// How the backward scatters gradients.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GradScatter {
+    /// Float atomics where the adapter has them, else compare-and-swap.
+    Auto = 0,
+    /// Always the compare-and-swap loop.
+    CompareSwap = 1,
+}
+
+static SCATTER: AtomicU8 = AtomicU8::new(0);
+
+/// Process-wide choice of the gradient scatter (default [`GradScatter::Auto`]).
+pub fn set_grad_scatter(mode: GradScatter) {
+    SCATTER.store(mode as u8, Ordering::Relaxed);
+}
+
+/// Whether the next backward on `d` uses float atomics.
+pub fn uses_float_atomics(d: &WgpuDevice) -> bool {
+    SCATTER.load(Ordering::Relaxed) == GradScatter::Auto as u8 && d.has_float32_atomics()
+}
+
+/// `Gs2d` in gs2d.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    views: u32,
+    vpo: u32,
+    channels: u32,
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    tiles_y: u32,
+    c_bg: u32,
+    count: u32,
+    shift: u32,
+    blocks: u32,
+    objects: u32,
+    pad: [u32; 3],
+}
+
+/// Floats per projected splat, per hit-gradient sum and per world gradient (gs2d.wgsl).
+const PROJ: usize = 16;
+const EGRAD: usize = 18;
+const WGRAD: usize = 13;
+/// Image channels besides the features: alpha, depth, median, normal_cam (3), normal_world (3),
+/// distortion.
+const EXTRA: usize = 10;
+const STATE: usize = 6;
+
+/// What the forward keeps for the backward (device buffers).
+pub(crate) struct GpuSaved {
+    p: Params,
+    cams: wgpu::Buffer,
+    proj: wgpu::Buffer,
+    ranges: wgpu::Buffer,
+    entries: wgpu::Buffer,
+    state: wgpu::Buffer,
+}
+
+/// The f32, contiguous, offset-0 buffer of `t` on `d`.
+fn f32_buffer(d: &WgpuDevice, t: &Tensor) -> Result<(Tensor, wgpu::Buffer)> {
+    let mut t = t.to_dtype(DType::F32)?.contiguous()?;
+    if t.layout().offset() != 0 {
+        t = Tensor::cat(&[&t], 0)?; // a copy of its own
+    }
+    let (buf, off) = tensor_buffer(d, &t, OP)?;
+    if off != 0 {
+        return Err(Error::arg(OP, "internal: a tensor copy kept an offset"));
+    }
+    let buf = buf.clone();
+    Ok((t, buf))
+}
+
+fn u32_of(what: &str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| {
+        Error::arg(
+            OP,
+            format!("{what} = {v} exceeds what the wgpu rasterizer addresses (2^32 − 1)"),
+        )
+    })
+}
+
+/// Shapes of one call: `[B, N, …]` (batched) or `[N, …]`.
+struct Dims {
+    b: usize,
+    n: usize,
+    c: usize,
+    c_bg: usize,
+}
+
+fn dims(inputs: &[&Tensor], batched: bool, objects: usize) -> Result<Dims> {
+    let lead = if batched { 2 } else { 1 };
+    let shape = |k: usize| inputs[k].shape();
+    let pos = shape(0);
+    if pos.len() != lead + 1 || pos[lead] != 3 {
+        return Err(Error::shape(
+            OP,
+            format!(
+                "`positions` has shape {pos:?}, expected {}",
+                if batched { "[B, N, 3]" } else { "[N, 3]" }
+            ),
+        ));
+    }
+    let (b, n) = if batched { (pos[0], pos[1]) } else { (1, pos[0]) };
+    if b != objects {
+        return Err(Error::arg(
+            OP,
+            format!("{b} objects (positions {pos:?}) but cameras for {objects}"),
+        ));
+    }
+    let lead_dims: Vec<usize> = if batched { vec![b, n] } else { vec![n] };
+    for (k, name, w) in [(1, "quaternions", 4), (2, "scales", 2), (3, "opacity", 1)] {
+        let want = [lead_dims.as_slice(), &[w]].concat();
+        if shape(k) != want.as_slice() {
+            return Err(Error::shape(
+                OP,
+                format!("`{name}` has shape {:?}, expected {want:?}", shape(k)),
+            ));
+        }
+    }
+    let f = shape(4);
+    if f.len() != lead + 1 || f[..lead] != lead_dims[..] {
+        return Err(Error::shape(
+            OP,
+            format!("`features` has shape {f:?}, expected {lead_dims:?} + [C]"),
+        ));
+    }
+    let c = f[lead];
+    if c == 0 || c > MAX_CHANNELS {
+        return Err(Error::arg(
+            OP,
+            format!("{c} feature channels: the wgpu rasterizer takes 1 to {MAX_CHANNELS}"),
+        ));
+    }
+    let bg = shape(5);
+    let want_lead: Vec<usize> = if batched { vec![b] } else { vec![] };
+    if bg.len() != want_lead.len() + 1 || bg[..want_lead.len()] != want_lead[..] {
+        return Err(Error::shape(
+            OP,
+            format!("`background` has shape {bg:?}, expected {want_lead:?} + [C_bg]"),
+        ));
+    }
+    let c_bg = bg[want_lead.len()];
+    if c_bg > c {
+        return Err(Error::arg(
+            OP,
+            format!("{c_bg} background channels but only {c} feature channels"),
+        ));
+    }
+    Ok(Dims { b, n, c, c_bg })
+}
+
+/// Bits needed for keys below `n`.
+fn key_bits(n: usize) -> u32 {
+    usize::BITS - n.saturating_sub(1).leading_zeros()
+}
+
+struct Ctx<'a> {
+    d: &'a WgpuDevice,
+    p: Params,
+}
+
+impl Ctx<'_> {
+    fn run(
+        &self,
+        family: &Family,
+        entry: &'static str,
+        p: &Params,
+        reads: &[Binding<'_>],
+        writes: &[Binding<'_>],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        self.d
+            .dispatch_family(family, entry, bytemuck::bytes_of(p), reads, writes, groups)
+    }
+
+    fn elementwise(
+        &self,
+        entry: &'static str,
+        n: usize,
+        reads: &[Binding<'_>],
+        writes: &[Binding<'_>],
+    ) -> Result<()> {
+        let groups = self.d.grid_for(n.div_ceil(256))?;
+        self.run(&CAS, entry, &self.p, reads, writes, groups)
+    }
+
+    fn alloc_u32(&self, n: usize) -> Result<wgpu::Buffer> {
+        self.d.zeroed_buffer(n * 4)
+    }
+
+    /// Exclusive prefix sum of the first `n` u32 of `src` (multi-level over blocks of 256).
+    fn scan(&self, src: &wgpu::Buffer, n: usize) -> Result<wgpu::Buffer> {
+        let dst = self.alloc_u32(n)?;
+        let blocks = n.div_ceil(256);
+        let sums = self.alloc_u32(blocks)?;
+        let p = Params {
+            count: u32_of("scan length", n)?,
+            ..self.p
+        };
+        let groups = self.d.grid_for(blocks)?;
+        self.run(
+            &CAS,
+            "scan_block",
+            &p,
+            &[Binding(13, src)],
+            &[Binding(14, &dst), Binding(15, &sums)],
+            groups,
+        )?;
+        if blocks > 1 {
+            let scanned = self.scan(&sums, blocks)?;
+            self.run(
+                &CAS,
+                "scan_add",
+                &p,
+                &[Binding(16, &scanned)],
+                &[Binding(14, &dst)],
+                groups,
+            )?;
+        }
+        Ok(dst)
+    }
+
+    /// Stable LSD radix sort of `n` (key, value) pairs by the low `bits` bits of the keys.
+    fn sort(
+        &self,
+        keys: wgpu::Buffer,
+        vals: wgpu::Buffer,
+        n: usize,
+        bits: u32,
+    ) -> Result<(wgpu::Buffer, wgpu::Buffer)> {
+        let blocks = n.div_ceil(256);
+        let hist = self.alloc_u32(16 * blocks)?;
+        let (mut k, mut v) = (keys, vals);
+        let (mut k2, mut v2) = (self.alloc_u32(n)?, self.alloc_u32(n)?);
+        let groups = self.d.grid_for(blocks)?;
+        for pass in 0..bits.div_ceil(4) {
+            let p = Params {
+                count: u32_of("pairs", n)?,
+                shift: 4 * pass,
+                blocks: u32_of("sort blocks", blocks)?,
+                ..self.p
+            };
+            self.run(
+                &CAS,
+                "radix_count",
+                &p,
+                &[Binding(30, &k)],
+                &[Binding(31, &hist)],
+                groups,
+            )?;
+            let offsets = self.scan(&hist, 16 * blocks)?;
+            self.run(
+                &CAS,
+                "radix_scatter",
+                &p,
+                &[Binding(30, &k), Binding(32, &v), Binding(33, &offsets)],
+                &[Binding(34, &k2), Binding(35, &v2)],
+                groups,
+            )?;
+            std::mem::swap(&mut k, &mut k2);
+            std::mem::swap(&mut v, &mut v2);
+        }
+        Ok((k, v))
+    }
+}
+
+/// The camera buffer: per view R_cw (row-major), t_cw, fx, fy, cx, cy; then `b · c_bg` zeros for
+/// the backgrounds (filled on the device).
+fn camera_floats(cameras: &[Vec<Camera>], c_bg: usize) -> Vec<f32> {
+    let mut out = Vec::new();
+    for cam in cameras.iter().flatten() {
+        for i in 0..3 {
+            for j in 0..3 {
+                out.push(cam.r_cw.col(j)[i] as f32);
+            }
+        }
+        out.extend(cam.t_cw.to_array().map(|v| v as f32));
+        out.extend([cam.fx, cam.fy, cam.cx, cam.cy].map(|v| v as f32));
+    }
+    out.resize(out.len() + cameras.len() * c_bg, 0.0);
+    out
+}
+
+fn bad_input_error(code: u32, n: usize, batched: bool) -> Error {
+    let (elem, field) = ((code / 8) as usize, code % 8);
+    let name = match field {
+        0 => "position",
+        1 => "quaternion",
+        2 => "scale",
+        3 => "opacity",
+        4 => "features",
+        _ => "background",
+    };
+    if field == 5 {
+        return Error::arg(
+            OP,
+            format!("object {elem}: the background has a non-finite value"),
+        );
+    }
+    let (obj, i) = (elem / n.max(1), elem % n.max(1));
+    let whose = if batched {
+        format!("object {obj}, splat {i}")
+    } else {
+        format!("splat {i}")
+    };
+    Error::arg(OP, format!("{whose}: {name} has a non-finite value"))
+}
+
+/// The forward on `d`: the seven images (in the positions' dtype) and the state for the backward.
+pub(crate) fn forward(
+    d: &WgpuDevice,
+    inputs: &[&Tensor],
+    cameras: &[Vec<Camera>],
+    batched: bool,
+    image_shape: &dyn Fn(usize) -> Vec<usize>,
+) -> Result<(Vec<Tensor>, GpuSaved)> {
+    if inputs.len() != 6 {
+        return Err(Error::arg(
+            OP,
+            format!("expected 6 inputs, got {}", inputs.len()),
+        ));
+    }
+    let dm = dims(inputs, batched, cameras.len())?;
+    let vpo = cameras[0].len();
+    let j = dm.b * vpo;
+    let (w, h) = (cameras[0][0].width, cameras[0][0].height);
+    let (tx, ty) = (w.div_ceil(crate::raster::TILE), h.div_ceil(crate::raster::TILE));
+    if j > 65_535 {
+        return Err(Error::arg(
+            OP,
+            format!("{j} views in one call: the wgpu rasterizer takes at most 65,535"),
+        ));
+    }
+    let hw = w * h;
+    u32_of("views × splats × 16", j * dm.n * PROJ)?;
+    u32_of("image elements", j * hw * (dm.c + EXTRA))?;
+    u32_of("views × splats × gradient sums", j * dm.n * EGRAD + dm.b * dm.n * dm.c)?;
+    let p = Params {
+        n: u32_of("splats", dm.n)?,
+        views: j as u32,
+        vpo: vpo as u32,
+        channels: dm.c as u32,
+        width: u32_of("width", w)?,
+        height: u32_of("height", h)?,
+        tiles_x: tx as u32,
+        tiles_y: ty as u32,
+        c_bg: dm.c_bg as u32,
+        objects: dm.b as u32,
+        ..Params::default()
+    };
+    let cx = Ctx { d, p };
+    let bufs: Vec<(Tensor, wgpu::Buffer)> = inputs
+        .iter()
+        .map(|t| f32_buffer(d, t))
+        .collect::<Result<_>>()?;
+    let buf = |k: usize| &bufs[k].1;
+    let cams = d.buffer_from_bytes(bytemuck::cast_slice(&camera_floats(cameras, dm.c_bg)))?;
+    let flags = cx.alloc_u32(2)?;
+    if dm.b * dm.c_bg > 0 {
+        cx.elementwise(
+            "pack_background",
+            dm.b * dm.c_bg,
+            &[Binding(6, buf(5))],
+            &[Binding(44, &cams), Binding(11, &flags)],
+        )?;
+    }
+    cx.elementwise(
+        "check_features",
+        dm.b * dm.n * dm.c,
+        &[Binding(5, buf(4))],
+        &[Binding(11, &flags)],
+    )?;
+    let jn = j * dm.n;
+    let proj = d.zeroed_buffer(jn * PROJ * 4)?;
+    let meta = cx.alloc_u32(jn * 5)?;
+    let mut total = 0usize;
+    let (mut entries, mut ranges) = (cx.alloc_u32(1)?, cx.alloc_u32(2 * j * tx * ty)?);
+    if jn > 0 {
+        cx.elementwise(
+            "project",
+            jn,
+            &[
+                Binding(1, buf(0)),
+                Binding(2, buf(1)),
+                Binding(3, buf(2)),
+                Binding(4, buf(3)),
+                Binding(7, &cams),
+            ],
+            &[Binding(9, &proj), Binding(10, &meta), Binding(11, &flags)],
+        )?;
+        let offsets = cx.scan(&meta, jn)?;
+        cx.run(
+            &CAS,
+            "pair_total",
+            &p,
+            &[Binding(17, &offsets), Binding(12, &meta)],
+            &[Binding(11, &flags)],
+            [1, 1, 1],
+        )?;
+        let words: Vec<u32> = bytemuck::pod_collect_to_vec(&d.read_bytes(&flags, 0, 8)?);
+        if words[0] != 0 {
+            return Err(bad_input_error(u32::MAX - words[0], dm.n, batched));
+        }
+        total = words[1] as usize;
+        if total > 0 {
+            let pairs: Vec<wgpu::Buffer> =
+                (0..4).map(|_| cx.alloc_u32(total)).collect::<Result<_>>()?;
+            cx.elementwise(
+                "emit",
+                jn,
+                &[Binding(12, &meta), Binding(17, &offsets), Binding(8, &proj)],
+                &[
+                    Binding(18, &pairs[0]),
+                    Binding(19, &pairs[1]),
+                    Binding(20, &pairs[2]),
+                    Binding(21, &pairs[3]),
+                ],
+            )?;
+            // Depth first, then a stable sort by tile: the order (tile, depth, index).
+            let (_, by_depth) = cx.sort(pairs[1].clone(), pairs[3].clone(), total, 32)?;
+            let (tile_keys, tile_vals) = (cx.alloc_u32(total)?, cx.alloc_u32(total)?);
+            let pc = Params {
+                count: total as u32,
+                ..p
+            };
+            let groups = d.grid_for(total.div_ceil(256))?;
+            cx.run(
+                &CAS,
+                "gather_pairs",
+                &pc,
+                &[
+                    Binding(32, &by_depth),
+                    Binding(22, &pairs[0]),
+                    Binding(23, &pairs[2]),
+                ],
+                &[Binding(34, &tile_keys), Binding(35, &tile_vals)],
+                groups,
+            )?;
+            let (sorted_tiles, sorted) =
+                cx.sort(tile_keys, tile_vals, total, key_bits(j * tx * ty))?;
+            cx.run(
+                &CAS,
+                "tile_ranges",
+                &pc,
+                &[Binding(30, &sorted_tiles)],
+                &[Binding(36, &ranges)],
+                groups,
+            )?;
+            entries = sorted;
+        }
+    }
+    if total == 0 {
+        ranges = cx.alloc_u32(2 * j * tx * ty)?;
+    }
+    let images = d.zeroed_buffer(j * hw * (dm.c + EXTRA) * 4)?;
+    let state = cx.alloc_u32(STATE * j * hw)?;
+    if hw > 0 {
+        cx.run(
+            &CAS,
+            "raster_forward",
+            &p,
+            &[
+                Binding(8, &proj),
+                Binding(37, &ranges),
+                Binding(38, &entries),
+                Binding(5, buf(4)),
+                Binding(7, &cams),
+            ],
+            &[Binding(39, &images), Binding(40, &state)],
+            [tx as u32, ty as u32, j as u32],
+        )?;
+    }
+    let jhw = j * hw;
+    let s = dm.c * jhw;
+    let parts = vec![
+        (0, image_shape(dm.c)),
+        (s, image_shape(1)),
+        (s + jhw, image_shape(1)),
+        (s + 2 * jhw, image_shape(1)),
+        (s + 3 * jhw, image_shape(3)),
+        (s + 6 * jhw, image_shape(3)),
+        (s + 9 * jhw, image_shape(1)),
+    ];
+    let dtype = inputs[0].dtype();
+    let outs = d
+        .tensors_in_buffer(images, DType::F32, &parts)?
+        .into_iter()
+        .map(|t| t.to_dtype(dtype))
+        .collect::<Result<Vec<_>>>()?;
+    Ok((
+        outs,
+        GpuSaved {
+            p,
+            cams,
+            proj,
+            ranges,
+            entries,
+            state,
+        },
+    ))
+}
+
+/// The backward on `d`: gradients of the six inputs (in their dtypes).
+pub(crate) fn backward(
+    d: &WgpuDevice,
+    saved: &GpuSaved,
+    inputs: &[Tensor],
+    outputs: &[Tensor],
+    grad_outputs: &[Option<Tensor>],
+    batched: bool,
+) -> Result<Vec<Option<Tensor>>> {
+    let p = saved.p;
+    let (b, n, c, c_bg) = (
+        p.objects as usize,
+        p.n as usize,
+        p.channels as usize,
+        p.c_bg as usize,
+    );
+    let (j, vpo) = (p.views as usize, p.vpo as usize);
+    let (w, h) = (p.width as usize, p.height as usize);
+    let hw = w * h;
+    let cx = Ctx { d, p };
+    // Every image's gradient (zeros where none reaches the loss), packed as the image buffer.
+    let flat: Vec<Tensor> = outputs
+        .iter()
+        .zip(grad_outputs.iter().chain(std::iter::repeat(&None)))
+        .map(|(o, g)| -> Result<Tensor> {
+            let g = match g {
+                Some(g) => g.to_dtype(DType::F32)?,
+                None => Tensor::zeros(o.shape(), DType::F32, o.device())?,
+            };
+            g.contiguous()?.reshape(&[o.numel()])
+        })
+        .collect::<Result<_>>()?;
+    let refs: Vec<&Tensor> = flat.iter().collect();
+    let packed = Tensor::cat(&refs, 0)?;
+    let (_packed, gout) = f32_buffer(d, &packed)?;
+    let (_feat, feat) = f32_buffer(d, &inputs[4])?;
+    let (_quat, quat) = f32_buffer(d, &inputs[1])?;
+    let (_scale, scale) = f32_buffer(d, &inputs[2])?;
+    let sums_len = j * n * EGRAD + b * n * c;
+    let sums = d.zeroed_buffer(sums_len * 4)?;
+    let family = if uses_float_atomics(d) { &FLOAT } else { &CAS };
+    if hw > 0 && j * n > 0 {
+        cx.run(
+            family,
+            "raster_backward",
+            &p,
+            &[
+                Binding(8, &saved.proj),
+                Binding(37, &saved.ranges),
+                Binding(38, &saved.entries),
+                Binding(5, &feat),
+                Binding(7, &saved.cams),
+                Binding(41, &saved.state),
+                Binding(42, &gout),
+            ],
+            &[Binding(43, &sums)],
+            [p.tiles_x, p.tiles_y, p.views],
+        )?;
+    }
+    let world = d.zeroed_buffer(j * n * WGRAD * 4)?;
+    let params = d.zeroed_buffer(b * n * 10 * 4)?;
+    if j * n > 0 {
+        cx.elementwise(
+            "project_backward",
+            j * n,
+            &[
+                Binding(8, &saved.proj),
+                Binding(45, &sums),
+                Binding(7, &saved.cams),
+            ],
+            &[Binding(46, &world)],
+        )?;
+        cx.elementwise(
+            "splat_backward",
+            b * n,
+            &[Binding(47, &world), Binding(2, &quat), Binding(3, &scale)],
+            &[Binding(48, &params)],
+        )?;
+    }
+    let lead = |s: &[usize]| -> Vec<usize> {
+        if batched {
+            [&[b], s].concat()
+        } else {
+            [&[n], s].concat()
+        }
+    };
+    let lead_n = |k: usize| -> Vec<usize> {
+        if batched {
+            vec![b, n, k]
+        } else {
+            lead(&[k])
+        }
+    };
+    let bn = b * n;
+    let mut grads = d.tensors_in_buffer(
+        params,
+        DType::F32,
+        &[
+            (0, lead_n(3)),
+            (3 * bn, lead_n(4)),
+            (7 * bn, lead_n(2)),
+            (9 * bn, lead_n(1)),
+        ],
+    )?;
+    grads.extend(d.tensors_in_buffer(sums, DType::F32, &[(j * n * EGRAD, lead_n(c))])?);
+    // Background: Σ over the object's views and pixels of T_final · ∂L/∂features[:C_bg].
+    let bg_shape: Vec<usize> = if batched { vec![b, c_bg] } else { vec![c_bg] };
+    let g_bg = match grad_outputs.first().and_then(|g| g.as_ref()) {
+        Some(gf) if c_bg > 0 && hw > 0 => {
+            let t_final = d
+                .tensors_in_buffer(saved.state.clone(), DType::F32, &[(0, vec![j, 1, h, w])])?
+                .remove(0);
+            gf.to_dtype(DType::F32)?
+                .reshape(&[j, c, h, w])?
+                .narrow(1, 0, c_bg)?
+                .broadcast_mul(&t_final)?
+                .reshape(&[b, vpo, c_bg, hw])?
+                .sum(&[1, 3], false)?
+                .reshape(&bg_shape)?
+        }
+        _ => Tensor::zeros(&bg_shape, DType::F32, inputs[5].device())?,
+    };
+    grads.push(g_bg);
+    grads
+        .into_iter()
+        .zip(inputs)
+        .map(|(g, x)| Ok(Some(g.to_dtype(x.dtype())?)))
+        .collect()
+}
