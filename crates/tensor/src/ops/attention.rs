@@ -548,16 +548,6 @@ pub(crate) fn sdpa_backward_blocks(
     blocks: Blocks,
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let op = "sdpa_backward";
-    match q.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => {
-            return Err(Error::NotOnDevice {
-                op,
-                device: q.device().to_string(),
-            })
-        }
-    }
     let dims = check_qkv(op, q, k, v)?;
     let Dims { b, h, lq, dv, .. } = dims;
     let oshape = [b, h, lq, dv];
@@ -589,6 +579,13 @@ pub(crate) fn sdpa_backward_blocks(
     }
     if !scale.is_finite() {
         return Err(Error::arg(op, format!("scale {scale} must be finite")));
+    }
+    match q.device() {
+        Device::Cpu => {}
+        #[cfg(feature = "wgpu")]
+        Device::Wgpu(d) => {
+            return crate::wgpu::ops::sdpa_backward(d, q, k, v, out, lse, grad_out, scale, causal)
+        }
     }
     let (qc, dt) = float_compute(op, q)?;
     let ct = qc.dtype();

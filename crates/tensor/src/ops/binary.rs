@@ -310,6 +310,18 @@ impl Tensor {
             };
             r as u32
         };
+        match self.device() {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::cmp(
+                    d,
+                    &self.broadcast_to(&shape)?,
+                    &rhs.broadcast_to(&shape)?,
+                    op,
+                )
+            }
+        }
         let (a, b) = (self.to_device(&Device::Cpu)?, rhs.to_device(&Device::Cpu)?);
         let (la, lb) = (
             a.layout().broadcast_to(&shape)?,
@@ -328,6 +340,28 @@ impl Tensor {
         let s = broadcast_shapes("where", on_true.shape(), on_false.shape())?;
         let shape = broadcast_shapes("where", cond.shape(), &s)?;
         let dev = on_true.device().clone();
+        match &dev {
+            Device::Cpu => {}
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => {
+                // The condition moves to the values' device (it may be a CPU mask); f64/i64
+                // (CPU-only) masks become u32 0/1 first.
+                let c = match cond.dtype() {
+                    DType::F64 | DType::I64 => {
+                        let zero = Tensor::zeros(&[], cond.dtype(), cond.device())?;
+                        cond.cmp(&zero, CmpOp::Ne)?
+                    }
+                    _ => cond.clone(),
+                };
+                let c = c.to_device(&dev)?.broadcast_to(&shape)?;
+                return crate::wgpu::ops::where_cond(
+                    d,
+                    &c,
+                    &on_true.broadcast_to(&shape)?,
+                    &on_false.broadcast_to(&shape)?,
+                );
+            }
+        }
         let (c, a, b) = (
             cond.to_device(&Device::Cpu)?,
             on_true.to_device(&Device::Cpu)?,

@@ -937,18 +937,25 @@ impl Tensor {
         p: ConvTranspose2dParams,
     ) -> Result<Tensor> {
         let op = "conv_transpose2d";
+        let g = conv_transpose2d_geom(op, self.shape(), weight.shape(), p)?;
+        check_bias(op, bias, g.c)?;
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(_) => {
-                return Err(Error::NotOnDevice {
-                    op,
-                    device: self.device().to_string(),
-                })
+            Device::Wgpu(d) => {
+                return crate::wgpu::ops::conv_transpose2d(
+                    d,
+                    self,
+                    weight,
+                    bias,
+                    p.stride,
+                    p.padding,
+                    p.dilation,
+                    p.groups,
+                    (g.h, g.w),
+                )
             }
         }
-        let g = conv_transpose2d_geom(op, self.shape(), weight.shape(), p)?;
-        check_bias(op, bias, g.c)?;
         let ts = match bias {
             Some(b) => compute_inputs(op, [self, weight, b])?.0.to_vec(),
             None => compute_inputs(op, [self, weight])?.0.to_vec(),
@@ -1045,18 +1052,30 @@ pub fn conv_transpose2d_backward(
     need: (bool, bool, bool),
 ) -> Result<ConvGrads> {
     let op = "conv_transpose2d_backward";
+    let g = conv_transpose2d_geom(op, x.shape(), w.shape(), p)?;
+    check_grad_out(op, grad_out, [g.n, g.c, g.h, g.w])?;
     match x.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
-        Device::Wgpu(_) => {
-            return Err(Error::NotOnDevice {
-                op,
-                device: x.device().to_string(),
-            })
+        Device::Wgpu(d) => {
+            let (dx, dw, db) = crate::wgpu::ops::conv_transpose2d_backward(
+                d,
+                x,
+                w,
+                grad_out,
+                p.stride,
+                p.padding,
+                p.dilation,
+                p.groups,
+                (g.h, g.w),
+            )?;
+            return Ok((
+                need.0.then_some(dx),
+                need.1.then_some(dw),
+                need.2.then_some(db),
+            ));
         }
     }
-    let g = conv_transpose2d_geom(op, x.shape(), w.shape(), p)?;
-    check_grad_out(op, grad_out, [g.n, g.c, g.h, g.w])?;
     let ([x, w, dy], dt) = compute_inputs(op, [x, w, grad_out])?;
     let grads = float_dispatch!(op, x.dtype(), T => {
         let dy_d = dy.cpu_data::<T>(op)?;

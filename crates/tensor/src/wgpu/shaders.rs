@@ -32,12 +32,26 @@ shader!(RESAMPLE, "resample.wgsl");
 shader!(INDEX, "index.wgsl");
 shader!(SCATTER, "scatter.wgsl");
 shader!(ATTENTION, "attention.wgsl");
+shader!(ATTENTION_BWD, "attention_bwd.wgsl");
+shader!(SELECT, "select.wgsl");
 
 /// Every family, for the validation test.
 #[cfg(test)]
-const ALL: [&Shader; 12] = [
-    &COPY, &UNARY, &BINARY, &REDUCE, &MATMUL, &CONV2D, &NORM, &POOL, &RESAMPLE, &INDEX, &SCATTER,
+const ALL: [&Shader; 14] = [
+    &COPY,
+    &UNARY,
+    &BINARY,
+    &REDUCE,
+    &MATMUL,
+    &CONV2D,
+    &NORM,
+    &POOL,
+    &RESAMPLE,
+    &INDEX,
+    &SCATTER,
     &ATTENTION,
+    &ATTENTION_BWD,
+    &SELECT,
 ];
 
 impl Shader {

@@ -1,10 +1,11 @@
 //! Memory-efficient attention forward (shaders/attention.wgsl): tiled online softmax, the
 //! device version of `crate::ops::attention::sdpa_fwd` (which validates the shapes). Half inputs
-//! compute in f32; the log-sum-exp is f32.
+//! compute in f32; the log-sum-exp is f32. The backward (shaders/attention_bwd.wgsl) recomputes the
+//! probabilities from that log-sum-exp.
 
 use super::{f32_compute, storage, tensor, u32_of};
 use crate::wgpu::device::Bind;
-use crate::wgpu::shaders::ATTENTION;
+use crate::wgpu::shaders::{ATTENTION, ATTENTION_BWD};
 use crate::wgpu::WgpuDevice;
 use crate::{DType, Error, Result, Tensor};
 
@@ -112,5 +113,158 @@ pub fn sdpa_fwd(
     Ok((
         tensor(d, out, DType::F32, &[b, h, lq, dv]).to_dtype(dt)?,
         tensor(d, lse, DType::F32, &[b, h, lq]),
+    ))
+}
+
+/// `AttentionBwd` in attention_bwd.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AttentionBwdParams {
+    b: u32,
+    h: u32,
+    lq: u32,
+    lk: u32,
+    d: u32,
+    dv: u32,
+    causal: u32,
+    c2: f32,
+    scale: f32,
+    q_offset: u32,
+    k_offset: u32,
+    v_offset: u32,
+    g_offset: u32,
+    o_offset: u32,
+    _pad: [u32; 2],
+    q_strides: [u32; 4],
+    k_strides: [u32; 4],
+    v_strides: [u32; 4],
+    g_strides: [u32; 4],
+    o_strides: [u32; 4],
+}
+
+/// Rows (queries for dQ, keys for dK/dV) per backward workgroup (`ROWS` in attention_bwd.wgsl).
+const BWD_ROWS: usize = 16;
+
+/// `(dq, dk, dv)` of [`sdpa_fwd`] from its inputs, output `out`, log-sum-exp `lse` and the output
+/// gradient (shapes validated by `crate::ops::attention::sdpa_backward`). Three passes:
+/// `D = rowsum(dO ∘ O)`, then dQ over query tiles and dK/dV over key tiles, each recomputing the
+/// probabilities from `lse` (shaders/attention_bwd.wgsl). Deterministic: no atomics.
+#[allow(clippy::too_many_arguments)]
+pub fn sdpa_backward(
+    d: &WgpuDevice,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    out: &Tensor,
+    lse: &Tensor,
+    grad_out: &Tensor,
+    scale: f64,
+    causal: bool,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let op = "sdpa_backward";
+    for t in [q, k, v, out, lse, grad_out] {
+        storage(d, t, op)?;
+    }
+    let (qc, dt) = f32_compute(op, q)?;
+    let (kc, _) = f32_compute(op, k)?;
+    let (vc, _) = f32_compute(op, v)?;
+    let (oc, _) = f32_compute(op, out)?;
+    let (gc, _) = f32_compute(op, grad_out)?;
+    let lc = super::contiguous(d, &f32_compute(op, lse)?.0)?;
+    let (b, h, lq, dh) = (q.shape()[0], q.shape()[1], q.shape()[2], q.shape()[3]);
+    let (lk, dv) = (k.shape()[2], v.shape()[3]);
+    for (what, dim, t) in [("query/key head dim", dh, q), ("value head dim", dv, v)] {
+        if dim > MAX_DV {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "{what} {dim} of {:?}: the wgpu kernel supports up to {MAX_DV}",
+                    t.shape()
+                ),
+            ));
+        }
+    }
+    let dq = d.alloc(b * h * lq * dh * 4)?;
+    let dk = d.alloc(b * h * lk * dh * 4)?;
+    let dvb = d.alloc(b * h * lk * dv * 4)?;
+    let rows = b * h * lq;
+    if rows > 0 {
+        let (q_strides, q_offset) = strides(op, &qc)?;
+        let (k_strides, k_offset) = strides(op, &kc)?;
+        let (v_strides, v_offset) = strides(op, &vc)?;
+        let (g_strides, g_offset) = strides(op, &gc)?;
+        let (o_strides, o_offset) = strides(op, &oc)?;
+        u32_of(op, "gradient size", b * h * lk.max(lq) * dh.max(dv))?;
+        let p = AttentionBwdParams {
+            b: b as u32,
+            h: h as u32,
+            lq: lq as u32,
+            lk: u32_of(op, "keys", lk)?,
+            d: dh as u32,
+            dv: dv as u32,
+            causal: causal as u32,
+            c2: (scale * std::f64::consts::LOG2_E) as f32,
+            scale: scale as f32,
+            q_offset,
+            k_offset,
+            v_offset,
+            g_offset,
+            o_offset,
+            _pad: [0; 2],
+            q_strides,
+            k_strides,
+            v_strides,
+            g_strides,
+            o_strides,
+        };
+        let params = bytemuck::bytes_of(&p);
+        let delta = d.alloc(rows * 4)?;
+        let (sq, sk, sv) = (
+            storage(d, &qc, op)?.buffer(),
+            storage(d, &kc, op)?.buffer(),
+            storage(d, &vc, op)?.buffer(),
+        );
+        let (sg, so, sl) = (
+            storage(d, &gc, op)?.buffer(),
+            storage(d, &oc, op)?.buffer(),
+            storage(d, &lc, op)?.buffer(),
+        );
+        d.dispatch(
+            &ATTENTION_BWD,
+            "sdpa_backward_delta",
+            params,
+            &[Bind(4, sg), Bind(7, so)],
+            &[Bind(8, &delta)],
+            d.grid(rows.div_ceil(super::ELEM_WG))?,
+        )?;
+        let reads = [
+            Bind(1, sq),
+            Bind(2, sk),
+            Bind(3, sv),
+            Bind(4, sg),
+            Bind(5, sl),
+            Bind(6, &delta),
+        ];
+        d.dispatch(
+            &ATTENTION_BWD,
+            "sdpa_backward_dq",
+            params,
+            &reads,
+            &[Bind(9, &dq)],
+            d.grid(b * h * lq.div_ceil(BWD_ROWS))?,
+        )?;
+        d.dispatch(
+            &ATTENTION_BWD,
+            "sdpa_backward_dkdv",
+            params,
+            &reads,
+            &[Bind(10, &dk), Bind(11, &dvb)],
+            d.grid(b * h * lk.div_ceil(BWD_ROWS))?,
+        )?;
+    }
+    Ok((
+        tensor(d, dq, DType::F32, &[b, h, lq, dh]).to_dtype(dt)?,
+        tensor(d, dk, DType::F32, &[b, h, lk, dh]).to_dtype(dt)?,
+        tensor(d, dvb, DType::F32, &[b, h, lk, dv]).to_dtype(dt)?,
     ))
 }

@@ -385,6 +385,145 @@ fn conv2d_backward_chunked(
     ))
 }
 
+/// The conv2d whose input gradient is a transposed convolution of input `x` `[N, C_in, H, W]` and
+/// weight `w` `[C_in, C_out/groups, kh, kw]` with output size `out_hw`: conv2d input = the transposed
+/// output `[N, C_out, H_out, W_out]`, conv2d output = `x`, and `w` read as a conv2d weight (as on
+/// the CPU, `crate::ops::conv`, which validated the shapes and computed `out_hw`).
+#[allow(clippy::too_many_arguments)]
+fn transposed_geometry(
+    x: &[usize],
+    w: &[usize],
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+    out_hw: (usize, usize),
+) -> Geometry {
+    Geometry {
+        n: x[0],
+        c: w[1] * groups,
+        h: out_hw.0,
+        w: out_hw.1,
+        o: x[1],
+        groups,
+        kh: w[2],
+        kw: w[3],
+        stride,
+        padding,
+        dilation,
+        ho: x[2],
+        wo: x[3],
+    }
+}
+
+/// Transposed 2-D convolution (torch.nn.functional.conv_transpose2d) of `x` `[N, C_in, H, W]` with
+/// `w` `[C_in, C_out/groups, kh, kw]` into `[N, C_out, out_hw]`: conv2d's input gradient,
+/// `col2im(Wᵀ @ x)`, plus the bias. Shapes were validated by `crate::ops::conv`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv_transpose2d(
+    d: &WgpuDevice,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+    out_hw: (usize, usize),
+) -> Result<Tensor> {
+    let op = "conv_transpose2d";
+    let g = transposed_geometry(
+        x.shape(),
+        w.shape(),
+        stride,
+        padding,
+        dilation,
+        groups,
+        out_hw,
+    );
+    check_dtypes(op, x, &[w])?;
+    if let Some(b) = bias {
+        check_dtypes(op, x, &[b])?;
+        storage(d, b, op)?;
+    }
+    storage(d, w, op)?;
+    let (x, dt) = f32_compute(op, x)?;
+    let x = contiguous(d, &x)?;
+    let (w, _) = f32_compute(op, w)?;
+    let og = g.o / g.groups;
+    let wt = w.reshape(&[1, g.groups, og, g.k()])?.transpose(2, 3)?;
+    let mut parts = vec![];
+    for (start, n) in g.chunks(d, COLUMN_BYTES) {
+        let xs = x.narrow(0, start, n)?.reshape(&[n, g.groups, og, g.p()])?;
+        parts.push(col2im(d, &wt.matmul(&xs)?, &g, op)?);
+    }
+    let mut out = join(parts)?;
+    if let Some(b) = bias {
+        out = out.broadcast_add(&f32_compute(op, b)?.0.reshape(&[1, g.c, 1, 1])?)?;
+    }
+    out.to_dtype(dt)
+}
+
+/// Gradients of [`conv_transpose2d`] with respect to `x`, `w` and the bias: the input gradient is a
+/// conv2d forward of `grad_out` (`W @ im2col(grad_out)`), the weight gradient conv2d's weight
+/// gradient with `grad_out` as the conv2d input and `x` as its output gradient, the bias gradient
+/// `Σ_{n,y,x} grad_out`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv_transpose2d_backward(
+    d: &WgpuDevice,
+    x: &Tensor,
+    w: &Tensor,
+    grad_out: &Tensor,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+    out_hw: (usize, usize),
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let op = "conv_transpose2d_backward";
+    let g = transposed_geometry(
+        x.shape(),
+        w.shape(),
+        stride,
+        padding,
+        dilation,
+        groups,
+        out_hw,
+    );
+    check_dtypes(op, x, &[w, grad_out])?;
+    storage(d, w, op)?;
+    storage(d, grad_out, op)?;
+    let (x, dt) = f32_compute(op, x)?;
+    let x = contiguous(d, &x)?;
+    let (w, _) = f32_compute(op, w)?;
+    let gout = contiguous(d, &f32_compute(op, grad_out)?.0)?;
+    let og = g.o / g.groups;
+    let wm = w.reshape(&[1, g.groups, og, g.k()])?;
+    let mut grad_w: Option<Tensor> = None;
+    let mut grad_x = vec![];
+    for (start, n) in g.chunks(d, COLUMN_BYTES) {
+        let cols = im2col(d, &gout.narrow(0, start, n)?, &g, op)?;
+        grad_x.push(wm.matmul(&cols)?.reshape(&[n, g.o, g.ho, g.wo])?);
+        let xs = x.narrow(0, start, n)?.reshape(&[n, g.groups, og, g.p()])?;
+        let gw = xs.matmul(&cols.transpose(2, 3)?)?.sum(&[0], false)?;
+        grad_w = Some(match grad_w {
+            Some(acc) => acc.add(&gw)?,
+            None => gw,
+        });
+    }
+    let grad_x = join(grad_x)?;
+    let grad_w = match grad_w {
+        Some(gw) => gw.reshape(&[g.o, g.c / g.groups, g.kh, g.kw])?,
+        None => Tensor::zeros(w.shape(), DType::F32, x.device())?,
+    };
+    let grad_b = gout.sum(&[0, 2, 3], false)?;
+    Ok((
+        grad_x.to_dtype(dt)?,
+        grad_w.to_dtype(dt)?,
+        grad_b.to_dtype(dt)?,
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

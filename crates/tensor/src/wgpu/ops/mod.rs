@@ -24,9 +24,10 @@ mod norm;
 mod pool;
 mod reduce;
 mod resample;
+mod select;
 
-pub use attention::sdpa_fwd;
-pub use conv::{conv2d, conv2d_backward};
+pub use attention::{sdpa_backward, sdpa_fwd};
+pub use conv::{conv2d, conv2d_backward, conv_transpose2d, conv_transpose2d_backward};
 pub use copy::{cat, contiguous, download, to_dtype, upload};
 pub use elementwise::{binary, binary_backward, unary, unary_backward};
 pub use index::{gather, index_select, scatter_add};
@@ -35,6 +36,7 @@ pub use norm::{group_norm, group_norm_backward, layer_norm, layer_norm_backward}
 pub use pool::{avg_pool2d, avg_pool2d_backward, max_pool2d, max_pool2d_backward};
 pub use reduce::{reduce, softmax, softmax_backward};
 pub(crate) use resample::{resample_copy, resample_weighted};
+pub use select::{cmp, where_cond};
 
 use super::{WgpuDevice, WgpuStorage};
 use crate::layout::numel;

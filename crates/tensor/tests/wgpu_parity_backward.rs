@@ -1,0 +1,382 @@
+//! CPU/wgpu parity for the ops added to the wgpu backend after `wgpu_parity.rs`: the
+//! memory-efficient attention backward, the transposed convolution with its backward, and the
+//! comparison / selection ops. Each runs on random inputs (strided views, sizes that are not
+//! multiples of the tiles) against the CPU implementation, which its own unit tests check against
+//! naive f64 references and finite differences.
+//!
+//! Tolerances (|gpu − cpu| ≤ atol + rtol·|cpu|): f32 results that sum over a contraction, rtol 1e-4
+//! and atol 1e-5 scaled by the number of summed terms where stated (different summation order);
+//! comparisons and selections: exact.
+//!
+//! Like `wgpu_parity.rs`, these tests need a wgpu adapter (CI installs lavapipe) and fail without one.
+
+#![cfg(feature = "wgpu")]
+
+use lgaa_tensor::{DType, Device, Tensor};
+
+fn gpu() -> Device {
+    Device::wgpu().unwrap_or_else(|e| {
+        panic!(
+            "no wgpu adapter ({e}).\nThe wgpu parity tests need a Vulkan driver: on Debian/Ubuntu install Mesa's software \
+             driver lavapipe with `apt-get install mesa-vulkan-drivers` (CI does), or a GPU driver."
+        )
+    })
+}
+
+fn randn(seed: u64, shape: &[usize]) -> Tensor {
+    Tensor::randn(seed, 0.0, 1.0, shape, DType::F32, &Device::Cpu).unwrap()
+}
+
+fn up(t: &Tensor) -> Tensor {
+    t.to_device(&gpu()).unwrap()
+}
+
+/// Fails with the worst element when any element is outside `atol + rtol·|want|`.
+fn assert_close(what: &str, got: &Tensor, want: &Tensor, rtol: f64, atol: f64) {
+    assert_eq!(got.shape(), want.shape(), "{what}: shapes");
+    assert_eq!(got.dtype(), want.dtype(), "{what}: dtypes");
+    let g = got.to_vec_f64().unwrap();
+    let w = want.to_vec_f64().unwrap();
+    let mut worst: Option<(usize, f64)> = None;
+    let mut bad = 0;
+    for (i, (&a, &b)) in g.iter().zip(&w).enumerate() {
+        if a == b || (a.is_nan() && b.is_nan()) {
+            continue;
+        }
+        let excess = if a.is_nan() || b.is_nan() {
+            f64::INFINITY
+        } else {
+            (a - b).abs() - (atol + rtol * b.abs())
+        };
+        if excess > 0.0 {
+            bad += 1;
+            if worst.is_none_or(|(_, e)| excess > e) {
+                worst = Some((i, excess));
+            }
+        }
+    }
+    if let Some((i, _)) = worst {
+        panic!(
+            "{what}: {bad} of {} elements outside rtol {rtol:e}, atol {atol:e}; worst at flat {i}: wgpu {:e} vs cpu {:e}",
+            g.len(),
+            g[i],
+            w[i]
+        );
+    }
+}
+
+const ACC: (f64, f64) = (1e-4, 1e-5);
+
+#[test]
+fn memory_efficient_attention_backward_matches_the_cpu_sdpa_backward() {
+    use lgaa_tensor::{sdpa_backward, sdpa_fwd};
+    // (B, H, Lq, Lk, D, Dv): ragged against the 16-row and 32-column tiles, Lq ≠ Lk both ways
+    // (causal with Lk > Lq leaves keys no query sees), D ≠ Dv over several 32-wide chunks.
+    let cases = [
+        (2, 2, 37, 53, 40, 24),
+        (1, 2, 50, 19, 8, 70),
+        (1, 1, 1, 1, 3, 5),
+    ];
+    for (i, &(b, h, lq, lk, dh, dv)) in cases.iter().enumerate() {
+        let s = 2000 + 10 * i as u64;
+        let q = randn(s, &[b, h, lq, dh]);
+        let k = randn(s + 1, &[b, h, lk, dh]);
+        let v = randn(s + 2, &[b, h, lk, dv]);
+        let go = randn(s + 3, &[b, h, lq, dv]);
+        let scale = 1.0 / (dh as f64).sqrt();
+        for causal in [false, true] {
+            let name = format!("sdpa_backward {:?} causal {causal}", (b, h, lq, lk, dh, dv));
+            let (o, lse) = sdpa_fwd(&q, &k, &v, scale, causal).unwrap();
+            let want = sdpa_backward(&q, &k, &v, &o, &lse, &go, scale, causal).unwrap();
+            // The device backward consumes the device forward's own output and lse.
+            let (qg, kg, vg, gg) = (up(&q), up(&k), up(&v), up(&go));
+            let (og, lseg) = sdpa_fwd(&qg, &kg, &vg, scale, causal).unwrap();
+            let got = sdpa_backward(&qg, &kg, &vg, &og, &lseg, &gg, scale, causal).unwrap();
+            assert_close(&format!("{name} dq"), &got.0, &want.0, ACC.0, ACC.1);
+            assert_close(&format!("{name} dk"), &got.1, &want.1, ACC.0, ACC.1);
+            assert_close(&format!("{name} dv"), &got.2, &want.2, ACC.0, ACC.1);
+        }
+    }
+    // [B, L, H, D] tensors permuted to [B, H, L, D], k and v shared over heads (broadcast), a
+    // transposed output gradient: all read in place.
+    let q = randn(2100, &[2, 21, 3, 16]).permute(&[0, 2, 1, 3]).unwrap();
+    let k = randn(2101, &[2, 1, 35, 16])
+        .broadcast_to(&[2, 3, 35, 16])
+        .unwrap();
+    let v = randn(2102, &[2, 1, 35, 12])
+        .broadcast_to(&[2, 3, 35, 12])
+        .unwrap();
+    let go = randn(2103, &[2, 3, 12, 21]).transpose(2, 3).unwrap();
+    let (o, lse) = sdpa_fwd(&q, &k, &v, 0.5, true).unwrap();
+    let want = sdpa_backward(&q, &k, &v, &o, &lse, &go, 0.5, true).unwrap();
+    let (og, lseg) = sdpa_fwd(&up(&q), &up(&k), &up(&v), 0.5, true).unwrap();
+    let got = sdpa_backward(&up(&q), &up(&k), &up(&v), &og, &lseg, &up(&go), 0.5, true).unwrap();
+    assert_close("strided sdpa_backward dq", &got.0, &want.0, ACC.0, ACC.1);
+    assert_close("strided sdpa_backward dk", &got.1, &want.1, ACC.0, ACC.1);
+    assert_close("strided sdpa_backward dv", &got.2, &want.2, ACC.0, ACC.1);
+    // bf16 storage computes in f32 and rounds once: 2 ulp of bf16.
+    let h = |t: &Tensor| t.to_dtype(DType::BF16).unwrap();
+    let (hq, hk, hv, hg) = (h(&q), h(&k), h(&v), h(&go));
+    let (ho, hl) = sdpa_fwd(&hq, &hk, &hv, 0.5, false).unwrap();
+    let want = sdpa_backward(&hq, &hk, &hv, &ho, &hl, &hg, 0.5, false).unwrap();
+    let got = sdpa_backward(
+        &up(&hq),
+        &up(&hk),
+        &up(&hv),
+        &up(&ho),
+        &up(&hl),
+        &up(&hg),
+        0.5,
+        false,
+    )
+    .unwrap();
+    for (name, g, w) in [
+        ("dq", &got.0, &want.0),
+        ("dk", &got.1, &want.1),
+        ("dv", &got.2, &want.2),
+    ] {
+        assert_eq!(g.dtype(), DType::BF16, "bf16 sdpa_backward {name} dtype");
+        assert_close(
+            &format!("bf16 sdpa_backward {name}"),
+            g,
+            w,
+            2.0 * 2f64.powi(-7),
+            1e-3,
+        );
+    }
+    // Head dims past the kernel's register budget are refused with the sizes.
+    let big = up(&randn(2104, &[1, 1, 4, 300]));
+    let (bo, bl) = sdpa_fwd(&big, &big, &big.narrow(3, 0, 8).unwrap(), 1.0, false).unwrap();
+    let e = sdpa_backward(
+        &big,
+        &big,
+        &big.narrow(3, 0, 8).unwrap(),
+        &bo,
+        &bl,
+        &bo,
+        1.0,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("sdpa_backward") && e.contains("300"), "{e}");
+}
+
+#[test]
+fn conv_transpose2d_forward_and_backward_match_the_cpu() {
+    use lgaa_tensor::ops::conv::conv_transpose2d_backward;
+    use lgaa_tensor::ConvTranspose2dParams;
+    // (N, C_in, H, W), (C_out/groups, kh, kw), stride, padding, output padding, dilation, groups.
+    let cases = [
+        ([2, 4, 5, 6], (3, 3, 3), (2, 2), (1, 1), (1, 1), (1, 1), 1),
+        ([1, 6, 4, 3], (2, 3, 2), (2, 3), (0, 1), (0, 2), (1, 1), 3),
+        ([2, 2, 3, 4], (3, 2, 3), (1, 1), (1, 0), (0, 1), (2, 2), 2),
+        ([1, 3, 7, 5], (2, 1, 1), (1, 1), (0, 0), (0, 0), (1, 1), 1),
+    ];
+    for (i, &(xs, (cog, kh, kw), stride, padding, output_padding, dilation, groups)) in
+        cases.iter().enumerate()
+    {
+        let p = ConvTranspose2dParams {
+            stride,
+            padding,
+            output_padding,
+            dilation,
+            groups,
+        };
+        let s = 2200 + 10 * i as u64;
+        let x = randn(s, &xs);
+        let w = randn(s + 1, &[xs[1], cog, kh, kw]);
+        let b = randn(s + 2, &[cog * groups]);
+        let name = format!("conv_transpose2d {xs:?} {p:?}");
+        let want = x.conv_transpose2d(&w, Some(&b), p).unwrap();
+        let got = up(&x).conv_transpose2d(&up(&w), Some(&up(&b)), p).unwrap();
+        // Each output sums at most C_in/groups·kh·kw products.
+        assert_close(&name, &got, &want, ACC.0, ACC.1);
+        let nob = up(&x).conv_transpose2d(&up(&w), None, p).unwrap();
+        let want_nob = x.conv_transpose2d(&w, None, p).unwrap();
+        assert_close(
+            &format!("{name} without bias"),
+            &nob,
+            &want_nob,
+            ACC.0,
+            ACC.1,
+        );
+        let go = randn(s + 3, want.shape());
+        let all = (true, true, true);
+        let (dx, dw, db) = conv_transpose2d_backward(&x, &w, &go, p, all).unwrap();
+        let (gx, gw, gb) = conv_transpose2d_backward(&up(&x), &up(&w), &up(&go), p, all).unwrap();
+        assert_close(
+            &format!("{name} grad_x"),
+            &gx.unwrap(),
+            &dx.unwrap(),
+            ACC.0,
+            ACC.1,
+        );
+        // The weight and bias gradients sum over every sample and pixel.
+        let terms = (xs[0] * xs[2] * xs[3]) as f64;
+        let atol = ACC.1 * terms.sqrt();
+        assert_close(
+            &format!("{name} grad_w"),
+            &gw.unwrap(),
+            &dw.unwrap(),
+            ACC.0,
+            atol,
+        );
+        let ob = (want.shape()[0] * want.shape()[2] * want.shape()[3]) as f64;
+        assert_close(
+            &format!("{name} grad_b"),
+            &gb.unwrap(),
+            &db.unwrap(),
+            ACC.0,
+            ACC.1 * ob.sqrt(),
+        );
+        let (nx, nw, nb) =
+            conv_transpose2d_backward(&up(&x), &up(&w), &up(&go), p, (false, true, false)).unwrap();
+        assert!(
+            nx.is_none() && nw.is_some() && nb.is_none(),
+            "{name}: only the asked gradients"
+        );
+    }
+    // A strided (permuted) input, bf16 storage rounded once, and the CPU's shape errors.
+    let p = ConvTranspose2dParams {
+        stride: (2, 2),
+        padding: (1, 0),
+        ..Default::default()
+    };
+    let x = randn(2300, &[2, 5, 6, 4]).permute(&[0, 3, 1, 2]).unwrap();
+    let w = randn(2301, &[4, 3, 3, 2]);
+    assert_close(
+        "conv_transpose2d of a permuted input",
+        &up(&x).conv_transpose2d(&up(&w), None, p).unwrap(),
+        &x.conv_transpose2d(&w, None, p).unwrap(),
+        ACC.0,
+        ACC.1,
+    );
+    let h = |t: &Tensor| t.to_dtype(DType::BF16).unwrap();
+    assert_close(
+        "bf16 conv_transpose2d",
+        &up(&h(&x)).conv_transpose2d(&up(&h(&w)), None, p).unwrap(),
+        &h(&x).conv_transpose2d(&h(&w), None, p).unwrap(),
+        2.0 * 2f64.powi(-7),
+        1e-3,
+    );
+    let e = up(&x)
+        .conv_transpose2d(&up(&randn(2302, &[3, 3, 3, 2])), None, p)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("conv_transpose2d") && e.contains("[3, 3, 3, 2]"),
+        "{e}"
+    );
+    let e = conv_transpose2d_backward(&up(&x), &up(&w), &up(&x), p, (true, true, true))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("conv_transpose2d_backward") && e.contains("grad_out"),
+        "{e}"
+    );
+}
+
+/// Values with ties, ±0, NaN and ±inf, so every comparison branch is taken.
+fn special(seed: u64, shape: &[usize]) -> Tensor {
+    let v: Vec<f32> = randn(seed, shape)
+        .to_vec::<f32>()
+        .unwrap()
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| match i % 11 {
+            0 => f32::NAN,
+            1 => 0.0,
+            2 => -0.0,
+            3 => f32::INFINITY,
+            4 => f32::NEG_INFINITY,
+            5 | 6 => 1.0,
+            _ => (x * 2.0).round() / 2.0,
+        })
+        .collect();
+    Tensor::from_vec(v, shape).unwrap()
+}
+
+#[test]
+fn comparisons_where_and_masked_fill_match_the_cpu_exactly() {
+    use lgaa_tensor::CmpOp;
+    let ops = [
+        CmpOp::Eq,
+        CmpOp::Ne,
+        CmpOp::Lt,
+        CmpOp::Le,
+        CmpOp::Gt,
+        CmpOp::Ge,
+    ];
+    // Broadcast [3, 1, 5] against a transposed [4, 5] view.
+    let a = special(2400, &[3, 1, 5]);
+    let b = special(2401, &[5, 4]).transpose(0, 1).unwrap();
+    let u32s = |seed: u64, shape: &[usize]| {
+        // Integers past 2^24 (where f32 would merge neighbours), and ties.
+        let v: Vec<u32> = randn(seed, shape)
+            .to_vec::<f32>()
+            .unwrap()
+            .iter()
+            .map(|&x| 16_777_216 + (x * 2.0).round() as i32 as u32)
+            .collect();
+        Tensor::from_vec(v, shape).unwrap()
+    };
+    let (ua, ub) = (u32s(2402, &[6, 7]), u32s(2403, &[1, 7]));
+    let h = |t: &Tensor| t.to_dtype(DType::BF16).unwrap();
+    for op in ops {
+        let pairs = [("f32", &a, &b), ("u32", &ua, &ub), ("bf16", &h(&a), &h(&b))];
+        for (name, x, y) in pairs {
+            let want = x.cmp(y, op).unwrap();
+            let got = up(x).cmp(&up(y), op).unwrap();
+            assert_eq!(got.dtype(), DType::U32, "{op:?} {name}");
+            assert_eq!(
+                got.to_vec::<u32>().unwrap(),
+                want.to_vec::<u32>().unwrap(),
+                "{op:?} {name}"
+            );
+        }
+    }
+    // where: f32 condition with ±0 and NaN, u32 and f64 (CPU) masks, every value dtype, broadcast.
+    let cond_f = special(2404, &[4, 1]);
+    let cond_u = a.cmp(&b, CmpOp::Lt).unwrap();
+    let cond_64 = cond_f.to_dtype(DType::F64).unwrap();
+    let (x, y) = (randn(2405, &[4, 5]), randn(2406, &[1, 5]));
+    for dt in [DType::F32, DType::F16, DType::BF16, DType::U32] {
+        let cast = |t: &Tensor| t.scale(100.0).unwrap().abs().unwrap().to_dtype(dt).unwrap();
+        let (x, y) = (cast(&x), cast(&y));
+        for (cname, c, gc) in [
+            ("f32", &cond_f, up(&cond_f)),
+            ("u32", &cond_u, up(&cond_u)),
+            ("f64 on the cpu", &cond_64, cond_64.clone()),
+        ] {
+            let want = Tensor::where_cond(c, &x, &y).unwrap();
+            let got = Tensor::where_cond(&gc, &up(&x), &up(&y)).unwrap();
+            assert_eq!(got.dtype(), dt);
+            assert_eq!(got.shape(), want.shape());
+            assert_eq!(
+                got.to_vec_f64().unwrap(),
+                want.to_vec_f64().unwrap(),
+                "where {dt} with a {cname} condition"
+            );
+        }
+    }
+    let mask = cond_f
+        .cmp(
+            &Tensor::zeros(&[], DType::F32, &Device::Cpu).unwrap(),
+            CmpOp::Gt,
+        )
+        .unwrap();
+    let want = x.masked_fill(&mask, -1e9).unwrap();
+    let got = up(&x).masked_fill(&up(&mask), -1e9).unwrap();
+    assert!(got.device().same(&gpu()), "masked_fill stays on the device");
+    assert_eq!(
+        got.to_vec::<f32>().unwrap(),
+        want.to_vec::<f32>().unwrap(),
+        "masked_fill"
+    );
+    let e = up(&x)
+        .masked_fill(&up(&randn(2407, &[4, 6])), 0.0)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("where") || e.contains("masked_fill"), "{e}");
+}
