@@ -1,5 +1,8 @@
-//! `lgaa bench ops|losses`: one JSON object per line, `{"case", "fwd_ms", "fwd_bwd_ms", "gflops"}`, the median
-//! of several runs after a warm-up, on 2 threads unless `RAYON_NUM_THREADS` says otherwise.
+//! `lgaa bench ops|losses`: one JSON object per line, `{"case", "device", "fwd_ms", "fwd_bwd_ms",
+//! "gflops"}`, the median of several runs after a warm-up, on 2 threads unless `RAYON_NUM_THREADS`
+//! says otherwise. `--device wgpu` runs every suite (ops, losses, render) on the wgpu device, each
+//! timed run ending with a device synchronisation; a case that cannot run there prints
+//! `{"case", "device", "error"}` instead. Memory figures count CPU allocations only.
 //! `tests/reference/bench_torch.py` prints the same cases for PyTorch; `scripts/bench-vs-torch`
 //! puts them side by side. forward+backward is `sum(op(x)·u).backward()` on both sides.
 
@@ -172,22 +175,45 @@ fn time(runs: usize, mut f: impl FnMut() -> lgaa_tensor::Result<()>) -> lgaa_ten
     Ok(median(ts))
 }
 
-/// `--runs N` and `--case SUBSTRING` of every suite; also pins the pool to 2 threads unless
-/// `RAYON_NUM_THREADS` says otherwise.
-fn options(args: &[String], default_runs: usize) -> Result<(usize, Option<String>), String> {
-    let mut runs = default_runs;
-    let mut only: Option<String> = None;
+/// The options every suite takes.
+pub struct Options {
+    pub runs: usize,
+    pub only: Option<String>,
+    /// `--device cpu|wgpu` (default cpu): where the inputs live and the kernels run.
+    pub device: Device,
+}
+
+/// `--runs N`, `--case SUBSTRING` and `--device cpu|wgpu` of every suite; also pins the pool to 2
+/// threads unless `RAYON_NUM_THREADS` says otherwise.
+pub fn options(args: &[String], default_runs: usize) -> Result<Options, String> {
+    let mut o = Options {
+        runs: default_runs,
+        only: None,
+        device: Device::Cpu,
+    };
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
             "--runs" => {
-                runs = it
+                o.runs = it
                     .next()
                     .and_then(|v| v.parse().ok())
                     .filter(|&n: &usize| n > 0)
                     .ok_or("--runs needs a positive integer")?
             }
-            "--case" => only = Some(it.next().ok_or("--case needs a name")?.clone()),
+            "--case" => o.only = Some(it.next().ok_or("--case needs a name")?.clone()),
+            "--device" => {
+                o.device = match it.next().map(String::as_str) {
+                    Some("cpu") => Device::Cpu,
+                    Some("wgpu") => Device::wgpu().map_err(|e| format!("--device wgpu: {e}"))?,
+                    other => {
+                        return Err(format!(
+                            "--device {}: expected `cpu` or `wgpu`",
+                            other.unwrap_or("(missing)")
+                        ))
+                    }
+                }
+            }
             other => return Err(format!("unknown option `{other}`")),
         }
     }
@@ -197,7 +223,26 @@ fn options(args: &[String], default_runs: usize) -> Result<(usize, Option<String
             .build_global()
             .map_err(|e| e.to_string())?;
     }
-    Ok((runs, only))
+    Ok(o)
+}
+
+/// Waits for the device's queued work (timings on wgpu include the GPU's time, not just the
+/// submission).
+pub fn sync(device: &Device) -> lgaa_tensor::Result<()> {
+    match device {
+        Device::Cpu => Ok(()),
+        Device::Wgpu(d) => d.synchronize(),
+    }
+}
+
+/// `x` on `device`, a parameter again if it was one.
+fn moved(x: &Var, device: &Device) -> lgaa_tensor::Result<Var> {
+    let t = x.value().to_device(device)?;
+    Ok(if x.is_param() {
+        Var::param(t)
+    } else {
+        Var::constant(t)
+    })
 }
 
 pub fn main(args: &[String]) -> Result<(), String> {
@@ -209,26 +254,46 @@ pub fn main(args: &[String]) -> Result<(), String> {
         return crate::bench_step::main(&args[1..]);
     }
     let suite = cases(what)?;
-    let (runs, only) = options(&args[1..], 5)?;
+    let Options { runs, only, device } = options(&args[1..], 5)?;
+    let dev_name = if device.is_cpu() { "cpu" } else { "wgpu" };
     for c in suite {
         if only.as_ref().is_some_and(|o| !c.name.contains(o.as_str())) {
             continue;
         }
         let run = || -> lgaa_tensor::Result<(f64, f64)> {
             let (xs, f) = (c.build)()?;
+            let xs: Vec<Var> = xs
+                .iter()
+                .map(|x| moved(x, &device))
+                .collect::<lgaa_tensor::Result<_>>()?;
             let consts: Vec<Var> = xs
                 .iter()
                 .map(|x| Var::constant(x.value().clone()))
                 .collect();
-            let fwd = time(runs, || lgaa_autodiff::no_grad(|| f(&consts)).map(|_| ()))?;
-            let up = Var::constant(randn(99, f(&consts)?.shape())?);
+            let fwd = time(runs, || {
+                lgaa_autodiff::no_grad(|| f(&consts))?;
+                sync(&device)
+            })?;
+            let up = Var::constant(randn(99, f(&consts)?.shape())?.to_device(&device)?);
             let fwd_bwd = time(runs, || {
                 let y = f(&xs)?;
-                y.mul(&up)?.sum_all()?.backward().map(|_| ())
+                y.mul(&up)?.sum_all()?.backward()?;
+                sync(&device)
             })?;
             Ok((fwd, fwd_bwd))
         };
-        let (fwd, fwd_bwd) = run().map_err(|e| format!("{}: {e}", c.name))?;
+        let (fwd, fwd_bwd) = match run() {
+            Ok(r) => r,
+            Err(e) if !device.is_cpu() => {
+                // A case that does not run on this device yet says so and the suite goes on.
+                println!(
+                    "{}",
+                    serde_json::json!({"case": c.name, "device": dev_name, "error": e.to_string()})
+                );
+                continue;
+            }
+            Err(e) => return Err(format!("{}: {e}", c.name)),
+        };
         let gflops = if c.flops > 0.0 {
             serde_json::json!(c.flops / (fwd * 1e-3) / 1e9)
         } else {
@@ -236,7 +301,7 @@ pub fn main(args: &[String]) -> Result<(), String> {
         };
         println!(
             "{}",
-            serde_json::json!({"case": c.name, "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd, "gflops": gflops})
+            serde_json::json!({"case": c.name, "device": dev_name, "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd, "gflops": gflops})
         );
     }
     Ok(())
@@ -379,17 +444,17 @@ mod render {
     }
 
     pub fn main(args: &[String]) -> Result<(), String> {
-        let (runs, only) = super::options(args, 3)?;
+        let o = super::options(args, 3)?;
         for c in &CASES {
-            if only.as_ref().is_some_and(|o| !c.name.contains(o.as_str())) {
+            if o.only.as_ref().is_some_and(|x| !c.name.contains(x.as_str())) {
                 continue;
             }
-            run(c, runs).map_err(|e| format!("{}: {e}", c.name))?;
+            run(c, o.runs, &o.device).map_err(|e| format!("{}: {e}", c.name))?;
         }
         Ok(())
     }
 
-    fn run(c: &Case, runs: usize) -> lgaa_tensor::Result<()> {
+    fn run(c: &Case, runs: usize, device: &Device) -> lgaa_tensor::Result<()> {
         let splats = scenes::sphere(c.splats, 0.5).to_splats(&[1.0, 1.0, 1.0])?;
         let cams = cameras(c.views, c.size)?;
         let pairs: usize = cams
@@ -407,7 +472,10 @@ mod render {
                     .sum::<usize>()
             })
             .sum();
-        let xs = tensors(&splats)?;
+        let xs: Vec<Tensor> = tensors(&splats)?
+            .iter()
+            .map(|t| t.to_device(device))
+            .collect::<lgaa_tensor::Result<_>>()?;
         let consts: Vec<Var> = xs.iter().map(|x| Var::constant(x.clone())).collect();
         let params: Vec<Var> = xs.iter().map(|x| Var::param(x.clone())).collect();
         let (fwd, fwd_cpu) = time_cpu(runs, || {
@@ -415,8 +483,8 @@ mod render {
                 render_splats(
                     &consts[0], &consts[1], &consts[2], &consts[3], &consts[4], &consts[5], &cams,
                 )
-            })
-            .map(|_| ())
+            })?;
+            super::sync(device)
         })?;
         let (v, s, ch) = (c.views, c.size, splats.channels);
         let ups: Vec<Var> = [ch, 1, 1, 3, 1]
@@ -431,6 +499,7 @@ mod render {
                     DType::F32,
                     &Device::Cpu,
                 )
+                .and_then(|t| t.to_device(device))
                 .map(Var::constant)
             })
             .collect::<lgaa_tensor::Result<_>>()?;
@@ -445,7 +514,8 @@ mod render {
             {
                 loss = loss.add(&out.mul(up)?.sum_all()?)?;
             }
-            loss.backward().map(|_| ())
+            loss.backward()?;
+            super::sync(device)
         };
         let (fwd_bwd, fwd_bwd_cpu) = time_cpu(runs, step)?;
         let base = memory::current_bytes();
@@ -456,7 +526,7 @@ mod render {
         println!(
             "{}",
             serde_json::json!({
-                "case": c.name, "splats": c.splats, "views": c.views, "size": c.size,
+                "case": c.name, "device": if device.is_cpu() { "cpu" } else { "wgpu" }, "splats": c.splats, "views": c.views, "size": c.size,
                 "threads": rayon::current_num_threads(), "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd,
                 "fwd_cpu_ms": fwd_cpu, "fwd_bwd_cpu_ms": fwd_bwd_cpu,
                 "pairs": pairs, "pairs_per_s": pairs as f64 / (fwd * 1e-3),

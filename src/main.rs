@@ -12,7 +12,7 @@ mod synth_cmd;
 const USAGE: &str = "usage: lgaa <command>
 
 commands:
-  bench ops|losses|render|step [--runs N] [--case NAME] [--config FILE]
+  bench ops|losses|render|step [--runs N] [--case NAME] [--device cpu|wgpu] [--config FILE]
                                        timings as JSON lines (median of N runs, 2 threads)
   generate --checkpoint DIR (--prompt TEXT | --image FILE.png) --out DIR [--steps 50] ...
                                        a 3D asset (MV images, .ply splats, turntable renders)
