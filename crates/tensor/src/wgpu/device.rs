@@ -4,6 +4,14 @@
 //! `FLUSH_EVERY` dispatches (so the GPU starts early) and whenever the host reads a buffer. Reads
 //! block on `device.poll`. wgpu reports validation and out-of-memory errors asynchronously; they are
 //! captured (instead of wgpu's default panic) and returned from the next synchronisation point.
+//!
+//! Buffer pool: `alloc` rounds requests up to a size class (four per power of two, so at most 25%
+//! slack) and hands out a free buffer of that class when the pool has one, cleared to zero in the
+//! command stream (so it still reads as freshly allocated, and the clear is ordered after every
+//! recorded use of its previous owner). A tensor's storage returns its buffer to the pool when
+//! dropped. After the first training step, identical steps therefore create no new storage
+//! buffers. `memory_stats` reports live, cached and peak bytes and the creation count;
+//! `release_cached` frees the cached buffers.
 
 use super::shaders::Shader;
 use crate::{Error, Result};
@@ -35,12 +43,100 @@ struct Inner {
     pending: Mutex<Pending>,
     error: Arc<Mutex<Option<String>>>,
     checks: Mutex<Vec<Check>>,
+    pool: Arc<Pool>,
+}
+
+/// Free storage buffers by size class, and the device's memory accounting. Shared with every
+/// tensor storage of the device, which gives its buffer back on drop.
+#[derive(Default)]
+struct Pool {
+    inner: Mutex<PoolInner>,
+}
+
+#[derive(Default)]
+struct PoolInner {
+    free: HashMap<u64, Vec<wgpu::Buffer>>,
+    stats: MemoryStats,
+}
+
+/// Storage-buffer accounting of one device (bytes are whole buffers, size classes included;
+/// uniform and staging buffers are not counted).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MemoryStats {
+    /// Storage buffers created since the device opened (pool misses).
+    pub created: usize,
+    /// Allocations served from the pool.
+    pub reused: usize,
+    /// Bytes of buffers held now (by tensors and by kernels' scratch).
+    pub live_bytes: u64,
+    /// Bytes of free buffers kept in the pool for reuse.
+    pub cached_bytes: u64,
+    /// Highest `live_bytes + cached_bytes` since the device opened or `reset_peak`.
+    pub peak_bytes: u64,
+}
+
+impl PoolInner {
+    fn bump_peak(&mut self) {
+        let held = self.stats.live_bytes + self.stats.cached_bytes;
+        self.stats.peak_bytes = self.stats.peak_bytes.max(held);
+    }
+}
+
+impl Pool {
+    fn hold(&self, size: u64) {
+        let mut p = lock(&self.inner);
+        p.stats.live_bytes += size;
+        p.bump_peak();
+    }
+
+    /// A freed buffer: kept for reuse when its size is a size class (every `alloc` buffer but an
+    /// exact-size one past the binding limit is released).
+    fn give_back(&self, buffer: wgpu::Buffer) {
+        let mut p = lock(&self.inner);
+        let size = buffer.size();
+        p.stats.live_bytes -= size;
+        if size_class(size) == size {
+            p.stats.cached_bytes += size;
+            p.free.entry(size).or_default().push(buffer);
+        }
+    }
+}
+
+/// A storage buffer of a device (a tensor's, or a kernel's scratch): returned to the device's pool
+/// when dropped. Dereferences to the `wgpu::Buffer`.
+pub(crate) struct DeviceBuffer {
+    buffer: wgpu::Buffer,
+    pool: Arc<Pool>,
+}
+
+impl std::ops::Deref for DeviceBuffer {
+    type Target = wgpu::Buffer;
+    fn deref(&self) -> &wgpu::Buffer {
+        &self.buffer
+    }
+}
+
+impl Drop for DeviceBuffer {
+    fn drop(&mut self) {
+        self.pool.give_back(self.buffer.clone());
+    }
+}
+
+/// Smallest pooled size: tiny buffers (flags, scalars) share one class.
+const MIN_CLASS: u64 = 256;
+
+/// The size class of a `bytes`-byte request: four classes per power of two (256, 320, 384, 448,
+/// 512, 640, …), all multiples of 4.
+fn size_class(bytes: u64) -> u64 {
+    let b = bytes.max(MIN_CLASS);
+    let step = 1u64 << (63 - b.leading_zeros() - 2);
+    b.div_ceil(step) * step
 }
 
 /// A condition a kernel could only record (e.g. an out-of-range index): two u32 words written by
 /// the kernel, `[any, largest bad value]`, checked at the next synchronisation point.
 struct Check {
-    flags: wgpu::Buffer,
+    flags: DeviceBuffer,
     op: &'static str,
     bound: usize,
 }
@@ -176,6 +272,7 @@ impl WgpuDevice {
             pending: Mutex::default(),
             error,
             checks: Mutex::default(),
+            pool: Arc::default(),
         })))
     }
 
@@ -252,13 +349,13 @@ impl WgpuDevice {
 
     /// A zeroed two-word flag buffer for a kernel that validates data it cannot report on (see
     /// `Check`); `defer_check` registers it once the dispatch is recorded.
-    pub(crate) fn check_flags(&self) -> Result<wgpu::Buffer> {
-        self.alloc(8)
+    pub(crate) fn check_flags(&self) -> Result<DeviceBuffer> {
+        self.alloc("check flags", 8)
     }
 
     /// Registers `flags` (from `check_flags`, written by a recorded dispatch of `op`): if the
     /// kernel saw an index ≥ `bound`, the next synchronisation point returns an error naming it.
-    pub(crate) fn defer_check(&self, flags: wgpu::Buffer, op: &'static str, bound: usize) {
+    pub(crate) fn defer_check(&self, flags: DeviceBuffer, op: &'static str, bound: usize) {
         lock(&self.0.checks).push(Check { flags, op, bound });
     }
 
@@ -302,60 +399,136 @@ impl WgpuDevice {
         }
     }
 
-    fn check_size(&self, bytes: u64) -> Result<()> {
-        let max = (self.0.limits.max_storage_buffer_binding_size as u64)
-            .min(self.0.limits.max_buffer_size);
+    /// Whether one storage buffer of `bytes` bytes fits the adapter's limits; the error names the op.
+    fn check_size(&self, op: &'static str, bytes: u64) -> Result<()> {
+        let l = &self.0.limits;
+        let (limit, max) = if (l.max_storage_buffer_binding_size as u64) <= l.max_buffer_size {
+            (
+                "max_storage_buffer_binding_size",
+                l.max_storage_buffer_binding_size as u64,
+            )
+        } else {
+            ("max_buffer_size", l.max_buffer_size)
+        };
         if bytes > max {
             return Err(Error::Wgpu(format!(
-                "a buffer of {bytes} bytes exceeds the adapter's limit of {max} bytes ({})",
+                "{op}: a storage buffer of {bytes} bytes exceeds the adapter's {limit} of {max} bytes ({}); \
+                 split the work into smaller tensors (e.g. a smaller batch)",
                 self.0.info.name
             )));
         }
         Ok(())
     }
 
-    /// An uninitialised (zeroed by wgpu) storage buffer of at least `bytes` bytes.
-    pub(crate) fn alloc(&self, bytes: usize) -> Result<wgpu::Buffer> {
-        let size = (bytes.max(4) as u64).next_multiple_of(4);
-        self.check_size(size)?;
-        Ok(self.0.device.create_buffer(&wgpu::BufferDescriptor {
+    /// A zeroed storage buffer of at least `bytes` bytes: a pooled one of the request's size class
+    /// (cleared in the command stream) or a new one.
+    pub(crate) fn alloc(&self, op: &'static str, bytes: usize) -> Result<DeviceBuffer> {
+        let exact = (bytes.max(4) as u64).next_multiple_of(4);
+        self.check_size(op, exact)?;
+        let class = size_class(exact);
+        // A class past the binding limit would fail where the request fits: allocate exactly.
+        let size = if self.check_size(op, class).is_ok() {
+            class
+        } else {
+            exact
+        };
+        let reused = {
+            let mut p = lock(&self.0.pool.inner);
+            let b = p.free.get_mut(&size).and_then(|v| v.pop());
+            if b.is_some() {
+                p.stats.reused += 1;
+                p.stats.cached_bytes -= size;
+            } else {
+                p.stats.created += 1;
+            }
+            b
+        };
+        self.0.pool.hold(size);
+        if let Some(buffer) = reused {
+            let mut p = lock(&self.0.pending);
+            let enc = p.encoder.get_or_insert_with(|| {
+                self.0
+                    .device
+                    .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                        label: Some("lgaa ops"),
+                    })
+            });
+            enc.clear_buffer(&buffer, 0, None);
+            return Ok(self.wrap(buffer));
+        }
+        let buffer = self.0.device.create_buffer(&wgpu::BufferDescriptor {
             label: None,
             size,
             usage: wgpu::BufferUsages::STORAGE
                 | wgpu::BufferUsages::COPY_SRC
                 | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
-        }))
+        });
+        Ok(self.wrap(buffer))
     }
 
-    /// A storage buffer holding `bytes` (zero-padded to a multiple of 4). Written at creation, so it
-    /// is ordered correctly with respect to the pending stream.
-    pub(crate) fn upload(&self, bytes: &[u8]) -> Result<wgpu::Buffer> {
-        let size = bytes.len().max(4).next_multiple_of(4);
-        self.check_size(size as u64)?;
-        let usage = wgpu::BufferUsages::STORAGE
-            | wgpu::BufferUsages::COPY_SRC
-            | wgpu::BufferUsages::COPY_DST;
-        let buffer = if size == bytes.len() {
-            self.0
-                .device
-                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: None,
-                    contents: bytes,
-                    usage,
-                })
+    fn wrap(&self, buffer: wgpu::Buffer) -> DeviceBuffer {
+        DeviceBuffer {
+            buffer,
+            pool: self.0.pool.clone(),
+        }
+    }
+
+    /// Storage-buffer accounting: creations, reuses, live/cached/peak bytes.
+    pub fn memory_stats(&self) -> MemoryStats {
+        lock(&self.0.pool.inner).stats
+    }
+
+    /// Restarts peak tracking from the bytes held now.
+    pub fn reset_peak(&self) {
+        let mut p = lock(&self.0.pool.inner);
+        p.stats.peak_bytes = p.stats.live_bytes + p.stats.cached_bytes;
+    }
+
+    /// Frees every cached buffer (GPU memory goes back to the driver once pending work that
+    /// used them completes).
+    pub fn release_cached(&self) {
+        let mut p = lock(&self.0.pool.inner);
+        p.free.clear();
+        p.stats.cached_bytes = 0;
+    }
+
+    /// A storage buffer holding `bytes` (zero-padded): a pooled buffer filled by a copy from a
+    /// staging buffer, recorded in the command stream so that it is ordered after every use of
+    /// the pooled buffer's previous owner.
+    pub(crate) fn upload(&self, bytes: &[u8]) -> Result<DeviceBuffer> {
+        let buffer = self.alloc("upload", bytes.len())?;
+        if bytes.is_empty() {
+            return Ok(buffer);
+        }
+        let size = bytes.len().next_multiple_of(4);
+        let staging = if size == bytes.len() {
+            self.staging(bytes)
         } else {
             let mut padded = bytes.to_vec();
             padded.resize(size, 0);
+            self.staging(&padded)
+        };
+        let mut p = lock(&self.0.pending);
+        let enc = p.encoder.get_or_insert_with(|| {
             self.0
                 .device
-                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: None,
-                    contents: &padded,
-                    usage,
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("lgaa ops"),
                 })
-        };
+        });
+        enc.copy_buffer_to_buffer(&staging, 0, &buffer, 0, size as u64);
         Ok(buffer)
+    }
+
+    fn staging(&self, contents: &[u8]) -> wgpu::Buffer {
+        self.0
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("lgaa upload"),
+                contents,
+                usage: wgpu::BufferUsages::COPY_SRC,
+            })
     }
 
     /// Copies `size` bytes at byte `offset` of `buffer` to the host, after all pending work.

@@ -6,24 +6,25 @@
 //! two per 32-bit word and computed in f32 (widened by `to_dtype`, as the CPU does). f64 and i64 are
 //! CPU-only: moving them to wgpu is an error naming the dtype.
 
-mod device;
+pub(crate) mod device;
 pub mod ops;
 mod shaders;
 
-pub use device::WgpuDevice;
+pub use device::{MemoryStats, WgpuDevice};
 
 use crate::DType;
 
 /// A tensor's elements in a GPU buffer: `len` elements of `dtype`, 16-bit types packed two per
-/// word (element 2w in the low half of word w, which is the little-endian host layout).
+/// word (element 2w in the low half of word w, which is the little-endian host layout). The
+/// buffer goes back to its device's pool when the storage is dropped.
 pub struct WgpuStorage {
-    buffer: wgpu::Buffer,
+    buffer: device::DeviceBuffer,
     dtype: DType,
     len: usize,
 }
 
 impl WgpuStorage {
-    pub(crate) fn new(buffer: wgpu::Buffer, dtype: DType, len: usize) -> Self {
+    pub(crate) fn new(buffer: device::DeviceBuffer, dtype: DType, len: usize) -> Self {
         WgpuStorage { buffer, dtype, len }
     }
 

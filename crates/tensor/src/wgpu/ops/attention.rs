@@ -72,8 +72,8 @@ pub fn sdpa_fwd(
             ),
         ));
     }
-    let out = d.alloc(b * h * lq * dv * 4)?;
-    let lse = d.alloc(b * h * lq * 4)?;
+    let out = d.alloc(op, b * h * lq * dv * 4)?;
+    let lse = d.alloc(op, b * h * lq * 4)?;
     let groups = b * h * lq.div_ceil(BQ);
     if groups > 0 {
         let (q_strides, q_offset) = strides(op, &qc)?;
@@ -184,9 +184,9 @@ pub fn sdpa_backward(
             ));
         }
     }
-    let dq = d.alloc(b * h * lq * dh * 4)?;
-    let dk = d.alloc(b * h * lk * dh * 4)?;
-    let dvb = d.alloc(b * h * lk * dv * 4)?;
+    let dq = d.alloc(op, b * h * lq * dh * 4)?;
+    let dk = d.alloc(op, b * h * lk * dh * 4)?;
+    let dvb = d.alloc(op, b * h * lk * dv * 4)?;
     let rows = b * h * lq;
     if rows > 0 {
         let (q_strides, q_offset) = strides(op, &qc)?;
@@ -218,7 +218,7 @@ pub fn sdpa_backward(
             o_strides,
         };
         let params = bytemuck::bytes_of(&p);
-        let delta = d.alloc(rows * 4)?;
+        let delta = d.alloc(op, rows * 4)?;
         let (sq, sk, sv) = (
             storage(d, &qc, op)?.buffer(),
             storage(d, &kc, op)?.buffer(),

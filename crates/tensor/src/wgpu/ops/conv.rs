@@ -166,7 +166,7 @@ impl Geometry {
 fn im2col(d: &WgpuDevice, x: &Tensor, g: &Geometry, op: &'static str) -> Result<Tensor> {
     let n = x.shape()[0];
     let total = n * g.c * g.kh * g.kw * g.p();
-    let out = d.alloc(total * 4)?;
+    let out = d.alloc(op, total * 4)?;
     if total > 0 {
         let p = g.params(op, n, total, x.layout().offset())?;
         let sx = storage(d, x, op)?;
@@ -187,7 +187,7 @@ fn col2im(d: &WgpuDevice, cols: &Tensor, g: &Geometry, op: &'static str) -> Resu
     let cols = contiguous(d, cols)?;
     let n = cols.shape()[0];
     let total = n * g.c * g.h * g.w;
-    let out = d.alloc(total * 4)?;
+    let out = d.alloc(op, total * 4)?;
     if total > 0 {
         let p = g.params(op, n, total, cols.layout().offset())?;
         let sc = storage(d, &cols, op)?;

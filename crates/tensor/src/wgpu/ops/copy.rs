@@ -36,7 +36,7 @@ fn gather(d: &WgpuDevice, t: &Tensor, dst: DType, op: &'static str) -> Result<Te
     let (src_kind, dst_kind) = (kind(op, t.dtype())?, kind(op, dst)?);
     let s = storage(d, t, op)?;
     let n = t.numel();
-    let out = d.alloc(n * dst.size_in_bytes())?;
+    let out = d.alloc(op, n * dst.size_in_bytes())?;
     if n > 0 {
         let mut p = elementwise_params(op, t.shape(), &[(0, t.layout())])?;
         p.src_kind = src_kind;
@@ -94,7 +94,7 @@ pub fn cat(d: &WgpuDevice, tensors: &[&Tensor], dim: usize) -> Result<Tensor> {
     let mut shape = first.shape().to_vec();
     shape[dim] = tensors.iter().map(|t| t.shape()[dim]).sum();
     let strides = contiguous_strides(&shape);
-    let out = d.alloc(crate::layout::numel(&shape) * dt.size_in_bytes())?;
+    let out = d.alloc("cat", crate::layout::numel(&shape) * dt.size_in_bytes())?;
     let mut start = 0;
     for t in tensors {
         let s = storage(d, t, "cat")?;

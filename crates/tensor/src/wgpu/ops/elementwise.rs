@@ -64,7 +64,7 @@ pub fn unary(d: &WgpuDevice, t: &Tensor, op: UnaryOp) -> Result<Tensor> {
     let (x, dt) = f32_compute(op.name(), t)?;
     let sx = storage(d, &x, op.name())?;
     let n = x.numel();
-    let out = d.alloc(n * 4)?;
+    let out = d.alloc(op.name(), n * 4)?;
     if n > 0 {
         let (code, p0, p1) = unary_code(op);
         let mut p = elementwise_params(op.name(), x.shape(), &[(0, x.layout())])?;
@@ -88,7 +88,7 @@ pub fn unary_backward(d: &WgpuDevice, t: &Tensor, op: UnaryOp, grad: &Tensor) ->
     let g = grad.to_dtype(DType::F32)?;
     let (sx, sg) = (storage(d, &x, op.name())?, storage(d, &g, op.name())?);
     let n = x.numel();
-    let out = d.alloc(n * 4)?;
+    let out = d.alloc(op.name(), n * 4)?;
     if n > 0 {
         let (code, p0, p1) = unary_code(op);
         let mut p = elementwise_params(op.name(), x.shape(), &[(0, x.layout()), (1, g.layout())])?;
@@ -112,7 +112,7 @@ pub fn binary(d: &WgpuDevice, a: &Tensor, b: &Tensor, op: BinaryOp) -> Result<Te
     let (b, _) = f32_compute(op.name(), b)?;
     let (sa, sb) = (storage(d, &a, op.name())?, storage(d, &b, op.name())?);
     let n = a.numel();
-    let out = d.alloc(n * 4)?;
+    let out = d.alloc(op.name(), n * 4)?;
     if n > 0 {
         let mut p = elementwise_params(op.name(), a.shape(), &[(0, a.layout()), (1, b.layout())])?;
         p.op = binary_code(op);
@@ -147,7 +147,7 @@ pub fn binary_backward(
         storage(d, &g, op.name())?,
     );
     let n = a.numel();
-    let (out_a, out_b) = (d.alloc(n * 4)?, d.alloc(n * 4)?);
+    let (out_a, out_b) = (d.alloc(op.name(), n * 4)?, d.alloc(op.name(), n * 4)?);
     if n > 0 {
         let mut p = elementwise_params(
             op.name(),

@@ -58,7 +58,7 @@ fn gather_along(
     let k = kind(op, dt)?;
     let n: usize = out_shape.iter().product();
     let half = dt.size_in_bytes() == 2;
-    let out = d.alloc(if half { n.div_ceil(2) * 4 } else { n * 4 })?;
+    let out = d.alloc(op, if half { n.div_ceil(2) * 4 } else { n * 4 })?;
     if n == 0 {
         return Ok(tensor(d, out, dt, out_shape));
     }
@@ -190,7 +190,7 @@ pub fn scatter_add(
         p.idx_shape[k] = is as u32;
         p.idx_strides[k] = st as u32;
     }
-    let out = d.alloc(n * 4)?;
+    let out = d.alloc(op, n * 4)?;
     let flags = d.check_flags()?;
     d.dispatch(
         &SCATTER,

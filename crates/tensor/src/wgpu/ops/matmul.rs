@@ -88,7 +88,7 @@ pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result
     let out_shape: Vec<usize> = batch.iter().copied().chain([m, n]).collect();
     let nb = numel(batch);
     // New buffers are zeroed: the k = 0 product.
-    let out = d.alloc(numel(&out_shape) * 4)?;
+    let out = d.alloc(op, numel(&out_shape) * 4)?;
     if nb * m * n > 0 && k > 0 {
         let (la, lb) = (a.layout(), b.layout());
         let r = la.rank();

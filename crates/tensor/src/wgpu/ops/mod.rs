@@ -38,6 +38,7 @@ pub use reduce::{reduce, softmax, softmax_backward};
 pub(crate) use resample::{resample_copy, resample_weighted};
 pub use select::{cmp, where_cond};
 
+use super::device::DeviceBuffer;
 use super::{WgpuDevice, WgpuStorage};
 use crate::layout::numel;
 use crate::{DType, Device, Error, Layout, Result, Storage, Tensor};
@@ -65,7 +66,7 @@ pub(crate) fn storage<'a>(
 /// A contiguous tensor over a whole buffer.
 pub(crate) fn tensor(
     d: &WgpuDevice,
-    buffer: wgpu::Buffer,
+    buffer: DeviceBuffer,
     dtype: DType,
     shape: &[usize],
 ) -> Tensor {

@@ -92,9 +92,9 @@ fn forward(
     let w = weight.map(|w| f32_contiguous(d, w, op)).transpose()?;
     let b = bias.map(|b| f32_contiguous(d, b, op)).transpose()?;
     let n = xc.numel();
-    let out = d.alloc(n * 4)?;
-    let mean = d.alloc(geo.blocks * 4)?;
-    let rstd = d.alloc(geo.blocks * 4)?;
+    let out = d.alloc(op, n * 4)?;
+    let mean = d.alloc(op, geo.blocks * 4)?;
+    let rstd = d.alloc(op, geo.blocks * 4)?;
     if geo.blocks > 0 {
         let mut p = geo.params(op, geo.len)?;
         p.eps = eps as f32;
@@ -161,7 +161,7 @@ fn grad_input(
     geo: Blocks,
     (x, dy, w, mean, rstd): &BackwardInputs,
 ) -> Result<Tensor> {
-    let out = d.alloc(x.numel() * 4)?;
+    let out = d.alloc(op, x.numel() * 4)?;
     if geo.blocks > 0 {
         let mut p = geo.params(op, geo.len)?;
         p.x_offset = offset(op, x)?;
@@ -240,8 +240,8 @@ pub fn group_norm_backward(
     let (n, c) = (x.shape()[0], x.shape()[1]);
     let s: usize = x.shape()[2..].iter().product();
     // Per-(sample, channel) sums, then the sum over samples.
-    let dw = d.alloc(n * c * 4)?;
-    let db = d.alloc(n * c * 4)?;
+    let dw = d.alloc(op, n * c * 4)?;
+    let db = d.alloc(op, n * c * 4)?;
     if n * c > 0 && s > 0 {
         let mut p = geo.params(op, s)?;
         p.inner = s as u32;
@@ -264,7 +264,8 @@ pub fn group_norm_backward(
             grid_for(d, n * c, s)?,
         )?;
     }
-    let sum_n = |b: wgpu::Buffer| tensor(d, b, DType::F32, &[n, c]).sum(&[0], false);
+    let sum_n =
+        |b: crate::wgpu::device::DeviceBuffer| tensor(d, b, DType::F32, &[n, c]).sum(&[0], false);
     Ok(NormGrads {
         grad_input: dx.to_dtype(dt)?,
         grad_weight: sum_n(dw)?.to_dtype(dt)?,
@@ -325,8 +326,8 @@ pub fn layer_norm_backward(
     let dx = grad_input(d, op, geo, &inputs)?;
     let (xc, dy, _, mean, rstd) = &inputs;
     let chunks = geo.blocks.div_ceil(COLUMN_CHUNK);
-    let dw = d.alloc(chunks * len * 4)?;
-    let db = d.alloc(chunks * len * 4)?;
+    let dw = d.alloc(op, chunks * len * 4)?;
+    let db = d.alloc(op, chunks * len * 4)?;
     if chunks * len > 0 {
         let mut p = geo.params(op, len)?;
         p.chunk = COLUMN_CHUNK as u32;
@@ -349,7 +350,7 @@ pub fn layer_norm_backward(
             d.grid(total.div_ceil(super::ELEM_WG))?,
         )?;
     }
-    let sum_chunks = |b: wgpu::Buffer| -> Result<Tensor> {
+    let sum_chunks = |b: crate::wgpu::device::DeviceBuffer| -> Result<Tensor> {
         tensor(d, b, DType::F32, &[chunks, len])
             .sum(&[0], false)?
             .reshape(param_shape)?

@@ -63,13 +63,13 @@ fn forward(
     p: Pool2dParams,
     out_hw: (usize, usize),
     flags: u32,
-) -> Result<(Tensor, wgpu::Buffer)> {
+) -> Result<(Tensor, crate::wgpu::device::DeviceBuffer)> {
     let xc = contiguous(d, &f32_compute(op, x)?.0)?;
     let s = x.shape();
     let oshape = [s[0], s[1], out_hw.0, out_hw.1];
     let total = oshape.iter().product::<usize>();
-    let out = d.alloc(total * 4)?;
-    let index = d.alloc(if entry == "max_pool2d" { total * 4 } else { 4 })?;
+    let out = d.alloc(op, total * 4)?;
+    let index = d.alloc(op, if entry == "max_pool2d" { total * 4 } else { 4 })?;
     let mut pp = params(op, s, p, out_hw, total)?;
     pp.flags = flags;
     pp.x_offset = u32_of(op, "offset", xc.layout().offset())?;
@@ -126,7 +126,7 @@ pub fn max_pool2d_backward(
     let (_, index) = forward(d, op, "max_pool2d", x, p, out_hw, 0)?;
     let g = contiguous(d, &f32_compute(op, grad_out)?.0)?;
     let total = x.numel();
-    let out = d.alloc(total * 4)?;
+    let out = d.alloc(op, total * 4)?;
     let mut pp = params(op, x.shape(), p, out_hw, total)?;
     pp.g_offset = u32_of(op, "offset", g.layout().offset())?;
     d.dispatch(
@@ -154,7 +154,7 @@ pub fn avg_pool2d_backward(
     let (g, dt) = f32_compute(op, grad_out)?;
     let g = contiguous(d, &g)?;
     let total = input_shape.iter().product::<usize>();
-    let out = d.alloc(total * 4)?;
+    let out = d.alloc(op, total * 4)?;
     let mut pp = params(op, input_shape, p, out_hw, total)?;
     pp.flags = count_include_pad as u32;
     pp.g_offset = u32_of(op, "offset", g.layout().offset())?;

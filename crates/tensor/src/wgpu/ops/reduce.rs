@@ -116,7 +116,7 @@ pub fn reduce(
         })
         .collect();
     // New buffers are zeroed, which is the sum over an empty axis.
-    let out = d.alloc(rows * 4)?;
+    let out = d.alloc(name, rows * 4)?;
     if rows > 0 && len > 0 {
         let (code, extra) = reduce_code(op);
         let (mut p, grid) = rows_params(d, name, rows, len, code, extra as usize)?;
@@ -155,7 +155,7 @@ pub fn softmax(d: &WgpuDevice, t: &Tensor, axis: usize, log: bool) -> Result<Ten
     let (x, dt) = f32_compute(name, t)?;
     let (rows, len, inner) = softmax_rows(name, x.shape(), axis)?;
     let x = contiguous(d, &x)?;
-    let out = d.alloc(x.numel() * 4)?;
+    let out = d.alloc(name, x.numel() * 4)?;
     if rows > 0 && len > 0 {
         let (mut p, grid) = rows_params(d, name, rows, len, log as u32, inner)?;
         p.x_offset = u32_of(name, "offset", x.layout().offset())?;
@@ -194,7 +194,7 @@ pub fn softmax_backward(
     let (rows, len, inner) = softmax_rows(name, yc.shape(), axis)?;
     let yc = contiguous(d, &yc)?;
     let g = contiguous(d, &grad.to_dtype(DType::F32)?)?;
-    let out = d.alloc(yc.numel() * 4)?;
+    let out = d.alloc(name, yc.numel() * 4)?;
     if rows > 0 && len > 0 {
         let (mut p, grid) = rows_params(d, name, rows, len, log as u32, inner)?;
         p.x_offset = u32_of(name, "offset", yc.layout().offset())?;

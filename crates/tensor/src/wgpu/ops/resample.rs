@@ -56,7 +56,7 @@ fn run(
     (shape[r - 2], shape[r - 1]) = (rows.len(), cols.len());
     let n: usize = shape.iter().product();
     let half = mode == 2;
-    let out = d.alloc(if half { n.div_ceil(2) * 4 } else { n * 4 })?;
+    let out = d.alloc(op, if half { n.div_ceil(2) * 4 } else { n * 4 })?;
     let dt = x.dtype();
     if n == 0 {
         return Ok(tensor(d, out, dt, &shape));

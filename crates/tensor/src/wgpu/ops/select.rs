@@ -34,7 +34,7 @@ pub fn cmp(d: &WgpuDevice, a: &Tensor, b: &Tensor, op: CmpOp) -> Result<Tensor> 
     let (b, _) = words(name, b)?;
     let (sa, sb) = (storage(d, &a, name)?, storage(d, &b, name)?);
     let n = a.numel();
-    let out = d.alloc(n * 4)?;
+    let out = d.alloc(name, n * 4)?;
     if n > 0 {
         let mut p = elementwise_params(name, a.shape(), &[(0, a.layout()), (1, b.layout())])?;
         p.op = cmp_code(op);
@@ -64,7 +64,7 @@ pub fn where_cond(d: &WgpuDevice, cond: &Tensor, a: &Tensor, b: &Tensor) -> Resu
         storage(d, &c, name)?,
     );
     let n = a.numel();
-    let out = d.alloc(n * 4)?;
+    let out = d.alloc(name, n * 4)?;
     if n > 0 {
         let mut p = elementwise_params(
             name,

@@ -1,6 +1,6 @@
 //! CPU/wgpu parity for the ops added to the wgpu backend after `wgpu_parity.rs`: the
 //! memory-efficient attention backward, the transposed convolution with its backward, and the
-//! comparison / selection ops. Each runs on random inputs (strided views, sizes that are not
+//! comparison / selection ops; and the device's buffer pool and size-limit errors. Each op runs on random inputs (strided views, sizes that are not
 //! multiples of the tiles) against the CPU implementation, which its own unit tests check against
 //! naive f64 references and finite differences.
 //!
@@ -379,4 +379,105 @@ fn comparisons_where_and_masked_fill_match_the_cpu_exactly() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("where") || e.contains("masked_fill"), "{e}");
+}
+
+#[test]
+fn buffer_pool_reuses_allocations_across_identical_steps_and_accounts_honestly() {
+    use lgaa_tensor::wgpu::WgpuDevice;
+    use lgaa_tensor::{sdpa_backward, sdpa_fwd, CmpOp};
+    // A device of its own: the other tests of this binary run in parallel on the default one.
+    let wd = WgpuDevice::new().unwrap();
+    let dev = Device::Wgpu(wd.clone());
+    let to = |t: Tensor| t.to_device(&dev).unwrap();
+    let (x, w) = (
+        to(randn(2500, &[2, 3, 9, 8])),
+        to(randn(2501, &[4, 3, 3, 3])),
+    );
+    let (q, k, v) = (
+        to(randn(2502, &[1, 2, 20, 8])),
+        to(randn(2503, &[1, 2, 24, 8])),
+        to(randn(2504, &[1, 2, 24, 8])),
+    );
+    let base = wd.memory_stats();
+    // One "training step": forward, backward, a host constant, a scalar read back.
+    let step = || -> f32 {
+        let y = x
+            .conv2d(&w, None, Default::default())
+            .unwrap()
+            .relu()
+            .unwrap();
+        let mask = y
+            .cmp(&Tensor::zeros(&[], DType::F32, &dev).unwrap(), CmpOp::Gt)
+            .unwrap();
+        let y = y.masked_fill(&mask, 0.5).unwrap();
+        let (o, lse) = sdpa_fwd(&q, &k, &v, 0.3, true).unwrap();
+        let (dq, dk, dv) = sdpa_backward(&q, &k, &v, &o, &lse, &o, 0.3, true).unwrap();
+        let total = y.sum_all().unwrap().add(&dq.sum_all().unwrap()).unwrap();
+        let total = total
+            .add(&dk.sum_all().unwrap())
+            .unwrap()
+            .add(&dv.sum_all().unwrap())
+            .unwrap();
+        total.to_vec::<f32>().unwrap()[0]
+    };
+    let first = step();
+    let warm = wd.memory_stats();
+    assert!(warm.created > base.created, "{warm:?}");
+    for i in 0..3 {
+        // Reused buffers read as zeroed: the step's result is bit-identical.
+        assert_eq!(
+            step().to_bits(),
+            first.to_bits(),
+            "step {i} on reused buffers"
+        );
+    }
+    let after = wd.memory_stats();
+    assert_eq!(
+        after.created, warm.created,
+        "identical steps created buffers: {warm:?} → {after:?}"
+    );
+    assert!(after.reused >= warm.reused + 3 * 10, "{warm:?} → {after:?}");
+    // Everything a step allocated is back in the pool; the live bytes are the inputs again.
+    assert_eq!(after.live_bytes, base.live_bytes, "{base:?} → {after:?}");
+    assert!(after.cached_bytes > 0 && after.peak_bytes >= after.live_bytes + after.cached_bytes);
+    // A new tensor holds its size class: at least its bytes, at most 25% more.
+    let t = to(randn(2505, &[1000]));
+    let held = wd.memory_stats().live_bytes - after.live_bytes;
+    assert!(
+        (4000..=5000).contains(&held),
+        "a 4000-byte tensor holds {held} bytes"
+    );
+    drop(t);
+    assert_eq!(wd.memory_stats().live_bytes, after.live_bytes);
+    wd.release_cached();
+    let released = wd.memory_stats();
+    assert_eq!(released.cached_bytes, 0);
+    assert_eq!(
+        step().to_bits(),
+        first.to_bits(),
+        "step after releasing the cache"
+    );
+    assert!(wd.memory_stats().created > released.created);
+}
+
+#[test]
+fn a_tensor_past_the_binding_limit_is_a_clear_error() {
+    let d = gpu();
+    let Device::Wgpu(wd) = &d else { unreachable!() };
+    let l = wd.limits();
+    let limit = (l.max_storage_buffer_binding_size as u64).min(l.max_buffer_size);
+    let n = (limit / 4 + 1).min(u32::MAX as u64) as usize;
+    if (n as u64) * 4 <= limit {
+        // The adapter binds more than 32-bit indexing can address: nothing to test here.
+        return;
+    }
+    // A broadcast view costs nothing; its relu needs one n-element output buffer.
+    let x = up(&randn(2600, &[1])).broadcast_to(&[n]).unwrap();
+    let e = x.relu().unwrap_err().to_string();
+    assert!(
+        e.contains("relu")
+            && e.contains(&(n as u64 * 4).to_string())
+            && e.contains(&format!("of {limit} bytes")),
+        "{e}"
+    );
 }
