@@ -102,3 +102,34 @@ fn select_where(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
         out[i] = b_buf[operand_index(P, 1u, i)];
     }
 }
+
+// argmax along one axis: element i of the output is the first index of the maximum of its row
+// (the first NaN if the row has one, as torch). Operand 0 is the view of each row's first element
+// (the axis narrowed to 1); `P.op` is the axis length and `P.src_kind` the axis stride (elements).
+// Values are f32 (half types widened on the host); the output is u32.
+@group(0) @binding(5) var<storage, read> x_buf: array<f32>;
+
+@compute @workgroup_size(256)
+fn argmax_axis(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_id(gid, nwg);
+    if i >= P.n {
+        return;
+    }
+    let base = operand_index(P, 0u, i);
+    var best = 0u;
+    var bv = x_buf[base];
+    if !is_nan(bv) {
+        for (var j = 1u; j < P.op; j = j + 1u) {
+            let v = x_buf[base + j * P.src_kind];
+            if is_nan(v) {
+                best = j;
+                break;
+            }
+            if v > bv {
+                bv = v;
+                best = j;
+            }
+        }
+    }
+    out[i] = best;
+}

@@ -481,3 +481,48 @@ fn a_tensor_past_the_binding_limit_is_a_clear_error() {
         "{e}"
     );
 }
+
+#[test]
+fn argmax_matches_the_cpu_with_ties_and_nan_as_u32() {
+    // Ties (first index wins), NaN (counts as maximal), ±inf; every axis of a permuted view.
+    let x = special(2700, &[4, 7, 5]).permute(&[2, 0, 1]).unwrap();
+    for axis in 0..3 {
+        for keepdim in [false, true] {
+            let want = x.argmax(axis, keepdim).unwrap();
+            let got = up(&x).argmax(axis, keepdim).unwrap();
+            assert_eq!(got.dtype(), DType::U32);
+            assert_eq!(
+                got.shape(),
+                want.shape(),
+                "argmax axis {axis} keepdim {keepdim}"
+            );
+            let want: Vec<u32> = want
+                .to_vec::<i64>()
+                .unwrap()
+                .iter()
+                .map(|&i| i as u32)
+                .collect();
+            assert_eq!(
+                got.to_vec::<u32>().unwrap(),
+                want,
+                "argmax axis {axis} keepdim {keepdim}"
+            );
+        }
+    }
+    let bf = randn(2701, &[3, 9]).to_dtype(DType::BF16).unwrap();
+    let want: Vec<u32> = bf
+        .argmax(1, false)
+        .unwrap()
+        .to_vec::<i64>()
+        .unwrap()
+        .iter()
+        .map(|&i| i as u32)
+        .collect();
+    assert_eq!(
+        up(&bf).argmax(1, false).unwrap().to_vec::<u32>().unwrap(),
+        want,
+        "bf16 argmax"
+    );
+    let e = up(&x).argmax(3, false).unwrap_err().to_string();
+    assert!(e.contains("argmax") && e.contains("axis 3"), "{e}");
+}

@@ -175,8 +175,19 @@ impl Tensor {
         self.mean(&axes, false)
     }
 
-    /// Index of the first maximum along `axis` (NaN counts as maximal, as torch), as i64.
+    /// Index of the first maximum along `axis` (NaN counts as maximal, as torch), as i64 on the
+    /// CPU and u32 on wgpu (which has no i64; a float input is required there).
     pub fn argmax(&self, axis: usize, keepdim: bool) -> Result<Tensor> {
+        #[cfg(feature = "wgpu")]
+        if let Device::Wgpu(d) = self.device() {
+            if axis >= self.rank() || self.shape()[axis] == 0 {
+                return Err(Error::shape(
+                    "argmax",
+                    format!("axis {axis} of {:?} is missing or empty", self.shape()),
+                ));
+            }
+            return crate::wgpu::ops::argmax(d, self, axis, keepdim);
+        }
         let x = self.to_device(&Device::Cpu)?.to_dtype(DType::F64)?;
         let (t, _outer, len) = x.rows_over("argmax", &[axis])?;
         if len == 0 {

@@ -6,10 +6,9 @@
 //! logsumexp over any axes), softmax / log-softmax and their backward, batched broadcast `matmul`,
 //! `conv2d` with its backward, group norm and layer norm with their fused backward, max/avg
 //! pooling, nearest 2× upsampling, bilinear resize and `pad2d` with their backward,
-//! `index_select`, `gather`, `scatter_add`, and the memory-efficient attention forward
-//! (`sdpa_fwd`). Still CPU-only (they return `Error::NotOnDevice` on wgpu): `sdpa_backward`,
-//! `conv_transpose2d` and its backward. Comparisons and `where` round-trip through the CPU in
-//! `crate::ops`.
+//! `index_select`, `gather`, `scatter_add`, the memory-efficient attention forward (`sdpa_fwd`)
+//! and backward (`sdpa_backward`), `conv_transpose2d` with its backward (through the conv2d
+//! im2col/col2im kernels), comparisons, `where` / `masked_fill` and `argmax` (u32 indices).
 //!
 //! Half types (f16/bf16) are widened to f32 around every compute kernel and the result is rounded
 //! back once, as on the CPU.
@@ -36,7 +35,7 @@ pub use norm::{group_norm, group_norm_backward, layer_norm, layer_norm_backward}
 pub use pool::{avg_pool2d, avg_pool2d_backward, max_pool2d, max_pool2d_backward};
 pub use reduce::{reduce, softmax, softmax_backward};
 pub(crate) use resample::{resample_copy, resample_weighted};
-pub use select::{cmp, where_cond};
+pub use select::{argmax, cmp, where_cond};
 
 use super::device::DeviceBuffer;
 use super::{WgpuDevice, WgpuStorage};

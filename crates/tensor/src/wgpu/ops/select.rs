@@ -92,3 +92,35 @@ pub fn where_cond(d: &WgpuDevice, cond: &Tensor, a: &Tensor, b: &Tensor) -> Resu
     };
     tensor(d, out, word, a.shape()).to_dtype(dt)
 }
+
+/// The first index of each row's maximum along `axis` (NaN counts as maximal) as u32, for a
+/// float tensor whose `axis` is non-empty (validated by the caller).
+pub fn argmax(d: &WgpuDevice, x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor> {
+    let name = "argmax";
+    let (x, _) = f32_compute(name, x)?;
+    let sx = storage(d, &x, name)?;
+    let len = x.shape()[axis];
+    let first = x.narrow(axis, 0, 1)?;
+    let n = first.numel();
+    let out = d.alloc(name, n * 4)?;
+    if n > 0 {
+        let mut p = elementwise_params(name, first.shape(), &[(0, first.layout())])?;
+        p.op = super::u32_of(name, "axis length", len)?;
+        p.src_kind = super::u32_of(name, "stride", x.layout().strides()[axis])?;
+        d.dispatch(
+            &SELECT,
+            "argmax_axis",
+            bytemuck::bytes_of(&p),
+            &[Bind(5, sx.buffer())],
+            &[Bind(4, &out)],
+            d.grid(n.div_ceil(ELEM_WG))?,
+        )?;
+    }
+    let mut shape = x.shape().to_vec();
+    if keepdim {
+        shape[axis] = 1;
+    } else {
+        shape.remove(axis);
+    }
+    Ok(tensor(d, out, DType::U32, &shape))
+}
