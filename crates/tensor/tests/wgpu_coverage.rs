@@ -114,6 +114,18 @@ fn memory_efficient_attention_backward_matches_the_cpu_sdpa_backward() {
     assert_close("strided sdpa_backward dq", &got.0, &want.0, ACC.0, ACC.1);
     assert_close("strided sdpa_backward dk", &got.1, &want.1, ACC.0, ACC.1);
     assert_close("strided sdpa_backward dv", &got.2, &want.2, ACC.0, ACC.1);
+    // No atomics: a second run is bit-identical.
+    let again = sdpa_backward(&up(&q), &up(&k), &up(&v), &og, &lseg, &up(&go), 0.5, true).unwrap();
+    for (a, b) in [(&got.0, &again.0), (&got.1, &again.1), (&got.2, &again.2)] {
+        let bits = |t: &Tensor| {
+            t.to_vec::<f32>()
+                .unwrap()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(a), bits(b), "sdpa_backward is deterministic");
+    }
     // bf16 storage computes in f32 and rounds once: 2 ulp of bf16.
     let h = |t: &Tensor| t.to_dtype(DType::BF16).unwrap();
     let (hq, hk, hv, hg) = (h(&q), h(&k), h(&v), h(&go));
