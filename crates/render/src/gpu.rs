@@ -19,7 +19,7 @@
 //! - At most 16 feature channels and 65,535 views per call.
 
 use crate::camera::Camera;
-use lgaa_tensor::wgpu::{tensor_buffer, Binding, Family, WgpuDevice};
+use lgaa_tensor::wgpu::{tensor_buffer, Binding, DeviceBuffer, Family, WgpuDevice};
 use lgaa_tensor::{DType, Error, Result, Tensor};
 use std::sync::atomic::{AtomicU8, Ordering};
 
@@ -105,25 +105,31 @@ const STATE: usize = 6;
 /// What the forward keeps for the backward (device buffers).
 pub(crate) struct GpuSaved {
     p: Params,
-    cams: wgpu::Buffer,
-    proj: wgpu::Buffer,
-    ranges: wgpu::Buffer,
-    entries: wgpu::Buffer,
-    state: wgpu::Buffer,
+    cams: DeviceBuffer,
+    proj: DeviceBuffer,
+    ranges: DeviceBuffer,
+    entries: DeviceBuffer,
+    /// The per-pixel state (flat u32) and its first part, `T_final`, as `[J, 1, H, W]` f32.
+    state: Tensor,
+    t_final: Tensor,
 }
 
-/// The f32, contiguous, offset-0 buffer of `t` on `d`.
-fn f32_buffer(d: &WgpuDevice, t: &Tensor) -> Result<(Tensor, wgpu::Buffer)> {
-    let mut t = t.to_dtype(DType::F32)?.contiguous()?;
+/// `t` as f32, contiguous and at offset 0 of its buffer (bind it with [`raw`]).
+fn f32_tensor(t: &Tensor) -> Result<Tensor> {
+    let t = t.to_dtype(DType::F32)?.contiguous()?;
     if t.layout().offset() != 0 {
-        t = Tensor::cat(&[&t], 0)?; // a copy of its own
+        return Tensor::cat(&[&t], 0); // a copy of its own
     }
-    let (buf, off) = tensor_buffer(d, &t, OP)?;
+    Ok(t)
+}
+
+/// The buffer of a tensor made by [`f32_tensor`] (or wrapping a whole buffer).
+fn raw<'a>(d: &WgpuDevice, t: &'a Tensor) -> Result<&'a wgpu::Buffer> {
+    let (buf, off) = tensor_buffer(d, t, OP)?;
     if off != 0 {
-        return Err(Error::arg(OP, "internal: a tensor copy kept an offset"));
+        return Err(Error::arg(OP, "internal: a bound tensor has an offset"));
     }
-    let buf = buf.clone();
-    Ok((t, buf))
+    Ok(buf)
 }
 
 fn u32_of(what: &str, v: usize) -> Result<u32> {
@@ -240,12 +246,12 @@ impl Ctx<'_> {
         self.run(&CAS, entry, &self.p, reads, writes, groups)
     }
 
-    fn alloc_u32(&self, n: usize) -> Result<wgpu::Buffer> {
-        self.d.zeroed_buffer(n * 4)
+    fn alloc_u32(&self, n: usize) -> Result<DeviceBuffer> {
+        self.d.zeroed_buffer(OP, n * 4)
     }
 
     /// Exclusive prefix sum of the first `n` u32 of `src` (multi-level over blocks of 256).
-    fn scan(&self, src: &wgpu::Buffer, n: usize) -> Result<wgpu::Buffer> {
+    fn scan(&self, src: &wgpu::Buffer, n: usize) -> Result<DeviceBuffer> {
         let dst = self.alloc_u32(n)?;
         let blocks = n.div_ceil(256);
         let sums = self.alloc_u32(blocks)?;
@@ -276,31 +282,41 @@ impl Ctx<'_> {
         Ok(dst)
     }
 
-    /// Stable LSD radix sort of `n` (key, value) pairs by the low `bits` bits of the keys.
+    /// Stable LSD radix sort of `n` (key, value) pairs by the low `bits` bits of the keys (at
+    /// least one pass); the inputs are left as they are.
     fn sort(
         &self,
-        keys: wgpu::Buffer,
-        vals: wgpu::Buffer,
+        keys: &wgpu::Buffer,
+        vals: &wgpu::Buffer,
         n: usize,
         bits: u32,
-    ) -> Result<(wgpu::Buffer, wgpu::Buffer)> {
+    ) -> Result<(DeviceBuffer, DeviceBuffer)> {
         let blocks = n.div_ceil(256);
         let hist = self.alloc_u32(16 * blocks)?;
-        let (mut k, mut v) = (keys, vals);
-        let (mut k2, mut v2) = (self.alloc_u32(n)?, self.alloc_u32(n)?);
         let groups = self.d.grid_for(blocks)?;
-        for pass in 0..bits.div_ceil(4) {
+        // Ping-pong between two owned pairs; the first pass reads the inputs.
+        let mut out = (self.alloc_u32(n)?, self.alloc_u32(n)?);
+        let mut spare = (self.alloc_u32(n)?, self.alloc_u32(n)?);
+        for pass in 0..bits.div_ceil(4).max(1) {
             let p = Params {
                 count: u32_of("pairs", n)?,
                 shift: 4 * pass,
                 blocks: u32_of("sort blocks", blocks)?,
                 ..self.p
             };
+            if pass > 0 {
+                std::mem::swap(&mut out, &mut spare);
+            }
+            let (k, v): (&wgpu::Buffer, &wgpu::Buffer) = if pass == 0 {
+                (keys, vals)
+            } else {
+                (&spare.0, &spare.1)
+            };
             self.run(
                 &CAS,
                 "radix_count",
                 &p,
-                &[Binding(30, &k)],
+                &[Binding(30, k)],
                 &[Binding(31, &hist)],
                 groups,
             )?;
@@ -309,14 +325,12 @@ impl Ctx<'_> {
                 &CAS,
                 "radix_scatter",
                 &p,
-                &[Binding(30, &k), Binding(32, &v), Binding(33, &offsets)],
-                &[Binding(34, &k2), Binding(35, &v2)],
+                &[Binding(30, k), Binding(32, v), Binding(33, &offsets)],
+                &[Binding(34, &out.0), Binding(35, &out.1)],
                 groups,
             )?;
-            std::mem::swap(&mut k, &mut k2);
-            std::mem::swap(&mut v, &mut v2);
         }
-        Ok((k, v))
+        Ok(out)
     }
 }
 
@@ -405,11 +419,12 @@ pub(crate) fn forward(
         ..Params::default()
     };
     let cx = Ctx { d, p };
-    let bufs: Vec<(Tensor, wgpu::Buffer)> = inputs
+    let ins: Vec<Tensor> = inputs
         .iter()
-        .map(|t| f32_buffer(d, t))
+        .map(|t| f32_tensor(t))
         .collect::<Result<_>>()?;
-    let buf = |k: usize| &bufs[k].1;
+    let bufs: Vec<&wgpu::Buffer> = ins.iter().map(|t| raw(d, t)).collect::<Result<_>>()?;
+    let buf = |k: usize| bufs[k];
     let cams = d.buffer_from_bytes(bytemuck::cast_slice(&camera_floats(cameras, dm.c_bg)))?;
     let flags = cx.alloc_u32(2)?;
     if dm.b * dm.c_bg > 0 {
@@ -427,7 +442,7 @@ pub(crate) fn forward(
         &[Binding(11, &flags)],
     )?;
     let jn = j * dm.n;
-    let proj = d.zeroed_buffer(jn * PROJ * 4)?;
+    let proj = d.zeroed_buffer(OP, jn * PROJ * 4)?;
     let meta = cx.alloc_u32(jn * 5)?;
     let mut total = 0usize;
     let (mut entries, mut ranges) = (cx.alloc_u32(1)?, cx.alloc_u32(2 * j * tx * ty)?);
@@ -459,7 +474,7 @@ pub(crate) fn forward(
         }
         total = words[1] as usize;
         if total > 0 {
-            let pairs: Vec<wgpu::Buffer> =
+            let pairs: Vec<DeviceBuffer> =
                 (0..4).map(|_| cx.alloc_u32(total)).collect::<Result<_>>()?;
             cx.elementwise(
                 "emit",
@@ -473,7 +488,7 @@ pub(crate) fn forward(
                 ],
             )?;
             // Depth first, then a stable sort by tile: the order (tile, depth, index).
-            let (_, by_depth) = cx.sort(pairs[1].clone(), pairs[3].clone(), total, 32)?;
+            let (_, by_depth) = cx.sort(&pairs[1], &pairs[3], total, 32)?;
             let (tile_keys, tile_vals) = (cx.alloc_u32(total)?, cx.alloc_u32(total)?);
             let pc = Params {
                 count: total as u32,
@@ -493,7 +508,7 @@ pub(crate) fn forward(
                 groups,
             )?;
             let (sorted_tiles, sorted) =
-                cx.sort(tile_keys, tile_vals, total, key_bits(j * tx * ty))?;
+                cx.sort(&tile_keys, &tile_vals, total, key_bits(j * tx * ty))?;
             cx.run(
                 &CAS,
                 "tile_ranges",
@@ -508,8 +523,14 @@ pub(crate) fn forward(
     if total == 0 {
         ranges = cx.alloc_u32(2 * j * tx * ty)?;
     }
-    let images = d.zeroed_buffer(j * hw * (dm.c + EXTRA) * 4)?;
-    let state = cx.alloc_u32(STATE * j * hw)?;
+    let images = d.zeroed_buffer(OP, j * hw * (dm.c + EXTRA) * 4)?;
+    let mut state = d.tensors_in_buffer(
+        cx.alloc_u32(STATE * j * hw)?,
+        DType::F32,
+        &[(0, vec![STATE * j * hw]), (0, vec![j, 1, h, w])],
+    )?;
+    let t_final = state.pop().ok_or_else(|| Error::arg(OP, "internal: state views"))?;
+    let state = state.pop().ok_or_else(|| Error::arg(OP, "internal: state views"))?;
     if hw > 0 {
         cx.run(
             &CAS,
@@ -522,7 +543,7 @@ pub(crate) fn forward(
                 Binding(5, buf(4)),
                 Binding(7, &cams),
             ],
-            &[Binding(39, &images), Binding(40, &state)],
+            &[Binding(39, &images), Binding(40, raw(d, &state)?)],
             [tx as u32, ty as u32, j as u32],
         )?;
     }
@@ -552,6 +573,7 @@ pub(crate) fn forward(
             ranges,
             entries,
             state,
+            t_final,
         },
     ))
 }
@@ -590,12 +612,20 @@ pub(crate) fn backward(
         .collect::<Result<_>>()?;
     let refs: Vec<&Tensor> = flat.iter().collect();
     let packed = Tensor::cat(&refs, 0)?;
-    let (_packed, gout) = f32_buffer(d, &packed)?;
-    let (_feat, feat) = f32_buffer(d, &inputs[4])?;
-    let (_quat, quat) = f32_buffer(d, &inputs[1])?;
-    let (_scale, scale) = f32_buffer(d, &inputs[2])?;
+    let packed = f32_tensor(&packed)?;
+    let (feat, quat, scale) = (
+        f32_tensor(&inputs[4])?,
+        f32_tensor(&inputs[1])?,
+        f32_tensor(&inputs[2])?,
+    );
+    let (gout, feat, quat, scale) = (
+        raw(d, &packed)?,
+        raw(d, &feat)?,
+        raw(d, &quat)?,
+        raw(d, &scale)?,
+    );
     let sums_len = j * n * EGRAD + b * n * c;
-    let sums = d.zeroed_buffer(sums_len * 4)?;
+    let sums = d.zeroed_buffer(OP, sums_len * 4)?;
     let family = if uses_float_atomics(d) { &FLOAT } else { &CAS };
     if hw > 0 && j * n > 0 {
         cx.run(
@@ -606,17 +636,17 @@ pub(crate) fn backward(
                 Binding(8, &saved.proj),
                 Binding(37, &saved.ranges),
                 Binding(38, &saved.entries),
-                Binding(5, &feat),
+                Binding(5, feat),
                 Binding(7, &saved.cams),
-                Binding(41, &saved.state),
-                Binding(42, &gout),
+                Binding(41, raw(d, &saved.state)?),
+                Binding(42, gout),
             ],
             &[Binding(43, &sums)],
             [p.tiles_x, p.tiles_y, p.views],
         )?;
     }
-    let world = d.zeroed_buffer(j * n * WGRAD * 4)?;
-    let params = d.zeroed_buffer(b * n * 10 * 4)?;
+    let world = d.zeroed_buffer(OP, j * n * WGRAD * 4)?;
+    let params = d.zeroed_buffer(OP, b * n * 10 * 4)?;
     if j * n > 0 {
         cx.elementwise(
             "project_backward",
@@ -631,7 +661,7 @@ pub(crate) fn backward(
         cx.elementwise(
             "splat_backward",
             b * n,
-            &[Binding(47, &world), Binding(2, &quat), Binding(3, &scale)],
+            &[Binding(47, &world), Binding(2, quat), Binding(3, scale)],
             &[Binding(48, &params)],
         )?;
     }
@@ -665,13 +695,10 @@ pub(crate) fn backward(
     let bg_shape: Vec<usize> = if batched { vec![b, c_bg] } else { vec![c_bg] };
     let g_bg = match grad_outputs.first().and_then(|g| g.as_ref()) {
         Some(gf) if c_bg > 0 && hw > 0 => {
-            let t_final = d
-                .tensors_in_buffer(saved.state.clone(), DType::F32, &[(0, vec![j, 1, h, w])])?
-                .remove(0);
             gf.to_dtype(DType::F32)?
                 .reshape(&[j, c, h, w])?
                 .narrow(1, 0, c_bg)?
-                .broadcast_mul(&t_final)?
+                .broadcast_mul(&saved.t_final)?
                 .reshape(&[b, vpo, c_bg, hw])?
                 .sum(&[1, 3], false)?
                 .reshape(&bg_shape)?

@@ -7,7 +7,8 @@
 
 use super::ops::{storage, tensor};
 use super::shaders::Shader;
-use super::{device::Bind, WgpuDevice, WgpuStorage};
+use super::device::{Bind, DeviceBuffer};
+use super::{WgpuDevice, WgpuStorage};
 use crate::layout::contiguous_strides;
 use crate::{DType, Device, Error, Layout, Result, Storage, Tensor};
 use std::sync::Arc;
@@ -51,13 +52,14 @@ impl WgpuDevice {
         self.dispatch(&family.0, entry, params, &r, &w, groups)
     }
 
-    /// A zero-filled storage buffer of at least `bytes` bytes (errors past the adapter's limits).
-    pub fn zeroed_buffer(&self, bytes: usize) -> Result<wgpu::Buffer> {
-        self.alloc(bytes)
+    /// A zero-filled storage buffer of at least `bytes` bytes from the device's pool (errors past
+    /// the adapter's limits name `op`); it goes back to the pool when dropped.
+    pub fn zeroed_buffer(&self, op: &'static str, bytes: usize) -> Result<DeviceBuffer> {
+        self.alloc(op, bytes)
     }
 
     /// A storage buffer holding `bytes`, ordered before any later dispatch.
-    pub fn buffer_from_bytes(&self, bytes: &[u8]) -> Result<wgpu::Buffer> {
+    pub fn buffer_from_bytes(&self, bytes: &[u8]) -> Result<DeviceBuffer> {
         self.upload(bytes)
     }
 
@@ -82,7 +84,7 @@ impl WgpuDevice {
     /// A contiguous f32/u32 tensor over the whole of `buffer` (`shape` must fit in it).
     pub fn tensor_from_buffer(
         &self,
-        buffer: wgpu::Buffer,
+        buffer: DeviceBuffer,
         dtype: DType,
         shape: &[usize],
     ) -> Tensor {
@@ -92,7 +94,7 @@ impl WgpuDevice {
     /// Contiguous tensors of `dtype` sharing one buffer: `parts[k] = (element offset, shape)`.
     pub fn tensors_in_buffer(
         &self,
-        buffer: wgpu::Buffer,
+        buffer: DeviceBuffer,
         dtype: DType,
         parts: &[(usize, Vec<usize>)],
     ) -> Result<Vec<Tensor>> {
