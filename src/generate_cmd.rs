@@ -23,16 +23,27 @@
 //! (+ depth/normal EXR, as `lgaa render` writes them) and `generate.json` (the settings, the
 //! LGAA step and the files).
 //!
-//! `--image`: the image is read and checked (8-bit RGB or RGBA, square), but image-conditioned
-//! sampling needs an LGAA over an ImageDream prior (image tokens through `to_k_ip`/`to_v_ip`
-//! and a reference view), and `model.config` builds MVDream-style text priors only, so it is
-//! refused with that explanation.
+//! `--image FILE.png` (a checkpoint over an ImageDream geometry prior, `model.geometry_prior =
+//! "imagedream"`): the image is read and checked (8-bit RGB or RGBA composited over white,
+//! square); its CLIP image features (open_clip's resize / centre-crop / normalise, then the
+//! image tower's penultimate tokens — `lgaa_clip::ClipImageEncoder`, at
+//! `cond_stage_model.model.visual.*` of the prior store, random from the run seed for random
+//! priors; zeros for `model.image_encoder = "none"`) feed the prior's Resampler, and the image
+//! resized (PIL bicubic) to the views' size is VAE-encoded into the reference frame. The text is
+//! the empty prompt (zeros without `model.text_encoder = "clip"`, so no CLIP vocabulary is
+//! needed); guidance defaults to 5.0 (the paper's); the unconditional half has zero image
+//! features and a zero reference latent. A prompt for an ImageDream checkpoint and an image for
+//! an MVDream one are refused with that explanation.
+//!
+//! IDArb appearance priors get the CLIP embeddings of their domain prompts when the run used
+//! `model.text_encoder = "clip"` (zeros otherwise, as in training).
 
 use crate::render_cmd::write_view;
 use lgaa_clip::tokenizer::CONTEXT_LENGTH;
 use lgaa_clip::{text_config, ClipTextEncoder};
-use lgaa_models::generate::{generate, GenerateConfig};
-use lgaa_models::{LgaaModel, ParamStore, Unused, VaeDecoder};
+use lgaa_models::generate::{generate_with, GenerateConfig, ImagePrompt, Prompt, TextEncoder};
+use lgaa_models::lgaa::IDARB_DOMAIN_PROMPTS;
+use lgaa_models::{AppearancePrior, GeometryPrior, LgaaModel, ParamStore, Unused, VaeDecoder};
 use lgaa_render::{render, Camera, SplatAsset};
 use lgaa_tensor::Tensor;
 use lgaa_train::config_lgaa::TrainConfig;
@@ -46,7 +57,7 @@ pub const USAGE: &str =
   --checkpoint DIR   an lgaa-train checkpoint (runs/NAME/checkpoints/step-NNNNNNNN), or a run or
                      checkpoints directory (its newest checkpoint is used)
   --prompt TEXT      the text condition (CLIP, 77 tokens; longer prompts are truncated)
-  --image FILE.png   an image condition (needs an ImageDream prior; see below)
+  --image FILE.png   an image condition (a checkpoint over an ImageDream prior)
   --out DIR          created if missing: mv_0..3.png, splats.ply, turntable/, generate.json
   --steps N          DDIM steps (default 50); LGAA runs at the step nearest t = 150
   --guidance G       classifier-free guidance scale (default 7.5 for text, 5.0 for an image)
@@ -55,8 +66,8 @@ pub const USAGE: &str =
   --turntable N      turntable views rendered (default 8)
   --render-size PX   turntable image size (default 256)
 
-The CLIP vocabulary comes from `lgaa weights clip-vocab`. --image is refused for the priors
-lgaa-train builds today (MVDream-style, text-conditioned).
+The CLIP vocabulary comes from `lgaa weights clip-vocab`. --prompt needs a checkpoint over an
+MVDream prior (model.geometry_prior = \"mvdream\"), --image one over ImageDream (\"imagedream\").
 ";
 
 /// The parsed command line.
@@ -211,13 +222,18 @@ pub fn read_condition_image(path: &Path) -> Result<(Vec<u8>, usize), String> {
 pub struct Loaded {
     pub dir: PathBuf,
     pub cfg: TrainConfig,
+    pub store: ParamStore,
     pub model: LgaaModel,
     pub vae: VaeDecoder,
-    pub text: ClipTextEncoder,
+    /// The CLIP text tower (built for a prompt, or for a run with `model.text_encoder = clip`).
+    pub text: Option<ClipTextEncoder>,
 }
 
-/// Rebuilds the model, the VAE decoder and the text encoder of a checkpoint (see the module docs).
-pub fn load(checkpoint: &Path, config: Option<&Path>) -> Result<Loaded, String> {
+/// The checkpoint directory and its run config (`config` overrides the stored one).
+pub fn load_config(
+    checkpoint: &Path,
+    config: Option<&Path>,
+) -> Result<(PathBuf, lgaa_train::Checkpoint, TrainConfig), String> {
     let dir = resolve_checkpoint(checkpoint)?;
     let ck = lgaa_train::CheckpointStore::load(&dir).map_err(|e| e.to_string())?;
     let (text, source) = match config {
@@ -232,18 +248,39 @@ pub fn load(checkpoint: &Path, config: Option<&Path>) -> Result<Loaded, String> 
     };
     let (cfg, _) = lgaa_train::config::from_toml::<TrainConfig>(&text, &source, &[])
         .map_err(|e| e.to_string())?;
+    Ok((dir, ck, cfg))
+}
+
+/// The prior checkpoint of `cfg` must hold `prefix*` keys (`what` names them in the error).
+fn require_keys(cfg: &TrainConfig, prefix: &str, what: &str) -> Result<(), String> {
+    if cfg.model.prior_checkpoint.is_empty() {
+        return Ok(());
+    }
+    let p = Path::new(&cfg.model.prior_checkpoint);
+    let keys = lgaa_models::params::list_tensors(p).map_err(|e| e.to_string())?;
+    let prefix = format!("{prefix}.");
+    if !keys.iter().any(|k| k.name.starts_with(&prefix)) {
+        return Err(format!(
+            "{}: the prior checkpoint has no {what} (no `{prefix}*` keys)",
+            p.display()
+        ));
+    }
+    Ok(())
+}
+
+/// Rebuilds the model, the VAE decoder and (with `text`, or for a run with
+/// `model.text_encoder = clip`) the text encoder of a checkpoint (see the module docs).
+pub fn load(checkpoint: &Path, config: Option<&Path>, text: bool) -> Result<Loaded, String> {
+    let (dir, ck, cfg) = load_config(checkpoint, config)?;
     let err = |e: lgaa_tensor::Error| e.to_string();
     let model_cfg = lgaa_train::lgaa_task::model_config(&cfg).map_err(err)?;
-    if !cfg.model.prior_checkpoint.is_empty() {
-        let p = Path::new(&cfg.model.prior_checkpoint);
-        let keys = lgaa_models::params::list_tensors(p).map_err(err)?;
-        let prefix = format!("{}.", lgaa_clip::LDM_PREFIX);
-        if !keys.iter().any(|k| k.name.starts_with(&prefix)) {
-            return Err(format!(
-                "{}: the prior checkpoint has no text encoder (no `{prefix}*` keys, where ldm checkpoints of SD-2.x/MVDream keep OpenCLIP's text tower)",
-                p.display()
-            ));
-        }
+    let text = text || cfg.model.text_encoder == "clip";
+    if text {
+        require_keys(
+            &cfg,
+            lgaa_clip::LDM_PREFIX,
+            "text encoder (where ldm checkpoints of SD-2.x/MVDream keep OpenCLIP's text tower)",
+        )?;
     }
     let store: ParamStore =
         lgaa_train::lgaa_task::prior_store(&cfg, &mut |m| eprintln!("lgaa generate: {m}"))
@@ -261,14 +298,17 @@ pub fn load(checkpoint: &Path, config: Option<&Path>) -> Result<Loaded, String> 
     let frozen = store.root().frozen();
     let vae =
         VaeDecoder::new(&model_cfg.vae, &frozen.pp(lgaa_models::vae::LDM_PREFIX)).map_err(err)?;
-    let tcfg = text_config(&cfg.model.config, model_cfg.prior.context_dim).map_err(err)?;
-    let weights = lgaa_losses::weights::default_weights_dir();
-    let text = ClipTextEncoder::build(&frozen, &tcfg, &weights).map_err(err)?;
-    // Every frozen weight the sampler uses must come from the prior checkpoint (no-op for random priors).
-    store.finish(&Unused::Allow).map_err(err)?;
+    let text = if text {
+        let tcfg = text_config(&cfg.model.config, model_cfg.prior.context_dim).map_err(err)?;
+        let weights = lgaa_losses::weights::default_weights_dir();
+        Some(ClipTextEncoder::build(&frozen, &tcfg, &weights).map_err(err)?)
+    } else {
+        None
+    };
     Ok(Loaded {
         dir,
         cfg,
+        store,
         model,
         vae,
         text,
@@ -307,55 +347,167 @@ fn save_rgb(path: &Path, data: &[f32], w: usize, h: usize) -> Result<(), String>
         .map_err(|e| format!("writing {}: {e}", path.display()))
 }
 
+/// The run's text contexts of `prompt` and of the empty prompt (`[1, 77, D]`; zeros without a
+/// text tower) and IDArb's domain contexts (with a text tower and an IDArb prior).
+fn contexts(
+    l: &Loaded,
+    prompt: &str,
+) -> Result<(Tensor, Tensor, Option<Tensor>), String> {
+    let err = |e: lgaa_tensor::Error| e.to_string();
+    let mc = &l.model.config;
+    match &l.text {
+        Some(t) => {
+            let domains = (mc.appearance_prior
+                && mc.appearance_kind == AppearancePrior::IdArb
+                && l.cfg.model.text_encoder == "clip")
+                .then(|| t.encode_batch(&IDARB_DOMAIN_PROMPTS))
+                .transpose()
+                .map_err(err)?;
+            Ok((
+                t.encode(prompt).map_err(err)?,
+                t.encode("").map_err(err)?,
+                domains,
+            ))
+        }
+        None => {
+            let z = Tensor::zeros(
+                &[1, CONTEXT_LENGTH, mc.prior.context_dim],
+                lgaa_tensor::DType::F32,
+                &lgaa_tensor::Device::Cpu,
+            )
+            .map_err(err)?;
+            Ok((z.clone(), z, None))
+        }
+    }
+}
+
+/// ImageDream's image condition of an RGB8 square image (`rgb`, `side`²): its CLIP features
+/// (open_clip preprocessing; zeros with `model.image_encoder = none`) and the clean latent of the
+/// image resized (PIL bicubic) to the views' size.
+fn image_prompt(l: &Loaded, rgb: &[u8], side: usize) -> Result<ImagePrompt, String> {
+    let err = |e: lgaa_tensor::Error| e.to_string();
+    let mc = &l.model.config;
+    let encoder =
+        lgaa_train::lgaa_task::image_encoder(&l.cfg, mc, &l.store).map_err(err)?;
+    let features = match &encoder {
+        Some(e) => e.encode_rgb8(&[(rgb, side, side)]).map_err(err)?,
+        None => lgaa_train::lgaa_task::reference_features(
+            None,
+            mc,
+            &Tensor::zeros(&[1, 3, 1, 1], lgaa_tensor::DType::F32, &lgaa_tensor::Device::Cpu)
+                .map_err(err)?,
+        )
+        .map_err(err)?,
+    };
+    let s = mc.image_size;
+    let small = lgaa_clip::preprocess::resize_bicubic(rgb, side, side, s, s).map_err(err)?;
+    let mut chw = vec![0f32; 3 * s * s];
+    for (p, px) in small.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            chw[c * s * s + p] = px[c] as f32 / 255.0;
+        }
+    }
+    let img = Tensor::from_vec(chw, &[1, 3, s, s]).map_err(err)?;
+    let latent = l.model.encode_images(&img).map_err(err)?;
+    Ok(ImagePrompt { features, latent })
+}
+
 /// Runs the command; returns the files written.
 pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
-    let prompt = match &args.condition {
-        Condition::Prompt(p) => p.clone(),
-        Condition::Image(path) => {
-            read_condition_image(path)?;
-            let dir = resolve_checkpoint(&args.checkpoint)?;
+    // What the checkpoint's geometry prior takes decides the path (the image is checked first).
+    let image = match &args.condition {
+        Condition::Image(path) => Some((path.clone(), read_condition_image(path)?)),
+        Condition::Prompt(_) => None,
+    };
+    let (dir, _, cfg) = load_config(&args.checkpoint, args.config.as_deref())?;
+    let geometry = lgaa_train::lgaa_task::model_config(&cfg)
+        .map_err(|e| e.to_string())?
+        .geometry_kind;
+    match (&args.condition, geometry) {
+        (Condition::Image(path), GeometryPrior::MvDream) => {
             return Err(format!(
-                "--image {}: the checkpoint {} was trained over MVDream-style text-conditioned priors (lgaa-train's model.config builds no other); image conditioning needs an LGAA over an ImageDream prior (image tokens through to_k_ip/to_v_ip and a reference view), which lgaa-train cannot train yet — use --prompt",
+                "--image {}: the checkpoint {} was trained over an MVDream (text-conditioned) geometry prior; image conditioning needs an LGAA over an ImageDream prior (train with model.geometry_prior = \"imagedream\") — use --prompt",
                 path.display(),
                 dir.display()
-            ));
+            ))
         }
-    };
-    let l = load(&args.checkpoint, args.config.as_deref())?;
-    if l.text.tokenizer.tokenize(&prompt).truncated {
-        eprintln!(
-            "lgaa generate: warning: the prompt is longer than CLIP's {CONTEXT_LENGTH} tokens and was truncated"
-        );
+        (Condition::Prompt(_), GeometryPrior::ImageDream) => {
+            return Err(format!(
+                "--prompt: the checkpoint {} was trained over an ImageDream (image-conditioned) geometry prior; give --image FILE.png",
+                dir.display()
+            ))
+        }
+        _ => {}
     }
+    let prompt = match &args.condition {
+        Condition::Prompt(p) => p.clone(),
+        // ImageDream is conditioned by the image; its text is the empty prompt.
+        Condition::Image(_) => String::new(),
+    };
+    let l = load(
+        &args.checkpoint,
+        args.config.as_deref(),
+        image.is_none(),
+    )?;
+    if let Some(t) = &l.text {
+        if t.tokenizer.tokenize(&prompt).truncated {
+            eprintln!(
+                "lgaa generate: warning: the prompt is longer than CLIP's {CONTEXT_LENGTH} tokens and was truncated"
+            );
+        }
+    }
+    let err = |e: lgaa_tensor::Error| e.to_string();
+    let image_prompt = match &image {
+        Some((_, (rgb, side))) => {
+            if lgaa_train::lgaa_task::image_encoder_on(&l.cfg).map_err(err)? {
+                require_keys(&l.cfg, lgaa_clip::VISION_PREFIX, "CLIP image tower")?;
+            }
+            Some(image_prompt(&l, rgb, *side)?)
+        }
+        None => None,
+    };
+    // Every frozen weight the sampler uses must come from the prior checkpoint (no-op for random priors).
+    l.store.finish(&Unused::Allow).map_err(err)?;
     let mc = &l.model.config;
     let cams = orbit(mc.num_views, mc.image_size)?;
     let pc: Vec<f32> = cams
         .iter()
         .flat_map(lgaa_train::lgaa_task::prior_camera)
         .collect();
-    let err = |e: lgaa_tensor::Error| e.to_string();
     let cameras = Tensor::from_vec(pc, &[1, mc.num_views, 16]).map_err(err)?;
+    let base = match &image {
+        Some(_) => GenerateConfig::image(args.seed),
+        None => GenerateConfig::text(args.seed),
+    };
     let gcfg = GenerateConfig {
         steps: args.steps,
-        guidance: args.guidance.unwrap_or(7.5),
-        ..GenerateConfig::text(args.seed)
+        guidance: args.guidance.unwrap_or(base.guidance),
+        ..base
+    };
+    let (context, uncond, domain_context) = contexts(&l, &prompt)?;
+    let p = Prompt {
+        context,
+        uncond_context: Some(uncond),
+        image: image_prompt,
+        domain_context,
     };
     eprintln!(
-        "lgaa generate: {} ({} views at {}², model.config = {}), {} DDIM steps, guidance {}, seed {}",
+        "lgaa generate: {} ({} views at {}², model.config = {}, {} + {}), {} DDIM steps, guidance {}, seed {}",
         l.dir.display(),
         mc.num_views,
         mc.image_size,
         l.cfg.model.config,
+        mc.geometry_kind.name(),
+        if mc.appearance_prior { mc.appearance_kind.name() } else { "no appearance prior" },
         gcfg.steps,
         gcfg.guidance,
         gcfg.seed
     );
     let mut bar = lgaa_train::Progress::new("generate", gcfg.steps as u64);
-    let g = generate(
+    let g = generate_with(
         &l.model,
         &l.vae,
-        &l.text,
-        &prompt,
+        &p,
         &cameras,
         &gcfg,
         &mut |_, _| bar.inc(1, ""),
@@ -390,6 +542,7 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
     let summary = serde_json::json!({
         "checkpoint": l.dir.display().to_string(),
         "prompt": prompt,
+        "image": image.as_ref().map(|(p, _)| p.display().to_string()),
         "steps": gcfg.steps,
         "guidance": gcfg.guidance,
         "seed": gcfg.seed,

@@ -1,7 +1,8 @@
 //! The LGAA model: the SD VAE encoder and the noise schedule against PyTorch
 //! (tests/reference/lgaa_reference.py), splat shapes and ranges, the Wrapper and Switcher as
 //! identities at initialisation, gradients reaching every trainable parameter and no frozen one,
-//! and the paper configuration built in meta mode.
+//! and the paper configuration (MVDream + IDArb) built in meta mode. The other prior pairs:
+//! tests/models_lgaa_priors.rs.
 
 mod common;
 
@@ -386,7 +387,15 @@ fn paper_config_builds_in_meta_mode_and_reports_its_size() {
     assert_eq!(geometry, 865_910_724 + 1_661_440);
     // SD-2.1's AutoencoderKL (encoder, decoder, quant convs).
     assert_eq!(vae, 83_653_863);
-    assert_eq!(appearance, geometry);
+    // IDArb (FACTS §2): the paper-size key list of the PyTorch reference (meta device).
+    let idarb = safetensors::load(common::fixtures_dir().join("models_idarb.safetensors")).unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&idarb.metadata["config"]).unwrap();
+    let want: BTreeMap<String, Vec<usize>> =
+        serde_json::from_value(meta["paper_keys"].clone()).unwrap();
+    assert_eq!(
+        appearance,
+        want.values().map(|s| s.iter().product::<usize>()).sum::<usize>()
+    );
     assert_eq!(total, geometry + appearance + vae + trainable);
     assert_eq!(
         count(&|n| n.starts_with(&format!("{ADAPTER_PREFIX}."))),

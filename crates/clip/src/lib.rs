@@ -29,7 +29,7 @@ pub mod vocab;
 
 pub use cache::{weights_identity, EmbeddingCache};
 pub use config::{ClipConfig, TextConfig, VisionConfig};
-pub use encoder::{text_config, ClipTextEncoder};
+pub use encoder::{text_config, vision_config, ClipImageEncoder, ClipTextEncoder, VISION_PREFIX};
 pub use model::Clip;
 pub use text::{TextLayer, TextTransformer, LDM_PREFIX};
 pub use tokenizer::{ClipTokenizer, Tokens};

@@ -1,27 +1,67 @@
 //! The LGAA model (ARCHITECTURE §1–4): frozen priors → Wrapper → Switcher → GaussianDecoder →
 //! per-pixel 2DGS splats.
 //!
-//! One forward pass, for `B` objects of `V` input views each (batch layout `B·V`, the views of one
-//! object consecutive, as the MV UNet expects):
+//! # The priors
 //!
-//! 1. the frozen SD VAE encoder turns the views (in [0, 1], mapped to [−1, 1]) into latents
-//!    `0.18215 · mean` (under `no_grad`);
+//! The geometry (RGB) prior is chosen by [`GeometryPrior`]: MVDream (text-conditioned) or
+//! ImageDream (image-conditioned, FACTS §1); the appearance (PBR) prior by [`AppearancePrior`]:
+//! IDArb (the paper's, FACTS §2) or an MVDream-shaped UNet with its own weights (the earlier,
+//! simpler stand-in, kept as an option). The paper pairs MVDream + IDArb for text-to-3D and
+//! ImageDream + IDArb for image-to-3D ([`LgaaConfig::paper`], [`LgaaConfig::paper_image`]; tiny
+//! versions [`LgaaConfig::tiny`], [`LgaaConfig::tiny_image`]).
+//!
+//! # One forward pass
+//!
+//! For `B` objects of `V` input views each (batch layout `B·V`, the views of one object
+//! consecutive, as the MV UNets expect):
+//!
+//! 1. the frozen SD VAE encoder turns the views (in [0, 1], mapped to [−1, 1]) into clean latents
+//!    `z_0 = 0.18215 · mean` (under `no_grad`);
 //! 2. the latents are noised to timestep `t` with counter-based noise `ε = randn(noise_seed)`
-//!    ([`NoiseSchedule::add_noise`], FACTS §4);
-//! 3. the frozen priors run under `no_grad`: the geometry prior (MVDream) and, with
-//!    `appearance_prior`, an appearance prior of the same shape (IDArb-like) with its own weights.
-//!    Both see the same noisy latents, timesteps, cameras and text context: IDArb's 8-channel
-//!    input (noisy + clean latent), its domain batching and its rotary camera encoding are not
-//!    modelled — the appearance prior here is an SD-2.1-shaped MV UNet with ldm names (convert
-//!    a diffusers IDArb checkpoint with [`crate::names`]);
-//! 4. each prior's decoder is re-run through its [`Wrapper`]; with `switcher`, after every aligned
-//!    block (middle block, then each output block) the two streams exchange features
-//!    ([`Switcher`]: `Y'_g = Y_g + ZC(Y_a)`, `Y'_a = Y_a + ZC(Y_g)`);
-//! 5. the final wrapped feature map of each branch is decoded by a [`GaussianDecoder`] (the frozen
-//!    SD VAE decoder trunk between trainable input layers and a trainable head) into splatter
-//!    images, ×f upsampled (f = 8 for SD): the geometry branch gives position, rotation, scale,
-//!    opacity and colour (13 channels), the appearance branch albedo, metallic and roughness
-//!    (5 channels). Without an appearance prior the geometry decoder's head gives all 18.
+//!    ([`NoiseSchedule::add_noise`], FACTS §4): `x_t [B·V, z, h, w]`;
+//! 3. the frozen priors run under `no_grad` on what each really takes ([`Conditioning`]):
+//!    - **MVDream**: `x_t`, the cameras (camera MLP) and the text context, `B·V` frames;
+//!    - **ImageDream**: the same plus, per object, a 5th frame — the reference image's *clean*
+//!      latent with a zero camera ([`crate::unet::imagedream_frames`]) — and 16 image tokens
+//!      (the reference image's CLIP ViT-H/14 penultimate features through the prior's own
+//!      Resampler `image_embed`) appended to the text context of every frame. Batch layout
+//!      `B·(V+1)`, the reference frame last in each object. In training the reference image is
+//!      the first input view (its clean latent is `z_0` of view 0);
+//!    - **IDArb**: 8 input channels `cat(x_t, z_0)` (the noisy latent, then the view's clean
+//!      latent as condition, FACTS §2), every view repeated for the 3 domains (albedo, normal,
+//!      metallic-roughness) in the batch order (object, view, domain): `B·V·T` images, each
+//!      domain with its prompt's context ([`Conditioning::domain_context`]; zeros without a text
+//!      encoder), no camera MLP, and the views' CaPE poses ([`crate::unet::idarb_pose`] of the
+//!      camera centres, [`Conditioning::poses`]);
+//!    - the **MVDream-shaped** appearance prior: exactly MVDream's inputs, `B·V` frames;
+//! 4. each prior's decoder is re-run through its [`Wrapper`] in the prior's own batch layout
+//!    (the wrapped blocks are the prior's: the multi-view attention must see the same frames,
+//!    poses and context as the prior did, which is what makes the wrapped stream reproduce the
+//!    prior exactly at initialisation); with `switcher`, after every aligned block (middle block,
+//!    then each output block) the two streams exchange features ([`Switcher`]:
+//!    `Y'_g = Y_g + ZC(Y_a)`, `Y'_a = Y_a + ZC(Y_g)`) — see *Batch alignment* below;
+//! 5. the final wrapped feature map of each branch, in the per-view layout, is decoded by a
+//!    [`GaussianDecoder`] (the frozen SD VAE decoder trunk between trainable input layers and a
+//!    trainable head) into splatter images, ×f upsampled (f = 8 for SD): the geometry branch gives
+//!    position, rotation, scale, opacity and colour (13 channels), the appearance branch albedo,
+//!    metallic and roughness (5 channels). Without an appearance prior the geometry decoder's head
+//!    gives all 18.
+//!
+//! # Batch alignment (Switcher and decoders)
+//!
+//! Both are per input view: a `[B·V, C, h, w]` map.
+//! - **ImageDream's reference frame** is dropped: the geometry stream `[B·(V+1), C, h, w]` is
+//!   split into its `B·V` view frames and the `B` reference frames. The Switcher reads and adds to
+//!   the view frames only; the reference frames pass through unchanged (they stay in the stream,
+//!   because the next wrapped block attends across all `V+1` frames, as the prior does). The
+//!   geometry decoder gets the view frames only.
+//! - **IDArb's domains** are stacked into channels: because the domain is the innermost batch
+//!   index, `[B·V·T, C, h, w]` *is* `[B·V, T·C, h, w]` (a free reshape; channel `d·C + c` is channel
+//!   `c` of domain `d`). The Switcher at a block of width `C` is then a pair of 1×1 convs
+//!   `T·C → C` (appearance to geometry: every domain of the view contributes) and `C → T·C`
+//!   (geometry to appearance: each domain gets its own projection of the view's geometry
+//!   features); the appearance decoder's `proj` reads the `T·C` stacked channels of the last block.
+//!   An MVDream-shaped appearance prior is the case `T = 1`.
 //!
 //! Splat `n` of object `b` is pixel `(y, x)` of input view `v` with `n = (v·H + y)·W + x`.
 //!
@@ -31,10 +71,11 @@
 //! without the Decoder ([`DecoderMode::PixelShuffle`]: PixelShuffle up-sampling stages in place of
 //! the tamed VAE decoder).
 //!
-//! Parameter names: the geometry prior at `model.diffusion_model.*` and the VAE at
-//! `first_stage_model.*` (an MVDream ldm checkpoint), the appearance prior at
-//! `appearance_prior.model.diffusion_model.*`, the trainable adapter under `lgaa.`:
-//! `lgaa.wrapper_geometry.*`, `lgaa.wrapper_appearance.*` ([`Wrapper`] names),
+//! Parameter names: the geometry prior at `model.diffusion_model.*` (an MVDream or ImageDream ldm
+//! checkpoint; ImageDream's Resampler at `model.diffusion_model.image_embed.*`) and the VAE at
+//! `first_stage_model.*`, the appearance prior at `appearance_prior.model.diffusion_model.*` (ldm
+//! names; convert a diffusers IDArb checkpoint with [`crate::names`]), the trainable adapter
+//! under `lgaa.`: `lgaa.wrapper_geometry.*`, `lgaa.wrapper_appearance.*` ([`Wrapper`] names),
 //! `lgaa.switcher.{k}.{to_geometry,to_appearance}`, `lgaa.decoder_{geometry,appearance}.{proj,
 //! conv_in, head}`; in the ablations `lgaa.wrapper_*.{middle_block, output_blocks.{i}}.*` (the
 //! cloned blocks, prior names) and `lgaa.decoder_*.{stages.{i}, head}` (PixelShuffle).
@@ -42,7 +83,7 @@
 use crate::layers::{pixel_shuffle, Conv2d};
 use crate::params::{Init, ParamStore, VarBuilder};
 use crate::schedule::NoiseSchedule;
-use crate::unet::{UNet, UNetConfig, UNetOutput};
+use crate::unet::{idarb_pose, imagedream_frames, UNet, UNetConfig, UNetOutput};
 use crate::vae::{VaeConfig, VaeDecoder, VaeEncoder};
 use crate::wrapper::Wrapper;
 use lgaa_autodiff::{no_grad, Var};
@@ -52,6 +93,9 @@ pub const GEOMETRY_PRIOR_PREFIX: &str = "model.diffusion_model";
 pub const APPEARANCE_PRIOR_PREFIX: &str = "appearance_prior.model.diffusion_model";
 pub const VAE_PREFIX: &str = "first_stage_model";
 pub const ADAPTER_PREFIX: &str = "lgaa";
+
+/// IDArb's domain prompts (FACTS §2), in its domain order.
+pub const IDARB_DOMAIN_PROMPTS: [&str; 3] = ["albedo", "normal", "metallic and roughness"];
 
 /// Splat channels fed by the geometry branch: position 3, quaternion 4, scale 2, opacity 1, colour 3.
 pub const GEOMETRY_CHANNELS: usize = 13;
@@ -89,10 +133,109 @@ pub enum DecoderMode {
     PixelShuffle,
 }
 
+/// Model size of the presets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scale {
+    /// CPU-sized (tests, the CPU demo).
+    Tiny,
+    /// The published sizes (SD-2.1-shaped priors).
+    Paper,
+}
+
+/// The geometry (RGB multi-view) prior.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum GeometryPrior {
+    /// MVDream: text-conditioned (FACTS §1).
+    #[default]
+    MvDream,
+    /// ImageDream: image-conditioned — a reference frame and image tokens (FACTS §1).
+    ImageDream,
+}
+
+/// The appearance (PBR multi-view) prior.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum AppearancePrior {
+    /// IDArb: 8 input channels, 3 domains, CaPE poses (FACTS §2) — the paper's.
+    #[default]
+    IdArb,
+    /// An MVDream-shaped UNet with its own weights, fed the geometry prior's inputs.
+    MvDream,
+}
+
+impl GeometryPrior {
+    /// `mvdream` or `imagedream` (config files and the command line); an unknown name is an
+    /// error that lists the known ones.
+    pub fn parse(what: &str, s: &str) -> Result<GeometryPrior> {
+        match s {
+            "mvdream" => Ok(GeometryPrior::MvDream),
+            "imagedream" => Ok(GeometryPrior::ImageDream),
+            other => Err(Error::arg(
+                "config",
+                format!("{what} = `{other}`: expected `mvdream` or `imagedream`"),
+            )),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            GeometryPrior::MvDream => "mvdream",
+            GeometryPrior::ImageDream => "imagedream",
+        }
+    }
+
+    /// The prior's UNet at `scale`.
+    pub fn unet(self, scale: Scale) -> UNetConfig {
+        match (self, scale) {
+            (GeometryPrior::MvDream, Scale::Tiny) => UNetConfig::tiny(),
+            (GeometryPrior::MvDream, Scale::Paper) => UNetConfig::paper(),
+            (GeometryPrior::ImageDream, Scale::Tiny) => UNetConfig::imagedream_tiny(),
+            (GeometryPrior::ImageDream, Scale::Paper) => UNetConfig::imagedream(),
+        }
+    }
+}
+
+impl AppearancePrior {
+    /// `idarb` or `mvdream`; an unknown name is an error that lists the known ones.
+    pub fn parse(what: &str, s: &str) -> Result<AppearancePrior> {
+        match s {
+            "idarb" => Ok(AppearancePrior::IdArb),
+            "mvdream" => Ok(AppearancePrior::MvDream),
+            other => Err(Error::arg(
+                "config",
+                format!("{what} = `{other}`: expected `idarb` or `mvdream`"),
+            )),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            AppearancePrior::IdArb => "idarb",
+            AppearancePrior::MvDream => "mvdream",
+        }
+    }
+
+    /// The prior's UNet at `scale`.
+    pub fn unet(self, scale: Scale) -> UNetConfig {
+        match (self, scale) {
+            (AppearancePrior::IdArb, Scale::Tiny) => UNetConfig::idarb_tiny(),
+            (AppearancePrior::IdArb, Scale::Paper) => UNetConfig::idarb(),
+            (AppearancePrior::MvDream, Scale::Tiny) => UNetConfig::tiny(),
+            (AppearancePrior::MvDream, Scale::Paper) => UNetConfig::paper(),
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct LgaaConfig {
-    /// The geometry prior; the appearance prior has the same shape.
+    /// Which geometry prior `prior` is (checked against it).
+    pub geometry_kind: GeometryPrior,
+    /// The geometry prior's UNet.
     pub prior: UNetConfig,
+    /// Which appearance prior `appearance` is (checked against it; unused without
+    /// `appearance_prior`).
+    pub appearance_kind: AppearancePrior,
+    /// The appearance prior's UNet.
+    pub appearance: UNetConfig,
     pub vae: VaeConfig,
     /// Input views per object (4 orthogonal views).
     pub num_views: usize,
@@ -111,34 +254,52 @@ pub struct LgaaConfig {
 }
 
 impl LgaaConfig {
-    /// The published setup: MVDream + IDArb-shaped priors, SD VAE, 4 views at 256².
-    pub fn paper() -> LgaaConfig {
+    /// A preset: the two priors at `scale` with the SD VAE (paper: 4 views at 256²; tiny: tiny
+    /// UNets and VAE with f = 2, 4 views at 32²), Wrapper, Switcher and Gaussian decoder on;
+    /// gradient checkpointing on at paper size.
+    pub fn new(scale: Scale, geometry: GeometryPrior, appearance: AppearancePrior) -> LgaaConfig {
+        let (vae, image_size, recompute) = match scale {
+            Scale::Tiny => (VaeConfig::tiny(), 32, false),
+            Scale::Paper => (VaeConfig::paper(), 256, true),
+        };
         LgaaConfig {
-            prior: UNetConfig::paper(),
-            vae: VaeConfig::paper(),
+            geometry_kind: geometry,
+            prior: geometry.unet(scale),
+            appearance_kind: appearance,
+            appearance: appearance.unet(scale),
+            vae,
             num_views: 4,
-            image_size: 256,
+            image_size,
             switcher: true,
             appearance_prior: true,
-            recompute: true,
+            recompute,
             wrapper: WrapperMode::ZeroConv,
             decoder: DecoderMode::Gaussian,
         }
     }
 
-    /// CPU-sized: tiny UNets and VAE (f = 2), 4 views at 32².
+    /// The published text-to-3D setup: MVDream + IDArb, SD VAE, 4 views at 256².
+    pub fn paper() -> LgaaConfig {
+        LgaaConfig::new(Scale::Paper, GeometryPrior::MvDream, AppearancePrior::IdArb)
+    }
+
+    /// The published image-to-3D setup: ImageDream + IDArb.
+    pub fn paper_image() -> LgaaConfig {
+        LgaaConfig::new(
+            Scale::Paper,
+            GeometryPrior::ImageDream,
+            AppearancePrior::IdArb,
+        )
+    }
+
+    /// CPU-sized text-to-3D: tiny MVDream + tiny IDArb, tiny VAE (f = 2), 4 views at 32².
     pub fn tiny() -> LgaaConfig {
-        LgaaConfig {
-            prior: UNetConfig::tiny(),
-            vae: VaeConfig::tiny(),
-            num_views: 4,
-            image_size: 32,
-            switcher: true,
-            appearance_prior: true,
-            recompute: false,
-            wrapper: WrapperMode::ZeroConv,
-            decoder: DecoderMode::Gaussian,
-        }
+        LgaaConfig::new(Scale::Tiny, GeometryPrior::MvDream, AppearancePrior::IdArb)
+    }
+
+    /// CPU-sized image-to-3D: tiny ImageDream + tiny IDArb.
+    pub fn tiny_image() -> LgaaConfig {
+        LgaaConfig::new(Scale::Tiny, GeometryPrior::ImageDream, AppearancePrior::IdArb)
     }
 
     /// Side of the latents (`image_size / f`).
@@ -149,6 +310,19 @@ impl LgaaConfig {
     /// Splats per object: one per pixel per input view.
     pub fn num_splats(&self) -> usize {
         self.num_views * self.image_size * self.image_size
+    }
+
+    /// Frames per object in the geometry prior's batch: the views, plus ImageDream's reference.
+    pub fn geometry_frames(&self) -> usize {
+        self.num_views + usize::from(self.geometry_kind == GeometryPrior::ImageDream)
+    }
+
+    /// Images per view in the appearance prior's batch (IDArb's domains; 1 otherwise).
+    pub fn appearance_domains(&self) -> usize {
+        self.appearance
+            .domains
+            .as_ref()
+            .map_or(1, |d| d.num_domains)
     }
 
     fn validate(&self) -> Result<()> {
@@ -167,13 +341,136 @@ impl LgaaConfig {
         if self.image_size == 0 || self.image_size % (f * g) != 0 {
             return bad(format!("image_size {} must be a positive multiple of {} (VAE factor {f} × UNet factor {g})", self.image_size, f * g));
         }
-        if self.vae.z_channels != self.prior.in_channels {
+        let z = self.vae.z_channels;
+        let p = &self.prior;
+        let gname = self.geometry_kind.name();
+        if p.domains.is_some() {
             return bad(format!(
-                "VAE latents have {} channels, the prior takes {}",
-                self.vae.z_channels, self.prior.in_channels
+                "geometry prior `{gname}`: its UNet config has IDArb's domains (an appearance prior's)"
+            ));
+        }
+        if p.camera_dim != Some(16) {
+            return bad(format!(
+                "geometry prior `{gname}`: needs the 16-wide camera MLP, the UNet config has camera_dim {:?}",
+                p.camera_dim
+            ));
+        }
+        match (self.geometry_kind, &p.image_prompt) {
+            (GeometryPrior::MvDream, Some(_)) => {
+                return bad("geometry prior `mvdream`: the UNet config has an image prompt (that is ImageDream's; set geometry_kind = ImageDream)".into())
+            }
+            (GeometryPrior::ImageDream, None) => {
+                return bad("geometry prior `imagedream`: the UNet config has no image prompt (use UNetConfig::imagedream or imagedream_tiny)".into())
+            }
+            (GeometryPrior::ImageDream, Some(ip)) if ip.resampler.is_none() => {
+                return bad("geometry prior `imagedream`: the image prompt needs its Resampler (image_embed) to turn CLIP image features into tokens".into())
+            }
+            _ => {}
+        }
+        if p.in_channels != z {
+            return bad(format!(
+                "VAE latents have {z} channels, the geometry prior `{gname}` takes {}",
+                p.in_channels
+            ));
+        }
+        if !self.appearance_prior {
+            return Ok(());
+        }
+        let a = &self.appearance;
+        let aname = self.appearance_kind.name();
+        if a.image_prompt.is_some() {
+            return bad(format!(
+                "appearance prior `{aname}`: its UNet config has an image prompt (ImageDream's)"
+            ));
+        }
+        match self.appearance_kind {
+            AppearancePrior::IdArb => {
+                if a.domains.is_none() || a.camera_dim.is_some() || a.in_channels != 2 * z {
+                    return bad(format!(
+                        "appearance prior `idarb` needs IDArb's UNet (domains, no camera MLP, 2·{z} = {} input channels: noisy and clean latent); the config has domains {:?}, camera_dim {:?}, in_channels {}",
+                        2 * z, a.domains, a.camera_dim, a.in_channels
+                    ));
+                }
+            }
+            AppearancePrior::MvDream => {
+                if a.domains.is_some() || a.camera_dim != Some(16) || a.in_channels != z {
+                    return bad(format!(
+                        "appearance prior `mvdream` needs an MVDream-shaped UNet (no domains, the 16-wide camera MLP, {z} input channels); the config has domains {:?}, camera_dim {:?}, in_channels {}",
+                        a.domains, a.camera_dim, a.in_channels
+                    ));
+                }
+            }
+        }
+        // The Switcher pairs the decoder blocks one to one (FACTS §2: IDArb's decoder widths match
+        // MVDream's block for block).
+        if (
+            a.model_channels,
+            &a.channel_mult,
+            a.num_res_blocks,
+            &a.attention_resolutions,
+        ) != (
+            p.model_channels,
+            &p.channel_mult,
+            p.num_res_blocks,
+            &p.attention_resolutions,
+        ) {
+            return bad(format!(
+                "the appearance prior `{aname}` (model_channels {}, channel_mult {:?}, num_res_blocks {}) and the geometry prior `{gname}` (model_channels {}, channel_mult {:?}, num_res_blocks {}) must have the same decoder blocks, for the Switcher and the shared latent size",
+                a.model_channels, a.channel_mult, a.num_res_blocks, p.model_channels, p.channel_mult, p.num_res_blocks
             ));
         }
         Ok(())
+    }
+}
+
+/// What conditions the priors, beyond the views and cameras (see the module docs, step 3).
+#[derive(Clone, Debug)]
+pub struct Conditioning {
+    /// The text context `[B, L, context_dim]` of the geometry prior (and of an MVDream-shaped
+    /// appearance prior); zeros allowed. For ImageDream the image tokens are appended to it.
+    pub context: Tensor,
+    /// ImageDream: the reference image's CLIP image features `[B, L_img, E]` (the penultimate
+    /// ViT hidden states, `E` = the Resampler's `embedding_dim`).
+    pub image_features: Option<Tensor>,
+    /// ImageDream: the reference image's clean latent `[B, z, h, w]`; when `None`, the clean latent
+    /// of each object's first input view (from `clean_latents`).
+    pub reference_latent: Option<Tensor>,
+    /// The input views' clean latents `[B·V, z, h, w]`: IDArb's condition channels. Set by
+    /// [`LgaaModel::features`] from the VAE encoding; at inference the caller gives an estimate
+    /// (e.g. the sampler's `x̂_0`).
+    pub clean_latents: Option<Tensor>,
+    /// IDArb: one context per domain `[T, L, context_dim]` (the CLIP embeddings of
+    /// [`IDARB_DOMAIN_PROMPTS`]); `None` is zeros (one token), the `text_encoder = none` convention.
+    pub domain_context: Option<Tensor>,
+    /// IDArb: the views' CaPE poses `[B, V, pose_dim]` ([`idarb_pose`] of the camera centres);
+    /// `None` derives them from the cameras' translation (unit length in the priors' camera
+    /// input, so the distance component is that of the clamp, 1.2).
+    pub poses: Option<Tensor>,
+}
+
+impl Conditioning {
+    /// Text only (MVDream).
+    pub fn text(context: &Tensor) -> Conditioning {
+        Conditioning {
+            context: context.clone(),
+            image_features: None,
+            reference_latent: None,
+            clean_latents: None,
+            domain_context: None,
+            poses: None,
+        }
+    }
+}
+
+impl From<&Tensor> for Conditioning {
+    fn from(context: &Tensor) -> Conditioning {
+        Conditioning::text(context)
+    }
+}
+
+impl From<&Conditioning> for Conditioning {
+    fn from(c: &Conditioning) -> Conditioning {
+        c.clone()
     }
 }
 
@@ -413,7 +710,10 @@ impl SplatDecoder {
     }
 }
 
-/// The intermediate features of one pass (for tests and inspection).
+/// The intermediate features of one pass (for tests and inspection), each in its prior's batch
+/// layout (module docs, step 3): the geometry side `B·F` frames (F = V, or V + 1 with
+/// ImageDream's reference frame last), the appearance side `B·V·T` images (IDArb's domains
+/// innermost; T = 1 for an MVDream-shaped prior).
 #[derive(Clone, Debug)]
 pub struct LgaaFeatures {
     pub geometry_prior: UNetOutput,
@@ -421,6 +721,22 @@ pub struct LgaaFeatures {
     /// The wrapped (and switched) geometry stream: middle block, then every output block.
     pub geometry: Vec<Var>,
     pub appearance: Option<Vec<Var>>,
+    /// Objects in the batch.
+    pub batch: usize,
+}
+
+/// The geometry prior's inputs for one pass ([`LgaaModel::geometry_inputs`]).
+#[derive(Clone, Debug)]
+pub struct GeometryInputs {
+    /// `[B·F, z, h, w]` (ImageDream: the reference latent as each object's last frame).
+    pub x: Tensor,
+    /// `[B·F, 16]` (ImageDream: zero for the reference frame).
+    pub cameras: Tensor,
+    /// `[B·F, L (+ image tokens), context_dim]`: the object's text context for every frame,
+    /// ImageDream's image tokens appended.
+    pub context: Tensor,
+    /// Frames per object, `F`.
+    pub frames: usize,
 }
 
 #[derive(Clone, Debug)]
@@ -443,6 +759,30 @@ fn at(vb: &VarBuilder, dotted: &str) -> VarBuilder {
     dotted.split('.').fold(vb.clone(), |v, p| v.pp(p))
 }
 
+/// `[B, …] → [B·k, …]`: every row repeated `k` times, consecutively.
+fn repeat_rows(t: &Tensor, k: usize) -> Result<Tensor> {
+    let s = t.shape().to_vec();
+    let mut one = vec![s[0], 1];
+    one.extend_from_slice(&s[1..]);
+    let mut wide = one.clone();
+    wide[1] = k;
+    let mut out = s.clone();
+    out[0] *= k;
+    t.reshape(&one)?.broadcast_to(&wide)?.contiguous()?.reshape(&out)
+}
+
+/// `[R, …] → [n·R, …]`: the whole block of rows repeated `n` times (rows innermost).
+fn tile_rows(t: &Tensor, n: usize) -> Result<Tensor> {
+    let s = t.shape().to_vec();
+    let mut one = vec![1];
+    one.extend_from_slice(&s);
+    let mut wide = one.clone();
+    wide[0] = n;
+    let mut out = s.clone();
+    out[0] *= n;
+    t.reshape(&one)?.broadcast_to(&wide)?.contiguous()?.reshape(&out)
+}
+
 impl LgaaModel {
     /// Builds the priors (frozen), the VAE encoder (frozen) and the trainable adapter from
     /// `store` ([`ParamStore::random`] for tiny, [`ParamStore::meta`] to count parameters).
@@ -461,7 +801,7 @@ impl LgaaModel {
         let geometry_prior = UNet::new(&cfg.prior, &at(&frozen, GEOMETRY_PRIOR_PREFIX))?;
         let appearance_prior = cfg
             .appearance_prior
-            .then(|| UNet::new(&cfg.prior, &at(&frozen, APPEARANCE_PRIOR_PREFIX)))
+            .then(|| UNet::new(&cfg.appearance, &at(&frozen, APPEARANCE_PRIOR_PREFIX)))
             .transpose()?;
 
         let wrap = |prior: &UNet, name: &str, prior_prefix: &str| -> Result<Wrapper> {
@@ -483,11 +823,13 @@ impl LgaaModel {
             .chain(&geometry_wrapper.output_blocks)
             .map(|b| b.out_channels)
             .collect();
+        // IDArb's domains are stacked into channels per view (module docs, batch alignment).
+        let domains = cfg.appearance_domains();
         let switchers = if cfg.switcher {
             widths
                 .iter()
                 .enumerate()
-                .map(|(k, &c)| Switcher::new(&adapter.pp("switcher").pp(k), c, c))
+                .map(|(k, &c)| Switcher::new(&adapter.pp("switcher").pp(k), c, domains * c))
                 .collect::<Result<Vec<_>>>()?
         } else {
             vec![]
@@ -501,21 +843,21 @@ impl LgaaModel {
             SPLAT_CHANNELS
         };
         let factor = 1usize << (cfg.vae.ch_mult.len() - 1);
-        let decoder = |name: &str, out: usize| -> Result<SplatDecoder> {
+        let decoder = |name: &str, input: usize, out: usize| -> Result<SplatDecoder> {
             let vb = adapter.pp(name);
             Ok(match &vae_decoder {
                 Some(trunk) => {
-                    SplatDecoder::Gaussian(Box::new(GaussianDecoder::new(&vb, trunk, last, out)?))
+                    SplatDecoder::Gaussian(Box::new(GaussianDecoder::new(&vb, trunk, input, out)?))
                 }
                 None => {
-                    SplatDecoder::PixelShuffle(PixelShuffleDecoder::new(&vb, last, out, factor)?)
+                    SplatDecoder::PixelShuffle(PixelShuffleDecoder::new(&vb, input, out, factor)?)
                 }
             })
         };
-        let geometry_decoder = decoder("decoder_geometry", geometry_channels)?;
+        let geometry_decoder = decoder("decoder_geometry", last, geometry_channels)?;
         let appearance_decoder = cfg
             .appearance_prior
-            .then(|| decoder("decoder_appearance", MATERIAL_CHANNELS))
+            .then(|| decoder("decoder_appearance", domains * last, MATERIAL_CHANNELS))
             .transpose()?;
         let prefix = format!("{ADAPTER_PREFIX}.");
         let trainable = store
@@ -544,10 +886,9 @@ impl LgaaModel {
         self.trainable.clone()
     }
 
-    /// Steps 1–2 of the module docs: the input views `[B, V, 3, H, W]` in [0, 1] encoded by the
-    /// frozen VAE and noised to `t` with `ε = randn(noise_seed)`: `x_t [B·V, z, h, w]`, the
-    /// latent [`LgaaModel::features_from_latent`] takes.
-    pub fn noisy_latents(&self, images: &Tensor, t: usize, noise_seed: u64) -> Result<Tensor> {
+    /// Step 1 of the module docs: the input views `[B, V, 3, H, W]` in [0, 1] encoded by the
+    /// frozen VAE: the clean latents `z_0 [B·V, z, h, w]`.
+    pub fn clean_latents(&self, images: &Tensor) -> Result<Tensor> {
         let (v, s) = (self.config.num_views, self.config.image_size);
         let b = match images.shape() {
             &[b, vv, 3, h, w] if vv == v && h == s && w == s => b,
@@ -558,40 +899,62 @@ impl LgaaModel {
                 ))
             }
         };
-        let x = images.reshape(&[b * v, 3, s, s])?.affine(2.0, -1.0)?;
-        let latents = no_grad(|| self.encoder.encode_latents(&Var::constant(x)))?.into_value();
-        let eps =
-            NoiseSchedule::noise(noise_seed, latents.shape(), images.dtype(), images.device())?;
-        self.schedule.add_noise(&latents, &eps, t)
+        self.encode_images(&images.reshape(&[b * v, 3, s, s])?)
     }
 
-    /// Steps 1–4 of the module docs: encode, noise, frozen priors, wrapped and switched streams
-    /// ([`LgaaModel::noisy_latents`] then [`LgaaModel::features_from_latent`]).
+    /// Any images `[N, 3, H, W]` in [0, 1] → their clean latents `[N, z, h, w]` (ImageDream's
+    /// reference image at inference).
+    pub fn encode_images(&self, images: &Tensor) -> Result<Tensor> {
+        let x = images.affine(2.0, -1.0)?;
+        Ok(no_grad(|| self.encoder.encode_latents(&Var::constant(x)))?.into_value())
+    }
+
+    /// Steps 1–2 of the module docs: the input views `[B, V, 3, H, W]` in [0, 1] encoded by the
+    /// frozen VAE and noised to `t` with `ε = randn(noise_seed)`: `x_t [B·V, z, h, w]`, the
+    /// latent [`LgaaModel::features_from_latent`] takes.
+    pub fn noisy_latents(&self, images: &Tensor, t: usize, noise_seed: u64) -> Result<Tensor> {
+        let latents = self.clean_latents(images)?;
+        self.noised(&latents, t, noise_seed)
+    }
+
+    fn noised(&self, latents: &Tensor, t: usize, noise_seed: u64) -> Result<Tensor> {
+        let eps =
+            NoiseSchedule::noise(noise_seed, latents.shape(), latents.dtype(), latents.device())?;
+        self.schedule.add_noise(latents, &eps, t)
+    }
+
+    /// Steps 1–4 of the module docs: encode, noise, frozen priors, wrapped and switched streams.
+    /// `cond`: a text context `&Tensor` or a [`Conditioning`]; its `clean_latents` are set from
+    /// the encoding (and ImageDream's reference latent, when not given, is the first view's).
     pub fn features(
         &self,
         images: &Tensor,
         cameras: &Tensor,
         t: usize,
         noise_seed: u64,
-        context: &Tensor,
+        cond: impl Into<Conditioning>,
     ) -> Result<LgaaFeatures> {
-        let xt = self.noisy_latents(images, t, noise_seed)?;
-        self.features_from_latent(&xt, cameras, t, context)
+        let mut cond = cond.into();
+        let z0 = self.clean_latents(images)?;
+        let xt = self.noised(&z0, t, noise_seed)?;
+        cond.clean_latents = Some(z0);
+        self.features_from_latent(&xt, cameras, t, &cond)
     }
 
-    /// Steps 3–4 of the module docs on a given noisy latent: `x_t [B·V, z, h, w]` (the views of
-    /// one object consecutive; e.g. a DDIM sample at timestep `t`, as LGAA is applied at
-    /// inference), cameras `[B, V, 16]`, context `[B, L, context_dim]`.
-    pub fn features_from_latent(
+    /// The geometry prior's inputs for noisy view latents `x_t [B·V, z, h, w]`, cameras
+    /// `[B, V, 16]` and `cond` (module docs, step 3): for MVDream the views themselves; for
+    /// ImageDream each object's reference frame appended (clean latent, zero camera) and the
+    /// image tokens of `cond.image_features` appended to the context.
+    pub fn geometry_inputs(
         &self,
         x_t: &Tensor,
         cameras: &Tensor,
-        t: usize,
-        context: &Tensor,
-    ) -> Result<LgaaFeatures> {
+        cond: &Conditioning,
+    ) -> Result<GeometryInputs> {
         let cfg = &self.config;
         let (v, h) = (cfg.num_views, cfg.latent_size());
         let z = cfg.prior.in_channels;
+        let context = &cond.context;
         let b = context.shape().first().copied().unwrap_or(0);
         if x_t.shape() != [b * v, z, h, h]
             || cameras.shape() != [b, v, 16]
@@ -609,23 +972,203 @@ impl LgaaModel {
                 ),
             ));
         }
-        let n = b * v;
-        let xt = Var::constant(x_t.clone());
-        let ts = Tensor::full(t as f64, &[n], x_t.dtype(), x_t.device())?;
-        let cam = Var::constant(cameras.reshape(&[n, 16])?);
-        let (l, cd) = (context.shape()[1], context.shape()[2]);
-        // One text embedding per object, repeated for each of its views.
-        let ctx = Var::constant(
-            context
-                .reshape(&[b, 1, l, cd])?
-                .broadcast_to(&[b, v, l, cd])?
-                .contiguous()?
-                .reshape(&[n, l, cd])?,
-        );
+        match cfg.geometry_kind {
+            GeometryPrior::MvDream => Ok(GeometryInputs {
+                x: x_t.clone(),
+                cameras: cameras.reshape(&[b * v, 16])?,
+                context: repeat_rows(context, v)?,
+                frames: v,
+            }),
+            GeometryPrior::ImageDream => {
+                let features = cond.image_features.as_ref().ok_or_else(|| {
+                    Error::arg(
+                        "LgaaModel",
+                        "an ImageDream geometry prior needs the reference image's CLIP features (Conditioning::image_features)",
+                    )
+                })?;
+                if features.rank() != 3 || features.shape()[0] != b {
+                    return Err(Error::shape(
+                        "LgaaModel",
+                        format!(
+                            "image features {:?}: expected [{b}, L, E], one row per object",
+                            features.shape()
+                        ),
+                    ));
+                }
+                let reference = match (&cond.reference_latent, &cond.clean_latents) {
+                    (Some(r), _) => r.clone(),
+                    // In training the reference image is the first input view.
+                    (None, Some(c)) if c.shape() == x_t.shape() => c
+                        .reshape(&[b, v, z, h, h])?
+                        .narrow(1, 0, 1)?
+                        .reshape(&[b, z, h, h])?,
+                    _ => return Err(Error::arg(
+                        "LgaaModel",
+                        "an ImageDream geometry prior needs the reference image's latent (Conditioning::reference_latent, or clean_latents whose first view is the reference)",
+                    )),
+                };
+                let (x, cams) =
+                    imagedream_frames(&x_t.reshape(&[b, v, z, h, h])?, &reference, cameras)?;
+                let tokens = no_grad(|| {
+                    self.geometry_prior
+                        .image_tokens(&Var::constant(features.clone()))
+                })?
+                .into_value();
+                let ctx = Tensor::cat(&[context, &tokens.to_dtype(context.dtype())?], 1)?;
+                Ok(GeometryInputs {
+                    x,
+                    cameras: cams,
+                    context: repeat_rows(&ctx, v + 1)?,
+                    frames: v + 1,
+                })
+            }
+        }
+    }
 
-        let run = |u: &UNet| no_grad(|| u.forward(&xt, &ts, Some(&ctx), Some(&cam), v));
-        let geometry_prior = run(&self.geometry_prior)?;
-        let appearance_prior = self.appearance_prior.as_ref().map(run).transpose()?;
+    /// IDArb's inputs for `x_t [B·V, z, h, w]` (module docs, step 3): `x [B·V·T, 2z, h, w]`,
+    /// context `[B·V·T, L, context_dim]` and poses `[B, V, pose_dim]`.
+    fn idarb_inputs(
+        &self,
+        x_t: &Tensor,
+        cameras: &Tensor,
+        cond: &Conditioning,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let a = &self.config.appearance;
+        let (v, b) = (self.config.num_views, cameras.shape()[0]);
+        let d = a.domains.as_ref().ok_or_else(|| {
+            Error::arg("LgaaModel", "the IDArb appearance prior has no domains")
+        })?;
+        let (nt, n) = (d.num_domains, x_t.shape()[0]);
+        let clean = cond.clean_latents.as_ref().ok_or_else(|| {
+            Error::arg(
+                "LgaaModel",
+                "an IDArb appearance prior needs the input views' clean latents as its condition channels (Conditioning::clean_latents)",
+            )
+        })?;
+        if clean.shape() != x_t.shape() {
+            return Err(Error::shape(
+                "LgaaModel",
+                format!(
+                    "clean latents {:?}: expected the noisy latents' shape {:?}",
+                    clean.shape(),
+                    x_t.shape()
+                ),
+            ));
+        }
+        let x = repeat_rows(&Tensor::cat(&[x_t, clean], 1)?, nt)?;
+        let dctx = match &cond.domain_context {
+            Some(c) => {
+                if c.rank() != 3 || c.shape()[0] != nt || c.shape()[2] != a.context_dim {
+                    return Err(Error::shape(
+                        "LgaaModel",
+                        format!(
+                            "domain context {:?}: expected [{nt}, L, {}] (one per IDArb domain)",
+                            c.shape(),
+                            a.context_dim
+                        ),
+                    ));
+                }
+                c.to_dtype(x_t.dtype())?
+            }
+            None => Tensor::zeros(&[nt, 1, a.context_dim], x_t.dtype(), x_t.device())?,
+        };
+        let ctx = tile_rows(&dctx, n)?;
+        let poses = match &cond.poses {
+            Some(p) => {
+                if p.shape() != [b, v, d.pose_dim] {
+                    return Err(Error::shape(
+                        "LgaaModel",
+                        format!(
+                            "poses {:?}: expected [{b}, {v}, {}]",
+                            p.shape(),
+                            d.pose_dim
+                        ),
+                    ));
+                }
+                p.to_dtype(x_t.dtype())?
+            }
+            None => {
+                if d.pose_dim != 4 {
+                    return Err(Error::arg(
+                        "LgaaModel",
+                        format!(
+                            "IDArb poses of {} components cannot be derived from the cameras (4-DoF CaPE): give Conditioning::poses",
+                            d.pose_dim
+                        ),
+                    ));
+                }
+                let m = cameras.to_vec_f64()?;
+                let p: Vec<f64> = m
+                    .chunks_exact(16)
+                    .flat_map(|c| idarb_pose([c[3], c[7], c[11]]))
+                    .collect();
+                Tensor::from_vec(p, &[b, v, 4])?.to_dtype(x_t.dtype())?
+            }
+        };
+        Ok((x, ctx, poses))
+    }
+
+    /// Steps 3–4 of the module docs on a given noisy latent: `x_t [B·V, z, h, w]` (the views of
+    /// one object consecutive; e.g. a DDIM sample at timestep `t`, as LGAA is applied at
+    /// inference), cameras `[B, V, 16]`, `cond` with context `[B, L, context_dim]` and what the
+    /// priors need besides (IDArb: `clean_latents`; ImageDream: `image_features`).
+    pub fn features_from_latent(
+        &self,
+        x_t: &Tensor,
+        cameras: &Tensor,
+        t: usize,
+        cond: impl Into<Conditioning>,
+    ) -> Result<LgaaFeatures> {
+        let cond = cond.into();
+        let cfg = &self.config;
+        let v = cfg.num_views;
+        let gi = self.geometry_inputs(x_t, cameras, &cond)?;
+        let b = cameras.shape()[0];
+        let full = |n: usize| Tensor::full(t as f64, &[n], x_t.dtype(), x_t.device());
+        let gctx = Var::constant(gi.context.clone());
+        let geometry_prior = no_grad(|| {
+            self.geometry_prior.forward(
+                &Var::constant(gi.x.clone()),
+                &full(b * gi.frames)?,
+                Some(&gctx),
+                Some(&Var::constant(gi.cameras.clone())),
+                gi.frames,
+            )
+        })?;
+        // The appearance prior's context and poses, as its wrapped blocks need them too.
+        let (appearance_prior, actx, pose) = match &self.appearance_prior {
+            None => (None, None, None),
+            Some(ap) => match cfg.appearance_kind {
+                AppearancePrior::MvDream => {
+                    let ctx = Var::constant(repeat_rows(&cond.context, v)?);
+                    let out = no_grad(|| {
+                        ap.forward(
+                            &Var::constant(x_t.clone()),
+                            &full(b * v)?,
+                            Some(&ctx),
+                            Some(&Var::constant(cameras.reshape(&[b * v, 16])?)),
+                            v,
+                        )
+                    })?;
+                    (Some(out), Some(ctx), None)
+                }
+                AppearancePrior::IdArb => {
+                    let (x, ctx, pose) = self.idarb_inputs(x_t, cameras, &cond)?;
+                    let ctx = Var::constant(ctx);
+                    let out = no_grad(|| {
+                        ap.forward_with_pose(
+                            &Var::constant(x.clone()),
+                            &full(x.shape()[0])?,
+                            Some(&ctx),
+                            None,
+                            v,
+                            Some(&pose),
+                        )
+                    })?;
+                    (Some(out), Some(ctx), Some(pose))
+                }
+            },
+        };
 
         let wg = &self.geometry_wrapper;
         let mut hg = Wrapper::stream_input(&geometry_prior)?.clone();
@@ -635,15 +1178,16 @@ impl LgaaModel {
             .transpose()?;
         let (mut geometry, mut appearance) = (vec![], appearance_prior.as_ref().map(|_| vec![]));
         for k in 0..wg.num_blocks() {
-            hg = wg.step(k, &hg, &geometry_prior, Some(&ctx), v)?;
+            hg = wg.step(k, &hg, &geometry_prior, Some(&gctx), gi.frames)?;
             if let (Some(wa), Some(pa), Some(h)) =
                 (&self.appearance_wrapper, &appearance_prior, ha.as_mut())
             {
-                *h = wa.step(k, h, pa, Some(&ctx), v)?;
+                *h = wa.step_with_pose(k, h, pa, actx.as_ref(), v, pose.as_ref())?;
                 if let Some(sw) = self.switchers.get(k) {
-                    let (g2, a2) = sw.forward(&hg, h)?;
-                    hg = g2;
-                    *h = a2;
+                    let (g2, a2) =
+                        sw.forward(&self.view_frames(&hg, b)?, &self.stack_domains(h)?)?;
+                    hg = self.replace_view_frames(&hg, &g2, b)?;
+                    *h = a2.reshape(h.shape())?;
                 }
             }
             geometry.push(hg.clone());
@@ -656,52 +1200,102 @@ impl LgaaModel {
             appearance_prior,
             geometry,
             appearance,
+            batch: b,
         })
+    }
+
+    /// A geometry-stream map `[B·F, C, h, w]` → its input-view frames `[B·V, C, h, w]` (ImageDream's
+    /// reference frames dropped; the identity for MVDream).
+    pub fn view_frames(&self, x: &Var, b: usize) -> Result<Var> {
+        let (v, f) = (self.config.num_views, self.config.geometry_frames());
+        if f == v {
+            return Ok(x.clone());
+        }
+        let s = x.shape().to_vec();
+        if s.len() != 4 || s[0] != b * f {
+            return Err(Error::shape(
+                "LgaaModel::view_frames",
+                format!("{s:?}: expected [{b}·{f}, C, h, w]"),
+            ));
+        }
+        x.reshape(&[b, f, s[1], s[2], s[3]])?
+            .narrow(1, 0, v)?
+            .reshape(&[b * v, s[1], s[2], s[3]])
+    }
+
+    /// The geometry stream `x [B·F, C, h, w]` with its input-view frames replaced by `views
+    /// [B·V, C, h, w]` (ImageDream's reference frames kept).
+    fn replace_view_frames(&self, x: &Var, views: &Var, b: usize) -> Result<Var> {
+        let (v, f) = (self.config.num_views, self.config.geometry_frames());
+        if f == v {
+            return Ok(views.clone());
+        }
+        let s = x.shape().to_vec();
+        let x5 = x.reshape(&[b, f, s[1], s[2], s[3]])?;
+        let reference = x5.narrow(1, v, f - v)?;
+        Var::cat(&[&views.reshape(&[b, v, s[1], s[2], s[3]])?, &reference], 1)?.reshape(&s)
+    }
+
+    /// An appearance-stream map `[B·V·T, C, h, w]` → `[B·V, T·C, h, w]` (IDArb's domains stacked
+    /// into channels, domain-major; a free reshape).
+    pub fn stack_domains(&self, x: &Var) -> Result<Var> {
+        let t = self.config.appearance_domains();
+        let s = x.shape().to_vec();
+        if s.len() != 4 || s[0] % t != 0 {
+            return Err(Error::shape(
+                "LgaaModel::stack_domains",
+                format!("{s:?}: expected [B·V·{t}, C, h, w]"),
+            ));
+        }
+        x.reshape(&[s[0] / t, t * s[1], s[2], s[3]])
     }
 
     /// images `[B, V, 3, H, W]` in [0, 1] (the `V = num_views` input views); cameras `[B, V, 16]`
     /// camera-to-world (row-major 4×4, OpenGL camera, z-up world, translation normalised —
-    /// FACTS §1); `t` in 0..1000; `noise_seed` names the noise added at `t`; context
-    /// `[B, L, context_dim]` (zeros allowed). Returns `N = V · image_size²` splats per object.
+    /// FACTS §1); `t` in 0..1000; `noise_seed` names the noise added at `t`; `cond` a text context
+    /// `[B, L, context_dim]` (zeros allowed) or a [`Conditioning`]. Returns
+    /// `N = V · image_size²` splats per object.
     pub fn forward(
         &self,
         images: &Tensor,
         cameras: &Tensor,
         t: usize,
         noise_seed: u64,
-        context: &Tensor,
+        cond: impl Into<Conditioning>,
     ) -> Result<Splats> {
-        let xt = self.noisy_latents(images, t, noise_seed)?;
-        self.forward_from_latent(&xt, cameras, t, context)
+        let f = self.features(images, cameras, t, noise_seed, cond)?;
+        self.decode_splats(&f, f.batch)
     }
 
     /// The splats of a given noisy latent `x_t [B·V, z, h, w]` at timestep `t` (inference: the
-    /// DDIM sample at the step nearest t = 150, ARCHITECTURE §7); cameras and context as
-    /// [`LgaaModel::forward`].
+    /// DDIM sample at the step nearest t = 150, ARCHITECTURE §7); cameras and `cond` as
+    /// [`LgaaModel::features_from_latent`].
     pub fn forward_from_latent(
         &self,
         x_t: &Tensor,
         cameras: &Tensor,
         t: usize,
-        context: &Tensor,
+        cond: impl Into<Conditioning>,
     ) -> Result<Splats> {
-        let f = self.features_from_latent(x_t, cameras, t, context)?;
-        self.decode_splats(&f, context.shape()[0])
+        let f = self.features_from_latent(x_t, cameras, t, cond)?;
+        self.decode_splats(&f, f.batch)
     }
 
-    /// Step 5 of the module docs: the final wrapped streams of `f` (for `b` objects) through the
-    /// Gaussian decoders and the splat activations.
+    /// Step 5 of the module docs: the final wrapped streams of `f` (for `b` objects), aligned per
+    /// input view (module docs, batch alignment), through the Gaussian decoders and the splat
+    /// activations.
     pub fn decode_splats(&self, f: &LgaaFeatures, b: usize) -> Result<Splats> {
         let last = |s: &[Var]| {
             s.last()
                 .cloned()
                 .ok_or_else(|| Error::arg("LgaaModel", "empty stream"))
         };
-        let raw_g =
-            self.to_splat_layout(&self.geometry_decoder.forward(&last(&f.geometry)?)?, b)?;
+        let g = self.view_frames(&last(&f.geometry)?, b)?;
+        let raw_g = self.to_splat_layout(&self.geometry_decoder.forward(&g)?, b)?;
         match (&self.appearance_decoder, &f.appearance) {
             (Some(dec), Some(a)) => {
-                let raw_a = self.to_splat_layout(&dec.forward(&last(a)?)?, b)?;
+                let a = self.stack_domains(&last(a)?)?;
+                let raw_a = self.to_splat_layout(&dec.forward(&a)?, b)?;
                 Splats::from_raw(&raw_g, &raw_a)
             }
             _ => Splats::from_raw(

@@ -32,8 +32,9 @@ pub mod wrapper;
 pub use ddim::{cfg_combine, guided, Ddim, DdimConfig, Prediction, TimestepSpacing};
 pub use generate::{GenerateConfig, Generated, TextEncoder};
 pub use lgaa::{
-    DecoderMode, GaussianDecoder, LgaaConfig, LgaaFeatures, LgaaModel, PixelShuffleDecoder,
-    SplatDecoder, Splats, Switcher, WrapperMode,
+    AppearancePrior, Conditioning, DecoderMode, GaussianDecoder, GeometryInputs, GeometryPrior,
+    LgaaConfig, LgaaFeatures, LgaaModel, PixelShuffleDecoder, Scale, SplatDecoder, Splats,
+    Switcher, WrapperMode,
 };
 pub use params::{Init, ParamInfo, ParamStore, Selection, Unused, VarBuilder};
 pub use schedule::NoiseSchedule;

@@ -21,7 +21,7 @@ use crate::layers::Conv2d;
 use crate::params::{Init, VarBuilder};
 use crate::unet::{Block, UNet, UNetOutput};
 use lgaa_autodiff::{checkpoint, Var};
-use lgaa_tensor::{Error, Result};
+use lgaa_tensor::{Error, Result, Tensor};
 use std::sync::Arc;
 
 #[derive(Clone, Debug)]
@@ -171,6 +171,21 @@ impl Wrapper {
         context: Option<&Var>,
         num_views: usize,
     ) -> Result<Var> {
+        self.step_with_pose(k, x_in, prior, context, num_views, None)
+    }
+
+    /// As [`Wrapper::step`] for a prior run with IDArb's CaPE poses `[B, M, n]`
+    /// ([`UNet::forward_with_pose`]): the wrapped blocks must see the poses the prior saw, or the
+    /// stream would not reproduce the prior at initialisation.
+    pub fn step_with_pose(
+        &self,
+        k: usize,
+        x_in: &Var,
+        prior: &UNetOutput,
+        context: Option<&Var>,
+        num_views: usize,
+        pose: Option<&Tensor>,
+    ) -> Result<Var> {
         let n = self.output_blocks.len();
         if prior.outputs.len() != n || prior.skips.len() != n {
             return Err(Error::arg(
@@ -191,6 +206,7 @@ impl Wrapper {
                 &prior.emb,
                 context,
                 num_views,
+                pose,
             );
         }
         let i = k - 1;
@@ -209,6 +225,7 @@ impl Wrapper {
             &prior.emb,
             context,
             num_views,
+            pose,
         )
     }
 
@@ -222,6 +239,7 @@ impl Wrapper {
         emb: &Var,
         context: Option<&Var>,
         views: usize,
+        pose: Option<&Tensor>,
     ) -> Result<Var> {
         // The block's input: X_in, or cat(X_in, X_res + ZC(X_res)) for an output block
         // (cat(X_in, X_res) for a cloned one).
@@ -238,17 +256,19 @@ impl Wrapper {
         };
         let f = if self.recompute {
             let block = wb.block.clone();
+            let pose = pose.cloned();
             let has_ctx = context.is_some();
             let mut ins: Vec<&Var> = vec![&input, emb];
             ins.extend(context);
             let out = checkpoint(
                 &ins,
                 Arc::new(move |v: &[Var]| {
-                    Ok(vec![block.forward(
+                    Ok(vec![block.forward_with_pose(
                         &v[0],
                         &v[1],
                         if has_ctx { Some(&v[2]) } else { None },
                         views,
+                        pose.as_ref(),
                     )?])
                 }),
             )?;
@@ -256,7 +276,8 @@ impl Wrapper {
                 .next()
                 .ok_or_else(|| Error::arg("Wrapper", "checkpoint returned no output"))?
         } else {
-            wb.block.forward(&input, emb, context, views)?
+            wb.block
+                .forward_with_pose(&input, emb, context, views, pose)?
         };
         match &wb.zc_out {
             Some(zc) => f.add(&zc.forward(y)?),

@@ -72,6 +72,13 @@ pub struct ModelSection {
     pub config: String,
     /// Pretrained prior/VAE weights (ldm `.ckpt`/`.pt` or safetensors); empty = random priors.
     pub prior_checkpoint: String,
+    /// The geometry (RGB) prior: `mvdream` (text-conditioned) or `imagedream` (image-conditioned;
+    /// each sample's first input view is the reference image).
+    pub geometry_prior: String,
+    /// The appearance (PBR) prior: `idarb` (the paper's) or `mvdream` (an MVDream-shaped UNet with
+    /// its own weights).
+    pub appearance_kind: String,
+    /// The appearance-prior branch on (`false`: the "w/o appearance prior" ablation).
     pub appearance_prior: bool,
     pub switcher: bool,
     /// Gradient checkpointing of the wrapped blocks.
@@ -80,6 +87,10 @@ pub struct ModelSection {
     /// stored with the priors, computed once and cached next to the dataset index; needs
     /// `lgaa weights clip-vocab`).
     pub text_encoder: String,
+    /// ImageDream's image features of the reference view: `clip` (the CLIP image tower stored with
+    /// the priors at `cond_stage_model.model.visual.*`; for random priors random from the run seed,
+    /// like the text tower) or `none` (zero features). Unused by an MVDream geometry prior.
+    pub image_encoder: String,
     /// Start a fresh run from the trainable parameters of this checkpoint directory (e.g. stage 1's
     /// last `runs/…/checkpoints/step-…`); empty = the initialisation (zero convs). Ignored on resume.
     pub init_checkpoint: String,

@@ -7,8 +7,17 @@
 //! composited as `albedo + (1 − α)·bg` before comparison with the dataset's composited albedo;
 //! rendered metallic/roughness are alpha-premultiplied, like the dataset's. The camera fed to the
 //! priors is the camera-to-world of each input view in OpenGL axes (`c2w_cv · diag(1, −1, −1, 1)`),
-//! translation normalised to unit length, flattened row-major (FACTS §1). The text context is zeros
-//! until the text encoder lands (captions are read but not encoded yet).
+//! translation normalised to unit length, flattened row-major (FACTS §1).
+//!
+//! Conditioning (`lgaa_models::lgaa::Conditioning`): the text context is the caption's CLIP
+//! embedding with `model.text_encoder = clip` (cached next to the index), zeros with `none`. An
+//! ImageDream geometry prior (`model.geometry_prior = imagedream`) gets the empty prompt's context
+//! instead of the caption, and each sample's first input view as its reference image: its clean
+//! latent is the reference frame and its CLIP image features (`model.image_encoder = clip`: the
+//! view quantised to 8 bits, open_clip's preprocessing, the tower's penultimate tokens; `none`:
+//! one zero token) go through the prior's Resampler. An IDArb appearance prior gets the CLIP
+//! embeddings of its three domain prompts (`text_encoder = clip`; zeros with `none`) and the CaPE
+//! poses of the input views' real camera centres (`idarb_pose`).
 //!
 //! Stage 2 (`run.stage = 2`) adds `λ_shading ·` [`lgaa_losses::shading::deferred_shading_loss`]: the
 //! rendered G-buffers, un-premultiplied (`Σ w·f / α`; albedo sRGB-decoded, as stored), with the
@@ -23,7 +32,11 @@ use lgaa_autodiff::Var;
 use lgaa_data::{Buffer, Dataset, Sample};
 use lgaa_losses::lpips::Lpips;
 use lgaa_losses::{bce, mse, ssim_loss, SsimVariant};
-use lgaa_models::{LgaaConfig, LgaaModel, ParamStore, Splats};
+use lgaa_models::lgaa::{IDARB_DOMAIN_PROMPTS, Scale};
+use lgaa_models::unet::idarb_pose;
+use lgaa_models::{
+    AppearancePrior, Conditioning, GeometryPrior, LgaaConfig, LgaaModel, ParamStore, Splats,
+};
 use lgaa_render::{render_splats, Camera};
 use lgaa_tensor::{rng, DType, Device, Error, Result, Tensor};
 use std::collections::{BTreeMap, HashMap};
@@ -85,6 +98,10 @@ pub struct LgaaTask {
     prefetch: Option<Prefetch>,
     /// Caption → text context `[1, 77, context_dim]` (`""` for objects without one).
     captions: Option<HashMap<String, Tensor>>,
+    /// ImageDream's image tower (`model.image_encoder = clip`).
+    image_encoder: Option<lgaa_clip::ClipImageEncoder>,
+    /// IDArb's domain contexts `[3, 77, context_dim]` (`model.text_encoder = clip`).
+    domain_context: Option<Tensor>,
     lpips: Option<Lpips>,
     ssim: SsimVariant,
     lighting: Mutex<HashMap<String, Arc<InstanceLighting>>>,
@@ -110,12 +127,13 @@ pub fn prior_camera(cam: &Camera) -> [f32; 16] {
     out
 }
 
-/// The model configuration of a run: `model.config` (`tiny` or `paper`) with the run's
-/// resolution and ablation switches.
+/// The model configuration of a run: `model.config` (`tiny` or `paper`) with its priors
+/// (`model.geometry_prior`, `model.appearance_kind`), the run's resolution and ablation switches.
+/// Unknown names (also of `model.image_encoder`) are errors naming the key.
 pub fn model_config(cfg: &TrainConfig) -> Result<LgaaConfig> {
-    let mut model_cfg = match cfg.model.config.as_str() {
-        "tiny" => LgaaConfig::tiny(),
-        "paper" => LgaaConfig::paper(),
+    let scale = match cfg.model.config.as_str() {
+        "tiny" => Scale::Tiny,
+        "paper" => Scale::Paper,
         other => {
             return Err(Error::arg(
                 "config",
@@ -123,11 +141,84 @@ pub fn model_config(cfg: &TrainConfig) -> Result<LgaaConfig> {
             ))
         }
     };
+    let geometry = GeometryPrior::parse("model.geometry_prior", &cfg.model.geometry_prior)?;
+    let appearance = AppearancePrior::parse("model.appearance_kind", &cfg.model.appearance_kind)?;
+    image_encoder_on(cfg)?;
+    let mut model_cfg = LgaaConfig::new(scale, geometry, appearance);
     model_cfg.image_size = cfg.data.resolution;
     model_cfg.appearance_prior = cfg.model.appearance_prior;
     model_cfg.switcher = cfg.model.switcher;
     model_cfg.recompute = cfg.model.recompute;
     Ok(model_cfg)
+}
+
+/// `model.image_encoder`: `clip` (true) or `none` (false).
+pub fn image_encoder_on(cfg: &TrainConfig) -> Result<bool> {
+    match cfg.model.image_encoder.as_str() {
+        "clip" => Ok(true),
+        "none" => Ok(false),
+        other => Err(Error::arg(
+            "config",
+            format!("model.image_encoder = `{other}`: expected `none` or `clip`"),
+        )),
+    }
+}
+
+/// ImageDream's image tower of a run (`model.image_encoder = clip` and an ImageDream geometry
+/// prior), sized by `lgaa_clip::vision_config`, from the priors' frozen store.
+pub fn image_encoder(
+    cfg: &TrainConfig,
+    model_cfg: &LgaaConfig,
+    store: &ParamStore,
+) -> Result<Option<lgaa_clip::ClipImageEncoder>> {
+    let resampler = model_cfg
+        .prior
+        .image_prompt
+        .as_ref()
+        .and_then(|ip| ip.resampler.as_ref());
+    match (resampler, image_encoder_on(cfg)?) {
+        (Some(r), true) => {
+            let vcfg = lgaa_clip::vision_config(&cfg.model.config, r.embedding_dim)?;
+            Ok(Some(lgaa_clip::ClipImageEncoder::build(
+                &store.root().frozen(),
+                &vcfg,
+            )?))
+        }
+        _ => Ok(None),
+    }
+}
+
+/// ImageDream's image features of reference images `[N, 3, H, W]` in [0, 1]: through the CLIP
+/// image tower, or one zero token per image without one (`model.image_encoder = none`).
+pub fn reference_features(
+    encoder: Option<&lgaa_clip::ClipImageEncoder>,
+    model_cfg: &LgaaConfig,
+    images: &Tensor,
+) -> Result<Tensor> {
+    match encoder {
+        Some(e) => e.encode_unit(images),
+        None => {
+            let e = model_cfg
+                .prior
+                .image_prompt
+                .as_ref()
+                .and_then(|ip| ip.resampler.as_ref())
+                .map_or(0, |r| r.embedding_dim);
+            Tensor::zeros(&[images.shape()[0], 1, e], DType::F32, &Device::Cpu)
+        }
+    }
+}
+
+/// IDArb's CaPE poses `[1, V, 4]` of cameras (their real centres, z-up world).
+pub fn idarb_poses(cams: &[Camera]) -> Result<Tensor> {
+    let p: Vec<f32> = cams
+        .iter()
+        .flat_map(|c| {
+            let o = c.centre();
+            idarb_pose([o.x, o.y, o.z]).map(|x| x as f32)
+        })
+        .collect();
+    Tensor::from_vec(p, &[1, cams.len(), 4])
 }
 
 /// The parameter store of a run's frozen weights: random from `run.seed` without
@@ -252,6 +343,13 @@ impl LgaaTask {
                 ))
             }
         };
+        let domain_context = match &captions {
+            Some(c) if model_cfg.appearance_kind == AppearancePrior::IdArb => {
+                Some(domain_contexts(c)?)
+            }
+            _ => None,
+        };
+        let image_encoder = image_encoder(&cfg, &model_cfg, &store)?;
         let n = dataset.len();
         let val = cfg.data.val_objects.min(n.saturating_sub(1));
         if n - val == 0 {
@@ -269,6 +367,8 @@ impl LgaaTask {
             lighting: Mutex::new(HashMap::new()),
             prefetch: None,
             captions,
+            image_encoder,
+            domain_context,
         })
     }
 
@@ -458,25 +558,38 @@ impl LgaaTask {
         let (t0, t1) = (self.cfg.loss.t_min, self.cfg.loss.t_max);
         let t = t0 + (rng::uniform(self.cfg.run.seed ^ 0x7157, step) * (t1 - t0) as f64) as usize;
         let noise_seed = rng::bits(self.cfg.run.seed ^ 0x9015e, step);
-        let context = match &self.captions {
-            None => Tensor::zeros(
-                &[1, 77, self.model_cfg.prior.context_dim],
-                DType::F32,
-                &Device::Cpu,
-            )?,
-            Some(c) => c
-                .get(s.caption.as_deref().unwrap_or(""))
-                .cloned()
-                .ok_or_else(|| {
-                    Error::arg(
-                        "lgaa-train",
-                        format!("{}: caption without an embedding", s.id),
-                    )
-                })?,
+        let mc = &self.model_cfg;
+        let image = mc.geometry_kind == GeometryPrior::ImageDream;
+        // ImageDream is conditioned by the image: its text is the empty prompt.
+        let caption = if image {
+            ""
+        } else {
+            s.caption.as_deref().unwrap_or("")
         };
+        let context = match &self.captions {
+            None => Tensor::zeros(&[1, 77, mc.prior.context_dim], DType::F32, &Device::Cpu)?,
+            Some(c) => c.get(caption).cloned().ok_or_else(|| {
+                Error::arg(
+                    "lgaa-train",
+                    format!("{}: caption without an embedding", s.id),
+                )
+            })?,
+        };
+        let mut cond = Conditioning::text(&context);
+        if image {
+            let reference = images.narrow(1, 0, 1)?.reshape(&[1, 3, res, res])?;
+            cond.image_features = Some(reference_features(
+                self.image_encoder.as_ref(),
+                mc,
+                &reference,
+            )?);
+        }
+        if mc.appearance_prior && mc.appearance_kind == AppearancePrior::IdArb {
+            cond.domain_context = self.domain_context.clone();
+            cond.poses = Some(idarb_poses(&cams[..4])?);
+        }
         Ok((
-            self.model
-                .forward(&images, &cameras, t, noise_seed, &context)?,
+            self.model.forward(&images, &cameras, t, noise_seed, &cond)?,
             cams,
         ))
     }
@@ -794,7 +907,21 @@ pub fn open_dataset(cfg: &TrainConfig) -> Result<Dataset> {
     Dataset::open(dc)
 }
 
-/// The text context of every caption of `dataset` (and of the empty prompt), through the CLIP text
+/// IDArb's domain contexts `[3, L, D]` from the text contexts of its prompts.
+pub fn domain_contexts(contexts: &HashMap<String, Tensor>) -> Result<Tensor> {
+    let rows: Vec<&Tensor> = IDARB_DOMAIN_PROMPTS
+        .iter()
+        .map(|p| {
+            contexts.get(*p).ok_or_else(|| {
+                Error::arg("lgaa-train", format!("no embedding of the IDArb prompt `{p}`"))
+            })
+        })
+        .collect::<Result<_>>()?;
+    Tensor::cat(&rows, 0)
+}
+
+/// The text context of every caption of `dataset` (and of the empty prompt and IDArb's domain
+/// prompts), through the CLIP text
 /// tower stored with the priors; computed once and kept in the embedding cache next to the index
 /// (keyed by the tower's identity: the prior checkpoint's path and size, or the random seed).
 fn caption_embeddings(
@@ -829,6 +956,7 @@ fn caption_embeddings(
         .filter_map(|id| dataset.caption(id).map(str::to_string))
         .collect();
     texts.push(String::new());
+    texts.extend(IDARB_DOMAIN_PROMPTS.iter().map(|p| p.to_string()));
     texts.sort();
     texts.dedup();
     let before = cache.len();
