@@ -6,14 +6,22 @@
 //! - guidance g ≠ 1 is `ε(∅) + g·(ε(c) − ε(∅))` with `∅` the encoder's empty-prompt context;
 //! - LGAA runs once, on the sample at the grid step nearest t = 150 with that step's timestep and
 //!   the prompt's context, and equals `LgaaModel::forward_from_latent` on that latent;
-//! - the latent entry point: `forward_from_latent` on a hand-noised VAE encoding is `forward`.
+//! - the latent entry point: `forward_from_latent` on a hand-noised VAE encoding is `forward`;
+//! - image conditioning (ImageDream): guided sampling equals a sampler over the prior called by
+//!   hand on the documented frames — the reference latent as a 5th frame with a zero camera, image
+//!   tokens appended to the context, the unconditional half with zero features and a zero
+//!   reference — with that frame's prediction dropped; deterministic for a seed.
 
 mod common;
 
 use lgaa_autodiff::{no_grad, Var};
-use lgaa_models::generate::{generate, initial_noise, GenerateConfig};
+use lgaa_models::generate::{
+    conditioned_epsilon, generate, generate_with, initial_noise, GenerateConfig, ImagePrompt,
+    Prompt,
+};
 use lgaa_models::{
-    cfg_combine, Ddim, DdimConfig, LgaaConfig, LgaaModel, NoiseSchedule, ParamStore, VaeDecoder,
+    cfg_combine, imagedream_frames, Conditioning, Ddim, DdimConfig, LgaaConfig, LgaaModel,
+    NoiseSchedule, ParamStore, VaeDecoder,
 };
 use lgaa_tensor::{DType, Device, Result, Tensor};
 
@@ -190,13 +198,26 @@ fn lgaa_runs_on_the_sample_at_the_step_nearest_150() {
     .unwrap();
     let seen = seen.unwrap();
     assert_eq!(vals(&g.lgaa_latent), vals(&seen), "LGAA saw another latent");
-    let want = no_grad(|| model.forward_from_latent(&seen, &cams, 141, &cond)).unwrap();
+    // IDArb's condition latents are that step's x̂_0 = (x_t − √(1 − ᾱ)·ε̂) / √ᾱ.
+    let ab = NoiseSchedule::default().alpha_bar(141).unwrap();
+    let x0 = seen
+        .sub(&eps(&model, &seen, 141, &cond, &cams).scale((1.0 - ab).sqrt()).unwrap())
+        .unwrap()
+        .scale(1.0 / ab.sqrt())
+        .unwrap();
+    let with_x0 = |ctx: &Tensor| Conditioning {
+        clean_latents: Some(x0.clone()),
+        ..Conditioning::text(ctx)
+    };
+    let want = no_grad(|| model.forward_from_latent(&seen, &cams, 141, &with_x0(&cond))).unwrap();
     for ((name, a), (_, b)) in g.splats.fields().into_iter().zip(want.fields()) {
         assert_eq!(vals(a.value()), vals(b.value()), "splat field {name}");
     }
     // The condition reaches LGAA: the empty prompt's context gives other splats.
-    let other =
-        no_grad(|| model.forward_from_latent(&seen, &cams, 141, &embed("").unwrap())).unwrap();
+    let other = no_grad(|| {
+        model.forward_from_latent(&seen, &cams, 141, &with_x0(&embed("").unwrap()))
+    })
+    .unwrap();
     assert_ne!(
         vals(other.positions.value()),
         vals(g.splats.positions.value())
@@ -225,7 +246,11 @@ fn forward_from_latent_of_the_noised_encoding_is_forward() {
         .unwrap()
         .add(&noise.affine((1.0 - ab).sqrt(), 0.0).unwrap())
         .unwrap();
-    let a = no_grad(|| model.forward_from_latent(&xt, &cams, t, &ctx)).unwrap();
+    let cond = Conditioning {
+        clean_latents: Some(z.clone()),
+        ..Conditioning::text(&ctx)
+    };
+    let a = no_grad(|| model.forward_from_latent(&xt, &cams, t, &cond)).unwrap();
     let b = no_grad(|| model.forward(&images, &cams, t, seed, &ctx)).unwrap();
     for ((name, a), (_, b)) in a.fields().into_iter().zip(b.fields()) {
         assert_eq!(vals(a.value()), vals(b.value()), "splat field {name}");
@@ -233,8 +258,134 @@ fn forward_from_latent_of_the_noised_encoding_is_forward() {
     // A latent of the wrong size is an error that names the expected shape.
     let bad = Tensor::zeros(&[V, 4, 4, 4], DType::F32, &Device::Cpu).unwrap();
     let e = model
-        .forward_from_latent(&bad, &cams, t, &ctx)
+        .forward_from_latent(&bad, &cams, t, &cond)
         .unwrap_err()
         .to_string();
     assert!(e.contains("[B·4, 4, 8, 8]"), "{e}");
 }
+
+fn image_setup() -> (LgaaModel, VaeDecoder, Tensor) {
+    let cfg = LgaaConfig {
+        image_size: 16,
+        ..LgaaConfig::tiny_image()
+    };
+    let store = ParamStore::random(21);
+    let model = LgaaModel::new(&cfg, &store).unwrap();
+    let vae = VaeDecoder::new(&cfg.vae, &store.root().frozen().pp("first_stage_model")).unwrap();
+    let cameras = Tensor::randn(5, 0.0, 0.5, &[1, V, 16], DType::F32, &Device::Cpu).unwrap();
+    (model, vae, cameras)
+}
+
+/// The ImageDream prior's ε for the 4 views, by hand: frames [views; reference], zero reference
+/// camera, context [text; image tokens] on every frame, the 5th frame's prediction dropped.
+fn image_eps(
+    model: &LgaaModel,
+    x: &Tensor,
+    t: usize,
+    text: &Tensor,
+    features: &Tensor,
+    reference: &Tensor,
+    cameras: &Tensor,
+) -> Tensor {
+    let (frames, cams) =
+        imagedream_frames(&x.reshape(&[1, V, 4, 8, 8]).unwrap(), reference, cameras).unwrap();
+    let ts = Tensor::full(t as f64, &[V + 1], DType::F32, &Device::Cpu).unwrap();
+    no_grad(|| {
+        let tokens = model
+            .geometry_prior
+            .image_tokens(&Var::constant(features.clone()))?;
+        let ctx = Var::cat(&[&Var::constant(text.clone()), &tokens], 1)?;
+        let l = ctx.shape()[1];
+        let ctx = ctx.broadcast_to(&[V + 1, l, 24])?.contiguous()?;
+        model.geometry_prior.forward(
+            &Var::constant(frames),
+            &ts,
+            Some(&ctx),
+            Some(&Var::constant(cams)),
+            V + 1,
+        )
+    })
+    .unwrap()
+    .out
+    .into_value()
+    .narrow(0, 0, V)
+    .unwrap()
+}
+
+#[test]
+fn image_guidance_conditions_on_the_reference_frame_and_image_tokens() {
+    let (model, vae, cams) = image_setup();
+    let features = Tensor::randn(30, 0.0, 1.0, &[1, 5, 20], DType::F32, &Device::Cpu).unwrap();
+    let latent = Tensor::randn(31, 0.0, 1.0, &[1, 4, 8, 8], DType::F32, &Device::Cpu).unwrap();
+    let text = embed("").unwrap();
+    let p = Prompt {
+        context: text.clone(),
+        uncond_context: Some(text.clone()),
+        image: Some(ImagePrompt {
+            features: features.clone(),
+            latent: latent.clone(),
+        }),
+        domain_context: None,
+    };
+    let cfg = GenerateConfig {
+        steps: 4,
+        ..GenerateConfig::image(6)
+    };
+    assert_eq!(cfg.guidance, 5.0, "the paper's image guidance");
+    let g = generate_with(&model, &vae, &p, &cams, &cfg, &mut |_, _| {}).unwrap();
+    let ddim = Ddim::new(NoiseSchedule::default(), DdimConfig::sd21(4)).unwrap();
+    let (zf, zl) = (features.zeros_like().unwrap(), latent.zeros_like().unwrap());
+    let x0 = ddim
+        .sample(&x_t(&model, 6), 0, |x, t| {
+            cfg_combine(
+                &image_eps(&model, x, t, &text, &zf, &zl, &cams),
+                &image_eps(&model, x, t, &text, &features, &latent, &cams),
+                5.0,
+            )
+        })
+        .unwrap();
+    // One object at a time the pipeline's ε is the hand-made one bit for bit; the doubled batch
+    // rounds differently (≈ 1e-5 in ε), which guidance 5 amplifies over the steps (observed 1e-3).
+    for (f, l) in [(&zf, &zl), (&features, &latent)] {
+        let c = Conditioning {
+            image_features: Some(f.clone()),
+            reference_latent: Some(l.clone()),
+            ..Conditioning::text(&text)
+        };
+        let x = x_t(&model, 6);
+        assert_eq!(
+            vals(&conditioned_epsilon(&model, &x, 751, &cams, &c).unwrap()),
+            vals(&image_eps(&model, &x, 751, &text, f, l, &cams))
+        );
+    }
+    if let Some(e) = common::compare("image-guided x_0", &g.latents, &x0, 3e-3) {
+        panic!("{e}");
+    }
+    assert_eq!(g.images.shape(), [V, 3, 16, 16]);
+    assert_eq!(g.splats.num_splats(), V * 16 * 16);
+    // Deterministic for a seed; the image matters.
+    let again = generate_with(&model, &vae, &p, &cams, &cfg, &mut |_, _| {}).unwrap();
+    assert_eq!(vals(&again.latents), vals(&g.latents));
+    let mut q = p.clone();
+    q.image.as_mut().unwrap().latent = latent.affine(-1.0, 0.0).unwrap();
+    let other = generate_with(&model, &vae, &q, &cams, &cfg, &mut |_, _| {}).unwrap();
+    assert_ne!(vals(&other.latents), vals(&g.latents));
+    // An ImageDream prior needs the image; an MVDream one refuses it.
+    let e = generate_with(
+        &model,
+        &vae,
+        &Prompt { image: None, ..p.clone() },
+        &cams,
+        &cfg,
+        &mut |_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("ImageDream") && e.contains("image condition"), "{e}");
+    let (text_model, text_vae, _) = setup();
+    let e = generate_with(&text_model, &text_vae, &p, &cams, &cfg, &mut |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("MVDream"), "{e}");
+}
+
