@@ -129,6 +129,18 @@ fn lgaa_train_rejects_bad_configs_by_name() {
     bad(&["--set", "optim.lr=fast"], "optim.lr");
     bad(&["--set", "model.config=\"huge\""], "model.config");
     bad(&["--set", "run.device=\"cuda\""], "run.device");
+    bad(
+        &["--set", "model.geometry_prior=\"dreamview\""],
+        "model.geometry_prior = `dreamview`",
+    );
+    bad(
+        &["--set", "model.appearance_kind=\"IDArb\""],
+        "model.appearance_kind = `IDArb`",
+    );
+    bad(
+        &["--set", "model.image_encoder=\"vit\""],
+        "model.image_encoder = `vit`",
+    );
     bad(&["--resume"], "--resume needs");
     let dir = std::env::temp_dir().join(format!("lgaa-train-badcfg-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -270,5 +282,63 @@ fn caption_embeddings_are_computed_once_and_condition_the_priors() {
     let loss = |l: String| serde_json::from_str::<serde_json::Value>(&l).unwrap()["loss"].clone();
     assert_ne!(loss(first_loss("none")), loss(first_loss("clip1")));
     assert_eq!(loss(first_loss("clip1")), loss(first_loss("clip2")));
+    std::fs::remove_dir_all(&base).ok();
+}
+
+/// The first logged loss of a run.
+fn first_loss(dir: &Path) -> serde_json::Value {
+    let l = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    serde_json::from_str::<serde_json::Value>(l.lines().next().unwrap()).unwrap()["loss"].clone()
+}
+
+#[test]
+fn every_prior_pair_trains_and_imagedream_reads_the_reference_view() {
+    let base = std::env::temp_dir().join(format!("lgaa-train-priors-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let mut losses = vec![];
+    for (g, a) in [
+        ("mvdream", "idarb"),
+        ("imagedream", "idarb"),
+        ("mvdream", "mvdream"),
+        ("imagedream", "mvdream"),
+    ] {
+        let dir = base.join(format!("{g}-{a}"));
+        let gs = format!("model.geometry_prior=\"{g}\"");
+        let as_ = format!("model.appearance_kind=\"{a}\"");
+        let (ok, log) = try_run(
+            &dir,
+            &data,
+            &["--set", &gs, "--set", &as_, "--set", "run.max_steps=2"],
+        );
+        assert!(ok, "{g} + {a}:\n{log}");
+        assert!(
+            dir.join("checkpoints/step-00000002/params.safetensors").is_file(),
+            "{g} + {a}: no checkpoint"
+        );
+        let l = first_loss(&dir);
+        assert!(l.as_f64().is_some_and(f64::is_finite), "{g} + {a}: loss {l}");
+        losses.push(l);
+    }
+    // Different priors, different losses on the same data and seed.
+    assert_ne!(losses[0], losses[1]);
+    assert_ne!(losses[0], losses[2]);
+    // ImageDream's image features come from the reference view through the CLIP image tower:
+    // zero features (`image_encoder = none`) give another loss.
+    let dir = base.join("imagedream-none");
+    let (ok, log) = try_run(
+        &dir,
+        &data,
+        &[
+            "--set",
+            "model.geometry_prior=\"imagedream\"",
+            "--set",
+            "model.image_encoder=\"none\"",
+            "--set",
+            "run.max_steps=1",
+        ],
+    );
+    assert!(ok, "{log}");
+    assert_ne!(first_loss(&dir), losses[1]);
     std::fs::remove_dir_all(&base).ok();
 }
