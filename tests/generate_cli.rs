@@ -4,7 +4,10 @@
 //! the same seed gives byte-identical files and another seed other ones; bad input (checkpoint
 //! directory, parameters of another configuration, a prior checkpoint without a text tower,
 //! prompts, images, options) fails with a message that names the problem, or — for the empty and
-//! over-long prompts, which CLIP accepts — succeeds (with a warning for truncation).
+//! over-long prompts, which CLIP accepts — succeeds (with a warning for truncation). `--image`
+//! runs on a tiny checkpoint over an ImageDream prior (`model.geometry_prior = "imagedream"`):
+//! every output, guidance 5 by default, byte-identical for a seed, another image or seed gives
+//! other files; text and image checkpoints refuse the other condition.
 //!
 //! Needs the CLIP vocabulary (`lgaa weights clip-vocab`, or the reference venv's open_clip).
 
@@ -23,13 +26,23 @@ fn base() -> PathBuf {
 /// The run directory of a 2-step tiny training run (trained once per test binary).
 fn run_dir() -> &'static Path {
     static RUN: OnceLock<PathBuf> = OnceLock::new();
-    RUN.get_or_init(|| {
+    RUN.get_or_init(|| train("run", &[]))
+}
+
+/// The same over an ImageDream geometry prior (`model.geometry_prior = "imagedream"`).
+fn image_run_dir() -> &'static Path {
+    static RUN: OnceLock<PathBuf> = OnceLock::new();
+    RUN.get_or_init(|| train("image-run", &["model.geometry_prior=\"imagedream\""]))
+}
+
+fn train(name: &str, extra: &[&str]) -> PathBuf {
+    {
         let b = base();
-        let _ = std::fs::remove_dir_all(&b);
-        let run = b.join("run");
-        let sets = [
+        let run = b.join(name);
+        let _ = std::fs::remove_dir_all(&run);
+        let mut sets = vec![
             format!("run.out_dir=\"{}\"", run.display()),
-            format!("data.root=\"{}\"", b.join("data").display()),
+            format!("data.root=\"{}\"", b.join(format!("data-{name}")).display()),
             "data.synth_objects=2".into(),
             "data.synth_resolution=32".into(),
             "data.resolution=16".into(),
@@ -38,6 +51,7 @@ fn run_dir() -> &'static Path {
             "run.checkpoint_every=2".into(),
             "data.val_objects=0".into(),
         ];
+        sets.extend(extra.iter().map(|s| s.to_string()));
         let mut args = vec![
             "--config".to_string(),
             root().join("configs/tiny.toml").display().to_string(),
@@ -48,7 +62,7 @@ fn run_dir() -> &'static Path {
         }
         lgaa_train::cli::run(&args).unwrap_or_else(|e| panic!("lgaa-train: {e}"));
         run
-    })
+    }
 }
 
 fn generate(args: &[&str]) -> Output {
@@ -333,6 +347,24 @@ fn bad_images_and_options_are_reported_by_name() {
     let fine = b.join("fine.png");
     image::RgbaImage::new(32, 32).save(&fine).unwrap();
     fails(&with_image(&fine), &["fine.png", "ImageDream", "--prompt"]);
+    // And a prompt for an ImageDream checkpoint.
+    let ick = image_run_dir().display().to_string();
+    fails(
+        &generate(&["--checkpoint", &ick, "--prompt", "x", "--out", &out]),
+        &["ImageDream", "--image"],
+    );
+    // Bad images are reported before anything is built, whatever the checkpoint.
+    fails(
+        &generate(&[
+            "--checkpoint",
+            &ick,
+            "--image",
+            &wide.display().to_string(),
+            "--out",
+            &out,
+        ]),
+        &["wide.png", "square"],
+    );
 
     fails(
         &generate(&[
@@ -389,4 +421,81 @@ fn bad_images_and_options_are_reported_by_name() {
         ]),
         &["unknown option `--frobnicate`"],
     );
+}
+
+/// A 40² RGBA test image: a disc of colour `c` on transparent (composited over white).
+fn disc(path: &Path, c: [u8; 3]) {
+    let img = image::RgbaImage::from_fn(40, 40, |x, y| {
+        let (dx, dy) = (x as f64 - 19.5, y as f64 - 19.5);
+        if dx * dx + dy * dy < 150.0 {
+            image::Rgba([c[0], c[1], c[2], 255])
+        } else {
+            image::Rgba([0, 0, 0, 0])
+        }
+    });
+    img.save(path).unwrap();
+}
+
+fn image_run(out: &Path, img: &Path, seed: &str) -> Output {
+    let ck = image_run_dir().display().to_string();
+    let (out, img) = (out.display().to_string(), img.display().to_string());
+    generate(&[
+        "--checkpoint",
+        &ck,
+        "--image",
+        &img,
+        "--out",
+        &out,
+        "--steps",
+        "3",
+        "--seed",
+        seed,
+        "--turntable",
+        "1",
+        "--render-size",
+        "16",
+    ])
+}
+
+#[test]
+fn generate_from_an_image_writes_every_output_and_is_deterministic() {
+    let b = base().join("image");
+    std::fs::create_dir_all(&b).unwrap();
+    let (red, blue) = (b.join("red.png"), b.join("blue.png"));
+    disc(&red, [200, 30, 30]);
+    disc(&blue, [30, 30, 200]);
+    let (a, a2) = (b.join("red-a"), b.join("red-b"));
+    let log = ok(&image_run(&a, &red, "2"));
+    assert!(log.contains("imagedream") && log.contains("guidance 5"), "{log}");
+    for k in 0..4 {
+        assert_eq!(png_size(&a.join(format!("mv_{k}.png"))), (16, 16), "mv_{k}");
+    }
+    for m in ["colour", "albedo", "metallic", "roughness", "normal"] {
+        assert_eq!(png_size(&a.join(format!("turntable/000_{m}.png"))), (16, 16), "{m}");
+    }
+    let asset = lgaa_render::SplatAsset::read_ply(a.join("splats.ply")).unwrap();
+    assert_eq!(asset.len(), 4 * 16 * 16);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("generate.json")).unwrap()).unwrap();
+    assert_eq!(summary["guidance"].as_f64(), Some(5.0), "{summary}");
+    assert!(summary["image"].as_str().unwrap().ends_with("red.png"), "{summary}");
+    ok(&image_run(&a2, &red, "2"));
+    let (fa, fa2) = (files(&a), files(&a2));
+    assert_eq!(fa.len(), fa2.len());
+    for ((name, x), (_, y)) in fa.iter().zip(&fa2) {
+        assert!(x == y, "{} differs between two runs with seed 2", name.display());
+    }
+    let (c, d) = (b.join("blue"), b.join("red-seed3"));
+    ok(&image_run(&c, &blue, "2"));
+    ok(&image_run(&d, &red, "3"));
+    for other in [&c, &d] {
+        for f in ["mv_0.png", "splats.ply"] {
+            assert_ne!(
+                std::fs::read(a.join(f)).unwrap(),
+                std::fs::read(other.join(f)).unwrap(),
+                "{f}: {} gave the same file",
+                other.display()
+            );
+        }
+    }
 }
