@@ -4,9 +4,13 @@
 //! `cat(x_t, z_0)`, domain batching and CaPE poses), the wrapped streams reproduce both priors
 //! exactly at initialisation, a non-zero Switcher exchanges features in the documented alignment
 //! (closed form: reference frames untouched, domains stacked into channels), gradients reach every
-//! trainable parameter and no frozen one, and bad combinations or missing conditions are errors
-//! that name the problem.
+//! trainable parameter and no frozen one, bad combinations or missing conditions are errors
+//! that name the problem, and ImageDream + IDArb with non-zero adapter weights matches a plain
+//! PyTorch reference forward and backward (tests/reference/lgaa_priors_reference.py).
 
+mod common;
+
+use common::compare;
 use lgaa_autodiff::{no_grad, Var};
 use lgaa_models::lgaa::{Conditioning, APPEARANCE_PRIOR_PREFIX, GEOMETRY_PRIOR_PREFIX};
 use lgaa_models::unet::{idarb_pose, imagedream_frames};
@@ -503,3 +507,84 @@ fn paper_image_config_builds_in_meta_mode() {
     assert!(count(&format!("{GEOMETRY_PRIOR_PREFIX}.")) > mvdream);
     assert!(count(&format!("{APPEARANCE_PRIOR_PREFIX}.")) > 0);
 }
+
+/// Loads the fixture tensors of `name`: (weights, io) split by the `input/`, `output/`, `grad/`
+/// prefixes.
+fn fixture(
+    name: &str,
+) -> (
+    std::collections::BTreeMap<String, Tensor>,
+    std::collections::BTreeMap<String, Tensor>,
+) {
+    let st = lgaa_tensor::safetensors::load(common::fixtures_dir().join(name)).unwrap();
+    let (mut w, mut io) = (std::collections::BTreeMap::new(), std::collections::BTreeMap::new());
+    for (k, v) in st.tensors {
+        if k.contains('/') {
+            io.insert(k, v);
+        } else {
+            w.insert(k, v);
+        }
+    }
+    (w, io)
+}
+
+/// Forward and gradient parity of ImageDream + IDArb with non-zero zero convs and switchers
+/// against tests/reference/lgaa_priors_reference.py (plain PyTorch, float64, the priors' weights of
+/// models_imagedream / models_idarb): the final geometry view frames and stacked appearance
+/// features, and the gradients of `Σ g·up_g + Σ a·up_a` w.r.t. zero convs and switchers of both
+/// branches. Tolerance: worst `|ours − ref| / (|ref| + 0.01·max|ref|)` ≤ 2e-4 forward (observed
+/// 4.5e-5), 5e-4 gradients (observed 9.2e-5); f32 compute.
+#[test]
+fn imagedream_idarb_streams_and_gradients_match_torch() {
+    let (mut weights, _) = fixture("models_imagedream.safetensors");
+    let (idarb, _) = fixture("models_idarb.safetensors");
+    for (k, v) in idarb {
+        weights.insert(format!("appearance_prior.{k}"), v);
+    }
+    let (adapter, io) = fixture("lgaa_priors.safetensors");
+    weights.extend(adapter);
+    let cfg = config(GeometryPrior::ImageDream, AppearancePrior::IdArb);
+    let store = ParamStore::from_tensors(weights, "fixtures").with_init_seed(3).unwrap();
+    let model = LgaaModel::new(&cfg, &store).unwrap();
+    let cond = Conditioning {
+        image_features: Some(io["input/image_features"].clone()),
+        reference_latent: None,
+        clean_latents: Some(io["input/clean"].clone()),
+        domain_context: Some(io["input/domain_context"].clone()),
+        poses: Some(io["input/poses"].clone()),
+        ..Conditioning::text(&io["input/context"])
+    };
+    let f = model
+        .features_from_latent(&io["input/x_t"], &io["input/cameras"], 300, &cond)
+        .unwrap();
+    let g = model.view_frames(f.geometry.last().unwrap(), 1).unwrap();
+    let a = model
+        .stack_domains(f.appearance.as_ref().unwrap().last().unwrap())
+        .unwrap();
+    let mut fails: Vec<String> = [
+        compare("geometry", g.value(), &io["output/geometry"], 2e-4),
+        compare("appearance", a.value(), &io["output/appearance"], 2e-4),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    let up = |k: &str| Var::constant(io[k].to_dtype(DType::F32).unwrap());
+    let loss = g
+        .mul(&up("input/up_geometry"))
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .add(&a.mul(&up("input/up_appearance")).unwrap().sum_all().unwrap())
+        .unwrap();
+    let grads = loss.backward().unwrap();
+    let mut checked = 0;
+    for (k, want) in io.iter().filter(|(k, _)| k.starts_with("grad/")) {
+        let name = &k["grad/".len()..];
+        let got = grads.get(&store.get(name).unwrap()).unwrap();
+        fails.extend(compare(name, got, want, 5e-4));
+        checked += 1;
+    }
+    assert_eq!(checked, 8);
+    assert!(fails.is_empty(), "{}", fails.join("\n"));
+}
+
