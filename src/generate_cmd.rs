@@ -349,10 +349,7 @@ fn save_rgb(path: &Path, data: &[f32], w: usize, h: usize) -> Result<(), String>
 
 /// The run's text contexts of `prompt` and of the empty prompt (`[1, 77, D]`; zeros without a
 /// text tower) and IDArb's domain contexts (with a text tower and an IDArb prior).
-fn contexts(
-    l: &Loaded,
-    prompt: &str,
-) -> Result<(Tensor, Tensor, Option<Tensor>), String> {
+fn contexts(l: &Loaded, prompt: &str) -> Result<(Tensor, Tensor, Option<Tensor>), String> {
     let err = |e: lgaa_tensor::Error| e.to_string();
     let mc = &l.model.config;
     match &l.text {
@@ -387,15 +384,18 @@ fn contexts(
 fn image_prompt(l: &Loaded, rgb: &[u8], side: usize) -> Result<ImagePrompt, String> {
     let err = |e: lgaa_tensor::Error| e.to_string();
     let mc = &l.model.config;
-    let encoder =
-        lgaa_train::lgaa_task::image_encoder(&l.cfg, mc, &l.store).map_err(err)?;
+    let encoder = lgaa_train::lgaa_task::image_encoder(&l.cfg, mc, &l.store).map_err(err)?;
     let features = match &encoder {
         Some(e) => e.encode_rgb8(&[(rgb, side, side)]).map_err(err)?,
         None => lgaa_train::lgaa_task::reference_features(
             None,
             mc,
-            &Tensor::zeros(&[1, 3, 1, 1], lgaa_tensor::DType::F32, &lgaa_tensor::Device::Cpu)
-                .map_err(err)?,
+            &Tensor::zeros(
+                &[1, 3, 1, 1],
+                lgaa_tensor::DType::F32,
+                &lgaa_tensor::Device::Cpu,
+            )
+            .map_err(err)?,
         )
         .map_err(err)?,
     };
@@ -444,11 +444,7 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
         // ImageDream is conditioned by the image; its text is the empty prompt.
         Condition::Image(_) => String::new(),
     };
-    let l = load(
-        &args.checkpoint,
-        args.config.as_deref(),
-        image.is_none(),
-    )?;
+    let l = load(&args.checkpoint, args.config.as_deref(), image.is_none())?;
     if let Some(t) = &l.text {
         if t.tokenizer.tokenize(&prompt).truncated {
             eprintln!(
@@ -504,14 +500,9 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
         gcfg.seed
     );
     let mut bar = lgaa_train::Progress::new("generate", gcfg.steps as u64);
-    let g = generate_with(
-        &l.model,
-        &l.vae,
-        &p,
-        &cameras,
-        &gcfg,
-        &mut |_, _| bar.inc(1, ""),
-    )
+    let g = generate_with(&l.model, &l.vae, &p, &cameras, &gcfg, &mut |_, _| {
+        bar.inc(1, "")
+    })
     .map_err(err)?;
     bar.finish("");
 

@@ -466,24 +466,38 @@ fn generate_from_an_image_writes_every_output_and_is_deterministic() {
     disc(&blue, [30, 30, 200]);
     let (a, a2) = (b.join("red-a"), b.join("red-b"));
     let log = ok(&image_run(&a, &red, "2"));
-    assert!(log.contains("imagedream") && log.contains("guidance 5"), "{log}");
+    assert!(
+        log.contains("imagedream") && log.contains("guidance 5"),
+        "{log}"
+    );
     for k in 0..4 {
         assert_eq!(png_size(&a.join(format!("mv_{k}.png"))), (16, 16), "mv_{k}");
     }
     for m in ["colour", "albedo", "metallic", "roughness", "normal"] {
-        assert_eq!(png_size(&a.join(format!("turntable/000_{m}.png"))), (16, 16), "{m}");
+        assert_eq!(
+            png_size(&a.join(format!("turntable/000_{m}.png"))),
+            (16, 16),
+            "{m}"
+        );
     }
     let asset = lgaa_render::SplatAsset::read_ply(a.join("splats.ply")).unwrap();
     assert_eq!(asset.len(), 4 * 16 * 16);
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(a.join("generate.json")).unwrap()).unwrap();
     assert_eq!(summary["guidance"].as_f64(), Some(5.0), "{summary}");
-    assert!(summary["image"].as_str().unwrap().ends_with("red.png"), "{summary}");
+    assert!(
+        summary["image"].as_str().unwrap().ends_with("red.png"),
+        "{summary}"
+    );
     ok(&image_run(&a2, &red, "2"));
     let (fa, fa2) = (files(&a), files(&a2));
     assert_eq!(fa.len(), fa2.len());
     for ((name, x), (_, y)) in fa.iter().zip(&fa2) {
-        assert!(x == y, "{} differs between two runs with seed 2", name.display());
+        assert!(
+            x == y,
+            "{} differs between two runs with seed 2",
+            name.display()
+        );
     }
     let (c, d) = (b.join("blue"), b.join("red-seed3"));
     ok(&image_run(&c, &blue, "2"));

@@ -201,7 +201,11 @@ fn lgaa_runs_on_the_sample_at_the_step_nearest_150() {
     // IDArb's condition latents are that step's x̂_0 = (x_t − √(1 − ᾱ)·ε̂) / √ᾱ.
     let ab = NoiseSchedule::default().alpha_bar(141).unwrap();
     let x0 = seen
-        .sub(&eps(&model, &seen, 141, &cond, &cams).scale((1.0 - ab).sqrt()).unwrap())
+        .sub(
+            &eps(&model, &seen, 141, &cond, &cams)
+                .scale((1.0 - ab).sqrt())
+                .unwrap(),
+        )
         .unwrap()
         .scale(1.0 / ab.sqrt())
         .unwrap();
@@ -209,15 +213,14 @@ fn lgaa_runs_on_the_sample_at_the_step_nearest_150() {
         clean_latents: Some(x0.clone()),
         ..Conditioning::text(ctx)
     };
-    let want = no_grad(|| model.forward_from_latent(&seen, &cams, 141, &with_x0(&cond))).unwrap();
+    let want = no_grad(|| model.forward_from_latent(&seen, &cams, 141, with_x0(&cond))).unwrap();
     for ((name, a), (_, b)) in g.splats.fields().into_iter().zip(want.fields()) {
         assert_eq!(vals(a.value()), vals(b.value()), "splat field {name}");
     }
     // The condition reaches LGAA: the empty prompt's context gives other splats.
-    let other = no_grad(|| {
-        model.forward_from_latent(&seen, &cams, 141, &with_x0(&embed("").unwrap()))
-    })
-    .unwrap();
+    let other =
+        no_grad(|| model.forward_from_latent(&seen, &cams, 141, with_x0(&embed("").unwrap())))
+            .unwrap();
     assert_ne!(
         vals(other.positions.value()),
         vals(g.splats.positions.value())
@@ -374,18 +377,23 @@ fn image_guidance_conditions_on_the_reference_frame_and_image_tokens() {
     let e = generate_with(
         &model,
         &vae,
-        &Prompt { image: None, ..p.clone() },
+        &Prompt {
+            image: None,
+            ..p.clone()
+        },
         &cams,
         &cfg,
         &mut |_, _| {},
     )
     .unwrap_err()
     .to_string();
-    assert!(e.contains("ImageDream") && e.contains("image condition"), "{e}");
+    assert!(
+        e.contains("ImageDream") && e.contains("image condition"),
+        "{e}"
+    );
     let (text_model, text_vae, _) = setup();
     let e = generate_with(&text_model, &text_vae, &p, &cams, &cfg, &mut |_, _| {})
         .unwrap_err()
         .to_string();
     assert!(e.contains("MVDream"), "{e}");
 }
-

@@ -394,7 +394,9 @@ fn paper_config_builds_in_meta_mode_and_reports_its_size() {
         serde_json::from_value(meta["paper_keys"].clone()).unwrap();
     assert_eq!(
         appearance,
-        want.values().map(|s| s.iter().product::<usize>()).sum::<usize>()
+        want.values()
+            .map(|s| s.iter().product::<usize>())
+            .sum::<usize>()
     );
     assert_eq!(total, geometry + appearance + vae + trainable);
     assert_eq!(

@@ -239,8 +239,7 @@ fn idarb_gets_noisy_and_clean_latents_per_domain_and_camera_poses() {
                 &Var::constant(Tensor::from_vec(inp.clone(), &[V * 3, 8, h, h]).unwrap()),
                 &Tensor::full(600.0, &[V * 3], DType::F32, &Device::Cpu).unwrap(),
                 Some(&Var::constant(
-                    Tensor::from_vec(ctx.clone(), &[V * 3, 6, cfg.appearance.context_dim])
-                        .unwrap(),
+                    Tensor::from_vec(ctx.clone(), &[V * 3, 6, cfg.appearance.context_dim]).unwrap(),
                 )),
                 None,
                 V,
@@ -298,7 +297,10 @@ fn switcher_aligns_reference_frames_and_stacked_domains() {
         .unwrap();
     let g = vals(&feat.geometry_prior.middle);
     let a = vals(&feat.appearance_prior.as_ref().unwrap().middle);
-    let (gs, as_) = (vals(&feat.geometry[0]), vals(feat.appearance.as_ref().unwrap().first().unwrap()));
+    let (gs, as_) = (
+        vals(&feat.geometry[0]),
+        vals(feat.appearance.as_ref().unwrap().first().unwrap()),
+    );
     let hw = {
         let s = feat.geometry_prior.middle.shape();
         s[2] * s[3]
@@ -331,8 +333,7 @@ fn switcher_aligns_reference_frames_and_stacked_domains() {
                     for k in 0..c {
                         want += wa[row * c + k] as f64 * g[(v * c + k) * hw + p] as f64;
                     }
-                    worst =
-                        worst.max((as_[((v * t + d) * c + o) * hw + p] as f64 - want).abs());
+                    worst = worst.max((as_[((v * t + d) * c + o) * hw + p] as f64 - want).abs());
                 }
             }
         }
@@ -377,15 +378,28 @@ fn gradients_reach_every_trainable_parameter_and_no_frozen_one_for_every_pair() 
                 "{what}: {n}: zero or non-finite gradient"
             );
         }
-        assert_eq!(g.len(), trainable.len(), "{what}: a frozen weight has a gradient");
+        assert_eq!(
+            g.len(),
+            trainable.len(),
+            "{what}: a frozen weight has a gradient"
+        );
     }
 }
 
 #[test]
 fn parameter_names_keep_the_prefix_scheme() {
     let store = ParamStore::random(1);
-    LgaaModel::new(&config(GeometryPrior::ImageDream, AppearancePrior::IdArb), &store).unwrap();
-    let names: Vec<String> = store.params().unwrap().into_iter().map(|p| p.name).collect();
+    LgaaModel::new(
+        &config(GeometryPrior::ImageDream, AppearancePrior::IdArb),
+        &store,
+    )
+    .unwrap();
+    let names: Vec<String> = store
+        .params()
+        .unwrap()
+        .into_iter()
+        .map(|p| p.name)
+        .collect();
     let has = |n: &str| names.iter().any(|x| x == n);
     assert!(has(&format!("{GEOMETRY_PRIOR_PREFIX}.image_embed.latents")));
     assert!(has(&format!(
@@ -394,15 +408,22 @@ fn parameter_names_keep_the_prefix_scheme() {
     assert!(has(&format!(
         "{APPEARANCE_PRIOR_PREFIX}.middle_block.1.transformer_blocks.0.attn_mv.to_q.weight"
     )));
-    assert!(!has(&format!("{APPEARANCE_PRIOR_PREFIX}.camera_embed.0.weight")));
+    assert!(!has(&format!(
+        "{APPEARANCE_PRIOR_PREFIX}.camera_embed.0.weight"
+    )));
     // IDArb reads 8 channels; the Switcher and the appearance decoder read 3 stacked domains.
     let shape = |n: &str| store.get(n).unwrap().shape().to_vec();
     assert_eq!(
-        shape(&format!("{APPEARANCE_PRIOR_PREFIX}.input_blocks.0.0.weight"))[1],
+        shape(&format!(
+            "{APPEARANCE_PRIOR_PREFIX}.input_blocks.0.0.weight"
+        ))[1],
         8
     );
     assert_eq!(shape("lgaa.switcher.0.to_geometry.weight"), [64, 192, 1, 1]);
-    assert_eq!(shape("lgaa.switcher.0.to_appearance.weight"), [192, 64, 1, 1]);
+    assert_eq!(
+        shape("lgaa.switcher.0.to_appearance.weight"),
+        [192, 64, 1, 1]
+    );
     assert_eq!(shape("lgaa.decoder_appearance.proj.weight")[1], 3 * 32);
 }
 
@@ -419,7 +440,10 @@ fn bad_prior_combinations_and_missing_conditions_are_errors() {
         geometry_kind: GeometryPrior::ImageDream,
         ..base.clone()
     });
-    assert!(e.contains("imagedream") && e.contains("image prompt"), "{e}");
+    assert!(
+        e.contains("imagedream") && e.contains("image prompt"),
+        "{e}"
+    );
     let e = err(LgaaConfig {
         prior: UNetConfig::imagedream_tiny(),
         ..base.clone()
@@ -452,11 +476,17 @@ fn bad_prior_combinations_and_missing_conditions_are_errors() {
         let e = GeometryPrior::parse("model.geometry_prior", bad)
             .unwrap_err()
             .to_string();
-        assert!(e.contains("model.geometry_prior") && e.contains("imagedream"), "{e}");
+        assert!(
+            e.contains("model.geometry_prior") && e.contains("imagedream"),
+            "{e}"
+        );
         let e = AppearancePrior::parse("model.appearance_kind", bad)
             .unwrap_err()
             .to_string();
-        assert!(e.contains("model.appearance_kind") && e.contains("idarb"), "{e}");
+        assert!(
+            e.contains("model.appearance_kind") && e.contains("idarb"),
+            "{e}"
+        );
     }
 
     // Missing conditions.
@@ -485,7 +515,10 @@ fn bad_prior_combinations_and_missing_conditions_are_errors() {
         .map(|_| ())
         .unwrap_err()
         .to_string();
-    assert!(e.contains("domain context") && e.contains("[3, L, 24]"), "{e}");
+    assert!(
+        e.contains("domain context") && e.contains("[3, L, 24]"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -517,7 +550,10 @@ fn fixture(
     std::collections::BTreeMap<String, Tensor>,
 ) {
     let st = lgaa_tensor::safetensors::load(common::fixtures_dir().join(name)).unwrap();
-    let (mut w, mut io) = (std::collections::BTreeMap::new(), std::collections::BTreeMap::new());
+    let (mut w, mut io) = (
+        std::collections::BTreeMap::new(),
+        std::collections::BTreeMap::new(),
+    );
     for (k, v) in st.tensors {
         if k.contains('/') {
             io.insert(k, v);
@@ -544,7 +580,9 @@ fn imagedream_idarb_streams_and_gradients_match_torch() {
     let (adapter, io) = fixture("lgaa_priors.safetensors");
     weights.extend(adapter);
     let cfg = config(GeometryPrior::ImageDream, AppearancePrior::IdArb);
-    let store = ParamStore::from_tensors(weights, "fixtures").with_init_seed(3).unwrap();
+    let store = ParamStore::from_tensors(weights, "fixtures")
+        .with_init_seed(3)
+        .unwrap();
     let model = LgaaModel::new(&cfg, &store).unwrap();
     let cond = Conditioning {
         image_features: Some(io["input/image_features"].clone()),
@@ -574,7 +612,12 @@ fn imagedream_idarb_streams_and_gradients_match_torch() {
         .unwrap()
         .sum_all()
         .unwrap()
-        .add(&a.mul(&up("input/up_appearance")).unwrap().sum_all().unwrap())
+        .add(
+            &a.mul(&up("input/up_appearance"))
+                .unwrap()
+                .sum_all()
+                .unwrap(),
+        )
         .unwrap();
     let grads = loss.backward().unwrap();
     let mut checked = 0;
@@ -587,4 +630,3 @@ fn imagedream_idarb_streams_and_gradients_match_torch() {
     assert_eq!(checked, 8);
     assert!(fails.is_empty(), "{}", fails.join("\n"));
 }
-

@@ -181,8 +181,7 @@ impl ClipImageEncoder {
                 out
             })
             .collect();
-        let refs: Vec<(&[u8], usize, usize)> =
-            rgb.iter().map(|d| (d.as_slice(), w, h)).collect();
+        let refs: Vec<(&[u8], usize, usize)> = rgb.iter().map(|d| (d.as_slice(), w, h)).collect();
         self.encode_rgb8(&refs)
     }
 }

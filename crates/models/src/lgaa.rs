@@ -299,7 +299,11 @@ impl LgaaConfig {
 
     /// CPU-sized image-to-3D: tiny ImageDream + tiny IDArb.
     pub fn tiny_image() -> LgaaConfig {
-        LgaaConfig::new(Scale::Tiny, GeometryPrior::ImageDream, AppearancePrior::IdArb)
+        LgaaConfig::new(
+            Scale::Tiny,
+            GeometryPrior::ImageDream,
+            AppearancePrior::IdArb,
+        )
     }
 
     /// Side of the latents (`image_size / f`).
@@ -338,7 +342,7 @@ impl LgaaConfig {
         }
         let f = 1usize << (self.vae.ch_mult.len() - 1);
         let g = 1usize << (self.prior.channel_mult.len().saturating_sub(1));
-        if self.image_size == 0 || self.image_size % (f * g) != 0 {
+        if self.image_size == 0 || !self.image_size.is_multiple_of(f * g) {
             return bad(format!("image_size {} must be a positive multiple of {} (VAE factor {f} × UNet factor {g})", self.image_size, f * g));
         }
         let z = self.vae.z_channels;
@@ -768,7 +772,10 @@ fn repeat_rows(t: &Tensor, k: usize) -> Result<Tensor> {
     wide[1] = k;
     let mut out = s.clone();
     out[0] *= k;
-    t.reshape(&one)?.broadcast_to(&wide)?.contiguous()?.reshape(&out)
+    t.reshape(&one)?
+        .broadcast_to(&wide)?
+        .contiguous()?
+        .reshape(&out)
 }
 
 /// `[R, …] → [n·R, …]`: the whole block of rows repeated `n` times (rows innermost).
@@ -780,7 +787,10 @@ fn tile_rows(t: &Tensor, n: usize) -> Result<Tensor> {
     wide[0] = n;
     let mut out = s.clone();
     out[0] *= n;
-    t.reshape(&one)?.broadcast_to(&wide)?.contiguous()?.reshape(&out)
+    t.reshape(&one)?
+        .broadcast_to(&wide)?
+        .contiguous()?
+        .reshape(&out)
 }
 
 impl LgaaModel {
@@ -918,8 +928,12 @@ impl LgaaModel {
     }
 
     fn noised(&self, latents: &Tensor, t: usize, noise_seed: u64) -> Result<Tensor> {
-        let eps =
-            NoiseSchedule::noise(noise_seed, latents.shape(), latents.dtype(), latents.device())?;
+        let eps = NoiseSchedule::noise(
+            noise_seed,
+            latents.shape(),
+            latents.dtype(),
+            latents.device(),
+        )?;
         self.schedule.add_noise(latents, &eps, t)
     }
 
@@ -1035,9 +1049,10 @@ impl LgaaModel {
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let a = &self.config.appearance;
         let (v, b) = (self.config.num_views, cameras.shape()[0]);
-        let d = a.domains.as_ref().ok_or_else(|| {
-            Error::arg("LgaaModel", "the IDArb appearance prior has no domains")
-        })?;
+        let d = a
+            .domains
+            .as_ref()
+            .ok_or_else(|| Error::arg("LgaaModel", "the IDArb appearance prior has no domains"))?;
         let (nt, n) = (d.num_domains, x_t.shape()[0]);
         let clean = cond.clean_latents.as_ref().ok_or_else(|| {
             Error::arg(
@@ -1078,11 +1093,7 @@ impl LgaaModel {
                 if p.shape() != [b, v, d.pose_dim] {
                     return Err(Error::shape(
                         "LgaaModel",
-                        format!(
-                            "poses {:?}: expected [{b}, {v}, {}]",
-                            p.shape(),
-                            d.pose_dim
-                        ),
+                        format!("poses {:?}: expected [{b}, {v}, {}]", p.shape(), d.pose_dim),
                     ));
                 }
                 p.to_dtype(x_t.dtype())?
@@ -1241,7 +1252,7 @@ impl LgaaModel {
     pub fn stack_domains(&self, x: &Var) -> Result<Var> {
         let t = self.config.appearance_domains();
         let s = x.shape().to_vec();
-        if s.len() != 4 || s[0] % t != 0 {
+        if s.len() != 4 || !s[0].is_multiple_of(t) {
             return Err(Error::shape(
                 "LgaaModel::stack_domains",
                 format!("{s:?}: expected [B·V·{t}, C, h, w]"),

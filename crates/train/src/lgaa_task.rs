@@ -32,7 +32,7 @@ use lgaa_autodiff::Var;
 use lgaa_data::{Buffer, Dataset, Sample};
 use lgaa_losses::lpips::Lpips;
 use lgaa_losses::{bce, mse, ssim_loss, SsimVariant};
-use lgaa_models::lgaa::{IDARB_DOMAIN_PROMPTS, Scale};
+use lgaa_models::lgaa::{Scale, IDARB_DOMAIN_PROMPTS};
 use lgaa_models::unet::idarb_pose;
 use lgaa_models::{
     AppearancePrior, Conditioning, GeometryPrior, LgaaConfig, LgaaModel, ParamStore, Splats,
@@ -589,7 +589,8 @@ impl LgaaTask {
             cond.poses = Some(idarb_poses(&cams[..4])?);
         }
         Ok((
-            self.model.forward(&images, &cameras, t, noise_seed, &cond)?,
+            self.model
+                .forward(&images, &cameras, t, noise_seed, &cond)?,
             cams,
         ))
     }
@@ -913,7 +914,10 @@ pub fn domain_contexts(contexts: &HashMap<String, Tensor>) -> Result<Tensor> {
         .iter()
         .map(|p| {
             contexts.get(*p).ok_or_else(|| {
-                Error::arg("lgaa-train", format!("no embedding of the IDArb prompt `{p}`"))
+                Error::arg(
+                    "lgaa-train",
+                    format!("no embedding of the IDArb prompt `{p}`"),
+                )
             })
         })
         .collect::<Result<_>>()?;

@@ -313,11 +313,15 @@ fn every_prior_pair_trains_and_imagedream_reads_the_reference_view() {
         );
         assert!(ok, "{g} + {a}:\n{log}");
         assert!(
-            dir.join("checkpoints/step-00000002/params.safetensors").is_file(),
+            dir.join("checkpoints/step-00000002/params.safetensors")
+                .is_file(),
             "{g} + {a}: no checkpoint"
         );
         let l = first_loss(&dir);
-        assert!(l.as_f64().is_some_and(f64::is_finite), "{g} + {a}: loss {l}");
+        assert!(
+            l.as_f64().is_some_and(f64::is_finite),
+            "{g} + {a}: loss {l}"
+        );
         losses.push(l);
     }
     // Different priors, different losses on the same data and seed.
