@@ -486,6 +486,8 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
         uncond_context: Some(uncond),
         image: image_prompt,
         domain_context,
+        // The poses of the orbit's real centres, as training uses the views' (radius 2 here).
+        poses: Some(lgaa_train::lgaa_task::idarb_poses(&cams).map_err(err)?),
     };
     eprintln!(
         "lgaa generate: {} ({} views at {}², model.config = {}, {} + {}), {} DDIM steps, guidance {}, seed {}",

@@ -329,6 +329,7 @@ fn image_guidance_conditions_on_the_reference_frame_and_image_tokens() {
             latent: latent.clone(),
         }),
         domain_context: None,
+        poses: None,
     };
     let cfg = GenerateConfig {
         steps: 4,

@@ -113,6 +113,9 @@ pub struct Prompt {
     pub image: Option<ImagePrompt>,
     /// IDArb's domain contexts `[T, L, context_dim]` ([`crate::lgaa::Conditioning::domain_context`]).
     pub domain_context: Option<Tensor>,
+    /// IDArb's CaPE poses `[1, V, pose_dim]` of the cameras' real centres
+    /// ([`crate::lgaa::Conditioning::poses`]; `None` derives them from the unit-length camera input).
+    pub poses: Option<Tensor>,
 }
 
 /// ImageDream's image condition: the reference image's CLIP features and clean latent. The
@@ -203,6 +206,7 @@ pub fn generate(
             .transpose()?,
         image: None,
         domain_context: None,
+        poses: None,
     };
     generate_with(model, vae, &p, cameras, cfg, on_step)
 }
@@ -280,6 +284,7 @@ pub fn generate_with(
         image_features: image.as_ref().map(|i| i.0.clone()),
         reference_latent: image.map(|i| i.1),
         domain_context: p.domain_context.clone(),
+        poses: p.poses.clone(),
         ..Conditioning::text(&context)
     };
     let cond = conditioning(
