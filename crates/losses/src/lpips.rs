@@ -8,7 +8,9 @@
 
 use crate::weights::Trunk;
 use lgaa_autodiff::Var;
-use lgaa_tensor::{safetensors, Conv2dParams, DType, Error, Pool2dParams, Result, Tensor};
+use lgaa_tensor::{
+    safetensors, Conv2dParams, DType, Device, Error, Pool2dParams, Result, Tensor,
+};
 use std::path::Path;
 
 const SHIFT: [f64; 3] = [-0.030, -0.088, -0.188];
@@ -237,7 +239,16 @@ impl Lpips {
 
     /// A copy computing in `dtype` (f64 for finite-difference checks).
     pub fn to_dtype(&self, dtype: DType) -> Result<Lpips> {
-        let c = |v: &Var| -> Result<Var> { Ok(Var::constant(v.value().to_dtype(dtype)?)) };
+        self.map_weights(&|t| t.to_dtype(dtype))
+    }
+
+    /// A copy with its weights on `device` (images on that device then stay there).
+    pub fn to_device(&self, device: &Device) -> Result<Lpips> {
+        self.map_weights(&|t| t.to_device(device))
+    }
+
+    fn map_weights(&self, f: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Lpips> {
+        let c = |v: &Var| -> Result<Var> { Ok(Var::constant(f(v.value())?)) };
         let layers = self
             .layers
             .iter()

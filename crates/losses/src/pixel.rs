@@ -57,9 +57,14 @@ pub fn l1(pred: &Var, target: &Var, weight: Option<&Tensor>) -> Result<Var> {
 pub fn bce(p: &Var, y: &Var, weight: Option<&Tensor>) -> Result<Var> {
     same_shape("bce", p, y)?;
     let pv = p.value();
-    // One pass; NaN fails the range test too.
+    // One pass; NaN fails the range test too. On CPU only: on another device the check would
+    // read the whole tensor back (a NaN there still shows in the loss, which the caller checks).
     if let Some((i, v)) = pv
-        .to_vec_f64()?
+        .device()
+        .is_cpu()
+        .then(|| pv.to_vec_f64())
+        .transpose()?
+        .unwrap_or_default()
         .into_iter()
         .enumerate()
         .find(|(_, v)| !(0.0..=1.0).contains(v))

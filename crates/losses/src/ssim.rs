@@ -18,7 +18,7 @@
 
 use crate::filter::{filter2d, filter2d_adjoint, gaussian_window, Border};
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
-use lgaa_tensor::{DType, Device, Error, Result, Tensor};
+use lgaa_tensor::{Conv2dParams, DType, Device, Error, PadMode, Result, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -223,9 +223,64 @@ impl CustomOp for SsimOp {
     }
 }
 
-/// The SSIM map `[B, C, H, W]` of two images in [0, 1], differentiable in both.
+/// The SSIM map `[B, C, H, W]` of two images in [0, 1], differentiable in both. CPU tensors take
+/// the fused f64 kernel; tensors on another device are computed there with engine ops (the same
+/// padding and separable window as depthwise convolutions, in the tensors' dtype), so the data
+/// never leaves the device.
 pub fn ssim_map(x: &Var, y: &Var, variant: SsimVariant) -> Result<Var> {
+    if !x.value().device().is_cpu() || !y.value().device().is_cpu() {
+        return ssim_map_engine(x, y, variant);
+    }
     Ok(apply_custom(Arc::new(SsimOp { variant }), &[x, y])?.remove(0))
+}
+
+/// [`ssim_map`] through engine ops: the five moments blurred in one batch of planes (pad, then the
+/// horizontal and vertical 11-tap passes as convolutions), then the map's formula elementwise.
+fn ssim_map_engine(x: &Var, y: &Var, variant: SsimVariant) -> Result<Var> {
+    let (planes, h, w) = check("ssim", x.value(), y.value())?;
+    let (dt, dev) = (x.value().dtype(), x.value().device().clone());
+    let r = WINDOW / 2;
+    let mode = match variant.border() {
+        Border::Zero => PadMode::Zero,
+        Border::Reflect101 => {
+            if h <= r || w <= r {
+                return Err(Error::shape(
+                    "ssim",
+                    format!("reflect padding by {r} needs images larger than {r}×{r}, got {h}×{w}"),
+                ));
+            }
+            PadMode::Reflect
+        }
+    };
+    let taps = gaussian_window(WINDOW, SIGMA);
+    let kernel = |shape: &[usize]| -> Result<Var> {
+        Ok(Var::constant(
+            Tensor::from_vec(taps.clone(), shape)?
+                .to_dtype(dt)?
+                .to_device(&dev)?,
+        ))
+    };
+    let (kx, ky) = (kernel(&[1, 1, 1, WINDOW])?, kernel(&[1, 1, WINDOW, 1])?);
+    let flat = |t: &Var| t.reshape(&[planes, 1, h, w]);
+    let (xf, yf) = (flat(x)?, flat(y)?);
+    let stacked = Var::cat(
+        &[&xf, &yf, &xf.mul(&xf)?, &yf.mul(&yf)?, &xf.mul(&yf)?],
+        0,
+    )?;
+    let p = Conv2dParams::default();
+    let blurred = stacked
+        .pad2d(r, r, r, r, mode)?
+        .conv2d(&kx, None, p)?
+        .conv2d(&ky, None, p)?;
+    let m = |i: usize| blurred.narrow(0, i * planes, planes);
+    let (mx, my, m11, m22, m12) = (m(0)?, m(1)?, m(2)?, m(3)?, m(4)?);
+    let (mxx, myy, mxy) = (mx.mul(&mx)?, my.mul(&my)?, mx.mul(&my)?);
+    let a1 = mxy.scale(2.0)?.add_scalar(C1)?;
+    let a2 = m12.sub(&mxy)?.scale(2.0)?.add_scalar(C2)?;
+    let b1 = mxx.add(&myy)?.add_scalar(C1)?;
+    let b2 = m11.sub(&mxx)?.add(&m22.sub(&myy)?)?.add_scalar(C2)?;
+    let den = b1.mul(&b2)?.add_scalar(variant.eps())?;
+    a1.mul(&a2)?.div(&den)?.reshape(x.shape())
 }
 
 /// The variant's SSIM loss (see [`SsimVariant`]).

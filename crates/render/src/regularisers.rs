@@ -54,8 +54,16 @@ pub fn depth_to_normal(depth: &Var, cameras: &[Camera]) -> Result<Var> {
             .map(|i| ((i / w) as f64 + 0.5 - cam.cy) / cam.fy)
             .collect();
         let dt = depth.value().dtype();
-        let gx = Var::constant(Tensor::from_vec(gx, &[1, 1, h, w])?.to_dtype(dt)?);
-        let gy = Var::constant(Tensor::from_vec(gy, &[1, 1, h, w])?.to_dtype(dt)?);
+        let gx = Var::constant(
+            Tensor::from_vec(gx, &[1, 1, h, w])?
+                .to_dtype(dt)?
+                .to_device(depth.value().device())?,
+        );
+        let gy = Var::constant(
+            Tensor::from_vec(gy, &[1, 1, h, w])?
+                .to_dtype(dt)?
+                .to_device(depth.value().device())?,
+        );
         let p = [z.mul(&gx)?, z.mul(&gy)?, z.clone()];
         // Central differences on the interior: along x (u) and along y (v).
         let du: Vec<Var> = p

@@ -59,9 +59,8 @@ pub fn run(args: &[String]) -> Result<()> {
         source: e,
     })?;
     let (cfg, table) = from_toml::<TrainConfig>(&text, &path.display().to_string(), &sets)?;
-    if cfg.run.device != "cpu" {
-        return Err(Error::arg("config", format!("run.device = `{}`: only `cpu` trains today (the wgpu training step is a later issue)", cfg.run.device)));
-    }
+    // Checked before the dataset is touched (a synthetic one may be written next).
+    crate::lgaa_task::train_device(&cfg)?;
     let dataset = crate::lgaa_task::open_dataset(&cfg)?;
     let mut log = |m: String| eprintln!("lgaa-train: {m}");
     let mut task = LgaaTask::new(cfg.clone(), dataset, &mut log)?;

@@ -88,6 +88,8 @@ pub struct LgaaTask {
     lpips: Option<Lpips>,
     ssim: SsimVariant,
     lighting: Mutex<HashMap<String, Arc<InstanceLighting>>>,
+    /// `run.device`: where the parameters live and every step computes.
+    device: Device,
 }
 
 /// The priors' camera input: OpenGL-axes camera-to-world with unit-length translation, row-major.
@@ -128,6 +130,35 @@ pub fn model_config(cfg: &TrainConfig) -> Result<LgaaConfig> {
     model_cfg.switcher = cfg.model.switcher;
     model_cfg.recompute = cfg.model.recompute;
     Ok(model_cfg)
+}
+
+/// The device of `run.device`: `cpu`, or `wgpu` (the default adapter; `LGAA_ADAPTER` picks one).
+/// Stage 2's deferred shading computes on the host, so it trains on `cpu` only for now.
+pub fn train_device(cfg: &TrainConfig) -> Result<Device> {
+    match cfg.run.device.as_str() {
+        "cpu" => Ok(Device::Cpu),
+        "wgpu" if cfg.run.stage == 2 => Err(Error::arg(
+            "config",
+            "run.device = `wgpu` with run.stage = 2: the deferred-shading loss (cube-map sampling and the BRDF lookup) has no wgpu kernels yet; train stage 2 with run.device = `cpu`",
+        )),
+        "wgpu" => Device::wgpu().map_err(|e| {
+            Error::arg("config", format!("run.device = `wgpu`: no usable adapter: {e}"))
+        }),
+        other => Err(Error::arg(
+            "config",
+            format!("run.device = `{other}`: expected `cpu` or `wgpu`"),
+        )),
+    }
+}
+
+/// Moves every parameter of `store` (frozen and trainable, keeping identities) to `device`, and
+/// makes it the device of parameters created later.
+pub fn move_store(store: ParamStore, device: &Device) -> Result<ParamStore> {
+    for p in store.params()? {
+        let v = store.get(&p.name)?;
+        store.set_value(&p.name, v.value().to_device(device)?)?;
+    }
+    store.with_dtype(DType::F32, device.clone())
 }
 
 /// The parameter store of a run's frozen weights: random from `run.seed` without
@@ -201,6 +232,7 @@ impl LgaaTask {
         log: &mut dyn FnMut(String),
     ) -> Result<LgaaTask> {
         let model_cfg = model_config(&cfg)?;
+        let device = train_device(&cfg)?;
         let store = prior_store(&cfg, log)?;
         if !matches!(cfg.run.stage, 1 | 2) {
             return Err(Error::arg(
@@ -228,7 +260,7 @@ impl LgaaTask {
         let lpips = if cfg.loss.lpips > 0.0 {
             let dir = lgaa_losses::weights::default_weights_dir();
             let t = lgaa_losses::weights::Trunk::Vgg16;
-            Some(Lpips::load(dir.join(t.file_name()), t)?)
+            Some(Lpips::load(dir.join(t.file_name()), t)?.to_device(&device)?)
         } else {
             None
         };
@@ -252,6 +284,22 @@ impl LgaaTask {
                 ))
             }
         };
+        // Built on the host (the same values on every device), then moved once.
+        let (store, model, captions) = if device.is_cpu() {
+            (store, model, captions)
+        } else {
+            let store = move_store(store, &device)?;
+            let model = LgaaModel::new(&model_cfg, &store)?;
+            let captions = captions
+                .map(|c| {
+                    c.into_iter()
+                        .map(|(k, t)| Ok((k, t.to_device(&device)?)))
+                        .collect::<Result<HashMap<_, _>>>()
+                })
+                .transpose()?;
+            log(format!("training on {device:?}"));
+            (store, model, captions)
+        };
         let n = dataset.len();
         let val = cfg.data.val_objects.min(n.saturating_sub(1));
         if n - val == 0 {
@@ -269,6 +317,7 @@ impl LgaaTask {
             lighting: Mutex::new(HashMap::new()),
             prefetch: None,
             captions,
+            device,
         })
     }
 
@@ -451,10 +500,13 @@ impl LgaaTask {
 
     fn forward(&self, s: &Sample, step: u64) -> Result<(Splats, Vec<Camera>)> {
         let res = self.cfg.data.resolution;
-        let images = s.tensor(Buffer::Input)?.reshape(&[1, 4, 3, res, res])?;
+        let images = s
+            .tensor(Buffer::Input)?
+            .reshape(&[1, 4, 3, res, res])?
+            .to_device(&self.device)?;
         let cams: Vec<Camera> = s.views.iter().map(|v| v.camera.clone()).collect();
         let pc: Vec<f32> = cams[..4].iter().flat_map(prior_camera).collect();
-        let cameras = Tensor::from_vec(pc, &[1, 4, 16])?;
+        let cameras = Tensor::from_vec(pc, &[1, 4, 16])?.to_device(&self.device)?;
         let (t0, t1) = (self.cfg.loss.t_min, self.cfg.loss.t_max);
         let t = t0 + (rng::uniform(self.cfg.run.seed ^ 0x7157, step) * (t1 - t0) as f64) as usize;
         let noise_seed = rng::bits(self.cfg.run.seed ^ 0x9015e, step);
@@ -462,7 +514,7 @@ impl LgaaTask {
             None => Tensor::zeros(
                 &[1, 77, self.model_cfg.prior.context_dim],
                 DType::F32,
-                &Device::Cpu,
+                &self.device,
             )?,
             Some(c) => c
                 .get(s.caption.as_deref().unwrap_or(""))
@@ -500,7 +552,8 @@ impl LgaaTask {
             ],
             1,
         )?;
-        let bg = Var::constant(Tensor::from_vec(s.background.to_vec(), &[3])?);
+        let dev = &self.device;
+        let bg = Var::constant(Tensor::from_vec(s.background.to_vec(), &[3])?.to_device(dev)?);
         let out = render_splats(
             &one(&sp.positions, 3)?,
             &one(&sp.quaternions, 4)?,
@@ -513,21 +566,24 @@ impl LgaaTask {
         let f = &out.features;
         let rgb = f.narrow(1, 0, 3)?;
         let inv_alpha = out.alpha.scale(-1.0)?.add_scalar(1.0)?;
-        let bg4 = Var::constant(Tensor::from_vec(s.background.to_vec(), &[1, 3, 1, 1])?);
+        let bg4 = Var::constant(
+            Tensor::from_vec(s.background.to_vec(), &[1, 3, 1, 1])?.to_device(dev)?,
+        );
         let albedo = f
             .narrow(1, 3, 3)?
             .add(&inv_alpha.broadcast_mul(&bg4)?.contiguous()?)?;
         let (metal, rough) = (f.narrow(1, 6, 1)?, f.narrow(1, 7, 1)?);
-        let gt = |b| -> Result<Var> { Ok(Var::constant(s.tensor(b)?)) };
+        let gt = |b| -> Result<Var> { Ok(Var::constant(s.tensor(b)?.to_device(dev)?)) };
         let (gt_rgb, gt_alb, gt_a) = (gt(Buffer::Rgb)?, gt(Buffer::Albedo)?, gt(Buffer::Alpha)?);
         let l = &self.cfg.loss;
-        let mut parts = BTreeMap::new();
+        // The parts are read back together, once (one transfer on a device).
+        let mut part_values: Vec<(String, Tensor)> = vec![];
         let mut total: Option<Var> = None;
         let mut add = |name: &str, w: f64, v: Var| -> Result<()> {
             if w == 0.0 {
                 return Ok(());
             }
-            parts.insert(name.to_string(), v.value().to_scalar_f64()?);
+            part_values.push((name.to_string(), v.value().reshape(&[1])?));
             let term = v.scale(w)?;
             total = Some(match total.take() {
                 Some(t) => t.add(&term)?,
@@ -598,6 +654,13 @@ impl LgaaTask {
             add("shading", l.shading, self.shading_loss(s, &rendered)?)?;
         }
         let total = total.ok_or_else(|| Error::arg("config", "every loss weight is zero"))?;
+        let read = Tensor::cat(&part_values.iter().map(|p| &p.1).collect::<Vec<_>>(), 0)?
+            .to_vec_f64()?;
+        let parts: BTreeMap<String, f64> = part_values
+            .into_iter()
+            .map(|p| p.0)
+            .zip(read)
+            .collect();
         Ok((
             total,
             parts,
@@ -624,7 +687,7 @@ impl Task for LgaaTask {
 
     fn set_params(&mut self, params: &[(String, Tensor)]) -> Result<()> {
         for (n, t) in params {
-            self.store.set_value(n, t.clone())?;
+            self.store.set_value(n, t.to_device(&self.device)?)?;
         }
         // Models hold clones of the store's parameters: rebuild to see the new values (cheap: the
         // frozen weights are shared handles).
@@ -650,6 +713,12 @@ impl Task for LgaaTask {
         for i in 0..nval {
             let s = self.sample(0, i as u64, false)?;
             let (_, _, r) = lgaa_autodiff::no_grad(|| self.sample_loss(&s, step, 0))?;
+            let cpu = |t: &Tensor| t.to_device(&Device::Cpu);
+            let r = Renders {
+                rgb: cpu(&r.rgb)?,
+                albedo: cpu(&r.albedo)?,
+                alpha: cpu(&r.alpha)?,
+            };
             let (gt_rgb, gt_alb, gt_a) = (
                 s.tensor(Buffer::Rgb)?,
                 s.tensor(Buffer::Albedo)?,

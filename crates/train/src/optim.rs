@@ -73,6 +73,28 @@ fn adamw_kernel<T: FloatElem>(
     }
 }
 
+/// [`adamw_kernel`]'s update as engine ops, for tensors on a device: the same order of operations
+/// and the same constants (rounded to the tensors' dtype by the kernels), so results agree with the
+/// CPU loop to rounding. Returns the new parameter and moments.
+fn adamw_engine(
+    p: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    g: &Tensor,
+    lr: f64,
+    c: AdamWConfig,
+    step: u64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let bc1 = 1.0 - c.beta1.powi(step as i32);
+    let bc2_sqrt = (1.0 - c.beta2.powi(step as i32)).sqrt();
+    let p = p.scale(1.0 - lr * c.weight_decay)?;
+    let m = m.add(&g.sub(m)?.scale(1.0 - c.beta1)?)?;
+    let v = v.scale(c.beta2)?.add(&g.scale(1.0 - c.beta2)?.mul(g)?)?;
+    let denom = v.sqrt()?.scale(1.0 / bc2_sqrt)?.add_scalar(c.eps)?;
+    let p = p.sub(&m.div(&denom)?.scale(lr / bc1)?)?;
+    Ok((p, m, v))
+}
+
 /// One parameter's AdamW update, writing the parameter and both moments in place.
 #[allow(clippy::too_many_arguments)]
 fn update_param<T: FloatElem>(
@@ -123,6 +145,25 @@ impl AdamW {
                     ),
                 ));
             }
+            let (c, step) = (self.config, self.step);
+            let device = p.value().device().clone();
+            if !device.is_cpu() {
+                // On the parameter's device, with engine ops (the moments follow it there once,
+                // e.g. after resuming from a checkpoint).
+                let on = |t: Option<Tensor>| -> Result<Tensor> {
+                    match t {
+                        Some(t) => t.to_dtype(dt)?.to_device(&device),
+                        None => Tensor::zeros(p.shape(), dt, &device),
+                    }
+                };
+                let (m, v) = (on(self.m.remove(name))?, on(self.v.remove(name))?);
+                let g = g.to_dtype(dt)?.to_device(&device)?;
+                let (value, m, v) = adamw_engine(p.value(), &m, &v, &g, lr, c, step)?;
+                *p.value_mut() = value;
+                self.m.insert(name.clone(), m);
+                self.v.insert(name.clone(), v);
+                continue;
+            }
             let g = g.to_dtype(dt)?.to_device(&Device::Cpu)?.contiguous()?;
             let shape = p.shape().to_vec();
             let zeros = || Tensor::zeros(&shape, dt, &Device::Cpu);
@@ -138,7 +179,6 @@ impl AdamW {
             // still holds it, its storage is uniquely owned and the update runs in place; m and v
             // are owned by the optimizer and always update in place.
             let mut value = std::mem::replace(p.value_mut(), Tensor::zeros(&[], dt, &Device::Cpu)?);
-            let (c, step) = (self.config, self.step);
             if dt == DType::F32 {
                 update_param::<f32>(&mut value, &mut m, &mut v, &g, lr, c, step)?;
             } else {
@@ -159,6 +199,13 @@ pub fn clip_grad_norm(
     grads: &mut Gradients,
     max_norm: f64,
 ) -> Result<f64> {
+    let device = params
+        .iter()
+        .find_map(|(_, p)| grads.get(p))
+        .map(|g| g.device().clone());
+    if let Some(device) = device.filter(|d| !d.is_cpu()) {
+        return clip_grad_norm_engine(params, grads, max_norm, &device);
+    }
     let mut total = 0.0f64;
     for (_, p) in params {
         if let Some(g) = grads.get(p) {
@@ -179,6 +226,49 @@ pub fn clip_grad_norm(
                 grads.insert(p, g.scale(coef)?)?;
             }
         }
+    }
+    Ok(total)
+}
+
+/// [`clip_grad_norm`] for gradients on a device: the norm (f32 sums of squares) and the clip
+/// factor `min(max_norm / (total + 1e-6), 1)` stay there and scale every gradient; the norm is
+/// read back once, after the scaling was queued, for the log.
+fn clip_grad_norm_engine(
+    params: &[(String, Var)],
+    grads: &mut Gradients,
+    max_norm: f64,
+    device: &Device,
+) -> Result<f64> {
+    let mut sum: Option<Tensor> = None;
+    for (_, p) in params {
+        if let Some(g) = grads.get(p) {
+            let g = g.to_device(device)?;
+            let s = g.mul(&g)?.sum_all()?;
+            sum = Some(match sum {
+                Some(t) => t.add(&s)?,
+                None => s,
+            });
+        }
+    }
+    let Some(sum) = sum else { return Ok(0.0) };
+    let total = sum.sqrt()?;
+    if max_norm.is_finite() {
+        let coef = Tensor::full(max_norm, &[], total.dtype(), device)?
+            .div(&total.add_scalar(1e-6)?)?
+            .clamp(f64::NEG_INFINITY, 1.0)?;
+        for (_, p) in params {
+            if let Some(g) = grads.remove(p) {
+                let c = coef.to_dtype(g.dtype())?;
+                grads.insert(p, g.broadcast_mul(&c)?)?;
+            }
+        }
+    }
+    let total = total.to_scalar_f64()?;
+    if !total.is_finite() {
+        return Err(Error::arg(
+            "clip_grad_norm",
+            format!("gradient norm is {total}"),
+        ));
     }
     Ok(total)
 }
