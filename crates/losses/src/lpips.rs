@@ -8,9 +8,7 @@
 
 use crate::weights::Trunk;
 use lgaa_autodiff::Var;
-use lgaa_tensor::{
-    safetensors, Conv2dParams, DType, Device, Error, Pool2dParams, Result, Tensor,
-};
+use lgaa_tensor::{safetensors, Conv2dParams, DType, Device, Error, Pool2dParams, Result, Tensor};
 use std::path::Path;
 
 const SHIFT: [f64; 3] = [-0.030, -0.088, -0.188];

@@ -263,10 +263,7 @@ fn ssim_map_engine(x: &Var, y: &Var, variant: SsimVariant) -> Result<Var> {
     let (kx, ky) = (kernel(&[1, 1, 1, WINDOW])?, kernel(&[1, 1, WINDOW, 1])?);
     let flat = |t: &Var| t.reshape(&[planes, 1, h, w]);
     let (xf, yf) = (flat(x)?, flat(y)?);
-    let stacked = Var::cat(
-        &[&xf, &yf, &xf.mul(&xf)?, &yf.mul(&yf)?, &xf.mul(&yf)?],
-        0,
-    )?;
+    let stacked = Var::cat(&[&xf, &yf, &xf.mul(&xf)?, &yf.mul(&yf)?, &xf.mul(&yf)?], 0)?;
     let p = Conv2dParams::default();
     let blurred = stacked
         .pad2d(r, r, r, r, mode)?

@@ -611,7 +611,8 @@ impl LgaaModel {
         }
         let n = b * v;
         let xt = Var::constant(x_t.clone());
-        let ts = Tensor::full(t as f64, &[n], x_t.dtype(), x_t.device())?;
+        // Host-side: the sinusoidal embedding is computed on the host from these and uploaded.
+        let ts = Tensor::full(t as f64, &[n], x_t.dtype(), &lgaa_tensor::Device::Cpu)?;
         let cam = Var::constant(cameras.reshape(&[n, 16])?);
         let (l, cd) = (context.shape()[1], context.shape()[2]);
         // One text embedding per object, repeated for each of its views.

@@ -16,6 +16,15 @@ impl Device {
         Ok(Device::Wgpu(crate::wgpu::WgpuDevice::default_device()?))
     }
 
+    /// Device-to-host reads the process has made so far (0 without wgpu): a diagnostic for
+    /// counting a computation's round trips (the difference over it).
+    pub fn readbacks() -> usize {
+        #[cfg(feature = "wgpu")]
+        return crate::wgpu::WgpuDevice::readbacks();
+        #[cfg(not(feature = "wgpu"))]
+        0
+    }
+
     pub fn is_cpu(&self) -> bool {
         matches!(self, Device::Cpu)
     }

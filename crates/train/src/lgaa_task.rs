@@ -566,9 +566,8 @@ impl LgaaTask {
         let f = &out.features;
         let rgb = f.narrow(1, 0, 3)?;
         let inv_alpha = out.alpha.scale(-1.0)?.add_scalar(1.0)?;
-        let bg4 = Var::constant(
-            Tensor::from_vec(s.background.to_vec(), &[1, 3, 1, 1])?.to_device(dev)?,
-        );
+        let bg4 =
+            Var::constant(Tensor::from_vec(s.background.to_vec(), &[1, 3, 1, 1])?.to_device(dev)?);
         let albedo = f
             .narrow(1, 3, 3)?
             .add(&inv_alpha.broadcast_mul(&bg4)?.contiguous()?)?;
@@ -654,13 +653,9 @@ impl LgaaTask {
             add("shading", l.shading, self.shading_loss(s, &rendered)?)?;
         }
         let total = total.ok_or_else(|| Error::arg("config", "every loss weight is zero"))?;
-        let read = Tensor::cat(&part_values.iter().map(|p| &p.1).collect::<Vec<_>>(), 0)?
-            .to_vec_f64()?;
-        let parts: BTreeMap<String, f64> = part_values
-            .into_iter()
-            .map(|p| p.0)
-            .zip(read)
-            .collect();
+        let read =
+            Tensor::cat(&part_values.iter().map(|p| &p.1).collect::<Vec<_>>(), 0)?.to_vec_f64()?;
+        let parts: BTreeMap<String, f64> = part_values.into_iter().map(|p| p.0).zip(read).collect();
         Ok((
             total,
             parts,

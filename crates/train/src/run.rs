@@ -177,6 +177,7 @@ pub fn train<T: Task>(
     let mut interrupted = false;
     let end = cfg.stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
     while step < end {
+        let reads_before = lgaa_tensor::Device::readbacks();
         let mut grads = Gradients::default();
         let mut total = 0.0;
         let mut parts: BTreeMap<String, f64> = BTreeMap::new();
@@ -214,12 +215,18 @@ pub fn train<T: Task>(
             .map(|(n, v)| (n, v.into_value()))
             .collect();
         task.set_params(&vals)?;
+        // Device-to-host reads of the step (logged for device runs: the logged scalars and what
+        // the kernels need, e.g. the rasterizer's intersection count).
+        let reads = lgaa_tensor::Device::readbacks() - reads_before;
         step += 1;
         losses.push((step, total));
         history.push((step as f64, total));
         let mut rec = serde_json::json!({"step": step, "epoch": epoch, "loss": total, "lr": lr, "grad_norm": gnorm});
         for (k, v) in &parts {
             rec[k] = serde_json::json!(v);
+        }
+        if reads > 0 {
+            rec["device_reads"] = serde_json::json!(reads);
         }
         if cfg.validate_every > 0 && step % cfg.validate_every == 0 {
             let vdir = cfg.out_dir.join("val").join(format!("step-{step:08}"));

@@ -55,8 +55,26 @@ impl Cape {
                 ))
             }
         };
-        let p = pose.to_vec_f64()?;
         let k = c / n;
+        if !pose.device().is_cpu() {
+            // On the pose's device: each component repeated over its k features, then cos/sin
+            // there (in the pose's dtype) rather than a round trip through the host.
+            let angles = pose
+                .reshape(&[b, m, n, 1])?
+                .broadcast_to(&[b, m, n, k])?
+                .contiguous()?
+                .reshape(&[b, 1, m, 1, c])?;
+            return Ok(Cape {
+                cos: Var::constant(angles.cos()?),
+                sin: Var::constant(angles.sin()?),
+                b,
+                t,
+                m,
+                l,
+                c,
+            });
+        }
+        let p = pose.to_vec_f64()?;
         let mut angles = Vec::with_capacity(b * m * c);
         for bm in 0..b * m {
             for j in 0..c {

@@ -75,6 +75,8 @@ fn type_rank(t: wgpu::DeviceType) -> u8 {
 }
 
 static NEXT_ID: AtomicUsize = AtomicUsize::new(0);
+/// Device-to-host reads of every device of the process (see [`WgpuDevice::readbacks`]).
+static READBACKS: AtomicUsize = AtomicUsize::new(0);
 
 type MapResult = std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>;
 
@@ -193,6 +195,12 @@ impl WgpuDevice {
             })
             .clone()
             .map_err(Error::Wgpu)
+    }
+
+    /// How many device-to-host reads (each one waits for the queue) the process has made so far,
+    /// over all devices: a diagnostic for counting the round trips of a piece of work.
+    pub fn readbacks() -> usize {
+        READBACKS.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Whether both handles refer to the same device.
@@ -365,6 +373,7 @@ impl WgpuDevice {
         if size == 0 {
             return Ok(vec![]);
         }
+        READBACKS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         // Copies move whole 4-byte words.
         let start = offset & !3;
         let end = (offset + size).next_multiple_of(4);

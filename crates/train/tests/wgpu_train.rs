@@ -1,0 +1,205 @@
+//! `lgaa-train` with `run.device = "wgpu"` (lavapipe in CI) against the same run on the CPU: the
+//! same tiny model, data and seed, a few steps. Both compute in f32; the wgpu kernels sum in other
+//! orders (tiled matmul and convolution, tree reductions, float-atomic gradient scatter in the
+//! rasterizer), so the runs agree to rounding, not bit for bit. Checked: every step's loss and
+//! logged loss parts, the gradient norm, the updates of the trainable parameters, and
+//! the step's device-to-host reads (only the logged scalars and the rasterizer's intersection
+//! count).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// Steps per run (the first wgpu step also compiles the kernels: the wgpu run takes about a
+/// minute on lavapipe).
+const STEPS: usize = 2;
+
+fn lgaa_train(args: &[String]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
+}
+
+fn args(dir: &Path, data: &Path, device: &str, extra: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = vec![
+        "--config".into(),
+        root().join("configs/tiny.toml").display().to_string(),
+    ];
+    for s in [
+        format!("run.out_dir=\"{}\"", dir.display()),
+        format!("data.root=\"{}\"", data.display()),
+        format!("run.device=\"{device}\""),
+        "data.synth_objects=3".into(),
+        "data.synth_resolution=32".into(),
+        "data.resolution=16".into(),
+        "run.validate_every=0".into(),
+        format!("run.max_steps={STEPS}"),
+    ] {
+        a.push("--set".into());
+        a.push(s);
+    }
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+fn metrics(dir: &Path) -> Vec<serde_json::Map<String, serde_json::Value>> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .map(|v| v.as_object().unwrap().clone())
+        .collect()
+}
+
+fn params(dir: &Path, step: usize) -> BTreeMap<String, Vec<f64>> {
+    let ck = dir.join(format!("checkpoints/step-{step:08}/params.safetensors"));
+    lgaa_tensor::safetensors::load(&ck)
+        .unwrap()
+        .tensors
+        .iter()
+        .map(|(k, t)| (k.clone(), t.to_vec::<f64>().unwrap()))
+        .collect()
+}
+
+fn norm(v: impl Iterator<Item = f64>) -> f64 {
+    v.map(|x| x * x).sum::<f64>().sqrt()
+}
+
+#[test]
+fn wgpu_training_matches_cpu_training() {
+    let base = std::env::temp_dir().join(format!("lgaa-wgpu-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let (cpu_dir, gpu_dir) = (base.join("cpu"), base.join("wgpu"));
+    let (ok, log) = lgaa_train(&args(&cpu_dir, &data, "cpu", &[]));
+    assert!(ok, "the cpu run failed:\n{log}");
+    let (ok, log) = lgaa_train(&args(&gpu_dir, &data, "wgpu", &[]));
+    assert!(
+        ok,
+        "the wgpu run failed (the wgpu tests need a Vulkan driver, e.g. Mesa's lavapipe: \
+         `apt-get install mesa-vulkan-drivers`):\n{log}"
+    );
+    assert!(log.contains("training on wgpu:"), "{log}");
+    let (mc, mg) = (metrics(&cpu_dir), metrics(&gpu_dir));
+    assert_eq!((mc.len(), mg.len()), (STEPS, STEPS));
+    let mut worst: f64 = 0.0;
+    for (c, g) in mc.iter().zip(&mg) {
+        let step = c["step"].as_u64().unwrap();
+        assert_eq!(g["step"].as_u64(), Some(step));
+        // The step's reads on the device: the loss parts (one transfer), the loss, the gradient
+        // norm, and the rasterizer's intersection count. None on the CPU.
+        assert_eq!(g["device_reads"].as_u64(), Some(4), "step {step}: {g:?}");
+        assert!(c.get("device_reads").is_none(), "{c:?}");
+        for (k, v) in c {
+            let Some(a) = v.as_f64() else { continue };
+            if k == "step" || k == "epoch" {
+                continue;
+            }
+            let b = g
+                .get(k)
+                .and_then(|x| x.as_f64())
+                .unwrap_or_else(|| panic!("step {step}: `{k}` not logged on wgpu"));
+            // Relative 1e-4 (measured: ≤ 2e-5 on the loss, ≤ 1.1e-4 · |x| + 1e-9 on the parts).
+            let err = (a - b).abs();
+            let tol = 2e-4 * a.abs() + 1e-7;
+            assert!(
+                err <= tol,
+                "step {step} `{k}`: cpu {a}, wgpu {b} (|Δ| {err:e} > {tol:e})"
+            );
+            if k == "loss" {
+                worst = worst.max(err / a.abs());
+            }
+        }
+    }
+    // The initial parameters: one CPU step at learning rate 0 leaves them as they were.
+    let init_dir = base.join("init");
+    let zero_lr = [
+        "--set",
+        "optim.lr=0",
+        "--set",
+        "optim.min_lr=0",
+        "--set",
+        "run.max_steps=1",
+    ];
+    let (ok, log) = lgaa_train(&args(&init_dir, &data, "cpu", &zero_lr));
+    assert!(ok, "the lr-0 run failed:\n{log}");
+    let (p0, pc, pg) = (
+        params(&init_dir, 1),
+        params(&cpu_dir, STEPS),
+        params(&gpu_dir, STEPS),
+    );
+    assert_eq!(pc.keys().collect::<Vec<_>>(), pg.keys().collect::<Vec<_>>());
+    // The training updates Δ = p − p0 of both runs. AdamW's first steps move every parameter by
+    // about ±lr whatever its gradient's size, so an element whose gradient is near 0 can move the
+    // other way on the other device: compare the updates in L2 (per tensor and overall), not per
+    // element. Measured on lavapipe: 0.6 % overall, ≤ 2.8 % for a tensor.
+    let (mut num, mut den, mut worst_tensor) = (0.0f64, 0.0f64, (0.0f64, String::new()));
+    for (k, a) in &pc {
+        let (b, z) = (&pg[k], &p0[k]);
+        assert_eq!((a.len(), b.len()), (z.len(), z.len()), "`{k}`");
+        let diff = norm(a.iter().zip(b).map(|(x, y)| x - y));
+        let upd = norm(a.iter().zip(z).map(|(x, y)| x - y));
+        assert!(upd > 0.0, "`{k}` did not train on the cpu");
+        let rel = diff / upd;
+        assert!(
+            rel <= 0.1,
+            "`{k}`: the wgpu update differs from the cpu update by {:.2} % (L2)",
+            100.0 * rel
+        );
+        if rel > worst_tensor.0 {
+            worst_tensor = (rel, k.clone());
+        }
+        (num, den) = (num + diff * diff, den + upd * upd);
+    }
+    let overall = (num / den).sqrt();
+    println!(
+        "cpu vs wgpu over {STEPS} steps: loss relative difference ≤ {worst:.2e}; parameter \
+         updates differ by {:.2} % overall (L2), at most {:.2} % (`{}`)",
+        100.0 * overall,
+        100.0 * worst_tensor.0,
+        worst_tensor.1
+    );
+    assert!(
+        overall <= 0.02,
+        "the wgpu updates differ from the cpu updates by {:.2} % overall (L2)",
+        100.0 * overall
+    );
+    std::fs::remove_dir_all(&base).ok();
+}
+
+#[test]
+fn unknown_devices_and_wgpu_stage2_are_rejected_by_name() {
+    let dir = std::env::temp_dir().join(format!("lgaa-wgpu-bad-{}", std::process::id()));
+    let data = dir.join("data-never-written");
+    for (device, extra, needle) in [
+        (
+            "cuda",
+            vec![],
+            "run.device = `cuda`: expected `cpu` or `wgpu`",
+        ),
+        ("Wgpu", vec![], "run.device = `Wgpu`"),
+        (
+            "wgpu",
+            vec!["--set", "run.stage=2"],
+            "run.device = `wgpu` with run.stage = 2",
+        ),
+    ] {
+        let (ok, log) = lgaa_train(&args(&dir.join("out"), &data, device, &extra));
+        assert!(
+            !ok && log.contains(needle),
+            "expected `{needle}` in:\n{log}"
+        );
+    }
+    // Refused before anything was written (the synthetic dataset is made after the check).
+    assert!(!data.exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
