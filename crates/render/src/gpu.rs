@@ -156,11 +156,7 @@ fn dims(inputs: &[&Tensor], batched: bool, objects: usize) -> Result<Dims> {
             ),
         ));
     }
-    let (b, n) = if batched {
-        (pos[0], pos[1])
-    } else {
-        (1, pos[0])
-    };
+    let (b, n) = if batched { (pos[0], pos[1]) } else { (1, pos[0]) };
     if b != objects {
         return Err(Error::arg(
             OP,
@@ -384,10 +380,7 @@ pub(crate) fn forward(
     let vpo = cameras[0].len();
     let j = dm.b * vpo;
     let (w, h) = (cameras[0][0].width, cameras[0][0].height);
-    let (tx, ty) = (
-        w.div_ceil(crate::raster::TILE),
-        h.div_ceil(crate::raster::TILE),
-    );
+    let (tx, ty) = (w.div_ceil(crate::raster::TILE), h.div_ceil(crate::raster::TILE));
     if j > 65_535 {
         return Err(Error::arg(
             OP,
@@ -397,10 +390,7 @@ pub(crate) fn forward(
     let hw = w * h;
     u32_of("views × splats × 16", j * dm.n * PROJ)?;
     u32_of("image elements", j * hw * (dm.c + EXTRA))?;
-    u32_of(
-        "views × splats × gradient sums",
-        j * dm.n * EGRAD + dm.b * dm.n * dm.c,
-    )?;
+    u32_of("views × splats × gradient sums", j * dm.n * EGRAD + dm.b * dm.n * dm.c)?;
     let p = Params {
         n: u32_of("splats", dm.n)?,
         views: j as u32,

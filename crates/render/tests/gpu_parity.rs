@@ -133,11 +133,7 @@ fn run(
     (images, grads)
 }
 
-fn compare(
-    label: &str,
-    gpu: &(Vec<Vec<f64>>, Vec<Vec<f64>>),
-    cpu: &(Vec<Vec<f64>>, Vec<Vec<f64>>),
-) {
+fn compare(label: &str, gpu: &(Vec<Vec<f64>>, Vec<Vec<f64>>), cpu: &(Vec<Vec<f64>>, Vec<Vec<f64>>)) {
     for (k, name) in OUT_NAMES.iter().enumerate() {
         assert_close(
             &format!("{label}: image {name}"),
@@ -149,10 +145,7 @@ fn compare(
     }
     for (k, name) in IN_NAMES.iter().enumerate() {
         let scale = cpu.1[k].iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        assert!(
-            scale > 0.0,
-            "{label}: gradient {name} is all zero on the CPU"
-        );
+        assert!(scale > 0.0, "{label}: gradient {name} is all zero on the CPU");
         assert_close(
             &format!("{label}: gradient {name} (max |cpu| {scale:.3e})"),
             &gpu.1[k],
@@ -184,9 +177,7 @@ fn batched_render_matches_the_cpu_with_both_gradient_scatters() {
     let dev = gpu();
     let (p, cams) = (scenes(2, 80), cameras(2, 2, 40, 28));
     let cpu = run(&p, &cams, true, &Device::Cpu, DType::F64, 5);
-    let Device::Wgpu(d) = &dev else {
-        unreachable!()
-    };
+    let Device::Wgpu(d) = &dev else { unreachable!() };
     set_grad_scatter(GradScatter::CompareSwap);
     let cas = run(&p, &cams, true, &dev, DType::F32, 5);
     compare("wgpu, compare-and-swap scatter", &cas, &cpu);

@@ -11,10 +11,7 @@ fn both_rasterizer_compositions_validate_with_naga() {
         let module = match naga::front::wgsl::parse_str(&source) {
             Ok(m) => m,
             Err(e) => {
-                failures.push(format!(
-                    "{name}: parse error:\n{}",
-                    e.emit_to_string(&source)
-                ));
+                failures.push(format!("{name}: parse error:\n{}", e.emit_to_string(&source)));
                 continue;
             }
         };
@@ -24,10 +21,7 @@ fn both_rasterizer_compositions_validate_with_naga() {
         )
         .validate(&module)
         {
-            failures.push(format!(
-                "{name}: validation error:\n{}",
-                e.emit_to_string(&source)
-            ));
+            failures.push(format!("{name}: validation error:\n{}", e.emit_to_string(&source)));
             continue;
         }
         for entry in [
