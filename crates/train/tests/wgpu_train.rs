@@ -203,3 +203,132 @@ fn unknown_devices_and_wgpu_stage2_are_rejected_by_name() {
     assert!(!data.exists());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+fn gpu() -> lgaa_tensor::Device {
+    lgaa_tensor::Device::wgpu().unwrap_or_else(|e| {
+        panic!("no wgpu adapter ({e}): install a Vulkan driver, e.g. `apt-get install mesa-vulkan-drivers`")
+    })
+}
+
+fn max_abs_diff(a: &lgaa_tensor::Tensor, b: &lgaa_tensor::Tensor) -> f64 {
+    let (a, b) = (a.to_vec_f64().unwrap(), b.to_vec_f64().unwrap());
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+/// The engine-op SSIM that device tensors take against the CPU's fused f64 kernel, loss and both
+/// input gradients, for both variants (zero and reflect-101 borders).
+#[test]
+fn ssim_on_wgpu_matches_the_cpu_kernel() {
+    use lgaa_autodiff::Var;
+    use lgaa_losses::{ssim_loss, SsimVariant};
+    use lgaa_tensor::{DType, Device, Tensor};
+    let dev = gpu();
+    let x = Tensor::rand(1, 0.0, 1.0, &[2, 3, 16, 12], DType::F32, &Device::Cpu).unwrap();
+    // y correlated with x, so that the map is not near 0 everywhere.
+    let n = Tensor::rand(2, -0.2, 0.2, &[2, 3, 16, 12], DType::F32, &Device::Cpu).unwrap();
+    let y = x.add(&n).unwrap().clamp(0.0, 1.0).unwrap();
+    for variant in [SsimVariant::Kornia, SsimVariant::Gs3d] {
+        let run = |d: &Device| {
+            let (xv, yv) = (
+                Var::param(x.to_device(d).unwrap()),
+                Var::param(y.to_device(d).unwrap()),
+            );
+            let l = ssim_loss(&xv, &yv, variant).unwrap();
+            let g = l.backward().unwrap();
+            (
+                l.value().to_scalar_f64().unwrap(),
+                g.get(&xv).unwrap().to_device(&Device::Cpu).unwrap(),
+                g.get(&yv).unwrap().to_device(&Device::Cpu).unwrap(),
+            )
+        };
+        let (lc, gxc, gyc) = run(&Device::Cpu);
+        let (lg, gxg, gyg) = run(&dev);
+        let scale = gxc
+            .abs()
+            .unwrap()
+            .max(&[0, 1, 2, 3], false)
+            .unwrap()
+            .to_scalar_f64()
+            .unwrap();
+        let (ex, ey) = (max_abs_diff(&gxc, &gxg), max_abs_diff(&gyc, &gyg));
+        println!("ssim {variant:?}: loss cpu {lc} wgpu {lg}; grad max |Δ| {ex:.2e} {ey:.2e} (max |g| {scale:.2e})");
+        assert!((lc - lg).abs() <= 1e-6, "{variant:?}: loss {lc} vs {lg}");
+        assert!(
+            ex <= 1e-3 * scale && ey <= 1e-3 * scale,
+            "{variant:?}: gradients differ by {ex:e}, {ey:e} (max |g| {scale:e})"
+        );
+    }
+}
+
+/// AdamW and clipping on the device (engine ops) against the CPU loop, step for step: 3 steps,
+/// clipping active, weight decay on.
+#[test]
+fn adamw_and_clipping_on_wgpu_match_the_cpu_loop() {
+    use lgaa_autodiff::{Gradients, Var};
+    use lgaa_tensor::{DType, Device, Tensor};
+    use lgaa_train::{clip_grad_norm, AdamW, AdamWConfig};
+    let dev = gpu();
+    let c = AdamWConfig {
+        beta1: 0.9,
+        beta2: 0.95,
+        eps: 1e-8,
+        weight_decay: 0.05,
+    };
+    let shapes: [&[usize]; 2] = [&[7, 5], &[300]];
+    let init: Vec<Tensor> = shapes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| Tensor::randn(10 + i as u64, 0.0, 1.0, s, DType::F32, &Device::Cpu).unwrap())
+        .collect();
+    let mut runs: Vec<(Vec<(String, Var)>, AdamW, Device)> = [Device::Cpu, dev.clone()]
+        .into_iter()
+        .map(|d| {
+            let p = init
+                .iter()
+                .enumerate()
+                .map(|(i, t)| (format!("p{i}"), Var::param(t.to_device(&d).unwrap())))
+                .collect();
+            (p, AdamW::new(c), d)
+        })
+        .collect();
+    for step in 0..3u64 {
+        let mut norms = vec![];
+        for (params, opt, d) in runs.iter_mut() {
+            let mut grads = Gradients::default();
+            for (i, (_, p)) in params.iter().enumerate() {
+                let g = Tensor::randn(
+                    100 * step + i as u64,
+                    0.0,
+                    0.3,
+                    p.shape(),
+                    DType::F32,
+                    &Device::Cpu,
+                )
+                .unwrap();
+                grads.insert(p, g.to_device(d).unwrap()).unwrap();
+            }
+            norms.push(clip_grad_norm(params, &mut grads, 1.0).unwrap());
+            opt.step(params, &grads, 1e-2).unwrap();
+            assert_eq!(params[0].1.value().device().is_cpu(), d.is_cpu());
+        }
+        assert!(norms[0] > 1.0, "clipping is active: norm {}", norms[0]);
+        assert!(
+            (norms[0] - norms[1]).abs() <= 1e-5 * norms[0],
+            "step {step}: norm {norms:?}"
+        );
+        for i in 0..shapes.len() {
+            let e = max_abs_diff(runs[0].0[i].1.value(), runs[1].0[i].1.value());
+            let mv = max_abs_diff(
+                &runs[0].1.m[&format!("p{i}")],
+                &runs[1].1.m[&format!("p{i}")],
+            );
+            assert!(
+                e <= 2e-6 && mv <= 1e-6,
+                "step {step} p{i}: parameter |Δ| {e:e}, m |Δ| {mv:e}"
+            );
+        }
+    }
+}
