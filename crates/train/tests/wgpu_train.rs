@@ -257,7 +257,7 @@ fn ssim_on_wgpu_matches_the_cpu_kernel() {
         println!("ssim {variant:?}: loss cpu {lc} wgpu {lg}; grad max |Δ| {ex:.2e} {ey:.2e} (max |g| {scale:.2e})");
         assert!((lc - lg).abs() <= 1e-6, "{variant:?}: loss {lc} vs {lg}");
         assert!(
-            ex <= 1e-3 * scale && ey <= 1e-3 * scale,
+            ex <= 1e-5 * scale && ey <= 1e-5 * scale,
             "{variant:?}: gradients differ by {ex:e}, {ey:e} (max |g| {scale:e})"
         );
     }
