@@ -446,7 +446,10 @@ mod render {
     pub fn main(args: &[String]) -> Result<(), String> {
         let o = super::options(args, 3)?;
         for c in &CASES {
-            if o.only.as_ref().is_some_and(|x| !c.name.contains(x.as_str())) {
+            if o.only
+                .as_ref()
+                .is_some_and(|x| !c.name.contains(x.as_str()))
+            {
                 continue;
             }
             run(c, o.runs, &o.device).map_err(|e| format!("{}: {e}", c.name))?;

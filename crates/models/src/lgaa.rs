@@ -1113,7 +1113,9 @@ impl LgaaModel {
                     .chunks_exact(16)
                     .flat_map(|c| idarb_pose([c[3], c[7], c[11]]))
                     .collect();
-                Tensor::from_vec(p, &[b, v, 4])?.to_dtype(x_t.dtype())?
+                Tensor::from_vec(p, &[b, v, 4])?
+                    .to_dtype(x_t.dtype())?
+                    .to_device(x_t.device())?
             }
         };
         Ok((x, ctx, poses))
@@ -1135,7 +1137,8 @@ impl LgaaModel {
         let v = cfg.num_views;
         let gi = self.geometry_inputs(x_t, cameras, &cond)?;
         let b = cameras.shape()[0];
-        let full = |n: usize| Tensor::full(t as f64, &[n], x_t.dtype(), x_t.device());
+        // Host-side: the sinusoidal embedding is computed on the host from these and uploaded.
+        let full = |n: usize| Tensor::full(t as f64, &[n], x_t.dtype(), &lgaa_tensor::Device::Cpu);
         let gctx = Var::constant(gi.context.clone());
         let geometry_prior = no_grad(|| {
             self.geometry_prior.forward(

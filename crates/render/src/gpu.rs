@@ -162,7 +162,11 @@ fn dims(inputs: &[&Tensor], batched: bool, objects: usize) -> Result<Dims> {
             ),
         ));
     }
-    let (b, n) = if batched { (pos[0], pos[1]) } else { (1, pos[0]) };
+    let (b, n) = if batched {
+        (pos[0], pos[1])
+    } else {
+        (1, pos[0])
+    };
     if b != objects {
         return Err(Error::arg(
             OP,
@@ -394,7 +398,10 @@ pub(crate) fn forward(
     let vpo = cameras[0].len();
     let j = dm.b * vpo;
     let (w, h) = (cameras[0][0].width, cameras[0][0].height);
-    let (tx, ty) = (w.div_ceil(crate::raster::TILE), h.div_ceil(crate::raster::TILE));
+    let (tx, ty) = (
+        w.div_ceil(crate::raster::TILE),
+        h.div_ceil(crate::raster::TILE),
+    );
     if j > 65_535 {
         return Err(Error::arg(
             OP,
@@ -404,7 +411,10 @@ pub(crate) fn forward(
     let hw = w * h;
     u32_of("views × splats × 16", j * dm.n * PROJ)?;
     u32_of("image elements", j * hw * (dm.c + EXTRA))?;
-    u32_of("views × splats × gradient sums", j * dm.n * EGRAD + dm.b * dm.n * dm.c)?;
+    u32_of(
+        "views × splats × gradient sums",
+        j * dm.n * EGRAD + dm.b * dm.n * dm.c,
+    )?;
     let p = Params {
         n: u32_of("splats", dm.n)?,
         views: j as u32,
@@ -529,8 +539,12 @@ pub(crate) fn forward(
         DType::F32,
         &[(0, vec![STATE * j * hw]), (0, vec![j, 1, h, w])],
     )?;
-    let t_final = state.pop().ok_or_else(|| Error::arg(OP, "internal: state views"))?;
-    let state = state.pop().ok_or_else(|| Error::arg(OP, "internal: state views"))?;
+    let t_final = state
+        .pop()
+        .ok_or_else(|| Error::arg(OP, "internal: state views"))?;
+    let state = state
+        .pop()
+        .ok_or_else(|| Error::arg(OP, "internal: state views"))?;
     if hw > 0 {
         cx.run(
             &CAS,
@@ -694,15 +708,14 @@ pub(crate) fn backward(
     // Background: Σ over the object's views and pixels of T_final · ∂L/∂features[:C_bg].
     let bg_shape: Vec<usize> = if batched { vec![b, c_bg] } else { vec![c_bg] };
     let g_bg = match grad_outputs.first().and_then(|g| g.as_ref()) {
-        Some(gf) if c_bg > 0 && hw > 0 => {
-            gf.to_dtype(DType::F32)?
-                .reshape(&[j, c, h, w])?
-                .narrow(1, 0, c_bg)?
-                .broadcast_mul(&saved.t_final)?
-                .reshape(&[b, vpo, c_bg, hw])?
-                .sum(&[1, 3], false)?
-                .reshape(&bg_shape)?
-        }
+        Some(gf) if c_bg > 0 && hw > 0 => gf
+            .to_dtype(DType::F32)?
+            .reshape(&[j, c, h, w])?
+            .narrow(1, 0, c_bg)?
+            .broadcast_mul(&saved.t_final)?
+            .reshape(&[b, vpo, c_bg, hw])?
+            .sum(&[1, 3], false)?
+            .reshape(&bg_shape)?,
         _ => Tensor::zeros(&bg_shape, DType::F32, inputs[5].device())?,
     };
     grads.push(g_bg);

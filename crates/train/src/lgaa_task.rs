@@ -105,6 +105,8 @@ pub struct LgaaTask {
     lpips: Option<Lpips>,
     ssim: SsimVariant,
     lighting: Mutex<HashMap<String, Arc<InstanceLighting>>>,
+    /// `run.device`: where the parameters live and every step computes.
+    device: Device,
 }
 
 /// The priors' camera input: OpenGL-axes camera-to-world with unit-length translation, row-major.
@@ -164,6 +166,25 @@ pub fn image_encoder_on(cfg: &TrainConfig) -> Result<bool> {
     }
 }
 
+/// The device of `run.device`: `cpu`, or `wgpu` (the default adapter; `LGAA_ADAPTER` picks one).
+/// Stage 2's deferred shading computes on the host, so it trains on `cpu` only for now.
+pub fn train_device(cfg: &TrainConfig) -> Result<Device> {
+    match cfg.run.device.as_str() {
+        "cpu" => Ok(Device::Cpu),
+        "wgpu" if cfg.run.stage == 2 => Err(Error::arg(
+            "config",
+            "run.device = `wgpu` with run.stage = 2: the deferred-shading loss (cube-map sampling and the BRDF lookup) has no wgpu kernels yet; train stage 2 with run.device = `cpu`",
+        )),
+        "wgpu" => Device::wgpu().map_err(|e| {
+            Error::arg("config", format!("run.device = `wgpu`: no usable adapter: {e}"))
+        }),
+        other => Err(Error::arg(
+            "config",
+            format!("run.device = `{other}`: expected `cpu` or `wgpu`"),
+        )),
+    }
+}
+
 /// ImageDream's image tower of a run (`model.image_encoder = clip` and an ImageDream geometry
 /// prior), sized by `lgaa_clip::vision_config`, from the priors' frozen store.
 pub fn image_encoder(
@@ -204,7 +225,7 @@ pub fn reference_features(
                 .as_ref()
                 .and_then(|ip| ip.resampler.as_ref())
                 .map_or(0, |r| r.embedding_dim);
-            Tensor::zeros(&[images.shape()[0], 1, e], DType::F32, &Device::Cpu)
+            Tensor::zeros(&[images.shape()[0], 1, e], DType::F32, images.device())
         }
     }
 }
@@ -219,6 +240,16 @@ pub fn idarb_poses(cams: &[Camera]) -> Result<Tensor> {
         })
         .collect();
     Tensor::from_vec(p, &[1, cams.len(), 4])
+}
+
+/// Moves every parameter of `store` (frozen and trainable, keeping identities) to `device`, and
+/// makes it the device of parameters created later.
+pub fn move_store(store: ParamStore, device: &Device) -> Result<ParamStore> {
+    for p in store.params()? {
+        let v = store.get(&p.name)?;
+        store.set_value(&p.name, v.value().to_device(device)?)?;
+    }
+    store.with_dtype(DType::F32, device.clone())
 }
 
 /// The parameter store of a run's frozen weights: random from `run.seed` without
@@ -292,6 +323,7 @@ impl LgaaTask {
         log: &mut dyn FnMut(String),
     ) -> Result<LgaaTask> {
         let model_cfg = model_config(&cfg)?;
+        let device = train_device(&cfg)?;
         let store = prior_store(&cfg, log)?;
         if !matches!(cfg.run.stage, 1 | 2) {
             return Err(Error::arg(
@@ -319,7 +351,7 @@ impl LgaaTask {
         let lpips = if cfg.loss.lpips > 0.0 {
             let dir = lgaa_losses::weights::default_weights_dir();
             let t = lgaa_losses::weights::Trunk::Vgg16;
-            Some(Lpips::load(dir.join(t.file_name()), t)?)
+            Some(Lpips::load(dir.join(t.file_name()), t)?.to_device(&device)?)
         } else {
             None
         };
@@ -349,6 +381,23 @@ impl LgaaTask {
             }
             _ => None,
         };
+        // Built on the host (the same values on every device), then moved once.
+        let (store, model, captions) = if device.is_cpu() {
+            (store, model, captions)
+        } else {
+            let store = move_store(store, &device)?;
+            let model = LgaaModel::new(&model_cfg, &store)?;
+            let captions = captions
+                .map(|c| {
+                    c.into_iter()
+                        .map(|(k, t)| Ok((k, t.to_device(&device)?)))
+                        .collect::<Result<HashMap<_, _>>>()
+                })
+                .transpose()?;
+            log(format!("training on {device:?}"));
+            (store, model, captions)
+        };
+        let domain_context = domain_context.map(|t| t.to_device(&device)).transpose()?;
         let image_encoder = image_encoder(&cfg, &model_cfg, &store)?;
         let n = dataset.len();
         let val = cfg.data.val_objects.min(n.saturating_sub(1));
@@ -369,6 +418,7 @@ impl LgaaTask {
             captions,
             image_encoder,
             domain_context,
+            device,
         })
     }
 
@@ -551,10 +601,13 @@ impl LgaaTask {
 
     fn forward(&self, s: &Sample, step: u64) -> Result<(Splats, Vec<Camera>)> {
         let res = self.cfg.data.resolution;
-        let images = s.tensor(Buffer::Input)?.reshape(&[1, 4, 3, res, res])?;
+        let images = s
+            .tensor(Buffer::Input)?
+            .reshape(&[1, 4, 3, res, res])?
+            .to_device(&self.device)?;
         let cams: Vec<Camera> = s.views.iter().map(|v| v.camera.clone()).collect();
         let pc: Vec<f32> = cams[..4].iter().flat_map(prior_camera).collect();
-        let cameras = Tensor::from_vec(pc, &[1, 4, 16])?;
+        let cameras = Tensor::from_vec(pc, &[1, 4, 16])?.to_device(&self.device)?;
         let (t0, t1) = (self.cfg.loss.t_min, self.cfg.loss.t_max);
         let t = t0 + (rng::uniform(self.cfg.run.seed ^ 0x7157, step) * (t1 - t0) as f64) as usize;
         let noise_seed = rng::bits(self.cfg.run.seed ^ 0x9015e, step);
@@ -567,7 +620,7 @@ impl LgaaTask {
             s.caption.as_deref().unwrap_or("")
         };
         let context = match &self.captions {
-            None => Tensor::zeros(&[1, 77, mc.prior.context_dim], DType::F32, &Device::Cpu)?,
+            None => Tensor::zeros(&[1, 77, mc.prior.context_dim], DType::F32, &self.device)?,
             Some(c) => c.get(caption).cloned().ok_or_else(|| {
                 Error::arg(
                     "lgaa-train",
@@ -586,7 +639,7 @@ impl LgaaTask {
         }
         if mc.appearance_prior && mc.appearance_kind == AppearancePrior::IdArb {
             cond.domain_context = self.domain_context.clone();
-            cond.poses = Some(idarb_poses(&cams[..4])?);
+            cond.poses = Some(idarb_poses(&cams[..4])?.to_device(&self.device)?);
         }
         Ok((
             self.model
@@ -614,7 +667,8 @@ impl LgaaTask {
             ],
             1,
         )?;
-        let bg = Var::constant(Tensor::from_vec(s.background.to_vec(), &[3])?);
+        let dev = &self.device;
+        let bg = Var::constant(Tensor::from_vec(s.background.to_vec(), &[3])?.to_device(dev)?);
         let out = render_splats(
             &one(&sp.positions, 3)?,
             &one(&sp.quaternions, 4)?,
@@ -627,21 +681,23 @@ impl LgaaTask {
         let f = &out.features;
         let rgb = f.narrow(1, 0, 3)?;
         let inv_alpha = out.alpha.scale(-1.0)?.add_scalar(1.0)?;
-        let bg4 = Var::constant(Tensor::from_vec(s.background.to_vec(), &[1, 3, 1, 1])?);
+        let bg4 =
+            Var::constant(Tensor::from_vec(s.background.to_vec(), &[1, 3, 1, 1])?.to_device(dev)?);
         let albedo = f
             .narrow(1, 3, 3)?
             .add(&inv_alpha.broadcast_mul(&bg4)?.contiguous()?)?;
         let (metal, rough) = (f.narrow(1, 6, 1)?, f.narrow(1, 7, 1)?);
-        let gt = |b| -> Result<Var> { Ok(Var::constant(s.tensor(b)?)) };
+        let gt = |b| -> Result<Var> { Ok(Var::constant(s.tensor(b)?.to_device(dev)?)) };
         let (gt_rgb, gt_alb, gt_a) = (gt(Buffer::Rgb)?, gt(Buffer::Albedo)?, gt(Buffer::Alpha)?);
         let l = &self.cfg.loss;
-        let mut parts = BTreeMap::new();
+        // The parts are read back together, once (one transfer on a device).
+        let mut part_values: Vec<(String, Tensor)> = vec![];
         let mut total: Option<Var> = None;
         let mut add = |name: &str, w: f64, v: Var| -> Result<()> {
             if w == 0.0 {
                 return Ok(());
             }
-            parts.insert(name.to_string(), v.value().to_scalar_f64()?);
+            part_values.push((name.to_string(), v.value().reshape(&[1])?));
             let term = v.scale(w)?;
             total = Some(match total.take() {
                 Some(t) => t.add(&term)?,
@@ -712,6 +768,9 @@ impl LgaaTask {
             add("shading", l.shading, self.shading_loss(s, &rendered)?)?;
         }
         let total = total.ok_or_else(|| Error::arg("config", "every loss weight is zero"))?;
+        let read =
+            Tensor::cat(&part_values.iter().map(|p| &p.1).collect::<Vec<_>>(), 0)?.to_vec_f64()?;
+        let parts: BTreeMap<String, f64> = part_values.into_iter().map(|p| p.0).zip(read).collect();
         Ok((
             total,
             parts,
@@ -738,7 +797,7 @@ impl Task for LgaaTask {
 
     fn set_params(&mut self, params: &[(String, Tensor)]) -> Result<()> {
         for (n, t) in params {
-            self.store.set_value(n, t.clone())?;
+            self.store.set_value(n, t.to_device(&self.device)?)?;
         }
         // Models hold clones of the store's parameters: rebuild to see the new values (cheap: the
         // frozen weights are shared handles).
@@ -764,6 +823,12 @@ impl Task for LgaaTask {
         for i in 0..nval {
             let s = self.sample(0, i as u64, false)?;
             let (_, _, r) = lgaa_autodiff::no_grad(|| self.sample_loss(&s, step, 0))?;
+            let cpu = |t: &Tensor| t.to_device(&Device::Cpu);
+            let r = Renders {
+                rgb: cpu(&r.rgb)?,
+                albedo: cpu(&r.albedo)?,
+                alpha: cpu(&r.alpha)?,
+            };
             let (gt_rgb, gt_alb, gt_a) = (
                 s.tensor(Buffer::Rgb)?,
                 s.tensor(Buffer::Albedo)?,

@@ -5,9 +5,9 @@
 //! needs: zeroed buffers, uploads, one readback, tensors over (parts of) a buffer, and the buffer
 //! behind a contiguous tensor.
 
+use super::device::{Bind, DeviceBuffer};
 use super::ops::{storage, tensor};
 use super::shaders::Shader;
-use super::device::{Bind, DeviceBuffer};
 use super::{WgpuDevice, WgpuStorage};
 use crate::layout::contiguous_strides;
 use crate::{DType, Device, Error, Layout, Result, Storage, Tensor};
