@@ -81,18 +81,6 @@ fn upstream() -> Vec<Vec<f64>> {
         .collect()
 }
 
-fn outputs(o: &lgaa_render::RenderOutputs) -> [&Var; 7] {
-    [
-        &o.features,
-        &o.alpha,
-        &o.depth,
-        &o.median_depth,
-        &o.normal_cam,
-        &o.normal_world,
-        &o.distortion,
-    ]
-}
-
 /// Images and input gradients of `Σ_k sum(out_k · up_k)` (inputs' layouts, flattened).
 type Run = (Vec<Vec<f64>>, Vec<Vec<f64>>);
 
@@ -158,24 +146,6 @@ fn run_per_object(p: &[Params], cams: &[Vec<Camera>], up: &[Vec<f64>]) -> Run {
     }
     (images, grads)
 }
-
-const OUT_NAMES: [&str; 7] = [
-    "features",
-    "alpha",
-    "depth",
-    "median_depth",
-    "normal_cam",
-    "normal_world",
-    "distortion",
-];
-const IN_NAMES: [&str; 6] = [
-    "positions",
-    "quaternions",
-    "scales",
-    "opacity",
-    "features",
-    "background",
-];
 
 /// Asserts bit-identical values, naming the first difference.
 fn assert_bits(what: &str, a: &[f64], b: &[f64]) {

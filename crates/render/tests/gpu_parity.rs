@@ -17,7 +17,7 @@ mod common;
 use common::*;
 use lgaa_autodiff::Var;
 use lgaa_render::gpu::{set_grad_scatter, uses_float_atomics, GradScatter};
-use lgaa_render::{render_splats, render_splats_batch, Camera, RenderOutputs};
+use lgaa_render::{render_splats, render_splats_batch, Camera};
 use lgaa_tensor::{DType, Device, Tensor};
 
 fn gpu() -> Device {
@@ -30,36 +30,6 @@ fn gpu() -> Device {
 }
 
 const CHANNELS: usize = 4;
-const OUT_NAMES: [&str; 7] = [
-    "features",
-    "alpha",
-    "depth",
-    "median_depth",
-    "normal_cam",
-    "normal_world",
-    "distortion",
-];
-const IN_NAMES: [&str; 6] = [
-    "positions",
-    "quaternions",
-    "scales",
-    "opacity",
-    "features",
-    "background",
-];
-
-fn outputs(o: &RenderOutputs) -> [&Var; 7] {
-    [
-        &o.features,
-        &o.alpha,
-        &o.depth,
-        &o.median_depth,
-        &o.normal_cam,
-        &o.normal_world,
-        &o.distortion,
-    ]
-}
-
 /// `[B, …]` (batched) or `[…]` tensors of the scenes' parameters, in input order.
 fn inputs(p: &[Params], batched: bool) -> Vec<Tensor> {
     let (b, n) = (p.len(), p[0].opacity.len());

@@ -2,8 +2,43 @@
 //! comparisons that report the worst element.
 #![allow(dead_code)]
 
+use lgaa_autodiff::Var;
 use lgaa_render::oracle::Scene;
-use lgaa_render::{Camera, Splats};
+use lgaa_render::{Camera, RenderOutputs, Splats};
+
+/// The seven images of [`RenderOutputs`], in order, and their names.
+pub const OUT_NAMES: [&str; 7] = [
+    "features",
+    "alpha",
+    "depth",
+    "median_depth",
+    "normal_cam",
+    "normal_world",
+    "distortion",
+];
+
+/// The six inputs of the render op, in order.
+pub const IN_NAMES: [&str; 6] = [
+    "positions",
+    "quaternions",
+    "scales",
+    "opacity",
+    "features",
+    "background",
+];
+
+/// The images of `o` in [`OUT_NAMES`] order.
+pub fn outputs(o: &RenderOutputs) -> [&Var; 7] {
+    [
+        &o.features,
+        &o.alpha,
+        &o.depth,
+        &o.median_depth,
+        &o.normal_cam,
+        &o.normal_world,
+        &o.distortion,
+    ]
+}
 
 /// SplitMix64: a tiny seeded generator, so the scenes do not depend on another crate's RNG.
 pub struct Rng(u64);
