@@ -454,8 +454,7 @@ pub(crate) fn forward(
     let jn = j * dm.n;
     let proj = d.zeroed_buffer(OP, jn * PROJ * 4)?;
     let meta = cx.alloc_u32(jn * 5)?;
-    let mut total = 0usize;
-    let (mut entries, mut ranges) = (cx.alloc_u32(1)?, cx.alloc_u32(2 * j * tx * ty)?);
+    let (mut entries, ranges) = (cx.alloc_u32(1)?, cx.alloc_u32(2 * j * tx * ty)?);
     if jn > 0 {
         cx.elementwise(
             "project",
@@ -482,7 +481,7 @@ pub(crate) fn forward(
         if words[0] != 0 {
             return Err(bad_input_error(u32::MAX - words[0], dm.n, batched));
         }
-        total = words[1] as usize;
+        let total = words[1] as usize;
         if total > 0 {
             let pairs: Vec<DeviceBuffer> =
                 (0..4).map(|_| cx.alloc_u32(total)).collect::<Result<_>>()?;
@@ -529,9 +528,6 @@ pub(crate) fn forward(
             )?;
             entries = sorted;
         }
-    }
-    if total == 0 {
-        ranges = cx.alloc_u32(2 * j * tx * ty)?;
     }
     let images = d.zeroed_buffer(OP, j * hw * (dm.c + EXTRA) * 4)?;
     let mut state = d.tensors_in_buffer(
@@ -679,18 +675,12 @@ pub(crate) fn backward(
             &[Binding(48, &params)],
         )?;
     }
-    let lead = |s: &[usize]| -> Vec<usize> {
-        if batched {
-            [&[b], s].concat()
-        } else {
-            [&[n], s].concat()
-        }
-    };
+    // `[B, N, k]` or `[N, k]`, as the inputs.
     let lead_n = |k: usize| -> Vec<usize> {
         if batched {
             vec![b, n, k]
         } else {
-            lead(&[k])
+            vec![n, k]
         }
     };
     let bn = b * n;

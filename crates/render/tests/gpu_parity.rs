@@ -192,8 +192,7 @@ fn non_finite_input_is_reported_with_its_object_splat_and_field() {
         .map(|t| Var::param(t.to_dtype(DType::F32).unwrap().to_device(&dev).unwrap()))
         .collect();
     let err = render_splats_batch(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], &cams)
-        .err()
-        .expect("a NaN scale must be rejected")
+        .expect_err("a NaN scale must be rejected")
         .to_string();
     assert!(
         err.contains("object 1, splat 7") && err.contains("scale"),
