@@ -43,7 +43,7 @@ use lgaa_clip::tokenizer::CONTEXT_LENGTH;
 use lgaa_clip::{text_config, ClipTextEncoder};
 use lgaa_models::generate::{generate_with, GenerateConfig, ImagePrompt, Prompt, TextEncoder};
 use lgaa_models::lgaa::IDARB_DOMAIN_PROMPTS;
-use lgaa_models::{AppearancePrior, GeometryPrior, LgaaModel, ParamStore, Unused, VaeDecoder};
+use lgaa_models::{AppearancePrior, GeometryPrior, LgaaModel, ParamStore, VaeDecoder};
 use lgaa_render::{render, Camera, SplatAsset};
 use lgaa_tensor::Tensor;
 use lgaa_train::config_lgaa::TrainConfig;
@@ -463,7 +463,7 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
         None => None,
     };
     // Every frozen weight the sampler uses must come from the prior checkpoint (no-op for random priors).
-    l.store.finish(&Unused::Allow).map_err(err)?;
+    lgaa_train::lgaa_task::check_prior_store(&l.cfg, &l.store).map_err(err)?;
     let mc = &l.model.config;
     let cams = orbit(mc.num_views, mc.image_size)?;
     let pc: Vec<f32> = cams

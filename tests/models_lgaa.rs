@@ -494,3 +494,67 @@ fn recompute_gives_bit_identical_splat_gradients() {
         assert_eq!(a, b, "{n}");
     }
 }
+
+/// Frozen weights held in bf16 (`model.prior_dtype = bf16`) are widened inside each op, so the
+/// model computes exactly what an f32 store holding the same (bf16-representable) values computes:
+/// the same splats and trainable gradients, bit for bit, from about half the frozen bytes.
+#[test]
+fn bf16_frozen_weights_compute_exactly_as_their_f32_values() {
+    let cfg = tiny();
+    let half = ParamStore::random(7)
+        .with_frozen_dtype(DType::BF16)
+        .unwrap();
+    let model_h = LgaaModel::new(&cfg, &half).unwrap();
+    let widened: BTreeMap<String, Tensor> = half
+        .params()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            let v = half.get(&p.name).unwrap().value().to_dtype(DType::F32);
+            (p.name.clone(), v.unwrap())
+        })
+        .collect();
+    let full = ParamStore::from_tensors(widened, "widened");
+    let model_f = LgaaModel::new(&cfg, &full).unwrap();
+    full.finish(&Unused::Deny).unwrap();
+
+    let held: Vec<(bool, DType)> = half
+        .params()
+        .unwrap()
+        .iter()
+        .map(|p| (p.trainable, half.get(&p.name).unwrap().value().dtype()))
+        .collect();
+    assert!(held.contains(&(false, DType::BF16)));
+    assert!(!held.contains(&(true, DType::BF16)));
+    let (fh, th) = half.value_bytes().unwrap();
+    let (ff, tf) = full.value_bytes().unwrap();
+    assert_eq!(th, tf, "trainable parameters stay f32");
+    let ratio = fh as f64 / ff as f64;
+    assert!(
+        (0.5..0.52).contains(&ratio),
+        "frozen bytes bf16/f32 = {ratio}"
+    );
+
+    let x = inputs(&cfg, 1);
+    let run = |m: &LgaaModel| {
+        let s = m
+            .forward(&x.images, &x.cameras, 300, 9, &x.context)
+            .unwrap();
+        let fields: Vec<Vec<f32>> = s.fields().iter().map(|(_, v)| values(v)).collect();
+        let g = weighted_loss(&s).backward().unwrap();
+        let grads: Vec<(String, Vec<f32>)> = m
+            .trainable()
+            .iter()
+            .map(|(n, v)| (n.clone(), g.get(v).unwrap().to_vec::<f32>().unwrap()))
+            .collect();
+        (fields, grads)
+    };
+    let (sh, gh) = run(&model_h);
+    let (sf, gf) = run(&model_f);
+    for (i, (a, b)) in sh.iter().zip(&sf).enumerate() {
+        assert!(a == b, "splat field {i} differs");
+    }
+    for ((n, a), (_, b)) in gh.iter().zip(&gf) {
+        assert!(a == b, "gradient of {n} differs");
+    }
+}

@@ -41,12 +41,18 @@ impl SelfAttention {
         let w = width as f64;
         let proj_std = w.powf(-0.5) * ((2 * layers) as f64).powf(-0.5);
         Ok(SelfAttention {
-            in_proj_weight: vb.get(&[3 * width, width], "in_proj_weight", normal(w.powf(-0.5)))?,
+            in_proj_weight: vb.get_weight(
+                &[3 * width, width],
+                "in_proj_weight",
+                normal(w.powf(-0.5)),
+            )?,
             in_proj_bias: vb.get(&[3 * width], "in_proj_bias", Init::ZEROS)?,
             out_proj: Linear {
-                weight: vb
-                    .pp("out_proj")
-                    .get(&[width, width], "weight", normal(proj_std))?,
+                weight: vb.pp("out_proj").get_weight(
+                    &[width, width],
+                    "weight",
+                    normal(proj_std),
+                )?,
                 bias: Some(vb.pp("out_proj").get(&[width], "bias", Init::ZEROS)?),
             },
             heads,
@@ -108,7 +114,7 @@ impl ResidualAttentionBlock {
         let linear = |name: &str, i: usize, o: usize, std: f64| -> Result<Linear> {
             let v = mlp.pp(name);
             Ok(Linear {
-                weight: v.get(&[o, i], "weight", normal(std))?,
+                weight: v.get_weight(&[o, i], "weight", normal(std))?,
                 bias: Some(v.get(&[o], "bias", Init::ZEROS)?),
             })
         };

@@ -65,7 +65,7 @@ impl TextTransformer {
             )?,
             transformer: Transformer::new(&vb.pp("transformer"), c.width, c.heads, c.layers)?,
             ln_final: LayerNorm::new(&vb.pp("ln_final"), c.width, 1e-5)?,
-            text_projection: vb.get(
+            text_projection: vb.get_weight(
                 &[c.width, c.output_dim],
                 "text_projection",
                 Init::Normal {

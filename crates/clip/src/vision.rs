@@ -59,7 +59,7 @@ impl VisionTransformer {
         };
         let p = c.patch_size;
         Ok(VisionTransformer {
-            conv1: vb.pp("conv1").get(
+            conv1: vb.pp("conv1").get_weight(
                 &[c.width, 3, p, p],
                 "weight",
                 Init::torch_default(3 * p * p),
@@ -73,7 +73,7 @@ impl VisionTransformer {
             ln_pre: LayerNorm::new(&vb.pp("ln_pre"), c.width, 1e-5)?,
             transformer: Transformer::new(&vb.pp("transformer"), c.width, c.heads, c.layers)?,
             ln_post: LayerNorm::new(&vb.pp("ln_post"), c.width, 1e-5)?,
-            proj: vb.get(&[c.width, c.output_dim], "proj", scale)?,
+            proj: vb.get_weight(&[c.width, c.output_dim], "proj", scale)?,
             config: c.clone(),
         })
     }

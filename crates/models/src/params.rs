@@ -7,7 +7,13 @@
 //!   nothing: every parameter is a stride-0 view of one zero, so the 865 M-parameter UNet can be
 //!   listed on any machine).
 //! - Frozen parameters become [`Var::constant`] (gradients flow around them), trainable ones
-//!   [`Var::param`]. Stored f16/bf16 weights are converted to the compute dtype at load.
+//!   [`Var::param`]. Loaded f16/bf16 weights are converted to the compute dtype, except where
+//!   [`ParamStore::with_frozen_dtype`] asks to hold frozen weights in f16/bf16: then every frozen
+//!   weight matrix or kernel (declared with [`VarBuilder::get_weight`]: linear, conv and projection
+//!   weights, all but a sliver of the bytes) is stored in that type and widened to the compute
+//!   dtype inside each matmul/conv that reads it ([`lgaa_tensor::DType::mixed_with`]), so the
+//!   arithmetic stays f32 and only the storage halves. Biases, norms, embeddings and trainable
+//!   parameters stay in the compute dtype.
 //! - Problems do not stop the build: missing, mis-shaped and unusable keys are collected and, with
 //!   the keys of the source that no parameter used, reported together by [`ParamStore::finish`].
 //! - Random init is a pure function of (seed, parameter name): the order in which a model asks for
@@ -62,6 +68,9 @@ pub enum Unused {
     /// Unused keys are fine when they start with one of these prefixes (`cond_stage_model.`,
     /// schedule buffers such as `betas`, `alphas_cumprod`, …).
     AllowPrefixes(Vec<String>),
+    /// Unused keys are fine unless they start with one of these prefixes (a file loaded for one
+    /// sub-model, whose every key must be used, next to a full checkpoint).
+    AllowExcept(Vec<String>),
 }
 
 impl Unused {
@@ -70,6 +79,7 @@ impl Unused {
             Unused::Deny => false,
             Unused::Allow => true,
             Unused::AllowPrefixes(p) => p.iter().any(|p| key.starts_with(p.as_str())),
+            Unused::AllowExcept(p) => !p.iter().any(|p| key.starts_with(p.as_str())),
         }
     }
 }
@@ -102,6 +112,8 @@ struct Entry {
 struct Inner {
     source: Source,
     dtype: DType,
+    /// Storage type of frozen weights (`None`: the compute dtype).
+    frozen_dtype: Option<DType>,
     device: Device,
     /// In declaration order.
     entries: Vec<Entry>,
@@ -173,6 +185,7 @@ impl ParamStore {
         Ok(ParamStore(Arc::new(Mutex::new(Inner {
             source,
             dtype,
+            frozen_dtype: None,
             device,
             entries: vec![],
             index: BTreeMap::new(),
@@ -232,6 +245,55 @@ impl ParamStore {
             g.device = device;
         }
         Ok(self)
+    }
+
+    /// Holds frozen weights ([`VarBuilder::get_weight`]) created from now on in `dtype` (f16 or
+    /// bf16; the compute dtype is the default). The ops widen them where they are used.
+    pub fn with_frozen_dtype(self, dtype: DType) -> Result<ParamStore> {
+        {
+            let mut g = self.lock()?;
+            g.frozen_dtype = match dtype {
+                DType::F16 | DType::BF16 => Some(dtype),
+                d if d == g.dtype => None,
+                d => return Err(Error::arg(
+                    "ParamStore::with_frozen_dtype",
+                    format!(
+                        "frozen weights can be held in f16, bf16 or the compute dtype {}, not {d}",
+                        g.dtype
+                    ),
+                )),
+            };
+        }
+        Ok(self)
+    }
+
+    /// The storage type of frozen weights (the compute dtype unless
+    /// [`ParamStore::with_frozen_dtype`] chose f16/bf16).
+    pub fn frozen_dtype(&self) -> Result<DType> {
+        let g = self.lock()?;
+        Ok(g.frozen_dtype.unwrap_or(g.dtype))
+    }
+
+    /// Bytes held by the declared parameters' values (shared storage counted once per parameter;
+    /// broadcast placeholders count as their one element).
+    pub fn value_bytes(&self) -> Result<(usize, usize)> {
+        let g = self.lock()?;
+        let (mut frozen, mut trainable) = (0, 0);
+        for e in &g.entries {
+            let v = e.var.value();
+            let n = if v.layout().strides().iter().any(|&s| s == 0) {
+                1
+            } else {
+                v.numel()
+            };
+            let b = n * v.dtype().size_in_bytes();
+            if e.info.trainable {
+                trainable += b;
+            } else {
+                frozen += b;
+            }
+        }
+        Ok((frozen, trainable))
     }
 
     /// Adds tensors that take precedence over the earlier sources (a trained LGAA checkpoint on top
@@ -439,12 +501,19 @@ impl Inner {
         trainable: bool,
         init_missing: bool,
         copy_of: Option<Tensor>,
+        weight: bool,
     ) -> Result<Var> {
         let (dtype, device) = (self.dtype, self.device.clone());
+        // What the value is held in: frozen weights may be f16/bf16.
+        let held = match self.frozen_dtype {
+            Some(h) if !trainable && weight => h,
+            _ => dtype,
+        };
         let from_init = |seed: u64| -> Result<Tensor> {
             if let Some(t) = &copy_of {
-                // Shares the storage: optimizers copy a shared parameter before writing it.
-                return Ok(t.clone());
+                // Shares the storage where the type agrees: optimizers copy a shared parameter
+                // before writing it.
+                return t.to_dtype(held);
             }
             let s = name_seed(seed, name);
             match init {
@@ -456,9 +525,10 @@ impl Inner {
         // Stand-in for a missing or unusable key: allocation-free (the store reports it in finish).
         let placeholder =
             || -> Result<Tensor> { Tensor::zeros(&[], dtype, &device)?.broadcast_to(shape) };
+        let mut converted = false;
         let value = match &self.source {
             Source::Meta => placeholder()?,
-            Source::Random { seed } => from_init(*seed)?,
+            Source::Random { seed } => from_init(*seed)?.to_dtype(held)?,
             Source::Tensors { layers, seed } => match layers
                 .iter()
                 .rev()
@@ -483,17 +553,28 @@ impl Inner {
                         ));
                         placeholder()?
                     } else {
-                        // Frozen weights may be stored in f16/bf16; compute happens in the store dtype.
-                        t.to_dtype(dtype)?.to_device(&device)?
+                        let v = t.to_dtype(held)?.to_device(&device)?;
+                        if v.dtype() != t.dtype() || !v.device().same(t.device()) {
+                            converted = true;
+                        }
+                        v
                     }
                 }
-                None if init_missing => from_init(*seed)?,
+                None if init_missing => from_init(*seed)?.to_dtype(held)?,
                 None => {
                     self.missing.push((name.to_string(), shape.to_vec()));
                     placeholder()?
                 }
             },
         };
+        if converted {
+            // The file's copy is no longer needed: the parameter holds its own (converted) one.
+            if let Source::Tensors { layers, .. } = &mut self.source {
+                for (_, t) in layers.iter_mut() {
+                    t.remove(name);
+                }
+            }
+        }
         Ok(if trainable {
             Var::param(value)
         } else {
@@ -571,6 +652,16 @@ impl VarBuilder {
 
     /// The parameter `<path>.<name>` of shape `shape`.
     pub fn get(&self, shape: &[usize], name: &str, init: Init) -> Result<Var> {
+        self.declare(shape, name, init, false)
+    }
+
+    /// A weight matrix or kernel that only matmul/conv read (linear, conv and projection weights):
+    /// where frozen, it may be held in f16/bf16 ([`ParamStore::with_frozen_dtype`]).
+    pub fn get_weight(&self, shape: &[usize], name: &str, init: Init) -> Result<Var> {
+        self.declare(shape, name, init, true)
+    }
+
+    fn declare(&self, shape: &[usize], name: &str, init: Init, weight: bool) -> Result<Var> {
         let full = self.pp(name).path;
         let mut g = self.store.lock()?;
         if let Some(&i) = g.index.get(&full) {
@@ -626,6 +717,7 @@ impl VarBuilder {
             self.trainable,
             self.init_missing,
             copy_of,
+            weight,
         )?;
         let i = g.entries.len();
         g.entries.push(Entry {

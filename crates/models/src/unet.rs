@@ -460,7 +460,12 @@ impl UNet {
     /// `time_embed(timestep_embedding(t)) + camera_embed(camera)`, `[N, 4·model_channels]`.
     pub fn embedding(&self, timesteps: &Tensor, camera: Option<&Var>) -> Result<Var> {
         let w = self.time_embed.linear_1.weight.value();
-        let t = timestep_embedding(timesteps, self.config.model_channels, w.dtype(), w.device())?;
+        let t = timestep_embedding(
+            timesteps,
+            self.config.model_channels,
+            w.dtype().compute_dtype(),
+            w.device(),
+        )?;
         let emb = self.time_embed.forward(&Var::constant(t))?;
         match (&self.camera_embed, camera) {
             (Some(ce), Some(c)) => emb.add(&ce.forward(c)?),

@@ -34,6 +34,22 @@ impl DType {
         }
     }
 
+    /// Whether this is a 16-bit storage type (f16/bf16).
+    pub fn is_half(self) -> bool {
+        matches!(self, DType::F16 | DType::BF16)
+    }
+
+    /// The dtype of an op between operands of `self` and `other`: a half type next to f32/f64
+    /// takes the wider type (a frozen weight stored in f16/bf16 meeting f32 activations is widened
+    /// for that one op, nothing is kept); any other pair must be equal. `None` for a mismatch.
+    pub fn mixed_with(self, other: DType) -> Option<DType> {
+        match (self, other) {
+            (a, b) if a == b => Some(a),
+            (h, w) | (w, h) if h.is_half() && matches!(w, DType::F32 | DType::F64) => Some(w),
+            _ => None,
+        }
+    }
+
     /// Name as used by the safetensors format.
     pub fn safetensors_name(self) -> &'static str {
         match self {

@@ -437,6 +437,44 @@ impl Tensor {
         }
     }
 
+    /// The operands of one op in their common dtype ([`DType::mixed_with`]): half-precision
+    /// operands next to f32/f64 ones are converted for this call only (the caller's tensors keep
+    /// their storage); equal dtypes are returned as they are (`Arc` clones). A pair that does not
+    /// mix is returned unchanged, for the op's own dtype check to report.
+    pub fn widen_mixed<const K: usize>(ts: [&Tensor; K]) -> Result<[Tensor; K]> {
+        let common = ts
+            .iter()
+            .try_fold(ts[0].dtype(), |d, t| d.mixed_with(t.dtype()));
+        let mut out: [Tensor; K] = ts.map(|t| t.clone());
+        if let Some(dt) = common {
+            for t in out.iter_mut() {
+                if t.dtype() != dt {
+                    *t = t.widened(dt)?;
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// `to_dtype(dt)` that keeps a CPU view's layout (a transposed weight stays transposed), so an
+    /// op sees the same strides as for a tensor stored in `dt` and computes bit-identically; views
+    /// of much larger storage are gathered instead.
+    fn widened(&self, dt: DType) -> Result<Tensor> {
+        if let Storage::Cpu(s) = &*self.0.storage {
+            let len = s.len();
+            if len <= 2 * self.numel() {
+                let whole = Tensor::from_storage(
+                    self.0.storage.clone(),
+                    Layout::contiguous(&[len]),
+                    Device::Cpu,
+                )
+                .to_dtype(dt)?;
+                return Ok(whole.with_layout(self.layout().clone()));
+            }
+        }
+        self.to_dtype(dt)
+    }
+
     pub fn to_device(&self, device: &Device) -> Result<Tensor> {
         if self.device().same(device) {
             return Ok(self.clone());

@@ -76,6 +76,83 @@ fn half_inputs_compute_in_f32_and_keep_their_dtype() {
     );
 }
 
+/// A frozen weight held in f16/bf16 meets f32 activations: matmul, conv, elementwise, `where` and
+/// `cat` widen it for that op and give exactly what the f32 copy of the same values gives, in f32;
+/// pairs that do not mix (f32 with f64, floats with ints) are still errors.
+#[test]
+fn half_weights_widen_exactly_next_to_f32_operands() {
+    let r =
+        |seed, shape: &[usize]| Tensor::randn(seed, 0.0, 1.0, shape, DType::F32, &cpu()).unwrap();
+    let same = |a: &Tensor, b: &Tensor| {
+        assert_eq!(a.dtype(), DType::F32);
+        assert_eq!(a.to_vec::<f32>().unwrap(), b.to_vec::<f32>().unwrap());
+    };
+    for half in [DType::BF16, DType::F16] {
+        let x = r(1, &[6, 8]);
+        let wh = r(2, &[5, 8]).to_dtype(half).unwrap();
+        let wf = wh.to_dtype(DType::F32).unwrap();
+        // A transposed half view, as Linear uses it.
+        same(
+            &x.matmul(&wh.t().unwrap()).unwrap(),
+            &x.matmul(&wf.t().unwrap()).unwrap(),
+        );
+        same(
+            &wh.matmul(&x.t().unwrap()).unwrap(),
+            &wf.matmul(&x.t().unwrap()).unwrap(),
+        );
+        let img = r(3, &[2, 3, 7, 7]);
+        let kh = r(4, &[4, 3, 3, 3]).to_dtype(half).unwrap();
+        let bh = r(5, &[4]).to_dtype(half).unwrap();
+        let (kf, bf) = (
+            kh.to_dtype(DType::F32).unwrap(),
+            bh.to_dtype(DType::F32).unwrap(),
+        );
+        let p = lgaa_tensor::Conv2dParams {
+            padding: (1, 1),
+            ..Default::default()
+        };
+        same(
+            &img.conv2d(&kh, Some(&bh), p).unwrap(),
+            &img.conv2d(&kf, Some(&bf), p).unwrap(),
+        );
+        let g = r(6, &[2, 4, 7, 7]);
+        let (dx_h, _, _) =
+            lgaa_tensor::ops::conv::conv2d_backward(&img, &kh, &g, p, (true, false, false))
+                .unwrap();
+        let (dx_f, _, _) =
+            lgaa_tensor::ops::conv::conv2d_backward(&img, &kf, &g, p, (true, false, false))
+                .unwrap();
+        same(&dx_h.unwrap(), &dx_f.unwrap());
+        let row = r(7, &[1, 8]).to_dtype(half).unwrap();
+        let row_f = row.to_dtype(DType::F32).unwrap();
+        same(
+            &x.broadcast_mul(&row).unwrap(),
+            &x.broadcast_mul(&row_f).unwrap(),
+        );
+        same(
+            &row.broadcast_sub(&x).unwrap(),
+            &row_f.broadcast_sub(&x).unwrap(),
+        );
+        let zero = Tensor::zeros(&[], DType::F32, &cpu()).unwrap();
+        let mask = x.cmp(&zero, lgaa_tensor::CmpOp::Gt).unwrap();
+        let full = row.broadcast_to(&[6, 8]).unwrap();
+        same(
+            &Tensor::where_cond(&mask, &x, &full).unwrap(),
+            &Tensor::where_cond(&mask, &x, &row_f.broadcast_to(&[6, 8]).unwrap()).unwrap(),
+        );
+        same(
+            &Tensor::cat(&[&x, &row], 0).unwrap(),
+            &Tensor::cat(&[&x, &row_f], 0).unwrap(),
+        );
+        // Two half operands stay half.
+        assert_eq!(wh.matmul(&wh.t().unwrap()).unwrap().dtype(), half);
+    }
+    let x64 = r(8, &[2, 2]).to_dtype(DType::F64).unwrap();
+    assert!(r(9, &[2, 2]).matmul(&x64).is_err());
+    let ids = Tensor::from_vec(vec![1u32, 2, 3, 4], &[2, 2]).unwrap();
+    assert!(r(9, &[2, 2]).add(&ids).is_err());
+}
+
 #[test]
 fn results_do_not_depend_on_thread_count() {
     let run = |threads: usize| {

@@ -538,3 +538,45 @@ fn argmax_matches_the_cpu_with_ties_and_nan_as_u32() {
     let e = up(&x).argmax(3, false).unwrap_err().to_string();
     assert!(e.contains("argmax") && e.contains("axis 3"), "{e}");
 }
+
+/// Frozen weights held in bf16/f16 on the device: matmul (through a transposed view), conv2d and
+/// a broadcast add widen them next to f32 activations, as on the CPU (f32 results).
+#[test]
+fn half_weights_widen_next_to_f32_operands_on_the_device() {
+    for half in [DType::BF16, DType::F16] {
+        let x = randn(1, &[6, 40]);
+        let w = randn(2, &[9, 40]).to_dtype(half).unwrap();
+        let want = x.matmul(&w.t().unwrap()).unwrap();
+        let got = up(&x).matmul(&up(&w).t().unwrap()).unwrap();
+        assert_close(
+            "matmul",
+            &got.to_device(&Device::Cpu).unwrap(),
+            &want,
+            1e-4,
+            4e-4,
+        );
+        let img = randn(3, &[1, 3, 9, 9]);
+        let k = randn(4, &[4, 3, 3, 3]).to_dtype(half).unwrap();
+        let p = lgaa_tensor::Conv2dParams::default();
+        let want = img.conv2d(&k, None, p).unwrap();
+        let got = up(&img).conv2d(&up(&k), None, p).unwrap();
+        assert_close(
+            "conv2d",
+            &got.to_device(&Device::Cpu).unwrap(),
+            &want,
+            1e-4,
+            3e-4,
+        );
+        let want = x.broadcast_add(&w.narrow(0, 0, 1).unwrap()).unwrap();
+        let got = up(&x)
+            .broadcast_add(&up(&w).narrow(0, 0, 1).unwrap())
+            .unwrap();
+        assert_close(
+            "add",
+            &got.to_device(&Device::Cpu).unwrap(),
+            &want,
+            0.0,
+            0.0,
+        );
+    }
+}

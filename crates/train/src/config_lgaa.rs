@@ -72,6 +72,14 @@ pub struct ModelSection {
     pub config: String,
     /// Pretrained prior/VAE weights (ldm `.ckpt`/`.pt` or safetensors); empty = random priors.
     pub prior_checkpoint: String,
+    /// The appearance prior's own weights (IDArb's `unet/diffusion_pytorch_model.safetensors` in
+    /// diffusers naming, or an ldm-named UNet file), loaded over `prior_checkpoint` at
+    /// `appearance_prior.model.diffusion_model.*`; empty = the appearance prior comes from
+    /// `prior_checkpoint` (or is random with random priors).
+    pub appearance_checkpoint: String,
+    /// Storage of the frozen priors' weight matrices and kernels: `f32`, or `bf16` / `f16` (half the
+    /// memory; every op widens them and computes in f32). Trainable parameters are always f32.
+    pub prior_dtype: String,
     /// The geometry (RGB) prior: `mvdream` (text-conditioned) or `imagedream` (image-conditioned;
     /// each sample's first input view is the reference image).
     pub geometry_prior: String,

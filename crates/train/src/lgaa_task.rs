@@ -32,10 +32,13 @@ use lgaa_autodiff::Var;
 use lgaa_data::{Buffer, Dataset, Sample};
 use lgaa_losses::lpips::Lpips;
 use lgaa_losses::{bce, mse, ssim_loss, SsimVariant};
-use lgaa_models::lgaa::{Scale, IDARB_DOMAIN_PROMPTS};
+use lgaa_models::lgaa::{
+    Scale, APPEARANCE_PRIOR_PREFIX, GEOMETRY_PRIOR_PREFIX, IDARB_DOMAIN_PROMPTS,
+};
 use lgaa_models::unet::idarb_pose;
 use lgaa_models::{
     AppearancePrior, Conditioning, GeometryPrior, LgaaConfig, LgaaModel, ParamStore, Splats,
+    UNetConfig, Unused,
 };
 use lgaa_render::{render_splats, Camera};
 use lgaa_tensor::{rng, DType, Device, Error, Result, Tensor};
@@ -252,19 +255,108 @@ pub fn move_store(store: ParamStore, device: &Device) -> Result<ParamStore> {
     store.with_dtype(DType::F32, device.clone())
 }
 
+/// `model.prior_dtype`: the storage type of the frozen priors' weights.
+pub fn prior_dtype(cfg: &TrainConfig) -> Result<DType> {
+    match cfg.model.prior_dtype.as_str() {
+        "f32" => Ok(DType::F32),
+        "bf16" => Ok(DType::BF16),
+        "f16" => Ok(DType::F16),
+        other => Err(Error::arg(
+            "config",
+            format!("model.prior_dtype = `{other}`: expected `f32`, `bf16` or `f16`"),
+        )),
+    }
+}
+
 /// The parameter store of a run's frozen weights: random from `run.seed` without
-/// `model.prior_checkpoint`, else that file (new layers initialised from `run.seed`). The same
+/// `model.prior_checkpoint`, else that file (new layers initialised from `run.seed`), with
+/// `model.appearance_checkpoint` over it; frozen weights held in `model.prior_dtype`. The same
 /// names and seed give the same values, so `lgaa generate` rebuilds a run's random priors exactly.
+/// [`check_prior_store`] reports what did not load once every model is built.
 pub fn prior_store(cfg: &TrainConfig, log: &mut dyn FnMut(String)) -> Result<ParamStore> {
-    if cfg.model.prior_checkpoint.is_empty() {
+    let dtype = prior_dtype(cfg)?;
+    let appearance = &cfg.model.appearance_checkpoint;
+    let store = if cfg.model.prior_checkpoint.is_empty() {
+        if !appearance.is_empty() {
+            return Err(Error::arg(
+                "config",
+                format!("model.appearance_checkpoint = `{appearance}` needs model.prior_checkpoint (the geometry prior and VAE weights) too"),
+            ));
+        }
         log(format!(
             "priors: random from seed {} (no model.prior_checkpoint given)",
             cfg.run.seed
         ));
-        Ok(ParamStore::random(cfg.run.seed))
+        ParamStore::random(cfg.run.seed)
     } else {
-        ParamStore::load(&cfg.model.prior_checkpoint)?.with_init_seed(cfg.run.seed)
+        let prior = Path::new(&cfg.model.prior_checkpoint);
+        if appearance.is_empty() {
+            ParamStore::load(prior)?.with_init_seed(cfg.run.seed)?
+        } else {
+            // Every appearance-prior weight comes from its own file: none falls back to the
+            // prior checkpoint's copy.
+            let mut t = lgaa_models::params::load_tensors(prior)?;
+            let before = t.len();
+            let own = format!("{APPEARANCE_PRIOR_PREFIX}.");
+            t.retain(|k, _| !k.starts_with(&own));
+            let model_cfg = model_config(cfg)?;
+            let a = appearance_tensors(Path::new(appearance), &model_cfg.appearance)?;
+            log(format!(
+                "appearance prior: {} tensors from {appearance} (in place of {} in {})",
+                a.len(),
+                before - t.len(),
+                prior.display()
+            ));
+            ParamStore::from_tensors(t, prior.display().to_string())
+                .with_init_seed(cfg.run.seed)?
+                .overlay(a, appearance.clone())?
+        }
+    };
+    if dtype != DType::F32 {
+        log(format!("frozen prior weights held in {dtype}"));
     }
+    store.with_frozen_dtype(dtype)
+}
+
+/// The tensors of an appearance-prior UNet file under the store's appearance-prior names: a
+/// diffusers `UNet2DConditionModel` state dict (IDArb's `unet/…safetensors`) is renamed to ldm
+/// names; an ldm-named file keeps its `model.diffusion_model.*` keys (or all keys of a bare UNet).
+pub fn appearance_tensors(path: &Path, ucfg: &UNetConfig) -> Result<BTreeMap<String, Tensor>> {
+    let t = lgaa_models::params::load_tensors(path)?;
+    let ldm_prefix = format!("{GEOMETRY_PRIOR_PREFIX}.");
+    let unet = if t.keys().any(|k| k.starts_with(&ldm_prefix)) {
+        lgaa_models::params::strip_prefix(&t, GEOMETRY_PRIOR_PREFIX)
+    } else if t
+        .keys()
+        .any(|k| k.starts_with("down_blocks.") || k.starts_with("mid_block."))
+    {
+        lgaa_models::names::unet_from_diffusers(t, ucfg)
+    } else {
+        t
+    };
+    if unet.is_empty() {
+        return Err(Error::file(
+            path.display(),
+            "model.appearance_checkpoint holds no UNet tensors",
+        ));
+    }
+    Ok(lgaa_models::params::add_prefix(
+        unet,
+        APPEARANCE_PRIOR_PREFIX,
+    ))
+}
+
+/// After every model of a run is built from `store`: missing or mis-shaped prior weights are one
+/// error naming the file and keys. Keys no model used are fine in `model.prior_checkpoint` (EMA
+/// copies, schedule buffers, towers a run does not use) but not under the appearance prior when
+/// `model.appearance_checkpoint` loads it (a file of another architecture).
+pub fn check_prior_store(cfg: &TrainConfig, store: &ParamStore) -> Result<()> {
+    let unused = if cfg.model.appearance_checkpoint.is_empty() {
+        Unused::Allow
+    } else {
+        Unused::AllowExcept(vec![format!("{APPEARANCE_PRIOR_PREFIX}.")])
+    };
+    store.finish(&unused)
 }
 
 /// Installs the trainable parameters `params` (of checkpoint `dir`, named in errors as `what`)
@@ -399,6 +491,7 @@ impl LgaaTask {
         };
         let domain_context = domain_context.map(|t| t.to_device(&device)).transpose()?;
         let image_encoder = image_encoder(&cfg, &model_cfg, &store)?;
+        check_prior_store(&cfg, &store)?;
         let n = dataset.len();
         let val = cfg.data.val_objects.min(n.saturating_sub(1));
         if n - val == 0 {
@@ -1003,12 +1096,17 @@ fn caption_embeddings(
     let tcfg = lgaa_clip::text_config(&cfg.model.config, model_cfg.prior.context_dim)?;
     let weights = lgaa_losses::weights::default_weights_dir();
     let encoder = lgaa_clip::ClipTextEncoder::build(&store.root().frozen(), &tcfg, &weights)?;
+    // The tower's weights as held: f32 keeps the identity of caches written before prior_dtype.
+    let held = match store.frozen_dtype()? {
+        DType::F32 => String::new(),
+        d => format!(":{d}"),
+    };
     let identity = if cfg.model.prior_checkpoint.is_empty() {
-        format!("random-seed{}-{:?}", cfg.run.seed, tcfg)
+        format!("random-seed{}-{:?}{held}", cfg.run.seed, tcfg)
     } else {
         let p = Path::new(&cfg.model.prior_checkpoint);
         let len = std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
-        format!("{}:{len}:{:?}", p.display(), tcfg)
+        format!("{}:{len}:{:?}{held}", p.display(), tcfg)
     };
     let index = dataset
         .config
@@ -1051,4 +1149,134 @@ fn caption_embeddings(
         cache.path().display()
     ));
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lgaa_models::{Selection, UNet};
+
+    fn tiny(sets: &[&str]) -> TrainConfig {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/tiny.toml");
+        let text = std::fs::read_to_string(path).unwrap();
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        crate::config::from_toml::<TrainConfig>(&text, path, &sets)
+            .unwrap()
+            .0
+    }
+
+    fn set(key: &str, path: &Path) -> String {
+        format!("{key}=\"{}\"", path.display())
+    }
+
+    /// `model.appearance_checkpoint` (IDArb's UNet in diffusers naming) loads over the prior
+    /// checkpoint into the appearance prior, with the frozen weights held in `model.prior_dtype`;
+    /// what does not fit is one error naming the file and the key.
+    #[test]
+    fn appearance_checkpoint_loads_over_the_priors_in_diffusers_naming() {
+        let dir = std::env::temp_dir().join(format!("lgaa-appearance-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let base = tiny(&["model.text_encoder=\"none\""]);
+        let mcfg = model_config(&base).unwrap();
+        // The priors (seed 3) and, separately, an appearance UNet (seed 4) renamed to diffusers.
+        let priors = ParamStore::random(3);
+        LgaaModel::new(&mcfg, &priors).unwrap();
+        let prior_file = dir.join("priors.safetensors");
+        priors.save(&prior_file, Selection::Frozen).unwrap();
+        let app = ParamStore::random(4);
+        UNet::new(&mcfg.appearance, &app.root().frozen()).unwrap();
+        let r = mcfg.appearance.num_res_blocks;
+        let diffusers: Vec<(String, Tensor)> = app
+            .params()
+            .unwrap()
+            .iter()
+            .map(|p| {
+                let name = lgaa_models::names::ldm_to_diffusers(&p.name, r)
+                    .unwrap_or_else(|_| p.name.clone());
+                (name, app.get(&p.name).unwrap().value().clone())
+            })
+            .collect();
+        assert!(diffusers.iter().any(|(n, _)| n.starts_with("down_blocks.")));
+        let save = |path: &Path, skip: Option<&str>, extra: bool| {
+            let mut v: Vec<(&str, &Tensor)> = diffusers
+                .iter()
+                .filter(|(n, _)| Some(n.as_str()) != skip)
+                .map(|(n, t)| (n.as_str(), t))
+                .collect();
+            let z = Tensor::zeros(&[2], DType::F32, &Device::Cpu).unwrap();
+            if extra {
+                v.push(("down_blocks.9.extra.weight", &z));
+            }
+            lgaa_tensor::safetensors::save(path, &v, &BTreeMap::new()).unwrap();
+        };
+        let app_file = dir.join("idarb-unet.safetensors");
+        save(&app_file, None, false);
+
+        let cfg = tiny(&[
+            "model.text_encoder=\"none\"",
+            "model.prior_dtype=\"bf16\"",
+            &set("model.prior_checkpoint", &prior_file),
+            &set("model.appearance_checkpoint", &app_file),
+        ]);
+        let store = prior_store(&cfg, &mut |_| {}).unwrap();
+        LgaaModel::new(&mcfg, &store).unwrap();
+        check_prior_store(&cfg, &store).unwrap();
+        let bf16 = |t: &Tensor| t.to_dtype(DType::BF16).unwrap().to_vec::<f32>().unwrap();
+        let (mut from_app, mut from_priors) = (0, 0);
+        for p in store.params().unwrap().iter().filter(|p| !p.trainable) {
+            let got = store.get(&p.name).unwrap().value().clone();
+            let (want, n) = match p.name.strip_prefix(&format!("{APPEARANCE_PRIOR_PREFIX}.")) {
+                Some(rest) => (app.get(rest).unwrap().value().clone(), &mut from_app),
+                None => (
+                    priors.get(&p.name).unwrap().value().clone(),
+                    &mut from_priors,
+                ),
+            };
+            *n += 1;
+            if got.dtype() == DType::BF16 {
+                assert_eq!(got.to_vec::<f32>().unwrap(), bf16(&want), "{}", p.name);
+            } else {
+                assert_eq!(got.dtype(), DType::F32, "{}", p.name);
+                assert_eq!(
+                    got.to_vec::<f32>().unwrap(),
+                    want.to_vec::<f32>().unwrap(),
+                    "{}",
+                    p.name
+                );
+            }
+        }
+        assert_eq!(from_app, app.params().unwrap().len());
+        assert!(from_priors > 0);
+
+        // A key missing from, or one too many in, the appearance file: named with the file.
+        let fails = |path: &Path, needle: &str| {
+            let cfg = tiny(&[
+                "model.text_encoder=\"none\"",
+                &set("model.prior_checkpoint", &prior_file),
+                &set("model.appearance_checkpoint", path),
+            ]);
+            let store = prior_store(&cfg, &mut |_| {}).unwrap();
+            LgaaModel::new(&mcfg, &store).unwrap();
+            let e = check_prior_store(&cfg, &store).unwrap_err().to_string();
+            assert!(e.contains(needle) && e.contains("idarb"), "{e}");
+        };
+        let dropped = "conv_in.weight";
+        assert!(diffusers.iter().any(|(n, _)| n == dropped));
+        let cut = dir.join("idarb-cut.safetensors");
+        save(&cut, Some(dropped), false);
+        fails(&cut, "missing keys");
+        let extra = dir.join("idarb-extra.safetensors");
+        save(&extra, None, true);
+        fails(&extra, "down_blocks.9.extra.weight");
+
+        let err = |cfg: TrainConfig| match prior_store(&cfg, &mut |_| {}) {
+            Ok(_) => panic!("accepted"),
+            Err(e) => e.to_string(),
+        };
+        let e = err(tiny(&[&set("model.appearance_checkpoint", &app_file)]));
+        assert!(e.contains("needs model.prior_checkpoint"), "{e}");
+        let e = err(tiny(&["model.prior_dtype=\"f8\""]));
+        assert!(e.contains("model.prior_dtype = `f8`"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }

@@ -15,7 +15,7 @@ pub struct Linear {
 impl Linear {
     pub fn new(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
         let init = Init::torch_default(in_dim);
-        let weight = vb.get(&[out_dim, in_dim], "weight", init)?;
+        let weight = vb.get_weight(&[out_dim, in_dim], "weight", init)?;
         let bias = if bias {
             Some(vb.get(&[out_dim], "bias", init)?)
         } else {
@@ -91,7 +91,7 @@ impl Conv2d {
         padding: usize,
         init: Init,
     ) -> Result<Conv2d> {
-        let weight = vb.get(&[out_ch, in_ch, kernel, kernel], "weight", init)?;
+        let weight = vb.get_weight(&[out_ch, in_ch, kernel, kernel], "weight", init)?;
         let bias = Some(vb.get(&[out_ch], "bias", init)?);
         let params = Conv2dParams {
             stride: (stride, stride),

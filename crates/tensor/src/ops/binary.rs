@@ -150,23 +150,25 @@ impl Tensor {
 
     /// Elementwise `op` with numpy broadcasting.
     pub fn broadcast_binary(&self, rhs: &Tensor, op: BinaryOp) -> Result<Tensor> {
-        check_pair(op.name(), self, rhs)?;
-        let shape = broadcast_shapes(op.name(), self.shape(), rhs.shape())?;
-        match self.device() {
+        let [lhs, rhs] = Tensor::widen_mixed([self, rhs])?;
+        let (this, rhs) = (&lhs, &rhs);
+        check_pair(op.name(), this, rhs)?;
+        let shape = broadcast_shapes(op.name(), this.shape(), rhs.shape())?;
+        match this.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
             Device::Wgpu(d) => {
                 return crate::wgpu::ops::binary(
                     d,
-                    &self.broadcast_to(&shape)?,
+                    &this.broadcast_to(&shape)?,
                     &rhs.broadcast_to(&shape)?,
                     op,
                 )
             }
         }
-        let dt = self.dtype();
+        let dt = this.dtype();
         let (a, b) = (
-            self.to_dtype(dt.compute_dtype())?,
+            this.to_dtype(dt.compute_dtype())?,
             rhs.to_dtype(dt.compute_dtype())?,
         );
         let (la, lb) = (
@@ -200,6 +202,8 @@ impl Tensor {
         op: BinaryOp,
         grad: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
+        let [a, b] = Tensor::widen_mixed([a, b])?;
+        let (a, b) = (&a, &b);
         check_pair(op.name(), a, b)?;
         let shape = grad.shape().to_vec();
         match a.device() {
@@ -336,6 +340,8 @@ impl Tensor {
 
     /// `cond ? on_true : on_false`, broadcasting all three; `cond` is any dtype, nonzero = true.
     pub fn where_cond(cond: &Tensor, on_true: &Tensor, on_false: &Tensor) -> Result<Tensor> {
+        let [on_true, on_false] = Tensor::widen_mixed([on_true, on_false])?;
+        let (on_true, on_false) = (&on_true, &on_false);
         check_pair("where", on_true, on_false)?;
         let s = broadcast_shapes("where", on_true.shape(), on_false.shape())?;
         let shape = broadcast_shapes("where", cond.shape(), &s)?;

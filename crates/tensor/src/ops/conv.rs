@@ -880,6 +880,25 @@ fn compute_inputs<const K: usize>(
     Ok((out.try_into().unwrap_or_else(|_| unreachable!()), dt))
 }
 
+/// conv operands in their common dtype ([`Tensor::widen_mixed`]): a half-precision weight or
+/// bias next to an f32 input is widened for this call.
+fn widen_conv(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    Ok(match bias {
+        Some(b) => {
+            let [x, w, b] = Tensor::widen_mixed([x, w, b])?;
+            (x, w, Some(b))
+        }
+        None => {
+            let [x, w] = Tensor::widen_mixed([x, w])?;
+            (x, w, None)
+        }
+    })
+}
+
 fn check_bias(op: &'static str, bias: Option<&Tensor>, channels: usize) -> Result<()> {
     if let Some(b) = bias {
         if b.shape() != [channels] {
@@ -913,18 +932,20 @@ impl Tensor {
         p: Conv2dParams,
     ) -> Result<Tensor> {
         let op = "conv2d";
-        match self.device() {
+        let (x, weight, bias) = widen_conv(self, weight, bias)?;
+        let (this, weight, bias) = (&x, &weight, bias.as_ref());
+        match this.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
             Device::Wgpu(d) => {
                 return crate::wgpu::ops::conv2d(
-                    d, self, weight, bias, p.stride, p.padding, p.dilation, p.groups,
+                    d, this, weight, bias, p.stride, p.padding, p.dilation, p.groups,
                 )
             }
         }
-        let g = conv2d_geom(op, self.shape(), weight.shape(), p)?;
+        let g = conv2d_geom(op, this.shape(), weight.shape(), p)?;
         check_bias(op, bias, g.o)?;
-        forward_op(op, &g, self, weight, bias)
+        forward_op(op, &g, this, weight, bias)
     }
 
     /// torch `conv_transpose2d`: input `[N, C_in, H, W]`, weight `[C_in, C_out/groups, kh, kw]`,
@@ -937,15 +958,17 @@ impl Tensor {
         p: ConvTranspose2dParams,
     ) -> Result<Tensor> {
         let op = "conv_transpose2d";
-        let g = conv_transpose2d_geom(op, self.shape(), weight.shape(), p)?;
+        let (x, weight, bias) = widen_conv(self, weight, bias)?;
+        let (this, weight, bias) = (&x, &weight, bias.as_ref());
+        let g = conv_transpose2d_geom(op, this.shape(), weight.shape(), p)?;
         check_bias(op, bias, g.c)?;
-        match self.device() {
+        match this.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
             Device::Wgpu(d) => {
                 return crate::wgpu::ops::conv_transpose2d(
                     d,
-                    self,
+                    this,
                     weight,
                     bias,
                     p.stride,
@@ -957,10 +980,10 @@ impl Tensor {
             }
         }
         let ts = match bias {
-            Some(b) => compute_inputs(op, [self, weight, b])?.0.to_vec(),
-            None => compute_inputs(op, [self, weight])?.0.to_vec(),
+            Some(b) => compute_inputs(op, [this, weight, b])?.0.to_vec(),
+            None => compute_inputs(op, [this, weight])?.0.to_vec(),
         };
-        let dt = self.dtype();
+        let dt = this.dtype();
         let out = float_dispatch!(op, ts[0].dtype(), T => {
             let mut y = conv_backward_data::<T>(&g, &ts[0].cpu_data::<T>(op)?, &ts[1].cpu_data::<T>(op)?);
             if let Some(b) = ts.get(2) {
@@ -1006,6 +1029,8 @@ pub fn conv2d_backward(
     need: (bool, bool, bool),
 ) -> Result<ConvGrads> {
     let op = "conv2d_backward";
+    let [x, w, grad_out] = Tensor::widen_mixed([x, w, grad_out])?;
+    let (x, w, grad_out) = (&x, &w, &grad_out);
     match x.device() {
         Device::Cpu => {}
         #[cfg(feature = "wgpu")]
@@ -1052,6 +1077,8 @@ pub fn conv_transpose2d_backward(
     need: (bool, bool, bool),
 ) -> Result<ConvGrads> {
     let op = "conv_transpose2d_backward";
+    let [x, w, grad_out] = Tensor::widen_mixed([x, w, grad_out])?;
+    let (x, w, grad_out) = (&x, &w, &grad_out);
     let g = conv_transpose2d_geom(op, x.shape(), w.shape(), p)?;
     check_grad_out(op, grad_out, [g.n, g.c, g.h, g.w])?;
     match x.device() {

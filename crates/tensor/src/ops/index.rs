@@ -45,6 +45,18 @@ impl Tensor {
         let first = *tensors
             .first()
             .ok_or_else(|| Error::arg("cat", "no tensors"))?;
+        // Half-precision parts next to f32/f64 ones are widened (see `DType::mixed_with`).
+        if let Some(dt) = tensors
+            .iter()
+            .try_fold(first.dtype(), |d, t| d.mixed_with(t.dtype()))
+            .filter(|&dt| tensors.iter().any(|t| t.dtype() != dt))
+        {
+            let wide = tensors
+                .iter()
+                .map(|t| t.to_dtype(dt))
+                .collect::<Result<Vec<_>>>()?;
+            return Tensor::cat(&wide.iter().collect::<Vec<_>>(), dim);
+        }
         if dim >= first.rank() {
             return Err(Error::shape(
                 "cat",

@@ -92,37 +92,39 @@ impl Tensor {
     /// promoted: use `unsqueeze`.
     pub fn matmul(&self, rhs: &Tensor) -> Result<Tensor> {
         let op = "matmul";
-        if self.rank() < 2 || rhs.rank() < 2 {
+        let [lhs, rhs] = Tensor::widen_mixed([self, rhs])?;
+        let (this, rhs) = (&lhs, &rhs);
+        if this.rank() < 2 || rhs.rank() < 2 {
             return Err(Error::shape(
                 op,
-                format!("needs rank ≥ 2: {:?} @ {:?}", self.shape(), rhs.shape()),
+                format!("needs rank ≥ 2: {:?} @ {:?}", this.shape(), rhs.shape()),
             ));
         }
-        if self.dtype() != rhs.dtype() {
+        if this.dtype() != rhs.dtype() {
             return Err(Error::DTypeMismatch {
                 op,
-                lhs: self.dtype(),
+                lhs: this.dtype(),
                 rhs: rhs.dtype(),
             });
         }
-        let (ra, rb) = (self.rank(), rhs.rank());
-        let (m, k) = (self.shape()[ra - 2], self.shape()[ra - 1]);
+        let (ra, rb) = (this.rank(), rhs.rank());
+        let (m, k) = (this.shape()[ra - 2], this.shape()[ra - 1]);
         let (k2, n) = (rhs.shape()[rb - 2], rhs.shape()[rb - 1]);
         if k != k2 {
             return Err(Error::shape(
                 op,
-                format!("inner dims differ: {:?} @ {:?}", self.shape(), rhs.shape()),
+                format!("inner dims differ: {:?} @ {:?}", this.shape(), rhs.shape()),
             ));
         }
-        let batch = broadcast_shapes(op, &self.shape()[..ra - 2], &rhs.shape()[..rb - 2])?;
-        match self.device() {
+        let batch = broadcast_shapes(op, &this.shape()[..ra - 2], &rhs.shape()[..rb - 2])?;
+        match this.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::matmul(d, self, rhs, &batch),
+            Device::Wgpu(d) => return crate::wgpu::ops::matmul(d, this, rhs, &batch),
         }
-        let dt = self.dtype();
+        let dt = this.dtype();
         let (a, b) = (
-            self.to_dtype(dt.compute_dtype())?,
+            this.to_dtype(dt.compute_dtype())?,
             rhs.to_dtype(dt.compute_dtype())?,
         );
         let mut sa = batch.clone();
