@@ -21,17 +21,30 @@
 //! Outside the texel-centre range the value is the edge value and the gradient is zero.
 
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
-use lgaa_tensor::{Error, Result, Tensor};
+use lgaa_tensor::{DType, Device, Error, Result, Tensor};
 use rayon::prelude::*;
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 
 pub const LUT_SIZE: usize = 256;
 pub const LUT_SAMPLES: usize = 4096;
 
 /// The table, `[256 (roughness), 256 (n·v), 2 (A, B)]` row-major, f64.
-#[derive(Clone, Debug)]
 pub struct BrdfLut {
     pub data: Vec<f64>,
+    /// f32 copies on the devices the table was looked up on (uploaded once per device).
+    on_device: Mutex<Vec<Tensor>>,
+}
+
+impl Clone for BrdfLut {
+    fn clone(&self) -> Self {
+        BrdfLut::new(self.data.clone())
+    }
+}
+
+impl std::fmt::Debug for BrdfLut {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "BrdfLut({LUT_SIZE}×{LUT_SIZE}×2)")
+    }
 }
 
 fn radical_inverse(mut i: u32) -> f64 {
@@ -92,6 +105,31 @@ pub fn integrate_brdf(nv: f64, roughness: f64, samples: usize) -> [f64; 2] {
 }
 
 impl BrdfLut {
+    /// A table from its `[256, 256, 2]` values (row-major).
+    pub fn new(data: Vec<f64>) -> BrdfLut {
+        BrdfLut {
+            data,
+            on_device: Mutex::new(vec![]),
+        }
+    }
+
+    /// The table as an f32 tensor `[256, 256, 2]` on `device` (kept, so each device gets one
+    /// upload).
+    pub fn table_on(&self, device: &Device) -> Result<Tensor> {
+        let mut cache = self
+            .on_device
+            .lock()
+            .map_err(|_| Error::arg("brdf_lut", "the device-table cache lock is poisoned"))?;
+        if let Some(t) = cache.iter().find(|t| t.device().same(device)) {
+            return Ok(t.clone());
+        }
+        let t = Tensor::from_vec(self.data.clone(), &[LUT_SIZE, LUT_SIZE, 2])?
+            .to_dtype(DType::F32)?
+            .to_device(device)?;
+        cache.push(t.clone());
+        Ok(t)
+    }
+
     /// Generates the table with `samples` Hammersley points per texel.
     pub fn generate(samples: usize) -> BrdfLut {
         let n = LUT_SIZE;
@@ -107,7 +145,7 @@ impl BrdfLut {
                     out[col * 2 + 1] = ab[1];
                 }
             });
-        BrdfLut { data }
+        BrdfLut::new(data)
     }
 
     /// The table with [`LUT_SAMPLES`] samples: read from the disk cache [`BrdfLut::cache_path`] when
@@ -143,7 +181,7 @@ impl BrdfLut {
         let data = t.to_vec_f64().ok()?;
         data.iter()
             .all(|v| v.is_finite())
-            .then_some(BrdfLut { data })
+            .then(|| BrdfLut::new(data))
     }
 
     /// Writes the table (f64) through a temporary file and a rename, so concurrent processes never
@@ -237,6 +275,13 @@ impl CustomOp for LutOp {
 
     fn forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
         let (b, p) = check("brdf_lut", inputs[0], inputs[1])?;
+        #[cfg(feature = "wgpu")]
+        if let Device::Wgpu(d) = inputs[0].device() {
+            let table = self.lut.table_on(inputs[0].device())?;
+            return Ok(vec![super::gpu::lut_forward(
+                d, &table, inputs[0], inputs[1], p,
+            )?]);
+        }
         let (nv, r) = (inputs[0].to_vec_f64()?, inputs[1].to_vec_f64()?);
         if let Some(i) = nv.iter().chain(&r).position(|v| !v.is_finite()) {
             return Err(Error::arg(
@@ -272,6 +317,12 @@ impl CustomOp for LutOp {
             return Ok(vec![None, None]);
         };
         let (b, p) = check("brdf_lut", &inputs[0], &inputs[1])?;
+        #[cfg(feature = "wgpu")]
+        if let Device::Wgpu(d) = inputs[0].device() {
+            let table = self.lut.table_on(inputs[0].device())?;
+            let [gnv, gr] = super::gpu::lut_backward(d, &table, &inputs[0], &inputs[1], g, p)?;
+            return Ok(vec![Some(gnv), Some(gr)]);
+        }
         let (nv, r, g) = (
             inputs[0].to_vec_f64()?,
             inputs[1].to_vec_f64()?,

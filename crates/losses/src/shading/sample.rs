@@ -11,6 +11,8 @@
 
 use super::cube::{dir_to_face, seamless_texel, AXES};
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
+#[cfg(feature = "wgpu")]
+use lgaa_tensor::Device;
 use lgaa_tensor::{Error, Result, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -80,6 +82,17 @@ impl Footprint {
 struct CubeSampleOp {
     levels: usize,
     world_to_env: Mat3,
+    /// Whether any level is tracked: only then are the texel gradients computed (the stage-2 loss
+    /// samples a constant environment).
+    texel_grads: bool,
+}
+
+/// Sizes of one call.
+pub(crate) struct Dims {
+    pub batch: usize,
+    pub pixels: usize,
+    pub channels: usize,
+    pub sizes: Vec<usize>,
 }
 
 struct Parsed {
@@ -93,7 +106,8 @@ struct Parsed {
 }
 
 impl CubeSampleOp {
-    fn parse(&self, inputs: &[&Tensor]) -> Result<Parsed> {
+    /// Shape and dtype checks (no data read).
+    fn dims(&self, inputs: &[&Tensor]) -> Result<Dims> {
         const OP: &str = "cube_sample";
         let d = inputs[0];
         if d.rank() < 2 || d.shape()[1] != 3 {
@@ -104,7 +118,7 @@ impl CubeSampleOp {
         }
         let (batch, pixels) = (d.shape()[0], d.numel() / (3 * d.shape()[0]).max(1));
         let first_level = if self.levels > 1 { 2 } else { 1 };
-        let lod = if self.levels > 1 {
+        if self.levels > 1 {
             let l = inputs[1];
             let mut want = d.shape().to_vec();
             want[1] = 1;
@@ -118,12 +132,8 @@ impl CubeSampleOp {
                     ),
                 ));
             }
-            l.to_vec_f64()?
-        } else {
-            vec![]
-        };
+        }
         let mut sizes = vec![];
-        let mut tex = vec![];
         let mut channels = 0;
         for (i, t) in inputs[first_level..].iter().enumerate() {
             let s = t.shape();
@@ -143,9 +153,34 @@ impl CubeSampleOp {
             }
             channels = s[3];
             sizes.push(s[1]);
-            tex.push(t.to_vec_f64()?);
         }
-        let dirs = d.to_vec_f64()?;
+        Ok(Dims {
+            batch,
+            pixels,
+            channels,
+            sizes,
+        })
+    }
+
+    fn parse(&self, inputs: &[&Tensor]) -> Result<Parsed> {
+        const OP: &str = "cube_sample";
+        let Dims {
+            batch,
+            pixels,
+            channels,
+            sizes,
+        } = self.dims(inputs)?;
+        let first_level = if self.levels > 1 { 2 } else { 1 };
+        let lod = if self.levels > 1 {
+            inputs[1].to_vec_f64()?
+        } else {
+            vec![]
+        };
+        let tex = inputs[first_level..]
+            .iter()
+            .map(|t| t.to_vec_f64())
+            .collect::<Result<Vec<_>>>()?;
+        let dirs = inputs[0].to_vec_f64()?;
         for p in 0..batch * pixels {
             let (b, k) = (p / pixels, p % pixels);
             let v = [0, 1, 2].map(|c| dirs[(b * 3 + c) * pixels + k]);
@@ -222,6 +257,16 @@ impl CustomOp for CubeSampleOp {
     }
 
     fn forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
+        #[cfg(feature = "wgpu")]
+        if let Device::Wgpu(d) = inputs[0].device() {
+            let dm = self.dims(inputs)?;
+            return Ok(vec![super::gpu::cube_forward(
+                d,
+                inputs,
+                &dm,
+                &self.world_to_env,
+            )?]);
+        }
         let pz = self.parse(inputs)?;
         let (np, ch) = (pz.pixels, pz.channels);
         let mut out = vec![0.0; pz.batch * ch * np];
@@ -270,6 +315,18 @@ impl CustomOp for CubeSampleOp {
             return Ok(vec![None; n_in]);
         };
         let refs: Vec<&Tensor> = inputs.iter().collect();
+        #[cfg(feature = "wgpu")]
+        if let Device::Wgpu(d) = inputs[0].device() {
+            let dm = self.dims(&refs)?;
+            return super::gpu::cube_backward(
+                d,
+                inputs,
+                g,
+                &dm,
+                &self.world_to_env,
+                self.texel_grads,
+            );
+        }
         let pz = self.parse(&refs)?;
         let g = g.to_vec_f64()?;
         let (np, ch, m) = (pz.pixels, pz.channels, pz.sizes.len());
@@ -317,6 +374,19 @@ impl CustomOp for CubeSampleOp {
             }
             glod[p] = *gl;
         }
+        let dt = inputs[0].dtype();
+        let mut res = vec![Some(
+            Tensor::from_vec(gdir, inputs[0].shape())?.to_dtype(dt)?,
+        )];
+        if m > 1 {
+            res.push(Some(
+                Tensor::from_vec(glod, inputs[1].shape())?.to_dtype(dt)?,
+            ));
+        }
+        if !self.texel_grads {
+            res.extend(std::iter::repeat_n(None, m));
+            return Ok(res);
+        }
         // Texel gradients: a sequential scatter, so the sums do not depend on the thread count.
         let mut gtex: Vec<Vec<f64>> = pz.tex.iter().map(|t| vec![0.0; t.len()]).collect();
         for p in 0..pz.batch * np {
@@ -337,15 +407,6 @@ impl CustomOp for CubeSampleOp {
                     }
                 }
             }
-        }
-        let dt = inputs[0].dtype();
-        let mut res = vec![Some(
-            Tensor::from_vec(gdir, inputs[0].shape())?.to_dtype(dt)?,
-        )];
-        if m > 1 {
-            res.push(Some(
-                Tensor::from_vec(glod, inputs[1].shape())?.to_dtype(dt)?,
-            ));
         }
         let first = n_in - m;
         for (l, gt) in gtex.into_iter().enumerate() {
@@ -383,6 +444,7 @@ pub fn cube_sample(
         Arc::new(CubeSampleOp {
             levels: levels.len(),
             world_to_env,
+            texel_grads: levels.iter().any(|l| l.is_tracked()),
         }),
         &inputs,
     )?

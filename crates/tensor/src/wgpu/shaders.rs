@@ -74,8 +74,9 @@ mod tests {
     use super::*;
 
     /// Families owned by other crates, validated by their own tests (they are composed of several
-    /// files): the 2DGS rasterizer's `gs2d*.wgsl` (lgaa-render, `tests/gpu_shaders.rs`).
-    const OTHER_CRATES: &[&str] = &["gs2d"];
+    /// files): the 2DGS rasterizer's `gs2d*.wgsl` (lgaa-render, `tests/gpu_shaders.rs`) and the
+    /// deferred-shading lookups' `shading.wgsl` (lgaa-losses, `tests/shading_wgpu.rs`).
+    const OTHER_CRATES: &[&str] = &["gs2d", "shading"];
 
     fn validate(name: &str, source: &str) -> Result<naga::Module, String> {
         let module = naga::front::wgsl::parse_str(source)

@@ -1,0 +1,401 @@
+//! The deferred-shading lookups on wgpu (lavapipe in CI) against the CPU ops, which
+//! `tests/shading_parity.rs` pins to the PyTorch reference and finite differences: the fused cube
+//! sampler (values and the gradients of directions, level coordinate and every level's texels,
+//! with both texel-gradient scatters), the BRDF lookup, the elementwise maps (sRGB transfer, mip
+//! schedule), and the whole stage-2 loss with the gradient of every G-buffer input; plus the naga
+//! validation of both shader compositions (no GPU needed).
+//!
+//! Tolerances. Both sides read the same f32 inputs; the CPU computes in f64, the GPU in f32, so
+//! each value carries a few f32 roundings (relative 2^-24 ≈ 6e-8 each) of quantities of order one:
+//! values within 1e-5 absolute + 1e-5 relative. Gradients go through differences of texels scaled
+//! by S/2 and divided by |d_major| (and the texel sums through atomics in any order): within
+//! 1e-4 · max |cpu| per tensor (measured on lavapipe: ≤ 7e-7 · max |cpu|; see the printed lines). The random inputs keep
+//! every discrete decision (face, texel, level, LUT cell, branch of a map) away from its
+//! threshold by far more than rounding, so no element can legitimately jump.
+//!
+//! The GPU tests skip (with the reason printed) where no wgpu adapter exists.
+
+#![cfg(feature = "wgpu")]
+
+use lgaa_autodiff::Var;
+use lgaa_losses::shading::gpu::{families, set_grad_scatter, uses_float_atomics, GradScatter};
+use lgaa_losses::shading::{
+    cube_sample, deferred_shading_loss, lut_lookup, mip_level, srgb_decode, srgb_encode, BrdfLut,
+    CubeMap, EnvLight, EnvOptions, Frame, GBuffer, LUT_SIZE,
+};
+use lgaa_tensor::{DType, Device, Tensor};
+use std::sync::{Arc, Mutex, MutexGuard};
+
+/// The wgpu device and a lock held for the test, or `None` (and why) where this machine has no
+/// adapter. The GPU tests run one at a time: they count the process-wide device reads and one sets
+/// the process-wide texel-gradient scatter.
+fn gpu() -> Option<(Device, MutexGuard<'static, ()>)> {
+    static SERIAL: Mutex<()> = Mutex::new(());
+    match Device::wgpu() {
+        Ok(d) => Some((d, SERIAL.lock().unwrap_or_else(|e| e.into_inner()))),
+        Err(e) => {
+            eprintln!(
+                "skipping: no wgpu adapter ({e}). The wgpu tests need a Vulkan driver: on \
+                 Debian/Ubuntu `apt-get install mesa-vulkan-drivers` (lavapipe, as CI), or a GPU driver."
+            );
+            None
+        }
+    }
+}
+
+fn rand(seed: u64, lo: f64, hi: f64, shape: &[usize]) -> Tensor {
+    Tensor::rand(seed, lo, hi, shape, DType::F32, &Device::Cpu).unwrap()
+}
+
+fn host(t: &Tensor) -> Vec<f64> {
+    t.to_device(&Device::Cpu).unwrap().to_vec_f64().unwrap()
+}
+
+/// The worst element of `got` against `want` as (|Δ|, index, want, got).
+fn worst(want: &[f64], got: &[f64]) -> (f64, usize, f64, f64) {
+    assert_eq!(want.len(), got.len());
+    want.iter()
+        .zip(got)
+        .enumerate()
+        .map(|(i, (&a, &b))| ((a - b).abs(), i, a, b))
+        .fold((0.0, 0, 0.0, 0.0), |w, x| {
+            if x.0 > w.0 || x.0.is_nan() {
+                x
+            } else {
+                w
+            }
+        })
+}
+
+/// Values: |Δ| ≤ 1e-5 + 1e-5·|cpu| for every element.
+fn check_values(name: &str, want: &[f64], got: &[f64], failures: &mut Vec<String>) {
+    let bad = want
+        .iter()
+        .zip(got)
+        .enumerate()
+        .find(|(_, (&a, &b))| !((a - b).abs() <= 1e-5 + 1e-5 * a.abs()));
+    let (e, ..) = worst(want, got);
+    println!("{name}: max |Δ| {e:.2e}");
+    if let Some((i, (a, b))) = bad {
+        failures.push(format!("{name}: element {i}: cpu {a}, wgpu {b}"));
+    }
+}
+
+/// Gradients: max |Δ| ≤ 1e-4 · max |cpu| (and a gradient that reached the CPU input is not 0).
+fn check_grad(name: &str, want: &[f64], got: &[f64], failures: &mut Vec<String>) {
+    let scale = want.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    let (e, i, a, b) = worst(want, got);
+    println!("{name}: max |Δ| {e:.2e} (max |g| {scale:.2e})");
+    if !(e <= 1e-4 * scale) {
+        failures.push(format!(
+            "{name}: worst element {i}: cpu {a}, wgpu {b} (|Δ| {e:e} > 1e-4 · {scale:e})"
+        ));
+    }
+}
+
+#[test]
+fn shading_shaders_validate_with_naga() {
+    let mut failures = vec![];
+    for (name, source) in families() {
+        let module = match naga::front::wgsl::parse_str(&source) {
+            Ok(m) => m,
+            Err(e) => {
+                failures.push(format!(
+                    "{name}: parse error:\n{}",
+                    e.emit_to_string(&source)
+                ));
+                continue;
+            }
+        };
+        if let Err(e) = naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            naga::valid::Capabilities::all(),
+        )
+        .validate(&module)
+        {
+            failures.push(format!(
+                "{name}: validation error:\n{}",
+                e.emit_to_string(&source)
+            ));
+            continue;
+        }
+        for entry in [
+            "cube_forward",
+            "cube_backward",
+            "lut_forward",
+            "lut_backward",
+            "pointwise",
+        ] {
+            if !module.entry_points.iter().any(|e| e.name == entry) {
+                failures.push(format!("{name}: no entry point {entry}"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n\n"));
+}
+
+/// Value and every input gradient of `Σ cube_sample(levels, dirs, lod) · up` on `device`.
+fn cube_run(
+    device: &Device,
+    levels: &[Tensor],
+    dirs: &Tensor,
+    lod: &Tensor,
+    up: &Tensor,
+    frame: Frame,
+) -> Vec<Vec<f64>> {
+    let on = |t: &Tensor| Var::param(t.to_device(device).unwrap());
+    let lv: Vec<Var> = levels.iter().map(on).collect();
+    let (d, l) = (on(dirs), on(lod));
+    let before = Device::readbacks();
+    let out = cube_sample(&lv, &d, Some(&l), frame.world_to_env()).unwrap();
+    let g = out
+        .mul(&Var::constant(up.to_device(device).unwrap()))
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    if !device.is_cpu() {
+        assert_eq!(
+            Device::readbacks(),
+            before,
+            "the sampler read from the device"
+        );
+        assert!(
+            out.value().device().same(device),
+            "the value left the device"
+        );
+    }
+    let mut res = vec![host(out.value()), host(g.get(&d).unwrap())];
+    if levels.len() > 1 {
+        res.push(host(g.get(&l).unwrap()));
+    }
+    res.extend(lv.iter().map(|v| host(g.get(v).unwrap())));
+    res
+}
+
+/// Three levels (8², 4², 2²: most footprints of the small levels cross a seam or a corner) and
+/// a single level (the irradiance lookup), random directions of both signs (faces all hit) and
+/// level coordinates in [−0.5, 2.5] (both clamps), rotated z-up → y-up; with both scatters.
+#[test]
+fn cube_sampling_on_wgpu_matches_the_cpu_op() {
+    let Some((dev, _serial)) = gpu() else { return };
+    let (b, h, w, ch) = (2, 6, 7, 3);
+    let dirs = rand(1, -1.0, 1.0, &[b, 3, h, w]);
+    let lod = rand(2, -0.5, 2.5, &[b, 1, h, w]);
+    let up = rand(3, -1.0, 1.0, &[b, ch, h, w]);
+    let levels: Vec<Tensor> = [8, 4, 2]
+        .iter()
+        .enumerate()
+        .map(|(i, &s)| rand(10 + i as u64, 0.0, 2.0, &[6, s, s, ch]))
+        .collect();
+    let mut scatters = vec![GradScatter::CompareSwap];
+    if let Device::Wgpu(d) = &dev {
+        if uses_float_atomics(d) {
+            scatters.push(GradScatter::Auto);
+        } else {
+            println!("the adapter has no float atomics: only the compare-and-swap scatter runs");
+        }
+    }
+    let mut failures = vec![];
+    for (what, lv) in [("3 levels", &levels[..]), ("1 level", &levels[1..2])] {
+        let cpu = cube_run(&Device::Cpu, lv, &dirs, &lod, &up, Frame::ZUp);
+        for &mode in &scatters {
+            set_grad_scatter(mode);
+            let got = cube_run(&dev, lv, &dirs, &lod, &up, Frame::ZUp);
+            let tag = format!("{what}, {mode:?}");
+            check_values(&format!("{tag}: value"), &cpu[0], &got[0], &mut failures);
+            check_grad(
+                &format!("{tag}: grad dirs"),
+                &cpu[1],
+                &got[1],
+                &mut failures,
+            );
+            let first = if lv.len() > 1 {
+                check_grad(&format!("{tag}: grad lod"), &cpu[2], &got[2], &mut failures);
+                3
+            } else {
+                2
+            };
+            for l in 0..lv.len() {
+                check_grad(
+                    &format!("{tag}: grad level {l}"),
+                    &cpu[first + l],
+                    &got[first + l],
+                    &mut failures,
+                );
+            }
+        }
+    }
+    set_grad_scatter(GradScatter::Auto);
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// A synthetic table (the lookup does not care what it holds), n·v and roughness in [−0.1, 1.1]
+/// (both edge clamps).
+#[test]
+fn brdf_lookup_on_wgpu_matches_the_cpu_op() {
+    let Some((dev, _serial)) = gpu() else { return };
+    let lut = Arc::new(BrdfLut::new(
+        rand(20, 0.0, 1.0, &[LUT_SIZE, LUT_SIZE, 2])
+            .to_vec_f64()
+            .unwrap(),
+    ));
+    let (nv, r) = (
+        rand(21, -0.1, 1.1, &[2, 1, 9, 11]),
+        rand(22, -0.1, 1.1, &[2, 1, 9, 11]),
+    );
+    let up = rand(23, -1.0, 1.0, &[2, 2, 9, 11]);
+    let run = |d: &Device| {
+        let (a, b) = (
+            Var::param(nv.to_device(d).unwrap()),
+            Var::param(r.to_device(d).unwrap()),
+        );
+        let out = lut_lookup(&lut, &a, &b).unwrap();
+        let g = out
+            .mul(&Var::constant(up.to_device(d).unwrap()))
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        [out.value(), g.get(&a).unwrap(), g.get(&b).unwrap()].map(host)
+    };
+    let (cpu, got) = (run(&Device::Cpu), run(&dev));
+    let mut failures = vec![];
+    check_values("lut value", &cpu[0], &got[0], &mut failures);
+    check_grad("lut grad n·v", &cpu[1], &got[1], &mut failures);
+    check_grad("lut grad roughness", &cpu[2], &got[2], &mut failures);
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// sRGB encode/decode and the mip schedule (4 levels) on [−0.1, 1.1] plus the exact ends 0 and 1
+/// (zero derivative there, as on the CPU).
+#[test]
+fn pointwise_maps_on_wgpu_match_the_cpu() {
+    let Some((dev, _serial)) = gpu() else { return };
+    let mut x = rand(30, -0.1, 1.1, &[1, 1, 20, 10]).to_vec_f64().unwrap();
+    x[..4].copy_from_slice(&[0.0, 1.0, 0.5, 0.02]);
+    let x = Tensor::from_vec(x, &[1, 1, 20, 10])
+        .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap();
+    type Map = fn(&Var) -> lgaa_tensor::Result<Var>;
+    let maps: [(&str, Map); 3] = [
+        ("srgb_encode", srgb_encode),
+        ("srgb_decode", srgb_decode),
+        ("mip_level", |v| mip_level(v, 4)),
+    ];
+    let mut failures = vec![];
+    for (name, f) in maps {
+        let run = |d: &Device| {
+            let v = Var::param(x.to_device(d).unwrap());
+            let y = f(&v).unwrap();
+            let g = y.sum_all().unwrap().backward().unwrap();
+            [y.value(), g.get(&v).unwrap()].map(host)
+        };
+        let (cpu, got) = (run(&Device::Cpu), run(&dev));
+        check_values(&format!("{name} value"), &cpu[0], &got[0], &mut failures);
+        check_grad(
+            &format!("{name} derivative"),
+            &cpu[1],
+            &got[1],
+            &mut failures,
+        );
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// The stage-2 loss as training calls it (alpha, occlusion and indirect images, a z-up world,
+/// sRGB output composited on a background) on a small environment: the loss and the gradient of
+/// every G-buffer input, and no device read before the loss is read.
+#[test]
+fn deferred_shading_loss_on_wgpu_matches_the_cpu() {
+    let Some((dev, _serial)) = gpu() else { return };
+    let base = CubeMap {
+        size: 8,
+        channels: 3,
+        data: rand(40, 0.0, 3.0, &[6 * 8 * 8 * 3]).to_vec_f64().unwrap(),
+    };
+    let opts = EnvOptions {
+        resolution: 8,
+        min_resolution: 2,
+        ..Default::default()
+    };
+    let env = EnvLight::from_cube(&base, &opts).unwrap();
+    // A coarse but real table (the lookup is exercised above; here the values should be plausible).
+    let lut = Arc::new(BrdfLut::generate(16));
+    let (b, h, w) = (2, 5, 6);
+    let s3 = [b, 3, h, w];
+    let s1 = [b, 1, h, w];
+    let inputs = [
+        rand(41, 0.0, 1.0, &s3),  // albedo
+        rand(42, 0.0, 1.0, &s1),  // metallic
+        rand(43, 0.0, 1.0, &s1),  // roughness
+        rand(44, -1.0, 1.0, &s3), // normal
+        rand(45, -1.0, 1.0, &s3), // view_dir
+        rand(46, 0.05, 1.0, &s1), // alpha
+        rand(47, 0.0, 1.0, &s1),  // occlusion
+        rand(48, 0.0, 2.0, &s3),  // indirect
+    ];
+    let target = rand(49, 0.0, 1.0, &s3);
+    let bg = [0.2, 0.5, 0.9];
+    let run = |d: &Device| {
+        let env = env.to_device(d).unwrap();
+        let v: Vec<Var> = inputs
+            .iter()
+            .map(|t| Var::param(t.to_device(d).unwrap()))
+            .collect();
+        let g = GBuffer {
+            albedo: v[0].clone(),
+            metallic: v[1].clone(),
+            roughness: v[2].clone(),
+            normal: v[3].clone(),
+            view_dir: v[4].clone(),
+            alpha: Some(v[5].clone()),
+            occlusion: Some(v[6].clone()),
+            indirect: Some(v[7].clone()),
+        };
+        let tgt = Var::constant(target.to_device(d).unwrap());
+        let before = Device::readbacks();
+        let loss = deferred_shading_loss(&g, &env, &lut, bg, &tgt, None).unwrap();
+        let grads = loss.backward().unwrap();
+        if !d.is_cpu() {
+            assert_eq!(
+                Device::readbacks(),
+                before,
+                "the shading loss read from the device"
+            );
+            assert!(loss.value().device().same(d), "the loss left the device");
+        }
+        let mut out = vec![host(loss.value())];
+        out.extend(v.iter().map(|x| host(grads.get(x).unwrap())));
+        out
+    };
+    let (cpu, got) = (run(&Device::Cpu), run(&dev));
+    let mut failures = vec![];
+    let (lc, lg) = (cpu[0][0], got[0][0]);
+    println!("loss: cpu {lc}, wgpu {lg}");
+    if !((lc - lg).abs() <= 1e-5 * lc.abs()) {
+        failures.push(format!("loss: cpu {lc}, wgpu {lg}"));
+    }
+    let names = [
+        "albedo",
+        "metallic",
+        "roughness",
+        "normal",
+        "view_dir",
+        "alpha",
+        "occlusion",
+        "indirect",
+    ];
+    for (k, name) in names.iter().enumerate() {
+        check_grad(
+            &format!("grad {name}"),
+            &cpu[k + 1],
+            &got[k + 1],
+            &mut failures,
+        );
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
