@@ -13,7 +13,7 @@
 //! every discrete decision (face, texel, level, LUT cell, branch of a map) away from its
 //! threshold by far more than rounding, so no element can legitimately jump.
 //!
-//! The GPU tests skip (with the reason printed) where no wgpu adapter exists.
+//! The GPU tests fail where no wgpu adapter exists (CI installs lavapipe).
 
 #![cfg(feature = "wgpu")]
 
@@ -26,21 +26,17 @@ use lgaa_losses::shading::{
 use lgaa_tensor::{DType, Device, Tensor};
 use std::sync::{Arc, Mutex, MutexGuard};
 
-/// The wgpu device and a lock held for the test, or `None` (and why) where this machine has no
-/// adapter. The GPU tests run one at a time: they count the process-wide device reads and one sets
-/// the process-wide texel-gradient scatter.
-fn gpu() -> Option<(Device, MutexGuard<'static, ()>)> {
+/// The wgpu device and a lock held for the test. The GPU tests run one at a time: they count the
+/// process-wide device reads and one sets the process-wide texel-gradient scatter.
+fn gpu() -> (Device, MutexGuard<'static, ()>) {
     static SERIAL: Mutex<()> = Mutex::new(());
-    match Device::wgpu() {
-        Ok(d) => Some((d, SERIAL.lock().unwrap_or_else(|e| e.into_inner()))),
-        Err(e) => {
-            eprintln!(
-                "skipping: no wgpu adapter ({e}). The wgpu tests need a Vulkan driver: on \
-                 Debian/Ubuntu `apt-get install mesa-vulkan-drivers` (lavapipe, as CI), or a GPU driver."
-            );
-            None
-        }
-    }
+    let d = Device::wgpu().unwrap_or_else(|e| {
+        panic!(
+            "no wgpu adapter ({e}). The wgpu tests need a Vulkan driver: on Debian/Ubuntu \
+             `apt-get install mesa-vulkan-drivers` (lavapipe, as CI), or a GPU driver."
+        )
+    });
+    (d, SERIAL.lock().unwrap_or_else(|e| e.into_inner()))
 }
 
 fn rand(seed: u64, lo: f64, hi: f64, shape: &[usize]) -> Tensor {
@@ -179,7 +175,7 @@ fn cube_run(
 /// level coordinates in [−0.5, 2.5] (both clamps), rotated z-up → y-up; with both scatters.
 #[test]
 fn cube_sampling_on_wgpu_matches_the_cpu_op() {
-    let Some((dev, _serial)) = gpu() else { return };
+    let (dev, _serial) = gpu();
     let (b, h, w, ch) = (2, 6, 7, 3);
     let dirs = rand(1, -1.0, 1.0, &[b, 3, h, w]);
     let lod = rand(2, -0.5, 2.5, &[b, 1, h, w]);
@@ -235,7 +231,7 @@ fn cube_sampling_on_wgpu_matches_the_cpu_op() {
 /// (both edge clamps).
 #[test]
 fn brdf_lookup_on_wgpu_matches_the_cpu_op() {
-    let Some((dev, _serial)) = gpu() else { return };
+    let (dev, _serial) = gpu();
     let lut = Arc::new(BrdfLut::new(
         rand(20, 0.0, 1.0, &[LUT_SIZE, LUT_SIZE, 2])
             .to_vec_f64()
@@ -273,7 +269,7 @@ fn brdf_lookup_on_wgpu_matches_the_cpu_op() {
 /// (zero derivative there, as on the CPU).
 #[test]
 fn pointwise_maps_on_wgpu_match_the_cpu() {
-    let Some((dev, _serial)) = gpu() else { return };
+    let (dev, _serial) = gpu();
     let mut x = rand(30, -0.1, 1.1, &[1, 1, 20, 10]).to_vec_f64().unwrap();
     x[..4].copy_from_slice(&[0.0, 1.0, 0.5, 0.02]);
     let x = Tensor::from_vec(x, &[1, 1, 20, 10])
@@ -311,7 +307,7 @@ fn pointwise_maps_on_wgpu_match_the_cpu() {
 /// every G-buffer input, and no device read before the loss is read.
 #[test]
 fn deferred_shading_loss_on_wgpu_matches_the_cpu() {
-    let Some((dev, _serial)) = gpu() else { return };
+    let (dev, _serial) = gpu();
     let base = CubeMap {
         size: 8,
         channels: 3,

@@ -255,13 +255,15 @@ impl ParamStore {
             g.frozen_dtype = match dtype {
                 DType::F16 | DType::BF16 => Some(dtype),
                 d if d == g.dtype => None,
-                d => return Err(Error::arg(
-                    "ParamStore::with_frozen_dtype",
-                    format!(
+                d => {
+                    return Err(Error::arg(
+                        "ParamStore::with_frozen_dtype",
+                        format!(
                         "frozen weights can be held in f16, bf16 or the compute dtype {}, not {d}",
                         g.dtype
                     ),
-                )),
+                    ))
+                }
             };
         }
         Ok(self)

@@ -27,7 +27,7 @@
 //! recovery, so ground-truth G-buffers reproduce the recovery's PSNR (tested).
 
 use crate::config_lgaa::TrainConfig;
-use crate::run::Task;
+use crate::run::{LossParts, Task};
 use lgaa_autodiff::Var;
 use lgaa_data::{Buffer, Dataset, Sample};
 use lgaa_losses::lpips::Lpips;
@@ -170,16 +170,15 @@ pub fn image_encoder_on(cfg: &TrainConfig) -> Result<bool> {
 }
 
 /// The device of `run.device`: `cpu`, or `wgpu` (the default adapter; `LGAA_ADAPTER` picks one).
-/// Stage 2's deferred shading computes on the host, so it trains on `cpu` only for now.
+/// Both stages run there (stage 2's deferred shading samples the cube maps in shading.wgsl).
 pub fn train_device(cfg: &TrainConfig) -> Result<Device> {
     match cfg.run.device.as_str() {
         "cpu" => Ok(Device::Cpu),
-        "wgpu" if cfg.run.stage == 2 => Err(Error::arg(
-            "config",
-            "run.device = `wgpu` with run.stage = 2: the deferred-shading loss (cube-map sampling and the BRDF lookup) has no wgpu kernels yet; train stage 2 with run.device = `cpu`",
-        )),
         "wgpu" => Device::wgpu().map_err(|e| {
-            Error::arg("config", format!("run.device = `wgpu`: no usable adapter: {e}"))
+            Error::arg(
+                "config",
+                format!("run.device = `wgpu`: no usable adapter: {e}"),
+            )
         }),
         other => Err(Error::arg(
             "config",
@@ -522,7 +521,8 @@ impl LgaaTask {
         }
         let root = &self.dataset.config.root;
         let rec = crate::prep_shading::read_shading(root, id)?;
-        let env = crate::prep_shading::env_from_base(&rec.base, rec.env_min_resolution)?;
+        let env = crate::prep_shading::env_from_base(&rec.base, rec.env_min_resolution)?
+            .to_device(&self.device)?;
         let res = self.cfg.data.resolution;
         let mut views = HashMap::new();
         for (v, occ, ind) in rec.views {
@@ -538,7 +538,8 @@ impl LgaaTask {
             }
             let (occ, _) = lgaa_data::image_ops::resize_area_weighted(&occ, &mask, res, res);
             let (ind, _) = lgaa_data::image_ops::resize_area_weighted(&ind, &mask, res, res);
-            views.insert(v, (occ.to_tensor()?, ind.to_tensor()?));
+            let on = |i: &lgaa_data::Image| i.to_tensor()?.to_device(&self.device);
+            views.insert(v, (on(&occ)?, on(&ind)?));
         }
         let l = Arc::new(InstanceLighting { env, views });
         let mut cache = self.lighting.lock().map_err(poisoned)?;
@@ -588,7 +589,9 @@ impl LgaaTask {
                 }
             }
         }
-        let view_dir = Var::constant(Tensor::from_vec(view, &[s.views.len(), 3, h, w])?);
+        let view_dir = Var::constant(
+            Tensor::from_vec(view, &[s.views.len(), 3, h, w])?.to_device(&self.device)?,
+        );
         let g = lgaa_losses::GBuffer {
             albedo: lgaa_losses::shading::srgb_decode(&straight(&r.albedo)?)?,
             metallic: straight(&r.metallic)?.clamp(0.0, 1.0)?,
@@ -607,7 +610,7 @@ impl LgaaTask {
             &light.env,
             &lgaa_losses::BrdfLut::global(),
             bg,
-            &Var::constant(s.tensor(Buffer::Rgb)?),
+            &Var::constant(s.tensor(Buffer::Rgb)?.to_device(&self.device)?),
             None,
         )
     }
@@ -742,12 +745,7 @@ impl LgaaTask {
     }
 
     /// The loss of one sample and its logged parts.
-    fn sample_loss(
-        &self,
-        s: &Sample,
-        step: u64,
-        epoch: u64,
-    ) -> Result<(Var, BTreeMap<String, f64>, Renders)> {
+    fn sample_loss(&self, s: &Sample, step: u64, epoch: u64) -> Result<(Var, LossParts, Renders)> {
         let (sp, cams) = self.forward(s, step)?;
         let n = sp.num_splats();
         let one = |v: &Var, c: usize| -> Result<Var> { v.narrow(0, 0, 1)?.reshape(&[n, c]) };
@@ -861,12 +859,9 @@ impl LgaaTask {
             add("shading", l.shading, self.shading_loss(s, &rendered)?)?;
         }
         let total = total.ok_or_else(|| Error::arg("config", "every loss weight is zero"))?;
-        let read =
-            Tensor::cat(&part_values.iter().map(|p| &p.1).collect::<Vec<_>>(), 0)?.to_vec_f64()?;
-        let parts: BTreeMap<String, f64> = part_values.into_iter().map(|p| p.0).zip(read).collect();
         Ok((
             total,
-            parts,
+            part_values,
             Renders {
                 rgb: rgb.value().clone(),
                 albedo: albedo.value().clone(),
@@ -902,7 +897,7 @@ impl Task for LgaaTask {
         self.train_ids as u64
     }
 
-    fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, BTreeMap<String, f64>)> {
+    fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, LossParts)> {
         let s = self.train_sample(epoch, index)?;
         let (l, parts, _) = self.sample_loss(&s, step, epoch)?;
         Ok((l, parts))

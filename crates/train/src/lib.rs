@@ -15,7 +15,7 @@ pub mod run;
 pub mod schedule;
 
 pub use checkpoint::{Checkpoint, CheckpointStore, TrainState};
-pub use optim::{clip_grad_norm, AdamW, AdamWConfig};
+pub use optim::{clip_grad_norm, clip_grad_norm_deferred, AdamW, AdamWConfig};
 pub use progress::Progress;
-pub use run::{train, Resume, RunConfig, Summary, Task};
+pub use run::{read_scalars, train, LossParts, Resume, RunConfig, Summary, Task};
 pub use schedule::LrSchedule;

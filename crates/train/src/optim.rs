@@ -193,12 +193,30 @@ impl AdamW {
 }
 
 /// torch `clip_grad_norm_`: scales every gradient by `max_norm / (total + 1e-6)` when that is below
-/// 1; returns the total 2-norm before clipping (f64 accumulation).
+/// 1; returns the total 2-norm before clipping (f64 accumulation on the CPU).
 pub fn clip_grad_norm(
     params: &[(String, Var)],
     grads: &mut Gradients,
     max_norm: f64,
 ) -> Result<f64> {
+    let total = clip_grad_norm_deferred(params, grads, max_norm)?.to_scalar_f64()?;
+    if !total.is_finite() {
+        return Err(Error::arg(
+            "clip_grad_norm",
+            format!("gradient norm is {total}"),
+        ));
+    }
+    Ok(total)
+}
+
+/// [`clip_grad_norm`] without reading the norm back: the total 2-norm as a one-element tensor on
+/// the gradients' device (on the CPU an f64 host value, already checked to be finite), for a
+/// training loop that reads all its logged scalars at once. The caller checks it is finite.
+pub fn clip_grad_norm_deferred(
+    params: &[(String, Var)],
+    grads: &mut Gradients,
+    max_norm: f64,
+) -> Result<Tensor> {
     let device = params
         .iter()
         .find_map(|(_, p)| grads.get(p))
@@ -206,6 +224,14 @@ pub fn clip_grad_norm(
     if let Some(device) = device.filter(|d| !d.is_cpu()) {
         return clip_grad_norm_engine(params, grads, max_norm, &device);
     }
+    Tensor::from_vec(vec![clip_grad_norm_host(params, grads, max_norm)?], &[1])
+}
+
+fn clip_grad_norm_host(
+    params: &[(String, Var)],
+    grads: &mut Gradients,
+    max_norm: f64,
+) -> Result<f64> {
     let mut total = 0.0f64;
     for (_, p) in params {
         if let Some(g) = grads.get(p) {
@@ -230,15 +256,15 @@ pub fn clip_grad_norm(
     Ok(total)
 }
 
-/// [`clip_grad_norm`] for gradients on a device: the norm (f32 sums of squares) and the clip
-/// factor `min(max_norm / (total + 1e-6), 1)` stay there and scale every gradient; the norm is
-/// read back once, after the scaling was queued, for the log.
+/// [`clip_grad_norm_deferred`] for gradients on a device: the norm (f32 sums of squares) and the
+/// clip factor `min(max_norm / (total + 1e-6), 1)` stay there and scale every gradient; nothing is
+/// read back.
 fn clip_grad_norm_engine(
     params: &[(String, Var)],
     grads: &mut Gradients,
     max_norm: f64,
     device: &Device,
-) -> Result<f64> {
+) -> Result<Tensor> {
     let mut sum: Option<Tensor> = None;
     for (_, p) in params {
         if let Some(g) = grads.get(p) {
@@ -250,7 +276,9 @@ fn clip_grad_norm_engine(
             });
         }
     }
-    let Some(sum) = sum else { return Ok(0.0) };
+    let Some(sum) = sum else {
+        return Tensor::from_vec(vec![0f32], &[1])?.to_device(device);
+    };
     let total = sum.sqrt()?;
     if max_norm.is_finite() {
         let coef = Tensor::full(max_norm, &[], total.dtype(), device)?
@@ -263,12 +291,5 @@ fn clip_grad_norm_engine(
             }
         }
     }
-    let total = total.to_scalar_f64()?;
-    if !total.is_finite() {
-        return Err(Error::arg(
-            "clip_grad_norm",
-            format!("gradient norm is {total}"),
-        ));
-    }
-    Ok(total)
+    total.reshape(&[1])
 }

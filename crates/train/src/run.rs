@@ -8,7 +8,7 @@
 
 use crate::checkpoint::{CheckpointStore, TrainState};
 use crate::curve::plot_log_curves;
-use crate::optim::{clip_grad_norm, AdamW, AdamWConfig};
+use crate::optim::{clip_grad_norm_deferred, AdamW, AdamWConfig};
 use crate::progress::Progress;
 use crate::schedule::LrSchedule;
 use lgaa_autodiff::{Gradients, Var};
@@ -27,12 +27,42 @@ pub trait Task {
     /// Number of samples in an epoch.
     fn epoch_len(&self) -> u64;
     /// The loss of sample `index` of `epoch` at optimizer step `step` (a pure function of these and
-    /// the parameters), plus named parts to log.
-    fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, BTreeMap<String, f64>)>;
+    /// the parameters), plus named parts to log, left unread on the loss's device (the loop reads
+    /// every logged scalar of a step at once).
+    fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, LossParts)>;
     /// Validation at `step`; may write images into `dir`. Default: nothing.
     fn validate(&mut self, _step: u64, _dir: &std::path::Path) -> Result<BTreeMap<String, f64>> {
         Ok(BTreeMap::new())
     }
+}
+
+/// Named parts of a loss to log: one-element tensors, possibly on a device and not yet read.
+pub type LossParts = Vec<(String, Tensor)>;
+
+/// The values of one-element tensors. CPU tensors are read directly; device tensors are gathered
+/// into one buffer and read back once (one device-to-host transfer however many there are).
+pub fn read_scalars(ts: &[Tensor]) -> Result<Vec<f64>> {
+    let Some(dev) = ts.iter().map(|t| t.device().clone()).find(|d| !d.is_cpu()) else {
+        return ts.iter().map(|t| t.to_scalar_f64()).collect();
+    };
+    let mut flat = Vec::with_capacity(ts.len());
+    for t in ts {
+        if t.numel() != 1 {
+            return Err(Error::arg(
+                "read_scalars",
+                format!(
+                    "a logged scalar has shape {:?}, expected one element",
+                    t.shape()
+                ),
+            ));
+        }
+        flat.push(
+            t.to_dtype(lgaa_tensor::DType::F32)?
+                .to_device(&dev)?
+                .reshape(&[1])?,
+        );
+    }
+    Tensor::cat(&flat.iter().collect::<Vec<_>>(), 0)?.to_vec_f64()
 }
 
 #[derive(Clone, Debug)]
@@ -179,22 +209,12 @@ pub fn train<T: Task>(
     while step < end {
         let reads_before = lgaa_tensor::Device::readbacks();
         let mut grads = Gradients::default();
-        let mut total = 0.0;
-        let mut parts: BTreeMap<String, f64> = BTreeMap::new();
         let params = task.params();
+        // Per accumulated sample: where it is in the data, its loss and its parts (all unread).
+        let mut pending = vec![];
         for _ in 0..cfg.grad_accum {
             let (loss, p) = task.loss(epoch, cursor, step)?;
-            let l = loss.value().to_scalar_f64()?;
-            if !l.is_finite() {
-                return Err(Error::arg(
-                    "train",
-                    format!("loss is {l} at step {step} (epoch {epoch}, sample {cursor})"),
-                ));
-            }
-            total += l / cfg.grad_accum as f64;
-            for (k, v) in p {
-                *parts.entry(k).or_default() += v / cfg.grad_accum as f64;
-            }
+            pending.push((epoch, cursor, loss.value().clone(), p));
             loss.scale(1.0 / cfg.grad_accum as f64)?
                 .backward_into(&mut grads)?;
             cursor += 1;
@@ -202,14 +222,44 @@ pub fn train<T: Task>(
                 (epoch, cursor) = (epoch + 1, 0);
             }
         }
-        let gnorm = match cfg.clip_norm {
-            Some(c) => clip_grad_norm(&params, &mut grads, c)?,
-            None => clip_grad_norm(&params, &mut grads, f64::INFINITY)?,
-        };
+        let gnorm =
+            clip_grad_norm_deferred(&params, &mut grads, cfg.clip_norm.unwrap_or(f64::INFINITY))?;
         let lr = cfg.schedule.lr(step);
         let mut named = params;
         opt.step(&mut named, &grads, lr)?;
         drop(grads);
+        // The step's logged scalars, read at once; a non-finite loss or norm stops the run before
+        // the new parameters are installed or saved.
+        let mut scalars = vec![];
+        for (_, _, l, p) in &pending {
+            scalars.push(l.clone());
+            scalars.extend(p.iter().map(|(_, t)| t.clone()));
+        }
+        scalars.push(gnorm);
+        let mut read = read_scalars(&scalars)?.into_iter();
+        let mut total = 0.0;
+        let mut parts: BTreeMap<String, f64> = BTreeMap::new();
+        for (e, c, _, p) in &pending {
+            let l = read.next().unwrap_or(f64::NAN);
+            if !l.is_finite() {
+                return Err(Error::arg(
+                    "train",
+                    format!("loss is {l} at step {step} (epoch {e}, sample {c})"),
+                ));
+            }
+            total += l / cfg.grad_accum as f64;
+            for (k, _) in p {
+                *parts.entry(k.clone()).or_default() +=
+                    read.next().unwrap_or(f64::NAN) / cfg.grad_accum as f64;
+            }
+        }
+        let gnorm = read.next().unwrap_or(f64::NAN);
+        if !gnorm.is_finite() {
+            return Err(Error::arg(
+                "clip_grad_norm",
+                format!("gradient norm is {gnorm} at step {step}"),
+            ));
+        }
         let vals: Vec<(String, Tensor)> = named
             .into_iter()
             .map(|(n, v)| (n, v.into_value()))

@@ -4,8 +4,7 @@
 use lgaa_autodiff::Var;
 use lgaa_tensor::{DType, Device, Result, Tensor};
 use lgaa_train::schedule::{Decay, LrSchedule};
-use lgaa_train::{train, AdamWConfig, Resume, RunConfig, Task};
-use std::collections::BTreeMap;
+use lgaa_train::{train, AdamWConfig, LossParts, Resume, RunConfig, Task};
 use std::sync::atomic::AtomicBool;
 
 /// A two-layer MLP regression with per-step input noise (so the run depends on step-keyed RNG).
@@ -51,7 +50,7 @@ impl Task for Mlp {
     fn epoch_len(&self) -> u64 {
         8
     }
-    fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, BTreeMap<String, f64>)> {
+    fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, LossParts)> {
         // Each sample is a block of 4 rows, visited in an epoch-dependent order.
         let order = (index + epoch * 3) % 8;
         let x = self.x.narrow(0, order as usize * 4, 4)?;
@@ -60,7 +59,7 @@ impl Task for Mlp {
         let y = Var::constant(self.y.narrow(0, order as usize * 4, 4)?);
         let pred = x.matmul(&self.w1)?.tanh()?.matmul(&self.w2)?;
         let d = pred.sub(&y)?;
-        Ok((d.mul(&d)?.mean_all()?, BTreeMap::new()))
+        Ok((d.mul(&d)?.mean_all()?, vec![]))
     }
 }
 
@@ -206,7 +205,7 @@ fn corrupt_checkpoints_are_skipped_and_stop_flag_checkpoints() {
         fn epoch_len(&self) -> u64 {
             8
         }
-        fn loss(&mut self, e: u64, i: u64, s: u64) -> Result<(Var, BTreeMap<String, f64>)> {
+        fn loss(&mut self, e: u64, i: u64, s: u64) -> Result<(Var, LossParts)> {
             self.0.loss(e, i, s)
         }
     }

@@ -1,7 +1,8 @@
 //! Stage 2 (the deferred-shading fine-tuning) on a small synthetic dataset: the training loss and
 //! `lgaa prep-shading` share their conventions (ground-truth G-buffers, fed through the stage-2 loss
 //! as if rendered, reproduce the recovery's error; a wrong albedo does not), and `lgaa-train` runs
-//! stage 2 from a stage-1 checkpoint on the selected instances, logging the shading term.
+//! stage 2 from a stage-1 checkpoint on the selected instances, logging the shading term, and the
+//! same run on the wgpu device logs the same losses.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -170,11 +171,45 @@ fn stage_two_shares_the_recovery_conventions_and_trains() {
         err.contains("3 training objects"),
         "stage 2 keeps the selected instances: {err}"
     );
-    let metrics = std::fs::read_to_string(stage2.join("metrics.jsonl")).unwrap();
-    for line in metrics.lines() {
-        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    let metrics = |dir: &Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(dir.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let cpu = metrics(&stage2);
+    for v in &cpu {
         let s = v["shading"].as_f64().expect("a shading term in every step");
-        assert!(s.is_finite() && s > 0.0, "{line}");
+        assert!(s.is_finite() && s > 0.0, "{v}");
+    }
+
+    // The same stage-2 run on the wgpu device (cube sampling, BRDF lookup and sRGB maps in
+    // shading.wgsl) logs the same losses: relative 2e-4 (the kernels sum in another order;
+    // measured on lavapipe: ≤ 1e-5 on the losses, 1.4e-4 on the second step's gradient norm).
+    let stage2_gpu = base.join("stage2-wgpu");
+    let mut a4 = sets(&stage2_gpu, &data);
+    a4.extend_from_slice(&a2[sets(&stage2, &data).len()..]);
+    a4.push("run.device=\"wgpu\"".into());
+    let (ok, err) = lgaa_train(&cli(&a4, &[]));
+    assert!(
+        ok,
+        "stage 2 on wgpu failed (it needs a Vulkan driver, e.g. Mesa's lavapipe): {err}"
+    );
+    assert!(err.contains("training on wgpu:"), "{err}");
+    let gpu = metrics(&stage2_gpu);
+    assert_eq!(cpu.len(), gpu.len());
+    for (c, g) in cpu.iter().zip(&gpu) {
+        for k in ["loss", "shading", "grad_norm"] {
+            let (a, b) = (c[k].as_f64().unwrap(), g[k].as_f64().unwrap());
+            let tol = 2e-4 * a.abs() + 1e-7;
+            println!("stage 2 step {} `{k}`: cpu {a:.6e} wgpu {b:.6e}", c["step"]);
+            assert!(
+                (a - b).abs() <= tol,
+                "step {} `{k}`: cpu {a}, wgpu {b}",
+                c["step"]
+            );
+        }
     }
     // Without the selection list, stage 2 says what is missing.
     let mut a3 = sets(&base.join("stage2b"), &data);

@@ -95,9 +95,10 @@ fn wgpu_training_matches_cpu_training() {
     for (c, g) in mc.iter().zip(&mg) {
         let step = c["step"].as_u64().unwrap();
         assert_eq!(g["step"].as_u64(), Some(step));
-        // The step's reads on the device: the loss parts (one transfer), the loss, the gradient
-        // norm, and the rasterizer's intersection count. None on the CPU.
-        assert_eq!(g["device_reads"].as_u64(), Some(4), "step {step}: {g:?}");
+        // The step's reads on the device: its logged scalars (the loss, its parts and the
+        // gradient norm, gathered into one transfer) and the rasterizer's intersection count.
+        // None on the CPU.
+        assert_eq!(g["device_reads"].as_u64(), Some(2), "step {step}: {g:?}");
         assert!(c.get("device_reads").is_none(), "{c:?}");
         for (k, v) in c {
             let Some(a) = v.as_f64() else { continue };
@@ -177,23 +178,14 @@ fn wgpu_training_matches_cpu_training() {
 }
 
 #[test]
-fn unknown_devices_and_wgpu_stage2_are_rejected_by_name() {
+fn unknown_devices_are_rejected_by_name() {
     let dir = std::env::temp_dir().join(format!("lgaa-wgpu-bad-{}", std::process::id()));
     let data = dir.join("data-never-written");
-    for (device, extra, needle) in [
-        (
-            "cuda",
-            vec![],
-            "run.device = `cuda`: expected `cpu` or `wgpu`",
-        ),
-        ("Wgpu", vec![], "run.device = `Wgpu`"),
-        (
-            "wgpu",
-            vec!["--set", "run.stage=2"],
-            "run.device = `wgpu` with run.stage = 2",
-        ),
+    for (device, needle) in [
+        ("cuda", "run.device = `cuda`: expected `cpu` or `wgpu`"),
+        ("Wgpu", "run.device = `Wgpu`"),
     ] {
-        let (ok, log) = lgaa_train(&args(&dir.join("out"), &data, device, &extra));
+        let (ok, log) = lgaa_train(&args(&dir.join("out"), &data, device, &[]));
         assert!(
             !ok && log.contains(needle),
             "expected `{needle}` in:\n{log}"
