@@ -1,5 +1,6 @@
-//! `lgaa bench step [--config FILE] [--runs N] [--set key=value …]`: the training step, one JSON
-//! object per case (`{"case", …}`), the median of `--runs` after a warm-up:
+//! `lgaa bench step [--config FILE] [--runs N] [--device cpu|wgpu] [--set key=value …]`: the
+//! training step, one JSON object per case (`{"case", "device", …}`), the median of `--runs` after
+//! a warm-up:
 //!
 //! - `lgaa_step_<config>`: one full `lgaa-train` step of the config (sample → frozen priors →
 //!   Wrapper/Switcher → decoder → 2DGS render of 8 views → every loss → backward → AdamW → parameter
@@ -10,7 +11,11 @@
 //!   under no-grad (`fwd_ms`) and forward + backward to its input with frozen weights
 //!   (`fwd_bwd_ms`) — what the Wrapper's gradient passes through.
 //!
-//! `lgaa_step_*` also gives `trainable`, the number of trainable parameters.
+//! `lgaa_step_*` also gives `trainable`, the number of trainable parameters. `--device wgpu`
+//! (the same as `--set run.device="wgpu"`) runs both on the wgpu device, each timed run ending
+//! with a device synchronisation; there `device_peak_bytes` is the most GPU memory the buffer pool
+//! held during a step (live plus cached buffers, parameters and optimizer state included), and
+//! `peak_bytes` still counts host memory.
 //! `tests/reference/bench_step_torch.py` prints both cases for a PyTorch twin in float32 (the whole
 //! step built from the functional references, the same trainable parameter count; its docstring
 //! lists what differs); `scripts/bench-vs-torch step` puts them side by side.
@@ -41,6 +46,10 @@ pub fn main(args: &[String]) -> Result<(), String> {
                     .map_err(|_| "--runs: expected a count".to_string())?
             }
             "--set" => sets.push(val("key=value")?),
+            "--device" => match val("`cpu` or `wgpu`")?.as_str() {
+                d @ ("cpu" | "wgpu") => sets.push(format!("run.device=\"{d}\"")),
+                d => return Err(format!("--device {d}: expected `cpu` or `wgpu`")),
+            },
             other => return Err(format!("unknown option `{other}`")),
         }
     }
@@ -52,13 +61,19 @@ pub fn main(args: &[String]) -> Result<(), String> {
     let dataset = open_dataset(&cfg).map_err(err)?;
     let mut task =
         LgaaTask::new(cfg.clone(), dataset, &mut |m| eprintln!("lgaa bench: {m}")).map_err(err)?;
+    let device = task.device().clone();
+    let dev_name = if device.is_cpu() { "cpu" } else { "wgpu" };
     let mut opt = AdamW::new(AdamWConfig::default());
-    let mut step = |i: u64| -> lgaa_tensor::Result<(f64, usize)> {
+    let mut step = |i: u64| -> lgaa_tensor::Result<(f64, usize, u64)> {
         let base = memory::current_bytes();
         memory::reset_peak();
+        pool_reset(&device);
         let t0 = Instant::now();
+        memory::trace("before the step");
         let (loss, _) = task.loss(0, i % task.epoch_len(), i)?;
+        memory::trace("after the losses");
         let grads = loss.backward()?;
+        memory::trace("after backward");
         let mut params = task.params();
         opt.step(&mut params, &grads, cfg.optim.lr)?;
         drop(grads);
@@ -67,30 +82,51 @@ pub fn main(args: &[String]) -> Result<(), String> {
             .map(|(n, v)| (n, v.into_value()))
             .collect();
         task.set_params(&vals)?;
+        crate::bench::sync(&device)?;
         Ok((
             t0.elapsed().as_secs_f64() * 1e3,
             memory::peak_bytes().saturating_sub(base),
+            pool_peak(&device),
         ))
     };
     step(0).map_err(err)?;
-    let (mut times, mut peak) = (vec![], 0);
+    let (mut times, mut peak, mut dev_peak) = (vec![], 0, 0);
     for i in 0..runs {
-        let (ms, p) = step(1 + i as u64).map_err(err)?;
+        let (ms, p, d) = step(1 + i as u64).map_err(err)?;
         times.push(ms);
         peak = peak.max(p);
+        dev_peak = dev_peak.max(d);
     }
-    println!(
-        "{}",
-        serde_json::json!({"case": format!("lgaa_step_{name}"), "resolution": cfg.data.resolution,
-            "trainable": task.num_trainable(), "step_ms": median(times), "peak_bytes": peak})
-    );
+    let mut rec = serde_json::json!({"case": format!("lgaa_step_{name}"), "device": dev_name,
+        "resolution": cfg.data.resolution, "trainable": task.num_trainable(),
+        "step_ms": median(times), "peak_bytes": peak});
+    if !device.is_cpu() {
+        rec["device_peak_bytes"] = serde_json::json!(dev_peak);
+    }
+    println!("{rec}");
     prior(&task, &name, runs).map_err(err)?;
     Ok(())
 }
 
-/// The geometry prior at the step's shapes.
+/// Restarts the wgpu buffer pool's peak tracking from what it holds now.
+fn pool_reset(device: &Device) {
+    if let Device::Wgpu(d) = device {
+        d.reset_peak();
+    }
+}
+
+/// The wgpu buffer pool's peak since [`pool_reset`] (0 on the CPU).
+fn pool_peak(device: &Device) -> u64 {
+    match device {
+        Device::Cpu => 0,
+        Device::Wgpu(d) => d.memory_stats().peak_bytes,
+    }
+}
+
+/// The geometry prior at the step's shapes, on the task's device.
 fn prior(task: &LgaaTask, name: &str, runs: usize) -> lgaa_tensor::Result<()> {
     let unet = &task.model().geometry_prior;
+    let device = task.device();
     let c = &task.model_cfg.prior;
     let (v, hw) = (task.model_cfg.num_views, task.model_cfg.latent_size());
     let x = Tensor::randn(
@@ -111,6 +147,11 @@ fn prior(task: &LgaaTask, name: &str, runs: usize) -> lgaa_tensor::Result<()> {
     )?;
     let cam = Tensor::randn(3, 0.0, 1.0, &[v, 16], DType::F32, &Device::Cpu)?;
     let t = Tensor::from_vec(vec![500.0f32; v], &[v])?;
+    let (x, ctx, cam) = (
+        x.to_device(device)?,
+        ctx.to_device(device)?,
+        cam.to_device(device)?,
+    );
     let (ctx, cam) = (Var::constant(ctx), Var::constant(cam));
     let time = |f: &mut dyn FnMut() -> lgaa_tensor::Result<()>| -> lgaa_tensor::Result<f64> {
         f()?;
@@ -118,6 +159,7 @@ fn prior(task: &LgaaTask, name: &str, runs: usize) -> lgaa_tensor::Result<()> {
         for _ in 0..runs {
             let t0 = Instant::now();
             f()?;
+            crate::bench::sync(device)?;
             ts.push(t0.elapsed().as_secs_f64() * 1e3);
         }
         Ok(median(ts))
@@ -135,7 +177,8 @@ fn prior(task: &LgaaTask, name: &str, runs: usize) -> lgaa_tensor::Result<()> {
     })?;
     println!(
         "{}",
-        serde_json::json!({"case": format!("prior_{name}_fwd_bwd"), "views": v, "latent": hw,
+        serde_json::json!({"case": format!("prior_{name}_fwd_bwd"),
+            "device": if device.is_cpu() { "cpu" } else { "wgpu" }, "views": v, "latent": hw,
             "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd})
     );
     Ok(())

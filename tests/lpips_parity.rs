@@ -94,6 +94,55 @@ fn lpips_matches_the_lpips_package_with_gradients() {
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
+/// LPIPS on the wgpu device (weights moved there, both inputs uploaded) against the same `lpips`
+/// package fixtures, the distance and both input gradients read back at the end. Tolerances as
+/// on the CPU, doubled: the GPU kernels sum in another order. Needs a Vulkan driver (CI: lavapipe).
+#[test]
+fn lpips_on_wgpu_matches_the_lpips_package_with_gradients() {
+    let dev = Device::wgpu().unwrap_or_else(|e| {
+        panic!("no wgpu adapter ({e}): install a Vulkan driver, e.g. mesa-vulkan-drivers")
+    });
+    let st = safetensors::load(fixtures_dir().join("lpips.safetensors"))
+        .expect("run tests/reference/lpips_reference.py");
+    let mut failures = vec![];
+    for (trunk, net) in [(Trunk::AlexNet, "alex"), (Trunk::Vgg16, "vgg")] {
+        let m = load(trunk).to_device(&dev).unwrap();
+        let name = format!("{net}_random");
+        let get = |k: &str| st.get(&format!("{name}/{k}")).unwrap().clone();
+        let on = |k: &str| get(k).to_device(&dev).unwrap();
+        let (x, y) = (Var::param(on("in0")), Var::param(on("in1")));
+        let d = m.distance(&x, &y).unwrap();
+        assert!(!d.value().device().is_cpu(), "{name}: the distance left the device");
+        let g = d
+            .mul(&Var::constant(on("up")))
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let cpu = |t: &Tensor| t.to_device(&Device::Cpu).unwrap();
+        failures.extend(compare(
+            &format!("{name} distance (wgpu)"),
+            &cpu(d.value()),
+            &get("out"),
+            2e-4,
+        ));
+        for (i, v) in [&x, &y].into_iter().enumerate() {
+            let (what, ours) = (format!("{name} grad{i} (wgpu)"), cpu(g.get(v).unwrap()));
+            let theirs = get(&format!("grad{i}"));
+            // In VGG's first image one pre-activation of conv 12 is −2.3e-6 in the CPU order of
+            // summation and +7.9e-6 in the GPU's, so that ReLU passes its gradient on the GPU only
+            // (a kink, not an error): judge VGG's gradients as a whole (measured on lavapipe: relative
+            // L2 5.6e-3 for that image's, 1.5e-6 for the other), AlexNet's per element.
+            failures.extend(match trunk {
+                Trunk::Vgg16 => compare_norm(&what, &ours, &theirs, 2e-2),
+                Trunk::AlexNet => compare(&what, &ours, &theirs, 2e-3),
+            });
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
 #[test]
 fn lpips_gradient_matches_finite_differences_in_f64() {
     let m = load(Trunk::AlexNet).to_dtype(DType::F64).unwrap();

@@ -613,6 +613,9 @@ pub struct GaussianDecoder {
     /// Frozen; only [`VaeDecoder::trunk`] is run.
     pub trunk: VaeDecoder,
     pub head: Conv2d,
+    /// Run the trunk under gradient checkpointing ([`VaeDecoder::trunk_checkpointed`]; the
+    /// model's `recompute`): the full-resolution activations are recomputed during backward.
+    pub recompute: bool,
 }
 
 impl GaussianDecoder {
@@ -631,13 +634,19 @@ impl GaussianDecoder {
             conv_in: Conv2d::new(&vb.pp("conv_in"), z, cin, 3, 1, 1)?,
             trunk: trunk.clone(),
             head: Conv2d::new(&vb.pp("head"), cout, out_channels, 3, 1, 1)?,
+            recompute: false,
         })
     }
 
     /// `[N, in_channels, h, w] → [N, out_channels, h·f, w·f]` (raw, before the activations).
     pub fn forward(&self, x: &Var) -> Result<Var> {
         let h = self.conv_in.forward(&self.proj.forward(x)?)?;
-        self.head.forward(&self.trunk.trunk(&h)?)
+        let h = if self.recompute {
+            self.trunk.trunk_checkpointed(&h)?
+        } else {
+            self.trunk.trunk(&h)?
+        };
+        self.head.forward(&h)
     }
 }
 
@@ -857,7 +866,9 @@ impl LgaaModel {
             let vb = adapter.pp(name);
             Ok(match &vae_decoder {
                 Some(trunk) => {
-                    SplatDecoder::Gaussian(Box::new(GaussianDecoder::new(&vb, trunk, input, out)?))
+                    let mut d = GaussianDecoder::new(&vb, trunk, input, out)?;
+                    d.recompute = cfg.recompute;
+                    SplatDecoder::Gaussian(Box::new(d))
                 }
                 None => {
                     SplatDecoder::PixelShuffle(PixelShuffleDecoder::new(&vb, input, out, factor)?)
@@ -1149,6 +1160,7 @@ impl LgaaModel {
                 gi.frames,
             )
         })?;
+        lgaa_tensor::memory::trace("after the geometry prior");
         // The appearance prior's context and poses, as its wrapped blocks need them too.
         let (appearance_prior, actx, pose) = match &self.appearance_prior {
             None => (None, None, None),
@@ -1184,6 +1196,7 @@ impl LgaaModel {
             },
         };
 
+        lgaa_tensor::memory::trace("after the appearance prior");
         let wg = &self.geometry_wrapper;
         let mut hg = Wrapper::stream_input(&geometry_prior)?.clone();
         let mut ha = appearance_prior
@@ -1209,6 +1222,7 @@ impl LgaaModel {
                 list.push(h.clone());
             }
         }
+        lgaa_tensor::memory::trace("after the wrapped blocks");
         Ok(LgaaFeatures {
             geometry_prior,
             appearance_prior,
@@ -1306,6 +1320,7 @@ impl LgaaModel {
         };
         let g = self.view_frames(&last(&f.geometry)?, b)?;
         let raw_g = self.to_splat_layout(&self.geometry_decoder.forward(&g)?, b)?;
+        lgaa_tensor::memory::trace("after the geometry decoder");
         match (&self.appearance_decoder, &f.appearance) {
             (Some(dec), Some(a)) => {
                 let a = self.stack_domains(&last(a)?)?;

@@ -13,10 +13,11 @@
 
 use crate::layers::{Conv2d, GroupNorm, Upsample};
 use crate::params::{load_tensors, ParamStore, Unused, VarBuilder};
-use lgaa_autodiff::Var;
+use lgaa_autodiff::{checkpoint, Var};
 use lgaa_tensor::PadMode;
 use lgaa_tensor::{Error, Result};
 use std::path::Path;
+use std::sync::Arc;
 
 pub const LDM_PREFIX: &str = "first_stage_model";
 
@@ -233,6 +234,38 @@ impl VaeDecoder {
             }
         }
         self.norm_out.forward(&h)?.silu()
+    }
+
+    /// [`VaeDecoder::trunk`] under gradient checkpointing: the middle block, each up-level
+    /// ResBlock, each upsample and the final norm + swish are segments whose intermediates are
+    /// recomputed during backward, so only the segment boundaries stay alive (at 256² and 128
+    /// channels a ResBlock keeps ~6 full-resolution tensors otherwise). Bit-identical to `trunk`,
+    /// values and gradients.
+    pub fn trunk_checkpointed(&self, x: &Var) -> Result<Var> {
+        fn segment(h: &Var, f: impl Fn(&Var) -> Result<Var> + Send + Sync + 'static) -> Result<Var> {
+            let out = checkpoint(&[h], Arc::new(move |v: &[Var]| Ok(vec![f(&v[0])?])))?;
+            out.into_iter()
+                .next()
+                .ok_or_else(|| Error::arg("VaeDecoder", "checkpoint returned no output"))
+        }
+        let (b1, attn, b2) = (
+            self.mid_block_1.clone(),
+            self.mid_attn_1.clone(),
+            self.mid_block_2.clone(),
+        );
+        let mut h = segment(x, move |x| b2.forward(&attn.forward(&b1.forward(x)?)?))?;
+        for lvl in self.up.iter().rev() {
+            for b in &lvl.block {
+                let b = b.clone();
+                h = segment(&h, move |x| b.forward(x))?;
+            }
+            if let Some(u) = &lvl.upsample {
+                let u = u.clone();
+                h = segment(&h, move |x| u.forward(x))?;
+            }
+        }
+        let norm = self.norm_out.clone();
+        segment(&h, move |x| norm.forward(x)?.silu())
     }
 
     /// Channels entering the trunk (`conv_in`'s output) and leaving it (`conv_out`'s input).

@@ -46,3 +46,22 @@ impl Drop for ScratchGuard {
         on_free(self.0);
     }
 }
+
+/// With `LGAA_MEM_TRACE` set, prints `label` with the live and peak tensor bytes and the process's
+/// resident set (Linux) to stderr: where a large run's memory goes, phase by phase.
+pub fn trace(label: &str) {
+    if std::env::var_os("LGAA_MEM_TRACE").is_none() {
+        return;
+    }
+    let gib = |b: usize| b as f64 / (1u64 << 30) as f64;
+    // statm's second field: resident pages.
+    let rss = std::fs::read_to_string("/proc/self/statm")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(1)?.parse::<usize>().ok())
+        .map_or("?".to_string(), |p| format!("{:.2}", gib(p * 4096)));
+    eprintln!(
+        "memory [{label}]: tensors {:.2} GiB, peak {:.2} GiB, resident {rss} GiB",
+        gib(current_bytes()),
+        gib(peak_bytes())
+    );
+}

@@ -616,6 +616,11 @@ impl LgaaTask {
     }
 
     /// The model as currently installed.
+    /// `run.device`: where the parameters live and the step computes.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
     pub fn model(&self) -> &LgaaModel {
         &self.model
     }
@@ -747,6 +752,7 @@ impl LgaaTask {
     /// The loss of one sample and its logged parts.
     fn sample_loss(&self, s: &Sample, step: u64, epoch: u64) -> Result<(Var, LossParts, Renders)> {
         let (sp, cams) = self.forward(s, step)?;
+        lgaa_tensor::memory::trace("after the model forward");
         let n = sp.num_splats();
         let one = |v: &Var, c: usize| -> Result<Var> { v.narrow(0, 0, 1)?.reshape(&[n, c]) };
         let features = Var::cat(
@@ -769,6 +775,7 @@ impl LgaaTask {
             &bg,
             &cams,
         )?;
+        lgaa_tensor::memory::trace("after rendering");
         let f = &out.features;
         let rgb = f.narrow(1, 0, 3)?;
         let inv_alpha = out.alpha.scale(-1.0)?.add_scalar(1.0)?;
