@@ -112,7 +112,10 @@ fn lpips_on_wgpu_matches_the_lpips_package_with_gradients() {
         let on = |k: &str| get(k).to_device(&dev).unwrap();
         let (x, y) = (Var::param(on("in0")), Var::param(on("in1")));
         let d = m.distance(&x, &y).unwrap();
-        assert!(!d.value().device().is_cpu(), "{name}: the distance left the device");
+        assert!(
+            !d.value().device().is_cpu(),
+            "{name}: the distance left the device"
+        );
         let g = d
             .mul(&Var::constant(on("up")))
             .unwrap()

@@ -242,7 +242,10 @@ impl VaeDecoder {
     /// channels a ResBlock keeps ~6 full-resolution tensors otherwise). Bit-identical to `trunk`,
     /// values and gradients.
     pub fn trunk_checkpointed(&self, x: &Var) -> Result<Var> {
-        fn segment(h: &Var, f: impl Fn(&Var) -> Result<Var> + Send + Sync + 'static) -> Result<Var> {
+        fn segment(
+            h: &Var,
+            f: impl Fn(&Var) -> Result<Var> + Send + Sync + 'static,
+        ) -> Result<Var> {
             let out = checkpoint(&[h], Arc::new(move |v: &[Var]| Ok(vec![f(&v[0])?])))?;
             out.into_iter()
                 .next()

@@ -141,6 +141,10 @@ fn lgaa_train_rejects_bad_configs_by_name() {
         &["--set", "model.image_encoder=\"vit\""],
         "model.image_encoder = `vit`",
     );
+    bad(
+        &["--set", "model.prior_dtype=\"f8\""],
+        "model.prior_dtype = `f8`",
+    );
     bad(&["--resume"], "--resume needs");
     let dir = std::env::temp_dir().join(format!("lgaa-train-badcfg-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
