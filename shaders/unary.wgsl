@@ -205,5 +205,9 @@ fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     }
     let x = x_buf[operand_index(P, 0u, i)];
     let g = g_buf[operand_index(P, 1u, i)];
-    out_buf[i] = g * derivative(P.op, x, P.p0, P.p1);
+    let d = derivative(P.op, x, P.p0, P.p1);
+    // ReLU (10), clamp (15) and sign (17) select, as torch does: zero where the derivative is
+    // zero even for a NaN or infinite upstream gradient.
+    let selects = P.op == 10u || P.op == 15u || P.op == 17u;
+    out_buf[i] = select(g * d, select(g, 0.0, d == 0.0), selects);
 }

@@ -580,3 +580,55 @@ fn half_weights_widen_next_to_f32_operands_on_the_device() {
         );
     }
 }
+
+/// ReLU, clamp and sign backward select as torch does (threshold/where backward): a masked-off
+/// element gets gradient 0 even when the upstream gradient there is NaN or infinite (a product
+/// `g · 0` would give NaN), and a passing element gets `g` unchanged — on the CPU and on wgpu.
+/// Expected values from that definition.
+#[test]
+fn masking_derivatives_stop_nan_and_infinite_gradients_like_torch() {
+    use lgaa_tensor::UnaryOp;
+    let x = Tensor::from_vec(vec![-2.0f32, -0.5, 0.0, 0.5, 2.0, -3.0], &[6]).unwrap();
+    let g = Tensor::from_vec(
+        vec![
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            3.0,
+            f32::NAN,
+            1.5,
+        ],
+        &[6],
+    )
+    .unwrap();
+    let cases: [(UnaryOp, [f32; 6]); 3] = [
+        // passes where x > 0
+        (UnaryOp::Relu, [0.0, 0.0, 0.0, 3.0, f32::NAN, 0.0]),
+        // passes inside [−1, 1]
+        (
+            UnaryOp::Clamp { lo: -1.0, hi: 1.0 },
+            [0.0, f32::INFINITY, f32::NEG_INFINITY, 3.0, 0.0, 0.0],
+        ),
+        // never passes
+        (UnaryOp::Sign, [0.0; 6]),
+    ];
+    for dev in [Device::Cpu, gpu()] {
+        for (op, want) in &cases {
+            let got = x
+                .to_device(&dev)
+                .unwrap()
+                .unary_backward(*op, &g.to_device(&dev).unwrap())
+                .unwrap()
+                .to_device(&Device::Cpu)
+                .unwrap()
+                .to_vec::<f32>()
+                .unwrap();
+            for (i, (a, b)) in got.iter().zip(want).enumerate() {
+                assert!(
+                    a == b || (a.is_nan() && b.is_nan()),
+                    "{op:?} on {dev:?}, element {i}: got {a}, want {b}"
+                );
+            }
+        }
+    }
+}

@@ -151,6 +151,23 @@ pub fn apply<T: FloatElem>(op: UnaryOp, x: T) -> T {
     }
 }
 
+/// The gradient `g · f'(x)` of a unary op, as torch computes it: ReLU, clamp and sign *select*
+/// (zero where their derivative is zero, whatever `g` is; torch's threshold/where backward), so a
+/// NaN or infinite upstream gradient does not leak through a masked-off element as `NaN = ∞ · 0`.
+#[inline]
+pub fn chain<T: FloatElem>(op: UnaryOp, x: T, g: T) -> T {
+    match op {
+        UnaryOp::Relu | UnaryOp::Clamp { .. } | UnaryOp::Sign => {
+            if derivative(op, x) == T::zero() {
+                T::zero()
+            } else {
+                g
+            }
+        }
+        _ => g * derivative(op, x),
+    }
+}
+
 /// `f'(x)`.
 #[inline]
 pub fn derivative<T: FloatElem>(op: UnaryOp, x: T) -> T {
@@ -289,7 +306,7 @@ impl Tensor {
                     x.layout(),
                     sg.slice::<f32>()?,
                     g.layout(),
-                    |v, g| g * derivative(op, v),
+                    |v, g| chain(op, v, g),
                 ),
                 x.shape(),
             )?,
@@ -299,7 +316,7 @@ impl Tensor {
                     x.layout(),
                     sg.slice::<f64>()?,
                     g.layout(),
-                    |v, g| g * derivative(op, v),
+                    |v, g| chain(op, v, g),
                 ),
                 x.shape(),
             )?,
