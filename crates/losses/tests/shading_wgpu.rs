@@ -93,39 +93,17 @@ fn check_grad(name: &str, want: &[f64], got: &[f64], failures: &mut Vec<String>)
 fn shading_shaders_validate_with_naga() {
     let mut failures = vec![];
     for (name, source) in families() {
-        let module = match naga::front::wgsl::parse_str(&source) {
-            Ok(m) => m,
-            Err(e) => {
-                failures.push(format!(
-                    "{name}: parse error:\n{}",
-                    e.emit_to_string(&source)
-                ));
-                continue;
-            }
-        };
-        if let Err(e) = naga::valid::Validator::new(
-            naga::valid::ValidationFlags::all(),
-            naga::valid::Capabilities::all(),
-        )
-        .validate(&module)
-        {
-            failures.push(format!(
-                "{name}: validation error:\n{}",
-                e.emit_to_string(&source)
-            ));
-            continue;
-        }
-        for entry in [
-            "cube_forward",
-            "cube_backward",
-            "lut_forward",
-            "lut_backward",
-            "pointwise",
-        ] {
-            if !module.entry_points.iter().any(|e| e.name == entry) {
-                failures.push(format!("{name}: no entry point {entry}"));
-            }
-        }
+        failures.extend(lgaa_tensor::wgpu::validate_wgsl(
+            name,
+            &source,
+            &[
+                "cube_forward",
+                "cube_backward",
+                "lut_forward",
+                "lut_backward",
+                "pointwise",
+            ],
+        ));
     }
     assert!(failures.is_empty(), "{}", failures.join("\n\n"));
 }

@@ -19,9 +19,8 @@
 //! - At most 16 feature channels and 65,535 views per call.
 
 use crate::camera::Camera;
-use lgaa_tensor::wgpu::{tensor_buffer, Binding, DeviceBuffer, Family, WgpuDevice};
+use lgaa_tensor::wgpu::{tensor_buffer, Binding, DeviceBuffer, Family, ScatterChoice, WgpuDevice};
 use lgaa_tensor::{DType, Error, Result, Tensor};
-use std::sync::atomic::{AtomicU8, Ordering};
 
 const OP: &str = "render_splats";
 
@@ -52,25 +51,18 @@ pub fn families() -> [(&'static str, String); 2] {
 /// Most feature channels the kernels take (`MAX_C` in gs2d.wgsl).
 pub const MAX_CHANNELS: usize = 16;
 
-/// How the backward scatters gradients.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum GradScatter {
-    /// Float atomics where the adapter has them, else compare-and-swap.
-    Auto = 0,
-    /// Always the compare-and-swap loop.
-    CompareSwap = 1,
-}
+pub use lgaa_tensor::wgpu::GradScatter;
 
-static SCATTER: AtomicU8 = AtomicU8::new(0);
+static SCATTER: ScatterChoice = ScatterChoice::new();
 
 /// Process-wide choice of the gradient scatter (default [`GradScatter::Auto`]).
 pub fn set_grad_scatter(mode: GradScatter) {
-    SCATTER.store(mode as u8, Ordering::Relaxed);
+    SCATTER.set(mode);
 }
 
 /// Whether the next backward on `d` uses float atomics.
 pub fn uses_float_atomics(d: &WgpuDevice) -> bool {
-    SCATTER.load(Ordering::Relaxed) == GradScatter::Auto as u8 && d.has_float32_atomics()
+    SCATTER.uses_float_atomics(d)
 }
 
 /// `Gs2d` in gs2d.wgsl.

@@ -8,40 +8,18 @@
 fn both_rasterizer_compositions_validate_with_naga() {
     let mut failures = vec![];
     for (name, source) in lgaa_render::gpu::families() {
-        let module = match naga::front::wgsl::parse_str(&source) {
-            Ok(m) => m,
-            Err(e) => {
-                failures.push(format!(
-                    "{name}: parse error:\n{}",
-                    e.emit_to_string(&source)
-                ));
-                continue;
-            }
-        };
-        if let Err(e) = naga::valid::Validator::new(
-            naga::valid::ValidationFlags::all(),
-            naga::valid::Capabilities::all(),
-        )
-        .validate(&module)
-        {
-            failures.push(format!(
-                "{name}: validation error:\n{}",
-                e.emit_to_string(&source)
-            ));
-            continue;
-        }
-        for entry in [
-            "project",
-            "scan_block",
-            "radix_scatter",
-            "raster_forward",
-            "raster_backward",
-            "splat_backward",
-        ] {
-            if !module.entry_points.iter().any(|e| e.name == entry) {
-                failures.push(format!("{name}: no entry point {entry}"));
-            }
-        }
+        failures.extend(lgaa_tensor::wgpu::validate_wgsl(
+            name,
+            &source,
+            &[
+                "project",
+                "scan_block",
+                "radix_scatter",
+                "raster_forward",
+                "raster_backward",
+                "splat_backward",
+            ],
+        ));
     }
     assert!(failures.is_empty(), "{}", failures.join("\n\n"));
 }

@@ -16,9 +16,8 @@
 //!   stops on the non-finite loss and names the step).
 
 use super::sample::{Dims, Mat3};
-use lgaa_tensor::wgpu::{tensor_buffer, Binding, DeviceBuffer, Family, WgpuDevice};
+use lgaa_tensor::wgpu::{tensor_buffer, Binding, DeviceBuffer, Family, ScatterChoice, WgpuDevice};
 use lgaa_tensor::{DType, Error, Result, Tensor};
-use std::sync::atomic::{AtomicU8, Ordering};
 
 /// Kernels with the compare-and-swap texel-gradient scatter (compiles on every adapter).
 static CAS: Family = Family::new(
@@ -49,25 +48,18 @@ pub fn families() -> [(&'static str, String); 2] {
 /// Most cube levels one call samples (`MAX_LEVELS` in shading.wgsl).
 pub const MAX_LEVELS: usize = 16;
 
-/// How the cube sampler's backward scatters texel gradients.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum GradScatter {
-    /// Float atomics where the adapter has them, else compare-and-swap.
-    Auto = 0,
-    /// Always the compare-and-swap loop.
-    CompareSwap = 1,
-}
+pub use lgaa_tensor::wgpu::GradScatter;
 
-static SCATTER: AtomicU8 = AtomicU8::new(0);
+static SCATTER: ScatterChoice = ScatterChoice::new();
 
 /// Process-wide choice of the texel-gradient scatter (default [`GradScatter::Auto`]).
 pub fn set_grad_scatter(mode: GradScatter) {
-    SCATTER.store(mode as u8, Ordering::Relaxed);
+    SCATTER.set(mode);
 }
 
-/// Whether the next cube-sampling backward on `d` uses float atomics.
+/// Whether the next backward on `d` uses float atomics.
 pub fn uses_float_atomics(d: &WgpuDevice) -> bool {
-    SCATTER.load(Ordering::Relaxed) == GradScatter::Auto as u8 && d.has_float32_atomics()
+    SCATTER.uses_float_atomics(d)
 }
 
 /// `Shading` in shading.wgsl (52 words).

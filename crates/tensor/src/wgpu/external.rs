@@ -136,3 +136,70 @@ pub fn tensor_buffer<'a>(
     }
     Ok((storage(d, t, op)?.buffer(), t.layout().offset()))
 }
+
+/// How a family's backward kernels scatter gradients into shared cells.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GradScatter {
+    /// Float atomics where the adapter has them, else compare-and-swap.
+    Auto = 0,
+    /// Always the compare-and-swap loop (to test that path on an adapter with float atomics).
+    CompareSwap = 1,
+}
+
+/// A process-wide [`GradScatter`] choice for one kernel family (a `static` in its crate; default
+/// [`GradScatter::Auto`]).
+pub struct ScatterChoice(std::sync::atomic::AtomicU8);
+
+impl ScatterChoice {
+    pub const fn new() -> ScatterChoice {
+        ScatterChoice(std::sync::atomic::AtomicU8::new(GradScatter::Auto as u8))
+    }
+
+    pub fn set(&self, mode: GradScatter) {
+        self.0
+            .store(mode as u8, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Whether the next backward on `d` uses float atomics.
+    pub fn uses_float_atomics(&self, d: &WgpuDevice) -> bool {
+        self.0.load(std::sync::atomic::Ordering::Relaxed) == GradScatter::Auto as u8
+            && d.has_float32_atomics()
+    }
+}
+
+impl Default for ScatterChoice {
+    fn default() -> ScatterChoice {
+        ScatterChoice::new()
+    }
+}
+
+/// Parses and validates a composed WGSL source (e.g. one of a crate's [`Family`] compositions)
+/// with naga and checks that it has every entry point of `entries`: the problems found, each
+/// naming `name`; empty when it is sound. No GPU needed (for validation tests).
+pub fn validate_wgsl(name: &str, source: &str, entries: &[&str]) -> Vec<String> {
+    let module = match naga::front::wgsl::parse_str(source) {
+        Ok(m) => m,
+        Err(e) => {
+            return vec![format!(
+                "{name}: parse error:\n{}",
+                e.emit_to_string(source)
+            )]
+        }
+    };
+    if let Err(e) = naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::all(),
+    )
+    .validate(&module)
+    {
+        return vec![format!(
+            "{name}: validation error:\n{}",
+            e.emit_to_string(source)
+        )];
+    }
+    entries
+        .iter()
+        .filter(|entry| !module.entry_points.iter().any(|e| e.name == **entry))
+        .map(|entry| format!("{name}: no entry point {entry}"))
+        .collect()
+}

@@ -12,7 +12,9 @@ pub mod ops;
 mod shaders;
 
 pub use device::{DeviceBuffer, MemoryStats, WgpuDevice};
-pub use external::{tensor_buffer, Binding, Family, COMMON_WGSL};
+pub use external::{
+    tensor_buffer, validate_wgsl, Binding, Family, GradScatter, ScatterChoice, COMMON_WGSL,
+};
 
 use crate::DType;
 
