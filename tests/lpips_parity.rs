@@ -146,6 +146,37 @@ fn lpips_on_wgpu_matches_the_lpips_package_with_gradients() {
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
+/// `with_recompute(true)` (each trunk block and each tap's term under gradient checkpointing) gives
+/// the distances and input gradients of the stored graph bit for bit, for both trunks.
+#[test]
+fn lpips_recompute_is_bit_identical() {
+    let st = safetensors::load(fixtures_dir().join("lpips.safetensors"))
+        .expect("run tests/reference/lpips_reference.py");
+    for (trunk, net) in [(Trunk::AlexNet, "alex"), (Trunk::Vgg16, "vgg")] {
+        let get = |k: &str| st.get(&format!("{net}_random/{k}")).unwrap().clone();
+        let run = |m: &Lpips| {
+            let (x, y) = (Var::param(get("in0")), Var::param(get("in1")));
+            let d = m.distance(&x, &y).unwrap();
+            let g = d
+                .mul(&Var::constant(get("up")))
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            [d.value(), g.get(&x).unwrap(), g.get(&y).unwrap()].map(|t| t.to_vec::<f32>().unwrap())
+        };
+        let plain = run(&load(trunk));
+        let recomputed = run(&load(trunk).with_recompute(true));
+        for (i, (a, b)) in plain.iter().zip(&recomputed).enumerate() {
+            assert_eq!(
+                a, b,
+                "{net}: output {i} (distance, grad0, grad1) differs under recompute"
+            );
+        }
+    }
+}
+
 #[test]
 fn lpips_gradient_matches_finite_differences_in_f64() {
     let m = load(Trunk::AlexNet).to_dtype(DType::F64).unwrap();

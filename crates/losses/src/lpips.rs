@@ -7,19 +7,22 @@
 //! reference implementation: the gradient is undefined only where a whole feature column is zero.
 
 use crate::weights::Trunk;
-use lgaa_autodiff::Var;
+use lgaa_autodiff::{checkpoint, Var};
 use lgaa_tensor::{safetensors, Conv2dParams, DType, Device, Error, Pool2dParams, Result, Tensor};
 use std::path::Path;
+use std::sync::Arc;
 
 const SHIFT: [f64; 3] = [-0.030, -0.088, -0.188];
 const SCALE: [f64; 3] = [0.458, 0.448, 0.450];
 
+#[derive(Clone)]
 struct Conv {
     w: Var,
     b: Var,
     p: Conv2dParams,
 }
 
+#[derive(Clone)]
 enum Layer {
     Conv(Conv),
     Relu,
@@ -35,6 +38,9 @@ pub struct Lpips {
     lins: Vec<Var>,
     shift: Var,
     scale: Var,
+    /// Run each trunk block and each tap's term under gradient checkpointing
+    /// ([`Lpips::with_recompute`]).
+    recompute: bool,
 }
 
 impl std::fmt::Debug for Lpips {
@@ -158,24 +164,46 @@ impl Lpips {
             lins,
             shift: v(SHIFT)?,
             scale: v(SCALE)?,
+            recompute: false,
         })
     }
 
-    fn taps(&self, x: &Var) -> Result<Vec<Var>> {
-        let mut h = x.broadcast_sub(&self.shift)?.broadcast_div(&self.scale)?;
-        let mut taps = vec![];
+    /// With `on`, each trunk block and each tap's term run under gradient checkpointing: only
+    /// the taps stay alive between forward and backward, and the convolutions' and the head's
+    /// intermediates are recomputed (bit-identical values and gradients; a training step's LPIPS
+    /// over 8 views at 256² otherwise holds gigabytes).
+    pub fn with_recompute(mut self, on: bool) -> Lpips {
+        self.recompute = on;
+        self
+    }
+
+    /// `f([x])`'s single output, under gradient checkpointing when `recompute` is on.
+    fn segment(
+        &self,
+        x: &Var,
+        f: impl Fn(&[Var]) -> Result<Vec<Var>> + Send + Sync + 'static,
+    ) -> Result<Var> {
+        let out = if self.recompute {
+            checkpoint(&[x], Arc::new(f))?
+        } else {
+            f(std::slice::from_ref(x))?
+        };
+        out.into_iter()
+            .next()
+            .ok_or_else(|| Error::arg("lpips", "internal: a segment returned no output"))
+    }
+
+    /// The trunk's blocks: the layers leading to each tap.
+    fn blocks(&self) -> Vec<Vec<Layer>> {
+        let mut blocks = vec![vec![]];
         for l in &self.layers {
-            h = match l {
-                Layer::Conv(c) => h.conv2d(&c.w, Some(&c.b), c.p)?,
-                Layer::Relu => h.relu()?,
-                Layer::MaxPool(p) => h.max_pool2d(*p)?,
-                Layer::Tap => {
-                    taps.push(h.clone());
-                    continue;
-                }
-            };
+            match l {
+                Layer::Tap => blocks.push(vec![]),
+                l => blocks.last_mut().map_or((), |b| b.push(l.clone())),
+            }
         }
-        Ok(taps)
+        blocks.pop(); // the (empty) run after the last tap
+        blocks
     }
 
     /// Per-image distance `[N]` between images in [−1, 1] of shape `[N, 3, H, W]`.
@@ -213,20 +241,33 @@ impl Lpips {
                 ),
             });
         }
-        // One trunk pass over both images (batch concatenation), then split.
+        // One trunk pass over both images (batch concatenation); each tap's features are split
+        // back into the two images for its term.
         let n = s[0];
         let both = Var::cat(&[&x, &y], 0)?;
-        let taps = self.taps(&both)?;
+        let mut h = both
+            .broadcast_sub(&self.shift)?
+            .broadcast_div(&self.scale)?;
         let mut total: Option<Var> = None;
-        for (f, lin) in taps.iter().zip(&self.lins) {
-            let norm = f.mul(f)?.sum(&[1], true)?.sqrt()?.add_scalar(1e-10)?;
-            let fhat = f.broadcast_div(&norm)?;
-            let (a, b) = (fhat.narrow(0, 0, n)?, fhat.narrow(0, n, n)?);
-            let d = a.sub(&b)?;
-            let per = d
-                .mul(&d)?
-                .conv2d(lin, None, Conv2dParams::default())?
-                .mean(&[1, 2, 3], false)?;
+        for (layers, lin) in self.blocks().into_iter().zip(&self.lins) {
+            // The block, then its tap's term: two segments, so that the tap's gradient sums its
+            // two consumers in the stored graph's order (bit-identical under recompute).
+            let lin = lin.clone();
+            let block = move |v: &[Var]| -> Result<Vec<Var>> {
+                let mut h = v[0].clone();
+                for l in &layers {
+                    h = match l {
+                        Layer::Conv(c) => h.conv2d(&c.w, Some(&c.b), c.p)?,
+                        Layer::Relu => h.relu()?,
+                        Layer::MaxPool(p) => h.max_pool2d(*p)?,
+                        Layer::Tap => h,
+                    };
+                }
+                Ok(vec![h])
+            };
+            let term = move |v: &[Var]| -> Result<Vec<Var>> { Ok(vec![tap_term(&v[0], &lin, n)?]) };
+            h = self.segment(&h, block)?;
+            let per = self.segment(&h, term)?;
             total = Some(match total {
                 Some(t) => t.add(&per)?,
                 None => per,
@@ -269,6 +310,7 @@ impl Lpips {
             lins: self.lins.iter().map(c).collect::<Result<_>>()?,
             shift: c(&self.shift)?,
             scale: c(&self.scale)?,
+            recompute: self.recompute,
         })
     }
 
@@ -280,4 +322,16 @@ impl Lpips {
         )?
         .mean_all()
     }
+}
+
+/// One tap's term `mean_hw(lin((f̂(x) − f̂(y))²))` per image, from the tap's features of both
+/// images `[2n, C, H, W]` (x first).
+fn tap_term(f: &Var, lin: &Var, n: usize) -> Result<Var> {
+    let norm = f.mul(f)?.sum(&[1], true)?.sqrt()?.add_scalar(1e-10)?;
+    let fhat = f.broadcast_div(&norm)?;
+    let (a, b) = (fhat.narrow(0, 0, n)?, fhat.narrow(0, n, n)?);
+    let d = a.sub(&b)?;
+    d.mul(&d)?
+        .conv2d(lin, None, Conv2dParams::default())?
+        .mean(&[1, 2, 3], false)
 }

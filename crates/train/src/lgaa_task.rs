@@ -442,7 +442,13 @@ impl LgaaTask {
         let lpips = if cfg.loss.lpips > 0.0 {
             let dir = lgaa_losses::weights::default_weights_dir();
             let t = lgaa_losses::weights::Trunk::Vgg16;
-            Some(Lpips::load(dir.join(t.file_name()), t)?.to_device(&device)?)
+            // `model.recompute` also checkpoints LPIPS's trunk (its activations over 8 views at
+            // 256² are the largest of the step's losses).
+            Some(
+                Lpips::load(dir.join(t.file_name()), t)?
+                    .with_recompute(cfg.model.recompute)
+                    .to_device(&device)?,
+            )
         } else {
             None
         };
