@@ -16,6 +16,25 @@ fn load(trunk: Trunk) -> Lpips {
     Lpips::load(dir.join(trunk.file_name()), trunk).unwrap_or_else(|e| panic!("{e}"))
 }
 
+/// `m.distance(x, y)` and the gradients of `Σ distance · up` with respect to both images (on the
+/// inputs' device): `[distance, grad x, grad y]`.
+fn distance_and_grads(m: &Lpips, x: Tensor, y: Tensor, up: Tensor) -> [Tensor; 3] {
+    let (x, y) = (Var::param(x), Var::param(y));
+    let d = m.distance(&x, &y).unwrap();
+    let g = d
+        .mul(&Var::constant(up))
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    [
+        d.value().clone(),
+        g.get(&x).unwrap().clone(),
+        g.get(&y).unwrap().clone(),
+    ]
+}
+
 fn png(name: &str) -> Tensor {
     let path = fixtures_dir().join("lpips").join(name);
     let im = image::open(&path)
@@ -62,24 +81,11 @@ fn lpips_matches_the_lpips_package_with_gradients() {
         for tag in ["random", "examples"] {
             let name = format!("{net}_{tag}");
             let get = |k: &str| st.get(&format!("{name}/{k}")).unwrap().clone();
-            let (x, y) = (Var::param(get("in0")), Var::param(get("in1")));
-            let d = m.distance(&x, &y).unwrap();
+            let [d, gx, gy] = distance_and_grads(&m, get("in0"), get("in1"), get("up"));
             // f32 networks of 5–13 convolutions: different summation orders give ~1e-6 relative.
-            failures.extend(compare(
-                &format!("{name} distance"),
-                d.value(),
-                &get("out"),
-                1e-4,
-            ));
-            let g = d
-                .mul(&Var::constant(get("up")))
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            for (i, v) in [&x, &y].into_iter().enumerate() {
-                let (ours, theirs) = (g.get(v).unwrap(), get(&format!("grad{i}")));
+            failures.extend(compare(&format!("{name} distance"), &d, &get("out"), 1e-4));
+            for (i, ours) in [&gx, &gy].into_iter().enumerate() {
+                let theirs = get(&format!("grad{i}"));
                 let what = format!("{name} grad{i}");
                 // 8-bit example images have exactly tied max-pool windows in real arithmetic; in f32
                 // the tie breaks by summation order, so judge those gradients as a whole.
@@ -110,28 +116,17 @@ fn lpips_on_wgpu_matches_the_lpips_package_with_gradients() {
         let name = format!("{net}_random");
         let get = |k: &str| st.get(&format!("{name}/{k}")).unwrap().clone();
         let on = |k: &str| get(k).to_device(&dev).unwrap();
-        let (x, y) = (Var::param(on("in0")), Var::param(on("in1")));
-        let d = m.distance(&x, &y).unwrap();
-        assert!(
-            !d.value().device().is_cpu(),
-            "{name}: the distance left the device"
-        );
-        let g = d
-            .mul(&Var::constant(on("up")))
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let [d, gx, gy] = distance_and_grads(&m, on("in0"), on("in1"), on("up"));
+        assert!(!d.device().is_cpu(), "{name}: the distance left the device");
         let cpu = |t: &Tensor| t.to_device(&Device::Cpu).unwrap();
         failures.extend(compare(
             &format!("{name} distance (wgpu)"),
-            &cpu(d.value()),
+            &cpu(&d),
             &get("out"),
             2e-4,
         ));
-        for (i, v) in [&x, &y].into_iter().enumerate() {
-            let (what, ours) = (format!("{name} grad{i} (wgpu)"), cpu(g.get(v).unwrap()));
+        for (i, g) in [&gx, &gy].into_iter().enumerate() {
+            let (what, ours) = (format!("{name} grad{i} (wgpu)"), cpu(g));
             let theirs = get(&format!("grad{i}"));
             // In VGG's first image one pre-activation of conv 12 is −2.3e-6 in the CPU order of
             // summation and +7.9e-6 in the GPU's, so that ReLU passes its gradient on the GPU only
@@ -155,16 +150,8 @@ fn lpips_recompute_is_bit_identical() {
     for (trunk, net) in [(Trunk::AlexNet, "alex"), (Trunk::Vgg16, "vgg")] {
         let get = |k: &str| st.get(&format!("{net}_random/{k}")).unwrap().clone();
         let run = |m: &Lpips| {
-            let (x, y) = (Var::param(get("in0")), Var::param(get("in1")));
-            let d = m.distance(&x, &y).unwrap();
-            let g = d
-                .mul(&Var::constant(get("up")))
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            [d.value(), g.get(&x).unwrap(), g.get(&y).unwrap()].map(|t| t.to_vec::<f32>().unwrap())
+            distance_and_grads(m, get("in0"), get("in1"), get("up"))
+                .map(|t| t.to_vec::<f32>().unwrap())
         };
         let plain = run(&load(trunk));
         let recomputed = run(&load(trunk).with_recompute(true));
