@@ -381,15 +381,34 @@ fn emit(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let depth = bitcast<u32>(proj[k * PROJ + 8u]);
     let tiles = P.tiles_x * P.tiles_y;
     var p = offsets[k];
+    // `P.count`: the pair buffers' length (the exact total, or a capacity guessed from earlier
+    // calls: pairs past it are dropped and the deferred check asks for a recompute).
     for (var ty = y0; ty < y1; ty += 1u) {
         for (var tx = x0; tx < x1; tx += 1u) {
-            pair_tile[p] = view * tiles + ty * P.tiles_x + tx;
-            pair_depth[p] = depth;
-            pair_proj[p] = k;
-            pair_id[p] = p;
+            if p < P.count {
+                pair_tile[p] = view * tiles + ty * P.tiles_x + tx;
+                pair_depth[p] = depth;
+                pair_proj[p] = k;
+                pair_id[p] = p;
+            }
             p += 1u;
         }
     }
+}
+
+// Capacity mode: the slots past the true total (flags[1]) get a tile key one past the last tile
+// and the largest depth key, so both stable sorts put them after every real pair (whose order
+// they leave as it is), and `tile_ranges` skips them.
+@compute @workgroup_size(256)
+fn pad_pairs(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = lin(gid, nwg);
+    if i >= P.count || i < atomicLoad(&flags[1]) {
+        return;
+    }
+    pair_tile[i] = P.views * P.tiles_x * P.tiles_y;
+    pair_depth[i] = 0xffffffffu;
+    pair_proj[i] = 0u;
+    pair_id[i] = i;
 }
 
 // After the depth sort: the tile key and the (view, splat) of each sorted pair.
@@ -458,6 +477,9 @@ fn tile_ranges(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
         return;
     }
     let t = sort_keys[i];
+    if t >= P.views * P.tiles_x * P.tiles_y {
+        return; // a padding slot (capacity mode)
+    }
     if i == 0u || sort_keys[i - 1u] != t {
         ranges_rw[2u * t] = i;
     }

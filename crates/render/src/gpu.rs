@@ -21,6 +21,7 @@
 use crate::camera::Camera;
 use lgaa_tensor::wgpu::{tensor_buffer, Binding, DeviceBuffer, Family, ScatterChoice, WgpuDevice};
 use lgaa_tensor::{DType, Error, Result, Tensor};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 const OP: &str = "render_splats";
 
@@ -52,6 +53,35 @@ pub fn families() -> [(&'static str, String); 2] {
 pub const MAX_CHANNELS: usize = 16;
 
 pub use lgaa_tensor::wgpu::GradScatter;
+
+thread_local! {
+    static CAPACITY_MODE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+/// The most splat–tile pairs a call has seen (0: none yet).
+static PAIRS_SEEN: AtomicUsize = AtomicUsize::new(0);
+
+/// Capacity mode (for the calling thread's rasterizer calls; off by default): instead of reading the number of splat–tile
+/// pairs back in the middle of every forward (a device round trip, needed to size the sort),
+/// the rasterizer sizes its pair buffers from the most pairs seen so far plus a quarter and
+/// checks the guess with the next read (the training loop's one read per step). A call that
+/// needed more pairs makes that read fail with [`Error::Retry`] (the guess is corrected; run the
+/// step again). Results are bit-identical to the exact sizing (padding sorts after every pair).
+/// The first call, with no guess yet, sizes exactly.
+pub fn set_capacity_mode(on: bool) {
+    CAPACITY_MODE.with(|m| m.set(on));
+}
+
+/// The most splat–tile pairs a call has needed so far (the exact count of the last exactly sized
+/// call, raised by any larger count a capacity-mode check saw); 0 before any call.
+pub fn pairs_seen() -> usize {
+    PAIRS_SEEN.load(Ordering::Relaxed)
+}
+
+/// The pair capacity to use without a readback, in capacity mode with a guess.
+fn capacity_guess() -> Option<usize> {
+    let seen = PAIRS_SEEN.load(Ordering::Relaxed);
+    (CAPACITY_MODE.with(|m| m.get()) && seen > 0).then(|| seen + seen / 4 + 256)
+}
 
 static SCATTER: ScatterChoice = ScatterChoice::new();
 
@@ -469,25 +499,57 @@ pub(crate) fn forward(
             &[Binding(11, &flags)],
             [1, 1, 1],
         )?;
-        let words: Vec<u32> = bytemuck::pod_collect_to_vec(&d.read_bytes(&flags, 0, 8)?);
-        if words[0] != 0 {
-            return Err(bad_input_error(u32::MAX - words[0], dm.n, batched));
-        }
-        let total = words[1] as usize;
+        // The pair buffers' length: the exact total (read back now), or in capacity mode a
+        // guess from earlier calls, judged with the next read ([`set_capacity_mode`]).
+        let (total, padded) = match capacity_guess() {
+            None => {
+                let words: Vec<u32> = bytemuck::pod_collect_to_vec(&d.read_bytes(&flags, 0, 8)?);
+                if words[0] != 0 {
+                    return Err(bad_input_error(u32::MAX - words[0], dm.n, batched));
+                }
+                PAIRS_SEEN.store(words[1] as usize, Ordering::Relaxed);
+                (words[1] as usize, false)
+            }
+            Some(cap) => (cap, true),
+        };
         if total > 0 {
             let pairs: Vec<DeviceBuffer> =
                 (0..4).map(|_| cx.alloc_u32(total)).collect::<Result<_>>()?;
-            cx.elementwise(
+            let pc = Params {
+                count: total as u32,
+                ..p
+            };
+            let bindings = [
+                Binding(18, &pairs[0]),
+                Binding(19, &pairs[1]),
+                Binding(20, &pairs[2]),
+                Binding(21, &pairs[3]),
+            ];
+            cx.run(
+                &CAS,
                 "emit",
-                jn,
+                &pc,
                 &[Binding(12, &meta), Binding(17, &offsets), Binding(8, &proj)],
-                &[
+                &bindings,
+                d.grid_for(jn.div_ceil(256))?,
+            )?;
+            if padded {
+                let w = [
                     Binding(18, &pairs[0]),
                     Binding(19, &pairs[1]),
                     Binding(20, &pairs[2]),
                     Binding(21, &pairs[3]),
-                ],
-            )?;
+                    Binding(11, &flags),
+                ];
+                cx.run(
+                    &CAS,
+                    "pad_pairs",
+                    &pc,
+                    &[],
+                    &w,
+                    d.grid_for(total.div_ceil(256))?,
+                )?;
+            }
             // Depth first, then a stable sort by tile: the order (tile, depth, index).
             let (_, by_depth) = cx.sort(&pairs[1], &pairs[3], total, 32)?;
             let (tile_keys, tile_vals) = (cx.alloc_u32(total)?, cx.alloc_u32(total)?);
@@ -508,8 +570,9 @@ pub(crate) fn forward(
                 &[Binding(34, &tile_keys), Binding(35, &tile_vals)],
                 groups,
             )?;
-            let (sorted_tiles, sorted) =
-                cx.sort(&tile_keys, &tile_vals, total, key_bits(j * tx * ty))?;
+            // Padding slots carry the tile key j·tx·ty, which takes one more value to sort.
+            let tile_bits = key_bits(j * tx * ty + usize::from(padded));
+            let (sorted_tiles, sorted) = cx.sort(&tile_keys, &tile_vals, total, tile_bits)?;
             cx.run(
                 &CAS,
                 "tile_ranges",
@@ -519,6 +582,28 @@ pub(crate) fn forward(
                 groups,
             )?;
             entries = sorted;
+        }
+        if padded {
+            let (n, cap) = (dm.n, total);
+            d.defer_verdict(
+                flags,
+                Box::new(move |w| {
+                    if w[0] != 0 {
+                        return Err(bad_input_error(u32::MAX - w[0], n, batched));
+                    }
+                    let seen = w[1] as usize;
+                    PAIRS_SEEN.fetch_max(seen, Ordering::Relaxed);
+                    if seen > cap {
+                        return Err(Error::Retry {
+                            op: OP,
+                            details: format!(
+                                "{seen} splat–tile pairs, more than the {cap} guessed from earlier calls"
+                            ),
+                        });
+                    }
+                    Ok(())
+                }),
+            );
         }
     }
     let images = d.zeroed_buffer(OP, j * hw * (dm.c + EXTRA) * 4)?;

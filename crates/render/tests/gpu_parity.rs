@@ -16,17 +16,23 @@ mod common;
 
 use common::*;
 use lgaa_autodiff::Var;
-use lgaa_render::gpu::{set_grad_scatter, uses_float_atomics, GradScatter};
+use lgaa_render::gpu::{
+    pairs_seen, set_capacity_mode, set_grad_scatter, uses_float_atomics, GradScatter,
+};
 use lgaa_render::{render_splats, render_splats_batch, Camera};
 use lgaa_tensor::{DType, Device, Tensor};
 
-fn gpu() -> Device {
-    Device::wgpu().unwrap_or_else(|e| {
+/// The wgpu device and a lock held for the test: the tests run one at a time, as they set the
+/// process-wide gradient scatter and read the rasterizer's process-wide pair count.
+fn gpu() -> (Device, std::sync::MutexGuard<'static, ()>) {
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let d = Device::wgpu().unwrap_or_else(|e| {
         panic!(
             "no wgpu adapter ({e}).\nThe wgpu tests need a Vulkan driver: on Debian/Ubuntu install Mesa's software \
              driver lavapipe with `apt-get install mesa-vulkan-drivers` (CI does), or a GPU driver."
         )
-    })
+    });
+    (d, SERIAL.lock().unwrap_or_else(|e| e.into_inner()))
 }
 
 const CHANNELS: usize = 4;
@@ -151,7 +157,7 @@ fn cameras(b: usize, v: usize, w: usize, h: usize) -> Vec<Vec<Camera>> {
 
 #[test]
 fn batched_render_matches_the_cpu_with_both_gradient_scatters() {
-    let dev = gpu();
+    let (dev, _serial) = gpu();
     let (p, cams) = (scenes(2, 80), cameras(2, 2, 40, 28));
     let cpu = run(&p, &cams, true, &Device::Cpu, DType::F64, 5);
     let Device::Wgpu(d) = &dev else {
@@ -174,7 +180,7 @@ fn batched_render_matches_the_cpu_with_both_gradient_scatters() {
 
 #[test]
 fn single_object_render_matches_the_cpu() {
-    let dev = gpu();
+    let (dev, _serial) = gpu();
     let (p, cams) = (scenes(1, 120), cameras(1, 3, 33, 47));
     let cpu = run(&p, &cams, false, &Device::Cpu, DType::F64, 9);
     let gpu = run(&p, &cams, false, &dev, DType::F32, 9);
@@ -183,7 +189,7 @@ fn single_object_render_matches_the_cpu() {
 
 #[test]
 fn non_finite_input_is_reported_with_its_object_splat_and_field() {
-    let dev = gpu();
+    let (dev, _serial) = gpu();
     let mut p = scenes(2, 10);
     p[1].scales[2 * 7 + 1] = f64::NAN;
     let cams = cameras(2, 1, 16, 16);
@@ -202,7 +208,7 @@ fn non_finite_input_is_reported_with_its_object_splat_and_field() {
 
 #[test]
 fn empty_scenes_and_off_screen_splats_render_the_background() {
-    let dev = gpu();
+    let (dev, _serial) = gpu();
     // All splats behind the camera: every pixel is the background, alpha 0.
     let mut p = scenes(1, 5);
     for v in p[0].positions.iter_mut() {
@@ -228,4 +234,74 @@ fn empty_scenes_and_off_screen_splats_render_the_background() {
             1e-6,
         );
     }
+}
+
+/// Capacity mode (the training loop's: pair buffers sized from the pairs seen before, checked at
+/// the next read instead of read back mid-forward): with a large enough guess the images and
+/// every gradient are bit-identical to the exactly sized call; with a guess too small (seeded by
+/// a one-splat scene) the first read after the call fails with `Error::Retry`, the guess is
+/// corrected, and the recomputed call is bit-identical again.
+#[test]
+fn capacity_mode_is_bit_identical_and_a_short_guess_asks_for_a_recompute() {
+    let (dev, _serial) = gpu();
+    let (p, cams) = (scenes(2, 200), cameras(2, 2, 40, 28));
+    let exact = run(&p, &cams, true, &dev, DType::F32, 5);
+    let big = pairs_seen();
+    set_capacity_mode(true);
+    let guessed = run(&p, &cams, true, &dev, DType::F32, 5);
+    set_capacity_mode(false);
+    assert!(
+        exact == guessed,
+        "capacity mode changed the render or its gradients"
+    );
+
+    let (one, one_cams) = (scenes(1, 1), cameras(1, 1, 16, 16));
+    run(&one, &one_cams, false, &dev, DType::F32, 1);
+    let small = pairs_seen();
+    assert!(
+        small > 0 && big > small + small / 4 + 256,
+        "the test needs a guess that is too small: {small} pairs seeded, {big} needed"
+    );
+    set_capacity_mode(true);
+    let xs: Vec<Var> = inputs(&p, true)
+        .into_iter()
+        .map(|t| Var::param(t.to_dtype(DType::F32).unwrap().to_device(&dev).unwrap()))
+        .collect();
+    let o = render_splats_batch(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], &cams).unwrap();
+    let err = o
+        .alpha
+        .value()
+        .to_vec_f64()
+        .expect_err("a short guess must be caught");
+    assert!(err.is_retry(), "{err}");
+    assert!(
+        err.to_string().contains(&format!("{big} splat–tile pairs")),
+        "{err}"
+    );
+    assert_eq!(pairs_seen(), big, "the check corrects the guess");
+    let again = run(&p, &cams, true, &dev, DType::F32, 5);
+    assert!(
+        exact == again,
+        "the recomputed call differs from the exact one"
+    );
+
+    // Bad input in capacity mode is reported by that read, naming object, splat and field.
+    let mut bad = p.clone();
+    bad[1].scales[2 * 7 + 1] = f64::NAN;
+    let xs: Vec<Var> = inputs(&bad, true)
+        .into_iter()
+        .map(|t| Var::param(t.to_dtype(DType::F32).unwrap().to_device(&dev).unwrap()))
+        .collect();
+    let o = render_splats_batch(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], &cams).unwrap();
+    let err = o
+        .alpha
+        .value()
+        .to_vec_f64()
+        .expect_err("a NaN scale must be rejected");
+    set_capacity_mode(false);
+    let err = err.to_string();
+    assert!(
+        err.contains("object 1, splat 7") && err.contains("scale"),
+        "{err}"
+    );
 }

@@ -37,6 +37,10 @@ pub enum Error {
         context: String,
         source: std::io::Error,
     },
+    /// The computation since the last synchronisation ran with a guess (e.g. a buffer capacity)
+    /// that turned out too small; the guess has been corrected and running it again succeeds.
+    #[error("{op}: {details} (recompute: the guess has been corrected)")]
+    Retry { op: &'static str, details: String },
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -60,6 +64,11 @@ impl Error {
             dtype,
             details: String::new(),
         }
+    }
+    /// Whether recomputing the work since the last synchronisation will succeed
+    /// ([`Error::Retry`]).
+    pub fn is_retry(&self) -> bool {
+        matches!(self, Error::Retry { .. })
     }
     pub fn file(path: impl std::fmt::Display, details: impl Into<String>) -> Self {
         Error::File {

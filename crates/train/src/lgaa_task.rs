@@ -911,6 +911,9 @@ impl Task for LgaaTask {
     }
 
     fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, LossParts)> {
+        // On a device the rasterizer sizes its pair buffers from a guess checked with the step's
+        // one read (a too-small guess makes the loop recompute the step).
+        lgaa_render::gpu::set_capacity_mode(!self.device.is_cpu());
         let s = self.train_sample(epoch, index)?;
         let (l, parts, _) = self.sample_loss(&s, step, epoch)?;
         Ok((l, parts))
@@ -919,6 +922,8 @@ impl Task for LgaaTask {
     /// PSNR of RGB and albedo, alpha IoU on the held-out objects; a PNG grid per object
     /// (rows: ground-truth RGB, rendered RGB, ground-truth albedo, rendered albedo; columns: the 8 views).
     fn validate(&mut self, step: u64, dir: &Path) -> Result<BTreeMap<String, f64>> {
+        // Validation reads its renders at once, outside the training loop's retry.
+        lgaa_render::gpu::set_capacity_mode(false);
         let nval = self.dataset.len() - self.train_ids;
         let mut acc: BTreeMap<String, f64> = BTreeMap::new();
         for i in 0..nval {

@@ -208,35 +208,30 @@ pub fn train<T: Task>(
     let end = cfg.stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
     while step < end {
         let reads_before = lgaa_tensor::Device::readbacks();
-        let mut grads = Gradients::default();
         let params = task.params();
-        // Per accumulated sample: where it is in the data, its loss and its parts (all unread).
-        let mut pending = vec![];
-        for _ in 0..cfg.grad_accum {
-            let (loss, p) = task.loss(epoch, cursor, step)?;
-            pending.push((epoch, cursor, loss.value().clone(), p));
-            loss.scale(1.0 / cfg.grad_accum as f64)?
-                .backward_into(&mut grads)?;
-            cursor += 1;
-            if cursor == task.epoch_len() {
-                (epoch, cursor) = (epoch + 1, 0);
+        // The step's samples, backward, clipping and its one read of the logged scalars; a
+        // computation that ran on a corrected guess (`Error::Retry`, e.g. the wgpu rasterizer's
+        // pair capacity) runs again from the same samples before anything is updated.
+        let start = (epoch, cursor);
+        let mut retries = 0u32;
+        let (grads, pending, values) = loop {
+            (epoch, cursor) = start;
+            match attempt_step(task, &params, cfg, step, &mut epoch, &mut cursor) {
+                Ok(r) => break r,
+                Err(e) if e.is_retry() && retries < 3 => {
+                    retries += 1;
+                    log(format!("step {}: {e}; recomputing it", step + 1));
+                }
+                Err(e) => return Err(e),
             }
-        }
-        let gnorm =
-            clip_grad_norm_deferred(&params, &mut grads, cfg.clip_norm.unwrap_or(f64::INFINITY))?;
+        };
         let lr = cfg.schedule.lr(step);
         let mut named = params;
         opt.step(&mut named, &grads, lr)?;
         drop(grads);
-        // The step's logged scalars, read at once; a non-finite loss or norm stops the run before
-        // the new parameters are installed or saved.
-        let mut scalars = vec![];
-        for (_, _, l, p) in &pending {
-            scalars.push(l.clone());
-            scalars.extend(p.iter().map(|(_, t)| t.clone()));
-        }
-        scalars.push(gnorm);
-        let mut read = read_scalars(&scalars)?.into_iter();
+        // A non-finite loss or norm stops the run before the new parameters are installed or
+        // saved.
+        let mut read = values.into_iter();
         let mut total = 0.0;
         let mut parts: BTreeMap<String, f64> = BTreeMap::new();
         for (e, c, _, p) in &pending {
@@ -278,6 +273,9 @@ pub fn train<T: Task>(
         if reads > 0 {
             rec["device_reads"] = serde_json::json!(reads);
         }
+        if retries > 0 {
+            rec["retries"] = serde_json::json!(retries);
+        }
         if cfg.validate_every > 0 && step % cfg.validate_every == 0 {
             let vdir = cfg.out_dir.join("val").join(format!("step-{step:08}"));
             std::fs::create_dir_all(&vdir).map_err(io(format!("creating {}", vdir.display())))?;
@@ -314,6 +312,44 @@ pub fn train<T: Task>(
         interrupted,
         last_checkpoint,
     })
+}
+
+/// Per accumulated sample of a step: its epoch, its index, its loss and its parts (unread).
+type Pending = Vec<(u64, u64, Tensor, LossParts)>;
+
+/// One try at step `step`'s computation from data position (`epoch`, `cursor`), which it
+/// advances: every accumulated sample's loss and backward, the clipping, and the step's logged
+/// scalars read at once (the losses, their parts, then the gradient norm).
+fn attempt_step<T: Task>(
+    task: &mut T,
+    params: &[(String, Var)],
+    cfg: &RunConfig,
+    step: u64,
+    epoch: &mut u64,
+    cursor: &mut u64,
+) -> Result<(Gradients, Pending, Vec<f64>)> {
+    let mut grads = Gradients::default();
+    let mut pending = vec![];
+    for _ in 0..cfg.grad_accum {
+        let (loss, p) = task.loss(*epoch, *cursor, step)?;
+        pending.push((*epoch, *cursor, loss.value().clone(), p));
+        loss.scale(1.0 / cfg.grad_accum as f64)?
+            .backward_into(&mut grads)?;
+        *cursor += 1;
+        if *cursor == task.epoch_len() {
+            (*epoch, *cursor) = (*epoch + 1, 0);
+        }
+    }
+    let gnorm =
+        clip_grad_norm_deferred(params, &mut grads, cfg.clip_norm.unwrap_or(f64::INFINITY))?;
+    let mut scalars = vec![];
+    for (_, _, l, p) in &pending {
+        scalars.push(l.clone());
+        scalars.extend(p.iter().map(|(_, t)| t.clone()));
+    }
+    scalars.push(gnorm);
+    let values = read_scalars(&scalars)?;
+    Ok((grads, pending, values))
 }
 
 /// (step, loss) pairs already in the metrics file up to `upto` (for the curve of a resumed run).

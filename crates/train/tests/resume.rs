@@ -221,3 +221,60 @@ fn corrupt_checkpoints_are_skipped_and_stop_flag_checkpoints() {
     assert!(e.contains("encoder.w") && e.contains("incompatible"), "{e}");
     std::fs::remove_dir_all(&d).ok();
 }
+
+/// A computation that reports `Error::Retry` (as the wgpu rasterizer does when its guessed pair
+/// capacity was short) is recomputed from the same samples before anything is updated: the run's
+/// losses equal those of a run that never retried, bit for bit, and the step logs `retries`.
+#[test]
+fn a_retried_step_reproduces_the_run_and_is_logged() {
+    /// The MLP whose second sample of step 4 fails once with a retry (grad_accum is 2).
+    struct Flaky(Mlp, bool);
+    impl Task for Flaky {
+        fn params(&self) -> Vec<(String, Var)> {
+            self.0.params()
+        }
+        fn set_params(&mut self, p: &[(String, Tensor)]) -> Result<()> {
+            self.0.set_params(p)
+        }
+        fn epoch_len(&self) -> u64 {
+            self.0.epoch_len()
+        }
+        fn loss(&mut self, e: u64, i: u64, s: u64) -> Result<(Var, LossParts)> {
+            if s == 3 && i % 2 == 1 && !self.1 {
+                self.1 = true;
+                return Err(lgaa_tensor::Error::Retry {
+                    op: "test",
+                    details: "a short guess".into(),
+                });
+            }
+            self.0.loss(e, i, s)
+        }
+    }
+    let never = AtomicBool::new(false);
+    let (a, b) = (tmp("plain"), tmp("retried"));
+    let plain = train(
+        &mut Mlp::new(),
+        &config(&a, 8),
+        Resume::No,
+        &never,
+        &mut |_| {},
+    )
+    .unwrap();
+    let mut log = vec![];
+    let mut flaky = Flaky(Mlp::new(), false);
+    let retried = train(&mut flaky, &config(&b, 8), Resume::No, &never, &mut |w| {
+        log.push(w)
+    })
+    .unwrap();
+    assert!(flaky.1, "the retry never happened");
+    assert_eq!(plain.losses, retried.losses);
+    assert!(
+        log.iter()
+            .any(|w| w.contains("step 4") && w.contains("recomputing")),
+        "{log:?}"
+    );
+    let metrics = std::fs::read_to_string(b.join("metrics.jsonl")).unwrap();
+    let step4: serde_json::Value = serde_json::from_str(metrics.lines().nth(3).unwrap()).unwrap();
+    assert_eq!(step4["step"], 4);
+    assert_eq!(step4["retries"], 1, "{step4}");
+}

@@ -95,10 +95,13 @@ fn wgpu_training_matches_cpu_training() {
     for (c, g) in mc.iter().zip(&mg) {
         let step = c["step"].as_u64().unwrap();
         assert_eq!(g["step"].as_u64(), Some(step));
-        // The step's reads on the device: its logged scalars (the loss, its parts and the
-        // gradient norm, gathered into one transfer) and the rasterizer's intersection count.
-        // None on the CPU.
-        assert_eq!(g["device_reads"].as_u64(), Some(2), "step {step}: {g:?}");
+        // The step's reads on the device: one, its logged scalars (the loss, its parts and the
+        // gradient norm, gathered into one transfer), which also checks the rasterizer's guessed
+        // pair capacity; the first step, with no guess yet, also reads the pair count. A step
+        // recomputed after a short guess (`retries`) reads once more per try. None on the CPU.
+        let retries = g.get("retries").and_then(|r| r.as_u64()).unwrap_or(0);
+        let want = if step == 1 { 2 } else { 1 } + retries;
+        assert_eq!(g["device_reads"].as_u64(), Some(want), "step {step}: {g:?}");
         assert!(c.get("device_reads").is_none(), "{c:?}");
         for (k, v) in c {
             let Some(a) = v.as_f64() else { continue };

@@ -137,9 +137,12 @@ fn size_class(bytes: u64) -> u64 {
 /// the kernel, `[any, largest bad value]`, checked at the next synchronisation point.
 struct Check {
     flags: DeviceBuffer,
-    op: &'static str,
-    bound: usize,
+    /// The verdict on the two words read back.
+    verdict: Verdict,
 }
+
+/// How a deferred check judges its two flag words once they are read back.
+pub type Verdict = Box<dyn FnOnce([u32; 2]) -> Result<()> + Send>;
 
 struct Kernel {
     pipeline: wgpu::ComputePipeline,
@@ -185,25 +188,22 @@ fn map_read(staging: &wgpu::Buffer) -> MapResult {
     rx
 }
 
-/// The first failed check among `list`, whose flags were copied to `staging` (already polled).
-fn eval_checks(staging: &wgpu::Buffer, list: &[Check], rx: MapResult) -> Result<()> {
+/// The first failed check among `list`, whose flags were copied to `staging` (already polled);
+/// every verdict runs (some also record what they saw).
+fn eval_checks(staging: &wgpu::Buffer, list: Vec<Check>, rx: MapResult) -> Result<()> {
     rx.recv()
         .map_err(|_| Error::Wgpu("checks: the map callback never ran".into()))?
         .map_err(|e| Error::Wgpu(format!("checks readback: {e}")))?;
     let words: Vec<u32> = bytemuck::pod_collect_to_vec(&staging.slice(..).get_mapped_range());
     staging.unmap();
-    for (c, w) in list.iter().zip(words.chunks_exact(2)) {
-        if w[0] != 0 {
-            return Err(Error::arg(
-                c.op,
-                format!(
-                    "index {} out of range for size {} (found by the wgpu kernel; reported at the next synchronisation)",
-                    w[1], c.bound
-                ),
-            ));
+    let mut first = Ok(());
+    for (c, w) in list.into_iter().zip(words.chunks_exact(2)) {
+        let r = (c.verdict)([w[0], w[1]]);
+        if first.is_ok() {
+            first = r;
         }
     }
-    Ok(())
+    first
 }
 
 impl WgpuDevice {
@@ -352,7 +352,7 @@ impl WgpuDevice {
             .map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
         self.check()?;
         match (checks, rx) {
-            (Some((staging, list)), Some(rx)) => eval_checks(&staging, &list, rx),
+            (Some((staging, list)), Some(rx)) => eval_checks(&staging, list, rx),
             _ => Ok(()),
         }
     }
@@ -366,7 +366,27 @@ impl WgpuDevice {
     /// Registers `flags` (from `check_flags`, written by a recorded dispatch of `op`): if the
     /// kernel saw an index ≥ `bound`, the next synchronisation point returns an error naming it.
     pub(crate) fn defer_check(&self, flags: DeviceBuffer, op: &'static str, bound: usize) {
-        lock(&self.0.checks).push(Check { flags, op, bound });
+        self.defer_verdict(
+            flags,
+            Box::new(move |w| {
+                if w[0] == 0 {
+                    return Ok(());
+                }
+                Err(Error::arg(
+                    op,
+                    format!(
+                        "index {} out of range for size {bound} (found by the wgpu kernel; reported at the next synchronisation)",
+                        w[1]
+                    ),
+                ))
+            }),
+        );
+    }
+
+    /// Registers `flags` (two u32 words written by recorded dispatches) to be read back with the
+    /// next synchronisation or read, where `verdict` judges them: its error is that read's error.
+    pub fn defer_verdict(&self, flags: DeviceBuffer, verdict: Verdict) {
+        lock(&self.0.checks).push(Check { flags, verdict });
     }
 
     /// Takes the registered checks and records copies of their flags into one staging buffer.
@@ -576,7 +596,7 @@ impl WgpuDevice {
             .map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
         self.check()?;
         if let (Some((cs, list)), Some(crx)) = (checks, check_rx) {
-            eval_checks(&cs, &list, crx)?;
+            eval_checks(&cs, list, crx)?;
         }
         rx.recv()
             .map_err(|_| Error::Wgpu("readback: the map callback never ran".into()))?
