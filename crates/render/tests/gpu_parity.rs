@@ -56,6 +56,21 @@ fn inputs(p: &[Params], batched: bool) -> Vec<Tensor> {
     ]
 }
 
+/// The error of the first read after a batched render of `xs` (capacity mode defers its checks
+/// to that read); `what` says why one is expected.
+fn first_read_error(xs: &[Var], cams: &[Vec<Camera>], what: &str) -> lgaa_tensor::Error {
+    let o = render_splats_batch(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], cams).unwrap();
+    o.alpha.value().to_vec_f64().expect_err(what)
+}
+
+/// The scenes' parameters as f32 parameters on `device`.
+fn upload(p: &[Params], batched: bool, device: &Device) -> Vec<Var> {
+    inputs(p, batched)
+        .into_iter()
+        .map(|t| Var::param(t.to_dtype(DType::F32).unwrap().to_device(device).unwrap()))
+        .collect()
+}
+
 /// Images and input gradients (flattened, f64) of `Σ_k sum(out_k · up_k)` on `device`.
 fn run(
     p: &[Params],
@@ -193,10 +208,7 @@ fn non_finite_input_is_reported_with_its_object_splat_and_field() {
     let mut p = scenes(2, 10);
     p[1].scales[2 * 7 + 1] = f64::NAN;
     let cams = cameras(2, 1, 16, 16);
-    let xs: Vec<Var> = inputs(&p, true)
-        .into_iter()
-        .map(|t| Var::param(t.to_dtype(DType::F32).unwrap().to_device(&dev).unwrap()))
-        .collect();
+    let xs = upload(&p, true, &dev);
     let err = render_splats_batch(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], &cams)
         .expect_err("a NaN scale must be rejected")
         .to_string();
@@ -215,10 +227,7 @@ fn empty_scenes_and_off_screen_splats_render_the_background() {
         *v += 50.0;
     }
     let cams = cameras(1, 1, 20, 18);
-    let xs: Vec<Var> = inputs(&p, false)
-        .into_iter()
-        .map(|t| Var::param(t.to_dtype(DType::F32).unwrap().to_device(&dev).unwrap()))
-        .collect();
+    let xs = upload(&p, false, &dev);
     let o = render_splats(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], &cams[0]).unwrap();
     let cpu_xs: Vec<Var> = inputs(&p, false).into_iter().map(Var::param).collect();
     let c = render_splats(
@@ -263,16 +272,8 @@ fn capacity_mode_is_bit_identical_and_a_short_guess_asks_for_a_recompute() {
         "the test needs a guess that is too small: {small} pairs seeded, {big} needed"
     );
     set_capacity_mode(true);
-    let xs: Vec<Var> = inputs(&p, true)
-        .into_iter()
-        .map(|t| Var::param(t.to_dtype(DType::F32).unwrap().to_device(&dev).unwrap()))
-        .collect();
-    let o = render_splats_batch(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], &cams).unwrap();
-    let err = o
-        .alpha
-        .value()
-        .to_vec_f64()
-        .expect_err("a short guess must be caught");
+    let xs = upload(&p, true, &dev);
+    let err = first_read_error(&xs, &cams, "a short guess must be caught");
     assert!(err.is_retry(), "{err}");
     assert!(
         err.to_string().contains(&format!("{big} splat–tile pairs")),
@@ -288,16 +289,8 @@ fn capacity_mode_is_bit_identical_and_a_short_guess_asks_for_a_recompute() {
     // Bad input in capacity mode is reported by that read, naming object, splat and field.
     let mut bad = p.clone();
     bad[1].scales[2 * 7 + 1] = f64::NAN;
-    let xs: Vec<Var> = inputs(&bad, true)
-        .into_iter()
-        .map(|t| Var::param(t.to_dtype(DType::F32).unwrap().to_device(&dev).unwrap()))
-        .collect();
-    let o = render_splats_batch(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], &xs[5], &cams).unwrap();
-    let err = o
-        .alpha
-        .value()
-        .to_vec_f64()
-        .expect_err("a NaN scale must be rejected");
+    let xs = upload(&bad, true, &dev);
+    let err = first_read_error(&xs, &cams, "a NaN scale must be rejected");
     set_capacity_mode(false);
     let err = err.to_string();
     assert!(
