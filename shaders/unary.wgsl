@@ -207,7 +207,12 @@ fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     let g = g_buf[operand_index(P, 1u, i)];
     let d = derivative(P.op, x, P.p0, P.p1);
     // ReLU (10), clamp (15) and sign (17) select, as torch does: zero where the derivative is
-    // zero even for a NaN or infinite upstream gradient.
-    let selects = P.op == 10u || P.op == 15u || P.op == 17u;
-    out_buf[i] = select(g * d, select(g, 0.0, d == 0.0), selects);
+    // zero even for a NaN or infinite upstream gradient; ReLU masks x <= 0 (torch's
+    // threshold_backward), so a NaN input passes g.
+    let selects = P.op == 15u || P.op == 17u;
+    var out = select(g * d, select(g, 0.0, d == 0.0), selects);
+    if P.op == 10u {
+        out = select(g, 0.0, x <= 0.0);
+    }
+    out_buf[i] = out;
 }

@@ -583,12 +583,13 @@ fn half_weights_widen_next_to_f32_operands_on_the_device() {
 
 /// ReLU, clamp and sign backward select as torch does (threshold/where backward): a masked-off
 /// element gets gradient 0 even when the upstream gradient there is NaN or infinite (a product
-/// `g · 0` would give NaN), and a passing element gets `g` unchanged — on the CPU and on wgpu.
+/// `g · 0` would give NaN), and a passing element gets `g` unchanged (ReLU masks `x ≤ 0`, so a
+/// NaN input passes, as in torch) — on the CPU and on wgpu.
 /// Expected values from that definition.
 #[test]
 fn masking_derivatives_stop_nan_and_infinite_gradients_like_torch() {
     use lgaa_tensor::UnaryOp;
-    let x = Tensor::from_vec(vec![-2.0f32, -0.5, 0.0, 0.5, 2.0, -3.0], &[6]).unwrap();
+    let x = Tensor::from_vec(vec![-2.0f32, -0.5, 0.0, 0.5, 2.0, -3.0, f32::NAN], &[7]).unwrap();
     let g = Tensor::from_vec(
         vec![
             f32::NAN,
@@ -597,20 +598,21 @@ fn masking_derivatives_stop_nan_and_infinite_gradients_like_torch() {
             3.0,
             f32::NAN,
             1.5,
+            2.5,
         ],
-        &[6],
+        &[7],
     )
     .unwrap();
-    let cases: [(UnaryOp, [f32; 6]); 3] = [
-        // passes where x > 0
-        (UnaryOp::Relu, [0.0, 0.0, 0.0, 3.0, f32::NAN, 0.0]),
-        // passes inside [−1, 1]
+    let cases: [(UnaryOp, [f32; 7]); 3] = [
+        // masks x ≤ 0 (torch's threshold_backward: a NaN input passes g)
+        (UnaryOp::Relu, [0.0, 0.0, 0.0, 3.0, f32::NAN, 0.0, 2.5]),
+        // passes inside [−1, 1] (a NaN input is outside)
         (
             UnaryOp::Clamp { lo: -1.0, hi: 1.0 },
-            [0.0, f32::INFINITY, f32::NEG_INFINITY, 3.0, 0.0, 0.0],
+            [0.0, f32::INFINITY, f32::NEG_INFINITY, 3.0, 0.0, 0.0, 0.0],
         ),
         // never passes
-        (UnaryOp::Sign, [0.0; 6]),
+        (UnaryOp::Sign, [0.0; 7]),
     ];
     for dev in [Device::Cpu, gpu()] {
         for (op, want) in &cases {

@@ -154,10 +154,18 @@ pub fn apply<T: FloatElem>(op: UnaryOp, x: T) -> T {
 /// The gradient `g · f'(x)` of a unary op, as torch computes it: ReLU, clamp and sign *select*
 /// (zero where their derivative is zero, whatever `g` is; torch's threshold/where backward), so a
 /// NaN or infinite upstream gradient does not leak through a masked-off element as `NaN = ∞ · 0`.
+/// ReLU masks `x ≤ 0` as torch's `threshold_backward` does, so a NaN input passes `g`.
 #[inline]
 pub fn chain<T: FloatElem>(op: UnaryOp, x: T, g: T) -> T {
     match op {
-        UnaryOp::Relu | UnaryOp::Clamp { .. } | UnaryOp::Sign => {
+        UnaryOp::Relu => {
+            if x <= T::zero() {
+                T::zero()
+            } else {
+                g
+            }
+        }
+        UnaryOp::Clamp { .. } | UnaryOp::Sign => {
             if derivative(op, x) == T::zero() {
                 T::zero()
             } else {
