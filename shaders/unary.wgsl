@@ -205,14 +205,21 @@ fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     }
     let x = x_buf[operand_index(P, 0u, i)];
     let g = g_buf[operand_index(P, 1u, i)];
-    let d = derivative(P.op, x, P.p0, P.p1);
-    // ReLU (10), clamp (15) and sign (17) select, as torch does: zero where the derivative is
-    // zero even for a NaN or infinite upstream gradient; ReLU masks x <= 0 (torch's
-    // threshold_backward), so a NaN input passes g.
-    let selects = P.op == 15u || P.op == 17u;
-    var out = select(g * d, select(g, 0.0, d == 0.0), selects);
-    if P.op == 10u {
-        out = select(g, 0.0, x <= 0.0);
+    // ReLU (10), clamp (15) and sign (17) select, as torch does: zero where masked even for a
+    // NaN or infinite upstream gradient; ReLU masks x <= 0 (torch's threshold_backward), so a NaN
+    // input passes g.
+    switch P.op {
+        case 10u: {
+            out_buf[i] = select(g, 0.0, x <= 0.0);
+        }
+        case 15u: {
+            out_buf[i] = select(0.0, g, x >= P.p0 && x <= P.p1);
+        }
+        case 17u: {
+            out_buf[i] = 0.0;
+        }
+        default: {
+            out_buf[i] = g * derivative(P.op, x, P.p0, P.p1);
+        }
     }
-    out_buf[i] = out;
 }

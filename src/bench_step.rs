@@ -89,10 +89,19 @@ pub fn main(args: &[String]) -> Result<(), String> {
             pool_peak(&device),
         ))
     };
-    step(0).map_err(err)?;
+    // On wgpu the rasterizer sizes its pair buffers from a guess, as in lgaa-train; a step whose
+    // guess was short reports `Error::Retry` at its synchronisation and is timed again (the
+    // benchmark does not care that its parameters moved on a mis-sized render).
+    let mut timed = |i: u64| loop {
+        match step(i) {
+            Err(e) if e.is_retry() => eprintln!("lgaa bench: {e}; timing that step again"),
+            r => break r,
+        }
+    };
+    timed(0).map_err(err)?;
     let (mut times, mut peak, mut dev_peak) = (vec![], 0, 0);
     for i in 0..runs {
-        let (ms, p, d) = step(1 + i as u64).map_err(err)?;
+        let (ms, p, d) = timed(1 + i as u64).map_err(err)?;
         times.push(ms);
         peak = peak.max(p);
         dev_peak = dev_peak.max(d);

@@ -133,7 +133,7 @@ fn lpips_on_wgpu_matches_the_lpips_package_with_gradients() {
             // (a kink, not an error): judge VGG's gradients as a whole (measured on lavapipe: relative
             // L2 5.6e-3 for that image's, 1.5e-6 for the other), AlexNet's per element.
             failures.extend(match trunk {
-                Trunk::Vgg16 => compare_norm(&what, &ours, &theirs, 2e-2),
+                Trunk::Vgg16 => compare_norm(&what, &ours, &theirs, 1e-2),
                 Trunk::AlexNet => compare(&what, &ours, &theirs, 2e-3),
             });
         }

@@ -16,4 +16,4 @@ pub mod recompute;
 pub use custom::{apply_custom, CustomOp};
 pub use gradcheck::{gradcheck, GradcheckReport};
 pub use graph::{is_grad_enabled, no_grad, BackwardFn, GradModeGuard, Gradients, Var};
-pub use recompute::checkpoint;
+pub use recompute::{checkpoint, checkpoint_one};

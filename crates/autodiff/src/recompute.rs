@@ -65,3 +65,19 @@ pub fn checkpoint(inputs: &[&Var], block: Block) -> Result<Vec<Var>> {
         },
     ))
 }
+
+/// `f(x)` for a one-input, one-output block: under [`checkpoint`] when `recompute` is set (only
+/// `x` and the output are kept; bit-identical values and gradients), else directly.
+pub fn checkpoint_one(
+    x: &Var,
+    recompute: bool,
+    f: impl Fn(&Var) -> Result<Var> + Send + Sync + 'static,
+) -> Result<Var> {
+    if !recompute {
+        return f(x);
+    }
+    checkpoint(&[x], Arc::new(move |v: &[Var]| Ok(vec![f(&v[0])?])))?
+        .into_iter()
+        .next()
+        .ok_or_else(|| Error::arg("checkpoint", "the block returned no output"))
+}

@@ -7,10 +7,9 @@
 //! reference implementation: the gradient is undefined only where a whole feature column is zero.
 
 use crate::weights::Trunk;
-use lgaa_autodiff::{checkpoint, Var};
+use lgaa_autodiff::{checkpoint_one, Var};
 use lgaa_tensor::{safetensors, Conv2dParams, DType, Device, Error, Pool2dParams, Result, Tensor};
 use std::path::Path;
-use std::sync::Arc;
 
 const SHIFT: [f64; 3] = [-0.030, -0.088, -0.188];
 const SCALE: [f64; 3] = [0.458, 0.448, 0.450];
@@ -177,22 +176,6 @@ impl Lpips {
         self
     }
 
-    /// `f([x])`'s single output, under gradient checkpointing when `recompute` is on.
-    fn segment(
-        &self,
-        x: &Var,
-        f: impl Fn(&[Var]) -> Result<Vec<Var>> + Send + Sync + 'static,
-    ) -> Result<Var> {
-        let out = if self.recompute {
-            checkpoint(&[x], Arc::new(f))?
-        } else {
-            f(std::slice::from_ref(x))?
-        };
-        out.into_iter()
-            .next()
-            .ok_or_else(|| Error::arg("lpips", "internal: a segment returned no output"))
-    }
-
     /// The trunk's blocks: the layers leading to each tap.
     fn blocks(&self) -> Vec<Vec<Layer>> {
         let mut blocks = vec![vec![]];
@@ -253,8 +236,8 @@ impl Lpips {
             // The block, then its tap's term: two segments, so that the tap's gradient sums its
             // two consumers in the stored graph's order (bit-identical under recompute).
             let lin = lin.clone();
-            let block = move |v: &[Var]| -> Result<Vec<Var>> {
-                let mut h = v[0].clone();
+            h = checkpoint_one(&h, self.recompute, move |x| {
+                let mut h = x.clone();
                 for l in &layers {
                     h = match l {
                         Layer::Conv(c) => h.conv2d(&c.w, Some(&c.b), c.p)?,
@@ -263,11 +246,9 @@ impl Lpips {
                         Layer::Tap => h,
                     };
                 }
-                Ok(vec![h])
-            };
-            let term = move |v: &[Var]| -> Result<Vec<Var>> { Ok(vec![tap_term(&v[0], &lin, n)?]) };
-            h = self.segment(&h, block)?;
-            let per = self.segment(&h, term)?;
+                Ok(h)
+            })?;
+            let per = checkpoint_one(&h, self.recompute, move |f| tap_term(f, &lin, n))?;
             total = Some(match total {
                 Some(t) => t.add(&per)?,
                 None => per,

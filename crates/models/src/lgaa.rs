@@ -613,7 +613,7 @@ pub struct GaussianDecoder {
     /// Frozen; only [`VaeDecoder::trunk`] is run.
     pub trunk: VaeDecoder,
     pub head: Conv2d,
-    /// Run the trunk under gradient checkpointing ([`VaeDecoder::trunk_checkpointed`]; the
+    /// Run the trunk under gradient checkpointing ([`VaeDecoder::trunk`]; the
     /// model's `recompute`): the full-resolution activations are recomputed during backward.
     pub recompute: bool,
 }
@@ -641,12 +641,7 @@ impl GaussianDecoder {
     /// `[N, in_channels, h, w] → [N, out_channels, h·f, w·f]` (raw, before the activations).
     pub fn forward(&self, x: &Var) -> Result<Var> {
         let h = self.conv_in.forward(&self.proj.forward(x)?)?;
-        let h = if self.recompute {
-            self.trunk.trunk_checkpointed(&h)?
-        } else {
-            self.trunk.trunk(&h)?
-        };
-        self.head.forward(&h)
+        self.head.forward(&self.trunk.trunk(&h, self.recompute)?)
     }
 }
 

@@ -13,11 +13,10 @@
 
 use crate::layers::{Conv2d, GroupNorm, Upsample};
 use crate::params::{load_tensors, ParamStore, Unused, VarBuilder};
-use lgaa_autodiff::{checkpoint, Var};
+use lgaa_autodiff::{checkpoint_one, Var};
 use lgaa_tensor::PadMode;
 use lgaa_tensor::{Error, Result};
 use std::path::Path;
-use std::sync::Arc;
 
 pub const LDM_PREFIX: &str = "first_stage_model";
 
@@ -215,60 +214,36 @@ impl VaeDecoder {
     /// Decoder trunk on `post_quant_conv`'s output: `[N, z, h, w] → [N, out_ch, h·2^(L−1), …]`.
     pub fn decode(&self, z: &Var) -> Result<Var> {
         self.conv_out
-            .forward(&self.trunk(&self.conv_in.forward(z)?)?)
+            .forward(&self.trunk(&self.conv_in.forward(z)?, false)?)
     }
 
     /// Everything between `conv_in` and `conv_out`: mid, up levels, `norm_out`, swish;
     /// `[N, ch·ch_mult[-1], h, w] → [N, ch·ch_mult[0], h·f, w·f]`. The LGAA GaussianDecoder runs
-    /// this frozen trunk between its own trainable input layers and head.
-    pub fn trunk(&self, x: &Var) -> Result<Var> {
-        let mut h = self
-            .mid_block_2
-            .forward(&self.mid_attn_1.forward(&self.mid_block_1.forward(x)?)?)?;
-        for lvl in self.up.iter().rev() {
-            for b in &lvl.block {
-                h = b.forward(&h)?;
-            }
-            if let Some(u) = &lvl.upsample {
-                h = u.forward(&h)?;
-            }
-        }
-        self.norm_out.forward(&h)?.silu()
-    }
-
-    /// [`VaeDecoder::trunk`] under gradient checkpointing: the middle block, each up-level
-    /// ResBlock, each upsample and the final norm + swish are segments whose intermediates are
-    /// recomputed during backward, so only the segment boundaries stay alive (at 256² and 128
-    /// channels a ResBlock keeps ~6 full-resolution tensors otherwise). Bit-identical to `trunk`,
-    /// values and gradients.
-    pub fn trunk_checkpointed(&self, x: &Var) -> Result<Var> {
-        fn segment(
-            h: &Var,
-            f: impl Fn(&Var) -> Result<Var> + Send + Sync + 'static,
-        ) -> Result<Var> {
-            let out = checkpoint(&[h], Arc::new(move |v: &[Var]| Ok(vec![f(&v[0])?])))?;
-            out.into_iter()
-                .next()
-                .ok_or_else(|| Error::arg("VaeDecoder", "checkpoint returned no output"))
-        }
+    /// this frozen trunk between its own trainable input layers and head. With `recompute`, the
+    /// middle block, each up-level ResBlock, each upsample and the final norm + swish are
+    /// gradient-checkpointing segments: only their boundaries stay alive (at 256² and 128 channels
+    /// a ResBlock keeps ~6 full-resolution tensors otherwise); bit-identical values and gradients.
+    pub fn trunk(&self, x: &Var, recompute: bool) -> Result<Var> {
         let (b1, attn, b2) = (
             self.mid_block_1.clone(),
             self.mid_attn_1.clone(),
             self.mid_block_2.clone(),
         );
-        let mut h = segment(x, move |x| b2.forward(&attn.forward(&b1.forward(x)?)?))?;
+        let mut h = checkpoint_one(x, recompute, move |x| {
+            b2.forward(&attn.forward(&b1.forward(x)?)?)
+        })?;
         for lvl in self.up.iter().rev() {
             for b in &lvl.block {
                 let b = b.clone();
-                h = segment(&h, move |x| b.forward(x))?;
+                h = checkpoint_one(&h, recompute, move |x| b.forward(x))?;
             }
             if let Some(u) = &lvl.upsample {
                 let u = u.clone();
-                h = segment(&h, move |x| u.forward(x))?;
+                h = checkpoint_one(&h, recompute, move |x| u.forward(x))?;
             }
         }
         let norm = self.norm_out.clone();
-        segment(&h, move |x| norm.forward(x)?.silu())
+        checkpoint_one(&h, recompute, move |x| norm.forward(x)?.silu())
     }
 
     /// Channels entering the trunk (`conv_in`'s output) and leaving it (`conv_out`'s input).

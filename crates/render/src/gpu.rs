@@ -519,36 +519,25 @@ pub(crate) fn forward(
                 count: total as u32,
                 ..p
             };
-            let bindings = [
+            // The pair outputs, then the flags (read by `pad_pairs` only).
+            let w = [
                 Binding(18, &pairs[0]),
                 Binding(19, &pairs[1]),
                 Binding(20, &pairs[2]),
                 Binding(21, &pairs[3]),
+                Binding(11, &flags),
             ];
             cx.run(
                 &CAS,
                 "emit",
                 &pc,
                 &[Binding(12, &meta), Binding(17, &offsets), Binding(8, &proj)],
-                &bindings,
+                &w[..4],
                 d.grid_for(jn.div_ceil(256))?,
             )?;
             if padded {
-                let w = [
-                    Binding(18, &pairs[0]),
-                    Binding(19, &pairs[1]),
-                    Binding(20, &pairs[2]),
-                    Binding(21, &pairs[3]),
-                    Binding(11, &flags),
-                ];
-                cx.run(
-                    &CAS,
-                    "pad_pairs",
-                    &pc,
-                    &[],
-                    &w,
-                    d.grid_for(total.div_ceil(256))?,
-                )?;
+                let groups = d.grid_for(total.div_ceil(256))?;
+                cx.run(&CAS, "pad_pairs", &pc, &[], &w, groups)?;
             }
             // Depth first, then a stable sort by tile: the order (tile, depth, index).
             let (_, by_depth) = cx.sort(&pairs[1], &pairs[3], total, 32)?;

@@ -621,12 +621,12 @@ impl LgaaTask {
         )
     }
 
-    /// The model as currently installed.
     /// `run.device`: where the parameters live and the step computes.
     pub fn device(&self) -> &Device {
         &self.device
     }
 
+    /// The model as currently installed.
     pub fn model(&self) -> &LgaaModel {
         &self.model
     }

@@ -165,13 +165,14 @@ pub fn chain<T: FloatElem>(op: UnaryOp, x: T, g: T) -> T {
                 g
             }
         }
-        UnaryOp::Clamp { .. } | UnaryOp::Sign => {
-            if derivative(op, x) == T::zero() {
-                T::zero()
-            } else {
+        UnaryOp::Clamp { lo, hi } => {
+            if x >= T::cast_f64(lo) && x <= T::cast_f64(hi) {
                 g
+            } else {
+                T::zero()
             }
         }
+        UnaryOp::Sign => T::zero(),
         _ => g * derivative(op, x),
     }
 }
