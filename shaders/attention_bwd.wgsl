@@ -40,7 +40,8 @@ struct AttentionBwd {
     v_offset: u32,
     g_offset: u32,
     o_offset: u32,
-    _pad0: u32,
+    // Element offset of the log-sum-exp [B, H, Lq] (contiguous from there).
+    l_offset: u32,
     _pad1: u32,
     // Element strides of the [B, H, L, D] views (g is the output gradient dO, o the output).
     q_strides: vec4<u32>,
@@ -123,7 +124,7 @@ fn sdpa_backward_dq(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
         var l = 0.0;
         var dl = 0.0;
         if live && q0 + lid < P.lq {
-            l = lse_buf[bh * P.lq + q0 + lid] * LOG2E;
+            l = lse_buf[P.l_offset + bh * P.lq + q0 + lid] * LOG2E;
             dl = delta_buf[bh * P.lq + q0 + lid];
         }
         lse2_s[lid] = l;
@@ -276,7 +277,7 @@ fn sdpa_backward_dkdv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
             var l = 0.0;
             var dl = 0.0;
             if live && i0 + lid < P.lq {
-                l = lse_buf[bh * P.lq + i0 + lid] * LOG2E;
+                l = lse_buf[P.l_offset + bh * P.lq + i0 + lid] * LOG2E;
                 dl = delta_buf[bh * P.lq + i0 + lid];
             }
             lse2_s[lid] = l;

@@ -37,6 +37,20 @@ pub enum Error {
         context: String,
         source: std::io::Error,
     },
+    /// A kernel would bind a buffer past the adapter's per-binding limit
+    /// (`max_storage_buffer_binding_size`). Ops that can split their work catch it and run in
+    /// chunks (`wgpu::ops` module docs); it reaches the caller only when one slice is too big.
+    #[error(
+        "{op}: a storage buffer of {bytes} bytes exceeds the adapter's max_storage_buffer_binding_size \
+         of {limit} bytes ({adapter}) and this op cannot split it further: use smaller tensors \
+         (e.g. a smaller batch or resolution)"
+    )]
+    BindingLimit {
+        op: String,
+        bytes: u64,
+        limit: u64,
+        adapter: String,
+    },
     /// The computation since the last synchronisation ran with a guess (e.g. a buffer capacity)
     /// that turned out too small; the guess has been corrected and running it again succeeds.
     #[error("{op}: {details} (recompute: the guess has been corrected)")]

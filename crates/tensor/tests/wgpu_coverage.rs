@@ -473,23 +473,39 @@ fn buffer_pool_reuses_allocations_across_identical_steps_and_accounts_honestly()
 }
 
 #[test]
-fn a_tensor_past_the_binding_limit_is_a_clear_error() {
+fn tensors_past_the_adapters_binding_limit_split_and_past_its_buffer_size_are_a_clear_error() {
     let d = gpu();
     let Device::Wgpu(wd) = &d else { unreachable!() };
-    let l = wd.limits();
-    let limit = (l.max_storage_buffer_binding_size as u64).min(l.max_buffer_size);
-    let n = (limit / 4 + 1).min(u32::MAX as u64) as usize;
-    if (n as u64) * 4 <= limit {
-        // The adapter binds more than 32-bit indexing can address: nothing to test here.
+    let (limit, max) = (wd.binding_limit(), wd.limits().max_buffer_size);
+    // The adapter's own limit (lavapipe: 128 MiB): the relu of a broadcast view, whose output is
+    // one element past it, runs in chunks; max and min (split too) see every element.
+    let n = (limit / 4 + 1) as usize;
+    if (n as u64) * 4 <= max && n <= u32::MAX as usize {
+        let x = up(&Tensor::from_vec(vec![2.5f32], &[1]).unwrap())
+            .broadcast_to(&[n])
+            .unwrap();
+        let y = x.relu().unwrap();
+        assert_eq!(y.shape(), [n]);
+        for r in [y.max(&[0], false).unwrap(), y.min(&[0], false).unwrap()] {
+            assert_eq!(
+                r.to_vec::<f32>().unwrap(),
+                [2.5],
+                "relu past the binding limit"
+            );
+        }
+    }
+    // A buffer past max_buffer_size cannot exist: the error names the op and the limit.
+    let n = max / 4 + 1;
+    if n > u32::MAX as u64 {
+        // The adapter holds more than 32-bit indexing can address: nothing to test here.
         return;
     }
-    // A broadcast view costs nothing; its relu needs one n-element output buffer.
-    let x = up(&randn(2600, &[1])).broadcast_to(&[n]).unwrap();
+    let x = up(&randn(2600, &[1])).broadcast_to(&[n as usize]).unwrap();
     let e = x.relu().unwrap_err().to_string();
     assert!(
         e.contains("relu")
-            && e.contains(&(n as u64 * 4).to_string())
-            && e.contains(&format!("of {limit} bytes")),
+            && e.contains("max_buffer_size")
+            && e.contains(&format!("of {max} bytes")),
         "{e}"
     );
 }

@@ -209,8 +209,37 @@ fn eval_checks(staging: &wgpu::Buffer, list: Vec<Check>, rx: MapResult) -> Resul
 impl WgpuDevice {
     /// Opens a new device. With `LGAA_ADAPTER` set, the first adapter whose name contains it
     /// (case-insensitively) is used; otherwise the first adapter, hardware GPUs before software ones.
-    /// The device gets the adapter's own limits, not WebGPU's defaults.
+    /// The device gets the adapter's own limits, not WebGPU's defaults; `LGAA_WGPU_MAX_BINDING`
+    /// (bytes) lowers its per-binding limit, which exercises the chunked paths of ops on tensors
+    /// past it (see [`WgpuDevice::with_binding_limit`]).
     pub fn new() -> Result<WgpuDevice> {
+        let binding = match std::env::var("LGAA_WGPU_MAX_BINDING") {
+            Ok(v) if !v.is_empty() => Some(v.trim().parse::<u64>().map_err(|_| {
+                Error::Wgpu(format!(
+                    "LGAA_WGPU_MAX_BINDING={v:?} is not a byte count (e.g. 1048576)"
+                ))
+            })?),
+            _ => None,
+        };
+        WgpuDevice::open(binding)
+    }
+
+    /// Opens a new device (as [`WgpuDevice::new`]) whose `max_storage_buffer_binding_size` is at
+    /// most `bytes` (at least 4 KiB): a buffer bigger than that can hold a tensor but no kernel may
+    /// bind it, so ops work on such tensors in chunks. Tests use it to run the chunked paths on
+    /// small tensors.
+    pub fn with_binding_limit(bytes: u64) -> Result<WgpuDevice> {
+        WgpuDevice::open(Some(bytes))
+    }
+
+    fn open(binding: Option<u64>) -> Result<WgpuDevice> {
+        if let Some(b) = binding {
+            if b < 4096 {
+                return Err(Error::Wgpu(format!(
+                    "a per-binding limit of {b} bytes is below the 4096 the kernels need"
+                )));
+            }
+        }
         let instance = wgpu::Instance::new(&wgpu::InstanceDescriptor::from_env_or_default());
         let mut adapters = instance.enumerate_adapters(wgpu::Backends::all());
         if adapters.is_empty() {
@@ -241,7 +270,11 @@ impl WgpuDevice {
             }
         };
         let info = adapter.get_info();
-        let limits = adapter.limits();
+        let mut limits = adapter.limits();
+        if let Some(b) = binding {
+            let b = b.min(u32::MAX as u64) as u32;
+            limits.max_storage_buffer_binding_size = limits.max_storage_buffer_binding_size.min(b);
+        }
         let desc = wgpu::DeviceDescriptor {
             label: Some("lgaa"),
             // Float atomics where the adapter has them (the rasterizer's gradient scatter; it falls
@@ -429,25 +462,67 @@ impl WgpuDevice {
         }
     }
 
-    /// Whether one storage buffer of `bytes` bytes fits the adapter's limits; the error names the op.
+    /// Whether one storage buffer of `bytes` bytes can exist on the adapter (`max_buffer_size`);
+    /// the error names the op. Kernels bind only buffers within [`WgpuDevice::binding_limit`].
     fn check_size(&self, op: &'static str, bytes: u64) -> Result<()> {
-        let l = &self.0.limits;
-        let (limit, max) = if (l.max_storage_buffer_binding_size as u64) <= l.max_buffer_size {
-            (
-                "max_storage_buffer_binding_size",
-                l.max_storage_buffer_binding_size as u64,
-            )
-        } else {
-            ("max_buffer_size", l.max_buffer_size)
-        };
+        let max = self.0.limits.max_buffer_size;
         if bytes > max {
             return Err(Error::Wgpu(format!(
-                "{op}: a storage buffer of {bytes} bytes exceeds the adapter's {limit} of {max} bytes ({}); \
-                 split the work into smaller tensors (e.g. a smaller batch)",
+                "{op}: a storage buffer of {bytes} bytes exceeds the adapter's max_buffer_size of {max} bytes ({}); \
+                 use smaller tensors (e.g. a smaller batch or resolution)",
                 self.0.info.name
             )));
         }
         Ok(())
+    }
+
+    /// The largest buffer a kernel may bind (`max_storage_buffer_binding_size`, capped by
+    /// `max_buffer_size`). Bigger tensors exist, and ops work on them in chunks.
+    pub fn binding_limit(&self) -> u64 {
+        let l = &self.0.limits;
+        (l.max_storage_buffer_binding_size as u64).min(l.max_buffer_size)
+    }
+
+    /// [`Error::BindingLimit`] when `buffer` is too big for a kernel of `op` to bind.
+    pub(crate) fn check_binding(
+        &self,
+        op: impl FnOnce() -> String,
+        buffer: &wgpu::Buffer,
+    ) -> Result<()> {
+        let limit = self.binding_limit();
+        if buffer.size() > limit {
+            return Err(Error::BindingLimit {
+                op: op(),
+                bytes: buffer.size(),
+                limit,
+                adapter: self.0.info.name.clone(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Records a copy of `size` bytes (offsets and size multiples of 4) between storage buffers
+    /// in the command stream; copies have no binding limit.
+    pub(crate) fn copy(
+        &self,
+        src: &wgpu::Buffer,
+        src_offset: u64,
+        dst: &wgpu::Buffer,
+        dst_offset: u64,
+        size: u64,
+    ) {
+        if size == 0 {
+            return;
+        }
+        let mut p = lock(&self.0.pending);
+        let enc = p.encoder.get_or_insert_with(|| {
+            self.0
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("lgaa ops"),
+                })
+        });
+        enc.copy_buffer_to_buffer(src, src_offset, dst, dst_offset, size);
     }
 
     /// A zeroed storage buffer of at least `bytes` bytes: a pooled one of the request's size class
@@ -456,8 +531,10 @@ impl WgpuDevice {
         let exact = (bytes.max(4) as u64).next_multiple_of(4);
         self.check_size(op, exact)?;
         let class = size_class(exact);
-        // A class past the binding limit would fail where the request fits: allocate exactly.
-        let size = if self.check_size(op, class).is_ok() {
+        // A class past a limit the request fits (the buffer size, or the binding size a kernel
+        // could bind it with) would fail where the request succeeds: allocate exactly.
+        let binding = self.binding_limit();
+        let size = if self.check_size(op, class).is_ok() && (class <= binding || exact > binding) {
             class
         } else {
             exact
@@ -721,6 +798,12 @@ impl WgpuDevice {
     ) -> Result<()> {
         let read_slots: Vec<u32> = reads.iter().map(|b| b.0).collect();
         let write_slots: Vec<u32> = writes.iter().map(|b| b.0).collect();
+        for b in reads.iter().chain(writes) {
+            self.check_binding(
+                || format!("{}::{entry} (binding {})", shader.name, b.0),
+                b.1,
+            )?;
+        }
         let k = self.kernel(shader, entry, &read_slots, &write_slots)?;
         let max = self.0.limits.max_compute_workgroups_per_dimension;
         if groups.iter().any(|&g| g > max) {

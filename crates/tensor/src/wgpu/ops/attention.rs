@@ -3,6 +3,7 @@
 //! compute in f32; the log-sum-exp is f32. The backward (shaders/attention_bwd.wgsl) recomputes the
 //! probabilities from that log-sum-exp.
 
+use super::split::{outer_dim, outputs, split, Join};
 use super::{f32_compute, storage, tensor, u32_of};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::{ATTENTION, ATTENTION_BWD};
@@ -47,6 +48,48 @@ fn strides(op: &'static str, t: &Tensor) -> Result<([u32; 4], u32)> {
 /// `(out [B, H, Lq, Dv], lse [B, H, Lq])` of `softmax(q·kᵀ·scale [+ causal mask])·v` for q
 /// `[B, H, Lq, D]`, k `[B, H, Lk, D]`, v `[B, H, Lk, Dv]` (any strides).
 pub fn sdpa_fwd(
+    d: &WgpuDevice,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    causal: bool,
+) -> Result<(Tensor, Tensor)> {
+    let (dim, ins) = heads_split(q, &[q, k, v]);
+    let j = Join::Cat(dim.unwrap_or(0));
+    let out = split(d, "sdpa", &ins, &[j, j], |a| {
+        let (o, lse) = sdpa_fwd_whole(d, &a[0], &a[1], &a[2], scale, causal)?;
+        Ok(vec![o, lse])
+    })?;
+    let [o, lse] = outputs("sdpa", out)?;
+    Ok((o, lse))
+}
+
+/// Where attention splits work past the binding limit: the batch or head dim of `q` (rows are
+/// independent), along which every tensor of `ts` as long as `q` there is split (one of length 1,
+/// broadcast, is passed whole).
+fn heads_split<'a>(
+    q: &Tensor,
+    ts: &[&'a Tensor],
+) -> (Option<usize>, Vec<(&'a Tensor, Option<usize>)>) {
+    let dim = if q.rank() == 4 {
+        outer_dim(q.shape(), &[2, 3])
+    } else {
+        None
+    };
+    let ins = ts
+        .iter()
+        .map(|t| {
+            (
+                *t,
+                dim.filter(|&k| t.rank() > k && t.shape()[k] == q.shape()[k]),
+            )
+        })
+        .collect();
+    (dim, ins)
+}
+
+fn sdpa_fwd_whole(
     d: &WgpuDevice,
     q: &Tensor,
     k: &Tensor,
@@ -134,7 +177,8 @@ struct AttentionBwdParams {
     v_offset: u32,
     g_offset: u32,
     o_offset: u32,
-    _pad: [u32; 2],
+    l_offset: u32,
+    _pad: u32,
     q_strides: [u32; 4],
     k_strides: [u32; 4],
     v_strides: [u32; 4],
@@ -151,6 +195,29 @@ const BWD_ROWS: usize = 16;
 /// probabilities from `lse` (shaders/attention_bwd.wgsl). Deterministic: no atomics.
 #[allow(clippy::too_many_arguments)]
 pub fn sdpa_backward(
+    d: &WgpuDevice,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    out: &Tensor,
+    lse: &Tensor,
+    grad_out: &Tensor,
+    scale: f64,
+    causal: bool,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let (dim, ins) = heads_split(q, &[q, k, v, out, lse, grad_out]);
+    let j = Join::Cat(dim.unwrap_or(0));
+    let r = split(d, "sdpa_backward", &ins, &[j, j, j], |a| {
+        let (dq, dk, dv) =
+            sdpa_backward_whole(d, &a[0], &a[1], &a[2], &a[3], &a[4], &a[5], scale, causal)?;
+        Ok(vec![dq, dk, dv])
+    })?;
+    let [dq, dk, dv] = outputs("sdpa_backward", r)?;
+    Ok((dq, dk, dv))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn sdpa_backward_whole(
     d: &WgpuDevice,
     q: &Tensor,
     k: &Tensor,
@@ -210,7 +277,8 @@ pub fn sdpa_backward(
             v_offset,
             g_offset,
             o_offset,
-            _pad: [0; 2],
+            l_offset: u32_of(op, "offset", lc.layout().offset())?,
+            _pad: 0,
             q_strides,
             k_strides,
             v_strides,

@@ -3,8 +3,10 @@
 //!
 //! The columns [N, C·kh·kw, Ho·Wo] are [N, groups, K, P] with K = C/groups·kh·kw and P = Ho·Wo, so one
 //! batched matmul `W[1, groups, O/groups, K] @ cols[N, groups, K, P]` covers every group. Columns
-//! are built for a chunk of samples at a time to bound their memory.
+//! are built for a chunk of samples at a time to bound their memory. Past the binding limit, the
+//! whole op runs on chunks of samples (`split`), the weight and bias gradients summed over them.
 
+use super::split::{outputs, split, split1, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of, ELEM_WG};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::CONV2D;
@@ -126,7 +128,7 @@ impl Geometry {
     /// Sample ranges whose columns fit `budget` bytes (and the adapter's binding limit).
     fn chunks(&self, d: &WgpuDevice, budget: usize) -> Vec<(usize, usize)> {
         let per_sample = (self.c * self.kh * self.kw * self.p() * 4).max(1);
-        let budget = budget.min(d.limits().max_storage_buffer_binding_size as usize);
+        let budget = budget.min(d.binding_limit() as usize);
         let step = (budget / per_sample).max(1);
         (0..self.n)
             .step_by(step)
@@ -235,17 +237,46 @@ pub fn conv2d(
     dilation: (usize, usize),
     groups: usize,
 ) -> Result<Tensor> {
-    conv2d_chunked(
-        d,
-        x,
-        w,
-        bias,
-        stride,
-        padding,
-        dilation,
-        groups,
-        COLUMN_BYTES,
-    )
+    let ins = conv_inputs(x, w, bias);
+    split1(d, "conv2d", &ins, Join::Cat(0), |a| {
+        let (x, w, b) = (&a[0], &a[1], a.get(2));
+        conv2d_chunked(d, x, w, b, stride, padding, dilation, groups, COLUMN_BYTES)
+    })
+}
+
+/// The inputs of a convolution for [`split`]: `x` split along its samples, `w` (and the bias)
+/// whole.
+fn conv_inputs<'a>(
+    x: &'a Tensor,
+    w: &'a Tensor,
+    bias: Option<&'a Tensor>,
+) -> Vec<(&'a Tensor, Option<usize>)> {
+    let k = x.shape().first().filter(|&&n| n > 1).map(|_| 0);
+    let mut ins = vec![(x, k), (w, None)];
+    ins.extend(bias.map(|b| (b, None)));
+    ins
+}
+
+/// A convolution backward through [`split`]: `x` and `grad_out` split along their samples, the
+/// weight and bias gradients summed over the chunks.
+fn split_conv_backward(
+    d: &WgpuDevice,
+    op: &'static str,
+    x: &Tensor,
+    w: &Tensor,
+    grad_out: &Tensor,
+    f: impl Fn(&Tensor, &Tensor, &Tensor) -> Result<(Tensor, Tensor, Tensor)>,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let k = x.shape().first().filter(|&&n| n > 1).map(|_| 0);
+    let k = k.filter(|_| grad_out.shape().first() == x.shape().first());
+    let ins = [(x, k), (w, None), (grad_out, k)];
+    let joins = [Join::Cat(0), Join::Sum, Join::Sum];
+    let out = split(d, op, &ins, &joins, |a| {
+        let (gx, gw, gb) = f(&a[0], &a[1], &a[2])?;
+        Ok(vec![gx, gw, gb])
+    })?;
+    let [gx, gw, gb] = outputs(op, out)?;
+    Ok((gx, gw, gb))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -307,17 +338,9 @@ pub fn conv2d_backward(
     dilation: (usize, usize),
     groups: usize,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    conv2d_backward_chunked(
-        d,
-        x,
-        w,
-        grad_out,
-        stride,
-        padding,
-        dilation,
-        groups,
-        COLUMN_BYTES,
-    )
+    split_conv_backward(d, "conv2d_backward", x, w, grad_out, |x, w, g| {
+        conv2d_backward_chunked(d, x, w, g, stride, padding, dilation, groups, COLUMN_BYTES)
+    })
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -431,6 +454,25 @@ pub fn conv_transpose2d(
     groups: usize,
     out_hw: (usize, usize),
 ) -> Result<Tensor> {
+    let ins = conv_inputs(x, w, bias);
+    split1(d, "conv_transpose2d", &ins, Join::Cat(0), |a| {
+        let (x, w, b) = (&a[0], &a[1], a.get(2));
+        conv_transpose2d_whole(d, x, w, b, stride, padding, dilation, groups, out_hw)
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv_transpose2d_whole(
+    d: &WgpuDevice,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+    out_hw: (usize, usize),
+) -> Result<Tensor> {
     let op = "conv_transpose2d";
     let g = transposed_geometry(
         x.shape(),
@@ -470,6 +512,23 @@ pub fn conv_transpose2d(
 /// `Σ_{n,y,x} grad_out`.
 #[allow(clippy::too_many_arguments)]
 pub fn conv_transpose2d_backward(
+    d: &WgpuDevice,
+    x: &Tensor,
+    w: &Tensor,
+    grad_out: &Tensor,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    dilation: (usize, usize),
+    groups: usize,
+    out_hw: (usize, usize),
+) -> Result<(Tensor, Tensor, Tensor)> {
+    split_conv_backward(d, "conv_transpose2d_backward", x, w, grad_out, |x, w, g| {
+        conv_transpose2d_backward_whole(d, x, w, g, stride, padding, dilation, groups, out_hw)
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv_transpose2d_backward_whole(
     d: &WgpuDevice,
     x: &Tensor,
     w: &Tensor,

@@ -1,5 +1,6 @@
 //! Data movement (shaders/copy.wgsl): host transfers, `contiguous`, `to_dtype` and `cat`.
 
+use super::split::{cat_by_copies, outer_dim, split1, Join};
 use super::{elementwise_params, f32_compute, kind, storage, tensor, ELEM_WG};
 use crate::layout::contiguous_strides;
 use crate::wgpu::device::Bind;
@@ -33,6 +34,13 @@ pub fn download(d: &WgpuDevice, t: &Tensor) -> Result<Tensor> {
 
 /// Strided gather into a new contiguous buffer of dtype `dst`, converting on the way.
 fn gather(d: &WgpuDevice, t: &Tensor, dst: DType, op: &'static str) -> Result<Tensor> {
+    let k = outer_dim(t.shape(), &[]);
+    split1(d, op, &[(t, k)], Join::Cat(k.unwrap_or(0)), |a| {
+        gather_whole(d, &a[0], dst, op)
+    })
+}
+
+fn gather_whole(d: &WgpuDevice, t: &Tensor, dst: DType, op: &'static str) -> Result<Tensor> {
     let (src_kind, dst_kind) = (kind(op, t.dtype())?, kind(op, dst)?);
     let s = storage(d, t, op)?;
     let n = t.numel();
@@ -77,8 +85,21 @@ pub fn to_dtype(d: &WgpuDevice, t: &Tensor, dt: DType) -> Result<Tensor> {
 }
 
 /// Concatenation along `dim` (shapes and dtypes checked by `Tensor::cat`): each input is scattered
-/// into its window of the output. Half types go through f32 (the scatter moves 32-bit words).
+/// into its window of the output. Half types go through f32 (the scatter moves 32-bit words). When
+/// the output or an input is past the binding limit, buffer copies place the inputs instead.
 pub fn cat(d: &WgpuDevice, tensors: &[&Tensor], dim: usize) -> Result<Tensor> {
+    match cat_whole(d, tensors, dim) {
+        Err(Error::BindingLimit { .. })
+            if tensors.iter().all(|t| t.dtype().size_in_bytes() == 4) =>
+        {
+            let owned: Vec<Tensor> = tensors.iter().map(|t| (*t).clone()).collect();
+            cat_by_copies(d, "cat", &owned, dim)
+        }
+        r => r,
+    }
+}
+
+fn cat_whole(d: &WgpuDevice, tensors: &[&Tensor], dim: usize) -> Result<Tensor> {
     let first = tensors
         .first()
         .ok_or_else(|| Error::arg("cat", "no tensors"))?;

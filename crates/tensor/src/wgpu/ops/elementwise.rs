@@ -2,6 +2,7 @@
 //! shaders/binary.wgsl). Inputs may be strided or broadcast views; outputs are contiguous f32,
 //! narrowed back to the input dtype.
 
+use super::split::{outer_dim, outputs, split, split1, Join};
 use super::{elementwise_params, f32_compute, storage, tensor, ELEM_WG};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::{BINARY, UNARY};
@@ -61,6 +62,13 @@ fn same_shape(op: &'static str, a: &Tensor, b: &Tensor) -> Result<()> {
 }
 
 pub fn unary(d: &WgpuDevice, t: &Tensor, op: UnaryOp) -> Result<Tensor> {
+    let k = outer_dim(t.shape(), &[]);
+    split1(d, op.name(), &[(t, k)], Join::Cat(k.unwrap_or(0)), |a| {
+        unary_whole(d, &a[0], op)
+    })
+}
+
+fn unary_whole(d: &WgpuDevice, t: &Tensor, op: UnaryOp) -> Result<Tensor> {
     let (x, dt) = f32_compute(op.name(), t)?;
     let sx = storage(d, &x, op.name())?;
     let n = x.numel();
@@ -84,6 +92,17 @@ pub fn unary(d: &WgpuDevice, t: &Tensor, op: UnaryOp) -> Result<Tensor> {
 /// `grad · f'(t)`.
 pub fn unary_backward(d: &WgpuDevice, t: &Tensor, op: UnaryOp, grad: &Tensor) -> Result<Tensor> {
     same_shape(op.name(), t, grad)?;
+    let k = outer_dim(t.shape(), &[]);
+    split1(
+        d,
+        op.name(),
+        &[(t, k), (grad, k)],
+        Join::Cat(k.unwrap_or(0)),
+        |a| unary_backward_whole(d, &a[0], op, &a[1]),
+    )
+}
+
+fn unary_backward_whole(d: &WgpuDevice, t: &Tensor, op: UnaryOp, grad: &Tensor) -> Result<Tensor> {
     let (x, dt) = f32_compute(op.name(), t)?;
     let g = grad.to_dtype(DType::F32)?;
     let (sx, sg) = (storage(d, &x, op.name())?, storage(d, &g, op.name())?);
@@ -108,6 +127,17 @@ pub fn unary_backward(d: &WgpuDevice, t: &Tensor, op: UnaryOp, grad: &Tensor) ->
 /// `op(a, b)` for inputs already broadcast to one shape.
 pub fn binary(d: &WgpuDevice, a: &Tensor, b: &Tensor, op: BinaryOp) -> Result<Tensor> {
     same_shape(op.name(), a, b)?;
+    let k = outer_dim(a.shape(), &[]);
+    split1(
+        d,
+        op.name(),
+        &[(a, k), (b, k)],
+        Join::Cat(k.unwrap_or(0)),
+        |x| binary_whole(d, &x[0], &x[1], op),
+    )
+}
+
+fn binary_whole(d: &WgpuDevice, a: &Tensor, b: &Tensor, op: BinaryOp) -> Result<Tensor> {
     let (a, dt) = f32_compute(op.name(), a)?;
     let (b, _) = f32_compute(op.name(), b)?;
     let (sa, sb) = (storage(d, &a, op.name())?, storage(d, &b, op.name())?);
@@ -138,6 +168,23 @@ pub fn binary_backward(
 ) -> Result<(Tensor, Tensor)> {
     same_shape(op.name(), a, b)?;
     same_shape(op.name(), a, grad)?;
+    let k = outer_dim(a.shape(), &[]);
+    let j = Join::Cat(k.unwrap_or(0));
+    let g = split(d, op.name(), &[(a, k), (b, k), (grad, k)], &[j, j], |x| {
+        let (ga, gb) = binary_backward_whole(d, &x[0], &x[1], op, &x[2])?;
+        Ok(vec![ga, gb])
+    })?;
+    let [ga, gb] = outputs(op.name(), g)?;
+    Ok((ga, gb))
+}
+
+fn binary_backward_whole(
+    d: &WgpuDevice,
+    a: &Tensor,
+    b: &Tensor,
+    op: BinaryOp,
+    grad: &Tensor,
+) -> Result<(Tensor, Tensor)> {
     let (a, dt) = f32_compute(op.name(), a)?;
     let (b, _) = f32_compute(op.name(), b)?;
     let g = grad.to_dtype(DType::F32)?;

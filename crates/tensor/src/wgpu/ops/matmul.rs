@@ -1,6 +1,7 @@
 //! Batched matmul with broadcast batch dims (shaders/matmul.wgsl): 64×64 tiles with 4×4 register
 //! blocks, or one invocation per output for skinny products.
 
+use super::split::{outer_dim, split1, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of, ELEM_WG};
 use crate::layout::numel;
 use crate::wgpu::device::Bind;
@@ -55,7 +56,46 @@ fn batch_dims(batch: &[usize], sa: &[usize], sb: &[usize]) -> Vec<(usize, usize,
 }
 
 /// `[…, m, k] @ […, k, n]` with the batch dims `batch` (shapes checked by `Tensor::matmul`).
+/// Past the binding limit, the products run in chunks of the batch, or of the rows of `a` (the
+/// columns of `b` for a single row) when there is one product.
 pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result<Tensor> {
+    let (ra, rb) = (a.rank(), b.rank());
+    if ra < 2 || rb < 2 {
+        return matmul_whole(d, a, b, batch);
+    }
+    let (m, k, n) = (a.shape()[ra - 2], a.shape()[ra - 1], b.shape()[rb - 1]);
+    let full = |t: &Tensor, rows: usize, cols: usize| {
+        let shape: Vec<usize> = batch.iter().copied().chain([rows, cols]).collect();
+        t.broadcast_to(&shape)
+    };
+    let (Ok(fa), Ok(fb)) = (full(a, m, k), full(b, b.shape()[rb - 2], n)) else {
+        return matmul_whole(d, a, b, batch);
+    };
+    let nb = batch.len();
+    if let Some(j) = outer_dim(batch, &[]) {
+        return split1(
+            d,
+            "matmul",
+            &[(&fa, Some(j)), (&fb, Some(j))],
+            Join::Cat(j),
+            |x| {
+                let mut bt = batch.to_vec();
+                bt[j] = x[0].shape()[j];
+                matmul_whole(d, &x[0], &x[1], &bt)
+            },
+        );
+    }
+    let (ins, at) = if m > 1 {
+        ([(&fa, Some(nb)), (&fb, None)], nb)
+    } else {
+        ([(&fa, None), (&fb, Some(nb + 1))], nb + 1)
+    };
+    split1(d, "matmul", &ins, Join::Cat(at), |x| {
+        matmul_whole(d, &x[0], &x[1], batch)
+    })
+}
+
+fn matmul_whole(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result<Tensor> {
     let op = "matmul";
     storage(d, b, op)?;
     let (a, dt) = f32_compute(op, a)?;

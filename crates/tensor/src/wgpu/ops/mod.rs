@@ -24,6 +24,7 @@ mod pool;
 mod reduce;
 mod resample;
 mod select;
+pub(crate) mod split;
 
 pub use attention::{sdpa_backward, sdpa_fwd};
 pub use conv::{conv2d, conv2d_backward, conv_transpose2d, conv_transpose2d_backward};

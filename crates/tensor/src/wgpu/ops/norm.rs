@@ -3,6 +3,7 @@
 //! the blocks. Half inputs compute in f32; the statistics are f32 (as the CPU's for half inputs).
 
 use super::reduce::lanes;
+use super::split::{outer_dim, outputs, split, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::NORM;
@@ -193,8 +194,83 @@ fn grad_input(
     Ok(tensor(d, out, DType::F32, x.shape()))
 }
 
+/// `x` split along `k`, then the optional weight and bias passed whole (see [`affine_of`]).
+fn norm_inputs<'a>(
+    x: &'a Tensor,
+    k: Option<usize>,
+    weight: Option<&'a Tensor>,
+    bias: Option<&'a Tensor>,
+) -> Vec<(&'a Tensor, Option<usize>)> {
+    let mut ins = vec![(x, k)];
+    ins.extend(weight.map(|w| (w, None)));
+    ins.extend(bias.map(|b| (b, None)));
+    ins
+}
+
+/// The weight and bias among a chunk's inputs laid out by [`norm_inputs`] (from `at`).
+fn affine_of(a: &[Tensor], at: usize, w: bool, b: bool) -> (Option<&Tensor>, Option<&Tensor>) {
+    (w.then(|| &a[at]), b.then(|| &a[at + w as usize]))
+}
+
+/// Runs a norm forward (three outputs, all split along `k`) through [`split`].
+fn split_forward(
+    d: &WgpuDevice,
+    op: &'static str,
+    ins: &[(&Tensor, Option<usize>)],
+    k: Option<usize>,
+    f: impl Fn(&[Tensor]) -> Result<(Tensor, Tensor, Tensor)>,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let j = Join::Cat(k.unwrap_or(0));
+    let out = split(d, op, ins, &[j, j, j], |a| {
+        let (y, m, r) = f(a)?;
+        Ok(vec![y, m, r])
+    })?;
+    let [y, m, r] = outputs(op, out)?;
+    Ok((y, m, r))
+}
+
+/// Runs a norm backward (input gradient split along `k`, parameter gradients summed) through
+/// [`split`].
+fn split_backward(
+    d: &WgpuDevice,
+    op: &'static str,
+    ins: &[(&Tensor, Option<usize>)],
+    k: Option<usize>,
+    f: impl Fn(&[Tensor]) -> Result<NormGrads>,
+) -> Result<NormGrads> {
+    let joins = [Join::Cat(k.unwrap_or(0)), Join::Sum, Join::Sum];
+    let out = split(d, op, ins, &joins, |a| {
+        let g = f(a)?;
+        Ok(vec![g.grad_input, g.grad_weight, g.grad_bias])
+    })?;
+    let [grad_input, grad_weight, grad_bias] = outputs(op, out)?;
+    Ok(NormGrads {
+        grad_input,
+        grad_weight,
+        grad_bias,
+    })
+}
+
 /// Group norm over `[N, C, *]` (see `Tensor::group_norm_fwd`): `(out, mean [N, G], rstd [N, G])`.
+/// Past the binding limit, samples are normalised in chunks.
 pub fn group_norm(
+    d: &WgpuDevice,
+    x: &Tensor,
+    groups: usize,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let k = (x.shape()[0] > 1).then_some(0);
+    let ins = norm_inputs(x, k, weight, bias);
+    let (hw, hb) = (weight.is_some(), bias.is_some());
+    split_forward(d, "group_norm", &ins, k, |a| {
+        let (w, b) = affine_of(a, 1, hw, hb);
+        group_norm_whole(d, &a[0], groups, w, b, eps)
+    })
+}
+
+fn group_norm_whole(
     d: &WgpuDevice,
     x: &Tensor,
     groups: usize,
@@ -223,6 +299,25 @@ fn group_geometry(x: &Tensor, groups: usize) -> Blocks {
 
 /// Fused backward of `group_norm` (see `Tensor::group_norm_backward`).
 pub fn group_norm_backward(
+    d: &WgpuDevice,
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    mean: &Tensor,
+    rstd: &Tensor,
+    grad_out: &Tensor,
+    groups: usize,
+) -> Result<NormGrads> {
+    let k = (x.shape()[0] > 1 && mean.rank() == 2 && rstd.rank() == 2).then_some(0);
+    let mut ins = vec![(x, k), (mean, k), (rstd, k), (grad_out, k)];
+    ins.extend(weight.map(|w| (w, None)));
+    let hw = weight.is_some();
+    split_backward(d, "group_norm_backward", &ins, k, |a| {
+        let (w, _) = affine_of(a, 4, hw, false);
+        group_norm_backward_whole(d, &a[0], w, &a[1], &a[2], &a[3], groups)
+    })
+}
+
+fn group_norm_backward_whole(
     d: &WgpuDevice,
     x: &Tensor,
     weight: Option<&Tensor>,
@@ -294,6 +389,26 @@ pub fn layer_norm(
     bias: Option<&Tensor>,
     eps: f64,
 ) -> Result<(Tensor, Tensor, Tensor)> {
+    let normalised: Vec<usize> = (lead.len()..x.rank()).collect();
+    let k = outer_dim(x.shape(), &normalised);
+    let ins = norm_inputs(x, k, weight, bias);
+    let (hw, hb) = (weight.is_some(), bias.is_some());
+    split_forward(d, "layer_norm", &ins, k, |a| {
+        let (w, b) = affine_of(a, 1, hw, hb);
+        let lead = &a[0].shape()[..lead.len()];
+        layer_norm_whole(d, &a[0], len, lead, w, b, eps)
+    })
+}
+
+fn layer_norm_whole(
+    d: &WgpuDevice,
+    x: &Tensor,
+    len: usize,
+    lead: &[usize],
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
     forward(
         d,
         "layer_norm",
@@ -310,6 +425,29 @@ pub fn layer_norm(
 /// `param_shape`.
 #[allow(clippy::too_many_arguments)]
 pub fn layer_norm_backward(
+    d: &WgpuDevice,
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    mean: &Tensor,
+    rstd: &Tensor,
+    grad_out: &Tensor,
+    len: usize,
+    param_shape: &[usize],
+) -> Result<NormGrads> {
+    let lead = mean.rank();
+    let normalised: Vec<usize> = (lead..x.rank()).collect();
+    let k = outer_dim(x.shape(), &normalised).filter(|&k| rstd.rank() > k);
+    let mut ins = vec![(x, k), (mean, k), (rstd, k), (grad_out, k)];
+    ins.extend(weight.map(|w| (w, None)));
+    let hw = weight.is_some();
+    split_backward(d, "layer_norm_backward", &ins, k, |a| {
+        let (w, _) = affine_of(a, 4, hw, false);
+        layer_norm_backward_whole(d, &a[0], w, &a[1], &a[2], &a[3], len, param_shape)
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn layer_norm_backward_whole(
     d: &WgpuDevice,
     x: &Tensor,
     weight: Option<&Tensor>,

@@ -1,6 +1,7 @@
 //! 2-D max and average pooling and their backward (shaders/pool.wgsl). The geometry is validated
 //! (and the output size computed) by `crate::ops::pool`; half inputs compute in f32.
 
+use super::split::{split1, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of, ELEM_WG};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::POOL;
@@ -95,8 +96,34 @@ pub fn max_pool2d(
     p: Pool2dParams,
     out_hw: (usize, usize),
 ) -> Result<Tensor> {
-    let (y, _) = forward(d, "max_pool2d", "max_pool2d", x, p, out_hw, 0)?;
-    y.to_dtype(x.dtype())
+    by_planes(d, "max_pool2d", &[x], out_hw, |a| {
+        let (y, _) = forward(d, "max_pool2d", "max_pool2d", &a[0], p, out_hw, 0)?;
+        y.to_dtype(a[0].dtype())
+    })
+}
+
+/// `f` on `ts` (`[N, C, H, W]` tensors with one N, C) seen as `[N·C, 1, H, W]`, through `split` over
+/// the planes (which pool independently), its result reshaped to `[N, C, out_hw]`.
+fn by_planes(
+    d: &WgpuDevice,
+    op: &'static str,
+    ts: &[&Tensor],
+    out_hw: (usize, usize),
+    f: impl Fn(&[Tensor]) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let s = ts[0].shape();
+    if s.len() != 4 || ts.iter().any(|t| t.rank() != 4 || t.shape()[..2] != s[..2]) {
+        let whole: Vec<Tensor> = ts.iter().map(|t| (*t).clone()).collect();
+        return f(&whole);
+    }
+    let (n, c) = (s[0], s[1]);
+    let flat = ts
+        .iter()
+        .map(|t| t.reshape(&[n * c, 1, t.shape()[2], t.shape()[3]]))
+        .collect::<Result<Vec<_>>>()?;
+    let k = (n * c > 1).then_some(0);
+    let ins: Vec<(&Tensor, Option<usize>)> = flat.iter().map(|t| (t, k)).collect();
+    split1(d, op, &ins, Join::Cat(0), f)?.reshape(&[n, c, out_hw.0, out_hw.1])
 }
 
 /// torch `avg_pool2d` (see `Tensor::avg_pool2d`).
@@ -108,13 +135,32 @@ pub fn avg_pool2d(
     count_include_pad: bool,
 ) -> Result<Tensor> {
     let flags = count_include_pad as u32;
-    let (y, _) = forward(d, "avg_pool2d", "avg_pool2d", x, p, out_hw, flags)?;
-    y.to_dtype(x.dtype())
+    by_planes(d, "avg_pool2d", &[x], out_hw, |a| {
+        let (y, _) = forward(d, "avg_pool2d", "avg_pool2d", &a[0], p, out_hw, flags)?;
+        y.to_dtype(a[0].dtype())
+    })
 }
 
 /// Gradient of `max_pool2d`: the argmax is recomputed from `x`, then every input position
 /// gathers the gradients of the windows whose maximum it is.
 pub fn max_pool2d_backward(
+    d: &WgpuDevice,
+    x: &Tensor,
+    grad_out: &Tensor,
+    p: Pool2dParams,
+    out_hw: (usize, usize),
+) -> Result<Tensor> {
+    let s = x.shape().to_vec();
+    let hw = (
+        s.get(2).copied().unwrap_or(0),
+        s.get(3).copied().unwrap_or(0),
+    );
+    by_planes(d, "max_pool2d_backward", &[x, grad_out], hw, |a| {
+        max_pool2d_backward_whole(d, &a[0], &a[1], p, out_hw)
+    })
+}
+
+fn max_pool2d_backward_whole(
     d: &WgpuDevice,
     x: &Tensor,
     grad_out: &Tensor,
@@ -142,6 +188,24 @@ pub fn max_pool2d_backward(
 
 /// Gradient of `avg_pool2d` for an input of `input_shape`.
 pub fn avg_pool2d_backward(
+    d: &WgpuDevice,
+    input_shape: &[usize],
+    grad_out: &Tensor,
+    p: Pool2dParams,
+    out_hw: (usize, usize),
+    count_include_pad: bool,
+) -> Result<Tensor> {
+    if input_shape.len() != 4 {
+        return avg_pool2d_backward_whole(d, input_shape, grad_out, p, out_hw, count_include_pad);
+    }
+    let hw = (input_shape[2], input_shape[3]);
+    by_planes(d, "avg_pool2d_backward", &[grad_out], hw, |a| {
+        let shape = [a[0].shape()[0], 1, hw.0, hw.1];
+        avg_pool2d_backward_whole(d, &shape, &a[0], p, out_hw, count_include_pad)
+    })
+}
+
+fn avg_pool2d_backward_whole(
     d: &WgpuDevice,
     input_shape: &[usize],
     grad_out: &Tensor,

@@ -1,6 +1,7 @@
 //! Reductions over any axes and softmax / log-softmax with their fused backward
 //! (shaders/reduce.wgsl): a power-of-two group of lanes per row, tree reduction in workgroup memory.
 
+use super::split::{outer_dim, over_limit, split1, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of};
 use crate::ops::reduce::ReduceOp;
 use crate::wgpu::device::Bind;
@@ -75,7 +76,52 @@ fn reduce_code(op: ReduceOp) -> (u32, u32) {
     }
 }
 
+/// The reduction `op` over `axes`. Past the binding limit it runs in chunks along a kept dim, or,
+/// when every dim longer than 1 is reduced, as a reduction of per-chunk partial results (sum, max,
+/// min, logsumexp), a sum over the count (mean), or mean then squared deviations (var).
 pub fn reduce(
+    d: &WgpuDevice,
+    t: &Tensor,
+    op: ReduceOp,
+    axes: &[usize],
+    keepdim: bool,
+) -> Result<Tensor> {
+    let name = reduce_name(op);
+    if !over_limit(d, &[t]) || axes.iter().any(|&a| a >= t.rank()) {
+        match reduce_whole(d, t, op, axes, keepdim) {
+            Err(Error::BindingLimit { .. }) => {}
+            r => return r,
+        }
+    }
+    if let Some(k) = outer_dim(t.shape(), axes) {
+        let before = axes.iter().filter(|&&a| a < k).count();
+        let out_k = if keepdim { k } else { k - before };
+        return split1(d, name, &[(t, Some(k))], Join::Cat(out_k), |a| {
+            reduce_whole(d, &a[0], op, axes, keepdim)
+        });
+    }
+    let k = outer_dim(t.shape(), &[]);
+    let (x, dt) = f32_compute(name, t)?;
+    let count: usize = axes.iter().map(|&a| x.shape()[a]).product();
+    let out = match op {
+        ReduceOp::Mean => reduce(d, &x, ReduceOp::Sum, axes, keepdim)?.scale(1.0 / count as f64)?,
+        ReduceOp::Var { unbiased } => {
+            let mean = reduce(d, &x, ReduceOp::Mean, axes, true)?;
+            let dev = x.broadcast_sub(&mean)?;
+            let ss = reduce(d, &dev.mul(&dev)?, ReduceOp::Sum, axes, keepdim)?;
+            ss.scale(1.0 / (count as f64 - u8::from(unbiased) as f64))?
+        }
+        _ => {
+            let partial = split1(d, name, &[(&x, k)], Join::Cat(k.unwrap_or(0)), |a| {
+                reduce_whole(d, &a[0], op, axes, true)
+            })?;
+            reduce_whole(d, &partial, op, axes, keepdim)?
+        }
+    };
+    out.to_dtype(dt)
+}
+
+fn reduce_whole(
     d: &WgpuDevice,
     t: &Tensor,
     op: ReduceOp,
@@ -152,6 +198,14 @@ fn softmax_rows(name: &'static str, shape: &[usize], axis: usize) -> Result<(usi
 
 pub fn softmax(d: &WgpuDevice, t: &Tensor, axis: usize, log: bool) -> Result<Tensor> {
     let name = if log { "log_softmax" } else { "softmax" };
+    let k = outer_dim(t.shape(), &[axis]);
+    split1(d, name, &[(t, k)], Join::Cat(k.unwrap_or(0)), |a| {
+        softmax_whole(d, &a[0], axis, log)
+    })
+}
+
+fn softmax_whole(d: &WgpuDevice, t: &Tensor, axis: usize, log: bool) -> Result<Tensor> {
+    let name = if log { "log_softmax" } else { "softmax" };
     let (x, dt) = f32_compute(name, t)?;
     let (rows, len, inner) = softmax_rows(name, x.shape(), axis)?;
     let x = contiguous(d, &x)?;
@@ -190,6 +244,24 @@ pub fn softmax_backward(
             format!("y {:?} vs grad {:?}", y.shape(), grad.shape()),
         ));
     }
+    let k = outer_dim(y.shape(), &[axis]);
+    split1(
+        d,
+        name,
+        &[(y, k), (grad, k)],
+        Join::Cat(k.unwrap_or(0)),
+        |a| softmax_backward_whole(d, &a[0], &a[1], axis, log, name),
+    )
+}
+
+fn softmax_backward_whole(
+    d: &WgpuDevice,
+    y: &Tensor,
+    grad: &Tensor,
+    axis: usize,
+    log: bool,
+    name: &'static str,
+) -> Result<Tensor> {
     let (yc, dt) = f32_compute(name, y)?;
     let (rows, len, inner) = softmax_rows(name, yc.shape(), axis)?;
     let yc = contiguous(d, &yc)?;

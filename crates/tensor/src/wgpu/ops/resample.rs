@@ -3,6 +3,7 @@
 //! by the device-generic ops (`crate::ops::resample::AxisTaps`, from the CPU's own tap rules) and
 //! uploaded with each call; a backward pass uses the transposed tables.
 
+use super::split::{split1, Join};
 use super::{contiguous, f32_compute, kind, storage, tensor, u32_of, ELEM_WG};
 use crate::ops::resample::AxisTaps;
 use crate::wgpu::device::Bind;
@@ -113,9 +114,36 @@ pub(crate) fn resample_copy(
     cols: &AxisTaps,
 ) -> Result<Tensor> {
     kind(op, x.dtype())?;
-    let xc = contiguous(d, x)?;
     let mode = if x.dtype().size_in_bytes() == 2 { 2 } else { 1 };
-    run(d, op, &xc, rows, cols, mode)
+    by_planes(d, op, x, rows, cols, |p| {
+        run(d, op, &contiguous(d, p)?, rows, cols, mode)
+    })
+}
+
+/// `f` on `x` seen as `[planes, h, w]`, through `split` over the planes (which are independent),
+/// its result reshaped to `x`'s leading dims and the tables' output size.
+fn by_planes(
+    d: &WgpuDevice,
+    op: &'static str,
+    x: &Tensor,
+    rows: &AxisTaps,
+    cols: &AxisTaps,
+    f: impl Fn(&Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let r = x.rank();
+    if r < 2 {
+        return f(x);
+    }
+    let lead = &x.shape()[..r - 2];
+    let planes: usize = lead.iter().product();
+    let out_shape: Vec<usize> = lead
+        .iter()
+        .copied()
+        .chain([rows.len(), cols.len()])
+        .collect();
+    let flat = x.reshape(&[planes, x.shape()[r - 2], x.shape()[r - 1]])?;
+    let k = (planes > 1).then_some(0);
+    split1(d, op, &[(&flat, k)], Join::Cat(0), |a| f(&a[0]))?.reshape(&out_shape)
 }
 
 /// The weighted sums of the tables in f32 (half inputs widened, the result rounded back once):
@@ -128,9 +156,11 @@ pub(crate) fn resample_weighted(
     cols: &AxisTaps,
 ) -> Result<Tensor> {
     storage(d, x, op)?;
-    let (xf, dt) = f32_compute(op, x)?;
-    let xc = contiguous(d, &xf)?;
-    run(d, op, &xc, rows, cols, 0)?.to_dtype(dt)
+    by_planes(d, op, x, rows, cols, |p| {
+        let (xf, dt) = f32_compute(op, p)?;
+        let xc = contiguous(d, &xf)?;
+        run(d, op, &xc, rows, cols, 0)?.to_dtype(dt)
+    })
 }
 
 #[cfg(test)]
