@@ -22,6 +22,12 @@ struct Conv {
     // Element count of this dispatch's output and the source's offset in its buffer.
     total: u32,
     x_offset: u32,
+    // The output rows the columns cover: row0 .. row0 + rows (all Ho rows unless the columns of
+    // one sample are built in bands).
+    row0: u32,
+    rows: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Conv;
@@ -37,8 +43,8 @@ fn im2col(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     var t = i;
     let ow = t % P.wo;
     t = t / P.wo;
-    let oh = t % P.ho;
-    t = t / P.ho;
+    let oh = P.row0 + t % P.rows;
+    t = t / P.rows;
     let kj = t % P.kw;
     t = t / P.kw;
     let ki = t % P.kh;
@@ -68,7 +74,7 @@ fn col2im(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     t = t / P.h;
     let c = t % P.c;
     let n = t / P.c;
-    let plane = P.ho * P.wo;
+    let plane = P.rows * P.wo;
     var sum = 0.0;
     for (var ki = 0u; ki < P.kh; ki = ki + 1u) {
         let hn = i32(y + P.pad_h) - i32(ki * P.dil_h);
@@ -76,7 +82,7 @@ fn col2im(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
             continue;
         }
         let oh = u32(hn) / P.stride_h;
-        if oh >= P.ho {
+        if oh < P.row0 || oh >= P.row0 + P.rows {
             continue;
         }
         for (var kj = 0u; kj < P.kw; kj = kj + 1u) {
@@ -88,7 +94,7 @@ fn col2im(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
             if ow >= P.wo {
                 continue;
             }
-            sum = sum + src[P.x_offset + (((n * P.c + c) * P.kh + ki) * P.kw + kj) * plane + oh * P.wo + ow];
+            sum = sum + src[P.x_offset + (((n * P.c + c) * P.kh + ki) * P.kw + kj) * plane + (oh - P.row0) * P.wo + ow];
         }
     }
     dst[i] = sum;

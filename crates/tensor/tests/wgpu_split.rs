@@ -6,13 +6,13 @@
 
 #![cfg(feature = "wgpu")]
 
-use lgaa_tensor::ops::conv::conv2d_backward;
+use lgaa_tensor::ops::conv::{conv2d_backward, conv_transpose2d_backward};
 use lgaa_tensor::ops::pool::max_pool2d_backward;
 use lgaa_tensor::ops::resample::resize_bilinear_backward;
 use lgaa_tensor::wgpu::WgpuDevice;
 use lgaa_tensor::{
-    sdpa_backward, sdpa_fwd, BinaryOp, Conv2dParams, DType, Device, PadMode, Pool2dParams, Tensor,
-    UnaryOp,
+    sdpa_backward, sdpa_fwd, BinaryOp, Conv2dParams, ConvTranspose2dParams, DType, Device, PadMode,
+    Pool2dParams, Tensor, UnaryOp,
 };
 use std::sync::OnceLock;
 
@@ -74,6 +74,11 @@ fn check(what: &str, inputs: &[&Tensor], tol: (f64, f64), f: impl Fn(&[Tensor]) 
         inputs.iter().any(|t| bytes(t) > LIMIT),
         "{what}: no input past the {LIMIT}-byte limit: the test would not split"
     );
+    compare(what, inputs, tol, f);
+}
+
+/// `f` on the split device against the CPU.
+fn compare(what: &str, inputs: &[&Tensor], tol: (f64, f64), f: impl Fn(&[Tensor]) -> Vec<Tensor>) {
     let cpu: Vec<Tensor> = inputs.iter().map(|t| (*t).clone()).collect();
     let gpu: Vec<Tensor> = inputs.iter().map(|t| up(t)).collect();
     let (want, got) = (f(&cpu), f(&gpu));
@@ -292,28 +297,67 @@ fn attention_and_its_backward_split_over_heads_like_the_cpu() {
 }
 
 #[test]
-fn a_slice_that_cannot_split_further_is_a_clear_error() {
-    // One sample whose im2col columns (2·9·40·40·4 = 115 KiB) exceed the limit: conv2d splits
-    // samples, not a sample's columns.
-    let x = up(&randn(90, &[1, 2, 40, 40]));
-    let w = up(&randn(91, &[2, 2, 3, 3]));
+fn one_sample_convolutions_build_their_columns_in_bands_of_rows_like_the_cpu() {
+    // One sample within the limit whose im2col columns (3·9·18·36·4 = 70 KiB) are 4.3× past it:
+    // the columns are built for bands of output rows (the input gradient sums the bands).
+    let x = randn(90, &[1, 3, 36, 36]);
+    assert!(bytes(&x) <= LIMIT && 3 * 9 * 18 * 36 * 4 > LIMIT);
+    let w = randn(91, &[3, 3, 3, 3]);
+    let bias = randn(92, &[3]);
+    let g = randn(93, &[1, 3, 18, 36]);
     let p = Conv2dParams {
+        stride: (2, 1),
         padding: (1, 1),
         ..Conv2dParams::default()
     };
-    let e = x.conv2d(&w, None, p).unwrap_err().to_string();
+    compare("banded conv2d", &[&x, &w, &bias, &g], ACC, |a| {
+        let y = a[0].conv2d(&a[1], Some(&a[2]), p).unwrap();
+        let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], &a[3], p, (true, true, true)).unwrap();
+        vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+    });
+    // The transposed convolution's columns are those of its output: [1, 3, 36, 36] from [1, 3,
+    // 18, 36] (weight [C_in, C_out, kh, kw]).
+    let wt = randn(94, &[3, 3, 3, 3]);
+    let pt = ConvTranspose2dParams {
+        stride: (2, 1),
+        padding: (1, 1),
+        output_padding: (1, 0),
+        ..ConvTranspose2dParams::default()
+    };
+    let gt = randn(95, &[1, 3, 36, 36]);
+    compare("banded conv_transpose2d", &[&g, &wt, &gt], ACC, |a| {
+        let y = a[0].conv_transpose2d(&a[1], None, pt).unwrap();
+        let (gx, gw, _) =
+            conv_transpose2d_backward(&a[0], &a[1], &a[2], pt, (true, true, false)).unwrap();
+        vec![y, gx.unwrap(), gw.unwrap()]
+    });
+}
+
+#[test]
+fn a_slice_that_cannot_split_further_reports_the_limit_by_name() {
+    // One sample whose input alone is past the limit: conv2d splits samples and bands of output
+    // rows, not a sample's input.
+    let x = up(&randn(97, &[1, 3, 48, 48]));
+    let w = up(&randn(98, &[3, 3, 3, 3]));
+    let e = x
+        .conv2d(&w, None, Conv2dParams::default())
+        .unwrap_err()
+        .to_string();
     assert!(
         e.contains("im2col")
-            && e.contains("max_storage_buffer_binding_size")
-            && e.contains(&LIMIT.to_string()),
+            && e.contains(&format!("of {LIMIT} bytes"))
+            && e.contains("cannot split"),
         "{e}"
     );
+
     // Index ops have no split path: a gather from a table past the limit names the kernel.
-    let table = up(&randn(92, &[8000]));
+    let table = up(&randn(96, &[8000]));
     let idx = up(&Tensor::from_vec(vec![0u32, 7999], &[2]).unwrap());
     let e = table.index_select(&idx, 0).unwrap_err().to_string();
     assert!(
-        e.contains("index") && e.contains("max_storage_buffer_binding_size"),
+        e.contains("index")
+            && e.contains("max_storage_buffer_binding_size")
+            && e.contains(&format!("of {LIMIT} bytes")),
         "{e}"
     );
 }

@@ -36,6 +36,18 @@ struct ConvParams {
     wo: u32,
     total: u32,
     x_offset: u32,
+    row0: u32,
+    rows: u32,
+    _pad: [u32; 2],
+}
+
+/// One piece of the column work: samples `start..start + n`, output rows `row0..row0 + rows`.
+#[derive(Clone, Copy, Debug)]
+struct Piece {
+    start: usize,
+    n: usize,
+    row0: usize,
+    rows: usize,
 }
 
 struct Geometry {
@@ -121,28 +133,50 @@ impl Geometry {
         self.c / self.groups * self.kh * self.kw
     }
 
+    #[cfg(test)]
     fn p(&self) -> usize {
         self.ho * self.wo
     }
 
-    /// Sample ranges whose columns fit `budget` bytes (and the adapter's binding limit).
-    fn chunks(&self, d: &WgpuDevice, budget: usize) -> Vec<(usize, usize)> {
-        let per_sample = (self.c * self.kh * self.kw * self.p() * 4).max(1);
+    /// Pieces whose columns fit `budget` bytes (and the adapter's binding limit): runs of whole
+    /// samples, or, when one sample's columns do not fit, bands of its output rows.
+    fn pieces(&self, d: &WgpuDevice, budget: usize) -> Vec<Piece> {
+        let row = (self.c * self.kh * self.kw * self.wo * 4).max(1);
+        let per_sample = row * self.ho;
         let budget = budget.min(d.binding_limit() as usize);
-        let step = (budget / per_sample).max(1);
+        if per_sample <= budget || self.ho <= 1 {
+            let step = (budget / per_sample.max(1)).max(1);
+            return (0..self.n)
+                .step_by(step)
+                .map(|s| Piece {
+                    start: s,
+                    n: step.min(self.n - s),
+                    row0: 0,
+                    rows: self.ho,
+                })
+                .collect();
+        }
+        let band = (budget / row).max(1);
         (0..self.n)
-            .step_by(step)
-            .map(|s| (s, step.min(self.n - s)))
+            .flat_map(|s| {
+                (0..self.ho).step_by(band).map(move |r| Piece {
+                    start: s,
+                    n: 1,
+                    row0: r,
+                    rows: band.min(self.ho - r),
+                })
+            })
             .collect()
     }
 
     fn params(
         &self,
         op: &'static str,
-        n: usize,
+        piece: Piece,
         total: usize,
         offset: usize,
     ) -> Result<ConvParams> {
+        let n = piece.n;
         Ok(ConvParams {
             n: n as u32,
             c: self.c as u32,
@@ -160,18 +194,30 @@ impl Geometry {
             wo: self.wo as u32,
             total: u32_of(op, "element count", total)?,
             x_offset: u32_of(op, "offset", offset)?,
+            row0: piece.row0 as u32,
+            rows: piece.rows as u32,
+            _pad: [0; 2],
         })
     }
 }
 
-/// Columns [n, groups, K, P] of a contiguous f32 input chunk [n, C, H, W].
-fn im2col(d: &WgpuDevice, x: &Tensor, g: &Geometry, op: &'static str) -> Result<Tensor> {
-    let n = x.shape()[0];
-    let total = n * g.c * g.kh * g.kw * g.p();
+/// Columns [n, groups, K, rows·Wo] of the piece's output rows, from the contiguous f32 input
+/// `x` [N, C, H, W] (the piece's samples are read from `piece.start`).
+fn im2col(
+    d: &WgpuDevice,
+    x: &Tensor,
+    g: &Geometry,
+    piece: Piece,
+    op: &'static str,
+) -> Result<Tensor> {
+    let x = x.narrow(0, piece.start, piece.n)?;
+    let n = piece.n;
+    let cols = piece.rows * g.wo;
+    let total = n * g.c * g.kh * g.kw * cols;
     let out = d.alloc(op, total * 4)?;
     if total > 0 {
-        let p = g.params(op, n, total, x.layout().offset())?;
-        let sx = storage(d, x, op)?;
+        let p = g.params(op, piece, total, x.layout().offset())?;
+        let sx = storage(d, &x, op)?;
         d.dispatch(
             &CONV2D,
             "im2col",
@@ -181,17 +227,24 @@ fn im2col(d: &WgpuDevice, x: &Tensor, g: &Geometry, op: &'static str) -> Result<
             d.grid(total.div_ceil(ELEM_WG))?,
         )?;
     }
-    Ok(tensor(d, out, DType::F32, &[n, g.groups, g.k(), g.p()]))
+    Ok(tensor(d, out, DType::F32, &[n, g.groups, g.k(), cols]))
 }
 
-/// The adjoint of `im2col`: input gradient [n, C, H, W] from column gradients [n, groups, K, P].
-fn col2im(d: &WgpuDevice, cols: &Tensor, g: &Geometry, op: &'static str) -> Result<Tensor> {
+/// The adjoint of `im2col`: the input gradient [n, C, H, W] from the column gradients
+/// [n, groups, K, rows·Wo] of the piece's output rows.
+fn col2im(
+    d: &WgpuDevice,
+    cols: &Tensor,
+    g: &Geometry,
+    piece: Piece,
+    op: &'static str,
+) -> Result<Tensor> {
     let cols = contiguous(d, cols)?;
-    let n = cols.shape()[0];
+    let n = piece.n;
     let total = n * g.c * g.h * g.w;
     let out = d.alloc(op, total * 4)?;
     if total > 0 {
-        let p = g.params(op, n, total, cols.layout().offset())?;
+        let p = g.params(op, piece, total, cols.layout().offset())?;
         let sc = storage(d, &cols, op)?;
         d.dispatch(
             &CONV2D,
@@ -223,6 +276,30 @@ fn join(parts: Vec<Tensor>) -> Result<Tensor> {
         return Ok(parts.into_iter().next().unwrap()); // invariant: one element
     }
     Tensor::cat(&parts.iter().collect::<Vec<_>>(), 0)
+}
+
+/// The output rows of a piece of `t` [N, O, Ho, Wo].
+fn rows_of(t: &Tensor, pc: Piece) -> Result<Tensor> {
+    t.narrow(0, pc.start, pc.n)?.narrow(2, pc.row0, pc.rows)
+}
+
+/// Per-piece outputs [n, O, rows, Wo] put together: the bands of a sample along the rows, then
+/// the samples.
+fn join_pieces(g: &Geometry, pieces: &[Piece], parts: Vec<Tensor>) -> Result<Tensor> {
+    if pieces.iter().all(|p| p.rows == g.ho) {
+        return join(parts);
+    }
+    let mut samples = vec![];
+    let mut band: Vec<Tensor> = vec![];
+    for (i, t) in parts.into_iter().enumerate() {
+        band.push(t);
+        let last = i + 1 == pieces.len() || pieces[i + 1].start != pieces[i].start;
+        if last {
+            samples.push(Tensor::cat(&band.iter().collect::<Vec<_>>(), 2)?);
+            band.clear();
+        }
+    }
+    join(samples)
 }
 
 /// 2-D convolution (cross-correlation, as torch.nn.functional.conv2d).
@@ -312,12 +389,15 @@ fn conv2d_chunked(
     let mut out = if g.n == 0 {
         Tensor::zeros(&[0, g.o, g.ho, g.wo], DType::F32, x.device())?
     } else {
-        let mut parts = vec![];
-        for (start, n) in g.chunks(d, budget) {
-            let cols = im2col(d, &x.narrow(0, start, n)?, &g, op)?;
-            parts.push(wm.matmul(&cols)?.reshape(&[n, g.o, g.ho, g.wo])?);
-        }
-        join(parts)?
+        let pieces = g.pieces(d, budget);
+        let parts = pieces
+            .iter()
+            .map(|&pc| {
+                let cols = im2col(d, &x, &g, pc, op)?;
+                wm.matmul(&cols)?.reshape(&[pc.n, g.o, pc.rows, g.wo])
+            })
+            .collect::<Result<Vec<_>>>()?;
+        join_pieces(&g, &pieces, parts)?
     };
     if let Some(b) = bias {
         out = out.broadcast_add(&f32_compute(op, b)?.0.reshape(&[1, g.o, 1, 1])?)?;
@@ -377,18 +457,22 @@ fn conv2d_backward_chunked(
     let og = g.o / g.groups;
     let wt = w.reshape(&[1, g.groups, og, g.k()])?.transpose(2, 3)?;
     let mut grad_w: Option<Tensor> = None;
-    let mut grad_x = vec![];
-    for (start, n) in g.chunks(d, budget) {
-        let cols = im2col(d, &x.narrow(0, start, n)?, &g, op)?;
-        let gs = gout
-            .narrow(0, start, n)?
-            .reshape(&[n, g.groups, og, g.p()])?;
+    let mut grad_x: Vec<Tensor> = vec![];
+    let pieces = g.pieces(d, budget);
+    for (i, &pc) in pieces.iter().enumerate() {
+        let cols = im2col(d, &x, &g, pc, op)?;
+        let gs = rows_of(&gout, pc)?.reshape(&[pc.n, g.groups, og, pc.rows * g.wo])?;
         let gw = gs.matmul(&cols.transpose(2, 3)?)?.sum(&[0], false)?;
         grad_w = Some(match grad_w {
             Some(acc) => acc.add(&gw)?,
             None => gw,
         });
-        grad_x.push(col2im(d, &wt.matmul(&gs)?, &g, op)?);
+        let gx = col2im(d, &wt.matmul(&gs)?, &g, pc, op)?;
+        // Bands of one sample add up to its input gradient.
+        match grad_x.last_mut() {
+            Some(acc) if i > 0 && pieces[i - 1].start == pc.start => *acc = acc.add(&gx)?,
+            _ => grad_x.push(gx),
+        }
     }
     let dev = x.device().clone();
     let grad_x = if g.n == 0 {
@@ -494,10 +578,15 @@ fn conv_transpose2d_whole(
     let (w, _) = f32_compute(op, w)?;
     let og = g.o / g.groups;
     let wt = w.reshape(&[1, g.groups, og, g.k()])?.transpose(2, 3)?;
-    let mut parts = vec![];
-    for (start, n) in g.chunks(d, COLUMN_BYTES) {
-        let xs = x.narrow(0, start, n)?.reshape(&[n, g.groups, og, g.p()])?;
-        parts.push(col2im(d, &wt.matmul(&xs)?, &g, op)?);
+    let mut parts: Vec<Tensor> = vec![];
+    let pieces = g.pieces(d, COLUMN_BYTES);
+    for (i, &pc) in pieces.iter().enumerate() {
+        let xs = rows_of(&x, pc)?.reshape(&[pc.n, g.groups, og, pc.rows * g.wo])?;
+        let part = col2im(d, &wt.matmul(&xs)?, &g, pc, op)?;
+        match parts.last_mut() {
+            Some(acc) if i > 0 && pieces[i - 1].start == pc.start => *acc = acc.add(&part)?,
+            _ => parts.push(part),
+        }
     }
     let mut out = join(parts)?;
     if let Some(b) = bias {
@@ -560,17 +649,18 @@ fn conv_transpose2d_backward_whole(
     let wm = w.reshape(&[1, g.groups, og, g.k()])?;
     let mut grad_w: Option<Tensor> = None;
     let mut grad_x = vec![];
-    for (start, n) in g.chunks(d, COLUMN_BYTES) {
-        let cols = im2col(d, &gout.narrow(0, start, n)?, &g, op)?;
-        grad_x.push(wm.matmul(&cols)?.reshape(&[n, g.o, g.ho, g.wo])?);
-        let xs = x.narrow(0, start, n)?.reshape(&[n, g.groups, og, g.p()])?;
+    let pieces = g.pieces(d, COLUMN_BYTES);
+    for &pc in &pieces {
+        let cols = im2col(d, &gout, &g, pc, op)?;
+        grad_x.push(wm.matmul(&cols)?.reshape(&[pc.n, g.o, pc.rows, g.wo])?);
+        let xs = rows_of(&x, pc)?.reshape(&[pc.n, g.groups, og, pc.rows * g.wo])?;
         let gw = xs.matmul(&cols.transpose(2, 3)?)?.sum(&[0], false)?;
         grad_w = Some(match grad_w {
             Some(acc) => acc.add(&gw)?,
             None => gw,
         });
     }
-    let grad_x = join(grad_x)?;
+    let grad_x = join_pieces(&g, &pieces, grad_x)?;
     let grad_w = match grad_w {
         Some(gw) => gw.reshape(&[g.o, g.c / g.groups, g.kh, g.kw])?,
         None => Tensor::zeros(w.shape(), DType::F32, x.device())?,
@@ -599,27 +689,36 @@ mod tests {
         let b = Tensor::randn(3, 0.0, 1.0, &[6], DType::F32, &dev).unwrap();
         let args = ((2, 1), (1, 1), (1, 2), 2);
         let full = conv2d(&d, &x, &w, Some(&b), args.0, args.1, args.2, args.3).unwrap();
-        // A 1-byte budget forces one sample per chunk.
-        let chunked =
-            conv2d_chunked(&d, &x, &w, Some(&b), args.0, args.1, args.2, args.3, 1).unwrap();
-        assert_eq!(
-            full.to_vec::<f32>().unwrap(),
-            chunked.to_vec::<f32>().unwrap()
-        );
         let g = Tensor::randn(4, 0.0, 1.0, full.shape(), DType::F32, &dev).unwrap();
         let (gx, gw, gb) = conv2d_backward(&d, &x, &w, &g, args.0, args.1, args.2, args.3).unwrap();
-        let (cx, cw, cb) =
-            conv2d_backward_chunked(&d, &x, &w, &g, args.0, args.1, args.2, args.3, 1).unwrap();
-        assert_eq!(gx.to_vec::<f32>().unwrap(), cx.to_vec::<f32>().unwrap());
-        assert_eq!(gb.to_vec::<f32>().unwrap(), cb.to_vec::<f32>().unwrap());
-        // grad_w sums the chunks in another order.
-        for (a, b) in gw
-            .to_vec::<f32>()
-            .unwrap()
-            .iter()
-            .zip(cw.to_vec::<f32>().unwrap())
-        {
-            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "grad_w {a} vs {b}");
+        let close = |what: &str, a: &Tensor, b: &Tensor, tol: f32| {
+            let (a, b) = (a.to_vec::<f32>().unwrap(), b.to_vec::<f32>().unwrap());
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{what}: {x} vs {y}");
+            }
+        };
+        let geo = Geometry::new("t", x.shape(), w.shape(), args.0, args.1, args.2, args.3).unwrap();
+        let one_sample = geo.c * geo.kh * geo.kw * geo.p() * 4;
+        // One sample per chunk: the same products, bit for bit (grad_w sums in another order);
+        // a 1-byte budget: one band of output rows per chunk (the input gradient sums the bands).
+        for (budget, tol) in [(one_sample, 0.0), (1, 1e-5)] {
+            let pieces = geo.pieces(&d, budget);
+            assert_eq!(
+                pieces.len(),
+                if budget == 1 { 5 * geo.ho } else { 5 },
+                "{pieces:?}"
+            );
+            let chunked =
+                conv2d_chunked(&d, &x, &w, Some(&b), args.0, args.1, args.2, args.3, budget)
+                    .unwrap();
+            close("forward", &full, &chunked, tol);
+            let (cx, cw, cb) =
+                conv2d_backward_chunked(&d, &x, &w, &g, args.0, args.1, args.2, args.3, budget)
+                    .unwrap();
+            close("grad_x", &gx, &cx, tol);
+            close("grad_b", &gb, &cb, tol);
+            close("grad_w", &gw, &cw, 1e-5);
         }
     }
 }
