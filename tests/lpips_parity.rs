@@ -108,25 +108,42 @@ fn lpips_on_wgpu_matches_the_lpips_package_with_gradients() {
     let dev = Device::wgpu().unwrap_or_else(|e| {
         panic!("no wgpu adapter ({e}): install a Vulkan driver, e.g. mesa-vulkan-drivers")
     });
+    lpips_on_device_against_the_fixtures(&dev, "wgpu");
+}
+
+/// The same on a device whose per-binding limit is 1 MiB: VGG's first taps (1.5 MiB for the two
+/// 64×48 images), its im2col columns (7 MiB per image) and the larger weights of both trunks (up
+/// to 9.4 MB) are past it, so the convolutions run in chunks of samples, bands of output rows and
+/// output channels, and the ReLUs, pools and normalised differences in chunks too; the distances
+/// and gradients must match the fixtures as on the unsplit device.
+#[test]
+fn lpips_past_the_binding_limit_matches_the_lpips_package_with_gradients() {
+    let dev = lgaa_tensor::wgpu::WgpuDevice::with_binding_limit(1 << 20).unwrap_or_else(|e| {
+        panic!("no wgpu adapter ({e}): install a Vulkan driver, e.g. mesa-vulkan-drivers")
+    });
+    lpips_on_device_against_the_fixtures(&Device::Wgpu(dev), "wgpu, 1 MiB bindings");
+}
+
+fn lpips_on_device_against_the_fixtures(dev: &Device, label: &str) {
     let st = safetensors::load(fixtures_dir().join("lpips.safetensors"))
         .expect("run tests/reference/lpips_reference.py");
     let mut failures = vec![];
     for (trunk, net) in [(Trunk::AlexNet, "alex"), (Trunk::Vgg16, "vgg")] {
-        let m = load(trunk).to_device(&dev).unwrap();
+        let m = load(trunk).to_device(dev).unwrap();
         let name = format!("{net}_random");
         let get = |k: &str| st.get(&format!("{name}/{k}")).unwrap().clone();
-        let on = |k: &str| get(k).to_device(&dev).unwrap();
+        let on = |k: &str| get(k).to_device(dev).unwrap();
         let [d, gx, gy] = distance_and_grads(&m, on("in0"), on("in1"), on("up"));
         assert!(!d.device().is_cpu(), "{name}: the distance left the device");
         let cpu = |t: &Tensor| t.to_device(&Device::Cpu).unwrap();
         failures.extend(compare(
-            &format!("{name} distance (wgpu)"),
+            &format!("{name} distance ({label})"),
             &cpu(&d),
             &get("out"),
             2e-4,
         ));
         for (i, g) in [&gx, &gy].into_iter().enumerate() {
-            let (what, ours) = (format!("{name} grad{i} (wgpu)"), cpu(g));
+            let (what, ours) = (format!("{name} grad{i} ({label})"), cpu(g));
             let theirs = get(&format!("grad{i}"));
             // In VGG's first image one pre-activation of conv 12 is −2.3e-6 in the CPU order of
             // summation and +7.9e-6 in the GPU's, so that ReLU passes its gradient on the GPU only

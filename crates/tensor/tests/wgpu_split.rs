@@ -334,11 +334,81 @@ fn one_sample_convolutions_build_their_columns_in_bands_of_rows_like_the_cpu() {
 }
 
 #[test]
+fn one_sample_past_the_limit_splits_into_input_channels_like_the_cpu() {
+    // x [1, 3, 48, 48] is 27 KiB: its convolution sums chunks of input channels (the input and
+    // weight gradients are those chunks side by side).
+    let x = randn(110, &[1, 3, 48, 48]);
+    let w = randn(111, &[4, 3, 3, 3]);
+    let bias = randn(112, &[4]);
+    let g = randn(113, &[1, 4, 48, 48]);
+    let p = Conv2dParams {
+        padding: (1, 1),
+        ..Conv2dParams::default()
+    };
+    check("conv2d, one big sample", &[&x, &w, &bias, &g], ACC, |a| {
+        let y = a[0].conv2d(&a[1], Some(&a[2]), p).unwrap();
+        let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], &a[3], p, (true, true, true)).unwrap();
+        vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+    });
+    // Two samples of 18 KiB, as in a VGG block: channels, then samples, then bands of rows.
+    let x = randn(114, &[2, 8, 24, 24]);
+    let w = randn(115, &[8, 8, 3, 3]);
+    let g = randn(116, &[2, 8, 24, 24]);
+    check("conv2d, two big samples", &[&x, &w, &g], ACC, |a| {
+        let y = a[0].conv2d(&a[1], None, p).unwrap();
+        let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], &a[2], p, (true, true, true)).unwrap();
+        vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+    });
+}
+
+#[test]
+fn weights_past_the_limit_split_into_output_channels_like_the_cpu() {
+    // conv2d weight [48, 12, 3, 3] (20.7 KiB): chunks of output channels, the input gradients
+    // summed over them.
+    let x = randn(100, &[2, 12, 8, 8]);
+    let w = randn(101, &[48, 12, 3, 3]);
+    let bias = randn(102, &[48]);
+    let g = randn(103, &[2, 48, 8, 8]);
+    let p = Conv2dParams {
+        padding: (1, 1),
+        ..Conv2dParams::default()
+    };
+    check("conv2d, big weight", &[&x, &w, &bias, &g], ACC, |a| {
+        let y = a[0].conv2d(&a[1], Some(&a[2]), p).unwrap();
+        let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], &a[3], p, (true, true, true)).unwrap();
+        vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+    });
+    // conv_transpose2d weight [12, 48, 3, 3] (output channels in dim 1).
+    let wt = randn(104, &[12, 48, 3, 3]);
+    let pt = ConvTranspose2dParams {
+        padding: (1, 1),
+        ..ConvTranspose2dParams::default()
+    };
+    check(
+        "conv_transpose2d, big weight",
+        &[&x, &wt, &bias, &g],
+        ACC,
+        |a| {
+            let y = a[0].conv_transpose2d(&a[1], Some(&a[2]), pt).unwrap();
+            let (gx, gw, gb) =
+                conv_transpose2d_backward(&a[0], &a[1], &a[3], pt, (true, true, true)).unwrap();
+            vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+        },
+    );
+    // A linear layer's weight [64, 96] (24 KiB) under a batched input: chunks of its columns.
+    let xa = randn(105, &[3, 10, 64]);
+    let wl = randn(106, &[64, 96]);
+    check("matmul, big weight", &[&xa, &wl], ACC, |a| {
+        vec![a[0].matmul(&a[1]).unwrap()]
+    });
+}
+
+#[test]
 fn a_slice_that_cannot_split_further_reports_the_limit_by_name() {
-    // One sample whose input alone is past the limit: conv2d splits samples and bands of output
-    // rows, not a sample's input.
-    let x = up(&randn(97, &[1, 3, 48, 48]));
-    let w = up(&randn(98, &[3, 3, 3, 3]));
+    // One sample of one channel past the limit: conv2d splits samples, input and output channels
+    // and bands of output rows, not a channel's plane.
+    let x = up(&randn(97, &[1, 1, 80, 80]));
+    let w = up(&randn(98, &[3, 1, 3, 3]));
     let e = x
         .conv2d(&w, None, Conv2dParams::default())
         .unwrap_err()

@@ -3,7 +3,7 @@
 //! compute in f32; the log-sum-exp is f32. The backward (shaders/attention_bwd.wgsl) recomputes the
 //! probabilities from that log-sum-exp.
 
-use super::split::{outer_dim, outputs, split, Join};
+use super::split::{outer_dim, outputs, split_rec, Join};
 use super::{f32_compute, storage, tensor, u32_of};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::{ATTENTION, ATTENTION_BWD};
@@ -57,10 +57,16 @@ pub fn sdpa_fwd(
 ) -> Result<(Tensor, Tensor)> {
     let (dim, ins) = heads_split(q, &[q, k, v]);
     let j = Join::Cat(dim.unwrap_or(0));
-    let out = split(d, "sdpa", &ins, &[j, j], |a| {
-        let (o, lse) = sdpa_fwd_whole(d, &a[0], &a[1], &a[2], scale, causal)?;
-        Ok(vec![o, lse])
-    })?;
+    let run = |whole: bool| {
+        move |a: &[Tensor]| {
+            let (o, lse) = match whole {
+                true => sdpa_fwd_whole(d, &a[0], &a[1], &a[2], scale, causal)?,
+                false => sdpa_fwd(d, &a[0], &a[1], &a[2], scale, causal)?,
+            };
+            Ok(vec![o, lse])
+        }
+    };
+    let out = split_rec(d, "sdpa", &ins, &[j, j], &run(true), &run(false))?;
     let [o, lse] = outputs("sdpa", out)?;
     Ok((o, lse))
 }
@@ -207,11 +213,25 @@ pub fn sdpa_backward(
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let (dim, ins) = heads_split(q, &[q, k, v, out, lse, grad_out]);
     let j = Join::Cat(dim.unwrap_or(0));
-    let r = split(d, "sdpa_backward", &ins, &[j, j, j], |a| {
-        let (dq, dk, dv) =
-            sdpa_backward_whole(d, &a[0], &a[1], &a[2], &a[3], &a[4], &a[5], scale, causal)?;
-        Ok(vec![dq, dk, dv])
-    })?;
+    let run = |whole: bool| {
+        move |a: &[Tensor]| {
+            let f = if whole {
+                sdpa_backward_whole
+            } else {
+                sdpa_backward
+            };
+            let (dq, dk, dv) = f(d, &a[0], &a[1], &a[2], &a[3], &a[4], &a[5], scale, causal)?;
+            Ok(vec![dq, dk, dv])
+        }
+    };
+    let r = split_rec(
+        d,
+        "sdpa_backward",
+        &ins,
+        &[j, j, j],
+        &run(true),
+        &run(false),
+    )?;
     let [dq, dk, dv] = outputs("sdpa_backward", r)?;
     Ok((dq, dk, dv))
 }

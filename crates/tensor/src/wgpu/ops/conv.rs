@@ -6,7 +6,7 @@
 //! are built for a chunk of samples at a time to bound their memory. Past the binding limit, the
 //! whole op runs on chunks of samples (`split`), the weight and bias gradients summed over them.
 
-use super::split::{outputs, split, split1, Join};
+use super::split::{outputs, over_limit, split, split1, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of, ELEM_WG};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::CONV2D;
@@ -138,10 +138,10 @@ impl Geometry {
         self.ho * self.wo
     }
 
-    /// Pieces whose columns fit `budget` bytes (and the adapter's binding limit): runs of whole
-    /// samples, or, when one sample's columns do not fit, bands of its output rows.
+    /// Pieces whose columns and outputs fit `budget` bytes (and the adapter's binding limit): runs
+    /// of whole samples, or, when one sample's do not fit, bands of its output rows.
     fn pieces(&self, d: &WgpuDevice, budget: usize) -> Vec<Piece> {
-        let row = (self.c * self.kh * self.kw * self.wo * 4).max(1);
+        let row = ((self.c * self.kh * self.kw).max(self.o) * self.wo * 4).max(1);
         let per_sample = row * self.ho;
         let budget = budget.min(d.binding_limit() as usize);
         if per_sample <= budget || self.ho <= 1 {
@@ -314,11 +314,71 @@ pub fn conv2d(
     dilation: (usize, usize),
     groups: usize,
 ) -> Result<Tensor> {
+    if groups == 1 && over_limit(d, &[w]) {
+        // A weight past the limit: chunks of output channels, each a convolution of its own.
+        let ins = by_out_channels(x, w, 0, bias);
+        return split1(d, "conv2d", &ins, Join::Cat(1), |a| {
+            conv2d(d, &a[0], &a[1], a.get(2), stride, padding, dilation, 1)
+        });
+    }
+    if groups == 1 && sample_past_limit(d, x) {
+        // One sample past the limit: chunks of input channels, whose convolutions add up.
+        let ins = [(x, Some(1)), (w, Some(1))];
+        let out = split1(d, "conv2d", &ins, Join::Sum, |a| {
+            conv2d(d, &a[0], &a[1], None, stride, padding, dilation, 1)
+        })?;
+        return match bias {
+            Some(b) => out.broadcast_add(&b.reshape(&[1, b.numel(), 1, 1])?),
+            None => Ok(out),
+        };
+    }
     let ins = conv_inputs(x, w, bias);
     split1(d, "conv2d", &ins, Join::Cat(0), |a| {
         let (x, w, b) = (&a[0], &a[1], a.get(2));
         conv2d_chunked(d, x, w, b, stride, padding, dilation, groups, COLUMN_BYTES)
     })
+}
+
+/// Whether one sample of `x` [N, C, H, W] (C > 1) is past the binding limit, so that splitting
+/// samples cannot help and input channels must be split.
+fn sample_past_limit(d: &WgpuDevice, x: &Tensor) -> bool {
+    let s = x.shape();
+    s.len() == 4
+        && s[1] > 1
+        && (s[1] * s[2] * s[3] * x.dtype().size_in_bytes()) as u64 > d.binding_limit()
+}
+
+/// The inputs of a convolution for [`split`] over output channels: `x` whole, `w` split along
+/// `dim` (its output channels) and the bias along its one dim.
+fn by_out_channels<'a>(
+    x: &'a Tensor,
+    w: &'a Tensor,
+    dim: usize,
+    bias: Option<&'a Tensor>,
+) -> Vec<(&'a Tensor, Option<usize>)> {
+    let mut ins = vec![(x, None), (w, Some(dim))];
+    ins.extend(bias.map(|b| (b, Some(0))));
+    ins
+}
+
+/// A convolution backward through [`split`] over output channels (a weight past the limit): the
+/// weight (its output channels at `dim`) and `grad_out` split, the input gradients summed, the
+/// weight and bias gradients concatenated.
+fn backward_by_out_channels(
+    d: &WgpuDevice,
+    op: &'static str,
+    (x, w, grad_out): (&Tensor, &Tensor, &Tensor),
+    dim: usize,
+    f: impl Fn(&Tensor, &Tensor, &Tensor) -> Result<(Tensor, Tensor, Tensor)>,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let ins = [(x, None), (w, Some(dim)), (grad_out, Some(1))];
+    let joins = [Join::Sum, Join::Cat(dim), Join::Cat(0)];
+    let out = split(d, op, &ins, &joins, |a| {
+        let (gx, gw, gb) = f(&a[0], &a[1], &a[2])?;
+        Ok(vec![gx, gw, gb])
+    })?;
+    let [gx, gw, gb] = outputs(op, out)?;
+    Ok((gx, gw, gb))
 }
 
 /// The inputs of a convolution for [`split`]: `x` split along its samples, `w` (and the bias)
@@ -418,6 +478,26 @@ pub fn conv2d_backward(
     dilation: (usize, usize),
     groups: usize,
 ) -> Result<(Tensor, Tensor, Tensor)> {
+    if groups == 1 && over_limit(d, &[w]) {
+        let op = "conv2d_backward";
+        return backward_by_out_channels(d, op, (x, w, grad_out), 0, |x, w, g| {
+            conv2d_backward(d, x, w, g, stride, padding, dilation, 1)
+        });
+    }
+    if groups == 1 && sample_past_limit(d, x) {
+        // Chunks of input channels: their input and weight gradients side by side; the bias
+        // gradient from the output gradient alone.
+        let op = "conv2d_backward";
+        let ins = [(x, Some(1)), (w, Some(1)), (grad_out, None)];
+        let out = split(d, op, &ins, &[Join::Cat(1), Join::Cat(1)], |a| {
+            let (gx, gw, _) =
+                conv2d_backward(d, &a[0], &a[1], &a[2], stride, padding, dilation, 1)?;
+            Ok(vec![gx, gw])
+        })?;
+        let [gx, gw] = outputs(op, out)?;
+        let gb = grad_out.sum(&[0, 2, 3], false)?;
+        return Ok((gx, gw, gb));
+    }
     split_conv_backward(d, "conv2d_backward", x, w, grad_out, |x, w, g| {
         conv2d_backward_chunked(d, x, w, g, stride, padding, dilation, groups, COLUMN_BYTES)
     })
@@ -538,6 +618,22 @@ pub fn conv_transpose2d(
     groups: usize,
     out_hw: (usize, usize),
 ) -> Result<Tensor> {
+    if groups == 1 && over_limit(d, &[w]) {
+        let ins = by_out_channels(x, w, 1, bias);
+        return split1(d, "conv_transpose2d", &ins, Join::Cat(1), |a| {
+            conv_transpose2d(
+                d,
+                &a[0],
+                &a[1],
+                a.get(2),
+                stride,
+                padding,
+                dilation,
+                1,
+                out_hw,
+            )
+        });
+    }
     let ins = conv_inputs(x, w, bias);
     split1(d, "conv_transpose2d", &ins, Join::Cat(0), |a| {
         let (x, w, b) = (&a[0], &a[1], a.get(2));
@@ -611,6 +707,12 @@ pub fn conv_transpose2d_backward(
     groups: usize,
     out_hw: (usize, usize),
 ) -> Result<(Tensor, Tensor, Tensor)> {
+    if groups == 1 && over_limit(d, &[w]) {
+        let op = "conv_transpose2d_backward";
+        return backward_by_out_channels(d, op, (x, w, grad_out), 1, |x, w, g| {
+            conv_transpose2d_backward(d, x, w, g, stride, padding, dilation, 1, out_hw)
+        });
+    }
     split_conv_backward(d, "conv_transpose2d_backward", x, w, grad_out, |x, w, g| {
         conv_transpose2d_backward_whole(d, x, w, g, stride, padding, dilation, groups, out_hw)
     })

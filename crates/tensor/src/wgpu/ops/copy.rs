@@ -1,6 +1,6 @@
 //! Data movement (shaders/copy.wgsl): host transfers, `contiguous`, `to_dtype` and `cat`.
 
-use super::split::{cat_by_copies, outer_dim, split1, Join};
+use super::split::{cat_by_copies, outer_dim, split1_rec, Join};
 use super::{elementwise_params, f32_compute, kind, storage, tensor, ELEM_WG};
 use crate::layout::contiguous_strides;
 use crate::wgpu::device::Bind;
@@ -35,9 +35,14 @@ pub fn download(d: &WgpuDevice, t: &Tensor) -> Result<Tensor> {
 /// Strided gather into a new contiguous buffer of dtype `dst`, converting on the way.
 fn gather(d: &WgpuDevice, t: &Tensor, dst: DType, op: &'static str) -> Result<Tensor> {
     let k = outer_dim(t.shape(), &[]);
-    split1(d, op, &[(t, k)], Join::Cat(k.unwrap_or(0)), |a| {
-        gather_whole(d, &a[0], dst, op)
-    })
+    split1_rec(
+        d,
+        op,
+        &[(t, k)],
+        Join::Cat(k.unwrap_or(0)),
+        |a| gather_whole(d, &a[0], dst, op),
+        |a| gather(d, &a[0], dst, op),
+    )
 }
 
 fn gather_whole(d: &WgpuDevice, t: &Tensor, dst: DType, op: &'static str) -> Result<Tensor> {

@@ -2,7 +2,7 @@
 //! shaders/binary.wgsl). Inputs may be strided or broadcast views; outputs are contiguous f32,
 //! narrowed back to the input dtype.
 
-use super::split::{outer_dim, outputs, split, split1, Join};
+use super::split::{outer_dim, outputs, split1_rec, split_rec, Join};
 use super::{elementwise_params, f32_compute, storage, tensor, ELEM_WG};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::{BINARY, UNARY};
@@ -63,9 +63,14 @@ fn same_shape(op: &'static str, a: &Tensor, b: &Tensor) -> Result<()> {
 
 pub fn unary(d: &WgpuDevice, t: &Tensor, op: UnaryOp) -> Result<Tensor> {
     let k = outer_dim(t.shape(), &[]);
-    split1(d, op.name(), &[(t, k)], Join::Cat(k.unwrap_or(0)), |a| {
-        unary_whole(d, &a[0], op)
-    })
+    split1_rec(
+        d,
+        op.name(),
+        &[(t, k)],
+        Join::Cat(k.unwrap_or(0)),
+        |a| unary_whole(d, &a[0], op),
+        |a| unary(d, &a[0], op),
+    )
 }
 
 fn unary_whole(d: &WgpuDevice, t: &Tensor, op: UnaryOp) -> Result<Tensor> {
@@ -93,12 +98,13 @@ fn unary_whole(d: &WgpuDevice, t: &Tensor, op: UnaryOp) -> Result<Tensor> {
 pub fn unary_backward(d: &WgpuDevice, t: &Tensor, op: UnaryOp, grad: &Tensor) -> Result<Tensor> {
     same_shape(op.name(), t, grad)?;
     let k = outer_dim(t.shape(), &[]);
-    split1(
+    split1_rec(
         d,
         op.name(),
         &[(t, k), (grad, k)],
         Join::Cat(k.unwrap_or(0)),
         |a| unary_backward_whole(d, &a[0], op, &a[1]),
+        |a| unary_backward(d, &a[0], op, &a[1]),
     )
 }
 
@@ -128,12 +134,13 @@ fn unary_backward_whole(d: &WgpuDevice, t: &Tensor, op: UnaryOp, grad: &Tensor) 
 pub fn binary(d: &WgpuDevice, a: &Tensor, b: &Tensor, op: BinaryOp) -> Result<Tensor> {
     same_shape(op.name(), a, b)?;
     let k = outer_dim(a.shape(), &[]);
-    split1(
+    split1_rec(
         d,
         op.name(),
         &[(a, k), (b, k)],
         Join::Cat(k.unwrap_or(0)),
         |x| binary_whole(d, &x[0], &x[1], op),
+        |x| binary(d, &x[0], &x[1], op),
     )
 }
 
@@ -170,10 +177,17 @@ pub fn binary_backward(
     same_shape(op.name(), a, grad)?;
     let k = outer_dim(a.shape(), &[]);
     let j = Join::Cat(k.unwrap_or(0));
-    let g = split(d, op.name(), &[(a, k), (b, k), (grad, k)], &[j, j], |x| {
-        let (ga, gb) = binary_backward_whole(d, &x[0], &x[1], op, &x[2])?;
-        Ok(vec![ga, gb])
-    })?;
+    let run = |whole: bool| {
+        move |x: &[Tensor]| {
+            let (ga, gb) = match whole {
+                true => binary_backward_whole(d, &x[0], &x[1], op, &x[2])?,
+                false => binary_backward(d, &x[0], &x[1], op, &x[2])?,
+            };
+            Ok(vec![ga, gb])
+        }
+    };
+    let ins = [(a, k), (b, k), (grad, k)];
+    let g = split_rec(d, op.name(), &ins, &[j, j], &run(true), &run(false))?;
     let [ga, gb] = outputs(op.name(), g)?;
     Ok((ga, gb))
 }

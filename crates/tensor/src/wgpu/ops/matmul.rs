@@ -1,7 +1,7 @@
 //! Batched matmul with broadcast batch dims (shaders/matmul.wgsl): 64×64 tiles with 4×4 register
 //! blocks, or one invocation per output for skinny products.
 
-use super::split::{outer_dim, split1, Join};
+use super::split::{outer_dim, over_limit, split1, split1_rec, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of, ELEM_WG};
 use crate::layout::numel;
 use crate::wgpu::device::Bind;
@@ -56,8 +56,9 @@ fn batch_dims(batch: &[usize], sa: &[usize], sb: &[usize]) -> Vec<(usize, usize,
 }
 
 /// `[…, m, k] @ […, k, n]` with the batch dims `batch` (shapes checked by `Tensor::matmul`).
-/// Past the binding limit, the products run in chunks of the batch, or of the rows of `a` (the
-/// columns of `b` for a single row) when there is one product.
+/// Past the binding limit, the products run in chunks of the columns of a 2-D `b` too big to bind,
+/// else of the batch, or of the rows of `a` (the columns of `b` for a single row) when there is
+/// one product.
 pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result<Tensor> {
     let (ra, rb) = (a.rank(), b.rank());
     if ra < 2 || rb < 2 {
@@ -72,27 +73,46 @@ pub fn matmul(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result
         return matmul_whole(d, a, b, batch);
     };
     let nb = batch.len();
-    if let Some(j) = outer_dim(batch, &[]) {
+    if rb == 2 && n > 1 && over_limit(d, &[b]) {
+        // A weight past the limit: chunks of its columns, each a product of its own.
         return split1(
+            d,
+            "matmul",
+            &[(a, None), (b, Some(1))],
+            Join::Cat(nb + 1),
+            |x| matmul(d, &x[0], &x[1], batch),
+        );
+    }
+    if let Some(j) = outer_dim(batch, &[]) {
+        let chunk_batch = |x: &[Tensor]| {
+            let mut bt = batch.to_vec();
+            bt[j] = x[0].shape()[j];
+            bt
+        };
+        return split1_rec(
             d,
             "matmul",
             &[(&fa, Some(j)), (&fb, Some(j))],
             Join::Cat(j),
-            |x| {
-                let mut bt = batch.to_vec();
-                bt[j] = x[0].shape()[j];
-                matmul_whole(d, &x[0], &x[1], &bt)
-            },
+            |x| matmul_whole(d, &x[0], &x[1], &chunk_batch(x)),
+            |x| matmul(d, &x[0], &x[1], &chunk_batch(x)),
         );
     }
-    let (ins, at) = if m > 1 {
+    // One product: chunks of the rows of `a`, or of the columns of `b` when `b` is what does not
+    // fit (then `a` may split in turn).
+    let (ins, at) = if m > 1 && !(n > 1 && over_limit(d, &[&fb])) {
         ([(&fa, Some(nb)), (&fb, None)], nb)
     } else {
         ([(&fa, None), (&fb, Some(nb + 1))], nb + 1)
     };
-    split1(d, "matmul", &ins, Join::Cat(at), |x| {
-        matmul_whole(d, &x[0], &x[1], batch)
-    })
+    split1_rec(
+        d,
+        "matmul",
+        &ins,
+        Join::Cat(at),
+        |x| matmul_whole(d, &x[0], &x[1], batch),
+        |x| matmul(d, &x[0], &x[1], batch),
+    )
 }
 
 fn matmul_whole(d: &WgpuDevice, a: &Tensor, b: &Tensor, batch: &[usize]) -> Result<Tensor> {

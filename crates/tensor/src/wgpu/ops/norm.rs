@@ -3,7 +3,7 @@
 //! the blocks. Half inputs compute in f32; the statistics are f32 (as the CPU's for half inputs).
 
 use super::reduce::lanes;
-use super::split::{outer_dim, outputs, split, Join};
+use super::split::{outer_dim, outputs, split_rec, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::NORM;
@@ -212,37 +212,46 @@ fn affine_of(a: &[Tensor], at: usize, w: bool, b: bool) -> (Option<&Tensor>, Opt
     (w.then(|| &a[at]), b.then(|| &a[at + w as usize]))
 }
 
-/// Runs a norm forward (three outputs, all split along `k`) through [`split`].
+/// Runs a norm forward (three outputs, all split along `k`) through [`split_rec`]; `f` takes the
+/// inputs and whether it runs the direct path (else a chunk's).
 fn split_forward(
     d: &WgpuDevice,
     op: &'static str,
     ins: &[(&Tensor, Option<usize>)],
     k: Option<usize>,
-    f: impl Fn(&[Tensor]) -> Result<(Tensor, Tensor, Tensor)>,
+    f: impl Fn(&[Tensor], bool) -> Result<(Tensor, Tensor, Tensor)>,
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let j = Join::Cat(k.unwrap_or(0));
-    let out = split(d, op, ins, &[j, j, j], |a| {
-        let (y, m, r) = f(a)?;
-        Ok(vec![y, m, r])
-    })?;
+    let run = |direct: bool| {
+        let f = &f;
+        move |a: &[Tensor]| {
+            let (y, m, r) = f(a, direct)?;
+            Ok(vec![y, m, r])
+        }
+    };
+    let out = split_rec(d, op, ins, &[j, j, j], &run(true), &run(false))?;
     let [y, m, r] = outputs(op, out)?;
     Ok((y, m, r))
 }
 
 /// Runs a norm backward (input gradient split along `k`, parameter gradients summed) through
-/// [`split`].
+/// [`split_rec`]; `f` as for [`split_forward`].
 fn split_backward(
     d: &WgpuDevice,
     op: &'static str,
     ins: &[(&Tensor, Option<usize>)],
     k: Option<usize>,
-    f: impl Fn(&[Tensor]) -> Result<NormGrads>,
+    f: impl Fn(&[Tensor], bool) -> Result<NormGrads>,
 ) -> Result<NormGrads> {
     let joins = [Join::Cat(k.unwrap_or(0)), Join::Sum, Join::Sum];
-    let out = split(d, op, ins, &joins, |a| {
-        let g = f(a)?;
-        Ok(vec![g.grad_input, g.grad_weight, g.grad_bias])
-    })?;
+    let run = |direct: bool| {
+        let f = &f;
+        move |a: &[Tensor]| {
+            let g = f(a, direct)?;
+            Ok(vec![g.grad_input, g.grad_weight, g.grad_bias])
+        }
+    };
+    let out = split_rec(d, op, ins, &joins, &run(true), &run(false))?;
     let [grad_input, grad_weight, grad_bias] = outputs(op, out)?;
     Ok(NormGrads {
         grad_input,
@@ -264,7 +273,7 @@ pub fn group_norm(
     let k = (x.shape()[0] > 1).then_some(0);
     let ins = norm_inputs(x, k, weight, bias);
     let (hw, hb) = (weight.is_some(), bias.is_some());
-    split_forward(d, "group_norm", &ins, k, |a| {
+    split_forward(d, "group_norm", &ins, k, |a, _| {
         let (w, b) = affine_of(a, 1, hw, hb);
         group_norm_whole(d, &a[0], groups, w, b, eps)
     })
@@ -311,7 +320,7 @@ pub fn group_norm_backward(
     let mut ins = vec![(x, k), (mean, k), (rstd, k), (grad_out, k)];
     ins.extend(weight.map(|w| (w, None)));
     let hw = weight.is_some();
-    split_backward(d, "group_norm_backward", &ins, k, |a| {
+    split_backward(d, "group_norm_backward", &ins, k, |a, _| {
         let (w, _) = affine_of(a, 4, hw, false);
         group_norm_backward_whole(d, &a[0], w, &a[1], &a[2], &a[3], groups)
     })
@@ -393,10 +402,13 @@ pub fn layer_norm(
     let k = outer_dim(x.shape(), &normalised);
     let ins = norm_inputs(x, k, weight, bias);
     let (hw, hb) = (weight.is_some(), bias.is_some());
-    split_forward(d, "layer_norm", &ins, k, |a| {
+    split_forward(d, "layer_norm", &ins, k, |a, direct| {
         let (w, b) = affine_of(a, 1, hw, hb);
         let lead = &a[0].shape()[..lead.len()];
-        layer_norm_whole(d, &a[0], len, lead, w, b, eps)
+        match direct {
+            true => layer_norm_whole(d, &a[0], len, lead, w, b, eps),
+            false => layer_norm(d, &a[0], len, lead, w, b, eps),
+        }
     })
 }
 
@@ -440,9 +452,14 @@ pub fn layer_norm_backward(
     let mut ins = vec![(x, k), (mean, k), (rstd, k), (grad_out, k)];
     ins.extend(weight.map(|w| (w, None)));
     let hw = weight.is_some();
-    split_backward(d, "layer_norm_backward", &ins, k, |a| {
+    split_backward(d, "layer_norm_backward", &ins, k, |a, direct| {
         let (w, _) = affine_of(a, 4, hw, false);
-        layer_norm_backward_whole(d, &a[0], w, &a[1], &a[2], &a[3], len, param_shape)
+        let f = if direct {
+            layer_norm_backward_whole
+        } else {
+            layer_norm_backward
+        };
+        f(d, &a[0], w, &a[1], &a[2], &a[3], len, param_shape)
     })
 }
 

@@ -1,7 +1,7 @@
 //! Reductions over any axes and softmax / log-softmax with their fused backward
 //! (shaders/reduce.wgsl): a power-of-two group of lanes per row, tree reduction in workgroup memory.
 
-use super::split::{outer_dim, over_limit, split1, Join};
+use super::split::{outer_dim, over_limit, split1, split1_rec, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of};
 use crate::ops::reduce::ReduceOp;
 use crate::wgpu::device::Bind;
@@ -96,9 +96,14 @@ pub fn reduce(
     if let Some(k) = outer_dim(t.shape(), axes) {
         let before = axes.iter().filter(|&&a| a < k).count();
         let out_k = if keepdim { k } else { k - before };
-        return split1(d, name, &[(t, Some(k))], Join::Cat(out_k), |a| {
-            reduce_whole(d, &a[0], op, axes, keepdim)
-        });
+        return split1_rec(
+            d,
+            name,
+            &[(t, Some(k))],
+            Join::Cat(out_k),
+            |a| reduce_whole(d, &a[0], op, axes, keepdim),
+            |a| reduce(d, &a[0], op, axes, keepdim),
+        );
     }
     let k = outer_dim(t.shape(), &[]);
     let (x, dt) = f32_compute(name, t)?;
@@ -199,9 +204,14 @@ fn softmax_rows(name: &'static str, shape: &[usize], axis: usize) -> Result<(usi
 pub fn softmax(d: &WgpuDevice, t: &Tensor, axis: usize, log: bool) -> Result<Tensor> {
     let name = if log { "log_softmax" } else { "softmax" };
     let k = outer_dim(t.shape(), &[axis]);
-    split1(d, name, &[(t, k)], Join::Cat(k.unwrap_or(0)), |a| {
-        softmax_whole(d, &a[0], axis, log)
-    })
+    split1_rec(
+        d,
+        name,
+        &[(t, k)],
+        Join::Cat(k.unwrap_or(0)),
+        |a| softmax_whole(d, &a[0], axis, log),
+        |a| softmax(d, &a[0], axis, log),
+    )
 }
 
 fn softmax_whole(d: &WgpuDevice, t: &Tensor, axis: usize, log: bool) -> Result<Tensor> {
@@ -245,12 +255,13 @@ pub fn softmax_backward(
         ));
     }
     let k = outer_dim(y.shape(), &[axis]);
-    split1(
+    split1_rec(
         d,
         name,
         &[(y, k), (grad, k)],
         Join::Cat(k.unwrap_or(0)),
         |a| softmax_backward_whole(d, &a[0], &a[1], axis, log, name),
+        |a| softmax_backward(d, &a[0], &a[1], axis, log),
     )
 }
 

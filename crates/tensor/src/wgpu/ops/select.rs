@@ -2,7 +2,7 @@
 //! f32 and u32 are read as raw words (u32 compares as integers, so values past 2^24 stay exact);
 //! f16/bf16 are widened to f32 first, which is exact, and `where` narrows its result back.
 
-use super::split::{outer_dim, split1, Join};
+use super::split::{outer_dim, split1_rec, Join};
 use super::{elementwise_params, f32_compute, storage, tensor, ELEM_WG};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::SELECT;
@@ -31,12 +31,13 @@ fn cmp_code(op: CmpOp) -> u32 {
 /// `(a op b)` as a u32 0/1 mask; `a` and `b` have one dtype and shape (validated by the caller).
 pub fn cmp(d: &WgpuDevice, a: &Tensor, b: &Tensor, op: CmpOp) -> Result<Tensor> {
     let k = outer_dim(a.shape(), &[]);
-    split1(
+    split1_rec(
         d,
         "cmp",
         &[(a, k), (b, k)],
         Join::Cat(k.unwrap_or(0)),
         |x| cmp_whole(d, &x[0], &x[1], op),
+        |x| cmp(d, &x[0], &x[1], op),
     )
 }
 
@@ -67,9 +68,14 @@ fn cmp_whole(d: &WgpuDevice, a: &Tensor, b: &Tensor, op: CmpOp) -> Result<Tensor
 pub fn where_cond(d: &WgpuDevice, cond: &Tensor, a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let k = outer_dim(a.shape(), &[]);
     let ins = [(cond, k), (a, k), (b, k)];
-    split1(d, "where", &ins, Join::Cat(k.unwrap_or(0)), |x| {
-        where_whole(d, &x[0], &x[1], &x[2])
-    })
+    split1_rec(
+        d,
+        "where",
+        &ins,
+        Join::Cat(k.unwrap_or(0)),
+        |x| where_whole(d, &x[0], &x[1], &x[2]),
+        |x| where_cond(d, &x[0], &x[1], &x[2]),
+    )
 }
 
 fn where_whole(d: &WgpuDevice, cond: &Tensor, a: &Tensor, b: &Tensor) -> Result<Tensor> {
@@ -118,9 +124,14 @@ fn where_whole(d: &WgpuDevice, cond: &Tensor, a: &Tensor, b: &Tensor) -> Result<
 pub fn argmax(d: &WgpuDevice, x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor> {
     let k = outer_dim(x.shape(), &[axis]);
     let out_k = k.map(|k| if !keepdim && k > axis { k - 1 } else { k });
-    split1(d, "argmax", &[(x, k)], Join::Cat(out_k.unwrap_or(0)), |a| {
-        argmax_whole(d, &a[0], axis, keepdim)
-    })
+    split1_rec(
+        d,
+        "argmax",
+        &[(x, k)],
+        Join::Cat(out_k.unwrap_or(0)),
+        |a| argmax_whole(d, &a[0], axis, keepdim),
+        |a| argmax(d, &a[0], axis, keepdim),
+    )
 }
 
 fn argmax_whole(d: &WgpuDevice, x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor> {

@@ -53,11 +53,30 @@ pub(crate) fn split(
     joins: &[Join],
     f: impl Fn(&[Tensor]) -> Result<Vec<Tensor>>,
 ) -> Result<Vec<Tensor>> {
-    let whole: Vec<Tensor> = inputs.iter().map(|(t, _)| (*t).clone()).collect();
+    split_rec(d, op, inputs, joins, &f, &f)
+}
+
+/// [`split`] with the direct path `direct` and the chunks' own path `chunk`: an op whose chunks
+/// may need splitting along another dim passes itself as `chunk` (each level narrows a dim, so
+/// the recursion ends) and its kernels as `direct`.
+pub(crate) fn split_rec(
+    d: &WgpuDevice,
+    op: &'static str,
+    inputs: &[(&Tensor, Option<usize>)],
+    joins: &[Join],
+    direct: &dyn Fn(&[Tensor]) -> Result<Vec<Tensor>>,
+    chunk: &dyn Fn(&[Tensor]) -> Result<Vec<Tensor>>,
+) -> Result<Vec<Tensor>> {
+    let f = direct;
     let ts: Vec<&Tensor> = inputs.iter().map(|(t, _)| *t).collect();
-    // An input past the limit fails the direct path for sure: go straight to chunks.
+    // A view of a big buffer whose own elements fit is copied out; an input still past the limit
+    // fails the direct path for sure: go straight to chunks.
+    let whole = ts
+        .iter()
+        .map(|t| local(d, op, t))
+        .collect::<Result<Vec<_>>>()?;
     let mut direct_err = None;
-    if !over_limit(d, &ts) {
+    if !over_limit(d, &whole.iter().collect::<Vec<_>>()) {
         match f(&whole) {
             Err(e @ Error::BindingLimit { .. }) => direct_err = Some(e),
             r => return r,
@@ -83,15 +102,17 @@ pub(crate) fn split(
         };
     };
     let limit = d.binding_limit().max(1);
+    // The most bytes a split input's view covers.
     let biggest = inputs
         .iter()
-        .map(|(t, _)| buffer_bytes(t))
+        .filter(|(_, dim)| dim.is_some())
+        .map(|(t, _)| buffer_bytes(t).min((t.numel() * t.dtype().size_in_bytes()) as u64))
         .max()
         .unwrap_or(0);
     let mut chunks = (biggest.div_ceil(limit) as usize).clamp(2, extent);
     loop {
         let step = extent.div_ceil(chunks);
-        match run_chunks(d, op, inputs, step, extent, &f) {
+        match run_chunks(d, op, inputs, step, extent, chunk) {
             Ok(parts) => return join(d, op, parts, joins),
             Err(e @ Error::BindingLimit { .. }) if step == 1 => return Err(e),
             Err(Error::BindingLimit { .. }) => chunks = (chunks * 2).min(extent),
@@ -122,13 +143,28 @@ pub(crate) fn split1(
     Ok(out.remove(0))
 }
 
+/// [`split_rec`] for a one-output op.
+pub(crate) fn split1_rec(
+    d: &WgpuDevice,
+    op: &'static str,
+    inputs: &[(&Tensor, Option<usize>)],
+    join: Join,
+    direct: impl Fn(&[Tensor]) -> Result<Tensor>,
+    chunk: impl Fn(&[Tensor]) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let direct = |a: &[Tensor]| Ok(vec![direct(a)?]);
+    let chunk = |a: &[Tensor]| Ok(vec![chunk(a)?]);
+    let mut out = split_rec(d, op, inputs, &[join], &direct, &chunk)?;
+    Ok(out.remove(0))
+}
+
 fn run_chunks(
     d: &WgpuDevice,
     op: &'static str,
     inputs: &[(&Tensor, Option<usize>)],
     step: usize,
     extent: usize,
-    f: &impl Fn(&[Tensor]) -> Result<Vec<Tensor>>,
+    f: &dyn Fn(&[Tensor]) -> Result<Vec<Tensor>>,
 ) -> Result<Vec<Vec<Tensor>>> {
     let mut parts = vec![];
     for start in (0..extent).step_by(step) {
@@ -137,6 +173,8 @@ fn run_chunks(
             .iter()
             .map(|(t, dim)| match dim {
                 Some(k) => local(d, op, &t.narrow(*k, start, len)?),
+                // Copied out when its elements fit, else passed as is (an op called on it may
+                // split it in turn).
                 None => local(d, op, t),
             })
             .collect::<Result<Vec<_>>>()?;
@@ -145,9 +183,13 @@ fn run_chunks(
     Ok(parts)
 }
 
+/// Most buffer copies [`local`] records to gather one strided slice.
+const MAX_COPIES: usize = 1 << 16;
+
 /// `t` itself when its buffer can be bound; otherwise its elements in a buffer of their own:
 /// the byte window the view spans (strides kept) when that fits, else the view made contiguous run
-/// by run. Both by buffer copies.
+/// by run (both by buffer copies). A slice too big for either stays as it is: the op it goes to
+/// splits it further or reports the limit.
 pub(crate) fn local(d: &WgpuDevice, op: &'static str, t: &Tensor) -> Result<Tensor> {
     let Storage::Wgpu(s) = &**t.storage() else {
         return Ok(t.clone());
@@ -173,44 +215,30 @@ pub(crate) fn local(d: &WgpuDevice, op: &'static str, t: &Tensor) -> Result<Tens
     }
     let bytes = t.numel() as u64 * es;
     if bytes > limit {
-        return Err(Error::BindingLimit {
-            op: format!("{op} (a slice of shape {:?})", t.shape()),
-            bytes,
-            limit,
-            adapter: d.name(),
-        });
+        return Ok(t.clone());
+    }
+    // (source byte offset, bytes) of each run in view order; 2-byte elements must pair up.
+    let mut runs: Vec<(u64, u64)> = vec![];
+    let mut fits = true;
+    l.for_each_run(|first, len, stride| {
+        if !fits {
+            return;
+        }
+        if stride == 1 {
+            runs.push((first as u64 * es, len as u64 * es));
+        } else {
+            runs.extend((0..len).map(|i| ((first + i * stride) as u64 * es, es)));
+        }
+        fits = runs.len() <= MAX_COPIES;
+    });
+    if !fits || runs.iter().any(|&(src, n)| src % 4 != 0 || n % 4 != 0) {
+        return Ok(t.clone());
     }
     let buf = d.alloc(op, bytes as usize)?;
     let mut at = 0u64;
-    let mut misaligned = false;
-    l.for_each_run(|first, len, stride| {
-        let runs: Vec<(u64, u64)> = if stride == 1 {
-            vec![(first as u64 * es, len as u64 * es)]
-        } else {
-            (0..len)
-                .map(|i| ((first + i * stride) as u64 * es, es))
-                .collect()
-        };
-        for (src, n) in runs {
-            if src % 4 != 0 || n % 4 != 0 || at % 4 != 0 {
-                misaligned = true;
-                return;
-            }
-            d.copy(s.buffer(), src, &buf, at, n);
-            at += n;
-        }
-    });
-    if misaligned {
-        return Err(Error::BindingLimit {
-            op: format!(
-                "{op} (a strided {} slice of shape {:?}, whose 2-byte elements a buffer copy cannot move one by one)",
-                t.dtype(),
-                t.shape()
-            ),
-            bytes: s.buffer().size(),
-            limit,
-            adapter: d.name(),
-        });
+    for (src, n) in runs {
+        d.copy(s.buffer(), src, &buf, at, n);
+        at += n;
     }
     Ok(tensor(d, buf, t.dtype(), t.shape()))
 }
