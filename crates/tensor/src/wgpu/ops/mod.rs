@@ -12,6 +12,13 @@
 //!
 //! Half types (f16/bf16) are widened to f32 around every compute kernel and the result is rounded
 //! back once, as on the CPU.
+//!
+//! Past the per-binding limit (`split.rs`): elementwise ops, casts and `contiguous` split along any
+//! dim, `cat` by buffer copies, reductions along a kept dim (or as partial results), softmax and
+//! argmax along a dim other than the axis, matmul along the batch, the rows of `a` or the columns
+//! of `b`, convolutions along samples, output rows, output or input channels, group norm along
+//! samples, layer norm along a leading dim, pooling and resampling along planes, attention along
+//! batch and heads. The index ops do not split.
 
 mod attention;
 mod conv;

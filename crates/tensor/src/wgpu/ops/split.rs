@@ -6,9 +6,14 @@
 //! chunks: each chunk's inputs are copied out of the big buffers (buffer-to-buffer copies have no
 //! binding limit), the op runs on the chunk with its usual kernels, and the chunk results are
 //! copied into place in one big output (`Join::Cat`) or summed (`Join::Sum`, the gradient of a
-//! weight every chunk shares). The chunk count doubles until every chunk fits; an op whose single
-//! slice does not fit returns the error. Ops on tensors within the limit take the direct path with
-//! no extra cost.
+//! weight every chunk shares). The chunk count doubles until every chunk fits; an op whose chunks
+//! may need splitting along another dim too runs them through itself (`split_rec`), and an op whose
+//! single slice does not fit returns the error. A view of a big buffer whose elements fit is copied
+//! out and takes the direct path; ops on tensors within the limit take it with no extra cost.
+//!
+//! Which ops split and along what is listed in `wgpu::ops`; the convolutions have four ways
+//! (samples, bands of output rows in conv.rs, output channels for a large weight, input channels
+//! for a large sample).
 
 use super::tensor;
 use crate::layout::numel;
