@@ -25,6 +25,15 @@ impl Device {
         0
     }
 
+    /// Op calls the process has run in chunks because a tensor was past the wgpu per-binding
+    /// limit (0 without wgpu): a diagnostic, counted like [`Device::readbacks`].
+    pub fn split_ops() -> usize {
+        #[cfg(feature = "wgpu")]
+        return crate::wgpu::ops::split_ops();
+        #[cfg(not(feature = "wgpu"))]
+        0
+    }
+
     pub fn is_cpu(&self) -> bool {
         matches!(self, Device::Cpu)
     }

@@ -208,6 +208,7 @@ pub fn train<T: Task>(
     let end = cfg.stop_after.map_or(cfg.steps, |s| s.min(cfg.steps));
     while step < end {
         let reads_before = lgaa_tensor::Device::readbacks();
+        let splits_before = lgaa_tensor::Device::split_ops();
         let params = task.params();
         // The step's samples, backward, clipping and its one read of the logged scalars; a
         // computation that ran on a corrected guess (`Error::Retry`, e.g. the wgpu rasterizer's
@@ -263,6 +264,8 @@ pub fn train<T: Task>(
         // Device-to-host reads of the step (logged for device runs: the logged scalars and what
         // the kernels need, e.g. the rasterizer's intersection count).
         let reads = lgaa_tensor::Device::readbacks() - reads_before;
+        // Ops that ran in chunks past the device's per-binding limit.
+        let splits = lgaa_tensor::Device::split_ops() - splits_before;
         step += 1;
         losses.push((step, total));
         history.push((step as f64, total));
@@ -275,6 +278,9 @@ pub fn train<T: Task>(
         }
         if retries > 0 {
             rec["retries"] = serde_json::json!(retries);
+        }
+        if splits > 0 {
+            rec["split_ops"] = serde_json::json!(splits);
         }
         if cfg.validate_every > 0 && step % cfg.validate_every == 0 {
             let vdir = cfg.out_dir.join("val").join(format!("step-{step:08}"));

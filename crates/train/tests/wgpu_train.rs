@@ -19,8 +19,13 @@ fn root() -> PathBuf {
 const STEPS: usize = 2;
 
 fn lgaa_train(args: &[String]) -> (bool, String) {
+    lgaa_train_env(args, &[])
+}
+
+fn lgaa_train_env(args: &[String], env: &[(&str, &str)]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
         .args(args)
+        .envs(env.iter().copied())
         .output()
         .unwrap();
     (
@@ -177,6 +182,39 @@ fn wgpu_training_matches_cpu_training() {
         "the wgpu updates differ from the cpu updates by {:.2} % overall (L2)",
         100.0 * overall
     );
+    std::fs::remove_dir_all(&base).ok();
+}
+
+/// The same tiny run on a wgpu device whose per-binding limit is lowered to 1 MiB
+/// (`LGAA_WGPU_MAX_BINDING`): the step's larger tensors (the frozen priors' activations and
+/// weights, the losses' feature maps) are past it and their ops run in chunks (`split_ops` in
+/// `metrics.jsonl`, 18 per step when measured), with the CPU run's losses and gradient norms.
+#[test]
+fn wgpu_training_past_the_binding_limit_matches_cpu_training() {
+    let base = std::env::temp_dir().join(format!("lgaa-wgpu-split-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let (cpu_dir, gpu_dir) = (base.join("cpu"), base.join("wgpu"));
+    let (ok, log) = lgaa_train(&args(&cpu_dir, &data, "cpu", &[]));
+    assert!(ok, "the cpu run failed:\n{log}");
+    let env = [("LGAA_WGPU_MAX_BINDING", "1048576")];
+    let (ok, log) = lgaa_train_env(&args(&gpu_dir, &data, "wgpu", &[]), &env);
+    assert!(ok, "the wgpu run with 1 MiB bindings failed:\n{log}");
+    let (mc, mg) = (metrics(&cpu_dir), metrics(&gpu_dir));
+    assert_eq!((mc.len(), mg.len()), (STEPS, STEPS));
+    for (c, g) in mc.iter().zip(&mg) {
+        let step = c["step"].as_u64().unwrap();
+        let splits = g.get("split_ops").and_then(|v| v.as_u64()).unwrap_or(0);
+        assert!(splits > 0, "step {step}: no op ran in chunks: {g:?}");
+        for k in ["loss", "grad_norm", "rgb_mse", "alpha_bce", "albedo_ssim"] {
+            let (a, b) = (c[k].as_f64().unwrap(), g[k].as_f64().unwrap());
+            let tol = 2e-4 * a.abs() + 1e-7;
+            assert!(
+                (a - b).abs() <= tol,
+                "step {step} `{k}`: cpu {a}, wgpu (1 MiB bindings) {b}"
+            );
+        }
+    }
     std::fs::remove_dir_all(&base).ok();
 }
 

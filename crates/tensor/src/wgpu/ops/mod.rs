@@ -32,6 +32,7 @@ mod reduce;
 mod resample;
 mod select;
 pub(crate) mod split;
+pub use split::split_ops;
 
 pub use attention::{sdpa_backward, sdpa_fwd};
 pub use conv::{conv2d, conv2d_backward, conv_transpose2d, conv_transpose2d_backward};

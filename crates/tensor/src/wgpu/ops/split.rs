@@ -19,7 +19,17 @@ use super::tensor;
 use crate::layout::numel;
 use crate::wgpu::WgpuDevice;
 use crate::{Error, Layout, Result, Storage, Tensor};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
+
+/// Ops of the process that took the chunked path (see [`split_ops`]).
+static SPLIT_OPS: AtomicUsize = AtomicUsize::new(0);
+
+/// How many op calls of the process so far ran in chunks because of the binding limit (nested
+/// calls count each): a diagnostic, like `WgpuDevice::readbacks`.
+pub fn split_ops() -> usize {
+    SPLIT_OPS.load(Ordering::Relaxed)
+}
 
 /// How the chunk results of one output are put together.
 #[derive(Clone, Copy, Debug)]
@@ -106,6 +116,7 @@ pub(crate) fn split_rec(
             None => f(&whole),
         };
     };
+    SPLIT_OPS.fetch_add(1, Ordering::Relaxed);
     let limit = d.binding_limit().max(1);
     // The most bytes a split input's view covers.
     let biggest = inputs
