@@ -16,6 +16,9 @@
 //! with a device synchronisation; there `device_peak_bytes` is the most GPU memory the buffer pool
 //! held during a step (live plus cached buffers, parameters and optimizer state included), and
 //! `peak_bytes` still counts host memory.
+//! With `LGAA_WGPU_PROFILE=1` on wgpu, one `kernel_<config>` line per kernel follows the step:
+//! its calls and milliseconds per step and its share of the kernels' time (each dispatch then runs
+//! alone, so the step itself is slower than without).
 //! `tests/reference/bench_step_torch.py` prints both cases for a PyTorch twin in float32 (the whole
 //! step built from the functional references, the same trainable parameter count; its docstring
 //! lists what differs); `scripts/bench-vs-torch step` puts them side by side.
@@ -99,6 +102,9 @@ pub fn main(args: &[String]) -> Result<(), String> {
         }
     };
     timed(0).map_err(err)?;
+    if let Device::Wgpu(d) = &device {
+        d.reset_profile();
+    }
     let (mut times, mut peak, mut dev_peak) = (vec![], 0, 0);
     for i in 0..runs {
         let (ms, p, d) = timed(1 + i as u64).map_err(err)?;
@@ -113,6 +119,20 @@ pub fn main(args: &[String]) -> Result<(), String> {
         rec["device_peak_bytes"] = serde_json::json!(dev_peak);
     }
     println!("{rec}");
+    if let Some(kernels) = match &device {
+        Device::Wgpu(d) => d.profile(),
+        Device::Cpu => None,
+    } {
+        let total: f64 = kernels.iter().map(|k| k.seconds).sum();
+        for k in kernels {
+            println!(
+                "{}",
+                serde_json::json!({"case": format!("kernel_{name}"), "device": dev_name,
+                    "kernel": k.kernel, "calls_per_step": k.calls as f64 / runs as f64,
+                    "ms_per_step": k.seconds * 1e3 / runs as f64, "share": k.seconds / total})
+            );
+        }
+    }
     prior(&task, &name, runs).map_err(err)?;
     Ok(())
 }

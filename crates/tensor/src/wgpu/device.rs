@@ -44,6 +44,16 @@ struct Inner {
     error: Arc<Mutex<Option<String>>>,
     checks: Mutex<Vec<Check>>,
     pool: Arc<Pool>,
+    /// Per-kernel wall time when `LGAA_WGPU_PROFILE` is set (see [`WgpuDevice::profile`]).
+    profile: Option<Mutex<HashMap<String, KernelTime>>>,
+}
+
+/// Calls and wall time of one kernel (`shader::entry`) under `LGAA_WGPU_PROFILE`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct KernelTime {
+    pub kernel: String,
+    pub calls: usize,
+    pub seconds: f64,
 }
 
 /// Free storage buffers by size class, and the device's memory accounting. Shared with every
@@ -310,6 +320,9 @@ impl WgpuDevice {
             error,
             checks: Mutex::default(),
             pool: Arc::default(),
+            profile: std::env::var_os("LGAA_WGPU_PROFILE")
+                .filter(|v| !v.is_empty() && v != "0")
+                .map(|_| Mutex::default()),
         })))
     }
 
@@ -440,6 +453,17 @@ impl WgpuDevice {
         Some((staging, list))
     }
 
+    /// The pending command encoder (opened on first use since the last submission).
+    fn encoder<'a>(&self, p: &'a mut Pending) -> &'a mut wgpu::CommandEncoder {
+        p.encoder.get_or_insert_with(|| {
+            self.0
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("lgaa ops"),
+                })
+        })
+    }
+
     fn submit_locked(&self, p: &mut Pending, extra: Option<wgpu::CommandEncoder>) {
         let mut buffers = vec![];
         if let Some(enc) = p.encoder.take() {
@@ -515,13 +539,7 @@ impl WgpuDevice {
             return;
         }
         let mut p = lock(&self.0.pending);
-        let enc = p.encoder.get_or_insert_with(|| {
-            self.0
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("lgaa ops"),
-                })
-        });
+        let enc = self.encoder(&mut p);
         enc.copy_buffer_to_buffer(src, src_offset, dst, dst_offset, size);
     }
 
@@ -553,13 +571,7 @@ impl WgpuDevice {
         self.0.pool.hold(size);
         if let Some(buffer) = reused {
             let mut p = lock(&self.0.pending);
-            let enc = p.encoder.get_or_insert_with(|| {
-                self.0
-                    .device
-                    .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                        label: Some("lgaa ops"),
-                    })
-            });
+            let enc = self.encoder(&mut p);
             enc.clear_buffer(&buffer, 0, None);
             return Ok(self.wrap(buffer));
         }
@@ -578,6 +590,23 @@ impl WgpuDevice {
         DeviceBuffer {
             buffer,
             pool: self.0.pool.clone(),
+        }
+    }
+
+    /// With `LGAA_WGPU_PROFILE` set when the device opened: every kernel's calls and wall time so
+    /// far, the most time first (each dispatch is then submitted alone and waited for, so the
+    /// times are the GPU's per kernel, pending copies included, and the whole runs slower);
+    /// `None` otherwise. [`WgpuDevice::reset_profile`] starts over.
+    pub fn profile(&self) -> Option<Vec<KernelTime>> {
+        let p = self.0.profile.as_ref()?;
+        let mut v: Vec<KernelTime> = lock(p).values().cloned().collect();
+        v.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+        Some(v)
+    }
+
+    pub fn reset_profile(&self) {
+        if let Some(p) = &self.0.profile {
+            lock(p).clear();
         }
     }
 
@@ -617,13 +646,7 @@ impl WgpuDevice {
             self.staging(&padded)
         };
         let mut p = lock(&self.0.pending);
-        let enc = p.encoder.get_or_insert_with(|| {
-            self.0
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("lgaa ops"),
-                })
-        });
+        let enc = self.encoder(&mut p);
         enc.copy_buffer_to_buffer(&staging, 0, &buffer, 0, size as u64);
         Ok(buffer)
     }
@@ -839,13 +862,7 @@ impl WgpuDevice {
             entries: &entries,
         });
         let mut p = lock(&self.0.pending);
-        let enc = p.encoder.get_or_insert_with(|| {
-            self.0
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("lgaa ops"),
-                })
-        });
+        let enc = self.encoder(&mut p);
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: None,
@@ -856,6 +873,24 @@ impl WgpuDevice {
             pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
         }
         p.dispatches += 1;
+        if let Some(prof) = &self.0.profile {
+            let t0 = std::time::Instant::now();
+            self.submit_locked(&mut p, None);
+            drop(p);
+            self.0
+                .device
+                .poll(wgpu::PollType::wait_indefinitely())
+                .map_err(|e| Error::Wgpu(format!("poll: {e:?}")))?;
+            let name = format!("{}::{entry}", shader.name);
+            let mut map = lock(prof);
+            let k = map.entry(name.clone()).or_insert_with(|| KernelTime {
+                kernel: name,
+                ..KernelTime::default()
+            });
+            k.calls += 1;
+            k.seconds += t0.elapsed().as_secs_f64();
+            return Ok(());
+        }
         if p.dispatches >= FLUSH_EVERY {
             self.submit_locked(&mut p, None);
         }

@@ -11,7 +11,7 @@ pub mod external;
 pub mod ops;
 mod shaders;
 
-pub use device::{DeviceBuffer, MemoryStats, Verdict, WgpuDevice};
+pub use device::{DeviceBuffer, KernelTime, MemoryStats, Verdict, WgpuDevice};
 pub use external::{
     tensor_buffer, validate_wgsl, Binding, Family, GradScatter, ScatterChoice, COMMON_WGSL,
 };

@@ -82,7 +82,6 @@ pub(crate) fn split_rec(
     direct: &dyn Fn(&[Tensor]) -> Result<Vec<Tensor>>,
     chunk: &dyn Fn(&[Tensor]) -> Result<Vec<Tensor>>,
 ) -> Result<Vec<Tensor>> {
-    let f = direct;
     let ts: Vec<&Tensor> = inputs.iter().map(|(t, _)| *t).collect();
     // A view of a big buffer whose own elements fit is copied out; an input still past the limit
     // fails the direct path for sure: go straight to chunks.
@@ -92,7 +91,7 @@ pub(crate) fn split_rec(
         .collect::<Result<Vec<_>>>()?;
     let mut direct_err = None;
     if !over_limit(d, &whole.iter().collect::<Vec<_>>()) {
-        match f(&whole) {
+        match direct(&whole) {
             Err(e @ Error::BindingLimit { .. }) => direct_err = Some(e),
             r => return r,
         }
@@ -113,7 +112,7 @@ pub(crate) fn split_rec(
         // Nothing to split: the direct path's error (run it when it was skipped).
         return match direct_err {
             Some(e) => Err(e),
-            None => f(&whole),
+            None => direct(&whole),
         };
     };
     SPLIT_OPS.fetch_add(1, Ordering::Relaxed);
