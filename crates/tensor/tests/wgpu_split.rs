@@ -246,6 +246,25 @@ fn norms_split_over_samples_and_rows_like_the_cpu() {
             .unwrap();
         vec![y, m, r, gr.grad_input, gr.grad_weight, gr.grad_bias]
     });
+    // One sample past the limit (18 KiB): chunks of groups, the affine by elementwise ops.
+    for n in [1, 2] {
+        let x = randn(68, &[n, 8, 24, 24]);
+        let g = randn(69, &[n, 8, 24, 24]);
+        check(
+            &format!("group_norm by groups, {n} samples"),
+            &[&x, &w, &b, &g],
+            ACC,
+            |a| {
+                let (y, m, r) = a[0]
+                    .group_norm_fwd(4, Some(&a[1]), Some(&a[2]), 1e-5)
+                    .unwrap();
+                let gr = a[0]
+                    .group_norm_backward(Some(&a[1]), &m, &r, &a[3], 4)
+                    .unwrap();
+                vec![y, m, r, gr.grad_input, gr.grad_weight, gr.grad_bias]
+            },
+        );
+    }
     let x = randn(64, &[40, 10, 24]);
     let (w, b) = (randn(65, &[24]), randn(66, &[24]));
     let g = randn(67, &[40, 10, 24]);
@@ -404,6 +423,25 @@ fn weights_past_the_limit_split_into_output_channels_like_the_cpu() {
 }
 
 #[test]
+fn index_select_from_a_table_past_the_limit_splits_its_columns_like_the_cpu() {
+    // An embedding table [600, 24] (56 KiB): the rows are picked in chunks of columns, bit for bit.
+    let table = randn(120, &[600, 24]);
+    let rows: Vec<u32> = (0..37u32).map(|i| (i * 163) % 600).collect();
+    let idx = Tensor::from_vec(rows, &[37]).unwrap();
+    let want = table.index_select(&idx, 0).unwrap();
+    let got = up(&table).index_select(&up(&idx), 0).unwrap();
+    assert_close("index_select", &got, &want, 0.0, 0.0);
+    // An index on the device out of range is still reported, once, at the read.
+    let bad = up(&Tensor::from_vec(vec![3u32, 600], &[2]).unwrap());
+    let e = up(&table)
+        .index_select(&bad, 0)
+        .and_then(|t| t.to_vec::<f32>())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("index 600 out of range for size 600"), "{e}");
+}
+
+#[test]
 fn a_slice_that_cannot_split_further_reports_the_limit_by_name() {
     // One sample of one channel past the limit: conv2d splits samples, input and output channels
     // and bands of output rows, not a channel's plane.
@@ -420,7 +458,7 @@ fn a_slice_that_cannot_split_further_reports_the_limit_by_name() {
         "{e}"
     );
 
-    // Index ops have no split path: a gather from a table past the limit names the kernel.
+    // A 1-D table past the limit has no other dim to split: the gather names the kernel.
     let table = up(&randn(96, &[8000]));
     let idx = up(&Tensor::from_vec(vec![0u32, 7999], &[2]).unwrap());
     let e = table.index_select(&idx, 0).unwrap_err().to_string();

@@ -3,6 +3,7 @@
 //! or i64) are range-checked there and uploaded, indices already on the device are checked by the
 //! kernel and reported at the next synchronisation point (see `WgpuDevice::defer_check`).
 
+use super::split::{outer_dim, split1_rec, Join};
 use super::{elementwise_params, f32_compute, kind, storage, tensor, u32_of, ELEM_WG};
 use crate::layout::contiguous_strides;
 use crate::wgpu::device::Bind;
@@ -89,18 +90,43 @@ fn gather_along(
     Ok(tensor(d, out, dt, out_shape))
 }
 
-/// Rows of `dim` picked by a 1-D index (see `Tensor::index_select`).
+/// Rows of `dim` picked by a 1-D index (see `Tensor::index_select`). A table past the binding
+/// limit (e.g. a large vocabulary's embeddings) is picked from in chunks along another dim.
 pub fn index_select(d: &WgpuDevice, x: &Tensor, idx: &Tensor, dim: usize) -> Result<Tensor> {
     let op = "index_select";
     storage(d, x, op)?;
     let (ix, check) = device_index(d, op, idx, x.shape()[dim])?;
+    select(d, x, &ix, dim, check)
+}
+
+fn select(d: &WgpuDevice, x: &Tensor, ix: &Tensor, dim: usize, check: bool) -> Result<Tensor> {
+    let k = outer_dim(x.shape(), &[dim]);
+    split1_rec(
+        d,
+        "index_select",
+        &[(x, k), (ix, None)],
+        Join::Cat(k.unwrap_or(0)),
+        |a| select_whole(d, &a[0], &a[1], dim, check),
+        // Every chunk checks a device index (the same verdict: one error at the next read).
+        |a| select(d, &a[0], &a[1], dim, check),
+    )
+}
+
+fn select_whole(
+    d: &WgpuDevice,
+    x: &Tensor,
+    ix: &Tensor,
+    dim: usize,
+    check: bool,
+) -> Result<Tensor> {
+    let op = "index_select";
     let mut out_shape = x.shape().to_vec();
     out_shape[dim] = ix.numel();
     // The 1-D index broadcast over every other dim.
     let mut st = vec![0; out_shape.len()];
     st[dim] = ix.layout().strides()[0];
     let view = Layout::new(out_shape.clone(), st, ix.layout().offset());
-    gather_along(d, op, x, &ix, &view, dim, &out_shape, check)
+    gather_along(d, op, x, ix, &view, dim, &out_shape, check)
 }
 
 /// torch.gather along `dim` (see `Tensor::gather`); the output has the index's shape.

@@ -3,7 +3,7 @@
 //! the blocks. Half inputs compute in f32; the statistics are f32 (as the CPU's for half inputs).
 
 use super::reduce::lanes;
-use super::split::{outer_dim, outputs, split_rec, Join};
+use super::split::{outer_dim, outputs, split1, split_rec, Join};
 use super::{contiguous, f32_compute, storage, tensor, u32_of};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::NORM;
@@ -270,6 +270,9 @@ pub fn group_norm(
     bias: Option<&Tensor>,
     eps: f64,
 ) -> Result<(Tensor, Tensor, Tensor)> {
+    if let Some(xr) = by_groups(d, x, groups)? {
+        return group_norm_by_groups(d, x, &xr, weight, bias, eps);
+    }
     let k = (x.shape()[0] > 1).then_some(0);
     let ins = norm_inputs(x, k, weight, bias);
     let (hw, hb) = (weight.is_some(), bias.is_some());
@@ -277,6 +280,59 @@ pub fn group_norm(
         let (w, b) = affine_of(a, 1, hw, hb);
         group_norm_whole(d, &a[0], groups, w, b, eps)
     })
+}
+
+/// When one sample of `x` [N, C, *] is past the binding limit and there are several groups: `x` in
+/// f32 as `[N, G, C/G·S]`, each group one "channel", so that groups can be normalised in chunks
+/// (the per-channel affine is then applied, and differentiated, by elementwise ops).
+fn by_groups(d: &WgpuDevice, x: &Tensor, groups: usize) -> Result<Option<Tensor>> {
+    let s = x.shape();
+    if s.len() < 2 || groups < 2 || s[0] == 0 || s[1] % groups != 0 {
+        return Ok(None);
+    }
+    let per_sample = (x.numel() / s[0] * x.dtype().size_in_bytes()) as u64;
+    if per_sample <= d.binding_limit() {
+        return Ok(None);
+    }
+    let xf = f32_compute("group_norm", x)?.0;
+    Ok(Some(xf.reshape(&[
+        s[0],
+        groups,
+        x.numel() / s[0] / groups,
+    ])?))
+}
+
+/// `w` (per channel, `[C]`) shaped to broadcast against `x` [N, C, *], in f32.
+fn per_channel(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let mut shape = vec![1; x.rank()];
+    shape[1] = x.shape()[1];
+    f32_compute("group_norm", w)?.0.reshape(&shape)
+}
+
+/// The axes a per-channel parameter gradient sums over: all but the channels.
+fn all_but_channels(x: &Tensor) -> Vec<usize> {
+    (0..x.rank()).filter(|&a| a != 1).collect()
+}
+
+fn group_norm_by_groups(
+    d: &WgpuDevice,
+    x: &Tensor,
+    xr: &Tensor,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let (y, mean, rstd) = split_forward(d, "group_norm", &[(xr, Some(1))], Some(1), |a, _| {
+        group_norm_whole(d, &a[0], a[0].shape()[1], None, None, eps)
+    })?;
+    let mut y = y.reshape(x.shape())?;
+    if let Some(w) = weight {
+        y = y.broadcast_mul(&per_channel(x, w)?)?;
+    }
+    if let Some(b) = bias {
+        y = y.broadcast_add(&per_channel(x, b)?)?;
+    }
+    Ok((y.to_dtype(x.dtype())?, mean, rstd))
 }
 
 fn group_norm_whole(
@@ -316,6 +372,9 @@ pub fn group_norm_backward(
     grad_out: &Tensor,
     groups: usize,
 ) -> Result<NormGrads> {
+    if let Some(xr) = by_groups(d, x, groups)? {
+        return group_norm_backward_by_groups(d, x, &xr, weight, mean, rstd, grad_out);
+    }
     let k = (x.shape()[0] > 1 && mean.rank() == 2 && rstd.rank() == 2).then_some(0);
     let mut ins = vec![(x, k), (mean, k), (rstd, k), (grad_out, k)];
     ins.extend(weight.map(|w| (w, None)));
@@ -323,6 +382,50 @@ pub fn group_norm_backward(
     split_backward(d, "group_norm_backward", &ins, k, |a, _| {
         let (w, _) = affine_of(a, 4, hw, false);
         group_norm_backward_whole(d, &a[0], w, &a[1], &a[2], &a[3], groups)
+    })
+}
+
+/// The backward of [`group_norm_by_groups`]: the input gradient of the normalisation in chunks of
+/// groups (from the output gradient times the weight), the weight and bias gradients as sums of
+/// `grad · x̂` and `grad` over all but the channels.
+fn group_norm_backward_by_groups(
+    d: &WgpuDevice,
+    x: &Tensor,
+    xr: &Tensor,
+    weight: Option<&Tensor>,
+    mean: &Tensor,
+    rstd: &Tensor,
+    grad_out: &Tensor,
+) -> Result<NormGrads> {
+    let op = "group_norm_backward";
+    let dt = x.dtype();
+    let g = f32_compute(op, grad_out)?.0;
+    let (mean, rstd) = (f32_compute(op, mean)?.0, f32_compute(op, rstd)?.0);
+    let g_hat = match weight {
+        Some(w) => g.broadcast_mul(&per_channel(x, w)?)?,
+        None => g.clone(),
+    };
+    let g_hat = g_hat.reshape(xr.shape())?;
+    let ins = [
+        (xr, Some(1)),
+        (&mean, Some(1)),
+        (&rstd, Some(1)),
+        (&g_hat, Some(1)),
+    ];
+    let dx = split1(d, op, &ins, Join::Cat(1), |a| {
+        let groups = a[0].shape()[1];
+        Ok(group_norm_backward_whole(d, &a[0], None, &a[1], &a[2], &a[3], groups)?.grad_input)
+    })?;
+    let stat = |t: &Tensor| t.reshape(&[mean.shape()[0], mean.shape()[1], 1]);
+    let x_hat = xr
+        .broadcast_sub(&stat(&mean)?)?
+        .broadcast_mul(&stat(&rstd)?)?
+        .reshape(x.shape())?;
+    let axes = all_but_channels(x);
+    Ok(NormGrads {
+        grad_input: dx.reshape(x.shape())?.to_dtype(dt)?,
+        grad_weight: g.mul(&x_hat)?.sum(&axes, false)?.to_dtype(dt)?,
+        grad_bias: g.sum(&axes, false)?.to_dtype(dt)?,
     })
 }
 
