@@ -17,8 +17,9 @@
 //! dim, `cat` by buffer copies, reductions along a kept dim (or as partial results), softmax and
 //! argmax along a dim other than the axis, matmul along the batch, the rows of `a` or the columns
 //! of `b`, convolutions along samples, output rows, output or input channels, group norm along
-//! samples, layer norm along a leading dim, pooling and resampling along planes, attention along
-//! batch and heads. The index ops do not split.
+//! samples or groups, layer norm along a leading dim, pooling and resampling along planes,
+//! attention along batch and heads, `index_select` along a dim other than the indexed one.
+//! `gather` and `scatter_add` do not split.
 
 mod attention;
 mod conv;
