@@ -144,9 +144,19 @@ fn cases(suite: &str) -> Result<Vec<Case>, String> {
                         &Device::Cpu,
                     )?),
                 ];
+                // The weights follow the inputs to their device once (the first, untimed call).
+                let on_device = std::cell::OnceCell::new();
                 Ok((
                     xs,
-                    Box::new(move |x: &[Var]| m.distance(&x[0], &x[1])) as Fwd,
+                    Box::new(move |x: &[Var]| {
+                        if on_device.get().is_none() {
+                            let _ = on_device.set(m.to_device(x[0].value().device())?);
+                        }
+                        let m = on_device.get().ok_or_else(|| {
+                            lgaa_tensor::Error::arg("lpips", "weights not moved (internal invariant)")
+                        })?;
+                        m.distance(&x[0], &x[1])
+                    }) as Fwd,
                 ))
             }));
         }
