@@ -153,7 +153,10 @@ fn cases(suite: &str) -> Result<Vec<Case>, String> {
                             let _ = on_device.set(m.to_device(x[0].value().device())?);
                         }
                         let m = on_device.get().ok_or_else(|| {
-                            lgaa_tensor::Error::arg("lpips", "weights not moved (internal invariant)")
+                            lgaa_tensor::Error::arg(
+                                "lpips",
+                                "weights not moved (internal invariant)",
+                            )
                         })?;
                         m.distance(&x[0], &x[1])
                     }) as Fwd,

@@ -215,6 +215,15 @@ fn matmul_splits_batches_and_rows_like_the_cpu() {
     });
 }
 
+/// conv2d of `a[0]` by `a[1]` (plus the bias `a[2]` when `bias`) and its three gradients for the
+/// output gradient `a.last()`.
+fn conv_and_grads(a: &[Tensor], p: Conv2dParams, bias: bool) -> Vec<Tensor> {
+    let g = &a[a.len() - 1];
+    let y = a[0].conv2d(&a[1], bias.then(|| &a[2]), p).unwrap();
+    let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], g, p, (true, true, true)).unwrap();
+    vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+}
+
 #[test]
 fn conv2d_and_its_backward_split_over_samples_like_the_cpu() {
     let x = randn(50, &[16, 2, 12, 12]);
@@ -226,9 +235,7 @@ fn conv2d_and_its_backward_split_over_samples_like_the_cpu() {
         ..Conv2dParams::default()
     };
     check("conv2d", &[&x, &w, &bias, &g], ACC, |a| {
-        let y = a[0].conv2d(&a[1], Some(&a[2]), p).unwrap();
-        let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], &a[3], p, (true, true, true)).unwrap();
-        vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+        conv_and_grads(a, p, true)
     });
 }
 
@@ -330,9 +337,7 @@ fn one_sample_convolutions_build_their_columns_in_bands_of_rows_like_the_cpu() {
         ..Conv2dParams::default()
     };
     compare("banded conv2d", &[&x, &w, &bias, &g], ACC, |a| {
-        let y = a[0].conv2d(&a[1], Some(&a[2]), p).unwrap();
-        let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], &a[3], p, (true, true, true)).unwrap();
-        vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+        conv_and_grads(a, p, true)
     });
     // The transposed convolution's columns are those of its output: [1, 3, 36, 36] from [1, 3,
     // 18, 36] (weight [C_in, C_out, kh, kw]).
@@ -365,18 +370,14 @@ fn one_sample_past_the_limit_splits_into_input_channels_like_the_cpu() {
         ..Conv2dParams::default()
     };
     check("conv2d, one big sample", &[&x, &w, &bias, &g], ACC, |a| {
-        let y = a[0].conv2d(&a[1], Some(&a[2]), p).unwrap();
-        let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], &a[3], p, (true, true, true)).unwrap();
-        vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+        conv_and_grads(a, p, true)
     });
     // Two samples of 18 KiB, as in a VGG block: channels, then samples, then bands of rows.
     let x = randn(114, &[2, 8, 24, 24]);
     let w = randn(115, &[8, 8, 3, 3]);
     let g = randn(116, &[2, 8, 24, 24]);
     check("conv2d, two big samples", &[&x, &w, &g], ACC, |a| {
-        let y = a[0].conv2d(&a[1], None, p).unwrap();
-        let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], &a[2], p, (true, true, true)).unwrap();
-        vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+        conv_and_grads(a, p, false)
     });
 }
 
@@ -393,9 +394,7 @@ fn weights_past_the_limit_split_into_output_channels_like_the_cpu() {
         ..Conv2dParams::default()
     };
     check("conv2d, big weight", &[&x, &w, &bias, &g], ACC, |a| {
-        let y = a[0].conv2d(&a[1], Some(&a[2]), p).unwrap();
-        let (gx, gw, gb) = conv2d_backward(&a[0], &a[1], &a[3], p, (true, true, true)).unwrap();
-        vec![y, gx.unwrap(), gw.unwrap(), gb.unwrap()]
+        conv_and_grads(a, p, true)
     });
     // conv_transpose2d weight [12, 48, 3, 3] (output channels in dim 1).
     let wt = randn(104, &[12, 48, 3, 3]);
