@@ -650,3 +650,43 @@ fn masking_derivatives_stop_nan_and_infinite_gradients_like_torch() {
         }
     }
 }
+
+#[test]
+fn profiling_times_every_kernel_without_changing_results() {
+    let wd = lgaa_tensor::wgpu::WgpuDevice::with_profiling().unwrap();
+    let d = Device::Wgpu(wd.clone());
+    let (a, b) = (randn(2800, &[64, 48]), randn(2801, &[48, 32]));
+    let (ga, gb) = (a.to_device(&d).unwrap(), b.to_device(&d).unwrap());
+    let y = ga.matmul(&gb).unwrap().relu().unwrap();
+    let want = a.matmul(&b).unwrap().relu().unwrap();
+    let got = y.to_device(&Device::Cpu).unwrap();
+    for (g, w) in got
+        .to_vec::<f32>()
+        .unwrap()
+        .iter()
+        .zip(want.to_vec::<f32>().unwrap())
+    {
+        assert!((g - w).abs() <= 1e-4 * (1.0 + w.abs()), "{g} vs {w}");
+    }
+    let prof = wd.profile().expect("a profiled device reports its kernels");
+    let calls = |k: &str| {
+        prof.iter()
+            .find(|t| t.kernel == k)
+            .map(|t| (t.calls, t.seconds))
+    };
+    for k in ["matmul.wgsl::matmul", "unary.wgsl::unary"] {
+        let (n, s) = calls(k).unwrap_or_else(|| panic!("{k} not in {prof:?}"));
+        assert!(n == 1 && s > 0.0, "{k}: {n} calls, {s} s");
+    }
+    assert!(
+        prof.windows(2).all(|w| w[0].seconds >= w[1].seconds),
+        "{prof:?}"
+    );
+    wd.reset_profile();
+    assert_eq!(wd.profile(), Some(vec![]));
+    // Without profiling nothing is timed.
+    let Device::Wgpu(plain) = gpu() else {
+        unreachable!()
+    };
+    assert_eq!(plain.profile(), None);
+}

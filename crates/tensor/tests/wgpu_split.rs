@@ -185,7 +185,6 @@ fn reductions_and_softmax_split_like_the_cpu() {
         let dy = Tensor::softmax_backward(&y, &a[1], 3, false).unwrap();
         vec![y, dy]
     });
-    let wx = x.to_vec::<f32>().unwrap();
     let want: Vec<u32> = x
         .argmax(1, false)
         .unwrap()
@@ -194,7 +193,7 @@ fn reductions_and_softmax_split_like_the_cpu() {
         .iter()
         .map(|&i| i as u32)
         .collect();
-    assert!(wx.len() as u64 * 4 > LIMIT);
+    assert!(bytes(&x) > LIMIT);
     assert_eq!(
         up(&x).argmax(1, false).unwrap().to_vec::<u32>().unwrap(),
         want

@@ -216,12 +216,18 @@ fn eval_checks(staging: &wgpu::Buffer, list: Vec<Check>, rx: MapResult) -> Resul
     first
 }
 
+/// Whether `LGAA_WGPU_PROFILE` asks for kernel timing (set, not empty, not `0`).
+fn profile_from_env() -> bool {
+    std::env::var_os("LGAA_WGPU_PROFILE").is_some_and(|v| !v.is_empty() && v != "0")
+}
+
 impl WgpuDevice {
     /// Opens a new device. With `LGAA_ADAPTER` set, the first adapter whose name contains it
     /// (case-insensitively) is used; otherwise the first adapter, hardware GPUs before software ones.
     /// The device gets the adapter's own limits, not WebGPU's defaults; `LGAA_WGPU_MAX_BINDING`
     /// (bytes) lowers its per-binding limit, which exercises the chunked paths of ops on tensors
-    /// past it (see [`WgpuDevice::with_binding_limit`]).
+    /// past it (see [`WgpuDevice::with_binding_limit`]); `LGAA_WGPU_PROFILE` (not empty or `0`)
+    /// times every kernel (see [`WgpuDevice::profile`]).
     pub fn new() -> Result<WgpuDevice> {
         let binding = match std::env::var("LGAA_WGPU_MAX_BINDING") {
             Ok(v) if !v.is_empty() => Some(v.trim().parse::<u64>().map_err(|_| {
@@ -231,7 +237,7 @@ impl WgpuDevice {
             })?),
             _ => None,
         };
-        WgpuDevice::open(binding)
+        WgpuDevice::open(binding, profile_from_env())
     }
 
     /// Opens a new device (as [`WgpuDevice::new`]) whose `max_storage_buffer_binding_size` is at
@@ -239,10 +245,16 @@ impl WgpuDevice {
     /// bind it, so ops work on such tensors in chunks. Tests use it to run the chunked paths on
     /// small tensors.
     pub fn with_binding_limit(bytes: u64) -> Result<WgpuDevice> {
-        WgpuDevice::open(Some(bytes))
+        WgpuDevice::open(Some(bytes), profile_from_env())
     }
 
-    fn open(binding: Option<u64>) -> Result<WgpuDevice> {
+    /// Opens a new device (as [`WgpuDevice::new`] without `LGAA_WGPU_MAX_BINDING`) that times
+    /// every kernel, as `LGAA_WGPU_PROFILE` does.
+    pub fn with_profiling() -> Result<WgpuDevice> {
+        WgpuDevice::open(None, true)
+    }
+
+    fn open(binding: Option<u64>, profile: bool) -> Result<WgpuDevice> {
         if let Some(b) = binding {
             if b < 4096 {
                 return Err(Error::Wgpu(format!(
@@ -320,9 +332,7 @@ impl WgpuDevice {
             error,
             checks: Mutex::default(),
             pool: Arc::default(),
-            profile: std::env::var_os("LGAA_WGPU_PROFILE")
-                .filter(|v| !v.is_empty() && v != "0")
-                .map(|_| Mutex::default()),
+            profile: profile.then(Mutex::default),
         })))
     }
 

@@ -381,6 +381,11 @@ fn backward_by_out_channels(
     Ok((gx, gw, gb))
 }
 
+/// Dim 0 of `x` when it has more than one sample to split.
+fn samples_dim(x: &Tensor) -> Option<usize> {
+    x.shape().first().filter(|&&n| n > 1).map(|_| 0)
+}
+
 /// The inputs of a convolution for [`split`]: `x` split along its samples, `w` (and the bias)
 /// whole.
 fn conv_inputs<'a>(
@@ -388,8 +393,7 @@ fn conv_inputs<'a>(
     w: &'a Tensor,
     bias: Option<&'a Tensor>,
 ) -> Vec<(&'a Tensor, Option<usize>)> {
-    let k = x.shape().first().filter(|&&n| n > 1).map(|_| 0);
-    let mut ins = vec![(x, k), (w, None)];
+    let mut ins = vec![(x, samples_dim(x)), (w, None)];
     ins.extend(bias.map(|b| (b, None)));
     ins
 }
@@ -404,8 +408,7 @@ fn split_conv_backward(
     grad_out: &Tensor,
     f: impl Fn(&Tensor, &Tensor, &Tensor) -> Result<(Tensor, Tensor, Tensor)>,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    let k = x.shape().first().filter(|&&n| n > 1).map(|_| 0);
-    let k = k.filter(|_| grad_out.shape().first() == x.shape().first());
+    let k = samples_dim(x).filter(|_| grad_out.shape().first() == x.shape().first());
     let ins = [(x, k), (w, None), (grad_out, k)];
     let joins = [Join::Cat(0), Join::Sum, Join::Sum];
     let out = split(d, op, &ins, &joins, |a| {

@@ -87,11 +87,9 @@ pub fn reduce(
     keepdim: bool,
 ) -> Result<Tensor> {
     let name = reduce_name(op);
-    if !over_limit(d, &[t]) || axes.iter().any(|&a| a >= t.rank()) {
-        match reduce_whole(d, t, op, axes, keepdim) {
-            Err(Error::BindingLimit { .. }) => {}
-            r => return r,
-        }
+    if axes.iter().any(|&a| a >= t.rank()) {
+        // Bad axes: the direct path names them.
+        return reduce_whole(d, t, op, axes, keepdim);
     }
     if let Some(k) = outer_dim(t.shape(), axes) {
         let before = axes.iter().filter(|&&a| a < k).count();
@@ -104,6 +102,13 @@ pub fn reduce(
             |a| reduce_whole(d, &a[0], op, axes, keepdim),
             |a| reduce(d, &a[0], op, axes, keepdim),
         );
+    }
+    // Every dim longer than 1 is reduced.
+    if !over_limit(d, &[t]) {
+        match reduce_whole(d, t, op, axes, keepdim) {
+            Err(Error::BindingLimit { .. }) => {}
+            r => return r,
+        }
     }
     let k = outer_dim(t.shape(), &[]);
     let (x, dt) = f32_compute(name, t)?;

@@ -154,8 +154,7 @@ pub(crate) fn split1(
     join: Join,
     f: impl Fn(&[Tensor]) -> Result<Tensor>,
 ) -> Result<Tensor> {
-    let mut out = split(d, op, inputs, &[join], |a| Ok(vec![f(a)?]))?;
-    Ok(out.remove(0))
+    split1_rec(d, op, inputs, join, &f, &f)
 }
 
 /// [`split_rec`] for a one-output op.
