@@ -10,7 +10,7 @@
 
 mod common;
 
-use common::compare;
+use common::{compare, compare_norm};
 use lgaa_autodiff::{no_grad, Var};
 use lgaa_models::lgaa::{Conditioning, APPEARANCE_PRIOR_PREFIX, GEOMETRY_PRIOR_PREFIX};
 use lgaa_models::unet::{idarb_pose, imagedream_frames};
@@ -383,6 +383,69 @@ fn gradients_reach_every_trainable_parameter_and_no_frozen_one_for_every_pair() 
             trainable.len(),
             "{what}: a frozen weight has a gradient"
         );
+    }
+}
+
+/// One object of a batch's conditioning (the shared domain contexts kept).
+fn object_cond(c: &Conditioning, j: usize) -> Conditioning {
+    let one = |t: &Tensor| t.narrow(0, j, 1).unwrap().contiguous().unwrap();
+    let mut o = Conditioning::text(&one(&c.context));
+    o.image_features = c.image_features.as_ref().map(one);
+    o.domain_context = c.domain_context.clone();
+    o
+}
+
+#[test]
+fn a_batch_with_its_own_timesteps_and_seeds_gives_each_object_its_splats_alone() {
+    for cfg in combos() {
+        let what = name(&cfg);
+        let store = ParamStore::random(7);
+        LgaaModel::new(&cfg, &store).unwrap();
+        // Non-zero zero convs and Switchers, so that every adapter path carries the object.
+        for (i, (n, v)) in store.trainable().unwrap().into_iter().enumerate() {
+            store
+                .set_value(&n, randn(300 + i as u64, 0.02, v.shape()))
+                .unwrap();
+        }
+        let model = LgaaModel::new(&cfg, &store).unwrap();
+        let x = inputs(&cfg, 2);
+        let (ts, seeds) = ([150, 700], [9, 4]);
+        let batch =
+            no_grad(|| model.forward_batch(&x.images, &x.cameras, &ts, &seeds, &x.cond)).unwrap();
+        for j in 0..2 {
+            let alone = no_grad(|| {
+                model.forward(
+                    &x.images.narrow(0, j, 1).unwrap().contiguous().unwrap(),
+                    &x.cameras.narrow(0, j, 1).unwrap().contiguous().unwrap(),
+                    ts[j],
+                    seeds[j],
+                    object_cond(&x.cond, j),
+                )
+            })
+            .unwrap();
+            for ((field, b), (_, a)) in batch.fields().into_iter().zip(alone.fields()) {
+                let bj = b.value().narrow(0, j, 1).unwrap();
+                // Relative L2: batching changes only the kernels' summation order (the
+                // positions are small sums of near-cancelling terms, so elementwise errors grow).
+                let e = compare_norm(&format!("{what}: object {j} {field}"), &bj, a.value(), 1e-5);
+                assert!(e.is_none(), "{}", e.unwrap_or_default());
+            }
+        }
+        // One timestep and seed for the whole batch is not what each object gets alone.
+        let shared =
+            no_grad(|| model.forward_batch(&x.images, &x.cameras, &[150, 150], &[9, 9], &x.cond))
+                .unwrap();
+        assert_ne!(
+            vals(&shared.positions)[vals(&shared.positions).len() / 2..],
+            vals(&batch.positions)[vals(&batch.positions).len() / 2..],
+            "{what}: the second object's timestep and seed are ignored"
+        );
+        // A count that does not match the batch is an error naming both.
+        let err = model
+            .forward_batch(&x.images, &x.cameras, &[150], &[9, 4], &x.cond)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("1 timesteps and 2 noise seeds"), "{err}");
     }
 }
 

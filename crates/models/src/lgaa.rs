@@ -943,6 +943,41 @@ impl LgaaModel {
         self.schedule.add_noise(latents, &eps, t)
     }
 
+    /// Clean latents `[B·V, z, h, w]` noised per object: object `j` to `timesteps[j]` with
+    /// `ε_j = randn(noise_seeds[j])` of shape `[V, z, h, w]` (so a batch's objects are noised as
+    /// they would be alone).
+    fn noised_per_object(
+        &self,
+        latents: &Tensor,
+        timesteps: &[usize],
+        noise_seeds: &[u64],
+    ) -> Result<Tensor> {
+        let b = timesteps.len();
+        let n = latents.shape().first().copied().unwrap_or(0);
+        if b == 0 || noise_seeds.len() != b || n % b != 0 {
+            return Err(Error::shape(
+                "LgaaModel::forward_batch",
+                format!(
+                    "{} timesteps and {} noise seeds for latents {:?}: expected one of each per object",
+                    b,
+                    noise_seeds.len(),
+                    latents.shape()
+                ),
+            ));
+        }
+        let per = n / b;
+        let objects = (0..b)
+            .map(|j| {
+                self.noised(
+                    &latents.narrow(0, j * per, per)?,
+                    timesteps[j],
+                    noise_seeds[j],
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&objects.iter().collect::<Vec<_>>(), 0)
+    }
+
     /// Steps 1–4 of the module docs: encode, noise, frozen priors, wrapped and switched streams.
     /// `cond`: a text context `&Tensor` or a [`Conditioning`]; its `clean_latents` are set from
     /// the encoding (and ImageDream's reference latent, when not given, is the first view's).
@@ -959,6 +994,25 @@ impl LgaaModel {
         let xt = self.noised(&z0, t, noise_seed)?;
         cond.clean_latents = Some(z0);
         self.features_from_latent(&xt, cameras, t, &cond)
+    }
+
+    /// [`LgaaModel::features`] with a timestep and a noise seed per object (`timesteps.len()` and
+    /// `noise_seeds.len()` equal `B`): object `j` is noised to `timesteps[j]` with
+    /// `ε_j = randn(noise_seeds[j])` of its own `[V, z, h, w]`, and its frames get `timesteps[j]`
+    /// in the priors. Each object's features are those of a batch of one with its own `t` and seed.
+    pub fn features_batch(
+        &self,
+        images: &Tensor,
+        cameras: &Tensor,
+        timesteps: &[usize],
+        noise_seeds: &[u64],
+        cond: impl Into<Conditioning>,
+    ) -> Result<LgaaFeatures> {
+        let mut cond = cond.into();
+        let z0 = self.clean_latents(images)?;
+        let xt = self.noised_per_object(&z0, timesteps, noise_seeds)?;
+        cond.clean_latents = Some(z0);
+        self.features_at(&xt, cameras, timesteps, &cond)
     }
 
     /// The geometry prior's inputs for noisy view latents `x_t [B·V, z, h, w]`, cameras
@@ -1138,13 +1192,40 @@ impl LgaaModel {
         t: usize,
         cond: impl Into<Conditioning>,
     ) -> Result<LgaaFeatures> {
-        let cond = cond.into();
+        self.features_at(x_t, cameras, &[t], &cond.into())
+    }
+
+    /// [`LgaaModel::features_from_latent`] with one timestep for all objects (`[t]`) or one per
+    /// object (`B` of them, each object's frames consecutive in every prior's batch).
+    fn features_at(
+        &self,
+        x_t: &Tensor,
+        cameras: &Tensor,
+        timesteps: &[usize],
+        cond: &Conditioning,
+    ) -> Result<LgaaFeatures> {
         let cfg = &self.config;
         let v = cfg.num_views;
-        let gi = self.geometry_inputs(x_t, cameras, &cond)?;
+        let gi = self.geometry_inputs(x_t, cameras, cond)?;
         let b = cameras.shape()[0];
+        if timesteps.len() != 1 && timesteps.len() != b {
+            return Err(Error::shape(
+                "LgaaModel::forward",
+                format!(
+                    "{} timesteps for {b} objects: expected one, or one per object",
+                    timesteps.len()
+                ),
+            ));
+        }
         // Host-side: the sinusoidal embedding is computed on the host from these and uploaded.
-        let full = |n: usize| Tensor::full(t as f64, &[n], x_t.dtype(), &lgaa_tensor::Device::Cpu);
+        // `n` frames of `b` objects, each object's consecutive.
+        let full = |n: usize| {
+            let per = n / b.max(1);
+            let t: Vec<f64> = (0..n)
+                .map(|i| timesteps[(i / per.max(1)).min(timesteps.len() - 1)] as f64)
+                .collect();
+            Tensor::from_vec(t, &[n])?.to_dtype(x_t.dtype())
+        };
         let gctx = Var::constant(gi.context.clone());
         let geometry_prior = no_grad(|| {
             self.geometry_prior.forward(
@@ -1174,7 +1255,7 @@ impl LgaaModel {
                     (Some(out), Some(ctx), None)
                 }
                 AppearancePrior::IdArb => {
-                    let (x, ctx, pose) = self.idarb_inputs(x_t, cameras, &cond)?;
+                    let (x, ctx, pose) = self.idarb_inputs(x_t, cameras, cond)?;
                     let ctx = Var::constant(ctx);
                     let out = no_grad(|| {
                         ap.forward_with_pose(
@@ -1287,6 +1368,20 @@ impl LgaaModel {
         cond: impl Into<Conditioning>,
     ) -> Result<Splats> {
         let f = self.features(images, cameras, t, noise_seed, cond)?;
+        self.decode_splats(&f, f.batch)
+    }
+
+    /// [`LgaaModel::forward`] with a timestep and a noise seed per object
+    /// ([`LgaaModel::features_batch`]): a training batch whose objects are noised independently.
+    pub fn forward_batch(
+        &self,
+        images: &Tensor,
+        cameras: &Tensor,
+        timesteps: &[usize],
+        noise_seeds: &[u64],
+        cond: impl Into<Conditioning>,
+    ) -> Result<Splats> {
+        let f = self.features_batch(images, cameras, timesteps, noise_seeds, cond)?;
         self.decode_splats(&f, f.batch)
     }
 

@@ -781,3 +781,251 @@ pub(crate) fn backward(
         .map(|(g, x)| Ok(Some(g.to_dtype(x.dtype())?)))
         .collect()
 }
+
+/// One call of the kernels: objects `objects` (of the op's batch) seen from their views `views`.
+pub(crate) struct Chunk {
+    objects: std::ops::Range<usize>,
+    views: std::ops::Range<usize>,
+    saved: GpuSaved,
+}
+
+static CHUNKED: AtomicUsize = AtomicUsize::new(0);
+
+/// Forward calls so far that ran in chunks (their buffers would have passed the binding limit).
+pub fn chunked_renders() -> usize {
+    CHUNKED.load(Ordering::Relaxed)
+}
+
+/// The largest buffer (bytes) the kernels bind for `b` objects of `n` splats with `c` feature
+/// channels seen from `v` views each of `hw` pixels, besides the splat–tile pair buffers (whose
+/// length depends on the splats' footprint).
+fn largest_binding(b: usize, v: usize, n: usize, c: usize, hw: usize) -> usize {
+    let j = b * v;
+    4 * [
+        j * n * PROJ.max(WGRAD),
+        j * n * EGRAD + b * n * c,
+        j * hw * (c + EXTRA),
+        j * hw * STATE,
+        b * n * 10,
+        b * n * c,
+    ]
+    .into_iter()
+    .max()
+    .unwrap_or(0)
+}
+
+/// The chunks (object range, view range) of a call whose buffers pass the binding limit: whole
+/// objects as many as fit, else one object's views as many as fit (at least one).
+fn plan(
+    b: usize,
+    v: usize,
+    n: usize,
+    c: usize,
+    hw: usize,
+    limit: usize,
+) -> Vec<(usize, usize, usize, usize)> {
+    let fits = |bb: usize, vv: usize| largest_binding(bb, vv, n, c, hw) <= limit;
+    if fits(b, v) {
+        return vec![(0, b, 0, v)];
+    }
+    if fits(1, v) {
+        let k = (1..=b).rev().find(|&k| fits(k, v)).unwrap_or(1);
+        return (0..b)
+            .step_by(k)
+            .map(|o| (o, (o + k).min(b), 0, v))
+            .collect();
+    }
+    let m = (1..=v).rev().find(|&m| fits(1, m)).unwrap_or(1);
+    (0..b)
+        .flat_map(|o| {
+            (0..v)
+                .step_by(m)
+                .map(move |w| (o, o + 1, w, (w + m).min(v)))
+        })
+        .collect()
+}
+
+/// `t` narrowed to objects `o` (dim 0, batched calls) and views `w` along `view_dim` (`None`: no
+/// view dim, e.g. the splat inputs).
+fn part(
+    t: &Tensor,
+    batched: bool,
+    o: &std::ops::Range<usize>,
+    view_dim: Option<usize>,
+    w: &std::ops::Range<usize>,
+) -> Result<Tensor> {
+    let mut t = t.clone();
+    if batched {
+        t = t.narrow(0, o.start, o.len())?;
+    }
+    if let Some(dim) = view_dim {
+        t = t.narrow(dim, w.start, w.len())?;
+    }
+    t.contiguous()
+}
+
+/// [`forward`] in chunks of objects, or of one object's views, when the call's buffers would pass
+/// the device's binding limit (one chunk otherwise); the images are joined in order. A chunk whose
+/// splat–tile pairs still pass it is halved again.
+pub(crate) fn forward_chunked(
+    d: &WgpuDevice,
+    inputs: &[&Tensor],
+    cameras: &[Vec<Camera>],
+    batched: bool,
+    image_shape: &dyn Fn(usize) -> Vec<usize>,
+) -> Result<(Vec<Tensor>, Vec<Chunk>)> {
+    let dm = dims(inputs, batched, cameras.len())?;
+    let vpo = cameras.first().map_or(0, |c| c.len());
+    let hw = cameras
+        .first()
+        .and_then(|c| c.first())
+        .map_or(0, |c| c.width * c.height);
+    let limit = usize::try_from(d.binding_limit()).unwrap_or(usize::MAX);
+    let chunks = plan(dm.b, vpo, dm.n, dm.c, hw, limit);
+    if chunks.len() == 1 {
+        let (outs, saved) = forward(d, inputs, cameras, batched, image_shape)?;
+        return Ok((
+            outs,
+            vec![Chunk {
+                objects: 0..dm.b,
+                views: 0..vpo,
+                saved,
+            }],
+        ));
+    }
+    CHUNKED.fetch_add(1, Ordering::Relaxed);
+    let view_dim = usize::from(batched);
+    let mut done: Vec<(Chunk, Vec<Tensor>)> = vec![];
+    let mut todo: Vec<(usize, usize, usize, usize)> = chunks.into_iter().rev().collect();
+    while let Some((o0, o1, w0, w1)) = todo.pop() {
+        let (o, w) = (o0..o1, w0..w1);
+        let ins = inputs
+            .iter()
+            .map(|t| part(t, batched, &o, None, &w))
+            .collect::<Result<Vec<_>>>()?;
+        let refs: Vec<&Tensor> = ins.iter().collect();
+        let cams: Vec<Vec<Camera>> = cameras[o.clone()]
+            .iter()
+            .map(|c| c[w.clone()].to_vec())
+            .collect();
+        let shape = |ch: usize| {
+            let mut s = image_shape(ch);
+            if batched {
+                s[0] = o.len();
+            }
+            s[view_dim] = w.len();
+            s
+        };
+        match forward(d, &refs, &cams, batched, &shape) {
+            Ok((outs, saved)) => done.push((
+                Chunk {
+                    objects: o,
+                    views: w,
+                    saved,
+                },
+                outs,
+            )),
+            // The pair buffers passed the limit: halve the chunk (objects first, then views).
+            Err(Error::BindingLimit { .. }) if o.len() > 1 || w.len() > 1 => {
+                let halves = if o.len() > 1 {
+                    let m = o0 + o.len() / 2;
+                    [(o0, m, w0, w1), (m, o1, w0, w1)]
+                } else {
+                    let m = w0 + w.len() / 2;
+                    [(o0, o1, w0, m), (o0, o1, m, w1)]
+                };
+                todo.push(halves[1]);
+                todo.push(halves[0]);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    // Views joined per object range, then the object ranges.
+    let mut groups: Vec<Vec<Tensor>> = vec![];
+    let mut current: Option<(std::ops::Range<usize>, Vec<Vec<Tensor>>)> = None;
+    let flush =
+        |g: &mut Vec<Vec<Tensor>>, c: (std::ops::Range<usize>, Vec<Vec<Tensor>>)| -> Result<()> {
+            let outs = (0..c.1[0].len())
+                .map(|k| Tensor::cat(&c.1.iter().map(|o| &o[k]).collect::<Vec<_>>(), view_dim))
+                .collect::<Result<Vec<_>>>()?;
+            g.push(outs);
+            Ok(())
+        };
+    for (ch, outs) in &done {
+        match &mut current {
+            Some((o, list)) if *o == ch.objects => list.push(outs.clone()),
+            _ => {
+                if let Some(c) = current.take() {
+                    flush(&mut groups, c)?;
+                }
+                current = Some((ch.objects.clone(), vec![outs.clone()]));
+            }
+        }
+    }
+    if let Some(c) = current.take() {
+        flush(&mut groups, c)?;
+    }
+    let outs = (0..groups[0].len())
+        .map(|k| Tensor::cat(&groups.iter().map(|g| &g[k]).collect::<Vec<_>>(), 0))
+        .collect::<Result<Vec<_>>>()?;
+    Ok((outs, done.into_iter().map(|(c, _)| c).collect()))
+}
+
+/// [`backward`] of [`forward_chunked`]: per chunk on its part of the images' gradients; the
+/// gradients of an object's view chunks are summed, object ranges joined.
+pub(crate) fn backward_chunked(
+    d: &WgpuDevice,
+    chunks: &[Chunk],
+    inputs: &[Tensor],
+    outputs: &[Tensor],
+    grad_outputs: &[Option<Tensor>],
+    batched: bool,
+) -> Result<Vec<Option<Tensor>>> {
+    if let [one] = chunks {
+        return backward(d, &one.saved, inputs, outputs, grad_outputs, batched);
+    }
+    let view_dim = Some(usize::from(batched));
+    let mut per_range: Vec<(std::ops::Range<usize>, Vec<Tensor>)> = vec![];
+    for ch in chunks {
+        let (o, w) = (&ch.objects, &ch.views);
+        let ins = inputs
+            .iter()
+            .map(|t| part(t, batched, o, None, w))
+            .collect::<Result<Vec<_>>>()?;
+        let outs = outputs
+            .iter()
+            .map(|t| part(t, batched, o, view_dim, w))
+            .collect::<Result<Vec<_>>>()?;
+        let gs = grad_outputs
+            .iter()
+            .map(|g| {
+                g.as_ref()
+                    .map(|t| part(t, batched, o, view_dim, w))
+                    .transpose()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let g: Vec<Tensor> = backward(d, &ch.saved, &ins, &outs, &gs, batched)?
+            .into_iter()
+            .zip(&ins)
+            .map(|(g, x)| g.map_or_else(|| Tensor::zeros(x.shape(), x.dtype(), x.device()), Ok))
+            .collect::<Result<_>>()?;
+        match per_range.last_mut() {
+            Some((r, sum)) if r == o => {
+                for (s, x) in sum.iter_mut().zip(&g) {
+                    *s = s.add(x)?;
+                }
+            }
+            _ => per_range.push((o.clone(), g)),
+        }
+    }
+    (0..inputs.len())
+        .map(|k| {
+            let parts: Vec<&Tensor> = per_range.iter().map(|(_, g)| &g[k]).collect();
+            Ok(Some(if batched {
+                Tensor::cat(&parts, 0)?
+            } else {
+                parts[0].clone()
+            }))
+        })
+        .collect()
+}

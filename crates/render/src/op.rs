@@ -193,7 +193,7 @@ fn apply(op: RenderOp, inputs: [&Var; 6]) -> Result<RenderOutputs> {
 enum SavedState {
     Cpu(Arc<Saved>),
     #[cfg(feature = "wgpu")]
-    Gpu(crate::gpu::GpuSaved),
+    Gpu(Vec<crate::gpu::Chunk>),
 }
 
 struct Saved {
@@ -264,7 +264,7 @@ impl CustomOp for RenderOp {
         #[cfg(feature = "wgpu")]
         if let Device::Wgpu(d) = inputs[0].device() {
             let (outs, state) =
-                crate::gpu::forward(d, inputs, &self.cameras, self.batched, &|ch| {
+                crate::gpu::forward_chunked(d, inputs, &self.cameras, self.batched, &|ch| {
                     self.image_shape(ch)
                 })?;
             *self
@@ -337,7 +337,14 @@ impl CustomOp for RenderOp {
                         "the inputs moved off the wgpu device between forward and backward",
                     ));
                 };
-                return crate::gpu::backward(d, &s, inputs, outputs, grad_outputs, self.batched);
+                return crate::gpu::backward_chunked(
+                    d,
+                    &s,
+                    inputs,
+                    outputs,
+                    grad_outputs,
+                    self.batched,
+                );
             }
         };
         // The splats again from the inputs (the graph keeps those anyway), rather than an f64

@@ -17,7 +17,8 @@ mod common;
 use common::*;
 use lgaa_autodiff::Var;
 use lgaa_render::gpu::{
-    pairs_seen, set_capacity_mode, set_grad_scatter, uses_float_atomics, GradScatter,
+    chunked_renders, pairs_seen, set_capacity_mode, set_grad_scatter, uses_float_atomics,
+    GradScatter,
 };
 use lgaa_render::{render_splats, render_splats_batch, Camera};
 use lgaa_tensor::{DType, Device, Tensor};
@@ -189,6 +190,37 @@ fn batched_render_matches_the_cpu_with_both_gradient_scatters() {
         eprintln!(
             "note: adapter {} has no SHADER_FLOAT32_ATOMIC; only the compare-and-swap path ran",
             d.name()
+        );
+    }
+}
+
+/// On devices whose binding limit the call's buffers pass (the images of 2 objects × 3 views are
+/// 376 KB, of one object 188 KB, of one view 63 KB), the render runs in chunks of whole objects
+/// (200 KiB limit) or of one object's views (100 KiB), batched and single-object, and still
+/// matches the CPU: images joined in order, gradients of an object's view chunks summed.
+#[test]
+fn renders_past_the_binding_limit_run_in_chunks_and_match_the_cpu() {
+    let (_dev, _serial) = gpu();
+    let (p, cams) = (scenes(2, 80), cameras(2, 3, 40, 28));
+    let cpu = run(&p, &cams, true, &Device::Cpu, DType::F64, 5);
+    let cpu1 = run(&p[..1], &cams[..1], false, &Device::Cpu, DType::F64, 7);
+    for limit in [200 << 10, 100 << 10] {
+        let small = Device::Wgpu(lgaa_tensor::wgpu::WgpuDevice::with_binding_limit(limit).unwrap());
+        let before = chunked_renders();
+        let gpu = run(&p, &cams, true, &small, DType::F32, 5);
+        compare(&format!("wgpu, {limit}-byte bindings"), &gpu, &cpu);
+        let one = run(&p[..1], &cams[..1], false, &small, DType::F32, 7);
+        compare(
+            &format!("wgpu single object, {limit}-byte bindings"),
+            &one,
+            &cpu1,
+        );
+        // The batched call, and the single object where one object's views do not fit.
+        let want = if limit < 188_160 { 2 } else { 1 };
+        assert_eq!(
+            chunked_renders() - before,
+            want,
+            "{limit}-byte bindings: chunked calls"
         );
     }
 }

@@ -66,8 +66,9 @@ pub fn run(args: &[String]) -> Result<()> {
     let mut task = LgaaTask::new(cfg.clone(), dataset, &mut log)?;
     let steps = cfg.run.epochs * task.epoch_len() / cfg.optim.grad_accum.max(1);
     log(format!(
-        "{} training objects, {} steps, {} trainable parameters",
-        task.epoch_len(),
+        "{} training objects in batches of {}, {} steps, {} trainable parameters",
+        task.num_train_objects(),
+        task.batch_size(),
         steps,
         task.num_trainable()
     ));

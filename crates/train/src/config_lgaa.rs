@@ -1,4 +1,5 @@
-//! The `lgaa-train` run config (TOML). Every field is required and unknown keys are rejected by
+//! The `lgaa-train` run config (TOML). Every field is required (except `data.batch_size`, 1 when
+//! absent, so configs stored in older checkpoints still load) and unknown keys are rejected by
 //! name, so `configs/tiny.toml` and `configs/paper.toml` spell out every hyperparameter.
 
 use serde::{Deserialize, Serialize};
@@ -50,6 +51,11 @@ pub struct DataSection {
     pub synth_resolution: usize,
     /// Training resolution (paper 256).
     pub resolution: usize,
+    /// Objects per training step, run through the model as one batch (paper 2 per GPU); the
+    /// optimizer's batch is `batch_size · optim.grad_accum`. Each object has its own timestep and
+    /// noise. Absent (configs written before it): 1.
+    #[serde(default = "one")]
+    pub batch_size: usize,
     /// Held-out objects (the last ones of the index) for validation.
     pub val_objects: usize,
     /// `random` or `white`.
@@ -63,6 +69,10 @@ pub struct DataSection {
     pub max_skip_fraction: f64,
     /// Stage 2's keep-list; empty = `<root>/shading_selected.txt` written by `lgaa prep-shading`.
     pub shading_selected: String,
+}
+
+fn one() -> usize {
+    1
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

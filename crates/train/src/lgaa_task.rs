@@ -40,7 +40,7 @@ use lgaa_models::{
     AppearancePrior, Conditioning, GeometryPrior, LgaaConfig, LgaaModel, ParamStore, Splats,
     UNetConfig, Unused,
 };
-use lgaa_render::{render_splats, Camera};
+use lgaa_render::{render_splats_batch, Camera};
 use lgaa_tensor::{rng, DType, Device, Error, Result, Tensor};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -502,6 +502,16 @@ impl LgaaTask {
         if n - val == 0 {
             return Err(Error::arg("config", format!("the dataset has {n} objects, none left for training after {val} validation objects")));
         }
+        if cfg.data.batch_size == 0 || cfg.data.batch_size > n - val {
+            return Err(Error::arg(
+                "config",
+                format!(
+                    "data.batch_size = {}: expected 1 to {} (the training objects of the dataset)",
+                    cfg.data.batch_size,
+                    n - val
+                ),
+            ));
+        }
         Ok(LgaaTask {
             train_ids: n - val,
             cfg,
@@ -621,6 +631,16 @@ impl LgaaTask {
         )
     }
 
+    /// Objects of the dataset used for training (the rest are held out for validation).
+    pub fn num_train_objects(&self) -> usize {
+        self.train_ids
+    }
+
+    /// `data.batch_size`: the samples of one `loss` call.
+    pub fn batch_size(&self) -> usize {
+        self.cfg.data.batch_size
+    }
+
     /// `run.device`: where the parameters live and the step computes.
     pub fn device(&self) -> &Device {
         &self.device
@@ -706,38 +726,70 @@ impl LgaaTask {
         self.dataset.sample(epoch, id)
     }
 
-    fn forward(&self, s: &Sample, step: u64) -> Result<(Splats, Vec<Camera>)> {
-        let res = self.cfg.data.resolution;
-        let images = s
-            .tensor(Buffer::Input)?
-            .reshape(&[1, 4, 3, res, res])?
-            .to_device(&self.device)?;
-        let cams: Vec<Camera> = s.views.iter().map(|v| v.camera.clone()).collect();
-        let pc: Vec<f32> = cams[..4].iter().flat_map(prior_camera).collect();
-        let cameras = Tensor::from_vec(pc, &[1, 4, 16])?.to_device(&self.device)?;
+    /// The timestep and the noise seed of the sample in `slot` (its position in the epoch) at
+    /// `step`: each sample of a batch, and of every accumulated batch, has its own.
+    fn sample_noise(&self, step: u64, slot: u64) -> (usize, u64) {
+        let key = rng::bits(step, slot);
         let (t0, t1) = (self.cfg.loss.t_min, self.cfg.loss.t_max);
-        let t = t0 + (rng::uniform(self.cfg.run.seed ^ 0x7157, step) * (t1 - t0) as f64) as usize;
-        let noise_seed = rng::bits(self.cfg.run.seed ^ 0x9015e, step);
+        let t = t0 + (rng::uniform(self.cfg.run.seed ^ 0x7157, key) * (t1 - t0) as f64) as usize;
+        (t, rng::bits(self.cfg.run.seed ^ 0x9015e, key))
+    }
+
+    /// The splats of a batch of samples (`slot0`: the first one's position in the epoch) and each
+    /// sample's cameras.
+    fn forward(
+        &self,
+        batch: &[Sample],
+        step: u64,
+        slot0: u64,
+    ) -> Result<(Splats, Vec<Vec<Camera>>)> {
+        let res = self.cfg.data.resolution;
+        let b = batch.len();
+        let dev = &self.device;
+        let cat =
+            |ts: Vec<Tensor>| -> Result<Tensor> { Tensor::cat(&ts.iter().collect::<Vec<_>>(), 0) };
+        let images = cat(batch
+            .iter()
+            .map(|s| s.tensor(Buffer::Input)?.reshape(&[1, 4, 3, res, res]))
+            .collect::<Result<_>>()?)?
+        .to_device(dev)?;
+        let cams: Vec<Vec<Camera>> = batch
+            .iter()
+            .map(|s| s.views.iter().map(|v| v.camera.clone()).collect())
+            .collect();
+        let pc: Vec<f32> = cams
+            .iter()
+            .flat_map(|c| c[..4].iter().flat_map(prior_camera))
+            .collect();
+        let cameras = Tensor::from_vec(pc, &[b, 4, 16])?.to_device(dev)?;
+        let (timesteps, seeds): (Vec<usize>, Vec<u64>) = (0..b as u64)
+            .map(|j| self.sample_noise(step, slot0 + j))
+            .unzip();
         let mc = &self.model_cfg;
         let image = mc.geometry_kind == GeometryPrior::ImageDream;
-        // ImageDream is conditioned by the image: its text is the empty prompt.
-        let caption = if image {
-            ""
-        } else {
-            s.caption.as_deref().unwrap_or("")
-        };
-        let context = match &self.captions {
-            None => Tensor::zeros(&[1, 77, mc.prior.context_dim], DType::F32, &self.device)?,
-            Some(c) => c.get(caption).cloned().ok_or_else(|| {
-                Error::arg(
-                    "lgaa-train",
-                    format!("{}: caption without an embedding", s.id),
-                )
-            })?,
-        };
+        let context = cat(batch
+            .iter()
+            .map(|s| {
+                // ImageDream is conditioned by the image: its text is the empty prompt.
+                let caption = if image {
+                    ""
+                } else {
+                    s.caption.as_deref().unwrap_or("")
+                };
+                match &self.captions {
+                    None => Tensor::zeros(&[1, 77, mc.prior.context_dim], DType::F32, dev),
+                    Some(c) => c.get(caption).cloned().ok_or_else(|| {
+                        Error::arg(
+                            "lgaa-train",
+                            format!("{}: caption without an embedding", s.id),
+                        )
+                    }),
+                }
+            })
+            .collect::<Result<_>>()?)?;
         let mut cond = Conditioning::text(&context);
         if image {
-            let reference = images.narrow(1, 0, 1)?.reshape(&[1, 3, res, res])?;
+            let reference = images.narrow(1, 0, 1)?.reshape(&[b, 3, res, res])?;
             cond.image_features = Some(reference_features(
                 self.image_encoder.as_ref(),
                 mc,
@@ -746,52 +798,83 @@ impl LgaaTask {
         }
         if mc.appearance_prior && mc.appearance_kind == AppearancePrior::IdArb {
             cond.domain_context = self.domain_context.clone();
-            cond.poses = Some(idarb_poses(&cams[..4])?.to_device(&self.device)?);
+            let poses = cat(cams
+                .iter()
+                .map(|c| idarb_poses(&c[..4]))
+                .collect::<Result<_>>()?)?;
+            cond.poses = Some(poses.to_device(dev)?);
         }
         Ok((
             self.model
-                .forward(&images, &cameras, t, noise_seed, &cond)?,
+                .forward_batch(&images, &cameras, &timesteps, &seeds, &cond)?,
             cams,
         ))
     }
 
-    /// The loss of one sample and its logged parts.
-    fn sample_loss(&self, s: &Sample, step: u64, epoch: u64) -> Result<(Var, LossParts, Renders)> {
-        let (sp, cams) = self.forward(s, step)?;
+    /// The loss of a batch of samples (`slot0`: the first one's position in the epoch; every
+    /// term is a mean over the batch's views, so equal to the mean of the samples' own losses)
+    /// and its logged parts.
+    fn sample_loss(
+        &self,
+        batch: &[Sample],
+        step: u64,
+        epoch: u64,
+        slot0: u64,
+    ) -> Result<(Var, LossParts, Renders)> {
+        let (sp, cams) = self.forward(batch, step, slot0)?;
         lgaa_tensor::memory::trace("after the model forward");
-        let n = sp.num_splats();
-        let one = |v: &Var, c: usize| -> Result<Var> { v.narrow(0, 0, 1)?.reshape(&[n, c]) };
-        let features = Var::cat(
-            &[
-                &one(&sp.color, 3)?,
-                &one(&sp.albedo, 3)?,
-                &one(&sp.metallic, 1)?,
-                &one(&sp.roughness, 1)?,
-            ],
-            1,
-        )?;
+        let features = Var::cat(&[&sp.color, &sp.albedo, &sp.metallic, &sp.roughness], 2)?;
         let dev = &self.device;
-        let bg = Var::constant(Tensor::from_vec(s.background.to_vec(), &[3])?.to_device(dev)?);
-        let out = render_splats(
-            &one(&sp.positions, 3)?,
-            &one(&sp.quaternions, 4)?,
-            &one(&sp.scales, 2)?,
-            &one(&sp.opacity, 1)?,
+        let b = batch.len();
+        let backgrounds: Vec<f32> = batch.iter().flat_map(|s| s.background).collect();
+        let bg = Var::constant(Tensor::from_vec(backgrounds.clone(), &[b, 3])?.to_device(dev)?);
+        let out = render_splats_batch(
+            &sp.positions,
+            &sp.quaternions,
+            &sp.scales,
+            &sp.opacity,
             &features,
             &bg,
             &cams,
         )?;
         lgaa_tensor::memory::trace("after rendering");
+        // The batch's views as one stack `[B·V, ch, H, W]`, object-major.
+        let views = |v: &Var| -> Result<Var> {
+            let s = v.shape();
+            v.reshape(&[s[0] * s[1], s[2], s[3], s[4]])
+        };
+        let out = lgaa_render::RenderOutputs {
+            features: views(&out.features)?,
+            alpha: views(&out.alpha)?,
+            depth: views(&out.depth)?,
+            median_depth: views(&out.median_depth)?,
+            normal_cam: views(&out.normal_cam)?,
+            normal_world: views(&out.normal_world)?,
+            distortion: views(&out.distortion)?,
+        };
+        let all_cams: Vec<Camera> = cams.concat();
         let f = &out.features;
         let rgb = f.narrow(1, 0, 3)?;
         let inv_alpha = out.alpha.scale(-1.0)?.add_scalar(1.0)?;
+        let per_view: Vec<f32> = batch
+            .iter()
+            .flat_map(|s| std::iter::repeat_n(s.background, s.views.len()).flatten())
+            .collect();
         let bg4 =
-            Var::constant(Tensor::from_vec(s.background.to_vec(), &[1, 3, 1, 1])?.to_device(dev)?);
+            Var::constant(Tensor::from_vec(per_view, &[all_cams.len(), 3, 1, 1])?.to_device(dev)?);
         let albedo = f
             .narrow(1, 3, 3)?
             .add(&inv_alpha.broadcast_mul(&bg4)?.contiguous()?)?;
         let (metal, rough) = (f.narrow(1, 6, 1)?, f.narrow(1, 7, 1)?);
-        let gt = |b| -> Result<Var> { Ok(Var::constant(s.tensor(b)?.to_device(dev)?)) };
+        let gt = |buf| -> Result<Var> {
+            let ts = batch
+                .iter()
+                .map(|s| s.tensor(buf))
+                .collect::<Result<Vec<_>>>()?;
+            Ok(Var::constant(
+                Tensor::cat(&ts.iter().collect::<Vec<_>>(), 0)?.to_device(dev)?,
+            ))
+        };
         let (gt_rgb, gt_alb, gt_a) = (gt(Buffer::Rgb)?, gt(Buffer::Albedo)?, gt(Buffer::Alpha)?);
         let l = &self.cfg.loss;
         // The parts are read back together, once (one transfer on a device).
@@ -858,18 +941,33 @@ impl LgaaTask {
                 &out.normal_cam,
                 &out.depth,
                 &out.alpha,
-                &cams,
+                &all_cams,
             )?,
         )?;
         if self.cfg.run.stage == 2 {
-            let rendered = RenderedGBuffers {
-                albedo: f.narrow(1, 3, 3)?.contiguous()?,
-                metallic: metal.contiguous()?,
-                roughness: rough.contiguous()?,
-                normal_world: out.normal_world.clone(),
-                alpha: out.alpha.clone(),
-            };
-            add("shading", l.shading, self.shading_loss(s, &rendered)?)?;
+            // Each sample under its own lighting; the mean over the batch.
+            let mut shading: Option<Var> = None;
+            let mut v0 = 0;
+            for s in batch {
+                let nv = s.views.len();
+                let part = |x: &Var| x.narrow(0, v0, nv);
+                let rendered = RenderedGBuffers {
+                    albedo: part(&f.narrow(1, 3, 3)?)?.contiguous()?,
+                    metallic: part(&metal)?.contiguous()?,
+                    roughness: part(&rough)?.contiguous()?,
+                    normal_world: part(&out.normal_world)?.contiguous()?,
+                    alpha: part(&out.alpha)?.contiguous()?,
+                };
+                let term = self.shading_loss(s, &rendered)?.scale(1.0 / b as f64)?;
+                shading = Some(match shading.take() {
+                    Some(t) => t.add(&term)?,
+                    None => term,
+                });
+                v0 += nv;
+            }
+            if let Some(v) = shading {
+                add("shading", l.shading, v)?;
+            }
         }
         let total = total.ok_or_else(|| Error::arg("config", "every loss weight is zero"))?;
         Ok((
@@ -906,16 +1004,20 @@ impl Task for LgaaTask {
         Ok(())
     }
 
+    /// Batches in an epoch (`data.batch_size` samples each; a last incomplete batch is dropped).
     fn epoch_len(&self) -> u64 {
-        self.train_ids as u64
+        (self.train_ids / self.batch_size()) as u64
     }
 
     fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, LossParts)> {
         // On a device the rasterizer sizes its pair buffers from a guess checked with the step's
         // one read (a too-small guess makes the loop recompute the step).
         lgaa_render::gpu::set_capacity_mode(!self.device.is_cpu());
-        let s = self.train_sample(epoch, index)?;
-        let (l, parts, _) = self.sample_loss(&s, step, epoch)?;
+        let bs = self.batch_size() as u64;
+        let batch = (0..bs)
+            .map(|j| self.train_sample(epoch, index * bs + j))
+            .collect::<Result<Vec<_>>>()?;
+        let (l, parts, _) = self.sample_loss(&batch, step, epoch, index * bs)?;
         Ok((l, parts))
     }
 
@@ -928,7 +1030,9 @@ impl Task for LgaaTask {
         let mut acc: BTreeMap<String, f64> = BTreeMap::new();
         for i in 0..nval {
             let s = self.sample(0, i as u64, false)?;
-            let (_, _, r) = lgaa_autodiff::no_grad(|| self.sample_loss(&s, step, 0))?;
+            let (_, _, r) = lgaa_autodiff::no_grad(|| {
+                self.sample_loss(std::slice::from_ref(&s), step, 0, i as u64)
+            })?;
             let cpu = |t: &Tensor| t.to_device(&Device::Cpu);
             let r = Renders {
                 rgb: cpu(&r.rgb)?,
@@ -1180,6 +1284,98 @@ mod tests {
 
     fn set(key: &str, path: &Path) -> String {
         format!("{key}=\"{}\"", path.display())
+    }
+
+    /// A step on a batch of two is the mean of the two samples' own steps (each with its
+    /// timestep and noise): the loss, every logged part and every gradient. Run for the tiny
+    /// MVDream pair and for ImageDream + IDArb (the per-object reference images and CaPE poses).
+    #[test]
+    fn a_batch_of_two_is_the_mean_of_its_samples() {
+        use crate::run::Task;
+        let root = std::env::temp_dir().join(format!("lgaa-batch-{}", std::process::id()));
+        let data = set("data.root", &root);
+        for pair in [
+            &[][..],
+            &[
+                "model.geometry_prior=\"imagedream\"",
+                "model.appearance_kind=\"idarb\"",
+                "model.image_encoder=\"none\"",
+            ][..],
+        ] {
+            let mut sets = vec![data.as_str(), "data.synth_objects=4", "data.workers=1"];
+            sets.extend_from_slice(pair);
+            let task = |batch: &str| {
+                let mut s = sets.clone();
+                s.push(batch);
+                let cfg = tiny(&s);
+                LgaaTask::new(cfg.clone(), open_dataset(&cfg).unwrap(), &mut |_| {}).unwrap()
+            };
+            let (mut one, mut two) = (task("data.batch_size=1"), task("data.batch_size=2"));
+            assert_eq!(
+                (one.epoch_len(), two.epoch_len()),
+                (3, 1),
+                "3 training objects"
+            );
+            let run = |t: &mut LgaaTask, index: u64| {
+                let (l, parts) = t.loss(0, index, 5).unwrap();
+                let g = l.backward().unwrap();
+                let grads: Vec<Tensor> = t
+                    .params()
+                    .iter()
+                    .map(|(n, v)| {
+                        g.get(v)
+                            .unwrap_or_else(|| panic!("no gradient for {n}"))
+                            .clone()
+                    })
+                    .collect();
+                let mut values = vec![l.value().to_scalar_f64().unwrap()];
+                values.extend(parts.iter().map(|(_, p)| p.to_scalar_f64().unwrap()));
+                (values, grads)
+            };
+            let ((a, ga), (b, gb)) = (run(&mut one, 0), run(&mut one, 1));
+            let (m, gm) = run(&mut two, 0);
+            for (i, v) in m.iter().enumerate() {
+                let want = (a[i] + b[i]) / 2.0;
+                assert!(
+                    (v - want).abs() <= 1e-5 * want.abs().max(1e-3),
+                    "{pair:?} value {i}: batch {v} vs mean of the samples {want} ({} and {})",
+                    a[i],
+                    b[i]
+                );
+            }
+            assert_ne!(a[0], b[0], "the two samples give the same loss");
+            for (((n, _), g), (g0, g1)) in one.params().iter().zip(&gm).zip(ga.iter().zip(&gb)) {
+                let want = g0.add(g1).unwrap().affine(0.5, 0.0).unwrap();
+                let (x, y) = (g.to_vec_f64().unwrap(), want.to_vec_f64().unwrap());
+                let num: f64 = x
+                    .iter()
+                    .zip(&y)
+                    .map(|(p, q)| (p - q).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                let den: f64 = y.iter().map(|q| q * q).sum::<f64>().sqrt();
+                // f32 sums in another order (measured: at most 1.7e-4, on biases whose
+                // gradients are sums of near-cancelling pixels).
+                assert!(
+                    num <= 1e-3 * den + 1e-12,
+                    "{pair:?} {n}: relative gradient error {}",
+                    num / den
+                );
+            }
+        }
+        // Batches need as many training objects.
+        for bad in ["data.batch_size=0", "data.batch_size=4"] {
+            let cfg = tiny(&[data.as_str(), "data.synth_objects=4", bad]);
+            let err = LgaaTask::new(cfg.clone(), open_dataset(&cfg).unwrap(), &mut |_| {})
+                .err()
+                .expect("accepted")
+                .to_string();
+            assert!(
+                err.contains("data.batch_size") && err.contains("expected 1 to 3"),
+                "{err}"
+            );
+        }
+        std::fs::remove_dir_all(&root).ok();
     }
 
     /// `model.appearance_checkpoint` (IDArb's UNet in diffusers naming) loads over the prior

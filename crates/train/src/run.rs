@@ -24,9 +24,9 @@ pub trait Task {
     fn params(&self) -> Vec<(String, Var)>;
     /// Install new parameter values (after an optimizer step or when resuming).
     fn set_params(&mut self, params: &[(String, Tensor)]) -> Result<()>;
-    /// Number of samples in an epoch.
+    /// Number of samples (or batches, for a task that batches them) in an epoch.
     fn epoch_len(&self) -> u64;
-    /// The loss of sample `index` of `epoch` at optimizer step `step` (a pure function of these and
+    /// The loss of sample (or batch) `index` of `epoch` at optimizer step `step` (a pure function of these and
     /// the parameters), plus named parts to log, left unread on the loss's device (the loop reads
     /// every logged scalar of a step at once).
     fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, LossParts)>;

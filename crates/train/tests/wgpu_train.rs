@@ -185,20 +185,23 @@ fn wgpu_training_matches_cpu_training() {
     std::fs::remove_dir_all(&base).ok();
 }
 
-/// The same tiny run on a wgpu device whose per-binding limit is lowered to 1 MiB
-/// (`LGAA_WGPU_MAX_BINDING`): the step's larger tensors (the frozen priors' activations and
-/// weights, the losses' feature maps) are past it and their ops run in chunks (`split_ops` in
-/// `metrics.jsonl`, 18 per step when measured), with the CPU run's losses and gradient norms.
+/// The same tiny run in batches of 2 (`data.batch_size`: both training objects through the
+/// model at once, rendered by the batched rasterizer) on a wgpu device whose per-binding limit is
+/// lowered to 1 MiB (`LGAA_WGPU_MAX_BINDING`): the step's larger tensors (the frozen priors'
+/// activations and weights, the losses' feature maps) are past it and their ops run in chunks
+/// (`split_ops` in `metrics.jsonl`), with the CPU run's losses and gradient norms.
 #[test]
 fn wgpu_training_past_the_binding_limit_matches_cpu_training() {
     let base = std::env::temp_dir().join(format!("lgaa-wgpu-split-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let data = base.join("data");
     let (cpu_dir, gpu_dir) = (base.join("cpu"), base.join("wgpu"));
-    let (ok, log) = lgaa_train(&args(&cpu_dir, &data, "cpu", &[]));
+    let batch = ["--set", "data.batch_size=2"];
+    let (ok, log) = lgaa_train(&args(&cpu_dir, &data, "cpu", &batch));
     assert!(ok, "the cpu run failed:\n{log}");
+    assert!(log.contains("in batches of 2"), "{log}");
     let env = [("LGAA_WGPU_MAX_BINDING", "1048576")];
-    let (ok, log) = lgaa_train_env(&args(&gpu_dir, &data, "wgpu", &[]), &env);
+    let (ok, log) = lgaa_train_env(&args(&gpu_dir, &data, "wgpu", &batch), &env);
     assert!(ok, "the wgpu run with 1 MiB bindings failed:\n{log}");
     let (mc, mg) = (metrics(&cpu_dir), metrics(&gpu_dir));
     assert_eq!((mc.len(), mg.len()), (STEPS, STEPS));
