@@ -1,12 +1,14 @@
-//! `lgaa bench step [--config FILE] [--runs N] [--device cpu|wgpu] [--set key=value …]`: the
-//! training step, one JSON object per case (`{"case", "device", …}`), the median of `--runs` after
-//! a warm-up:
+//! `lgaa bench step [--config FILE] [--runs N] [--device cpu|wgpu] [--only step|prior]
+//! [--set key=value …]`: the training step, one JSON object per case (`{"case", "device",
+//! "batch", …}`), the median of `--runs` after a warm-up (`--only` runs one of the two cases):
 //!
-//! - `lgaa_step_<config>`: one full `lgaa-train` step of the config (sample → frozen priors →
+//! - `lgaa_step_<config>`: one full `lgaa-train` step of the config on a batch of
+//!   `data.batch_size` objects (sample → frozen priors →
 //!   Wrapper/Switcher → decoder → 2DGS render of 8 views → every loss → backward → AdamW → parameter
 //!   install), with `step_ms` and `peak_bytes` (the tensor allocator's peak above the level before
 //!   the step);
-//! - `prior_<config>_fwd_bwd`: the geometry prior alone at the step's shapes (4 views, the latent
+//! - `prior_<config>_fwd_bwd`: the geometry prior alone at the step's shapes (`data.batch_size`
+//!   objects of 4 views, the latent
 //!   size `image_size / f` — 16² for tiny, whose VAE has f = 2 — and 77 context tokens), forward
 //!   under no-grad (`fwd_ms`) and forward + backward to its input with frozen weights
 //!   (`fwd_bwd_ms`) — what the Wrapper's gradient passes through.
@@ -38,6 +40,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 pub fn main(args: &[String]) -> Result<(), String> {
     let (mut config, mut runs, mut sets) = ("configs/tiny.toml".to_string(), 5usize, vec![]);
+    let mut only: Option<String> = None;
     let mut it = args.iter();
     while let Some(a) = it.next() {
         let mut val = |what: &str| it.next().cloned().ok_or(format!("{a} needs {what}"));
@@ -49,6 +52,10 @@ pub fn main(args: &[String]) -> Result<(), String> {
                     .map_err(|_| "--runs: expected a count".to_string())?
             }
             "--set" => sets.push(val("key=value")?),
+            "--only" => match val("`step` or `prior`")?.as_str() {
+                o @ ("step" | "prior") => only = Some(o.to_string()),
+                o => return Err(format!("--only {o}: expected `step` or `prior`")),
+            },
             "--device" => match val("`cpu` or `wgpu`")?.as_str() {
                 d @ ("cpu" | "wgpu") => sets.push(format!("run.device=\"{d}\"")),
                 d => return Err(format!("--device {d}: expected `cpu` or `wgpu`")),
@@ -66,6 +73,9 @@ pub fn main(args: &[String]) -> Result<(), String> {
         LgaaTask::new(cfg.clone(), dataset, &mut |m| eprintln!("lgaa bench: {m}")).map_err(err)?;
     let device = task.device().clone();
     let dev_name = if device.is_cpu() { "cpu" } else { "wgpu" };
+    if only.as_deref() == Some("prior") {
+        return prior(&task, &name, runs).map_err(err);
+    }
     let mut opt = AdamW::new(AdamWConfig::default());
     let mut step = |i: u64| -> lgaa_tensor::Result<(f64, usize, u64)> {
         let base = memory::current_bytes();
@@ -113,7 +123,7 @@ pub fn main(args: &[String]) -> Result<(), String> {
         dev_peak = dev_peak.max(d);
     }
     let mut rec = serde_json::json!({"case": format!("lgaa_step_{name}"), "device": dev_name,
-        "resolution": cfg.data.resolution, "trainable": task.num_trainable(),
+        "resolution": cfg.data.resolution, "batch": task.batch_size(), "trainable": task.num_trainable(),
         "step_ms": median(times), "peak_bytes": peak});
     if !device.is_cpu() {
         rec["device_peak_bytes"] = serde_json::json!(dev_peak);
@@ -133,7 +143,9 @@ pub fn main(args: &[String]) -> Result<(), String> {
             );
         }
     }
-    prior(&task, &name, runs).map_err(err)?;
+    if only.is_none() {
+        prior(&task, &name, runs).map_err(err)?;
+    }
     Ok(())
 }
 
@@ -152,12 +164,14 @@ fn pool_peak(device: &Device) -> u64 {
     }
 }
 
-/// The geometry prior at the step's shapes, on the task's device.
+/// The geometry prior at the step's shapes (`data.batch_size` objects of 4 views), on the task's
+/// device.
 fn prior(task: &LgaaTask, name: &str, runs: usize) -> lgaa_tensor::Result<()> {
     let unet = &task.model().geometry_prior;
     let device = task.device();
     let c = &task.model_cfg.prior;
-    let (v, hw) = (task.model_cfg.num_views, task.model_cfg.latent_size());
+    let (views, hw) = (task.model_cfg.num_views, task.model_cfg.latent_size());
+    let (b, v) = (task.batch_size(), task.batch_size() * views);
     let x = Tensor::randn(
         1,
         0.0,
@@ -195,19 +209,20 @@ fn prior(task: &LgaaTask, name: &str, runs: usize) -> lgaa_tensor::Result<()> {
     };
     let fwd = time(&mut || {
         lgaa_autodiff::no_grad(|| {
-            unet.forward(&Var::constant(x.clone()), &t, Some(&ctx), Some(&cam), v)
+            unet.forward(&Var::constant(x.clone()), &t, Some(&ctx), Some(&cam), views)
         })
         .map(|_| ())
     })?;
     let fwd_bwd = time(&mut || {
         let xv = Var::param(x.clone());
-        let out = unet.forward(&xv, &t, Some(&ctx), Some(&cam), v)?;
+        let out = unet.forward(&xv, &t, Some(&ctx), Some(&cam), views)?;
         out.out.sum_all()?.backward().map(|_| ())
     })?;
     println!(
         "{}",
         serde_json::json!({"case": format!("prior_{name}_fwd_bwd"),
-            "device": if device.is_cpu() { "cpu" } else { "wgpu" }, "views": v, "latent": hw,
+            "device": if device.is_cpu() { "cpu" } else { "wgpu" }, "batch": b, "views": views,
+            "latent": hw,
             "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd})
     );
     Ok(())

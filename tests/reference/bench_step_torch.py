@@ -56,7 +56,23 @@ of the synthetic dataset from the prefetching loader, whose 2 worker threads sha
 the frozen weights are models_reference / lgaa_reference random weights (Rust: its own random init),
 so the splat layout, hence the renderer's work, differs somewhat.
 
-Usage: bench_step_torch.py [--runs N] [--resolution 32] [--only prior|step]
+Batches (`--batch B`, the Rust side's `data.batch_size`): B objects of 4 input views through the
+priors, the wrapped streams and the decoders as one batch, each object with its own timestep and
+noise; each object rendered from its own 8 cameras; every loss a mean over the B·8 views.
+
+Configs (`--config tiny|paper`): `paper` is the prior case only, the SD-2.1-shaped MVDream UNet of
+configs/paper.toml (320 channels, 1024-wide context) at latent resolution / 8 with float32 weights
+(the Rust paper prior holds bf16 weights and computes in f32); the paper step has no twin here (its
+IDArb prior and LPIPS are not in it), so `--config paper` needs `--only prior`.
+
+Devices (`--device cpu|cuda`): tensors are made on the default device (`torch.set_default_device`;
+random values drawn on the CPU, so the same on every device); each timed run ends with
+`torch.cuda.synchronize()`; float32 without TF32 (`allow_tf32` off for matmul and cuDNN), as the
+wgpu kernels compute. `peak_bytes` on cuda is `torch.cuda.max_memory_allocated` above the level
+before the step (`peak_kind` `cuda_allocated`).
+
+Usage: bench_step_torch.py [--runs N] [--resolution 32] [--only prior|step] [--batch 1]
+                           [--config tiny|paper] [--device cpu|cuda]
 """
 
 import argparse
@@ -103,14 +119,26 @@ def median(xs):
     return xs[len(xs) // 2]
 
 
+def sync():
+    if torch.get_default_device().type == "cuda":
+        torch.cuda.synchronize()
+
+
 def timed(f, runs):
     f()
     ts = []
     for _ in range(max(1, runs)):
+        sync()
         t0 = time.perf_counter()
         f()
+        sync()
         ts.append((time.perf_counter() - t0) * 1e3)
     return median(ts)
+
+
+def on_device(t):
+    """A tensor drawn on the CPU, moved to the default device."""
+    return t.to(torch.get_default_device())
 
 
 # --------------------------------------------------------------------------------------------
@@ -219,8 +247,9 @@ class Trainable:
             w, b = torch.zeros(cout, cin, k, k), torch.zeros(cout)
         else:
             bound = 1.0 / math.sqrt(cin * k * k)
-            w = (torch.rand(cout, cin, k, k, generator=self.g) * 2 - 1) * bound
-            b = (torch.rand(cout, generator=self.g) * 2 - 1) * bound
+            with torch.device("cpu"):
+                w = on_device((torch.rand(cout, cin, k, k, generator=self.g) * 2 - 1) * bound)
+                b = on_device((torch.rand(cout, generator=self.g) * 2 - 1) * bound)
         self.params[name + ".weight"] = w.requires_grad_(True)
         self.params[name + ".bias"] = b.requires_grad_(True)
         return name
@@ -460,20 +489,27 @@ def step_loss(model, Wg, Wa, Wv, data):
     import kornia
 
     cfg, views = model.cfg, 4
+    b = len(data["t"])
     with torch.no_grad():
         lat = 0.18215 * lr.encoder(Wv, VAE, data["images"] * 2 - 1)[:, : VAE["z_channels"]]
-        ab = data["alpha_bar"]
-        xt = math.sqrt(ab) * lat + math.sqrt(1 - ab) * data["eps"]
-    t = torch.full((views,), float(data["t"]))
+        ab = torch.tensor(data["alpha_bar"], dtype=F32).repeat_interleave(views)[:, None, None, None]
+        xt = ab.sqrt() * lat + (1 - ab).sqrt() * data["eps"]
+    t = torch.tensor([float(x) for x in data["t"]], dtype=F32).repeat_interleave(views)
     pg = prior_features(Wg, cfg, xt, t, data["context"], data["cameras"], views)
     pa = prior_features(Wa, cfg, xt, t, data["context"], data["cameras"], views)
     hg, ha = model.streams(Wg, Wa, pg, pa, data["context"], views)
-    sp = activations(to_splats(model.decode("decoder_geometry", Wv, hg)), to_splats(model.decode("decoder_appearance", Wv, ha)))
+    dg, da = model.decode("decoder_geometry", Wv, hg), model.decode("decoder_appearance", Wv, ha)
     res = data["images"].shape[-1]
-    out = render(sp, data["bg"], data["cams"], res, res, data.get("stats"))
+    renders = []
+    for j in range(b):
+        o = slice(j * views, (j + 1) * views)
+        sp = activations(to_splats(dg[o]), to_splats(da[o]))
+        renders.append(render(sp, data["bg"][j], data["cams"][j], res, res, data.get("stats")))
+    out = {k: torch.cat([r[k] for r in renders]) for k in renders[0]}
     f = out["features"]
     rgb = f[:, 0:3]
-    albedo = f[:, 3:6] + (1 - out["alpha"]) * data["bg"][None, :, None, None]
+    bg_views = data["bg"].repeat_interleave(len(data["cams"][0]), 0)[:, :, None, None]
+    albedo = f[:, 3:6] + (1 - out["alpha"]) * bg_views
     L = LOSS
     total = 0.0
     for pred, target in ((rgb, data["gt_rgb"]), (albedo, data["gt_albedo"])):
@@ -481,7 +517,8 @@ def step_loss(model, Wg, Wa, Wv, data):
     total = total + L["bce_alpha"] * F.binary_cross_entropy(out["alpha"].clamp(1e-6, 1 - 1e-6), data["gt_alpha"])
     total = total + L["mse_mr"] * (F.mse_loss(f[:, 6:7], data["gt_metallic"]) + F.mse_loss(f[:, 7:8], data["gt_roughness"]))
     total = total + L["distortion"] * out["distortion"].mean()
-    total = total + L["normal_consistency"] * normal_consistency(out["normal_cam"], out["depth"], out["alpha"], data["cams"])
+    all_cams = [c for cams in data["cams"] for c in cams]
+    total = total + L["normal_consistency"] * normal_consistency(out["normal_cam"], out["depth"], out["alpha"], all_cams)
     return total, (pg, hg)
 
 
@@ -517,11 +554,27 @@ def make_data(res, seed):
         gt_metallic=torch.rand(8, 1, res, res, generator=g) * alpha, gt_roughness=torch.rand(8, 1, res, res, generator=g) * alpha)
 
 
+def make_batch(res, seed, b):
+    """`b` objects of make_data (seeds seed, seed + 1, …): tensors stacked along the views (object
+    major), on the default device; `t`, `alpha_bar` and `cams` one entry per object."""
+    with torch.device("cpu"):
+        objs = [make_data(res, seed + j) for j in range(b)]
+    out = {}
+    for k, v in objs[0].items():
+        if isinstance(v, torch.Tensor):
+            out[k] = on_device(torch.stack([o[k] for o in objs]) if k == "bg" else torch.cat([o[k] for o in objs]))
+        elif k == "cams":
+            out[k] = [[tuple(on_device(x) for x in c) for c in o[k]] for o in objs]
+        else:
+            out[k] = [o[k] for o in objs]
+    return out
+
+
 def step_case(a):
     cfg = mr.TINY
     Wg, Wa, Wv = mr.Weights(1, F32), mr.Weights(2, F32), lr.Weights(3, F32)
     model = Lgaa(cfg, seed=4)
-    data = make_data(a.resolution, 5)
+    data = make_batch(a.resolution, 5, a.batch)
     params = list(model.T.params.values())
     opt = torch.optim.AdamW(params, lr=LR, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.01)
 
@@ -548,42 +601,58 @@ def step_case(a):
         opt.zero_grad(set_to_none=True)
         return float(loss.detach())
 
+    cuda = torch.get_default_device().type == "cuda"
     times, peak, exact = [], 0, True
     for _ in range(max(1, a.runs)):
-        base = rss_bytes("VmRSS")
-        exact = reset_peak_rss() and exact
+        sync()
+        if cuda:
+            base = torch.cuda.memory_allocated()
+            torch.cuda.reset_peak_memory_stats()
+        else:
+            base = rss_bytes("VmRSS")
+            exact = reset_peak_rss() and exact
         t0 = time.perf_counter()
         one()
+        sync()
         times.append((time.perf_counter() - t0) * 1e3)
-        hwm = rss_bytes("VmHWM")
+        hwm = torch.cuda.max_memory_allocated() if cuda else rss_bytes("VmHWM")
         peak = max(peak, (hwm - base) if exact else 0)
-    return {"case": "lgaa_step_tiny", "resolution": a.resolution, "trainable": model.T.count(), "step_ms": median(times),
-            "peak_bytes": peak if exact else None, "peak_kind": "rss_delta",
+    return {"case": "lgaa_step_tiny", "device": a.device, "resolution": a.resolution, "batch": a.batch,
+            "trainable": model.T.count(), "step_ms": median(times),
+            "peak_bytes": peak if exact else None, "peak_kind": "cuda_allocated" if cuda else "rss_delta",
             "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
             "splats": 4 * a.resolution ** 2, "views": 8, "pairs": stats["pairs"], "pairs_to_stop": stats["pairs_to_stop"],
             "threads": torch.get_num_threads()}
 
 
+# The MVDream UNet on SD-2.1 (configs/paper.toml's geometry prior): ImageDream's without the image prompt.
+PAPER_MVDREAM = {k: v for k, v in mr.PAPER_IMAGEDREAM.items() if k != "image_prompt"}
+PRIORS = dict(tiny=(mr.TINY, VAE_FACTOR), paper=(PAPER_MVDREAM, 8))
+
+
 def prior_case(a):
-    cfg = mr.TINY
-    v, hw = 4, a.resolution // VAE_FACTOR
+    cfg, factor = PRIORS[a.config]
+    views, hw = 4, a.resolution // factor
+    v = a.batch * views
     g = torch.Generator().manual_seed(0)
-    x = torch.randn(v, cfg["in_channels"], hw, hw, generator=g)
-    ctx = torch.randn(v, 77, cfg["context_dim"], generator=g)
-    cam = torch.randn(v, cfg["camera_dim"], generator=g)
+    with torch.device("cpu"):
+        x, ctx, cam = (torch.randn(v, cfg["in_channels"], hw, hw, generator=g), torch.randn(v, 77, cfg["context_dim"], generator=g),
+                       torch.randn(v, cfg["camera_dim"], generator=g))
+    x, ctx, cam = on_device(x), on_device(ctx), on_device(cam)
     t = torch.full((v,), 500.0)
     W = mr.Weights(1, F32)
 
     def fwd():
         with torch.no_grad():
-            mr.unet(W, cfg, x, t, ctx, cam, v)
+            mr.unet(W, cfg, x, t, ctx, cam, views)
 
     def fwd_bwd():
         xv = x.clone().requires_grad_(True)
-        y, _ = mr.unet(W, cfg, xv, t, ctx, cam, v)
+        y, _ = mr.unet(W, cfg, xv, t, ctx, cam, views)
         y.sum().backward()
 
-    return {"case": "prior_tiny_fwd_bwd", "views": v, "latent": hw, "fwd_ms": timed(fwd, a.runs), "fwd_bwd_ms": timed(fwd_bwd, a.runs)}
+    return {"case": f"prior_{a.config}_fwd_bwd", "device": a.device, "batch": a.batch, "views": views, "latent": hw,
+            "fwd_ms": timed(fwd, a.runs), "fwd_bwd_ms": timed(fwd_bwd, a.runs)}
 
 
 def main():
@@ -591,7 +660,20 @@ def main():
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--resolution", type=int, default=32)
     ap.add_argument("--only", choices=["prior", "step"])
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--config", choices=["tiny", "paper"], default="tiny")
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     a, _ = ap.parse_known_args()
+    if a.batch < 1:
+        raise SystemExit(f"--batch {a.batch}: expected at least 1")
+    if a.config == "paper" and a.only != "prior":
+        raise SystemExit("--config paper: only the prior has a PyTorch twin (pass --only prior)")
+    if a.device == "cuda":
+        if not torch.cuda.is_available():
+            raise SystemExit("--device cuda: torch sees no CUDA device")
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
+    torch.set_default_device(a.device)
     if a.only != "prior":
         print(json.dumps(step_case(a)), flush=True)
     if a.only != "step":

@@ -38,12 +38,13 @@ class Weights:
     def get(self, name, shape, kind):
         if name not in self.w:
             if kind == "norm_w":
-                t = 1.0 + 0.2 * torch.randn(shape, generator=self.g)
+                t = 1.0 + 0.2 * torch.randn(shape, generator=self.g, device="cpu")
             elif kind == "bias":
-                t = 0.2 * torch.randn(shape, generator=self.g)
+                t = 0.2 * torch.randn(shape, generator=self.g, device="cpu")
             else:
-                t = torch.randn(shape, generator=self.g) / math.sqrt(math.prod(shape[1:]))
-            self.w[name] = t.to(self.dtype)
+                t = torch.randn(shape, generator=self.g, device="cpu") / math.sqrt(math.prod(shape[1:]))
+            # Drawn on the CPU (the same values everywhere), kept on the default device.
+            self.w[name] = t.to(self.dtype).to(torch.get_default_device())
         return self.w[name].to(DT)
 
 

@@ -121,17 +121,18 @@ class Weights:
     def get(self, name, shape, kind):
         if name not in self.w:
             if kind == "latent":  # the Resampler's queries: N / √dim as IP-Adapter initialises them
-                t = torch.randn(shape, generator=self.g) / math.sqrt(shape[-1])
+                t = torch.randn(shape, generator=self.g, device="cpu") / math.sqrt(shape[-1])
             elif kind == "norm_w":
-                t = 1.0 + 0.2 * torch.randn(shape, generator=self.g)
+                t = 1.0 + 0.2 * torch.randn(shape, generator=self.g, device="cpu")
             elif kind == "bias":
-                t = 0.2 * torch.randn(shape, generator=self.g)
+                t = 0.2 * torch.randn(shape, generator=self.g, device="cpu")
             else:  # weight: fan-in scaled
                 fan_in = 1
                 for s in shape[1:]:
                     fan_in *= s
-                t = torch.randn(shape, generator=self.g) / math.sqrt(fan_in)
-            self.w[name] = t.to(self.dtype)
+                t = torch.randn(shape, generator=self.g, device="cpu") / math.sqrt(fan_in)
+            # Drawn on the CPU (the same values everywhere), kept on the default device.
+            self.w[name] = t.to(self.dtype).to(torch.get_default_device())
         return self.w[name].to(DT)
 
 
