@@ -7,7 +7,8 @@ line per case with the keys of the Rust case:
   forward + backward to the input with frozen weights.
 
 - `lgaa_step_<config>`: the whole tiny LGAA training step, at the shapes and settings of
-  `lgaa_step_tiny` (crates/models/src/lgaa.rs, crates/train/src/lgaa_task.rs, configs/tiny.toml):
+  `lgaa_step_tiny` (crates/models/src/lgaa.rs, crates/train/src/lgaa_task.rs, configs/tiny.toml
+  with `model.appearance_kind = "mvdream"`, which scripts/bench-vs-torch and scripts/gpu-bench set):
   1. the frozen tiny SD VAE encoder (lgaa_reference.encoder) on the 4 input views at 32² under
      no_grad, latents 0.18215·mean [4, 4, 16, 16], noised to a random t with the SD scaled-linear ᾱ;
   2. the two frozen priors (geometry and appearance, the same functional UNet with separate weights)

@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
-"""PyTorch CPU timings of the `lgaa bench ops` cases, same JSON lines:
-{"case", "fwd_ms", "fwd_bwd_ms", "gflops"}; median of --runs runs after a warm-up, 2 threads.
-forward+backward is `(op(x) * u).sum().backward()`, as on the Rust side.
+"""PyTorch timings of the `lgaa bench ops` and `lgaa bench losses` cases, same JSON lines:
+{"case", "device", "fwd_ms", "fwd_bwd_ms", "gflops"}; median of --runs runs after a warm-up, 2 CPU
+threads. forward+backward is `(op(x) * u).sum().backward()`, as on the Rust side.
+`--device cuda`: the inputs on the GPU (drawn there by the default generator), each timed run ends
+with `torch.cuda.synchronize()`, float32 without TF32 (as the wgpu kernels compute).
 
-Usage: bench_torch.py [ops|losses] [--runs N] [--case SUBSTRING]
+Usage: bench_torch.py [ops|losses] [--runs N] [--case SUBSTRING] [--device cpu|cuda]
 """
 
 import argparse
@@ -18,7 +20,7 @@ def loss_cases():
     import kornia
     import lpips
     shape = (8, 3, 256, 256)
-    vgg = lpips.LPIPS(net="vgg", pretrained=True, pnet_rand=True, verbose=False).eval()
+    vgg = lpips.LPIPS(net="vgg", pretrained=True, pnet_rand=True, verbose=False).eval().to(torch.get_default_device())
     for p in vgg.parameters():
         p.requires_grad_(False)
     return [
@@ -50,12 +52,19 @@ def median(xs):
     return sorted(xs)[len(xs) // 2]
 
 
+def sync():
+    if torch.get_default_device().type == "cuda":
+        torch.cuda.synchronize()
+
+
 def timed(runs, f):
     f()
     ts = []
     for _ in range(runs):
+        sync()
         t = time.perf_counter()
         f()
+        sync()
         ts.append((time.perf_counter() - t) * 1e3)
     return median(ts)
 
@@ -65,8 +74,15 @@ def main():
     ap.add_argument("suite", nargs="?", default="ops", choices=["ops", "losses"])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--case", default="")
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     a = ap.parse_args()
     torch.set_num_threads(2)
+    if a.device == "cuda":
+        if not torch.cuda.is_available():
+            raise SystemExit("--device cuda: torch sees no CUDA device")
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
+    torch.set_default_device(a.device)
     torch.manual_seed(0)
     for name, flops, build in (cases() if a.suite == "ops" else loss_cases()):
         if a.case not in name:
@@ -83,7 +99,7 @@ def main():
             (fn(*leaves) * up).sum().backward()
 
         fwd_bwd = timed(a.runs, fb)
-        print(json.dumps({"case": name, "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd,
+        print(json.dumps({"case": name, "device": a.device, "fwd_ms": fwd, "fwd_bwd_ms": fwd_bwd,
                           "gflops": flops / (fwd * 1e-3) / 1e9 if flops else None}), flush=True)
 
 
