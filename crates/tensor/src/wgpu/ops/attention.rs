@@ -8,7 +8,7 @@ use super::{f32_compute, storage, tensor, u32_of};
 use crate::wgpu::device::Bind;
 use crate::wgpu::shaders::{ATTENTION, ATTENTION_BWD};
 use crate::wgpu::WgpuDevice;
-use crate::{DType, Error, Result, Tensor};
+use crate::{DType, Result, Tensor};
 
 /// Query rows per workgroup (`BQ` in attention.wgsl).
 const BQ: usize = 16;
@@ -113,13 +113,7 @@ fn sdpa_fwd_whole(
     let (b, h, lq, dh) = (q.shape()[0], q.shape()[1], q.shape()[2], q.shape()[3]);
     let (lk, dv) = (k.shape()[2], v.shape()[3]);
     if dv > MAX_DV {
-        return Err(Error::shape(
-            op,
-            format!(
-                "value head dim {dv} of v {:?}: the wgpu kernel supports up to {MAX_DV}",
-                v.shape()
-            ),
-        ));
+        return wide::forward(d, &qc, &kc, &vc, scale, causal, dt);
     }
     let out = d.alloc(op, b * h * lq * dv * 4)?;
     let lse = d.alloc(op, b * h * lq * 4)?;
@@ -260,16 +254,8 @@ fn sdpa_backward_whole(
     let lc = super::contiguous(d, &f32_compute(op, lse)?.0)?;
     let (b, h, lq, dh) = (q.shape()[0], q.shape()[1], q.shape()[2], q.shape()[3]);
     let (lk, dv) = (k.shape()[2], v.shape()[3]);
-    for (what, dim, t) in [("query/key head dim", dh, q), ("value head dim", dv, v)] {
-        if dim > MAX_DV {
-            return Err(Error::shape(
-                op,
-                format!(
-                    "{what} {dim} of {:?}: the wgpu kernel supports up to {MAX_DV}",
-                    t.shape()
-                ),
-            ));
-        }
+    if dh > MAX_DV || dv > MAX_DV {
+        return wide::backward(d, &qc, &kc, &vc, &oc, &lc, &gc, scale, causal, dt);
     }
     let dq = d.alloc(op, b * h * lq * dh * 4)?;
     let dk = d.alloc(op, b * h * lk * dh * 4)?;
@@ -355,4 +341,70 @@ fn sdpa_backward_whole(
         tensor(d, dk, DType::F32, &[b, h, lk, dh]).to_dtype(dt)?,
         tensor(d, dvb, DType::F32, &[b, h, lk, dv]).to_dtype(dt)?,
     ))
+}
+
+/// Heads wider than the kernels take (`> MAX_DV`, e.g. the SD VAE's one 512-channel head): the
+/// attention composed of the device's batched matmul, log-sum-exp and elementwise kernels, with
+/// the `[B, H, Lq, Lk]` scores materialised (these heads come with few tokens). The same results
+/// and log-sum-exp as the fused kernels, within float rounding.
+mod wide {
+    use super::*;
+
+    /// `S = q·kᵀ·scale` (`-inf` above the causal diagonal), f32 `[B, H, Lq, Lk]`.
+    fn scores(d: &WgpuDevice, q: &Tensor, k: &Tensor, scale: f64, causal: bool) -> Result<Tensor> {
+        let s = q.matmul(&k.transpose(2, 3)?)?.affine(scale, 0.0)?;
+        if !causal {
+            return Ok(s);
+        }
+        let (lq, lk) = (s.shape()[2], s.shape()[3]);
+        let mask: Vec<f32> = (0..lq * lk)
+            .map(|i| if i % lk > i / lk { f32::NEG_INFINITY } else { 0.0 })
+            .collect();
+        let mask = Tensor::from_vec(mask, &[1, 1, lq, lk])?.to_device(&crate::Device::Wgpu(d.clone()))?;
+        s.broadcast_add(&mask)
+    }
+
+    /// `(softmax(S)·v, logsumexp(S))`, the output in `dt`.
+    pub(super) fn forward(
+        d: &WgpuDevice,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        scale: f64,
+        causal: bool,
+        dt: DType,
+    ) -> Result<(Tensor, Tensor)> {
+        let s = scores(d, q, k, scale, causal)?;
+        let lse = s.logsumexp(&[3], true)?;
+        let p = s.broadcast_sub(&lse)?.exp()?;
+        let o = p.matmul(v)?;
+        let lse = lse.reshape(&lse.shape()[..3])?;
+        Ok((o.to_dtype(dt)?, lse))
+    }
+
+    /// `(dq, dk, dv)`: `P = exp(S − lse)`, `dV = Pᵀ·dO`, `dS = P ∘ (dO·vᵀ − rowsum(dO ∘ O))`,
+    /// `dQ = dS·k·scale`, `dK = dSᵀ·q·scale`.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn backward(
+        d: &WgpuDevice,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        out: &Tensor,
+        lse: &Tensor,
+        grad_out: &Tensor,
+        scale: f64,
+        causal: bool,
+        dt: DType,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let s = scores(d, q, k, scale, causal)?;
+        let p = s.broadcast_sub(&lse.unsqueeze(3)?)?.exp()?;
+        let dv = p.transpose(2, 3)?.matmul(grad_out)?;
+        let dp = grad_out.matmul(&v.transpose(2, 3)?)?;
+        let delta = grad_out.mul(out)?.sum(&[3], true)?;
+        let ds = p.mul(&dp.broadcast_sub(&delta)?)?;
+        let dq = ds.matmul(k)?.affine(scale, 0.0)?;
+        let dk = ds.transpose(2, 3)?.matmul(q)?.affine(scale, 0.0)?;
+        Ok((dq.to_dtype(dt)?, dk.to_dtype(dt)?, dv.to_dtype(dt)?))
+    }
 }
