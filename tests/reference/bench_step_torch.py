@@ -95,6 +95,7 @@ import torch.nn.functional as F  # noqa: E402
 from torch.utils.checkpoint import checkpoint  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import bench_device  # noqa: E402
 import gs2d_reference as gs  # noqa: E402
 import lgaa_reference as lr  # noqa: E402
 import models_reference as mr  # noqa: E402
@@ -120,19 +121,14 @@ def median(xs):
     return xs[len(xs) // 2]
 
 
-def sync():
-    if torch.get_default_device().type == "cuda":
-        torch.cuda.synchronize()
-
-
 def timed(f, runs):
     f()
     ts = []
     for _ in range(max(1, runs)):
-        sync()
+        bench_device.sync()
         t0 = time.perf_counter()
         f()
-        sync()
+        bench_device.sync()
         ts.append((time.perf_counter() - t0) * 1e3)
     return median(ts)
 
@@ -605,7 +601,7 @@ def step_case(a):
     cuda = torch.get_default_device().type == "cuda"
     times, peak, exact = [], 0, True
     for _ in range(max(1, a.runs)):
-        sync()
+        bench_device.sync()
         if cuda:
             base = torch.cuda.memory_allocated()
             torch.cuda.reset_peak_memory_stats()
@@ -614,7 +610,7 @@ def step_case(a):
             exact = reset_peak_rss() and exact
         t0 = time.perf_counter()
         one()
-        sync()
+        bench_device.sync()
         times.append((time.perf_counter() - t0) * 1e3)
         hwm = torch.cuda.max_memory_allocated() if cuda else rss_bytes("VmHWM")
         peak = max(peak, (hwm - base) if exact else 0)
@@ -669,12 +665,7 @@ def main():
         raise SystemExit(f"--batch {a.batch}: expected at least 1")
     if a.config == "paper" and a.only != "prior":
         raise SystemExit("--config paper: only the prior has a PyTorch twin (pass --only prior)")
-    if a.device == "cuda":
-        if not torch.cuda.is_available():
-            raise SystemExit("--device cuda: torch sees no CUDA device")
-        torch.backends.cuda.matmul.allow_tf32 = False
-        torch.backends.cudnn.allow_tf32 = False
-    torch.set_default_device(a.device)
+    bench_device.use(a.device)
     if a.only != "prior":
         print(json.dumps(step_case(a)), flush=True)
     if a.only != "step":

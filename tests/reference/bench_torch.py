@@ -15,6 +15,8 @@ import time
 import torch
 import torch.nn.functional as F
 
+import bench_device
+
 
 def loss_cases():
     import kornia
@@ -52,19 +54,14 @@ def median(xs):
     return sorted(xs)[len(xs) // 2]
 
 
-def sync():
-    if torch.get_default_device().type == "cuda":
-        torch.cuda.synchronize()
-
-
 def timed(runs, f):
     f()
     ts = []
     for _ in range(runs):
-        sync()
+        bench_device.sync()
         t = time.perf_counter()
         f()
-        sync()
+        bench_device.sync()
         ts.append((time.perf_counter() - t) * 1e3)
     return median(ts)
 
@@ -77,12 +74,7 @@ def main():
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     a = ap.parse_args()
     torch.set_num_threads(2)
-    if a.device == "cuda":
-        if not torch.cuda.is_available():
-            raise SystemExit("--device cuda: torch sees no CUDA device")
-        torch.backends.cuda.matmul.allow_tf32 = False
-        torch.backends.cudnn.allow_tf32 = False
-    torch.set_default_device(a.device)
+    bench_device.use(a.device)
     torch.manual_seed(0)
     for name, flops, build in (cases() if a.suite == "ops" else loss_cases()):
         if a.case not in name:
