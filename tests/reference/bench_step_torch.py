@@ -61,10 +61,16 @@ Batches (`--batch B`, the Rust side's `data.batch_size`): B objects of 4 input v
 priors, the wrapped streams and the decoders as one batch, each object with its own timestep and
 noise; each object rendered from its own 8 cameras; every loss a mean over the B·8 views.
 
-Configs (`--config tiny|paper`): `paper` is the prior case only, the SD-2.1-shaped MVDream UNet of
-configs/paper.toml (320 channels, 1024-wide context) at latent resolution / 8 with float32 weights
-(the Rust paper prior holds bf16 weights and computes in f32); the paper step has no twin here (its
-IDArb prior and LPIPS are not in it), so `--config paper` needs `--only prior`.
+Configs (`--config tiny|paper`): `paper` is configs/paper.toml as `lgaa bench step` runs it with
+the text and image encoders off: the SD-2.1-shaped MVDream geometry prior (320 channels, 1024-wide
+context, latent resolution / 8), the IDArb appearance prior (8 input channels `cat(x_t, z_0)`, its 3
+domains batched per view with one zero context token each, no camera embedding, CaPE cross-view
+attention over random poses), the Switcher and the appearance decoder over the domains stacked into
+channels, the SD VAE decoder trunk, LPIPS-VGG (weight 5; the lpips package's VGG at random with its
+pretrained linear layers) and recompute (each wrapped block, each decoder trunk and LPIPS under
+torch.utils.checkpoint, as in Rust). Weights are float32 (the Rust paper priors hold bf16 and compute
+in f32). The renderer is the per-tile loop described above, whose Python overhead grows with the
+tile count (16·16 tiles × 8 views per object at 256²).
 
 Devices (`--device cpu|cuda`): tensors are made on the default device (`torch.set_default_device`;
 random values drawn on the CPU, so the same on every device); each timed run ends with
@@ -169,6 +175,8 @@ def unet_emb(W, cfg, t, cam):
     ted = 4 * mc
     pre = "model.diffusion_model."
     emb = mr.linear(W, pre + "time_embed.2", F.silu(mr.linear(W, pre + "time_embed.0", mr.timestep_embedding(t, mc), mc, ted)), ted, ted)
+    if not cfg.get("camera_dim"):
+        return emb
     return emb + mr.linear(W, pre + "camera_embed.2", F.silu(mr.linear(W, pre + "camera_embed.0", cam, cfg["camera_dim"], ted)), ted, ted)
 
 
@@ -196,32 +204,32 @@ def decoder_plan(cfg):
     return plan, ch
 
 
-def middle_block(W, cfg, h, emb, ctx, views):
+def middle_block(W, cfg, h, emb, ctx, views, pose=None):
     ted, ch = 4 * cfg["model_channels"], h.shape[1]
     p = "model.diffusion_model.middle_block"
     h = mr.resblock(W, p + ".0", h, emb, ch, ch, ted)
-    h = mr.spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views)
+    h = mr.spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views, pose)
     return mr.resblock(W, p + ".2", h, emb, ch, ch, ted)
 
 
-def output_block(W, cfg, b, h, emb, ctx, views):
+def output_block(W, cfg, b, h, emb, ctx, views, pose=None):
     """Output block b (of decoder_plan) on its concatenated input."""
     ted = 4 * cfg["model_channels"]
     p = f"model.diffusion_model.output_blocks.{b['idx']}"
     h = mr.resblock(W, p + ".0", h, emb, b["cin"], b["cout"], ted)
     n = 1
     if b["attn"]:
-        h = mr.spatial_transformer(W, p + ".1", h, ctx, b["cout"], cfg, views)
+        h = mr.spatial_transformer(W, p + ".1", h, ctx, b["cout"], cfg, views, pose)
         n = 2
     if b["up"]:
         h = mr.conv(W, f"{p}.{n}.conv", F.interpolate(h, scale_factor=2, mode="nearest"), b["cout"], b["cout"], 3)
     return h
 
 
-def prior_features(W, cfg, x, t, ctx, cam, views):
+def prior_features(W, cfg, x, t, ctx, cam, views, pose=None):
     """The frozen prior under no_grad: (skips, middle, outputs, emb) as Rust's UNetOutput."""
     with torch.no_grad():
-        _, feats = mr.unet(W, cfg, x, t, ctx, cam, views)
+        _, feats = mr.unet(W, cfg, x, t, ctx, cam, views, pose)
         emb = unet_emb(W, cfg, t, cam)
     ns = sum(1 for k in feats if k.startswith("skip."))
     no = sum(1 for k in feats if k.startswith("output."))
@@ -277,10 +285,13 @@ def vae_trunk(W, cfg, h):
 
 
 class Lgaa:
-    """The trainable adapter around two frozen priors and the frozen VAE (LgaaModel, tiny)."""
+    """The trainable adapter around two frozen priors and the frozen VAE (LgaaModel): the geometry
+    prior `cfg`, the appearance prior `acfg` (IDArb: `domains`, its T domain images of a view
+    stacked into channels for the Switcher and the appearance decoder)."""
 
-    def __init__(self, cfg, seed=0):
-        self.cfg = cfg
+    def __init__(self, cfg, acfg, seed=0, recompute=False):
+        self.cfg, self.acfg, self.recompute = cfg, acfg, recompute
+        self.nt = acfg["domains"]["num_domains"] if acfg.get("domains") else 1
         self.plan, self.last = decoder_plan(cfg)
         self.T = Trainable(seed)
         mid = cfg["model_channels"] * cfg["channel_mult"][-1]
@@ -291,37 +302,54 @@ class Lgaa:
                 self.T.conv(f"{br}.output_blocks.{b['idx']}.zc_skip", b["skip"], b["skip"], 1, zero=True)
                 self.T.conv(f"{br}.output_blocks.{b['idx']}.zc_out", b["cout"], b["cout"], 1, zero=True)
         for k, c in enumerate(self.widths):
-            self.T.conv(f"switcher.{k}.to_geometry", c, c, 1, zero=True)
-            self.T.conv(f"switcher.{k}.to_appearance", c, c, 1, zero=True)
+            self.T.conv(f"switcher.{k}.to_geometry", self.nt * c, c, 1, zero=True)
+            self.T.conv(f"switcher.{k}.to_appearance", c, self.nt * c, 1, zero=True)
         z, cin, cout = VAE["z_channels"], VAE["ch"] * VAE["ch_mult"][-1], VAE["ch"] * VAE["ch_mult"][0]
-        for br, out in (("decoder_geometry", 13), ("decoder_appearance", 5)):
-            self.T.conv(f"{br}.proj", self.last, z, 1)
+        for br, inp, out in (("decoder_geometry", self.last, 13), ("decoder_appearance", self.nt * self.last, 5)):
+            self.T.conv(f"{br}.proj", inp, z, 1)
             self.T.conv(f"{br}.conv_in", z, cin, 3)
             self.T.conv(f"{br}.head", cout, out, 3)
 
-    def wrapped_step(self, br, W, k, x_in, prior, ctx, views):
+    def wrapped_step(self, br, W, cfg, k, x_in, prior, ctx, views, pose=None):
         T = self.T
         if k == 0:
-            f = middle_block(W, self.cfg, x_in, prior["emb"], ctx, views)
+            f = middle_block(W, cfg, x_in, prior["emb"], ctx, views, pose)
             return f + T.apply(f"{br}.middle_block.zc_out", prior["middle"])
         b = self.plan[k - 1]
         skip = prior["skips"][len(prior["skips"]) - 1 - (k - 1)]
         h = torch.cat([x_in, skip + T.apply(f"{br}.output_blocks.{b['idx']}.zc_skip", skip)], 1)
-        f = output_block(W, self.cfg, b, h, prior["emb"], ctx, views)
+        f = output_block(W, cfg, b, h, prior["emb"], ctx, views, pose)
         return f + T.apply(f"{br}.output_blocks.{b['idx']}.zc_out", prior["outputs"][k - 1])
 
-    def streams(self, Wg, Wa, pg, pa, ctx, views):
+    def step(self, *args):
+        """A wrapped block, under gradient checkpointing with `recompute` (as Rust's Wrapper)."""
+        if self.recompute:
+            return checkpoint(self.wrapped_step, *args, use_reentrant=False)
+        return self.wrapped_step(*args)
+
+    def stack(self, x):
+        """[B·V·T, C, h, w] → [B·V, T·C, h, w] (domains into channels, a free reshape)."""
+        n, c, h, w = x.shape
+        return x.reshape(n // self.nt, self.nt * c, h, w)
+
+    def streams(self, Wg, Wa, pg, pa, ctx, actx, views, pose=None):
         hg, ha = pg["skips"][-1], pa["skips"][-1]
         for k in range(len(self.widths)):
-            hg = self.wrapped_step("wrapper_geometry", Wg, k, hg, pg, ctx, views)
-            ha = self.wrapped_step("wrapper_appearance", Wa, k, ha, pa, ctx, views)
-            hg, ha = (hg + self.T.apply(f"switcher.{k}.to_geometry", ha), ha + self.T.apply(f"switcher.{k}.to_appearance", hg))
-        return hg, ha
+            hg = self.step("wrapper_geometry", Wg, self.cfg, k, hg, pg, ctx, views)
+            ha = self.step("wrapper_appearance", Wa, self.acfg, k, ha, pa, actx, views, pose)
+            sa = self.stack(ha)
+            hg, ha = (hg + self.T.apply(f"switcher.{k}.to_geometry", sa),
+                      (sa + self.T.apply(f"switcher.{k}.to_appearance", hg)).reshape(ha.shape))
+        return hg, self.stack(ha)
 
     def decode(self, br, Wv, x):
         T = self.T
         h = T.apply(f"{br}.conv_in", T.apply(f"{br}.proj", x))
-        return T.apply(f"{br}.head", vae_trunk(Wv, VAE, h))
+        if self.recompute:
+            h = checkpoint(vae_trunk, Wv, VAE, h, use_reentrant=False)
+        else:
+            h = vae_trunk(Wv, VAE, h)
+        return T.apply(f"{br}.head", h)
 
 
 def to_splats(x):
@@ -485,7 +513,7 @@ def normal_consistency(normal_cam, depth, alpha, cams):
 def step_loss(model, Wg, Wa, Wv, data):
     import kornia
 
-    cfg, views = model.cfg, 4
+    cfg, acfg, views = model.cfg, model.acfg, 4
     b = len(data["t"])
     with torch.no_grad():
         lat = 0.18215 * lr.encoder(Wv, VAE, data["images"] * 2 - 1)[:, : VAE["z_channels"]]
@@ -493,8 +521,17 @@ def step_loss(model, Wg, Wa, Wv, data):
         xt = ab.sqrt() * lat + (1 - ab).sqrt() * data["eps"]
     t = torch.tensor([float(x) for x in data["t"]], dtype=F32).repeat_interleave(views)
     pg = prior_features(Wg, cfg, xt, t, data["context"], data["cameras"], views)
-    pa = prior_features(Wa, cfg, xt, t, data["context"], data["cameras"], views)
-    hg, ha = model.streams(Wg, Wa, pg, pa, data["context"], views)
+    if model.nt > 1:
+        # IDArb: cat(x_t, z_0) repeated per domain (object, view, domain), the domains' contexts
+        # tiled, no camera embedding, the views' CaPE poses.
+        nt = model.nt
+        xa, ta = torch.cat([xt, lat], 1).repeat_interleave(nt, 0), t.repeat_interleave(nt)
+        actx, pose = model.domain_context.repeat(xt.shape[0], 1, 1), data["poses"]
+        pa = prior_features(Wa, acfg, xa, ta, actx, None, views, pose)
+    else:
+        actx, pose = data["context"], None
+        pa = prior_features(Wa, acfg, xt, t, actx, data["cameras"], views)
+    hg, ha = model.streams(Wg, Wa, pg, pa, data["context"], actx, views, pose)
     dg, da = model.decode("decoder_geometry", Wv, hg), model.decode("decoder_appearance", Wv, ha)
     res = data["images"].shape[-1]
     renders = []
@@ -511,6 +548,10 @@ def step_loss(model, Wg, Wa, Wv, data):
     total = 0.0
     for pred, target in ((rgb, data["gt_rgb"]), (albedo, data["gt_albedo"])):
         total = total + L["mse"] * F.mse_loss(pred, target) + L["ssim"] * kornia.losses.ssim_loss(pred, target, 11)
+        if L.get("lpips"):
+            # Lpips::loss01: inputs in [0, 1]; its trunk under checkpointing with recompute.
+            lp = lambda x, y: model.lpips(x * 2 - 1, y * 2 - 1).mean()
+            total = total + L["lpips"] * (checkpoint(lp, pred, target, use_reentrant=False) if model.recompute else lp(pred, target))
     total = total + L["bce_alpha"] * F.binary_cross_entropy(out["alpha"].clamp(1e-6, 1 - 1e-6), data["gt_alpha"])
     total = total + L["mse_mr"] * (F.mse_loss(f[:, 6:7], data["gt_metallic"]) + F.mse_loss(f[:, 7:8], data["gt_roughness"]))
     total = total + L["distortion"] * out["distortion"].mean()
@@ -519,7 +560,7 @@ def step_loss(model, Wg, Wa, Wv, data):
     return total, (pg, hg)
 
 
-def make_data(res, seed):
+def make_data(res, seed, ctx_dim):
     g = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     fx = 0.5 * res / math.tan(0.5 * FOV)
@@ -545,17 +586,18 @@ def make_data(res, seed):
     alpha = (torch.rand(8, 1, res, res, generator=g) > 0.5).float()
     return dict(
         images=torch.rand(4, 3, res, res, generator=g), cams=cams, cameras=torch.stack(cam16),
-        context=torch.zeros(4, 77, mr.TINY["context_dim"]), t=t, alpha_bar=float(np.cumprod(1 - betas)[t]),
+        context=torch.zeros(4, 77, ctx_dim), t=t, alpha_bar=float(np.cumprod(1 - betas)[t]),
+        poses=(torch.rand(1, 4, 4, generator=g) * 2 - 1) * math.pi,
         eps=torch.randn(4, VAE["z_channels"], hw, hw, generator=g), bg=torch.rand(3, generator=g),
         gt_rgb=torch.rand(8, 3, res, res, generator=g), gt_albedo=torch.rand(8, 3, res, res, generator=g), gt_alpha=alpha,
         gt_metallic=torch.rand(8, 1, res, res, generator=g) * alpha, gt_roughness=torch.rand(8, 1, res, res, generator=g) * alpha)
 
 
-def make_batch(res, seed, b):
+def make_batch(res, seed, b, ctx_dim):
     """`b` objects of make_data (seeds seed, seed + 1, …): tensors stacked along the views (object
     major), on the default device; `t`, `alpha_bar` and `cams` one entry per object."""
     with torch.device("cpu"):
-        objs = [make_data(res, seed + j) for j in range(b)]
+        objs = [make_data(res, seed + j, ctx_dim) for j in range(b)]
     out = {}
     for k, v in objs[0].items():
         if isinstance(v, torch.Tensor):
@@ -568,10 +610,19 @@ def make_batch(res, seed, b):
 
 
 def step_case(a):
-    cfg = mr.TINY
+    c = STEPS[a.config]
+    cfg, acfg = c["geometry"], c["appearance"]
     Wg, Wa, Wv = mr.Weights(1, F32), mr.Weights(2, F32), lr.Weights(3, F32)
-    model = Lgaa(cfg, seed=4)
-    data = make_batch(a.resolution, 5, a.batch)
+    model = Lgaa(cfg, acfg, seed=4, recompute=c["recompute"])
+    if model.nt > 1:
+        # model.text_encoder = none: one zero token per domain.
+        model.domain_context = torch.zeros(model.nt, 1, acfg["context_dim"])
+    if LOSS.get("lpips"):
+        import lpips
+        model.lpips = lpips.LPIPS(net="vgg", pretrained=True, pnet_rand=True, verbose=False).eval().to(torch.get_default_device())
+        for p in model.lpips.parameters():
+            p.requires_grad_(False)
+    data = make_batch(a.resolution, 5, a.batch, cfg["context_dim"])
     params = list(model.T.params.values())
     opt = torch.optim.AdamW(params, lr=LR, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.01)
 
@@ -614,7 +665,7 @@ def step_case(a):
         times.append((time.perf_counter() - t0) * 1e3)
         hwm = torch.cuda.max_memory_allocated() if cuda else rss_bytes("VmHWM")
         peak = max(peak, (hwm - base) if exact else 0)
-    return {"case": "lgaa_step_tiny", "device": a.device, "resolution": a.resolution, "batch": a.batch,
+    return {"case": f"lgaa_step_{a.config}", "device": a.device, "resolution": a.resolution, "batch": a.batch,
             "trainable": model.T.count(), "step_ms": median(times),
             "peak_bytes": peak if exact else None, "peak_kind": "cuda_allocated" if cuda else "rss_delta",
             "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
@@ -624,12 +675,28 @@ def step_case(a):
 
 # The MVDream UNet on SD-2.1 (configs/paper.toml's geometry prior): ImageDream's without the image prompt.
 PAPER_MVDREAM = {k: v for k, v in mr.PAPER_IMAGEDREAM.items() if k != "image_prompt"}
-PRIORS = dict(tiny=(mr.TINY, VAE_FACTOR), paper=(PAPER_MVDREAM, 8))
+# The SD VAE (sd-v2 `first_stage_config`): must equal `VaeConfig::paper()` in crates/models/src/vae.rs.
+VAE_PAPER = dict(ch=128, ch_mult=[1, 2, 4, 4], num_res_blocks=2, z_channels=4, in_channels=3)
+# Per config: the priors, the VAE, the loss weights and the learning rate of configs/<name>.toml
+# (the bench's AdamW otherwise: betas (0.9, 0.999), eps 1e-8, weight decay 0.01), recompute.
+STEPS = dict(
+    tiny=dict(geometry=mr.TINY, appearance=mr.TINY, vae=lr.VAE_TINY, loss=LOSS, lr=1e-3, recompute=False),
+    paper=dict(geometry=PAPER_MVDREAM, appearance=mr.PAPER_IDARB, vae=VAE_PAPER,
+               loss=dict(LOSS, lpips=5.0), lr=4e-4, recompute=True),
+)
+
+
+def configure(name):
+    """The module-level VAE, loss weights and learning rate of config `name`."""
+    global VAE, VAE_FACTOR, LOSS, LR
+    c = STEPS[name]
+    VAE, LOSS, LR = c["vae"], c["loss"], c["lr"]
+    VAE_FACTOR = 2 ** (len(VAE["ch_mult"]) - 1)
 
 
 def prior_case(a):
-    cfg, factor = PRIORS[a.config]
-    views, hw = 4, a.resolution // factor
+    cfg = STEPS[a.config]["geometry"]
+    views, hw = 4, a.resolution // VAE_FACTOR
     v = a.batch * views
     g = torch.Generator().manual_seed(0)
     with torch.device("cpu"):
@@ -663,8 +730,7 @@ def main():
     a, _ = ap.parse_known_args()
     if a.batch < 1:
         raise SystemExit(f"--batch {a.batch}: expected at least 1")
-    if a.config == "paper" and a.only != "prior":
-        raise SystemExit("--config paper: only the prior has a PyTorch twin (pass --only prior)")
+    configure(a.config)
     bench_device.use(a.device)
     if a.only != "prior":
         print(json.dumps(step_case(a)), flush=True)
