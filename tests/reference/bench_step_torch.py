@@ -430,8 +430,9 @@ def blend_tile(x, y, Tu, Tv, Tw, centre, opac, featx, bg, nb, stats):
     blend = valid & (torch.cumsum(stop.to(torch.int32), 1) == 0)
     if stats is not None:
         stats["pairs"] += rho.numel()
-        stop_at = torch.where(stop.any(1), stop.float().argmax(1) + 1, stop.shape[1])
-        stats["pairs_to_stop"] += int(stop_at.sum())
+        if stop.shape[1] > 0:  # a tile no splat covers has no pairs
+            stop_at = torch.where(stop.any(1), stop.float().argmax(1) + 1, stop.shape[1])
+            stats["pairs_to_stop"] += int(stop_at.sum())
     w = torch.where(blend, a * T, 0.0)
     d_safe = torch.where(blend, depth, 1.0)
     m = 100.0 / (100.0 - 0.2) * (1.0 - 0.2 / d_safe)

@@ -72,21 +72,63 @@ const ACC: (f64, f64) = (1e-4, 1e-5);
 #[test]
 fn attention_with_heads_past_the_kernels_width_matches_the_cpu() {
     use lgaa_tensor::{sdpa_backward, sdpa_fwd};
-    for (b, h, lq, lk, dh, dv, causal) in [(2, 1, 37, 29, 300, 512, false), (1, 2, 21, 33, 64, 260, true)] {
+    for (b, h, lq, lk, dh, dv, causal) in [
+        (2, 1, 37, 29, 300, 512, false),
+        (1, 2, 21, 33, 64, 260, true),
+    ] {
         let name = format!("sdpa {:?} causal {causal}", (b, h, lq, lk, dh, dv));
         let scale = 1.0 / (dh as f64).sqrt();
-        let (q, k, v) = (randn(1, &[b, h, lq, dh]), randn(2, &[b, h, lk, dh]), randn(3, &[b, h, lk, dv]));
+        let (q, k, v) = (
+            randn(1, &[b, h, lq, dh]),
+            randn(2, &[b, h, lk, dh]),
+            randn(3, &[b, h, lk, dv]),
+        );
         let go = randn(4, &[b, h, lq, dv]);
         let (o, lse) = sdpa_fwd(&q, &k, &v, scale, causal).unwrap();
         let want = sdpa_backward(&q, &k, &v, &o, &lse, &go, scale, causal).unwrap();
         let (og, lseg) = sdpa_fwd(&up(&q), &up(&k), &up(&v), scale, causal).unwrap();
-        assert!(og.device().same(&gpu()) && lseg.device().same(&gpu()), "{name}: left the device");
-        assert_close(&format!("{name} out"), &og.to_device(&Device::Cpu).unwrap(), &o, ACC.0, ACC.1);
-        assert_close(&format!("{name} lse"), &lseg.to_device(&Device::Cpu).unwrap(), &lse, ACC.0, ACC.1);
-        let got = sdpa_backward(&up(&q), &up(&k), &up(&v), &og, &lseg, &up(&go), scale, causal).unwrap();
+        assert!(
+            og.device().same(&gpu()) && lseg.device().same(&gpu()),
+            "{name}: left the device"
+        );
+        assert_close(
+            &format!("{name} out"),
+            &og.to_device(&Device::Cpu).unwrap(),
+            &o,
+            ACC.0,
+            ACC.1,
+        );
+        assert_close(
+            &format!("{name} lse"),
+            &lseg.to_device(&Device::Cpu).unwrap(),
+            &lse,
+            ACC.0,
+            ACC.1,
+        );
+        let got = sdpa_backward(
+            &up(&q),
+            &up(&k),
+            &up(&v),
+            &og,
+            &lseg,
+            &up(&go),
+            scale,
+            causal,
+        )
+        .unwrap();
         let atol = ACC.1 * (lk.max(dv) as f64).sqrt();
-        for (what, g, w) in [("dq", &got.0, &want.0), ("dk", &got.1, &want.1), ("dv", &got.2, &want.2)] {
-            assert_close(&format!("{name} {what}"), &g.to_device(&Device::Cpu).unwrap(), w, ACC.0, atol);
+        for (what, g, w) in [
+            ("dq", &got.0, &want.0),
+            ("dk", &got.1, &want.1),
+            ("dv", &got.2, &want.2),
+        ] {
+            assert_close(
+                &format!("{name} {what}"),
+                &g.to_device(&Device::Cpu).unwrap(),
+                w,
+                ACC.0,
+                atol,
+            );
         }
     }
 }

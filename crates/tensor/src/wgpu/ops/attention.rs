@@ -358,9 +358,16 @@ mod wide {
         }
         let (lq, lk) = (s.shape()[2], s.shape()[3]);
         let mask: Vec<f32> = (0..lq * lk)
-            .map(|i| if i % lk > i / lk { f32::NEG_INFINITY } else { 0.0 })
+            .map(|i| {
+                if i % lk > i / lk {
+                    f32::NEG_INFINITY
+                } else {
+                    0.0
+                }
+            })
             .collect();
-        let mask = Tensor::from_vec(mask, &[1, 1, lq, lk])?.to_device(&crate::Device::Wgpu(d.clone()))?;
+        let mask =
+            Tensor::from_vec(mask, &[1, 1, lq, lk])?.to_device(&crate::Device::Wgpu(d.clone()))?;
         s.broadcast_add(&mask)
     }
 
