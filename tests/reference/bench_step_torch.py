@@ -68,8 +68,8 @@ domains batched per view with one zero context token each, no camera embedding, 
 attention over random poses), the Switcher and the appearance decoder over the domains stacked into
 channels, the SD VAE decoder trunk, LPIPS-VGG (weight 5; the lpips package's VGG at random with its
 pretrained linear layers) and recompute (each wrapped block, each decoder trunk and LPIPS under
-torch.utils.checkpoint, as in Rust). Weights are float32 (the Rust paper priors hold bf16 and compute
-in f32). The renderer is the per-tile loop described above, whose Python overhead grows with the
+torch.utils.checkpoint, as in Rust), the priors' weights held in bf16 and widened to float32 at
+each use (model.prior_dtype = "bf16"; compute in float32 as in Rust). The renderer is the per-tile loop described above, whose Python overhead grows with the
 tile count (16·16 tiles × 8 views per object at 256²).
 
 Devices (`--device cpu|cuda`): tensors are made on the default device (`torch.set_default_device`;
@@ -613,7 +613,7 @@ def make_batch(res, seed, b, ctx_dim):
 def step_case(a):
     c = STEPS[a.config]
     cfg, acfg = c["geometry"], c["appearance"]
-    Wg, Wa, Wv = mr.Weights(1, F32), mr.Weights(2, F32), lr.Weights(3, F32)
+    Wg, Wa, Wv = mr.Weights(1, c["prior_dtype"]), mr.Weights(2, c["prior_dtype"]), lr.Weights(3, F32)
     model = Lgaa(cfg, acfg, seed=4, recompute=c["recompute"])
     if model.nt > 1:
         # model.text_encoder = none: one zero token per domain.
@@ -679,11 +679,12 @@ PAPER_MVDREAM = {k: v for k, v in mr.PAPER_IMAGEDREAM.items() if k != "image_pro
 # The SD VAE (sd-v2 `first_stage_config`): must equal `VaeConfig::paper()` in crates/models/src/vae.rs.
 VAE_PAPER = dict(ch=128, ch_mult=[1, 2, 4, 4], num_res_blocks=2, z_channels=4, in_channels=3)
 # Per config: the priors, the VAE, the loss weights and the learning rate of configs/<name>.toml
-# (the bench's AdamW otherwise: betas (0.9, 0.999), eps 1e-8, weight decay 0.01), recompute.
+# (the bench's AdamW otherwise: betas (0.9, 0.999), eps 1e-8, weight decay 0.01), recompute and
+# the priors' weight storage (model.prior_dtype).
 STEPS = dict(
-    tiny=dict(geometry=mr.TINY, appearance=mr.TINY, vae=lr.VAE_TINY, loss=LOSS, lr=1e-3, recompute=False),
+    tiny=dict(geometry=mr.TINY, appearance=mr.TINY, vae=lr.VAE_TINY, loss=LOSS, lr=1e-3, recompute=False, prior_dtype=F32),
     paper=dict(geometry=PAPER_MVDREAM, appearance=mr.PAPER_IDARB, vae=VAE_PAPER,
-               loss=dict(LOSS, lpips=5.0), lr=4e-4, recompute=True),
+               loss=dict(LOSS, lpips=5.0), lr=4e-4, recompute=True, prior_dtype=torch.bfloat16),
 )
 
 
@@ -705,7 +706,7 @@ def prior_case(a):
                        torch.randn(v, cfg["camera_dim"], generator=g))
     x, ctx, cam = on_device(x), on_device(ctx), on_device(cam)
     t = torch.full((v,), 500.0)
-    W = mr.Weights(1, F32)
+    W = mr.Weights(1, STEPS[a.config]["prior_dtype"])
 
     def fwd():
         with torch.no_grad():
