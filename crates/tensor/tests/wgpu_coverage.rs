@@ -222,22 +222,28 @@ fn memory_efficient_attention_backward_matches_the_cpu_sdpa_backward() {
             1e-3,
         );
     }
-    // Head dims past the kernel's register budget are refused with the sizes.
-    let big = up(&randn(2104, &[1, 1, 4, 300]));
-    let (bo, bl) = sdpa_fwd(&big, &big, &big.narrow(3, 0, 8).unwrap(), 1.0, false).unwrap();
-    let e = sdpa_backward(
-        &big,
-        &big,
-        &big.narrow(3, 0, 8).unwrap(),
-        &bo,
-        &bl,
-        &bo,
-        1.0,
-        false,
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(e.contains("sdpa_backward") && e.contains("300"), "{e}");
+    // A query/key head dim past the fused kernels' 256 with a narrow value head: the composed
+    // path (see attention_with_heads_past_the_kernels_width_matches_the_cpu), against the CPU.
+    let big = randn(2104, &[1, 1, 4, 300]);
+    let small = big.narrow(3, 0, 8).unwrap().contiguous().unwrap();
+    let (o, l) = sdpa_fwd(&big, &big, &small, 1.0, false).unwrap();
+    let want = sdpa_backward(&big, &big, &small, &o, &l, &o, 1.0, false).unwrap();
+    let (bo, bl) = sdpa_fwd(&up(&big), &up(&big), &up(&small), 1.0, false).unwrap();
+    let got = sdpa_backward(&up(&big), &up(&big), &up(&small), &bo, &bl, &bo, 1.0, false).unwrap();
+    for (what, g, w) in [
+        ("dq", &got.0, &want.0),
+        ("dk", &got.1, &want.1),
+        ("dv", &got.2, &want.2),
+    ] {
+        let g = g.to_device(&Device::Cpu).unwrap();
+        assert_close(
+            &format!("sdpa_backward head dim 300 {what}"),
+            &g,
+            w,
+            ACC.0,
+            10.0 * ACC.1,
+        );
+    }
 }
 
 #[test]
