@@ -1789,14 +1789,15 @@ fn memory_efficient_attention_forward_matches_the_cpu_sdpa() {
         2.0 * 2f64.powi(-7),
         1e-3,
     );
-    let e = sdpa_fwd(
-        &up(&q),
-        &up(&k),
-        &up(&randn(953, &[2, 4, 33, 300])),
-        1.0,
-        false,
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(e.contains("sdpa") && e.contains("300"), "{e}");
+    // A value head past the fused kernel's 256 runs composed (wgpu_coverage.rs tests it further).
+    let wide = randn(953, &[2, 4, 33, 300]);
+    assert_close(
+        "sdpa with a 300-wide value head",
+        &sdpa_fwd(&up(&q), &up(&k), &up(&wide), 1.0, false)
+            .unwrap()
+            .0,
+        &sdpa_fwd(&q, &k, &wide, 1.0, false).unwrap().0,
+        ACC.0,
+        ACC.1,
+    );
 }
