@@ -940,33 +940,24 @@ pub(crate) fn forward_chunked(
             Err(e) => return Err(e),
         }
     }
-    // Views joined per object range, then the object ranges.
-    let mut groups: Vec<Vec<Tensor>> = vec![];
-    let mut current: Option<(std::ops::Range<usize>, Vec<Vec<Tensor>>)> = None;
-    let flush =
-        |g: &mut Vec<Vec<Tensor>>, c: (std::ops::Range<usize>, Vec<Vec<Tensor>>)| -> Result<()> {
-            let outs = (0..c.1[0].len())
-                .map(|k| Tensor::cat(&c.1.iter().map(|o| &o[k]).collect::<Vec<_>>(), view_dim))
-                .collect::<Result<Vec<_>>>()?;
-            g.push(outs);
-            Ok(())
-        };
+    // Views joined per object range (chunks come in order), then the object ranges.
+    let mut per_range: Vec<(std::ops::Range<usize>, Vec<&[Tensor]>)> = vec![];
     for (ch, outs) in &done {
-        match &mut current {
-            Some((o, list)) if *o == ch.objects => list.push(outs.clone()),
-            _ => {
-                if let Some(c) = current.take() {
-                    flush(&mut groups, c)?;
-                }
-                current = Some((ch.objects.clone(), vec![outs.clone()]));
-            }
+        match per_range.last_mut() {
+            Some((r, list)) if *r == ch.objects => list.push(outs),
+            _ => per_range.push((ch.objects.clone(), vec![outs])),
         }
     }
-    if let Some(c) = current.take() {
-        flush(&mut groups, c)?;
-    }
-    let outs = (0..groups[0].len())
-        .map(|k| Tensor::cat(&groups.iter().map(|g| &g[k]).collect::<Vec<_>>(), 0))
+    let outs = (0..done[0].1.len())
+        .map(|k| {
+            let ranges = per_range
+                .iter()
+                .map(|(_, list)| {
+                    Tensor::cat(&list.iter().map(|o| &o[k]).collect::<Vec<_>>(), view_dim)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            Tensor::cat(&ranges.iter().collect::<Vec<_>>(), 0)
+        })
         .collect::<Result<Vec<_>>>()?;
     Ok((outs, done.into_iter().map(|(c, _)| c).collect()))
 }
