@@ -2,7 +2,7 @@
 //!
 //! The model is rebuilt from the checkpoint's run config exactly as `lgaa-train` built it
 //! (`lgaa_train::lgaa_task::{model_config, prior_store}`: random priors from the run seed for
-//! `model.prior_checkpoint = ""`, else that file), then the checkpoint's trainable parameters
+//! `model.prior_checkpoint` empty or `"random"`, else that file), then the checkpoint's trainable parameters
 //! are installed (every missing, mis-shaped or unexpected one is an error). Sampling, guidance
 //! and the LGAA step are [`lgaa_models::generate`]'s.
 //!
@@ -253,10 +253,9 @@ pub fn load_config(
 
 /// The prior checkpoint of `cfg` must hold `prefix*` keys (`what` names them in the error).
 fn require_keys(cfg: &TrainConfig, prefix: &str, what: &str) -> Result<(), String> {
-    if cfg.model.prior_checkpoint.is_empty() {
+    let Some(p) = cfg.model.prior_file() else {
         return Ok(());
-    }
-    let p = Path::new(&cfg.model.prior_checkpoint);
+    };
     let keys = lgaa_models::params::list_tensors(p).map_err(|e| e.to_string())?;
     let prefix = format!("{prefix}.");
     if !keys.iter().any(|k| k.name.starts_with(&prefix)) {

@@ -1,6 +1,7 @@
 //! `lgaa synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar] [--env FILE]`: writes a
 //! synthetic dataset in the exact G-Objaverse layout (see `lgaa_data::synth`), split-sum shaded under
-//! the built-in environment or `--env`, which is copied to `DIR/environment.exr`.
+//! the built-in environment or `--env`, which is copied to `DIR/environment.exr`. `DIR` must be new
+//! or empty; the set appears there only once complete, and Ctrl-C leaves nothing behind.
 
 use lgaa_data::synth::{self, SynthConfig};
 
@@ -40,6 +41,17 @@ pub fn main(args: &[String]) -> Result<(), String> {
     if cfg.resolution == 0 || cfg.supersample == 0 {
         return Err("--res and --supersample must be positive".into());
     }
+    // Ctrl-C stops after the current object and removes the partial dataset (it is written into a
+    // hidden sibling folder and only renamed into place when complete).
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let s = stop.clone();
+        let _ = ctrlc::set_handler(move || {
+            eprintln!("\nlgaa synth: stopping (Ctrl-C)…");
+            s.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+    }
+    cfg.stop = Some(stop);
     let start = std::time::Instant::now();
     let n = cfg.objects;
     let summary = synth::write_dataset_with(&out, &cfg, &mut |i, id| {

@@ -7,6 +7,9 @@
 //! Opening the file with another encoder identity drops every stored entry (they were computed by
 //! other weights); keys that do not hash back from their text are dropped too.
 //!
+//! A run over pretrained priors keys its cache by the content of the prior weights file
+//! ([`file_digest`]), so replacing the file in place invalidates the embeddings.
+//!
 //! The hash is a 128-bit non-cryptographic one (two 64-bit multiply–rotate lanes over 8-byte
 //! words, SplitMix finaliser): stable across platforms and Rust versions, not collision-proof
 //! against adversarial inputs, which a caption list is not.
@@ -21,27 +24,159 @@ use std::path::{Path, PathBuf};
 const META_KEY: &str = "lgaa-clip-cache";
 const FORMAT: u64 = 1;
 
+/// The streaming form of [`hash128`]: bytes may arrive in pieces of any size.
+#[derive(Clone, Debug)]
+pub struct Hasher128 {
+    a: u64,
+    b: u64,
+    len: u64,
+    /// Bytes of an incomplete 8-byte word.
+    pending: [u8; 8],
+    npending: usize,
+}
+
+const P1: u64 = 0x9E37_79B9_7F4A_7C15;
+const P2: u64 = 0xC2B2_AE3D_27D4_EB4F;
+
+impl Default for Hasher128 {
+    fn default() -> Self {
+        Hasher128 {
+            a: 0x243F_6A88_85A3_08D3,
+            b: 0x1319_8A2E_0370_7344,
+            len: 0,
+            pending: [0; 8],
+            npending: 0,
+        }
+    }
+}
+
+impl Hasher128 {
+    fn word(&mut self, w: u64) {
+        self.a = (self.a ^ w).wrapping_mul(P1).rotate_left(31);
+        self.b = (self.b ^ w.rotate_left(23))
+            .wrapping_mul(P2)
+            .rotate_left(29);
+    }
+
+    pub fn update(&mut self, mut bytes: &[u8]) {
+        self.len = self.len.wrapping_add(bytes.len() as u64);
+        if self.npending > 0 {
+            let take = (8 - self.npending).min(bytes.len());
+            self.pending[self.npending..self.npending + take].copy_from_slice(&bytes[..take]);
+            self.npending += take;
+            bytes = &bytes[take..];
+            if self.npending < 8 {
+                return;
+            }
+            self.word(u64::from_le_bytes(self.pending));
+            self.npending = 0;
+        }
+        let mut chunks = bytes.chunks_exact(8);
+        for c in &mut chunks {
+            // invariant: chunks_exact yields 8 bytes
+            self.word(u64::from_le_bytes(c.try_into().unwrap()));
+        }
+        let rest = chunks.remainder();
+        self.pending[..rest.len()].copy_from_slice(rest);
+        self.npending = rest.len();
+    }
+
+    pub fn finish(&self) -> u128 {
+        let mut tail = [0u8; 8];
+        tail[..self.npending].copy_from_slice(&self.pending[..self.npending]);
+        let w = u64::from_le_bytes(tail);
+        let a = (self.a ^ w).wrapping_mul(P1);
+        let b = (self.b ^ w.rotate_left(23)).wrapping_mul(P2);
+        let hi = mix64(a ^ mix64(b ^ self.len));
+        let lo = mix64(b ^ mix64(a.wrapping_add(self.len)));
+        ((hi as u128) << 64) | lo as u128
+    }
+}
+
 /// 128-bit hash of `bytes` (see the module doc).
 pub fn hash128(bytes: &[u8]) -> u128 {
-    const P1: u64 = 0x9E37_79B9_7F4A_7C15;
-    const P2: u64 = 0xC2B2_AE3D_27D4_EB4F;
-    let (mut a, mut b) = (0x243F_6A88_85A3_08D3u64, 0x1319_8A2E_0370_7344u64);
-    let mut chunks = bytes.chunks_exact(8);
-    for c in &mut chunks {
-        // invariant: chunks_exact yields 8 bytes
-        let w = u64::from_le_bytes(c.try_into().unwrap());
-        a = (a ^ w).wrapping_mul(P1).rotate_left(31);
-        b = (b ^ w.rotate_left(23)).wrapping_mul(P2).rotate_left(29);
+    let mut h = Hasher128::default();
+    h.update(bytes);
+    h.finish()
+}
+
+/// Where [`file_digest`] keeps the digests it computed: `$LGAA_HOME`, else
+/// `$XDG_CACHE_HOME/lgaa`, else `~/.cache/lgaa`, then `file-digests.json`.
+pub fn digest_cache_path() -> PathBuf {
+    let base = match std::env::var("LGAA_HOME") {
+        Ok(h) => PathBuf::from(h),
+        Err(_) => std::env::var("XDG_CACHE_HOME")
+            .map(PathBuf::from)
+            .unwrap_or_else(|_| {
+                PathBuf::from(std::env::var("HOME").unwrap_or_else(|_| ".".into())).join(".cache")
+            })
+            .join("lgaa"),
+    };
+    base.join("file-digests.json")
+}
+
+/// The content digest of a weights file (`file-` + 32 hex digits of [`hash128`] over its bytes),
+/// computed once per file and remembered in [`digest_cache_path`] with the file's size and
+/// modification time: a file replaced in place, even by one of the same size, is read again; the
+/// same bytes under another path or name give the same digest.
+pub fn file_digest(path: &Path) -> Result<String> {
+    file_digest_in(path, &digest_cache_path())
+}
+
+/// [`file_digest`] with its cache file at `cache`.
+pub fn file_digest_in(path: &Path, cache: &Path) -> Result<String> {
+    let shown = path.display().to_string();
+    let meta =
+        std::fs::metadata(path).map_err(|e| Error::file(&shown, format!("cannot read: {e}")))?;
+    let mtime = meta
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map(|d| d.as_nanos().to_string())
+        .unwrap_or_default();
+    let key = std::fs::canonicalize(path)
+        .unwrap_or_else(|_| path.to_path_buf())
+        .display()
+        .to_string();
+    let mut known: serde_json::Map<String, Value> = std::fs::read(cache)
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
+    if let Some(e) = known.get(&key) {
+        if e["len"].as_u64() == Some(meta.len()) && e["mtime_ns"].as_str() == Some(mtime.as_str()) {
+            if let Some(d) = e["digest"].as_str() {
+                return Ok(d.to_string());
+            }
+        }
     }
-    let mut tail = [0u8; 8];
-    tail[..chunks.remainder().len()].copy_from_slice(chunks.remainder());
-    let w = u64::from_le_bytes(tail);
-    a = (a ^ w).wrapping_mul(P1);
-    b = (b ^ w.rotate_left(23)).wrapping_mul(P2);
-    let len = bytes.len() as u64;
-    let hi = mix64(a ^ mix64(b ^ len));
-    let lo = mix64(b ^ mix64(a.wrapping_add(len)));
-    ((hi as u128) << 64) | lo as u128
+    let mut f =
+        std::fs::File::open(path).map_err(|e| Error::file(&shown, format!("cannot open: {e}")))?;
+    let mut h = Hasher128::default();
+    let mut buf = vec![0u8; 8 << 20];
+    loop {
+        let n = std::io::Read::read(&mut f, &mut buf)
+            .map_err(|e| Error::file(&shown, format!("cannot read: {e}")))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    let digest = format!("file-{:032x}", h.finish());
+    known.insert(
+        key,
+        json!({"len": meta.len(), "mtime_ns": mtime, "digest": digest}),
+    );
+    // Best effort: a cache that cannot be written only costs a re-read next time.
+    if let Some(dir) = cache.parent() {
+        let _ = std::fs::create_dir_all(dir);
+    }
+    let tmp = cache.with_extension(format!("json.tmp{}", std::process::id()));
+    if let Ok(bytes) = serde_json::to_vec_pretty(&Value::Object(known)) {
+        if std::fs::write(&tmp, bytes).is_ok() {
+            let _ = std::fs::rename(&tmp, cache);
+        }
+    }
+    Ok(digest)
 }
 
 /// An identity of the weights of a [`ParamStore`]: a hash over every parameter's name, shape and

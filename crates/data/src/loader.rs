@@ -8,8 +8,11 @@
 //!
 //! A sample that fails to build (missing view, truncated PNG, EXR without depth, bad camera, …) is
 //! skipped: a warning naming the file goes to the warning sink, the skip is counted, and the loader
-//! moves on. Once the skips exceed `max_skip_fraction` of the epoch, the iterator yields an error and
-//! stops, so a broken dataset can neither crash a run nor be trained on silently.
+//! moves on. Once the epoch's skips exceed `max_skip_fraction` of the whole epoch, the iterator yields
+//! an error and stops, so a broken dataset can neither crash a run nor be trained on silently. A
+//! loader started mid-epoch (a resumed run) is told how many of the positions before its start
+//! were skipped (`LoaderConfig::skipped_before`), so the budget runs out at the same sample as in
+//! the uninterrupted run.
 
 use std::sync::mpsc::{sync_channel, Receiver};
 use std::sync::{Arc, Mutex};
@@ -33,6 +36,9 @@ pub struct LoaderConfig {
     pub max_skip_fraction: f64,
     /// Receives one line per skipped sample; defaults to stderr.
     pub warn: WarnSink,
+    /// Samples of this epoch skipped before the start position (by the run that was resumed);
+    /// they count against the budget.
+    pub skipped_before: usize,
 }
 
 impl Default for LoaderConfig {
@@ -42,6 +48,7 @@ impl Default for LoaderConfig {
             capacity: 2,
             max_skip_fraction: 0.05,
             warn: Arc::new(|m| eprintln!("lgaa-data: warning: {m}")),
+            skipped_before: 0,
         }
     }
 }
@@ -52,6 +59,8 @@ pub struct SkipReport {
     /// Samples handed out or skipped.
     pub seen: usize,
     pub skipped: usize,
+    /// The epoch positions of the skipped samples, in order.
+    pub positions: Vec<usize>,
     /// One line per skip: sample position, object id and the error (which names the file).
     pub warnings: Vec<String>,
 }
@@ -64,6 +73,7 @@ pub struct Loader {
     next: usize,
     len: usize,
     max_skip_fraction: f64,
+    skipped_before: usize,
     warn: WarnSink,
     report: Arc<Mutex<SkipReport>>,
     failed: bool,
@@ -112,6 +122,7 @@ impl Loader {
             next: start,
             len: order.len(),
             max_skip_fraction: config.max_skip_fraction,
+            skipped_before: config.skipped_before,
             warn: config.warn,
             report: Arc::new(Mutex::new(SkipReport::default())),
             failed: false,
@@ -133,8 +144,15 @@ impl Loader {
         self.report.lock().map(|r| r.clone()).unwrap_or_default()
     }
 
+    /// Samples of the epoch skipped before this loader's start (see [`LoaderConfig::skipped_before`]).
+    pub fn skipped_before(&self) -> usize {
+        self.skipped_before
+    }
+
+    /// The budget is a fraction of the whole epoch, and counts the skips before the start too, so
+    /// it does not depend on where a resumed run picked the epoch up.
     fn too_many(&self, skipped: usize) -> bool {
-        skipped as f64 > self.max_skip_fraction * (self.len - self.start) as f64
+        (self.skipped_before + skipped) as f64 > self.max_skip_fraction * self.len as f64
     }
 }
 
@@ -163,6 +181,7 @@ impl Loader {
                 }
                 Ok((_, Err(e))) => {
                     report.skipped += 1;
+                    report.positions.push(pos);
                     let line = format!("skipping sample at position {pos}: {e}");
                     (self.warn)(&line);
                     report.warnings.push(line);
@@ -171,8 +190,8 @@ impl Loader {
                         return Some(Err(Error::arg(
                             "Loader",
                             format!(
-                                "{} of {} samples skipped, more than the allowed fraction {} (first: {})",
-                                report.skipped, self.len - self.start, self.max_skip_fraction, report.warnings[0]
+                                "{} of the epoch's {} samples skipped, more than the allowed fraction {} (first here: {})",
+                                self.skipped_before + report.skipped, self.len, self.max_skip_fraction, report.warnings[0]
                             ),
                         )));
                     }
@@ -192,8 +211,8 @@ impl Loader {
             if report.skipped > 0 {
                 (self.warn)(&format!(
                     "epoch done: skipped {} of {} samples (allowed fraction {})",
-                    report.skipped,
-                    self.len - self.start,
+                    self.skipped_before + report.skipped,
+                    self.len,
                     self.max_skip_fraction
                 ));
             }

@@ -17,8 +17,16 @@
 //! - `NNNNN_nd.exr`: float RGBA, RGB = coverage-weighted mean world normal in the G-Objaverse
 //!   channel convention (world `(x, y, z)` is stored as `(R, G, B) = (−x, z, −y)`, so that
 //!   `(−R, −B, G)` gives it back), A = mean planar camera-z depth of the hits, 0 for the background;
+//! - `NNNNN_ng.exr`: float RGBA, the geometry normal in the same encoding as `_nd`'s (and the same
+//!   depth in A); the procedural surfaces have no normal maps, so it equals `_nd`;
+//! - `NNNNN_hdr.exr`: float RGBA, RGB = the mean *linear* shaded colour of the hits (before the sRGB
+//!   encoding and quantisation of `NNNNN.png`), A = coverage;
 //! - `NNNNN.json`: `x`, `y`, `z`, `origin` (the OpenCV camera-to-world columns), `x_fov`, `y_fov`,
-//!   `bbox`, `scale`, `max_depth`.
+//!   `bbox`, `scale`, `max_depth` (5.0) and `format_version` (6), the values of the shap-e camera
+//!   format G-Objaverse was rendered with.
+//!
+//! A dataset is written into a hidden sibling folder (`.<name>.partial`) and renamed into place when
+//! complete, so an interrupted write (Ctrl-C, a crash) never leaves a half dataset that looks whole.
 //!
 //! Cameras (FACTS §5): views 0–23 on a ring at one elevation in 5–30° (per object), 15° azimuth
 //! steps; 24 duplicates 0; 25 top; 26 bottom; 27–38 a ring at one elevation in −5…5°, 30° steps;
@@ -34,6 +42,7 @@ use lgaa_losses::shading::{shade, BrdfLut, EnvLight, EnvOptions, GBuffer, LatLon
 use lgaa_render::camera::Camera;
 use lgaa_tensor::{rng, Error, Result, Tensor};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use crate::gobjaverse::{view_file, VIEWS_PER_OBJECT};
@@ -684,7 +693,12 @@ pub fn object_cameras(seed: u64, res: usize) -> Result<Vec<Camera>> {
         .collect()
 }
 
-/// The shap-e style camera JSON of a camera (FACTS §5).
+/// The depth range of the shap-e camera format (its depth images are fixed-point over `[0, 5]`).
+pub const MAX_DEPTH: f64 = 5.0;
+/// The shap-e camera format's version in G-Objaverse's view files.
+pub const FORMAT_VERSION: u64 = 6;
+
+/// The shap-e style camera JSON of a camera.
 pub fn camera_json(cam: &Camera) -> serde_json::Value {
     let c2w = cam.r_cw.transpose();
     let v = |x: DVec3| serde_json::json!([x.x, x.y, x.z]);
@@ -693,7 +707,8 @@ pub fn camera_json(cam: &Camera) -> serde_json::Value {
     serde_json::json!({
         "x": v(c2w.x_axis), "y": v(c2w.y_axis), "z": v(c2w.z_axis), "origin": v(cam.centre()),
         "x_fov": fov_x, "y_fov": fov_y,
-        "bbox": [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], "scale": 1.0, "max_depth": 5.0,
+        "bbox": [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], "scale": 1.0,
+        "max_depth": MAX_DEPTH, "format_version": FORMAT_VERSION,
     })
 }
 
@@ -704,6 +719,8 @@ pub struct ViewBuffers {
     pub mr: Vec<u8>,
     /// Float RGBA in the file convention (see the module docs).
     pub nd: Vec<f32>,
+    /// Float RGBA: linear colour, coverage.
+    pub hdr: Vec<f32>,
 }
 
 fn quantise(x: f32) -> u8 {
@@ -721,6 +738,7 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Res
         albedo: vec![0; 3 * w * h],
         mr: vec![0; 3 * w * h],
         nd: vec![0.0; 4 * w * h],
+        hdr: vec![0.0; 4 * w * h],
     };
     let mut batch = ShadeBatch::default();
     // Per pixel with hits: (pixel, first sub-sample in the batch, hits).
@@ -802,8 +820,11 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Res
             }
         }
         for k in 0..3 {
-            out.rgba[4 * i + k] = quantise(srgb_encode(c[k] / hits as f32));
+            let linear = c[k] / hits as f32;
+            out.rgba[4 * i + k] = quantise(srgb_encode(linear));
+            out.hdr[4 * i + k] = linear;
         }
+        out.hdr[4 * i + 3] = hits as f32 / (ss * ss) as f32;
     }
     Ok(out)
 }
@@ -836,6 +857,7 @@ pub fn encode_object(
             let albedo = image::RgbImage::from_raw(w, h, b.albedo).expect("albedo buffer size");
             let mr = image::RgbImage::from_raw(w, h, b.mr).expect("mr buffer size");
             let nd = image::Rgba32FImage::from_raw(w, h, b.nd).expect("nd buffer size");
+            let hdr = image::Rgba32FImage::from_raw(w, h, b.hdr).expect("hdr buffer size");
             Ok(vec![
                 (
                     view_file(v, ".json"),
@@ -854,8 +876,16 @@ pub fn encode_object(
                     enc("MR", mr.into(), ImageFormat::Png)?,
                 ),
                 (
+                    view_file(v, "_ng.exr"),
+                    enc("NG", nd.clone().into(), ImageFormat::OpenExr)?,
+                ),
+                (
                     view_file(v, "_nd.exr"),
                     enc("ND", nd.into(), ImageFormat::OpenExr)?,
+                ),
+                (
+                    view_file(v, "_hdr.exr"),
+                    enc("HDR", hdr.into(), ImageFormat::OpenExr)?,
                 ),
             ])
         })
@@ -881,6 +911,9 @@ pub struct SynthConfig {
     pub tar: bool,
     /// Lat-long `.hdr`/`.exr` to light the objects with; `None`: [`default_environment`].
     pub environment: Option<PathBuf>,
+    /// Checked between objects: once set, the write stops, removes what it wrote and returns an
+    /// error (Ctrl-C).
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 impl SynthConfig {
@@ -892,6 +925,7 @@ impl SynthConfig {
             supersample: 2,
             tar: false,
             environment: None,
+            stop: None,
         }
     }
 }
@@ -921,6 +955,15 @@ pub fn object_seed(seed: u64, i: usize) -> u64 {
 
 /// Width of [`default_environment`] when writing a dataset.
 pub const DEFAULT_ENV_WIDTH: usize = 256;
+
+/// Where a dataset bound for `out_dir` is written until it is complete: `.<name>.partial` beside it.
+pub fn partial_dir(out_dir: &Path) -> PathBuf {
+    let name = out_dir
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| "dataset".into());
+    out_dir.with_file_name(format!(".{name}.partial"))
+}
 
 /// Writes `n_objects` objects at `res²` under the built-in environment with 2×2 anti-aliasing.
 pub fn write_dataset(
@@ -962,9 +1005,36 @@ pub fn write_dataset_with(
         ));
     }
     let io = |p: &Path, e: std::io::Error| Error::file(p.display(), format!("cannot write: {e}"));
+    let final_dir = out_dir;
+    let has_entries = |d: &Path| {
+        std::fs::read_dir(d)
+            .map(|mut r| r.next().is_some())
+            .unwrap_or(false)
+    };
+    if has_entries(final_dir) {
+        return Err(Error::file(
+            final_dir.display(),
+            "exists and is not empty: write a synthetic dataset into a new folder",
+        ));
+    }
+    let partial = partial_dir(final_dir);
+    if partial.exists() {
+        // What an interrupted earlier write left: never part of a dataset.
+        std::fs::remove_dir_all(&partial).map_err(|e| io(&partial, e))?;
+    }
+    std::fs::create_dir_all(&partial).map_err(|e| io(&partial, e))?;
+    let out_dir = partial.as_path();
     let mut ids = Vec::with_capacity(cfg.objects);
     let mut captions = serde_json::Map::new();
     for i in 0..cfg.objects {
+        if cfg.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst)) {
+            std::fs::remove_dir_all(out_dir).map_err(|e| io(out_dir, e))?;
+            return Err(Error::arg("synth::write_dataset", format!(
+                "interrupted: writing the synthetic dataset {} stopped after {i} of {} objects; nothing was kept",
+                final_dir.display(),
+                cfg.objects
+            )));
+        }
         let id = object_id(i);
         let s = object_seed(cfg.seed, i);
         let (scene, caption) = random_object(s);
@@ -1018,6 +1088,16 @@ pub fn write_dataset_with(
         serde_json::to_vec_pretty(&captions).expect("JSON of strings"),
     )
     .map_err(|e| io(&captions_path, e))?;
+    // Complete: move it into place (an empty folder there, as `lgaa-train` may leave, goes first).
+    if final_dir.exists() {
+        std::fs::remove_dir(final_dir).map_err(|e| io(final_dir, e))?;
+    }
+    std::fs::rename(out_dir, final_dir).map_err(|e| io(final_dir, e))?;
+    let (index, environment, captions_path) = (
+        final_dir.join("index.json"),
+        final_dir.join("environment.exr"),
+        final_dir.join("captions.json"),
+    );
     Ok(SynthSummary {
         ids,
         index,

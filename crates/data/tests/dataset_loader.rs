@@ -209,6 +209,7 @@ fn broken_objects_are_skipped_with_warnings_naming_the_file_and_counted() {
         capacity: 1,
         max_skip_fraction: 0.9,
         warn: Arc::new(move |m| sink.lock().unwrap().push(m.to_string())),
+        skipped_before: 0,
     };
     let mut loader = Loader::new(ds.clone(), 0, cfg.clone());
     let got: Vec<_> = loader.by_ref().collect();

@@ -1,7 +1,13 @@
 //! Checkpoints: trainable parameters, optimizer state, step/epoch, RNG and data-order state and the
 //! config, as `params.safetensors` + `optim.safetensors` + `state.json` in `step-NNNNNNNN/`.
 //! Written atomically — into `step-NNNNNNNN.tmp/`, synced, then renamed — so a crash leaves either
-//! the previous set or the new one, never half a checkpoint. The last `keep` are kept.
+//! the previous set or the new one, never half a checkpoint. Every checkpoint records the id of the
+//! run that wrote it, and pruning (the last `keep` are kept) only ever removes the current run's.
+//!
+//! A checkpoint is checked when it loads: its optimizer moments must belong to its parameters (same
+//! names, shapes and dtypes) and its optimizer step must be its training step, so a mixed or
+//! half-copied directory is refused (or skipped by [`CheckpointStore::latest`]) with the file and
+//! tensor named.
 
 use crate::optim::AdamW;
 use lgaa_tensor::{safetensors, Error, Result, Tensor};
@@ -17,6 +23,10 @@ pub struct TrainState {
     /// Position inside the epoch's sample order.
     pub cursor: u64,
     pub seed: u64,
+    /// The id of the run that wrote it (a fresh run draws one; a resumed run keeps it). Empty in
+    /// checkpoints written before runs had ids.
+    #[serde(default)]
+    pub run_id: String,
     /// The run's config as TOML text.
     pub config: String,
     /// Free-form extras (stage, best validation score, …).
@@ -42,12 +52,129 @@ pub struct CheckpointStore {
     keep: usize,
 }
 
+/// A new run id: the wall-clock time and the process id, in hex (unique enough to tell runs that
+/// share an output directory apart; it is never used as randomness).
+pub fn new_run_id() -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    format!("{:x}-{:x}", nanos as u64, std::process::id())
+}
+
+/// The run id recorded in a checkpoint directory, without loading its tensors (`None` when its
+/// `state.json` is missing or unreadable).
+pub fn run_id_of(dir: &Path) -> Option<String> {
+    let text = std::fs::read(dir.join("state.json")).ok()?;
+    let state: TrainState = serde_json::from_slice(&text).ok()?;
+    Some(state.run_id)
+}
+
+impl Checkpoint {
+    /// Checks the checkpoint against the parameters of the model it is loaded into: every
+    /// parameter present with the same shape and dtype, and no optimizer moment for a parameter
+    /// the model does not have. Errors name the checkpoint file and the tensor.
+    pub fn check_against(&self, params: &[(String, &Tensor)]) -> Result<()> {
+        let pfile = self.dir.join("params.safetensors");
+        let missing: Vec<&String> = params
+            .iter()
+            .map(|(n, _)| n)
+            .filter(|n| !self.params.contains_key(*n))
+            .collect();
+        if !missing.is_empty() {
+            return Err(Error::file(
+                self.dir.display(),
+                format!("checkpoint lacks parameters {missing:?}: incompatible with this model"),
+            ));
+        }
+        for (n, t) in params {
+            let c = &self.params[n];
+            if c.shape() != t.shape() || c.dtype() != t.dtype() {
+                return Err(Error::file(
+                    pfile.display(),
+                    format!(
+                        "parameter `{n}` is {:?} {} in the checkpoint, {:?} {} in this model: incompatible",
+                        c.shape(),
+                        c.dtype(),
+                        t.shape(),
+                        t.dtype()
+                    ),
+                ));
+            }
+        }
+        let ofile = self.dir.join("optim.safetensors");
+        let known: std::collections::BTreeSet<&str> =
+            params.iter().map(|(n, _)| n.as_str()).collect();
+        for (kind, moments) in [("m", &self.optim.m), ("v", &self.optim.v)] {
+            if let Some(n) = moments.keys().find(|n| !known.contains(n.as_str())) {
+                return Err(Error::file(
+                    ofile.display(),
+                    format!("optimizer moment `{kind}.{n}` belongs to no parameter of this model"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Internal consistency: moments match the stored parameters and the optimizer step is the
+    /// training step.
+    fn check_consistent(&self) -> Result<()> {
+        let ofile = self.dir.join("optim.safetensors");
+        for (kind, moments) in [("m", &self.optim.m), ("v", &self.optim.v)] {
+            for (n, t) in moments {
+                let Some(p) = self.params.get(n) else {
+                    return Err(Error::file(
+                        ofile.display(),
+                        format!("optimizer moment `{kind}.{n}` has no parameter `{n}` in params.safetensors"),
+                    ));
+                };
+                if p.shape() != t.shape() || p.dtype() != t.dtype() {
+                    return Err(Error::file(
+                        ofile.display(),
+                        format!(
+                            "optimizer moment `{kind}.{n}` is {:?} {}, its parameter {:?} {}",
+                            t.shape(),
+                            t.dtype(),
+                            p.shape(),
+                            p.dtype()
+                        ),
+                    ));
+                }
+            }
+        }
+        if let Some(n) = self.optim.m.keys().find(|n| !self.optim.v.contains_key(*n)) {
+            return Err(Error::file(
+                ofile.display(),
+                format!("optimizer moment `m.{n}` has no `v.{n}`"),
+            ));
+        }
+        if self.optim.m.len() != self.optim.v.len() {
+            return Err(Error::file(
+                ofile.display(),
+                "the first and second moments name different parameters",
+            ));
+        }
+        if self.optim.step != self.state.step {
+            return Err(Error::file(
+                ofile.display(),
+                format!(
+                    "optimizer step {} but state.json says training step {}",
+                    self.optim.step, self.state.step
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
 fn io(ctx: impl std::fmt::Display) -> impl FnOnce(std::io::Error) -> Error {
     let context = ctx.to_string();
     move |source| Error::Io { context, source }
 }
 
 impl CheckpointStore {
+    /// A store keeping the newest `keep` checkpoints of a run (`keep` ≥ 1; the run config checks
+    /// it, and 0 here is treated as 1 rather than deleting every checkpoint).
     pub fn new(root: impl Into<PathBuf>, keep: usize) -> Self {
         CheckpointStore {
             root: root.into(),
@@ -111,7 +238,7 @@ impl CheckpointStore {
             tmp.display(),
             dst.display()
         )))?;
-        self.prune()?;
+        self.prune(&state.run_id)?;
         Ok(dst)
     }
 
@@ -135,10 +262,17 @@ impl CheckpointStore {
         Ok(out)
     }
 
-    fn prune(&self) -> Result<()> {
-        let all = self.list()?;
-        if all.len() > self.keep {
-            for (_, p) in &all[..all.len() - self.keep] {
+    /// Removes the oldest checkpoints of run `run_id` beyond the newest `keep`; checkpoints of
+    /// any other run (or of unknown run) are never touched.
+    fn prune(&self, run_id: &str) -> Result<()> {
+        let mine: Vec<PathBuf> = self
+            .list()?
+            .into_iter()
+            .map(|(_, p)| p)
+            .filter(|p| run_id_of(p).as_deref() == Some(run_id))
+            .collect();
+        if mine.len() > self.keep {
+            for p in &mine[..mine.len() - self.keep] {
                 std::fs::remove_dir_all(p).map_err(io(format!("removing {}", p.display())))?;
             }
         }
@@ -183,21 +317,24 @@ impl CheckpointStore {
             .into_iter()
             .map(|(k, v)| Ok((k, owned(&v)?)))
             .collect::<Result<_>>()?;
-        Ok(Checkpoint {
+        let ck = Checkpoint {
             dir: dir.to_path_buf(),
             params,
             optim,
             state,
-        })
+        };
+        ck.check_consistent()?;
+        Ok(ck)
     }
 
-    /// The newest checkpoint that loads; corrupt ones are skipped with a warning through `warn`.
+    /// The newest checkpoint that loads and is consistent; corrupt or inconsistent ones are
+    /// skipped with a warning through `warn`.
     pub fn latest(&self, warn: &mut dyn FnMut(String)) -> Result<Option<Checkpoint>> {
         for (_, dir) in self.list()?.into_iter().rev() {
             match Self::load(&dir) {
                 Ok(c) => return Ok(Some(c)),
                 Err(e) => warn(format!(
-                    "skipping corrupt checkpoint {}: {e}",
+                    "skipping corrupt or inconsistent checkpoint {}: {e}",
                     dir.display()
                 )),
             }

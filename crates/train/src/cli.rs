@@ -16,13 +16,55 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 const USAGE: &str =
-    "usage: lgaa-train --config FILE.toml [--resume auto|DIR] [--set key=value ...]";
+    "usage: lgaa-train --config FILE.toml [--resume auto|DIR] [--overwrite] [--set key=value ...]";
+
+/// What a resumed `lgaa-train` run may change relative to its checkpoint's config. Safe (logged):
+/// how long to run, how often to log, validate and checkpoint, where and on which device, the
+/// loader's threads and skip tolerance, the synthetic-set size used only when the set is created.
+/// The config's value wins (logged as a warning): the optimizer's hyper-parameters and the loss
+/// weights, which change the rest of the run but not what the saved state means. Everything else
+/// (model, priors, data root, index, filter, captions, resolution, batch size, augmentation,
+/// gradient accumulation, seed, stage) refuses the resume with a key-by-key diff.
+pub fn resume_policy() -> crate::config::ResumePolicy {
+    let keys = |ks: &[&str]| ks.iter().map(|k| k.to_string()).collect();
+    crate::config::ResumePolicy {
+        safe: keys(&[
+            "run.out_dir",
+            "run.epochs",
+            "run.max_steps",
+            "run.checkpoint_every",
+            "run.keep_checkpoints",
+            "run.log_every",
+            "run.validate_every",
+            "run.device",
+            "data.workers",
+            "data.max_skip_fraction",
+            "data.synth_objects",
+            "data.synth_resolution",
+        ]),
+        current_wins: keys(&[
+            "optim.lr",
+            "optim.min_lr",
+            "optim.warmup_steps",
+            "optim.decay",
+            "optim.beta1",
+            "optim.beta2",
+            "optim.eps",
+            "optim.weight_decay",
+            "optim.clip_norm",
+            "loss.",
+        ]),
+        // Configs stored before `data.batch_size` existed trained one object per step.
+        defaults: vec![("data.batch_size".into(), toml::Value::Integer(1))],
+    }
+}
 
 /// Runs `lgaa-train` with `args` (without the program name); the binary is this plus the exit code.
 pub fn run(args: &[String]) -> Result<()> {
     let mut config: Option<PathBuf> = None;
     let mut resume = Resume::No;
     let mut sets = vec![];
+    let mut overwrite = false;
     let mut it = args.iter();
     while let Some(a) = it.next() {
         let mut val = |what: &str| {
@@ -41,6 +83,7 @@ pub fn run(args: &[String]) -> Result<()> {
                 };
             }
             "--set" => sets.push(val("key=value")?),
+            "--overwrite" => overwrite = true,
             "-h" | "--help" => {
                 println!("{USAGE}");
                 return Ok(());
@@ -58,10 +101,31 @@ pub fn run(args: &[String]) -> Result<()> {
         context: format!("reading {}", path.display()),
         source: e,
     })?;
-    let (cfg, table) = from_toml::<TrainConfig>(&text, &path.display().to_string(), &sets)?;
+    let source = path.display().to_string();
+    let (cfg, table) = from_toml::<TrainConfig>(&text, &source, &sets)?;
+    // The config is stored in every checkpoint: one that cannot be written is an error now, not
+    // an unreadable checkpoint later.
+    let config_text = toml::to_string(&table).map_err(|e| {
+        Error::file(
+            &source,
+            format!("the config cannot be serialised into the checkpoint: {e}"),
+        )
+    })?;
+    crate::config_lgaa::validate(&cfg, &source)?;
     // Checked before the dataset is touched (a synthetic one may be written next).
     crate::lgaa_task::train_device(&cfg)?;
-    let dataset = crate::lgaa_task::open_dataset(&cfg)?;
+    // Ctrl-C stops cleanly from here on: during the first-run synthetic set (nothing half-written
+    // is left to train on) and after the current step during training.
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let s = stop.clone();
+        // A second Ctrl-C is not caught specially: the first one already asked to stop.
+        let _ = ctrlc::set_handler(move || {
+            eprintln!("\nlgaa-train: stopping (Ctrl-C)…");
+            s.store(true, Ordering::SeqCst);
+        });
+    }
+    let dataset = crate::lgaa_task::open_dataset_with_stop(&cfg, Some(stop.clone()))?;
     let mut log = |m: String| eprintln!("lgaa-train: {m}");
     let mut task = LgaaTask::new(cfg.clone(), dataset, &mut log)?;
     let steps = cfg.run.epochs * task.epoch_len() / cfg.optim.grad_accum.max(1);
@@ -102,17 +166,10 @@ pub fn run(args: &[String]) -> Result<()> {
         keep_checkpoints: cfg.run.keep_checkpoints,
         log_every: cfg.run.log_every,
         validate_every: cfg.run.validate_every,
-        config_text: toml::to_string(&table).unwrap_or_default(),
+        config_text,
+        resume_policy: resume_policy(),
+        overwrite,
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let s = stop.clone();
-        // A second Ctrl-C is not caught specially: the first one already asked to stop.
-        let _ = ctrlc::set_handler(move || {
-            eprintln!("\nlgaa-train: stopping after this step (Ctrl-C)…");
-            s.store(true, Ordering::SeqCst);
-        });
-    }
     let summary = train(&mut task, &rc, resume, &stop, &mut log)?;
     let (first, last) = (
         summary.losses.first().map(|l| l.1),

@@ -78,6 +78,140 @@ pub fn from_toml<T: DeserializeOwned>(
     Ok((cfg, table))
 }
 
+/// How a resumed run's config may differ from the config stored in its checkpoint. Every key not
+/// named here must be equal (a difference refuses the resume with a key-by-key diff).
+#[derive(Clone, Debug, Default)]
+pub struct ResumePolicy {
+    /// Keys that may change without changing what the saved state means (dotted paths; one ending
+    /// in `.` names a whole section): the change is logged.
+    pub safe: Vec<String>,
+    /// Keys whose current value is used although the saved state was built with another one (the
+    /// optimizer hyper-parameters): the change is logged as a warning.
+    pub current_wins: Vec<String>,
+    /// Keys a config stored by an older version may lack, with the value their absence means.
+    pub defaults: Vec<(String, toml::Value)>,
+}
+
+/// One key's values in the stored and the current config (`None`: absent).
+#[derive(Clone, Debug, PartialEq)]
+pub struct KeyChange {
+    pub key: String,
+    pub stored: Option<toml::Value>,
+    pub current: Option<toml::Value>,
+}
+
+impl std::fmt::Display for KeyChange {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let show = |v: &Option<toml::Value>| match v {
+            Some(v) => v.to_string(),
+            None => "(absent)".to_string(),
+        };
+        write!(
+            f,
+            "{}: checkpoint {} → config {}",
+            self.key,
+            show(&self.stored),
+            show(&self.current)
+        )
+    }
+}
+
+/// Every leaf of a TOML table by its dotted key.
+fn leaves(
+    t: &toml::Table,
+    prefix: &str,
+    out: &mut std::collections::BTreeMap<String, toml::Value>,
+) {
+    for (k, v) in t {
+        let key = format!("{prefix}{k}");
+        match v {
+            toml::Value::Table(inner) => leaves(inner, &format!("{key}."), out),
+            other => {
+                out.insert(key, other.clone());
+            }
+        }
+    }
+}
+
+/// The keys whose values differ between two configs (TOML texts), sorted by key.
+pub fn config_changes(
+    stored: &str,
+    current: &str,
+    defaults: &[(String, toml::Value)],
+) -> Result<Vec<KeyChange>> {
+    let parse =
+        |text: &str, what: &str| -> Result<std::collections::BTreeMap<String, toml::Value>> {
+            let table: toml::Table = toml::from_str(text).map_err(|e| {
+                Error::arg(
+                    "resume",
+                    format!("the {what} config is not valid TOML: {e}"),
+                )
+            })?;
+            let mut out = std::collections::BTreeMap::new();
+            leaves(&table, "", &mut out);
+            Ok(out)
+        };
+    let mut a = parse(stored, "checkpoint's")?;
+    let b = parse(current, "current")?;
+    for (k, v) in defaults {
+        a.entry(k.clone()).or_insert_with(|| v.clone());
+    }
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    Ok(keys
+        .into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| KeyChange {
+            key: k.clone(),
+            stored: a.get(k).cloned(),
+            current: b.get(k).cloned(),
+        })
+        .collect())
+}
+
+impl ResumePolicy {
+    fn covers(list: &[String], key: &str) -> bool {
+        list.iter()
+            .any(|p| key == p || (p.ends_with('.') && key.starts_with(p.as_str())))
+    }
+
+    /// Judges the differences between the stored and the current config: refuses (naming every
+    /// key that may not change, with both values) or logs the allowed ones through `log`.
+    pub fn check(
+        &self,
+        stored: &str,
+        current: &str,
+        source: &str,
+        log: &mut dyn FnMut(String),
+    ) -> Result<()> {
+        let changes = config_changes(stored, current, &self.defaults)?;
+        let (mut refused, mut lines) = (vec![], vec![]);
+        for c in &changes {
+            if Self::covers(&self.safe, &c.key) {
+                lines.push(format!("resume: {c} (allowed)"));
+            } else if Self::covers(&self.current_wins, &c.key) {
+                lines.push(format!(
+                    "resume: WARNING {c}: the config's value is used, not the checkpoint's"
+                ));
+            } else {
+                refused.push(format!("  {c}"));
+            }
+        }
+        if !refused.is_empty() {
+            return Err(Error::file(
+                source,
+                format!(
+                    "cannot resume: the config changes what the saved state means:\n{}\n(start a new run in another run.out_dir, or with model.init_checkpoint set to this checkpoint)",
+                    refused.join("\n")
+                ),
+            ));
+        }
+        for l in lines {
+            log(l);
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -122,5 +256,49 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("optim.steps") && e.contains("integer"), "{e}");
+    }
+
+    #[test]
+    fn resume_policy_refuses_meaning_keys_and_logs_safe_ones() {
+        let policy = ResumePolicy {
+            safe: vec!["run.max_steps".into(), "log.".into()],
+            current_wins: vec!["optim.".into()],
+            defaults: vec![("data.batch_size".into(), toml::Value::Integer(1))],
+        };
+        let stored = "[run]\nmax_steps = 10\nseed = 0\n[optim]\nlr = 0.001\n[log]\nevery = 5\n[data]\nroot = \"a\"\n";
+        // Allowed: the safe keys and a section prefix, the optimizer (logged as a warning), and a key
+        // the stored config lacks whose current value is its default.
+        let ok = "[run]\nmax_steps = 20\nseed = 0\n[optim]\nlr = 0.002\n[log]\nevery = 1\n[data]\nroot = \"a\"\nbatch_size = 1\n";
+        let mut logged = vec![];
+        policy
+            .check(stored, ok, "ck", &mut |l| logged.push(l))
+            .unwrap();
+        assert_eq!(logged.len(), 3, "{logged:?}");
+        assert!(
+            logged
+                .iter()
+                .any(|l| l.contains("run.max_steps: checkpoint 10 → config 20")),
+            "{logged:?}"
+        );
+        assert!(
+            logged.iter().any(|l| l.contains("WARNING optim.lr")),
+            "{logged:?}"
+        );
+        // Refused: the seed, the data root, a batch size other than the absent key's default, and
+        // a key only one side has; every one is named with both values.
+        let bad = "[run]\nmax_steps = 10\nseed = 1\n[optim]\nlr = 0.001\n[log]\nevery = 5\n[data]\nroot = \"b\"\nbatch_size = 2\nextra = true\n";
+        let e = policy
+            .check(stored, bad, "ck", &mut |_| {})
+            .unwrap_err()
+            .to_string();
+        for needle in [
+            "run.seed: checkpoint 0 → config 1",
+            "data.root: checkpoint \"a\" → config \"b\"",
+            "data.batch_size: checkpoint 1 → config 2",
+            "data.extra: checkpoint (absent) → config true",
+        ] {
+            assert!(e.contains(needle), "`{needle}` missing in: {e}");
+        }
+        assert!(!e.contains("max_steps") && !e.contains("optim.lr"), "{e}");
     }
 }

@@ -154,3 +154,78 @@ pub struct OptimSection {
     pub clip_norm: f64,
     pub grad_accum: u64,
 }
+
+impl ModelSection {
+    /// The prior weights file, or `None` for random priors (`prior_checkpoint` empty or
+    /// `"random"`; [`validate`] allows the empty form only for the tiny config).
+    pub fn prior_file(&self) -> Option<&std::path::Path> {
+        match self.prior_checkpoint.as_str() {
+            "" | RANDOM_PRIORS => None,
+            p => Some(std::path::Path::new(p)),
+        }
+    }
+}
+
+/// `model.prior_checkpoint` spelling out that the priors are random on purpose.
+pub const RANDOM_PRIORS: &str = "random";
+
+/// Checks the values that serde cannot (ranges, relations between keys) before anything is built;
+/// errors name the key, its value and what is allowed. Nothing is clamped silently.
+pub fn validate(cfg: &TrainConfig, source: &str) -> lgaa_tensor::Result<()> {
+    let bad = |key: &str, msg: String| -> lgaa_tensor::Result<()> {
+        Err(lgaa_tensor::Error::file(source, format!("{key}: {msg}")))
+    };
+    let (t0, t1) = (cfg.loss.t_min, cfg.loss.t_max);
+    if t0 >= t1 || t1 > 1000 {
+        return bad(
+            "loss.t_min / loss.t_max",
+            format!(
+                "[{t0}, {t1}): expected t_min < t_max ≤ 1000 (the priors' 1000 training timesteps)"
+            ),
+        );
+    }
+    if cfg.run.keep_checkpoints == 0 {
+        return bad("run.keep_checkpoints", "0: expected at least 1".into());
+    }
+    if cfg.data.workers == 0 {
+        return bad(
+            "data.workers",
+            "0: expected at least 1 loader thread".into(),
+        );
+    }
+    if cfg.data.batch_size == 0 {
+        return bad("data.batch_size", "0: expected at least 1".into());
+    }
+    if cfg.optim.grad_accum == 0 {
+        return bad("optim.grad_accum", "0: expected at least 1".into());
+    }
+    if !(0.0..=1.0).contains(&cfg.data.max_skip_fraction) {
+        return bad(
+            "data.max_skip_fraction",
+            format!(
+                "{}: expected a fraction in [0, 1]",
+                cfg.data.max_skip_fraction
+            ),
+        );
+    }
+    if cfg.data.resolution == 0 || cfg.data.resolution % 8 != 0 {
+        return bad(
+            "data.resolution",
+            format!(
+                "{}: expected a positive multiple of 8 (the latent is 1/8 of the image)",
+                cfg.data.resolution
+            ),
+        );
+    }
+    if cfg.model.prior_checkpoint.is_empty() && cfg.model.config != "tiny" {
+        return bad(
+            "model.prior_checkpoint",
+            format!(
+                "empty with model.config = `{}`: a full-size model needs its pretrained priors (an ldm .ckpt or \
+                 safetensors file); set model.prior_checkpoint = \"{RANDOM_PRIORS}\" to train on random priors on purpose",
+                cfg.model.config
+            ),
+        );
+    }
+    Ok(())
+}

@@ -110,6 +110,8 @@ pub struct LgaaTask {
     lighting: Mutex<HashMap<String, Arc<InstanceLighting>>>,
     /// `run.device`: where the parameters live and every step computes.
     device: Device,
+    /// From a resumed checkpoint: (epoch, samples of it skipped before the resumed position).
+    resumed_skips: Option<(u64, usize)>,
 }
 
 /// The priors' camera input: OpenGL-axes camera-to-world with unit-length translation, row-major.
@@ -275,23 +277,24 @@ pub fn prior_dtype(cfg: &TrainConfig) -> Result<DType> {
 pub fn prior_store(cfg: &TrainConfig, log: &mut dyn FnMut(String)) -> Result<ParamStore> {
     let dtype = prior_dtype(cfg)?;
     let appearance = &cfg.model.appearance_checkpoint;
-    let store = if cfg.model.prior_checkpoint.is_empty() {
-        if !appearance.is_empty() {
-            return Err(Error::arg(
-                "config",
-                format!("model.appearance_checkpoint = `{appearance}` needs model.prior_checkpoint (the geometry prior and VAE weights) too"),
+    let store = match cfg.model.prior_file() {
+        None => {
+            if !appearance.is_empty() {
+                return Err(Error::arg(
+                    "config",
+                    format!("model.appearance_checkpoint = `{appearance}` needs model.prior_checkpoint (the geometry prior and VAE weights) too"),
+                ));
+            }
+            log(format!(
+                "priors: random from seed {} (no model.prior_checkpoint given)",
+                cfg.run.seed
             ));
+            ParamStore::random(cfg.run.seed)
         }
-        log(format!(
-            "priors: random from seed {} (no model.prior_checkpoint given)",
-            cfg.run.seed
-        ));
-        ParamStore::random(cfg.run.seed)
-    } else {
-        let prior = Path::new(&cfg.model.prior_checkpoint);
-        if appearance.is_empty() {
+        Some(prior) if appearance.is_empty() => {
             ParamStore::load(prior)?.with_init_seed(cfg.run.seed)?
-        } else {
+        }
+        Some(prior) => {
             // Every appearance-prior weight comes from its own file: none falls back to the
             // prior checkpoint's copy.
             let mut t = lgaa_models::params::load_tensors(prior)?;
@@ -498,9 +501,12 @@ impl LgaaTask {
         let image_encoder = image_encoder(&cfg, &model_cfg, &store)?;
         check_prior_store(&cfg, &store)?;
         let n = dataset.len();
-        let val = cfg.data.val_objects.min(n.saturating_sub(1));
-        if n - val == 0 {
-            return Err(Error::arg("config", format!("the dataset has {n} objects, none left for training after {val} validation objects")));
+        let val = cfg.data.val_objects;
+        if val >= n {
+            return Err(Error::arg(
+                "config",
+                format!("data.val_objects = {val}: the dataset has {n} objects, so at most {} can be held out for validation (one must be left for training)", n.saturating_sub(1)),
+            ));
         }
         if cfg.data.batch_size == 0 || cfg.data.batch_size > n - val {
             return Err(Error::arg(
@@ -527,7 +533,23 @@ impl LgaaTask {
             image_encoder,
             domain_context,
             device,
+            resumed_skips: None,
         })
+    }
+
+    /// Samples of `epoch` skipped at positions before `cursor`, as far as this task has seen them.
+    fn skips_before(&self, epoch: u64, cursor: u64) -> usize {
+        let cursor = cursor as usize;
+        match &self.prefetch {
+            Some(p) if p.epoch == epoch => {
+                let r = p.loader.report();
+                p.loader.skipped_before() + r.positions.iter().filter(|&&q| q < cursor).count()
+            }
+            _ => match self.resumed_skips {
+                Some((e, n)) if e == epoch => n,
+                _ => 0,
+            },
+        }
     }
 
     /// The recovered lighting of instance `id`, read and resized once (stage 2).
@@ -673,8 +695,9 @@ impl LgaaTask {
         if !self.prefetch.as_ref().is_some_and(usable) {
             let order = lgaa_data::dataset::epoch_order(self.train_ids, self.cfg.run.seed, epoch);
             let config = lgaa_data::LoaderConfig {
-                workers: self.cfg.data.workers.max(1),
+                workers: self.cfg.data.workers,
                 max_skip_fraction: self.cfg.data.max_skip_fraction,
+                skipped_before: self.skips_before(epoch, index as u64),
                 ..Default::default()
             };
             self.prefetch = Some(Prefetch {
@@ -701,16 +724,16 @@ impl LgaaTask {
             match p.loader.next_with_position() {
                 Some(Ok(ps)) => p.last = Some(ps),
                 Some(Err(e)) => return Err(e),
-                None if index == 0 => {
+                // Re-training an earlier sample in place of the broken tail would bias the epoch
+                // silently; within the skip budget this is still an error that says what to do.
+                None => {
                     return Err(Error::arg(
                         "lgaa-train",
-                        format!("no training sample of epoch {epoch} could be built"),
+                        format!(
+                            "every training sample from position {index} to the end of epoch {epoch} failed to build \
+                             (see the warnings for the files): fix or filter them out (data.filter)"
+                        ),
                     ))
-                }
-                // Every sample from `index` to the end is broken: use the epoch's first one.
-                None => {
-                    self.prefetch = None;
-                    return self.train_sample(epoch, 0);
                 }
             }
         }
@@ -1005,6 +1028,20 @@ impl Task for LgaaTask {
     }
 
     /// Batches in an epoch (`data.batch_size` samples each; a last incomplete batch is dropped).
+    /// The current epoch's skip count before the data position, so that a resumed run's skip
+    /// budget runs out exactly where the uninterrupted run's would.
+    fn state(&self, epoch: u64, cursor: u64) -> serde_json::Value {
+        serde_json::json!({"epoch": epoch, "skipped": self.skips_before(epoch, cursor)})
+    }
+
+    fn restore_state(&mut self, state: &serde_json::Value) -> Result<()> {
+        self.resumed_skips = match (state["epoch"].as_u64(), state["skipped"].as_u64()) {
+            (Some(e), Some(n)) => Some((e, n as usize)),
+            _ => None,
+        };
+        Ok(())
+    }
+
     fn epoch_len(&self) -> u64 {
         (self.train_ids / self.batch_size()) as u64
     }
@@ -1113,6 +1150,15 @@ fn opt(s: &str) -> Option<std::path::PathBuf> {
 /// empty and `data.synth_objects > 0`), with the index, keep-list (stage 2: the prep-shading
 /// selection), captions, resolution, background and augmentation of the config.
 pub fn open_dataset(cfg: &TrainConfig) -> Result<Dataset> {
+    open_dataset_with_stop(cfg, None)
+}
+
+/// [`open_dataset`], where a synthetic set being written stops (and leaves nothing behind) when
+/// `stop` is set (Ctrl-C).
+pub fn open_dataset_with_stop(
+    cfg: &TrainConfig,
+    stop: Option<Arc<std::sync::atomic::AtomicBool>>,
+) -> Result<Dataset> {
     use lgaa_data::{Background, DatasetConfig, ViewConfig};
     use std::path::PathBuf;
     let root = PathBuf::from(&cfg.data.root);
@@ -1132,11 +1178,12 @@ pub fn open_dataset(cfg: &TrainConfig) -> Result<Dataset> {
             cfg.data.synth_resolution,
             root.display()
         );
-        let sc = lgaa_data::synth::SynthConfig::new(
+        let mut sc = lgaa_data::synth::SynthConfig::new(
             cfg.data.synth_objects,
             cfg.data.synth_resolution,
             cfg.run.seed,
         );
+        sc.stop = stop;
         let mut bar = crate::Progress::new("synth", cfg.data.synth_objects as u64);
         lgaa_data::synth::write_dataset_with(&root, &sc, &mut |_, _| bar.inc(1, ""))?;
         bar.finish("");
@@ -1218,12 +1265,11 @@ fn caption_embeddings(
         DType::F32 => String::new(),
         d => format!(":{d}"),
     };
-    let identity = if cfg.model.prior_checkpoint.is_empty() {
-        format!("random-seed{}-{:?}{held}", cfg.run.seed, tcfg)
-    } else {
-        let p = Path::new(&cfg.model.prior_checkpoint);
-        let len = std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
-        format!("{}:{len}:{:?}{held}", p.display(), tcfg)
+    let identity = match cfg.model.prior_file() {
+        None => format!("random-seed{}-{:?}{held}", cfg.run.seed, tcfg),
+        // The weights' content, not their path: a file replaced in place gets new embeddings,
+        // the same file moved keeps its cache.
+        Some(p) => format!("{}:{:?}{held}", lgaa_clip::cache::file_digest(p)?, tcfg),
     };
     let index = dataset
         .config

@@ -6,7 +6,8 @@
 //! index)`, and the checkpoint stores the step, epoch and position in the epoch, so a run stopped
 //! and resumed reproduces the uninterrupted run's losses bit for bit on CPU.
 
-use crate::checkpoint::{CheckpointStore, TrainState};
+use crate::checkpoint::{new_run_id, CheckpointStore, TrainState};
+use crate::config::ResumePolicy;
 use crate::curve::plot_log_curves;
 use crate::optim::{clip_grad_norm_deferred, AdamW, AdamWConfig};
 use crate::progress::Progress;
@@ -30,6 +31,16 @@ pub trait Task {
     /// the parameters), plus named parts to log, left unread on the loss's device (the loop reads
     /// every logged scalar of a step at once).
     fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, LossParts)>;
+    /// What the task must carry across a resume besides its parameters, as of data position
+    /// (`epoch`, `cursor`) (e.g. the loader's skip count in the current epoch); stored in every
+    /// checkpoint and handed back to [`Task::restore_state`]. Default: nothing.
+    fn state(&self, _epoch: u64, _cursor: u64) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+    /// Restores what [`Task::state`] stored (`Null` for a checkpoint without task state).
+    fn restore_state(&mut self, _state: &serde_json::Value) -> Result<()> {
+        Ok(())
+    }
     /// Validation at `step`; may write images into `dir`. Default: nothing.
     fn validate(&mut self, _step: u64, _dir: &std::path::Path) -> Result<BTreeMap<String, f64>> {
         Ok(BTreeMap::new())
@@ -82,6 +93,11 @@ pub struct RunConfig {
     pub validate_every: u64,
     /// The run's config (TOML), stored in every checkpoint.
     pub config_text: String,
+    /// What a resumed run's config may change relative to the stored one.
+    pub resume_policy: ResumePolicy,
+    /// A fresh run in an `out_dir` holding an earlier run moves that run aside (into
+    /// `out_dir/previous/<UTC time>/`) instead of refusing.
+    pub overwrite: bool,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -137,22 +153,11 @@ pub fn train<T: Task>(
         Resume::Auto => store.latest(&mut |w| log(w))?,
         Resume::Dir(d) => Some(CheckpointStore::load(d)?),
     };
-    if let Some(c) = ckpt {
-        let want: Vec<String> = task.params().into_iter().map(|(n, _)| n).collect();
-        let missing: Vec<&String> = want.iter().filter(|n| !c.params.contains_key(*n)).collect();
-        if !missing.is_empty() {
-            return Err(Error::file(
-                c.dir.display(),
-                format!("checkpoint lacks parameters {missing:?}: incompatible with this model"),
-            ));
-        }
-        let vals: Vec<(String, Tensor)> = want
-            .iter()
-            .map(|n| (n.clone(), c.params[n].clone()))
-            .collect();
-        task.set_params(&vals)?;
-        opt = c.optim;
-        (step, epoch, cursor) = (c.state.step, c.state.epoch, c.state.cursor);
+    let run_id = if let Some(c) = ckpt {
+        let params = task.params();
+        let refs: Vec<(String, &Tensor)> =
+            params.iter().map(|(n, v)| (n.clone(), v.value())).collect();
+        c.check_against(&refs)?;
         if c.state.seed != cfg.seed {
             return Err(Error::file(
                 c.dir.display(),
@@ -162,8 +167,38 @@ pub fn train<T: Task>(
                 ),
             ));
         }
+        cfg.resume_policy.check(
+            &c.state.config,
+            &cfg.config_text,
+            &c.dir.join("state.json").display().to_string(),
+            log,
+        )?;
+        let vals: Vec<(String, Tensor)> = refs
+            .iter()
+            .map(|(n, _)| (n.clone(), c.params[n].clone()))
+            .collect();
+        task.set_params(&vals)?;
+        task.restore_state(&c.state.extra["task"])?;
+        // The run's optimizer hyper-parameters are the config's, never silently the checkpoint's.
+        if c.optim.config != cfg.adamw {
+            log(format!(
+                "resume: WARNING the checkpoint's AdamW settings {:?} differ from the config's {:?}: using the config's",
+                c.optim.config, cfg.adamw
+            ));
+        }
+        opt = c.optim;
+        opt.config = cfg.adamw;
+        (step, epoch, cursor) = (c.state.step, c.state.epoch, c.state.cursor);
         log(format!("resumed from {} at step {step}", c.dir.display()));
-    }
+        if c.state.run_id.is_empty() {
+            new_run_id()
+        } else {
+            c.state.run_id
+        }
+    } else {
+        set_aside_earlier_run(cfg, &store, log)?;
+        new_run_id()
+    };
     let first_step = step;
     let metrics_path = cfg.out_dir.join("metrics.jsonl");
     // Keep only the records up to the step we start from: a crash after logging but before its
@@ -199,8 +234,9 @@ pub fn train<T: Task>(
             epoch,
             cursor,
             seed: cfg.seed,
+            run_id: run_id.clone(),
             config: cfg.config_text.clone(),
-            extra: serde_json::Value::Null,
+            extra: serde_json::json!({ "task": task.state(epoch, cursor) }),
         };
         store.save(&refs, opt, &state)
     };
@@ -318,6 +354,91 @@ pub fn train<T: Task>(
         interrupted,
         last_checkpoint,
     })
+}
+
+/// What a run leaves in its `out_dir` besides the checkpoints.
+const RUN_OUTPUTS: [&str; 4] = ["checkpoints", "metrics.jsonl", "loss.png", "val"];
+
+/// Before a fresh run (nothing resumed): an `out_dir` that holds an earlier run's checkpoints or
+/// metrics is refused, or with `overwrite` that run is moved into `out_dir/previous/<UTC time>/`.
+/// Nothing is ever deleted, and the new run can then neither prune nor shadow the old one.
+fn set_aside_earlier_run(
+    cfg: &RunConfig,
+    store: &CheckpointStore,
+    log: &mut dyn FnMut(String),
+) -> Result<()> {
+    let checkpoints = store.list()?;
+    let metrics = cfg.out_dir.join("metrics.jsonl");
+    let logged = std::fs::read_to_string(&metrics)
+        .map(|t| t.lines().any(|l| !l.trim().is_empty()))
+        .unwrap_or(false);
+    if checkpoints.is_empty() && !logged {
+        return Ok(());
+    }
+    let what = match checkpoints.last() {
+        Some((s, _)) => format!("{} checkpoints (the newest at step {s})", checkpoints.len()),
+        None => format!("the metrics of an earlier run ({})", metrics.display()),
+    };
+    if !cfg.overwrite {
+        return Err(Error::file(
+            cfg.out_dir.display(),
+            format!(
+                "this run directory already holds {what}: continue that run with `--resume auto`, \
+                 or pass `--overwrite` to move it aside into {}/previous/ (nothing is deleted)",
+                cfg.out_dir.display()
+            ),
+        ));
+    }
+    let base = cfg.out_dir.join("previous").join(utc_stamp());
+    let mut dest = base.clone();
+    for n in 2.. {
+        if !dest.exists() {
+            break;
+        }
+        dest = PathBuf::from(format!("{}-{n}", base.display()));
+    }
+    std::fs::create_dir_all(&dest).map_err(io(format!("creating {}", dest.display())))?;
+    for name in RUN_OUTPUTS {
+        let from = cfg.out_dir.join(name);
+        if from.exists() {
+            let to = dest.join(name);
+            std::fs::rename(&from, &to).map_err(io(format!(
+                "moving {} to {}",
+                from.display(),
+                to.display()
+            )))?;
+        }
+    }
+    log(format!(
+        "--overwrite: moved the earlier run ({what}) into {}",
+        dest.display()
+    ));
+    Ok(())
+}
+
+/// The current UTC time as `YYYYMMDD-HHMMSS` (days to the civil calendar by Howard Hinnant's
+/// algorithm; no time-zone database needed).
+fn utc_stamp() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0);
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
 }
 
 /// Per accumulated sample of a step: its epoch, its index, its loss and its parts (unread).

@@ -84,6 +84,8 @@ fn config(dir: &std::path::Path, steps: u64) -> RunConfig {
         log_every: 5,
         validate_every: 0,
         config_text: String::new(),
+        resume_policy: Default::default(),
+        overwrite: false,
     }
 }
 
@@ -188,9 +190,10 @@ fn corrupt_checkpoints_are_skipped_and_stop_flag_checkpoints() {
     .unwrap();
     assert_eq!(r.first_step, 10);
     assert!(
-        warnings
-            .iter()
-            .any(|w| w.contains("skipping corrupt checkpoint") && w.contains("step-00000012")),
+        warnings.iter().any(
+            |w| w.contains("skipping corrupt or inconsistent checkpoint")
+                && w.contains("step-00000012")
+        ),
         "{warnings:?}"
     );
     // An incompatible checkpoint (other parameter names) is a clear error.
@@ -277,4 +280,282 @@ fn a_retried_step_reproduces_the_run_and_is_logged() {
     let step4: serde_json::Value = serde_json::from_str(metrics.lines().nth(3).unwrap()).unwrap();
     assert_eq!(step4["step"], 4);
     assert_eq!(step4["retries"], 1, "{step4}");
+}
+
+/// Completed checkpoint step numbers under `dir/checkpoints`.
+fn steps_in(dir: &std::path::Path) -> Vec<u64> {
+    lgaa_train::CheckpointStore::new(dir.join("checkpoints"), 1)
+        .list()
+        .unwrap()
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect()
+}
+
+/// A fresh run never deletes or shadows an earlier run in its directory: it refuses, naming the
+/// directory and both ways on; `--overwrite` moves the earlier run aside intact; and pruning
+/// removes only the current run's checkpoints, so a later run's own Ctrl-C checkpoint survives
+/// next to an older run's later-numbered ones.
+#[test]
+fn a_fresh_run_never_deletes_or_shadows_an_earlier_run() {
+    let never = AtomicBool::new(false);
+    let d = tmp("fresh");
+    let cfg = config(&d, 20);
+    train(&mut Mlp::new(), &cfg, Resume::No, &never, &mut |_| {}).unwrap();
+    assert_eq!(steps_in(&d), vec![15, 20]);
+    let before = std::fs::read(d.join("checkpoints/step-00000020/params.safetensors")).unwrap();
+    let e = train(&mut Mlp::new(), &cfg, Resume::No, &never, &mut |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&d.display().to_string())
+            && e.contains("--resume auto")
+            && e.contains("--overwrite")
+            && e.contains("step 20"),
+        "{e}"
+    );
+    assert_eq!(steps_in(&d), vec![15, 20], "the refusal touched nothing");
+    // A run that died before its first checkpoint still left metrics: refused as well.
+    let m = tmp("metrics-only");
+    std::fs::create_dir_all(&m).unwrap();
+    std::fs::write(m.join("metrics.jsonl"), "{\"step\": 1, \"loss\": 1.0}\n").unwrap();
+    assert!(train(
+        &mut Mlp::new(),
+        &config(&m, 3),
+        Resume::No,
+        &never,
+        &mut |_| {}
+    )
+    .is_err());
+
+    // --overwrite: the earlier run moves into previous/<time>/ byte for byte; the new one starts
+    // at step 0 and its Ctrl-C checkpoint (step 1) is the only one in checkpoints/.
+    let mut over = config(&d, 20);
+    over.overwrite = true;
+    let mut logs = vec![];
+    let stop = AtomicBool::new(true);
+    let s = train(&mut Mlp::new(), &over, Resume::No, &stop, &mut |l| {
+        logs.push(l)
+    })
+    .unwrap();
+    assert!(s.interrupted && s.first_step == 0 && s.last_step == 1);
+    assert_eq!(steps_in(&d), vec![1]);
+    let prev: Vec<_> = std::fs::read_dir(d.join("previous"))
+        .unwrap()
+        .flatten()
+        .collect();
+    assert_eq!(prev.len(), 1, "one dated folder");
+    let old = prev[0].path();
+    assert_eq!(steps_in(&old), vec![15, 20]);
+    assert_eq!(
+        std::fs::read(old.join("checkpoints/step-00000020/params.safetensors")).unwrap(),
+        before
+    );
+    assert_eq!(
+        std::fs::read_to_string(old.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        20
+    );
+    assert!(
+        logs.iter().any(|l| l.contains("moved the earlier run")),
+        "{logs:?}"
+    );
+
+    // Pruning is per run: an older run's step-30 checkpoint copied in stays, and `keep` (2)
+    // applies to this run's own checkpoints only.
+    let foreign = d.join("checkpoints/step-00000030");
+    copy_dir(&old.join("checkpoints/step-00000020"), &foreign);
+    let mut state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(foreign.join("state.json")).unwrap()).unwrap();
+    state["run_id"] = "another-run".into();
+    std::fs::write(foreign.join("state.json"), state.to_string()).unwrap();
+    let mut cont = config(&d, 20);
+    cont.stop_after = Some(16);
+    let r = train(
+        &mut Mlp::new(),
+        &cont,
+        Resume::Dir(d.join("checkpoints/step-00000001")),
+        &never,
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!((r.first_step, r.last_step), (1, 16));
+    assert_eq!(
+        steps_in(&d),
+        vec![15, 16, 30],
+        "this run keeps 2; the other run's is untouched"
+    );
+    for dir in [d, m] {
+        std::fs::remove_dir_all(dir).ok();
+    }
+}
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().flatten() {
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+}
+
+/// Optimizer moments that do not belong to the parameters are an error naming the file and the
+/// tensor; `--resume auto` skips such a checkpoint for the previous consistent one.
+#[test]
+fn inconsistent_optimizer_moments_are_refused_by_name() {
+    let never = AtomicBool::new(false);
+    let d = tmp("moments");
+    train(
+        &mut Mlp::new(),
+        &config(&d, 10),
+        Resume::No,
+        &never,
+        &mut |_| {},
+    )
+    .unwrap();
+    let newest = d.join("checkpoints/step-00000010");
+    // Replace the optimizer file with one whose `m.w2` has the wrong shape.
+    let optim = newest.join("optim.safetensors");
+    let st = lgaa_tensor::safetensors::load(&optim).unwrap();
+    let mut tensors: Vec<(String, Tensor)> = st
+        .tensors
+        .iter()
+        .map(|(k, v)| {
+            (
+                k.clone(),
+                Tensor::from_vec(v.to_vec::<f32>().unwrap(), v.shape()).unwrap(),
+            )
+        })
+        .collect();
+    for (k, v) in tensors.iter_mut() {
+        if k == "m.w2" {
+            *v = Tensor::zeros(&[2, 16], DType::F32, &Device::Cpu).unwrap();
+        }
+    }
+    let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, v)| (k.as_str(), v)).collect();
+    lgaa_tensor::safetensors::save(&optim, &refs, &st.metadata).unwrap();
+    let e = lgaa_train::CheckpointStore::load(&newest)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(
+        e.contains("optim.safetensors") && e.contains("m.w2") && e.contains("[2, 16]"),
+        "{e}"
+    );
+    let mut warnings = vec![];
+    let r = train(
+        &mut Mlp::new(),
+        &config(&d, 10),
+        Resume::Auto,
+        &never,
+        &mut |w| warnings.push(w),
+    )
+    .unwrap();
+    assert_eq!(
+        r.first_step, 5,
+        "resumed from the consistent step-5 checkpoint"
+    );
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w.contains("inconsistent") && w.contains("m.w2")),
+        "{warnings:?}"
+    );
+    // A moment for a parameter the model lacks (here: a model whose parameter is named
+    // differently but shaped alike) is refused by name when loading into that model.
+    let ck = lgaa_train::CheckpointStore::load(&d.join("checkpoints/step-00000010")).unwrap();
+    let w1 = Tensor::zeros(&[8, 16], DType::F32, &Device::Cpu).unwrap();
+    let w2 = Tensor::zeros(&[16, 2], DType::F32, &Device::Cpu).unwrap();
+    assert!(ck
+        .check_against(&[("w1".into(), &w1), ("w2".into(), &w2)])
+        .is_ok());
+    let wrong = Tensor::zeros(&[16, 3], DType::F32, &Device::Cpu).unwrap();
+    let e = ck
+        .check_against(&[("w1".into(), &w1), ("w2".into(), &wrong)])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("params.safetensors") && e.contains("`w2`") && e.contains("[16, 3]"),
+        "{e}"
+    );
+    let e = ck
+        .check_against(&[("w1".into(), &w1)])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("optim.safetensors") && e.contains("w2") && e.contains("no parameter"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&d).ok();
+}
+
+/// Resume compares the stored config with the current one: a key that changes what the state
+/// means refuses with a key-by-key diff, a safe key is logged, and the optimizer's settings are the
+/// current config's (logged), not the checkpoint's.
+#[test]
+fn resume_checks_the_config_and_uses_the_current_optimizer_settings() {
+    let never = AtomicBool::new(false);
+    let d = tmp("policy");
+    let policy = lgaa_train::config::ResumePolicy {
+        safe: vec!["run.max_steps".into()],
+        current_wins: vec!["optim.".into()],
+        defaults: vec![],
+    };
+    let with = |text: &str, steps| {
+        let mut c = config(&d, steps);
+        c.config_text = text.to_string();
+        c.resume_policy = policy.clone();
+        c
+    };
+    let base = "[run]\nmax_steps = 5\nseed = 7\n[optim]\nbeta2 = 0.999\n";
+    let mut first = with(base, 20);
+    first.stop_after = Some(5);
+    train(&mut Mlp::new(), &first, Resume::No, &never, &mut |_| {}).unwrap();
+    let e = train(
+        &mut Mlp::new(),
+        &with(
+            "[run]\nmax_steps = 5\nseed = 8\n[optim]\nbeta2 = 0.999\n",
+            20,
+        ),
+        Resume::Auto,
+        &never,
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("run.seed: checkpoint 7 → config 8") && e.contains("state.json"),
+        "{e}"
+    );
+    // Safe and optimizer changes go through; the AdamW settings are the config's.
+    let mut next = with(
+        "[run]\nmax_steps = 8\nseed = 7\n[optim]\nbeta2 = 0.99\n",
+        20,
+    );
+    next.adamw.beta2 = 0.99;
+    next.stop_after = Some(6);
+    let mut logs = vec![];
+    train(&mut Mlp::new(), &next, Resume::Auto, &never, &mut |l| {
+        logs.push(l)
+    })
+    .unwrap();
+    assert!(
+        logs.iter()
+            .any(|l| l.contains("run.max_steps: checkpoint 5 → config 8")),
+        "{logs:?}"
+    );
+    assert!(
+        logs.iter().any(|l| l.contains("WARNING optim.beta2")),
+        "{logs:?}"
+    );
+    assert!(
+        logs.iter().any(|l| l.contains("AdamW settings")),
+        "{logs:?}"
+    );
+    let ck = lgaa_train::CheckpointStore::load(&d.join("checkpoints/step-00000006")).unwrap();
+    assert_eq!(
+        ck.optim.config.beta2, 0.99,
+        "the step after resume used the config's beta2"
+    );
+    std::fs::remove_dir_all(&d).ok();
 }
