@@ -161,3 +161,64 @@ fn bad_cache_files_and_encoders_are_clear_errors() {
     assert!(e.contains("[3, 4]") && e.contains("2 texts"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The streaming hash equals the one-shot hash however the bytes are split.
+#[test]
+fn streaming_hash_matches_the_one_shot_hash_at_any_split() {
+    let bytes: Vec<u8> = (0..1000u32)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+        .collect();
+    for n in [0, 1, 7, 8, 9, 63, 999, 1000] {
+        let want = lgaa_clip::cache::hash128(&bytes[..n]);
+        for split in [1, 3, 8, 13] {
+            let mut h = lgaa_clip::cache::Hasher128::default();
+            for c in bytes[..n].chunks(split) {
+                h.update(c);
+            }
+            assert_eq!(h.finish(), want, "{n} bytes in pieces of {split}");
+        }
+    }
+}
+
+/// A weights file's identity is its content: replacing it in place by another file of the same
+/// size gives a new digest (a path-and-size key would not), the same bytes elsewhere give the same
+/// digest, and the digest is computed once and then read from the cache by size and mtime.
+#[test]
+fn weights_file_digest_follows_the_content_and_is_cached() {
+    let d = tmp("digest");
+    let cache = d.join("digests.json");
+    let file = d.join("prior.safetensors");
+    std::fs::write(&file, vec![1u8; 4096]).unwrap();
+    let a = lgaa_clip::cache::file_digest_in(&file, &cache).unwrap();
+    let mut other = vec![1u8; 4096];
+    other[2000] = 2;
+    std::fs::write(&file, &other).unwrap();
+    // Make sure the replacement's mtime differs even on coarse-timestamp file systems.
+    let later = std::time::SystemTime::now() + std::time::Duration::from_secs(5);
+    std::fs::File::options()
+        .write(true)
+        .open(&file)
+        .unwrap()
+        .set_modified(later)
+        .unwrap();
+    let b = lgaa_clip::cache::file_digest_in(&file, &cache).unwrap();
+    assert_ne!(a, b, "same path and size, other content");
+    let moved = d.join("moved.safetensors");
+    std::fs::write(&moved, &other).unwrap();
+    assert_eq!(lgaa_clip::cache::file_digest_in(&moved, &cache).unwrap(), b);
+    assert_eq!(
+        b,
+        format!("file-{:032x}", lgaa_clip::cache::hash128(&other))
+    );
+    // Cached: a forged entry with the file's size and mtime is what comes back.
+    let mut known: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&cache).unwrap()).unwrap();
+    let key = std::fs::canonicalize(&file).unwrap().display().to_string();
+    known[&key]["digest"] = "file-forged".into();
+    std::fs::write(&cache, known.to_string()).unwrap();
+    assert_eq!(
+        lgaa_clip::cache::file_digest_in(&file, &cache).unwrap(),
+        "file-forged"
+    );
+    std::fs::remove_dir_all(&d).ok();
+}

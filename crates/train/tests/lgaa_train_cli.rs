@@ -53,7 +53,7 @@ fn metrics(dir: &Path) -> Vec<(u64, String, f64)> {
 }
 
 #[test]
-fn lgaa_train_learns_and_resumes_bit_identically() {
+fn lgaa_train_learns_and_writes_its_outputs() {
     let base = std::env::temp_dir().join(format!("lgaa-train-cli-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let data = base.join("data");
@@ -86,24 +86,146 @@ fn lgaa_train_learns_and_resumes_bit_identically() {
     ] {
         assert!(full.join(f).exists(), "{f} missing");
     }
-    // Stop after 18 steps, then resume to the end.
+    std::fs::remove_dir_all(&base).ok();
+}
+
+/// Every line of metrics.jsonl, parsed (every logged number of every step).
+fn records(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// Bit-exact resume on the real task: stopped mid-epoch with two loader threads and grid
+/// distortion on, `--resume auto` reproduces every logged number of the uninterrupted run and its
+/// final parameters bit for bit.
+#[test]
+fn a_mid_epoch_resume_with_workers_and_distortion_is_bit_identical() {
+    let base = std::env::temp_dir().join(format!("lgaa-train-midepoch-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    // 3 training objects × 4 epochs = 12 steps; stopped after 7 (epoch 2, position 1).
+    let common = [
+        "--set",
+        "run.epochs=4",
+        "--set",
+        "data.workers=2",
+        "--set",
+        "data.grid_distortion=0.3",
+        "--set",
+        "run.checkpoint_every=0",
+    ];
+    let full = base.join("full");
+    run(&full, &data, &common);
     let split = base.join("split");
-    let mut first_half: Vec<&str> = common.to_vec();
-    first_half.extend(["--set", "run.max_steps=18"]);
-    run(&split, &data, &first_half);
-    assert_eq!(metrics(&split).len(), 18);
+    let mut first: Vec<&str> = common.to_vec();
+    first.extend(["--set", "run.max_steps=7"]);
+    run(&split, &data, &first);
+    let state: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(split.join("checkpoints/step-00000007/state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        (state["epoch"].as_u64(), state["cursor"].as_u64()),
+        (Some(2), Some(1)),
+        "mid-epoch"
+    );
     let mut second: Vec<&str> = common.to_vec();
     second.extend(["--resume", "auto"]);
-    let log = run(&split, &data, &second);
+    run(&split, &data, &second);
+    let (a, b) = (records(&full), records(&split));
+    assert_eq!(a.len(), 12);
+    assert_eq!(a, b, "every logged number of every step");
+    let params =
+        |d: &Path| std::fs::read(d.join("checkpoints/step-00000012/params.safetensors")).unwrap();
     assert!(
-        log.contains("resumed from") && log.contains("step-00000018"),
-        "{log}"
+        params(&full) == params(&split),
+        "final parameters differ after resume"
     );
-    let r = metrics(&split);
-    assert_eq!(r.len(), 36);
-    for (a, b) in m.iter().zip(&r) {
-        assert_eq!((a.0, &a.1), (b.0, &b.1), "losses differ after resume");
+    std::fs::remove_dir_all(&base).ok();
+}
+
+/// The CPU kernels' results do not depend on the thread count: a tiny training run at
+/// `RAYON_NUM_THREADS=1` and `=2` logs the same losses and ends at the same parameters, bit for bit.
+#[test]
+fn training_is_bit_identical_at_one_and_two_threads() {
+    let base = std::env::temp_dir().join(format!("lgaa-train-threads-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    lgaa_data::synth::write_dataset(&data, 4, 32, 0).unwrap();
+    let mut outs = vec![];
+    for threads in ["1", "2"] {
+        let dir = base.join(format!("t{threads}"));
+        let mut args = vec![
+            "--config".to_string(),
+            root().join("configs/tiny.toml").display().to_string(),
+        ];
+        for s in [
+            format!("run.out_dir=\"{}\"", dir.display()),
+            format!("data.root=\"{}\"", data.display()),
+            "data.resolution=16".into(),
+            "run.validate_every=0".into(),
+            "run.max_steps=3".into(),
+        ] {
+            args.extend(["--set".to_string(), s]);
+        }
+        let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+            .args(&args)
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        outs.push(dir);
     }
+    assert_eq!(records(&outs[0]).len(), 3);
+    assert_eq!(records(&outs[0]), records(&outs[1]));
+    let params =
+        |d: &Path| std::fs::read(d.join("checkpoints/step-00000003/params.safetensors")).unwrap();
+    assert!(
+        params(&outs[0]) == params(&outs[1]),
+        "parameters differ between 1 and 2 threads"
+    );
+    std::fs::remove_dir_all(&base).ok();
+}
+
+/// Through the command line: a fresh run in a directory that holds a run is refused with the
+/// directory and both ways on; `--overwrite` moves the old run aside and trains.
+#[test]
+fn lgaa_train_refuses_to_overwrite_a_run_unless_told() {
+    let base = std::env::temp_dir().join(format!("lgaa-train-overwrite-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let dir = base.join("run");
+    let two = ["--set", "run.max_steps=2"];
+    run(&dir, &data, &two);
+    let (ok, err) = try_run(&dir, &data, &two);
+    assert!(!ok, "{err}");
+    assert!(
+        err.contains(&dir.display().to_string())
+            && err.contains("--resume auto")
+            && err.contains("--overwrite"),
+        "{err}"
+    );
+    let mut over: Vec<&str> = two.to_vec();
+    over.push("--overwrite");
+    let (ok, err) = try_run(&dir, &data, &over);
+    assert!(ok, "{err}");
+    let moved: Vec<_> = std::fs::read_dir(dir.join("previous"))
+        .unwrap()
+        .flatten()
+        .collect();
+    assert_eq!(moved.len(), 1);
+    assert!(moved[0]
+        .path()
+        .join("checkpoints/step-00000002/params.safetensors")
+        .exists());
+    assert_eq!(records(&dir).len(), 2);
     std::fs::remove_dir_all(&base).ok();
 }
 
@@ -146,6 +268,31 @@ fn lgaa_train_rejects_bad_configs_by_name() {
         "model.prior_dtype = `f8`",
     );
     bad(&["--resume"], "--resume needs");
+    // Values are validated, never clamped.
+    bad(
+        &["--set", "loss.t_min=500", "--set", "loss.t_max=500"],
+        "loss.t_min / loss.t_max",
+    );
+    bad(&["--set", "loss.t_max=1001"], "t_max ≤ 1000");
+    bad(&["--set", "run.keep_checkpoints=0"], "run.keep_checkpoints");
+    bad(&["--set", "data.workers=0"], "data.workers");
+    bad(
+        &["--set", "data.max_skip_fraction=1.5"],
+        "data.max_skip_fraction",
+    );
+    // The full-size model refuses random priors unless they are asked for by name.
+    let paper = root().join("configs/paper.toml").display().to_string();
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+        .args(["--config", &paper])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        !out.status.success()
+            && err.contains("model.prior_checkpoint")
+            && err.contains("\"random\""),
+        "{err}"
+    );
     let dir = std::env::temp_dir().join(format!("lgaa-train-badcfg-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let p = dir.join("x.toml");
@@ -348,5 +495,82 @@ fn every_prior_pair_trains_and_imagedream_reads_the_reference_view() {
     );
     assert!(ok, "{log}");
     assert_ne!(first_loss(&dir), losses[1]);
+    std::fs::remove_dir_all(&base).ok();
+}
+
+/// Truncates every RGBA image of object `id`, so none of its samples builds.
+fn break_object(data: &Path, id: &str) {
+    let views = data.join(id).join("campos_512_v4");
+    for v in std::fs::read_dir(&views).unwrap() {
+        let v = v.unwrap().path();
+        let name = v.file_name().unwrap().to_string_lossy().to_string();
+        let png = v.join(format!("{name}.png"));
+        let bytes = std::fs::read(&png).unwrap();
+        std::fs::write(&png, &bytes[..bytes.len() / 3]).unwrap();
+    }
+}
+
+/// The skip budget is a fraction of the whole epoch and counts the skips before a resumed
+/// position: resumed after the epoch's first (broken) sample, a run stops at the same broken
+/// sample as the uninterrupted run, or trains on identically when the budget allows both; an
+/// epoch whose tail is broken is an error, not a silent re-run of its first sample; a validation
+/// count the dataset cannot hold is refused by name.
+#[test]
+fn the_skip_budget_is_the_same_on_resume_and_a_broken_tail_is_an_error() {
+    let base = std::env::temp_dir().join(format!("lgaa-train-budget-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let summary = lgaa_data::synth::write_dataset(&data, 5, 32, 0).unwrap();
+    // 4 training objects (the 5th is held out); break those at epoch 0's positions 0 and 2.
+    let order = lgaa_data::dataset::epoch_order(4, 0, 0);
+    break_object(&data, &summary.ids[order[0]]);
+    break_object(&data, &summary.ids[order[2]]);
+    let epoch = ["--set", "run.epochs=1", "--set", "data.synth_objects=0"];
+    for (fraction, stops) in [("0.4", true), ("0.5", false)] {
+        let mut args: Vec<&str> = epoch.to_vec();
+        let f = format!("data.max_skip_fraction={fraction}");
+        args.extend(["--set", f.as_str()]);
+        let full = base.join(format!("full-{fraction}"));
+        let (ok_full, err_full) = try_run(&full, &data, &args);
+        let split = base.join(format!("split-{fraction}"));
+        let mut first = args.clone();
+        first.extend(["--set", "run.max_steps=1"]);
+        let (ok, err) = try_run(&split, &data, &first);
+        assert!(ok, "{err}");
+        let mut second = args.clone();
+        second.extend(["--resume", "auto"]);
+        let (ok_resumed, err_resumed) = try_run(&split, &data, &second);
+        assert_eq!(ok_full, !stops, "uninterrupted at {fraction}: {err_full}");
+        assert_eq!(ok_resumed, !stops, "resumed at {fraction}: {err_resumed}");
+        if stops {
+            for e in [&err_full, &err_resumed] {
+                assert!(e.contains("2 of the epoch's 4 samples skipped"), "{e}");
+            }
+        }
+        assert_eq!(records(&full), records(&split), "at {fraction}");
+    }
+    // A broken last position of the epoch order: an error naming the position, whatever the budget.
+    let tail = base.join("tail");
+    let ids: Vec<&String> = summary.ids.iter().collect();
+    let data2 = base.join("data2");
+    lgaa_data::synth::write_dataset(&data2, 5, 32, 0).unwrap();
+    break_object(&data2, ids[order[3]]);
+    let (ok, err) = try_run(
+        &tail,
+        &data2,
+        &[
+            "--set",
+            "run.epochs=1",
+            "--set",
+            "data.max_skip_fraction=0.5",
+        ],
+    );
+    assert!(!ok, "{err}");
+    assert!(
+        err.contains("from position 3 to the end of epoch 0"),
+        "{err}"
+    );
+    let (ok, err) = try_run(&base.join("val"), &data2, &["--set", "data.val_objects=5"]);
+    assert!(!ok && err.contains("data.val_objects = 5"), "{err}");
     std::fs::remove_dir_all(&base).ok();
 }
