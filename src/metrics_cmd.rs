@@ -6,6 +6,10 @@
 //! error). With `--mask` (grayscale or the mask's first channel, > 0.5 = inside), PSNR and the SSIM
 //! maps are averaged over the masked pixels only, and LPIPS compares the images with everything
 //! outside the mask set to white.
+//!
+//! Identical images have MSE 0 and an infinite PSNR, which JSON cannot hold as a number: `psnr` is
+//! then the string `"inf"` (what Python's `float()` and NumPy read as infinity), and `mse` is always
+//! given as well.
 
 use lgaa_autodiff::Var;
 use lgaa_losses::lpips::Lpips;
@@ -152,7 +156,13 @@ pub fn main(args: &[String]) -> Result<(), String> {
         .and_then(|d| d.value().to_scalar_f64())
         .map_err(e)
     };
+    let psnr = if psnr.is_finite() {
+        serde_json::json!(psnr)
+    } else {
+        serde_json::json!("inf")
+    };
     let out = serde_json::json!({
+        "mse": mse,
         "psnr": psnr,
         "ssim_3dgs": s3,
         "ssim_kornia": sk,

@@ -69,3 +69,60 @@ fn metrics_rejects_mismatched_images() {
     assert!(!ok && e.contains("bad.png"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `--mask` against tests/reference/metrics_reference.py: PSNR over the masked pixels (numpy),
+/// both SSIM maps averaged over them (kornia, the 3DGS formula in torch) and LPIPS with the outside
+/// set to white (the `lpips` package); identical images report PSNR as the JSON string "inf".
+#[test]
+fn masked_metrics_match_the_reference_and_identical_images_are_inf() {
+    let f =
+        lgaa_tensor::safetensors::load(fixtures_dir().join("metrics_mask.safetensors")).unwrap();
+    let mask = f.get("mask").unwrap();
+    let (h, w) = (mask.shape()[0], mask.shape()[1]);
+    let m = mask.to_vec::<f32>().unwrap();
+    let dir = std::env::temp_dir().join(format!("lgaa-metrics-mask-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mpath = dir.join("mask.png");
+    image::GrayImage::from_fn(w as u32, h as u32, |x, y| {
+        image::Luma([if m[y as usize * w + x as usize] > 0.5 {
+            255
+        } else {
+            0
+        }])
+    })
+    .save(&mpath)
+    .unwrap();
+    let (a, b) = (
+        fixtures_dir().join("lpips/ex_ref.png"),
+        fixtures_dir().join("lpips/ex_p1.png"),
+    );
+    let (ok, stdout, stderr) = lgaa(&[
+        "metrics",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--mask",
+        mpath.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    for (k, tol) in [
+        ("psnr", 1e-6),
+        ("ssim_kornia", 1e-5),
+        ("ssim_3dgs", 1e-5),
+        ("lpips_vgg", 1e-4),
+        ("lpips_alex", 1e-4),
+    ] {
+        let want = f.get(k).unwrap().to_scalar_f64().unwrap();
+        let got = v[k].as_f64().unwrap();
+        assert!(
+            (got - want).abs() <= tol * want.abs().max(1.0),
+            "{k}: ours {got}, reference {want}"
+        );
+    }
+    let (ok, stdout, stderr) = lgaa(&["metrics", a.to_str().unwrap(), a.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["psnr"], "inf", "{v}");
+    assert_eq!(v["mse"], 0.0, "{v}");
+    std::fs::remove_dir_all(&dir).ok();
+}
