@@ -259,6 +259,9 @@ fn moved(x: &Var, device: &Device) -> lgaa_tensor::Result<Var> {
 }
 
 pub fn main(args: &[String]) -> Result<(), String> {
+    // Timings do not depend on the weights' values: a benchmark may run on randomly drawn ones
+    // (the GPU benchmark draws them in a weights folder of its own).
+    lgaa_losses::weights::allow_random_weights();
     let what = args.first().map(String::as_str).unwrap_or("");
     if what == "render" {
         return render::main(&args[1..]);

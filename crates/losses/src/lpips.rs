@@ -151,6 +151,7 @@ impl Lpips {
             .enumerate()
             .map(|(i, &c)| get(&format!("lin{i}.model.1.weight"), &[1, c, 1, 1]))
             .collect::<Result<_>>()?;
+        crate::weights::check_provenance(path, &st.metadata)?;
         let v = |a: [f64; 3]| -> Result<Var> {
             Ok(Var::constant(Tensor::from_vec(
                 a.iter().map(|&x| x as f32).collect(),

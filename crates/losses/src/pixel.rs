@@ -57,23 +57,9 @@ pub fn l1(pred: &Var, target: &Var, weight: Option<&Tensor>) -> Result<Var> {
 pub fn bce(p: &Var, y: &Var, weight: Option<&Tensor>) -> Result<Var> {
     same_shape("bce", p, y)?;
     let pv = p.value();
-    // One pass; NaN fails the range test too. On CPU only: on another device the check would
-    // read the whole tensor back (a NaN there still shows in the loss, which the caller checks).
-    if let Some((i, v)) = pv
-        .device()
-        .is_cpu()
-        .then(|| pv.to_vec_f64())
-        .transpose()?
-        .unwrap_or_default()
-        .into_iter()
-        .enumerate()
-        .find(|(_, v)| !(0.0..=1.0).contains(v))
-    {
-        return Err(Error::arg(
-            "bce",
-            format!("probabilities must lie in [0, 1], got {v} at element {i}"),
-        ));
-    }
+    // Probabilities in [0, 1] (NaN fails too), checked on every device: at once on the CPU, at
+    // the step's read on wgpu.
+    pv.check_range("bce: probabilities", 0.0, 1.0)?;
     let (pt, yt) = (pv.clone(), y.value().clone());
     let logp = pt.log()?.clamp(-100.0, f64::INFINITY)?;
     let log1mp = pt

@@ -420,7 +420,8 @@ fn comparisons_where_and_masked_fill_match_the_cpu_exactly() {
             );
         }
     }
-    // where: f32 condition with ±0 and NaN, u32 and f64 (CPU) masks, every value dtype, broadcast.
+    // where: f32 condition with ±0 and NaN and u32 masks, every value dtype, broadcast; a mask left
+    // on the CPU is an error (never moved behind the caller's back).
     let cond_f = special(2404, &[4, 1]);
     let cond_u = a.cmp(&b, CmpOp::Lt).unwrap();
     let cond_64 = cond_f.to_dtype(DType::F64).unwrap();
@@ -428,11 +429,7 @@ fn comparisons_where_and_masked_fill_match_the_cpu_exactly() {
     for dt in [DType::F32, DType::F16, DType::BF16, DType::U32] {
         let cast = |t: &Tensor| t.scale(100.0).unwrap().abs().unwrap().to_dtype(dt).unwrap();
         let (x, y) = (cast(&x), cast(&y));
-        for (cname, c, gc) in [
-            ("f32", &cond_f, up(&cond_f)),
-            ("u32", &cond_u, up(&cond_u)),
-            ("f64 on the cpu", &cond_64, cond_64.clone()),
-        ] {
+        for (cname, c, gc) in [("f32", &cond_f, up(&cond_f)), ("u32", &cond_u, up(&cond_u))] {
             let want = Tensor::where_cond(c, &x, &y).unwrap();
             let got = Tensor::where_cond(&gc, &up(&x), &up(&y)).unwrap();
             assert_eq!(got.dtype(), dt);
@@ -444,6 +441,10 @@ fn comparisons_where_and_masked_fill_match_the_cpu_exactly() {
             );
         }
     }
+    let e = Tensor::where_cond(&cond_64, &up(&x), &up(&y))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("where") && e.contains("to_device"), "{e}");
     let mask = cond_f
         .cmp(
             &Tensor::zeros(&[], DType::F32, &Device::Cpu).unwrap(),

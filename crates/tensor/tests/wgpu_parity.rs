@@ -1666,10 +1666,14 @@ fn scatter_add_gathers_contributions_deterministically_like_the_cpu() {
             &up(&x).scatter_add(&up(&idx), &up(&src), dim).unwrap(),
             &want,
         );
-        assert_exact(
-            &format!("{name}, host index"),
-            &up(&x).scatter_add(&idx, &up(&src), dim).unwrap(),
-            &want,
+        // A host index is never uploaded behind the caller's back.
+        let e = up(&x)
+            .scatter_add(&idx, &up(&src), dim)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("scatter_add") && e.contains("to_device"),
+            "{name}: {e}"
         );
         // f16: the CPU rounds after every addition, the kernel once (≤ 11 additions here).
         let (xh, sh) = (

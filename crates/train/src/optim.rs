@@ -128,6 +128,7 @@ impl AdamW {
         for (name, p) in params.iter_mut() {
             let Some(g) = grads.get(p) else { continue };
             let dt = p.value().dtype();
+            same_device("AdamW", name, p.value(), g)?;
             if !matches!(dt, DType::F32 | DType::F64) {
                 return Err(Error::DType {
                     op: "AdamW",
@@ -157,14 +158,14 @@ impl AdamW {
                     }
                 };
                 let (m, v) = (on(self.m.remove(name))?, on(self.v.remove(name))?);
-                let g = g.to_dtype(dt)?.to_device(&device)?;
+                let g = g.to_dtype(dt)?;
                 let (value, m, v) = adamw_engine(p.value(), &m, &v, &g, lr, c, step)?;
                 *p.value_mut() = value;
                 self.m.insert(name.clone(), m);
                 self.v.insert(name.clone(), v);
                 continue;
             }
-            let g = g.to_dtype(dt)?.to_device(&Device::Cpu)?.contiguous()?;
+            let g = g.to_dtype(dt)?.contiguous()?;
             let shape = p.shape().to_vec();
             let zeros = || Tensor::zeros(&shape, dt, &Device::Cpu);
             let mut m = match self.m.remove(name) {
@@ -227,14 +228,27 @@ pub fn clip_grad_norm_deferred(
     Tensor::from_vec(vec![clip_grad_norm_host(params, grads, max_norm)?], &[1])
 }
 
+/// A gradient lives where its parameter does: the optimizer never moves one between devices.
+fn same_device(op: &'static str, name: &str, p: &Tensor, g: &Tensor) -> Result<()> {
+    if p.device().same(g.device()) {
+        return Ok(());
+    }
+    Err(Error::DeviceMismatch {
+        op,
+        lhs: format!("parameter `{name}` on {}", p.device()),
+        rhs: format!("its gradient on {}", g.device()),
+    })
+}
+
 fn clip_grad_norm_host(
     params: &[(String, Var)],
     grads: &mut Gradients,
     max_norm: f64,
 ) -> Result<f64> {
     let mut total = 0.0f64;
-    for (_, p) in params {
+    for (name, p) in params {
         if let Some(g) = grads.get(p) {
+            same_device("clip_grad_norm", name, p.value(), g)?;
             total += g.to_vec_f64()?.iter().map(|x| x * x).sum::<f64>();
         }
     }
@@ -266,9 +280,9 @@ fn clip_grad_norm_engine(
     device: &Device,
 ) -> Result<Tensor> {
     let mut sum: Option<Tensor> = None;
-    for (_, p) in params {
+    for (name, p) in params {
         if let Some(g) = grads.get(p) {
-            let g = g.to_device(device)?;
+            same_device("clip_grad_norm", name, p.value(), g)?;
             let s = g.mul(&g)?.sum_all()?;
             sum = Some(match sum {
                 Some(t) => t.add(&s)?,

@@ -369,3 +369,29 @@ fn adamw_and_clipping_on_wgpu_match_the_cpu_loop() {
         }
     }
 }
+
+/// The optimizer never moves a gradient between devices: a CPU gradient for a wgpu parameter (or
+/// the reverse) is an error naming the op and the parameter, in AdamW and in the clipping.
+#[test]
+fn optimizer_refuses_gradients_on_another_device() {
+    use lgaa_autodiff::{Gradients, Var};
+    use lgaa_tensor::{DType, Device, Tensor};
+    use lgaa_train::{clip_grad_norm_deferred, AdamW, AdamWConfig};
+    let dev = Device::wgpu().expect("a wgpu adapter (CI installs lavapipe)");
+    let host = Tensor::rand(1, -1.0, 1.0, &[3, 4], DType::F32, &Device::Cpu).unwrap();
+    for (p_dev, g_dev) in [(&dev, &Device::Cpu), (&Device::Cpu, &dev)] {
+        let p = Var::param(host.to_device(p_dev).unwrap());
+        let mut grads = Gradients::default();
+        grads.insert(&p, host.to_device(g_dev).unwrap()).unwrap();
+        let mut named = vec![("w.weight".to_string(), p.clone())];
+        let e = AdamW::new(AdamWConfig::default())
+            .step(&mut named, &grads, 1e-3)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("AdamW") && e.contains("`w.weight`"), "{e}");
+        let e = clip_grad_norm_deferred(&named, &mut grads, 1.0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("w.weight"), "{e}");
+    }
+}

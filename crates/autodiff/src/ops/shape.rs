@@ -142,8 +142,7 @@ impl Var {
             // index_add: expand the index along `dim` to the gradient's shape and scatter.
             let mut ishape = vec![1; g.rank()];
             ishape[dim] = idx.numel();
-            let full = idx
-                .to_dtype(DType::I64)?
+            let full = index_on(&idx, g)?
                 .reshape(&ishape)?
                 .broadcast_to(g.shape())?
                 .contiguous()?;
@@ -159,7 +158,7 @@ impl Var {
         let dt = self.value().dtype();
         Ok(Var::from_op("gather", y, &[self], move |g| {
             Ok(vec![Some(Tensor::zeros(&s, dt, g.device())?.scatter_add(
-                &idx,
+                &index_on(&idx, g)?,
                 &g.contiguous()?,
                 dim,
             )?)])
@@ -192,4 +191,14 @@ pub(crate) fn pad_along(g: &Tensor, shape: &[usize], dim: usize, start: usize) -
         parts.push(&za);
     }
     Tensor::cat(&parts, dim)
+}
+
+/// An index for a scatter into `g`'s device: the forward ops accept a host index for device
+/// values, their backward moves it explicitly (as u32, the device index dtype; i64 on the CPU).
+fn index_on(idx: &Tensor, g: &Tensor) -> lgaa_tensor::Result<Tensor> {
+    if g.device().is_cpu() {
+        idx.to_dtype(DType::I64)
+    } else {
+        idx.to_dtype(DType::U32)?.to_device(g.device())
+    }
 }

@@ -178,6 +178,18 @@ pub fn filter_cube(f: &Arc<cube::SphericalFilter>, x: &Var) -> Result<Var> {
             format!("filter for S = {} got a cube {s:?}", f.size()),
         ));
     }
+    // A host kernel: a cube on another device is refused rather than read back and returned on
+    // the CPU behind the caller's back (environments are prepared on the CPU, then moved with
+    // `EnvLight::to_device`).
+    if !x.value().device().is_cpu() {
+        return Err(Error::NotOnDevice {
+            op: "filter_cube",
+            device: format!(
+                "{} (it runs on the CPU: filter there, then move the environment with EnvLight::to_device)",
+                x.value().device()
+            ),
+        });
+    }
     let (ch, dt) = (s[3], x.value().dtype());
     let y = f.apply(&x.value().to_vec_f64()?, ch);
     let value = Tensor::from_vec(y, &s)?.to_dtype(dt)?;

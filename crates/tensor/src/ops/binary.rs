@@ -346,23 +346,25 @@ impl Tensor {
         let s = broadcast_shapes("where", on_true.shape(), on_false.shape())?;
         let shape = broadcast_shapes("where", cond.shape(), &s)?;
         let dev = on_true.device().clone();
+        // The condition is never moved behind the caller's back: a mask on another device is an
+        // error that says to move it (`to_device`) first.
+        if !cond.device().same(&dev) {
+            return Err(Error::DeviceMismatch {
+                op: "where",
+                lhs: format!("values on {dev}"),
+                rhs: format!(
+                    "condition on {} (move it with to_device first)",
+                    cond.device()
+                ),
+            });
+        }
         match &dev {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]
             Device::Wgpu(d) => {
-                // The condition moves to the values' device (it may be a CPU mask); f64/i64
-                // (CPU-only) masks become u32 0/1 first.
-                let c = match cond.dtype() {
-                    DType::F64 | DType::I64 => {
-                        let zero = Tensor::zeros(&[], cond.dtype(), cond.device())?;
-                        cond.cmp(&zero, CmpOp::Ne)?
-                    }
-                    _ => cond.clone(),
-                };
-                let c = c.to_device(&dev)?.broadcast_to(&shape)?;
                 return crate::wgpu::ops::where_cond(
                     d,
-                    &c,
+                    &cond.broadcast_to(&shape)?,
                     &on_true.broadcast_to(&shape)?,
                     &on_false.broadcast_to(&shape)?,
                 );

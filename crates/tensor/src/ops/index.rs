@@ -241,6 +241,16 @@ impl Tensor {
                 ),
             ));
         }
+        // Index and source are never moved behind the caller's back.
+        for (what, t) in [("index", idx), ("source", src)] {
+            if !t.device().same(self.device()) {
+                return Err(Error::DeviceMismatch {
+                    op: "scatter_add",
+                    lhs: format!("target on {}", self.device()),
+                    rhs: format!("{what} on {} (move it with to_device first)", t.device()),
+                });
+            }
+        }
         match self.device() {
             Device::Cpu => {}
             #[cfg(feature = "wgpu")]

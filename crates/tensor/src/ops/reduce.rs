@@ -175,6 +175,67 @@ impl Tensor {
         self.mean(&axes, false)
     }
 
+    /// Checks that every element lies in `[lo, hi]` (a NaN does not), with the same verdict on
+    /// every device: on the CPU now; on wgpu the test runs there and is judged at the next
+    /// synchronisation (a training step's single read), whose error is then this one. The error
+    /// names `op`, the range and the first offending element (its value on the CPU).
+    pub fn check_range(&self, op: &'static str, lo: f64, hi: f64) -> Result<()> {
+        let describe = move |i: usize, v: Option<f64>| {
+            let got = v.map(|v| format!("{v} at element {i}")).unwrap_or_else(|| {
+                format!("element {i} outside it (found on the device; reported at the next synchronisation)")
+            });
+            Error::arg(op, format!("values must lie in [{lo}, {hi}], got {got}"))
+        };
+        match self.device() {
+            Device::Cpu => {
+                if let Some((i, v)) = self
+                    .to_vec_f64()?
+                    .into_iter()
+                    .enumerate()
+                    .find(|(_, v)| !(lo..=hi).contains(v))
+                {
+                    return Err(describe(i, Some(v)));
+                }
+                Ok(())
+            }
+            #[cfg(feature = "wgpu")]
+            Device::Wgpu(d) => {
+                if self.numel() == 0 {
+                    return Ok(());
+                }
+                let flat = self.to_dtype(DType::F32)?.reshape(&[self.numel()])?;
+                let bound = |v: f64| Tensor::full(v, &[], DType::F32, self.device());
+                // 1 inside, 0 outside or NaN (every comparison with NaN is false).
+                let inside = flat
+                    .cmp(&bound(lo)?, crate::CmpOp::Ge)?
+                    .to_dtype(DType::F32)?
+                    .mul(
+                        &flat
+                            .cmp(&bound(hi)?, crate::CmpOp::Le)?
+                            .to_dtype(DType::F32)?,
+                    )?;
+                let outside = inside.scale(-1.0)?.add_scalar(1.0)?;
+                let any = outside.max(&[0], true)?.to_dtype(DType::U32)?;
+                let first = outside.argmax(0, true)?.to_dtype(DType::U32)?;
+                let words = Tensor::cat(&[&any, &first], 0)?.contiguous()?;
+                let flags = d.check_flags()?;
+                let (buf, offset) = crate::wgpu::tensor_buffer(d, &words, op)?;
+                d.copy(buf, 4 * offset as u64, &flags, 0, 8);
+                d.defer_verdict(
+                    flags,
+                    Box::new(move |w| {
+                        if w[0] == 0 {
+                            Ok(())
+                        } else {
+                            Err(describe(w[1] as usize, None))
+                        }
+                    }),
+                );
+                Ok(())
+            }
+        }
+    }
+
     /// Index of the first maximum along `axis` (NaN counts as maximal, as torch), as i64 on the
     /// CPU and u32 on wgpu (which has no i64; a float input is required there).
     pub fn argmax(&self, axis: usize, keepdim: bool) -> Result<Tensor> {
