@@ -7,6 +7,8 @@ pub mod cpu;
 pub mod device;
 pub mod dtype;
 pub mod error;
+#[doc(hidden)]
+pub mod fuzz;
 pub mod layout;
 pub mod memory;
 pub mod ops;

@@ -1,7 +1,14 @@
-//! A restricted unpickler: it builds a tree of plain values and refuses every global that the caller
-//! did not allow. It never runs code; "calls" of allowed globals (REDUCE, NEWOBJ) and BUILD states are
-//! kept as data for the caller to interpret (NumPy arrays here, PyTorch checkpoints in the models
-//! crate). Protocols 2–5 opcodes used by NumPy and PyTorch pickles are supported.
+//! A restricted unpickler: it builds a tree of plain values and never runs code. Globals the caller
+//! allows become [`Value::Global`]; "calls" of them (REDUCE, NEWOBJ) and BUILD states are kept as data
+//! for the caller to interpret (NumPy arrays here, PyTorch checkpoints in the models crate). Any other
+//! global is refused by [`load`] and becomes an inert [`Value::Placeholder`] with [`load_inert`]
+//! (for files that also pickle callbacks, hyper-parameters or optimizer objects). Protocols 2–5
+//! opcodes used by NumPy and PyTorch pickles are supported.
+//!
+//! Hostile input: every length is checked against the bytes left, values nest at most
+//! [`MAX_DEPTH`] deep (dropping or walking a deeper tree could overflow the stack), and the copies
+//! that memo reads make are charged to a budget proportional to the input, so a small pickle that
+//! duplicates a memoized value over and over is an error, not an exhausted memory.
 
 use crate::{DType, Error, Result, Tensor};
 use std::collections::HashMap;
@@ -20,7 +27,13 @@ pub enum Value {
     Dict(Vec<(Value, Value)>),
     /// An allowed global, by `module.name`.
     Global(String),
-    /// `callable(*args)` of an allowed global, not evaluated.
+    /// A global that was not allowed (by `module.name`), or an object made by calling or building
+    /// one: nothing about it is kept but the name. Only [`load_inert`] produces it.
+    Placeholder(String),
+    /// `callable(*args)` of an allowed global, not evaluated. A placeholder callable is kept here
+    /// (rather than folded into a [`Value::Placeholder`]) only when its arguments hold a
+    /// persistent id: a storage that reaches an unknown callable is a tensor rebuilt through it,
+    /// which the caller must refuse by name.
     Call {
         func: Box<Value>,
         args: Box<Value>,
@@ -54,24 +67,275 @@ impl Value {
             _ => None,
         }
     }
+
+    /// Whether a persistent id (a storage) occurs anywhere inside.
+    pub fn holds_persistent_id(&self) -> bool {
+        match self {
+            Value::PersId(_) => true,
+            Value::Tuple(v) | Value::List(v) => v.iter().any(Value::holds_persistent_id),
+            Value::Dict(d) => d
+                .iter()
+                .any(|(k, v)| k.holds_persistent_id() || v.holds_persistent_id()),
+            Value::Call { func, args } => func.holds_persistent_id() || args.holds_persistent_id(),
+            Value::Build { obj, state } => obj.holds_persistent_id() || state.holds_persistent_id(),
+            _ => false,
+        }
+    }
+
+    /// The first unknown global inside, if any.
+    pub fn placeholder(&self) -> Option<&str> {
+        match self {
+            Value::Placeholder(g) => Some(g),
+            Value::Tuple(v) | Value::List(v) => v.iter().find_map(Value::placeholder),
+            Value::Dict(d) => d
+                .iter()
+                .find_map(|(k, v)| k.placeholder().or_else(|| v.placeholder())),
+            Value::Call { func, args } => func.placeholder().or_else(|| args.placeholder()),
+            Value::Build { obj, state } => obj.placeholder().or_else(|| state.placeholder()),
+            Value::PersId(v) => v.placeholder(),
+            _ => None,
+        }
+    }
+
+    /// Approximate heap bytes of a deep copy (what a memo read costs).
+    fn weight(&self) -> usize {
+        let node = std::mem::size_of::<Value>();
+        node + match self {
+            Value::Str(s) | Value::Global(s) | Value::Placeholder(s) => s.len(),
+            Value::Bytes(b) => b.len(),
+            Value::Tuple(v) | Value::List(v) => v.iter().map(Value::weight).sum(),
+            Value::Dict(d) => d.iter().map(|(k, v)| k.weight() + v.weight()).sum(),
+            Value::Call { func: a, args: b } | Value::Build { obj: a, state: b } => {
+                a.weight() + b.weight()
+            }
+            Value::PersId(v) => v.weight(),
+            _ => 0,
+        }
+    }
 }
 
+/// How deep values may nest (real checkpoints stay below 20).
+pub const MAX_DEPTH: usize = 256;
+
+/// A stack entry: a value with its nesting depth and the memo slots that refer to it, or a MARK.
 enum Item {
-    V(Value),
+    V(Value, usize, Vec<u64>),
     Mark,
 }
 
-/// Parses `data`, accepting only the globals in `allowed` (as `"module.name"`).
+/// A memo slot. Python's memo shares the object, and a pickler memoizes a dict or list *before*
+/// writing its items, so a slot refers to the stack entry while it is still being filled and
+/// takes a copy of its final value only when the entry leaves the stack.
+enum Memo {
+    OnStack(usize),
+    Done(Value, usize),
+}
+
+/// What to do with a global that is not allowed.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Unknown {
+    Refuse,
+    Placeholder,
+}
+
+/// Parses `data`, accepting only the globals in `allowed` (as `"module.name"`): any other global
+/// is an error naming it.
 pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
-    let bad = |pos: usize, d: String| Error::file(source, format!("pickle at byte {pos}: {d}"));
-    let mut stack: Vec<Item> = Vec::new();
-    let mut memo: HashMap<u64, Value> = HashMap::new();
+    parse(data, allowed, Unknown::Refuse, source)
+}
+
+/// Parses `data`; globals not in `allowed` become inert [`Value::Placeholder`]s, and calling,
+/// building or filling one gives the same placeholder (arguments, state and items are dropped
+/// unless the arguments hold a storage, see [`Value::Call`]).
+pub fn load_inert(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
+    parse(data, allowed, Unknown::Placeholder, source)
+}
+
+/// The unpickler's stack and memo.
+struct Machine<'a> {
+    source: &'a str,
+    stack: Vec<Item>,
+    memo: HashMap<u64, Memo>,
+    /// Memo slots that some GET opcode may read: every index following a `h` or `j` byte anywhere
+    /// in the data (a superset of the real GETs), so slots never read are never copied.
+    read: std::collections::HashSet<u64>,
+    /// Bytes that memo copies may still allocate: a generous multiple of the input.
+    budget: usize,
+}
+
+impl Machine<'_> {
+    fn bad(&self, pos: usize, d: impl std::fmt::Display) -> Error {
+        Error::file(self.source, format!("pickle at byte {pos}: {d}"))
+    }
+
+    fn charge(&mut self, v: &Value, pos: usize) -> Result<()> {
+        let w = v.weight();
+        if w > self.budget {
+            return Err(self.bad(pos, "memo copies exceed what a file of this size can hold"));
+        }
+        self.budget -= w;
+        Ok(())
+    }
+
+    /// Removes the top entry, settling the memo slots that refer to it.
+    fn pop_item(&mut self, pos: usize) -> Result<Option<(Value, usize)>> {
+        let idx = self.stack.len().wrapping_sub(1);
+        match self.stack.pop() {
+            Some(Item::V(v, d, slots)) => {
+                for slot in slots {
+                    if !matches!(self.memo.get(&slot), Some(Memo::OnStack(i)) if *i == idx) {
+                        continue;
+                    }
+                    if self.read.contains(&slot) {
+                        self.charge(&v, pos)?;
+                        self.memo.insert(slot, Memo::Done(v.clone(), d));
+                    } else {
+                        self.memo.remove(&slot);
+                    }
+                }
+                Ok(Some((v, d)))
+            }
+            Some(Item::Mark) => Ok(None),
+            None => Err(self.bad(pos, "stack underflow")),
+        }
+    }
+
+    fn pop(&mut self, pos: usize) -> Result<(Value, usize)> {
+        self.pop_item(pos)?
+            .ok_or_else(|| self.bad(pos, "stack underflow (MARK)"))
+    }
+
+    /// The values above the topmost MARK, and the deepest of their depths.
+    fn pop_mark(&mut self, pos: usize) -> Result<(Vec<Value>, usize)> {
+        let mut out = vec![];
+        let mut depth = 0;
+        loop {
+            if self.stack.is_empty() {
+                return Err(self.bad(pos, "missing MARK"));
+            }
+            match self.pop_item(pos)? {
+                Some((v, d)) => {
+                    out.push(v);
+                    depth = depth.max(d);
+                }
+                None => break,
+            }
+        }
+        out.reverse();
+        Ok((out, depth))
+    }
+
+    /// Pushes a value whose deepest child has depth `inner` (`None`: a scalar).
+    fn push(&mut self, v: Value, inner: Option<usize>, pos: usize) -> Result<()> {
+        self.push_with(v, inner, vec![], pos)
+    }
+
+    fn push_with(
+        &mut self,
+        v: Value,
+        inner: Option<usize>,
+        slots: Vec<u64>,
+        pos: usize,
+    ) -> Result<()> {
+        let depth = inner.map_or(0, |d| d + 1);
+        if depth > MAX_DEPTH {
+            return Err(self.bad(pos, format!("values nest deeper than {MAX_DEPTH}")));
+        }
+        self.stack.push(Item::V(v, depth, slots));
+        Ok(())
+    }
+
+    fn put(&mut self, slot: u64, pos: usize) -> Result<()> {
+        let idx = self.stack.len().wrapping_sub(1);
+        match self.stack.last_mut() {
+            Some(Item::V(_, _, slots)) => slots.push(slot),
+            _ => return Err(self.bad(pos, "memo put on an empty stack")),
+        }
+        self.memo.insert(slot, Memo::OnStack(idx));
+        Ok(())
+    }
+
+    fn get(&mut self, slot: u64, pos: usize) -> Result<()> {
+        let (v, d) = match self.memo.get(&slot) {
+            Some(Memo::Done(v, d)) => (v, *d),
+            Some(Memo::OnStack(i)) => match self.stack.get(*i) {
+                Some(Item::V(v, d, _)) => (v, *d),
+                _ => return Err(self.bad(pos, format!("memo {slot} unset"))),
+            },
+            None => return Err(self.bad(pos, format!("memo {slot} unset"))),
+        };
+        let v = v.clone();
+        self.charge(&v, pos)?;
+        self.stack.push(Item::V(v, d, vec![]));
+        Ok(())
+    }
+
+    /// Adds items to the container on top of the stack (`dict`: key/value pairs).
+    fn extend_top(
+        &mut self,
+        items: Vec<Value>,
+        inner: usize,
+        dict: bool,
+        pos: usize,
+    ) -> Result<()> {
+        if inner + 1 > MAX_DEPTH {
+            return Err(self.bad(pos, format!("values nest deeper than {MAX_DEPTH}")));
+        }
+        match self.stack.last_mut() {
+            Some(Item::V(Value::List(l), depth, _)) if !dict => {
+                *depth = (*depth).max(inner + 1);
+                l.extend(items);
+            }
+            Some(Item::V(Value::Dict(d), depth, _)) if dict => {
+                *depth = (*depth).max(inner + 1);
+                let mut it = items.into_iter();
+                while let (Some(k), Some(v)) = (it.next(), it.next()) {
+                    d.push((k, v));
+                }
+            }
+            // A list or dict subclass of an unknown class: its items are dropped with it.
+            Some(Item::V(Value::Placeholder(_), _, _)) => {}
+            _ if dict => return Err(self.bad(pos, "SETITEM on a non-dict")),
+            _ => return Err(self.bad(pos, "APPEND to a non-list")),
+        }
+        Ok(())
+    }
+}
+
+fn parse(data: &[u8], allowed: &[&str], unknown: Unknown, source: &str) -> Result<Value> {
+    let mut read = std::collections::HashSet::new();
+    for (i, &b) in data.iter().enumerate() {
+        match b {
+            b'h' => {
+                if let Some(&n) = data.get(i + 1) {
+                    read.insert(n as u64);
+                }
+            }
+            b'j' => {
+                if let Some(n) = data.get(i + 1..i + 5) {
+                    // invariant: 4 bytes
+                    read.insert(u32::from_le_bytes(n.try_into().unwrap()) as u64);
+                }
+            }
+            _ => {}
+        }
+    }
+    let mut m = Machine {
+        source,
+        stack: Vec::new(),
+        memo: HashMap::new(),
+        read,
+        budget: data.len().saturating_mul(64).saturating_add(64 << 20),
+    };
     let mut pos = 0usize;
     macro_rules! take {
         ($n:expr) => {{
-            let n = $n;
-            if pos + n > data.len() {
-                return Err(bad(pos, "truncated".into()));
+            let n: usize = $n;
+            if n > data.len() - pos {
+                return Err(m.bad(
+                    pos,
+                    format!("truncated ({n} bytes wanted, {} left)", data.len() - pos),
+                ));
             }
             let s = &data[pos..pos + n];
             pos += n;
@@ -84,56 +348,59 @@ pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
             <$t>::from_le_bytes(b.try_into().unwrap()) // invariant: exact length taken
         }};
     }
-    let pop = |stack: &mut Vec<Item>, pos: usize| -> Result<Value> {
-        match stack.pop() {
-            Some(Item::V(v)) => Ok(v),
-            _ => Err(bad(pos, "stack underflow".into())),
-        }
-    };
-    let pop_mark = |stack: &mut Vec<Item>, pos: usize| -> Result<Vec<Value>> {
-        let mut out = vec![];
-        loop {
-            match stack.pop() {
-                Some(Item::V(v)) => out.push(v),
-                Some(Item::Mark) => break,
-                None => return Err(bad(pos, "missing MARK".into())),
-            }
-        }
-        out.reverse();
-        Ok(out)
-    };
+    // A length field as usize (a u64 past usize::MAX cannot be in the file anyway).
+    macro_rules! len {
+        ($t:ty) => {{
+            let n = le!($t);
+            usize::try_from(n).unwrap_or(usize::MAX)
+        }};
+    }
     let utf8 = |b: &[u8], pos: usize| {
-        String::from_utf8(b.to_vec()).map_err(|_| bad(pos, "invalid UTF-8 string".into()))
+        String::from_utf8(b.to_vec()).map_err(|_| {
+            Error::file(
+                source,
+                format!("pickle at byte {pos}: invalid UTF-8 string"),
+            )
+        })
     };
     loop {
         let at = pos;
-        let op = *take!(1).first().unwrap(); // invariant: one byte taken
+        let op = take!(1)[0];
         match op {
             0x80 => {
                 let proto = take!(1)[0];
                 if proto > 5 {
-                    return Err(bad(at, format!("unsupported protocol {proto}")));
+                    return Err(m.bad(at, format!("unsupported protocol {proto}")));
                 }
             }
             0x95 => {
                 let _frame_len = le!(u64);
             }
             b'.' => break,
-            b'}' => stack.push(Item::V(Value::Dict(vec![]))),
-            b']' => stack.push(Item::V(Value::List(vec![]))),
-            b')' => stack.push(Item::V(Value::Tuple(vec![]))),
-            b'(' => stack.push(Item::Mark),
-            b'N' => stack.push(Item::V(Value::None)),
-            0x88 => stack.push(Item::V(Value::Bool(true))),
-            0x89 => stack.push(Item::V(Value::Bool(false))),
-            b'J' => stack.push(Item::V(Value::Int(le!(i32) as i64))),
-            b'K' => stack.push(Item::V(Value::Int(take!(1)[0] as i64))),
-            b'M' => stack.push(Item::V(Value::Int(le!(u16) as i64))),
+            b'}' => m.push(Value::Dict(vec![]), Some(0), at)?,
+            b']' | 0x8f => m.push(Value::List(vec![]), Some(0), at)?,
+            b')' => m.push(Value::Tuple(vec![]), Some(0), at)?,
+            b'(' => m.stack.push(Item::Mark),
+            b'N' => m.push(Value::None, None, at)?,
+            0x88 => m.push(Value::Bool(true), None, at)?,
+            0x89 => m.push(Value::Bool(false), None, at)?,
+            b'J' => {
+                let v = le!(i32) as i64;
+                m.push(Value::Int(v), None, at)?
+            }
+            b'K' => {
+                let v = take!(1)[0] as i64;
+                m.push(Value::Int(v), None, at)?
+            }
+            b'M' => {
+                let v = le!(u16) as i64;
+                m.push(Value::Int(v), None, at)?
+            }
             0x8a => {
                 let n = take!(1)[0] as usize;
                 let b = take!(n);
                 if n > 8 {
-                    return Err(bad(at, format!("LONG1 of {n} bytes")));
+                    return Err(m.bad(at, format!("LONG1 of {n} bytes")));
                 }
                 let mut v: i64 = 0;
                 for (i, &byte) in b.iter().enumerate() {
@@ -142,202 +409,201 @@ pub fn load(data: &[u8], allowed: &[&str], source: &str) -> Result<Value> {
                 if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
                     v -= 1i64 << (8 * n);
                 }
-                stack.push(Item::V(Value::Int(v)));
+                m.push(Value::Int(v), None, at)?;
             }
             b'G' => {
                 let b = take!(8);
-                stack.push(Item::V(Value::Float(f64::from_be_bytes(
-                    b.try_into().unwrap(),
-                )))); // invariant: 8 bytes
+                // invariant: 8 bytes taken
+                let f = f64::from_be_bytes(b.try_into().unwrap());
+                m.push(Value::Float(f), None, at)?;
             }
-            b'X' => {
-                let n = le!(u32) as usize;
-                let s = utf8(take!(n), at)?;
-                stack.push(Item::V(Value::Str(s)));
-            }
-            0x8c => {
-                let n = take!(1)[0] as usize;
-                let s = utf8(take!(n), at)?;
-                stack.push(Item::V(Value::Str(s)));
-            }
-            0x8d => {
-                let n = le!(u64) as usize;
-                let s = utf8(take!(n), at)?;
-                stack.push(Item::V(Value::Str(s)));
-            }
-            b'B' => {
-                let n = le!(u32) as usize;
-                stack.push(Item::V(Value::Bytes(take!(n).to_vec())));
-            }
-            b'C' => {
-                let n = take!(1)[0] as usize;
-                stack.push(Item::V(Value::Bytes(take!(n).to_vec())));
-            }
-            0x8e => {
-                let n = le!(u64) as usize;
-                stack.push(Item::V(Value::Bytes(take!(n).to_vec())));
-            }
-            b'q' => {
-                let i = take!(1)[0] as u64;
-                let top = match stack.last() {
-                    Some(Item::V(v)) => v.clone(),
-                    _ => return Err(bad(at, "BINPUT on an empty stack".into())),
+            b'X' | 0x8c | 0x8d => {
+                let n = match op {
+                    b'X' => len!(u32),
+                    0x8c => take!(1)[0] as usize,
+                    _ => len!(u64),
                 };
-                memo.insert(i, top);
+                let s = utf8(take!(n), at)?;
+                m.push(Value::Str(s), None, at)?;
             }
-            b'r' => {
-                let i = le!(u32) as u64;
-                let top = match stack.last() {
-                    Some(Item::V(v)) => v.clone(),
-                    _ => return Err(bad(at, "LONG_BINPUT on an empty stack".into())),
+            b'B' | b'C' | 0x8e | b'T' | b'U' => {
+                let n = match op {
+                    b'B' | b'T' => len!(u32),
+                    b'C' | b'U' => take!(1)[0] as usize,
+                    _ => len!(u64),
                 };
-                memo.insert(i, top);
+                let b = take!(n).to_vec();
+                m.push(Value::Bytes(b), None, at)?;
             }
-            0x94 => {
-                let i = memo.len() as u64;
-                let top = match stack.last() {
-                    Some(Item::V(v)) => v.clone(),
-                    _ => return Err(bad(at, "MEMOIZE on an empty stack".into())),
+            b'q' | b'r' | 0x94 => {
+                let slot = match op {
+                    b'q' => take!(1)[0] as u64,
+                    b'r' => le!(u32) as u64,
+                    _ => m.memo.len() as u64,
                 };
-                memo.insert(i, top);
+                m.put(slot, at)?;
             }
             b'h' | b'j' => {
-                let i = if op == b'h' {
+                let slot = if op == b'h' {
                     take!(1)[0] as u64
                 } else {
                     le!(u32) as u64
                 };
-                let v = memo
-                    .get(&i)
-                    .cloned()
-                    .ok_or_else(|| bad(at, format!("memo {i} unset")))?;
-                stack.push(Item::V(v));
+                m.get(slot, at)?;
             }
-            b't' => {
-                let items = pop_mark(&mut stack, at)?;
-                stack.push(Item::V(Value::Tuple(items)));
+            b'0' => {
+                m.pop(at)?;
+            }
+            b'1' => {
+                m.pop_mark(at)?;
+            }
+            b'2' => {
+                let (top, depth) = match m.stack.last() {
+                    Some(Item::V(v, d, _)) => (v.clone(), *d),
+                    _ => return Err(m.bad(at, "DUP on an empty stack")),
+                };
+                m.charge(&top, at)?;
+                m.stack.push(Item::V(top, depth, vec![]));
+            }
+            b't' | 0x91 => {
+                let (items, d) = m.pop_mark(at)?;
+                m.push(Value::Tuple(items), Some(d), at)?;
             }
             0x85..=0x87 => {
                 let n = (op - 0x84) as usize;
                 let mut items = vec![];
+                let mut depth = 0;
                 for _ in 0..n {
-                    items.push(pop(&mut stack, at)?);
+                    let (v, d) = m.pop(at)?;
+                    items.push(v);
+                    depth = depth.max(d);
                 }
                 items.reverse();
-                stack.push(Item::V(Value::Tuple(items)));
+                m.push(Value::Tuple(items), Some(depth), at)?;
             }
             b'l' => {
-                let items = pop_mark(&mut stack, at)?;
-                stack.push(Item::V(Value::List(items)));
+                let (items, d) = m.pop_mark(at)?;
+                m.push(Value::List(items), Some(d), at)?;
             }
-            b'a' | b'e' => {
-                let items = if op == b'a' {
-                    vec![pop(&mut stack, at)?]
-                } else {
-                    pop_mark(&mut stack, at)?
-                };
-                match stack.last_mut() {
-                    Some(Item::V(Value::List(l))) => l.extend(items),
-                    _ => return Err(bad(at, "APPEND to a non-list".into())),
-                }
+            b'a' => {
+                let (v, d) = m.pop(at)?;
+                m.extend_top(vec![v], d, false, at)?;
+            }
+            b'e' | 0x90 => {
+                let (items, d) = m.pop_mark(at)?;
+                m.extend_top(items, d, false, at)?;
             }
             b'd' => {
-                let items = pop_mark(&mut stack, at)?;
+                let (items, d) = m.pop_mark(at)?;
                 let mut pairs = vec![];
                 let mut it = items.into_iter();
                 while let (Some(k), Some(v)) = (it.next(), it.next()) {
                     pairs.push((k, v));
                 }
-                stack.push(Item::V(Value::Dict(pairs)));
+                m.push(Value::Dict(pairs), Some(d), at)?;
             }
-            b's' | b'u' => {
-                let items = if op == b's' {
-                    let v = pop(&mut stack, at)?;
-                    let k = pop(&mut stack, at)?;
-                    vec![k, v]
-                } else {
-                    pop_mark(&mut stack, at)?
-                };
-                match stack.last_mut() {
-                    Some(Item::V(Value::Dict(d))) => {
-                        let mut it = items.into_iter();
-                        while let (Some(k), Some(v)) = (it.next(), it.next()) {
-                            d.push((k, v));
-                        }
-                    }
-                    _ => return Err(bad(at, "SETITEM on a non-dict".into())),
-                }
+            b's' => {
+                let (v, dv) = m.pop(at)?;
+                let (k, dk) = m.pop(at)?;
+                m.extend_top(vec![k, v], dv.max(dk), true, at)?;
+            }
+            b'u' => {
+                let (items, d) = m.pop_mark(at)?;
+                m.extend_top(items, d, true, at)?;
             }
             b'c' | 0x93 => {
                 let name = if op == b'c' {
                     let line = |pos: &mut usize| -> Result<String> {
-                        let start = *pos;
-                        while *pos < data.len() && data[*pos] != b'\n' {
-                            *pos += 1;
-                        }
-                        let s = utf8(&data[start..*pos], at)?;
-                        *pos += 1;
+                        let rest = &data[*pos..];
+                        let n = rest.iter().position(|&b| b == b'\n').ok_or_else(|| {
+                            Error::file(source, format!("pickle at byte {at}: truncated GLOBAL"))
+                        })?;
+                        let s = utf8(&rest[..n], at)?;
+                        *pos += n + 1;
                         Ok(s)
                     };
-                    let m = line(&mut pos)?;
-                    let n = line(&mut pos)?;
-                    format!("{m}.{n}")
+                    let module = line(&mut pos)?;
+                    let name = line(&mut pos)?;
+                    format!("{module}.{name}")
                 } else {
-                    let n = pop(&mut stack, at)?;
-                    let m = pop(&mut stack, at)?;
-                    match (m, n) {
-                        (Value::Str(m), Value::Str(n)) => format!("{m}.{n}"),
-                        _ => return Err(bad(at, "STACK_GLOBAL of non-strings".into())),
+                    let (n, _) = m.pop(at)?;
+                    let (module, _) = m.pop(at)?;
+                    match (module, n) {
+                        (Value::Str(module), Value::Str(n)) => format!("{module}.{n}"),
+                        _ => return Err(m.bad(at, "STACK_GLOBAL of non-strings")),
                     }
                 };
-                if !allowed.contains(&name.as_str()) {
-                    return Err(bad(
+                if allowed.contains(&name.as_str()) {
+                    m.push(Value::Global(name), None, at)?;
+                } else if unknown == Unknown::Placeholder {
+                    m.push(Value::Placeholder(name), None, at)?;
+                } else {
+                    return Err(m.bad(
                         at,
                         format!("refusing global `{name}` (not a tensor or collection type)"),
                     ));
                 }
-                stack.push(Item::V(Value::Global(name)));
             }
-            b'R' | 0x81 => {
-                let args = pop(&mut stack, at)?;
-                let func = pop(&mut stack, at)?;
-                if !matches!(func, Value::Global(_)) {
-                    return Err(bad(at, "call of a non-global".into()));
+            b'R' | 0x81 | 0x92 => {
+                if op == 0x92 {
+                    // NEWOBJ_EX: cls, args, kwargs; keyword arguments only matter to real calls.
+                    m.pop(at)?;
+                }
+                let (args, da) = m.pop(at)?;
+                let (func, _) = m.pop(at)?;
+                if let Value::Placeholder(g) = &func {
+                    if !args.holds_persistent_id() {
+                        m.push(Value::Placeholder(g.clone()), None, at)?;
+                        continue;
+                    }
+                } else if !matches!(func, Value::Global(_)) {
+                    return Err(m.bad(at, "call of a non-global"));
                 }
                 // `collections.OrderedDict()` (every torch state dict) is an empty dict that the
                 // following SETITEMS fill, exactly as Python's unpickler builds it.
                 if matches!(&func, Value::Global(g) if g == "collections.OrderedDict")
                     && args == Value::Tuple(vec![])
                 {
-                    stack.push(Item::V(Value::Dict(vec![])));
+                    m.push(Value::Dict(vec![]), Some(0), at)?;
                     continue;
                 }
-                stack.push(Item::V(Value::Call {
+                let v = Value::Call {
                     func: Box::new(func),
                     args: Box::new(args),
-                }));
+                };
+                m.push(v, Some(da), at)?;
             }
             b'b' => {
-                let state = pop(&mut stack, at)?;
-                let obj = pop(&mut stack, at)?;
-                stack.push(Item::V(Value::Build {
+                let (state, ds) = m.pop(at)?;
+                // The built object keeps the memo slots of the object it was built from.
+                let (obj, dobj, slots) = match m.stack.pop() {
+                    Some(Item::V(v, d, slots)) => (v, d, slots),
+                    _ => return Err(m.bad(at, "BUILD without an object")),
+                };
+                if matches!(obj, Value::Placeholder(_)) {
+                    // The state of an unknown object is dropped with it.
+                    m.stack.push(Item::V(obj, dobj, slots));
+                    continue;
+                }
+                let v = Value::Build {
                     obj: Box::new(obj),
                     state: Box::new(state),
-                }));
+                };
+                m.push_with(v, Some(ds.max(dobj)), slots, at)?;
             }
             b'Q' => {
-                let pid = pop(&mut stack, at)?;
-                stack.push(Item::V(Value::PersId(Box::new(pid))));
+                let (pid, d) = m.pop(at)?;
+                m.push(Value::PersId(Box::new(pid)), Some(d), at)?;
             }
             other => {
-                return Err(bad(
+                return Err(m.bad(
                     at,
                     format!("unsupported or disallowed opcode 0x{other:02x}"),
                 ))
             }
         }
     }
-    pop(&mut stack, pos)
+    m.pop(pos).map(|(v, _)| v)
 }
 
 /// Globals a pickle of NumPy arrays needs.
@@ -426,7 +692,11 @@ pub fn numpy_array(v: &Value, source: &str, key: &str) -> Result<Tensor> {
         Value::Bytes(b) => b,
         _ => return Err(bad("array data is not bytes")),
     };
-    let n: usize = shape.iter().product();
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .and_then(|n| n.checked_mul(dtype.size_in_bytes()).map(|_| n))
+        .ok_or_else(|| bad(&format!("shape {shape:?} overflows")))?;
     if raw.len() != n * dtype.size_in_bytes() {
         return Err(bad(&format!(
             "{} data bytes for shape {shape:?} {dtype}",
@@ -477,5 +747,75 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("truncated"));
+    }
+
+    // What CPython's pickle.dumps(protocol=2) writes for `{'cb': Foo(), 'n': 3}` where
+    // `class Foo: pass` with `Foo().x = 1`: GLOBAL, EMPTY_TUPLE, NEWOBJ, then BUILD of its state.
+    const OBJECT: &[u8] = b"\x80\x02}q\x00(X\x02\x00\x00\x00cbq\x01c__main__\nFoo\nq\x02)\x81q\x03}q\x04X\x01\x00\x00\x00xq\x05K\x01sbX\x01\x00\x00\x00nq\x06K\x03u.";
+
+    #[test]
+    fn unknown_globals_become_inert_placeholders_only_when_asked() {
+        let e = load(OBJECT, &[], "cb.pkl").unwrap_err().to_string();
+        assert!(e.contains("`__main__.Foo`") && e.contains("cb.pkl"), "{e}");
+        let v = load_inert(OBJECT, &[], "cb.pkl").unwrap();
+        assert_eq!(
+            v,
+            Value::Dict(vec![
+                (
+                    Value::Str("cb".into()),
+                    Value::Placeholder("__main__.Foo".into())
+                ),
+                (Value::Str("n".into()), Value::Int(3)),
+            ])
+        );
+    }
+
+    #[test]
+    fn a_storage_handed_to_an_unknown_callable_is_kept_for_the_caller_to_refuse() {
+        // evil.rebuild(('storage', 0)) with the tuple a persistent id: a tensor rebuilt by code.
+        let data = b"\x80\x02cevil\nrebuild\nX\x07\x00\x00\x00storageK\x00\x86Q\x85R.";
+        let v = load_inert(data, &[], "t").unwrap();
+        assert!(v.holds_persistent_id(), "{v:?}");
+        assert_eq!(v.placeholder(), Some("evil.rebuild"));
+        let Value::Call { func, .. } = v else {
+            panic!("{v:?}")
+        };
+        assert_eq!(*func, Value::Placeholder("evil.rebuild".into()));
+    }
+
+    #[test]
+    fn hostile_lengths_nesting_and_memo_copies_are_errors() {
+        let cases: Vec<(Vec<u8>, &str)> = vec![
+            // BINUNICODE8 / BINBYTES8 claiming 2^64 − 1 bytes.
+            (
+                b"\x80\x02\x8d\xff\xff\xff\xff\xff\xff\xff\xff".to_vec(),
+                "truncated",
+            ),
+            (
+                b"\x80\x02\x8e\xff\xff\xff\xff\xff\xff\xff\xffab".to_vec(),
+                "truncated",
+            ),
+            (b"\x80\x02X\xff\xff\xff\x7fab".to_vec(), "truncated"),
+            (b"\x80\x02cos\nsys".to_vec(), "truncated GLOBAL"),
+            // 100 000 nested 1-tuples would overflow the stack when dropped or walked.
+            (
+                [&b"\x80\x02N"[..], &[0x85; 100_000], b"."].concat(),
+                "nest deeper",
+            ),
+            // [x, x] memoized and re-read 64 times doubles the tree each time: 2^64 nodes.
+            (
+                [
+                    &b"\x80\x02X\x01\x00\x00\x00aq\x00"[..],
+                    &b"0h\x00h\x00\x86q\x00".repeat(64),
+                    b".",
+                ]
+                .concat(),
+                "memo copies",
+            ),
+        ];
+        for (data, want) in cases {
+            let e = load_inert(&data, &[], "h.pkl").unwrap_err().to_string();
+            assert!(e.contains(want) && e.contains("h.pkl"), "{want}: {e}");
+        }
     }
 }

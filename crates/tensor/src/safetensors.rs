@@ -83,13 +83,20 @@ fn parse(map: Arc<memmap2::Mmap>, shown: &str) -> Result<SafeTensors> {
             .as_array()
             .and_then(|a| a.iter().map(|v| v.as_u64().map(|x| x as usize)).collect())
             .ok_or_else(|| bad(format!("tensor `{name}`: bad data_offsets")))?;
-        let n: usize = shape.iter().product();
+        // Sizes from the header are checked, not trusted: a product that overflows or offsets past
+        // the end of the file are errors before anything is mapped or copied.
+        let n = shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .filter(|n| n.checked_mul(dtype.size_in_bytes()).is_some())
+            .ok_or_else(|| bad(format!("tensor `{name}`: shape {shape:?} overflows")))?;
+        let data_len = map.len() - data_start;
         if offs.len() != 2
             || offs[1] < offs[0]
             || offs[1] - offs[0] != n * dtype.size_in_bytes()
-            || data_start + offs[1] > map.len()
+            || offs[1] > data_len
         {
-            return Err(bad(format!("tensor `{name}`: data_offsets {offs:?} do not hold {shape:?} {dtype} within the file")));
+            return Err(bad(format!("tensor `{name}`: data_offsets {offs:?} do not hold {shape:?} {dtype} within the {data_len} data bytes of the file")));
         }
         let start = data_start + offs[0];
         let storage = match CpuStorage::mapped(map.clone(), start, n, dtype) {
