@@ -3,7 +3,7 @@
 //! only, so a 5 GB `.ckpt` lists in a moment) and, with `--model`, which keys match the model
 //! (built shape-only), which are missing, mis-shaped or extra.
 
-use lgaa_models::checkpoint::TensorInfo;
+use lgaa_models::checkpoint::{IgnoredObject, TensorInfo};
 use lgaa_models::keys::{match_keys, ComponentMatch, KeyReport, ModelKind};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -51,7 +51,9 @@ fn parse(args: &[String]) -> Result<Args, String> {
 
 pub fn main(args: &[String]) -> Result<(), String> {
     let a = parse(args)?;
-    let tensors = lgaa_models::params::list_tensors(&a.file).map_err(|e| e.to_string())?;
+    let listing = lgaa_models::params::list_file(&a.file).map_err(|e| e.to_string())?;
+    let tensors = listing.tensors;
+    let ignored = ignored_groups(&listing.ignored);
     let report = match a.model {
         Some(m) => {
             let comps = m.components(a.tiny).map_err(|e| e.to_string())?;
@@ -67,7 +69,10 @@ pub fn main(args: &[String]) -> Result<(), String> {
                 "name": t.name, "dtype": t.dtype, "shape": t.shape, "params": t.numel(),
             })).collect::<Vec<_>>(),
             "num_tensors": tensors.len(),
-            "total_params": tensors.iter().map(TensorInfo::numel).sum::<usize>(),
+            "total_params": tensors.iter().map(TensorInfo::numel).fold(0usize, usize::saturating_add),
+            "ignored_objects": listing.ignored.iter().map(|o| json!({
+                "key": o.key, "global": o.global,
+            })).collect::<Vec<_>>(),
         });
         if let Some((m, r)) = &report {
             v["model"] = model_json(m.as_str(), size, r);
@@ -75,11 +80,27 @@ pub fn main(args: &[String]) -> Result<(), String> {
         println!("{v}");
     } else {
         print_table(&a.file.display().to_string(), &tensors);
+        if !ignored.is_empty() {
+            let n: usize = ignored.values().map(Vec::len).sum();
+            println!("ignored objects (unknown classes, not constructed): {n}");
+            for (g, keys) in &ignored {
+                println!("  {} of {g}: {}", keys.len(), keys.join(", "));
+            }
+        }
         if let Some((m, r)) = &report {
             print_report(m.as_str(), size, r);
         }
     }
     Ok(())
+}
+
+/// The skipped objects grouped by class, with their keys.
+fn ignored_groups(objs: &[IgnoredObject]) -> BTreeMap<&str, Vec<&str>> {
+    let mut g: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
+    for o in objs {
+        g.entry(&o.global).or_default().push(&o.key);
+    }
+    g
 }
 
 fn shape(s: &[usize]) -> String {
@@ -112,10 +133,14 @@ fn print_table(file: &str, tensors: &[TensorInfo]) {
             t.numel()
         );
     }
-    let total: usize = tensors.iter().map(TensorInfo::numel).sum();
+    let total = tensors
+        .iter()
+        .map(TensorInfo::numel)
+        .fold(0usize, usize::saturating_add);
     let mut by_dtype: BTreeMap<&str, usize> = BTreeMap::new();
     for t in tensors {
-        *by_dtype.entry(&t.dtype).or_default() += t.numel();
+        let n = by_dtype.entry(&t.dtype).or_default();
+        *n = n.saturating_add(t.numel());
     }
     let dtypes: Vec<String> = by_dtype.iter().map(|(d, n)| format!("{d} {n}")).collect();
     println!(

@@ -301,3 +301,41 @@ fn model_report_matches_every_key_of_an_idarb_file() {
     assert_eq!(u["matching"].as_u64().unwrap() as usize, weights);
     assert!(u["missing"].as_array().unwrap().is_empty());
 }
+
+/// A Lightning `.ckpt` with pickled callbacks, hyper-parameters and an optimizer object lists its
+/// tensors and names each skipped object by class (the reference script records which).
+#[test]
+fn inspect_lists_the_objects_a_lightning_checkpoint_pickles_besides_tensors() {
+    let file = fixtures_dir().join("models_ckpt_lightning.ckpt");
+    let (ok, out, e) = lgaa(&["inspect", file.to_str().unwrap()]);
+    assert!(ok, "{e}");
+    assert!(out.contains("state_dict.0.weight"), "{out}");
+    assert!(
+        out.contains("ignored objects (unknown classes, not constructed): 5"),
+        "{out}"
+    );
+    assert!(out.contains("2 of torch.optim.adam.Adam: "), "{out}");
+    assert!(
+        out.contains("1 of argparse.Namespace: hyper_parameters.args"),
+        "{out}"
+    );
+    let v = json(&["inspect", file.to_str().unwrap(), "--json"]);
+    let mut got: Vec<(String, String)> = v["ignored_objects"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|o| {
+            (
+                o["key"].as_str().unwrap().into(),
+                o["global"].as_str().unwrap().into(),
+            )
+        })
+        .collect();
+    got.sort();
+    let want = lgaa_tensor::safetensors::load(
+        fixtures_dir().join("models_ckpt_lightning_expected.safetensors"),
+    )
+    .unwrap();
+    let want: BTreeMap<String, String> = serde_json::from_str(&want.metadata["ignored"]).unwrap();
+    assert_eq!(got, want.into_iter().collect::<Vec<_>>());
+}

@@ -157,13 +157,24 @@ impl Object {
             };
             let key = &name[pos..];
             if wanted.iter().any(|w| key.starts_with(w.as_str())) {
-                let mut bytes = Vec::with_capacity(entry.size() as usize);
-                entry.read_to_end(&mut bytes).map_err(|e| {
-                    Error::file(
+                // The entry's declared size is not trusted: the buffer grows with what is read.
+                let mut bytes = Vec::new();
+                let size = entry.size();
+                (&mut entry)
+                    .take(size)
+                    .read_to_end(&mut bytes)
+                    .map_err(|e| {
+                        Error::file(
+                            format!("{}:{key}", path.display()),
+                            format!("truncated tar entry: {e}"),
+                        )
+                    })?;
+                if (bytes.len() as u64) < size {
+                    return Err(Error::file(
                         format!("{}:{key}", path.display()),
-                        format!("truncated tar entry: {e}"),
-                    )
-                })?;
+                        format!("truncated tar entry: {} of {size} bytes", bytes.len()),
+                    ));
+                }
                 entries.insert(key.to_string(), bytes);
             }
         }
@@ -195,7 +206,11 @@ impl Object {
 
     fn decode(&self, rel: &str, format: ImageFormat) -> Result<DynamicImage> {
         let bytes = self.read(rel)?;
-        image::load_from_memory_with_format(&bytes, format).map_err(|e| {
+        let mut reader = image::ImageReader::with_format(std::io::Cursor::new(&bytes), format);
+        reader.limits(lgaa_losses::shading::envmap::image_limits(
+            bytes.len() as u64
+        ));
+        reader.decode().map_err(|e| {
             Error::file(
                 self.file_name(rel),
                 format!("cannot decode {format:?}: {e}"),

@@ -1,9 +1,17 @@
 //! PyTorch zip checkpoints (`torch.save` since 1.6: `.pt`, `.pth`, `.ckpt`, `.bin`) read without
 //! Python. The archive holds `<dir>/data.pkl` (the pickled object tree) and one raw little-endian
 //! blob per storage, `<dir>/data/<key>`. The pickle is parsed by the restricted unpickler of
-//! `lgaa_tensor::pickle` with [`TORCH_GLOBALS`] only — tensor rebuilds, storage types and
-//! `OrderedDict` — so a checkpoint that pickles anything else (code, optimizer classes, Lightning
-//! callbacks) is refused with the global's name. Nothing is ever executed.
+//! `lgaa_tensor::pickle`, which knows [`TORCH_GLOBALS`] only — tensor rebuilds, storage types and
+//! `OrderedDict`. Nothing is ever executed. Any other global (a Lightning callback, an
+//! `argparse.Namespace` of hyper-parameters, an optimizer class) becomes an inert placeholder:
+//! outside the weights it is skipped and reported ([`Listing::ignored`]); inside the weights (the
+//! `state_dict` entry of a Lightning `.ckpt`, else the whole file), where only tensors and plain
+//! values belong, it is an error naming the key and the global. A tensor whose rebuild goes
+//! through an unknown global (a storage handed to it) is refused by name wherever it is.
+//!
+//! Every size in the pickle (storage lengths, offsets, shapes, strides) is checked against the
+//! storage blobs actually present before anything is allocated, and the bytes materialised are
+//! bounded by a multiple of the file size, so a hostile checkpoint is an error naming the file.
 //!
 //! A tensor is `torch._utils._rebuild_tensor_v2(storage, offset, size, stride, requires_grad,
 //! hooks[, metadata])` where `storage` is the persistent id `('storage', torch.<T>Storage, key,
@@ -69,26 +77,30 @@ struct Archive {
 }
 
 impl Archive {
-    fn blob(&mut self, key: &str) -> Result<Cow<'_, [u8]>> {
+    /// The first `need` bytes of storage `key` (fewer if the blob is shorter: the caller checks).
+    fn blob(&mut self, key: &str, need: usize) -> Result<Cow<'_, [u8]>> {
         let name = format!("{}data/{key}", self.prefix);
         let shown = self.shown.clone();
-        let mut f = self
+        let f = self
             .zip
             .by_name(&name)
             .map_err(|e| Error::file(&shown, format!("storage `{name}`: {e}")))?;
         if f.compression() == zip::CompressionMethod::Stored {
-            let (start, len) = (f.data_start() as usize, f.size() as usize);
+            let start = usize::try_from(f.data_start()).unwrap_or(usize::MAX);
+            let len = usize::try_from(f.size()).unwrap_or(usize::MAX).min(need);
             drop(f);
-            return self
-                .map
-                .get(start..start + len)
+            return start
+                .checked_add(len)
+                .and_then(|end| self.map.get(start..end))
                 .map(Cow::Borrowed)
                 .ok_or_else(|| {
                     Error::file(&shown, format!("storage `{name}` lies outside the file"))
                 });
         }
-        let mut v = Vec::with_capacity(f.size() as usize);
-        f.read_to_end(&mut v).map_err(|e| Error::Io {
+        // Inflate no more than needed: the entry's declared size is not trusted.
+        let mut v = Vec::new();
+        let need = u64::try_from(need).unwrap_or(u64::MAX);
+        f.take(need).read_to_end(&mut v).map_err(|e| Error::Io {
             context: format!("{shown}: inflating `{name}`"),
             source: e,
         })?;
@@ -123,12 +135,24 @@ fn open(path: &Path) -> Result<(Value, Archive)> {
             )
         })?;
     let prefix = pkl[..pkl.len() - "data.pkl".len()].to_string();
+    // torch.save stores the pickle uncompressed; a deflated one may inflate a few dozen times, but a
+    // pickle far larger than its archive is a decompression bomb.
+    let limit = (map.len() as u64)
+        .saturating_mul(32)
+        .saturating_add(1 << 20);
     let mut bytes = vec![];
     zip.by_name(&pkl)
         .map_err(|e| Error::file(&shown, format!("`{pkl}`: {e}")))?
+        .take(limit + 1)
         .read_to_end(&mut bytes)
         .map_err(|e| io("reading data.pkl of", e))?;
-    let tree = pickle::load(&bytes, TORCH_GLOBALS, &format!("{shown}:{pkl}"))?;
+    if bytes.len() as u64 > limit {
+        return Err(Error::file(
+            &shown,
+            format!("`{pkl}` inflates past {limit} bytes"),
+        ));
+    }
+    let tree = pickle::load_inert(&bytes, TORCH_GLOBALS, &format!("{shown}:{pkl}"))?;
     Ok((
         tree,
         Archive {
@@ -145,8 +169,13 @@ pub fn load_torch(path: impl AsRef<Path>) -> Result<BTreeMap<String, Tensor>> {
     let (tree, mut ar) = open(path.as_ref())?;
     let shown = ar.shown.clone();
     let mut out = BTreeMap::new();
-    walk(&tree, "", &shown, &mut |key, args| {
-        out.insert(key.to_string(), rebuild_tensor(args, key, &mut ar)?);
+    // Tensors may share storages (views), so the bytes materialised are bounded by a multiple of
+    // the file rather than by each storage alone.
+    let mut budget = ar.map.len().saturating_mul(8).saturating_add(64 << 20);
+    let mut ignored = vec![];
+    walk_tree(&tree, &shown, &mut ignored, &mut |key, args| {
+        let t = rebuild_tensor(args, key, &mut ar, &mut budget)?;
+        out.insert(key.to_string(), t);
         Ok(())
     })?;
     Ok(out)
@@ -163,25 +192,52 @@ pub struct TensorInfo {
 }
 
 impl TensorInfo {
+    /// Element count; readers only list shapes whose product fits a `usize`.
     pub fn numel(&self) -> usize {
-        self.shape.iter().product()
+        self.shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .unwrap_or(usize::MAX)
     }
+}
+
+/// An object of a class the reader does not know, skipped (never constructed).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct IgnoredObject {
+    /// Where it sits in the file's object tree (`callbacks.ModelCheckpoint…`, `hyper_parameters`).
+    pub key: String,
+    /// Its class or callable, `module.name`.
+    pub global: String,
+}
+
+/// What a checkpoint holds: its tensors and the objects skipped as inert placeholders.
+#[derive(Clone, Debug, Default)]
+pub struct Listing {
+    pub tensors: Vec<TensorInfo>,
+    pub ignored: Vec<IgnoredObject>,
 }
 
 /// The tensors of a PyTorch zip checkpoint without reading their data (only the pickle is parsed),
 /// in file order.
 pub fn list_torch(path: impl AsRef<Path>) -> Result<Vec<TensorInfo>> {
+    Ok(list_torch_objects(path)?.tensors)
+}
+
+/// The tensors (as [`list_torch`]) and the ignored objects of a PyTorch zip checkpoint.
+pub fn list_torch_objects(path: impl AsRef<Path>) -> Result<Listing> {
     let (tree, ar) = open(path.as_ref())?;
-    let mut out = vec![];
-    walk(&tree, "", &ar.shown, &mut |key, args| {
+    let mut out = Listing::default();
+    let mut tensors = vec![];
+    walk_tree(&tree, &ar.shown, &mut out.ignored, &mut |key, args| {
         let r = parse_rebuild(args, key, &ar.shown)?;
-        out.push(TensorInfo {
+        tensors.push(TensorInfo {
             name: key.to_string(),
             dtype: storage_dtype_name(&r.stype).to_string(),
             shape: r.size,
         });
         Ok(())
     })?;
+    out.tensors = tensors;
     Ok(out)
 }
 
@@ -223,37 +279,95 @@ fn join(prefix: &str, k: &str) -> String {
     }
 }
 
-/// Walks the object tree and calls `f(key, args)` for every `_rebuild_tensor_v2` call; plain
-/// values (epochs, hyper-parameters) are skipped.
+/// Calls `f(key, args)` for every `_rebuild_tensor_v2` call of the tree. The weights — the
+/// `state_dict` entry of a top-level dict that has one, else the whole tree — admit no placeholder;
+/// elsewhere placeholders are collected into `ignored`.
+fn walk_tree(
+    tree: &Value,
+    shown: &str,
+    ignored: &mut Vec<IgnoredObject>,
+    f: &mut dyn FnMut(&str, &Value) -> Result<()>,
+) -> Result<()> {
+    let lightning = matches!(tree, Value::Dict(pairs)
+        if pairs.iter().any(|(k, _)| k.as_str() == Some("state_dict")));
+    if !lightning {
+        return walk(tree, "", shown, None, f);
+    }
+    let Value::Dict(pairs) = tree else {
+        unreachable!("checked above") // invariant: `lightning` matched a dict
+    };
+    for (k, v) in pairs {
+        let Some(k) = dict_key(k) else { continue };
+        let lenient = (k != "state_dict").then_some(&mut *ignored);
+        walk(v, &k, shown, lenient, f)?;
+    }
+    Ok(())
+}
+
+fn dict_key(k: &Value) -> Option<String> {
+    match k {
+        Value::Str(s) => Some(s.clone()),
+        Value::Int(i) => Some(i.to_string()),
+        _ => None,
+    }
+}
+
+/// Walks the object tree (see [`walk_tree`]); plain values (epochs, names) are skipped.
+/// `ignored` is `None` inside the weights, where a placeholder is an error.
 fn walk(
     v: &Value,
     path: &str,
     shown: &str,
+    mut ignored: Option<&mut Vec<IgnoredObject>>,
     f: &mut dyn FnMut(&str, &Value) -> Result<()>,
 ) -> Result<()> {
     match v {
         Value::Dict(pairs) => {
             for (k, v) in pairs {
-                let k = match k {
-                    Value::Str(s) => s.clone(),
-                    Value::Int(i) => i.to_string(),
-                    _ => continue,
-                };
-                walk(v, &join(path, &k), shown, f)?;
+                let Some(k) = dict_key(k) else { continue };
+                walk(v, &join(path, &k), shown, ignored.as_deref_mut(), f)?;
             }
         }
         // An OrderedDict with attributes (`state_dict._metadata`): the attributes are not weights.
-        Value::Build { obj, .. } => walk(obj, path, shown, f)?,
+        Value::Build { obj, .. } => walk(obj, path, shown, ignored, f)?,
         Value::List(items) | Value::Tuple(items) => {
             for (i, v) in items.iter().enumerate() {
-                walk(v, &join(path, &i.to_string()), shown, f)?;
+                walk(
+                    v,
+                    &join(path, &i.to_string()),
+                    shown,
+                    ignored.as_deref_mut(),
+                    f,
+                )?;
             }
+        }
+        Value::Placeholder(g) => match ignored {
+            Some(list) => list.push(IgnoredObject {
+                key: path.to_string(),
+                global: g.clone(),
+            }),
+            None => {
+                return Err(Error::file(
+                    shown,
+                    format!(
+                        "`{path}`: an object of the unknown global `{g}` among the weights \
+                         (only tensors and plain values are read there)"
+                    ),
+                ))
+            }
+        },
+        Value::Call { func, .. } if matches!(&**func, Value::Placeholder(_)) => {
+            let g = func.placeholder().unwrap_or_default();
+            return Err(Error::file(
+                shown,
+                format!("tensor `{path}`: rebuilt through the unknown global `{g}` (refused)"),
+            ));
         }
         Value::Call { func, args } if is_global(func, "torch._utils._rebuild_parameter") => {
             let inner = args.items().and_then(|a| a.first()).ok_or_else(|| {
                 Error::file(shown, format!("`{path}`: parameter without a tensor"))
             })?;
-            walk(inner, path, shown, f)?;
+            walk(inner, path, shown, ignored, f)?;
         }
         Value::Call { func, args } if is_global(func, "torch._utils._rebuild_tensor_v2") => {
             f(path, args)?;
@@ -285,16 +399,18 @@ fn parse_rebuild(args: &Value, key: &str, shown: &str) -> Result<Rebuild> {
     let pid = pid
         .items()
         .filter(|p| p.len() >= 5)
-        .ok_or_else(|| bad(format!("malformed storage id {pid:?}")))?;
+        .ok_or_else(|| bad("malformed storage id".into()))?;
     if pid[0].as_str() != Some("storage") {
-        return Err(bad(format!(
-            "persistent id of kind {:?}, expected 'storage'",
-            pid[0]
-        )));
+        return Err(bad("persistent id of a kind other than 'storage'".into()));
     }
     let stype = match &pid[1] {
         Value::Global(g) => g.clone(),
-        other => return Err(bad(format!("storage type {other:?}"))),
+        Value::Placeholder(g) => {
+            return Err(bad(format!(
+                "storage of the unknown global `{g}` (refused)"
+            )))
+        }
+        _ => return Err(bad("storage type is not a global".into())),
     };
     if storage_kind(&stype).is_none() {
         return Err(bad(format!("unsupported storage type `{stype}`")));
@@ -306,26 +422,33 @@ fn parse_rebuild(args: &Value, key: &str, shown: &str) -> Result<Rebuild> {
         .ok_or_else(|| bad("storage key".into()))?;
     let snumel = pid[4]
         .as_int()
-        .filter(|&n| n >= 0)
-        .ok_or_else(|| bad("storage size".into()))? as usize;
+        .and_then(|n| usize::try_from(n).ok())
+        .ok_or_else(|| bad("storage size".into()))?;
     let ints = |v: &Value, what: &str| -> Result<Vec<usize>> {
         v.items()
             .ok_or_else(|| bad(format!("{what} is not a tuple")))?
             .iter()
-            .map(|d| d.as_int().filter(|&x| x >= 0).map(|x| x as usize))
+            .map(|d| d.as_int().and_then(|x| usize::try_from(x).ok()))
             .collect::<Option<Vec<_>>>()
             .ok_or_else(|| bad(format!("{what} has a negative or non-integer entry")))
     };
     let offset = a[1]
         .as_int()
-        .filter(|&x| x >= 0)
-        .ok_or_else(|| bad("storage offset".into()))? as usize;
+        .and_then(|x| usize::try_from(x).ok())
+        .ok_or_else(|| bad("storage offset".into()))?;
     let size = ints(&a[2], "size")?;
     let stride = ints(&a[3], "stride")?;
     if size.len() != stride.len() {
         return Err(bad(format!(
             "size {size:?} and stride {stride:?} differ in rank"
         )));
+    }
+    if size
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .is_none()
+    {
+        return Err(bad(format!("size {size:?} overflows")));
     }
     Ok(Rebuild {
         stype,
@@ -337,7 +460,21 @@ fn parse_rebuild(args: &Value, key: &str, shown: &str) -> Result<Rebuild> {
     })
 }
 
-fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
+/// The element index one past the last one a view reads (0 for an empty view), or `None` on
+/// overflow.
+fn view_end(offset: usize, size: &[usize], stride: &[usize]) -> Option<usize> {
+    if size.contains(&0) {
+        return Some(0);
+    }
+    size.iter()
+        .zip(stride)
+        .try_fold(offset, |e, (&s, &st)| {
+            e.checked_add((s - 1).checked_mul(st)?)
+        })?
+        .checked_add(1)
+}
+
+fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive, budget: &mut usize) -> Result<Tensor> {
     let shown = ar.shown.clone();
     let bad = |d: String| Error::file(&shown, format!("tensor `{key}`: {d}"));
     let Rebuild {
@@ -350,27 +487,36 @@ fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
     } = parse_rebuild(args, key, &shown)?;
     // invariant: parse_rebuild accepted only known storage types
     let (esize, kind) = storage_kind(&stype).unwrap();
+    // invariant: parse_rebuild checked that the size's product fits
     let numel: usize = size.iter().product();
-    let blob = ar.blob(&skey)?;
-    if blob.len() < snumel * esize {
+    let storage_bytes = snumel
+        .checked_mul(esize)
+        .ok_or_else(|| bad(format!("storage of {snumel} elements overflows")))?;
+    let end = view_end(offset, &size, &stride).ok_or_else(|| {
+        bad(format!(
+            "offset {offset}, size {size:?}, stride {stride:?} overflow"
+        ))
+    })?;
+    if end > snumel {
+        return Err(bad(format!("offset {offset}, size {size:?}, stride {stride:?} reach past the storage's {snumel} elements")));
+    }
+    // numel ≤ end ≤ snumel, so this cannot overflow.
+    let bytes_out = numel * esize;
+    if bytes_out > *budget {
+        return Err(bad(
+            "the tensors reuse their storages more than a checkpoint of this size can hold".into(),
+        ));
+    }
+    *budget -= bytes_out;
+    let blob = ar.blob(&skey, storage_bytes)?;
+    if blob.len() < storage_bytes {
         return Err(bad(format!(
             "storage `data/{skey}` has {} bytes, {snumel} elements of {esize} bytes expected",
             blob.len()
         )));
     }
-    if numel > 0 {
-        let last = offset
-            + size
-                .iter()
-                .zip(&stride)
-                .map(|(s, st)| (s - 1) * st)
-                .sum::<usize>();
-        if last >= snumel {
-            return Err(bad(format!("offset {offset}, size {size:?}, stride {stride:?} reach past the storage's {snumel} elements")));
-        }
-    }
     // Gather the elements in row-major order (a slice copy when the view is contiguous).
-    let mut bytes = Vec::with_capacity(numel * esize);
+    let mut bytes = Vec::with_capacity(bytes_out);
     let contiguous = {
         let mut expect = 1;
         let mut ok = true;
@@ -387,6 +533,7 @@ fn rebuild_tensor(args: &Value, key: &str, ar: &mut Archive) -> Result<Tensor> {
     } else if numel > 0 {
         let mut idx = vec![0usize; size.len()];
         for _ in 0..numel {
+            // Below `end` (checked above), so no overflow.
             let e = offset + idx.iter().zip(&stride).map(|(i, s)| i * s).sum::<usize>();
             bytes.extend_from_slice(&blob[e * esize..(e + 1) * esize]);
             for d in (0..size.len()).rev() {

@@ -757,14 +757,23 @@ pub fn load_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
 /// safetensors JSON header, or the pickle of a PyTorch zip. Safetensors files list in name order,
 /// PyTorch files in file order.
 pub fn list_tensors(path: &Path) -> Result<Vec<crate::checkpoint::TensorInfo>> {
+    Ok(list_file(path)?.tensors)
+}
+
+/// The tensors of a checkpoint file (as [`list_tensors`]) and, for PyTorch pickles, the objects of
+/// unknown classes that were skipped.
+pub fn list_file(path: &Path) -> Result<crate::checkpoint::Listing> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .unwrap_or("")
         .to_ascii_lowercase();
     match ext.as_str() {
-        "safetensors" => list_safetensors(path),
-        "pt" | "pth" | "ckpt" | "bin" => crate::checkpoint::list_torch(path),
+        "safetensors" => Ok(crate::checkpoint::Listing {
+            tensors: list_safetensors(path)?,
+            ignored: vec![],
+        }),
+        "pt" | "pth" | "ckpt" | "bin" => crate::checkpoint::list_torch_objects(path),
         _ => Err(Error::file(
             path.display(),
             "unknown checkpoint format (expected .safetensors, .pt, .pth, .ckpt or .bin)",
@@ -810,8 +819,29 @@ fn list_safetensors(path: &Path) -> Result<Vec<crate::checkpoint::TensorInfo>> {
         let shape: Vec<usize> = info
             .get("shape")
             .and_then(|s| s.as_array())
-            .and_then(|a| a.iter().map(|v| v.as_u64().map(|x| x as usize)).collect())
+            .and_then(|a| {
+                a.iter()
+                    .map(|v| v.as_u64().and_then(|x| usize::try_from(x).ok()))
+                    .collect()
+            })
+            .filter(|s: &Vec<usize>| {
+                s.iter()
+                    .try_fold(1usize, |n, &d| n.checked_mul(d))
+                    .is_some()
+            })
             .ok_or_else(|| bad(format!("tensor `{name}`: bad shape")))?;
+        // Only the header is read, but its offsets must still lie in the file.
+        let data = size.saturating_sub(8 + hlen);
+        let in_file = info
+            .get("data_offsets")
+            .and_then(|o| o.as_array())
+            .and_then(|o| Some((o.first()?.as_u64()?, o.get(1)?.as_u64()?, o.len())))
+            .is_some_and(|(b, e, n)| n == 2 && b <= e && e <= data);
+        if !in_file {
+            return Err(bad(format!(
+                "tensor `{name}`: data_offsets missing or past the {data} data bytes of the file"
+            )));
+        }
         out.push(crate::checkpoint::TensorInfo {
             name: name.clone(),
             dtype: dtype.to_ascii_lowercase(),

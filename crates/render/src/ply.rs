@@ -15,7 +15,7 @@
 
 use crate::splats::Splats;
 use lgaa_tensor::{Error, Result};
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
 
 /// Degree-0 real spherical harmonic `1 / (2√π)`.
@@ -327,13 +327,22 @@ impl SplatAsset {
             offsets.push(stride);
             stride += size;
         }
-        let mut data = vec![
-            0u8;
-            n.checked_mul(stride)
-                .ok_or_else(|| err(format!("vertex count {n} too large")))?
-        ];
-        r.read_exact(&mut data)
-            .map_err(|e| err(format!("{n} vertices of {stride} bytes expected: {e}")))?;
+        let want = n
+            .checked_mul(stride)
+            .ok_or_else(|| err(format!("vertex count {n} too large")))?;
+        // The header's count is not trusted: read what is there (the buffer grows with the bytes
+        // actually read), then compare, so a header claiming 10^12 vertices allocates nothing.
+        let mut data = Vec::new();
+        r.take(want as u64)
+            .read_to_end(&mut data)
+            .map_err(|e| err(format!("reading the vertex data: {e}")))?;
+        if data.len() < want {
+            return Err(err(format!(
+                "{n} vertices of {stride} bytes expected, the file ends after {} bytes of vertex \
+                 data",
+                data.len()
+            )));
+        }
         let get = |row: usize, p: &str| -> f64 {
             let i = idx[p];
             let o = row * stride + offsets[i];

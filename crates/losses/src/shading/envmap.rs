@@ -17,6 +17,23 @@ use super::cube::CubeMap;
 use lgaa_tensor::{Error, Result};
 use std::path::Path;
 
+/// Decoder limits for an image file of `file_bytes` bytes: at most 16384 pixels a side, and no
+/// decoded buffer larger than 4096× the file (PNG's deflate reaches about 1032:1, EXR's codecs less
+/// on real data) up to 4 GiB, so a header claiming a huge size is an error before anything is
+/// allocated.
+pub fn image_limits(file_bytes: u64) -> image::Limits {
+    let mut l = image::Limits::default();
+    l.max_image_width = Some(16384);
+    l.max_image_height = Some(16384);
+    l.max_alloc = Some(
+        file_bytes
+            .saturating_mul(4096)
+            .saturating_add(1 << 20)
+            .min(4 << 30),
+    );
+    l
+}
+
 /// A lat-long radiance image, row-major `[H, W, 3]`, y-up, row 0 at the zenith (v = 0).
 #[derive(Clone, Debug)]
 pub struct LatLong {
@@ -38,7 +55,7 @@ impl LatLong {
                 ),
             ));
         }
-        if data.len() != width * height * 3 {
+        if Some(data.len()) != width.checked_mul(height).and_then(|n| n.checked_mul(3)) {
             return Err(Error::shape(
                 "LatLong",
                 format!("{} values for {width}×{height}×3", data.len()),
@@ -74,7 +91,7 @@ impl LatLong {
     pub fn load(path: impl AsRef<Path>) -> Result<LatLong> {
         let path = path.as_ref();
         let shown = path.display().to_string();
-        let reader = image::ImageReader::open(path)
+        let mut reader = image::ImageReader::open(path)
             .map_err(|e| Error::Io {
                 context: format!("opening environment map {shown}"),
                 source: e,
@@ -101,6 +118,8 @@ impl LatLong {
                 ))
             }
         }
+        let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+        reader.limits(image_limits(len));
         let img = reader
             .decode()
             .map_err(|e| Error::file(&shown, format!("decoding: {e}")))?;

@@ -1,0 +1,164 @@
+//! Hostile G-Objaverse views: thousands of mutations of the PNG, EXR and camera JSON files of a
+//! synthetic object (written by `lgaa_data::synth` in the real layout), of a per-object tar, and of
+//! the HDR environment give `Err` naming the file or a valid view, never a panic, and never an
+//! allocation sized by an image header rather than the file.
+
+mod common;
+
+use common::Scratch;
+use lgaa_data::gobjaverse::{view_file, Object, ViewConfig};
+use lgaa_data::synth::{write_dataset_with, SynthConfig};
+use lgaa_losses::shading::LatLong;
+use lgaa_tensor::fuzz::{Campaign, LimitAlloc, Rng, HUGE};
+use std::path::Path;
+
+#[global_allocator]
+static ALLOC: LimitAlloc = LimitAlloc;
+
+/// One 16² object; returns its id.
+fn synth(dir: &Path) -> String {
+    let mut cfg = SynthConfig::new(1, 16, 5);
+    cfg.supersample = 1;
+    let s = write_dataset_with(dir, &cfg, &mut |_, _| {}).unwrap();
+    s.ids[0].clone()
+}
+
+const CFG: ViewConfig = ViewConfig {
+    resolution: 8,
+    mr_srgb: false,
+};
+
+/// Overwrites a PNG `IHDR` width or height (or an EXR `dataWindow` bound) with a huge value.
+fn huge_image_size(rng: &mut Rng, data: &mut Vec<u8>) -> Option<String> {
+    if let Some(at) = data.windows(4).position(|w| w == b"IHDR") {
+        let field = at + 4 + 4 * rng.below(2);
+        let v = *rng.pick(HUGE) as u32;
+        data[field..field + 4].copy_from_slice(&v.to_be_bytes());
+        return Some(format!("PNG IHDR field at byte {field} = {v}"));
+    }
+    let at = data.windows(10).position(|w| w == b"dataWindow")?;
+    // name\0 "box2i"\0 size(4) then xMin yMin xMax yMax (i32 each)
+    let field = at + 11 + 6 + 4 + 4 * rng.below(4);
+    let v = *rng.pick(&[i32::MAX, i32::MIN, 1 << 20, -(1 << 20)]);
+    data.get_mut(field..field + 4)?
+        .copy_from_slice(&v.to_le_bytes());
+    Some(format!("EXR dataWindow field at byte {field} = {v}"))
+}
+
+/// Mutates one view file in place and reads the view back.
+fn view_campaign(suffix: &str, format: &'static str, cases: usize, min_rejected: f64) {
+    let dir = Scratch::new(&format!("fuzz-{}", suffix.replace('.', "")));
+    let id = synth(dir.path());
+    let obj_dir = dir.path().join(&id);
+    let views = [0usize, 7];
+    let seeds: Vec<Vec<u8>> = views
+        .iter()
+        .map(|&v| std::fs::read(obj_dir.join(view_file(v, suffix))).unwrap())
+        .collect();
+    let obj = Object::open(dir.path(), &id, &views).unwrap();
+    let mut c = Campaign::new(format, seeds.clone());
+    c.cases = cases;
+    c.focus = 64;
+    c.structured = vec![&huge_image_size];
+    let mut case = 0;
+    let r = c.run(min_rejected, |bytes| {
+        // The campaign cycles through the seeds: case k mutates the file of views[k % 2].
+        let k = case % views.len();
+        let v = views[k];
+        case += 1;
+        let path = obj_dir.join(view_file(v, suffix));
+        std::fs::write(&path, bytes).unwrap();
+        let r = obj.read_view(v, &CFG);
+        std::fs::write(&path, &seeds[k]).unwrap();
+        match r {
+            Ok(view) => {
+                assert!(
+                    view.rgb.data.iter().all(|x| x.is_finite()),
+                    "non-finite RGB"
+                );
+                true
+            }
+            Err(e) => {
+                let e = e.to_string();
+                assert!(e.contains(&view_file(v, suffix)), "{e}");
+                false
+            }
+        }
+    });
+    eprintln!("{format}: {r:?}");
+}
+
+#[test]
+fn mutated_view_pngs_are_rejected_without_panics() {
+    view_campaign(".png", "view png", 3000, 0.5);
+}
+
+#[test]
+fn mutated_view_exrs_are_rejected_without_panics() {
+    view_campaign("_nd.exr", "view exr", 3000, 0.2);
+}
+
+#[test]
+fn mutated_camera_jsons_are_rejected_without_panics() {
+    view_campaign(".json", "camera json", 3000, 0.5);
+}
+
+#[test]
+fn mutated_object_tars_are_rejected_without_panics() {
+    let dir = Scratch::new("fuzz-tar");
+    let id = synth(dir.path());
+    let obj_dir = dir.path().join(&id);
+    // A tar of two views only (the reader keys entries from `campos_512_v4/` on).
+    let mut b = tar::Builder::new(Vec::new());
+    for v in [0usize, 1] {
+        for s in [".json", ".png", "_albedo.png", "_mr.png", "_nd.exr"] {
+            let rel = view_file(v, s);
+            b.append_path_with_name(obj_dir.join(&rel), format!("obj/{rel}"))
+                .unwrap();
+        }
+    }
+    let seed = b.into_inner().unwrap();
+    let root = dir.path().join("tars");
+    let tar_path = root.join("0/obj.tar");
+    std::fs::create_dir_all(tar_path.parent().unwrap()).unwrap();
+    let mut c = Campaign::new("object tar", vec![seed]);
+    c.cases = 2000;
+    c.focus = 512;
+    let r = c.run(0.3, |bytes| {
+        std::fs::write(&tar_path, bytes).unwrap();
+        let shown = tar_path.display().to_string();
+        let r = Object::open(&root, "0/obj", &[1]).and_then(|o| o.read_view(1, &CFG));
+        if let Err(e) = &r {
+            assert!(e.to_string().contains(&shown), "{e}");
+        }
+        r.is_ok()
+    });
+    eprintln!("object tar: {r:?}");
+}
+
+#[test]
+fn mutated_environment_maps_are_rejected_without_panics() {
+    let dir = Scratch::new("fuzz-env");
+    let env = dir.path().join("env.exr");
+    let ll = lgaa_data::synth::default_environment(16).unwrap();
+    lgaa_data::synth::write_environment(&env, &ll).unwrap();
+    // The same radiance as Radiance .hdr, through the image crate's encoder.
+    let px: Vec<f32> = ll.data.iter().map(|&x| x as f32).collect();
+    let img = image::Rgb32FImage::from_raw(ll.width as u32, ll.height as u32, px).unwrap();
+    let mut hdr = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut hdr, image::ImageFormat::Hdr).unwrap();
+    let seeds = vec![std::fs::read(&env).unwrap(), hdr.into_inner()];
+    let mut c = Campaign::new("environment map", seeds);
+    c.cases = 2000;
+    c.focus = 128;
+    c.structured = vec![&huge_image_size];
+    let r = c.run(0.2, |bytes| {
+        std::fs::write(&env, bytes).unwrap();
+        let r = LatLong::load(&env);
+        if let Err(e) = &r {
+            assert!(e.to_string().contains("env.exr"), "{e}");
+        }
+        r.is_ok()
+    });
+    eprintln!("environment map: {r:?}");
+}
