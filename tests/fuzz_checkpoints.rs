@@ -11,7 +11,7 @@ mod common;
 
 use common::fixtures_dir;
 use lgaa_models::checkpoint::{list_torch_objects, load_torch};
-use lgaa_tensor::fuzz::{Campaign, LimitAlloc, Rng, HUGE};
+use lgaa_tensor::fuzz::{Campaign, LimitAlloc, Rng, ScratchDir, HUGE};
 use lgaa_tensor::pickle;
 use std::io::{Cursor, Read, Write};
 
@@ -61,6 +61,9 @@ fn huge_int(rng: &mut Rng, p: &mut Vec<u8>) -> Option<String> {
     let ops: Vec<usize> = (0..p.len().saturating_sub(9))
         .filter(|&i| matches!(p[i], b'J' | b'K' | b'M') || (p[i] == 0x8a && p[i + 1] == 8))
         .collect();
+    if ops.is_empty() {
+        return None;
+    }
     let at = *rng.pick(&ops);
     let v = *rng.pick(HUGE);
     let (start, width) = match p[at] {
@@ -80,15 +83,24 @@ fn huge_int(rng: &mut Rng, p: &mut Vec<u8>) -> Option<String> {
     ))
 }
 
-/// Renames a global to one the reader does not know (`os.system`, a Lightning callback).
+/// Renames a global to one the reader does not know (`os.system`, a user class, a tensor
+/// subclass rebuild).
 fn foreign_global(rng: &mut Rng, p: &mut Vec<u8>) -> Option<String> {
-    let at = p.windows(6).position(|w| w == b"\ntorch")?;
-    let to: &[u8] = rng.pick(&[
-        &b"\nposix\nsystem"[..],
-        b"\n__main__\nEvil",
-        b"\ntorch._tensor",
-    ]);
-    let end = at + 1 + p[at + 1..].iter().position(|&b| b == b'\n')?;
+    let sites: Vec<usize> = (0..p.len().saturating_sub(6))
+        .filter(|&i| &p[i..i + 6] == b"ctorch" || &p[i..i + 6] == b"ccolle")
+        .collect();
+    if sites.is_empty() {
+        return None;
+    }
+    let at = *rng.pick(&sites) + 1;
+    let module = at + p[at..].iter().position(|&b| b == b'\n')?;
+    let end = module + 1 + p[module + 1..].iter().position(|&b| b == b'\n')?;
+    let names: [&[u8]; 3] = [
+        b"posix\nsystem",
+        b"__main__\nEvil",
+        b"torch._tensor\n_rebuild_from_type_v2",
+    ];
+    let to = *rng.pick(&names);
     p.splice(at..end, to.iter().copied());
     Some(format!(
         "global at byte {at} renamed to {:?}",
@@ -99,7 +111,7 @@ fn foreign_global(rng: &mut Rng, p: &mut Vec<u8>) -> Option<String> {
 fn pickles() -> Vec<Vec<u8>> {
     seed_files()
         .iter()
-        .flat_map(unzip)
+        .flat_map(|b| unzip(b))
         .filter(|(n, _)| n.ends_with("data.pkl"))
         .map(|(_, b)| b)
         .collect()
@@ -121,12 +133,6 @@ fn mutated_torch_pickles_are_rejected_without_panics() {
         inert.is_ok()
     });
     eprintln!("torch pickle: {r:?}");
-}
-
-fn scratch(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("lgaa-fuzz-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
 }
 
 /// Loads a checkpoint both ways; Ok only if both accept it (listing reads no storage, so it may
@@ -157,8 +163,8 @@ fn read_checkpoint(path: &std::path::Path, bytes: &[u8]) -> bool {
 
 #[test]
 fn mutated_torch_zip_checkpoints_are_rejected_without_panics() {
-    let dir = scratch("zip");
-    let path = dir.join("fuzz.ckpt");
+    let dir = ScratchDir::new("zip");
+    let path = dir.path().join("fuzz.ckpt");
     let seeds = seed_files();
     let archives: Vec<Vec<(String, Vec<u8>)>> = seeds.iter().map(|s| unzip(s)).collect();
     // Mutate the pickle inside, then re-zip it with a valid CRC.
@@ -179,7 +185,6 @@ fn mutated_torch_zip_checkpoints_are_rejected_without_panics() {
     c.structured = vec![&inner];
     let r = c.run(0.5, |b| read_checkpoint(&path, b));
     eprintln!("torch zip: {r:?}");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

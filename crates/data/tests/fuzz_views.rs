@@ -3,24 +3,30 @@
 //! the HDR environment give `Err` naming the file or a valid view, never a panic, and never an
 //! allocation sized by an image header rather than the file.
 
-mod common;
-
-use common::Scratch;
 use lgaa_data::gobjaverse::{view_file, Object, ViewConfig};
-use lgaa_data::synth::{write_dataset_with, SynthConfig};
+use lgaa_data::synth::{encode_object, object_cameras, random_object, ShadeBatch};
 use lgaa_losses::shading::LatLong;
-use lgaa_tensor::fuzz::{Campaign, LimitAlloc, Rng, HUGE};
+use lgaa_tensor::fuzz::{Campaign, LimitAlloc, Rng, ScratchDir, HUGE};
 use std::path::Path;
 
 #[global_allocator]
 static ALLOC: LimitAlloc = LimitAlloc;
 
-/// One 16² object; returns its id.
+/// The files of views 0 and 1 of one synthetic 16² object in the G-Objaverse layout, as object
+/// `0/obj` under `dir`; returns the id. Shaded flat (the readers do not care), which skips the
+/// environment prefiltering a full dataset needs.
 fn synth(dir: &Path) -> String {
-    let mut cfg = SynthConfig::new(1, 16, 5);
-    cfg.supersample = 1;
-    let s = write_dataset_with(dir, &cfg, &mut |_, _| {}).unwrap();
-    s.ids[0].clone()
+    let (scene, _) = random_object(5);
+    let cams = object_cameras(5, 16).unwrap();
+    let flat =
+        |b: &ShadeBatch| -> lgaa_tensor::Result<Vec<[f32; 3]>> { Ok(vec![[0.5f32; 3]; b.len()]) };
+    let id = "0/obj";
+    for (rel, bytes) in encode_object(&scene, &cams[..2], 1, &flat).unwrap() {
+        let p = dir.join(id).join(rel);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, bytes).unwrap();
+    }
+    id.to_string()
 }
 
 const CFG: ViewConfig = ViewConfig {
@@ -33,7 +39,8 @@ fn huge_image_size(rng: &mut Rng, data: &mut Vec<u8>) -> Option<String> {
     if let Some(at) = data.windows(4).position(|w| w == b"IHDR") {
         let field = at + 4 + 4 * rng.below(2);
         let v = *rng.pick(HUGE) as u32;
-        data[field..field + 4].copy_from_slice(&v.to_be_bytes());
+        data.get_mut(field..field + 4)?
+            .copy_from_slice(&v.to_be_bytes());
         return Some(format!("PNG IHDR field at byte {field} = {v}"));
     }
     let at = data.windows(10).position(|w| w == b"dataWindow")?;
@@ -47,10 +54,10 @@ fn huge_image_size(rng: &mut Rng, data: &mut Vec<u8>) -> Option<String> {
 
 /// Mutates one view file in place and reads the view back.
 fn view_campaign(suffix: &str, format: &'static str, cases: usize, min_rejected: f64) {
-    let dir = Scratch::new(&format!("fuzz-{}", suffix.replace('.', "")));
+    let dir = ScratchDir::new(&format!("fuzz-{}", suffix.replace('.', "")));
     let id = synth(dir.path());
     let obj_dir = dir.path().join(&id);
-    let views = [0usize, 7];
+    let views = [0usize, 1];
     let seeds: Vec<Vec<u8>> = views
         .iter()
         .map(|&v| std::fs::read(obj_dir.join(view_file(v, suffix))).unwrap())
@@ -105,7 +112,7 @@ fn mutated_camera_jsons_are_rejected_without_panics() {
 
 #[test]
 fn mutated_object_tars_are_rejected_without_panics() {
-    let dir = Scratch::new("fuzz-tar");
+    let dir = ScratchDir::new("fuzz-tar");
     let id = synth(dir.path());
     let obj_dir = dir.path().join(&id);
     // A tar of two views only (the reader keys entries from `campos_512_v4/` on).
@@ -138,7 +145,7 @@ fn mutated_object_tars_are_rejected_without_panics() {
 
 #[test]
 fn mutated_environment_maps_are_rejected_without_panics() {
-    let dir = Scratch::new("fuzz-env");
+    let dir = ScratchDir::new("fuzz-env");
     let env = dir.path().join("env.exr");
     let ll = lgaa_data::synth::default_environment(16).unwrap();
     lgaa_data::synth::write_environment(&env, &ll).unwrap();

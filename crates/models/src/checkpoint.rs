@@ -175,7 +175,9 @@ pub fn load_torch(path: impl AsRef<Path>) -> Result<BTreeMap<String, Tensor>> {
     let mut ignored = vec![];
     walk_tree(&tree, &shown, &mut ignored, &mut |key, args| {
         let t = rebuild_tensor(args, key, &mut ar, &mut budget)?;
-        out.insert(key.to_string(), t);
+        if out.insert(key.to_string(), t).is_some() {
+            return Err(duplicate(&shown, key));
+        }
         Ok(())
     })?;
     Ok(out)
@@ -228,8 +230,12 @@ pub fn list_torch_objects(path: impl AsRef<Path>) -> Result<Listing> {
     let (tree, ar) = open(path.as_ref())?;
     let mut out = Listing::default();
     let mut tensors = vec![];
+    let mut seen = std::collections::HashSet::new();
     walk_tree(&tree, &ar.shown, &mut out.ignored, &mut |key, args| {
         let r = parse_rebuild(args, key, &ar.shown)?;
+        if !seen.insert(key.to_string()) {
+            return Err(duplicate(&ar.shown, key));
+        }
         tensors.push(TensorInfo {
             name: key.to_string(),
             dtype: storage_dtype_name(&r.stype).to_string(),
@@ -239,6 +245,12 @@ pub fn list_torch_objects(path: impl AsRef<Path>) -> Result<Listing> {
     })?;
     out.tensors = tensors;
     Ok(out)
+}
+
+/// Two tensors under one flattened name (`{"a.b": x, "a": {"b": y}}`, or a corrupt key): which
+/// one is meant cannot be known.
+fn duplicate(shown: &str, key: &str) -> Error {
+    Error::file(shown, format!("tensor `{key}` appears twice"))
 }
 
 fn storage_dtype_name(stype: &str) -> &'static str {

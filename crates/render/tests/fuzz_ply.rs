@@ -55,6 +55,9 @@ fn edit_property(rng: &mut Rng, data: &mut Vec<u8>) -> Option<String> {
     let props: Vec<usize> = (0..lines.len())
         .filter(|&i| lines[i].starts_with("property"))
         .collect();
+    if props.is_empty() {
+        return None;
+    }
     let i = *rng.pick(&props);
     let what = match rng.below(3) {
         0 => format!("drop `{}`", lines.remove(i)),

@@ -2,18 +2,12 @@
 //! metadata) and of a committed torch-written fixture give `Err` naming the file or tensors whose
 //! bytes lie inside the file, never a panic or an allocation sized by the header.
 
-use lgaa_tensor::fuzz::{Campaign, LimitAlloc, Rng, HUGE_TEXT};
+use lgaa_tensor::fuzz::{Campaign, LimitAlloc, Rng, ScratchDir, HUGE_TEXT};
 use lgaa_tensor::{safetensors, Tensor};
 use std::collections::BTreeMap;
 
 #[global_allocator]
 static ALLOC: LimitAlloc = LimitAlloc;
-
-fn scratch(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("lgaa-tensor-fuzz-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 fn ours(dir: &std::path::Path) -> Vec<u8> {
     let p = dir.join("seed.safetensors");
@@ -44,6 +38,9 @@ fn header(b: &[u8]) -> Option<(usize, serde_json::Map<String, serde_json::Value>
 fn edit_header(rng: &mut Rng, data: &mut Vec<u8>) -> Option<String> {
     let (n, mut h) = header(data)?;
     let names: Vec<String> = h.keys().filter(|k| *k != "__metadata__").cloned().collect();
+    if names.is_empty() {
+        return None;
+    }
     let name = rng.pick(&names).clone();
     let info = h.get_mut(&name)?.as_object_mut()?;
     let field = *rng.pick(&["shape", "data_offsets", "dtype"]);
@@ -88,10 +85,11 @@ fn edit_header(rng: &mut Rng, data: &mut Vec<u8>) -> Option<String> {
 
 #[test]
 fn mutated_safetensors_files_are_rejected_without_panics() {
-    let dir = scratch("st");
+    let scratch = ScratchDir::new("safetensors");
+    let dir = scratch.path();
     let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../tests/fixtures/models_ckpt_expected.safetensors");
-    let seeds = vec![ours(&dir), std::fs::read(fixture).unwrap()];
+    let seeds = vec![ours(dir), std::fs::read(fixture).unwrap()];
     let focus = seeds
         .iter()
         .filter_map(|s| header(s))
@@ -119,5 +117,4 @@ fn mutated_safetensors_files_are_rejected_without_panics() {
         }
     });
     eprintln!("safetensors: {r:?}");
-    std::fs::remove_dir_all(&dir).ok();
 }
