@@ -335,8 +335,9 @@ pub fn main(args: &[String]) -> Result<(), String> {
 ///   images, each wave's projections and per-splat caches, the per-view state the graph keeps for the
 ///   reverse pass, the reverse pass's chunk of per-entry gradient slots and its per-splat sums; the
 ///   small per-tile buffers are not counted);
-///   `peak_rss_bytes`: the process's peak resident set (`VmHWM`) after resetting it, which includes
+/// - `peak_rss_bytes`: the process's peak resident set (`VmHWM`) after resetting it, which includes
 ///   everything (allocator slack, the scene, the graph).
+///
 /// `tests/reference/bench_gs2d_torch.py` prints the `render_small` case for the dense PyTorch
 /// reference.
 mod render {

@@ -631,9 +631,19 @@ fn srgb_transfer_functions_invert_each_other_and_have_correct_gradients() {
     use lgaa_losses::shading::{srgb_decode, srgb_encode};
     // Away from the kinks (0.0031308 encoded side, 0.04045 decoded side) and the clamps.
     let x = Tensor::from_vec(vec![0.001, 0.002, 0.01, 0.2, 0.5, 0.93], &[1, 1, 2, 3]).unwrap();
-    let enc = gradcheck(|v: &[Var]| srgb_encode(&v[0]), &[x.clone()], 1e-7).unwrap();
+    let enc = gradcheck(
+        |v: &[Var]| srgb_encode(&v[0]),
+        std::slice::from_ref(&x),
+        1e-7,
+    )
+    .unwrap();
     assert!(enc.worst_error < 1e-6, "{enc}");
-    let dec = gradcheck(|v: &[Var]| srgb_decode(&v[0]), &[x.clone()], 1e-7).unwrap();
+    let dec = gradcheck(
+        |v: &[Var]| srgb_decode(&v[0]),
+        std::slice::from_ref(&x),
+        1e-7,
+    )
+    .unwrap();
     assert!(dec.worst_error < 1e-6, "{dec}");
     let round = srgb_decode(&srgb_encode(&Var::constant(x.clone())).unwrap()).unwrap();
     for (a, b) in round

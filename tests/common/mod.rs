@@ -18,9 +18,7 @@ pub fn worst(ours: &[f64], theirs: &[f64]) -> (f64, usize) {
     let scale = theirs.iter().fold(0.0f64, |m, v| m.max(v.abs())) * 0.01 + 1e-300;
     let mut w = (0.0, 0);
     for (i, (a, b)) in ours.iter().zip(theirs).enumerate() {
-        let e = if a.is_nan() && b.is_nan() {
-            0.0
-        } else if a == b {
+        let e = if (a.is_nan() && b.is_nan()) || a == b {
             0.0
         } else {
             (a - b).abs() / (b.abs() + scale)

@@ -60,7 +60,7 @@ fn unary_ops_match_finite_differences() {
         (MulScalar(-1.7), &x),
     ];
     for (op, input) in ops {
-        check(op.name(), &[input.clone()], |v| v[0].unary(op));
+        check(op.name(), std::slice::from_ref(input), |v| v[0].unary(op));
     }
 }
 
@@ -90,18 +90,26 @@ fn reductions_match_finite_differences() {
     let x = randn(9, &[3, 4, 5]);
     for axes in [vec![0], vec![1, 2], vec![0, 2], vec![0, 1, 2]] {
         for keep in [false, true] {
-            check("sum", &[x.clone()], |v| v[0].sum(&axes, keep));
-            check("mean", &[x.clone()], |v| v[0].mean(&axes, keep));
-            check("max", &[x.clone()], |v| v[0].max(&axes, keep));
-            check("min", &[x.clone()], |v| v[0].min(&axes, keep));
-            check("var", &[x.clone()], |v| v[0].var(&axes, keep, true));
-            check("var_biased", &[x.clone()], |v| v[0].var(&axes, keep, false));
-            check("logsumexp", &[x.clone()], |v| v[0].logsumexp(&axes, keep));
+            check("sum", std::slice::from_ref(&x), |v| v[0].sum(&axes, keep));
+            check("mean", std::slice::from_ref(&x), |v| v[0].mean(&axes, keep));
+            check("max", std::slice::from_ref(&x), |v| v[0].max(&axes, keep));
+            check("min", std::slice::from_ref(&x), |v| v[0].min(&axes, keep));
+            check("var", std::slice::from_ref(&x), |v| {
+                v[0].var(&axes, keep, true)
+            });
+            check("var_biased", std::slice::from_ref(&x), |v| {
+                v[0].var(&axes, keep, false)
+            });
+            check("logsumexp", std::slice::from_ref(&x), |v| {
+                v[0].logsumexp(&axes, keep)
+            });
         }
     }
     for axis in 0..3 {
-        check("softmax", &[x.clone()], |v| v[0].softmax(axis));
-        check("log_softmax", &[x.clone()], |v| v[0].log_softmax(axis));
+        check("softmax", std::slice::from_ref(&x), |v| v[0].softmax(axis));
+        check("log_softmax", std::slice::from_ref(&x), |v| {
+            v[0].log_softmax(axis)
+        });
     }
 }
 
@@ -125,11 +133,13 @@ fn matmul_matches_finite_differences() {
 #[test]
 fn shape_and_index_ops_match_finite_differences() {
     let x = randn(16, &[2, 3, 4]);
-    check("permute", &[x.clone()], |v| {
+    check("permute", std::slice::from_ref(&x), |v| {
         v[0].permute(&[2, 0, 1])?.contiguous()
     });
-    check("reshape", &[x.clone()], |v| v[0].reshape(&[6, 4]));
-    check("narrow", &[x.clone()], |v| v[0].narrow(2, 1, 2));
+    check("reshape", std::slice::from_ref(&x), |v| {
+        v[0].reshape(&[6, 4])
+    });
+    check("narrow", std::slice::from_ref(&x), |v| v[0].narrow(2, 1, 2));
     check("broadcast_to", &[randn(17, &[3, 1])], |v| {
         v[0].broadcast_to(&[2, 3, 4])
     });
@@ -139,14 +149,18 @@ fn shape_and_index_ops_match_finite_differences() {
     check("stack", &[x.clone(), randn(19, &[2, 3, 4])], |v| {
         Var::stack(&[&v[0], &v[1]], 0)
     });
-    check("chunk", &[x.clone()], |v| {
+    check("chunk", std::slice::from_ref(&x), |v| {
         let c = v[0].chunk(2, 2)?;
         c[0].mul(&c[1])
     });
     let idx = Tensor::from_vec(vec![2i64, 0, 2, 1], &[4]).unwrap();
-    check("index_select", &[x.clone()], |v| v[0].index_select(&idx, 1));
+    check("index_select", std::slice::from_ref(&x), |v| {
+        v[0].index_select(&idx, 1)
+    });
     let gidx = Tensor::from_vec(vec![0i64, 2, 1, 1, 0, 0, 2, 2], &[2, 1, 4]).unwrap();
-    check("gather", &[x.clone()], |v| v[0].gather(&gidx, 1));
+    check("gather", std::slice::from_ref(&x), |v| {
+        v[0].gather(&gidx, 1)
+    });
     check("scatter_add", &[x.clone(), randn(20, &[2, 1, 4])], |v| {
         v[0].scatter_add(&gidx, &v[1], 1)
     });
@@ -154,7 +168,7 @@ fn shape_and_index_ops_match_finite_differences() {
     check("where", &[x.clone(), randn(21, &[3, 4])], |v| {
         Var::where_cond(&cond, &v[0], &v[1])
     });
-    check("masked_fill", &[x.clone()], |v| {
+    check("masked_fill", std::slice::from_ref(&x), |v| {
         v[0].masked_fill(&cond, 0.5)
     });
 }
@@ -194,22 +208,28 @@ fn conv_pool_resample_pad_match_finite_differences() {
         stride: (2, 1),
         padding: (1, 1),
     };
-    check("max_pool2d", &[x.clone()], |v| v[0].max_pool2d(pp));
-    check("avg_pool2d", &[x.clone()], |v| v[0].avg_pool2d(pp, false));
-    check("avg_pool2d_incl", &[x.clone()], |v| {
+    check("max_pool2d", std::slice::from_ref(&x), |v| {
+        v[0].max_pool2d(pp)
+    });
+    check("avg_pool2d", std::slice::from_ref(&x), |v| {
+        v[0].avg_pool2d(pp, false)
+    });
+    check("avg_pool2d_incl", std::slice::from_ref(&x), |v| {
         v[0].avg_pool2d(pp, true)
     });
-    check("upsample_nearest2x", &[x.clone()], |v| {
+    check("upsample_nearest2x", std::slice::from_ref(&x), |v| {
         v[0].upsample_nearest2x()
     });
-    check("resize_bilinear_up", &[x.clone()], |v| {
+    check("resize_bilinear_up", std::slice::from_ref(&x), |v| {
         v[0].resize_bilinear(9, 7)
     });
-    check("resize_bilinear_down", &[x.clone()], |v| {
+    check("resize_bilinear_down", std::slice::from_ref(&x), |v| {
         v[0].resize_bilinear(3, 2)
     });
     for mode in [PadMode::Zero, PadMode::Reflect, PadMode::Replicate] {
-        check("pad2d", &[x.clone()], |v| v[0].pad2d(2, 1, 0, 3, mode));
+        check("pad2d", std::slice::from_ref(&x), |v| {
+            v[0].pad2d(2, 1, 0, 3, mode)
+        });
     }
 }
 
@@ -225,7 +245,7 @@ fn norms_and_attention_match_finite_differences() {
         &[x.clone(), randn(41, &[6]), randn(42, &[6])],
         |v| v[0].group_norm(3, Some(&v[1]), Some(&v[2]), 1e-5),
     );
-    check("group_norm_plain", &[x.clone()], |v| {
+    check("group_norm_plain", std::slice::from_ref(&x), |v| {
         v[0].group_norm(2, None, None, 1e-5)
     });
     check(

@@ -5,8 +5,11 @@ use lgaa_autodiff::{checkpoint, Var};
 use lgaa_tensor::{memory, DType, Device, Result, Tensor};
 use std::sync::Arc;
 
+/// A recomputable segment: inputs to outputs.
+type Segment = Arc<dyn Fn(&[Var]) -> Result<Vec<Var>> + Send + Sync>;
+
 /// A residual MLP block `x + tanh(x·W)`, 8 of them with a parameter each.
-fn block(w: Var) -> Arc<dyn Fn(&[Var]) -> Result<Vec<Var>> + Send + Sync> {
+fn block(w: Var) -> Segment {
     Arc::new(move |xs: &[Var]| {
         let x = &xs[0];
         let mut h = x.clone();

@@ -139,7 +139,7 @@ pub fn sample_seed(seed: u64, epoch: u64, index: usize) -> u64 {
 
 /// The order in which an epoch visits the dataset: a Fisher–Yates shuffle driven by `(seed, epoch)`.
 pub fn epoch_order(len: usize, seed: u64, epoch: u64) -> Vec<usize> {
-    let stream = rng::bits(seed ^ 0x5EED_0F_0DE5, epoch);
+    let stream = rng::bits(seed ^ 0x005E_ED0F_0DE5, epoch);
     let mut order: Vec<usize> = (0..len).collect();
     for i in (1..len).rev() {
         let j = (rng::bits(stream, i as u64) % (i as u64 + 1)) as usize;

@@ -815,7 +815,7 @@ pub fn encode_object(
     ss: usize,
     shade: &Shade,
 ) -> Result<Vec<(String, Vec<u8>)>> {
-    let per_view: Vec<Result<Vec<(String, Vec<u8>)>>> = cameras
+    let per_view: Vec<Result<_>> = cameras
         .par_iter()
         .enumerate()
         .map(|(v, cam)| {

@@ -86,7 +86,8 @@ impl Lpips {
             Ok(Var::constant(t.to_dtype(DType::F32)?))
         };
         // (out channels, kernel, stride, padding) per conv and where pools and taps go.
-        let (convs, plan): (Vec<(usize, usize, usize, usize)>, Vec<&str>) = match trunk {
+        type ConvSpec = (usize, usize, usize, usize);
+        let (convs, plan): (Vec<ConvSpec>, Vec<&str>) = match trunk {
             Trunk::AlexNet => (
                 vec![
                     (64, 11, 4, 2),
@@ -227,7 +228,7 @@ impl Lpips {
         // One trunk pass over both images (batch concatenation); each tap's features are split
         // back into the two images for its term.
         let n = s[0];
-        let both = Var::cat(&[&x, &y], 0)?;
+        let both = Var::cat(&[x, y], 0)?;
         let mut h = both
             .broadcast_sub(&self.shift)?
             .broadcast_div(&self.scale)?;

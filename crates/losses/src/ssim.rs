@@ -5,6 +5,7 @@
 //! - [`SsimVariant::Gs3d`]: the 3DGS training loss — zero padding, loss `1 − mean(ssim)`;
 //! - [`SsimVariant::Kornia`]: `kornia.metrics.ssim` — reflect-101 padding, `eps = 1e-12` added to the
 //!   denominator — and `kornia.losses.ssim_loss = mean(clamp((1 − ssim)/2, 0, 1))`.
+//!
 //! Interiors agree; borders differ.
 //!
 //! Backward. With filtered moments m1 = G∗x, m2 = G∗y, m11 = G∗x², m22 = G∗y², m12 = G∗xy and

@@ -28,7 +28,8 @@ fn ssim_gradients_match_finite_differences_for_both_variants() {
 fn pixel_losses_match_finite_differences() {
     let (x, y) = (rand(3, &[2, 3, 4]), rand(4, &[2, 3, 4]));
     let w = Tensor::rand(5, 0.0, 2.0, &[2, 1, 4], DType::F64, &Device::Cpu).unwrap();
-    let checks: Vec<(&str, Box<dyn Fn(&[Var]) -> lgaa_tensor::Result<Var>>)> = vec![
+    type Loss<'a> = Box<dyn Fn(&[Var]) -> lgaa_tensor::Result<Var> + 'a>;
+    let checks: Vec<(&str, Loss)> = vec![
         ("mse", Box::new(|a: &[Var]| mse(&a[0], &a[1], None))),
         (
             "mse_weighted",

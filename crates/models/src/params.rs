@@ -283,7 +283,7 @@ impl ParamStore {
         let (mut frozen, mut trainable) = (0, 0);
         for e in &g.entries {
             let v = e.var.value();
-            let n = if v.layout().strides().iter().any(|&s| s == 0) {
+            let n = if v.layout().strides().contains(&0) {
                 1
             } else {
                 v.numel()
@@ -495,6 +495,8 @@ impl ParamStore {
 }
 
 impl Inner {
+    // The one place every parameter is made; each argument is one of its independent properties.
+    #[allow(clippy::too_many_arguments)]
     fn create(
         &mut self,
         name: &str,

@@ -290,6 +290,9 @@ fn build_decoder(
 }
 
 /// One entry of a `TimestepEmbedSequential`.
+// A model holds a few hundred layers, built once: the size of the largest variant does not matter,
+// and boxing it would only add an indirection to every forward.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub enum Layer {
     Conv(Conv2d),

@@ -1,6 +1,6 @@
 //! The LGAA training task: frozen priors → Wrapper/Switcher → Gaussian decoder → 2DGS render of
-//! all 8 views → the paper's losses (ARCHITECTURE §6): RGB and albedo `λ_mse·MSE + λ_ssim·SSIM-loss
-//! + λ_lpips·LPIPS`, alpha BCE, metallic/roughness MSE, depth distortion (a large weight for the
+//! all 8 views → the paper's losses (ARCHITECTURE §6): RGB and albedo `λ_mse·MSE + λ_ssim·SSIM-loss +
+//! λ_lpips·LPIPS`, alpha BCE, metallic/roughness MSE, depth distortion (a large weight for the
 //! first epochs, then a small one) and normal consistency.
 //!
 //! Conventions. Rendered albedo has no background (the renderer applies it to colour only), so it is
@@ -755,7 +755,7 @@ impl LgaaTask {
         .to_device(dev)?;
         let cams: Vec<Vec<Camera>> = batch
             .iter()
-            .map(|s| s.views.iter().map(|v| v.camera.clone()).collect())
+            .map(|s| s.views.iter().map(|v| v.camera).collect())
             .collect();
         let pc: Vec<f32> = cams
             .iter()

@@ -390,7 +390,7 @@ pub fn prep_instance(
         } else {
             let (pass, chunk) = (step / passes, step % passes);
             if chunk == 0 {
-                order = lgaa_data::dataset::epoch_order(n, 0x5ad1_e9, pass as u64);
+                order = lgaa_data::dataset::epoch_order(n, 0x005a_d1e9, pass as u64);
             }
             let part: Vec<u32> = order[chunk * batch..((chunk + 1) * batch).min(n)]
                 .iter()

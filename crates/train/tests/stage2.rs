@@ -113,7 +113,7 @@ fn stage_two_shares_the_recovery_conventions_and_trains() {
             .sub(
                 &bg.broadcast_mul(&inv)
                     .unwrap()
-                    .broadcast_to(&t(Buffer::Albedo).shape().to_vec())
+                    .broadcast_to(t(Buffer::Albedo).shape())
                     .unwrap(),
             )
             .unwrap();

@@ -320,7 +320,9 @@ fn adamw_and_clipping_on_wgpu_match_the_cpu_loop() {
         .enumerate()
         .map(|(i, s)| Tensor::randn(10 + i as u64, 0.0, 1.0, s, DType::F32, &Device::Cpu).unwrap())
         .collect();
-    let mut runs: Vec<(Vec<(String, Var)>, AdamW, Device)> = [Device::Cpu, dev.clone()]
+    // Per device: the named parameters, their optimizer and the device.
+    type Run = (Vec<(String, Var)>, AdamW, Device);
+    let mut runs: Vec<Run> = [Device::Cpu, dev.clone()]
         .into_iter()
         .map(|d| {
             let p = init

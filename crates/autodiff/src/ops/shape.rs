@@ -97,10 +97,10 @@ impl Var {
         let y = Tensor::cat(&ts, dim)?;
         let sizes: Vec<usize> = vars.iter().map(|v| v.shape()[dim]).collect();
         Ok(Var::from_op("cat", y, vars, move |g| {
-            Ok(g.split(&sizes, dim)?
+            g.split(&sizes, dim)?
                 .into_iter()
                 .map(|p| p.contiguous().map(Some))
-                .collect::<Result<_>>()?)
+                .collect::<Result<_>>()
         }))
     }
 

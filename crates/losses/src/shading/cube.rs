@@ -326,6 +326,10 @@ impl Kernel {
     }
 }
 
+/// A source tile of the prefilter: face, rows r0..=r1, cols c0..=c1, centre direction, angular
+/// radius.
+type SourceTile = (usize, usize, usize, usize, usize, [f64; 3], f64);
+
 /// A normalised spherical convolution on an `S`-texel cube, a fixed linear map of the texels:
 /// `out_i = Σ_j k(n_i·l_j)·Ω_j·x_j / W_i` with `W_i = Σ_j k(n_i·l_j)·Ω_j` (texel-centre directions `n`,
 /// `l`, solid angles `Ω`). Normalising by the discrete weight sum makes a uniform map a fixed point.
@@ -335,8 +339,7 @@ pub struct SphericalFilter {
     size: usize,
     kernel: Kernel,
     table: TexelTable,
-    /// Source tiles: face, rows r0..=r1, cols c0..=c1, centre direction, angular radius.
-    tiles: Vec<(usize, usize, usize, usize, usize, [f64; 3], f64)>,
+    tiles: Vec<SourceTile>,
     theta_cut: f64,
     wsum: Vec<f64>,
     /// The non-zero kernel values `k(n_i·l_j)` by row `i` (CSR), when cached. The kernel is
@@ -362,7 +365,7 @@ impl SphericalFilter {
     /// are skipped: with `cos²θh = (1 − q)/(1 + (α² − 1)q)` at `q = cutoff`, texels need
     /// `n·l ≥ max(cos 2θh, 0)` (and `n·l > 0`). nvdiffrec uses the same 0.99 cutoff.
     pub fn ggx(size: usize, roughness: f64, cutoff: f64) -> Result<SphericalFilter> {
-        if !(roughness > 0.0 && roughness <= 1.0) || !(cutoff > 0.0 && cutoff < 1.0) {
+        if !(roughness > 0.0 && roughness <= 1.0 && cutoff > 0.0 && cutoff < 1.0) {
             return Err(Error::arg(
                 "prefilter_ggx",
                 format!("roughness {roughness} must be in (0, 1], cutoff {cutoff} in (0, 1)"),

@@ -135,6 +135,8 @@ impl Tensor {
         let nb: usize = batch.iter().product();
         let mut out_shape = batch.clone();
         out_shape.extend([m, n]);
+        // Each operand travels with its broadcast layout; bundling them would only rename them.
+        #[allow(clippy::too_many_arguments)]
         fn run<T: GemmElem>(
             a: &Tensor,
             la: &crate::Layout,

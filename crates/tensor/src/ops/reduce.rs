@@ -125,11 +125,11 @@ impl Tensor {
             shape: &[usize],
         ) -> Result<Tensor> {
             let s = t.cpu_data::<T>("reduce")?;
-            let rows = if len == 0 {
-                crate::layout::numel(shape)
-            } else {
-                s.len() / len
-            };
+            // An empty reduced axis still gives one (zero) value per output element.
+            let rows = s
+                .len()
+                .checked_div(len)
+                .unwrap_or_else(|| crate::layout::numel(shape));
             let v: Vec<T> = if len == 0 {
                 vec![T::zero(); rows]
             } else {
