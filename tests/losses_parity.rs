@@ -21,8 +21,11 @@ fn losses_match_torch_and_kornia() {
     let st = safetensors::load(fixtures_dir().join("losses.safetensors"))
         .expect("run tests/reference/losses_reference.py");
     let cases: Value = serde_json::from_str(&st.metadata["cases"]).unwrap();
+    let cases = cases.as_array().unwrap();
+    // As many as tests/reference/losses_reference.py writes: a fixture that lost cases fails.
+    assert_eq!(cases.len(), 11, "losses.safetensors cases");
     let mut failures = vec![];
-    for c in cases.as_array().unwrap() {
+    for c in cases {
         let name = c["name"].as_str().unwrap();
         let get = |k: &str| st.get(&format!("{name}/{k}")).unwrap().clone();
         let (x, y) = (Var::param(get("in0")), Var::param(get("in1")));
@@ -53,7 +56,8 @@ fn losses_match_torch_and_kornia() {
         for (i, v) in [&x, &y].into_iter().enumerate() {
             failures.extend(compare(
                 &format!("{name} grad{i}"),
-                g.get(v).unwrap(),
+                g.get(v)
+                    .unwrap_or_else(|| panic!("{name}: no gradient for input {i}")),
                 &get(&format!("grad{i}")),
                 tol,
             ));

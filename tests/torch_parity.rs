@@ -205,8 +205,10 @@ fn tolerance(op: &str, dtype: &str) -> f64 {
     }
 }
 
-/// Checks every case of one fixture family; returns the failures.
-fn check_family(family: &str) -> Vec<String> {
+/// Checks every case of one fixture family; returns the failures. `expected` is the number of cases
+/// `tests/reference/ops_reference.py` writes for the family: a fixture that lost cases (or a
+/// metadata list the loop misreads) fails instead of passing on what is left.
+fn check_family(family: &str, expected: usize) -> Vec<String> {
     let path = fixtures_dir().join(format!("ops_{family}.safetensors"));
     let st = safetensors::load(&path)
         .unwrap_or_else(|e| panic!("{e} (run tests/reference/ops_reference.py)"));
@@ -254,24 +256,34 @@ fn check_family(family: &str) -> Vec<String> {
             let up = Var::constant(st.get(&format!("{name}/up")).unwrap().clone());
             let loss = out.mul(&up).and_then(|l| l.sum_all()).unwrap();
             let g = loss.backward().unwrap();
-            for (i, x) in xs.iter().enumerate() {
-                if let Ok(expect) = st.get(&format!("{name}/grad{i}")) {
-                    match g.get(x) {
-                        Some(ours) => {
-                            failures.extend(compare(&format!("{name} grad{i}"), ours, expect, tol))
-                        }
-                        None => failures.push(format!("{name}: no gradient for input {i}")),
+            // Every input we differentiate has torch's gradient in the fixture (zeros where torch
+            // had none), and ours.
+            for (i, x) in xs.iter().enumerate().filter(|(_, x)| x.is_param()) {
+                let Ok(expect) = st.get(&format!("{name}/grad{i}")) else {
+                    failures.push(format!("{name}: the fixture has no grad{i}"));
+                    continue;
+                };
+                match g.get(x) {
+                    Some(ours) => {
+                        failures.extend(compare(&format!("{name} grad{i}"), ours, expect, tol))
                     }
+                    None => failures.push(format!("{name}: no gradient for input {i}")),
                 }
             }
         }
     }
     println!("{family}: {n} cases checked, {} failures", failures.len());
+    let listed = cases.as_array().map_or(0, Vec::len);
+    if listed != expected {
+        failures.push(format!(
+            "{family}: the fixture lists {listed} cases, ops_reference.py writes {expected}"
+        ));
+    }
     failures
 }
 
-fn assert_family(family: &str) {
-    let f = check_family(family);
+fn assert_family(family: &str, expected: usize) {
+    let f = check_family(family, expected);
     assert!(
         f.is_empty(),
         "{} {family} cases differ from torch:\n{}",
@@ -282,30 +294,30 @@ fn assert_family(family: &str) {
 
 #[test]
 fn elementwise_ops_match_torch() {
-    assert_family("elementwise");
+    assert_family("elementwise", 70);
 }
 
 #[test]
 fn reductions_and_softmax_match_torch() {
-    assert_family("reduce");
+    assert_family("reduce", 113);
 }
 
 #[test]
 fn matmul_matches_torch() {
-    assert_family("matmul");
+    assert_family("matmul", 9);
 }
 
 #[test]
 fn shape_and_index_ops_match_torch() {
-    assert_family("shape");
+    assert_family("shape", 10);
 }
 
 #[test]
 fn conv_pool_resample_pad_match_torch() {
-    assert_family("conv");
+    assert_family("conv", 33);
 }
 
 #[test]
 fn norms_and_attention_match_torch() {
-    assert_family("norm");
+    assert_family("norm", 14);
 }

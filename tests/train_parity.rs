@@ -12,8 +12,11 @@ fn adamw_and_clipping_match_torch_step_for_step() {
     let st = safetensors::load(fixtures_dir().join("train.safetensors"))
         .expect("run tests/reference/train_reference.py");
     let cases: Value = serde_json::from_str(&st.metadata["cases"]).unwrap();
+    let cases = cases.as_array().unwrap();
+    // As many as tests/reference/train_reference.py writes: a fixture that lost cases fails.
+    assert_eq!(cases.len(), 4, "train.safetensors cases");
     let mut failures = vec![];
-    for c in cases.as_array().unwrap() {
+    for c in cases {
         let name = c["name"].as_str().unwrap();
         let get = |k: &str| st.get(&format!("{name}/{k}")).unwrap().clone();
         let mut params: Vec<(String, Var)> = (0..2)
