@@ -99,7 +99,13 @@ fn gradients_reach_every_zero_conv_and_no_frozen_weight() {
         );
     }
     // Independent check of one: Y' = … + ZC(Y) with ZC a 1×1 conv, so
-    // dL/dW[o, i] = Σ_{n,h,w} up[n, o, h, w] · Y[n, i, h, w] for the last block.
+    // dL/dW[o, i] = Σ_{n,h,w} up[n, o, h, w] · Y[n, i, h, w] for the last block, summed here in
+    // f64 from the same f32 values. Our f32 sum of those K products may take any order (gemm's
+    // blocking depends on the CPU's vector width and caches), and for every order the rounding
+    // error is at most γ_K·Σ|products| with γ_K = K·u/(1 − K·u), u = 2⁻²⁴. So that is the bound:
+    // it holds on any CPU, unlike an error relative to the sum itself, which is ill-conditioned
+    // where the products cancel (an AVX2 machine measured 1.2e-4 of |sum| + 1e-2 at one element).
+    // A wrong gradient (a dropped batch, a transposed weight) misses it by orders of magnitude.
     let wb = s.wrapper.output_blocks.last().unwrap();
     let y = s
         .prior
@@ -117,26 +123,38 @@ fn gradients_reach_every_zero_conv_and_no_frozen_weight() {
         .unwrap()
         .to_vec::<f64>()
         .unwrap();
-    let mut worst = (0.0f64, 0usize);
+    let k = (n * hw) as f64;
+    let unit = f64::from(f32::EPSILON) / 2.0;
+    let gamma = k * unit / (1.0 - k * unit);
+    // The worst element as a share of its bound (≤ 1 passes).
+    let mut worst = (0.0f64, 0usize, 0.0f64, 0.0f64);
     for o in 0..c {
         for i in 0..c {
-            let mut want = 0.0;
+            let (mut want, mut abs) = (0.0, 0.0);
             for b in 0..n {
                 for p in 0..hw {
-                    want += u[(b * c + o) * hw + p] * y[(b * c + i) * hw + p];
+                    let t = u[(b * c + o) * hw + p] * y[(b * c + i) * hw + p];
+                    want += t;
+                    abs += t.abs();
                 }
             }
-            let e = (got[o * c + i] - want).abs() / (want.abs() + 1e-2);
-            if e > worst.0 {
-                worst = (e, o * c + i);
+            let share = (got[o * c + i] - want).abs() / (gamma * abs).max(f64::MIN_POSITIVE);
+            if !(share <= worst.0) {
+                worst = (share, o * c + i, got[o * c + i], want);
             }
         }
     }
+    println!(
+        "zc_out weight gradient: worst error {:.3} of the f32 summation bound (K = {k})",
+        worst.0
+    );
     assert!(
-        worst.0 < 1e-4,
-        "zc_out weight gradient: worst relative error {:.3e} at {}",
-        worst.0,
-        worst.1
+        worst.0 <= 1.0,
+        "zc_out weight gradient at {}: {} vs {} (f64), {:.3}× the f32 summation bound",
+        worst.1,
+        worst.2,
+        worst.3,
+        worst.0
     );
 }
 
