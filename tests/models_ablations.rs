@@ -6,7 +6,7 @@
 
 use lgaa_autodiff::Var;
 use lgaa_models::layers::pixel_shuffle;
-use lgaa_models::lgaa::{GEOMETRY_PRIOR_PREFIX, SPLAT_CHANNELS};
+use lgaa_models::lgaa::{Conditioning, GEOMETRY_PRIOR_PREFIX, SPLAT_CHANNELS};
 use lgaa_models::{DecoderMode, LgaaConfig, LgaaModel, ParamStore, Splats, WrapperMode};
 use lgaa_tensor::{DType, Device, Tensor};
 
@@ -245,19 +245,48 @@ fn without_wrapper_cloned_trainable_blocks_start_as_the_prior() {
             .unwrap()
     );
     assert!(store.get(clone).unwrap().is_param());
-    // Gradients reach every clone (f64, as the loss weights), never the frozen prior.
+    // Gradients reach every clone (f64, as the loss weights), never the frozen prior. The IDArb
+    // branch gets a two-token context per domain: with the default (one zero token) its
+    // cross-attention keys and values are zero, and the attention's and its norm's gradients are
+    // exactly zero, which would hide a cut path there.
     let s64 = f64_store(6);
     let m64 = LgaaModel::new(&cfg, &s64).unwrap();
-    let g = loss(&forward(&m64, &inputs(&cfg, DType::F64)))
-        .backward()
-        .unwrap();
+    let x64 = inputs(&cfg, DType::F64);
+    let cond = Conditioning {
+        domain_context: Some(
+            Tensor::randn(
+                7,
+                0.0,
+                1.0,
+                &[cfg.appearance_domains(), 2, cfg.appearance.context_dim],
+                DType::F64,
+                &Device::Cpu,
+            )
+            .unwrap(),
+        ),
+        ..Conditioning::text(&x64.context)
+    };
+    let g = loss(
+        &m64.forward(&x64.images, &x64.cameras, 400, 5, &cond)
+            .unwrap(),
+    )
+    .backward()
+    .unwrap();
     for (name, v) in m64.trainable() {
         let gv = g
             .get(&v)
             .unwrap_or_else(|| panic!("no gradient for {name}"))
             .to_vec_f64()
             .unwrap();
-        assert!(gv.iter().all(|x| x.is_finite()), "{name}");
+        assert!(
+            gv.iter().all(|x| x.is_finite()),
+            "{name}: non-finite gradient"
+        );
+        // Reaching a clone means moving it: an all-zero gradient is a path that is cut.
+        assert!(
+            gv.iter().any(|x| *x != 0.0),
+            "{name}: the gradient is all zeros"
+        );
     }
     assert_eq!(
         g.len(),

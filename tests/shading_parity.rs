@@ -134,10 +134,12 @@ fn lut_error(lut: &BrdfLut, st: &safetensors::SafeTensors) -> (f64, usize) {
     worst
 }
 
+/// The generator itself (not `BrdfLut::global()`, which may read a table cached on disk by an earlier
+/// run) against the reference's quadrature.
 #[test]
 fn brdf_lut_matches_quadrature() {
     let st = fixture();
-    let (e, i) = lut_error(&BrdfLut::global(), &st);
+    let (e, i) = lut_error(&BrdfLut::generate(LUT_SAMPLES), &st);
     eprintln!(
         "LUT ({LUT_SAMPLES} Hammersley samples): worst |error| {e:.3e} at row {} col {}",
         i / LUT_SIZE,
@@ -149,6 +151,25 @@ fn brdf_lut_matches_quadrature() {
         i / LUT_SIZE,
         i % LUT_SIZE
     );
+}
+
+/// The table every user gets (`BrdfLut::global()`: the disk cache when present, else generated and
+/// cached) is the generator's, bit for bit: a cache written by another version of the generator
+/// under the same name would fail here.
+#[test]
+fn brdf_lut_global_table_is_the_generators() {
+    let fresh = BrdfLut::generate(LUT_SAMPLES);
+    let global = BrdfLut::global();
+    let i =
+        (0..LUT_SIZE * LUT_SIZE * 2).find(|&i| fresh.data[i].to_bits() != global.data[i].to_bits());
+    if let Some(i) = i {
+        panic!(
+            "{}: element {i} is {} but the generator gives {}",
+            BrdfLut::cache_path().display(),
+            global.data[i],
+            fresh.data[i]
+        );
+    }
 }
 
 fn var(st: &safetensors::SafeTensors, k: &str) -> Var {

@@ -156,7 +156,17 @@ fn check_finite_grads(label: &str, v: &[Var], cams: &[Camera]) {
         "background",
     ];
     for (k, var) in v.iter().enumerate() {
-        let Some(gt) = g.get(var) else { continue };
+        // Every input reaches the loss, so each has a gradient; only an empty one (no splats, no
+        // feature channels) may have none.
+        let Some(gt) = g.get(var) else {
+            assert_eq!(
+                var.value().numel(),
+                0,
+                "{label}: no gradient for {}",
+                names[k]
+            );
+            continue;
+        };
         let vals = gt.to_vec_f64().unwrap();
         if let Some(i) = vals.iter().position(|x| !x.is_finite()) {
             panic!(
