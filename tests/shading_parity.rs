@@ -134,10 +134,12 @@ fn lut_error(lut: &BrdfLut, st: &safetensors::SafeTensors) -> (f64, usize) {
     worst
 }
 
+/// The generator itself (not `BrdfLut::global()`, which may read a table cached on disk by an earlier
+/// run) against the reference's quadrature.
 #[test]
 fn brdf_lut_matches_quadrature() {
     let st = fixture();
-    let (e, i) = lut_error(&BrdfLut::global(), &st);
+    let (e, i) = lut_error(&BrdfLut::generate(LUT_SAMPLES), &st);
     eprintln!(
         "LUT ({LUT_SAMPLES} Hammersley samples): worst |error| {e:.3e} at row {} col {}",
         i / LUT_SIZE,
@@ -149,6 +151,25 @@ fn brdf_lut_matches_quadrature() {
         i / LUT_SIZE,
         i % LUT_SIZE
     );
+}
+
+/// The table every user gets (`BrdfLut::global()`: the disk cache when present, else generated and
+/// cached) is the generator's, bit for bit: a cache written by another version of the generator
+/// under the same name would fail here.
+#[test]
+fn brdf_lut_global_table_is_the_generators() {
+    let fresh = BrdfLut::generate(LUT_SAMPLES);
+    let global = BrdfLut::global();
+    let i =
+        (0..LUT_SIZE * LUT_SIZE * 2).find(|&i| fresh.data[i].to_bits() != global.data[i].to_bits());
+    if let Some(i) = i {
+        panic!(
+            "{}: element {i} is {} but the generator gives {}",
+            BrdfLut::cache_path().display(),
+            global.data[i],
+            fresh.data[i]
+        );
+    }
 }
 
 fn var(st: &safetensors::SafeTensors, k: &str) -> Var {
@@ -631,9 +652,19 @@ fn srgb_transfer_functions_invert_each_other_and_have_correct_gradients() {
     use lgaa_losses::shading::{srgb_decode, srgb_encode};
     // Away from the kinks (0.0031308 encoded side, 0.04045 decoded side) and the clamps.
     let x = Tensor::from_vec(vec![0.001, 0.002, 0.01, 0.2, 0.5, 0.93], &[1, 1, 2, 3]).unwrap();
-    let enc = gradcheck(|v: &[Var]| srgb_encode(&v[0]), &[x.clone()], 1e-7).unwrap();
+    let enc = gradcheck(
+        |v: &[Var]| srgb_encode(&v[0]),
+        std::slice::from_ref(&x),
+        1e-7,
+    )
+    .unwrap();
     assert!(enc.worst_error < 1e-6, "{enc}");
-    let dec = gradcheck(|v: &[Var]| srgb_decode(&v[0]), &[x.clone()], 1e-7).unwrap();
+    let dec = gradcheck(
+        |v: &[Var]| srgb_decode(&v[0]),
+        std::slice::from_ref(&x),
+        1e-7,
+    )
+    .unwrap();
     assert!(dec.worst_error < 1e-6, "{dec}");
     let round = srgb_decode(&srgb_encode(&Var::constant(x.clone())).unwrap()).unwrap();
     for (a, b) in round
