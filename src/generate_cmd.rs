@@ -176,8 +176,12 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, String> {
         let list = lgaa_train::CheckpointStore::new(&root, 1)
             .list()
             .map_err(|e| e.to_string())?;
-        if let Some((_, dir)) = list.last() {
-            return Ok(dir.clone());
+        // The newest checkpoint that loads and is consistent, as `lgaa-train --resume auto` picks.
+        for (_, dir) in list.iter().rev() {
+            match lgaa_train::CheckpointStore::load(dir) {
+                Ok(_) => return Ok(dir.clone()),
+                Err(e) => eprintln!("lgaa generate: skipping {}: {e}", dir.display()),
+            }
         }
     }
     Err(format!(

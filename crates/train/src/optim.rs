@@ -283,7 +283,7 @@ fn clip_grad_norm_engine(
     for (name, p) in params {
         if let Some(g) = grads.get(p) {
             same_device("clip_grad_norm", name, p.value(), g)?;
-            let s = g.mul(&g)?.sum_all()?;
+            let s = g.mul(g)?.sum_all()?;
             sum = Some(match sum {
                 Some(t) => t.add(&s)?,
                 None => s,
