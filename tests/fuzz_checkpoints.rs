@@ -57,6 +57,8 @@ fn rezip(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
 
 /// Overwrites the argument of an integer opcode (BININT, BININT1, BININT2, LONG1 of 8 bytes):
 /// the storage sizes, offsets, shapes and strides of the tensors.
+// `&mut Vec`: the signature of `fuzz::Structured`, which other edits need to resize.
+#[allow(clippy::ptr_arg)]
 fn huge_int(rng: &mut Rng, p: &mut Vec<u8>) -> Option<String> {
     let ops: Vec<usize> = (0..p.len().saturating_sub(9))
         .filter(|&i| matches!(p[i], b'J' | b'K' | b'M') || (p[i] == 0x8a && p[i + 1] == 8))

@@ -34,14 +34,67 @@ const CFG: ViewConfig = ViewConfig {
     mr_srgb: false,
 };
 
-/// Overwrites a PNG `IHDR` width or height (or an EXR `dataWindow` bound) with a huge value.
-fn huge_image_size(rng: &mut Rng, data: &mut Vec<u8>) -> Option<String> {
-    if let Some(at) = data.windows(4).position(|w| w == b"IHDR") {
-        let field = at + 4 + 4 * rng.below(2);
-        let v = *rng.pick(HUGE) as u32;
-        data.get_mut(field..field + 4)?
-            .copy_from_slice(&v.to_be_bytes());
-        return Some(format!("PNG IHDR field at byte {field} = {v}"));
+/// CRC-32 (IEEE), as PNG chunks carry it.
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut c = !0u32;
+    for &b in bytes {
+        c ^= b as u32;
+        for _ in 0..8 {
+            c = if c & 1 != 0 {
+                (c >> 1) ^ 0xEDB8_8320
+            } else {
+                c >> 1
+            };
+        }
+    }
+    !c
+}
+
+/// `(offset of the chunk type, data length)` of every PNG chunk that lies within the file.
+fn png_chunks(data: &[u8]) -> Vec<(usize, usize)> {
+    let mut out = vec![];
+    let mut at = 8;
+    while let Some(len) = data.get(at..at + 4) {
+        let len = u32::from_be_bytes(len.try_into().unwrap()) as usize;
+        if at + 12 + len > data.len() {
+            break;
+        }
+        out.push((at + 4, len));
+        at += 12 + len;
+    }
+    out
+}
+
+/// Edits a PNG chunk and fixes its CRC, so the decoder (not the checksum) meets the edit: the
+/// `IHDR` width or height set huge or zero, or a bit of any chunk's data flipped. For EXR,
+/// overwrites a `dataWindow` bound.
+// `&mut Vec`: the signature of `fuzz::Structured`, which other edits need to resize.
+#[allow(clippy::ptr_arg)]
+fn image_header_edit(rng: &mut Rng, data: &mut Vec<u8>) -> Option<String> {
+    if data.starts_with(b"\x89PNG") {
+        let chunks = png_chunks(data);
+        if chunks.is_empty() {
+            return None;
+        }
+        let (t, len) = *rng.pick(&chunks);
+        let what = if &data[t..t + 4] == b"IHDR" && rng.below(2) == 0 {
+            let field = t + 4 + 4 * rng.below(2);
+            let v = *rng.pick(HUGE) as u32;
+            data[field..field + 4].copy_from_slice(&v.to_be_bytes());
+            format!("IHDR field at byte {field} = {v} (CRC fixed)")
+        } else if len > 0 {
+            let at = t + 4 + rng.below(len);
+            data[at] ^= 1 << rng.below(8);
+            format!(
+                "bit flip at byte {at} in chunk {} (CRC fixed)",
+                String::from_utf8_lossy(&data[t..t + 4])
+            )
+        } else {
+            return None;
+        };
+        let crc = crc32(&data[t..t + 4 + len]);
+        data[t + 4 + len..t + 8 + len].copy_from_slice(&crc.to_be_bytes());
+        return Some(what);
     }
     let at = data.windows(10).position(|w| w == b"dataWindow")?;
     // name\0 "box2i"\0 size(4) then xMin yMin xMax yMax (i32 each)
@@ -50,6 +103,20 @@ fn huge_image_size(rng: &mut Rng, data: &mut Vec<u8>) -> Option<String> {
     data.get_mut(field..field + 4)?
         .copy_from_slice(&v.to_le_bytes());
     Some(format!("EXR dataWindow field at byte {field} = {v}"))
+}
+
+#[test]
+fn png_chunk_crc_matches_the_encoder() {
+    // Every chunk the png encoder wrote verifies with this CRC, so edits that fix it are valid.
+    let dir = ScratchDir::new("fuzz-crc");
+    let id = synth(dir.path());
+    let png = std::fs::read(dir.path().join(&id).join(view_file(0, ".png"))).unwrap();
+    let chunks = png_chunks(&png);
+    assert!(chunks.len() >= 3);
+    for (t, len) in chunks {
+        let want = u32::from_be_bytes(png[t + 4 + len..t + 8 + len].try_into().unwrap());
+        assert_eq!(crc32(&png[t..t + 4 + len]), want);
+    }
 }
 
 /// Mutates one view file in place and reads the view back.
@@ -66,7 +133,7 @@ fn view_campaign(suffix: &str, format: &'static str, cases: usize, min_rejected:
     let mut c = Campaign::new(format, seeds.clone());
     c.cases = cases;
     c.focus = 64;
-    c.structured = vec![&huge_image_size];
+    c.structured = vec![&image_header_edit];
     let mut case = 0;
     let r = c.run(min_rejected, |bytes| {
         // The campaign cycles through the seeds: case k mutates the file of views[k % 2].
@@ -158,7 +225,7 @@ fn mutated_environment_maps_are_rejected_without_panics() {
     let mut c = Campaign::new("environment map", seeds);
     c.cases = 2000;
     c.focus = 128;
-    c.structured = vec![&huge_image_size];
+    c.structured = vec![&image_header_edit];
     let r = c.run(0.2, |bytes| {
         std::fs::write(&env, bytes).unwrap();
         let r = LatLong::load(&env);

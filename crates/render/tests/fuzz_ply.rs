@@ -118,3 +118,35 @@ fn a_header_claiming_a_trillion_vertices_is_an_error_not_an_allocation() {
         "{e}"
     );
 }
+
+/// Run only as a child of the test below: a "reader" that allocates from a header size.
+#[test]
+#[ignore = "aborts the process by design; run by allocation_guard_aborts_with_the_case_named"]
+fn oversized_allocation_child() {
+    let c = Campaign::new("guard", vec![b"ply\n".to_vec()]);
+    c.run(0.0, |b| {
+        let v = vec![1u8; (1usize << 40) + b.len()];
+        v[7] == 0
+    });
+}
+
+/// The counting allocator really stops an allocation sized by a header (which would otherwise be
+/// an out-of-memory abort that `catch_unwind` cannot catch) and names the format and case.
+#[test]
+fn allocation_guard_aborts_with_the_case_named() {
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--ignored",
+            "--exact",
+            "oversized_allocation_child",
+            "--test-threads=1",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the child survived: {err}");
+    assert!(
+        err.contains("fuzz guard case 0: one allocation of") && err.contains("exceeds the bound"),
+        "{err}"
+    );
+}

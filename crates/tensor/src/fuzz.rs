@@ -17,6 +17,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::fmt;
+use std::io::Write;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 
@@ -406,7 +407,10 @@ fn over_limit(size: usize) -> bool {
     LIMIT.with(|l| l.set(0)); // the message below must not trip the limit again
     let fmt = FORMAT.with(|f| f.get());
     let case = CASE.with(|c| c.get());
-    eprintln!(
+    // Straight to the stream, not `eprintln!`: the test harness captures that, and the capture
+    // is lost when the process aborts a moment later.
+    let _ = writeln!(
+        std::io::stderr(),
         "fuzz {fmt} case {case}: one allocation of {size} bytes exceeds the bound of {limit} \
          bytes for this input (a size taken from the file unchecked)"
     );
