@@ -83,8 +83,7 @@ fn host_only_ops_refuse_device_tensors_instead_of_moving_them() {
     let cube = Tensor::rand(4, 0.0, 1.0, &[6, 4, 4, 3], DType::F32, &Device::Cpu).unwrap();
     assert!(filter_cube(&f, &Var::constant(cube.clone())).is_ok());
     let e = filter_cube(&f, &Var::constant(cube.to_device(&dev).unwrap()))
-        .err()
-        .expect("refused")
+        .expect_err("refused")
         .to_string();
     assert!(e.contains("filter_cube") && e.contains("to_device"), "{e}");
     // where / scatter_add with a mask, index or source on the other device.

@@ -37,16 +37,14 @@ fn random_or_unsourced_weights_are_refused_outside_benchmarks() {
     let random = write("random.safetensors", Some("random (benchmark only)"));
     let unsourced = write("unsourced.safetensors", None);
     let e = Lpips::load(&random, Trunk::AlexNet)
-        .err()
-        .expect("refused")
+        .expect_err("refused")
         .to_string();
     assert!(
         e.contains("random.safetensors") && e.contains("randomly drawn"),
         "{e}"
     );
     let e = Lpips::load(&unsourced, Trunk::AlexNet)
-        .err()
-        .expect("refused")
+        .expect_err("refused")
         .to_string();
     assert!(
         e.contains("unsourced.safetensors") && e.contains("source"),

@@ -434,10 +434,10 @@ fn inconsistent_optimizer_moments_are_refused_by_name() {
     }
     let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, v)| (k.as_str(), v)).collect();
     lgaa_tensor::safetensors::save(&optim, &refs, &st.metadata).unwrap();
-    let e = lgaa_train::CheckpointStore::load(&newest)
-        .err()
-        .expect("refused")
-        .to_string();
+    let Err(e) = lgaa_train::CheckpointStore::load(&newest) else {
+        panic!("an inconsistent checkpoint loaded");
+    };
+    let e = e.to_string();
     assert!(
         e.contains("optim.safetensors") && e.contains("m.w2") && e.contains("[2, 16]"),
         "{e}"
