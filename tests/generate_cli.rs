@@ -258,11 +258,19 @@ fn bad_checkpoints_are_reported_by_name() {
     // A checkpoint with one parameter missing.
     let cut = b.join("cut-checkpoint");
     std::fs::create_dir_all(&cut).unwrap();
-    for f in ["optim.safetensors", "state.json"] {
-        std::fs::copy(ck.join(f), cut.join(f)).unwrap();
-    }
+    std::fs::copy(ck.join("state.json"), cut.join("state.json")).unwrap();
     let st = lgaa_tensor::safetensors::load(ck.join("params.safetensors")).unwrap();
     let dropped = st.tensors.keys().next().unwrap().clone();
+    // Its optimizer moments go too, so the checkpoint is consistent and the model build is what
+    // notices the missing parameter.
+    let ot = lgaa_tensor::safetensors::load(ck.join("optim.safetensors")).unwrap();
+    let moments: Vec<(&str, &lgaa_tensor::Tensor)> = ot
+        .tensors
+        .iter()
+        .filter(|(k, _)| **k != format!("m.{dropped}") && **k != format!("v.{dropped}"))
+        .map(|(k, v)| (k.as_str(), v))
+        .collect();
+    lgaa_tensor::safetensors::save(cut.join("optim.safetensors"), &moments, &ot.metadata).unwrap();
     let kept: Vec<(&str, &lgaa_tensor::Tensor)> = st
         .tensors
         .iter()
