@@ -36,6 +36,7 @@ import sys
 
 import numpy as np
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 
 torch.set_num_threads(1)
 torch.use_deterministic_algorithms(True)

@@ -23,6 +23,7 @@ import math
 import os
 
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 from diffusers import AutoencoderKL, UNet2DConditionModel
 from safetensors.torch import save_file
 

@@ -39,6 +39,7 @@ import os
 
 import numpy as np
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 from safetensors.torch import save_file
 
 torch.set_num_threads(1)

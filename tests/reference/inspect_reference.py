@@ -18,6 +18,7 @@ import argparse
 import os
 
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 
 
 def main():

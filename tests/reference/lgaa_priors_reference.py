@@ -28,6 +28,7 @@ import os
 import sys
 
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 import torch.nn.functional as F
 from safetensors.torch import save_file
 

@@ -14,6 +14,7 @@ import os
 import kornia
 import numpy as np
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 import torch.nn.functional as F
 from safetensors.torch import save_file
 from skimage.metrics import structural_similarity

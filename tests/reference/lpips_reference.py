@@ -16,6 +16,7 @@ import os
 import lpips
 import numpy as np
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 from safetensors.torch import load_file, save_file
 from skimage.io import imread
 

@@ -39,6 +39,7 @@ import math
 import os
 
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 import torch.nn.functional as F
 from safetensors.torch import save_file
 

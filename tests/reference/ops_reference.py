@@ -16,6 +16,7 @@ import json
 import os
 
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 import torch.nn.functional as F
 from safetensors.torch import save_file
 
@@ -34,15 +35,25 @@ class Family:
         permutation p such that the stored tensor s satisfies input = s.permute(p)."""
         assert name not in {c["name"] for c in self.cases}, name
         views = views or [None] * len(inputs)
-        leaves = []
+        # Narrow cases take inputs rounded to their dtype but compute in float64 and round the
+        # output and gradients once: torch's own float32 kernels sum in an order that depends on
+        # the CPU's vector width (AVX-512, AVX2, NEON, none), which moves ill-conditioned elements
+        # (a softmax gradient's cancelling terms) by more than the Rust tests allow. Rounded exact
+        # values are the same on every CPU, and closer to what each of those computes.
+        wide = dtype if dtype == torch.float64 else torch.float64
+        stored_inputs, leaves = [], []
         for x in inputs:
             if x.is_floating_point():
                 x = x.to(dtype).detach()
+                stored_inputs.append(x)
+                x = x.to(wide).detach()
                 x.requires_grad_(grad)
+            else:
+                stored_inputs.append(x)
             leaves.append(x)
         out = fn(*leaves)
         key = f"{name}/"
-        for i, (x, p) in enumerate(zip(leaves, views)):
+        for i, (x, p) in enumerate(zip(stored_inputs, views)):
             stored = x.detach()
             if p is not None:
                 inv = [0] * len(p)
@@ -51,16 +62,17 @@ class Family:
                 stored = stored.permute(inv)
                 assert torch.equal(stored.permute(p), x.detach())
             self.tensors[key + f"in{i}"] = stored.contiguous().clone()
-        self.tensors[key + "out"] = out.detach().contiguous().clone()
+        narrow = lambda t: t.to(dtype) if t.dtype == wide and dtype != wide else t
+        self.tensors[key + "out"] = narrow(out.detach()).contiguous().clone()
         has_grad = grad and out.is_floating_point() and any(x.requires_grad for x in leaves)
         if has_grad:
-            up = torch.randn(out.shape, dtype=out.dtype)
+            up = torch.randn(out.shape, dtype=narrow(out.detach()).dtype)
             self.tensors[key + "up"] = up
-            out.backward(up)
+            out.backward(up.to(out.dtype))
             for i, x in enumerate(leaves):
                 if x.is_floating_point() and x.requires_grad:
                     g = x.grad if x.grad is not None else torch.zeros_like(x)
-                    self.tensors[key + f"grad{i}"] = g.detach().contiguous().clone()
+                    self.tensors[key + f"grad{i}"] = narrow(g.detach()).contiguous().clone()
         self.cases.append({
             "name": name, "op": op, "args": args or {}, "dtype": str(dtype).replace("torch.", ""),
             "views": views, "grad": has_grad,

@@ -29,6 +29,7 @@ import sys
 
 import numpy as np
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 from plyfile import PlyData, PlyElement
 from safetensors.torch import save_file
 

@@ -11,6 +11,7 @@ import json
 import os
 
 import torch
+import portable_random  # noqa: F401  (CPU-independent random draws; before any draw)
 from safetensors.torch import save_file
 
 torch.manual_seed(3)
