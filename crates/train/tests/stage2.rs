@@ -138,8 +138,15 @@ fn stage_two_shares_the_recovery_conventions_and_trains() {
     let recovery_mse = 10f64.powf(-r.psnr / 10.0);
     println!("stage-2 loss on ground truth {exact:.3e}, recovery MSE {recovery_mse:.3e}");
     // The loss averages over all pixels (the background matches exactly), the recovery over the
-    // object: the loss is at most the recovery's error, plus 8-bit occlusion rounding.
-    assert!(exact <= recovery_mse + 1e-4, "{exact} vs {recovery_mse}");
+    // object, so the ground truth's loss is the recovery's error scaled by the object's share of
+    // the pixels (plus 8-bit occlusion rounding). Measured: 5.63e-6 against a recovery MSE of
+    // 2.74e-5, a ratio of 0.21; the bounds allow a factor of 2 either way, so a loss that ignores
+    // the recovered lighting (far above) or the object (far below) fails.
+    let ratio = exact / recovery_mse;
+    assert!(
+        (0.1..=0.42).contains(&ratio),
+        "stage-2 loss on ground truth {exact:.3e} is {ratio:.3} of the recovery MSE {recovery_mse:.3e} (measured 0.21)"
+    );
     let wrong = loss(&gbuffers(0.7));
     assert!(
         wrong > 10.0 * exact.max(1e-6),
