@@ -12,6 +12,7 @@
 
 #![cfg(feature = "wgpu")]
 
+use lgaa_tensor::wgpu::WgpuDevice;
 use lgaa_tensor::{DType, Device, Tensor};
 
 fn gpu() -> Device {
@@ -549,30 +550,41 @@ fn tensors_past_the_adapters_binding_limit_split_and_past_its_buffer_size_are_a_
     let d = gpu();
     let Device::Wgpu(wd) = &d else { unreachable!() };
     let (limit, max) = (wd.binding_limit(), wd.limits().max_buffer_size);
-    // The adapter's own limit (lavapipe: 128 MiB): the relu of a broadcast view, whose output is
-    // one element past it, runs in chunks; max and min (split too) see every element.
+    // An adapter whose limits are past 32-bit indexing or past what a test should allocate (a big
+    // GPU) runs both checks on a device opened with lavapipe's limits (128 MiB per binding, 2 GiB
+    // per buffer), so neither is skipped.
+    let fits = |l: u64, m: u64| l / 4 < u32::MAX as u64 && l <= 1 << 30 && m / 4 < u32::MAX as u64;
+    let d = if fits(limit, max) {
+        d.clone()
+    } else {
+        Device::Wgpu(
+            WgpuDevice::with_buffer_limits(128 << 20, 2 << 30)
+                .unwrap_or_else(|e| panic!("a device with lavapipe's limits: {e}")),
+        )
+    };
+    let Device::Wgpu(wd) = &d else { unreachable!() };
+    let (limit, max) = (wd.binding_limit(), wd.limits().max_buffer_size);
+    assert!(fits(limit, max), "limits {limit} / {max} bytes");
+    let on = |t: &Tensor| t.to_device(&d).unwrap();
+    // The binding limit: the relu of a broadcast view, whose output is one element past it, runs
+    // in chunks; max and min (split too) see every element.
     let n = (limit / 4 + 1) as usize;
-    if (n as u64) * 4 <= max && n <= u32::MAX as usize {
-        let x = up(&Tensor::from_vec(vec![2.5f32], &[1]).unwrap())
-            .broadcast_to(&[n])
-            .unwrap();
-        let y = x.relu().unwrap();
-        assert_eq!(y.shape(), [n]);
-        for r in [y.max(&[0], false).unwrap(), y.min(&[0], false).unwrap()] {
-            assert_eq!(
-                r.to_vec::<f32>().unwrap(),
-                [2.5],
-                "relu past the binding limit"
-            );
-        }
+    let x = on(&Tensor::from_vec(vec![2.5f32], &[1]).unwrap())
+        .broadcast_to(&[n])
+        .unwrap();
+    let y = x.relu().unwrap();
+    assert_eq!(y.shape(), [n]);
+    for r in [y.max(&[0], false).unwrap(), y.min(&[0], false).unwrap()] {
+        assert_eq!(
+            r.to_vec::<f32>().unwrap(),
+            [2.5],
+            "relu past the binding limit"
+        );
     }
+    drop(y);
     // A buffer past max_buffer_size cannot exist: the error names the op and the limit.
     let n = max / 4 + 1;
-    if n > u32::MAX as u64 {
-        // The adapter holds more than 32-bit indexing can address: nothing to test here.
-        return;
-    }
-    let x = up(&randn(2600, &[1])).broadcast_to(&[n as usize]).unwrap();
+    let x = on(&randn(2600, &[1])).broadcast_to(&[n as usize]).unwrap();
     let e = x.relu().unwrap_err().to_string();
     assert!(
         e.contains("relu")

@@ -237,7 +237,7 @@ impl WgpuDevice {
             })?),
             _ => None,
         };
-        WgpuDevice::open(binding, profile_from_env())
+        WgpuDevice::open(binding, None, profile_from_env())
     }
 
     /// Opens a new device (as [`WgpuDevice::new`]) whose `max_storage_buffer_binding_size` is at
@@ -245,16 +245,23 @@ impl WgpuDevice {
     /// bind it, so ops work on such tensors in chunks. Tests use it to run the chunked paths on
     /// small tensors.
     pub fn with_binding_limit(bytes: u64) -> Result<WgpuDevice> {
-        WgpuDevice::open(Some(bytes), profile_from_env())
+        WgpuDevice::open(Some(bytes), None, profile_from_env())
+    }
+
+    /// Opens a new device (as [`WgpuDevice::with_binding_limit`]) whose `max_buffer_size` is also
+    /// at most `buffer_bytes`: tests use it to reach the "no such buffer" error on adapters whose
+    /// own limit is past what a test can address.
+    pub fn with_buffer_limits(binding_bytes: u64, buffer_bytes: u64) -> Result<WgpuDevice> {
+        WgpuDevice::open(Some(binding_bytes), Some(buffer_bytes), profile_from_env())
     }
 
     /// Opens a new device (as [`WgpuDevice::new`] without `LGAA_WGPU_MAX_BINDING`) that times
     /// every kernel, as `LGAA_WGPU_PROFILE` does.
     pub fn with_profiling() -> Result<WgpuDevice> {
-        WgpuDevice::open(None, true)
+        WgpuDevice::open(None, None, true)
     }
 
-    fn open(binding: Option<u64>, profile: bool) -> Result<WgpuDevice> {
+    fn open(binding: Option<u64>, buffer: Option<u64>, profile: bool) -> Result<WgpuDevice> {
         if let Some(b) = binding {
             if b < 4096 {
                 return Err(Error::Wgpu(format!(
@@ -296,6 +303,9 @@ impl WgpuDevice {
         if let Some(b) = binding {
             let b = b.min(u32::MAX as u64) as u32;
             limits.max_storage_buffer_binding_size = limits.max_storage_buffer_binding_size.min(b);
+        }
+        if let Some(b) = buffer {
+            limits.max_buffer_size = limits.max_buffer_size.min(b.max(4096));
         }
         let desc = wgpu::DeviceDescriptor {
             label: Some("lgaa"),
