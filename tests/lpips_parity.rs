@@ -128,10 +128,11 @@ fn lpips_matches_the_lpips_package_with_gradients() {
                 let theirs = get(&format!("grad{i}"));
                 let what = format!("{name} grad{i}");
                 // 8-bit example images have exactly tied max-pool windows in real arithmetic; in f32
-                // the tie breaks by summation order, so judge those gradients as a whole. VGG's
-                // random first image has a conv-12 pre-activation within 1e-5 of zero, whose ReLU
-                // passes its gradient or not by the order of summation (torch on AVX2 vs AVX-512,
-                // measured: relative L2 5.6e-3; the same on lavapipe): judge those as a whole too.
+                // the tie breaks by summation order, so judge those gradients as a whole. A VGG
+                // pre-activation within 1e-5 of zero passes its gradient through its ReLU or not by
+                // the order of summation (random images: one at conv 12 moved a gradient by
+                // relative L2 5.6e-3 between torch on AVX2 and AVX-512, and on lavapipe), so judge
+                // VGG's random gradients as a whole too.
                 failures.extend(match (tag, trunk) {
                     ("examples", _) => compare_norm(&what, ours, &theirs, 1e-3),
                     (_, Trunk::Vgg16) => compare_norm(&what, ours, &theirs, 1e-2),
@@ -188,10 +189,10 @@ fn lpips_on_device_against_the_fixtures(dev: &Device, label: &str) {
         for (i, g) in [&gx, &gy].into_iter().enumerate() {
             let (what, ours) = (format!("{name} grad{i} ({label})"), cpu(g));
             let theirs = get(&format!("grad{i}"));
-            // In VGG's first image one pre-activation of conv 12 is −2.3e-6 in the CPU order of
-            // summation and +7.9e-6 in the GPU's, so that ReLU passes its gradient on the GPU only
-            // (a kink, not an error): judge VGG's gradients as a whole (measured on lavapipe: relative
-            // L2 5.6e-3 for that image's, 1.5e-6 for the other), AlexNet's per element.
+            // A VGG pre-activation a few 1e-6 from zero may change sign between the CPU's and the
+            // GPU's order of summation, so its ReLU passes its gradient on one only (a kink, not
+            // an error; on an earlier fixture, one at conv 12 gave relative L2 5.6e-3 on
+            // lavapipe): judge VGG's gradients as a whole, AlexNet's per element.
             failures.extend(match trunk {
                 Trunk::Vgg16 => compare_norm(&what, &ours, &theirs, 1e-2),
                 Trunk::AlexNet => compare(&what, &ours, &theirs, 2e-3),

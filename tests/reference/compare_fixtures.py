@@ -27,9 +27,9 @@ f32 but for the LPIPS gradients; against the committed fixtures made on an AVX-5
 holds for those whose inputs did not change (measured once, 2026-12-24).
 
 Exceptions: LPIPS's input gradients move by up to 1.4e-4 between AVX-512 and AVX2 (small elements
-of a 13-conv backward), judged per element at the Rust test's 1e-3; VGG's random first image has
-a ReLU pre-activation within 1e-5 of zero whose gradient passes or not by the order of summation
-(relative L2 5.6e-3 between AVX-512 and AVX2), and the example images have exact max-pool ties:
+of a 13-conv backward), judged per element at the Rust test's 1e-3; a VGG ReLU pre-activation within
+1e-5 of zero passes its gradient or not by the order of summation (one in an earlier fixture's
+random image: relative L2 5.6e-3 between AVX-512 and AVX2), and the example images have exact max-pool ties:
 those gradients are compared as a whole (relative L2 of the difference), as the Rust test does,
 at its bounds.
 
@@ -64,7 +64,7 @@ INPUTS = {
 # (file:tensor pattern, relative L2 bound, why). The Rust tests judge these by relative L2 at 1e-3
 # (`tests/lpips_parity.rs`); drift measured across avx512/avx2/default: at most 1.2e-5.
 BY_NORM = [
-    ("lpips.safetensors:vgg_random/grad*", 1e-2, "a VGG ReLU at its kink; Rust: relative L2 1e-2"),
+    ("lpips.safetensors:vgg_random/grad*", 1e-2, "VGG ReLUs at their kinks; Rust: relative L2 1e-2"),
     ("lpips.safetensors:*_examples/grad*", 1e-3, "max-pool ties of 8-bit images; Rust: relative L2 1e-3"),
 ]
 
