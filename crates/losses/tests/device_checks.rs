@@ -12,8 +12,13 @@ use lgaa_losses::shading::{cube::SphericalFilter, filter_cube};
 use lgaa_tensor::{DType, Device, Tensor};
 use std::sync::Arc;
 
+/// A wgpu device of the test's own: a deferred verdict is reported by its device's next read, so
+/// tests that provoke one must not share a device.
 fn gpu() -> Device {
-    Device::wgpu().expect("a wgpu adapter (CI installs lavapipe: mesa-vulkan-drivers)")
+    Device::Wgpu(
+        lgaa_tensor::wgpu::WgpuDevice::new()
+            .expect("a wgpu adapter (CI installs lavapipe: mesa-vulkan-drivers)"),
+    )
 }
 
 #[test]

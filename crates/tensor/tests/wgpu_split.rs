@@ -429,9 +429,13 @@ fn index_select_from_a_table_past_the_limit_splits_its_columns_like_the_cpu() {
     let want = table.index_select(&idx, 0).unwrap();
     let got = up(&table).index_select(&up(&idx), 0).unwrap();
     assert_close("index_select", &got, &want, 0.0, 0.0);
-    // An index on the device out of range is still reported, once, at the read.
-    let bad = up(&Tensor::from_vec(vec![3u32, 600], &[2]).unwrap());
-    let e = up(&table)
+    // An index on the device out of range is still reported, once, at the read. On a device of
+    // its own: a deferred verdict is reported by the device's next read, which on the shared test
+    // device could be another test's.
+    let own = Device::Wgpu(WgpuDevice::with_binding_limit(LIMIT).unwrap());
+    let on_own = |t: &Tensor| t.to_device(&own).unwrap();
+    let bad = on_own(&Tensor::from_vec(vec![3u32, 600], &[2]).unwrap());
+    let e = on_own(&table)
         .index_select(&bad, 0)
         .and_then(|t| t.to_vec::<f32>())
         .unwrap_err()
