@@ -1,5 +1,5 @@
 // The 2DGS rasterizer on wgpu (lgaa-render, crates/render/src/gpu.rs): the rules of the CPU
-// rasterizer (crates/render/src/raster/mod.rs, FACTS §6) in f32, for J = B·V views at once.
+// rasterizer (crates/render/src/raster/mod.rs, docs/facts.md §6) in f32, for J = B·V views at once.
 //
 // Pipeline: `project` (per view × splat: the ray–splat transform, camera-facing normal, 3σ box,
 // tile rectangle and its tile count) → exclusive scan of the counts (`scan_block` / `scan_add`,

@@ -1,4 +1,4 @@
-//! `lgaa generate`: a 3D asset from a prompt with a trained LGAA checkpoint (ARCHITECTURE §7).
+//! `lgaa generate`: a 3D asset from a prompt with a trained LGAA checkpoint (docs/architecture.md §7).
 //!
 //! The model is rebuilt from the checkpoint's run config exactly as `lgaa-train` built it
 //! (`lgaa_train::lgaa_task::{model_config, prior_store}`: random priors from the run seed for
@@ -318,7 +318,7 @@ pub fn load(checkpoint: &Path, config: Option<&Path>, text: bool) -> Result<Load
     })
 }
 
-/// G-Objaverse's field of view (FACTS §5).
+/// G-Objaverse's field of view (docs/facts.md §5).
 pub const FOV: f64 = 0.6911;
 /// Elevation of the prior's views and the turntable, degrees.
 pub const ELEVATION_DEG: f64 = 15.0;

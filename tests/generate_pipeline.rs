@@ -184,7 +184,7 @@ fn lgaa_runs_on_the_sample_at_the_step_nearest_150() {
         lgaa_t: 150,
     };
     let g = generate(&model, &vae, &embed, "a boat", &cams, &cfg, &mut |_, _| {}).unwrap();
-    // FACTS §4: the 50-step grid is 981, 961, …, 1; 141 and 161 are nearest to 150.
+    // docs/facts.md §4: the 50-step grid is 981, 961, …, 1; 141 and 161 are nearest to 150.
     assert_eq!((g.lgaa_step, g.lgaa_t), (42, 141));
     let ddim = Ddim::new(NoiseSchedule::default(), DdimConfig::sd21(50)).unwrap();
     let cond = embed("a boat").unwrap();
@@ -233,7 +233,7 @@ fn forward_from_latent_of_the_noised_encoding_is_forward() {
     let images = Tensor::rand(2, 0.0, 1.0, &[1, V, 3, 16, 16], DType::F32, &Device::Cpu).unwrap();
     let ctx = embed("x").unwrap();
     let (t, seed) = (420, 77);
-    // Encode (2x − 1 into the VAE, mean latents × 0.18215) and noise by hand (FACTS §3–4).
+    // Encode (2x − 1 into the VAE, mean latents × 0.18215) and noise by hand (docs/facts.md §3–4).
     let x = images
         .reshape(&[V, 3, 16, 16])
         .unwrap()

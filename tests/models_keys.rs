@@ -86,7 +86,7 @@ fn paper_unet_has_exactly_the_mvdream_checkpoint_keys_and_shapes() {
         .map(|s| s.iter().product::<usize>())
         .sum();
     assert_eq!(count, listed);
-    // FACTS §1's 865,910,724 is the SD-2.1 UNet without MVDream's camera_embed
+    // docs/facts.md §1's 865,910,724 is the SD-2.1 UNet without MVDream's camera_embed
     // (16·1280 + 1280 + 1280·1280 + 1280 = 1,661,440 parameters).
     let camera: usize = ours
         .iter()

@@ -383,11 +383,11 @@ fn paper_config_builds_in_meta_mode_and_reports_its_size() {
         .sum();
     let total = store.num_params().unwrap();
     println!("lgaa paper parameters: total {total}, geometry prior {geometry}, appearance prior {appearance}, vae {vae}, trainable {trainable}");
-    // FACTS §1: the SD-2.1 UNet has 865,910,724 parameters; MVDream's camera_embed adds 1,661,440.
+    // docs/facts.md §1: the SD-2.1 UNet has 865,910,724 parameters; MVDream's camera_embed adds 1,661,440.
     assert_eq!(geometry, 865_910_724 + 1_661_440);
     // SD-2.1's AutoencoderKL (encoder, decoder, quant convs).
     assert_eq!(vae, 83_653_863);
-    // IDArb (FACTS §2): the paper-size key list of the PyTorch reference (meta device).
+    // IDArb (docs/facts.md §2): the paper-size key list of the PyTorch reference (meta device).
     let idarb = safetensors::load(common::fixtures_dir().join("models_idarb.safetensors")).unwrap();
     let meta: serde_json::Value = serde_json::from_str(&idarb.metadata["config"]).unwrap();
     let want: BTreeMap<String, Vec<usize>> =

@@ -27,7 +27,7 @@ line per case with the keys of the Rust case:
      roughness); 4·32² = 4096 splats;
   5. a 2DGS render of the 8 views (4 input + 4 supervision orbit cameras as the synthetic dataset
      places them: FoV 0.6911, radius 1.8, 32²) with 8 feature channels (colour, albedo, metallic,
-     roughness) and a random background, by the rules of gs2d_reference.render_view (FACTS §6),
+     roughness) and a random background, by the rules of gs2d_reference.render_view (docs/facts.md §6),
      vectorised (see below);
   6. the tiny config's losses: RGB and albedo (albedo + (1 − α)·bg) `1·MSE + 2·kornia SSIM loss`,
      `1·BCE(clamp(α, 1e-6, 1 − 1e-6))`, `1·MSE` metallic and roughness, `2e4·mean(distortion)`

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Fixtures for the 2DGS rasterizer (`lgaa-render`): an independent dense PyTorch float64
-implementation of the rules of FACTS §6 as the Rust module doc of `crates/render/src/raster/mod.rs`
+implementation of the rules of docs/facts.md §6 as the Rust module doc of `crates/render/src/raster/mod.rs`
 states them, differentiated by torch autograd.
 
 Dense means: for every pixel, every splat in centre-depth order (ties by index); no tile lists. The

@@ -1,4 +1,4 @@
-//! `lgaa-clip`: the conditioning encoders of the multi-view priors (FACTS §1: OpenCLIP ViT-H/14,
+//! `lgaa-clip`: the conditioning encoders of the multi-view priors (docs/facts.md §1: OpenCLIP ViT-H/14,
 //! penultimate text layer, 77 tokens; ImageDream's CLIP image tokens).
 //!
 //! - [`tokenizer`]: the CLIP byte-level BPE tokenizer (49,408 ids, 77-token rows), with the text

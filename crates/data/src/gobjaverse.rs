@@ -1,4 +1,4 @@
-//! Reading one G-Objaverse object (FACTS §5): the per-view files under
+//! Reading one G-Objaverse object (docs/facts.md §5): the per-view files under
 //! `<root>/<dir_id>/<instance_id>/campos_512_v4/<NNNNN>/`, either as a directory tree or as one tar per
 //! object (`<root>/<dir_id>/<instance_id>.tar`) holding the same inner paths.
 //!
@@ -29,9 +29,9 @@ use crate::image_ops::{resize_area_weighted, Image};
 
 /// Views per object in `campos_512_v4`.
 pub const VIEWS_PER_OBJECT: usize = 40;
-/// Views 24 and 39 duplicate others (FACTS §5) and are never sampled.
+/// Views 24 and 39 duplicate others (docs/facts.md §5) and are never sampled.
 pub const DUPLICATE_VIEWS: [usize; 2] = [24, 39];
-/// Depth below `‖origin‖ − INVALID_DEPTH_MARGIN` is invalid (FACTS §5).
+/// Depth below `‖origin‖ − INVALID_DEPTH_MARGIN` is invalid (docs/facts.md §5).
 pub const INVALID_DEPTH_MARGIN: f64 = 0.867;
 /// The folder holding the views inside an object.
 pub const CAMPOS_DIR: &str = "campos_512_v4";
@@ -47,7 +47,7 @@ pub struct ViewConfig {
     /// Training resolution (square).
     pub resolution: usize,
     /// Treat `_mr.png` as sRGB-encoded and decode it with `x^2.2` (one public loader does, others do
-    /// not; FACTS §5).
+    /// not; docs/facts.md §5).
     pub mr_srgb: bool,
 }
 
@@ -297,7 +297,7 @@ impl Object {
         let min_depth = (camera.centre().length() - INVALID_DEPTH_MARGIN) as f32;
         for (i, px) in nd.pixels().enumerate() {
             let [r, g, b, a] = px.0;
-            // EXR channels → z-up world normal (FACTS §5).
+            // EXR channels → z-up world normal (docs/facts.md §5).
             let nw = [-r, -b, g];
             let len = (nw[0] * nw[0] + nw[1] * nw[1] + nw[2] * nw[2]).sqrt();
             if len.is_finite() && len > 1e-6 && alpha.data[i] > 0.0 {

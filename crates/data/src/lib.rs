@@ -1,7 +1,7 @@
 //! `lgaa-data`: the training data of LGAA.
 //!
 //! - [`gobjaverse`]: one G-Objaverse object on disk (folder or tar) → decoded, resized views in the
-//!   conventions of the rest of the framework (FACTS §5);
+//!   conventions of the rest of the framework (docs/facts.md §5);
 //! - [`dataset`]: the object list (index file or scan, keep-list, captions) and the deterministic
 //!   construction of a training [`Sample`] — 4 orthogonal input views + 4 random supervision views;
 //! - [`augment`]: LGM's grid distortion of the input views;

@@ -1,5 +1,5 @@
 //! Synthetic G-Objaverse: procedural PBR objects written in exactly the on-disk layout and encodings
-//! of FACTS §5, so the whole pipeline runs (and is tested) without the 6.5 TB download.
+//! of docs/facts.md §5, so the whole pipeline runs (and is tested) without the 6.5 TB download.
 //!
 //! Objects are unions of spheres, boxes, tori and capsules scaled into `[−0.45, 0.45]³`, each part with
 //! a procedural albedo (solid, checker or stripes of two palette colours) and spatially varying
@@ -28,7 +28,7 @@
 //! A dataset is written into a hidden sibling folder (`.<name>.partial`) and renamed into place when
 //! complete, so an interrupted write (Ctrl-C, a crash) never leaves a half dataset that looks whole.
 //!
-//! Cameras (FACTS §5): views 0–23 on a ring at one elevation in 5–30° (per object), 15° azimuth
+//! Cameras (docs/facts.md §5): views 0–23 on a ring at one elevation in 5–30° (per object), 15° azimuth
 //! steps; 24 duplicates 0; 25 top; 26 bottom; 27–38 a ring at one elevation in −5…5°, 30° steps;
 //! 39 duplicates 27. One distance in 1.4–2.2 per object, FoV 0.6911 rad.
 
@@ -47,7 +47,7 @@ use std::sync::Arc;
 
 use crate::gobjaverse::{view_file, VIEWS_PER_OBJECT};
 
-/// G-Objaverse field of view (FACTS §5).
+/// G-Objaverse field of view (docs/facts.md §5).
 pub const FOV: f64 = 0.6911;
 
 /// The G-buffer sub-samples of one view, to be shaded in one batch (all vectors of one length).
@@ -80,7 +80,7 @@ pub type Shade = dyn Fn(&ShadeBatch) -> Result<Vec<[f32; 3]>> + Sync;
 /// Face size of the environment's base cube when shading a synthetic dataset (levels 128 … 16).
 pub const SYNTH_ENV_RESOLUTION: usize = 128;
 
-/// Split-sum image-based shading (`lgaa_losses::shading`, FACTS §7) under one environment, as the
+/// Split-sum image-based shading (`lgaa_losses::shading`, docs/facts.md §7) under one environment, as the
 /// synthetic dataset's ground truth: no occlusion, no indirect light.
 pub struct SplitSum {
     pub env: EnvLight,
@@ -153,7 +153,7 @@ impl SplitSum {
     }
 }
 
-/// The built-in environment, `width × width/2` lat-long in the map's y-up frame (FACTS §7): a sky
+/// The built-in environment, `width × width/2` lat-long in the map's y-up frame (docs/facts.md §7): a sky
 /// from a warm horizon `(1.0, 0.95, 0.85)` to a blue zenith `(0.3, 0.5, 1.0)`, a darker ground
 /// `(0.25, 0.2, 0.15)` below the horizon (blended over ±3°), and a sun of radiance 40 and 3° radius
 /// (1° smooth edge) at map direction `normalize(0.5, 0.7, 0.3)`, i.e. about 45° above the z-up
@@ -791,7 +791,7 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Res
                 0,
             ]);
             let n = nrm / (ss * ss) as f64;
-            // World (x, y, z) → EXR (R, G, B) = (−x, z, −y), the inverse of FACTS §5's (−R, −B, G).
+            // World (x, y, z) → EXR (R, G, B) = (−x, z, −y), the inverse of docs/facts.md §5's (−R, −B, G).
             out.nd[4 * i..4 * i + 4].copy_from_slice(&[
                 -n.x as f32,
                 n.z as f32,

@@ -212,7 +212,7 @@ fn camera_json_round_trips_through_render_camera() {
         let d = back.centre().length();
         assert!((1.4..=2.2).contains(&d), "view {v}: distance {d}");
     }
-    // FACTS §5 rings: 0–23 one elevation in 5–30°, 15° steps; 25 top, 26 bottom; 27–38 within ±5°.
+    // docs/facts.md §5 rings: 0–23 one elevation in 5–30°, 15° steps; 25 top, 26 bottom; 27–38 within ±5°.
     let elev = |c: &Camera| (c.centre().z / c.centre().length()).asin().to_degrees();
     let azim = |c: &Camera| c.centre().y.atan2(c.centre().x).to_degrees();
     assert!((5.0..=30.0).contains(&elev(&cams[0])));

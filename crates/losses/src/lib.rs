@@ -1,4 +1,4 @@
-//! `lgaa-losses`: the image losses and metrics LGAA trains and evaluates with (FACTS §7).
+//! `lgaa-losses`: the image losses and metrics LGAA trains and evaluates with (docs/facts.md §7).
 //!
 //! - [`pixel`]: MSE, L1 (with optional per-pixel weights/masks), BCE with torch's exact clamping and
 //!   gradient, BCE-with-logits, PSNR.

@@ -1,6 +1,6 @@
 //! LPIPS (Zhang et al. 2018, v0.1) with the VGG16 and AlexNet trunks, differentiable in the input
 //! images; the trunk and linear weights are frozen (`Var::constant`), so no gradient is allocated for
-//! them (FACTS §7).
+//! them (docs/facts.md §7).
 //!
 //! `d(x, y) = Σ_taps mean_hw( lin_k( (f̂_k(x) − f̂_k(y))² ) )`, inputs in [−1, 1], scaled by
 //! `(x − shift)/scale`, `f̂ = f / (sqrt(Σ_c f²) + 1e-10)` — the epsilon outside the square root, as the

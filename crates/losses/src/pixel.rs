@@ -53,7 +53,7 @@ pub fn l1(pred: &Var, target: &Var, weight: Option<&Tensor>) -> Result<Var> {
 }
 
 /// torch `binary_cross_entropy` (mean): each log clamped at −100; the backward is torch's
-/// `(p − y) / max(p(1 − p), 1e-12)` (FACTS §7), which is what training with it in PyTorch sees.
+/// `(p − y) / max(p(1 − p), 1e-12)` (docs/facts.md §7), which is what training with it in PyTorch sees.
 pub fn bce(p: &Var, y: &Var, weight: Option<&Tensor>) -> Result<Var> {
     same_shape("bce", p, y)?;
     let pv = p.value();

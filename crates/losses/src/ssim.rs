@@ -1,6 +1,6 @@
 //! SSIM with a fused forward and an analytic backward (no graph of filtered intermediates).
 //!
-//! 11-tap Gaussian window, σ = 1.5, C1 = 0.01², C2 = 0.03² (data range 1), FACTS §7. Two variants,
+//! 11-tap Gaussian window, σ = 1.5, C1 = 0.01², C2 = 0.03² (data range 1), docs/facts.md §7. Two variants,
 //! named for where they come from:
 //! - [`SsimVariant::Gs3d`]: the 3DGS training loss — zero padding, loss `1 − mean(ssim)`;
 //! - [`SsimVariant::Kornia`]: `kornia.metrics.ssim` — reflect-101 padding, `eps = 1e-12` added to the

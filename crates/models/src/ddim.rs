@@ -1,5 +1,5 @@
 //! The DDIM sampler (Song et al. 2021, eq. 12 and 16) with classifier-free guidance, following the
-//! conventions of diffusers' `DDIMScheduler` with the SD-2.1 settings (FACTS §4): scaled-linear
+//! conventions of diffusers' `DDIMScheduler` with the SD-2.1 settings (docs/facts.md §4): scaled-linear
 //! betas 0.00085–0.012 over 1000 training steps, "leading" timestep spacing with
 //! `steps_offset = 1` (50 steps → 981, 961, …, 1), `set_alpha_to_one = false` (the step after the
 //! last one uses `ᾱ_0`, not 1), no clipping of `x̂_0`.

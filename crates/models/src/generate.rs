@@ -1,16 +1,16 @@
-//! Generation (ARCHITECTURE §7): DDIM sampling of the multi-view geometry prior with
+//! Generation (docs/architecture.md §7): DDIM sampling of the multi-view geometry prior with
 //! classifier-free guidance, one LGAA pass on the sampled latent at the step nearest t = 150, and
 //! the VAE decode of the final latent into the multi-view images.
 //!
 //! Conventions:
 //! - one object of `V = num_views` views; latents `[V, z, h, w]`, cameras `[1, V, 16]` (the
-//!   priors' camera input, FACTS §1), text contexts `[1, L, context_dim]` from a [`TextEncoder`];
+//!   priors' camera input, docs/facts.md §1), text contexts `[1, L, context_dim]` from a [`TextEncoder`];
 //! - the starting noise `x_T = randn(mix(seed))` ([`initial_noise`]); DDIM with the SD-2.1
 //!   settings and η = 0 ([`DdimConfig::sd21`]), so a seed fixes the whole run;
 //! - guidance `g`: `ε̂ = ε̂(∅) + g·(ε̂(c) − ε̂(∅))` with `∅` the empty prompt's embedding, the
 //!   network run once on the doubled batch (unconditional half first, [`guided`]). At `g = 1`
 //!   exactly this is `ε̂(c)`, and the unconditional half is not run (as diffusers skips it);
-//! - LGAA: t = 150 is not on the 50-step grid (981, 961, …, 1; FACTS §4): LGAA runs once on the
+//! - LGAA: t = 150 is not on the 50-step grid (981, 961, …, 1; docs/facts.md §4): LGAA runs once on the
 //!   sample `x_t` *at the grid step nearest to* [`GenerateConfig::lgaa_t`] (141 for 50 steps,
 //!   ties to the less noisy step, [`Ddim::nearest_step`]) with that step's timestep and the
 //!   conditional context — not on `x̂_0` re-noised to exactly 150. Its splats do not feed back

@@ -1,11 +1,11 @@
-//! The LGAA model (ARCHITECTURE §1–4): frozen priors → Wrapper → Switcher → GaussianDecoder →
+//! The LGAA model (docs/architecture.md §1–4): frozen priors → Wrapper → Switcher → GaussianDecoder →
 //! per-pixel 2DGS splats.
 //!
 //! # The priors
 //!
 //! The geometry (RGB) prior is chosen by [`GeometryPrior`]: MVDream (text-conditioned) or
-//! ImageDream (image-conditioned, FACTS §1); the appearance (PBR) prior by [`AppearancePrior`]:
-//! IDArb (the paper's, FACTS §2) or an MVDream-shaped UNet with its own weights (the earlier,
+//! ImageDream (image-conditioned, docs/facts.md §1); the appearance (PBR) prior by [`AppearancePrior`]:
+//! IDArb (the paper's, docs/facts.md §2) or an MVDream-shaped UNet with its own weights (the earlier,
 //! simpler stand-in, kept as an option). The paper pairs MVDream + IDArb for text-to-3D and
 //! ImageDream + IDArb for image-to-3D ([`LgaaConfig::paper`], [`LgaaConfig::paper_image`]; tiny
 //! versions [`LgaaConfig::tiny`], [`LgaaConfig::tiny_image`]).
@@ -18,7 +18,7 @@
 //! 1. the frozen SD VAE encoder turns the views (in [0, 1], mapped to [−1, 1]) into clean latents
 //!    `z_0 = 0.18215 · mean` (under `no_grad`);
 //! 2. the latents are noised to timestep `t` with counter-based noise `ε = randn(noise_seed)`
-//!    ([`NoiseSchedule::add_noise`], FACTS §4): `x_t [B·V, z, h, w]`;
+//!    ([`NoiseSchedule::add_noise`], docs/facts.md §4): `x_t [B·V, z, h, w]`;
 //! 3. the frozen priors run under `no_grad` on what each really takes ([`Conditioning`]):
 //!    - **MVDream**: `x_t`, the cameras (camera MLP) and the text context, `B·V` frames;
 //!    - **ImageDream**: the same plus, per object, a 5th frame — the reference image's *clean*
@@ -28,7 +28,7 @@
 //!      `B·(V+1)`, the reference frame last in each object. In training the reference image is
 //!      the first input view (its clean latent is `z_0` of view 0);
 //!    - **IDArb**: 8 input channels `cat(x_t, z_0)` (the noisy latent, then the view's clean
-//!      latent as condition, FACTS §2), every view repeated for the 3 domains (albedo, normal,
+//!      latent as condition, docs/facts.md §2), every view repeated for the 3 domains (albedo, normal,
 //!      metallic-roughness) in the batch order (object, view, domain): `B·V·T` images, each
 //!      domain with its prompt's context ([`Conditioning::domain_context`]; zeros without a text
 //!      encoder), no camera MLP, and the views' CaPE poses ([`crate::unet::idarb_pose`] of the
@@ -94,7 +94,7 @@ pub const APPEARANCE_PRIOR_PREFIX: &str = "appearance_prior.model.diffusion_mode
 pub const VAE_PREFIX: &str = "first_stage_model";
 pub const ADAPTER_PREFIX: &str = "lgaa";
 
-/// IDArb's domain prompts (FACTS §2), in its domain order.
+/// IDArb's domain prompts (docs/facts.md §2), in its domain order.
 pub const IDARB_DOMAIN_PROMPTS: [&str; 3] = ["albedo", "normal", "metallic and roughness"];
 
 /// Splat channels fed by the geometry branch: position 3, quaternion 4, scale 2, opacity 1, colour 3.
@@ -145,17 +145,17 @@ pub enum Scale {
 /// The geometry (RGB multi-view) prior.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum GeometryPrior {
-    /// MVDream: text-conditioned (FACTS §1).
+    /// MVDream: text-conditioned (docs/facts.md §1).
     #[default]
     MvDream,
-    /// ImageDream: image-conditioned — a reference frame and image tokens (FACTS §1).
+    /// ImageDream: image-conditioned — a reference frame and image tokens (docs/facts.md §1).
     ImageDream,
 }
 
 /// The appearance (PBR multi-view) prior.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum AppearancePrior {
-    /// IDArb: 8 input channels, 3 domains, CaPE poses (FACTS §2) — the paper's.
+    /// IDArb: 8 input channels, 3 domains, CaPE poses (docs/facts.md §2) — the paper's.
     #[default]
     IdArb,
     /// An MVDream-shaped UNet with its own weights, fed the geometry prior's inputs.
@@ -405,7 +405,7 @@ impl LgaaConfig {
                 }
             }
         }
-        // The Switcher pairs the decoder blocks one to one (FACTS §2: IDArb's decoder widths match
+        // The Switcher pairs the decoder blocks one to one (docs/facts.md §2: IDArb's decoder widths match
         // MVDream's block for block).
         if (
             a.model_channels,
@@ -481,7 +481,7 @@ impl From<&Conditioning> for Conditioning {
 /// 2DGS primitives, `[B, N, ·]` with `N = V · image_size²` (see the module docs for the order).
 #[derive(Clone, Debug)]
 pub struct Splats {
-    /// `0.5·tanh`: inside the object box [−0.5, 0.5]³ (FACTS §5).
+    /// `0.5·tanh`: inside the object box [−0.5, 0.5]³ (docs/facts.md §5).
     pub positions: Var,
     /// `(w, x, y, z)`, normalised (`q / √(|q|² + 1e-12)`).
     pub quaternions: Var,
@@ -501,7 +501,7 @@ pub struct Splats {
 }
 
 impl Splats {
-    /// Applies the activations (FACTS §8 analog) to raw head outputs `[B, N, 13]` (geometry) and
+    /// Applies the activations (docs/facts.md §8 analog) to raw head outputs `[B, N, 13]` (geometry) and
     /// `[B, N, 5]` (material), channels in the order of [`Splats`]' fields.
     pub fn from_raw(geometry: &Var, material: &Var) -> Result<Splats> {
         let (gs, ms) = (geometry.shape().to_vec(), material.shape().to_vec());
@@ -556,7 +556,7 @@ impl Splats {
     }
 }
 
-/// The LGAA Switcher (ARCHITECTURE §3) at one aligned block: `Y'_g = Y_g + ZC(Y_a)`,
+/// The LGAA Switcher (docs/architecture.md §3) at one aligned block: `Y'_g = Y_g + ZC(Y_a)`,
 /// `Y'_a = Y_a + ZC(Y_g)`, with zero-initialised 1×1 convs (the identity at initialisation).
 #[derive(Clone, Debug)]
 pub struct Switcher {
@@ -600,7 +600,7 @@ impl Switcher {
     }
 }
 
-/// The LGAA Decoder (ARCHITECTURE §4): the SD VAE decoder "tamed" — a trainable 1×1 `proj` from
+/// The LGAA Decoder (docs/architecture.md §4): the SD VAE decoder "tamed" — a trainable 1×1 `proj` from
 /// the UNet features to the decoder's latent width, a trainable `conv_in`, the frozen trunk
 /// (mid block, up levels, `norm_out`; shared with the VAE decoder) and a trainable 3×3 `head`
 /// in place of `conv_out`. `post_quant_conv` is skipped: `proj` already is a learnt 1×1 map.
@@ -1356,7 +1356,7 @@ impl LgaaModel {
 
     /// images `[B, V, 3, H, W]` in [0, 1] (the `V = num_views` input views); cameras `[B, V, 16]`
     /// camera-to-world (row-major 4×4, OpenGL camera, z-up world, translation normalised —
-    /// FACTS §1); `t` in 0..1000; `noise_seed` names the noise added at `t`; `cond` a text context
+    /// docs/facts.md §1); `t` in 0..1000; `noise_seed` names the noise added at `t`; `cond` a text context
     /// `[B, L, context_dim]` (zeros allowed) or a [`Conditioning`]. Returns
     /// `N = V · image_size²` splats per object.
     pub fn forward(
@@ -1386,7 +1386,7 @@ impl LgaaModel {
     }
 
     /// The splats of a given noisy latent `x_t [B·V, z, h, w]` at timestep `t` (inference: the
-    /// DDIM sample at the step nearest t = 150, ARCHITECTURE §7); cameras and `cond` as
+    /// DDIM sample at the step nearest t = 150, docs/architecture.md §7); cameras and `cond` as
     /// [`LgaaModel::features_from_latent`].
     pub fn forward_from_latent(
         &self,

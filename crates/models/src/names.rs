@@ -1,4 +1,4 @@
-//! ldm ↔ diffusers UNet parameter names (FACTS §2), for SD-2.1-shaped UNets with
+//! ldm ↔ diffusers UNet parameter names (docs/facts.md §2), for SD-2.1-shaped UNets with
 //! `num_res_blocks` ResBlocks per level (2 for SD-2.1, MVDream and IDArb). Keys are given without
 //! the `model.diffusion_model.` / `unet.` prefix.
 //!
@@ -14,7 +14,7 @@
 //!   internals keep their names; `camera_embed` (MVDream only) has no diffusers counterpart and
 //!   passes through unchanged.
 //!
-//! The SD VAE (FACTS §3), ldm `AutoencoderKL` ↔ diffusers `AutoencoderKL`, with `L` levels:
+//! The SD VAE (docs/facts.md §3), ldm `AutoencoderKL` ↔ diffusers `AutoencoderKL`, with `L` levels:
 //!
 //! - `{encoder,decoder}.norm_out` ↔ `conv_norm_out`; `mid.block_1/attn_1/block_2` ↔
 //!   `mid_block.resnets.0/attentions.0/resnets.1`;

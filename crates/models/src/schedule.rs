@@ -1,4 +1,4 @@
-//! The SD noise schedule (FACTS §4): 1000 steps, scaled-linear betas
+//! The SD noise schedule (docs/facts.md §4): 1000 steps, scaled-linear betas
 //! `β = linspace(√0.00085, √0.012, 1000)²`, `ᾱ_t = Π_{s ≤ t} (1 − β_s)`, epsilon prediction.
 //! `x_t = √ᾱ_t · x_0 + √(1 − ᾱ_t) · ε`. At t = 150: ᾱ = 0.8278.
 //!

@@ -1,10 +1,10 @@
-//! The MVDream multi-view UNet (ldm `MultiViewUNetModel`, FACTS §1) with ldm module names:
+//! The MVDream multi-view UNet (ldm `MultiViewUNetModel`, docs/facts.md §1) with ldm module names:
 //! `time_embed`, `camera_embed`, `input_blocks.N.M`, `middle_block.{0,1,2}`, `output_blocks.N.M`,
 //! `out.{0,2}`. Build it at `vb.pp("model").pp("diffusion_model")` for an MVDream checkpoint
 //! ([`LDM_PREFIX`]). Its forward returns, besides the noise prediction, the features LGAA consumes:
 //! every encoder skip feature `X_res`, the middle block's output and every output block's output.
 //!
-//! The ImageDream variant ([`UNetConfig::imagedream`], FACTS §1) adds an image prompt: a
+//! The ImageDream variant ([`UNetConfig::imagedream`], docs/facts.md §1) adds an image prompt: a
 //! [`Resampler`] (`image_embed`) turns CLIP image features into `num_tokens` image tokens, which
 //! are appended to the text context (`context = [text; image tokens]`, [`UNet::image_tokens`]) and
 //! attended through `to_k_ip`/`to_v_ip` in every cross-attention; and each object gets a 5th view,
@@ -43,7 +43,7 @@ pub struct UNetConfig {
     pub domains: Option<DomainConfig>,
 }
 
-/// IDArb's intrinsic-decomposition layout (FACTS §2): every input image is denoised in
+/// IDArb's intrinsic-decomposition layout (docs/facts.md §2): every input image is denoised in
 /// `num_domains` domains (albedo, normal, metallic-roughness; the domain is told by the context,
 /// CLIP embeddings of the prompts `albedo`, `normal`, `metallic and roughness`), batch order
 /// (object, view, domain). `attn1` attends across the domains of one view; `attn_mv` across the
@@ -588,7 +588,7 @@ impl UNet {
     }
 }
 
-/// ImageDream's input layout (FACTS §1): each object's `V` views followed by the clean
+/// ImageDream's input layout (docs/facts.md §1): each object's `V` views followed by the clean
 /// reference-image latent as view `V + 1`, whose camera is zero. `views [B, V, C, h, w]`,
 /// `reference [B, C, h, w]`, `cameras [B, V, 16]` → `x [B·(V+1), C, h, w]` and
 /// `cameras [B·(V+1), 16]`; run the UNet with `num_views = V + 1`.
@@ -626,7 +626,7 @@ pub fn imagedream_frames(
     Ok((x, cam))
 }
 
-/// IDArb's 4-DoF CaPE pose of a camera at `origin` (object-centred world, FACTS §2):
+/// IDArb's 4-DoF CaPE pose of a camera at `origin` (object-centred world, docs/facts.md §2):
 /// `[θ, φ, π·(ln r − ln 1.2)/(ln 2.2 − ln 1.2), 0]` with the polar angle `θ` from +z, the azimuth
 /// `φ = atan2(y, x)` and the distance `r` clamped to [1.2, 2.2]; every entry lies in [−π, π].
 /// Without cameras IDArb uses the pose of a camera at distance 1.5 on the +z axis.

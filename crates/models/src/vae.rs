@@ -1,4 +1,4 @@
-//! The SD VAE with ldm names (FACTS §3).
+//! The SD VAE with ldm names (docs/facts.md §3).
 //!
 //! - Decoder: `post_quant_conv` (1×1) then `decoder.{conv_in, mid.block_1, mid.attn_1, mid.block_2,
 //!   up.{3..0}.block.*, up.{3,2,1}.upsample.conv, norm_out, conv_out}`. Up levels run from the

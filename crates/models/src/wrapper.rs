@@ -1,4 +1,4 @@
-//! The LGAA Wrapper (ARCHITECTURE §2): for the middle block and every output block `F` of a frozen
+//! The LGAA Wrapper (docs/architecture.md §2): for the middle block and every output block `F` of a frozen
 //! prior UNet, a wrapped copy that uses the *same* frozen weights and adds learnable
 //! zero-initialised 1×1 convolutions `ZC`:
 //!

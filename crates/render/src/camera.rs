@@ -1,9 +1,9 @@
 //! Pinhole cameras in the **OpenCV convention** (x right, y down, z forward), as the official 2DGS
-//! rasterizer and the G-Objaverse camera files use them (FACTS §5, §6).
+//! rasterizer and the G-Objaverse camera files use them (docs/facts.md §5, §6).
 //!
 //! A [`Camera`] holds the world-to-camera rigid transform (`p_cam = R_cw · p_world + t_cw`), the
 //! intrinsics `fx, fy, cx, cy` in pixels and the image size. Pixel `(i, j)` covers `[i, i+1) × [j, j+1)`
-//! and its centre is `(i + 0.5, j + 0.5)` (FACTS §6), so the principal point of a centred camera is
+//! and its centre is `(i + 0.5, j + 0.5)` (docs/facts.md §6), so the principal point of a centred camera is
 //! `(W/2, H/2)`: the optical axis passes through the corner shared by the four middle pixels of an
 //! even-sized image.
 //!
@@ -211,7 +211,7 @@ impl Camera {
         )
     }
 
-    /// A camera from a G-Objaverse view JSON (shap-e format, FACTS §5): `x`, `y`, `z`, `origin` are the
+    /// A camera from a G-Objaverse view JSON (shap-e format, docs/facts.md §5): `x`, `y`, `z`, `origin` are the
     /// columns of the camera-to-world matrix of an OpenCV camera in a z-up world, `x_fov` and `y_fov` are
     /// in radians. `width, height` is the size to render at (the files describe 512² images, the
     /// intrinsics scale with the size). Other fields (`bbox`, `scale`, `max_depth`) are ignored.
@@ -415,7 +415,7 @@ mod tests {
 
     #[test]
     fn from_fov_gives_gobjaverse_focal_length() {
-        // FACTS §5: fx = 1422.222 px at 1024 for a FoV of 0.6911 rad.
+        // docs/facts.md §5: fx = 1422.222 px at 1024 for a FoV of 0.6911 rad.
         let cam = Camera::from_fov(
             DMat3::IDENTITY,
             DVec3::new(0.0, 0.0, 2.0),

@@ -1,4 +1,4 @@
-//! The rasterizer on wgpu: the same op as the CPU rasterizer ([`crate::raster`], FACTS §6) for
+//! The rasterizer on wgpu: the same op as the CPU rasterizer ([`crate::raster`], docs/facts.md §6) for
 //! splat tensors that live on a wgpu device, with the WGSL kernels of `shaders/gs2d.wgsl` (its
 //! header lists the pipeline). [`crate::render_splats`] and [`crate::render_splats_batch`] take
 //! this path when their inputs are on wgpu; the images and gradients stay on the device.

@@ -5,7 +5,7 @@
 //! - [`splats`]: the per-splat parameters of one object, validated.
 //! - [`raster`]: the tiled rasterizer (forward and exact analytic backward, f64 inside, rayon over
 //!   (object, view, 16×16 tile) work items, deterministic for any thread count). Its module doc
-//!   lists the rules (FACTS §6).
+//!   lists the rules (docs/facts.md §6).
 //! - [`op`]: [`render_splats_batch`] (B objects × V views) and [`render_splats`] (one object), the
 //!   rasterizer as one autodiff node over `Var`s.
 //! - `gpu` (feature `wgpu`): the same op on wgpu, taken when the splat tensors live there (f32,

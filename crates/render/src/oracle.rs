@@ -1,5 +1,5 @@
 //! A dense reference renderer for tests: every pixel × every splat, splats sorted by centre depth,
-//! the same rules as the tiled rasterizer (FACTS §6) written again, plainly, without tiles lists,
+//! the same rules as the tiled rasterizer (docs/facts.md §6) written again, plainly, without tiles lists,
 //! shared helpers or reverse passes.
 //!
 //! It is generic over [`Real`], so running it on [`Dual`] numbers (forward-mode autodiff, one

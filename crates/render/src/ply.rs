@@ -1,5 +1,5 @@
-//! `.ply` splat files in the 3DGS layout (ARCHITECTURE "Splats are written as 3DGS-compatible
-//! `.ply`"), so ordinary splat viewers open LGAA assets.
+//! `.ply` splat files in the 3DGS layout (docs/architecture.md §7), so ordinary splat viewers open
+//! LGAA assets.
 //!
 //! Binary little-endian, one `vertex` element, float properties:
 //! `x y z nx ny nz f_dc_0 f_dc_1 f_dc_2 opacity scale_0 scale_1 rot_0 rot_1 rot_2 rot_3

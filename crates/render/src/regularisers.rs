@@ -1,4 +1,4 @@
-//! The 2DGS geometry regularisers on rendered images (FACTS §6, §7), composed from differentiable
+//! The 2DGS geometry regularisers on rendered images (docs/facts.md §6, §7), composed from differentiable
 //! `Var` ops so they train the splats through [`crate::render_splats`].
 
 use crate::camera::Camera;

@@ -1,7 +1,7 @@
 //! The per-splat parameters of one object, validated and converted to f64 (the rasterizer's
 //! internal precision).
 //!
-//! Conventions (FACTS §6, §8): positions in world units; quaternions `(w, x, y, z)`, normalised inside
+//! Conventions (docs/facts.md §6, §8): positions in world units; quaternions `(w, x, y, z)`, normalised inside
 //! the renderer (any non-zero norm); two **linear** scales (the head applies `exp`/softplus before);
 //! opacity already activated (values outside (0, 1) are accepted: the 0.99 clamp and the 1/255 skip
 //! apply to `o·G` as in the official rasterizer); `C ≥ 0` feature channels blended with the splat

@@ -1,5 +1,5 @@
 //! The LGAA training task: frozen priors → Wrapper/Switcher → Gaussian decoder → 2DGS render of
-//! all 8 views → the paper's losses (ARCHITECTURE §6): RGB and albedo `λ_mse·MSE + λ_ssim·SSIM-loss +
+//! all 8 views → the paper's losses (docs/architecture.md §6): RGB and albedo `λ_mse·MSE + λ_ssim·SSIM-loss +
 //! λ_lpips·LPIPS`, alpha BCE, metallic/roughness MSE, depth distortion (a large weight for the
 //! first epochs, then a small one) and normal consistency.
 //!
@@ -7,7 +7,7 @@
 //! composited as `albedo + (1 − α)·bg` before comparison with the dataset's composited albedo;
 //! rendered metallic/roughness are alpha-premultiplied, like the dataset's. The camera fed to the
 //! priors is the camera-to-world of each input view in OpenGL axes (`c2w_cv · diag(1, −1, −1, 1)`),
-//! translation normalised to unit length, flattened row-major (FACTS §1).
+//! translation normalised to unit length, flattened row-major (docs/facts.md §1).
 //!
 //! Conditioning (`lgaa_models::lgaa::Conditioning`): the text context is the caption's CLIP
 //! embedding with `model.text_encoder = clip` (cached next to the index), zeros with `none`. An

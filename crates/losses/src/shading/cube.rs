@@ -1,5 +1,5 @@
 //! Cube maps: face geometry, seamless texel addressing, texel solid angles, and the environment
-//! preprocessing of FACTS §7 (2×2 mips, cosine-convolved irradiance, GGX-prefiltered specular levels).
+//! preprocessing of docs/facts.md §7 (2×2 mips, cosine-convolved irradiance, GGX-prefiltered specular levels).
 //!
 //! Conventions (nvdiffrec's `cube_to_dir`, i.e. the OpenGL cube-map table, y up):
 //! faces in the order +X, −X, +Y, −Y, +Z, −Z; a face texel at row `j`, column `i` of an `S×S` face
@@ -241,7 +241,7 @@ impl CubeMap {
         }
     }
 
-    /// The next mip level by 2×2 averaging within each face (FACTS §7).
+    /// The next mip level by 2×2 averaging within each face (docs/facts.md §7).
     pub fn downsample(&self) -> Result<CubeMap> {
         let (s, ch) = (self.size, self.channels);
         if s < 2 || s % 2 != 0 {
@@ -355,7 +355,7 @@ struct Csr {
 }
 
 impl SphericalFilter {
-    /// Diffuse irradiance: `k = max(n·l, 0)`, π-normalised by `W_i` (uniform `L` gives `L`; FACTS §7).
+    /// Diffuse irradiance: `k = max(n·l, 0)`, π-normalised by `W_i` (uniform `L` gives `L`; docs/facts.md §7).
     pub fn irradiance(size: usize) -> SphericalFilter {
         SphericalFilter::new(size, Kernel::Cosine)
     }

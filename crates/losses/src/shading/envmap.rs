@@ -9,7 +9,7 @@
 //! - negative radiance (possible in EXR, e.g. from ringing filters) is clamped to 0, and the number
 //!   of clamped values is reported in [`LatLong::clamped`].
 //!
-//! Mapping (FACTS §7, nvdiffrec's `latlong_to_cubemap`): a unit y-up direction `d` has
+//! Mapping (docs/facts.md §7, nvdiffrec's `latlong_to_cubemap`): a unit y-up direction `d` has
 //! `u = atan2(d.x, −d.z)/2π + ½`, `v = acos(d.y)/π`; texel centres of the `W×H` image sit at
 //! `((i + ½)/W, (j + ½)/H)`. Sampling is bilinear, wrapping in u and clamping in v (the poles).
 

@@ -1,4 +1,4 @@
-//! The split-sum BRDF lookup table (FACTS §7), generated here by numerical integration.
+//! The split-sum BRDF lookup table (docs/facts.md §7), generated here by numerical integration.
 //!
 //! `LUT[r][n·v] = (A, B)` with `∫ f_spec(v, l)·(n·l) dl = F0·A + B` for GGX with α = r²,
 //! height-correlated Smith `G2 = 1 / (1 + Λ(v) + Λ(l))`, `Λ(c) = (√(1 + α²·tan²θ) − 1)/2`, and

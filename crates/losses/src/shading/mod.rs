@@ -1,4 +1,4 @@
-//! Deferred shading with image-based lighting, split sum as nvdiffrec (FACTS §7, the stage-2 loss).
+//! Deferred shading with image-based lighting, split sum as nvdiffrec (docs/facts.md §7, the stage-2 loss).
 //!
 //! - [`envmap`]: lat-long HDR files (`.hdr`, `.exr`) → validated radiance → base cube map.
 //! - [`cube`]: cube-map geometry, the seam rule, mips, irradiance and GGX prefiltering.
@@ -14,7 +14,7 @@
 //! into the map frame by `(x, y, z) ↦ (x, z, −y)` (−90° about x, the Blender → glTF convention) before
 //! every lookup, so the world's +z (up) looks at the map's zenith (+y, lat-long row 0).
 //!
-//! Preprocessing (FACTS §7, nvdiffrec `EnvironmentLight.build_mips`): base cube `S²` from the
+//! Preprocessing (docs/facts.md §7, nvdiffrec `EnvironmentLight.build_mips`): base cube `S²` from the
 //! lat-long; mips `S, S/2, …, S_min` (default 512 … 16, `M` levels, `M ≥ 3`) by 2×2 averaging;
 //! the diffuse irradiance cube from the `S_min` level; specular level `i < M − 1` is mip `i`
 //! GGX-prefiltered at roughness `0.08 + i/(M − 2)·(0.5 − 0.08)`, the last level at roughness 1.
@@ -200,7 +200,7 @@ pub fn filter_cube(f: &Arc<cube::SphericalFilter>, x: &Var) -> Result<Var> {
     }))
 }
 
-/// The preprocessing of FACTS §7 as a differentiable map from a base cube `[6, S, S, 3]` to an
+/// The preprocessing of docs/facts.md §7 as a differentiable map from a base cube `[6, S, S, 3]` to an
 /// [`EnvLight`]: 2×2 mips down to `min_resolution`, the irradiance cube from the last mip and the
 /// GGX-prefiltered specular levels. The filters are built once, so optimising a base cube (as
 /// `lgaa prep-shading` does) rebuilds the environment cheaply every step; gradients of anything
@@ -507,7 +507,7 @@ fn composite(rgb: &Var, a: &Var, background: [f64; 3]) -> Result<Var> {
     )
 }
 
-/// The deferred-shading loss of stage 2 (FACTS §7): the rendered G-buffers `g` (with their alpha)
+/// The deferred-shading loss of stage 2 (docs/facts.md §7): the rendered G-buffers `g` (with their alpha)
 /// shaded by [`shade_srgb`] under the instance's recovered environment and per-view occlusion and
 /// indirect images, against the ground-truth RGB `target [B, 3, H, W]` composited on the same
 /// background; the (optionally weighted, as [`crate::mse`]) mean squared error.
@@ -523,7 +523,7 @@ pub fn deferred_shading_loss(
     crate::mse(&pred, target, weight)
 }
 
-/// Split-sum image-based shading (FACTS §7):
+/// Split-sum image-based shading (docs/facts.md §7):
 /// `n = ‖normal‖`, `v = ‖view_dir‖`, `n·v = max(dot(n, v), 1e-4)` (only for the LUT; the reflection
 /// `R = 2·dot(n, v)·n − v` uses the unclamped dot), `F0 = 0.04·(1 − m) + m·a`,
 /// `(A, B) = LUT(n·v, r)` (bilinear, clamp to edge), `L_spec = specular(R, mip(r))` (roughness

@@ -1,7 +1,7 @@
 //! ldm `CrossAttention` / diffusers `Attention`: `to_q/to_k/to_v` without bias, `to_out.0` with
 //! bias, scale `dim_head^-0.5`, computed by the engine's memory-efficient [`Var::sdpa`].
 //!
-//! ImageDream's decoupled image cross-attention (FACTS §1): with an image prompt the last
+//! ImageDream's decoupled image cross-attention (docs/facts.md §1): with an image prompt the last
 //! `num_tokens` tokens of the context are image tokens, attended through their own `to_k_ip` /
 //! `to_v_ip` (no bias) with the same queries, and the two attentions are summed before `to_out`:
 //! `out = to_out(attn(q, k_txt, v_txt) + weight · attn(q, k_ip, v_ip))`.

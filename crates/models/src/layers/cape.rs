@@ -1,4 +1,4 @@
-//! IDArb's camera-pose rotary encoding (4-DoF CaPE, FACTS §2), applied to the queries and keys of
+//! IDArb's camera-pose rotary encoding (4-DoF CaPE, docs/facts.md §2), applied to the queries and keys of
 //! the cross-view attention before the heads are split. Each view has a pose `p ∈ R^n` (IDArb:
 //! n = 4, `[polar angle θ, azimuth φ, normalised log-radius·π, 0]`); feature `j` of a `C`-wide
 //! token of that view is rotated by the angle `p[j / (C/n)]` (every component repeated over `C/n`

@@ -5,7 +5,7 @@ use crate::params::VarBuilder;
 use lgaa_autodiff::Var;
 use lgaa_tensor::{DType, Device, Error, Result, Tensor};
 
-/// ldm `timestep_embedding` (FACTS §1): `freqs_i = exp(−ln(10000)·i/half)`, output
+/// ldm `timestep_embedding` (docs/facts.md §1): `freqs_i = exp(−ln(10000)·i/half)`, output
 /// `[cos(t·f), sin(t·f)]`, `[N] → [N, dim]`. Computed in f64 and rounded once to `dtype`, so it
 /// is independent of the compute dtype's precision for large t.
 pub fn timestep_embedding(t: &Tensor, dim: usize, dtype: DType, device: &Device) -> Result<Tensor> {

@@ -1,4 +1,4 @@
-//! ImageDream's image-prompt `Resampler` (the IP-Adapter "Plus" perceiver, FACTS §1): learnt query
+//! ImageDream's image-prompt `Resampler` (the IP-Adapter "Plus" perceiver, docs/facts.md §1): learnt query
 //! tokens `latents [1, Q, dim]` cross-attend, `depth` times, to the projected CLIP image features
 //! (and to themselves), each time followed by a feed-forward; the result is projected to the
 //! context width and layer-normed. Names as ImageDream ships them under `image_embed.`:

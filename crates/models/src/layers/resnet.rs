@@ -1,4 +1,4 @@
-//! ldm `ResBlock` with time-embedding injection, and the conv resamplers (FACTS §1).
+//! ldm `ResBlock` with time-embedding injection, and the conv resamplers (docs/facts.md §1).
 
 use super::{Conv2d, GroupNorm, Linear};
 use crate::params::VarBuilder;

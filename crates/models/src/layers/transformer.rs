@@ -1,4 +1,4 @@
-//! MVDream's `SpatialTransformer3D` and `BasicTransformerBlock3D` (FACTS §1): self-attention over
+//! MVDream's `SpatialTransformer3D` and `BasicTransformerBlock3D` (docs/facts.md §1): self-attention over
 //! the tokens of all views together, cross-attention to the text per view, GEGLU feed-forward;
 //! with ImageDream's image prompt and IDArb's cross-domain / cross-view attention as options.
 

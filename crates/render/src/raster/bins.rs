@@ -4,7 +4,7 @@
 //! splat order (`ChunkBins`); then each tile, in parallel, gathers its groups from the chunks in
 //! chunk order and sorts them by (centre depth, splat index). The result is the total order
 //! (tile, depth, index) — the same as one depth sort followed by a stable sort by tile (the WebGPU
-//! plan of FACTS §6) — whatever the parallelism, and each tile's sort runs on a list that fits in
+//! plan of docs/facts.md §6) — whatever the parallelism, and each tile's sort runs on a list that fits in
 //! cache.
 
 use super::{ProjectedChunk, Projections, PROJECTION_CHUNK, TILE};

@@ -1,5 +1,5 @@
 //! The forward pass: per (view, tile) work item (in parallel), per pixel, front-to-back alpha
-//! blending (FACTS §6).
+//! blending (docs/facts.md §6).
 //!
 //! A batch is a list of [`ViewJob`]s — (object, camera) pairs, all of one image size. They are
 //! rendered in waves of consecutive jobs holding at most [`Budget::wave_splats`] splats in all: a wave
@@ -399,7 +399,7 @@ struct Blend {
 }
 
 multiversion! {
-/// Front-to-back blending of one tile's pixels over its sorted list (FACTS §6), entry by entry: each
+/// Front-to-back blending of one tile's pixels over its sorted list (docs/facts.md §6), entry by entry: each
 /// entry visits only the pixels of its [`super::hit_bounds`] box, so each pixel still sees the
 /// entries in list order and the sums are the per-pixel loop's, operation for operation. Returns
 /// `C + 7` outputs per pixel (row-major in the tile) and the pixels' states.
@@ -461,7 +461,7 @@ fn shade_tile<L: ChannelLoops>(
                     continue;
                 }
                 let w = hit.alpha * b.t;
-                // Distortion, L2 form (FACTS §6): A = 1 − T before this splat, M1/M2 over the earlier ones.
+                // Distortion, L2 form (docs/facts.md §6): A = 1 − T before this splat, M1/M2 over the earlier ones.
                 let m = distortion_m(1.0 / hit.depth);
                 b.dist += (m * m * (1.0 - b.t) + b.m2 - 2.0 * m * b.m1) * w;
                 b.m1 += m * w;

@@ -1,4 +1,4 @@
-//! The tile-based 2DGS rasterizer on the CPU: the official CUDA rasterizer's semantics (FACTS §6),
+//! The tile-based 2DGS rasterizer on the CPU: the official CUDA rasterizer's semantics (docs/facts.md §6),
 //! in **f64** internally (inputs and outputs may be f32; f64 keeps the reverse pass's reconstruction
 //! of `T` by division accurate and lets finite differences check the gradients tightly).
 //!
@@ -28,7 +28,7 @@
 //! pixel kernels are compiled for AVX2 as well as the baseline and pick at run time (the same bits
 //! either way).
 //!
-//! Rules (FACTS §6, the official rasterizer's choices):
+//! Rules (docs/facts.md §6, the official rasterizer's choices):
 //! - quaternions are normalised (a zero quaternion reads as the identity rotation, with no gradient);
 //!   negative scales are allowed (they mirror a tangent); a zero scale makes `p.z = 0` everywhere;
 //! - a splat whose centre is at camera depth ≤ 0.2 is culled (the official `in_frustum`), as is one
@@ -174,7 +174,7 @@ use crate::splats::Splats;
 use glam::{DMat3, DVec2, DVec3};
 use rayon::prelude::*;
 
-/// Tile size in pixels (FACTS §6: 16×16 tiles).
+/// Tile size in pixels (docs/facts.md §6: 16×16 tiles).
 pub const TILE: usize = 16;
 /// Near plane for splat centres and hit depths (official `near_n = 0.2`).
 pub const NEAR: f64 = 0.2;
@@ -197,7 +197,7 @@ pub const MIN_RADIUS: f64 = 3.0 * 0.707106;
 /// The 3σ contour as a quadric: `t = (9, 9, −1)`.
 pub const BBOX_T: [f64; 3] = [9.0, 9.0, -1.0];
 
-/// The distortion's depth mapping `m(d) = far/(far − near) · (1 − near/d)` (FACTS §6), from
+/// The distortion's depth mapping `m(d) = far/(far − near) · (1 − near/d)` (docs/facts.md §6), from
 /// `1/d` (the loops divide once for `m` and its derivative).
 #[inline(always)]
 pub fn distortion_m(inv_d: f64) -> f64 {
@@ -378,7 +378,7 @@ impl Projected {
 /// A conservative screen box of the pixels a splat can hit: `ρ = min(ρ3d, ρ2d) ≤ rho_cut` needs
 /// `ρ2d ≤ rho_cut` (a disc of radius `√(rho_cut/2)` around `c`) or `ρ3d ≤ rho_cut`: the image of the
 /// splat's disc `u² + v² ≤ R²`, `R² = rho_cut`. That image is the conic whose dual is
-/// `Σ_k t_k M_k M_kᵀ` with `t = (R², R², −1)` — the bounding-box formula of FACTS §6 with `R = 3`
+/// `Σ_k t_k M_k M_kᵀ` with `t = (R², R², −1)` — the bounding-box formula of docs/facts.md §6 with `R = 3`
 /// replaced by `R` — and its exact AABB is `c_R ± √(c_R² − f·(Tu∘Tu), …)`; it is a bounded ellipse
 /// exactly when the whole disc lies in front of the camera, `d_R = t·(Tw∘Tw) < 0` (then every `(u, v)`
 /// with `u² + v² ≤ R²` projects inside the box). Otherwise (a splat reaching behind the camera) the
@@ -1107,7 +1107,7 @@ pub fn exp_nonpositive(x: f64) -> f64 {
     p * f64::from_bits(((k as i64 + 1023) as u64) << 52)
 }
 
-/// Splat `sp` at pixel centre `(x, y)`, or `None` when skipped (FACTS §6 per-pixel rules). The
+/// Splat `sp` at pixel centre `(x, y)`, or `None` when skipped (docs/facts.md §6 per-pixel rules). The
 /// forward and the reverse pass both evaluate through [`eval_row`], so they take identical
 /// decisions.
 #[inline]
