@@ -2,9 +2,10 @@
 //! (tests/reference/ddim_reference.py): timesteps for every spacing, single steps (η = 0, 0.5, 1;
 //! epsilon, v and sample prediction) and whole guided sampling runs driven by a fixed pseudo model.
 //! Everything in f64. Tolerances (worst element `|ours − ref| / (|ref| + 0.01·max|ref|)`):
-//! 1e-9 for steps and runs on diffusers' own ᾱ table; 1e-3 for the same runs on our schedule
-//! (diffusers computes ᾱ by a float32 cumulative product, ours is float64: a relative gap below
-//! 1e-5 that `1/√(1−ᾱ_t)` at t = 1 amplifies in the sample-prediction run, observed 2.3e-4).
+//! 1e-9 for steps and whole runs. The runs step on ldm's float64 ᾱ table (the fixture's
+//! `alphas_cumprod_f64`, computed there in plain Python so that it is the same on every CPU), which
+//! our `NoiseSchedule::default` must reproduce; diffusers' own float32 table (`alphas_cumprod`)
+//! differs from it by a relative 1e-5 at most.
 
 mod common;
 
@@ -47,9 +48,9 @@ fn prediction(s: &str) -> Prediction {
     }
 }
 
-/// NoiseSchedule with diffusers' float32 ᾱ table (betas unused by DDIM).
-fn diffusers_schedule(f: &Fixture) -> NoiseSchedule {
-    let a = f.t["alphas_cumprod"].to_vec_f64().unwrap();
+/// NoiseSchedule with the fixture's stepping table (betas unused by DDIM).
+fn fixture_schedule(f: &Fixture) -> NoiseSchedule {
+    let a = f.t["alphas_cumprod_f64"].to_vec_f64().unwrap();
     NoiseSchedule {
         betas: vec![0.0; a.len()],
         alphas_cumprod: a,
@@ -99,6 +100,20 @@ fn schedule_matches_diffusers_alphas_cumprod() {
     assert!(worst < 1e-5, "relative ᾱ gap {worst:.2e}");
 }
 
+#[test]
+fn schedule_matches_the_float64_reference_table() {
+    let f = fixture();
+    let theirs = fixture_schedule(&f).alphas_cumprod;
+    let ours = NoiseSchedule::default().alphas_cumprod;
+    assert_eq!(ours.len(), theirs.len());
+    for (t, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-15 * b,
+            "ᾱ_{t}: ours {a:e}, reference {b:e}"
+        );
+    }
+}
+
 fn run_config(f: &Fixture, name: &str) -> (DdimConfig, f64) {
     let r = &f.runs[name];
     let mut cfg = DdimConfig::sd21(r["steps"].as_u64().unwrap() as usize);
@@ -108,14 +123,14 @@ fn run_config(f: &Fixture, name: &str) -> (DdimConfig, f64) {
 }
 
 #[test]
-fn every_step_matches_diffusers_on_its_alphas() {
+fn every_step_matches_diffusers() {
     let f = fixture();
     let mut fails = vec![];
     let names: Vec<String> = f.runs.as_object().unwrap().keys().cloned().collect();
     assert_eq!(names.len(), 5);
     for name in &names {
         let (cfg, _) = run_config(&f, name);
-        let d = Ddim::new(diffusers_schedule(&f), cfg).unwrap();
+        let d = Ddim::new(fixture_schedule(&f), cfg).unwrap();
         for (i, &t) in d.timesteps().iter().enumerate() {
             let g = |what: &str| &f.t[&format!("run/{name}/{what}/{i}")];
             let z = f.t.get(&format!("run/{name}/z/{i}"));
@@ -201,12 +216,12 @@ fn guided_runs(schedule: impl Fn(&Fixture) -> NoiseSchedule, tol: f64) {
 
 #[test]
 fn guided_sampling_runs_reproduce_diffusers_trajectories() {
-    guided_runs(diffusers_schedule, 1e-9);
+    guided_runs(fixture_schedule, 1e-9);
 }
 
 #[test]
-fn guided_sampling_on_our_schedule_stays_on_diffusers_trajectories() {
-    guided_runs(|_| NoiseSchedule::default(), 1e-3);
+fn guided_sampling_on_our_schedule_reproduces_diffusers_trajectories() {
+    guided_runs(|_| NoiseSchedule::default(), 1e-9);
 }
 
 #[test]

@@ -22,7 +22,7 @@ Values. Integers and booleans exactly; floats with the Rust tests' metric
 PER_ELEMENT_AT or BY_NORM below name the tensor with the Rust test's own bound. The generators draw
 their random inputs CPU-independently (portable_random.py) and compute the f32 op references in
 f64, so between torch's AVX2 and its portable (`ATEN_CPU_CAPABILITY=default`) kernels every
-fixture but the DDIM trajectories (see ddim_reference.py) agrees to 3e-14 in f64 and exactly in
+fixture agrees to 3e-14 in f64 and exactly in
 f32 but for the LPIPS gradients; against the committed fixtures made on an AVX-512 machine the same
 holds for those whose inputs did not change (measured once, 2026-12-24).
 

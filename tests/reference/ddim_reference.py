@@ -14,8 +14,13 @@ ddim.safetensors holds
   noise `z/i` (η > 0 only), `pred_original/i` and `prev/i` (DDIMScheduler.step's outputs);
   `final` is the last prev sample. Run settings are in the metadata (JSON).
 
-All computed in float64 on the CPU: the scheduler's ᾱ values are diffusers' float32 ones, promoted to
-float64 before stepping so that the step arithmetic itself is float64.
+All computed in float64 on the CPU. The sampling runs step on `alphas_cumprod_f64`, ldm's float64
+scaled-linear table (betas = (√β₀ + (√β₁ − √β₀)·i/999)², ᾱ their running product of 1 − β) computed in
+plain Python, loaded into the scheduler in place of its own table: diffusers builds its float32 table
+with torch's vectorised linspace/pow/cumprod, whose last bits differ between CPU kernels (AVX2 and
+the portable ones differ by 6e-8), and 50 guided steps amplify that to 1e-5 — too much for a drift
+gate that must hold on any CPU. diffusers' own table is still stored (`alphas_cumprod`) and checked
+against ours; the step arithmetic stays diffusers'.
 
 Usage: ddim_reference.py [--out DIR]   (default: tests/fixtures)
 """
@@ -61,6 +66,17 @@ def pseudo_model(x, t, base, which):
     return a * torch.tanh(x) + math.sin(t / 97.0 + phi) * base
 
 
+def ldm_alphas_cumprod(n, beta_start, beta_end):
+    """ldm's `make_beta_schedule("linear")` in float64, one IEEE operation at a time (portable)."""
+    a, b = math.sqrt(beta_start), math.sqrt(beta_end)
+    out, acc = [], 1.0
+    for i in range(n):
+        s = a + (b - a) * (i / (n - 1))
+        acc *= 1.0 - s * s
+        out.append(acc)
+    return torch.tensor(out, dtype=DT)
+
+
 def main():
     ap = argparse.ArgumentParser()
     here = os.path.dirname(os.path.abspath(__file__))
@@ -71,6 +87,8 @@ def main():
     tensors = {}
     sched = DDIMScheduler(**SD21)
     tensors["alphas_cumprod"] = sched.alphas_cumprod.clone()
+    table = ldm_alphas_cumprod(SD21["num_train_timesteps"], SD21["beta_start"], SD21["beta_end"])
+    tensors["alphas_cumprod_f64"] = table
     for spacing in ["leading", "trailing", "linspace"]:
         for n in [1, 3, 7, 20, 50, 333, 999]:
             s = DDIMScheduler(**dict(SD21, timestep_spacing=spacing))
@@ -85,9 +103,9 @@ def main():
     runs = {}
     for name, steps, eta, pred, scale in RUNS:
         s = DDIMScheduler(**dict(SD21, prediction_type=pred))
-        # diffusers' ᾱ values (float32), promoted so that the step arithmetic runs in float64.
-        s.alphas_cumprod = s.alphas_cumprod.to(DT)
-        s.final_alpha_cumprod = s.final_alpha_cumprod.to(DT)
+        # The portable float64 table (set_alpha_to_one=False: the final ᾱ is ᾱ_0).
+        s.alphas_cumprod = table.clone()
+        s.final_alpha_cumprod = table[0].clone()
         s.set_timesteps(steps)
         x = torch.randn(shape, generator=g, dtype=DT)
         tensors[f"run/{name}/x_T"] = x.clone()
