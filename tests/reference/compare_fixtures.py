@@ -11,8 +11,9 @@ Files are compared by content, whatever generator wrote them:
 - `.safetensors`: the same tensor names, dtypes, shapes and metadata; values as below;
 - `.pt`, `.ckpt` (PyTorch zip checkpoints, Lightning's included): loaded with
   `torch.load(weights_only=True)`, the same nested structure, equal non-tensor leaves, tensors as
-  below; a file that `weights_only` refuses (a deliberately unsafe pickle) must be byte-identical
-  member by member, except the per-save random `serialization_id`;
+  below; a file that `weights_only` refuses (a deliberately unsafe pickle) is loaded with every
+  unknown global replaced by a stub that records its name and arguments (nothing is constructed
+  or run) and compared the same way;
 - `.ply`: the same format, comments, elements, counts and property types; values as below;
 - anything else (key lists `.txt`, JSON, ...): byte-identical.
 
@@ -40,7 +41,7 @@ import fnmatch
 import glob
 import os
 import sys
-import zipfile
+import pickle
 
 import torch
 from safetensors import safe_open
@@ -150,19 +151,73 @@ def compare_tree(what, x, y, bad, report):
         bad.append(f"{what}: committed {x!r} regenerated {y!r}")
 
 
+class _Stub:
+    """Stands for an object of a global the safe loader does not know: records how it was built."""
+
+    def __new__(cls, *args, **kw):
+        obj = super().__new__(cls)
+        obj._args, obj._state = args, None
+        return obj
+
+    def __init__(self, *args, **kw):
+        pass
+
+    def __setstate__(self, state):
+        self._state = state
+
+
+def _stub_class(name):
+    return type(name, (_Stub,), {"_global": name})
+
+
+def _rebuild_from_type(func, new_type, args, state):
+    """torch's `_rebuild_from_type_v2` without the subclass: the plain tensor and the type's name."""
+    return {"__subclass__": new_type._global, "tensor": func(*args), "state": state}
+
+
+class _StubUnpickler(pickle.Unpickler):
+    """Loads tensors as torch does and every other global as a `_Stub` (nothing is constructed,
+    nothing is run): a deliberately unsafe pickle compares by its tensors and structure."""
+
+    def find_class(self, module, name):
+        if module == "torch._tensor" and name == "_rebuild_from_type_v2":
+            return _rebuild_from_type
+        real = (
+            (module == "collections" and name in ("OrderedDict", "defaultdict"))
+            or (module in ("builtins", "__builtin__") and name in ("dict", "list", "set", "tuple"))
+            or (module == "torch._utils" and name in ("_rebuild_tensor_v2", "_rebuild_parameter"))
+            or (module == "torch" and (name.endswith("Storage") or name == "Size"))
+            or (module == "torch" and isinstance(getattr(torch, name, None), torch.dtype))
+        )
+        return super().find_class(module, name) if real else _stub_class(f"{module}.{name}")
+
+
+class _StubPickle:
+    Unpickler = _StubUnpickler
+    load = staticmethod(lambda f, **kw: _StubUnpickler(f, **kw).load())
+
+
+def _tree(v):
+    """A `_Stub`-holding object as plain dicts, lists and tensors for `compare_tree`."""
+    if isinstance(v, _Stub):
+        return {"__global__": v._global, "args": _tree(list(v._args)), "state": _tree(v._state)}
+    if isinstance(v, type) and issubclass(v, _Stub):
+        return {"__class__": v._global}
+    if isinstance(v, dict):
+        if any(isinstance(k, torch.Tensor) for k in v):  # an optimizer's state keyed by parameter
+            return [[_tree(k), _tree(x)] for k, x in v.items()]
+        return {k: _tree(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return type(v)(_tree(x) for x in v)
+    return v
+
+
 def compare_checkpoint(name, a_path, b_path, bad, report):
     try:
         a = torch.load(a_path, map_location="cpu", weights_only=True)
-    except Exception as e:  # refused by the safe loader: a deliberately unsafe pickle
-        za, zb = zipfile.ZipFile(a_path), zipfile.ZipFile(b_path)
-        members = lambda z: sorted(n for n in z.namelist() if not n.endswith("/.data/serialization_id"))
-        if members(za) != members(zb):
-            bad.append(f"{name}: archive members differ ({type(e).__name__} with weights_only)")
-            return
-        for m in members(za):
-            if za.read(m) != zb.read(m):
-                bad.append(f"{name}:{m}: bytes differ (an unsafe pickle is compared byte for byte)")
-        report.append((0.0, name, "byte-identical (not weights_only-loadable)"))
+    except Exception:  # refused by the safe loader: a deliberately unsafe pickle
+        load = lambda p: _tree(torch.load(p, map_location="cpu", weights_only=False, pickle_module=_StubPickle))
+        compare_tree(name, load(a_path), load(b_path), bad, report)
         return
     b = torch.load(b_path, map_location="cpu", weights_only=True)
     compare_tree(name, a, b, bad, report)
