@@ -1,36 +1,23 @@
-//! The extension point for fused ops with their own kernels (2DGS rasterizer, SSIM, LPIPS pieces):
-//! a forward per device and a backward, recorded as one graph node with any number of outputs.
+//! The extension point for fused ops with their own kernels (2DGS rasterizer, SSIM, shading
+//! lookups): a [`CustomOp`] (defined in the engine, which picks its kernel for the operands'
+//! device) recorded as one graph node with any number of outputs.
 
 use crate::Var;
+use lgaa_tensor::backend::custom::{custom_backward, custom_forward};
+pub use lgaa_tensor::backend::CustomOp;
 use lgaa_tensor::{Error, Result, Tensor};
 use std::sync::Arc;
-
-pub trait CustomOp: Send + Sync {
-    fn name(&self) -> &'static str;
-
-    /// Forward on the inputs' device (dispatch on `inputs[0].device()` inside).
-    fn forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>>;
-
-    /// Gradients for each input (`None` for inputs without one) from the gradients of the outputs
-    /// (`None` for outputs that did not reach the loss).
-    fn backward(
-        &self,
-        inputs: &[Tensor],
-        outputs: &[Tensor],
-        grad_outputs: &[Option<Tensor>],
-    ) -> Result<Vec<Option<Tensor>>>;
-}
 
 /// Runs `op` on `inputs`, recording a node when any input is tracked.
 pub fn apply_custom(op: Arc<dyn CustomOp>, inputs: &[&Var]) -> Result<Vec<Var>> {
     let xs: Vec<Tensor> = inputs.iter().map(|v| v.value().clone()).collect();
     let refs: Vec<&Tensor> = xs.iter().collect();
-    let ys = op.forward(&refs)?;
+    let ys = custom_forward(&*op, &refs)?;
     let saved_out = ys.clone();
     let name = op.name();
     let n_in = xs.len();
     Ok(Var::from_op_multi(name, ys, inputs, move |g| {
-        let grads = op.backward(&xs, &saved_out, g)?;
+        let grads = custom_backward(&*op, &xs, &saved_out, g)?;
         if grads.len() != n_in {
             return Err(Error::arg(
                 name,

@@ -69,10 +69,10 @@ impl CustomOp for Cube {
     fn name(&self) -> &'static str {
         "cube_and_square"
     }
-    fn forward(&self, x: &[&Tensor]) -> Result<Vec<Tensor>> {
+    fn cpu_forward(&self, x: &[&Tensor]) -> Result<Vec<Tensor>> {
         Ok(vec![x[0].powf(3.0)?, x[0].powf(2.0)?])
     }
-    fn backward(
+    fn cpu_backward(
         &self,
         x: &[Tensor],
         _y: &[Tensor],

@@ -19,7 +19,7 @@
 
 use crate::filter::{filter2d, filter2d_adjoint, gaussian_window, Border};
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
-use lgaa_tensor::{Conv2dParams, DType, Device, Error, PadMode, Result, Tensor};
+use lgaa_tensor::{Conv2dParams, DType, Error, PadMode, Result, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -51,8 +51,14 @@ impl SsimVariant {
     }
 }
 
+/// The map as one op: on the CPU a fused f64 kernel with the analytic backward above; on a device
+/// without a kernel of its own (wgpu) the same formula in engine ops there (the data never leaves
+/// the device), whose graph the forward keeps for the backward.
 struct SsimOp {
     variant: SsimVariant,
+    /// The engine-op graph of the last device forward: `(x, y, map)`.
+    #[cfg_attr(not(feature = "wgpu"), allow(dead_code))]
+    graph: std::sync::Mutex<Option<(Var, Var, Var)>>,
 }
 
 fn check(op: &'static str, x: &Tensor, y: &Tensor) -> Result<(usize, usize, usize)> {
@@ -111,7 +117,7 @@ fn moments(x: &[f64], y: &[f64], h: usize, w: usize, taps: &[f64], border: Borde
 
 impl SsimOp {
     fn planes(t: &Tensor) -> Result<Vec<f64>> {
-        t.to_device(&Device::Cpu)?.to_vec::<f64>()
+        t.to_vec::<f64>()
     }
 }
 
@@ -120,7 +126,45 @@ impl CustomOp for SsimOp {
         "ssim"
     }
 
-    fn forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
+    #[cfg(feature = "wgpu")]
+    fn wgpu_forward(
+        &self,
+        _d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[&Tensor],
+    ) -> Result<Vec<Tensor>> {
+        let (x, y) = (Var::param(inputs[0].clone()), Var::param(inputs[1].clone()));
+        let map = ssim_map_engine(&x, &y, self.variant)?;
+        let out = map.value().clone();
+        *self
+            .graph
+            .lock()
+            .map_err(|_| Error::arg("ssim", "poisoned state"))? = Some((x, y, map));
+        Ok(vec![out])
+    }
+
+    /// The vector-Jacobian product of the kept graph: `∂(Σ map·g)/∂(x, y)`.
+    #[cfg(feature = "wgpu")]
+    fn wgpu_backward(
+        &self,
+        _d: &lgaa_tensor::wgpu::WgpuDevice,
+        _inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grads: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let (x, y, map) = self
+            .graph
+            .lock()
+            .map_err(|_| Error::arg("ssim", "poisoned state"))?
+            .take()
+            .ok_or_else(|| Error::arg("ssim", "backward before forward"))?;
+        let Some(g) = &grads[0] else {
+            return Ok(vec![None, None]);
+        };
+        let gr = map.mul(&Var::constant(g.clone()))?.sum_all()?.backward()?;
+        Ok(vec![gr.get(&x).cloned(), gr.get(&y).cloned()])
+    }
+
+    fn cpu_forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
         let (x, y) = (inputs[0], inputs[1]);
         let (planes, h, w) = check("ssim", x, y)?;
         let (xs, ys) = (Self::planes(x)?, Self::planes(y)?);
@@ -145,12 +189,10 @@ impl CustomOp for SsimOp {
                 o[i] = num / den;
             }
         });
-        Ok(vec![Tensor::from_vec(out, x.shape())?
-            .to_dtype(x.dtype())?
-            .to_device(x.device())?])
+        Ok(vec![Tensor::from_vec(out, x.shape())?.to_dtype(x.dtype())?])
     }
 
-    fn backward(
+    fn cpu_backward(
         &self,
         inputs: &[Tensor],
         _outputs: &[Tensor],
@@ -215,24 +257,20 @@ impl CustomOp for SsimOp {
                     dyp[i] = a2[i] + 2.0 * yp[i] * a22[i] + xp[i] * a12[i];
                 }
             });
-        let back = |v: Vec<f64>| -> Result<Tensor> {
-            Tensor::from_vec(v, x.shape())?
-                .to_dtype(x.dtype())?
-                .to_device(x.device())
-        };
+        let back =
+            |v: Vec<f64>| -> Result<Tensor> { Tensor::from_vec(v, x.shape())?.to_dtype(x.dtype()) };
         Ok(vec![Some(back(dx)?), Some(back(dy)?)])
     }
 }
 
-/// The SSIM map `[B, C, H, W]` of two images in [0, 1], differentiable in both. CPU tensors take
-/// the fused f64 kernel; tensors on another device are computed there with engine ops (the same
-/// padding and separable window as depthwise convolutions, in the tensors' dtype), so the data
-/// never leaves the device.
+/// The SSIM map `[B, C, H, W]` of two images in [0, 1], differentiable in both (see [`SsimOp`]
+/// for how each device computes it).
 pub fn ssim_map(x: &Var, y: &Var, variant: SsimVariant) -> Result<Var> {
-    if !x.value().device().is_cpu() || !y.value().device().is_cpu() {
-        return ssim_map_engine(x, y, variant);
-    }
-    Ok(apply_custom(Arc::new(SsimOp { variant }), &[x, y])?.remove(0))
+    let op = SsimOp {
+        variant,
+        graph: Default::default(),
+    };
+    Ok(apply_custom(Arc::new(op), &[x, y])?.remove(0))
 }
 
 /// [`ssim_map`] through engine ops: the five moments blurred in one batch of planes (pad, then the

@@ -13,7 +13,7 @@ use crate::raster::backward::{backward_views, GradValue, ViewGrads};
 use crate::raster::forward::{render_view, render_views, ViewImages, ViewJob, ViewState};
 use crate::splats::Splats;
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
-use lgaa_tensor::{DType, Device, Error, Result, Tensor};
+use lgaa_tensor::{DType, Error, Result, Tensor};
 use std::borrow::Cow;
 use std::sync::{Arc, Mutex};
 
@@ -251,29 +251,68 @@ impl RenderOp {
     }
 }
 
+/// The forward ran on one device, the backward is asked on another.
+fn moved_between_passes() -> Error {
+    Error::arg(
+        "render_splats",
+        "the inputs moved to another device between forward and backward",
+    )
+}
+
+impl RenderOp {
+    fn saved(&self) -> Result<std::sync::MutexGuard<'_, Option<SavedState>>> {
+        self.saved
+            .lock()
+            .map_err(|_| Error::arg("render_splats", "poisoned state"))
+    }
+
+    fn take_saved(&self) -> Result<SavedState> {
+        self.saved()?
+            .take()
+            .ok_or_else(|| Error::arg("render_splats", "backward before forward"))
+    }
+}
+
 impl CustomOp for RenderOp {
     fn name(&self) -> &'static str {
         "render_splats"
     }
 
-    fn forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
+    #[cfg(feature = "wgpu")]
+    fn wgpu_forward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[&Tensor],
+    ) -> Result<Vec<Tensor>> {
+        let (outs, state) =
+            crate::gpu::forward_chunked(d, inputs, &self.cameras, self.batched, &|ch| {
+                self.image_shape(ch)
+            })?;
+        *self.saved()? = Some(SavedState::Gpu(state));
+        Ok(outs)
+    }
+
+    #[cfg(feature = "wgpu")]
+    fn wgpu_backward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[Tensor],
+        outputs: &[Tensor],
+        grad_outputs: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
+        match self.take_saved()? {
+            SavedState::Gpu(s) => {
+                crate::gpu::backward_chunked(d, &s, inputs, outputs, grad_outputs, self.batched)
+            }
+            SavedState::Cpu(_) => Err(moved_between_passes()),
+        }
+    }
+
+    fn cpu_forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
         let dtype = inputs
             .first()
             .ok_or_else(|| Error::arg("render_splats", "expected 6 inputs, got 0"))?
             .dtype();
-        #[cfg(feature = "wgpu")]
-        if let Device::Wgpu(d) = inputs[0].device() {
-            let (outs, state) =
-                crate::gpu::forward_chunked(d, inputs, &self.cameras, self.batched, &|ch| {
-                    self.image_shape(ch)
-                })?;
-            *self
-                .saved
-                .lock()
-                .map_err(|_| Error::arg("render_splats", "poisoned state"))? =
-                Some(SavedState::Gpu(state));
-            return Ok(outs);
-        }
         let objects = self.objects(inputs)?;
         let total: usize = objects.iter().map(|s| s.len()).sum();
         if total >= u32::MAX as usize {
@@ -290,11 +329,8 @@ impl CustomOp for RenderOp {
         // The f64 images until each becomes its tensor (memory accounting).
         let _image_memory = lgaa_tensor::memory::ScratchGuard::new(img.heap_bytes());
         let c = objects[0].channels;
-        // The rasterizer runs on the CPU; the images go back to the inputs' device.
         let to_tensor = |data: Vec<f64>, ch: usize| -> Result<Tensor> {
-            Tensor::from_vec(data, &self.image_shape(ch))?
-                .to_dtype(dtype)?
-                .to_device(inputs[0].device())
+            Tensor::from_vec(data, &self.image_shape(ch))?.to_dtype(dtype)
         };
         let outs = vec![
             to_tensor(img.features, c)?,
@@ -305,47 +341,23 @@ impl CustomOp for RenderOp {
             to_tensor(img.normal_world, 3)?,
             to_tensor(img.distortion, 1)?,
         ];
-        let mut saved = self
-            .saved
-            .lock()
-            .map_err(|_| Error::arg("render_splats", "poisoned state"))?;
+        let mut saved = self.saved()?;
         let bytes = states.iter().map(|s| s.heap_bytes()).sum::<usize>();
         let _memory = lgaa_tensor::memory::ScratchGuard::new(bytes);
         *saved = Some(SavedState::Cpu(Arc::new(Saved { states, _memory })));
         Ok(outs)
     }
 
-    fn backward(
+    fn cpu_backward(
         &self,
         inputs: &[Tensor],
-        outputs: &[Tensor],
+        _outputs: &[Tensor],
         grad_outputs: &[Option<Tensor>],
     ) -> Result<Vec<Option<Tensor>>> {
-        let saved = self
-            .saved
-            .lock()
-            .map_err(|_| Error::arg("render_splats", "poisoned state"))?
-            .take()
-            .ok_or_else(|| Error::arg("render_splats", "backward before forward"))?;
-        let saved = match saved {
-            SavedState::Cpu(s) => s,
-            #[cfg(feature = "wgpu")]
-            SavedState::Gpu(s) => {
-                let Device::Wgpu(d) = inputs[0].device() else {
-                    return Err(Error::arg(
-                        "render_splats",
-                        "the inputs moved off the wgpu device between forward and backward",
-                    ));
-                };
-                return crate::gpu::backward_chunked(
-                    d,
-                    &s,
-                    inputs,
-                    outputs,
-                    grad_outputs,
-                    self.batched,
-                );
-            }
+        #[allow(irrefutable_let_patterns)] // one variant without the wgpu feature
+        let SavedState::Cpu(saved) = self.take_saved()?
+        else {
+            return Err(moved_between_passes());
         };
         // The splats again from the inputs (the graph keeps those anyway), rather than an f64
         // copy kept from the forward.
@@ -354,10 +366,7 @@ impl CustomOp for RenderOp {
         let refs: Vec<&Splats> = objects.iter().collect();
         let jobs = self.jobs();
         // The images' gradients are read in place in their dtype (f32 or f64), not copied to f64.
-        let cpu: Vec<Option<Tensor>> = grad_outputs
-            .iter()
-            .map(|g| g.as_ref().map(|t| t.to_device(&Device::Cpu)).transpose())
-            .collect::<Result<_>>()?;
+        let cpu = grad_outputs;
         let all_f32 = cpu.iter().flatten().all(|t| t.dtype() == DType::F32);
         let per_object = if all_f32 {
             let g: Vec<Option<Cow<[f32]>>> = cpu
@@ -421,11 +430,7 @@ impl CustomOp for RenderOp {
                 } else {
                     DType::F64
                 };
-                Ok(Some(
-                    Tensor::from_vec(data, &shape)?
-                        .to_dtype(dt)?
-                        .to_device(x.device())?,
-                ))
+                Ok(Some(Tensor::from_vec(data, &shape)?.to_dtype(dt)?))
             })
             .collect()
     }

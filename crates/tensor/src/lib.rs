@@ -3,6 +3,7 @@
 //! use `gemm` and rayon (thread count from `RAYON_NUM_THREADS`, SIMD chosen at run time); the wgpu
 //! device runs WGSL kernels from `shaders/`.
 
+pub mod backend;
 pub mod cpu;
 pub mod device;
 pub mod dtype;
@@ -20,6 +21,7 @@ pub mod tensor;
 #[cfg(feature = "wgpu")]
 pub mod wgpu;
 
+pub use backend::Backend;
 pub use device::Device;
 pub use dtype::{DType, Element, FloatElem};
 pub use error::{Error, Result};

@@ -353,14 +353,7 @@ impl Tensor {
         if self.is_contiguous() {
             return Ok(self.clone());
         }
-        match self.device() {
-            Device::Cpu => {
-                let t = with_dtype!(self.dtype(), T => Tensor::from_vec(self.gather_cpu::<T>("contiguous")?, self.shape())?);
-                Ok(t)
-            }
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => crate::wgpu::ops::contiguous(d, self),
-        }
+        self.device().backend().contiguous(self)
     }
 
     /// Row-major copy of a CPU tensor's elements.
@@ -420,21 +413,7 @@ impl Tensor {
         if dtype == self.dtype() {
             return Ok(self.clone());
         }
-        match self.device() {
-            Device::Cpu => {
-                let src = self.dtype();
-                let t = with_dtype!(src, S => {
-                    let data = self.cpu_data::<S>("to_dtype")?;
-                    with_dtype!(dtype, D => {
-                        let v: Vec<D> = cast_slice::<S, D>(&data);
-                        Tensor::from_vec(v, self.shape())?
-                    })
-                });
-                Ok(t)
-            }
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => crate::wgpu::ops::to_dtype(d, self, dtype),
-        }
+        self.device().backend().to_dtype(self, dtype)
     }
 
     /// The operands of one op in their common dtype ([`DType::mixed_with`]): half-precision
@@ -475,20 +454,14 @@ impl Tensor {
         self.to_dtype(dt)
     }
 
+    /// This tensor on `device`: the only way data moves between devices (a download by the
+    /// source's backend, then an upload by the target's).
     pub fn to_device(&self, device: &Device) -> Result<Tensor> {
         if self.device().same(device) {
             return Ok(self.clone());
         }
-        match (self.device(), device) {
-            #[cfg(feature = "wgpu")]
-            (Device::Cpu, Device::Wgpu(d)) => crate::wgpu::ops::upload(d, &self.contiguous()?),
-            #[cfg(feature = "wgpu")]
-            (Device::Wgpu(d), Device::Cpu) => crate::wgpu::ops::download(d, self),
-            _ => Err(Error::arg(
-                "to_device",
-                format!("{} → {}", self.device(), device),
-            )),
-        }
+        let host = self.device().backend().download(self)?;
+        device.backend().upload(&host.contiguous()?)
     }
 
     /// Mutable access to the elements when this handle owns its storage exclusively and covers it
@@ -504,6 +477,24 @@ impl Tensor {
             _ => None,
         }
     }
+}
+
+/// The CPU kernel of [`Tensor::contiguous`].
+pub(crate) fn contiguous_cpu(t: &Tensor) -> Result<Tensor> {
+    with_dtype!(t.dtype(), T => Tensor::from_vec(t.gather_cpu::<T>("contiguous")?, t.shape()))
+}
+
+/// The CPU kernel of [`Tensor::to_dtype`].
+pub(crate) fn to_dtype_cpu(t: &Tensor, dtype: DType) -> Result<Tensor> {
+    let src = t.dtype();
+    let out = with_dtype!(src, S => {
+        let data = t.cpu_data::<S>("to_dtype")?;
+        with_dtype!(dtype, D => {
+            let v: Vec<D> = cast_slice::<S, D>(&data);
+            Tensor::from_vec(v, t.shape())?
+        })
+    });
+    Ok(out)
 }
 
 /// Elementwise dtype conversion. Float → half uses the `half` crate's round-to-nearest-even;

@@ -1535,7 +1535,7 @@ fn padding_every_mode_forward_and_backward_matches_the_cpu() {
     );
     let idx = Tensor::from_vec(vec![3u32, 0, 3, 1], &[4]).unwrap();
     assert_eq!(
-        gv.index_select(&idx, 1)
+        gv.index_select(&up(&idx), 1)
             .unwrap()
             .to_device(&cpu())
             .unwrap()
@@ -1586,11 +1586,10 @@ fn index_select_and_gather_move_every_dtype_like_the_cpu() {
                     t.dtype(),
                     t.shape()
                 );
-                // The index on the host (checked there) and on the device (checked by the kernel).
-                for got in [
-                    gt.index_select(&idx, dim).unwrap(),
-                    gt.index_select(&up(&idx), dim).unwrap(),
-                ] {
+                // An index left on the host is refused (nothing moves between devices unasked).
+                let e = gt.index_select(&idx, dim).unwrap_err().to_string();
+                assert!(e.contains("index_select") && e.contains("to_device"), "{e}");
+                for got in [gt.index_select(&up(&idx), dim).unwrap()] {
                     assert_eq!(
                         got.to_device(&cpu()).unwrap().storage_bytes(),
                         want.storage_bytes(),
@@ -1629,13 +1628,11 @@ fn index_select_and_gather_move_every_dtype_like_the_cpu() {
                 want.storage_bytes(),
                 "gather, strided index"
             );
+            // An i64 index on the host is refused by name: wgpu has no i64 storage, so the
+            // caller converts (to u32) and moves it.
             let i64_idx = idx.to_dtype(DType::I64).unwrap();
-            let got = gt.gather(&i64_idx, dim).unwrap().to_device(&cpu()).unwrap();
-            assert_eq!(
-                got.storage_bytes(),
-                want.storage_bytes(),
-                "gather, i64 host index"
-            );
+            let e = gt.gather(&i64_idx, dim).unwrap_err().to_string();
+            assert!(e.contains("gather") && e.contains("to_device"), "{e}");
         }
     }
     // An embedding lookup: many rows, a long index.
@@ -1706,9 +1703,9 @@ fn out_of_range_indices_are_errors_on_the_device() {
     let dev = Device::Wgpu(lgaa_tensor::wgpu::WgpuDevice::new().unwrap());
     let x = randn(800, &[4, 3]).to_device(&dev).unwrap();
     let bad = Tensor::from_vec(vec![1u32, 4, 2], &[3]).unwrap();
-    // Host indices are checked at once.
+    // A host index is refused before anything runs: indices move with to_device only.
     let e = x.index_select(&bad, 0).unwrap_err().to_string();
-    assert!(e.contains("index_select") && e.contains("index 4"), "{e}");
+    assert!(e.contains("index_select") && e.contains("to_device"), "{e}");
     // Device indices: the op is recorded, the next synchronisation reports it.
     let y = x.index_select(&bad.to_device(&dev).unwrap(), 0).unwrap();
     let e = y.to_device(&cpu()).unwrap_err().to_string();

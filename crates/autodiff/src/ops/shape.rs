@@ -193,12 +193,8 @@ pub(crate) fn pad_along(g: &Tensor, shape: &[usize], dim: usize, start: usize) -
     Tensor::cat(&parts, dim)
 }
 
-/// An index for a scatter into `g`'s device: the forward ops accept a host index for device
-/// values, their backward moves it explicitly (as u32, the device index dtype; i64 on the CPU).
+/// An index for a scatter into `g`'s device, moved there explicitly (u32: the index dtype
+/// every backend stores).
 fn index_on(idx: &Tensor, g: &Tensor) -> lgaa_tensor::Result<Tensor> {
-    if g.device().is_cpu() {
-        idx.to_dtype(DType::I64)
-    } else {
-        idx.to_dtype(DType::U32)?.to_device(g.device())
-    }
+    idx.to_dtype(DType::U32)?.to_device(g.device())
 }

@@ -273,15 +273,38 @@ impl CustomOp for LutOp {
         "brdf_lut"
     }
 
-    fn forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
+    #[cfg(feature = "wgpu")]
+    fn wgpu_forward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[&Tensor],
+    ) -> Result<Vec<Tensor>> {
+        let (_, p) = check("brdf_lut", inputs[0], inputs[1])?;
+        let table = self.lut.table_on(inputs[0].device())?;
+        Ok(vec![super::gpu::lut_forward(
+            d, &table, inputs[0], inputs[1], p,
+        )?])
+    }
+
+    #[cfg(feature = "wgpu")]
+    fn wgpu_backward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grads: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let Some(g) = &grads[0] else {
+            return Ok(vec![None, None]);
+        };
+        let (_, p) = check("brdf_lut", &inputs[0], &inputs[1])?;
+        let table = self.lut.table_on(inputs[0].device())?;
+        let [gnv, gr] = super::gpu::lut_backward(d, &table, &inputs[0], &inputs[1], g, p)?;
+        Ok(vec![Some(gnv), Some(gr)])
+    }
+
+    fn cpu_forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
         let (b, p) = check("brdf_lut", inputs[0], inputs[1])?;
-        #[cfg(feature = "wgpu")]
-        if let Device::Wgpu(d) = inputs[0].device() {
-            let table = self.lut.table_on(inputs[0].device())?;
-            return Ok(vec![super::gpu::lut_forward(
-                d, &table, inputs[0], inputs[1], p,
-            )?]);
-        }
         let (nv, r) = (inputs[0].to_vec_f64()?, inputs[1].to_vec_f64()?);
         if let Some(i) = nv.iter().chain(&r).position(|v| !v.is_finite()) {
             return Err(Error::arg(
@@ -307,7 +330,7 @@ impl CustomOp for LutOp {
         ])
     }
 
-    fn backward(
+    fn cpu_backward(
         &self,
         inputs: &[Tensor],
         _outputs: &[Tensor],
@@ -317,12 +340,6 @@ impl CustomOp for LutOp {
             return Ok(vec![None, None]);
         };
         let (b, p) = check("brdf_lut", &inputs[0], &inputs[1])?;
-        #[cfg(feature = "wgpu")]
-        if let Device::Wgpu(d) = inputs[0].device() {
-            let table = self.lut.table_on(inputs[0].device())?;
-            let [gnv, gr] = super::gpu::lut_backward(d, &table, &inputs[0], &inputs[1], g, p)?;
-            return Ok(vec![Some(gnv), Some(gr)]);
-        }
         let (nv, r, g) = (
             inputs[0].to_vec_f64()?,
             inputs[1].to_vec_f64()?,

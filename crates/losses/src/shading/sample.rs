@@ -12,7 +12,6 @@
 use super::cube::{dir_to_face, seamless_texel, AXES};
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
 #[cfg(feature = "wgpu")]
-use lgaa_tensor::Device;
 use lgaa_tensor::{Error, Result, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -256,17 +255,38 @@ impl CustomOp for CubeSampleOp {
         "cube_sample"
     }
 
-    fn forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
-        #[cfg(feature = "wgpu")]
-        if let Device::Wgpu(d) = inputs[0].device() {
-            let dm = self.dims(inputs)?;
-            return Ok(vec![super::gpu::cube_forward(
-                d,
-                inputs,
-                &dm,
-                &self.world_to_env,
-            )?]);
-        }
+    #[cfg(feature = "wgpu")]
+    fn wgpu_forward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[&Tensor],
+    ) -> Result<Vec<Tensor>> {
+        let dm = self.dims(inputs)?;
+        Ok(vec![super::gpu::cube_forward(
+            d,
+            inputs,
+            &dm,
+            &self.world_to_env,
+        )?])
+    }
+
+    #[cfg(feature = "wgpu")]
+    fn wgpu_backward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grads: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let Some(g) = &grads[0] else {
+            return Ok(vec![None; inputs.len()]);
+        };
+        let refs: Vec<&Tensor> = inputs.iter().collect();
+        let dm = self.dims(&refs)?;
+        super::gpu::cube_backward(d, inputs, g, &dm, &self.world_to_env, self.texel_grads)
+    }
+
+    fn cpu_forward(&self, inputs: &[&Tensor]) -> Result<Vec<Tensor>> {
         let pz = self.parse(inputs)?;
         let (np, ch) = (pz.pixels, pz.channels);
         let mut out = vec![0.0; pz.batch * ch * np];
@@ -304,7 +324,7 @@ impl CustomOp for CubeSampleOp {
         ])
     }
 
-    fn backward(
+    fn cpu_backward(
         &self,
         inputs: &[Tensor],
         _outputs: &[Tensor],
@@ -315,18 +335,6 @@ impl CustomOp for CubeSampleOp {
             return Ok(vec![None; n_in]);
         };
         let refs: Vec<&Tensor> = inputs.iter().collect();
-        #[cfg(feature = "wgpu")]
-        if let Device::Wgpu(d) = inputs[0].device() {
-            let dm = self.dims(&refs)?;
-            return super::gpu::cube_backward(
-                d,
-                inputs,
-                g,
-                &dm,
-                &self.world_to_env,
-                self.texel_grads,
-            );
-        }
         let pz = self.parse(&refs)?;
         let g = g.to_vec_f64()?;
         let (np, ch, m) = (pz.pixels, pz.channels, pz.sizes.len());

@@ -56,45 +56,16 @@ impl Cape {
             }
         };
         let k = c / n;
-        if !pose.device().is_cpu() {
-            // On the pose's device: each component repeated over its k features, then cos/sin
-            // there (in the pose's dtype) rather than a round trip through the host.
-            let angles = pose
-                .reshape(&[b, m, n, 1])?
-                .broadcast_to(&[b, m, n, k])?
-                .contiguous()?
-                .reshape(&[b, 1, m, 1, c])?;
-            return Ok(Cape {
-                cos: Var::constant(angles.cos()?),
-                sin: Var::constant(angles.sin()?),
-                b,
-                t,
-                m,
-                l,
-                c,
-            });
-        }
-        let p = pose.to_vec_f64()?;
-        let mut angles = Vec::with_capacity(b * m * c);
-        for bm in 0..b * m {
-            for j in 0..c {
-                angles.push(p[bm * n + j / k]);
-            }
-        }
-        let (dtype, device) = (pose.dtype(), pose.device().clone());
-        let mk = |f: fn(f64) -> f64| -> Result<Var> {
-            Ok(Var::constant(
-                Tensor::from_vec(
-                    angles.iter().map(|&a| f(a)).collect::<Vec<f64>>(),
-                    &[b, 1, m, 1, c],
-                )?
-                .to_dtype(dtype)?
-                .to_device(&device)?,
-            ))
-        };
+        // Each pose component repeated over its k features, then cos/sin where the pose lives,
+        // in its dtype (no round trip through the host).
+        let angles = pose
+            .reshape(&[b, m, n, 1])?
+            .broadcast_to(&[b, m, n, k])?
+            .contiguous()?
+            .reshape(&[b, 1, m, 1, c])?;
         Ok(Cape {
-            cos: mk(f64::cos)?,
-            sin: mk(f64::sin)?,
+            cos: Var::constant(angles.cos()?),
+            sin: Var::constant(angles.sin()?),
             b,
             t,
             m,

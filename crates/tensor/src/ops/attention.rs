@@ -23,7 +23,7 @@
 use crate::memory::ScratchGuard;
 use crate::ops::matmul::{gemm_into, GemmElem, MatRef};
 use crate::ops::unary::float_compute;
-use crate::{DType, Device, Error, Result, Tensor};
+use crate::{DType, Error, Result, Tensor};
 use rayon::prelude::*;
 use std::f64::consts::{LN_2, LOG2_E};
 
@@ -437,9 +437,12 @@ pub fn sdpa_fwd(
     scale: f64,
     causal: bool,
 ) -> Result<(Tensor, Tensor)> {
-    sdpa_fwd_blocks(q, k, v, scale, causal, BLOCKS)
+    check_fwd(q, k, v, scale)?;
+    crate::backend::dispatch("sdpa", &[q, k, v])?.sdpa_fwd(q, k, v, scale, causal)
 }
 
+/// [`sdpa_fwd`] on the CPU with the given block sizes (the tests' way to exercise block edges).
+#[cfg(test)]
 pub(crate) fn sdpa_fwd_blocks(
     q: &Tensor,
     k: &Tensor,
@@ -448,73 +451,17 @@ pub(crate) fn sdpa_fwd_blocks(
     causal: bool,
     blocks: Blocks,
 ) -> Result<(Tensor, Tensor)> {
+    check_fwd(q, k, v, scale)?;
+    sdpa_fwd_cpu(q, k, v, scale, causal, blocks)
+}
+
+fn check_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<()> {
     let op = "sdpa";
-    let dims = check_qkv(op, q, k, v)?;
+    check_qkv(op, q, k, v)?;
     if !scale.is_finite() {
         return Err(Error::arg(op, format!("scale {scale} must be finite")));
     }
-    match q.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(d) => return crate::wgpu::ops::sdpa_fwd(d, q, k, v, scale, causal),
-    }
-    let (qc, dt) = float_compute(op, q)?;
-    let (kc, vc) = (k.to_dtype(qc.dtype())?, v.to_dtype(qc.dtype())?);
-    fn run<T: AttnElem>(
-        q: &Tensor,
-        k: &Tensor,
-        v: &Tensor,
-        dims: Dims,
-        scale: f64,
-        causal: bool,
-        blocks: Blocks,
-    ) -> Result<(Tensor, Tensor)> {
-        let op = "sdpa";
-        let blocks = blocks.fit(dims);
-        let Dims { b, h, lq, dv, .. } = dims;
-        let cx = Ctx {
-            q: View::new(q, op)?,
-            k: View::new(k, op)?,
-            v: View::new(v, op)?,
-            dims,
-            c2: T::cast_f64(scale * LOG2_E),
-            causal,
-            dout: None,
-            delta: &[],
-            lse2: &[],
-            scale: T::cast_f64(scale),
-        };
-        // The outputs count towards the peak while they are being computed, before they become
-        // tensors (which register them themselves).
-        let outputs = ScratchGuard::new((b * h * lq * (dv + 1)) * std::mem::size_of::<T>());
-        let mut out = vec![T::zero(); b * h * lq * dv];
-        let mut lse = vec![T::zero(); b * h * lq];
-        if lq > 0 {
-            let bq = blocks.fwd_q;
-            out.par_chunks_mut(lq * dv)
-                .zip(lse.par_chunks_mut(lq))
-                .enumerate()
-                .for_each(|(bh, (o, l))| {
-                    o.par_chunks_mut(bq * dv)
-                        .zip(l.par_chunks_mut(bq))
-                        .enumerate()
-                        .for_each(|(qb, (o, l))| {
-                            fwd_block(&cx, blocks.fwd_k, bh / h, bh % h, qb * bq, o, l);
-                        });
-                });
-        }
-        drop(outputs);
-        Ok((
-            Tensor::from_vec(out, &[b, h, lq, dv])?,
-            Tensor::from_vec(lse, &[b, h, lq])?,
-        ))
-    }
-    let (out, lse) = match qc.dtype() {
-        DType::F32 => run::<f32>(&qc, &kc, &vc, dims, scale, causal, blocks)?,
-        DType::F64 => run::<f64>(&qc, &kc, &vc, dims, scale, causal, blocks)?,
-        d => return Err(Error::dtype(op, d)),
-    };
-    Ok((out.to_dtype(dt)?, lse))
+    Ok(())
 }
 
 /// Fused backward of [`sdpa_fwd`]: `(dq, dk, dv)` from the forward inputs, its output `out`, its
@@ -532,9 +479,12 @@ pub fn sdpa_backward(
     scale: f64,
     causal: bool,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    sdpa_backward_blocks(q, k, v, out, lse, grad_out, scale, causal, BLOCKS)
+    check_bwd(q, k, v, out, lse, grad_out, scale)?;
+    crate::backend::dispatch("sdpa_backward", &[q, k, v, out, lse, grad_out])?
+        .sdpa_backward(q, k, v, out, lse, grad_out, scale, causal)
 }
 
+#[cfg(test)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn sdpa_backward_blocks(
     q: &Tensor,
@@ -547,6 +497,19 @@ pub(crate) fn sdpa_backward_blocks(
     causal: bool,
     blocks: Blocks,
 ) -> Result<(Tensor, Tensor, Tensor)> {
+    check_bwd(q, k, v, out, lse, grad_out, scale)?;
+    sdpa_backward_cpu(q, k, v, out, lse, grad_out, scale, causal, blocks)
+}
+
+fn check_bwd(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    out: &Tensor,
+    lse: &Tensor,
+    grad_out: &Tensor,
+    scale: f64,
+) -> Result<()> {
     let op = "sdpa_backward";
     let dims = check_qkv(op, q, k, v)?;
     let Dims { b, h, lq, dv, .. } = dims;
@@ -580,28 +543,7 @@ pub(crate) fn sdpa_backward_blocks(
     if !scale.is_finite() {
         return Err(Error::arg(op, format!("scale {scale} must be finite")));
     }
-    match q.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(d) => {
-            return crate::wgpu::ops::sdpa_backward(d, q, k, v, out, lse, grad_out, scale, causal)
-        }
-    }
-    let (qc, dt) = float_compute(op, q)?;
-    let ct = qc.dtype();
-    let (kc, vc, oc, gc) = (
-        k.to_dtype(ct)?,
-        v.to_dtype(ct)?,
-        out.to_dtype(ct)?,
-        grad_out.to_dtype(ct)?,
-    );
-    let lse = lse.to_vec_f64()?;
-    let (dq, dk, dvt) = match ct {
-        DType::F32 => bwd::<f32>(&qc, &kc, &vc, &oc, &gc, &lse, dims, scale, causal, blocks)?,
-        DType::F64 => bwd::<f64>(&qc, &kc, &vc, &oc, &gc, &lse, dims, scale, causal, blocks)?,
-        d => return Err(Error::dtype(op, d)),
-    };
-    Ok((dq.to_dtype(dt)?, dk.to_dtype(dt)?, dvt.to_dtype(dt)?))
+    Ok(())
 }
 
 /// Boundaries (in key blocks) of the chunks each head's backward is split into: contiguous
@@ -778,6 +720,108 @@ fn bwd<T: AttnElem>(
     ))
 }
 
+/// The CPU kernel of [`sdpa_fwd`] with the given block sizes.
+pub(crate) fn sdpa_fwd_cpu(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    causal: bool,
+    blocks: Blocks,
+) -> Result<(Tensor, Tensor)> {
+    let op = "sdpa";
+    let dims = check_qkv(op, q, k, v)?;
+    let (qc, dt) = float_compute(op, q)?;
+    let (kc, vc) = (k.to_dtype(qc.dtype())?, v.to_dtype(qc.dtype())?);
+    fn run<T: AttnElem>(
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        dims: Dims,
+        scale: f64,
+        causal: bool,
+        blocks: Blocks,
+    ) -> Result<(Tensor, Tensor)> {
+        let op = "sdpa";
+        let blocks = blocks.fit(dims);
+        let Dims { b, h, lq, dv, .. } = dims;
+        let cx = Ctx {
+            q: View::new(q, op)?,
+            k: View::new(k, op)?,
+            v: View::new(v, op)?,
+            dims,
+            c2: T::cast_f64(scale * LOG2_E),
+            causal,
+            dout: None,
+            delta: &[],
+            lse2: &[],
+            scale: T::cast_f64(scale),
+        };
+        // The outputs count towards the peak while they are being computed, before they become
+        // tensors (which register them themselves).
+        let outputs = ScratchGuard::new((b * h * lq * (dv + 1)) * std::mem::size_of::<T>());
+        let mut out = vec![T::zero(); b * h * lq * dv];
+        let mut lse = vec![T::zero(); b * h * lq];
+        if lq > 0 {
+            let bq = blocks.fwd_q;
+            out.par_chunks_mut(lq * dv)
+                .zip(lse.par_chunks_mut(lq))
+                .enumerate()
+                .for_each(|(bh, (o, l))| {
+                    o.par_chunks_mut(bq * dv)
+                        .zip(l.par_chunks_mut(bq))
+                        .enumerate()
+                        .for_each(|(qb, (o, l))| {
+                            fwd_block(&cx, blocks.fwd_k, bh / h, bh % h, qb * bq, o, l);
+                        });
+                });
+        }
+        drop(outputs);
+        Ok((
+            Tensor::from_vec(out, &[b, h, lq, dv])?,
+            Tensor::from_vec(lse, &[b, h, lq])?,
+        ))
+    }
+    let (out, lse) = match qc.dtype() {
+        DType::F32 => run::<f32>(&qc, &kc, &vc, dims, scale, causal, blocks)?,
+        DType::F64 => run::<f64>(&qc, &kc, &vc, dims, scale, causal, blocks)?,
+        d => return Err(Error::dtype(op, d)),
+    };
+    Ok((out.to_dtype(dt)?, lse))
+}
+
+/// The CPU kernel of [`sdpa_backward`] with the given block sizes.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn sdpa_backward_cpu(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    out: &Tensor,
+    lse: &Tensor,
+    grad_out: &Tensor,
+    scale: f64,
+    causal: bool,
+    blocks: Blocks,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let op = "sdpa_backward";
+    let dims = check_qkv(op, q, k, v)?;
+    let (qc, dt) = float_compute(op, q)?;
+    let ct = qc.dtype();
+    let (kc, vc, oc, gc) = (
+        k.to_dtype(ct)?,
+        v.to_dtype(ct)?,
+        out.to_dtype(ct)?,
+        grad_out.to_dtype(ct)?,
+    );
+    let lse = lse.to_vec_f64()?;
+    let (dq, dk, dvt) = match ct {
+        DType::F32 => bwd::<f32>(&qc, &kc, &vc, &oc, &gc, &lse, dims, scale, causal, blocks)?,
+        DType::F64 => bwd::<f64>(&qc, &kc, &vc, &oc, &gc, &lse, dims, scale, causal, blocks)?,
+        d => return Err(Error::dtype(op, d)),
+    };
+    Ok((dq.to_dtype(dt)?, dk.to_dtype(dt)?, dvt.to_dtype(dt)?))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -792,7 +836,7 @@ mod tests {
     };
 
     fn rand(seed: u64, shape: &[usize], dt: DType) -> Tensor {
-        Tensor::randn(seed, 0.0, 1.0, shape, dt, &Device::Cpu).unwrap()
+        Tensor::randn(seed, 0.0, 1.0, shape, dt, &crate::Device::Cpu).unwrap()
     }
 
     fn v64(t: &Tensor) -> Vec<f64> {

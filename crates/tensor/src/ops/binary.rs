@@ -6,7 +6,7 @@
 use crate::cpu::{map2, map3};
 use crate::dtype::FloatElem;
 use crate::layout::broadcast_shapes;
-use crate::{DType, Device, Element, Error, Result, Tensor};
+use crate::{DType, Element, Error, Result, Tensor};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BinaryOp {
@@ -154,44 +154,11 @@ impl Tensor {
         let (this, rhs) = (&lhs, &rhs);
         check_pair(op.name(), this, rhs)?;
         let shape = broadcast_shapes(op.name(), this.shape(), rhs.shape())?;
-        match this.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::binary(
-                    d,
-                    &this.broadcast_to(&shape)?,
-                    &rhs.broadcast_to(&shape)?,
-                    op,
-                )
-            }
-        }
-        let dt = this.dtype();
-        let (a, b) = (
-            this.to_dtype(dt.compute_dtype())?,
-            rhs.to_dtype(dt.compute_dtype())?,
-        );
-        let (la, lb) = (
-            a.layout().broadcast_to(&shape)?,
-            b.layout().broadcast_to(&shape)?,
-        );
-        let (sa, sb) = (a.cpu(op.name())?, b.cpu(op.name())?);
-        let out = match a.dtype() {
-            DType::F32 => Tensor::from_vec(
-                map2(sa.slice::<f32>()?, &la, sb.slice::<f32>()?, &lb, |x, y| {
-                    apply(op, x, y)
-                }),
-                &shape,
-            )?,
-            DType::F64 => Tensor::from_vec(
-                map2(sa.slice::<f64>()?, &la, sb.slice::<f64>()?, &lb, |x, y| {
-                    apply(op, x, y)
-                }),
-                &shape,
-            )?,
-            d => return Err(Error::dtype(op.name(), d)),
-        };
-        out.to_dtype(dt)
+        crate::backend::dispatch(op.name(), &[this, rhs])?.binary(
+            &this.broadcast_to(&shape)?,
+            &rhs.broadcast_to(&shape)?,
+            op,
+        )
     }
 
     /// Fused backward: the gradients of `op(a, b)` with respect to both inputs at the broadcast
@@ -206,54 +173,12 @@ impl Tensor {
         let (a, b) = (&a, &b);
         check_pair(op.name(), a, b)?;
         let shape = grad.shape().to_vec();
-        match a.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::binary_backward(
-                    d,
-                    &a.broadcast_to(&shape)?,
-                    &b.broadcast_to(&shape)?,
-                    op,
-                    grad,
-                )
-            }
-        }
-        let dt = a.dtype();
-        let cd = dt.compute_dtype();
-        let (a, b, g) = (a.to_dtype(cd)?, b.to_dtype(cd)?, grad.to_dtype(cd)?);
-        let (la, lb) = (
-            a.layout().broadcast_to(&shape)?,
-            b.layout().broadcast_to(&shape)?,
-        );
-        fn run<T: FloatElem>(
-            op: BinaryOp,
-            a: &Tensor,
-            la: &crate::Layout,
-            b: &Tensor,
-            lb: &crate::Layout,
-            g: &Tensor,
-        ) -> Result<(Tensor, Tensor)> {
-            let (sa, sb, sg) = (
-                a.cpu("binary_backward")?.slice::<T>()?,
-                b.cpu("binary_backward")?.slice::<T>()?,
-                g.cpu("binary_backward")?.slice::<T>()?,
-            );
-            let pairs: Vec<(T, T)> = map3((sa, la), (sb, lb), (sg, g.layout()), |x, y, g| {
-                derivative(op, x, y, g)
-            });
-            let (ga, gb): (Vec<T>, Vec<T>) = pairs.into_iter().unzip();
-            Ok((
-                Tensor::from_vec(ga, g.shape())?,
-                Tensor::from_vec(gb, g.shape())?,
-            ))
-        }
-        let (ga, gb) = match cd {
-            DType::F32 => run::<f32>(op, &a, &la, &b, &lb, &g)?,
-            DType::F64 => run::<f64>(op, &a, &la, &b, &lb, &g)?,
-            d => return Err(Error::dtype(op.name(), d)),
-        };
-        Ok((ga.to_dtype(dt)?, gb.to_dtype(dt)?))
+        crate::backend::dispatch(op.name(), &[a, b, grad])?.binary_backward(
+            &a.broadcast_to(&shape)?,
+            &b.broadcast_to(&shape)?,
+            op,
+            grad,
+        )
     }
 
     pub fn add(&self, rhs: &Tensor) -> Result<Tensor> {
@@ -303,91 +228,27 @@ impl Tensor {
     pub fn cmp(&self, rhs: &Tensor, op: CmpOp) -> Result<Tensor> {
         check_pair("cmp", self, rhs)?;
         let shape = broadcast_shapes("cmp", self.shape(), rhs.shape())?;
-        let f = move |x: f64, y: f64| -> u32 {
-            let r = match op {
-                CmpOp::Eq => x == y,
-                CmpOp::Ne => x != y,
-                CmpOp::Lt => x < y,
-                CmpOp::Le => x <= y,
-                CmpOp::Gt => x > y,
-                CmpOp::Ge => x >= y,
-            };
-            r as u32
-        };
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::cmp(
-                    d,
-                    &self.broadcast_to(&shape)?,
-                    &rhs.broadcast_to(&shape)?,
-                    op,
-                )
-            }
-        }
-        let (a, b) = (self.to_device(&Device::Cpu)?, rhs.to_device(&Device::Cpu)?);
-        let (la, lb) = (
-            a.layout().broadcast_to(&shape)?,
-            b.layout().broadcast_to(&shape)?,
-        );
-        let (sa, sb) = (a.cpu("cmp")?, b.cpu("cmp")?);
-        let out: Vec<u32> = crate::with_dtype!(a.dtype(), T => {
-            map2(sa.slice::<T>()?, &la, sb.slice::<T>()?, &lb, |x: T, y: T| f(x.as_f64(), y.as_f64()))
-        });
-        Tensor::from_vec(out, &shape)?.to_device(self.device())
+        crate::backend::dispatch("cmp", &[self, rhs])?.cmp(
+            &self.broadcast_to(&shape)?,
+            &rhs.broadcast_to(&shape)?,
+            op,
+        )
     }
 
     /// `cond ? on_true : on_false`, broadcasting all three; `cond` is any dtype, nonzero = true.
+    /// The condition is never moved behind the caller's back: a mask on another device is an
+    /// error that says to move it (`to_device`) first.
     pub fn where_cond(cond: &Tensor, on_true: &Tensor, on_false: &Tensor) -> Result<Tensor> {
         let [on_true, on_false] = Tensor::widen_mixed([on_true, on_false])?;
         let (on_true, on_false) = (&on_true, &on_false);
         check_pair("where", on_true, on_false)?;
         let s = broadcast_shapes("where", on_true.shape(), on_false.shape())?;
         let shape = broadcast_shapes("where", cond.shape(), &s)?;
-        let dev = on_true.device().clone();
-        // The condition is never moved behind the caller's back: a mask on another device is an
-        // error that says to move it (`to_device`) first.
-        if !cond.device().same(&dev) {
-            return Err(Error::DeviceMismatch {
-                op: "where",
-                lhs: format!("values on {dev}"),
-                rhs: format!(
-                    "condition on {} (move it with to_device first)",
-                    cond.device()
-                ),
-            });
-        }
-        match &dev {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::where_cond(
-                    d,
-                    &cond.broadcast_to(&shape)?,
-                    &on_true.broadcast_to(&shape)?,
-                    &on_false.broadcast_to(&shape)?,
-                );
-            }
-        }
-        let (c, a, b) = (
-            cond.to_device(&Device::Cpu)?,
-            on_true.to_device(&Device::Cpu)?,
-            on_false.to_device(&Device::Cpu)?,
-        );
-        let c = c.to_dtype(DType::F64)?;
-        let lc = c.layout().broadcast_to(&shape)?;
-        let (la, lb) = (
-            a.layout().broadcast_to(&shape)?,
-            b.layout().broadcast_to(&shape)?,
-        );
-        let sc = c.cpu("where")?.slice::<f64>()?;
-        let out = crate::with_dtype!(a.dtype(), T => {
-            let v: Vec<T> = map3((sc, &lc), (a.cpu("where")?.slice::<T>()?, &la), (b.cpu("where")?.slice::<T>()?, &lb),
-                |c: f64, x: T, y: T| if c != 0.0 { x } else { y });
-            Tensor::from_vec(v, &shape)?
-        });
-        out.to_device(&dev)
+        crate::backend::dispatch("where", &[on_true, on_false, cond])?.where_cond(
+            &cond.broadcast_to(&shape)?,
+            &on_true.broadcast_to(&shape)?,
+            &on_false.broadcast_to(&shape)?,
+        )
     }
 
     /// Set elements where `mask` (broadcast) is nonzero to `value`.
@@ -406,4 +267,112 @@ impl Tensor {
         }
         Ok(out)
     }
+}
+
+/// The CPU kernel of [`Tensor::broadcast_binary`] (operands broadcast to the output shape).
+pub(crate) fn binary_cpu(this: &Tensor, rhs: &Tensor, op: BinaryOp) -> Result<Tensor> {
+    let shape = this.shape().to_vec();
+    let dt = this.dtype();
+    let (a, b) = (
+        this.to_dtype(dt.compute_dtype())?,
+        rhs.to_dtype(dt.compute_dtype())?,
+    );
+    let (la, lb) = (
+        a.layout().broadcast_to(&shape)?,
+        b.layout().broadcast_to(&shape)?,
+    );
+    let (sa, sb) = (a.cpu(op.name())?, b.cpu(op.name())?);
+    let out = match a.dtype() {
+        DType::F32 => Tensor::from_vec(
+            map2(sa.slice::<f32>()?, &la, sb.slice::<f32>()?, &lb, |x, y| {
+                apply(op, x, y)
+            }),
+            &shape,
+        )?,
+        DType::F64 => Tensor::from_vec(
+            map2(sa.slice::<f64>()?, &la, sb.slice::<f64>()?, &lb, |x, y| {
+                apply(op, x, y)
+            }),
+            &shape,
+        )?,
+        d => return Err(Error::dtype(op.name(), d)),
+    };
+    out.to_dtype(dt)
+}
+
+/// The CPU kernel of [`Tensor::binary_backward`].
+pub(crate) fn binary_backward_cpu(
+    a: &Tensor,
+    b: &Tensor,
+    op: BinaryOp,
+    grad: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let shape = grad.shape().to_vec();
+    let dt = a.dtype();
+    let cd = dt.compute_dtype();
+    let (a, b, g) = (a.to_dtype(cd)?, b.to_dtype(cd)?, grad.to_dtype(cd)?);
+    let (la, lb) = (
+        a.layout().broadcast_to(&shape)?,
+        b.layout().broadcast_to(&shape)?,
+    );
+    fn run<T: FloatElem>(
+        op: BinaryOp,
+        a: &Tensor,
+        la: &crate::Layout,
+        b: &Tensor,
+        lb: &crate::Layout,
+        g: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let (sa, sb, sg) = (
+            a.cpu("binary_backward")?.slice::<T>()?,
+            b.cpu("binary_backward")?.slice::<T>()?,
+            g.cpu("binary_backward")?.slice::<T>()?,
+        );
+        let pairs: Vec<(T, T)> = map3((sa, la), (sb, lb), (sg, g.layout()), |x, y, g| {
+            derivative(op, x, y, g)
+        });
+        let (ga, gb): (Vec<T>, Vec<T>) = pairs.into_iter().unzip();
+        Ok((
+            Tensor::from_vec(ga, g.shape())?,
+            Tensor::from_vec(gb, g.shape())?,
+        ))
+    }
+    let (ga, gb) = match cd {
+        DType::F32 => run::<f32>(op, &a, &la, &b, &lb, &g)?,
+        DType::F64 => run::<f64>(op, &a, &la, &b, &lb, &g)?,
+        d => return Err(Error::dtype(op.name(), d)),
+    };
+    Ok((ga.to_dtype(dt)?, gb.to_dtype(dt)?))
+}
+
+/// The CPU kernel of [`Tensor::cmp`] (operands broadcast to the output shape).
+pub(crate) fn cmp_cpu(a: &Tensor, b: &Tensor, op: CmpOp) -> Result<Tensor> {
+    let f = move |x: f64, y: f64| -> u32 {
+        let r = match op {
+            CmpOp::Eq => x == y,
+            CmpOp::Ne => x != y,
+            CmpOp::Lt => x < y,
+            CmpOp::Le => x <= y,
+            CmpOp::Gt => x > y,
+            CmpOp::Ge => x >= y,
+        };
+        r as u32
+    };
+    let (sa, sb) = (a.cpu("cmp")?, b.cpu("cmp")?);
+    let out: Vec<u32> = crate::with_dtype!(a.dtype(), T => {
+        map2(sa.slice::<T>()?, a.layout(), sb.slice::<T>()?, b.layout(), |x: T, y: T| f(x.as_f64(), y.as_f64()))
+    });
+    Tensor::from_vec(out, a.shape())
+}
+
+/// The CPU kernel of [`Tensor::where_cond`] (operands broadcast to the output shape).
+pub(crate) fn where_cpu(cond: &Tensor, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let c = cond.to_dtype(DType::F64)?;
+    let sc = c.cpu("where")?.slice::<f64>()?;
+    let out = crate::with_dtype!(a.dtype(), T => {
+        let v: Vec<T> = map3((sc, c.layout()), (a.cpu("where")?.slice::<T>()?, a.layout()), (b.cpu("where")?.slice::<T>()?, b.layout()),
+            |c: f64, x: T, y: T| if c != 0.0 { x } else { y });
+        Tensor::from_vec(v, a.shape())?
+    });
+    Ok(out)
 }

@@ -19,7 +19,7 @@ use crate::dtype::FloatElem;
 use crate::memory::ScratchGuard;
 use crate::ops::matmul::{gemm_into, GemmElem, MatRef};
 use crate::ops::unary::float_compute;
-use crate::{bail_shape, DType, Device, Error, Result, Tensor};
+use crate::{bail_shape, DType, Error, Result, Tensor};
 use rayon::prelude::*;
 use std::sync::Mutex;
 
@@ -934,18 +934,10 @@ impl Tensor {
         let op = "conv2d";
         let (x, weight, bias) = widen_conv(self, weight, bias)?;
         let (this, weight, bias) = (&x, &weight, bias.as_ref());
-        match this.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::conv2d(
-                    d, this, weight, bias, p.stride, p.padding, p.dilation, p.groups,
-                )
-            }
-        }
         let g = conv2d_geom(op, this.shape(), weight.shape(), p)?;
         check_bias(op, bias, g.o)?;
-        forward_op(op, &g, this, weight, bias)
+        let operands: Vec<&Tensor> = [this, weight].into_iter().chain(bias).collect();
+        crate::backend::dispatch(op, &operands)?.conv2d(this, weight, bias, p)
     }
 
     /// torch `conv_transpose2d`: input `[N, C_in, H, W]`, weight `[C_in, C_out/groups, kh, kw]`,
@@ -962,41 +954,59 @@ impl Tensor {
         let (this, weight, bias) = (&x, &weight, bias.as_ref());
         let g = conv_transpose2d_geom(op, this.shape(), weight.shape(), p)?;
         check_bias(op, bias, g.c)?;
-        match this.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::conv_transpose2d(
-                    d,
-                    this,
-                    weight,
-                    bias,
-                    p.stride,
-                    p.padding,
-                    p.dilation,
-                    p.groups,
-                    (g.h, g.w),
-                )
-            }
-        }
-        let ts = match bias {
-            Some(b) => compute_inputs(op, [this, weight, b])?.0.to_vec(),
-            None => compute_inputs(op, [this, weight])?.0.to_vec(),
-        };
-        let dt = this.dtype();
-        let out = float_dispatch!(op, ts[0].dtype(), T => {
-            let mut y = conv_backward_data::<T>(&g, &ts[0].cpu_data::<T>(op)?, &ts[1].cpu_data::<T>(op)?);
-            if let Some(b) = ts.get(2) {
-                let b = b.cpu_data::<T>(op)?;
-                y.par_chunks_mut(g.in_plane()).enumerate().for_each(|(i, plane)| {
-                    let bc = b[i % g.c];
-                    plane.iter_mut().for_each(|v| *v += bc);
-                });
-            }
-            Tensor::from_vec(y, &[g.n, g.c, g.h, g.w])?
-        });
-        out.to_dtype(dt)
+        let operands: Vec<&Tensor> = [this, weight].into_iter().chain(bias).collect();
+        crate::backend::dispatch(op, &operands)?.conv_transpose2d(this, weight, bias, p)
     }
+}
+
+/// The CPU kernel of [`Tensor::conv2d`].
+pub(crate) fn conv2d_cpu(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    p: Conv2dParams,
+) -> Result<Tensor> {
+    let op = "conv2d";
+    let g = conv2d_geom(op, x.shape(), weight.shape(), p)?;
+    forward_op(op, &g, x, weight, bias)
+}
+
+/// `(H_out, W_out)` of a transposed convolution.
+pub(crate) fn conv_transpose2d_out_hw(
+    x: &[usize],
+    w: &[usize],
+    p: ConvTranspose2dParams,
+) -> Result<(usize, usize)> {
+    let g = conv_transpose2d_geom("conv_transpose2d", x, w, p)?;
+    Ok((g.h, g.w))
+}
+
+/// The CPU kernel of [`Tensor::conv_transpose2d`].
+pub(crate) fn conv_transpose2d_cpu(
+    this: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    p: ConvTranspose2dParams,
+) -> Result<Tensor> {
+    let op = "conv_transpose2d";
+    let g = conv_transpose2d_geom(op, this.shape(), weight.shape(), p)?;
+    let ts = match bias {
+        Some(b) => compute_inputs(op, [this, weight, b])?.0.to_vec(),
+        None => compute_inputs(op, [this, weight])?.0.to_vec(),
+    };
+    let dt = this.dtype();
+    let out = float_dispatch!(op, ts[0].dtype(), T => {
+        let mut y = conv_backward_data::<T>(&g, &ts[0].cpu_data::<T>(op)?, &ts[1].cpu_data::<T>(op)?);
+        if let Some(b) = ts.get(2) {
+            let b = b.cpu_data::<T>(op)?;
+            y.par_chunks_mut(g.in_plane()).enumerate().for_each(|(i, plane)| {
+                let bc = b[i % g.c];
+                plane.iter_mut().for_each(|v| *v += bc);
+            });
+        }
+        Tensor::from_vec(y, &[g.n, g.c, g.h, g.w])?
+    });
+    out.to_dtype(dt)
 }
 
 /// conv2d forward on `g` (shared by conv2d and the transposed convolution's input gradient).
@@ -1031,22 +1041,21 @@ pub fn conv2d_backward(
     let op = "conv2d_backward";
     let [x, w, grad_out] = Tensor::widen_mixed([x, w, grad_out])?;
     let (x, w, grad_out) = (&x, &w, &grad_out);
-    match x.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(d) => {
-            let (dx, dw, db) = crate::wgpu::ops::conv2d_backward(
-                d, x, w, grad_out, p.stride, p.padding, p.dilation, p.groups,
-            )?;
-            return Ok((
-                need.0.then_some(dx),
-                need.1.then_some(dw),
-                need.2.then_some(db),
-            ));
-        }
-    }
     let g = conv2d_geom(op, x.shape(), w.shape(), p)?;
     check_grad_out(op, grad_out, [g.n, g.o, g.oh, g.ow])?;
+    crate::backend::dispatch(op, &[x, w, grad_out])?.conv2d_backward(x, w, grad_out, p, need)
+}
+
+/// The CPU kernel of [`conv2d_backward`].
+pub(crate) fn conv2d_backward_cpu(
+    x: &Tensor,
+    w: &Tensor,
+    grad_out: &Tensor,
+    p: Conv2dParams,
+    need: (bool, bool, bool),
+) -> Result<ConvGrads> {
+    let op = "conv2d_backward";
+    let g = conv2d_geom(op, x.shape(), w.shape(), p)?;
     let ([x, w, dy], dt) = compute_inputs(op, [x, w, grad_out])?;
     let grads = float_dispatch!(op, x.dtype(), T => {
         let dy_d = dy.cpu_data::<T>(op)?;
@@ -1081,28 +1090,20 @@ pub fn conv_transpose2d_backward(
     let (x, w, grad_out) = (&x, &w, &grad_out);
     let g = conv_transpose2d_geom(op, x.shape(), w.shape(), p)?;
     check_grad_out(op, grad_out, [g.n, g.c, g.h, g.w])?;
-    match x.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(d) => {
-            let (dx, dw, db) = crate::wgpu::ops::conv_transpose2d_backward(
-                d,
-                x,
-                w,
-                grad_out,
-                p.stride,
-                p.padding,
-                p.dilation,
-                p.groups,
-                (g.h, g.w),
-            )?;
-            return Ok((
-                need.0.then_some(dx),
-                need.1.then_some(dw),
-                need.2.then_some(db),
-            ));
-        }
-    }
+    crate::backend::dispatch(op, &[x, w, grad_out])?
+        .conv_transpose2d_backward(x, w, grad_out, p, need)
+}
+
+/// The CPU kernel of [`conv_transpose2d_backward`].
+pub(crate) fn conv_transpose2d_backward_cpu(
+    x: &Tensor,
+    w: &Tensor,
+    grad_out: &Tensor,
+    p: ConvTranspose2dParams,
+    need: (bool, bool, bool),
+) -> Result<ConvGrads> {
+    let op = "conv_transpose2d_backward";
+    let g = conv_transpose2d_geom(op, x.shape(), w.shape(), p)?;
     let ([x, w, dy], dt) = compute_inputs(op, [x, w, grad_out])?;
     let grads = float_dispatch!(op, x.dtype(), T => {
         let dy_d = dy.cpu_data::<T>(op)?;
@@ -1617,8 +1618,8 @@ mod tests {
 
     #[test]
     fn bad_shapes_are_errors_naming_the_op() {
-        let x = Tensor::zeros(&[1, 4, 5, 5], DType::F32, &Device::Cpu).unwrap();
-        let w = |s: &[usize]| Tensor::zeros(s, DType::F32, &Device::Cpu).unwrap();
+        let x = Tensor::zeros(&[1, 4, 5, 5], DType::F32, &crate::Device::Cpu).unwrap();
+        let w = |s: &[usize]| Tensor::zeros(s, DType::F32, &crate::Device::Cpu).unwrap();
         let err = |r: Result<Tensor>| r.unwrap_err().to_string();
         let d = Conv2dParams::default();
         assert!(err(x.conv2d(&w(&[2, 4, 3]), None, d)).contains("conv2d"));

@@ -1,7 +1,7 @@
 //! Joining, splitting and indexing: cat, stack, split/chunk, index_select, gather, scatter_add.
 //! Index tensors are i64 or u32; out-of-range indices are errors naming the bad value.
 
-use crate::{with_dtype, DType, Device, Element, Error, Result, Tensor};
+use crate::{with_dtype, DType, Element, Error, Result, Tensor};
 
 /// The index values (i64 or u32, on any device) as usize, each checked against `bound`.
 pub(crate) fn indices(op: &'static str, idx: &Tensor, bound: usize) -> Result<Vec<usize>> {
@@ -80,23 +80,7 @@ impl Tensor {
         }
         let mut shape = first.shape().to_vec();
         shape[dim] = tensors.iter().map(|t| t.shape()[dim]).sum();
-        match first.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::cat(d, tensors, dim),
-        }
-        let (outer, total, inner) = split3(&shape, dim);
-        with_dtype!(first.dtype(), T => {
-            let parts: Vec<_> = tensors.iter().map(|t| t.cpu_data::<T>("cat")).collect::<Result<_>>()?;
-            let mut out: Vec<T> = Vec::with_capacity(outer * total * inner);
-            for o in 0..outer {
-                for (p, t) in parts.iter().zip(tensors) {
-                    let w = t.shape()[dim] * inner;
-                    out.extend_from_slice(&p[o * w..(o + 1) * w]);
-                }
-            }
-            Tensor::from_vec(out, &shape)
-        })
+        crate::backend::dispatch("cat", tensors)?.cat(tensors, dim)
     }
 
     pub fn stack(tensors: &[&Tensor], dim: usize) -> Result<Tensor> {
@@ -158,28 +142,7 @@ impl Tensor {
                 ),
             ));
         }
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::index_select(d, self, idx, dim),
-        }
-        let ix = indices("index_select", idx, self.shape()[dim])?;
-        let (outer, d, inner) = split3(self.shape(), dim);
-        let mut shape = self.shape().to_vec();
-        shape[dim] = ix.len();
-        let dev = self.device().clone();
-        let x = self.to_device(&Device::Cpu)?;
-        with_dtype!(x.dtype(), T => {
-            let s = x.cpu_data::<T>("index_select")?;
-            let mut out: Vec<T> = Vec::with_capacity(outer * ix.len() * inner);
-            for o in 0..outer {
-                for &i in &ix {
-                    let b = (o * d + i) * inner;
-                    out.extend_from_slice(&s[b..b + inner]);
-                }
-            }
-            Tensor::from_vec(out, &shape)?.to_device(&dev)
-        })
+        crate::backend::dispatch("index_select", &[self, idx])?.index_select(self, idx, dim)
     }
 
     /// torch.gather: `out[..., j, ...] = self[..., idx[..., j, ...], ...]` along `dim`; `idx` has the
@@ -198,27 +161,7 @@ impl Tensor {
                 ),
             ));
         }
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::gather(d, self, idx, dim),
-        }
-        let ix = indices("gather", idx, self.shape()[dim])?;
-        let dev = self.device().clone();
-        let x = self.to_device(&Device::Cpu)?;
-        let strides = crate::layout::contiguous_strides(self.shape());
-        let ishape = idx.shape().to_vec();
-        with_dtype!(x.dtype(), T => {
-            let s = x.cpu_data::<T>("gather")?;
-            let out: Vec<T> = for_each_index(&ishape, &ix, |coord, i| {
-                let mut off = 0;
-                for (d, &c) in coord.iter().enumerate() {
-                    off += if d == dim { i } else { c } * strides[d];
-                }
-                s[off]
-            });
-            Tensor::from_vec(out, &ishape)?.to_device(&dev)
-        })
+        crate::backend::dispatch("gather", &[self, idx])?.gather(self, idx, dim)
     }
 
     /// torch.scatter_add: a copy of `self` with `src[..., j, ...]` added at `idx[..., j, ...]` along
@@ -251,27 +194,7 @@ impl Tensor {
                 });
             }
         }
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::scatter_add(d, self, idx, src, dim),
-        }
-        let ix = indices("scatter_add", idx, self.shape()[dim])?;
-        let dev = self.device().clone();
-        let x = self.to_device(&Device::Cpu)?;
-        let strides = crate::layout::contiguous_strides(self.shape());
-        let ishape = idx.shape().to_vec();
-        with_dtype!(x.dtype(), T => {
-            let mut out: Vec<T> = x.cpu_data::<T>("scatter_add")?.into_owned();
-            let sv = src.to_device(&Device::Cpu)?.cpu_data::<T>("scatter_add")?.into_owned();
-            let targets: Vec<usize> = for_each_index(&ishape, &ix, |coord, i| {
-                coord.iter().enumerate().map(|(d, &c)| if d == dim { i } else { c } * strides[d]).sum()
-            });
-            for (t, v) in targets.into_iter().zip(sv) {
-                out[t] = T::cast_f64(out[t].as_f64() + v.as_f64());
-            }
-            Tensor::from_vec(out, self.shape())?.to_device(&dev)
-        })
+        crate::backend::dispatch("scatter_add", &[self, idx, src])?.scatter_add(self, idx, src, dim)
     }
 }
 
@@ -294,4 +217,86 @@ fn for_each_index<U>(
         }
     }
     out
+}
+
+/// The CPU kernel of [`Tensor::cat`].
+pub(crate) fn cat_cpu(tensors: &[&Tensor], dim: usize) -> Result<Tensor> {
+    let first = tensors[0];
+    let mut shape = first.shape().to_vec();
+    shape[dim] = tensors.iter().map(|t| t.shape()[dim]).sum();
+    let (outer, total, inner) = split3(&shape, dim);
+    with_dtype!(first.dtype(), T => {
+        let parts: Vec<_> = tensors.iter().map(|t| t.cpu_data::<T>("cat")).collect::<Result<_>>()?;
+        let mut out: Vec<T> = Vec::with_capacity(outer * total * inner);
+        for o in 0..outer {
+            for (p, t) in parts.iter().zip(tensors) {
+                let w = t.shape()[dim] * inner;
+                out.extend_from_slice(&p[o * w..(o + 1) * w]);
+            }
+        }
+        Tensor::from_vec(out, &shape)
+    })
+}
+
+/// The CPU kernel of [`Tensor::index_select`].
+pub(crate) fn index_select_cpu(t: &Tensor, idx: &Tensor, dim: usize) -> Result<Tensor> {
+    let ix = indices("index_select", idx, t.shape()[dim])?;
+    let (outer, d, inner) = split3(t.shape(), dim);
+    let mut shape = t.shape().to_vec();
+    shape[dim] = ix.len();
+    let x = t;
+    with_dtype!(x.dtype(), T => {
+        let s = x.cpu_data::<T>("index_select")?;
+        let mut out: Vec<T> = Vec::with_capacity(outer * ix.len() * inner);
+        for o in 0..outer {
+            for &i in &ix {
+                let b = (o * d + i) * inner;
+                out.extend_from_slice(&s[b..b + inner]);
+            }
+        }
+        Tensor::from_vec(out, &shape)
+    })
+}
+
+/// The CPU kernel of [`Tensor::gather`].
+pub(crate) fn gather_cpu(t: &Tensor, idx: &Tensor, dim: usize) -> Result<Tensor> {
+    let ix = indices("gather", idx, t.shape()[dim])?;
+    let x = t;
+    let strides = crate::layout::contiguous_strides(t.shape());
+    let ishape = idx.shape().to_vec();
+    with_dtype!(x.dtype(), T => {
+        let s = x.cpu_data::<T>("gather")?;
+        let out: Vec<T> = for_each_index(&ishape, &ix, |coord, i| {
+            let mut off = 0;
+            for (d, &c) in coord.iter().enumerate() {
+                off += if d == dim { i } else { c } * strides[d];
+            }
+            s[off]
+        });
+        Tensor::from_vec(out, &ishape)
+    })
+}
+
+/// The CPU kernel of [`Tensor::scatter_add`].
+pub(crate) fn scatter_add_cpu(
+    t: &Tensor,
+    idx: &Tensor,
+    src: &Tensor,
+    dim: usize,
+) -> Result<Tensor> {
+    let ix = indices("scatter_add", idx, t.shape()[dim])?;
+    let x = t;
+    let strides = crate::layout::contiguous_strides(t.shape());
+    let ishape = idx.shape().to_vec();
+    with_dtype!(x.dtype(), T => {
+        let mut out: Vec<T> = x.cpu_data::<T>("scatter_add")?.into_owned();
+        let sv = src.cpu_data::<T>("scatter_add")?.into_owned();
+        let targets: Vec<usize> = for_each_index(&ishape, &ix, |coord, i| {
+            coord.iter().enumerate().map(|(d, &c)| if d == dim { i } else { c } * strides[d]).sum()
+        });
+        for (t, v) in targets.into_iter().zip(sv) {
+            out[t] = T::cast_f64(out[t].as_f64() + v.as_f64());
+        }
+        Tensor::from_vec(out, t.shape())
+    })
 }

@@ -2,7 +2,7 @@
 //! passed to gemm as strides; nothing is copied.
 
 use crate::layout::broadcast_shapes;
-use crate::{DType, Device, Error, Result, Tensor};
+use crate::{DType, Error, Result, Tensor};
 use rayon::prelude::*;
 
 /// A strided matrix operand: element (i, j) is at `data[i·rs + j·cs]`.
@@ -108,85 +108,78 @@ impl Tensor {
             });
         }
         let (ra, rb) = (this.rank(), rhs.rank());
-        let (m, k) = (this.shape()[ra - 2], this.shape()[ra - 1]);
-        let (k2, n) = (rhs.shape()[rb - 2], rhs.shape()[rb - 1]);
-        if k != k2 {
+        if this.shape()[ra - 1] != rhs.shape()[rb - 2] {
             return Err(Error::shape(
                 op,
                 format!("inner dims differ: {:?} @ {:?}", this.shape(), rhs.shape()),
             ));
         }
         let batch = broadcast_shapes(op, &this.shape()[..ra - 2], &rhs.shape()[..rb - 2])?;
-        match this.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::matmul(d, this, rhs, &batch),
-        }
-        let dt = this.dtype();
-        let (a, b) = (
-            this.to_dtype(dt.compute_dtype())?,
-            rhs.to_dtype(dt.compute_dtype())?,
-        );
-        let mut sa = batch.clone();
-        sa.extend([m, k]);
-        let mut sb = batch.clone();
-        sb.extend([k, n]);
-        let (la, lb) = (a.layout().broadcast_to(&sa)?, b.layout().broadcast_to(&sb)?);
-        let nb: usize = batch.iter().product();
-        let mut out_shape = batch.clone();
-        out_shape.extend([m, n]);
-        // Each operand travels with its broadcast layout; bundling them would only rename them.
-        #[allow(clippy::too_many_arguments)]
-        fn run<T: GemmElem>(
-            a: &Tensor,
-            la: &crate::Layout,
-            b: &Tensor,
-            lb: &crate::Layout,
-            nb: usize,
-            m: usize,
-            n: usize,
-            k: usize,
-        ) -> Result<Vec<T>> {
-            let da = a.cpu("matmul")?.slice::<T>()?;
-            let db = b.cpu("matmul")?.slice::<T>()?;
-            let mut out = vec![T::zero(); nb * m * n];
-            let r = la.rank();
-            let offs = |l: &crate::Layout, mut bi: usize| {
-                let mut off = l.offset();
-                for d in (0..r - 2).rev() {
-                    off += (bi % l.shape()[d]) * l.strides()[d];
-                    bi /= l.shape()[d];
-                }
-                off
-            };
-            fn mat<'a, T>(l: &crate::Layout, data: &'a [T], off: usize) -> MatRef<'a, T> {
-                let r = l.rank();
-                MatRef {
-                    data: &data[off..],
-                    rs: l.strides()[r - 2] as isize,
-                    cs: l.strides()[r - 1] as isize,
-                }
+        crate::backend::dispatch(op, &[this, rhs])?.matmul(this, rhs, &batch)
+    }
+}
+
+/// The CPU kernel of [`Tensor::matmul`].
+pub(crate) fn matmul_cpu(this: &Tensor, rhs: &Tensor, batch: &[usize]) -> Result<Tensor> {
+    let op = "matmul";
+    let batch = batch.to_vec();
+    let (ra, rb) = (this.rank(), rhs.rank());
+    let (m, k, n) = (
+        this.shape()[ra - 2],
+        this.shape()[ra - 1],
+        rhs.shape()[rb - 1],
+    );
+    let dt = this.dtype();
+    let (a, b) = (
+        this.to_dtype(dt.compute_dtype())?,
+        rhs.to_dtype(dt.compute_dtype())?,
+    );
+    let mut sa = batch.clone();
+    sa.extend([m, k]);
+    let mut sb = batch.clone();
+    sb.extend([k, n]);
+    let (la, lb) = (a.layout().broadcast_to(&sa)?, b.layout().broadcast_to(&sb)?);
+    let nb: usize = batch.iter().product();
+    let mut out_shape = batch.clone();
+    out_shape.extend([m, n]);
+    // Each operand travels with its broadcast layout; bundling them would only rename them.
+    #[allow(clippy::too_many_arguments)]
+    fn run<T: GemmElem>(
+        a: &Tensor,
+        la: &crate::Layout,
+        b: &Tensor,
+        lb: &crate::Layout,
+        nb: usize,
+        m: usize,
+        n: usize,
+        k: usize,
+    ) -> Result<Vec<T>> {
+        let da = a.cpu("matmul")?.slice::<T>()?;
+        let db = b.cpu("matmul")?.slice::<T>()?;
+        let mut out = vec![T::zero(); nb * m * n];
+        let r = la.rank();
+        let offs = |l: &crate::Layout, mut bi: usize| {
+            let mut off = l.offset();
+            for d in (0..r - 2).rev() {
+                off += (bi % l.shape()[d]) * l.strides()[d];
+                bi /= l.shape()[d];
             }
-            let threads = rayon::current_num_threads();
-            let flops = m * n * k;
-            if nb >= threads && flops < (1 << 22) {
-                out.par_chunks_mut((m * n).max(1))
-                    .enumerate()
-                    .for_each(|(bi, o)| {
-                        gemm_into(
-                            m,
-                            n,
-                            k,
-                            o,
-                            n,
-                            false,
-                            mat(la, da, offs(la, bi)),
-                            mat(lb, db, offs(lb, bi)),
-                            1,
-                        );
-                    });
-            } else {
-                for (bi, o) in out.chunks_mut((m * n).max(1)).enumerate() {
+            off
+        };
+        fn mat<'a, T>(l: &crate::Layout, data: &'a [T], off: usize) -> MatRef<'a, T> {
+            let r = l.rank();
+            MatRef {
+                data: &data[off..],
+                rs: l.strides()[r - 2] as isize,
+                cs: l.strides()[r - 1] as isize,
+            }
+        }
+        let threads = rayon::current_num_threads();
+        let flops = m * n * k;
+        if nb >= threads && flops < (1 << 22) {
+            out.par_chunks_mut((m * n).max(1))
+                .enumerate()
+                .for_each(|(bi, o)| {
                     gemm_into(
                         m,
                         n,
@@ -196,17 +189,30 @@ impl Tensor {
                         false,
                         mat(la, da, offs(la, bi)),
                         mat(lb, db, offs(lb, bi)),
-                        threads,
+                        1,
                     );
-                }
+                });
+        } else {
+            for (bi, o) in out.chunks_mut((m * n).max(1)).enumerate() {
+                gemm_into(
+                    m,
+                    n,
+                    k,
+                    o,
+                    n,
+                    false,
+                    mat(la, da, offs(la, bi)),
+                    mat(lb, db, offs(lb, bi)),
+                    threads,
+                );
             }
-            Ok(out)
         }
-        let out = match a.dtype() {
-            DType::F32 => Tensor::from_vec(run::<f32>(&a, &la, &b, &lb, nb, m, n, k)?, &out_shape)?,
-            DType::F64 => Tensor::from_vec(run::<f64>(&a, &la, &b, &lb, nb, m, n, k)?, &out_shape)?,
-            d => return Err(Error::dtype(op, d)),
-        };
-        out.to_dtype(dt)
+        Ok(out)
     }
+    let out = match a.dtype() {
+        DType::F32 => Tensor::from_vec(run::<f32>(&a, &la, &b, &lb, nb, m, n, k)?, &out_shape)?,
+        DType::F64 => Tensor::from_vec(run::<f64>(&a, &la, &b, &lb, nb, m, n, k)?, &out_shape)?,
+        d => return Err(Error::dtype(op, d)),
+    };
+    out.to_dtype(dt)
 }

@@ -65,6 +65,7 @@ pub mod conv;
 pub mod index;
 pub mod matmul;
 pub mod norm;
+pub mod optim;
 pub mod pad;
 pub mod pool;
 pub mod reduce;

@@ -8,7 +8,7 @@
 
 use crate::dtype::FloatElem;
 use crate::ops::unary::float_compute;
-use crate::{DType, Device, Error, Result, Tensor};
+use crate::{DType, Error, Result, Tensor};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
@@ -353,70 +353,14 @@ impl Tensor {
         eps: f64,
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let op = "group_norm";
-        let (n, c, s) = group_norm_dims(op, self, groups)?;
+        let (_, c, _) = group_norm_dims(op, self, groups)?;
         check_affine(op, self, weight, "weight", &[c])?;
         check_affine(op, self, bias, "bias", &[c])?;
         if !(eps >= 0.0 && eps.is_finite()) {
             return Err(Error::arg(op, format!("eps {eps} must be finite and ≥ 0")));
         }
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::group_norm(d, self, groups, weight, bias, eps)
-            }
-        }
-        let (x, dt) = float_compute(op, self)?;
-        let x = x.contiguous()?;
-        let (w, b) = (compute_param(op, weight)?, compute_param(op, bias)?);
-        fn run<T: FloatElem>(
-            x: &Tensor,
-            w: Option<&Tensor>,
-            b: Option<&Tensor>,
-            (n, c, s, g): (usize, usize, usize, usize),
-            eps: f64,
-        ) -> Result<(Tensor, Tensor, Tensor)> {
-            let op = "group_norm";
-            let xs = x.cpu_data::<T>(op)?;
-            let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
-            let bs = b.map(|b| b.cpu_data::<T>(op)).transpose()?;
-            let cpg = c / g;
-            let blk = (cpg * s).max(1);
-            let mut mean = vec![T::zero(); n * g];
-            let mut rstd = vec![T::zero(); n * g];
-            // SAFETY: the (sample, group) blocks partition y and each kernel call writes its
-            // whole block (every channel's `s` elements); an empty y has nothing to write.
-            let y = unsafe {
-                vec_written_by(n * c * s, |y| {
-                    if y.is_empty() {
-                        return;
-                    }
-                    y.par_chunks_mut(blk)
-                        .zip(xs.par_chunks(blk))
-                        .zip(mean.par_iter_mut().zip(rstd.par_iter_mut()))
-                        .enumerate()
-                        .for_each(|(ng, ((y, x), (m, r)))| {
-                            let ch = (ng % g) * cpg..(ng % g + 1) * cpg;
-                            let wg = ws.as_deref().map(|w| &w[ch.clone()]);
-                            let bg = bs.as_deref().map(|b| &b[ch]);
-                            let (mu, rs) = group_norm_block(x, y, s, cpg, wg, bg, eps);
-                            (*m, *r) = (T::cast_f64(mu), T::cast_f64(rs));
-                        });
-                })
-            };
-            Ok((
-                Tensor::from_vec(y, x.shape())?,
-                Tensor::from_vec(mean, &[n, g])?,
-                Tensor::from_vec(rstd, &[n, g])?,
-            ))
-        }
-        let dims = (n, c, s, groups);
-        let (y, mean, rstd) = match x.dtype() {
-            DType::F32 => run::<f32>(&x, w.as_ref(), b.as_ref(), dims, eps)?,
-            DType::F64 => run::<f64>(&x, w.as_ref(), b.as_ref(), dims, eps)?,
-            d => return Err(Error::dtype(op, d)),
-        };
-        Ok((y.to_dtype(dt)?, mean, rstd))
+        let operands: Vec<&Tensor> = [self].into_iter().chain(weight).chain(bias).collect();
+        crate::backend::dispatch(op, &operands)?.group_norm(self, groups, weight, bias, eps)
     }
 
     /// Fused backward of [`Tensor::group_norm_fwd`] (`self` is the forward input `x`), one pass per
@@ -431,7 +375,7 @@ impl Tensor {
         groups: usize,
     ) -> Result<NormGrads> {
         let op = "group_norm_backward";
-        let (n, c, s) = group_norm_dims(op, self, groups)?;
+        let (n, c, _) = group_norm_dims(op, self, groups)?;
         check_affine(op, self, weight, "weight", &[c])?;
         if grad_out.shape() != self.shape() {
             return Err(Error::shape(
@@ -446,77 +390,12 @@ impl Tensor {
         check_float_same(op, self, grad_out, "grad_out")?;
         check_stats(op, mean, "mean", &[n, groups])?;
         check_stats(op, rstd, "rstd", &[n, groups])?;
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::group_norm_backward(
-                    d, self, weight, mean, rstd, grad_out, groups,
-                )
-            }
-        }
-        let (mean, rstd) = (mean.to_vec_f64()?, rstd.to_vec_f64()?);
-        let (x, dt) = float_compute(op, self)?;
-        let x = x.contiguous()?;
-        let dy = grad_out.to_dtype(x.dtype())?.contiguous()?;
-        let w = compute_param(op, weight)?;
-        fn run<T: FloatElem>(
-            x: &Tensor,
-            dy: &Tensor,
-            w: Option<&Tensor>,
-            mean: &[f64],
-            rstd: &[f64],
-            (n, c, s, g): (usize, usize, usize, usize),
-        ) -> Result<(Tensor, Tensor, Tensor)> {
-            let op = "group_norm_backward";
-            let (xs, dys) = (x.cpu_data::<T>(op)?, dy.cpu_data::<T>(op)?);
-            let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
-            let cpg = c / g;
-            let blk = (cpg * s).max(1);
-            // Per-(sample, channel) partial sums, reduced over samples in order below.
-            let mut dw_part = vec![0f64; n * c];
-            let mut db_part = vec![0f64; n * c];
-            // SAFETY: as in the forward, the blocks partition dx and each call writes its block.
-            let dx = unsafe {
-                vec_written_by(n * c * s, |dx| {
-                    if dx.is_empty() {
-                        return;
-                    }
-                    dx.par_chunks_mut(blk)
-                        .zip(xs.par_chunks(blk).zip(dys.par_chunks(blk)))
-                        .zip(dw_part.par_chunks_mut(cpg).zip(db_part.par_chunks_mut(cpg)))
-                        .enumerate()
-                        .for_each(|(ng, ((dx, (x, dy)), (dw, db)))| {
-                            let ch = (ng % g) * cpg..(ng % g + 1) * cpg;
-                            let wg = ws.as_deref().map(|w| &w[ch]);
-                            group_norm_block_backward(
-                                x, dy, dx, s, cpg, wg, mean[ng], rstd[ng], dw, db,
-                            );
-                        });
-                })
-            };
-            let sum_over_n = |part: &[f64]| -> Vec<T> {
-                (0..c)
-                    .map(|ch| T::cast_f64((0..n).map(|i| part[i * c + ch]).fold(0.0, |a, v| a + v)))
-                    .collect()
-            };
-            Ok((
-                Tensor::from_vec(dx, x.shape())?,
-                Tensor::from_vec(sum_over_n(&dw_part), &[c])?,
-                Tensor::from_vec(sum_over_n(&db_part), &[c])?,
-            ))
-        }
-        let dims = (n, c, s, groups);
-        let (dx, dw, db) = match x.dtype() {
-            DType::F32 => run::<f32>(&x, &dy, w.as_ref(), &mean, &rstd, dims)?,
-            DType::F64 => run::<f64>(&x, &dy, w.as_ref(), &mean, &rstd, dims)?,
-            d => return Err(Error::dtype(op, d)),
-        };
-        Ok(NormGrads {
-            grad_input: dx.to_dtype(dt)?,
-            grad_weight: dw.to_dtype(dt)?,
-            grad_bias: db.to_dtype(dt)?,
-        })
+        let operands: Vec<&Tensor> = [self, mean, rstd, grad_out]
+            .into_iter()
+            .chain(weight)
+            .collect();
+        crate::backend::dispatch(op, &operands)?
+            .group_norm_backward(self, weight, mean, rstd, grad_out, groups)
     }
 
     /// Layer norm over the trailing dimensions whose sizes multiply to `normalized_len` (torch
@@ -548,69 +427,15 @@ impl Tensor {
         if !(eps >= 0.0 && eps.is_finite()) {
             return Err(Error::arg(op, format!("eps {eps} must be finite and ≥ 0")));
         }
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::layer_norm(
-                    d,
-                    self,
-                    normalized_len,
-                    &lead,
-                    weight,
-                    bias,
-                    eps,
-                )
-            }
-        }
-        let (x, dt) = float_compute(op, self)?;
-        let x = x.contiguous()?;
-        let (w, b) = (compute_param(op, weight)?, compute_param(op, bias)?);
-        fn run<T: FloatElem>(
-            x: &Tensor,
-            w: Option<&Tensor>,
-            b: Option<&Tensor>,
-            len: usize,
-            lead: &[usize],
-            eps: f64,
-        ) -> Result<(Tensor, Tensor, Tensor)> {
-            let op = "layer_norm";
-            let xs = x.cpu_data::<T>(op)?;
-            let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
-            let bs = b.map(|b| b.cpu_data::<T>(op)).transpose()?;
-            let rows = crate::layout::numel(lead);
-            let mut mean = vec![T::zero(); rows];
-            let mut rstd = vec![T::zero(); rows];
-            // SAFETY: the rows partition y and each kernel call writes its whole row.
-            let y = unsafe {
-                vec_written_by(rows * len, |y| {
-                    if y.is_empty() {
-                        return;
-                    }
-                    // Short rows are batched so each rayon task gets ~16k elements.
-                    let min_rows = (16384 / len).max(1);
-                    y.par_chunks_mut(len)
-                        .zip(xs.par_chunks(len))
-                        .zip(mean.par_iter_mut().zip(rstd.par_iter_mut()))
-                        .with_min_len(min_rows)
-                        .for_each(|((y, x), (m, r))| {
-                            let (mu, rs) = layer_norm_row(x, y, ws.as_deref(), bs.as_deref(), eps);
-                            (*m, *r) = (T::cast_f64(mu), T::cast_f64(rs));
-                        });
-                })
-            };
-            Ok((
-                Tensor::from_vec(y, x.shape())?,
-                Tensor::from_vec(mean, lead)?,
-                Tensor::from_vec(rstd, lead)?,
-            ))
-        }
-        let (y, mean, rstd) = match x.dtype() {
-            DType::F32 => run::<f32>(&x, w.as_ref(), b.as_ref(), normalized_len, &lead, eps)?,
-            DType::F64 => run::<f64>(&x, w.as_ref(), b.as_ref(), normalized_len, &lead, eps)?,
-            d => return Err(Error::dtype(op, d)),
-        };
-        Ok((y.to_dtype(dt)?, mean, rstd))
+        let operands: Vec<&Tensor> = [self].into_iter().chain(weight).chain(bias).collect();
+        crate::backend::dispatch(op, &operands)?.layer_norm(
+            self,
+            normalized_len,
+            &lead,
+            weight,
+            bias,
+            eps,
+        )
     }
 
     /// Fused backward of [`Tensor::layer_norm_fwd`] (`self` is the forward input): one pass over
@@ -641,99 +466,19 @@ impl Tensor {
         check_stats(op, mean, "mean", &lead)?;
         check_stats(op, rstd, "rstd", &lead)?;
         let param_shape = weight.map_or(vec![normalized_len], |w| w.shape().to_vec());
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::layer_norm_backward(
-                    d,
-                    self,
-                    weight,
-                    mean,
-                    rstd,
-                    grad_out,
-                    normalized_len,
-                    &param_shape,
-                )
-            }
-        }
-        let (mean, rstd) = (mean.to_vec_f64()?, rstd.to_vec_f64()?);
-        let (x, dt) = float_compute(op, self)?;
-        let x = x.contiguous()?;
-        let dy = grad_out.to_dtype(x.dtype())?.contiguous()?;
-        let w = compute_param(op, weight)?;
-        fn run<T: FloatElem>(
-            x: &Tensor,
-            dy: &Tensor,
-            w: Option<&Tensor>,
-            mean: &[f64],
-            rstd: &[f64],
-            len: usize,
-            pshape: &[usize],
-        ) -> Result<(Tensor, Tensor, Tensor)> {
-            let op = "layer_norm_backward";
-            let (xs, dys) = (x.cpu_data::<T>(op)?, dy.cpu_data::<T>(op)?);
-            let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
-            let rows = mean.len();
-            let mut dw = vec![0f64; len];
-            let mut db = vec![0f64; len];
-            // SAFETY: the rows partition dx and each kernel call writes its whole row.
-            let dx = unsafe {
-                vec_written_by(rows * len, |dx| {
-                    if dx.is_empty() {
-                        return;
-                    }
-                    let min_rows = (16384 / len).max(1);
-                    dx.par_chunks_mut(len)
-                        .zip(xs.par_chunks(len).zip(dys.par_chunks(len)))
-                        .zip(mean.par_iter().zip(rstd.par_iter()))
-                        .with_min_len(min_rows)
-                        .for_each(|((dx, (x, dy)), (&m, &r))| {
-                            layer_norm_row_backward(x, dy, dx, ws.as_deref(), m, r)
-                        });
-                })
-            };
-            if rows * len > 0 {
-                dw.par_chunks_mut(WGRAD_COLS)
-                    .zip(db.par_chunks_mut(WGRAD_COLS))
-                    .enumerate()
-                    .for_each(|(i, (dw, db))| {
-                        layer_norm_weight_grads(&xs, &dys, len, i * WGRAD_COLS, mean, rstd, dw, db);
-                    });
-            }
-            let cast = |v: Vec<f64>| -> Vec<T> { v.into_iter().map(T::cast_f64).collect() };
-            Ok((
-                Tensor::from_vec(dx, x.shape())?,
-                Tensor::from_vec(cast(dw), pshape)?,
-                Tensor::from_vec(cast(db), pshape)?,
-            ))
-        }
-        let (dx, dw, db) = match x.dtype() {
-            DType::F32 => run::<f32>(
-                &x,
-                &dy,
-                w.as_ref(),
-                &mean,
-                &rstd,
-                normalized_len,
-                &param_shape,
-            )?,
-            DType::F64 => run::<f64>(
-                &x,
-                &dy,
-                w.as_ref(),
-                &mean,
-                &rstd,
-                normalized_len,
-                &param_shape,
-            )?,
-            d => return Err(Error::dtype(op, d)),
-        };
-        Ok(NormGrads {
-            grad_input: dx.to_dtype(dt)?,
-            grad_weight: dw.to_dtype(dt)?,
-            grad_bias: db.to_dtype(dt)?,
-        })
+        let operands: Vec<&Tensor> = [self, mean, rstd, grad_out]
+            .into_iter()
+            .chain(weight)
+            .collect();
+        crate::backend::dispatch(op, &operands)?.layer_norm_backward(
+            self,
+            weight,
+            mean,
+            rstd,
+            grad_out,
+            normalized_len,
+            &param_shape,
+        )
     }
 }
 
@@ -819,6 +564,296 @@ fn check_layer_norm_param(
     Ok(())
 }
 
+/// The CPU kernel of [`Tensor::group_norm_fwd`].
+pub(crate) fn group_norm_cpu(
+    t: &Tensor,
+    groups: usize,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let op = "group_norm";
+    let (n, c, s) = group_norm_dims(op, t, groups)?;
+    let (x, dt) = float_compute(op, t)?;
+    let x = x.contiguous()?;
+    let (w, b) = (compute_param(op, weight)?, compute_param(op, bias)?);
+    fn run<T: FloatElem>(
+        x: &Tensor,
+        w: Option<&Tensor>,
+        b: Option<&Tensor>,
+        (n, c, s, g): (usize, usize, usize, usize),
+        eps: f64,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let op = "group_norm";
+        let xs = x.cpu_data::<T>(op)?;
+        let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
+        let bs = b.map(|b| b.cpu_data::<T>(op)).transpose()?;
+        let cpg = c / g;
+        let blk = (cpg * s).max(1);
+        let mut mean = vec![T::zero(); n * g];
+        let mut rstd = vec![T::zero(); n * g];
+        // SAFETY: the (sample, group) blocks partition y and each kernel call writes its
+        // whole block (every channel's `s` elements); an empty y has nothing to write.
+        let y = unsafe {
+            vec_written_by(n * c * s, |y| {
+                if y.is_empty() {
+                    return;
+                }
+                y.par_chunks_mut(blk)
+                    .zip(xs.par_chunks(blk))
+                    .zip(mean.par_iter_mut().zip(rstd.par_iter_mut()))
+                    .enumerate()
+                    .for_each(|(ng, ((y, x), (m, r)))| {
+                        let ch = (ng % g) * cpg..(ng % g + 1) * cpg;
+                        let wg = ws.as_deref().map(|w| &w[ch.clone()]);
+                        let bg = bs.as_deref().map(|b| &b[ch]);
+                        let (mu, rs) = group_norm_block(x, y, s, cpg, wg, bg, eps);
+                        (*m, *r) = (T::cast_f64(mu), T::cast_f64(rs));
+                    });
+            })
+        };
+        Ok((
+            Tensor::from_vec(y, x.shape())?,
+            Tensor::from_vec(mean, &[n, g])?,
+            Tensor::from_vec(rstd, &[n, g])?,
+        ))
+    }
+    let dims = (n, c, s, groups);
+    let (y, mean, rstd) = match x.dtype() {
+        DType::F32 => run::<f32>(&x, w.as_ref(), b.as_ref(), dims, eps)?,
+        DType::F64 => run::<f64>(&x, w.as_ref(), b.as_ref(), dims, eps)?,
+        d => return Err(Error::dtype(op, d)),
+    };
+    Ok((y.to_dtype(dt)?, mean, rstd))
+}
+
+/// The CPU kernel of [`Tensor::group_norm_backward`].
+pub(crate) fn group_norm_backward_cpu(
+    t: &Tensor,
+    weight: Option<&Tensor>,
+    mean: &Tensor,
+    rstd: &Tensor,
+    grad_out: &Tensor,
+    groups: usize,
+) -> Result<NormGrads> {
+    let op = "group_norm_backward";
+    let (n, c, s) = group_norm_dims(op, t, groups)?;
+    let (mean, rstd) = (mean.to_vec_f64()?, rstd.to_vec_f64()?);
+    let (x, dt) = float_compute(op, t)?;
+    let x = x.contiguous()?;
+    let dy = grad_out.to_dtype(x.dtype())?.contiguous()?;
+    let w = compute_param(op, weight)?;
+    fn run<T: FloatElem>(
+        x: &Tensor,
+        dy: &Tensor,
+        w: Option<&Tensor>,
+        mean: &[f64],
+        rstd: &[f64],
+        (n, c, s, g): (usize, usize, usize, usize),
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let op = "group_norm_backward";
+        let (xs, dys) = (x.cpu_data::<T>(op)?, dy.cpu_data::<T>(op)?);
+        let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
+        let cpg = c / g;
+        let blk = (cpg * s).max(1);
+        // Per-(sample, channel) partial sums, reduced over samples in order below.
+        let mut dw_part = vec![0f64; n * c];
+        let mut db_part = vec![0f64; n * c];
+        // SAFETY: as in the forward, the blocks partition dx and each call writes its block.
+        let dx = unsafe {
+            vec_written_by(n * c * s, |dx| {
+                if dx.is_empty() {
+                    return;
+                }
+                dx.par_chunks_mut(blk)
+                    .zip(xs.par_chunks(blk).zip(dys.par_chunks(blk)))
+                    .zip(dw_part.par_chunks_mut(cpg).zip(db_part.par_chunks_mut(cpg)))
+                    .enumerate()
+                    .for_each(|(ng, ((dx, (x, dy)), (dw, db)))| {
+                        let ch = (ng % g) * cpg..(ng % g + 1) * cpg;
+                        let wg = ws.as_deref().map(|w| &w[ch]);
+                        group_norm_block_backward(
+                            x, dy, dx, s, cpg, wg, mean[ng], rstd[ng], dw, db,
+                        );
+                    });
+            })
+        };
+        let sum_over_n = |part: &[f64]| -> Vec<T> {
+            (0..c)
+                .map(|ch| T::cast_f64((0..n).map(|i| part[i * c + ch]).fold(0.0, |a, v| a + v)))
+                .collect()
+        };
+        Ok((
+            Tensor::from_vec(dx, x.shape())?,
+            Tensor::from_vec(sum_over_n(&dw_part), &[c])?,
+            Tensor::from_vec(sum_over_n(&db_part), &[c])?,
+        ))
+    }
+    let dims = (n, c, s, groups);
+    let (dx, dw, db) = match x.dtype() {
+        DType::F32 => run::<f32>(&x, &dy, w.as_ref(), &mean, &rstd, dims)?,
+        DType::F64 => run::<f64>(&x, &dy, w.as_ref(), &mean, &rstd, dims)?,
+        d => return Err(Error::dtype(op, d)),
+    };
+    Ok(NormGrads {
+        grad_input: dx.to_dtype(dt)?,
+        grad_weight: dw.to_dtype(dt)?,
+        grad_bias: db.to_dtype(dt)?,
+    })
+}
+
+/// The CPU kernel of [`Tensor::layer_norm_fwd`].
+pub(crate) fn layer_norm_cpu(
+    t: &Tensor,
+    normalized_len: usize,
+    lead: &[usize],
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let op = "layer_norm";
+    let lead = lead.to_vec();
+    let (x, dt) = float_compute(op, t)?;
+    let x = x.contiguous()?;
+    let (w, b) = (compute_param(op, weight)?, compute_param(op, bias)?);
+    fn run<T: FloatElem>(
+        x: &Tensor,
+        w: Option<&Tensor>,
+        b: Option<&Tensor>,
+        len: usize,
+        lead: &[usize],
+        eps: f64,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let op = "layer_norm";
+        let xs = x.cpu_data::<T>(op)?;
+        let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
+        let bs = b.map(|b| b.cpu_data::<T>(op)).transpose()?;
+        let rows = crate::layout::numel(lead);
+        let mut mean = vec![T::zero(); rows];
+        let mut rstd = vec![T::zero(); rows];
+        // SAFETY: the rows partition y and each kernel call writes its whole row.
+        let y = unsafe {
+            vec_written_by(rows * len, |y| {
+                if y.is_empty() {
+                    return;
+                }
+                // Short rows are batched so each rayon task gets ~16k elements.
+                let min_rows = (16384 / len).max(1);
+                y.par_chunks_mut(len)
+                    .zip(xs.par_chunks(len))
+                    .zip(mean.par_iter_mut().zip(rstd.par_iter_mut()))
+                    .with_min_len(min_rows)
+                    .for_each(|((y, x), (m, r))| {
+                        let (mu, rs) = layer_norm_row(x, y, ws.as_deref(), bs.as_deref(), eps);
+                        (*m, *r) = (T::cast_f64(mu), T::cast_f64(rs));
+                    });
+            })
+        };
+        Ok((
+            Tensor::from_vec(y, x.shape())?,
+            Tensor::from_vec(mean, lead)?,
+            Tensor::from_vec(rstd, lead)?,
+        ))
+    }
+    let (y, mean, rstd) = match x.dtype() {
+        DType::F32 => run::<f32>(&x, w.as_ref(), b.as_ref(), normalized_len, &lead, eps)?,
+        DType::F64 => run::<f64>(&x, w.as_ref(), b.as_ref(), normalized_len, &lead, eps)?,
+        d => return Err(Error::dtype(op, d)),
+    };
+    Ok((y.to_dtype(dt)?, mean, rstd))
+}
+
+/// The CPU kernel of [`Tensor::layer_norm_backward`].
+pub(crate) fn layer_norm_backward_cpu(
+    t: &Tensor,
+    weight: Option<&Tensor>,
+    mean: &Tensor,
+    rstd: &Tensor,
+    grad_out: &Tensor,
+    normalized_len: usize,
+    param_shape: &[usize],
+) -> Result<NormGrads> {
+    let op = "layer_norm_backward";
+    let param_shape = param_shape.to_vec();
+    let (mean, rstd) = (mean.to_vec_f64()?, rstd.to_vec_f64()?);
+    let (x, dt) = float_compute(op, t)?;
+    let x = x.contiguous()?;
+    let dy = grad_out.to_dtype(x.dtype())?.contiguous()?;
+    let w = compute_param(op, weight)?;
+    fn run<T: FloatElem>(
+        x: &Tensor,
+        dy: &Tensor,
+        w: Option<&Tensor>,
+        mean: &[f64],
+        rstd: &[f64],
+        len: usize,
+        pshape: &[usize],
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let op = "layer_norm_backward";
+        let (xs, dys) = (x.cpu_data::<T>(op)?, dy.cpu_data::<T>(op)?);
+        let ws = w.map(|w| w.cpu_data::<T>(op)).transpose()?;
+        let rows = mean.len();
+        let mut dw = vec![0f64; len];
+        let mut db = vec![0f64; len];
+        // SAFETY: the rows partition dx and each kernel call writes its whole row.
+        let dx = unsafe {
+            vec_written_by(rows * len, |dx| {
+                if dx.is_empty() {
+                    return;
+                }
+                let min_rows = (16384 / len).max(1);
+                dx.par_chunks_mut(len)
+                    .zip(xs.par_chunks(len).zip(dys.par_chunks(len)))
+                    .zip(mean.par_iter().zip(rstd.par_iter()))
+                    .with_min_len(min_rows)
+                    .for_each(|((dx, (x, dy)), (&m, &r))| {
+                        layer_norm_row_backward(x, dy, dx, ws.as_deref(), m, r)
+                    });
+            })
+        };
+        if rows * len > 0 {
+            dw.par_chunks_mut(WGRAD_COLS)
+                .zip(db.par_chunks_mut(WGRAD_COLS))
+                .enumerate()
+                .for_each(|(i, (dw, db))| {
+                    layer_norm_weight_grads(&xs, &dys, len, i * WGRAD_COLS, mean, rstd, dw, db);
+                });
+        }
+        let cast = |v: Vec<f64>| -> Vec<T> { v.into_iter().map(T::cast_f64).collect() };
+        Ok((
+            Tensor::from_vec(dx, x.shape())?,
+            Tensor::from_vec(cast(dw), pshape)?,
+            Tensor::from_vec(cast(db), pshape)?,
+        ))
+    }
+    let (dx, dw, db) = match x.dtype() {
+        DType::F32 => run::<f32>(
+            &x,
+            &dy,
+            w.as_ref(),
+            &mean,
+            &rstd,
+            normalized_len,
+            &param_shape,
+        )?,
+        DType::F64 => run::<f64>(
+            &x,
+            &dy,
+            w.as_ref(),
+            &mean,
+            &rstd,
+            normalized_len,
+            &param_shape,
+        )?,
+        d => return Err(Error::dtype(op, d)),
+    };
+    Ok(NormGrads {
+        grad_input: dx.to_dtype(dt)?,
+        grad_weight: dw.to_dtype(dt)?,
+        grad_bias: db.to_dtype(dt)?,
+    })
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -852,7 +887,7 @@ pub(crate) mod tests {
     }
 
     fn rand(seed: u64, shape: &[usize], dt: DType) -> Tensor {
-        Tensor::randn(seed, 0.3, 1.2, shape, dt, &Device::Cpu).unwrap()
+        Tensor::randn(seed, 0.3, 1.2, shape, dt, &crate::Device::Cpu).unwrap()
     }
 
     /// Naive group norm over [n, c, s] in f64: per (sample, group) mean/biased var, then affine.
@@ -945,7 +980,15 @@ pub(crate) mod tests {
     #[test]
     fn group_norm_statistics_are_accurate_for_large_offsets() {
         // mean ≫ std: the two-pass f64 statistics must not lose the variance.
-        let x = Tensor::randn(9, 1000.0, 1e-2, &[1, 4, 256], DType::F32, &Device::Cpu).unwrap();
+        let x = Tensor::randn(
+            9,
+            1000.0,
+            1e-2,
+            &[1, 4, 256],
+            DType::F32,
+            &crate::Device::Cpu,
+        )
+        .unwrap();
         let (_, mean, rstd) = x.group_norm_fwd(1, None, None, 0.0).unwrap();
         let xs = v64(&x);
         let m = xs.iter().sum::<f64>() / xs.len() as f64;

@@ -2,7 +2,7 @@
 //! mode)` with modes `constant` (zero), `reflect` and `replicate`), with its backward kernel.
 
 use crate::ops::unary::float_compute;
-use crate::{bail_shape, Device, Result, Tensor};
+use crate::{bail_shape, Result, Tensor};
 use num_traits::Zero;
 use rayon::prelude::*;
 
@@ -27,7 +27,12 @@ struct Pad2d {
 
 /// For each output position along an axis of input length `len`, the input position it copies
 /// (`None`: a zero).
-fn source_index(len: usize, before: usize, after: usize, mode: PadMode) -> Vec<Option<usize>> {
+pub(crate) fn source_index(
+    len: usize,
+    before: usize,
+    after: usize,
+    mode: PadMode,
+) -> Vec<Option<usize>> {
     (0..before + len + after)
         .map(|o| {
             let i = o as isize - before as isize;
@@ -86,42 +91,10 @@ impl Tensor {
             top,
             bottom,
         };
-        let (h, w) = check(op, self.shape(), p, mode)?;
-        let (rows, cols) = (
-            source_index(h, top, bottom, mode),
-            source_index(w, left, right, mode),
-        );
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                use crate::ops::resample::AxisTaps;
-                let (rt, ct) = (
-                    AxisTaps::from_sources(h, &rows),
-                    AxisTaps::from_sources(w, &cols),
-                );
-                return crate::wgpu::ops::resample_copy(d, op, self, &rt, &ct);
-            }
-        }
-        let (oh, ow) = (rows.len(), cols.len());
-        let mut shape = self.shape().to_vec();
-        let r = shape.len();
-        (shape[r - 2], shape[r - 1]) = (oh, ow);
-        let out = crate::with_dtype!(self.dtype(), T => {
-            let x = self.cpu_data::<T>(op)?;
-            let mut y = vec![T::default(); x.len() / (h * w) * oh * ow];
-            y.par_chunks_mut(oh * ow).zip(x.par_chunks(h * w)).for_each(|(yp, xp)| {
-                for (row, ri) in yp.chunks_mut(ow).zip(&rows) {
-                    let Some(ri) = ri else { continue };
-                    let src = &xp[ri * w..][..w];
-                    row[..left].iter_mut().zip(&cols[..left]).for_each(|(v, c)| *v = c.map_or(T::default(), |c| src[c]));
-                    row[left..left + w].copy_from_slice(src);
-                    row[left + w..].iter_mut().zip(&cols[left + w..]).for_each(|(v, c)| *v = c.map_or(T::default(), |c| src[c]));
-                }
-            });
-            Tensor::from_vec(y, &shape)?
-        });
-        Ok(out)
+        check(op, self.shape(), p, mode)?;
+        self.device()
+            .backend()
+            .pad2d(self, [left, right, top, bottom], mode)
     }
 }
 
@@ -162,28 +135,63 @@ pub fn pad2d_backward(
         },
         mode,
     )?;
+    grad_out
+        .device()
+        .backend()
+        .pad2d_backward(grad_out, [left, right, top, bottom], mode)
+}
+
+/// The CPU kernel of [`Tensor::pad2d`].
+pub(crate) fn pad2d_cpu(
+    t: &Tensor,
+    [left, right, top, bottom]: [usize; 4],
+    mode: PadMode,
+) -> Result<Tensor> {
+    let op = "pad2d";
+    let r = t.rank();
+    let (h, w) = (t.shape()[r - 2], t.shape()[r - 1]);
     let (rows, cols) = (
         source_index(h, top, bottom, mode),
         source_index(w, left, right, mode),
     );
-    match grad_out.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(d) => {
-            use crate::ops::resample::AxisTaps;
-            let (rt, ct) = (
-                AxisTaps::from_sources(h, &rows),
-                AxisTaps::from_sources(w, &cols),
-            );
-            return crate::wgpu::ops::resample_weighted(
-                d,
-                op,
-                grad_out,
-                &rt.transpose(),
-                &ct.transpose(),
-            );
-        }
-    }
+    let (oh, ow) = (rows.len(), cols.len());
+    let mut shape = t.shape().to_vec();
+    let r = shape.len();
+    (shape[r - 2], shape[r - 1]) = (oh, ow);
+    let out = crate::with_dtype!(t.dtype(), T => {
+        let x = t.cpu_data::<T>(op)?;
+        let mut y = vec![T::default(); x.len() / (h * w) * oh * ow];
+        y.par_chunks_mut(oh * ow).zip(x.par_chunks(h * w)).for_each(|(yp, xp)| {
+            for (row, ri) in yp.chunks_mut(ow).zip(&rows) {
+                let Some(ri) = ri else { continue };
+                let src = &xp[ri * w..][..w];
+                row[..left].iter_mut().zip(&cols[..left]).for_each(|(v, c)| *v = c.map_or(T::default(), |c| src[c]));
+                row[left..left + w].copy_from_slice(src);
+                row[left + w..].iter_mut().zip(&cols[left + w..]).for_each(|(v, c)| *v = c.map_or(T::default(), |c| src[c]));
+            }
+        });
+        Tensor::from_vec(y, &shape)?
+    });
+    Ok(out)
+}
+
+/// The CPU kernel of [`pad2d_backward`].
+pub(crate) fn pad2d_backward_cpu(
+    grad_out: &Tensor,
+    [left, right, top, bottom]: [usize; 4],
+    mode: PadMode,
+) -> Result<Tensor> {
+    let op = "pad2d_backward";
+    let s = grad_out.shape();
+    let (oh, ow) = (s[s.len() - 2], s[s.len() - 1]);
+    let (h, w) = (oh - top - bottom, ow - left - right);
+    let mut shape = s.to_vec();
+    let r = shape.len();
+    (shape[r - 2], shape[r - 1]) = (h, w);
+    let (rows, cols) = (
+        source_index(h, top, bottom, mode),
+        source_index(w, left, right, mode),
+    );
     let (g, dt) = float_compute(op, grad_out)?;
     let out = float_dispatch!(op, g.dtype(), T => {
         let gd = g.cpu_data::<T>(op)?;
@@ -355,7 +363,7 @@ mod tests {
 
     #[test]
     fn bad_padding_is_an_error() {
-        let x = Tensor::zeros(&[2, 3, 4], DType::F32, &Device::Cpu).unwrap();
+        let x = Tensor::zeros(&[2, 3, 4], DType::F32, &crate::Device::Cpu).unwrap();
         assert!(x
             .pad2d(4, 0, 0, 0, PadMode::Reflect)
             .unwrap_err()
@@ -367,11 +375,11 @@ mod tests {
             .to_string()
             .contains("reflect"));
         assert!(x.pad2d(9, 9, 9, 9, PadMode::Replicate).is_ok());
-        assert!(Tensor::zeros(&[4], DType::F32, &Device::Cpu)
+        assert!(Tensor::zeros(&[4], DType::F32, &crate::Device::Cpu)
             .unwrap()
             .pad2d(1, 1, 1, 1, PadMode::Zero)
             .is_err());
-        assert!(Tensor::zeros(&[2, 0, 4], DType::F32, &Device::Cpu)
+        assert!(Tensor::zeros(&[2, 0, 4], DType::F32, &crate::Device::Cpu)
             .unwrap()
             .pad2d(1, 1, 1, 1, PadMode::Zero)
             .unwrap_err()

@@ -7,7 +7,7 @@
 
 use crate::dtype::FloatElem;
 use crate::ops::unary::float_compute;
-use crate::{bail_shape, Device, Result, Tensor};
+use crate::{bail_shape, Result, Tensor};
 use num_traits::Zero;
 use rayon::prelude::*;
 
@@ -31,11 +31,11 @@ impl Pool2dParams {
 }
 
 #[derive(Clone, Copy, Debug)]
-struct PoolGeom {
+pub(crate) struct PoolGeom {
     h: usize,
     w: usize,
-    oh: usize,
-    ow: usize,
+    pub(crate) oh: usize,
+    pub(crate) ow: usize,
     p: Pool2dParams,
 }
 
@@ -71,7 +71,7 @@ struct Window {
     padded: usize,
 }
 
-fn pool_geom(op: &'static str, shape: &[usize], p: Pool2dParams) -> Result<PoolGeom> {
+pub(crate) fn pool_geom(op: &'static str, shape: &[usize], p: Pool2dParams) -> Result<PoolGeom> {
     if shape.len() != 4 {
         bail_shape!(op, "input {shape:?} must be [N, C, H, W]");
     }
@@ -148,59 +148,18 @@ impl Tensor {
     /// torch `max_pool2d(x, kernel, stride, padding)`: `[N, C, H, W] → [N, C, OH, OW]`,
     /// `OH = ⌊(H + 2·pad − k) / stride⌋ + 1`; padding never wins the max.
     pub fn max_pool2d(&self, p: Pool2dParams) -> Result<Tensor> {
-        let op = "max_pool2d";
-        let g = pool_geom(op, self.shape(), p)?;
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::max_pool2d(d, self, p, (g.oh, g.ow));
-            }
-        }
-        let (x, dt) = float_compute(op, self)?;
-        let out = float_dispatch!(op, x.dtype(), T => {
-            let y = per_plane(&x.cpu_data::<T>(op)?, g.h * g.w, g.oh * g.ow, |xp, yp: &mut [T]| {
-                for y in 0..g.oh {
-                    for xo in 0..g.ow {
-                        yp[y * g.ow + xo] = window_max(xp, &g, g.window(y, xo)).0;
-                    }
-                }
-            });
-            Tensor::from_vec(y, &[self.shape()[0], self.shape()[1], g.oh, g.ow])?
-        });
-        out.to_dtype(dt)
+        pool_geom("max_pool2d", self.shape(), p)?;
+        self.device().backend().max_pool2d(self, p)
     }
 
     /// torch `avg_pool2d(x, kernel, stride, padding, count_include_pad=…)` (no `ceil_mode`, no
     /// divisor override). With `count_include_pad` the divisor counts the padding inside the
     /// window; without it, only the positions inside the image.
     pub fn avg_pool2d(&self, p: Pool2dParams, count_include_pad: bool) -> Result<Tensor> {
-        let op = "avg_pool2d";
-        let g = pool_geom(op, self.shape(), p)?;
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                return crate::wgpu::ops::avg_pool2d(d, self, p, (g.oh, g.ow), count_include_pad);
-            }
-        }
-        let (x, dt) = float_compute(op, self)?;
-        let out = float_dispatch!(op, x.dtype(), T => {
-            let y = per_plane(&x.cpu_data::<T>(op)?, g.h * g.w, g.oh * g.ow, |xp, yp: &mut [T]| {
-                for y in 0..g.oh {
-                    for xo in 0..g.ow {
-                        let win = g.window(y, xo);
-                        let mut s = T::zero();
-                        for ih in win.h0..win.h1 {
-                            xp[ih * g.w + win.w0..ih * g.w + win.w1].iter().for_each(|&v| s += v);
-                        }
-                        yp[y * g.ow + xo] = s / avg_divisor::<T>(win, count_include_pad);
-                    }
-                }
-            });
-            Tensor::from_vec(y, &[self.shape()[0], self.shape()[1], g.oh, g.ow])?
-        });
-        out.to_dtype(dt)
+        pool_geom("avg_pool2d", self.shape(), p)?;
+        self.device()
+            .backend()
+            .avg_pool2d(self, p, count_include_pad)
     }
 }
 
@@ -219,13 +178,79 @@ pub fn max_pool2d_backward(x: &Tensor, grad_out: &Tensor, p: Pool2dParams) -> Re
     let op = "max_pool2d_backward";
     let g = pool_geom(op, x.shape(), p)?;
     check_grad_out(op, &g, x.shape(), grad_out)?;
-    match x.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(d) => {
-            return crate::wgpu::ops::max_pool2d_backward(d, x, grad_out, p, (g.oh, g.ow));
-        }
-    }
+    crate::backend::dispatch(op, &[x, grad_out])?.max_pool2d_backward(x, grad_out, p)
+}
+
+/// Gradient of [`Tensor::avg_pool2d`] for an input of shape `input_shape`: each output gradient
+/// spreads evenly (by the forward divisor) over the in-image part of its window.
+pub fn avg_pool2d_backward(
+    input_shape: &[usize],
+    grad_out: &Tensor,
+    p: Pool2dParams,
+    count_include_pad: bool,
+) -> Result<Tensor> {
+    let op = "avg_pool2d_backward";
+    let g = pool_geom(op, input_shape, p)?;
+    check_grad_out(op, &g, input_shape, grad_out)?;
+    grad_out
+        .device()
+        .backend()
+        .avg_pool2d_backward(input_shape, grad_out, p, count_include_pad)
+}
+
+/// The CPU kernel of [`Tensor::max_pool2d`].
+pub(crate) fn max_pool2d_cpu(t: &Tensor, p: Pool2dParams) -> Result<Tensor> {
+    let op = "max_pool2d";
+    let g = pool_geom(op, t.shape(), p)?;
+    let (x, dt) = float_compute(op, t)?;
+    let out = float_dispatch!(op, x.dtype(), T => {
+        let y = per_plane(&x.cpu_data::<T>(op)?, g.h * g.w, g.oh * g.ow, |xp, yp: &mut [T]| {
+            for y in 0..g.oh {
+                for xo in 0..g.ow {
+                    yp[y * g.ow + xo] = window_max(xp, &g, g.window(y, xo)).0;
+                }
+            }
+        });
+        Tensor::from_vec(y, &[t.shape()[0], t.shape()[1], g.oh, g.ow])?
+    });
+    out.to_dtype(dt)
+}
+
+/// The CPU kernel of [`Tensor::avg_pool2d`].
+pub(crate) fn avg_pool2d_cpu(
+    t: &Tensor,
+    p: Pool2dParams,
+    count_include_pad: bool,
+) -> Result<Tensor> {
+    let op = "avg_pool2d";
+    let g = pool_geom(op, t.shape(), p)?;
+    let (x, dt) = float_compute(op, t)?;
+    let out = float_dispatch!(op, x.dtype(), T => {
+        let y = per_plane(&x.cpu_data::<T>(op)?, g.h * g.w, g.oh * g.ow, |xp, yp: &mut [T]| {
+            for y in 0..g.oh {
+                for xo in 0..g.ow {
+                    let win = g.window(y, xo);
+                    let mut s = T::zero();
+                    for ih in win.h0..win.h1 {
+                        xp[ih * g.w + win.w0..ih * g.w + win.w1].iter().for_each(|&v| s += v);
+                    }
+                    yp[y * g.ow + xo] = s / avg_divisor::<T>(win, count_include_pad);
+                }
+            }
+        });
+        Tensor::from_vec(y, &[t.shape()[0], t.shape()[1], g.oh, g.ow])?
+    });
+    out.to_dtype(dt)
+}
+
+/// The CPU kernel of [`max_pool2d_backward`].
+pub(crate) fn max_pool2d_backward_cpu(
+    x: &Tensor,
+    grad_out: &Tensor,
+    p: Pool2dParams,
+) -> Result<Tensor> {
+    let op = "max_pool2d_backward";
+    let g = pool_geom(op, x.shape(), p)?;
     let (xc, dt) = float_compute(op, x)?;
     let gy = grad_out.to_dtype(xc.dtype())?;
     let out = float_dispatch!(op, xc.dtype(), T => {
@@ -245,9 +270,8 @@ pub fn max_pool2d_backward(x: &Tensor, grad_out: &Tensor, p: Pool2dParams) -> Re
     out.to_dtype(dt)
 }
 
-/// Gradient of [`Tensor::avg_pool2d`] for an input of shape `input_shape`: each output gradient
-/// spreads evenly (by the forward divisor) over the in-image part of its window.
-pub fn avg_pool2d_backward(
+/// The CPU kernel of [`avg_pool2d_backward`].
+pub(crate) fn avg_pool2d_backward_cpu(
     input_shape: &[usize],
     grad_out: &Tensor,
     p: Pool2dParams,
@@ -255,21 +279,6 @@ pub fn avg_pool2d_backward(
 ) -> Result<Tensor> {
     let op = "avg_pool2d_backward";
     let g = pool_geom(op, input_shape, p)?;
-    check_grad_out(op, &g, input_shape, grad_out)?;
-    match grad_out.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(d) => {
-            return crate::wgpu::ops::avg_pool2d_backward(
-                d,
-                input_shape,
-                grad_out,
-                p,
-                (g.oh, g.ow),
-                count_include_pad,
-            );
-        }
-    }
     let (gy, dt) = float_compute(op, grad_out)?;
     let out = float_dispatch!(op, gy.dtype(), T => {
         let dx = per_plane(&gy.cpu_data::<T>(op)?, g.oh * g.ow, g.h * g.w, |gp, dxp: &mut [T]| {
@@ -456,7 +465,7 @@ mod tests {
 
     #[test]
     fn bad_pooling_arguments_are_errors() {
-        let x = Tensor::zeros(&[1, 2, 5, 5], DType::F32, &Device::Cpu).unwrap();
+        let x = Tensor::zeros(&[1, 2, 5, 5], DType::F32, &crate::Device::Cpu).unwrap();
         let err = |r: Result<Tensor>| r.unwrap_err().to_string();
         assert!(
             err(x.reshape(&[2, 5, 5]).unwrap().max_pool2d(pp(2, 2, 0))).contains("[N, C, H, W]")
@@ -464,11 +473,13 @@ mod tests {
         assert!(err(x.max_pool2d(pp(6, 1, 0))).contains("larger than the padded input"));
         assert!(err(x.avg_pool2d(pp(3, 1, 2), true)).contains("half the kernel"));
         assert!(err(x.max_pool2d(pp(2, 0, 0))).contains("stride"));
-        assert!(err(Tensor::zeros(&[1, 0, 5, 5], DType::F32, &Device::Cpu)
-            .unwrap()
-            .max_pool2d(pp(2, 2, 0)))
+        assert!(err(
+            Tensor::zeros(&[1, 0, 5, 5], DType::F32, &crate::Device::Cpu)
+                .unwrap()
+                .max_pool2d(pp(2, 2, 0))
+        )
         .contains("zero-sized"));
-        let g = Tensor::zeros(&[1, 2, 3, 3], DType::F32, &Device::Cpu).unwrap();
+        let g = Tensor::zeros(&[1, 2, 3, 3], DType::F32, &crate::Device::Cpu).unwrap();
         assert!(max_pool2d_backward(&x, &g, pp(2, 2, 0))
             .unwrap_err()
             .to_string()

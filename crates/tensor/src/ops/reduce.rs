@@ -4,7 +4,7 @@
 //! thread count.
 
 use crate::dtype::FloatElem;
-use crate::{DType, Device, Error, Result, Tensor};
+use crate::{DType, Error, Result, Tensor};
 use rayon::prelude::*;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -104,48 +104,7 @@ impl Tensor {
     }
 
     pub fn reduce(&self, op: ReduceOp, axes: &[usize], keepdim: bool) -> Result<Tensor> {
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::reduce(d, self, op, axes, keepdim),
-        }
-        let (x, dt) = crate::ops::unary::float_compute(op.name(), self)?;
-        if x.numel() == 0 && !matches!(op, ReduceOp::Sum) {
-            return Err(Error::shape(
-                op.name(),
-                format!("reduction of an empty tensor {:?}", self.shape()),
-            ));
-        }
-        let (t, _outer, len) = x.rows_over(op.name(), axes)?;
-        let out_shape = x.reduced_shape(axes, keepdim);
-        fn run<T: FloatElem>(
-            op: ReduceOp,
-            t: &Tensor,
-            len: usize,
-            shape: &[usize],
-        ) -> Result<Tensor> {
-            let s = t.cpu_data::<T>("reduce")?;
-            // An empty reduced axis still gives one (zero) value per output element.
-            let rows = s
-                .len()
-                .checked_div(len)
-                .unwrap_or_else(|| crate::layout::numel(shape));
-            let v: Vec<T> = if len == 0 {
-                vec![T::zero(); rows]
-            } else {
-                s.par_chunks(len)
-                    .with_min_len(64)
-                    .map(|row| reduce_row(op, row))
-                    .collect()
-            };
-            Tensor::from_vec(v, shape)
-        }
-        let out = match x.dtype() {
-            DType::F32 => run::<f32>(op, &t, len, &out_shape)?,
-            DType::F64 => run::<f64>(op, &t, len, &out_shape)?,
-            d => return Err(Error::dtype(op.name(), d)),
-        };
-        out.to_dtype(dt)
+        self.device().backend().reduce(self, op, axes, keepdim)
     }
 
     pub fn sum(&self, axes: &[usize], keepdim: bool) -> Result<Tensor> {
@@ -186,94 +145,21 @@ impl Tensor {
             });
             Error::arg(op, format!("values must lie in [{lo}, {hi}], got {got}"))
         };
-        match self.device() {
-            Device::Cpu => {
-                if let Some((i, v)) = self
-                    .to_vec_f64()?
-                    .into_iter()
-                    .enumerate()
-                    .find(|(_, v)| !(lo..=hi).contains(v))
-                {
-                    return Err(describe(i, Some(v)));
-                }
-                Ok(())
-            }
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                if self.numel() == 0 {
-                    return Ok(());
-                }
-                let flat = self.to_dtype(DType::F32)?.reshape(&[self.numel()])?;
-                let bound = |v: f64| Tensor::full(v, &[], DType::F32, self.device());
-                // 1 inside, 0 outside or NaN (every comparison with NaN is false).
-                let inside = flat
-                    .cmp(&bound(lo)?, crate::CmpOp::Ge)?
-                    .to_dtype(DType::F32)?
-                    .mul(
-                        &flat
-                            .cmp(&bound(hi)?, crate::CmpOp::Le)?
-                            .to_dtype(DType::F32)?,
-                    )?;
-                let outside = inside.scale(-1.0)?.add_scalar(1.0)?;
-                let any = outside.max(&[0], true)?.to_dtype(DType::U32)?;
-                let first = outside.argmax(0, true)?.to_dtype(DType::U32)?;
-                let words = Tensor::cat(&[&any, &first], 0)?.contiguous()?;
-                let flags = d.check_flags()?;
-                let (buf, offset) = crate::wgpu::tensor_buffer(d, &words, op)?;
-                d.copy(buf, 4 * offset as u64, &flags, 0, 8);
-                d.defer_verdict(
-                    flags,
-                    Box::new(move |w| {
-                        if w[0] == 0 {
-                            Ok(())
-                        } else {
-                            Err(describe(w[1] as usize, None))
-                        }
-                    }),
-                );
-                Ok(())
-            }
-        }
+        self.device()
+            .backend()
+            .check_range(self, op, lo, hi, Box::new(describe))
     }
 
     /// Index of the first maximum along `axis` (NaN counts as maximal, as torch), as i64 on the
     /// CPU and u32 on wgpu (which has no i64; a float input is required there).
     pub fn argmax(&self, axis: usize, keepdim: bool) -> Result<Tensor> {
-        #[cfg(feature = "wgpu")]
-        if let Device::Wgpu(d) = self.device() {
-            if axis >= self.rank() || self.shape()[axis] == 0 {
-                return Err(Error::shape(
-                    "argmax",
-                    format!("axis {axis} of {:?} is missing or empty", self.shape()),
-                ));
-            }
-            return crate::wgpu::ops::argmax(d, self, axis, keepdim);
-        }
-        let x = self.to_device(&Device::Cpu)?.to_dtype(DType::F64)?;
-        let (t, _outer, len) = x.rows_over("argmax", &[axis])?;
-        if len == 0 {
+        if axis >= self.rank() || self.shape()[axis] == 0 {
             return Err(Error::shape(
                 "argmax",
-                format!("empty axis {axis} of {:?}", self.shape()),
+                format!("axis {axis} of {:?} is missing or empty", self.shape()),
             ));
         }
-        let s = t.cpu_data::<f64>("argmax")?;
-        let v: Vec<i64> = s
-            .chunks(len)
-            .map(|row| {
-                let mut best = 0;
-                for (i, &v) in row.iter().enumerate() {
-                    if row[best].is_nan() {
-                        break;
-                    }
-                    if v > row[best] || v.is_nan() {
-                        best = i;
-                    }
-                }
-                best as i64
-            })
-            .collect();
-        Tensor::from_vec(v, &x.reduced_shape(&[axis], keepdim))?.to_device(self.device())
+        self.device().backend().argmax(self, axis, keepdim)
     }
 
     /// Sum a broadcast gradient back to `shape` (the backward of `broadcast_to`).
@@ -313,56 +199,7 @@ impl Tensor {
     }
 
     fn softmax_impl(&self, axis: usize, log: bool) -> Result<Tensor> {
-        let name = if log { "log_softmax" } else { "softmax" };
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::softmax(d, self, axis, log),
-        }
-        let (x, dt) = crate::ops::unary::float_compute(name, self)?;
-        let last = x
-            .rank()
-            .checked_sub(1)
-            .ok_or_else(|| Error::shape(name, "scalar input"))?;
-        let xt = x.transpose(axis, last)?.contiguous()?;
-        let len = xt.shape()[last];
-        fn run<T: FloatElem>(t: &Tensor, len: usize, log: bool) -> Result<Vec<T>> {
-            let s = t.cpu_data::<T>("softmax")?;
-            let mut out = vec![T::zero(); s.len()];
-            if len == 0 {
-                return Ok(out);
-            }
-            out.par_chunks_mut(len)
-                .zip(s.par_chunks(len))
-                .with_min_len(16)
-                .for_each(|(o, row)| {
-                    let m = row
-                        .iter()
-                        .copied()
-                        .fold(T::neg_infinity(), |m, v| if v > m { v } else { m });
-                    // Accumulate in f64: rows can be long (attention, LPIPS) and f32 sums drift.
-                    let mut sum = 0.0f64;
-                    for (o, &v) in o.iter_mut().zip(row) {
-                        *o = (v - m).exp();
-                        sum += o.as_f64();
-                    }
-                    let sum = T::cast_f64(sum);
-                    if log {
-                        let ls = sum.ln();
-                        o.iter_mut().zip(row).for_each(|(o, &v)| *o = v - m - ls);
-                    } else {
-                        let inv = T::one() / sum;
-                        o.iter_mut().for_each(|o| *o = *o * inv);
-                    }
-                });
-            Ok(out)
-        }
-        let v = match x.dtype() {
-            DType::F32 => Tensor::from_vec(run::<f32>(&xt, len, log)?, xt.shape())?,
-            DType::F64 => Tensor::from_vec(run::<f64>(&xt, len, log)?, xt.shape())?,
-            d => return Err(Error::dtype(name, d)),
-        };
-        v.transpose(axis, last)?.contiguous()?.to_dtype(dt)
+        self.device().backend().softmax(self, axis, log)
     }
 
     /// Fused softmax backward from the output `y`: `y ⊙ (g − Σ g⊙y)`; for log-softmax
@@ -379,54 +216,177 @@ impl Tensor {
                 format!("y {:?} vs grad {:?}", y.shape(), grad.shape()),
             ));
         }
-        match y.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::softmax_backward(d, y, grad, axis, log),
-        }
-        let (yc, dt) = crate::ops::unary::float_compute(name, y)?;
-        let g = grad.to_dtype(yc.dtype())?;
-        let last = yc.rank() - 1;
-        let yt = yc.transpose(axis, last)?.contiguous()?;
-        let gt = g.transpose(axis, last)?.contiguous()?;
-        let len = yt.shape()[last];
-        fn run<T: FloatElem>(y: &Tensor, g: &Tensor, len: usize, log: bool) -> Result<Vec<T>> {
-            let (ys, gs) = (
-                y.cpu_data::<T>("softmax_backward")?,
-                g.cpu_data::<T>("softmax_backward")?,
-            );
-            let mut out = vec![T::zero(); ys.len()];
-            if len == 0 {
-                return Ok(out);
-            }
-            out.par_chunks_mut(len)
-                .zip(ys.par_chunks(len).zip(gs.par_chunks(len)))
-                .with_min_len(16)
-                .for_each(|(o, (y, g))| {
-                    if log {
-                        let s = T::cast_f64(g.iter().map(|g| g.as_f64()).sum::<f64>());
-                        o.iter_mut()
-                            .zip(y.iter().zip(g))
-                            .for_each(|(o, (&y, &g))| *o = g - y.exp() * s);
-                    } else {
-                        let s = T::cast_f64(
-                            y.iter()
-                                .zip(g)
-                                .map(|(&y, &g)| y.as_f64() * g.as_f64())
-                                .sum::<f64>(),
-                        );
-                        o.iter_mut()
-                            .zip(y.iter().zip(g))
-                            .for_each(|(o, (&y, &g))| *o = y * (g - s));
-                    }
-                });
-            Ok(out)
-        }
-        let v = match yc.dtype() {
-            DType::F32 => Tensor::from_vec(run::<f32>(&yt, &gt, len, log)?, yt.shape())?,
-            DType::F64 => Tensor::from_vec(run::<f64>(&yt, &gt, len, log)?, yt.shape())?,
-            d => return Err(Error::dtype(name, d)),
-        };
-        v.transpose(axis, last)?.contiguous()?.to_dtype(dt)
+        crate::backend::dispatch(name, &[y, grad])?.softmax_backward(y, grad, axis, log)
     }
+}
+
+/// The CPU kernel of [`Tensor::reduce`].
+pub(crate) fn reduce_cpu(
+    t_in: &Tensor,
+    op: ReduceOp,
+    axes: &[usize],
+    keepdim: bool,
+) -> Result<Tensor> {
+    let (x, dt) = crate::ops::unary::float_compute(op.name(), t_in)?;
+    if x.numel() == 0 && !matches!(op, ReduceOp::Sum) {
+        return Err(Error::shape(
+            op.name(),
+            format!("reduction of an empty tensor {:?}", t_in.shape()),
+        ));
+    }
+    let (t, _outer, len) = x.rows_over(op.name(), axes)?;
+    let out_shape = x.reduced_shape(axes, keepdim);
+    fn run<T: FloatElem>(op: ReduceOp, t: &Tensor, len: usize, shape: &[usize]) -> Result<Tensor> {
+        let s = t.cpu_data::<T>("reduce")?;
+        // An empty reduced axis still gives one (zero) value per output element.
+        let rows = s
+            .len()
+            .checked_div(len)
+            .unwrap_or_else(|| crate::layout::numel(shape));
+        let v: Vec<T> = if len == 0 {
+            vec![T::zero(); rows]
+        } else {
+            s.par_chunks(len)
+                .with_min_len(64)
+                .map(|row| reduce_row(op, row))
+                .collect()
+        };
+        Tensor::from_vec(v, shape)
+    }
+    let out = match x.dtype() {
+        DType::F32 => run::<f32>(op, &t, len, &out_shape)?,
+        DType::F64 => run::<f64>(op, &t, len, &out_shape)?,
+        d => return Err(Error::dtype(op.name(), d)),
+    };
+    out.to_dtype(dt)
+}
+
+/// The CPU kernel of [`Tensor::softmax`] and [`Tensor::log_softmax`].
+pub(crate) fn softmax_cpu(t: &Tensor, axis: usize, log: bool) -> Result<Tensor> {
+    let name = if log { "log_softmax" } else { "softmax" };
+    let (x, dt) = crate::ops::unary::float_compute(name, t)?;
+    let last = x
+        .rank()
+        .checked_sub(1)
+        .ok_or_else(|| Error::shape(name, "scalar input"))?;
+    let xt = x.transpose(axis, last)?.contiguous()?;
+    let len = xt.shape()[last];
+    fn run<T: FloatElem>(t: &Tensor, len: usize, log: bool) -> Result<Vec<T>> {
+        let s = t.cpu_data::<T>("softmax")?;
+        let mut out = vec![T::zero(); s.len()];
+        if len == 0 {
+            return Ok(out);
+        }
+        out.par_chunks_mut(len)
+            .zip(s.par_chunks(len))
+            .with_min_len(16)
+            .for_each(|(o, row)| {
+                let m = row
+                    .iter()
+                    .copied()
+                    .fold(T::neg_infinity(), |m, v| if v > m { v } else { m });
+                // Accumulate in f64: rows can be long (attention, LPIPS) and f32 sums drift.
+                let mut sum = 0.0f64;
+                for (o, &v) in o.iter_mut().zip(row) {
+                    *o = (v - m).exp();
+                    sum += o.as_f64();
+                }
+                let sum = T::cast_f64(sum);
+                if log {
+                    let ls = sum.ln();
+                    o.iter_mut().zip(row).for_each(|(o, &v)| *o = v - m - ls);
+                } else {
+                    let inv = T::one() / sum;
+                    o.iter_mut().for_each(|o| *o = *o * inv);
+                }
+            });
+        Ok(out)
+    }
+    let v = match x.dtype() {
+        DType::F32 => Tensor::from_vec(run::<f32>(&xt, len, log)?, xt.shape())?,
+        DType::F64 => Tensor::from_vec(run::<f64>(&xt, len, log)?, xt.shape())?,
+        d => return Err(Error::dtype(name, d)),
+    };
+    v.transpose(axis, last)?.contiguous()?.to_dtype(dt)
+}
+
+/// The CPU kernel of [`Tensor::softmax_backward`].
+pub(crate) fn softmax_backward_cpu(
+    y: &Tensor,
+    grad: &Tensor,
+    axis: usize,
+    log: bool,
+) -> Result<Tensor> {
+    let name = if log {
+        "log_softmax_backward"
+    } else {
+        "softmax_backward"
+    };
+    let (yc, dt) = crate::ops::unary::float_compute(name, y)?;
+    let g = grad.to_dtype(yc.dtype())?;
+    let last = yc.rank() - 1;
+    let yt = yc.transpose(axis, last)?.contiguous()?;
+    let gt = g.transpose(axis, last)?.contiguous()?;
+    let len = yt.shape()[last];
+    fn run<T: FloatElem>(y: &Tensor, g: &Tensor, len: usize, log: bool) -> Result<Vec<T>> {
+        let (ys, gs) = (
+            y.cpu_data::<T>("softmax_backward")?,
+            g.cpu_data::<T>("softmax_backward")?,
+        );
+        let mut out = vec![T::zero(); ys.len()];
+        if len == 0 {
+            return Ok(out);
+        }
+        out.par_chunks_mut(len)
+            .zip(ys.par_chunks(len).zip(gs.par_chunks(len)))
+            .with_min_len(16)
+            .for_each(|(o, (y, g))| {
+                if log {
+                    let s = T::cast_f64(g.iter().map(|g| g.as_f64()).sum::<f64>());
+                    o.iter_mut()
+                        .zip(y.iter().zip(g))
+                        .for_each(|(o, (&y, &g))| *o = g - y.exp() * s);
+                } else {
+                    let s = T::cast_f64(
+                        y.iter()
+                            .zip(g)
+                            .map(|(&y, &g)| y.as_f64() * g.as_f64())
+                            .sum::<f64>(),
+                    );
+                    o.iter_mut()
+                        .zip(y.iter().zip(g))
+                        .for_each(|(o, (&y, &g))| *o = y * (g - s));
+                }
+            });
+        Ok(out)
+    }
+    let v = match yc.dtype() {
+        DType::F32 => Tensor::from_vec(run::<f32>(&yt, &gt, len, log)?, yt.shape())?,
+        DType::F64 => Tensor::from_vec(run::<f64>(&yt, &gt, len, log)?, yt.shape())?,
+        d => return Err(Error::dtype(name, d)),
+    };
+    v.transpose(axis, last)?.contiguous()?.to_dtype(dt)
+}
+
+/// The CPU kernel of [`Tensor::argmax`] (i64 indices).
+pub(crate) fn argmax_cpu(t: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor> {
+    let x = t.to_dtype(DType::F64)?;
+    let (rows, _outer, len) = x.rows_over("argmax", &[axis])?;
+    let s = rows.cpu_data::<f64>("argmax")?;
+    let v: Vec<i64> = s
+        .chunks(len)
+        .map(|row| {
+            let mut best = 0;
+            for (i, &v) in row.iter().enumerate() {
+                if row[best].is_nan() {
+                    break;
+                }
+                if v > row[best] || v.is_nan() {
+                    best = i;
+                }
+            }
+            best as i64
+        })
+        .collect();
+    Tensor::from_vec(v, &x.reduced_shape(&[axis], keepdim))
 }

@@ -3,7 +3,7 @@
 
 use crate::dtype::FloatElem;
 use crate::ops::unary::float_compute;
-use crate::{bail_shape, Device, Result, Tensor};
+use crate::{bail_shape, Result, Tensor};
 use num_traits::Zero;
 use rayon::prelude::*;
 
@@ -124,27 +124,7 @@ impl Tensor {
     pub fn upsample_nearest2x(&self) -> Result<Tensor> {
         let op = "upsample_nearest2x";
         check_nchw(op, "input", self.shape())?;
-        let (h, w) = (self.shape()[2], self.shape()[3]);
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                let (rows, cols) = (AxisTaps::nearest2x(h), AxisTaps::nearest2x(w));
-                return crate::wgpu::ops::resample_copy(d, op, self, &rows, &cols);
-            }
-        }
-        let out = crate::with_dtype!(self.dtype(), T => {
-            let x = self.cpu_data::<T>(op)?;
-            let mut y = vec![T::default(); x.len() * 4];
-            y.par_chunks_mut(4 * h * w).zip(x.par_chunks(h * w)).for_each(|(yp, xp)| {
-                for (r, row) in yp.chunks_mut(2 * w).enumerate() {
-                    let src = &xp[(r / 2) * w..][..w];
-                    row.iter_mut().enumerate().for_each(|(c, v)| *v = src[c / 2]);
-                }
-            });
-            Tensor::from_vec(y, &[self.shape()[0], self.shape()[1], 2 * h, 2 * w])?
-        });
-        Ok(out)
+        self.device().backend().upsample_nearest2x(self)
     }
 
     /// torch `interpolate(x, size=(out_h, out_w), mode="bilinear", align_corners=False)` on
@@ -159,34 +139,7 @@ impl Tensor {
                 self.shape()
             );
         }
-        let (h, w) = (self.shape()[2], self.shape()[3]);
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => {
-                let (rows, cols) = (AxisTaps::bilinear(h, out_h), AxisTaps::bilinear(w, out_w));
-                return crate::wgpu::ops::resample_weighted(d, op, self, &rows, &cols);
-            }
-        }
-        let (x, dt) = float_compute(op, self)?;
-        let out = float_dispatch!(op, x.dtype(), T => {
-            let (th, tw) = (linear_taps::<T>(h, out_h), linear_taps::<T>(w, out_w));
-            let xd = x.cpu_data::<T>(op)?;
-            let mut y = vec![T::zero(); xd.len() / (h * w) * out_h * out_w];
-            y.par_chunks_mut(out_h * out_w).zip(xd.par_chunks(h * w)).for_each(|(yp, xp)| {
-                for (row, a) in yp.chunks_mut(out_w).zip(&th) {
-                    let (r0, r1) = (&xp[a.i0 * w..][..w], &xp[a.i1 * w..][..w]);
-                    for (v, b) in row.iter_mut().zip(&tw) {
-                        // torch's order: interpolate along W within each source row, then along H.
-                        let top = r0[b.i0] * b.l0 + r0[b.i1] * b.l1;
-                        let bottom = r1[b.i0] * b.l0 + r1[b.i1] * b.l1;
-                        *v = top * a.l0 + bottom * a.l1;
-                    }
-                }
-            });
-            Tensor::from_vec(y, &[self.shape()[0], self.shape()[1], out_h, out_w])?
-        });
-        out.to_dtype(dt)
+        self.device().backend().resize_bilinear(self, out_h, out_w)
     }
 }
 
@@ -199,21 +152,79 @@ pub fn upsample_nearest2x_backward(grad_out: &Tensor) -> Result<Tensor> {
     if s[2] % 2 != 0 || s[3] % 2 != 0 {
         bail_shape!(op, "grad_out {s:?} must have even height and width");
     }
-    let (h, w) = (s[2] / 2, s[3] / 2);
-    match grad_out.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(d) => {
-            let (rows, cols) = (AxisTaps::nearest2x(h), AxisTaps::nearest2x(w));
-            return crate::wgpu::ops::resample_weighted(
-                d,
-                op,
-                grad_out,
-                &rows.transpose(),
-                &cols.transpose(),
-            );
-        }
+    grad_out
+        .device()
+        .backend()
+        .upsample_nearest2x_backward(grad_out)
+}
+
+/// Gradient of [`Tensor::resize_bilinear`] back to an input of shape `input_shape`: each output
+/// gradient is spread over its four source pixels with the forward weights.
+pub fn resize_bilinear_backward(input_shape: &[usize], grad_out: &Tensor) -> Result<Tensor> {
+    let op = "resize_bilinear_backward";
+    check_nchw(op, "input", input_shape)?;
+    check_nchw(op, "grad_out", grad_out.shape())?;
+    let s = grad_out.shape();
+    if s[..2] != input_shape[..2] {
+        bail_shape!(
+            op,
+            "grad_out {s:?} and input {input_shape:?} differ in batch or channels"
+        );
     }
+    grad_out
+        .device()
+        .backend()
+        .resize_bilinear_backward(input_shape, grad_out)
+}
+
+/// The CPU kernel of [`Tensor::upsample_nearest2x`].
+pub(crate) fn upsample_nearest2x_cpu(t: &Tensor) -> Result<Tensor> {
+    let op = "upsample_nearest2x";
+    let (h, w) = (t.shape()[2], t.shape()[3]);
+    let out = crate::with_dtype!(t.dtype(), T => {
+        let x = t.cpu_data::<T>(op)?;
+        let mut y = vec![T::default(); x.len() * 4];
+        y.par_chunks_mut(4 * h * w).zip(x.par_chunks(h * w)).for_each(|(yp, xp)| {
+            for (r, row) in yp.chunks_mut(2 * w).enumerate() {
+                let src = &xp[(r / 2) * w..][..w];
+                row.iter_mut().enumerate().for_each(|(c, v)| *v = src[c / 2]);
+            }
+        });
+        Tensor::from_vec(y, &[t.shape()[0], t.shape()[1], 2 * h, 2 * w])?
+    });
+    Ok(out)
+}
+
+/// The CPU kernel of [`Tensor::resize_bilinear`].
+pub(crate) fn resize_bilinear_cpu(t: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
+    let op = "resize_bilinear";
+    let (h, w) = (t.shape()[2], t.shape()[3]);
+    let (x, dt) = float_compute(op, t)?;
+    let out = float_dispatch!(op, x.dtype(), T => {
+        let (th, tw) = (linear_taps::<T>(h, out_h), linear_taps::<T>(w, out_w));
+        let xd = x.cpu_data::<T>(op)?;
+        let mut y = vec![T::zero(); xd.len() / (h * w) * out_h * out_w];
+        y.par_chunks_mut(out_h * out_w).zip(xd.par_chunks(h * w)).for_each(|(yp, xp)| {
+            for (row, a) in yp.chunks_mut(out_w).zip(&th) {
+                let (r0, r1) = (&xp[a.i0 * w..][..w], &xp[a.i1 * w..][..w]);
+                for (v, b) in row.iter_mut().zip(&tw) {
+                    // torch's order: interpolate along W within each source row, then along H.
+                    let top = r0[b.i0] * b.l0 + r0[b.i1] * b.l1;
+                    let bottom = r1[b.i0] * b.l0 + r1[b.i1] * b.l1;
+                    *v = top * a.l0 + bottom * a.l1;
+                }
+            }
+        });
+        Tensor::from_vec(y, &[t.shape()[0], t.shape()[1], out_h, out_w])?
+    });
+    out.to_dtype(dt)
+}
+
+/// The CPU kernel of [`upsample_nearest2x_backward`].
+pub(crate) fn upsample_nearest2x_backward_cpu(grad_out: &Tensor) -> Result<Tensor> {
+    let op = "upsample_nearest2x_backward";
+    let s = grad_out.shape();
+    let (h, w) = (s[2] / 2, s[3] / 2);
     let (g, dt) = float_compute(op, grad_out)?;
     let out = float_dispatch!(op, g.dtype(), T => {
         let gd = g.cpu_data::<T>(op)?;
@@ -231,34 +242,14 @@ pub fn upsample_nearest2x_backward(grad_out: &Tensor) -> Result<Tensor> {
     out.to_dtype(dt)
 }
 
-/// Gradient of [`Tensor::resize_bilinear`] back to an input of shape `input_shape`: each output
-/// gradient is spread over its four source pixels with the forward weights.
-pub fn resize_bilinear_backward(input_shape: &[usize], grad_out: &Tensor) -> Result<Tensor> {
+/// The CPU kernel of [`resize_bilinear_backward`].
+pub(crate) fn resize_bilinear_backward_cpu(
+    input_shape: &[usize],
+    grad_out: &Tensor,
+) -> Result<Tensor> {
     let op = "resize_bilinear_backward";
-    check_nchw(op, "input", input_shape)?;
-    check_nchw(op, "grad_out", grad_out.shape())?;
     let s = grad_out.shape();
-    if s[..2] != input_shape[..2] {
-        bail_shape!(
-            op,
-            "grad_out {s:?} and input {input_shape:?} differ in batch or channels"
-        );
-    }
     let (h, w, oh, ow) = (input_shape[2], input_shape[3], s[2], s[3]);
-    match grad_out.device() {
-        Device::Cpu => {}
-        #[cfg(feature = "wgpu")]
-        Device::Wgpu(d) => {
-            let (rows, cols) = (AxisTaps::bilinear(h, oh), AxisTaps::bilinear(w, ow));
-            return crate::wgpu::ops::resample_weighted(
-                d,
-                op,
-                grad_out,
-                &rows.transpose(),
-                &cols.transpose(),
-            );
-        }
-    }
     let (g, dt) = float_compute(op, grad_out)?;
     let out = float_dispatch!(op, g.dtype(), T => {
         let (th, tw) = (linear_taps::<T>(h, oh), linear_taps::<T>(w, ow));
@@ -410,13 +401,13 @@ mod tests {
 
     #[test]
     fn bad_resample_arguments_are_errors() {
-        let x = Tensor::zeros(&[1, 2, 5], DType::F32, &Device::Cpu).unwrap();
+        let x = Tensor::zeros(&[1, 2, 5], DType::F32, &crate::Device::Cpu).unwrap();
         assert!(x
             .upsample_nearest2x()
             .unwrap_err()
             .to_string()
             .contains("upsample_nearest2x"));
-        let x = Tensor::zeros(&[1, 2, 5, 5], DType::F32, &Device::Cpu).unwrap();
+        let x = Tensor::zeros(&[1, 2, 5, 5], DType::F32, &crate::Device::Cpu).unwrap();
         assert!(x
             .resize_bilinear(0, 3)
             .unwrap_err()
@@ -426,7 +417,7 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("even"));
-        let g = Tensor::zeros(&[1, 3, 4, 4], DType::F32, &Device::Cpu).unwrap();
+        let g = Tensor::zeros(&[1, 3, 4, 4], DType::F32, &crate::Device::Cpu).unwrap();
         assert!(resize_bilinear_backward(&[1, 2, 5, 5], &g)
             .unwrap_err()
             .to_string()

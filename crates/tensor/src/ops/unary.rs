@@ -2,7 +2,7 @@
 
 use crate::cpu::{map1, map2};
 use crate::dtype::FloatElem;
-use crate::{DType, Device, Error, Result, Tensor};
+use crate::{DType, Error, Result, Tensor};
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum UnaryOp {
@@ -271,25 +271,7 @@ pub(crate) fn float_compute(op: &'static str, t: &Tensor) -> Result<(Tensor, DTy
 
 impl Tensor {
     pub fn unary(&self, op: UnaryOp) -> Result<Tensor> {
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::unary(d, self, op),
-        }
-        let (x, dt) = float_compute(op.name(), self)?;
-        let s = x.cpu(op.name())?;
-        let out = match x.dtype() {
-            DType::F32 => Tensor::from_vec(
-                map1(s.slice::<f32>()?, x.layout(), |v| apply(op, v)),
-                x.shape(),
-            )?,
-            DType::F64 => Tensor::from_vec(
-                map1(s.slice::<f64>()?, x.layout(), |v| apply(op, v)),
-                x.shape(),
-            )?,
-            d => return Err(Error::dtype(op.name(), d)),
-        };
-        out.to_dtype(dt)
+        self.device().backend().unary(self, op)
     }
 
     /// `grad · f'(self)` for the unary op `op` evaluated at `self` (fused backward kernel).
@@ -300,40 +282,60 @@ impl Tensor {
                 format!("backward: x {:?} vs grad {:?}", self.shape(), grad.shape()),
             ));
         }
-        match self.device() {
-            Device::Cpu => {}
-            #[cfg(feature = "wgpu")]
-            Device::Wgpu(d) => return crate::wgpu::ops::unary_backward(d, self, op, grad),
-        }
-        let (x, dt) = float_compute(op.name(), self)?;
-        let g = grad.to_dtype(x.dtype())?;
-        let (sx, sg) = (x.cpu(op.name())?, g.cpu(op.name())?);
-        let out = match x.dtype() {
-            DType::F32 => Tensor::from_vec(
-                map2(
-                    sx.slice::<f32>()?,
-                    x.layout(),
-                    sg.slice::<f32>()?,
-                    g.layout(),
-                    |v, g| chain(op, v, g),
-                ),
-                x.shape(),
-            )?,
-            DType::F64 => Tensor::from_vec(
-                map2(
-                    sx.slice::<f64>()?,
-                    x.layout(),
-                    sg.slice::<f64>()?,
-                    g.layout(),
-                    |v, g| chain(op, v, g),
-                ),
-                x.shape(),
-            )?,
-            d => return Err(Error::dtype(op.name(), d)),
-        };
-        out.to_dtype(dt)
+        crate::backend::dispatch(op.name(), &[self, grad])?.unary_backward(self, op, grad)
     }
+}
 
+/// The CPU kernel of [`Tensor::unary`].
+pub(crate) fn unary_cpu(t: &Tensor, op: UnaryOp) -> Result<Tensor> {
+    let (x, dt) = float_compute(op.name(), t)?;
+    let s = x.cpu(op.name())?;
+    let out = match x.dtype() {
+        DType::F32 => Tensor::from_vec(
+            map1(s.slice::<f32>()?, x.layout(), |v| apply(op, v)),
+            x.shape(),
+        )?,
+        DType::F64 => Tensor::from_vec(
+            map1(s.slice::<f64>()?, x.layout(), |v| apply(op, v)),
+            x.shape(),
+        )?,
+        d => return Err(Error::dtype(op.name(), d)),
+    };
+    out.to_dtype(dt)
+}
+
+/// The CPU kernel of [`Tensor::unary_backward`].
+pub(crate) fn unary_backward_cpu(t: &Tensor, op: UnaryOp, grad: &Tensor) -> Result<Tensor> {
+    let (x, dt) = float_compute(op.name(), t)?;
+    let g = grad.to_dtype(x.dtype())?;
+    let (sx, sg) = (x.cpu(op.name())?, g.cpu(op.name())?);
+    let out = match x.dtype() {
+        DType::F32 => Tensor::from_vec(
+            map2(
+                sx.slice::<f32>()?,
+                x.layout(),
+                sg.slice::<f32>()?,
+                g.layout(),
+                |v, g| chain(op, v, g),
+            ),
+            x.shape(),
+        )?,
+        DType::F64 => Tensor::from_vec(
+            map2(
+                sx.slice::<f64>()?,
+                x.layout(),
+                sg.slice::<f64>()?,
+                g.layout(),
+                |v, g| chain(op, v, g),
+            ),
+            x.shape(),
+        )?,
+        d => return Err(Error::dtype(op.name(), d)),
+    };
+    out.to_dtype(dt)
+}
+
+impl Tensor {
     pub fn neg(&self) -> Result<Tensor> {
         self.unary(UnaryOp::Neg)
     }

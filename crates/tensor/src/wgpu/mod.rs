@@ -6,6 +6,7 @@
 //! two per 32-bit word and computed in f32 (widened by `to_dtype`, as the CPU does). f64 and i64 are
 //! CPU-only: moving them to wgpu is an error naming the dtype.
 
+mod backend;
 pub(crate) mod device;
 pub mod external;
 pub mod ops;
