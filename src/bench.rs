@@ -196,40 +196,52 @@ pub struct Options {
     pub device: Device,
 }
 
-/// `--runs N`, `--case SUBSTRING` and `--device cpu|wgpu` of every suite; also pins the pool to 2
-/// threads unless `RAYON_NUM_THREADS` says otherwise.
-pub fn options(args: &[String], default_runs: usize) -> Result<Options, String> {
-    let mut o = Options {
-        runs: default_runs,
-        only: None,
-        device: Device::Cpu,
-    };
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--runs" => {
-                o.runs = it
-                    .next()
-                    .and_then(|v| v.parse().ok())
-                    .filter(|&n: &usize| n > 0)
-                    .ok_or("--runs needs a positive integer")?
-            }
-            "--case" => o.only = Some(it.next().ok_or("--case needs a name")?.clone()),
-            "--device" => {
-                o.device = match it.next().map(String::as_str) {
-                    Some("cpu") => Device::Cpu,
-                    Some("wgpu") => Device::wgpu().map_err(|e| format!("--device wgpu: {e}"))?,
-                    other => {
-                        return Err(format!(
-                            "--device {}: expected `cpu` or `wgpu`",
-                            other.unwrap_or("(missing)")
-                        ))
-                    }
-                }
-            }
-            other => return Err(format!("unknown option `{other}`")),
+/// `lgaa bench`'s options (`--config`, `--set` and `--only` are `step`'s, `--case` the others').
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// The suite: engine ops, losses, the 2DGS renderer or the training step
+    #[arg(value_name = "SUITE", value_parser = ["ops", "losses", "render", "step"])]
+    pub suite: String,
+    /// Timed runs after the warm-up (the median is printed; default: 5, render 3)
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    pub runs: Option<u64>,
+    /// Only the cases whose name contains this (ops, losses, render)
+    #[arg(long, value_name = "NAME")]
+    pub case: Option<String>,
+    /// Where the inputs live and the kernels run (default cpu; for step, the config's run.device)
+    #[arg(long, value_name = "cpu|wgpu", value_parser = ["cpu", "wgpu"])]
+    pub device: Option<String>,
+    /// step: the run config
+    #[arg(long, value_name = "FILE.toml")]
+    pub config: Option<String>,
+    /// step: a config override (repeatable)
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// step: time only the step or only the geometry prior
+    #[arg(long, value_name = "step|prior", value_parser = ["step", "prior"])]
+    pub only: Option<String>,
+}
+
+/// `--runs N`, `--case SUBSTRING` and `--device cpu|wgpu` of every suite but `step`; also pins
+/// the pool to 2 threads unless `RAYON_NUM_THREADS` says otherwise.
+pub fn options(args: &BenchArgs, default_runs: usize) -> Result<Options, String> {
+    for (given, flag) in [
+        (args.config.is_some(), "--config"),
+        (!args.sets.is_empty(), "--set"),
+        (args.only.is_some(), "--only"),
+    ] {
+        if given {
+            return Err(format!("{flag} is an option of `lgaa bench step`"));
         }
     }
+    let o = Options {
+        runs: args.runs.map_or(default_runs, |r| r as usize),
+        only: args.case.clone(),
+        device: match args.device.as_deref() {
+            Some("wgpu") => Device::wgpu().map_err(|e| format!("--device wgpu: {e}"))?,
+            _ => Device::Cpu,
+        },
+    };
     if std::env::var("RAYON_NUM_THREADS").is_err() {
         rayon::ThreadPoolBuilder::new()
             .num_threads(2)
@@ -258,19 +270,19 @@ fn moved(x: &Var, device: &Device) -> lgaa_tensor::Result<Var> {
     })
 }
 
-pub fn main(args: &[String]) -> Result<(), String> {
+pub fn main(args: BenchArgs) -> Result<(), String> {
     // Timings do not depend on the weights' values: a benchmark may run on randomly drawn ones
     // (the GPU benchmark draws them in a weights folder of its own).
     lgaa_losses::weights::allow_random_weights();
-    let what = args.first().map(String::as_str).unwrap_or("");
+    let what = args.suite.as_str();
     if what == "render" {
-        return render::main(&args[1..]);
+        return render::main(&args);
     }
     if what == "step" {
-        return crate::bench_step::main(&args[1..]);
+        return crate::bench_step::main(&args);
     }
     let suite = cases(what)?;
-    let Options { runs, only, device } = options(&args[1..], 5)?;
+    let Options { runs, only, device } = options(&args, 5)?;
     let dev_name = if device.is_cpu() { "cpu" } else { "wgpu" };
     for c in suite {
         if only.as_ref().is_some_and(|o| !c.name.contains(o.as_str())) {
@@ -460,7 +472,7 @@ mod render {
         Some(l.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
     }
 
-    pub fn main(args: &[String]) -> Result<(), String> {
+    pub fn main(args: &super::BenchArgs) -> Result<(), String> {
         let o = super::options(args, 3)?;
         for c in &CASES {
             if o.only

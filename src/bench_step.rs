@@ -38,31 +38,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-pub fn main(args: &[String]) -> Result<(), String> {
-    let (mut config, mut runs, mut sets) = ("configs/tiny.toml".to_string(), 5usize, vec![]);
-    let mut only: Option<String> = None;
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        let mut val = |what: &str| it.next().cloned().ok_or(format!("{a} needs {what}"));
-        match a.as_str() {
-            "--config" => config = val("a file")?,
-            "--runs" => {
-                runs = val("a count")?
-                    .parse()
-                    .map_err(|_| "--runs: expected a count".to_string())?
-            }
-            "--set" => sets.push(val("key=value")?),
-            "--only" => match val("`step` or `prior`")?.as_str() {
-                o @ ("step" | "prior") => only = Some(o.to_string()),
-                o => return Err(format!("--only {o}: expected `step` or `prior`")),
-            },
-            "--device" => match val("`cpu` or `wgpu`")?.as_str() {
-                d @ ("cpu" | "wgpu") => sets.push(format!("run.device=\"{d}\"")),
-                d => return Err(format!("--device {d}: expected `cpu` or `wgpu`")),
-            },
-            other => return Err(format!("unknown option `{other}`")),
-        }
+pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
+    if args.case.is_some() {
+        return Err("--case is an option of `lgaa bench ops|losses|render`".into());
     }
+    let config = args
+        .config
+        .clone()
+        .unwrap_or_else(|| "configs/tiny.toml".to_string());
+    let runs = args.runs.map_or(5, |r| r as usize);
+    let mut sets = args.sets.clone();
+    if let Some(d) = &args.device {
+        sets.push(format!("run.device=\"{d}\""));
+    }
+    let only = args.only.clone();
     let runs = runs.max(1);
     let text = std::fs::read_to_string(&config).map_err(|e| format!("{config}: {e}"))?;
     let (cfg, _) = from_toml::<TrainConfig>(&text, &config, &sets).map_err(|e| e.to_string())?;
@@ -70,7 +59,7 @@ pub fn main(args: &[String]) -> Result<(), String> {
     let err = |e: lgaa_tensor::Error| e.to_string();
     let dataset = open_dataset(&cfg).map_err(err)?;
     let mut task =
-        LgaaTask::new(cfg.clone(), dataset, &mut |m| eprintln!("lgaa bench: {m}")).map_err(err)?;
+        LgaaTask::new(cfg.clone(), dataset, &mut |m| tracing::info!("{m}")).map_err(err)?;
     let device = task.device().clone();
     let dev_name = if device.is_cpu() { "cpu" } else { "wgpu" };
     if only.as_deref() == Some("prior") {
@@ -107,7 +96,7 @@ pub fn main(args: &[String]) -> Result<(), String> {
     // benchmark does not care that its parameters moved on a mis-sized render).
     let mut timed = |i: u64| loop {
         match step(i) {
-            Err(e) if e.is_retry() => eprintln!("lgaa bench: {e}; timing that step again"),
+            Err(e) if e.is_retry() => tracing::info!("{e}; timing that step again"),
             r => break r,
         }
     };

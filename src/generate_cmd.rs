@@ -49,26 +49,46 @@ use lgaa_tensor::Tensor;
 use lgaa_train::config_lgaa::TrainConfig;
 use std::path::{Path, PathBuf};
 
-pub const USAGE: &str =
-    "usage: lgaa generate --checkpoint DIR (--prompt TEXT | --image FILE.png) --out DIR
-                     [--steps 50] [--guidance 7.5] [--seed 0] [--config FILE.toml]
-                     [--turntable 8] [--render-size 256]
-
-  --checkpoint DIR   an lgaa-train checkpoint (runs/NAME/checkpoints/step-NNNNNNNN), or a run or
-                     checkpoints directory (its newest checkpoint is used)
-  --prompt TEXT      the text condition (CLIP, 77 tokens; longer prompts are truncated)
-  --image FILE.png   an image condition (a checkpoint over an ImageDream prior)
-  --out DIR          created if missing: mv_0..3.png, splats.ply, turntable/, generate.json
-  --steps N          DDIM steps (default 50); LGAA runs at the step nearest t = 150
-  --guidance G       classifier-free guidance scale (default 7.5 for text, 5.0 for an image)
-  --seed S           the sampling noise (default 0); the same seed gives the same files
-  --config FILE      use this run config instead of the one stored in the checkpoint
-  --turntable N      turntable views rendered (default 8)
-  --render-size PX   turntable image size (default 256)
-
-The CLIP vocabulary comes from `lgaa weights clip-vocab`. --prompt needs a checkpoint over an
-MVDream prior (model.geometry_prior = \"mvdream\"), --image one over ImageDream (\"imagedream\").
-";
+/// `lgaa generate`'s options.
+#[derive(clap::Args, Debug)]
+#[command(
+    after_help = "The CLIP vocabulary comes from `lgaa weights clip-vocab`. --prompt needs a \
+checkpoint over an MVDream prior (model.geometry_prior = \"mvdream\"), --image one over ImageDream \
+(\"imagedream\")."
+)]
+pub struct GenerateArgs {
+    /// An lgaa-train checkpoint (runs/NAME/checkpoints/step-NNNNNNNN), or a run or checkpoints
+    /// directory (its newest checkpoint is used)
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint: PathBuf,
+    /// The text condition (CLIP, 77 tokens; longer prompts are truncated)
+    #[arg(long, value_name = "TEXT", allow_hyphen_values = true)]
+    pub prompt: Option<String>,
+    /// An image condition (a checkpoint over an ImageDream prior)
+    #[arg(long, value_name = "FILE.png")]
+    pub image: Option<PathBuf>,
+    /// Created if missing: mv_0..3.png, splats.ply, turntable/, generate.json
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// DDIM steps; LGAA runs at the step nearest t = 150
+    #[arg(long, value_name = "N", default_value_t = 50)]
+    pub steps: usize,
+    /// Classifier-free guidance scale (default 7.5 for text, 5.0 for an image)
+    #[arg(long, value_name = "G", allow_negative_numbers = true)]
+    pub guidance: Option<f64>,
+    /// The sampling noise; the same seed gives the same files
+    #[arg(long, value_name = "S", default_value_t = 0)]
+    pub seed: u64,
+    /// Use this run config instead of the one stored in the checkpoint
+    #[arg(long, value_name = "FILE.toml")]
+    pub config: Option<PathBuf>,
+    /// Turntable views rendered
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    pub turntable: usize,
+    /// Turntable image size
+    #[arg(long, value_name = "PX", default_value_t = 256)]
+    pub render_size: usize,
+}
 
 /// The parsed command line.
 #[derive(Debug)]
@@ -90,44 +110,23 @@ pub enum Condition {
     Image(PathBuf),
 }
 
-fn number<T: std::str::FromStr>(flag: &str, v: Option<&String>) -> Result<T, String> {
-    let v = v.ok_or_else(|| format!("{flag} needs a value"))?;
-    v.parse()
-        .map_err(|_| format!("{flag}: `{v}` is not a valid number"))
-}
-
-pub fn parse(args: &[String]) -> Result<Args, String> {
-    let (mut checkpoint, mut prompt, mut image, mut out, mut config) =
-        (None, None, None, None, None);
-    let (mut steps, mut guidance, mut seed) = (50usize, None::<f64>, 0u64);
-    let (mut turntable, mut render_size) = (8usize, 256usize);
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        let mut path = |what: &str| {
-            it.next()
-                .map(PathBuf::from)
-                .ok_or_else(|| format!("{a} needs {what}"))
-        };
-        match a.as_str() {
-            "--checkpoint" => checkpoint = Some(path("a directory")?),
-            "--image" => image = Some(path("a PNG file")?),
-            "--out" => out = Some(path("a directory")?),
-            "--config" => config = Some(path("a TOML file")?),
-            "--prompt" => prompt = Some(it.next().ok_or("--prompt needs a text")?.clone()),
-            "--steps" => steps = number("--steps", it.next())?,
-            "--guidance" => guidance = Some(number("--guidance", it.next())?),
-            "--seed" => seed = number("--seed", it.next())?,
-            "--turntable" => turntable = number("--turntable", it.next())?,
-            "--render-size" => render_size = number("--render-size", it.next())?,
-            "-h" | "--help" => return Err(USAGE.to_string()),
-            other => return Err(format!("unknown option `{other}`\n\n{USAGE}")),
-        }
-    }
-    let checkpoint = checkpoint.ok_or_else(|| format!("--checkpoint is required\n\n{USAGE}"))?;
-    let out = out.ok_or_else(|| format!("--out is required\n\n{USAGE}"))?;
+/// The options checked against each other and their ranges.
+pub fn parse(a: GenerateArgs) -> Result<Args, String> {
+    let GenerateArgs {
+        checkpoint,
+        prompt,
+        image,
+        out,
+        steps,
+        guidance,
+        seed,
+        config,
+        turntable,
+        render_size,
+    } = a;
     let condition = match (prompt, image) {
         (Some(_), Some(_)) => return Err("give either --prompt or --image, not both".into()),
-        (None, None) => return Err(format!("one of --prompt or --image is required\n\n{USAGE}")),
+        (None, None) => return Err("one of --prompt or --image is required".into()),
         (Some(p), None) => Condition::Prompt(p),
         (None, Some(i)) => Condition::Image(i),
     };
@@ -180,7 +179,7 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, String> {
         for (_, dir) in list.iter().rev() {
             match lgaa_train::CheckpointStore::load(dir) {
                 Ok(_) => return Ok(dir.clone()),
-                Err(e) => eprintln!("lgaa generate: skipping {}: {e}", dir.display()),
+                Err(e) => tracing::warn!("skipping {}: {e}", dir.display()),
             }
         }
     }
@@ -286,8 +285,7 @@ pub fn load(checkpoint: &Path, config: Option<&Path>, text: bool) -> Result<Load
         )?;
     }
     let store: ParamStore =
-        lgaa_train::lgaa_task::prior_store(&cfg, &mut |m| eprintln!("lgaa generate: {m}"))
-            .map_err(err)?;
+        lgaa_train::lgaa_task::prior_store(&cfg, &mut |m| tracing::info!("{m}")).map_err(err)?;
     let model = LgaaModel::new(&model_cfg, &store).map_err(err)?;
     let model = lgaa_train::lgaa_task::install_params(
         &model,
@@ -450,8 +448,8 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
     let l = load(&args.checkpoint, args.config.as_deref(), image.is_none())?;
     if let Some(t) = &l.text {
         if t.tokenizer.tokenize(&prompt).truncated {
-            eprintln!(
-                "lgaa generate: warning: the prompt is longer than CLIP's {CONTEXT_LENGTH} tokens and was truncated"
+            tracing::warn!(
+                "warning: the prompt is longer than CLIP's {CONTEXT_LENGTH} tokens and was truncated"
             );
         }
     }
@@ -492,19 +490,23 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
         // The poses of the orbit's real centres, as training uses the views' (radius 2 here).
         poses: Some(lgaa_train::lgaa_task::idarb_poses(&cams).map_err(err)?),
     };
-    eprintln!(
-        "lgaa generate: {} ({} views at {}², model.config = {}, {} + {}), {} DDIM steps, guidance {}, seed {}",
+    tracing::info!(
+        "{} ({} views at {}², model.config = {}, {} + {}), {} DDIM steps, guidance {}, seed {}",
         l.dir.display(),
         mc.num_views,
         mc.image_size,
         l.cfg.model.config,
         mc.geometry_kind.name(),
-        if mc.appearance_prior { mc.appearance_kind.name() } else { "no appearance prior" },
+        if mc.appearance_prior {
+            mc.appearance_kind.name()
+        } else {
+            "no appearance prior"
+        },
         gcfg.steps,
         gcfg.guidance,
         gcfg.seed
     );
-    let mut bar = lgaa_train::Progress::new("generate", gcfg.steps as u64);
+    let mut bar = lgaa_train::Progress::new("generate", gcfg.steps as u64).with_unit("steps");
     let g = generate_with(&l.model, &l.vae, &p, &cameras, &gcfg, &mut |_, _| {
         bar.inc(1, "")
     })
@@ -592,13 +594,9 @@ pub fn to_render_splats(s: &lgaa_models::Splats) -> lgaa_tensor::Result<lgaa_ren
     )
 }
 
-pub fn main(args: &[String]) -> Result<(), String> {
+pub fn main(args: GenerateArgs) -> Result<(), String> {
     let a = parse(args)?;
     let files = run(&a)?;
-    eprintln!(
-        "lgaa generate: wrote {} files to {}",
-        files.len(),
-        a.out.display()
-    );
+    tracing::info!("wrote {} files to {}", files.len(), a.out.display());
     Ok(())
 }

@@ -9,8 +9,26 @@ use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-const USAGE: &str =
-    "usage: lgaa inspect FILE [--model mvdream|imagedream|idarb|vae] [--size paper|tiny] [--json]";
+/// `lgaa inspect`'s options.
+#[derive(clap::Args, Debug)]
+pub struct InspectArgs {
+    /// The checkpoint (.safetensors, .pt, .ckpt, .bin)
+    #[arg(value_name = "FILE")]
+    pub file: PathBuf,
+    /// Match the keys against this model: mvdream, imagedream, idarb or vae
+    #[arg(long, value_name = "NAME", value_parser = parse_model)]
+    pub model: Option<ModelKind>,
+    /// The model's size for --model
+    #[arg(long, value_name = "SIZE", value_parser = ["paper", "tiny"], default_value = "paper")]
+    pub size: String,
+    /// One JSON object instead of the table
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_model(s: &str) -> Result<ModelKind, String> {
+    ModelKind::parse(s).map_err(|e| e.to_string())
+}
 
 struct Args {
     file: PathBuf,
@@ -19,38 +37,13 @@ struct Args {
     json: bool,
 }
 
-fn parse(args: &[String]) -> Result<Args, String> {
-    let mut file = None;
-    let (mut model, mut tiny, mut json) = (None, false, false);
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--model" => {
-                let m = it.next().ok_or(format!("--model needs a name\n{USAGE}"))?;
-                model = Some(ModelKind::parse(m).map_err(|e| e.to_string())?);
-            }
-            "--size" => match it.next().map(String::as_str) {
-                Some("paper") => tiny = false,
-                Some("tiny") => tiny = true,
-                other => return Err(format!("--size {other:?}: expected paper or tiny")),
-            },
-            "--json" => json = true,
-            "-h" | "--help" => return Err(USAGE.to_string()),
-            s if s.starts_with("--") => return Err(format!("unknown option `{s}`\n{USAGE}")),
-            s if file.is_none() => file = Some(PathBuf::from(s)),
-            s => return Err(format!("unexpected argument `{s}`\n{USAGE}")),
-        }
-    }
-    Ok(Args {
-        file: file.ok_or(USAGE.to_string())?,
-        model,
-        tiny,
-        json,
-    })
-}
-
-pub fn main(args: &[String]) -> Result<(), String> {
-    let a = parse(args)?;
+pub fn main(args: InspectArgs) -> Result<(), String> {
+    let a = Args {
+        tiny: args.size == "tiny",
+        file: args.file,
+        model: args.model,
+        json: args.json,
+    };
     let listing = lgaa_models::params::list_file(&a.file).map_err(|e| e.to_string())?;
     let tensors = listing.tensors;
     let ignored = ignored_groups(&listing.ignored);

@@ -1,7 +1,10 @@
-//! The `lgaa` command line.
+//! The `lgaa` command line (clap): one subcommand per tool, `lgaa <command> --help` for its
+//! options, `lgaa completions bash|zsh|fish` for the shell. Usage errors and failures exit with
+//! status 2, `lgaa data check` with 1 when the data has broken files.
 
 mod bench;
 mod bench_step;
+mod data_cmd;
 mod generate_cmd;
 mod inspect_cmd;
 mod metrics_cmd;
@@ -9,46 +12,101 @@ mod prep_shading_cmd;
 mod render_cmd;
 mod synth_cmd;
 
-const USAGE: &str = "usage: lgaa <command>
+use clap::{CommandFactory, Parser, Subcommand};
+use std::path::PathBuf;
 
-commands:
-  bench ops|losses|render|step [--runs N] [--case NAME] [--device cpu|wgpu] [--config FILE]
-                                       timings as JSON lines (median of N runs, 2 threads)
-  generate --checkpoint DIR (--prompt TEXT | --image FILE.png) --out DIR [--steps 50] ...
-                                       a 3D asset (MV images, .ply splats, turntable renders)
-                                       from a trained checkpoint (`lgaa generate --help`)
-  inspect FILE [--model mvdream|imagedream|idarb|vae] [--size paper|tiny] [--json]
-                                       list a checkpoint's tensors (.safetensors, .pt, .ckpt)
-                                       and, with --model, its matching/missing/extra keys
-  metrics A.png B.png [--mask M.png]   PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) as JSON
-  prep-shading --data DIR [--objects …] [--res 128] [--steps 200] [--threshold 35] ...
-                                       recover per-instance lighting for the shading stage
-                                       (`lgaa prep-shading --help`)
-  render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR [--size PX] ...
-                                       render a .ply asset to PNG/EXR images (`lgaa render --help`)
-  synth --out DIR --objects N [--res 512] [--seed S] [--supersample K] [--tar] [--env FILE]
-                                       write a synthetic dataset in the G-Objaverse layout
-  weights lpips|clip-vocab [--dir DIR] fetch and convert the pretrained LPIPS weights, or the
-                                       CLIP tokenizer's vocabulary (from the open_clip_torch wheel)
-                                       (default DIR: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
-";
+#[derive(Parser, Debug)]
+#[command(
+    name = "lgaa",
+    version = lgaa_train::VERSION,
+    about = "LGAA: train and run the Lightweight Gaussian Asset Adapter (training: `lgaa-train`)",
+    after_help = "Logs: RUST_LOG=debug for more, RUST_LOG=warn for less."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Timings as JSON lines (median of N runs, 2 threads)
+    Bench(bench::BenchArgs),
+    /// Check a dataset: `lgaa data check DIR`
+    Data {
+        #[command(subcommand)]
+        command: data_cmd::DataCommand,
+    },
+    /// A 3D asset (MV images, .ply splats, turntable renders) from a trained checkpoint
+    Generate(generate_cmd::GenerateArgs),
+    /// List a checkpoint's tensors (.safetensors, .pt, .ckpt) and, with --model, its
+    /// matching/missing/extra keys
+    Inspect(inspect_cmd::InspectArgs),
+    /// PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) of two images as JSON
+    Metrics(metrics_cmd::MetricsArgs),
+    /// Recover per-instance lighting for the shading stage
+    PrepShading(prep_shading_cmd::PrepShadingArgs),
+    /// Render a .ply asset to PNG/EXR images
+    Render(render_cmd::RenderArgs),
+    /// Write a synthetic dataset in the G-Objaverse layout
+    Synth(synth_cmd::SynthArgs),
+    /// Fetch and convert the pretrained LPIPS weights, or the CLIP tokenizer's vocabulary (from
+    /// the open_clip_torch wheel)
+    Weights(WeightsArgs),
+    /// Print a shell completion script: `lgaa completions bash > /etc/bash_completion.d/lgaa`
+    Completions {
+        #[arg(value_name = "SHELL", value_parser = ["bash", "zsh", "fish"])]
+        shell: String,
+    },
+}
+
+#[derive(clap::Args, Debug)]
+struct WeightsArgs {
+    /// What to fetch
+    #[arg(value_name = "WHAT", value_parser = ["lpips", "clip-vocab"])]
+    what: String,
+    /// Where to write it (default: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
+    #[arg(long, value_name = "DIR")]
+    dir: Option<PathBuf>,
+}
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let result = match args.first().map(String::as_str) {
-        Some("bench") => bench::main(&args[1..]),
-        Some("weights") => weights(&args[1..]),
-        Some("generate") => generate_cmd::main(&args[1..]),
-        Some("inspect") => inspect_cmd::main(&args[1..]),
-        Some("metrics") => metrics_cmd::main(&args[1..]),
-        Some("render") => render_cmd::main(&args[1..]),
-        Some("synth") => synth_cmd::main(&args[1..]),
-        Some("prep-shading") => prep_shading_cmd::main(&args[1..]),
-        Some("-h" | "--help") | None => {
-            print!("{USAGE}");
+    let cli = Cli::parse();
+    let Some(command) = cli.command else {
+        // Plain `lgaa` shows what there is and succeeds, as it always did.
+        let _ = Cli::command().print_help();
+        return;
+    };
+    let name = match &command {
+        Command::Bench(_) => "bench",
+        Command::Data { .. } => "data",
+        Command::Generate(_) => "generate",
+        Command::Inspect(_) => "inspect",
+        Command::Metrics(_) => "metrics",
+        Command::PrepShading(_) => "prep-shading",
+        Command::Render(_) => "render",
+        Command::Synth(_) => "synth",
+        Command::Weights(_) => "weights",
+        Command::Completions { .. } => "completions",
+    };
+    lgaa_train::logging::init(&format!("lgaa {name}"));
+    let result = match command {
+        Command::Bench(a) => bench::main(a),
+        Command::Data { command } => match data_cmd::main(command) {
+            Ok(true) => Ok(()),
+            Ok(false) => std::process::exit(1),
+            Err(e) => Err(e),
+        },
+        Command::Generate(a) => generate_cmd::main(a),
+        Command::Inspect(a) => inspect_cmd::main(a),
+        Command::Metrics(a) => metrics_cmd::main(a),
+        Command::PrepShading(a) => prep_shading_cmd::main(a),
+        Command::Render(a) => render_cmd::main(a),
+        Command::Synth(a) => synth_cmd::main(a),
+        Command::Weights(a) => weights(a),
+        Command::Completions { shell } => {
+            completions(&shell);
             Ok(())
         }
-        Some(other) => Err(format!("unknown command `{other}`\n\n{USAGE}")),
     };
     if let Err(e) = result {
         eprintln!("lgaa: {e}");
@@ -56,20 +114,22 @@ fn main() {
     }
 }
 
-fn weights(args: &[String]) -> Result<(), String> {
-    let what = args.first().map(String::as_str);
-    if !matches!(what, Some("lpips" | "clip-vocab")) {
-        return Err(format!(
-            "usage: lgaa weights lpips|clip-vocab [--dir DIR]\n\n{USAGE}"
-        ));
-    }
-    let dir = match args.get(1).map(String::as_str) {
-        Some("--dir") => std::path::PathBuf::from(args.get(2).ok_or("--dir needs a path")?),
-        Some(other) => return Err(format!("unknown option `{other}`")),
-        None => lgaa_losses::weights::default_weights_dir(),
+fn completions(shell: &str) {
+    use clap_complete::Shell;
+    let shell = match shell {
+        "zsh" => Shell::Zsh,
+        "fish" => Shell::Fish,
+        _ => Shell::Bash,
     };
-    let mut progress = |m: &str| eprintln!("lgaa weights: {m}");
-    if what == Some("lpips") {
+    clap_complete::generate(shell, &mut Cli::command(), "lgaa", &mut std::io::stdout());
+}
+
+fn weights(a: WeightsArgs) -> Result<(), String> {
+    let dir = a
+        .dir
+        .unwrap_or_else(lgaa_losses::weights::default_weights_dir);
+    let mut progress = |m: &str| tracing::info!("{m}");
+    if a.what == "lpips" {
         lgaa_losses::weights::setup_lpips(&dir, &mut progress).map_err(|e| e.to_string())?;
     } else {
         lgaa_clip::vocab::setup_clip_vocab(&dir, &mut progress).map_err(|e| e.to_string())?;

@@ -59,23 +59,24 @@ fn load_mask(path: &Path, size: (u32, u32)) -> Result<Tensor, String> {
     Tensor::from_vec(v, &[1, 1, size.1 as usize, size.0 as usize]).map_err(|e| e.to_string())
 }
 
-pub fn main(args: &[String]) -> Result<(), String> {
-    let usage = "usage: lgaa metrics A.png B.png [--mask M.png] [--weights DIR]";
-    let mut files = vec![];
-    let mut mask: Option<PathBuf> = None;
-    let mut weights = default_weights_dir();
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--mask" => mask = Some(it.next().ok_or("--mask needs a path")?.into()),
-            "--weights" => weights = it.next().ok_or("--weights needs a path")?.into(),
-            s if s.starts_with("--") => return Err(format!("unknown option `{s}`\n{usage}")),
-            s => files.push(PathBuf::from(s)),
-        }
-    }
-    if files.len() != 2 {
-        return Err(usage.into());
-    }
+/// `lgaa metrics`' options.
+#[derive(clap::Args, Debug)]
+pub struct MetricsArgs {
+    /// The two images (PNG; RGBA is composited onto white)
+    #[arg(value_name = "IMAGE", num_args = 2, required = true)]
+    pub files: Vec<PathBuf>,
+    /// Average PSNR and SSIM over this mask (> 0.5 inside); LPIPS sees white outside it
+    #[arg(long, value_name = "M.png")]
+    pub mask: Option<PathBuf>,
+    /// The LPIPS weights folder (default: $LGAA_HOME/weights or ~/.cache/lgaa/weights)
+    #[arg(long, value_name = "DIR")]
+    pub weights: Option<PathBuf>,
+}
+
+pub fn main(args: MetricsArgs) -> Result<(), String> {
+    let files = args.files;
+    let mask = args.mask;
+    let weights = args.weights.unwrap_or_else(default_weights_dir);
     let (a, ca, sa) = load_rgb(&files[0])?;
     let (b, cb, sb) = load_rgb(&files[1])?;
     if sa != sb {

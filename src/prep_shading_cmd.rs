@@ -3,18 +3,62 @@
 
 use lgaa_train::prep_shading::{prep_dataset, read_result, PrepShadingConfig};
 use lgaa_train::Progress;
+use std::path::PathBuf;
 
-pub const USAGE: &str = "usage: lgaa prep-shading --data DIR [--objects ID,ID,… | --objects-file F]
-    [--res 128] [--env-res 64] [--env-min 16] [--steps 200] [--batch-pixels 65536 (0: all)]
-    [--lr 0.05] [--occlusion-weight 0.01]
-    [--threshold 35] [--views V,V,…] [--mr-srgb] [--force]
-
-Per instance: optimises an environment cube map and per-view occlusion / indirect-irradiance images
-so that split-sum shading of the ground-truth G-buffers reproduces the ground-truth RGB; writes them
-to <instance>/shading/ (folders) or <instance>.shading/ (tars), appends the PSNR to
-DIR/shading_report.jsonl and lists the instances at or above --threshold dB in
-DIR/shading_selected.txt. Instances already done are skipped (--force redoes them); a failing
-instance is reported and the run goes on (exit status 1 at the end).";
+/// `lgaa prep-shading`'s options.
+#[derive(clap::Args, Debug)]
+#[command(
+    after_help = "Per instance: optimises an environment cube map and per-view occlusion / \
+indirect-irradiance images so that split-sum shading of the ground-truth G-buffers reproduces the \
+ground-truth RGB; writes them to <instance>/shading/ (folders) or <instance>.shading/ (tars), \
+appends the PSNR to DIR/shading_report.jsonl and lists the instances at or above --threshold dB in \
+DIR/shading_selected.txt. Instances already done are skipped (--force redoes them); a failing \
+instance is reported and the run goes on (exit status 1 at the end)."
+)]
+pub struct PrepShadingArgs {
+    /// The dataset (G-Objaverse layout, folders or tars)
+    #[arg(long, value_name = "DIR")]
+    pub data: PathBuf,
+    /// Only these instances (comma-separated ids; default: the dataset's index)
+    #[arg(long, value_name = "ID,ID,…", conflicts_with = "objects_file")]
+    pub objects: Option<String>,
+    /// Only the instances listed in this file (one or more per line, comma-separated)
+    #[arg(long, value_name = "FILE")]
+    pub objects_file: Option<PathBuf>,
+    /// Resolution the views are read at
+    #[arg(long, value_name = "PX", default_value_t = PrepShadingConfig::default().resolution)]
+    pub res: usize,
+    /// Face size of the recovered environment cube
+    #[arg(long, value_name = "PX", default_value_t = PrepShadingConfig::default().env_resolution)]
+    pub env_res: usize,
+    /// Smallest face size of the prefiltered mip chain
+    #[arg(long, value_name = "PX", default_value_t = PrepShadingConfig::default().env_min_resolution)]
+    pub env_min: usize,
+    /// Optimisation steps per instance
+    #[arg(long, value_name = "N", default_value_t = PrepShadingConfig::default().steps)]
+    pub steps: usize,
+    /// Pixels per step (0: all)
+    #[arg(long, value_name = "N", default_value_t = PrepShadingConfig::default().batch_pixels)]
+    pub batch_pixels: usize,
+    /// AdamW learning rate
+    #[arg(long, value_name = "LR", default_value_t = PrepShadingConfig::default().lr)]
+    pub lr: f64,
+    /// Weight of the occlusion images' regulariser
+    #[arg(long, value_name = "W", default_value_t = PrepShadingConfig::default().occlusion_weight)]
+    pub occlusion_weight: f64,
+    /// PSNR (dB) an instance needs to be listed in shading_selected.txt
+    #[arg(long, value_name = "DB", default_value_t = PrepShadingConfig::default().threshold_db)]
+    pub threshold: f64,
+    /// Only these views (comma-separated indices; default: all)
+    #[arg(long, value_name = "V,V,…", value_delimiter = ',')]
+    pub views: Vec<usize>,
+    /// Metallic/roughness PNGs are sRGB-encoded
+    #[arg(long)]
+    pub mr_srgb: bool,
+    /// Redo instances already done
+    #[arg(long)]
+    pub force: bool,
+}
 
 fn list(v: &str) -> Vec<String> {
     v.split(',')
@@ -24,57 +68,30 @@ fn list(v: &str) -> Vec<String> {
         .collect()
 }
 
-pub fn main(args: &[String]) -> Result<(), String> {
-    let mut cfg = PrepShadingConfig::default();
-    let (mut data, mut ids) = (None, None);
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        let mut value = |name: &str| {
-            it.next()
-                .cloned()
-                .ok_or_else(|| format!("{name} needs a value\n{USAGE}"))
-        };
-        fn parse<T: std::str::FromStr>(name: &str, v: String) -> Result<T, String> {
-            v.parse::<T>()
-                .map_err(|_| format!("{name}: cannot parse `{v}`"))
+pub fn main(a: PrepShadingArgs) -> Result<(), String> {
+    let cfg = PrepShadingConfig {
+        resolution: a.res,
+        env_resolution: a.env_res,
+        env_min_resolution: a.env_min,
+        steps: a.steps,
+        batch_pixels: a.batch_pixels,
+        lr: a.lr,
+        occlusion_weight: a.occlusion_weight,
+        threshold_db: a.threshold,
+        views: a.views,
+        mr_srgb: a.mr_srgb,
+        force: a.force,
+    };
+    let data = a.data;
+    let ids = match (a.objects, a.objects_file) {
+        (Some(o), _) => Some(list(&o)),
+        (None, Some(p)) => {
+            let text = std::fs::read_to_string(&p)
+                .map_err(|e| format!("{}: cannot read: {e}", p.display()))?;
+            Some(text.lines().flat_map(list).collect())
         }
-        match a.as_str() {
-            "--data" => data = Some(std::path::PathBuf::from(value("--data")?)),
-            "--objects" => ids = Some(list(&value("--objects")?)),
-            "--objects-file" => {
-                let p = value("--objects-file")?;
-                let text =
-                    std::fs::read_to_string(&p).map_err(|e| format!("{p}: cannot read: {e}"))?;
-                ids = Some(text.lines().flat_map(list).collect());
-            }
-            "--res" => cfg.resolution = parse("--res", value("--res")?)?,
-            "--env-res" => cfg.env_resolution = parse("--env-res", value("--env-res")?)?,
-            "--env-min" => cfg.env_min_resolution = parse("--env-min", value("--env-min")?)?,
-            "--steps" => cfg.steps = parse("--steps", value("--steps")?)?,
-            "--batch-pixels" => {
-                cfg.batch_pixels = parse("--batch-pixels", value("--batch-pixels")?)?
-            }
-            "--lr" => cfg.lr = parse("--lr", value("--lr")?)?,
-            "--occlusion-weight" => {
-                cfg.occlusion_weight = parse("--occlusion-weight", value("--occlusion-weight")?)?
-            }
-            "--threshold" => cfg.threshold_db = parse("--threshold", value("--threshold")?)?,
-            "--views" => {
-                cfg.views = list(&value("--views")?)
-                    .into_iter()
-                    .map(|v| parse("--views", v))
-                    .collect::<Result<_, _>>()?
-            }
-            "--mr-srgb" => cfg.mr_srgb = true,
-            "--force" => cfg.force = true,
-            "-h" | "--help" => {
-                println!("{USAGE}");
-                return Ok(());
-            }
-            other => return Err(format!("unknown option `{other}`\n{USAGE}")),
-        }
-    }
-    let data = data.ok_or_else(|| format!("--data is required\n{USAGE}"))?;
+        (None, None) => None,
+    };
     let ids = match ids {
         Some(ids) => ids,
         None => {
@@ -99,13 +116,13 @@ pub fn main(args: &[String]) -> Result<(), String> {
             .filter(|id| !matches!(read_result(&data, id), Ok(Some(_))))
             .count()
     };
-    let mut bar = Progress::new("prep-shading", (todo * cfg.steps) as u64);
+    let mut bar = Progress::new("prep-shading", (todo * cfg.steps) as u64).with_unit("steps");
     let (mut last, mut current) = (0, String::new());
     let summary = prep_dataset(
         &data,
         &ids,
         &cfg,
-        &mut |m| eprintln!("\rlgaa prep-shading: {m}"),
+        &mut |m| tracing::info!("{m}"),
         &mut |id, s, skipped| {
             if !skipped {
                 if current != id {
@@ -118,8 +135,8 @@ pub fn main(args: &[String]) -> Result<(), String> {
     )
     .map_err(|e| e.to_string())?;
     bar.finish("");
-    eprintln!(
-        "lgaa prep-shading: {} done, {} already done, {} failed; {} of {} at or above {} dB listed in {}",
+    tracing::info!(
+        "{} done, {} already done, {} failed; {} of {} at or above {} dB listed in {}",
         summary.done.len(),
         summary.skipped.len(),
         summary.failed.len(),

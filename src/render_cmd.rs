@@ -18,27 +18,51 @@
 //! Cameras are OpenCV (x right, y down, z forward) in a z-up world, as `lgaa_render::camera`.
 
 use lgaa_render::{render, Camera, SplatAsset, ViewImages};
-use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
-pub const USAGE: &str = "usage: lgaa render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR
-                   [--size PX] [--elevation DEG] [--radius R] [--fov DEG] [--background white|black|R,G,B]
-                   [--env FILE.hdr|.exr [--env-res 128]]
-
-  --splats IN.ply    3DGS-layout .ply (albedo_*, metallic, roughness optional)
-  --camera CAM.json  a G-Objaverse view JSON (x, y, z, origin, x_fov, y_fov), or a JSON array of them
-  --orbit N          N views at equal azimuth steps around the origin (z up), looking at it
-  --size PX          image width and height (default 256)
-  --elevation DEG    orbit elevation (default 20)
-  --radius R         orbit camera distance (default 2.0)
-  --fov DEG          orbit field of view (default 39.6, G-Objaverse's 0.6911 rad)
-  --background       colour under the splats in NNN_colour.png (default white)
-  --env FILE         relight the PBR buffers under this lat-long HDR environment: NNN_shaded.png
-  --env-res N        face size of the environment's base cube (default 128; N/16 a power of two ≥ 4)
-  --out DIR          created if missing; files NNN_{colour,albedo,metallic,roughness,alpha,normal}.png
-                     and NNN_{depth,normal}.exr per view
-";
+/// `lgaa render`'s options.
+#[derive(clap::Args, Debug)]
+pub struct RenderArgs {
+    /// 3DGS-layout .ply (albedo_*, metallic, roughness optional)
+    #[arg(long, value_name = "IN.ply")]
+    pub splats: PathBuf,
+    /// A G-Objaverse view JSON (x, y, z, origin, x_fov, y_fov), or a JSON array of them
+    #[arg(long, value_name = "CAM.json")]
+    pub camera: Option<PathBuf>,
+    /// N views at equal azimuth steps around the origin (z up), looking at it
+    #[arg(long, value_name = "N")]
+    pub orbit: Option<usize>,
+    /// Created if missing; files NNN_{colour,albedo,metallic,roughness,alpha,normal}.png and
+    /// NNN_{depth,normal}.exr per view
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Image width and height
+    #[arg(long, value_name = "PX", default_value_t = 256)]
+    pub size: usize,
+    /// Orbit elevation in degrees
+    #[arg(
+        long,
+        value_name = "DEG",
+        default_value_t = 20.0,
+        allow_negative_numbers = true
+    )]
+    pub elevation: f64,
+    /// Orbit camera distance
+    #[arg(long, value_name = "R", default_value_t = 2.0)]
+    pub radius: f64,
+    /// Orbit field of view in degrees (G-Objaverse's 0.6911 rad)
+    #[arg(long, value_name = "DEG", default_value_t = 39.6)]
+    pub fov: f64,
+    /// Colour under the splats in NNN_colour.png: white, black or R,G,B in [0, 1]
+    #[arg(long, value_name = "white|black|R,G,B", default_value = "white", value_parser = parse_background)]
+    pub background: [f64; 3],
+    /// Relight the PBR buffers under this lat-long HDR environment: NNN_shaded.png
+    #[arg(long, value_name = "FILE.hdr|.exr")]
+    pub env: Option<PathBuf>,
+    /// Face size of the environment's base cube (N/16 a power of two ≥ 4)
+    #[arg(long, value_name = "N", default_value_t = 128)]
+    pub env_res: usize,
+}
 
 /// The parsed command line.
 #[derive(Debug)]
@@ -61,42 +85,24 @@ pub enum CameraSource {
     Orbit(usize),
 }
 
-fn number<T: std::str::FromStr>(flag: &str, v: Option<&String>) -> Result<T, String> {
-    let v = v.ok_or_else(|| format!("{flag} needs a value"))?;
-    v.parse()
-        .map_err(|_| format!("{flag}: `{v}` is not a valid number"))
-}
-
-pub fn parse(args: &[String]) -> Result<Args, String> {
-    let (mut splats, mut camera, mut orbit, mut out) = (None, None, None, None);
-    let (mut size, mut elevation, mut radius, mut fov) = (256usize, 20.0f64, 2.0f64, 39.6f64);
-    let mut background = [1.0; 3];
-    let (mut env, mut env_res) = (None, 128usize);
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--splats" => splats = Some(PathBuf::from(it.next().ok_or("--splats needs a path")?)),
-            "--camera" => camera = Some(PathBuf::from(it.next().ok_or("--camera needs a path")?)),
-            "--orbit" => orbit = Some(number::<usize>("--orbit", it.next())?),
-            "--out" => out = Some(PathBuf::from(it.next().ok_or("--out needs a directory")?)),
-            "--size" => size = number("--size", it.next())?,
-            "--elevation" => elevation = number("--elevation", it.next())?,
-            "--radius" => radius = number("--radius", it.next())?,
-            "--fov" => fov = number("--fov", it.next())?,
-            "--background" => {
-                background = parse_background(it.next().ok_or("--background needs a value")?)?
-            }
-            "--env" => env = Some(PathBuf::from(it.next().ok_or("--env needs a file")?)),
-            "--env-res" => env_res = number("--env-res", it.next())?,
-            "-h" | "--help" => return Err(USAGE.to_string()),
-            other => return Err(format!("unknown option `{other}`\n\n{USAGE}")),
-        }
-    }
-    let splats = splats.ok_or_else(|| format!("--splats is required\n\n{USAGE}"))?;
-    let out = out.ok_or_else(|| format!("--out is required\n\n{USAGE}"))?;
+/// The options checked against each other and their ranges.
+pub fn parse(a: RenderArgs) -> Result<Args, String> {
+    let RenderArgs {
+        splats,
+        camera,
+        orbit,
+        out,
+        size,
+        elevation,
+        radius,
+        fov,
+        background,
+        env,
+        env_res,
+    } = a;
     let cameras = match (camera, orbit) {
         (Some(_), Some(_)) => return Err("give either --camera or --orbit, not both".into()),
-        (None, None) => return Err(format!("one of --camera or --orbit is required\n\n{USAGE}")),
+        (None, None) => return Err("one of --camera or --orbit is required".into()),
         (Some(p), None) => CameraSource::Json(p),
         (None, Some(0)) => return Err("--orbit needs at least 1 view".into()),
         (None, Some(n)) => CameraSource::Orbit(n),
@@ -212,7 +218,9 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
     };
     std::fs::create_dir_all(&args.out)
         .map_err(|e| format!("creating {}: {e}", args.out.display()))?;
-    let mut progress = Progress::new(cams.len());
+    // Shown from 4 views on (a single still needs no bar).
+    let mut progress = (cams.len() >= 4)
+        .then(|| lgaa_train::Progress::new("render", cams.len() as u64).with_unit("views"));
     let mut files = vec![];
     for (v, cam) in cams.iter().enumerate() {
         let img = render(&splats, std::slice::from_ref(cam))
@@ -228,20 +236,20 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
                 .map_err(|e| format!("writing {}: {e}", p.display()))?;
             files.push(p);
         }
-        progress.tick(v + 1);
+        if let Some(p) = &mut progress {
+            p.inc(1, "");
+        }
     }
-    progress.finish();
+    if let Some(p) = &mut progress {
+        p.finish("");
+    }
     Ok(files)
 }
 
-pub fn main(args: &[String]) -> Result<(), String> {
+pub fn main(args: RenderArgs) -> Result<(), String> {
     let a = parse(args)?;
     let files = run(&a)?;
-    eprintln!(
-        "lgaa render: wrote {} files to {}",
-        files.len(),
-        a.out.display()
-    );
+    tracing::info!("wrote {} files to {}", files.len(), a.out.display());
     Ok(())
 }
 
@@ -396,60 +404,4 @@ pub(crate) fn write_view(
         files.push(p);
     }
     Ok(files)
-}
-
-/// A one-line progress bar on stderr (views done, rate, ETA), drawn for 4 views or more; redrawn in
-/// place on a terminal, one line per ~10 % otherwise (logs).
-struct Progress {
-    total: usize,
-    start: Instant,
-    tty: bool,
-    shown: bool,
-    last_decile: usize,
-}
-
-impl Progress {
-    fn new(total: usize) -> Progress {
-        Progress {
-            total,
-            start: Instant::now(),
-            tty: std::io::stderr().is_terminal(),
-            shown: total >= 4,
-            last_decile: 0,
-        }
-    }
-
-    fn tick(&mut self, done: usize) {
-        if !self.shown {
-            return;
-        }
-        let decile = 10 * done / self.total;
-        if !self.tty && decile == self.last_decile && done != self.total {
-            return;
-        }
-        self.last_decile = decile;
-        let secs = self.start.elapsed().as_secs_f64();
-        let rate = done as f64 / secs.max(1e-9);
-        let eta = (self.total - done) as f64 / rate.max(1e-9);
-        const WIDTH: usize = 30;
-        let filled = WIDTH * done / self.total;
-        let bar: String = "#".repeat(filled) + &".".repeat(WIDTH - filled);
-        let line = format!(
-            "render [{bar}] {done}/{} views  {rate:.2} views/s  ETA {eta:.0}s",
-            self.total
-        );
-        let mut e = std::io::stderr();
-        let _ = if self.tty {
-            write!(e, "\r{line}")
-        } else {
-            writeln!(e, "{line}")
-        };
-        let _ = e.flush();
-    }
-
-    fn finish(&self) {
-        if self.shown && self.tty {
-            eprintln!();
-        }
-    }
 }

@@ -36,6 +36,16 @@ pub const INVALID_DEPTH_MARGIN: f64 = 0.867;
 /// The folder holding the views inside an object.
 pub const CAMPOS_DIR: &str = "campos_512_v4";
 
+/// The files of a view that training reads, by kind (`lgaa data check` counts broken ones by
+/// these names) and file-name suffix.
+pub const VIEW_FILE_KINDS: [(&str, &str); 5] = [
+    ("camera_json", ".json"),
+    ("rgba_png", ".png"),
+    ("albedo_png", "_albedo.png"),
+    ("mr_png", "_mr.png"),
+    ("nd_exr", "_nd.exr"),
+];
+
 /// Paths of the files of view `v`, relative to the object folder.
 pub fn view_file(view: usize, suffix: &str) -> String {
     format!("{CAMPOS_DIR}/{view:05}/{view:05}{suffix}")
@@ -216,6 +226,51 @@ impl Object {
                 format!("cannot decode {format:?}: {e}"),
             )
         })
+    }
+
+    /// Checks view `v` for `lgaa data check`: each file [`Object::read_view`] reads is read and
+    /// decoded on its own (so one broken file does not hide the next), then the view as a whole
+    /// (sizes that disagree between its files). Returns the kind and error of every problem
+    /// ([`VIEW_FILE_KINDS`], or `"view"` for the whole); empty when the view is readable.
+    pub fn check_view(&self, v: usize) -> Vec<(&'static str, Error)> {
+        let mut bad = vec![];
+        for (kind, suffix) in VIEW_FILE_KINDS {
+            let rel = view_file(v, suffix);
+            let r = match suffix {
+                ".json" => self.read(&rel).and_then(|b| {
+                    let t = std::str::from_utf8(&b).map_err(|e| {
+                        Error::file(self.file_name(&rel), format!("not UTF-8: {e}"))
+                    })?;
+                    Camera::from_gobjaverse_json(t, 1, 1)
+                        .map(|_| ())
+                        .map_err(|e| Error::file(self.file_name(&rel), e.to_string()))
+                }),
+                "_nd.exr" => self.decode(&rel, ImageFormat::OpenExr).and_then(|i| {
+                    if i.color().has_alpha() {
+                        Ok(())
+                    } else {
+                        Err(Error::file(
+                            self.file_name(&rel),
+                            "EXR has no A channel (the depth)",
+                        ))
+                    }
+                }),
+                _ => self.decode(&rel, ImageFormat::Png).map(|_| ()),
+            };
+            if let Err(e) = r {
+                bad.push((kind, e));
+            }
+        }
+        if bad.is_empty() {
+            let cfg = ViewConfig {
+                resolution: 1,
+                mr_srgb: false,
+            };
+            if let Err(e) = self.read_view(v, &cfg) {
+                bad.push(("view", e));
+            }
+        }
+        bad
     }
 
     /// Reads view `v` and converts it to the training resolution (see the module docs).

@@ -15,8 +15,34 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-const USAGE: &str =
-    "usage: lgaa-train --config FILE.toml [--resume auto|DIR] [--overwrite] [--set key=value ...]";
+/// `lgaa-train`'s options.
+#[derive(clap::Parser, Debug, Clone)]
+#[command(
+    name = "lgaa-train",
+    version = crate::VERSION,
+    about = "Train LGAA on a G-buffer dataset (configs/tiny.toml: a built-in synthetic set)",
+    after_help = "Ctrl-C finishes the current step, writes a checkpoint and exits; continue with \
+                  `--resume auto`. Logs: RUST_LOG=debug for more, RUST_LOG=warn for less."
+)]
+pub struct TrainArgs {
+    /// The run's TOML config (configs/tiny.toml, configs/paper.toml)
+    #[arg(long, value_name = "FILE.toml")]
+    pub config: PathBuf,
+    /// Continue a run: `auto` (the newest consistent checkpoint in run.out_dir) or a checkpoint
+    /// directory
+    #[arg(long, value_name = "auto|DIR")]
+    pub resume: Option<String>,
+    /// Move an earlier run in run.out_dir aside (into previous/<UTC time>/) instead of refusing
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Override a config key, e.g. `--set optim.lr=1e-4` (repeatable; unknown keys are refused)
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Print the effective config (the file with every --set applied and every default filled
+    /// in) as TOML and exit
+    #[arg(long)]
+    pub print_config: bool,
+}
 
 /// What a resumed `lgaa-train` run may change relative to its checkpoint's config. Safe (logged):
 /// how long to run, how often to log, validate and checkpoint, where and on which device, the
@@ -59,44 +85,30 @@ pub fn resume_policy() -> crate::config::ResumePolicy {
     }
 }
 
-/// Runs `lgaa-train` with `args` (without the program name); the binary is this plus the exit code.
+/// Runs `lgaa-train` with `args` (without the program name), as the binary does but returning
+/// usage errors instead of exiting (`--help` and `--version` print and return `Ok`).
 pub fn run(args: &[String]) -> Result<()> {
-    let mut config: Option<PathBuf> = None;
-    let mut resume = Resume::No;
-    let mut sets = vec![];
-    let mut overwrite = false;
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        let mut val = |what: &str| {
-            it.next()
-                .cloned()
-                .ok_or_else(|| Error::arg("lgaa-train", format!("{a} needs {what}\n{USAGE}")))
-        };
-        match a.as_str() {
-            "--config" => config = Some(val("a file")?.into()),
-            "--resume" => {
-                let v = val("auto or a checkpoint directory")?;
-                resume = if v == "auto" {
-                    Resume::Auto
-                } else {
-                    Resume::Dir(v.into())
-                };
-            }
-            "--set" => sets.push(val("key=value")?),
-            "--overwrite" => overwrite = true,
-            "-h" | "--help" => {
-                println!("{USAGE}");
-                return Ok(());
-            }
-            other => {
-                return Err(Error::arg(
-                    "lgaa-train",
-                    format!("unknown argument `{other}`\n{USAGE}"),
-                ))
-            }
+    use clap::Parser;
+    match TrainArgs::try_parse_from(
+        std::iter::once("lgaa-train".to_string()).chain(args.iter().cloned()),
+    ) {
+        Ok(a) => run_with(&a),
+        Err(e) if !e.use_stderr() => {
+            print!("{e}");
+            Ok(())
         }
+        Err(e) => Err(Error::arg("lgaa-train", e.to_string())),
     }
-    let path = config.ok_or_else(|| Error::arg("lgaa-train", USAGE))?;
+}
+
+/// Runs `lgaa-train` with parsed options.
+pub fn run_with(args: &TrainArgs) -> Result<()> {
+    let resume = match args.resume.as_deref() {
+        None => Resume::No,
+        Some("auto") => Resume::Auto,
+        Some(d) => Resume::Dir(d.into()),
+    };
+    let (path, sets, overwrite) = (&args.config, &args.sets, args.overwrite);
     let text = std::fs::read_to_string(&path).map_err(|e| Error::Io {
         context: format!("reading {}", path.display()),
         source: e,
@@ -112,6 +124,16 @@ pub fn run(args: &[String]) -> Result<()> {
         )
     })?;
     crate::config_lgaa::validate(&cfg, &source)?;
+    if args.print_config {
+        let text = toml::to_string(&cfg).map_err(|e| {
+            Error::file(
+                &source,
+                format!("the config cannot be written as TOML: {e}"),
+            )
+        })?;
+        print!("{text}");
+        return Ok(());
+    }
     // Checked before the dataset is touched (a synthetic one may be written next).
     crate::lgaa_task::train_device(&cfg)?;
     // Ctrl-C stops cleanly from here on: during the first-run synthetic set (nothing half-written
@@ -121,12 +143,12 @@ pub fn run(args: &[String]) -> Result<()> {
         let s = stop.clone();
         // A second Ctrl-C is not caught specially: the first one already asked to stop.
         let _ = ctrlc::set_handler(move || {
-            eprintln!("\nlgaa-train: stopping (Ctrl-C)…");
+            tracing::info!("stopping (Ctrl-C)…");
             s.store(true, Ordering::SeqCst);
         });
     }
     let dataset = crate::lgaa_task::open_dataset_with_stop(&cfg, Some(stop.clone()))?;
-    let mut log = |m: String| eprintln!("lgaa-train: {m}");
+    let mut log = |m: String| tracing::info!("{m}");
     let mut task = LgaaTask::new(cfg.clone(), dataset, &mut log)?;
     let steps = cfg.run.epochs * task.epoch_len() / cfg.optim.grad_accum.max(1);
     log(format!(
@@ -175,13 +197,14 @@ pub fn run(args: &[String]) -> Result<()> {
         summary.losses.first().map(|l| l.1),
         summary.losses.last().map(|l| l.1),
     );
-    eprintln!(
-        "lgaa-train: steps {}–{}{}; loss {} → {}; metrics {}/metrics.jsonl, curve {}/loss.png, checkpoint {}",
+    tracing::info!(
+        "steps {}–{}{}; loss {} → {}; metrics {}/metrics.jsonl, curve {}/loss.png, TensorBoard {}/tb, checkpoint {}",
         summary.first_step,
         summary.last_step,
         if summary.interrupted { " (interrupted)" } else { "" },
         first.map(|v| format!("{v:.4}")).unwrap_or("-".into()),
         last.map(|v| format!("{v:.4}")).unwrap_or("-".into()),
+        rc.out_dir.display(),
         rc.out_dir.display(),
         rc.out_dir.display(),
         summary.last_checkpoint.map(|p| p.display().to_string()).unwrap_or("-".into())

@@ -67,8 +67,8 @@ impl Drop for Prefetch {
     fn drop(&mut self) {
         let r = self.loader.report();
         if r.skipped > 0 {
-            eprintln!(
-                "lgaa-train: epoch {}: skipped {} of {} training samples built (broken files; see the warnings)",
+            tracing::info!(
+                "epoch {}: skipped {} of {} training samples built (broken files; see the warnings)",
                 self.epoch, r.skipped, r.seen
             );
         }
@@ -1172,8 +1172,8 @@ pub fn open_dataset_with_stop(
                 "no dataset here (set data.synth_objects > 0 to create a synthetic one)",
             ));
         }
-        eprintln!(
-            "lgaa-train: writing a synthetic dataset of {} objects at {}² into {}",
+        tracing::info!(
+            "writing a synthetic dataset of {} objects at {}² into {}",
             cfg.data.synth_objects,
             cfg.data.synth_resolution,
             root.display()

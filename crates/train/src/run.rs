@@ -8,10 +8,11 @@
 
 use crate::checkpoint::{new_run_id, CheckpointStore, TrainState};
 use crate::config::ResumePolicy;
-use crate::curve::plot_log_curves;
+use crate::curve::{plot_training_curves, Curves};
 use crate::optim::{clip_grad_norm_deferred, AdamW, AdamWConfig};
 use crate::progress::Progress;
 use crate::schedule::LrSchedule;
+use crate::tensorboard::EventWriter;
 use lgaa_autodiff::{Gradients, Var};
 use lgaa_tensor::{Error, Result, Tensor};
 use std::collections::BTreeMap;
@@ -221,7 +222,13 @@ pub fn train<T: Task>(
         .append(true)
         .open(&metrics_path)
         .map_err(io(format!("opening {}", metrics_path.display())))?;
-    let mut history: Vec<(f64, f64)> = read_loss_history(&metrics_path, step);
+    let mut history: Vec<serde_json::Value> = read_history(&metrics_path, step);
+    // TensorBoard: a new event file per invocation; a resumed run first marks where it continues,
+    // so that steps an interrupted run logged after its checkpoint are dropped there too.
+    let mut tb = EventWriter::create(&cfg.out_dir.join("tb"))?;
+    if first_step > 0 {
+        tb.session_start(first_step + 1)?;
+    }
     let mut progress = Progress::new("train", cfg.steps).with_position(step);
     let mut losses = vec![];
     let mut last_checkpoint = None;
@@ -304,7 +311,6 @@ pub fn train<T: Task>(
         let splits = lgaa_tensor::Device::split_ops() - splits_before;
         step += 1;
         losses.push((step, total));
-        history.push((step as f64, total));
         let mut rec = serde_json::json!({"step": step, "epoch": epoch, "loss": total, "lr": lr, "grad_norm": gnorm});
         for (k, v) in &parts {
             rec[k] = serde_json::json!(v);
@@ -318,22 +324,30 @@ pub fn train<T: Task>(
         if splits > 0 {
             rec["split_ops"] = serde_json::json!(splits);
         }
+        let mut val_images = vec![];
         if cfg.validate_every > 0 && step % cfg.validate_every == 0 {
             let vdir = cfg.out_dir.join("val").join(format!("step-{step:08}"));
             std::fs::create_dir_all(&vdir).map_err(io(format!("creating {}", vdir.display())))?;
             for (k, v) in task.validate(step, &vdir)? {
                 rec[format!("val_{k}")] = serde_json::json!(v);
             }
+            val_images = png_files(&vdir)?;
         }
         writeln!(metrics, "{rec}").map_err(io(format!("writing {}", metrics_path.display())))?;
+        // Every number metrics.jsonl records, under its key, and the validation images.
+        tb.scalars(step, &tensorboard_scalars(&rec))?;
+        for p in &val_images {
+            let stem = p
+                .file_stem()
+                .map(|s| s.to_string_lossy())
+                .unwrap_or_default();
+            tb.png_file(&format!("val/{stem}"), step, p)?;
+        }
+        tb.flush()?;
+        history.push(rec);
         progress.inc(1, &format!("loss {total:.4} lr {lr:.2e}"));
         if cfg.log_every > 0 && (step % cfg.log_every == 0 || step == cfg.steps) {
-            plot_log_curves(
-                &cfg.out_dir.join("loss.png"),
-                &[("loss", history.clone())],
-                800,
-                400,
-            )?;
+            plot_training_curves(&cfg.out_dir.join("loss.png"), &curves(&history), 960, 600)?;
         }
         let stopping = stop.load(Ordering::SeqCst);
         if (cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0) || step == end || stopping
@@ -357,7 +371,7 @@ pub fn train<T: Task>(
 }
 
 /// What a run leaves in its `out_dir` besides the checkpoints.
-const RUN_OUTPUTS: [&str; 4] = ["checkpoints", "metrics.jsonl", "loss.png", "val"];
+const RUN_OUTPUTS: [&str; 5] = ["checkpoints", "metrics.jsonl", "loss.png", "val", "tb"];
 
 /// Before a fresh run (nothing resumed): an `out_dir` that holds an earlier run's checkpoints or
 /// metrics is refused, or with `overwrite` that run is moved into `out_dir/previous/<UTC time>/`.
@@ -479,15 +493,74 @@ fn attempt_step<T: Task>(
     Ok((grads, pending, values))
 }
 
-/// (step, loss) pairs already in the metrics file up to `upto` (for the curve of a resumed run).
-fn read_loss_history(path: &std::path::Path, upto: u64) -> Vec<(f64, f64)> {
+/// The records already in the metrics file up to step `upto` (the curves of a resumed run).
+fn read_history(path: &std::path::Path, upto: u64) -> Vec<serde_json::Value> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return vec![];
     };
     text.lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| Some((v["step"].as_u64()?, v["loss"].as_f64()?)))
-        .filter(|(s, _)| *s <= upto)
-        .map(|(s, l)| (s as f64, l))
+        .filter(|v| v["step"].as_u64().is_some_and(|s| s <= upto))
         .collect()
+}
+
+/// Keys of a metrics record that are not loss parts (the parts are whatever the task names).
+const NOT_PARTS: [&str; 8] = [
+    "step",
+    "epoch",
+    "loss",
+    "lr",
+    "grad_norm",
+    "device_reads",
+    "retries",
+    "split_ops",
+];
+
+/// The curves of `loss.png` from the metrics records: the total, each part, each `val_*` metric.
+fn curves(history: &[serde_json::Value]) -> Curves {
+    let mut c = Curves::default();
+    let mut parts: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+    let mut val: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+    for r in history {
+        let (Some(step), Some(obj)) = (r["step"].as_u64(), r.as_object()) else {
+            continue;
+        };
+        let x = step as f64;
+        for (k, v) in obj {
+            let Some(v) = v.as_f64() else { continue };
+            if k == "loss" {
+                c.total.push((x, v));
+            } else if let Some(m) = k.strip_prefix("val_") {
+                val.entry(m.to_string()).or_default().push((x, v));
+            } else if !NOT_PARTS.contains(&k.as_str()) {
+                parts.entry(k.clone()).or_default().push((x, v));
+            }
+        }
+    }
+    c.parts = parts.into_iter().collect();
+    c.validation = val.into_iter().collect();
+    c
+}
+
+/// Every number of a metrics record but its step, as TensorBoard scalars under the same keys.
+fn tensorboard_scalars(rec: &serde_json::Value) -> Vec<(String, f64)> {
+    rec.as_object()
+        .map(|o| {
+            o.iter()
+                .filter(|(k, _)| k.as_str() != "step")
+                .filter_map(|(k, v)| Some((k.clone(), v.as_f64()?)))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// The PNG files of a validation folder, in name order.
+fn png_files(dir: &std::path::Path) -> Result<Vec<PathBuf>> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io(format!("reading {}", dir.display())))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+        .collect();
+    v.sort();
+    Ok(v)
 }
