@@ -244,7 +244,7 @@ fn inspect_rejects_bad_input_clearly() {
     let (ok, _, e) = lgaa(&["inspect", f.to_str().unwrap(), "--model", "sd3"]);
     assert!(!ok && e.contains("sd3") && e.contains("mvdream"), "{e}");
     let (ok, _, e) = lgaa(&["inspect"]);
-    assert!(!ok && e.contains("usage"), "{e}");
+    assert!(!ok && e.contains("Usage") && e.contains("<FILE>"), "{e}");
     // The restricted unpickler still refuses foreign globals when only listing.
     let evil = fixtures_dir().join("models_ckpt_evil.pt");
     let (ok, _, e) = lgaa(&["inspect", evil.to_str().unwrap()]);

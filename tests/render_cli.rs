@@ -204,7 +204,7 @@ fn render_reports_bad_files_and_arguments() {
         ),
         (
             vec!["--splats", ply, "--orbit", "x", "--out", out],
-            "not a valid number",
+            "invalid value 'x' for '--orbit <N>'",
         ),
         (
             vec!["--splats", ply, "--orbit", "2", "--size", "0", "--out", out],
@@ -229,10 +229,13 @@ fn render_reports_bad_files_and_arguments() {
             ],
             "--background",
         ),
-        (vec!["--splats", ply, "--orbit", "2"], "--out is required"),
+        (
+            vec!["--splats", ply, "--orbit", "2"],
+            "required arguments were not provided:\n  --out <DIR>",
+        ),
         (
             vec!["--splats", ply, "--orbit", "2", "--out", out, "--bogus"],
-            "unknown option `--bogus`",
+            "unexpected argument '--bogus'",
         ),
     ];
     for (args, needle) in cases {

@@ -121,7 +121,7 @@ pub fn file_version_event(wall_time: f64) -> Vec<u8> {
     ev
 }
 
-/// `Event { wall_time = 1, step = 2, session_log = 6 { status = 1: START = 1 } }`: TensorBoard
+/// `Event { wall_time = 1, step = 2, session_log = 7 { status = 1: START = 1 } }`: TensorBoard
 /// discards what an earlier file logged at `step` and after.
 pub fn session_start_event(wall_time: f64, step: i64) -> Vec<u8> {
     let mut log = vec![];
@@ -129,7 +129,7 @@ pub fn session_start_event(wall_time: f64, step: i64) -> Vec<u8> {
     let mut ev = vec![];
     pb::double(&mut ev, 1, wall_time);
     pb::int(&mut ev, 2, step);
-    pb::bytes(&mut ev, 6, &log);
+    pb::bytes(&mut ev, 7, &log);
     ev
 }
 
