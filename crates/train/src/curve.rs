@@ -12,7 +12,8 @@ use plotters::coord::combinators::IntoLogRange;
 use plotters::prelude::*;
 use std::path::Path;
 
-const PALETTE: [RGBColor; 8] = [
+/// The parts' colours, in order (validation metrics start at the fourth).
+pub const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -215,14 +216,16 @@ pub fn plot_training_curves(
                     let c = PALETTE[(i + 3) % PALETTE.len()];
                     let pts: Vec<(f64, f64)> =
                         s.iter().copied().filter(|p| p.1.is_finite()).collect();
+                    // The markers first: plotters pairs legend entries with the labelled series
+                    // only when every series drawn has a label or none after it.
                     chart
-                        .draw_series(LineSeries::new(pts.clone(), c))
+                        .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
+                        .map_err(&e)?;
+                    chart
+                        .draw_series(LineSeries::new(pts, c))
                         .map_err(&e)?
                         .label(name.as_str())
                         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
-                    chart
-                        .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled())))
-                        .map_err(&e)?;
                 }
                 chart
                     .configure_series_labels()
