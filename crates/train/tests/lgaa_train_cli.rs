@@ -267,7 +267,10 @@ fn lgaa_train_rejects_bad_configs_by_name() {
         &["--set", "model.prior_dtype=\"f8\""],
         "model.prior_dtype = `f8`",
     );
-    bad(&["--resume"], "--resume needs");
+    bad(
+        &["--resume"],
+        "a value is required for '--resume <auto|DIR>'",
+    );
     // Values are validated, never clamped.
     bad(
         &["--set", "loss.t_min=500", "--set", "loss.t_max=500"],
