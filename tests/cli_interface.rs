@@ -143,16 +143,14 @@ fn version_names_the_git_revision() {
         .filter(|o| o.status.success())
         .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
         .unwrap_or_else(|| "unknown".into());
-    for (bin, name) in [(env!("CARGO_BIN_EXE_lgaa"), "lgaa")] {
-        let o = run(bin, &["--version"]);
-        let (out, _) = text(&o);
-        assert!(o.status.success());
-        assert_eq!(
-            out.trim(),
-            format!("{name} {} (git {rev})", env!("CARGO_PKG_VERSION")),
-            "rebuild if HEAD moved since the binary was built"
-        );
-    }
+    let o = run(env!("CARGO_BIN_EXE_lgaa"), &["--version"]);
+    let (out, _) = text(&o);
+    assert!(o.status.success());
+    assert_eq!(
+        out.trim(),
+        format!("lgaa {} (git {rev})", env!("CARGO_PKG_VERSION")),
+        "rebuild if HEAD moved since the binary was built"
+    );
 }
 
 #[test]

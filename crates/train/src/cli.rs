@@ -109,12 +109,12 @@ pub fn run_with(args: &TrainArgs) -> Result<()> {
         Some(d) => Resume::Dir(d.into()),
     };
     let (path, sets, overwrite) = (&args.config, &args.sets, args.overwrite);
-    let text = std::fs::read_to_string(&path).map_err(|e| Error::Io {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::Io {
         context: format!("reading {}", path.display()),
         source: e,
     })?;
     let source = path.display().to_string();
-    let (cfg, table) = from_toml::<TrainConfig>(&text, &source, &sets)?;
+    let (cfg, table) = from_toml::<TrainConfig>(&text, &source, sets)?;
     // The config is stored in every checkpoint: one that cannot be written is an error now, not
     // an unreadable checkpoint later.
     let config_text = toml::to_string(&table).map_err(|e| {

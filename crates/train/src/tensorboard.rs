@@ -256,6 +256,8 @@ mod tests {
 
     /// RFC 3720 (iSCSI) appendix B.4: CRC32C of 32 zero bytes is 0x8a9136aa; the mask is
     /// TensorFlow's `((crc >> 15) | (crc << 17)) + 0xa282ead8`, written out here independently.
+    // The mask is spelled with shifts as TensorFlow writes it, not as our `rotate_right`.
+    #[allow(clippy::manual_rotate)]
     #[test]
     fn record_framing_uses_the_masked_crc32c_of_rfc_3720() {
         let zeros = [0u8; 32];
