@@ -427,7 +427,7 @@ fn bad_images_and_options_are_reported_by_name() {
             &out,
             "--frobnicate",
         ]),
-        &["unknown option `--frobnicate`"],
+        &["unexpected argument '--frobnicate'"],
     );
 }
 
