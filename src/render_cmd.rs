@@ -10,7 +10,7 @@
 //! - `NNN_normal.exr`: RGBA float, the unit world normal (0 where nothing is rendered) and the alpha.
 //!
 //! With `--env FILE.hdr|.exr`, also `NNN_shaded.png`: the rendered G-buffers relit by split-sum
-//! shading under that lat-long environment (`lgaa_losses::shading`, z-up world): straight albedo
+//! shading under that lat-long environment (`lgaa_shading`, z-up world): straight albedo
 //! (`Σ w·a / alpha`, sRGB-decoded, as stored in G-Objaverse albedo PNGs), metallic and roughness
 //! (`/ alpha`), the unit world normal and the direction to the camera; the linear result is clamped,
 //! sRGB-encoded and composited over the background by alpha.
@@ -202,12 +202,12 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
     let env = match &args.env {
         None => None,
         Some(p) => {
-            let opts = lgaa_losses::EnvOptions {
+            let opts = lgaa_shading::EnvOptions {
                 resolution: args.env_res,
                 ..Default::default()
             };
             opts.levels().map_err(|e| format!("--env-res: {e}"))?;
-            Some(lgaa_losses::EnvLight::load(p, &opts).map_err(|e| e.to_string())?)
+            Some(lgaa_shading::EnvLight::load(p, &opts).map_err(|e| e.to_string())?)
         }
     };
     std::fs::create_dir_all(&args.out)
@@ -249,7 +249,7 @@ pub fn main(args: &[String]) -> Result<(), String> {
 pub fn relight(
     img: &ViewImages,
     cam: &Camera,
-    env: &lgaa_losses::EnvLight,
+    env: &lgaa_shading::EnvLight,
     background: [f64; 3],
 ) -> lgaa_tensor::Result<Vec<u8>> {
     use lgaa_autodiff::Var;
@@ -276,7 +276,7 @@ pub fn relight(
         let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
         let d = (cam.unproject(x, y, 1.0) - o).normalize();
         for c in 0..3 {
-            albedo[c * hw + i] = lgaa_data::synth::srgb_decode(straight(3 + c, i) as f32) as f64;
+            albedo[c * hw + i] = lgaa_shading::srgb::decode_f32(straight(3 + c, i) as f32) as f64;
             // Pixels without a normal still need a finite direction; alpha hides them.
             normal[c * hw + i] = if n == [0.0; 3] { -d[c] } else { n[c] };
             view[c * hw + i] = -d[c];
@@ -290,7 +290,7 @@ pub fn relight(
         ))
     };
     let roughness = var(mr.split_off(hw), 1)?;
-    let g = lgaa_losses::GBuffer {
+    let g = lgaa_shading::GBuffer {
         albedo: var(albedo, 3)?,
         metallic: var(mr, 1)?,
         roughness,
@@ -300,11 +300,10 @@ pub fn relight(
         occlusion: None,
         indirect: None,
     };
-    let lut = lgaa_losses::BrdfLut::global();
-    let rgb =
-        lgaa_autodiff::no_grad(|| lgaa_losses::shading::shade_srgb(&g, env, &lut, background))?
-            .value()
-            .to_vec_f64()?;
+    let lut = lgaa_shading::BrdfLut::global();
+    let rgb = lgaa_autodiff::no_grad(|| lgaa_shading::shade_srgb(&g, env, &lut, background))?
+        .value()
+        .to_vec_f64()?;
     Ok((0..hw)
         .flat_map(|i| [0, 1, 2].map(|c| to_u8(rgb[c * hw + i])))
         .collect())

@@ -255,7 +255,7 @@ fn render_reports_bad_files_and_arguments() {
 #[test]
 fn render_env_relights_under_a_uniform_environment() {
     use lgaa_autodiff::Var;
-    use lgaa_losses::shading::{lut_lookup, BrdfLut};
+    use lgaa_shading::{lut_lookup, BrdfLut};
     use lgaa_tensor::Tensor;
     let dir = tmp("env");
     let ply = sphere_ply(&dir);

@@ -1,4 +1,4 @@
-//! Deferred shading (`lgaa_losses::shading`) against the independent PyTorch/NumPy implementation in
+//! Deferred shading (`lgaa_shading`) against the independent PyTorch/NumPy implementation in
 //! `tests/reference/shading_reference.py` (f64): environment preprocessing, trilinear seamless cube
 //! sampling (values and gradients to directions, level coordinate and texels), the generated BRDF
 //! LUT against Gauss–Legendre quadrature, and the full shading formula with every gradient. Plus
@@ -7,7 +7,7 @@
 mod common;
 use common::{compare, fixtures_dir};
 use lgaa_autodiff::{gradcheck, Var};
-use lgaa_losses::shading::{
+use lgaa_shading::{
     cube_sample, lut_lookup, shade, BrdfLut, CubeMap, EnvLight, EnvOptions, Frame, GBuffer,
     LatLong, LUT_SAMPLES, LUT_SIZE,
 };
@@ -578,7 +578,7 @@ fn shade_rejects_bad_inputs() {
 #[test]
 fn spherical_filters_have_exact_adjoints() {
     // <F x, y> = <x, Fᵀ y> for random x, y: the backward of the preprocessing is the exact transpose.
-    use lgaa_losses::shading::cube::SphericalFilter;
+    use lgaa_shading::cube::SphericalFilter;
     let s = 8;
     let n = 6 * s * s * 3;
     let x = Tensor::randn(11, 0.0, 1.0, &[n], DType::F64, &Device::Cpu)
@@ -614,7 +614,7 @@ fn spherical_filters_have_exact_adjoints() {
 fn shading_gradients_reach_the_base_cube() {
     // Finite differences of a shaded image with respect to the texels of the base cube, through the
     // mips, the GGX prefilter and the irradiance convolution.
-    use lgaa_losses::shading::EnvBuilder;
+    use lgaa_shading::EnvBuilder;
     let lut = BrdfLut::global();
     let builder = EnvBuilder::new(&opts(8, 2, Frame::ZUp)).unwrap();
     assert_eq!(builder.levels(), 3);
@@ -649,7 +649,7 @@ fn shading_gradients_reach_the_base_cube() {
 
 #[test]
 fn srgb_transfer_functions_invert_each_other_and_have_correct_gradients() {
-    use lgaa_losses::shading::{srgb_decode, srgb_encode};
+    use lgaa_shading::{srgb_decode, srgb_encode};
     // Away from the kinks (0.0031308 encoded side, 0.04045 decoded side) and the clamps.
     let x = Tensor::from_vec(vec![0.001, 0.002, 0.01, 0.2, 0.5, 0.93], &[1, 1, 2, 3]).unwrap();
     let enc = gradcheck(
@@ -688,7 +688,7 @@ fn srgb_transfer_functions_invert_each_other_and_have_correct_gradients() {
 
 #[test]
 fn cached_filters_match_the_direct_ones() {
-    use lgaa_losses::shading::cube::SphericalFilter;
+    use lgaa_shading::cube::SphericalFilter;
     let s = 8;
     let x = Tensor::rand(13, 0.0, 2.0, &[6 * s * s * 3], DType::F64, &Device::Cpu)
         .unwrap()

@@ -207,9 +207,7 @@ impl Object {
     fn decode(&self, rel: &str, format: ImageFormat) -> Result<DynamicImage> {
         let bytes = self.read(rel)?;
         let mut reader = image::ImageReader::with_format(std::io::Cursor::new(&bytes), format);
-        reader.limits(lgaa_losses::shading::envmap::image_limits(
-            bytes.len() as u64
-        ));
+        reader.limits(lgaa_shading::envmap::image_limits(bytes.len() as u64));
         reader.decode().map_err(|e| {
             Error::file(
                 self.file_name(rel),

@@ -38,8 +38,8 @@ use std::path::{Path, PathBuf};
 use glam::{DMat3, DQuat, DVec3, Vec3};
 use image::ImageFormat;
 use lgaa_autodiff::Var;
-use lgaa_losses::shading::{shade, BrdfLut, EnvLight, EnvOptions, GBuffer, LatLong};
 use lgaa_render::camera::Camera;
+use lgaa_shading::{shade, BrdfLut, EnvLight, EnvOptions, GBuffer, LatLong};
 use lgaa_tensor::{rng, Error, Result, Tensor};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -80,7 +80,7 @@ pub type Shade = dyn Fn(&ShadeBatch) -> Result<Vec<[f32; 3]>> + Sync;
 /// Face size of the environment's base cube when shading a synthetic dataset (levels 128 … 16).
 pub const SYNTH_ENV_RESOLUTION: usize = 128;
 
-/// Split-sum image-based shading (`lgaa_losses::shading`, docs/facts.md §7) under one environment, as the
+/// Split-sum image-based shading (`lgaa_shading`, docs/facts.md §7) under one environment, as the
 /// synthetic dataset's ground truth: no occlusion, no indirect light.
 pub struct SplitSum {
     pub env: EnvLight,
@@ -111,7 +111,7 @@ impl SplitSum {
         Ok(BUILTIN.get_or_init(|| s).clone())
     }
 
-    /// Shades a batch through [`lgaa_losses::shade`] in f32, in chunks to bound memory.
+    /// Shades a batch through [`lgaa_shading::shade`] in f32, in chunks to bound memory.
     pub fn shade(&self, b: &ShadeBatch) -> Result<Vec<[f32; 3]>> {
         const CHUNK: usize = 1 << 16;
         let mut out = Vec::with_capacity(b.len());
@@ -195,23 +195,6 @@ pub fn write_environment(path: &Path, ll: &LatLong) -> Result<()> {
     image::DynamicImage::from(img)
         .save_with_format(path, ImageFormat::OpenExr)
         .map_err(|e| Error::file(path.display(), format!("cannot write the environment: {e}")))
-}
-
-pub fn srgb_encode(x: f32) -> f32 {
-    let x = x.clamp(0.0, 1.0);
-    if x <= 0.0031308 {
-        12.92 * x
-    } else {
-        1.055 * x.powf(1.0 / 2.4) - 0.055
-    }
-}
-
-pub fn srgb_decode(x: f32) -> f32 {
-    if x <= 0.04045 {
-        x / 12.92
-    } else {
-        ((x + 0.055) / 1.055).powf(2.4)
-    }
 }
 
 /// A primitive. Rotations map local to world.
@@ -758,9 +741,9 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Res
                     };
                     let s = scene.surface(&hit);
                     batch.albedo.push([
-                        srgb_decode(s.albedo.x),
-                        srgb_decode(s.albedo.y),
-                        srgb_decode(s.albedo.z),
+                        lgaa_shading::srgb::decode_f32(s.albedo.x),
+                        lgaa_shading::srgb::decode_f32(s.albedo.y),
+                        lgaa_shading::srgb::decode_f32(s.albedo.z),
                     ]);
                     batch.metallic.push(s.metallic);
                     batch.roughness.push(s.roughness);
@@ -821,7 +804,7 @@ pub fn render_view(scene: &Scene, cam: &Camera, ss: usize, shade: &Shade) -> Res
         }
         for k in 0..3 {
             let linear = c[k] / hits as f32;
-            out.rgba[4 * i + k] = quantise(srgb_encode(linear));
+            out.rgba[4 * i + k] = quantise(lgaa_shading::srgb::encode_f32(linear));
             out.hdr[4 * i + k] = linear;
         }
         out.hdr[4 * i + 3] = hits as f32 / (ss * ss) as f32;

@@ -5,7 +5,7 @@
 
 use lgaa_data::gobjaverse::{view_file, Object, ViewConfig};
 use lgaa_data::synth::{encode_object, object_cameras, random_object, ShadeBatch};
-use lgaa_losses::shading::LatLong;
+use lgaa_shading::LatLong;
 use lgaa_tensor::fuzz::{Campaign, LimitAlloc, Rng, ScratchDir, HUGE};
 use std::path::Path;
 

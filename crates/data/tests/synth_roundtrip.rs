@@ -98,7 +98,7 @@ fn sphere_gbuffers_read_back_as_the_analytic_values() {
                         }
                         assert!((view.metallic.get(x, y, 0) - 1.0).abs() < 1e-6);
                         // The RGB is the split-sum shading of the exact G-buffer, sRGB-encoded.
-                        let lin = |c: f32| synth::srgb_decode(c);
+                        let lin = |c: f32| lgaa_shading::srgb::decode_f32(c);
                         let batch = synth::ShadeBatch {
                             albedo: vec![[lin(0.8), lin(0.2), lin(0.1)]],
                             metallic: vec![1.0],
@@ -108,7 +108,10 @@ fn sphere_gbuffers_read_back_as_the_analytic_values() {
                         };
                         let want = lighting().shade(&batch).unwrap()[0];
                         for k in 0..3 {
-                            let (g, e) = (view.rgb.get(x, y, k), synth::srgb_encode(want[k]));
+                            let (g, e) = (
+                                view.rgb.get(x, y, k),
+                                lgaa_shading::srgb::encode_f32(want[k]),
+                            );
                             assert!(
                                 (g - e).abs() <= 0.5 / 255.0 + 1e-4,
                                 "view {v} ({x},{y}) rgb[{k}] {g} vs shaded {e}"

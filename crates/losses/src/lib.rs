@@ -4,16 +4,16 @@
 //!   gradient, BCE-with-logits, PSNR.
 //! - [`ssim`]: SSIM as a fused op with an analytic backward, in the two named variants
 //!   ([`SsimVariant::Gs3d`], [`SsimVariant::Kornia`]).
-//! - [`shading`]: split-sum deferred shading with image-based lighting (HDR environments, cube maps,
-//!   the generated BRDF LUT).
+//! - [`lpips`]: LPIPS with the VGG16 and AlexNet trunks.
+//! - [`deferred`]: the stage-2 deferred-shading loss (the shading itself is `lgaa-shading`).
 
+pub mod deferred;
 pub mod filter;
 pub mod lpips;
 pub mod pixel;
-pub mod shading;
 pub mod ssim;
 pub mod weights;
 
+pub use deferred::deferred_shading_loss;
 pub use pixel::{bce, bce_with_logits, l1, mse, psnr};
-pub use shading::{shade, BrdfLut, EnvLight, EnvOptions, GBuffer};
 pub use ssim::{ssim_loss, ssim_map, SsimVariant};

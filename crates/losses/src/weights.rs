@@ -123,18 +123,7 @@ impl Trunk {
     }
 }
 
-/// `$LGAA_HOME/weights`, default `~/.cache/lgaa/weights` (`$XDG_CACHE_HOME` honoured).
-pub fn default_weights_dir() -> PathBuf {
-    if let Ok(h) = std::env::var("LGAA_HOME") {
-        return PathBuf::from(h).join("weights");
-    }
-    let cache = std::env::var("XDG_CACHE_HOME")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| {
-            PathBuf::from(std::env::var("HOME").unwrap_or_else(|_| ".".into())).join(".cache")
-        });
-    cache.join("lgaa").join("weights")
-}
+pub use lgaa_weights::default_weights_dir;
 
 fn dict_get<'a>(v: &'a Value, key: &str) -> Option<&'a Value> {
     match v {

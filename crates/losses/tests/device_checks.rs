@@ -1,6 +1,7 @@
 //! One behaviour on every device: BCE's input check gives the same verdict on wgpu as on the CPU
 //! (judged at the next synchronisation, the training step's single read, instead of at once), and
-//! the host-only cube filter refuses a device tensor instead of returning a CPU one.
+//! `where` / `scatter_add` refuse operands on another device instead of moving them (the host-only
+//! cube filter's refusal is `crates/shading/tests/device_checks.rs`).
 //!
 //! The GPU tests fail where no wgpu adapter exists (CI installs lavapipe).
 
@@ -8,9 +9,7 @@
 
 use lgaa_autodiff::Var;
 use lgaa_losses::bce;
-use lgaa_losses::shading::{cube::SphericalFilter, filter_cube};
 use lgaa_tensor::{DType, Device, Tensor};
-use std::sync::Arc;
 
 /// A wgpu device of the test's own: a deferred verdict is reported by its device's next read, so
 /// tests that provoke one must not share a device.
@@ -82,15 +81,8 @@ fn bce_rejects_out_of_range_probabilities_on_every_device() {
 }
 
 #[test]
-fn host_only_ops_refuse_device_tensors_instead_of_moving_them() {
+fn ops_refuse_operands_on_another_device_instead_of_moving_them() {
     let dev = gpu();
-    let f = Arc::new(SphericalFilter::irradiance(4));
-    let cube = Tensor::rand(4, 0.0, 1.0, &[6, 4, 4, 3], DType::F32, &Device::Cpu).unwrap();
-    assert!(filter_cube(&f, &Var::constant(cube.clone())).is_ok());
-    let e = filter_cube(&f, &Var::constant(cube.to_device(&dev).unwrap()))
-        .expect_err("refused")
-        .to_string();
-    assert!(e.contains("filter_cube") && e.contains("to_device"), "{e}");
     // where / scatter_add with a mask, index or source on the other device.
     let x = Tensor::rand(5, 0.0, 1.0, &[4], DType::F32, &Device::Cpu).unwrap();
     let mask = x

@@ -19,7 +19,7 @@
 //! embeddings of its three domain prompts (`text_encoder = clip`; zeros with `none`) and the CaPE
 //! poses of the input views' real camera centres (`idarb_pose`).
 //!
-//! Stage 2 (`run.stage = 2`) adds `λ_shading ·` [`lgaa_losses::shading::deferred_shading_loss`]: the
+//! Stage 2 (`run.stage = 2`) adds `λ_shading ·` [`lgaa_losses::deferred_shading_loss`]: the
 //! rendered G-buffers, un-premultiplied (`Σ w·f / α`; albedo sRGB-decoded, as stored), with the
 //! world normal and the per-pixel direction to the camera, shaded under the instance's environment
 //! and per-view occlusion/indirect images recovered by `lgaa prep-shading`, composited by the rendered
@@ -48,7 +48,7 @@ use std::sync::{Arc, Mutex};
 
 /// An instance's recovered lighting at the training resolution (stage 2).
 pub struct InstanceLighting {
-    pub env: lgaa_losses::EnvLight,
+    pub env: lgaa_shading::EnvLight,
     /// View index → (occlusion `[1, H, W]`, indirect `[3, H, W]`).
     pub views: HashMap<usize, (Tensor, Tensor)>,
 }
@@ -630,8 +630,8 @@ impl LgaaTask {
         let view_dir = Var::constant(
             Tensor::from_vec(view, &[s.views.len(), 3, h, w])?.to_device(&self.device)?,
         );
-        let g = lgaa_losses::GBuffer {
-            albedo: lgaa_losses::shading::srgb_decode(&straight(&r.albedo)?)?,
+        let g = lgaa_shading::GBuffer {
+            albedo: lgaa_shading::srgb_decode(&straight(&r.albedo)?)?,
             metallic: straight(&r.metallic)?.clamp(0.0, 1.0)?,
             roughness: straight(&r.roughness)?.clamp(0.0, 1.0)?,
             // Where nothing is rendered the normal is 0: a tiny pull towards the viewer keeps the
@@ -643,10 +643,10 @@ impl LgaaTask {
             indirect: Some(stack(&ind)?),
         };
         let bg = s.background.map(|c| c as f64);
-        lgaa_losses::shading::deferred_shading_loss(
+        lgaa_losses::deferred_shading_loss(
             &g,
             &light.env,
-            &lgaa_losses::BrdfLut::global(),
+            &lgaa_shading::BrdfLut::global(),
             bg,
             &Var::constant(s.tensor(Buffer::Rgb)?.to_device(&self.device)?),
             None,

@@ -1,7 +1,7 @@
 //! Recovering the lighting of a dataset (the paper's preprocessing for stage 2, `lgaa prep-shading`).
 //!
 //! Per instance, an environment base cube and per-view occlusion `I_o` and indirect irradiance
-//! `I_irr` images are optimised so that split-sum shading ([`lgaa_losses::shading::shade_srgb`]) of
+//! `I_irr` images are optimised so that split-sum shading ([`lgaa_shading::shade_srgb`]) of
 //! the **ground-truth** G-buffers reproduces the ground-truth RGB. Parameterisation: base cube
 //! `exp(θ)` (radiance stays positive and spans orders of magnitude; θ starts at `ln 0.5`),
 //! `I_o = sigmoid(o)` (starts at 0.047) and `I_irr = exp(ι)` (starts at 0.5), over the pixels with a
@@ -12,7 +12,7 @@
 //! per pass).
 //!
 //! Output, in [`shading_dir`] of each instance: `env.safetensors` (`base`, `[6, S, S, 3]` f32
-//! linear radiance, y-up cube of the z-up world as `lgaa_losses::shading::Frame::ZUp`),
+//! linear radiance, y-up cube of the z-up world as `lgaa_shading::Frame::ZUp`),
 //! `NNNNN_occlusion.png` (8-bit) and `NNNNN_indirect.exr` (float RGB) at the preprocessing
 //! resolution for every processed view (0 outside the object), and `result.json` (PSNR, settings),
 //! written last, atomically: an instance with a `result.json` is done and skipped on the next run.
@@ -25,7 +25,7 @@ use lgaa_autodiff::Var;
 use lgaa_data::gobjaverse::VIEWS_PER_OBJECT;
 use lgaa_data::gobjaverse::{object_path, view_file, Object, View, ViewConfig, DUPLICATE_VIEWS};
 use lgaa_data::image_ops::Image;
-use lgaa_losses::shading::{shade_srgb, BrdfLut, EnvBuilder, EnvOptions, Frame, GBuffer};
+use lgaa_shading::{shade_srgb, BrdfLut, EnvBuilder, EnvOptions, Frame, GBuffer};
 use lgaa_tensor::{safetensors, DType, Device, Error, Result, Tensor};
 
 use crate::optim::{AdamW, AdamWConfig};
@@ -202,10 +202,6 @@ struct Pixels {
     at: Vec<(usize, usize, usize)>,
 }
 
-fn srgb_decode(x: f32) -> f32 {
-    lgaa_data::synth::srgb_decode(x)
-}
-
 fn gather(views: &[View]) -> Pixels {
     let mut p = Pixels {
         albedo: vec![],
@@ -230,7 +226,7 @@ fn gather(views: &[View]) -> Pixels {
                 }
                 let ray = (v.camera.unproject(x as f64 + 0.5, y as f64 + 0.5, 1.0) - o).normalize();
                 for c in 0..3 {
-                    rows[c].push(srgb_decode(v.albedo.get(x, y, c)));
+                    rows[c].push(lgaa_shading::srgb::decode_f32(v.albedo.get(x, y, c)));
                     rows[3 + c].push(v.normal.get(x, y, c));
                     rows[6 + c].push(-ray[c] as f32);
                     p.target.push(v.rgb.get(x, y, c));
@@ -660,8 +656,8 @@ pub fn prep_dataset(
     Ok(summary)
 }
 
-/// A preprocessed, constant [`lgaa_losses::EnvLight`] from a recovered base cube.
-pub fn env_from_base(base: &Tensor, min_resolution: usize) -> Result<lgaa_losses::EnvLight> {
+/// A preprocessed, constant [`lgaa_shading::EnvLight`] from a recovered base cube.
+pub fn env_from_base(base: &Tensor, min_resolution: usize) -> Result<lgaa_shading::EnvLight> {
     let opts = EnvOptions {
         resolution: base.shape()[1],
         min_resolution,

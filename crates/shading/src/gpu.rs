@@ -23,8 +23,8 @@ use lgaa_tensor::{DType, Error, Result, Tensor};
 static CAS: Family = Family::new(
     "shading.wgsl+cas",
     concat!(
-        include_str!("../../../../shaders/gs2d_atomic_cas.wgsl"),
-        include_str!("../../../../shaders/shading.wgsl")
+        include_str!("../../../shaders/gs2d_atomic_cas.wgsl"),
+        include_str!("../../../shaders/shading.wgsl")
     ),
 );
 
@@ -32,8 +32,8 @@ static CAS: Family = Family::new(
 static FLOAT: Family = Family::new(
     "shading.wgsl+f32",
     concat!(
-        include_str!("../../../../shaders/gs2d_atomic_f32.wgsl"),
-        include_str!("../../../../shaders/shading.wgsl")
+        include_str!("../../../shaders/gs2d_atomic_f32.wgsl"),
+        include_str!("../../../shaders/shading.wgsl")
     ),
 );
 

@@ -168,7 +168,7 @@ impl BrdfLut {
     /// `$LGAA_HOME/weights/brdf_lut_256_vndf4096.safetensors` (default home `~/.cache/lgaa`); the
     /// name carries the method and sample count, so a change of either never reads a stale table.
     pub fn cache_path() -> std::path::PathBuf {
-        crate::weights::default_weights_dir()
+        lgaa_weights::default_weights_dir()
             .join(format!("brdf_lut_{LUT_SIZE}_vndf{LUT_SAMPLES}.safetensors"))
     }
 

@@ -2,8 +2,8 @@
 //! `tests/shading_parity.rs` pins to the PyTorch reference and finite differences: the fused cube
 //! sampler (values and the gradients of directions, level coordinate and every level's texels,
 //! with both texel-gradient scatters), the BRDF lookup, the elementwise maps (sRGB transfer, mip
-//! schedule), and the whole stage-2 loss with the gradient of every G-buffer input; plus the naga
-//! validation of both shader compositions (no GPU needed).
+//! schedule); plus the naga validation of both shader compositions (no GPU needed). The whole
+//! stage-2 loss on wgpu is `crates/losses/tests/deferred_shading_wgpu.rs`.
 //!
 //! Tolerances. Both sides read the same f32 inputs; the CPU computes in f64, the GPU in f32, so
 //! each value carries a few f32 roundings (relative 2^-24 ≈ 6e-8 each) of quantities of order one:
@@ -18,10 +18,9 @@
 #![cfg(feature = "wgpu")]
 
 use lgaa_autodiff::Var;
-use lgaa_losses::shading::gpu::{families, set_grad_scatter, uses_float_atomics, GradScatter};
-use lgaa_losses::shading::{
-    cube_sample, deferred_shading_loss, lut_lookup, mip_level, srgb_decode, srgb_encode, BrdfLut,
-    CubeMap, EnvLight, EnvOptions, Frame, GBuffer, LUT_SIZE,
+use lgaa_shading::gpu::{families, set_grad_scatter, uses_float_atomics, GradScatter};
+use lgaa_shading::{
+    cube_sample, lut_lookup, mip_level, srgb_decode, srgb_encode, BrdfLut, Frame, LUT_SIZE,
 };
 use lgaa_tensor::{DType, Device, Tensor};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -274,100 +273,6 @@ fn pointwise_maps_on_wgpu_match_the_cpu() {
             &format!("{name} derivative"),
             &cpu[1],
             &got[1],
-            &mut failures,
-        );
-    }
-    assert!(failures.is_empty(), "{}", failures.join("\n"));
-}
-
-/// The stage-2 loss as training calls it (alpha, occlusion and indirect images, a z-up world,
-/// sRGB output composited on a background) on a small environment: the loss and the gradient of
-/// every G-buffer input, and no device read before the loss is read.
-#[test]
-fn deferred_shading_loss_on_wgpu_matches_the_cpu() {
-    let (dev, _serial) = gpu();
-    let base = CubeMap {
-        size: 8,
-        channels: 3,
-        data: rand(40, 0.0, 3.0, &[6 * 8 * 8 * 3]).to_vec_f64().unwrap(),
-    };
-    let opts = EnvOptions {
-        resolution: 8,
-        min_resolution: 2,
-        ..Default::default()
-    };
-    let env = EnvLight::from_cube(&base, &opts).unwrap();
-    // A coarse but real table (the lookup is exercised above; here the values should be plausible).
-    let lut = Arc::new(BrdfLut::generate(16));
-    let (b, h, w) = (2, 5, 6);
-    let s3 = [b, 3, h, w];
-    let s1 = [b, 1, h, w];
-    let inputs = [
-        rand(41, 0.0, 1.0, &s3),  // albedo
-        rand(42, 0.0, 1.0, &s1),  // metallic
-        rand(43, 0.0, 1.0, &s1),  // roughness
-        rand(44, -1.0, 1.0, &s3), // normal
-        rand(45, -1.0, 1.0, &s3), // view_dir
-        rand(46, 0.05, 1.0, &s1), // alpha
-        rand(47, 0.0, 1.0, &s1),  // occlusion
-        rand(48, 0.0, 2.0, &s3),  // indirect
-    ];
-    let target = rand(49, 0.0, 1.0, &s3);
-    let bg = [0.2, 0.5, 0.9];
-    let run = |d: &Device| {
-        let env = env.to_device(d).unwrap();
-        let v: Vec<Var> = inputs
-            .iter()
-            .map(|t| Var::param(t.to_device(d).unwrap()))
-            .collect();
-        let g = GBuffer {
-            albedo: v[0].clone(),
-            metallic: v[1].clone(),
-            roughness: v[2].clone(),
-            normal: v[3].clone(),
-            view_dir: v[4].clone(),
-            alpha: Some(v[5].clone()),
-            occlusion: Some(v[6].clone()),
-            indirect: Some(v[7].clone()),
-        };
-        let tgt = Var::constant(target.to_device(d).unwrap());
-        let before = Device::readbacks();
-        let loss = deferred_shading_loss(&g, &env, &lut, bg, &tgt, None).unwrap();
-        let grads = loss.backward().unwrap();
-        if !d.is_cpu() {
-            assert_eq!(
-                Device::readbacks(),
-                before,
-                "the shading loss read from the device"
-            );
-            assert!(loss.value().device().same(d), "the loss left the device");
-        }
-        let mut out = vec![host(loss.value())];
-        out.extend(v.iter().map(|x| host(grads.get(x).unwrap())));
-        out
-    };
-    let (cpu, got) = (run(&Device::Cpu), run(&dev));
-    let mut failures = vec![];
-    let (lc, lg) = (cpu[0][0], got[0][0]);
-    println!("loss: cpu {lc}, wgpu {lg}");
-    if !((lc - lg).abs() <= 1e-5 * lc.abs()) {
-        failures.push(format!("loss: cpu {lc}, wgpu {lg}"));
-    }
-    let names = [
-        "albedo",
-        "metallic",
-        "roughness",
-        "normal",
-        "view_dir",
-        "alpha",
-        "occlusion",
-        "indirect",
-    ];
-    for (k, name) in names.iter().enumerate() {
-        check_grad(
-            &format!("grad {name}"),
-            &cpu[k + 1],
-            &got[k + 1],
             &mut failures,
         );
     }
