@@ -121,10 +121,10 @@ fn cases(suite: &str) -> Result<Vec<Case>, String> {
                 ))
             }));
             v.push(case("lpips_vgg_8x3x256".into(), 0.0, move || {
-                let dir = lgaa_losses::weights::default_weights_dir();
+                let dir = lgaa_weights::default_weights_dir();
                 let m = lgaa_losses::lpips::Lpips::load(
-                    dir.join(lgaa_losses::weights::Trunk::Vgg16.file_name()),
-                    lgaa_losses::weights::Trunk::Vgg16,
+                    dir.join(lgaa_losses::lpips::Trunk::Vgg16.file_name()),
+                    lgaa_losses::lpips::Trunk::Vgg16,
                 )?;
                 let xs = vec![
                     Var::param(Tensor::rand(
@@ -261,7 +261,7 @@ fn moved(x: &Var, device: &Device) -> lgaa_tensor::Result<Var> {
 pub fn main(args: &[String]) -> Result<(), String> {
     // Timings do not depend on the weights' values: a benchmark may run on randomly drawn ones
     // (the GPU benchmark draws them in a weights folder of its own).
-    lgaa_losses::weights::allow_random_weights();
+    lgaa_weights::allow_random_weights();
     let what = args.first().map(String::as_str).unwrap_or("");
     if what == "render" {
         return render::main(&args[1..]);

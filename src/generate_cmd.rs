@@ -303,7 +303,7 @@ pub fn load(checkpoint: &Path, config: Option<&Path>, text: bool) -> Result<Load
         VaeDecoder::new(&model_cfg.vae, &frozen.pp(lgaa_models::vae::LDM_PREFIX)).map_err(err)?;
     let text = if text {
         let tcfg = text_config(&cfg.model.config, model_cfg.prior.context_dim).map_err(err)?;
-        let weights = lgaa_losses::weights::default_weights_dir();
+        let weights = lgaa_weights::default_weights_dir();
         Some(ClipTextEncoder::build(&frozen, &tcfg, &weights).map_err(err)?)
     } else {
         None

@@ -66,11 +66,11 @@ fn weights(args: &[String]) -> Result<(), String> {
     let dir = match args.get(1).map(String::as_str) {
         Some("--dir") => std::path::PathBuf::from(args.get(2).ok_or("--dir needs a path")?),
         Some(other) => return Err(format!("unknown option `{other}`")),
-        None => lgaa_losses::weights::default_weights_dir(),
+        None => lgaa_weights::default_weights_dir(),
     };
     let mut progress = |m: &str| eprintln!("lgaa weights: {m}");
     if what == Some("lpips") {
-        lgaa_losses::weights::setup_lpips(&dir, &mut progress).map_err(|e| e.to_string())?;
+        lgaa_weights::lpips::setup_lpips(&dir, &mut progress).map_err(|e| e.to_string())?;
     } else {
         lgaa_clip::vocab::setup_clip_vocab(&dir, &mut progress).map_err(|e| e.to_string())?;
     }

@@ -13,10 +13,11 @@
 
 use lgaa_autodiff::Var;
 use lgaa_losses::lpips::Lpips;
+use lgaa_losses::lpips::Trunk;
 use lgaa_losses::ssim::ssim_map;
-use lgaa_losses::weights::{default_weights_dir, Trunk};
 use lgaa_losses::SsimVariant;
 use lgaa_tensor::{DType, Tensor};
+use lgaa_weights::default_weights_dir;
 use std::path::{Path, PathBuf};
 
 /// `[1, 3, H, W]` in [0, 1] (alpha composited onto white) plus the file's channel count.

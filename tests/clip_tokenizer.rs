@@ -13,7 +13,7 @@ use serde_json::Value;
 use std::io::Write;
 
 fn tokenizer() -> ClipTokenizer {
-    let dir = lgaa_losses::weights::default_weights_dir();
+    let dir = lgaa_weights::default_weights_dir();
     let p = vocab::find_vocab(&dir).unwrap_or_else(|| {
         panic!(
             "no {VOCAB_FILE}: run `cargo run --bin lgaa -- weights clip-vocab` (or install the \

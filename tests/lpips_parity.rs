@@ -8,8 +8,9 @@ mod common;
 use common::{compare, compare_norm, fixtures_dir};
 use lgaa_autodiff::{gradcheck, Var};
 use lgaa_losses::lpips::Lpips;
-use lgaa_losses::weights::{default_weights_dir, Trunk};
+use lgaa_losses::lpips::Trunk;
 use lgaa_tensor::{safetensors, DType, Device, Tensor};
+use lgaa_weights::default_weights_dir;
 
 fn load(trunk: Trunk) -> Lpips {
     let dir = std::env::var("LGAA_WEIGHTS")

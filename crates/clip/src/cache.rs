@@ -103,16 +103,7 @@ pub fn hash128(bytes: &[u8]) -> u128 {
 /// Where [`file_digest`] keeps the digests it computed: `$LGAA_HOME`, else
 /// `$XDG_CACHE_HOME/lgaa`, else `~/.cache/lgaa`, then `file-digests.json`.
 pub fn digest_cache_path() -> PathBuf {
-    let base = match std::env::var("LGAA_HOME") {
-        Ok(h) => PathBuf::from(h),
-        Err(_) => std::env::var("XDG_CACHE_HOME")
-            .map(PathBuf::from)
-            .unwrap_or_else(|_| {
-                PathBuf::from(std::env::var("HOME").unwrap_or_else(|_| ".".into())).join(".cache")
-            })
-            .join("lgaa"),
-    };
-    base.join("file-digests.json")
+    lgaa_weights::lgaa_home().join("file-digests.json")
 }
 
 /// The content digest of a weights file (`file-` + 32 hex digits of [`hash128`] over its bytes),

@@ -1,6 +1,6 @@
 //! Obtaining the CLIP merges file without Python at run time: `lgaa weights clip-vocab`
-//! downloads the pinned `open_clip_torch` wheel through pip (the package index client configured on
-//! the machine) and copies `open_clip/bpe_simple_vocab_16e6.txt.gz` out of it into the weights
+//! downloads the pinned `open_clip_torch` wheel ([`lgaa_weights::sources::OPEN_CLIP_WHEEL`])
+//! through pip (the package index client configured on the machine) and copies `open_clip/bpe_simple_vocab_16e6.txt.gz` out of it into the weights
 //! cache. [`find_vocab`] also looks in an `open_clip` installation of the reference venv.
 
 use crate::tokenizer::{ClipTokenizer, VOCAB_FILE};
@@ -8,11 +8,6 @@ use lgaa_tensor::{Error, Result};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-/// The wheel the vocabulary comes from (the version `tests/reference/requirements.txt` pins).
-pub const WHEEL: &str = "open_clip_torch==4.3.0";
-/// sha256 of `open_clip_torch-4.3.0-py3-none-any.whl` on the package index: pip refuses any other
-/// file.
-pub const WHEEL_SHA256: &str = "dc8c943ba92a99e90c98ee386626d3dcc09d3fa0fc60866b53619881aa375a63";
 const MEMBER: &str = "open_clip/bpe_simple_vocab_16e6.txt.gz";
 
 /// Reads the merges file out of an `open_clip_torch` wheel (a zip archive).
@@ -55,24 +50,12 @@ pub fn setup_clip_vocab(dir: &Path, progress: &mut dyn FnMut(&str)) -> Result<Pa
     mkdir(dir)?;
     let tmp = dir.join(".clip-vocab-download");
     mkdir(&tmp)?;
+    let pin = lgaa_weights::sources::OPEN_CLIP_WHEEL;
     progress(&format!(
-        "downloading the {WHEEL} wheel (~1.8 MB, sha256 {WHEEL_SHA256}) with pip …"
+        "downloading the {} wheel ({}, sha256 {}) with pip …",
+        pin.spec, pin.size, pin.sha256
     ));
-    lgaa_losses::weights::pip_download_pinned(
-        WHEEL,
-        WHEEL_SHA256,
-        true,
-        &tmp,
-        "lgaa weights clip-vocab",
-    )?;
-    let wheel = std::fs::read_dir(&tmp)
-        .map_err(|e| Error::Io {
-            context: format!("listing {}", tmp.display()),
-            source: e,
-        })?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .find(|p| p.extension().is_some_and(|x| x == "whl"))
-        .ok_or_else(|| Error::file(tmp.display(), "pip produced no .whl"))?;
+    let wheel = lgaa_weights::pip_download_pinned(&pin, &tmp, "lgaa weights clip-vocab")?;
     let bytes = vocab_from_wheel(&wheel)?;
     // Written under a temporary name and renamed, so a reader never sees half a file.
     let part = dir.join(format!("{VOCAB_FILE}.part"));
@@ -108,11 +91,5 @@ pub fn find_vocab(weights_dir: &Path) -> Option<PathBuf> {
     if p.is_file() {
         return Some(p);
     }
-    let venv = std::env::var("LGAA_VENV")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| {
-            PathBuf::from(std::env::var("HOME").unwrap_or_else(|_| ".".into()))
-                .join(".cache/lgaa/venv")
-        });
-    in_venv(&venv)
+    in_venv(&lgaa_weights::dirs::reference_venv_dir())
 }

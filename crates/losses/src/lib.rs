@@ -12,7 +12,6 @@ pub mod filter;
 pub mod lpips;
 pub mod pixel;
 pub mod ssim;
-pub mod weights;
 
 pub use deferred::deferred_shading_loss;
 pub use pixel::{bce, bce_with_logits, l1, mse, psnr};

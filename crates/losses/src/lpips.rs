@@ -6,9 +6,10 @@
 //! `(x − shift)/scale`, `f̂ = f / (sqrt(Σ_c f²) + 1e-10)` — the epsilon outside the square root, as the
 //! reference implementation: the gradient is undefined only where a whole feature column is zero.
 
-use crate::weights::Trunk;
 use lgaa_autodiff::{checkpoint_one, Var};
 use lgaa_tensor::{safetensors, Conv2dParams, DType, Device, Error, Pool2dParams, Result, Tensor};
+/// Which trunk, and its weights file (`lgaa weights lpips` writes both).
+pub use lgaa_weights::lpips::Trunk;
 use std::path::Path;
 
 const SHIFT: [f64; 3] = [-0.030, -0.088, -0.188];
@@ -152,7 +153,7 @@ impl Lpips {
             .enumerate()
             .map(|(i, &c)| get(&format!("lin{i}.model.1.weight"), &[1, c, 1, 1]))
             .collect::<Result<_>>()?;
-        crate::weights::check_provenance(path, &st.metadata)?;
+        lgaa_weights::check_provenance(path, &st.metadata)?;
         let v = |a: [f64; 3]| -> Result<Var> {
             Ok(Var::constant(Tensor::from_vec(
                 a.iter().map(|&x| x as f32).collect(),

@@ -4,8 +4,9 @@
 //! process-wide.
 
 use lgaa_losses::lpips::Lpips;
-use lgaa_losses::weights::{allow_random_weights, default_weights_dir, Trunk};
+use lgaa_losses::lpips::Trunk;
 use lgaa_tensor::safetensors;
+use lgaa_weights::{allow_random_weights, default_weights_dir};
 use std::collections::BTreeMap;
 
 #[test]

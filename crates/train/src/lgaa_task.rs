@@ -443,8 +443,8 @@ impl LgaaTask {
             ));
         }
         let lpips = if cfg.loss.lpips > 0.0 {
-            let dir = lgaa_losses::weights::default_weights_dir();
-            let t = lgaa_losses::weights::Trunk::Vgg16;
+            let dir = lgaa_weights::default_weights_dir();
+            let t = lgaa_losses::lpips::Trunk::Vgg16;
             // `model.recompute` also checkpoints LPIPS's trunk (its activations over 8 views at
             // 256² are the largest of the step's losses).
             Some(
@@ -1258,7 +1258,7 @@ fn caption_embeddings(
     log: &mut dyn FnMut(String),
 ) -> Result<HashMap<String, Tensor>> {
     let tcfg = lgaa_clip::text_config(&cfg.model.config, model_cfg.prior.context_dim)?;
-    let weights = lgaa_losses::weights::default_weights_dir();
+    let weights = lgaa_weights::default_weights_dir();
     let encoder = lgaa_clip::ClipTextEncoder::build(&store.root().frozen(), &tcfg, &weights)?;
     // The tower's weights as held: f32 keeps the identity of caches written before prior_dtype.
     let held = match store.frozen_dtype()? {
