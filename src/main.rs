@@ -6,6 +6,7 @@ mod generate_cmd;
 mod inspect_cmd;
 mod metrics_cmd;
 mod prep_shading_cmd;
+mod progress;
 mod render_cmd;
 mod synth_cmd;
 

@@ -1,13 +1,7 @@
 //! `lgaa render`: renders a `.ply` splat asset (3DGS layout with the PBR properties, see
-//! `lgaa_render::ply`) from G-Objaverse cameras or an orbit, and writes per view:
-//!
-//! - `NNN_colour.png` (RGB, composited over the background), `NNN_albedo.png` (RGB, over black),
-//!   `NNN_metallic.png`, `NNN_roughness.png`, `NNN_alpha.png` (8-bit grey);
-//! - `NNN_normal.png`: the world-space normal `n / |n|` of the rendered `Σ w·n`, shown as `(n + 1)/2`
-//!   (grey 0.5 where nothing is rendered);
-//! - `NNN_depth.exr`: RGBA float, the expected camera depth `Σ w·d / alpha` (0 where alpha is 0) in
-//!   R, G and B and the alpha in A (the `image` crate writes RGB(A) EXR only);
-//! - `NNN_normal.exr`: RGBA float, the unit world normal (0 where nothing is rendered) and the alpha.
+//! `lgaa_render::ply`) from G-Objaverse cameras or an orbit, and writes per view the colour,
+//! albedo, metallic, roughness, alpha and normal PNGs and the depth and normal EXRs of
+//! `lgaa_pipeline::output`.
 //!
 //! With `--env FILE.hdr|.exr`, also `NNN_shaded.png`: the rendered G-buffers relit by split-sum
 //! shading under that lat-long environment (`lgaa_shading`, z-up world): straight albedo
@@ -17,10 +11,10 @@
 //!
 //! Cameras are OpenCV (x right, y down, z forward) in a z-up world, as `lgaa_render::camera`.
 
+use crate::progress::Progress;
+use lgaa_pipeline::output::{to_u8, unit_normal, write_view};
 use lgaa_render::{render, Camera, SplatAsset, ViewImages};
-use std::io::{IsTerminal, Write};
-use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::path::PathBuf;
 
 pub const USAGE: &str = "usage: lgaa render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR
                    [--size PX] [--elevation DEG] [--radius R] [--fov DEG] [--background white|black|R,G,B]
@@ -212,13 +206,13 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
     };
     std::fs::create_dir_all(&args.out)
         .map_err(|e| format!("creating {}: {e}", args.out.display()))?;
-    let mut progress = Progress::new(cams.len());
+    let mut progress = Progress::new("render", "views", cams.len());
     let mut files = vec![];
     for (v, cam) in cams.iter().enumerate() {
         let img = render(&splats, std::slice::from_ref(cam))
             .pop()
             .ok_or("no image rendered")?;
-        files.extend(write_view(&args.out, v, cam, &img)?);
+        files.extend(write_view(&args.out, v, cam, &img).map_err(|e| e.to_string())?);
         if let Some(env) = &env {
             let p = args.out.join(format!("{v:03}_shaded.png"));
             let rgb = relight(&img, cam, env, args.background).map_err(|e| e.to_string())?;
@@ -307,148 +301,4 @@ pub fn relight(
     Ok((0..hw)
         .flat_map(|i| [0, 1, 2].map(|c| to_u8(rgb[c * hw + i])))
         .collect())
-}
-
-fn to_u8(v: f64) -> u8 {
-    (v.clamp(0.0, 1.0) * 255.0).round() as u8
-}
-
-/// Unit world normal at pixel `i` (zero where the rendered normal is zero).
-fn unit_normal(img: &ViewImages, i: usize) -> [f64; 3] {
-    let hw = img.width * img.height;
-    let n = [
-        img.normal_world[i],
-        img.normal_world[hw + i],
-        img.normal_world[2 * hw + i],
-    ];
-    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-    if len > 0.0 {
-        n.map(|x| x / len)
-    } else {
-        [0.0; 3]
-    }
-}
-
-/// Writes the images of view `v` (see the module docs) into `dir`; returns the files.
-pub(crate) fn write_view(
-    dir: &Path,
-    v: usize,
-    cam: &Camera,
-    img: &ViewImages,
-) -> Result<Vec<PathBuf>, String> {
-    let (w, h) = (cam.width as u32, cam.height as u32);
-    let hw = img.width * img.height;
-    let ch = |c: usize, i: usize| img.features[c * hw + i];
-    let path = |name: &str| dir.join(format!("{v:03}_{name}"));
-    let err = |p: &Path, e: image::ImageError| format!("writing {}: {e}", p.display());
-    let mut files = vec![];
-    let rgb = |f: &dyn Fn(usize) -> [f64; 3]| {
-        image::RgbImage::from_fn(w, h, |x, y| image::Rgb(f((y * w + x) as usize).map(to_u8)))
-    };
-    let grey = |f: &dyn Fn(usize) -> f64| {
-        image::GrayImage::from_fn(w, h, |x, y| image::Luma([to_u8(f((y * w + x) as usize))]))
-    };
-    let pngs: [(&str, image::DynamicImage); 6] = [
-        (
-            "colour.png",
-            rgb(&|i| [ch(0, i), ch(1, i), ch(2, i)]).into(),
-        ),
-        (
-            "albedo.png",
-            rgb(&|i| [ch(3, i), ch(4, i), ch(5, i)]).into(),
-        ),
-        ("metallic.png", grey(&|i| ch(6, i)).into()),
-        ("roughness.png", grey(&|i| ch(7, i)).into()),
-        ("alpha.png", grey(&|i| img.alpha[i]).into()),
-        (
-            "normal.png",
-            rgb(&|i| unit_normal(img, i).map(|n| 0.5 * (n + 1.0))).into(),
-        ),
-    ];
-    for (name, im) in pngs {
-        let p = path(name);
-        im.save(&p).map_err(|e| err(&p, e))?;
-        files.push(p);
-    }
-    let rgba32 = |f: &dyn Fn(usize) -> [f32; 4]| {
-        image::Rgba32FImage::from_fn(w, h, |x, y| image::Rgba(f((y * w + x) as usize)))
-    };
-    let exrs = [
-        (
-            "depth.exr",
-            rgba32(&|i| {
-                let d = img.depth[i] as f32;
-                [d, d, d, img.alpha[i] as f32]
-            }),
-        ),
-        (
-            "normal.exr",
-            rgba32(&|i| {
-                let n = unit_normal(img, i);
-                [n[0] as f32, n[1] as f32, n[2] as f32, img.alpha[i] as f32]
-            }),
-        ),
-    ];
-    for (name, im) in exrs {
-        let p = path(name);
-        im.save(&p).map_err(|e| err(&p, e))?;
-        files.push(p);
-    }
-    Ok(files)
-}
-
-/// A one-line progress bar on stderr (views done, rate, ETA), drawn for 4 views or more; redrawn in
-/// place on a terminal, one line per ~10 % otherwise (logs).
-struct Progress {
-    total: usize,
-    start: Instant,
-    tty: bool,
-    shown: bool,
-    last_decile: usize,
-}
-
-impl Progress {
-    fn new(total: usize) -> Progress {
-        Progress {
-            total,
-            start: Instant::now(),
-            tty: std::io::stderr().is_terminal(),
-            shown: total >= 4,
-            last_decile: 0,
-        }
-    }
-
-    fn tick(&mut self, done: usize) {
-        if !self.shown {
-            return;
-        }
-        let decile = 10 * done / self.total;
-        if !self.tty && decile == self.last_decile && done != self.total {
-            return;
-        }
-        self.last_decile = decile;
-        let secs = self.start.elapsed().as_secs_f64();
-        let rate = done as f64 / secs.max(1e-9);
-        let eta = (self.total - done) as f64 / rate.max(1e-9);
-        const WIDTH: usize = 30;
-        let filled = WIDTH * done / self.total;
-        let bar: String = "#".repeat(filled) + &".".repeat(WIDTH - filled);
-        let line = format!(
-            "render [{bar}] {done}/{} views  {rate:.2} views/s  ETA {eta:.0}s",
-            self.total
-        );
-        let mut e = std::io::stderr();
-        let _ = if self.tty {
-            write!(e, "\r{line}")
-        } else {
-            writeln!(e, "{line}")
-        };
-        let _ = e.flush();
-    }
-
-    fn finish(&self) {
-        if self.shown && self.tty {
-            eprintln!();
-        }
-    }
 }

@@ -1,6 +1,9 @@
 //! `lgaa-models`: the networks of LGAA, written with PyTorch's module names so checkpoints load by
 //! walking a prefix path ([`params::VarBuilder`]).
 //!
+//! - [`build`]: the model of a run from its `[model]` config section, a checkpoint's parameters
+//!   installed into it;
+//! - [`run_checkpoint`]: `lgaa-train`'s checkpoint directories, read-only;
 //! - [`params`]: the parameter store (load/save, frozen vs trainable, random init, shape-only meta
 //!   mode, one error for every mismatch);
 //! - [`checkpoint`]: PyTorch zip checkpoints read without Python (restricted unpickler);
@@ -16,6 +19,7 @@
 //! - [`wrapper`]: the LGAA Wrapper (zero-initialised 1×1 convs around the frozen decoder blocks);
 //! - [`lgaa`]: the LGAA model: priors → Wrapper → Switcher → GaussianDecoder → 2DGS splats.
 
+pub mod build;
 pub mod checkpoint;
 pub mod ddim;
 pub mod generate;
@@ -24,11 +28,13 @@ pub mod layers;
 pub mod lgaa;
 pub mod names;
 pub mod params;
+pub mod run_checkpoint;
 pub mod schedule;
 pub mod unet;
 pub mod vae;
 pub mod wrapper;
 
+pub use build::ModelSection;
 pub use ddim::{cfg_combine, guided, Ddim, DdimConfig, Prediction, TimestepSpacing};
 pub use generate::{GenerateConfig, Generated, TextEncoder};
 pub use lgaa::{

@@ -4,47 +4,24 @@
 //! the previous set or the new one, never half a checkpoint. Every checkpoint records the id of the
 //! run that wrote it, and pruning (the last `keep` are kept) only ever removes the current run's.
 //!
-//! A checkpoint is checked when it loads: its optimizer moments must belong to its parameters (same
-//! names, shapes and dtypes) and its optimizer step must be its training step, so a mixed or
-//! half-copied directory is refused (or skipped by [`CheckpointStore::latest`]) with the file and
-//! tensor named.
+//! A checkpoint is checked when it loads (`lgaa_models::run_checkpoint`, the read-only side that
+//! `lgaa generate` uses too): its optimizer moments must belong to its parameters (same names,
+//! shapes and dtypes) and its optimizer step must be its training step, so a mixed or half-copied
+//! directory is refused (or skipped by [`CheckpointStore::latest`]) with the file and tensor named.
 
 use crate::optim::AdamW;
 use lgaa_tensor::{safetensors, Error, Result, Tensor};
-use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// Everything besides tensors that a resumed run needs to continue bit-identically.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TrainState {
-    pub step: u64,
-    pub epoch: u64,
-    /// Position inside the epoch's sample order.
-    pub cursor: u64,
-    pub seed: u64,
-    /// The id of the run that wrote it (a fresh run draws one; a resumed run keeps it). Empty in
-    /// checkpoints written before runs had ids.
-    #[serde(default)]
-    pub run_id: String,
-    /// The run's config as TOML text.
-    pub config: String,
-    /// Free-form extras (stage, best validation score, …).
-    #[serde(default)]
-    pub extra: serde_json::Value,
-}
+use lgaa_models::run_checkpoint::StoredCheckpoint;
+pub use lgaa_models::run_checkpoint::{run_id_of, TrainState};
 
 pub struct Checkpoint {
     pub dir: PathBuf,
     pub params: BTreeMap<String, Tensor>,
     pub optim: AdamW,
     pub state: TrainState,
-}
-
-/// An owned copy in the tensor's own dtype: loaded tensors are memory-mapped, and a checkpoint
-/// directory may be pruned while the run goes on.
-fn owned(t: &Tensor) -> Result<Tensor> {
-    lgaa_tensor::with_dtype!(t.dtype(), T => Tensor::from_vec(t.to_vec::<T>()?, t.shape()))
 }
 
 pub struct CheckpointStore {
@@ -60,14 +37,6 @@ pub fn new_run_id() -> String {
         .map(|d| d.as_nanos())
         .unwrap_or(0);
     format!("{:x}-{:x}", nanos as u64, std::process::id())
-}
-
-/// The run id recorded in a checkpoint directory, without loading its tensors (`None` when its
-/// `state.json` is missing or unreadable).
-pub fn run_id_of(dir: &Path) -> Option<String> {
-    let text = std::fs::read(dir.join("state.json")).ok()?;
-    let state: TrainState = serde_json::from_slice(&text).ok()?;
-    Some(state.run_id)
 }
 
 impl Checkpoint {
@@ -112,56 +81,6 @@ impl Checkpoint {
                     format!("optimizer moment `{kind}.{n}` belongs to no parameter of this model"),
                 ));
             }
-        }
-        Ok(())
-    }
-
-    /// Internal consistency: moments match the stored parameters and the optimizer step is the
-    /// training step.
-    fn check_consistent(&self) -> Result<()> {
-        let ofile = self.dir.join("optim.safetensors");
-        for (kind, moments) in [("m", &self.optim.m), ("v", &self.optim.v)] {
-            for (n, t) in moments {
-                let Some(p) = self.params.get(n) else {
-                    return Err(Error::file(
-                        ofile.display(),
-                        format!("optimizer moment `{kind}.{n}` has no parameter `{n}` in params.safetensors"),
-                    ));
-                };
-                if p.shape() != t.shape() || p.dtype() != t.dtype() {
-                    return Err(Error::file(
-                        ofile.display(),
-                        format!(
-                            "optimizer moment `{kind}.{n}` is {:?} {}, its parameter {:?} {}",
-                            t.shape(),
-                            t.dtype(),
-                            p.shape(),
-                            p.dtype()
-                        ),
-                    ));
-                }
-            }
-        }
-        if let Some(n) = self.optim.m.keys().find(|n| !self.optim.v.contains_key(*n)) {
-            return Err(Error::file(
-                ofile.display(),
-                format!("optimizer moment `m.{n}` has no `v.{n}`"),
-            ));
-        }
-        if self.optim.m.len() != self.optim.v.len() {
-            return Err(Error::file(
-                ofile.display(),
-                "the first and second moments name different parameters",
-            ));
-        }
-        if self.optim.step != self.state.step {
-            return Err(Error::file(
-                ofile.display(),
-                format!(
-                    "optimizer step {} but state.json says training step {}",
-                    self.optim.step, self.state.step
-                ),
-            ));
         }
         Ok(())
     }
@@ -244,22 +163,7 @@ impl CheckpointStore {
 
     /// Completed checkpoint directories, oldest first.
     pub fn list(&self) -> Result<Vec<(u64, PathBuf)>> {
-        let Ok(rd) = std::fs::read_dir(&self.root) else {
-            return Ok(vec![]);
-        };
-        let mut out = vec![];
-        for e in rd.flatten() {
-            let name = e.file_name().to_string_lossy().to_string();
-            if let Some(n) = name
-                .strip_prefix("step-")
-                .filter(|n| !n.contains('.'))
-                .and_then(|n| n.parse::<u64>().ok())
-            {
-                out.push((n, e.path()));
-            }
-        }
-        out.sort();
-        Ok(out)
+        Ok(lgaa_models::run_checkpoint::list(&self.root))
     }
 
     /// Removes the oldest checkpoints of run `run_id` beyond the newest `keep`; checkpoints of
@@ -279,52 +183,25 @@ impl CheckpointStore {
         Ok(())
     }
 
+    /// Reads and checks a checkpoint directory ([`StoredCheckpoint::read`]) and rebuilds its
+    /// optimizer.
     pub fn load(dir: &Path) -> Result<Checkpoint> {
-        let st = safetensors::load(dir.join("params.safetensors"))?;
-        let ot = safetensors::load(dir.join("optim.safetensors"))?;
-        let sp = dir.join("state.json");
-        let text = std::fs::read(&sp).map_err(io(format!("reading {}", sp.display())))?;
-        let state: TrainState = serde_json::from_slice(&text)
-            .map_err(|e| Error::file(sp.display(), format!("invalid state: {e}")))?;
-        let num = |k: &str| -> Result<f64> {
-            ot.metadata
-                .get(k)
-                .and_then(|v| v.parse().ok())
-                .ok_or_else(|| {
-                    Error::file(
-                        dir.join("optim.safetensors").display(),
-                        format!("missing `{k}` metadata"),
-                    )
-                })
-        };
+        let ck = StoredCheckpoint::read(dir)?;
         let mut optim = AdamW::new(crate::optim::AdamWConfig {
-            beta1: num("beta1")?,
-            beta2: num("beta2")?,
-            eps: num("eps")?,
-            weight_decay: num("weight_decay")?,
+            beta1: ck.optim_number("beta1")?,
+            beta2: ck.optim_number("beta2")?,
+            eps: ck.optim_number("eps")?,
+            weight_decay: ck.optim_number("weight_decay")?,
         });
-        optim.step = num("step")? as u64;
-        for (k, v) in ot.tensors {
-            let v = owned(&v)?;
-            if let Some(n) = k.strip_prefix("m.") {
-                optim.m.insert(n.to_string(), v);
-            } else if let Some(n) = k.strip_prefix("v.") {
-                optim.v.insert(n.to_string(), v);
-            }
-        }
-        let params = st
-            .tensors
-            .into_iter()
-            .map(|(k, v)| Ok((k, owned(&v)?)))
-            .collect::<Result<_>>()?;
-        let ck = Checkpoint {
-            dir: dir.to_path_buf(),
-            params,
+        optim.step = ck.optim_number("step")? as u64;
+        optim.m = ck.m;
+        optim.v = ck.v;
+        Ok(Checkpoint {
+            dir: ck.dir,
+            params: ck.params,
             optim,
-            state,
-        };
-        ck.check_consistent()?;
-        Ok(ck)
+            state: ck.state,
+        })
     }
 
     /// The newest checkpoint that loads and is consistent; corrupt or inconsistent ones are

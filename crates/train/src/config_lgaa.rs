@@ -75,44 +75,9 @@ fn one() -> usize {
     1
 }
 
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ModelSection {
-    /// `tiny` or `paper`.
-    pub config: String,
-    /// Pretrained prior/VAE weights (ldm `.ckpt`/`.pt` or safetensors); empty = random priors.
-    pub prior_checkpoint: String,
-    /// The appearance prior's own weights (IDArb's `unet/diffusion_pytorch_model.safetensors` in
-    /// diffusers naming, or an ldm-named UNet file), loaded over `prior_checkpoint` at
-    /// `appearance_prior.model.diffusion_model.*`; empty = the appearance prior comes from
-    /// `prior_checkpoint` (or is random with random priors).
-    pub appearance_checkpoint: String,
-    /// Storage of the frozen priors' weight matrices and kernels: `f32`, or `bf16` / `f16` (half the
-    /// memory; every op widens them and computes in f32). Trainable parameters are always f32.
-    pub prior_dtype: String,
-    /// The geometry (RGB) prior: `mvdream` (text-conditioned) or `imagedream` (image-conditioned;
-    /// each sample's first input view is the reference image).
-    pub geometry_prior: String,
-    /// The appearance (PBR) prior: `idarb` (the paper's) or `mvdream` (an MVDream-shaped UNet with
-    /// its own weights).
-    pub appearance_kind: String,
-    /// The appearance-prior branch on (`false`: the "w/o appearance prior" ablation).
-    pub appearance_prior: bool,
-    pub switcher: bool,
-    /// Gradient checkpointing of the wrapped blocks.
-    pub recompute: bool,
-    /// The priors' text context: `none` (zeros) or `clip` (each caption through the CLIP text tower
-    /// stored with the priors, computed once and cached next to the dataset index; needs
-    /// `lgaa weights clip-vocab`).
-    pub text_encoder: String,
-    /// ImageDream's image features of the reference view: `clip` (the CLIP image tower stored with
-    /// the priors at `cond_stage_model.model.visual.*`; for random priors random from the run seed,
-    /// like the text tower) or `none` (zero features). Unused by an MVDream geometry prior.
-    pub image_encoder: String,
-    /// Start a fresh run from the trainable parameters of this checkpoint directory (e.g. stage 1's
-    /// last `runs/…/checkpoints/step-…`); empty = the initialisation (zero convs). Ignored on resume.
-    pub init_checkpoint: String,
-}
+/// The `[model]` section lives with the model building (`lgaa_models::build`), which `lgaa
+/// generate` uses without the training crate.
+pub use lgaa_models::build::{ModelSection, RANDOM_PRIORS};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -154,20 +119,6 @@ pub struct OptimSection {
     pub clip_norm: f64,
     pub grad_accum: u64,
 }
-
-impl ModelSection {
-    /// The prior weights file, or `None` for random priors (`prior_checkpoint` empty or
-    /// `"random"`; [`validate`] allows the empty form only for the tiny config).
-    pub fn prior_file(&self) -> Option<&std::path::Path> {
-        match self.prior_checkpoint.as_str() {
-            "" | RANDOM_PRIORS => None,
-            p => Some(std::path::Path::new(p)),
-        }
-    }
-}
-
-/// `model.prior_checkpoint` spelling out that the priors are random on purpose.
-pub const RANDOM_PRIORS: &str = "random";
 
 /// Checks the values that serde cannot (ranges, relations between keys) before anything is built;
 /// errors name the key, its value and what is allowed. Nothing is clamped silently.

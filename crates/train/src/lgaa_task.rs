@@ -32,13 +32,9 @@ use lgaa_autodiff::Var;
 use lgaa_data::{Buffer, Dataset, Sample};
 use lgaa_losses::lpips::Lpips;
 use lgaa_losses::{bce, mse, ssim_loss, SsimVariant};
-use lgaa_models::lgaa::{
-    Scale, APPEARANCE_PRIOR_PREFIX, GEOMETRY_PRIOR_PREFIX, IDARB_DOMAIN_PROMPTS,
-};
-use lgaa_models::unet::idarb_pose;
+use lgaa_models::lgaa::IDARB_DOMAIN_PROMPTS;
 use lgaa_models::{
     AppearancePrior, Conditioning, GeometryPrior, LgaaConfig, LgaaModel, ParamStore, Splats,
-    UNetConfig, Unused,
 };
 use lgaa_render::{render_splats_batch, Camera};
 use lgaa_tensor::{rng, DType, Device, Error, Result, Tensor};
@@ -114,61 +110,19 @@ pub struct LgaaTask {
     resumed_skips: Option<(u64, usize)>,
 }
 
-/// The priors' camera input: OpenGL-axes camera-to-world with unit-length translation, row-major.
-pub fn prior_camera(cam: &Camera) -> [f32; 16] {
-    let m = cam.camera_to_world();
-    let flip = glam::DMat4::from_diagonal(glam::DVec4::new(1.0, -1.0, -1.0, 1.0));
-    let mut gl = m * flip;
-    let t = gl.w_axis.truncate();
-    let n = t.length();
-    if n > 0.0 {
-        gl.w_axis = (t / n).extend(1.0);
-    }
-    let cols = gl.to_cols_array();
-    let mut out = [0f32; 16];
-    for r in 0..4 {
-        for c in 0..4 {
-            out[r * 4 + c] = cols[c * 4 + r] as f32;
-        }
-    }
-    out
-}
+/// The priors' camera encoding and IDArb's poses, shared with generation.
+pub use lgaa_pipeline::cameras::{idarb_poses, prior_camera};
+/// ImageDream's image condition, shared with generation.
+pub use lgaa_pipeline::conditioning::reference_features;
 
-/// The model configuration of a run: `model.config` (`tiny` or `paper`) with its priors
-/// (`model.geometry_prior`, `model.appearance_kind`), the run's resolution and ablation switches.
-/// Unknown names (also of `model.image_encoder`) are errors naming the key.
+/// The model configuration of a run ([`lgaa_models::ModelSection::lgaa_config`] at `data.resolution`).
 pub fn model_config(cfg: &TrainConfig) -> Result<LgaaConfig> {
-    let scale = match cfg.model.config.as_str() {
-        "tiny" => Scale::Tiny,
-        "paper" => Scale::Paper,
-        other => {
-            return Err(Error::arg(
-                "config",
-                format!("model.config = `{other}`: expected `tiny` or `paper`"),
-            ))
-        }
-    };
-    let geometry = GeometryPrior::parse("model.geometry_prior", &cfg.model.geometry_prior)?;
-    let appearance = AppearancePrior::parse("model.appearance_kind", &cfg.model.appearance_kind)?;
-    image_encoder_on(cfg)?;
-    let mut model_cfg = LgaaConfig::new(scale, geometry, appearance);
-    model_cfg.image_size = cfg.data.resolution;
-    model_cfg.appearance_prior = cfg.model.appearance_prior;
-    model_cfg.switcher = cfg.model.switcher;
-    model_cfg.recompute = cfg.model.recompute;
-    Ok(model_cfg)
+    cfg.model.lgaa_config(cfg.data.resolution)
 }
 
 /// `model.image_encoder`: `clip` (true) or `none` (false).
 pub fn image_encoder_on(cfg: &TrainConfig) -> Result<bool> {
-    match cfg.model.image_encoder.as_str() {
-        "clip" => Ok(true),
-        "none" => Ok(false),
-        other => Err(Error::arg(
-            "config",
-            format!("model.image_encoder = `{other}`: expected `none` or `clip`"),
-        )),
-    }
+    cfg.model.image_encoder_on()
 }
 
 /// The device of `run.device`: `cpu`, or `wgpu` (the default adapter; `LGAA_ADAPTER` picks one).
@@ -189,61 +143,13 @@ pub fn train_device(cfg: &TrainConfig) -> Result<Device> {
     }
 }
 
-/// ImageDream's image tower of a run (`model.image_encoder = clip` and an ImageDream geometry
-/// prior), sized by `lgaa_clip::vision_config`, from the priors' frozen store.
+/// ImageDream's image tower of a run (`lgaa_pipeline::conditioning::image_encoder`).
 pub fn image_encoder(
     cfg: &TrainConfig,
     model_cfg: &LgaaConfig,
     store: &ParamStore,
 ) -> Result<Option<lgaa_clip::ClipImageEncoder>> {
-    let resampler = model_cfg
-        .prior
-        .image_prompt
-        .as_ref()
-        .and_then(|ip| ip.resampler.as_ref());
-    match (resampler, image_encoder_on(cfg)?) {
-        (Some(r), true) => {
-            let vcfg = lgaa_clip::vision_config(&cfg.model.config, r.embedding_dim)?;
-            Ok(Some(lgaa_clip::ClipImageEncoder::build(
-                &store.root().frozen(),
-                &vcfg,
-            )?))
-        }
-        _ => Ok(None),
-    }
-}
-
-/// ImageDream's image features of reference images `[N, 3, H, W]` in [0, 1]: through the CLIP
-/// image tower, or one zero token per image without one (`model.image_encoder = none`).
-pub fn reference_features(
-    encoder: Option<&lgaa_clip::ClipImageEncoder>,
-    model_cfg: &LgaaConfig,
-    images: &Tensor,
-) -> Result<Tensor> {
-    match encoder {
-        Some(e) => e.encode_unit(images),
-        None => {
-            let e = model_cfg
-                .prior
-                .image_prompt
-                .as_ref()
-                .and_then(|ip| ip.resampler.as_ref())
-                .map_or(0, |r| r.embedding_dim);
-            Tensor::zeros(&[images.shape()[0], 1, e], DType::F32, images.device())
-        }
-    }
-}
-
-/// IDArb's CaPE poses `[1, V, 4]` of cameras (their real centres, z-up world).
-pub fn idarb_poses(cams: &[Camera]) -> Result<Tensor> {
-    let p: Vec<f32> = cams
-        .iter()
-        .flat_map(|c| {
-            let o = c.centre();
-            idarb_pose([o.x, o.y, o.z]).map(|x| x as f32)
-        })
-        .collect();
-    Tensor::from_vec(p, &[1, cams.len(), 4])
+    lgaa_pipeline::conditioning::image_encoder(&cfg.model, model_cfg, store)
 }
 
 /// Moves every parameter of `store` (frozen and trainable, keeping identities) to `device`, and
@@ -258,157 +164,21 @@ pub fn move_store(store: ParamStore, device: &Device) -> Result<ParamStore> {
 
 /// `model.prior_dtype`: the storage type of the frozen priors' weights.
 pub fn prior_dtype(cfg: &TrainConfig) -> Result<DType> {
-    match cfg.model.prior_dtype.as_str() {
-        "f32" => Ok(DType::F32),
-        "bf16" => Ok(DType::BF16),
-        "f16" => Ok(DType::F16),
-        other => Err(Error::arg(
-            "config",
-            format!("model.prior_dtype = `{other}`: expected `f32`, `bf16` or `f16`"),
-        )),
-    }
+    cfg.model.prior_dtype()
 }
 
-/// The parameter store of a run's frozen weights: random from `run.seed` without
-/// `model.prior_checkpoint`, else that file (new layers initialised from `run.seed`), with
-/// `model.appearance_checkpoint` over it; frozen weights held in `model.prior_dtype`. The same
-/// names and seed give the same values, so `lgaa generate` rebuilds a run's random priors exactly.
-/// [`check_prior_store`] reports what did not load once every model is built.
+/// The parameter store of a run's frozen weights ([`lgaa_models::ModelSection::prior_store`] from `run.seed`).
 pub fn prior_store(cfg: &TrainConfig, log: &mut dyn FnMut(String)) -> Result<ParamStore> {
-    let dtype = prior_dtype(cfg)?;
-    let appearance = &cfg.model.appearance_checkpoint;
-    let store = match cfg.model.prior_file() {
-        None => {
-            if !appearance.is_empty() {
-                return Err(Error::arg(
-                    "config",
-                    format!("model.appearance_checkpoint = `{appearance}` needs model.prior_checkpoint (the geometry prior and VAE weights) too"),
-                ));
-            }
-            log(format!(
-                "priors: random from seed {} (no model.prior_checkpoint given)",
-                cfg.run.seed
-            ));
-            ParamStore::random(cfg.run.seed)
-        }
-        Some(prior) if appearance.is_empty() => {
-            ParamStore::load(prior)?.with_init_seed(cfg.run.seed)?
-        }
-        Some(prior) => {
-            // Every appearance-prior weight comes from its own file: none falls back to the
-            // prior checkpoint's copy.
-            let mut t = lgaa_models::params::load_tensors(prior)?;
-            let before = t.len();
-            let own = format!("{APPEARANCE_PRIOR_PREFIX}.");
-            t.retain(|k, _| !k.starts_with(&own));
-            let model_cfg = model_config(cfg)?;
-            let a = appearance_tensors(Path::new(appearance), &model_cfg.appearance)?;
-            log(format!(
-                "appearance prior: {} tensors from {appearance} (in place of {} in {})",
-                a.len(),
-                before - t.len(),
-                prior.display()
-            ));
-            ParamStore::from_tensors(t, prior.display().to_string())
-                .with_init_seed(cfg.run.seed)?
-                .overlay(a, appearance.clone())?
-        }
-    };
-    if dtype != DType::F32 {
-        log(format!("frozen prior weights held in {dtype}"));
-    }
-    store.with_frozen_dtype(dtype)
+    cfg.model
+        .prior_store(cfg.run.seed, cfg.data.resolution, log)
 }
 
-/// The tensors of an appearance-prior UNet file under the store's appearance-prior names: a
-/// diffusers `UNet2DConditionModel` state dict (IDArb's `unet/…safetensors`) is renamed to ldm
-/// names; an ldm-named file keeps its `model.diffusion_model.*` keys (or all keys of a bare UNet).
-pub fn appearance_tensors(path: &Path, ucfg: &UNetConfig) -> Result<BTreeMap<String, Tensor>> {
-    let t = lgaa_models::params::load_tensors(path)?;
-    let ldm_prefix = format!("{GEOMETRY_PRIOR_PREFIX}.");
-    let unet = if t.keys().any(|k| k.starts_with(&ldm_prefix)) {
-        lgaa_models::params::strip_prefix(&t, GEOMETRY_PRIOR_PREFIX)
-    } else if t
-        .keys()
-        .any(|k| k.starts_with("down_blocks.") || k.starts_with("mid_block."))
-    {
-        lgaa_models::names::unet_from_diffusers(t, ucfg)
-    } else {
-        t
-    };
-    if unet.is_empty() {
-        return Err(Error::file(
-            path.display(),
-            "model.appearance_checkpoint holds no UNet tensors",
-        ));
-    }
-    Ok(lgaa_models::params::add_prefix(
-        unet,
-        APPEARANCE_PRIOR_PREFIX,
-    ))
-}
-
-/// After every model of a run is built from `store`: missing or mis-shaped prior weights are one
-/// error naming the file and keys. Keys no model used are fine in `model.prior_checkpoint` (EMA
-/// copies, schedule buffers, towers a run does not use) but not under the appearance prior when
-/// `model.appearance_checkpoint` loads it (a file of another architecture).
+/// After every model of a run is built from `store` ([`lgaa_models::ModelSection::check_prior_store`]).
 pub fn check_prior_store(cfg: &TrainConfig, store: &ParamStore) -> Result<()> {
-    let unused = if cfg.model.appearance_checkpoint.is_empty() {
-        Unused::Allow
-    } else {
-        Unused::AllowExcept(vec![format!("{APPEARANCE_PRIOR_PREFIX}.")])
-    };
-    store.finish(&unused)
+    cfg.model.check_prior_store(store)
 }
 
-/// Installs the trainable parameters `params` (of checkpoint `dir`, named in errors as `what`)
-/// into `store` and returns the model rebuilt from it. Every missing or mis-shaped parameter is
-/// reported in one error; with `strict`, so are `lgaa.*` parameters the model does not have (a
-/// checkpoint of another configuration).
-pub fn install_params(
-    model: &LgaaModel,
-    store: &ParamStore,
-    params: &BTreeMap<String, Tensor>,
-    dir: &Path,
-    what: &str,
-    strict: bool,
-) -> Result<LgaaModel> {
-    let trainable = model.trainable();
-    let mut problems = vec![];
-    for (name, v) in &trainable {
-        match params.get(name) {
-            None => problems.push(format!("missing `{name}`")),
-            Some(t) if t.shape() != v.shape() => problems.push(format!(
-                "`{name}` is {:?}, the model needs {:?}",
-                t.shape(),
-                v.shape()
-            )),
-            Some(t) => store.set_value(name, t.to_dtype(v.value().dtype())?)?,
-        }
-    }
-    if strict {
-        let prefix = format!("{}.", lgaa_models::lgaa::ADAPTER_PREFIX);
-        for name in params.keys() {
-            if name.starts_with(&prefix) && !trainable.iter().any(|(n, _)| n == name) {
-                problems.push(format!("unexpected `{name}`"));
-            }
-        }
-    }
-    if !problems.is_empty() {
-        const SHOWN: usize = 8;
-        let more = problems.len().saturating_sub(SHOWN);
-        problems.truncate(SHOWN);
-        if more > 0 {
-            problems.push(format!("… and {more} more"));
-        }
-        return Err(Error::file(
-            dir.display(),
-            format!("{what} does not fit this model: {}", problems.join("; ")),
-        ));
-    }
-    // Models hold clones of the store's parameters: rebuild to see the new values.
-    LgaaModel::new(&model.config, store)
-}
+pub use lgaa_models::build::{appearance_tensors, install_params};
 
 impl LgaaTask {
     pub fn new(

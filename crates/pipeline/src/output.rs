@@ -1,0 +1,148 @@
+//! Writing a generated or rendered asset. Per rendered view `NNN` (`lgaa render` and `lgaa
+//! generate`'s turntable):
+//!
+//! - `NNN_colour.png` (RGB, composited over the background), `NNN_albedo.png` (RGB, over black),
+//!   `NNN_metallic.png`, `NNN_roughness.png`, `NNN_alpha.png` (8-bit grey);
+//! - `NNN_normal.png`: the world-space normal `n / |n|` of the rendered `Σ w·n`, shown as `(n + 1)/2`
+//!   (grey 0.5 where nothing is rendered);
+//! - `NNN_depth.exr`: RGBA float, the expected camera depth `Σ w·d / alpha` (0 where alpha is 0) in
+//!   R, G and B and the alpha in A (the `image` crate writes RGB(A) EXR only);
+//! - `NNN_normal.exr`: RGBA float, the unit world normal (0 where nothing is rendered) and the alpha.
+//!
+//! Generated splats are written as 3DGS-compatible `.ply` with the PBR properties
+//! (`lgaa_render::SplatAsset`), the decoded multi-view images as 8-bit RGB PNGs.
+
+use lgaa_render::{Camera, ViewImages};
+use lgaa_tensor::{Error, Result};
+use std::path::{Path, PathBuf};
+
+/// `[0, 1]` → 8 bits (clamped, rounded).
+pub fn to_u8(v: f64) -> u8 {
+    (v.clamp(0.0, 1.0) * 255.0).round() as u8
+}
+
+/// Unit world normal at pixel `i` (zero where the rendered normal is zero).
+pub fn unit_normal(img: &ViewImages, i: usize) -> [f64; 3] {
+    let hw = img.width * img.height;
+    let n = [
+        img.normal_world[i],
+        img.normal_world[hw + i],
+        img.normal_world[2 * hw + i],
+    ];
+    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+    if len > 0.0 {
+        n.map(|x| x / len)
+    } else {
+        [0.0; 3]
+    }
+}
+
+/// Writes the images of view `v` (see the module docs) into `dir`; returns the files.
+pub fn write_view(dir: &Path, v: usize, cam: &Camera, img: &ViewImages) -> Result<Vec<PathBuf>> {
+    let (w, h) = (cam.width as u32, cam.height as u32);
+    let hw = img.width * img.height;
+    let ch = |c: usize, i: usize| img.features[c * hw + i];
+    let path = |name: &str| dir.join(format!("{v:03}_{name}"));
+    let err =
+        |p: &Path, e: image::ImageError| Error::file(p.display(), format!("cannot write: {e}"));
+    let mut files = vec![];
+    let rgb = |f: &dyn Fn(usize) -> [f64; 3]| {
+        image::RgbImage::from_fn(w, h, |x, y| image::Rgb(f((y * w + x) as usize).map(to_u8)))
+    };
+    let grey = |f: &dyn Fn(usize) -> f64| {
+        image::GrayImage::from_fn(w, h, |x, y| image::Luma([to_u8(f((y * w + x) as usize))]))
+    };
+    let pngs: [(&str, image::DynamicImage); 6] = [
+        (
+            "colour.png",
+            rgb(&|i| [ch(0, i), ch(1, i), ch(2, i)]).into(),
+        ),
+        (
+            "albedo.png",
+            rgb(&|i| [ch(3, i), ch(4, i), ch(5, i)]).into(),
+        ),
+        ("metallic.png", grey(&|i| ch(6, i)).into()),
+        ("roughness.png", grey(&|i| ch(7, i)).into()),
+        ("alpha.png", grey(&|i| img.alpha[i]).into()),
+        (
+            "normal.png",
+            rgb(&|i| unit_normal(img, i).map(|n| 0.5 * (n + 1.0))).into(),
+        ),
+    ];
+    for (name, im) in pngs {
+        let p = path(name);
+        im.save(&p).map_err(|e| err(&p, e))?;
+        files.push(p);
+    }
+    let rgba32 = |f: &dyn Fn(usize) -> [f32; 4]| {
+        image::Rgba32FImage::from_fn(w, h, |x, y| image::Rgba(f((y * w + x) as usize)))
+    };
+    let exrs = [
+        (
+            "depth.exr",
+            rgba32(&|i| {
+                let d = img.depth[i] as f32;
+                [d, d, d, img.alpha[i] as f32]
+            }),
+        ),
+        (
+            "normal.exr",
+            rgba32(&|i| {
+                let n = unit_normal(img, i);
+                [n[0] as f32, n[1] as f32, n[2] as f32, img.alpha[i] as f32]
+            }),
+        ),
+    ];
+    for (name, im) in exrs {
+        let p = path(name);
+        im.save(&p).map_err(|e| err(&p, e))?;
+        files.push(p);
+    }
+    Ok(files)
+}
+
+/// A `[3, H, W]` image in [0, 1] (clamped) as an 8-bit RGB PNG.
+pub fn save_rgb(path: &Path, data: &[f32], w: usize, h: usize) -> Result<()> {
+    let hw = w * h;
+    let img = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+        let i = y as usize * w + x as usize;
+        image::Rgb([0, 1, 2].map(|c| (data[c * hw + i].clamp(0.0, 1.0) * 255.0).round() as u8))
+    });
+    img.save(path)
+        .map_err(|e| Error::file(path.display(), format!("cannot write: {e}")))
+}
+
+/// LGAA's splats of one object (`[1, N, ·]`) as the renderer's: features colour, albedo,
+/// metallic, roughness (8 channels), white background.
+pub fn to_render_splats(s: &lgaa_models::Splats) -> Result<lgaa_render::Splats> {
+    if s.positions.shape().first() != Some(&1) {
+        return Err(Error::shape(
+            "lgaa generate",
+            format!("splats {:?}: expected one object", s.positions.shape()),
+        ));
+    }
+    let n = s.num_splats();
+    let flat = |v: &lgaa_autodiff::Var| v.value().to_vec_f64();
+    let (color, albedo, m, r) = (
+        flat(&s.color)?,
+        flat(&s.albedo)?,
+        flat(&s.metallic)?,
+        flat(&s.roughness)?,
+    );
+    let mut features = Vec::with_capacity(8 * n);
+    for i in 0..n {
+        features.extend_from_slice(&color[3 * i..3 * i + 3]);
+        features.extend_from_slice(&albedo[3 * i..3 * i + 3]);
+        features.push(m[i]);
+        features.push(r[i]);
+    }
+    lgaa_render::Splats::new(
+        &flat(&s.positions)?,
+        &flat(&s.quaternions)?,
+        &flat(&s.scales)?,
+        &flat(&s.opacity)?,
+        &features,
+        8,
+        &[1.0, 1.0, 1.0],
+    )
+}
