@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Fixtures for the split-sum deferred shading (lgaa_losses::shading, docs/facts.md §7).
+"""Fixtures for the split-sum deferred shading (lgaa_shading, docs/facts.md §7).
 
 An independent PyTorch/NumPy implementation, f64 throughout:
 - lat-long -> cube (nvdiffrec `latlong_to_cubemap` mapping, bilinear, u wraps, v clamps);
