@@ -47,7 +47,7 @@ pub fn main(cmd: DataCommand) -> Result<bool, String> {
     let mut broken = vec![];
     let (mut views_ok, mut instances_ok) = (0usize, 0usize);
     let all_views: Vec<usize> = (0..VIEWS_PER_OBJECT).collect();
-    let mut bar = lgaa_train::Progress::new("data check", ids.len() as u64).with_unit("objects");
+    let mut bar = lgaa_progress::Progress::new("data check", ids.len() as u64).with_unit("objects");
     for id in &ids {
         let mut ok = true;
         match Object::open(&dir, id, &all_views) {

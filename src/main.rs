@@ -127,10 +127,10 @@ fn completions(shell: &str) {
 fn weights(a: WeightsArgs) -> Result<(), String> {
     let dir = a
         .dir
-        .unwrap_or_else(lgaa_losses::weights::default_weights_dir);
+        .unwrap_or_else(lgaa_weights::default_weights_dir);
     let mut progress = |m: &str| tracing::info!("{m}");
     if a.what == "lpips" {
-        lgaa_losses::weights::setup_lpips(&dir, &mut progress).map_err(|e| e.to_string())?;
+        lgaa_weights::lpips::setup_lpips(&dir, &mut progress).map_err(|e| e.to_string())?;
     } else {
         lgaa_clip::vocab::setup_clip_vocab(&dir, &mut progress).map_err(|e| e.to_string())?;
     }

@@ -2,7 +2,7 @@
 //! stage (see `lgaa_train::prep_shading`).
 
 use lgaa_train::prep_shading::{prep_dataset, read_result, PrepShadingConfig};
-use lgaa_train::Progress;
+use lgaa_progress::Progress;
 use std::path::PathBuf;
 
 /// `lgaa prep-shading`'s options.

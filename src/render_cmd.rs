@@ -1,24 +1,19 @@
 //! `lgaa render`: renders a `.ply` splat asset (3DGS layout with the PBR properties, see
-//! `lgaa_render::ply`) from G-Objaverse cameras or an orbit, and writes per view:
-//!
-//! - `NNN_colour.png` (RGB, composited over the background), `NNN_albedo.png` (RGB, over black),
-//!   `NNN_metallic.png`, `NNN_roughness.png`, `NNN_alpha.png` (8-bit grey);
-//! - `NNN_normal.png`: the world-space normal `n / |n|` of the rendered `Σ w·n`, shown as `(n + 1)/2`
-//!   (grey 0.5 where nothing is rendered);
-//! - `NNN_depth.exr`: RGBA float, the expected camera depth `Σ w·d / alpha` (0 where alpha is 0) in
-//!   R, G and B and the alpha in A (the `image` crate writes RGB(A) EXR only);
-//! - `NNN_normal.exr`: RGBA float, the unit world normal (0 where nothing is rendered) and the alpha.
+//! `lgaa_render::ply`) from G-Objaverse cameras or an orbit, and writes per view the colour,
+//! albedo, metallic, roughness, alpha and normal PNGs and the depth and normal EXRs of
+//! `lgaa_pipeline::output`.
 //!
 //! With `--env FILE.hdr|.exr`, also `NNN_shaded.png`: the rendered G-buffers relit by split-sum
-//! shading under that lat-long environment (`lgaa_losses::shading`, z-up world): straight albedo
+//! shading under that lat-long environment (`lgaa_shading`, z-up world): straight albedo
 //! (`Σ w·a / alpha`, sRGB-decoded, as stored in G-Objaverse albedo PNGs), metallic and roughness
 //! (`/ alpha`), the unit world normal and the direction to the camera; the linear result is clamped,
 //! sRGB-encoded and composited over the background by alpha.
 //!
 //! Cameras are OpenCV (x right, y down, z forward) in a z-up world, as `lgaa_render::camera`.
 
+use lgaa_pipeline::output::{to_u8, unit_normal, write_view};
 use lgaa_render::{render, Camera, SplatAsset, ViewImages};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// `lgaa render`'s options.
 #[derive(clap::Args, Debug)]
@@ -208,25 +203,25 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
     let env = match &args.env {
         None => None,
         Some(p) => {
-            let opts = lgaa_losses::EnvOptions {
+            let opts = lgaa_shading::EnvOptions {
                 resolution: args.env_res,
                 ..Default::default()
             };
             opts.levels().map_err(|e| format!("--env-res: {e}"))?;
-            Some(lgaa_losses::EnvLight::load(p, &opts).map_err(|e| e.to_string())?)
+            Some(lgaa_shading::EnvLight::load(p, &opts).map_err(|e| e.to_string())?)
         }
     };
     std::fs::create_dir_all(&args.out)
         .map_err(|e| format!("creating {}: {e}", args.out.display()))?;
     // Shown from 4 views on (a single still needs no bar).
     let mut progress = (cams.len() >= 4)
-        .then(|| lgaa_train::Progress::new("render", cams.len() as u64).with_unit("views"));
+        .then(|| lgaa_progress::Progress::new("render", cams.len() as u64).with_unit("views"));
     let mut files = vec![];
     for (v, cam) in cams.iter().enumerate() {
         let img = render(&splats, std::slice::from_ref(cam))
             .pop()
             .ok_or("no image rendered")?;
-        files.extend(write_view(&args.out, v, cam, &img)?);
+        files.extend(write_view(&args.out, v, cam, &img).map_err(|e| e.to_string())?);
         if let Some(env) = &env {
             let p = args.out.join(format!("{v:03}_shaded.png"));
             let rgb = relight(&img, cam, env, args.background).map_err(|e| e.to_string())?;
@@ -257,7 +252,7 @@ pub fn main(args: RenderArgs) -> Result<(), String> {
 pub fn relight(
     img: &ViewImages,
     cam: &Camera,
-    env: &lgaa_losses::EnvLight,
+    env: &lgaa_shading::EnvLight,
     background: [f64; 3],
 ) -> lgaa_tensor::Result<Vec<u8>> {
     use lgaa_autodiff::Var;
@@ -284,7 +279,7 @@ pub fn relight(
         let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
         let d = (cam.unproject(x, y, 1.0) - o).normalize();
         for c in 0..3 {
-            albedo[c * hw + i] = lgaa_data::synth::srgb_decode(straight(3 + c, i) as f32) as f64;
+            albedo[c * hw + i] = lgaa_shading::srgb::decode_f32(straight(3 + c, i) as f32) as f64;
             // Pixels without a normal still need a finite direction; alpha hides them.
             normal[c * hw + i] = if n == [0.0; 3] { -d[c] } else { n[c] };
             view[c * hw + i] = -d[c];
@@ -298,7 +293,7 @@ pub fn relight(
         ))
     };
     let roughness = var(mr.split_off(hw), 1)?;
-    let g = lgaa_losses::GBuffer {
+    let g = lgaa_shading::GBuffer {
         albedo: var(albedo, 3)?,
         metallic: var(mr, 1)?,
         roughness,
@@ -308,100 +303,11 @@ pub fn relight(
         occlusion: None,
         indirect: None,
     };
-    let lut = lgaa_losses::BrdfLut::global();
-    let rgb =
-        lgaa_autodiff::no_grad(|| lgaa_losses::shading::shade_srgb(&g, env, &lut, background))?
-            .value()
-            .to_vec_f64()?;
+    let lut = lgaa_shading::BrdfLut::global();
+    let rgb = lgaa_autodiff::no_grad(|| lgaa_shading::shade_srgb(&g, env, &lut, background))?
+        .value()
+        .to_vec_f64()?;
     Ok((0..hw)
         .flat_map(|i| [0, 1, 2].map(|c| to_u8(rgb[c * hw + i])))
         .collect())
-}
-
-fn to_u8(v: f64) -> u8 {
-    (v.clamp(0.0, 1.0) * 255.0).round() as u8
-}
-
-/// Unit world normal at pixel `i` (zero where the rendered normal is zero).
-fn unit_normal(img: &ViewImages, i: usize) -> [f64; 3] {
-    let hw = img.width * img.height;
-    let n = [
-        img.normal_world[i],
-        img.normal_world[hw + i],
-        img.normal_world[2 * hw + i],
-    ];
-    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-    if len > 0.0 {
-        n.map(|x| x / len)
-    } else {
-        [0.0; 3]
-    }
-}
-
-/// Writes the images of view `v` (see the module docs) into `dir`; returns the files.
-pub(crate) fn write_view(
-    dir: &Path,
-    v: usize,
-    cam: &Camera,
-    img: &ViewImages,
-) -> Result<Vec<PathBuf>, String> {
-    let (w, h) = (cam.width as u32, cam.height as u32);
-    let hw = img.width * img.height;
-    let ch = |c: usize, i: usize| img.features[c * hw + i];
-    let path = |name: &str| dir.join(format!("{v:03}_{name}"));
-    let err = |p: &Path, e: image::ImageError| format!("writing {}: {e}", p.display());
-    let mut files = vec![];
-    let rgb = |f: &dyn Fn(usize) -> [f64; 3]| {
-        image::RgbImage::from_fn(w, h, |x, y| image::Rgb(f((y * w + x) as usize).map(to_u8)))
-    };
-    let grey = |f: &dyn Fn(usize) -> f64| {
-        image::GrayImage::from_fn(w, h, |x, y| image::Luma([to_u8(f((y * w + x) as usize))]))
-    };
-    let pngs: [(&str, image::DynamicImage); 6] = [
-        (
-            "colour.png",
-            rgb(&|i| [ch(0, i), ch(1, i), ch(2, i)]).into(),
-        ),
-        (
-            "albedo.png",
-            rgb(&|i| [ch(3, i), ch(4, i), ch(5, i)]).into(),
-        ),
-        ("metallic.png", grey(&|i| ch(6, i)).into()),
-        ("roughness.png", grey(&|i| ch(7, i)).into()),
-        ("alpha.png", grey(&|i| img.alpha[i]).into()),
-        (
-            "normal.png",
-            rgb(&|i| unit_normal(img, i).map(|n| 0.5 * (n + 1.0))).into(),
-        ),
-    ];
-    for (name, im) in pngs {
-        let p = path(name);
-        im.save(&p).map_err(|e| err(&p, e))?;
-        files.push(p);
-    }
-    let rgba32 = |f: &dyn Fn(usize) -> [f32; 4]| {
-        image::Rgba32FImage::from_fn(w, h, |x, y| image::Rgba(f((y * w + x) as usize)))
-    };
-    let exrs = [
-        (
-            "depth.exr",
-            rgba32(&|i| {
-                let d = img.depth[i] as f32;
-                [d, d, d, img.alpha[i] as f32]
-            }),
-        ),
-        (
-            "normal.exr",
-            rgba32(&|i| {
-                let n = unit_normal(img, i);
-                [n[0] as f32, n[1] as f32, n[2] as f32, img.alpha[i] as f32]
-            }),
-        ),
-    ];
-    for (name, im) in exrs {
-        let p = path(name);
-        im.save(&p).map_err(|e| err(&p, e))?;
-        files.push(p);
-    }
-    Ok(files)
 }

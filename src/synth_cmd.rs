@@ -55,7 +55,7 @@ pub fn main(a: SynthArgs) -> Result<(), String> {
     let start = std::time::Instant::now();
     let n = cfg.objects;
     // Without a terminal the per-object log lines are the progress report (as in CI logs).
-    let mut bar = lgaa_train::Progress::new("synth", n as u64)
+    let mut bar = lgaa_progress::Progress::new("synth", n as u64)
         .with_unit("objects")
         .without_plain_lines();
     let summary = synth::write_dataset_with(&out, &cfg, &mut |i, id| {

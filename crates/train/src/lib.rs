@@ -12,7 +12,6 @@ pub mod lgaa_task;
 pub mod logging;
 pub mod optim;
 pub mod prep_shading;
-pub mod progress;
 pub mod run;
 pub mod schedule;
 pub mod tensorboard;
@@ -28,6 +27,6 @@ pub const VERSION: &str = concat!(
 
 pub use checkpoint::{Checkpoint, CheckpointStore, TrainState};
 pub use optim::{clip_grad_norm, clip_grad_norm_deferred, AdamW, AdamWConfig};
-pub use progress::Progress;
+pub use lgaa_progress::Progress;
 pub use run::{read_scalars, train, LossParts, Resume, RunConfig, Summary, Task};
 pub use schedule::LrSchedule;

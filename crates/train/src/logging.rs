@@ -4,7 +4,7 @@
 //! At the default level the lines are what the commands always printed: `<program>: <message>`
 //! (`lgaa-train: resumed from …`, `lgaa synth: object 1/6 …`). Warnings already say so in their
 //! message (the messages are unchanged), so only `debug` and `trace` lines add their level.
-//! Lines go through [`crate::progress::with_bars_suspended`], above any progress bar.
+//! Lines go through [`lgaa_progress::with_bars_suspended`], above any progress bar.
 
 use std::fmt;
 use std::io::Write;
@@ -44,7 +44,7 @@ struct Stderr;
 
 impl Write for Stderr {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        crate::progress::with_bars_suspended(|| {
+        lgaa_progress::with_bars_suspended(|| {
             let mut e = std::io::stderr().lock();
             e.write_all(buf)?;
             e.flush()

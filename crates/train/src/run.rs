@@ -10,7 +10,7 @@ use crate::checkpoint::{new_run_id, CheckpointStore, TrainState};
 use crate::config::ResumePolicy;
 use crate::curve::{plot_training_curves, Curves};
 use crate::optim::{clip_grad_norm_deferred, AdamW, AdamWConfig};
-use crate::progress::Progress;
+use lgaa_progress::Progress;
 use crate::schedule::LrSchedule;
 use crate::tensorboard::EventWriter;
 use lgaa_autodiff::{Gradients, Var};

@@ -1,8 +1,8 @@
-//! The one progress bar of every command (training, synthetic data, prep-shading, generate,
+//! `lgaa-progress`: the one progress bar of every command (training, synthetic data, prep-shading, generate,
 //! render): an `indicatif` bar with rate and ETA on a terminal; plain lines when stderr is not a
 //! terminal (CI logs), at most one every 5 s and always the last.
 //!
-//! Log lines ([`crate::logging`]) go through [`with_bars_suspended`], so a log event printed while
+//! Log lines (lgaa-train's `logging`) go through [`with_bars_suspended`], so a log event printed while
 //! a bar is drawn appears above the bar instead of tearing it.
 
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
