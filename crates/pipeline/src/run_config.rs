@@ -62,3 +62,51 @@ impl RunModel {
         self.model.prior_store(self.seed, self.resolution, log)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> String {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/tiny.toml");
+        std::fs::read_to_string(path).unwrap()
+    }
+
+    /// The run config `lgaa-train` stores gives generation the model section, the seed and the
+    /// resolution it trained with (read here against the TOML itself, independently of serde).
+    #[test]
+    fn a_stored_run_config_gives_the_model_seed_and_resolution() {
+        let text = tiny();
+        let table: toml::Table = toml::from_str(&text).unwrap();
+        let r = RunModel::from_toml(&text, "tiny.toml").unwrap();
+        assert_eq!(r.seed as i64, table["run"]["seed"].as_integer().unwrap());
+        assert_eq!(
+            r.resolution as i64,
+            table["data"]["resolution"].as_integer().unwrap()
+        );
+        assert_eq!(r.model.config, table["model"]["config"].as_str().unwrap());
+        assert_eq!(r.lgaa_config().unwrap().image_size, r.resolution);
+    }
+
+    /// A misspelt or missing model key, a missing seed and broken TOML are errors naming the
+    /// source and the key.
+    #[test]
+    fn bad_run_configs_are_refused_by_name() {
+        let text = tiny();
+        let cases = [
+            (text.replace("switcher =", "switchr ="), "switchr"),
+            (text.replace("seed =", "seeds ="), "run.seed"),
+            ("model = [".to_string(), "invalid TOML"),
+            (text.replace("[model]", "[modl]"), "[model]"),
+        ];
+        for (bad, needle) in cases {
+            let e = RunModel::from_toml(&bad, "cfg.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("cfg.toml") && e.contains(needle),
+                "{needle}: {e}"
+            );
+        }
+    }
+}
