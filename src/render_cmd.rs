@@ -4,16 +4,13 @@
 //! `lgaa_pipeline::output`.
 //!
 //! With `--env FILE.hdr|.exr`, also `NNN_shaded.png`: the rendered G-buffers relit by split-sum
-//! shading under that lat-long environment (`lgaa_shading`, z-up world): straight albedo
-//! (`Σ w·a / alpha`, sRGB-decoded, as stored in G-Objaverse albedo PNGs), metallic and roughness
-//! (`/ alpha`), the unit world normal and the direction to the camera; the linear result is clamped,
-//! sRGB-encoded and composited over the background by alpha.
+//! shading under that lat-long environment (`lgaa_pipeline::output::relight`).
 //!
 //! Cameras are OpenCV (x right, y down, z forward) in a z-up world, as `lgaa_render::camera`.
 
 use crate::progress::Progress;
-use lgaa_pipeline::output::{to_u8, unit_normal, write_view};
-use lgaa_render::{render, Camera, SplatAsset, ViewImages};
+use lgaa_pipeline::output::write_view;
+use lgaa_render::{render, Camera, SplatAsset};
 use std::path::PathBuf;
 
 pub const USAGE: &str = "usage: lgaa render --splats IN.ply (--camera CAM.json | --orbit N) --out DIR
@@ -215,7 +212,8 @@ pub fn run(args: &Args) -> Result<Vec<PathBuf>, String> {
         files.extend(write_view(&args.out, v, cam, &img).map_err(|e| e.to_string())?);
         if let Some(env) = &env {
             let p = args.out.join(format!("{v:03}_shaded.png"));
-            let rgb = relight(&img, cam, env, args.background).map_err(|e| e.to_string())?;
+            let rgb = lgaa_pipeline::output::relight(&img, cam, env, args.background)
+                .map_err(|e| e.to_string())?;
             image::RgbImage::from_raw(cam.width as u32, cam.height as u32, rgb)
                 .ok_or("shaded image size")?
                 .save(&p)
@@ -237,68 +235,4 @@ pub fn main(args: &[String]) -> Result<(), String> {
         a.out.display()
     );
     Ok(())
-}
-
-/// The split-sum relighting of one rendered view (see the module docs), as 8-bit sRGB.
-pub fn relight(
-    img: &ViewImages,
-    cam: &Camera,
-    env: &lgaa_shading::EnvLight,
-    background: [f64; 3],
-) -> lgaa_tensor::Result<Vec<u8>> {
-    use lgaa_autodiff::Var;
-    use lgaa_tensor::Tensor;
-    let (w, h) = (img.width, img.height);
-    let hw = w * h;
-    let straight = |c: usize, i: usize| {
-        let a = img.alpha[i];
-        if a > 1e-6 {
-            img.features[c * hw + i] / a
-        } else {
-            0.0
-        }
-    };
-    let (mut albedo, mut mr, mut normal, mut view) = (
-        vec![0.0; 3 * hw],
-        vec![0.0; 2 * hw],
-        vec![0.0; 3 * hw],
-        vec![0.0; 3 * hw],
-    );
-    let o = cam.centre();
-    for i in 0..hw {
-        let n = unit_normal(img, i);
-        let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
-        let d = (cam.unproject(x, y, 1.0) - o).normalize();
-        for c in 0..3 {
-            albedo[c * hw + i] = lgaa_shading::srgb::decode_f32(straight(3 + c, i) as f32) as f64;
-            // Pixels without a normal still need a finite direction; alpha hides them.
-            normal[c * hw + i] = if n == [0.0; 3] { -d[c] } else { n[c] };
-            view[c * hw + i] = -d[c];
-        }
-        mr[i] = straight(6, i).clamp(0.0, 1.0);
-        mr[hw + i] = straight(7, i).clamp(0.0, 1.0);
-    }
-    let var = |data: Vec<f64>, c: usize| -> lgaa_tensor::Result<Var> {
-        Ok(Var::constant(
-            Tensor::from_vec(data, &[1, c, h, w])?.to_dtype(lgaa_tensor::DType::F32)?,
-        ))
-    };
-    let roughness = var(mr.split_off(hw), 1)?;
-    let g = lgaa_shading::GBuffer {
-        albedo: var(albedo, 3)?,
-        metallic: var(mr, 1)?,
-        roughness,
-        normal: var(normal, 3)?,
-        view_dir: var(view, 3)?,
-        alpha: Some(var(img.alpha.clone(), 1)?),
-        occlusion: None,
-        indirect: None,
-    };
-    let lut = lgaa_shading::BrdfLut::global();
-    let rgb = lgaa_autodiff::no_grad(|| lgaa_shading::shade_srgb(&g, env, &lut, background))?
-        .value()
-        .to_vec_f64()?;
-    Ok((0..hw)
-        .flat_map(|i| [0, 1, 2].map(|c| to_u8(rgb[c * hw + i])))
-        .collect())
 }
