@@ -3,9 +3,9 @@
 //! from the checkpoint, sampling, LGAA at t ≈ 150, decoding, the written files) is
 //! `lgaa_pipeline::generate`, which uses no training code.
 
-use lgaa_progress::Progress;
 use lgaa_pipeline::conditioning::read_condition_image;
 use lgaa_pipeline::Settings;
+use lgaa_progress::Progress;
 use std::path::PathBuf;
 
 /// `lgaa generate`'s options.

@@ -125,9 +125,7 @@ fn completions(shell: &str) {
 }
 
 fn weights(a: WeightsArgs) -> Result<(), String> {
-    let dir = a
-        .dir
-        .unwrap_or_else(lgaa_weights::default_weights_dir);
+    let dir = a.dir.unwrap_or_else(lgaa_weights::default_weights_dir);
     let mut progress = |m: &str| tracing::info!("{m}");
     if a.what == "lpips" {
         lgaa_weights::lpips::setup_lpips(&dir, &mut progress).map_err(|e| e.to_string())?;

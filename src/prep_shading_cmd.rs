@@ -1,8 +1,8 @@
 //! `lgaa prep-shading --data DIR [...]`: recovers each instance's lighting for the deferred-shading
 //! stage (see `lgaa_train::prep_shading`).
 
-use lgaa_train::prep_shading::{prep_dataset, read_result, PrepShadingConfig};
 use lgaa_progress::Progress;
+use lgaa_train::prep_shading::{prep_dataset, read_result, PrepShadingConfig};
 use std::path::PathBuf;
 
 /// `lgaa prep-shading`'s options.

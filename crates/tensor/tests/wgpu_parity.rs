@@ -1589,13 +1589,12 @@ fn index_select_and_gather_move_every_dtype_like_the_cpu() {
                 // An index left on the host is refused (nothing moves between devices unasked).
                 let e = gt.index_select(&idx, dim).unwrap_err().to_string();
                 assert!(e.contains("index_select") && e.contains("to_device"), "{e}");
-                for got in [gt.index_select(&up(&idx), dim).unwrap()] {
-                    assert_eq!(
-                        got.to_device(&cpu()).unwrap().storage_bytes(),
-                        want.storage_bytes(),
-                        "{name}: bits differ"
-                    );
-                }
+                let got = gt.index_select(&up(&idx), dim).unwrap();
+                assert_eq!(
+                    got.to_device(&cpu()).unwrap().storage_bytes(),
+                    want.storage_bytes(),
+                    "{name}: bits differ"
+                );
             }
             // gather: an index smaller than the source in the other dims, longer along dim.
             let mut ishape = vec![4, 6, 2];

@@ -26,7 +26,7 @@ pub const VERSION: &str = concat!(
 );
 
 pub use checkpoint::{Checkpoint, CheckpointStore, TrainState};
-pub use optim::{clip_grad_norm, clip_grad_norm_deferred, AdamW, AdamWConfig};
 pub use lgaa_progress::Progress;
+pub use optim::{clip_grad_norm, clip_grad_norm_deferred, AdamW, AdamWConfig};
 pub use run::{read_scalars, train, LossParts, Resume, RunConfig, Summary, Task};
 pub use schedule::LrSchedule;
