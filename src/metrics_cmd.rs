@@ -22,42 +22,11 @@ use std::path::{Path, PathBuf};
 
 /// `[1, 3, H, W]` in [0, 1] (alpha composited onto white) plus the file's channel count.
 pub fn load_rgb(path: &Path) -> Result<(Tensor, usize, (u32, u32)), String> {
-    let img = image::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let channels = img.color().channel_count() as usize;
-    let rgba = img.to_rgba32f();
-    let (w, h) = rgba.dimensions();
-    let n = (w * h) as usize;
-    let mut v = vec![0f32; 3 * n];
-    for (i, p) in rgba.pixels().enumerate() {
-        let a = if channels == 4 { p[3] } else { 1.0 };
-        for c in 0..3 {
-            v[c * n + i] = p[c] * a + (1.0 - a);
-        }
-    }
-    let t = Tensor::from_vec(v, &[1, 3, h as usize, w as usize]).map_err(|e| e.to_string())?;
-    Ok((t, channels, (w, h)))
+    lgaa_data::image_ops::read_rgb_over_white(path).map_err(|e| e.to_string())
 }
 
 fn load_mask(path: &Path, size: (u32, u32)) -> Result<Tensor, String> {
-    let img = image::open(path)
-        .map_err(|e| format!("{}: {e}", path.display()))?
-        .to_luma32f();
-    if img.dimensions() != size {
-        return Err(format!(
-            "{}: mask is {:?}, images are {:?}",
-            path.display(),
-            img.dimensions(),
-            size
-        ));
-    }
-    let v: Vec<f32> = img
-        .pixels()
-        .map(|p| if p[0] > 0.5 { 1.0 } else { 0.0 })
-        .collect();
-    if v.iter().all(|&m| m == 0.0) {
-        return Err(format!("{}: the mask is empty", path.display()));
-    }
-    Tensor::from_vec(v, &[1, 1, size.1 as usize, size.0 as usize]).map_err(|e| e.to_string())
+    lgaa_data::image_ops::read_mask(path, size).map_err(|e| e.to_string())
 }
 
 /// `lgaa metrics`' options.

@@ -194,6 +194,54 @@ pub fn resize_area_weighted(
     (values, w)
 }
 
+/// An image file as `[1, 3, H, W]` in [0, 1], alpha composited onto white, with the file's
+/// channel count and its `(width, height)` (the readers of `lgaa metrics`).
+pub fn read_rgb_over_white(path: &std::path::Path) -> Result<(Tensor, usize, (u32, u32))> {
+    let shown = path.display().to_string();
+    let img = image::open(path).map_err(|e| lgaa_tensor::Error::file(&shown, e.to_string()))?;
+    let channels = img.color().channel_count() as usize;
+    let rgba = img.to_rgba32f();
+    let (w, h) = rgba.dimensions();
+    let n = (w as usize) * (h as usize);
+    let mut v = vec![0f32; 3 * n];
+    for (i, p) in rgba.pixels().enumerate() {
+        let a = if channels == 4 { p[3] } else { 1.0 };
+        for c in 0..3 {
+            v[c * n + i] = p[c] * a + (1.0 - a);
+        }
+    }
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(lgaa_tensor::Error::file(
+            &shown,
+            format!("non-finite value at element {i} (a float image with NaN or infinity)"),
+        ));
+    }
+    let t = Tensor::from_vec(v, &[1, 3, h as usize, w as usize])?;
+    Ok((t, channels, (w, h)))
+}
+
+/// A mask file of `size` as `[1, 1, H, W]` of 0/1 (luma above 0.5); an empty mask is an error.
+pub fn read_mask(path: &std::path::Path, size: (u32, u32)) -> Result<Tensor> {
+    let shown = path.display().to_string();
+    let img = image::open(path)
+        .map_err(|e| lgaa_tensor::Error::file(&shown, e.to_string()))?
+        .to_luma32f();
+    if img.dimensions() != size {
+        return Err(lgaa_tensor::Error::file(
+            &shown,
+            format!("mask is {:?}, images are {:?}", img.dimensions(), size),
+        ));
+    }
+    let v: Vec<f32> = img
+        .pixels()
+        .map(|p| if p[0] > 0.5 { 1.0 } else { 0.0 })
+        .collect();
+    if v.iter().all(|&m| m == 0.0) {
+        return Err(lgaa_tensor::Error::file(&shown, "the mask is empty"));
+    }
+    Tensor::from_vec(v, &[1, 1, size.1 as usize, size.0 as usize])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
