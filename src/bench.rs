@@ -199,8 +199,8 @@ pub struct Options {
 /// `lgaa bench`'s options (`--config`, `--set` and `--only` are `step`'s, `--case` the others').
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
-    /// The suite: engine ops, losses, the 2DGS renderer or the training step
-    #[arg(value_name = "SUITE", value_parser = ["ops", "losses", "render", "step"])]
+    /// The suite: engine ops, losses, the 2DGS renderer, the training step or file reading (io)
+    #[arg(value_name = "SUITE", value_parser = ["ops", "losses", "render", "step", "io"])]
     pub suite: String,
     /// Timed runs after the warm-up (the median is printed; default: 5, render 3)
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
@@ -280,6 +280,9 @@ pub fn main(args: BenchArgs) -> Result<(), String> {
     }
     if what == "step" {
         return crate::bench_step::main(&args);
+    }
+    if what == "io" {
+        return crate::bench_io::main(args.runs.unwrap_or(5) as usize);
     }
     let suite = cases(what)?;
     let Options { runs, only, device } = options(&args, 5)?;

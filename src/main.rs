@@ -3,6 +3,7 @@
 //! status 2, `lgaa data check` with 1 when the data has broken files.
 
 mod bench;
+mod bench_io;
 mod bench_step;
 mod data_cmd;
 mod generate_cmd;
