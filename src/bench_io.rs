@@ -1,4 +1,4 @@
-//! `lgaa bench io`: reading a checkpoint-sized safetensors file with our reader
+//! `lgaa bench io`: reading a checkpoint-sized safetensors file and a 262k-splat `.ply` with our readers
 //! (`lgaa_tensor::safetensors`: one memory map, zero-copy `Tensor`s over it) next to the
 //! `safetensors` crate (the same map, `&[u8]` views), for the README's table of what the project
 //! writes by hand. Two cases: `open` (map + header + every tensor's handle) and `read` (open, then
@@ -116,6 +116,68 @@ pub fn main(runs: usize) -> Result<(), String> {
             })
         );
     }
+    ply_case(&dir, runs, &features)?;
     let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
+
+/// Reading a 262,144-splat `.ply` (the 3DGS layout with our PBR properties, 21 floats a splat)
+/// into per-property arrays: ours (`SplatAsset::read_ply`) next to `ply-rs-bw`, the maintained
+/// fork of `ply-rs`, through its generic element maps (what its parser gives a caller).
+fn ply_case(dir: &std::path::Path, runs: usize, features: &str) -> Result<(), String> {
+    use lgaa_render::SplatAsset;
+    let n = 1usize << 18;
+    let f = |i: usize, k: usize| ((i * 7 + k * 13) % 101) as f32 / 101.0;
+    let asset = SplatAsset {
+        positions: (0..n).map(|i| [f(i, 0), f(i, 1), f(i, 2)]).collect(),
+        quaternions: (0..n).map(|i| [1.0, f(i, 3), f(i, 4), f(i, 5)]).collect(),
+        scales: (0..n).map(|i| [0.01 + f(i, 6), 0.01 + f(i, 7)]).collect(),
+        opacity: (0..n).map(|i| 0.05 + 0.9 * f(i, 8)).collect(),
+        colour: (0..n).map(|i| [f(i, 9), f(i, 10), f(i, 11)]).collect(),
+        albedo: (0..n).map(|i| [f(i, 12), f(i, 13), f(i, 14)]).collect(),
+        metallic: (0..n).map(|i| f(i, 15)).collect(),
+        roughness: (0..n).map(|i| f(i, 16)).collect(),
+    };
+    let path = dir.join("splats.ply");
+    asset.write_ply(&path).map_err(|e| e.to_string())?;
+    let bytes = std::fs::metadata(&path).map_err(|e| e.to_string())?.len();
+    let ours = || -> Result<f64, String> {
+        let a = SplatAsset::read_ply(&path).map_err(|e| e.to_string())?;
+        Ok(a.positions.iter().map(|p| p[0] as f64).sum())
+    };
+    let theirs = || -> Result<f64, String> {
+        use ply_rs_bw::ply::{DefaultElement, Property};
+        let file = std::fs::File::open(&path).map_err(|e| e.to_string())?;
+        let mut r = std::io::BufReader::new(file);
+        let ply = ply_rs_bw::parser::Parser::<DefaultElement>::new()
+            .read_ply(&mut r)
+            .map_err(|e| e.to_string())?;
+        let vertices = ply.payload.get("vertex").ok_or("no vertex element")?;
+        // The same per-property arrays ours returns, from the element maps.
+        let mut columns: Vec<Vec<f32>> = vec![Vec::with_capacity(vertices.len()); 21];
+        let names = ply.header.elements["vertex"].properties.keys().cloned();
+        let names: Vec<String> = names.collect();
+        for v in vertices {
+            for (c, name) in columns.iter_mut().zip(&names) {
+                match v.get(name) {
+                    Some(Property::Float(x)) => c.push(*x),
+                    _ => return Err(format!("property {name} is not a float")),
+                }
+            }
+        }
+        Ok(columns[0].iter().map(|&x| x as f64).sum())
+    };
+    let (o, vo) = time(runs, ours)?;
+    let (t, vt) = time(runs, theirs)?;
+    if vo != vt {
+        return Err(format!("ply_read: ours read Σx = {vo}, ply-rs-bw {vt}"));
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "case": "ply_read", "bytes": bytes, "splats": n, "ours_ms": o, "ply_rs_bw_ms": t,
+            "ratio": o / t, "runs": runs, "cpu": features,
+        })
+    );
     Ok(())
 }
