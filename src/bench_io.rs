@@ -1,5 +1,5 @@
-//! `lgaa bench io`: reading a checkpoint-sized safetensors file and a 262k-splat `.ply` with our readers
-//! (`lgaa_tensor::safetensors`: one memory map, zero-copy `Tensor`s over it) next to the
+//! `lgaa bench io`: reading a checkpoint-sized safetensors file and a 262k-splat `.ply` with our
+//! readers (`lgaa_tensor::safetensors`: one memory map, zero-copy `Tensor`s over it) next to the
 //! `safetensors` crate (the same map, `&[u8]` views), for the README's table of what the project
 //! writes by hand. Two cases: `open` (map + header + every tensor's handle) and `read` (open, then
 //! every element summed in f64, as a first use of all the weights would). For the crate, `read`
@@ -154,7 +154,9 @@ fn ply_case(dir: &std::path::Path, runs: usize, features: &str) -> Result<(), St
             .map_err(|e| e.to_string())?;
         let vertices = ply.payload.get("vertex").ok_or("no vertex element")?;
         // The same per-property arrays ours returns, from the element maps.
-        let mut columns: Vec<Vec<f32>> = vec![Vec::with_capacity(vertices.len()); 21];
+        let mut columns: Vec<Vec<f32>> = (0..21)
+            .map(|_| Vec::with_capacity(vertices.len()))
+            .collect();
         let names = ply.header.elements["vertex"].properties.keys().cloned();
         let names: Vec<String> = names.collect();
         for v in vertices {
