@@ -172,7 +172,7 @@ fn cases(suite: &str) -> Result<Vec<Case>, String> {
     Ok(v)
 }
 
-fn median(mut xs: Vec<f64>) -> f64 {
+pub(crate) fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(|a, b| a.partial_cmp(b).unwrap());
     xs[xs.len() / 2]
 }

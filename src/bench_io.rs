@@ -6,14 +6,10 @@
 //! takes each view's bytes as f32 the way a user of it must when the view may be unaligned: a
 //! copy into a `Vec<f32>`. One JSON line per case, with the CPU features the run had.
 
+use crate::bench::median;
 use lgaa_tensor::{safetensors as ours, DType, Device, Tensor};
 use std::collections::BTreeMap;
 use std::time::Instant;
-
-fn median(mut xs: Vec<f64>) -> f64 {
-    xs.sort_by(|a, b| a.total_cmp(b));
-    xs[xs.len() / 2]
-}
 
 fn time(runs: usize, mut f: impl FnMut() -> Result<f64, String>) -> Result<(f64, f64), String> {
     let check = f()?; // warm-up (the file is in the page cache for every timed run)

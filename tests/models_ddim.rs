@@ -174,12 +174,13 @@ fn pseudo_model(f: &Fixture) -> impl FnMut(&Tensor, usize) -> Result<Tensor> + '
     }
 }
 
-fn guided_runs(schedule: impl Fn(&Fixture) -> NoiseSchedule, tol: f64) {
+/// Whole guided sampling runs on our schedule (which equals the runs' table, see above).
+fn guided_runs(tol: f64) {
     let f = fixture();
     let mut fails = vec![];
     for name in f.runs.as_object().unwrap().keys() {
         let (cfg, scale) = run_config(&f, name);
-        let d = Ddim::new(schedule(&f), cfg).unwrap();
+        let d = Ddim::new(NoiseSchedule::default(), cfg).unwrap();
         let steps = d.timesteps().len();
         // Record the latent the model sees at every step: the trajectory.
         let mut seen: Vec<Tensor> = vec![];
@@ -215,13 +216,8 @@ fn guided_runs(schedule: impl Fn(&Fixture) -> NoiseSchedule, tol: f64) {
 }
 
 #[test]
-fn guided_sampling_runs_reproduce_diffusers_trajectories() {
-    guided_runs(fixture_schedule, 1e-9);
-}
-
-#[test]
 fn guided_sampling_on_our_schedule_reproduces_diffusers_trajectories() {
-    guided_runs(|_| NoiseSchedule::default(), 1e-9);
+    guided_runs(1e-9);
 }
 
 #[test]
