@@ -1,0 +1,30 @@
+//! `lgaa-mesh`: the paper's post-processing (§3.4), from a 2DGS splat asset to a watertight mesh.
+//! The stages, in pipeline order (docs/mesh.md states the settings and the reference semantics):
+//!
+//! - [`rig`]: renders of the splats from the ring-and-poles camera rig (albedo, metallic,
+//!   roughness, alpha, depth, world normal).
+//! - [`tsdf`]: TSDF fusion of the rig's depth maps into a sparse voxel volume, as Open3D's
+//!   `ScalableTSDFVolume` does it.
+//! - [`mc`]: marching cubes on that volume (and on dense grids).
+//! - [`clean`]: degenerate faces and small components removed.
+//! - [`hull`]: the convex hull (f64 quickhull) that fills every hole.
+//! - [`raster`]: a differentiable triangle rasterizer (rasterize, interpolate, texture, antialias)
+//!   as autodiff custom ops.
+//! - [`remesh`]: continuous remeshing (Palfinger 2022) of the hull against the splats' normal and
+//!   alpha maps.
+//! - [`pipeline`]: the whole geometry half, its configuration and its report (`mesh.json`).
+//!
+//! [`TriMesh`] is the indexed triangle mesh every stage passes on; [`ply`] reads and writes it.
+
+pub mod clean;
+pub mod hull;
+pub mod mc;
+pub mod mesh;
+pub mod pipeline;
+pub mod ply;
+pub mod raster;
+pub mod remesh;
+pub mod rig;
+pub mod tsdf;
+
+pub use mesh::{Topology, TriMesh};
