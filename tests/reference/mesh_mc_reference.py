@@ -130,6 +130,9 @@ def main():
         out[f"{name}/params"] = np.asarray(params, dtype=np.float64)
         print(f"{name}: {len(verts)} vertices, {len(faces)} faces, area {area:.6f}, volume {volume:.6f}")
     os.makedirs(args.out, exist_ok=True)
+    # safetensors writes an array's memory as it lies: a stack of transposed views would be stored
+    # transposed.
+    out = {k: np.ascontiguousarray(v) for k, v in out.items()}
     save_file(out, os.path.join(args.out, "mesh_mc.safetensors"))
 
 
