@@ -87,13 +87,25 @@ fn run_case(name: &str) {
         let m1: Vec<DVec3> = s.iter().map(|v| v.m1).collect();
         assert_close(&at("m1"), &flat(&m1), &f64s(&st, &format!("{name}/m1{t}")));
         let col = |f: fn(&remesh::VertexState) -> f64| s.iter().map(f).collect::<Vec<f64>>();
-        assert_close(&at("m2"), &col(|v| v.m2), &f64s(&st, &format!("{name}/m2{t}")));
-        assert_close(&at("nu"), &col(|v| v.nu), &f64s(&st, &format!("{name}/nu{t}")));
+        assert_close(
+            &at("m2"),
+            &col(|v| v.m2),
+            &f64s(&st, &format!("{name}/m2{t}")),
+        );
+        assert_close(
+            &at("nu"),
+            &col(|v| v.nu),
+            &f64s(&st, &format!("{name}/nu{t}")),
+        );
         let ref_len = f64s(&st, &format!("{name}/ref_len{t}"));
         assert_close(&at("ref_len"), &col(|v| v.ref_len), &ref_len);
         let mean = ref_len.iter().sum::<f64>() / ref_len.len() as f64;
         assert!((opt.ref_len() - mean).abs() <= TOL, "{}", at("ref_len()"));
-        assert!(opt.mesh().topology().is_watertight(), "{}", at("watertight"));
+        assert!(
+            opt.mesh().topology().is_watertight(),
+            "{}",
+            at("watertight")
+        );
     }
 }
 
@@ -150,7 +162,11 @@ fn split_and_flip_match_reference() {
     assert_eq!(n, mask.iter().filter(|m| **m).count());
     remesh::pack(&mut v, &mut f);
     assert_eq!(f, faces(&st, "ops/split_faces"));
-    assert_close("split vertices", &flat(&v), &f64s(&st, "ops/split_vertices"));
+    assert_close(
+        "split vertices",
+        &flat(&v),
+        &f64s(&st, "ops/split_vertices"),
+    );
     let flipped = remesh::flip_edges(&v, &mut f, true);
     assert!(flipped > 0);
     assert_eq!(f, faces(&st, "ops/flip_faces"));

@@ -252,8 +252,14 @@ fn collapse_keeps_watertight_and_follows_the_reference_priority_rule() {
         .collect();
     let mut touched = HashSet::new();
     for c in &done {
-        assert!(cands.contains(&index[c]), "collapsed {c:?} is no local maximum");
-        assert!(touched.insert(c[0]) && touched.insert(c[1]), "collapses share a vertex");
+        assert!(
+            cands.contains(&index[c]),
+            "collapsed {c:?} is no local maximum"
+        );
+        assert!(
+            touched.insert(c[0]) && touched.insert(c[1]),
+            "collapses share a vertex"
+        );
         // The survivor (lower index) sits at the midpoint.
         let want = (orig[c[0] as usize] + orig[c[1] as usize]) * 0.5;
         assert!(v[c[0] as usize].distance(want) < 1e-15);
@@ -419,7 +425,10 @@ fn a_full_remesh_pass_keeps_watertight_and_euler_and_carries_data() {
     let mut verts: Vec<Tagged> = v0
         .iter()
         .enumerate()
-        .map(|(i, p)| Tagged { p: *p, id: i as f64 })
+        .map(|(i, p)| Tagged {
+            p: *p,
+            id: i as f64,
+        })
         .collect();
     for t in &mut verts {
         t.p += DVec3::new(uniform(&mut rng), uniform(&mut rng), uniform(&mut rng)) * 0.04 - 0.02;

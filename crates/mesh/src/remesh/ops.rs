@@ -309,8 +309,13 @@ pub fn split_edges<V: VertexData>(
     for (f, face) in faces.iter_mut().enumerate() {
         let side = edges.face_to_edge[f].map(|e| edge_vert[e as usize]);
         let corners = *face;
-        let shrunk: [u32; 3] =
-            std::array::from_fn(|k| if side[k] != u32::MAX { side[k] } else { corners[k] });
+        let shrunk: [u32; 3] = std::array::from_fn(|k| {
+            if side[k] != u32::MAX {
+                side[k]
+            } else {
+                corners[k]
+            }
+        });
         for k in 0..3 {
             if side[k] != u32::MAX {
                 added.push([corners[k], side[k], shrunk[(k + 2) % 3]]);

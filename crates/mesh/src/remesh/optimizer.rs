@@ -236,14 +236,9 @@ impl MeshOptimizer {
                 .map(|v| v.ref_len * (1.0 + s.edge_len_tol))
                 .collect();
             let pass = t as u64;
-            self.last = ops::remesh(
-                &mut self.state,
-                &mut self.faces,
-                &min,
-                &max,
-                true,
-                &|f| ops::face_edge_pick(pass, f),
-            );
+            self.last = ops::remesh(&mut self.state, &mut self.faces, &min, &max, true, &|f| {
+                ops::face_edge_pick(pass, f)
+            });
         }
         self.positions = self.state.iter().map(|v| v.position).collect();
         Ok(())
