@@ -131,7 +131,9 @@ impl MeshOptimizer {
         if self.settings.local_edgelen {
             self.state.iter().map(|s| s.ref_len).sum::<f64>() / self.state.len() as f64
         } else {
-            self.state[0].ref_len
+            self.state
+                .first()
+                .map_or(self.settings.edge_len_lims[1], |s| s.ref_len)
         }
     }
 
@@ -143,6 +145,12 @@ impl MeshOptimizer {
     /// the step count is a multiple of `remesh_interval`.
     pub fn step(&mut self, grad: &[DVec3]) -> Result<()> {
         let nv = self.state.len();
+        if self.faces.is_empty() {
+            return Err(Error::arg(
+                "remesh",
+                "the mesh has collapsed to nothing (too few faces for the edge lengths)",
+            ));
+        }
         if grad.len() != nv {
             return Err(Error::arg(
                 "remesh",
