@@ -15,13 +15,19 @@
    Stored per case: `hull/<case>/points` [n, 3] f64, `vertices` (sorted input indices) i64,
    `volume` and `area` f64 [1]. The script asserts what each case is meant to show (the box
    hulls are their corners, one point of each near-duplicate pair is a vertex).
-2. PLY files written by other libraries, with the arrays a reader must get (`ply/<file>/vertices`
-   f64, `faces` i64 (polygons fan-triangulated), `colors` f64 in [0, 1]):
+2. PLY files written by other libraries, stored as their bytes (`ply/<file>/bytes`, one i64 per
+   byte: the fixture comparison then checks them exactly), with the arrays a reader must get
+   (`ply/<file>/vertices` f64, `faces` i64 (polygons fan-triangulated), `colors` f64 in [0, 1]):
    - `mesh_trimesh_ascii.ply`, `mesh_trimesh_binary.ply`: trimesh's exporter (float xyz, uchar
      RGBA), an icosphere with per-vertex colours; the expected arrays are trimesh's own load of
      each file;
    - `mesh_plyfile_quads.ply`: plyfile, big-endian, float xyz, ushort colours, quads and a pentagon
      with a ushort count and uint indices, an extra `edge` element; expected arrays built here.
+3. Our writer's layout, read by trimesh: `ply/lgaa/{vertices, faces, colors}` is a mesh and
+   `ply/lgaa/bytes` the file `lgaa_mesh::ply::write_mesh_to` must write for it (the layout its
+   module doc states: binary little-endian, `double` xyz, `uchar` rgb, `list uchar int
+   vertex_indices`), built here byte by byte; this script checks that trimesh loads those bytes
+   as that mesh, and the Rust test that our writer produces exactly those bytes.
 
 Random inputs come from torch's generator (`torch.rand` converts its bits exactly), so they do not
 depend on the CPU.
@@ -30,8 +36,11 @@ Usage: mesh_hull_reference.py [--out DIR]
 """
 
 import argparse
+import io
 import json
+import struct
 import os
+import tempfile
 
 import numpy as np
 import torch
@@ -118,6 +127,12 @@ def check(name, cond, what):
         raise SystemExit(f"{name}: {what}")
 
 
+def store_bytes(tensors, path, name):
+    with open(path, "rb") as f:
+        data = np.frombuffer(f.read(), dtype=np.uint8)
+    tensors[f"ply/{name}/bytes"] = torch.tensor(data.astype(np.int64))
+
+
 def ply_files(out_dir, tensors):
     ico = trimesh.creation.icosphere(subdivisions=1, radius=0.8)
     v = ico.vertices
@@ -129,6 +144,7 @@ def ply_files(out_dir, tensors):
         path = os.path.join(out_dir, name)
         with open(path, "wb") as f:
             f.write(trimesh.exchange.ply.export_ply(ico, encoding=enc))
+        store_bytes(tensors, path, name)
         back = trimesh.load(path, process=False)
         tensors[f"ply/{name}/vertices"] = torch.tensor(np.asarray(back.vertices, np.float64))
         tensors[f"ply/{name}/faces"] = torch.tensor(np.asarray(back.faces, np.int64))
@@ -165,12 +181,38 @@ def ply_files(out_dir, tensors):
         PlyElement.describe(face, "face", len_types={"vertex_indices": "u2"}, val_types={"vertex_indices": "u4"}),
         PlyElement.describe(edge, "edge"),
     ], byte_order=">", comments=["lgaa mesh reader fixture"]).write(os.path.join(out_dir, name))
+    store_bytes(tensors, os.path.join(out_dir, name), name)
     tris = [[p[0], p[k], p[k + 1]] for p in polys for k in range(1, len(p) - 1)]
     tensors[f"ply/{name}/vertices"] = torch.tensor(xyz.astype(np.float64))
     tensors[f"ply/{name}/faces"] = torch.tensor(np.array(tris, np.int64))
     tensors[f"ply/{name}/colors"] = torch.tensor(col.astype(np.float64) / 65535.0)
     meta.append({"file": name, "vertices": nv, "faces": len(tris)})
     return meta
+
+
+def lgaa_layout(gen, tensors):
+    n = 7
+    v = (torch.rand(n, 3, dtype=torch.float64, generator=gen).numpy() - 0.5) * 3.0
+    faces = np.array([[0, 1, 2], [2, 1, 3], [3, 4, 5], [6, 5, 4], [0, 2, 6]], np.int64)
+    rgb = (torch.rand(n, 3, generator=gen) * 256).long().clamp(max=255).numpy()
+    header = ("ply\nformat binary_little_endian 1.0\ncomment lgaa-mesh\n"
+              f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    data = header.encode()
+    for i in range(n):
+        data += struct.pack("<dddBBB", *v[i], *rgb[i])
+    for f in faces:
+        data += struct.pack("<Biii", 3, *f)
+    m = trimesh.load(io.BytesIO(data), file_type="ply", process=False)
+    check("lgaa", np.array_equal(np.asarray(m.vertices), v), "trimesh reads other vertices")
+    check("lgaa", np.array_equal(np.asarray(m.faces), faces), "trimesh reads other faces")
+    check("lgaa", np.array_equal(np.asarray(m.visual.vertex_colors)[:, :3], rgb), "trimesh reads other colours")
+    tensors["ply/lgaa/vertices"] = torch.tensor(v)
+    tensors["ply/lgaa/faces"] = torch.tensor(faces)
+    tensors["ply/lgaa/colors"] = torch.tensor(rgb.astype(np.float64) / 255.0)
+    tensors["ply/lgaa/bytes"] = torch.tensor(np.frombuffer(data, np.uint8).astype(np.int64))
+    return {"file": "lgaa", "vertices": n, "faces": len(faces)}
 
 
 def main():
@@ -197,7 +239,9 @@ def main():
         tensors[f"hull/{name}/volume"] = torch.tensor([h.volume], dtype=torch.float64)
         tensors[f"hull/{name}/area"] = torch.tensor([h.area], dtype=torch.float64)
         meta.append({"case": name, "points": len(p), "vertices": len(verts)})
-    meta += ply_files(out_dir, tensors)
+    with tempfile.TemporaryDirectory() as tmp:
+        meta += ply_files(tmp, tensors)
+    meta.append(lgaa_layout(gen, tensors))
     path = os.path.join(out_dir, "mesh_hull.safetensors")
     save_file({k: v.contiguous() for k, v in tensors.items()}, path, metadata={"cases": json.dumps(meta)})
     print(path, json.dumps(meta))

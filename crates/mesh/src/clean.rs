@@ -180,7 +180,10 @@ pub fn clean(mesh: &TriMesh, min_component_area_fraction: f64) -> Result<(TriMes
     report.unreferenced_vertices = n - next as usize;
     let keep = |i: usize| remap[i] != u32::MAX;
     let out = TriMesh {
-        vertices: (0..n).filter(|&i| keep(i)).map(|i| mesh.vertices[i]).collect(),
+        vertices: (0..n)
+            .filter(|&i| keep(i))
+            .map(|i| mesh.vertices[i])
+            .collect(),
         // Every index of a kept face was given a slot above.
         faces: kept_faces
             .iter()

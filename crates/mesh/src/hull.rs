@@ -62,11 +62,14 @@ pub fn convex_hull_indexed(points: &[DVec3]) -> Result<(TriMesh, Vec<usize>)> {
         ));
     }
     if points.len() > u32::MAX as usize {
-        return Err(Error::arg(STAGE, format!("{} points: too many", points.len())));
+        return Err(Error::arg(
+            STAGE,
+            format!("{} points: too many", points.len()),
+        ));
     }
-    let (lo, hi) = points
-        .iter()
-        .fold((points[0], points[0]), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+    let (lo, hi) = points.iter().fold((points[0], points[0]), |(lo, hi), p| {
+        (lo.min(*p), hi.max(*p))
+    });
     let eps = REL_TOL * (hi - lo).length();
     let mut ids: Vec<u32> = (0..points.len() as u32).collect();
     for _ in 0..MAX_ROUNDS {
@@ -80,7 +83,9 @@ pub fn convex_hull_indexed(points: &[DVec3]) -> Result<(TriMesh, Vec<usize>)> {
     }
     Err(Error::arg(
         STAGE,
-        format!("the hull did not settle after {MAX_ROUNDS} rebuilds (numerically degenerate input?)"),
+        format!(
+            "the hull did not settle after {MAX_ROUNDS} rebuilds (numerically degenerate input?)"
+        ),
     ))
 }
 
@@ -352,7 +357,14 @@ fn extreme_vertices(points: &[DVec3], faces: &[[u32; 3]]) -> Vec<u32> {
             continue;
         }
         let n = n / len;
-        let m = [n.x * n.x, n.y * n.y, n.z * n.z, n.x * n.y, n.x * n.z, n.y * n.z];
+        let m = [
+            n.x * n.x,
+            n.y * n.y,
+            n.z * n.z,
+            n.x * n.y,
+            n.x * n.z,
+            n.y * n.z,
+        ];
         for &i in v {
             let e = moments.entry(i).or_insert(([0.0; 6], 0));
             for k in 0..6 {

@@ -507,7 +507,10 @@ fn read_header(r: &mut impl BufRead, name: &str) -> Result<(Format, Vec<Element>
             .map_err(|_| err(at, "not text".into()))
     };
     if next_line(r, 1)? != "ply" {
-        return Err(Error::file(name, "not a PLY file (the first line is not `ply`)"));
+        return Err(Error::file(
+            name,
+            "not a PLY file (the first line is not `ply`)",
+        ));
     }
     let mut format = None;
     let mut elements: Vec<Element> = Vec::new();
@@ -555,7 +558,10 @@ fn read_header(r: &mut impl BufRead, name: &str) -> Result<(Format, Vec<Element>
                     ["list", c, i, p] => {
                         let (count, item) = (ty(c)?, ty(i)?);
                         if !count.is_int() {
-                            return Err(err(at, format!("list `{p}` has a non-integer count type")));
+                            return Err(err(
+                                at,
+                                format!("list `{p}` has a non-integer count type"),
+                            ));
                         }
                         (*p, Kind::List { count, item })
                     }

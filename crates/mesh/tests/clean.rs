@@ -112,7 +112,10 @@ fn the_area_fraction_decides_which_components_stay() {
     assert_eq!((report.removed_components, report.removed_faces), (2, 13));
     let (out, report) = clean(&messy(), 0.0).unwrap();
     assert_eq!(out.faces.len(), 25);
-    assert_eq!((report.removed_components, report.unreferenced_vertices), (0, 2));
+    assert_eq!(
+        (report.removed_components, report.unreferenced_vertices),
+        (0, 2)
+    );
 }
 
 #[test]
@@ -130,7 +133,10 @@ fn faces_sharing_only_a_vertex_are_separate_components() {
     // Areas 0.5 and 1.5: at 30 % of 2.0 the first goes.
     let (out, report) = clean(&m, 0.3).unwrap();
     assert_eq!(report.components, 2);
-    assert_eq!(out.vertices, vec![DVec3::ZERO, DVec3::NEG_X, DVec3::NEG_Y * 3.0]);
+    assert_eq!(
+        out.vertices,
+        vec![DVec3::ZERO, DVec3::NEG_X, DVec3::NEG_Y * 3.0]
+    );
     assert_eq!(out.faces, vec![[0, 1, 2]]);
     assert_eq!(out.colors, None);
 }
@@ -154,5 +160,8 @@ fn bad_inputs_are_errors_naming_the_stage() {
     assert!(e.contains("vertex 2"), "{e}");
     let flat = TriMesh::new(vec![DVec3::ZERO, DVec3::X, DVec3::X * 2.0], vec![[0, 1, 2]]);
     let e = clean(&flat, 0.01).unwrap_err().to_string();
-    assert!(e.contains("no face left") && e.contains("1 degenerate"), "{e}");
+    assert!(
+        e.contains("no face left") && e.contains("1 degenerate"),
+        "{e}"
+    );
 }

@@ -10,18 +10,27 @@ use lgaa_tensor::safetensors;
 const CASES: [&str; 5] = ["ball", "box", "rotated_box", "sphere", "near_dup"];
 
 fn fixture() -> safetensors::SafeTensors {
-    let path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/mesh_hull.safetensors");
-    safetensors::load(&path).unwrap_or_else(|e| panic!("{e} (run tests/reference/mesh_hull_reference.py)"))
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/fixtures/mesh_hull.safetensors");
+    safetensors::load(&path)
+        .unwrap_or_else(|e| panic!("{e} (run tests/reference/mesh_hull_reference.py)"))
 }
 
 fn points(st: &safetensors::SafeTensors, case: &str) -> Vec<DVec3> {
-    let v = st.get(&format!("hull/{case}/points")).unwrap().to_vec::<f64>().unwrap();
-    v.chunks_exact(3).map(|c| DVec3::new(c[0], c[1], c[2])).collect()
+    let v = st
+        .get(&format!("hull/{case}/points"))
+        .unwrap()
+        .to_vec::<f64>()
+        .unwrap();
+    v.chunks_exact(3)
+        .map(|c| DVec3::new(c[0], c[1], c[2]))
+        .collect()
 }
 
 fn extent(p: &[DVec3]) -> f64 {
-    let (lo, hi) = p.iter().fold((p[0], p[0]), |(l, h), q| (l.min(*q), h.max(*q)));
+    let (lo, hi) = p
+        .iter()
+        .fold((p[0], p[0]), |(l, h), q| (l.min(*q), h.max(*q)));
     (hi - lo).length()
 }
 
@@ -32,10 +41,17 @@ fn check_hull_properties(case: &str, pts: &[DVec3], hull: &TriMesh, index: &[usi
     assert!(t.is_watertight(), "{case}: not watertight: {t:?}");
     assert_eq!(t.euler(), 2, "{case}: Euler characteristic, {t:?}");
     assert_eq!(t.unreferenced_vertices, 0, "{case}: unreferenced vertices");
-    assert!(hull.signed_volume() > 0.0, "{case}: signed volume {}", hull.signed_volume());
+    assert!(
+        hull.signed_volume() > 0.0,
+        "{case}: signed volume {}",
+        hull.signed_volume()
+    );
     assert_eq!(index.len(), hull.vertices.len());
     for (k, &i) in index.iter().enumerate() {
-        assert_eq!(hull.vertices[k], pts[i], "{case}: vertex {k} is not input point {i}");
+        assert_eq!(
+            hull.vertices[k], pts[i],
+            "{case}: vertex {k} is not input point {i}"
+        );
     }
     let tol = 1e-9 * extent(pts);
     let mut worst = (f64::NEG_INFINITY, 0, 0);
@@ -158,7 +174,10 @@ fn degenerate_inputs_are_errors_naming_the_stage() {
         ("NaN", &nan, "point 2 is not finite"),
     ] {
         let e = convex_hull(pts).unwrap_err().to_string();
-        assert!(e.contains("convex hull") && e.contains(needle), "{what}: {e}");
+        assert!(
+            e.contains("convex hull") && e.contains(needle),
+            "{what}: {e}"
+        );
     }
     // Coplanar within the tolerance (1e-9·extent) is still coplanar; beyond it, a hull.
     plane[20].z = 1e-12;

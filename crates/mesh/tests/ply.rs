@@ -1,6 +1,6 @@
 //! Mesh PLY files: our writer's output reads back exactly; files written by trimesh (ascii and
-//! binary) and plyfile (big-endian, ushort colours, polygons, an extra element) read as the arrays
-//! `tests/reference/mesh_hull_reference.py` stored next to them; corrupt files give errors that
+//! binary) and plyfile (big-endian, ushort colours, polygons, an extra element), stored with the
+//! arrays they hold by `tests/reference/mesh_hull_reference.py`, read as those arrays; corrupt files give errors that
 //! name the file and the element at fault.
 
 use glam::DVec3;
@@ -28,7 +28,10 @@ fn octahedron(colours: bool) -> TriMesh {
         faces.push([(k + 1) % 4, k, 5]);
     }
     TriMesh {
-        vertices: v.iter().map(|p| *p + DVec3::new(0.1, -1e-17, 3.0)).collect(),
+        vertices: v
+            .iter()
+            .map(|p| *p + DVec3::new(0.1, -1e-17, 3.0))
+            .collect(),
         faces,
         // Multiples of 1/255, so the uchar encoding is exact.
         colors: colours.then(|| {
@@ -70,13 +73,12 @@ fn written_mesh_reads_back_exactly_and_the_write_is_atomic() {
 fn written_header_is_the_documented_layout() {
     let mut buf = Vec::new();
     write_mesh_to(&mut buf, &octahedron(true)).unwrap();
-    let end = buf
-        .windows(11)
-        .position(|w| w == b"end_header\n")
-        .unwrap()
-        + 11;
+    let end = buf.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
     let header = String::from_utf8(buf[..end].to_vec()).unwrap();
-    let lines: Vec<&str> = header.lines().filter(|l| !l.starts_with("comment")).collect();
+    let lines: Vec<&str> = header
+        .lines()
+        .filter(|l| !l.starts_with("comment"))
+        .collect();
     assert_eq!(
         lines,
         [
@@ -107,7 +109,15 @@ fn ply_files_of_trimesh_and_plyfile_read_as_their_arrays() {
         "mesh_trimesh_binary.ply",
         "mesh_plyfile_quads.ply",
     ] {
-        let m = read_mesh(fixtures().join(file)).unwrap_or_else(|e| panic!("{e}"));
+        let bytes: Vec<u8> = st
+            .get(&format!("ply/{file}/bytes"))
+            .unwrap()
+            .to_vec::<i64>()
+            .unwrap()
+            .into_iter()
+            .map(|b| b as u8)
+            .collect();
+        let m = read_mesh_from(&mut &bytes[..], file).unwrap_or_else(|e| panic!("{e}"));
         let get = |k: &str| {
             st.get(&format!("ply/{file}/{k}"))
                 .unwrap()
@@ -118,7 +128,11 @@ fn ply_files_of_trimesh_and_plyfile_read_as_their_arrays() {
         assert_eq!(m.vertices.len() * 3, v.len(), "{file}: vertex count");
         for (i, p) in m.vertices.iter().enumerate() {
             // Positions are `float` in these files: the same f32 whoever parses them.
-            assert_eq!(p.to_array(), [v[3 * i], v[3 * i + 1], v[3 * i + 2]], "{file}: vertex {i}");
+            assert_eq!(
+                p.to_array(),
+                [v[3 * i], v[3 * i + 1], v[3 * i + 2]],
+                "{file}: vertex {i}"
+            );
         }
         let faces: Vec<i64> = st
             .get(&format!("ply/{file}/faces"))
@@ -128,9 +142,15 @@ fn ply_files_of_trimesh_and_plyfile_read_as_their_arrays() {
         let ours: Vec<i64> = m.faces.iter().flatten().map(|&i| i as i64).collect();
         assert_eq!(ours, faces, "{file}: faces");
         let c = get("colors");
-        let mc = m.colors.as_ref().unwrap_or_else(|| panic!("{file}: no colours"));
+        let mc = m
+            .colors
+            .as_ref()
+            .unwrap_or_else(|| panic!("{file}: no colours"));
         for (i, (a, b)) in mc.as_flattened().iter().zip(&c).enumerate() {
-            assert!((*a as f64 - b).abs() <= 1e-7, "{file}: colour {i}: {a} vs {b}");
+            assert!(
+                (*a as f64 - b).abs() <= 1e-7,
+                "{file}: colour {i}: {a} vs {b}"
+            );
         }
         assert_eq!(mc.len() * 3, c.len());
     }
@@ -166,10 +186,16 @@ fn corrupt_files_give_errors_naming_the_file_and_the_element() {
     let mut buf = Vec::new();
     write_mesh_to(&mut buf, &octahedron(true)).unwrap();
     let e = err_of(&buf[..buf.len() - 5]);
-    assert!(e.contains("x.ply: face 7") && e.contains("end of file"), "{e}");
+    assert!(
+        e.contains("x.ply: face 7") && e.contains("end of file"),
+        "{e}"
+    );
     let body = buf.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
     let e = err_of(&buf[..body + 50]);
-    assert!(e.contains("x.ply: vertex") && e.contains("end of file"), "{e}");
+    assert!(
+        e.contains("x.ply: vertex") && e.contains("end of file"),
+        "{e}"
+    );
     // Header faults.
     let cases: [(&[u8], &str); 8] = [
         (b"plx\n", "not a PLY file"),
@@ -192,12 +218,18 @@ fn corrupt_files_give_errors_naming_the_file_and_the_element() {
     ];
     for (bytes, needle) in cases {
         let e = err_of(bytes);
-        assert!(e.starts_with("x.ply: ") && e.contains(needle), "expected {needle:?}, got {e}");
+        assert!(
+            e.starts_with("x.ply: ") && e.contains(needle),
+            "expected {needle:?}, got {e}"
+        );
     }
     // A bad value, a two-index face, a NaN position.
     let bad_value = s.replacen("3 0 1 2\n", "3 0 one 2\n", 1);
     let e = err_of(bad_value.as_bytes());
-    assert!(e.contains("face 0") && e.contains("`one` is not a valid int"), "{e}");
+    assert!(
+        e.contains("face 0") && e.contains("`one` is not a valid int"),
+        "{e}"
+    );
     let two = s.replacen("3 0 1 2\n", "2 0 1\n", 1);
     let e = err_of(two.as_bytes());
     assert!(e.contains("face 0: 2 vertex indices"), "{e}");
@@ -216,4 +248,49 @@ fn polygons_are_fan_triangulated_and_unknown_elements_skipped() {
     assert_eq!(m.faces, vec![[0, 1, 2], [0, 2, 3], [0, 3, 4]]);
     assert_eq!(m.vertices[4], DVec3::new(0.0, 1.0, 0.0));
     assert_eq!(m.colors.unwrap()[0], [0.25, 0.5, 1.0]);
+}
+
+#[test]
+fn our_writer_produces_the_bytes_trimesh_was_checked_to_read() {
+    let st = safetensors::load(fixtures().join("mesh_hull.safetensors"))
+        .unwrap_or_else(|e| panic!("{e} (run tests/reference/mesh_hull_reference.py)"));
+    let get = |k: &str| st.get(&format!("ply/lgaa/{k}")).unwrap();
+    let v = get("vertices").to_vec::<f64>().unwrap();
+    let f = get("faces").to_vec::<i64>().unwrap();
+    let c = get("colors").to_vec::<f64>().unwrap();
+    let mesh = TriMesh {
+        vertices: v
+            .chunks_exact(3)
+            .map(|p| DVec3::new(p[0], p[1], p[2]))
+            .collect(),
+        faces: f
+            .chunks_exact(3)
+            .map(|t| [t[0] as u32, t[1] as u32, t[2] as u32])
+            .collect(),
+        colors: Some(
+            c.chunks_exact(3)
+                .map(|k| [k[0] as f32, k[1] as f32, k[2] as f32])
+                .collect(),
+        ),
+    };
+    let want: Vec<u8> = get("bytes")
+        .to_vec::<i64>()
+        .unwrap()
+        .into_iter()
+        .map(|b| b as u8)
+        .collect();
+    let mut ours = Vec::new();
+    write_mesh_to(&mut ours, &mesh).unwrap();
+    if ours != want {
+        let at = ours
+            .iter()
+            .zip(&want)
+            .position(|(a, b)| a != b)
+            .unwrap_or(ours.len().min(want.len()));
+        panic!(
+            "our bytes differ from the reference from byte {at} ({} vs {} bytes)",
+            ours.len(),
+            want.len()
+        );
+    }
 }
