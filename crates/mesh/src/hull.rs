@@ -24,8 +24,9 @@
 //! row of points on one cube edge, say) the eye is the one farthest from the face's centroid,
 //! which is an end of the row and so a true vertex. Rounding can still leave a vertex that is not
 //! extreme (all faces around it flat, or folded along one line only): such vertices are detected
-//! from their faces' normals (those then lie on one plane, within 1e-9 rad) and the hull is
-//! rebuilt from the extreme points alone.
+//! from their faces' normals (those then lie on one plane, within 1e-9 rad; faces thinner than the
+//! tolerance, whose normals rounding decides, are not consulted) and the hull is rebuilt from the
+//! extreme points alone.
 
 use crate::TriMesh;
 use glam::DVec3;
@@ -74,7 +75,7 @@ pub fn convex_hull_indexed(points: &[DVec3]) -> Result<(TriMesh, Vec<usize>)> {
     let mut ids: Vec<u32> = (0..points.len() as u32).collect();
     for _ in 0..MAX_ROUNDS {
         let faces = quickhull(points, &ids, eps)?;
-        let keep = extreme_vertices(points, &faces);
+        let keep = extreme_vertices(points, &faces, eps);
         let used = used_vertices(&faces);
         if keep.len() == used.len() {
             return Ok(compact(points, &faces, used));
@@ -346,59 +347,48 @@ fn used_vertices(faces: &[[u32; 3]]) -> Vec<u32> {
 
 /// The hull vertices whose faces' normals span all three directions: the others lie on a flat
 /// facet or on an edge, inside the hull of the rest.
-fn extreme_vertices(points: &[DVec3], faces: &[[u32; 3]]) -> Vec<u32> {
-    // Per vertex: Σ n nᵀ over its faces' unit normals, and the number of faces.
-    let mut moments: HashMap<u32, ([f64; 6], usize)> = HashMap::new();
+///
+/// With `n1` any face normal and `n2` the one most different from it, the vertex is extreme when
+/// `|n1 × n2| > REL_TOL` and some normal leaves the plane of `n1, n2` by more than `REL_TOL` (as a
+/// sine). Faces thinner than `eps` (twice the area over the longest edge) are left out: three
+/// nearly collinear points on a flat facet have a plane that rounding alone decides.
+fn extreme_vertices(points: &[DVec3], faces: &[[u32; 3]], eps: f64) -> Vec<u32> {
+    let mut normals: HashMap<u32, Vec<DVec3>> = HashMap::new();
     for v in faces {
         let [a, b, c] = v.map(|i| points[i as usize]);
         let n = (b - a).cross(c - a);
+        let longest = (b - a).length().max((c - b).length()).max((a - c).length());
         let len = n.length();
-        if len == 0.0 {
+        if len <= eps * longest {
             continue;
         }
-        let n = n / len;
-        let m = [
-            n.x * n.x,
-            n.y * n.y,
-            n.z * n.z,
-            n.x * n.y,
-            n.x * n.z,
-            n.y * n.z,
-        ];
         for &i in v {
-            let e = moments.entry(i).or_insert(([0.0; 6], 0));
-            for k in 0..6 {
-                e.0[k] += m[k];
-            }
-            e.1 += 1;
+            normals.entry(i).or_default().push(n / len);
         }
     }
-    let mut keep: Vec<u32> = moments
+    let mut keep: Vec<u32> = normals
         .into_iter()
-        .filter(|(_, (m, count))| smallest_eigenvalue(m) / *count as f64 > REL_TOL * REL_TOL)
+        .filter(|(_, ns)| spans_three_directions(ns))
         .map(|(i, _)| i)
         .collect();
     keep.sort_unstable();
     keep
 }
 
-/// The smallest eigenvalue of the symmetric 3×3 matrix `[xx, yy, zz, xy, xz, yz]` (the
-/// trigonometric closed form for symmetric matrices; it is positive semi-definite here).
-fn smallest_eigenvalue(m: &[f64; 6]) -> f64 {
-    let [xx, yy, zz, xy, xz, yz] = *m;
-    let p1 = xy * xy + xz * xz + yz * yz;
-    let q = (xx + yy + zz) / 3.0;
-    if p1 == 0.0 {
-        return xx.min(yy).min(zz);
+fn spans_three_directions(ns: &[DVec3]) -> bool {
+    let n1 = ns[0];
+    let Some(c) = ns
+        .iter()
+        .map(|n| n1.cross(*n))
+        .max_by(|a, b| a.length_squared().total_cmp(&b.length_squared()))
+    else {
+        return false;
+    };
+    if c.length() <= REL_TOL {
+        return false;
     }
-    let p2 = (xx - q).powi(2) + (yy - q).powi(2) + (zz - q).powi(2) + 2.0 * p1;
-    let p = (p2 / 6.0).sqrt();
-    let (bxx, byy, bzz) = ((xx - q) / p, (yy - q) / p, (zz - q) / p);
-    let (bxy, bxz, byz) = (xy / p, xz / p, yz / p);
-    let det = bxx * (byy * bzz - byz * byz) - bxy * (bxy * bzz - byz * bxz)
-        + bxz * (bxy * byz - byy * bxz);
-    let phi = (det / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
-    q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos()
+    let u = c.normalize();
+    ns.iter().any(|n| n.dot(u).abs() > REL_TOL)
 }
 
 fn compact(points: &[DVec3], faces: &[[u32; 3]], used: Vec<u32>) -> (TriMesh, Vec<usize>) {
@@ -412,17 +402,4 @@ fn compact(points: &[DVec3], faces: &[[u32; 3]], used: Vec<u32>) -> (TriMesh, Ve
         faces.iter().map(|f| f.map(|i| map[&i])).collect(),
     );
     (mesh, used.into_iter().map(|i| i as usize).collect())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn smallest_eigenvalue_of_a_diagonal_and_a_rotated_matrix() {
-        assert_eq!(smallest_eigenvalue(&[3.0, 1.0, 2.0, 0.0, 0.0, 0.0]), 1.0);
-        // [[2,1,0],[1,2,0],[0,0,5]]: eigenvalues 1, 3, 5.
-        let l = smallest_eigenvalue(&[2.0, 2.0, 5.0, 1.0, 0.0, 0.0]);
-        assert!((l - 1.0).abs() < 1e-14, "{l}");
-    }
 }

@@ -186,3 +186,36 @@ fn degenerate_inputs_are_errors_naming_the_stage() {
     let h = convex_hull(&plane).unwrap();
     assert!(h.topology().is_watertight());
 }
+
+#[test]
+fn hull_of_a_lattice_is_its_eight_corners_also_rotated() {
+    // Every point of a k³ lattice lies on a plane with many others: the worst case for coplanar
+    // handling, and once rotated the coplanarity holds only to rounding. Exact analytic answer:
+    // the 8 corners, volume (k−1)³·s³, area 6(k−1)²·s².
+    for (k, angle) in [
+        (2usize, 0.0),
+        (3, 0.0),
+        (6, 0.0),
+        (9, 2.3),
+        (12, 0.7),
+        (20, 0.9),
+    ] {
+        let q = glam::DQuat::from_axis_angle(DVec3::new(1.0, angle, 0.3).normalize(), angle);
+        let (mut pts, mut corners) = (Vec::new(), Vec::new());
+        for i in 0..k * k * k {
+            // A scrambled order, so the corners are not met first.
+            let j = (i * 7919) % (k * k * k);
+            let c = [j % k, (j / k) % k, j / (k * k)];
+            if c.iter().all(|&x| x == 0 || x == k - 1) {
+                corners.push(i);
+            }
+            pts.push(q * DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * 0.37);
+        }
+        let (hull, index) = convex_hull_indexed(&pts).unwrap();
+        check_hull_properties("lattice", &pts, &hull, &index);
+        assert_eq!(index, corners, "k = {k}, angle {angle}");
+        let s = (k - 1) as f64 * 0.37;
+        assert!((hull.signed_volume() - s.powi(3)).abs() <= 1e-12 * s.powi(3));
+        assert!((hull.area() - 6.0 * s * s).abs() <= 1e-12 * s * s);
+    }
+}
