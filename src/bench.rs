@@ -199,19 +199,20 @@ pub struct Options {
 /// `lgaa bench`'s options (`--config`, `--set` and `--only` are `step`'s, `--case` the others').
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
-    /// The suite: engine ops, losses, the 2DGS renderer, the training step or file reading (io)
-    #[arg(value_name = "SUITE", value_parser = ["ops", "losses", "render", "step", "io"])]
+    /// The suite: engine ops, losses, the 2DGS renderer, the training step, file reading (io) or
+    /// the geometry half of `lgaa mesh`
+    #[arg(value_name = "SUITE", value_parser = ["ops", "losses", "render", "step", "io", "mesh"])]
     pub suite: String,
     /// Timed runs after the warm-up (the median is printed; default: 5, render 3)
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
     pub runs: Option<u64>,
-    /// Only the cases whose name contains this (ops, losses, render)
+    /// Only the cases whose name contains this (ops, losses, render); mesh: sphere, cube or capsule
     #[arg(long, value_name = "NAME")]
     pub case: Option<String>,
     /// Where the inputs live and the kernels run (default cpu; for step, the config's run.device)
     #[arg(long, value_name = "cpu|wgpu", value_parser = ["cpu", "wgpu"])]
     pub device: Option<String>,
-    /// step: the run config
+    /// step: the run config; mesh: the mesh config (default configs/mesh-tiny.toml)
     #[arg(long, value_name = "FILE.toml")]
     pub config: Option<String>,
     /// step: a config override (repeatable)
@@ -280,6 +281,9 @@ pub fn main(args: BenchArgs) -> Result<(), String> {
     }
     if what == "step" {
         return crate::bench_step::main(&args);
+    }
+    if what == "mesh" {
+        return crate::bench_mesh::main(&args);
     }
     if what == "io" {
         return crate::bench_io::main(args.runs.unwrap_or(5) as usize);

@@ -4,10 +4,12 @@
 
 mod bench;
 mod bench_io;
+mod bench_mesh;
 mod bench_step;
 mod data_cmd;
 mod generate_cmd;
 mod inspect_cmd;
+mod mesh_cmd;
 mod metrics_cmd;
 mod prep_shading_cmd;
 mod render_cmd;
@@ -44,6 +46,9 @@ enum Command {
     Inspect(inspect_cmd::InspectArgs),
     /// PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) of two images as JSON
     Metrics(metrics_cmd::MetricsArgs),
+    /// A watertight mesh from a splat asset (TSDF fusion, convex hull, continuous remeshing), or one
+    /// of those stages on files
+    Mesh(mesh_cmd::MeshArgs),
     /// Recover per-instance lighting for the shading stage
     PrepShading(prep_shading_cmd::PrepShadingArgs),
     /// Render a .ply asset to PNG/EXR images
@@ -83,6 +88,7 @@ fn main() {
         Command::Generate(_) => "generate",
         Command::Inspect(_) => "inspect",
         Command::Metrics(_) => "metrics",
+        Command::Mesh(_) => "mesh",
         Command::PrepShading(_) => "prep-shading",
         Command::Render(_) => "render",
         Command::Synth(_) => "synth",
@@ -100,6 +106,7 @@ fn main() {
         Command::Generate(a) => generate_cmd::main(a),
         Command::Inspect(a) => inspect_cmd::main(a),
         Command::Metrics(a) => metrics_cmd::main(a),
+        Command::Mesh(a) => mesh_cmd::main(a),
         Command::PrepShading(a) => prep_shading_cmd::main(a),
         Command::Render(a) => render_cmd::main(a),
         Command::Synth(a) => synth_cmd::main(a),

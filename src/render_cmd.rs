@@ -25,7 +25,7 @@ pub struct RenderArgs {
     #[arg(long, value_name = "N")]
     pub orbit: Option<usize>,
     /// Created if missing; files NNN_{colour,albedo,metallic,roughness,alpha,normal}.png and
-    /// NNN_{depth,normal}.exr per view
+    /// NNN_{depth,normal}.exr and the camera NNN.json per view
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Image width and height

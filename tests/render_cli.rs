@@ -101,6 +101,19 @@ fn render_orbit_writes_every_image_with_alpha_on_the_object() {
             "view {v}: centre depth {d}, the sphere's front is at 1.5"
         );
         assert_eq!(depth.get_pixel(1, 1)[3], 0.0);
+        // NNN.json is the view's camera: it reads back as the orbit camera that rendered it.
+        let text = std::fs::read_to_string(out.join(format!("{v:03}.json"))).unwrap();
+        let cam = lgaa_render::Camera::from_gobjaverse_json(&text, 48, 48).unwrap();
+        let az = 2.0 * std::f64::consts::PI * v as f64 / 4.0;
+        let want =
+            lgaa_render::Camera::orbit(20f64.to_radians(), az, 2.0, 39.6f64.to_radians(), 48, 48)
+                .unwrap();
+        let r = (cam.r_cw - want.r_cw).to_cols_array();
+        let gap = r.iter().fold(0f64, |m, x| m.max(x.abs()))
+            + (cam.t_cw - want.t_cw).abs().max_element()
+            + (cam.fx - want.fx).abs()
+            + (cam.cx - want.cx).abs();
+        assert!(gap < 1e-9, "view {v}: camera JSON differs from the orbit camera by {gap}");
     }
     std::fs::remove_dir_all(&dir).ok();
 }

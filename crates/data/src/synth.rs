@@ -677,22 +677,13 @@ pub fn object_cameras(seed: u64, res: usize) -> Result<Vec<Camera>> {
 }
 
 /// The depth range of the shap-e camera format (its depth images are fixed-point over `[0, 5]`).
-pub const MAX_DEPTH: f64 = 5.0;
+pub const MAX_DEPTH: f64 = lgaa_render::camera::GOBJAVERSE_MAX_DEPTH;
 /// The shap-e camera format's version in G-Objaverse's view files.
-pub const FORMAT_VERSION: u64 = 6;
+pub const FORMAT_VERSION: u64 = lgaa_render::camera::GOBJAVERSE_FORMAT_VERSION;
 
-/// The shap-e style camera JSON of a camera.
+/// The shap-e style camera JSON of a camera ([`Camera::to_gobjaverse_value`]).
 pub fn camera_json(cam: &Camera) -> serde_json::Value {
-    let c2w = cam.r_cw.transpose();
-    let v = |x: DVec3| serde_json::json!([x.x, x.y, x.z]);
-    let fov_x = 2.0 * (0.5 * cam.width as f64 / cam.fx).atan();
-    let fov_y = 2.0 * (0.5 * cam.height as f64 / cam.fy).atan();
-    serde_json::json!({
-        "x": v(c2w.x_axis), "y": v(c2w.y_axis), "z": v(c2w.z_axis), "origin": v(cam.centre()),
-        "x_fov": fov_x, "y_fov": fov_y,
-        "bbox": [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], "scale": 1.0,
-        "max_depth": MAX_DEPTH, "format_version": FORMAT_VERSION,
-    })
+    cam.to_gobjaverse_value()
 }
 
 /// The rendered buffers of one view, at the camera's size.

@@ -20,6 +20,8 @@ pub mod clean;
 pub mod hull;
 pub mod mc;
 pub mod mesh;
+pub mod metrics;
+pub mod npy;
 pub mod pipeline;
 pub mod ply;
 pub mod raster;

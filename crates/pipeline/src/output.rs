@@ -7,7 +7,10 @@
 //!   (grey 0.5 where nothing is rendered);
 //! - `NNN_depth.exr`: RGBA float, the expected camera depth `Σ w·d / alpha` (0 where alpha is 0) in
 //!   R, G and B and the alpha in A (the `image` crate writes RGB(A) EXR only);
-//! - `NNN_normal.exr`: RGBA float, the unit world normal (0 where nothing is rendered) and the alpha.
+//! - `NNN_normal.exr`: RGBA float, the unit world normal (0 where nothing is rendered) and the alpha;
+//! - `NNN.json`: the view's camera as a G-Objaverse view JSON (`Camera::to_gobjaverse_value`), so
+//!   the folder is what `lgaa render --camera`, `lgaa mesh tsdf --views` and `lgaa mesh remesh
+//!   --targets` read.
 //!
 //! Generated splats are written as 3DGS-compatible `.ply` with the PBR properties
 //! (`lgaa_render::SplatAsset`), the decoded multi-view images as 8-bit RGB PNGs.
@@ -98,6 +101,11 @@ pub fn write_view(dir: &Path, v: usize, cam: &Camera, img: &ViewImages) -> Resul
         im.save(&p).map_err(|e| err(&p, e))?;
         files.push(p);
     }
+    let p = dir.join(format!("{v:03}.json"));
+    let json = serde_json::to_vec_pretty(&cam.to_gobjaverse_value())
+        .map_err(|e| Error::file(p.display(), format!("cannot encode the camera: {e}")))?;
+    std::fs::write(&p, json).map_err(|e| Error::file(p.display(), format!("cannot write: {e}")))?;
+    files.push(p);
     Ok(files)
 }
 

@@ -27,6 +27,11 @@ pub struct Camera {
     pub height: usize,
 }
 
+/// The depth range of the shap-e camera format (its depth images are fixed-point over `[0, 5]`).
+pub const GOBJAVERSE_MAX_DEPTH: f64 = 5.0;
+/// The shap-e camera format's version in G-Objaverse's view files.
+pub const GOBJAVERSE_FORMAT_VERSION: u64 = 6;
+
 /// Tolerance on `RᵀR = I` for rotations given by the user: loose enough for 6-digit JSON files.
 const ORTHONORMAL_TOL: f64 = 1e-3;
 
@@ -270,6 +275,24 @@ impl Camera {
             width,
             height,
         )
+    }
+
+    /// The G-Objaverse (shap-e) view JSON of this camera, which [`Camera::from_gobjaverse_value`]
+    /// reads back: the camera-to-world columns `x`, `y`, `z`, `origin`, the fields of view `x_fov`,
+    /// `y_fov` in radians, and the format's fixed fields (`bbox` [−0.5, 0.5]³, `scale` 1,
+    /// `max_depth` 5, `format_version` 6). The format has no principal point: it describes centred
+    /// cameras, which every camera this project makes is.
+    pub fn to_gobjaverse_value(&self) -> serde_json::Value {
+        let c2w = self.r_cw.transpose();
+        let v = |x: DVec3| serde_json::json!([x.x, x.y, x.z]);
+        let fov_x = 2.0 * (0.5 * self.width as f64 / self.fx).atan();
+        let fov_y = 2.0 * (0.5 * self.height as f64 / self.fy).atan();
+        serde_json::json!({
+            "x": v(c2w.x_axis), "y": v(c2w.y_axis), "z": v(c2w.z_axis), "origin": v(self.centre()),
+            "x_fov": fov_x, "y_fov": fov_y,
+            "bbox": [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], "scale": 1.0,
+            "max_depth": GOBJAVERSE_MAX_DEPTH, "format_version": GOBJAVERSE_FORMAT_VERSION,
+        })
     }
 
     /// The camera centre in world coordinates.

@@ -1,0 +1,348 @@
+//! `lgaa mesh`: a splat asset to a watertight mesh (`lgaa_mesh::pipeline`), and each stage on its
+//! own on files (`tsdf`, `mc`, `hull`, `remesh`), so every stage can be run and checked against
+//! its reference on inputs written by other tools.
+//!
+//! View folders are what `lgaa render` writes: per view `NNN`, the camera `NNN.json` (G-Objaverse
+//! format), `NNN_depth.exr` (planar camera depth in the first channel, 0 where empty),
+//! `NNN_albedo.png`, `NNN_normal.exr` (unit world normal in RGB) and `NNN_alpha.png`.
+
+use lgaa_mesh::pipeline::{self, MeshConfig, RemeshSection};
+use lgaa_mesh::tsdf::{ScalableTsdf, TsdfFrame};
+use lgaa_mesh::{hull, mc, npy, ply, TriMesh};
+use lgaa_render::{Camera, SplatAsset};
+use std::path::{Path, PathBuf};
+
+/// The paper's settings, built in (the same text as `configs/mesh.toml`).
+pub const DEFAULT_CONFIG: &str = include_str!("../configs/mesh.toml");
+
+#[derive(clap::Args, Debug)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct MeshArgs {
+    #[command(subcommand)]
+    pub command: Option<MeshCommand>,
+    /// The splats (3DGS-layout .ply, e.g. `lgaa generate`'s splats.ply)
+    #[arg(long, value_name = "IN.ply")]
+    pub splats: Option<PathBuf>,
+    /// Output folder: mesh.ply, mesh.json (and stages/ with --keep-stages)
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// TOML settings (default: the paper's, as configs/mesh.toml; configs/mesh-tiny.toml is the
+    /// CPU/CI version)
+    #[arg(long, value_name = "FILE.toml")]
+    pub config: Option<PathBuf>,
+    /// Override a setting: --set remesh.iters=50 (repeatable)
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Also write stages/{tsdf,clean,hull,remeshed}.ply
+    #[arg(long)]
+    pub keep_stages: bool,
+}
+
+#[derive(clap::Subcommand, Debug)]
+pub enum MeshCommand {
+    /// TSDF fusion of a view folder (NNN.json, NNN_depth.exr, NNN_albedo.png) into a mesh
+    Tsdf {
+        #[arg(long, value_name = "DIR")]
+        views: PathBuf,
+        #[arg(long, value_name = "mesh.ply")]
+        out: PathBuf,
+        #[arg(long, value_name = "M", default_value_t = 0.008)]
+        voxel: f64,
+        #[arg(long, value_name = "M", default_value_t = 0.02)]
+        trunc: f64,
+    },
+    /// Marching cubes on a dense 3D .npy volume (float32/64, axes x, y, z)
+    Mc {
+        #[arg(long, value_name = "V.npy")]
+        volume: PathBuf,
+        /// Grid spacing (one number, or sx,sy,sz)
+        #[arg(long, value_name = "S")]
+        spacing: String,
+        /// World position of sample [0, 0, 0]
+        #[arg(long, value_name = "X,Y,Z", default_value = "0,0,0", allow_hyphen_values = true)]
+        origin: String,
+        #[arg(long, value_name = "L", default_value_t = 0.0, allow_negative_numbers = true)]
+        level: f32,
+        #[arg(long, value_name = "mesh.ply")]
+        out: PathBuf,
+    },
+    /// Convex hull of a mesh's (or point cloud's) vertices
+    Hull {
+        #[arg(value_name = "IN.ply")]
+        input: PathBuf,
+        #[arg(value_name = "OUT.ply")]
+        output: PathBuf,
+    },
+    /// Continuous remeshing of a watertight mesh against normal and alpha maps (NNN.json,
+    /// NNN_normal.exr, NNN_alpha.png)
+    Remesh {
+        #[arg(long, value_name = "IN.ply")]
+        mesh: PathBuf,
+        #[arg(long, value_name = "DIR")]
+        targets: PathBuf,
+        #[arg(long, value_name = "OUT.ply")]
+        out: PathBuf,
+        #[arg(long, value_name = "N", default_value_t = 100)]
+        iters: usize,
+        /// Views per step
+        #[arg(long, value_name = "K", default_value_t = 8)]
+        views_per_step: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn s<E: std::fmt::Display>(e: E) -> String {
+    e.to_string()
+}
+
+/// The configuration: the file (or the built-in paper settings) with the overrides applied.
+pub fn load_config(path: Option<&Path>, set: &[String]) -> Result<MeshConfig, String> {
+    let (text, source) = match path {
+        Some(p) => (
+            std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => (DEFAULT_CONFIG.to_string(), "built-in configs/mesh.toml".to_string()),
+    };
+    let (cfg, _): (MeshConfig, _) =
+        lgaa_train::config::from_toml(&text, &source, set).map_err(s)?;
+    cfg.validate().map_err(|e| format!("{source}: {e}"))?;
+    Ok(cfg)
+}
+
+pub fn main(a: MeshArgs) -> Result<(), String> {
+    match a.command {
+        Some(c) => sub(c),
+        None => {
+            let splats = a.splats.ok_or("--splats IN.ply is required (or a sub-command)")?;
+            let out = a.out.ok_or("--out DIR is required")?;
+            let cfg = load_config(a.config.as_deref(), &a.set)?;
+            let asset = SplatAsset::read_ply(&splats).map_err(s)?;
+            let source = splats.display().to_string();
+            let result = pipeline::run(&asset, &source, &cfg).map_err(s)?;
+            pipeline::write_outputs(&out, &result, a.keep_stages).map_err(s)?;
+            let o = &result.report.output;
+            tracing::info!(
+                "{}: {} vertices, {} faces, watertight {}, {:.1} s",
+                out.join("mesh.ply").display(),
+                o.vertices,
+                o.faces,
+                o.watertight,
+                result.report.total_s
+            );
+            Ok(())
+        }
+    }
+}
+
+/// The views `NNN` of a folder that has `NNN.json`, in order.
+fn view_ids(dir: &Path) -> Result<Vec<String>, String> {
+    let rd = std::fs::read_dir(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let mut ids: Vec<String> = rd
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let n = e.file_name().to_string_lossy().to_string();
+            let id = n.strip_suffix(".json")?;
+            (!id.is_empty() && id.chars().all(|c| c.is_ascii_digit())).then(|| id.to_string())
+        })
+        .collect();
+    ids.sort();
+    if ids.is_empty() {
+        return Err(format!(
+            "{}: no view cameras (NNN.json) in the folder",
+            dir.display()
+        ));
+    }
+    Ok(ids)
+}
+
+fn read_exr(p: &Path) -> Result<image::Rgba32FImage, String> {
+    Ok(image::open(p)
+        .map_err(|e| format!("{}: {e}", p.display()))?
+        .to_rgba32f())
+}
+
+fn read_png(p: &Path) -> Result<image::DynamicImage, String> {
+    image::open(p).map_err(|e| format!("{}: {e}", p.display()))
+}
+
+fn camera(dir: &Path, id: &str, w: u32, h: u32) -> Result<Camera, String> {
+    let p = dir.join(format!("{id}.json"));
+    let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+    Camera::from_gobjaverse_json(&text, w as usize, h as usize)
+        .map_err(|e| format!("{}: {e}", p.display()))
+}
+
+fn same_size(p: &Path, got: (u32, u32), want: (u32, u32)) -> Result<(), String> {
+    if got != want {
+        return Err(format!(
+            "{}: {}×{}, but the view's depth/normal map is {}×{}",
+            p.display(),
+            got.0,
+            got.1,
+            want.0,
+            want.1
+        ));
+    }
+    Ok(())
+}
+
+fn write(path: &Path, mesh: &TriMesh) -> Result<(), String> {
+    ply::write_mesh(path, mesh).map_err(s)?;
+    tracing::info!(
+        "{}: {} vertices, {} faces",
+        path.display(),
+        mesh.vertices.len(),
+        mesh.faces.len()
+    );
+    Ok(())
+}
+
+fn parse_triple(v: &str, what: &str) -> Result<[f64; 3], String> {
+    let x: Vec<f64> = v
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("{what} `{v}`: expected numbers"))?;
+    match x.as_slice() {
+        [a] => Ok([*a; 3]),
+        [a, b, c] => Ok([*a, *b, *c]),
+        _ => Err(format!("{what} `{v}`: expected 1 or 3 numbers")),
+    }
+}
+
+fn sub(c: MeshCommand) -> Result<(), String> {
+    match c {
+        MeshCommand::Tsdf {
+            views,
+            out,
+            voxel,
+            trunc,
+        } => {
+            let params = lgaa_mesh::tsdf::TsdfParams {
+                voxel,
+                trunc,
+                ..Default::default()
+            };
+            let mut volume = ScalableTsdf::new(params).map_err(s)?;
+            let ids = view_ids(&views)?;
+            let mut bar = lgaa_progress::Progress::new("tsdf", ids.len() as u64).with_unit("views");
+            for id in &ids {
+                let dp = views.join(format!("{id}_depth.exr"));
+                let depth = read_exr(&dp)?;
+                let (w, h) = depth.dimensions();
+                let cp = views.join(format!("{id}_albedo.png"));
+                let color = read_png(&cp)?.to_rgb8();
+                same_size(&cp, color.dimensions(), (w, h))?;
+                let cam = camera(&views, id, w, h)?;
+                let d: Vec<f32> = depth.pixels().map(|p| p[0]).collect();
+                volume
+                    .integrate(&TsdfFrame {
+                        camera: &cam,
+                        depth: &d,
+                        color: color.as_raw(),
+                    })
+                    .map_err(|e| format!("{}: {e}", dp.display()))?;
+                bar.inc(1, "");
+            }
+            bar.finish("");
+            let mesh = volume.extract_mesh().map_err(s)?;
+            write(&out, &mesh)
+        }
+        MeshCommand::Mc {
+            volume,
+            spacing,
+            origin,
+            level,
+            out,
+        } => {
+            let arr = npy::read(&volume).map_err(s)?;
+            let dims: [usize; 3] = arr.shape.as_slice().try_into().map_err(|_| {
+                format!(
+                    "{}: shape {:?}, expected a 3D volume",
+                    volume.display(),
+                    arr.shape
+                )
+            })?;
+            let spacing = parse_triple(&spacing, "--spacing")?;
+            if spacing.iter().any(|x| !(*x > 0.0 && x.is_finite())) {
+                return Err(format!("--spacing {spacing:?}: expected positive numbers"));
+            }
+            let o = parse_triple(&origin, "--origin")?;
+            let mesh = mc::dense(&arr.data, dims, spacing, glam::DVec3::from(o), level)
+                .map_err(|e| format!("{}: {e}", volume.display()))?;
+            write(&out, &mesh)
+        }
+        MeshCommand::Hull { input, output } => {
+            let m = ply::read_mesh(&input).map_err(s)?;
+            let h = hull::convex_hull(&m.vertices).map_err(|e| format!("{}: {e}", input.display()))?;
+            write(&output, &h)
+        }
+        MeshCommand::Remesh {
+            mesh,
+            targets,
+            out,
+            iters,
+            views_per_step,
+            seed,
+        } => {
+            let m = ply::read_mesh(&mesh).map_err(s)?;
+            let topo = m.topology();
+            if !topo.is_watertight() {
+                return Err(format!(
+                    "{}: remesh needs a watertight, manifold, consistently oriented mesh; this one \
+                     has {} boundary, {} non-manifold and {} misoriented edges",
+                    mesh.display(),
+                    topo.boundary_edges,
+                    topo.nonmanifold_edges,
+                    topo.misoriented_edges
+                ));
+            }
+            let ids = view_ids(&targets)?;
+            let mut cams = vec![];
+            let mut tgts = vec![];
+            for id in &ids {
+                let np = targets.join(format!("{id}_normal.exr"));
+                let n = read_exr(&np)?;
+                let (w, h) = n.dimensions();
+                let ap = targets.join(format!("{id}_alpha.png"));
+                let a = read_png(&ap)?.to_luma32f();
+                same_size(&ap, a.dimensions(), (w, h))?;
+                let hw = (w * h) as usize;
+                let mut t = vec![0.0f32; 4 * hw];
+                for (i, (np, ap)) in n.pixels().zip(a.pixels()).enumerate() {
+                    let al = ap[0];
+                    let len = (np[0] * np[0] + np[1] * np[1] + np[2] * np[2]).sqrt();
+                    for c in 0..3 {
+                        let u = if len > 0.0 { np[c] / len } else { 0.0 };
+                        t[c * hw + i] = 0.5 * (u + 1.0) * al;
+                    }
+                    t[3 * hw + i] = al;
+                }
+                cams.push(camera(&targets, id, w, h)?);
+                tgts.push(t);
+            }
+            let rs = RemeshSection {
+                iters,
+                size: cams[0].width,
+                views_per_step: views_per_step.clamp(1, cams.len()),
+                seed,
+                ..Default::default()
+            };
+            let mut bar = lgaa_progress::Progress::new("remesh", iters as u64).with_unit("steps");
+            let (res, report) =
+                pipeline::remesh_to_targets(&m, &cams, &tgts, &rs, &mut |l| {
+                    bar.inc(1, &format!("loss {l:.4}"))
+                })
+                .map_err(|e| format!("{}: {e}", mesh.display()))?;
+            bar.finish("");
+            tracing::info!(
+                "loss {:.4} → {:.4}",
+                report.loss.first().copied().unwrap_or(f64::NAN),
+                report.loss.last().copied().unwrap_or(f64::NAN)
+            );
+            write(&out, &res)
+        }
+    }
+}
