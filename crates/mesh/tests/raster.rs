@@ -7,8 +7,7 @@
 use glam::{DMat3, DVec3};
 use lgaa_autodiff::{gradcheck, Var};
 use lgaa_mesh::raster::{
-    antialias, interpolate, rasterize, render_normals_alpha, texture, vertex_normals,
-    Rasterization,
+    antialias, interpolate, rasterize, render_normals_alpha, texture, vertex_normals, Rasterization,
 };
 use lgaa_render::Camera;
 use lgaa_tensor::{safetensors, DType, Device, Tensor};
@@ -48,8 +47,17 @@ fn scene(st: &safetensors::SafeTensors, name: &str) -> Scene {
             let r = DMat3::from_cols_array(&[c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]])
                 .transpose();
             let t = DVec3::new(c[9], c[10], c[11]);
-            Camera::new(r, t, c[12], c[13], c[14], c[15], size[0] as usize, size[1] as usize)
-                .unwrap()
+            Camera::new(
+                r,
+                t,
+                c[12],
+                c[13],
+                c[14],
+                c[15],
+                size[0] as usize,
+                size[1] as usize,
+            )
+            .unwrap()
         })
         .collect();
     Scene {
@@ -416,12 +424,21 @@ fn vertex_normals_of_a_tetrahedron_are_exact() {
         -s, -s, -s, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0,
     ];
     assert_close("tetrahedron normals", &n, &want, 1e-15);
-    let rep = gradcheck(|x| vertex_normals(&x[0], &faces), &[p.narrow(0, 0, 4).unwrap().contiguous().unwrap()], 1e-6);
+    let rep = gradcheck(
+        |x| vertex_normals(&x[0], &faces),
+        &[p.narrow(0, 0, 4).unwrap().contiguous().unwrap()],
+        1e-6,
+    );
     assert!(rep.unwrap().worst_error < 1e-7);
     // A general mesh: the sphere scene.
     let st = fixture();
     let sc = scene(&st, "fwd_sphere");
-    let rep = gradcheck(|x| vertex_normals(&x[0], &sc.faces), &[sc.positions.clone()], 1e-6).unwrap();
+    let rep = gradcheck(
+        |x| vertex_normals(&x[0], &sc.faces),
+        std::slice::from_ref(&sc.positions),
+        1e-6,
+    )
+    .unwrap();
     assert!(rep.worst_error < 1e-7, "{rep}");
 }
 
@@ -429,7 +446,7 @@ fn vertex_normals_of_a_tetrahedron_are_exact() {
 fn bad_inputs_are_errors_naming_the_argument() {
     let st = fixture();
     let sc = scene(&st, "fwd_sphere");
-    let err = |r: lgaa_tensor::Result<Rasterization>| r.err().expect("expected an error").to_string();
+    let err = |r: lgaa_tensor::Result<Rasterization>| r.expect_err("expected an error").to_string();
     let mut bad_faces = sc.faces.clone();
     bad_faces[3][1] = 9999;
     assert!(err(rasterize(&sc.positions, &bad_faces, &sc.cameras)).contains("faces: face 3"));
@@ -453,7 +470,8 @@ fn bad_inputs_are_errors_naming_the_argument() {
     assert!(e.to_string().contains("attr"), "{e}");
     let e = interpolate(&pos, &pos, &sc.faces, &rast, &sc.cameras[..1]).unwrap_err();
     assert!(e.to_string().contains("rasterization"), "{e}");
-    let uv = Var::constant(Tensor::full(f64::NAN, &[1, 2, 2, 2], DType::F64, &Device::Cpu).unwrap());
+    let uv =
+        Var::constant(Tensor::full(f64::NAN, &[1, 2, 2, 2], DType::F64, &Device::Cpu).unwrap());
     let tex = Var::constant(Tensor::zeros(&[1, 2, 2], DType::F64, &Device::Cpu).unwrap());
     let e = texture(&tex, &uv).unwrap_err();
     assert!(e.to_string().contains("uv"), "{e}");

@@ -67,11 +67,18 @@ pub fn antialias(
         ));
     }
     check_float(OP, "color", color.value())?;
-    let op = AntialiasOp {
-        faces: faces.to_vec(),
+    let pts = read_positions(OP, positions.value())?;
+    let analysis = Analysis {
+        faces,
         opposite: opposite_vertices(faces),
-        rast: rast.clone(),
+        rast: rast.as_ref(),
+        cameras,
+    };
+    // The blending pairs depend only on the positions' value, so forward and backward share them.
+    let op = AntialiasOp {
+        items: analysis.items(&pts),
         cameras: cameras.to_vec(),
+        hw: rast.width * rast.height,
     };
     let mut out = apply_custom(Arc::new(op), &[color, positions])?;
     out.pop()
@@ -80,15 +87,15 @@ pub fn antialias(
 
 /// Per undirected edge `(min, max)`: the third vertices of the first two faces on it (distinct
 /// vertices, in face order; −1 where fewer). Faces with a repeated vertex are left out.
-fn opposite_vertices(faces: &[[u32; 3]]) -> HashMap<(u32, u32), [i64; 2]> {
-    let mut map: HashMap<(u32, u32), [i64; 2]> = HashMap::with_capacity(faces.len() * 2);
+fn opposite_vertices(faces: &[[u32; 3]]) -> EdgeMap {
+    let mut map = EdgeMap::with_capacity_and_hasher(faces.len() * 2, Default::default());
     for f in faces {
         if f[0] == f[1] || f[1] == f[2] || f[2] == f[0] {
             continue;
         }
         for k in 0..3 {
             let (a, b, o) = (f[(k + 1) % 3], f[(k + 2) % 3], f[k] as i64);
-            let e = map.entry((a.min(b), a.max(b))).or_insert([-1, -1]);
+            let e = map.entry(edge_key(a, b)).or_insert([-1, -1]);
             if e[0] < 0 {
                 e[0] = o;
             } else if e[0] != o && e[1] < 0 {
@@ -124,20 +131,56 @@ struct Item {
     down: bool,
 }
 
-struct AntialiasOp {
-    faces: Vec<[u32; 3]>,
-    opposite: HashMap<(u32, u32), [i64; 2]>,
-    rast: Arc<Rasterization>,
-    cameras: Vec<Camera>,
+/// The undirected edge `(min, max)` as one integer.
+#[inline]
+fn edge_key(a: u32, b: u32) -> u64 {
+    ((a.min(b) as u64) << 32) | a.max(b) as u64
 }
 
-impl AntialiasOp {
+/// A multiplicative hash for the edge keys (the default SipHash is several times slower here, and
+/// the keys are not adversarial).
+#[derive(Default)]
+struct EdgeHasher(u64);
+
+impl std::hash::Hasher for EdgeHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 = (self.0.rotate_left(8) ^ b as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        }
+    }
+    fn write_u64(&mut self, k: u64) {
+        self.0 = (k ^ (k >> 29)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        self.0 ^= self.0 >> 32;
+    }
+}
+
+type EdgeMap = HashMap<u64, [i64; 2], std::hash::BuildHasherDefault<EdgeHasher>>;
+
+/// What finding the blending pairs needs.
+struct Analysis<'a> {
+    faces: &'a [[u32; 3]],
+    opposite: EdgeMap,
+    rast: &'a Rasterization,
+    cameras: &'a [Camera],
+}
+
+struct AntialiasOp {
+    items: Vec<Item>,
+    cameras: Vec<Camera>,
+    /// Pixels per view.
+    hw: usize,
+}
+
+impl Analysis<'_> {
     /// The vertex across edge `(a, b)` from `own`, if any.
     fn across(&self, a: u32, b: u32, own: u32) -> Option<u32> {
         if a == b {
             return None;
         }
-        let e = self.opposite.get(&(a.min(b), a.max(b)))?;
+        let e = self.opposite.get(&edge_key(a, b))?;
         let own = own as i64;
         let other = if e[0] == own {
             e[1]
@@ -212,12 +255,12 @@ impl AntialiasOp {
             self.across(f[1], f[0], f[2]),
         ];
         let o: [DVec2; 3] = std::array::from_fn(|k| opp[k].map_or(p[k], s));
-        let cross = |a: DVec2, b: DVec2, c: DVec2| (b.x - a.x) * (c.y - a.y) - (c.x - a.x) * (b.y - a.y);
+        let cross =
+            |a: DVec2, b: DVec2, c: DVec2| (b.x - a.x) * (c.y - a.y) - (c.x - a.x) * (b.y - a.y);
         let bb = cross(p[0], p[1], p[2]);
         // The wing (opposite vertex, then the edge in this triangle's order) against the triangle.
-        let sil: [bool; 3] = std::array::from_fn(|k| {
-            same_sign(cross(o[k], p[(k + 1) % 3], p[(k + 2) % 3]), bb)
-        });
+        let sil: [bool; 3] =
+            std::array::from_fn(|k| same_sign(cross(o[k], p[(k + 1) % 3], p[(k + 2) % 3]), bb));
         if !sil.iter().any(|&b| b) {
             return None;
         }
@@ -270,13 +313,13 @@ impl CustomOp for AntialiasOp {
         let [color, positions] = inputs else {
             return Err(Error::arg(OP, "expected 2 inputs"));
         };
-        let pts = read_positions(OP, positions)?;
+        let _ = positions;
         let mut out = color.to_vec_f64()?;
         let c = color.shape()[1];
-        let hw = self.rast.width * self.rast.height;
+        let hw = self.hw;
         // Each pair reads the input colours, so the order of the additions is the only coupling.
         let input = color.to_vec_f64()?;
-        for it in self.items(&pts) {
+        for it in &self.items {
             let target = if it.alpha > 0.0 { it.q0 } else { it.q1 };
             for ch in 0..c {
                 let plane = (it.view * c + ch) * hw;
@@ -302,10 +345,10 @@ impl CustomOp for AntialiasOp {
         let pts = read_positions(OP, positions)?;
         let col = color.to_vec_f64()?;
         let c = color.shape()[1];
-        let hw = self.rast.width * self.rast.height;
+        let hw = self.hw;
         let mut gc = g.clone();
         let mut gp = vec![DVec3::ZERO; pts.len()];
-        for it in self.items(&pts) {
+        for it in &self.items {
             let target = if it.alpha > 0.0 { it.q0 } else { it.q1 };
             let mut dd = 0.0;
             for ch in 0..c {

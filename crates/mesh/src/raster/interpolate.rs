@@ -68,7 +68,14 @@ impl InterpolateOp {
             .collect()
     }
 
-    fn pixel(&self, pc: &[DVec3], cam: &Camera, x: usize, y: usize, tri: usize) -> Option<PixelBary> {
+    fn pixel(
+        &self,
+        pc: &[DVec3],
+        cam: &Camera,
+        x: usize,
+        y: usize,
+        tri: usize,
+    ) -> Option<PixelBary> {
         let f = self.faces[tri];
         let p = [pc[f[0] as usize], pc[f[1] as usize], pc[f[2] as usize]];
         let c = edge_vectors(p);

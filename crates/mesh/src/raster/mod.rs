@@ -182,7 +182,11 @@ pub(crate) fn check_faces(op: &'static str, faces: &[[u32; 3]], vertices: usize)
     if faces.len() > i32::MAX as usize {
         return Err(Error::arg(
             op,
-            format!("faces: {} faces, at most {} supported", faces.len(), i32::MAX),
+            format!(
+                "faces: {} faces, at most {} supported",
+                faces.len(),
+                i32::MAX
+            ),
         ));
     }
     Ok(())

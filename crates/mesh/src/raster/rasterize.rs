@@ -21,6 +21,9 @@ pub(crate) struct Setup {
     pub y1: usize,
 }
 
+/// One view's triangle setups and its per-tile lists of triangle ids (ascending).
+type Binned = (Vec<Option<Setup>>, Vec<Vec<u32>>);
+
 /// The hit of ray `r` with a set-up triangle: `(b0, b1, depth)` when the pixel is covered.
 #[inline]
 pub(crate) fn hit(c: &[DVec3; 3], det: f64, r: DVec3) -> Option<(f64, f64, f64)> {
@@ -56,11 +59,12 @@ fn setup(cam: &Camera, p: [DVec3; 3]) -> Option<Setup> {
         vmin = vmin.min(v);
         vmax = vmax.max(v);
     }
-    // Pixel centres i + 0.5 inside [min, max]; a margin of one pixel guards against the rounding of
-    // the projection (the coverage test itself decides).
+    // Pixel centres i + 0.5 inside [min, max], widened by far more than the rounding of the
+    // projection (the coverage test itself decides).
     let range = |lo: f64, hi: f64, n: usize| -> Option<(usize, usize)> {
-        let a = (lo - 1.5).ceil().max(0.0);
-        let b = (hi + 0.5).floor().min(n as f64 - 1.0);
+        let slack = 1e-6 * (1.0 + lo.abs().max(hi.abs()));
+        let a = (lo - 0.5 - slack).ceil().max(0.0);
+        let b = (hi - 0.5 + slack).floor().min(n as f64 - 1.0);
         (a <= b).then_some((a as usize, b as usize))
     };
     let (x0, x1) = range(umin, umax, cam.width)?;
@@ -91,13 +95,18 @@ pub fn rasterize(
     let (w, h) = (cam0.width, cam0.height);
     let (tw, th) = (w.div_ceil(TILE), h.div_ceil(TILE));
     // Per view: setups and tile lists (triangle ids ascending within each tile).
-    let binned: Vec<(Vec<Option<Setup>>, Vec<Vec<u32>>)> = cameras
+    let binned: Vec<Binned> = cameras
         .par_iter()
         .map(|cam| {
             let pc = to_camera(cam, &pts);
             let setups: Vec<Option<Setup>> = faces
                 .iter()
-                .map(|f| setup(cam, [pc[f[0] as usize], pc[f[1] as usize], pc[f[2] as usize]]))
+                .map(|f| {
+                    setup(
+                        cam,
+                        [pc[f[0] as usize], pc[f[1] as usize], pc[f[2] as usize]],
+                    )
+                })
                 .collect();
             let mut tiles = vec![Vec::new(); tw * th];
             for (t, s) in setups.iter().enumerate() {

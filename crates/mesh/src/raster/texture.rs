@@ -14,7 +14,7 @@ const OP: &str = "texture";
 /// Non-finite uv is an error.
 pub fn texture(tex: &Var, uv: &Var) -> Result<Var> {
     let ts = tex.shape();
-    if ts.len() != 3 || ts.iter().any(|&d| d == 0) {
+    if ts.len() != 3 || ts.contains(&0) {
         return Err(Error::shape(
             OP,
             format!("tex: expected [C, Ht, Wt] with no empty axis, got {ts:?}"),
@@ -152,7 +152,8 @@ impl CustomOp for TextureOp {
                     gt[i(y0, x1)] += gp * (1.0 - fy) * fx;
                     gt[i(y1, x0)] += gp * fy * (1.0 - fx);
                     gt[i(y1, x1)] += gp * fy * fx;
-                    let (t00, t01, t10, t11) = (t[i(y0, x0)], t[i(y0, x1)], t[i(y1, x0)], t[i(y1, x1)]);
+                    let (t00, t01, t10, t11) =
+                        (t[i(y0, x0)], t[i(y0, x1)], t[i(y1, x0)], t[i(y1, x1)]);
                     gu[(v * 2) * hw + p] +=
                         gp * d.tw as f64 * ((1.0 - fy) * (t01 - t00) + fy * (t11 - t10));
                     gu[(v * 2 + 1) * hw + p] +=
