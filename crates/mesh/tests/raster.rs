@@ -151,6 +151,42 @@ fn rasterize_matches_trimesh_ray_casts_away_from_edges() {
     }
 }
 
+/// Exact cases: a face given twice goes to the lower id; both windings draw; the near plane keeps a
+/// triangle with every vertex at z ≥ 0.2 and skips one with a vertex at z < 0.2.
+#[test]
+fn depth_ties_go_to_the_lower_id_both_windings_draw_and_the_near_plane_skips() {
+    let cam = Camera::new(DMat3::IDENTITY, DVec3::ZERO, 20.0, 20.0, 8.0, 8.0, 16, 16).unwrap();
+    let p = Tensor::from_vec(
+        vec![
+            -1.0, -1.0, 2.0, 1.0, -1.0, 2.0, 0.0, 1.0, 2.0, 0.0, 0.0, 0.2, 0.0, 0.0, 0.19,
+        ],
+        &[5, 3],
+    )
+    .unwrap();
+    // The same face twice (exact depth ties), in either winding.
+    for faces in [[[0, 1, 2], [0, 1, 2]], [[0, 2, 1], [0, 2, 1]]] {
+        let r = rasterize(&p, &faces, &[cam]).unwrap();
+        let covered = r.tri_id.iter().filter(|&&t| t >= 0).count();
+        assert!(covered > 20, "{covered} pixels covered");
+        assert!(r.tri_id.iter().all(|&t| t <= 0), "{:?}", r.tri_id);
+        // The plane z = 2: depth 2 at every covered pixel.
+        for (t, d) in r.tri_id.iter().zip(&r.depth) {
+            if *t >= 0 {
+                assert!((d - 2.0).abs() < 1e-14, "depth {d}");
+            }
+        }
+    }
+    // Both windings cover the same pixels.
+    let ccw = rasterize(&p, &[[0, 1, 2]], &[cam]).unwrap();
+    let cw = rasterize(&p, &[[0, 2, 1]], &[cam]).unwrap();
+    assert_eq!(ccw.tri_id, cw.tri_id);
+    // A vertex at z = 0.2 (kept: in front of everything) vs z = 0.19 (skipped).
+    let kept = rasterize(&p, &[[0, 1, 3]], &[cam]).unwrap();
+    assert!(kept.tri_id.iter().any(|&t| t == 0));
+    let skipped = rasterize(&p, &[[0, 1, 4]], &[cam]).unwrap();
+    assert!(skipped.tri_id.iter().all(|&t| t < 0));
+}
+
 /// The fixture's rasterization of the sphere scene (every pixel), as the reference used it.
 fn reference_rasterization(st: &safetensors::SafeTensors, sc: &Scene) -> Arc<Rasterization> {
     let tri = get(st, "fwd_sphere/tri_id").to_vec::<i64>().unwrap();
@@ -245,18 +281,15 @@ fn texture_gradients_match_finite_differences() {
     // the bilinear weights' derivative jumps.
     let mut uv = Vec::new();
     let (v, h, w) = (2, 4, 5);
-    for vi in 0..v {
-        for axis in 0..2 {
-            let n = if axis == 0 { tw } else { th };
-            for _ in 0..h * w {
-                let _ = vi;
-                loop {
-                    let t = rng.uniform(-0.15, 1.15);
-                    let s = t * n as f64 - 0.5;
-                    if (s - s.round()).abs() > 1e-3 {
-                        uv.push(t);
-                        break;
-                    }
+    for plane in 0..v * 2 {
+        let n = if plane % 2 == 0 { tw } else { th };
+        for _ in 0..h * w {
+            loop {
+                let t = rng.uniform(-0.15, 1.15);
+                let s = t * n as f64 - 0.5;
+                if (s - s.round()).abs() > 1e-3 {
+                    uv.push(t);
+                    break;
                 }
             }
         }

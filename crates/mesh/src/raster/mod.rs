@@ -7,7 +7,7 @@
 //!
 //! The rules:
 //! - [`rasterize`] (no gradient): per pixel centre, the nearest triangle along the pixel's ray
-//!   (z-buffer on camera depth, ties to the lower triangle id), its perspective-correct
+//!   (z-buffer on camera depth, equal depths to the lower triangle id), its perspective-correct
 //!   barycentrics `b0, b1` (`b2 = 1 − b0 − b1`, for the face's vertices 0, 1, 2), its camera depth
 //!   and its id (`−1` = background). A triangle with any vertex at camera `z < 0.2` (the near plane
 //!   of the 2DGS renderer) is skipped whole, not clipped: the rigs here look at an object from
