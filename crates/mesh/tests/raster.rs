@@ -182,7 +182,7 @@ fn depth_ties_go_to_the_lower_id_both_windings_draw_and_the_near_plane_skips() {
     assert_eq!(ccw.tri_id, cw.tri_id);
     // A vertex at z = 0.2 (kept: in front of everything) vs z = 0.19 (skipped).
     let kept = rasterize(&p, &[[0, 1, 3]], &[cam]).unwrap();
-    assert!(kept.tri_id.iter().any(|&t| t == 0));
+    assert!(kept.tri_id.contains(&0));
     let skipped = rasterize(&p, &[[0, 1, 4]], &[cam]).unwrap();
     assert!(skipped.tri_id.iter().all(|&t| t < 0));
 }
