@@ -7,8 +7,7 @@
 use glam::{DMat3, DVec3};
 use lgaa_autodiff::{gradcheck, Var};
 use lgaa_mesh::raster::{
-    antialias, interpolate, rasterize, render_normals_alpha, texture, vertex_normals,
-    Rasterization,
+    antialias, interpolate, rasterize, render_normals_alpha, texture, vertex_normals, Rasterization,
 };
 use lgaa_render::Camera;
 use lgaa_tensor::{safetensors, DType, Device, Tensor};
@@ -48,8 +47,17 @@ fn scene(st: &safetensors::SafeTensors, name: &str) -> Scene {
             let r = DMat3::from_cols_array(&[c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]])
                 .transpose();
             let t = DVec3::new(c[9], c[10], c[11]);
-            Camera::new(r, t, c[12], c[13], c[14], c[15], size[0] as usize, size[1] as usize)
-                .unwrap()
+            Camera::new(
+                r,
+                t,
+                c[12],
+                c[13],
+                c[14],
+                c[15],
+                size[0] as usize,
+                size[1] as usize,
+            )
+            .unwrap()
         })
         .collect();
     Scene {
@@ -141,6 +149,42 @@ fn rasterize_matches_trimesh_ray_casts_away_from_edges() {
             "{name}: only {covered} covered and {background} background pixels compared"
         );
     }
+}
+
+/// Exact cases: a face given twice goes to the lower id; both windings draw; the near plane keeps a
+/// triangle with every vertex at z ≥ 0.2 and skips one with a vertex at z < 0.2.
+#[test]
+fn depth_ties_go_to_the_lower_id_both_windings_draw_and_the_near_plane_skips() {
+    let cam = Camera::new(DMat3::IDENTITY, DVec3::ZERO, 20.0, 20.0, 8.0, 8.0, 16, 16).unwrap();
+    let p = Tensor::from_vec(
+        vec![
+            -1.0, -1.0, 2.0, 1.0, -1.0, 2.0, 0.0, 1.0, 2.0, 0.0, 0.0, 0.2, 0.0, 0.0, 0.19,
+        ],
+        &[5, 3],
+    )
+    .unwrap();
+    // The same face twice (exact depth ties), in either winding.
+    for faces in [[[0, 1, 2], [0, 1, 2]], [[0, 2, 1], [0, 2, 1]]] {
+        let r = rasterize(&p, &faces, &[cam]).unwrap();
+        let covered = r.tri_id.iter().filter(|&&t| t >= 0).count();
+        assert!(covered > 20, "{covered} pixels covered");
+        assert!(r.tri_id.iter().all(|&t| t <= 0), "{:?}", r.tri_id);
+        // The plane z = 2: depth 2 at every covered pixel.
+        for (t, d) in r.tri_id.iter().zip(&r.depth) {
+            if *t >= 0 {
+                assert!((d - 2.0).abs() < 1e-14, "depth {d}");
+            }
+        }
+    }
+    // Both windings cover the same pixels.
+    let ccw = rasterize(&p, &[[0, 1, 2]], &[cam]).unwrap();
+    let cw = rasterize(&p, &[[0, 2, 1]], &[cam]).unwrap();
+    assert_eq!(ccw.tri_id, cw.tri_id);
+    // A vertex at z = 0.2 (kept: in front of everything) vs z = 0.19 (skipped).
+    let kept = rasterize(&p, &[[0, 1, 3]], &[cam]).unwrap();
+    assert!(kept.tri_id.contains(&0));
+    let skipped = rasterize(&p, &[[0, 1, 4]], &[cam]).unwrap();
+    assert!(skipped.tri_id.iter().all(|&t| t < 0));
 }
 
 /// The fixture's rasterization of the sphere scene (every pixel), as the reference used it.
@@ -237,18 +281,15 @@ fn texture_gradients_match_finite_differences() {
     // the bilinear weights' derivative jumps.
     let mut uv = Vec::new();
     let (v, h, w) = (2, 4, 5);
-    for vi in 0..v {
-        for axis in 0..2 {
-            let n = if axis == 0 { tw } else { th };
-            for _ in 0..h * w {
-                let _ = vi;
-                loop {
-                    let t = rng.uniform(-0.15, 1.15);
-                    let s = t * n as f64 - 0.5;
-                    if (s - s.round()).abs() > 1e-3 {
-                        uv.push(t);
-                        break;
-                    }
+    for plane in 0..v * 2 {
+        let n = if plane % 2 == 0 { tw } else { th };
+        for _ in 0..h * w {
+            loop {
+                let t = rng.uniform(-0.15, 1.15);
+                let s = t * n as f64 - 0.5;
+                if (s - s.round()).abs() > 1e-3 {
+                    uv.push(t);
+                    break;
                 }
             }
         }
@@ -416,12 +457,21 @@ fn vertex_normals_of_a_tetrahedron_are_exact() {
         -s, -s, -s, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0,
     ];
     assert_close("tetrahedron normals", &n, &want, 1e-15);
-    let rep = gradcheck(|x| vertex_normals(&x[0], &faces), &[p.narrow(0, 0, 4).unwrap().contiguous().unwrap()], 1e-6);
+    let rep = gradcheck(
+        |x| vertex_normals(&x[0], &faces),
+        &[p.narrow(0, 0, 4).unwrap().contiguous().unwrap()],
+        1e-6,
+    );
     assert!(rep.unwrap().worst_error < 1e-7);
     // A general mesh: the sphere scene.
     let st = fixture();
     let sc = scene(&st, "fwd_sphere");
-    let rep = gradcheck(|x| vertex_normals(&x[0], &sc.faces), &[sc.positions.clone()], 1e-6).unwrap();
+    let rep = gradcheck(
+        |x| vertex_normals(&x[0], &sc.faces),
+        std::slice::from_ref(&sc.positions),
+        1e-6,
+    )
+    .unwrap();
     assert!(rep.worst_error < 1e-7, "{rep}");
 }
 
@@ -429,7 +479,7 @@ fn vertex_normals_of_a_tetrahedron_are_exact() {
 fn bad_inputs_are_errors_naming_the_argument() {
     let st = fixture();
     let sc = scene(&st, "fwd_sphere");
-    let err = |r: lgaa_tensor::Result<Rasterization>| r.err().expect("expected an error").to_string();
+    let err = |r: lgaa_tensor::Result<Rasterization>| r.expect_err("expected an error").to_string();
     let mut bad_faces = sc.faces.clone();
     bad_faces[3][1] = 9999;
     assert!(err(rasterize(&sc.positions, &bad_faces, &sc.cameras)).contains("faces: face 3"));
@@ -453,7 +503,8 @@ fn bad_inputs_are_errors_naming_the_argument() {
     assert!(e.to_string().contains("attr"), "{e}");
     let e = interpolate(&pos, &pos, &sc.faces, &rast, &sc.cameras[..1]).unwrap_err();
     assert!(e.to_string().contains("rasterization"), "{e}");
-    let uv = Var::constant(Tensor::full(f64::NAN, &[1, 2, 2, 2], DType::F64, &Device::Cpu).unwrap());
+    let uv =
+        Var::constant(Tensor::full(f64::NAN, &[1, 2, 2, 2], DType::F64, &Device::Cpu).unwrap());
     let tex = Var::constant(Tensor::zeros(&[1, 2, 2], DType::F64, &Device::Cpu).unwrap());
     let e = texture(&tex, &uv).unwrap_err();
     assert!(e.to_string().contains("uv"), "{e}");
