@@ -14,9 +14,12 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
     let cfg = match &args.config {
         Some(p) => crate::mesh_cmd::load_config(Some(std::path::Path::new(p)), &args.sets)?,
         None => {
-            let (c, _): (pipeline::MeshConfig, _) =
-                lgaa_train::config::from_toml(TINY_CONFIG, "built-in configs/mesh-tiny.toml", &args.sets)
-                    .map_err(|e| e.to_string())?;
+            let (c, _): (pipeline::MeshConfig, _) = lgaa_train::config::from_toml(
+                TINY_CONFIG,
+                "built-in configs/mesh-tiny.toml",
+                &args.sets,
+            )
+            .map_err(|e| e.to_string())?;
             c.validate().map_err(|e| e.to_string())?;
             c
         }
@@ -68,7 +71,10 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
         serde_json::json!({"s": r.clean.stage.s, "V": r.clean.stage.vertices, "F": r.clean.stage.faces}),
     );
     if let Some(h) = &r.hull {
-        line("hull", serde_json::json!({"s": h.s, "V": h.vertices, "F": h.faces}));
+        line(
+            "hull",
+            serde_json::json!({"s": h.s, "V": h.vertices, "F": h.faces}),
+        );
     }
     if let Some(m) = &r.remesh {
         line(

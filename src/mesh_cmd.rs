@@ -3,7 +3,9 @@
 //! its reference on inputs written by other tools.
 //!
 //! View folders are what `lgaa render` writes: per view `NNN`, the camera `NNN.json` (G-Objaverse
-//! format), `NNN_depth.exr` (planar camera depth in the first channel, 0 where empty),
+//! format), `NNN_median_depth.exr` and `NNN_depth.exr` (median and expected planar camera depth in
+//! the first channel, 0 where empty; alpha in A, and depth counts only where it is at least 0.5,
+//! as in the pipeline),
 //! `NNN_albedo.png`, `NNN_normal.exr` (unit world normal in RGB) and `NNN_alpha.png`.
 
 use lgaa_mesh::pipeline::{self, MeshConfig, RemeshSection};
@@ -40,7 +42,8 @@ pub struct MeshArgs {
 
 #[derive(clap::Subcommand, Debug)]
 pub enum MeshCommand {
-    /// TSDF fusion of a view folder (NNN.json, NNN_depth.exr, NNN_albedo.png) into a mesh
+    /// TSDF fusion of a view folder (NNN.json, NNN_median_depth.exr or NNN_depth.exr,
+    /// NNN_albedo.png) into a mesh
     Tsdf {
         #[arg(long, value_name = "DIR")]
         views: PathBuf,
@@ -50,6 +53,9 @@ pub enum MeshCommand {
         voxel: f64,
         #[arg(long, value_name = "M", default_value_t = 0.02)]
         trunc: f64,
+        /// Which depth to fuse: median (NNN_median_depth.exr) or expected (NNN_depth.exr)
+        #[arg(long, value_name = "median|expected", default_value = "median", value_parser = ["median", "expected"])]
+        depth: String,
     },
     /// Marching cubes on a dense 3D .npy volume (float32/64, axes x, y, z)
     Mc {
@@ -59,9 +65,19 @@ pub enum MeshCommand {
         #[arg(long, value_name = "S")]
         spacing: String,
         /// World position of sample [0, 0, 0]
-        #[arg(long, value_name = "X,Y,Z", default_value = "0,0,0", allow_hyphen_values = true)]
+        #[arg(
+            long,
+            value_name = "X,Y,Z",
+            default_value = "0,0,0",
+            allow_hyphen_values = true
+        )]
         origin: String,
-        #[arg(long, value_name = "L", default_value_t = 0.0, allow_negative_numbers = true)]
+        #[arg(
+            long,
+            value_name = "L",
+            default_value_t = 0.0,
+            allow_negative_numbers = true
+        )]
         level: f32,
         #[arg(long, value_name = "mesh.ply")]
         out: PathBuf,
@@ -103,7 +119,10 @@ pub fn load_config(path: Option<&Path>, set: &[String]) -> Result<MeshConfig, St
             std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?,
             p.display().to_string(),
         ),
-        None => (DEFAULT_CONFIG.to_string(), "built-in configs/mesh.toml".to_string()),
+        None => (
+            DEFAULT_CONFIG.to_string(),
+            "built-in configs/mesh.toml".to_string(),
+        ),
     };
     let (cfg, _): (MeshConfig, _) =
         lgaa_train::config::from_toml(&text, &source, set).map_err(s)?;
@@ -115,7 +134,9 @@ pub fn main(a: MeshArgs) -> Result<(), String> {
     match a.command {
         Some(c) => sub(c),
         None => {
-            let splats = a.splats.ok_or("--splats IN.ply is required (or a sub-command)")?;
+            let splats = a
+                .splats
+                .ok_or("--splats IN.ply is required (or a sub-command)")?;
             let out = a.out.ok_or("--out DIR is required")?;
             let cfg = load_config(a.config.as_deref(), &a.set)?;
             let asset = SplatAsset::read_ply(&splats).map_err(s)?;
@@ -219,6 +240,7 @@ fn sub(c: MeshCommand) -> Result<(), String> {
             out,
             voxel,
             trunc,
+            depth: which,
         } => {
             let params = lgaa_mesh::tsdf::TsdfParams {
                 voxel,
@@ -229,14 +251,22 @@ fn sub(c: MeshCommand) -> Result<(), String> {
             let ids = view_ids(&views)?;
             let mut bar = lgaa_progress::Progress::new("tsdf", ids.len() as u64).with_unit("views");
             for id in &ids {
-                let dp = views.join(format!("{id}_depth.exr"));
+                let dp = match which.as_str() {
+                    "median" => views.join(format!("{id}_median_depth.exr")),
+                    _ => views.join(format!("{id}_depth.exr")),
+                };
                 let depth = read_exr(&dp)?;
                 let (w, h) = depth.dimensions();
                 let cp = views.join(format!("{id}_albedo.png"));
                 let color = read_png(&cp)?.to_rgb8();
                 same_size(&cp, color.dimensions(), (w, h))?;
                 let cam = camera(&views, id, w, h)?;
-                let d: Vec<f32> = depth.pixels().map(|p| p[0]).collect();
+                // The pipeline's mask: no depth where alpha (A, as `lgaa render` writes it; 1 in a
+                // file without alpha) is below 0.5.
+                let d: Vec<f32> = depth
+                    .pixels()
+                    .map(|p| if p[3] >= 0.5 { p[0] } else { 0.0 })
+                    .collect();
                 volume
                     .integrate(&TsdfFrame {
                         camera: &cam,
@@ -276,7 +306,8 @@ fn sub(c: MeshCommand) -> Result<(), String> {
         }
         MeshCommand::Hull { input, output } => {
             let m = ply::read_mesh(&input).map_err(s)?;
-            let h = hull::convex_hull(&m.vertices).map_err(|e| format!("{}: {e}", input.display()))?;
+            let h =
+                hull::convex_hull(&m.vertices).map_err(|e| format!("{}: {e}", input.display()))?;
             write(&output, &h)
         }
         MeshCommand::Remesh {
@@ -331,11 +362,10 @@ fn sub(c: MeshCommand) -> Result<(), String> {
                 ..Default::default()
             };
             let mut bar = lgaa_progress::Progress::new("remesh", iters as u64).with_unit("steps");
-            let (res, report) =
-                pipeline::remesh_to_targets(&m, &cams, &tgts, &rs, &mut |l| {
-                    bar.inc(1, &format!("loss {l:.4}"))
-                })
-                .map_err(|e| format!("{}: {e}", mesh.display()))?;
+            let (res, report) = pipeline::remesh_to_targets(&m, &cams, &tgts, &rs, &mut |l| {
+                bar.inc(1, &format!("loss {l:.4}"))
+            })
+            .map_err(|e| format!("{}: {e}", mesh.display()))?;
             bar.finish("");
             tracing::info!(
                 "loss {:.4} → {:.4}",

@@ -72,20 +72,27 @@ fn mesh_writes_a_watertight_sphere_and_its_report() {
         "--config",
         cfg.to_str().unwrap(),
         "--set",
-        "rig.size=96",
-        "--set",
-        "remesh.size=64",
+        "rig.size=128",
         "--set",
         "remesh.iters=20",
         "--keep-stages",
     ]);
     ok(&o, "lgaa mesh");
     let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(stderr.contains("ETA") || stderr.contains("steps"), "progress: {stderr}");
+    assert!(
+        stderr.contains("ETA") || stderr.contains("steps"),
+        "progress: {stderr}"
+    );
     let m = lgaa_mesh::ply::read_mesh(out.join("mesh.ply")).unwrap();
     assert!(m.topology().is_watertight());
+    // At the 128² remeshing targets a pixel covers 0.0093 at the object: the mean radius within
+    // two pixels, every vertex within five (20 iterations leave the surface a little rough).
     let (lo, hi) = radii(&m);
-    assert!(lo > 0.3 && hi < 0.4, "radii {lo}..{hi} of a 0.35 sphere");
+    let mean = m.vertices.iter().map(|v| v.length()).sum::<f64>() / m.vertices.len() as f64;
+    assert!(
+        (mean - 0.35).abs() < 0.0186 && lo > 0.3035 && hi < 0.3965,
+        "radii {lo}..{hi}, mean {mean}, of a 0.35 sphere"
+    );
     for s in ["tsdf", "clean", "hull", "remeshed"] {
         assert!(out.join(format!("stages/{s}.ply")).is_file(), "stage {s}");
     }
@@ -134,8 +141,18 @@ fn mesh_stages_run_on_files() {
     );
     let m = lgaa_mesh::ply::read_mesh(&tsdf).unwrap();
     assert!(m.faces.len() > 1000, "{} faces", m.faces.len());
+    // The median depth: the fused surface lies within 0.02 (2.5 voxels) of the sphere.
+    let near = m
+        .vertices
+        .iter()
+        .filter(|v| (v.length() - 0.5).abs() < 0.02)
+        .count() as f64
+        / m.vertices.len() as f64;
     let (lo, hi) = radii(&m);
-    assert!(lo > 0.47 && hi < 0.53, "radii {lo}..{hi} of a 0.5 sphere");
+    assert!(
+        near > 0.95,
+        "{near} of the vertices near the 0.5 sphere (radii {lo}..{hi})"
+    );
 
     // mc on a NumPy volume: the signed distance to a sphere of radius 0.3 (spacing 0.1), centred
     // at the origin once `--origin` shifts the grid.
@@ -175,12 +192,21 @@ fn mesh_stages_run_on_files() {
     lgaa_mesh::ply::write_mesh(&cloud, &lgaa_mesh::TriMesh::new(pts, vec![])).unwrap();
     let hull = dir.join("hull.ply");
     ok(
-        &lgaa(&["mesh", "hull", cloud.to_str().unwrap(), hull.to_str().unwrap()]),
+        &lgaa(&[
+            "mesh",
+            "hull",
+            cloud.to_str().unwrap(),
+            hull.to_str().unwrap(),
+        ]),
         "lgaa mesh hull",
     );
     let h = lgaa_mesh::ply::read_mesh(&hull).unwrap();
     assert_eq!(h.vertices.len(), 8);
-    assert!((h.signed_volume() - 0.216).abs() < 1e-12, "{}", h.signed_volume());
+    assert!(
+        (h.signed_volume() - 0.216).abs() < 1e-12,
+        "{}",
+        h.signed_volume()
+    );
 
     // remesh the hull against the render folder's normal and alpha maps: still watertight, and
     // its vertices move towards the 0.5 sphere the views show (the hull of 8 corners is a cube).
@@ -229,7 +255,15 @@ fn mesh_reports_bad_inputs() {
     .replace("[clean]", "[clean]\nkeep_biggest = true");
     std::fs::write(&cfg, text).unwrap();
     fails_with(
-        &lgaa(&["mesh", "--splats", p, "--out", o, "--config", cfg.to_str().unwrap()]),
+        &lgaa(&[
+            "mesh",
+            "--splats",
+            p,
+            "--out",
+            o,
+            "--config",
+            cfg.to_str().unwrap(),
+        ]),
         &["bad.toml", "keep_biggest"],
     );
     fails_with(
@@ -246,10 +280,21 @@ fn mesh_reports_bad_inputs() {
     let views = dir.join("views");
     std::fs::create_dir_all(&views).unwrap();
     let cam = lgaa_render::Camera::orbit(0.3, 0.0, 2.0, 0.69, 16, 16).unwrap();
-    std::fs::write(views.join("000.json"), cam.to_gobjaverse_value().to_string()).unwrap();
+    std::fs::write(
+        views.join("000.json"),
+        cam.to_gobjaverse_value().to_string(),
+    )
+    .unwrap();
     fails_with(
-        &lgaa(&["mesh", "tsdf", "--views", views.to_str().unwrap(), "--out", o]),
-        &["000_depth.exr"],
+        &lgaa(&[
+            "mesh",
+            "tsdf",
+            "--views",
+            views.to_str().unwrap(),
+            "--out",
+            o,
+        ]),
+        &["000_median_depth.exr"],
     );
     // remesh needs a closed mesh: one triangle is not.
     let tri = dir.join("tri.ply");

@@ -113,7 +113,10 @@ fn render_orbit_writes_every_image_with_alpha_on_the_object() {
             + (cam.t_cw - want.t_cw).abs().max_element()
             + (cam.fx - want.fx).abs()
             + (cam.cx - want.cx).abs();
-        assert!(gap < 1e-9, "view {v}: camera JSON differs from the orbit camera by {gap}");
+        assert!(
+            gap < 1e-9,
+            "view {v}: camera JSON differs from the orbit camera by {gap}"
+        );
     }
     std::fs::remove_dir_all(&dir).ok();
 }

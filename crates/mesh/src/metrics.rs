@@ -173,7 +173,14 @@ mod tests {
             vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
         );
         let truth = sample_surface(&m, 200, 1);
-        let s = score(&m, |p| point_mesh_distances(&[p], &m)[0], &truth, 200, 1e-9, 2);
+        let s = score(
+            &m,
+            |p| point_mesh_distances(&[p], &m)[0],
+            &truth,
+            200,
+            1e-9,
+            2,
+        );
         assert!(s.chamfer < 1e-12 && s.fscore == 1.0, "{s:?}");
     }
 }

@@ -374,7 +374,7 @@ fn output_report(mesh: &TriMesh, topo: &Topology) -> OutputReport {
 
 /// TSDF fusion of the rig's depth and albedo, then marching cubes; `units` gets the volume's size.
 pub fn fuse(views: &[RigView], params: &TsdfParams, units: &mut usize) -> Result<TriMesh> {
-    let mut volume = ScalableTsdf::new(params.clone())?;
+    let mut volume = ScalableTsdf::new(*params)?;
     for v in views {
         let color = v.albedo_rgb8();
         volume.integrate(&TsdfFrame {

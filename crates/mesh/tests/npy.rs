@@ -40,7 +40,11 @@ fn bad_npy_files_are_errors_naming_the_file() {
     let good = std::fs::read(fixtures().join("mesh_npy_c_f4.npy")).unwrap();
     let cases: Vec<(&str, Vec<u8>, &str)> = vec![
         ("notnpy.npy", b"hello world, not numpy".to_vec(), "magic"),
-        ("truncated.npy", good[..good.len() - 3].to_vec(), "bytes of data"),
+        (
+            "truncated.npy",
+            good[..good.len() - 3].to_vec(),
+            "bytes of data",
+        ),
         ("header.npy", good[..40].to_vec(), "header"),
         (
             "int.npy",

@@ -7,6 +7,8 @@
 //!   (grey 0.5 where nothing is rendered);
 //! - `NNN_depth.exr`: RGBA float, the expected camera depth `Σ w·d / alpha` (0 where alpha is 0) in
 //!   R, G and B and the alpha in A (the `image` crate writes RGB(A) EXR only);
+//! - `NNN_median_depth.exr`: the same with the median depth (the hit depth of the splat at which
+//!   transmittance crosses 0.5; 0 where it never does), which `lgaa mesh tsdf` fuses;
 //! - `NNN_normal.exr`: RGBA float, the unit world normal (0 where nothing is rendered) and the alpha;
 //! - `NNN.json`: the view's camera as a G-Objaverse view JSON (`Camera::to_gobjaverse_value`), so
 //!   the folder is what `lgaa render --camera`, `lgaa mesh tsdf --views` and `lgaa mesh remesh
@@ -85,6 +87,13 @@ pub fn write_view(dir: &Path, v: usize, cam: &Camera, img: &ViewImages) -> Resul
             "depth.exr",
             rgba32(&|i| {
                 let d = img.depth[i] as f32;
+                [d, d, d, img.alpha[i] as f32]
+            }),
+        ),
+        (
+            "median_depth.exr",
+            rgba32(&|i| {
+                let d = img.median_depth[i] as f32;
                 [d, d, d, img.alpha[i] as f32]
             }),
         ),

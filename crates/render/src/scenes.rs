@@ -148,7 +148,11 @@ pub fn sphere_capsule(n: usize, r_sphere: f64, len: f64, r_capsule: f64) -> Spla
         let r = (1.0 - nx * nx).max(0.0).sqrt();
         let (s, c) = (i as f64 * GOLDEN_ANGLE).sin_cos();
         let nrm = [nx, r * c, r * s];
-        let p = [len + r_capsule * nrm[0], r_capsule * nrm[1], r_capsule * nrm[2]];
+        let p = [
+            len + r_capsule * nrm[0],
+            r_capsule * nrm[1],
+            r_capsule * nrm[2],
+        ];
         samples.push((p, nrm));
     }
     from_surface(&samples, spacing)
