@@ -85,11 +85,15 @@ pub fn parse(bytes: &[u8]) -> std::result::Result<NpyArray, String> {
         .iter()
         .try_fold(1usize, |a, &d| a.checked_mul(d))
         .ok_or("the shape overflows")?;
+    // Checked too: overflow checks are off in every profile, and a wrapped byte count (say
+    // shape (2**62,) of f4: 0 bytes) would pass the length check with no data at all.
+    let need = n
+        .checked_mul(size)
+        .ok_or_else(|| format!("shape {shape:?}: the byte count overflows"))?;
     let data = &bytes[start + hlen..];
-    if data.len() != n * size {
+    if data.len() != need {
         return Err(format!(
-            "shape {shape:?} needs {} bytes of data, the file has {}",
-            n * size,
+            "shape {shape:?} needs {need} bytes of data, the file has {}",
             data.len()
         ));
     }

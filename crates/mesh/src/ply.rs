@@ -341,8 +341,10 @@ impl<R: BufRead> Body<'_, R> {
     }
 }
 
-/// At most this many rows are reserved up front, whatever the header claims.
-const RESERVE_CAP: usize = 1 << 20;
+/// At most this many rows are reserved up front, whatever the header claims (the vectors grow
+/// past it as rows are actually read): 64 Ki rows is at most 1.5 MiB of vertices, so a 100-byte
+/// file claiming 4 billion vertices costs a small reservation and an end-of-file error.
+const RESERVE_CAP: usize = 1 << 16;
 
 /// Reads a PLY mesh from any buffered reader; `name` labels the errors.
 pub fn read_mesh_from(r: &mut impl BufRead, name: &str) -> Result<TriMesh> {
@@ -417,6 +419,12 @@ pub fn read_mesh_from(r: &mut impl BufRead, name: &str) -> Result<TriMesh> {
     let mut row = Vec::new();
     let mut poly = Vec::new();
     for el in &elements {
+        if el.props.is_empty() {
+            // Rows without properties hold no bytes (binary) or only blank lines, which the next
+            // row's read skips (ASCII): nothing to read, however large the count (a binary
+            // `element junk 18446744073709551615` would otherwise loop for ever).
+            continue;
+        }
         let is_vertex = std::ptr::eq(el, vertex);
         let is_face = std::ptr::eq(el, face);
         for i in 0..el.count {
