@@ -8,6 +8,8 @@
 //! runs on a tiny checkpoint over an ImageDream prior (`model.geometry_prior = "imagedream"`):
 //! every output, guidance 5 by default, byte-identical for a seed, another image or seed gives
 //! other files; text and image checkpoints refuse the other condition.
+//! `lgaa mesh` turns a generated asset (noise, from 2 training steps) into a watertight genus-0
+//! mesh, the same for the same splats.
 //!
 //! Needs the CLIP vocabulary (`lgaa weights clip-vocab`, or the reference venv's open_clip).
 
@@ -520,4 +522,61 @@ fn generate_from_an_image_writes_every_output_and_is_deterministic() {
             );
         }
     }
+}
+
+/// `lgaa mesh` on what `lgaa generate` writes: the 2-step checkpoint's splats are noise, yet the
+/// geometry half succeeds, deterministically. With `rig.alpha_threshold = 0.5` about 15% of the
+/// pixels of the 26 rig views still see opaque splats; the TSDF fuses them into ~650 components,
+/// the clean-up keeps the few largest, and their convex hull, remeshed for 5 steps, is a closed
+/// genus-0 surface whatever the splats are. (Had no view seen anything opaque, or the TSDF found
+/// no surface, the run would have to fail naming `splats.ply` and the stage; it does not for this
+/// seed, so this asserts the success specifically.)
+#[test]
+fn mesh_of_a_generated_asset_is_watertight() {
+    let b = base();
+    let (gen, out, out2) = (b.join("mesh-gen"), b.join("mesh-out"), b.join("mesh-out2"));
+    ok(&prompt_run(&gen, "a wooden chair", "3", &[]));
+    let splats = gen.join("splats.ply");
+    let mesh = |out: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_lgaa"))
+            .args(["mesh", "--splats"])
+            .arg(&splats)
+            .arg("--out")
+            .arg(out)
+            .arg("--config")
+            .arg(root().join("configs/mesh-tiny.toml"))
+            .args(["--set", "rig.size=64", "--set", "remesh.size=64"])
+            .args(["--set", "remesh.iters=5"])
+            .env("RAYON_NUM_THREADS", "2")
+            .output()
+            .unwrap()
+    };
+    let o = mesh(&out);
+    let e = stderr(&o);
+    assert!(!e.contains("panicked"), "lgaa mesh panicked:\n{e}");
+    assert!(o.status.success(), "lgaa mesh failed:\n{e}");
+    assert!(e.contains("watertight true"), "{e}");
+    let m = lgaa_mesh::ply::read_mesh(out.join("mesh.ply")).unwrap();
+    let t = m.topology();
+    assert!(t.is_watertight(), "{t:?}");
+    assert_eq!(
+        (t.euler(), t.components),
+        (2, 1),
+        "the remeshed hull is one sphere"
+    );
+    let j: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("mesh.json")).unwrap()).unwrap();
+    assert_eq!(j["output"]["watertight"], true, "{j}");
+    assert_eq!(j["output"]["V"].as_u64(), Some(m.vertices.len() as u64));
+    assert_eq!(j["input"].as_str(), Some(splats.to_str().unwrap()));
+    let covered = j["render"]["covered_fraction"].as_f64().unwrap();
+    assert!(covered > 0.0 && covered < 1.0, "{covered}");
+    // The same splats give the same mesh.
+    let o2 = mesh(&out2);
+    assert!(o2.status.success(), "{}", stderr(&o2));
+    assert!(
+        std::fs::read(out.join("mesh.ply")).unwrap()
+            == std::fs::read(out2.join("mesh.ply")).unwrap(),
+        "two runs on the same splats gave different meshes"
+    );
 }
