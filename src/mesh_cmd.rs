@@ -38,6 +38,10 @@ pub struct MeshArgs {
     /// Also write stages/{tsdf,clean,hull,remeshed}.ply
     #[arg(long)]
     pub keep_stages: bool,
+    /// hull: convex hull + continuous remeshing (the paper; watertight, genus 0); tsdf: the
+    /// cleaned TSDF mesh, for objects with holes or handles (overrides the config's `geometry`)
+    #[arg(long, value_name = "hull|tsdf", value_parser = ["hull", "tsdf"])]
+    pub geometry: Option<String>,
 }
 
 #[derive(clap::Subcommand, Debug)]
@@ -138,7 +142,11 @@ pub fn main(a: MeshArgs) -> Result<(), String> {
                 .splats
                 .ok_or("--splats IN.ply is required (or a sub-command)")?;
             let out = a.out.ok_or("--out DIR is required")?;
-            let cfg = load_config(a.config.as_deref(), &a.set)?;
+            let mut set = a.set.clone();
+            if let Some(g) = &a.geometry {
+                set.push(format!("geometry=\"{g}\""));
+            }
+            let cfg = load_config(a.config.as_deref(), &set)?;
             let asset = SplatAsset::read_ply(&splats).map_err(s)?;
             let source = splats.display().to_string();
             let result = pipeline::run(&asset, &source, &cfg).map_err(s)?;

@@ -74,6 +74,8 @@ fn mesh_writes_a_watertight_sphere_and_its_report() {
         "--set",
         "rig.size=128",
         "--set",
+        "remesh.size=128",
+        "--set",
         "remesh.iters=20",
         "--keep-stages",
     ]);
@@ -104,6 +106,28 @@ fn mesh_writes_a_watertight_sphere_and_its_report() {
     assert_eq!(j["remesh"]["loss"].as_array().unwrap().len(), 20);
     assert_eq!(j["output"]["watertight"], true);
     assert_eq!(j["output"]["F"], m.faces.len());
+
+    // --geometry tsdf: the cleaned TSDF mesh, no hull, no remeshing.
+    let out2 = dir.join("out-tsdf");
+    let o = lgaa(&[
+        "mesh",
+        "--splats",
+        ply.to_str().unwrap(),
+        "--out",
+        out2.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--set",
+        "rig.size=128",
+        "--geometry",
+        "tsdf",
+    ]);
+    ok(&o, "lgaa mesh --geometry tsdf");
+    let j: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out2.join("mesh.json")).unwrap()).unwrap();
+    assert_eq!(j["settings"]["geometry"], "tsdf");
+    assert!(j["hull"].is_null() && j["remesh"].is_null(), "{j}");
+    assert_eq!(j["output"]["F"], j["clean"]["F"]);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -269,6 +293,10 @@ fn mesh_reports_bad_inputs() {
     fails_with(
         &lgaa(&["mesh", "--splats", p, "--out", o, "--set", "tsdf.voxel=-1"]),
         &["voxel"],
+    );
+    fails_with(
+        &lgaa(&["mesh", "--splats", p, "--out", o, "--geometry", "poisson"]),
+        &["poisson", "hull"],
     );
     let png = dir.join("image.png");
     image::RgbImage::new(4, 4).save(&png).unwrap();
