@@ -221,6 +221,11 @@ pub struct BenchArgs {
     /// step: time only the step or only the geometry prior
     #[arg(long, value_name = "step|prior", value_parser = ["step", "prior"])]
     pub only: Option<String>,
+    /// mesh: after the run, write the TSDF's inputs (views.safetensors, NNN.json), the cleaned
+    /// TSDF mesh (clean.ply), a dense SDF grid and our stage seconds (bench.json) into DIR, for
+    /// tests/reference/bench_mesh_ref.py
+    #[arg(long, value_name = "DIR")]
+    pub dump: Option<std::path::PathBuf>,
 }
 
 /// `--runs N`, `--case SUBSTRING` and `--device cpu|wgpu` of every suite but `step`; also pins
@@ -276,6 +281,9 @@ pub fn main(args: BenchArgs) -> Result<(), String> {
     // (the GPU benchmark draws them in a weights folder of its own).
     lgaa_weights::allow_random_weights();
     let what = args.suite.as_str();
+    if args.dump.is_some() && what != "mesh" {
+        return Err("--dump is an option of `lgaa bench mesh`".into());
+    }
     if what == "render" {
         return render::main(&args);
     }

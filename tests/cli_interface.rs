@@ -25,7 +25,7 @@ fn help_of_every_subcommand_lists_its_options() {
         (
             &["bench"],
             &[
-                "--runs", "--case", "--device", "--config", "--set", "--only",
+                "--runs", "--case", "--device", "--config", "--set", "--only", "--dump",
             ],
         ),
         (&["data", "check"], &["<DIR>"]),

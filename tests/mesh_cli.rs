@@ -365,3 +365,20 @@ fn mesh_reports_bad_inputs() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn bench_dump_is_an_option_of_the_mesh_suite() {
+    let dir = tmp("dump");
+    for suite in ["ops", "render", "step", "io"] {
+        fails_with(
+            &lgaa(&["bench", suite, "--dump", dir.to_str().unwrap()]),
+            &["--dump", "lgaa bench mesh"],
+        );
+    }
+    assert_eq!(
+        std::fs::read_dir(&dir).unwrap().count(),
+        0,
+        "nothing written"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
