@@ -31,8 +31,14 @@
 //! - [`render_normals_alpha`]: the normal-and-alpha image continuous remeshing fits: rasterize,
 //!   interpolate `(n + 1)/2` of the vertex normals (not renormalised per pixel), alpha 1 on covered
 //!   pixels, 0 on the background, then antialias — the remeshing reference's normals renderer.
+//!
+//! [`rasterize`] runs on wgpu for positions on a wgpu device (f32 per pixel, see the `gpu` module);
+//! [`interpolate`], [`texture`] and [`antialias`] are CPU-only: on wgpu tensors they fail with
+//! [`Error::NotOnDevice`] naming the op and the device.
 
 mod antialias;
+#[cfg(feature = "wgpu")]
+pub mod gpu;
 mod interpolate;
 mod rasterize;
 mod texture;

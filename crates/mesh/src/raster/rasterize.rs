@@ -22,7 +22,7 @@ pub(crate) struct Setup {
 }
 
 /// One view's triangle setups and its per-tile lists of triangle ids (ascending).
-type Binned = (Vec<Option<Setup>>, Vec<Vec<u32>>);
+pub(crate) type Binned = (Vec<Option<Setup>>, Vec<Vec<u32>>);
 
 /// The hit of ray `r` with a set-up triangle: `(b0, b1, depth)` when the pixel is covered.
 #[inline]
@@ -80,9 +80,38 @@ fn setup(cam: &Camera, p: [DVec3; 3]) -> Option<Setup> {
     })
 }
 
+/// One view's triangle setups and per-tile lists (`tw × th` tiles, ids ascending in each).
+fn bin_view(cam: &Camera, pts: &[DVec3], faces: &[[u32; 3]], tw: usize, th: usize) -> Binned {
+    let pc = to_camera(cam, pts);
+    let setups: Vec<Option<Setup>> = faces
+        .iter()
+        .map(|f| {
+            setup(
+                cam,
+                [pc[f[0] as usize], pc[f[1] as usize], pc[f[2] as usize]],
+            )
+        })
+        .collect();
+    let mut tiles = vec![Vec::new(); tw * th];
+    for (t, s) in setups.iter().enumerate() {
+        if let Some(s) = s {
+            for ty in s.y0 / TILE..=s.y1 / TILE {
+                for tx in s.x0 / TILE..=s.x1 / TILE {
+                    tiles[ty * tw + tx].push(t as u32);
+                }
+            }
+        }
+    }
+    (setups, tiles)
+}
+
 /// Rasterizes `faces` over `positions [N, 3]` (f32 or f64) into every camera's view (all cameras
 /// of one size). Errors name the argument: positions of the wrong shape or not finite, face
 /// indices out of range, no cameras or cameras of different sizes.
+///
+/// Positions on a wgpu device are rasterized there (`shaders/mesh_raster.wgsl`, see `gpu.rs`):
+/// the same setup and binning on the host in f64, the per-pixel coverage, z-test and barycentrics
+/// in f32, read back into the same [`Rasterization`].
 pub fn rasterize(
     positions: &Tensor,
     faces: &[[u32; 3]],
@@ -97,30 +126,12 @@ pub fn rasterize(
     // Per view: setups and tile lists (triangle ids ascending within each tile).
     let binned: Vec<Binned> = cameras
         .par_iter()
-        .map(|cam| {
-            let pc = to_camera(cam, &pts);
-            let setups: Vec<Option<Setup>> = faces
-                .iter()
-                .map(|f| {
-                    setup(
-                        cam,
-                        [pc[f[0] as usize], pc[f[1] as usize], pc[f[2] as usize]],
-                    )
-                })
-                .collect();
-            let mut tiles = vec![Vec::new(); tw * th];
-            for (t, s) in setups.iter().enumerate() {
-                if let Some(s) = s {
-                    for ty in s.y0 / TILE..=s.y1 / TILE {
-                        for tx in s.x0 / TILE..=s.x1 / TILE {
-                            tiles[ty * tw + tx].push(t as u32);
-                        }
-                    }
-                }
-            }
-            (setups, tiles)
-        })
+        .map(|cam| bin_view(cam, &pts, faces, tw, th))
         .collect();
+    #[cfg(feature = "wgpu")]
+    if let lgaa_tensor::Device::Wgpu(d) = positions.device() {
+        return super::gpu::rasterize(d, cameras, &binned);
+    }
     let items: Vec<(usize, usize)> = (0..cameras.len())
         .flat_map(|v| (0..tw * th).map(move |t| (v, t)))
         .collect();

@@ -73,10 +73,11 @@ fn compose(body: &str) -> String {
 mod tests {
     use super::*;
 
-    /// Families owned by other crates, validated by their own tests (they are composed of several
-    /// files): the 2DGS rasterizer's `gs2d*.wgsl` (lgaa-render, `tests/gpu_shaders.rs`) and the
-    /// deferred-shading lookups' `shading.wgsl` (lgaa-losses, `tests/shading_wgpu.rs`).
-    const OTHER_CRATES: &[&str] = &["gs2d", "shading"];
+    /// Families owned by other crates, validated by their own tests (most are composed of several
+    /// files): the 2DGS rasterizer's `gs2d*.wgsl` (lgaa-render, `tests/gpu_shaders.rs`), the
+    /// deferred-shading lookups' `shading.wgsl` (lgaa-losses, `tests/shading_wgpu.rs`) and the
+    /// triangle rasterizer's `mesh_raster.wgsl` (lgaa-mesh, `tests/raster_wgpu.rs`).
+    const OTHER_CRATES: &[&str] = &["gs2d", "shading", "mesh_raster"];
 
     fn validate(name: &str, source: &str) -> Result<naga::Module, String> {
         let module = naga::front::wgsl::parse_str(source)

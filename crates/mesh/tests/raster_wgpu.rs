@@ -1,0 +1,425 @@
+//! `rasterize` on wgpu (lavapipe in CI) against the CPU rasterizer, which `tests/raster.rs` pins to
+//! trimesh ray casts: random triangle soups (overlapping, both windings, some triangles behind the
+//! near plane, partial edge tiles) and a closed sphere, under random orbit cameras; plus the naga
+//! validation of the kernel (no GPU needed), bad input, determinism, and the CPU-only ops refusing
+//! wgpu tensors.
+//!
+//! Tolerances. Both sides rasterize the same f32 positions; the host sets the triangles up in f64
+//! on both paths, the GPU then evaluates the edge values, barycentrics and depth in f32. So a pixel
+//! is compared only where the CPU's decision is stable under that rounding, judged from an f64
+//! brute force over every triangle: the CPU's triangle has every barycentric > 1e-4, and every
+//! other triangle that covers the pixel with a margin (all barycentrics ≥ −1e-4) lies more than
+//! 1e-4 relative behind it. There the ids must be equal, the barycentrics within 1e-4 (their
+//! scale is 1) and the depth within 1e-4 relative; a pixel no triangle comes near (the margin
+//! included) must be background on both. The skipped pixels are counted and must stay a small
+//! fraction. The GPU tests print a notice and pass where no wgpu adapter exists.
+
+#![cfg(feature = "wgpu")]
+
+use glam::DVec3;
+use lgaa_autodiff::Var;
+use lgaa_mesh::raster::{antialias, interpolate, rasterize, texture, Rasterization, NEAR};
+use lgaa_render::Camera;
+use lgaa_tensor::{DType, Device, Tensor};
+use std::sync::Arc;
+
+fn gpu() -> Option<Device> {
+    match Device::wgpu() {
+        Ok(d) => Some(d),
+        Err(e) => {
+            eprintln!(
+                "NOTICE: no wgpu adapter ({e}); skipping the wgpu rasterizer test. Install a Vulkan \
+                 driver (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers`, lavapipe) to run it."
+            );
+            None
+        }
+    }
+}
+
+/// A fixed-seed generator (splitmix64).
+struct Rng(u64);
+impl Rng {
+    fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        lo + (hi - lo) * (z >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// `f` random triangles in `[−1, 1]³`, each a centre plus offsets of up to `size` (f32 values).
+fn soup(rng: &mut Rng, f: usize, size: f64) -> (Vec<f32>, Vec<[u32; 3]>) {
+    let mut pos = vec![];
+    let mut faces = vec![];
+    for t in 0..f {
+        let c = DVec3::new(
+            rng.uniform(-0.8, 0.8),
+            rng.uniform(-0.8, 0.8),
+            rng.uniform(-0.8, 0.8),
+        );
+        for _ in 0..3 {
+            for k in 0..3 {
+                pos.push((c[k] + rng.uniform(-size, size)) as f32);
+            }
+        }
+        let b = 3 * t as u32;
+        faces.push([b, b + 1, b + 2]);
+    }
+    (pos, faces)
+}
+
+/// A closed UV sphere of radius 0.8 (`rings` × `segments`, poles shared).
+fn sphere(rings: usize, segments: usize) -> (Vec<f32>, Vec<[u32; 3]>) {
+    let mut pos: Vec<f32> = vec![0.0, 0.0, 0.8];
+    for i in 1..rings {
+        let th = std::f64::consts::PI * i as f64 / rings as f64;
+        for j in 0..segments {
+            let ph = 2.0 * std::f64::consts::PI * j as f64 / segments as f64;
+            let p = 0.8 * DVec3::new(th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos());
+            pos.extend([p.x as f32, p.y as f32, p.z as f32]);
+        }
+    }
+    pos.extend([0.0, 0.0, -0.8]);
+    let south = (pos.len() / 3 - 1) as u32;
+    let ring = |i: usize, j: usize| (1 + (i - 1) * segments + j % segments) as u32;
+    let mut faces = vec![];
+    for j in 0..segments {
+        faces.push([0, ring(1, j), ring(1, j + 1)]);
+        faces.push([south, ring(rings - 1, j + 1), ring(rings - 1, j)]);
+    }
+    for i in 1..rings - 1 {
+        for j in 0..segments {
+            let (a, b, c, d) = (
+                ring(i, j),
+                ring(i, j + 1),
+                ring(i + 1, j),
+                ring(i + 1, j + 1),
+            );
+            faces.push([a, c, b]);
+            faces.push([b, c, d]);
+        }
+    }
+    (pos, faces)
+}
+
+fn cameras(rng: &mut Rng, n: usize, radius: (f64, f64), w: usize, h: usize) -> Vec<Camera> {
+    (0..n)
+        .map(|_| {
+            Camera::orbit(
+                rng.uniform(-1.4, 1.4),
+                rng.uniform(0.0, 6.28),
+                rng.uniform(radius.0, radius.1),
+                rng.uniform(0.6, 1.0),
+                w,
+                h,
+            )
+            .unwrap()
+        })
+        .collect()
+}
+
+/// Per pixel of every view, the (id, depth) of each triangle covering it with the margin
+/// (all barycentrics ≥ −1e-4), by brute force in f64.
+fn loose_hits(pts: &[DVec3], faces: &[[u32; 3]], cams: &[Camera]) -> Vec<Vec<(i32, f64)>> {
+    let (w, h) = (cams[0].width, cams[0].height);
+    let mut out = vec![vec![]; cams.len() * w * h];
+    for (v, cam) in cams.iter().enumerate() {
+        for (id, f) in faces.iter().enumerate() {
+            let p = f.map(|i| cam.to_camera(pts[i as usize]));
+            if p.iter().any(|q| q.z < NEAR) {
+                continue;
+            }
+            let c = [p[1].cross(p[2]), p[2].cross(p[0]), p[0].cross(p[1])];
+            let det = p[0].dot(c[0]);
+            let uv: Vec<(f64, f64)> = p
+                .iter()
+                .map(|q| (cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy))
+                .collect();
+            let lo = |k: fn(&(f64, f64)) -> f64| uv.iter().map(k).fold(f64::MAX, f64::min);
+            let hi = |k: fn(&(f64, f64)) -> f64| uv.iter().map(k).fold(f64::MIN, f64::max);
+            let x0 = (lo(|a| a.0) - 2.0).max(0.0) as usize;
+            let y0 = (lo(|a| a.1) - 2.0).max(0.0) as usize;
+            let x1 = ((hi(|a| a.0) + 2.0).max(0.0) as usize).min(w - 1);
+            let y1 = ((hi(|a| a.1) + 2.0).max(0.0) as usize).min(h - 1);
+            for y in y0..=y1 {
+                for x in x0..=x1 {
+                    let r = DVec3::new(
+                        (x as f64 + 0.5 - cam.cx) / cam.fx,
+                        (y as f64 + 0.5 - cam.cy) / cam.fy,
+                        1.0,
+                    );
+                    let e = c.map(|ck| r.dot(ck));
+                    let s = e[0] + e[1] + e[2];
+                    if s != 0.0 && e.iter().all(|&ek| ek / s >= -1e-4) {
+                        out[(v * h + y) * w + x].push((id as i32, det / s));
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+struct Stats {
+    compared: usize,
+    background: usize,
+    skipped: usize,
+    covered: usize,
+    max_db: f64,
+    max_dz: f64,
+}
+
+/// Compares the wgpu rasterization with the CPU's under the rules of the module doc; panics
+/// naming the first failing pixel.
+fn compare(
+    name: &str,
+    cpu: &Rasterization,
+    gpu: &Rasterization,
+    loose: &[Vec<(i32, f64)>],
+) -> Stats {
+    assert_eq!(
+        (cpu.views, cpu.height, cpu.width),
+        (gpu.views, gpu.height, gpu.width),
+        "{name}: sizes"
+    );
+    let mut st = Stats {
+        compared: 0,
+        background: 0,
+        skipped: 0,
+        covered: 0,
+        max_db: 0.0,
+        max_dz: 0.0,
+    };
+    for p in 0..cpu.len() {
+        let id = cpu.tri_id[p];
+        if id < 0 {
+            if loose[p].is_empty() {
+                assert_eq!(
+                    gpu.tri_id[p], -1,
+                    "{name}: pixel {p}: background on the CPU"
+                );
+                st.background += 1;
+            } else {
+                st.skipped += 1;
+            }
+            continue;
+        }
+        st.covered += 1;
+        let b = cpu.bary[p];
+        let z = cpu.depth[p];
+        let stable = [b[0], b[1], 1.0 - b[0] - b[1]].iter().all(|&x| x > 1e-4)
+            && loose[p]
+                .iter()
+                .all(|&(j, zj)| j == id || zj > z * (1.0 + 1e-4));
+        assert!(
+            loose[p].iter().any(|&(j, _)| j == id),
+            "{name}: pixel {p}: the brute force misses the CPU's triangle {id}"
+        );
+        if !stable {
+            st.skipped += 1;
+            continue;
+        }
+        st.compared += 1;
+        assert_eq!(
+            gpu.tri_id[p], id,
+            "{name}: pixel {p}: tri_id (cpu bary {b:?}, depth {z}; loose {:?})",
+            loose[p]
+        );
+        let g = gpu.bary[p];
+        let db = (g[0] - b[0]).abs().max((g[1] - b[1]).abs());
+        let dz = (gpu.depth[p] - z).abs();
+        st.max_db = st.max_db.max(db);
+        st.max_dz = st.max_dz.max(dz / z);
+        assert!(
+            db <= 1e-4 && dz <= 1e-4 * z.abs(),
+            "{name}: pixel {p}: cpu bary {b:?} depth {z}, wgpu bary {g:?} depth {}",
+            gpu.depth[p]
+        );
+    }
+    println!(
+        "{name}: {} covered pixels compared, {} background, {} skipped as unstable ({} covered on \
+         the CPU); max |Δb| {:.2e}, max |Δz|/z {:.2e}",
+        st.compared, st.background, st.skipped, st.covered, st.max_db, st.max_dz
+    );
+    st
+}
+
+fn points(pos: &[f32]) -> Vec<DVec3> {
+    pos.chunks_exact(3)
+        .map(|c| DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64))
+        .collect()
+}
+
+fn both(
+    d: &Device,
+    pos: &[f32],
+    faces: &[[u32; 3]],
+    cams: &[Camera],
+) -> (Rasterization, Rasterization) {
+    let t = Tensor::from_vec(pos.to_vec(), &[pos.len() / 3, 3]).unwrap();
+    let cpu = rasterize(&t, faces, cams).unwrap();
+    let tg = t.to_device(d).unwrap();
+    assert!(matches!(tg.device(), Device::Wgpu(_)));
+    let gpu = rasterize(&tg, faces, cams).unwrap_or_else(|e| panic!("wgpu rasterize: {e}"));
+    (cpu, gpu)
+}
+
+#[test]
+fn mesh_raster_shader_validates_with_naga() {
+    let failures = lgaa_tensor::wgpu::validate_wgsl(
+        "mesh_raster",
+        &lgaa_mesh::raster::gpu::family_source(),
+        &["mesh_raster"],
+    );
+    assert!(failures.is_empty(), "{}", failures.join("\n\n"));
+}
+
+#[test]
+fn random_soups_match_the_cpu_away_from_edges_and_depth_ties() {
+    let Some(d) = gpu() else { return };
+    for (seed, f, size, radius, (w, h)) in [
+        (1u64, 60usize, 0.5, (3.0, 4.0), (80usize, 56usize)),
+        (2, 400, 0.3, (2.5, 3.5), (67, 45)),
+        // Close cameras: some triangles have a vertex behind the near plane (skipped whole).
+        (3, 200, 0.4, (1.0, 1.3), (48, 64)),
+        (4, 3000, 0.08, (2.5, 3.0), (128, 96)),
+    ] {
+        let mut rng = Rng(seed);
+        let (pos, faces) = soup(&mut rng, f, size);
+        let cams = cameras(&mut rng, 3, radius, w, h);
+        let (cpu, gpu) = both(&d, &pos, &faces, &cams);
+        let loose = loose_hits(&points(&pos), &faces, &cams);
+        let name = format!("soup {seed} ({f} faces, {w}×{h})");
+        let st = compare(&name, &cpu, &gpu, &loose);
+        assert!(st.compared > 0, "{name}: nothing compared");
+        assert!(
+            st.skipped * 20 <= st.covered,
+            "{name}: {} of {} covered pixels unstable",
+            st.skipped,
+            st.covered
+        );
+    }
+}
+
+#[test]
+fn closed_sphere_matches_the_cpu_and_has_no_holes() {
+    let Some(d) = gpu() else { return };
+    let mut rng = Rng(7);
+    let (pos, faces) = sphere(24, 48);
+    let cams = cameras(&mut rng, 4, (2.2, 3.0), 96, 80);
+    let (cpu, gpu) = both(&d, &pos, &faces, &cams);
+    let loose = loose_hits(&points(&pos), &faces, &cams);
+    let st = compare("sphere", &cpu, &gpu, &loose);
+    assert!(st.compared > 0 && st.skipped * 5 <= st.covered);
+    // Watertight: every pixel inside the CPU's silhouette (it and its 8 neighbours covered) is
+    // covered on the GPU too, edge and vertex pixels included.
+    let (w, h) = (cpu.width, cpu.height);
+    for v in 0..cpu.views {
+        for y in 1..h - 1 {
+            for x in 1..w - 1 {
+                let at = |x: usize, y: usize| (v * h + y) * w + x;
+                let inner =
+                    (y - 1..=y + 1).all(|yy| (x - 1..=x + 1).all(|xx| cpu.tri_id[at(xx, yy)] >= 0));
+                if inner {
+                    assert!(
+                        gpu.tri_id[at(x, y)] >= 0,
+                        "sphere: view {v} pixel ({x}, {y}) inside the silhouette is a hole on wgpu"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn wgpu_rasterize_is_deterministic_and_handles_empty_views() {
+    let Some(d) = gpu() else { return };
+    let mut rng = Rng(11);
+    let (pos, faces) = soup(&mut rng, 300, 0.3);
+    let mut cams = cameras(&mut rng, 3, (2.5, 3.5), 40, 33);
+    // A view looking away from everything (an orbit camera turned half a turn about its y axis):
+    // all background.
+    let c = Camera::orbit(0.3, 1.0, 3.0, 0.8, 40, 33).unwrap();
+    let flip = glam::DMat3::from_diagonal(DVec3::new(-1.0, 1.0, -1.0));
+    cams.push(Camera::new(flip * c.r_cw, flip * c.t_cw, c.fx, c.fy, c.cx, c.cy, 40, 33).unwrap());
+    let t = Tensor::from_vec(pos.clone(), &[pos.len() / 3, 3])
+        .unwrap()
+        .to_device(&d)
+        .unwrap();
+    let a = rasterize(&t, &faces, &cams).unwrap();
+    let b = rasterize(&t, &faces, &cams).unwrap();
+    assert_eq!(a, b, "two wgpu runs differ");
+    let (cpu, _) = both(&d, &pos, &faces, &cams);
+    let px = 40 * 33;
+    assert!(cpu.tri_id[3 * px..].iter().all(|&i| i == -1));
+    assert_eq!(&a.tri_id[3 * px..], &cpu.tri_id[3 * px..]);
+    // No faces at all.
+    let none = rasterize(&t, &[], &cams).unwrap();
+    assert!(none.tri_id.iter().all(|&i| i == -1));
+    assert!(none.depth.iter().all(|&z| z == 0.0));
+}
+
+#[test]
+fn bad_input_errors_as_on_the_cpu() {
+    let Some(d) = gpu() else { return };
+    let cams = vec![Camera::orbit(0.2, 0.5, 3.0, 0.8, 32, 32).unwrap()];
+    let pos: Vec<f32> = vec![0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+    let cpu_t = Tensor::from_vec(pos.clone(), &[3, 3]).unwrap();
+    let gpu_t = cpu_t.to_device(&d).unwrap();
+    let err = |t: &Tensor, faces: &[[u32; 3]], cams: &[Camera]| {
+        rasterize(t, faces, cams).unwrap_err().to_string()
+    };
+    for (faces, cams) in [
+        (vec![[0u32, 1, 3]], cams.clone()),
+        (vec![[0u32, 1, 2]], vec![]),
+    ] {
+        let (c, g) = (err(&cpu_t, &faces, &cams), err(&gpu_t, &faces, &cams));
+        assert_eq!(c, g);
+        println!("{g}");
+    }
+    assert!(err(&gpu_t, &[[0, 1, 3]], &cams).contains("face 0"));
+    // Non-finite positions.
+    let mut nan = pos.clone();
+    nan[4] = f32::NAN;
+    let t = Tensor::from_vec(nan, &[3, 3]).unwrap();
+    assert_eq!(
+        err(&t, &[[0, 1, 2]], &cams),
+        err(&t.to_device(&d).unwrap(), &[[0, 1, 2]], &cams)
+    );
+}
+
+#[test]
+fn interpolate_texture_antialias_refuse_wgpu_tensors_naming_the_device() {
+    let Some(d) = gpu() else { return };
+    let cams = vec![Camera::orbit(0.2, 0.5, 3.0, 0.8, 16, 16).unwrap()];
+    let pos = Tensor::from_vec(
+        vec![0.0f32, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.5, 0.0],
+        &[3, 3],
+    )
+    .unwrap()
+    .to_device(&d)
+    .unwrap();
+    let faces = [[0u32, 1, 2]];
+    let rast = Arc::new(rasterize(&pos, &faces, &cams).unwrap());
+    let p = Var::param(pos.clone());
+    let on = |shape: &[usize]| {
+        Var::param(
+            Tensor::zeros(shape, DType::F32, &Device::Cpu)
+                .unwrap()
+                .to_device(&d)
+                .unwrap(),
+        )
+    };
+    let errors = [
+        interpolate(&on(&[3, 2]), &p, &faces, &rast, &cams).map(|_| ()),
+        texture(&on(&[3, 4, 4]), &on(&[1, 2, 16, 16])).map(|_| ()),
+        antialias(&on(&[1, 3, 16, 16]), &p, &faces, &rast, &cams).map(|_| ()),
+    ];
+    for (op, e) in ["interpolate", "texture", "antialias"].iter().zip(errors) {
+        let msg = e.expect_err(op).to_string();
+        println!("{msg}");
+        assert!(msg.contains(op) && msg.contains("wgpu"), "{op}: {msg}");
+    }
+}
