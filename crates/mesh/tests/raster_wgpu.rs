@@ -109,7 +109,7 @@ fn cameras(rng: &mut Rng, n: usize, radius: (f64, f64), w: usize, h: usize) -> V
         .map(|_| {
             Camera::orbit(
                 rng.uniform(-1.4, 1.4),
-                rng.uniform(0.0, 6.28),
+                rng.uniform(0.0, std::f64::consts::TAU),
                 rng.uniform(radius.0, radius.1),
                 rng.uniform(0.6, 1.0),
                 w,
@@ -422,4 +422,32 @@ fn interpolate_texture_antialias_refuse_wgpu_tensors_naming_the_device() {
         println!("{msg}");
         assert!(msg.contains(op) && msg.contains("wgpu"), "{op}: {msg}");
     }
+}
+
+/// Timing only (`--ignored --nocapture`): a ~50k-face sphere into 8 views of 256², CPU vs wgpu.
+#[test]
+#[ignore]
+fn timing_50k_faces_8_views_256() {
+    let Some(d) = gpu() else { return };
+    let (pos, faces) = sphere(101, 250);
+    let mut rng = Rng(5);
+    let cams = cameras(&mut rng, 8, (2.0, 2.5), 256, 256);
+    let t = Tensor::from_vec(pos.clone(), &[pos.len() / 3, 3]).unwrap();
+    let tg = t.to_device(&d).unwrap();
+    rasterize(&tg, &faces, &cams).unwrap(); // compile the kernel
+    let time = |t: &Tensor| {
+        let start = std::time::Instant::now();
+        for _ in 0..3 {
+            rasterize(t, &faces, &cams).unwrap();
+        }
+        start.elapsed().as_secs_f64() / 3.0
+    };
+    let (c, g) = (time(&t), time(&tg));
+    println!(
+        "{} faces, 8×256²: cpu {:.1} ms, wgpu ({}) {:.1} ms",
+        faces.len(),
+        c * 1e3,
+        d,
+        g * 1e3
+    );
 }
