@@ -1,6 +1,7 @@
-//! The paper-size MVDream UNet declares exactly the ldm checkpoint's keys and shapes
-//! (`shared/reference/mvdream_sd21_ldm_keys.txt`), built in the shape-only meta mode (no 3.5 GB
-//! allocation); and the ldm ↔ diffusers name mapping is a bijection on those keys.
+//! The paper-size MVDream UNet declares exactly the ldm checkpoint's keys and shapes (the key list
+//! of MVDream's released SD-2.1 checkpoint, `tests/fixtures/mvdream_sd21_ldm_keys.txt`), built in
+//! the shape-only meta mode (no 3.5 GB allocation); and the ldm ↔ diffusers name mapping is a
+//! bijection on those keys.
 
 use lgaa_models::names::{diffusers_to_ldm, ldm_to_diffusers};
 use lgaa_models::unet::LDM_PREFIX;
@@ -10,7 +11,7 @@ use std::path::PathBuf;
 
 /// `name<TAB>[d0, d1, …]` per line; `#` lines are comments.
 fn reference_keys() -> BTreeMap<String, Vec<usize>> {
-    // A copy of shared/reference/mvdream_sd21_ldm_keys.txt, so the test does not depend on shared/.
+    // Every key of MVDream's released SD-2.1 checkpoint with its shape.
     let p =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/mvdream_sd21_ldm_keys.txt");
     let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
