@@ -36,17 +36,12 @@ const TINY_CONFIG: &str = include_str!("../configs/mesh-tiny.toml");
 
 pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
     let cfg = match &args.config {
-        Some(p) => crate::mesh_cmd::load_config(Some(std::path::Path::new(p)), &args.sets)?,
-        None => {
-            let (c, _): (pipeline::MeshConfig, _) = lgaa_train::config::from_toml(
-                TINY_CONFIG,
-                "built-in configs/mesh-tiny.toml",
-                &args.sets,
-            )
-            .map_err(|e| e.to_string())?;
-            c.validate().map_err(|e| e.to_string())?;
-            c
-        }
+        Some(p) => crate::mesh_cmd::load_config(Some(Path::new(p)), &args.sets)?,
+        None => crate::mesh_cmd::config_from_text(
+            TINY_CONFIG,
+            "built-in configs/mesh-tiny.toml",
+            &args.sets,
+        )?,
     };
     if std::env::var("RAYON_NUM_THREADS").is_err() {
         rayon::ThreadPoolBuilder::new()
@@ -63,21 +58,11 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
         ),
         "cube" => (
             scenes::cube(209, 0.3),
-            Box::new(|p: DVec3| {
-                let q = p.abs() - DVec3::splat(0.3);
-                q.max(DVec3::ZERO).length() + q.max_element().min(0.0)
-            }),
+            Box::new(|p: DVec3| scenes::cube_sdf(p.into(), 0.3)),
         ),
         "capsule" => (
             scenes::sphere_capsule(262_144, 0.3, 0.4, 0.12),
-            Box::new(|p: DVec3| {
-                (p.length() - 0.3).min(scenes::capsule_sdf(
-                    p.into(),
-                    [0.0; 3],
-                    [0.4, 0.0, 0.0],
-                    0.12,
-                ))
-            }),
+            Box::new(|p: DVec3| scenes::sphere_capsule_sdf(p.into(), 0.3, 0.4, 0.12)),
         ),
         o => return Err(format!("--case {o}: expected sphere, cube or capsule")),
     };
@@ -177,7 +162,8 @@ fn dump(
     let e = |e: lgaa_tensor::Error| e.to_string();
     std::fs::create_dir_all(dir).map_err(|e| format!("cannot create the folder: {e}"))?;
     let cameras = cfg.rig.cameras().map_err(e)?;
-    let views = rig::render_views(asset, &cameras, &cfg.rig, || {}).map_err(e)?;
+    let splats = rig::prepare_splats(asset, "bench").map_err(e)?;
+    let views = rig::render_views(&splats, &cameras, &cfg.rig, || {}).map_err(e)?;
     let params = cfg.tsdf.params();
     let colors: Vec<Vec<u8>> = views.iter().map(|v| v.albedo_rgb8()).collect();
     let mut volume = ScalableTsdf::new(params).map_err(e)?;
@@ -215,7 +201,7 @@ fn dump(
     for (k, cam) in cameras.iter().enumerate() {
         let text =
             serde_json::to_vec_pretty(&cam.to_gobjaverse_value()).map_err(|e| e.to_string())?;
-        pipeline::write_atomic(&dir.join(format!("{k:03}.json")), &text).map_err(e)?;
+        lgaa_mesh::write_atomic(&dir.join(format!("{k:03}.json")), &text).map_err(e)?;
     }
 
     // The dense grid: voxel centres of the units' bounding cube (the lattice Open3D's uniform
@@ -339,5 +325,5 @@ fn dump(
         o.insert("ours_s".into(), ours);
     }
     let text = serde_json::to_vec_pretty(&info).map_err(|e| e.to_string())?;
-    pipeline::write_atomic(&dir.join("bench.json"), &text).map_err(e)
+    lgaa_mesh::write_atomic(&dir.join("bench.json"), &text).map_err(e)
 }

@@ -118,18 +118,18 @@ fn s<E: std::fmt::Display>(e: E) -> String {
 
 /// The configuration: the file (or the built-in paper settings) with the overrides applied.
 pub fn load_config(path: Option<&Path>, set: &[String]) -> Result<MeshConfig, String> {
-    let (text, source) = match path {
-        Some(p) => (
-            std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?,
-            p.display().to_string(),
-        ),
-        None => (
-            DEFAULT_CONFIG.to_string(),
-            "built-in configs/mesh.toml".to_string(),
-        ),
-    };
-    let (cfg, _): (MeshConfig, _) =
-        lgaa_train::config::from_toml(&text, &source, set).map_err(s)?;
+    match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            config_from_text(&text, &p.display().to_string(), set)
+        }
+        None => config_from_text(DEFAULT_CONFIG, "built-in configs/mesh.toml", set),
+    }
+}
+
+/// A configuration from TOML text (`source` names it in errors), overrides applied, validated.
+pub fn config_from_text(text: &str, source: &str, set: &[String]) -> Result<MeshConfig, String> {
+    let (cfg, _): (MeshConfig, _) = lgaa_train::config::from_toml(text, source, set).map_err(s)?;
     cfg.validate().map_err(|e| format!("{source}: {e}"))?;
     Ok(cfg)
 }
@@ -348,17 +348,16 @@ fn sub(c: MeshCommand) -> Result<(), String> {
                 let ap = targets.join(format!("{id}_alpha.png"));
                 let a = read_png(&ap)?.to_luma32f();
                 same_size(&ap, a.dimensions(), (w, h))?;
+                // The EXR holds unit normals (0 where empty), planar here.
                 let hw = (w * h) as usize;
-                let mut t = vec![0.0f32; 4 * hw];
-                for (i, (np, ap)) in n.pixels().zip(a.pixels()).enumerate() {
-                    let al = ap[0];
-                    let len = (np[0] * np[0] + np[1] * np[1] + np[2] * np[2]).sqrt();
+                let mut normal = vec![0.0f32; 3 * hw];
+                for (i, px) in n.pixels().enumerate() {
                     for c in 0..3 {
-                        let u = if len > 0.0 { np[c] / len } else { 0.0 };
-                        t[c * hw + i] = 0.5 * (u + 1.0) * al;
+                        normal[c * hw + i] = px[c];
                     }
-                    t[3 * hw + i] = al;
                 }
+                let alpha: Vec<f32> = a.pixels().map(|p| p[0]).collect();
+                let t = pipeline::encode_normal_alpha(&normal, &alpha);
                 cams.push(camera(&targets, id, w, h)?);
                 tgts.push(t);
             }

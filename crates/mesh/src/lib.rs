@@ -30,3 +30,35 @@ pub mod rig;
 pub mod tsdf;
 
 pub use mesh::{Topology, TriMesh};
+
+use lgaa_tensor::{Error, Result};
+use std::path::Path;
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, then a rename, so a reader
+/// (or a crash) never sees half a file; the temporary file is removed if anything fails.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let shown = path.display().to_string();
+    let file_name = path
+        .file_name()
+        .ok_or_else(|| Error::file(&shown, "not a file path"))?;
+    let tmp = path.with_file_name(format!(
+        ".{}.tmp-{}",
+        file_name.to_string_lossy(),
+        std::process::id()
+    ));
+    let result = std::fs::write(&tmp, bytes)
+        .map_err(|e| Error::Io {
+            context: format!("writing {}", tmp.display()),
+            source: e,
+        })
+        .and_then(|()| {
+            std::fs::rename(&tmp, path).map_err(|e| Error::Io {
+                context: format!("renaming {} to {shown}", tmp.display()),
+                source: e,
+            })
+        });
+    if result.is_err() {
+        std::fs::remove_file(&tmp).ok();
+    }
+    result
+}

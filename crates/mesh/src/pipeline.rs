@@ -18,12 +18,12 @@
 
 use crate::clean::{clean, CleanReport};
 use crate::remesh::{normalize, MeshOptimizer, RemeshSettings};
-use crate::rig::{check_splats, render_views, RigSettings, RigView};
+use crate::rig::{prepare_splats, render_views, RigSettings, RigView};
 use crate::tsdf::{ScalableTsdf, TsdfFrame, TsdfParams};
 use crate::{hull, ply, raster, Topology, TriMesh};
 use glam::DVec3;
 use lgaa_autodiff::Var;
-use lgaa_render::SplatAsset;
+use lgaa_render::{SplatAsset, Splats};
 use lgaa_tensor::{Error, Result, Tensor};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -276,7 +276,7 @@ fn work_units(cfg: &MeshConfig) -> u64 {
 /// Runs the geometry half on `asset` (`source` names it in errors and the report).
 pub fn run(asset: &SplatAsset, source: &str, cfg: &MeshConfig) -> Result<MeshResult> {
     cfg.validate()?;
-    check_splats(asset, source)?;
+    let splats = prepare_splats(asset, source)?;
     let t_all = Instant::now();
     let mut bar = lgaa_progress::Progress::new("mesh", work_units(cfg)).with_unit("steps");
     let mut report = MeshReport {
@@ -289,7 +289,7 @@ pub fn run(asset: &SplatAsset, source: &str, cfg: &MeshConfig) -> Result<MeshRes
 
     let t = Instant::now();
     let cameras = cfg.rig.cameras()?;
-    let views = render_views(asset, &cameras, &cfg.rig, || bar.inc(1, "render"))?;
+    let views = render_views(&splats, &cameras, &cfg.rig, || bar.inc(1, "render"))?;
     let covered: usize = views.iter().map(RigView::covered).sum();
     let pixels = views.len() * cfg.rig.size * cfg.rig.size;
     report.render = RenderReport {
@@ -342,7 +342,7 @@ pub fn run(asset: &SplatAsset, source: &str, cfg: &MeshConfig) -> Result<MeshRes
             report.hull = Some(stage(&hull, t));
             bar.inc(1, "hull");
             stages.push(("clean", cleaned));
-            let (mesh, r) = remesh_against_splats(asset, &hull, cfg, &mut bar)?;
+            let (mesh, r) = remesh_against_splats(&splats, &views, &hull, cfg, &mut bar)?;
             report.remesh = Some(r);
             stages.push(("hull", hull));
             stages.push(("remeshed", mesh.clone()));
@@ -389,12 +389,17 @@ pub fn fuse(views: &[RigView], params: &TsdfParams, units: &mut usize) -> Result
 
 /// The remeshing targets of one view: `[4, H, W]`, `[0.5·(n+1)·α, α]`.
 pub fn normal_alpha_target(view: &RigView) -> Vec<f32> {
-    let hw = view.alpha.len();
+    encode_normal_alpha(&view.normal, &view.alpha)
+}
+
+/// `[0.5·(n+1)·α, α]` as `[4, H, W]` from a unit normal map `[3, H, W]` (0 where empty) and an
+/// alpha map `[H, W]`.
+pub fn encode_normal_alpha(normal: &[f32], alpha: &[f32]) -> Vec<f32> {
+    let hw = alpha.len();
     let mut t = vec![0.0f32; 4 * hw];
-    for i in 0..hw {
-        let a = view.alpha[i];
+    for (i, &a) in alpha.iter().enumerate() {
         for c in 0..3 {
-            t[c * hw + i] = 0.5 * (view.normal[c * hw + i] + 1.0) * a;
+            t[c * hw + i] = 0.5 * (normal[c * hw + i] + 1.0) * a;
         }
         t[3 * hw + i] = a;
     }
@@ -415,16 +420,24 @@ pub fn draw_views(seed: u64, iter: usize, n: usize, k: usize) -> Vec<usize> {
 }
 
 /// Continuous remeshing of `hull` against the splats' normal and alpha renders from the rig at
-/// `remesh.size`.
+/// `remesh.size` (the rig's own renders `rig_views` when that is the rig's size).
 pub fn remesh_against_splats(
-    asset: &SplatAsset,
+    splats: &Splats,
+    rig_views: &[RigView],
     hull: &TriMesh,
     cfg: &MeshConfig,
     bar: &mut lgaa_progress::Progress,
 ) -> Result<(TriMesh, RemeshReport)> {
     let t = Instant::now();
     let cameras = cfg.rig.cameras_at(cfg.remesh.size)?;
-    let views = render_views(asset, &cameras, &cfg.rig, || bar.inc(1, "remesh targets"))?;
+    let rendered;
+    let views = if cfg.remesh.size == cfg.rig.size {
+        bar.inc(rig_views.len() as u64, "remesh targets");
+        rig_views
+    } else {
+        rendered = render_views(splats, &cameras, &cfg.rig, || bar.inc(1, "remesh targets"))?;
+        &rendered
+    };
     let targets: Vec<Vec<f32>> = views.iter().map(normal_alpha_target).collect();
     let targets_s = secs(t);
     let (mesh, mut report) = remesh_to_targets(hull, &cameras, &targets, &cfg.remesh, &mut |l| {
@@ -538,16 +551,7 @@ pub fn write_outputs(out: &Path, result: &MeshResult, keep_stages: bool) -> Resu
     }
     let json = serde_json::to_vec_pretty(&result.report)
         .map_err(|e| Error::arg("mesh", format!("cannot encode mesh.json: {e}")))?;
-    write_atomic(&out.join("mesh.json"), &json)
-}
-
-/// Writes `bytes` to a temporary file beside `path`, then renames it over `path`.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp-write");
-    std::fs::write(&tmp, bytes)
-        .map_err(|e| Error::file(tmp.display(), format!("cannot write: {e}")))?;
-    std::fs::rename(&tmp, path)
-        .map_err(|e| Error::file(path.display(), format!("cannot rename into place: {e}")))
+    crate::write_atomic(&out.join("mesh.json"), &json)
 }
 
 #[cfg(test)]

@@ -22,36 +22,11 @@ use lgaa_tensor::{Error, Result};
 use std::io::{BufRead, BufReader, BufWriter, Read, Write};
 use std::path::Path;
 
-/// Writes `mesh` to `path` atomically (a temporary file in the same directory, then a rename).
+/// Writes `mesh` to `path` atomically ([`crate::write_atomic`]).
 pub fn write_mesh(path: impl AsRef<Path>, mesh: &TriMesh) -> Result<()> {
-    let path = path.as_ref();
-    let shown = path.display().to_string();
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| Error::file(&shown, "not a file path"))?;
-    let tmp = path.with_file_name(format!(
-        ".{}.tmp-{}",
-        file_name.to_string_lossy(),
-        std::process::id()
-    ));
-    let io = |what: &str, e: std::io::Error| Error::Io {
-        context: format!("{what} {}", tmp.display()),
-        source: e,
-    };
-    let result = (|| {
-        let f = std::fs::File::create(&tmp).map_err(|e| io("creating", e))?;
-        let mut w = BufWriter::new(f);
-        write_mesh_to(&mut w, mesh)?;
-        w.flush().map_err(|e| io("writing", e))?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::Io {
-            context: format!("renaming {} to {shown}", tmp.display()),
-            source: e,
-        })
-    })();
-    if result.is_err() {
-        std::fs::remove_file(&tmp).ok();
-    }
-    result
+    let mut bytes = Vec::new();
+    write_mesh_to(&mut bytes, mesh)?;
+    crate::write_atomic(path.as_ref(), &bytes)
 }
 
 /// Writes `mesh` in the layout of the module doc to any writer.

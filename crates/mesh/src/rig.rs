@@ -16,7 +16,7 @@
 //! `Σ w·d / α`; either way it is set to 0 (no depth) where alpha < 0.5, as 2DGS's bounded mesh
 //! extraction does, so half-transparent fringes do not carve the volume.
 
-use lgaa_render::{Camera, SplatAsset};
+use lgaa_render::{Camera, SplatAsset, Splats};
 use lgaa_tensor::{Error, Result};
 use serde::{Deserialize, Serialize};
 
@@ -185,28 +185,15 @@ impl RigView {
     }
 }
 
-/// Checks a splat asset before the geometry stages: not empty, every value finite, some opacity.
-pub fn check_splats(asset: &SplatAsset, source: &str) -> Result<()> {
+/// The renderer's splats of an asset, checked for the geometry stages: not empty, every value
+/// finite (the renderer's own check, which names the splat and field), some opacity. `source`
+/// names the asset in errors.
+pub fn prepare_splats(asset: &SplatAsset, source: &str) -> Result<Splats> {
     if asset.is_empty() {
         return Err(Error::arg(
             "mesh",
             format!("{source}: the splat set is empty"),
         ));
-    }
-    let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
-    for (i, ((p, q), s)) in asset
-        .positions
-        .iter()
-        .zip(&asset.quaternions)
-        .zip(&asset.scales)
-        .enumerate()
-    {
-        if !(finite(p) && finite(q) && finite(s) && asset.opacity[i].is_finite()) {
-            return Err(Error::arg(
-                "mesh",
-                format!("{source}: splat {i} has a NaN or infinite position, rotation, scale or opacity"),
-            ));
-        }
     }
     if asset.opacity.iter().all(|o| *o <= 0.0) {
         return Err(Error::arg(
@@ -214,22 +201,24 @@ pub fn check_splats(asset: &SplatAsset, source: &str) -> Result<()> {
             format!("{source}: every splat is fully transparent (opacity 0)"),
         ));
     }
-    Ok(())
+    // Features: colour (over black: unused here), albedo, metallic, roughness.
+    asset
+        .to_splats(&[0.0; 3])
+        .map_err(|e| Error::arg("mesh", format!("{source}: {e}")))
 }
 
 /// Renders the splats from `cameras` (one renderer call per view, so memory stays one view's worth);
 /// `tick` is called after each view.
+/// `splats` as [`prepare_splats`] makes them (features colour, albedo, metallic, roughness).
 pub fn render_views(
-    asset: &SplatAsset,
+    splats: &Splats,
     cameras: &[Camera],
     settings: &RigSettings,
     mut tick: impl FnMut(),
 ) -> Result<Vec<RigView>> {
-    // Features: colour (over black: unused here), albedo, metallic, roughness.
-    let splats = asset.to_splats(&[0.0; 3])?;
     let mut views = Vec::with_capacity(cameras.len());
     for cam in cameras {
-        let img = lgaa_render::render(&splats, std::slice::from_ref(cam))
+        let img = lgaa_render::render(splats, std::slice::from_ref(cam))
             .pop()
             .ok_or_else(|| Error::arg("rig", "the renderer returned no image"))?;
         let hw = img.width * img.height;

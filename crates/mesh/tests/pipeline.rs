@@ -72,23 +72,13 @@ fn sphere_becomes_a_watertight_sphere() {
 
 #[test]
 fn cube_becomes_a_watertight_cube() {
-    let sdf = |p: DVec3| {
-        let q = p.abs() - DVec3::splat(0.3);
-        q.max(DVec3::ZERO).length() + q.max_element().min(0.0)
-    };
+    let sdf = |p: DVec3| scenes::cube_sdf(p.into(), 0.3);
     check("cube", scenes::cube(70, 0.3), sdf, TAU);
 }
 
 #[test]
 fn sphere_with_a_capsule_keeps_its_concave_crease() {
-    let sdf = |p: DVec3| {
-        (p.length() - 0.3).min(scenes::capsule_sdf(
-            p.into(),
-            [0.0; 3],
-            [0.4, 0.0, 0.0],
-            0.12,
-        ))
-    };
+    let sdf = |p: DVec3| scenes::sphere_capsule_sdf(p.into(), 0.3, 0.4, 0.12);
     check(
         "capsule",
         scenes::sphere_capsule(30_000, 0.3, 0.4, 0.12),

@@ -81,6 +81,19 @@ pub fn cube(per_edge: usize, half: f64) -> SplatAsset {
     from_surface(&samples, step)
 }
 
+/// The signed distance to the axis-aligned cube `[−half, half]³` ([`cube`]'s surface).
+pub fn cube_sdf(p: [f64; 3], half: f64) -> f64 {
+    let q = p.map(|x| x.abs() - half);
+    let out = q.map(|x| x.max(0.0));
+    (out[0] * out[0] + out[1] * out[1] + out[2] * out[2]).sqrt() + q[0].max(q[1]).max(q[2]).min(0.0)
+}
+
+/// The signed distance to [`sphere_capsule`]'s shape.
+pub fn sphere_capsule_sdf(p: [f64; 3], r_sphere: f64, len: f64, r_capsule: f64) -> f64 {
+    let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+    (r - r_sphere).min(capsule_sdf(p, [0.0; 3], [len, 0.0, 0.0], r_capsule))
+}
+
 /// The signed distance to a capsule: the segment `a → b` swept by a ball of `radius`.
 pub fn capsule_sdf(p: [f64; 3], a: [f64; 3], b: [f64; 3], radius: f64) -> f64 {
     let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
@@ -94,8 +107,7 @@ pub fn capsule_sdf(p: [f64; 3], a: [f64; 3], b: [f64; 3], radius: f64) -> f64 {
 /// A sphere of radius `r_sphere` at the origin joined with a capsule from the origin along +x to
 /// `(len, 0, 0)` of radius `r_capsule` — a shape with a concave crease, unlike the convex
 /// [`sphere`] and [`cube`]. About `n` splats: Fibonacci samples on each part, those inside the
-/// other part dropped. Its signed distance is `min(|p| − r_sphere, capsule_sdf(p, 0, (len,0,0),
-/// r_capsule))`.
+/// other part dropped. Its signed distance is [`sphere_capsule_sdf`].
 pub fn sphere_capsule(n: usize, r_sphere: f64, len: f64, r_capsule: f64) -> SplatAsset {
     let a = [0.0; 3];
     let b = [len, 0.0, 0.0];
@@ -146,4 +158,38 @@ pub fn sphere_capsule(n: usize, r_sphere: f64, len: f64, r_capsule: f64) -> Spla
         samples.push((p, nrm));
     }
     from_surface(&samples, spacing)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn signed_distances_of_exact_points() {
+        // Cube: the centre, a face, an edge's outside, a corner's outside (closed forms).
+        let cases = [
+            ([0.0, 0.0, 0.0], -0.3),
+            ([0.3, 0.1, -0.2], 0.0),
+            ([0.5, 0.0, 0.1], 0.2),
+            ([0.6, 0.7, 0.0], (0.3f64 * 0.3 + 0.4 * 0.4).sqrt()),
+            ([-0.4, 0.4, 0.4], (3.0f64 * 0.01).sqrt()),
+        ];
+        for (p, want) in cases {
+            assert!((cube_sdf(p, 0.3) - want).abs() < 1e-12, "{p:?}");
+        }
+        // Sphere + capsule (sphere 0.3, capsule to x = 0.4 of radius 0.12): inside the sphere,
+        // on the capsule's cylinder, beyond its cap, above the sphere.
+        let cases = [
+            ([0.0, 0.0, 0.0], -0.3),
+            ([0.35, 0.12, 0.0], 0.0),
+            ([0.62, 0.0, 0.0], 0.1),
+            ([0.0, 0.0, 0.5], 0.2),
+        ];
+        for (p, want) in cases {
+            assert!(
+                (sphere_capsule_sdf(p, 0.3, 0.4, 0.12) - want).abs() < 1e-12,
+                "{p:?}"
+            );
+        }
+    }
 }
