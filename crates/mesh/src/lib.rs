@@ -13,6 +13,7 @@
 //! - [`remesh`]: continuous remeshing (Palfinger 2022) of the hull against the splats' normal and
 //!   alpha maps.
 //! - [`pipeline`]: the whole geometry half, its configuration and its report (`mesh.json`).
+//! - [`textured`]: the UV-mapped mesh with PBR textures that the texture half produces.
 //!
 //! [`TriMesh`] is the indexed triangle mesh every stage passes on; [`ply`] reads and writes it.
 
@@ -27,9 +28,11 @@ pub mod ply;
 pub mod raster;
 pub mod remesh;
 pub mod rig;
+pub mod textured;
 pub mod tsdf;
 
 pub use mesh::{Topology, TriMesh};
+pub use textured::TexturedMesh;
 
 use lgaa_tensor::{Error, Result};
 use std::path::Path;
