@@ -13,6 +13,7 @@
 //! - [`remesh`]: continuous remeshing (Palfinger 2022) of the hull against the splats' normal and
 //!   alpha maps.
 //! - [`pipeline`]: the whole geometry half, its configuration and its report (`mesh.json`).
+//! - [`uv`]: Smart UV Project unwrapping and chart packing.
 //! - [`textured`]: the UV-mapped mesh with PBR textures that the texture half produces.
 //!
 //! [`TriMesh`] is the indexed triangle mesh every stage passes on; [`ply`] reads and writes it.
@@ -29,6 +30,7 @@ pub mod raster;
 pub mod remesh;
 pub mod rig;
 pub mod textured;
+pub mod uv;
 pub mod tsdf;
 
 pub use mesh::{Topology, TriMesh};
