@@ -14,10 +14,12 @@
 //!   alpha maps.
 //! - [`pipeline`]: the whole geometry half, its configuration and its report (`mesh.json`).
 //! - [`uv`]: Smart UV Project unwrapping and chart packing.
+//! - [`bake`]: initial PBR textures unprojected from the rig renders, with the conservative prior.
 //! - [`textured`]: the UV-mapped mesh with PBR textures that the texture half produces.
 //!
 //! [`TriMesh`] is the indexed triangle mesh every stage passes on; [`ply`] reads and writes it.
 
+pub mod bake;
 pub mod clean;
 pub mod hull;
 pub mod mc;
