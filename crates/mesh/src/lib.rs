@@ -15,6 +15,7 @@
 //! - [`pipeline`]: the whole geometry half, its configuration and its report (`mesh.json`).
 //! - [`uv`]: Smart UV Project unwrapping and chart packing.
 //! - [`bake`]: initial PBR textures unprojected from the rig renders, with the conservative prior.
+//! - [`refine`]: the textures refined against the multi-view diffusion images inside the 2DGS masks.
 //! - [`textured`]: the UV-mapped mesh with PBR textures that the texture half produces.
 //!
 //! [`TriMesh`] is the indexed triangle mesh every stage passes on; [`ply`] reads and writes it.
@@ -29,6 +30,7 @@ pub mod npy;
 pub mod pipeline;
 pub mod ply;
 pub mod raster;
+pub mod refine;
 pub mod remesh;
 pub mod rig;
 pub mod textured;
