@@ -69,7 +69,10 @@ impl BakeSettings {
         ];
         for (key, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(Error::arg(WHAT, format!("{key}: {v} is not a positive number")));
+                return Err(Error::arg(
+                    WHAT,
+                    format!("{key}: {v} is not a positive number"),
+                ));
             }
         }
         if !(0.0..=1.0).contains(&self.alpha_threshold) {
@@ -344,7 +347,10 @@ pub fn bake(
                 }
             }
             let nsum: DVec3 = (0..3).map(|k| normals[face[k] as usize] * b[k]).sum();
-            let n = nsum.normalize_or(mesh.face_normal_unnormalised(f as usize).normalize_or_zero());
+            let n = nsum.normalize_or(
+                mesh.face_normal_unnormalised(f as usize)
+                    .normalize_or_zero(),
+            );
             let (mut acc, mut wsum) = ([0.0f64; 5], 0.0f64);
             for (v, view) in views.iter().enumerate() {
                 let cam = &view.camera;

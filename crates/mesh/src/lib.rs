@@ -16,6 +16,7 @@
 //! - [`uv`]: Smart UV Project unwrapping and chart packing.
 //! - [`bake`]: initial PBR textures unprojected from the rig renders, with the conservative prior.
 //! - [`refine`]: the textures refined against the multi-view diffusion images inside the 2DGS masks.
+//! - [`texturing`]: the texture half end to end (atlas, bake, refinement), and the MV images' loader.
 //! - [`textured`]: the UV-mapped mesh with PBR textures that the texture half produces.
 //!
 //! [`TriMesh`] is the indexed triangle mesh every stage passes on; [`ply`] reads and writes it.
@@ -34,8 +35,9 @@ pub mod refine;
 pub mod remesh;
 pub mod rig;
 pub mod textured;
-pub mod uv;
+pub mod texturing;
 pub mod tsdf;
+pub mod uv;
 
 pub use mesh::{Topology, TriMesh};
 pub use textured::TexturedMesh;

@@ -16,11 +16,15 @@
 //! `geometry = "tsdf"` skips the hull and remeshing and returns the cleaned TSDF mesh: the only
 //! path for objects of higher genus, which a hull cannot represent (beyond the paper).
 
+use crate::bake::BakeSettings;
 use crate::clean::{clean, CleanReport};
+use crate::refine::RefineSettings;
 use crate::remesh::{normalize, MeshOptimizer, RemeshSettings};
 use crate::rig::{prepare_splats, render_views, RigSettings, RigView};
+use crate::texturing::{self, MvImages, TextureReport, TextureSettings};
 use crate::tsdf::{ScalableTsdf, TsdfFrame, TsdfParams};
-use crate::{hull, ply, raster, Topology, TriMesh};
+use crate::uv::UvSettings;
+use crate::{hull, ply, raster, TexturedMesh, Topology, TriMesh};
 use glam::DVec3;
 use lgaa_autodiff::Var;
 use lgaa_render::{SplatAsset, Splats};
@@ -125,7 +129,7 @@ pub enum Geometry {
 }
 
 /// The whole configuration (`configs/mesh.toml`).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MeshConfig {
     pub geometry: Geometry,
@@ -133,9 +137,48 @@ pub struct MeshConfig {
     pub tsdf: TsdfSection,
     pub clean: CleanSection,
     pub remesh: RemeshSection,
+    /// Run the texture half (UV atlas, baking, refinement with MV images); `false` stops after
+    /// the geometry.
+    #[serde(default = "yes")]
+    pub textures: bool,
+    #[serde(default)]
+    pub uv: UvSettings,
+    #[serde(default)]
+    pub bake: BakeSettings,
+    #[serde(default)]
+    pub refine: RefineSettings,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl Default for MeshConfig {
+    fn default() -> Self {
+        MeshConfig {
+            geometry: Geometry::default(),
+            rig: RigSettings::default(),
+            tsdf: TsdfSection::default(),
+            clean: CleanSection::default(),
+            remesh: RemeshSection::default(),
+            textures: true,
+            uv: UvSettings::default(),
+            bake: BakeSettings::default(),
+            refine: RefineSettings::default(),
+        }
+    }
 }
 
 impl MeshConfig {
+    /// The texture half's settings.
+    pub fn texture_settings(&self) -> TextureSettings {
+        TextureSettings {
+            uv: self.uv.clone(),
+            bake: self.bake.clone(),
+            refine: self.refine.clone(),
+        }
+    }
+
     /// Checks every field; errors name it.
     pub fn validate(&self) -> Result<()> {
         self.rig.validate()?;
@@ -164,7 +207,10 @@ impl MeshConfig {
                 ),
             ));
         }
-        r.optimizer.validate()
+        r.optimizer.validate()?;
+        self.uv.validate()?;
+        self.bake.validate()?;
+        self.refine.validate()
     }
 }
 
@@ -190,6 +236,8 @@ pub struct MeshReport {
     pub hull: Option<StageReport>,
     pub remesh: Option<RemeshReport>,
     pub output: OutputReport,
+    /// The texture half (absent with `textures = false`).
+    pub textures: Option<TextureReport>,
     pub total_s: f64,
 }
 
@@ -249,6 +297,8 @@ pub struct MeshResult {
     pub report: MeshReport,
     /// The intermediate meshes by stage name (`tsdf`, `clean`, `hull`, `remeshed`).
     pub stages: Vec<(&'static str, TriMesh)>,
+    /// The UV-mapped, textured mesh and the bake's valid-texel mask (with `textures = true`).
+    pub textured: Option<(TexturedMesh, image::GrayImage)>,
 }
 
 fn secs(t: Instant) -> f64 {
@@ -270,11 +320,27 @@ fn work_units(cfg: &MeshConfig) -> u64 {
         Geometry::Hull => cfg.rig.view_count() + cfg.remesh.iters + 1,
         Geometry::Tsdf => 0,
     };
-    (cfg.rig.view_count() + 2 + remesh) as u64
+    let textures = if cfg.textures {
+        2 + cfg.refine.steps
+    } else {
+        0
+    };
+    (cfg.rig.view_count() + 2 + remesh + textures) as u64
 }
 
-/// Runs the geometry half on `asset` (`source` names it in errors and the report).
+/// Runs the post-processing on `asset` (`source` names it in errors and the report) without MV
+/// images: the geometry half, then (with `textures = true`) the atlas and the baked textures.
 pub fn run(asset: &SplatAsset, source: &str, cfg: &MeshConfig) -> Result<MeshResult> {
+    run_with(asset, source, cfg, None)
+}
+
+/// [`run`], and with `mv` the texture refinement against those MV images.
+pub fn run_with(
+    asset: &SplatAsset,
+    source: &str,
+    cfg: &MeshConfig,
+    mv: Option<&MvImages>,
+) -> Result<MeshResult> {
     cfg.validate()?;
     let splats = prepare_splats(asset, source)?;
     let t_all = Instant::now();
@@ -330,6 +396,7 @@ pub fn run(asset: &SplatAsset, source: &str, cfg: &MeshConfig) -> Result<MeshRes
     };
     bar.inc(1, "clean");
     stages.push(("tsdf", tsdf_mesh));
+    let tsdf_surface = cleaned.clone();
 
     let mesh = match cfg.geometry {
         Geometry::Tsdf => {
@@ -349,6 +416,24 @@ pub fn run(asset: &SplatAsset, source: &str, cfg: &MeshConfig) -> Result<MeshRes
             mesh
         }
     };
+    let textured = if cfg.textures {
+        let targets = match mv {
+            Some(mv) => Some(texturing::refine_targets(&splats, mv)?),
+            None => None,
+        };
+        let (tm, valid, r) = texturing::texture(
+            &mesh,
+            &tsdf_surface,
+            &views,
+            targets.as_deref(),
+            &cfg.texture_settings(),
+            |stage| bar.inc(1, stage),
+        )?;
+        report.textures = Some(r);
+        Some((tm, valid))
+    } else {
+        None
+    };
     bar.finish("done");
     let topo = mesh.topology();
     report.output = output_report(&mesh, &topo);
@@ -357,6 +442,7 @@ pub fn run(asset: &SplatAsset, source: &str, cfg: &MeshConfig) -> Result<MeshRes
         mesh,
         report,
         stages,
+        textured,
     })
 }
 
@@ -549,9 +635,47 @@ pub fn write_outputs(out: &Path, result: &MeshResult, keep_stages: bool) -> Resu
             ply::write_mesh(dir.join(format!("{name}.ply")), m)?;
         }
     }
+    if let Some((tm, valid)) = &result.textured {
+        for (name, img) in [("albedo.png", &tm.albedo), ("mr.png", &tm.mr)] {
+            write_png(
+                &out.join(name),
+                img.as_raw(),
+                img.width(),
+                img.height(),
+                image::ExtendedColorType::Rgb8,
+            )?;
+        }
+        write_png(
+            &out.join("valid_mask.png"),
+            valid.as_raw(),
+            valid.width(),
+            valid.height(),
+            image::ExtendedColorType::L8,
+        )?;
+    }
     let json = serde_json::to_vec_pretty(&result.report)
         .map_err(|e| Error::arg("mesh", format!("cannot encode mesh.json: {e}")))?;
     crate::write_atomic(&out.join("mesh.json"), &json)
+}
+
+/// Encodes an 8-bit PNG in memory and writes it atomically.
+pub fn write_png(
+    path: &Path,
+    data: &[u8],
+    width: u32,
+    height: u32,
+    color: image::ExtendedColorType,
+) -> Result<()> {
+    let mut bytes = vec![];
+    image::ImageEncoder::write_image(
+        image::codecs::png::PngEncoder::new(&mut bytes),
+        data,
+        width,
+        height,
+        color,
+    )
+    .map_err(|e| Error::file(path.display(), format!("cannot encode the PNG: {e}")))?;
+    crate::write_atomic(path, &bytes)
 }
 
 #[cfg(test)]

@@ -82,7 +82,10 @@ impl RefineSettings {
         ];
         for (key, v, zero_ok) in fields {
             if !(v.is_finite() && (v > 0.0 || (zero_ok && v == 0.0))) {
-                return Err(Error::arg(WHAT, format!("{key}: {v} is not a valid weight")));
+                return Err(Error::arg(
+                    WHAT,
+                    format!("{key}: {v} is not a valid weight"),
+                ));
             }
         }
         for (key, v) in [
@@ -314,11 +317,7 @@ pub fn refine(
     let positions = Tensor::from_vec(flat(&mesh.positions), &[nvert, 3])?;
     let rast = Arc::new(rasterize(&positions, &mesh.faces, &cams)?);
     let pos_var = Var::constant(positions);
-    let uv_attr: Vec<f64> = mesh
-        .uvs
-        .iter()
-        .flat_map(|u| [u.x, u.y])
-        .collect();
+    let uv_attr: Vec<f64> = mesh.uvs.iter().flat_map(|u| [u.x, u.y]).collect();
     let uv_img = lgaa_autodiff::no_grad(|| {
         interpolate(
             &Var::constant(Tensor::from_vec(uv_attr, &[nvert, 2])?),
@@ -357,10 +356,12 @@ pub fn refine(
             let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
             let d = (o - cam.unproject(x, y, 1.0)).normalize();
             let covered = rast.tri_id[k * hw + i] >= 0;
-            let nn = DVec3::from_array(
-                [0, 1, 2].map(|c| nrm_img[(k * 3 + c) * hw + i]),
-            );
-            let nn = if covered && nn.length() > 1e-12 { nn } else { d };
+            let nn = DVec3::from_array([0, 1, 2].map(|c| nrm_img[(k * 3 + c) * hw + i]));
+            let nn = if covered && nn.length() > 1e-12 {
+                nn
+            } else {
+                d
+            };
             for c in 0..3 {
                 view_dir[(k * 3 + c) * hw + i] = d[c] as f32;
                 normal[(k * 3 + c) * hw + i] = nn[c] as f32;
@@ -404,7 +405,8 @@ pub fn refine(
         RefineLight::None => None,
     };
     let lut = lgaa_shading::BrdfLut::global();
-    let mut theta_a = Tensor::from_vec(init_albedo.iter().map(|&v| logit(v)).collect(), &[3, n, n])?;
+    let mut theta_a =
+        Tensor::from_vec(init_albedo.iter().map(|&v| logit(v)).collect(), &[3, n, n])?;
     let mut theta_m = Tensor::from_vec(init_mr.iter().map(|&v| logit(v)).collect(), &[2, n, n])?;
     let zeros = |t: &Tensor| Tensor::zeros(t.shape(), DType::F32, &Device::Cpu);
     let (mut ma, mut va, mut mm, mut vm) = (
@@ -442,7 +444,11 @@ pub fn refine(
         }
         if settings.mr_pull > 0.0 {
             let d = tex_m.sub(&Var::constant(init_m.clone()))?;
-            loss = loss.add(&d.mul(&d)?.sum_all()?.scale(settings.mr_pull / touched_count)?)?;
+            loss = loss.add(
+                &d.mul(&d)?
+                    .sum_all()?
+                    .scale(settings.mr_pull / touched_count)?,
+            )?;
         }
         Ok(loss)
     };
@@ -489,7 +495,11 @@ pub fn refine(
             continue;
         }
         let (x, y) = ((i % n) as u32, (i / n) as u32);
-        out_a.put_pixel(x, y, image::Rgb([0, 1, 2].map(|c| byte(sig(fa[c * nn2 + i])))));
+        out_a.put_pixel(
+            x,
+            y,
+            image::Rgb([0, 1, 2].map(|c| byte(sig(fa[c * nn2 + i])))),
+        );
         let p = out_m.get_pixel(x, y).0;
         out_m.put_pixel(
             x,

@@ -39,7 +39,10 @@ fn sample(img: &RgbImage, uv: DVec2) -> [f64; 3] {
     let (sx, sy) = (uv.x * w as f64 - 0.5, uv.y * h as f64 - 0.5);
     let (x0, y0) = (sx.floor(), sy.floor());
     let (fx, fy) = (sx - x0, sy - y0);
-    let at = |x: i64, y: i64| img.get_pixel(x.clamp(0, w - 1) as u32, y.clamp(0, h - 1) as u32).0;
+    let at = |x: i64, y: i64| {
+        img.get_pixel(x.clamp(0, w - 1) as u32, y.clamp(0, h - 1) as u32)
+            .0
+    };
     let mut out = [0.0; 3];
     for (dx, dy, wt) in [
         (0, 0, (1.0 - fx) * (1.0 - fy)),
@@ -88,7 +91,9 @@ fn surface_points(m: &TriMesh, n: usize, seed: u64) -> Vec<(usize, [f64; 3])> {
 }
 
 fn point(m: &TriMesh, f: usize, b: [f64; 3]) -> DVec3 {
-    (0..3).map(|k| m.vertices[m.faces[f][k] as usize] * b[k]).sum()
+    (0..3)
+        .map(|k| m.vertices[m.faces[f][k] as usize] * b[k])
+        .sum()
 }
 
 fn uv_at(atlas: &uv::UvAtlas, f: usize, b: [f64; 3]) -> DVec2 {
@@ -108,7 +113,15 @@ fn baked_textures_reproduce_the_known_material_fields() {
         },
     )
     .unwrap();
-    let baked = bake::bake(&mesh, &atlas, &views, Some(&mesh), 512, &BakeSettings::default()).unwrap();
+    let baked = bake::bake(
+        &mesh,
+        &atlas,
+        &views,
+        Some(&mesh),
+        512,
+        &BakeSettings::default(),
+    )
+    .unwrap();
     eprintln!("{:?}", baked.report);
     assert!(baked.report.seen_fraction > 0.99, "{:?}", baked.report);
     assert_eq!(baked.report.new_surface_texels, 0);
@@ -139,7 +152,11 @@ fn baked_textures_reproduce_the_known_material_fields() {
         worst.0 * 255.0,
         worst.1
     );
-    assert!(e_alb < 3.0 / 255.0, "albedo mean error {}/255", e_alb * 255.0);
+    assert!(
+        e_alb < 3.0 / 255.0,
+        "albedo mean error {}/255",
+        e_alb * 255.0
+    );
     assert!(e_rough < 0.01 && e_met < 0.01, "{e_rough} {e_met}");
 }
 
@@ -161,7 +178,15 @@ fn texels_no_camera_faces_hold_the_prior_bytes_and_so_does_new_surface() {
     // A texel's point that faces away from every camera (exact sphere normal) cannot be seen.
     let faced = |p: DVec3| cams.iter().any(|c| p.normalize().dot(c.centre() - p) > 0.0);
 
-    let baked = bake::bake(&mesh, &atlas, &views, Some(&mesh), 256, &BakeSettings::default()).unwrap();
+    let baked = bake::bake(
+        &mesh,
+        &atlas,
+        &views,
+        Some(&mesh),
+        256,
+        &BakeSettings::default(),
+    )
+    .unwrap();
     let mut hidden = 0;
     for (t, &f) in cover.face.iter().enumerate() {
         if f < 0 {
@@ -171,12 +196,19 @@ fn texels_no_camera_faces_hold_the_prior_bytes_and_so_does_new_surface() {
         let (x, y) = ((t % 256) as u32, (t / 256) as u32);
         if !faced(p) {
             hidden += 1;
-            assert_eq!(baked.albedo.get_pixel(x, y).0, PRIOR_ALBEDO, "texel {t} at {p}");
+            assert_eq!(
+                baked.albedo.get_pixel(x, y).0,
+                PRIOR_ALBEDO,
+                "texel {t} at {p}"
+            );
             assert_eq!(baked.mr.get_pixel(x, y).0, PRIOR_MR, "texel {t} at {p}");
             assert_eq!(baked.valid_mask.get_pixel(x, y).0, [0]);
         }
     }
-    assert!(hidden > 100, "only {hidden} hidden texels: the test would not see much");
+    assert!(
+        hidden > 100,
+        "only {hidden} hidden texels: the test would not see much"
+    );
     assert!(baked.report.unseen_texels >= hidden, "{:?}", baked.report);
 
     // New surface: with a "TSDF surface" that is only the upper half of the sphere, every texel
@@ -188,7 +220,15 @@ fn texels_no_camera_faces_hold_the_prior_bytes_and_so_does_new_surface() {
         .filter(|f| f.iter().all(|&i| mesh.vertices[i as usize].z >= 0.0))
         .collect();
     let cap = TriMesh::new(mesh.vertices.clone(), upper);
-    let baked = bake::bake(&mesh, &atlas, &views, Some(&cap), 256, &BakeSettings::default()).unwrap();
+    let baked = bake::bake(
+        &mesh,
+        &atlas,
+        &views,
+        Some(&cap),
+        256,
+        &BakeSettings::default(),
+    )
+    .unwrap();
     let mut far = 0;
     for (t, &f) in cover.face.iter().enumerate() {
         if f < 0 {
@@ -200,11 +240,19 @@ fn texels_no_camera_faces_hold_the_prior_bytes_and_so_does_new_surface() {
         if p.z < -0.02 {
             far += 1;
             let (x, y) = ((t % 256) as u32, (t / 256) as u32);
-            assert_eq!(baked.albedo.get_pixel(x, y).0, PRIOR_ALBEDO, "texel {t} at {p}");
+            assert_eq!(
+                baked.albedo.get_pixel(x, y).0,
+                PRIOR_ALBEDO,
+                "texel {t} at {p}"
+            );
             assert_eq!(baked.mr.get_pixel(x, y).0, PRIOR_MR);
         }
     }
-    assert!(baked.report.new_surface_texels >= far && far > 1000, "{far} {:?}", baked.report);
+    assert!(
+        baked.report.new_surface_texels >= far && far > 1000,
+        "{far} {:?}",
+        baked.report
+    );
 }
 
 #[test]

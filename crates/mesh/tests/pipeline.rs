@@ -18,6 +18,8 @@ fn config() -> MeshConfig {
     c.remesh.views_per_step = 4;
     c.remesh.iters = 60;
     c.remesh.optimizer.edge_len_lims[0] = 0.02;
+    // The geometry cases here; the texture half has its own case below.
+    c.textures = false;
     c
 }
 
@@ -84,6 +86,52 @@ fn sphere_with_a_capsule_keeps_its_concave_crease() {
         scenes::sphere_capsule(30_000, 0.3, 0.4, 0.12),
         sdf,
         TAU,
+    );
+}
+
+#[test]
+fn sphere_becomes_a_textured_mesh_whose_albedo_is_the_splats() {
+    // The texture half on the remeshed sphere: every face inside the atlas, and the base colour
+    // read back through the uvs at the mesh's vertices is the splats' (n + 1)/2.
+    let mut c = config();
+    c.textures = true;
+    c.uv.texture_size = 256;
+    let asset = scenes::sphere(30_000, 0.35);
+    let r = pipeline::run(&asset, "sphere", &c).unwrap();
+    let (tm, valid) = r
+        .textured
+        .as_ref()
+        .expect("textures = true gives a textured mesh");
+    tm.validate("test").unwrap();
+    let t = r.report.textures.as_ref().unwrap();
+    assert!(t.refine.is_none() && t.refine_skipped.is_some());
+    assert!(t.bake.seen_fraction > 0.98, "{:?}", t.bake);
+    assert_eq!(valid.width(), 256);
+    let (mut err, mut k) = (0.0, 0);
+    for (p, uv) in tm.positions.iter().zip(&tm.uvs) {
+        let n = DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64).normalize();
+        // Nearest texel: vertices lie on texel-scale charts, not on their borders.
+        let x = ((uv[0] * 256.0) as u32).min(255);
+        let y = ((uv[1] * 256.0) as u32).min(255);
+        if valid.get_pixel(x, y).0[0] == 0 {
+            continue;
+        }
+        let a = tm.albedo.get_pixel(x, y).0;
+        err += (0..3)
+            .map(|ch| (a[ch] as f64 / 255.0 - 0.5 * (n[ch] + 1.0)).abs())
+            .sum::<f64>()
+            / 3.0;
+        k += 1;
+    }
+    let mean = err / k as f64;
+    eprintln!(
+        "textured sphere: {:?}; albedo mean abs error {:.2}/255 over {k} vertices",
+        t.uv,
+        mean * 255.0
+    );
+    assert!(
+        k > tm.positions.len() / 2 && mean < 6.0 / 255.0,
+        "{mean} over {k}"
     );
 }
 

@@ -77,17 +77,29 @@ fn textures(s: &Scene, changed: bool) -> (RgbImage, RgbImage) {
 
 /// Unshaded "MV images": the sRGB albedo sampled through the mesh's uvs where `alpha_of` is
 /// positive, white background elsewhere.
-fn targets(s: &Scene, albedo: &RgbImage, alpha_of: impl Fn(usize, usize) -> f32) -> Vec<RefineTarget> {
+fn targets(
+    s: &Scene,
+    albedo: &RgbImage,
+    alpha_of: impl Fn(usize, usize) -> f32,
+) -> Vec<RefineTarget> {
     let cams = cameras();
     let nv = s.split.positions.len();
     let pos = Tensor::from_vec(
-        s.split.positions.iter().flat_map(|p| p.to_array()).collect::<Vec<f64>>(),
+        s.split
+            .positions
+            .iter()
+            .flat_map(|p| p.to_array())
+            .collect::<Vec<f64>>(),
         &[nv, 3],
     )
     .unwrap();
     let rast = std::sync::Arc::new(rasterize(&pos, &s.split.faces, &cams).unwrap());
     let uv_attr = Tensor::from_vec(
-        s.split.uvs.iter().flat_map(|u| [u.x, u.y]).collect::<Vec<f64>>(),
+        s.split
+            .uvs
+            .iter()
+            .flat_map(|u| [u.x, u.y])
+            .collect::<Vec<f64>>(),
         &[nv, 2],
     )
     .unwrap();
@@ -102,11 +114,14 @@ fn targets(s: &Scene, albedo: &RgbImage, alpha_of: impl Fn(usize, usize) -> f32)
     let tex: Vec<f64> = (0..3)
         .flat_map(|c| albedo.pixels().map(move |p| p.0[c] as f64 / 255.0))
         .collect();
-    let img = texture(&Var::constant(Tensor::from_vec(tex, &[3, N, N]).unwrap()), &uvs)
-        .unwrap()
-        .value()
-        .to_vec_f64()
-        .unwrap();
+    let img = texture(
+        &Var::constant(Tensor::from_vec(tex, &[3, N, N]).unwrap()),
+        &uvs,
+    )
+    .unwrap()
+    .value()
+    .to_vec_f64()
+    .unwrap();
     let hw = SIZE * SIZE;
     cams.iter()
         .enumerate()
@@ -155,7 +170,11 @@ fn a_known_albedo_change_is_recovered_inside_the_masks() {
         r.s
     );
     assert!(r.skipped_views.is_empty());
-    assert!(r.loss.last().unwrap() < &(0.05 * r.loss[0]), "{:?}", &r.loss[..5]);
+    assert!(
+        r.loss.last().unwrap() < &(0.05 * r.loss[0]),
+        "{:?}",
+        &r.loss[..5]
+    );
     // Over texels a camera sees head-on (well inside the views), the recovered albedo is the
     // target's.
     let cover = cover_texels(&s.atlas, N);
@@ -179,7 +198,10 @@ fn a_known_albedo_change_is_recovered_inside_the_masks() {
         let (x, y) = ((ti % N) as u32, (ti / N) as u32);
         let a = out.albedo.get_pixel(x, y).0;
         let want = target_albedo.get_pixel(x, y).0;
-        err += (0..3).map(|c| (a[c] as f64 - want[c] as f64).abs()).sum::<f64>() / 3.0;
+        err += (0..3)
+            .map(|c| (a[c] as f64 - want[c] as f64).abs())
+            .sum::<f64>()
+            / 3.0;
         k += 1;
     }
     let mean = err / k as f64;
@@ -238,18 +260,35 @@ fn texels_no_masked_view_sees_are_bit_identical_and_bad_views_are_skipped() {
                 continue;
             }
             fixed += 1;
-            let (a0, a1) = (start.get_pixel(x as u32, y as u32), out.albedo.get_pixel(x as u32, y as u32));
-            let (m0, m1) = (mr.get_pixel(x as u32, y as u32), out.mr.get_pixel(x as u32, y as u32));
+            let (a0, a1) = (
+                start.get_pixel(x as u32, y as u32),
+                out.albedo.get_pixel(x as u32, y as u32),
+            );
+            let (m0, m1) = (
+                mr.get_pixel(x as u32, y as u32),
+                out.mr.get_pixel(x as u32, y as u32),
+            );
             if a0 != a1 || m0 != m1 {
                 changed_outside.push((x, y));
             }
         }
     }
-    assert!(fixed > 2000, "only {fixed} texels outside every mask: the test would not see much");
-    assert!(changed_outside.is_empty(), "{} texels changed outside, e.g. {:?}", changed_outside.len(), &changed_outside[..changed_outside.len().min(5)]);
+    assert!(
+        fixed > 2000,
+        "only {fixed} texels outside every mask: the test would not see much"
+    );
+    assert!(
+        changed_outside.is_empty(),
+        "{} texels changed outside, e.g. {:?}",
+        changed_outside.len(),
+        &changed_outside[..changed_outside.len().min(5)]
+    );
     // And something inside did change.
     let changed = (0..N * N)
-        .filter(|&i| start.get_pixel((i % N) as u32, (i / N) as u32) != out.albedo.get_pixel((i % N) as u32, (i / N) as u32))
+        .filter(|&i| {
+            start.get_pixel((i % N) as u32, (i / N) as u32)
+                != out.albedo.get_pixel((i % N) as u32, (i / N) as u32)
+        })
         .count();
     assert!(changed > 200, "{changed}");
 }
@@ -259,14 +298,30 @@ fn bad_refine_inputs_are_named() {
     let s = scene();
     let (albedo, mr) = textures(&s, false);
     let mut t = targets(&s, &albedo, |_, _| 1.0);
-    let e = refine::refine(&s.split, &s.normals, &albedo, &mr, &[], &RefineSettings::default(), |_, _| {})
-        .unwrap_err()
-        .to_string();
+    let e = refine::refine(
+        &s.split,
+        &s.normals,
+        &albedo,
+        &mr,
+        &[],
+        &RefineSettings::default(),
+        |_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("no MV images"), "{e}");
     t[1].alpha.pop();
-    let e = refine::refine(&s.split, &s.normals, &albedo, &mr, &t, &RefineSettings::default(), |_, _| {})
-        .unwrap_err()
-        .to_string();
+    let e = refine::refine(
+        &s.split,
+        &s.normals,
+        &albedo,
+        &mr,
+        &t,
+        &RefineSettings::default(),
+        |_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("view 1"), "{e}");
     let bad = RefineSettings {
         lr: f64::NAN,

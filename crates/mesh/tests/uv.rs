@@ -74,7 +74,8 @@ fn single_coverage(corner_uv: &[[DVec2; 3]], n: usize) -> Result<usize, String> 
         for y in y0.max(0)..=y1.min(n as i64 - 1) {
             for x in x0.max(0)..=x1.min(n as i64 - 1) {
                 let c = DVec2::new(x as f64 + 0.5, y as f64 + 0.5);
-                let e = [0, 1, 2].map(|k| (p[(k + 1) % 3] - p[k]).perp_dot(c - p[k]) * area.signum());
+                let e =
+                    [0, 1, 2].map(|k| (p[(k + 1) % 3] - p[k]).perp_dot(c - p[k]) * area.signum());
                 if e.iter().all(|&v| v > 0.0) {
                     let t = &mut owner[y as usize * n + x as usize];
                     if *t != u32::MAX {
@@ -108,7 +109,11 @@ fn a_cube_gets_its_six_sides_as_six_square_charts() {
     // Six equal squares of side 1 at one scale, each no larger than a third of the square.
     let s = atlas.scale;
     assert!(s > 0.25 && s < 1.0 / 3.0, "scale {s}");
-    assert!((atlas.report.stretch_l2 - 1.0).abs() < 1e-12, "{:?}", atlas.report);
+    assert!(
+        (atlas.report.stretch_l2 - 1.0).abs() < 1e-12,
+        "{:?}",
+        atlas.report
+    );
     assert!((atlas.uv_area() - 6.0 * s * s).abs() < 1e-12);
     // Seams split every corner into the three charts that meet there.
     assert_eq!(atlas.report.vertices, 24);
@@ -161,18 +166,18 @@ fn check_atlas(name: &str, m: &TriMesh, settings: &UvSettings) -> uv::UvAtlas {
     );
 
     // Every face within the angle limit of its chart's axis.
-    let c = smart::charts(
-        &m.vertices,
-        &m.faces,
-        settings.angle_limit_deg.to_radians(),
-    );
+    let c = smart::charts(&m.vertices, &m.faces, settings.angle_limit_deg.to_radians());
     let (normals, areas) = smart::face_normals_areas(&m.vertices, &m.faces);
     let cos = settings.angle_limit_deg.to_radians().cos();
     for ch in &c.charts {
         for &f in &ch.faces {
             if areas[f as usize] > smart::AREA_IGNORE {
                 let d = normals[f as usize].dot(c.axes[ch.axis]);
-                assert!(d >= cos - 1e-12, "{name}: face {f} is {:.1}° from its axis", d.acos().to_degrees());
+                assert!(
+                    d >= cos - 1e-12,
+                    "{name}: face {f} is {:.1}° from its axis",
+                    d.acos().to_degrees()
+                );
             }
         }
     }
@@ -251,7 +256,9 @@ fn bad_settings_and_meshes_are_named() {
     }
     let mut nan = m.clone();
     nan.vertices[3].x = f64::NAN;
-    let e = uv::unwrap(&nan, &UvSettings::default()).unwrap_err().to_string();
+    let e = uv::unwrap(&nan, &UvSettings::default())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("vertex 3"), "{e}");
     let e = uv::unwrap(&TriMesh::default(), &UvSettings::default())
         .unwrap_err()

@@ -123,12 +123,7 @@ pub fn unwrap(mesh: &TriMesh, settings: &UvSettings) -> Result<UvAtlas> {
     let nf = mesh.faces.len();
     let mut corner_uv = vec![[DVec2::ZERO; 3]; nf];
     let mut chart_of_face = vec![0u32; nf];
-    for (c, (chart, place)) in charting
-        .charts
-        .iter()
-        .zip(&packing.placements)
-        .enumerate()
-    {
+    for (c, (chart, place)) in charting.charts.iter().zip(&packing.placements).enumerate() {
         for (&f, uv) in chart.faces.iter().zip(&chart.uv) {
             // Clamped against rounding at the margin-0 border only; placements keep charts inside.
             corner_uv[f as usize] =

@@ -244,7 +244,10 @@ mod tests {
             .map(|(x, y)| DVec2::new(c * x - s * y, s * x + c * y));
         let (_, lo, hi) = upright_min_area_rotation(&rect);
         let d = hi - lo;
-        assert!((d.x - 1.0).abs() < 1e-12 && (d.y - 3.0).abs() < 1e-12, "{d}");
+        assert!(
+            (d.x - 1.0).abs() < 1e-12 && (d.y - 3.0).abs() < 1e-12,
+            "{d}"
+        );
     }
 
     #[test]
