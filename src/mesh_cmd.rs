@@ -42,6 +42,13 @@ pub struct MeshArgs {
     /// cleaned TSDF mesh, for objects with holes or handles (overrides the config's `geometry`)
     #[arg(long, value_name = "hull|tsdf", value_parser = ["hull", "tsdf"])]
     pub geometry: Option<String>,
+    /// `lgaa generate`'s output folder (generate.json with mv_cameras, mv_K.png): refine the
+    /// textures against its MV images; without it the refinement is skipped (said in mesh.json)
+    #[arg(long, value_name = "GEN_DIR")]
+    pub mv: Option<PathBuf>,
+    /// all: geometry and textures; geometry: stop after the mesh (overrides `textures`)
+    #[arg(long, value_name = "all|geometry", value_parser = ["all", "geometry"])]
+    pub stages: Option<String>,
 }
 
 #[derive(clap::Subcommand, Debug)]
@@ -146,10 +153,31 @@ pub fn main(a: MeshArgs) -> Result<(), String> {
             if let Some(g) = &a.geometry {
                 set.push(format!("geometry=\"{g}\""));
             }
+            if let Some(st) = &a.stages {
+                set.push(format!("textures={}", st == "all"));
+            }
             let cfg = load_config(a.config.as_deref(), &set)?;
             let asset = SplatAsset::read_ply(&splats).map_err(s)?;
             let source = splats.display().to_string();
-            let result = pipeline::run(&asset, &source, &cfg).map_err(s)?;
+            let mv = match &a.mv {
+                Some(dir) if cfg.textures => Some(lgaa_mesh::texturing::load_mv(dir).map_err(s)?),
+                Some(_) => {
+                    return Err(
+                        "--mv refines textures, but the texture half is off (--stages \
+                                geometry or textures = false)"
+                            .into(),
+                    )
+                }
+                None => {
+                    if cfg.textures {
+                        tracing::info!(
+                            "no --mv: the textures are baked from the splats and not refined"
+                        );
+                    }
+                    None
+                }
+            };
+            let result = pipeline::run_with(&asset, &source, &cfg, mv.as_ref()).map_err(s)?;
             pipeline::write_outputs(&out, &result, a.keep_stages).map_err(s)?;
             let o = &result.report.output;
             tracing::info!(

@@ -547,6 +547,9 @@ fn mesh_of_a_generated_asset_is_watertight() {
             .arg(root().join("configs/mesh-tiny.toml"))
             .args(["--set", "rig.size=64", "--set", "remesh.size=64"])
             .args(["--set", "remesh.iters=5"])
+            .args(["--set", "uv.texture_size=128", "--set", "refine.steps=3"])
+            .arg("--mv")
+            .arg(&gen)
             .env("RAYON_NUM_THREADS", "2")
             .output()
             .unwrap()
@@ -571,6 +574,20 @@ fn mesh_of_a_generated_asset_is_watertight() {
     assert_eq!(j["input"].as_str(), Some(splats.to_str().unwrap()));
     let covered = j["render"]["covered_fraction"].as_f64().unwrap();
     assert!(covered > 0.0 && covered < 1.0, "{covered}");
+    // The texture half ran against the MV images and their cameras from generate.json: every
+    // view was either used (3 refinement steps) or skipped by the mask guard, and said so.
+    let g: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(gen.join("generate.json")).unwrap()).unwrap();
+    assert_eq!(g["mv_cameras"].as_array().map(|a| a.len()), Some(4), "{g}");
+    let r = &j["textures"]["refine"];
+    assert_eq!(r["mask_iou"].as_array().map(|a| a.len()), Some(4), "{j}");
+    let skipped = r["skipped_views"].as_array().unwrap().len();
+    let steps = r["loss"].as_array().unwrap().len();
+    assert!(skipped == 4 || steps == 3, "{r}");
+    for f in ["albedo.png", "mr.png", "valid_mask.png"] {
+        let img = image::open(out.join(f)).unwrap();
+        assert_eq!((img.width(), img.height()), (128, 128), "{f}");
+    }
     // The same splats give the same mesh.
     let o2 = mesh(&out2);
     assert!(o2.status.success(), "{}", stderr(&o2));
@@ -579,4 +596,10 @@ fn mesh_of_a_generated_asset_is_watertight() {
             == std::fs::read(out2.join("mesh.ply")).unwrap(),
         "two runs on the same splats gave different meshes"
     );
+    for f in ["albedo.png", "mr.png"] {
+        assert!(
+            std::fs::read(out.join(f)).unwrap() == std::fs::read(out2.join(f)).unwrap(),
+            "two runs gave different {f}"
+        );
+    }
 }

@@ -106,6 +106,20 @@ fn mesh_writes_a_watertight_sphere_and_its_report() {
     assert_eq!(j["remesh"]["loss"].as_array().unwrap().len(), 20);
     assert_eq!(j["output"]["watertight"], true);
     assert_eq!(j["output"]["F"], m.faces.len());
+    // The texture half, without --mv: an atlas, baked textures at the tiny config's 512², no
+    // refinement, and mesh.json says why.
+    assert!(
+        j["textures"]["refine_skipped"]
+            .as_str()
+            .unwrap()
+            .contains("--mv"),
+        "{j}"
+    );
+    assert!(j["textures"]["uv"]["charts"].as_u64().unwrap() > 0);
+    for f in ["albedo.png", "mr.png", "valid_mask.png"] {
+        let img = image::open(out.join(f)).unwrap();
+        assert_eq!((img.width(), img.height()), (512, 512), "{f}");
+    }
 
     // --geometry tsdf: the cleaned TSDF mesh, no hull, no remeshing.
     let out2 = dir.join("out-tsdf");

@@ -314,7 +314,7 @@ pub fn bake(
         return Err(Error::arg(OP, "no rig views to bake from"));
     }
     let t0 = std::time::Instant::now();
-    let cameras: Vec<_> = views.iter().map(|v| v.camera.clone()).collect();
+    let cameras: Vec<_> = views.iter().map(|v| v.camera).collect();
     let flat: Vec<f64> = mesh.vertices.iter().flat_map(|v| v.to_array()).collect();
     let positions = Tensor::from_vec(flat, &[mesh.vertices.len(), 3])?;
     let rast = rasterize(&positions, &mesh.faces, &cameras)?;

@@ -297,7 +297,7 @@ pub fn refine(
             report,
         });
     }
-    let cams: Vec<Camera> = used.iter().map(|&v| targets[v].camera.clone()).collect();
+    let cams: Vec<Camera> = used.iter().map(|&v| targets[v].camera).collect();
     let first = &cams[0];
     if let Some(c) = cams.iter().find(|c| !c.same_size(first)) {
         return Err(Error::arg(

@@ -103,7 +103,7 @@ pub fn refine_targets(splats: &Splats, mv: &MvImages) -> Result<Vec<RefineTarget
             f64::from(v[v.len() / 2])
         });
         targets.push(RefineTarget {
-            camera: cam.clone(),
+            camera: *cam,
             image: image.clone(),
             alpha: view.alpha,
             background,

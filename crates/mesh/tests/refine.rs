@@ -138,7 +138,7 @@ fn targets(
                 }
             }
             RefineTarget {
-                camera: cam.clone(),
+                camera: *cam,
                 image,
                 alpha,
                 background: [1.0; 3],

@@ -22,7 +22,8 @@
 //! Output ([`Generator::write`]): `mv_0.png … mv_3.png` (the decoded multi-view images),
 //! `splats.ply` (`lgaa_render::SplatAsset`), `turntable/NNN_{colour,albedo,metallic,roughness,
 //! normal,alpha}.png` (+ depth/normal EXR, [`crate::output::write_view`]) and `generate.json`
-//! (the settings, the LGAA step and the files).
+//! (the settings, the LGAA step, the files and `mv_cameras`: each MV image's camera as a
+//! G-Objaverse view JSON, which `lgaa mesh --mv` reads).
 //!
 //! An image condition (a checkpoint over an ImageDream geometry prior, `model.geometry_prior =
 //! "imagedream"`; [`crate::conditioning::read_condition_image`] reads it): its CLIP image features
@@ -280,8 +281,14 @@ impl Generator {
             Condition::Prompt(p) => (p.clone(), None),
             Condition::Image { path, .. } => (String::new(), Some(path.display().to_string())),
         };
+        // The MV images' cameras, so that `lgaa mesh --mv` can refine textures against them.
+        let mv_cameras: Vec<serde_json::Value> = orbit(v, s)?
+            .iter()
+            .map(|c| c.to_gobjaverse_value())
+            .collect();
         let summary = serde_json::json!({
             "checkpoint": self.dir.display().to_string(),
+            "mv_cameras": mv_cameras,
             "prompt": prompt,
             "image": image,
             "steps": gcfg.steps,
