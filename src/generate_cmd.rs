@@ -47,6 +47,17 @@ pub struct GenerateArgs {
     /// Turntable image size
     #[arg(long, value_name = "PX", default_value_t = 256)]
     pub render_size: usize,
+    /// Also run `lgaa mesh` on the result (with its MV images): OUT/mesh/ gets the watertight,
+    /// textured mesh and its report
+    #[arg(long)]
+    pub mesh: bool,
+    /// The mesh settings (default: the paper's, configs/mesh.toml; configs/mesh-tiny.toml for
+    /// the CPU)
+    #[arg(long, value_name = "FILE.toml", requires = "mesh")]
+    pub mesh_config: Option<PathBuf>,
+    /// Override a mesh setting: --mesh-set refine.steps=50 (repeatable)
+    #[arg(long = "mesh-set", value_name = "KEY=VALUE", requires = "mesh")]
+    pub mesh_set: Vec<String>,
 }
 
 /// The parsed command line.
@@ -61,6 +72,8 @@ pub struct Args {
     pub config: Option<PathBuf>,
     pub turntable: usize,
     pub render_size: usize,
+    /// `Some((config, overrides))` with `--mesh`.
+    pub mesh: Option<(Option<PathBuf>, Vec<String>)>,
 }
 
 #[derive(Debug)]
@@ -82,6 +95,9 @@ pub fn parse(a: GenerateArgs) -> Result<Args, String> {
         config,
         turntable,
         render_size,
+        mesh,
+        mesh_config,
+        mesh_set,
     } = a;
     let condition = match (prompt, image) {
         (Some(_), Some(_)) => return Err("give either --prompt or --image, not both".into()),
@@ -115,6 +131,7 @@ pub fn parse(a: GenerateArgs) -> Result<Args, String> {
         config,
         turntable,
         render_size,
+        mesh: mesh.then_some((mesh_config, mesh_set)),
     })
 }
 
@@ -157,5 +174,39 @@ pub fn main(args: GenerateArgs) -> Result<(), String> {
     let a = parse(args)?;
     let files = run(&a)?;
     tracing::info!("wrote {} files to {}", files.len(), a.out.display());
+    if let Some((config, set)) = &a.mesh {
+        mesh(&a.out, config.as_deref(), set)?;
+    }
+    Ok(())
+}
+
+/// `lgaa mesh --splats OUT/splats.ply --mv OUT --out OUT/mesh` on a generated asset.
+fn mesh(
+    out: &std::path::Path,
+    config: Option<&std::path::Path>,
+    set: &[String],
+) -> Result<(), String> {
+    let cfg = crate::mesh_cmd::load_config(config, set)?;
+    let splats = out.join("splats.ply");
+    let asset = lgaa_render::SplatAsset::read_ply(&splats).map_err(|e| e.to_string())?;
+    let mv = if cfg.textures {
+        Some(lgaa_mesh::texturing::load_mv(out).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
+    let result =
+        lgaa_mesh::pipeline::run_with(&asset, &splats.display().to_string(), &cfg, mv.as_ref())
+            .map_err(|e| e.to_string())?;
+    let dir = out.join("mesh");
+    lgaa_mesh::pipeline::write_outputs(&dir, &result, false).map_err(|e| e.to_string())?;
+    let o = &result.report.output;
+    tracing::info!(
+        "{}: {} vertices, {} faces, watertight {}, {:.1} s",
+        dir.display(),
+        o.vertices,
+        o.faces,
+        o.watertight,
+        result.report.total_s
+    );
     Ok(())
 }

@@ -530,12 +530,27 @@ fn generate_from_an_image_writes_every_output_and_is_deterministic() {
 /// the clean-up keeps the few largest, and their convex hull, remeshed for 5 steps, is a closed
 /// genus-0 surface whatever the splats are. (Had no view seen anything opaque, or the TSDF found
 /// no surface, the run would have to fail naming `splats.ply` and the stage; it does not for this
-/// seed, so this asserts the success specifically.)
+/// seed, so this asserts the success specifically.) The texture half refines against the MV
+/// images with the cameras generate.json records, and `generate --mesh` gives the same files as
+/// `lgaa mesh --mv` on its output.
 #[test]
 fn mesh_of_a_generated_asset_is_watertight() {
     let b = base();
     let (gen, out, out2) = (b.join("mesh-gen"), b.join("mesh-out"), b.join("mesh-out2"));
-    ok(&prompt_run(&gen, "a wooden chair", "3", &[]));
+    // `generate --mesh` runs the same post-processing on its own output, into gen/mesh/.
+    let tiny = root().join("configs/mesh-tiny.toml");
+    let sets = [
+        "rig.size=64",
+        "remesh.size=64",
+        "remesh.iters=5",
+        "uv.texture_size=128",
+        "refine.steps=3",
+    ];
+    let mut extra = vec!["--mesh", "--mesh-config", tiny.to_str().unwrap()];
+    for s in &sets {
+        extra.extend(["--mesh-set", s]);
+    }
+    ok(&prompt_run(&gen, "a wooden chair", "3", &extra));
     let splats = gen.join("splats.ply");
     let mesh = |out: &Path| {
         Command::new(env!("CARGO_BIN_EXE_lgaa"))
@@ -545,9 +560,7 @@ fn mesh_of_a_generated_asset_is_watertight() {
             .arg(out)
             .arg("--config")
             .arg(root().join("configs/mesh-tiny.toml"))
-            .args(["--set", "rig.size=64", "--set", "remesh.size=64"])
-            .args(["--set", "remesh.iters=5"])
-            .args(["--set", "uv.texture_size=128", "--set", "refine.steps=3"])
+            .args(sets.iter().flat_map(|s| ["--set", s]))
             .arg("--mv")
             .arg(&gen)
             .env("RAYON_NUM_THREADS", "2")
@@ -596,10 +609,15 @@ fn mesh_of_a_generated_asset_is_watertight() {
             == std::fs::read(out2.join("mesh.ply")).unwrap(),
         "two runs on the same splats gave different meshes"
     );
-    for f in ["albedo.png", "mr.png"] {
+    for f in ["mesh.ply", "albedo.png", "mr.png"] {
+        let a = std::fs::read(out.join(f)).unwrap();
         assert!(
-            std::fs::read(out.join(f)).unwrap() == std::fs::read(out2.join(f)).unwrap(),
+            a == std::fs::read(out2.join(f)).unwrap(),
             "two runs gave different {f}"
+        );
+        assert!(
+            a == std::fs::read(gen.join("mesh").join(f)).unwrap(),
+            "generate --mesh and lgaa mesh --mv gave different {f}"
         );
     }
 }
