@@ -13,16 +13,20 @@
 //! - [`remesh`]: continuous remeshing (Palfinger 2022) of the hull against the splats' normal and
 //!   alpha maps.
 //! - [`pipeline`]: the whole geometry half, its configuration and its report (`mesh.json`).
-//! - [`textured`]: the UV-mapped mesh with PBR textures that the texture half produces.
+//! - [`textured`]: the UV-mapped mesh with PBR textures that the texture half produces;
+//!   [`glb`] writes it as binary glTF 2.0 and reads it back, [`obj`] carries its geometry (with
+//!   uvs) between the texture stages as Wavefront OBJ.
 //!
 //! [`TriMesh`] is the indexed triangle mesh every stage passes on; [`ply`] reads and writes it.
 
 pub mod clean;
+pub mod glb;
 pub mod hull;
 pub mod mc;
 pub mod mesh;
 pub mod metrics;
 pub mod npy;
+pub mod obj;
 pub mod pipeline;
 pub mod ply;
 pub mod raster;
