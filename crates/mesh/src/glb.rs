@@ -423,6 +423,7 @@ fn check_accessor(
 
 /// The embedded PNG of one material texture (`slot` names it in errors).
 fn read_texture(
+    root: &json::Root,
     what: &str,
     slot: &str,
     info: Option<gltf::texture::Info>,
@@ -436,41 +437,56 @@ fn read_texture(
             info.tex_coord()
         )));
     }
-    let image = info.texture().source();
-    let (view, mime) = match image.source() {
-        gltf::image::Source::View { view, mime_type } => (view, mime_type),
-        gltf::image::Source::Uri { uri, .. } => {
-            let shown: String = uri.chars().take(40).collect();
-            return Err(bad(format!(
-                "image {} is a URI ({shown}…), not embedded in the GLB",
-                image.index()
-            )));
-        }
-    };
-    if mime != "image/png" {
+    // The image through the JSON model: `gltf::Image::source` unwraps a missing `mimeType`.
+    let index = info.texture().source().index();
+    let image = root
+        .images
+        .get(index)
+        .ok_or_else(|| bad(format!("image {index} does not exist")))?;
+    let Some(view) = image.buffer_view else {
+        let shown: String = image
+            .uri
+            .as_deref()
+            .unwrap_or("")
+            .chars()
+            .take(40)
+            .collect();
         return Err(bad(format!(
-            "image {} is {mime}, only image/png is supported",
-            image.index()
+            "image {index} is not embedded in the GLB (uri `{shown}`)"
+        )));
+    };
+    match &image.mime_type {
+        Some(m) if m.0 == "image/png" => {}
+        Some(m) => {
+            return Err(bad(format!(
+                "image {index} is {}, only image/png is supported",
+                m.0
+            )))
+        }
+        None => return Err(bad(format!("image {index} has no mimeType"))),
+    }
+    let view = root
+        .buffer_views
+        .get(view.value())
+        .ok_or_else(|| bad(format!("image {index}: buffer view does not exist")))?;
+    if view.buffer.value() != 0 || root.buffers.first().is_none_or(|b| b.uri.is_some()) {
+        return Err(bad(format!(
+            "image {index} is in an external buffer, not the GLB's binary chunk"
         )));
     }
-    if !matches!(view.buffer().source(), gltf::buffer::Source::Bin) {
-        return Err(bad("the image is in an external buffer".into()));
-    }
-    let bytes = view
-        .offset()
-        .checked_add(view.length())
-        .and_then(|end| blob.get(view.offset()..end))
+    let offset = view.byte_offset.map_or(0, |o| o.0) as usize;
+    let bytes = offset
+        .checked_add(view.byte_length.0 as usize)
+        .and_then(|end| blob.get(offset..end))
         .ok_or_else(|| {
             bad(format!(
-                "buffer view {} runs past the binary chunk ({} bytes)",
-                view.index(),
+                "image {index}: its buffer view runs past the binary chunk ({} bytes)",
                 blob.len()
             ))
         })?;
     if !bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
         return Err(bad(format!(
-            "image {} is declared image/png but is not a PNG",
-            image.index()
+            "image {index} is declared image/png but is not a PNG"
         )));
     }
     let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
@@ -487,10 +503,28 @@ pub fn read_glb(bytes: &[u8], what: &str) -> Result<TexturedMesh> {
             "not a GLB file (it does not start with the magic `glTF`)",
         ));
     }
-    let gltf = gltf::Gltf::from_slice(bytes)
-        .map_err(|e| Error::file(what, format!("not a valid GLB: {e}")))?;
-    let blob: &[u8] = gltf.blob.as_deref().unwrap_or(&[]);
-    let meshes: Vec<gltf::Mesh> = gltf.meshes().collect();
+    let invalid = |e: gltf::Error| Error::file(what, format!("not a valid GLB: {e}"));
+    let raw = gltf::Gltf::from_slice_without_validation(bytes).map_err(invalid)?;
+    let blob: &[u8] = raw.blob.as_deref().unwrap_or(&[]);
+    let root = raw.document.into_json();
+    // `gltf`'s validation looks up each primitive's POSITION accessor without a bounds check.
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, prim) in mesh.primitives.iter().enumerate() {
+            let pos = prim.attributes.get(&Valid(json::mesh::Semantic::Positions));
+            if let Some(i) = pos.filter(|i| i.value() >= root.accessors.len()) {
+                return Err(Error::file(
+                    what,
+                    format!(
+                        "mesh {m} primitive {p}: POSITION accessor {} does not exist ({} accessors)",
+                        i.value(),
+                        root.accessors.len()
+                    ),
+                ));
+            }
+        }
+    }
+    let document = gltf::Document::from_json(root).map_err(invalid)?;
+    let meshes: Vec<gltf::Mesh> = document.meshes().collect();
     let mesh = match meshes.as_slice() {
         [m] => m,
         [] => return Err(Error::file(what, "the file has no mesh")),
@@ -608,8 +642,15 @@ pub fn read_glb(bytes: &[u8], what: &str) -> Result<TexturedMesh> {
             ),
         ));
     }
-    let albedo = read_texture(what, "baseColorTexture", pbr.base_color_texture(), blob)?;
+    let albedo = read_texture(
+        document.as_json(),
+        what,
+        "baseColorTexture",
+        pbr.base_color_texture(),
+        blob,
+    )?;
     let mr = read_texture(
+        document.as_json(),
         what,
         "metallicRoughnessTexture",
         pbr.metallic_roughness_texture(),
