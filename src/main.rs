@@ -13,6 +13,7 @@ mod mesh_cmd;
 mod metrics_cmd;
 mod prep_shading_cmd;
 mod render_cmd;
+mod render_mesh_cmd;
 mod synth_cmd;
 
 use clap::{CommandFactory, Parser, Subcommand};
@@ -53,6 +54,8 @@ enum Command {
     PrepShading(prep_shading_cmd::PrepShadingArgs),
     /// Render a .ply asset to PNG/EXR images
     Render(render_cmd::RenderArgs),
+    /// Render a textured .glb mesh to the same PNG/EXR images (rasterized, relit with --env)
+    RenderMesh(render_mesh_cmd::RenderMeshArgs),
     /// Write a synthetic dataset in the G-Objaverse layout
     Synth(synth_cmd::SynthArgs),
     /// Fetch and convert the pretrained LPIPS weights, or the CLIP tokenizer's vocabulary (from
@@ -91,6 +94,7 @@ fn main() {
         Command::Mesh(_) => "mesh",
         Command::PrepShading(_) => "prep-shading",
         Command::Render(_) => "render",
+        Command::RenderMesh(_) => "render-mesh",
         Command::Synth(_) => "synth",
         Command::Weights(_) => "weights",
         Command::Completions { .. } => "completions",
@@ -109,6 +113,7 @@ fn main() {
         Command::Mesh(a) => mesh_cmd::main(a),
         Command::PrepShading(a) => prep_shading_cmd::main(a),
         Command::Render(a) => render_cmd::main(a),
+        Command::RenderMesh(a) => render_mesh_cmd::main(a),
         Command::Synth(a) => synth_cmd::main(a),
         Command::Weights(a) => weights(a),
         Command::Completions { shell } => {

@@ -1,5 +1,5 @@
 //! `lgaa mesh`: a splat asset to a watertight mesh (`lgaa_mesh::pipeline`), and each stage on its
-//! own on files (`tsdf`, `mc`, `hull`, `remesh`), so every stage can be run and checked against
+//! own on files (`tsdf`, `mc`, `hull`, `remesh`; `export` writes a textured GLB), so every stage can be run and checked against
 //! its reference on inputs written by other tools.
 //!
 //! View folders are what `lgaa render` writes: per view `NNN`, the camera `NNN.json` (G-Objaverse
@@ -109,6 +109,18 @@ pub enum MeshCommand {
         views_per_step: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+    },
+    /// A textured binary glTF (.glb) from a UV-mapped OBJ (v/vt/vn faces, z-up) and its albedo
+    /// (sRGB) and metallic-roughness (G roughness, B metallic) textures, power-of-two sides
+    Export {
+        #[arg(long, value_name = "IN.obj")]
+        mesh: PathBuf,
+        #[arg(long, value_name = "ALBEDO.png")]
+        albedo: PathBuf,
+        #[arg(long, value_name = "MR.png")]
+        mr: PathBuf,
+        #[arg(long, value_name = "OUT.glb")]
+        out: PathBuf,
     },
 }
 
@@ -241,8 +253,41 @@ fn parse_triple(v: &str, what: &str) -> Result<[f64; 3], String> {
     }
 }
 
+/// An 8-bit RGB texture (grey and alpha images are converted; alpha is dropped).
+fn read_texture(path: &Path, what: &str) -> Result<image::RgbImage, String> {
+    let img = image::open(path).map_err(|e| format!("{what} {}: {e}", path.display()))?;
+    Ok(img.to_rgb8())
+}
+
 fn sub(c: MeshCommand) -> Result<(), String> {
     match c {
+        MeshCommand::Export {
+            mesh,
+            albedo,
+            mr,
+            out,
+        } => {
+            let geometry = lgaa_mesh::obj::load_obj(&mesh).map_err(s)?;
+            let textured = geometry.textured(
+                read_texture(&albedo, "--albedo")?,
+                read_texture(&mr, "--mr")?,
+            );
+            lgaa_mesh::glb::save_glb(&out, &textured).map_err(|e| {
+                format!(
+                    "{e} (from --mesh {}, --albedo {}, --mr {})",
+                    mesh.display(),
+                    albedo.display(),
+                    mr.display()
+                )
+            })?;
+            tracing::info!(
+                "wrote {} ({} vertices, {} faces)",
+                out.display(),
+                textured.positions.len(),
+                textured.faces.len()
+            );
+            Ok(())
+        }
         MeshCommand::Tsdf {
             views,
             out,

@@ -127,7 +127,7 @@ pub fn parse(a: RenderArgs) -> Result<Args, String> {
     })
 }
 
-fn parse_background(v: &str) -> Result<[f64; 3], String> {
+pub fn parse_background(v: &str) -> Result<[f64; 3], String> {
     match v {
         "white" => Ok([1.0; 3]),
         "black" => Ok([0.0; 3]),
@@ -150,16 +150,33 @@ fn bad_bg(v: &str) -> String {
 }
 
 pub fn cameras(args: &Args) -> Result<Vec<Camera>, String> {
-    let s = args.size;
-    match &args.cameras {
+    cameras_from(
+        &args.cameras,
+        args.size,
+        args.elevation,
+        args.radius,
+        args.fov,
+    )
+}
+
+/// The cameras of `source`, `size`² pixels; an orbit at `elevation` and `fov` degrees, distance
+/// `radius` (`lgaa render-mesh` uses the same cameras).
+pub fn cameras_from(
+    source: &CameraSource,
+    s: usize,
+    elevation: f64,
+    radius: f64,
+    fov: f64,
+) -> Result<Vec<Camera>, String> {
+    match source {
         CameraSource::Orbit(n) => (0..*n)
             .map(|v| {
                 let azimuth = 2.0 * std::f64::consts::PI * v as f64 / *n as f64;
                 Camera::orbit(
-                    args.elevation.to_radians(),
+                    elevation.to_radians(),
                     azimuth,
-                    args.radius,
-                    args.fov.to_radians(),
+                    radius,
+                    fov.to_radians(),
                     s,
                     s,
                 )

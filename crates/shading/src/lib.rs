@@ -339,6 +339,22 @@ impl EnvLight {
         })
     }
 
+    /// The environment turned by `radians` about the world z axis (counter-clockwise seen from
+    /// +z): what was seen in world direction `d` is then seen in `R_z(θ)·d`. Only the lookup
+    /// rotation changes (`world_to_env · R_z(−θ)`), the prefiltered levels are shared.
+    pub fn rotated_about_z(&self, radians: f64) -> EnvLight {
+        let (s, c) = radians.sin_cos();
+        let rz_inv = [[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]];
+        let m = self.world_to_env;
+        let world_to_env =
+            [0, 1, 2].map(|i| [0, 1, 2].map(|j| (0..3).map(|k| m[i][k] * rz_inv[k][j]).sum()));
+        EnvLight {
+            specular: self.specular.clone(),
+            irradiance: self.irradiance.clone(),
+            world_to_env,
+        }
+    }
+
     /// `L_spec(dir, r)`: trilinear lookup at the mip for roughness (`dir [B, 3, …]`, `r [B, 1, …]`).
     pub fn specular(&self, dir: &Var, roughness: &Var) -> Result<Var> {
         let lod = mip_level(roughness, self.specular.len())?;
