@@ -85,6 +85,23 @@ fn help_of_every_subcommand_lists_its_options() {
             ],
         ),
         (
+            &["render-mesh"],
+            &[
+                "--mesh",
+                "--camera",
+                "--orbit",
+                "--out",
+                "--size",
+                "--env",
+                "--rotate-env",
+                "[default: 39.6]",
+            ],
+        ),
+        (
+            &["mesh", "export"],
+            &["--mesh", "--albedo", "--mr", "--out"],
+        ),
+        (
             &["synth"],
             &[
                 "--out",
@@ -123,6 +140,7 @@ fn help_of_every_subcommand_lists_its_options() {
         "metrics",
         "prep-shading",
         "render",
+        "render-mesh",
         "synth",
         "weights",
         "completions",
