@@ -228,7 +228,9 @@ fn coverage_textures_and_uniform_environment_closed_form() {
         let back = Camera::from_gobjaverse_value(&json, SIZE, SIZE).unwrap();
         assert!((back.centre() - cam.centre()).length() < 1e-9);
         // Alpha is the rasterizer's coverage, pixel for pixel.
-        let rast = lgaa_mesh::raster::rasterize(&positions, &mesh.faces, &[cam.clone()]).unwrap();
+        let rast =
+            lgaa_mesh::raster::rasterize(&positions, &mesh.faces, std::slice::from_ref(&cam))
+                .unwrap();
         for y in 0..SIZE as u32 {
             for x in 0..SIZE as u32 {
                 let i = y as usize * SIZE + x as usize;
