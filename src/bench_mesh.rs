@@ -113,6 +113,16 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
             serde_json::json!({"s": m.stage.s, "targets_s": m.targets_s, "iters": m.iters, "V": m.stage.vertices, "F": m.stage.faces}),
         );
     }
+    if let Some(t) = &r.textures {
+        line(
+            "uv",
+            serde_json::json!({"s": t.uv.s, "charts": t.uv.charts, "packing": t.uv.packing_efficiency, "stretch_l2": t.uv.stretch_l2, "V": t.uv.vertices}),
+        );
+        line(
+            "bake",
+            serde_json::json!({"s": t.bake.s, "size": t.bake.size, "seen_fraction": t.bake.seen_fraction, "prior_texels": t.bake.unseen_texels + t.bake.new_surface_texels}),
+        );
+    }
     // Accuracy against the exact surface (the splat centres lie on it): Chamfer distance and
     // F-score at τ = 0.01 and 0.02 (1 % and 2 % of the unit box).
     let truth: Vec<DVec3> = asset

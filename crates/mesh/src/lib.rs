@@ -1,4 +1,5 @@
-//! `lgaa-mesh`: the paper's post-processing (§3.4), from a 2DGS splat asset to a watertight mesh.
+//! `lgaa-mesh`: the paper's post-processing (§3.4), from a 2DGS splat asset to a watertight,
+//! UV-mapped, textured mesh.
 //! The stages, in pipeline order (docs/mesh.md states the settings and the reference semantics):
 //!
 //! - [`rig`]: renders of the splats from the ring-and-poles camera rig (albedo, metallic,
@@ -17,17 +18,21 @@
 //! - [`bake`]: initial PBR textures unprojected from the rig renders, with the conservative prior.
 //! - [`refine`]: the textures refined against the multi-view diffusion images inside the 2DGS masks.
 //! - [`texturing`]: the texture half end to end (atlas, bake, refinement), and the MV images' loader.
-//! - [`textured`]: the UV-mapped mesh with PBR textures that the texture half produces.
+//! - [`textured`]: the UV-mapped mesh with PBR textures that the texture half produces;
+//!   [`glb`] writes it as binary glTF 2.0 and reads it back, [`obj`] carries its geometry (with
+//!   uvs) between the texture stages as Wavefront OBJ.
 //!
 //! [`TriMesh`] is the indexed triangle mesh every stage passes on; [`ply`] reads and writes it.
 
 pub mod bake;
 pub mod clean;
+pub mod glb;
 pub mod hull;
 pub mod mc;
 pub mod mesh;
 pub mod metrics;
 pub mod npy;
+pub mod obj;
 pub mod pipeline;
 pub mod ply;
 pub mod raster;
