@@ -72,9 +72,19 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
     let mut totals = vec![];
     let mut reports = vec![];
     let mut last_mesh = None;
+    let mut export = None;
     for _ in 0..runs {
         let r = pipeline::run(&asset, case, &cfg).map_err(|e| e.to_string())?;
-        totals.push(r.report.total_s);
+        let mut total = r.report.total_s;
+        if let Some((tm, _)) = &r.textured {
+            // The GLB export (PNG encoding included), which `lgaa mesh` does after the report.
+            let t = std::time::Instant::now();
+            let bytes = lgaa_mesh::glb::write_glb(tm).map_err(|e| e.to_string())?;
+            let s = t.elapsed().as_secs_f64();
+            total += s;
+            export = Some((s, bytes.len()));
+        }
+        totals.push(total);
         reports.push(r.report);
         last_mesh = Some(r.mesh);
     }
@@ -122,6 +132,9 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
             "bake",
             serde_json::json!({"s": t.bake.s, "size": t.bake.size, "seen_fraction": t.bake.seen_fraction, "prior_texels": t.bake.unseen_texels + t.bake.new_surface_texels}),
         );
+    }
+    if let Some((s, bytes)) = export {
+        line("export", serde_json::json!({"s": s, "bytes": bytes}));
     }
     // Accuracy against the exact surface (the splat centres lie on it): Chamfer distance and
     // F-score at τ = 0.01 and 0.02 (1 % and 2 % of the unit box).

@@ -120,6 +120,27 @@ fn mesh_writes_a_watertight_sphere_and_its_report() {
         let img = image::open(out.join(f)).unwrap();
         assert_eq!((img.width(), img.height()), (512, 512), "{f}");
     }
+    // The asset: mesh.glb holds the remeshed surface (seams split its vertices) with the textures,
+    // and the Khronos validator finds nothing wrong with it.
+    let glb = lgaa_mesh::glb::load_glb(out.join("mesh.glb")).unwrap();
+    assert_eq!(glb.faces.len(), m.faces.len());
+    assert_eq!(
+        glb.positions.len() as u64,
+        j["textures"]["uv"]["vertices"].as_u64().unwrap()
+    );
+    assert_eq!(
+        glb.albedo,
+        image::open(out.join("albedo.png")).unwrap().to_rgb8()
+    );
+    let report = khronos_validator(&out.join("mesh.glb"));
+    assert_eq!(
+        (
+            report["issues"]["numErrors"].as_u64(),
+            report["issues"]["numWarnings"].as_u64()
+        ),
+        (Some(0), Some(0)),
+        "{report}"
+    );
 
     // --geometry tsdf: the cleaned TSDF mesh, no hull, no remeshing.
     let out2 = dir.join("out-tsdf");
@@ -395,4 +416,22 @@ fn bench_dump_is_an_option_of_the_mesh_suite() {
         "nothing written"
     );
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The Khronos glTF validator's report on `glb` (`tests/js/validate_glb.mjs`; `.ci/run` installs
+/// the validator).
+fn khronos_validator(glb: &std::path::Path) -> serde_json::Value {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/js/validate_glb.mjs");
+    let o = std::process::Command::new("node")
+        .arg(&script)
+        .arg(glb)
+        .output()
+        .expect("running node (install it, or run .ci/run)");
+    assert!(
+        o.status.success(),
+        "validate_glb.mjs on {}: {}",
+        glb.display(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
 }

@@ -652,6 +652,7 @@ pub fn write_outputs(out: &Path, result: &MeshResult, keep_stages: bool) -> Resu
             valid.height(),
             image::ExtendedColorType::L8,
         )?;
+        crate::glb::save_glb(out.join("mesh.glb"), tm)?;
     }
     let json = serde_json::to_vec_pretty(&result.report)
         .map_err(|e| Error::arg("mesh", format!("cannot encode mesh.json: {e}")))?;
