@@ -35,6 +35,10 @@ pub enum RefineLight {
     Uniform,
     /// The sRGB albedo is compared directly (lighting gets baked into the albedo; for comparison).
     None,
+    /// Split-sum shading under an environment optimised jointly with the textures (a base cube of
+    /// `env_resolution`², log-radiance, starting uniform white), as `lgaa prep-shading` recovers
+    /// lighting. Albedo and light trade off in overall scale; the baked albedo is the start.
+    Recover,
 }
 
 /// Settings of [`refine`] (the `[refine]` section of the mesh config).
@@ -55,6 +59,9 @@ pub struct RefineSettings {
     pub foreground_threshold: f64,
     /// Threshold on the 2DGS alpha for the masks [paper].
     pub alpha_threshold: f64,
+    /// Face size of the recovered environment's base cube (`light = "recover"`; a power of two
+    /// from 32, its coarsest level is 1/4 of it).
+    pub env_resolution: usize,
 }
 
 impl Default for RefineSettings {
@@ -68,6 +75,7 @@ impl Default for RefineSettings {
             min_mask_iou: 0.8,
             foreground_threshold: 0.02,
             alpha_threshold: 0.5,
+            env_resolution: 32,
         }
     }
 }
@@ -96,6 +104,15 @@ impl RefineSettings {
             if !(0.0..=1.0).contains(&v) {
                 return Err(Error::arg(WHAT, format!("{key}: {v} is outside [0, 1]")));
             }
+        }
+        if !self.env_resolution.is_power_of_two() || !(32..=512).contains(&self.env_resolution) {
+            return Err(Error::arg(
+                WHAT,
+                format!(
+                    "refine.env_resolution: {} is not a power of two from 32 to 512",
+                    self.env_resolution
+                ),
+            ));
         }
         if self.steps > 100_000 {
             return Err(Error::arg(
@@ -133,6 +150,8 @@ pub struct RefineReport {
     pub masked_pixels: usize,
     /// Texels the masked pixels sample (the only ones that may change).
     pub touched_texels: usize,
+    /// With `light = "recover"`: the recovered environment's mean radiance (linear RGB).
+    pub recovered_env_mean: Option<[f64; 3]>,
     pub s: f64,
 }
 
@@ -400,10 +419,21 @@ pub fn refine(
     let count = report.masked_pixels as f64 * 3.0;
     let touched_count = report.touched_texels as f64 * 2.0;
 
-    let env = match settings.light {
+    let fixed_env = match settings.light {
         RefineLight::Uniform => Some(uniform_white_env()?),
-        RefineLight::None => None,
+        RefineLight::None | RefineLight::Recover => None,
     };
+    let env_opts = recover_env_options(settings.env_resolution);
+    let builder = match settings.light {
+        RefineLight::Recover => Some(lgaa_shading::EnvBuilder::cached(&env_opts)?),
+        _ => None,
+    };
+    let se = settings.env_resolution;
+    let mut theta_e = Tensor::zeros(&[6, se, se, 3], DType::F32, &Device::Cpu)?;
+    let (mut me, mut ve) = (
+        Tensor::zeros(theta_e.shape(), DType::F32, &Device::Cpu)?,
+        Tensor::zeros(theta_e.shape(), DType::F32, &Device::Cpu)?,
+    );
     let lut = lgaa_shading::BrdfLut::global();
     let mut theta_a =
         Tensor::from_vec(init_albedo.iter().map(|&v| logit(v)).collect(), &[3, n, n])?;
@@ -415,13 +445,17 @@ pub fn refine(
         zeros(&theta_m)?,
         zeros(&theta_m)?,
     );
-    let forward = |pa: &Var, pm: &Var| -> Result<Var> {
+    let forward = |pa: &Var, pm: &Var, pe: &Var| -> Result<Var> {
         let tex_a = held(pa, &init_a, &touched_t)?;
         let tex_m = held(pm, &init_m, &touched_t)?;
         let tex = Var::cat(&[&tex_a, &tex_m], 0)?; // [5, N, N]: albedo sRGB, roughness, metallic
         let s = texture(&tex, &uv_var)?; // [V, 5, H, W]
         let alb = s.narrow(1, 0, 3)?;
-        let rgb = match &env {
+        let recovered = match &builder {
+            Some(b) => Some(b.build(&pe.exp()?)?),
+            None => None,
+        };
+        let rgb = match fixed_env.as_ref().or(recovered.as_ref()) {
             Some(env) => {
                 let g = lgaa_shading::GBuffer {
                     albedo: lgaa_shading::srgb_decode(&alb)?,
@@ -455,7 +489,8 @@ pub fn refine(
     for step in 1..=settings.steps {
         let pa = Var::param(theta_a.clone());
         let pm = Var::param(theta_m.clone());
-        let loss = forward(&pa, &pm)?;
+        let pe = Var::param(theta_e.clone());
+        let loss = forward(&pa, &pm, &pe)?;
         let lv = loss.value().to_vec_f64()?[0];
         if !lv.is_finite() {
             return Err(Error::arg(OP, format!("step {step}: the loss is {lv}")));
@@ -473,6 +508,7 @@ pub fn refine(
         for (p, th, m, v) in [
             (&pa, &mut theta_a, &mut ma, &mut va),
             (&pm, &mut theta_m, &mut mm, &mut vm),
+            (&pe, &mut theta_e, &mut me, &mut ve),
         ] {
             if let Some(g) = grads.get(p) {
                 Tensor::adamw_(th, m, v, g, s)?;
@@ -481,6 +517,18 @@ pub fn refine(
         tick(step, lv);
     }
     report.steps = settings.steps;
+    if settings.light == RefineLight::Recover {
+        let e = theta_e.to_vec::<f32>()?;
+        let k = (e.len() / 3) as f64;
+        report.recovered_env_mean = Some([0, 1, 2].map(|c| {
+            e.iter()
+                .skip(c)
+                .step_by(3)
+                .map(|&x| f64::from(x.exp()))
+                .sum::<f64>()
+                / k
+        }));
+    }
 
     // Back to bytes; untouched texels are copied from the input so they are bit-identical.
     let byte = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
@@ -513,6 +561,15 @@ pub fn refine(
         mr: out_m,
         report,
     })
+}
+
+/// The recovered environment's preprocessing: base cube `size`², coarsest level `size/4`.
+fn recover_env_options(size: usize) -> lgaa_shading::EnvOptions {
+    lgaa_shading::EnvOptions {
+        resolution: size,
+        min_resolution: (size / 4).max(8),
+        ..lgaa_shading::EnvOptions::default()
+    }
 }
 
 /// A uniform white environment (radiance 1 everywhere), preprocessed at a small size: every

@@ -332,3 +332,159 @@ fn bad_refine_inputs_are_named() {
         .to_string();
     assert!(e.contains("refine.lr"), "{e}");
 }
+
+/// "MV images" shaded by `lgaa-shading` under an environment brighter from above (sRGB, white
+/// background), from the true textures.
+fn shaded_targets(s: &Scene, albedo: &RgbImage, mr: &RgbImage) -> Vec<RefineTarget> {
+    let cams = cameras();
+    let nv = s.split.positions.len();
+    let pos = Tensor::from_vec(
+        s.split
+            .positions
+            .iter()
+            .flat_map(|p| p.to_array())
+            .collect::<Vec<f64>>(),
+        &[nv, 3],
+    )
+    .unwrap();
+    let rast = std::sync::Arc::new(rasterize(&pos, &s.split.faces, &cams).unwrap());
+    let attr = |d: Vec<f64>, c: usize| Var::constant(Tensor::from_vec(d, &[nv, c]).unwrap());
+    let pv = Var::constant(pos);
+    let uvs = interpolate(
+        &attr(s.split.uvs.iter().flat_map(|u| [u.x, u.y]).collect(), 2),
+        &pv,
+        &s.split.faces,
+        &rast,
+        &cams,
+    )
+    .unwrap();
+    let nrm = interpolate(
+        &attr(s.normals.iter().flat_map(|n| n.to_array()).collect(), 3),
+        &pv,
+        &s.split.faces,
+        &rast,
+        &cams,
+    )
+    .unwrap();
+    let planes = |img: &RgbImage, ch: &[usize]| -> Vec<f64> {
+        ch.iter()
+            .flat_map(|&c| img.pixels().map(move |p| p.0[c] as f64 / 255.0))
+            .collect()
+    };
+    let sample = |d: Vec<f64>, c: usize| {
+        texture(
+            &Var::constant(Tensor::from_vec(d, &[c, N, N]).unwrap()),
+            &uvs,
+        )
+        .unwrap()
+    };
+    let alb = sample(planes(albedo, &[0, 1, 2]), 3);
+    let rm = sample(planes(mr, &[1, 2]), 2);
+    let hw = SIZE * SIZE;
+    let mut view = vec![0f64; cams.len() * 3 * hw];
+    for (v, cam) in cams.iter().enumerate() {
+        for i in 0..hw {
+            let (x, y) = ((i % SIZE) as f64 + 0.5, (i / SIZE) as f64 + 0.5);
+            let d = (cam.centre() - cam.unproject(x, y, 1.0)).normalize();
+            for c in 0..3 {
+                view[(v * 3 + c) * hw + i] = d[c];
+            }
+        }
+    }
+    // Background pixels have no normal; any unit vector will do there (the test masks them out).
+    let mut nrm = nrm.value().to_vec_f64().unwrap();
+    for (k, n) in nrm.iter_mut().enumerate() {
+        let (v, i) = (k / (3 * hw), k % hw);
+        if rast.tri_id[v * hw + i] < 0 {
+            *n = view[k];
+        }
+    }
+    let nrm = Var::constant(Tensor::from_vec(nrm, &[cams.len(), 3, SIZE, SIZE]).unwrap());
+    let view = Var::constant(Tensor::from_vec(view, &[cams.len(), 3, SIZE, SIZE]).unwrap());
+    // Radiance 0.3 + 1.2·max(0, up) in the environment's y-up frame: light from above.
+    let cube = lgaa_shading::CubeMap::from_fn(32, 3, |d, out| out.fill(0.3 + 1.2 * d[1].max(0.0)));
+    let env = lgaa_shading::EnvLight::from_cube(
+        &cube,
+        &lgaa_shading::EnvOptions {
+            resolution: 32,
+            min_resolution: 8,
+            dtype: lgaa_tensor::DType::F64,
+            ..lgaa_shading::EnvOptions::default()
+        },
+    )
+    .unwrap();
+    let g = lgaa_shading::GBuffer {
+        albedo: lgaa_shading::srgb_decode(&alb).unwrap(),
+        roughness: rm.narrow(1, 0, 1).unwrap(),
+        metallic: rm.narrow(1, 1, 1).unwrap(),
+        normal: nrm,
+        view_dir: view,
+        alpha: None,
+        occlusion: None,
+        indirect: None,
+    };
+    let lut = lgaa_shading::BrdfLut::global();
+    let rgb = lgaa_shading::shade_srgb(&g, &env, &lut, [1.0; 3])
+        .unwrap()
+        .value()
+        .to_vec_f64()
+        .unwrap();
+    cams.iter()
+        .enumerate()
+        .map(|(v, cam)| {
+            let mut image = vec![1f32; 3 * hw];
+            let mut alpha = vec![0f32; hw];
+            for i in 0..hw {
+                if rast.tri_id[v * hw + i] >= 0 {
+                    alpha[i] = 1.0;
+                    for c in 0..3 {
+                        image[c * hw + i] = rgb[(v * 3 + c) * hw + i] as f32;
+                    }
+                }
+            }
+            RefineTarget {
+                camera: *cam,
+                image,
+                alpha,
+                background: [1.0; 3],
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn recovering_the_light_explains_images_a_white_environment_cannot() {
+    // Starting from the true textures, images lit from above: under uniform white light the only
+    // way to lower the loss is to paint the lighting into the textures; recovering the environment
+    // reaches a much lower loss.
+    let s = scene();
+    let (albedo, mr) = textures(&s, true);
+    let t = shaded_targets(&s, &albedo, &mr);
+    let run = |light| {
+        let settings = RefineSettings {
+            steps: 40,
+            lr: 0.02,
+            light,
+            ..RefineSettings::default()
+        };
+        refine::refine(&s.split, &s.normals, &albedo, &mr, &t, &settings, |_, _| {}).unwrap()
+    };
+    let uniform = run(RefineLight::Uniform);
+    let recover = run(RefineLight::Recover);
+    let (lu, lr) = (
+        *uniform.report.loss.last().unwrap(),
+        *recover.report.loss.last().unwrap(),
+    );
+    let env = recover.report.recovered_env_mean.unwrap();
+    eprintln!(
+        "final loss: uniform {lu:.5} (from {:.5}), recover {lr:.5} (from {:.5}); recovered mean \
+         radiance {env:?}",
+        uniform.report.loss[0], recover.report.loss[0]
+    );
+    assert_eq!(
+        uniform.report.loss[0], recover.report.loss[0],
+        "both start under white light"
+    );
+    assert!(lr < 0.5 * lu, "recover {lr} vs uniform {lu}");
+    assert!(uniform.report.recovered_env_mean.is_none());
+}
