@@ -17,7 +17,9 @@
 //! - `NNN.json`: view NNN's camera (G-Objaverse format);
 //! - `clean.ply`: the cleaned TSDF mesh (the hull's input);
 //! - `bench.json`: the TSDF parameters, the grid's geometry, the counts and our seconds per stage
-//!   (medians over `--runs`; `mc_dense`: `mc::dense` on `sdf_grid`, median of 3 after a warm-up).
+//!   (medians over `--runs`; `mc_dense`: `mc::dense` on `sdf_grid`, median of 3 after a warm-up);
+//! - `asset/`: what `lgaa mesh --out` writes for the last run (mesh.ply, mesh.glb, the textures,
+//!   mesh.json), to look at or render with `lgaa render-mesh`.
 
 use glam::DVec3;
 use lgaa_mesh::metrics::score;
@@ -71,7 +73,7 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
     let threads = rayon::current_num_threads();
     let mut totals = vec![];
     let mut reports = vec![];
-    let mut last_mesh = None;
+    let mut last = None;
     let mut export = None;
     for _ in 0..runs {
         let r = pipeline::run(&asset, case, &cfg).map_err(|e| e.to_string())?;
@@ -85,8 +87,8 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
             export = Some((s, bytes.len()));
         }
         totals.push(total);
-        reports.push(r.report);
-        last_mesh = Some(r.mesh);
+        reports.push(r.report.clone());
+        last = Some(r);
     }
     let r = reports.last().ok_or("no run")?.clone();
     let line = |stage: &str, extra: serde_json::Value| {
@@ -144,9 +146,10 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
         .step_by(asset.len().div_ceil(20_000))
         .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
         .collect();
-    let mesh = last_mesh.ok_or("no mesh")?;
-    let s1 = score(&mesh, |p| sdf(p).abs(), &truth, 20_000, 0.01, 5);
-    let s2 = score(&mesh, |p| sdf(p).abs(), &truth, 20_000, 0.02, 5);
+    let last = last.ok_or("no mesh")?;
+    let mesh = &last.mesh;
+    let s1 = score(mesh, |p| sdf(p).abs(), &truth, 20_000, 0.01, 5);
+    let s2 = score(mesh, |p| sdf(p).abs(), &truth, 20_000, 0.02, 5);
     line(
         "accuracy",
         serde_json::json!({
@@ -166,6 +169,8 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
             "case": case, "splats": asset.len(), "threads": threads, "cpu": features, "runs": runs,
         });
         dump(dir, &asset, &cfg, &sdf, &reports, info)
+            .map_err(|e| format!("--dump {}: {e}", dir.display()))?;
+        pipeline::write_outputs(&dir.join("asset"), &last, false)
             .map_err(|e| format!("--dump {}: {e}", dir.display()))?;
     }
     Ok(())

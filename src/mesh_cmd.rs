@@ -117,6 +117,22 @@ pub enum MeshCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// UV atlas of a mesh (Blender's Smart UV Project): OBJ with one vertex per (position, uv)
+    Uv {
+        #[arg(value_name = "IN.ply")]
+        input: PathBuf,
+        #[arg(value_name = "OUT.obj")]
+        output: PathBuf,
+        /// Smart UV Project's angle limit in degrees
+        #[arg(long, value_name = "DEG", default_value_t = 66.0)]
+        angle_limit: f64,
+        /// Empty texels around every chart, at --size
+        #[arg(long, value_name = "TEXELS", default_value_t = 2.0)]
+        margin: f64,
+        /// The texture size the margin is counted in (a power of two)
+        #[arg(long, value_name = "N", default_value_t = 1024)]
+        size: usize,
+    },
     /// A textured binary glTF (.glb) from a UV-mapped OBJ (v/vt/vn faces, z-up) and its albedo
     /// (sRGB) and metallic-roughness (G roughness, B metallic) textures, power-of-two sides
     Export {
@@ -289,6 +305,32 @@ fn read_texture(path: &Path, what: &str) -> Result<image::RgbImage, String> {
 
 fn sub(c: MeshCommand) -> Result<(), String> {
     match c {
+        MeshCommand::Uv {
+            input,
+            output,
+            angle_limit,
+            margin,
+            size,
+        } => {
+            let m = ply::read_mesh(&input).map_err(s)?;
+            let settings = lgaa_mesh::uv::UvSettings {
+                angle_limit_deg: angle_limit,
+                margin_texels: margin,
+                texture_size: size,
+            };
+            let (uv, r) = lgaa_mesh::texturing::unwrap_to_uv_mesh(&m, &settings)
+                .map_err(|e| format!("{}: {e}", input.display()))?;
+            lgaa_mesh::obj::save_obj(&output, &uv).map_err(s)?;
+            tracing::info!(
+                "wrote {}: {} charts, packing {:.2}, stretch {:.3}, {} vertices",
+                output.display(),
+                r.charts,
+                r.packing_efficiency,
+                r.stretch_l2,
+                uv.positions.len()
+            );
+            Ok(())
+        }
         MeshCommand::Export {
             mesh,
             albedo,

@@ -296,6 +296,93 @@ fn mesh_stages_run_on_files() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `mesh uv` then `mesh export` on files: the hull of a sphere's points, unwrapped into an OBJ
+/// whose faces are the mesh's (same positions, every uv in [0, 1]²), exported with textures into
+/// a GLB the Khronos validator accepts.
+#[test]
+fn mesh_uv_and_export_make_a_valid_glb_from_a_ply() {
+    let dir = tmp("uv");
+    let pts: Vec<glam::DVec3> = (0..400)
+        .map(|i| {
+            let z = 1.0 - (2 * i + 1) as f64 / 400.0;
+            let r = (1.0 - z * z).sqrt();
+            let a = i as f64 * 2.399_963_229_728_653;
+            glam::DVec3::new(r * a.cos(), r * a.sin(), z) * 0.4
+        })
+        .collect();
+    let hull = lgaa_mesh::hull::convex_hull(&pts).unwrap();
+    let ply = dir.join("hull.ply");
+    lgaa_mesh::ply::write_mesh(&ply, &hull).unwrap();
+    let obj = dir.join("hull.obj");
+    ok(
+        &lgaa(&[
+            "mesh",
+            "uv",
+            ply.to_str().unwrap(),
+            obj.to_str().unwrap(),
+            "--size",
+            "256",
+        ]),
+        "lgaa mesh uv",
+    );
+    let uv = lgaa_mesh::obj::load_obj(&obj).unwrap();
+    assert_eq!(uv.faces.len(), hull.faces.len());
+    for (a, b) in uv.faces.iter().zip(&hull.faces) {
+        for k in 0..3 {
+            let (p, q) = (uv.positions[a[k] as usize], hull.vertices[b[k] as usize]);
+            assert!(
+                (0..3).all(|c| (p[c] as f64 - q[c]).abs() < 1e-6),
+                "{p:?} vs {q}"
+            );
+        }
+    }
+    assert!(uv.uvs.iter().flatten().all(|t| (0.0..=1.0).contains(t)));
+    let (albedo, mr) = (dir.join("a.png"), dir.join("mr.png"));
+    image::RgbImage::from_pixel(256, 256, image::Rgb([200, 120, 40]))
+        .save(&albedo)
+        .unwrap();
+    image::RgbImage::from_pixel(256, 256, image::Rgb([255, 128, 0]))
+        .save(&mr)
+        .unwrap();
+    let glb = dir.join("hull.glb");
+    ok(
+        &lgaa(&[
+            "mesh",
+            "export",
+            "--mesh",
+            obj.to_str().unwrap(),
+            "--albedo",
+            albedo.to_str().unwrap(),
+            "--mr",
+            mr.to_str().unwrap(),
+            "--out",
+            glb.to_str().unwrap(),
+        ]),
+        "lgaa mesh export",
+    );
+    let report = khronos_validator(&glb);
+    assert_eq!(
+        (
+            report["issues"]["numErrors"].as_u64(),
+            report["issues"]["numWarnings"].as_u64()
+        ),
+        (Some(0), Some(0)),
+        "{report}"
+    );
+    // A bad texture size for the margin is named.
+    fails_with(
+        &lgaa(&[
+            "mesh",
+            "uv",
+            ply.to_str().unwrap(),
+            obj.to_str().unwrap(),
+            "--size",
+            "100",
+        ]),
+        &["uv.texture_size", "100"],
+    );
+}
+
 #[test]
 fn mesh_reports_bad_inputs() {
     let dir = tmp("bad");

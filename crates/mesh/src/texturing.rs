@@ -3,9 +3,10 @@
 //! [`TexturedMesh`]. Also the loader of the MV images `lgaa generate` writes.
 
 use crate::bake::{bake, BakeReport, BakeSettings};
+use crate::obj::UvMesh;
 use crate::refine::{refine, RefineReport, RefineSettings, RefineTarget};
 use crate::rig::{render_views, RigSettings, RigView};
-use crate::uv::{unwrap, vertex_normals, UvReport, UvSettings};
+use crate::uv::{unwrap, vertex_normals, SplitMesh, UvReport, UvSettings};
 use crate::{TexturedMesh, TriMesh};
 use lgaa_render::{Camera, Splats};
 use lgaa_tensor::{Error, Result};
@@ -112,6 +113,27 @@ pub fn refine_targets(splats: &Splats, mv: &MvImages) -> Result<Vec<RefineTarget
     Ok(targets)
 }
 
+/// The seam-split mesh with its per-vertex normals in the exchange layout (f32; what `lgaa mesh uv`
+/// writes as OBJ and the GLB holds).
+pub fn uv_mesh(split: &SplitMesh, normals: &[glam::DVec3]) -> UvMesh {
+    let f32v = |v: glam::DVec3| v.to_array().map(|x| x as f32);
+    UvMesh {
+        positions: split.positions.iter().map(|&p| f32v(p)).collect(),
+        normals: normals.iter().map(|&n| f32v(n)).collect(),
+        uvs: split.uvs.iter().map(|u| [u.x as f32, u.y as f32]).collect(),
+        faces: split.faces.clone(),
+    }
+}
+
+/// The UV atlas of `mesh` as a [`UvMesh`] (seams split, area-weighted vertex normals of `mesh`).
+pub fn unwrap_to_uv_mesh(mesh: &TriMesh, settings: &UvSettings) -> Result<(UvMesh, UvReport)> {
+    let atlas = unwrap(mesh, settings)?;
+    let split = atlas.split_seams(mesh);
+    let vn = vertex_normals(&mesh.vertices, &mesh.faces);
+    let normals: Vec<_> = split.source.iter().map(|&s| vn[s as usize]).collect();
+    Ok((uv_mesh(&split, &normals), atlas.report))
+}
+
 /// Settings of the texture half.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct TextureSettings {
@@ -170,15 +192,7 @@ pub fn texture(
             (baked.albedo.clone(), baked.mr.clone())
         }
     };
-    let f32v = |v: glam::DVec3| v.to_array().map(|x| x as f32);
-    let textured = TexturedMesh {
-        positions: split.positions.iter().map(|&p| f32v(p)).collect(),
-        normals: normals.iter().map(|&n| f32v(n)).collect(),
-        uvs: split.uvs.iter().map(|u| [u.x as f32, u.y as f32]).collect(),
-        faces: split.faces.clone(),
-        albedo,
-        mr,
-    };
+    let textured = uv_mesh(&split, &normals).textured(albedo, mr);
     textured.validate("mesh textures")?;
     Ok((textured, baked.valid_mask, report))
 }
