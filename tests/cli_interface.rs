@@ -102,6 +102,21 @@ fn help_of_every_subcommand_lists_its_options() {
             &["--mesh", "--albedo", "--mr", "--out"],
         ),
         (
+            &["mesh", "uv"],
+            &["--angle-limit", "--margin", "--size", "[default: 66]"],
+        ),
+        (
+            &["mesh"],
+            &[
+                "--splats",
+                "--mv",
+                "--stages",
+                "--geometry",
+                "--keep-stages",
+            ],
+        ),
+        (&["generate"], &["--mesh", "--mesh-config", "--mesh-set"]),
+        (
             &["synth"],
             &[
                 "--out",
