@@ -194,19 +194,12 @@ fn mesh(
     } else {
         None
     };
-    let result =
-        lgaa_mesh::pipeline::run_with(&asset, &splats.display().to_string(), &cfg, mv.as_ref())
-            .map_err(|e| e.to_string())?;
-    let dir = out.join("mesh");
-    lgaa_mesh::pipeline::write_outputs(&dir, &result, false).map_err(|e| e.to_string())?;
-    let o = &result.report.output;
-    tracing::info!(
-        "{}: {} vertices, {} faces, watertight {}, {:.1} s",
-        dir.display(),
-        o.vertices,
-        o.faces,
-        o.watertight,
-        result.report.total_s
-    );
-    Ok(())
+    crate::mesh_cmd::run_and_write(
+        &asset,
+        &splats.display().to_string(),
+        &cfg,
+        mv.as_ref(),
+        &out.join("mesh"),
+        false,
+    )
 }

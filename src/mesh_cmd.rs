@@ -205,20 +205,52 @@ pub fn main(a: MeshArgs) -> Result<(), String> {
                     None
                 }
             };
-            let result = pipeline::run_with(&asset, &source, &cfg, mv.as_ref()).map_err(s)?;
-            pipeline::write_outputs(&out, &result, a.keep_stages).map_err(s)?;
-            let o = &result.report.output;
-            tracing::info!(
-                "{}: {} vertices, {} faces, watertight {}, {:.1} s",
-                out.join("mesh.ply").display(),
-                o.vertices,
-                o.faces,
-                o.watertight,
-                result.report.total_s
-            );
-            Ok(())
+            run_and_write(&asset, &source, &cfg, mv.as_ref(), &out, a.keep_stages)
         }
     }
+}
+
+/// Runs the post-processing, writes its files into `out` and logs the outcome, with a warning per
+/// MV view the mask guard skipped (`lgaa mesh` and `lgaa generate --mesh`).
+pub fn run_and_write(
+    asset: &SplatAsset,
+    source: &str,
+    cfg: &MeshConfig,
+    mv: Option<&lgaa_mesh::texturing::MvImages>,
+    out: &Path,
+    keep_stages: bool,
+) -> Result<(), String> {
+    let result = pipeline::run_with(asset, source, cfg, mv).map_err(s)?;
+    pipeline::write_outputs(out, &result, keep_stages).map_err(s)?;
+    if let Some(r) = result
+        .report
+        .textures
+        .as_ref()
+        .and_then(|t| t.refine.as_ref())
+    {
+        for (v, iou) in &r.skipped_views {
+            tracing::warn!(
+                "MV view {v} skipped: its splat mask and the image's foreground overlap with IoU \
+                 {iou:.2} < refine.min_mask_iou {}",
+                cfg.refine.min_mask_iou
+            );
+        }
+    }
+    let o = &result.report.output;
+    tracing::info!(
+        "{}: {} vertices, {} faces, watertight {}{}, {:.1} s",
+        out.display(),
+        o.vertices,
+        o.faces,
+        o.watertight,
+        if result.textured.is_some() {
+            ", textured mesh.glb"
+        } else {
+            ""
+        },
+        result.report.total_s
+    );
+    Ok(())
 }
 
 /// The views `NNN` of a folder that has `NNN.json`, in order.

@@ -597,6 +597,8 @@ fn mesh_of_a_generated_asset_is_watertight() {
     let skipped = r["skipped_views"].as_array().unwrap().len();
     let steps = r["loss"].as_array().unwrap().len();
     assert!(skipped == 4 || steps == 3, "{r}");
+    // Each skipped view is also a warning on the console.
+    assert_eq!(e.matches("skipped: its splat mask").count(), skipped, "{e}");
     for f in ["albedo.png", "mr.png", "valid_mask.png"] {
         let img = image::open(out.join(f)).unwrap();
         assert_eq!((img.width(), img.height()), (128, 128), "{f}");
