@@ -92,7 +92,7 @@ fn sphere_with_a_capsule_keeps_its_concave_crease() {
 #[test]
 fn sphere_becomes_a_textured_mesh_whose_albedo_is_the_splats() {
     // The texture half on the remeshed sphere: every face inside the atlas, and the base colour
-    // read back through the uvs at the mesh's vertices is the splats' (n + 1)/2.
+    // read back through the GLB's uvs at the mesh's vertices is the splats' (n + 1)/2.
     let mut c = config();
     c.textures = true;
     c.uv.texture_size = 256;
@@ -103,6 +103,9 @@ fn sphere_becomes_a_textured_mesh_whose_albedo_is_the_splats() {
         .as_ref()
         .expect("textures = true gives a textured mesh");
     tm.validate("test").unwrap();
+    // Read back through the GLB: what a viewer gets.
+    let bytes = lgaa_mesh::glb::write_glb(tm).unwrap();
+    let tm = &lgaa_mesh::glb::read_glb(&bytes, "sphere.glb").unwrap();
     let t = r.report.textures.as_ref().unwrap();
     assert!(t.refine.is_none() && t.refine_skipped.is_some());
     assert!(t.bake.seen_fraction > 0.98, "{:?}", t.bake);
