@@ -15,6 +15,7 @@ mod prep_shading_cmd;
 mod render_cmd;
 mod render_mesh_cmd;
 mod synth_cmd;
+mod view_cmd;
 
 use clap::{CommandFactory, Parser, Subcommand};
 use std::path::PathBuf;
@@ -58,6 +59,9 @@ enum Command {
     RenderMesh(render_mesh_cmd::RenderMeshArgs),
     /// Write a synthetic dataset in the G-Objaverse layout
     Synth(synth_cmd::SynthArgs),
+    /// A self-contained web page (DIR/index.html) showing DIR/mesh.glb in three.js next to the
+    /// splat turntable; opens from disk with no server
+    View(view_cmd::ViewArgs),
     /// Fetch and convert the pretrained LPIPS weights, or the CLIP tokenizer's vocabulary (from
     /// the open_clip_torch wheel)
     Weights(WeightsArgs),
@@ -96,6 +100,7 @@ fn main() {
         Command::Render(_) => "render",
         Command::RenderMesh(_) => "render-mesh",
         Command::Synth(_) => "synth",
+        Command::View(_) => "view",
         Command::Weights(_) => "weights",
         Command::Completions { .. } => "completions",
     };
@@ -115,6 +120,7 @@ fn main() {
         Command::Render(a) => render_cmd::main(a),
         Command::RenderMesh(a) => render_mesh_cmd::main(a),
         Command::Synth(a) => synth_cmd::main(a),
+        Command::View(a) => view_cmd::main(a),
         Command::Weights(a) => weights(a),
         Command::Completions { shell } => {
             completions(&shell);
