@@ -176,7 +176,8 @@ fn read_glb(path: &Path) -> Result<Vec<u8>, String> {
             format!("reading {}: {e}", path.display())
         }
     })?;
-    let u32_at = |i: usize| u32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
+    let u32_at =
+        |i: usize| u32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
     if bytes.len() < 12 || &bytes[..4] != b"glTF" {
         return Err(format!(
             "{}: not a GLB (binary glTF starts with `glTF`)",
@@ -407,12 +408,27 @@ mod tests {
         let src = "import {\n\tA\n} from 'three';\nimport { t } from '../utils/BufferGeometryUtils.js';\n\
                    // loaded from '../textures/texture.png'\nexport { B } from \"./three.core.js\";\n";
         let (out, deps) = rewrite_imports(src, "examples/jsm/loaders/GLTFLoader.js");
-        assert!(out.contains("from 'three/addons/utils/BufferGeometryUtils.js'"), "{out}");
+        assert!(
+            out.contains("from 'three/addons/utils/BufferGeometryUtils.js'"),
+            "{out}"
+        );
         assert!(out.contains("from '../textures/texture.png'"), "{out}");
-        assert!(out.contains("from \"three/addons/loaders/three.core.js\""), "{out}");
+        assert!(
+            out.contains("from \"three/addons/loaders/three.core.js\""),
+            "{out}"
+        );
         assert_eq!(deps[0].1, "examples/jsm/utils/BufferGeometryUtils.js");
-        let (out, deps) = rewrite_imports("import { X } from './three.core.js';\n", "build/three.module.js");
+        let (out, deps) = rewrite_imports(
+            "import { X } from './three.core.js';\n",
+            "build/three.module.js",
+        );
         assert_eq!(out, "import { X } from 'three/build/three.core.js';\n");
-        assert_eq!(deps, vec![("three/build/three.core.js".into(), "build/three.core.js".into())]);
+        assert_eq!(
+            deps,
+            vec![(
+                "three/build/three.core.js".into(),
+                "build/three.core.js".into()
+            )]
+        );
     }
 }

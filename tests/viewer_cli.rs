@@ -72,7 +72,8 @@ fn add_box(m: &mut TexturedMesh, lo: [f64; 3], hi: [f64; 3]) {
                 });
                 m.positions.push(p.map(|x| x as f32));
                 m.normals.push(n.map(|x| x as f32));
-                m.uvs.push([(a + 1.0) / 2.0, (1.0 - b) / 2.0].map(|x| x as f32));
+                m.uvs
+                    .push([(a + 1.0) / 2.0, (1.0 - b) / 2.0].map(|x| x as f32));
             }
             m.faces.push([base, base + 1, base + 2]);
             m.faces.push([base, base + 2, base + 3]);
@@ -98,15 +99,7 @@ fn two_boxes() -> TexturedMesh {
 
 fn cameras() -> Vec<Camera> {
     let fov = 39.6f64.to_radians();
-    let a = Camera::orbit(
-        25f64.to_radians(),
-        35f64.to_radians(),
-        2.0,
-        fov,
-        SIZE,
-        SIZE,
-    )
-    .unwrap();
+    let a = Camera::orbit(25f64.to_radians(), 35f64.to_radians(), 2.0, fov, SIZE, SIZE).unwrap();
     let below = Camera::orbit(
         -30f64.to_radians(),
         200f64.to_radians(),
@@ -178,6 +171,15 @@ fn chromium() -> PathBuf {
     p
 }
 
+fn pearson(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let va: f64 = a.iter().map(|x| (x - ma).powi(2)).sum();
+    let vb: f64 = b.iter().map(|y| (y - mb).powi(2)).sum();
+    cov / (va * vb).sqrt()
+}
+
 fn gray(img: &image::DynamicImage) -> image::GrayImage {
     img.to_luma8()
 }
@@ -197,22 +199,46 @@ fn page_renders_the_glb_as_render_mesh_does() {
     let cams: Vec<serde_json::Value> = cameras().iter().map(|c| c.to_gobjaverse_value()).collect();
     let cams_file = root.join("cameras.json");
     std::fs::write(&cams_file, serde_json::to_vec(&cams).unwrap()).unwrap();
-    let reference = root.join("reference");
-    let o = lgaa(
-        &[
-            "render-mesh",
-            "--mesh",
-            glb.to_str().unwrap(),
-            "--camera",
-            cams_file.to_str().unwrap(),
-            "--size",
-            &SIZE.to_string(),
-            "--out",
-            reference.to_str().unwrap(),
-        ],
-        &[],
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // An environment that changes with longitude: one bright quarter, a brighter sky than ground.
+    let env = root.join("quarter.hdr");
+    image::DynamicImage::from(image::Rgb32FImage::from_fn(64, 32, |x, y| {
+        let sky = if y < 16 { 1.0 } else { 0.5 };
+        if x < 16 {
+            image::Rgb([4.0 * sky, 3.0 * sky, 1.5 * sky])
+        } else {
+            image::Rgb([0.1 * sky, 0.12 * sky, 0.2 * sky])
+        }
+    }))
+    .save_with_format(&env, image::ImageFormat::Hdr)
+    .unwrap();
+    // The references: render-mesh at the cameras, relit under that environment as it is and
+    // turned by 90°, 180° and 270° about z.
+    let rotations = [0, 90, 180, 270];
+    for rot in rotations {
+        let out = root.join(format!("reference-{rot}"));
+        let o = lgaa(
+            &[
+                "render-mesh",
+                "--mesh",
+                glb.to_str().unwrap(),
+                "--camera",
+                cams_file.to_str().unwrap(),
+                "--size",
+                &SIZE.to_string(),
+                "--env",
+                env.to_str().unwrap(),
+                "--env-res",
+                "64",
+                "--rotate-env",
+                &rot.to_string(),
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            &[],
+        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let reference = root.join("reference-0");
     // A turntable where `lgaa generate --mesh` puts it: OUT/turntable next to OUT/mesh.
     let o = lgaa(
         &[
@@ -236,6 +262,21 @@ fn page_renders_the_glb_as_render_mesh_does() {
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let page = mesh_dir.join("index.html");
+    // The same mesh under the environment, from another folder (--glb).
+    let env_dir = root.join("env");
+    std::fs::create_dir_all(&env_dir).unwrap();
+    let o = lgaa(
+        &[
+            "view",
+            env_dir.to_str().unwrap(),
+            "--glb",
+            glb.to_str().unwrap(),
+            "--env",
+            env.to_str().unwrap(),
+        ],
+        &[("LGAA_THREE", &modules.join("three"))],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let html = std::fs::read_to_string(&page).unwrap();
     for k in 0..3 {
         assert!(
@@ -244,13 +285,12 @@ fn page_renders_the_glb_as_render_mesh_does() {
         );
     }
 
-    let shots = root.join("shots");
+    let (shots, env_shots) = (root.join("shots"), root.join("env-shots"));
     let o = Command::new("node")
         .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/js/view_glb.mjs"))
-        .arg(&page)
         .arg(&cams_file)
         .arg(SIZE.to_string())
-        .arg(&shots)
+        .args([&page, &shots, &env_dir.join("index.html"), &env_shots])
         .env("LGAA_NODE_MODULES", &modules)
         .env("LGAA_CHROMIUM", &chromium)
         .output()
@@ -263,17 +303,22 @@ fn page_renders_the_glb_as_render_mesh_does() {
     );
     let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     eprintln!("{report:#}");
-    assert_eq!(report["material"], "MeshStandardMaterial");
-    assert_eq!(report["srgb_colour_space"], true);
-    assert_eq!(report["metalness_map_is_roughness_map"], true);
-    assert_eq!(report["vertices"], mesh.positions.len());
-    // The page asks for nothing but itself (and the linked turntable images).
-    let messages = report["messages"].as_array().unwrap();
-    assert!(
-        messages.iter().all(|m| !m.as_str().unwrap().starts_with("request:")
-            && !m.as_str().unwrap().starts_with("pageerror")),
-        "{messages:?}"
-    );
+    for page in report["pages"].as_array().unwrap() {
+        assert_eq!(page["material"], "MeshStandardMaterial");
+        assert_eq!(page["srgb_colour_space"], true);
+        assert_eq!(page["metalness_map_is_roughness_map"], true);
+        assert_eq!(page["environment"], true);
+        assert_eq!(page["vertices"], mesh.positions.len());
+        // The page asks for nothing but itself (and the linked turntable images).
+        let messages = page["messages"].as_array().unwrap();
+        assert!(
+            messages
+                .iter()
+                .all(|m| !m.as_str().unwrap().starts_with("request:")
+                    && !m.as_str().unwrap().starts_with("pageerror")),
+            "{messages:?}"
+        );
+    }
 
     for (v, _) in cams.iter().enumerate() {
         let lit = image::open(shots.join(format!("{v:03}_lit.png")))
@@ -288,6 +333,9 @@ fn page_renders_the_glb_as_render_mesh_does() {
             .to_rgb8();
         assert_eq!(lit.dimensions(), (SIZE as u32, SIZE as u32));
         let (mut inter, mut union, mut ours, mut theirs) = (0usize, 0usize, 0usize, 0usize);
+        // Pixels the page's multisampling covers mostly (≥ 5/8) or barely (≤ 3/8) where
+        // render-mesh's pixel centre says the opposite: a shift or scale would make many.
+        let mut clear_misses = 0usize;
         for (x, y, p) in lit.enumerate_pixels() {
             let a = p[3] > 127;
             let b = alpha.get_pixel(x, y)[0] > 127;
@@ -295,13 +343,19 @@ fn page_renders_the_glb_as_render_mesh_does() {
             union += (a || b) as usize;
             ours += a as usize;
             theirs += b as usize;
+            clear_misses += ((p[3] >= 160 && !b) || (p[3] <= 96 && b)) as usize;
         }
         let iou = inter as f64 / union as f64;
         eprintln!(
-            "view {v}: coverage IoU {iou:.4} ({ours} page pixels, {theirs} render-mesh pixels)"
+            "view {v}: coverage IoU {iou:.4} ({ours} page pixels, {theirs} render-mesh pixels, \
+             {clear_misses} disagreeing away from half-covered pixels)"
         );
         assert!(theirs > 1500, "view {v}: the object covers {theirs} pixels");
         assert!(iou >= 0.97, "view {v}: coverage IoU {iou:.4} < 0.97");
+        assert!(
+            clear_misses * 200 <= union,
+            "view {v}: {clear_misses} pixels disagree clearly"
+        );
 
         // Colour, unlit: where render-mesh's albedo is one block's colour over a 5 × 5
         // neighbourhood (so filtering and a sub-pixel shift cannot mix blocks), the page's pixel
@@ -333,8 +387,51 @@ fn page_renders_the_glb_as_render_mesh_does() {
             close as f64 >= 0.98 * n as f64,
             "view {v}: only {close} of {n} unlit pixels within 3/255 of the texture (worst {worst})"
         );
+
+        // Lighting under --env: three.js's PMREM and BRDF are not our split-sum, so no per-pixel
+        // bound, but a mean one (luminance, 8-bit) over the pixels both cover; and the page's
+        // shading must follow render-mesh's under the environment as given better than under
+        // it turned by 90°, 180° or 270° (which faces the bright quarter lights depends on the
+        // turn), which checks the page's lat-long orientation.
+        let env_lit = image::open(env_shots.join(format!("{v:03}_lit.png")))
+            .unwrap()
+            .to_rgba8();
+        let (mut corr, mut mean_diff) = (vec![], 0.0);
+        for rot in rotations {
+            let shaded = image::open(root.join(format!("reference-{rot}/{v:03}_shaded.png")))
+                .unwrap()
+                .to_rgb8();
+            let (mut a, mut b) = (vec![], vec![]);
+            for (x, y, p) in env_lit.enumerate_pixels() {
+                if p[3] == 255 && alpha.get_pixel(x, y)[0] == 255 {
+                    let q = shaded.get_pixel(x, y);
+                    a.push((p[0] as f64 + p[1] as f64 + p[2] as f64) / 3.0);
+                    b.push((q[0] as f64 + q[1] as f64 + q[2] as f64) / 3.0);
+                }
+            }
+            if rot == 0 {
+                mean_diff =
+                    a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f64>() / a.len() as f64;
+            }
+            corr.push(pearson(&a, &b));
+        }
+        eprintln!(
+            "view {v}: under --env, mean |page − render-mesh| {mean_diff:.2}/255; shading \
+             correlation with render-mesh --rotate-env 0/90/180/270: {corr:.3?}"
+        );
+        assert!(
+            mean_diff <= 6.0,
+            "view {v}: mean shading difference {mean_diff:.2}/255"
+        );
+        let best_other = corr[1..].iter().cloned().fold(f64::MIN, f64::max);
+        assert!(
+            corr[0] > 0.8 && corr[0] > best_other + 0.1,
+            "view {v}: correlations {corr:?}"
+        );
     }
-    std::fs::remove_dir_all(&root).ok();
+    if std::env::var_os("LGAA_KEEP").is_none() {
+        std::fs::remove_dir_all(&root).ok();
+    }
 }
 
 #[test]

@@ -1,11 +1,12 @@
 // Opens a page written by `lgaa view` in headless Chromium (file://, no server), waits for the
 // mesh, checks the material three.js made of it, and renders it at given G-Objaverse cameras.
 //
-// Usage: node tests/js/view_glb.mjs PAGE.html CAMERAS.json SIZE OUT_DIR
+// Usage: node tests/js/view_glb.mjs CAMERAS.json SIZE PAGE.html OUT_DIR [PAGE2.html OUT_DIR2 …]
 //   CAMERAS.json: a G-Objaverse view or an array of them (the z-up world of `lgaa render-mesh`).
-//   Writes OUT_DIR/NNN_lit.png (under the page's lighting) and OUT_DIR/NNN_unlit.png (the base
-//   colour texture alone), SIZE × SIZE RGBA with alpha 0 where no surface is, and prints a JSON
-//   report on stdout. Exits 1 if the material is not what the GLB describes, 2 on usage or setup.
+//   Per page, writes OUT_DIR/NNN_lit.png (under the page's lighting) and OUT_DIR/NNN_unlit.png
+//   (the base colour texture alone), SIZE × SIZE RGBA with alpha 0 where no surface is. Prints a
+//   JSON report on stdout ({pages: [one per page]}). Exits 1 if a material is not what the GLB
+//   describes or a page fails, 2 on usage or setup. One browser serves all pages.
 //
 // The browser is $LGAA_CHROMIUM or /usr/bin/chromium (Debian's `chromium` package); playwright-core
 // drives it and never downloads one. It is looked up in $LGAA_NODE_MODULES (where .ci/run installs
@@ -16,11 +17,13 @@ import { homedir } from "node:os";
 import { dirname, join, resolve } from "node:path";
 import { fileURLToPath, pathToFileURL } from "node:url";
 
-const [page, camerasFile, sizeArg, outDir] = process.argv.slice(2);
-if (!outDir) {
-  console.error("usage: view_glb.mjs PAGE.html CAMERAS.json SIZE OUT_DIR");
+const [camerasFile, sizeArg, ...rest] = process.argv.slice(2);
+if (rest.length < 2 || rest.length % 2 !== 0) {
+  console.error("usage: view_glb.mjs CAMERAS.json SIZE PAGE.html OUT_DIR [PAGE2.html OUT_DIR2 …]");
   process.exit(2);
 }
+const jobs = [];
+for (let i = 0; i < rest.length; i += 2) jobs.push({ page: rest[i], outDir: rest[i + 1] });
 const size = Number(sizeArg);
 const candidates = [
   process.env.LGAA_NODE_MODULES,
@@ -44,7 +47,6 @@ const { chromium } = createRequire(join(dirname(modules), "resolve.js"))("playwr
 
 let cameras = JSON.parse(readFileSync(camerasFile, "utf8"));
 if (!Array.isArray(cameras)) cameras = [cameras];
-mkdirSync(outDir, { recursive: true });
 
 // launch() gives a fresh temporary profile. No GPU here: WebGL runs on SwiftShader, which
 // Chromium only offers for WebGL when asked to (--enable-unsafe-swiftshader).
@@ -63,19 +65,23 @@ const browser = await chromium.launch({
     "--disable-sync",
   ],
 });
-const pageUrl = pathToFileURL(resolve(page)).href;
-const messages = [];
+const pages = [];
 let failed = false;
-try {
-  const tab = await browser.newPage({ viewport: { width: 640, height: 480 }, deviceScaleFactor: 1 });
+// One page: load it, check the material, render every camera lit and unlit.
+async function run(tab, { page, outDir }) {
+  const pageUrl = pathToFileURL(resolve(page)).href;
+  const messages = [];
   tab.on("console", (m) => messages.push(`${m.type()}: ${m.text()}`));
   tab.on("pageerror", (e) => messages.push(`pageerror: ${e.message}`));
-  // Anything but the page itself would be a fetch the page must not need.
+  // Anything but the page itself (and the turntable images it links) would be a fetch the page
+  // must not need.
   tab.on("request", (r) => {
-    if (!r.url().startsWith("data:") && !r.url().startsWith("blob:") && r.url() !== pageUrl) {
-      if (!r.url().endsWith("_colour.png")) messages.push(`request: ${r.url()}`);
+    const u = r.url();
+    if (!u.startsWith("data:") && !u.startsWith("blob:") && u !== pageUrl && !u.endsWith("_colour.png")) {
+      messages.push(`request: ${u}`);
     }
   });
+  mkdirSync(outDir, { recursive: true });
   await tab.goto(pageUrl);
   await tab.waitForFunction(() => window.lgaaViewer !== undefined, null, { timeout: 60000 });
   await tab.evaluate(() => window.lgaaViewer.ready);
@@ -92,8 +98,8 @@ try {
       metalness: m.metalness,
       roughness: m.roughness,
       vertices: v.mesh.geometry.attributes.position.count,
+      environment: v.scene.environment !== null,
       webgl2: typeof WebGL2RenderingContext !== "undefined" && gl instanceof WebGL2RenderingContext,
-      renderer: gl.getParameter(gl.RENDERER),
       tone_mapping: v.renderer.toneMapping,
       output_colour_space: v.renderer.outputColorSpace,
     };
@@ -125,13 +131,23 @@ try {
       shots.push(file);
     }
   }
-  report.shots = shots;
-  report.problems = problems;
-  report.messages = messages;
-  console.log(JSON.stringify(report, null, 1));
-  failed = problems.length > 0;
+  Object.assign(report, { page, shots, problems, messages });
+  return report;
+}
+try {
+  for (const job of jobs) {
+    const tab = await browser.newPage({ viewport: { width: 640, height: 480 }, deviceScaleFactor: 1 });
+    try {
+      const report = await run(tab, job);
+      failed ||= report.problems.length > 0;
+      pages.push(report);
+    } finally {
+      await tab.close();
+    }
+  }
+  console.log(JSON.stringify({ pages }, null, 1));
 } catch (e) {
-  console.error(`view_glb.mjs: ${e.stack ?? e}\npage messages:\n${messages.join("\n")}`);
+  console.error(`view_glb.mjs: ${e.stack ?? e}\npages so far: ${JSON.stringify(pages)}`);
   failed = true;
 } finally {
   await browser.close();
