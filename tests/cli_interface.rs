@@ -114,6 +114,7 @@ fn help_of_every_subcommand_lists_its_options() {
                 "[default: 512]",
             ],
         ),
+        (&["view"], &["<DIR>", "--glb", "--env"]),
         (&["weights"], &["lpips", "clip-vocab", "--dir"]),
         (&["completions"], &["bash", "zsh", "fish"]),
     ];
@@ -142,6 +143,7 @@ fn help_of_every_subcommand_lists_its_options() {
         "render",
         "render-mesh",
         "synth",
+        "view",
         "weights",
         "completions",
     ] {
