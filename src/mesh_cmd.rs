@@ -236,6 +236,16 @@ pub fn run_and_write(
             );
         }
     }
+    if result.textured.is_some() {
+        // The browser page beside the asset, when three.js is installed (`lgaa view` says how).
+        match crate::view_cmd::find_three() {
+            Ok(_) => {
+                let page = crate::view_cmd::write_viewer(out, &out.join("mesh.glb"), None)?;
+                tracing::info!("viewer: open {} in a browser", page.display());
+            }
+            Err(e) => tracing::info!("no viewer page written: {e}"),
+        }
+    }
     let o = &result.report.output;
     tracing::info!(
         "{}: {} vertices, {} faces, watertight {}{}, {:.1} s",

@@ -132,6 +132,12 @@ fn mesh_writes_a_watertight_sphere_and_its_report() {
         glb.albedo,
         image::open(out.join("albedo.png")).unwrap().to_rgb8()
     );
+    // three.js is installed (CI does it), so the viewer page is written beside the asset.
+    let page = std::fs::read_to_string(out.join("index.html")).unwrap();
+    assert!(
+        page.contains("importmap"),
+        "index.html is not the viewer page"
+    );
     let report = khronos_validator(&out.join("mesh.glb"));
     assert_eq!(
         (
