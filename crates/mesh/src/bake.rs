@@ -3,8 +3,9 @@
 //! roughness 1 — for what no view saw and for surface the geometry stages created.
 //!
 //! Per texel covered by a face in UV space (texel `k` of `N` centred at `(k + 0.5)/N`; a texel
-//! inside several faces' closures goes to the lowest face index), with surface point `p` and
-//! interpolated unit normal `n`:
+//! inside several faces' closures goes to the lowest face index; texels within one texel of a face
+//! take its closest point, see [`cover_texels`]), with surface point `p` and interpolated unit
+//! normal `n`:
 //! - a rig view counts when `p` projects into it in front of the camera, the mesh's own depth at
 //!   that pixel is within `visibility_eps` of `p`'s depth (the mesh is not hiding `p`), and the
 //!   2DGS alpha there (bilinear) is at least `alpha_threshold`;
@@ -131,7 +132,13 @@ pub struct TexelCover {
 }
 
 /// Rasterizes the atlas's UV triangles at `size × size` texel centres (closed triangles; the
-/// lowest face index wins a texel on a shared edge).
+/// lowest face index wins a texel on a shared edge), then gives every texel still empty whose
+/// centre lies within [`RING`] texels of a face the nearest face's closest point (the lowest index
+/// among equally near faces). The ring matters twice: a chart smaller than a texel holds no texel
+/// centre and would otherwise show whatever dilation brings from the chart next to it in the
+/// atlas, and bilinear lookups at a chart's border read surface values instead of dilated ones.
+/// Charts are `2·margin_texels` apart, so with the default margin of 2 no ring reaches another
+/// chart.
 pub fn cover_texels(atlas: &UvAtlas, size: usize) -> TexelCover {
     let n = size as f64;
     let rows: Vec<(Vec<i32>, Vec<[f64; 3]>)> = (0..size)
@@ -171,6 +178,7 @@ pub fn cover_texels(atlas: &UvAtlas, size: usize) -> TexelCover {
                     }
                 }
             }
+            ring(atlas, y, size, &mut face, &mut bary);
             (face, bary)
         })
         .collect();
@@ -184,6 +192,65 @@ pub fn cover_texels(atlas: &UvAtlas, size: usize) -> TexelCover {
         cover.bary.extend(b);
     }
     cover
+}
+
+/// Texels a chart's texels reach beyond its faces (see [`cover_texels`]).
+pub const RING: f64 = 1.0;
+
+/// The closest point of the 2D triangle `t` to `c`: its distance and barycentrics.
+fn closest_on_triangle(t: &[DVec2; 3], c: DVec2) -> (f64, [f64; 3]) {
+    let mut best = (f64::INFINITY, [0.0; 3]);
+    for k in 0..3 {
+        let (a, b) = (t[k], t[(k + 1) % 3]);
+        let e = b - a;
+        let len2 = e.length_squared();
+        let s = if len2 > 0.0 {
+            ((c - a).dot(e) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let d = (a + e * s - c).length();
+        if d < best.0 {
+            let mut w = [0.0; 3];
+            w[k] = 1.0 - s;
+            w[(k + 1) % 3] = s;
+            best = (d, w);
+        }
+    }
+    best
+}
+
+/// The ring pass of [`cover_texels`] over row `y`.
+fn ring(atlas: &UvAtlas, y: usize, size: usize, face: &mut [i32], bary: &mut [[f64; 3]]) {
+    let n = size as f64;
+    let r = RING / n;
+    let yc = (y as f64 + 0.5) / n;
+    if face.iter().all(|&f| f >= 0) {
+        return;
+    }
+    let mut dist = vec![f64::INFINITY; size];
+    for (f, tri) in atlas.corner_uv.iter().enumerate() {
+        let lo = tri[0].min(tri[1]).min(tri[2]) - DVec2::splat(r);
+        let hi = tri[0].max(tri[1]).max(tri[2]) + DVec2::splat(r);
+        if yc < lo.y || yc > hi.y {
+            continue;
+        }
+        let x0 = ((lo.x * n - 0.5).ceil().max(0.0)) as usize;
+        let x1 = ((hi.x * n - 0.5).floor().min(n - 1.0)) as i64;
+        for x in x0 as i64..=x1 {
+            let x = x as usize;
+            if face[x] >= 0 && dist[x].is_infinite() {
+                continue; // a face's own texel
+            }
+            let c = DVec2::new((x as f64 + 0.5) / n, yc);
+            let (d, b) = closest_on_triangle(tri, c);
+            if d <= r && d < dist[x] {
+                dist[x] = d;
+                face[x] = f as i32;
+                bary[x] = b;
+            }
+        }
+    }
 }
 
 /// Bilinear sample of channel-planar `img` (`[C, H, W]`) at continuous pixel coordinates (pixel

@@ -289,3 +289,69 @@ fn bad_bake_inputs_are_named() {
         .to_string();
     assert!(e.contains("bake.visibility_eps"), "{e}");
 }
+
+#[test]
+fn charts_smaller_than_a_texel_still_get_their_own_colour() {
+    // A finely tessellated sphere with jittered vertices: noisy face normals cut Smart UV's axis
+    // groups into many charts of a few faces, some smaller than a texel. Every surface point must
+    // read its own colour back (no outliers from a neighbouring chart's texels).
+    let settings = rig_settings(true);
+    let views = views(&settings);
+    let mut mesh = common::icosphere_mesh(5, R);
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    for v in &mut mesh.vertices {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let j = ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.004;
+        *v *= 1.0 + j / R;
+    }
+    let atlas = uv::unwrap(
+        &mesh,
+        &UvSettings {
+            texture_size: 256,
+            ..UvSettings::default()
+        },
+    )
+    .unwrap();
+    let baked = bake::bake(
+        &mesh,
+        &atlas,
+        &views,
+        Some(&mesh),
+        256,
+        &BakeSettings::default(),
+    )
+    .unwrap();
+    let mut errs: Vec<f64> = surface_points(&mesh, 20_000, 3)
+        .iter()
+        .map(|&(f, b)| {
+            let p = point(&mesh, f, b);
+            let n = p.normalize();
+            let a = sample(&baked.albedo, uv_at(&atlas, f, b));
+            (0..3)
+                .map(|c| (a[c] - 0.5 * (n[c] + 1.0)).abs())
+                .fold(0.0, f64::max)
+        })
+        .collect();
+    errs.sort_by(f64::total_cmp);
+    let q = |p: f64| errs[((errs.len() - 1) as f64 * p) as usize] * 255.0;
+    eprintln!(
+        "{} charts; albedo error per point: median {:.1}/255, 99.9th percentile {:.1}/255, max {:.1}/255",
+        atlas.charts,
+        q(0.5),
+        q(0.999),
+        q(1.0)
+    );
+    assert!(
+        atlas.charts > 200,
+        "{} charts: the case is not fragmented",
+        atlas.charts
+    );
+    assert!(
+        q(0.999) < 25.0 && q(1.0) < 60.0,
+        "outliers: {:.1} {:.1}",
+        q(0.999),
+        q(1.0)
+    );
+}
