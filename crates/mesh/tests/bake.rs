@@ -349,7 +349,7 @@ fn charts_smaller_than_a_texel_still_get_their_own_colour() {
         atlas.charts
     );
     assert!(
-        q(0.999) < 25.0 && q(1.0) < 60.0,
+        q(0.999) < 20.0 && q(1.0) < 30.0,
         "outliers: {:.1} {:.1}",
         q(0.999),
         q(1.0)
