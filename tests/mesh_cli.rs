@@ -418,6 +418,47 @@ fn mesh_reports_bad_inputs() {
         ]),
         &["bad.toml", "keep_biggest"],
     );
+    // --mv folders: no generate.json; one without mv_cameras; a missing MV image; MV images of
+    // different sizes; --mv with the texture half off.
+    let gen = dir.join("gen");
+    std::fs::create_dir_all(&gen).unwrap();
+    let g = gen.to_str().unwrap();
+    let mesh_mv = |extra: &[&str]| {
+        let mut a = vec!["mesh", "--splats", p, "--out", o, "--mv", g];
+        a.extend_from_slice(extra);
+        lgaa(&a)
+    };
+    fails_with(&mesh_mv(&[]), &["generate.json", "cannot read"]);
+    std::fs::write(gen.join("generate.json"), "{\"prompt\": \"x\"}").unwrap();
+    fails_with(&mesh_mv(&[]), &["generate.json", "mv_cameras"]);
+    let cam = lgaa_render::Camera::orbit(0.26, 0.0, 2.0, 0.6911, 32, 32).unwrap();
+    let cams =
+        serde_json::json!({"mv_cameras": [cam.to_gobjaverse_value(), cam.to_gobjaverse_value()]});
+    std::fs::write(gen.join("generate.json"), cams.to_string()).unwrap();
+    image::RgbImage::new(32, 32)
+        .save(gen.join("mv_0.png"))
+        .unwrap();
+    fails_with(&mesh_mv(&[]), &["mv_1.png", "MV image 1"]);
+    image::RgbImage::new(48, 48)
+        .save(gen.join("mv_1.png"))
+        .unwrap();
+    fails_with(
+        &mesh_mv(&[
+            "--config",
+            "configs/mesh-tiny.toml",
+            "--set",
+            "rig.size=64",
+            "--set",
+            "remesh.size=64",
+            "--set",
+            "remesh.iters=2",
+        ]),
+        &["MV images are 32×32 and 48×48"],
+    );
+    fails_with(
+        &mesh_mv(&["--stages", "geometry"]),
+        &["--mv", "texture half is off"],
+    );
     fails_with(
         &lgaa(&["mesh", "--splats", p, "--out", o, "--set", "tsdf.voxel=-1"]),
         &["voxel"],

@@ -291,6 +291,16 @@ pub fn refine(
     }
     for (v, t) in targets.iter().enumerate() {
         check_target(v, t)?;
+        let first = &targets[0].camera;
+        if !t.camera.same_size(first) {
+            return Err(Error::arg(
+                OP,
+                format!(
+                    "MV images are {}×{} and {}×{} (view {v}): all must have one size",
+                    first.width, first.height, t.camera.width, t.camera.height
+                ),
+            ));
+        }
     }
     let mut report = RefineReport {
         light: Some(settings.light),
@@ -318,15 +328,6 @@ pub fn refine(
     }
     let cams: Vec<Camera> = used.iter().map(|&v| targets[v].camera).collect();
     let first = &cams[0];
-    if let Some(c) = cams.iter().find(|c| !c.same_size(first)) {
-        return Err(Error::arg(
-            OP,
-            format!(
-                "MV images are {}×{} and {}×{}: all must have one size",
-                first.width, first.height, c.width, c.height
-            ),
-        ));
-    }
     let (w, h, nv) = (first.width, first.height, cams.len());
     let hw = w * h;
 
