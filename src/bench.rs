@@ -200,8 +200,8 @@ pub struct Options {
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
     /// The suite: engine ops, losses, the 2DGS renderer, the training step, file reading (io) or
-    /// the geometry half of `lgaa mesh`
-    #[arg(value_name = "SUITE", value_parser = ["ops", "losses", "render", "step", "io", "mesh"])]
+    /// `lgaa mesh` (mesh), or the refinement's lighting models compared (mesh-light)
+    #[arg(value_name = "SUITE", value_parser = ["ops", "losses", "render", "step", "io", "mesh", "mesh-light"])]
     pub suite: String,
     /// Timed runs after the warm-up (the median is printed; default: 5, render 3)
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
@@ -292,6 +292,9 @@ pub fn main(args: BenchArgs) -> Result<(), String> {
     }
     if what == "mesh" {
         return crate::bench_mesh::main(&args);
+    }
+    if what == "mesh-light" {
+        return crate::bench_mesh_light::main(&args);
     }
     if what == "io" {
         return crate::bench_io::main(args.runs.unwrap_or(5) as usize);

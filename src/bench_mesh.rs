@@ -31,29 +31,37 @@ use std::path::Path;
 use std::time::Instant;
 
 /// An object's exact signed distance.
-type Sdf = Box<dyn Fn(DVec3) -> f64 + Sync>;
+pub type Sdf = Box<dyn Fn(DVec3) -> f64 + Sync>;
 
 /// The tiny settings, built in (the same text as `configs/mesh-tiny.toml`).
 const TINY_CONFIG: &str = include_str!("../configs/mesh-tiny.toml");
 
-pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
-    let cfg = match &args.config {
-        Some(p) => crate::mesh_cmd::load_config(Some(Path::new(p)), &args.sets)?,
+/// The mesh config of a bench run: `--config FILE` or the built-in tiny settings, `--set` applied.
+pub fn config(args: &crate::bench::BenchArgs) -> Result<MeshConfig, String> {
+    match &args.config {
+        Some(p) => crate::mesh_cmd::load_config(Some(Path::new(p)), &args.sets),
         None => crate::mesh_cmd::config_from_text(
             TINY_CONFIG,
             "built-in configs/mesh-tiny.toml",
             &args.sets,
-        )?,
-    };
+        ),
+    }
+}
+
+/// Two threads unless `RAYON_NUM_THREADS` says otherwise (the machine the tables were made on).
+pub fn default_threads() -> Result<(), String> {
     if std::env::var("RAYON_NUM_THREADS").is_err() {
         rayon::ThreadPoolBuilder::new()
             .num_threads(2)
             .build_global()
             .map_err(|e| e.to_string())?;
     }
-    let case = args.case.as_deref().unwrap_or("sphere");
-    // Each object with its exact signed distance, to score the mesh against.
-    let (asset, sdf): (_, Sdf) = match case {
+    Ok(())
+}
+
+/// The analytic object of `--case` with its exact signed distance.
+pub fn scene(case: &str) -> Result<(SplatAsset, Sdf), String> {
+    Ok(match case {
         "sphere" => (
             scenes::sphere(262_144, 0.35),
             Box::new(|p: DVec3| p.length() - 0.35),
@@ -67,7 +75,14 @@ pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
             Box::new(|p: DVec3| scenes::sphere_capsule_sdf(p.into(), 0.3, 0.4, 0.12)),
         ),
         o => return Err(format!("--case {o}: expected sphere, cube or capsule")),
-    };
+    })
+}
+
+pub fn main(args: &crate::bench::BenchArgs) -> Result<(), String> {
+    let cfg = config(args)?;
+    default_threads()?;
+    let case = args.case.as_deref().unwrap_or("sphere");
+    let (asset, sdf) = scene(case)?;
     let runs = args.runs.unwrap_or(1) as usize;
     let features = crate::bench_io::cpu_features();
     let threads = rayon::current_num_threads();

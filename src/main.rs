@@ -5,6 +5,7 @@
 mod bench;
 mod bench_io;
 mod bench_mesh;
+mod bench_mesh_light;
 mod bench_step;
 mod data_cmd;
 mod generate_cmd;

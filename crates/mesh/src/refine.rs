@@ -69,7 +69,9 @@ impl Default for RefineSettings {
         RefineSettings {
             steps: 200,
             lr: 0.01,
-            light: RefineLight::Uniform,
+            // In `lgaa bench mesh-light` it fit the MV images best and relit better than
+            // `Uniform` (docs/mesh.md §9).
+            light: RefineLight::Recover,
             tv_weight: 1e-4,
             mr_pull: 0.1,
             min_mask_iou: 0.8,
