@@ -79,6 +79,9 @@ pub fn antialias(
         items: analysis.items(&pts),
         cameras: cameras.to_vec(),
         hw: rast.width * rast.height,
+        pts,
+        #[cfg(feature = "wgpu")]
+        gpu: super::gpu_ops::Cache::new(),
     };
     let mut out = apply_custom(Arc::new(op), &[color, positions])?;
     out.pop()
@@ -172,6 +175,43 @@ struct AntialiasOp {
     cameras: Vec<Camera>,
     /// Pixels per view.
     hw: usize,
+    /// The positions the blending pairs were found for.
+    pts: Vec<DVec3>,
+    /// The blending pairs and their lists on the device, uploaded by a wgpu forward.
+    #[cfg(feature = "wgpu")]
+    gpu: super::gpu_ops::Cache<super::gpu_ops::AaData>,
+}
+
+impl Item {
+    /// The derivatives of `alpha` with respect to the world positions of the edge's two vertices
+    /// (`pts`), `None` where the crossing was clamped (no position gradient).
+    fn alpha_jacobian(&self, cam: &Camera, pts: &[DVec3]) -> Option<[DVec3; 2]> {
+        if self.alpha.abs() >= 0.5 {
+            return None;
+        }
+        let pc = self.edge.map(|i| cam.to_camera(pts[i as usize]));
+        let swap = |a: DVec2| if self.down { DVec2::new(a.y, a.x) } else { a };
+        let (a, b) = (
+            swap(screen(cam, pc[0]) - self.centre),
+            swap(screen(cam, pc[1]) - self.centre),
+        );
+        let (dx, dy) = (b.x - a.x, b.y - a.y);
+        // a = s/2 − (x1·Δy − y1·Δx)/Δy, differentiated in (x1, y1, x2, y2).
+        let gs = [
+            swap(DVec2::new(-b.y / dy, dx * b.y / (dy * dy))),
+            swap(DVec2::new(a.y / dy, -dx * a.y / (dy * dy))),
+        ];
+        Some(std::array::from_fn(|k| {
+            let (p, g) = (pc[k], gs[k]);
+            // u = fx·x/z + cx, v = fy·y/z + cy.
+            let gcam = DVec3::new(
+                g.x * cam.fx / p.z,
+                g.y * cam.fy / p.z,
+                -(g.x * cam.fx * p.x + g.y * cam.fy * p.y) / (p.z * p.z),
+            );
+            cam.r_cw.transpose() * gcam
+        }))
+    }
 }
 
 impl Analysis<'_> {
@@ -359,29 +399,13 @@ impl CustomOp for AntialiasOp {
                 gc[plane + it.q1] += it.alpha * gy;
             }
             // A clamped crossing has no position gradient.
-            if dd == 0.0 || it.alpha.abs() >= 0.5 {
+            if dd == 0.0 {
                 continue;
             }
-            let cam = &self.cameras[it.view];
-            let pc = it.edge.map(|i| cam.to_camera(pts[i as usize]));
-            let swap = |a: DVec2| if it.down { DVec2::new(a.y, a.x) } else { a };
-            let (a, b) = (
-                swap(screen(cam, pc[0]) - it.centre),
-                swap(screen(cam, pc[1]) - it.centre),
-            );
-            let (dx, dy) = (b.x - a.x, b.y - a.y);
-            // a = s/2 − (x1·Δy − y1·Δx)/Δy, differentiated in (x1, y1, x2, y2).
-            let ga = swap(DVec2::new(-b.y / dy, dx * b.y / (dy * dy))) * dd;
-            let gb = swap(DVec2::new(a.y / dy, -dx * a.y / (dy * dy))) * dd;
-            for (k, gs) in [ga, gb].into_iter().enumerate() {
-                let p = pc[k];
-                // u = fx·x/z + cx, v = fy·y/z + cy.
-                let gcam = DVec3::new(
-                    gs.x * cam.fx / p.z,
-                    gs.y * cam.fy / p.z,
-                    -(gs.x * cam.fx * p.x + gs.y * cam.fy * p.y) / (p.z * p.z),
-                );
-                gp[it.edge[k] as usize] += cam.r_cw.transpose() * gcam;
+            if let Some(j) = it.alpha_jacobian(&self.cameras[it.view], &pts) {
+                for (k, jk) in j.into_iter().enumerate() {
+                    gp[it.edge[k] as usize] += jk * dd;
+                }
             }
         }
         let gp: Vec<f64> = gp.iter().flat_map(|v| [v.x, v.y, v.z]).collect();
@@ -389,5 +413,72 @@ impl CustomOp for AntialiasOp {
             Some(to_tensor(gc, color.shape(), color.dtype())?),
             Some(to_tensor(gp, &[pts.len(), 3], positions.dtype())?),
         ])
+    }
+
+    #[cfg(feature = "wgpu")]
+    fn wgpu_forward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[&Tensor],
+    ) -> Result<Vec<Tensor>> {
+        let [color, _positions] = inputs else {
+            return Err(Error::arg(OP, "expected 2 inputs"));
+        };
+        let pairs = || self.gpu_pairs();
+        Ok(vec![self.gpu_call(color, &pairs).forward(d, color)?])
+    }
+
+    #[cfg(feature = "wgpu")]
+    fn wgpu_backward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grad_outputs: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let [color, positions] = inputs else {
+            return Err(Error::arg(OP, "expected 2 inputs"));
+        };
+        let Some(Some(g)) = grad_outputs.first() else {
+            return Ok(vec![None, None]);
+        };
+        let pairs = || self.gpu_pairs();
+        let [gc, gp] = self
+            .gpu_call(color, &pairs)
+            .backward(d, color, g, positions.dtype())?;
+        Ok(vec![Some(gc), Some(gp)])
+    }
+}
+
+#[cfg(feature = "wgpu")]
+impl AntialiasOp {
+    /// The blending pairs for the device, with their position derivatives in f64.
+    fn gpu_pairs(&self) -> Vec<super::gpu_ops::AaPair> {
+        self.items
+            .iter()
+            .map(|it| super::gpu_ops::AaPair {
+                view: it.view,
+                q0: it.q0,
+                q1: it.q1,
+                alpha: it.alpha,
+                edge: it.edge,
+                jac: it.alpha_jacobian(&self.cameras[it.view], &self.pts),
+            })
+            .collect()
+    }
+
+    fn gpu_call<'a>(
+        &'a self,
+        color: &Tensor,
+        pairs: &'a dyn Fn() -> Vec<super::gpu_ops::AaPair>,
+    ) -> super::gpu_ops::AaCall<'a> {
+        super::gpu_ops::AaCall {
+            op: OP,
+            hw: self.hw,
+            views: color.shape()[0],
+            vertices: self.pts.len(),
+            pairs,
+            cache: &self.gpu,
+        }
     }
 }

@@ -18,6 +18,9 @@ use lgaa_render::Camera;
 use lgaa_tensor::wgpu::{Binding, Family, WgpuDevice};
 use lgaa_tensor::{Error, Result};
 
+pub use super::gpu_ops::{families, set_grad_scatter, uses_float_atomics};
+pub use lgaa_tensor::wgpu::GradScatter;
+
 const OP: &str = "rasterize";
 
 static FAMILY: Family = Family::new(

@@ -39,6 +39,8 @@ pub fn interpolate(
         faces: faces.to_vec(),
         rast: rast.clone(),
         cameras: cameras.to_vec(),
+        #[cfg(feature = "wgpu")]
+        gpu: super::gpu_ops::Cache::new(),
     };
     let mut out = apply_custom(Arc::new(op), &[attr, positions])?;
     out.pop()
@@ -49,6 +51,9 @@ struct InterpolateOp {
     faces: Vec<[u32; 3]>,
     rast: Arc<Rasterization>,
     cameras: Vec<Camera>,
+    /// The faces, rasterization and cameras on the device, uploaded by a wgpu forward.
+    #[cfg(feature = "wgpu")]
+    gpu: super::gpu_ops::Cache<super::gpu_ops::InterpData>,
 }
 
 /// One pixel's barycentrics recomputed from the camera-space vertices: `(b, e, Σe, r)`.
@@ -60,6 +65,17 @@ struct PixelBary {
 }
 
 impl InterpolateOp {
+    #[cfg(feature = "wgpu")]
+    fn gpu_call(&self) -> super::gpu_ops::InterpCall<'_> {
+        super::gpu_ops::InterpCall {
+            op: OP,
+            faces: &self.faces,
+            rast: &self.rast,
+            cameras: &self.cameras,
+            cache: &self.gpu,
+        }
+    }
+
     /// Work items: (view, band of `TILE` rows).
     fn bands(&self) -> Vec<(usize, usize)> {
         let bands = self.rast.height.div_ceil(TILE);
@@ -242,5 +258,35 @@ impl CustomOp for InterpolateOp {
             Some(to_tensor(ga, &[n, c], attr.dtype())?),
             Some(to_tensor(gpos, &[n, 3], positions.dtype())?),
         ])
+    }
+
+    #[cfg(feature = "wgpu")]
+    fn wgpu_forward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[&Tensor],
+    ) -> Result<Vec<Tensor>> {
+        let [attr, positions] = inputs else {
+            return Err(Error::arg(OP, "expected 2 inputs"));
+        };
+        Ok(vec![self.gpu_call().forward(d, attr, positions)?])
+    }
+
+    #[cfg(feature = "wgpu")]
+    fn wgpu_backward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grad_outputs: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let [attr, positions] = inputs else {
+            return Err(Error::arg(OP, "expected 2 inputs"));
+        };
+        let Some(Some(g)) = grad_outputs.first() else {
+            return Ok(vec![None, None]);
+        };
+        let [ga, gp] = self.gpu_call().backward(d, attr, positions, g)?;
+        Ok(vec![Some(ga), Some(gp)])
     }
 }

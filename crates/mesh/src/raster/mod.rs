@@ -39,6 +39,8 @@
 mod antialias;
 #[cfg(feature = "wgpu")]
 pub mod gpu;
+#[cfg(feature = "wgpu")]
+mod gpu_ops;
 mod interpolate;
 mod rasterize;
 mod texture;

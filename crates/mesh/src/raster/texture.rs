@@ -166,4 +166,34 @@ impl CustomOp for TextureOp {
             Some(to_tensor(gu, uv.shape(), uv.dtype())?),
         ])
     }
+
+    #[cfg(feature = "wgpu")]
+    fn wgpu_forward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[&Tensor],
+    ) -> Result<Vec<Tensor>> {
+        let [tex, uv] = inputs else {
+            return Err(Error::arg(OP, "expected 2 inputs"));
+        };
+        Ok(vec![super::gpu_ops::texture_forward(d, OP, tex, uv)?])
+    }
+
+    #[cfg(feature = "wgpu")]
+    fn wgpu_backward(
+        &self,
+        d: &lgaa_tensor::wgpu::WgpuDevice,
+        inputs: &[Tensor],
+        _outputs: &[Tensor],
+        grad_outputs: &[Option<Tensor>],
+    ) -> Result<Vec<Option<Tensor>>> {
+        let [tex, uv] = inputs else {
+            return Err(Error::arg(OP, "expected 2 inputs"));
+        };
+        let Some(Some(g)) = grad_outputs.first() else {
+            return Ok(vec![None, None]);
+        };
+        let [gt, gu] = super::gpu_ops::texture_backward(d, OP, tex, uv, g)?;
+        Ok(vec![Some(gt), Some(gu)])
+    }
 }
