@@ -14,8 +14,8 @@
 //   once per corner (three times in all), cheaper than a buffer of per-pixel contributions.
 //
 // The f32 camera-space positions carry an error of ~1e-7 of the camera distance, so the
-// barycentrics carry ~1e-7·(focal length in pixels)/(triangle size in pixels): ~1e-5 for a
-// triangle a few pixels across.
+// barycentrics carry ~1e-7·(focal length in pixels)/(triangle size in pixels) (see `ip_bary`),
+// divided by the cosine between the pixel's ray and the triangle's plane.
 //
 // Composition: common.wgsl + this file (see gpu_ops.rs).
 
@@ -60,13 +60,22 @@ fn ip_finite(x: f32) -> bool {
     return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
 }
 
-fn ip_point(cam: Cam, i: u32) -> vec3<f32> {
-    let x = vec3<f32>(ip_pos[3u * i], ip_pos[3u * i + 1u], ip_pos[3u * i + 2u]);
-    return vec3<f32>(dot(cam.r0.xyz, x) + cam.r0.w, dot(cam.r1.xyz, x) + cam.r1.w, dot(cam.r2.xyz, x) + cam.r2.w);
+fn ip_world(i: u32) -> vec3<f32> {
+    return vec3<f32>(ip_pos[3u * i], ip_pos[3u * i + 1u], ip_pos[3u * i + 2u]);
+}
+
+fn ip_rotate(cam: Cam, x: vec3<f32>) -> vec3<f32> {
+    return vec3<f32>(dot(cam.r0.xyz, x), dot(cam.r1.xyz, x), dot(cam.r2.xyz, x));
 }
 
 fn ip_face(t: u32) -> vec3<u32> {
     return vec3<u32>(ip_faces[3u * t], ip_faces[3u * t + 1u], ip_faces[3u * t + 2u]);
+}
+
+// p × r for a camera-space point p (z > 0) and a ray r (z = 1), as p × (r − p/p.z): the same
+// vector, without the cancellation of two nearly parallel factors of the camera's scale.
+fn ip_cross_ray(p: vec3<f32>, r: vec3<f32>) -> vec3<f32> {
+    return cross(p, vec3<f32>(r.x - p.x / p.z, r.y - p.y / p.z, 0.0));
 }
 
 // One pixel's barycentrics recomputed from the camera-space vertices p0, p1, p2, with Σe (s) and
@@ -81,31 +90,36 @@ struct PixelBary {
     ok: bool,
 }
 
+// The CPU's e_k = r·(P_{k+1} × P_{k+2}) rewritten with d_k = P_k − P_0 (rotated world differences,
+// which f32 holds to its precision): Σe = r·(d_1 × d_2), e_1 = d_2·(P_0 × r), e_2 = −d_1·(P_0 × r).
+// Evaluated directly, the cross products of camera-scale vectors would lose (distance / triangle
+// size)² of f32's precision; this way only (distance / triangle size).
 fn ip_bary(pix: u32, f: vec3<u32>) -> PixelBary {
     let v = pix / I.hw;
     let q = pix % I.hw;
     let cam = ip_cams[v];
-    let p0 = ip_point(cam, f.x);
-    let p1 = ip_point(cam, f.y);
-    let p2 = ip_point(cam, f.z);
+    let x0 = ip_world(f.x);
+    let p0 = ip_rotate(cam, x0) + vec3<f32>(cam.r0.w, cam.r1.w, cam.r2.w);
+    let d1 = ip_rotate(cam, ip_world(f.y) - x0);
+    let d2 = ip_rotate(cam, ip_world(f.z) - x0);
     let r = vec3<f32>(
         (f32(q % I.width) + 0.5 - cam.k.z) / cam.k.x,
         (f32(q / I.width) + 0.5 - cam.k.w) / cam.k.y,
         1.0,
     );
-    let e = vec3<f32>(dot(r, cross(p1, p2)), dot(r, cross(p2, p0)), dot(r, cross(p0, p1)));
-    let s = e.x + e.y + e.z;
+    let s = dot(r, cross(d1, d2));
+    let m = ip_cross_ray(p0, r);
     var out: PixelBary;
     out.s = s;
     out.r = r;
     out.p0 = p0;
-    out.p1 = p1;
-    out.p2 = p2;
+    out.p1 = p0 + d1;
+    out.p2 = p0 + d2;
     out.ok = s != 0.0;
     if out.ok {
-        let b0 = e.x / s;
-        let b1 = e.y / s;
-        out.b = vec3<f32>(b0, b1, 1.0 - b0 - b1);
+        let b1 = dot(d2, m) / s;
+        let b2 = -dot(d1, m) / s;
+        out.b = vec3<f32>(1.0 - b1 - b2, b1, b2);
     }
     return out;
 }
@@ -183,7 +197,7 @@ fn mesh_interp_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(
         var p = array<vec3<f32>, 3>(pb.p0, pb.p1, pb.p2);
         let k1 = (k + 1u) % 3u;
         let k2 = (k + 2u) % 3u;
-        let gc = ge[k2] * cross(p[k1], pb.r) + ge[k1] * cross(pb.r, p[k2]);
+        let gc = ge[k2] * ip_cross_ray(p[k1], pb.r) - ge[k1] * ip_cross_ray(p[k2], pb.r);
         let cam = ip_cams[v];
         gpos = gpos + cam.r0.xyz * gc.x + cam.r1.xyz * gc.y + cam.r2.xyz * gc.z;
     }

@@ -1,10 +1,12 @@
 //! `rasterize` on wgpu (lavapipe in CI) against the CPU rasterizer, which `tests/raster.rs` pins to
 //! trimesh ray casts: random triangle soups (overlapping, both windings, some triangles behind the
 //! near plane, partial edge tiles) and a closed sphere, under random orbit cameras; plus the naga
-//! validation of the kernel (no GPU needed), bad input, determinism, and the CPU-only ops refusing
-//! wgpu tensors.
+//! validation of the kernels (no GPU needed), bad input, determinism; and `interpolate`, `texture`
+//! and `antialias` on wgpu against the same ops on the CPU (pinned in `tests/raster.rs` to
+//! trimesh, finite differences and a torch transcription), forward and every gradient, with the
+//! tolerances stated above each test.
 //!
-//! Tolerances. Both sides rasterize the same f32 positions; the host sets the triangles up in f64
+//! Tolerances of `rasterize`. Both sides rasterize the same f32 positions; the host sets the triangles up in f64
 //! on both paths, the GPU then evaluates the edge values, barycentrics and depth in f32. So a pixel
 //! is compared only where the CPU's decision is stable under that rounding, judged from an f64
 //! brute force over every triangle: the CPU's triangle has every barycentric > 1e-4, and every
@@ -20,7 +22,7 @@ use glam::DVec3;
 use lgaa_autodiff::Var;
 use lgaa_mesh::raster::{antialias, interpolate, rasterize, texture, Rasterization, NEAR};
 use lgaa_render::Camera;
-use lgaa_tensor::{DType, Device, Tensor};
+use lgaa_tensor::{Device, Tensor};
 use std::sync::Arc;
 
 fn gpu() -> Option<Device> {
@@ -390,38 +392,384 @@ fn bad_input_errors_as_on_the_cpu() {
     );
 }
 
+// ----- interpolate, texture, antialias on wgpu ------------------------------------------------
+
 #[test]
-fn interpolate_texture_antialias_refuse_wgpu_tensors_naming_the_device() {
-    let Some(d) = gpu() else { return };
-    let cams = vec![Camera::orbit(0.2, 0.5, 3.0, 0.8, 16, 16).unwrap()];
-    let pos = Tensor::from_vec(
-        vec![0.0f32, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.5, 0.0],
-        &[3, 3],
-    )
-    .unwrap()
-    .to_device(&d)
-    .unwrap();
-    let faces = [[0u32, 1, 2]];
-    let rast = Arc::new(rasterize(&pos, &faces, &cams).unwrap());
-    let p = Var::param(pos.clone());
-    let on = |shape: &[usize]| {
-        Var::param(
-            Tensor::zeros(shape, DType::F32, &Device::Cpu)
-                .unwrap()
-                .to_device(&d)
-                .unwrap(),
-        )
-    };
-    let errors = [
-        interpolate(&on(&[3, 2]), &p, &faces, &rast, &cams).map(|_| ()),
-        texture(&on(&[3, 4, 4]), &on(&[1, 2, 16, 16])).map(|_| ()),
-        antialias(&on(&[1, 3, 16, 16]), &p, &faces, &rast, &cams).map(|_| ()),
-    ];
-    for (op, e) in ["interpolate", "texture", "antialias"].iter().zip(errors) {
-        let msg = e.expect_err(op).to_string();
-        println!("{msg}");
-        assert!(msg.contains(op) && msg.contains("wgpu"), "{op}: {msg}");
+fn differentiable_op_shaders_validate_with_naga() {
+    let all = lgaa_mesh::raster::gpu::families();
+    assert_eq!(all.len(), 4);
+    for (name, source, entries) in all {
+        let failures = lgaa_tensor::wgpu::validate_wgsl(name, &source, entries);
+        assert!(failures.is_empty(), "{}", failures.join("\n\n"));
     }
+}
+
+/// A `shape` f32 tensor of uniform values in `[lo, hi)`.
+fn rand_tensor(rng: &mut Rng, shape: &[usize], lo: f64, hi: f64) -> Tensor {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.uniform(lo, hi) as f32).collect();
+    Tensor::from_vec(v, shape).unwrap()
+}
+
+/// One evaluation of an op: the output and the gradients of the loss `Σ out·weights` with
+/// respect to every input, all read back as f64.
+struct Eval {
+    out: Vec<f64>,
+    grads: Vec<Vec<f64>>,
+}
+
+/// Runs `op` on `inputs` (as parameters) moved to `dev`, with the loss `Σ out·weights`.
+fn eval(
+    dev: &Device,
+    inputs: &[Tensor],
+    weights: &Tensor,
+    op: &dyn Fn(&[Var]) -> lgaa_tensor::Result<Var>,
+) -> Eval {
+    let vars: Vec<Var> = inputs
+        .iter()
+        .map(|t| Var::param(t.to_device(dev).unwrap()))
+        .collect();
+    let out = op(&vars).unwrap_or_else(|e| panic!("{dev}: forward: {e}"));
+    let w = Var::constant(weights.to_device(dev).unwrap());
+    let g = out.mul(&w).unwrap().sum_all().unwrap().backward().unwrap();
+    Eval {
+        out: out.value().to_vec_f64().unwrap(),
+        grads: vars
+            .iter()
+            .map(|v| g.get(v).expect("gradient").to_vec_f64().unwrap())
+            .collect(),
+    }
+}
+
+/// `max |got − want| / max(max |want|, 1e-30)`, asserted at most `tol`; returns it.
+fn rel_max_err(name: &str, got: &[f64], want: &[f64], tol: f64) -> f64 {
+    assert_eq!(got.len(), want.len(), "{name}: lengths");
+    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-30);
+    let (mut worst, mut at) = (0.0f64, 0);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let e = (g - w).abs();
+        assert!(e.is_finite(), "{name}: element {i}: wgpu {g}, cpu {w}");
+        if e > worst {
+            (worst, at) = (e, i);
+        }
+    }
+    let rel = worst / scale;
+    println!("{name}: max |Δ| / max |cpu| = {rel:.2e} (scale {scale:.3e})");
+    assert!(
+        rel <= tol,
+        "{name}: element {at}: wgpu {}, cpu {} (scale {scale:.3e}): {rel:.2e} > {tol:.0e}",
+        got[at],
+        want[at]
+    );
+    rel
+}
+
+fn bits(v: &[f64]) -> Vec<u64> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+// Tolerances of texture. Both sides sample the same f32 texels at the same f32 uv; the GPU rounds
+// `uv·N − 0.5` to f32, so the tap weight is off by up to ~2·2^-24·N, times a texel difference
+// (≤ 2 here), plus a few ulp of the sums: the forward within 1e-6 + 2.4e-7·N (N the larger texture
+// side) of the largest value. The texel gradients sum up to (here) ~20 weighted output
+// gradients each, the uv gradients 3 channels of N·(texel differences): f32 sums, 1e-5 of their
+// largest value. The texel sums run in the order the adapter schedules the atomics, so only they
+// may differ between two wgpu runs.
+#[test]
+fn texture_on_wgpu_matches_the_cpu_forward_and_backward() {
+    let Some(d) = gpu() else { return };
+    let Device::Wgpu(wd) = &d else { unreachable!() };
+    use lgaa_mesh::raster::gpu::{set_grad_scatter, uses_float_atomics, GradScatter};
+    let mut rng = Rng(21);
+    // uv past [0, 1] on both axes: clamp-to-edge is exercised.
+    for (tex_shape, uv_shape) in [
+        ([3usize, 13, 17], [2usize, 2, 24, 20]),
+        ([1, 1, 5], [1, 2, 7, 9]),
+        ([4, 64, 48], [3, 2, 31, 33]),
+    ] {
+        let tex = rand_tensor(&mut rng, &tex_shape, -1.0, 1.0);
+        let uv = rand_tensor(&mut rng, &uv_shape, -0.2, 1.2);
+        let out_shape = [uv_shape[0], tex_shape[0], uv_shape[2], uv_shape[3]];
+        let w = rand_tensor(&mut rng, &out_shape, -1.0, 1.0);
+        let op = |v: &[Var]| texture(&v[0], &v[1]);
+        let cpu = eval(&Device::Cpu, &[tex.clone(), uv.clone()], &w, &op);
+        let mut modes = vec![GradScatter::CompareSwap];
+        if wd.has_float32_atomics() {
+            modes.push(GradScatter::Auto);
+        }
+        for mode in modes {
+            set_grad_scatter(mode);
+            let name = format!(
+                "texture {tex_shape:?} at {uv_shape:?} ({} scatter)",
+                if uses_float_atomics(wd) {
+                    "f32-atomic"
+                } else {
+                    "CAS"
+                }
+            );
+            let a = eval(&d, &[tex.clone(), uv.clone()], &w, &op);
+            let tol = 1e-6 + 2.4e-7 * tex_shape[1].max(tex_shape[2]) as f64;
+            rel_max_err(&format!("{name}: forward"), &a.out, &cpu.out, tol);
+            rel_max_err(&format!("{name}: d/dtex"), &a.grads[0], &cpu.grads[0], 1e-5);
+            rel_max_err(&format!("{name}: d/duv"), &a.grads[1], &cpu.grads[1], 1e-5);
+            let b = eval(&d, &[tex.clone(), uv.clone()], &w, &op);
+            assert_eq!(
+                bits(&a.out),
+                bits(&b.out),
+                "{name}: forward not deterministic"
+            );
+            assert_eq!(
+                bits(&a.grads[1]),
+                bits(&b.grads[1]),
+                "{name}: uv gradient not deterministic"
+            );
+        }
+        set_grad_scatter(GradScatter::Auto);
+    }
+    println!("float atomics on {d}: {}", wd.has_float32_atomics());
+}
+
+/// A mesh scene for interpolate and antialias: positions, faces, cameras and the CPU's
+/// rasterization of them (both devices use it, so only the op under test differs).
+struct MeshScene {
+    name: String,
+    pos: Tensor,
+    faces: Vec<[u32; 3]>,
+    cams: Vec<Camera>,
+    rast: Arc<Rasterization>,
+}
+
+fn mesh_scenes() -> Vec<MeshScene> {
+    let mut rng = Rng(31);
+    let mut out = vec![];
+    let (pos, faces) = sphere(24, 48);
+    let cams = cameras(&mut rng, 3, (2.2, 3.0), 72, 56);
+    out.push(("sphere 24×48", pos, faces, cams));
+    let (pos, faces) = soup(&mut rng, 80, 0.5);
+    let cams = cameras(&mut rng, 2, (3.0, 4.0), 50, 41);
+    out.push(("soup of 80", pos, faces, cams));
+    out.into_iter()
+        .map(|(name, pos, faces, cams)| {
+            let pos = Tensor::from_vec(pos.clone(), &[pos.len() / 3, 3]).unwrap();
+            let rast = Arc::new(rasterize(&pos, &faces, &cams).unwrap());
+            MeshScene {
+                name: name.to_string(),
+                pos,
+                faces,
+                cams,
+                rast,
+            }
+        })
+        .collect()
+}
+
+/// Per pixel of every view, |cos| of the angle between the pixel's ray and its triangle's normal
+/// (1 on the background), in f64.
+fn ray_cosines(sc: &MeshScene) -> Vec<f64> {
+    let r = &sc.rast;
+    let pts = points(&sc.pos.to_vec::<f32>().unwrap());
+    (0..r.len())
+        .map(|p| {
+            let t = r.tri_id[p];
+            if t < 0 {
+                return 1.0;
+            }
+            let (v, q) = (p / (r.width * r.height), p % (r.width * r.height));
+            let cam = &sc.cams[v];
+            let pc = sc.faces[t as usize].map(|k| cam.to_camera(pts[k as usize]));
+            let n = (pc[1] - pc[0]).cross(pc[2] - pc[0]).normalize();
+            let ray = DVec3::new(
+                ((q % r.width) as f64 + 0.5 - cam.cx) / cam.fx,
+                ((q / r.width) as f64 + 0.5 - cam.cy) / cam.fy,
+                1.0,
+            );
+            n.dot(ray.normalize()).abs()
+        })
+        .collect()
+}
+
+// Tolerances of interpolate. The GPU recomputes each pixel's barycentrics from the f32 positions in
+// f32 (relative to the triangle's first vertex, see mesh_interp.wgsl): camera-space points carry
+// ~1e-7 of the camera distance, so the barycentrics ~1e-7 × (focal length / triangle size, both in
+// pixels) / cos(ray, normal). Attributes are of scale 1: where the ray meets the triangle at a
+// cosine ≥ 0.05 the forward agrees within 5e-5 (25 × 20 × 1e-7 for the sphere's 3-pixel triangles
+// at cosine 0.05); everywhere, sliver triangles seen edge-on
+// included (measured: 3e-4 at cosine 4e-3 on a 0.02 px² triangle), within 1e-3. The attribute
+// gradients sum b·(output gradient) over pixels: 1e-4 of the largest. The position gradients carry
+// 1/Σe, largest (and least accurate) on those edge-on slivers: 1e-3 of the largest.
+#[test]
+fn interpolate_on_wgpu_matches_the_cpu_forward_and_backward() {
+    let Some(d) = gpu() else { return };
+    let mut rng = Rng(41);
+    for sc in mesh_scenes() {
+        let n = sc.pos.shape()[0];
+        let attr = rand_tensor(&mut rng, &[n, 4], -1.0, 1.0);
+        let r = &sc.rast;
+        let w = rand_tensor(&mut rng, &[r.views, 4, r.height, r.width], -1.0, 1.0);
+        let op = |v: &[Var]| interpolate(&v[0], &v[1], &sc.faces, &sc.rast, &sc.cams);
+        let inputs = [attr, sc.pos.clone()];
+        let cpu = eval(&Device::Cpu, &inputs, &w, &op);
+        let a = eval(&d, &inputs, &w, &op);
+        let name = &sc.name;
+        assert!(cpu.out.iter().filter(|v| **v != 0.0).count() > 1000);
+        rel_max_err(
+            &format!("interpolate {name}: forward"),
+            &a.out,
+            &cpu.out,
+            1e-3,
+        );
+        // Where the pixel's ray meets its triangle at more than ~3° from the plane, the tight
+        // bound holds.
+        let cos = ray_cosines(&sc);
+        let hw = r.width * r.height;
+        let (mut worst, mut kept) = (0.0f64, 0);
+        for (i, (g, c)) in a.out.iter().zip(&cpu.out).enumerate() {
+            if cos[(i / (4 * hw)) * hw + i % hw] >= 0.05 {
+                worst = worst.max((g - c).abs());
+                kept += 1;
+            }
+        }
+        println!(
+            "interpolate {name}: forward, ray–plane cosine ≥ 0.05 ({kept} of {} values): max \
+             |Δ| = {worst:.2e}",
+            a.out.len()
+        );
+        assert!(worst <= 5e-5, "{name}: {worst:.2e}");
+        rel_max_err(
+            &format!("interpolate {name}: d/dattr"),
+            &a.grads[0],
+            &cpu.grads[0],
+            1e-4,
+        );
+        rel_max_err(
+            &format!("interpolate {name}: d/dpositions"),
+            &a.grads[1],
+            &cpu.grads[1],
+            1e-3,
+        );
+        // Gathered per vertex in a fixed order: bit-identical from run to run.
+        let b = eval(&d, &inputs, &w, &op);
+        assert_eq!(bits(&a.out), bits(&b.out), "{name}: forward");
+        assert_eq!(bits(&a.grads[0]), bits(&b.grads[0]), "{name}: d/dattr");
+        assert_eq!(bits(&a.grads[1]), bits(&b.grads[1]), "{name}: d/dpositions");
+    }
+}
+
+// Tolerances of antialias. The blending pairs, their weights and the weights' derivatives with
+// respect to the positions come from the same f64 host analysis on both devices; the GPU applies
+// them in f32 in the CPU's order. Output and colour gradients: a few f32 roundings of values of
+// scale 1 (1e-6 of the largest). Position gradients: f32 products and sums of those f64
+// derivatives (1e-5 of the largest).
+#[test]
+fn antialias_on_wgpu_matches_the_cpu_forward_and_backward() {
+    let Some(d) = gpu() else { return };
+    let mut rng = Rng(51);
+    for sc in mesh_scenes() {
+        let r = &sc.rast;
+        let shape = [r.views, 3, r.height, r.width];
+        let color = rand_tensor(&mut rng, &shape, 0.0, 1.0);
+        let w = rand_tensor(&mut rng, &shape, -1.0, 1.0);
+        let op = |v: &[Var]| antialias(&v[0], &v[1], &sc.faces, &sc.rast, &sc.cams);
+        let inputs = [color.clone(), sc.pos.clone()];
+        let cpu = eval(&Device::Cpu, &inputs, &w, &op);
+        let a = eval(&d, &inputs, &w, &op);
+        let name = &sc.name;
+        let input = color.to_vec_f64().unwrap();
+        let changed = cpu.out.iter().zip(&input).filter(|(a, b)| a != b).count();
+        assert!(changed > 50, "{name}: only {changed} values antialiased");
+        assert!(cpu.grads[1].iter().filter(|v| **v != 0.0).count() > 30);
+        rel_max_err(
+            &format!("antialias {name}: forward"),
+            &a.out,
+            &cpu.out,
+            1e-6,
+        );
+        rel_max_err(
+            &format!("antialias {name}: d/dcolor"),
+            &a.grads[0],
+            &cpu.grads[0],
+            1e-6,
+        );
+        rel_max_err(
+            &format!("antialias {name}: d/dpositions"),
+            &a.grads[1],
+            &cpu.grads[1],
+            1e-5,
+        );
+        let b = eval(&d, &inputs, &w, &op);
+        assert_eq!(bits(&a.out), bits(&b.out), "{name}: forward");
+        assert_eq!(bits(&a.grads[0]), bits(&b.grads[0]), "{name}: d/dcolor");
+        assert_eq!(bits(&a.grads[1]), bits(&b.grads[1]), "{name}: d/dpositions");
+    }
+}
+
+#[test]
+fn differentiable_ops_on_wgpu_report_bad_input() {
+    let Some(d) = gpu() else { return };
+    let on = |t: Tensor| Var::param(t.to_device(&d).unwrap());
+    let mut rng = Rng(61);
+    // Shapes: checked on the host, the CPU's errors.
+    let tex = rand_tensor(&mut rng, &[3, 4, 4], 0.0, 1.0);
+    let bad_uv = rand_tensor(&mut rng, &[1, 3, 8, 8], 0.0, 1.0);
+    let cpu_err = texture(&Var::param(tex.clone()), &Var::param(bad_uv.clone()))
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    let gpu_err = texture(&on(tex.clone()), &on(bad_uv))
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert_eq!(cpu_err, gpu_err);
+    // Operands on two devices.
+    let uv = rand_tensor(&mut rng, &[1, 2, 8, 8], 0.0, 1.0);
+    let msg = texture(&Var::param(tex.clone()), &on(uv.clone()))
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    println!("{msg}");
+    assert!(msg.contains("texture"), "{msg}");
+    // Non-finite uv: found by the kernel, reported at the next read.
+    let mut v = uv.to_vec::<f32>().unwrap();
+    v[70] = f32::NAN;
+    v[90] = f32::INFINITY;
+    let nan_uv = Tensor::from_vec(v, &[1, 2, 8, 8]).unwrap();
+    let out = texture(&on(tex.clone()), &on(nan_uv)).unwrap();
+    let msg = out.value().to_vec_f64().unwrap_err().to_string();
+    println!("{msg}");
+    assert!(
+        msg.contains("texture") && msg.contains("uv: element 70 is not finite"),
+        "{msg}"
+    );
+    // The device is usable afterwards.
+    let ok = texture(&on(tex.clone()), &on(uv)).unwrap();
+    assert!(ok.value().to_vec_f64().is_ok());
+    // Non-finite positions in interpolate (the rasterization from finite ones).
+    let sc = &mesh_scenes()[0];
+    let mut p = sc.pos.to_vec::<f32>().unwrap();
+    p[3 * 17 + 1] = f32::NAN;
+    p[3 * 40] = f32::NEG_INFINITY;
+    let bad = Tensor::from_vec(p, sc.pos.shape()).unwrap();
+    let attr = on(rand_tensor(&mut rng, &[sc.pos.shape()[0], 2], 0.0, 1.0));
+    let out = interpolate(&attr, &on(bad), &sc.faces, &sc.rast, &sc.cams).unwrap();
+    let msg = out.value().to_vec_f64().unwrap_err().to_string();
+    println!("{msg}");
+    assert!(
+        msg.contains("interpolate") && msg.contains("positions: vertex 17 is not finite"),
+        "{msg}"
+    );
+    // A rasterization of another size: the CPU's error.
+    let attr_cpu = Var::param(rand_tensor(&mut rng, &[sc.pos.shape()[0], 2], 0.0, 1.0));
+    let other = vec![Camera::orbit(0.2, 0.5, 3.0, 0.8, 16, 16).unwrap()];
+    let e = |a: &Var, p: &Var| {
+        interpolate(a, p, &sc.faces, &sc.rast, &other)
+            .map(|_| ())
+            .unwrap_err()
+            .to_string()
+    };
+    assert_eq!(
+        e(&attr_cpu, &Var::param(sc.pos.clone())),
+        e(&on(attr_cpu.value().clone()), &on(sc.pos.clone()))
+    );
 }
 
 /// Timing only (`--ignored --nocapture`): a ~50k-face sphere into 8 views of 256², CPU vs wgpu.

@@ -397,7 +397,12 @@ impl InterpCall<'_> {
     }
 
     /// The forward: `attr [N, C]` at the barycentrics into `[V, C, H, W]`.
-    pub(crate) fn forward(&self, d: &WgpuDevice, attr: &Tensor, positions: &Tensor) -> Result<Tensor> {
+    pub(crate) fn forward(
+        &self,
+        d: &WgpuDevice,
+        attr: &Tensor,
+        positions: &Tensor,
+    ) -> Result<Tensor> {
         let op = self.op;
         let (nv, c) = (attr.shape()[0], attr.shape()[1]);
         let p = self.params(d, nv, c)?;
@@ -483,10 +488,17 @@ impl InterpCall<'_> {
             &[Binding(11, &grads)],
             nv,
         )?;
-        let mut parts =
-            d.tensors_in_buffer(grads, DType::F32, &[(0, vec![nv, c]), (nv * c, vec![nv, 3])])?;
-        let gp = parts.pop().ok_or_else(|| Error::arg(op, "internal: parts"))?;
-        let ga = parts.pop().ok_or_else(|| Error::arg(op, "internal: parts"))?;
+        let mut parts = d.tensors_in_buffer(
+            grads,
+            DType::F32,
+            &[(0, vec![nv, c]), (nv * c, vec![nv, 3])],
+        )?;
+        let gp = parts
+            .pop()
+            .ok_or_else(|| Error::arg(op, "internal: parts"))?;
+        let ga = parts
+            .pop()
+            .ok_or_else(|| Error::arg(op, "internal: parts"))?;
         Ok([ga.to_dtype(attr.dtype())?, gp.to_dtype(positions.dtype())?])
     }
 }
@@ -558,12 +570,7 @@ impl AaCall<'_> {
                 }
                 items.push(AaItem {
                     idx: [it.view as u32, it.q0 as u32, it.q1 as u32, target as u32],
-                    w0: [
-                        it.alpha as f32,
-                        j[0].x as f32,
-                        j[0].y as f32,
-                        j[0].z as f32,
-                    ],
+                    w0: [it.alpha as f32, j[0].x as f32, j[0].y as f32, j[0].z as f32],
                     w1: [j[1].x as f32, j[1].y as f32, j[1].z as f32, 0.0],
                 });
             }
