@@ -703,6 +703,67 @@ fn antialias_on_wgpu_matches_the_cpu_forward_and_backward() {
     }
 }
 
+// The remeshing renderer end to end on wgpu: vertex normals (engine ops), the wgpu rasterizer,
+// interpolate and antialias. The two rasterizers may disagree at pixels within f32 rounding of an
+// edge (see the rasterize tolerances), which changes those pixels and the blending pairs around
+// them; so values are compared where a pixel and its 4 neighbours have the same triangle on both
+// (1e-3: interpolate's bound plus the f32 normals), and the position gradients only where the two
+// rasterizations are identical (else the test says so).
+#[test]
+fn render_normals_alpha_on_wgpu_matches_the_cpu() {
+    let Some(d) = gpu() else { return };
+    let mut rng = Rng(71);
+    let (pos, faces) = sphere(16, 32);
+    let cams = cameras(&mut rng, 2, (2.2, 3.0), 48, 40);
+    let t = Tensor::from_vec(pos.clone(), &[pos.len() / 3, 3]).unwrap();
+    let w = rand_tensor(&mut rng, &[2, 4, 40, 48], -1.0, 1.0);
+    let op = |v: &[Var]| lgaa_mesh::raster::render_normals_alpha(&v[0], &faces, &cams);
+    let cpu = eval(&Device::Cpu, std::slice::from_ref(&t), &w, &op);
+    let a = eval(&d, std::slice::from_ref(&t), &w, &op);
+    let (rc, rg) = both(&d, &pos, &faces, &cams);
+    let (wd, ht, hw) = (48, 40, 48 * 40);
+    let stable = |p: usize| {
+        let (v, q) = (p / hw, p % hw);
+        let (x, y) = ((q % wd) as i64, (q / wd) as i64);
+        [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)]
+            .iter()
+            .all(|&(dx, dy)| {
+                let (xx, yy) = (x + dx, y + dy);
+                if xx < 0 || yy < 0 || xx >= wd as i64 || yy >= ht as i64 {
+                    return true;
+                }
+                let k = v * hw + (yy as usize) * wd + xx as usize;
+                rc.tri_id[k] == rg.tri_id[k]
+            })
+    };
+    let (mut worst, mut kept) = (0.0f64, 0);
+    for (i, (g, c)) in a.out.iter().zip(&cpu.out).enumerate() {
+        let p = (i / (4 * hw)) * hw + i % hw;
+        if stable(p) {
+            worst = worst.max((g - c).abs());
+            kept += 1;
+        }
+    }
+    println!(
+        "render_normals_alpha: {kept} of {} values compared, max |Δ| {worst:.2e}",
+        a.out.len()
+    );
+    assert!(kept * 100 >= a.out.len() * 98, "too few stable pixels");
+    assert!(worst <= 1e-3, "{worst:.2e}");
+    if rc.tri_id == rg.tri_id {
+        rel_max_err(
+            "render_normals_alpha: d/dpositions",
+            &a.grads[0],
+            &cpu.grads[0],
+            1e-3,
+        );
+    } else {
+        println!(
+            "render_normals_alpha: the rasterizations differ; position gradients not compared"
+        );
+    }
+}
+
 #[test]
 fn differentiable_ops_on_wgpu_report_bad_input() {
     let Some(d) = gpu() else { return };

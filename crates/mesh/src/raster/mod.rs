@@ -32,9 +32,15 @@
 //!   interpolate `(n + 1)/2` of the vertex normals (not renormalised per pixel), alpha 1 on covered
 //!   pixels, 0 on the background, then antialias — the remeshing reference's normals renderer.
 //!
-//! [`rasterize`] runs on wgpu for positions on a wgpu device (f32 per pixel, see the `gpu` module);
-//! [`interpolate`], [`texture`] and [`antialias`] are CPU-only: on wgpu tensors they fail with
-//! [`Error::NotOnDevice`] naming the op and the device.
+//! Devices: every op also runs on wgpu for inputs on a wgpu device, in f32 — [`rasterize`] (see
+//! the `gpu` module), and [`interpolate`], [`texture`] and [`antialias`] forward and backward on the
+//! device through their custom ops' wgpu kernels (`shaders/mesh_{interp,texture,antialias}.wgsl`;
+//! the [`Rasterization`], faces and cameras are uploaded once per call). Their gradients are
+//! gathered in a fixed order and bit-identical from run to run, except `texture`'s texel gradients,
+//! scattered with float atomics (or a compare-and-swap loop) whose order is the adapter's. Non-finite
+//! uv or positions found by a kernel are reported at the next synchronisation. The tolerances
+//! against the CPU are measured in `tests/raster_wgpu.rs`. [`vertex_normals`] and
+//! [`render_normals_alpha`] keep their tensors on the positions' device.
 
 mod antialias;
 #[cfg(feature = "wgpu")]
@@ -53,7 +59,7 @@ pub use texture::texture;
 use glam::DVec3;
 use lgaa_autodiff::Var;
 use lgaa_render::Camera;
-use lgaa_tensor::{DType, Device, Error, Result, Tensor};
+use lgaa_tensor::{DType, Error, Result, Tensor};
 use std::sync::Arc;
 
 /// Triangles with a vertex nearer than this camera depth are not drawn (the 2DGS renderer's near
@@ -249,9 +255,11 @@ pub fn vertex_normals(positions: &Var, faces: &[[u32; 3]]) -> Result<Var> {
     check_faces(OP, faces, n)?;
     check_float(OP, "positions", positions.value())?;
     let dt = positions.value().dtype();
+    // The index tensors live where the positions do (engine ops take operands on one device).
+    let dev = positions.value().device();
     let corner = |k: usize| -> Result<Tensor> {
         let idx: Vec<u32> = faces.iter().map(|f| f[k]).collect();
-        Tensor::from_vec(idx, &[faces.len()])
+        Tensor::from_vec(idx, &[faces.len()])?.to_device(dev)
     };
     let idx = [corner(0)?, corner(1)?, corner(2)?];
     let v: Vec<Var> = idx
@@ -267,10 +275,10 @@ pub fn vertex_normals(positions: &Var, faces: &[[u32; 3]]) -> Result<Var> {
     let cy = az.mul(&bx)?.sub(&ax.mul(&bz)?)?;
     let cz = ax.mul(&by)?.sub(&ay.mul(&bx)?)?;
     let fnorm = Var::cat(&[&cx, &cy, &cz], 1)?; // [F, 3]
-    let mut acc = Var::constant(Tensor::zeros(&[n, 3], dt, &Device::Cpu)?);
-    for i in &idx {
-        let full: Vec<u32> = i.to_vec::<u32>()?.iter().flat_map(|&j| [j; 3]).collect();
-        let full = Tensor::from_vec(full, &[faces.len(), 3])?;
+    let mut acc = Var::constant(Tensor::zeros(&[n, 3], dt, dev)?);
+    for k in 0..3 {
+        let full: Vec<u32> = faces.iter().flat_map(|f| [f[k]; 3]).collect();
+        let full = Tensor::from_vec(full, &[faces.len(), 3])?.to_device(dev)?;
         acc = acc.scatter_add(&full, &fnorm, 0)?;
     }
     // max(‖n‖, 1e-6) as sqrt(max(‖n‖², 1e-12)): the clamp before the root keeps the gradient of an
@@ -302,11 +310,10 @@ pub fn render_normals_alpha(
         .iter()
         .map(|&t| if t >= 0 { 1.0 } else { 0.0 })
         .collect();
-    let alpha = Var::constant(to_tensor(
-        mask,
-        &[rast.views, 1, rast.height, rast.width],
-        dt,
-    )?);
+    let alpha = Var::constant(
+        to_tensor(mask, &[rast.views, 1, rast.height, rast.width], dt)?
+            .to_device(positions.value().device())?,
+    );
     let img = Var::cat(&[&rgb, &alpha], 1)?;
     antialias(&img, positions, faces, &rast, cameras)
 }
