@@ -766,7 +766,10 @@ fn render_normals_alpha_on_wgpu_matches_the_cpu() {
 
 #[test]
 fn differentiable_ops_on_wgpu_report_bad_input() {
-    let Some(d) = gpu() else { return };
+    let Some(_) = gpu() else { return };
+    // A device of its own: the kernels' findings are reported at the next synchronisation of
+    // their device, which on the shared one could be another test's.
+    let d = Device::Wgpu(lgaa_tensor::wgpu::WgpuDevice::new().unwrap());
     let on = |t: Tensor| Var::param(t.to_device(&d).unwrap());
     let mut rng = Rng(61);
     // Shapes: checked on the host, the CPU's errors.

@@ -10,6 +10,10 @@
 //! relative for triangles that are not tiny on screen), and a pixel within rounding of a
 //! triangle's edge, or where two depths are equal to f32 rounding, may pick the other triangle.
 //! Bad input is found on the host, so errors are those of the CPU path.
+//!
+//! The kernels of `interpolate`, `texture` and `antialias` live in the `gpu_ops` module; their
+//! compositions ([`families`], for validation) and `texture`'s gradient-scatter choice are
+//! re-exported here.
 
 use super::rasterize::{Binned, Setup};
 use super::{pixel_ray, Rasterization, TILE};

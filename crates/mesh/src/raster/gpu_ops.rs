@@ -13,7 +13,8 @@
 //!   gather their gradients per vertex (and per pixel) over lists built on the host from the
 //!   rasterization, in the CPU's order: deterministic.
 //! - Non-finite uv (`texture`) or positions (`interpolate`) are found by the kernels and reported
-//!   as the CPU's errors at the next synchronisation (reading them back here would cost one).
+//!   as the CPU's errors at the next synchronisation of the device (reading them back here would
+//!   cost one), the engine's convention for what kernels find.
 
 use super::Rasterization;
 use glam::DVec3;
@@ -379,6 +380,7 @@ impl InterpCall<'_> {
         let r = self.rast;
         let n = r.len();
         fits(d, op, "attr", vertices * channels)?;
+        fits(d, op, "positions", vertices * 3)?;
         fits(d, op, "the output", n * channels)?;
         fits(d, op, "the rasterization", n)?;
         fits(d, op, "faces", 3 * self.faces.len())?;
