@@ -102,7 +102,36 @@ pub struct RemeshSection {
     pub views_per_step: usize,
     /// Seed of the view mini-batches.
     pub seed: u64,
+    /// Where the per-step rendering and its gradient run: "cpu" (f64) or "wgpu" (f32, the
+    /// rasterizer's kernels on the GPU); the optimizer and the remeshing stay on the host.
+    #[serde(default)]
+    pub device: RemeshDevice,
     pub optimizer: RemeshSettings,
+}
+
+/// `remesh.device`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RemeshDevice {
+    #[default]
+    Cpu,
+    Wgpu,
+}
+
+impl RemeshDevice {
+    /// The engine device (the process-wide wgpu device for `Wgpu`).
+    pub fn device(self) -> Result<lgaa_tensor::Device> {
+        match self {
+            RemeshDevice::Cpu => Ok(lgaa_tensor::Device::Cpu),
+            #[cfg(feature = "wgpu")]
+            RemeshDevice::Wgpu => lgaa_tensor::Device::wgpu(),
+            #[cfg(not(feature = "wgpu"))]
+            RemeshDevice::Wgpu => Err(Error::arg(
+                "mesh config",
+                "remesh.device = \"wgpu\": this build has no wgpu (cargo feature `wgpu` of lgaa-mesh)",
+            )),
+        }
+    }
 }
 
 impl Default for RemeshSection {
@@ -112,6 +141,7 @@ impl Default for RemeshSection {
             size: 256,
             views_per_step: 8,
             seed: 0,
+            device: RemeshDevice::Cpu,
             optimizer: RemeshSettings::default(),
         }
     }
@@ -563,6 +593,14 @@ pub fn remesh_to_targets(
             ));
         }
     }
+    let device = rs.device.device()?;
+    // f64 on the CPU; the GPU kernels are f32.
+    let dtype = if device.is_cpu() {
+        lgaa_tensor::DType::F64
+    } else {
+        lgaa_tensor::DType::F32
+    };
+    let on_device = |t: Tensor| t.to_dtype(dtype)?.to_device(&device);
     let (normalised, frame) = normalize(mesh);
     let mut opt = MeshOptimizer::new(&normalised, rs.optimizer.clone())?;
     let per_step = rs.views_per_step.min(cameras.len());
@@ -583,9 +621,12 @@ pub fn remesh_to_targets(
             })
             .collect();
         let n = opt.vertices().len();
-        let pos = Var::param(Tensor::from_vec(world, &[n, 3])?);
+        let pos = Var::param(on_device(Tensor::from_vec(world, &[n, 3])?)?);
         let img = raster::render_normals_alpha(&pos, opt.faces(), &cams)?;
-        let target = Var::constant(Tensor::from_vec(target, &[pick.len(), 4, h, w])?);
+        let target = Var::constant(on_device(Tensor::from_vec(
+            target,
+            &[pick.len(), 4, h, w],
+        )?)?);
         let loss = img.sub(&target)?.abs()?.mean_all()?;
         let l = loss.value().to_vec_f64()?[0];
         if !l.is_finite() {
