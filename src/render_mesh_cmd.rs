@@ -17,11 +17,11 @@
 //! of `lgaa render --env` (`lgaa_pipeline::output::relight`), the environment turned by
 //! `--rotate-env` degrees about world z (`lgaa_shading::EnvLight::rotated_about_z`).
 
-use crate::render_cmd::{cameras_from, parse_background, CameraSource};
+use crate::render_cmd::{write_views, ViewOptions};
 use lgaa_autodiff::Var;
 use lgaa_mesh::raster::{interpolate, rasterize, texture};
 use lgaa_render::{Camera, ViewImages};
-use lgaa_tensor::{DType, Tensor};
+use lgaa_tensor::Tensor;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -32,42 +32,12 @@ pub struct RenderMeshArgs {
     /// textures), e.g. from `lgaa mesh export`
     #[arg(long, value_name = "IN.glb")]
     pub mesh: PathBuf,
-    /// A G-Objaverse view JSON (x, y, z, origin, x_fov, y_fov), or a JSON array of them
-    #[arg(long, value_name = "CAM.json")]
-    pub camera: Option<PathBuf>,
-    /// N views at equal azimuth steps around the origin (z up), looking at it
-    #[arg(long, value_name = "N")]
-    pub orbit: Option<usize>,
     /// Created if missing; per view NNN_{colour,albedo,metallic,roughness,alpha,normal}.png,
     /// NNN_{depth,median_depth,normal}.exr, the camera NNN.json (and NNN_shaded.png with --env)
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Image width and height
-    #[arg(long, value_name = "PX", default_value_t = 256)]
-    pub size: usize,
-    /// Orbit elevation in degrees
-    #[arg(
-        long,
-        value_name = "DEG",
-        default_value_t = 20.0,
-        allow_negative_numbers = true
-    )]
-    pub elevation: f64,
-    /// Orbit camera distance
-    #[arg(long, value_name = "R", default_value_t = 2.0)]
-    pub radius: f64,
-    /// Orbit field of view in degrees (G-Objaverse's 0.6911 rad)
-    #[arg(long, value_name = "DEG", default_value_t = 39.6)]
-    pub fov: f64,
-    /// Colour under the mesh in NNN_colour.png and NNN_shaded.png: white, black or R,G,B
-    #[arg(long, value_name = "white|black|R,G,B", default_value = "white", value_parser = parse_background)]
-    pub background: [f64; 3],
-    /// Relight the PBR buffers under this lat-long HDR environment: NNN_shaded.png
-    #[arg(long, value_name = "FILE.hdr|.exr")]
-    pub env: Option<PathBuf>,
-    /// Face size of the environment's base cube (N/16 a power of two ≥ 4)
-    #[arg(long, value_name = "N", default_value_t = 128)]
-    pub env_res: usize,
+    #[command(flatten)]
+    pub view: ViewOptions,
     /// Turn the environment by this many degrees about world z (counter-clockwise from above)
     #[arg(
         long,
@@ -165,73 +135,15 @@ pub fn render_view(
 }
 
 pub fn main(a: RenderMeshArgs) -> Result<(), String> {
-    let cameras = match (a.camera, a.orbit) {
-        (Some(_), Some(_)) => return Err("give either --camera or --orbit, not both".into()),
-        (None, None) => return Err("one of --camera or --orbit is required".into()),
-        (Some(p), None) => CameraSource::Json(p),
-        (None, Some(0)) => return Err("--orbit needs at least 1 view".into()),
-        (None, Some(n)) => CameraSource::Orbit(n),
-    };
-    if !(1..=8192).contains(&a.size) {
-        return Err(format!("--size {}: expected 1 to 8192 pixels", a.size));
-    }
-    if !(a.fov > 0.0 && a.fov < 180.0) {
-        return Err(format!("--fov {}: expected degrees in (0, 180)", a.fov));
-    }
-    if !(a.radius > 0.0 && a.radius.is_finite()) {
-        return Err(format!(
-            "--radius {}: expected a positive distance",
-            a.radius
-        ));
-    }
-    if !(a.elevation.abs() <= 90.0) {
-        return Err(format!(
-            "--elevation {}: expected degrees in [-90, 90]",
-            a.elevation
-        ));
-    }
     if !a.rotate_env.is_finite() {
         return Err(format!("--rotate-env {}: expected degrees", a.rotate_env));
     }
+    let views = a.view.resolve(a.rotate_env)?;
     let mesh = lgaa_mesh::glb::load_glb(&a.mesh).map_err(s)?;
-    let cams = cameras_from(&cameras, a.size, a.elevation, a.radius, a.fov)?;
-    let env = match &a.env {
-        None => None,
-        Some(p) => {
-            let opts = lgaa_shading::EnvOptions {
-                resolution: a.env_res,
-                dtype: DType::F32,
-                ..Default::default()
-            };
-            opts.levels().map_err(|e| format!("--env-res: {e}"))?;
-            let env = lgaa_shading::EnvLight::load(p, &opts).map_err(s)?;
-            Some(env.rotated_about_z(a.rotate_env.to_radians()))
-        }
-    };
-    std::fs::create_dir_all(&a.out).map_err(|e| format!("creating {}: {e}", a.out.display()))?;
-    let mut progress = (cams.len() >= 4)
-        .then(|| lgaa_progress::Progress::new("render-mesh", cams.len() as u64).with_unit("views"));
-    let mut files = vec![];
-    for (v, cam) in cams.iter().enumerate() {
-        let img = render_view(&mesh, cam, a.background)
-            .map_err(|e| format!("{} (view {v}): {e}", a.mesh.display()))?;
-        files.extend(lgaa_pipeline::output::write_view(&a.out, v, cam, &img).map_err(s)?);
-        if let Some(env) = &env {
-            let p = a.out.join(format!("{v:03}_shaded.png"));
-            let rgb = lgaa_pipeline::output::relight(&img, cam, env, a.background).map_err(s)?;
-            image::RgbImage::from_raw(cam.width as u32, cam.height as u32, rgb)
-                .ok_or("shaded image size")?
-                .save(&p)
-                .map_err(|e| format!("writing {}: {e}", p.display()))?;
-            files.push(p);
-        }
-        if let Some(p) = &mut progress {
-            p.inc(1, "");
-        }
-    }
-    if let Some(p) = &mut progress {
-        p.finish("");
-    }
+    let files = write_views(&a.out, "render-mesh", &views, |v, cam| {
+        render_view(&mesh, cam, views.background)
+            .map_err(|e| format!("{} (view {v}): {e}", a.mesh.display()))
+    })?;
     tracing::info!("wrote {} files to {}", files.len(), a.out.display());
     Ok(())
 }
