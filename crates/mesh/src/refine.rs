@@ -53,6 +53,9 @@ pub struct RefineSettings {
     pub tv_weight: f64,
     /// Weight of the L2 pull of metallic and roughness toward their baked values.
     pub mr_pull: f64,
+    /// Weight of LPIPS-VGG between the rendered and the MV images (masked: pixels outside the
+    /// mask are the MV image's own); 0 turns it off. Needs `lgaa weights lpips`.
+    pub lpips_weight: f64,
     /// Views whose 2DGS mask has a lower IoU with the MV image's foreground are skipped.
     pub min_mask_iou: f64,
     /// A pixel is MV foreground when a channel differs from the background by at least this.
@@ -74,6 +77,7 @@ impl Default for RefineSettings {
             light: RefineLight::Recover,
             tv_weight: 1e-4,
             mr_pull: 0.1,
+            lpips_weight: 0.0,
             min_mask_iou: 0.8,
             foreground_threshold: 0.02,
             alpha_threshold: 0.5,
@@ -89,6 +93,7 @@ impl RefineSettings {
             ("refine.lr", self.lr, false),
             ("refine.tv_weight", self.tv_weight, true),
             ("refine.mr_pull", self.mr_pull, true),
+            ("refine.lpips_weight", self.lpips_weight, true),
         ];
         for (key, v, zero_ok) in fields {
             if !(v.is_finite() && (v > 0.0 || (zero_ok && v == 0.0))) {
@@ -414,6 +419,7 @@ pub fn refine(
     let touched_t = f32t(touched.clone(), &[1, n, n])?;
     let init_a = f32t(init_albedo.clone(), &[3, n, n])?;
     let init_m = f32t(init_mr.clone(), &[2, n, n])?;
+    let mask_host = mask.clone();
     let mask_t = Var::constant(f32t(mask, &[nv, 1, h, w])?);
     let target_t = Var::constant(f32t(target, &[nv, 3, h, w])?);
     let uv_var = Var::constant(uv_img);
@@ -438,6 +444,29 @@ pub fn refine(
         Tensor::zeros(theta_e.shape(), DType::F32, &Device::Cpu)?,
     );
     let lut = lgaa_shading::BrdfLut::global();
+    let lpips = if settings.lpips_weight > 0.0 {
+        let path =
+            lgaa_weights::default_weights_dir().join(lgaa_weights::lpips::Trunk::Vgg16.file_name());
+        let net = lgaa_losses::lpips::Lpips::load(&path, lgaa_weights::lpips::Trunk::Vgg16)
+            .map_err(|e| Error::arg(OP, format!("refine.lpips_weight > 0: {e}")))?;
+        if w.min(h) < net.min_size() {
+            return Err(Error::arg(
+                OP,
+                format!(
+                    "refine.lpips_weight > 0: the MV images are {w}×{h}, LPIPS-VGG needs at least \
+                     {0}×{0}",
+                    net.min_size()
+                ),
+            ));
+        }
+        Some(net)
+    } else {
+        None
+    };
+    let unmask = Var::constant(f32t(
+        mask_host.iter().map(|m| 1.0 - m).collect(),
+        &[nv, 1, h, w],
+    )?);
     let mut theta_a =
         Tensor::from_vec(init_albedo.iter().map(|&v| logit(v)).collect(), &[3, n, n])?;
     let mut theta_m = Tensor::from_vec(init_mr.iter().map(|&v| logit(v)).collect(), &[2, n, n])?;
@@ -476,6 +505,17 @@ pub fn refine(
         };
         let diff = rgb.sub(&target_t)?.broadcast_mul(&mask_t)?;
         let mut loss = diff.mul(&diff)?.sum_all()?.scale(1.0 / count)?;
+        if let Some(net) = &lpips {
+            // Outside the mask the rendered image is the MV image itself, so no gradient leaves
+            // the mask.
+            let composed = rgb
+                .broadcast_mul(&mask_t)?
+                .add(&target_t.broadcast_mul(&unmask)?)?;
+            loss = loss.add(
+                &net.loss01(&composed, &target_t)?
+                    .scale(settings.lpips_weight)?,
+            )?;
+        }
         if settings.tv_weight > 0.0 {
             loss = loss.add(&total_variation(&tex)?.scale(settings.tv_weight)?)?;
         }

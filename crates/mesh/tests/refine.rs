@@ -211,6 +211,28 @@ fn a_known_albedo_change_is_recovered_inside_the_masks() {
 
 #[test]
 fn texels_no_masked_view_sees_are_bit_identical_and_bad_views_are_skipped() {
+    check_invariants(&RefineSettings {
+        steps: 30,
+        lr: 0.05,
+        light: RefineLight::Uniform,
+        ..RefineSettings::default()
+    });
+}
+
+#[test]
+fn the_lpips_term_keeps_the_invariants_too() {
+    // LPIPS sees whole images; outside the mask they are the MV image's own pixels, so nothing
+    // reaches a texel no masked pixel samples (needs `lgaa weights lpips`, which CI runs).
+    check_invariants(&RefineSettings {
+        steps: 8,
+        lr: 0.05,
+        light: RefineLight::None,
+        lpips_weight: 0.1,
+        ..RefineSettings::default()
+    });
+}
+
+fn check_invariants(settings: &RefineSettings) {
     let s = scene();
     let (target_albedo, mr) = textures(&s, true);
     let (start, _) = textures(&s, false);
@@ -219,13 +241,7 @@ fn texels_no_masked_view_sees_are_bit_identical_and_bad_views_are_skipped() {
     let mut t = targets(&s, &target_albedo, mask);
     // View 3's image shows nothing: its mask cannot match, so it must be skipped.
     t[3].image.fill(1.0);
-    let settings = RefineSettings {
-        steps: 30,
-        lr: 0.05,
-        light: RefineLight::Uniform,
-        ..RefineSettings::default()
-    };
-    let out = refine::refine(&s.split, &s.normals, &start, &mr, &t, &settings, |_, _| {}).unwrap();
+    let out = refine::refine(&s.split, &s.normals, &start, &mr, &t, settings, |_, _| {}).unwrap();
     let r = &out.report;
     assert_eq!(r.skipped_views.len(), 1, "{:?}", r.skipped_views);
     assert_eq!(r.skipped_views[0].0, 3);
