@@ -8,7 +8,8 @@
 //! `lgaa-shading` under a uniform white environment, or no shading at all: the albedo itself is
 //! compared), and takes an Adam step on
 //!
-//! `masked MSE(sRGB image, MV image) + tv·TV(textures) + pull·mean((mr − mr₀)²)`,
+//! `masked MSE(sRGB image, MV image) + lpips·LPIPS(masked image, MV image) + tv·TV(textures)
+//!  + pull·mean((mr − mr₀)²)`,
 //!
 //! where the mask is (2DGS alpha > 0.5) ∩ (mesh covers the pixel). Texels that no masked pixel
 //! samples (the four bilinear taps of every masked pixel's uv) are held at their initial values by
