@@ -49,8 +49,8 @@ enum Command {
     Inspect(inspect_cmd::InspectArgs),
     /// PSNR, SSIM (3DGS, kornia), LPIPS (VGG, AlexNet) of two images as JSON
     Metrics(metrics_cmd::MetricsArgs),
-    /// A watertight mesh from a splat asset (TSDF fusion, convex hull, continuous remeshing), or one
-    /// of those stages on files
+    /// A watertight, textured mesh (.glb) from a splat asset (TSDF fusion, convex hull, continuous
+    /// remeshing, Smart UV, baking, refinement against MV images), or one stage on files
     Mesh(mesh_cmd::MeshArgs),
     /// Recover per-instance lighting for the shading stage
     PrepShading(prep_shading_cmd::PrepShadingArgs),

@@ -1,6 +1,6 @@
-//! `lgaa mesh`: a splat asset to a watertight mesh (`lgaa_mesh::pipeline`), and each stage on its
-//! own on files (`tsdf`, `mc`, `hull`, `remesh`; `export` writes a textured GLB), so every stage can be run and checked against
-//! its reference on inputs written by other tools.
+//! `lgaa mesh`: a splat asset to a watertight, UV-mapped, textured mesh (`lgaa_mesh::pipeline`),
+//! and stages on their own on files (`tsdf`, `mc`, `hull`, `remesh`, `uv`, `export`), so each can
+//! be run and checked against its reference on inputs written by other tools.
 //!
 //! View folders are what `lgaa render` writes: per view `NNN`, the camera `NNN.json` (G-Objaverse
 //! format), `NNN_median_depth.exr` and `NNN_depth.exr` (median and expected planar camera depth in
@@ -25,7 +25,8 @@ pub struct MeshArgs {
     /// The splats (3DGS-layout .ply, e.g. `lgaa generate`'s splats.ply)
     #[arg(long, value_name = "IN.ply")]
     pub splats: Option<PathBuf>,
-    /// Output folder: mesh.ply, mesh.json (and stages/ with --keep-stages)
+    /// Output folder: mesh.ply, mesh.glb, albedo.png, mr.png, valid_mask.png, mesh.json,
+    /// index.html when three.js is installed (and stages/ with --keep-stages)
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// TOML settings (default: the paper's, as configs/mesh.toml; configs/mesh-tiny.toml is the
