@@ -77,7 +77,9 @@ mod tests {
     /// files): the 2DGS rasterizer's `gs2d*.wgsl` (lgaa-render, `tests/gpu_shaders.rs`), the
     /// deferred-shading lookups' `shading.wgsl` (lgaa-losses, `tests/shading_wgpu.rs`) and the
     /// triangle rasterizer's `mesh_raster.wgsl` (lgaa-mesh, `tests/raster_wgpu.rs`).
-    const OTHER_CRATES: &[&str] = &["gs2d", "shading", "mesh_raster"];
+    // The families of the renderer, the shading and the mesh crates (`mesh_raster`, `mesh_interp`,
+    // `mesh_texture`, `mesh_antialias`).
+    const OTHER_CRATES: &[&str] = &["gs2d", "shading", "mesh_"];
 
     fn validate(name: &str, source: &str) -> Result<naga::Module, String> {
         let module = naga::front::wgsl::parse_str(source)
