@@ -53,6 +53,25 @@ impl Topology {
     }
 }
 
+/// Every face's indices below `n` and three distinct ones; `stage` names the caller in the error.
+pub(crate) fn check_faces(stage: &'static str, faces: &[[u32; 3]], n: usize) -> Result<()> {
+    for (f, face) in faces.iter().enumerate() {
+        if let Some(&i) = face.iter().find(|&&i| i as usize >= n) {
+            return Err(Error::arg(
+                stage,
+                format!("face {f} uses vertex {i}, but the mesh has {n} vertices"),
+            ));
+        }
+        if face[0] == face[1] || face[1] == face[2] || face[0] == face[2] {
+            return Err(Error::arg(
+                stage,
+                format!("face {f} repeats a vertex: {face:?}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl TriMesh {
     pub fn new(vertices: Vec<DVec3>, faces: Vec<[u32; 3]>) -> TriMesh {
         TriMesh {
@@ -72,20 +91,7 @@ impl TriMesh {
                 format!("vertex {i} is not finite: {:?}", self.vertices[i]),
             ));
         }
-        for (f, face) in self.faces.iter().enumerate() {
-            if let Some(&i) = face.iter().find(|&&i| i as usize >= n) {
-                return Err(Error::arg(
-                    stage,
-                    format!("face {f} uses vertex {i}, but the mesh has {n} vertices"),
-                ));
-            }
-            if face[0] == face[1] || face[1] == face[2] || face[0] == face[2] {
-                return Err(Error::arg(
-                    stage,
-                    format!("face {f} repeats a vertex: {face:?}"),
-                ));
-            }
-        }
+        check_faces(stage, &self.faces, n)?;
         if let Some(c) = &self.colors {
             if c.len() != n {
                 return Err(Error::arg(

@@ -345,29 +345,14 @@ pub fn refine(
     let positions = Tensor::from_vec(flat(&mesh.positions), &[nvert, 3])?;
     let rast = Arc::new(rasterize(&positions, &mesh.faces, &cams)?);
     let pos_var = Var::constant(positions);
+    let per_pixel = |attr: Vec<f64>, c: usize| -> Result<Tensor> {
+        let a = Var::constant(Tensor::from_vec(attr, &[nvert, c])?);
+        let img = lgaa_autodiff::no_grad(|| interpolate(&a, &pos_var, &mesh.faces, &rast, &cams))?;
+        Ok(img.value().clone())
+    };
     let uv_attr: Vec<f64> = mesh.uvs.iter().flat_map(|u| [u.x, u.y]).collect();
-    let uv_img = lgaa_autodiff::no_grad(|| {
-        interpolate(
-            &Var::constant(Tensor::from_vec(uv_attr, &[nvert, 2])?),
-            &pos_var,
-            &mesh.faces,
-            &rast,
-            &cams,
-        )
-    })?
-    .value()
-    .to_dtype(DType::F32)?;
-    let nrm_img = lgaa_autodiff::no_grad(|| {
-        interpolate(
-            &Var::constant(Tensor::from_vec(flat(normals), &[nvert, 3])?),
-            &pos_var,
-            &mesh.faces,
-            &rast,
-            &cams,
-        )
-    })?
-    .value()
-    .to_vec::<f64>()?;
+    let uv_img = per_pixel(uv_attr, 2)?.to_dtype(DType::F32)?;
+    let nrm_img = per_pixel(flat(normals), 3)?.to_vec::<f64>()?;
 
     // Masks, the touched texels, view directions, background-safe normals, targets.
     let uvs = uv_img.to_vec::<f32>()?;

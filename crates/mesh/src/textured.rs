@@ -83,20 +83,7 @@ impl TexturedMesh {
                 format!("uv {i} is outside [0, 1]²: {:?}", self.uvs[i]),
             ));
         }
-        for (f, face) in self.faces.iter().enumerate() {
-            if let Some(&i) = face.iter().find(|&&i| i as usize >= n) {
-                return Err(Error::arg(
-                    stage,
-                    format!("face {f} uses vertex {i}, but the mesh has {n} vertices"),
-                ));
-            }
-            if face[0] == face[1] || face[1] == face[2] || face[0] == face[2] {
-                return Err(Error::arg(
-                    stage,
-                    format!("face {f} repeats a vertex: {face:?}"),
-                ));
-            }
-        }
+        crate::mesh::check_faces(stage, &self.faces, n)?;
         for (name, img) in [("albedo", &self.albedo), ("mr", &self.mr)] {
             if img.width() == 0 || img.height() == 0 {
                 return Err(Error::arg(stage, format!("the {name} texture is empty")));
