@@ -290,10 +290,14 @@ impl NearSurface {
             .map(|f| f.map(|i| mesh.vertices[i as usize]))
             .collect();
         let (lo, hi) = mesh.bounds().unwrap_or((DVec3::ZERO, DVec3::ZERO));
-        let cell = radius.max(1e-9) * 2.0;
+        // At least twice the radius, and coarse enough for at most ~MAX_CELLS per axis: a cell
+        // holds every face within the radius of it, so any size is correct, only slower.
+        const MAX_CELLS: f64 = 128.0;
+        let extent = (hi - lo).max_element();
+        let cell = (radius.max(1e-9) * 2.0).max(extent / MAX_CELLS);
         let lo = lo - DVec3::splat(cell);
         let span = hi + DVec3::splat(cell) - lo;
-        let dims = [span.x, span.y, span.z].map(|s| ((s / cell).ceil() as usize).clamp(1, 512));
+        let dims = [span.x, span.y, span.z].map(|s| ((s / cell).ceil() as usize).max(1));
         let mut cells = vec![vec![]; dims[0] * dims[1] * dims[2]];
         let idx = |p: DVec3, d: &[usize; 3]| -> [usize; 3] {
             let q = (p - lo) / cell;
@@ -553,6 +557,59 @@ fn dilate(val: &mut [Option<[u8; 5]>], size: usize, passes: usize) {
         }
         if !changed {
             break;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn near_surface_agrees_with_brute_force_at_any_scale() {
+        // A tetrahedron-like cap at unit scale and the same 50× larger (where the grid must coarsen
+        // its cells), queried at random points near and far from it.
+        for scale in [1.0, 50.0] {
+            let m = TriMesh::new(
+                vec![
+                    DVec3::ZERO,
+                    DVec3::X * scale,
+                    DVec3::Y * scale,
+                    DVec3::new(0.3, 0.3, 0.8) * scale,
+                ],
+                vec![[1, 2, 3], [0, 2, 1], [0, 1, 3]],
+            );
+            // The same radius at both scales: at 50× the grid's cells are coarser than 2r.
+            let r = 0.016;
+            let near = NearSurface::new(&m, r);
+            let mut state = 0x9E37_79B9_7F4A_7C15u64;
+            let mut u = || {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 11) as f64 / (1u64 << 53) as f64
+            };
+            // Half in the bounding box, half within 2r of the surface.
+            let mut pts: Vec<DVec3> = (0..2000)
+                .map(|_| DVec3::new(u(), u(), u()) * 1.2 * scale - DVec3::splat(0.1 * scale))
+                .collect();
+            for q in crate::metrics::sample_surface(&m, 2000, 1) {
+                pts.push(q + (DVec3::new(u(), u(), u()) - DVec3::splat(0.5)) * 4.0 * r);
+            }
+            let exact = crate::metrics::point_mesh_distances(&pts, &m);
+            let mut inside = 0;
+            for (p, d) in pts.iter().zip(&exact) {
+                assert_eq!(
+                    near.within(*p, r),
+                    *d <= r,
+                    "scale {scale}: {p} at distance {d}"
+                );
+                inside += usize::from(*d <= r);
+            }
+            assert!(
+                inside > 20,
+                "scale {scale}: only {inside} points near the surface"
+            );
         }
     }
 }
