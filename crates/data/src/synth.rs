@@ -1,9 +1,10 @@
 //! Synthetic G-Objaverse: procedural PBR objects written in exactly the on-disk layout and encodings
 //! of docs/facts.md §5, so the whole pipeline runs (and is tested) without the 6.5 TB download.
 //!
-//! Objects are unions of spheres, boxes, tori and capsules scaled into `[−0.45, 0.45]³`, each part with
-//! a procedural albedo (solid, checker or stripes of two palette colours) and spatially varying
-//! metallic and roughness. They are rendered by analytic ray casting (closed-form for spheres, boxes
+//! Objects are unions of one to three spheres, boxes (cubes), tori and capsules scaled into
+//! `[−0.45, 0.45]³`, each part with a procedural albedo (solid, checker or stripes of two palette
+//! colours), a glossy or matte spatially varying roughness and a metal or non-metal material; each
+//! object's caption names those properties as a prompt would ([`random_object`]). They are rendered by analytic ray casting (closed-form for spheres, boxes
 //! and capsules; bracketing + bisection to f64 round-off on the torus quartic), so the G-buffers are
 //! exact at every sub-sample. Each pixel averages `supersample²` sub-samples, which anti-aliases the
 //! edges as the real renders are.
@@ -568,14 +569,23 @@ const PALETTE: [(&str, [f32; 3]); 10] = [
     ("teal", [0.10, 0.60, 0.60]),
 ];
 
-/// A random object (1–3 parts) and its caption, deterministic in `seed`.
+/// A random object and its caption, deterministic in `seed`: one part (60%), two (30%) or three
+/// (10%), each a primitive with a colour, a pattern, a finish and a metal or non-metal material.
+/// The caption says what a prompt would, part by part: finish, colour (and pattern), material,
+/// shape — "a glossy red metal torus", "a matte blue and white striped plastic box and a glossy
+/// green plastic sphere" — so that a text-conditioned prior trained on these objects can learn the
+/// words ([`caption_words`] lists them).
 pub fn random_object(seed: u64) -> (Scene, String) {
     let mut k = 0u64;
     let mut u = || {
         k += 1;
         rng::uniform(seed, k)
     };
-    let n_parts = 1 + (u() * 3.0) as usize;
+    let n_parts = match u() {
+        x if x < 0.6 => 1,
+        x if x < 0.9 => 2,
+        _ => 3,
+    };
     let mut parts = Vec::new();
     let mut words = Vec::new();
     for _ in 0..n_parts {
@@ -594,14 +604,20 @@ pub fn random_object(seed: u64) -> (Scene, String) {
                 },
                 "sphere",
             ),
-            1 => (
-                Shape::Box {
-                    centre,
-                    half: DVec3::new(0.08 + 0.2 * u(), 0.08 + 0.2 * u(), 0.08 + 0.2 * u()),
-                    rot,
-                },
-                "box",
-            ),
+            1 => {
+                // A cube (equal sides) half the time, else a box of three random sides.
+                let cube = u() < 0.5;
+                let side = 0.08 + 0.2 * u();
+                let half = if cube {
+                    DVec3::splat(side)
+                } else {
+                    DVec3::new(side, 0.08 + 0.2 * u(), 0.08 + 0.2 * u())
+                };
+                (
+                    Shape::Box { centre, half, rot },
+                    if cube { "cube" } else { "box" },
+                )
+            }
             2 => {
                 let major = 0.15 + 0.15 * u();
                 (
@@ -628,31 +644,50 @@ pub fn random_object(seed: u64) -> (Scene, String) {
         };
         let c0 = (u() * PALETTE.len() as f64) as usize % PALETTE.len();
         let c1 = (c0 + 1 + (u() * (PALETTE.len() - 1) as f64) as usize) % PALETTE.len();
-        let pattern =
-            [Pattern::Solid, Pattern::Checker, Pattern::Stripes][(u() * 3.0) as usize % 3];
-        let metal = if u() < 0.4 { [0.0, 1.0] } else { [0.0, 0.0] };
-        let (r0, r1) = (0.1 + 0.4 * u() as f32, 0.5 + 0.5 * u() as f32);
+        // Solid half the time, else checkered or striped.
+        let pattern = match u() {
+            x if x < 0.5 => Pattern::Solid,
+            x if x < 0.75 => Pattern::Checker,
+            _ => Pattern::Stripes,
+        };
+        let metal = u() < 0.4;
+        let glossy = u() < 0.5;
+        let (r0, r1) = if glossy {
+            (0.08 + 0.1 * u() as f32, 0.2 + 0.15 * u() as f32)
+        } else {
+            (0.65 + 0.1 * u() as f32, 0.85 + 0.15 * u() as f32)
+        };
+        let m = if metal { 1.0 } else { 0.0 };
         let material = Material {
             colours: [Vec3::from(PALETTE[c0].1), Vec3::from(PALETTE[c1].1)],
             pattern,
             frequency: 4.0 + 6.0 * u(),
-            metallic: metal,
+            metallic: [m, m],
             roughness: [r0, r1],
         };
-        let pat = match pattern {
-            Pattern::Solid => String::new(),
-            Pattern::Checker => format!(" and {} checkered", PALETTE[c1].0),
-            Pattern::Stripes => format!(" and {} striped", PALETTE[c1].0),
+        let colour = match pattern {
+            Pattern::Solid => PALETTE[c0].0.to_string(),
+            Pattern::Checker => format!("{} and {} checkered", PALETTE[c0].0, PALETTE[c1].0),
+            Pattern::Stripes => format!("{} and {} striped", PALETTE[c0].0, PALETTE[c1].0),
         };
-        let metallic = if metal[1] > 0.0 && pattern != Pattern::Solid {
-            " partly metallic"
-        } else {
-            ""
-        };
-        words.push(format!("a {}{pat}{metallic} {name}", PALETTE[c0].0));
+        let finish = if glossy { "glossy" } else { "matte" };
+        let stuff = if metal { "metal" } else { "plastic" };
+        words.push(format!("a {finish} {colour} {stuff} {name}"));
         parts.push(Part { shape, material });
     }
-    (Scene { parts }.fitted(0.45), words.join(" joined with "))
+    (Scene { parts }.fitted(0.45), words.join(" and "))
+}
+
+/// The words [`random_object`]'s captions are made of, by kind: finishes, colours, patterns,
+/// materials, shapes (and the joining words `a`, `and`).
+pub fn caption_words() -> [(&'static str, Vec<&'static str>); 5] {
+    [
+        ("finish", vec!["glossy", "matte"]),
+        ("colour", PALETTE.iter().map(|p| p.0).collect()),
+        ("pattern", vec!["checkered", "striped"]),
+        ("material", vec!["metal", "plastic"]),
+        ("shape", vec!["sphere", "cube", "box", "torus", "capsule"]),
+    ]
 }
 
 /// The 40 cameras of an object (see the module docs), deterministic in `seed`.

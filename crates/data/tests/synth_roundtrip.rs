@@ -319,3 +319,80 @@ fn torus_and_capsule_hits_lie_on_their_surfaces() {
         assert!(hits > 20, "shape {k}: {hits} hits");
     }
 }
+
+/// Every caption describes its scene part by part — shape, finish (roughness), material
+/// (metallic) and colour words that match the part's own values — and over many objects every
+/// word of the vocabulary is used.
+#[test]
+fn captions_name_each_parts_shape_colour_finish_and_material() {
+    let words = synth::caption_words();
+    let mut used = std::collections::HashSet::new();
+    let mut singles = 0;
+    for s in 0..300 {
+        let (scene, caption) = synth::random_object(s);
+        let parts: Vec<&str> = caption.split(" and a ").collect();
+        assert_eq!(parts.len(), scene.parts.len(), "object {s}: `{caption}`");
+        singles += (parts.len() == 1) as usize;
+        for (text, part) in parts.iter().zip(&scene.parts) {
+            let toks: Vec<&str> = text.trim_start_matches("a ").split(' ').collect();
+            used.extend(toks.iter().map(|t| t.to_string()));
+            let shape = *toks.last().unwrap();
+            let want = match part.shape {
+                Shape::Sphere { .. } => vec!["sphere"],
+                Shape::Box { half, .. } if half.x == half.y && half.y == half.z => vec!["cube"],
+                Shape::Box { .. } => vec!["box"],
+                Shape::Torus { .. } => vec!["torus"],
+                Shape::Capsule { .. } => vec!["capsule"],
+            };
+            assert!(
+                want.contains(&shape),
+                "object {s}: `{text}` for {:?}",
+                part.shape
+            );
+            let m = &part.material;
+            let stuff = toks[toks.len() - 2];
+            assert_eq!(
+                stuff == "metal",
+                m.metallic == [1.0, 1.0],
+                "object {s}: `{text}`"
+            );
+            assert!(stuff == "metal" || (stuff == "plastic" && m.metallic == [0.0, 0.0]));
+            let rough = 0.5 * (m.roughness[0] + m.roughness[1]);
+            match toks[0] {
+                "glossy" => assert!(rough < 0.4, "object {s}: `{text}` roughness {rough}"),
+                "matte" => assert!(rough > 0.6, "object {s}: `{text}` roughness {rough}"),
+                f => panic!("object {s}: finish `{f}`"),
+            }
+            let palette = &words[1].1;
+            let colour = |name: &str| {
+                assert!(palette.contains(&name), "object {s}: colour `{name}`");
+            };
+            colour(toks[1]);
+            match m.pattern {
+                synth::Pattern::Solid => assert_eq!(toks.len(), 4, "`{text}`"),
+                p => {
+                    colour(toks[3]);
+                    let word = if p == synth::Pattern::Checker {
+                        "checkered"
+                    } else {
+                        "striped"
+                    };
+                    assert_eq!(toks[4], word, "`{text}`");
+                    assert_ne!(m.colours[0], m.colours[1]);
+                }
+            }
+        }
+    }
+    assert!(
+        (150..=210).contains(&singles),
+        "{singles} of 300 objects have one part (60% expected)"
+    );
+    for (kind, ws) in &words {
+        for w in ws {
+            assert!(
+                used.contains(*w),
+                "the {kind} word `{w}` never appears in 300 captions"
+            );
+        }
+    }
+}

@@ -11,7 +11,6 @@
 
 use super::cube::{dir_to_face, seamless_texel, AXES};
 use lgaa_autodiff::{apply_custom, CustomOp, Var};
-#[cfg(feature = "wgpu")]
 use lgaa_tensor::{Error, Result, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
