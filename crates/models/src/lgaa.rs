@@ -768,7 +768,7 @@ fn at(vb: &VarBuilder, dotted: &str) -> VarBuilder {
 }
 
 /// `[B, …] → [B·k, …]`: every row repeated `k` times, consecutively.
-fn repeat_rows(t: &Tensor, k: usize) -> Result<Tensor> {
+pub fn repeat_rows(t: &Tensor, k: usize) -> Result<Tensor> {
     let s = t.shape().to_vec();
     let mut one = vec![s[0], 1];
     one.extend_from_slice(&s[1..]);

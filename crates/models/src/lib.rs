@@ -27,6 +27,7 @@ pub mod keys;
 pub mod layers;
 pub mod lgaa;
 pub mod names;
+pub mod objective;
 pub mod params;
 pub mod run_checkpoint;
 pub mod schedule;

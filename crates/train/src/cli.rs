@@ -114,6 +114,13 @@ pub fn run_with(args: &TrainArgs) -> Result<()> {
         source: e,
     })?;
     let source = path.display().to_string();
+    // A `[prior]` section makes it a prior run (docs/priors.md).
+    let is_prior = toml::from_str::<toml::Table>(&text)
+        .map(|t| t.contains_key("prior"))
+        .unwrap_or(false);
+    if is_prior {
+        return run_prior(args, &text, &source, resume);
+    }
     let (cfg, table) = from_toml::<TrainConfig>(&text, &source, sets)?;
     // The config is stored in every checkpoint: one that cannot be written is an error now, not
     // an unreadable checkpoint later.
@@ -138,15 +145,7 @@ pub fn run_with(args: &TrainArgs) -> Result<()> {
     crate::lgaa_task::train_device(&cfg)?;
     // Ctrl-C stops cleanly from here on: during the first-run synthetic set (nothing half-written
     // is left to train on) and after the current step during training.
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let s = stop.clone();
-        // A second Ctrl-C is not caught specially: the first one already asked to stop.
-        let _ = ctrlc::set_handler(move || {
-            tracing::info!("stopping (Ctrl-C)…");
-            s.store(true, Ordering::SeqCst);
-        });
-    }
+    let stop = stop_flag();
     let dataset = crate::lgaa_task::open_dataset_with_stop(&cfg, Some(stop.clone()))?;
     let mut log = |m: String| tracing::info!("{m}");
     let mut task = LgaaTask::new(cfg.clone(), dataset, &mut log)?;
@@ -158,41 +157,58 @@ pub fn run_with(args: &TrainArgs) -> Result<()> {
         steps,
         task.num_trainable()
     ));
-    let decay = match cfg.optim.decay.as_str() {
+    let rc = run_config(&cfg.run, &cfg.optim, steps, config_text, overwrite)?;
+    let summary = train(&mut task, &rc, resume, &stop, &mut log)?;
+    report(&summary, &rc);
+    Ok(())
+}
+
+/// The loop's settings from a run's `[run]` and `[optim]` sections.
+fn run_config(
+    run: &crate::config_lgaa::RunSection,
+    optim: &crate::config_lgaa::OptimSection,
+    steps: u64,
+    config_text: String,
+    overwrite: bool,
+) -> Result<RunConfig> {
+    let decay = match optim.decay.as_str() {
         "cosine" => Decay::Cosine,
         "linear" => Decay::Linear,
         "constant" => Decay::Constant,
         other => return Err(Error::arg("config", format!("optim.decay = `{other}`"))),
     };
-    let rc = RunConfig {
-        out_dir: PathBuf::from(&cfg.run.out_dir),
+    Ok(RunConfig {
+        out_dir: PathBuf::from(&run.out_dir),
         steps,
-        stop_after: (cfg.run.max_steps > 0).then_some(cfg.run.max_steps),
-        grad_accum: cfg.optim.grad_accum,
-        clip_norm: (cfg.optim.clip_norm > 0.0).then_some(cfg.optim.clip_norm),
+        stop_after: (run.max_steps > 0).then_some(run.max_steps),
+        grad_accum: optim.grad_accum,
+        clip_norm: (optim.clip_norm > 0.0).then_some(optim.clip_norm),
         schedule: LrSchedule {
-            base_lr: cfg.optim.lr,
-            min_lr: cfg.optim.min_lr,
-            warmup_steps: cfg.optim.warmup_steps,
+            base_lr: optim.lr,
+            min_lr: optim.min_lr,
+            warmup_steps: optim.warmup_steps,
             total_steps: steps,
             decay,
         },
         adamw: AdamWConfig {
-            beta1: cfg.optim.beta1,
-            beta2: cfg.optim.beta2,
-            eps: cfg.optim.eps,
-            weight_decay: cfg.optim.weight_decay,
+            beta1: optim.beta1,
+            beta2: optim.beta2,
+            eps: optim.eps,
+            weight_decay: optim.weight_decay,
         },
-        seed: cfg.run.seed,
-        checkpoint_every: cfg.run.checkpoint_every,
-        keep_checkpoints: cfg.run.keep_checkpoints,
-        log_every: cfg.run.log_every,
-        validate_every: cfg.run.validate_every,
+        seed: run.seed,
+        checkpoint_every: run.checkpoint_every,
+        keep_checkpoints: run.keep_checkpoints,
+        log_every: run.log_every,
+        validate_every: run.validate_every,
         config_text,
         resume_policy: resume_policy(),
         overwrite,
-    };
-    let summary = train(&mut task, &rc, resume, &stop, &mut log)?;
+    })
+}
+
+/// The closing log line of a run.
+fn report(summary: &crate::Summary, rc: &RunConfig) {
     let (first, last) = (
         summary.losses.first().map(|l| l.1),
         summary.losses.last().map(|l| l.1),
@@ -207,7 +223,77 @@ pub fn run_with(args: &TrainArgs) -> Result<()> {
         rc.out_dir.display(),
         rc.out_dir.display(),
         rc.out_dir.display(),
-        summary.last_checkpoint.map(|p| p.display().to_string()).unwrap_or("-".into())
+        summary.last_checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or("-".into())
     );
+}
+
+/// Ctrl-C stops after the current step from here on (a second one is not caught specially).
+fn stop_flag() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    let _ = ctrlc::set_handler(move || {
+        tracing::info!("stopping (Ctrl-C)…");
+        s.store(true, Ordering::SeqCst);
+    });
+    stop
+}
+
+/// A prior run (`[prior]` in the config; docs/priors.md): trains the configured network of the
+/// prior set and writes `prior.safetensors` and `prior.json` into `run.out_dir` at the end.
+fn run_prior(args: &TrainArgs, text: &str, source: &str, resume: Resume) -> Result<()> {
+    use crate::config_prior::PriorConfig;
+    let (cfg, table) = from_toml::<PriorConfig>(text, source, &args.sets)?;
+    let config_text = toml::to_string(&table).map_err(|e| {
+        Error::file(
+            source,
+            format!("the config cannot be serialised into the checkpoint: {e}"),
+        )
+    })?;
+    crate::config_prior::validate(&cfg, source)?;
+    if args.print_config {
+        let text = toml::to_string(&cfg).map_err(|e| {
+            Error::file(source, format!("the config cannot be written as TOML: {e}"))
+        })?;
+        print!("{text}");
+        return Ok(());
+    }
+    if cfg.run.device != "cpu" {
+        return Err(Error::file(
+            source,
+            format!(
+                "run.device = `{}`: prior training runs on the CPU",
+                cfg.run.device
+            ),
+        ));
+    }
+    let stop = stop_flag();
+    let dataset = crate::lgaa_task::open_data(&cfg.data, cfg.run.seed, 1, Some(stop.clone()))?;
+    let mut log = |m: String| tracing::info!("{m}");
+    let mut task = crate::prior_task::PriorTask::new(cfg.clone(), dataset, &mut log)?;
+    let steps = cfg.run.epochs * task.epoch_len() / cfg.optim.grad_accum.max(1);
+    log(format!(
+        "prior training ({}): {} training objects in batches of {}, {} steps, {} trainable parameters",
+        task.kind.name(),
+        task.num_train_objects(),
+        cfg.data.batch_size,
+        steps,
+        task.num_trainable()
+    ));
+    let rc = run_config(
+        &cfg.run,
+        &cfg.optim,
+        steps,
+        config_text.clone(),
+        args.overwrite,
+    )?;
+    let summary = train(&mut task, &rc, resume, &stop, &mut log)?;
+    report(&summary, &rc);
+    crate::prior_task::export_prior_set(
+        &mut task,
+        &rc.out_dir,
+        &config_text,
+        summary.last_step,
+        &mut log,
+    )?;
     Ok(())
 }

@@ -31,7 +31,9 @@ pub struct RunSection {
     /// `cpu` (the wgpu training step is a later issue).
     pub device: String,
     /// 1: direct G-buffer supervision; 2: fine-tuning with the deferred-shading loss on the
-    /// instances `lgaa prep-shading` selected (paper §3.4).
+    /// instances `lgaa prep-shading` selected (paper §3.4). Absent: 1 (prior-training configs
+    /// have no stages).
+    #[serde(default = "one_u64")]
     pub stage: u64,
 }
 
@@ -72,6 +74,10 @@ pub struct DataSection {
 }
 
 fn one() -> usize {
+    1
+}
+
+fn one_u64() -> u64 {
     1
 }
 

@@ -131,14 +131,25 @@ pub fn open_dataset_with_stop(
     cfg: &TrainConfig,
     stop: Option<Arc<std::sync::atomic::AtomicBool>>,
 ) -> Result<Dataset> {
+    open_data(&cfg.data, cfg.run.seed, cfg.run.stage, stop)
+}
+
+/// [`open_dataset_with_stop`] from the parts of a config it reads: the `[data]` section, the run's
+/// seed and its stage (2 reads the prep-shading keep-list).
+pub fn open_data(
+    data: &crate::config_lgaa::DataSection,
+    seed: u64,
+    stage: u64,
+    stop: Option<Arc<std::sync::atomic::AtomicBool>>,
+) -> Result<Dataset> {
     use lgaa_data::{Background, DatasetConfig, ViewConfig};
     use std::path::PathBuf;
-    let root = PathBuf::from(&cfg.data.root);
+    let root = PathBuf::from(&data.root);
     let has_data = std::fs::read_dir(&root)
         .map(|mut d| d.next().is_some())
         .unwrap_or(false);
     if !has_data {
-        if cfg.data.synth_objects == 0 {
+        if data.synth_objects == 0 {
             return Err(Error::file(
                 root.display(),
                 "no dataset here (set data.synth_objects > 0 to create a synthetic one)",
@@ -146,28 +157,24 @@ pub fn open_dataset_with_stop(
         }
         tracing::info!(
             "writing a synthetic dataset of {} objects at {}² into {}",
-            cfg.data.synth_objects,
-            cfg.data.synth_resolution,
+            data.synth_objects,
+            data.synth_resolution,
             root.display()
         );
-        let mut sc = lgaa_data::synth::SynthConfig::new(
-            cfg.data.synth_objects,
-            cfg.data.synth_resolution,
-            cfg.run.seed,
-        );
+        let mut sc =
+            lgaa_data::synth::SynthConfig::new(data.synth_objects, data.synth_resolution, seed);
         sc.stop = stop;
-        let mut bar = crate::Progress::new("synth", cfg.data.synth_objects as u64);
+        let mut bar = crate::Progress::new("synth", data.synth_objects as u64);
         lgaa_data::synth::write_dataset_with(&root, &sc, &mut |_, _| bar.inc(1, ""))?;
         bar.finish("");
     }
     let mut dc = DatasetConfig::new(&root);
-    dc.index =
-        opt(&cfg.data.index).or_else(|| Some(root.join("index.json")).filter(|p| p.exists()));
-    dc.filter = opt(&cfg.data.filter);
-    if cfg.run.stage == 2 {
+    dc.index = opt(&data.index).or_else(|| Some(root.join("index.json")).filter(|p| p.exists()));
+    dc.filter = opt(&data.filter);
+    if stage == 2 {
         // Stage 2 trains on the instances whose lighting was recovered well enough.
         let selected =
-            opt(&cfg.data.shading_selected).unwrap_or_else(|| root.join("shading_selected.txt"));
+            opt(&data.shading_selected).unwrap_or_else(|| root.join("shading_selected.txt"));
         if dc.filter.is_some() {
             return Err(Error::arg(
                 "config",
@@ -182,12 +189,12 @@ pub fn open_dataset_with_stop(
         }
         dc.filter = Some(selected);
     }
-    dc.captions = opt(&cfg.data.captions);
+    dc.captions = opt(&data.captions);
     dc.view = ViewConfig {
-        resolution: cfg.data.resolution,
-        mr_srgb: cfg.data.mr_srgb,
+        resolution: data.resolution,
+        mr_srgb: data.mr_srgb,
     };
-    dc.background = match cfg.data.background.as_str() {
+    dc.background = match data.background.as_str() {
         "random" => Background::Random,
         "white" => Background::Fixed([1.0; 3]),
         other => {
@@ -197,7 +204,7 @@ pub fn open_dataset_with_stop(
             ))
         }
     };
-    dc.grid_distortion = (cfg.data.grid_distortion > 0.0).then_some(cfg.data.grid_distortion);
-    dc.seed = cfg.run.seed;
+    dc.grid_distortion = (data.grid_distortion > 0.0).then_some(data.grid_distortion);
+    dc.seed = seed;
     Dataset::open(dc)
 }

@@ -30,7 +30,40 @@ pub(super) fn caption_embeddings(
     dataset: &Dataset,
     log: &mut dyn FnMut(String),
 ) -> Result<HashMap<String, Tensor>> {
-    let tcfg = lgaa_clip::text_config(&cfg.model.config, model_cfg.prior.context_dim)?;
+    text_contexts(
+        &TowerIdentity {
+            model_config: &cfg.model.config,
+            prior_file: cfg.model.prior_file(),
+            seed: cfg.run.seed,
+        },
+        model_cfg.prior.context_dim,
+        store,
+        dataset,
+        &[],
+        log,
+    )
+}
+
+/// Which text tower a run holds: its size (`model.config`), and where its weights come from (the
+/// prior file, or random from the run's seed) — what the embedding cache is keyed by.
+pub struct TowerIdentity<'a> {
+    pub model_config: &'a str,
+    pub prior_file: Option<&'a Path>,
+    pub seed: u64,
+}
+
+/// The text context of every caption of `dataset`, of the empty prompt, of IDArb's domain prompts
+/// and of `extra` texts, through the CLIP text tower of `store` (`context_dim` wide), with the
+/// embedding cache next to the dataset index.
+pub fn text_contexts(
+    tower: &TowerIdentity<'_>,
+    context_dim: usize,
+    store: &ParamStore,
+    dataset: &Dataset,
+    extra: &[String],
+    log: &mut dyn FnMut(String),
+) -> Result<HashMap<String, Tensor>> {
+    let tcfg = lgaa_clip::text_config(tower.model_config, context_dim)?;
     let weights = lgaa_weights::default_weights_dir();
     let encoder = lgaa_clip::ClipTextEncoder::build(&store.root().frozen(), &tcfg, &weights)?;
     // The tower's weights as held: f32 keeps the identity of caches written before prior_dtype.
@@ -38,8 +71,8 @@ pub(super) fn caption_embeddings(
         DType::F32 => String::new(),
         d => format!(":{d}"),
     };
-    let identity = match cfg.model.prior_file() {
-        None => format!("random-seed{}-{:?}{held}", cfg.run.seed, tcfg),
+    let identity = match tower.prior_file {
+        None => format!("random-seed{}-{:?}{held}", tower.seed, tcfg),
         // The weights' content, not their path: a file replaced in place gets new embeddings,
         // the same file moved keeps its cache.
         Some(p) => format!("{}:{:?}{held}", lgaa_clip::cache::file_digest(p)?, tcfg),
@@ -59,6 +92,7 @@ pub(super) fn caption_embeddings(
         .filter_map(|id| dataset.caption(id).map(str::to_string))
         .collect();
     texts.push(String::new());
+    texts.extend(extra.iter().cloned());
     texts.extend(IDARB_DOMAIN_PROMPTS.iter().map(|p| p.to_string()));
     texts.sort();
     texts.dedup();

@@ -36,9 +36,9 @@ mod tests;
 mod validation;
 
 use batching::Prefetch;
-pub use batching::{open_dataset, open_dataset_with_stop};
+pub use batching::{open_data, open_dataset, open_dataset_with_stop};
 use captions::caption_embeddings;
-pub use captions::domain_contexts;
+pub use captions::{domain_contexts, text_contexts, TowerIdentity};
 pub use lighting::InstanceLighting;
 pub use model::*;
 pub use validation::{write_grid, Renders};

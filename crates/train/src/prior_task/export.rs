@@ -1,0 +1,149 @@
+//! The end of a prior run: the whole prior set as `prior.safetensors` (ldm names, f32), written
+//! atomically, and `prior.json` beside it (the config, the step, what was rescaled). For the
+//! autoencoder, first the exact rescaling that gives the training views' diffusion latents unit
+//! standard deviation (`prior.unit_latents`).
+
+use super::*;
+
+/// What [`export_prior_set`] did.
+#[derive(Clone, Debug)]
+pub struct ExportReport {
+    pub path: std::path::PathBuf,
+    pub tensors: usize,
+    /// The factor the latents were multiplied by (`prior.unit_latents`), and their standard
+    /// deviation before.
+    pub latent_rescale: Option<(f64, f64)>,
+}
+
+fn io(ctx: String) -> impl FnOnce(std::io::Error) -> Error {
+    move |source| Error::Io {
+        context: ctx,
+        source,
+    }
+}
+
+impl PriorTask {
+    /// The standard deviation of the diffusion latents `0.18215·μ` of every training object's
+    /// input views.
+    pub fn latent_std(&mut self) -> Result<f64> {
+        let (mut sum, mut sq, mut n) = (0.0f64, 0.0f64, 0usize);
+        for i in 0..self.train_ids {
+            let s = self.dataset.sample(0, i)?;
+            let x = s.tensor(Buffer::Input)?.affine(2.0, -1.0)?;
+            let z = no_grad(|| self.nets.encoder.encode_latents(&Var::constant(x)))?.into_value();
+            for v in z.to_vec_f64()? {
+                sum += v;
+                sq += v * v;
+                n += 1;
+            }
+        }
+        let mean = sum / n.max(1) as f64;
+        Ok((sq / n.max(1) as f64 - mean * mean).max(0.0).sqrt())
+    }
+
+    /// Multiplies the encoder's posterior by `s` (mean rows of `quant_conv` scaled, log-variance
+    /// bias shifted by `2·ln s`) and divides the decoder's input by it (`post_quant_conv`'s input
+    /// columns): decoding an encoded image is unchanged, its latents are `s` times larger.
+    pub fn rescale_latents(&mut self, s: f64) -> Result<()> {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(Error::arg(
+                "rescale_latents",
+                format!("factor {s}: expected a positive number"),
+            ));
+        }
+        let z = self.sizes.vae.z_channels;
+        let name = |n: &str| format!("{VAE_PREFIX}.{n}");
+        let get = |n: &str| -> Result<(Vec<f64>, Vec<usize>)> {
+            let t = self.store.get(&name(n))?.value().clone();
+            Ok((t.to_vec_f64()?, t.shape().to_vec()))
+        };
+        let put = |n: &str, v: Vec<f64>, shape: &[usize]| -> Result<()> {
+            let t = Tensor::from_vec(v.into_iter().map(|x| x as f32).collect::<Vec<f32>>(), shape)?;
+            self.store.set_value(&name(n), t)
+        };
+        // quant_conv: [2z, 2z, 1, 1] (out, in); bias [2z].
+        let (mut w, ws) = get("quant_conv.weight")?;
+        let cin = ws[1];
+        for o in 0..z {
+            for i in 0..cin {
+                w[o * cin + i] *= s;
+            }
+        }
+        put("quant_conv.weight", w, &ws)?;
+        let (mut b, bs) = get("quant_conv.bias")?;
+        for (o, x) in b.iter_mut().enumerate() {
+            if o < z {
+                *x *= s;
+            } else {
+                *x += 2.0 * s.ln();
+            }
+        }
+        put("quant_conv.bias", b, &bs)?;
+        // post_quant_conv: [z, z, 1, 1]; its input is the latent.
+        let (mut w, ws) = get("post_quant_conv.weight")?;
+        for o in 0..ws[0] {
+            for i in 0..ws[1] {
+                w[o * ws[1] + i] /= s;
+            }
+        }
+        put("post_quant_conv.weight", w, &ws)?;
+        self.nets = build_prior_set(&self.store, &self.sizes, self.kind, &self.cfg.model.config)?;
+        self.latents.clear();
+        Ok(())
+    }
+}
+
+/// Writes the prior set of `task` into `out_dir` (see the module docs); `config_text` is the
+/// run's effective config and `step` its last optimizer step.
+pub fn export_prior_set(
+    task: &mut PriorTask,
+    out_dir: &Path,
+    config_text: &str,
+    step: u64,
+    log: &mut dyn FnMut(String),
+) -> Result<ExportReport> {
+    let mut latent_rescale = None;
+    if task.kind == PriorKind::Vae && task.cfg.prior.unit_latents {
+        let std = task.latent_std()?;
+        let s = 1.0 / std;
+        task.rescale_latents(s)?;
+        log(format!(
+            "latents: standard deviation {std:.4} over the training views, rescaled by {s:.4} to 1"
+        ));
+        latent_rescale = Some((s, std));
+    }
+    std::fs::create_dir_all(out_dir).map_err(io(format!("creating {}", out_dir.display())))?;
+    let path = out_dir.join("prior.safetensors");
+    let tmp = out_dir.join(".prior.safetensors.partial");
+    task.store.save(&tmp, lgaa_models::Selection::All)?;
+    std::fs::rename(&tmp, &path).map_err(io(format!(
+        "renaming {} to {}",
+        tmp.display(),
+        path.display()
+    )))?;
+    let tensors = task.store.params()?.len();
+    let record = serde_json::json!({
+        "trained": task.kind.name(),
+        "prefix": task.kind.prefix(),
+        "step": step,
+        "tensors": tensors,
+        "latent_rescale": latent_rescale.map(|(s, std)| serde_json::json!({"factor": s, "std_before": std})),
+        "version": crate::VERSION,
+        "config": config_text,
+    });
+    let jpath = out_dir.join("prior.json");
+    let jtmp = out_dir.join(".prior.json.partial");
+    std::fs::write(&jtmp, serde_json::to_vec_pretty(&record).expect("JSON"))
+        .map_err(io(format!("writing {}", jtmp.display())))?;
+    std::fs::rename(&jtmp, &jpath).map_err(io(format!("renaming {}", jtmp.display())))?;
+    log(format!(
+        "prior set: {tensors} tensors in {} ({} trained)",
+        path.display(),
+        task.kind.name()
+    ));
+    Ok(ExportReport {
+        path,
+        tensors,
+        latent_rescale,
+    })
+}

@@ -1,0 +1,554 @@
+//! Prior training (`lgaa-train` with a `[prior]` section; docs/priors.md): the frozen networks
+//! LGAA lifts — the autoencoder and the multi-view diffusion prior — trained by the same loop as
+//! LGAA itself, so a run that cannot download pretrained weights still lifts the features of a
+//! prior that has learned something.
+//!
+//! The prior set is one ldm-named parameter store holding every network LGAA reads (VAE, geometry
+//! UNet, appearance UNet, CLIP text tower): the trained one is trainable, the rest frozen, and
+//! networks the starting file lacks are initialised from `run.seed`. At the end the whole set is
+//! written as `prior.safetensors` (with `prior.json`: the config and what the run did), which is a
+//! `model.prior_checkpoint` for LGAA training and for the next prior run.
+//!
+//! - `vae`: every object's 4 input views and their albedo, in [−1, 1], through the encoder; a
+//!   latent drawn from the posterior (noise from `(seed, step, slot)`), decoded; the loss of
+//!   [`lgaa_models::objective::vae_loss`].
+//! - `mvdream`: the clean latents `0.18215·μ` of the 4 input views (the frozen encoder's posterior
+//!   mode), one timestep per object, noise per object, [`noised_and_target`], the UNet with the
+//!   views' cameras (the priors' camera encoding) and multi-view attention over the 4 views, the
+//!   caption's CLIP context — replaced by the empty prompt's with probability
+//!   `prior.cfg_dropout`, drawn per object from `(seed, step, slot)` — and the MSE to the target.
+
+mod export;
+mod validation;
+
+pub use export::{export_prior_set, ExportReport};
+
+use crate::config_prior::{PriorConfig, PriorKind};
+use crate::lgaa_task::{text_contexts, TowerIdentity};
+use crate::run::{LossParts, Task};
+use lgaa_autodiff::{no_grad, Var};
+use lgaa_data::{Buffer, Dataset, Sample};
+use lgaa_models::lgaa::{
+    repeat_rows, Scale, APPEARANCE_PRIOR_PREFIX, GEOMETRY_PRIOR_PREFIX, VAE_PREFIX,
+};
+use lgaa_models::objective::{diffusion_loss, noised_and_target, vae_loss, Posterior};
+use lgaa_models::{
+    AppearancePrior, GeometryPrior, LgaaConfig, NoiseSchedule, ParamStore, Prediction, UNet,
+    VaeDecoder, VaeEncoder, VarBuilder,
+};
+use lgaa_pipeline::cameras::prior_camera;
+use lgaa_tensor::{rng, DType, Device, Error, Result, Tensor};
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::Arc;
+
+/// The networks of the prior set, as built from the store.
+#[derive(Clone)]
+pub struct PriorNets {
+    pub encoder: VaeEncoder,
+    pub decoder: VaeDecoder,
+    pub unet: UNet,
+}
+
+pub struct PriorTask {
+    pub cfg: PriorConfig,
+    pub kind: PriorKind,
+    prediction: Prediction,
+    /// The sizes of every network (LGAA's config at the run's resolution).
+    pub sizes: LgaaConfig,
+    store: ParamStore,
+    nets: PriorNets,
+    dataset: Arc<Dataset>,
+    train_ids: usize,
+    /// Caption → `[1, 77, D]` (`text_encoder = clip`).
+    contexts: Option<HashMap<String, Tensor>>,
+    schedule: NoiseSchedule,
+    /// The clean latents of an object's input views (by object and view indices: each epoch
+    /// picks an object's input azimuths anew), when the views do not change otherwise (white
+    /// background, no augmentation).
+    latents: HashMap<String, Tensor>,
+}
+
+fn at(vb: &VarBuilder, dotted: &str) -> VarBuilder {
+    dotted.split('.').fold(vb.clone(), |v, p| v.pp(p))
+}
+
+/// Declares every network of the prior set in `store` (the trained `kind` trainable, the others
+/// frozen; whatever the store lacks initialised from its seed) and returns the ones prior
+/// training runs.
+pub fn build_prior_set(
+    store: &ParamStore,
+    sizes: &LgaaConfig,
+    kind: PriorKind,
+    model_config: &str,
+) -> Result<PriorNets> {
+    let root = store.root();
+    let vb = |prefix: &str| {
+        let v = at(&root, prefix).init_missing();
+        if prefix == kind.prefix() {
+            v.trainable()
+        } else {
+            v.frozen()
+        }
+    };
+    let encoder = VaeEncoder::new(&sizes.vae, &vb(VAE_PREFIX))?;
+    let decoder = VaeDecoder::new(&sizes.vae, &vb(VAE_PREFIX))?;
+    let unet = UNet::new(&sizes.prior, &vb(GEOMETRY_PRIOR_PREFIX))?;
+    UNet::new(&sizes.appearance, &vb(APPEARANCE_PRIOR_PREFIX))?;
+    let tcfg = lgaa_clip::text_config(model_config, sizes.prior.context_dim)?;
+    lgaa_clip::TextTransformer::new(&tcfg, &vb(lgaa_clip::LDM_PREFIX))?;
+    Ok(PriorNets {
+        encoder,
+        decoder,
+        unet,
+    })
+}
+
+/// The sizes of the prior set of `model.config` at `resolution`: MVDream geometry prior, IDArb
+/// appearance prior, the VAE.
+pub fn prior_sizes(model_config: &str, resolution: usize) -> Result<LgaaConfig> {
+    let scale = match model_config {
+        "tiny" => Scale::Tiny,
+        "paper" => Scale::Paper,
+        other => {
+            return Err(Error::arg(
+                "config",
+                format!("model.config = `{other}`: expected `tiny` or `paper`"),
+            ))
+        }
+    };
+    let mut c = LgaaConfig::new(scale, GeometryPrior::MvDream, AppearancePrior::IdArb);
+    c.image_size = resolution;
+    Ok(c)
+}
+
+impl PriorTask {
+    pub fn new(
+        cfg: PriorConfig,
+        dataset: Dataset,
+        log: &mut dyn FnMut(String),
+    ) -> Result<PriorTask> {
+        let kind = cfg.kind()?;
+        let prediction = cfg.prediction()?;
+        let sizes = prior_sizes(&cfg.model.config, cfg.data.resolution)?;
+        let seed = cfg.run.seed;
+        let store = match cfg.prior_file() {
+            None => {
+                log(format!("prior set: random from seed {seed}"));
+                ParamStore::random(seed)
+            }
+            Some(p) => {
+                let mut t = lgaa_models::params::load_tensors(p)?;
+                if !cfg.fine_tune()? {
+                    let own = format!("{}.", kind.prefix());
+                    let before = t.len();
+                    t.retain(|k, _| !k.starts_with(&own));
+                    if before != t.len() {
+                        log(format!(
+                            "prior.init = fresh: {} tensors of {} in {} ignored",
+                            before - t.len(),
+                            kind.prefix(),
+                            p.display()
+                        ));
+                    }
+                }
+                log(format!(
+                    "prior set: {} (missing networks from seed {seed})",
+                    p.display()
+                ));
+                ParamStore::from_tensors(t, p.display().to_string()).with_init_seed(seed)?
+            }
+        };
+        let nets = build_prior_set(&store, &sizes, kind, &cfg.model.config)?;
+        let n = dataset.len();
+        let val = cfg.data.val_objects;
+        if val >= n {
+            return Err(Error::arg(
+                "config",
+                format!("data.val_objects = {val}: the dataset has {n} objects, so at most {} can be held out", n.saturating_sub(1)),
+            ));
+        }
+        if cfg.data.batch_size > n - val {
+            return Err(Error::arg(
+                "config",
+                format!(
+                    "data.batch_size = {}: expected 1 to {} (the training objects)",
+                    cfg.data.batch_size,
+                    n - val
+                ),
+            ));
+        }
+        let contexts = if cfg.text_on()? {
+            Some(text_contexts(
+                &TowerIdentity {
+                    model_config: &cfg.model.config,
+                    prior_file: cfg.prior_file(),
+                    seed,
+                },
+                sizes.prior.context_dim,
+                &store,
+                &dataset,
+                &cfg.prior.val_prompts,
+                log,
+            )?)
+        } else {
+            None
+        };
+        store.finish(&lgaa_models::Unused::Allow)?;
+        Ok(PriorTask {
+            train_ids: n - val,
+            cfg,
+            kind,
+            prediction,
+            sizes,
+            store,
+            nets,
+            dataset: Arc::new(dataset),
+            contexts,
+            schedule: NoiseSchedule::default(),
+            latents: HashMap::new(),
+        })
+    }
+
+    pub fn num_train_objects(&self) -> usize {
+        self.train_ids
+    }
+
+    pub fn num_trainable(&self) -> usize {
+        self.params().iter().map(|(_, v)| v.value().numel()).sum()
+    }
+
+    pub fn store(&self) -> &ParamStore {
+        &self.store
+    }
+
+    pub fn nets(&self) -> &PriorNets {
+        &self.nets
+    }
+
+    fn sample(&self, epoch: u64, index: u64, train: bool) -> Result<Sample> {
+        let id = if train {
+            lgaa_data::dataset::epoch_order(self.train_ids, self.cfg.run.seed, epoch)
+                [index as usize]
+        } else {
+            self.train_ids + index as usize
+        };
+        self.dataset.sample(epoch, id)
+    }
+
+    /// The images the autoencoder learns of a sample: its 4 input views' RGB, then their albedo,
+    /// `[8, 3, H, W]` in [0, 1].
+    fn vae_images(s: &Sample) -> Result<Tensor> {
+        let rgb = s.tensor(Buffer::Input)?;
+        let albedo = s.tensor(Buffer::Albedo)?.narrow(0, 0, rgb.shape()[0])?;
+        Tensor::cat(&[&rgb, &albedo], 0)
+    }
+
+    /// The clean diffusion latents `[4, z, h, w]` of a sample's input views.
+    fn clean_latents(&mut self, s: &Sample) -> Result<Tensor> {
+        let cacheable = self.cfg.data.background == "white";
+        let v = lgaa_data::dataset::INPUT_VIEWS;
+        let key = format!("{} {:?}", s.id, &s.view_indices()[..v]);
+        if let Some(t) = self.latents.get(&key).filter(|_| cacheable) {
+            return Ok(t.clone());
+        }
+        let x = s.tensor(Buffer::Input)?.affine(2.0, -1.0)?;
+        let z = no_grad(|| self.nets.encoder.encode_latents(&Var::constant(x)))?.into_value();
+        if cacheable {
+            self.latents.insert(key, z.clone());
+        }
+        Ok(z)
+    }
+
+    /// The context `[1, L, D]` of a caption (`""`: the unconditional one).
+    fn context(&self, caption: &str) -> Result<Tensor> {
+        match &self.contexts {
+            None => Tensor::zeros(
+                &[1, 77, self.sizes.prior.context_dim],
+                DType::F32,
+                &Device::Cpu,
+            ),
+            Some(c) => c.get(caption).cloned().ok_or_else(|| {
+                Error::arg("lgaa-train", format!("no text context for `{caption}`"))
+            }),
+        }
+    }
+
+    /// The timestep, noise seed and caption drop of the object in `slot` at `step`.
+    pub fn draws(&self, step: u64, slot: u64) -> (usize, u64, bool) {
+        let key = rng::bits(step, slot);
+        let seed = self.cfg.run.seed;
+        let (t0, t1) = (self.cfg.prior.t_min, self.cfg.prior.t_max);
+        let t = t0 + (rng::uniform(seed ^ 0x7157, key) * (t1 - t0) as f64) as usize;
+        let drop = rng::uniform(seed ^ 0xcf9d, key) < self.cfg.prior.cfg_dropout;
+        (t.min(t1 - 1), rng::bits(seed ^ 0x9015e, key), drop)
+    }
+
+    /// The diffusion loss of a batch of objects with the given timesteps, noise seeds and
+    /// caption drops (one each per object).
+    pub fn diffusion_batch_loss(
+        &mut self,
+        batch: &[Sample],
+        draws: &[(usize, u64, bool)],
+    ) -> Result<Var> {
+        let v = lgaa_data::dataset::INPUT_VIEWS;
+        let mut x0 = Vec::new();
+        let mut eps = Vec::new();
+        let mut ctx = Vec::new();
+        let mut cams = Vec::new();
+        for (s, &(_, noise, _)) in batch.iter().zip(draws) {
+            let z = self.clean_latents(s)?;
+            eps.push(Tensor::randn(
+                noise,
+                0.0,
+                1.0,
+                z.shape(),
+                z.dtype(),
+                z.device(),
+            )?);
+            x0.push(z);
+            ctx.push(self.context(s.caption.as_deref().unwrap_or(""))?);
+            cams.push(Self::input_cameras(s)?);
+        }
+        let cat = |x: &[Tensor]| Tensor::cat(&x.iter().collect::<Vec<_>>(), 0);
+        let (x0, eps, ctx, cams) = (cat(&x0)?, cat(&eps)?, cat(&ctx)?, cat(&cams)?);
+        let t: Vec<usize> = draws.iter().map(|d| d.0).collect();
+        let drop: Vec<bool> = draws.iter().map(|d| d.2).collect();
+        mvdream_loss(
+            &self.nets.unet,
+            &self.schedule,
+            self.prediction,
+            &DiffusionBatch {
+                x0: &x0,
+                eps: &eps,
+                t: &t,
+                context: &ctx,
+                uncond: &self.context("")?,
+                drop: &drop,
+                cameras: &cams,
+            },
+            v,
+        )
+    }
+
+    /// The held-out denoising loss of clean latents `x0 [V, z, h, w]` of one object at timestep
+    /// `t` with noise `eps`, its context `[1, L, D]` and cameras `[V, 16]`.
+    pub fn unet_loss(
+        &self,
+        x0: &Tensor,
+        eps: &Tensor,
+        t: usize,
+        ctx: &Tensor,
+        cams: &Tensor,
+    ) -> Result<Var> {
+        mvdream_loss(
+            &self.nets.unet,
+            &self.schedule,
+            self.prediction,
+            &DiffusionBatch {
+                x0,
+                eps,
+                t: &[t],
+                context: ctx,
+                uncond: ctx,
+                drop: &[false],
+                cameras: cams,
+            },
+            lgaa_data::dataset::INPUT_VIEWS,
+        )
+    }
+
+    /// The autoencoder loss of a batch with one posterior-noise seed per object; returns (loss,
+    /// L1, KL per image).
+    pub fn vae_batch_loss(&self, batch: &[Sample], seeds: &[u64]) -> Result<(Var, Var, Var)> {
+        let mut xs = Vec::new();
+        let mut noise = Vec::new();
+        let z = self.sizes.vae.z_channels;
+        let f = self.nets.encoder.factor();
+        for (s, &seed) in batch.iter().zip(seeds) {
+            let x = Self::vae_images(s)?.affine(2.0, -1.0)?;
+            let sh = x.shape().to_vec();
+            noise.push(Tensor::randn(
+                seed,
+                0.0,
+                1.0,
+                &[sh[0], z, sh[2] / f, sh[3] / f],
+                DType::F32,
+                &Device::Cpu,
+            )?);
+            xs.push(x);
+        }
+        let cat = |x: &[Tensor]| Tensor::cat(&x.iter().collect::<Vec<_>>(), 0);
+        let (x, noise) = (cat(&xs)?, cat(&noise)?);
+        self.vae_loss_of(&x, &noise)
+    }
+
+    /// The autoencoder loss of images `x [N, 3, H, W]` in [−1, 1] with posterior noise `noise`.
+    pub fn vae_loss_of(&self, x: &Tensor, noise: &Tensor) -> Result<(Var, Var, Var)> {
+        vae_step_loss(
+            &self.nets.encoder,
+            &self.nets.decoder,
+            x,
+            noise,
+            self.cfg.prior.kl_weight,
+        )
+    }
+}
+
+/// One batch of the multi-view diffusion objective: `B` objects of `V` consecutive views.
+pub struct DiffusionBatch<'a> {
+    /// Clean latents `[B·V, z, h, w]`.
+    pub x0: &'a Tensor,
+    /// Noise, as `x0`.
+    pub eps: &'a Tensor,
+    /// One timestep per object (`B`).
+    pub t: &'a [usize],
+    /// Each object's text context `[B, L, D]`.
+    pub context: &'a Tensor,
+    /// The empty prompt's context `[1, L, D]`.
+    pub uncond: &'a Tensor,
+    /// Per object: its caption dropped (the empty prompt's context in its place).
+    pub drop: &'a [bool],
+    /// The views' cameras `[B·V, 16]`.
+    pub cameras: &'a Tensor,
+}
+
+/// The multi-view diffusion objective (module docs): each object's timestep shared by its `views`
+/// views, its context or (dropped) the empty prompt's repeated per view, [`noised_and_target`],
+/// the UNet with multi-view attention over each object's views, the MSE to the target.
+pub fn mvdream_loss(
+    unet: &UNet,
+    schedule: &NoiseSchedule,
+    prediction: Prediction,
+    b: &DiffusionBatch<'_>,
+    views: usize,
+) -> Result<Var> {
+    let n = b.t.len();
+    let ctx_rows = b.context.shape().first().copied().unwrap_or(0);
+    if b.drop.len() != n
+        || ctx_rows != n
+        || b.x0.shape().first() != Some(&(n * views))
+        || b.uncond.shape().first() != Some(&1)
+    {
+        return Err(Error::shape(
+            "mvdream_loss",
+            format!(
+                "{n} timesteps, {} drops, context {:?}, empty context {:?}, latents {:?}: expected B of each, [1, L, D] and [B·{views}, …]",
+                b.drop.len(),
+                b.context.shape(),
+                b.uncond.shape(),
+                b.x0.shape()
+            ),
+        ));
+    }
+    let rows: Vec<Tensor> = (0..n)
+        .map(|i| {
+            let c = if b.drop[i] {
+                b.uncond.clone()
+            } else {
+                b.context.narrow(0, i, 1)?
+            };
+            repeat_rows(&c, views)
+        })
+        .collect::<Result<_>>()?;
+    let ctx = Tensor::cat(&rows.iter().collect::<Vec<_>>(), 0)?;
+    let ts: Vec<usize> =
+        b.t.iter()
+            .flat_map(|&t| std::iter::repeat_n(t, views))
+            .collect();
+    let (xt, target) = noised_and_target(schedule, b.x0, b.eps, &ts, prediction)?;
+    let tt = Tensor::from_vec(ts.iter().map(|&t| t as f32).collect(), &[ts.len()])?;
+    let out = unet.forward(
+        &Var::constant(xt),
+        &tt,
+        Some(&Var::constant(ctx)),
+        Some(&Var::constant(b.cameras.clone())),
+        views,
+    )?;
+    diffusion_loss(&out.out, &target)
+}
+
+/// The autoencoder objective (module docs) of images `x [N, 3, H, W]` in [−1, 1] with posterior
+/// noise `noise [N, z, H/f, W/f]`: encoder → posterior → `z = μ + σ·ε` → `post_quant_conv` →
+/// decoder; returns (loss, mean |x − x̂|, KL per image).
+pub fn vae_step_loss(
+    encoder: &VaeEncoder,
+    decoder: &VaeDecoder,
+    x: &Tensor,
+    noise: &Tensor,
+    kl_weight: f64,
+) -> Result<(Var, Var, Var)> {
+    let moments = encoder.encode(&Var::constant(x.clone()))?;
+    let post = Posterior::new(&moments)?;
+    let z = post.sample(noise)?;
+    let recon = decoder.decode(&decoder.post_quant_conv.forward(&z)?)?;
+    vae_loss(x, &recon, &post, kl_weight)
+}
+
+impl Task for PriorTask {
+    fn params(&self) -> Vec<(String, Var)> {
+        self.store.trainable().unwrap_or_default()
+    }
+
+    fn set_params(&mut self, params: &[(String, Tensor)]) -> Result<()> {
+        for (n, t) in params {
+            self.store.set_value(n, t.clone())?;
+        }
+        self.nets = build_prior_set(&self.store, &self.sizes, self.kind, &self.cfg.model.config)?;
+        if self.kind == PriorKind::Vae {
+            self.latents.clear();
+        }
+        Ok(())
+    }
+
+    fn epoch_len(&self) -> u64 {
+        (self.train_ids / self.cfg.data.batch_size) as u64
+    }
+
+    fn loss(&mut self, epoch: u64, index: u64, step: u64) -> Result<(Var, LossParts)> {
+        let bs = self.cfg.data.batch_size as u64;
+        let batch = (0..bs)
+            .map(|j| self.sample(epoch, index * bs + j, true))
+            .collect::<Result<Vec<_>>>()?;
+        let draws: Vec<_> = (0..bs).map(|j| self.draws(step, index * bs + j)).collect();
+        match self.kind {
+            PriorKind::Vae => {
+                let seeds: Vec<u64> = draws.iter().map(|d| d.1).collect();
+                let (loss, l1, kl) = self.vae_batch_loss(&batch, &seeds)?;
+                Ok((
+                    loss,
+                    vec![
+                        ("l1".into(), l1.into_value()),
+                        ("kl".into(), kl.into_value()),
+                    ],
+                ))
+            }
+            PriorKind::MvDream => {
+                let loss = self.diffusion_batch_loss(&batch, &draws)?;
+                let dropped = draws.iter().filter(|d| d.2).count() as f64 / draws.len() as f64;
+                let mse = loss.value().clone();
+                Ok((
+                    loss,
+                    vec![
+                        ("mse".into(), mse),
+                        (
+                            "dropped".into(),
+                            Tensor::full(dropped, &[1], DType::F32, &Device::Cpu)?,
+                        ),
+                    ],
+                ))
+            }
+        }
+    }
+
+    fn validate(
+        &mut self,
+        step: u64,
+        dir: &Path,
+    ) -> Result<std::collections::BTreeMap<String, f64>> {
+        match self.kind {
+            PriorKind::Vae => self.validate_vae(dir),
+            PriorKind::MvDream => self.validate_mvdream(step, dir),
+        }
+    }
+}

@@ -1,0 +1,300 @@
+//! Prior training end to end (`lgaa-train` with a `[prior]` section) on a small synthetic set:
+//! the autoencoder, then the multi-view diffusion prior over it, each writing a prior set that
+//! the next run and LGAA training load; the exported set is exactly the trained and the frozen
+//! weights; a stopped and resumed prior run reproduces the uninterrupted one bit for bit; the
+//! autoencoder's unit-latent rescaling is exact; a prior trained on one object samples it.
+
+use lgaa_autodiff::Var;
+use lgaa_models::ParamStore;
+use lgaa_tensor::{safetensors, Tensor};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn vocab_available() -> bool {
+    lgaa_clip::vocab::find_vocab(&lgaa_weights::default_weights_dir()).is_some()
+}
+
+/// `lgaa-train` with `config` on the small set at `data`, writing into `out`.
+fn train(config: &str, out: &Path, data: &Path, extra: &[String]) -> String {
+    let mut args = vec![
+        "--config".to_string(),
+        root().join(config).display().to_string(),
+    ];
+    let sets = [
+        format!("run.out_dir=\"{}\"", out.display()),
+        format!("data.root=\"{}\"", data.display()),
+        format!("data.captions=\"{}\"", data.join("captions.json").display()),
+        "data.synth_objects=4".into(),
+        "data.synth_resolution=32".into(),
+        "data.resolution=16".into(),
+        "data.val_objects=1".into(),
+        "data.batch_size=1".into(),
+        "run.epochs=2".into(),
+        "run.validate_every=6".into(),
+        "run.checkpoint_every=3".into(),
+        "run.log_every=1".into(),
+        "optim.warmup_steps=1".into(),
+    ];
+    for s in sets.iter().chain(extra) {
+        args.push("--set".into());
+        args.push(s.clone());
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+        .args(&args)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "lgaa-train {config} failed:\n{err}");
+    err
+}
+
+fn losses(dir: &Path) -> Vec<String> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"].to_string())
+        .collect()
+}
+
+fn tensors(path: &Path) -> std::collections::BTreeMap<String, Tensor> {
+    safetensors::load(path).unwrap().tensors
+}
+
+fn same(a: &Tensor, b: &Tensor) -> bool {
+    a.shape() == b.shape() && a.to_vec::<f32>().unwrap() == b.to_vec::<f32>().unwrap()
+}
+
+#[test]
+fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
+    if !vocab_available() {
+        eprintln!("skipped: no CLIP vocabulary (run `lgaa weights clip-vocab`)");
+        return;
+    }
+    let base = std::env::temp_dir().join(format!("lgaa-prior-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+
+    // 1. The autoencoder: 3 training objects × 2 epochs = 6 steps, then the unit-latent rescale.
+    let vae = base.join("vae");
+    let log = train("configs/prior-vae-tiny.toml", &vae, &data, &[]);
+    assert!(log.contains("prior training (vae)"), "{log}");
+    assert!(log.contains("rescaled by"), "{log}");
+    let vae_set = vae.join("prior.safetensors");
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(vae.join("prior.json")).unwrap()).unwrap();
+    assert_eq!(record["trained"], "vae");
+    assert_eq!(record["step"], 6);
+    assert!(record["latent_rescale"]["factor"].as_f64().unwrap() > 0.0);
+    assert!(record["config"]
+        .as_str()
+        .unwrap()
+        .contains("kind = \"vae\""));
+    let val = vae.join("val/step-00000006");
+    assert!(
+        std::fs::read_dir(&val).unwrap().count() >= 1,
+        "no reconstruction grid in {}",
+        val.display()
+    );
+    let m: Vec<serde_json::Value> = std::fs::read_to_string(vae.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(m[5]["val_psnr_rgb"].as_f64().unwrap().is_finite());
+    assert!(m
+        .iter()
+        .all(|r| r["l1"].as_f64().is_some() && r["kl"].as_f64().is_some()));
+
+    // 2. The multi-view prior over it; stopped after 3 steps and resumed, it equals the
+    // uninterrupted run.
+    let mv = base.join("mv");
+    let prior = [format!("model.prior_checkpoint=\"{}\"", vae_set.display())];
+    let log = train("configs/prior-tiny.toml", &mv, &data, &prior);
+    assert!(log.contains("prior training (mvdream)"), "{log}");
+    let mv_set = mv.join("prior.safetensors");
+    let samples = mv.join("val/step-00000006");
+    assert!(samples.join("samples.png").is_file());
+    let rows: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(samples.join("samples.json")).unwrap()).unwrap();
+    // The held-out object (its views and its sample) and the config's 4 prompts.
+    assert_eq!(rows["rows"].as_array().unwrap().len(), 2 + 4, "{rows}");
+    let metrics = std::fs::read_to_string(mv.join("metrics.jsonl")).unwrap();
+    assert!(metrics.contains("\"val_mse\"") && metrics.contains("\"val_psnr_sample\""));
+    assert!(metrics.contains("\"dropped\""));
+
+    let split = base.join("mv-split");
+    let mut first = prior.to_vec();
+    first.push("run.max_steps=3".into());
+    train("configs/prior-tiny.toml", &split, &data, &first);
+    let mut args = vec![
+        "--config".to_string(),
+        root().join("configs/prior-tiny.toml").display().to_string(),
+        "--resume".into(),
+        "auto".into(),
+    ];
+    for s in [
+        format!("run.out_dir=\"{}\"", split.display()),
+        format!("data.root=\"{}\"", data.display()),
+        format!("data.captions=\"{}\"", data.join("captions.json").display()),
+        "data.synth_objects=4".into(),
+        "data.synth_resolution=32".into(),
+        "data.resolution=16".into(),
+        "data.val_objects=1".into(),
+        "data.batch_size=1".into(),
+        "run.epochs=2".into(),
+        "run.validate_every=6".into(),
+        "run.checkpoint_every=3".into(),
+        "run.log_every=1".into(),
+        "optim.warmup_steps=1".into(),
+        prior[0].clone(),
+    ] {
+        args.push("--set".into());
+        args.push(s);
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        losses(&split),
+        losses(&mv),
+        "resumed prior run ≠ uninterrupted run"
+    );
+    assert!(same(
+        &tensors(&split.join("prior.safetensors"))["model.diffusion_model.out.2.weight"],
+        &tensors(&mv_set)["model.diffusion_model.out.2.weight"]
+    ));
+
+    // 3. The exported set: the trained UNet is the last checkpoint's, every frozen network is the
+    // starting set's, bit for bit.
+    let set = tensors(&mv_set);
+    let start = tensors(&vae_set);
+    let ck = mv.join("checkpoints/step-00000006");
+    let trained = lgaa_train::CheckpointStore::load(&ck).unwrap().params;
+    assert!(!trained.is_empty());
+    for (k, t) in &trained {
+        assert!(k.starts_with("model.diffusion_model."), "{k} trained");
+        assert!(same(&set[k], t), "{k}: exported ≠ checkpoint");
+    }
+    for (k, t) in &start {
+        if !k.starts_with("model.diffusion_model.") {
+            assert!(same(&set[k], t), "{k}: the frozen weight changed");
+        }
+    }
+    assert_eq!(set.len(), start.len());
+
+    // 4. LGAA trains on it (every prior weight present, the text tower included).
+    let lgaa = base.join("lgaa");
+    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+        .args([
+            "--config",
+            &root().join("configs/tiny.toml").display().to_string(),
+        ])
+        .args(
+            [
+                format!("run.out_dir=\"{}\"", lgaa.display()),
+                format!("data.root=\"{}\"", data.display()),
+                format!("data.captions=\"{}\"", data.join("captions.json").display()),
+                "data.resolution=16".into(),
+                "run.max_steps=1".into(),
+                "run.validate_every=0".into(),
+                "model.text_encoder=\"clip\"".into(),
+                format!("model.prior_checkpoint=\"{}\"", mv_set.display()),
+            ]
+            .iter()
+            .flat_map(|s| ["--set".to_string(), s.clone()]),
+        )
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "LGAA on the trained prior set:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+/// The unit-latent rescaling is an exact reparameterisation: decoding an encoded image is
+/// unchanged (to f32 round-off), the latents are the factor times larger.
+#[test]
+fn latent_rescaling_keeps_the_autoencoder_and_scales_its_latents() {
+    let base = std::env::temp_dir().join(format!("lgaa-prior-rescale-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let sc = lgaa_data::synth::SynthConfig::new(3, 32, 0);
+    lgaa_data::synth::write_dataset_with(&data, &sc, &mut |_, _| {}).unwrap();
+    let text = std::fs::read_to_string(root().join("configs/prior-vae-tiny.toml")).unwrap();
+    let sets: Vec<String> = [
+        format!("data.root=\"{}\"", data.display()),
+        "data.resolution=16".into(),
+        "data.val_objects=1".into(),
+        "data.batch_size=1".into(),
+        "data.captions=\"\"".into(),
+    ]
+    .to_vec();
+    let (cfg, _) = lgaa_train::config::from_toml::<lgaa_train::config_prior::PriorConfig>(
+        &text,
+        "prior-vae-tiny.toml",
+        &sets,
+    )
+    .unwrap();
+    let dataset = lgaa_train::lgaa_task::open_data(&cfg.data, 0, 1, None).unwrap();
+    let sample = dataset.sample(0, 0).unwrap();
+    let mut task = lgaa_train::prior_task::PriorTask::new(cfg, dataset, &mut |_| {}).unwrap();
+    let img = sample.tensor(lgaa_data::Buffer::Input).unwrap();
+    let x = Var::constant(img.affine(2.0, -1.0).unwrap());
+    let enc = |t: &lgaa_train::prior_task::PriorTask| -> (Tensor, Tensor) {
+        let n = t.nets();
+        let z = lgaa_autodiff::no_grad(|| n.encoder.encode_latents(&x))
+            .unwrap()
+            .into_value();
+        let y = lgaa_autodiff::no_grad(|| n.decoder.decode_latents(&Var::constant(z.clone())))
+            .unwrap()
+            .into_value();
+        (z, y)
+    };
+    let (z0, y0) = enc(&task);
+    let std0 = task.latent_std().unwrap();
+    let s = 1.0 / std0;
+    task.rescale_latents(s).unwrap();
+    let (z1, y1) = enc(&task);
+    let (a, b) = (z0.to_vec_f64().unwrap(), z1.to_vec_f64().unwrap());
+    let zmax = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    for (p, q) in a.iter().zip(&b) {
+        assert!(
+            (q - s * p).abs() <= 1e-5 * s * zmax,
+            "latent {p} × {s} ≠ {q}"
+        );
+    }
+    let (c, d) = (y0.to_vec_f64().unwrap(), y1.to_vec_f64().unwrap());
+    let worst = c
+        .iter()
+        .zip(&d)
+        .map(|(p, q)| (p - q).abs())
+        .fold(0.0, f64::max);
+    assert!(worst <= 1e-4, "decode(encode(x)) moved by {worst}");
+    let std1 = task.latent_std().unwrap();
+    assert!(
+        (std1 - 1.0).abs() < 1e-4,
+        "latent std after rescaling: {std1}"
+    );
+    // The store the export writes holds the rescaled networks.
+    let store: &ParamStore = task.store();
+    let qc = store.get("first_stage_model.quant_conv.bias").unwrap();
+    assert!(qc
+        .value()
+        .to_vec_f64()
+        .unwrap()
+        .iter()
+        .all(|v| v.is_finite()));
+    let _ = std::fs::remove_dir_all(&base);
+}
