@@ -88,6 +88,7 @@ fn unit_guidance_is_unguided_sampling_with_the_prompt_context() {
         guidance: 1.0,
         seed: 3,
         lgaa_t: 150,
+        prediction: lgaa_models::Prediction::Epsilon,
     };
     let mut calls = vec![];
     let g = generate(&model, &vae, &embed, "a chair", &cams, &cfg, &mut |d, n| {
@@ -147,6 +148,7 @@ fn guidance_mixes_the_empty_prompt_and_the_prompt() {
         guidance: 3.0,
         seed: 8,
         lgaa_t: 150,
+        prediction: lgaa_models::Prediction::Epsilon,
     };
     let g = generate(&model, &vae, &embed, "a lamp", &cams, &cfg, &mut |_, _| {}).unwrap();
     let ddim = Ddim::new(NoiseSchedule::default(), DdimConfig::sd21(4)).unwrap();
@@ -182,6 +184,7 @@ fn lgaa_runs_on_the_sample_at_the_step_nearest_150() {
         guidance: 1.0,
         seed: 5,
         lgaa_t: 150,
+        prediction: lgaa_models::Prediction::Epsilon,
     };
     let g = generate(&model, &vae, &embed, "a boat", &cams, &cfg, &mut |_, _| {}).unwrap();
     // docs/facts.md §4: the 50-step grid is 981, 961, …, 1; 141 and 161 are nearest to 150.

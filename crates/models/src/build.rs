@@ -51,6 +51,14 @@ pub struct ModelSection {
     /// Start a fresh run from the trainable parameters of this checkpoint directory (e.g. stage 1's
     /// last `runs/…/checkpoints/step-…`); empty = the initialisation (zero convs). Ignored on resume.
     pub init_checkpoint: String,
+    /// What the geometry prior predicts, for sampling (`lgaa generate`): `eps` (MVDream,
+    /// ImageDream; the default) or `v` (the tiny prior set `lgaa-train` trains, docs/priors.md).
+    #[serde(default = "eps")]
+    pub prior_prediction: String,
+}
+
+fn eps() -> String {
+    "eps".into()
 }
 
 /// `model.prior_checkpoint` spelling out that the priors are random on purpose.
@@ -74,6 +82,18 @@ impl ModelSection {
             other => Err(Error::arg(
                 "config",
                 format!("model.image_encoder = `{other}`: expected `none` or `clip`"),
+            )),
+        }
+    }
+
+    /// `model.prior_prediction`.
+    pub fn prediction(&self) -> Result<crate::Prediction> {
+        match self.prior_prediction.as_str() {
+            "eps" => Ok(crate::Prediction::Epsilon),
+            "v" => Ok(crate::Prediction::VPrediction),
+            other => Err(Error::arg(
+                "config",
+                format!("model.prior_prediction = `{other}`: expected `eps` or `v`"),
             )),
         }
     }
@@ -106,6 +126,7 @@ impl ModelSection {
             }
         };
         let geometry = GeometryPrior::parse("model.geometry_prior", &self.geometry_prior)?;
+        self.prediction()?;
         let appearance = AppearancePrior::parse("model.appearance_kind", &self.appearance_kind)?;
         self.image_encoder_on()?;
         let mut model_cfg = LgaaConfig::new(scale, geometry, appearance);

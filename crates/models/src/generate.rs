@@ -23,7 +23,7 @@
 //!   (as ImageDream's pipeline does), with the empty prompt's text context in both halves;
 //! - the multi-view images are `(decode(x_0) + 1) / 2` clamped to [0, 1], `[V, 3, H, W]`.
 
-use crate::ddim::{guided, Ddim, DdimConfig};
+use crate::ddim::{guided, Ddim, DdimConfig, Prediction};
 use crate::lgaa::{Conditioning, GeometryPrior, LgaaModel, Splats};
 use crate::vae::VaeDecoder;
 use lgaa_autodiff::{no_grad, Var};
@@ -51,6 +51,9 @@ pub struct GenerateConfig {
     pub seed: u64,
     /// LGAA runs at the inference step whose timestep is nearest to this one.
     pub lgaa_t: usize,
+    /// What the geometry prior predicts (`model.prior_prediction`): ε for MVDream and
+    /// ImageDream, v for the tiny trained prior set.
+    pub prediction: Prediction,
 }
 
 impl GenerateConfig {
@@ -61,6 +64,7 @@ impl GenerateConfig {
             guidance: 7.5,
             seed,
             lgaa_t: 150,
+            prediction: Prediction::Epsilon,
         }
     }
 
@@ -291,7 +295,13 @@ pub fn generate_with(
         p.context.clone(),
         image.map(|i| (i.features.clone(), i.latent.clone())),
     );
-    let ddim = Ddim::new(model.schedule.clone(), DdimConfig::sd21(cfg.steps))?;
+    let ddim = Ddim::new(
+        model.schedule.clone(),
+        DdimConfig {
+            prediction: cfg.prediction,
+            ..DdimConfig::sd21(cfg.steps)
+        },
+    )?;
     let mut eps: NoiseModel<'_> = if cfg.guidance == 1.0 {
         let cond = cond.clone();
         Box::new(move |x: &Tensor, t: usize| conditioned_epsilon(model, x, t, cameras, &cond))

@@ -183,6 +183,8 @@ impl Generator {
         GenerateConfig {
             steps: settings.steps,
             guidance: settings.guidance.unwrap_or(base.guidance),
+            // Checked when the run's model was built.
+            prediction: self.run.model.prediction().unwrap_or(base.prediction),
             ..base
         }
     }

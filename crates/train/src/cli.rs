@@ -81,7 +81,14 @@ pub fn resume_policy() -> crate::config::ResumePolicy {
             "loss.",
         ]),
         // Configs stored before `data.batch_size` existed trained one object per step.
-        defaults: vec![("data.batch_size".into(), toml::Value::Integer(1))],
+        defaults: vec![
+            ("data.batch_size".into(), toml::Value::Integer(1)),
+            // …and before `model.prior_prediction`, with ε-prediction priors.
+            (
+                "model.prior_prediction".into(),
+                toml::Value::String("eps".into()),
+            ),
+        ],
     }
 }
 
@@ -157,7 +164,14 @@ pub fn run_with(args: &TrainArgs) -> Result<()> {
         steps,
         task.num_trainable()
     ));
-    let rc = run_config(&cfg.run, &cfg.optim, steps, config_text, overwrite)?;
+    let rc = run_config(
+        &cfg.run,
+        &cfg.optim,
+        steps,
+        config_text,
+        overwrite,
+        resume_policy(),
+    )?;
     let summary = train(&mut task, &rc, resume, &stop, &mut log)?;
     report(&summary, &rc);
     Ok(())
@@ -170,6 +184,7 @@ fn run_config(
     steps: u64,
     config_text: String,
     overwrite: bool,
+    resume_policy: crate::config::ResumePolicy,
 ) -> Result<RunConfig> {
     let decay = match optim.decay.as_str() {
         "cosine" => Decay::Cosine,
@@ -202,7 +217,7 @@ fn run_config(
         log_every: run.log_every,
         validate_every: run.validate_every,
         config_text,
-        resume_policy: resume_policy(),
+        resume_policy,
         overwrite,
     })
 }
@@ -279,12 +294,18 @@ fn run_prior(args: &TrainArgs, text: &str, source: &str, resume: Resume) -> Resu
         steps,
         task.num_trainable()
     ));
+    // Prior configs have always had every key: no defaults for keys they never had.
+    let policy = crate::config::ResumePolicy {
+        defaults: vec![],
+        ..resume_policy()
+    };
     let rc = run_config(
         &cfg.run,
         &cfg.optim,
         steps,
         config_text.clone(),
         args.overwrite,
+        policy,
     )?;
     let summary = train(&mut task, &rc, resume, &stop, &mut log)?;
     report(&summary, &rc);

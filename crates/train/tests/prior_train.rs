@@ -298,3 +298,144 @@ fn latent_rescaling_keeps_the_autoencoder_and_scales_its_latents() {
         .all(|v| v.is_finite()));
     let _ = std::fs::remove_dir_all(&base);
 }
+
+/// A prior trained on a one-object set samples that object: DDIM from pure noise at the object's
+/// cameras lands near the object's own latents (relative squared error), far closer than the
+/// untrained prior's samples, and its decoded samples match the autoencoder's rendition of the
+/// views (the best a latent prior can give) better. v prediction, as the tiny prior set uses
+/// (docs/priors.md: with epsilon prediction the tiny UNet's clean-view estimate at high noise is
+/// several times worse after the same steps). The autoencoder is the random one after one
+/// step and the unit-latent rescale (at SD's scale factor a random encoder's latents are so small
+/// that every timestep is almost pure noise).
+#[test]
+fn a_prior_trained_on_one_object_samples_that_object() {
+    let base = std::env::temp_dir().join(format!("lgaa-prior-one-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let run = base.join("run");
+    let sets: Vec<String> = [
+        format!("data.root=\"{}\"", data.display()),
+        "data.captions=\"\"".into(),
+        "data.synth_objects=2".into(),
+        "data.synth_resolution=32".into(),
+        "data.resolution=16".into(),
+        "data.val_objects=1".into(),
+        "data.batch_size=1".into(),
+        "model.text_encoder=\"none\"".into(),
+        "prior.cfg_dropout=0.0".into(),
+        "prior.val_guidance=1.0".into(),
+        "prior.prediction=\"v\"".into(),
+    ]
+    .to_vec();
+    let cli = |config: &str, extra: &[String]| {
+        let mut args = vec![
+            "--config".to_string(),
+            root().join(config).display().to_string(),
+        ];
+        for s in sets.iter().chain(extra) {
+            args.push("--set".into());
+            args.push(s.clone());
+        }
+        let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let vae = base.join("vae");
+    cli(
+        "configs/prior-vae-tiny.toml",
+        &[
+            format!("run.out_dir=\"{}\"", vae.display()),
+            "run.epochs=1".into(),
+            "run.validate_every=0".into(),
+        ],
+    );
+    cli(
+        "configs/prior-tiny.toml",
+        &[
+            format!("run.out_dir=\"{}\"", run.display()),
+            format!(
+                "model.prior_checkpoint=\"{}\"",
+                vae.join("prior.safetensors").display()
+            ),
+            "run.epochs=600".into(),
+            "run.validate_every=0".into(),
+            "run.checkpoint_every=600".into(),
+            "optim.warmup_steps=20".into(),
+            "optim.lr=2e-3".into(),
+        ],
+    );
+    let text = std::fs::read_to_string(root().join("configs/prior-tiny.toml")).unwrap();
+    // (relative squared error of the sampled latents, PSNR of the decoded samples) over 3 seeds.
+    let errors_of = |prior: &str, init: &str| -> (f64, f64) {
+        let mut s = sets.clone();
+        s.push(format!("model.prior_checkpoint=\"{prior}\""));
+        s.push(format!("prior.init=\"{init}\""));
+        let (cfg, _) = lgaa_train::config::from_toml::<lgaa_train::config_prior::PriorConfig>(
+            &text,
+            "prior-tiny.toml",
+            &s,
+        )
+        .unwrap();
+        let dataset = lgaa_train::lgaa_task::open_data(&cfg.data, 0, 1, None).unwrap();
+        let object = dataset.sample(0, 0).unwrap();
+        let mut task = lgaa_train::prior_task::PriorTask::new(cfg, dataset, &mut |_| {}).unwrap();
+        let z0 = task.latents_of(&object).unwrap();
+        let target = task.decode(&z0).unwrap();
+        let pc: Vec<f32> = object.views[..4]
+            .iter()
+            .flat_map(|v| lgaa_pipeline::cameras::prior_camera(&v.camera))
+            .collect();
+        let cams = Tensor::from_vec(pc, &[4, 16]).unwrap();
+        let (mut err, mut psnr) = (0.0, 0.0);
+        let a = z0.to_vec_f64().unwrap();
+        let norm: f64 = a.iter().map(|v| v * v).sum();
+        for seed in 0..3 {
+            let z = task.sample_latents("", &cams, 100 + seed).unwrap();
+            let b = z.to_vec_f64().unwrap();
+            err += a.iter().zip(&b).map(|(p, q)| (p - q).powi(2)).sum::<f64>() / norm / 3.0;
+            let sample = task.decode(&z).unwrap();
+            psnr += lgaa_losses::psnr(&sample, &target, 1.0)
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .to_scalar_f64()
+                .unwrap()
+                / 3.0;
+        }
+        (err, psnr)
+    };
+    let set = run.join("prior.safetensors").display().to_string();
+    let trained = errors_of(&set, "checkpoint");
+    // The same set with the UNet re-initialised: the untrained prior.
+    let untrained = errors_of(&set, "fresh");
+    println!(
+        "samples vs the object: latent relative error trained {:.4}, untrained {:.4}; PSNR trained {:.2} dB, untrained {:.2} dB",
+        trained.0, untrained.0, trained.1, untrained.1
+    );
+    // Measured (600 steps, v prediction): latent error 0.2–0.3 trained, 1.9 untrained; PSNR
+    // about 2 dB apart through the near-random decoder.
+    assert!(
+        trained.0 < 0.5,
+        "trained prior: latent relative error {:.4}",
+        trained.0
+    );
+    assert!(
+        trained.0 < 0.25 * untrained.0,
+        "trained {:.4} vs untrained {:.4}",
+        trained.0,
+        untrained.0
+    );
+    assert!(
+        trained.1 > untrained.1 + 1.0,
+        "PSNR trained {:.2} vs untrained {:.2}",
+        trained.1,
+        untrained.1
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}

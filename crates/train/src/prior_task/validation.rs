@@ -65,6 +65,11 @@ impl PriorTask {
     /// DDIM samples of 4 views at `cameras [4, 16]` for `caption`, from the noise of `seed`, with
     /// `prior.val_steps` steps and guidance `prior.val_guidance`; images `[4, 3, H, W]` in [0, 1].
     pub fn sample_views(&self, caption: &str, cameras: &Tensor, seed: u64) -> Result<Tensor> {
+        self.decode(&self.sample_latents(caption, cameras, seed)?)
+    }
+
+    /// The latents `[4, z, h, w]` of [`PriorTask::sample_views`].
+    pub fn sample_latents(&self, caption: &str, cameras: &Tensor, seed: u64) -> Result<Tensor> {
         let v = lgaa_data::dataset::INPUT_VIEWS;
         let h = self.cfg.data.resolution / self.nets.encoder.factor();
         let z = self.sizes.vae.z_channels;
@@ -90,8 +95,8 @@ impl PriorTask {
         };
         let x_t = Tensor::randn(seed, 0.0, 1.0, &[v, z, h, h], DType::F32, &Device::Cpu)?;
         let g = self.cfg.prior.val_guidance;
-        let latents = if g == 1.0 {
-            ddim.sample(&x_t, seed, |x, t| run(x, t, &cond, cameras))?
+        if g == 1.0 {
+            ddim.sample(&x_t, seed, |x, t| run(x, t, &cond, cameras))
         } else {
             let ctx2 = Tensor::cat(&[&uncond, &cond], 0)?;
             let cams2 = Tensor::cat(&[cameras, cameras], 0)?;
@@ -99,9 +104,14 @@ impl PriorTask {
                 &x_t,
                 seed,
                 guided(g, |x2: &Tensor, t| run(x2, t, &ctx2, &cams2)),
-            )?
-        };
-        self.decode(&latents)
+            )
+        }
+    }
+
+    /// The clean diffusion latents `[4, z, h, w]` of a sample's input views (the encoder's
+    /// posterior mode).
+    pub fn latents_of(&mut self, s: &Sample) -> Result<Tensor> {
+        self.clean_latents(s)
     }
 
     /// The cameras `[4, 16]` of a sample's input views.
