@@ -14,7 +14,9 @@ use lgaa_models::{
     VaeEncoder, VarBuilder,
 };
 use lgaa_tensor::{safetensors, Tensor};
-use lgaa_train::prior_task::{mvdream_loss, vae_step_loss, DiffusionBatch};
+use lgaa_train::prior_task::{
+    idarb_loss, mvdream_loss, vae_step_loss, AppearanceBatch, DiffusionBatch,
+};
 use std::collections::BTreeMap;
 
 const LOSS_TOL: f64 = 1e-5;
@@ -82,6 +84,37 @@ fn floor_of(io: &BTreeMap<String, Tensor>, prefix: &str) -> f64 {
         * 1e-5
 }
 
+/// Compares the gradient of every trainable parameter of `store` that `io` has a reference for
+/// (`{prefix}{name}`), with the floor of [`floor_of`]; returns how many were compared.
+fn check_grads(
+    store: &ParamStore,
+    grads: &lgaa_autodiff::Gradients,
+    io: &BTreeMap<String, Tensor>,
+    prefix: &str,
+    fails: &mut Vec<String>,
+) -> usize {
+    let floor = floor_of(io, prefix);
+    let mut checked = 0;
+    for (name, var) in store.trainable().unwrap() {
+        let Some(r) = io.get(&format!("{prefix}{name}")) else {
+            continue;
+        };
+        let g = grads
+            .get(&var)
+            .unwrap_or_else(|| panic!("no gradient for {name}"));
+        if let Some(m) = compare_with_floor(&format!("{prefix}{name}"), g, r, GRAD_TOL, floor) {
+            fails.push(m);
+        }
+        checked += 1;
+    }
+    let want = io.keys().filter(|k| k.starts_with(prefix)).count();
+    assert_eq!(
+        checked, want,
+        "every reference gradient ({prefix}) has a parameter"
+    );
+    checked
+}
+
 fn scalar(t: &Tensor) -> f64 {
     t.to_vec_f64().unwrap()[0]
 }
@@ -128,30 +161,7 @@ fn multiview_diffusion_step_matches_torch_in_eps_and_v_prediction() {
             fails.push(format!("loss ({key}): ours {ours} torch {theirs}"));
         }
         let grads = loss.backward().unwrap();
-        let mut checked = 0;
-        let floor = floor_of(io, &format!("grad_{key}/"));
-        for (name, var) in store.trainable().unwrap() {
-            let Some(r) = io.get(&format!("grad_{key}/{name}")) else {
-                continue;
-            };
-            let g = grads
-                .get(&var)
-                .unwrap_or_else(|| panic!("no gradient for {name}"));
-            if let Some(m) =
-                compare_with_floor(&format!("grad ({key}) {name}"), g, r, GRAD_TOL, floor)
-            {
-                fails.push(m);
-            }
-            checked += 1;
-        }
-        let want = io
-            .keys()
-            .filter(|k| k.starts_with(&format!("grad_{key}/")))
-            .count();
-        assert_eq!(
-            checked, want,
-            "every reference gradient ({key}) has a parameter"
-        );
+        let checked = check_grads(&store, &grads, io, &format!("grad_{key}/"), &mut fails);
         assert!(checked >= 2);
     }
     assert!(fails.is_empty(), "{}", fails.join("\n"));
@@ -240,23 +250,66 @@ fn autoencoder_step_matches_torch() {
     // The KL term is large enough to matter: without it the loss would be the L1 alone.
     assert!(scalar(&io["loss/total"]) - scalar(&io["loss/l1"]) > 1e-4);
     let grads = loss.backward().unwrap();
-    let mut checked = 0;
-    let floor = floor_of(io, "grad/");
-    for (name, var) in store.trainable().unwrap() {
-        let Some(r) = io.get(&format!("grad/{name}")) else {
-            continue;
-        };
-        let g = grads
-            .get(&var)
-            .unwrap_or_else(|| panic!("no gradient for {name}"));
-        if let Some(m) = compare_with_floor(&format!("grad {name}"), g, r, GRAD_TOL, floor) {
-            fails.push(m);
-        }
-        checked += 1;
-    }
-    assert_eq!(
-        checked,
-        io.keys().filter(|k| k.starts_with("grad/")).count()
+    check_grads(&store, &grads, io, "grad/", &mut fails);
+    assert!(fails.is_empty(), "{}", fails.join("\n"));
+}
+
+#[test]
+fn appearance_step_matches_torch_with_min_snr_weighting_and_a_dropped_condition() {
+    let f = fixture("prior_idarb_step.safetensors");
+    let cfg = UNetConfig {
+        channel_mult: vec![1, 2],
+        ..UNetConfig::idarb_tiny()
+    };
+    let store = ParamStore::from_tensors(f.weights.clone(), "prior_idarb_step.safetensors");
+    let unet = store
+        .build(&Unused::Deny, |vb| {
+            UNet::new(&cfg, &at(vb.trainable(), LDM_PREFIX))
+        })
+        .unwrap();
+    let io = &f.io;
+    let t: Vec<usize> = ints(&io["input/t"]).iter().map(|&t| t as usize).collect();
+    let drop: Vec<bool> = ints(&io["input/drop"]).iter().map(|&d| d != 0).collect();
+    assert_eq!(drop, [false, true]);
+    let batch = AppearanceBatch {
+        x0: &io["input/x0"],
+        eps: &io["input/eps"],
+        t: &t,
+        condition: &io["input/condition"],
+        drop: &drop,
+        domain_context: &io["input/domain_context"],
+        poses: &io["input/pose"],
+    };
+    let gamma = scalar(&io["input/min_snr_gamma"]);
+    let loss = idarb_loss(
+        &unet,
+        &NoiseSchedule::default(),
+        Prediction::VPrediction,
+        &batch,
+        2,
+        gamma,
+    )
+    .unwrap();
+    let mut fails = vec![];
+    let (ours, theirs) = (
+        loss.value().to_scalar_f64().unwrap(),
+        scalar(&io["loss/v_min_snr"]),
     );
+    if !((ours - theirs).abs() <= LOSS_TOL * theirs.abs()) {
+        fails.push(format!("loss: ours {ours} torch {theirs}"));
+    }
+    // Without the weighting the loss differs (at t = 50 the weight is 5/SNR ≈ 0.26).
+    let plain = idarb_loss(
+        &unet,
+        &NoiseSchedule::default(),
+        Prediction::VPrediction,
+        &batch,
+        2,
+        0.0,
+    )
+    .unwrap();
+    assert!((plain.value().to_scalar_f64().unwrap() - ours).abs() > 1e-4 * ours.abs());
+    let grads = loss.backward().unwrap();
+    check_grads(&store, &grads, io, "grad/", &mut fails);
     assert!(fails.is_empty(), "{}", fails.join("\n"));
 }

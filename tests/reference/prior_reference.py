@@ -12,7 +12,9 @@ independently of the Rust code: one training step's loss and gradients, in float
    (MVDREAM_GRADS: the time and camera embeddings, the first convolution, a ResBlock's time
    projection, multi-view self-attention, cross-attention to the context, a skip connection,
    the output head).
-2. prior_vae_step.safetensors: the autoencoder objective on the tiny SD VAE (ldm names): images in
+2. prior_idarb_step.safetensors: the appearance (IDArb) objective on a small IDArb-shaped UNet
+   (8 input channels, 3 domains, CaPE): see `idarb_fixture`.
+3. prior_vae_step.safetensors: the autoencoder objective on the tiny SD VAE (ldm names): images in
    [−1, 1] → encoder → quant_conv → moments (mean, log-variance clamped to [−30, 20]) → z = μ + σ·ε
    → post_quant_conv → decoder; loss = mean|x − x̂| + w·Σ KL / (number of image elements) with
    KL = ½(μ² + σ² − 1 − log σ²) and w = 0.05 (large, so that the KL's gradient shows); the loss, its
@@ -31,12 +33,14 @@ import portable_random  # noqa: F401  (CPU-independent random draws; before any 
 import torch.nn.functional as F
 from safetensors.torch import save_file
 
-from models_reference import DT, TINY, Weights, conv, gn, unet, vae_attn, vae_decoder, vae_resblock
+from models_reference import DT, TINY, TINY_IDARB, Weights, conv, gn, unet, vae_attn, vae_decoder, vae_resblock
 
 torch.set_num_threads(1)
 
 # The UNet of the diffusion fixture: must equal `UNetConfig { channel_mult: vec![1, 2], ..tiny() }`.
 SMALL = dict(TINY, channel_mult=[1, 2])
+# The UNet of the appearance fixture: `UNetConfig { channel_mult: vec![1, 2], ..idarb_tiny() }`.
+SMALL_IDARB = dict(TINY_IDARB, channel_mult=[1, 2])
 # must equal `VaeConfig::tiny()`
 VAE = dict(ch=32, ch_mult=[1, 2], num_res_blocks=1, z_channels=4, out_ch=3)
 
@@ -139,6 +143,85 @@ def mvdream_fixture(out):
     save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "prior_mvdream_step.safetensors"), metadata=meta)
 
 
+IDARB_GRADS = [
+    P + n
+    for n in [
+        "time_embed.0.weight",
+        "input_blocks.0.0.weight",
+        "input_blocks.1.1.transformer_blocks.0.attn1.to_q.weight",
+        "input_blocks.1.1.transformer_blocks.0.attn_mv.to_k.weight",
+        "input_blocks.1.1.transformer_blocks.0.attn_mv.to_v.weight",
+        "input_blocks.3.1.transformer_blocks.0.attn2.to_k.weight",
+        "middle_block.1.transformer_blocks.0.attn_mv.to_q.weight",
+        "output_blocks.3.0.in_layers.2.weight",
+        "out.2.weight",
+        "out.2.bias",
+    ]
+]
+
+
+def idarb_fixture(out):
+    """The appearance (IDArb) objective: 2 objects × 2 views × 3 domains, order (object, view,
+    domain); per object one timestep (50, 700) for all its views and domains; noise per element;
+    the input cat([x_t, condition]) with the RGB views' latents repeated per domain — zeros for
+    the second object (its condition dropped); the domain contexts tiled per view; CaPE poses;
+    v prediction; the per-sample mean squared error weighted by min(SNR, 5)/SNR, then averaged."""
+    cfg = SMALL_IDARB
+    b, m, nt, hw, z, length = 2, 2, 3, 8, 4, 5
+    g = torch.Generator().manual_seed(15)
+    x0 = torch.randn(b * m * nt, z, hw, hw, generator=g).float()
+    eps = torch.randn(b * m * nt, z, hw, hw, generator=g).float()
+    cond = torch.randn(b * m, z, hw, hw, generator=g).float()
+    dom_ctx = torch.randn(nt, length, cfg["context_dim"], generator=g).float()
+    pose = ((2 * torch.rand(b, m, 4, generator=g) - 1) * math.pi).float()
+    # t = 50: SNR ≈ 19, weight min(SNR, 5)/SNR < 1 (at SNR < 5 the weight is 1)
+    t_obj = torch.tensor([50, 700])
+    drop = torch.tensor([0, 1])
+    gamma = 5.0
+    ab = alphas_cumprod()
+    t_rows = t_obj.repeat_interleave(m * nt)
+    a = ab[t_rows].sqrt().view(-1, 1, 1, 1)
+    s = (1.0 - ab[t_rows]).sqrt().view(-1, 1, 1, 1)
+    x0d, epsd = x0.to(DT), eps.to(DT)
+    xt = a * x0d + s * epsd
+    c = cond.to(DT).clone()
+    for i in range(b):
+        if drop[i]:
+            c[i * m : (i + 1) * m] = 0.0
+    x = torch.cat([xt, c.repeat_interleave(nt, dim=0)], dim=1)
+    ctx = dom_ctx.to(DT).repeat(b * m, 1, 1)
+    W = Weights(16, torch.float16)
+
+    def forward():
+        return unet(W, cfg, x, t_rows.to(DT), ctx, None, m, pose.to(DT))[0]
+
+    stored = tracked(W, forward)
+    tensors = dict(stored)
+    target = a * epsd - s * x0d
+    per_sample = ((forward() - target) ** 2).reshape(b, -1).mean(dim=1)
+    snr = ab[t_obj] / (1.0 - ab[t_obj])
+    w = torch.minimum(snr, torch.tensor(gamma, dtype=DT)) / snr
+    loss = (w * per_sample).mean()
+    loss.backward()
+    for k in IDARB_GRADS:
+        tensors["grad/" + k] = W.w[k].grad.float()
+    tensors.update(
+        {
+            "input/x0": x0,
+            "input/eps": eps,
+            "input/condition": cond,
+            "input/domain_context": dom_ctx,
+            "input/pose": pose,
+            "input/t": t_obj.to(torch.int64),
+            "input/drop": drop.to(torch.int64),
+            "input/min_snr_gamma": torch.tensor([gamma], dtype=torch.float32),
+            "loss/v_min_snr": loss.detach().reshape(1).float(),
+        }
+    )
+    meta = {"config": json.dumps({"unet": cfg, "num_views": m})}
+    save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "prior_idarb_step.safetensors"), metadata=meta)
+
+
 def vae_encoder(W, cfg, x):
     pre = "first_stage_model."
     e = pre + "encoder."
@@ -222,6 +305,7 @@ def main():
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     mvdream_fixture(a.out)
+    idarb_fixture(a.out)
     vae_fixture(a.out)
 
 

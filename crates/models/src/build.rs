@@ -115,16 +115,7 @@ impl ModelSection {
     /// (`model.geometry_prior`, `model.appearance_kind`), the run's training `resolution` and the
     /// ablation switches. Unknown names (also of `model.image_encoder`) are errors naming the key.
     pub fn lgaa_config(&self, resolution: usize) -> Result<LgaaConfig> {
-        let scale = match self.config.as_str() {
-            "tiny" => Scale::Tiny,
-            "paper" => Scale::Paper,
-            other => {
-                return Err(Error::arg(
-                    "config",
-                    format!("model.config = `{other}`: expected `tiny` or `paper`"),
-                ))
-            }
-        };
+        let scale = Scale::parse(&self.config)?;
         let geometry = GeometryPrior::parse("model.geometry_prior", &self.geometry_prior)?;
         self.prediction()?;
         let appearance = AppearancePrior::parse("model.appearance_kind", &self.appearance_kind)?;

@@ -142,6 +142,20 @@ pub enum Scale {
     Paper,
 }
 
+impl Scale {
+    /// `tiny` or `paper` (`model.config`); another name is an error naming the key.
+    pub fn parse(s: &str) -> Result<Scale> {
+        match s {
+            "tiny" => Ok(Scale::Tiny),
+            "paper" => Ok(Scale::Paper),
+            other => Err(Error::arg(
+                "config",
+                format!("model.config = `{other}`: expected `tiny` or `paper`"),
+            )),
+        }
+    }
+}
+
 /// The geometry (RGB multi-view) prior.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum GeometryPrior {
@@ -783,7 +797,7 @@ pub fn repeat_rows(t: &Tensor, k: usize) -> Result<Tensor> {
 }
 
 /// `[R, …] → [n·R, …]`: the whole block of rows repeated `n` times (rows innermost).
-fn tile_rows(t: &Tensor, n: usize) -> Result<Tensor> {
+pub fn tile_rows(t: &Tensor, n: usize) -> Result<Tensor> {
     let s = t.shape().to_vec();
     let mut one = vec![1];
     one.extend_from_slice(&s);

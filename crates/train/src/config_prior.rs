@@ -39,16 +39,20 @@ pub struct PriorModelSection {
 pub struct PriorSection {
     /// `vae`: the autoencoder (`first_stage_model`) on the input views' RGB and albedo,
     /// reconstruction + KL; `mvdream`: the multi-view diffusion prior (`model.diffusion_model`) on
-    /// the VAE latents of an object's 4 input views at their cameras, conditioned by its caption.
+    /// the VAE latents of an object's 4 input views at their cameras, conditioned by its caption;
+    /// `idarb`: the appearance prior (`appearance_prior.model.diffusion_model`) on the latents of
+    /// the views' albedo, normal and metallic-roughness images, conditioned by the RGB views'.
     pub kind: String,
     /// `fresh`: the trained network starts from its initialisation (its weights in
     /// `model.prior_checkpoint`, if any, are ignored); `checkpoint`: it is fine-tuned from them.
     pub init: String,
     /// The diffusion target: `eps` (SD-2.1 base, MVDream) or `v`.
     pub prediction: String,
-    /// Probability that an object's caption is replaced by the empty prompt (classifier-free
-    /// guidance training).
+    /// Probability that an object's condition is dropped for classifier-free guidance training:
+    /// its caption replaced by the empty prompt's (`mvdream`), its RGB latents by zeros (`idarb`).
     pub cfg_dropout: f64,
+    /// Min-SNR loss weighting `min(SNR_t, γ)/SNR_t` per sample (IDArb's, γ = 5); 0 = unweighted.
+    pub min_snr_gamma: f64,
     /// Training timesteps are uniform in `[t_min, t_max)`.
     pub t_min: usize,
     pub t_max: usize,
@@ -70,6 +74,7 @@ pub struct PriorSection {
 pub enum PriorKind {
     Vae,
     MvDream,
+    IdArb,
 }
 
 impl PriorKind {
@@ -77,6 +82,7 @@ impl PriorKind {
         match self {
             PriorKind::Vae => "vae",
             PriorKind::MvDream => "mvdream",
+            PriorKind::IdArb => "idarb",
         }
     }
 
@@ -85,6 +91,7 @@ impl PriorKind {
         match self {
             PriorKind::Vae => lgaa_models::lgaa::VAE_PREFIX,
             PriorKind::MvDream => lgaa_models::lgaa::GEOMETRY_PRIOR_PREFIX,
+            PriorKind::IdArb => lgaa_models::lgaa::APPEARANCE_PRIOR_PREFIX,
         }
     }
 }
@@ -94,9 +101,10 @@ impl PriorConfig {
         match self.prior.kind.as_str() {
             "vae" => Ok(PriorKind::Vae),
             "mvdream" => Ok(PriorKind::MvDream),
+            "idarb" => Ok(PriorKind::IdArb),
             other => Err(Error::arg(
                 "config",
-                format!("prior.kind = `{other}`: expected `vae` or `mvdream`"),
+                format!("prior.kind = `{other}`: expected `vae`, `mvdream` or `idarb`"),
             )),
         }
     }
@@ -202,7 +210,16 @@ pub fn validate(cfg: &PriorConfig, source: &str) -> Result<()> {
             format!("{}: expected a finite weight ≥ 0", cfg.prior.kl_weight),
         );
     }
-    if kind == PriorKind::MvDream && (cfg.prior.val_steps == 0 || cfg.prior.val_steps > 1000) {
+    if !(cfg.prior.min_snr_gamma >= 0.0 && cfg.prior.min_snr_gamma.is_finite()) {
+        return bad(
+            "prior.min_snr_gamma",
+            format!(
+                "{}: expected a finite γ ≥ 0 (0: unweighted)",
+                cfg.prior.min_snr_gamma
+            ),
+        );
+    }
+    if kind != PriorKind::Vae && (cfg.prior.val_steps == 0 || cfg.prior.val_steps > 1000) {
         return bad(
             "prior.val_steps",
             format!("{}: expected 1 to 1000 DDIM steps", cfg.prior.val_steps),

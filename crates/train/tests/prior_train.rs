@@ -20,10 +20,24 @@ fn vocab_available() -> bool {
 
 /// `lgaa-train` with `config` on the small set at `data`, writing into `out`.
 fn train(config: &str, out: &Path, data: &Path, extra: &[String]) -> String {
+    train_or_resume(config, out, data, extra, false)
+}
+
+/// [`train`], with `--resume auto` when `resume`.
+fn train_or_resume(
+    config: &str,
+    out: &Path,
+    data: &Path,
+    extra: &[String],
+    resume: bool,
+) -> String {
     let mut args = vec![
         "--config".to_string(),
         root().join(config).display().to_string(),
     ];
+    if resume {
+        args.extend(["--resume".to_string(), "auto".to_string()]);
+    }
     let sets = [
         format!("run.out_dir=\"{}\"", out.display()),
         format!("data.root=\"{}\"", data.display()),
@@ -130,40 +144,7 @@ fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
     let mut first = prior.to_vec();
     first.push("run.max_steps=3".into());
     train("configs/prior-tiny.toml", &split, &data, &first);
-    let mut args = vec![
-        "--config".to_string(),
-        root().join("configs/prior-tiny.toml").display().to_string(),
-        "--resume".into(),
-        "auto".into(),
-    ];
-    for s in [
-        format!("run.out_dir=\"{}\"", split.display()),
-        format!("data.root=\"{}\"", data.display()),
-        format!("data.captions=\"{}\"", data.join("captions.json").display()),
-        "data.synth_objects=4".into(),
-        "data.synth_resolution=32".into(),
-        "data.resolution=16".into(),
-        "data.val_objects=1".into(),
-        "data.batch_size=1".into(),
-        "run.epochs=2".into(),
-        "run.validate_every=6".into(),
-        "run.checkpoint_every=3".into(),
-        "run.log_every=1".into(),
-        "optim.warmup_steps=1".into(),
-        prior[0].clone(),
-    ] {
-        args.push("--set".into());
-        args.push(s);
-    }
-    let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
-        .args(&args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    train_or_resume("configs/prior-tiny.toml", &split, &data, &prior, true);
     assert_eq!(
         losses(&split),
         losses(&mv),
@@ -192,7 +173,50 @@ fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
     }
     assert_eq!(set.len(), start.len());
 
-    // 4. LGAA trains on it (every prior weight present, the text tower included).
+    // 4. The appearance prior over that set: its domains sampled from the held-out object's RGB.
+    let ap = base.join("idarb");
+    let from_mv = [format!("model.prior_checkpoint=\"{}\"", mv_set.display())];
+    let log = train("configs/prior-idarb-tiny.toml", &ap, &data, &from_mv);
+    assert!(log.contains("prior training (idarb)"), "{log}");
+    let metrics = std::fs::read_to_string(ap.join("metrics.jsonl")).unwrap();
+    for key in [
+        "\"val_mse\"",
+        "\"val_psnr_albedo\"",
+        "\"val_psnr_normal\"",
+        "\"val_psnr_mr\"",
+        "\"loss_weighted\"",
+    ] {
+        assert!(
+            metrics.contains(key),
+            "no {key} in the appearance run's metrics"
+        );
+    }
+    assert!(
+        std::fs::read_dir(ap.join("val/step-00000006"))
+            .unwrap()
+            .count()
+            >= 1
+    );
+    let full = tensors(&ap.join("prior.safetensors"));
+    let (mut trained_n, mut changed) = (0, 0);
+    for (k, t) in &set {
+        if k.starts_with("appearance_prior.model.diffusion_model.") {
+            trained_n += 1;
+            changed += !same(&full[k], t) as usize;
+        } else {
+            assert!(
+                same(&full[k], t),
+                "{k}: frozen in the appearance run, yet changed"
+            );
+        }
+    }
+    assert!(
+        changed * 10 >= trained_n * 9,
+        "{changed} of {trained_n} appearance tensors trained"
+    );
+    let ap_set = ap.join("prior.safetensors");
+
+    // 5. LGAA trains on it (every prior weight present, the text tower included).
     let lgaa = base.join("lgaa");
     let out = Command::new(env!("CARGO_BIN_EXE_lgaa-train"))
         .args([
@@ -208,7 +232,7 @@ fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
                 "run.max_steps=1".into(),
                 "run.validate_every=0".into(),
                 "model.text_encoder=\"clip\"".into(),
-                format!("model.prior_checkpoint=\"{}\"", mv_set.display()),
+                format!("model.prior_checkpoint=\"{}\"", ap_set.display()),
             ]
             .iter()
             .flat_map(|s| ["--set".to_string(), s.clone()]),

@@ -185,26 +185,9 @@ impl LgaaTask {
         let domain_context = domain_context.map(|t| t.to_device(&device)).transpose()?;
         let image_encoder = image_encoder(&cfg, &model_cfg, &store)?;
         check_prior_store(&cfg, &store)?;
-        let n = dataset.len();
-        let val = cfg.data.val_objects;
-        if val >= n {
-            return Err(Error::arg(
-                "config",
-                format!("data.val_objects = {val}: the dataset has {n} objects, so at most {} can be held out for validation (one must be left for training)", n.saturating_sub(1)),
-            ));
-        }
-        if cfg.data.batch_size == 0 || cfg.data.batch_size > n - val {
-            return Err(Error::arg(
-                "config",
-                format!(
-                    "data.batch_size = {}: expected 1 to {} (the training objects of the dataset)",
-                    cfg.data.batch_size,
-                    n - val
-                ),
-            ));
-        }
+        let train_ids = train_split(dataset.len(), &cfg.data)?;
         Ok(LgaaTask {
-            train_ids: n - val,
+            train_ids,
             cfg,
             model_cfg,
             store,
@@ -301,6 +284,29 @@ impl Task for LgaaTask {
     fn validate(&mut self, step: u64, dir: &Path) -> Result<BTreeMap<String, f64>> {
         self.validate_views(step, dir)
     }
+}
+
+/// The training objects of a dataset of `n` (the last `data.val_objects` are held out), checked
+/// against `data.batch_size`.
+pub fn train_split(n: usize, data: &crate::config_lgaa::DataSection) -> Result<usize> {
+    let val = data.val_objects;
+    if val >= n {
+        return Err(Error::arg(
+            "config",
+            format!("data.val_objects = {val}: the dataset has {n} objects, so at most {} can be held out for validation (one must be left for training)", n.saturating_sub(1)),
+        ));
+    }
+    if data.batch_size == 0 || data.batch_size > n - val {
+        return Err(Error::arg(
+            "config",
+            format!(
+                "data.batch_size = {}: expected 1 to {} (the training objects of the dataset)",
+                data.batch_size,
+                n - val
+            ),
+        ));
+    }
+    Ok(n - val)
 }
 
 fn poisoned<T>(_: std::sync::PoisonError<T>) -> Error {

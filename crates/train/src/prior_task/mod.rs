@@ -48,6 +48,8 @@ pub struct PriorNets {
     pub encoder: VaeEncoder,
     pub decoder: VaeDecoder,
     pub unet: UNet,
+    /// The IDArb-shaped appearance prior.
+    pub appearance: UNet,
 }
 
 pub struct PriorTask {
@@ -94,29 +96,21 @@ pub fn build_prior_set(
     let encoder = VaeEncoder::new(&sizes.vae, &vb(VAE_PREFIX))?;
     let decoder = VaeDecoder::new(&sizes.vae, &vb(VAE_PREFIX))?;
     let unet = UNet::new(&sizes.prior, &vb(GEOMETRY_PRIOR_PREFIX))?;
-    UNet::new(&sizes.appearance, &vb(APPEARANCE_PRIOR_PREFIX))?;
+    let appearance = UNet::new(&sizes.appearance, &vb(APPEARANCE_PRIOR_PREFIX))?;
     let tcfg = lgaa_clip::text_config(model_config, sizes.prior.context_dim)?;
     lgaa_clip::TextTransformer::new(&tcfg, &vb(lgaa_clip::LDM_PREFIX))?;
     Ok(PriorNets {
         encoder,
         decoder,
         unet,
+        appearance,
     })
 }
 
 /// The sizes of the prior set of `model.config` at `resolution`: MVDream geometry prior, IDArb
 /// appearance prior, the VAE.
 pub fn prior_sizes(model_config: &str, resolution: usize) -> Result<LgaaConfig> {
-    let scale = match model_config {
-        "tiny" => Scale::Tiny,
-        "paper" => Scale::Paper,
-        other => {
-            return Err(Error::arg(
-                "config",
-                format!("model.config = `{other}`: expected `tiny` or `paper`"),
-            ))
-        }
-    };
+    let scale = Scale::parse(model_config)?;
     let mut c = LgaaConfig::new(scale, GeometryPrior::MvDream, AppearancePrior::IdArb);
     c.image_size = resolution;
     Ok(c)
@@ -160,24 +154,7 @@ impl PriorTask {
             }
         };
         let nets = build_prior_set(&store, &sizes, kind, &cfg.model.config)?;
-        let n = dataset.len();
-        let val = cfg.data.val_objects;
-        if val >= n {
-            return Err(Error::arg(
-                "config",
-                format!("data.val_objects = {val}: the dataset has {n} objects, so at most {} can be held out", n.saturating_sub(1)),
-            ));
-        }
-        if cfg.data.batch_size > n - val {
-            return Err(Error::arg(
-                "config",
-                format!(
-                    "data.batch_size = {}: expected 1 to {} (the training objects)",
-                    cfg.data.batch_size,
-                    n - val
-                ),
-            ));
-        }
+        let train_ids = crate::lgaa_task::train_split(dataset.len(), &cfg.data)?;
         let contexts = if cfg.text_on()? {
             Some(text_contexts(
                 &TowerIdentity {
@@ -196,7 +173,7 @@ impl PriorTask {
         };
         store.finish(&lgaa_models::Unused::Allow)?;
         Ok(PriorTask {
-            train_ids: n - val,
+            train_ids,
             cfg,
             kind,
             prediction,
@@ -242,6 +219,135 @@ impl PriorTask {
         let rgb = s.tensor(Buffer::Input)?;
         let albedo = s.tensor(Buffer::Albedo)?.narrow(0, 0, rgb.shape()[0])?;
         Tensor::cat(&[&rgb, &albedo], 0)
+    }
+
+    /// The appearance prior's targets of a sample's 4 input views, `[4·3, 3, H, W]` in [0, 1],
+    /// ordered (view, domain): albedo (as stored, composited), the camera-space normal
+    /// (`(n + 1)/2` in IDArb's axes: OpenCV's negated, x left, y up, z towards the camera) and
+    /// metallic-roughness (`[m, r, 0]`), the last two composited on the sample's background by the
+    /// alpha as the albedo is.
+    pub fn appearance_images(s: &Sample) -> Result<Tensor> {
+        let v = lgaa_data::dataset::INPUT_VIEWS;
+        let bg = s.background;
+        let mut out: Vec<f32> = Vec::new();
+        let mut hw = (0, 0);
+        for view in &s.views[..v] {
+            let (w, h) = (view.alpha.width, view.alpha.height);
+            hw = (h, w);
+            let r = view.camera.world_to_camera();
+            let plane = |f: &dyn Fn(usize) -> [f32; 3], out: &mut Vec<f32>| {
+                for c in 0..3 {
+                    out.extend((0..w * h).map(|p| f(p)[c]));
+                }
+            };
+            plane(
+                &|p| {
+                    let a = &view.albedo.data[3 * p..3 * p + 3];
+                    [a[0], a[1], a[2]]
+                },
+                &mut out,
+            );
+            plane(
+                &|p| {
+                    let a = view.alpha.data[p] as f64;
+                    let n = &view.normal.data[3 * p..3 * p + 3];
+                    let nc = r.transform_vector3(glam::DVec3::new(
+                        n[0] as f64,
+                        n[1] as f64,
+                        n[2] as f64,
+                    ));
+                    let lub = [-nc.x, -nc.y, -nc.z];
+                    [0, 1, 2].map(|c| ((lub[c] + a) / 2.0 + (1.0 - a) * bg[c] as f64) as f32)
+                },
+                &mut out,
+            );
+            plane(
+                &|p| {
+                    let a = view.alpha.data[p];
+                    let (m, ro) = (view.metallic.data[p], view.roughness.data[p]);
+                    [
+                        m + (1.0 - a) * bg[0],
+                        ro + (1.0 - a) * bg[1],
+                        (1.0 - a) * bg[2],
+                    ]
+                },
+                &mut out,
+            );
+        }
+        Tensor::from_vec(out, &[v * 3, 3, hw.0, hw.1])
+    }
+
+    /// The latents `[4·3, z, h, w]` of [`PriorTask::appearance_images`] (posterior mode).
+    pub(super) fn appearance_latents(&mut self, s: &Sample) -> Result<Tensor> {
+        let v = lgaa_data::dataset::INPUT_VIEWS;
+        let key = format!("appearance {} {:?}", s.id, &s.view_indices()[..v]);
+        let cacheable = self.cfg.data.background == "white";
+        if let Some(t) = self.latents.get(&key).filter(|_| cacheable) {
+            return Ok(t.clone());
+        }
+        let x = Self::appearance_images(s)?.affine(2.0, -1.0)?;
+        let z = no_grad(|| self.nets.encoder.encode_latents(&Var::constant(x)))?.into_value();
+        if cacheable {
+            self.latents.insert(key, z.clone());
+        }
+        Ok(z)
+    }
+
+    /// IDArb's domain contexts `[3, L, D]` (zeros with `text_encoder = none`).
+    pub(super) fn domain_context(&self) -> Result<Tensor> {
+        let rows: Vec<Tensor> = lgaa_models::lgaa::IDARB_DOMAIN_PROMPTS
+            .iter()
+            .map(|p| self.context(p))
+            .collect::<Result<_>>()?;
+        Tensor::cat(&rows.iter().collect::<Vec<_>>(), 0)
+    }
+
+    /// The appearance loss of a batch with the given timesteps, noise seeds and condition drops.
+    pub fn appearance_batch_loss(
+        &mut self,
+        batch: &[Sample],
+        draws: &[(usize, u64, bool)],
+    ) -> Result<Var> {
+        let mut x0 = Vec::new();
+        let mut eps = Vec::new();
+        let mut cond = Vec::new();
+        let mut poses = Vec::new();
+        let v = lgaa_data::dataset::INPUT_VIEWS;
+        for (s, &(_, noise, _)) in batch.iter().zip(draws) {
+            let z = self.appearance_latents(s)?;
+            eps.push(Tensor::randn(
+                noise,
+                0.0,
+                1.0,
+                z.shape(),
+                z.dtype(),
+                z.device(),
+            )?);
+            x0.push(z);
+            cond.push(self.clean_latents(s)?);
+            let cams: Vec<_> = s.views[..v].iter().map(|vw| vw.camera).collect();
+            poses.push(lgaa_pipeline::cameras::idarb_poses(&cams)?);
+        }
+        let cat = |x: &[Tensor]| Tensor::cat(&x.iter().collect::<Vec<_>>(), 0);
+        let t: Vec<usize> = draws.iter().map(|d| d.0).collect();
+        let drop: Vec<bool> = draws.iter().map(|d| d.2).collect();
+        let (x0, eps, cond, poses) = (cat(&x0)?, cat(&eps)?, cat(&cond)?, cat(&poses)?);
+        idarb_loss(
+            &self.nets.appearance,
+            &self.schedule,
+            self.prediction,
+            &AppearanceBatch {
+                x0: &x0,
+                eps: &eps,
+                t: &t,
+                condition: &cond,
+                drop: &drop,
+                domain_context: &self.domain_context()?,
+                poses: &poses,
+            },
+            v,
+            self.cfg.prior.min_snr_gamma,
+        )
     }
 
     /// The clean diffusion latents `[4, z, h, w]` of a sample's input views.
@@ -485,6 +591,102 @@ pub fn vae_step_loss(
     vae_loss(x, &recon, &post, kl_weight)
 }
 
+/// One batch of the appearance objective: `B` objects of `V` views and `T` domains.
+pub struct AppearanceBatch<'a> {
+    /// Clean domain latents `[B·V·T, z, h, w]`, ordered (object, view, domain).
+    pub x0: &'a Tensor,
+    /// Noise, as `x0` (independent per domain).
+    pub eps: &'a Tensor,
+    /// One timestep per object, shared by its views and domains.
+    pub t: &'a [usize],
+    /// The RGB views' clean latents `[B·V, z, h, w]`.
+    pub condition: &'a Tensor,
+    /// Per object: its condition dropped (zero latents in its place).
+    pub drop: &'a [bool],
+    /// The domains' text contexts `[T, L, D]`.
+    pub domain_context: &'a Tensor,
+    /// The views' CaPE poses `[B, V, 4]`.
+    pub poses: &'a Tensor,
+}
+
+/// The appearance (IDArb) objective: the UNet gets `cat([x_t, condition], channels)` (the
+/// condition repeated per domain, zeros where dropped), the domain contexts, the views' poses;
+/// the squared error to the target is averaged per sample and, with `min_snr_gamma > 0`, weighted
+/// by `min(SNR_t, γ)/SNR_t` (IDArb's Min-SNR weighting) before the mean over samples.
+pub fn idarb_loss(
+    unet: &UNet,
+    schedule: &NoiseSchedule,
+    prediction: Prediction,
+    b: &AppearanceBatch<'_>,
+    views: usize,
+    min_snr_gamma: f64,
+) -> Result<Var> {
+    let n = b.t.len();
+    let nt = b.domain_context.shape().first().copied().unwrap_or(0);
+    let rows = n * views * nt;
+    if b.drop.len() != n
+        || b.x0.shape().first() != Some(&rows)
+        || b.condition.shape().first() != Some(&(n * views))
+        || b.poses.shape() != [n, views, 4]
+    {
+        return Err(Error::shape(
+            "idarb_loss",
+            format!(
+                "{n} timesteps, {} drops, latents {:?}, condition {:?}, poses {:?}, {nt} domains: expected B, B, [B·{views}·{nt}, …], [B·{views}, …], [B, {views}, 4]",
+                b.drop.len(),
+                b.x0.shape(),
+                b.condition.shape(),
+                b.poses.shape()
+            ),
+        ));
+    }
+    let per_obj = views * nt;
+    let ts: Vec<usize> =
+        b.t.iter()
+            .flat_map(|&t| std::iter::repeat_n(t, per_obj))
+            .collect();
+    let (xt, target) = noised_and_target(schedule, b.x0, b.eps, &ts, prediction)?;
+    let conds: Vec<Tensor> = (0..n)
+        .map(|i| {
+            let c = b.condition.narrow(0, i * views, views)?;
+            let c = if b.drop[i] { c.zeros_like()? } else { c };
+            repeat_rows(&c, nt)
+        })
+        .collect::<Result<_>>()?;
+    let cond = Tensor::cat(&conds.iter().collect::<Vec<_>>(), 0)?;
+    let x = Tensor::cat(&[&xt, &cond], 1)?;
+    let ctx = lgaa_models::lgaa::tile_rows(b.domain_context, n * views)?;
+    let tt = Tensor::from_vec(ts.iter().map(|&t| t as f32).collect(), &[rows])?;
+    let out = unet.forward_with_pose(
+        &Var::constant(x),
+        &tt,
+        Some(&Var::constant(ctx)),
+        None,
+        views,
+        Some(b.poses),
+    )?;
+    if min_snr_gamma <= 0.0 {
+        return diffusion_loss(&out.out, &target);
+    }
+    let d = out.out.sub(&Var::constant(target))?;
+    let per_elem = d.mul(&d)?;
+    let s = per_elem.shape().to_vec();
+    let per_obj_elems = per_elem
+        .reshape(&[n, s.iter().product::<usize>() / n])?
+        .mean(&[1], false)?;
+    let w: Vec<f32> =
+        b.t.iter()
+            .map(|&t| {
+                let ab = schedule.alpha_bar(t)?;
+                let snr = ab / (1.0 - ab);
+                Ok((snr.min(min_snr_gamma) / snr) as f32)
+            })
+            .collect::<Result<_>>()?;
+    per_obj_elems
+        .mul(&Var::constant(Tensor::from_vec(w, &[n])?))?
+        .mean_all()
+}
+
 impl Task for PriorTask {
     fn params(&self) -> Vec<(String, Var)> {
         self.store.trainable().unwrap_or_default()
@@ -523,6 +725,21 @@ impl Task for PriorTask {
                     ],
                 ))
             }
+            PriorKind::IdArb => {
+                let loss = self.appearance_batch_loss(&batch, &draws)?;
+                let dropped = draws.iter().filter(|d| d.2).count() as f64 / draws.len() as f64;
+                let mse = loss.value().clone();
+                Ok((
+                    loss,
+                    vec![
+                        ("loss_weighted".into(), mse),
+                        (
+                            "dropped".into(),
+                            Tensor::full(dropped, &[1], DType::F32, &Device::Cpu)?,
+                        ),
+                    ],
+                ))
+            }
             PriorKind::MvDream => {
                 let loss = self.diffusion_batch_loss(&batch, &draws)?;
                 let dropped = draws.iter().filter(|d| d.2).count() as f64 / draws.len() as f64;
@@ -549,6 +766,7 @@ impl Task for PriorTask {
         match self.kind {
             PriorKind::Vae => self.validate_vae(dir),
             PriorKind::MvDream => self.validate_mvdream(step, dir),
+            PriorKind::IdArb => self.validate_idarb(dir),
         }
     }
 }

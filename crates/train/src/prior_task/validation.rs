@@ -194,4 +194,132 @@ impl PriorTask {
         }
         Ok(acc)
     }
+
+    /// DDIM samples of the three appearance domains of one object's 4 views from its RGB views'
+    /// latents `[4, z, h, w]` and poses `[1, 4, 4]` (guidance `prior.val_guidance` against zero
+    /// condition latents); images `[4·3, 3, H, W]` in [0, 1], ordered (view, domain).
+    pub fn sample_appearance(
+        &self,
+        condition: &Tensor,
+        poses: &Tensor,
+        seed: u64,
+    ) -> Result<Tensor> {
+        let v = lgaa_data::dataset::INPUT_VIEWS;
+        let dctx = self.domain_context()?;
+        let nt = dctx.shape()[0];
+        let s = condition.shape().to_vec();
+        let mut dc = DdimConfig::sd21(self.cfg.prior.val_steps);
+        dc.prediction = self.prediction;
+        let ddim = Ddim::new(self.schedule.clone(), dc)?;
+        let unet = &self.nets.appearance;
+        let run = |x: &Tensor, t: usize, cond: &Tensor, objects: usize| -> Result<Tensor> {
+            let n = x.shape()[0];
+            let c = repeat_rows(cond, nt)?;
+            let ts = Tensor::full(t as f64, &[n], DType::F32, &Device::Cpu)?;
+            let ctx = lgaa_models::lgaa::tile_rows(&dctx, objects * v)?;
+            let p = lgaa_models::lgaa::tile_rows(poses, objects)?;
+            let out = no_grad(|| {
+                unet.forward_with_pose(
+                    &Var::constant(Tensor::cat(&[x, &c], 1)?),
+                    &ts,
+                    Some(&Var::constant(ctx)),
+                    None,
+                    v,
+                    Some(&p),
+                )
+            })?;
+            Ok(out.out.into_value())
+        };
+        let x_t = Tensor::randn(
+            seed,
+            0.0,
+            1.0,
+            &[v * nt, s[1], s[2], s[3]],
+            DType::F32,
+            &Device::Cpu,
+        )?;
+        let g = self.cfg.prior.val_guidance;
+        let z = if g == 1.0 {
+            ddim.sample(&x_t, seed, |x, t| run(x, t, condition, 1))?
+        } else {
+            let c2 = Tensor::cat(&[&condition.zeros_like()?, condition], 0)?;
+            ddim.sample(&x_t, seed, guided(g, |x2: &Tensor, t| run(x2, t, &c2, 2)))?
+        };
+        self.decode(&z)
+    }
+
+    /// The held-out objects' appearance denoising loss at [`VAL_TIMESTEPS`] (fixed noise, the
+    /// condition kept) and a sample of their domains: PSNR of the sampled albedo, normal and
+    /// metallic-roughness images against the object's; `<object>.png` rows: the RGB views, then
+    /// per domain the object's images and the sampled ones.
+    pub(super) fn validate_idarb(&mut self, dir: &Path) -> Result<BTreeMap<String, f64>> {
+        let held = self.held_out()?;
+        let mut acc = BTreeMap::new();
+        let v = lgaa_data::dataset::INPUT_VIEWS;
+        let n = held.len() as f64;
+        for (i, s) in held.iter().enumerate() {
+            let x0 = self.appearance_latents(s)?;
+            let cond = self.clean_latents(s)?;
+            let cams: Vec<_> = s.views[..v].iter().map(|vw| vw.camera).collect();
+            let poses = lgaa_pipeline::cameras::idarb_poses(&cams)?;
+            let dctx = self.domain_context()?;
+            let mut total = 0.0;
+            for &t in &VAL_TIMESTEPS {
+                let eps = Tensor::randn(
+                    rng::mix64(0xa22d ^ (i as u64) << 16 ^ t as u64),
+                    0.0,
+                    1.0,
+                    x0.shape(),
+                    DType::F32,
+                    &Device::Cpu,
+                )?;
+                let b = super::AppearanceBatch {
+                    x0: &x0,
+                    eps: &eps,
+                    t: &[t],
+                    condition: &cond,
+                    drop: &[false],
+                    domain_context: &dctx,
+                    poses: &poses,
+                };
+                let l = no_grad(|| {
+                    super::idarb_loss(
+                        &self.nets.appearance,
+                        &self.schedule,
+                        self.prediction,
+                        &b,
+                        v,
+                        0.0,
+                    )
+                })?;
+                total += l.value().to_scalar_f64()?;
+            }
+            *acc.entry("mse".to_string()).or_default() += total / VAL_TIMESTEPS.len() as f64 / n;
+            let gt = Self::appearance_images(s)?;
+            let sample =
+                self.sample_appearance(&cond, &poses, sample_seed(self.cfg.run.seed, i))?;
+            let nt = gt.shape()[0] / v;
+            let domain = |t: &Tensor, d: usize| -> Result<Tensor> {
+                let rows: Vec<Tensor> = (0..v)
+                    .map(|k| t.narrow(0, k * nt + d, 1))
+                    .collect::<Result<_>>()?;
+                Tensor::cat(&rows.iter().collect::<Vec<_>>(), 0)
+            };
+            let mut grid = vec![s.tensor(Buffer::Input)?];
+            for (d, name) in ["albedo", "normal", "mr"].iter().enumerate() {
+                let (a, b) = (domain(&gt, d)?, domain(&sample, d)?);
+                let psnr = lgaa_losses::psnr(&b, &a, 1.0)?
+                    .mean_all()?
+                    .to_scalar_f64()?;
+                *acc.entry(format!("psnr_{name}")).or_default() += psnr / n;
+                grid.push(a);
+                grid.push(b);
+            }
+            write_grid(
+                &dir.join(format!("{}.png", s.id.replace('/', "_"))),
+                &grid.iter().collect::<Vec<_>>(),
+            )?;
+        }
+        Ok(acc)
+    }
 }
