@@ -463,3 +463,69 @@ fn a_prior_trained_on_one_object_samples_that_object() {
     );
     let _ = std::fs::remove_dir_all(&base);
 }
+
+/// The appearance prior's normal target is the camera-space normal: on every fully covered pixel
+/// it decodes to a unit vector facing the camera (z towards the viewer in IDArb's axes), and it
+/// is the world normal turned by the view's rotation; the metallic-roughness target packs
+/// `[m, r, 0]`.
+#[test]
+fn appearance_targets_are_camera_space_normals_and_packed_metallic_roughness() {
+    let base = std::env::temp_dir().join(format!("lgaa-prior-targets-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let sc = lgaa_data::synth::SynthConfig::new(3, 32, 0);
+    lgaa_data::synth::write_dataset_with(&data, &sc, &mut |_, _| {}).unwrap();
+    let text = std::fs::read_to_string(root().join("configs/prior-idarb-tiny.toml")).unwrap();
+    let sets = vec![
+        format!("data.root=\"{}\"", data.display()),
+        "data.captions=\"\"".into(),
+        "data.resolution=16".into(),
+        "data.val_objects=1".into(),
+        "data.batch_size=1".into(),
+    ];
+    let (cfg, _) = lgaa_train::config::from_toml::<lgaa_train::config_prior::PriorConfig>(
+        &text,
+        "prior-idarb-tiny.toml",
+        &sets,
+    )
+    .unwrap();
+    let dataset = lgaa_train::lgaa_task::open_data(&cfg.data, 0, 1, None).unwrap();
+    let (mut covered, mut facing) = (0, 0);
+    for i in 0..3 {
+        let s = dataset.sample(0, i).unwrap();
+        let t = lgaa_train::prior_task::PriorTask::appearance_images(&s).unwrap();
+        assert_eq!(t.shape(), [12, 3, 16, 16]);
+        let d = t.to_vec::<f32>().unwrap();
+        let px = 16 * 16;
+        for (k, view) in s.views[..4].iter().enumerate() {
+            let r = view.camera.world_to_camera();
+            for p in 0..px {
+                if view.alpha.data[p] < 0.999 {
+                    continue;
+                }
+                covered += 1;
+                let at = |domain: usize, c: usize| d[((k * 3 + domain) * 3 + c) * px + p] as f64;
+                let n = [0, 1, 2].map(|c| 2.0 * at(1, c) - 1.0);
+                let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+                assert!((len - 1.0).abs() < 0.05, "normal of length {len}");
+                facing += (n[2] > -0.05) as usize;
+                let w = &view.normal.data[3 * p..3 * p + 3];
+                let c =
+                    r.transform_vector3(glam::DVec3::new(w[0] as f64, w[1] as f64, w[2] as f64));
+                for (a, b) in n.iter().zip([-c.x, -c.y, -c.z]) {
+                    assert!((a - b).abs() < 1e-5);
+                }
+                assert!((at(2, 0) - view.metallic.data[p] as f64).abs() < 1e-6);
+                assert!((at(2, 1) - view.roughness.data[p] as f64).abs() < 1e-6);
+                assert!(at(2, 2).abs() < 1e-6);
+            }
+        }
+    }
+    assert!(covered > 100, "{covered} covered pixels");
+    // Visible surfaces face the camera (a few grazing pixels average across an edge).
+    assert!(
+        facing as f64 >= 0.98 * covered as f64,
+        "{facing} of {covered} normals face the camera"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
