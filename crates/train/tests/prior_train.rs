@@ -138,6 +138,7 @@ fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
     assert_eq!(rows["rows"].as_array().unwrap().len(), 2 + 4, "{rows}");
     let metrics = std::fs::read_to_string(mv.join("metrics.jsonl")).unwrap();
     assert!(metrics.contains("\"val_mse\"") && metrics.contains("\"val_psnr_sample\""));
+    assert!(metrics.contains("\"val_mse_uncond\""));
     assert!(metrics.contains("\"dropped\""));
 
     let split = base.join("mv-split");
@@ -526,6 +527,52 @@ fn appearance_targets_are_camera_space_normals_and_packed_metallic_roughness() {
     assert!(
         facing as f64 >= 0.98 * covered as f64,
         "{facing} of {covered} normals face the camera"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+/// Fine-tuning (`prior.init = checkpoint`) a network the starting file does not hold is refused,
+/// naming the file and the network, instead of silently starting from random weights.
+#[test]
+fn fine_tuning_a_network_the_file_lacks_is_an_error() {
+    let base = std::env::temp_dir().join(format!("lgaa-prior-finetune-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let data = base.join("data");
+    let sc = lgaa_data::synth::SynthConfig::new(2, 32, 0);
+    lgaa_data::synth::write_dataset_with(&data, &sc, &mut |_, _| {}).unwrap();
+    // A file with only an autoencoder in it.
+    let store = ParamStore::random(3);
+    let cfg = lgaa_models::VaeConfig::tiny();
+    let vb = store.root().pp("first_stage_model");
+    lgaa_models::VaeEncoder::new(&cfg, &vb).unwrap();
+    let file = base.join("vae-only.safetensors");
+    store.save(&file, lgaa_models::Selection::All).unwrap();
+    let text = std::fs::read_to_string(root().join("configs/prior-idarb-tiny.toml")).unwrap();
+    let sets = vec![
+        format!("data.root=\"{}\"", data.display()),
+        "data.captions=\"\"".into(),
+        "data.resolution=16".into(),
+        "data.val_objects=1".into(),
+        "data.batch_size=1".into(),
+        "model.text_encoder=\"none\"".into(),
+        format!("model.prior_checkpoint=\"{}\"", file.display()),
+        "prior.init=\"checkpoint\"".into(),
+    ];
+    let (cfg, _) = lgaa_train::config::from_toml::<lgaa_train::config_prior::PriorConfig>(
+        &text,
+        "prior-idarb-tiny.toml",
+        &sets,
+    )
+    .unwrap();
+    let dataset = lgaa_train::lgaa_task::open_data(&cfg.data, 0, 1, None).unwrap();
+    let err = match lgaa_train::prior_task::PriorTask::new(cfg, dataset, &mut |_| {}) {
+        Ok(_) => panic!("fine-tuning a missing network was accepted"),
+        Err(e) => e.to_string(),
+    };
+    assert!(
+        err.contains("vae-only.safetensors")
+            && err.contains("appearance_prior.model.diffusion_model."),
+        "{err}"
     );
     let _ = std::fs::remove_dir_all(&base);
 }

@@ -117,9 +117,15 @@ fn wgpu_training_matches_cpu_training() {
                 .get(k)
                 .and_then(|x| x.as_f64())
                 .unwrap_or_else(|| panic!("step {step}: `{k}` not logged on wgpu"));
-            // Relative 1e-4 (measured: ≤ 2e-5 on the loss, ≤ 1.1e-4 · |x| + 1e-9 on the parts).
+            // The first step compares one forward and backward pass: relative 2e-4 (measured:
+            // ≤ 2e-5 on the loss, ≤ 1.1e-4 · |x| + 1e-9 on the parts). Later steps also carry
+            // AdamW's update, which moves a parameter by about the learning rate whatever its
+            // gradient's size, so a near-zero gradient that f32 round-off gives another sign on
+            // the two devices moves it apart by up to 2·lr: relative 1e-3 there (measured: 3.9e-4
+            // on `normal_consistency` at step 2 on the synthetic set's objects).
             let err = (a - b).abs();
-            let tol = 2e-4 * a.abs() + 1e-7;
+            let rel = if step == 1 { 2e-4 } else { 1e-3 };
+            let tol = rel * a.abs() + 1e-7;
             assert!(
                 err <= tol,
                 "step {step} `{k}`: cpu {a}, wgpu {b} (|Δ| {err:e} > {tol:e})"

@@ -133,8 +133,17 @@ impl PriorTask {
             }
             Some(p) => {
                 let mut t = lgaa_models::params::load_tensors(p)?;
+                let own = format!("{}.", kind.prefix());
+                if cfg.fine_tune()? && !t.keys().any(|k| k.starts_with(&own)) {
+                    return Err(Error::file(
+                        p.display(),
+                        format!(
+                            "prior.init = checkpoint fine-tunes {}, but this file has no `{own}*` tensors (prior.init = fresh starts it from scratch)",
+                            kind.name()
+                        ),
+                    ));
+                }
                 if !cfg.fine_tune()? {
-                    let own = format!("{}.", kind.prefix());
                     let before = t.len();
                     t.retain(|k, _| !k.starts_with(&own));
                     if before != t.len() {
@@ -367,7 +376,7 @@ impl PriorTask {
     }
 
     /// The context `[1, L, D]` of a caption (`""`: the unconditional one).
-    fn context(&self, caption: &str) -> Result<Tensor> {
+    pub fn context(&self, caption: &str) -> Result<Tensor> {
         match &self.contexts {
             None => Tensor::zeros(
                 &[1, 77, self.sizes.prior.context_dim],

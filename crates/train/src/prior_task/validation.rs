@@ -115,7 +115,7 @@ impl PriorTask {
     }
 
     /// The cameras `[4, 16]` of a sample's input views.
-    pub(super) fn input_cameras(s: &Sample) -> Result<Tensor> {
+    pub fn input_cameras(s: &Sample) -> Result<Tensor> {
         let v = lgaa_data::dataset::INPUT_VIEWS;
         let pc: Vec<f32> = s.views[..v]
             .iter()
@@ -124,7 +124,8 @@ impl PriorTask {
         Tensor::from_vec(pc, &[v, 16])
     }
 
-    /// The held-out objects' denoising loss at [`VAL_TIMESTEPS`] (fixed noise, captions kept);
+    /// The held-out objects' denoising loss at [`VAL_TIMESTEPS`] (fixed noise, captions kept;
+    /// `mse_uncond`: with the empty prompt instead, so that the gap shows what the caption adds);
     /// `samples.png`: per held-out object its input views and the sample of its caption at their
     /// cameras (`psnr_sample` between the two), then one row per `prior.val_prompts` prompt on the
     /// generation orbit; `samples.json` names the rows.
@@ -144,7 +145,8 @@ impl PriorTask {
             let caption = s.caption.as_deref().unwrap_or("");
             let ctx = self.context(caption)?;
             let cams = Self::input_cameras(s)?;
-            let mut total = 0.0;
+            let empty = self.context("")?;
+            let (mut total, mut total_uncond) = (0.0, 0.0);
             for &t in &VAL_TIMESTEPS {
                 let eps = Tensor::randn(
                     rng::mix64(0xa11d ^ (i as u64) << 16 ^ t as u64),
@@ -156,8 +158,13 @@ impl PriorTask {
                 )?;
                 let l = no_grad(|| self.unet_loss(&x0, &eps, t, &ctx, &cams))?;
                 total += l.value().to_scalar_f64()?;
+                let l = no_grad(|| self.unet_loss(&x0, &eps, t, &empty, &cams))?;
+                total_uncond += l.value().to_scalar_f64()?;
             }
-            *acc.entry("mse".to_string()).or_default() += total / VAL_TIMESTEPS.len() as f64 / n;
+            let k = VAL_TIMESTEPS.len() as f64 * n;
+            *acc.entry("mse".to_string()).or_default() += total / k;
+            // The same with the empty prompt: the gap is what the caption adds.
+            *acc.entry("mse_uncond".to_string()).or_default() += total_uncond / k;
             let gt = s.tensor(Buffer::Input)?;
             let sample =
                 self.sample_views(caption, &cams, sample_seed(self.cfg.run.seed, rows.len()))?;
