@@ -40,6 +40,26 @@ fn fixture(name: &str) -> Fixture {
     Fixture { weights, io }
 }
 
+/// The fixture's UNet (`channel_mult [1, 2]` over `base`), trainable or frozen, and its store.
+fn fixture_unet(f: &Fixture, name: &str, base: UNetConfig, trainable: bool) -> (ParamStore, UNet) {
+    let cfg = UNetConfig {
+        channel_mult: vec![1, 2],
+        ..base
+    };
+    let store = ParamStore::from_tensors(f.weights.clone(), name);
+    let unet = store
+        .build(&Unused::Deny, |vb| {
+            let vb = if trainable {
+                vb.trainable()
+            } else {
+                vb.frozen()
+            };
+            UNet::new(&cfg, &at(vb, LDM_PREFIX))
+        })
+        .unwrap();
+    (store, unet)
+}
+
 fn at(vb: VarBuilder, dotted: &str) -> VarBuilder {
     dotted.split('.').fold(vb, |v, p| v.pp(p))
 }
@@ -126,16 +146,12 @@ fn ints(t: &Tensor) -> Vec<i64> {
 #[test]
 fn multiview_diffusion_step_matches_torch_in_eps_and_v_prediction() {
     let f = fixture("prior_mvdream_step.safetensors");
-    let cfg = UNetConfig {
-        channel_mult: vec![1, 2],
-        ..UNetConfig::tiny()
-    };
-    let store = ParamStore::from_tensors(f.weights.clone(), "prior_mvdream_step.safetensors");
-    let unet = store
-        .build(&Unused::Deny, |vb| {
-            UNet::new(&cfg, &at(vb.trainable(), LDM_PREFIX))
-        })
-        .unwrap();
+    let (store, unet) = fixture_unet(
+        &f,
+        "prior_mvdream_step.safetensors",
+        UNetConfig::tiny(),
+        true,
+    );
     let io = &f.io;
     let t: Vec<usize> = ints(&io["input/t"]).iter().map(|&t| t as usize).collect();
     let drop: Vec<bool> = ints(&io["input/drop"]).iter().map(|&d| d != 0).collect();
@@ -173,16 +189,12 @@ fn multiview_diffusion_step_matches_torch_in_eps_and_v_prediction() {
 #[test]
 fn a_dropped_caption_is_the_empty_prompts_context() {
     let f = fixture("prior_mvdream_step.safetensors");
-    let cfg = UNetConfig {
-        channel_mult: vec![1, 2],
-        ..UNetConfig::tiny()
-    };
-    let store = ParamStore::from_tensors(f.weights.clone(), "prior_mvdream_step.safetensors");
-    let unet = store
-        .build(&Unused::Deny, |vb| {
-            UNet::new(&cfg, &at(vb.frozen(), LDM_PREFIX))
-        })
-        .unwrap();
+    let (_, unet) = fixture_unet(
+        &f,
+        "prior_mvdream_step.safetensors",
+        UNetConfig::tiny(),
+        false,
+    );
     let io = &f.io;
     let ctx = &io["input/context"];
     let un = &io["input/uncond"];
@@ -257,16 +269,12 @@ fn autoencoder_step_matches_torch() {
 #[test]
 fn appearance_step_matches_torch_with_min_snr_weighting_and_a_dropped_condition() {
     let f = fixture("prior_idarb_step.safetensors");
-    let cfg = UNetConfig {
-        channel_mult: vec![1, 2],
-        ..UNetConfig::idarb_tiny()
-    };
-    let store = ParamStore::from_tensors(f.weights.clone(), "prior_idarb_step.safetensors");
-    let unet = store
-        .build(&Unused::Deny, |vb| {
-            UNet::new(&cfg, &at(vb.trainable(), LDM_PREFIX))
-        })
-        .unwrap();
+    let (store, unet) = fixture_unet(
+        &f,
+        "prior_idarb_step.safetensors",
+        UNetConfig::idarb_tiny(),
+        true,
+    );
     let io = &f.io;
     let t: Vec<usize> = ints(&io["input/t"]).iter().map(|&t| t as usize).collect();
     let drop: Vec<bool> = ints(&io["input/drop"]).iter().map(|&d| d != 0).collect();

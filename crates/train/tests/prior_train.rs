@@ -66,6 +66,36 @@ fn train_or_resume(
     err
 }
 
+/// A synthetic set of `n` objects at 32² in `dir`.
+fn synth_set(dir: &Path, n: usize) {
+    let sc = lgaa_data::synth::SynthConfig::new(n, 32, 0);
+    lgaa_data::synth::write_dataset_with(dir, &sc, &mut |_, _| {}).unwrap();
+}
+
+/// `config` with the small-set settings on `data` (16², one held-out object, batches of 1, no
+/// captions file) and `extra` overrides, and its dataset.
+fn config_and_data(
+    config: &str,
+    data: &Path,
+    extra: &[String],
+) -> (lgaa_train::config_prior::PriorConfig, lgaa_data::Dataset) {
+    let text = std::fs::read_to_string(root().join(config)).unwrap();
+    let mut sets = vec![
+        format!("data.root=\"{}\"", data.display()),
+        "data.captions=\"\"".into(),
+        "data.resolution=16".into(),
+        "data.val_objects=1".into(),
+        "data.batch_size=1".into(),
+    ];
+    sets.extend(extra.iter().cloned());
+    let (cfg, _) = lgaa_train::config::from_toml::<lgaa_train::config_prior::PriorConfig>(
+        &text, config, &sets,
+    )
+    .unwrap();
+    let dataset = lgaa_train::lgaa_task::open_data(&cfg.data, 0, 1, None).unwrap();
+    (cfg, dataset)
+}
+
 fn losses(dir: &Path) -> Vec<String> {
     std::fs::read_to_string(dir.join("metrics.jsonl"))
         .unwrap()
@@ -255,24 +285,8 @@ fn latent_rescaling_keeps_the_autoencoder_and_scales_its_latents() {
     let base = std::env::temp_dir().join(format!("lgaa-prior-rescale-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let data = base.join("data");
-    let sc = lgaa_data::synth::SynthConfig::new(3, 32, 0);
-    lgaa_data::synth::write_dataset_with(&data, &sc, &mut |_, _| {}).unwrap();
-    let text = std::fs::read_to_string(root().join("configs/prior-vae-tiny.toml")).unwrap();
-    let sets: Vec<String> = [
-        format!("data.root=\"{}\"", data.display()),
-        "data.resolution=16".into(),
-        "data.val_objects=1".into(),
-        "data.batch_size=1".into(),
-        "data.captions=\"\"".into(),
-    ]
-    .to_vec();
-    let (cfg, _) = lgaa_train::config::from_toml::<lgaa_train::config_prior::PriorConfig>(
-        &text,
-        "prior-vae-tiny.toml",
-        &sets,
-    )
-    .unwrap();
-    let dataset = lgaa_train::lgaa_task::open_data(&cfg.data, 0, 1, None).unwrap();
+    synth_set(&data, 3);
+    let (cfg, dataset) = config_and_data("configs/prior-vae-tiny.toml", &data, &[]);
     let sample = dataset.sample(0, 0).unwrap();
     let mut task = lgaa_train::prior_task::PriorTask::new(cfg, dataset, &mut |_| {}).unwrap();
     let img = sample.tensor(lgaa_data::Buffer::Input).unwrap();
@@ -395,19 +409,12 @@ fn a_prior_trained_on_one_object_samples_that_object() {
             "optim.lr=2e-3".into(),
         ],
     );
-    let text = std::fs::read_to_string(root().join("configs/prior-tiny.toml")).unwrap();
     // (relative squared error of the sampled latents, PSNR of the decoded samples) over 3 seeds.
     let errors_of = |prior: &str, init: &str| -> (f64, f64) {
         let mut s = sets.clone();
         s.push(format!("model.prior_checkpoint=\"{prior}\""));
         s.push(format!("prior.init=\"{init}\""));
-        let (cfg, _) = lgaa_train::config::from_toml::<lgaa_train::config_prior::PriorConfig>(
-            &text,
-            "prior-tiny.toml",
-            &s,
-        )
-        .unwrap();
-        let dataset = lgaa_train::lgaa_task::open_data(&cfg.data, 0, 1, None).unwrap();
+        let (cfg, dataset) = config_and_data("configs/prior-tiny.toml", &data, &s);
         let object = dataset.sample(0, 0).unwrap();
         let mut task = lgaa_train::prior_task::PriorTask::new(cfg, dataset, &mut |_| {}).unwrap();
         let z0 = task.latents_of(&object).unwrap();
@@ -474,23 +481,8 @@ fn appearance_targets_are_camera_space_normals_and_packed_metallic_roughness() {
     let base = std::env::temp_dir().join(format!("lgaa-prior-targets-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let data = base.join("data");
-    let sc = lgaa_data::synth::SynthConfig::new(3, 32, 0);
-    lgaa_data::synth::write_dataset_with(&data, &sc, &mut |_, _| {}).unwrap();
-    let text = std::fs::read_to_string(root().join("configs/prior-idarb-tiny.toml")).unwrap();
-    let sets = vec![
-        format!("data.root=\"{}\"", data.display()),
-        "data.captions=\"\"".into(),
-        "data.resolution=16".into(),
-        "data.val_objects=1".into(),
-        "data.batch_size=1".into(),
-    ];
-    let (cfg, _) = lgaa_train::config::from_toml::<lgaa_train::config_prior::PriorConfig>(
-        &text,
-        "prior-idarb-tiny.toml",
-        &sets,
-    )
-    .unwrap();
-    let dataset = lgaa_train::lgaa_task::open_data(&cfg.data, 0, 1, None).unwrap();
+    synth_set(&data, 3);
+    let (_, dataset) = config_and_data("configs/prior-idarb-tiny.toml", &data, &[]);
     let (mut covered, mut facing) = (0, 0);
     for i in 0..3 {
         let s = dataset.sample(0, i).unwrap();
@@ -538,8 +530,7 @@ fn fine_tuning_a_network_the_file_lacks_is_an_error() {
     let base = std::env::temp_dir().join(format!("lgaa-prior-finetune-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let data = base.join("data");
-    let sc = lgaa_data::synth::SynthConfig::new(2, 32, 0);
-    lgaa_data::synth::write_dataset_with(&data, &sc, &mut |_, _| {}).unwrap();
+    synth_set(&data, 2);
     // A file with only an autoencoder in it.
     let store = ParamStore::random(3);
     let cfg = lgaa_models::VaeConfig::tiny();
@@ -547,24 +538,12 @@ fn fine_tuning_a_network_the_file_lacks_is_an_error() {
     lgaa_models::VaeEncoder::new(&cfg, &vb).unwrap();
     let file = base.join("vae-only.safetensors");
     store.save(&file, lgaa_models::Selection::All).unwrap();
-    let text = std::fs::read_to_string(root().join("configs/prior-idarb-tiny.toml")).unwrap();
-    let sets = vec![
-        format!("data.root=\"{}\"", data.display()),
-        "data.captions=\"\"".into(),
-        "data.resolution=16".into(),
-        "data.val_objects=1".into(),
-        "data.batch_size=1".into(),
-        "model.text_encoder=\"none\"".into(),
+    let extra = [
+        "model.text_encoder=\"none\"".to_string(),
         format!("model.prior_checkpoint=\"{}\"", file.display()),
         "prior.init=\"checkpoint\"".into(),
     ];
-    let (cfg, _) = lgaa_train::config::from_toml::<lgaa_train::config_prior::PriorConfig>(
-        &text,
-        "prior-idarb-tiny.toml",
-        &sets,
-    )
-    .unwrap();
-    let dataset = lgaa_train::lgaa_task::open_data(&cfg.data, 0, 1, None).unwrap();
+    let (cfg, dataset) = config_and_data("configs/prior-idarb-tiny.toml", &data, &extra);
     let err = match lgaa_train::prior_task::PriorTask::new(cfg, dataset, &mut |_| {}) {
         Ok(_) => panic!("fine-tuning a missing network was accepted"),
         Err(e) => e.to_string(),

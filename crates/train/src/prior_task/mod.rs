@@ -288,18 +288,7 @@ impl PriorTask {
 
     /// The latents `[4·3, z, h, w]` of [`PriorTask::appearance_images`] (posterior mode).
     pub(super) fn appearance_latents(&mut self, s: &Sample) -> Result<Tensor> {
-        let v = lgaa_data::dataset::INPUT_VIEWS;
-        let key = format!("appearance {} {:?}", s.id, &s.view_indices()[..v]);
-        let cacheable = self.cfg.data.background == "white";
-        if let Some(t) = self.latents.get(&key).filter(|_| cacheable) {
-            return Ok(t.clone());
-        }
-        let x = Self::appearance_images(s)?.affine(2.0, -1.0)?;
-        let z = no_grad(|| self.nets.encoder.encode_latents(&Var::constant(x)))?.into_value();
-        if cacheable {
-            self.latents.insert(key, z.clone());
-        }
-        Ok(z)
+        self.cached_latents("appearance", s, Self::appearance_images)
     }
 
     /// IDArb's domain contexts `[3, L, D]` (zeros with `text_encoder = none`).
@@ -361,13 +350,24 @@ impl PriorTask {
 
     /// The clean diffusion latents `[4, z, h, w]` of a sample's input views.
     fn clean_latents(&mut self, s: &Sample) -> Result<Tensor> {
+        self.cached_latents("rgb", s, |s| s.tensor(Buffer::Input))
+    }
+
+    /// The diffusion latents (posterior mode) of `images(s)` in [0, 1], cached by `what`, object
+    /// and input views when the views do not change between epochs (white background).
+    fn cached_latents(
+        &mut self,
+        what: &str,
+        s: &Sample,
+        images: impl FnOnce(&Sample) -> Result<Tensor>,
+    ) -> Result<Tensor> {
         let cacheable = self.cfg.data.background == "white";
         let v = lgaa_data::dataset::INPUT_VIEWS;
-        let key = format!("{} {:?}", s.id, &s.view_indices()[..v]);
+        let key = format!("{what} {} {:?}", s.id, &s.view_indices()[..v]);
         if let Some(t) = self.latents.get(&key).filter(|_| cacheable) {
             return Ok(t.clone());
         }
-        let x = s.tensor(Buffer::Input)?.affine(2.0, -1.0)?;
+        let x = images(s)?.affine(2.0, -1.0)?;
         let z = no_grad(|| self.nets.encoder.encode_latents(&Var::constant(x)))?.into_value();
         if cacheable {
             self.latents.insert(key, z.clone());
