@@ -24,8 +24,10 @@ fn io() -> (BTreeMap<String, Tensor>, serde_json::Value) {
 }
 
 fn unet_config() -> UNetConfig {
+    // diffusers_reference.py builds its UNet2DConditionModel with norm_num_groups 32.
     UNetConfig {
         camera_dim: None,
+        norm_groups: 32,
         ..UNetConfig::tiny()
     }
 }

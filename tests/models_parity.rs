@@ -98,7 +98,7 @@ fn gradients_reach_a_trainable_conv_through_frozen_blocks_as_in_torch() {
         .build(&Unused::Deny, |vb| {
             let f = vb.frozen();
             Ok((
-                ResBlock::new(&f.pp("res"), 32, 64, 128)?,
+                ResBlock::new(&f.pp("res"), 32, 64, 128, 32)?,
                 Conv2d::new(&vb.pp("zc"), 64, 64, 1, 1, 0)?,
                 SpatialTransformer::new(&f.pp("st"), 64, 4, 16, 1, 24)?,
             ))

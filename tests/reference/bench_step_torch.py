@@ -207,16 +207,16 @@ def decoder_plan(cfg):
 def middle_block(W, cfg, h, emb, ctx, views, pose=None):
     ted, ch = 4 * cfg["model_channels"], h.shape[1]
     p = "model.diffusion_model.middle_block"
-    h = mr.resblock(W, p + ".0", h, emb, ch, ch, ted)
+    h = mr.resblock(W, p + ".0", h, emb, ch, ch, ted, cfg.get("norm_groups", 32))
     h = mr.spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views, pose)
-    return mr.resblock(W, p + ".2", h, emb, ch, ch, ted)
+    return mr.resblock(W, p + ".2", h, emb, ch, ch, ted, cfg.get("norm_groups", 32))
 
 
 def output_block(W, cfg, b, h, emb, ctx, views, pose=None):
     """Output block b (of decoder_plan) on its concatenated input."""
     ted = 4 * cfg["model_channels"]
     p = f"model.diffusion_model.output_blocks.{b['idx']}"
-    h = mr.resblock(W, p + ".0", h, emb, b["cin"], b["cout"], ted)
+    h = mr.resblock(W, p + ".0", h, emb, b["cin"], b["cout"], ted, cfg.get("norm_groups", 32))
     n = 1
     if b["attn"]:
         h = mr.spatial_transformer(W, p + ".1", h, ctx, b["cout"], cfg, views, pose)

@@ -103,11 +103,11 @@ def run_block(W, cfg, k, x, emb, ctx, views, pose):
     ted = 4 * cfg["model_channels"]
     if k == 0:
         p = "model.diffusion_model.middle_block"
-        h = mr.resblock(W, p + ".0", x, emb, mid, mid, ted)
+        h = mr.resblock(W, p + ".0", x, emb, mid, mid, ted, cfg.get("norm_groups", 32))
         h = mr.spatial_transformer(W, p + ".1", h, ctx, mid, cfg, views, pose)
-        return mr.resblock(W, p + ".2", h, emb, mid, mid, ted)
+        return mr.resblock(W, p + ".2", h, emb, mid, mid, ted, cfg.get("norm_groups", 32))
     p, cin, cout, attn, up, _ = outs[k - 1]
-    h = mr.resblock(W, p + ".0", x, emb, cin, cout, ted)
+    h = mr.resblock(W, p + ".0", x, emb, cin, cout, ted, cfg.get("norm_groups", 32))
     n = 1
     if attn:
         h = mr.spatial_transformer(W, p + ".1", h, ctx, cout, cfg, views, pose)

@@ -59,6 +59,8 @@ TINY = dict(
     context_dim=24,
     camera_dim=16,
     transformer_depth=1,
+    # 8, not ldm's 32: a 32-channel block at 32 groups would normalise the time embedding away.
+    norm_groups=8,
 )
 
 
@@ -157,8 +159,8 @@ def conv(W, p, x, i, o, k, stride=1, pad=None):
     return F.conv2d(x, W.get(p + ".weight", [o, i, k, k], "w"), W.get(p + ".bias", [o], "bias"), stride=stride, padding=pad)
 
 
-def gn(W, p, x, c, eps):
-    return F.group_norm(x, 32, W.get(p + ".weight", [c], "norm_w"), W.get(p + ".bias", [c], "bias"), eps)
+def gn(W, p, x, c, eps, groups=32):
+    return F.group_norm(x, groups, W.get(p + ".weight", [c], "norm_w"), W.get(p + ".bias", [c], "bias"), eps)
 
 
 def ln(W, p, x, c):
@@ -172,10 +174,10 @@ def timestep_embedding(t, dim):
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 
-def resblock(W, p, x, emb, cin, cout, emb_dim):
-    h = conv(W, p + ".in_layers.2", F.silu(gn(W, p + ".in_layers.0", x, cin, 1e-5)), cin, cout, 3)
+def resblock(W, p, x, emb, cin, cout, emb_dim, groups=32):
+    h = conv(W, p + ".in_layers.2", F.silu(gn(W, p + ".in_layers.0", x, cin, 1e-5, groups)), cin, cout, 3)
     h = h + linear(W, p + ".emb_layers.1", F.silu(emb), emb_dim, cout)[:, :, None, None]
-    h = conv(W, p + ".out_layers.3", F.silu(gn(W, p + ".out_layers.0", h, cout, 1e-5)), cout, cout, 3)
+    h = conv(W, p + ".out_layers.3", F.silu(gn(W, p + ".out_layers.0", h, cout, 1e-5, groups)), cout, cout, 3)
     skip = x if cin == cout else conv(W, p + ".skip_connection", x, cin, cout, 1)
     return skip + h
 
@@ -236,7 +238,7 @@ def spatial_transformer(W, p, x, ctx, c, cfg, views, pose=None):
     heads = c // cfg["num_head_channels"]
     cc = cfg["context_dim"]
     bf, _, hh, ww = x.shape
-    h = gn(W, p + ".norm", x, c, 1e-6)
+    h = gn(W, p + ".norm", x, c, 1e-6, cfg.get("norm_groups", 32))
     h = h.permute(0, 2, 3, 1).reshape(bf, hh * ww, c)
     h = linear(W, p + ".proj_in", h, c, c)
     dom = cfg.get("domains")
@@ -296,6 +298,7 @@ def resampler(W, p, feats, r):
 def unet(W, cfg, x, t, ctx, cam, views, pose=None):
     mc = cfg["model_channels"]
     ted = 4 * mc
+    g = cfg.get("norm_groups", 32)
     pre = "model.diffusion_model."
     emb = linear(W, pre + "time_embed.2", F.silu(linear(W, pre + "time_embed.0", timestep_embedding(t, mc), mc, ted)), ted, ted)
     if cfg.get("camera_dim"):
@@ -310,7 +313,7 @@ def unet(W, cfg, x, t, ctx, cam, views, pose=None):
     for level, mult in enumerate(cfg["channel_mult"]):
         for _ in range(cfg["num_res_blocks"]):
             p = f"{pre}input_blocks.{idx}"
-            h = resblock(W, p + ".0", h, emb, ch, mult * mc, ted)
+            h = resblock(W, p + ".0", h, emb, ch, mult * mc, ted, g)
             ch = mult * mc
             if ds in cfg["attention_resolutions"]:
                 h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views, pose)
@@ -326,9 +329,9 @@ def unet(W, cfg, x, t, ctx, cam, views, pose=None):
     for i, f in enumerate(hs):
         feats[f"skip.{i}"] = f
     p = pre + "middle_block"
-    h = resblock(W, p + ".0", h, emb, ch, ch, ted)
+    h = resblock(W, p + ".0", h, emb, ch, ch, ted, g)
     h = spatial_transformer(W, p + ".1", h, ctx, ch, cfg, views, pose)
-    h = resblock(W, p + ".2", h, emb, ch, ch, ted)
+    h = resblock(W, p + ".2", h, emb, ch, ch, ted, g)
     feats["middle"] = h
     idx = 0
     for level, mult in list(enumerate(cfg["channel_mult"]))[::-1]:
@@ -336,7 +339,7 @@ def unet(W, cfg, x, t, ctx, cam, views, pose=None):
             ich = chans.pop()
             p = f"{pre}output_blocks.{idx}"
             h = torch.cat([h, hs.pop()], dim=1)
-            h = resblock(W, p + ".0", h, emb, ch + ich, mc * mult, ted)
+            h = resblock(W, p + ".0", h, emb, ch + ich, mc * mult, ted, g)
             ch = mc * mult
             n = 1
             if ds in cfg["attention_resolutions"]:
@@ -347,7 +350,7 @@ def unet(W, cfg, x, t, ctx, cam, views, pose=None):
                 ds //= 2
             feats[f"output.{idx}"] = h
             idx += 1
-    h = F.silu(gn(W, pre + "out.0", h, ch, 1e-5))
+    h = F.silu(gn(W, pre + "out.0", h, ch, 1e-5, g))
     out = conv(W, pre + "out.2", h, mc, cfg["out_channels"], 3)
     return out, feats
 
@@ -494,7 +497,8 @@ def idarb_fixture(out):
 
 
 def grad_fixture(out):
-    cfg = dict(TINY)
+    # The Rust test builds the blocks with ldm's 32 groups (ResBlock / SpatialTransformer defaults).
+    cfg = dict(TINY, norm_groups=32)
     views, c, cout, hw, ted = 2, 32, 64, 4, 128
     g = torch.Generator().manual_seed(4)
     W = Weights(5)

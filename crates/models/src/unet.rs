@@ -37,6 +37,10 @@ pub struct UNetConfig {
     /// Width of the camera input (16 = a flattened 4×4); `None` for a UNet without camera.
     pub camera_dim: Option<usize>,
     pub transformer_depth: usize,
+    /// GroupNorm groups of every ResBlock, SpatialTransformer and the output norm (ldm: 32). At
+    /// 32 groups a 32-channel block normalises each channel on its own, which removes the time
+    /// and camera embedding it has just added (a per-channel constant); the tiny configs use 8.
+    pub norm_groups: usize,
     /// ImageDream's image prompt (`None` for MVDream and SD).
     pub image_prompt: Option<ImagePromptConfig>,
     /// IDArb's domains and cross-view attention (`None` for MVDream, ImageDream and SD).
@@ -78,6 +82,7 @@ impl UNetConfig {
             context_dim: 1024,
             camera_dim: Some(16),
             transformer_depth: 1,
+            norm_groups: 32,
             image_prompt: None,
             domains: None,
         }
@@ -138,6 +143,7 @@ impl UNetConfig {
             context_dim: 24,
             camera_dim: Some(16),
             transformer_depth: 1,
+            norm_groups: 8,
             image_prompt: None,
             domains: None,
         }
@@ -179,10 +185,14 @@ impl UNetConfig {
         }
         for &m in &self.channel_mult {
             let c = m * self.model_channels;
-            if c % 32 != 0 || c % self.num_head_channels.max(1) != 0 || self.num_head_channels == 0
+            let g = self.norm_groups;
+            if g == 0
+                || c % g != 0
+                || self.num_head_channels == 0
+                || c % self.num_head_channels != 0
             {
                 return bad(format!(
-                    "width {c} must divide into 32 groups and heads of {} channels",
+                    "width {c} must divide into {g} groups (norm_groups) and heads of {} channels",
                     self.num_head_channels
                 ));
             }
@@ -238,6 +248,7 @@ fn transformer(cfg: &UNetConfig, vb: &VarBuilder, ch: usize) -> Result<SpatialTr
         hc,
         cfg.transformer_depth,
         cfg.context_dim,
+        cfg.norm_groups,
         opts,
     )
 }
@@ -251,14 +262,14 @@ fn build_decoder(
     mut ds: usize,
     mut chans: Vec<usize>,
 ) -> Result<(Block, Vec<Block>, usize)> {
-    let (mc, ted) = (cfg.model_channels, cfg.time_embed_dim());
+    let (mc, ted, g) = (cfg.model_channels, cfg.time_embed_dim(), cfg.norm_groups);
     let st = |vb: &VarBuilder, ch: usize| transformer(cfg, vb, ch);
     let mb = vb.pp("middle_block");
     let middle_block = Block {
         layers: vec![
-            Layer::Res(ResBlock::new(&mb.pp(0), ch, ch, ted)?),
+            Layer::Res(ResBlock::new(&mb.pp(0), ch, ch, ted, g)?),
             Layer::Attn(st(&mb.pp(1), ch)?),
-            Layer::Res(ResBlock::new(&mb.pp(2), ch, ch, ted)?),
+            Layer::Res(ResBlock::new(&mb.pp(2), ch, ch, ted, g)?),
         ],
     };
     let ob = vb.pp("output_blocks");
@@ -274,6 +285,7 @@ fn build_decoder(
                 ch + ich,
                 mc * mult,
                 ted,
+                g,
             )?)];
             ch = mc * mult;
             if cfg.attention_resolutions.contains(&ds) {
@@ -409,7 +421,13 @@ impl UNet {
         for (level, &mult) in cfg.channel_mult.iter().enumerate() {
             for _ in 0..cfg.num_res_blocks {
                 let b = ib.pp(input_blocks.len());
-                let mut layers = vec![Layer::Res(ResBlock::new(&b.pp(0), ch, mult * mc, ted)?)];
+                let mut layers = vec![Layer::Res(ResBlock::new(
+                    &b.pp(0),
+                    ch,
+                    mult * mc,
+                    ted,
+                    cfg.norm_groups,
+                )?)];
                 ch = mult * mc;
                 if cfg.attention_resolutions.contains(&ds) {
                     layers.push(Layer::Attn(st(&b.pp(1), ch)?));
@@ -436,7 +454,7 @@ impl UNet {
             input_blocks,
             middle_block,
             output_blocks,
-            out_norm: GroupNorm::new(&vb.pp("out").pp(0), 32, ch, 1e-5)?,
+            out_norm: GroupNorm::new(&vb.pp("out").pp(0), cfg.norm_groups, ch, 1e-5)?,
             out_conv: Conv2d::new(&vb.pp("out").pp(2), mc, cfg.out_channels, 3, 1, 1)?,
             skip_channels,
         })

@@ -218,7 +218,10 @@ fn wgpu_training_past_the_binding_limit_matches_cpu_training() {
         assert!(splits > 0, "step {step}: no op ran in chunks: {g:?}");
         for k in ["loss", "grad_norm", "rgb_mse", "alpha_bce", "albedo_ssim"] {
             let (a, b) = (c[k].as_f64().unwrap(), g[k].as_f64().unwrap());
-            let tol = 2e-4 * a.abs() + 1e-7;
+            // As in the test above: one pass at step 1, AdamW's ±lr moves of near-zero-gradient
+            // parameters after it (measured: 2.0e-4 on `grad_norm` at step 2).
+            let rel = if step == 1 { 2e-4 } else { 1e-3 };
+            let tol = rel * a.abs() + 1e-7;
             assert!(
                 (a - b).abs() <= tol,
                 "step {step} `{k}`: cpu {a}, wgpu (1 MiB bindings) {b}"

@@ -5,8 +5,8 @@ use crate::params::VarBuilder;
 use lgaa_autodiff::Var;
 use lgaa_tensor::Result;
 
-/// `in_layers = [GN32, SiLU, conv3×3]`, `emb_layers = [SiLU, Linear(emb, C_out)]` added after the
-/// first conv, `out_layers = [GN32, SiLU, Dropout, conv3×3]`, 1×1 `skip_connection` when the widths
+/// `in_layers = [GN, SiLU, conv3×3]`, `emb_layers = [SiLU, Linear(emb, C_out)]` added after the
+/// first conv, `out_layers = [GN, SiLU, Dropout, conv3×3]` (GN: `groups` groups, ldm 32), 1×1 `skip_connection` when the widths
 /// differ (identity otherwise). GroupNorm eps 1e-5; no scale-shift norm; dropout 0.
 #[derive(Clone, Debug)]
 pub struct ResBlock {
@@ -19,12 +19,18 @@ pub struct ResBlock {
 }
 
 impl ResBlock {
-    pub fn new(vb: &VarBuilder, in_ch: usize, out_ch: usize, emb_dim: usize) -> Result<ResBlock> {
+    pub fn new(
+        vb: &VarBuilder,
+        in_ch: usize,
+        out_ch: usize,
+        emb_dim: usize,
+        groups: usize,
+    ) -> Result<ResBlock> {
         Ok(ResBlock {
-            in_norm: GroupNorm::new(&vb.pp("in_layers").pp(0), 32, in_ch, 1e-5)?,
+            in_norm: GroupNorm::new(&vb.pp("in_layers").pp(0), groups, in_ch, 1e-5)?,
             in_conv: Conv2d::new(&vb.pp("in_layers").pp(2), in_ch, out_ch, 3, 1, 1)?,
             emb_proj: Linear::new(&vb.pp("emb_layers").pp(1), emb_dim, out_ch, true)?,
-            out_norm: GroupNorm::new(&vb.pp("out_layers").pp(0), 32, out_ch, 1e-5)?,
+            out_norm: GroupNorm::new(&vb.pp("out_layers").pp(0), groups, out_ch, 1e-5)?,
             // ldm zero-initialises this conv; a random stand-in prior keeps it random so that a
             // tiny untrained model still has non-trivial features.
             out_conv: Conv2d::new(&vb.pp("out_layers").pp(3), out_ch, out_ch, 3, 1, 1)?,

@@ -186,7 +186,7 @@ impl BasicTransformerBlock {
     }
 }
 
-/// `GroupNorm(32, C, eps 1e-6) → Linear proj_in → blocks → Linear proj_out → + input`.
+/// `GroupNorm(groups, C, eps 1e-6) (ldm: 32 groups) → Linear proj_in → blocks → Linear proj_out → + input`.
 #[derive(Clone, Debug)]
 pub struct SpatialTransformer {
     pub norm: GroupNorm,
@@ -211,11 +211,14 @@ impl SpatialTransformer {
             dim_head,
             depth,
             context_dim,
+            32,
             TransformerOptions::default(),
         )
     }
 
-    /// As [`SpatialTransformer::new`], every block with the additions of `opts`.
+    /// As [`SpatialTransformer::new`] (which uses ldm's 32 groups), with `groups` GroupNorm groups
+    /// and every block with the additions of `opts`.
+    #[allow(clippy::too_many_arguments)]
     pub fn with_options(
         vb: &VarBuilder,
         channels: usize,
@@ -223,11 +226,12 @@ impl SpatialTransformer {
         dim_head: usize,
         depth: usize,
         context_dim: usize,
+        groups: usize,
         opts: TransformerOptions,
     ) -> Result<SpatialTransformer> {
         let inner = heads * dim_head;
         Ok(SpatialTransformer {
-            norm: GroupNorm::new(&vb.pp("norm"), 32, channels, 1e-6)?,
+            norm: GroupNorm::new(&vb.pp("norm"), groups, channels, 1e-6)?,
             proj_in: Linear::new(&vb.pp("proj_in"), channels, inner, true)?,
             transformer_blocks: (0..depth)
                 .map(|d| {
