@@ -294,11 +294,16 @@ fn run_prior(args: &TrainArgs, text: &str, source: &str, resume: Resume) -> Resu
         steps,
         task.num_trainable()
     ));
-    // Prior configs have always had every key: no defaults for keys they never had.
-    let policy = crate::config::ResumePolicy {
-        defaults: vec![],
+    // Prior configs have had every key but `prior.export_dtype` (added later, f32 before), which
+    // does not change what a checkpoint holds.
+    let mut policy = crate::config::ResumePolicy {
+        defaults: vec![(
+            "prior.export_dtype".into(),
+            toml::Value::String("f32".into()),
+        )],
         ..resume_policy()
     };
+    policy.safe.push("prior.export_dtype".into());
     let rc = run_config(
         &cfg.run,
         &cfg.optim,
@@ -313,6 +318,7 @@ fn run_prior(args: &TrainArgs, text: &str, source: &str, resume: Resume) -> Resu
         &mut task,
         &rc.out_dir,
         &config_text,
+        &std::env::args().collect::<Vec<_>>(),
         summary.last_step,
         &mut log,
     )?;

@@ -67,6 +67,14 @@ pub struct PriorSection {
     pub val_prompts: Vec<String>,
     pub val_steps: usize,
     pub val_guidance: f64,
+    /// The type `prior.safetensors` is written in at the end: `f32`, or `f16` (half the size, for
+    /// a set to ship; loading widens it to the compute type).
+    #[serde(default = "default_export_dtype")]
+    pub export_dtype: String,
+}
+
+fn default_export_dtype() -> String {
+    "f32".into()
 }
 
 /// The trained network.
@@ -202,6 +210,12 @@ pub fn validate(cfg: &PriorConfig, source: &str) -> Result<()> {
         return bad(
             "prior.t_min / prior.t_max",
             format!("[{t0}, {t1}): expected t_min < t_max ≤ 1000"),
+        );
+    }
+    if !matches!(cfg.prior.export_dtype.as_str(), "f32" | "f16") {
+        return bad(
+            "prior.export_dtype",
+            format!("`{}`: expected `f32` or `f16`", cfg.prior.export_dtype),
         );
     }
     if !(cfg.prior.kl_weight >= 0.0 && cfg.prior.kl_weight.is_finite()) {

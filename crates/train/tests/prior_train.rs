@@ -228,15 +228,20 @@ fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
             .count()
             >= 1
     );
+    // The last step of the chain writes the set in f16 (`prior.export_dtype`): the frozen
+    // networks are the starting set's, rounded to f16.
     let full = tensors(&ap.join("prior.safetensors"));
     let (mut trained_n, mut changed) = (0, 0);
     for (k, t) in &set {
+        assert_eq!(full[k].dtype(), lgaa_tensor::DType::F16, "{k}");
+        let t16 = t.to_dtype(lgaa_tensor::DType::F16).unwrap();
+        let bits = |x: &Tensor| x.to_vec_f64().unwrap();
         if k.starts_with("appearance_prior.model.diffusion_model.") {
             trained_n += 1;
-            changed += !same(&full[k], t) as usize;
+            changed += (bits(&full[k]) != bits(&t16)) as usize;
         } else {
             assert!(
-                same(&full[k], t),
+                bits(&full[k]) == bits(&t16),
                 "{k}: frozen in the appearance run, yet changed"
             );
         }
@@ -246,6 +251,45 @@ fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
         "{changed} of {trained_n} appearance tensors trained"
     );
     let ap_set = ap.join("prior.safetensors");
+    // Each written set is what its recorded config declares, and records the command that ran it.
+    for dir in [&vae, &mv, &ap] {
+        let record = lgaa_train::prior_task::check_prior_set(dir).unwrap();
+        let command = record["command"].as_array().unwrap();
+        assert!(
+            command.iter().any(|a| a == "--config"),
+            "{}: command {command:?}",
+            dir.display()
+        );
+    }
+    assert_eq!(
+        lgaa_train::prior_task::check_prior_set(&ap).unwrap()["dtype"],
+        "f16"
+    );
+    // A set that lost a tensor, or gained one, no longer matches its record: named in the error.
+    let tampered = base.join("tampered");
+    std::fs::create_dir_all(&tampered).unwrap();
+    std::fs::copy(mv.join("prior.json"), tampered.join("prior.json")).unwrap();
+    let lost = "model.diffusion_model.out.2.bias";
+    let mut kept: Vec<(&str, &Tensor)> = set
+        .iter()
+        .filter(|(k, _)| k.as_str() != lost)
+        .map(|(k, t)| (k.as_str(), t))
+        .collect();
+    let write = |t: &[(&str, &Tensor)]| {
+        safetensors::save(tampered.join("prior.safetensors"), t, &Default::default()).unwrap()
+    };
+    write(&kept);
+    let e = lgaa_train::prior_task::check_prior_set(&tampered)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(lost) && e.contains("missing"), "{e}");
+    let extra = Tensor::zeros(&[2], lgaa_tensor::DType::F32, &lgaa_tensor::Device::Cpu).unwrap();
+    kept.push(("model.diffusion_model.stray", &extra));
+    write(&kept);
+    let e = lgaa_train::prior_task::check_prior_set(&tampered)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("stray") && e.contains("not declared"), "{e}");
 
     // 5. LGAA trains on it (every prior weight present, the text tower included).
     let lgaa = base.join("lgaa");

@@ -1,5 +1,6 @@
-//! The end of a prior run: the whole prior set as `prior.safetensors` (ldm names, f32), written
-//! atomically, and `prior.json` beside it (the config, the step, what was rescaled). For the
+//! The end of a prior run: the whole prior set as `prior.safetensors` (ldm names, f32 or
+//! `prior.export_dtype`), written atomically, and `prior.json` beside it (the config, the command
+//! line, the step, what was rescaled). For the
 //! autoencoder, first the exact rescaling that gives the training views' diffusion latents unit
 //! standard deviation (`prior.unit_latents`).
 
@@ -93,12 +94,26 @@ impl PriorTask {
     }
 }
 
+/// Every tensor of the prior set of `model_config` at `resolution` (name and shape, declaration
+/// order): what a `prior.safetensors` written by a run with that config holds.
+pub fn prior_set_layout(
+    model_config: &str,
+    resolution: usize,
+) -> Result<Vec<lgaa_models::params::ParamInfo>> {
+    let store = ParamStore::meta();
+    let sizes = prior_sizes(model_config, resolution)?;
+    build_prior_set(&store, &sizes, PriorKind::Vae, model_config)?;
+    store.params()
+}
+
 /// Writes the prior set of `task` into `out_dir` (see the module docs); `config_text` is the
-/// run's effective config and `step` its last optimizer step.
+/// run's effective config, `command` the command line that ran it and `step` its last optimizer
+/// step.
 pub fn export_prior_set(
     task: &mut PriorTask,
     out_dir: &Path,
     config_text: &str,
+    command: &[String],
     step: u64,
     log: &mut dyn FnMut(String),
 ) -> Result<ExportReport> {
@@ -115,7 +130,21 @@ pub fn export_prior_set(
     std::fs::create_dir_all(out_dir).map_err(io(format!("creating {}", out_dir.display())))?;
     let path = out_dir.join("prior.safetensors");
     let tmp = out_dir.join(".prior.safetensors.partial");
-    task.store.save(&tmp, lgaa_models::Selection::All)?;
+    let dtype = match task.cfg.prior.export_dtype.as_str() {
+        "f16" => DType::F16,
+        _ => DType::F32,
+    };
+    let values: Vec<(String, Tensor)> = task
+        .store
+        .params()?
+        .into_iter()
+        .map(|p| {
+            let v = task.store.get(&p.name)?.value().to_dtype(dtype)?;
+            Ok((p.name, v))
+        })
+        .collect::<Result<_>>()?;
+    let refs: Vec<(&str, &Tensor)> = values.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    lgaa_tensor::safetensors::save(&tmp, &refs, &Default::default())?;
     std::fs::rename(&tmp, &path).map_err(io(format!(
         "renaming {} to {}",
         tmp.display(),
@@ -128,7 +157,9 @@ pub fn export_prior_set(
         "step": step,
         "tensors": tensors,
         "latent_rescale": latent_rescale.map(|(s, std)| serde_json::json!({"factor": s, "std_before": std})),
+        "dtype": task.cfg.prior.export_dtype,
         "version": crate::VERSION,
+        "command": command,
         "config": config_text,
     });
     let jpath = out_dir.join("prior.json");
@@ -146,4 +177,69 @@ pub fn export_prior_set(
         tensors,
         latent_rescale,
     })
+}
+
+/// Checks a written prior set `dir/prior.safetensors` against its record `dir/prior.json`: the
+/// recorded config (parsed and validated as a run would) declares exactly the file's tensors,
+/// with their shapes, in the recorded type. Returns the record.
+pub fn check_prior_set(dir: &Path) -> Result<serde_json::Value> {
+    let jpath = dir.join("prior.json");
+    let shown = jpath.display().to_string();
+    let bytes = std::fs::read(&jpath).map_err(io(format!("reading {shown}")))?;
+    let record: serde_json::Value = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::file(&shown, format!("not JSON: {e}")))?;
+    let text = record["config"]
+        .as_str()
+        .ok_or_else(|| Error::file(&shown, "no `config` (the run's TOML) in the record"))?;
+    let (cfg, _) = crate::config::from_toml::<PriorConfig>(text, &shown, &[])?;
+    crate::config_prior::validate(&cfg, &shown)?;
+    let want = match record["dtype"].as_str().unwrap_or("f32") {
+        "f16" => DType::F16,
+        "f32" => DType::F32,
+        d => {
+            return Err(Error::file(
+                &shown,
+                format!("`dtype` = `{d}`: expected f32 or f16"),
+            ))
+        }
+    };
+    let layout = prior_set_layout(&cfg.model.config, cfg.data.resolution)?;
+    let spath = dir.join("prior.safetensors");
+    let file = lgaa_tensor::safetensors::load(&spath)?.tensors;
+    let sshown = spath.display().to_string();
+    let mut problems = Vec::new();
+    for p in &layout {
+        match file.get(&p.name) {
+            None => problems.push(format!("`{}` {:?} missing", p.name, p.shape)),
+            Some(t) if t.shape() != p.shape.as_slice() => problems.push(format!(
+                "`{}`: shape {:?}, the config declares {:?}",
+                p.name,
+                t.shape(),
+                p.shape
+            )),
+            Some(t) if t.dtype() != want => problems.push(format!(
+                "`{}`: {}, the record says {want}",
+                p.name,
+                t.dtype()
+            )),
+            _ => {}
+        }
+    }
+    let declared: std::collections::HashSet<&str> =
+        layout.iter().map(|p| p.name.as_str()).collect();
+    problems.extend(
+        file.keys()
+            .filter(|k| !declared.contains(k.as_str()))
+            .map(|k| format!("`{k}` not declared by the recorded config")),
+    );
+    if !problems.is_empty() {
+        return Err(Error::file(
+            sshown,
+            format!(
+                "does not match the config recorded in {shown}: {}",
+                problems.join("; ")
+            ),
+        ));
+    }
+    Ok(record)
 }

@@ -21,7 +21,7 @@
 mod export;
 mod validation;
 
-pub use export::{export_prior_set, ExportReport};
+pub use export::{check_prior_set, export_prior_set, prior_set_layout, ExportReport};
 
 use crate::config_prior::{PriorConfig, PriorKind};
 use crate::lgaa_task::{text_contexts, TowerIdentity};
