@@ -7,6 +7,7 @@
 mod common;
 
 use common::compare;
+use lgaa_autodiff::Var;
 use lgaa_models::lgaa::VAE_PREFIX;
 use lgaa_models::unet::LDM_PREFIX;
 use lgaa_models::{
@@ -156,12 +157,16 @@ fn multiview_diffusion_step_matches_torch_in_eps_and_v_prediction() {
     let t: Vec<usize> = ints(&io["input/t"]).iter().map(|&t| t as usize).collect();
     let drop: Vec<bool> = ints(&io["input/drop"]).iter().map(|&d| d != 0).collect();
     assert_eq!(drop, [false, true], "the fixture drops the second caption");
+    let (context, uncond) = (
+        Var::constant(io["input/context"].clone()),
+        Var::constant(io["input/uncond"].clone()),
+    );
     let batch = DiffusionBatch {
         x0: &io["input/x0"],
         eps: &io["input/eps"],
         t: &t,
-        context: &io["input/context"],
-        uncond: &io["input/uncond"],
+        context: &context,
+        uncond: &uncond,
         drop: &drop,
         cameras: &io["input/camera"],
     };
@@ -200,13 +205,15 @@ fn a_dropped_caption_is_the_empty_prompts_context() {
     let un = &io["input/uncond"];
     let replaced = Tensor::cat(&[&ctx.narrow(0, 0, 1).unwrap(), un], 0).unwrap();
     let schedule = NoiseSchedule::default();
+    let uncond = Var::constant(un.clone());
     let loss = |context: &Tensor, drop: &[bool]| {
+        let context = Var::constant(context.clone());
         let b = DiffusionBatch {
             x0: &io["input/x0"],
             eps: &io["input/eps"],
             t: &[150, 700],
-            context,
-            uncond: un,
+            context: &context,
+            uncond: &uncond,
             drop,
             cameras: &io["input/camera"],
         };
@@ -319,5 +326,71 @@ fn appearance_step_matches_torch_with_min_snr_weighting_and_a_dropped_condition(
     assert!((plain.value().to_scalar_f64().unwrap() - ours).abs() > 1e-4 * ours.abs());
     let grads = loss.backward().unwrap();
     check_grads(&store, &grads, io, "grad/", &mut fails);
+    assert!(fails.is_empty(), "{}", fails.join("\n"));
+}
+
+/// The text tower trained with the multi-view prior (`prior.train_text_tower`): open_clip's text
+/// model gives the contexts of two captions and of the empty prompt (its penultimate features),
+/// the second caption is dropped; the v-prediction loss and the gradients into both the UNet and
+/// the tower (token and position embeddings, a block, the final LayerNorm) match PyTorch.
+#[test]
+fn text_tower_trained_with_the_prior_matches_torch() {
+    let name = "prior_text_step.safetensors";
+    let f = fixture(name);
+    let store = ParamStore::from_tensors(f.weights.clone(), name);
+    let cfg = UNetConfig {
+        channel_mult: vec![1, 2],
+        ..UNetConfig::tiny()
+    };
+    let text_cfg = lgaa_clip::TextConfig {
+        context_length: 8,
+        vocab_size: 64,
+        width: 24,
+        heads: 3,
+        layers: 2,
+        output_dim: 24,
+    };
+    let (unet, tower) = store
+        .build(&Unused::Deny, |vb| {
+            let vb = vb.trainable();
+            Ok((
+                UNet::new(&cfg, &at(vb.clone(), LDM_PREFIX))?,
+                lgaa_clip::TextTransformer::new(&text_cfg, &at(vb, lgaa_clip::LDM_PREFIX))?,
+            ))
+        })
+        .unwrap();
+    let io = &f.io;
+    let t: Vec<usize> = ints(&io["input/t"]).iter().map(|&t| t as usize).collect();
+    let drop: Vec<bool> = ints(&io["input/drop"]).iter().map(|&d| d != 0).collect();
+    let feats = tower.penultimate(&io["input/tokens"]).unwrap();
+    let (context, uncond) = (
+        feats.narrow(0, 0, 2).unwrap(),
+        feats.narrow(0, 2, 1).unwrap(),
+    );
+    let batch = DiffusionBatch {
+        x0: &io["input/x0"],
+        eps: &io["input/eps"],
+        t: &t,
+        context: &context,
+        uncond: &uncond,
+        drop: &drop,
+        cameras: &io["input/camera"],
+    };
+    let loss = mvdream_loss(
+        &unet,
+        &NoiseSchedule::default(),
+        Prediction::VPrediction,
+        &batch,
+        4,
+    )
+    .unwrap();
+    let mut fails = vec![];
+    let (ours, theirs) = (loss.value().to_scalar_f64().unwrap(), scalar(&io["loss/v"]));
+    if !((ours - theirs).abs() <= LOSS_TOL * theirs.abs()) {
+        fails.push(format!("loss: ours {ours} torch {theirs}"));
+    }
+    let grads = loss.backward().unwrap();
+    let checked = check_grads(&store, &grads, io, "grad/", &mut fails);
+    assert_eq!(checked, 8);
     assert!(fails.is_empty(), "{}", fails.join("\n"));
 }

@@ -298,6 +298,85 @@ def vae_fixture(out):
     save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "prior_vae_step.safetensors"))
 
 
+# The tiny text tower trained with the prior (`prior.train_text_tower`): open_clip's own text
+# model (2 blocks, width = the UNet's context width), random weights; its penultimate features
+# are the contexts of two captions and of the empty prompt, the second caption dropped.
+TEXT = dict(context_length=8, vocab_size=64, width=24, heads=3, layers=2)
+TEXT_GRADS = [
+    "token_embedding.weight",
+    "positional_embedding",
+    "transformer.resblocks.0.attn.in_proj_weight",
+    "transformer.resblocks.0.mlp.c_fc.bias",
+    "ln_final.weight",
+    "ln_final.bias",
+]
+TOWER = "cond_stage_model.model."
+
+
+def text_tower_fixture(out):
+    import clip_reference as cr  # open_clip and its tiny-model helpers
+
+    cfg = SMALL
+    assert cfg["context_dim"] == TEXT["width"]
+    torch.manual_seed(0)
+    m = cr.open_clip.model.CLIP(
+        embed_dim=TEXT["width"],
+        vision_cfg=dict(image_size=28, patch_size=7, width=48, head_width=16, layers=1),
+        text_cfg=TEXT,
+    )
+    cr.seeded_weights(m, 21)
+    m = m.double()
+    tower = {k: v for k, v in m.named_parameters() if not k.startswith("visual.") and k != "logit_scale"}
+    V, L = TEXT["vocab_size"], TEXT["context_length"]
+    sot, eot = V - 2, V - 1
+    rows = [[sot, 5, 17, 33, eot], [sot, 5, 40, 9, 21, eot], [sot, eot]]
+    tokens = torch.tensor([r + [0] * (L - len(r)) for r in rows], dtype=torch.int64)
+
+    views, b, hw, z = 4, 2, 8, cfg["in_channels"]
+    g = torch.Generator().manual_seed(23)
+    x0 = torch.randn(b * views, z, hw, hw, generator=g).float()
+    eps = torch.randn(b * views, z, hw, hw, generator=g).float()
+    cam = torch.randn(b * views, cfg["camera_dim"], generator=g).float()
+    t_obj = torch.tensor([320, 880])
+    drop = torch.tensor([0, 1])
+    ab = alphas_cumprod()
+    t_rows = t_obj.repeat_interleave(views)
+    a = ab[t_rows].sqrt().view(-1, 1, 1, 1)
+    sg = (1.0 - ab[t_rows]).sqrt().view(-1, 1, 1, 1)
+    xt = a * x0.to(DT) + sg * eps.to(DT)
+    W = Weights(24, torch.float16)
+
+    def forward():
+        feats = cr.ldm_text_features(m, tokens, skip_last=True)
+        rows = [feats[2:3] if drop[i] else feats[i : i + 1] for i in range(b)]
+        context = torch.cat([r.expand(views, -1, -1) for r in rows], dim=0)
+        return unet(W, cfg, xt, t_rows.to(DT), context, cam.to(DT), views)[0]
+
+    stored = tracked(W, forward)
+    v_target = a * eps.to(DT) - sg * x0.to(DT)
+    loss = ((forward() - v_target) ** 2).mean()
+    loss.backward()
+    tensors = dict(stored)
+    tensors.update({TOWER + k: v.detach().float() for k, v in tower.items()})
+    for k in TEXT_GRADS:
+        tensors["grad/" + TOWER + k] = tower[k].grad.float()
+    for k in ["input_blocks.1.1.transformer_blocks.0.attn2.to_k.weight", "out.2.weight"]:
+        tensors["grad/" + P + k] = W.w[P + k].grad.float()
+    tensors.update(
+        {
+            "input/tokens": tokens,
+            "input/x0": x0,
+            "input/eps": eps,
+            "input/camera": cam,
+            "input/t": t_obj.to(torch.int64),
+            "input/drop": drop.to(torch.int64),
+            "loss/v": loss.detach().reshape(1).float(),
+        }
+    )
+    meta = {"config": json.dumps({"unet": cfg, "text": TEXT, "num_views": views})}
+    save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "prior_text_step.safetensors"), metadata=meta)
+
+
 def main():
     ap = argparse.ArgumentParser()
     here = os.path.dirname(os.path.abspath(__file__))
@@ -307,6 +386,7 @@ def main():
     mvdream_fixture(a.out)
     idarb_fixture(a.out)
     vae_fixture(a.out)
+    text_tower_fixture(a.out)
 
 
 if __name__ == "__main__":

@@ -294,13 +294,16 @@ fn run_prior(args: &TrainArgs, text: &str, source: &str, resume: Resume) -> Resu
         steps,
         task.num_trainable()
     ));
-    // Prior configs have had every key but `prior.export_dtype` (added later, f32 before), which
-    // does not change what a checkpoint holds.
+    // Prior configs have had every key but `prior.export_dtype` (added later, f32 before; it does
+    // not change what a checkpoint holds) and `prior.train_text_tower` (false before).
     let mut policy = crate::config::ResumePolicy {
-        defaults: vec![(
-            "prior.export_dtype".into(),
-            toml::Value::String("f32".into()),
-        )],
+        defaults: vec![
+            (
+                "prior.export_dtype".into(),
+                toml::Value::String("f32".into()),
+            ),
+            ("prior.train_text_tower".into(), toml::Value::Boolean(false)),
+        ],
         ..resume_policy()
     };
     policy.safe.push("prior.export_dtype".into());

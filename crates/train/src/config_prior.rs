@@ -67,6 +67,12 @@ pub struct PriorSection {
     pub val_prompts: Vec<String>,
     pub val_steps: usize,
     pub val_guidance: f64,
+    /// `mvdream` only: train the CLIP text tower (`cond_stage_model.*`) with the UNet, the
+    /// captions' contexts computed with gradients every step, instead of reading a frozen tower.
+    /// MVDream keeps a *pretrained* CLIP frozen; a tiny tower trained from scratch with the prior
+    /// is what gives the caption words distinct, useful contexts when none can be downloaded.
+    #[serde(default)]
+    pub train_text_tower: bool,
     /// The type `prior.safetensors` is written in at the end: `f32`, or `f16` (half the size, for
     /// a set to ship; loading widens it to the compute type).
     #[serde(default = "default_export_dtype")]
@@ -212,6 +218,15 @@ pub fn validate(cfg: &PriorConfig, source: &str) -> Result<()> {
             format!("[{t0}, {t1}): expected t_min < t_max ≤ 1000"),
         );
     }
+    if cfg.prior.train_text_tower && (cfg.prior.kind != "mvdream" || !cfg.text_on()?) {
+        return bad(
+            "prior.train_text_tower",
+            format!(
+                "true with prior.kind = `{}`, model.text_encoder = `{}`: the text tower trains with the multi-view prior (`mvdream`) and `clip` captions",
+                cfg.prior.kind, cfg.model.text_encoder
+            ),
+        );
+    }
     if !matches!(cfg.prior.export_dtype.as_str(), "f32" | "f16") {
         return bad(
             "prior.export_dtype",
@@ -285,4 +300,60 @@ pub fn validate(cfg: &PriorConfig, source: &str) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `configs/prior-tiny.toml` with `sets`, validated.
+    fn check(sets: &[&str]) -> Result<()> {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/prior-tiny.toml");
+        let text = std::fs::read_to_string(path).unwrap();
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let (cfg, _) = crate::config::from_toml::<PriorConfig>(&text, "prior-tiny.toml", &sets)?;
+        validate(&cfg, "prior-tiny.toml")
+    }
+
+    #[test]
+    fn the_shipped_prior_configs_are_valid() {
+        for name in ["prior-vae-tiny", "prior-tiny", "prior-idarb-tiny"] {
+            let path = format!("{}/../../configs/{name}.toml", env!("CARGO_MANIFEST_DIR"));
+            let text = std::fs::read_to_string(&path).unwrap();
+            let (cfg, _) = crate::config::from_toml::<PriorConfig>(&text, &path, &[]).unwrap();
+            validate(&cfg, &path).unwrap();
+        }
+    }
+
+    /// Every bad value is an error naming the file and the key.
+    #[test]
+    fn bad_prior_values_name_the_key() {
+        for (set, key) in [
+            ("prior.kind=\"unet\"", "prior.kind"),
+            ("prior.prediction=\"x0\"", "prior.prediction"),
+            ("prior.init=\"warm\"", "prior.init"),
+            ("prior.cfg_dropout=1.5", "prior.cfg_dropout"),
+            ("prior.t_min=1000", "prior.t_min"),
+            ("prior.t_max=1001", "prior.t_max"),
+            ("prior.kl_weight=-1.0", "prior.kl_weight"),
+            ("prior.min_snr_gamma=nan", "prior.min_snr_gamma"),
+            ("prior.export_dtype=\"bf16\"", "prior.export_dtype"),
+            ("model.text_encoder=\"none\"", "prior.train_text_tower"),
+            ("prior.kind=\"idarb\"", "prior.train_text_tower"),
+        ] {
+            let e = match check(&[set]) {
+                Ok(()) => panic!("{set} accepted"),
+                Err(e) => e.to_string(),
+            };
+            assert!(
+                e.contains("prior-tiny.toml") && e.contains(key),
+                "{set}: {e}"
+            );
+        }
+        check(&[
+            "prior.train_text_tower=false",
+            "model.text_encoder=\"none\"",
+        ])
+        .unwrap();
+    }
 }

@@ -193,12 +193,24 @@ fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
     let ck = mv.join("checkpoints/step-00000006");
     let trained = lgaa_train::CheckpointStore::load(&ck).unwrap().params;
     assert!(!trained.is_empty());
+    // configs/prior-tiny.toml trains the text tower with the UNet (`prior.train_text_tower`).
+    let with_prior =
+        |k: &str| k.starts_with("model.diffusion_model.") || k.starts_with("cond_stage_model.");
     for (k, t) in &trained {
-        assert!(k.starts_with("model.diffusion_model."), "{k} trained");
+        assert!(with_prior(k), "{k} trained");
         assert!(same(&set[k], t), "{k}: exported ≠ checkpoint");
     }
+    let tower = "cond_stage_model.model.token_embedding.weight";
+    assert!(
+        trained.contains_key(tower),
+        "the text tower was not trained"
+    );
+    assert!(
+        !same(&set[tower], &start[tower]),
+        "the text tower did not change"
+    );
     for (k, t) in &start {
-        if !k.starts_with("model.diffusion_model.") {
+        if !with_prior(k) {
             assert!(same(&set[k], t), "{k}: the frozen weight changed");
         }
     }
@@ -405,6 +417,7 @@ fn a_prior_trained_on_one_object_samples_that_object() {
         "data.val_objects=1".into(),
         "data.batch_size=1".into(),
         "model.text_encoder=\"none\"".into(),
+        "prior.train_text_tower=false".into(),
         "prior.cfg_dropout=0.0".into(),
         "prior.val_guidance=1.0".into(),
         "prior.prediction=\"v\"".into(),
@@ -494,8 +507,8 @@ fn a_prior_trained_on_one_object_samples_that_object() {
         "samples vs the object: latent relative error trained {:.4}, untrained {:.4}; PSNR trained {:.2} dB, untrained {:.2} dB",
         trained.0, untrained.0, trained.1, untrained.1
     );
-    // Measured (600 steps, v prediction): latent error 0.2–0.3 trained, 1.9 untrained; PSNR
-    // about 2 dB apart through the near-random decoder.
+    // Measured (600 steps, v prediction, 8 GroupNorm groups): latent error 0.16 trained, 2.0
+    // untrained; PSNR 17.1 vs 13.6 dB through the near-random decoder.
     assert!(
         trained.0 < 0.5,
         "trained prior: latent relative error {:.4}",

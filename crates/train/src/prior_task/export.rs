@@ -88,7 +88,7 @@ impl PriorTask {
             }
         }
         put("post_quant_conv.weight", w, &ws)?;
-        self.nets = build_prior_set(&self.store, &self.sizes, self.kind, &self.cfg.model.config)?;
+        self.rebuild()?;
         self.latents.clear();
         Ok(())
     }
@@ -102,7 +102,7 @@ pub fn prior_set_layout(
 ) -> Result<Vec<lgaa_models::params::ParamInfo>> {
     let store = ParamStore::meta();
     let sizes = prior_sizes(model_config, resolution)?;
-    build_prior_set(&store, &sizes, PriorKind::Vae, model_config)?;
+    build_prior_set(&store, &sizes, PriorKind::Vae, false, model_config)?;
     store.params()
 }
 
@@ -153,6 +153,7 @@ pub fn export_prior_set(
     let tensors = task.store.params()?.len();
     let record = serde_json::json!({
         "trained": task.kind.name(),
+        "text_tower": if task.cfg.prior.train_text_tower { "trained" } else { "frozen" },
         "prefix": task.kind.prefix(),
         "step": step,
         "tensors": tensors,

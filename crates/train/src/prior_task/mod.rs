@@ -50,6 +50,8 @@ pub struct PriorNets {
     pub unet: UNet,
     /// The IDArb-shaped appearance prior.
     pub appearance: UNet,
+    /// The CLIP text tower (trainable with `prior.train_text_tower`).
+    pub text: lgaa_clip::TextTransformer,
 }
 
 pub struct PriorTask {
@@ -62,8 +64,10 @@ pub struct PriorTask {
     nets: PriorNets,
     dataset: Arc<Dataset>,
     train_ids: usize,
-    /// Caption → `[1, 77, D]` (`text_encoder = clip`).
+    /// Caption → `[1, 77, D]` (`text_encoder = clip`, frozen tower).
     contexts: Option<HashMap<String, Tensor>>,
+    /// The tokenizer of a text tower trained with the prior (`prior.train_text_tower`).
+    tokenizer: Option<lgaa_clip::ClipTokenizer>,
     schedule: NoiseSchedule,
     /// The clean latents of an object's input views (by object and view indices: each epoch
     /// picks an object's input azimuths anew), when the views do not change otherwise (white
@@ -75,19 +79,20 @@ fn at(vb: &VarBuilder, dotted: &str) -> VarBuilder {
     dotted.split('.').fold(vb.clone(), |v, p| v.pp(p))
 }
 
-/// Declares every network of the prior set in `store` (the trained `kind` trainable, the others
-/// frozen; whatever the store lacks initialised from its seed) and returns the ones prior
-/// training runs.
+/// Declares every network of the prior set in `store` (the trained `kind` trainable — with
+/// `train_text`, the text tower too — the others frozen; whatever the store lacks initialised
+/// from its seed) and returns them.
 pub fn build_prior_set(
     store: &ParamStore,
     sizes: &LgaaConfig,
     kind: PriorKind,
+    train_text: bool,
     model_config: &str,
 ) -> Result<PriorNets> {
     let root = store.root();
     let vb = |prefix: &str| {
         let v = at(&root, prefix).init_missing();
-        if prefix == kind.prefix() {
+        if prefix == kind.prefix() || (train_text && prefix == lgaa_clip::LDM_PREFIX) {
             v.trainable()
         } else {
             v.frozen()
@@ -98,12 +103,13 @@ pub fn build_prior_set(
     let unet = UNet::new(&sizes.prior, &vb(GEOMETRY_PRIOR_PREFIX))?;
     let appearance = UNet::new(&sizes.appearance, &vb(APPEARANCE_PRIOR_PREFIX))?;
     let tcfg = lgaa_clip::text_config(model_config, sizes.prior.context_dim)?;
-    lgaa_clip::TextTransformer::new(&tcfg, &vb(lgaa_clip::LDM_PREFIX))?;
+    let text = lgaa_clip::TextTransformer::new(&tcfg, &vb(lgaa_clip::LDM_PREFIX))?;
     Ok(PriorNets {
         encoder,
         decoder,
         unet,
         appearance,
+        text,
     })
 }
 
@@ -162,9 +168,23 @@ impl PriorTask {
                 ParamStore::from_tensors(t, p.display().to_string()).with_init_seed(seed)?
             }
         };
-        let nets = build_prior_set(&store, &sizes, kind, &cfg.model.config)?;
+        let train_text = cfg.prior.train_text_tower;
+        let nets = build_prior_set(&store, &sizes, kind, train_text, &cfg.model.config)?;
         let train_ids = crate::lgaa_task::train_split(dataset.len(), &cfg.data)?;
-        let contexts = if cfg.text_on()? {
+        let tokenizer = if train_text {
+            let weights = lgaa_weights::default_weights_dir();
+            let vocab = lgaa_clip::vocab::find_vocab(&weights).ok_or_else(|| {
+                Error::file(
+                    weights.display(),
+                    "no CLIP vocabulary: run `lgaa weights clip-vocab`",
+                )
+            })?;
+            log("text tower: trained with the prior (prior.train_text_tower)".into());
+            Some(lgaa_clip::ClipTokenizer::from_file(&vocab)?)
+        } else {
+            None
+        };
+        let contexts = if cfg.text_on()? && !train_text {
             Some(text_contexts(
                 &TowerIdentity {
                     model_config: &cfg.model.config,
@@ -191,6 +211,7 @@ impl PriorTask {
             nets,
             dataset: Arc::new(dataset),
             contexts,
+            tokenizer,
             schedule: NoiseSchedule::default(),
             latents: HashMap::new(),
         })
@@ -375,8 +396,33 @@ impl PriorTask {
         Ok(z)
     }
 
+    /// Rebuilds the networks from the store (after its values changed).
+    pub(super) fn rebuild(&mut self) -> Result<()> {
+        self.nets = build_prior_set(
+            &self.store,
+            &self.sizes,
+            self.kind,
+            self.cfg.prior.train_text_tower,
+            &self.cfg.model.config,
+        )?;
+        Ok(())
+    }
+
+    /// The contexts `[N, L, D]` of `captions` through the text tower being trained, with
+    /// gradients; `None` when the tower is frozen (its contexts are in the cache).
+    pub fn trained_contexts(&self, captions: &[&str]) -> Result<Option<Var>> {
+        let Some(tok) = &self.tokenizer else {
+            return Ok(None);
+        };
+        let (tokens, _) = tok.tokenize_batch(captions)?;
+        Ok(Some(self.nets.text.penultimate(&tokens)?))
+    }
+
     /// The context `[1, L, D]` of a caption (`""`: the unconditional one).
     pub fn context(&self, caption: &str) -> Result<Tensor> {
+        if let Some(c) = no_grad(|| self.trained_contexts(&[caption]))? {
+            return Ok(c.into_value());
+        }
         match &self.contexts {
             None => Tensor::zeros(
                 &[1, 77, self.sizes.prior.context_dim],
@@ -422,11 +468,23 @@ impl PriorTask {
                 z.device(),
             )?);
             x0.push(z);
-            ctx.push(self.context(s.caption.as_deref().unwrap_or(""))?);
+            ctx.push(s.caption.as_deref().unwrap_or(""));
             cams.push(Self::input_cameras(s)?);
         }
         let cat = |x: &[Tensor]| Tensor::cat(&x.iter().collect::<Vec<_>>(), 0);
-        let (x0, eps, ctx, cams) = (cat(&x0)?, cat(&eps)?, cat(&ctx)?, cat(&cams)?);
+        let (x0, eps, cams) = (cat(&x0)?, cat(&eps)?, cat(&cams)?);
+        // The captions and the empty prompt in one pass of a tower being trained; the cached
+        // contexts of a frozen one.
+        let mut texts = ctx.clone();
+        texts.push("");
+        let (ctx, uncond) = match self.trained_contexts(&texts)? {
+            Some(c) => (c.narrow(0, 0, ctx.len())?, c.narrow(0, ctx.len(), 1)?),
+            None => {
+                let rows: Vec<Tensor> =
+                    ctx.iter().map(|c| self.context(c)).collect::<Result<_>>()?;
+                (Var::constant(cat(&rows)?), Var::constant(self.context("")?))
+            }
+        };
         let t: Vec<usize> = draws.iter().map(|d| d.0).collect();
         let drop: Vec<bool> = draws.iter().map(|d| d.2).collect();
         mvdream_loss(
@@ -438,7 +496,7 @@ impl PriorTask {
                 eps: &eps,
                 t: &t,
                 context: &ctx,
-                uncond: &self.context("")?,
+                uncond: &uncond,
                 drop: &drop,
                 cameras: &cams,
             },
@@ -456,6 +514,7 @@ impl PriorTask {
         ctx: &Tensor,
         cams: &Tensor,
     ) -> Result<Var> {
+        let ctx = Var::constant(ctx.clone());
         mvdream_loss(
             &self.nets.unet,
             &self.schedule,
@@ -464,8 +523,8 @@ impl PriorTask {
                 x0,
                 eps,
                 t: &[t],
-                context: ctx,
-                uncond: ctx,
+                context: &ctx,
+                uncond: &ctx,
                 drop: &[false],
                 cameras: cams,
             },
@@ -518,10 +577,11 @@ pub struct DiffusionBatch<'a> {
     pub eps: &'a Tensor,
     /// One timestep per object (`B`).
     pub t: &'a [usize],
-    /// Each object's text context `[B, L, D]`.
-    pub context: &'a Tensor,
+    /// Each object's text context `[B, L, D]` (a constant, or the output of a text tower being
+    /// trained with the prior).
+    pub context: &'a Var,
     /// The empty prompt's context `[1, L, D]`.
-    pub uncond: &'a Tensor,
+    pub uncond: &'a Var,
     /// Per object: its caption dropped (the empty prompt's context in its place).
     pub drop: &'a [bool],
     /// The views' cameras `[B·V, 16]`.
@@ -556,17 +616,17 @@ pub fn mvdream_loss(
             ),
         ));
     }
-    let rows: Vec<Tensor> = (0..n)
-        .map(|i| {
-            let c = if b.drop[i] {
-                b.uncond.clone()
-            } else {
-                b.context.narrow(0, i, 1)?
-            };
-            repeat_rows(&c, views)
-        })
-        .collect::<Result<_>>()?;
-    let ctx = Tensor::cat(&rows.iter().collect::<Vec<_>>(), 0)?;
+    // Row i·views + k of the UNet's context: object i's, or (dropped) the empty prompt's, row n of
+    // [context; uncond].
+    let both = Var::cat(&[b.context, b.uncond], 0)?;
+    let cs = both.shape().to_vec();
+    let pick: Vec<i64> = (0..n)
+        .flat_map(|i| std::iter::repeat_n(if b.drop[i] { n } else { i } as i64, views))
+        .collect();
+    let ctx = both
+        .reshape(&[n + 1, cs[1] * cs[2]])?
+        .index_select(&Tensor::from_vec(pick, &[n * views])?, 0)?
+        .reshape(&[n * views, cs[1], cs[2]])?;
     let ts: Vec<usize> =
         b.t.iter()
             .flat_map(|&t| std::iter::repeat_n(t, views))
@@ -576,7 +636,7 @@ pub fn mvdream_loss(
     let out = unet.forward(
         &Var::constant(xt),
         &tt,
-        Some(&Var::constant(ctx)),
+        Some(&ctx),
         Some(&Var::constant(b.cameras.clone())),
         views,
     )?;
@@ -705,7 +765,7 @@ impl Task for PriorTask {
         for (n, t) in params {
             self.store.set_value(n, t.clone())?;
         }
-        self.nets = build_prior_set(&self.store, &self.sizes, self.kind, &self.cfg.model.config)?;
+        self.rebuild()?;
         if self.kind == PriorKind::Vae {
             self.latents.clear();
         }
