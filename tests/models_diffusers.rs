@@ -67,7 +67,16 @@ fn diffusers_vae_loads_and_matches_diffusers_encode_and_decode() {
     let (io, meta) = io();
     assert_eq!(meta["scaling_factor"], vae::SCALE_FACTOR);
     let path = common::fixtures_dir().join("diffusers_vae.safetensors");
-    let (enc, dec) = vae::load_diffusers(&path, &VaeConfig::tiny(), &Unused::Deny).unwrap();
+    let (enc, dec) = vae::load_diffusers(
+        &path,
+        // diffusers_reference.py builds its AutoencoderKL with norm_num_groups 32.
+        &VaeConfig {
+            norm_groups: 32,
+            ..VaeConfig::tiny()
+        },
+        &Unused::Deny,
+    )
+    .unwrap();
     let img = Var::constant(io["input/image"].clone());
     let moments = no_grad(|| enc.encode(&img)).unwrap();
     let mean = no_grad(|| enc.encode_latents(&img)).unwrap();

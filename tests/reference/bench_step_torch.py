@@ -270,18 +270,19 @@ class Trainable:
 def vae_trunk(W, cfg, h):
     """VaeDecoder::trunk: mid block, up levels, norm_out, SiLU (no conv_in / conv_out)."""
     d = "first_stage_model.decoder."
+    g = cfg.get("norm_groups", 32)
     ci = cfg["ch"] * cfg["ch_mult"][-1]
-    h = mr.vae_resblock(W, d + "mid.block_1", h, ci, ci)
-    h = mr.vae_attn(W, d + "mid.attn_1", h, ci)
-    h = mr.vae_resblock(W, d + "mid.block_2", h, ci, ci)
+    h = mr.vae_resblock(W, d + "mid.block_1", h, ci, ci, g)
+    h = mr.vae_attn(W, d + "mid.attn_1", h, ci, g)
+    h = mr.vae_resblock(W, d + "mid.block_2", h, ci, ci, g)
     for level in reversed(range(len(cfg["ch_mult"]))):
         co = cfg["ch"] * cfg["ch_mult"][level]
         for i in range(cfg["num_res_blocks"] + 1):
-            h = mr.vae_resblock(W, f"{d}up.{level}.block.{i}", h, ci, co)
+            h = mr.vae_resblock(W, f"{d}up.{level}.block.{i}", h, ci, co, g)
             ci = co
         if level != 0:
             h = mr.conv(W, f"{d}up.{level}.upsample.conv", F.interpolate(h, scale_factor=2, mode="nearest"), ci, ci, 3)
-    return F.silu(mr.gn(W, d + "norm_out", h, ci, 1e-6))
+    return F.silu(mr.gn(W, d + "norm_out", h, ci, 1e-6, g))
 
 
 class Lgaa:

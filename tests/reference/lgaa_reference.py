@@ -27,7 +27,7 @@ from safetensors.torch import save_file
 torch.set_num_threads(1)
 DT = torch.float64
 # must equal `VaeConfig::tiny()` in crates/models/src/vae.rs
-VAE_TINY = dict(ch=32, ch_mult=[1, 2], num_res_blocks=1, z_channels=4, in_channels=3)
+VAE_TINY = dict(ch=32, ch_mult=[1, 2], num_res_blocks=1, z_channels=4, in_channels=3, norm_groups=8)
 
 
 class Weights:
@@ -54,18 +54,18 @@ def conv(W, p, x, i, o, k, stride=1, pad=None):
     return F.conv2d(x, W.get(p + ".weight", [o, i, k, k], "w"), W.get(p + ".bias", [o], "bias"), stride=stride, padding=pad)
 
 
-def gn(W, p, x, c):
-    return F.group_norm(x, 32, W.get(p + ".weight", [c], "norm_w"), W.get(p + ".bias", [c], "bias"), 1e-6)
+def gn(W, p, x, c, groups):
+    return F.group_norm(x, groups, W.get(p + ".weight", [c], "norm_w"), W.get(p + ".bias", [c], "bias"), 1e-6)
 
 
-def resblock(W, p, x, cin, cout):
-    h = conv(W, p + ".conv1", F.silu(gn(W, p + ".norm1", x, cin)), cin, cout, 3)
-    h = conv(W, p + ".conv2", F.silu(gn(W, p + ".norm2", h, cout)), cout, cout, 3)
+def resblock(W, p, x, cin, cout, groups):
+    h = conv(W, p + ".conv1", F.silu(gn(W, p + ".norm1", x, cin, groups)), cin, cout, 3)
+    h = conv(W, p + ".conv2", F.silu(gn(W, p + ".norm2", h, cout, groups)), cout, cout, 3)
     return (x if cin == cout else conv(W, p + ".nin_shortcut", x, cin, cout, 1)) + h
 
 
-def attn(W, p, x, c):
-    h = gn(W, p + ".norm", x, c)
+def attn(W, p, x, c, groups):
+    h = gn(W, p + ".norm", x, c, groups)
     b, _, hh, ww = x.shape
     q, k, v = (conv(W, f"{p}.{n}", h, c, c, 1).reshape(b, c, hh * ww) for n in "qkv")
     a = torch.softmax(torch.einsum("bci,bcj->bij", q, k) * c**-0.5, dim=-1)
@@ -76,22 +76,23 @@ def attn(W, p, x, c):
 def encoder(W, cfg, x):
     """ldm `Encoder` (double_z) + `quant_conv`; x in [-1, 1]."""
     e = "first_stage_model.encoder."
+    g = cfg.get("norm_groups", 32)
     ch, mult = cfg["ch"], cfg["ch_mult"]
     h = conv(W, e + "conv_in", x, cfg["in_channels"], ch, 3)
     ci = ch
     for level, m in enumerate(mult):
         co = ch * m
         for j in range(cfg["num_res_blocks"]):
-            h = resblock(W, f"{e}down.{level}.block.{j}", h, ci, co)
+            h = resblock(W, f"{e}down.{level}.block.{j}", h, ci, co, g)
             ci = co
         if level != len(mult) - 1:
             # ldm Downsample(with_conv): pad (0, 1, 0, 1) with zeros, then a stride-2 conv without padding.
             h = conv(W, f"{e}down.{level}.downsample.conv", F.pad(h, (0, 1, 0, 1), value=0.0), ci, ci, 3, stride=2, pad=0)
-    h = resblock(W, e + "mid.block_1", h, ci, ci)
-    h = attn(W, e + "mid.attn_1", h, ci)
-    h = resblock(W, e + "mid.block_2", h, ci, ci)
+    h = resblock(W, e + "mid.block_1", h, ci, ci, g)
+    h = attn(W, e + "mid.attn_1", h, ci, g)
+    h = resblock(W, e + "mid.block_2", h, ci, ci, g)
     z2 = 2 * cfg["z_channels"]
-    h = conv(W, e + "conv_out", F.silu(gn(W, e + "norm_out", h, ci)), ci, z2, 3)
+    h = conv(W, e + "conv_out", F.silu(gn(W, e + "norm_out", h, ci, g)), ci, z2, 3)
     return conv(W, "first_stage_model.quant_conv", h, z2, z2, 1)
 
 

@@ -530,15 +530,15 @@ def grad_fixture(out):
     save_file({k: v.contiguous() for k, v in tensors.items()}, os.path.join(out, "models_grad.safetensors"))
 
 
-def vae_resblock(W, p, x, cin, cout):
-    h = conv(W, p + ".conv1", F.silu(gn(W, p + ".norm1", x, cin, 1e-6)), cin, cout, 3)
-    h = conv(W, p + ".conv2", F.silu(gn(W, p + ".norm2", h, cout, 1e-6)), cout, cout, 3)
+def vae_resblock(W, p, x, cin, cout, groups=32):
+    h = conv(W, p + ".conv1", F.silu(gn(W, p + ".norm1", x, cin, 1e-6, groups)), cin, cout, 3)
+    h = conv(W, p + ".conv2", F.silu(gn(W, p + ".norm2", h, cout, 1e-6, groups)), cout, cout, 3)
     skip = x if cin == cout else conv(W, p + ".nin_shortcut", x, cin, cout, 1)
     return skip + h
 
 
-def vae_attn(W, p, x, c):
-    h = gn(W, p + ".norm", x, c, 1e-6)
+def vae_attn(W, p, x, c, groups=32):
+    h = gn(W, p + ".norm", x, c, 1e-6, groups)
     b, _, hh, ww = x.shape
     q, k, v = (conv(W, f"{p}.{n}", h, c, c, 1).reshape(b, c, hh * ww) for n in "qkv")
     w = torch.softmax(q.transpose(1, 2) @ k * c**-0.5, dim=-1)  # [b, hw(q), hw(k)]
@@ -548,26 +548,27 @@ def vae_attn(W, p, x, c):
 
 def vae_decoder(W, cfg, z):
     pre = "first_stage_model."
+    g = cfg.get("norm_groups", 32)
     d = pre + "decoder."
     z = conv(W, pre + "post_quant_conv", z / 0.18215, cfg["z_channels"], cfg["z_channels"], 1)
     ci = cfg["ch"] * cfg["ch_mult"][-1]
     h = conv(W, d + "conv_in", z, cfg["z_channels"], ci, 3)
-    h = vae_resblock(W, d + "mid.block_1", h, ci, ci)
-    h = vae_attn(W, d + "mid.attn_1", h, ci)
-    h = vae_resblock(W, d + "mid.block_2", h, ci, ci)
+    h = vae_resblock(W, d + "mid.block_1", h, ci, ci, g)
+    h = vae_attn(W, d + "mid.attn_1", h, ci, g)
+    h = vae_resblock(W, d + "mid.block_2", h, ci, ci, g)
     for level in reversed(range(len(cfg["ch_mult"]))):
         co = cfg["ch"] * cfg["ch_mult"][level]
         for i in range(cfg["num_res_blocks"] + 1):
-            h = vae_resblock(W, f"{d}up.{level}.block.{i}", h, ci, co)
+            h = vae_resblock(W, f"{d}up.{level}.block.{i}", h, ci, co, g)
             ci = co
         if level != 0:
             h = conv(W, f"{d}up.{level}.upsample.conv", F.interpolate(h, scale_factor=2, mode="nearest"), ci, ci, 3)
-    return conv(W, d + "conv_out", F.silu(gn(W, d + "norm_out", h, ci, 1e-6)), ci, cfg["out_ch"], 3)
+    return conv(W, d + "conv_out", F.silu(gn(W, d + "norm_out", h, ci, 1e-6, g)), ci, cfg["out_ch"], 3)
 
 
 def vae_fixture(out):
     # must equal `VaeConfig::tiny()`
-    cfg = dict(ch=32, ch_mult=[1, 2], num_res_blocks=1, z_channels=4, out_ch=3)
+    cfg = dict(ch=32, ch_mult=[1, 2], num_res_blocks=1, z_channels=4, out_ch=3, norm_groups=8)
     g = torch.Generator().manual_seed(6)
     z = (0.18215 * torch.randn(2, 4, 4, 4, generator=g)).float()
     W = Weights(7, torch.float16)

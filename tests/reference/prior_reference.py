@@ -42,7 +42,7 @@ SMALL = dict(TINY, channel_mult=[1, 2])
 # The UNet of the appearance fixture: `UNetConfig { channel_mult: vec![1, 2], ..idarb_tiny() }`.
 SMALL_IDARB = dict(TINY_IDARB, channel_mult=[1, 2])
 # must equal `VaeConfig::tiny()`
-VAE = dict(ch=32, ch_mult=[1, 2], num_res_blocks=1, z_channels=4, out_ch=3)
+VAE = dict(ch=32, ch_mult=[1, 2], num_res_blocks=1, z_channels=4, out_ch=3, norm_groups=8)
 
 
 def alphas_cumprod():
@@ -224,21 +224,22 @@ def idarb_fixture(out):
 
 def vae_encoder(W, cfg, x):
     pre = "first_stage_model."
+    g = cfg.get("norm_groups", 32)
     e = pre + "encoder."
     h = conv(W, e + "conv_in", x, cfg["out_ch"], cfg["ch"], 3)
     block_in = cfg["ch"]
     for level, mult in enumerate(cfg["ch_mult"]):
         block_out = cfg["ch"] * mult
         for i in range(cfg["num_res_blocks"]):
-            h = vae_resblock(W, f"{e}down.{level}.block.{i}", h, block_in, block_out)
+            h = vae_resblock(W, f"{e}down.{level}.block.{i}", h, block_in, block_out, g)
             block_in = block_out
         if level != len(cfg["ch_mult"]) - 1:
             # ldm's asymmetric padding: right and bottom only, then a stride-2 3×3 conv
             h = conv(W, f"{e}down.{level}.downsample.conv", F.pad(h, (0, 1, 0, 1)), block_in, block_in, 3, stride=2, pad=0)
-    h = vae_resblock(W, e + "mid.block_1", h, block_in, block_in)
-    h = vae_attn(W, e + "mid.attn_1", h, block_in)
-    h = vae_resblock(W, e + "mid.block_2", h, block_in, block_in)
-    h = conv(W, e + "conv_out", F.silu(gn(W, e + "norm_out", h, block_in, 1e-6)), block_in, 2 * cfg["z_channels"], 3)
+    h = vae_resblock(W, e + "mid.block_1", h, block_in, block_in, g)
+    h = vae_attn(W, e + "mid.attn_1", h, block_in, g)
+    h = vae_resblock(W, e + "mid.block_2", h, block_in, block_in, g)
+    h = conv(W, e + "conv_out", F.silu(gn(W, e + "norm_out", h, block_in, 1e-6, g)), block_in, 2 * cfg["z_channels"], 3)
     return conv(W, pre + "quant_conv", h, 2 * cfg["z_channels"], 2 * cfg["z_channels"], 1)
 
 

@@ -30,6 +30,10 @@ pub struct VaeConfig {
     pub num_res_blocks: usize,
     pub z_channels: usize,
     pub out_ch: usize,
+    /// GroupNorm groups of every norm (ldm: 32). At 32 groups a 32-channel level normalises each
+    /// channel on its own: the decoder's last norm then fixes every output channel's contrast,
+    /// and the reconstructions lose their colour. The tiny config uses 8.
+    pub norm_groups: usize,
 }
 
 impl VaeConfig {
@@ -41,6 +45,7 @@ impl VaeConfig {
             num_res_blocks: 2,
             z_channels: 4,
             out_ch: 3,
+            norm_groups: 32,
         }
     }
 
@@ -51,6 +56,7 @@ impl VaeConfig {
             num_res_blocks: 1,
             z_channels: 4,
             out_ch: 3,
+            norm_groups: 8,
         }
     }
 }
@@ -67,11 +73,11 @@ pub struct VaeResBlock {
 }
 
 impl VaeResBlock {
-    pub fn new(vb: &VarBuilder, cin: usize, cout: usize) -> Result<VaeResBlock> {
+    pub fn new(vb: &VarBuilder, cin: usize, cout: usize, groups: usize) -> Result<VaeResBlock> {
         Ok(VaeResBlock {
-            norm1: GroupNorm::new(&vb.pp("norm1"), 32, cin, 1e-6)?,
+            norm1: GroupNorm::new(&vb.pp("norm1"), groups, cin, 1e-6)?,
             conv1: Conv2d::new(&vb.pp("conv1"), cin, cout, 3, 1, 1)?,
-            norm2: GroupNorm::new(&vb.pp("norm2"), 32, cout, 1e-6)?,
+            norm2: GroupNorm::new(&vb.pp("norm2"), groups, cout, 1e-6)?,
             conv2: Conv2d::new(&vb.pp("conv2"), cout, cout, 3, 1, 1)?,
             nin_shortcut: if cin != cout {
                 Some(Conv2d::new(&vb.pp("nin_shortcut"), cin, cout, 1, 1, 0)?)
@@ -102,10 +108,10 @@ pub struct VaeAttnBlock {
 }
 
 impl VaeAttnBlock {
-    pub fn new(vb: &VarBuilder, c: usize) -> Result<VaeAttnBlock> {
+    pub fn new(vb: &VarBuilder, c: usize, groups: usize) -> Result<VaeAttnBlock> {
         let conv = |n: &str| Conv2d::new(&vb.pp(n), c, c, 1, 1, 0);
         Ok(VaeAttnBlock {
-            norm: GroupNorm::new(&vb.pp("norm"), 32, c, 1e-6)?,
+            norm: GroupNorm::new(&vb.pp("norm"), groups, c, 1e-6)?,
             q: conv("q")?,
             k: conv("k")?,
             v: conv("v")?,
@@ -179,16 +185,23 @@ impl VaeDecoder {
         let post_quant_conv = Conv2d::new(&vb.pp("post_quant_conv"), z, z, 1, 1, 0)?;
         let conv_in = Conv2d::new(&d.pp("conv_in"), z, block_in, 3, 1, 1)?;
         let mid = d.pp("mid");
-        let mid_block_1 = VaeResBlock::new(&mid.pp("block_1"), block_in, block_in)?;
-        let mid_attn_1 = VaeAttnBlock::new(&mid.pp("attn_1"), block_in)?;
-        let mid_block_2 = VaeResBlock::new(&mid.pp("block_2"), block_in, block_in)?;
+        let mid_block_1 =
+            VaeResBlock::new(&mid.pp("block_1"), block_in, block_in, cfg.norm_groups)?;
+        let mid_attn_1 = VaeAttnBlock::new(&mid.pp("attn_1"), block_in, cfg.norm_groups)?;
+        let mid_block_2 =
+            VaeResBlock::new(&mid.pp("block_2"), block_in, block_in, cfg.norm_groups)?;
         let mut up: Vec<Option<VaeUpLevel>> = vec![None; cfg.ch_mult.len()];
         for level in (0..cfg.ch_mult.len()).rev() {
             let u = d.pp("up").pp(level);
             let block_out = cfg.ch * cfg.ch_mult[level];
             let mut block = vec![];
             for i in 0..=cfg.num_res_blocks {
-                block.push(VaeResBlock::new(&u.pp("block").pp(i), block_in, block_out)?);
+                block.push(VaeResBlock::new(
+                    &u.pp("block").pp(i),
+                    block_in,
+                    block_out,
+                    cfg.norm_groups,
+                )?);
                 block_in = block_out;
             }
             let upsample = if level != 0 {
@@ -206,7 +219,7 @@ impl VaeDecoder {
             mid_attn_1,
             mid_block_2,
             up: up.into_iter().flatten().collect(),
-            norm_out: GroupNorm::new(&d.pp("norm_out"), 32, block_in, 1e-6)?,
+            norm_out: GroupNorm::new(&d.pp("norm_out"), cfg.norm_groups, block_in, 1e-6)?,
             conv_out: Conv2d::new(&d.pp("conv_out"), block_in, cfg.out_ch, 3, 1, 1)?,
         })
     }
@@ -329,7 +342,12 @@ impl VaeEncoder {
             let block_out = cfg.ch * mult;
             let mut block = vec![];
             for i in 0..cfg.num_res_blocks {
-                block.push(VaeResBlock::new(&d.pp("block").pp(i), block_in, block_out)?);
+                block.push(VaeResBlock::new(
+                    &d.pp("block").pp(i),
+                    block_in,
+                    block_out,
+                    cfg.norm_groups,
+                )?);
                 block_in = block_out;
             }
             let downsample = if level + 1 != cfg.ch_mult.len() {
@@ -344,10 +362,10 @@ impl VaeEncoder {
             config: cfg.clone(),
             conv_in,
             down,
-            mid_block_1: VaeResBlock::new(&mid.pp("block_1"), block_in, block_in)?,
-            mid_attn_1: VaeAttnBlock::new(&mid.pp("attn_1"), block_in)?,
-            mid_block_2: VaeResBlock::new(&mid.pp("block_2"), block_in, block_in)?,
-            norm_out: GroupNorm::new(&e.pp("norm_out"), 32, block_in, 1e-6)?,
+            mid_block_1: VaeResBlock::new(&mid.pp("block_1"), block_in, block_in, cfg.norm_groups)?,
+            mid_attn_1: VaeAttnBlock::new(&mid.pp("attn_1"), block_in, cfg.norm_groups)?,
+            mid_block_2: VaeResBlock::new(&mid.pp("block_2"), block_in, block_in, cfg.norm_groups)?,
+            norm_out: GroupNorm::new(&e.pp("norm_out"), cfg.norm_groups, block_in, 1e-6)?,
             conv_out: Conv2d::new(&e.pp("conv_out"), block_in, z2, 3, 1, 1)?,
             quant_conv: Conv2d::new(&vb.pp("quant_conv"), z2, z2, 1, 1, 0)?,
         })
