@@ -54,6 +54,7 @@ PER_ELEMENT_AT = [
     ("lpips.safetensors:*/grad*", 1e-3, "13-conv backward, small elements; Rust: 1e-3"),
     ("lpips.safetensors:*/out", 1e-4, "Rust: 1e-4"),
     ("train.safetensors:*_f32*/norm*", 1e-6, "an f32 gradient norm stored as f64; Rust: 1e-6"),
+    ("metrics_mask.safetensors:lpips_*", 1e-4, "LPIPS run in f32, stored as f64 (moved 1.3e-6 between two machines); Rust: 1e-4"),
 ]
 
 # Committed files that no generator writes: inputs the generators read or check.
