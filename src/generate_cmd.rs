@@ -11,7 +11,7 @@ use std::path::PathBuf;
 /// `lgaa generate`'s options.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "The CLIP vocabulary comes from `lgaa weights clip-vocab`. --prompt needs a \
+    after_help = "The CLIP vocabulary is fetched on first use (as `lgaa weights clip-vocab` does). --prompt needs a \
 checkpoint over an MVDream prior (model.geometry_prior = \"mvdream\"), --image one over ImageDream \
 (\"imagedream\")."
 )]

@@ -57,21 +57,12 @@ pub struct ClipTextEncoder {
 
 impl ClipTextEncoder {
     /// The tower under `frozen` (the priors' frozen root; weights at `cond_stage_model.model.*`)
-    /// and the tokenizer from the vocabulary in `weights_dir` (`lgaa weights clip-vocab`).
-    pub fn build(frozen: &VarBuilder, config: &TextConfig, weights_dir: &Path) -> Result<Self> {
+    /// and the tokenizer from the merges file `vocab` ([`crate::vocab::vocab_or_fetch`]).
+    pub fn build(frozen: &VarBuilder, config: &TextConfig, vocab: &Path) -> Result<Self> {
         let vb = LDM_PREFIX.split('.').fold(frozen.clone(), |vb, p| vb.pp(p));
         let tower = TextTransformer::new(config, &vb)?;
-        let vocab = crate::vocab::find_vocab(weights_dir).ok_or_else(|| {
-            Error::file(
-                weights_dir.display(),
-                format!(
-                    "no CLIP vocabulary ({}): run `lgaa weights clip-vocab`",
-                    crate::tokenizer::VOCAB_FILE
-                ),
-            )
-        })?;
         Ok(ClipTextEncoder {
-            tokenizer: ClipTokenizer::from_file(&vocab)?,
+            tokenizer: ClipTokenizer::from_file(vocab)?,
             tower,
         })
     }

@@ -41,8 +41,8 @@ pub struct ModelSection {
     /// Gradient checkpointing of the wrapped blocks.
     pub recompute: bool,
     /// The priors' text context: `none` (zeros) or `clip` (each caption through the CLIP text tower
-    /// stored with the priors, computed once and cached next to the dataset index; needs
-    /// `lgaa weights clip-vocab`).
+    /// stored with the priors, computed once and cached next to the dataset index; the CLIP
+    /// vocabulary is fetched on first use, as `lgaa weights clip-vocab` does).
     pub text_encoder: String,
     /// ImageDream's image features of the reference view: `clip` (the CLIP image tower stored with
     /// the priors at `cond_stage_model.model.visual.*`; for random priors random from the run seed,

@@ -159,8 +159,11 @@ impl Generator {
         let vae = VaeDecoder::new(&model_cfg.vae, &frozen.pp(lgaa_models::vae::LDM_PREFIX))?;
         let text = if text {
             let tcfg = text_config(&run.model.config, model_cfg.prior.context_dim)?;
-            let weights = lgaa_weights::default_weights_dir();
-            Some(ClipTextEncoder::build(&frozen, &tcfg, &weights)?)
+            let vocab =
+                lgaa_clip::vocab::vocab_or_fetch(&lgaa_weights::default_weights_dir(), &mut |m| {
+                    log(m.to_string())
+                })?;
+            Some(ClipTextEncoder::build(&frozen, &tcfg, &vocab)?)
         } else {
             None
         };

@@ -29,7 +29,8 @@ pub struct PriorModelSection {
     /// of an earlier prior run); empty or `"random"`: every network random from `run.seed`.
     pub prior_checkpoint: String,
     /// The caption context: `clip` (the captions through the CLIP text tower of the set, frozen;
-    /// needs `lgaa weights clip-vocab`) or `none` (zeros: an unconditional prior).
+    /// the CLIP vocabulary is fetched on first use, as `lgaa weights clip-vocab` does) or `none`
+    /// (zeros: an unconditional prior).
     pub text_encoder: String,
 }
 

@@ -273,10 +273,13 @@ fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
             dir.display()
         );
     }
-    assert_eq!(
-        lgaa_train::prior_task::check_prior_set(&ap).unwrap()["dtype"],
-        "f16"
-    );
+    let record = lgaa_train::prior_task::check_prior_set(&ap).unwrap();
+    assert_eq!(record["dtype"], "f16");
+    // The record holds the chain that made the set: appearance prior ← multi-view prior ← VAE.
+    let mv_record = &record["started_from"]["record"];
+    assert_eq!(mv_record["trained"], "mvdream", "{record}");
+    assert_eq!(mv_record["started_from"]["record"]["trained"], "vae");
+    assert!(mv_record["started_from"]["record"]["started_from"].is_null());
     // A set that lost a tensor, or gained one, no longer matches its record: named in the error.
     let tampered = base.join("tampered");
     std::fs::create_dir_all(&tampered).unwrap();

@@ -37,6 +37,9 @@ fn train(dir: &Path, data: &Path, extra: &[&str]) {
     for s in [
         format!("run.out_dir=\"{}\"", dir.display()),
         format!("data.root=\"{}\"", data.display()),
+        "model.prior_checkpoint=\"random\"".into(),
+        "model.text_encoder=\"none\"".into(),
+        "data.captions=\"\"".into(),
         "data.synth_objects=4".into(),
         "data.synth_resolution=32".into(),
         "data.resolution=16".into(),

@@ -42,6 +42,9 @@ fn args(dir: &Path, data: &Path, device: &str, extra: &[&str]) -> Vec<String> {
     for s in [
         format!("run.out_dir=\"{}\"", dir.display()),
         format!("data.root=\"{}\"", data.display()),
+        "model.prior_checkpoint=\"random\"".into(),
+        "model.text_encoder=\"none\"".into(),
+        "data.captions=\"\"".into(),
         format!("run.device=\"{device}\""),
         "data.synth_objects=3".into(),
         "data.synth_resolution=32".into(),

@@ -64,8 +64,10 @@ pub fn text_contexts(
     log: &mut dyn FnMut(String),
 ) -> Result<HashMap<String, Tensor>> {
     let tcfg = lgaa_clip::text_config(tower.model_config, context_dim)?;
-    let weights = lgaa_weights::default_weights_dir();
-    let encoder = lgaa_clip::ClipTextEncoder::build(&store.root().frozen(), &tcfg, &weights)?;
+    let vocab = lgaa_clip::vocab::vocab_or_fetch(&lgaa_weights::default_weights_dir(), &mut |m| {
+        log(m.to_string())
+    })?;
+    let encoder = lgaa_clip::ClipTextEncoder::build(&store.root().frozen(), &tcfg, &vocab)?;
     // The tower's weights as held: f32 keeps the identity of caches written before prior_dtype.
     let held = match store.frozen_dtype()? {
         DType::F32 => String::new(),

@@ -5,7 +5,16 @@ use lgaa_models::{Selection, UNet};
 fn tiny(sets: &[&str]) -> TrainConfig {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/tiny.toml");
     let text = std::fs::read_to_string(path).unwrap();
-    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    // Random priors (the shipped set is found from the repository root only), no captions.
+    let sets: Vec<String> = [
+        "model.prior_checkpoint=\"random\"",
+        "model.text_encoder=\"none\"",
+        "data.captions=\"\"",
+    ]
+    .iter()
+    .chain(sets)
+    .map(|s| s.to_string())
+    .collect();
     crate::config::from_toml::<TrainConfig>(&text, path, &sets)
         .unwrap()
         .0

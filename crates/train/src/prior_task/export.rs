@@ -152,6 +152,7 @@ pub fn export_prior_set(
     )))?;
     let tensors = task.store.params()?.len();
     let record = serde_json::json!({
+        "started_from": started_from(task.cfg.prior_file()),
         "trained": task.kind.name(),
         "text_tower": if task.cfg.prior.train_text_tower { "trained" } else { "frozen" },
         "prefix": task.kind.prefix(),
@@ -178,6 +179,20 @@ pub fn export_prior_set(
         tensors,
         latent_rescale,
     })
+}
+
+/// The starting set of a run, with its own record when it is a prior run's export (a
+/// `prior.safetensors` with its `prior.json`): the chain of runs that made a set, each with its
+/// command and config. `null` for random priors.
+fn started_from(file: Option<&Path>) -> serde_json::Value {
+    let Some(p) = file else {
+        return serde_json::Value::Null;
+    };
+    let record = (p.file_name() == Some("prior.safetensors".as_ref()))
+        .then(|| p.with_file_name("prior.json"))
+        .and_then(|j| std::fs::read(j).ok())
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok());
+    serde_json::json!({ "file": p.display().to_string(), "record": record })
 }
 
 /// Checks a written prior set `dir/prior.safetensors` against its record `dir/prior.json`: the

@@ -172,13 +172,10 @@ impl PriorTask {
         let nets = build_prior_set(&store, &sizes, kind, train_text, &cfg.model.config)?;
         let train_ids = crate::lgaa_task::train_split(dataset.len(), &cfg.data)?;
         let tokenizer = if train_text {
-            let weights = lgaa_weights::default_weights_dir();
-            let vocab = lgaa_clip::vocab::find_vocab(&weights).ok_or_else(|| {
-                Error::file(
-                    weights.display(),
-                    "no CLIP vocabulary: run `lgaa weights clip-vocab`",
-                )
-            })?;
+            let vocab =
+                lgaa_clip::vocab::vocab_or_fetch(&lgaa_weights::default_weights_dir(), &mut |m| {
+                    log(m.to_string())
+                })?;
             log("text tower: trained with the prior (prior.train_text_tower)".into());
             Some(lgaa_clip::ClipTokenizer::from_file(&vocab)?)
         } else {
