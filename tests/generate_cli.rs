@@ -301,14 +301,15 @@ fn bad_checkpoints_are_reported_by_name() {
     )
     .unwrap();
     let with_prior = b.join("with-prior.toml");
-    std::fs::write(
-        &with_prior,
-        text.replace(
-            "prior_checkpoint = \"\"",
-            &format!("prior_checkpoint = \"{}\"", prior.display()),
-        ),
-    )
-    .unwrap();
+    let with_prior_text = text.replace(
+        "prior_checkpoint = \"random\"",
+        &format!("prior_checkpoint = \"{}\"", prior.display()),
+    );
+    assert_ne!(
+        with_prior_text, text,
+        "the run's config names no random priors"
+    );
+    std::fs::write(&with_prior, with_prior_text).unwrap();
     let wp = with_prior.display().to_string();
     fails(
         &generate(&[
