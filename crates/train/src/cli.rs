@@ -44,6 +44,28 @@ pub struct TrainArgs {
     pub print_config: bool,
 }
 
+impl TrainArgs {
+    /// The command line these options spell (`lgaa-train --config …`), for a run's records: the
+    /// same whether the binary parsed it or a caller of [`run_with`] built the options.
+    pub fn command_line(&self) -> Vec<String> {
+        let mut c = vec![
+            "lgaa-train".to_string(),
+            "--config".into(),
+            self.config.display().to_string(),
+        ];
+        if let Some(r) = &self.resume {
+            c.extend(["--resume".into(), r.clone()]);
+        }
+        if self.overwrite {
+            c.push("--overwrite".into());
+        }
+        for s in &self.sets {
+            c.extend(["--set".into(), s.clone()]);
+        }
+        c
+    }
+}
+
 /// What a resumed `lgaa-train` run may change relative to its checkpoint's config. Safe (logged):
 /// how long to run, how often to log, validate and checkpoint, where and on which device, the
 /// loader's threads and skip tolerance, the synthetic-set size used only when the set is created.
@@ -321,7 +343,7 @@ fn run_prior(args: &TrainArgs, text: &str, source: &str, resume: Resume) -> Resu
         &mut task,
         &rc.out_dir,
         &config_text,
-        &std::env::args().collect::<Vec<_>>(),
+        &args.command_line(),
         summary.last_step,
         &mut log,
     )?;

@@ -84,6 +84,15 @@ fn default_export_dtype() -> String {
     "f32".into()
 }
 
+/// The tensor type of a `prior.export_dtype` name (`f32`, `f16`); `None` for any other.
+pub fn export_dtype(name: &str) -> Option<lgaa_tensor::DType> {
+    match name {
+        "f32" => Some(lgaa_tensor::DType::F32),
+        "f16" => Some(lgaa_tensor::DType::F16),
+        _ => None,
+    }
+}
+
 /// The trained network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PriorKind {
@@ -228,7 +237,7 @@ pub fn validate(cfg: &PriorConfig, source: &str) -> Result<()> {
             ),
         );
     }
-    if !matches!(cfg.prior.export_dtype.as_str(), "f32" | "f16") {
+    if export_dtype(&cfg.prior.export_dtype).is_none() {
         return bad(
             "prior.export_dtype",
             format!("`{}`: expected `f32` or `f16`", cfg.prior.export_dtype),

@@ -266,9 +266,16 @@ fn vae_then_multiview_prior_then_lgaa_on_the_trained_set() {
     // Each written set is what its recorded config declares, and records the command that ran it.
     for dir in [&vae, &mv, &ap] {
         let record = lgaa_train::prior_task::check_prior_set(dir).unwrap();
-        let command = record["command"].as_array().unwrap();
+        let command: Vec<&str> = record["command"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a.as_str().unwrap())
+            .collect();
+        let out_set = format!("run.out_dir=\"{}\"", dir.display());
         assert!(
-            command.iter().any(|a| a == "--config"),
+            command[..2] == ["lgaa-train", "--config"]
+                && command.windows(2).any(|w| w == ["--set", out_set.as_str()]),
             "{}: command {command:?}",
             dir.display()
         );

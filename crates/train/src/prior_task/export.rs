@@ -130,10 +130,9 @@ pub fn export_prior_set(
     std::fs::create_dir_all(out_dir).map_err(io(format!("creating {}", out_dir.display())))?;
     let path = out_dir.join("prior.safetensors");
     let tmp = out_dir.join(".prior.safetensors.partial");
-    let dtype = match task.cfg.prior.export_dtype.as_str() {
-        "f16" => DType::F16,
-        _ => DType::F32,
-    };
+    // Validated with the config.
+    let dtype =
+        crate::config_prior::export_dtype(&task.cfg.prior.export_dtype).unwrap_or(DType::F32);
     let values: Vec<(String, Tensor)> = task
         .store
         .params()?
@@ -209,16 +208,9 @@ pub fn check_prior_set(dir: &Path) -> Result<serde_json::Value> {
         .ok_or_else(|| Error::file(&shown, "no `config` (the run's TOML) in the record"))?;
     let (cfg, _) = crate::config::from_toml::<PriorConfig>(text, &shown, &[])?;
     crate::config_prior::validate(&cfg, &shown)?;
-    let want = match record["dtype"].as_str().unwrap_or("f32") {
-        "f16" => DType::F16,
-        "f32" => DType::F32,
-        d => {
-            return Err(Error::file(
-                &shown,
-                format!("`dtype` = `{d}`: expected f32 or f16"),
-            ))
-        }
-    };
+    let d = record["dtype"].as_str().unwrap_or("f32");
+    let want = crate::config_prior::export_dtype(d)
+        .ok_or_else(|| Error::file(&shown, format!("`dtype` = `{d}`: expected f32 or f16")))?;
     let layout = prior_set_layout(&cfg.model.config, cfg.data.resolution)?;
     let spath = dir.join("prior.safetensors");
     let file = lgaa_tensor::safetensors::load(&spath)?.tensors;

@@ -452,7 +452,7 @@ impl PriorTask {
         let v = lgaa_data::dataset::INPUT_VIEWS;
         let mut x0 = Vec::new();
         let mut eps = Vec::new();
-        let mut ctx = Vec::new();
+        let mut captions = Vec::new();
         let mut cams = Vec::new();
         for (s, &(_, noise, _)) in batch.iter().zip(draws) {
             let z = self.clean_latents(s)?;
@@ -465,20 +465,25 @@ impl PriorTask {
                 z.device(),
             )?);
             x0.push(z);
-            ctx.push(s.caption.as_deref().unwrap_or(""));
+            captions.push(s.caption.as_deref().unwrap_or(""));
             cams.push(Self::input_cameras(s)?);
         }
         let cat = |x: &[Tensor]| Tensor::cat(&x.iter().collect::<Vec<_>>(), 0);
         let (x0, eps, cams) = (cat(&x0)?, cat(&eps)?, cat(&cams)?);
         // The captions and the empty prompt in one pass of a tower being trained; the cached
         // contexts of a frozen one.
-        let mut texts = ctx.clone();
+        let mut texts = captions.clone();
         texts.push("");
         let (ctx, uncond) = match self.trained_contexts(&texts)? {
-            Some(c) => (c.narrow(0, 0, ctx.len())?, c.narrow(0, ctx.len(), 1)?),
+            Some(c) => (
+                c.narrow(0, 0, captions.len())?,
+                c.narrow(0, captions.len(), 1)?,
+            ),
             None => {
-                let rows: Vec<Tensor> =
-                    ctx.iter().map(|c| self.context(c)).collect::<Result<_>>()?;
+                let rows: Vec<Tensor> = captions
+                    .iter()
+                    .map(|c| self.context(c))
+                    .collect::<Result<_>>()?;
                 (Var::constant(cat(&rows)?), Var::constant(self.context("")?))
             }
         };
